@@ -8,6 +8,11 @@ os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+import warp as wp  # noqa: E402
+
+wp.config.log_level = wp.LOG_ERROR
+wp.config.quiet = True
+wp.init()
 
 
 @pytest.fixture

@@ -1,11 +1,14 @@
 """warpshadow: exact and physically-based shadows as NVIDIA Warp kernels on the CPU.
 
-Public API; see DESIGN.md. This module imports no pxr, pyrender, OpenEXR or matplotlib.
+Public API; see DESIGN.md. Importing this module imports no pxr, pyrender, OpenEXR or matplotlib.
 """
 
 from .camera import Camera
 from .lights import DirectionalLight, DiskLight, Light, PointLight, RectLight, SphereLight, SpotLight
+from .receivers import Receivers, receivers_from_camera, receivers_from_vertices
+from .results import ShadowResult, compare
 from .scene import Scene, SceneError
+from .select import available_methods, shadows
 
 __version__ = "0.1.0"
 
@@ -15,9 +18,16 @@ __all__ = [
     "DiskLight",
     "Light",
     "PointLight",
+    "Receivers",
     "RectLight",
     "Scene",
     "SceneError",
+    "ShadowResult",
     "SphereLight",
     "SpotLight",
+    "available_methods",
+    "compare",
+    "receivers_from_camera",
+    "receivers_from_vertices",
+    "shadows",
 ]

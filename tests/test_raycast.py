@@ -1,0 +1,191 @@
+"""Reference visibility: closed-form shadows, the brute-force oracle, threads, watertightness."""
+
+import numpy as np
+import pytest
+
+import warpshadow as ws
+from helpers import icosphere, merge, quad, random_soup
+from warpshadow.raycast import raycast, raycast_oracle
+
+LIGHTS = {
+    "point": ws.PointLight(position=(0.31, 2.7, -0.13)),
+    "directional": ws.DirectionalLight(direction=(0.23, -1.0, 0.41)),
+    "spot": ws.SpotLight(position=(-0.4, 2.2, 0.3), direction=(0, -1, 0), cone_angle_deg=60),
+    "rect": ws.RectLight(center=(0.1, 2.5, 0.05), normal=(0, -1, 0), u_axis=(1, 0, 0.2), width=1.3, height=0.7),
+    "disk": ws.DiskLight(center=(-0.2, 2.4, 0.1), normal=(0.1, -1, 0), radius=0.6),
+    "sphere": ws.SphereLight(center=(0.0, 2.6, 0.0), radius=0.4),
+}
+
+
+def _assert_same(a, b):
+    assert np.array_equal(a.visibility, b.visibility)
+    if a.blocked_bits is None:
+        assert b.blocked_bits is None
+    else:
+        assert np.array_equal(a.blocked_bits, b.blocked_bits)
+
+
+@pytest.mark.parametrize("light_name", list(LIGHTS))
+@pytest.mark.parametrize("translucent", [False, True])
+def test_raycast_equals_oracle_on_random_soups(rng, light_name, translucent):
+    pts, idx = random_soup(rng, 150)
+    opacity = rng.choice([0.0, 0.3, 0.75, 1.0], size=len(idx)).astype(np.float32) if translucent else None
+    scene = ws.Scene.from_arrays(pts, idx, opacity=opacity)
+    rec = ws.Receivers.from_points(rng.uniform(-1.6, 1.6, (400, 3)))
+    a = raycast(scene, rec, LIGHTS[light_name], samples=33, seed=1)
+    b = raycast_oracle(scene, rec, LIGHTS[light_name], samples=33, seed=1)
+    _assert_same(a, b)
+    vis = a.visibility
+    assert 0.05 < vis.mean() < 0.95  # the case is not trivial
+    if translucent:  # partial transmittance occurs, so the translucent path is exercised
+        assert np.any((vis > 0.01) & (vis < 0.99) & (vis * 33 % 1 > 0.01))
+
+
+@pytest.mark.parametrize("m", [1, 31, 32, 33, 64])
+def test_bit_layout_across_word_boundaries(rng, m):
+    pts, idx = random_soup(rng, 80)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1.5, 1.5, (200, 3)))
+    a = raycast(scene, rec, LIGHTS["rect"], samples=m)
+    _assert_same(a, raycast_oracle(scene, rec, LIGHTS["rect"], samples=m))
+    assert a.blocked_bits.shape == (200, (m + 31) // 32)
+    blocked = a.blocked()
+    assert np.allclose(a.visibility, 1.0 - blocked.mean(axis=1))
+    # unused bits of the last word stay clear
+    if m % 32:
+        assert np.all(a.blocked_bits[:, -1] >> np.uint32(m % 32) == 0)
+
+
+def test_threads_and_chunks_do_not_change_a_bit(rng):
+    pts, idx = random_soup(rng, 300)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1.5, 1.5, (5000, 3)))
+    runs = [raycast(scene, rec, LIGHTS["disk"], samples=64, threads=t) for t in (1, 2, 7)]
+    for r in runs[1:]:
+        _assert_same(runs[0], r)
+    calls = []
+    raycast(scene, rec, LIGHTS["disk"], samples=64, threads=2, progress=lambda d, n: calls.append((d, n)))
+    assert len(calls) > 4 and calls[-1] == (5000, 5000)
+
+
+def test_chunk_ranges_cover_exactly():
+    from warpshadow.parallel import chunk_ranges
+
+    for n in (1, 255, 256, 1000, 10007):
+        r = chunk_ranges(n, 3, min_chunk=64)
+        assert r[0][0] == 0 and r[-1][1] == n
+        assert all(a[1] == b[0] for a, b in zip(r, r[1:]))
+
+
+def test_square_occluder_footprint_under_point_light():
+    """Similar triangles: ground point g is shadowed iff the segment to L crosses the square at y = h."""
+    h, light = 1.0, np.array([1.37, 3.0, 0.71])  # off to one side: the camera sees the shadow
+    ground = quad([(-4, 0, -4), (-4, 0, 4), (4, 0, 4), (4, 0, -4)])
+    square = quad([(-0.5, h, -0.5), (-0.5, h, 0.5), (0.5, h, 0.5), (0.5, h, -0.5)])
+    scene = ws.Scene.from_arrays(*merge(ground, square))
+    width = 128
+    cam = ws.Camera(position=(0.0, 6.0, 0.0), target=(0, 0, 0), up=(0, 0, -1), fov_y_deg=40.0)
+    rec = ws.receivers_from_camera(scene, cam, width, width)
+    res = ws.shadows(scene, rec, ws.PointLight(position=light), method="raycast")
+    on_ground = rec.triangle < 2
+    g = rec.positions[on_ground].astype(np.float64)
+    s = (light[1] - h) / (light[1] - g[:, 1])  # where the segment meets y = h, from the light
+    x = light[0] + (g[:, 0] - light[0]) * s
+    z = light[2] + (g[:, 2] - light[2]) * s
+    shadowed = (np.abs(x) < 0.5) & (np.abs(z) < 0.5)
+    # distance to the footprint's edge, in ground units; one pixel spans 2 * 6 * tan(20 deg) / width
+    margin = np.minimum(np.abs(np.abs(x) - 0.5), np.abs(np.abs(z) - 0.5)) / s
+    pixel = 2 * 6.0 * np.tan(np.radians(20.0)) / width
+    far = margin > pixel
+    assert np.count_nonzero(shadowed & far) > 500
+    assert np.array_equal(res.visibility[on_ground][far] == 0.0, shadowed[far])
+    assert np.all(res.visibility[~on_ground] == 1.0)  # the square's top sees the light
+    assert res.blocked_bits is None
+
+
+def test_straight_edge_penumbra_under_rect_light():
+    """A receiver under a half-plane occluder sees the part of the light on the open side."""
+    h, top, w = 1.0, 3.0, 1.2
+    occluder = quad([(-100, h, -100), (-100, h, 100), (0, h, 100), (0, h, -100)])  # covers x < 0
+    scene = ws.Scene.from_arrays(*occluder)
+    light = ws.RectLight(center=(0, top, 0), normal=(0, -1, 0), u_axis=(1, 0, 0), width=w, height=0.8)
+    gx = np.linspace(-0.28, 0.28, 37) + 0.0013
+    rec = ws.Receivers.from_points(np.stack([gx, np.zeros_like(gx), np.full_like(gx, 0.2)], 1))
+    m = 64
+    res = raycast(scene, rec, light, samples=m)
+    # the segment from g to sample s crosses y = h at x = g + (s - g) h / top: open iff s > -g (top - h) / h
+    cut = -gx * (top - h) / h
+    exact = np.clip((w / 2 - cut) / w, 0.0, 1.0)
+    samples = light.sample_points(m)[:, 0].astype(np.float64)
+    per_sample = (samples[None, :] > cut[:, None]).mean(axis=1)
+    assert np.array_equal(res.visibility, per_sample.astype(np.float32))
+    # stratified error bound: one sample per vertical substratum of the light, some substrata empty
+    nx = int(np.sqrt(m * w / 0.8))
+    strata = nx * ((m + nx - 1) // nx)
+    assert np.max(np.abs(res.visibility - exact)) <= (1 + strata - m) / m + 1e-6
+    assert 0.0 < exact.min() and exact.max() < 1.0  # every receiver is in the penumbra
+
+
+def test_receivers_inside_closed_mesh_are_shadowed(rng):
+    pts, idx = icosphere(3, radius=1.0)
+    scene = ws.Scene.from_arrays(pts, idx)
+    inside = rng.normal(size=(3000, 3))
+    inside *= (rng.uniform(0, 0.9, 3000) / np.linalg.norm(inside, axis=1))[:, None]
+    rec = ws.Receivers.from_points(inside)
+    for light in (LIGHTS["point"], LIGHTS["directional"]):
+        assert np.all(raycast(scene, rec, light).visibility == 0.0)
+    res = raycast(scene, rec, ws.DiskLight(center=(0, 3, 0), radius=1.0), samples=64)
+    assert np.all(res.blocked_bits == np.uint32(0xFFFFFFFF))
+
+
+def test_segment_through_shared_edge_is_blocked_exactly_once():
+    # two coplanar triangles sharing the diagonal x == z; the segment lies in the plane x == z
+    pts = np.array([(0, 0, 0), (1, 0, 0), (1, 0, 1), (0, 0, 1)], np.float32)
+    idx = np.array([[0, 2, 1], [0, 3, 2]], np.int32)
+    rec = ws.Receivers.from_points([[0.75, -1.0, 0.75], [0.5, -1.0, 0.5]])
+    light = ws.PointLight(position=(0.25, 1.0, 0.25))
+    opaque = raycast(ws.Scene.from_arrays(pts, idx), rec, light)
+    assert opaque.visibility.tolist() == [0.0, 0.0]
+    half = raycast(ws.Scene.from_arrays(pts, idx, opacity=[0.5, 0.5]), rec, light)
+    assert np.allclose(half.visibility, 0.5, atol=1e-7)  # attenuated once, not twice or never
+
+
+def test_open_segment_endpoints_do_not_block():
+    # receiver exactly on a caster's plane, light exactly on another's
+    pts = np.array([(-1, 0, -1), (-1, 0, 1), (1, 0, 1), (-1, 2, -1), (-1, 2, 1), (1, 2, 1)], np.float32)
+    idx = np.array([[0, 1, 2], [3, 4, 5]], np.int32)
+    rec = ws.Receivers.from_points([[-0.5, 0.0, 0.5]])
+    res = raycast(ws.Scene.from_arrays(pts, idx), rec, ws.PointLight(position=(-0.5, 2.0, 0.5)))
+    assert res.visibility.tolist() == [1.0]
+
+
+def test_transmittance_is_product_of_crossed_layers():
+    layers = [quad([(-1, y, -1), (-1, y, 1), (1, y, 1), (1, y, -1)]) for y in (0.5, 1.0, 1.5)]
+    opacity = np.repeat([0.2, 0.5, 0.9], 2).astype(np.float32)
+    scene = ws.Scene.from_arrays(*merge(*layers), opacity=opacity)
+    rec = ws.Receivers.from_points([[0.1, 0.0, 0.2], [0.1, 0.75, 0.2], [0.1, 3.0, 0.2]])
+    res = raycast(scene, rec, ws.PointLight(position=(0.0, 2.0, 0.0)))
+    assert np.allclose(res.visibility, [0.8 * 0.5 * 0.1, 0.5 * 0.1, 1.0], rtol=1e-6)
+
+
+def test_empty_receivers_and_no_casters():
+    pts, idx = random_soup(np.random.default_rng(0), 5)
+    scene = ws.Scene.from_arrays(pts, idx, opacity=np.zeros(5, np.float32))  # nothing casts
+    rec = ws.Receivers.from_points(np.zeros((3, 3)))
+    assert raycast(scene, rec, LIGHTS["rect"], samples=8).visibility.tolist() == [1.0] * 3
+    empty = ws.Receivers.from_points(np.zeros((0, 3)))
+    assert raycast(scene, empty, LIGHTS["point"]).visibility.shape == (0,)
+
+
+def test_shadows_dispatch_and_errors(rng):
+    pts, idx = random_soup(rng, 20)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1, 1, (10, 3)))
+    auto = ws.shadows(scene, rec, LIGHTS["rect"], samples=16)
+    _assert_same(auto, ws.shadows(scene, rec, LIGHTS["rect"], method="raycast", samples=16))
+    with pytest.raises(ValueError, match="not implemented yet"):
+        ws.shadows(scene, rec, LIGHTS["rect"], method="hpc")
+    with pytest.raises(ValueError, match="unknown"):
+        ws.shadows(scene, rec, LIGHTS["rect"], method="magic")
+    with pytest.raises(TypeError):
+        ws.shadows(scene, rec.positions, LIGHTS["rect"])

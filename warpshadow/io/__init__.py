@@ -1,0 +1,1 @@
+"""Output files: EXR images of named float channels and dependency-free PNG previews (`io.exr`)."""

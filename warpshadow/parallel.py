@@ -1,0 +1,102 @@
+"""Chunked kernel launches over CPU threads.
+
+Warp runs a CPU launch as one serial loop. Its native calls release the GIL, so launching disjoint
+slices of the work from a thread pool runs them on several cores (research/ecosystem.md, section A:
+about 1.9x on two cores, identical results). Kernels launched here take the index of their first
+element as their first argument, ``base``, and handle element ``base + wp.tid()``; each element's
+result depends on nothing but its inputs, so chunking cannot change a bit.
+
+Rules that keep this safe: the kernel's module is loaded on the calling thread before any chunk
+runs, and no Warp object (mesh, BVH) is built inside a chunk.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import os
+import threading
+from collections.abc import Callable
+
+import warp as wp
+
+__all__ = ["default_threads", "launch_chunked"]
+
+_pools: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def default_threads() -> int:
+    """Cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _pool(threads: int) -> concurrent.futures.ThreadPoolExecutor:
+    with _pools_lock:
+        if threads not in _pools:
+            _pools[threads] = concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="warpshadow")
+        return _pools[threads]
+
+
+def chunk_ranges(n: int, threads: int, *, min_chunk: int = 256, chunks_per_thread: int = 4) -> list[tuple[int, int]]:
+    """Split ``[0, n)`` into contiguous ranges: a few per thread, none smaller than ``min_chunk``."""
+    if n <= 0:
+        return []
+    count = max(1, min(threads * chunks_per_thread, n // max(1, min_chunk)))
+    bounds = [n * i // count for i in range(count + 1)]
+    return [(bounds[i], bounds[i + 1]) for i in range(count) if bounds[i + 1] > bounds[i]]
+
+
+def launch_chunked(
+    kernel: wp.Kernel,
+    n: int,
+    *,
+    inputs: list,
+    outputs: list | None = None,
+    device: str = "cpu",
+    threads: int | None = None,
+    min_chunk: int = 256,
+    progress: Callable[[int, int], None] | None = None,
+) -> None:
+    """Launch ``kernel`` over ``n`` elements as chunks ``(base, base + size)``.
+
+    Args:
+        kernel: a kernel whose first argument is ``base: int``.
+        n: number of elements.
+        inputs: the kernel's inputs after ``base``.
+        outputs: the kernel's outputs.
+        device: Warp device; off the CPU the whole range is one launch.
+        threads: worker threads, default all cores; 1 runs the chunks on the calling thread.
+        min_chunk: smallest chunk worth a launch.
+        progress: called as ``progress(done, n)`` on the calling thread after each chunk.
+    """
+    outputs = outputs or []
+    threads = default_threads() if threads is None else int(threads)
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    if not wp.get_device(device).is_cpu:
+        wp.launch(kernel, dim=n, inputs=[0, *inputs], outputs=outputs, device=device)
+        if progress:
+            progress(n, n)
+        return
+    wp.load_module(kernel.module, device=device)
+    ranges = chunk_ranges(n, threads, min_chunk=min_chunk)
+
+    def run(lo_hi):
+        lo, hi = lo_hi
+        wp.launch(kernel, dim=hi - lo, inputs=[lo, *inputs], outputs=outputs, device=device)
+        return hi - lo
+
+    done = 0
+    if threads == 1 or len(ranges) <= 1:
+        for r in ranges:
+            done += run(r)
+            if progress:
+                progress(done, n)
+        return
+    for size in _pool(threads).map(run, ranges):
+        done += size
+        if progress:
+            progress(done, n)

@@ -1,0 +1,81 @@
+"""``ws.shadows``: one entry point over every method, and ``method="auto"``.
+
+Methods register here as they land; only registered methods are offered (by the CLI too).
+``auto`` picks the cheapest registered method that is exact for the scene and light; while ray
+casting is the only method, it picks ray casting.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from .lights import Light
+from .receivers import Receivers
+from .results import ShadowResult
+from .scene import Scene
+
+__all__ = ["available_methods", "shadows"]
+
+#: Every method the design names, and whether it has landed yet.
+PLANNED_METHODS = ("raycast", "afsm", "hpc", "ssv", "spsv", "shadowmap", "embree", "auto")
+
+
+def _raycast(scene, receivers, light, *, samples, seed, config, threads, progress):
+    from .raycast import raycast
+
+    if config is not None:
+        raise ValueError("method 'raycast' takes no config")
+    return raycast(scene, receivers, light, samples=samples, seed=seed, threads=threads, progress=progress)
+
+
+_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast}
+
+
+def available_methods() -> list[str]:
+    """Methods that work in this version, ``auto`` last."""
+    return [*_METHODS, "auto"]
+
+
+def _auto(scene: Scene, light: Light) -> str:
+    return "raycast"
+
+
+def shadows(
+    scene: Scene,
+    receivers: Receivers,
+    light: Light,
+    *,
+    method: str = "auto",
+    samples: int = 64,
+    seed: int = 0,
+    config=None,
+    threads: int | None = None,
+    progress=None,
+) -> ShadowResult:
+    """Visibility of ``light`` from every receiver.
+
+    Args:
+        scene: casters.
+        receivers: ``N`` points (see :func:`receivers_from_camera`, :meth:`Receivers.from_points`).
+        light: any light; area lights give soft shadows with ``samples`` samples.
+        method: one of :func:`available_methods`.
+        samples: light samples ``M`` for soft shadows.
+        seed: sample set; all soft methods take the same samples for the same light, ``M`` and seed.
+        config: the method's config dataclass, ``None`` for its defaults.
+        threads: CPU threads, default all cores.
+        progress: optional ``callback(done, total)``.
+
+    Returns:
+        :class:`ShadowResult`.
+    """
+    if not isinstance(scene, Scene):
+        raise TypeError(f"scene must be warpshadow.Scene, got {type(scene).__name__}")
+    if not isinstance(light, Light):
+        raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
+    name = _auto(scene, light) if method == "auto" else method
+    if name not in _METHODS:
+        state = "is not implemented yet" if name in PLANNED_METHODS else "is unknown"
+        raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
+    return _METHODS[name](
+        scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
+    )
