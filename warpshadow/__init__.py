@@ -9,6 +9,7 @@ from .receivers import Receivers, receivers_from_camera, receivers_from_vertices
 from .results import ShadowResult, compare
 from .scene import Scene, SceneError
 from .select import available_methods, shadows
+from .usd import load_usd
 
 __version__ = "0.1.0"
 
@@ -27,6 +28,7 @@ __all__ = [
     "SpotLight",
     "available_methods",
     "compare",
+    "load_usd",
     "receivers_from_camera",
     "receivers_from_vertices",
     "shadows",

@@ -14,82 +14,53 @@ Methods that rasterize from the light (AFSM), build per-sample hard shadow volum
 by shadow planes (SPSV, SSV) evaluate exactly these functions on exactly these operands, which is
 what makes them agree bit for bit with ray casting.
 
-Watertightness. Each edge plane is built from the edge's endpoints in a canonical (lexicographic)
-order and negated for the triangle whose winding runs the other way, so the two triangles sharing
-an edge see exactly opposite values. A value of exactly zero (the segment through the edge itself)
-is given to the triangle whose interior lies on the canonical positive side, so a ray through a
-shared edge of a flat or convex-from-the-light surface is blocked exactly once. Rays through a
-vertex, and edges on a silhouette as seen from the light, are measure-zero ties left to the
+Operands. Each caster enters as a row of the caster table (:func:`caster_table`): its vertices
+sorted lexicographically, ``v0 < v1 < v2``, and its plane normal. The predicate is defined on that
+form, and every method reads the same table, which is what makes them agree bit for bit.
+
+Watertightness. An edge's plane is always built from its endpoints in sorted order, so two
+triangles sharing an edge compute exactly the same edge value. A value of exactly zero (the segment
+through the edge itself) is given to the triangle whose interior lies on the side of the edge's
+positive normal when the triangle is taken in sorted order, so a segment through a shared edge of
+a surface that does not fold over as seen from the light is blocked exactly once. Segments through
+a vertex, and edges on a silhouette as seen from the light, are measure-zero ties left to the
 arithmetic.
 """
 
+import numpy as np
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def vec_less(a: wp.vec3, b: wp.vec3) -> bool:
-    """Lexicographic order on points, the canonical order of an edge's endpoints."""
-    if a[0] != b[0]:
-        return a[0] < b[0]
-    if a[1] != b[1]:
-        return a[1] < b[1]
-    return a[2] < b[2]
-
-
-@wp.func
-def tri_plane_normal(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
-    """Unnormalised normal of the triangle plane, right-handed in the winding."""
-    return wp.cross(b - a, c - a)
-
-
-@wp.func
-def edge_flip(a: wp.vec3, b: wp.vec3) -> float:
-    """+1 if the edge ``a -> b`` runs in canonical order, else -1."""
-    if vec_less(a, b):
-        return 1.0
-    return -1.0
-
-
-@wp.func
-def edge_value_point(l: wp.vec3, a: wp.vec3, b: wp.vec3, p: wp.vec3) -> float:
-    """Canonical value at ``p`` of the plane through point light ``l`` and edge ``{a, b}``."""
-    lo = a
-    hi = b
-    if not vec_less(a, b):
-        lo = b
-        hi = a
+def edge_value_point(l: wp.vec3, lo: wp.vec3, hi: wp.vec3, p: wp.vec3) -> float:
+    """Value at ``p`` of the plane through point light ``l`` and the sorted edge ``lo < hi``."""
     return wp.dot(wp.cross(lo - l, hi - l), p - l)
 
 
 @wp.func
-def edge_value_dir(t: wp.vec3, a: wp.vec3, b: wp.vec3, p: wp.vec3) -> float:
-    """Canonical value at ``p`` of the plane through edge ``{a, b}`` parallel to direction ``t``."""
-    lo = a
-    hi = b
-    if not vec_less(a, b):
-        lo = b
-        hi = a
+def edge_value_dir(t: wp.vec3, lo: wp.vec3, hi: wp.vec3, p: wp.vec3) -> float:
+    """Value at ``p`` of the plane through the sorted edge ``lo < hi`` parallel to direction ``t``."""
     return wp.dot(wp.cross(hi - lo, t), p - lo)
 
 
 @wp.func
-def _edge_inside(w: float, f: float, s: float) -> bool:
-    # w: the value in the triangle's own winding; f: its canonical flip; s: the sign asked for.
-    return w * s > 0.0 or (w == 0.0 and f * s > 0.0)
+def _edge_inside(e: float, s: float) -> bool:
+    # strictly on the side s, or exactly on the edge plane with the tie going to side s = +1
+    return e * s > 0.0 or (e == 0.0 and s > 0.0)
 
 
 @wp.func
-def edges_inside(e0: float, e1: float, e2: float, f0: float, f1: float, f2: float) -> bool:
-    """Whether a point with canonical edge values ``e*`` and flips ``f*`` lies strictly inside the
-    triangle's shadow cone or prism (either sign), with the shared-edge tie rule."""
-    w0 = e0 * f0
-    w1 = e1 * f1
-    w2 = e2 * f2
-    if _edge_inside(w0, f0, 1.0) and _edge_inside(w1, f1, 1.0) and _edge_inside(w2, f2, 1.0):
+def edges_inside(e01: float, e12: float, e02: float) -> bool:
+    """Whether a point with edge values ``e01, e12, e02`` (edges of the sorted triangle) lies strictly
+    inside the triangle's shadow cone or prism, on either side, with the shared-edge tie rule.
+
+    Taken in sorted order the triangle's boundary runs v0 -> v1 -> v2 -> v0, so the interior lies on
+    the same side of edges 01 and 12 and on the other side of edge 02 (built as v0 -> v2)."""
+    if _edge_inside(e01, 1.0) and _edge_inside(e12, 1.0) and _edge_inside(e02, -1.0):
         return True
-    return _edge_inside(w0, f0, -1.0) and _edge_inside(w1, f1, -1.0) and _edge_inside(w2, f2, -1.0)
+    return _edge_inside(e01, -1.0) and _edge_inside(e12, -1.0) and _edge_inside(e02, 1.0)
 
 
 @wp.func
@@ -99,24 +70,39 @@ def opposite_sides(sp: float, sl: float) -> bool:
 
 
 @wp.func
-def seg_tri_blocked_point(p: wp.vec3, l: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> bool:
-    """Whether triangle ``(a, b, c)`` meets the open segment from receiver ``p`` to point ``l``."""
-    n = tri_plane_normal(a, b, c)
-    if not opposite_sides(wp.dot(n, p - a), wp.dot(n, l - a)):
+def seg_tri_blocked_point(p: wp.vec3, l: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, n: wp.vec3) -> bool:
+    """Whether caster ``(v0, v1, v2, n)`` (a caster-table row) meets the open segment from ``p`` to ``l``."""
+    if not opposite_sides(wp.dot(n, p - v0), wp.dot(n, l - v0)):
         return False
-    e0 = edge_value_point(l, a, b, p)
-    e1 = edge_value_point(l, b, c, p)
-    e2 = edge_value_point(l, c, a, p)
-    return edges_inside(e0, e1, e2, edge_flip(a, b), edge_flip(b, c), edge_flip(c, a))
+    return edges_inside(edge_value_point(l, v0, v1, p), edge_value_point(l, v1, v2, p), edge_value_point(l, v0, v2, p))
 
 
 @wp.func
-def seg_tri_blocked_dir(p: wp.vec3, t: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> bool:
-    """Whether triangle ``(a, b, c)`` meets the open ray from ``p`` towards direction ``t``."""
-    n = tri_plane_normal(a, b, c)
-    if not opposite_sides(wp.dot(n, p - a), wp.dot(n, t)):
+def seg_tri_blocked_dir(p: wp.vec3, t: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, n: wp.vec3) -> bool:
+    """Whether caster ``(v0, v1, v2, n)`` meets the open ray from ``p`` towards direction ``t``."""
+    if not opposite_sides(wp.dot(n, p - v0), wp.dot(n, t)):
         return False
-    e0 = edge_value_dir(t, a, b, p)
-    e1 = edge_value_dir(t, b, c, p)
-    e2 = edge_value_dir(t, c, a, p)
-    return edges_inside(e0, e1, e2, edge_flip(a, b), edge_flip(b, c), edge_flip(c, a))
+    return edges_inside(edge_value_dir(t, v0, v1, p), edge_value_dir(t, v1, v2, p), edge_value_dir(t, v0, v2, p))
+
+
+def caster_table(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The predicate's operands for triangles ``indices`` ``(C, 3)`` of ``points`` ``(V, 3)``.
+
+    Returns:
+        ``verts`` ``(C, 3, 3)`` float32, each triangle's vertices sorted lexicographically, and
+        ``normals`` ``(C, 3)`` float32, ``(v1 - v0) x (v2 - v0)`` of the sorted vertices, computed in
+        float64 and rounded once.
+    """
+    v = points[indices].astype(np.float32)  # (C, 3, 3)
+
+    def less(a, b):
+        return (a[:, 0] < b[:, 0]) | ((a[:, 0] == b[:, 0]) & ((a[:, 1] < b[:, 1]) | ((a[:, 1] == b[:, 1]) & (a[:, 2] < b[:, 2]))))
+
+    for i, j in ((0, 1), (1, 2), (0, 1)):  # a sorting network for three
+        swap = less(v[:, j], v[:, i])
+        vi = v[swap, i].copy()
+        v[swap, i] = v[swap, j]
+        v[swap, j] = vi
+    w = v.astype(np.float64)
+    normals = np.cross(w[:, 1] - w[:, 0], w[:, 2] - w[:, 0]).astype(np.float32)
+    return np.ascontiguousarray(v), np.ascontiguousarray(normals)

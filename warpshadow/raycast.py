@@ -33,6 +33,8 @@ __all__ = ["raycast", "raycast_oracle"]
 
 _INV_DEPTH_SCALE = 1.0 / OPTICAL_DEPTH_SCALE
 _FAR = 1.0e30
+#: Casters per BVH leaf: 4 traced about 6% faster than 1 on an 82k-triangle sphere over a plane.
+BVH_LEAF_SIZE = 4
 
 
 def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: bool):
@@ -40,19 +42,17 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
     BVH traversal or every caster in index order."""
 
     @wp.func
-    def blocks(p: wp.vec3, s: wp.vec3, tri: int, points: wp.array[wp.vec3], tris: wp.array[wp.vec3i]) -> bool:
-        v = tris[tri]
+    def blocks(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> bool:
         if wp.static(directional):
-            return seg_tri_blocked_dir(p, s, points[v[0]], points[v[1]], points[v[2]])
-        return seg_tri_blocked_point(p, s, points[v[0]], points[v[1]], points[v[2]])
+            return seg_tri_blocked_dir(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2], normals[c])
+        return seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2], normals[c])
 
     @wp.kernel(enable_backward=False, module="unique")
     def visibility_kernel(
         base: int,
         bvh: wp.uint64,
-        points: wp.array[wp.vec3],
-        tris: wp.array[wp.vec3i],
-        casters: wp.array[wp.int32],
+        verts: wp.array[wp.vec3],
+        normals: wp.array[wp.vec3],
         depth: wp.array[wp.int64],
         receivers: wp.array[wp.vec3],
         samples: wp.array[wp.vec3],
@@ -72,15 +72,14 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                 opaque = bool(not wp.static(translucent))
                 total = wp.int64(0)
                 if wp.static(brute_force):
-                    for c in range(casters.shape[0]):
-                        tri = casters[c]
-                        if blocks(p, s, tri, points, tris):
+                    for c in range(verts.shape[0] // 3):
+                        if blocks(p, s, c, verts, normals):
                             met = True
                             if wp.static(translucent):
-                                if depth[tri] < wp.int64(0):
+                                if depth[c] < wp.int64(0):
                                     opaque = True
                                     break
-                                total += depth[tri]
+                                total += depth[c]
                             else:
                                 break
                 else:
@@ -92,14 +91,14 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                     query = wp.bvh_query_ray(bvh, p, d)
                     item = int(0)
                     while wp.bvh_query_next(query, item, max_t):
-                        tri = casters[item]
-                        if blocks(p, s, tri, points, tris):
+                        c = item
+                        if blocks(p, s, c, verts, normals):
                             met = True
                             if wp.static(translucent):
-                                if depth[tri] < wp.int64(0):
+                                if depth[c] < wp.int64(0):
                                     opaque = True
                                     break
-                                total += depth[tri]
+                                total += depth[c]
                             else:
                                 break
                 if met:
@@ -126,25 +125,28 @@ _KERNELS = {
 
 
 class _Casters:
-    """Device arrays of a scene's casters and the BVH over their padded boxes."""
+    """The caster table on the device (three sorted vertices and a normal per caster, gathered so
+    the hot loop has no index indirection), the optical depths, and the BVH over padded boxes."""
 
     def __init__(self, scene: Scene, device: str, *, with_bvh: bool):
         ids = scene.caster_ids()
         self.count = len(ids)
-        self.points = wp.array(scene.points, dtype=wp.vec3, device=device)
-        self.tris = wp.array(scene.indices, dtype=wp.vec3i, device=device)
-        self.casters = wp.array(ids, dtype=wp.int32, device=device)
+        corners, normals = scene.caster_table()  # (C, 3, 3), (C, 3)
+        self.verts = wp.array(corners.reshape(-1, 3), dtype=wp.vec3, device=device)
+        self.normals = wp.array(normals, dtype=wp.vec3, device=device)
         depth = scene.optical_depth_fixed()
-        self.depth = wp.array(depth if depth is not None else np.zeros(1, np.int64), dtype=wp.int64, device=device)
+        depth = depth[ids] if depth is not None else np.zeros(1, np.int64)
+        self.depth = wp.array(depth, dtype=wp.int64, device=device)
         self.bvh = None
         if with_bvh and self.count:
-            corners = scene.points[scene.indices[ids]].astype(np.float64)  # (C, 3, 3)
+            corners = corners.astype(np.float64)
             pad = 1e-6 * scene.scale
             lowers = (corners.min(axis=1) - pad).astype(np.float32)
             uppers = (corners.max(axis=1) + pad).astype(np.float32)
             self.lowers = wp.array(lowers, dtype=wp.vec3, device=device)
             self.uppers = wp.array(uppers, dtype=wp.vec3, device=device)
-            self.bvh = wp.Bvh(self.lowers, self.uppers, constructor="sah" if device == "cpu" else None)
+            self.bvh = wp.Bvh(self.lowers, self.uppers, constructor="sah" if device == "cpu" else None,
+                              leaf_size=BVH_LEAF_SIZE)
 
 
 def _light_samples(light: Light, samples: int, seed: int) -> tuple[np.ndarray, bool, bool]:
@@ -190,9 +192,8 @@ def _run(
     if geo.count and n:
         inputs = [
             geo.bvh.id if geo.bvh is not None else wp.uint64(0),
-            geo.points,
-            geo.tris,
-            geo.casters,
+            geo.verts,
+            geo.normals,
             geo.depth,
             wp.array(receivers.positions, dtype=wp.vec3, device=device),
             wp.array(pts, dtype=wp.vec3, device=device),

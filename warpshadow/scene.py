@@ -152,6 +152,18 @@ class Scene:
             return np.arange(self.num_triangles, dtype=np.int32)
         return np.flatnonzero(self.opacity > 0).astype(np.int32)
 
+    def caster_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """The visibility predicate's operands for :meth:`caster_ids`, built once: ``(C, 3, 3)``
+        float32 lexicographically sorted vertices and ``(C, 3)`` float32 plane normals
+        (see :func:`warpshadow.geom.caster_table`)."""
+
+        def build():
+            from .geom import caster_table
+
+            return caster_table(self.points, self.indices[self.caster_ids()])
+
+        return self.device_cache("caster table", build)
+
     def optical_depth_fixed(self) -> np.ndarray | None:
         """``(T,)`` int64 fixed-point ``-log(1 - opacity) * 2**40``; ``-1`` marks opaque triangles.
 

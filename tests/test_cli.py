@@ -1,0 +1,88 @@
+"""The warpshadow command: info and render on a tiny stage, and clean failures."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from warpshadow import cli
+
+pxr = pytest.importorskip("pxr")
+pytest.importorskip("OpenEXR")
+
+
+@pytest.fixture
+def tiny_stage(tmp_path):
+    from pxr import Gf, Usd, UsdGeom, UsdLux
+
+    path = tmp_path / "tiny.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    ground = UsdGeom.Mesh.Define(stage, "/World/Ground")
+    ground.CreatePointsAttr([(-2, 0, -2), (-2, 0, 2), (2, 0, 2), (2, 0, -2)])
+    ground.CreateFaceVertexCountsAttr([4])
+    ground.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    blocker = UsdGeom.Mesh.Define(stage, "/World/Blocker")
+    blocker.CreatePointsAttr([(-0.5, 1, -0.5), (-0.5, 1, 0.5), (0.5, 1, 0.5), (0.5, 1, -0.5)])
+    blocker.CreateFaceVertexCountsAttr([4])
+    blocker.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    light = UsdLux.SphereLight.Define(stage, "/World/Lamp")
+    light.CreateTreatAsPointAttr(True)
+    UsdGeom.XformCommonAPI(light).SetTranslate(Gf.Vec3d(0.1, 3, 0.05))
+    cam = UsdGeom.Camera.Define(stage, "/World/Camera")
+    cam.CreateFocalLengthAttr(18.0)
+    # looking straight down from y = 5: rotate -90 degrees about X
+    UsdGeom.XformCommonAPI(cam).SetTranslate(Gf.Vec3d(0, 5, 0))
+    UsdGeom.XformCommonAPI(cam).SetRotate(Gf.Vec3f(-90, 0, 0))
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_info_lists_the_stage(tiny_stage, capsys):
+    assert cli.main(["info", str(tiny_stage)]) == 0
+    out = capsys.readouterr().out
+    assert "4 triangles" in out and "/World/Lamp: PointLight" in out and "/World/Camera" in out
+
+
+def test_render_writes_exr_of_the_camera_shape(tiny_stage, tmp_path, capsys):
+    from warpshadow.io.exr import read_exr
+
+    out = tmp_path / "out"
+    rc = cli.main(["render", str(tiny_stage), "--width", "24", "--height", "16", "--out", str(out), "--name", "v"])
+    assert rc == 0
+    channels, attrs = read_exr(out / "v.exr")
+    vis = channels["visibility"]
+    assert vis.shape == (16, 24)
+    assert attrs["warpshadow:light"] == "/World/Lamp"
+    seen = vis[~np.isnan(vis)]
+    assert set(np.unique(seen)) <= {0.0, 1.0}
+    assert 0 < np.count_nonzero(seen == 0.0)  # the blocker's shadow is on the ground
+    assert vis[8, 12] == 1.0  # the image centre sees the blocker's lit top
+    assert (out / "v.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "receivers" in summary and "rays/s" in summary
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["render", "{missing}", "--out", "{out}"], "no such file"),
+        (["render", "{stage}", "--light", "/World/Nope", "--out", "{out}"], "/World/Nope"),
+        (["render", "{stage}", "--camera", "/World/Nope", "--out", "{out}"], "/World/Nope"),
+        (["info", "{notusd}"], "notusd.txt"),
+    ],
+)
+def test_bad_inputs_fail_with_one_line(tiny_stage, tmp_path, capsys, args, message):
+    (tmp_path / "notusd.txt").write_text("hello\n")
+    fill = {"missing": str(tmp_path / "missing.usda"), "out": str(tmp_path / "o"), "stage": str(tiny_stage),
+            "notusd": str(tmp_path / "notusd.txt")}
+    assert cli.main([a.format(**fill) for a in args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warpshadow: error:") and message in err[0]
+
+
+def test_unknown_method_is_refused_by_the_parser(tiny_stage, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "warpshadow.cli", "render", str(tiny_stage), "--method", "hpc",
+                           "--out", str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 2 and "invalid choice" in proc.stderr and "Traceback" not in proc.stderr
