@@ -26,7 +26,8 @@ class Camera:
         up: approximate up vector; made orthogonal to the view axis.
         fov_y_deg: full vertical field of view [degrees], in (0, 180).
         near: primary rays ignore geometry closer than this [scene units].
-        aspect: width / height of the film; ``None`` takes it from the image size.
+        aspect: width / height of the film (USD apertures), the default image shape; images
+            of another shape keep ``fov_y_deg`` and square pixels.
     """
 
     position: tuple[float, float, float] = (0.0, 0.0, 5.0)
@@ -64,6 +65,10 @@ class Camera:
         r = r / np.linalg.norm(r)
         return r, np.cross(r, f), f
 
+    def image_height(self, width: int) -> int:
+        """The image height that matches the film's aspect at ``width`` (4:3 when unknown)."""
+        return max(1, round(width / (self.aspect or 4.0 / 3.0)))
+
     def rays(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """Primary rays through the pixel centres.
 
@@ -74,7 +79,7 @@ class Camera:
         width, height = int(width), int(height)
         if width < 1 or height < 1:
             raise ValueError(f"image size must be at least 1x1, got {width}x{height}")
-        aspect = self.aspect if self.aspect is not None else width / height
+        aspect = width / height  # square pixels; the vertical field of view is kept
         r, u, f = self.basis()
         half_h = math.tan(math.radians(self.fov_y_deg) * 0.5)
         half_w = half_h * aspect

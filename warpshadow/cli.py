@@ -102,10 +102,11 @@ def cmd_render(args) -> int:
         cam_path, camera = _pick("camera", scene.cameras, args.camera)
     else:
         cam_path, camera = "(framing)", _framing_camera(scene)
-    if args.width < 1 or args.height < 1:
+    height = args.height if args.height is not None else camera.image_height(args.width)
+    if args.width < 1 or height < 1:
         raise UsageError("--width and --height must be positive")
     start = time.perf_counter()
-    rec = receivers_from_camera(scene, camera, args.width, args.height)
+    rec = receivers_from_camera(scene, camera, args.width, height)
     result = shadows(scene, rec, light, method=args.method, samples=args.samples, seed=args.seed,
                      threads=args.threads, progress=_progress_printer(f"{args.method}"))
     elapsed = time.perf_counter() - start
@@ -138,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--samples", type=int, default=64, help="light samples for area lights")
     render.add_argument("--seed", type=int, default=0)
     render.add_argument("--width", type=int, default=512)
-    render.add_argument("--height", type=int, default=384)
+    render.add_argument("--height", type=int, default=None, help="default: from the camera's aspect")
     render.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     render.add_argument("--name", help="output file stem (default: <light>_<method>)")
     render.add_argument("--out", required=True, help="output folder")

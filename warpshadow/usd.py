@@ -6,15 +6,19 @@ Supported (``pip install warpshadow[usd]``; ``pxr`` is imported only inside the 
   ``holeIndices`` dropped, faces of fewer than 3 vertices skipped. Winding follows the right-hand rule
   about the authored front side in world space: ``orientation = leftHanded`` flips it, and so does a
   world transform of negative determinant (a mirror), so closed meshes stay outward-facing.
-- ``UsdGeom.Cube`` (``size``) and ``UsdGeom.Sphere`` (``radius``, a closed 32 x 16 UV sphere),
+- ``UsdGeom.Cube`` (``size``) and ``UsdGeom.Sphere`` (``radius``, a closed 24 x 12 UV sphere),
   outward-facing whatever their ``orientation``.
 - Instanceable references (instance proxies are traversed) and ``UsdGeom.PointInstancer`` (its
   ``invisibleIds``/``inactiveIds`` mask applied, the prototype root's own transform included, nested
-  instancers inside prototypes too). Prototypes below an instancer are imaged only through it.
+  instancers inside prototypes too). Prototypes below an instancer are imaged only through it; prototypes
+  elsewhere may be ``over`` or ``class`` prims, and their visibility counts from the prototype root down
+  (an invisible container above them does not hide the instances).
 - ``UsdLux`` Rect, Disk, Sphere (point, spot through ``ShapingAPI``, or spherical) and Distant lights;
-  perspective ``UsdGeom.Camera``\\ s. ``metersPerUnit`` and ``upAxis`` are recorded.
-- Visibility and purpose: invisible subtrees and ``guide``/``proxy`` gprims are skipped (``default``
-  and ``render`` are imported).
+  perspective ``UsdGeom.Camera``\\ s. ``metersPerUnit`` and ``upAxis`` are recorded. Light sizes take the
+  world transform's scale: rect width and height the lengths of its X and Y axes, a disk radius their
+  geometric mean, a sphere radius the geometric mean of all three.
+- Visibility and purpose: invisible subtrees (lights and cameras in them included) and
+  ``guide``/``proxy`` gprims and lights are skipped; ``default`` and ``render`` are imported.
 
 Not supported, and reported once through a :class:`UsdImportWarning` that lists the prims: other gprims
 (Cone, Cylinder, Capsule, Plane, curves, points, NURBS), meshes without faces, Dome/Cylinder/Portal
@@ -37,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+import re
 import types
 import warnings
 
@@ -49,8 +54,8 @@ from .scene import Scene, SceneError
 __all__ = ["UsdImportWarning", "load_usd"]
 
 #: UV sphere tessellation of ``UsdGeom.Sphere``: segments around the axis, rings pole to pole.
-SPHERE_SEGMENTS = 32
-SPHERE_RINGS = 16
+SPHERE_SEGMENTS = 24
+SPHERE_RINGS = 12
 #: Number of skipped prims named in the warning (the count is always complete).
 MAX_LISTED = 40
 
@@ -149,12 +154,16 @@ def load_usd(path, time=None) -> Scene:
 
 
 def _open_stage(px, path: pathlib.Path):
-    if not path.is_file():
+    if not path.exists():
         raise SceneError(f"{path}: no such file")
+    if not path.is_file():
+        raise SceneError(f"{path}: not a file")
     try:
         stage = px.Usd.Stage.Open(str(path))
     except Exception as exc:  # pxr raises Tf.ErrorException for unreadable or unknown formats
-        raise SceneError(f"{path}: not a readable USD file ({str(exc).strip()})") from exc
+        # Keep the quoted commentary of each Tf error, not the C++ source locations.
+        reason = "; ".join(re.findall(r": '([^']*)'", str(exc))) or str(exc).strip()
+        raise SceneError(f"{path}: not a readable USD file ({reason})") from exc
     if stage is None:
         raise SceneError(f"{path}: not a readable USD file")
     return stage
