@@ -37,6 +37,8 @@ def test_raycast_equals_oracle_on_random_soups(rng, light_name, translucent):
     _assert_same(a, b)
     vis = a.visibility
     assert 0.05 < vis.mean() < 0.95  # the case is not trivial
+    if LIGHTS[light_name].is_area:  # the light-frustum candidate lists are exercised
+        assert a.counters["raycast/gathered receivers"] > 0
     if translucent:  # partial transmittance occurs, so the translucent path is exercised
         assert np.any((vis > 0.01) & (vis < 0.99) & (vis * 33 % 1 > 0.01))
 
@@ -54,6 +56,34 @@ def test_bit_layout_across_word_boundaries(rng, m):
     # unused bits of the last word stay clear
     if m % 32:
         assert np.all(a.blocked_bits[:, -1] >> np.uint32(m % 32) == 0)
+
+
+@pytest.mark.parametrize("light_name", ["rect", "disk", "sphere"])
+def test_receivers_all_around_an_area_light(rng, light_name):
+    """Receivers above, below and exactly in the light's plane, casters on both sides: the light
+    frustum of each receiver points every way, and some frusta are flat."""
+    light = LIGHTS[light_name]
+    c = np.asarray(light.center)
+    pts, idx = random_soup(rng, 200, spread=1.5, size=0.35)
+    scene = ws.Scene.from_arrays(pts + c.astype(np.float32), idx)
+    around = c + rng.uniform(-2.0, 2.0, (600, 3))
+    if light.is_planar:
+        n = np.asarray(light.normal)
+        around[:100] -= np.outer((around[:100] - c) @ n, n)  # in the light's plane
+    rec = ws.Receivers.from_points(around)
+    a = raycast(scene, rec, light, samples=32, seed=3)
+    _assert_same(a, raycast_oracle(scene, rec, light, samples=32, seed=3))
+    assert a.counters["raycast/gathered receivers"] > 300
+    assert 0.1 < a.visibility.mean() < 0.95
+
+
+def test_crowded_frusta_fall_back_to_single_rays(rng):
+    pts, idx = random_soup(rng, 700, spread=1.2, size=0.5)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1.6, 1.6, (300, 3)))
+    a = raycast(scene, rec, LIGHTS["disk"], samples=33)
+    _assert_same(a, raycast_oracle(scene, rec, LIGHTS["disk"], samples=33))
+    assert 0 < a.counters["raycast/gathered receivers"] < 0.5 * len(rec)
 
 
 def test_threads_and_chunks_do_not_change_a_bit(rng):

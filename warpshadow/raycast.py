@@ -7,6 +7,11 @@ so that rounding in the slab test can only add candidates, never drop one) rathe
 same boxes traversal only chooses *which* triangles are tested. The brute-force oracle
 (:func:`raycast_oracle`, tests only) tests every caster for every pair and must agree bit for bit.
 
+Area lights: before its M rays, each receiver gathers the casters that may lie in its light
+frustum (the pyramid from the receiver over the light's bounding polygon) with a few BVH box
+queries and culling by the frustum's planes, all conservative; its rays then test only that list.
+Where the frustum is crowded (more than ``MAX_CANDIDATES``) the receiver traces ray by ray.
+
 Semi-transparent casters: the transmittance of a segment is ``exp(-sum of optical depths)`` of
 the triangles it crosses, the depths summed as 2**-40 fixed-point integers
 (``Scene.optical_depth_fixed``), so the result does not depend on the order the triangles are
@@ -37,9 +42,111 @@ _FAR = 1.0e30
 BVH_LEAF_SIZE = 4
 
 
-def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: bool):
-    """Kernel variant: light samples as points or directions, opaque or translucent casters,
-    BVH traversal or every caster in index order."""
+#: Candidates a receiver may gather from its light frustum, and boxes it may look at doing so;
+#: past either it traces ray by ray (a frustum crowded with casters is cheaper per ray).
+MAX_CANDIDATES = 64
+MAX_GATHER_VISITS = 2 * MAX_CANDIDATES
+FRUSTUM_SLABS = 8
+# the list, and its length (or -1) in the last slot: Warp passes vectors by value, so it is returned
+_Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
+
+
+@wp.struct
+class AreaLightBounds:
+    """What the frustum gather needs of an area light: its box, and for a planar light its plane
+    and a polygon (``count`` corners, inflated by ``margin``) bounding every sample."""
+
+    lower: wp.vec3
+    upper: wp.vec3
+    center: wp.vec3
+    normal: wp.vec3
+    margin: float
+    planar: int
+    count: int
+
+
+@wp.func
+def absorb(total: wp.int64, d: wp.int64) -> wp.int64:
+    """Optical depth after one more crossed caster; -1 once an opaque one is met."""
+    if d < wp.int64(0) or total < wp.int64(0):
+        return wp.int64(-1)
+    return total + d
+
+
+@wp.func
+def _outside_frustum(p: wp.vec3, c: int, verts: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3]) -> bool:
+    """Conservatively, whether caster ``c`` lies wholly outside the pyramid from ``p`` over the
+    light's bounding polygon (counter-clockwise about the light normal), so that it meets no
+    segment from ``p`` to a sample. Receivers within ``margin`` of the light's plane cull nothing."""
+    if light.planar == 0:
+        return False
+    side = wp.dot(light.normal, p - light.center)
+    if wp.abs(side) <= light.margin:
+        return False
+    s = wp.sign(side)
+    a = verts[3 * c]
+    b = verts[3 * c + 1]
+    e = verts[3 * c + 2]
+    nl = light.normal * s  # points from the light's plane towards p: beyond the light is negative
+    g = light.margin
+    if wp.dot(nl, a - light.center) < -g and wp.dot(nl, b - light.center) < -g and wp.dot(nl, e - light.center) < -g:
+        return True
+    for k in range(light.count):
+        # side plane through p and one polygon edge; the pyramid's inside is where -s * value > 0
+        n = wp.cross(poly[k] - p, poly[(k + 1) % light.count] - p) * (-s)
+        m = g * wp.length(n)
+        if wp.dot(n, a - p) < -m and wp.dot(n, b - p) < -m and wp.dot(n, e - p) < -m:
+            return True
+    return False
+
+
+@wp.func
+def _gather_candidates(
+    p: wp.vec3, bvh: wp.uint64, verts: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3]
+) -> _Candidates:
+    """Every caster that may meet a segment from ``p`` to the light, with their count in the last
+    slot: -1 when there are more than ``MAX_CANDIDATES`` or the search looked at more than
+    ``MAX_GATHER_VISITS`` boxes. The frustum is covered by ``FRUSTUM_SLABS`` boxes, slices of it
+    along the way from ``p`` to the light, far tighter than one box around it."""
+    cand = _Candidates()
+    n = int(0)
+    visits = int(0)
+    for slab in range(FRUSTUM_SLABS):
+        t0 = float(slab) / float(FRUSTUM_SLABS)
+        t1 = float(slab + 1) / float(FRUSTUM_SLABS)
+        lo = wp.min(wp.min(p + t0 * (light.lower - p), p + t0 * (light.upper - p)),
+                    wp.min(p + t1 * (light.lower - p), p + t1 * (light.upper - p)))
+        hi = wp.max(wp.max(p + t0 * (light.lower - p), p + t0 * (light.upper - p)),
+                    wp.max(p + t1 * (light.lower - p), p + t1 * (light.upper - p)))
+        box = wp.bvh_query_aabb(bvh, lo, hi)  # rounding here is covered by the padding of the casters' boxes
+        item = int(0)
+        while wp.bvh_query_next(box, item):
+            visits += 1
+            if visits > MAX_GATHER_VISITS:
+                cand[MAX_CANDIDATES] = -1
+                return cand
+            if _outside_frustum(p, item, verts, light, poly):
+                continue
+            seen = bool(False)
+            for j in range(n):
+                if cand[j] == item:
+                    seen = True
+            if not seen:
+                if n == MAX_CANDIDATES:
+                    cand[MAX_CANDIDATES] = -1
+                    return cand
+                cand[n] = item
+                n += 1
+    cand[MAX_CANDIDATES] = n
+    return cand
+
+
+def _make_visibility_kernel(directional: bool, translucent: bool, mode: str):
+    """Kernel variant: light samples as points or directions, opaque or translucent casters, and
+    the candidates of each segment: ``"bvh"`` (a BVH ray query per segment), ``"frustum"`` (one
+    BVH box query per receiver over its light frustum, then every segment tests that list; a
+    receiver whose list overflows goes ray by ray) or ``"brute"`` (every caster, the oracle)."""
+    frustum = mode == "frustum"
 
     @wp.func
     def blocks(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> bool:
@@ -56,12 +163,21 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
         depth: wp.array[wp.int64],
         receivers: wp.array[wp.vec3],
         samples: wp.array[wp.vec3],
+        light: AreaLightBounds,
+        poly: wp.array[wp.vec3],
         bits: wp.array2d[wp.uint32],
         visibility: wp.array[wp.float32],
+        gathered: wp.array[wp.int32],
     ):
         i = base + wp.tid()
         p = receivers[i]
         m = samples.shape[0]
+        cand = _Candidates()
+        n_cand = int(-1)  # -1: no list, trace ray by ray
+        if wp.static(frustum):
+            cand = _gather_candidates(p, bvh, verts, light, poly)
+            n_cand = cand[MAX_CANDIDATES]
+            gathered[i] = n_cand
         n_blocked = int(0)
         transmitted = wp.float64(0.0)
         for w in range(bits.shape[1]):
@@ -69,43 +185,48 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
             for k in range(wp.min(32, m - w * 32)):
                 s = samples[w * 32 + k]
                 met = bool(False)
-                opaque = bool(not wp.static(translucent))
                 total = wp.int64(0)
-                if wp.static(brute_force):
+                if wp.static(mode == "brute"):
                     for c in range(verts.shape[0] // 3):
                         if blocks(p, s, c, verts, normals):
                             met = True
-                            if wp.static(translucent):
-                                if depth[c] < wp.int64(0):
-                                    opaque = True
-                                    break
-                                total += depth[c]
-                            else:
+                            if wp.static(not translucent):
+                                break
+                            total = absorb(total, depth[c])
+                            if total < wp.int64(0):
                                 break
                 else:
-                    d = s
-                    max_t = float(_FAR)
-                    if wp.static(not directional):
-                        d = s - p
-                        max_t = 1.0
-                    query = wp.bvh_query_ray(bvh, p, d)
-                    item = int(0)
-                    while wp.bvh_query_next(query, item, max_t):
-                        c = item
-                        if blocks(p, s, c, verts, normals):
-                            met = True
-                            if wp.static(translucent):
-                                if depth[c] < wp.int64(0):
-                                    opaque = True
+                    if n_cand >= 0:
+                        for j in range(n_cand):
+                            c = cand[j]
+                            if blocks(p, s, c, verts, normals):
+                                met = True
+                                if wp.static(not translucent):
                                     break
-                                total += depth[c]
-                            else:
-                                break
+                                total = absorb(total, depth[c])
+                                if total < wp.int64(0):
+                                    break
+                    else:
+                        d = s
+                        max_t = float(_FAR)
+                        if wp.static(not directional):
+                            d = s - p
+                            max_t = 1.0
+                        query = wp.bvh_query_ray(bvh, p, d)
+                        c = int(0)
+                        while wp.bvh_query_next(query, c, max_t):
+                            if blocks(p, s, c, verts, normals):
+                                met = True
+                                if wp.static(not translucent):
+                                    break
+                                total = absorb(total, depth[c])
+                                if total < wp.int64(0):
+                                    break
                 if met:
                     word = word | (wp.uint32(1) << wp.uint32(k))
                     n_blocked += 1
                 if wp.static(translucent):
-                    if not (met and opaque):
+                    if total >= wp.int64(0):
                         transmitted += wp.exp(-wp.float64(total) * wp.float64(_INV_DEPTH_SCALE))
             bits[i, w] = word
         if wp.static(translucent):
@@ -117,10 +238,11 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
 
 
 _KERNELS = {
-    (directional, translucent, brute): _make_visibility_kernel(directional, translucent, brute)
+    (directional, translucent, mode): _make_visibility_kernel(directional, translucent, mode)
     for directional in (False, True)
     for translucent in (False, True)
-    for brute in (False, True)
+    for mode in ("bvh", "brute", "frustum")
+    if not (directional and mode == "frustum")
 }
 
 
@@ -157,6 +279,28 @@ def _light_samples(light: Light, samples: int, seed: int) -> tuple[np.ndarray, b
     return np.ascontiguousarray(hs[:, :3]), directional, soft
 
 
+def _area_bounds(light: Light, pts: np.ndarray, scale: float, device: str) -> tuple[AreaLightBounds, wp.array]:
+    """The light frustum's bounds, inflated by a scene-relative margin so that rounding in the
+    culling tests can only keep a caster, never drop one."""
+    margin = 1e-5 * scale
+    bounds = AreaLightBounds()
+    bounds.margin = margin
+    if light.is_planar:
+        c = np.asarray(light.center, dtype=np.float64)
+        poly = light.polygon().astype(np.float64)
+        out = poly - c
+        poly = poly + margin * out / np.linalg.norm(out, axis=1, keepdims=True)
+        corners = np.vstack([poly, pts])
+        bounds.center, bounds.normal = wp.vec3(*c), wp.vec3(*light.normal)
+        bounds.planar, bounds.count = 1, len(poly)
+    else:
+        corners, poly = pts.astype(np.float64), np.zeros((1, 3))
+        bounds.planar, bounds.count = 0, 0
+    bounds.lower = wp.vec3(*(corners.min(axis=0) - margin))
+    bounds.upper = wp.vec3(*(corners.max(axis=0) + margin))
+    return bounds, wp.array(poly.astype(np.float32), dtype=wp.vec3, device=device)
+
+
 def _run(
     scene: Scene,
     receivers: Receivers,
@@ -174,7 +318,8 @@ def _run(
     timings: dict[str, float] = {}
     pts, directional, soft = _light_samples(light, samples, seed)
     translucent = scene.opacity is not None
-    kernel = _KERNELS[(directional, translucent, brute_force)]
+    mode = "brute" if brute_force else "frustum" if soft and not directional else "bvh"
+    kernel = _KERNELS[(directional, translucent, mode)]
     t0 = time.perf_counter()
     wp.load_module(kernel.module, device=device)
     timings["compile"] = time.perf_counter() - t0
@@ -188,8 +333,10 @@ def _run(
     words = (m + 31) // 32
     bits = wp.zeros((n, words), dtype=wp.uint32, device=device)
     vis = wp.ones(n, dtype=wp.float32, device=device)
+    gathered = wp.full(n, -1, dtype=wp.int32, device=device)
     t0 = time.perf_counter()
     if geo.count and n:
+        bounds, poly = _area_bounds(light, pts, scene.scale, device) if mode == "frustum" else (AreaLightBounds(), None)
         inputs = [
             geo.bvh.id if geo.bvh is not None else wp.uint64(0),
             geo.verts,
@@ -197,15 +344,21 @@ def _run(
             geo.depth,
             wp.array(receivers.positions, dtype=wp.vec3, device=device),
             wp.array(pts, dtype=wp.vec3, device=device),
+            bounds,
+            poly if poly is not None else wp.zeros(1, dtype=wp.vec3, device=device),
         ]
         parallel.launch_chunked(
-            kernel, n, inputs=inputs, outputs=[bits, vis], device=device, threads=threads,
+            kernel, n, inputs=inputs, outputs=[bits, vis, gathered], device=device, threads=threads,
             min_chunk=max(16, 8192 // m), progress=progress,
         )
     timings["trace"] = time.perf_counter() - t0
     bits_np = bits.numpy()
     blocked = int(np.unpackbits(bits_np.view(np.uint8)).sum())
     counters = {"raycast/shadow rays": n * m, "raycast/blocked rays": blocked, "raycast/casters": geo.count}
+    if mode == "frustum":
+        g = gathered.numpy()
+        counters["raycast/gathered receivers"] = int(np.count_nonzero(g >= 0))
+        counters["raycast/candidates gathered"] = int(g[g > 0].sum())
     return ShadowResult(
         method="raycast_oracle" if brute_force else "raycast",
         visibility=vis.numpy(),
