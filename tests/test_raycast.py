@@ -5,6 +5,7 @@ import pytest
 
 import warpshadow as ws
 from helpers import icosphere, merge, quad, random_soup
+import warpshadow.raycast as rc
 from warpshadow.raycast import raycast, raycast_oracle
 
 LIGHTS = {
@@ -39,8 +40,41 @@ def test_raycast_equals_oracle_on_random_soups(rng, light_name, translucent):
     assert 0.05 < vis.mean() < 0.95  # the case is not trivial
     if LIGHTS[light_name].is_area:  # the light-frustum candidate lists are exercised
         assert a.counters["raycast/gathered receivers"] > 0
+    else:  # scattered receivers: groups overflow their lists and trace ray by ray
+        assert a.counters["raycast/gathered groups"] < len(rec) / 16
     if translucent:  # partial transmittance occurs, so the translucent path is exercised
         assert np.any((vis > 0.01) & (vis < 0.99) & (vis * 33 % 1 > 0.01))
+
+
+@pytest.mark.parametrize("light_name", ["point", "directional"])
+def test_hard_groups_from_a_camera_equal_oracle(rng, light_name):
+    ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
+    pts, idx = random_soup(rng, 120, spread=1.0, size=0.25)
+    pts[:, 1] += 1.2
+    scene = ws.Scene.from_arrays(*merge(ground, (pts, idx)))
+    cam = ws.Camera(position=(0.3, 5.0, 4.0), target=(0, 0, 0), fov_y_deg=50.0)
+    rec = ws.receivers_from_camera(scene, cam, 96, 72)
+    a = raycast(scene, rec, LIGHTS[light_name])
+    _assert_same(a, raycast_oracle(scene, rec, LIGHTS[light_name]))
+    groups = -(-len(rec) // rc.HARD_GROUP)
+    assert 0.3 * groups < a.counters["raycast/gathered groups"] < groups  # lists mostly, rays where crowded
+    assert 0.05 < a.visibility.mean() < 0.95
+
+
+@pytest.mark.parametrize("use_lists", [False, True])
+def test_group_lists_on_or_off_give_the_same_bits(rng, monkeypatch, use_lists):
+    pts, idx = random_soup(rng, 300, spread=1.0, size=0.3)
+    scene = ws.Scene.from_arrays(pts, idx)
+    g = np.linspace(-1.5, 1.5, 140)
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [-1.4], g), -1).reshape(-1, 3))  # coherent rows
+    monkeypatch.setattr(rc, "_probe_lists", lambda *a, **k: use_lists)
+    a = raycast(scene, rec, LIGHTS["point"])
+    _assert_same(a, raycast_oracle(scene, rec, LIGHTS["point"]))
+    groups = -(-len(rec) // rc.HARD_GROUP)
+    if use_lists:
+        assert a.counters["raycast/candidates gathered"] > 0
+    else:  # only groups whose hull meets no box at all count as gathered (with empty lists)
+        assert a.counters["raycast/candidates gathered"] == 0 and a.counters["raycast/gathered groups"] < groups
 
 
 @pytest.mark.parametrize("m", [1, 31, 32, 33, 64])

@@ -102,11 +102,12 @@ def _outside_frustum(p: wp.vec3, c: int, verts: wp.array[wp.vec3], light: AreaLi
 
 @wp.func
 def _gather_candidates(
-    p: wp.vec3, bvh: wp.uint64, verts: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3]
+    p: wp.vec3, bvh: wp.uint64, verts: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
+    max_visits: int,
 ) -> _Candidates:
     """Every caster that may meet a segment from ``p`` to the light, with their count in the last
     slot: -1 when there are more than ``MAX_CANDIDATES`` or the search looked at more than
-    ``MAX_GATHER_VISITS`` boxes. The frustum is covered by ``FRUSTUM_SLABS`` boxes, slices of it
+    ``max_visits`` boxes. The frustum is covered by ``FRUSTUM_SLABS`` boxes, slices of it
     along the way from ``p`` to the light, far tighter than one box around it."""
     cand = _Candidates()
     n = int(0)
@@ -122,7 +123,7 @@ def _gather_candidates(
         item = int(0)
         while wp.bvh_query_next(box, item):
             visits += 1
-            if visits > MAX_GATHER_VISITS:
+            if visits > max_visits:
                 cand[MAX_CANDIDATES] = -1
                 return cand
             if _outside_frustum(p, item, verts, light, poly):
@@ -141,18 +142,27 @@ def _gather_candidates(
     return cand
 
 
-def _make_visibility_kernel(directional: bool, translucent: bool, mode: str):
-    """Kernel variant: light samples as points or directions, opaque or translucent casters, and
-    the candidates of each segment: ``"bvh"`` (a BVH ray query per segment), ``"frustum"`` (one
-    BVH box query per receiver over its light frustum, then every segment tests that list; a
-    receiver whose list overflows goes ray by ray) or ``"brute"`` (every caster, the oracle)."""
-    frustum = mode == "frustum"
-
+def _make_blocks(directional: bool):
     @wp.func
     def blocks(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> bool:
+        """Whether caster ``c`` of the caster table blocks sample ``s`` (a point, or a direction)."""
         if wp.static(directional):
             return seg_tri_blocked_dir(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2], normals[c])
         return seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2], normals[c])
+
+    return blocks
+
+
+_BLOCKS = {directional: _make_blocks(directional) for directional in (False, True)}
+
+
+def _make_visibility_kernel(directional: bool, translucent: bool, mode: str):
+    """Kernel variant: light samples as points or directions, opaque or translucent casters, and
+    the candidates of each segment: ``"frustum"`` (one gather per receiver over its light frustum,
+    then every segment tests that list; a receiver whose list overflows goes ray by ray, a BVH ray
+    query per segment) or ``"brute"`` (every caster, the oracle)."""
+    frustum = mode == "frustum"
+    blocks = _BLOCKS[directional]
 
     @wp.kernel(enable_backward=False, module="unique")
     def visibility_kernel(
@@ -165,6 +175,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, mode: str):
         samples: wp.array[wp.vec3],
         light: AreaLightBounds,
         poly: wp.array[wp.vec3],
+        max_visits: int,
         bits: wp.array2d[wp.uint32],
         visibility: wp.array[wp.float32],
         gathered: wp.array[wp.int32],
@@ -175,7 +186,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, mode: str):
         cand = _Candidates()
         n_cand = int(-1)  # -1: no list, trace ray by ray
         if wp.static(frustum):
-            cand = _gather_candidates(p, bvh, verts, light, poly)
+            cand = _gather_candidates(p, bvh, verts, light, poly, max_visits)
             n_cand = cand[MAX_CANDIDATES]
             gathered[i] = n_cand
         n_blocked = int(0)
@@ -237,11 +248,138 @@ def _make_visibility_kernel(directional: bool, translucent: bool, mode: str):
     return visibility_kernel
 
 
+#: Receivers per thread for hard shadows: they share one gather of the casters near their segments.
+HARD_GROUP = 32
+HARD_SLABS = 4
+#: Boxes a group may look at while gathering; 0 switches the lists off (every receiver traces).
+HARD_GATHER_VISITS = 64
+
+
+@wp.func
+def _gather_hull(
+    bvh: wp.uint64, lo: wp.vec3, hi: wp.vec3, reach_lo: wp.vec3, reach_hi: wp.vec3, max_visits: int
+) -> _Candidates:
+    """The casters whose boxes meet the volume swept by the box ``[lo + t reach_lo, hi + t reach_hi]``
+    for ``t`` in [0, 1] (it holds every segment from the box to a point light when ``reach_* = l -
+    lo|hi``, to a light at infinity when both are ``far * direction``), covered by ``HARD_SLABS``
+    boxes; the count in the last slot, -1 when the list does not fit or more than ``max_visits``
+    boxes were looked at."""
+    cand = _Candidates()
+    n = int(0)
+    visits = int(0)
+    for slab in range(HARD_SLABS):
+        t0 = float(slab) / float(HARD_SLABS)
+        t1 = float(slab + 1) / float(HARD_SLABS)
+        box = wp.bvh_query_aabb(bvh, lo + wp.min(t0 * reach_lo, t1 * reach_lo), hi + wp.max(t0 * reach_hi, t1 * reach_hi))
+        item = int(0)
+        while wp.bvh_query_next(box, item):
+            visits += 1
+            seen = bool(visits > max_visits)
+            if seen:
+                cand[MAX_CANDIDATES] = -1
+                return cand
+            for j in range(n):
+                if cand[j] == item:
+                    seen = True
+            if not seen:
+                if n == MAX_CANDIDATES:
+                    cand[MAX_CANDIDATES] = -1
+                    return cand
+                cand[n] = item
+                n += 1
+    cand[MAX_CANDIDATES] = n
+    return cand
+
+
+def _make_hard_kernel(directional: bool, translucent: bool):
+    """Hard shadows, one sample ``s``, ``HARD_GROUP`` consecutive receivers per thread: the group
+    gathers the casters near its segments once and each receiver tests that list; a group whose
+    list overflows traces ray by ray."""
+    blocks = _BLOCKS[directional]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def hard_visibility_kernel(
+        base: int,
+        bvh: wp.uint64,
+        verts: wp.array[wp.vec3],
+        normals: wp.array[wp.vec3],
+        depth: wp.array[wp.int64],
+        receivers: wp.array[wp.vec3],
+        s: wp.vec3,
+        scene_center: wp.vec3,
+        scene_radius: float,
+        max_visits: int,
+        bits: wp.array2d[wp.uint32],
+        visibility: wp.array[wp.float32],
+        gathered: wp.array[wp.int32],
+    ):
+        g = base + wp.tid()
+        first = g * HARD_GROUP
+        last = wp.min(first + HARD_GROUP, receivers.shape[0])
+        lo = receivers[first]
+        hi = lo
+        for i in range(first + 1, last):
+            lo = wp.min(lo, receivers[i])
+            hi = wp.max(hi, receivers[i])
+        reach_lo = s - lo
+        reach_hi = s - hi
+        if wp.static(directional):  # far enough to leave the scene's bounding sphere
+            far = wp.length(0.5 * (lo + hi) - scene_center) + wp.length(hi - lo) + scene_radius
+            reach_lo = far * s
+            reach_hi = far * s
+        cand = _gather_hull(bvh, lo, hi, reach_lo, reach_hi, max_visits)
+        n_cand = cand[MAX_CANDIDATES]
+        gathered[g] = n_cand
+        for i in range(first, last):
+            p = receivers[i]
+            met = bool(False)
+            total = wp.int64(0)
+            if n_cand >= 0:
+                for j in range(n_cand):
+                    c = cand[j]
+                    if blocks(p, s, c, verts, normals):
+                        met = True
+                        if wp.static(not translucent):
+                            break
+                        total = absorb(total, depth[c])
+                        if total < wp.int64(0):
+                            break
+            else:
+                d = s
+                max_t = float(_FAR)
+                if wp.static(not directional):
+                    d = s - p
+                    max_t = 1.0
+                query = wp.bvh_query_ray(bvh, p, d)
+                c = int(0)
+                while wp.bvh_query_next(query, c, max_t):
+                    if blocks(p, s, c, verts, normals):
+                        met = True
+                        if wp.static(not translucent):
+                            break
+                        total = absorb(total, depth[c])
+                        if total < wp.int64(0):
+                            break
+            if met:
+                bits[i, 0] = wp.uint32(1)
+            if wp.static(translucent):
+                if total >= wp.int64(0):
+                    visibility[i] = wp.float32(wp.exp(-wp.float64(total) * wp.float64(_INV_DEPTH_SCALE)))
+                else:
+                    visibility[i] = 0.0
+            elif met:
+                visibility[i] = 0.0
+
+    return hard_visibility_kernel
+
+
+_HARD_KERNELS = {(d, t): _make_hard_kernel(d, t) for d in (False, True) for t in (False, True)}
+
 _KERNELS = {
     (directional, translucent, mode): _make_visibility_kernel(directional, translucent, mode)
     for directional in (False, True)
     for translucent in (False, True)
-    for mode in ("bvh", "brute", "frustum")
+    for mode in ("brute", "frustum")
     if not (directional and mode == "frustum")
 }
 
@@ -301,6 +439,25 @@ def _area_bounds(light: Light, pts: np.ndarray, scale: float, device: str) -> tu
     return bounds, wp.array(poly.astype(np.float32), dtype=wp.vec3, device=device)
 
 
+def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str, visits: int) -> bool:
+    """Whether candidate lists (gathered looking at up to ``visits`` boxes) pay on this scene and
+    light. Small runs of launches spread over the receivers are traced with and without them, in
+    turn, until one way is clearly faster (at most eight runs, 1/512 of the launches each); that
+    way is kept for all. Both ways give the same bits, so the choice changes only the time."""
+    if launches < 4096:
+        return True
+    block = launches // 512
+    spent = [0.0, 0.0]
+    for k in range(8):
+        for arm, budget in enumerate((visits, 0)):
+            t0 = time.perf_counter()
+            wp.launch(kernel, dim=block, inputs=[launches * k // 8, *inputs, budget], outputs=outputs, device=device)
+            spent[arm] += time.perf_counter() - t0
+        if spent[1] > 1.5 * spent[0] or spent[0] > 1.5 * spent[1]:
+            break
+    return spent[0] <= spent[1]
+
+
 def _run(
     scene: Scene,
     receivers: Receivers,
@@ -318,8 +475,8 @@ def _run(
     timings: dict[str, float] = {}
     pts, directional, soft = _light_samples(light, samples, seed)
     translucent = scene.opacity is not None
-    mode = "brute" if brute_force else "frustum" if soft and not directional else "bvh"
-    kernel = _KERNELS[(directional, translucent, mode)]
+    mode = "brute" if brute_force else "frustum" if soft else "group"
+    kernel = _HARD_KERNELS[(directional, translucent)] if mode == "group" else _KERNELS[(directional, translucent, mode)]
     t0 = time.perf_counter()
     wp.load_module(kernel.module, device=device)
     timings["compile"] = time.perf_counter() - t0
@@ -333,31 +490,37 @@ def _run(
     words = (m + 31) // 32
     bits = wp.zeros((n, words), dtype=wp.uint32, device=device)
     vis = wp.ones(n, dtype=wp.float32, device=device)
-    gathered = wp.full(n, -1, dtype=wp.int32, device=device)
     t0 = time.perf_counter()
+    launches = -(-n // HARD_GROUP) if mode == "group" else n
+    gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
     if geo.count and n:
-        bounds, poly = _area_bounds(light, pts, scene.scale, device) if mode == "frustum" else (AreaLightBounds(), None)
-        inputs = [
-            geo.bvh.id if geo.bvh is not None else wp.uint64(0),
-            geo.verts,
-            geo.normals,
-            geo.depth,
-            wp.array(receivers.positions, dtype=wp.vec3, device=device),
-            wp.array(pts, dtype=wp.vec3, device=device),
-            bounds,
-            poly if poly is not None else wp.zeros(1, dtype=wp.vec3, device=device),
-        ]
-        parallel.launch_chunked(
-            kernel, n, inputs=inputs, outputs=[bits, vis, gathered], device=device, threads=threads,
-            min_chunk=max(16, 8192 // m), progress=progress,
-        )
+        common = [geo.bvh.id if geo.bvh is not None else wp.uint64(0), geo.verts, geo.normals, geo.depth,
+                  wp.array(receivers.positions, dtype=wp.vec3, device=device)]
+        if mode == "group":
+            lo, hi = scene.bounds
+            extra = [wp.vec3(*pts[0]), wp.vec3(*((lo + hi) / 2)), float(np.linalg.norm(hi - lo) / 2)]
+            min_chunk = max(1, 4096 // HARD_GROUP)
+        else:
+            bounds, poly = _area_bounds(light, pts, scene.scale, device) if mode == "frustum" else (AreaLightBounds(), None)
+            poly = poly if poly is not None else wp.zeros(1, dtype=wp.vec3, device=device)
+            extra = [wp.array(pts, dtype=wp.vec3, device=device), bounds, poly]
+            min_chunk = max(16, 8192 // m)
+        if mode != "brute":
+            budget = HARD_GATHER_VISITS if mode == "group" else MAX_GATHER_VISITS
+            use_lists = _probe_lists(kernel, launches, common + extra, [bits, vis, gathered], device, budget)
+            extra.append(budget if use_lists else 0)
+        else:
+            extra.append(0)
+        parallel.launch_chunked(kernel, launches, inputs=common + extra, outputs=[bits, vis, gathered], device=device,
+                                threads=threads, min_chunk=min_chunk, progress=progress)
     timings["trace"] = time.perf_counter() - t0
     bits_np = bits.numpy()
     blocked = int(np.unpackbits(bits_np.view(np.uint8)).sum())
     counters = {"raycast/shadow rays": n * m, "raycast/blocked rays": blocked, "raycast/casters": geo.count}
-    if mode == "frustum":
+    if mode != "brute":
         g = gathered.numpy()
-        counters["raycast/gathered receivers"] = int(np.count_nonzero(g >= 0))
+        unit = "groups" if mode == "group" else "receivers"
+        counters[f"raycast/gathered {unit}"] = int(np.count_nonzero(g >= 0))
         counters["raycast/candidates gathered"] = int(g[g > 0].sum())
     return ShadowResult(
         method="raycast_oracle" if brute_force else "raycast",

@@ -129,11 +129,16 @@ class Scene:
 
     @property
     def bounds(self) -> np.ndarray:
-        """``(2, 3)`` float64 lower and upper corner of the referenced vertices."""
-        if not len(self.indices):
-            return np.zeros((2, 3))
-        used = self.points[np.unique(self.indices)].astype(np.float64)
-        return np.stack([used.min(axis=0), used.max(axis=0)])
+        """``(2, 3)`` float64 lower and upper corner of the referenced vertices (computed once: a
+        scene's arrays are not to be changed after construction)."""
+
+        def build():
+            if not len(self.indices):
+                return np.zeros((2, 3))
+            used = self.points[np.unique(self.indices)].astype(np.float64)
+            return np.stack([used.min(axis=0), used.max(axis=0)])
+
+        return self.device_cache("bounds", build).copy()
 
     @property
     def scale(self) -> float:
