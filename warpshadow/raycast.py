@@ -42,19 +42,25 @@ _FAR = 1.0e30
 BVH_LEAF_SIZE = 4
 
 
-#: Candidates a receiver may gather from its light frustum, and boxes it may look at doing so;
-#: past either it traces ray by ray (a frustum crowded with casters is cheaper per ray).
+#: Most candidates a list holds; past it the receiver (or group) traces ray by ray.
 MAX_CANDIDATES = 64
+#: Boxes an area-light receiver may look at while gathering, and slabs covering its frustum.
 MAX_GATHER_VISITS = 2 * MAX_CANDIDATES
 FRUSTUM_SLABS = 8
-# the list, and its length (or -1) in the last slot: Warp passes vectors by value, so it is returned
+#: Receivers per thread for hard shadows, sharing one gather of the casters near their segments,
+#: with the boxes a group may look at and the slabs covering its swept volume.
+HARD_GROUP = 32
+HARD_GATHER_VISITS = 64
+HARD_SLABS = 4
+# the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
 
 
 @wp.struct
 class AreaLightBounds:
     """What the frustum gather needs of an area light: its box, and for a planar light its plane
-    and a polygon (``count`` corners, inflated by ``margin``) bounding every sample."""
+    and a polygon (``count`` corners, inflated by ``margin``) bounding every sample. ``planar = 0``
+    culls nothing (sphere lights, and hard shadows)."""
 
     lower: wp.vec3
     upper: wp.vec3
@@ -101,94 +107,117 @@ def _outside_frustum(p: wp.vec3, c: int, verts: wp.array[wp.vec3], light: AreaLi
 
 
 @wp.func
-def _gather_candidates(
-    p: wp.vec3, bvh: wp.uint64, verts: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
-    max_visits: int,
+def _gather(
+    bvh: wp.uint64, lo: wp.vec3, hi: wp.vec3, reach_lo: wp.vec3, reach_hi: wp.vec3, slabs: int, max_visits: int,
+    p: wp.vec3, verts: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
 ) -> _Candidates:
-    """Every caster that may meet a segment from ``p`` to the light, with their count in the last
-    slot: -1 when there are more than ``MAX_CANDIDATES`` or the search looked at more than
-    ``max_visits`` boxes. The frustum is covered by ``FRUSTUM_SLABS`` boxes, slices of it
-    along the way from ``p`` to the light, far tighter than one box around it."""
+    """The casters whose boxes meet the volume swept by ``[lo + t reach_lo, hi + t reach_hi]``,
+    ``t`` in [0, 1], less those outside the light frustum of ``p`` (see :func:`_outside_frustum`).
+
+    The sweep holds every segment from the box to a point light (``reach = l - lo|hi``), to a light
+    at infinity (``far * direction``) or, from ``p`` (``lo = hi = p``), to an area light's box; it
+    is covered by ``slabs`` boxes, slices along the way, far tighter than one box around it.
+    Rounding in the slab boxes is covered by the padding of the casters' boxes. The count goes in
+    the last slot: -1 past ``MAX_CANDIDATES`` or past ``max_visits`` boxes looked at."""
     cand = _Candidates()
     n = int(0)
     visits = int(0)
-    for slab in range(FRUSTUM_SLABS):
-        t0 = float(slab) / float(FRUSTUM_SLABS)
-        t1 = float(slab + 1) / float(FRUSTUM_SLABS)
-        lo = wp.min(wp.min(p + t0 * (light.lower - p), p + t0 * (light.upper - p)),
-                    wp.min(p + t1 * (light.lower - p), p + t1 * (light.upper - p)))
-        hi = wp.max(wp.max(p + t0 * (light.lower - p), p + t0 * (light.upper - p)),
-                    wp.max(p + t1 * (light.lower - p), p + t1 * (light.upper - p)))
-        box = wp.bvh_query_aabb(bvh, lo, hi)  # rounding here is covered by the padding of the casters' boxes
+    for slab in range(slabs):
+        t0 = float(slab) / float(slabs)
+        t1 = float(slab + 1) / float(slabs)
+        box = wp.bvh_query_aabb(bvh, lo + wp.min(t0 * reach_lo, t1 * reach_lo), hi + wp.max(t0 * reach_hi, t1 * reach_hi))
         item = int(0)
         while wp.bvh_query_next(box, item):
             visits += 1
-            if visits > max_visits:
+            if visits > max_visits or n == MAX_CANDIDATES:
                 cand[MAX_CANDIDATES] = -1
                 return cand
-            if _outside_frustum(p, item, verts, light, poly):
-                continue
-            seen = bool(False)
+            seen = _outside_frustum(p, item, verts, light, poly)
             for j in range(n):
                 if cand[j] == item:
                     seen = True
             if not seen:
-                if n == MAX_CANDIDATES:
-                    cand[MAX_CANDIDATES] = -1
-                    return cand
                 cand[n] = item
                 n += 1
     cand[MAX_CANDIDATES] = n
     return cand
 
 
-def _make_blocks(directional: bool):
+def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
+    """``blocks(p, s, c, ...)``, whether caster ``c`` blocks the segment from ``p`` to sample ``s``
+    (a point, or a direction), and ``trace(p, s, ...) -> (met, total)`` over the BVH (or, for the
+    oracle, every caster): whether the segment meets a caster, and its optical depth (-1: it meets
+    an opaque one). Kernels walk candidate lists themselves: Warp passes a list to a function by
+    value, a copy per segment."""
+
     @wp.func
     def blocks(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> bool:
-        """Whether caster ``c`` of the caster table blocks sample ``s`` (a point, or a direction)."""
         if wp.static(directional):
             return seg_tri_blocked_dir(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2], normals[c])
         return seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2], normals[c])
 
-    return blocks
+    @wp.func
+    def trace(p: wp.vec3, s: wp.vec3, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
+              depth: wp.array[wp.int64]):
+        met = bool(False)
+        total = wp.int64(0)
+        if wp.static(brute_force):
+            for c in range(verts.shape[0] // 3):
+                if blocks(p, s, c, verts, normals):
+                    met = True
+                    if wp.static(not translucent):
+                        break
+                    total = absorb(total, depth[c])  # depth holds one entry per caster only then
+                    if total < wp.int64(0):
+                        break
+        else:
+            d = s
+            max_t = float(_FAR)
+            if wp.static(not directional):
+                d = s - p
+                max_t = 1.0
+            query = wp.bvh_query_ray(bvh, p, d)
+            c = int(0)
+            while wp.bvh_query_next(query, c, max_t):
+                if blocks(p, s, c, verts, normals):
+                    met = True
+                    if wp.static(not translucent):
+                        break
+                    total = absorb(total, depth[c])
+                    if total < wp.int64(0):
+                        break
+        return met, total
+
+    return blocks, trace
 
 
-_BLOCKS = {directional: _make_blocks(directional) for directional in (False, True)}
+@wp.func
+def _transmittance(total: wp.int64) -> wp.float64:
+    if total < wp.int64(0):
+        return wp.float64(0.0)
+    return wp.exp(-wp.float64(total) * wp.float64(_INV_DEPTH_SCALE))
 
 
-def _make_visibility_kernel(directional: bool, translucent: bool, mode: str):
-    """Kernel variant: light samples as points or directions, opaque or translucent casters, and
-    the candidates of each segment: ``"frustum"`` (one gather per receiver over its light frustum,
-    then every segment tests that list; a receiver whose list overflows goes ray by ray, a BVH ray
-    query per segment) or ``"brute"`` (every caster, the oracle)."""
-    frustum = mode == "frustum"
-    blocks = _BLOCKS[directional]
+def _make_area_kernel(translucent: bool, brute_force: bool):
+    """Soft shadows of an area light, one receiver per thread: gather the casters in its light
+    frustum once, then test each of the M segments against that list (or the BVH, or all)."""
+    blocks, trace = _make_tracers(False, translucent, brute_force)
 
     @wp.kernel(enable_backward=False, module="unique")
-    def visibility_kernel(
-        base: int,
-        bvh: wp.uint64,
-        verts: wp.array[wp.vec3],
-        normals: wp.array[wp.vec3],
-        depth: wp.array[wp.int64],
-        receivers: wp.array[wp.vec3],
-        samples: wp.array[wp.vec3],
-        light: AreaLightBounds,
-        poly: wp.array[wp.vec3],
-        max_visits: int,
-        bits: wp.array2d[wp.uint32],
-        visibility: wp.array[wp.float32],
-        gathered: wp.array[wp.int32],
+    def area_visibility_kernel(
+        base: int, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], depth: wp.array[wp.int64],
+        receivers: wp.array[wp.vec3], samples: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
+        max_visits: int, bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
     ):
         i = base + wp.tid()
         p = receivers[i]
         m = samples.shape[0]
         cand = _Candidates()
-        n_cand = int(-1)  # -1: no list, trace ray by ray
-        if wp.static(frustum):
-            cand = _gather_candidates(p, bvh, verts, light, poly, max_visits)
-            n_cand = cand[MAX_CANDIDATES]
-            gathered[i] = n_cand
+        n = int(-1)
+        if wp.static(not brute_force):
+            cand = _gather(bvh, p, p, light.lower - p, light.upper - p, FRUSTUM_SLABS, max_visits, p, verts, light, poly)
+            n = cand[MAX_CANDIDATES]
+            gathered[i] = n
         n_blocked = int(0)
         transmitted = wp.float64(0.0)
         for w in range(bits.shape[1]):
@@ -197,190 +226,93 @@ def _make_visibility_kernel(directional: bool, translucent: bool, mode: str):
                 s = samples[w * 32 + k]
                 met = bool(False)
                 total = wp.int64(0)
-                if wp.static(mode == "brute"):
-                    for c in range(verts.shape[0] // 3):
-                        if blocks(p, s, c, verts, normals):
-                            met = True
-                            if wp.static(not translucent):
-                                break
-                            total = absorb(total, depth[c])
-                            if total < wp.int64(0):
-                                break
-                else:
-                    if n_cand >= 0:
-                        for j in range(n_cand):
-                            c = cand[j]
-                            if blocks(p, s, c, verts, normals):
-                                met = True
-                                if wp.static(not translucent):
-                                    break
-                                total = absorb(total, depth[c])
-                                if total < wp.int64(0):
-                                    break
-                    else:
-                        d = s
-                        max_t = float(_FAR)
-                        if wp.static(not directional):
-                            d = s - p
-                            max_t = 1.0
-                        query = wp.bvh_query_ray(bvh, p, d)
-                        c = int(0)
-                        while wp.bvh_query_next(query, c, max_t):
-                            if blocks(p, s, c, verts, normals):
-                                met = True
-                                if wp.static(not translucent):
-                                    break
-                                total = absorb(total, depth[c])
-                                if total < wp.int64(0):
-                                    break
+                if n < 0:
+                    met, total = trace(p, s, bvh, verts, normals, depth)
+                for j in range(n):
+                    if blocks(p, s, cand[j], verts, normals):
+                        met = True
+                        if wp.static(not translucent):
+                            break
+                        total = absorb(total, depth[cand[j]])
+                        if total < wp.int64(0):
+                            break
                 if met:
                     word = word | (wp.uint32(1) << wp.uint32(k))
                     n_blocked += 1
                 if wp.static(translucent):
-                    if total >= wp.int64(0):
-                        transmitted += wp.exp(-wp.float64(total) * wp.float64(_INV_DEPTH_SCALE))
+                    transmitted += _transmittance(total)
             bits[i, w] = word
         if wp.static(translucent):
             visibility[i] = wp.float32(transmitted / wp.float64(m))
         else:
             visibility[i] = wp.float32(m - n_blocked) / wp.float32(m)
 
-    return visibility_kernel
+    return area_visibility_kernel
 
 
-#: Receivers per thread for hard shadows: they share one gather of the casters near their segments.
-HARD_GROUP = 32
-HARD_SLABS = 4
-#: Boxes a group may look at while gathering; 0 switches the lists off (every receiver traces).
-HARD_GATHER_VISITS = 64
-
-
-@wp.func
-def _gather_hull(
-    bvh: wp.uint64, lo: wp.vec3, hi: wp.vec3, reach_lo: wp.vec3, reach_hi: wp.vec3, max_visits: int
-) -> _Candidates:
-    """The casters whose boxes meet the volume swept by the box ``[lo + t reach_lo, hi + t reach_hi]``
-    for ``t`` in [0, 1] (it holds every segment from the box to a point light when ``reach_* = l -
-    lo|hi``, to a light at infinity when both are ``far * direction``), covered by ``HARD_SLABS``
-    boxes; the count in the last slot, -1 when the list does not fit or more than ``max_visits``
-    boxes were looked at."""
-    cand = _Candidates()
-    n = int(0)
-    visits = int(0)
-    for slab in range(HARD_SLABS):
-        t0 = float(slab) / float(HARD_SLABS)
-        t1 = float(slab + 1) / float(HARD_SLABS)
-        box = wp.bvh_query_aabb(bvh, lo + wp.min(t0 * reach_lo, t1 * reach_lo), hi + wp.max(t0 * reach_hi, t1 * reach_hi))
-        item = int(0)
-        while wp.bvh_query_next(box, item):
-            visits += 1
-            seen = bool(visits > max_visits)
-            if seen:
-                cand[MAX_CANDIDATES] = -1
-                return cand
-            for j in range(n):
-                if cand[j] == item:
-                    seen = True
-            if not seen:
-                if n == MAX_CANDIDATES:
-                    cand[MAX_CANDIDATES] = -1
-                    return cand
-                cand[n] = item
-                n += 1
-    cand[MAX_CANDIDATES] = n
-    return cand
-
-
-def _make_hard_kernel(directional: bool, translucent: bool):
+def _make_hard_kernel(directional: bool, translucent: bool, brute_force: bool):
     """Hard shadows, one sample ``s``, ``HARD_GROUP`` consecutive receivers per thread: the group
-    gathers the casters near its segments once and each receiver tests that list; a group whose
-    list overflows traces ray by ray."""
-    blocks = _BLOCKS[directional]
+    gathers the casters near its segments once and each receiver tests that list."""
+    blocks, trace = _make_tracers(directional, translucent, brute_force)
 
     @wp.kernel(enable_backward=False, module="unique")
     def hard_visibility_kernel(
-        base: int,
-        bvh: wp.uint64,
-        verts: wp.array[wp.vec3],
-        normals: wp.array[wp.vec3],
-        depth: wp.array[wp.int64],
-        receivers: wp.array[wp.vec3],
-        s: wp.vec3,
-        scene_center: wp.vec3,
-        scene_radius: float,
-        max_visits: int,
-        bits: wp.array2d[wp.uint32],
-        visibility: wp.array[wp.float32],
-        gathered: wp.array[wp.int32],
+        base: int, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], depth: wp.array[wp.int64],
+        receivers: wp.array[wp.vec3], s: wp.vec3, scene_center: wp.vec3, scene_radius: float,
+        max_visits: int, bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
     ):
         g = base + wp.tid()
         first = g * HARD_GROUP
         last = wp.min(first + HARD_GROUP, receivers.shape[0])
-        lo = receivers[first]
-        hi = lo
-        for i in range(first + 1, last):
-            lo = wp.min(lo, receivers[i])
-            hi = wp.max(hi, receivers[i])
-        reach_lo = s - lo
-        reach_hi = s - hi
-        if wp.static(directional):  # far enough to leave the scene's bounding sphere
-            far = wp.length(0.5 * (lo + hi) - scene_center) + wp.length(hi - lo) + scene_radius
-            reach_lo = far * s
-            reach_hi = far * s
-        cand = _gather_hull(bvh, lo, hi, reach_lo, reach_hi, max_visits)
-        n_cand = cand[MAX_CANDIDATES]
-        gathered[g] = n_cand
+        cand = _Candidates()
+        n = int(-1)
+        if wp.static(not brute_force):
+            lo = receivers[first]
+            hi = lo
+            for i in range(first + 1, last):
+                lo = wp.min(lo, receivers[i])
+                hi = wp.max(hi, receivers[i])
+            reach_lo = s - lo
+            reach_hi = s - hi
+            if wp.static(directional):  # far enough to leave the scene's bounding sphere
+                far = wp.length(0.5 * (lo + hi) - scene_center) + wp.length(hi - lo) + scene_radius
+                reach_lo = far * s
+                reach_hi = far * s
+            cull = AreaLightBounds()  # planar = 0: no frustum culling
+            cand = _gather(bvh, lo, hi, reach_lo, reach_hi, HARD_SLABS, max_visits, lo, verts, cull, verts)
+            n = cand[MAX_CANDIDATES]
+            gathered[g] = n
         for i in range(first, last):
             p = receivers[i]
             met = bool(False)
             total = wp.int64(0)
-            if n_cand >= 0:
-                for j in range(n_cand):
-                    c = cand[j]
-                    if blocks(p, s, c, verts, normals):
-                        met = True
-                        if wp.static(not translucent):
-                            break
-                        total = absorb(total, depth[c])
-                        if total < wp.int64(0):
-                            break
-            else:
-                d = s
-                max_t = float(_FAR)
-                if wp.static(not directional):
-                    d = s - p
-                    max_t = 1.0
-                query = wp.bvh_query_ray(bvh, p, d)
-                c = int(0)
-                while wp.bvh_query_next(query, c, max_t):
-                    if blocks(p, s, c, verts, normals):
-                        met = True
-                        if wp.static(not translucent):
-                            break
-                        total = absorb(total, depth[c])
-                        if total < wp.int64(0):
-                            break
+            if n < 0:
+                met, total = trace(p, s, bvh, verts, normals, depth)
+            for j in range(n):
+                if blocks(p, s, cand[j], verts, normals):
+                    met = True
+                    if wp.static(not translucent):
+                        break
+                    total = absorb(total, depth[cand[j]])
+                    if total < wp.int64(0):
+                        break
             if met:
                 bits[i, 0] = wp.uint32(1)
             if wp.static(translucent):
-                if total >= wp.int64(0):
-                    visibility[i] = wp.float32(wp.exp(-wp.float64(total) * wp.float64(_INV_DEPTH_SCALE)))
-                else:
-                    visibility[i] = 0.0
+                visibility[i] = wp.float32(_transmittance(total))
             elif met:
                 visibility[i] = 0.0
 
     return hard_visibility_kernel
 
 
-_HARD_KERNELS = {(d, t): _make_hard_kernel(d, t) for d in (False, True) for t in (False, True)}
-
 _KERNELS = {
-    (directional, translucent, mode): _make_visibility_kernel(directional, translucent, mode)
-    for directional in (False, True)
+    (hard, directional, translucent, brute): (_make_hard_kernel if hard else _make_area_kernel)(
+        *((directional,) if hard else ()), translucent, brute)
+    for hard in (True, False)
+    for directional in ((False, True) if hard else (False,))
     for translucent in (False, True)
-    for mode in ("brute", "frustum")
-    if not (directional and mode == "frustum")
+    for brute in (False, True)
 }
 
 
@@ -441,19 +373,21 @@ def _area_bounds(light: Light, pts: np.ndarray, scale: float, device: str) -> tu
 
 def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str, visits: int) -> bool:
     """Whether candidate lists (gathered looking at up to ``visits`` boxes) pay on this scene and
-    light. Small runs of launches spread over the receivers are traced with and without them, in
-    turn, until one way is clearly faster (at most eight runs, 1/512 of the launches each); that
-    way is kept for all. Both ways give the same bits, so the choice changes only the time."""
-    if launches < 4096:
+    light. Runs of 1/512 of the launches, at spread-out places taken in a scrambled order, are
+    traced with and without them, in turn, until one way is clearly the faster after three runs or
+    more (eight at most); that way is kept for all. Both ways give the same bits, so the choice
+    changes only the time."""
+    if launches < 1024:  # too little work to matter
         return True
     block = launches // 512
     spent = [0.0, 0.0]
-    for k in range(8):
+    for k, place in enumerate((0, 5, 2, 7, 4, 1, 6, 3)):
         for arm, budget in enumerate((visits, 0)):
             t0 = time.perf_counter()
-            wp.launch(kernel, dim=block, inputs=[launches * k // 8, *inputs, budget], outputs=outputs, device=device)
+            start = (launches - block) * place // 7
+            wp.launch(kernel, dim=block, inputs=[start, *inputs, budget], outputs=outputs, device=device)
             spent[arm] += time.perf_counter() - t0
-        if spent[1] > 1.5 * spent[0] or spent[0] > 1.5 * spent[1]:
+        if k >= 2 and (spent[1] > 1.5 * spent[0] or spent[0] > 1.5 * spent[1]):
             break
     return spent[0] <= spent[1]
 
@@ -475,8 +409,8 @@ def _run(
     timings: dict[str, float] = {}
     pts, directional, soft = _light_samples(light, samples, seed)
     translucent = scene.opacity is not None
-    mode = "brute" if brute_force else "frustum" if soft else "group"
-    kernel = _HARD_KERNELS[(directional, translucent)] if mode == "group" else _KERNELS[(directional, translucent, mode)]
+    hard = not soft
+    kernel = _KERNELS[(hard, directional, translucent, brute_force)]
     t0 = time.perf_counter()
     wp.load_module(kernel.module, device=device)
     timings["compile"] = time.perf_counter() - t0
@@ -486,41 +420,34 @@ def _run(
     geo = scene.device_cache(key, lambda: _Casters(scene, device, with_bvh=not brute_force))
     timings["build"] = time.perf_counter() - t0
 
-    n, m = len(receivers), len(pts)
-    words = (m + 31) // 32
-    bits = wp.zeros((n, words), dtype=wp.uint32, device=device)
-    vis = wp.ones(n, dtype=wp.float32, device=device)
     t0 = time.perf_counter()
-    launches = -(-n // HARD_GROUP) if mode == "group" else n
+    n, m = len(receivers), len(pts)
+    launches = -(-n // HARD_GROUP) if hard else n
+    bits = wp.zeros((n, (m + 31) // 32), dtype=wp.uint32, device=device)
+    vis = wp.ones(n, dtype=wp.float32, device=device)
     gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
+    outputs = [bits, vis, gathered]
     if geo.count and n:
-        common = [geo.bvh.id if geo.bvh is not None else wp.uint64(0), geo.verts, geo.normals, geo.depth,
+        inputs = [geo.bvh.id if geo.bvh is not None else wp.uint64(0), geo.verts, geo.normals, geo.depth,
                   wp.array(receivers.positions, dtype=wp.vec3, device=device)]
-        if mode == "group":
+        if hard:
             lo, hi = scene.bounds
-            extra = [wp.vec3(*pts[0]), wp.vec3(*((lo + hi) / 2)), float(np.linalg.norm(hi - lo) / 2)]
-            min_chunk = max(1, 4096 // HARD_GROUP)
+            inputs += [wp.vec3(*pts[0]), wp.vec3(*((lo + hi) / 2)), float(np.linalg.norm(hi - lo) / 2)]
+            budget, min_chunk = HARD_GATHER_VISITS, max(1, 4096 // HARD_GROUP)
         else:
-            bounds, poly = _area_bounds(light, pts, scene.scale, device) if mode == "frustum" else (AreaLightBounds(), None)
-            poly = poly if poly is not None else wp.zeros(1, dtype=wp.vec3, device=device)
-            extra = [wp.array(pts, dtype=wp.vec3, device=device), bounds, poly]
-            min_chunk = max(16, 8192 // m)
-        if mode != "brute":
-            budget = HARD_GATHER_VISITS if mode == "group" else MAX_GATHER_VISITS
-            use_lists = _probe_lists(kernel, launches, common + extra, [bits, vis, gathered], device, budget)
-            extra.append(budget if use_lists else 0)
-        else:
-            extra.append(0)
-        parallel.launch_chunked(kernel, launches, inputs=common + extra, outputs=[bits, vis, gathered], device=device,
+            inputs += [wp.array(pts, dtype=wp.vec3, device=device), *_area_bounds(light, pts, scene.scale, device)]
+            budget, min_chunk = MAX_GATHER_VISITS, max(16, 8192 // m)
+        if not brute_force and not _probe_lists(kernel, launches, inputs, outputs, device, budget):
+            budget = 0
+        parallel.launch_chunked(kernel, launches, inputs=[*inputs, budget], outputs=outputs, device=device,
                                 threads=threads, min_chunk=min_chunk, progress=progress)
     timings["trace"] = time.perf_counter() - t0
     bits_np = bits.numpy()
     blocked = int(np.unpackbits(bits_np.view(np.uint8)).sum())
     counters = {"raycast/shadow rays": n * m, "raycast/blocked rays": blocked, "raycast/casters": geo.count}
-    if mode != "brute":
+    if not brute_force:
         g = gathered.numpy()
-        unit = "groups" if mode == "group" else "receivers"
-        counters[f"raycast/gathered {unit}"] = int(np.count_nonzero(g >= 0))
+        counters[f"raycast/gathered {'groups' if hard else 'receivers'}"] = int(np.count_nonzero(g >= 0))
         counters["raycast/candidates gathered"] = int(g[g > 0].sum())
     return ShadowResult(
         method="raycast_oracle" if brute_force else "raycast",
