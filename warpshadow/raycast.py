@@ -7,10 +7,14 @@ so that rounding in the slab test can only add candidates, never drop one) rathe
 same boxes traversal only chooses *which* triangles are tested. The brute-force oracle
 (:func:`raycast_oracle`, tests only) tests every caster for every pair and must agree bit for bit.
 
-Area lights: before its M rays, each receiver gathers the casters that may lie in its light
-frustum (the pyramid from the receiver over the light's bounding polygon) with a few BVH box
-queries and culling by the frustum's planes, all conservative; its rays then test only that list.
-Where the frustum is crowded (more than ``MAX_CANDIDATES``) the receiver traces ray by ray.
+Candidate lists. Before its rays, a thread gathers the casters that may meet any of its
+segments, with a few BVH box queries along the way to the light, all conservative: for an area
+light, one receiver and its light frustum (the pyramid over the light's bounding polygon, whose
+planes cull further); for hard shadows, ``HARD_GROUP`` consecutive receivers (a camera row) and the
+volume swept from their box to the light. Its segments then test only that list. A crowded list
+(more than ``MAX_CANDIDATES``) falls back to one BVH ray query per segment, and where lists do not
+pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off.
+None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
 Semi-transparent casters: the transmittance of a segment is ``exp(-sum of optical depths)`` of
 the triangles it crosses, the depths summed as 2**-40 fixed-point integers
@@ -198,72 +202,27 @@ def _transmittance(total: wp.int64) -> wp.float64:
     return wp.exp(-wp.float64(total) * wp.float64(_INV_DEPTH_SCALE))
 
 
-def _make_area_kernel(translucent: bool, brute_force: bool):
-    """Soft shadows of an area light, one receiver per thread: gather the casters in its light
-    frustum once, then test each of the M segments against that list (or the BVH, or all)."""
-    blocks, trace = _make_tracers(False, translucent, brute_force)
+def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: bool, group: int):
+    """Visibility of M light samples from ``group`` consecutive receivers per thread.
+
+    The thread first gathers the casters near all its segments (:func:`_gather`: for an area light,
+    ``group = 1`` and the receiver's light frustum; for hard shadows, the volume swept from the
+    group's box to the light), then tests each segment against that list, or through the BVH where
+    the list overflowed, or against every caster (the oracle)."""
+    blocks, trace = _make_tracers(directional, translucent, brute_force)
+    slabs = FRUSTUM_SLABS if group == 1 else HARD_SLABS
 
     @wp.kernel(enable_backward=False, module="unique")
-    def area_visibility_kernel(
+    def visibility_kernel(
         base: int, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], depth: wp.array[wp.int64],
         receivers: wp.array[wp.vec3], samples: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
-        max_visits: int, bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
-    ):
-        i = base + wp.tid()
-        p = receivers[i]
-        m = samples.shape[0]
-        cand = _Candidates()
-        n = int(-1)
-        if wp.static(not brute_force):
-            cand = _gather(bvh, p, p, light.lower - p, light.upper - p, FRUSTUM_SLABS, max_visits, p, verts, light, poly)
-            n = cand[MAX_CANDIDATES]
-            gathered[i] = n
-        n_blocked = int(0)
-        transmitted = wp.float64(0.0)
-        for w in range(bits.shape[1]):
-            word = wp.uint32(0)
-            for k in range(wp.min(32, m - w * 32)):
-                s = samples[w * 32 + k]
-                met = bool(False)
-                total = wp.int64(0)
-                if n < 0:
-                    met, total = trace(p, s, bvh, verts, normals, depth)
-                for j in range(n):
-                    if blocks(p, s, cand[j], verts, normals):
-                        met = True
-                        if wp.static(not translucent):
-                            break
-                        total = absorb(total, depth[cand[j]])
-                        if total < wp.int64(0):
-                            break
-                if met:
-                    word = word | (wp.uint32(1) << wp.uint32(k))
-                    n_blocked += 1
-                if wp.static(translucent):
-                    transmitted += _transmittance(total)
-            bits[i, w] = word
-        if wp.static(translucent):
-            visibility[i] = wp.float32(transmitted / wp.float64(m))
-        else:
-            visibility[i] = wp.float32(m - n_blocked) / wp.float32(m)
-
-    return area_visibility_kernel
-
-
-def _make_hard_kernel(directional: bool, translucent: bool, brute_force: bool):
-    """Hard shadows, one sample ``s``, ``HARD_GROUP`` consecutive receivers per thread: the group
-    gathers the casters near its segments once and each receiver tests that list."""
-    blocks, trace = _make_tracers(directional, translucent, brute_force)
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def hard_visibility_kernel(
-        base: int, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], depth: wp.array[wp.int64],
-        receivers: wp.array[wp.vec3], s: wp.vec3, scene_center: wp.vec3, scene_radius: float,
-        max_visits: int, bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
+        scene_center: wp.vec3, scene_radius: float, max_visits: int,
+        bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
     ):
         g = base + wp.tid()
-        first = g * HARD_GROUP
-        last = wp.min(first + HARD_GROUP, receivers.shape[0])
+        first = g * group
+        last = wp.min(first + group, receivers.shape[0])
+        m = samples.shape[0]
         cand = _Candidates()
         n = int(-1)
         if wp.static(not brute_force):
@@ -272,43 +231,52 @@ def _make_hard_kernel(directional: bool, translucent: bool, brute_force: bool):
             for i in range(first + 1, last):
                 lo = wp.min(lo, receivers[i])
                 hi = wp.max(hi, receivers[i])
-            reach_lo = s - lo
-            reach_hi = s - hi
+            reach_lo = light.lower - lo
+            reach_hi = light.upper - hi
             if wp.static(directional):  # far enough to leave the scene's bounding sphere
                 far = wp.length(0.5 * (lo + hi) - scene_center) + wp.length(hi - lo) + scene_radius
-                reach_lo = far * s
-                reach_hi = far * s
-            cull = AreaLightBounds()  # planar = 0: no frustum culling
-            cand = _gather(bvh, lo, hi, reach_lo, reach_hi, HARD_SLABS, max_visits, lo, verts, cull, verts)
+                reach_lo = far * samples[0]
+                reach_hi = far * samples[0]
+            cand = _gather(bvh, lo, hi, reach_lo, reach_hi, wp.static(slabs), max_visits, lo, verts, light, poly)
             n = cand[MAX_CANDIDATES]
             gathered[g] = n
         for i in range(first, last):
             p = receivers[i]
-            met = bool(False)
-            total = wp.int64(0)
-            if n < 0:
-                met, total = trace(p, s, bvh, verts, normals, depth)
-            for j in range(n):
-                if blocks(p, s, cand[j], verts, normals):
-                    met = True
-                    if wp.static(not translucent):
-                        break
-                    total = absorb(total, depth[cand[j]])
-                    if total < wp.int64(0):
-                        break
-            if met:
-                bits[i, 0] = wp.uint32(1)
+            n_blocked = int(0)
+            transmitted = wp.float64(0.0)
+            for w in range(bits.shape[1]):
+                word = wp.uint32(0)
+                for k in range(wp.min(32, m - w * 32)):
+                    s = samples[w * 32 + k]
+                    met = bool(False)
+                    total = wp.int64(0)
+                    if n < 0:
+                        met, total = trace(p, s, bvh, verts, normals, depth)
+                    for j in range(n):
+                        if blocks(p, s, cand[j], verts, normals):
+                            met = True
+                            if wp.static(not translucent):
+                                break
+                            total = absorb(total, depth[cand[j]])
+                            if total < wp.int64(0):
+                                break
+                    if met:
+                        word = word | (wp.uint32(1) << wp.uint32(k))
+                        n_blocked += 1
+                    if wp.static(translucent):
+                        transmitted += _transmittance(total)
+                bits[i, w] = word
             if wp.static(translucent):
-                visibility[i] = wp.float32(_transmittance(total))
-            elif met:
-                visibility[i] = 0.0
+                visibility[i] = wp.float32(transmitted / wp.float64(m))
+            else:
+                visibility[i] = wp.float32(m - n_blocked) / wp.float32(m)
 
-    return hard_visibility_kernel
+    return visibility_kernel
 
 
 _KERNELS = {
-    (hard, directional, translucent, brute): (_make_hard_kernel if hard else _make_area_kernel)(
-        *((directional,) if hard else ()), translucent, brute)
+    (hard, directional, translucent, brute): _make_visibility_kernel(directional, translucent, brute,
+                                                                      HARD_GROUP if hard else 1)
     for hard in (True, False)
     for directional in ((False, True) if hard else (False,))
     for translucent in (False, True)
@@ -349,9 +317,10 @@ def _light_samples(light: Light, samples: int, seed: int) -> tuple[np.ndarray, b
     return np.ascontiguousarray(hs[:, :3]), directional, soft
 
 
-def _area_bounds(light: Light, pts: np.ndarray, scale: float, device: str) -> tuple[AreaLightBounds, wp.array]:
-    """The light frustum's bounds, inflated by a scene-relative margin so that rounding in the
-    culling tests can only keep a caster, never drop one."""
+def _light_bounds(light: Light, pts: np.ndarray, scale: float, device: str) -> tuple[AreaLightBounds, wp.array]:
+    """The box of the samples and, for a planar area light, its plane and bounding polygon, inflated
+    by a scene-relative margin so that rounding in the culling tests can only keep a caster, never
+    drop one. Hard shadows use only the box (their single sample; unused for a direction)."""
     margin = 1e-5 * scale
     bounds = AreaLightBounds()
     bounds.margin = margin
@@ -430,12 +399,12 @@ def _run(
     if geo.count and n:
         inputs = [geo.bvh.id if geo.bvh is not None else wp.uint64(0), geo.verts, geo.normals, geo.depth,
                   wp.array(receivers.positions, dtype=wp.vec3, device=device)]
+        lo, hi = scene.bounds
+        inputs += [wp.array(pts, dtype=wp.vec3, device=device), *_light_bounds(light, pts, scene.scale, device),
+                   wp.vec3(*((lo + hi) / 2)), float(np.linalg.norm(hi - lo) / 2)]
         if hard:
-            lo, hi = scene.bounds
-            inputs += [wp.vec3(*pts[0]), wp.vec3(*((lo + hi) / 2)), float(np.linalg.norm(hi - lo) / 2)]
             budget, min_chunk = HARD_GATHER_VISITS, max(1, 4096 // HARD_GROUP)
         else:
-            inputs += [wp.array(pts, dtype=wp.vec3, device=device), *_area_bounds(light, pts, scene.scale, device)]
             budget, min_chunk = MAX_GATHER_VISITS, max(16, 8192 // m)
         if not brute_force and not _probe_lists(kernel, launches, inputs, outputs, device, budget):
             budget = 0
