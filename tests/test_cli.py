@@ -64,6 +64,21 @@ def test_render_writes_exr_of_the_camera_shape(tiny_stage, tmp_path, capsys):
     assert "receivers" in summary and "rays/s" in summary
 
 
+def test_render_warns_when_the_light_is_enclosed(tmp_path, capsys):
+    from pxr import Gf, Usd, UsdGeom, UsdLux
+
+    path = tmp_path / "boxed.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.Cube.Define(stage, "/World/Box").CreateSizeAttr(2.0)
+    light = UsdLux.SphereLight.Define(stage, "/World/Lamp")
+    light.CreateTreatAsPointAttr(True)
+    cam = UsdGeom.Camera.Define(stage, "/World/Camera")
+    UsdGeom.XformCommonAPI(cam).SetTranslate(Gf.Vec3d(0, 0, 6))
+    stage.GetRootLayer().Save()
+    assert cli.main(["render", str(path), "--width", "8", "--height", "8", "--out", str(tmp_path / "o")]) == 0
+    assert "inside geometry" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

@@ -132,6 +132,18 @@ def test_threads_and_chunks_do_not_change_a_bit(rng):
     assert len(calls) > 4 and calls[-1] == (5000, 5000)
 
 
+@pytest.mark.parametrize("light_name", ["point", "disk"])
+def test_chunked_launches_equal_one_launch(rng, monkeypatch, light_name):
+    pts, idx = random_soup(rng, 200)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1.5, 1.5, (3000, 3)))
+    chunked = raycast(scene, rec, LIGHTS[light_name], samples=40, threads=2)
+    from warpshadow import parallel
+
+    monkeypatch.setattr(parallel, "chunk_ranges", lambda n, *a, **k: [(0, n)])
+    _assert_same(chunked, raycast(scene, rec, LIGHTS[light_name], samples=40, threads=2))
+
+
 def test_chunk_ranges_cover_exactly():
     from warpshadow.parallel import chunk_ranges
 

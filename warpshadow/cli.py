@@ -117,6 +117,8 @@ def cmd_render(args) -> int:
     rays = result.counters.get("raycast/shadow rays", len(rec) * result.num_samples)
     rate = rays / result.timings.get("trace", elapsed) if result.timings.get("trace") else math.nan
     print(f"wrote {exr} and {png}")
+    if len(rec) and not np.any(result.visibility > 0):
+        print(f"warpshadow: warning: no receiver sees {light_path}; is the light inside geometry?", file=sys.stderr)
     print(f"{result.method}: {elapsed:.2f} s, {len(rec)} receivers, {result.num_samples} samples, "
           f"{rate / 1e6:.2f} M rays/s, mean visibility {float(np.mean(result.visibility)) if len(rec) else 1:.4f}")
     return 0
