@@ -2,21 +2,24 @@
 
 Light sample ``l`` is visible from receiver ``p`` iff no caster triangle meets the open segment
 ``(p, l)`` (for a light at infinity, the open ray from ``p`` towards it). For triangle ``(a, b, c)``
-this is decided by signs of plane values, each a dot product with a plane normal:
+this is decided by signs of plane values:
 
-- the triangle plane, ``n = (b - a) x (c - a)``: ``p`` and ``l`` strictly on opposite sides
-  (a receiver or a light *on* the plane is not blocked by it: the segment is open);
+- the triangle plane: ``p`` and ``l`` strictly on opposite sides (a receiver or a light *on* the
+  plane is not blocked by it: the segment is open);
 - the three edge planes through the light (point light: through ``l`` and the edge; directional:
   through the edge, parallel to the light direction): ``p`` strictly inside all three, with the
   same sign.
 
-Methods that rasterize from the light (AFSM), build per-sample hard shadow volumes (HPC) or cut
-by shadow planes (SPSV, SSV) evaluate exactly these functions on exactly these operands, which is
-what makes them agree bit for bit with ray casting.
+Arithmetic. The inputs are float32; every plane value is computed in float64 from them, where the
+differences and products of float32 numbers are nearly exact. So the predicate is the geometry to
+about 1e-12 of the scene's size: a triangle it accepts truly meets the segment, and every method
+may find its candidates geometrically (boxes, frusta, image-plane polygons, all with margins far
+above that) and still agree bit for bit. In float32 it would not be: the plane through a distant
+light and a small triangle's edge carries errors larger than the triangle near it.
 
 Operands. Each caster enters as a row of the caster table (:func:`caster_table`): its vertices
-sorted lexicographically, ``v0 < v1 < v2``, and its plane normal. The predicate is defined on that
-form, and every method reads the same table, which is what makes them agree bit for bit.
+sorted lexicographically, ``v0 < v1 < v2``. The predicate is defined on that form, and every method
+reads the same table.
 
 Watertightness. An edge's plane is always built from its endpoints in sorted order, so two
 triangles sharing an edge compute exactly the same edge value. A value of exactly zero (the segment
@@ -34,55 +37,74 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def edge_value_point(l: wp.vec3, lo: wp.vec3, hi: wp.vec3, p: wp.vec3) -> float:
+def to_f64(v: wp.vec3) -> wp.vec3d:
+    return wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+
+
+@wp.func
+def edge_value_point(l: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d, p: wp.vec3d) -> wp.float64:
     """Value at ``p`` of the plane through point light ``l`` and the sorted edge ``lo < hi``."""
     return wp.dot(wp.cross(lo - l, hi - l), p - l)
 
 
 @wp.func
-def edge_value_dir(t: wp.vec3, lo: wp.vec3, hi: wp.vec3, p: wp.vec3) -> float:
+def edge_value_dir(t: wp.vec3d, lo: wp.vec3d, hi: wp.vec3d, p: wp.vec3d) -> wp.float64:
     """Value at ``p`` of the plane through the sorted edge ``lo < hi`` parallel to direction ``t``."""
     return wp.dot(wp.cross(hi - lo, t), p - lo)
 
 
 @wp.func
-def _edge_inside(e: float, s: float) -> bool:
+def _edge_inside(e: wp.float64, s: wp.float64) -> bool:
     # strictly on the side s, or exactly on the edge plane with the tie going to side s = +1
-    return e * s > 0.0 or (e == 0.0 and s > 0.0)
+    return e * s > wp.float64(0.0) or (e == wp.float64(0.0) and s > wp.float64(0.0))
 
 
 @wp.func
-def edges_inside(e01: float, e12: float, e02: float) -> bool:
+def edges_inside(e01: wp.float64, e12: wp.float64, e02: wp.float64) -> bool:
     """Whether a point with edge values ``e01, e12, e02`` (edges of the sorted triangle) lies strictly
     inside the triangle's shadow cone or prism, on either side, with the shared-edge tie rule.
 
     Taken in sorted order the triangle's boundary runs v0 -> v1 -> v2 -> v0, so the interior lies on
     the same side of edges 01 and 12 and on the other side of edge 02 (built as v0 -> v2)."""
-    if _edge_inside(e01, 1.0) and _edge_inside(e12, 1.0) and _edge_inside(e02, -1.0):
+    one = wp.float64(1.0)
+    if _edge_inside(e01, one) and _edge_inside(e12, one) and _edge_inside(e02, -one):
         return True
-    return _edge_inside(e01, -1.0) and _edge_inside(e12, -1.0) and _edge_inside(e02, 1.0)
+    return _edge_inside(e01, -one) and _edge_inside(e12, -one) and _edge_inside(e02, one)
 
 
 @wp.func
-def opposite_sides(sp: float, sl: float) -> bool:
+def opposite_sides(sp: wp.float64, sl: wp.float64) -> bool:
     """Strictly opposite signs: the open segment crosses the plane."""
-    return (sp > 0.0 and sl < 0.0) or (sp < 0.0 and sl > 0.0)
+    zero = wp.float64(0.0)
+    return (sp > zero and sl < zero) or (sp < zero and sl > zero)
 
 
 @wp.func
-def seg_tri_blocked_point(p: wp.vec3, l: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, n: wp.vec3) -> bool:
-    """Whether caster ``(v0, v1, v2, n)`` (a caster-table row) meets the open segment from ``p`` to ``l``."""
-    if not opposite_sides(wp.dot(n, p - v0), wp.dot(n, l - v0)):
+def seg_tri_blocked_point(p: wp.vec3, l: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3) -> bool:
+    """Whether the caster with sorted vertices ``v0 < v1 < v2`` meets the open segment from ``p`` to ``l``."""
+    a = to_f64(v0)
+    b = to_f64(v1)
+    c = to_f64(v2)
+    pd = to_f64(p)
+    ld = to_f64(l)
+    n = wp.cross(b - a, c - a)
+    if not opposite_sides(wp.dot(n, pd - a), wp.dot(n, ld - a)):
         return False
-    return edges_inside(edge_value_point(l, v0, v1, p), edge_value_point(l, v1, v2, p), edge_value_point(l, v0, v2, p))
+    return edges_inside(edge_value_point(ld, a, b, pd), edge_value_point(ld, b, c, pd), edge_value_point(ld, a, c, pd))
 
 
 @wp.func
-def seg_tri_blocked_dir(p: wp.vec3, t: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, n: wp.vec3) -> bool:
-    """Whether caster ``(v0, v1, v2, n)`` meets the open ray from ``p`` towards direction ``t``."""
-    if not opposite_sides(wp.dot(n, p - v0), wp.dot(n, t)):
+def seg_tri_blocked_dir(p: wp.vec3, t: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3) -> bool:
+    """Whether the caster with sorted vertices ``v0 < v1 < v2`` meets the open ray from ``p`` towards ``t``."""
+    a = to_f64(v0)
+    b = to_f64(v1)
+    c = to_f64(v2)
+    pd = to_f64(p)
+    td = to_f64(t)
+    n = wp.cross(b - a, c - a)
+    if not opposite_sides(wp.dot(n, pd - a), wp.dot(n, td)):
         return False
-    return edges_inside(edge_value_dir(t, v0, v1, p), edge_value_dir(t, v1, v2, p), edge_value_dir(t, v0, v2, p))
+    return edges_inside(edge_value_dir(td, a, b, pd), edge_value_dir(td, b, c, pd), edge_value_dir(td, a, c, pd))
 
 
 def caster_table(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,7 +113,7 @@ def caster_table(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, n
     Returns:
         ``verts`` ``(C, 3, 3)`` float32, each triangle's vertices sorted lexicographically, and
         ``normals`` ``(C, 3)`` float32, ``(v1 - v0) x (v2 - v0)`` of the sorted vertices, computed in
-        float64 and rounded once.
+        float64 and rounded once (for culling decisions with margins; the predicate computes its own).
     """
     v = points[indices].astype(np.float32)  # (C, 3, 3)
 

@@ -157,8 +157,8 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
     @wp.func
     def blocks(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> bool:
         if wp.static(directional):
-            return seg_tri_blocked_dir(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2], normals[c])
-        return seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2], normals[c])
+            return seg_tri_blocked_dir(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2])
+        return seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2])
 
     @wp.func
     def trace(p: wp.vec3, s: wp.vec3, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
