@@ -226,6 +226,26 @@ def test_segment_through_shared_edge_is_blocked_exactly_once():
     assert np.allclose(half.visibility, 0.5, atol=1e-7)  # attenuated once, not twice or never
 
 
+def test_small_triangle_near_receiver_under_a_far_light():
+    """From city.usda: a 1 cm triangle next to a receiver, the light 50 units away. The segment
+    passes 3e-4 outside the triangle's box; a float32 predicate called it blocked (its edge planes
+    through the far light were off by more than that), which put raycast and the oracle apart."""
+    tri = np.array([[21.223108291625977, 0.1987784206867218, 26.790756225585938],
+                    [21.223224639892578, 0.2199999988079071, 26.786100387573242],
+                    [21.237804412841797, 0.2199999988079071, 26.923154830932617]], np.float32)
+    p = np.array([[21.22322, 0.21927013, 26.783056]], np.float32)
+    light = ws.PointLight(position=(5.0, 45.0, -3.0))
+    scene = ws.Scene.from_arrays(tri, [[0, 1, 2]])
+    # where the segment crosses the triangle's plane, in float64: outside the triangle's box
+    a, n = tri[0].astype(np.float64), np.cross(*(tri[1:].astype(np.float64) - tri[0]))
+    q, l = p[0].astype(np.float64), np.asarray(light.position)
+    x = q + np.dot(n, a - q) / np.dot(n, l - q) * (l - q)
+    assert x[0] < tri[:, 0].min() - 1e-4
+    rec = ws.Receivers.from_points(p)
+    assert raycast(scene, rec, light).visibility.tolist() == [1.0]
+    assert raycast_oracle(scene, rec, light).visibility.tolist() == [1.0]
+
+
 def test_open_segment_endpoints_do_not_block():
     # receiver exactly on a caster's plane, light exactly on another's
     pts = np.array([(-1, 0, -1), (-1, 0, 1), (1, 0, 1), (-1, 2, -1), (-1, 2, 1), (1, 2, 1)], np.float32)
