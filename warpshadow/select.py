@@ -28,7 +28,15 @@ def _raycast(scene, receivers, light, *, samples, seed, config, threads, progres
     return raycast(scene, receivers, light, samples=samples, seed=seed, threads=threads, progress=progress)
 
 
-_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast}
+def _afsm(scene, receivers, light, *, samples, seed, config, threads, progress):
+    from .afsm import AfsmConfig, afsm
+
+    if config is not None and not isinstance(config, AfsmConfig):
+        raise TypeError(f"method 'afsm' takes an AfsmConfig, got {type(config).__name__}")
+    return afsm(scene, receivers, light, config=config, threads=threads, progress=progress)
+
+
+_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm}
 
 
 def available_methods() -> list[str]:

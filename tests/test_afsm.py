@@ -1,0 +1,689 @@
+"""AFSM: bit-exact agreement with ``raycast`` and the oracle, the hierarchy's counters, config, CLI.
+
+Every comparison is ``np.array_equal`` of visibility against ``raycast`` and, on small cases, the
+brute-force ``raycast_oracle``. AFSM evaluates the shared predicate of ``geom.py`` on the same
+caster table, so its culling may only skip casters the predicate would reject: no mismatch is
+allowed anywhere, ties included (a tie is decided by the same arithmetic on the same operands).
+Cases are still built with non-symmetric lights and receivers so that exact ties are rare, except
+where a test constructs one on purpose (receivers on a caster's plane, at the light, edge-on and
+zero-area triangles) and says so.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import warpshadow as ws
+from helpers import icosphere, merge, quad, random_soup
+from warpshadow.afsm import AfsmConfig, afsm
+from warpshadow.raycast import raycast, raycast_oracle
+
+HARD_LIGHTS = {
+    "point": ws.PointLight(position=(0.31, 2.7, -0.13)),
+    # the cone limits emission, not visibility: receivers outside it are shadowed as for a point light
+    "spot": ws.SpotLight(position=(-0.4, 2.2, 0.3), direction=(0.15, -1.0, 0.05), cone_angle_deg=30.0),
+    "directional": ws.DirectionalLight(direction=(0.23, -1.0, 0.41)),
+}
+
+COUNTERS = (
+    "afsm/nodes visited",
+    "afsm/culled by bounds",
+    "afsm/culled by depth",
+    "afsm/culled by edge",
+    "afsm/culled fully shadowed",
+    "afsm/points tested",
+    "afsm/fully shadowed nodes",
+    "afsm/near-light triangles",
+)
+
+
+# --- helpers ---------------------------------------------------------------------------------------
+
+
+def _assert_same(res, ref, rec, name):
+    """Exact equality of visibility, with the first mismatches printed when it fails."""
+    assert res.visibility.shape == ref.visibility.shape == (len(rec),)
+    if np.array_equal(res.visibility, ref.visibility):
+        return
+    bad = np.flatnonzero(res.visibility != ref.visibility)
+    rows = "\n".join(f"  receiver {i} at {rec.positions[i].tolist()}: afsm {res.visibility[i]!r}, "
+                     f"{name} {ref.visibility[i]!r}" for i in bad[:10])
+    pytest.fail(f"afsm differs from {name} at {len(bad)} of {len(rec)} receivers:\n{rows}")
+
+
+def check(scene, rec, light, *, oracle=True, **kw):
+    """AFSM's result, asserted equal to raycast's (and the oracle's); returns (afsm, raycast)."""
+    res = afsm(scene, rec, light, **kw)
+    assert res.method == "afsm"
+    assert res.blocked_bits is None
+    assert res.visibility.dtype == np.float32
+    ref = raycast(scene, rec, light)
+    _assert_same(res, ref, rec, "raycast")
+    if oracle:
+        _assert_same(res, raycast_oracle(scene, rec, light), rec, "raycast_oracle")
+    return res, ref
+
+
+def _ground_grid(n, half, y=0.0, height=None):
+    """An ``n x n``-quad grid over ``[-half, half]^2`` at height ``y`` (or ``height(x, z)``)."""
+    g = np.linspace(-half, half, n + 1)
+    x, z = np.meshgrid(g, g, indexing="ij")
+    h = np.full_like(x, y) if height is None else height(x, z)
+    pts = np.stack([x, h, z], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    a = (i * (n + 1) + j).reshape(-1)
+    b, c, d = a + 1, a + n + 2, a + n + 1
+    idx = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return pts.astype(np.float32), idx.astype(np.int32)
+
+
+def _rect(x0, x1, z0, z1, y, n=1):
+    """An axis-aligned rectangle at height ``y`` as an ``n x n``-quad grid (shared interior edges)."""
+    gx, gz = np.linspace(x0, x1, n + 1), np.linspace(z0, z1, n + 1)
+    x, z = np.meshgrid(gx, gz, indexing="ij")
+    pts = np.stack([x, np.full_like(x, y), z], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    a = (i * (n + 1) + j).reshape(-1)
+    b, c, d = a + 1, a + n + 2, a + n + 1
+    return pts.astype(np.float32), np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]).astype(np.int32)
+
+
+def _scatter(rng, n, lo, hi, size):
+    """``n`` small random triangles (corners within ``size``) centred uniformly in the box ``[lo, hi]``."""
+    centers = rng.uniform(lo, hi, (n, 1, 3))
+    pts = (centers + rng.uniform(-size, size, (n, 3, 3))).reshape(-1, 3)
+    return pts.astype(np.float32), np.arange(3 * n, dtype=np.int32).reshape(-1, 3)
+
+
+def _towards_light(light, p):
+    """(N, 3) float64 unit vectors from points ``p`` towards ``light``."""
+    if isinstance(light, ws.DirectionalLight):
+        return np.broadcast_to(-np.asarray(light.direction), p.shape)
+    d = np.asarray(light.position) - p
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+# --- random soups and camera receivers -------------------------------------------------------------
+
+SOUP_LIGHTS = {**HARD_LIGHTS, "point inside": ws.PointLight(position=(0.11, 0.07, -0.13))}
+
+
+@pytest.mark.parametrize("light_name", list(SOUP_LIGHTS))
+@pytest.mark.parametrize("translucent", [False, True])
+def test_random_soups_equal_raycast_and_oracle(rng, light_name, translucent):
+    pts, idx = random_soup(rng, 200)
+    opacity = rng.choice([0.0, 0.3, 0.75, 1.0], size=len(idx)).astype(np.float32) if translucent else None
+    scene = ws.Scene.from_arrays(pts, idx, opacity=opacity)
+    rec = ws.Receivers.from_points(rng.uniform(-1.6, 1.6, (1500, 3)))
+    res, _ = check(scene, rec, SOUP_LIGHTS[light_name])
+    vis = res.visibility
+    assert 0.05 < vis.mean() < 0.95  # the case is not trivial
+    if translucent:  # partial transmittance occurs
+        assert np.count_nonzero((vis > 0.0) & (vis < 1.0)) > 50
+
+
+@pytest.mark.parametrize("light_name", list(HARD_LIGHTS))
+def test_camera_receivers_over_a_ground_equal_oracle(rng, light_name):
+    ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
+    pts, idx = random_soup(rng, 150, spread=1.0, size=0.25)
+    pts[:, 1] += 1.2
+    scene = ws.Scene.from_arrays(*merge(ground, (pts, idx)))
+    cam = ws.Camera(position=(0.3, 5.0, 4.0), target=(0, 0, 0), fov_y_deg=50.0)
+    rec = ws.receivers_from_camera(scene, cam, 96, 72)
+    res, _ = check(scene, rec, HARD_LIGHTS[light_name])
+    assert 0.05 < res.visibility.mean() < 0.95
+
+
+# --- the sample USD scenes from their cameras ------------------------------------------------------
+
+_USD = {}
+
+
+def _usd(repo_root, name):
+    pytest.importorskip("pxr")
+    if name not in _USD:
+        _USD[name] = ws.load_usd(repo_root / "usd_scenes" / f"{name}.usda")
+    return _USD[name]
+
+
+def _usd_light(scene, name, which):
+    if name == "cornell":  # a point light just below the rect light's centre
+        c = np.asarray(scene.lights["/World/CeilingLight"].center)
+        return ws.PointLight(position=c - np.array([0.0, 0.3, 0.0]))
+    if name == "city":
+        return ws.PointLight(position=scene.lights["/World/SkyDisk"].center)
+    return scene.lights[which]
+
+
+@pytest.mark.parametrize("name, which", [("cornell", None), ("city", None), ("tree", "/World/Sun"),
+                                         ("tree", "/World/Lamp")])
+def test_usd_scenes_from_their_cameras_equal_raycast(repo_root, name, which):
+    scene = _usd(repo_root, name)
+    light = _usd_light(scene, name, which)
+    rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 96, 72)
+    res, _ = check(scene, rec, light, oracle=False)
+    vis = res.visibility
+    assert np.count_nonzero(vis == 0.0) > 20 and np.count_nonzero(vis == 1.0) > 20
+
+
+# --- a point light with casters all around it -------------------------------------------------------
+
+
+@pytest.mark.parametrize("light_name", ["point", "spot"])
+def test_point_light_surrounded_by_casters(rng, light_name):
+    """A holed icosphere shell around an off-centre light, inner and outer casters, and receivers on
+    all six faces of a cube around it and inside the shell: every direction from the light matters."""
+    c = np.array([0.137, -0.071, 0.093])
+    light = (ws.PointLight(position=c) if light_name == "point"
+             else ws.SpotLight(position=c, direction=(0.2, -1.0, 0.1), cone_angle_deg=35.0))
+    shell_pts, shell_idx = icosphere(2, radius=1.0)
+    shell = (shell_pts, shell_idx[rng.uniform(size=len(shell_idx)) > 0.25])  # holes
+    dirs = rng.normal(size=(40, 3))
+    inner_pts, inner_idx = random_soup(rng, 40, spread=0.08, size=0.08)
+    inner_pts += np.repeat(c + 0.45 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True), 3, axis=0)
+    outer_pts, outer_idx = random_soup(rng, 60, spread=1.8, size=0.2)
+    scene = ws.Scene.from_arrays(*merge(shell, (inner_pts, inner_idx), (outer_pts, outer_idx)))
+    faces, labels = [], []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            uv = rng.uniform(-2.3, 2.3, (500, 2))
+            p = np.insert(uv, axis, sign * 2.3 + rng.uniform(-0.05, 0.05, 500), axis=1)
+            faces.append(p)
+            labels += [(axis, sign)] * 500
+    inside = rng.normal(size=(300, 3))
+    inside *= (rng.uniform(0.1, 0.85, 300) / np.linalg.norm(inside, axis=1))[:, None]
+    rec = ws.Receivers.from_points(np.concatenate([*faces, inside]))
+    res, _ = check(scene, rec, light)
+    vis = res.visibility
+    for f in range(6):  # each cube face sees the light through the holes, and is shadowed elsewhere
+        part = vis[500 * f:500 * (f + 1)]
+        assert 0.03 < part.mean() < 0.97, f"cube face {labels[500 * f]}: mean visibility {part.mean()}"
+    assert 0.3 < vis[3000:].mean() < 1.0
+
+
+# --- grazing light ---------------------------------------------------------------------------------
+
+GRAZING = {
+    "directional 1.7 deg": ws.DirectionalLight(direction=(1.0, -0.03, 0.37)),
+    "directional 0.2 deg": ws.DirectionalLight(direction=(-0.61, -0.0035, 1.0)),
+    "point at the edge, just above": ws.PointLight(position=(-2.6, 0.06, 0.31)),
+    "point over a crest, just above": ws.PointLight(position=(0.21, 0.05, 0.31)),
+}
+
+
+@pytest.mark.parametrize("light_name", list(GRAZING))
+def test_grazing_light_over_a_bumpy_ground(light_name):
+    def height(x, z):
+        return 0.03 * np.sin(3.1 * x + 0.3) * np.cos(2.7 * z - 0.2) + 0.01 * np.sin(7.3 * x - 5.1 * z)
+
+    scene = ws.Scene.from_arrays(*_ground_grid(32, 2.0, height=height))
+    cam = ws.Camera(position=(0.13, 4.0, 0.07), target=(0, 0, 0), up=(0, 0, -1), fov_y_deg=50.0)
+    rec = ws.receivers_from_camera(scene, cam, 96, 96)
+    res, _ = check(scene, rec, GRAZING[light_name])
+    assert 0.01 < res.visibility.mean() < 0.99
+
+
+# --- receivers across shadow boundaries ------------------------------------------------------------
+
+#: Relative offsets across a boundary, inside (negative) and outside (positive).
+JITTER = np.array([-1e-4, -3e-5, -1e-5, -3e-6, -1e-6, 1e-6, 3e-6, 1e-5, 3e-5, 1e-4])
+SQUARE = (-0.43, 0.61, -0.37, 0.52, 1.0)  # x0, x1, z0, z1, height
+
+
+#: Steps of one float32 ulp across a boundary, where only the predicate's rounding decides.
+ULPS = np.arange(-6, 7)
+
+
+def _ulp_steps(g, axis):
+    """Copies of points ``g`` (N, 3) rounded to float32, coordinate ``axis`` moved by each of ``ULPS``."""
+    g = g.astype(np.float32)
+    out = []
+    for k in ULPS:
+        q = g.copy()
+        for _ in range(abs(k)):
+            q[:, axis] = np.nextafter(q[:, axis], np.float32(np.sign(k) * np.inf))
+        out.append(q)
+    return out
+
+
+def _ground_shadow(light, q):
+    """Where the shadow of points ``q`` (N, 3) falls on the plane y = 0, float64."""
+    q = np.asarray(q, np.float64)
+    if isinstance(light, ws.DirectionalLight):
+        t = np.asarray(light.direction)
+        return q + np.outer(q[:, 1] / -t[1], t)
+    l = np.asarray(light.position)
+    return l + (q - l) * (l[1] / (l[1] - q[:, 1]))[:, None]
+
+
+@pytest.mark.parametrize("light_name", list(HARD_LIGHTS))
+@pytest.mark.parametrize("translucent", [False, True])
+def test_receivers_jittered_across_shadow_boundaries(light_name, translucent):
+    """Receivers at +-1e-4 .. +-1e-6 (relative) and at -6 .. 6 float32 ulps across the shadow of a
+    square's four edges and of its diagonal (the two triangles' shared edge, which must attenuate
+    exactly once). Within a few ulps the predicate's own rounding decides; AFSM's culling margins
+    must leave every such receiver to the predicate."""
+    light = HARD_LIGHTS[light_name]
+    x0, x1, z0, z1, h = SQUARE
+    square = quad([(x0, h, z0), (x0, h, z1), (x1, h, z1), (x1, h, z0)])
+    ground = quad([(-6, -0.002, -6), (-6, -0.002, 6), (6, -0.002, 6), (6, -0.002, -6)])
+    opacity = np.array([0.5, 0.5, 1.0, 1.0], np.float32) if translucent else None
+    scene = ws.Scene.from_arrays(*merge(square, ground), opacity=opacity)
+    f = np.linspace(0.05, 0.95, 15)
+    size = max(x1 - x0, z1 - z0)
+    points, inside, mag = [], [], []
+    edges = [((x0, z0 + f * (z1 - z0)), (-1, 0)), ((x1, z0 + f * (z1 - z0)), (1, 0)),
+             ((x0 + f * (x1 - x0), z0), (0, -1)), ((x0 + f * (x1 - x0), z1), (0, 1))]
+    for (ex, ez), (ox, oz) in edges:
+        q = np.stack(np.broadcast_arrays(ex, h, ez), 1)
+        g = _ground_shadow(light, q)  # the boundary on the ground, a scaled copy of the edge
+        for d in JITTER:
+            points.append(g + size * d * np.array([ox, 0.0, oz]))
+            inside.append(np.full(len(g), d < 0))
+            mag.append(np.full(len(g), abs(d)))
+        for q in _ulp_steps(g, 0 if ox else 2):
+            points.append(q)
+            inside.append(np.zeros(len(g), bool))  # undecided: compared with the references only
+            mag.append(np.zeros(len(g)))
+    n_edges = sum(len(p) for p in points)
+    diag = np.stack([x0 + f * (x1 - x0), np.full_like(f, h), z0 + f * (z1 - z0)], 1)
+    g = _ground_shadow(light, diag)
+    across = np.array([z1 - z0, 0.0, -(x1 - x0)]) / np.hypot(x1 - x0, z1 - z0)
+    for d in JITTER:
+        points.append(g + size * d * across)
+        inside.append(np.ones(len(g), bool))
+        mag.append(np.full(len(g), abs(d)))
+    for q in _ulp_steps(g, 0):
+        points.append(q)
+        inside.append(np.ones(len(g), bool))
+        mag.append(np.zeros(len(g)))
+    pos = np.concatenate(points)
+    pos[:, 1] = 0.0
+    inside, mag = np.concatenate(inside), np.concatenate(mag)
+    rec = ws.Receivers.from_points(pos)
+    res, _ = check(scene, rec, light)
+    vis = res.visibility
+    expect = np.where(inside, 0.5 if translucent else 0.0, 1.0)
+    # at 1e-4 of the square's size the closed form is beyond float32 rounding; closer in, only the
+    # references decide (the predicate's float32 rounding is part of the definition)
+    far = mag >= 1e-4
+    assert np.allclose(vis[far], expect[far], atol=1e-6)
+    diagonal = np.arange(len(pos)) >= n_edges
+    assert np.allclose(vis[diagonal], expect[diagonal], atol=1e-6)  # the shared edge: exactly once
+    near = (mag > 0) & (mag < 1e-4)
+    print(f"{light_name}: {np.count_nonzero(np.abs(vis - expect)[near] > 1e-6)} of {np.count_nonzero(near)} "
+          f"receivers within 1e-4 of an edge's shadow fall on the other side by float32 rounding; "
+          f"{np.count_nonzero(vis[mag == 0] < 1)} of {np.count_nonzero(mag == 0)} ulp-stepped ones are shadowed "
+          f"(equal in afsm and raycast)")
+
+
+# --- edge-on and zero-area triangles ----------------------------------------------------------------
+
+# dyadic coordinates, so the degenerate cases below are exactly degenerate in float32
+EDGE_ON_POINT = ws.PointLight(position=(0.3125, 2.6875, -0.1875))
+EDGE_ON_LIGHTS = {
+    "point": EDGE_ON_POINT,
+    "spot": ws.SpotLight(position=EDGE_ON_POINT.position, direction=(0.1, -1.0, 0.2), cone_angle_deg=40.0),
+    "directional": ws.DirectionalLight(direction=(0.375, -1.0, 0.0)),  # no z component
+}
+
+
+def _degenerate_casters(rng, light):
+    """Edge-on triangles (the light exactly in their plane) and zero-area ones (repeated vertices,
+    exactly collinear vertices, one pointing at the light), as a (points, indices) soup."""
+    tris = []
+    if isinstance(light, ws.DirectionalLight):  # planes z = const contain the direction exactly
+        for _ in range(30):
+            zc = np.float32(rng.uniform(-1.5, 1.5))
+            xy = rng.uniform(-1.5, 1.5, (3, 2))
+            tris.append(np.column_stack([xy, np.full(3, zc)]))
+    else:  # planes x = lx and z = lz through the light
+        lx, _, lz = light.position
+        for k in range(30):
+            a = rng.uniform(-1.5, 1.5, (3, 2))
+            a[:, 0] = rng.uniform(-1.5, 2.0, 3)  # y, from the receivers to above the light
+            col = np.full(3, lx if k % 2 else lz)
+            tris.append(np.column_stack([col, a[:, 0], a[:, 1]]) if k % 2
+                        else np.column_stack([a[:, 1], a[:, 0], col]))
+    for _ in range(20):
+        v, w = rng.uniform(-1.2, 1.2, (2, 3))
+        tris.append(np.stack([v, v, w]))  # a repeated vertex
+        tris.append(np.stack([v, v, v]))  # a point
+        a = np.round(rng.uniform(-1, 1, 3) * 64) / 64
+        d = np.round(rng.uniform(-1, 1, 3) * 32) / 128
+        tris.append(np.stack([a, a + d, a + 2 * d]))  # exactly collinear
+    if not isinstance(light, ws.DirectionalLight):
+        l = np.asarray(light.position)
+        for _ in range(10):
+            d = np.round(rng.uniform(-1, 1, 3) * 16) / 64
+            tris.append(np.stack([l + d, l + 2 * d, l + 4 * d]))  # collinear, on a line through the light
+    pts = np.concatenate(tris).astype(np.float32)
+    return pts, np.arange(len(pts), dtype=np.int32).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("light_name", list(EDGE_ON_LIGHTS))
+def test_edge_on_and_zero_area_triangles(rng, light_name):
+    light = EDGE_ON_LIGHTS[light_name]
+    degenerate = _degenerate_casters(rng, light)
+    rec_pts = rng.uniform(-1.6, 1.6, (1500, 3))
+    if light_name != "directional":
+        rec_pts[:200, 0] = light.position[0]  # receivers in the edge-on planes themselves
+        rec_pts[200:400, 2] = light.position[2]
+    rec = ws.Receivers.from_points(rec_pts)
+    alone, _ = check(ws.Scene.from_arrays(*degenerate), rec, light)
+    assert np.all(alone.visibility == 1.0)  # none of them blocks any segment, by the predicate
+    mixed = ws.Scene.from_arrays(*merge(degenerate, random_soup(rng, 120)))
+    res, _ = check(mixed, rec, light)
+    assert 0.05 < res.visibility.mean() < 0.95
+
+
+# --- triangles at and behind the light -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("light_name", ["point", "spot"])
+@pytest.mark.parametrize("eps", [1e-6, 1e-5, 1e-4, 1e-3])
+def test_triangles_through_the_near_plane_and_behind_the_light(rng, light_name, eps):
+    """Triangles with a vertex within ``eps`` of the light, with an edge passing ``eps`` beside it
+    (crossing every near plane a projection could use), a tiny cap just beside it that shadows a
+    wide cone, a large triangle whose plane passes ``eps`` from it, and casters behind it; receivers
+    all around."""
+    l = np.array([0.31, 0.52, -0.13])
+    light = (ws.PointLight(position=l) if light_name == "point"
+             else ws.SpotLight(position=l, direction=(0.0, -1.0, 0.1), cone_angle_deg=25.0))
+    tris = []
+    for _ in range(8):  # a vertex right at the light: thin bands of directions from u to w
+        u, w = rng.normal(size=(2, 3))
+        far = l + 0.8 * w / np.linalg.norm(w)
+        tris.append(np.stack([l + eps * u / np.linalg.norm(u), far + rng.uniform(-0.08, 0.08, 3),
+                              far + rng.uniform(-0.08, 0.08, 3)]))
+    e = np.eye(3)
+    for axis in range(3):  # an edge along each axis straddling the light, eps beside it: a lune
+        side, other = e[(axis + 1) % 3], e[(axis + 2) % 3]
+        tris.append(np.stack([l - 0.6 * e[axis] + eps * side, l + 0.7 * e[axis] + eps * side,
+                              l + 0.1 * e[axis] + 0.5 * side + 0.3 * other]))
+    # a tiny cap beside the light on +x: shadows the cone of directions within about 60 deg of +x
+    tris.append(l + eps * np.array([[0.5, -1.0, -1.0], [0.5, 1.0, -0.8], [0.5, 0.1, 1.2]]))
+    # a large triangle in the plane eps below the light, with the light 10 eps outside one edge
+    # (seen from the light the edge is nearly on its horizon): shadows receivers just below level
+    tris.append(np.array([[0.0, 0.0, 10 * eps], [-1.5, 0.0, 1.9], [1.7, 0.0, 2.1]]) + l - [0.0, eps, 0.0])
+    behind_pts, behind_idx = random_soup(rng, 30, spread=0.5, size=0.2)
+    behind_pts += (l + [0.0, 1.3, 0.0]).astype(np.float32)  # above the light, away from the spot's cone
+    pts = np.concatenate(tris).astype(np.float32)
+    scene = ws.Scene.from_arrays(*merge((pts, np.arange(len(pts), dtype=np.int32).reshape(-1, 3)),
+                                        (behind_pts, behind_idx)))
+    dirs = rng.normal(size=(2000, 3))
+    around = l + dirs / np.linalg.norm(dirs, axis=1, keepdims=True) * rng.uniform(0.05, 2.5, (2000, 1))
+    rec = ws.Receivers.from_points(around)
+    res, _ = check(scene, rec, light)
+    vis = res.visibility
+    assert 0.1 < vis.mean() < 0.9
+    counters = res.counters
+    print(f"eps {eps:g} {light_name}: afsm/near-light triangles = {counters.get('afsm/near-light triangles')}")
+
+
+def test_directional_casters_far_upstream_and_downstream(rng):
+    """Casters far towards the light (100 scene sizes up the direction) still shadow; casters past
+    the receivers (downstream) never do."""
+    light = HARD_LIGHTS["directional"]
+    t = np.asarray(light.direction)
+    rec = ws.Receivers.from_points(rng.uniform(-1.0, 1.0, (1500, 3)))
+    up_pts, up_idx = random_soup(rng, 80, spread=1.0, size=0.3)
+    up_pts = (up_pts - 100.0 * t).astype(np.float32)
+    down_pts, down_idx = random_soup(rng, 80, spread=1.0, size=0.3)
+    down_pts = (down_pts + 3.0 * t).astype(np.float32)
+    res, _ = check(ws.Scene.from_arrays(*merge((up_pts, up_idx), (down_pts, down_idx))), rec, light)
+    assert 0.05 < res.visibility.mean() < 0.95
+    only_down, _ = check(ws.Scene.from_arrays(down_pts, down_idx), rec, light)
+    assert np.all(only_down.visibility == 1.0)
+
+
+# --- receivers facing away, at the light, on casters' planes ---------------------------------------
+
+
+@pytest.mark.parametrize("light_name", list(HARD_LIGHTS))
+def test_receivers_facing_away_from_the_light(rng, light_name):
+    """Normals carry no meaning for visibility: a receiver whose surface faces away is decided by
+    the segment alone (here mostly shadowed by its own closed mesh)."""
+    light = HARD_LIGHTS[light_name]
+    sphere = icosphere(2, radius=0.6, center=(0.07, 1.0, -0.11))
+    ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
+    scene = ws.Scene.from_arrays(*merge(sphere, ground))
+    verts = ws.receivers_from_vertices(scene)
+    cam = ws.Camera(position=(0.3, 4.0, 3.0), target=(0, 0.5, 0), fov_y_deg=50.0)
+    seen = ws.receivers_from_camera(scene, cam, 64, 48)
+    flipped = ws.Receivers(positions=seen.positions, normals=-seen.normals)
+    p = rng.uniform(-2.0, 2.0, (500, 3)) * [1, 0.5, 1] + [0, 1.0, 0]
+    away = ws.Receivers.from_points(p, -_towards_light(light, p))
+    for rec in (flipped, away):
+        check(scene, rec, light)
+    res, _ = check(scene, verts, light)
+    on_sphere = np.arange(len(verts)) < len(sphere[0])
+    facing = np.sum(verts.normals * _towards_light(light, verts.positions.astype(np.float64)), axis=1)
+    back = on_sphere & (facing < -0.3)
+    assert np.count_nonzero(back) > 30 and np.all(res.visibility[back] == 0.0)
+
+
+@pytest.mark.parametrize("light_name", list(HARD_LIGHTS))
+def test_receivers_at_the_light_and_on_caster_planes(rng, light_name):
+    """Exact ties on purpose: the open segment is not blocked by a plane holding an endpoint."""
+    x0, x1, z0, z1 = -0.5, 0.75, -0.625, 0.5
+    light = HARD_LIGHTS[light_name]
+    if light_name != "directional":  # on the plane y = 2 of a caster, with dyadic coordinates
+        light = dataclasses.replace(light, position=(0.125, 2.0, 0.0625))
+    parts = [quad([(x0, 1.0, z0), (x0, 1.0, z1), (x1, 1.0, z1), (x1, 1.0, z0)]),  # y = 1
+             quad([(1.0, 2.0, -1.0), (1.0, 2.0, 1.0), (2.0, 2.0, 1.0), (2.0, 2.0, -1.0)]),  # y = 2, beside
+             quad([(0.25, -1.0, 0.75), (0.25, 3.0, 0.75), (0.25, 3.0, 1.5), (0.25, -1.0, 1.5)])]  # x = 0.25
+    scene = ws.Scene.from_arrays(*merge(*parts, random_soup(rng, 60, spread=1.5, size=0.3)))
+    g = np.arange(-1.0, 1.0, 0.0625)
+    on_y1 = np.stack(np.meshgrid(g, [1.0], g), -1).reshape(-1, 3)  # on the y = 1 caster's plane
+    corners = np.array([[x0, 1.0, z0], [x1, 1.0, z1], [x0, 1.0, 0.0], [0.0, 1.0, z1]])  # its vertices, edges
+    on_x = np.stack(np.meshgrid([0.25], np.arange(-0.5, 2.5, 0.125), np.arange(0.75, 1.5, 0.0625)), -1).reshape(-1, 3)
+    pts = [on_y1, corners, on_x, rng.uniform(-1.5, 1.5, (400, 3))]
+    if light_name != "directional":
+        pts.append(np.repeat(np.asarray([light.position]), 5, axis=0))  # exactly at the light
+    rec = ws.Receivers.from_points(np.concatenate(pts))
+    res, _ = check(scene, rec, light)
+    if light_name != "directional":
+        assert np.all(res.visibility[-5:] == 1.0)  # p == l: an empty segment
+    alone, _ = check(ws.Scene.from_arrays(*merge(*parts)), rec, light)
+    # from y = 1, x < 0: the y = 1 caster holds the receiver, the y = 2 caster holds the light (or is
+    # missed, for the direction), and the x = 0.25 wall is never crossed
+    n1 = len(on_y1) + len(corners)
+    clear = rec.positions[:n1, 0] < 0.0
+    assert np.count_nonzero(clear) > 400 and np.all(alone.visibility[:n1][clear] == 1.0)
+
+
+# --- semi-transparent stacks ----------------------------------------------------------------------
+
+#: (x0, x1, z0, z1, y, opacity) of overlapping layers, each a 3 x 3-quad grid
+LAYERS = [(-1.1, 0.6, -0.9, 0.8, 0.5, 0.3), (-0.4, 1.2, -1.2, 0.3, 0.9, 0.5), (-0.8, 0.9, -0.2, 1.1, 1.3, 0.75),
+          (0.1, 0.7, -0.6, 0.4, 1.7, 0.2), (-1.0, -0.5, -1.0, -0.5, 1.1, 1.0), (-0.3, 0.5, -0.1, 0.6, 2.0, 0.35)]
+
+
+@pytest.mark.parametrize("light_name", list(HARD_LIGHTS))
+def test_semi_transparent_stacks(light_name):
+    light = HARD_LIGHTS[light_name]
+    parts = [_rect(x0, x1, z0, z1, y, n=3) for x0, x1, z0, z1, y, _ in LAYERS]
+    opacity = np.concatenate([np.full(len(p[1]), a, np.float32) for p, (*_, a) in zip(parts, LAYERS)])
+    ground = quad([(-4, -0.01, -4), (-4, -0.01, 4), (4, -0.01, 4), (4, -0.01, -4)])
+    scene = ws.Scene.from_arrays(*merge(*parts, ground), opacity=np.concatenate([opacity, [0.6, 0.6]]))
+    g = np.linspace(-2.5, 2.5, 70) + 0.0037
+    pos = np.stack(np.meshgrid(g, [0.0], g + 0.0011), -1).reshape(-1, 3)
+    rec = ws.Receivers.from_points(pos)
+    res, _ = check(scene, rec, light)
+    vis = res.visibility
+    # closed form in float64: the product of (1 - opacity) of the layers each segment crosses
+    p = pos.astype(np.float64)
+    expect = np.ones(len(p))
+    clear = np.ones(len(p), bool)
+    for x0, x1, z0, z1, y, a in LAYERS:
+        if isinstance(light, ws.DirectionalLight):
+            t = np.asarray(light.direction)
+            q = p + np.outer((y - p[:, 1]) / t[1], t)  # up the beam, towards the light
+        else:
+            l = np.asarray(light.position)
+            q = p + (l - p) * ((y - p[:, 1]) / (l[1] - p[:, 1]))[:, None]
+        ds = np.minimum.reduce([np.abs(q[:, 0] - x0), np.abs(q[:, 0] - x1), np.abs(q[:, 2] - z0), np.abs(q[:, 2] - z1)])
+        clear &= ds > 1e-4  # far from every layer's outline: the closed form is unambiguous
+        hit = (q[:, 0] > x0) & (q[:, 0] < x1) & (q[:, 2] > z0) & (q[:, 2] < z1)
+        expect[hit] *= 1.0 - float(np.float32(a))
+    assert np.count_nonzero(clear) > 0.9 * len(p)
+    assert np.max(np.abs(vis[clear] - expect[clear])) <= 1e-6
+    assert len(np.unique(np.round(vis, 6))) >= 8  # many overlaps, each its own transmittance
+
+
+# --- the hierarchy is real -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("light_name", ["point", "directional"])
+def test_hierarchy_tests_few_points_where_most_receivers_are_lit(rng, light_name):
+    """300 x 300 receivers on a big ground, a few small casters: AFSM tests a tiny fraction of the
+    receiver-triangle pairs a brute-force method would."""
+    light = ws.PointLight(position=(1.3, 6.0, -0.7)) if light_name == "point" else HARD_LIGHTS["directional"]
+    ground = _ground_grid(10, 10.0)
+    casters = _scatter(rng, 25, (-7.0, 0.5, -7.0), (7.0, 1.5, 7.0), 0.15)
+    scene = ws.Scene.from_arrays(*merge(ground, casters))
+    g = np.linspace(-9.5, 9.5, 300) + 0.0013
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    res, _ = check(scene, rec, light)
+    assert res.visibility.mean() > 0.9
+    tested = res.counters["afsm/points tested"]
+    pairs = len(rec) * scene.num_triangles
+    print(f"{light_name}: points tested {tested} = {tested / pairs:.2e} of {pairs} receiver-triangle pairs")
+    assert tested < 0.05 * pairs
+    assert set(COUNTERS) <= set(res.counters)
+    assert all(isinstance(res.counters[k], (int, np.integer)) and res.counters[k] >= 0 for k in COUNTERS)
+    assert {"project", "build", "rasterize"} <= set(res.timings)
+
+
+def test_hierarchy_culls_by_bounds_depth_edge_and_shadows_whole_nodes(rng):
+    """A large rotated occluder over a ground (its shadow holds whole nodes), small casters under it
+    (met after their nodes are shadowed), the ground itself behind every receiver (depth)."""
+    ground = _ground_grid(8, 10.0)
+    c, s = np.cos(0.35), np.sin(0.35)
+    corners = np.array([(-3.0, -3.0), (-3.0, 3.0), (3.0, 3.0), (3.0, -3.0)]) @ np.array([[c, -s], [s, c]]).T
+    big = quad([(x + 0.4, 1.5, z - 0.3) for x, z in corners])
+    small = _scatter(rng, 30, (-2.0, 0.4, -2.0), (2.5, 1.2, 1.5), 0.2)  # in the big one's shadow
+    scene = ws.Scene.from_arrays(*merge(big, small, ground))
+    g = np.linspace(-9.5, 9.5, 200) + 0.0013
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    light = ws.PointLight(position=(0.7, 7.0, -0.4))
+    res, _ = check(scene, rec, light)
+    assert 0.1 < np.mean(res.visibility == 0.0) < 0.6
+    k = res.counters
+    print({name: k[name] for name in COUNTERS})
+    for name in ("afsm/nodes visited", "afsm/culled by bounds", "afsm/culled by depth", "afsm/culled by edge",
+                 "afsm/fully shadowed nodes"):
+        assert k[name] > 0, name
+    assert k["afsm/points tested"] < 0.05 * len(rec) * scene.num_triangles
+
+
+# --- threads and configs ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("translucent", [False, True])
+def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
+    ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
+    pts, idx = random_soup(rng, 200, spread=1.0, size=0.3)
+    pts[:, 1] += 1.2
+    n = len(idx) + 2
+    opacity = rng.choice([0.3, 0.75, 1.0], size=n).astype(np.float32) if translucent else None
+    scene = ws.Scene.from_arrays(*merge(ground, (pts, idx)), opacity=opacity)
+    cam = ws.Camera(position=(0.3, 5.0, 4.0), target=(0, 0, 0), fov_y_deg=50.0)
+    rec = ws.receivers_from_camera(scene, cam, 120, 90)
+    light = HARD_LIGHTS["point"]
+    ref = raycast(scene, rec, light)
+    runs = {"threads=1": afsm(scene, rec, light, threads=1), "threads=2": afsm(scene, rec, light, threads=2)}
+    for cfg in (AfsmConfig(leaf_size=1), AfsmConfig(leaf_size=64), AfsmConfig(depth_cap=3),
+                AfsmConfig(leaf_size=1, depth_cap=3), AfsmConfig(leaf_size=3, depth_cap=7)):
+        runs[str(cfg)] = afsm(scene, rec, light, config=cfg, threads=2)
+    for name, r in runs.items():
+        _assert_same(r, ref, rec, f"raycast (afsm {name})")
+    assert 0.05 < ref.visibility.mean() < 0.95
+
+
+# --- API, config, dispatch, CLI --------------------------------------------------------------------
+
+
+def test_config_defaults_validation_and_frozen():
+    cfg = AfsmConfig()
+    assert (cfg.leaf_size, cfg.depth_cap) == (8, 40)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.leaf_size = 4
+    for bad in ({"leaf_size": 0}, {"leaf_size": -3}, {"depth_cap": 0}, {"depth_cap": -1}):
+        with pytest.raises(ValueError):
+            AfsmConfig(**bad)
+
+
+@pytest.mark.parametrize("light", [ws.RectLight(center=(0, 3, 0)), ws.DiskLight(center=(0, 3, 0)),
+                                   ws.SphereLight(center=(0, 3, 0))], ids=["rect", "disk", "sphere"])
+def test_area_lights_are_rejected(rng, light):
+    scene = ws.Scene.from_arrays(*random_soup(rng, 10))
+    rec = ws.Receivers.from_points(rng.uniform(-1, 1, (10, 3)))
+    with pytest.raises(ValueError) as err:
+        afsm(scene, rec, light)
+    msg = str(err.value).lower()
+    assert "point" in msg and "spot" in msg and "directional" in msg
+
+
+def test_shadows_dispatch_empty_receivers_and_no_casters(rng):
+    pts, idx = random_soup(rng, 60)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1.5, 1.5, (300, 3)))
+    light = HARD_LIGHTS["point"]
+    assert "afsm" in ws.available_methods()
+    direct = afsm(scene, rec, light)
+    via = ws.shadows(scene, rec, light, method="afsm")
+    assert via.method == "afsm" and np.array_equal(via.visibility, direct.visibility)
+    cfg = ws.shadows(scene, rec, light, method="afsm", config=AfsmConfig(leaf_size=2, depth_cap=5), threads=1)
+    assert np.array_equal(cfg.visibility, direct.visibility)
+    empty = ws.Receivers.from_points(np.zeros((0, 3)))
+    assert afsm(scene, empty, light).visibility.shape == (0,)
+    nothing = ws.Scene.from_arrays(pts, idx, opacity=np.zeros(len(idx), np.float32))  # nothing casts
+    assert np.all(afsm(nothing, rec, light).visibility == 1.0)
+
+
+@pytest.fixture
+def tiny_stage(tmp_path):
+    pytest.importorskip("pxr")
+    from pxr import Gf, Usd, UsdGeom, UsdLux
+
+    path = tmp_path / "tiny.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    for name, y, r in (("Ground", 0, 2), ("Blocker", 1, 0.5)):
+        mesh = UsdGeom.Mesh.Define(stage, f"/World/{name}")
+        mesh.CreatePointsAttr([(-r, y, -r), (-r, y, r), (r, y, r), (r, y, -r)])
+        mesh.CreateFaceVertexCountsAttr([4])
+        mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    light = UsdLux.SphereLight.Define(stage, "/World/Lamp")
+    light.CreateTreatAsPointAttr(True)
+    UsdGeom.XformCommonAPI(light).SetTranslate(Gf.Vec3d(0.1, 3, 0.05))
+    cam = UsdGeom.Camera.Define(stage, "/World/Camera")
+    cam.CreateFocalLengthAttr(18.0)
+    UsdGeom.XformCommonAPI(cam).SetTranslate(Gf.Vec3d(0, 5, 0))
+    UsdGeom.XformCommonAPI(cam).SetRotate(Gf.Vec3f(-90, 0, 0))
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_cli_render_method_afsm_writes_exr(tiny_stage, tmp_path):
+    pytest.importorskip("OpenEXR")
+    from warpshadow import cli
+    from warpshadow.io.exr import read_exr
+
+    images = {}
+    for method in ("afsm", "raycast"):
+        out = tmp_path / method
+        argv = ["render", str(tiny_stage), "--method", method, "--width", "24", "--height", "16", "--out", str(out),
+                "--name", "v"]
+        assert cli.main(argv) == 0
+        channels, attrs = read_exr(out / "v.exr")
+        images[method] = channels["visibility"]
+        assert attrs["warpshadow:method"] == method
+    vis = images["afsm"]
+    assert vis.shape == (16, 24)
+    assert np.array_equal(np.isnan(vis), np.isnan(images["raycast"]))
+    assert np.array_equal(vis[~np.isnan(vis)], images["raycast"][~np.isnan(vis)])
+    assert np.count_nonzero(vis == 0.0) > 0  # the blocker's shadow is on the ground

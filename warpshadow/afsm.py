@@ -1,0 +1,697 @@
+"""Alias-free shadow maps: exact hard shadows by rasterizing casters at the receivers themselves.
+
+Aila & Laine, "Alias-Free Shadow Maps", EGSR 2004 (notes: research/afsm_hpc.md, section 1).
+
+The receivers are projected into the light's image plane without snapping to a grid: six cube faces
+around a point or spot light (each receiver in exactly one face, so none is missed; a spot light's
+first face looks down its axis), one orthographic plane for a directional light. A 2D kd-tree over
+the projected receivers (axis-aligned splits at the highest differing bit of their Morton codes,
+built in vectorised numpy) holds, per node, the 2D bounds, the 3D box and depth range of its
+receivers, and how many of them are already fully shadowed. Each caster is clipped to the near
+plane of each face, projected, and rasterized hierarchically into that face's tree: nodes are
+culled by bounds, by depth (every receiver in front of the caster's plane), by an edge of the
+projected caster, or because all their receivers are already fully shadowed; nodes wholly inside
+the caster and wholly behind it are shadowed at once; leaf receivers are decided by the shared
+predicate of ``geom.py``.
+
+Guarantee: exact. Every culling and every whole-node decision holds with a margin far above the
+rounding of the projection, so the result is the predicate's, bit for bit equal to ``raycast``
+(semi-transparent casters included: node and receiver optical depths are summed as the same
+fixed-point integers). Known costs, not failures: receivers clustered in light space (grazing
+light) make deep trees; casters passing within ``NEAR_REL * scene.scale`` of a point light cannot
+be bounded in the image plane and are tested against every receiver of every face they reach
+(counted as ``afsm/near-light triangles``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import warp as wp
+
+from . import parallel
+from .geom import seg_tri_blocked_dir, seg_tri_blocked_point
+from .lights import DirectionalLight, Light, PointLight, SpotLight
+from .raycast import _transmittance
+from .receivers import Receivers
+from .results import ShadowResult
+from .scene import Scene
+
+wp.set_module_options({"enable_backward": False})
+
+__all__ = ["AfsmConfig", "afsm"]
+
+#: Relative margin of every culling and whole-node decision (image-plane units: 1 across a cube
+#: face, scene units for a directional light); the projection rounds at about 1e-7.
+EPS = 1e-5
+#: Near plane of the cube faces, and the radius around a point light inside which a caster
+#: counts as near-light, as fractions of ``Scene.scale``.
+NEAR_REL = 1e-4
+_STACK = 64
+_Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
+_COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
+             "points tested", "fully shadowed nodes", "triangles rasterized")
+
+
+@dataclasses.dataclass(frozen=True)
+class AfsmConfig:
+    """Options of :func:`afsm`.
+
+    Attributes:
+        leaf_size: receivers per kd-tree leaf (a leaf may hold more at the depth cap).
+        depth_cap: deepest kd-tree level; at most 60 (the traversal stack holds 64 nodes).
+    """
+
+    leaf_size: int = 8
+    depth_cap: int = 40
+
+    def __post_init__(self):
+        if int(self.leaf_size) != self.leaf_size or self.leaf_size < 1:
+            raise ValueError(f"leaf_size must be a positive integer, got {self.leaf_size!r}")
+        if int(self.depth_cap) != self.depth_cap or not (1 <= self.depth_cap <= _STACK - 4):
+            raise ValueError(f"depth_cap must be an integer in [1, {_STACK - 4}], got {self.depth_cap!r}")
+
+
+# --- light space ----------------------------------------------------------------------------------
+
+
+def _basis(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([1.0, 0.0, 0.0]) if abs(w[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(helper, w)
+    u /= np.linalg.norm(u)
+    return u, np.cross(w, u)
+
+
+def _faces(light: Light) -> tuple[np.ndarray, bool]:
+    """``(F, 3, 3)`` frames (u, v, w) of the image planes, and whether they are orthographic."""
+    if isinstance(light, DirectionalLight):
+        w = np.asarray(light.direction, dtype=np.float64)
+        return np.asarray([[*_basis(w), w]]), True
+    a = np.asarray(light.direction if isinstance(light, SpotLight) else (0.0, 0.0, 1.0), dtype=np.float64)
+    b, c = _basis(a)
+    frames = []
+    for w, u in ((a, b), (b, c), (c, a)):
+        for sign in (1.0, -1.0):
+            ws = sign * w
+            frames.append([u, np.cross(ws, u), ws])
+    return np.asarray(frames), False
+
+
+# --- receivers into the image planes, and the kd-trees ---------------------------------------------
+
+_NO_FACE = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+@wp.func
+def _spread_bits(v: wp.uint64) -> wp.uint64:
+    v = (v | (v << wp.uint64(8))) & wp.uint64(0x00FF00FF)
+    v = (v | (v << wp.uint64(4))) & wp.uint64(0x0F0F0F0F)
+    v = (v | (v << wp.uint64(2))) & wp.uint64(0x33333333)
+    return (v | (v << wp.uint64(1))) & wp.uint64(0x55555555)
+
+
+@wp.kernel(enable_backward=False)
+def project_receivers_kernel(
+    positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
+    lo: wp.vec2d, inv_span: wp.vec2d, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
+):
+    """Each receiver's face (the cube face its direction from the light leaves through: the
+    largest depth, ties to the first face), image-plane coordinates, and a sort key: the face in
+    the high bits, the Morton code of the quantized coordinates below. A receiver at the light
+    gets the largest key (no face)."""
+    i = wp.tid()
+    p = positions[i]
+    q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+    face = int(0)
+    if ortho == 0:
+        q = q - origin
+        best = wp.float64(0.0)
+        for f in range(frames.shape[0]):
+            z = wp.dot(frames[f][2], q)
+            if z > best:
+                best = z
+                face = f
+        if best <= wp.float64(0.0):
+            key[i] = wp.uint64(0xFFFFFFFFFFFFFFFF)
+            return
+    c = frames[face] * q
+    x = c[0]
+    y = c[1]
+    if ortho == 0:
+        x = x / c[2]
+        y = y / c[2]
+    xy[i] = wp.vec2(wp.float32(x), wp.float32(y))
+    qx = wp.clamp((x - lo[0]) * inv_span[0] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
+    qy = wp.clamp((y - lo[1]) * inv_span[1] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
+    code = _spread_bits(wp.uint64(qx)) | (_spread_bits(wp.uint64(qy)) << wp.uint64(1))
+    key[i] = (wp.uint64(face) << wp.uint64(32)) | code
+
+
+@wp.kernel(enable_backward=False)
+def leaf_bounds_kernel(
+    leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2], positions: wp.array[wp.vec3],
+    rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3], leaf_of: wp.array[wp.int32],
+):
+    """Bounds of each leaf's receivers (in tree order), and each receiver's leaf."""
+    node = leaves[wp.tid()]
+    r = span[node]
+    a = xy[r[0]]
+    box = wp.vec4(a[0], a[0], a[1], a[1])
+    lo = positions[r[0]]
+    hi = lo
+    for i in range(r[0], r[1]):
+        a = xy[i]
+        box = wp.vec4(wp.min(box[0], a[0]), wp.max(box[1], a[0]), wp.min(box[2], a[1]), wp.max(box[3], a[1]))
+        lo = wp.min(lo, positions[i])
+        hi = wp.max(hi, positions[i])
+        leaf_of[i] = node
+    rect[node] = box
+    lower[node] = lo
+    upper[node] = hi
+
+
+def _split_nodes(keys: np.ndarray, roots: np.ndarray, leaf_size: int, depth_cap: int):
+    """The kd-tree nodes over receivers sorted by ``keys``, one tree per range in ``roots``.
+
+    A node splits where the highest bit that differs across its keys turns on (an axis-aligned
+    split of its Morton cell), or in the middle when all its keys are equal; it stays a leaf at
+    ``leaf_size`` receivers or ``depth_cap`` levels. Nodes come breadth first, children after
+    parents. Returns begin, end, left, right, parent, depth."""
+    b, e = roots[:, 0], roots[:, 1]
+    d = np.zeros(len(b), np.int64)
+    frontier = np.arange(len(b))
+    out = {"begin": [b], "end": [e], "depth": [d], "parent": [np.full(len(b), -1)], "left": [], "right": []}
+    count = len(b)
+    while len(frontier):
+        split = (e - b > leaf_size) & (d < depth_cap)
+        left, right = np.full(len(frontier), -1), np.full(len(frontier), -1)
+        sb, se = b[split], e[split]
+        diff = keys[sb] ^ keys[se - 1]
+        _, exp = np.frexp(diff.astype(np.float64))  # exact: keys hold 35 bits at most
+        top = np.maximum(exp - 1, 0).astype(np.uint64)
+        mid = np.where(diff == 0, (sb + se) // 2, np.searchsorted(keys, (keys[se - 1] >> top) << top))
+        k = len(sb)
+        ids = count + np.arange(2 * k)
+        left[split], right[split] = ids[:k], ids[k:]
+        out["left"].append(left), out["right"].append(right)
+        b, e = np.concatenate([sb, mid]), np.concatenate([mid, se])
+        d = np.concatenate([d[split] + 1] * 2)
+        out["begin"].append(b), out["end"].append(e), out["depth"].append(d)
+        out["parent"].append(np.concatenate([frontier[split]] * 2))
+        count += 2 * k
+        frontier = ids
+    return {name: np.concatenate(parts) for name, parts in out.items()}
+
+
+# --- casters in the image planes ------------------------------------------------------------------
+
+_SKIP, _BOUNDED, _UNBOUNDED = 0, 1, 2
+_NOOP_EDGE = wp.constant(wp.vec4(0.0, 0.0, 1.0e30, 0.0))  # never culls, never forbids a whole node
+
+
+@wp.kernel(enable_backward=False)
+def setup_casters_kernel(
+    verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
+    ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64,
+    status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
+):
+    """One caster in one image plane: clipped to the near plane (cube faces), projected, and
+    turned into edge functions (positive inside, with margins) and a grown bounding box.
+
+    A caster whose box comes within ``near_radius`` of a point light may pass below the near plane
+    inside the face's pyramid: it is unbounded there (no 2D culling). A caster wholly below the
+    near plane and not near the light cannot reach the face's receivers. Slivers (area about the
+    rounding) get no edges and never shadow a whole node."""
+    f, c = wp.tid()
+    status[f, c] = _SKIP
+    for k in range(4):
+        edges[f, c, k] = _NOOP_EDGE
+    n = normals[c]
+    if n[0] == 0.0 and n[1] == 0.0 and n[2] == 0.0:  # the predicate never blocks with a zero normal
+        return
+    m = frames[f]
+    px = wp.vec4d()
+    py = wp.vec4d()
+    count = int(0)
+    if ortho != 0:
+        for k in range(3):
+            v = verts[3 * c + k]
+            uvw = m * wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+            px[k] = uvw[0]
+            py[k] = uvw[1]
+        count = 3
+    else:
+        lo = wp.vec3d(wp.float64(1.0e300))
+        hi = wp.vec3d(wp.float64(-1.0e300))
+        z_max = wp.float64(-1.0e300)
+        for k in range(3):
+            v = verts[3 * c + k]
+            vd = wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
+            lo = wp.min(lo, vd)
+            hi = wp.max(hi, vd)
+            z_max = wp.max(z_max, wp.dot(m[2], vd - origin))
+        gap = wp.max(wp.max(lo - origin, origin - hi), wp.vec3d(wp.float64(0.0)))
+        if wp.length(gap) < near_radius:
+            if f == 0:
+                near[c] = 1
+            if z_max > wp.float64(0.0):
+                status[f, c] = _UNBOUNDED
+            return
+        for k in range(3):
+            va = verts[3 * c + k]
+            vb = verts[3 * c + (k + 1) % 3]
+            a = m * (wp.vec3d(wp.float64(va[0]), wp.float64(va[1]), wp.float64(va[2])) - origin)
+            b = m * (wp.vec3d(wp.float64(vb[0]), wp.float64(vb[1]), wp.float64(vb[2])) - origin)
+            a_in = a[2] >= z_near
+            if a_in:
+                px[count] = a[0] / a[2]
+                py[count] = a[1] / a[2]
+                count += 1
+            if a_in != (b[2] >= z_near):  # the edge crosses the near plane
+                x = a + (z_near - a[2]) / (b[2] - a[2]) * (b - a)
+                px[count] = x[0] / z_near
+                py[count] = x[1] / z_near
+                count += 1
+    if count < 3:
+        return
+    extent = face_scale
+    area = wp.float64(0.0)
+    for k in range(count):
+        j = (k + 1) % count
+        extent = wp.max(extent, face_scale + wp.max(wp.abs(px[k]), wp.abs(py[k])))
+        area += px[k] * py[j] - px[j] * py[k]
+    grow = wp.float64(EPS) * extent
+    bx = wp.vec4d(px[0], px[0], py[0], py[0])
+    for k in range(count):
+        bx = wp.vec4d(wp.min(bx[0], px[k]), wp.max(bx[1], px[k]), wp.min(bx[2], py[k]), wp.max(bx[3], py[k]))
+    box[f, c] = wp.vec4(wp.float32(bx[0] - grow), wp.float32(bx[1] + grow), wp.float32(bx[2] - grow), wp.float32(bx[3] + grow))
+    status[f, c] = _BOUNDED
+    if wp.abs(wp.float64(0.5) * area) <= grow * grow:  # a sliver: an edge nothing is ever well inside
+        edges[f, c, 0] = wp.vec4(0.0, 0.0, 0.0, 1.0)
+        return
+    orient = wp.sign(area)
+    for k in range(count):
+        j = (k + 1) % count
+        dx = px[j] - px[k]
+        dy = py[j] - py[k]
+        length = wp.sqrt(dx * dx + dy * dy)
+        if length > wp.float64(0.0):
+            nx = -dy * orient / length
+            ny = dx * orient / length
+            reach = wp.max(wp.max(wp.abs(px[k]), wp.abs(py[k])), wp.max(wp.abs(px[j]), wp.abs(py[j])))
+            margin = wp.float64(EPS) * (face_scale + reach)
+            edges[f, c, k] = wp.vec4(wp.float32(nx), wp.float32(ny), wp.float32(-(nx * px[k] + ny * py[k])), wp.float32(margin))
+
+
+# --- kernels --------------------------------------------------------------------------------------
+
+
+@wp.struct
+class Tree:
+    """The kd-trees of all faces, nodes in one array; receivers in tree order."""
+
+    rect: wp.array[wp.vec4]  # xmin, xmax, ymin, ymax in the image plane
+    lower: wp.array[wp.vec3]  # 3D box of the node's receivers
+    upper: wp.array[wp.vec3]
+    child: wp.array[wp.vec2i]  # left, right; -1 for a leaf
+    span: wp.array[wp.vec2i]  # receiver range [begin, end)
+    parent: wp.array[wp.int32]
+    positions: wp.array[wp.vec3]
+
+
+@wp.struct
+class Casters:
+    """The caster table and, per face and caster, the projected caster's status, edges and box."""
+
+    verts: wp.array[wp.vec3]
+    normals: wp.array[wp.vec3]
+    depth: wp.array[wp.int64]
+    status: wp.array2d[wp.int32]
+    edges: wp.array3d[wp.vec4]  # (face, caster, edge): nx, ny, c, margin
+    box: wp.array2d[wp.vec4]
+
+
+@wp.struct
+class State:
+    """What the rasterization accumulates: per node, receivers fully shadowed below it, whether a
+    caster covered it whole, and optical depth added to all of it; per receiver, the same."""
+
+    node_shadowed: wp.array[wp.int32]
+    node_covered: wp.array[wp.int32]
+    node_depth: wp.array[wp.int64]
+    shadowed: wp.array[wp.int32]
+    depth: wp.array[wp.int64]
+
+
+@wp.func
+def _plane_range(n: wp.vec3, o: wp.vec3, lo: wp.vec3, hi: wp.vec3, s: float) -> wp.vec2:
+    """Least and greatest of ``s * dot(n, x - o)`` over the box ``[lo, hi]``."""
+    a = s * n
+    least = wp.vec3(wp.where(a[0] > 0.0, lo[0], hi[0]), wp.where(a[1] > 0.0, lo[1], hi[1]), wp.where(a[2] > 0.0, lo[2], hi[2]))
+    most = wp.vec3(wp.where(a[0] > 0.0, hi[0], lo[0]), wp.where(a[1] > 0.0, hi[1], lo[1]), wp.where(a[2] > 0.0, hi[2], lo[2]))
+    return wp.vec2(wp.dot(a, least - o), wp.dot(a, most - o))
+
+
+@wp.func
+def _edge_range(e: wp.vec4, r: wp.vec4) -> wp.vec2:
+    """Least and greatest of the edge function over the rectangle ``r``."""
+    x_lo = wp.where(e[0] > 0.0, r[0], r[1])
+    x_hi = wp.where(e[0] > 0.0, r[1], r[0])
+    y_lo = wp.where(e[1] > 0.0, r[2], r[3])
+    y_hi = wp.where(e[1] > 0.0, r[3], r[2])
+    return wp.vec2(e[0] * x_lo + e[1] * y_lo + e[2], e[0] * x_hi + e[1] * y_hi + e[2])
+
+
+@wp.func
+def _mark_shadowed(state: State, tree: Tree, node: int, root: int, count: int):
+    """``count`` more receivers below ``node`` are fully shadowed: tell its ancestors up to ``root``."""
+    k = node
+    while k != root:
+        k = tree.parent[k]
+        state.node_shadowed[k] = state.node_shadowed[k] + count
+
+
+@wp.func
+def _overlaps(r: wp.vec4, b: wp.vec4) -> bool:
+    return r[1] >= b[0] and b[1] >= r[0] and r[3] >= b[2] and b[3] >= r[2]
+
+
+def _make_rasterize_kernel(directional: bool, translucent: bool):
+    """One thread per work unit (a subtree of one face's kd-tree): every caster of that face is
+    rasterized into the subtree. Units own their nodes and receivers, so threads never share a
+    write."""
+
+    @wp.func
+    def blocks(p: wp.vec3, s: wp.vec3, c: int, casters: Casters) -> bool:
+        v = casters.verts
+        if wp.static(directional):
+            return seg_tri_blocked_dir(p, s, v[3 * c], v[3 * c + 1], v[3 * c + 2])
+        return seg_tri_blocked_point(p, s, v[3 * c], v[3 * c + 1], v[3 * c + 2])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def rasterize_kernel(
+        base: int, units: wp.array[wp.vec2i], tree: Tree, casters: Casters, s: wp.vec3, scale: float,
+        state: State, counters: wp.array2d[wp.int64],
+    ):
+        u = base + wp.tid()
+        root = units[u][0]
+        face = units[u][1]
+        stack = _Stack()
+        for c in range(casters.normals.shape[0]):
+            status = casters.status[face, c]
+            if status == _SKIP:
+                continue
+            bounded = status == _BOUNDED
+            if bounded and not _overlaps(tree.rect[root], casters.box[face, c]):
+                continue
+            counters[u, 7] += wp.int64(1)
+            n = casters.normals[c]
+            v0 = casters.verts[3 * c]
+            margin = EPS * wp.length(n) * scale
+            light_side = wp.dot(n, s - v0)
+            plane_sure = wp.abs(light_side) > margin  # otherwise no depth decision is safe
+            if wp.static(directional):
+                light_side = wp.dot(n, s)
+                plane_sure = wp.abs(light_side) > EPS * wp.length(n)
+            sign = wp.sign(light_side)
+            d = wp.int64(-1)
+            if wp.static(translucent):
+                d = casters.depth[c]
+            stack[0] = root
+            top = int(1)
+            while top > 0:
+                top -= 1
+                node = stack[top]
+                counters[u, 0] += wp.int64(1)
+                span = tree.span[node]
+                if state.node_shadowed[node] == span[1] - span[0]:
+                    counters[u, 4] += wp.int64(1)
+                    continue
+                rect = tree.rect[node]
+                if bounded and not _overlaps(rect, casters.box[face, c]):
+                    counters[u, 1] += wp.int64(1)
+                    continue
+                behind = False
+                if plane_sure:
+                    depth = _plane_range(n, v0, tree.lower[node], tree.upper[node], sign)
+                    if depth[0] > margin:  # every receiver between the light and the caster's plane
+                        counters[u, 2] += wp.int64(1)
+                        continue
+                    behind = depth[1] < -margin
+                inside = bounded
+                culled = False
+                if bounded:
+                    for k in range(4):
+                        e = casters.edges[face, c, k]
+                        r = _edge_range(e, rect)
+                        if r[1] < -e[3]:
+                            culled = True
+                        if r[0] <= e[3]:
+                            inside = False
+                if culled:
+                    counters[u, 3] += wp.int64(1)
+                    continue
+                if inside and behind:  # the whole node is shadowed by this caster
+                    counters[u, 6] += wp.int64(1)
+                    if d < wp.int64(0):
+                        fresh = span[1] - span[0] - state.node_shadowed[node]
+                        state.node_covered[node] = 1
+                        state.node_shadowed[node] = span[1] - span[0]
+                        _mark_shadowed(state, tree, node, root, fresh)
+                    else:
+                        state.node_depth[node] = state.node_depth[node] + d
+                    continue
+                kids = tree.child[node]
+                if kids[0] >= 0:
+                    stack[top] = kids[0]
+                    stack[top + 1] = kids[1]
+                    top += 2
+                    continue
+                for i in range(span[0], span[1]):
+                    if state.shadowed[i] != 0:
+                        continue
+                    counters[u, 5] += wp.int64(1)
+                    if blocks(tree.positions[i], s, c, casters):
+                        if d < wp.int64(0):
+                            state.shadowed[i] = 1
+                            state.node_shadowed[node] = state.node_shadowed[node] + 1
+                            _mark_shadowed(state, tree, node, root, 1)
+                        else:
+                            state.depth[i] = state.depth[i] + d
+
+    return rasterize_kernel
+
+
+_RASTERIZE = {(d, t): _make_rasterize_kernel(d, t) for d in (False, True) for t in (False, True)}
+
+
+@wp.kernel(enable_backward=False)
+def resolve_visibility_kernel(
+    tree: Tree, state: State, leaf_of: wp.array[wp.int32], ids: wp.array[wp.int32], translucent: int,
+    visibility: wp.array[wp.float32],
+):
+    """Per receiver: shadowed if it or a node above it was covered; else the transmittance of its
+    own and its nodes' optical depths (fixed point, so the sum is raycast's to the bit)."""
+    i = wp.tid()
+    covered = state.shadowed[i] != 0
+    total = state.depth[i]
+    k = leaf_of[i]
+    while k >= 0:
+        if state.node_covered[k] != 0:
+            covered = True
+        total += state.node_depth[k]
+        k = tree.parent[k]
+    if covered:
+        visibility[ids[i]] = 0.0
+    elif translucent != 0:
+        visibility[ids[i]] = wp.float32(_transmittance(total))
+    else:
+        visibility[ids[i]] = 1.0
+
+
+# --- host -----------------------------------------------------------------------------------------
+
+
+def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin: np.ndarray, config: AfsmConfig,
+                  threads: int, device: str, timings: dict) -> tuple[Tree, np.ndarray, np.ndarray, np.ndarray]:
+    """Project the receivers and build every face's kd-tree; returns the tree, the receiver ids in
+    tree order, each tree receiver's leaf, and the work units (subtree root, face)."""
+    t0 = time.perf_counter()
+    n = len(positions)
+    if ortho:  # quantize over the receivers' extent; cube faces span [-1, 1]
+        uv = positions.astype(np.float64) @ frames[0, :2].T
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+    else:
+        lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    xy = wp.empty(n, dtype=wp.vec2, device=device)
+    key = wp.empty(n, dtype=wp.uint64, device=device)
+    pos = wp.array(positions, dtype=wp.vec3, device=device)
+    wp.launch(project_receivers_kernel, dim=n, device=device,
+              inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
+                      wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0)))], outputs=[xy, key])
+    keys = key.numpy()
+    timings["project"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    order = order[: np.searchsorted(keys, _NO_FACE)]  # receivers at the light are in no tree
+    keys = keys[: len(order)]
+    face = (keys >> np.uint64(32)).astype(np.int64)
+    starts = np.flatnonzero(np.diff(face, prepend=-1))
+    roots = np.stack([starts, np.append(starts[1:], len(keys))], axis=1)
+    nodes = _split_nodes(keys, roots, config.leaf_size, config.depth_cap)
+    tree = _node_bounds(nodes, xy.numpy()[order], positions[order], device)
+    leaf_of = tree.pop("leaf_of")
+    units = _work_units(nodes, face, max(16, 8 * threads))
+    timings["build"] = time.perf_counter() - t0
+    return tree["tree"], order, leaf_of, units
+
+
+def _node_bounds(nodes: dict, xy: np.ndarray, positions: np.ndarray, device: str) -> dict:
+    """Leaf bounds in a kernel, inner nodes from their children, deepest level first."""
+    left, right, depth = nodes["left"], nodes["right"], nodes["depth"]
+    span = np.stack([nodes["begin"], nodes["end"]], 1).astype(np.int32)
+    n_nodes = len(span)
+    rect = wp.zeros(n_nodes, dtype=wp.vec4, device=device)
+    lower = wp.zeros(n_nodes, dtype=wp.vec3, device=device)
+    upper = wp.zeros(n_nodes, dtype=wp.vec3, device=device)
+    leaf_of = wp.zeros(len(xy), dtype=wp.int32, device=device)
+    span_wp = wp.array(span, dtype=wp.vec2i, device=device)
+    pos = wp.array(positions, dtype=wp.vec3, device=device)
+    leaves = np.flatnonzero(left < 0).astype(np.int32)
+    wp.launch(leaf_bounds_kernel, dim=len(leaves), device=device,
+              inputs=[wp.array(leaves, dtype=wp.int32, device=device), span_wp, wp.array(xy, dtype=wp.vec2, device=device), pos],
+              outputs=[rect, lower, upper, leaf_of])
+    r, lo, hi = rect.numpy(), lower.numpy(), upper.numpy()
+    inner = np.flatnonzero(left >= 0)
+    for level in range(int(depth.max(initial=0)), -1, -1):
+        k = inner[depth[inner] == level]
+        a, b = left[k], right[k]
+        r[k] = np.stack([np.minimum(r[a, 0], r[b, 0]), np.maximum(r[a, 1], r[b, 1]),
+                         np.minimum(r[a, 2], r[b, 2]), np.maximum(r[a, 3], r[b, 3])], 1)
+        lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+    tree = Tree()
+    tree.rect = wp.array(r, dtype=wp.vec4, device=device)
+    tree.lower = wp.array(lo, dtype=wp.vec3, device=device)
+    tree.upper = wp.array(hi, dtype=wp.vec3, device=device)
+    tree.child = wp.array(np.stack([left, right], 1).astype(np.int32), dtype=wp.vec2i, device=device)
+    tree.span = span_wp
+    tree.parent = wp.array(nodes["parent"].astype(np.int32), dtype=wp.int32, device=device)
+    tree.positions = pos
+    return {"tree": tree, "leaf_of": leaf_of}
+
+
+def _work_units(nodes: dict, face: np.ndarray, target: int) -> np.ndarray:
+    """Subtree roots to share among threads: the shallowest frontier with at least ``target``."""
+    depth, leaf = nodes["depth"], nodes["left"] < 0
+    for level in range(16):
+        pick = (depth == level) | (leaf & (depth < level))
+        if np.count_nonzero(pick) >= target:
+            break
+    units = np.flatnonzero(pick)
+    return np.stack([units, face[nodes["begin"][units]]], 1).astype(np.int32)
+
+
+def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, device: str):
+    verts, normals = scene.caster_table()
+    casters = Casters()
+    casters.verts = wp.array(verts.reshape(-1, 3), dtype=wp.vec3, device=device)
+    casters.normals = wp.array(normals, dtype=wp.vec3, device=device)
+    depth = scene.optical_depth_fixed()
+    casters.depth = wp.array(depth[scene.caster_ids()] if depth is not None else np.zeros(1, np.int64),
+                             dtype=wp.int64, device=device)
+    shape = (len(frames), len(normals))
+    casters.status = wp.empty(shape, dtype=wp.int32, device=device)
+    casters.edges = wp.empty((*shape, 4), dtype=wp.vec4, device=device)
+    casters.box = wp.zeros(shape, dtype=wp.vec4, device=device)
+    near = wp.zeros(len(normals), dtype=wp.int32, device=device)
+    wp.launch(setup_casters_kernel, dim=shape, device=device,
+              inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
+                      int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0],
+              outputs=[casters.status, casters.edges, casters.box, near])
+    return casters, int(near.numpy().sum())
+
+
+def _new_state(n_nodes: int, n_receivers: int, device: str) -> State:
+    state = State()
+    state.node_shadowed = wp.zeros(n_nodes, dtype=wp.int32, device=device)
+    state.node_covered = wp.zeros(n_nodes, dtype=wp.int32, device=device)
+    state.node_depth = wp.zeros(n_nodes, dtype=wp.int64, device=device)
+    state.shadowed = wp.zeros(n_receivers, dtype=wp.int32, device=device)
+    state.depth = wp.zeros(n_receivers, dtype=wp.int64, device=device)
+    return state
+
+
+def afsm(
+    scene: Scene,
+    receivers: Receivers,
+    light: Light,
+    *,
+    config: AfsmConfig | None = None,
+    threads: int | None = None,
+    device: str = "cpu",
+    progress=None,
+) -> ShadowResult:
+    """Exact hard shadows of a point, spot or directional light at ``receivers``.
+
+    Args:
+        scene: the casters.
+        receivers: ``N`` receiver points, gathered first (the tree is built over all of them).
+        light: :class:`PointLight`, :class:`SpotLight` (shadows in every direction; the cone
+            limits emission, not visibility) or :class:`DirectionalLight`.
+        config: :class:`AfsmConfig`.
+        threads: CPU threads, default all cores; results do not depend on it.
+        device: Warp device.
+        progress: optional ``callback(done, total)`` over work units.
+
+    Returns:
+        :class:`ShadowResult`: ``visibility`` ``(N,)`` float32 (0 or 1; the transmittance where
+        casters are semi-transparent), equal bit for bit to :func:`warpshadow.raycast.raycast`.
+    """
+    if not isinstance(light, (PointLight, DirectionalLight)):
+        raise ValueError(f"afsm takes point, spot and directional lights, not {type(light).__name__}; "
+                         "use method='raycast' (or a soft-shadow method) for area lights")
+    if not isinstance(receivers, Receivers):
+        raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
+    config = config or AfsmConfig()
+    threads = parallel.default_threads() if threads is None else int(threads)
+    timings, counters = {}, {}
+    sample = light.hard_sample()[0]
+    directional, translucent = bool(sample[3] == 0.0), scene.opacity is not None
+    kernel = _RASTERIZE[(directional, translucent)]
+    t0 = time.perf_counter()
+    wp.load_module(kernel.module, device=device)
+    wp.load_module(resolve_visibility_kernel.module, device=device)  # the module of every host-side kernel here
+    timings["compile"] = time.perf_counter() - t0
+
+    n = len(receivers)
+    visibility = wp.ones(n, dtype=wp.float32, device=device)
+    frames, ortho = _faces(light)
+    origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
+    if n == 0 or not len(scene.caster_ids()):
+        return ShadowResult("afsm", visibility.numpy(), None, 1, timings, {"afsm/receivers": n}, config)
+    tree, ids, leaf_of, units = _build_forest(receivers.positions, frames, ortho, origin, config, threads, device,
+                                              timings)
+    t0 = time.perf_counter()
+    casters, n_near = _setup_casters(scene, frames, ortho, origin, device)
+    timings["caster setup"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    n_tree, n_nodes = len(ids), tree.parent.shape[0]
+    state = _new_state(n_nodes, n_tree, device)
+    unit_counters = wp.zeros((len(units), len(_COUNTERS)), dtype=wp.int64, device=device)
+    parallel.launch_chunked(kernel, len(units), device=device, threads=threads, min_chunk=1, progress=progress,
+                            inputs=[wp.array(units, dtype=wp.vec2i, device=device), tree, casters, wp.vec3(*sample[:3]),
+                                    float(scene.scale), state], outputs=[unit_counters])
+    if n_tree:
+        wp.launch(resolve_visibility_kernel, dim=n_tree, device=device, outputs=[visibility],
+                  inputs=[tree, state, leaf_of, wp.array(ids.astype(np.int32), dtype=wp.int32, device=device),
+                          int(translucent)])
+    timings["rasterize"] = time.perf_counter() - t0
+    totals = unit_counters.numpy().sum(axis=0)
+    counters = {f"afsm/{name}": int(v) for name, v in zip(_COUNTERS, totals)}
+    counters.update({"afsm/receivers": n, "afsm/nodes": n_nodes, "afsm/work units": len(units),
+                     "afsm/near-light triangles": n_near, "afsm/faces": len(frames)})
+    return ShadowResult("afsm", visibility.numpy(), None, 1, timings, counters, config)
