@@ -608,7 +608,7 @@ def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
 
 def test_config_defaults_validation_and_frozen():
     cfg = AfsmConfig()
-    assert (cfg.leaf_size, cfg.depth_cap) == (8, 40)
+    assert (cfg.leaf_size, cfg.depth_cap) == (32, 40)
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.leaf_size = 4
     for bad in ({"leaf_size": 0}, {"leaf_size": -3}, {"depth_cap": 0}, {"depth_cap": -1}):

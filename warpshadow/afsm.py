@@ -51,6 +51,7 @@ EPS = 1e-5
 NEAR_REL = 1e-4
 _STACK = 64
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
+_Counts = wp.types.vector(length=8, dtype=wp.int64)
 _COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
              "points tested", "fully shadowed nodes", "triangles rasterized")
 
@@ -64,7 +65,7 @@ class AfsmConfig:
         depth_cap: deepest kd-tree level; at most 60 (the traversal stack holds 64 nodes).
     """
 
-    leaf_size: int = 8
+    leaf_size: int = 32
     depth_cap: int = 40
 
     def __post_init__(self):
@@ -399,6 +400,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         root = units[u][0]
         face = units[u][1]
         stack = _Stack()
+        counts = _Counts()  # kept local and written once: rows of neighbouring units share cache lines
         for c in range(casters.normals.shape[0]):
             status = casters.status[face, c]
             if status == _SKIP:
@@ -406,7 +408,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
             bounded = status == _BOUNDED
             if bounded and not _overlaps(tree.rect[root], casters.box[face, c]):
                 continue
-            counters[u, 7] += wp.int64(1)
+            counts[7] += wp.int64(1)
             n = casters.normals[c]
             v0 = casters.verts[3 * c]
             margin = EPS * wp.length(n) * scale
@@ -424,20 +426,20 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
             while top > 0:
                 top -= 1
                 node = stack[top]
-                counters[u, 0] += wp.int64(1)
+                counts[0] += wp.int64(1)
                 span = tree.span[node]
                 if state.node_shadowed[node] == span[1] - span[0]:
-                    counters[u, 4] += wp.int64(1)
+                    counts[4] += wp.int64(1)
                     continue
                 rect = tree.rect[node]
                 if bounded and not _overlaps(rect, casters.box[face, c]):
-                    counters[u, 1] += wp.int64(1)
+                    counts[1] += wp.int64(1)
                     continue
                 behind = False
                 if plane_sure:
                     depth = _plane_range(n, v0, tree.lower[node], tree.upper[node], sign)
                     if depth[0] > margin:  # every receiver between the light and the caster's plane
-                        counters[u, 2] += wp.int64(1)
+                        counts[2] += wp.int64(1)
                         continue
                     behind = depth[1] < -margin
                 inside = bounded
@@ -451,10 +453,10 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                         if r[0] <= e[3]:
                             inside = False
                 if culled:
-                    counters[u, 3] += wp.int64(1)
+                    counts[3] += wp.int64(1)
                     continue
                 if inside and behind:  # the whole node is shadowed by this caster
-                    counters[u, 6] += wp.int64(1)
+                    counts[6] += wp.int64(1)
                     if d < wp.int64(0):
                         fresh = span[1] - span[0] - state.node_shadowed[node]
                         state.node_covered[node] = 1
@@ -472,7 +474,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                 for i in range(span[0], span[1]):
                     if state.shadowed[i] != 0:
                         continue
-                    counters[u, 5] += wp.int64(1)
+                    counts[5] += wp.int64(1)
                     if blocks(tree.positions[i], s, c, casters):
                         if d < wp.int64(0):
                             state.shadowed[i] = 1
@@ -480,6 +482,8 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                             _mark_shadowed(state, tree, node, root, 1)
                         else:
                             state.depth[i] = state.depth[i] + d
+        for k in range(8):
+            counters[u, k] = counts[k]
 
     return rasterize_kernel
 
@@ -489,12 +493,12 @@ _RASTERIZE = {(d, t): _make_rasterize_kernel(d, t) for d in (False, True) for t 
 
 @wp.kernel(enable_backward=False)
 def resolve_visibility_kernel(
-    tree: Tree, state: State, leaf_of: wp.array[wp.int32], ids: wp.array[wp.int32], translucent: int,
+    base: int, tree: Tree, state: State, leaf_of: wp.array[wp.int32], ids: wp.array[wp.int32], translucent: int,
     visibility: wp.array[wp.float32],
 ):
     """Per receiver: shadowed if it or a node above it was covered; else the transmittance of its
     own and its nodes' optical depths (fixed point, so the sum is raycast's to the bit)."""
-    i = wp.tid()
+    i = base + wp.tid()
     covered = state.shadowed[i] != 0
     total = state.depth[i]
     k = leaf_of[i]
@@ -534,7 +538,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     keys = key.numpy()
     timings["project"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    order = np.argsort(keys, kind="stable")
+    order = np.argsort(keys)  # the order among equal keys changes no result
     keys = keys[order]
     order = order[: np.searchsorted(keys, _NO_FACE)]  # receivers at the light are in no tree
     keys = keys[: len(order)]
@@ -542,11 +546,33 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     starts = np.flatnonzero(np.diff(face, prepend=-1))
     roots = np.stack([starts, np.append(starts[1:], len(keys))], axis=1)
     nodes = _split_nodes(keys, roots, config.leaf_size, config.depth_cap)
+    units = _work_units(nodes, face, max(32, 32 * threads))
+    nodes, units = _group_by_unit(nodes, units)
     tree = _node_bounds(nodes, xy.numpy()[order], positions[order], device)
     leaf_of = tree.pop("leaf_of")
-    units = _work_units(nodes, face, max(16, 8 * threads))
     timings["build"] = time.perf_counter() - t0
     return tree["tree"], order, leaf_of, units
+
+
+def _group_by_unit(nodes: dict, units: np.ndarray) -> tuple[dict, np.ndarray]:
+    """Renumber the nodes so that each work unit's subtree is contiguous (the nodes above the units
+    first): threads then write to disjoint stretches of memory, not to interleaved cache lines."""
+    parent, depth = nodes["parent"], nodes["depth"]
+    owner = np.full(len(parent), -1)
+    owner[units[:, 0]] = np.arange(len(units))
+    for level in range(1, int(depth.max(initial=0)) + 1):  # breadth-first: parents are settled first
+        k = np.flatnonzero((depth == level) & (owner < 0))
+        owner[k] = owner[parent[k]]
+    new_of_old = np.empty(len(parent), np.int64)
+    old_of_new = np.argsort(owner, kind="stable")
+    new_of_old[old_of_new] = np.arange(len(parent))
+    remap = lambda a: np.where(a >= 0, new_of_old[np.maximum(a, 0)], -1)  # noqa: E731
+    out = {name: values[old_of_new] for name, values in nodes.items()}
+    for name in ("left", "right", "parent"):
+        out[name] = remap(out[name])
+    units = units.copy()
+    units[:, 0] = new_of_old[units[:, 0]]
+    return out, units
 
 
 def _node_bounds(nodes: dict, xy: np.ndarray, positions: np.ndarray, device: str) -> dict:
@@ -591,6 +617,9 @@ def _work_units(nodes: dict, face: np.ndarray, target: int) -> np.ndarray:
         if np.count_nonzero(pick) >= target:
             break
     units = np.flatnonzero(pick)
+    # neighbouring subtrees cost alike (a canopy's shadow covers many): deal them out in a fixed
+    # shuffled order so that every thread's chunks mix heavy and light ones
+    units = units[np.random.default_rng(0).permutation(len(units))]
     return np.stack([units, face[nodes["begin"][units]]], 1).astype(np.int32)
 
 
@@ -685,10 +714,9 @@ def afsm(
     parallel.launch_chunked(kernel, len(units), device=device, threads=threads, min_chunk=1, progress=progress,
                             inputs=[wp.array(units, dtype=wp.vec2i, device=device), tree, casters, wp.vec3(*sample[:3]),
                                     float(scene.scale), state], outputs=[unit_counters])
-    if n_tree:
-        wp.launch(resolve_visibility_kernel, dim=n_tree, device=device, outputs=[visibility],
-                  inputs=[tree, state, leaf_of, wp.array(ids.astype(np.int32), dtype=wp.int32, device=device),
-                          int(translucent)])
+    parallel.launch_chunked(resolve_visibility_kernel, n_tree, device=device, threads=threads, outputs=[visibility],
+                            inputs=[tree, state, leaf_of, wp.array(ids.astype(np.int32), dtype=wp.int32, device=device),
+                                    int(translucent)], min_chunk=4096)
     timings["rasterize"] = time.perf_counter() - t0
     totals = unit_counters.numpy().sum(axis=0)
     counters = {f"afsm/{name}": int(v) for name, v in zip(_COUNTERS, totals)}
