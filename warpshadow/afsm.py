@@ -6,8 +6,10 @@ The receivers are projected into the light's image plane without snapping to a g
 around a point or spot light (each receiver in exactly one face, so none is missed; a spot light's
 first face looks down its axis), one orthographic plane for a directional light. A 2D kd-tree over
 the projected receivers (axis-aligned splits at the highest differing bit of their Morton codes,
-built in vectorised numpy) holds, per node, the 2D bounds, the 3D box and depth range of its
-receivers, and how many of them are already fully shadowed. Each caster is clipped to the near
+built from keys sorted in numpy, bounds in a kernel) holds, per node, the 2D bounds of its
+receivers, their 3D box (which bounds their depth range, and is tested against the caster's plane
+rather than against a depth interval: a tighter test for the same cost), and how many of them are
+already fully shadowed. Each caster is clipped to the near
 plane of each face, projected, and rasterized hierarchically into that face's tree: nodes are
 culled by bounds, by depth (every receiver in front of the caster's plane), by an edge of the
 projected caster, or because all their receivers are already fully shadowed; nodes wholly inside

@@ -114,8 +114,9 @@ def cmd_render(args) -> int:
     attributes = {"warpshadow:light": light_path, "warpshadow:camera": cam_path, "warpshadow:method": result.method,
                   "warpshadow:samples": str(result.num_samples), "warpshadow:stage": str(args.stage)}
     exr, png = write_visibility(args.out, stem, rec.image(result.visibility), attributes=attributes)
-    rays = result.counters.get("raycast/shadow rays", len(rec) * result.num_samples)
-    rate = rays / result.timings.get("trace", elapsed) if result.timings.get("trace") else math.nan
+    rays = len(rec) * result.num_samples
+    work = sum(seconds for stage, seconds in result.timings.items() if stage != "compile")
+    rate = rays / work if work > 0 else math.nan
     print(f"wrote {exr} and {png}")
     if len(rec) and not np.any(result.visibility > 0):
         print(f"warpshadow: warning: no receiver sees {light_path}; is the light inside geometry?", file=sys.stderr)
