@@ -381,17 +381,117 @@ def _overlaps(r: wp.vec4, b: wp.vec4) -> bool:
     return r[1] >= b[0] and b[1] >= r[0] and r[3] >= b[2] and b[3] >= r[2]
 
 
+@wp.struct
+class CasterView:
+    """One caster as one face sees it, with what every node decision about it needs."""
+
+    c: int
+    face: int
+    bounded: int
+    normal: wp.vec3
+    v0: wp.vec3
+    side: float  # the sign of the light's side of the caster's plane
+    sure: int  # whether the light is clearly off the plane (else no depth decision is made)
+    margin: float
+    depth: wp.int64  # optical depth, -1 for opaque
+
+
+# what a node decision can be: the counter it goes to, or descend
+_DESCEND, _CULL_BOUNDS, _CULL_DEPTH, _CULL_EDGE, _CULL_FULL, _SHADOW_NODE = -1, 1, 2, 3, 4, 6
+
+
+@wp.func
+def _classify(node: int, view: CasterView, tree: Tree, casters: Casters, state: State) -> int:
+    """Cull the node, shadow it whole, or descend into it, each with a margin above rounding."""
+    span = tree.span[node]
+    if state.node_shadowed[node] == span[1] - span[0]:
+        return _CULL_FULL
+    rect = tree.rect[node]
+    if view.bounded != 0 and not _overlaps(rect, casters.box[view.face, view.c]):
+        return _CULL_BOUNDS
+    behind = False
+    if view.sure != 0:
+        depth = _plane_range(view.normal, view.v0, tree.lower[node], tree.upper[node], view.side)
+        if depth[0] > view.margin:  # every receiver between the light and the caster's plane
+            return _CULL_DEPTH
+        behind = depth[1] < -view.margin
+    if view.bounded == 0:
+        return _DESCEND
+    inside = True
+    for k in range(4):
+        e = casters.edges[view.face, view.c, k]
+        r = _edge_range(e, rect)
+        if r[1] < -e[3]:
+            return _CULL_EDGE
+        if r[0] <= e[3]:
+            inside = False
+    if inside and behind:
+        return _SHADOW_NODE
+    return _DESCEND
+
+
+@wp.func
+def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: State):
+    """Every receiver below ``node`` is behind the caster: covered by an opaque one, or attenuated."""
+    if view.depth < wp.int64(0):
+        span = tree.span[node]
+        fresh = span[1] - span[0] - state.node_shadowed[node]
+        state.node_covered[node] = 1
+        state.node_shadowed[node] = span[1] - span[0]
+        _mark_shadowed(state, tree, node, root, fresh)
+    else:
+        state.node_depth[node] = state.node_depth[node] + view.depth
+
+
 def _make_rasterize_kernel(directional: bool, translucent: bool):
     """One thread per work unit (a subtree of one face's kd-tree): every caster of that face is
     rasterized into the subtree. Units own their nodes and receivers, so threads never share a
     write."""
 
     @wp.func
-    def blocks(p: wp.vec3, s: wp.vec3, c: int, casters: Casters) -> bool:
-        v = casters.verts
+    def view_of(c: int, face: int, status: int, casters: Casters, s: wp.vec3, scale: float) -> CasterView:
+        view = CasterView()
+        view.c = c
+        view.face = face
+        view.bounded = int(status == _BOUNDED)
+        view.normal = casters.normals[c]
+        view.v0 = casters.verts[3 * c]
+        view.margin = EPS * wp.length(view.normal) * scale
+        light_side = wp.dot(view.normal, s - view.v0)
+        view.sure = int(wp.abs(light_side) > view.margin)
         if wp.static(directional):
-            return seg_tri_blocked_dir(p, s, v[3 * c], v[3 * c + 1], v[3 * c + 2])
-        return seg_tri_blocked_point(p, s, v[3 * c], v[3 * c + 1], v[3 * c + 2])
+            light_side = wp.dot(view.normal, s)
+            view.sure = int(wp.abs(light_side) > EPS * wp.length(view.normal))
+        view.side = wp.sign(light_side)
+        view.depth = wp.int64(-1)
+        if wp.static(translucent):
+            view.depth = casters.depth[c]
+        return view
+
+    @wp.func
+    def test_leaf(node: int, root: int, view: CasterView, tree: Tree, casters: Casters, state: State, s: wp.vec3) -> int:
+        """The shared predicate for each receiver of a leaf not yet fully shadowed; how many."""
+        span = tree.span[node]
+        v = casters.verts
+        tested = int(0)
+        for i in range(span[0], span[1]):
+            if state.shadowed[i] != 0:
+                continue
+            tested += 1
+            p = tree.positions[i]
+            hit = bool(False)
+            if wp.static(directional):
+                hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+            else:
+                hit = seg_tri_blocked_point(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+            if hit:
+                if view.depth < wp.int64(0):
+                    state.shadowed[i] = 1
+                    state.node_shadowed[node] = state.node_shadowed[node] + 1
+                    _mark_shadowed(state, tree, node, root, 1)
+                else:
+                    state.depth[i] = state.depth[i] + view.depth
+        return tested
 
     @wp.kernel(enable_backward=False, module="unique")
     def rasterize_kernel(
@@ -405,85 +505,29 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         counts = _Counts()  # kept local and written once: rows of neighbouring units share cache lines
         for c in range(casters.normals.shape[0]):
             status = casters.status[face, c]
-            if status == _SKIP:
-                continue
-            bounded = status == _BOUNDED
-            if bounded and not _overlaps(tree.rect[root], casters.box[face, c]):
+            if status == _SKIP or (status == _BOUNDED and not _overlaps(tree.rect[root], casters.box[face, c])):
                 continue
             counts[7] += wp.int64(1)
-            n = casters.normals[c]
-            v0 = casters.verts[3 * c]
-            margin = EPS * wp.length(n) * scale
-            light_side = wp.dot(n, s - v0)
-            plane_sure = wp.abs(light_side) > margin  # otherwise no depth decision is safe
-            if wp.static(directional):
-                light_side = wp.dot(n, s)
-                plane_sure = wp.abs(light_side) > EPS * wp.length(n)
-            sign = wp.sign(light_side)
-            d = wp.int64(-1)
-            if wp.static(translucent):
-                d = casters.depth[c]
+            view = view_of(c, face, status, casters, s, scale)
             stack[0] = root
             top = int(1)
             while top > 0:
                 top -= 1
                 node = stack[top]
                 counts[0] += wp.int64(1)
-                span = tree.span[node]
-                if state.node_shadowed[node] == span[1] - span[0]:
-                    counts[4] += wp.int64(1)
-                    continue
-                rect = tree.rect[node]
-                if bounded and not _overlaps(rect, casters.box[face, c]):
-                    counts[1] += wp.int64(1)
-                    continue
-                behind = False
-                if plane_sure:
-                    depth = _plane_range(n, v0, tree.lower[node], tree.upper[node], sign)
-                    if depth[0] > margin:  # every receiver between the light and the caster's plane
-                        counts[2] += wp.int64(1)
-                        continue
-                    behind = depth[1] < -margin
-                inside = bounded
-                culled = False
-                if bounded:
-                    for k in range(4):
-                        e = casters.edges[face, c, k]
-                        r = _edge_range(e, rect)
-                        if r[1] < -e[3]:
-                            culled = True
-                        if r[0] <= e[3]:
-                            inside = False
-                if culled:
-                    counts[3] += wp.int64(1)
-                    continue
-                if inside and behind:  # the whole node is shadowed by this caster
-                    counts[6] += wp.int64(1)
-                    if d < wp.int64(0):
-                        fresh = span[1] - span[0] - state.node_shadowed[node]
-                        state.node_covered[node] = 1
-                        state.node_shadowed[node] = span[1] - span[0]
-                        _mark_shadowed(state, tree, node, root, fresh)
-                    else:
-                        state.node_depth[node] = state.node_depth[node] + d
+                decision = _classify(node, view, tree, casters, state)
+                if decision == _SHADOW_NODE:
+                    _shadow_node(node, root, view, tree, state)
+                if decision != _DESCEND:
+                    counts[decision] += wp.int64(1)
                     continue
                 kids = tree.child[node]
                 if kids[0] >= 0:
                     stack[top] = kids[0]
                     stack[top + 1] = kids[1]
                     top += 2
-                    continue
-                for i in range(span[0], span[1]):
-                    if state.shadowed[i] != 0:
-                        continue
-                    counts[5] += wp.int64(1)
-                    if blocks(tree.positions[i], s, c, casters):
-                        if d < wp.int64(0):
-                            state.shadowed[i] = 1
-                            state.node_shadowed[node] = state.node_shadowed[node] + 1
-                            _mark_shadowed(state, tree, node, root, 1)
-                        else:
-                            state.depth[i] = state.depth[i] + d
+                else:
+                    counts[5] += wp.int64(test_leaf(node, root, view, tree, casters, state, s))
         for k in range(8):
             counters[u, k] = counts[k]
 

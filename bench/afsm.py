@@ -1,0 +1,288 @@
+"""AFSM against ``raycast`` and Embree on hard shadows: time, mismatches, and growth, as JSON lines.
+
+Receivers are the camera's pixels at square sizes (``--sizes``, default 256, 512 and 1024 pixels a
+side; only pixels that see geometry become receivers). Lights: ``tree.usda``'s ``/World/Sun``
+(directional) and ``/World/Lamp`` (point), and for ``city.usda`` a point light at the centre of its
+``/World/SkyDisk``. Each configuration runs ``--repeats`` times after a warm-up (compile or cache
+load, casters' structures) and the median is reported, with 1 and 2 threads.
+
+Mismatches are counted against ``raycast``, the exact reference: receivers whose visibility
+differs. Embree runs ``rtcOccluded`` through embreex on the same rays (receiver to the light, or
+towards a directional light with no far limit); it has its own triangle test, so grazing rays may
+differ. Its two-thread figure splits the rays over a thread pool, as in ``bench/raycast.py``.
+
+Growth: AFSM's time against receivers is the sizes above; against triangles, each scene's
+triangles are copied ``k`` times (``--copies``, default 1, 2, 4), copy ``j`` moved by
+``j * 1e-4 * scene.scale`` so that the copies stay in place, and receivers re-found on the copied
+scene at ``--growth-size`` pixels a side.
+
+Every AFSM row holds its counters and stage timings. Output: JSON lines appended to ``--out`` and
+a printed table.
+
+Run:  python bench/afsm.py [--sizes 256 512 1024 --repeats 5 --scenes tree city --out bench/out/afsm.jsonl]
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import os
+import pathlib
+import platform
+import statistics
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
+
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+
+wp.config.log_level = wp.LOG_ERROR
+wp.config.quiet = True
+
+import warpshadow as ws  # noqa: E402
+from warpshadow.afsm import afsm  # noqa: E402
+from warpshadow.raycast import raycast  # noqa: E402
+
+SCENES = ("tree", "city")
+THREADS = (1, 2)
+#: Offset between copies of a scene, as a fraction of its scale, along a fixed skew direction.
+COPY_OFFSET_REL = 1e-4
+_COPY_DIR = np.array([0.31, 0.17, 0.23])
+
+
+def _lights(name, scene):
+    """[(label, hard light)] the benchmark shadows each scene with."""
+    if name == "city":
+        return [("SkyDisk centre (point)", ws.PointLight(position=scene.lights["/World/SkyDisk"].center))]
+    if name == "tree":
+        return [("Sun (directional)", scene.lights["/World/Sun"]), ("Lamp (point)", scene.lights["/World/Lamp"])]
+    out = []
+    for path, light in scene.lights.items():
+        if light.is_area:
+            light = ws.PointLight(position=light.center)
+        out.append((f"{path} ({type(light).__name__})", light))
+    return out
+
+
+def _copies(scene, k):
+    """The scene's triangles ``k`` times, copy ``j`` translated by ``j * COPY_OFFSET_REL * scale``."""
+    if k == 1:
+        return scene
+    step = COPY_OFFSET_REL * scene.scale * _COPY_DIR / np.linalg.norm(_COPY_DIR)
+    pts = np.concatenate([scene.points.astype(np.float64) + j * step for j in range(k)])
+    idx = np.concatenate([scene.indices + j * len(scene.points) for j in range(k)])
+    opacity = None if scene.opacity is None else np.tile(scene.opacity, k)
+    return ws.Scene.from_arrays(pts, idx, opacity=opacity, lights=scene.lights, cameras=scene.cameras,
+                                meters_per_unit=scene.meters_per_unit, up_axis=scene.up_axis)
+
+
+def _rays(rec, light):
+    s = light.hard_sample()[0]
+    origins = np.ascontiguousarray(rec.positions, dtype=np.float32)
+    if s[3] == 0.0:  # towards a light at infinity
+        dirs = np.tile(s[:3], (len(rec), 1)).astype(np.float32)
+        tfar = np.full(len(rec), np.inf, np.float32)
+    else:
+        dirs = (s[:3][None, :] - origins).astype(np.float32)
+        tfar = np.ones(len(rec), np.float32)
+    return origins, dirs, tfar
+
+
+def _embree(scene, origins, dirs, tfar, threads):
+    import embreex.mesh_construction as mc
+    import embreex.rtcore_scene as rtcs
+
+    es = rtcs.EmbreeScene()
+    mc.TriangleMesh(es, scene.points[scene.indices[scene.caster_ids()]].astype(np.float32))
+
+    def run(lo_hi):
+        lo, hi = lo_hi
+        return es.run(origins[lo:hi], dirs[lo:hi], dists=tfar[lo:hi], query="OCCLUDED")
+
+    n = len(origins)
+    parts = [(n * k // (4 * threads), n * (k + 1) // (4 * threads)) for k in range(4 * threads)]
+
+    def trace():
+        if threads == 1:
+            return run((0, n))
+        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+            return np.concatenate(list(pool.map(run, parts)))
+
+    return trace
+
+
+def _median_time(fn, repeats):
+    fn()  # warm-up: compile or cache load, casters' structures
+    times = []
+    out = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def _commit():
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def _mismatches(vis, ref):
+    return int(np.count_nonzero(vis != ref))
+
+
+def _afsm_row(res):
+    return {"counters": {k: int(v) for k, v in res.counters.items()},
+            "timings": {k: float(v) for k, v in res.timings.items()}}
+
+
+def bench_light(name, scene, label, light, size, args, emit, *, kind, copies=1):
+    """Rows for one scene, light and receiver size: raycast (the reference), AFSM, Embree."""
+    camera = scene.cameras.get("/World/Camera") or next(iter(scene.cameras.values()))
+    rec = ws.receivers_from_camera(scene, camera, size, size)
+    base = {"scene": name, "light": label, "kind": kind, "size": size, "receivers": len(rec),
+            "triangles": scene.num_triangles, "copies": copies}
+    ref = None
+    engines = ["raycast", "afsm"] + (["embree"] if kind == "compare" and args.embree else [])
+    for engine in engines:
+        for threads in THREADS:
+            if engine == "raycast":
+                sec, res = _median_time(lambda t=threads: raycast(scene, rec, light, threads=t), args.repeats)
+                if ref is None:
+                    ref = res.visibility
+                row = {"mismatches": _mismatches(res.visibility, ref)}
+            elif engine == "afsm":
+                sec, res = _median_time(lambda t=threads: afsm(scene, rec, light, threads=t), args.repeats)
+                row = {"mismatches": _mismatches(res.visibility, ref), **_afsm_row(res)}
+            else:
+                origins, dirs, tfar = _rays(rec, light)
+                sec, hit = _median_time(_embree(scene, origins, dirs, tfar, threads), args.repeats)
+                hit = np.asarray(hit)
+                blocked = hit if hit.dtype == bool else hit != -1
+                row = {"mismatches": int(np.count_nonzero(blocked != (ref < 1.0)))}
+            emit({**base, "engine": engine, "threads": threads, "seconds": sec,
+                  "mreceivers_per_s": len(rec) / sec / 1e6 if sec > 0 else float("nan"), **row})
+
+
+def _table(rows):
+    """The printed summary: one line per (kind, scene, light, size, copies), engines side by side."""
+    keys = []
+    cells = {}
+    for r in rows:
+        key = (r["kind"], r["scene"], r["light"], r["size"], r["copies"])
+        if key not in cells:
+            keys.append(key)
+            cells[key] = {"receivers": r["receivers"], "triangles": r["triangles"]}
+        cells[key][(r["engine"], r["threads"])] = r
+    cols = [(e, t) for e in ("afsm", "raycast", "embree") for t in THREADS]
+    head = (f"{'kind':12s} {'scene':6s} {'light':24s} {'size':>5s} {'receivers':>9s} {'triangles':>9s} "
+            + " ".join(f"{e[:6] + ' ' + str(t) + 't':>10s}" for e, t in cols)
+            + f" {'afsm mism':>9s} {'emb mism':>8s} {'pts tested':>11s}")
+    lines = [head, "-" * len(head)]
+    for key in keys:
+        c = cells[key]
+        kind, scene, light, size, copies = key
+        times = " ".join(f"{c[col]['seconds'] * 1e3:8.1f}ms" if col in c else f"{'-':>10s}" for col in cols)
+        am = max((c[(e, t)]["mismatches"] for e, t in cols if e == "afsm" and (e, t) in c), default=None)
+        em = max((c[(e, t)]["mismatches"] for e, t in cols if e == "embree" and (e, t) in c), default=None)
+        tested = c.get(("afsm", THREADS[0]), {}).get("counters", {}).get("afsm/points tested")
+        label = kind if copies == 1 else f"{kind} x{copies}"
+        lines.append(f"{label:12s} {scene:6s} {light:24s} {size:5d} {c['receivers']:9d} {c['triangles']:9d} {times}"
+                     f" {am if am is not None else '-':>9} {em if em is not None else '-':>8}"
+                     f" {tested if tested is not None else '-':>11}")
+    return "\n".join(lines)
+
+
+def _growth(rows):
+    """AFSM's and raycast's one-thread time per receiver count and per copy count."""
+    lines = []
+    for kind, var, what in (("compare", "size", "receivers"), ("triangles", "copies", "triangles")):
+        groups = {}
+        for r in rows:
+            if r["kind"] == kind and r["engine"] in ("afsm", "raycast") and r["threads"] == THREADS[0]:
+                groups.setdefault((r["scene"], r["light"], r["engine"]), []).append(r)
+        for (scene, light, engine), rs in groups.items():
+            if len(rs) < 2:
+                continue
+            rs.sort(key=lambda r: r[var])
+            b = rs[0]
+            steps = ", ".join(f"{r[what]} {r['seconds'] * 1e3:.1f} ms ({r[what] / b[what]:.2f}x, "
+                              f"{r['seconds'] / b['seconds']:.2f}x time)" for r in rs)
+            lines.append(f"{what:9s} {scene:6s} {light:24s} {engine:7s}: {steps}")
+    return "\n".join(lines)
+
+
+def _stages(rows):
+    """AFSM's stage timings and main counters, one thread."""
+    lines = []
+    for r in rows:
+        if r["engine"] == "afsm" and r["threads"] == THREADS[0]:
+            t = ", ".join(f"{k} {v * 1e3:.1f}" for k, v in r["timings"].items())
+            c = ", ".join(f"{k.removeprefix('afsm/')} {v}" for k, v in r["counters"].items())
+            lines.append(f"{r['kind']:9s} x{r['copies']} {r['scene']:6s} {r['light']:24s} {r['size']:5d}: "
+                         f"ms: {t}\n    {c}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="*", default=[256, 512, 1024], help="square image sizes")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--scenes", nargs="*", default=list(SCENES))
+    parser.add_argument("--copies", type=int, nargs="*", default=[1, 2, 4], help="triangle-growth copy counts")
+    parser.add_argument("--growth-size", type=int, default=512, help="image size of the triangle-growth runs")
+    parser.add_argument("--no-embree", dest="embree", action="store_false", help="skip Embree")
+    parser.add_argument("--out", default=str(ROOT / "bench" / "out" / "afsm.jsonl"))
+    args = parser.parse_args(argv)
+    if args.embree:
+        try:
+            import embreex  # noqa: F401
+        except ImportError:
+            print("embreex is not installed (pip install -e '.[bench]'); skipping Embree", file=sys.stderr)
+            args.embree = False
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    common = {"bench": "afsm", "machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+              "warp": wp.__version__, "commit": _commit(), "repeats": args.repeats,
+              "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    rows = []
+    with out.open("a") as f:
+        def emit(row):
+            row = {**common, **row}
+            rows.append(row)
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            print(f"{row['kind']:9s} {row['scene']:6s} {row['light']:24s} {row['size']:5d} x{row['copies']} "
+                  f"{row['engine']:8s} {row['threads']} thr {row['seconds'] * 1e3:9.1f} ms  "
+                  f"({row['receivers']} receivers, {row['triangles']} triangles)  mismatches {row['mismatches']}",
+                  flush=True)
+
+        for name in args.scenes:
+            scene = ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")
+            for label, light in _lights(name, scene):
+                for size in args.sizes:
+                    bench_light(name, scene, label, light, size, args, emit, kind="compare")
+                for k in args.copies:
+                    bench_light(name, _copies(scene, k), label, light, args.growth_size, args, emit,
+                                kind="triangles", copies=k)
+    print()
+    print(_table(rows))
+    print()
+    print("AFSM and raycast time (one thread) against receivers and triangles:")
+    print(_growth(rows))
+    print()
+    print("AFSM stages and counters (one thread):")
+    print(_stages(rows))
+    print(f"appended to {out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
