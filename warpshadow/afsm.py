@@ -117,14 +117,14 @@ def _spread_bits(v: wp.uint64) -> wp.uint64:
 
 @wp.kernel(enable_backward=False)
 def project_receivers_kernel(
-    positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
+    base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
     lo: wp.vec2d, inv_span: wp.vec2d, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
 ):
     """Each receiver's face (the cube face its direction from the light leaves through: the
     largest depth, ties to the first face), image-plane coordinates, and a sort key: the face in
     the high bits, the Morton code of the quantized coordinates below. A receiver at the light
     gets the largest key (no face)."""
-    i = wp.tid()
+    i = base + wp.tid()
     p = positions[i]
     q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
     face = int(0)
@@ -216,7 +216,7 @@ _NOOP_EDGE = wp.constant(wp.vec4(0.0, 0.0, 1.0e30, 0.0))  # never culls, never f
 
 @wp.kernel(enable_backward=False)
 def setup_casters_kernel(
-    verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
+    base: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
     ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64,
     status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
 ):
@@ -227,7 +227,8 @@ def setup_casters_kernel(
     inside the face's pyramid: it is unbounded there (no 2D culling). A caster wholly below the
     near plane and not near the light cannot reach the face's receivers. Slivers (area about the
     rounding) get no edges and never shadow a whole node."""
-    f, c = wp.tid()
+    f = (base + wp.tid()) // normals.shape[0]
+    c = (base + wp.tid()) % normals.shape[0]
     status[f, c] = _SKIP
     for k in range(4):
         edges[f, c, k] = _NOOP_EDGE
@@ -578,9 +579,9 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     xy = wp.empty(n, dtype=wp.vec2, device=device)
     key = wp.empty(n, dtype=wp.uint64, device=device)
     pos = wp.array(positions, dtype=wp.vec3, device=device)
-    wp.launch(project_receivers_kernel, dim=n, device=device,
-              inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
-                      wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0)))], outputs=[xy, key])
+    parallel.launch_chunked(project_receivers_kernel, n, device=device, threads=threads, min_chunk=16384,
+                            inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
+                                    wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0)))], outputs=[xy, key])
     keys = key.numpy()
     timings["project"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -656,20 +657,24 @@ def _node_bounds(nodes: dict, xy: np.ndarray, positions: np.ndarray, device: str
 
 
 def _work_units(nodes: dict, face: np.ndarray, target: int) -> np.ndarray:
-    """Subtree roots to share among threads: the shallowest frontier with at least ``target``."""
-    depth, leaf = nodes["depth"], nodes["left"] < 0
-    for level in range(16):
-        pick = (depth == level) | (leaf & (depth < level))
-        if np.count_nonzero(pick) >= target:
+    """Subtree roots to share among threads: starting from the faces' roots, any subtree holding
+    more than ``1 / target`` of the receivers is replaced by its two children (Morton splits are
+    spatial, so the subtrees of one level can differ a lot in size)."""
+    size = nodes["end"] - nodes["begin"]
+    limit = max(1, int(size[nodes["parent"] < 0].sum()) // target)
+    units = np.flatnonzero(nodes["parent"] < 0)
+    while True:
+        split = (size[units] > limit) & (nodes["left"][units] >= 0)
+        if not split.any():
             break
-    units = np.flatnonzero(pick)
+        units = np.concatenate([units[~split], nodes["left"][units[split]], nodes["right"][units[split]]])
     # neighbouring subtrees cost alike (a canopy's shadow covers many): deal them out in a fixed
     # shuffled order so that every thread's chunks mix heavy and light ones
     units = units[np.random.default_rng(0).permutation(len(units))]
     return np.stack([units, face[nodes["begin"][units]]], 1).astype(np.int32)
 
 
-def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, device: str):
+def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, device: str, threads: int):
     verts, normals = scene.caster_table()
     casters = Casters()
     casters.verts = wp.array(verts.reshape(-1, 3), dtype=wp.vec3, device=device)
@@ -682,7 +687,7 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
     casters.edges = wp.empty((*shape, 4), dtype=wp.vec4, device=device)
     casters.box = wp.zeros(shape, dtype=wp.vec4, device=device)
     near = wp.zeros(len(normals), dtype=wp.int32, device=device)
-    wp.launch(setup_casters_kernel, dim=shape, device=device,
+    parallel.launch_chunked(setup_casters_kernel, shape[0] * shape[1], device=device, threads=threads, min_chunk=8192,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0],
               outputs=[casters.status, casters.edges, casters.box, near])
@@ -750,7 +755,7 @@ def afsm(
     tree, ids, leaf_of, units = _build_forest(receivers.positions, frames, ortho, origin, config, threads, device,
                                               timings)
     t0 = time.perf_counter()
-    casters, n_near = _setup_casters(scene, frames, ortho, origin, device)
+    casters, n_near = _setup_casters(scene, frames, ortho, origin, device, threads)
     timings["caster setup"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
