@@ -25,13 +25,10 @@ Run:  python bench/afsm.py [--sizes 256 512 1024 --repeats 5 --scenes tree city 
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import json
 import os
 import pathlib
 import platform
-import statistics
-import subprocess
 import sys
 import time
 
@@ -47,6 +44,8 @@ wp.config.quiet = True
 import warpshadow as ws  # noqa: E402
 from warpshadow.afsm import afsm  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
+
+from common import commit, embree_tracer, median_time  # noqa: E402
 
 SCENES = ("tree", "city")
 THREADS = (1, 2)
@@ -93,48 +92,6 @@ def _rays(rec, light):
     return origins, dirs, tfar
 
 
-def _embree(scene, origins, dirs, tfar, threads):
-    import embreex.mesh_construction as mc
-    import embreex.rtcore_scene as rtcs
-
-    es = rtcs.EmbreeScene()
-    mc.TriangleMesh(es, scene.points[scene.indices[scene.caster_ids()]].astype(np.float32))
-
-    def run(lo_hi):
-        lo, hi = lo_hi
-        return es.run(origins[lo:hi], dirs[lo:hi], dists=tfar[lo:hi], query="OCCLUDED")
-
-    n = len(origins)
-    parts = [(n * k // (4 * threads), n * (k + 1) // (4 * threads)) for k in range(4 * threads)]
-
-    def trace():
-        if threads == 1:
-            return run((0, n))
-        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
-            return np.concatenate(list(pool.map(run, parts)))
-
-    return trace
-
-
-def _median_time(fn, repeats):
-    fn()  # warm-up: compile or cache load, casters' structures
-    times = []
-    out = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
-
-
-def _commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def _mismatches(vis, ref):
     return int(np.count_nonzero(vis != ref))
 
@@ -155,16 +112,16 @@ def bench_light(name, scene, label, light, size, args, emit, *, kind, copies=1):
     for engine in engines:
         for threads in THREADS:
             if engine == "raycast":
-                sec, res = _median_time(lambda t=threads: raycast(scene, rec, light, threads=t), args.repeats)
+                sec, res = median_time(lambda t=threads: raycast(scene, rec, light, threads=t), args.repeats)
                 if ref is None:
                     ref = res.visibility
                 row = {"mismatches": _mismatches(res.visibility, ref)}
             elif engine == "afsm":
-                sec, res = _median_time(lambda t=threads: afsm(scene, rec, light, threads=t), args.repeats)
+                sec, res = median_time(lambda t=threads: afsm(scene, rec, light, threads=t), args.repeats)
                 row = {"mismatches": _mismatches(res.visibility, ref), **_afsm_row(res)}
             else:
                 origins, dirs, tfar = _rays(rec, light)
-                sec, hit = _median_time(_embree(scene, origins, dirs, tfar, threads), args.repeats)
+                sec, hit = median_time(embree_tracer(scene, origins, dirs, tfar, threads), args.repeats)
                 hit = np.asarray(hit)
                 blocked = hit if hit.dtype == bool else hit != -1
                 row = {"mismatches": int(np.count_nonzero(blocked != (ref < 1.0)))}
@@ -251,7 +208,7 @@ def main(argv=None):
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     common = {"bench": "afsm", "machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-              "warp": wp.__version__, "commit": _commit(), "repeats": args.repeats,
+              "warp": wp.__version__, "commit": commit(), "repeats": args.repeats,
               "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     rows = []
     with out.open("a") as f:

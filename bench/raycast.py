@@ -15,13 +15,10 @@ Run:  python bench/raycast.py [--width 512 --height 384 --repeats 5 --out bench/
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import json
 import os
 import pathlib
 import platform
-import statistics
-import subprocess
 import sys
 import time
 
@@ -36,6 +33,8 @@ wp.config.quiet = True
 
 import warpshadow as ws  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
+
+from common import commit, embree_tracer, median_time  # noqa: E402
 
 SCENES = ("cornell", "tree", "city")
 SOFT_SAMPLES = 64
@@ -64,47 +63,6 @@ def _rays(rec, light, samples):
     return origins.astype(np.float32), dirs, np.ones(len(origins), np.float32)
 
 
-def _embree(scene, origins, dirs, tfar, threads):
-    import embreex.mesh_construction as mc
-    import embreex.rtcore_scene as rtcs
-
-    es = rtcs.EmbreeScene()
-    mc.TriangleMesh(es, scene.points[scene.indices[scene.caster_ids()]].astype(np.float32))
-
-    def run(lo_hi):
-        lo, hi = lo_hi
-        return es.run(origins[lo:hi], dirs[lo:hi], dists=tfar[lo:hi], query="OCCLUDED")
-
-    n = len(origins)
-    parts = [(n * k // (4 * threads), n * (k + 1) // (4 * threads)) for k in range(4 * threads)]
-
-    def trace():
-        if threads == 1:
-            return run((0, n))
-        with concurrent.futures.ThreadPoolExecutor(threads) as pool:
-            return np.concatenate(list(pool.map(run, parts)))
-
-    return trace
-
-
-def _median_time(fn, repeats):
-    fn()  # warm-up: compile or cache load, BVH build
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times), out
-
-
-def _commit():
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
-
-
 def bench_scene(name, args, emit):
     scene = ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")
     camera = next(iter(scene.cameras.values()))
@@ -116,14 +74,14 @@ def bench_scene(name, args, emit):
         rays = len(origins)
         ref = None
         for threads in (1, 2):
-            sec, res = _median_time(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t), args.repeats)
+            sec, res = median_time(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t), args.repeats)
             ref = res.blocked().reshape(-1)
             emit({"scene": name, "mode": mode, "engine": "warpshadow", "threads": threads, "rays": rays,
                   "receivers": len(rec), "samples": m, "seconds": sec, "mrays_per_s": rays / sec / 1e6,
                   "light": type(light).__name__, "light_note": note if mode == "soft" else "",
                   "triangles": scene.num_triangles})
         for threads in (1, 2):
-            sec, hit = _median_time(_embree(scene, origins, dirs, tfar, threads), args.repeats)
+            sec, hit = median_time(embree_tracer(scene, origins, dirs, tfar, threads), args.repeats)
             blocked = np.asarray(hit) != -1 if np.asarray(hit).dtype != bool else np.asarray(hit)
             emit({"scene": name, "mode": mode, "engine": "embree", "threads": threads, "rays": rays,
                   "receivers": len(rec), "samples": m, "seconds": sec, "mrays_per_s": rays / sec / 1e6,
@@ -142,7 +100,7 @@ def main(argv=None):
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     common = {"bench": "raycast", "machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-              "warp": wp.__version__, "commit": _commit(), "width": args.width, "height": args.height,
+              "warp": wp.__version__, "commit": commit(), "width": args.width, "height": args.height,
               "repeats": args.repeats, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     with out.open("a") as f:
         def emit(row):

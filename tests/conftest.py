@@ -23,3 +23,29 @@ def rng():
 @pytest.fixture(scope="session")
 def repo_root():
     return ROOT
+
+
+@pytest.fixture
+def tiny_stage(tmp_path):
+    """A USD stage in ``tmp_path``: a 4x4 ground, a 1x1 blocker 1 above it, a point lamp at 3 and a
+    camera looking straight down from 5."""
+    pytest.importorskip("pxr")
+    from pxr import Gf, Usd, UsdGeom, UsdLux
+
+    path = tmp_path / "tiny.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    for name, y, r in (("Ground", 0, 2), ("Blocker", 1, 0.5)):
+        mesh = UsdGeom.Mesh.Define(stage, f"/World/{name}")
+        mesh.CreatePointsAttr([(-r, y, -r), (-r, y, r), (r, y, r), (r, y, -r)])
+        mesh.CreateFaceVertexCountsAttr([4])
+        mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    light = UsdLux.SphereLight.Define(stage, "/World/Lamp")
+    light.CreateTreatAsPointAttr(True)
+    UsdGeom.XformCommonAPI(light).SetTranslate(Gf.Vec3d(0.1, 3, 0.05))
+    cam = UsdGeom.Camera.Define(stage, "/World/Camera")
+    cam.CreateFocalLengthAttr(18.0)
+    UsdGeom.XformCommonAPI(cam).SetTranslate(Gf.Vec3d(0, 5, 0))
+    UsdGeom.XformCommonAPI(cam).SetRotate(Gf.Vec3f(-90, 0, 0))
+    stage.GetRootLayer().Save()
+    return path

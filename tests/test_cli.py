@@ -12,33 +12,6 @@ pxr = pytest.importorskip("pxr")
 pytest.importorskip("OpenEXR")
 
 
-@pytest.fixture
-def tiny_stage(tmp_path):
-    from pxr import Gf, Usd, UsdGeom, UsdLux
-
-    path = tmp_path / "tiny.usda"
-    stage = Usd.Stage.CreateNew(str(path))
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    ground = UsdGeom.Mesh.Define(stage, "/World/Ground")
-    ground.CreatePointsAttr([(-2, 0, -2), (-2, 0, 2), (2, 0, 2), (2, 0, -2)])
-    ground.CreateFaceVertexCountsAttr([4])
-    ground.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
-    blocker = UsdGeom.Mesh.Define(stage, "/World/Blocker")
-    blocker.CreatePointsAttr([(-0.5, 1, -0.5), (-0.5, 1, 0.5), (0.5, 1, 0.5), (0.5, 1, -0.5)])
-    blocker.CreateFaceVertexCountsAttr([4])
-    blocker.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
-    light = UsdLux.SphereLight.Define(stage, "/World/Lamp")
-    light.CreateTreatAsPointAttr(True)
-    UsdGeom.XformCommonAPI(light).SetTranslate(Gf.Vec3d(0.1, 3, 0.05))
-    cam = UsdGeom.Camera.Define(stage, "/World/Camera")
-    cam.CreateFocalLengthAttr(18.0)
-    # looking straight down from y = 5: rotate -90 degrees about X
-    UsdGeom.XformCommonAPI(cam).SetTranslate(Gf.Vec3d(0, 5, 0))
-    UsdGeom.XformCommonAPI(cam).SetRotate(Gf.Vec3f(-90, 0, 0))
-    stage.GetRootLayer().Save()
-    return path
-
-
 def test_info_lists_the_stage(tiny_stage, capsys):
     assert cli.main(["info", str(tiny_stage)]) == 0
     out = capsys.readouterr().out
