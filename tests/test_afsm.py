@@ -618,13 +618,13 @@ def test_config_defaults_validation_and_frozen():
 
 @pytest.mark.parametrize("light", [ws.RectLight(center=(0, 3, 0)), ws.DiskLight(center=(0, 3, 0)),
                                    ws.SphereLight(center=(0, 3, 0))], ids=["rect", "disk", "sphere"])
-def test_area_lights_are_rejected(rng, light):
-    scene = ws.Scene.from_arrays(*random_soup(rng, 10))
-    rec = ws.Receivers.from_points(rng.uniform(-1, 1, (10, 3)))
-    with pytest.raises(ValueError) as err:
-        afsm(scene, rec, light)
-    msg = str(err.value).lower()
-    assert "point" in msg and "spot" in msg and "directional" in msg
+def test_area_lights_give_the_hard_shadow_of_their_centre(rng, light):
+    scene = ws.Scene.from_arrays(*random_soup(rng, 120))
+    rec = ws.Receivers.from_points(rng.uniform(-1.5, 1.5, (500, 3)))
+    res = afsm(scene, rec, light)
+    centre = raycast(scene, rec, ws.PointLight(position=light.center))
+    assert res.blocked_bits is None and np.array_equal(res.visibility, centre.visibility)
+    assert 0.05 < res.visibility.mean() < 0.95
 
 
 def test_shadows_dispatch_empty_receivers_and_no_casters(rng):

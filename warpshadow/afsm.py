@@ -720,7 +720,8 @@ def afsm(
         scene: the casters.
         receivers: ``N`` receiver points, gathered first (the tree is built over all of them).
         light: :class:`PointLight`, :class:`SpotLight` (shadows in every direction; the cone
-            limits emission, not visibility) or :class:`DirectionalLight`.
+            limits emission, not visibility) or :class:`DirectionalLight`; an area light gives the
+            hard shadow of its centre, as every hard-shadow method does.
         config: :class:`AfsmConfig`.
         threads: CPU threads, default all cores; results do not depend on it.
         device: Warp device.
@@ -730,9 +731,10 @@ def afsm(
         :class:`ShadowResult`: ``visibility`` ``(N,)`` float32 (0 or 1; the transmittance where
         casters are semi-transparent), equal bit for bit to :func:`warpshadow.raycast.raycast`.
     """
+    if light.is_area:  # a hard-shadow method: an area light shines from its centre (DESIGN.md)
+        light = PointLight(position=light.center, intensity=light.intensity, color=light.color, shadow=light.shadow)
     if not isinstance(light, (PointLight, DirectionalLight)):
-        raise ValueError(f"afsm takes point, spot and directional lights, not {type(light).__name__}; "
-                         "use method='raycast' (or a soft-shadow method) for area lights")
+        raise ValueError(f"afsm takes point, spot, directional and area lights, not {type(light).__name__}")
     if not isinstance(receivers, Receivers):
         raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
     config = config or AfsmConfig()
