@@ -675,18 +675,14 @@ def _work_units(nodes: dict, face: np.ndarray, target: int) -> np.ndarray:
 
 
 def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, device: str, threads: int):
-    verts, normals = scene.caster_table()
+    table = scene.device_casters(device)
     casters = Casters()
-    casters.verts = wp.array(verts.reshape(-1, 3), dtype=wp.vec3, device=device)
-    casters.normals = wp.array(normals, dtype=wp.vec3, device=device)
-    depth = scene.optical_depth_fixed()
-    casters.depth = wp.array(depth[scene.caster_ids()] if depth is not None else np.zeros(1, np.int64),
-                             dtype=wp.int64, device=device)
-    shape = (len(frames), len(normals))
+    casters.verts, casters.normals, casters.depth = table.verts, table.normals, table.depth
+    shape = (len(frames), table.count)
     casters.status = wp.empty(shape, dtype=wp.int32, device=device)
     casters.edges = wp.empty((*shape, 4), dtype=wp.vec4, device=device)
     casters.box = wp.zeros(shape, dtype=wp.vec4, device=device)
-    near = wp.zeros(len(normals), dtype=wp.int32, device=device)
+    near = wp.zeros(table.count, dtype=wp.int32, device=device)
     parallel.launch_chunked(setup_casters_kernel, shape[0] * shape[1], device=device, threads=threads, min_chunk=8192,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0],

@@ -285,21 +285,14 @@ _KERNELS = {
 
 
 class _Casters:
-    """The caster table on the device (three sorted vertices and a normal per caster, gathered so
-    the hot loop has no index indirection), the optical depths, and the BVH over padded boxes."""
+    """The scene's device caster table (``Scene.device_casters``) and the BVH over padded boxes."""
 
     def __init__(self, scene: Scene, device: str, *, with_bvh: bool):
-        ids = scene.caster_ids()
-        self.count = len(ids)
-        corners, normals = scene.caster_table()  # (C, 3, 3), (C, 3)
-        self.verts = wp.array(corners.reshape(-1, 3), dtype=wp.vec3, device=device)
-        self.normals = wp.array(normals, dtype=wp.vec3, device=device)
-        depth = scene.optical_depth_fixed()
-        depth = depth[ids] if depth is not None else np.zeros(1, np.int64)
-        self.depth = wp.array(depth, dtype=wp.int64, device=device)
+        table = scene.device_casters(device)
+        self.count, self.verts, self.normals, self.depth = table.count, table.verts, table.normals, table.depth
         self.bvh = None
         if with_bvh and self.count:
-            corners = corners.astype(np.float64)
+            corners = scene.caster_table()[0].astype(np.float64)
             pad = 1e-6 * scene.scale
             lowers = (corners.min(axis=1) - pad).astype(np.float32)
             uppers = (corners.max(axis=1) + pad).astype(np.float32)

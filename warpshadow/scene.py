@@ -169,6 +169,30 @@ class Scene:
 
         return self.device_cache("caster table", build)
 
+    def device_casters(self, device: str = "cpu"):
+        """The caster table and optical depths as Warp arrays on ``device``, uploaded once.
+
+        Returns a namespace: ``verts`` ``(3C,)`` vec3 (three sorted vertices per caster, gathered so
+        hot loops have no index indirection), ``normals`` ``(C,)`` vec3, ``depth`` ``(C,)`` int64
+        fixed-point optical depths (one zero when the scene is opaque), ``count`` ``C``."""
+
+        def build():
+            import types
+
+            import warp as wp
+
+            verts, normals = self.caster_table()
+            depth = self.optical_depth_fixed()
+            depth = depth[self.caster_ids()] if depth is not None else np.zeros(1, np.int64)
+            return types.SimpleNamespace(
+                verts=wp.array(verts.reshape(-1, 3), dtype=wp.vec3, device=device),
+                normals=wp.array(normals, dtype=wp.vec3, device=device),
+                depth=wp.array(depth, dtype=wp.int64, device=device),
+                count=len(normals),
+            )
+
+        return self.device_cache(("device casters", device), build)
+
     def optical_depth_fixed(self) -> np.ndarray | None:
         """``(T,)`` int64 fixed-point ``-log(1 - opacity) * 2**40``; ``-1`` marks opaque triangles.
 
