@@ -280,7 +280,7 @@ def test_shadows_dispatch_and_errors(rng):
     auto = ws.shadows(scene, rec, LIGHTS["rect"], samples=16)
     _assert_same(auto, ws.shadows(scene, rec, LIGHTS["rect"], method="raycast", samples=16))
     with pytest.raises(ValueError, match="not implemented yet"):
-        ws.shadows(scene, rec, LIGHTS["rect"], method="hpc")
+        ws.shadows(scene, rec, LIGHTS["rect"], method="ssv")
     with pytest.raises(ValueError, match="unknown"):
         ws.shadows(scene, rec, LIGHTS["rect"], method="magic")
     with pytest.raises(TypeError):

@@ -36,7 +36,16 @@ def _afsm(scene, receivers, light, *, samples, seed, config, threads, progress):
     return afsm(scene, receivers, light, config=config, threads=threads, progress=progress)
 
 
-_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm}
+def _hpc(scene, receivers, light, *, samples, seed, config, threads, progress):
+    from .hpc import HpcConfig, hpc
+
+    if config is not None and not isinstance(config, HpcConfig):
+        raise TypeError(f"method 'hpc' takes an HpcConfig, got {type(config).__name__}")
+    return hpc(scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads,
+               progress=progress)
+
+
+_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm, "hpc": _hpc}
 
 
 def available_methods() -> list[str]:

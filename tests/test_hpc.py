@@ -1,0 +1,356 @@
+"""HPC: blocked bits equal to ``raycast`` and the oracle, streaming and memory, the hierarchy, config.
+
+Every comparison is ``np.array_equal`` of ``blocked_bits`` (and visibility) against ``raycast``
+with the same samples and, on small cases, the brute-force ``raycast_oracle``. HPC decides single
+pairs with the shared predicate of ``geom.py`` on the same caster rows, and whole nodes only with
+margins far above rounding, so no mismatch is allowed anywhere, ties included. Exact ties built
+on purpose (receivers on a caster's plane, casters touching the light, triangles whose plane holds
+light samples) say so.
+"""
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+import warpshadow as ws
+from helpers import icosphere, merge, quad, random_soup
+from warpshadow import hpc as hpc_module
+from warpshadow.hpc import HpcConfig, hpc
+from warpshadow.raycast import raycast, raycast_oracle
+
+LIGHTS = {
+    "rect": ws.RectLight(center=(0.13, 2.6, -0.07), normal=(0.05, -1.0, 0.1), width=1.3, height=0.8),
+    "disk": ws.DiskLight(center=(-0.21, 2.3, 0.17), normal=(-0.1, -1.0, 0.05), radius=0.7),
+    "point": ws.PointLight(position=(0.31, 2.7, -0.13)),
+}
+
+
+def _assert_same(res, ref, rec, name):
+    """Exact equality of bits and visibility, the first mismatching receivers printed on failure."""
+    assert res.visibility.shape == ref.visibility.shape == (len(rec),)
+    if ref.blocked_bits is None:
+        assert res.blocked_bits is None
+        bad = np.flatnonzero(res.visibility != ref.visibility)
+    else:
+        assert res.blocked_bits.shape == ref.blocked_bits.shape and res.blocked_bits.dtype == np.uint32
+        bad = np.flatnonzero((res.blocked_bits != ref.blocked_bits).any(axis=1) | (res.visibility != ref.visibility))
+    if len(bad):
+        rows = "\n".join(f"  receiver {i} at {rec.positions[i].tolist()}: hpc {res.visibility[i]!r}, "
+                         f"{name} {ref.visibility[i]!r}" for i in bad[:10])
+        pytest.fail(f"hpc differs from {name} at {len(bad)} of {len(rec)} receivers:\n{rows}")
+
+
+def check(casters, rec, light, *, samples=32, seed=0, oracle=True, scene=None, **kw):
+    """HPC's result, asserted equal to raycast's (and the oracle's); returns (hpc, raycast)."""
+    scene = casters if scene is None else scene
+    res = hpc(casters, rec, light, samples=samples, seed=seed, **kw)
+    assert res.method == "hpc" and res.visibility.dtype == np.float32
+    ref = raycast(scene, rec, light, samples=samples, seed=seed)
+    _assert_same(res, ref, rec, "raycast")
+    if oracle:
+        _assert_same(res, raycast_oracle(scene, rec, light, samples=samples, seed=seed), rec, "raycast_oracle")
+    return res, ref
+
+
+def _ground(half=3.0, y=-1.5, n=1):
+    g = np.linspace(-half, half, n + 1)
+    x, z = np.meshgrid(g, g, indexing="ij")
+    pts = np.stack([x, np.full_like(x, y), z], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    a = (i * (n + 1) + j).reshape(-1)
+    b, c, d = a + 1, a + n + 2, a + n + 1
+    return pts.astype(np.float32), np.concatenate([np.stack([a, c, b], 1), np.stack([a, d, c], 1)]).astype(np.int32)
+
+
+def _soup_scene(rng, n_tri=120):
+    return ws.Scene.from_arrays(*merge(random_soup(rng, n_tri, spread=1.0, size=0.3), _ground()))
+
+
+def _receivers(rng, n=600):
+    """Receivers in the soup's volume and on the ground below it."""
+    k = n // 2
+    air = rng.uniform(-1.4, 1.4, (k, 3))
+    floor = np.c_[rng.uniform(-3, 3, n - k), np.full(n - k, -1.49), rng.uniform(-3, 3, n - k)]
+    return ws.Receivers.from_points(np.concatenate([air, floor]))
+
+
+def _partial(res):
+    return int(np.count_nonzero((res.visibility > 0.0) & (res.visibility < 1.0)))
+
+
+# --- agreement -------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("light_name", list(LIGHTS))
+@pytest.mark.parametrize("m", [1, 31, 32, 33, 64])
+def test_random_soups_equal_raycast_and_oracle(rng, light_name, m):
+    scene = _soup_scene(rng)
+    rec = _receivers(rng)
+    res, _ = check(scene, rec, LIGHTS[light_name], samples=m, seed=7)
+    assert 0.05 < res.visibility.mean() < 0.95
+    if light_name != "point" and m > 1:
+        assert _partial(res) > 50  # penumbrae, not only umbrae and light
+    if light_name == "point":
+        assert res.num_samples == 1 and res.blocked_bits is None
+
+
+@pytest.mark.parametrize("light_name", ["rect", "disk"])
+def test_256_samples_over_a_ground(rng, light_name):
+    scene = _soup_scene(rng, 200)
+    cam = ws.Camera(position=(0.3, 4.0, 5.0), target=(0, -1, 0), fov_y_deg=55.0)
+    rec = ws.receivers_from_camera(scene, cam, 64, 48)
+    res, _ = check(scene, rec, LIGHTS[light_name], samples=256, seed=3, oracle=False)
+    assert res.blocked_bits.shape == (len(rec), 8)
+    assert _partial(res) > 200
+
+
+@pytest.mark.parametrize("where", ["close", "far"])
+def test_closed_meshes_with_lights_close_and_far(rng, where):
+    spheres = [icosphere(2, radius=r, center=c) for r, c in ((0.5, (0.0, 0.0, 0.0)), (0.3, (0.9, 0.5, -0.4)),
+                                                             (0.25, (-0.8, -0.6, 0.7)))]
+    scene = ws.Scene.from_arrays(*merge(*spheres, _ground()))
+    if where == "close":  # just above the top sphere, larger than it
+        light = ws.RectLight(center=(0.05, 0.62, 0.03), normal=(0.0, -1.0, 0.0), width=1.6, height=1.2)
+    else:
+        light = ws.DiskLight(center=(10.0, 60.0, -5.0), normal=(-0.16, -0.98, 0.08), radius=3.0)
+    rec = _receivers(rng, 800)
+    res, _ = check(scene, rec, light, samples=33, seed=1)
+    assert _partial(res) > 20
+    inside = np.linalg.norm(rec.positions, axis=1) < 0.45  # inside the closed unit sphere: all blocked
+    assert inside.any() and np.all(res.visibility[inside] == 0.0)
+
+
+_USD = {}
+
+
+def _usd(repo_root, name):
+    pytest.importorskip("pxr")
+    if name not in _USD:
+        _USD[name] = ws.load_usd(repo_root / "usd_scenes" / f"{name}.usda")
+    return _USD[name]
+
+
+@pytest.mark.parametrize("name, light_path, m", [("cornell", "/World/CeilingLight", 64),
+                                                  ("cornell", "/World/CeilingLight", 256),
+                                                  ("city", "/World/SkyDisk", 33)])
+def test_usd_scenes_with_their_area_lights_equal_raycast(repo_root, name, light_path, m):
+    scene = _usd(repo_root, name)
+    light = scene.lights[light_path]
+    rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 64, 48)
+    res, _ = check(scene, rec, light, samples=m, oracle=False)
+    assert np.count_nonzero(res.visibility == 1.0) > 20 and _partial(res) > 50
+
+
+# --- where the paper's method is fragile -------------------------------------------------------------
+
+
+def test_triangles_crossing_the_lights_plane(rng):
+    """Big triangles pierce the rect light's plane, some through the light itself: their planes hold
+    samples on both sides (and the light's plane cuts them), so the groups straddle."""
+    light = LIGHTS["rect"]
+    c = np.asarray(light.center)
+    tris = []
+    for k in range(12):
+        p = c + rng.uniform(-1.0, 1.0, 3) * np.array([0.8, 0.6, 0.8])
+        tris.append(np.array([p + rng.uniform(-0.9, 0.9, 3) for _ in range(3)]))
+    tris.append(np.array([c + (-0.2, -1.0, -0.1), c + (0.3, 1.0, 0.0), c + (0.1, 0.2, 0.6)]))  # through the light
+    pts = np.concatenate(tris).astype(np.float32)
+    crossing = (pts.reshape(-1, 3), np.arange(len(pts)).reshape(-1, 3))
+    scene = ws.Scene.from_arrays(*merge(crossing, random_soup(rng, 60, spread=1.0, size=0.3), _ground()))
+    rec = _receivers(rng, 800)
+    res, _ = check(scene, rec, light, samples=64, seed=2)
+    assert res.counters["hpc/straddling groups"] > 0
+    assert _partial(res) > 50
+
+
+def test_casters_touching_the_light(rng):
+    """A wall whose top edge runs through the light's centre, and a plate coplanar with the light
+    holding it (exact ties: samples on a caster's plane or edge)."""
+    light = ws.RectLight(center=(0.0, 2.0, 0.0), normal=(0.0, -1.0, 0.0), width=1.0, height=0.75)
+    wall = quad([(-0.125, 0.5, -1.0), (-0.125, 0.5, 1.0), (-0.125, 2.0, 1.0), (-0.125, 2.0, -1.0)])
+    plate = quad([(0.25, 2.0, -0.5), (0.25, 2.0, 0.5), (1.5, 2.0, 0.5), (1.5, 2.0, -0.5)])
+    edge = quad([(-1.0, 2.0, 0.0), (-1.0, 1.0, 0.0), (1.0, 1.0, 0.0), (1.0, 2.0, 0.0)])  # edge on the light's axis
+    scene = ws.Scene.from_arrays(*merge(wall, plate, edge, random_soup(rng, 40, spread=1.0, size=0.3), _ground()))
+    rec = _receivers(rng, 800)
+    res, _ = check(scene, rec, light, samples=32, seed=5)
+    assert _partial(res) > 50
+
+
+def test_receivers_on_caster_planes(rng):
+    """Receivers exactly on the plane of a caster (dyadic coordinates: ties on purpose), on its
+    edges and vertices, and on the plane of a wall; the open segment is not blocked there."""
+    x0, x1, z0, z1 = -0.5, 0.75, -0.625, 0.5
+    parts = [quad([(x0, 1.0, z0), (x0, 1.0, z1), (x1, 1.0, z1), (x1, 1.0, z0)]),
+             quad([(0.25, -1.0, 0.75), (0.25, 3.0, 0.75), (0.25, 3.0, 1.5), (0.25, -1.0, 1.5)])]
+    scene = ws.Scene.from_arrays(*merge(*parts, random_soup(rng, 50, spread=1.5, size=0.3)))
+    g = np.arange(-1.0, 1.0, 0.0625)
+    on_y1 = np.stack(np.meshgrid(g, [1.0], g), -1).reshape(-1, 3)
+    corners = np.array([[x0, 1.0, z0], [x1, 1.0, z1], [x0, 1.0, 0.0], [0.0, 1.0, z1]])
+    on_x = np.stack(np.meshgrid([0.25], np.arange(-0.5, 2.5, 0.125), np.arange(0.75, 1.5, 0.0625)), -1).reshape(-1, 3)
+    rec = ws.Receivers.from_points(np.concatenate([on_y1, corners, on_x, rng.uniform(-1.5, 1.5, (300, 3))]))
+    light = ws.RectLight(center=(0.125, 2.5, 0.0625), normal=(0.0, -1.0, 0.0), width=1.0, height=0.5)
+    res, _ = check(scene, rec, light, samples=33, seed=0)
+    assert _partial(res) > 20
+
+
+def test_degenerate_and_edge_on_triangles(rng):
+    """Zero-area triangles (never block), slivers, and triangles edge-on to the light's centre."""
+    light = LIGHTS["disk"]
+    c = np.asarray(light.center)
+    tris = [np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [1.0, 0.0, 0.0]]),  # collinear
+            np.array([[0.2, 0.1, 0.0], [0.2, 0.1, 0.0], [0.4, 0.3, 0.1]]),  # repeated vertex
+            np.array([[-0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 1e-7, 0.0]])]  # a sliver
+    for _ in range(8):  # planes through the light's centre
+        a, b = rng.uniform(-1, 1, 3), rng.uniform(-1, 1, 3)
+        tris.append(np.array([a, b, a + 0.3 * (c - a)]))
+    pts = np.concatenate(tris).astype(np.float32)
+    scene = ws.Scene.from_arrays(*merge((pts, np.arange(len(pts)).reshape(-1, 3)), random_soup(rng, 40), _ground()))
+    rec = _receivers(rng, 600)
+    check(scene, rec, light, samples=32, seed=4)
+
+
+# --- the hierarchy, the storage, the knobs ------------------------------------------------------------
+
+
+def test_the_hierarchy_is_real(rng):
+    scene = ws.Scene.from_arrays(*merge(random_soup(rng, 300, spread=1.0, size=0.2), _ground(n=8)))
+    cam = ws.Camera(position=(0.3, 4.0, 5.0), target=(0, -1, 0), fov_y_deg=55.0)
+    rec = ws.receivers_from_camera(scene, cam, 96, 72)
+    res, _ = check(scene, rec, LIGHTS["rect"], samples=64, oracle=False)
+    c = res.counters
+    pairs = len(rec) * 64 * scene.num_triangles
+    assert c["hpc/volume tests"] < pairs / 100
+    assert c["hpc/receiver tests"] < pairs / 100
+    assert c["hpc/triangles culled at unit roots"] > c["hpc/triangle-unit pairs"] // 2
+    assert c["hpc/early terminations"] > 0
+    blocked = int(np.unpackbits(res.blocked_bits.view(np.uint8)).sum())
+    assert c["hpc/bits set"] < blocked  # whole nodes decided at once: fewer writes than blocked pairs
+    assert c["hpc/bit storage bytes"] > 0 and c["hpc/dense bit bytes"] == 4 * len(rec) * 2
+
+
+def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
+    scene = _soup_scene(rng, 150)
+    rec = _receivers(rng, 700)
+    light = LIGHTS["disk"]
+    ref = hpc(scene, rec, light, samples=40, seed=9)
+    for kw in ({"threads": 1}, {"threads": 3}, {"config": HpcConfig(umbra=False)},
+               {"config": HpcConfig(leaf_size=2, split_size=1, chunk_size=7, units_per_thread=1)},
+               {"config": HpcConfig(leaf_size=64, split_size=100000, low_fraction=0.3, depth_cap=3)}):
+        _assert_same(hpc(scene, rec, light, samples=40, seed=9, **kw), ref, rec, f"hpc {kw}")
+    strict = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(umbra=False))
+    assert strict.counters["hpc/receiver tests"] > ref.counters["hpc/receiver tests"]
+
+
+def test_bit_storage_grows_on_demand_without_losing_a_bit(rng, monkeypatch):
+    scene = _soup_scene(rng, 150)
+    rec = _receivers(rng, 700)
+    ref = raycast(scene, rec, LIGHTS["rect"], samples=64)
+    monkeypatch.setattr(hpc_module, "POOL_START_WORDS", 1)
+    res = hpc(scene, rec, LIGHTS["rect"], samples=64, config=HpcConfig(chunk_size=16))
+    assert res.counters["hpc/pool grows"] >= 3
+    _assert_same(res, ref, rec, "raycast")
+    # fully lit receivers take no words: the pool holds fewer words than receivers x words
+    assert res.counters["hpc/pool words used"] < len(rec) * 2
+
+
+def test_streamed_triangles_peak_memory_does_not_grow_with_their_number(rng):
+    scene = _soup_scene(rng, 200)
+    rec = _receivers(rng, 600)
+    light = LIGHTS["rect"]
+    rows = scene.caster_table()[0]
+
+    def stream(copies):
+        for _ in range(copies):
+            for i in range(0, len(rows), 64):
+                yield rows[i:i + 64]
+
+    config = HpcConfig(chunk_size=64)
+    hpc(stream(1), rec, light, samples=32, config=config)  # compile and warm caches outside the window
+    peaks, results = [], []
+    for copies in (1, 10):
+        tracemalloc.start()
+        results.append(hpc(stream(copies), rec, light, samples=32, config=config))
+        peaks.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+    one, ten = results
+    assert ten.counters["hpc/triangles"] == 10 * one.counters["hpc/triangles"]
+    _assert_same(ten, one, rec, "hpc on one copy")
+    _assert_same(one, raycast(scene, rec, light, samples=32), rec, "raycast")
+    assert ten.counters["hpc/bit storage bytes"] == one.counters["hpc/bit storage bytes"]
+    assert peaks[1] <= 1.2 * peaks[0] + 65536, peaks
+
+
+def test_progress_over_triangles(rng):
+    scene = _soup_scene(rng, 100)
+    rec = _receivers(rng, 200)
+    calls = []
+    hpc(scene, rec, LIGHTS["rect"], samples=8, config=HpcConfig(chunk_size=30), progress=lambda d, t: calls.append((d, t)))
+    assert calls[-1] == (scene.num_triangles, scene.num_triangles)
+    assert [d for d, _ in calls] == sorted(d for d, _ in calls) and len(calls) == -(-scene.num_triangles // 30)
+    streamed = []
+    hpc(iter([scene.caster_table()[0]]), rec, LIGHTS["rect"], samples=8, progress=lambda d, t: streamed.append(t))
+    assert streamed == [None]
+
+
+# --- API and errors ---------------------------------------------------------------------------------
+
+
+def test_lights_and_inputs_hpc_cannot_take(rng):
+    scene = _soup_scene(rng, 20)
+    rec = _receivers(rng, 20)
+    for light in (ws.DirectionalLight(direction=(0.2, -1.0, 0.1)), ws.SphereLight(center=(0, 3, 0), radius=0.2)):
+        with pytest.raises(ValueError, match="hpc takes point, spot, rect and disk lights"):
+            hpc(scene, rec, light)
+    translucent = ws.Scene.from_arrays(scene.points, scene.indices, opacity=np.full(scene.num_triangles, 0.5))
+    with pytest.raises(ValueError, match="binary visibility"):
+        hpc(translucent, rec, LIGHTS["rect"])
+    with pytest.raises(ValueError, match=r"\(k, 3, 3\)"):
+        hpc(iter([np.zeros((4, 3))]), rec, LIGHTS["rect"])
+    with pytest.raises(ValueError, match="NaN"):
+        hpc(np.full((2, 3, 3), np.nan), rec, LIGHTS["rect"])
+    with pytest.raises(TypeError):
+        hpc(scene, rec.positions, LIGHTS["rect"])
+    with pytest.raises(TypeError, match="HpcConfig"):
+        ws.shadows(scene, rec, LIGHTS["rect"], method="hpc", config=object())
+    with pytest.raises(ValueError):
+        hpc(scene, rec, LIGHTS["rect"], samples=0)
+    for bad in ({"leaf_size": 0}, {"split_size": 1.5}, {"chunk_size": -1}, {"depth_cap": 99}, {"low_fraction": 1.0},
+                {"units_per_thread": True}):
+        with pytest.raises(ValueError):
+            HpcConfig(**bad)
+
+
+def test_shadows_dispatch_spot_lights_empty_inputs(rng):
+    scene = _soup_scene(rng, 60)
+    rec = _receivers(rng, 300)
+    assert "hpc" in ws.available_methods()
+    via = ws.shadows(scene, rec, LIGHTS["rect"], method="hpc", samples=48, seed=2)
+    _assert_same(via, hpc(scene, rec, LIGHTS["rect"], samples=48, seed=2), rec, "hpc")
+    spot = ws.SpotLight(position=(-0.4, 2.2, 0.3), direction=(0.15, -1.0, 0.05), cone_angle_deg=30.0)
+    check(scene, rec, spot)  # the cone limits emission, not visibility
+    empty = ws.Receivers.from_points(np.zeros((0, 3)))
+    out = hpc(scene, empty, LIGHTS["rect"], samples=8)
+    assert out.visibility.shape == (0,) and out.blocked_bits.shape == (0, 1)
+    none = hpc(iter([]), rec, LIGHTS["rect"], samples=8)
+    assert np.all(none.visibility == 1.0) and not none.blocked_bits.any()
+
+
+def test_cli_render_method_hpc_writes_exr(tiny_stage, tmp_path):
+    pytest.importorskip("OpenEXR")
+    from warpshadow import cli
+    from warpshadow.io.exr import read_exr
+
+    images = {}
+    for method in ("hpc", "raycast"):
+        out = tmp_path / method
+        argv = ["render", str(tiny_stage), "--method", method, "--width", "24", "--height", "16", "--out", str(out),
+                "--name", "v"]
+        assert cli.main(argv) == 0
+        channels, attrs = read_exr(out / "v.exr")
+        images[method] = channels["visibility"]
+        assert attrs["warpshadow:method"] == method
+    vis = images["hpc"]
+    assert np.array_equal(np.isnan(vis), np.isnan(images["raycast"]))
+    assert np.array_equal(vis[~np.isnan(vis)], images["raycast"][~np.isnan(vis)])
+    assert np.count_nonzero(vis == 0.0) > 0
