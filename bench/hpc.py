@@ -1,0 +1,234 @@
+"""HPC against ``raycast`` and Embree on soft shadows: time, mismatches, memory, as JSON lines.
+
+Scenes ``cornell.usda`` (its ``/World/CeilingLight``, a RectLight) and ``city.usda`` (its
+``/World/SkyDisk``, a DiskLight), receivers at the camera's pixels at ``--sizes`` (default 256
+and 512 pixels a side), light samples ``--samples`` (default 16, 64, 256, 1024; seed 0, the same
+samples for every engine). Each configuration runs ``--repeats`` times after a warm-up (compile or
+cache load, structures) and the median is reported, with 1 and 2 threads.
+
+Mismatches are counted against ``raycast``, the exact reference: words of ``blocked_bits`` that
+differ. Embree runs ``rtcOccluded`` through embreex on the same segments (receiver to sample,
+``t`` in (0, 1)) in batches of at most ``--embree-batch`` rays (its time is the sum of the
+batches' ``run`` calls; building the ray arrays is not counted); its triangle test is its own,
+so grazing segments may differ, and its mismatches count receiver-sample pairs.
+
+Memory as triangles grow: each scene's caster rows streamed ``k`` times (``--copies``, default 1,
+2, 4, 8) through a generator at the smallest size and ``--memory-samples`` samples; the peak of
+Python-side allocations (``tracemalloc``, numpy included; Warp's own CPU buffers are not traced)
+and HPC's bit storage bytes, with the time.
+
+Run:  python bench/hpc.py [--sizes 256 512 --samples 16 64 256 1024 --repeats 3 --out bench/out/hpc.jsonl]
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+import tracemalloc
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
+
+import numpy as np  # noqa: E402
+import warp as wp  # noqa: E402
+
+wp.config.log_level = wp.LOG_ERROR
+wp.config.quiet = True
+
+import warpshadow as ws  # noqa: E402
+from warpshadow.hpc import hpc  # noqa: E402
+from warpshadow.raycast import raycast  # noqa: E402
+from warpshadow.results import unpack_bits  # noqa: E402
+
+from common import commit, median_time  # noqa: E402
+
+SCENES = {"cornell": "/World/CeilingLight", "city": "/World/SkyDisk"}
+THREADS = (1, 2)
+
+
+def _embree(scene, rec, light, m, threads, repeats, batch):
+    """Median seconds of Embree's occlusion queries over all segments, and the blocked pairs."""
+    import embreex.mesh_construction as mc
+    import embreex.rtcore_scene as rtcs
+
+    es = rtcs.EmbreeScene()
+    mc.TriangleMesh(es, scene.points[scene.indices[scene.caster_ids()]].astype(np.float32))
+    pts = light.samples(m)[:, :3]
+    per = max(1, batch // m)
+    n = len(rec)
+
+    def one_pass():
+        spent, blocked = 0.0, []
+        for lo in range(0, n, per):
+            p = rec.positions[lo:lo + per]
+            origins = np.repeat(p, m, axis=0).astype(np.float32)
+            dirs = (np.tile(pts, (len(p), 1)) - origins).astype(np.float32)
+            tfar = np.ones(len(origins), np.float32)
+            parts = [(len(origins) * k // (4 * threads), len(origins) * (k + 1) // (4 * threads))
+                     for k in range(4 * threads)]
+
+            def run(lo_hi, o=origins, d=dirs, f=tfar):
+                a, b = lo_hi
+                return es.run(o[a:b], d[a:b], dists=f[a:b], query="OCCLUDED")
+
+            t0 = time.perf_counter()
+            if threads == 1:
+                hit = run((0, len(origins)))
+            else:
+                with concurrent.futures.ThreadPoolExecutor(threads) as pool:
+                    hit = np.concatenate(list(pool.map(run, parts)))
+            spent += time.perf_counter() - t0
+            hit = np.asarray(hit)
+            blocked.append(hit if hit.dtype == bool else hit != -1)
+        return spent, np.concatenate(blocked).reshape(n, m)
+
+    one_pass()
+    runs = [one_pass() for _ in range(repeats)]
+    return float(np.median([r[0] for r in runs])), runs[-1][1]
+
+
+def _hpc_row(res):
+    return {"counters": {k: int(v) for k, v in res.counters.items()},
+            "timings": {k: float(v) for k, v in res.timings.items()}}
+
+
+def bench_config(name, scene, light, size, m, args, emit):
+    camera = scene.cameras["/World/Camera"]
+    rec = ws.receivers_from_camera(scene, camera, size, size)
+    base = {"kind": "compare", "scene": name, "size": size, "samples": m, "receivers": len(rec),
+            "triangles": scene.num_triangles, "light": type(light).__name__}
+    ref = None
+    for engine in ["raycast", "hpc"] + (["embree"] if args.embree else []):
+        for threads in THREADS:
+            if engine == "raycast":
+                sec, res = median_time(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t),
+                                       args.repeats)
+                if ref is None:
+                    ref = res.blocked_bits
+                row = {"mismatches": int(np.count_nonzero(res.blocked_bits != ref))}
+            elif engine == "hpc":
+                sec, res = median_time(lambda t=threads: hpc(scene, rec, light, samples=m, threads=t), args.repeats)
+                row = {"mismatches": int(np.count_nonzero(res.blocked_bits != ref)), **_hpc_row(res)}
+            else:
+                sec, blocked = _embree(scene, rec, light, m, threads, args.repeats, args.embree_batch)
+                mine = unpack_bits(ref, m)
+                row = {"mismatches": int(np.count_nonzero(blocked != mine))}
+            emit({**base, "engine": engine, "threads": threads, "seconds": sec,
+                  "mrays_per_s": len(rec) * m / sec / 1e6 if sec > 0 else float("nan"), **row})
+
+
+def bench_memory(name, scene, light, args, emit):
+    size = min(args.sizes)
+    rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], size, size)
+    rows = scene.caster_table()[0]
+    m = args.memory_samples
+
+    def stream(k):
+        for _ in range(k):
+            for i in range(0, len(rows), 4096):
+                yield rows[i:i + 4096]
+
+    hpc(stream(1), rec, light, samples=m)
+    first = None
+    for k in args.copies:
+        tracemalloc.start()
+        t0 = time.perf_counter()
+        res = hpc(stream(k), rec, light, samples=m)
+        sec = time.perf_counter() - t0
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        if first is None:
+            first = res.blocked_bits
+        emit({"kind": "memory", "scene": name, "size": size, "samples": m, "receivers": len(rec),
+              "triangles": k * scene.num_triangles, "copies": k, "light": type(light).__name__, "engine": "hpc",
+              "threads": THREADS[-1], "seconds": sec, "python_peak_bytes": peak,
+              "bit_storage_bytes": res.counters["hpc/bit storage bytes"],
+              "mismatches": int(np.count_nonzero(res.blocked_bits != first))})
+
+
+def _table(rows):
+    cells, keys = {}, []
+    for r in rows:
+        if r["kind"] != "compare":
+            continue
+        key = (r["scene"], r["size"], r["samples"])
+        if key not in cells:
+            keys.append(key)
+            cells[key] = {"receivers": r["receivers"]}
+        cells[key][(r["engine"], r["threads"])] = r
+    cols = [(e, t) for e in ("hpc", "raycast", "embree") for t in THREADS]
+    head = (f"{'scene':8s} {'size':>5s} {'M':>5s} {'receivers':>9s} "
+            + " ".join(f"{e[:6] + ' ' + str(t) + 't':>10s}" for e, t in cols)
+            + f" {'hpc/emb 1t':>10s} {'hpc/emb 2t':>10s} {'hpc mism':>8s} {'emb mism':>8s}")
+    lines = [head, "-" * len(head)]
+    for key in keys:
+        c = cells[key]
+        times = " ".join(f"{c[col]['seconds']:9.3f}s" if col in c else f"{'-':>10s}" for col in cols)
+        ratios = " ".join(f"{c[('embree', t)]['seconds'] / c[('hpc', t)]['seconds']:9.2f}x"
+                          if ("embree", t) in c else f"{'-':>10s}" for t in THREADS)
+        hm = max(c[("hpc", t)]["mismatches"] for t in THREADS)
+        em = max((c[("embree", t)]["mismatches"] for t in THREADS if ("embree", t) in c), default="-")
+        lines.append(f"{key[0]:8s} {key[1]:5d} {key[2]:5d} {c['receivers']:9d} {times} {ratios} {hm:>8} {em:>8}")
+    lines.append("hpc/emb: Embree's time over HPC's (above 1: HPC is faster).")
+    mem = [r for r in rows if r["kind"] == "memory"]
+    for r in mem:
+        lines.append(f"memory {r['scene']:8s} x{r['copies']:<3d} {r['triangles']:8d} triangles: {r['seconds']:.3f} s, "
+                     f"python peak {r['python_peak_bytes'] / 2**20:.2f} MiB, bit storage "
+                     f"{r['bit_storage_bytes'] / 2**20:.2f} MiB, mismatches {r['mismatches']}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="*", default=[256, 512])
+    parser.add_argument("--samples", type=int, nargs="*", default=[16, 64, 256, 1024])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--scenes", nargs="*", default=list(SCENES))
+    parser.add_argument("--copies", type=int, nargs="*", default=[1, 2, 4, 8])
+    parser.add_argument("--memory-samples", type=int, default=64)
+    parser.add_argument("--embree-batch", type=int, default=1 << 24, help="most rays per Embree call")
+    parser.add_argument("--no-embree", dest="embree", action="store_false")
+    parser.add_argument("--out", default=str(ROOT / "bench" / "out" / "hpc.jsonl"))
+    args = parser.parse_args(argv)
+    if args.embree:
+        try:
+            import embreex  # noqa: F401
+        except ImportError:
+            print("embreex is not installed (pip install -e '.[bench]'); skipping Embree", file=sys.stderr)
+            args.embree = False
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    common = {"bench": "hpc", "machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+              "warp": wp.__version__, "commit": commit(), "repeats": args.repeats,
+              "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    rows = []
+    with out.open("a") as f:
+        def emit(row):
+            row = {**common, **row}
+            rows.append(row)
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+            print(f"{row['kind']:8s} {row['scene']:8s} {row['size']:4d} M={row['samples']:<5d} {row['engine']:8s} "
+                  f"{row['threads']} thr {row['seconds']:8.3f} s  ({row['receivers']} receivers, "
+                  f"{row['triangles']} triangles)  mismatches {row['mismatches']}", flush=True)
+
+        for name in args.scenes:
+            scene = ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")
+            light = scene.lights[SCENES[name]]
+            for size in args.sizes:
+                for m in args.samples:
+                    bench_config(name, scene, light, size, m, args, emit)
+            bench_memory(name, scene, light, args, emit)
+    print()
+    print(_table(rows))
+    print(f"appended to {out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
