@@ -334,6 +334,11 @@ def test_shadows_dispatch_spot_lights_empty_inputs(rng):
     assert out.visibility.shape == (0,) and out.blocked_bits.shape == (0, 1)
     none = hpc(iter([]), rec, LIGHTS["rect"], samples=8)
     assert np.all(none.visibility == 1.0) and not none.blocked_bits.any()
+    # opacity 0 (casts nothing) and 1 (opaque) only: binary visibility, as raycast has it
+    binary = ws.Scene.from_arrays(scene.points, scene.indices,
+                                  opacity=rng.choice([0.0, 1.0], scene.num_triangles).astype(np.float32))
+    res, _ = check(binary, rec, LIGHTS["rect"], samples=16)
+    assert res.counters["hpc/triangles"] == len(binary.caster_ids()) < scene.num_triangles
 
 
 def test_cli_render_method_hpc_writes_exr(tiny_stage, tmp_path):

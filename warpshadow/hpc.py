@@ -91,12 +91,18 @@ __all__ = ["HpcConfig", "hpc"]
 #: Margin of every cull and whole-node decision, as a fraction of the extent of the receivers and
 #: the light (and of their coordinates' size); the float64 volumes round at about 1e-15 of it.
 MARGIN_REL = 1e-8
+#: A leaf with at most this many receivers left inside a group's volume tests them directly
+#: for each sample, without the sample's own volume.
+DIRECT_RECEIVERS = 4
+#: Light samples closer than this fraction of the extent to a triangle's plane get no volumes
+#: (the planes through them and an edge would round at the margin's scale): the receivers decide.
+NEAR_REL = 1e-6
 #: Triangles whose normal is shorter than this fraction of the product of their two longest
 #: edges get no edge planes (their direction would round): they cull by nothing and are decided
 #: by the predicate alone.
 SLIVER_REL = 1e-9
-#: Words of per-receiver bits each work unit's stretch of the pool starts with (at least), before
-#: it grows by doubling.
+#: Words of per-receiver bits each work unit's stretch of the pool starts with at least (else a
+#: quarter of its receivers' dense words), before it grows 4x at a time.
 POOL_START_WORDS = 256
 _STACK = 64
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
@@ -186,6 +192,7 @@ class LightSet:
     groups: int
     count: int
     low: wp.float64  # HpcConfig.low_fraction
+    near: wp.float64  # samples closer than this to a triangle's plane get no volume (NEAR_REL)
     origin: wp.vec3d  # the light's frame: its centre, and rows e1, e2, n (n off the light's plane)
     frame: wp.mat33d
     rects: wp.array[wp.vec4d]  # per group, then the whole light: umin, umax, vmin, vmax in the frame
@@ -433,20 +440,40 @@ def _leaf_and(u: int, leaf: int, g: int, tree: Tree, store: Store) -> wp.uint32:
 
 
 @wp.func
+def _hsv_edge(p0: wp.vec3d, p1: wp.vec3d, w: wp.vec3d, l: wp.vec3d) -> wp.vec4d:
+    """The plane through edge ``p0 p1`` and the point ``l``, unit normal, positive towards ``w``."""
+    n = wp.normalize(wp.cross(p1 - p0, l - p0))
+    if wp.dot(n, w - p0) < wp.float64(0.0):
+        n = -n
+    return _plane(n, p0)
+
+
+@wp.func
 def sample_volume(u: int, serial: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tris: Tris, light: LightSet,
                   store: Store, j: int, m: wp.float64) -> Volume:
-    """Sample ``j``'s hard shadow volume; ``kind`` 0 (culls nothing) within ``m`` of the plane."""
+    """Sample ``j``'s hard shadow volume (its umbra planes are its penumbra planes); ``kind`` 0
+    (culls nothing) within ``light.near`` of the triangle's plane, where its edge planes would be
+    ill-conditioned."""
     if store.sstamp[u, j] == serial:
         return store.svol[u, j]
     vol = Volume()
     vol.kind = 0
     if tris.status[t] == 1:
         nh = tris.nhat[t]
-        s = wp.dot(nh, light.points64[j] - a)
-        if s > m:
-            vol = build_side(a, b, c, nh, light.points64, j, 1, wp.float64(1.0), m)
-        elif s < -m:
-            vol = build_side(a, b, c, nh, light.points64, j, 1, wp.float64(-1.0), m)
+        l = light.points64[j]
+        s = wp.dot(nh, l - a)
+        if wp.abs(s) > light.near:
+            nl = nh
+            if s < wp.float64(0.0):
+                nl = -nh
+            vol.t = _plane(nl, a)
+            vol.p0 = _hsv_edge(a, b, c, l)
+            vol.p1 = _hsv_edge(b, c, a, l)
+            vol.p2 = _hsv_edge(a, c, b, l)
+            vol.u0 = vol.p0
+            vol.u1 = vol.p1
+            vol.u2 = vol.p2
+            vol.kind = 1
     store.svol[u, j] = vol
     store.sstamp[u, j] = serial
     return vol
@@ -473,14 +500,14 @@ def group_sides(u: int, serial: int, g: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec
             v = wp.dot(nh, light.points64[32 * g + s] - a)
             top_pos = wp.max(top_pos, v)
             top_neg = wp.max(top_neg, -v)
-        level_pos = wp.max(m, top_pos * light.low)
-        level_neg = wp.max(m, top_neg * light.low)
+        level_pos = wp.max(light.near, top_pos * light.low)
+        level_neg = wp.max(light.near, top_neg * light.low)
         for s in range(count):
             bit = wp.uint32(1) << wp.uint32(s)
             v = wp.dot(nh, light.points64[32 * g + s] - a)
-            if v >= level_pos and v > m:
+            if v >= level_pos and v > light.near:
                 out[0] = out[0] | bit
-            elif -v >= level_neg and -v > m:
+            elif -v >= level_neg and -v > light.near:
                 out[1] = out[1] | bit
             else:
                 out[2] = out[2] | bit
@@ -556,12 +583,21 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
     counts[1] += wp.int64(span[1] - span[0])
     if lo[0] > hi[0]:
         return counts
+    size = span[1] - span[0]
+    left = wp.max(0, size - 64)
+    if size > 0:
+        keep = cand & (~wp.uint64(0) >> wp.uint64(64 - wp.min(size, 64)))
+        left += _popcount(wp.uint32(keep & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(keep >> wp.uint64(32)))
+    direct = left <= DIRECT_RECEIVERS  # a sample's volume costs about as much as that many predicates
     count = wp.min(32, light.count - 32 * g)
     for s in range(count):
         bit = wp.uint32(1) << wp.uint32(s)
         if (todo & bit) == wp.uint32(0):
             continue
         j = 32 * g + s
+        if direct:
+            counts = test_receivers(u, leaf, g, j, cand, tree, light, tris, t, store, counts)
+            continue
         sv = sample_volume(u, serial, a, b, c, t, tris, light, store, j, m)
         decision = _PARTIAL
         if sv.kind == 1:
@@ -652,10 +688,7 @@ def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0
         r = classify(vol, lo, hi, planes[top], m, umbra)
         if r[0] == _OUT:
             continue
-        if node != node0 and r[0] != _IN:
-            counts[1] += wp.int64(1)
-            if proj_out(lo, hi, t, tris, light, light.rects[g], m):
-                continue
+
         if r[0] == _IN:
             counts = _set_mask(store, node, g, target, counts)
             continue
@@ -844,34 +877,31 @@ def setup_kernel(base: int, verts: wp.array[wp.vec3], light: LightSet, m: wp.flo
     flags = int(0)
     for j in range(light.count):
         v = wp.dot(nh, light.points64[j] - a)
-        if v > m:
+        if v > light.near:
             flags = flags | _HAS_POS
-        elif v < -m:
+        elif v < -light.near:
             flags = flags | _HAS_NEG
         else:
             flags = flags | _HAS_NEAR
     sides[t] = flags
     first = 8 * light.groups
     if (flags & _HAS_POS) != 0:
-        pos[t] = build_side(a, b, c, nh, light.corners, first, 8, wp.float64(1.0), m)
+        pos[t] = build_side(a, b, c, nh, light.corners, first, 8, wp.float64(1.0), light.near)
     if (flags & _HAS_NEG) != 0:
-        neg[t] = build_side(a, b, c, nh, light.corners, first, 8, wp.float64(-1.0), m)
+        neg[t] = build_side(a, b, c, nh, light.corners, first, 8, wp.float64(-1.0), light.near)
 
 
 @wp.kernel(enable_backward=False)
 def resolve_kernel(base: int, tree: Tree, light: LightSet, store: Store, leaf_of: wp.array[wp.int32],
                    ids: wp.array[wp.int32], bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32]):
-    """Per receiver: its masks up the tree, OR its own block; the dense words and the visible fraction."""
+    """Per receiver: its leaf's mask (holding its path's, see ``_Storage.push_down``) OR its own block;
+    the dense words and the visible fraction."""
     i = base + wp.tid()
     leaf = leaf_of[i]
     first = tree.span[leaf][0]
     blocked = int(0)
     for g in range(light.groups):
-        word = wp.uint32(0)
-        k = leaf
-        while k >= 0:
-            word = word | store.mask[k, g]
-            k = tree.parent[k]
+        word = store.mask[leaf, g]  # pushed down: the leaf's path's masks
         slot = store.slot[leaf, g]
         if slot >= 0:
             word = word | store.pool[store.offset[tree.owner[leaf]] + slot + i - first]
@@ -922,6 +952,7 @@ def _light_set(light: Light, samples: int, seed: int, low: float, toward: np.nda
     ls.corners = wp.array(np.concatenate(corners), dtype=wp.vec3d, device=device)
     ls.groups, ls.count = groups, m
     ls.low = wp.float64(low)
+    ls.near = wp.float64(0.0)  # set with the margin, once the extent is known
     ls.origin = wp.vec3d(*center)
     ls.frame = wp.mat33d(*frame.ravel())
     ls.rects = wp.array(np.asarray(rects), dtype=wp.vec4d, device=device)
@@ -931,12 +962,15 @@ def _light_set(light: Light, samples: int, seed: int, low: float, toward: np.nda
 
 def _morton3(q: np.ndarray) -> np.ndarray:
     """30-bit Morton codes of ``(N, 3)`` integer cells in ``[0, 1024)``."""
-    x = q.astype(np.uint64)
-    out = np.zeros(len(q), np.uint64)
-    for bit in range(10):
-        for axis in range(3):
-            out |= ((x[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + 2 - axis)
-    return out
+
+    def spread(v):  # 10 bits to every third of 30
+        v = v.astype(np.uint64) & np.uint64(0x3FF)
+        v = (v | (v << np.uint64(16))) & np.uint64(0x30000FF)
+        v = (v | (v << np.uint64(8))) & np.uint64(0x300F00F)
+        v = (v | (v << np.uint64(4))) & np.uint64(0x30C30C3)
+        return (v | (v << np.uint64(2))) & np.uint64(0x9249249)
+
+    return (spread(q[:, 0]) << np.uint64(2)) | (spread(q[:, 1]) << np.uint64(1)) | spread(q[:, 2])
 
 
 class _Receivers:
@@ -969,9 +1003,7 @@ class _Receivers:
             k = inner[depth[inner] == level]
             lower[k] = np.minimum(lower[left[k]], lower[right[k]])
             upper[k] = np.maximum(upper[left[k]], upper[right[k]])
-        leaf_of = np.empty(n, np.int32)
-        leaf_of[np.concatenate([np.arange(begin[k], end[k]) for k in leaves]) if len(leaves) else []] = \
-            np.repeat(leaves, end[leaves] - begin[leaves])
+        leaf_of = np.repeat(leaves[srt], (end - begin)[leaves[srt]]).astype(np.int32)  # leaves tile [0, n) in order
         owner = np.full(n_nodes, -1, np.int64)
         owner[units[:, 0]] = np.arange(len(units))
         for level in range(1, int(depth.max(initial=0)) + 1):
@@ -983,6 +1015,7 @@ class _Receivers:
         np.minimum.at(first, owner[mine], np.flatnonzero(mine))
         np.maximum.at(last, owner[mine], np.flatnonzero(mine) + 1)
         self.n_nodes, self.n_units = n_nodes, len(units)
+        self.depth, self.parent = depth, nodes["parent"]
         self.unit_receivers = end[units[:, 0]] - begin[units[:, 0]]
         arr = lambda a, dt: wp.array(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
         tree = Tree()
@@ -1014,7 +1047,7 @@ class _Storage:
         self.store.svol = wp.empty((u, samples), dtype=Volume, device=device)
         self.store.mask = wp.zeros((rec.n_nodes, groups), dtype=wp.uint32, device=device)
         self.store.slot = wp.full((rec.n_nodes, groups), -1, dtype=wp.int32, device=device)
-        self.capacity = np.maximum(POOL_START_WORDS, rec.unit_receivers * groups // 16).astype(np.int64)
+        self.capacity = np.maximum(POOL_START_WORDS, rec.unit_receivers * groups // 4).astype(np.int64)
         self.store.cursor = wp.zeros(rec.n_units, dtype=wp.int32, device=device)
         self.store.overflow = wp.zeros(rec.n_units, dtype=wp.int32, device=device)
         self.grows = 0
@@ -1035,15 +1068,23 @@ class _Storage:
         self.store.capacity = wp.array(self.capacity.astype(np.int32), dtype=wp.int32, device=self.device)
 
     def grow(self) -> np.ndarray:
-        """Units whose stretch ran out, after doubling their stretches; empty when none did."""
+        """Units whose stretch ran out, after growing their stretches 4x; empty when none did."""
         flags = self.store.overflow.numpy()
         full = np.flatnonzero(flags)
         if len(full):
-            self.capacity[full] *= 2
+            self.capacity[full] *= 4
             self._place(self.store.pool.numpy())
             self.store.overflow.zero_()
             self.grows += 1
         return full.astype(np.int32)
+
+    def push_down(self, rec: _Receivers):
+        """Every node's mask ORed into its descendants', so that a leaf's mask holds its path's."""
+        mask = self.store.mask.numpy()
+        for level in range(1, int(rec.depth.max(initial=0)) + 1):
+            k = np.flatnonzero(rec.depth == level)
+            mask[k] |= mask[rec.parent[k]]
+        self.store.mask = wp.array(mask, dtype=wp.uint32, device=self.device)
 
     def nbytes(self) -> int:
         """Bytes of visibility bits: node masks, block slots and the pool."""
@@ -1096,7 +1137,7 @@ def hpc(
     triangle into the receivers.
 
     Args:
-        casters: a :class:`Scene` (opaque), or the triangles streamed: an iterable of ``(k, 3, 3)``
+        casters: a :class:`Scene` (opacity 0 or 1 only), or the triangles streamed: an iterable of ``(k, 3, 3)``
             vertex arrays (or one such array), read once, chunk by chunk; memory does not grow with
             their number.
         receivers: ``N`` receiver points, all gathered first (the tree is built over them).
@@ -1119,8 +1160,10 @@ def hpc(
     if not isinstance(light, Light):
         raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
     if isinstance(casters, Scene) and casters.opacity is not None:
-        raise ValueError("hpc gives binary visibility only; this scene has semi-transparent casters "
-                         "(use method='raycast' or 'afsm')")
+        partial = (casters.opacity > 0.0) & (casters.opacity < 1.0)
+        if partial.any():
+            raise ValueError(f"hpc gives binary visibility only; {int(partial.sum())} casters of this scene are "
+                             "semi-transparent (use method='raycast' or 'afsm')")
     config = config or HpcConfig()
     if not isinstance(config, HpcConfig):
         raise TypeError(f"config must be an HpcConfig, got {type(config).__name__}")
@@ -1157,6 +1200,7 @@ def hpc(
     if isinstance(casters, Scene):
         extent = max(extent, casters.scale)
     margin = MARGIN_REL * (extent + size) if extent + size > 0 else 1e-30
+    lset.near = wp.float64(margin * NEAR_REL / MARGIN_REL)
     rec = _Receivers(pos, config, threads, device)
     storage = _Storage(rec, groups, m, device)
     timings["build"] = time.perf_counter() - t0
@@ -1190,6 +1234,7 @@ def hpc(
         units = all_units
         while True:
             parallel.launch_chunked(cast_kernel, units.shape[0], device=device, threads=threads, min_chunk=1,
+                                    chunks_per_thread=units.shape[0],  # one unit per launch: units' work is uneven
                                     inputs=[units, rec.tree, lset, tris, storage.store, wp.float64(margin),
                                             int(config.umbra), int(config.split_size), done + 1],
                                     outputs=[unit_counters])
@@ -1204,6 +1249,7 @@ def hpc(
     counters["hpc/triangles"] = done
 
     t0 = time.perf_counter()
+    storage.push_down(rec)
     parallel.launch_chunked(resolve_kernel, n, device=device, threads=threads, min_chunk=4096,
                             inputs=[rec.tree, lset, storage.store, rec.leaf_of, rec.ids], outputs=[bits, visibility])
     timings["resolve"] = time.perf_counter() - t0

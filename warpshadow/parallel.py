@@ -58,6 +58,7 @@ def launch_chunked(
     device: str = "cpu",
     threads: int | None = None,
     min_chunk: int = 256,
+    chunks_per_thread: int = 4,
     progress: Callable[[int, int], None] | None = None,
 ) -> None:
     """Launch ``kernel`` over ``n`` elements as chunks ``(base, base + size)``.
@@ -70,6 +71,7 @@ def launch_chunked(
         device: Warp device; off the CPU the whole range is one launch.
         threads: worker threads, default all cores; 1 runs the chunks on the calling thread.
         min_chunk: smallest chunk worth a launch.
+        chunks_per_thread: chunks to cut per thread (more balance uneven work, each costs a launch).
         progress: called as ``progress(done, n)`` on the calling thread after each chunk.
     """
     outputs = outputs or []
@@ -82,7 +84,7 @@ def launch_chunked(
             progress(n, n)
         return
     wp.load_module(kernel.module, device=device)
-    ranges = chunk_ranges(n, threads, min_chunk=min_chunk)
+    ranges = chunk_ranges(n, threads, min_chunk=min_chunk, chunks_per_thread=chunks_per_thread)
 
     def run(lo_hi):
         lo, hi = lo_hi
