@@ -97,9 +97,9 @@ DIRECT_RECEIVERS = 4
 #: Light samples closer than this fraction of the extent to a triangle's plane get no volumes
 #: (the planes through them and an edge would round at the margin's scale): the receivers decide.
 NEAR_REL = 1e-6
-#: Triangles whose normal is shorter than this fraction of the product of their two longest
-#: edges get no edge planes (their direction would round): they cull by nothing and are decided
-#: by the predicate alone.
+#: Triangles whose normal (twice their area) is at most this fraction of their longest edge
+#: squared get no volumes (their planes' directions would round): only the projection test culls
+#: them, and the predicate decides.
 SLIVER_REL = 1e-9
 #: Words of per-receiver bits each work unit's stretch of the pool starts with at least (else a
 #: quarter of its receivers' dense words), before it grows 4x at a time.
