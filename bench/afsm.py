@@ -25,12 +25,9 @@ Run:  python bench/afsm.py [--sizes 256 512 1024 --repeats 5 --scenes tree city 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
-import platform
 import sys
-import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
@@ -45,7 +42,7 @@ import warpshadow as ws  # noqa: E402
 from warpshadow.afsm import afsm  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
 
-from common import commit, embree_tracer, median_time  # noqa: E402
+from common import embree_available, embree_tracer, emitter, median_time, provenance  # noqa: E402
 
 SCENES = ("tree", "city")
 THREADS = (1, 2)
@@ -199,28 +196,16 @@ def main(argv=None):
     parser.add_argument("--no-embree", dest="embree", action="store_false", help="skip Embree")
     parser.add_argument("--out", default=str(ROOT / "bench" / "out" / "afsm.jsonl"))
     args = parser.parse_args(argv)
-    if args.embree:
-        try:
-            import embreex  # noqa: F401
-        except ImportError:
-            print("embreex is not installed (pip install -e '.[bench]'); skipping Embree", file=sys.stderr)
-            args.embree = False
+    args.embree = args.embree and embree_available()
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    common = {"bench": "afsm", "machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-              "warp": wp.__version__, "commit": commit(), "repeats": args.repeats,
-              "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    common = provenance("afsm", args.repeats)
     rows = []
     with out.open("a") as f:
-        def emit(row):
-            row = {**common, **row}
-            rows.append(row)
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            print(f"{row['kind']:9s} {row['scene']:6s} {row['light']:24s} {row['size']:5d} x{row['copies']} "
-                  f"{row['engine']:8s} {row['threads']} thr {row['seconds'] * 1e3:9.1f} ms  "
-                  f"({row['receivers']} receivers, {row['triangles']} triangles)  mismatches {row['mismatches']}",
-                  flush=True)
+        emit = emitter(f, common, rows, lambda r: (
+            f"{r['kind']:9s} {r['scene']:6s} {r['light']:24s} {r['size']:5d} x{r['copies']} {r['engine']:8s} "
+            f"{r['threads']} thr {r['seconds'] * 1e3:9.1f} ms  ({r['receivers']} receivers, {r['triangles']} "
+            f"triangles)  mismatches {r['mismatches']}"))
 
         for name in args.scenes:
             scene = ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")

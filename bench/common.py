@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import concurrent.futures
+import os
 import pathlib
+import platform
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -57,3 +60,37 @@ def commit():
                               text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return None
+
+
+def embree_available() -> bool:
+    """Whether embreex imports; says how to get it when it does not."""
+    try:
+        import embreex  # noqa: F401
+    except ImportError:
+        print("embreex is not installed (pip install -e '.[bench]'); skipping Embree", file=sys.stderr)
+        return False
+    return True
+
+
+def provenance(bench: str, repeats: int) -> dict:
+    """The fields every JSON line of a benchmark carries: what ran, where, on which commit."""
+    import warp as wp
+
+    return {"bench": bench, "machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+            "warp": wp.__version__, "commit": commit(), "repeats": repeats,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+
+
+def emitter(f, common: dict, rows: list, line):
+    """``emit(row)``: the row with ``common`` fields appended to ``rows`` and to the open JSON-lines
+    file ``f``, and ``line(row)`` printed."""
+    import json
+
+    def emit(row):
+        row = {**common, **row}
+        rows.append(row)
+        f.write(json.dumps(row) + "\n")
+        f.flush()
+        print(line(row), flush=True)
+
+    return emit

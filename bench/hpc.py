@@ -24,10 +24,8 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import json
 import os
 import pathlib
-import platform
 import sys
 import time
 import tracemalloc
@@ -46,7 +44,7 @@ from warpshadow.hpc import hpc  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
 from warpshadow.results import unpack_bits  # noqa: E402
 
-from common import commit, median_time  # noqa: E402
+from common import embree_available, emitter, median_time, provenance  # noqa: E402
 
 SCENES = {"cornell": "/World/CeilingLight", "city": "/World/SkyDisk"}
 THREADS = (1, 2)
@@ -196,27 +194,16 @@ def main(argv=None):
     parser.add_argument("--no-embree", dest="embree", action="store_false")
     parser.add_argument("--out", default=str(ROOT / "bench" / "out" / "hpc.jsonl"))
     args = parser.parse_args(argv)
-    if args.embree:
-        try:
-            import embreex  # noqa: F401
-        except ImportError:
-            print("embreex is not installed (pip install -e '.[bench]'); skipping Embree", file=sys.stderr)
-            args.embree = False
+    args.embree = args.embree and embree_available()
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    common = {"bench": "hpc", "machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-              "warp": wp.__version__, "commit": commit(), "repeats": args.repeats,
-              "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    common = provenance("hpc", args.repeats)
     rows = []
     with out.open("a") as f:
-        def emit(row):
-            row = {**common, **row}
-            rows.append(row)
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            print(f"{row['kind']:8s} {row['scene']:8s} {row['size']:4d} M={row['samples']:<5d} {row['engine']:8s} "
-                  f"{row['threads']} thr {row['seconds']:8.3f} s  ({row['receivers']} receivers, "
-                  f"{row['triangles']} triangles)  mismatches {row['mismatches']}", flush=True)
+        emit = emitter(f, common, rows, lambda r: (
+            f"{r['kind']:8s} {r['scene']:8s} {r['size']:4d} M={r['samples']:<5d} {r['engine']:8s} {r['threads']} thr "
+            f"{r['seconds']:8.3f} s  ({r['receivers']} receivers, {r['triangles']} triangles)  "
+            f"mismatches {r['mismatches']}"))
 
         for name in args.scenes:
             scene = ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")

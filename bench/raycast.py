@@ -18,9 +18,7 @@ import argparse
 import json
 import os
 import pathlib
-import platform
 import sys
-import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
@@ -34,7 +32,7 @@ wp.config.quiet = True
 import warpshadow as ws  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
 
-from common import commit, embree_tracer, median_time  # noqa: E402
+from common import embree_tracer, median_time, provenance  # noqa: E402
 
 SCENES = ("cornell", "tree", "city")
 SOFT_SAMPLES = 64
@@ -99,9 +97,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    common = {"bench": "raycast", "machine": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-              "warp": wp.__version__, "commit": commit(), "width": args.width, "height": args.height,
-              "repeats": args.repeats, "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    common = {**provenance("raycast", args.repeats), "width": args.width, "height": args.height}
     with out.open("a") as f:
         def emit(row):
             row = {**common, **row}

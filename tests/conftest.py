@@ -25,6 +25,22 @@ def repo_root():
     return ROOT
 
 
+@pytest.fixture(scope="session")
+def sample_scene():
+    """``load(name)``: a stage of ``usd_scenes/`` as a Scene, loaded once per session."""
+    pytest.importorskip("pxr")
+    import warpshadow as ws
+
+    cache = {}
+
+    def load(name):
+        if name not in cache:
+            cache[name] = ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")
+        return cache[name]
+
+    return load
+
+
 @pytest.fixture
 def tiny_stage(tmp_path):
     """A USD stage in ``tmp_path``: a 4x4 ground, a 1x1 blocker 1 above it, a point lamp at 3 and a

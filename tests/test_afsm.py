@@ -137,16 +137,6 @@ def test_camera_receivers_over_a_ground_equal_oracle(rng, light_name):
 
 # --- the sample USD scenes from their cameras ------------------------------------------------------
 
-_USD = {}
-
-
-def _usd(repo_root, name):
-    pytest.importorskip("pxr")
-    if name not in _USD:
-        _USD[name] = ws.load_usd(repo_root / "usd_scenes" / f"{name}.usda")
-    return _USD[name]
-
-
 def _usd_light(scene, name, which):
     if name == "cornell":  # a point light just below the rect light's centre
         c = np.asarray(scene.lights["/World/CeilingLight"].center)
@@ -158,8 +148,8 @@ def _usd_light(scene, name, which):
 
 @pytest.mark.parametrize("name, which", [("cornell", None), ("city", None), ("tree", "/World/Sun"),
                                          ("tree", "/World/Lamp")])
-def test_usd_scenes_from_their_cameras_equal_raycast(repo_root, name, which):
-    scene = _usd(repo_root, name)
+def test_usd_scenes_from_their_cameras_equal_raycast(sample_scene, name, which):
+    scene = sample_scene(name)
     light = _usd_light(scene, name, which)
     rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 96, 72)
     res, _ = check(scene, rec, light, oracle=False)
@@ -642,24 +632,3 @@ def test_shadows_dispatch_empty_receivers_and_no_casters(rng):
     assert afsm(scene, empty, light).visibility.shape == (0,)
     nothing = ws.Scene.from_arrays(pts, idx, opacity=np.zeros(len(idx), np.float32))  # nothing casts
     assert np.all(afsm(nothing, rec, light).visibility == 1.0)
-
-
-def test_cli_render_method_afsm_writes_exr(tiny_stage, tmp_path):
-    pytest.importorskip("OpenEXR")
-    from warpshadow import cli
-    from warpshadow.io.exr import read_exr
-
-    images = {}
-    for method in ("afsm", "raycast"):
-        out = tmp_path / method
-        argv = ["render", str(tiny_stage), "--method", method, "--width", "24", "--height", "16", "--out", str(out),
-                "--name", "v"]
-        assert cli.main(argv) == 0
-        channels, attrs = read_exr(out / "v.exr")
-        images[method] = channels["visibility"]
-        assert attrs["warpshadow:method"] == method
-    vis = images["afsm"]
-    assert vis.shape == (16, 24)
-    assert np.array_equal(np.isnan(vis), np.isnan(images["raycast"]))
-    assert np.array_equal(vis[~np.isnan(vis)], images["raycast"][~np.isnan(vis)])
-    assert np.count_nonzero(vis == 0.0) > 0  # the blocker's shadow is on the ground

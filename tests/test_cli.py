@@ -74,3 +74,24 @@ def test_unknown_method_is_refused_by_the_parser(tiny_stage, tmp_path):
     proc = subprocess.run([sys.executable, "-m", "warpshadow.cli", "render", str(tiny_stage), "--method", "ssv",
                            "--out", str(tmp_path)], capture_output=True, text=True)
     assert proc.returncode == 2 and "invalid choice" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("method", ["afsm", "hpc"])
+def test_render_with_an_exact_method_equals_raycast(tiny_stage, tmp_path, method):
+    pytest.importorskip("OpenEXR")
+    from warpshadow.io.exr import read_exr
+
+    images = {}
+    for name in (method, "raycast"):
+        out = tmp_path / name
+        argv = ["render", str(tiny_stage), "--method", name, "--width", "24", "--height", "16", "--out", str(out),
+                "--name", "v"]
+        assert cli.main(argv) == 0
+        channels, attrs = read_exr(out / "v.exr")
+        images[name] = channels["visibility"]
+        assert attrs["warpshadow:method"] == name
+    vis, ref = images[method], images["raycast"]
+    assert vis.shape == (16, 24)
+    assert np.array_equal(np.isnan(vis), np.isnan(ref))
+    assert np.array_equal(vis[~np.isnan(vis)], ref[~np.isnan(vis)])
+    assert np.count_nonzero(vis == 0.0) > 0  # the blocker's shadow is on the ground

@@ -121,21 +121,11 @@ def test_closed_meshes_with_lights_close_and_far(rng, where):
     assert inside.any() and np.all(res.visibility[inside] == 0.0)
 
 
-_USD = {}
-
-
-def _usd(repo_root, name):
-    pytest.importorskip("pxr")
-    if name not in _USD:
-        _USD[name] = ws.load_usd(repo_root / "usd_scenes" / f"{name}.usda")
-    return _USD[name]
-
-
 @pytest.mark.parametrize("name, light_path, m", [("cornell", "/World/CeilingLight", 64),
                                                   ("cornell", "/World/CeilingLight", 256),
                                                   ("city", "/World/SkyDisk", 33)])
-def test_usd_scenes_with_their_area_lights_equal_raycast(repo_root, name, light_path, m):
-    scene = _usd(repo_root, name)
+def test_usd_scenes_with_their_area_lights_equal_raycast(sample_scene, name, light_path, m):
+    scene = sample_scene(name)
     light = scene.lights[light_path]
     rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 64, 48)
     res, _ = check(scene, rec, light, samples=m, oracle=False)
@@ -339,23 +329,3 @@ def test_shadows_dispatch_spot_lights_empty_inputs(rng):
                                   opacity=rng.choice([0.0, 1.0], scene.num_triangles).astype(np.float32))
     res, _ = check(binary, rec, LIGHTS["rect"], samples=16)
     assert res.counters["hpc/triangles"] == len(binary.caster_ids()) < scene.num_triangles
-
-
-def test_cli_render_method_hpc_writes_exr(tiny_stage, tmp_path):
-    pytest.importorskip("OpenEXR")
-    from warpshadow import cli
-    from warpshadow.io.exr import read_exr
-
-    images = {}
-    for method in ("hpc", "raycast"):
-        out = tmp_path / method
-        argv = ["render", str(tiny_stage), "--method", method, "--width", "24", "--height", "16", "--out", str(out),
-                "--name", "v"]
-        assert cli.main(argv) == 0
-        channels, attrs = read_exr(out / "v.exr")
-        images[method] = channels["visibility"]
-        assert attrs["warpshadow:method"] == method
-    vis = images["hpc"]
-    assert np.array_equal(np.isnan(vis), np.isnan(images["raycast"]))
-    assert np.array_equal(vis[~np.isnan(vis)], images["raycast"][~np.isnan(vis)])
-    assert np.count_nonzero(vis == 0.0) > 0
