@@ -111,6 +111,7 @@ _Counts = wp.types.vector(length=8, dtype=wp.int64)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
              "triangles culled at unit roots", "triangle-unit pairs", "straddling groups")
 _FAR = 1.0e300
+_HAS_POS, _HAS_NEG, _HAS_NEAR = 1, 2, 4  # which sides of a triangle's plane hold samples
 
 
 @dataclasses.dataclass(frozen=True)
@@ -560,6 +561,27 @@ def _point_out(pl: wp.vec4d, p: wp.vec3d, m: wp.float64) -> bool:
 
 
 @wp.func
+def _point_in(vol: Volume, p: wp.vec3d, m: wp.float64) -> bool:
+    """Whether ``p`` may lie in ``vol``: beyond its triangle's plane and inside its penumbra planes,
+    up to the margin."""
+    return not (-vol.t[0] * p[0] - vol.t[1] * p[1] - vol.t[2] * p[2] - vol.t[3] < -m or _point_out(vol.p0, p, m)
+                or _point_out(vol.p1, p, m) or _point_out(vol.p2, p, m))
+
+
+@wp.func
+def _any_inside(node: int, tree: Tree, vp: Volume, vn: Volume, sides: int, m: wp.float64) -> bool:
+    """Whether a receiver of ``node`` may lie in the volume of either side's samples."""
+    span = tree.span[node]
+    for i in range(span[0], span[1]):
+        p = to_f64(tree.positions[i])
+        if (sides & _HAS_POS) != 0 and _point_in(vp, p, m):
+            return True
+        if (sides & _HAS_NEG) != 0 and _point_in(vn, p, m):
+            return True
+    return False
+
+
+@wp.func
 def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volume, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d,
               t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
               counts: _Counts) -> _Counts:
@@ -574,8 +596,7 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
         p = to_f64(tree.positions[i])
         k = i - span[0]
         if k < 64:
-            if (-vol.t[0] * p[0] - vol.t[1] * p[1] - vol.t[2] * p[2] - vol.t[3] < -m or _point_out(vol.p0, p, m)
-                    or _point_out(vol.p1, p, m) or _point_out(vol.p2, p, m)):
+            if not _point_in(vol, p, m):
                 cand = cand & ~(wp.uint64(1) << wp.uint64(k))
                 continue
         lo = wp.min(lo, p)
@@ -749,8 +770,6 @@ def _path_known(node: int, root: int, g: int, tree: Tree, store: Store) -> wp.ui
     return known
 
 
-_HAS_POS, _HAS_NEG, _HAS_NEAR = 1, 2, 4
-
 
 @wp.func
 def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64,
@@ -807,6 +826,9 @@ def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: Lig
                 stack[top + 1] = kids[1]
                 planes[top + 1] = inside
                 top += 2
+                continue
+            counts[1] += wp.int64(span[1] - span[0])
+            if not _any_inside(node, tree, vp, vn, sides, m):  # no receiver in the whole light's volumes
                 continue
         for g in range(light.groups):
             known = _path_known(node, root, g, tree, store)
