@@ -29,9 +29,9 @@ A node box is OUT when it lies on the points' side of ``t`` or outside one penum
 those samples blocked for every receiver in it) when it lies beyond ``t`` and inside the three
 umbra planes, every decision with a margin (``MARGIN_REL`` of the extent) far above the rounding
 of the predicate. A group whose samples lie on both sides of ``t`` (a triangle whose plane
-crosses the light) is cast as two sets, one per side; samples within the margin of the plane (or
-closer than ``HpcConfig.low_fraction`` of their side's farthest) go down one by one with their
-own hard shadow volumes, or receiver by receiver where even that cannot cull.
+crosses the light) is cast as two sets, one per side; samples within ``NEAR_REL`` of the extent
+from the plane (or closer than ``HpcConfig.low_fraction`` of their side's farthest) go down one
+by one with their own hard shadow volumes, or receiver by receiver where even that cannot cull.
 
 A second OUT test holds for any sample set, whatever side of ``t`` it is on: for a box wholly
 farther from the light's plane than the triangle, project the triangle's vertices from the box's
@@ -40,10 +40,11 @@ from the box to a sample meets the triangle (:func:`proj_out`). It is what culls
 plane passes through the light (a wall under a sky light), whose penumbra planes are loose.
 
 Traversal per (unit, triangle): the whole light's volumes descend the receiver tree until nodes
-hold ``HpcConfig.split_size`` receivers or fewer, then each group's volumes descend from there; at
-a leaf the receivers outside the group's volume are dropped, each sample's hard shadow volume is
-tested against the box of the rest, and where it is partial the predicate of ``geom.py`` decides
-the receivers one by one. The paper's optimisations: per-node blocked masks (one word per group)
+hold ``HpcConfig.split_size`` receivers or fewer; a node whose receivers all lie outside them is
+dropped, the others take each group's volumes from there; at a leaf the receivers outside the
+group's volume are dropped, each sample's hard shadow volume is tested against the box of the
+rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the
+predicate of ``geom.py`` decides the receivers one by one. The paper's optimisations: per-node blocked masks (one word per group)
 end the descent where the path to a node already blocks every sample it carries
 (``hpc/early terminations``); a node passes down which planes it is already inside; group and
 sample volumes are built only when a traversal first needs them, once per unit and triangle;
