@@ -45,12 +45,29 @@ def _hpc(scene, receivers, light, *, samples, seed, config, threads, progress):
                progress=progress)
 
 
-_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm, "hpc": _hpc}
+def _embree(scene, receivers, light, *, samples, seed, config, threads, progress):
+    from .baselines.embree import embree
+
+    if config is not None:
+        raise ValueError("method 'embree' takes no config")
+    return embree(scene, receivers, light, samples=samples, seed=seed, threads=threads, progress=progress)
+
+
+_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm, "hpc": _hpc,
+                                                    "embree": _embree}
+def _embree_available() -> bool:
+    from .baselines.embree import available
+
+    return available()
+
+
+#: Methods that need an optional package, and the check that it is installed.
+_OPTIONAL = {"embree": _embree_available}
 
 
 def available_methods() -> list[str]:
-    """Methods that work in this version, ``auto`` last."""
-    return [*_METHODS, "auto"]
+    """Methods that work in this version (and whose optional packages are installed), ``auto`` last."""
+    return [name for name in _METHODS if name not in _OPTIONAL or _OPTIONAL[name]()] + ["auto"]
 
 
 def _auto(scene: Scene, light: Light) -> str:
@@ -93,6 +110,8 @@ def shadows(
     if name not in _METHODS:
         state = "is not implemented yet" if name in PLANNED_METHODS else "is unknown"
         raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
+    if name in _OPTIONAL and not _OPTIONAL[name]():
+        raise ImportError(f"method {name!r} needs embreex: pip install 'warpshadow[bench]'")
     return _METHODS[name](
         scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
     )

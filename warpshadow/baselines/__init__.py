@@ -1,0 +1,1 @@
+"""Contrast baselines: what users have today (Embree shadow rays; pyrender shadow maps to come)."""
