@@ -171,12 +171,14 @@ def _init_warp_quietly() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .baselines.pyrender_sm import GLContextError
+
     _init_warp_quietly()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (SceneError, UsageError, ValueError, FileNotFoundError, ImportError) as exc:
+    except (SceneError, UsageError, ValueError, FileNotFoundError, ImportError, GLContextError) as exc:
         print(f"warpshadow: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return 2
 

@@ -54,6 +54,7 @@ class Receivers:
         shape: ``(H, W)`` of the image, for camera receivers.
         triangle: ``(N,)`` int32 triangle the receiver lies on, where known.
         vertex: ``(N,)`` int32 scene vertex, for vertex receivers.
+        camera: the camera of camera receivers (image-space methods render from it).
     """
 
     positions: np.ndarray
@@ -62,6 +63,7 @@ class Receivers:
     shape: tuple[int, int] | None = None
     triangle: np.ndarray | None = None
     vertex: np.ndarray | None = None
+    camera: Camera | None = None
 
     @classmethod
     def from_points(cls, positions, normals=None) -> Receivers:
@@ -149,6 +151,7 @@ def receivers_from_camera(scene: Scene, camera: Camera, width: int, height: int,
         pixel=seen.astype(np.int32),
         shape=(int(height), int(width)),
         triangle=tri.astype(np.int32),
+        camera=camera,
     )
 
 

@@ -1,8 +1,9 @@
 """``ws.shadows``: one entry point over every method, and ``method="auto"``.
 
-Methods register here as they land; only registered methods are offered (by the CLI too).
-``auto`` picks the cheapest registered method that is exact for the scene and light; while ray
-casting is the only method, it picks ray casting.
+Methods register here as they land; only registered methods are offered (by the CLI too), and
+the baselines only where their optional package is installed.
+``auto`` is ray casting for now: the cost model that picks the cheapest exact method for the
+scene and light is still to come.
 """
 
 from __future__ import annotations
@@ -53,8 +54,25 @@ def _embree(scene, receivers, light, *, samples, seed, config, threads, progress
     return embree(scene, receivers, light, samples=samples, seed=seed, threads=threads, progress=progress)
 
 
+def _shadowmap(scene, receivers, light, *, samples, seed, config, threads, progress):
+    from .baselines.pyrender_sm import ShadowMapConfig, shadowmap
+
+    if config is not None and not isinstance(config, ShadowMapConfig):
+        raise TypeError(f"method 'shadowmap' takes a ShadowMapConfig, got {type(config).__name__}")
+    return shadowmap(scene, receivers, light, config=config, progress=progress)
+
+
 _METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm, "hpc": _hpc,
-                                                    "embree": _embree}
+                                                    "embree": _embree, "shadowmap": _shadowmap}
+
+
+def _shadowmap_available() -> bool:
+    # installed, that is; a missing GL context is a clear error when it runs (no context is made here)
+    import importlib.util
+
+    return importlib.util.find_spec("pyrender") is not None
+
+
 def _embree_available() -> bool:
     from .baselines.embree import available
 
@@ -62,7 +80,7 @@ def _embree_available() -> bool:
 
 
 #: Methods that need an optional package, and the check that it is installed.
-_OPTIONAL = {"embree": _embree_available}
+_OPTIONAL = {"embree": _embree_available, "shadowmap": _shadowmap_available}
 
 
 def available_methods() -> list[str]:
@@ -110,8 +128,8 @@ def shadows(
     if name not in _METHODS:
         state = "is not implemented yet" if name in PLANNED_METHODS else "is unknown"
         raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
-    if name in _OPTIONAL and not _OPTIONAL[name]():
-        raise ImportError(f"method {name!r} needs embreex: pip install 'warpshadow[bench]'")
+    if name == "embree" and not _OPTIONAL[name]():
+        raise ImportError("method 'embree' needs embreex: pip install 'warpshadow[bench]'")
     return _METHODS[name](
         scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
     )
