@@ -1,0 +1,136 @@
+"""Where each method is known to fail: the failure reproduced and measured, the exact methods' immunity asserted.
+
+Shadow maps (pyrender): acne with a small bias, light leaking with a large one, aliasing at low
+resolution; the error is measured and asserted to be there, never to be zero. Exact methods
+(raycast, AFSM, HPC): equal to each other bit for bit on the same cases, far from the origin
+too, where float32 receivers are the first thing to break (for all of them alike). Bad input:
+the same clear errors, or the same defined answer, from every method. Failures of SPSV and SSV
+join here as they land (see their issues).
+"""
+
+import numpy as np
+import pytest
+
+import warpshadow as ws
+from helpers import icosphere, merge, quad, random_soup
+
+EXACT = ("raycast", "afsm", "hpc")
+EXACT_SOFT = ("raycast", "hpc")  # AFSM gives an area light's hard shadow of its centre
+
+
+def _same(results):
+    ref = results[0]
+    for res in results[1:]:
+        assert np.array_equal(res.visibility, ref.visibility), (res.method, ref.method)
+
+
+def _plate_over_ground(offset=(0.0, 0.0, 0.0)):
+    o = np.asarray(offset, dtype=np.float64)
+    ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
+    plate = quad([(-0.5, 0.15, -0.5), (-0.5, 0.15, 0.5), (0.5, 0.15, 0.5), (0.5, 0.15, -0.5)])  # close above
+    pts, idx = merge(ground, plate)
+    return ws.Scene.from_arrays(pts.astype(np.float64) + o, idx), o
+
+
+# --- shadow maps: measured, never zero -------------------------------------------------------------
+
+def _shadowmap_or_skip():
+    pytest.importorskip("pyrender")
+    from warpshadow.baselines.pyrender_sm import available
+
+    ok, why = available()
+    if not ok:
+        pytest.skip(why)
+    from warpshadow.baselines.pyrender_sm import ShadowMapConfig, shadowmap
+
+    return ShadowMapConfig, shadowmap
+
+
+def test_shadow_map_leaks_light_under_a_contact_occluder_with_a_large_bias():
+    ShadowMapConfig, shadowmap = _shadowmap_or_skip()
+    scene, _ = _plate_over_ground()
+    cam = ws.Camera(position=(0.2, 6.0, 3.0), target=(0, 0, 0), fov_y_deg=40.0)
+    rec = ws.receivers_from_camera(scene, cam, 160, 120)
+    light = ws.DirectionalLight(direction=(1.0, -1.0, 0.3))
+    ref = ws.shadows(scene, rec, light, method="raycast").visibility
+    under = (ref == 0.0) & (rec.positions[:, 1] < 0.01)  # the ground in the plate's shadow
+    assert under.sum() > 100
+    leak = {b: float(np.mean(shadowmap(scene, rec, light, config=ShadowMapConfig(bias_scale=b)).visibility[under]))
+            for b in (1.0, 300.0)}
+    assert leak[300.0] > 0.5 and leak[300.0] > leak[1.0] + 0.3  # the shadow detaches: light under the plate
+
+
+def test_shadow_map_error_falls_with_resolution_but_never_reaches_zero():
+    ShadowMapConfig, shadowmap = _shadowmap_or_skip()
+    scene = ws.Scene.from_arrays(*merge(quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)]),
+                                        icosphere(2, radius=0.6, center=(0.0, 1.0, 0.0))))
+    cam = ws.Camera(position=(0.2, 6.0, 3.0), target=(0, 0, 0), fov_y_deg=40.0)
+    rec = ws.receivers_from_camera(scene, cam, 160, 120)
+    light = ws.DirectionalLight(direction=(0.4, -1.0, 0.25))
+    ref = ws.shadows(scene, rec, light, method="raycast").visibility
+    lit = (rec.normals.astype(np.float64) @ -np.asarray(light.direction)) > 0.0
+    err = {r: float(np.abs(shadowmap(scene, rec, light, config=ShadowMapConfig(resolution=r)).visibility
+                           - ref)[lit].mean()) for r in (256, 4096)}
+    assert err[256] > err[4096] > 0.0
+
+
+# --- exact methods: immune --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("offset", [0.0, 1e4, 1e5])
+def test_exact_methods_far_from_the_origin(offset):
+    """At 1e5 scene units float32 resolves about 0.008: the receivers (offset 1e-5 of the scene's
+    size off their surfaces) can land on the wrong side, and every method sees the same wrong
+    receivers. The methods still agree bit for bit; what differs from the scene at the origin is
+    measured."""
+    scene, o = _plate_over_ground((offset, 0.5 * offset, -offset))
+    near, _ = _plate_over_ground()
+    cam = ws.Camera(position=tuple(o + (0.2, 6.0, 3.0)), target=tuple(o), fov_y_deg=40.0)
+    rec = ws.receivers_from_camera(scene, cam, 64, 48)
+    soft = ws.RectLight(center=tuple(o + (0.3, 3.0, 0.2)), normal=(0.0, -1.0, 0.0), width=1.0, height=0.6)
+    hard = ws.PointLight(position=tuple(o + (0.3, 3.0, 0.2)))
+    _same([ws.shadows(scene, rec, hard, method=m) for m in EXACT])
+    results = [ws.shadows(scene, rec, soft, method=m, samples=33) for m in EXACT_SOFT]
+    _same(results)
+    assert all(np.array_equal(r.blocked_bits, results[0].blocked_bits) for r in results)
+    cam0 = ws.Camera(position=(0.2, 6.0, 3.0), target=(0, 0, 0), fov_y_deg=40.0)
+    rec0 = ws.receivers_from_camera(near, cam0, 64, 48)
+    vis0 = ws.shadows(near, rec0, ws.PointLight(position=(0.3, 3.0, 0.2)), method="raycast").visibility
+    vis = ws.shadows(scene, rec, hard, method="raycast").visibility
+    if offset == 0.0:
+        assert np.array_equal(vis, vis0)
+    elif len(vis) == len(vis0):
+        # measured, not asserted: how many receivers the float32 coordinates moved across a surface
+        print(f"offset {offset:g}: {np.count_nonzero(vis != vis0)} of {len(vis)} receivers differ from the origin")
+
+
+def test_light_inside_a_closed_caster_shadows_everything_outside(rng):
+    shell = icosphere(2, radius=1.0)
+    scene = ws.Scene.from_arrays(*merge(shell, random_soup(rng, 30, spread=3.0, size=0.3)))
+    outside = rng.normal(size=(500, 3))
+    outside = 1.5 * outside / np.linalg.norm(outside, axis=1, keepdims=True) * rng.uniform(1.0, 2.0, (500, 1))
+    rec = ws.Receivers.from_points(outside)
+    for light, methods in ((ws.PointLight(position=(0.1, 0.05, -0.07)), EXACT),
+                           (ws.DiskLight(center=(0.1, 0.05, -0.07), normal=(0.0, -1.0, 0.0), radius=0.3), EXACT_SOFT)):
+        results = [ws.shadows(scene, rec, light, method=m, samples=16) for m in methods]
+        _same(results)
+        assert np.all(results[0].visibility == 0.0)
+
+
+# --- bad input: the same answer everywhere -------------------------------------------------------------
+
+def test_bad_input_everywhere(rng):
+    with pytest.raises(ValueError, match="finite"):
+        ws.Scene.from_arrays([[0, 0, 0], [1, np.nan, 0], [0, 1, 0]], [[0, 1, 2]])
+    empty = ws.Scene.from_arrays(np.zeros((0, 3)), np.zeros((0, 3), np.int32))
+    rec = ws.Receivers.from_points(rng.uniform(-1, 1, (50, 3)))
+    lights = (ws.PointLight(position=(0, 3, 0)), ws.RectLight(center=(0, 3, 0), normal=(0, -1, 0), width=1, height=1))
+    for light in lights:  # no casters: all lit, from every method
+        for m in EXACT:
+            assert np.all(ws.shadows(empty, rec, light, method=m, samples=8).visibility == 1.0), m
+    scene = ws.Scene.from_arrays(*random_soup(rng, 20))
+    for m in ("raycast", "hpc"):
+        with pytest.raises(ValueError):
+            ws.shadows(scene, rec, lights[1], method=m, samples=0)
+    nowhere = ws.Receivers.from_points(np.zeros((0, 3)))
+    for m in EXACT:
+        assert ws.shadows(scene, nowhere, lights[0], method=m).visibility.shape == (0,)
