@@ -21,7 +21,8 @@ in the penumbra (receivers the reference sees partly lit; for hard shadows, rece
 shadow's boundary in the image). JSON lines with machine, versions,
 commit and config; ``bench/plot.py`` draws them.
 
-Run:  python bench/run.py [--scenes cornell tree city --sizes 128 256 --repeats 3 --out bench/out/run.jsonl]
+Run:  python bench/run.py [--quick] [--scenes cornell tree city --sizes 128 256 --repeats 3] [--stage my.usda]
+      [--out bench/out/run.jsonl]
 """
 
 from __future__ import annotations
@@ -172,8 +173,16 @@ def main(argv=None):
     parser.add_argument("--biases", type=float, nargs="*", default=[0.1, 1.0, 10.0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--stage", action="append", default=[], help="also a USD stage of your own (repeatable)")
+    parser.add_argument("--quick", action="store_true",
+                        help="64^2, M = 4 and 16 (reference 64), shadow maps 256^2 and 1024^2, one repeat")
     parser.add_argument("--out", default=str(ROOT / "bench" / "out" / "run.jsonl"))
     args = parser.parse_args(argv)
+    if args.quick:
+        args.sizes, args.samples, args.ref_samples, args.repeats = [64], [4, 16], 64, 1
+        args.resolutions, args.biases = [256, 1024], [1.0, 10.0]
+    if args.stage and "--scenes" not in (argv if argv is not None else sys.argv[1:]):
+        args.scenes = []  # only the given stages unless scenes are named too
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     common = {**provenance("run", args.repeats), "numpy": np.__version__, "warpshadow": ws.__version__,
@@ -191,7 +200,12 @@ def main(argv=None):
                 bench_scene(bs, size, args, emit)
             for k in args.copies:
                 bench_scene(scenes.load(name, k), args.sizes[0], args, emit)
+        for path in args.stage:
+            bs = scenes.from_stage(path)
+            for size in args.sizes:
+                bench_scene(bs, size, args, emit)
     print(f"appended {len(rows)} rows to {out}")
+    return 0
 
 
 if __name__ == "__main__":

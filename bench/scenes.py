@@ -69,4 +69,27 @@ def load(name: str, k: int = 1) -> BenchScene:
     return BenchScene(name if k == 1 else f"{name} x{k}", copies(scene, k), camera, hard, soft, k)
 
 
+def from_stage(path) -> BenchScene:
+    """Any stage with a camera: its first directional or point light as the hard light (a point
+    light as a spot, as above), its first area light, or else a small disk at the hard light, soft."""
+    scene = ws.load_usd(path)
+    if not scene.cameras:
+        raise ValueError(f"{path}: the stage has no camera to take receivers from")
+    camera = next(iter(scene.cameras.values()))
+    lights = list(scene.lights.values())
+    hard = next((light for light in lights if isinstance(light, (ws.DirectionalLight, ws.PointLight))), None)
+    soft = next((light for light in lights if light.is_area and light.is_planar), None)
+    if hard is None and soft is None:
+        raise ValueError(f"{path}: the stage has no light")
+    if hard is None:
+        hard = _spot_at(soft.center, scene)
+    elif isinstance(hard, ws.PointLight) and not isinstance(hard, ws.SpotLight):
+        hard = _spot_at(hard.position, scene)
+    if soft is None:
+        at = hard.position if isinstance(hard, ws.PointLight) else np.mean(scene.bounds, axis=0) + scene.scale * \
+            -np.asarray(hard.direction)
+        soft = ws.DiskLight(center=tuple(at), normal=(0.0, -1.0, 0.0), radius=0.02 * scene.scale)
+    return BenchScene(pathlib.Path(path).stem, scene, camera, hard, soft)
+
+
 NAMES = ("cornell", "tree", "city")

@@ -74,6 +74,19 @@ def test_shadow_map_error_falls_with_resolution_but_never_reaches_zero():
     assert err[256] > err[4096] > 0.0
 
 
+def test_shadow_map_is_wrong_on_the_tree_where_afsm_is_exact(sample_scene):
+    ShadowMapConfig, shadowmap = _shadowmap_or_skip()
+    scene = sample_scene("tree")
+    rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 96, 72)
+    sun = scene.lights["/World/Sun"]
+    ref = ws.shadows(scene, rec, sun, method="raycast").visibility
+    lit = (rec.normals.astype(np.float64) @ -np.asarray(sun.direction)) > 0.0
+    sm = shadowmap(scene, rec, sun).visibility  # pyrender's defaults: 2048^2, its own bias
+    err = np.abs(sm - ref)[lit]
+    assert err.mean() > 0.01 and np.mean(err > 0.5) > 0.01  # measured: light leaks through the canopy
+    assert np.array_equal(ws.shadows(scene, rec, sun, method="afsm").visibility, ref)
+
+
 # --- exact methods: immune --------------------------------------------------------------------------
 
 @pytest.mark.parametrize("offset", [0.0, 1e4, 1e5])
