@@ -162,6 +162,19 @@ def bench_scene(bs, size, args, emit):
                       **_errors(res.visibility, ref, penumbra, mask)})
 
 
+def _versions():
+    """Installed versions of the packages the methods run on."""
+    from importlib import metadata
+
+    out = {}
+    for name in ("warp-lang", "numpy", "usd-core", "embreex", "pyrender", "PyOpenGL"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", nargs="*", default=list(scenes.NAMES))
@@ -186,7 +199,7 @@ def main(argv=None):
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     common = {**provenance("run", args.repeats), "numpy": np.__version__, "warpshadow": ws.__version__,
-              "threads": args.threads}
+              "threads": args.threads, "versions": _versions()}
     rows = []
     with out.open("a") as f:
         emit = emitter(f, common, rows, lambda r: (
