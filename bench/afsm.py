@@ -42,13 +42,11 @@ import warpshadow as ws  # noqa: E402
 from warpshadow.afsm import afsm  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
 
+import scenes  # noqa: E402
 from common import embree_available, embree_tracer, emitter, median_time, provenance  # noqa: E402
 
 SCENES = ("tree", "city")
 THREADS = (1, 2)
-#: Offset between copies of a scene, as a fraction of its scale, along a fixed skew direction.
-COPY_OFFSET_REL = 1e-4
-_COPY_DIR = np.array([0.31, 0.17, 0.23])
 
 
 def _lights(name, scene):
@@ -66,15 +64,8 @@ def _lights(name, scene):
 
 
 def _copies(scene, k):
-    """The scene's triangles ``k`` times, copy ``j`` translated by ``j * COPY_OFFSET_REL * scale``."""
-    if k == 1:
-        return scene
-    step = COPY_OFFSET_REL * scene.scale * _COPY_DIR / np.linalg.norm(_COPY_DIR)
-    pts = np.concatenate([scene.points.astype(np.float64) + j * step for j in range(k)])
-    idx = np.concatenate([scene.indices + j * len(scene.points) for j in range(k)])
-    opacity = None if scene.opacity is None else np.tile(scene.opacity, k)
-    return ws.Scene.from_arrays(pts, idx, opacity=opacity, lights=scene.lights, cameras=scene.cameras,
-                                meters_per_unit=scene.meters_per_unit, up_axis=scene.up_axis)
+    """The scene's triangles ``k`` times (``bench/scenes.py``: copy ``j`` moved by ``j * 1e-4 * scale``)."""
+    return scenes.copies(scene, k)
 
 
 def _rays(rec, light):

@@ -39,6 +39,12 @@ def load(path):
     return list(rows.values())
 
 
+def _log_axes(ax, plt):
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.xaxis.set_minor_formatter(plt.NullFormatter())
+
+
 def _knob_order(r):
     return (r.get("samples", 0), r.get("resolution", 0), r.get("bias_scale", 1.0))
 
@@ -68,9 +74,7 @@ def speed_accuracy(rows, scene, out, plt):
                     ax.annotate(f"bias x{r['bias_scale']:g}", (r["seconds"], max(r["rmse"], FLOOR)), fontsize=7,
                                 xytext=(3, -9), textcoords="offset points")
         ax.axhline(FLOOR, color="0.7", linewidth=0.8, linestyle=":")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.xaxis.set_minor_formatter(plt.NullFormatter())
+        _log_axes(ax, plt)
         ax.set_xlabel("time [s], median")
         ax.set_ylabel("RMSE of visibility vs reference")
         light = sub[0]["light"] if sub else ""
@@ -103,9 +107,7 @@ def scaling(rows, scene, out, plt):
             marker, color = STYLE.get(method, ("o", None))
             pts = sorted((r for r in sub if r["method"] == method), key=lambda r: r[var])
             ax.plot([r[var] for r in pts], [r["seconds"] for r in pts], marker=marker, color=color, label=method)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.xaxis.set_minor_formatter(plt.NullFormatter())
+        _log_axes(ax, plt)
         ax.set_xlabel(var)
         ax.set_ylabel("time [s], median")
         ax.set_title(f"{base}: time against {var}" + (" (soft light)" if var == "samples" else " (hard light)"),
