@@ -120,7 +120,9 @@ def cmd_render(args) -> int:
     print(f"wrote {exr} and {png}")
     if len(rec) and not np.any(result.visibility > 0):
         print(f"warpshadow: warning: no receiver sees {light_path}; is the light inside geometry?", file=sys.stderr)
-    print(f"{result.method}: {elapsed:.2f} s, {len(rec)} receivers, {result.num_samples} samples, "
+    compiled = result.timings.get("compile", 0.0)
+    first = f" (of which {compiled:.2f} s compiling kernels, once)" if compiled >= 0.5 else ""
+    print(f"{result.method}: {elapsed:.2f} s{first}, {len(rec)} receivers, {result.num_samples} samples, "
           f"{rate / 1e6:.2f} M rays/s, mean visibility {float(np.mean(result.visibility)) if len(rec) else 1:.4f}")
     return 0
 
