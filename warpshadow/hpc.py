@@ -131,7 +131,10 @@ class HpcConfig:
             every blocked bit comes from the predicate (slower, same bits).
         low_fraction: samples of a group closer to the triangle's plane than this fraction of
             the farthest on their side go down one by one; the rest share a penumbra volume that
-            they would otherwise widen towards the whole half-space behind the triangle.
+            they would otherwise widen towards the whole half-space behind the triangle. Default
+            0: 0.1 and 0.25 were slower on the city (whose sky disk is cut by many facets' planes)
+            and no faster on the Cornell box.
+        split_size, leaf_size: 64 and 16 were the fastest of the values tried on both scenes.
     """
 
     leaf_size: int = 16
