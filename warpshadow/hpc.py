@@ -134,7 +134,8 @@ class HpcConfig:
             they would otherwise widen towards the whole half-space behind the triangle. Default
             0: 0.1 and 0.25 were slower on the city (whose sky disk is cut by many facets' planes)
             and no faster on the Cornell box.
-        split_size, leaf_size: 64 and 16 were the fastest of the values tried on both scenes.
+        The defaults: split_size 64 was the fastest of 16, 64 and 256 on the city (on the Cornell
+        box 256 was faster, measured on an earlier version); leaf_size 16 beat 8 on the city.
     """
 
     leaf_size: int = 16
