@@ -134,8 +134,9 @@ class HpcConfig:
             they would otherwise widen towards the whole half-space behind the triangle. Default
             0: 0.1 and 0.25 were slower on the city (whose sky disk is cut by many facets' planes)
             and no faster on the Cornell box.
-        The defaults: split_size 64 was the fastest of 16, 64 and 256 on the city (on the Cornell
-        box 256 was faster, measured on an earlier version); leaf_size 16 beat 8 on the city.
+        The defaults: split_size 64 was the fastest of 16, 64 and 256 on the city (1.30 s against
+        1.41 s for 256 at 256^2, M = 256, one thread); on the Cornell box 256 is faster (0.25 s
+        against 0.28 s at 512^2); leaf_size 16 beat 8 on the city.
     """
 
     leaf_size: int = 16
