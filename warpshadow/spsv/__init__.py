@@ -1,0 +1,1 @@
+"""Split-plane shadow volumes (Laine, Graphics Hardware 2005); in progress: the volumes."""

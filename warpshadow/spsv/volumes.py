@@ -1,0 +1,125 @@
+"""Shadow volumes of any triangle soup: side quads of the silhouette edges, light and dark caps.
+
+Every caster triangle is taken facing the light (flipped where it faces away), and bounds its own
+volume: the triangle itself (the light cap, normal towards the light), the three quads extruded
+from its edges away from the light, and the triangle moved to infinity (the dark cap, reversed).
+A point's winding number in that volume is 1 exactly when the segment from it to the light
+crosses the triangle, so summed over all triangles it counts the crossings, and it is not zero
+exactly when the point is in shadow: for closed, open and non-manifold meshes alike.
+
+Quads of an edge shared by triangles that traverse it in opposite directions cancel. Edges are
+keyed by their vertices' positions (exact float32 coordinates, so separate prims that touch share
+them too) and given a multiplicity: the sum over their triangles of +1 or -1 by direction. Only
+edges of non-zero multiplicity are extruded, once, with that multiplicity as the stencil weight:
+these are the silhouette edges (and the boundary edges of open meshes). For a closed mesh every
+silhouette edge has multiplicity 2 (its front and its back triangle both face the light once
+flipped) and the volume counts each crossed object twice.
+
+Homogeneous coordinates: vertices at infinity have ``w = 0``, their ``xyz`` the direction away from
+the light (for a directional light, its direction; the dark cap then collapses to one point and
+is left out). Triangles whose plane holds the light block nothing (the predicate's open segment)
+and get no volume.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..lights import DirectionalLight, Light, PointLight
+
+__all__ = ["Volumes", "shadow_volumes"]
+
+
+@dataclasses.dataclass
+class Volumes:
+    """The shadow volumes of a set of casters, as oriented polygons (outward normals).
+
+    Attributes:
+        quads: ``(Q, 4, 4)`` float64 homogeneous corners of the side quads, ``a, b`` finite and
+            then their images at infinity.
+        weights: ``(Q,)`` int32 multiplicity of each quad (> 0).
+        light_cap: ``(C, 3, 4)`` the casters facing the light, in place.
+        dark_cap: ``(C, 3, 4)`` the same at infinity, reversed (empty for a directional light).
+        edges: ``(Q, 2)`` float32 endpoints' positions of the silhouette edges, as ``(Q, 2, 3)``.
+        directional: whether the light is at infinity.
+    """
+
+    quads: np.ndarray
+    weights: np.ndarray
+    light_cap: np.ndarray
+    dark_cap: np.ndarray
+    edges: np.ndarray
+    directional: bool
+
+    @property
+    def num_silhouette_edges(self) -> int:
+        return len(self.weights)
+
+
+def _homogeneous(p: np.ndarray, w: float) -> np.ndarray:
+    return np.concatenate([p, np.full(p.shape[:-1] + (1,), w)], axis=-1)
+
+
+def shadow_volumes(tris: np.ndarray, light: Light) -> Volumes:
+    """The volumes of triangles ``tris`` ``(T, 3, 3)`` for a point, spot or directional light.
+
+    Returns:
+        :class:`Volumes`.
+    """
+    if not isinstance(light, (PointLight, DirectionalLight)):
+        raise ValueError(f"shadow volumes take point, spot and directional lights, not {type(light).__name__}")
+    tris = np.asarray(tris, dtype=np.float32)
+    if tris.ndim != 3 or tris.shape[1:] != (3, 3):
+        raise ValueError(f"tris must be (T, 3, 3), got {tris.shape}")
+    directional = isinstance(light, DirectionalLight)
+    t = tris.astype(np.float64)
+    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    if directional:
+        toward = -np.asarray(light.direction, dtype=np.float64)
+        facing = n @ toward
+    else:
+        pos = np.asarray(light.position, dtype=np.float64)
+        facing = np.einsum("ij,ij->i", n, pos - t[:, 0])
+    keep = facing != 0.0
+    tris, t, facing = tris[keep], t[keep], facing[keep]
+    flip = facing < 0.0
+    tris = tris.copy()
+    tris[flip] = tris[flip][:, ::-1]  # now every triangle faces the light, counter-clockwise seen from it
+    t = tris.astype(np.float64)
+
+    # vertex ids by exact position; directed edges a -> b of every triangle
+    flat = tris.reshape(-1, 3)
+    _, vid = np.unique(flat.view(np.dtype((np.void, flat.dtype.itemsize * 3))), return_inverse=True)
+    vid = vid.reshape(-1, 3)
+    a = vid.reshape(-1)
+    b = np.roll(vid, -1, axis=1).reshape(-1)
+    pa = flat
+    pb = np.roll(tris, -1, axis=1).reshape(-1, 3)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    sign = np.where(a < b, 1, -1)
+    key = lo.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi
+    order = np.argsort(key, kind="stable")
+    ukey, first, inv = np.unique(key[order], return_index=True, return_inverse=True)
+    mult = np.zeros(len(ukey), np.int64)
+    np.add.at(mult, inv, sign[order])
+    live = np.flatnonzero(mult != 0)
+    rep = order[first[live]]  # one directed edge of each silhouette edge
+    m = mult[live]
+    # the edge as the volume's light cap traverses it when the multiplicity is positive: lo -> hi
+    e0 = np.where((m > 0)[:, None] == (a[rep] < b[rep])[:, None], pa[rep], pb[rep]).astype(np.float64)
+    e1 = np.where((m > 0)[:, None] == (a[rep] < b[rep])[:, None], pb[rep], pa[rep]).astype(np.float64)
+
+    def away(p):
+        if directional:
+            return np.broadcast_to(np.asarray(light.direction, dtype=np.float64), p.shape)
+        return p - np.asarray(light.position, dtype=np.float64)
+
+    # a cap edge u -> v is matched by the quad (v, u, u_inf, v_inf)
+    quads = np.stack([_homogeneous(e1, 1.0), _homogeneous(e0, 1.0), _homogeneous(away(e0), 0.0),
+                      _homogeneous(away(e1), 0.0)], axis=1)
+    light_cap = _homogeneous(t, 1.0)
+    dark_cap = np.zeros((0, 3, 4)) if directional else _homogeneous(away(t[:, ::-1]), 0.0)
+    edges = np.stack([e0, e1], axis=1).astype(np.float32)
+    return Volumes(quads, np.abs(m).astype(np.int32), light_cap, dark_cap, edges, directional)
