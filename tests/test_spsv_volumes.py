@@ -20,59 +20,44 @@ LIGHTS = {"point": ws.PointLight(position=(0.31, 2.7, -0.13)),
 FAR = 1e3
 
 
-def _finite(p4):
-    """Homogeneous corners to points, the ones at infinity pushed FAR along their direction."""
-    p = p4[..., :3].copy()
-    inf = p4[..., 3] == 0.0
-    return np.where(inf[..., None], 0.0, p), inf
-
-
 def _soup(vol, light):
-    """(F, 3, 3) triangles and (F,) weights of the volumes, extruded to a finite distance."""
-    def push(corners):
-        fin, inf = _finite(corners)
-        return fin, inf
-
-    tris, weights = [], []
+    """(F, 3, 3) triangles and (F,) weights of the volumes, extruded FAR along their directions."""
     q = vol.quads
     a, b = q[:, 0, :3], q[:, 1, :3]
-    da, db = q[:, 3, :3], q[:, 2, :3]  # v_inf for corner 0 is corner 3, u_inf for corner 1 is corner 2
-    if vol.directional:
-        far_b, far_a = b + FAR * db, a + FAR * da
-    else:
-        far_b, far_a = b + FAR * db, a + FAR * da
-    tris += [np.stack([a, b, far_b], 1), np.stack([a, far_b, far_a], 1)]
-    weights += [vol.weights, vol.weights]
+    far_a, far_b = a + FAR * q[:, 3, :3], b + FAR * q[:, 2, :3]  # corners 3 and 2 are a's and b's images
     cap = vol.light_cap[..., :3]
-    tris.append(cap)
-    weights.append(np.ones(len(cap), np.int64))
     if vol.directional:
         far = cap[:, ::-1] + FAR * np.asarray(light.direction)
     else:
         far = cap[:, ::-1] + FAR * (cap[:, ::-1] - np.asarray(light.position))
-    tris.append(far)
-    weights.append(np.ones(len(cap), np.int64))
+    tris = [np.stack([a, b, far_b], 1), np.stack([a, far_b, far_a], 1), cap, far]
+    weights = [vol.weights, vol.weights, np.ones(len(cap), np.int64), np.ones(len(cap), np.int64)]
     return np.concatenate(tris), np.concatenate(weights)
+
+
+def _hits(p, d, tris):
+    """Which triangles the ray ``p + t d`` meets at ``t > 0`` (float64), and at which ``t``."""
+    v0 = tris[:, 0]
+    e1, e2 = tris[:, 1] - v0, tris[:, 2] - v0
+    pv = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, pv)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = p - v0
+    u = np.einsum("ij,ij->i", s, pv) * inv
+    qv = np.cross(s, e1)
+    v = (qv @ d) * inv
+    t = np.einsum("ij,ij->i", e2, qv) * inv
+    return ok & (u > 0) & (v > 0) & (u + v < 1) & (t > 0), t
 
 
 def _winding(points, tris, weights, rng):
     """Winding numbers: signed crossings of a random ray from each point (outward normal: +1)."""
-    v0, v1, v2 = tris[:, 0], tris[:, 1], tris[:, 2]
-    e1, e2 = v1 - v0, v2 - v0
-    normal = np.cross(e1, e2)
+    normal = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     out = np.zeros(len(points), np.int64)
     for i, p in enumerate(points):
         r = rng.normal(size=3)
-        pv = np.cross(r, e2)
-        det = np.einsum("ij,ij->i", e1, pv)
-        ok = np.abs(det) > 1e-14
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        s = p - v0
-        u = np.einsum("ij,ij->i", s, pv) * inv
-        qv = np.cross(s, e1)
-        v = (qv @ r) * inv
-        t = np.einsum("ij,ij->i", e2, qv) * inv
-        hit = ok & (u > 0) & (v > 0) & (u + v < 1) & (t > 0)
+        hit, _ = _hits(p, r, tris)
         out[i] = int(np.sum(weights[hit] * np.sign(normal[hit] @ r)))
     return out
 
@@ -80,21 +65,14 @@ def _winding(points, tris, weights, rng):
 def _crossings(points, tris, light):
     """How many triangles the open segment from each point to the light crosses (float64)."""
     t = tris.astype(np.float64)
-    v0, v1, v2 = t[:, 0], t[:, 1], t[:, 2]
     out = np.zeros(len(points), np.int64)
     for i, p in enumerate(points):
-        d = -np.asarray(light.direction) * 1e4 if isinstance(light, ws.DirectionalLight) else np.asarray(light.position) - p
-        e1, e2 = v1 - v0, v2 - v0
-        pv = np.cross(d, e2)
-        det = np.einsum("ij,ij->i", e1, pv)
-        ok = np.abs(det) > 1e-14
-        inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
-        s = p - v0
-        u = np.einsum("ij,ij->i", s, pv) * inv
-        qv = np.cross(s, e1)
-        v = (qv @ d) * inv
-        tt = np.einsum("ij,ij->i", e2, qv) * inv
-        out[i] = int(np.count_nonzero(ok & (u > 0) & (v > 0) & (u + v < 1) & (tt > 0) & (tt < 1)))
+        if isinstance(light, ws.DirectionalLight):
+            d = -np.asarray(light.direction) * 1e4
+        else:
+            d = np.asarray(light.position) - p
+        hit, tt = _hits(p, d, t)
+        out[i] = int(np.count_nonzero(hit & (tt < 1)))
     return out
 
 
