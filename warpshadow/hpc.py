@@ -17,7 +17,8 @@ Hierarchies.
   frame (8 corners, as thick as the float32 samples are off the light's plane).
 
 Volumes of a triangle ``T`` and a set of light points on one side of its plane, at least
-``level`` from it (a group's box clipped there, or one sample; all in float64, positive inside):
+``level`` from it (a group's box clipped there; for one sample, the planes through it; all in
+float64, positive inside):
 
 - ``t``, the triangle's plane: the shadow lies on the side away from the points;
 - per edge, the *penumbra* plane (the widest of the planes through the edge and a vertex of the
@@ -263,11 +264,11 @@ def _ratio(q: wp.vec3d, u: wp.vec3d, nl: wp.vec3d, r: wp.vec2d) -> wp.vec2d:
 
 @wp.func
 def _edge_planes(p0: wp.vec3d, p1: wp.vec3d, w: wp.vec3d, nl: wp.vec3d, pts: wp.array[wp.vec3d], first: int,
-                 count: int, a: wp.vec3d, level: wp.float64):
+                 a: wp.vec3d, level: wp.float64):
     """Penumbra and umbra planes through edge ``p0 p1`` (third vertex ``w``, unit normal ``nl``
     towards the points) over the points' part at least ``level`` beyond the triangle's plane (through
-    ``a``): the points themselves there, and for a box (``count == 8``) where its edges cross that
-    level. In the plane across the edge a point ``(x, y)`` (``x`` towards ``w``, ``y >= level``) gives the
+    ``a``) of the box with corners ``pts[first:first+8]``: its corners there, and where its edges
+    cross that level. In the plane across the edge a point ``(x, y)`` (``x`` towards ``w``, ``y >= level``) gives the
     plane of normal ``u - (x / y) nl``; the largest ratio is the widest wedge behind the triangle,
     the smallest the narrowest, both at vertices of that convex part."""
     d = wp.normalize(p1 - p0)
@@ -275,20 +276,19 @@ def _edge_planes(p0: wp.vec3d, p1: wp.vec3d, w: wp.vec3d, nl: wp.vec3d, pts: wp.
     if wp.dot(u, w - p0) < wp.float64(0.0):
         u = -u
     r = wp.vec2d(wp.float64(_FAR), wp.float64(-_FAR))
-    for k in range(count):
+    for k in range(8):
         pk = pts[first + k]
         yk = wp.dot(nl, pk - a)
         if yk >= level:
             r = _ratio(pk - p0, u, nl, r)
-        if count == 8:
-            for axis in range(3):
-                k2 = k ^ (1 << axis)
-                if k2 > k:
-                    pk2 = pts[first + k2]
-                    y2 = wp.dot(nl, pk2 - a)
-                    if (yk - level) * (y2 - level) < wp.float64(0.0):
-                        q = pk + (pk2 - pk) * ((level - yk) / (y2 - yk))
-                        r = _ratio(q - p0, u, nl, r)
+        for axis in range(3):
+            k2 = k ^ (1 << axis)
+            if k2 > k:
+                pk2 = pts[first + k2]
+                y2 = wp.dot(nl, pk2 - a)
+                if (yk - level) * (y2 - level) < wp.float64(0.0):
+                    q = pk + (pk2 - pk) * ((level - yk) / (y2 - yk))
+                    r = _ratio(q - p0, u, nl, r)
     one = wp.float64(1.0)
     wide = (u - nl * r[1]) / wp.sqrt(one + r[1] * r[1])
     narrow = (u - nl * r[0]) / wp.sqrt(one + r[0] * r[0])
@@ -297,22 +297,22 @@ def _edge_planes(p0: wp.vec3d, p1: wp.vec3d, w: wp.vec3d, nl: wp.vec3d, pts: wp.
 
 @wp.func
 def build_side(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, nhat: wp.vec3d, pts: wp.array[wp.vec3d], first: int,
-               count: int, side: wp.float64, level: wp.float64) -> Volume:
-    """The volume of triangle ``a b c`` (unit normal ``nhat``) and the part of the points
-    ``pts[first:first+count]`` (one point, or a box's 8 corners) at least ``level`` on the ``side``
-    of its plane; ``kind`` 0 when there is no such part."""
+               side: wp.float64, level: wp.float64) -> Volume:
+    """The volume of triangle ``a b c`` (unit normal ``nhat``) and the part of the box with corners
+    ``pts[first:first+8]`` at least ``level`` on the ``side`` of its plane; ``kind`` 0 when there is
+    no such part."""
     vol = Volume()
     vol.kind = 0
     nl = nhat * side
     reach = wp.float64(-_FAR)
-    for k in range(first, first + count):
+    for k in range(first, first + 8):
         reach = wp.max(reach, wp.dot(nl, pts[k] - a))
     if reach < level:
         return vol
     vol.t = _plane(nl, a)
-    p0, u0 = _edge_planes(a, b, c, nl, pts, first, count, a, level)
-    p1, u1 = _edge_planes(b, c, a, nl, pts, first, count, a, level)
-    p2, u2 = _edge_planes(a, c, b, nl, pts, first, count, a, level)
+    p0, u0 = _edge_planes(a, b, c, nl, pts, first, a, level)
+    p1, u1 = _edge_planes(b, c, a, nl, pts, first, a, level)
+    p2, u2 = _edge_planes(a, c, b, nl, pts, first, a, level)
     vol.p0 = p0
     vol.u0 = u0
     vol.p1 = p1
@@ -457,7 +457,7 @@ def _hsv_edge(p0: wp.vec3d, p1: wp.vec3d, w: wp.vec3d, l: wp.vec3d) -> wp.vec4d:
 
 @wp.func
 def sample_volume(u: int, serial: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tris: Tris, light: LightSet,
-                  store: Store, j: int, m: wp.float64) -> Volume:
+                  store: Store, j: int) -> Volume:
     """Sample ``j``'s hard shadow volume (its umbra planes are its penumbra planes); ``kind`` 0
     (culls nothing) within ``light.near`` of the triangle's plane, where its edge planes would be
     ill-conditioned."""
@@ -488,7 +488,7 @@ def sample_volume(u: int, serial: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t:
 
 @wp.func
 def group_sides(u: int, serial: int, g: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tris: Tris,
-                light: LightSet, store: Store, m: wp.float64) -> wp.vec3ui:
+                light: LightSet, store: Store) -> wp.vec3ui:
     """Group ``g``'s samples split by the triangle's plane: (beyond it on the normal's side, on the
     other side, near it), each side's penumbra volume in ``store.gvol``. Samples closer to the
     plane than ``light.low`` times the farthest on their side are counted near: they would widen
@@ -519,9 +519,9 @@ def group_sides(u: int, serial: int, g: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec
             else:
                 out[2] = out[2] | bit
         if out[0] != wp.uint32(0):
-            store.gvol[u, 2 * g] = build_side(a, b, c, nh, light.corners, 8 * g, 8, wp.float64(1.0), level_pos)
+            store.gvol[u, 2 * g] = build_side(a, b, c, nh, light.corners, 8 * g, wp.float64(1.0), level_pos)
         if out[1] != wp.uint32(0):
-            store.gvol[u, 2 * g + 1] = build_side(a, b, c, nh, light.corners, 8 * g, 8, wp.float64(-1.0), level_neg)
+            store.gvol[u, 2 * g + 1] = build_side(a, b, c, nh, light.corners, 8 * g, wp.float64(-1.0), level_neg)
     store.gbits[u, g] = out
     store.gstamp[u, g] = serial
     return out
@@ -625,7 +625,7 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
         if direct:
             counts = test_receivers(u, leaf, g, j, cand, tree, light, tris, t, store, counts)
             continue
-        sv = sample_volume(u, serial, a, b, c, t, tris, light, store, j, m)
+        sv = sample_volume(u, serial, a, b, c, t, tris, light, store, j)
         decision = _PARTIAL
         if sv.kind == 1:
             counts[1] += wp.int64(1)
@@ -644,7 +644,7 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
 def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree,
                 light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
     """Sample ``j``'s hard shadow volume down the subtree of ``node0``."""
-    vol = sample_volume(u, serial, a, b, c, t, tris, light, store, j, m)
+    vol = sample_volume(u, serial, a, b, c, t, tris, light, store, j)
     bit = wp.uint32(1) << wp.uint32(j - 32 * g)
     q = light.frame * (light.points64[j] - light.origin)
     rect = wp.vec4d(q[0], q[0], q[1], q[1])
@@ -745,7 +745,7 @@ def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, a: wp
     counts[1] += wp.int64(1)
     if proj_out(lo, hi, t, tris, light, light.rects[g], m):
         return counts
-    sides = group_sides(u, serial, g, a, b, c, t, tris, light, store, m)
+    sides = group_sides(u, serial, g, a, b, c, t, tris, light, store)
     pos = sides[0] & ~known0
     neg = sides[1] & ~known0
     near = sides[2] & ~known0
@@ -914,9 +914,9 @@ def setup_kernel(base: int, verts: wp.array[wp.vec3], light: LightSet, m: wp.flo
     sides[t] = flags
     first = 8 * light.groups
     if (flags & _HAS_POS) != 0:
-        pos[t] = build_side(a, b, c, nh, light.corners, first, 8, wp.float64(1.0), light.near)
+        pos[t] = build_side(a, b, c, nh, light.corners, first, wp.float64(1.0), light.near)
     if (flags & _HAS_NEG) != 0:
-        neg[t] = build_side(a, b, c, nh, light.corners, first, 8, wp.float64(-1.0), light.near)
+        neg[t] = build_side(a, b, c, nh, light.corners, first, wp.float64(-1.0), light.near)
 
 
 @wp.kernel(enable_backward=False)
