@@ -74,8 +74,10 @@ def _import():
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     if not hasattr(np, "infty"):
         np.infty = np.inf  # pyrender 0.1.45 still uses it (mmatl/pyrender#288)
-    import pyrender
-
+    try:
+        import pyrender
+    except ImportError as exc:
+        raise ImportError(f"method 'shadowmap' needs pyrender: pip install 'warpshadow[baseline]' ({exc})") from exc
     return pyrender
 
 
@@ -99,7 +101,7 @@ def available() -> tuple[bool, str]:
     try:
         _import()
     except ImportError as exc:
-        return False, f"pyrender is not installed (pip install 'warpshadow[baseline]'): {exc}"
+        return False, str(exc)
     try:
         _renderer(8, 8)
     except GLContextError as exc:
@@ -108,6 +110,7 @@ def available() -> tuple[bool, str]:
 
 
 _SHADERS: dict[float, pathlib.Path] = {}
+_PROGRAMS: dict[tuple[int, int, float], object] = {}
 
 
 def _shader_dir(bias_scale: float) -> pathlib.Path | None:
@@ -189,9 +192,10 @@ def shadowmap(
     import trimesh
 
     renderer = _renderer(width, height)
-    shaders = _shader_dir(config.bias_scale)
-    inner = renderer._renderer
-    inner._program_cache = pyrender.shader_program.ShaderProgramCache(shader_dir=shaders)
+    key = (width, height, float(config.bias_scale))
+    if key not in _PROGRAMS:  # compiled shaders, kept per renderer and bias
+        _PROGRAMS[key] = pyrender.shader_program.ShaderProgramCache(shader_dir=_shader_dir(config.bias_scale))
+    renderer._renderer._program_cache = _PROGRAMS[key]
     pr_light.SHADOW_TEX_SZ = pr_renderer.SHADOW_TEX_SZ = int(config.resolution)  # both import it by value
 
     tris = scene.points[scene.indices].astype(np.float64)
