@@ -128,8 +128,6 @@ def shadows(
     if name not in _METHODS:
         state = "is not implemented yet" if name in PLANNED_METHODS else "is unknown"
         raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
-    if name == "embree" and not _OPTIONAL[name]():
-        raise ImportError("method 'embree' needs embreex: pip install 'warpshadow[bench]'")
     return _METHODS[name](
         scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
     )
