@@ -44,6 +44,8 @@ class Volumes:
         dark_cap: ``(C, 3, 4)`` the same at infinity, reversed (empty for a directional light).
         edges: ``(Q, 2)`` float32 endpoints' positions of the silhouette edges, as ``(Q, 2, 3)``.
         directional: whether the light is at infinity.
+        quad_group: ``(Q,)`` int32 volume (caster piece) of each quad.
+        cap_group: ``(C,)`` int32 volume of each light-cap triangle (and of its dark cap).
     """
 
     quads: np.ndarray
@@ -52,6 +54,8 @@ class Volumes:
     dark_cap: np.ndarray
     edges: np.ndarray
     directional: bool
+    quad_group: np.ndarray | None = None
+    cap_group: np.ndarray | None = None
 
     @property
     def num_silhouette_edges(self) -> int:
@@ -62,8 +66,13 @@ def _homogeneous(p: np.ndarray, w: float) -> np.ndarray:
     return np.concatenate([p, np.full(p.shape[:-1] + (1,), w)], axis=-1)
 
 
-def shadow_volumes(tris: np.ndarray, light: Light) -> Volumes:
+def shadow_volumes(tris: np.ndarray, light: Light, groups: np.ndarray | None = None) -> Volumes:
     """The volumes of triangles ``tris`` ``(T, 3, 3)`` for a point, spot or directional light.
+
+    Args:
+        groups: ``(T,)`` int volume of each triangle (caster pieces, see :func:`pieces`): edges
+            cancel only within a group, so every group is a closed volume of its own and the
+            counts add up over groups. Default: one group.
 
     Returns:
         :class:`Volumes`.
@@ -73,6 +82,9 @@ def shadow_volumes(tris: np.ndarray, light: Light) -> Volumes:
     tris = np.asarray(tris, dtype=np.float32)
     if tris.ndim != 3 or tris.shape[1:] != (3, 3):
         raise ValueError(f"tris must be (T, 3, 3), got {tris.shape}")
+    groups = np.zeros(len(tris), np.int64) if groups is None else np.asarray(groups, dtype=np.int64).reshape(-1)
+    if len(groups) != len(tris):
+        raise ValueError(f"groups must have one entry per triangle ({len(tris)}), got {len(groups)}")
     directional = isinstance(light, DirectionalLight)
     t = tris.astype(np.float64)
     n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
@@ -83,7 +95,7 @@ def shadow_volumes(tris: np.ndarray, light: Light) -> Volumes:
         pos = np.asarray(light.position, dtype=np.float64)
         facing = np.einsum("ij,ij->i", n, pos - t[:, 0])
     keep = facing != 0.0
-    tris, t, facing = tris[keep], t[keep], facing[keep]
+    tris, t, facing, groups = tris[keep], t[keep], facing[keep], groups[keep]
     flip = facing < 0.0
     tris = tris.copy()
     tris[flip] = tris[flip][:, ::-1]  # now every triangle faces the light, counter-clockwise seen from it
@@ -99,7 +111,8 @@ def shadow_volumes(tris: np.ndarray, light: Light) -> Volumes:
     pb = np.roll(tris, -1, axis=1).reshape(-1, 3)
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     sign = np.where(a < b, 1, -1)
-    key = lo.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi
+    nv = int(vid.max(initial=0)) + 1
+    key = (np.repeat(groups, 3) * nv + lo.astype(np.int64)) * nv + hi
     order = np.argsort(key, kind="stable")
     ukey, first, inv = np.unique(key[order], return_index=True, return_inverse=True)
     mult = np.zeros(len(ukey), np.int64)
@@ -122,4 +135,5 @@ def shadow_volumes(tris: np.ndarray, light: Light) -> Volumes:
     light_cap = _homogeneous(t, 1.0)
     dark_cap = np.zeros((0, 3, 4)) if directional else _homogeneous(away(t[:, ::-1]), 0.0)
     edges = np.stack([e0, e1], axis=1).astype(np.float32)
-    return Volumes(quads, np.abs(m).astype(np.int32), light_cap, dark_cap, edges, directional)
+    return Volumes(quads, np.abs(m).astype(np.int32), light_cap, dark_cap, edges, directional,
+                   quad_group=np.repeat(groups, 3)[rep].astype(np.int32), cap_group=groups.astype(np.int32))
