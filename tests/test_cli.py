@@ -76,7 +76,7 @@ def test_unknown_method_is_refused_by_the_parser(tiny_stage, tmp_path):
     assert proc.returncode == 2 and "invalid choice" in proc.stderr and "Traceback" not in proc.stderr
 
 
-@pytest.mark.parametrize("method", ["afsm", "hpc"])
+@pytest.mark.parametrize("method", ["afsm", "hpc", "spsv"])
 def test_render_with_an_exact_method_equals_raycast(tiny_stage, tmp_path, method):
     pytest.importorskip("OpenEXR")
     from warpshadow.io.exr import read_exr
@@ -95,3 +95,22 @@ def test_render_with_an_exact_method_equals_raycast(tiny_stage, tmp_path, method
     assert np.array_equal(np.isnan(vis), np.isnan(ref))
     assert np.array_equal(vis[~np.isnan(vis)], ref[~np.isnan(vis)])
     assert np.count_nonzero(vis == 0.0) > 0  # the blocker's shadow is on the ground
+
+
+def test_render_spsv_writes_the_stencil_work_of_every_mode(tiny_stage, tmp_path, capsys):
+    from warpshadow.io.exr import read_png
+    from warpshadow.spsv import MODES
+
+    assert cli.main(["render", str(tiny_stage), "--method", "spsv", "--width", "32", "--height", "24",
+                     "--out", str(tmp_path), "--name", "v"]) == 0
+    out = capsys.readouterr().out
+    work = {}
+    for mode in MODES:
+        path = tmp_path / f"v_work_{mode.replace('+', '_')}.png"
+        assert f"wrote {path}" in out and f"spsv {mode}:" in out
+        work[mode] = read_png(path)
+        assert work[mode].shape == (24, 32, 3)
+    # Z-fail processes the ground's own volume behind it: more work, so more non-black pixels
+    lit = {m: np.count_nonzero(work[m].any(axis=2)) for m in MODES}
+    assert lit["zfail"] > lit["zpass"] > 0
+

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import pathlib
 import sys
 import time
 
@@ -114,6 +115,9 @@ def cmd_render(args) -> int:
     attributes = {"warpshadow:light": light_path, "warpshadow:camera": cam_path, "warpshadow:method": result.method,
                   "warpshadow:samples": str(result.num_samples), "warpshadow:stage": str(args.stage)}
     exr, png = write_visibility(args.out, stem, rec.image(result.visibility), attributes=attributes)
+    if args.method == "spsv":
+        for path in _spsv_work_images(scene, camera, light, rec, args, stem):
+            print(f"wrote {path}")
     rays = len(rec) * result.num_samples
     work = sum(seconds for stage, seconds in result.timings.items() if stage != "compile")
     rate = rays / work if work > 0 else math.nan
@@ -125,6 +129,26 @@ def cmd_render(args) -> int:
     print(f"{result.method}: {elapsed:.2f} s{first}, {len(rec)} receivers, {result.num_samples} samples, "
           f"{rate / 1e6:.2f} M rays/s, mean visibility {float(np.mean(result.visibility)) if len(rec) else 1:.4f}")
     return 0
+
+
+def _spsv_work_images(scene, camera, light, rec, args, stem):
+    """False-colour PNGs of each shadow-volume mode's per-pixel stencil work, on one scale."""
+    from .io.exr import write_png
+    from .spsv import MODES, render
+    from .spsv.render import false_colour
+
+    h, w = rec.shape
+    images = {m: render(scene, camera, light, width=w, height=h, mode=m, receivers=rec, threads=args.threads)
+              for m in MODES}
+    top = max(float(img.work.max(initial=0)) for img in images.values())
+    paths = []
+    for m, img in images.items():
+        c = img.report.counts
+        paths.append(write_png(pathlib.Path(args.out) / f"{stem}_work_{m.replace('+', '_')}.png",
+                               false_colour(img.work, top or 1.0)))
+        print(f"spsv {m}: {c['stencil_updates']} stencil updates, {c['pixels']} pixels processed, "
+              f"{img.report.cycles:.0f} modelled cycles")
+    return paths
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -62,7 +62,15 @@ def _shadowmap(scene, receivers, light, *, samples, seed, config, threads, progr
     return shadowmap(scene, receivers, light, config=config, progress=progress)
 
 
-_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm, "hpc": _hpc,
+def _spsv(scene, receivers, light, *, samples, seed, config, threads, progress):
+    from .spsv.render import SpsvConfig, spsv
+
+    if config is not None and not isinstance(config, SpsvConfig):
+        raise TypeError(f"method 'spsv' takes an SpsvConfig, got {type(config).__name__}")
+    return spsv(scene, receivers, light, config=config, threads=threads)
+
+
+_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm, "hpc": _hpc, "spsv": _spsv,
                                                     "embree": _embree, "shadowmap": _shadowmap}
 
 
