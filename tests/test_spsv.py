@@ -124,7 +124,7 @@ def test_shadows_method_spsv_refuses_what_it_cannot_do(blocks):
         ws.shadows(translucent, rec, light, method="spsv")
     with pytest.raises(ValueError, match="mode"):
         render(blocks, CAMERA, light, width=8, mode="zpass+split")
-    for bad in ({"plane": "p3"}, {"piece_size": 0}, {"straddle": "zpass"}, {"delta_rel": 1e-3}):
+    for bad in ({"plane": "p3"}, {"piece_size": 0}, {"straddle": "both"}, {"delta_rel": 1e-3}):
         with pytest.raises(ValueError):
             SpsvConfig(**bad)
 

@@ -29,10 +29,12 @@ Modes (counts are kept apart from cycles, see :mod:`.hwmodel`):
   bounds (tiles outside them culled, fragments whose stored depth is outside the bounds
   rejected).
 - ``split``: per volume and tile, Z-pass where the tile's zmax lies in front of the split plane,
-  Z-fail where its zmin lies behind it, straddling tiles by the tile's mid-depth against the
-  plane at the tile's centre (``SpsvConfig.straddle``); scissor, depth bounds, zmax culling for
-  Z-pass tiles and zmin culling for Z-fail tiles (the paper's proposed hardware), caps skipped in
-  Z-pass tiles. **Z-pass is never used for a volume whose piece may touch the pyramid from the
+  Z-fail where its zmin lies behind it, Z-pass where the plane crosses the tile's depth range
+  (``SpsvConfig.straddle``); scissor, depth bounds, zmax culling for
+  Z-pass tiles and zmin culling for Z-fail tiles (the paper's proposed hardware), caps culled in
+  Z-pass tiles, and a cap whose tiles all run Z-pass for its volume not drawn at all (decided
+  before drawing from the split plane and the low-res buffer: a driver-side step the cycle model
+  does not charge). **Z-pass is never used for a volume whose piece may touch the pyramid from the
   light to the near rectangle** (a bounding-sphere test, conservative): such a volume is drawn
   Z-fail on every tile (the per-caster fallback), so the near plane or an eye in shadow can
   never make ``split`` wrong.
@@ -79,15 +81,15 @@ class SpsvConfig:
             ``"p2"``: constant eye depth through the piece's centre. ``"p1"`` and ``"back"`` fall
             back to ``"p2"`` where they are nearly edge-on to the eye.
         piece_size: triangles per caster piece (caster decomposition); ``None``: one volume per prim.
-        straddle: tiles the split plane crosses: ``"centre"`` (mid-depth against the plane at the
-            tile centre) or ``"zfail"``.
+        straddle: tiles whose depth range the split plane crosses: ``"zpass"`` (the default),
+            ``"zfail"``, or ``"centre"`` (the tile's mid-depth against the plane at its centre).
         delta_rel: the exactness guard's distance, as a fraction of ``Scene.scale``; below the
             receiver offset (1e-5), far above float64 rounding.
     """
 
     plane: str = "back"
     piece_size: int | None = 256
-    straddle: str = "centre"
+    straddle: str = "zpass"
     delta_rel: float = 1e-7
 
     def __post_init__(self):
@@ -95,8 +97,8 @@ class SpsvConfig:
             raise ValueError(f"plane must be 'back', 'p1' or 'p2', got {self.plane!r}")
         if self.piece_size is not None and (not isinstance(self.piece_size, int) or self.piece_size < 1):
             raise ValueError(f"piece_size must be a positive integer or None, got {self.piece_size!r}")
-        if self.straddle not in ("centre", "zfail"):
-            raise ValueError(f"straddle must be 'centre' or 'zfail', got {self.straddle!r}")
+        if self.straddle not in ("centre", "zfail", "zpass"):
+            raise ValueError(f"straddle must be 'centre', 'zfail' or 'zpass', got {self.straddle!r}")
         if not (0.0 < float(self.delta_rel) < 1e-5):
             raise ValueError(f"delta_rel must be in (0, 1e-5), got {self.delta_rel!r}")
 
@@ -214,7 +216,7 @@ def _light_point(light: Light) -> np.ndarray:
     return np.r_[np.asarray(light.position, np.float64), 1.0]
 
 
-def _volume_polygons(vol, with_caps: bool):
+def _volume_polygons(vol):
     """Homogeneous polygons, planes, kinds, weights, groups of the volumes."""
     q = vol.quads  # (Q, 4, 4): v, u, u_inf, v_inf
     v, u = q[:, 0, :3], q[:, 1, :3]
@@ -222,7 +224,7 @@ def _volume_polygons(vol, with_caps: bool):
     nq = np.cross(u - v, d)  # the quad's plane contains v, u and u + d (v_inf, u_inf likewise)
     plane_q = np.concatenate([nq, -np.einsum("ij,ij->i", nq, v)[:, None]], 1)
     parts = [(q, np.full(len(q), 4), plane_q, np.full(len(q), KIND_QUAD), vol.weights, vol.quad_group)]
-    if with_caps and len(vol.light_cap):
+    if len(vol.light_cap):
         c = vol.light_cap[..., :3]
         nc = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
         plane_c = np.concatenate([nc, -np.einsum("ij,ij->i", nc, c[:, 0])[:, None]], 1)
@@ -458,9 +460,11 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     vol = shadow_volumes(tris, light, groups)
     n_groups = int(groups.max()) + 1 if len(groups) else 0
     lp = _light_point(light)
-    with_caps = mode not in ("zpass", "zpass+bounds")
-    homog, count, plane, kind, weight, pgroup = _volume_polygons(vol, with_caps)
-    polys = setup_polygons(view, homog, count, plane, kind, weight, pgroup)
+    homog, count, plane, kind, weight, pgroup = _volume_polygons(vol)
+    all_polys = setup_polygons(view, homog, count, plane, kind, weight, pgroup)
+    # Z-pass draws no caps; the guard looks at every polygon whatever the mode draws
+    polys = all_polys.take(np.flatnonzero(all_polys.kind == KIND_QUAD)) if mode in ("zpass", "zpass+bounds") \
+        else all_polys
     scissor, bounds = _scissor_bounds(view, scene, homog, count, pgroup, tris, groups, lp, n_groups)
     vmin = np.full((max(n_groups, 1), 3), np.inf)
     vmax = np.full((max(n_groups, 1), 3), -np.inf)
@@ -499,10 +503,9 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
             def choose(g, t):
                 return oracle_modes(costs, safe, g, t, len(frame.tile_box))
         pair_mode = choose(pgroup_pair, tile)
-        # a volume drawn Z-pass on every tile needs no caps: leave them out
-        quad_pair = polys.kind[setup.pair_poly] == KIND_QUAD
-        zfail_groups = np.unique(pgroup_pair[quad_pair & (pair_mode == ZFAIL)])
-        needed = (polys.kind == KIND_QUAD) | np.isin(polys.group, zfail_groups)
+        # Z-pass needs no caps: a cap under Z-pass tiles only (of its volume) is left out
+        zfail_pairs = np.bincount(setup.pair_poly, weights=pair_mode == ZFAIL, minlength=len(polys))
+        needed = (polys.kind == KIND_QUAD) | (zfail_pairs > 0)
         if not needed.all():
             polys = polys.take(np.flatnonzero(needed))
             setup = StencilSetup(frame, polys, scissor, bounds)
@@ -513,7 +516,8 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     timings["stencil"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    flag = setup.ambiguous(config.delta_rel * scene.scale, threads=threads)
+    guard = setup if len(polys) == len(all_polys) else StencilSetup(frame, all_polys, scissor, bounds)
+    flag = guard.ambiguous(config.delta_rel * scene.scale, threads=threads)
     stencil_rec = res.stencil[receivers.pixel]
     blocked = stencil_rec != 0
     fallback = np.flatnonzero(flag[receivers.pixel] != 0)
@@ -607,6 +611,8 @@ def split_modes(frame, view: View, planes: np.ndarray, safe: np.ndarray, group: 
         cx, cy = 0.5 * (box[:, 0] + box[:, 2]), 0.5 * (box[:, 1] + box[:, 3])
         sc = abc[:, 0] * cx + abc[:, 1] * cy + abc[:, 2]
         mode[straddles & (0.5 * (zmin + zmax) < sc)] = ZPASS
+    elif straddle == "zpass":
+        mode[straddles] = ZPASS
     mode[~safe[group]] = ZFAIL
     return mode
 
