@@ -2,10 +2,11 @@
 
 Shadow maps (pyrender): acne with a small bias, light leaking with a large one, aliasing at low
 resolution; the error is measured and asserted to be there, never to be zero. Exact methods
-(raycast, AFSM, HPC): equal to each other bit for bit on the same cases, far from the origin
-too, where float32 receivers are the first thing to break (for all of them alike). Bad input:
-the same clear errors, or the same defined answer, from every method. Failures of SPSV and SSV
-join here as they land (see their issues).
+(raycast, AFSM, HPC, and SPSV on camera receivers): equal to each other bit for bit on the same
+cases, far from the origin too, where float32 receivers are the first thing to break (for all of
+them alike). Bad input: the same clear errors, or the same defined answer, from every method.
+Z-pass shadow volumes going wrong (eye in shadow, a volume through the near plane, a receiver a
+caster hides) are in ``test_spsv.py``; SSV joins here as it lands.
 """
 
 import numpy as np
@@ -101,7 +102,7 @@ def test_exact_methods_far_from_the_origin(offset):
     rec = ws.receivers_from_camera(scene, cam, 64, 48)
     soft = ws.RectLight(center=tuple(o + (0.3, 3.0, 0.2)), normal=(0.0, -1.0, 0.0), width=1.0, height=0.6)
     hard = ws.PointLight(position=tuple(o + (0.3, 3.0, 0.2)))
-    _same([ws.shadows(scene, rec, hard, method=m) for m in EXACT])
+    _same([ws.shadows(scene, rec, hard, method=m) for m in EXACT + ("spsv",)])
     results = [ws.shadows(scene, rec, soft, method=m, samples=33) for m in EXACT_SOFT]
     _same(results)
     assert all(np.array_equal(r.blocked_bits, results[0].blocked_bits) for r in results)
@@ -144,6 +145,12 @@ def test_bad_input_everywhere(rng):
     for m in ("raycast", "hpc"):
         with pytest.raises(ValueError):
             ws.shadows(scene, rec, lights[1], method=m, samples=0)
+    cam = ws.Camera(position=(0, 0, 5), target=(0, 0, 0))
+    for scn in (empty, scene):  # no receivers, or no casters: spsv too
+        seen = ws.receivers_from_camera(scn, cam, 16, 12)
+        res = ws.shadows(scn, seen, lights[0], method="spsv")
+        assert res.visibility.shape == (len(seen),)
+        assert np.array_equal(res.visibility, ws.shadows(scn, seen, lights[0], method="raycast").visibility)
     nowhere = ws.Receivers.from_points(np.zeros((0, 3)))
     for m in EXACT:
         assert ws.shadows(scene, nowhere, lights[0], method=m).visibility.shape == (0,)

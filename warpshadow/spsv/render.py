@@ -167,7 +167,9 @@ def _near(camera: Camera, view_tan: tuple[float, float], scale: float, depths: n
     n = camera.near / np.sqrt(1.0 + tw * tw + th * th) if camera.near > 0 else NEAR_REL * scale
     if depths is not None and len(depths):
         n = min(n, 0.5 * float(depths.min()))
-    return float(n)
+    # not so near that depth loses the eye's position (an empty scene has no size)
+    floor = 1e-9 * max(1.0, float(np.abs(camera.position).max()))
+    return float(n) if n > floor else floor
 
 
 def _view(camera: Camera, width: int, height: int, scale: float, points: np.ndarray | None) -> View:
@@ -466,8 +468,8 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     polys = all_polys.take(np.flatnonzero(all_polys.kind == KIND_QUAD)) if mode in ("zpass", "zpass+bounds") \
         else all_polys
     scissor, bounds = _scissor_bounds(view, scene, homog, count, pgroup, tris, groups, lp, n_groups)
-    vmin = np.full((max(n_groups, 1), 3), np.inf)
-    vmax = np.full((max(n_groups, 1), 3), -np.inf)
+    vmin = np.full((n_groups, 3), np.inf)
+    vmax = np.full((n_groups, 3), -np.inf)
     t64 = tris.astype(np.float64).reshape(-1, 3)
     g3 = np.repeat(groups, 3)
     for k in range(3):
