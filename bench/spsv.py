@@ -12,7 +12,9 @@ for ``zpass`` where the near plane or the eye lies in a volume) and the CPU seco
 
 Run:  python bench/spsv.py [--size 512 --out bench/out/spsv.jsonl]
 Writes the JSON lines, ``spsv_<scene>.png`` (bars: stencil updates, pixels processed, modelled
-cycles, each relative to ``zfail+bounds``) and ``spsv_work_<scene>_<mode>.png`` next to them.
+cycles, each relative to ``zfail+bounds``), ``spsv_work_<scene>_<mode>.png`` (per-pixel stencil
+work, one colour scale per scene and light) and ``spsv_work_<scene>.png`` (Z-pass, Z-fail and
+split side by side, as in the thesis' Figure 4.3) next to them.
 """
 
 from __future__ import annotations
@@ -116,6 +118,10 @@ def main(argv=None) -> int:
             tag = name if light_name == "hard" else f"{name}_lamp"
             for mode, work in images.items():
                 write_png(out.parent / f"spsv_work_{tag}_{mode.replace('+', '_')}.png", false_colour(work, top))
+            # the thesis' Figure 4.3 (b, c, d): Z-pass, Z-fail and split side by side, one scale
+            gap = np.ones((h, 4, 3))
+            strip = [false_colour(images[m], top) for m in ("zpass", "zfail", "split")]
+            write_png(out.parent / f"spsv_work_{tag}.png", np.concatenate([strip[0], gap, strip[1], gap, strip[2]], 1))
             _chart(group, out.parent / f"spsv_{tag}.png")
     print("\n| scene | light | mode | stencil updates | pixels processed | tiles culled | modelled cycles |")
     print("|---|---|---|---|---|---|---|")

@@ -7,7 +7,7 @@ import pytest
 import warpshadow as ws
 from warpshadow.raycast import raycast
 from warpshadow.spsv import MODES, SpsvConfig, render
-from warpshadow.spsv.render import pieces
+from warpshadow.spsv.volumes import pieces
 
 EXACT = ("split", "zfail", "oracle", "zfail+bounds")
 
@@ -141,7 +141,7 @@ def test_eye_in_shadow_breaks_zpass_not_split():
     wrong = render(scene, cam, light, width=64, height=48, mode="zpass")
     ref = _blocked_ref(scene, wrong, light)
     bad = np.count_nonzero((wrong.result.visibility < 1.0) != ref)
-    assert bad > 100  # Z-pass misses the plate's volume the eye starts in
+    assert bad > 1000  # Z-pass misses the plate's volume the eye starts in (1945 of 2170 pixels)
     for mode in ("split", "oracle", "zfail"):
         img = render(scene, cam, light, width=64, height=48, mode=mode)
         _assert_exact(scene, img, light)
@@ -159,7 +159,7 @@ def test_volume_crossing_the_near_plane_breaks_zpass_not_split():
     zpass = render(scene, cam, light, width=64, height=48, mode="zpass")
     ref = _blocked_ref(scene, zpass, light)
     assert raycast(scene, ws.Receivers.from_points([cam.position]), light, samples=1).visibility[0] == 1.0
-    assert np.count_nonzero((zpass.result.visibility < 1.0) != ref) > 20
+    assert np.count_nonzero((zpass.result.visibility < 1.0) != ref) > 1000  # every pixel, 1564
     for mode in ("split", "oracle"):
         img = render(scene, cam, light, width=64, height=48, mode=mode)
         _assert_exact(scene, img, light)

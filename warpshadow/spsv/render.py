@@ -18,7 +18,9 @@ A render (``render(scene, camera, light, width=..., mode=...)``):
    Everywhere else the stencil decides, and the stencil is exact there: both methods count the
    same crossings of the same segment.
 
-Modes (counts are kept apart from cycles, see :mod:`.hwmodel`):
+Modes (counts are kept apart from cycles, see :mod:`.hwmodel`; the model's rows are the clipped
+polygons, a side quad being one primitive with one setup, and its bytes are 4 of depth and 1 of
+stencil read per pixel processed, 1 written per update, 8 of low-res depth per tile touched):
 
 - ``zpass``: side quads only, ``+1`` entering / ``-1`` leaving in front of the receiver; tile
   culling by zmax (the hierarchical Z of 2005 hardware). Wrong where the near plane or the eye
@@ -59,7 +61,7 @@ from .hwmodel import HwParams, Report, model, work_array
 from .raster import (MAXV, CULL_BOUNDS, CULL_NONE, CULL_SCISSOR, CULL_UNTOUCHED, CULL_ZFAIL, CULL_ZPASS, KIND_DARK_CAP,
                      KIND_LIGHT_CAP, KIND_QUAD, ZFAIL, ZPASS, StencilSetup, View, clip, depth_prepass,
                      frame_from_samples, setup_polygons, window_plane)
-from .volumes import shadow_volumes
+from .volumes import pieces, shadow_volumes, split_planes
 
 __all__ = ["MODES", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render", "spsv"]
 
@@ -132,32 +134,6 @@ class SpsvImage:
     report: Report
     tile_work: np.ndarray
     group_tile: dict = dataclasses.field(default_factory=dict, repr=False)
-
-
-def _morton(p: np.ndarray) -> np.ndarray:
-    lo, hi = p.min(0), p.max(0)
-    q = ((p - lo) / np.maximum(hi - lo, 1e-30) * 1023).astype(np.uint64)
-    code = np.zeros(len(p), np.uint64)
-    for bit in range(10):
-        for axis in range(3):
-            code |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
-    return code
-
-
-def pieces(tris: np.ndarray, prim: np.ndarray, size: int | None) -> np.ndarray:
-    """Caster decomposition: ``(T,)`` piece id of each triangle, runs of ``size`` triangles of one
-    prim in Morton order of their centroids (whole prims for ``None``)."""
-    prim = np.asarray(prim, np.int64)
-    if size is None or len(tris) == 0:
-        return np.unique(prim, return_inverse=True)[1].astype(np.int32)
-    order = np.lexsort((_morton(tris.mean(axis=1).astype(np.float64)), prim))
-    sp = prim[order]
-    first = np.r_[0, np.flatnonzero(np.diff(sp)) + 1]
-    rank = np.arange(len(sp)) - np.repeat(first, np.diff(np.r_[first, len(sp)]))
-    new = (rank % size == 0).astype(np.int64)
-    ids = np.empty(len(tris), np.int32)
-    ids[order] = np.cumsum(new) - 1
-    return ids
 
 
 def _near(camera: Camera, view_tan: tuple[float, float], scale: float, depths: np.ndarray | None) -> float:
@@ -372,37 +348,6 @@ def _near_safe(view: View, light: np.ndarray, lo: np.ndarray, hi: np.ndarray) ->
     return safe
 
 
-def _split_planes(view: View, light: np.ndarray, centre: np.ndarray, radius: np.ndarray, kind: str) -> np.ndarray:
-    """``(G, 4)`` world split planes of the pieces (see :class:`SpsvConfig`)."""
-    f = view.camera.basis()[2]
-    p2 = np.concatenate([np.broadcast_to(f, centre.shape), -(centre @ f)[:, None]], 1)
-    if kind == "p2":
-        return p2
-    point = light[3] != 0.0
-    axis = centre - light[None, :3] if point else np.broadcast_to(-light[:3], centre.shape)
-    dist = np.linalg.norm(axis, axis=1)
-    axis = axis / np.maximum(dist, 1e-300)[:, None]
-    v = centre - view.eye
-    v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
-    nrm = v - np.einsum("ij,ij->i", v, axis)[:, None] * axis  # away from the eye, across the axis
-    length = np.linalg.norm(nrm, axis=1)
-    ok = length > 0.05
-    nrm = nrm / np.maximum(length, 1e-300)[:, None]
-    if kind == "p1":
-        return np.where(ok[:, None], np.concatenate([nrm, -np.einsum("ij,ij->i", nrm, centre)[:, None]], 1), p2)
-    # "back": the same plane turned about the light (moved, for a directional light) until it
-    # touches the piece's bounding sphere from behind
-    if point:
-        sin = np.clip(radius / np.maximum(dist, 1e-300), 0.0, 1.0)
-        ok &= sin < 0.99
-        m = np.sqrt(1.0 - sin * sin)[:, None] * nrm - sin[:, None] * axis
-        w = -np.einsum("ij,j->i", m, light[:3])
-    else:
-        m = nrm
-        w = -np.einsum("ij,ij->i", m, centre + radius[:, None] * nrm)
-    return np.where(ok[:, None], np.concatenate([m, w[:, None]], 1), p2)
-
-
 def _check(scene: Scene, light: Light, mode: str):
     if not isinstance(scene, Scene):
         raise TypeError(f"scene must be warpshadow.Scene, got {type(scene).__name__}")
@@ -494,7 +439,7 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
         pair_mode = np.full(len(tile), ZFAIL, np.int32)
     else:
         if mode == "split":
-            planes = _split_planes(view, lp, centre, radius, config.plane)
+            planes = split_planes(view.eye, view.camera.basis()[2], lp, centre, radius, config.plane)
 
             def choose(g, t):
                 return split_modes(frame, view, planes, safe, g, t, config.straddle)

@@ -1,4 +1,5 @@
-"""Shadow volumes of any triangle soup: side quads of the silhouette edges, light and dark caps.
+"""Shadow volumes of any triangle soup (side quads of the silhouette edges, light and dark caps),
+caster decomposition into compact pieces (:func:`pieces`) and split planes (:func:`split_planes`).
 
 Every caster triangle is taken facing the light (flipped where it faces away), and bounds its own
 volume: the triangle itself (the light cap, normal towards the light), the three quads extruded
@@ -29,7 +30,7 @@ import numpy as np
 
 from ..lights import DirectionalLight, Light, PointLight
 
-__all__ = ["Volumes", "shadow_volumes"]
+__all__ = ["Volumes", "pieces", "shadow_volumes", "split_planes"]
 
 
 @dataclasses.dataclass
@@ -137,3 +138,64 @@ def shadow_volumes(tris: np.ndarray, light: Light, groups: np.ndarray | None = N
     edges = np.stack([e0, e1], axis=1).astype(np.float32)
     return Volumes(quads, np.abs(m).astype(np.int32), light_cap, dark_cap, edges, directional,
                    quad_group=np.repeat(groups, 3)[rep].astype(np.int32), cap_group=groups.astype(np.int32))
+
+
+def _morton(p: np.ndarray) -> np.ndarray:
+    lo, hi = p.min(0), p.max(0)
+    q = ((p - lo) / np.maximum(hi - lo, 1e-30) * 1023).astype(np.uint64)
+    code = np.zeros(len(p), np.uint64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return code
+
+
+def pieces(tris: np.ndarray, prim: np.ndarray, size: int | None) -> np.ndarray:
+    """Caster decomposition: ``(T,)`` piece id of each triangle, runs of ``size`` triangles of one
+    prim in Morton order of their centroids (whole prims for ``None``)."""
+    prim = np.asarray(prim, np.int64)
+    if size is None or len(tris) == 0:
+        return np.unique(prim, return_inverse=True)[1].astype(np.int32)
+    order = np.lexsort((_morton(tris.mean(axis=1).astype(np.float64)), prim))
+    sp = prim[order]
+    first = np.r_[0, np.flatnonzero(np.diff(sp)) + 1]
+    rank = np.arange(len(sp)) - np.repeat(first, np.diff(np.r_[first, len(sp)]))
+    new = (rank % size == 0).astype(np.int64)
+    ids = np.empty(len(tris), np.int32)
+    ids[order] = np.cumsum(new) - 1
+    return ids
+
+
+def split_planes(eye: np.ndarray, forward: np.ndarray, light: np.ndarray, centre: np.ndarray, radius: np.ndarray,
+                 kind: str) -> np.ndarray:
+    """``(G, 4)`` world split planes of pieces with bounding spheres ``centre, radius``, seen from
+    ``eye`` looking along ``forward``; ``light`` is the light's homogeneous position, ``(p, 1)``, or
+    ``(-direction, 0)`` for a directional light. ``kind``: ``"p1"``, ``"back"`` or ``"p2"`` (see
+    :class:`~warpshadow.spsv.render.SpsvConfig`)."""
+    f = np.asarray(forward, np.float64)
+    p2 = np.concatenate([np.broadcast_to(f, centre.shape), -(centre @ f)[:, None]], 1)
+    if kind == "p2":
+        return p2
+    point = light[3] != 0.0
+    axis = centre - light[None, :3] if point else np.broadcast_to(-light[:3], centre.shape)
+    dist = np.linalg.norm(axis, axis=1)
+    axis = axis / np.maximum(dist, 1e-300)[:, None]
+    v = centre - np.asarray(eye, np.float64)
+    v = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-300)
+    nrm = v - np.einsum("ij,ij->i", v, axis)[:, None] * axis  # away from the eye, across the axis
+    length = np.linalg.norm(nrm, axis=1)
+    ok = length > 0.05
+    nrm = nrm / np.maximum(length, 1e-300)[:, None]
+    if kind == "p1":
+        return np.where(ok[:, None], np.concatenate([nrm, -np.einsum("ij,ij->i", nrm, centre)[:, None]], 1), p2)
+    # "back": the same plane turned about the light (moved, for a directional light) until it
+    # touches the piece's bounding sphere from behind
+    if point:
+        sin = np.clip(radius / np.maximum(dist, 1e-300), 0.0, 1.0)
+        ok &= sin < 0.99
+        m = np.sqrt(1.0 - sin * sin)[:, None] * nrm - sin[:, None] * axis
+        w = -np.einsum("ij,j->i", m, light[:3])
+    else:
+        m = nrm
+        w = -np.einsum("ij,ij->i", m, centre + radius[:, None] * nrm)
+    return np.where(ok[:, None], np.concatenate([m, w[:, None]], 1), p2)
