@@ -381,6 +381,36 @@ def bin_pairs(polys: Polygons, tiles_x: int, tiles_y: int, *, dilate: float = 0.
 # kernels
 
 
+@wp.struct
+class PolyArrays:
+    """:class:`Polygons` on the device (edges and signs ``MAXV`` slots a polygon)."""
+
+    count: wp.array[wp.int32]
+    edges: wp.array[wp.vec4d]
+    esig: wp.array[wp.float64]
+    plane: wp.array[wp.vec4d]
+    eyeside: wp.array[wp.float64]
+    sign: wp.array[wp.int32]
+    kind: wp.array[wp.int32]
+    zabc: wp.array[wp.vec3d]
+    zrange: wp.array[wp.vec2d]
+    bbox: wp.array[wp.vec4d]
+    group: wp.array[wp.int32]
+
+
+@wp.struct
+class SampleArrays:
+    """A :class:`Frame`'s per-pixel samples on the device, and its tiles' bounds."""
+
+    xy: wp.array[wp.vec2d]
+    point: wp.array[wp.vec3d]
+    depth: wp.array[wp.float64]
+    eye_depth: wp.array[wp.float64]
+    background: wp.array[wp.int32]
+    tile_box: wp.array[wp.vec4d]
+    tile_z: wp.array[wp.vec2d]
+
+
 @wp.func
 def _covers(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: int, nv: int, x: wp.float64,
             y: wp.float64, slack: wp.float64) -> bool:
@@ -431,6 +461,16 @@ def _tile_outside(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: int
 
 
 @wp.func
+def _tile_pixel(t: int, q: int, tiles_x: int, width: int, height: int) -> int:
+    """Flat index of pixel ``q`` (row-major, 0..63) of tile ``t``, or -1 outside the image."""
+    px = (t % tiles_x) * TILE + q % TILE
+    py = (t // tiles_x) * TILE + q // TILE
+    if px >= width or py >= height:
+        return -1
+    return py * width + px
+
+
+@wp.func
 def _tile_zrange(abc: wp.vec3d, zr: wp.vec2d, box: wp.vec4d) -> wp.vec2d:
     z0 = abc[0] * box[0] + abc[1] * box[1] + abc[2]
     z1 = abc[0] * box[2] + abc[1] * box[1] + abc[2]
@@ -448,25 +488,10 @@ def stencil_kernel(
     tile_start: wp.array[wp.int32],
     pair_poly: wp.array[wp.int32],
     pair_mode: wp.array[wp.int32],
-    count: wp.array[wp.int32],
-    edges: wp.array[wp.vec4d],
-    esig: wp.array[wp.float64],
-    plane: wp.array[wp.vec4d],
-    eyeside: wp.array[wp.float64],
-    sign: wp.array[wp.int32],
-    kind: wp.array[wp.int32],
-    zabc: wp.array[wp.vec3d],
-    zrange: wp.array[wp.vec2d],
-    bbox: wp.array[wp.vec4d],
-    group: wp.array[wp.int32],
+    P: PolyArrays,
     scissor: wp.array[wp.vec4d],
     bounds: wp.array[wp.vec2d],
-    tile_box: wp.array[wp.vec4d],
-    tile_z: wp.array[wp.vec2d],
-    sxy: wp.array[wp.vec2d],
-    spoint: wp.array[wp.vec3d],
-    sdepth: wp.array[wp.float64],
-    sbg: wp.array[wp.int32],
+    S: SampleArrays,
     width: int,
     height: int,
     tiles_x: int,
@@ -482,20 +507,18 @@ def stencil_kernel(
     p_upd: wp.array[wp.int32],
 ):
     t = tiles[base + wp.tid()]
-    tx = t % tiles_x
-    ty = t // tiles_x
-    box = tile_box[t]
-    tz = tile_z[t]
+    box = S.tile_box[t]
+    tz = S.tile_z[t]
     eps = wp.float64(Z_MARGIN)
     for k in range(tile_start[t], tile_start[t + 1]):
         p = pair_poly[k]
         v0 = p * MAXV
-        nv = count[p]
-        b = bbox[p]
-        if b[2] < box[0] or b[0] > box[2] or b[3] < box[1] or b[1] > box[3] or _tile_outside(edges, esig, v0, nv, box):
+        nv = P.count[p]
+        b = P.bbox[p]
+        if b[2] < box[0] or b[0] > box[2] or b[3] < box[1] or b[1] > box[3] or _tile_outside(P.edges, P.esig, v0, nv, box):
             p_code[k] = CULL_UNTOUCHED
             continue
-        g = group[p]
+        g = P.group[p]
         if use_bounds != 0:
             sc = scissor[g]
             if sc[2] < box[0] or sc[0] > box[2] or sc[3] < box[1] or sc[1] > box[3]:
@@ -506,60 +529,55 @@ def stencil_kernel(
                 p_code[k] = CULL_BOUNDS
                 continue
         mode = pair_mode[k]
-        kd = kind[p]
+        kd = P.kind[p]
         if hz != 0:
-            zr = _tile_zrange(zabc[p], zrange[p], box)
+            zr = _tile_zrange(P.zabc[p], P.zrange[p], box)
             if mode == ZPASS and (kd != KIND_QUAD or zr[0] - eps > tz[1]):
                 p_code[k] = CULL_ZPASS
                 continue
             if mode == ZFAIL and zr[1] + eps < tz[0]:
                 p_code[k] = CULL_ZFAIL
                 continue
-        pl = plane[p]
-        side_eye = eyeside[p]
-        sg = sign[p]
+        pl = P.plane[p]
+        side_eye = P.eyeside[p]
+        sg = P.sign[p]
         bd = bounds[g]
         quads = int(0)
         pixels = int(0)
         npass = int(0)
         upd = int(0)
-        for r in range(TILE):
-            py = ty * TILE + r
-            if py >= height:
+        for q in range(TILE * TILE):
+            i = _tile_pixel(t, q, tiles_x, width, height)
+            if i < 0:
                 continue
-            for c in range(TILE):
-                px = tx * TILE + c
-                if px >= width:
-                    continue
-                i = py * width + px
-                s = sxy[i]
-                if not _covers(edges, esig, v0, nv, s[0], s[1], wp.float64(0.0)):
-                    continue
-                pixels += 1
-                quads = quads | (1 << ((r // 2) * 4 + c // 2))
-                work[i] = work[i] + 1
-                passed = True
-                if kd == KIND_DARK_CAP:
-                    passed = False
-                elif sbg[i] == 0:
-                    x = spoint[i]
-                    v = pl[0] * x[0] + pl[1] * x[1] + pl[2] * x[2] + pl[3]
-                    passed = v != wp.float64(0.0) and (v > wp.float64(0.0)) != (side_eye > wp.float64(0.0))
-                if depth_test == 0:
+            s = S.xy[i]
+            if not _covers(P.edges, P.esig, v0, nv, s[0], s[1], wp.float64(0.0)):
+                continue
+            pixels += 1
+            quads = quads | (1 << ((q // TILE // 2) * 4 + (q % TILE) // 2))
+            work[i] = work[i] + 1
+            passed = True
+            if kd == KIND_DARK_CAP:
+                passed = False
+            elif S.background[i] == 0:
+                x = S.point[i]
+                v = pl[0] * x[0] + pl[1] * x[1] + pl[2] * x[2] + pl[3]
+                passed = v != wp.float64(0.0) and (v > wp.float64(0.0)) != (side_eye > wp.float64(0.0))
+            if depth_test == 0:
+                stencil[i] = stencil[i] + sg
+                upd += 1
+                continue
+            if passed:
+                npass += 1
+            if use_bounds != 0 and (S.depth[i] < bd[0] or S.depth[i] > bd[1]):
+                continue
+            if mode == ZPASS:
+                if passed:
                     stencil[i] = stencil[i] + sg
                     upd += 1
-                    continue
-                if passed:
-                    npass += 1
-                if use_bounds != 0 and (sdepth[i] < bd[0] or sdepth[i] > bd[1]):
-                    continue
-                if mode == ZPASS:
-                    if passed:
-                        stencil[i] = stencil[i] + sg
-                        upd += 1
-                elif not passed:
-                    stencil[i] = stencil[i] - sg
-                    upd += 1
+            elif not passed:
+                stencil[i] = stencil[i] - sg
+                upd += 1
         nq = int(0)
         for bit in range(16):
             if (quads >> bit) & 1 != 0:
@@ -577,16 +595,8 @@ def ambiguity_kernel(
     tiles: wp.array[wp.int32],
     tile_start: wp.array[wp.int32],
     pair_poly: wp.array[wp.int32],
-    count: wp.array[wp.int32],
-    edges: wp.array[wp.vec4d],
-    esig: wp.array[wp.float64],
-    plane: wp.array[wp.vec4d],
-    eyeside: wp.array[wp.float64],
-    kind: wp.array[wp.int32],
-    sxy: wp.array[wp.vec2d],
-    spoint: wp.array[wp.vec3d],
-    seye: wp.array[wp.float64],
-    sbg: wp.array[wp.int32],
+    P: PolyArrays,
+    S: SampleArrays,
     width: int,
     height: int,
     tiles_x: int,
@@ -595,39 +605,32 @@ def ambiguity_kernel(
     flag: wp.array[wp.int32],
 ):
     t = tiles[base + wp.tid()]
-    tx = t % tiles_x
-    ty = t // tiles_x
     zero = wp.float64(0.0)
     for k in range(tile_start[t], tile_start[t + 1]):
         p = pair_poly[k]
-        kd = kind[p]
+        kd = P.kind[p]
         if kd == KIND_DARK_CAP:
             continue
         v0 = p * MAXV
-        nv = count[p]
-        pl = plane[p]
+        nv = P.count[p]
+        pl = P.plane[p]
         norm = wp.sqrt(pl[0] * pl[0] + pl[1] * pl[1] + pl[2] * pl[2])
-        for r in range(TILE):
-            py = ty * TILE + r
-            if py >= height:
+        for q in range(TILE * TILE):
+            i = _tile_pixel(t, q, tiles_x, width, height)
+            if i < 0:
                 continue
-            for c in range(TILE):
-                px = tx * TILE + c
-                if px >= width:
-                    continue
-                i = py * width + px
-                if sbg[i] != 0:
-                    continue
-                x = spoint[i]
-                s = sxy[i]
-                v = pl[0] * x[0] + pl[1] * x[1] + pl[2] * x[2] + pl[3]
-                if wp.abs(v) < delta * norm:
-                    slack = wp.float64(4.0) * delta * focal / seye[i] + wp.float64(1.0e-6)
-                    if _covers(edges, esig, v0, nv, s[0], s[1], slack):
-                        flag[i] = flag[i] | 1
-                if kd == KIND_LIGHT_CAP and v != zero and (v > zero) != (eyeside[p] > zero):
-                    if _covers(edges, esig, v0, nv, s[0], s[1], zero):
-                        flag[i] = flag[i] | 2
+            if S.background[i] != 0:
+                continue
+            x = S.point[i]
+            s = S.xy[i]
+            v = pl[0] * x[0] + pl[1] * x[1] + pl[2] * x[2] + pl[3]
+            if wp.abs(v) < delta * norm:
+                slack = wp.float64(4.0) * delta * focal / S.eye_depth[i] + wp.float64(1.0e-6)
+                if _covers(P.edges, P.esig, v0, nv, s[0], s[1], slack):
+                    flag[i] = flag[i] | 1
+            if kd == KIND_LIGHT_CAP and v != zero and (v > zero) != (P.eyeside[p] > zero):
+                if _covers(P.edges, P.esig, v0, nv, s[0], s[1], zero):
+                    flag[i] = flag[i] | 2
 
 
 @wp.kernel
@@ -636,11 +639,7 @@ def depth_kernel(
     tiles: wp.array[wp.int32],
     tile_start: wp.array[wp.int32],
     pair_poly: wp.array[wp.int32],
-    count: wp.array[wp.int32],
-    edges: wp.array[wp.vec4d],
-    esig: wp.array[wp.float64],
-    zabc: wp.array[wp.vec3d],
-    group: wp.array[wp.int32],
+    P: PolyArrays,
     width: int,
     height: int,
     tiles_x: int,
@@ -649,33 +648,26 @@ def depth_kernel(
     p_pixels: wp.array[wp.int32],
 ):
     t = tiles[base + wp.tid()]
-    tx = t % tiles_x
-    ty = t // tiles_x
     half = wp.float64(0.5)
     for k in range(tile_start[t], tile_start[t + 1]):
         p = pair_poly[k]
         v0 = p * MAXV
-        nv = count[p]
-        abc = zabc[p]
+        nv = P.count[p]
+        abc = P.zabc[p]
         pixels = int(0)
-        for r in range(TILE):
-            py = ty * TILE + r
-            if py >= height:
+        for q in range(TILE * TILE):
+            i = _tile_pixel(t, q, tiles_x, width, height)
+            if i < 0:
                 continue
-            for c in range(TILE):
-                px = tx * TILE + c
-                if px >= width:
-                    continue
-                x = wp.float64(px) + half
-                y = wp.float64(py) + half
-                if not _covers(edges, esig, v0, nv, x, y, wp.float64(0.0)):
-                    continue
-                pixels += 1
-                i = py * width + px
-                z = abc[0] * x + abc[1] * y + abc[2]
-                if z < depth[i]:
-                    depth[i] = z
-                    tri[i] = group[p]
+            x = wp.float64(i % width) + half
+            y = wp.float64(i // width) + half
+            if not _covers(P.edges, P.esig, v0, nv, x, y, wp.float64(0.0)):
+                continue
+            pixels += 1
+            z = abc[0] * x + abc[1] * y + abc[2]
+            if z < depth[i]:
+                depth[i] = z
+                tri[i] = P.group[p]
         p_pixels[k] = pixels
 
 
@@ -687,22 +679,31 @@ def _wp(a, dtype):
     return wp.array(np.ascontiguousarray(a), dtype=dtype, device="cpu")
 
 
-class _Device:
-    """The polygons' arrays as Warp arrays, uploaded once."""
+_DEVICE_FIELDS = (("count", wp.int32, ()), ("edges", wp.vec4d, (4,)), ("esig", wp.float64, ()),
+                  ("plane", wp.vec4d, (4,)), ("eyeside", wp.float64, ()), ("sign", wp.int32, ()),
+                  ("kind", wp.int32, ()), ("zabc", wp.vec3d, (3,)), ("zrange", wp.vec2d, (2,)),
+                  ("bbox", wp.vec4d, (4,)), ("group", wp.int32, ()))
 
-    def __init__(self, polys: Polygons):
-        n = len(polys)
-        self.count = _wp(polys.count.astype(np.int32) if n else np.zeros(1, np.int32), wp.int32)
-        self.edges = _wp(polys.edges.reshape(-1, 4) if n else np.zeros((1, 4)), wp.vec4d)
-        self.esig = _wp(polys.esig.reshape(-1) if n else np.zeros(1), wp.float64)
-        self.plane = _wp(polys.plane if n else np.zeros((1, 4)), wp.vec4d)
-        self.eyeside = _wp(polys.eyeside if n else np.zeros(1), wp.float64)
-        self.sign = _wp(polys.sign if n else np.zeros(1, np.int32), wp.int32)
-        self.kind = _wp(polys.kind if n else np.zeros(1, np.int32), wp.int32)
-        self.zabc = _wp(polys.zabc if n else np.zeros((1, 3)), wp.vec3d)
-        self.zrange = _wp(polys.zrange if n else np.zeros((1, 2)), wp.vec2d)
-        self.bbox = _wp(polys.bbox if n else np.zeros((1, 4)), wp.vec4d)
-        self.group = _wp(polys.group if n else np.zeros(1, np.int32), wp.int32)
+
+def _device_polygons(polys: Polygons) -> PolyArrays:
+    """The polygons' arrays as one Warp struct (a zero row where there are none)."""
+    out = PolyArrays()
+    for name, dtype, tail in _DEVICE_FIELDS:
+        a = getattr(polys, name).reshape((-1, *tail))
+        if not len(a):
+            a = np.zeros((1, *tail), np.int32 if dtype == wp.int32 else np.float64)
+        setattr(out, name, _wp(a.astype(np.int32) if dtype == wp.int32 else a, dtype))
+    return out
+
+
+def _device_samples(frame: Frame) -> SampleArrays:
+    out = SampleArrays()
+    f = frame
+    out.xy, out.point, out.depth = _wp(f.xy, wp.vec2d), _wp(f.point, wp.vec3d), _wp(f.depth, wp.float64)
+    out.eye_depth = _wp(np.where(f.background, 1.0, (f.point - f.view.eye) @ f.view.camera.basis()[2]), wp.float64)
+    out.background = _wp(f.background.astype(np.int32), wp.int32)
+    out.tile_box, out.tile_z = _wp(f.tile_box, wp.vec4d), _wp(f.tile_z, wp.vec2d)
+    return out
 
 
 def _active_tiles(tile_start: np.ndarray) -> np.ndarray:
@@ -730,10 +731,9 @@ def depth_prepass(view: View, polys: Polygons, *, threads: int | None = None) ->
     tri = wp.array(np.full(n, -1, np.int32), dtype=wp.int32, device="cpu")
     pix = wp.zeros(max(1, len(pair_poly)), dtype=wp.int32, device="cpu")
     if len(pair_poly):
-        d = _Device(polys)
         _launch(depth_kernel, _active_tiles(start),
-                [_wp(start, wp.int32), _wp(pair_poly, wp.int32), d.count, d.edges, d.esig, d.zabc, d.group,
-                 view.width, view.height, tiles_x], [depth, tri, pix], threads)
+                [_wp(start, wp.int32), _wp(pair_poly, wp.int32), _device_polygons(polys), view.width, view.height,
+                 tiles_x], [depth, tri, pix], threads)
     return depth.numpy(), tri.numpy(), int(pix.numpy()[:len(pair_poly)].sum())
 
 
@@ -759,21 +759,15 @@ class StencilSetup:
         self.frame, self.polys = frame, polys
         self.pair_poly, self.tile_start = bin_pairs(polys, frame.tiles_x, frame.tiles_y)
         self.pair_tile = np.repeat(np.arange(len(self.tile_start) - 1), np.diff(self.tile_start)).astype(np.int32)
-        self.dev = _Device(polys)
+        self.dev = _device_polygons(polys)
         self.scissor = _wp(scissor if len(scissor) else np.zeros((1, 4)), wp.vec4d)
         self.bounds = _wp(bounds if len(bounds) else np.zeros((1, 2)), wp.vec2d)
-        f = frame
-        self.sxy = _wp(f.xy, wp.vec2d)
-        self.spoint = _wp(f.point, wp.vec3d)
-        self.sdepth = _wp(f.depth, wp.float64)
-        self.sbg = _wp(f.background.astype(np.int32), wp.int32)
-        self.tile_box = _wp(f.tile_box, wp.vec4d)
-        self.tile_z = _wp(f.tile_z, wp.vec2d)
+        self.samples = _device_samples(frame)
         self.tiles = _active_tiles(self.tile_start)
 
     def run(self, pair_mode: np.ndarray, *, hz: bool, bounds: bool, depth_test: bool = True,
             threads: int | None = None) -> PassResult:
-        f, d = self.frame, self.dev
+        f = self.frame
         n = f.view.width * f.view.height
         k = max(1, len(self.pair_poly))
         stencil = wp.zeros(n, dtype=wp.int32, device="cpu")
@@ -782,10 +776,9 @@ class StencilSetup:
         if len(self.pair_poly):
             _launch(stencil_kernel, self.tiles,
                     [_wp(self.tile_start, wp.int32), _wp(self.pair_poly, wp.int32),
-                     _wp(np.asarray(pair_mode, np.int32), wp.int32), d.count, d.edges, d.esig, d.plane, d.eyeside,
-                     d.sign, d.kind, d.zabc, d.zrange, d.bbox, d.group, self.scissor, self.bounds, self.tile_box,
-                     self.tile_z, self.sxy, self.spoint, self.sdepth, self.sbg, f.view.width, f.view.height,
-                     f.tiles_x, int(hz), int(bounds), int(depth_test)], [stencil, work, *outs], threads)
+                     _wp(np.asarray(pair_mode, np.int32), wp.int32), self.dev, self.scissor, self.bounds,
+                     self.samples, f.view.width, f.view.height, f.tiles_x, int(hz), int(bounds), int(depth_test)],
+                    [stencil, work, *outs], threads)
         m = len(self.pair_poly)
         code, quads, pixels, passes, updates = (o.numpy()[:m] for o in outs)
         return PassResult(stencil.numpy(), work.numpy(), self.pair_poly, self.pair_tile, code, quads, pixels,
@@ -794,16 +787,15 @@ class StencilSetup:
     def ambiguous(self, delta: float, *, threads: int | None = None) -> np.ndarray:
         """Per pixel: 1 where the receiver lies within ``delta`` of a volume polygon's plane near
         the polygon, 2 where a light cap lies in front of it (hidden from the eye); 0 elsewhere."""
-        f, d = self.frame, self.dev
+        f = self.frame
         n = f.view.width * f.view.height
         flag = wp.zeros(n, dtype=wp.int32, device="cpu")
         # the binning is grown by the most slack the kernel grows polygons by
-        eye = np.where(f.background, 1.0, (f.point - f.view.eye) @ f.view.camera.basis()[2])
-        slack = 4.0 * delta * f.view.focal_px / eye[~f.background].min() + 1e-6 if (~f.background).any() else 0.0
+        eye = self.samples.eye_depth.numpy()[~f.background]
+        slack = 4.0 * delta * f.view.focal_px / eye.min() + 1e-6 if len(eye) else 0.0
         pair_poly, start = bin_pairs(self.polys, f.tiles_x, f.tiles_y, dilate=slack + 1.0)
         if len(pair_poly):
             _launch(ambiguity_kernel, _active_tiles(start),
-                    [_wp(start, wp.int32), _wp(pair_poly, wp.int32), d.count, d.edges, d.esig, d.plane, d.eyeside,
-                     d.kind, self.sxy, self.spoint, _wp(eye, wp.float64), self.sbg,
-                     f.view.width, f.view.height, f.tiles_x, float(delta), float(f.view.focal_px)], [flag], threads)
+                    [_wp(start, wp.int32), _wp(pair_poly, wp.int32), self.dev, self.samples, f.view.width,
+                     f.view.height, f.tiles_x, float(delta), float(f.view.focal_px)], [flag], threads)
         return flag.numpy()
