@@ -71,7 +71,7 @@ def test_bad_inputs_fail_with_one_line(tiny_stage, tmp_path, capsys, args, messa
 
 
 def test_unknown_method_is_refused_by_the_parser(tiny_stage, tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "warpshadow.cli", "render", str(tiny_stage), "--method", "ssv",
+    proc = subprocess.run([sys.executable, "-m", "warpshadow.cli", "render", str(tiny_stage), "--method", "magic",
                            "--out", str(tmp_path)], capture_output=True, text=True)
     assert proc.returncode == 2 and "invalid choice" in proc.stderr and "Traceback" not in proc.stderr
 

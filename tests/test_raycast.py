@@ -279,8 +279,6 @@ def test_shadows_dispatch_and_errors(rng):
     rec = ws.Receivers.from_points(rng.uniform(-1, 1, (10, 3)))
     auto = ws.shadows(scene, rec, LIGHTS["rect"], samples=16)
     _assert_same(auto, ws.shadows(scene, rec, LIGHTS["rect"], method="raycast", samples=16))
-    with pytest.raises(ValueError, match="not implemented yet"):
-        ws.shadows(scene, rec, LIGHTS["rect"], method="ssv")
     with pytest.raises(ValueError, match="unknown"):
         ws.shadows(scene, rec, LIGHTS["rect"], method="magic")
     with pytest.raises(TypeError):

@@ -70,8 +70,17 @@ def _spsv(scene, receivers, light, *, samples, seed, config, threads, progress):
     return spsv(scene, receivers, light, config=config, threads=threads)
 
 
+def _ssv(scene, receivers, light, *, samples, seed, config, threads, progress):
+    from .ssv import SsvConfig, ssv
+
+    if config is not None and not isinstance(config, SsvConfig):
+        raise TypeError(f"method 'ssv' takes an SsvConfig, got {type(config).__name__}")
+    return ssv(scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads,
+               progress=progress)
+
+
 _METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm, "hpc": _hpc, "spsv": _spsv,
-                                                    "embree": _embree, "shadowmap": _shadowmap}
+                                                    "ssv": _ssv, "embree": _embree, "shadowmap": _shadowmap}
 
 
 def _shadowmap_available() -> bool:

@@ -1,0 +1,239 @@
+"""Per receiver: silhouette edges, relative depth complexity over the light samples, one
+reference ray, and the fallback to shadow rays when any of it is not to be trusted.
+
+For receiver ``p`` and samples ``s_0 .. s_{M-1}``, moving the segment's far end from ``s_0`` to
+``s_j`` along the chord sweeps the triangle ``(p, s_0, s_j)``; ``D`` changes by
+``sign(n_e . (s_j - p)) * J_e`` for every candidate edge ``e`` with ``J_e(p) != 0`` that crosses
+that triangle, so ``rel_j = D(s_j) - D(s_0)`` needs no ray (path (B) of research/ssv.md). The
+direct triangles (those meeting the light) are tested against every sample by the shared
+predicate instead. Then ``r*``, a sample of least ``rel`` that no direct triangle blocks, gets
+one shadow ray: if it is clear, exactly the samples of least ``rel`` (and no direct hit) are
+visible; if not, none is (``D >= 0`` everywhere).
+
+Every orientation test is made in float64 and normalized; a value within ``delta`` of 0 where it
+decides a crossing, an edge through ``p``, an adjacent corner on ``p``'s plane through the edge,
+more than ``MAX_SIL`` silhouette edges, or no usable ``r*``: the receiver casts all ``M`` shadow
+rays with the shared predicate instead, and is counted. So the result is the predicate's,
+receiver by receiver.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from ..geom import seg_tri_blocked_point, to_f64
+from ..raycast import _make_tracers
+
+wp.set_module_options({"enable_backward": False})
+
+__all__ = ["MAX_SIL", "SsvInputs", "ssv_kernel"]
+
+#: Most silhouette edges one receiver keeps before it falls back to shadow rays.
+MAX_SIL = 256
+_Sil = wp.types.vector(length=MAX_SIL, dtype=wp.int32)
+_, _trace = _make_tracers(False, False, False)
+
+FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_TIE, FALLBACK_REFERENCE = 1, 2, 3, 4
+
+
+@wp.struct
+class SsvInputs:
+    """Edges, candidates, direct triangles and the light's bounding polygon."""
+
+    a: wp.array[wp.vec3]
+    b: wp.array[wp.vec3]
+    tri_start: wp.array[wp.int32]
+    third: wp.array[wp.vec3]
+    cand: wp.array[wp.int32]
+    ranges: wp.array2d[wp.vec2i]  # per receiver, [begin, end) into cand, a few slots
+    direct: wp.array[wp.vec3]  # three sorted corners per direct triangle
+    poly: wp.array[wp.vec3]
+    poly_count: int
+    light_centre: wp.vec3d
+    light_normal: wp.vec3d
+    margin: wp.float64
+
+
+@wp.func
+def _orient(a: wp.vec3d, b: wp.vec3d, u: wp.vec3d, v: wp.vec3d) -> wp.float64:
+    """``(b - a) x (u - a) . (v - a)`` over the product of the three lengths."""
+    ba = b - a
+    ua = u - a
+    va = v - a
+    den = wp.length(ba) * wp.length(ua) * wp.length(va)
+    if den == wp.float64(0.0):
+        return wp.float64(0.0)
+    return wp.dot(wp.cross(ba, ua), va) / den
+
+
+@wp.func
+def _crosses(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, a: wp.vec3d, b: wp.vec3d, delta: wp.float64) -> int:
+    """Whether segment ``a b`` crosses triangle ``(p, r, s)``: 0 no, 1 yes, 2 too close to tell."""
+    ca = _orient(p, r, s, a)
+    cb = _orient(p, r, s, b)
+    plane = int(2)
+    if ca * cb < wp.float64(0.0) and wp.min(wp.abs(ca), wp.abs(cb)) > delta:
+        plane = 1
+    elif ca * cb > wp.float64(0.0) and wp.min(wp.abs(ca), wp.abs(cb)) > delta:
+        return 0
+    q1 = _orient(a, b, p, r)
+    q2 = _orient(a, b, r, s)
+    q3 = _orient(a, b, s, p)
+    hi = wp.max(q1, wp.max(q2, q3))
+    lo = wp.min(q1, wp.min(q2, q3))
+    if hi > delta and lo < -delta:
+        return 0
+    if lo > delta or hi < -delta:
+        if plane == 1:
+            return 1
+    return 2
+
+
+@wp.func
+def _outside_pyramid(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, inp: SsvInputs) -> bool:
+    """Conservatively, whether segment ``a b`` misses every segment from ``p`` to the light's
+    bounding polygon (counter-clockwise about the normal). Receivers near the light's plane cull
+    nothing."""
+    if inp.poly_count == 0:
+        return False
+    side = wp.dot(inp.light_normal, p - inp.light_centre)
+    if wp.abs(side) <= inp.margin:
+        return False
+    s = wp.sign(side)
+    nl = inp.light_normal * s
+    g = inp.margin
+    if wp.dot(nl, a - inp.light_centre) < -g and wp.dot(nl, b - inp.light_centre) < -g:
+        return True
+    for k in range(inp.poly_count):
+        n = wp.cross(to_f64(inp.poly[k]) - p, to_f64(inp.poly[(k + 1) % inp.poly_count]) - p) * (-s)
+        m = g * wp.length(n)
+        if wp.dot(n, a - p) < -m and wp.dot(n, b - p) < -m:
+            return True
+    return False
+
+
+@wp.func
+def _direct_hits(p: wp.vec3, s: wp.vec3, inp: SsvInputs) -> int:
+    hits = int(0)
+    for t in range(inp.direct.shape[0] // 3):
+        if seg_tri_blocked_point(p, s, inp.direct[3 * t], inp.direct[3 * t + 1], inp.direct[3 * t + 2]):
+            hits += 1
+    return hits
+
+
+@wp.func
+def _rel(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, sil: _Sil, jv: _Sil, ns: int, inp: SsvInputs, delta: wp.float64) -> wp.vec2i:
+    """``(rel, ok)``: the change of D from ``r`` to ``s`` over the kept silhouettes."""
+    rel = int(0)
+    if r[0] == s[0] and r[1] == s[1] and r[2] == s[2]:
+        return wp.vec2i(0, 1)
+    for k in range(ns):
+        e = sil[k]
+        a = to_f64(inp.a[e])
+        b = to_f64(inp.b[e])
+        code = _crosses(p, r, s, a, b, delta)
+        if code == 2:
+            return wp.vec2i(0, 0)
+        if code == 1:
+            f = wp.dot(wp.cross(a - p, b - p), s - p)
+            if f > wp.float64(0.0):
+                rel += jv[k]
+            else:
+                rel -= jv[k]
+    return wp.vec2i(rel, 1)
+
+
+@wp.kernel
+def ssv_kernel(
+    base: int,
+    positions: wp.array[wp.vec3],
+    samples: wp.array[wp.vec3],
+    inp: SsvInputs,
+    bvh: wp.uint64,
+    verts: wp.array[wp.vec3],
+    normals: wp.array[wp.vec3],
+    depth: wp.array[wp.int64],
+    delta: wp.float64,
+    keep_depth: int,
+    bits: wp.array2d[wp.uint32],
+    stats: wp.array2d[wp.int32],
+    depth_out: wp.array2d[wp.int32],
+):
+    i = base + wp.tid()
+    p32 = positions[i]
+    p = to_f64(p32)
+    m = samples.shape[0]
+    sil = _Sil()
+    jv = _Sil()
+    ns = int(0)
+    ncand = int(0)
+    code = int(0)
+    for slot in range(inp.ranges.shape[1]):
+        rg = inp.ranges[i, slot]
+        for k in range(rg[0], rg[1]):
+            e = inp.cand[k]
+            ncand += 1
+            a = to_f64(inp.a[e])
+            b = to_f64(inp.b[e])
+            if _outside_pyramid(p, a, b, inp):
+                continue
+            ne = wp.cross(a - p, b - p)
+            lne = wp.length(ne)
+            if lne <= wp.float64(1.0e-12) * wp.length(a - p) * wp.length(b - p):
+                code = FALLBACK_DEGENERATE
+                continue
+            j = int(0)
+            for t in range(inp.tri_start[e], inp.tri_start[e + 1]):
+                c = to_f64(inp.third[t])
+                v = wp.dot(ne, c - p)
+                if wp.abs(v) <= delta * lne * wp.length(c - p):
+                    code = FALLBACK_DEGENERATE
+                if v > wp.float64(0.0):
+                    j += 1
+                elif v < wp.float64(0.0):
+                    j -= 1
+            if j == 0:
+                continue
+            if ns == MAX_SIL:
+                code = FALLBACK_OVERFLOW
+                continue
+            sil[ns] = e
+            jv[ns] = j
+            ns += 1
+    r = to_f64(samples[0])
+    best = int(2147483647)
+    free_best = int(2147483647)
+    ref = int(-1)
+    if code == 0:
+        for js in range(m):
+            rs = _rel(p, r, to_f64(samples[js]), sil, jv, ns, inp, delta)
+            if rs[1] == 0:
+                code = FALLBACK_TIE
+                break
+            best = wp.min(best, rs[0])
+            if rs[0] < free_best and _direct_hits(p32, samples[js], inp) == 0:
+                free_best = rs[0]
+                ref = js
+        # the reference must be a least-rel sample that no direct triangle blocks
+        if code == 0 and (ref < 0 or free_best != best):
+            code = FALLBACK_REFERENCE
+    nref = int(0)
+    if code != 0:
+        for js in range(m):
+            met, total = _trace(p32, samples[js], bvh, verts, normals, depth)
+            if met:
+                bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
+    else:
+        met, total = _trace(p32, samples[ref], bvh, verts, normals, depth)
+        nref = 1
+        for js in range(m):
+            rs = _rel(p, r, to_f64(samples[js]), sil, jv, ns, inp, delta)
+            hits = _direct_hits(p32, samples[js], inp)
+            if keep_depth != 0:
+                depth_out[i, js] = rs[0] + hits
+            if met or rs[0] > best or hits > 0:
+                bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
+    stats[i, 0] = ncand
+    stats[i, 1] = ns
+    stats[i, 2] = code
+    stats[i, 3] = nref

@@ -1,0 +1,210 @@
+"""The edge table, potential silhouette edges with respect to an area light, penumbra wedges.
+
+Depth complexity ``D(x)``, for a point ``x`` of the light, is the number of casters the open
+segment from the receiver ``p`` to ``x`` crosses. As ``x`` moves over the light, ``D`` changes
+only where the segment sweeps over an edge ``e = (a, b)``, by ``J_e(p) = sum over the triangles
+t of e of sign(n_e . (c_t - p))``, with ``n_e = (a - p) x (b - p)`` and ``c_t`` the third corner
+of ``t`` (research/ssv.md, section 1.2): +-2 for a closed surface's silhouette, +-1 for an open
+edge, any integer for a non-manifold one, 0 for an edge that is no silhouette from ``p``.
+
+Two things break that picture, and both are taken care of here:
+
+- a triangle that meets the light itself changes ``D`` where the sample passes through it, not
+  at an edge: such *direct* triangles (any whose box meets the light's, grown by a margin) are
+  left out of every edge's sum and tested against every sample by the shared predicate;
+- an edge on which ``J`` is 0 from every point of the light is 0 from every receiver whose
+  segments reach it too (the segment's two ends lie on opposite sides of each triangle's plane
+  through the edge), so only *potential silhouettes* are kept: edges some triangle plane of
+  which cuts the light, or whose ``J`` seen from the light's centre is not 0.
+
+A penumbra wedge (the points from which the edge overlaps the light) is given by its front and
+back planes (through the edge, touching the light's bounding polygon) where the edge's line
+misses that polygon. The acceleration structures bound wedges by the convex hull of two balls
+(:func:`hull_of_balls_meets_segment`) or a dilated cone instead: conservative, so a loose bound
+costs time, never a wrong answer; each receiver then clips each candidate edge exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..lights import Light
+
+__all__ = ["EdgeTable", "edge_table", "hull_of_balls_meets_segment", "light_bounds"]
+
+
+@dataclasses.dataclass
+class EdgeTable:
+    """Potential silhouette edges with adjacency.
+
+    Attributes:
+        a, b: ``(E, 3)`` float32 end points (the lexicographically smaller first).
+        tri_start: ``(E + 1,)`` CSR offsets into ``third``.
+        third: ``(K, 3)`` float32 third corner of each adjacent (non-direct) triangle.
+        sil_plane: ``(K, 4)`` float64 plane ``(m, -m . a)`` of each adjacent triangle with
+            ``m = (b - a) x (c - a)`` unit: from ``p``, the triangle's sign in ``J`` is
+            ``-sign(sil_plane . (p, 1))``.
+        direct: ``(Dt, 3, 3)`` float32 the direct triangles, sorted vertices (the predicate's order).
+        front_back: ``(E, 2, 4)`` the wedge's front and back planes (zero where the edge's line
+            cuts the light's polygon).
+        num_edges_total: edges in the mesh before the potential-silhouette test.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    tri_start: np.ndarray
+    third: np.ndarray
+    sil_plane: np.ndarray
+    direct: np.ndarray
+    front_back: np.ndarray
+    num_edges_total: int
+
+    def __len__(self) -> int:
+        return len(self.a)
+
+
+def light_bounds(light: Light, margin: float) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """The light's bounding ball (centre, radius) grown by ``margin``, and its bounding polygon
+    (``None`` for a light that is not planar)."""
+    if light.is_planar:
+        poly = light.polygon().astype(np.float64)
+        c = poly.mean(axis=0)
+        return c, float(np.linalg.norm(poly - c, axis=1).max()) + margin, poly
+    if hasattr(light, "radius"):
+        return np.asarray(light.center, np.float64), float(light.radius) + margin, None
+    pos = np.asarray(light.hard_sample()[0, :3], np.float64)
+    return pos, margin, None
+
+
+def _planes_cut(planes: np.ndarray, corners: np.ndarray, margin: float) -> np.ndarray:
+    """Whether each plane ``(K, 4)`` (unit normals) has corners on both sides, within ``margin``."""
+    v = planes[:, :3] @ corners.T + planes[:, 3:4]
+    return (v.max(axis=1) > -margin) & (v.min(axis=1) < margin)
+
+
+def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
+    """The potential silhouette edges of triangles ``tris`` ``(T, 3, 3)`` for an area ``light``."""
+    tris = np.asarray(tris, np.float32)
+    margin = 1e-6 * max(scale, 1e-30)
+    centre, radius, poly = light_bounds(light, margin)
+    corners = poly if poly is not None else centre + radius * np.array(
+        [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+    lo, hi = corners.min(0) - margin, corners.max(0) + margin
+    t64 = tris.astype(np.float64)
+    direct = np.all(t64.max(axis=1) >= lo, axis=1) & np.all(t64.min(axis=1) <= hi, axis=1)
+    n = np.cross(t64[:, 1] - t64[:, 0], t64[:, 2] - t64[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    keep = ~direct & (length > 0)  # zero-area triangles block nothing
+    direct_tris = np.sort(tris[direct].view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1)
+    direct_tris = direct_tris.view(np.float32).reshape(-1, 3, 3)
+    tris, t64, n, length = tris[keep], t64[keep], n[keep], length[keep]
+    unit = n / length[:, None]
+    plane = np.concatenate([unit, -np.einsum("ij,ij->i", unit, t64[:, 0])[:, None]], 1)
+
+    flat = tris.reshape(-1, 3)
+    _, vid = np.unique(flat.view(np.dtype((np.void, 12))), return_inverse=True)
+    vid = vid.reshape(-1, 3)
+    ea = vid.reshape(-1)
+    eb = np.roll(vid, -1, axis=1).reshape(-1)
+    opp = np.roll(vid, -2, axis=1).reshape(-1)  # the third corner of each directed edge
+    tri_of = np.repeat(np.arange(len(tris)), 3)
+    lo_id, hi_id = np.minimum(ea, eb), np.maximum(ea, eb)
+    key = lo_id.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi_id
+    order = np.argsort(key, kind="stable")
+    ukey, first = np.unique(key[order], return_index=True)
+    counts = np.diff(np.r_[first, len(order)])
+    pts = np.zeros((int(vid.max(initial=-1)) + 1, 3), np.float32)
+    pts[vid.reshape(-1)] = flat
+    e_lo = pts[lo_id[order][first]]
+    e_hi = pts[hi_id[order][first]]
+    third = pts[opp[order]]
+    tplane = plane[tri_of[order]]
+    start = np.r_[0, np.cumsum(counts)]
+
+    # potential silhouettes: some adjacent plane cuts the light, or J seen from its centre is not 0
+    cut = _planes_cut(tplane, corners, margin)
+    any_cut = np.add.reduceat(cut.astype(np.int64), start[:-1]) > 0 if len(order) else np.zeros(0, bool)
+    a64, b64 = e_lo.astype(np.float64), e_hi.astype(np.float64)
+    ne = np.cross(a64 - centre, b64 - centre)
+    sigma = np.sign(np.einsum("ij,ij->i", np.repeat(ne, counts, axis=0), third.astype(np.float64) - centre))
+    j_centre = np.add.reduceat(sigma, start[:-1]) if len(order) else np.zeros(0)
+    live = any_cut | (j_centre != 0)
+    sel = np.flatnonzero(live)
+    per = counts[sel]
+    rows = np.concatenate([np.arange(start[i], start[i + 1]) for i in sel]) if len(sel) else np.zeros(0, np.int64)
+    fb = _front_back(a64[sel], b64[sel], corners)
+    ea64 = np.repeat(a64[sel], per, axis=0)
+    m = np.cross(np.repeat(b64[sel], per, axis=0) - ea64, third[rows].astype(np.float64) - ea64)
+    m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
+    sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
+    return EdgeTable(a=e_lo[sel], b=e_hi[sel], tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
+                     third=third[rows], sil_plane=sil, direct=direct_tris, front_back=fb,
+                     num_edges_total=len(ukey))
+
+
+def _front_back(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """The two planes through each edge's line that touch the light's corners (all corners on one
+    side of each); zero where the line cuts the corners' hull (no such pair)."""
+    out = np.zeros((len(a), 2, 4))
+    if not len(a):
+        return out
+    d = b - a
+    # planes through the line and each corner, oriented so the normal's side holds the corner set's
+    # centre; the extreme two in angle about the line bound every corner
+    planes = np.cross(d[:, None, :], corners[None, :, :] - a[:, None, :])  # (E, K, 3)
+    norm = np.linalg.norm(planes, axis=2, keepdims=True)
+    planes = np.divide(planes, norm, out=np.zeros_like(planes), where=norm > 0)
+    off = -np.einsum("ekj,ej->ek", planes, a)
+    vals = np.einsum("ekj,lj->ekl", planes, corners) + off[..., None]  # corner l against plane k
+    tol = 1e-9 * (np.abs(corners).max() + np.abs(a).max(axis=1, keepdims=True) + 1.0)
+    tol = tol[..., None]
+    support = np.all(vals >= -tol, axis=2) | np.all(vals <= tol, axis=2)  # all corners on one side
+    for e in range(len(a)):
+        ks = np.flatnonzero(support[e] & (norm[e, :, 0] > 0))
+        if len(ks) < 2:
+            continue
+        k0 = ks[0]
+        k1 = next((k for k in ks[1:] if abs(abs(planes[e, k] @ planes[e, k0]) - 1.0) > 1e-12), None)
+        if k1 is None:
+            continue
+        for slot, k in enumerate((k0, k1)):
+            sgn = 1.0 if np.all(vals[e, k] >= -tol[e, 0]) else -1.0  # corners on the positive side
+            out[e, slot, :3] = sgn * planes[e, k]
+            out[e, slot, 3] = sgn * off[e, k]
+    return out
+
+
+def hull_of_balls_meets_segment(a: np.ndarray, b: np.ndarray, c1: np.ndarray, r1: np.ndarray, c2: np.ndarray,
+                                r2: float, iterations: int = 24) -> np.ndarray:
+    """Conservatively, whether segments ``a b`` ``(K, 3)`` meet the convex hull of the balls
+    ``(c1, r1)`` (per row) and ``(c2, r2)``: the hull is the union over ``t`` of the balls about
+    ``lerp(c1, c2, t)`` of radius ``lerp(r1, r2, t)``, and ``dist(lerp, segment) - lerp(r)`` is
+    convex in ``t``: a golden-section search finds its minimum, less the search's slack."""
+    a, b, c1 = (np.asarray(v, np.float64) for v in (a, b, c1))
+    r1 = np.asarray(r1, np.float64)
+    c2 = np.asarray(c2, np.float64)
+    d = b - a
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
+
+    def g(t):
+        c = c1 + t[:, None] * (c2 - c1)
+        s = np.clip(np.einsum("ij,ij->i", c - a, d) / dd, 0.0, 1.0)
+        return np.linalg.norm(a + s[:, None] * d - c, axis=1) - (r1 + t * (r2 - r1))
+
+    lo, hi = np.zeros(len(a)), np.ones(len(a))
+    phi = (np.sqrt(5.0) - 1.0) / 2.0
+    x1, x2 = hi - phi * (hi - lo), lo + phi * (hi - lo)
+    f1, f2 = g(x1), g(x2)
+    for _ in range(iterations):
+        left = f1 < f2  # the minimum lies in [lo, x2]
+        lo, hi = np.where(left, lo, x1), np.where(left, x2, hi)
+        new = np.where(left, hi - phi * (hi - lo), lo + phi * (hi - lo))
+        fnew = g(new)
+        x1, x2, f1, f2 = (np.where(left, new, x2), np.where(left, x1, new), np.where(left, fnew, f2),
+                          np.where(left, f1, fnew))
+    best = np.minimum(np.minimum(f1, f2), np.minimum(g(np.zeros(len(a))), g(np.ones(len(a)))))
+    # g is Lipschitz in t with constant |c2 - c1| + |r2 - r1|: the bracket's width bounds the error
+    slack = (np.linalg.norm(c2 - c1, axis=-1) + np.abs(r2 - r1)) * (hi - lo) + 1e-12
+    return best <= slack
