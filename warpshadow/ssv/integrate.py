@@ -29,8 +29,9 @@ wp.set_module_options({"enable_backward": False})
 __all__ = ["MAX_SIL", "SsvInputs", "ssv_kernel"]
 
 #: Most silhouette edges one receiver keeps before it falls back to shadow rays.
-MAX_SIL = 256
+MAX_SIL = 128
 _Sil = wp.types.vector(length=MAX_SIL, dtype=wp.int32)
+_Plane = wp.types.vector(length=MAX_SIL, dtype=wp.float64)
 _, _trace = _make_tracers(False, False, False)
 
 FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_TIE, FALLBACK_REFERENCE = 1, 2, 3, 4
@@ -110,6 +111,16 @@ def _outside_pyramid(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, inp: SsvInputs) -> b
         if wp.dot(n, a - p) < -m and wp.dot(n, b - p) < -m:
             return True
     return False
+
+
+@wp.func
+def _opposite(x: wp.float64, y: wp.float64, delta: wp.float64) -> int:
+    """Whether ``x`` and ``y`` have opposite signs: 0 no, 1 yes, 2 one of them too near 0."""
+    if wp.min(wp.abs(x), wp.abs(y)) <= delta:
+        return 2
+    if (x > wp.float64(0.0)) == (y > wp.float64(0.0)):
+        return 0
+    return 1
 
 
 @wp.func
@@ -200,38 +211,152 @@ def ssv_kernel(
             sil[ns] = e
             jv[ns] = j
             ns += 1
+    nref = int(0)
+    if code == 0 and ns == 0 and inp.direct.shape[0] == 0:
+        # no silhouette from here: D is the same at every sample, one ray decides them all
+        met, total = _trace(p32, samples[0], bvh, verts, normals, depth)
+        nref = 1
+        if met:
+            for w in range(bits.shape[1]):
+                left = m - 32 * w
+                if left >= 32:
+                    bits[i, w] = ~wp.uint32(0)
+                else:
+                    bits[i, w] = (wp.uint32(1) << wp.uint32(left)) - wp.uint32(1)
+        stats[i, 0] = ncand
+        stats[i, 1] = ns
+        stats[i, 2] = code
+        stats[i, 3] = nref
+        return
     r = to_f64(samples[0])
+    # planar light: each silhouette becomes three planes through p (its own, and those through the
+    # path's start r and each end of the edge cut to the slab between p and the light's plane); a
+    # sample's crossing is then three dot products (see the module docstring)
+    flat = False
+    side = wp.float64(0.0)
+    if inp.poly_count > 0:
+        side = wp.dot(inp.light_normal, p - inp.light_centre)
+        flat = wp.abs(side) > inp.margin
+    ne_x = _Plane()
+    ne_y = _Plane()
+    ne_z = _Plane()
+    na_x = _Plane()
+    na_y = _Plane()
+    na_z = _Plane()
+    nb_x = _Plane()
+    nb_y = _Plane()
+    nb_z = _Plane()
+    er = _Plane()
+    if flat and code == 0:
+        nl = inp.light_normal * wp.sign(side)  # towards p
+        hp = wp.abs(side)
+        for k in range(ns):
+            e = sil[k]
+            a = to_f64(inp.a[e])
+            b = to_f64(inp.b[e])
+            ha = wp.dot(nl, a - inp.light_centre)
+            hb = wp.dot(nl, b - inp.light_centre)
+            # keep the part with 0 <= h <= hp
+            t0 = wp.float64(0.0)
+            t1 = wp.float64(1.0)
+            dh = hb - ha
+            if dh != wp.float64(0.0):
+                ta = (wp.float64(0.0) - ha) / dh
+                tb = (hp - ha) / dh
+                t0 = wp.max(t0, wp.min(ta, tb))
+                t1 = wp.min(t1, wp.max(ta, tb))
+            elif ha < wp.float64(0.0) or ha > hp:
+                t1 = wp.float64(-1.0)
+            n_e = wp.normalize(wp.cross(a - p, b - p))
+            ne_x[k] = n_e[0]
+            ne_y[k] = n_e[1]
+            ne_z[k] = n_e[2]
+            if t0 >= t1:
+                er[k] = wp.float64(0.0)  # nothing of it between p and the light: never crossed
+                continue
+            ac = a + t0 * (b - a)
+            bc = a + t1 * (b - a)
+            n_a = wp.cross(r - p, ac - p)
+            n_b = wp.cross(r - p, bc - p)
+            la = wp.length(n_a)
+            lb = wp.length(n_b)
+            if la == wp.float64(0.0) or lb == wp.float64(0.0):
+                code = FALLBACK_TIE
+                break
+            n_a = n_a / la
+            n_b = n_b / lb
+            na_x[k] = n_a[0]
+            na_y[k] = n_a[1]
+            na_z[k] = n_a[2]
+            nb_x[k] = n_b[0]
+            nb_y[k] = n_b[1]
+            nb_z[k] = n_b[2]
+            er[k] = wp.dot(n_e, r - p) / wp.length(r - p)
+            if wp.abs(er[k]) <= delta:
+                code = FALLBACK_TIE
+                break
     best = int(2147483647)
     free_best = int(2147483647)
     ref = int(-1)
-    if code == 0:
-        for js in range(m):
-            rs = _rel(p, r, to_f64(samples[js]), sil, jv, ns, inp, delta)
-            if rs[1] == 0:
-                code = FALLBACK_TIE
+    met = bool(False)
+    for ps in range(2):
+        if code != 0:
+            break
+        if ps == 1:
+            # the reference must be a least-rel sample that no direct triangle blocks
+            if ref < 0 or free_best != best:
+                code = FALLBACK_REFERENCE
                 break
-            best = wp.min(best, rs[0])
-            if rs[0] < free_best and _direct_hits(p32, samples[js], inp) == 0:
-                free_best = rs[0]
-                ref = js
-        # the reference must be a least-rel sample that no direct triangle blocks
-        if code == 0 and (ref < 0 or free_best != best):
-            code = FALLBACK_REFERENCE
-    nref = int(0)
+            met, total = _trace(p32, samples[ref], bvh, verts, normals, depth)
+            nref = 1
+        for js in range(m):
+            s = to_f64(samples[js])
+            rel = int(0)
+            if flat:
+                d = s - p
+                inv = wp.float64(1.0) / wp.length(d)
+                for k in range(ns):
+                    if er[k] == wp.float64(0.0):
+                        continue
+                    es = (ne_x[k] * d[0] + ne_y[k] * d[1] + ne_z[k] * d[2]) * inv
+                    as_ = (na_x[k] * d[0] + na_y[k] * d[1] + na_z[k] * d[2]) * inv
+                    bs = (nb_x[k] * d[0] + nb_y[k] * d[1] + nb_z[k] * d[2]) * inv
+                    c1 = _opposite(er[k], es, delta)
+                    c2 = _opposite(as_, bs, delta)
+                    if c1 == 0 or c2 == 0:
+                        continue
+                    if c1 == 2 or c2 == 2:
+                        code = FALLBACK_TIE
+                        break
+                    if es > wp.float64(0.0):
+                        rel += jv[k]
+                    else:
+                        rel -= jv[k]
+            else:
+                rs = _rel(p, r, s, sil, jv, ns, inp, delta)
+                rel = rs[0]
+                if rs[1] == 0:
+                    code = FALLBACK_TIE
+            if code != 0:
+                break
+            hits = _direct_hits(p32, samples[js], inp)
+            if ps == 0:
+                best = wp.min(best, rel)
+                if rel < free_best and hits == 0:
+                    free_best = rel
+                    ref = js
+            else:
+                if keep_depth != 0:
+                    depth_out[i, js] = rel + hits
+                if met or rel > best or hits > 0:
+                    bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
     if code != 0:
+        nref = 0
+        for w in range(bits.shape[1]):
+            bits[i, w] = wp.uint32(0)
         for js in range(m):
             met, total = _trace(p32, samples[js], bvh, verts, normals, depth)
             if met:
-                bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
-    else:
-        met, total = _trace(p32, samples[ref], bvh, verts, normals, depth)
-        nref = 1
-        for js in range(m):
-            rs = _rel(p, r, to_f64(samples[js]), sil, jv, ns, inp, delta)
-            hits = _direct_hits(p32, samples[js], inp)
-            if keep_depth != 0:
-                depth_out[i, js] = rs[0] + hits
-            if met or rs[0] > best or hits > 0:
                 bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
     stats[i, 0] = ncand
     stats[i, 1] = ns
