@@ -24,8 +24,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import warp as wp
 
-from .wedges import EdgeTable, hull_of_balls_meets_segment
+from ..geom import to_f64
+from .wedges import EdgeTable, hull_meets
+
+wp.set_module_options({"enable_backward": False})
 
 __all__ = ["Bsp", "build_bsp"]
 
@@ -53,66 +57,123 @@ class Bsp:
     entries: int
 
 
-def _filter(table: EdgeTable, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray, light_c, light_r):
-    """The edges of ``ids`` that can matter in box ``[lo, hi]``, and whether ``J`` is fixed there."""
-    if not len(ids):
-        return ids, np.zeros(0, bool)
-    c = 0.5 * (lo + hi)
-    r = 0.5 * float(np.linalg.norm(hi - lo)) * (1.0 + 1e-9) + 1e-12
-    a, b = table.a[ids].astype(np.float64), table.b[ids].astype(np.float64)
-    near = hull_of_balls_meets_segment(a, b, np.broadcast_to(c, a.shape), np.full(len(a), r), light_c, light_r)
-    ids = ids[near]
-    # silhouette-region trimming over the box's corners
-    corners = np.array([[(lo, hi)[i >> k & 1][k] for k in range(3)] for i in range(8)])
-    starts, ends = table.tri_start[ids], table.tri_start[ids + 1]
-    per = ends - starts
-    rows = np.concatenate([np.arange(s, e) for s, e in zip(starts, ends)]) if len(ids) else np.zeros(0, np.int64)
-    v = table.sil_plane[rows, :3] @ corners.T + table.sil_plane[rows, 3:4]  # (rows, 8)
-    tol = 1e-9 * (np.abs(corners).max() + 1.0)
-    pos, neg = np.all(v > tol, axis=1), np.all(v < -tol, axis=1)
-    fixed_row = pos | neg
-    sigma = np.where(pos, -1, np.where(neg, 1, 0))
-    seg = np.r_[0, np.cumsum(per)]
-    fixed = np.add.reduceat(fixed_row.astype(np.int64), seg[:-1]) == per if len(ids) else np.zeros(0, bool)
-    j = np.add.reduceat(sigma, seg[:-1]) if len(ids) else np.zeros(0, np.int64)
-    keep = ~(fixed & (j == 0))
-    return ids[keep], fixed[keep]
+@wp.kernel
+def _filter_kernel(base: int, node: wp.array[wp.int32], edge: wp.array[wp.int32], lo: wp.array[wp.vec3d],
+                   hi: wp.array[wp.vec3d], a: wp.array[wp.vec3], b: wp.array[wp.vec3], tri_start: wp.array[wp.int32],
+                   sil_plane: wp.array[wp.vec4d], light_c: wp.vec3d, light_r: wp.float64,
+                   keep: wp.array[wp.int32], fixed: wp.array[wp.int32]):
+    i = base + wp.tid()
+    k = node[i]
+    e = edge[i]
+    blo = lo[k]
+    bhi = hi[k]
+    c = wp.float64(0.5) * (blo + bhi)
+    r = wp.float64(0.5) * wp.length(bhi - blo) * wp.float64(1.0 + 1.0e-9) + wp.float64(1.0e-12)
+    ea = to_f64(a[e])
+    if not hull_meets(ea, to_f64(b[e]) - ea, c, r, light_c, light_r, 18):
+        keep[i] = 0
+        return
+    # silhouette-region trimming: each adjacent triangle's plane against the box
+    tol = wp.float64(1.0e-9) * (wp.max(wp.max(wp.abs(blo[0]), wp.abs(blo[1])), wp.abs(blo[2]))
+                                + wp.max(wp.max(wp.abs(bhi[0]), wp.abs(bhi[1])), wp.abs(bhi[2])) + wp.float64(1.0))
+    all_fixed = int(1)
+    j = int(0)
+    for t in range(tri_start[e], tri_start[e + 1]):
+        pl = sil_plane[t]
+        vmin = pl[3]
+        vmax = pl[3]
+        for q in range(3):
+            x = pl[q] * blo[q]
+            y = pl[q] * bhi[q]
+            vmin += wp.min(x, y)
+            vmax += wp.max(x, y)
+        if vmin > tol:
+            j -= 1
+        elif vmax < -tol:
+            j += 1
+        else:
+            all_fixed = 0
+    keep[i] = int(not (all_fixed == 1 and j == 0))
+    fixed[i] = all_fixed
+
+
+def _filter(table: EdgeTable, node: np.ndarray, ids: np.ndarray, lo: np.ndarray, hi: np.ndarray, light_c, light_r,
+            dev) -> tuple[np.ndarray, np.ndarray]:
+    """For pairs (``node``, edge ``ids``): whether the edge can matter in the node's box
+    ``[lo, hi][node]``, and whether its ``J`` is fixed over the box."""
+    from ..parallel import launch_chunked
+
+    k = len(ids)
+    if not k:
+        return np.zeros(0, bool), np.zeros(0, bool)
+    keep = wp.zeros(k, dtype=wp.int32)
+    fixed = wp.zeros(k, dtype=wp.int32)
+    launch_chunked(_filter_kernel, k, inputs=[wp.array(node.astype(np.int32), dtype=wp.int32),
+                                              wp.array(ids.astype(np.int32), dtype=wp.int32),
+                                              wp.array(lo, dtype=wp.vec3d), wp.array(hi, dtype=wp.vec3d), *dev,
+                                              wp.vec3d(*np.asarray(light_c, np.float64)), float(light_r)],
+                   outputs=[keep, fixed], min_chunk=4096)
+    return keep.numpy().astype(bool), fixed.numpy().astype(bool)
 
 
 def build_bsp(points: np.ndarray, table: EdgeTable, light_centre: np.ndarray, light_radius: float, *,
               leaf_edges: int = 24, leaf_receivers: int = 8, max_depth: int = 40, shrink: float = 0.9,
               patience: int = 3) -> Bsp:
-    """The BSP over receivers ``points`` ``(N, 3)`` for the potential silhouettes of ``table``."""
+    """The BSP over receivers ``points`` ``(N, 3)`` for the potential silhouettes of ``table``,
+    built a level at a time (every node of a level filtered in one batch)."""
     pts = np.asarray(points, np.float64)
     n = len(pts)
     leaf_of = np.zeros(n, np.int32)
     lists, certain_counts = [], []
     nodes, depth, entries = 0, 0, 0
-    level = [(np.arange(n), np.arange(len(table), dtype=np.int64), 0)] if n else []
+    dev = [wp.array(table.a if len(table) else np.zeros((1, 3), np.float32), dtype=wp.vec3),
+           wp.array(table.b if len(table) else np.zeros((1, 3), np.float32), dtype=wp.vec3),
+           wp.array(table.tri_start, dtype=wp.int32),
+           wp.array(table.sil_plane if len(table.sil_plane) else np.zeros((1, 4)), dtype=wp.vec4d)]
+
+    def filtered(members_list, parent_ids):
+        lo = np.array([pts[mb].min(0) for mb in members_list])
+        hi = np.array([pts[mb].max(0) for mb in members_list])
+        node = np.repeat(np.arange(len(members_list)), [len(x) for x in parent_ids])
+        ids = np.concatenate(parent_ids) if parent_ids else np.zeros(0, np.int64)
+        keep, fixed = _filter(table, node, ids, lo, hi, light_centre, light_radius, dev)
+        bounds = np.r_[0, np.cumsum([len(x) for x in parent_ids])]
+        return [(ids[bounds[k]:bounds[k + 1]][keep[bounds[k]:bounds[k + 1]]],
+                 fixed[bounds[k]:bounds[k + 1]][keep[bounds[k]:bounds[k + 1]]]) for k in range(len(members_list))]
+
+    level = []
+    if n:
+        (ids, fixed), = filtered([np.arange(n)], [np.arange(len(table), dtype=np.int64)])
+        level = [(np.arange(n), ids, fixed, 0)]
     lvl = 0
     while level:
-        nxt = []
-        for members, cand, stall in level:
-            lo, hi = pts[members].min(0), pts[members].max(0)
-            ids, fixed = _filter(table, cand, lo, hi, light_centre, light_radius)
+        splitting, kids = [], []
+        for k, (members, ids, fixed, stall) in enumerate(level):
             nodes += 1
             entries += len(ids)
             depth = max(depth, lvl)
             if len(ids) > leaf_edges and len(members) > leaf_receivers and lvl < max_depth:
-                axis = int(np.argmax(hi - lo))
-                order = members[np.argsort(pts[members, axis], kind="stable")]
+                box = pts[members]
+                axis = int(np.argmax(box.max(0) - box.min(0)))
+                order = members[np.argsort(box[:, axis], kind="stable")]
                 half = len(order) // 2
-                kids = (order[:half], order[half:])
-                sizes = []
-                for kid in kids:
-                    klo, khi = pts[kid].min(0), pts[kid].max(0)
-                    sizes.append(len(_filter(table, ids, klo, khi, light_centre, light_radius)[0]))
-                stall = 0 if min(sizes) <= shrink * len(ids) else stall + 1
-                if stall <= patience:
-                    nxt.extend((kid, ids, stall) for kid in kids)
-                    continue
-            leaf = len(lists)
-            leaf_of[members] = leaf
+                splitting.append(k)
+                kids.extend((order[:half], order[half:]))
+        results = filtered(kids, [level[k][1] for k in splitting for _ in range(2)]) if kids else []
+        split_ok = set()
+        nxt = []
+        for q, k in enumerate(splitting):
+            members, ids, fixed, stall = level[k]
+            (i0, f0), (i1, f1) = results[2 * q], results[2 * q + 1]
+            stall = 0 if min(len(i0), len(i1)) <= shrink * len(ids) else stall + 1
+            if stall <= patience:
+                split_ok.add(k)
+                nxt.append((kids[2 * q], i0, f0, stall))
+                nxt.append((kids[2 * q + 1], i1, f1, stall))
+        for k, (members, ids, fixed, stall) in enumerate(level):
+            if k in split_ok:
+                continue
+            leaf_of[members] = len(lists)
             order = np.argsort(~fixed, kind="stable")  # certain first
             lists.append(ids[order])
             certain_counts.append(int(fixed.sum()))

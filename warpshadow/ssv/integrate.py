@@ -32,6 +32,11 @@ __all__ = ["MAX_SIL", "SsvInputs", "ssv_kernel"]
 MAX_SIL = 128
 _Sil = wp.types.vector(length=MAX_SIL, dtype=wp.int32)
 _Plane = wp.types.vector(length=MAX_SIL, dtype=wp.float64)
+#: Most samples the bucketed integration keeps one count each for, in a scratch row per receiver
+#: (more: two passes over the samples, no buckets).
+MAX_M = 1024
+#: Consecutive samples a bucket holds (correlated multi-jittered samples: a strip of strata).
+BUCKET = 16
 _, _trace = _make_tracers(False, False, False)
 
 FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_TIE, FALLBACK_REFERENCE = 1, 2, 3, 4
@@ -50,6 +55,8 @@ class SsvInputs:
     direct: wp.array[wp.vec3]  # three sorted corners per direct triangle
     poly: wp.array[wp.vec3]
     poly_count: int
+    bucket_lo: wp.array[wp.vec3d]  # box of samples [BUCKET k, BUCKET (k + 1))
+    bucket_hi: wp.array[wp.vec3d]
     light_centre: wp.vec3d
     light_normal: wp.vec3d
     margin: wp.float64
@@ -157,6 +164,7 @@ def _rel(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, sil: _Sil, jv: _Sil, ns: int, in
 @wp.kernel
 def ssv_kernel(
     base: int,
+    offset: int,
     positions: wp.array[wp.vec3],
     samples: wp.array[wp.vec3],
     inp: SsvInputs,
@@ -166,11 +174,13 @@ def ssv_kernel(
     depth: wp.array[wp.int64],
     delta: wp.float64,
     keep_depth: int,
+    scratch_base: int,
+    scratch: wp.array2d[wp.int32],
     bits: wp.array2d[wp.uint32],
     stats: wp.array2d[wp.int32],
     depth_out: wp.array2d[wp.int32],
 ):
-    i = base + wp.tid()
+    i = offset + base + wp.tid()
     p32 = positions[i]
     p = to_f64(p32)
     m = samples.shape[0]
@@ -299,8 +309,76 @@ def ssv_kernel(
     free_best = int(2147483647)
     ref = int(-1)
     met = bool(False)
+    if flat and code == 0 and m <= MAX_M:
+        # bucketed: edge by edge, a bucket of samples whose box lies clearly on one side of the
+        # edge's plane (r's side) or of the plane through r and the edge is skipped whole
+        row = i - scratch_base
+        for js in range(m):
+            scratch[row, js] = 0
+        for k in range(ns):
+            if er[k] == wp.float64(0.0):
+                continue
+            n_e = wp.vec3d(ne_x[k], ne_y[k], ne_z[k])
+            n_a = wp.vec3d(na_x[k], na_y[k], na_z[k])
+            n_b = wp.vec3d(nb_x[k], nb_y[k], nb_z[k])
+            for bk in range(inp.bucket_lo.shape[0]):
+                lo = inp.bucket_lo[bk]
+                hi = inp.bucket_hi[bk]
+                cen = wp.float64(0.5) * (lo + hi) - p
+                ext = wp.float64(0.5) * (hi - lo)
+                far = wp.length(cen) + wp.length(ext)
+                ec = wp.dot(n_e, cen)
+                eh = wp.abs(n_e[0]) * ext[0] + wp.abs(n_e[1]) * ext[1] + wp.abs(n_e[2]) * ext[2]
+                if er[k] > wp.float64(0.0) and ec - eh > delta * far:
+                    continue
+                if er[k] < wp.float64(0.0) and ec + eh < -delta * far:
+                    continue
+                va = wp.dot(n_a, cen)
+                wa = wp.abs(n_a[0]) * ext[0] + wp.abs(n_a[1]) * ext[1] + wp.abs(n_a[2]) * ext[2]
+                vb = wp.dot(n_b, cen)
+                wb = wp.abs(n_b[0]) * ext[0] + wp.abs(n_b[1]) * ext[1] + wp.abs(n_b[2]) * ext[2]
+                if va - wa > delta * far and vb - wb > delta * far:
+                    continue
+                if va + wa < -delta * far and vb + wb < -delta * far:
+                    continue
+                for js in range(bk * BUCKET, wp.min(m, (bk + 1) * BUCKET)):
+                    d = to_f64(samples[js]) - p
+                    inv = wp.float64(1.0) / wp.length(d)
+                    es = wp.dot(n_e, d) * inv
+                    c1 = _opposite(er[k], es, delta)
+                    c2 = _opposite(wp.dot(n_a, d) * inv, wp.dot(n_b, d) * inv, delta)
+                    if c1 == 0 or c2 == 0:
+                        continue
+                    if c1 == 2 or c2 == 2:
+                        code = FALLBACK_TIE
+                        break
+                    if es > wp.float64(0.0):
+                        scratch[row, js] = scratch[row, js] + jv[k]
+                    else:
+                        scratch[row, js] = scratch[row, js] - jv[k]
+                if code != 0:
+                    break
+            if code != 0:
+                break
+        if code == 0:
+            for js in range(m):
+                best = wp.min(best, scratch[row, js])
+                if scratch[row, js] < free_best and _direct_hits(p32, samples[js], inp) == 0:
+                    free_best = scratch[row, js]
+                    ref = js
+            if ref < 0 or free_best != best:
+                code = FALLBACK_REFERENCE
+        if code == 0:
+            met, total = _trace(p32, samples[ref], bvh, verts, normals, depth)
+            nref = 1
+            for js in range(m):
+                hits = _direct_hits(p32, samples[js], inp)
+                if keep_depth != 0:
+                    depth_out[i, js] = scratch[row, js] + hits
+                if met or scratch[row, js] > best or hits > 0:
+                    bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
     for ps in range(2):
-        if code != 0:
+        if code != 0 or (flat and m <= MAX_M):
             break
         if ps == 1:
             # the reference must be a least-rel sample that no direct triangle blocks

@@ -133,17 +133,35 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
         inp.light_centre = wp.vec3d(0.0, 0.0, 0.0)
         inp.light_normal = wp.vec3d(0.0, 0.0, 1.0)
     inp.margin = float(margin)
+    from .integrate import BUCKET
+
+    nb = -(-m // BUCKET)
+    padded = np.concatenate([pts, np.repeat(pts[-1:], nb * BUCKET - m, axis=0)]).astype(np.float32).astype(np.float64)
+    inp.bucket_lo = wp.array(padded.reshape(nb, BUCKET, 3).min(1), dtype=wp.vec3d)
+    inp.bucket_hi = wp.array(padded.reshape(nb, BUCKET, 3).max(1), dtype=wp.vec3d)
     casters = _Casters(scene, "cpu", with_bvh=True)
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
     stats = wp.zeros((max(n, 1), 4), dtype=wp.int32)
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
     depth_out = wp.zeros((max(n, 1), m) if keep else (1, 1), dtype=wp.int32)
     if n and casters.count:
-        launch_chunked(ssv_kernel, n, inputs=[wp.array(receivers.positions, dtype=wp.vec3),
-                                              wp.array(pts.astype(np.float32), dtype=wp.vec3), inp, casters.bvh.id,
-                                              casters.verts, casters.normals, casters.depth, float(config.delta),
-                                              int(keep)],
-                       outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, progress=progress)
+        from .integrate import MAX_M
+
+        batch = 16384  # receivers a launch, each with a scratch row of counts
+        scratch = wp.zeros((min(batch, n), min(m, MAX_M)), dtype=wp.int32)
+        pos = wp.array(receivers.positions, dtype=wp.vec3)
+        spts = wp.array(pts.astype(np.float32), dtype=wp.vec3)
+        for lo in range(0, n, batch):
+            hi = min(n, lo + batch)
+
+            def step(done, total, lo=lo):
+                if progress is not None:
+                    progress(lo + done, n)
+
+            launch_chunked(ssv_kernel, hi - lo,
+                           inputs=[lo, pos, spts, inp, casters.bvh.id, casters.verts, casters.normals, casters.depth,
+                                   float(config.delta), int(keep), lo, scratch],
+                           outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, progress=step)
     timings["integrate"] = time.perf_counter() - t0
     b = bits.numpy()[:n]
     st = stats.numpy()[:n]

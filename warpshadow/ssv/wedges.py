@@ -29,10 +29,13 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import warp as wp
 
 from ..lights import Light
 
-__all__ = ["EdgeTable", "edge_table", "hull_of_balls_meets_segment", "light_bounds"]
+wp.set_module_options({"enable_backward": False})
+
+__all__ = ["EdgeTable", "edge_table", "hull_meets", "hull_of_balls_meets_segment", "light_bounds"]
 
 
 @dataclasses.dataclass
@@ -160,51 +163,84 @@ def _front_back(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> np.ndarray
     vals = np.einsum("ekj,lj->ekl", planes, corners) + off[..., None]  # corner l against plane k
     tol = 1e-9 * (np.abs(corners).max() + np.abs(a).max(axis=1, keepdims=True) + 1.0)
     tol = tol[..., None]
-    support = np.all(vals >= -tol, axis=2) | np.all(vals <= tol, axis=2)  # all corners on one side
-    for e in range(len(a)):
-        ks = np.flatnonzero(support[e] & (norm[e, :, 0] > 0))
-        if len(ks) < 2:
-            continue
-        k0 = ks[0]
-        k1 = next((k for k in ks[1:] if abs(abs(planes[e, k] @ planes[e, k0]) - 1.0) > 1e-12), None)
-        if k1 is None:
-            continue
-        for slot, k in enumerate((k0, k1)):
-            sgn = 1.0 if np.all(vals[e, k] >= -tol[e, 0]) else -1.0  # corners on the positive side
-            out[e, slot, :3] = sgn * planes[e, k]
-            out[e, slot, 3] = sgn * off[e, k]
+    above = np.all(vals >= -tol, axis=2)
+    support = (above | np.all(vals <= tol, axis=2)) & (norm[..., 0] > 0)  # every corner on one side
+    k0 = np.argmax(support, axis=1)
+    p0 = np.take_along_axis(planes, k0[:, None, None], 1)  # (E, 1, 3)
+    other = support & (np.abs(np.abs(np.einsum("ekj,ekj->ek", planes, np.broadcast_to(p0, planes.shape))) - 1.0) > 1e-12)
+    k1 = np.argmax(other, axis=1)
+    ok = support.any(axis=1) & other.any(axis=1)
+    for slot, k in enumerate((k0, k1)):
+        sgn = np.where(np.take_along_axis(above, k[:, None], 1)[:, 0], 1.0, -1.0)  # corners on the + side
+        out[:, slot, :3] = np.where(ok[:, None], sgn[:, None] * np.take_along_axis(planes, k[:, None, None], 1)[:, 0], 0.0)
+        out[:, slot, 3] = np.where(ok, sgn * np.take_along_axis(off, k[:, None], 1)[:, 0], 0.0)
     return out
 
 
+@wp.func
+def _gap(a: wp.vec3d, d: wp.vec3d, dd: wp.float64, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
+         t: wp.float64) -> wp.float64:
+    c = c1 + t * (c2 - c1)
+    s = wp.clamp(wp.dot(c - a, d) / dd, wp.float64(0.0), wp.float64(1.0))
+    return wp.length(a + s * d - c) - (r1 + t * (r2 - r1))
+
+
+@wp.func
+def hull_meets(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
+               iterations: int) -> bool:
+    """Conservatively, whether the segment ``a, a + d`` meets the hull of balls ``(c1, r1)`` and
+    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`)."""
+    dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
+    if wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)), _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))) <= 0.0:
+        return True  # it meets one of the balls
+    phi = wp.float64(0.6180339887498949)
+    lo = wp.float64(0.0)
+    hi = wp.float64(1.0)
+    x1 = hi - phi * (hi - lo)
+    x2 = lo + phi * (hi - lo)
+    f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
+    f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+    for _ in range(iterations):
+        if f1 < f2:  # the minimum lies in [lo, x2]
+            hi = x2
+            x2 = x1
+            f2 = f1
+            x1 = hi - phi * (hi - lo)
+            f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
+        else:
+            lo = x1
+            x1 = x2
+            f1 = f2
+            x2 = lo + phi * (hi - lo)
+            f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+    best = wp.min(wp.min(f1, f2), wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)),
+                                         _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))))
+    # the gap is Lipschitz in t with constant |c2 - c1| + |r2 - r1|: the bracket's width bounds the error
+    slack = (wp.length(c2 - c1) + wp.abs(r2 - r1)) * (hi - lo) + wp.float64(1.0e-12)
+    return best <= slack
+
+
+@wp.kernel
+def _hull_kernel(base: int, a: wp.array[wp.vec3d], b: wp.array[wp.vec3d], c1: wp.array[wp.vec3d],
+                 r1: wp.array[wp.float64], c2: wp.vec3d, r2: wp.float64, iterations: int, out: wp.array[wp.int32]):
+    i = base + wp.tid()
+    out[i] = int(hull_meets(a[i], b[i] - a[i], c1[i], r1[i], c2, r2, iterations))
+
+
 def hull_of_balls_meets_segment(a: np.ndarray, b: np.ndarray, c1: np.ndarray, r1: np.ndarray, c2: np.ndarray,
-                                r2: float, iterations: int = 24) -> np.ndarray:
+                                r2: float, iterations: int = 30, threads: int | None = None) -> np.ndarray:
     """Conservatively, whether segments ``a b`` ``(K, 3)`` meet the convex hull of the balls
     ``(c1, r1)`` (per row) and ``(c2, r2)``: the hull is the union over ``t`` of the balls about
     ``lerp(c1, c2, t)`` of radius ``lerp(r1, r2, t)``, and ``dist(lerp, segment) - lerp(r)`` is
     convex in ``t``: a golden-section search finds its minimum, less the search's slack."""
-    a, b, c1 = (np.asarray(v, np.float64) for v in (a, b, c1))
-    r1 = np.asarray(r1, np.float64)
-    c2 = np.asarray(c2, np.float64)
-    d = b - a
-    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
+    from ..parallel import launch_chunked
 
-    def g(t):
-        c = c1 + t[:, None] * (c2 - c1)
-        s = np.clip(np.einsum("ij,ij->i", c - a, d) / dd, 0.0, 1.0)
-        return np.linalg.norm(a + s[:, None] * d - c, axis=1) - (r1 + t * (r2 - r1))
-
-    lo, hi = np.zeros(len(a)), np.ones(len(a))
-    phi = (np.sqrt(5.0) - 1.0) / 2.0
-    x1, x2 = hi - phi * (hi - lo), lo + phi * (hi - lo)
-    f1, f2 = g(x1), g(x2)
-    for _ in range(iterations):
-        left = f1 < f2  # the minimum lies in [lo, x2]
-        lo, hi = np.where(left, lo, x1), np.where(left, x2, hi)
-        new = np.where(left, hi - phi * (hi - lo), lo + phi * (hi - lo))
-        fnew = g(new)
-        x1, x2, f1, f2 = (np.where(left, new, x2), np.where(left, x1, new), np.where(left, fnew, f2),
-                          np.where(left, f1, fnew))
-    best = np.minimum(np.minimum(f1, f2), np.minimum(g(np.zeros(len(a))), g(np.ones(len(a)))))
-    # g is Lipschitz in t with constant |c2 - c1| + |r2 - r1|: the bracket's width bounds the error
-    slack = (np.linalg.norm(c2 - c1, axis=-1) + np.abs(r2 - r1)) * (hi - lo) + 1e-12
-    return best <= slack
+    k = len(a)
+    if k == 0:
+        return np.zeros(0, bool)
+    out = wp.zeros(k, dtype=wp.int32)
+    arrays = [wp.array(np.ascontiguousarray(v, np.float64), dtype=wp.vec3d) for v in (a, b, c1)]
+    launch_chunked(_hull_kernel, k, inputs=[*arrays, wp.array(np.ascontiguousarray(r1, np.float64), dtype=wp.float64),
+                                            wp.vec3d(*np.asarray(c2, np.float64)), float(r2), int(iterations)],
+                   outputs=[out], threads=threads, min_chunk=4096)
+    return out.numpy().astype(bool)
