@@ -5,8 +5,8 @@ resolution; the error is measured and asserted to be there, never to be zero. Ex
 (raycast, AFSM, HPC, and SPSV on camera receivers): equal to each other bit for bit on the same
 cases, far from the origin too, where float32 receivers are the first thing to break (for all of
 them alike). Bad input: the same clear errors, or the same defined answer, from every method.
-Z-pass shadow volumes going wrong (eye in shadow, a volume through the near plane, a receiver a
-caster hides) are in ``test_spsv.py``; SSV joins here as it lands.
+Z-pass shadow volumes going wrong (eye in shadow, a volume through the near plane) are in
+``test_spsv.py``; SSV's light-piercing geometry in ``test_ssv.py``, its reference on an edge here.
 """
 
 import numpy as np
@@ -154,3 +154,28 @@ def test_bad_input_everywhere(rng):
     nowhere = ws.Receivers.from_points(np.zeros((0, 3)))
     for m in EXACT:
         assert ws.shadows(scene, nowhere, lights[0], method=m).visibility.shape == (0,)
+
+
+# --- SSV: light-piercing geometry and a reference ray through a vertex -------------------------------
+
+@pytest.mark.parametrize("structure", ["bsp", "hemicube"])
+def test_ssv_falls_back_where_its_reference_ray_meets_an_edge(structure):
+    """The receiver at the origin, a caster vertex at exactly half way to the first light sample
+    (float32 halving is exact): the path's start lies on that edge's plane, a tie SSV must not
+    decide. It falls back to shadow rays for that receiver, and the bits equal raycast's."""
+    from warpshadow.raycast import raycast
+    from warpshadow.ssv import SsvConfig, ssv
+
+    light = ws.RectLight(center=(0.1, 3.0, 0.05), normal=(0.0, -1.0, 0.0), width=1.0, height=0.8)
+    s0 = light.samples(64, 0)[0, :3].astype(np.float32)
+    a = (s0 * np.float32(0.5)).astype(np.float32)
+    tri = np.array([a, a + np.float32([0.3, 0.05, 0.0]), a + np.float32([0.0, 0.07, 0.25])], np.float32)
+    ground = quad([(-3, -1, -3), (-3, -1, 3), (3, -1, 3), (3, -1, -3)])
+    scene = ws.Scene.from_arrays(*merge(ground, (tri, np.array([[0, 1, 2]], np.int32))))
+    rec = ws.Receivers.from_points([[0.0, 0.0, 0.0], [0.4, 0.0, 0.1]])
+    res = ssv(scene, rec, light, samples=64, seed=0, config=SsvConfig(structure=structure))
+    ref = raycast(scene, rec, light, samples=64, seed=0)
+    assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+    assert res.counters["ssv/fallback receivers"] >= 1
+    assert 0 < ref.visibility[0] < 1  # the triangle shadows part of the light from the origin
+

@@ -51,7 +51,7 @@ class SsvConfig:
             raise ValueError(f"delta must be in (0, 1e-3), got {self.delta!r}")
 
 
-def _candidates(config: SsvConfig, points: np.ndarray, table, centre, radius, counters: dict):
+def _candidates(config: SsvConfig, points: np.ndarray, table, centre, radius, counters: dict, scene, light):
     """Per receiver, ranges into one candidate array: ``(cand, ranges (N, slots, 2))``."""
     n = len(points)
     if config.structure == "bsp":
@@ -62,7 +62,9 @@ def _candidates(config: SsvConfig, points: np.ndarray, table, centre, radius, co
                          "ssv/structure entries": tree.entries, "ssv/bsp leaves": len(tree.certain),
                          "ssv/bsp certain entries": int(tree.certain.sum())})
         return tree.edges, ranges
-    cube = build_hemicube(table, centre, radius, resolution=config.resolution, per_level=config.per_level)
+    cube = scene.device_cache(("ssv hemicube", light, config.resolution, config.per_level),
+                              lambda: build_hemicube(table, centre, radius, resolution=config.resolution,
+                                                     per_level=config.per_level))
     dirs = points - centre
     parts, ranges, offset = [], np.zeros((n, cube.levels, 2), np.int64), 0
     for lvl in range(cube.levels):
@@ -102,11 +104,12 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     n = len(receivers)
     ids = scene.caster_ids()
     tris = scene.points[scene.indices[ids]]
-    table = edge_table(tris, light, scene.scale)
+    # built once per scene and light: receivers given one by one reuse it
+    table = scene.device_cache(("ssv edge table", light), lambda: edge_table(tris, light, scene.scale))
     margin = 1e-5 * scene.scale
     centre, radius, poly = light_bounds(light, margin)
     positions = receivers.positions.astype(np.float64)
-    cand, ranges = _candidates(config, positions, table, centre, radius, counters)
+    cand, ranges = _candidates(config, positions, table, centre, radius, counters, scene, light)
     timings["structure"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
