@@ -98,22 +98,23 @@ def _crosses(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, a: wp.vec3d, b: wp.vec3d, de
 
 
 @wp.func
-def _outside_pyramid(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, inp: SsvInputs) -> bool:
+def _outside_pyramid(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, poly: wp.array[wp.vec3], count: int,
+                     centre: wp.vec3d, normal: wp.vec3d, g: wp.float64) -> bool:
     """Conservatively, whether segment ``a b`` misses every segment from ``p`` to the light's
-    bounding polygon (counter-clockwise about the normal). Receivers near the light's plane cull
-    nothing."""
-    if inp.poly_count == 0:
+    bounding polygon (``count`` corners counter-clockwise about ``normal``, grown by ``g``).
+    Receivers near the light's plane cull nothing. (Arrays, not the struct: Warp passes a
+    struct to a function by value.)"""
+    if count == 0:
         return False
-    side = wp.dot(inp.light_normal, p - inp.light_centre)
-    if wp.abs(side) <= inp.margin:
+    side = wp.dot(normal, p - centre)
+    if wp.abs(side) <= g:
         return False
     s = wp.sign(side)
-    nl = inp.light_normal * s
-    g = inp.margin
-    if wp.dot(nl, a - inp.light_centre) < -g and wp.dot(nl, b - inp.light_centre) < -g:
+    nl = normal * s
+    if wp.dot(nl, a - centre) < -g and wp.dot(nl, b - centre) < -g:
         return True
-    for k in range(inp.poly_count):
-        n = wp.cross(to_f64(inp.poly[k]) - p, to_f64(inp.poly[(k + 1) % inp.poly_count]) - p) * (-s)
+    for k in range(count):
+        n = wp.cross(to_f64(poly[k]) - p, to_f64(poly[(k + 1) % count]) - p) * (-s)
         m = g * wp.length(n)
         if wp.dot(n, a - p) < -m and wp.dot(n, b - p) < -m:
             return True
@@ -131,10 +132,10 @@ def _opposite(x: wp.float64, y: wp.float64, delta: wp.float64) -> int:
 
 
 @wp.func
-def _direct_hits(p: wp.vec3, s: wp.vec3, inp: SsvInputs) -> int:
+def _direct_hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3]) -> int:
     hits = int(0)
-    for t in range(inp.direct.shape[0] // 3):
-        if seg_tri_blocked_point(p, s, inp.direct[3 * t], inp.direct[3 * t + 1], inp.direct[3 * t + 2]):
+    for t in range(direct.shape[0] // 3):
+        if seg_tri_blocked_point(p, s, direct[3 * t], direct[3 * t + 1], direct[3 * t + 2]):
             hits += 1
     return hits
 
@@ -196,7 +197,7 @@ def ssv_kernel(
             ncand += 1
             a = to_f64(inp.a[e])
             b = to_f64(inp.b[e])
-            if _outside_pyramid(p, a, b, inp):
+            if _outside_pyramid(p, a, b, inp.poly, inp.poly_count, inp.light_centre, inp.light_normal, inp.margin):
                 continue
             ne = wp.cross(a - p, b - p)
             lne = wp.length(ne)
@@ -363,7 +364,7 @@ def ssv_kernel(
         if code == 0:
             for js in range(m):
                 best = wp.min(best, scratch[row, js])
-                if scratch[row, js] < free_best and _direct_hits(p32, samples[js], inp) == 0:
+                if scratch[row, js] < free_best and _direct_hits(p32, samples[js], inp.direct) == 0:
                     free_best = scratch[row, js]
                     ref = js
             if ref < 0 or free_best != best:
@@ -372,7 +373,7 @@ def ssv_kernel(
             met, total = _trace(p32, samples[ref], bvh, verts, normals, depth)
             nref = 1
             for js in range(m):
-                hits = _direct_hits(p32, samples[js], inp)
+                hits = _direct_hits(p32, samples[js], inp.direct)
                 if keep_depth != 0:
                     depth_out[i, js] = scratch[row, js] + hits
                 if met or scratch[row, js] > best or hits > 0:
@@ -417,7 +418,7 @@ def ssv_kernel(
                     code = FALLBACK_TIE
             if code != 0:
                 break
-            hits = _direct_hits(p32, samples[js], inp)
+            hits = _direct_hits(p32, samples[js], inp.direct)
             if ps == 0:
                 best = wp.min(best, rel)
                 if rel < free_best and hits == 0:

@@ -98,6 +98,13 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
         return dataclasses.replace(res, method="ssv", config=config)
     timings, counters = {}, {}
     t0 = time.perf_counter()
+    from .bsp import _filter_kernel
+    from .wedges import _hull_kernel
+
+    for kernel in (ssv_kernel, _filter_kernel, _hull_kernel):
+        wp.load_module(kernel.module, device="cpu")
+    timings["compile"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     pts, _, _ = _light_samples(light, samples, seed)
     m = len(pts)
     words = (m + 31) // 32
@@ -142,7 +149,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     padded = np.concatenate([pts, np.repeat(pts[-1:], nb * BUCKET - m, axis=0)]).astype(np.float32).astype(np.float64)
     inp.bucket_lo = wp.array(padded.reshape(nb, BUCKET, 3).min(1), dtype=wp.vec3d)
     inp.bucket_hi = wp.array(padded.reshape(nb, BUCKET, 3).max(1), dtype=wp.vec3d)
-    casters = _Casters(scene, "cpu", with_bvh=True)
+    casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
     stats = wp.zeros((max(n, 1), 4), dtype=wp.int32)
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
