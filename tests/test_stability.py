@@ -2,7 +2,7 @@
 
 Shadow maps (pyrender): acne with a small bias, light leaking with a large one, aliasing at low
 resolution; the error is measured and asserted to be there, never to be zero. Exact methods
-(raycast, AFSM, HPC, and SPSV on camera receivers): equal to each other bit for bit on the same
+(raycast, AFSM, HPC, SSV, and SPSV on camera receivers): equal to each other bit for bit on the same
 cases, far from the origin too, where float32 receivers are the first thing to break (for all of
 them alike). Bad input: the same clear errors, or the same defined answer, from every method.
 Z-pass shadow volumes going wrong (eye in shadow, a volume through the near plane) are in
@@ -15,8 +15,8 @@ import pytest
 import warpshadow as ws
 from helpers import icosphere, merge, quad, random_soup
 
-EXACT = ("raycast", "afsm", "hpc")
-EXACT_SOFT = ("raycast", "hpc")  # AFSM gives an area light's hard shadow of its centre
+EXACT = ("raycast", "afsm", "hpc", "ssv")
+EXACT_SOFT = ("raycast", "hpc", "ssv")  # AFSM gives an area light's hard shadow of its centre
 
 
 def _same(results):
@@ -142,7 +142,7 @@ def test_bad_input_everywhere(rng):
         for m in EXACT:
             assert np.all(ws.shadows(empty, rec, light, method=m, samples=8).visibility == 1.0), m
     scene = ws.Scene.from_arrays(*random_soup(rng, 20))
-    for m in ("raycast", "hpc"):
+    for m in EXACT_SOFT:
         with pytest.raises(ValueError):
             ws.shadows(scene, rec, lights[1], method=m, samples=0)
     cam = ws.Camera(position=(0, 0, 5), target=(0, 0, 0))
@@ -154,6 +154,8 @@ def test_bad_input_everywhere(rng):
     nowhere = ws.Receivers.from_points(np.zeros((0, 3)))
     for m in EXACT:
         assert ws.shadows(scene, nowhere, lights[0], method=m).visibility.shape == (0,)
+    for m in EXACT_SOFT:
+        assert ws.shadows(scene, nowhere, lights[1], method=m, samples=8).blocked_bits.shape == (0, 1)
 
 
 # --- SSV: light-piercing geometry and a reference ray through a vertex -------------------------------
