@@ -53,7 +53,7 @@ def sphere_scene():
 
 
 @pytest.mark.parametrize("structure", STRUCTURES)
-@pytest.mark.parametrize("m", [1, 32, 33, 256])
+@pytest.mark.parametrize("m", [1, 32, 33, 256, 1100])  # 1100: past MAX_M, unbucketed
 def test_open_soup_equals_raycast(soup_scene, structure, m):
     _check(soup_scene, _camera_receivers(soup_scene), RECT, m, structure)
 

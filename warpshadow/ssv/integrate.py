@@ -132,6 +132,22 @@ def _opposite(x: wp.float64, y: wp.float64, delta: wp.float64) -> int:
 
 
 @wp.func
+def _flat_cross(er: wp.float64, es: wp.float64, ea: wp.float64, eb: wp.float64, j: int, delta: wp.float64) -> wp.vec2i:
+    """One silhouette against one sample of a planar light, from the normalized plane values at
+    the path's start ``er`` and the sample ``es`` (the edge's plane) and ``ea, eb`` (the planes
+    through the start and each end): ``(change of D, 1 if too close to tell)``."""
+    c1 = _opposite(er, es, delta)
+    c2 = _opposite(ea, eb, delta)
+    if c1 == 0 or c2 == 0:
+        return wp.vec2i(0, 0)
+    if c1 == 2 or c2 == 2:
+        return wp.vec2i(0, 1)
+    if es > wp.float64(0.0):
+        return wp.vec2i(j, 0)
+    return wp.vec2i(-j, 0)
+
+
+@wp.func
 def _direct_hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3]) -> int:
     hits = int(0)
     for t in range(direct.shape[0] // 3):
@@ -345,18 +361,12 @@ def ssv_kernel(
                 for js in range(bk * BUCKET, wp.min(m, (bk + 1) * BUCKET)):
                     d = to_f64(samples[js]) - p
                     inv = wp.float64(1.0) / wp.length(d)
-                    es = wp.dot(n_e, d) * inv
-                    c1 = _opposite(er[k], es, delta)
-                    c2 = _opposite(wp.dot(n_a, d) * inv, wp.dot(n_b, d) * inv, delta)
-                    if c1 == 0 or c2 == 0:
-                        continue
-                    if c1 == 2 or c2 == 2:
+                    step = _flat_cross(er[k], wp.dot(n_e, d) * inv, wp.dot(n_a, d) * inv, wp.dot(n_b, d) * inv,
+                                       jv[k], delta)
+                    if step[1] != 0:
                         code = FALLBACK_TIE
                         break
-                    if es > wp.float64(0.0):
-                        scratch[row, js] = scratch[row, js] + jv[k]
-                    else:
-                        scratch[row, js] = scratch[row, js] - jv[k]
+                    scratch[row, js] = scratch[row, js] + step[0]
                 if code != 0:
                     break
             if code != 0:
@@ -397,20 +407,13 @@ def ssv_kernel(
                 for k in range(ns):
                     if er[k] == wp.float64(0.0):
                         continue
-                    es = (ne_x[k] * d[0] + ne_y[k] * d[1] + ne_z[k] * d[2]) * inv
-                    as_ = (na_x[k] * d[0] + na_y[k] * d[1] + na_z[k] * d[2]) * inv
-                    bs = (nb_x[k] * d[0] + nb_y[k] * d[1] + nb_z[k] * d[2]) * inv
-                    c1 = _opposite(er[k], es, delta)
-                    c2 = _opposite(as_, bs, delta)
-                    if c1 == 0 or c2 == 0:
-                        continue
-                    if c1 == 2 or c2 == 2:
+                    step = _flat_cross(er[k], (ne_x[k] * d[0] + ne_y[k] * d[1] + ne_z[k] * d[2]) * inv,
+                                       (na_x[k] * d[0] + na_y[k] * d[1] + na_z[k] * d[2]) * inv,
+                                       (nb_x[k] * d[0] + nb_y[k] * d[1] + nb_z[k] * d[2]) * inv, jv[k], delta)
+                    if step[1] != 0:
                         code = FALLBACK_TIE
                         break
-                    if es > wp.float64(0.0):
-                        rel += jv[k]
-                    else:
-                        rel -= jv[k]
+                    rel += step[0]
             else:
                 rs = _rel(p, r, s, sil, jv, ns, inp, delta)
                 rel = rs[0]
