@@ -200,3 +200,32 @@ def test_method_ssv_and_errors(soup_scene):
         ssv(translucent, rec, RECT)
     with pytest.raises(ValueError):
         ssv(soup_scene, rec, RECT, samples=0)
+
+
+def test_wedge_planes_hold_the_wedge(rng):
+    """Points from which an edge overlaps the light (``x + t (q - x)``, ``x`` on the light, ``q`` on
+    the edge, ``t >= 1``) lie behind the front and back planes (the light in front) and in front
+    of the side planes, for every potential silhouette of a soup."""
+    from warpshadow.ssv.wedges import edge_table
+
+    tris = random_soup(rng, 40, spread=1.0, size=0.4)[0].reshape(-1, 3, 3)
+    table = edge_table(tris, RECT, 10.0)
+    assert len(table) > 50
+    fb, sides = table.front_back, table.sides
+    assert np.any(fb != 0) and np.any(sides != 0)
+    x = RECT.samples(64, 5)[:, :3].astype(np.float64)
+    a, b = table.a.astype(np.float64), table.b.astype(np.float64)
+    for _ in range(20):
+        lam = rng.uniform(0, 1, (len(a), 1))
+        t = rng.uniform(1.0, 20.0, (len(a), 1))
+        xs = x[rng.integers(0, len(x), len(a))]
+        p = xs + t * (a + lam * (b - a) - xs)
+        for k in range(2):
+            f = np.einsum("ej,ej->e", fb[:, k, :3], p) + fb[:, k, 3]
+            assert np.all(f <= 1e-9 * (1 + np.abs(p).max(1)))
+            sd = np.einsum("ej,ej->e", sides[:, k, :3], p) + sides[:, k, 3]
+            assert np.all(sd >= -1e-9 * (1 + np.abs(p).max(1)))
+    # and the light's corners are in front of the front and back planes
+    corners = RECT.polygon().astype(np.float64)
+    vals = np.einsum("ekj,cj->ekc", fb[:, :, :3], corners) + fb[:, :, 3:4]
+    assert np.all(vals >= -1e-9)

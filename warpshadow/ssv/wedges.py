@@ -19,7 +19,9 @@ Two things break that picture, and both are taken care of here:
 
 A penumbra wedge (the points from which the edge overlaps the light) is given by its front and
 back planes (through the edge, touching the light's bounding polygon) where the edge's line
-misses that polygon. The acceleration structures bound wedges by the convex hull of two balls
+misses that polygon, and a side plane at each end (omitted where the edge points at the light);
+a test checks that sampled wedge points lie on the right side of all four. The acceleration
+structures do not use them: they bound wedges by the convex hull of two balls
 (:func:`hull_of_balls_meets_segment`) or a dilated cone instead: conservative, so a loose bound
 costs time, never a wrong answer; each receiver then clips each candidate edge exactly.
 """
@@ -51,7 +53,9 @@ class EdgeTable:
             ``-sign(sil_plane . (p, 1))``.
         direct: ``(Dt, 3, 3)`` float32 the direct triangles, sorted vertices (the predicate's order).
         front_back: ``(E, 2, 4)`` the wedge's front and back planes (zero where the edge's line
-            cuts the light's polygon).
+            cuts the light's polygon), oriented with the light on their positive side.
+        sides: ``(E, 2, 4)`` the side planes through ``a`` and ``b`` (zero where omitted),
+            oriented with the wedge on their positive side. (See :func:`wedge_planes`.)
         num_edges_total: edges in the mesh before the potential-silhouette test.
     """
 
@@ -62,6 +66,7 @@ class EdgeTable:
     sil_plane: np.ndarray
     direct: np.ndarray
     front_back: np.ndarray
+    sides: np.ndarray
     num_edges_total: int
 
     def __len__(self) -> int:
@@ -138,13 +143,44 @@ def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
     per = counts[sel]
     rows = np.concatenate([np.arange(start[i], start[i + 1]) for i in sel]) if len(sel) else np.zeros(0, np.int64)
     fb = _front_back(a64[sel], b64[sel], corners)
+    sides = _sides(a64[sel], b64[sel], corners)
     ea64 = np.repeat(a64[sel], per, axis=0)
     m = np.cross(np.repeat(b64[sel], per, axis=0) - ea64, third[rows].astype(np.float64) - ea64)
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
     sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
     return EdgeTable(a=e_lo[sel], b=e_hi[sel], tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
-                     third=third[rows], sil_plane=sil, direct=direct_tris, front_back=fb,
+                     third=third[rows], sil_plane=sil, direct=direct_tris, front_back=fb, sides=sides,
                      num_edges_total=len(ukey))
+
+
+def _sides(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """Side planes: at ``a``, normal ``m`` with ``m . (b - a) >= 0`` and every light corner on
+    ``m . (x - a) <= 0``; then a wedge point ``x + t (q - x)`` (``q`` on the edge, ``t >= 1``) has
+    ``m . (p - a) = (1 - t) m . (x - a) + t m . (q - a) >= 0``. The normal is the edge direction
+    tilted away from the light just enough (or not at all); none when the edge points at it."""
+    out = np.zeros((len(a), 2, 4))
+    if not len(a):
+        return out
+    for slot, (p, q) in enumerate(((a, b), (b, a))):
+        d = q - p
+        d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+        rel = corners[None, :, :] - p[:, None, :]  # (E, K, 3)
+        along = np.einsum("ekj,ej->ek", rel, d)
+        # the corner most ahead along d, and its part across d: tilt d against it
+        k = np.argmax(along, axis=1)
+        worst = np.take_along_axis(rel, k[:, None, None], 1)[:, 0]
+        w_along = np.take_along_axis(along, k[:, None], 1)[:, 0]
+        across = worst - w_along[:, None] * d
+        la = np.linalg.norm(across, axis=1)
+        u = np.divide(across, la[:, None], out=np.zeros_like(across), where=la[:, None] > 0)
+        # m = d cos - u sin with tan = along / across puts that corner on the plane
+        ang = np.where(w_along > 0, np.arctan2(w_along, np.maximum(la, 1e-300)), 0.0)
+        m = d * np.cos(ang)[:, None] - u * np.sin(ang)[:, None]
+        m -= 1e-9 * d  # rounding: keep the corners strictly behind
+        ok = (np.einsum("ej,ej->e", m, d) > 1e-9) & np.all(np.einsum("ekj,ej->ek", rel, m) <= 1e-12, axis=1)
+        out[:, slot, :3] = np.where(ok[:, None], m, 0.0)
+        out[:, slot, 3] = np.where(ok, -np.einsum("ej,ej->e", m, p), 0.0)
+    return out
 
 
 def _front_back(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> np.ndarray:
