@@ -24,6 +24,7 @@ class ShadowResult:
         timings: seconds per stage; ``"compile"`` (kernel build or cache load) is kept apart.
         counters: event counts named ``"category/what"``.
         config: the method's frozen config, if it has one.
+        choice: for ``method="auto"``, the method it ran, why, and the modelled costs.
     """
 
     method: str
@@ -33,6 +34,7 @@ class ShadowResult:
     timings: dict[str, float] = dataclasses.field(default_factory=dict)
     counters: dict[str, int] = dataclasses.field(default_factory=dict)
     config: object = None
+    choice: dict | None = None
 
     def blocked(self) -> np.ndarray:
         """``(N, M)`` bool per-sample blocked flags (hard shadows: ``visibility < 1``)."""

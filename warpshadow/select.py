@@ -2,13 +2,15 @@
 
 Methods register here as they land; only registered methods are offered (by the CLI too), and
 the baselines only where their optional package is installed.
-``auto`` is ray casting for now: the cost model that picks the cheapest exact method for the
-scene and light is still to come.
+``auto`` picks the cheapest exact method by a documented cost model (:func:`_auto`,
+:data:`COST_MODEL`) and says which and why in ``result.choice``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+
+import numpy as np
 
 from .lights import Light
 from .receivers import Receivers
@@ -105,8 +107,56 @@ def available_methods() -> list[str]:
     return [name for name in _METHODS if name not in _OPTIONAL or _OPTIONAL[name]()] + ["auto"]
 
 
-def _auto(scene: Scene, light: Light) -> str:
-    return "raycast"
+#: The cost model of ``method="auto"``: seconds on one core of the development machine, fitted
+#: to ``bench/ssv.py`` (three scenes, M = 16..1024, 256^2 receivers); N receivers, M samples, T
+#: casters, S potential silhouette edges of the light. Within about 2x there; dense occluders
+#: under large lights make raycast and HPC slower than it says.
+COST_MODEL = {
+    "raycast": "N M (1.09e-8 log2 T - 8.5e-8), at least 1e-9 N M",
+    "hpc": "2.3e-5 T (1 + M / 256)",
+    "ssv": "2.5e-6 N + 9.3e-9 N M + 3.6e-5 S",
+}
+
+
+def _costs(n: int, m: int, t: int, s: int) -> dict[str, float]:
+    import math
+
+    return {"raycast": max(n * m * (1.09e-8 * math.log2(max(t, 2)) - 8.5e-8), 1e-9 * n * m),
+            "hpc": 2.3e-5 * t * (1.0 + m / 256.0),
+            "ssv": 2.5e-6 * n + 9.3e-9 * n * m + 3.6e-5 * s}
+
+
+def _auto(scene: Scene, receivers: Receivers, light: Light, samples: int) -> tuple[str, str, dict]:
+    """``(method, reason, costs)``: the exact method ``auto`` runs (see :data:`COST_MODEL`).
+
+    Only as much as the case needs: a hard light (point, spot, directional) is one shadow ray a
+    receiver, and raycast was the fastest hard method at the benchmark sizes; an area light with
+    one sample, or a scene with semi-transparent casters, goes to raycast too (no light hierarchy
+    for one sample; only raycast takes fractional opacity with area lights); below 32 samples the
+    soft methods' set-up outweighs what they save. Otherwise the cost model decides among raycast,
+    HPC and SSV (SSV's potential silhouettes are counted then: the edge table is kept for SSV).
+    An area light's subtended angle is not used: a hard method would not give its samples' bits.
+    """
+    n, m = len(receivers), int(samples)
+    if not light.is_area:
+        return "raycast", "hard light: one shadow ray a receiver", {}
+    if scene.opacity is not None and np.any((scene.opacity > 0) & (scene.opacity < 1)):
+        return "raycast", "semi-transparent casters: only raycast takes them with an area light", {}
+    if m <= 1:
+        return "raycast", "one light sample: no light hierarchy to build", {}
+    t = len(scene.caster_ids())
+    if m < 32 or n == 0 or t == 0:
+        return "raycast", f"{m} samples, {n} receivers, {t} casters: too little to set up for", {}
+    from .ssv.wedges import edge_table
+
+    ids = scene.caster_ids()
+    table = scene.device_cache(("ssv edge table", light),
+                               lambda: edge_table(scene.points[scene.indices[ids]], light, scene.scale))
+    costs = _costs(n, m, t, len(table))
+    name = min(costs, key=costs.get)
+    reason = (f"cost model ({n} receivers, {m} samples, {t} casters, {len(table)} potential silhouettes): "
+              + ", ".join(f"{k} {v:.3g} s" for k, v in sorted(costs.items(), key=lambda kv: kv[1])))
+    return name, reason, costs
 
 
 def shadows(
@@ -141,10 +191,20 @@ def shadows(
         raise TypeError(f"scene must be warpshadow.Scene, got {type(scene).__name__}")
     if not isinstance(light, Light):
         raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
-    name = _auto(scene, light) if method == "auto" else method
+    choice = None
+    if method == "auto":
+        name, reason, costs = _auto(scene, receivers, light, samples)
+        choice = {"method": name, "reason": reason, "costs": costs}
+        if config is not None:
+            raise ValueError("method 'auto' takes no config (it picks the method)")
+    else:
+        name = method
     if name not in _METHODS:
         state = "is not implemented yet" if name in PLANNED_METHODS else "is unknown"
         raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
-    return _METHODS[name](
+    result = _METHODS[name](
         scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
     )
+    if choice is not None:
+        result.choice = choice
+    return result
