@@ -1,0 +1,59 @@
+"""ShadowPipeline: frame after frame equal to a fresh shadows() on the moved scene, with the
+casters' device table and BVH kept and refitted."""
+
+import numpy as np
+import pytest
+import warp as wp
+
+import warpshadow as ws
+from warpshadow.pipeline import ShadowPipeline
+from warpshadow.shading import direct_irradiance
+from helpers import icosphere, merge, quad
+
+FLOOR = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
+BALL = icosphere(2, radius=0.6, center=(0.0, 1.2, 0.0))
+
+
+def _light(t):
+    return ws.RectLight(center=(1.2 * np.cos(t), 3.0, 0.4 * np.sin(t)), normal=(0, -1, 0), width=0.8, height=0.6)
+
+
+@pytest.mark.parametrize("method", ["raycast", "hpc", "ssv"])
+def test_frames_equal_fresh_shadows(method):
+    pts, idx = merge(FLOOR, BALL)
+    nfloor = len(FLOOR[0])
+    pipe = ShadowPipeline(ws.Scene.from_arrays(pts, idx), _light(0.0), method=method, samples=32)
+    bvh = None
+    for f in range(4):
+        moved = pts.astype(np.float64).copy()
+        moved[nfloor:] += (0.3 * np.sin(f), 0.4 * np.cos(f) - 0.4, 0.1 * f)
+        arg = wp.array(moved.astype(np.float32), dtype=wp.vec3) if f % 2 else moved
+        pipe.update(points=arg, light=_light(0.7 * f))
+        frame = pipe.run()
+        fresh = ws.Scene.from_arrays(moved, idx)
+        rec = ws.receivers_from_vertices(fresh)
+        ref = ws.shadows(fresh, rec, _light(0.7 * f), method=method, samples=32)
+        assert np.array_equal(frame.result.blocked_bits, ref.blocked_bits)
+        assert np.array_equal(frame.visibility.numpy(), ref.visibility)
+        assert np.allclose(frame.irradiance.numpy(), direct_irradiance(rec, _light(0.7 * f), ref), rtol=1e-6)
+        cached = pipe.scene._device_cache.get(("raycast casters", "cpu", True))
+        if cached is not None and method == "raycast":
+            bvh = bvh or cached.bvh
+            assert cached.bvh is bvh  # refitted, not rebuilt
+    assert 0.0 < frame.visibility.numpy().mean() < 1.0
+    assert pipe.frames == 4
+
+
+def test_camera_receivers_and_errors():
+    pts, idx = merge(FLOOR, BALL)
+    cam = ws.Camera(position=(0.5, 4.0, 4.0), target=(0, 0.5, 0), fov_y_deg=50)
+    pipe = ShadowPipeline(ws.Scene.from_arrays(pts, idx), ws.PointLight(position=(0, 3, 0)),
+                          receivers=(cam, 32, 24), method="raycast")
+    frame = pipe.run()
+    assert frame.receivers.shape == (24, 32) and len(frame.visibility) == len(frame.receivers)
+    with pytest.raises(ValueError, match="topology"):
+        pipe.update(points=pts[:-3])
+    with pytest.raises(ValueError, match="receivers"):
+        ShadowPipeline(ws.Scene.from_arrays(pts, idx), ws.PointLight(position=(0, 3, 0)), receivers="pixels")
+    with pytest.raises(TypeError):
+        pipe.update(light="sun")

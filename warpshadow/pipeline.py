@@ -1,0 +1,142 @@
+"""A shadow pipeline for simulation loops: structures and kernels kept between frames.
+
+``ShadowPipeline(scene, light, receivers="vertices")`` holds the topology, the light and, for ray
+casting, the casters' device table and BVH. Each frame, ``update(points=..., light=...)`` takes
+new vertex positions (numpy or ``wp.array``, same count, same triangles) and/or a new light pose;
+``run()`` returns visibility and irradiance as ``wp.array`` s on the pipeline's device.
+
+What is kept: the index buffer, prims, opacity; the kernels (compiled once per process); for
+``raycast`` (and for methods that call it) the caster table's device arrays, updated in place,
+and the BVH, refitted (``wp.Bvh.refit``) instead of rebuilt. What is rebuilt each frame: the
+receivers (vertex or camera receivers move with the geometry) and any structure that depends on
+them or on the light (HPC's trees, SSV's BSP, SPSV's volumes). The result is the chosen
+method's, bit for bit the same as a fresh ``ws.shadows`` on the moved scene.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+import warp as wp
+
+from .camera import Camera
+from .lights import Light
+from .receivers import Receivers, receivers_from_camera, receivers_from_vertices
+from .results import ShadowResult
+from .scene import Scene
+
+__all__ = ["Frame", "ShadowPipeline"]
+
+
+@dataclasses.dataclass
+class Frame:
+    """One frame's output.
+
+    Attributes:
+        visibility: ``(N,)`` float32 ``wp.array``.
+        irradiance: ``(N,)`` vec3 ``wp.array`` (thesis Eq. 2.6).
+        receivers: the frame's receivers.
+        result: the method's :class:`ShadowResult`.
+        seconds: wall time of the frame, by stage.
+    """
+
+    visibility: wp.array
+    irradiance: wp.array
+    receivers: Receivers
+    result: ShadowResult
+    seconds: dict
+
+
+class ShadowPipeline:
+    """Shadows frame after frame of a scene whose vertices and light move (topology fixed).
+
+    Args:
+        scene: the first frame's scene.
+        light: the light (any kind).
+        receivers: ``"vertices"`` (every vertex, with its normal), ``(camera, width, height)``
+            for camera receivers, or fixed :class:`Receivers`.
+        method, samples, seed, config, threads: as :func:`warpshadow.shadows`.
+        device: where the outputs live (the methods run on the CPU).
+    """
+
+    def __init__(self, scene: Scene, light: Light, *, receivers="vertices", method: str = "auto", samples: int = 64,
+                 seed: int = 0, config=None, threads: int | None = None, device: str = "cpu"):
+        if not isinstance(scene, Scene):
+            raise TypeError(f"scene must be warpshadow.Scene, got {type(scene).__name__}")
+        if not isinstance(light, Light):
+            raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
+        if not (isinstance(receivers, Receivers) or receivers == "vertices"
+                or (isinstance(receivers, tuple) and len(receivers) == 3 and isinstance(receivers[0], Camera))):
+            raise ValueError("receivers must be 'vertices', (camera, width, height) or Receivers")
+        self.scene, self.light = scene, light
+        self._receivers = receivers
+        self.method, self.samples, self.seed, self.config, self.threads = method, samples, seed, config, threads
+        self.device = device
+        self._casters = None  # raycast's device table and BVH, kept across frames
+        self.frames = 0
+
+    def update(self, *, points=None, light: Light | None = None) -> None:
+        """New vertex positions ``(V, 3)`` (numpy or ``wp.array``) and/or a new light."""
+        if light is not None:
+            if not isinstance(light, Light):
+                raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
+            self.light = light
+        if points is None:
+            return
+        pts = points.numpy() if isinstance(points, wp.array) else np.asarray(points)
+        pts = np.asarray(pts, np.float64).reshape(-1, 3)
+        if pts.shape != self.scene.points.shape:
+            raise ValueError(f"points must have shape {self.scene.points.shape} (the topology is fixed), "
+                             f"got {pts.shape}")
+        s = self.scene
+        new = Scene.from_arrays(pts, s.indices, opacity=s.opacity, prim_paths=s.prim_paths, tri_prim=s.tri_prim,
+                                tri_face=s.tri_face, lights=s.lights, cameras=s.cameras,
+                                meters_per_unit=s.meters_per_unit, up_axis=s.up_axis, source=s.source)
+        self._carry_casters(new)
+        self.scene = new
+
+    def _carry_casters(self, new: Scene) -> None:
+        """Give the new scene the old device table and BVH, updated in place and refitted."""
+        old = self.scene._device_cache.get(("raycast casters", "cpu", True))
+        if old is None or old.bvh is None or old.count != len(new.caster_ids()):
+            return
+        verts, normals = new.caster_table()
+        table = new.device_casters("cpu")  # the new rows, copied into the kept arrays
+        old.verts.assign(table.verts)
+        old.normals.assign(table.normals)
+        corners = verts.astype(np.float64)
+        pad = 1e-6 * new.scale
+        old.lowers.assign((corners.min(axis=1) - pad).astype(np.float32))
+        old.uppers.assign((corners.max(axis=1) + pad).astype(np.float32))
+        old.bvh.refit()
+        new._device_cache[("raycast casters", "cpu", True)] = old
+
+    def _frame_receivers(self) -> Receivers:
+        r = self._receivers
+        if isinstance(r, Receivers):
+            return r
+        if r == "vertices":
+            return receivers_from_vertices(self.scene)
+        cam, w, h = r
+        return receivers_from_camera(self.scene, cam, w, h)
+
+    def run(self) -> Frame:
+        """Shadows and irradiance of the current frame."""
+        from .select import shadows
+        from .shading import DirectLighting
+
+        t0 = time.perf_counter()
+        rec = self._frame_receivers()
+        t1 = time.perf_counter()
+        res = shadows(self.scene, rec, self.light, method=self.method, samples=self.samples, seed=self.seed,
+                      config=self.config, threads=self.threads)
+        t2 = time.perf_counter()
+        shade = DirectLighting(rec, self.light, res, seed=self.seed, device=self.device)
+        shade.evaluate()
+        vis = wp.array(res.visibility, dtype=wp.float32, device=self.device)
+        t3 = time.perf_counter()
+        self.frames += 1
+        return Frame(vis, shade.irradiance, rec, res,
+                     {"receivers": t1 - t0, "shadows": t2 - t1, "shading": t3 - t2})
