@@ -173,7 +173,31 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--name", help="output file stem (default: <light>_<method>)")
     render.add_argument("--out", required=True, help="output folder")
     render.set_defaults(func=cmd_render)
+    bake = sub.add_parser("bake", help="per-vertex visibility and irradiance into a new layer over the stage")
+    bake.add_argument("stage")
+    bake.add_argument("--out", required=True, help="the baked layer (.usda/.usd/.usdc); it sublayers the stage")
+    bake.add_argument("--light", action="append", help="light prim path (repeatable; default: every light)")
+    bake.add_argument("--method", default="auto", choices=[m for m in available_methods() if m not in ("spsv",)])
+    bake.add_argument("--samples", type=int, default=64, help="light samples for area lights")
+    bake.add_argument("--seed", type=int, default=0)
+    bake.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    bake.set_defaults(func=cmd_bake)
     return parser
+
+
+def cmd_bake(args) -> int:
+    from .bake import bake
+
+    if args.samples < 1:
+        raise UsageError("--samples must be at least 1")
+    summary = bake(args.stage, args.out, lights=args.light, method=args.method, samples=args.samples, seed=args.seed,
+                   threads=args.threads, progress=_progress_printer("bake"))
+    for path, info in summary["lights"].items():
+        print(f"{path}: {info['method']}, {info['seconds']:.2f} s" + (f" ({info['choice']})" if info["choice"] else ""))
+    written = ", ".join(f"{n} {k}" for k, n in sorted(summary["written"].items()))
+    stages = ", ".join(f"{k} {v:.2f} s" for k, v in summary["seconds"].items())
+    print(f"wrote {args.out}: {summary['receivers']} vertex receivers; primvars on {written}; {stages}")
+    return 0
 
 
 def _init_warp_quietly() -> None:

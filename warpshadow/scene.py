@@ -45,6 +45,8 @@ class Scene:
         meters_per_unit: USD ``metersPerUnit``.
         up_axis: USD ``upAxis``, ``"Y"`` or ``"Z"``.
         source: the file the scene came from, if any.
+        prim_points: ``(P, 2)`` int64 range ``[begin, end)`` of ``points`` each entry of
+            ``prim_paths`` owns (from USD: its gprim's points, in the gprim's order), or ``None``.
     """
 
     points: np.ndarray
@@ -58,6 +60,7 @@ class Scene:
     meters_per_unit: float = 1.0
     up_axis: str = "Y"
     source: str | None = None
+    prim_points: np.ndarray | None = None
     _device_cache: dict = dataclasses.field(default_factory=dict, repr=False)
 
     @classmethod
@@ -75,6 +78,7 @@ class Scene:
         meters_per_unit: float = 1.0,
         up_axis: str = "Y",
         source: str | None = None,
+        prim_points=None,
     ) -> Scene:
         """Build and validate a scene; raises ``ValueError`` naming the bad field."""
         pts = np.asarray(points, dtype=np.float64)
@@ -121,6 +125,7 @@ class Scene:
             meters_per_unit=mpu,
             up_axis=up_axis,
             source=source,
+            prim_points=None if prim_points is None else _prim_points(prim_points, len(prim_paths), len(pts)),
         )
 
     @property
@@ -226,6 +231,13 @@ class Scene:
             "up_axis": self.up_axis,
             "translucent triangles": int(np.count_nonzero(self.opacity < 1)) if self.opacity is not None else 0,
         }
+
+
+def _prim_points(values, n_prims: int, n_points: int) -> np.ndarray:
+    arr = np.asarray(values, dtype=np.int64)
+    if arr.shape != (n_prims, 2) or (n_prims and (arr.min() < 0 or arr.max() > n_points or np.any(arr[:, 0] > arr[:, 1]))):
+        raise ValueError(f"prim_points must be ({n_prims}, 2) ranges [begin, end) of points, got {arr.shape}")
+    return arr
 
 
 def _int_column(values, n: int, name: str, *, default) -> np.ndarray:

@@ -86,6 +86,7 @@ class _Importer:
     tri_prim: list = dataclasses.field(default_factory=list)
     prim_paths: list = dataclasses.field(default_factory=list)
     n_points: int = 0
+    point_ranges: list = dataclasses.field(default_factory=list)
     lights: dict = dataclasses.field(default_factory=dict)
     cameras: dict = dataclasses.field(default_factory=dict)
     skipped: list = dataclasses.field(default_factory=list)
@@ -108,6 +109,7 @@ class _Importer:
         self.faces.append(np.tile(faces, k))
         self.tri_prim.append(np.repeat(len(self.prim_paths) + np.arange(k), len(tris)))
         self.prim_paths.extend(labels)
+        self.point_ranges.extend((int(b), int(b) + v) for b in base)
         self.n_points += k * v
 
 
@@ -150,6 +152,7 @@ def load_usd(path, time=None) -> Scene:
         meters_per_unit=px.UsdGeom.GetStageMetersPerUnit(stage),
         up_axis=str(px.UsdGeom.GetStageUpAxis(stage)),
         source=str(path),
+        prim_points=np.asarray(imp.point_ranges, np.int64).reshape(-1, 2),
     )
 
 

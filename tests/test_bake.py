@@ -1,0 +1,115 @@
+"""Baking: a new layer over the untouched stage, primvars equal to raycast at the vertices,
+instances as constants, identical files twice, nothing written on errors."""
+
+import hashlib
+import os
+import pathlib
+import re
+
+import numpy as np
+import pytest
+
+import warpshadow as ws
+from warpshadow import cli
+from warpshadow.bake import bake
+from warpshadow.raycast import raycast
+from warpshadow.shading import direct_irradiance
+
+pxr = pytest.importorskip("pxr")
+from pxr import Usd, UsdGeom  # noqa: E402
+
+
+def _digest(path):
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _primvar(stage, path, name):
+    pv = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath(path)).GetPrimvar(name)
+    return np.asarray(pv.Get()), pv.GetInterpolation()
+
+
+@pytest.mark.parametrize("which", ["tiny", "cornell"])
+def test_bake_writes_vertex_primvars_equal_to_raycast(tiny_stage, repo_root, tmp_path, which):
+    src = tiny_stage if which == "tiny" else repo_root / "usd_scenes" / "cornell.usda"
+    before = _digest(src)
+    out = tmp_path / "out" / "baked.usda"
+    summary = bake(src, out, method="auto", samples=16)
+    assert _digest(src) == before
+    stage = Usd.Stage.Open(str(out))
+    assert stage.GetRootLayer().subLayerPaths == [str(pathlib.Path(os.path.relpath(src, out.parent)))]
+    scene = ws.load_usd(src)
+    rec = ws.receivers_from_vertices(scene)
+    (light_path, light), = scene.lights.items()
+    ref = raycast(scene, rec, light, samples=16)
+    irr = direct_irradiance(rec, light, ref)
+    vis = np.zeros(len(scene.points), np.float32)
+    vis[rec.vertex] = ref.visibility
+    ir = np.zeros((len(scene.points), 3), np.float32)
+    ir[rec.vertex] = irr
+    for k, path in enumerate(scene.prim_paths):
+        lo, hi = scene.prim_points[k]
+        got, interp = _primvar(stage, path, "primvars:warpshadow:visibility")
+        assert interp == "vertex" and np.array_equal(got, vis[lo:hi])
+        got, _ = _primvar(stage, path, "primvars:warpshadow:irradiance")
+        assert np.allclose(got, ir[lo:hi], rtol=1e-6)
+    assert summary["written"]["mesh"] == len(scene.prim_paths)
+    assert summary["lights"][light_path]["method"] == "raycast"
+    if which == "cornell":
+        assert np.any(vis == 0) and np.any(vis == 1) and np.any((vis > 0) & (vis < 1))
+    # the source stage's own prims are untouched and still there through the sublayer
+    assert stage.GetPrimAtPath(scene.prim_paths[0]).GetTypeName() == "Mesh"
+
+
+def test_bake_twice_gives_identical_files(tiny_stage, tmp_path):
+    a, b = tmp_path / "a.usda", tmp_path / "b.usda"
+    bake(tiny_stage, a, samples=8)
+    bake(tiny_stage, b, samples=8)
+    assert a.read_text().replace("a.usda", "") == b.read_text().replace("b.usda", "")
+    assert _digest(a) == _digest(b)
+
+
+def test_instances_get_one_value_each(sample_scene, repo_root, tmp_path):
+    src = repo_root / "usd_scenes" / "city.usda"
+    out = tmp_path / "city.usda"
+    summary = bake(src, out, samples=8)
+    assert summary["written"]["instance"] > 1 and summary["written"]["instancer"] == 1
+    stage = Usd.Stage.Open(str(out))
+    scene = sample_scene("city")
+    rec = ws.receivers_from_vertices(scene)
+    ref = raycast(scene, rec, scene.lights["/World/SkyDisk"], samples=8)
+    vis = np.zeros(len(scene.points))
+    used = np.zeros(len(scene.points), bool)
+    vis[rec.vertex], used[rec.vertex] = ref.visibility, True
+    # an instance proxy's vertices: their mean is the constant on the instance prim
+    k = next(i for i, p in enumerate(scene.prim_paths) if "[" not in p and stage.GetPrimAtPath(p).IsInstanceProxy())
+    inst = stage.GetPrimAtPath(scene.prim_paths[k])
+    while not inst.IsInstance():
+        inst = inst.GetParent()
+    members = [i for i, p in enumerate(scene.prim_paths) if p.startswith(str(inst.GetPath()) + "/")]
+    idx = np.concatenate([np.arange(*scene.prim_points[i]) for i in members])
+    got, interp = _primvar(stage, str(inst.GetPath()), "primvars:warpshadow:visibility")
+    assert interp == "constant" and got[0] == pytest.approx(vis[idx[used[idx]]].mean(), rel=1e-6)
+    # the point instancer: one value per instance, the mean over that instance's vertices
+    inst_path = "/World/City/Scatter"
+    got, interp = _primvar(stage, inst_path, "primvars:warpshadow:visibility")
+    n = len(UsdGeom.PointInstancer(stage.GetPrimAtPath(inst_path)).GetProtoIndicesAttr().Get())
+    assert interp == "vertex" and got.shape == (n,)
+    for i in (0, 7, n - 1):
+        members = [k for k, p in enumerate(scene.prim_paths) if re.search(rf"\[instance {i}\]$", p)]
+        idx = np.concatenate([np.arange(*scene.prim_points[k]) for k in members])
+        assert got[i] == pytest.approx(vis[idx[used[idx]]].mean(), rel=1e-6)
+
+
+def test_errors_write_nothing(tiny_stage, tmp_path, capsys):
+    out = tmp_path / "never.usda"
+    with pytest.raises(ws.SceneError, match="no light"):
+        bake(tiny_stage, out, lights=["/World/Nope"])
+    with pytest.raises(ValueError, match="new file"):
+        bake(tiny_stage, tiny_stage)
+    with pytest.raises(ws.SceneError):
+        bake(tmp_path / "missing.usda", out)
+    assert not out.exists() and not list(tmp_path.glob("tmp*"))
+    assert cli.main(["bake", str(tiny_stage), "--out", str(out), "--light", "/World/Nope"]) == 2
+    assert "no light" in capsys.readouterr().err and not out.exists()
+    assert cli.main(["bake", str(tiny_stage), "--out", str(out), "--samples", "4"]) == 0
+    assert "wrote" in capsys.readouterr().out and out.exists()
