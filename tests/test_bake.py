@@ -113,3 +113,55 @@ def test_errors_write_nothing(tiny_stage, tmp_path, capsys):
     assert "no light" in capsys.readouterr().err and not out.exists()
     assert cli.main(["bake", str(tiny_stage), "--out", str(out), "--samples", "4"]) == 0
     assert "wrote" in capsys.readouterr().out and out.exists()
+
+
+def _animated_stage(path):
+    """A 6 x 6 grid floor and a plate sliding over it (time codes 1..3) under a point lamp."""
+    from pxr import Gf, UsdLux
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    stage.SetStartTimeCode(1)
+    stage.SetEndTimeCode(3)
+    n = 6
+    xs = np.linspace(-2, 2, n)
+    floor = UsdGeom.Mesh.Define(stage, "/World/Floor")
+    floor.CreatePointsAttr([(float(x), 0.0, float(z)) for z in xs for x in xs])
+    quads = [(j * n + i, (j + 1) * n + i, (j + 1) * n + i + 1, j * n + i + 1) for j in range(n - 1) for i in range(n - 1)]
+    floor.CreateFaceVertexCountsAttr([4] * len(quads))
+    floor.CreateFaceVertexIndicesAttr([v for q in quads for v in q])
+    plate = UsdGeom.Mesh.Define(stage, "/World/Plate")
+    plate.CreatePointsAttr([(-0.7, 1.0, -0.7), (-0.7, 1.0, 0.7), (0.7, 1.0, 0.7), (0.7, 1.0, -0.7)])
+    plate.CreateFaceVertexCountsAttr([4])
+    plate.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    op = UsdGeom.Xformable(plate).AddTranslateOp()
+    for t, x in ((1, -1.0), (2, 0.0), (3, 1.0)):
+        op.Set(Gf.Vec3d(x, 0, 0), t)
+    lamp = UsdLux.SphereLight.Define(stage, "/World/Lamp")
+    lamp.CreateTreatAsPointAttr(True)
+    UsdGeom.XformCommonAPI(lamp).SetTranslate(Gf.Vec3d(0.05, 3, 0.02))
+    stage.GetRootLayer().Save()
+    return path
+
+
+def test_frames_are_time_samples_equal_to_raycast_at_each_frame(tmp_path):
+    src = _animated_stage(tmp_path / "anim.usda")
+    out = tmp_path / "anim_baked.usda"
+    assert cli.main(["bake", str(src), "--out", str(out), "--frames", "1:3"]) == 0
+    stage = Usd.Stage.Open(str(out))
+    pv = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/Floor")).GetPrimvar("primvars:warpshadow:visibility")
+    assert list(pv.GetAttr().GetTimeSamples()) == [1.0, 2.0, 3.0]
+    seen = []
+    for t in (1, 2, 3):
+        scene = ws.load_usd(src, time=t)
+        rec = ws.receivers_from_vertices(scene)
+        ref = raycast(scene, rec, scene.lights["/World/Lamp"])
+        vis = np.zeros(len(scene.points), np.float32)
+        vis[rec.vertex] = ref.visibility
+        k = scene.prim_paths.index("/World/Floor")
+        lo, hi = scene.prim_points[k]
+        got = np.asarray(pv.Get(Usd.TimeCode(t)))
+        assert np.array_equal(got, vis[lo:hi])
+        seen.append(got)
+    assert not np.array_equal(seen[0], seen[2])  # the shadow moved with the plate
+    assert cli.main(["bake", str(src), "--out", str(out), "--frames", "3:1"]) == 2

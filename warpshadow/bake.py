@@ -50,8 +50,12 @@ def _name(path: str) -> str:
 
 
 def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: int = 64, seed: int = 0,
-         threads: int | None = None, progress=None) -> dict:
+         frames: tuple[int, int] | None = None, threads: int | None = None, progress=None) -> dict:
     """Bake visibility and irradiance of ``lights`` (prim paths; default all) into ``out_path``.
+
+    ``frames=(a, b)`` bakes every time code ``a .. b`` (the stage evaluated there, moved geometry
+    and lights included) and writes the primvars as time samples; otherwise one bake at the
+    stage's default time, written as default values.
 
     Returns a summary: per light the method and seconds, prims written by kind, seconds by stage.
 
@@ -59,51 +63,63 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
         SceneError: a missing or empty stage, an unknown light.
         ValueError: a bad method, sample count or output path.
     """
-    from pxr import Sdf, Usd, UsdGeom, Vt
+    from pxr import Sdf, Usd
 
     from .select import shadows
     from .shading import direct_irradiance
     from .usd import load_usd
 
-    t0 = time.perf_counter()
     stage_path, out_path = pathlib.Path(stage_path), pathlib.Path(out_path)
     if out_path.resolve() == stage_path.resolve():
         raise ValueError("the output must be a new file, not the source stage")
     if out_path.suffix not in (".usda", ".usd", ".usdc"):
         raise ValueError(f"output must be a .usda, .usd or .usdc file, got {out_path.name}")
-    scene = load_usd(stage_path)
-    names = list(scene.lights) if lights is None else list(lights)
-    for path in names:
-        if path not in scene.lights:
-            raise SceneError(f"{stage_path}: no light {path!r}; lights: {', '.join(scene.lights) or 'none'}")
-    if not names:
-        raise SceneError(f"{stage_path}: the stage has no lights to bake")
-    if scene.prim_points is None:
-        raise SceneError(f"{stage_path}: the scene does not map points to prims")
-    rec = receivers_from_vertices(scene)
-    times = {"load": time.perf_counter() - t0}
-    per_light, summary_lights = {}, {}
-    for k, path in enumerate(names):
+    if frames is not None:
+        a, b = (int(x) for x in frames)
+        if b < a:
+            raise ValueError(f"frames must run forwards, got {a}:{b}")
+        codes = list(range(a, b + 1))
+    else:
+        codes = [None]
+    times = {"load": 0.0, "shadows": 0.0}
+    baked, summary_lights, names, scene, n_rec = [], {}, None, None, 0
+    for f, code in enumerate(codes):
         t1 = time.perf_counter()
-        light = scene.lights[path]
+        scene = load_usd(stage_path, time=code)
+        if names is None:
+            names = list(scene.lights) if lights is None else list(lights)
+            for path in names:
+                if path not in scene.lights:
+                    raise SceneError(f"{stage_path}: no light {path!r}; lights: {', '.join(scene.lights) or 'none'}")
+            if not names:
+                raise SceneError(f"{stage_path}: the stage has no lights to bake")
+        rec = receivers_from_vertices(scene)
+        n_rec = len(rec)
+        times["load"] += time.perf_counter() - t1
+        per_light = {}
+        for k, path in enumerate(names):
+            t1 = time.perf_counter()
+            light = scene.lights[path]
 
-        def step(done, total, k=k):
-            if progress is not None:
-                progress(k * total + done, len(names) * total)
+            def step(done, total, k=k, f=f):
+                if progress is not None:
+                    progress((f * len(names) + k) * total + done, len(codes) * len(names) * total)
 
-        res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads, progress=step)
-        irr = direct_irradiance(rec, light, res, seed=seed if light.is_area else 0)
-        vis = np.zeros(len(scene.points), np.float32)
-        ir = np.zeros((len(scene.points), 3), np.float32)
-        vis[rec.vertex] = res.visibility
-        ir[rec.vertex] = irr
-        used = np.zeros(len(scene.points), bool)
-        used[rec.vertex] = True
-        per_light[path] = (vis, ir, used)
-        summary_lights[path] = {"method": res.method, "seconds": time.perf_counter() - t1,
-                                "choice": (res.choice or {}).get("reason")}
+            res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads,
+                          progress=step)
+            irr = direct_irradiance(rec, light, res, seed=seed)
+            vis = np.zeros(len(scene.points), np.float32)
+            ir = np.zeros((len(scene.points), 3), np.float32)
+            vis[rec.vertex] = res.visibility
+            ir[rec.vertex] = irr
+            used = np.zeros(len(scene.points), bool)
+            used[rec.vertex] = True
+            per_light[path] = (vis, ir, used)
+            info = summary_lights.setdefault(path, {"method": res.method, "seconds": 0.0,
+                                                    "choice": (res.choice or {}).get("reason")})
+            info["seconds"] += time.perf_counter() - t1
+        baked.append((code, per_light))
     times["shadows"] = sum(v["seconds"] for v in summary_lights.values())
-
     t2 = time.perf_counter()
     src = Usd.Stage.Open(str(stage_path))
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -116,34 +132,11 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
         stage.SetEditTarget(Usd.EditTarget(layer))
         written = collections.Counter()
         groups = _groups(scene, src)
-        for path in names:
-            vis, ir, used = per_light[path]
-            prefix = "warpshadow:" if len(names) == 1 else f"warpshadow:{_name(path)}:"
-            for (kind, prim_path), members in sorted(groups.items()):
-                prim = stage.GetPrimAtPath(prim_path)
-                api = UsdGeom.PrimvarsAPI(prim)
-                if kind == "mesh":
-                    (lo, hi), = members
-                    v = np.where(used[lo:hi], vis[lo:hi], 0.0)
-                    c = np.where(used[lo:hi, None], ir[lo:hi], 0.0)
-                    interp, vv, cc = UsdGeom.Tokens.vertex, Vt.FloatArray(v.tolist()), Vt.Vec3fArray.FromNumpy(c)
-                elif kind == "instancer":
-                    n_inst = len(UsdGeom.PointInstancer(prim).GetProtoIndicesAttr().Get() or [])
-                    v, c = np.zeros(n_inst, np.float32), np.zeros((n_inst, 3), np.float32)
-                    for i, ranges in members.items():
-                        m = _mean(vis, ir, used, ranges)
-                        if m is not None:
-                            v[i], c[i] = m
-                    interp, vv, cc = UsdGeom.Tokens.vertex, Vt.FloatArray(v.tolist()), Vt.Vec3fArray.FromNumpy(c)
-                else:  # constant: a Cube/Sphere gprim, or an instance of an instanceable reference
-                    m = _mean(vis, ir, used, members)
-                    if m is None:
-                        continue
-                    interp, vv, cc = UsdGeom.Tokens.constant, Vt.FloatArray([float(m[0])]), \
-                        Vt.Vec3fArray.FromNumpy(m[1][None, :].astype(np.float32))
-                api.CreatePrimvar(prefix + "visibility", Sdf.ValueTypeNames.FloatArray, interp).Set(vv)
-                api.CreatePrimvar(prefix + "irradiance", Sdf.ValueTypeNames.Color3fArray, interp).Set(cc)
-                written[kind] += 1
+        for code, per_light in baked:
+            when = Usd.TimeCode.Default() if code is None else Usd.TimeCode(code)
+            for path in names:
+                _write(stage, groups, per_light[path], "warpshadow:" if len(names) == 1 else f"warpshadow:{_name(path)}:",
+                       when, written if code == baked[0][0] else collections.Counter())
         layer.Save()
         umask = os.umask(0)
         os.umask(umask)
@@ -153,7 +146,42 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
     times["write"] = time.perf_counter() - t2
-    return {"lights": summary_lights, "written": dict(written), "receivers": len(rec), "seconds": times}
+    return {"lights": summary_lights, "written": dict(written), "receivers": n_rec, "frames": len(codes),
+            "seconds": times}
+
+
+def _write(stage, groups, values, prefix, when, written) -> None:
+    """One light's primvars on every group's prim, at time ``when``."""
+    from pxr import Sdf, UsdGeom, Vt
+
+    vis, ir, used = values
+    for (kind, prim_path), members in sorted(groups.items()):
+        prim = stage.GetPrimAtPath(prim_path)
+        api = UsdGeom.PrimvarsAPI(prim)
+        if kind == "mesh":
+            (lo, hi), = members
+            v = np.where(used[lo:hi], vis[lo:hi], 0.0)
+            c = np.where(used[lo:hi, None], ir[lo:hi], 0.0)
+            interp = UsdGeom.Tokens.vertex
+        elif kind == "instancer":
+            n_inst = len(UsdGeom.PointInstancer(prim).GetProtoIndicesAttr().Get() or [])
+            v, c = np.zeros(n_inst, np.float32), np.zeros((n_inst, 3), np.float32)
+            for i, ranges in members.items():
+                m = _mean(vis, ir, used, ranges)
+                if m is not None and i < n_inst:
+                    v[i], c[i] = m
+            interp = UsdGeom.Tokens.vertex
+        else:  # constant: a Cube/Sphere gprim, or an instance of an instanceable reference
+            m = _mean(vis, ir, used, members)
+            if m is None:
+                continue
+            v, c = np.array([m[0]], np.float32), m[1][None, :]
+            interp = UsdGeom.Tokens.constant
+        api.CreatePrimvar(prefix + "visibility", Sdf.ValueTypeNames.FloatArray, interp).Set(
+            Vt.FloatArray([float(x) for x in v]), when)
+        api.CreatePrimvar(prefix + "irradiance", Sdf.ValueTypeNames.Color3fArray, interp).Set(
+            Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(c, np.float32)), when)
+        written[kind] += 1
 
 
 def _mean(vis, ir, used, ranges):

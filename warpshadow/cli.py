@@ -180,6 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--method", default="auto", choices=[m for m in available_methods() if m not in ("spsv",)])
     bake.add_argument("--samples", type=int, default=64, help="light samples for area lights")
     bake.add_argument("--seed", type=int, default=0)
+    bake.add_argument("--frames", help="A:B, bake every time code from A to B as time samples")
     bake.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     bake.set_defaults(func=cmd_bake)
     return parser
@@ -190,13 +191,21 @@ def cmd_bake(args) -> int:
 
     if args.samples < 1:
         raise UsageError("--samples must be at least 1")
+    frames = None
+    if args.frames:
+        try:
+            a, b = (int(x) for x in args.frames.split(":"))
+        except ValueError:
+            raise UsageError(f"--frames must be A:B with integers, got {args.frames!r}") from None
+        frames = (a, b)
     summary = bake(args.stage, args.out, lights=args.light, method=args.method, samples=args.samples, seed=args.seed,
-                   threads=args.threads, progress=_progress_printer("bake"))
+                   frames=frames, threads=args.threads, progress=_progress_printer("bake"))
     for path, info in summary["lights"].items():
         print(f"{path}: {info['method']}, {info['seconds']:.2f} s" + (f" ({info['choice']})" if info["choice"] else ""))
     written = ", ".join(f"{n} {k}" for k, n in sorted(summary["written"].items()))
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in summary["seconds"].items())
-    print(f"wrote {args.out}: {summary['receivers']} vertex receivers; primvars on {written}; {stages}")
+    print(f"wrote {args.out}: {summary['frames']} frame(s), {summary['receivers']} vertex receivers; "
+          f"primvars on {written}; {stages}")
     return 0
 
 
