@@ -165,3 +165,79 @@ def test_frames_are_time_samples_equal_to_raycast_at_each_frame(tmp_path):
         seen.append(got)
     assert not np.array_equal(seen[0], seen[2])  # the shadow moved with the plate
     assert cli.main(["bake", str(src), "--out", str(out), "--frames", "3:1"]) == 2
+
+
+def _uv_stage(src, u_span=4.0):
+    """A floor with face-varying st = ((x + 2) / u_span, (z + 2) / 4) under a plate and a lamp."""
+    from pxr import Gf, Sdf, UsdLux
+
+    stage = Usd.Stage.CreateNew(str(src))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    n = 5
+    xs = np.linspace(-2, 2, n)
+    floor = UsdGeom.Mesh.Define(stage, "/World/Floor")
+    pts = [(float(x), 0.0, float(z)) for z in xs for x in xs]
+    floor.CreatePointsAttr(pts)
+    quads = [(j * n + i, (j + 1) * n + i, (j + 1) * n + i + 1, j * n + i + 1) for j in range(n - 1) for i in range(n - 1)]
+    floor.CreateFaceVertexCountsAttr([4] * len(quads))
+    floor.CreateFaceVertexIndicesAttr([v for q in quads for v in q])
+    st = [((pts[v][0] + 2) / u_span, (pts[v][2] + 2) / 4) for q in quads for v in q]
+    UsdGeom.PrimvarsAPI(floor).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                             UsdGeom.Tokens.faceVarying).Set(st)
+    plate = UsdGeom.Mesh.Define(stage, "/World/Plate")
+    plate.CreatePointsAttr([(-0.6, 1.0, -0.6), (-0.6, 1.0, 0.6), (0.6, 1.0, 0.6), (0.6, 1.0, -0.6)])
+    plate.CreateFaceVertexCountsAttr([4])
+    plate.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    lamp = UsdLux.SphereLight.Define(stage, "/World/Lamp")
+    lamp.CreateTreatAsPointAttr(True)
+    UsdGeom.XformCommonAPI(lamp).SetTranslate(Gf.Vec3d(0.1, 3, 0.05))
+    stage.GetRootLayer().Save()
+    return src
+
+
+def test_lightmap_texels_equal_raycast_at_the_texel_receivers(tmp_path):
+    """Each texel's receiver is where the floor's uv map puts its centre, moved off the floor by
+    the receiver offset; the EXR's texels equal raycast there."""
+    pytest.importorskip("OpenEXR")
+    from pxr import UsdShade
+
+    from warpshadow.io.exr import read_exr
+    from warpshadow.receivers import receiver_offset
+
+    src = _uv_stage(tmp_path / "uv.usda")
+    out = tmp_path / "uv_baked.usda"
+    summary = bake(src, out, texels=16)
+    assert summary["written"]["lightmap"] == 1 and summary["written"]["lightmap binding"] == 1
+    exr = tmp_path / "uv_baked_lightmaps" / "_World_Floor_Lamp.exr"
+    channels, attrs = read_exr(exr)
+    assert attrs["warpshadow:mesh"] == "/World/Floor"
+    rows, cols = np.mgrid[0:16, 0:16]
+    u, v = (cols + 0.5) / 16, 1.0 - (rows + 0.5) / 16
+    scene = ws.load_usd(src)
+    p = np.stack([4 * u - 2, np.full(u.shape, receiver_offset(scene)), 4 * v - 2], -1).reshape(-1, 3)
+    rec = ws.Receivers.from_points(p, np.tile([0.0, 1.0, 0.0], (len(p), 1)))
+    ref = raycast(scene, rec, scene.lights["/World/Lamp"]).visibility.reshape(16, 16)
+    assert np.all(channels["coverage"] == 1)
+    assert np.array_equal(channels["visibility"], ref)
+    assert np.any(ref == 0) and np.any(ref == 1)
+    baked = Usd.Stage.Open(str(out))
+    mat, _ = UsdShade.MaterialBindingAPI(baked.GetPrimAtPath("/World/Floor")).ComputeBoundMaterial()
+    tex = UsdShade.Shader(baked.GetPrimAtPath(str(mat.GetPath()) + "/Lightmap"))
+    assert tex.GetInput("file").Get().path == "./uv_baked_lightmaps/_World_Floor_Lamp.exr"
+    # the plate has no st: no lightmap, and its vertex primvars are there as always
+    assert not list((tmp_path / "uv_baked_lightmaps").glob("*Plate*"))
+
+
+def test_lightmap_texels_outside_the_uv_layout_are_empty_and_marked(tmp_path):
+    pytest.importorskip("OpenEXR")
+    from warpshadow.io.exr import read_exr
+
+    src = _uv_stage(tmp_path / "half.usda", u_span=8.0)  # the floor fills the map's left half
+    bake(src, tmp_path / "half_baked.usda", texels=16)
+    channels, _ = read_exr(tmp_path / "half_baked_lightmaps" / "_World_Floor_Lamp.exr")
+    assert np.all(channels["coverage"][:, :8] == 1) and np.all(channels["coverage"][:, 8:] == 0)
+    assert np.all(np.isnan(channels["visibility"][:, 8:])) and not np.any(np.isnan(channels["visibility"][:, :8]))
+
+    bake(src, tmp_path / "again.usda", texels=16)  # baking twice: identical lightmaps too
+    assert (tmp_path / "again_lightmaps" / "_World_Floor_Lamp.exr").read_bytes() == \
+        (tmp_path / "half_baked_lightmaps" / "_World_Floor_Lamp.exr").read_bytes()

@@ -22,8 +22,21 @@ What is written, per light (names carry the light's prim name when there are sev
   interpolation, one value per instance, the mean over the instance's vertices; 0 for masked
   instances).
 
+Lightmaps (``texels=N``): every Mesh with ``st`` coordinates (face-varying or vertex) gets an
+``N x N`` EXR next to the layer (``<out>_lightmaps/<mesh>_<light>.exr``, one per frame with
+``frames``): channels ``visibility``, ``R G B`` (irradiance) and ``coverage`` (1 where the texel's
+centre lies on the mesh in uv space, 0 and NaN values elsewhere), receivers at the texel centres
+mapped onto the surface (:func:`texel_receivers`). A material under ``/WarpshadowLightmaps`` reads
+the first light's map through ``UsdUVTexture`` (``inputs:file`` time-sampled with frames) into a
+``UsdPreviewSurface``'s ``diffuseColor``; it is bound to the mesh only where the stage binds no
+material of its own (a bake adds, it does not replace).
+
+Animated stages (``frames=(a, b)``): the stage is evaluated at every time code and the primvars
+are written as time samples.
+
 Deterministic: baking twice writes identical files. Nothing is written when the stage, a light
-or the method is wrong (the layer is written to a temporary file and moved into place).
+or the method is wrong: everything is computed first, and the layer is written to a temporary
+file and moved into place (lightmaps are written just before it).
 """
 
 from __future__ import annotations
@@ -40,7 +53,7 @@ import numpy as np
 from .receivers import receivers_from_vertices
 from .scene import SceneError
 
-__all__ = ["bake"]
+__all__ = ["bake", "texel_receivers"]
 
 _INSTANCE = re.compile(r"^(?P<proto>[^\[]*)\[instance (?P<i>\d+)(?: of (?P<inst>[^\]]+))?\](?P<rest>.*)$")
 
@@ -50,12 +63,15 @@ def _name(path: str) -> str:
 
 
 def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: int = 64, seed: int = 0,
-         frames: tuple[int, int] | None = None, threads: int | None = None, progress=None) -> dict:
+         frames: tuple[int, int] | None = None, texels: int | None = None, threads: int | None = None,
+         progress=None) -> dict:
     """Bake visibility and irradiance of ``lights`` (prim paths; default all) into ``out_path``.
 
     ``frames=(a, b)`` bakes every time code ``a .. b`` (the stage evaluated there, moved geometry
     and lights included) and writes the primvars as time samples; otherwise one bake at the
-    stage's default time, written as default values.
+    stage's default time, written as default values. ``texels=N`` also bakes an ``N x N``
+    lightmap of every Mesh with ``st`` coordinates (see :func:`texel_receivers` and the module
+    docstring).
 
     Returns a summary: per light the method and seconds, prims written by kind, seconds by stage.
 
@@ -74,6 +90,8 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
         raise ValueError("the output must be a new file, not the source stage")
     if out_path.suffix not in (".usda", ".usd", ".usdc"):
         raise ValueError(f"output must be a .usda, .usd or .usdc file, got {out_path.name}")
+    if texels is not None and (int(texels) < 1 or int(texels) > 8192):
+        raise ValueError(f"texels must be in [1, 8192], got {texels!r}")
     if frames is not None:
         a, b = (int(x) for x in frames)
         if b < a:
@@ -118,7 +136,9 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
             info = summary_lights.setdefault(path, {"method": res.method, "seconds": 0.0,
                                                     "choice": (res.choice or {}).get("reason")})
             info["seconds"] += time.perf_counter() - t1
-        baked.append((code, per_light))
+        maps = _lightmaps(stage_path, scene, names, code, int(texels), method, samples, seed, threads) \
+            if texels else {}
+        baked.append((code, per_light, maps))
     times["shadows"] = sum(v["seconds"] for v in summary_lights.values())
     t2 = time.perf_counter()
     src = Usd.Stage.Open(str(stage_path))
@@ -132,11 +152,12 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
         stage.SetEditTarget(Usd.EditTarget(layer))
         written = collections.Counter()
         groups = _groups(scene, src)
-        for code, per_light in baked:
+        for code, per_light, maps in baked:
             when = Usd.TimeCode.Default() if code is None else Usd.TimeCode(code)
             for path in names:
                 _write(stage, groups, per_light[path], "warpshadow:" if len(names) == 1 else f"warpshadow:{_name(path)}:",
                        when, written if code == baked[0][0] else collections.Counter())
+            _write_lightmaps(stage, src, maps, out_path, code, when, written if code == baked[0][0] else None)
         layer.Save()
         umask = os.umask(0)
         os.umask(umask)
@@ -224,3 +245,149 @@ def _groups(scene, stage) -> dict:
         else:
             groups.setdefault(("gprim", label), []).append((lo, hi))
     return groups
+
+
+# --- lightmaps ---------------------------------------------------------------------------------------
+
+
+def texel_receivers(prim, time_code, n: int, offset: float):
+    """Receivers at the centres of an ``n x n`` lightmap of a Mesh with ``st`` texture coordinates.
+
+    Row 0 of the map is ``v = 1`` (images run top down), column 0 ``u = 0``. Each texel centre
+    inside a triangle of the fan-triangulated faces (in uv space) maps to the same barycentric
+    point of the triangle in world space, moved ``offset`` along its geometric normal (the side
+    the mesh's winding faces); texels outside every triangle get none.
+
+    Returns:
+        ``(texel (K,) flat indices row * n + col, points (K, 3), normals (K, 3))``, or ``None``
+        when the mesh has no usable ``st``.
+    """
+    from pxr import UsdGeom
+
+    mesh = UsdGeom.Mesh(prim)
+    pv = UsdGeom.PrimvarsAPI(prim).GetPrimvar("st")
+    if not pv or not pv.HasValue():
+        return None
+    st = np.asarray(pv.ComputeFlattened(time_code), np.float64).reshape(-1, 2)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(time_code), np.int64)
+    fvi = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(time_code), np.int64)
+    pts = np.asarray(mesh.GetPointsAttr().Get(time_code), np.float64).reshape(-1, 3)
+    interp = pv.GetInterpolation()
+    if interp == UsdGeom.Tokens.faceVarying and len(st) == len(fvi):
+        uv_of_corner = st
+    elif interp in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying) and len(st) == len(pts):
+        uv_of_corner = st[fvi]
+    else:
+        return None
+    m = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time_code), np.float64)
+    world = pts @ m[:3, :3] + m[3, :3]
+    flip = (np.linalg.det(m[:3, :3]) < 0) != (mesh.GetOrientationAttr().Get(time_code) == UsdGeom.Tokens.leftHanded)
+    starts = np.r_[0, np.cumsum(counts)[:-1]]
+    corners = [(s, s + j, s + j + 1) for s, c in zip(starts, counts) for j in range(1, c - 1)]
+    texel, points, normals = [], [], []
+    taken = np.zeros(n * n, bool)
+    for c0, c1, c2 in corners:
+        ua, ub, uc = uv_of_corner[c0], uv_of_corner[c1], uv_of_corner[c2]
+        pa, pb, pc = world[fvi[c0]], world[fvi[c1]], world[fvi[c2]]
+        nrm = np.cross(pb - pa, pc - pa)
+        length = np.linalg.norm(nrm)
+        det = (ub[0] - ua[0]) * (uc[1] - ua[1]) - (uc[0] - ua[0]) * (ub[1] - ua[1])
+        if length == 0 or det == 0:
+            continue
+        nrm = (-nrm if flip else nrm) / length
+        lo = np.floor(np.minimum(np.minimum(ua, ub), uc) * n - 0.5).astype(int)
+        hi = np.ceil(np.maximum(np.maximum(ua, ub), uc) * n - 0.5).astype(int)
+        cols = np.arange(max(lo[0], 0), min(hi[0], n - 1) + 1)
+        rows_v = np.arange(max(lo[1], 0), min(hi[1], n - 1) + 1)  # v index, 0 at the bottom
+        if not len(cols) or not len(rows_v):
+            continue
+        cu, cv = np.meshgrid((cols + 0.5) / n, (rows_v + 0.5) / n)
+        # barycentrics of the texel centres in uv space
+        w1 = ((cu - ua[0]) * (uc[1] - ua[1]) - (uc[0] - ua[0]) * (cv - ua[1])) / det
+        w2 = ((ub[0] - ua[0]) * (cv - ua[1]) - (cu - ua[0]) * (ub[1] - ua[1])) / det
+        inside = (w1 >= 0) & (w2 >= 0) & (w1 + w2 <= 1)
+        flat = ((n - 1 - np.meshgrid(cols, rows_v)[1]) * n + np.meshgrid(cols, rows_v)[0])[inside]
+        fresh = ~taken[flat]
+        flat = flat[fresh]
+        taken[flat] = True
+        w1, w2 = w1[inside][fresh], w2[inside][fresh]
+        p = pa + w1[:, None] * (pb - pa) + w2[:, None] * (pc - pa)
+        texel.append(flat)
+        points.append(p + offset * nrm)
+        normals.append(np.broadcast_to(nrm, p.shape))
+    if not texel:
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    return np.concatenate(texel), np.concatenate(points), np.concatenate(normals)
+
+
+def _lightmaps(stage_path, scene, names, code, n, method, samples, seed, threads) -> dict:
+    """``{(mesh path, light path): (visibility (n, n), irradiance (n, n, 3), coverage (n, n))}``."""
+    from pxr import Usd, UsdGeom
+
+    from .receivers import Receivers, receiver_offset
+    from .select import shadows
+    from .shading import direct_irradiance
+
+    src = Usd.Stage.Open(str(stage_path))
+    t = Usd.TimeCode.Default() if code is None else Usd.TimeCode(code)
+    out = {}
+    for label in scene.prim_paths:
+        prim = src.GetPrimAtPath(label) if "[" not in label else None
+        if prim is None or not prim.IsValid() or prim.IsInstanceProxy() or not prim.IsA(UsdGeom.Mesh):
+            continue
+        tr = texel_receivers(prim, t, n, receiver_offset(scene))
+        if tr is None:
+            continue
+        texel, pts, nrm = tr
+        rec = Receivers.from_points(pts, nrm) if len(pts) else Receivers.from_points(np.zeros((0, 3)))
+        for path in names:
+            light = scene.lights[path]
+            res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads)
+            irr = direct_irradiance(rec, light, res, seed=seed) if len(rec) else np.zeros((0, 3), np.float32)
+            vis = np.full(n * n, np.nan, np.float32)
+            ir = np.full((n * n, 3), np.nan, np.float32)
+            cov = np.zeros(n * n, np.float32)
+            vis[texel], ir[texel], cov[texel] = res.visibility, irr, 1.0
+            out[(label, path)] = (vis.reshape(n, n), ir.reshape(n, n, 3), cov.reshape(n, n))
+    return out
+
+
+def _write_lightmaps(stage, src, maps, out_path, code, when, written) -> None:
+    """EXR files next to the layer, and a material reading each mesh's first lightmap."""
+    from pxr import Sdf, UsdGeom, UsdShade
+
+    from .io.exr import write_exr
+
+    folder = out_path.parent / f"{out_path.stem}_lightmaps"
+    bound = set()
+    for (mesh_path, light_path), (vis, ir, cov) in sorted(maps.items()):
+        tag = _name(mesh_path.replace("/", "_")) + "_" + _name(light_path)
+        name = f"{tag}.exr" if code is None else f"{tag}.{int(code):04d}.exr"
+        write_exr(folder / name, {"visibility": vis, "R": ir[..., 0], "G": ir[..., 1], "B": ir[..., 2],
+                                  "coverage": cov},
+                  attributes={"warpshadow:mesh": mesh_path, "warpshadow:light": light_path})
+        if mesh_path in bound:
+            continue
+        bound.add(mesh_path)
+        UsdGeom.Scope.Define(stage, "/WarpshadowLightmaps")
+        mat = UsdShade.Material.Define(stage, f"/WarpshadowLightmaps/{tag}")
+        surf = UsdShade.Shader.Define(stage, f"/WarpshadowLightmaps/{tag}/Surface")
+        surf.CreateIdAttr("UsdPreviewSurface")
+        tex = UsdShade.Shader.Define(stage, f"/WarpshadowLightmaps/{tag}/Lightmap")
+        tex.CreateIdAttr("UsdUVTexture")
+        reader = UsdShade.Shader.Define(stage, f"/WarpshadowLightmaps/{tag}/st")
+        reader.CreateIdAttr("UsdPrimvarReader_float2")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+        tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+        rel = f"./{folder.name}/{name}"
+        tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(rel), when)
+        surf.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(tex.ConnectableAPI(), "rgb")
+        mat.CreateSurfaceOutput().ConnectToSource(surf.ConnectableAPI(), "surface")
+        prim = stage.GetPrimAtPath(mesh_path)
+        # bind only where the stage binds no material of its own: a bake adds, it does not replace
+        if not UsdShade.MaterialBindingAPI(src.GetPrimAtPath(mesh_path)).GetDirectBinding().GetMaterial():
+            UsdShade.MaterialBindingAPI.Apply(prim).Bind(mat)
+            if written is not None:
+                written["lightmap binding"] += 1
+        if written is not None:
+            written["lightmap"] += 1

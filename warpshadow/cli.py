@@ -181,6 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--samples", type=int, default=64, help="light samples for area lights")
     bake.add_argument("--seed", type=int, default=0)
     bake.add_argument("--frames", help="A:B, bake every time code from A to B as time samples")
+    bake.add_argument("--texels", type=int, default=None, help="N: also an N x N EXR lightmap of meshes with st")
     bake.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
     bake.set_defaults(func=cmd_bake)
     return parser
@@ -199,7 +200,7 @@ def cmd_bake(args) -> int:
             raise UsageError(f"--frames must be A:B with integers, got {args.frames!r}") from None
         frames = (a, b)
     summary = bake(args.stage, args.out, lights=args.light, method=args.method, samples=args.samples, seed=args.seed,
-                   frames=frames, threads=args.threads, progress=_progress_printer("bake"))
+                   frames=frames, texels=args.texels, threads=args.threads, progress=_progress_printer("bake"))
     for path, info in summary["lights"].items():
         print(f"{path}: {info['method']}, {info['seconds']:.2f} s" + (f" ({info['choice']})" if info["choice"] else ""))
     written = ", ".join(f"{n} {k}" for k, n in sorted(summary["written"].items()))
