@@ -51,7 +51,7 @@ def test_many_small_triangles_and_many_samples_go_to_ssv():
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(4, radius=1.0, center=(0, 1.3, 0))))
     res = _run(scene, _receivers(scene, 96, 72), RECT, 1024)
     assert res.method == "ssv"
-    n, t = len(_receivers(scene, 96, 72)), scene.num_triangles
+    n, t = len(_receivers(scene, 96, 72)), scene.num_triangles - res.choice["culled casters"]
     assert res.choice["costs"] == pytest.approx(_costs(n, 1024, t, res.counters["ssv/potential silhouettes"]))
 
 
@@ -62,3 +62,16 @@ def test_semi_transparent_casters_go_to_raycast():
     assert res.method == "raycast" and "semi-transparent" in res.choice["reason"]
     with pytest.raises(ValueError, match="no config"):
         ws.shadows(scene, _receivers(scene, 8, 6), RECT, method="auto", config=object())
+
+
+def test_casters_that_cannot_meet_a_segment_are_culled_exactly():
+    """A far cluster of spheres behind the light and outside the receivers' box: auto leaves it
+    out (it can block no segment) and still gives raycast's bits on the whole scene."""
+    far = [icosphere(1, radius=0.3, center=(8.0 + k, 9.0, -7.0)) for k in range(3)]
+    near = icosphere(1, radius=0.5, center=(0, 1, 0))
+    scene = ws.Scene.from_arrays(*merge(GROUND, near, *far))
+    rec = _receivers(scene, 32, 24)
+    res = _run(scene, rec, RECT, 64)
+    # the far spheres, and the ground too: every receiver lies above it and so does the light
+    assert res.choice["culled casters"] == 3 * len(far[0][1]) + len(GROUND[1])
+    assert _run(scene, rec, ws.DirectionalLight(direction=(0.1, -1, 0)), 1).choice["culled casters"] == 0

@@ -57,3 +57,8 @@ def test_camera_receivers_and_errors():
         ShadowPipeline(ws.Scene.from_arrays(pts, idx), ws.PointLight(position=(0, 3, 0)), receivers="pixels")
     with pytest.raises(TypeError):
         pipe.update(light="sun")
+    pipe.update(light_position=wp.array(np.array([0.5, 3.0, 0.2], np.float32)))  # a pose as a wp.array
+    assert pipe.light.position == pytest.approx((0.5, 3.0, 0.2))
+    moved = pipe.run()
+    ref = ws.shadows(pipe.scene, moved.receivers, ws.PointLight(position=(0.5, 3.0, 0.2)), method="raycast")
+    assert np.array_equal(moved.visibility.numpy(), ref.visibility)

@@ -73,6 +73,9 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
     lightmap of every Mesh with ``st`` coordinates (see :func:`texel_receivers` and the module
     docstring).
 
+    ``progress``: ``progress(label)`` returns the ``callback(done, total)`` for one light and
+    frame (a bar each, as the CLI draws them).
+
     Returns a summary: per light the method and seconds, prims written by kind, seconds by stage.
 
     Raises:
@@ -119,12 +122,9 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
             t1 = time.perf_counter()
             light = scene.lights[path]
 
-            def step(done, total, k=k, f=f):
-                if progress is not None:
-                    progress((f * len(names) + k) * total + done, len(codes) * len(names) * total)
-
+            label = path if code is None else f"{path} frame {code}"
             res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads,
-                          progress=step)
+                          progress=progress(label) if progress is not None else None)
             irr = direct_irradiance(rec, light, res, seed=seed)
             vis = np.zeros(len(scene.points), np.float32)
             ir = np.zeros((len(scene.points), 3), np.float32)

@@ -200,7 +200,7 @@ def cmd_bake(args) -> int:
             raise UsageError(f"--frames must be A:B with integers, got {args.frames!r}") from None
         frames = (a, b)
     summary = bake(args.stage, args.out, lights=args.light, method=args.method, samples=args.samples, seed=args.seed,
-                   frames=frames, texels=args.texels, threads=args.threads, progress=_progress_printer("bake"))
+                   frames=frames, texels=args.texels, threads=args.threads, progress=_progress_printer)
     for path, info in summary["lights"].items():
         print(f"{path}: {info['method']}, {info['seconds']:.2f} s" + (f" ({info['choice']})" if info["choice"] else ""))
     written = ", ".join(f"{n} {k}" for k, n in sorted(summary["written"].items()))

@@ -77,8 +77,16 @@ class ShadowPipeline:
         self._casters = None  # raycast's device table and BVH, kept across frames
         self.frames = 0
 
-    def update(self, *, points=None, light: Light | None = None) -> None:
-        """New vertex positions ``(V, 3)`` (numpy or ``wp.array``) and/or a new light."""
+    def update(self, *, points=None, light: Light | None = None, light_position=None) -> None:
+        """New vertex positions ``(V, 3)`` (numpy or ``wp.array``), a new light, and/or a new
+        position ``(3,)`` (numpy or ``wp.array``) of the light (a point or spot light's position, an
+        area light's centre, a directional light's direction)."""
+        if light_position is not None:
+            pos = light_position.numpy() if isinstance(light_position, wp.array) else np.asarray(light_position)
+            pos = tuple(float(x) for x in np.asarray(pos, np.float64).reshape(-1)[:3])
+            base = light if light is not None else self.light
+            field = next((f for f in ("position", "center", "direction") if hasattr(base, f)), None)
+            light = dataclasses.replace(base, **{field: pos})
         if light is not None:
             if not isinstance(light, Light):
                 raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")

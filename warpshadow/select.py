@@ -126,6 +126,41 @@ def _costs(n: int, m: int, t: int, s: int) -> dict[str, float]:
             "ssv": 2.5e-6 * n + 9.3e-9 * n * m + 3.6e-5 * s}
 
 
+def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Scene, int]:
+    """The scene less the casters that can meet no segment from a receiver to the light: every
+    such segment lies in the box of the receivers and the light, so a caster whose box misses it
+    is left out (exact: the same bits). Nothing is culled for a light at infinity."""
+    from .lights import DirectionalLight
+
+    ids = scene.caster_ids()
+    if isinstance(light, DirectionalLight) or not len(ids) or not len(receivers):
+        return scene, 0
+    if light.is_planar:
+        ext = light.polygon().astype(np.float64)
+    elif light.is_area:
+        ext = np.asarray(light.center, np.float64) + float(light.radius) * np.array([[-1.0] * 3, [1.0] * 3])
+    else:
+        ext = light.hard_sample()[:, :3].astype(np.float64)
+    pts = np.vstack([receivers.positions.astype(np.float64), ext])
+    margin = 1e-6 * scene.scale
+    lo, hi = pts.min(0) - margin, pts.max(0) + margin
+    tri = scene.points.astype(np.float64)[scene.indices]
+    meets = np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
+    keep = np.ones(scene.num_triangles, bool)
+    keep[ids] = meets[ids]
+    drop = int(np.count_nonzero(~keep))
+    if drop == 0:
+        return scene, 0
+    sel = np.flatnonzero(keep)
+    sub = Scene.from_arrays(scene.points, scene.indices[sel],
+                            opacity=None if scene.opacity is None else scene.opacity[sel],
+                            prim_paths=scene.prim_paths, tri_prim=scene.tri_prim[sel],
+                            tri_face=None if scene.tri_face is None else scene.tri_face[sel], lights=scene.lights,
+                            cameras=scene.cameras, meters_per_unit=scene.meters_per_unit, up_axis=scene.up_axis,
+                            source=scene.source)
+    return sub, drop
+
+
 def _auto(scene: Scene, receivers: Receivers, light: Light, samples: int) -> tuple[str, str, dict]:
     """``(method, reason, costs)``: the exact method ``auto`` runs (see :data:`COST_MODEL`).
 
@@ -136,6 +171,8 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, samples: int) -> tup
     soft methods' set-up outweighs what they save. Otherwise the cost model decides among raycast,
     HPC and SSV (SSV's potential silhouettes are counted then: the edge table is kept for SSV).
     An area light's subtended angle is not used: a hard method would not give its samples' bits.
+    Before this, :func:`_cull_casters` leaves out casters no segment can meet; receivers are all
+    kept (every one gets its answer).
     """
     n, m = len(receivers), int(samples)
     if not light.is_area:
@@ -193,10 +230,11 @@ def shadows(
         raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
     choice = None
     if method == "auto":
-        name, reason, costs = _auto(scene, receivers, light, samples)
-        choice = {"method": name, "reason": reason, "costs": costs}
         if config is not None:
             raise ValueError("method 'auto' takes no config (it picks the method)")
+        scene, culled = _cull_casters(scene, receivers, light)
+        name, reason, costs = _auto(scene, receivers, light, samples)
+        choice = {"method": name, "reason": reason, "costs": costs, "culled casters": culled}
     else:
         name = method
     if name not in _METHODS:
