@@ -228,6 +228,8 @@ def shadows(
         raise TypeError(f"scene must be warpshadow.Scene, got {type(scene).__name__}")
     if not isinstance(light, Light):
         raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
+    if not isinstance(receivers, Receivers):
+        raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
     choice = None
     if method == "auto":
         if config is not None:
