@@ -108,6 +108,10 @@ def test_errors_write_nothing(tiny_stage, tmp_path, capsys):
         bake(tiny_stage, tiny_stage)
     with pytest.raises(ws.SceneError):
         bake(tmp_path / "missing.usda", out)
+    with pytest.raises(ValueError, match="unknown"):
+        bake(tiny_stage, out, method="magic")
+    with pytest.raises(ValueError, match="texels"):
+        bake(tiny_stage, out, texels=0)
     assert not out.exists() and not list(tmp_path.glob("tmp*"))
     assert cli.main(["bake", str(tiny_stage), "--out", str(out), "--light", "/World/Nope"]) == 2
     assert "no light" in capsys.readouterr().err and not out.exists()
