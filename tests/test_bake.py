@@ -119,37 +119,44 @@ def test_errors_write_nothing(tiny_stage, tmp_path, capsys):
     assert "wrote" in capsys.readouterr().out and out.exists()
 
 
-def _animated_stage(path):
-    """A 6 x 6 grid floor and a plate sliding over it (time codes 1..3) under a point lamp."""
-    from pxr import Gf, UsdLux
+def _grid_stage(path, *, u_span=None, animate=False):
+    """A 5 x 5-point grid floor (face-varying st = ((x + 2) / u_span, (z + 2) / 4) if ``u_span``),
+    a plate above it (sliding along x over time codes 1..3 if ``animate``) and a point lamp."""
+    from pxr import Gf, Sdf, UsdLux
 
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    stage.SetStartTimeCode(1)
-    stage.SetEndTimeCode(3)
-    n = 6
+    n = 5
     xs = np.linspace(-2, 2, n)
     floor = UsdGeom.Mesh.Define(stage, "/World/Floor")
-    floor.CreatePointsAttr([(float(x), 0.0, float(z)) for z in xs for x in xs])
+    pts = [(float(x), 0.0, float(z)) for z in xs for x in xs]
+    floor.CreatePointsAttr(pts)
     quads = [(j * n + i, (j + 1) * n + i, (j + 1) * n + i + 1, j * n + i + 1) for j in range(n - 1) for i in range(n - 1)]
     floor.CreateFaceVertexCountsAttr([4] * len(quads))
     floor.CreateFaceVertexIndicesAttr([v for q in quads for v in q])
+    if u_span:
+        st = [((pts[v][0] + 2) / u_span, (pts[v][2] + 2) / 4) for q in quads for v in q]
+        UsdGeom.PrimvarsAPI(floor).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                 UsdGeom.Tokens.faceVarying).Set(st)
     plate = UsdGeom.Mesh.Define(stage, "/World/Plate")
-    plate.CreatePointsAttr([(-0.7, 1.0, -0.7), (-0.7, 1.0, 0.7), (0.7, 1.0, 0.7), (0.7, 1.0, -0.7)])
+    plate.CreatePointsAttr([(-0.6, 1.0, -0.6), (-0.6, 1.0, 0.6), (0.6, 1.0, 0.6), (0.6, 1.0, -0.6)])
     plate.CreateFaceVertexCountsAttr([4])
     plate.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
-    op = UsdGeom.Xformable(plate).AddTranslateOp()
-    for t, x in ((1, -1.0), (2, 0.0), (3, 1.0)):
-        op.Set(Gf.Vec3d(x, 0, 0), t)
+    if animate:
+        stage.SetStartTimeCode(1)
+        stage.SetEndTimeCode(3)
+        op = UsdGeom.Xformable(plate).AddTranslateOp()
+        for t, x in ((1, -1.0), (2, 0.0), (3, 1.0)):
+            op.Set(Gf.Vec3d(x, 0, 0), t)
     lamp = UsdLux.SphereLight.Define(stage, "/World/Lamp")
     lamp.CreateTreatAsPointAttr(True)
-    UsdGeom.XformCommonAPI(lamp).SetTranslate(Gf.Vec3d(0.05, 3, 0.02))
+    UsdGeom.XformCommonAPI(lamp).SetTranslate(Gf.Vec3d(0.1, 3, 0.05))
     stage.GetRootLayer().Save()
     return path
 
 
 def test_frames_are_time_samples_equal_to_raycast_at_each_frame(tmp_path):
-    src = _animated_stage(tmp_path / "anim.usda")
+    src = _grid_stage(tmp_path / "anim.usda", animate=True)
     out = tmp_path / "anim_baked.usda"
     assert cli.main(["bake", str(src), "--out", str(out), "--frames", "1:3"]) == 0
     stage = Usd.Stage.Open(str(out))
@@ -171,34 +178,6 @@ def test_frames_are_time_samples_equal_to_raycast_at_each_frame(tmp_path):
     assert cli.main(["bake", str(src), "--out", str(out), "--frames", "3:1"]) == 2
 
 
-def _uv_stage(src, u_span=4.0):
-    """A floor with face-varying st = ((x + 2) / u_span, (z + 2) / 4) under a plate and a lamp."""
-    from pxr import Gf, Sdf, UsdLux
-
-    stage = Usd.Stage.CreateNew(str(src))
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
-    n = 5
-    xs = np.linspace(-2, 2, n)
-    floor = UsdGeom.Mesh.Define(stage, "/World/Floor")
-    pts = [(float(x), 0.0, float(z)) for z in xs for x in xs]
-    floor.CreatePointsAttr(pts)
-    quads = [(j * n + i, (j + 1) * n + i, (j + 1) * n + i + 1, j * n + i + 1) for j in range(n - 1) for i in range(n - 1)]
-    floor.CreateFaceVertexCountsAttr([4] * len(quads))
-    floor.CreateFaceVertexIndicesAttr([v for q in quads for v in q])
-    st = [((pts[v][0] + 2) / u_span, (pts[v][2] + 2) / 4) for q in quads for v in q]
-    UsdGeom.PrimvarsAPI(floor).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
-                                             UsdGeom.Tokens.faceVarying).Set(st)
-    plate = UsdGeom.Mesh.Define(stage, "/World/Plate")
-    plate.CreatePointsAttr([(-0.6, 1.0, -0.6), (-0.6, 1.0, 0.6), (0.6, 1.0, 0.6), (0.6, 1.0, -0.6)])
-    plate.CreateFaceVertexCountsAttr([4])
-    plate.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
-    lamp = UsdLux.SphereLight.Define(stage, "/World/Lamp")
-    lamp.CreateTreatAsPointAttr(True)
-    UsdGeom.XformCommonAPI(lamp).SetTranslate(Gf.Vec3d(0.1, 3, 0.05))
-    stage.GetRootLayer().Save()
-    return src
-
-
 def test_lightmap_texels_equal_raycast_at_the_texel_receivers(tmp_path):
     """Each texel's receiver is where the floor's uv map puts its centre, moved off the floor by
     the receiver offset; the EXR's texels equal raycast there."""
@@ -208,7 +187,7 @@ def test_lightmap_texels_equal_raycast_at_the_texel_receivers(tmp_path):
     from warpshadow.io.exr import read_exr
     from warpshadow.receivers import receiver_offset
 
-    src = _uv_stage(tmp_path / "uv.usda")
+    src = _grid_stage(tmp_path / "uv.usda", u_span=4.0)
     out = tmp_path / "uv_baked.usda"
     summary = bake(src, out, texels=16)
     assert summary["written"]["lightmap"] == 1 and summary["written"]["lightmap binding"] == 1
@@ -236,7 +215,7 @@ def test_lightmap_texels_outside_the_uv_layout_are_empty_and_marked(tmp_path):
     pytest.importorskip("OpenEXR")
     from warpshadow.io.exr import read_exr
 
-    src = _uv_stage(tmp_path / "half.usda", u_span=8.0)  # the floor fills the map's left half
+    src = _grid_stage(tmp_path / "half.usda", u_span=8.0)  # the floor fills the map's left half
     bake(src, tmp_path / "half_baked.usda", texels=16)
     channels, _ = read_exr(tmp_path / "half_baked_lightmaps" / "_World_Floor_Lamp.exr")
     assert np.all(channels["coverage"][:, :8] == 1) and np.all(channels["coverage"][:, 8:] == 0)
