@@ -58,8 +58,11 @@ def test_open_soup_equals_raycast(soup_scene, structure, m):
     _check(soup_scene, _camera_receivers(soup_scene), RECT, m, structure)
 
 
+SPHERE = ws.SphereLight(center=(0.1, 3.6, -0.1), radius=0.5)
+
+
 @pytest.mark.parametrize("structure", STRUCTURES)
-@pytest.mark.parametrize("light", [RECT, DISK], ids=["rect", "disk"])
+@pytest.mark.parametrize("light", [RECT, DISK, SPHERE], ids=["rect", "disk", "sphere"])
 def test_closed_meshes_equal_raycast(sphere_scene, structure, light):
     res = _check(sphere_scene, _camera_receivers(sphere_scene), light, 64, structure)
     assert res.counters["ssv/silhouette edges"] > 0 and res.counters["ssv/reference rays"] > 0
