@@ -8,6 +8,8 @@ the baselines only where their optional package is installed.
 
 from __future__ import annotations
 
+import dataclasses
+import importlib
 from collections.abc import Callable
 
 import numpy as np
@@ -23,66 +25,41 @@ __all__ = ["available_methods", "shadows"]
 PLANNED_METHODS = ("raycast", "afsm", "hpc", "ssv", "spsv", "shadowmap", "embree", "auto")
 
 
-def _raycast(scene, receivers, light, *, samples, seed, config, threads, progress):
-    from .raycast import raycast
+@dataclasses.dataclass(frozen=True)
+class _Method:
+    """How ``shadows()`` calls one method: its function, its config class (``None``: it takes
+    none) and which of the common keywords it takes."""
 
-    if config is not None:
-        raise ValueError("method 'raycast' takes no config")
-    return raycast(scene, receivers, light, samples=samples, seed=seed, threads=threads, progress=progress)
+    module: str
+    function: str
+    config: str | None
+    takes: tuple[str, ...]
 
-
-def _afsm(scene, receivers, light, *, samples, seed, config, threads, progress):
-    from .afsm import AfsmConfig, afsm
-
-    if config is not None and not isinstance(config, AfsmConfig):
-        raise TypeError(f"method 'afsm' takes an AfsmConfig, got {type(config).__name__}")
-    return afsm(scene, receivers, light, config=config, threads=threads, progress=progress)
-
-
-def _hpc(scene, receivers, light, *, samples, seed, config, threads, progress):
-    from .hpc import HpcConfig, hpc
-
-    if config is not None and not isinstance(config, HpcConfig):
-        raise TypeError(f"method 'hpc' takes an HpcConfig, got {type(config).__name__}")
-    return hpc(scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads,
-               progress=progress)
-
-
-def _embree(scene, receivers, light, *, samples, seed, config, threads, progress):
-    from .baselines.embree import embree
-
-    if config is not None:
-        raise ValueError("method 'embree' takes no config")
-    return embree(scene, receivers, light, samples=samples, seed=seed, threads=threads, progress=progress)
+    def __call__(self, scene, receivers, light, *, config, **common) -> ShadowResult:
+        mod = importlib.import_module(self.module, __package__)
+        name = self.function
+        if self.config is None:
+            if config is not None:
+                raise ValueError(f"method {name!r} takes no config")
+        else:
+            cls = getattr(mod, self.config)
+            if config is not None and not isinstance(config, cls):
+                raise TypeError(f"method {name!r} takes a config of type {self.config}, got {type(config).__name__}")
+            common["config"] = config
+        kwargs = {k: v for k, v in common.items() if k in self.takes or k == "config"}
+        return getattr(mod, name)(scene, receivers, light, **kwargs)
 
 
-def _shadowmap(scene, receivers, light, *, samples, seed, config, threads, progress):
-    from .baselines.pyrender_sm import ShadowMapConfig, shadowmap
-
-    if config is not None and not isinstance(config, ShadowMapConfig):
-        raise TypeError(f"method 'shadowmap' takes a ShadowMapConfig, got {type(config).__name__}")
-    return shadowmap(scene, receivers, light, config=config, progress=progress)
-
-
-def _spsv(scene, receivers, light, *, samples, seed, config, threads, progress):
-    from .spsv.render import SpsvConfig, spsv
-
-    if config is not None and not isinstance(config, SpsvConfig):
-        raise TypeError(f"method 'spsv' takes an SpsvConfig, got {type(config).__name__}")
-    return spsv(scene, receivers, light, config=config, threads=threads)
-
-
-def _ssv(scene, receivers, light, *, samples, seed, config, threads, progress):
-    from .ssv import SsvConfig, ssv
-
-    if config is not None and not isinstance(config, SsvConfig):
-        raise TypeError(f"method 'ssv' takes an SsvConfig, got {type(config).__name__}")
-    return ssv(scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads,
-               progress=progress)
-
-
-_METHODS: dict[str, Callable[..., ShadowResult]] = {"raycast": _raycast, "afsm": _afsm, "hpc": _hpc, "spsv": _spsv,
-                                                    "ssv": _ssv, "embree": _embree, "shadowmap": _shadowmap}
+_ALL = ("samples", "seed", "threads", "progress")
+_METHODS: dict[str, Callable[..., ShadowResult]] = {
+    "raycast": _Method(".raycast", "raycast", None, _ALL),
+    "afsm": _Method(".afsm", "afsm", "AfsmConfig", ("threads", "progress")),
+    "hpc": _Method(".hpc", "hpc", "HpcConfig", _ALL),
+    "spsv": _Method(".spsv.render", "spsv", "SpsvConfig", ("threads",)),
+    "ssv": _Method(".ssv.ssv", "ssv", "SsvConfig", _ALL),
+    "embree": _Method(".baselines.embree", "embree", None, _ALL),
+    "shadowmap": _Method(".baselines.pyrender_sm", "shadowmap", "ShadowMapConfig", ("progress",)),
+}
 
 
 def _shadowmap_available() -> bool:
