@@ -224,3 +224,13 @@ def test_lightmap_texels_outside_the_uv_layout_are_empty_and_marked(tmp_path):
     bake(src, tmp_path / "again.usda", texels=16)  # baking twice: identical lightmaps too
     assert (tmp_path / "again_lightmaps" / "_World_Floor_Lamp.exr").read_bytes() == \
         (tmp_path / "half_baked_lightmaps" / "_World_Floor_Lamp.exr").read_bytes()
+
+
+@pytest.mark.parametrize("suffix", [".usdc", ".usd"])
+def test_binary_layers(tiny_stage, tmp_path, suffix):
+    out = tmp_path / f"baked{suffix}"
+    bake(tiny_stage, out, samples=4)
+    assert out.read_bytes()[:8] == b"PXR-USDC"
+    stage = Usd.Stage.Open(str(out))
+    got, _ = _primvar(stage, "/World/Ground", "primvars:warpshadow:visibility")
+    assert got.shape == (4,)

@@ -146,7 +146,8 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
     fd, tmp = tempfile.mkstemp(suffix=out_path.suffix, dir=out_path.parent)
     os.close(fd)
     try:
-        layer = Sdf.Layer.CreateNew(tmp) if out_path.suffix == ".usda" else Sdf.Layer.CreateNew(tmp, args={"format": out_path.suffix[1:]})
+        # the temporary file has the output's suffix, so its format follows it (.usd: binary crate)
+        layer = Sdf.Layer.CreateNew(tmp)
         layer.subLayerPaths.append(os.path.relpath(stage_path.resolve(), out_path.resolve().parent))
         stage = Usd.Stage.Open(layer)
         stage.SetEditTarget(Usd.EditTarget(layer))
