@@ -232,3 +232,24 @@ def test_wedge_planes_hold_the_wedge(rng):
     corners = RECT.polygon().astype(np.float64)
     vals = np.einsum("ekj,cj->ekc", fb[:, :, :3], corners) + fb[:, :, 3:4]
     assert np.all(vals >= -1e-9)
+
+
+def test_hull_of_balls_test_never_misses(rng):
+    """The BSP's culling test (the same Warp function) against a dense scan of the hull of two
+    balls: it may keep a segment that misses, never drop one that meets."""
+    from warpshadow.ssv.wedges import hull_of_balls_meets_segment
+
+    k = 4000
+    a = rng.normal(size=(k, 3)) * 3
+    b = a + rng.normal(size=(k, 3))
+    c1, r1 = rng.normal(size=(k, 3)), rng.uniform(0, 0.5, k)
+    c2, r2 = np.array([0.0, 5.0, 0.0]), 1.0
+    got = hull_of_balls_meets_segment(a, b, c1, r1, c2, r2)
+    d = b - a
+    gap = np.full(k, np.inf)
+    for t in np.linspace(0.0, 1.0, 2001):
+        c = c1 + t * (c2 - c1)
+        s = np.clip(np.einsum("ij,ij->i", c - a, d) / np.einsum("ij,ij->i", d, d), 0, 1)
+        gap = np.minimum(gap, np.linalg.norm(a + s[:, None] * d - c, axis=1) - (r1 + t * (r2 - r1)))
+    assert not np.any((gap <= 0) & ~got)  # never drops a segment that meets the hull
+    assert np.count_nonzero(got & (gap > 1e-3)) == 0 and 20 < np.count_nonzero(got) < k - 20

@@ -111,9 +111,8 @@ class ShadowPipeline:
         if old is None or old.bvh is None or old.count != len(new.caster_ids()):
             return
         verts, normals = new.caster_table()
-        table = new.device_casters("cpu")  # the new rows, copied into the kept arrays
-        old.verts.assign(table.verts)
-        old.normals.assign(table.normals)
+        old.verts.assign(verts.reshape(-1, 3))  # the new rows, into the kept device arrays
+        old.normals.assign(normals)
         corners = verts.astype(np.float64)
         pad = 1e-6 * new.scale
         old.lowers.assign((corners.min(axis=1) - pad).astype(np.float32))

@@ -214,19 +214,21 @@ class Polygons:
                            for f in dataclasses.fields(Polygons)})
 
 
-def clip_to_view(view: View, homog: np.ndarray, count: np.ndarray, extra_planes=()) -> tuple[np.ndarray, np.ndarray]:
-    """Clip world polygons ``(P, V, 4)`` to the view (near plane, guard band) and ``extra_planes``
-    (world-space ``(4,)`` planes, kept side ``>= 0``); returns clip coordinates and counts."""
-    poly = np.zeros((len(homog), MAXV, 4))
-    poly[:, :homog.shape[1]] = homog
-    for plane in extra_planes:
-        poly, count = clip(poly, count, np.asarray(plane, np.float64))
-        poly = poly[:, :MAXV]
-    c = poly @ view.matrix().T
-    for plane in ((0, 0, 1, 0), (-1, 0, 0, GUARD), (1, 0, 0, GUARD), (0, -1, 0, GUARD), (0, 1, 0, GUARD)):
-        c, count = clip(c, count, np.asarray(plane, np.float64))
-        c = c[:, :MAXV]
-    return c, count
+def clip_planes(poly: np.ndarray, count: np.ndarray, planes) -> tuple[np.ndarray, np.ndarray]:
+    """Clip polygons ``(P, V, 4)`` (padded to ``MAXV`` corners) to every plane of ``planes``, in turn."""
+    out = np.zeros((len(poly), MAXV, 4))
+    out[:, :poly.shape[1]] = poly
+    for plane in planes:
+        out, count = clip(out, count, np.asarray(plane, np.float64))
+        out = out[:, :MAXV]
+    return out, count
+
+
+def clip_to_view(view: View, homog: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Clip world polygons ``(P, V, 4)`` to the view (near plane, guard band); returns clip
+    coordinates and counts."""
+    return clip_planes(homog @ view.matrix().T, count,
+                       ((0, 0, 1, 0), (-1, 0, 0, GUARD), (1, 0, 0, GUARD), (0, -1, 0, GUARD), (0, 1, 0, GUARD)))
 
 
 def window_plane(view: View, planes: np.ndarray) -> np.ndarray:

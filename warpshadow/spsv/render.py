@@ -59,7 +59,7 @@ from ..results import ShadowResult
 from ..scene import Scene
 from .hwmodel import HwParams, Report, model, work_array
 from .raster import (MAXV, CULL_BOUNDS, CULL_NONE, CULL_SCISSOR, CULL_UNTOUCHED, CULL_ZFAIL, CULL_ZPASS, KIND_DARK_CAP,
-                     KIND_LIGHT_CAP, KIND_QUAD, ZFAIL, ZPASS, StencilSetup, View, clip, depth_prepass,
+                     KIND_LIGHT_CAP, KIND_QUAD, ZFAIL, ZPASS, StencilSetup, View, clip_planes, depth_prepass,
                      frame_from_samples, setup_polygons, window_plane)
 from .volumes import pieces, shadow_volumes, split_planes
 
@@ -251,12 +251,7 @@ def _scissor_bounds(view: View, scene: Scene, polys_homog, count, groups: np.nda
     lo, hi = np.asarray(lo, np.float64) - grow, np.asarray(hi, np.float64) + grow
     planes = [(1, 0, 0, -lo[0]), (0, 1, 0, -lo[1]), (0, 0, 1, -lo[2]),
               (-1, 0, 0, hi[0]), (0, -1, 0, hi[1]), (0, 0, -1, hi[2])]
-    poly = np.zeros((len(polys_homog), MAXV, 4))
-    poly[:, :polys_homog.shape[1]] = polys_homog
-    cnt = np.asarray(count, np.int64).copy()
-    for plane in planes:
-        poly, cnt = clip(poly, cnt, np.asarray(plane, np.float64))
-        poly = poly[:, :MAXV]
+    poly, cnt = clip_planes(polys_homog, np.asarray(count, np.int64).copy(), planes)
     valid = np.arange(MAXV)[None, :] < cnt[:, None]
     rows, cols = np.nonzero(valid)
     pts = poly[rows, cols, :3] / poly[rows, cols, 3:4]  # inside the box, so finite

@@ -99,9 +99,8 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     timings, counters = {}, {}
     t0 = time.perf_counter()
     from .bsp import _filter_kernel
-    from .wedges import _hull_kernel
 
-    for kernel in (ssv_kernel, _filter_kernel, _hull_kernel):
+    for kernel in (ssv_kernel, _filter_kernel):
         wp.load_module(kernel.module, device="cpu")
     timings["compile"] = time.perf_counter() - t0
     t0 = time.perf_counter()
