@@ -79,12 +79,12 @@ import numpy as np
 import warp as wp
 
 from . import parallel
-from .afsm import _group_by_unit, _split_nodes, _work_units
 from .geom import caster_table, seg_tri_blocked_point, to_f64
 from .lights import DiskLight, Light, PointLight, RectLight
 from .receivers import Receivers
 from .results import ShadowResult
 from .scene import Scene
+from .trees import group_by_unit, split_nodes, work_units
 
 wp.set_module_options({"enable_backward": False})
 
@@ -1012,9 +1012,9 @@ class _Receivers:
         keys = _morton3(cells)
         order = np.argsort(keys, kind="stable")
         keys = keys[order]
-        nodes = _split_nodes(keys, np.array([[0, n]]), config.leaf_size, config.depth_cap)
-        units = _work_units(nodes, np.zeros(n, np.int64), max(1, config.units_per_thread * threads))
-        nodes, units = _group_by_unit(nodes, units)
+        nodes = split_nodes(keys, np.array([[0, n]]), config.leaf_size, config.depth_cap)
+        units = work_units(nodes, np.zeros(n, np.int64), max(1, config.units_per_thread * threads))
+        nodes, units = group_by_unit(nodes, units)
         begin, end, left, right = nodes["begin"], nodes["end"], nodes["left"], nodes["right"]
         sorted_pos = positions[order].astype(np.float32)
         n_nodes = len(begin)
