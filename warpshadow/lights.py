@@ -24,8 +24,10 @@ import math
 import numpy as np
 
 __all__ = [
+    "CylinderLight",
     "DirectionalLight",
     "DiskLight",
+    "DomeLight",
     "Light",
     "PointLight",
     "RectLight",
@@ -77,6 +79,8 @@ class Light:
     is_area = False
     #: True for rect and disk lights, whose samples lie on one plane.
     is_planar = False
+    #: True for lights at infinity (directional, dome): samples are directions, ``w = 0``.
+    is_distant = False
 
     def __post_init__(self):
         object.__setattr__(self, "color", _vec3(self.color, "color"))
@@ -159,22 +163,94 @@ class SpotLight(PointLight):
 class DirectionalLight(Light):
     """A light at infinity; ``direction`` is the way its light travels (USD: the light's world -Z).
 
-    ``angle_deg`` (UsdLux ``angle``) is recorded but not sampled: a directional light gives hard shadows.
+    ``angle_deg`` (UsdLux ``angle``) is the sun's angular diameter. With 0 the light is hard (one
+    direction); above 0 it is soft: :meth:`samples` gives ``m`` directions spread uniformly in solid
+    angle over the cone of that diameter about the direction towards the light (correlated
+    multi-jittered, see the module doc), and only ray casting takes it exactly.
     """
 
     direction: tuple[float, float, float] = (0.0, -1.0, 0.0)
     angle_deg: float = 0.0
+    is_distant = True
 
     def __post_init__(self):
         super().__post_init__()
         object.__setattr__(self, "direction", _unit(self.direction, "direction"))
+        angle = float(self.angle_deg)
+        if not (math.isfinite(angle) and 0.0 <= angle < 180.0):
+            raise ValueError(f"angle_deg must be in [0, 180), got {self.angle_deg!r}")
+        object.__setattr__(self, "angle_deg", angle)
+
+    @property
+    def is_area(self) -> bool:  # a sun of some size gives soft shadows
+        return self.angle_deg > 0.0
+
+    def sample_directions(self, m: int, seed: int = 0) -> np.ndarray:
+        """``(m, 3)`` float32 unit directions towards the light, uniform over the cone (one, the
+        centre, for a hard light)."""
+        m = _check_count(m)
+        toward = -np.asarray(self.direction, np.float64)
+        if not self.is_area:
+            return toward[None].astype(np.float32)
+        uv = cmj_unit_square(m, seed)
+        cos_max = math.cos(math.radians(0.5 * self.angle_deg))
+        cos_t = 1.0 - uv[:, 0] * (1.0 - cos_max)
+        sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+        phi = 2.0 * math.pi * uv[:, 1]
+        u, v = _axes_about(toward)
+        d = np.outer(cos_t, toward) + np.outer(sin_t * np.cos(phi), u) + np.outer(sin_t * np.sin(phi), v)
+        return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
 
     def samples(self, m: int = 1, seed: int = 0) -> np.ndarray:
-        _check_count(m)
-        return _homogeneous(-np.asarray([self.direction], dtype=np.float64), 0.0)
+        return _homogeneous(self.sample_directions(m, seed), 0.0)
 
     def hard_sample(self) -> np.ndarray:
-        return self.samples(1)
+        return _homogeneous(-np.asarray([self.direction], dtype=np.float64), 0.0)
+
+
+def _axes_about(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors completing ``n`` to an orthonormal frame."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u, v, _ = _frame(n, helper)
+    return u, v
+
+
+@dataclasses.dataclass(frozen=True)
+class DomeLight(Light):
+    """Light from every direction at infinity (UsdLux ``DomeLight``): sky visibility.
+
+    A receiver's visibility is the cosine-weighted fraction of the directions above its surface
+    (about its normal) that escape to infinity unblocked, estimated from ``M`` deterministic
+    directions (:func:`warpshadow.environment.hemisphere_uv` mapped about each normal), each a
+    segment to infinity under the shared predicate. Its irradiance is ``pi * intensity * color``
+    times that fraction for a uniform dome, or ``pi / M`` times the sum of the radiance of the
+    unblocked directions with ``texture_file``, a latitude-longitude EXR (OpenEXR's convention, the
+    dome's +Y up; ``rotation`` is the dome's local-to-world 3x3, row vectors as in USD).
+    Receivers without a normal sample the whole sphere uniformly and receive no irradiance.
+    Only ray casting takes it; it has no centre for a hard method to use.
+    """
+
+    texture_file: str | None = None
+    rotation: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    is_area = True
+    is_distant = True
+
+    def __post_init__(self):
+        super().__post_init__()
+        r = np.asarray(self.rotation, np.float64)
+        if r.shape != (3, 3) or not np.all(np.isfinite(r)) or abs(np.linalg.det(r)) < 1e-12:
+            raise ValueError(f"rotation must be an invertible 3x3 matrix, got {np.shape(self.rotation)}")
+        r = r / np.linalg.norm(r, axis=1, keepdims=True)
+        object.__setattr__(self, "rotation", tuple(tuple(float(x) for x in row) for row in r))
+        if self.texture_file is not None:
+            object.__setattr__(self, "texture_file", str(self.texture_file))
+
+    def samples(self, m: int = 1, seed: int = 0) -> np.ndarray:
+        raise ValueError("a DomeLight's directions depend on each receiver's normal: "
+                         "see warpshadow.environment.sky_directions")
+
+    def hard_sample(self) -> np.ndarray:
+        raise ValueError("a DomeLight has no centre for a hard-shadow method: use method='raycast'")
 
 
 class _AreaLight(Light):
@@ -330,6 +406,54 @@ class SphereLight(_AreaLight):
         s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
         phi = 2.0 * math.pi * uv[:, 0]
         return np.asarray(self.center) + self.radius * np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class CylinderLight(_AreaLight):
+    """A cylinder's side emitting outwards (UsdLux ``CylinderLight``: local X axis, no end caps):
+    ``length`` along ``axis``, ``radius`` about it; samples cover the side uniformly.
+
+    Only ray casting takes it soft; hard-shadow methods use its centre, as for every area light.
+    """
+
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    radius: float = 0.5
+    length: float = 1.0
+
+    def __post_init__(self):
+        super().__post_init__()
+        object.__setattr__(self, "center", _vec3(self.center, "center"))
+        object.__setattr__(self, "axis", _unit(self.axis, "axis"))
+        object.__setattr__(self, "radius", _positive(self.radius, "radius"))
+        object.__setattr__(self, "length", _positive(self.length, "length"))
+
+    @property
+    def area(self) -> float:
+        return 2.0 * math.pi * self.radius * self.length
+
+    @property
+    def extent(self) -> float:
+        """Half the diagonal of its box: every sample lies within this of the centre."""
+        return math.hypot(0.5 * self.length, self.radius)
+
+    def _aspect(self) -> float:
+        return 2.0 * math.pi * self.radius / self.length  # u runs round, v along: near-square strata
+
+    def _map_square(self, uv):
+        a = np.asarray(self.axis)
+        u, v = _axes_about(a)
+        phi = 2.0 * math.pi * uv[:, 0]
+        along = (uv[:, 1] - 0.5) * self.length
+        return (np.asarray(self.center) + np.outer(along, a)
+                + self.radius * (np.outer(np.cos(phi), u) + np.outer(np.sin(phi), v)))
+
+    def sample_normals(self, m: int, seed: int = 0) -> np.ndarray:
+        """``(m, 3)`` float64 outward unit normals at :meth:`sample_points` (radial)."""
+        pts = self.sample_points(m, seed).astype(np.float64) - np.asarray(self.center)
+        a = np.asarray(self.axis)
+        radial = pts - np.outer(pts @ a, a)
+        return radial / np.linalg.norm(radial, axis=1, keepdims=True)
 
 
 # --- correlated multi-jittered sampling (Kensler 2013), vectorised over uint32 -------------------

@@ -368,6 +368,11 @@ def _run(
 ) -> ShadowResult:
     if not isinstance(receivers, Receivers):
         raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
+    if light.is_distant and light.is_area:  # a soft sun or a dome: rays to infinity, environment.py
+        from .environment import environment_visibility
+
+        return environment_visibility(scene, receivers, light, samples=samples, seed=seed, brute_force=brute_force,
+                                      threads=threads, device=device, progress=progress)
     timings: dict[str, float] = {}
     pts, directional, soft = _light_samples(light, samples, seed)
     translucent = scene.opacity is not None
