@@ -107,13 +107,15 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     """The scene less the casters that can meet no segment from a receiver to the light: every
     such segment lies in the box of the receivers and the light, so a caster whose box misses it
     is left out (exact: the same bits). Nothing is culled for a light at infinity."""
-    from .lights import DirectionalLight
+    from .lights import CylinderLight
 
     ids = scene.caster_ids()
-    if isinstance(light, DirectionalLight) or not len(ids) or not len(receivers):
+    if light.is_distant or not len(ids) or not len(receivers):
         return scene, 0
     if light.is_planar:
         ext = light.polygon().astype(np.float64)
+    elif isinstance(light, CylinderLight):
+        ext = np.asarray(light.center, np.float64) + light.extent * np.array([[-1.0] * 3, [1.0] * 3])
     elif light.is_area:
         ext = np.asarray(light.center, np.float64) + float(light.radius) * np.array([[-1.0] * 3, [1.0] * 3])
     else:
@@ -154,6 +156,8 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, samples: int) -> tup
     n, m = len(receivers), int(samples)
     if not light.is_area:
         return "raycast", "hard light: one shadow ray a receiver", {}
+    if _only_rays(light):
+        return "raycast", f"{_describe(light)}: only ray casting takes it exactly", {}
     if scene.opacity is not None and np.any((scene.opacity > 0) & (scene.opacity < 1)):
         return "raycast", "semi-transparent casters: only raycast takes them with an area light", {}
     if m <= 1:
@@ -171,6 +175,39 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, samples: int) -> tup
     reason = (f"cost model ({n} receivers, {m} samples, {t} casters, {len(table)} potential silhouettes): "
               + ", ".join(f"{k} {v:.3g} s" for k, v in sorted(costs.items(), key=lambda kv: kv[1])))
     return name, reason, costs
+
+
+#: Methods that take every light soft and exactly (the others: see :func:`_check_light`).
+_RAY_METHODS = ("raycast", "embree")
+
+
+def _only_rays(light: Light) -> bool:
+    """A dome, a soft sun or a cylinder: lights only the ray casters take soft."""
+    from .lights import CylinderLight
+
+    return (light.is_distant and light.is_area) or isinstance(light, CylinderLight)
+
+
+def _describe(light: Light) -> str:
+    from .lights import DirectionalLight
+
+    if isinstance(light, DirectionalLight):
+        return f"a soft DirectionalLight (angle {light.angle_deg:g} deg)"
+    return f"a {type(light).__name__}"
+
+
+def _check_light(name: str, light: Light) -> None:
+    """Refuse, clearly, a light the method cannot do exactly: a dome or a soft sun anywhere but
+    the ray casters (no centre a hard method could use), a cylinder in HPC and SSV (planar and
+    sphere lights only); AFSM and SPSV take a cylinder's centre as for every area light."""
+    from .lights import CylinderLight
+
+    if name in _RAY_METHODS or not _only_rays(light):
+        return
+    if isinstance(light, CylinderLight) and name not in ("hpc", "ssv"):
+        return
+    raise ValueError(f"method {name!r} does not take {_describe(light)} exactly; "
+                     f"use method='raycast' (or 'auto', 'embree')")
 
 
 def shadows(
@@ -219,6 +256,7 @@ def shadows(
     if name not in _METHODS:
         state = "is not implemented yet" if name in PLANNED_METHODS else "is unknown"
         raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
+    _check_light(name, light)
     result = _METHODS[name](
         scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
     )

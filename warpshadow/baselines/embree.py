@@ -2,7 +2,8 @@
 
 The same segments as :func:`warpshadow.raycast.raycast`: from each receiver to each light sample
 (``t`` in ``(0, 1)`` of ``sample - receiver``), or towards a directional light with no far limit,
-with the same samples for the same ``(light, samples, seed)``. Embree decides each segment with its
+with the same samples for the same ``(light, samples, seed)`` (a dome: the same directions about
+each receiver's normal, :func:`warpshadow.environment.sky_directions`). Embree decides each segment with its
 own watertight ray-triangle test in float32, not the shared predicate of ``geom.py``, so it agrees
 with ``raycast`` away from ties: segments grazing an edge or a vertex may differ (measured on the
 sample scenes: at most 116 of 268M receiver-sample pairs, ``bench/hpc.py``). Binary visibility
@@ -20,7 +21,7 @@ import time
 import numpy as np
 
 from .. import parallel
-from ..lights import Light
+from ..lights import DomeLight, Light
 from ..receivers import Receivers
 from ..results import ShadowResult, pack_bits
 from ..scene import Scene
@@ -87,7 +88,8 @@ def embree(
     if threads < 1:
         raise ValueError(f"threads must be >= 1, got {threads}")
     soft = light.is_area
-    hs = light.samples(samples, seed) if soft else light.hard_sample()
+    dome = isinstance(light, DomeLight)  # directions about each receiver's normal, as raycast traces them
+    hs = np.zeros((samples, 4), np.float32) if dome else light.samples(samples, seed) if soft else light.hard_sample()
     directional = bool(hs[0, 3] == 0.0)
     pts = hs[:, :3].astype(np.float32)
     m, n = len(pts), len(receivers)
@@ -104,7 +106,12 @@ def embree(
         for lo in range(0, n, per):
             p = receivers.positions[lo:lo + per].astype(np.float32)
             origins = np.repeat(p, m, axis=0)
-            if directional:
+            if dome:
+                from ..environment import sky_directions
+
+                dirs = sky_directions(receivers.normals[lo:lo + per], m, seed).reshape(-1, 3)
+                tfar = np.full(len(origins), np.inf, np.float32)
+            elif directional:
                 dirs = np.tile(pts, (len(p), 1))
                 tfar = np.full(len(origins), np.inf, np.float32)
             else:
