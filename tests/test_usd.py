@@ -268,7 +268,7 @@ def test_invisible_guide_and_unsupported_prims_are_skipped_with_one_warning(tmp_
     add_mesh(stage, "/World/Render", TRI).CreatePurposeAttr(UsdGeom.Tokens.render)
     UsdGeom.Cone.Define(stage, "/World/Cone")
     UsdGeom.Mesh.Define(stage, "/World/Empty")
-    UsdLux.DomeLight.Define(stage, "/World/Dome")
+    UsdLux.PortalLight.Define(stage, "/World/Portal")  # portals guide a dome, they light nothing
     stage.GetRootLayer().Save()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -278,7 +278,7 @@ def test_invisible_guide_and_unsupported_prims_are_skipped_with_one_warning(tmp_
     assert len(ours) == 1
     msg = str(ours[0].message)
     for name in ("/World/Hidden (invisible)", "/World/Guide (purpose guide)", "/World/Proxy (purpose proxy)",
-                 "/World/Cone (unsupported Cone", "/World/Empty (mesh with no faces)", "/World/Dome (unsupported light"):
+                 "/World/Cone (unsupported Cone", "/World/Empty (mesh with no faces)", "/World/Portal (unsupported light"):
         assert name in msg
     assert "/World/Hidden/Child" not in msg and "skipped 6 prims" in msg
 

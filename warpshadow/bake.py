@@ -42,6 +42,7 @@ file and moved into place (lightmaps are written just before it).
 from __future__ import annotations
 
 import collections
+import math
 import os
 import pathlib
 import re
@@ -53,19 +54,30 @@ import numpy as np
 from .receivers import receivers_from_vertices
 from .scene import SceneError
 
-__all__ = ["bake", "texel_receivers"]
+__all__ = ["bake", "check_output", "light_values", "sky_light", "sun_light", "texel_receivers"]
 
-_INSTANCE = re.compile(r"^(?P<proto>[^\[]*)\[instance (?P<i>\d+)(?: of (?P<inst>[^\]]+))?\](?P<rest>.*)$")
+_INSTANCE = re.compile(r"\[instance (?P<i>\d+)(?: of (?P<inst>[^\]]+))?\]")
+
+#: Root-layer metadata the baked layer carries over from the source's root layer (a stage opened
+#: from the baked layer reads these from its own root layer, not from the sublayer).
+LAYER_METADATA = ("metersPerUnit", "upAxis", "defaultPrim", "timeCodesPerSecond", "framesPerSecond",
+                  "startTimeCode", "endTimeCode")
+#: Where lights added by ``add_lights`` (``--sky``, ``--sun``) are authored in the baked layer.
+ADDED_LIGHTS_ROOT = "/WarpshadowLights"
 
 
 def _name(path: str) -> str:
     return re.sub(r"[^A-Za-z0-9_]", "_", path.rstrip("/").split("/")[-1]) or "light"
 
 
-def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: int = 64, seed: int = 0,
-         frames: tuple[int, int] | None = None, texels: int | None = None, threads: int | None = None,
-         progress=None) -> dict:
+def bake(stage_path, out_path, *, lights=None, add_lights=None, method: str = "auto", samples: int = 64,
+         seed: int = 0, frames: tuple[int, int] | None = None, texels: int | None = None,
+         threads: int | None = None, progress=None) -> dict:
     """Bake visibility and irradiance of ``lights`` (prim paths; default all) into ``out_path``.
+
+    ``add_lights``: ``{name: Light}`` lit as well and authored into the baked layer under
+    ``/WarpshadowLights/<name>`` (a ``DomeLight`` or ``DistantLight``; see :func:`sky_light`,
+    :func:`sun_light`), so the result says what lit it; for stages with no lights of their own.
 
     ``frames=(a, b)`` bakes every time code ``a .. b`` (the stage evaluated there, moved geometry
     and lights included) and writes the primvars as time samples; otherwise one bake at the
@@ -79,97 +91,256 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
     Returns a summary: per light the method and seconds, prims written by kind, seconds by stage.
 
     Raises:
-        SceneError: a missing or empty stage, an unknown light.
-        ValueError: a bad method, sample count or output path.
+        SceneError: a missing or empty stage, an unknown light, no light at all.
+        ValueError: a bad method, sample count or output path (the message names the path given).
     """
-    from pxr import Sdf, Usd
-
-    from .select import shadows
-    from .shading import direct_irradiance
-    from .usd import load_usd
-
     stage_path, out_path = pathlib.Path(stage_path), pathlib.Path(out_path)
-    if out_path.resolve() == stage_path.resolve():
-        raise ValueError("the output must be a new file, not the source stage")
-    if out_path.suffix not in (".usda", ".usd", ".usdc"):
-        raise ValueError(f"output must be a .usda, .usd or .usdc file, got {out_path.name}")
+    check_output(out_path, stage_path)
+    added = _added_lights(add_lights)
     if texels is not None and (int(texels) < 1 or int(texels) > 8192):
         raise ValueError(f"texels must be in [1, 8192], got {texels!r}")
-    if frames is not None:
-        a, b = (int(x) for x in frames)
-        if b < a:
-            raise ValueError(f"frames must run forwards, got {a}:{b}")
-        codes = list(range(a, b + 1))
-    else:
-        codes = [None]
+    codes = _time_codes(frames)
     times = {"load": 0.0, "shadows": 0.0}
     baked, summary_lights, names, scene, n_rec = [], {}, None, None, 0
-    for f, code in enumerate(codes):
+    for code in codes:
         t1 = time.perf_counter()
-        scene = load_usd(stage_path, time=code)
+        scene = _load(stage_path, code, added)
         if names is None:
-            names = list(scene.lights) if lights is None else list(lights)
-            for path in names:
-                if path not in scene.lights:
-                    raise SceneError(f"{stage_path}: no light {path!r}; lights: {', '.join(scene.lights) or 'none'}")
-            if not names:
-                raise SceneError(f"{stage_path}: the stage has no lights to bake")
+            names = _light_names(stage_path, scene, lights)
         rec = receivers_from_vertices(scene)
         n_rec = len(rec)
         times["load"] += time.perf_counter() - t1
         per_light = {}
-        for k, path in enumerate(names):
+        for path in names:
             t1 = time.perf_counter()
-            light = scene.lights[path]
-
             label = path if code is None else f"{path} frame {code}"
-            res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads,
-                          progress=progress(label) if progress is not None else None)
-            irr = direct_irradiance(rec, light, res, seed=seed)
+            links = _links(stage_path, scene, path, code, added)
+            res, vis_r, irr_r = light_values(scene, rec, scene.lights[path], links, _vertex_prims(scene, rec),
+                                             method=method, samples=samples, seed=seed, threads=threads,
+                                             progress=progress(label) if progress is not None else None)
             vis = np.zeros(len(scene.points), np.float32)
             ir = np.zeros((len(scene.points), 3), np.float32)
-            vis[rec.vertex] = res.visibility
-            ir[rec.vertex] = irr
+            vis[rec.vertex], ir[rec.vertex] = vis_r, irr_r
             used = np.zeros(len(scene.points), bool)
             used[rec.vertex] = True
             per_light[path] = (vis, ir, used)
             info = summary_lights.setdefault(path, {"method": res.method, "seconds": 0.0,
                                                     "choice": (res.choice or {}).get("reason")})
             info["seconds"] += time.perf_counter() - t1
-        maps = _lightmaps(stage_path, scene, names, code, int(texels), method, samples, seed, threads) \
+        maps = _lightmaps(stage_path, scene, names, code, int(texels), method, samples, seed, threads, added) \
             if texels else {}
         baked.append((code, per_light, maps))
     times["shadows"] = sum(v["seconds"] for v in summary_lights.values())
     t2 = time.perf_counter()
+    written = _write_layer(stage_path, out_path, scene, names, baked, added)
+    times["write"] = time.perf_counter() - t2
+    return {"lights": summary_lights, "written": dict(written), "receivers": n_rec, "frames": len(codes),
+            "seconds": times}
+
+
+def check_output(out_path: pathlib.Path, stage_path: pathlib.Path | None = None) -> None:
+    """Refuse, before any work, an output that cannot be written: the source itself, a wrong
+    suffix, a folder in the way, a parent that is a file, a place without write permission.
+    Raises ``ValueError`` naming the path as given."""
+    out_path = pathlib.Path(out_path)
+    if stage_path is not None and out_path.resolve() == pathlib.Path(stage_path).resolve():
+        raise ValueError(f"output {out_path} is the source stage; the output must be a new file")
+    if out_path.suffix not in (".usda", ".usd", ".usdc"):
+        raise ValueError(f"output {out_path} must be a .usda, .usd or .usdc file")
+    if out_path.is_dir():
+        raise ValueError(f"output {out_path} is a folder")
+    parent = out_path.absolute().parent
+    while not parent.exists():  # the folders bake would create: the first existing one decides
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ValueError(f"output {out_path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"output {out_path}: no permission to write in {parent}")
+
+
+def _time_codes(frames) -> list:
+    if frames is None:
+        return [None]
+    a, b = (int(x) for x in frames)
+    if b < a:
+        raise ValueError(f"frames must run forwards, got {a}:{b}")
+    return list(range(a, b + 1))
+
+
+def _added_lights(add_lights) -> dict:
+    from .lights import DirectionalLight, DomeLight, Light
+
+    added = {}
+    for name, light in (add_lights or {}).items():
+        if not isinstance(light, (DomeLight, DirectionalLight)) or not isinstance(light, Light):
+            raise ValueError(f"add_lights takes DomeLight and DirectionalLight, got {type(light).__name__} for {name!r}")
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", str(name)):
+            raise ValueError(f"added light name {name!r} must be a USD identifier")
+        added[f"{ADDED_LIGHTS_ROOT}/{name}"] = light
+    return added
+
+
+def _load(stage_path, code, added):
+    from .usd import load_usd
+
+    scene = load_usd(stage_path, time=code)
+    for path, light in added.items():
+        if path in scene.lights:
+            raise SceneError(f"{stage_path}: already has a light {path}")
+        scene.lights[path] = light
+    return scene
+
+
+def _light_names(stage_path, scene, lights) -> list:
+    names = list(scene.lights) if lights is None else list(lights)
+    for path in names:
+        if path not in scene.lights:
+            raise SceneError(f"{stage_path}: no light {path!r}; lights: {', '.join(scene.lights) or 'none'}")
+    if not names:
+        raise SceneError(f"{stage_path}: the stage has no lights to bake (add one: --sky or --sun)")
+    return names
+
+
+def _links(stage_path, scene, path, code, added):
+    from .usd import LightLinks, light_links
+
+    if path in added:
+        return LightLinks(casters=None, receivers=None)
+    return light_links(stage_path, scene, path, time=code)
+
+
+def _vertex_prims(scene, rec) -> np.ndarray:
+    """The prim entry (index into ``scene.prim_paths``) of each vertex receiver."""
+    owner = np.zeros(len(scene.points), np.int64)
+    for k, (lo, hi) in enumerate(scene.prim_points):
+        owner[lo:hi] = k
+    return owner[rec.vertex]
+
+
+def light_values(scene, rec, light, links, receiver_prims, *, method, samples, seed, threads, progress=None):
+    """``(result, visibility (N,), irradiance (N, 3))`` of one light at receivers ``rec`` whose prim
+    entries are ``receiver_prims`` ``(N,)``: only the linked casters cast, and receivers the light
+    does not light get visibility 0 and irradiance 0 (``links``, :class:`warpshadow.usd.LightLinks`)."""
+    from .environment import irradiance
+    from .select import keep_triangles, shadows
+
+    casting = scene
+    if links.casters is not None:
+        casting = keep_triangles(scene, links.casters[scene.tri_prim])
+    res = shadows(casting, rec, light, method=method, samples=samples, seed=seed, threads=threads, progress=progress)
+    vis = np.array(res.visibility, np.float32)
+    irr = irradiance(rec, light, res, seed=seed) if len(rec) else np.zeros((0, 3), np.float32)
+    if links.receivers is not None:
+        unlit = ~links.receivers[receiver_prims]
+        vis[unlit], irr[unlit] = 0.0, 0.0
+    return res, vis, irr
+
+
+def _write_layer(stage_path, out_path, scene, names, baked, added) -> collections.Counter:
+    """The baked layer: written to a temporary file beside ``out_path`` and moved into place, so
+    an error leaves nothing; a failure to write names ``out_path``, not the temporary file."""
+    from pxr import Sdf, Usd
+
     src = Usd.Stage.Open(str(stage_path))
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=out_path.suffix, dir=out_path.parent)
-    os.close(fd)
+    try:
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=out_path.suffix, dir=out_path.parent)
+        os.close(fd)
+    except OSError as exc:
+        raise ValueError(f"output {out_path}: cannot write there ({exc.strerror or exc})") from None
     try:
         # the temporary file has the output's suffix, so its format follows it (.usd: binary crate)
         layer = Sdf.Layer.CreateNew(tmp)
+        _copy_metadata(src.GetRootLayer(), layer)
         layer.subLayerPaths.append(os.path.relpath(stage_path.resolve(), out_path.resolve().parent))
         stage = Usd.Stage.Open(layer)
         stage.SetEditTarget(Usd.EditTarget(layer))
+        _author_lights(stage, added, scene.up_axis)
         written = collections.Counter()
         groups = _groups(scene, src)
         for code, per_light, maps in baked:
             when = Usd.TimeCode.Default() if code is None else Usd.TimeCode(code)
+            first = code == baked[0][0]
             for path in names:
-                _write(stage, groups, per_light[path], "warpshadow:" if len(names) == 1 else f"warpshadow:{_name(path)}:",
-                       when, written if code == baked[0][0] else collections.Counter())
-            _write_lightmaps(stage, src, maps, out_path, code, when, written if code == baked[0][0] else None)
-        layer.Save()
+                prefix = "warpshadow:" if len(names) == 1 else f"warpshadow:{_name(path)}:"
+                _write(stage, groups, per_light[path], prefix, when, written if first else collections.Counter())
+            _write_lightmaps(stage, src, maps, out_path, code, when, written if first else None)
+        if not layer.Save():
+            raise ValueError(f"output {out_path}: the layer could not be saved")
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; a baked layer is an ordinary file
         os.replace(tmp, out_path)
+    except OSError as exc:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise ValueError(f"output {out_path}: cannot write there ({exc.strerror or exc})") from None
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
-    times["write"] = time.perf_counter() - t2
-    return {"lights": summary_lights, "written": dict(written), "receivers": n_rec, "frames": len(codes),
-            "seconds": times}
+    return written
+
+
+def _copy_metadata(src_layer, layer) -> None:
+    """The source root layer's stage metadata (:data:`LAYER_METADATA`), where it authors them."""
+    for key in LAYER_METADATA:
+        if src_layer.pseudoRoot.HasInfo(key):
+            layer.pseudoRoot.SetInfo(key, src_layer.pseudoRoot.GetInfo(key))
+
+
+def sky_light(intensity: float = 1.0):
+    """A uniform white dome of radiance ``intensity`` (``--sky [INTENSITY]``)."""
+    from .lights import DomeLight
+
+    return DomeLight(intensity=float(intensity))
+
+
+def sun_light(azimuth_deg: float, elevation_deg: float, angle_deg: float = 0.53, *, up_axis: str = "Y",
+              intensity: float = 1.0):
+    """A sun (``--sun AZIMUTH,ELEVATION[,ANGLE]``), degrees: ``elevation`` above the horizon,
+    ``azimuth`` counter-clockwise about the stage's up axis from +X (Y up: 90 is -Z; Z up: +Y);
+    ``angle`` its angular diameter (0.53, UsdLux's fallback and the real sun's; 0 is hard)."""
+    from .lights import DirectionalLight
+
+    az, el = math.radians(float(azimuth_deg)), math.radians(float(elevation_deg))
+    if not -90.0 <= float(elevation_deg) <= 90.0:
+        raise ValueError(f"sun elevation must be in [-90, 90] degrees, got {elevation_deg!r}")
+    up, e1, e2 = _up_frame(up_axis)
+    toward = math.cos(el) * (math.cos(az) * e1 + math.sin(az) * e2) + math.sin(el) * up
+    return DirectionalLight(direction=-toward, angle_deg=float(angle_deg), intensity=float(intensity))
+
+
+def _up_frame(up_axis: str):
+    if up_axis == "Z":
+        return np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    return np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, -1.0])
+
+
+def _author_lights(stage, added, up_axis) -> None:
+    """Author the added lights as UsdLux prims whose values read back to the same lights."""
+    from pxr import Gf, UsdGeom, UsdLux
+
+    from .lights import DomeLight
+
+    if added:
+        UsdGeom.Scope.Define(stage, ADDED_LIGHTS_ROOT)
+    for path, light in added.items():
+        if isinstance(light, DomeLight):
+            prim = UsdLux.DomeLight.Define(stage, path)
+            # the dome's pole is its +Y: turned onto a Z up axis (a uniform dome looks the same)
+            rows = np.eye(3) if up_axis == "Y" else np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+        else:
+            prim = UsdLux.DistantLight.Define(stage, path)
+            prim.CreateAngleAttr(float(light.angle_deg))
+            ez = -np.asarray(light.direction, np.float64)  # a DistantLight shines along its -Z
+            helper = np.array([0.0, 1.0, 0.0]) if abs(ez[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+            ex = np.cross(helper, ez)
+            ex /= np.linalg.norm(ex)
+            rows = np.stack([ex, np.cross(ez, ex), ez])
+        prim.CreateIntensityAttr(float(light.intensity))
+        prim.CreateColorAttr(Gf.Vec3f(*light.color))
+        m = np.eye(4)
+        m[:3, :3] = rows
+        UsdGeom.Xformable(prim).AddTransformOp().Set(Gf.Matrix4d(m.tolist()))
 
 
 def _write(stage, groups, values, prefix, when, written) -> None:
@@ -214,24 +385,36 @@ def _mean(vis, ir, used, ranges):
     return float(vis[idx].mean()), ir[idx].mean(axis=0)
 
 
+def _outermost_instance(stage, label: str):
+    """``(instancer path, instance index)`` of the outermost point instancer placing ``label``
+    (brackets run innermost first), or ``None``. Each level's instancer is the one its bracket
+    names (``of /World/Trees``) or else the nearest PointInstancer above the path reached so far."""
+    path = label.split("[", 1)[0]
+    found = None
+    for m in _INSTANCE.finditer(label):
+        inst = m["inst"]
+        if inst is None:
+            p = stage.GetPrimAtPath(path)
+            while p and p.IsValid() and p.GetTypeName() != "PointInstancer":
+                p = p.GetParent()
+            if not (p and p.IsValid()):
+                return None
+            inst = str(p.GetPath())
+        found, path = (inst, int(m["i"])), inst
+    return found
+
+
 def _groups(scene, stage) -> dict:
     """Where each prim entry's results go: ``(kind, prim path) -> point ranges`` (for an
-    instancer: ``{instance: ranges}``)."""
+    instancer: ``{instance: ranges}``). Point instances, nested ones too, go to the outermost
+    instancer's instance: an inner instancer's prototype is shared by every outer instance."""
     groups: dict = {}
     for k, label in enumerate(scene.prim_paths):
         lo, hi = (int(x) for x in scene.prim_points[k])
-        m = _INSTANCE.match(label)
-        if m:
-            proto = stage.GetPrimAtPath(m["proto"])
-            inst = m["inst"]
-            if inst is None:  # the prototype lives under its instancer
-                p = proto
-                while p and p.IsValid() and p.GetTypeName() != "PointInstancer":
-                    p = p.GetParent()
-                inst = str(p.GetPath()) if p and p.IsValid() else None
-            if inst is None or "[instance" in m["rest"]:
-                continue  # nested point instancing: not written (documented)
-            groups.setdefault(("instancer", inst), {}).setdefault(int(m["i"]), []).append((lo, hi))
+        if "[instance" in label:
+            where = _outermost_instance(stage, label)
+            if where is not None:
+                groups.setdefault(("instancer", where[0]), {}).setdefault(where[1], []).append((lo, hi))
             continue
         prim = stage.GetPrimAtPath(label)
         if not prim.IsValid():
@@ -321,13 +504,11 @@ def texel_receivers(prim, time_code, n: int, offset: float):
     return np.concatenate(texel), np.concatenate(points), np.concatenate(normals)
 
 
-def _lightmaps(stage_path, scene, names, code, n, method, samples, seed, threads) -> dict:
+def _lightmaps(stage_path, scene, names, code, n, method, samples, seed, threads, added) -> dict:
     """``{(mesh path, light path): (visibility (n, n), irradiance (n, n, 3), coverage (n, n))}``."""
     from pxr import Usd, UsdGeom
 
     from .receivers import Receivers, receiver_offset
-    from .select import shadows
-    from .shading import direct_irradiance
 
     src = Usd.Stage.Open(str(stage_path))
     t = Usd.TimeCode.Default() if code is None else Usd.TimeCode(code)
@@ -341,14 +522,15 @@ def _lightmaps(stage_path, scene, names, code, n, method, samples, seed, threads
             continue
         texel, pts, nrm = tr
         rec = Receivers.from_points(pts, nrm) if len(pts) else Receivers.from_points(np.zeros((0, 3)))
+        owner = np.full(len(rec), scene.prim_paths.index(label), np.int64)
         for path in names:
-            light = scene.lights[path]
-            res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads)
-            irr = direct_irradiance(rec, light, res, seed=seed) if len(rec) else np.zeros((0, 3), np.float32)
+            links = _links(stage_path, scene, path, code, added)
+            _, v, irr = light_values(scene, rec, scene.lights[path], links, owner, method=method, samples=samples,
+                                     seed=seed, threads=threads)
             vis = np.full(n * n, np.nan, np.float32)
             ir = np.full((n * n, 3), np.nan, np.float32)
             cov = np.zeros(n * n, np.float32)
-            vis[texel], ir[texel], cov[texel] = res.visibility, irr, 1.0
+            vis[texel], ir[texel], cov[texel] = v, irr, 1.0
             out[(label, path)] = (vis.reshape(n, n), ir.reshape(n, n, 3), cov.reshape(n, n))
     return out
 

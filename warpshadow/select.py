@@ -130,14 +130,19 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     drop = int(np.count_nonzero(~keep))
     if drop == 0:
         return scene, 0
-    sel = np.flatnonzero(keep)
-    sub = Scene.from_arrays(scene.points, scene.indices[sel],
-                            opacity=None if scene.opacity is None else scene.opacity[sel],
-                            prim_paths=scene.prim_paths, tri_prim=scene.tri_prim[sel],
-                            tri_face=None if scene.tri_face is None else scene.tri_face[sel], lights=scene.lights,
-                            cameras=scene.cameras, meters_per_unit=scene.meters_per_unit, up_axis=scene.up_axis,
-                            source=scene.source)
-    return sub, drop
+    return keep_triangles(scene, keep), drop
+
+
+def keep_triangles(scene: Scene, keep) -> Scene:
+    """The scene with only the triangles where ``keep`` ``(T,)`` is true (points, prims, lights and
+    cameras kept as they are): the casters of a light's shadow link, or those culled out."""
+    sel = np.flatnonzero(np.asarray(keep, bool))
+    return Scene.from_arrays(scene.points, scene.indices[sel],
+                             opacity=None if scene.opacity is None else scene.opacity[sel],
+                             prim_paths=scene.prim_paths, tri_prim=scene.tri_prim[sel],
+                             tri_face=None if scene.tri_face is None else scene.tri_face[sel], lights=scene.lights,
+                             cameras=scene.cameras, meters_per_unit=scene.meters_per_unit, up_axis=scene.up_axis,
+                             source=scene.source)
 
 
 def _auto(scene: Scene, receivers: Receivers, light: Light, samples: int) -> tuple[str, str, dict]:
@@ -227,7 +232,8 @@ def shadows(
     Args:
         scene: casters.
         receivers: ``N`` points (see :func:`receivers_from_camera`, :meth:`Receivers.from_points`).
-        light: any light; area lights give soft shadows with ``samples`` samples.
+        light: any light; area lights give soft shadows with ``samples`` samples. A light with
+            ``shadow=False`` (UsdLux ``shadow:enable = false``) is shadowed by nothing: visibility 1.
         method: one of :func:`available_methods`.
         samples: light samples ``M`` for soft shadows.
         seed: sample set; all soft methods take the same samples for the same light, ``M`` and seed.
@@ -245,6 +251,8 @@ def shadows(
     if not isinstance(receivers, Receivers):
         raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
     choice = None
+    if not light.shadow:  # UsdLux shadow:enable = false: nothing casts this light's shadows
+        scene = keep_triangles(scene, np.zeros(scene.num_triangles, bool))
     if method == "auto":
         if config is not None:
             raise ValueError("method 'auto' takes no config (it picks the method)")

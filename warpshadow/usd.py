@@ -48,10 +48,11 @@ import warnings
 import numpy as np
 
 from .camera import Camera
-from .lights import DirectionalLight, DiskLight, Light, PointLight, RectLight, SphereLight, SpotLight
+from .lights import (CylinderLight, DirectionalLight, DiskLight, DomeLight, Light, PointLight, RectLight,
+                     SphereLight, SpotLight)
 from .scene import Scene, SceneError
 
-__all__ = ["UsdImportWarning", "load_usd"]
+__all__ = ["LightLinks", "UsdImportWarning", "light_links", "load_usd"]
 
 #: UV sphere tessellation of ``UsdGeom.Sphere``: segments around the axis, rings pole to pole.
 SPHERE_SEGMENTS = 24
@@ -90,6 +91,7 @@ class _Importer:
     lights: dict = dataclasses.field(default_factory=dict)
     cameras: dict = dataclasses.field(default_factory=dict)
     skipped: list = dataclasses.field(default_factory=list)
+    notes: list = dataclasses.field(default_factory=list)
 
     def error(self, prim_path, reason: str) -> SceneError:
         return SceneError(f"{self.path}: {prim_path}: {reason}")
@@ -139,6 +141,8 @@ def load_usd(path, time=None) -> Scene:
     if imp.skipped:
         listed = "; ".join(imp.skipped[:MAX_LISTED]) + ("; ..." if len(imp.skipped) > MAX_LISTED else "")
         warnings.warn(f"{path}: skipped {len(imp.skipped)} prims: {listed}", UsdImportWarning, stacklevel=2)
+    if imp.notes:
+        warnings.warn(f"{path}: " + "; ".join(imp.notes[:MAX_LISTED]), UsdImportWarning, stacklevel=2)
     if not imp.tris or not sum(len(x) for x in imp.tris):
         raise SceneError(f"{path}: the stage has no geometry (no triangles from Mesh, Cube or Sphere prims)")
     return Scene.from_arrays(
@@ -392,7 +396,8 @@ def _light(imp: _Importer, prim) -> None:
     origin, ex, ey, ez = m[3, :3], m[0, :3], m[1, :3], m[2, :3]
     sx, sy, sz = (float(np.linalg.norm(a)) for a in (ex, ey, ez))
     try:
-        light = _make_light(imp, prim, common, origin, ex, ez, (sx, sy, sz))
+        rotation = m[:3, :3] / np.maximum(np.array([[sx], [sy], [sz]]), 1e-300)
+        light = _make_light(imp, prim, common, origin, ex, ez, (sx, sy, sz), rotation)
     except ValueError as exc:
         imp.skip(prim, f"invalid {prim.GetTypeName()}: {exc}")
         return
@@ -402,7 +407,7 @@ def _light(imp: _Importer, prim) -> None:
         imp.lights[str(prim.GetPath())] = light
 
 
-def _make_light(imp: _Importer, prim, common, origin, ex, ez, scale) -> Light | None:
+def _make_light(imp: _Importer, prim, common, origin, ex, ez, scale, rotation) -> Light | None:
     UsdLux, t = imp.px.UsdLux, imp.time
     sx, sy, sz = scale
     if prim.IsA(UsdLux.RectLight):
@@ -415,6 +420,15 @@ def _make_light(imp: _Importer, prim, common, origin, ex, ez, scale) -> Light | 
     if prim.IsA(UsdLux.DistantLight):
         angle = float(UsdLux.DistantLight(prim).GetAngleAttr().Get(t))
         return DirectionalLight(direction=-ez, angle_deg=angle, **common)
+    if prim.IsA(UsdLux.CylinderLight):
+        cyl = UsdLux.CylinderLight(prim)
+        if bool(cyl.GetTreatAsLineAttr().Get(t)):
+            return None  # a line light: no side to sample
+        length = float(cyl.GetLengthAttr().Get(t)) * sx
+        radius = float(cyl.GetRadiusAttr().Get(t)) * math.sqrt(sy * sz)
+        return CylinderLight(center=origin, axis=ex, radius=radius, length=length, **common)
+    if prim.IsA(UsdLux.DomeLight):
+        return DomeLight(texture_file=_dome_texture(imp, prim), rotation=rotation, **common)
     if prim.IsA(UsdLux.SphereLight):
         sphere = UsdLux.SphereLight(prim)
         radius = float(sphere.GetRadiusAttr().Get(t)) * (sx * sy * sz) ** (1.0 / 3.0)
@@ -424,6 +438,28 @@ def _make_light(imp: _Importer, prim, common, origin, ex, ez, scale) -> Light | 
         if cone is not None and float(cone) < 180.0:
             return SpotLight(position=origin, direction=-ez, cone_angle_deg=float(cone), **common)
         return PointLight(position=origin, **common)
+    return None
+
+
+def _dome_texture(imp: _Importer, prim) -> str | None:
+    """The dome's latitude-longitude EXR, resolved; ``None`` (a uniform dome, noted in the warning)
+    when it authors none, or one that is missing, not an EXR or not in latitude-longitude form."""
+    UsdLux, t = imp.px.UsdLux, imp.time
+    dome = UsdLux.DomeLight(prim)
+    asset = dome.GetTextureFileAttr().Get(t)
+    if asset is None or not asset.path:
+        return None
+    fmt = str(dome.GetTextureFormatAttr().Get(t) or "automatic")
+    resolved = asset.resolvedPath or ""
+    if fmt not in ("automatic", "latlong"):
+        reason = f"texture format {fmt}"
+    elif not resolved:
+        reason = f"texture {asset.path} not found"
+    elif not resolved.lower().endswith(".exr"):
+        reason = f"texture {asset.path} is not an EXR"
+    else:
+        return resolved
+    imp.notes.append(f"{prim.GetPath()}: DomeLight {reason}, read as a uniform dome")
     return None
 
 
@@ -449,3 +485,65 @@ def _camera(imp: _Importer, prim) -> None:
         )
     except (ValueError, ZeroDivisionError) as exc:
         imp.skip(prim, f"invalid camera: {exc}")
+
+
+# --- shadow and light linking --------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LightLinks:
+    """Which of a scene's prims (entries of ``Scene.prim_paths``) cast a light's shadows and which
+    it lights (UsdLux ``ShadowAPI`` and the light's ``collection:shadowLink`` /
+    ``collection:lightLink``).
+
+    Attributes:
+        casters: ``(P,)`` bool, or ``None`` when every prim casts (the default collections).
+            ``inputs:shadow:enable = false`` makes it all False: nothing casts.
+        receivers: ``(P,)`` bool, or ``None`` when the light lights every prim.
+    """
+
+    casters: np.ndarray | None
+    receivers: np.ndarray | None
+
+
+def light_links(path, scene: Scene, light_path: str, time=None) -> LightLinks:
+    """The links of light ``light_path`` of the stage at ``path`` over ``scene`` (loaded from it).
+
+    Membership is ``UsdCollectionAPI``'s (``ComputeMembershipQuery``: includes, excludes,
+    ``includeRoot``, expansion rules), asked of each prim entry's path; a point instance's entry
+    (``/Protos/Pine/Crown[instance 3 of /World/Trees]``) is a member when its prototype path is, or
+    any instancer it is placed by.
+    """
+    px = _import_pxr()
+    stage = _open_stage(px, pathlib.Path(path))
+    prim = stage.GetPrimAtPath(light_path)
+    if not prim.IsValid() or not prim.HasAPI(px.UsdLux.LightAPI):
+        raise SceneError(f"{path}: no light {light_path!r}")
+    t = _time_code(px, stage, time)
+    api = px.UsdLux.LightAPI(prim)
+    shadow = px.UsdLux.ShadowAPI(prim).GetShadowEnableAttr().Get(t)
+    n = len(scene.prim_paths)
+    if shadow is not None and not bool(shadow):
+        casters = np.zeros(n, bool)
+    else:
+        casters = _members(px, api.GetShadowLinkCollectionAPI(), scene.prim_paths)
+    return LightLinks(casters=casters, receivers=_members(px, api.GetLightLinkCollectionAPI(), scene.prim_paths))
+
+
+_BRACKET = re.compile(r"\[instance \d+(?: of (?P<inst>[^\]]+))?\]")
+
+
+def _members(px, collection, labels) -> np.ndarray | None:
+    """``(P,)`` bool membership of each label's prim, or ``None`` when the collection holds all."""
+    include_root = collection.GetIncludeRootAttr().Get()
+    if (include_root is None or bool(include_root)) and not collection.GetIncludesRel().GetTargets() \
+            and not collection.GetExcludesRel().GetTargets():
+        return None  # UsdLux's default: everything
+    query = collection.ComputeMembershipQuery()
+    Sdf = __import__("pxr.Sdf", fromlist=["Sdf"])
+    out = np.zeros(len(labels), bool)
+    for k, label in enumerate(labels):
+        base = label.split("[", 1)[0]
+        paths = [base] + [m["inst"] for m in _BRACKET.finditer(label) if m["inst"]]
+        out[k] = any(query.IsPathIncluded(Sdf.Path(p)) for p in paths if p)
+    return out
