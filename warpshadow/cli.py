@@ -1,14 +1,16 @@
-"""The ``warpshadow`` command: ``info`` about a USD stage and ``render`` its shadows to EXR + PNG.
+"""The ``warpshadow`` command: ``info`` about a USD stage, ``render`` its shadows to EXR + PNG, ``bake``
+visibility and irradiance into a new layer over it.
 
-Errors a user can cause (a bad path, an unknown prim, a method that does not exist) end the
-command with exit status 2 and one line on stderr, no traceback.
+Every error a user can cause (a bad path, an unknown prim, a method that does not exist, an
+output that cannot be written) ends the command with exit status 2 and one line on stderr naming
+what was given, no traceback, and nothing written.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
+import os
 import pathlib
 import sys
 import time
@@ -19,28 +21,28 @@ from .scene import SceneError
 
 __all__ = ["main"]
 
+#: Methods whose work is shadow rays, so that rays per second say what was done.
+RAY_METHODS = ("raycast", "raycast_oracle", "embree")
+
 
 class UsageError(Exception):
     """A mistake in the command line; reported as one line."""
 
 
-def _progress_printer(label: str, stream=sys.stderr):
-    """A one-line progress bar, drawn only on a terminal and only for runs longer than a second."""
-    start = time.perf_counter()
-    state = {"last": -1.0}
+def _progress_bar(label: str):
+    """``callback(done, total)`` drawing a tqdm bar on stderr (only on a terminal)."""
+    from tqdm import tqdm
+
+    state = {}
 
     def update(done: int, total: int) -> None:
-        now = time.perf_counter() - start
-        if not stream.isatty() or (now < 1.0 and done < total) or now - state["last"] < 0.1 and done < total:
-            return
-        state["last"] = now
-        frac = done / max(total, 1)
-        bar = "#" * int(30 * frac)
-        eta = now / frac - now if frac > 0 else float("nan")
-        stream.write(f"\r{label} [{bar:<30}] {100 * frac:5.1f}%  {now:6.1f}s  eta {eta:5.1f}s")
+        bar = state.get("bar")
+        if bar is None:
+            bar = state["bar"] = tqdm(total=total, desc=label, unit="receiver", unit_scale=True, leave=False,
+                                      disable=None, file=sys.stderr, mininterval=0.2)
+        bar.update(done - bar.n)
         if done >= total:
-            stream.write("\n")
-        stream.flush()
+            bar.close()
 
     return update
 
@@ -53,7 +55,7 @@ def _load(path: str):
 
 def _pick(kind: str, items: dict, name: str | None):
     if not items:
-        raise UsageError(f"the stage has no {kind}s")
+        raise UsageError(f"the stage has no {kind}s" + (" (add one: --sky or --sun)" if kind == "light" else ""))
     if name is None:
         return next(iter(items.items()))
     if name not in items:
@@ -61,16 +63,74 @@ def _pick(kind: str, items: dict, name: str | None):
     return name, items[name]
 
 
-def _framing_camera(scene):
-    """A camera that sees the whole scene from above and in front, for stages without one."""
+def _framing_camera(scene, aspect: float = 4.0 / 3.0, fov_y_deg: float = 45.0):
+    """A camera from above and in front that frames every vertex of the scene: the distance is
+    the least at which each vertex projects inside the view, both ways, with a 5% border."""
     from .camera import Camera
 
+    pts = scene.points.astype(np.float64)
     lo, hi = scene.bounds
-    centre, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-6)
+    centre = (lo + hi) / 2
     up = np.array([0.0, 0.0, 1.0]) if scene.up_axis == "Z" else np.array([0.0, 1.0, 0.0])
     side = np.array([0.0, -1.0, 0.0]) if scene.up_axis == "Z" else np.array([0.0, 0.0, 1.0])
-    position = centre + radius * 2.4 * (0.8 * side + 0.6 * up)
-    return Camera(position=position, target=centre, up=up, fov_y_deg=45.0)
+    back = 0.8 * side + 0.6 * up  # from the target towards the eye
+    right = np.cross(up, back)
+    right /= np.linalg.norm(right)
+    cam_up = np.cross(back, right)
+    q = pts - centre
+    x, y = q @ right, q @ cam_up
+    centre = centre + right * (x.max() + x.min()) / 2 + cam_up * (y.max() + y.min()) / 2  # centre the view
+    q = pts - centre
+    ty = np.tan(np.radians(fov_y_deg) / 2) / 1.05
+    tx = ty * aspect
+    depth = q @ back  # towards the eye
+    dist = float(np.max(np.maximum(np.abs(q @ right) / tx, np.abs(q @ cam_up) / ty) + depth))
+    dist = max(dist, 1e-6 * max(float(np.linalg.norm(hi - lo)), 1.0))
+    return Camera(position=centre + dist * back, target=centre, up=up, fov_y_deg=fov_y_deg, aspect=aspect)
+
+
+def _check_folder(folder: str) -> None:
+    """Refuse an output folder that cannot be made or written, before any work."""
+    path = pathlib.Path(folder)
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"--out {folder}: is a file, not a folder")
+    parent = path.absolute()
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UsageError(f"--out {folder}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise UsageError(f"--out {folder}: no permission to write in {parent}")
+
+
+def _sun_arg(text: str, up_axis: str):
+    from .bake import sun_light
+
+    parts = text.split(",")
+    try:
+        values = [float(x) for x in parts]
+    except ValueError:
+        values = []
+    if len(values) not in (2, 3) or not all(np.isfinite(values)):
+        raise UsageError(f"--sun must be AZIMUTH,ELEVATION[,ANGLE] in degrees, got {text!r}")
+    try:
+        return sun_light(*values, up_axis=up_axis)
+    except ValueError as exc:
+        raise UsageError(f"--sun {text}: {exc}") from None
+
+
+def _added_lights(args, up_axis: str) -> dict:
+    """``{name: Light}`` from ``--sky`` and ``--sun``."""
+    from .bake import sky_light
+
+    added = {}
+    if args.sky is not None:
+        if not (np.isfinite(args.sky) and args.sky > 0):
+            raise UsageError(f"--sky intensity must be a positive number, got {args.sky!r}")
+        added["Sky"] = sky_light(args.sky)
+    if args.sun is not None:
+        added["Sun"] = _sun_arg(args.sun, up_axis)
+    return added
 
 
 def cmd_info(args) -> int:
@@ -97,19 +157,29 @@ def cmd_render(args) -> int:
     from . import receivers_from_camera, shadows
     from .io.exr import write_visibility
 
+    _check_positive(args)
+    _check_folder(args.out)
     scene = _load(args.stage)
-    light_path, light = _pick("light", scene.lights, args.light)
+    added = _added_lights(args, scene.up_axis)
+    if len(added) > 1:
+        raise UsageError("render draws one light: give --sky or --sun, not both")
+    if added and args.light:
+        raise UsageError(f"--light {args.light} and --{next(iter(added)).lower()}: give one light")
+    if added:
+        name, light = next(iter(added.items()))
+        light_path = f"/WarpshadowLights/{name}"
+    else:
+        light_path, light = _pick("light", scene.lights, args.light)
     if scene.cameras or args.camera:
         cam_path, camera = _pick("camera", scene.cameras, args.camera)
     else:
-        cam_path, camera = "(framing)", _framing_camera(scene)
+        aspect = args.width / args.height if args.height else 4.0 / 3.0
+        cam_path, camera = "(framing)", _framing_camera(scene, aspect)
     height = args.height if args.height is not None else camera.image_height(args.width)
-    if args.width < 1 or height < 1:
-        raise UsageError("--width and --height must be positive")
     start = time.perf_counter()
     rec = receivers_from_camera(scene, camera, args.width, height)
     result = shadows(scene, rec, light, method=args.method, samples=args.samples, seed=args.seed,
-                     threads=args.threads, progress=_progress_printer(f"{args.method}"))
+                     threads=args.threads, progress=_progress_bar(args.method))
     elapsed = time.perf_counter() - start
     stem = args.name or f"{light_path.strip('/').replace('/', '_') or 'light'}_{args.method}"
     attributes = {"warpshadow:light": light_path, "warpshadow:camera": cam_path, "warpshadow:method": result.method,
@@ -118,17 +188,32 @@ def cmd_render(args) -> int:
     if args.method == "spsv":
         for path in _spsv_work_images(scene, camera, light, rec, args, stem):
             print(f"wrote {path}")
-    rays = len(rec) * result.num_samples
-    work = sum(seconds for stage, seconds in result.timings.items() if stage != "compile")
-    rate = rays / work if work > 0 else math.nan
     print(f"wrote {exr} and {png}")
     if len(rec) and not np.any(result.visibility > 0):
         print(f"warpshadow: warning: no receiver sees {light_path}; is the light inside geometry?", file=sys.stderr)
+    print(_render_summary(result, rec, elapsed))
+    return 0
+
+
+def _render_summary(result, rec, elapsed: float) -> str:
+    """What was done and how fast: shadow rays per second of tracing only for the ray casters."""
     compiled = result.timings.get("compile", 0.0)
     first = f" (of which {compiled:.2f} s compiling kernels, once)" if compiled >= 0.5 else ""
-    print(f"{result.method}: {elapsed:.2f} s{first}, {len(rec)} receivers, {result.num_samples} samples, "
-          f"{rate / 1e6:.2f} M rays/s, mean visibility {float(np.mean(result.visibility)) if len(rec) else 1:.4f}")
-    return 0
+    mean = float(np.mean(result.visibility)) if len(rec) else 1.0
+    line = (f"{result.method}: {elapsed:.2f} s{first}, {len(rec)} receivers, {result.num_samples} samples, "
+            f"mean visibility {mean:.4f}")
+    rays = next((v for k, v in result.counters.items() if k.endswith("/shadow rays")), None)
+    trace = result.timings.get("trace")
+    if result.method in RAY_METHODS and rays and trace:
+        line += f"; {rays:,} shadow rays in {trace:.2f} s of tracing, {rays / trace / 1e6:.2f} M rays/s"
+    return line
+
+
+def _check_positive(args) -> None:
+    for name in ("samples", "width", "height", "threads", "texels"):
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            raise UsageError(f"--{name} must be at least 1, got {value}")
 
 
 def _spsv_work_images(scene, camera, light, rec, args, stem):
@@ -151,47 +236,83 @@ def _spsv_work_images(scene, camera, light, rec, args, stem):
     return paths
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Every option's default in its help: the value, or the help's own words for it."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "(default" in text or action.default is argparse.SUPPRESS or not action.option_strings \
+                or action.default is None or isinstance(action, argparse._HelpAction):
+            return text
+        return f"{text} (default: {action.default})"
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .select import available_methods
 
-    parser = argparse.ArgumentParser(prog="warpshadow", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    info = sub.add_parser("info", help="meshes, triangles, lights, cameras and bounds of a USD stage")
-    info.add_argument("stage")
-    info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    methods = available_methods()
+    fmt = _HelpFormatter
+    parser = argparse.ArgumentParser(prog="warpshadow", formatter_class=fmt,
+                                     description="Exact and physically-based shadows of USD stages. Commands: "
+                                                 "info, render, bake; 'warpshadow COMMAND --help' for each.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{info,render,bake}")
+    info = sub.add_parser("info", formatter_class=fmt, help="meshes, triangles, lights, cameras and bounds of a stage",
+                          description="Meshes, triangles, lights, cameras and bounds of a USD stage.")
+    info.add_argument("stage", help="a .usd/.usda/.usdc/.usdz stage")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON (default: text)")
     info.set_defaults(func=cmd_info)
-    render = sub.add_parser("render", help="shadow visibility at the camera's pixels, as EXR + PNG")
-    render.add_argument("stage")
-    render.add_argument("--camera", help="camera prim path (default: the stage's first camera)")
+
+    render = sub.add_parser("render", formatter_class=fmt, help="shadow visibility at a camera's pixels, EXR + PNG",
+                            description="Shadow visibility of one light at a camera's pixels, as EXR + PNG.")
+    render.add_argument("stage", help="a .usd/.usda/.usdc/.usdz stage")
+    render.add_argument("--out", required=True, help="output folder, created if missing (required)")
+    render.add_argument("--camera", help="camera prim path (default: the stage's first camera, else a camera "
+                                         "framing the whole geometry)")
     render.add_argument("--light", help="light prim path (default: the stage's first light)")
-    render.add_argument("--method", default="raycast", choices=available_methods())
-    render.add_argument("--samples", type=int, default=64, help="light samples for area lights")
-    render.add_argument("--seed", type=int, default=0)
-    render.add_argument("--width", type=int, default=512)
-    render.add_argument("--height", type=int, default=None, help="default: from the camera's aspect")
-    render.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    _light_options(render, "the light drawn instead of the stage's")
+    render.add_argument("--method", default="raycast", choices=methods, help="shadow method")
+    _common_options(render)
+    render.add_argument("--width", type=int, default=512, help="image width [pixels]")
+    render.add_argument("--height", type=int, default=None, help="image height [pixels] (default: from the "
+                                                                 "camera's aspect)")
     render.add_argument("--name", help="output file stem (default: <light>_<method>)")
-    render.add_argument("--out", required=True, help="output folder")
     render.set_defaults(func=cmd_render)
-    bake = sub.add_parser("bake", help="per-vertex visibility and irradiance into a new layer over the stage")
-    bake.add_argument("stage")
-    bake.add_argument("--out", required=True, help="the baked layer (.usda/.usd/.usdc); it sublayers the stage")
-    bake.add_argument("--light", action="append", help="light prim path (repeatable; default: every light)")
-    bake.add_argument("--method", default="auto", choices=[m for m in available_methods() if m not in ("spsv",)])
-    bake.add_argument("--samples", type=int, default=64, help="light samples for area lights")
-    bake.add_argument("--seed", type=int, default=0)
-    bake.add_argument("--frames", help="A:B, bake every time code from A to B as time samples")
-    bake.add_argument("--texels", type=int, default=None, help="N: also an N x N EXR lightmap of meshes with st")
-    bake.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+
+    bake = sub.add_parser("bake", formatter_class=fmt, help="per-vertex visibility and irradiance into a new layer",
+                          description="Per-vertex visibility and irradiance of every light, written into a new "
+                                      "layer that sublayers the untouched stage.")
+    bake.add_argument("stage", help="a .usd/.usda/.usdc/.usdz stage")
+    bake.add_argument("--out", required=True, help="the baked layer (.usda/.usd/.usdc); it sublayers the stage (required)")
+    bake.add_argument("--light", action="append", help="light prim path, repeatable (default: every light, and those --sky and --sun add)")
+    _light_options(bake, "added to the stage's lights and authored into the baked layer")
+    bake.add_argument("--method", default="auto", choices=[m for m in methods if m != "spsv"], help="shadow method")
+    _common_options(bake)
+    bake.add_argument("--frames", help="A:B, bake every time code from A to B as time samples (default: one bake "
+                                       "at the default time)")
+    bake.add_argument("--texels", type=int, default=None, help="N: also an N x N EXR lightmap of meshes with st (default: none)")
     bake.set_defaults(func=cmd_bake)
     return parser
 
 
-def cmd_bake(args) -> int:
-    from .bake import bake
+def _light_options(parser, what: str) -> None:
+    parser.add_argument("--sky", type=float, nargs="?", const=1.0, default=None, metavar="INTENSITY",
+                        help=f"a uniform white dome of radiance INTENSITY (1 if omitted), {what} (default: none)")
+    parser.add_argument("--sun", metavar="AZ,EL[,ANGLE]",
+                        help="a distant light, degrees: elevation above the horizon, azimuth counter-clockwise "
+                             "about the stage's up axis from +X, angular diameter (0.53 if omitted; 0 is hard); "
+                             f"{what}; write --sun=-30,45 for a negative azimuth (default: none)")
 
-    if args.samples < 1:
-        raise UsageError("--samples must be at least 1")
+
+def _common_options(parser) -> None:
+    parser.add_argument("--samples", type=int, default=64, help="light samples M for soft lights (area, dome, sun)")
+    parser.add_argument("--seed", type=int, default=0, help="light sample set")
+    parser.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+
+
+def cmd_bake(args) -> int:
+    from .bake import bake, check_output
+
+    _check_positive(args)
     frames = None
     if args.frames:
         try:
@@ -199,8 +320,11 @@ def cmd_bake(args) -> int:
         except ValueError:
             raise UsageError(f"--frames must be A:B with integers, got {args.frames!r}") from None
         frames = (a, b)
-    summary = bake(args.stage, args.out, lights=args.light, method=args.method, samples=args.samples, seed=args.seed,
-                   frames=frames, texels=args.texels, threads=args.threads, progress=_progress_printer)
+    check_output(pathlib.Path(args.out), pathlib.Path(args.stage))  # before any work; names the path given
+    up = _load(args.stage).up_axis if args.sun is not None else "Y"
+    summary = bake(args.stage, args.out, lights=args.light, add_lights=_added_lights(args, up), method=args.method,
+                   samples=args.samples, seed=args.seed, frames=frames, texels=args.texels, threads=args.threads,
+                   progress=_progress_bar)
     for path, info in summary["lights"].items():
         print(f"{path}: {info['method']}, {info['seconds']:.2f} s" + (f" ({info['choice']})" if info["choice"] else ""))
     written = ", ".join(f"{n} {k}" for k, n in sorted(summary["written"].items()))
@@ -238,8 +362,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (SceneError, UsageError, ValueError, FileNotFoundError, ImportError, GLContextError) as exc:
+    except (SceneError, UsageError, ValueError, ImportError, GLContextError) as exc:
         print(f"warpshadow: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
+        return 2
+    except OSError as exc:  # a file the user named could not be read or written: name it
+        what = exc.filename or ""
+        print(f"warpshadow: error: {what}{': ' if what else ''}{exc.strerror or exc}", file=sys.stderr)
         return 2
 
 
