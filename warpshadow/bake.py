@@ -395,6 +395,8 @@ def _outermost_instance(stage, label: str):
         inst = m["inst"]
         if inst is None:
             p = stage.GetPrimAtPath(path)
+            if found is not None:  # above the instancer of the level below
+                p = p.GetParent()
             while p and p.IsValid() and p.GetTypeName() != "PointInstancer":
                 p = p.GetParent()
             if not (p and p.IsValid()):
