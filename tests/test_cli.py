@@ -114,3 +114,139 @@ def test_render_spsv_writes_the_stencil_work_of_every_mode(tiny_stage, tmp_path,
     lit = {m: np.count_nonzero(work[m].any(axis=2)) for m in MODES}
     assert lit["zfail"] > lit["zpass"] > 0
 
+
+
+# --- the command line as a new user meets it -------------------------------------------------------
+
+
+def _env():
+    import os
+    import pathlib
+
+    env = dict(os.environ)
+    root = str(pathlib.Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.pop("WARPSHADOW_VERBOSE", None)
+    return env
+
+
+def test_importing_warpshadow_prints_nothing():
+    proc = subprocess.run([sys.executable, "-c", "import warpshadow; warpshadow.Scene"], capture_output=True,
+                          text=True, env=_env())
+    assert proc.returncode == 0 and proc.stdout == "" and proc.stderr == ""
+
+
+def test_help_lists_every_command_and_every_option_with_its_default():
+    parser = cli.build_parser()
+    top = parser.format_help()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    assert set(sub.choices) == {"info", "render", "bake"}
+    for name, command in sub.choices.items():
+        assert name in top
+        text = " ".join(command.format_help().split())
+        for action in command._actions:
+            if not action.option_strings or action.dest == "help":
+                continue
+            assert action.help, f"{name} {action.option_strings[0]} has no help"
+            assert "(default" in action.help or "(required)" in action.help or \
+                f"(default: {action.default})" in text, f"{name} {action.option_strings[0]} shows no default"
+
+
+@pytest.mark.parametrize("command", ["bake", "render"])
+def test_output_under_a_regular_file_is_one_line_naming_it(tiny_stage, tmp_path, capsys, command):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    out = blocker / "sub" / ("b.usda" if command == "bake" else "o")
+    assert cli.main([command, str(tiny_stage), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(out) in err[0] and "Traceback" not in err[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "tiny.usda"]
+
+
+def test_unwritable_output_is_one_line_naming_it(tiny_stage, tmp_path, capsys):
+    import os
+
+    if os.geteuid() == 0:
+        pytest.skip("root writes anywhere: permissions do not stop it")
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        for argv in (["bake", str(tiny_stage), "--out", str(locked / "b.usda")],
+                     ["render", str(tiny_stage), "--out", str(locked / "o")]):
+            assert cli.main(argv) == 2
+            err = capsys.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and str(locked) in err[0]
+        assert list(locked.iterdir()) == []
+    finally:
+        locked.chmod(0o700)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bake", "{stage}", "--out", "{out}", "--sun", "north"], "'north'"),
+    (["bake", "{stage}", "--out", "{out}", "--sun", "10,95"], "10,95"),
+    (["bake", "{stage}", "--out", "{out}", "--sky", "-1"], "-1"),
+    (["bake", "{stage}", "--out", "{out}", "--samples", "0"], "--samples"),
+    (["bake", "{bare}", "--out", "{out}"], "--sky or --sun"),
+    (["render", "{stage}", "--out", "{dir}", "--sky", "--sun", "1,2"], "--sky or --sun"),
+])
+def test_light_options_errors_are_one_line_and_write_nothing(tiny_stage, tmp_path, capsys, argv, message):
+    from pxr import Usd, UsdGeom
+
+    bare = tmp_path / "bare.usda"
+    stage = Usd.Stage.CreateNew(str(bare))
+    UsdGeom.Cube.Define(stage, "/Box")
+    stage.GetRootLayer().Save()
+    fill = {"stage": str(tiny_stage), "out": str(tmp_path / "o" / "b.usda"), "bare": str(bare),
+            "dir": str(tmp_path / "o")}
+    assert cli.main([a.format(**fill) for a in argv]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("warpshadow: error:") and message in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_rates_are_printed_only_for_ray_casters_and_count_what_was_done(tiny_stage, tmp_path, capsys):
+    import re
+
+    assert cli.main(["render", str(tiny_stage), "--width", "24", "--height", "16", "--out", str(tmp_path),
+                     "--sky", "--samples", "8", "--name", "r"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    n = int(re.search(r"(\d+) receivers", line)[1])
+    rays = int(re.search(r"; ([\d,]+) shadow rays", line)[1].replace(",", ""))
+    seconds, rate = (float(x) for x in re.search(r"in ([\d.e+-]+) s of tracing, ([\d.e+-]+) M rays/s", line).groups())
+    assert rays == n * 8 and 0 < n <= 24 * 16
+    assert rate == pytest.approx(rays / seconds / 1e6, rel=0.05, abs=0.01)
+    assert cli.main(["render", str(tiny_stage), "--width", "24", "--height", "16", "--out", str(tmp_path),
+                     "--method", "afsm", "--name", "a"]) == 0
+    assert "rays/s" not in capsys.readouterr().out
+
+
+def test_render_with_sun_on_a_bare_stage_frames_every_vertex(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    from warpshadow.io.exr import read_exr
+
+    path = tmp_path / "bare.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    ground = UsdGeom.Mesh.Define(stage, "/Ground")  # a long strip and a small box: the strip sets the frame
+    ground.CreatePointsAttr([(-20, -3, 0), (20, -3, 0), (20, 3, 0), (-20, 3, 0)])
+    ground.CreateFaceVertexCountsAttr([4])
+    ground.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    UsdGeom.Cube.Define(stage, "/Box").AddTranslateOp().Set((0, 0, 1))
+    stage.GetRootLayer().Save()
+    assert cli.main(["render", str(path), "--out", str(tmp_path / "o"), "--sun", "90,60,0", "--width", "64",
+                     "--height", "48", "--name", "v"]) == 0
+    vis = read_exr(tmp_path / "o" / "v.exr")[0]["visibility"]
+    cols = np.flatnonzero((~np.isnan(vis)).any(axis=0))
+    assert cols[0] <= 4 and cols[-1] >= 59  # the strip spans the width, within the 5% border
+    assert np.count_nonzero(vis == 0) > 0  # the box's shadow
+    scene = __import__("warpshadow").load_usd(path)
+    cam = cli._framing_camera(scene, 64 / 48)
+    origins, dirs = cam.rays(64, 48)
+    f = np.asarray(cam.target) - np.asarray(cam.position)
+    f /= np.linalg.norm(f)
+    q = scene.points.astype(np.float64) - np.asarray(cam.position)
+    # every vertex is in front and inside the pyramid of the outermost pixel rays
+    corner_cos = np.min(dirs @ f)
+    assert np.all((q @ f) / np.linalg.norm(q, axis=1) >= corner_cos - 1e-6)

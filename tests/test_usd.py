@@ -492,3 +492,70 @@ def test_city(samples):
     vols = per_prim_volumes(scene)
     closed = [i for i, p in enumerate(scene.prim_paths) if p != "/World/Ground"]
     assert np.all(vols[closed] > 0)  # buildings, roofs and scattered gprims face outward
+
+
+# --- dome, cylinder and soft distant lights; linking ----------------------------------------------------
+
+
+def test_dome_cylinder_and_soft_distant_lights(tmp_path):
+    pytest.importorskip("OpenEXR")
+    from warpshadow.io.exr import write_exr
+
+    write_exr(tmp_path / "sky.exr", {c: np.ones((4, 8), np.float32) for c in "RGB"})
+    stage, path = new_stage(tmp_path)
+    add_mesh(stage, "/Geo", TRI)
+    UsdLux.DomeLight.Define(stage, "/Plain").CreateIntensityAttr(0.5)
+    tex = UsdLux.DomeLight.Define(stage, "/Textured")
+    tex.CreateTextureFileAttr(Sdf.AssetPath("./sky.exr"))
+    tex.AddRotateYOp().Set(90)
+    UsdLux.DomeLight.Define(stage, "/Missing").CreateTextureFileAttr(Sdf.AssetPath("./nowhere.hdr"))
+    cyl = UsdLux.CylinderLight.Define(stage, "/Tube")
+    cyl.CreateLengthAttr(2.0)
+    cyl.CreateRadiusAttr(0.1)
+    cyl.AddTranslateOp().Set((0, 3, 0))
+    cyl.AddRotateZOp().Set(90)  # local X (the axis) -> +Y
+    cyl.AddScaleOp().Set((1.5, 2, 2))  # length 2 * 1.5, radius 0.1 * sqrt(2 * 2)
+    UsdLux.DistantLight.Define(stage, "/DefaultSun")  # UsdLux's fallback angle 0.53: a soft sun
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        lights = load(stage, path).lights
+    notes = " ".join(str(w.message) for w in caught if issubclass(w.category, UsdImportWarning))
+    assert "/Missing: DomeLight texture ./nowhere.hdr not found, read as a uniform dome" in notes
+    plain, textured, missing = lights["/Plain"], lights["/Textured"], lights["/Missing"]
+    assert isinstance(plain, ws.DomeLight) and plain.intensity == 0.5 and plain.texture_file is None
+    assert missing.texture_file is None
+    assert textured.texture_file == str(tmp_path / "sky.exr")
+    np.testing.assert_allclose(textured.rotation, [[0, 0, -1], [0, 1, 0], [1, 0, 0]], atol=1e-6)  # Ry(90) rows
+    tube = lights["/Tube"]
+    assert isinstance(tube, ws.CylinderLight) and tube.length == pytest.approx(3.0) and tube.radius == pytest.approx(0.2)
+    np.testing.assert_allclose([tube.center, tube.axis], [[0, 3, 0], [0, 1, 0]], atol=1e-6)
+    sun = lights["/DefaultSun"]
+    assert isinstance(sun, ws.DirectionalLight) and sun.angle_deg == pytest.approx(0.53) and sun.is_area
+
+
+def test_light_links_follow_collection_membership(tmp_path):
+    from warpshadow.usd import light_links
+
+    stage, path = new_stage(tmp_path)
+    for name in ("A", "B", "C/Inner"):
+        add_mesh(stage, f"/World/{name}", TRI)
+    plain = UsdLux.DistantLight.Define(stage, "/World/Plain")
+    off = UsdLux.DistantLight.Define(stage, "/World/Off")
+    UsdLux.ShadowAPI.Apply(off.GetPrim()).CreateShadowEnableAttr(False)
+    linked = UsdLux.DistantLight.Define(stage, "/World/Linked")
+    api = UsdLux.LightAPI(linked.GetPrim())
+    api.GetShadowLinkCollectionAPI().CreateExcludesRel().AddTarget("/World/C")  # a whole subtree
+    lights = api.GetLightLinkCollectionAPI()
+    lights.CreateIncludeRootAttr(False)
+    lights.CreateIncludesRel().AddTarget("/World/A")
+    scene = load(stage, path)
+    order = scene.prim_paths
+    plain_links = light_links(path, scene, "/World/Plain")
+    assert plain_links.casters is None and plain_links.receivers is None
+    assert not light_links(path, scene, "/World/Off").casters.any()
+    links = light_links(path, scene, "/World/Linked")
+    assert dict(zip(order, links.casters)) == {"/World/A": True, "/World/B": True, "/World/C/Inner": False}
+    assert dict(zip(order, links.receivers)) == {"/World/A": True, "/World/B": False, "/World/C/Inner": False}
+    with pytest.raises(ws.SceneError, match="/World/Nope"):
+        light_links(path, scene, "/World/Nope")
+    del plain

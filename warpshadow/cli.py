@@ -205,7 +205,7 @@ def _render_summary(result, rec, elapsed: float) -> str:
     rays = next((v for k, v in result.counters.items() if k.endswith("/shadow rays")), None)
     trace = result.timings.get("trace")
     if result.method in RAY_METHODS and rays and trace:
-        line += f"; {rays:,} shadow rays in {trace:.2f} s of tracing, {rays / trace / 1e6:.2f} M rays/s"
+        line += f"; {rays:,} shadow rays in {trace:.4g} s of tracing, {rays / trace / 1e6:.4g} M rays/s"
     return line
 
 
