@@ -264,6 +264,7 @@ def _baked_vertex_values(out, scene, rec, name):
 @pytest.mark.parametrize("asset", _warp_assets() or [pytest.param(None, marks=pytest.mark.skip("no Warp assets"))],
                          ids=lambda p: p.stem if p else "none")
 @pytest.mark.parametrize("flag", [["--sky", "2"], ["--sun", "30,50"]], ids=["sky", "sun"])
+@pytest.mark.filterwarnings("ignore::warpshadow.usd.UsdImportWarning")  # the cloth's dome texture is absent
 def test_warp_assets_bake_with_sky_or_sun_equal_to_raycast(asset, flag, tmp_path):
     before = _digest(asset)
     out = tmp_path / "baked.usda"

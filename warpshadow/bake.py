@@ -34,6 +34,14 @@ material of its own (a bake adds, it does not replace).
 Animated stages (``frames=(a, b)``): the stage is evaluated at every time code and the primvars
 are written as time samples.
 
+Lights and links: dome, soft-sun and cylinder lights bake through :mod:`warpshadow.environment`
+(visibility by raycast, irradiance by :func:`warpshadow.environment.irradiance`); a light's
+``shadowLink`` limits its casters and its ``lightLink`` the receivers it lights (others get 0;
+:func:`warpshadow.usd.light_links`). ``add_lights`` (the CLI's ``--sky`` and ``--sun``) adds lights the
+stage lacks and authors them under ``/WarpshadowLights``. The layer carries the source root layer's
+stage metadata (:data:`LAYER_METADATA`); nested point instances are written on the outermost
+instancer.
+
 Deterministic: baking twice writes identical files. Nothing is written when the stage, a light
 or the method is wrong: everything is computed first, and the layer is written to a temporary
 file and moved into place (lightmaps are written just before it).
@@ -239,7 +247,7 @@ def light_values(scene, rec, light, links, receiver_prims, *, method, samples, s
 def _write_layer(stage_path, out_path, scene, names, baked, added) -> collections.Counter:
     """The baked layer: written to a temporary file beside ``out_path`` and moved into place, so
     an error leaves nothing; a failure to write names ``out_path``, not the temporary file."""
-    from pxr import Sdf, Usd
+    from pxr import Sdf, Tf, Usd
 
     src = Usd.Stage.Open(str(stage_path))
     try:
@@ -274,6 +282,10 @@ def _write_layer(stage_path, out_path, scene, names, baked, added) -> collection
     except OSError as exc:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise ValueError(f"output {out_path}: cannot write there ({exc.strerror or exc})") from None
+    except Tf.ErrorException as exc:  # USD's own failure to write names the temporary file: name ours
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        reason = "; ".join(re.findall(r": '([^']*)'", str(exc))).replace(tmp, str(out_path)) or "USD error"
+        raise ValueError(f"output {out_path}: the layer could not be written ({reason})") from None
     except BaseException:
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise

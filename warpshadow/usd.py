@@ -13,7 +13,11 @@ Supported (``pip install warpshadow[usd]``; ``pxr`` is imported only inside the 
   instancers inside prototypes too). Prototypes below an instancer are imaged only through it; prototypes
   elsewhere may be ``over`` or ``class`` prims, and their visibility counts from the prototype root down
   (an invisible container above them does not hide the instances).
-- ``UsdLux`` Rect, Disk, Sphere (point, spot through ``ShapingAPI``, or spherical) and Distant lights;
+- ``UsdLux`` Rect, Disk, Sphere (point, spot through ``ShapingAPI``, or spherical), Distant (soft when
+  ``inputs:angle`` > 0; UsdLux's fallback is 0.53), Dome (a latitude-longitude EXR ``texture:file``
+  weights it; a texture that is missing, not an EXR or in another format is read as a uniform dome,
+  noted in the warning) and Cylinder lights (not ``treatAsLine``); ``ShadowAPI`` ``shadow:enable``
+  as ``Light.shadow``; the shadow and light link collections through :func:`light_links`;
   perspective ``UsdGeom.Camera``\\ s. ``metersPerUnit`` and ``upAxis`` are recorded. Light sizes take the
   world transform's scale: rect width and height the lengths of its X and Y axes, a disk radius their
   geometric mean, a sphere radius the geometric mean of all three.
@@ -21,8 +25,8 @@ Supported (``pip install warpshadow[usd]``; ``pxr`` is imported only inside the 
   ``guide``/``proxy`` gprims and lights are skipped; ``default`` and ``render`` are imported.
 
 Not supported, and reported once through a :class:`UsdImportWarning` that lists the prims: other gprims
-(Cone, Cylinder, Capsule, Plane, curves, points, NURBS), meshes without faces, Dome/Cylinder/Portal
-and mesh lights, orthographic cameras, lights whose values no warpshadow light accepts (zero size).
+(Cone, Cylinder, Capsule, Plane, curves, points, NURBS), meshes without faces, Portal, line and
+mesh lights, orthographic cameras, lights whose values no warpshadow light accepts (zero size).
 Subdivision surfaces (``subdivisionScheme`` other than ``none``) import as their control cage, which is
 what they are authored as; the limit surface differs from it by up to a fraction of a face. Light
 ``normalize``, colour temperature, shaping falloff and spot focus are not read (they shape emission,
