@@ -64,7 +64,8 @@ def test_sky_directions_are_above_each_surface_and_cosine_distributed():
     assert np.allclose(whole.mean(axis=0), 0.0, atol=0.02)
 
 
-@pytest.mark.parametrize("light", [ws.DomeLight(intensity=2.0), ws.DirectionalLight(direction=(0.4, -1, 0.2), angle_deg=12),
+@pytest.mark.parametrize("light", [ws.DomeLight(intensity=2.0),
+                                   ws.DirectionalLight(direction=(0.4, -1, 0.2), angle_deg=12),
                                    ws.CylinderLight(center=(0, 3, 0), length=2.0, radius=0.3)],
                          ids=["dome", "soft sun", "cylinder"])
 def test_raycast_equals_the_oracle_bit_for_bit(light):

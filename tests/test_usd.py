@@ -278,7 +278,8 @@ def test_invisible_guide_and_unsupported_prims_are_skipped_with_one_warning(tmp_
     assert len(ours) == 1
     msg = str(ours[0].message)
     for name in ("/World/Hidden (invisible)", "/World/Guide (purpose guide)", "/World/Proxy (purpose proxy)",
-                 "/World/Cone (unsupported Cone", "/World/Empty (mesh with no faces)", "/World/Portal (unsupported light"):
+                 "/World/Cone (unsupported Cone", "/World/Empty (mesh with no faces)",
+                 "/World/Portal (unsupported light"):
         assert name in msg
     assert "/World/Hidden/Child" not in msg and "skipped 6 prims" in msg
 
@@ -527,7 +528,8 @@ def test_dome_cylinder_and_soft_distant_lights(tmp_path):
     assert textured.texture_file == str(tmp_path / "sky.exr")
     np.testing.assert_allclose(textured.rotation, [[0, 0, -1], [0, 1, 0], [1, 0, 0]], atol=1e-6)  # Ry(90) rows
     tube = lights["/Tube"]
-    assert isinstance(tube, ws.CylinderLight) and tube.length == pytest.approx(3.0) and tube.radius == pytest.approx(0.2)
+    assert isinstance(tube, ws.CylinderLight)
+    assert tube.length == pytest.approx(3.0) and tube.radius == pytest.approx(0.2)
     np.testing.assert_allclose([tube.center, tube.axis], [[0, 3, 0], [0, 1, 0]], atol=1e-6)
     sun = lights["/DefaultSun"]
     assert isinstance(sun, ws.DirectionalLight) and sun.angle_deg == pytest.approx(0.53) and sun.is_area

@@ -181,7 +181,8 @@ def _added_lights(add_lights) -> dict:
     added = {}
     for name, light in (add_lights or {}).items():
         if not isinstance(light, (DomeLight, DirectionalLight)) or not isinstance(light, Light):
-            raise ValueError(f"add_lights takes DomeLight and DirectionalLight, got {type(light).__name__} for {name!r}")
+            raise ValueError(f"add_lights takes DomeLight and DirectionalLight, "
+                             f"got {type(light).__name__} for {name!r}")
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", str(name)):
             raise ValueError(f"added light name {name!r} must be a USD identifier")
         added[f"{ADDED_LIGHTS_ROOT}/{name}"] = light

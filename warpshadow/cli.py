@@ -282,14 +282,17 @@ def build_parser() -> argparse.ArgumentParser:
                           description="Per-vertex visibility and irradiance of every light, written into a new "
                                       "layer that sublayers the untouched stage.")
     bake.add_argument("stage", help="a .usd/.usda/.usdc/.usdz stage")
-    bake.add_argument("--out", required=True, help="the baked layer (.usda/.usd/.usdc); it sublayers the stage (required)")
-    bake.add_argument("--light", action="append", help="light prim path, repeatable (default: every light, and those --sky and --sun add)")
+    bake.add_argument("--out", required=True,
+                      help="the baked layer (.usda/.usd/.usdc); it sublayers the stage (required)")
+    bake.add_argument("--light", action="append",
+                      help="light prim path, repeatable (default: every light, and those --sky and --sun add)")
     _light_options(bake, "added to the stage's lights and authored into the baked layer")
     bake.add_argument("--method", default="auto", choices=[m for m in methods if m != "spsv"], help="shadow method")
     _common_options(bake)
     bake.add_argument("--frames", help="A:B, bake every time code from A to B as time samples (default: one bake "
                                        "at the default time)")
-    bake.add_argument("--texels", type=int, default=None, help="N: also an N x N EXR lightmap of meshes with st (default: none)")
+    bake.add_argument("--texels", type=int, default=None,
+                      help="N: also an N x N EXR lightmap of meshes with st (default: none)")
     bake.set_defaults(func=cmd_bake)
     return parser
 
