@@ -561,3 +561,17 @@ def test_light_links_follow_collection_membership(tmp_path):
     with pytest.raises(ws.SceneError, match="/World/Nope"):
         light_links(path, scene, "/World/Nope")
     del plain
+
+
+@pytest.mark.parametrize("pole, up, turned", [("scene", "Y", False), ("scene", "Z", True), ("Z", "Y", True),
+                                              ("Y", "Z", False)])
+def test_dome_light_1_pole_axis(tmp_path, pole, up, turned):
+    stage, path = new_stage(tmp_path)
+    UsdGeom.SetStageUpAxis(stage, up)
+    add_mesh(stage, "/Geo", TRI)
+    dome = UsdLux.DomeLight_1.Define(stage, "/Dome")
+    dome.CreatePoleAxisAttr(pole)
+    light = load(stage, path).lights["/Dome"]
+    assert isinstance(light, ws.DomeLight)
+    # the row of the dome's +Y (its texture's top) in world space
+    np.testing.assert_allclose(light.rotation[1], (0, 0, 1) if turned else (0, 1, 0), atol=1e-12)

@@ -14,9 +14,9 @@ Supported (``pip install warpshadow[usd]``; ``pxr`` is imported only inside the 
   elsewhere may be ``over`` or ``class`` prims, and their visibility counts from the prototype root down
   (an invisible container above them does not hide the instances).
 - ``UsdLux`` Rect, Disk, Sphere (point, spot through ``ShapingAPI``, or spherical), Distant (soft when
-  ``inputs:angle`` > 0; UsdLux's fallback is 0.53), Dome (a latitude-longitude EXR ``texture:file``
-  weights it; a texture that is missing, not an EXR or in another format is read as a uniform dome,
-  noted in the warning) and Cylinder lights (not ``treatAsLine``); ``ShadowAPI`` ``shadow:enable``
+  ``inputs:angle`` > 0; UsdLux's fallback is 0.53), Dome and Dome_1 (its ``poleAxis`` applied; a
+  latitude-longitude EXR ``texture:file`` weights it; a texture that is missing, not an EXR or in
+  another format is read as a uniform dome, noted in the warning) and Cylinder lights (not ``treatAsLine``); ``ShadowAPI`` ``shadow:enable``
   as ``Light.shadow``; the shadow and light link collections through :func:`light_links`;
   perspective ``UsdGeom.Camera``\\ s. ``metersPerUnit`` and ``upAxis`` are recorded. Light sizes take the
   world transform's scale: rect width and height the lengths of its X and Y axes, a disk radius their
@@ -432,7 +432,14 @@ def _make_light(imp: _Importer, prim, common, origin, ex, ez, scale, rotation) -
         radius = float(cyl.GetRadiusAttr().Get(t)) * math.sqrt(sy * sz)
         return CylinderLight(center=origin, axis=ex, radius=radius, length=length, **common)
     if prim.IsA(UsdLux.DomeLight):
-        return DomeLight(texture_file=_dome_texture(imp, prim), rotation=rotation, **common)
+        return DomeLight(texture_file=_dome_texture(imp, UsdLux.DomeLight(prim)), rotation=rotation, **common)
+    if prim.IsA(UsdLux.DomeLight_1):
+        dome = UsdLux.DomeLight_1(prim)
+        pole = str(dome.GetPoleAxisAttr().Get(t) or "scene")
+        if pole == "Z" or (pole == "scene" and str(imp.px.UsdGeom.GetStageUpAxis(prim.GetStage())) == "Z"):
+            # the dome's pole (its texture's +Y) turned onto +Z before its own transform: Rx(+90)
+            rotation = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]) @ rotation
+        return DomeLight(texture_file=_dome_texture(imp, dome), rotation=rotation, **common)
     if prim.IsA(UsdLux.SphereLight):
         sphere = UsdLux.SphereLight(prim)
         radius = float(sphere.GetRadiusAttr().Get(t)) * (sx * sy * sz) ** (1.0 / 3.0)
@@ -445,11 +452,10 @@ def _make_light(imp: _Importer, prim, common, origin, ex, ez, scale, rotation) -
     return None
 
 
-def _dome_texture(imp: _Importer, prim) -> str | None:
+def _dome_texture(imp: _Importer, dome) -> str | None:
     """The dome's latitude-longitude EXR, resolved; ``None`` (a uniform dome, noted in the warning)
     when it authors none, or one that is missing, not an EXR or not in latitude-longitude form."""
-    UsdLux, t = imp.px.UsdLux, imp.time
-    dome = UsdLux.DomeLight(prim)
+    t, prim = imp.time, dome.GetPrim()
     asset = dome.GetTextureFileAttr().Get(t)
     if asset is None or not asset.path:
         return None
