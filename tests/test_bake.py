@@ -503,3 +503,24 @@ def test_nested_point_instances_are_baked_on_the_outer_instancer(tmp_path):
         assert len(ranges) == 2
         v = np.concatenate([vis[lo:hi] for lo, hi in ranges])
         assert got[j] == pytest.approx(float(np.nanmean(v)), abs=1e-6)
+
+
+def test_textured_dome_weights_the_baked_irradiance(tmp_path):
+    pytest.importorskip("OpenEXR")
+    from pxr import Sdf, UsdLux
+
+    from warpshadow.io.exr import write_exr
+
+    img = np.ones((8, 16), np.float32)
+    img[:4] = 3.0  # the dome's upper half 3, lower half 1
+    write_exr(tmp_path / "sky.exr", {"R": img, "G": 0.5 * img, "B": img})
+    src = tmp_path / "textured.usda"
+    stage = _ground_stage(src, boxes=())
+    UsdLux.DomeLight.Define(stage, "/World/Sky").CreateTextureFileAttr(Sdf.AssetPath("./sky.exr"))
+    stage.GetRootLayer().Save()
+    out = tmp_path / "out.usda"
+    bake(src, out, samples=32)
+    assert np.all(_ground_values(out) == 1.0)  # nothing above the ground
+    # an upward normal's hemisphere is the upper half: radiance 3 (1.5 in green) in every direction
+    np.testing.assert_allclose(_ground_values(out, "primvars:warpshadow:irradiance"),
+                               np.pi * np.array([[3.0, 1.5, 3.0]] * 13 * 13), rtol=1e-5)

@@ -163,14 +163,15 @@ def test_output_under_a_regular_file_is_one_line_naming_it(tiny_stage, tmp_path,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "tiny.usda"]
 
 
-def test_unwritable_output_is_one_line_naming_it(tiny_stage, tmp_path, capsys):
+def test_unwritable_output_is_one_line_naming_it(tiny_stage, tmp_path, capsys, monkeypatch):
     import os
 
-    if os.geteuid() == 0:
-        pytest.skip("root writes anywhere: permissions do not stop it")
     locked = tmp_path / "locked"
     locked.mkdir()
     locked.chmod(0o500)
+    if os.geteuid() == 0:  # root writes anywhere: let the permission check see what another user would
+        real = os.access
+        monkeypatch.setattr(os, "access", lambda p, mode: False if str(p) == str(locked) else real(p, mode))
     try:
         for argv in (["bake", str(tiny_stage), "--out", str(locked / "b.usda")],
                      ["render", str(tiny_stage), "--out", str(locked / "o")]):
