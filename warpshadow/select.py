@@ -204,7 +204,8 @@ def _describe(light: Light) -> str:
 def _check_light(name: str, light: Light) -> None:
     """Refuse, clearly, a light the method cannot do exactly: a dome or a soft sun anywhere but
     the ray casters (no centre a hard method could use), a cylinder in HPC and SSV (planar and
-    sphere lights only); AFSM and SPSV take a cylinder's centre as for every area light."""
+    sphere lights only). AFSM takes a cylinder's centre, as for every area light; SPSV and the
+    shadow map refuse area lights themselves."""
     from .lights import CylinderLight
 
     if name in _RAY_METHODS or not _only_rays(light):

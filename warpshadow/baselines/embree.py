@@ -3,8 +3,8 @@
 The same segments as :func:`warpshadow.raycast.raycast`: from each receiver to each light sample
 (``t`` in ``(0, 1)`` of ``sample - receiver``), or towards a directional light with no far limit,
 with the same samples for the same ``(light, samples, seed)`` (a dome: the same directions about
-each receiver's normal, :func:`warpshadow.environment.sky_directions`). Embree decides each segment with its
-own watertight ray-triangle test in float32, not the shared predicate of ``geom.py``, so it agrees
+each receiver's normal, :func:`warpshadow.environment.sky_directions`). Embree decides each segment
+with its own watertight ray-triangle test in float32, not the shared predicate of ``geom.py``, so it agrees
 with ``raycast`` away from ties: segments grazing an edge or a vertex may differ (measured on the
 sample scenes: at most 116 of 268M receiver-sample pairs, ``bench/hpc.py``). Binary visibility
 only: casters of opacity 0 are left out, fractional opacities are refused.
