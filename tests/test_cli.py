@@ -251,3 +251,41 @@ def test_render_with_sun_on_a_bare_stage_frames_every_vertex(tmp_path):
     # every vertex is in front and inside the pyramid of the outermost pixel rays
     corner_cos = np.min(dirs @ f)
     assert np.all((q @ f) / np.linalg.norm(q, axis=1) >= corner_cos - 1e-6)
+
+
+def test_render_applies_the_light_links(tmp_path):
+    from pxr import Gf, Usd, UsdGeom, UsdLux
+
+    from warpshadow.io.exr import read_exr
+
+    path = tmp_path / "links.usda"
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    for name, y, r in (("Ground", 0, 2), ("Blocker", 1, 0.5)):
+        mesh = UsdGeom.Mesh.Define(stage, f"/World/{name}")
+        mesh.CreatePointsAttr([(-r, y, -r), (-r, y, r), (r, y, r), (r, y, -r)])
+        mesh.CreateFaceVertexCountsAttr([4])
+        mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    cam = UsdGeom.Camera.Define(stage, "/World/Camera")
+    cam.CreateFocalLengthAttr(18.0)
+    UsdGeom.XformCommonAPI(cam).SetTranslate(Gf.Vec3d(0, 5, 0))
+    UsdGeom.XformCommonAPI(cam).SetRotate(Gf.Vec3f(-90, 0, 0))
+    for name in ("Plain", "NoBlocker", "BlockerOnly"):
+        light = UsdLux.SphereLight.Define(stage, f"/World/{name}")
+        light.CreateTreatAsPointAttr(True)
+        UsdGeom.XformCommonAPI(light).SetTranslate(Gf.Vec3d(0.1, 3, 0.05))
+    api = UsdLux.LightAPI(stage.GetPrimAtPath("/World/NoBlocker"))
+    api.GetShadowLinkCollectionAPI().CreateExcludesRel().AddTarget("/World/Blocker")
+    lit = UsdLux.LightAPI(stage.GetPrimAtPath("/World/BlockerOnly")).GetLightLinkCollectionAPI()
+    lit.CreateIncludeRootAttr(False)
+    lit.CreateIncludesRel().AddTarget("/World/Blocker")
+    stage.GetRootLayer().Save()
+    images = {}
+    for name in ("Plain", "NoBlocker", "BlockerOnly"):
+        assert cli.main(["render", str(path), "--light", f"/World/{name}", "--width", "24", "--height", "16",
+                         "--out", str(tmp_path / "o"), "--name", name]) == 0
+        images[name] = read_exr(tmp_path / "o" / f"{name}.exr")[0]["visibility"]
+    seen = ~np.isnan(images["Plain"])
+    assert np.any(images["Plain"][seen] == 0) and np.all(images["NoBlocker"][seen] == 1)  # its shadow gone
+    blocker_lit = images["BlockerOnly"][seen] == 1
+    assert 0 < np.count_nonzero(blocker_lit) < np.count_nonzero(images["Plain"][seen] == 1)  # the ground dark

@@ -154,7 +154,7 @@ def cmd_info(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from . import receivers_from_camera, shadows
+    from . import receivers_from_camera
     from .io.exr import write_visibility
 
     _check_positive(args)
@@ -178,28 +178,40 @@ def cmd_render(args) -> int:
     height = args.height if args.height is not None else camera.image_height(args.width)
     start = time.perf_counter()
     rec = receivers_from_camera(scene, camera, args.width, height)
-    result = shadows(scene, rec, light, method=args.method, samples=args.samples, seed=args.seed,
-                     threads=args.threads, progress=_progress_bar(args.method))
+    result, visibility = _linked_shadows(args, scene, rec, light_path, light, linked=not added)
     elapsed = time.perf_counter() - start
     stem = args.name or f"{light_path.strip('/').replace('/', '_') or 'light'}_{args.method}"
     attributes = {"warpshadow:light": light_path, "warpshadow:camera": cam_path, "warpshadow:method": result.method,
                   "warpshadow:samples": str(result.num_samples), "warpshadow:stage": str(args.stage)}
-    exr, png = write_visibility(args.out, stem, rec.image(result.visibility), attributes=attributes)
+    exr, png = write_visibility(args.out, stem, rec.image(visibility), attributes=attributes)
     if args.method == "spsv":
         for path in _spsv_work_images(scene, camera, light, rec, args, stem):
             print(f"wrote {path}")
     print(f"wrote {exr} and {png}")
     if len(rec) and not np.any(result.visibility > 0):
         print(f"warpshadow: warning: no receiver sees {light_path}; is the light inside geometry?", file=sys.stderr)
-    print(_render_summary(result, rec, elapsed))
+    print(_render_summary(result, rec, elapsed, visibility))
     return 0
 
 
-def _render_summary(result, rec, elapsed: float) -> str:
+def _linked_shadows(args, scene, rec, light_path, light, *, linked: bool):
+    """``(result, visibility)`` with the stage light's shadow and light links applied, as the bake
+    applies them (:func:`warpshadow.bake.light_values`): pixels the light does not light are 0."""
+    from .bake import light_values
+    from .usd import LightLinks, light_links
+
+    links = light_links(args.stage, scene, light_path) if linked else LightLinks(casters=None, receivers=None)
+    result, visibility, _ = light_values(scene, rec, light, links, scene.tri_prim[rec.triangle], method=args.method,
+                                         samples=args.samples, seed=args.seed, threads=args.threads,
+                                         progress=_progress_bar(args.method))
+    return result, visibility
+
+
+def _render_summary(result, rec, elapsed: float, visibility) -> str:
     """What was done and how fast: shadow rays per second of tracing only for the ray casters."""
     compiled = result.timings.get("compile", 0.0)
     first = f" (of which {compiled:.2f} s compiling kernels, once)" if compiled >= 0.5 else ""
-    mean = float(np.mean(result.visibility)) if len(rec) else 1.0
+    mean = float(np.mean(visibility)) if len(rec) else 1.0
     line = (f"{result.method}: {elapsed:.2f} s{first}, {len(rec)} receivers, {result.num_samples} samples, "
             f"mean visibility {mean:.4f}")
     rays = next((v for k, v in result.counters.items() if k.endswith("/shadow rays")), None)

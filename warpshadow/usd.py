@@ -17,7 +17,7 @@ Supported (``pip install warpshadow[usd]``; ``pxr`` is imported only inside the 
   ``inputs:angle`` > 0; UsdLux's fallback is 0.53), Dome and Dome_1 (its ``poleAxis`` applied; a
   latitude-longitude EXR ``texture:file`` weights it; a texture that is missing, not an EXR or in
   another format is read as a uniform dome, noted in the warning) and Cylinder lights (not ``treatAsLine``); ``ShadowAPI`` ``shadow:enable``
-  as ``Light.shadow``; the shadow and light link collections through :func:`light_links`;
+  as ``Light.shadow``; the shadow and light link collections through :func:`light_links` (bake and render);
   perspective ``UsdGeom.Camera``\\ s. ``metersPerUnit`` and ``upAxis`` are recorded. Light sizes take the
   world transform's scale: rect width and height the lengths of its X and Y axes, a disk radius their
   geometric mean, a sphere radius the geometric mean of all three.
