@@ -16,9 +16,10 @@ Supported (``pip install warpshadow[usd]``; ``pxr`` is imported only inside the 
 - ``UsdLux`` Rect, Disk, Sphere (point, spot through ``ShapingAPI``, or spherical), Distant (soft when
   ``inputs:angle`` > 0; UsdLux's fallback is 0.53), Dome and Dome_1 (its ``poleAxis`` applied; a
   latitude-longitude EXR ``texture:file`` weights it; a texture that is missing, not an EXR or in
-  another format is read as a uniform dome, noted in the warning) and Cylinder lights (not ``treatAsLine``); ``ShadowAPI`` ``shadow:enable``
-  as ``Light.shadow``; the shadow and light link collections through :func:`light_links` (bake and render);
-  perspective ``UsdGeom.Camera``\\ s. ``metersPerUnit`` and ``upAxis`` are recorded. Light sizes take the
+  another format is read as a uniform dome, noted in the warning) and Cylinder lights (not
+  ``treatAsLine``); ``ShadowAPI`` ``shadow:enable`` as ``Light.shadow``; the shadow and light link
+  collections through :func:`light_links` (bake and render apply them); perspective
+  ``UsdGeom.Camera``\\ s. ``metersPerUnit`` and ``upAxis`` are recorded. Light sizes take the
   world transform's scale: rect width and height the lengths of its X and Y axes, a disk radius their
   geometric mean, a sphere radius the geometric mean of all three.
 - Visibility and purpose: invisible subtrees (lights and cameras in them included) and
