@@ -1,24 +1,33 @@
-"""Shadow-ray throughput of warpshadow's ``raycast`` against Embree (embreex), as JSON lines.
+"""Shadow-ray throughput of warpshadow's ``raycast`` against Embree (embreex) and ``wp.Mesh``, as JSON lines.
 
-For each scene in ``usd_scenes/`` the receivers are the camera's pixels; the rays are the same for
-both engines: receiver to light sample, hard (one sample: the point light, or the area light's
-centre) and soft (64 samples of the area light). Each configuration runs ``--repeats`` times after
-a warm-up and the median is reported, with 1 and 2 threads. Embree runs ``rtcOccluded`` through
-embreex, whose ``run`` takes one thread; its two-thread figure splits the rays over a thread pool
-(it scales only if embreex releases the GIL). Agreement is the fraction of rays on which the two
-engines decide blocked or not the same way (Embree uses its own triangle test and its own ray
-limits, so a few grazing rays may differ).
+Rows (``--rows``, default all):
 
-Run:  python bench/raycast.py [--width 512 --height 384 --repeats 5 --out bench/out/raycast.jsonl]
+- ``cornell``, ``tree``, ``city``: the stage's camera pixels as receivers (``--width`` x ``--height``),
+  hard (the point light, or the area light's centre) and soft (``SOFT_SAMPLES`` samples of the area
+  light, or of a disk at the point light).
+- ``soup``: 20k small random triangles crowding the rays from a 256 x 256 ground grid to a point light.
+- ``blobs``: 25.6k triangles of 80 small closed icospheres over a 128 x 128 ground grid, a disk light,
+  ``SOFT_SAMPLES`` samples.
+- ``city-vertices``: every vertex of ``city.usda`` as a receiver (incoherent, in mesh order), hard and soft.
+
+Engines on the same rays (receiver to light sample): ``warpshadow`` (``raycast``: our BVH, candidate
+lists, the shared predicate), ``wp.Mesh`` (Warp's ``mesh_query_ray_anyhit``, built-in BVH and
+triangle test) and ``embree`` (``rtcOccluded`` through embreex, whose ``run`` takes one thread; two
+threads split the rays over a thread pool). Each runs ``--repeats`` times after a warm-up (compile,
+structures built once and cached by the scene) and the median is reported; ``build_s`` is the
+structure's build time apart. Agreement: the fraction of rays decided the same as ``warpshadow``
+(the other engines have their own triangle tests, so a few grazing rays may differ).
+
+Run:  python bench/raycast.py [--rows soup blobs tree --threads 1 --repeats 5 --out bench/out/raycast.jsonl]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import pathlib
 import sys
+import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
@@ -30,61 +39,188 @@ wp.config.log_level = wp.LOG_ERROR
 wp.config.quiet = True
 
 import warpshadow as ws  # noqa: E402
+from warpshadow import parallel  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
 
-from common import embree_tracer, median_time, provenance  # noqa: E402
+from common import embree_available, embree_tracer, emitter, median_time, provenance  # noqa: E402
 
-SCENES = ("cornell", "tree", "city")
 SOFT_SAMPLES = 64
+ROWS = ("cornell", "tree", "city", "soup", "blobs", "city-vertices")
 
 
-def _lights(scene):
-    """(hard light, soft light, note) for a scene: its point-like light or its area light's centre,
-    and its area light (a disk at the point light for scenes without one)."""
+@wp.kernel(enable_backward=False)
+def mesh_anyhit_kernel(base: int, mesh: wp.uint64, origins: wp.array[wp.vec3], dirs: wp.array[wp.vec3],
+                       tfar: wp.array[wp.float32], hit: wp.array[wp.int32]):
+    i = base + wp.tid()
+    d = dirs[i]
+    length = wp.length(d)
+    if length > 0.0 and wp.mesh_query_ray_anyhit(mesh, origins[i], d / length, tfar[i] * length):
+        hit[i] = 1
+
+
+def mesh_tracer(scene, origins, dirs, tfar, threads):
+    """``wp.Mesh`` any-hit on the same rays (its BVH built on the main thread, its own triangle test)."""
+    tris = scene.indices[scene.caster_ids()]
+    mesh = wp.Mesh(points=wp.array(scene.points, dtype=wp.vec3), indices=wp.array(tris.reshape(-1), dtype=wp.int32))
+    o, d = wp.array(origins, dtype=wp.vec3), wp.array(dirs, dtype=wp.vec3)
+    tf = wp.array(np.minimum(tfar, 1e30), dtype=wp.float32)
+    wp.load_module(mesh_anyhit_kernel.module, device="cpu")
+
+    def trace():
+        hit = wp.zeros(len(origins), dtype=wp.int32)
+        parallel.launch_chunked(mesh_anyhit_kernel, len(origins), inputs=[mesh.id, o, d, tf], outputs=[hit],
+                                threads=threads, min_chunk=4096)
+        return hit.numpy() != 0
+
+    return trace
+
+
+def _ground_grid(k, half):
+    g = (np.arange(k) + 0.5) / k * 2 * half - half
+    x, z = np.meshgrid(g, g)
+    pts = np.stack([x.ravel(), np.full(k * k, 1e-3), z.ravel()], 1)
+    return ws.Receivers.from_points(pts.astype(np.float32))
+
+
+def _ground(half):
+    pts = np.array([(-half, 0, -half), (-half, 0, half), (half, 0, half), (half, 0, -half)], np.float32)
+    return pts, np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+
+
+def soup_case():
+    rng = np.random.default_rng(7)
+    n = 20000
+    centres = rng.uniform((-2.0, 0.3, -2.0), (2.0, 1.5, 2.0), (n, 1, 3))
+    tri = (centres + rng.uniform(-0.06, 0.06, (n, 3, 3))).reshape(-1, 3)
+    gp, gi = _ground(3.0)
+    pts = np.concatenate([gp, tri]).astype(np.float32)
+    idx = np.concatenate([gi, np.arange(3 * n).reshape(-1, 3) + 4]).astype(np.int32)
+    scene = ws.Scene.from_arrays(pts, idx)
+    return scene, _ground_grid(256, 2.5), ws.PointLight(position=(0.3, 4.0, -0.2))
+
+
+def _icosphere(sub):
+    t = (1.0 + 5**0.5) / 2.0
+    v = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t), (0, 1, -t), (t, 0, -1),
+         (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
+    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2), (10, 7, 6),
+         (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10),
+         (8, 6, 7), (9, 8, 1)]
+    verts = [np.array(p, float) / np.linalg.norm(p) for p in v]
+    for _ in range(sub):
+        cache, nf = {}, []
+
+        def mid(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in cache:
+                m = verts[a] + verts[b]
+                verts.append(m / np.linalg.norm(m))
+                cache[key] = len(verts) - 1
+            return cache[key]
+
+        for a, b, c in f:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            nf += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        f = nf
+    return np.asarray(verts), np.asarray(f)
+
+
+def blobs_case():
+    rng = np.random.default_rng(3)
+    sv, sf = _icosphere(2)  # 320 triangles
+    parts_p, parts_i, off = [], [], 0
+    gp, gi = _ground(3.0)
+    parts_p.append(gp), parts_i.append(gi)
+    off = 4
+    for _ in range(80):
+        c = rng.uniform((-2.0, 0.4, -2.0), (2.0, 1.6, 2.0))
+        parts_p.append(sv * rng.uniform(0.08, 0.2) + c)
+        parts_i.append(sf + off)
+        off += len(sv)
+    scene = ws.Scene.from_arrays(np.concatenate(parts_p).astype(np.float32), np.concatenate(parts_i).astype(np.int32))
+    light = ws.DiskLight(center=(0.2, 3.5, 0.1), normal=(0, -1, 0), radius=0.8)
+    return scene, _ground_grid(128, 2.5), light
+
+
+def _stage_lights(scene):
     area = [lt for lt in scene.lights.values() if lt.is_area]
     point = [lt for lt in scene.lights.values() if isinstance(lt, ws.PointLight)]
     if area:
-        soft, note = area[0], "scene area light"
+        soft = area[0]
         hard = point[0] if point else ws.PointLight(position=soft.center)
     else:
         hard = point[0]
         soft = ws.DiskLight(center=hard.position, normal=(0, -1, 0), radius=0.02 * scene.scale)
-        note = "disk at the scene's point light, radius 2% of the scene scale"
-    return hard, soft, note
+    return hard, soft
+
+
+def cases(name, args):
+    """[(row, mode, scene, receivers, light, samples)]"""
+    if name == "soup":
+        scene, rec, light = soup_case()
+        return [("soup", "hard", scene, rec, light, 1)]
+    if name == "blobs":
+        scene, rec, light = blobs_case()
+        return [("blobs", "soft", scene, rec, light, SOFT_SAMPLES)]
+    stage = "city" if name == "city-vertices" else name
+    scene = ws.load_usd(ROOT / "usd_scenes" / f"{stage}.usda")
+    hard, soft = _stage_lights(scene)
+    if name == "city-vertices":
+        rec = ws.receivers_from_vertices(scene)
+    else:
+        rec = ws.receivers_from_camera(scene, next(iter(scene.cameras.values())), args.width, args.height)
+    return [(name, "hard", scene, rec, hard, 1), (name, "soft", scene, rec, soft, SOFT_SAMPLES)]
 
 
 def _rays(rec, light, samples):
     s = light.samples(samples) if light.is_area else light.hard_sample()
-    origins = np.repeat(rec.positions, len(s), axis=0)
-    targets = np.tile(s[:, :3], (len(rec), 1))
-    dirs = (targets - origins).astype(np.float32)
-    return origins.astype(np.float32), dirs, np.ones(len(origins), np.float32)
+    origins = np.repeat(rec.positions, len(s), axis=0).astype(np.float32)
+    if s[0, 3] == 0.0:  # towards a light at infinity
+        dirs = np.tile(s[:, :3], (len(rec), 1)).astype(np.float32)
+        return origins, dirs, np.full(len(origins), np.inf, np.float32)
+    dirs = (np.tile(s[:, :3], (len(rec), 1)) - origins).astype(np.float32)
+    return origins, dirs, np.ones(len(origins), np.float32)
 
 
-def bench_scene(name, args, emit):
-    scene = ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")
-    camera = next(iter(scene.cameras.values()))
-    rec = ws.receivers_from_camera(scene, camera, args.width, args.height)
-    hard, soft, note = _lights(scene)
-    for mode, light in (("hard", hard), ("soft", soft)):
-        m = SOFT_SAMPLES if mode == "soft" else 1
-        origins, dirs, tfar = _rays(rec, light, m)
-        rays = len(origins)
-        ref = None
-        for threads in (1, 2):
-            sec, res = median_time(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t), args.repeats)
-            ref = res.blocked().reshape(-1)
-            emit({"scene": name, "mode": mode, "engine": "warpshadow", "threads": threads, "rays": rays,
-                  "receivers": len(rec), "samples": m, "seconds": sec, "mrays_per_s": rays / sec / 1e6,
-                  "light": type(light).__name__, "light_note": note if mode == "soft" else "",
-                  "triangles": scene.num_triangles})
-        for threads in (1, 2):
-            sec, hit = median_time(embree_tracer(scene, origins, dirs, tfar, threads), args.repeats)
-            blocked = np.asarray(hit) != -1 if np.asarray(hit).dtype != bool else np.asarray(hit)
-            emit({"scene": name, "mode": mode, "engine": "embree", "threads": threads, "rays": rays,
-                  "receivers": len(rec), "samples": m, "seconds": sec, "mrays_per_s": rays / sec / 1e6,
-                  "agreement": float(np.mean(blocked == ref)), "light": type(light).__name__,
-                  "triangles": scene.num_triangles})
+def bench_case(row, mode, scene, rec, light, m, args, emit):
+    origins, dirs, tfar = _rays(rec, light, m)
+    rays = len(origins)
+    base = {"row": row, "mode": mode, "rays": rays, "receivers": len(rec), "samples": m,
+            "triangles": scene.num_triangles, "light": type(light).__name__}
+    t0 = time.perf_counter()
+    scene._device_cache.clear()
+    first = raycast(scene, rec, light, samples=m, threads=1)
+    build = first.timings["build"]
+    ref = first.blocked().reshape(-1)
+    del t0
+    for threads in args.threads:
+        sec, res = median_time(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t), args.repeats)
+        emit({**base, "engine": "warpshadow", "threads": threads, "seconds": sec, "build_s": build,
+              "mrays_per_s": rays / sec / 1e6, "counters": res.counters})
+        engines = [("wp.Mesh", mesh_tracer)] + ([("embree", embree_tracer)] if args.embree else [])
+        for engine, make in engines:
+            tb = time.perf_counter()
+            trace = make(scene, origins, dirs, tfar, threads)
+            build_s = time.perf_counter() - tb
+            sec, hit = median_time(trace, args.repeats)
+            hit = np.asarray(hit)
+            blocked = hit if hit.dtype == bool else hit != -1
+            emit({**base, "engine": engine, "threads": threads, "seconds": sec, "build_s": build_s,
+                  "mrays_per_s": rays / sec / 1e6, "agreement": float(np.mean(blocked == ref))})
+
+
+def _summary(rows):
+    lines = [f"{'row':14s} {'mode':4s} {'thr':>3s} {'rays':>9s} {'warpshadow':>11s} {'wp.Mesh':>9s} {'embree':>9s}"
+             f" {'ws/embree':>9s} {'ws/wp.Mesh':>10s}"]
+    cells = {}
+    for r in rows:
+        cells.setdefault((r["row"], r["mode"], r["threads"], r["rays"]), {})[r["engine"]] = r["seconds"]
+    for (row, mode, thr, rays), c in cells.items():
+        ws_s, mesh_s, emb_s = c.get("warpshadow"), c.get("wp.Mesh"), c.get("embree")
+        fmt = lambda v: f"{v * 1e3:7.1f}ms" if v else f"{'-':>9s}"  # noqa: E731
+        lines.append(f"{row:14s} {mode:4s} {thr:3d} {rays:9d} {fmt(ws_s):>11s} {fmt(mesh_s)} {fmt(emb_s)}"
+                     f" {emb_s / ws_s if emb_s else float('nan'):9.2f}x {mesh_s / ws_s if mesh_s else float('nan'):9.2f}x")
+    return "\n".join(lines)
 
 
 def main(argv=None):
@@ -92,23 +228,27 @@ def main(argv=None):
     parser.add_argument("--width", type=int, default=512)
     parser.add_argument("--height", type=int, default=384)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--scenes", nargs="*", default=list(SCENES))
+    parser.add_argument("--threads", type=int, nargs="*", default=[1])
+    parser.add_argument("--rows", "--scenes", nargs="*", default=list(ROWS), choices=ROWS)
+    parser.add_argument("--no-embree", dest="embree", action="store_false")
     parser.add_argument("--out", default=str(ROOT / "bench" / "out" / "raycast.jsonl"))
     args = parser.parse_args(argv)
+    args.embree = args.embree and embree_available()
     out = pathlib.Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     common = {**provenance("raycast", args.repeats), "width": args.width, "height": args.height}
+    rows = []
     with out.open("a") as f:
-        def emit(row):
-            row = {**common, **row}
-            f.write(json.dumps(row) + "\n")
-            f.flush()
-            extra = f"  agreement {row['agreement']:.5f}" if "agreement" in row else ""
-            print(f"{row['scene']:8s} {row['mode']:4s} {row['engine']:10s} {row['threads']} thr "
-                  f"{row['mrays_per_s']:7.2f} Mrays/s  ({row['rays']} rays, {row['seconds']:.3f} s){extra}")
-
-        for name in args.scenes:
-            bench_scene(name, args, emit)
+        emit = emitter(f, common, rows, lambda r: (
+            f"{r['row']:14s} {r['mode']:4s} {r['engine']:10s} {r['threads']} thr {r['mrays_per_s']:7.2f} Mrays/s "
+            f"({r['rays']} rays, {r['seconds'] * 1e3:.1f} ms, build {r['build_s'] * 1e3:.1f} ms)"
+            + (f" agreement {r['agreement']:.5f}" if "agreement" in r else "")))
+        for name in args.rows:
+            for case in cases(name, args):
+                bench_case(*case, args, emit)
+    print()
+    print("ratios are time of the other engine / time of warpshadow (> 1: warpshadow faster)")
+    print(_summary(rows))
     print(f"appended to {out}")
 
 

@@ -7,7 +7,7 @@ new vertex positions (numpy or ``wp.array``, same count, same triangles) and/or 
 
 What is kept: the index buffer, prims, opacity; the kernels (compiled once per process); for
 ``raycast`` (and for methods that call it) the caster table's device arrays, updated in place,
-and the BVH, refitted (``wp.Bvh.refit``) instead of rebuilt. What is rebuilt each frame: the
+and the BVH (``bvh.SegmentBvh``), refitted instead of rebuilt. What is rebuilt each frame: the
 receivers (vertex or camera receivers move with the geometry) and any structure that depends on
 them or on the light (HPC's trees, SSV's BSP, SPSV's volumes). The result is the chosen
 method's, bit for bit the same as a fresh ``ws.shadows`` on the moved scene.
@@ -110,14 +110,7 @@ class ShadowPipeline:
         old = self.scene._device_cache.get(("raycast casters", "cpu", True))
         if old is None or old.bvh is None or old.count != len(new.caster_ids()):
             return
-        verts, normals = new.caster_table()
-        old.verts.assign(verts.reshape(-1, 3))  # the new rows, into the kept device arrays
-        old.normals.assign(normals)
-        corners = verts.astype(np.float64)
-        pad = 1e-6 * new.scale
-        old.lowers.assign((corners.min(axis=1) - pad).astype(np.float32))
-        old.uppers.assign((corners.max(axis=1) + pad).astype(np.float32))
-        old.bvh.refit()
+        old.refit(new)
         new._device_cache[("raycast casters", "cpu", True)] = old
 
     def _frame_receivers(self) -> Receivers:

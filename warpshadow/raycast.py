@@ -30,6 +30,9 @@ import numpy as np
 import warp as wp
 
 from . import parallel
+from .bvh import STACK as _GATHER_STACK
+from .bvh import WIDTH as BVH_WIDTH
+from .bvh import BvhNodes, SegmentBvh, boxes_overlap, empty_nodes, leaf_range, make_any_hit, morton_order
 from .geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from .lights import Light
 from .receivers import Receivers
@@ -42,9 +45,6 @@ __all__ = ["raycast", "raycast_oracle"]
 
 _INV_DEPTH_SCALE = 1.0 / OPTICAL_DEPTH_SCALE
 _FAR = 1.0e30
-#: Casters per BVH leaf: 4 traced about 6% faster than 1 on an 82k-triangle sphere over a plane.
-BVH_LEAF_SIZE = 4
-
 
 #: Most candidates a list holds; past it the receiver (or group) traces ray by ray.
 MAX_CANDIDATES = 64
@@ -56,8 +56,11 @@ FRUSTUM_SLABS = 8
 HARD_GROUP = 32
 HARD_GATHER_VISITS = 64
 HARD_SLABS = 4
+#: Whether receivers are traced in 3D Morton order (results put back in the caller's order).
+MORTON_ORDER = True
 # the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
+_GatherStack = wp.types.vector(length=_GATHER_STACK, dtype=wp.int32)
 
 
 @wp.struct
@@ -112,7 +115,7 @@ def _outside_frustum(p: wp.vec3, c: int, verts: wp.array[wp.vec3], light: AreaLi
 
 @wp.func
 def _gather(
-    bvh: wp.uint64, lo: wp.vec3, hi: wp.vec3, reach_lo: wp.vec3, reach_hi: wp.vec3, slabs: int, max_visits: int,
+    bvh: BvhNodes, lo: wp.vec3, hi: wp.vec3, reach_lo: wp.vec3, reach_hi: wp.vec3, slabs: int, max_visits: int,
     p: wp.vec3, verts: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
 ) -> _Candidates:
     """The casters whose boxes meet the volume swept by ``[lo + t reach_lo, hi + t reach_hi]``,
@@ -122,37 +125,59 @@ def _gather(
     at infinity (``far * direction``) or, from ``p`` (``lo = hi = p``), to an area light's box; it
     is covered by ``slabs`` boxes, slices along the way, far tighter than one box around it.
     Rounding in the slab boxes is covered by the padding of the casters' boxes. The count goes in
-    the last slot: -1 past ``MAX_CANDIDATES`` or past ``max_visits`` boxes looked at."""
+    the last slot: -1 past ``MAX_CANDIDATES`` or past ``max_visits`` caster boxes met."""
     cand = _Candidates()
     n = int(0)
     visits = int(0)
+    stack = _GatherStack()
     for slab in range(slabs):
         t0 = float(slab) / float(slabs)
         t1 = float(slab + 1) / float(slabs)
-        box = wp.bvh_query_aabb(bvh, lo + wp.min(t0 * reach_lo, t1 * reach_lo), hi + wp.max(t0 * reach_hi, t1 * reach_hi))
-        item = int(0)
-        while wp.bvh_query_next(box, item):
-            visits += 1
-            if visits > max_visits or n == MAX_CANDIDATES:
-                cand[MAX_CANDIDATES] = -1
-                return cand
-            seen = _outside_frustum(p, item, verts, light, poly)
-            for j in range(n):
-                if cand[j] == item:
-                    seen = True
-            if not seen:
-                cand[n] = item
-                n += 1
+        qlo = lo + wp.min(t0 * reach_lo, t1 * reach_lo)
+        qhi = hi + wp.max(t0 * reach_hi, t1 * reach_hi)
+        stack[0] = 0
+        top = int(1)
+        while top > 0:
+            top -= 1
+            node = stack[top]
+            b = bvh.box[node]
+            refs = bvh.ref[node]
+            for k in range(wp.static(BVH_WIDTH)):
+                w = wp.static(BVH_WIDTH)
+                if not boxes_overlap(wp.vec3(b[k], b[w + k], b[2 * w + k]), wp.vec3(b[3 * w + k], b[4 * w + k], b[5 * w + k]),
+                                     qlo, qhi):
+                    continue  # (an unused entry's inverted box overlaps nothing)
+                r = refs[k]
+                if r >= 0:
+                    stack[top] = r
+                    top += 1
+                    continue
+                span = leaf_range(r)
+                for item in range(span[0], span[1]):
+                    if not boxes_overlap(bvh.plo[item], bvh.phi[item], qlo, qhi):
+                        continue
+                    visits += 1
+                    if visits > max_visits or n == MAX_CANDIDATES:
+                        cand[MAX_CANDIDATES] = -1
+                        return cand
+                    seen = _outside_frustum(p, item, verts, light, poly)
+                    for j in range(n):
+                        if cand[j] == item:
+                            seen = True
+                    if not seen:
+                        cand[n] = item
+                        n += 1
     cand[MAX_CANDIDATES] = n
     return cand
 
 
 def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
     """``blocks(p, s, c, ...)``, whether caster ``c`` blocks the segment from ``p`` to sample ``s``
-    (a point, or a direction), and ``trace(p, s, ...) -> (met, total)`` over the BVH (or, for the
-    oracle, every caster): whether the segment meets a caster, and its optical depth (-1: it meets
-    an opaque one). Kernels walk candidate lists themselves: Warp passes a list to a function by
-    value, a copy per segment."""
+    (a point, or a direction), and ``trace(p, s, bvh, verts, normals, depth) -> (met, total)``
+    over the BVH (``bvh.BvhNodes``, casters in BVH order: :class:`_Casters`) or, for the oracle,
+    every caster: whether the segment meets a caster, and its optical depth (-1: it meets an opaque
+    one). Kernels walk candidate lists themselves: Warp passes a list to a function by value, a
+    copy per segment."""
 
     @wp.func
     def blocks(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> bool:
@@ -160,8 +185,10 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
             return seg_tri_blocked_dir(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2])
         return seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2])
 
+    walk = make_any_hit(blocks, translucent)
+
     @wp.func
-    def trace(p: wp.vec3, s: wp.vec3, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
+    def trace(p: wp.vec3, s: wp.vec3, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
               depth: wp.array[wp.int64]):
         met = bool(False)
         total = wp.int64(0)
@@ -180,16 +207,7 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
             if wp.static(not directional):
                 d = s - p
                 max_t = 1.0
-            query = wp.bvh_query_ray(bvh, p, d)
-            c = int(0)
-            while wp.bvh_query_next(query, c, max_t):
-                if blocks(p, s, c, verts, normals):
-                    met = True
-                    if wp.static(not translucent):
-                        break
-                    total = absorb(total, depth[c])
-                    if total < wp.int64(0):
-                        break
+            met, total = walk(bvh, p, s, d, max_t, verts, normals, depth)
         return met, total
 
     return blocks, trace
@@ -214,7 +232,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
 
     @wp.kernel(enable_backward=False, module="unique")
     def visibility_kernel(
-        base: int, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], depth: wp.array[wp.int64],
+        base: int, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], depth: wp.array[wp.int64],
         receivers: wp.array[wp.vec3], samples: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
         scene_center: wp.vec3, scene_radius: float, max_visits: int,
         bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
@@ -285,21 +303,39 @@ _KERNELS = {
 
 
 class _Casters:
-    """The scene's device caster table (``Scene.device_casters``) and the BVH over padded boxes."""
+    """The casters as the kernels read them. With a BVH (``bvh.SegmentBvh`` over the casters' boxes,
+    padded by ``1e-6 * scene.scale``): ``verts`` ``(3C,)``, ``normals`` and ``depth`` permuted into
+    BVH order, so that a leaf's casters lie together and the BVH's indices address them directly.
+    Without (the oracle): the scene's device table as it is."""
 
     def __init__(self, scene: Scene, device: str, *, with_bvh: bool):
         table = scene.device_casters(device)
         self.count, self.verts, self.normals, self.depth = table.count, table.verts, table.normals, table.depth
         self.bvh = None
+        self.device = device
         if with_bvh and self.count:
-            corners = scene.caster_table()[0].astype(np.float64)
-            pad = 1e-6 * scene.scale
-            lowers = (corners.min(axis=1) - pad).astype(np.float32)
-            uppers = (corners.max(axis=1) + pad).astype(np.float32)
-            self.lowers = wp.array(lowers, dtype=wp.vec3, device=device)
-            self.uppers = wp.array(uppers, dtype=wp.vec3, device=device)
-            self.bvh = wp.Bvh(self.lowers, self.uppers, constructor="sah" if device == "cpu" else None,
-                              leaf_size=BVH_LEAF_SIZE)
+            verts, normals = scene.caster_table()
+            lowers, uppers = self._boxes(verts, scene.scale)
+            self.bvh = SegmentBvh(lowers, uppers, device=device)
+            order = self.bvh.order
+            self.verts = wp.array(verts[order].reshape(-1, 3), dtype=wp.vec3, device=device)
+            self.normals = wp.array(normals[order], dtype=wp.vec3, device=device)
+            if scene.opacity is not None:
+                self.depth = wp.array(table.depth.numpy()[order], dtype=wp.int64, device=device)
+
+    @staticmethod
+    def _boxes(verts: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
+        corners = verts.astype(np.float64)
+        pad = 1e-6 * scale
+        return corners.min(axis=1) - pad, corners.max(axis=1) + pad
+
+    def refit(self, scene: Scene) -> None:
+        """Moved vertices, same triangles (``ShadowPipeline``): the rows updated in place, the BVH refitted."""
+        verts, normals = scene.caster_table()
+        order = self.bvh.order
+        self.verts.assign(verts[order].reshape(-1, 3))
+        self.normals.assign(normals[order])
+        self.bvh.refit(*self._boxes(verts, scene.scale))
 
 
 def _light_samples(light: Light, samples: int, seed: int) -> tuple[np.ndarray, bool, bool]:
@@ -384,14 +420,20 @@ def _run(
 
     t0 = time.perf_counter()
     n, m = len(receivers), len(pts)
+    # neighbouring threads (and a hard group's receivers) near each other in space: shared caches,
+    # tight gathers; each receiver's bits depend on nothing else, so the order changes no bit
+    order = morton_order(receivers.positions) if MORTON_ORDER and not brute_force and n > 1 else None
     launches = -(-n // HARD_GROUP) if hard else n
     bits = wp.zeros((n, (m + 31) // 32), dtype=wp.uint32, device=device)
     vis = wp.ones(n, dtype=wp.float32, device=device)
     gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
     outputs = [bits, vis, gathered]
     if geo.count and n:
-        inputs = [geo.bvh.id if geo.bvh is not None else wp.uint64(0), geo.verts, geo.normals, geo.depth,
-                  wp.array(receivers.positions, dtype=wp.vec3, device=device)]
+        positions = receivers.positions
+        if order is not None:
+            positions = positions[order]
+        inputs = [geo.bvh.nodes if geo.bvh is not None else empty_nodes(device), geo.verts, geo.normals, geo.depth,
+                  wp.array(positions, dtype=wp.vec3, device=device)]
         lo, hi = scene.bounds
         inputs += [wp.array(pts, dtype=wp.vec3, device=device), *_light_bounds(light, pts, scene.scale, device),
                    wp.vec3(*((lo + hi) / 2)), float(np.linalg.norm(hi - lo) / 2)]
@@ -403,8 +445,10 @@ def _run(
             budget = 0
         parallel.launch_chunked(kernel, launches, inputs=[*inputs, budget], outputs=outputs, device=device,
                                 threads=threads, min_chunk=min_chunk, progress=progress)
+    bits_np, vis_np = bits.numpy(), vis.numpy()
+    if order is not None:
+        bits_np[order], vis_np[order] = bits_np.copy(), vis_np.copy()
     timings["trace"] = time.perf_counter() - t0
-    bits_np = bits.numpy()
     blocked = int(np.unpackbits(bits_np.view(np.uint8)).sum())
     counters = {"raycast/shadow rays": n * m, "raycast/blocked rays": blocked, "raycast/casters": geo.count}
     if not brute_force:
@@ -413,7 +457,7 @@ def _run(
         counters["raycast/candidates gathered"] = int(g[g > 0].sum())
     return ShadowResult(
         method="raycast_oracle" if brute_force else "raycast",
-        visibility=vis.numpy(),
+        visibility=vis_np,
         blocked_bits=bits_np if soft else None,
         num_samples=m,
         timings=timings,

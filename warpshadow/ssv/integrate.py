@@ -22,6 +22,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..geom import seg_tri_blocked_point, to_f64
+from ..bvh import BvhNodes
 from ..raycast import _make_tracers
 
 wp.set_module_options({"enable_backward": False})
@@ -185,7 +186,7 @@ def ssv_kernel(
     positions: wp.array[wp.vec3],
     samples: wp.array[wp.vec3],
     inp: SsvInputs,
-    bvh: wp.uint64,
+    bvh: BvhNodes,
     verts: wp.array[wp.vec3],
     normals: wp.array[wp.vec3],
     depth: wp.array[wp.int64],

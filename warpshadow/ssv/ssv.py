@@ -168,7 +168,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
                     progress(lo + done, n)
 
             launch_chunked(ssv_kernel, hi - lo,
-                           inputs=[lo, pos, spts, inp, casters.bvh.id, casters.verts, casters.normals, casters.depth,
+                           inputs=[lo, pos, spts, inp, casters.bvh.nodes, casters.verts, casters.normals, casters.depth,
                                    float(config.delta), int(keep), lo, scratch],
                            outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, progress=step)
     timings["integrate"] = time.perf_counter() - t0

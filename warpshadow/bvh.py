@@ -1,0 +1,384 @@
+"""Our own BVH over caster boxes, for any-hit segment queries and box gathers, shared by every ray cast.
+
+Why not ``wp.Bvh`` / ``wp.Mesh``: their queries return candidates one call at a time through a
+generic iterator, and ``wp.Mesh``'s triangle test is not the shared predicate of ``geom.py``. Here
+the traversal is ours, so the primitives are tested in the loop that walks the nodes, in BVH order
+(the caster rows are permuted so that each leaf's triangles lie next to each other).
+
+Build: binned SAH (``BINS`` bins per axis, all three axes) in vectorised NumPy, one level of the
+tree at a time over every node of that level; a node whose centroids all fall in one bin is split
+at its middle. Layout: ``width``-wide nodes (2 or 4: a binary node and its inner children collapsed
+into one), each entry holding its child's box, so a visit tests all children's boxes from one
+contiguous stretch of memory. Refit: the boxes recomputed bottom-up from new caster boxes, the
+topology kept (``ShadowPipeline`` between frames).
+
+Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
+``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
+candidates but never drops a caster the predicate could accept; the decision is always the
+predicate's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+__all__ = ["BINS", "WIDTH", "BvhNodes", "SegmentBvh", "boxes_overlap", "empty_nodes", "leaf_range", "make_any_hit",
+           "morton_order"]
+
+#: SAH bins per axis.
+BINS = 16
+#: Children per node (4 traced 1.5-2x faster than 2 on the bench's soup and blobs, one run each).
+WIDTH = 4
+#: Primitives per leaf.
+LEAF_SIZE = 4
+#: Whether a leaf tests each primitive's own box before the predicate.
+PRIM_BOXES = True
+#: Deepest traversal stack; a 4-wide tree ``d`` levels deep needs at most ``3 d + 1`` slots.
+STACK = 96
+#: Largest leaf: leaf entries pack ``start * LEAF_PACK + count``.
+LEAF_PACK = 16
+_EMPTY = -(2**31)
+_Stack = wp.types.vector(length=STACK, dtype=wp.int32)
+# 1 / d where |d| < 1e-30: finite, so that no 0 * inf makes a NaN. Conservative: along such an axis
+# the segment moves far less than the boxes' padding, so it meets a primitive only from well inside
+# the padded slab, where both slab values are huge and of opposite signs.
+_INV_ZERO = 1.0e30
+
+
+NodeBoxes = wp.types.vector(length=6 * WIDTH, dtype=wp.float32)
+
+
+@wp.struct
+class BvhNodes:
+    """Nodes of ``WIDTH`` entries, node 0 the root. ``box[node]``: the entries' boxes (padded,
+    float32) as ``lo.x[WIDTH], lo.y[WIDTH], lo.z[WIDTH], hi.x[WIDTH], hi.y[WIDTH], hi.z[WIDTH]``,
+    one contiguous load per visit; ``ref[node][k]``: ``>= 0`` an inner node, ``< 0`` a leaf
+    ``-(start * LEAF_PACK + count) - 1`` over primitives in BVH order, ``_EMPTY`` an unused entry
+    (its box inverted, ``lo = +inf, hi = -inf``, so that no test ever enters it)."""
+
+    box: wp.array[NodeBoxes]
+    ref: wp.array[wp.vec4i]
+    plo: wp.array[wp.vec3]  # each primitive's own box, in BVH order
+    phi: wp.array[wp.vec3]
+
+
+def empty_nodes(device: str = "cpu") -> BvhNodes:
+    """A :class:`BvhNodes` with no entries, for kernels that take one and do not walk it."""
+    nodes = BvhNodes()
+    nodes.plo, nodes.phi = (wp.zeros(0, dtype=wp.vec3, device=device) for _ in range(2))
+    nodes.box = wp.zeros(0, dtype=NodeBoxes, device=device)
+    nodes.ref = wp.zeros(0, dtype=wp.vec4i, device=device)
+    return nodes
+
+
+def morton_order(points: np.ndarray) -> np.ndarray:
+    """``(N,)`` permutation sorting ``points`` ``(N, 3)`` along a 3D Morton curve (21 bits per axis
+    over their box): neighbours in the order are neighbours in space."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(pts) < 2:
+        return np.arange(len(pts))
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    span = np.where(hi > lo, hi - lo, 1.0)
+    q = np.minimum(((pts - lo) / span * 2097152.0).astype(np.uint64), np.uint64(2097151))
+    code = np.zeros(len(pts), np.uint64)
+    for axis in range(3):
+        v = q[:, axis]
+        v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+        v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+        v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+        v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+        v = (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
+        code |= v << np.uint64(axis)
+    return np.argsort(code, kind="stable")
+
+
+def _area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    e = np.maximum(hi - lo, 0.0)
+    return e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
+
+
+def _segment_reduce(values: np.ndarray, starts: np.ndarray, fn) -> np.ndarray:
+    return fn.reduceat(values, starts, axis=0)
+
+
+def _best_splits(cent: np.ndarray, lo: np.ndarray, hi: np.ndarray, seg: np.ndarray, starts: np.ndarray):
+    """Per node (contiguous rows ``starts``): the binned-SAH split ``(axis, bin)`` and each row's
+    side (True: right), or axis -1 where no two bins are used (split at the middle instead)."""
+    k = len(starts)
+    cmin = _segment_reduce(cent, starts, np.minimum)
+    cmax = _segment_reduce(cent, starts, np.maximum)
+    ext = cmax - cmin
+    scale = np.where(ext > 0, BINS / np.where(ext > 0, ext, 1.0), 0.0)
+    bins = np.minimum(((cent - cmin[seg]) * scale[seg]).astype(np.int64), BINS - 1)  # (n, 3)
+    best_cost = np.full(k, np.inf)
+    best_axis = np.full(k, -1)
+    best_bin = np.zeros(k, np.int64)
+    for axis in range(3):
+        key = seg * BINS + bins[:, axis]
+        count = np.bincount(key, minlength=k * BINS).reshape(k, BINS)
+        blo = np.full((k * BINS, 3), np.inf)
+        bhi = np.full((k * BINS, 3), -np.inf)
+        np.minimum.at(blo, key, lo)
+        np.maximum.at(bhi, key, hi)
+        blo, bhi = blo.reshape(k, BINS, 3), bhi.reshape(k, BINS, 3)
+        n_left = np.cumsum(count, axis=1)[:, :-1]
+        n_right = count.sum(axis=1, keepdims=True) - n_left
+        a_left = _area(np.minimum.accumulate(blo, axis=1), np.maximum.accumulate(bhi, axis=1))[:, :-1]
+        a_right = _area(np.minimum.accumulate(blo[:, ::-1], axis=1), np.maximum.accumulate(bhi[:, ::-1], axis=1))
+        a_right = a_right[:, ::-1][:, 1:]
+        cost = np.where((n_left > 0) & (n_right > 0), a_left * n_left + a_right * n_right, np.inf)
+        j = np.argmin(cost, axis=1)
+        c = cost[np.arange(k), j]
+        better = c < best_cost
+        best_cost[better], best_axis[better], best_bin[better] = c[better], axis, j[better]
+    axis = best_axis[seg]
+    right = bins[np.arange(len(seg)), np.maximum(axis, 0)] > best_bin[seg]
+    return best_axis, right
+
+
+def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int) -> dict:
+    """Binary binned-SAH tree, nodes breadth first. Returns the primitive order and per node its
+    range ``[begin, end)`` of that order, children (-1 for a leaf), parent and depth."""
+    n = len(lowers)
+    cent = 0.5 * (lowers + uppers)
+    perm = np.arange(n)
+    begin, end = [np.array([0])], [np.array([n])]
+    left_all, right_all, parent_all, depth_all = [], [], [np.array([-1])], [np.array([0])]
+    fb, fe, fid, fdepth = np.array([0]), np.array([n]), np.array([0]), np.array([0])
+    count = 1
+    left_of, right_of = {}, {}
+    while len(fb):
+        split = fe - fb > leaf_size
+        sb, se, sid, sd = fb[split], fe[split], fid[split], fdepth[split]
+        if not len(sb):
+            break
+        sizes = se - sb
+        rows = np.repeat(sb, sizes) + (np.arange(sizes.sum()) - np.repeat(np.cumsum(sizes) - sizes, sizes))
+        seg = np.repeat(np.arange(len(sb)), sizes)
+        starts = np.cumsum(sizes) - sizes
+        prims = perm[rows]
+        axis, right = _best_splits(cent[prims], lowers[prims], uppers[prims], seg, starts)
+        middle = (rows - sb[seg]) >= sizes[seg] // 2
+        right = np.where(axis[seg] < 0, middle, right)
+        order = np.argsort(seg * 2 + right, kind="stable")
+        perm[rows] = prims[order]
+        mid = sb + (sizes - np.bincount(seg, weights=right, minlength=len(sb)).astype(np.int64))
+        ids = count + np.arange(2 * len(sb))
+        for name, store, part in (("l", left_of, ids[: len(sb)]), ("r", right_of, ids[len(sb):])):
+            store.update(zip(sid.tolist(), part.tolist()))
+        count += 2 * len(sb)
+        fb, fe = np.concatenate([sb, mid]), np.concatenate([mid, se])
+        fid, fdepth = ids, np.concatenate([sd + 1, sd + 1])
+        begin.append(fb), end.append(fe), parent_all.append(np.concatenate([sid, sid])), depth_all.append(fdepth)
+    left = np.full(count, -1)
+    right = np.full(count, -1)
+    if left_of:
+        k = np.fromiter(left_of.keys(), np.int64)
+        left[k] = np.fromiter(left_of.values(), np.int64)
+        right[k] = np.fromiter((right_of[i] for i in left_of), np.int64)
+    return {"perm": perm, "begin": np.concatenate(begin), "end": np.concatenate(end), "left": left, "right": right,
+            "parent": np.concatenate(parent_all), "depth": np.concatenate(depth_all)}
+
+
+def _collapse(tree: dict, width: int) -> dict:
+    """Wide nodes from the binary tree: a kept node's entries are its children, an inner child
+    replaced by its own children while the node has room (width 4: up to the grandchildren).
+    Returns per wide node ``width`` entries of binary node ids (-1 unused) and the binary nodes
+    kept as wide nodes (root first)."""
+    left, right, depth = tree["left"], tree["right"], tree["depth"]
+    inner = left >= 0
+    if width == 2:
+        kept = np.flatnonzero(inner)
+        entries = np.stack([left[kept], right[kept]], 1)
+    else:
+        kept = np.flatnonzero(inner & (depth % 2 == 0))
+        cols = []
+        for child in (left[kept], right[kept]):
+            deep = left[child] >= 0
+            cols.append(np.where(deep, left[child], child))
+            cols.append(np.where(deep, right[child], -1))
+        entries = np.stack(cols, 1)
+    if not len(kept):  # the root is a leaf
+        kept = np.array([0])
+        entries = np.full((1, width), -1)
+        entries[0, 0] = 0
+    return {"kept": kept, "entries": entries}
+
+
+class SegmentBvh:
+    """A BVH over ``C`` boxes for segment queries.
+
+    Args:
+        lowers, uppers: ``(C, 3)`` box corners (already padded for rounding).
+        leaf_size: most primitives per leaf (1 to 15).
+
+    Attributes:
+        order: ``(C,)`` int64, the primitive of each BVH position: leaves index ``order``'s positions,
+            so the caller stores its primitives permuted by ``order``.
+        nodes: :class:`BvhNodes` for the kernels.
+        depth: levels of the binary tree.
+    """
+
+    def __init__(self, lowers, uppers, *, leaf_size: int = LEAF_SIZE, device: str = "cpu"):
+        width = WIDTH
+        if not (1 <= int(leaf_size) < LEAF_PACK):
+            raise ValueError(f"leaf_size must be in [1, {LEAF_PACK - 1}], got {leaf_size!r}")
+        lowers = np.asarray(lowers, np.float64).reshape(-1, 3)
+        uppers = np.asarray(uppers, np.float64).reshape(-1, 3)
+        if len(lowers) == 0 or lowers.shape != uppers.shape:
+            raise ValueError("need at least one box, and as many lowers as uppers")
+        self.width, self.leaf_size, self.device = width, int(leaf_size), device
+        self._tree = _build_binary(lowers, uppers, self.leaf_size)
+        self.order = self._tree["perm"]
+        self.depth = int(self._tree["depth"].max()) + 1
+        if (width - 1) * (self.depth + 1) // 2 + 1 > STACK:  # wide levels: two binary levels each
+            raise ValueError(f"BVH too deep ({self.depth} levels) for the traversal stack")
+        self._wide = _collapse(self._tree, width)
+        t, w = self._tree, self._wide
+        wide_of = np.full(len(t["left"]), -1)
+        wide_of[w["kept"]] = np.arange(len(w["kept"]))
+        e = w["entries"]
+        leaf = t["left"][np.maximum(e, 0)] < 0
+        packed = -(t["begin"][np.maximum(e, 0)] * LEAF_PACK + (t["end"] - t["begin"])[np.maximum(e, 0)]) - 1
+        ref = np.where(e < 0, _EMPTY, np.where(leaf, packed, wide_of[np.maximum(e, 0)]))
+        self._ref = ref.reshape(-1).astype(np.int32)
+        self.nodes = BvhNodes()
+        self.nodes.ref = wp.array(self._ref.reshape(-1, WIDTH), dtype=wp.vec4i, device=device)
+        self.nodes.box = wp.zeros(len(self._ref) // WIDTH, dtype=NodeBoxes, device=device)
+        self.nodes.plo = wp.zeros(len(lowers), dtype=wp.vec3, device=device)
+        self.nodes.phi = wp.zeros(len(lowers), dtype=wp.vec3, device=device)
+        self.refit(lowers, uppers)
+
+    @property
+    def num_nodes(self) -> int:
+        return len(self._wide["kept"])
+
+    def refit(self, lowers, uppers) -> None:
+        """New boxes ``(C, 3)`` (in the caller's primitive order), same topology: node boxes are
+        recomputed bottom-up, deepest level first."""
+        t = self._tree
+        lowers = np.asarray(lowers, np.float64).reshape(-1, 3)[self.order]
+        uppers = np.asarray(uppers, np.float64).reshape(-1, 3)[self.order]
+        count = len(t["left"])
+        lo = np.empty((count, 3))
+        hi = np.empty((count, 3))
+        leaves = np.flatnonzero(t["left"] < 0)
+        starts = t["begin"][leaves]
+        srt = np.argsort(starts)
+        lo[leaves[srt]] = np.minimum.reduceat(lowers, starts[srt], axis=0)
+        hi[leaves[srt]] = np.maximum.reduceat(uppers, starts[srt], axis=0)
+        inner = np.flatnonzero(t["left"] >= 0)
+        d = t["depth"][inner]
+        for level in range(int(d.max(initial=0)), -1, -1):
+            k = inner[d == level]
+            a, b = t["left"][k], t["right"][k]
+            lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+        e = self._wide["entries"].reshape(-1)
+        elo = np.where((e < 0)[:, None], np.inf, lo[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
+        ehi = np.where((e < 0)[:, None], -np.inf, hi[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
+        self.nodes.box.assign(np.concatenate([elo.transpose(0, 2, 1), ehi.transpose(0, 2, 1)], 1).reshape(-1, 6 * WIDTH))
+        self.nodes.plo.assign(lowers.astype(np.float32))
+        self.nodes.phi.assign(uppers.astype(np.float32))
+
+
+@wp.func
+def leaf_range(r: int) -> wp.vec2i:
+    """``[begin, end)`` in BVH order of the leaf entry ``r < 0``."""
+    packed = -(r + 1)
+    start = packed // LEAF_PACK
+    return wp.vec2i(start, start + packed % LEAF_PACK)
+
+
+@wp.func
+def boxes_overlap(alo: wp.vec3, ahi: wp.vec3, blo: wp.vec3, bhi: wp.vec3) -> bool:
+    return (alo[0] <= bhi[0] and blo[0] <= ahi[0] and alo[1] <= bhi[1] and blo[1] <= ahi[1]
+            and alo[2] <= bhi[2] and blo[2] <= ahi[2])
+
+
+@wp.func
+def slab_enter(lo: wp.vec3, hi: wp.vec3, p: wp.vec3, inv: wp.vec3, max_t: float) -> float:
+    """Where ``p + t d`` (``inv = 1 / d`` per axis) enters the box within ``[0, max_t]``; -1 where
+    it misses."""
+    t0 = wp.cw_mul(lo - p, inv)
+    t1 = wp.cw_mul(hi - p, inv)
+    a = wp.min(t0, t1)
+    b = wp.max(t0, t1)
+    t_in = wp.max(wp.max(a[0], a[1]), wp.max(a[2], 0.0))
+    t_out = wp.min(wp.min(b[0], b[1]), wp.min(b[2], max_t))
+    if t_in > t_out:
+        return -1.0
+    return t_in
+
+
+@wp.func
+def inverse_direction(d: wp.vec3) -> wp.vec3:
+    inv = wp.vec3(_INV_ZERO, _INV_ZERO, _INV_ZERO)
+    for k in range(3):
+        if wp.abs(d[k]) > 1.0e-30:
+            inv[k] = 1.0 / d[k]
+    return inv
+
+
+def make_any_hit(prim_test, translucent: bool):
+    """``query(nodes, p, s, d, max_t, verts, normals, depth) -> (met, total)``: walk the BVH along
+    ``p + t d``, ``t`` in ``[0, max_t]``, and test each primitive ``c`` of the leaves it reaches
+    (whose own box it meets, when ``PRIM_BOXES``) with ``prim_test(p, s, c, verts, normals)``.
+    Opaque: stops at the first blocking primitive. Translucent: sums the optical depths
+    ``depth[c]`` of all blocking primitives (-1 once an opaque one is met).
+
+    Each entry's slab test takes its near and far planes by the signs of ``d`` (offsets into the
+    node's boxes chosen once per ray), so it needs no min/max per axis: measured 1.3-1.4x faster
+    than testing both planes (one run, bench soup and blobs). Children are not ordered: for any-hit
+    queries ordering by entry distance paid nothing measurable."""
+
+    @wp.func
+    def query(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, d: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
+              normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
+        inv = inverse_direction(d)
+        w = wp.static(WIDTH)
+        nx = wp.where(inv[0] >= 0.0, 0, 3 * w)
+        ny = wp.where(inv[1] >= 0.0, w, 4 * w)
+        nz = wp.where(inv[2] >= 0.0, 2 * w, 5 * w)
+        fx = 3 * w - nx
+        fy = 5 * w - ny
+        fz = 7 * w - nz
+        met = bool(False)
+        total = wp.int64(0)
+        stack = _Stack()
+        stack[0] = 0
+        top = int(1)
+        while top > 0:
+            top -= 1
+            node = stack[top]
+            b = nodes.box[node]
+            refs = nodes.ref[node]
+            for k in range(wp.static(WIDTH)):
+                t_in = wp.max(wp.max((b[nx + k] - p[0]) * inv[0], (b[ny + k] - p[1]) * inv[1]),
+                              wp.max((b[nz + k] - p[2]) * inv[2], 0.0))
+                t_out = wp.min(wp.min((b[fx + k] - p[0]) * inv[0], (b[fy + k] - p[1]) * inv[1]),
+                               wp.min((b[fz + k] - p[2]) * inv[2], max_t))
+                if t_in > t_out:
+                    continue
+                r = refs[k]
+                if r >= 0:
+                    stack[top] = r
+                    top += 1
+                    continue
+                span = leaf_range(r)
+                for c in range(span[0], span[1]):
+                    if wp.static(PRIM_BOXES):
+                        if slab_enter(nodes.plo[c], nodes.phi[c], p, inv, max_t) < 0.0:
+                            continue
+                    if prim_test(p, s, c, verts, normals):
+                        met = True
+                        if wp.static(not translucent):
+                            return met, total
+                        if depth[c] < wp.int64(0) or total < wp.int64(0):
+                            return met, wp.int64(-1)
+                        total = total + depth[c]
+        return met, total
+
+    return query
