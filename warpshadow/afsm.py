@@ -10,7 +10,10 @@ built from keys sorted in numpy, bounds in a kernel) holds, per node, the 2D bou
 receivers, their 3D box (which bounds their depth range, and is tested against the caster's plane
 rather than against a depth interval: a tighter test for the same cost), and how many of them are
 already fully shadowed. Each caster is clipped to the near
-plane of each face, projected, and rasterized hierarchically into that face's tree: nodes are
+plane of each face, projected, and binned to the work units (subtrees dealt out to threads) whose
+rectangles its projected box overlaps, by walking the top of the face's tree
+(``bin_casters_kernel``), so that a unit touches only its own casters rather than scanning all of
+them; then it is rasterized hierarchically into each unit of its bin: nodes are
 culled by bounds, by depth (every receiver in front of the caster's plane), by an edge of the
 projected caster, or because all their receivers are already fully shadowed; nodes wholly inside
 the caster and wholly behind it are shadowed at once; leaf receivers are decided by the shared
@@ -53,6 +56,10 @@ EPS = 1e-5
 #: counts as near-light, as fractions of ``Scene.scale``.
 NEAR_REL = 1e-4
 _STACK = 64
+#: Work units to cut the trees into (at least, and per thread): with casters binned to units a unit
+#: costs only its own casters, so units are many and small (256 rasterized 1.2-2x faster than 64 and
+#: than 1024 on tree.usda and city.usda at 512 x 512, one thread, one noisy run each).
+UNITS, UNITS_PER_THREAD = 256, 128
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 _Counts = wp.types.vector(length=8, dtype=wp.int64)
 _COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
@@ -412,10 +419,79 @@ def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: Stat
         state.node_depth[node] = state.node_depth[node] + view.depth
 
 
+@wp.kernel(enable_backward=False)
+def bin_casters_kernel(
+    base: int, face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
+    child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4], offset: wp.array[wp.int32],
+    count: wp.array[wp.int32], pair_unit: wp.array[wp.int32],
+):
+    """Casters binned to work units by walking the top of their face's kd-tree (the nodes above
+    the units): a bounded caster goes to each unit whose rectangle its projected box overlaps, an
+    unbounded one to every unit of the face; the same test the rasterizer would make at the unit's
+    root, so each unit gets exactly the casters it would otherwise have picked out of all of them.
+    One thread per (face, caster); with ``offset`` empty it only counts, else it writes units from
+    ``offset[thread]`` on."""
+    t = base + wp.tid()
+    n_casters = status.shape[1]
+    f = t // n_casters
+    c = t % n_casters
+    st = status[f, c]
+    root = face_root[f]
+    n = int(0)
+    if st != _SKIP and root >= 0:
+        b = box[f, c]
+        stack = _Stack()
+        stack[0] = root
+        top = int(1)
+        while top > 0:
+            top -= 1
+            node = stack[top]
+            if st == _BOUNDED and not _overlaps(rect[node], b):
+                continue
+            if unit_of[node] >= 0:
+                if offset.shape[0] > 0:
+                    pair_unit[offset[t] + n] = unit_of[node]
+                n += 1
+                continue
+            kids = child[node]
+            stack[top] = kids[0]
+            stack[top + 1] = kids[1]
+            top += 2
+    count[t] = n
+
+
+def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, top: dict, device: str,
+                 threads: int) -> tuple[wp.array, wp.array, int]:
+    """Per work unit, the casters to rasterize into it, ascending: ``unit_start`` ``(U + 1,)`` and
+    ``unit_casters``, a CSR list, and its length (pairs of unit and caster)."""
+    n_faces, n_casters = casters.status.shape
+    unit_of = np.full(len(top["parent"]), -1, np.int32)
+    unit_of[units[:, 0]] = np.arange(len(units), dtype=np.int32)
+    n = n_faces * n_casters
+    count = wp.zeros(n, dtype=wp.int32, device=device)
+    inputs = [wp.array(top["face_root"], dtype=wp.int32, device=device), wp.array(unit_of, dtype=wp.int32, device=device),
+              tree.rect, tree.child, casters.status, casters.box]
+    no_offset = wp.zeros(0, dtype=wp.int32, device=device)
+    parallel.launch_chunked(bin_casters_kernel, n, inputs=[*inputs, no_offset], outputs=[count, no_offset],
+                            device=device, threads=threads, min_chunk=8192)
+    counts = count.numpy()
+    offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    pairs = int(counts.sum())
+    pair_unit = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
+    parallel.launch_chunked(bin_casters_kernel, n, inputs=[*inputs, wp.array(offset, dtype=wp.int32, device=device)],
+                            outputs=[count, pair_unit], device=device, threads=threads, min_chunk=8192)
+    pu = pair_unit.numpy()[:pairs]
+    pc = np.repeat(np.arange(n, dtype=np.int64) % n_casters, counts).astype(np.int32)
+    order = np.argsort(pu, kind="stable")  # a unit's casters stay ascending, as the scan over all took them
+    start = np.concatenate([[0], np.cumsum(np.bincount(pu, minlength=len(units)))]).astype(np.int32)
+    return (wp.array(start, dtype=wp.int32, device=device), wp.array(pc[order] if pairs else np.zeros(1, np.int32),
+            dtype=wp.int32, device=device), pairs)
+
+
 def _make_rasterize_kernel(directional: bool, translucent: bool):
-    """One thread per work unit (a subtree of one face's kd-tree): every caster of that face is
-    rasterized into the subtree. Units own their nodes and receivers, so threads never share a
-    write."""
+    """One thread per work unit (a subtree of one face's kd-tree): every caster of the unit's bin
+    (those whose projected box overlaps the unit's rectangle, and the unbounded ones) is rasterized
+    into the subtree. Units own their nodes and receivers, so threads never share a write."""
 
     @wp.func
     def view_of(c: int, face: int, status: int, casters: Casters, s: wp.vec3, scale: float) -> CasterView:
@@ -464,18 +540,17 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
 
     @wp.kernel(enable_backward=False, module="unique")
     def rasterize_kernel(
-        base: int, units: wp.array[wp.vec2i], tree: Tree, casters: Casters, s: wp.vec3, scale: float,
-        state: State, counters: wp.array2d[wp.int64],
+        base: int, units: wp.array[wp.vec2i], unit_start: wp.array[wp.int32], unit_casters: wp.array[wp.int32],
+        tree: Tree, casters: Casters, s: wp.vec3, scale: float, state: State, counters: wp.array2d[wp.int64],
     ):
         u = base + wp.tid()
         root = units[u][0]
         face = units[u][1]
         stack = _Stack()
         counts = _Counts()  # kept local and written once: rows of neighbouring units share cache lines
-        for c in range(casters.normals.shape[0]):
+        for j in range(unit_start[u], unit_start[u + 1]):  # the unit's bin (bin_casters_kernel)
+            c = unit_casters[j]
             status = casters.status[face, c]
-            if status == _SKIP or (status == _BOUNDED and not _overlaps(tree.rect[root], casters.box[face, c])):
-                continue
             counts[7] += wp.int64(1)
             view = view_of(c, face, status, casters, s, scale)
             stack[0] = root
@@ -534,13 +609,15 @@ def resolve_visibility_kernel(
 
 
 def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin: np.ndarray, config: AfsmConfig,
-                  threads: int, device: str, timings: dict) -> tuple[Tree, np.ndarray, np.ndarray, np.ndarray]:
+                  threads: int, device: str, timings: dict) -> tuple[Tree, np.ndarray, np.ndarray, np.ndarray, dict]:
     """Project the receivers and build every face's kd-tree; returns the tree, the receiver ids in
-    tree order, each tree receiver's leaf, and the work units (subtree root, face)."""
+    tree order, each tree receiver's leaf, the work units (subtree root, face), and the nodes'
+    parents with each face's root (-1: no receivers)."""
     t0 = time.perf_counter()
     n = len(positions)
     if ortho:  # quantize over the receivers' extent; cube faces span [-1, 1]
-        uv = positions.astype(np.float64) @ frames[0, :2].T
+        q = positions.astype(np.float64)  # matrix-vector products: (N,3) @ (3,2) took 150 ms in BLAS here
+        uv = np.stack([q @ frames[0, 0], q @ frames[0, 1]], 1)
         lo, hi = uv.min(axis=0), uv.max(axis=0)
     else:
         lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
@@ -561,12 +638,15 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     starts = np.flatnonzero(np.diff(face, prepend=-1))
     roots = np.stack([starts, np.append(starts[1:], len(keys))], axis=1)
     nodes = split_nodes(keys, roots, config.leaf_size, config.depth_cap)
-    units = work_units(nodes, face, max(32, 32 * threads))
+    units = work_units(nodes, face, max(UNITS, UNITS_PER_THREAD * threads))
     nodes, units = group_by_unit(nodes, units)
     tree = _node_bounds(nodes, xy.numpy()[order], positions[order], device)
     leaf_of = tree.pop("leaf_of")
+    face_root = np.full(len(frames), -1, np.int32)
+    roots = np.flatnonzero(nodes["parent"] < 0)
+    face_root[face[nodes["begin"][roots]]] = roots
     timings["build"] = time.perf_counter() - t0
-    return tree["tree"], order, leaf_of, units
+    return tree["tree"], order, leaf_of, units, {"parent": nodes["parent"], "face_root": face_root}
 
 
 def _node_bounds(nodes: dict, xy: np.ndarray, positions: np.ndarray, device: str) -> dict:
@@ -679,18 +759,22 @@ def afsm(
     origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
     if n == 0 or not len(scene.caster_ids()):
         return ShadowResult("afsm", visibility.numpy(), None, 1, timings, {"afsm/receivers": n}, config)
-    tree, ids, leaf_of, units = _build_forest(receivers.positions, frames, ortho, origin, config, threads, device,
-                                              timings)
+    tree, ids, leaf_of, units, top = _build_forest(receivers.positions, frames, ortho, origin, config, threads,
+                                                   device, timings)
     t0 = time.perf_counter()
     casters, n_near = _setup_casters(scene, frames, ortho, origin, device, threads)
     timings["caster setup"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    unit_start, unit_casters, pairs = _bin_casters(casters, tree, units, top, device, threads)
+    timings["binning"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     n_tree, n_nodes = len(ids), tree.parent.shape[0]
     state = _new_state(n_nodes, n_tree, device)
     unit_counters = wp.zeros((len(units), len(_COUNTERS)), dtype=wp.int64, device=device)
     parallel.launch_chunked(kernel, len(units), device=device, threads=threads, min_chunk=1, progress=progress,
-                            inputs=[wp.array(units, dtype=wp.vec2i, device=device), tree, casters, wp.vec3(*sample[:3]),
+                            inputs=[wp.array(units, dtype=wp.vec2i, device=device), unit_start, unit_casters, tree,
+                                    casters, wp.vec3(*sample[:3]),
                                     float(scene.scale), state], outputs=[unit_counters])
     parallel.launch_chunked(resolve_visibility_kernel, n_tree, device=device, threads=threads, outputs=[visibility],
                             inputs=[tree, state, leaf_of, wp.array(ids.astype(np.int32), dtype=wp.int32, device=device),
@@ -699,5 +783,6 @@ def afsm(
     totals = unit_counters.numpy().sum(axis=0)
     counters = {f"afsm/{name}": int(v) for name, v in zip(_COUNTERS, totals)}
     counters.update({"afsm/receivers": n, "afsm/nodes": n_nodes, "afsm/work units": len(units),
+                     "afsm/unit caster pairs": pairs, "afsm/casters": casters.normals.shape[0],
                      "afsm/near-light triangles": n_near, "afsm/faces": len(frames)})
     return ShadowResult("afsm", visibility.numpy(), None, 1, timings, counters, config)
