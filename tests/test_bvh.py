@@ -1,0 +1,197 @@
+"""Our BVH: its structure, and raycast through it against the brute-force oracle on the hard cases."""
+
+import numpy as np
+import pytest
+
+import warpshadow as ws
+import warpshadow.bvh as bvh
+import warpshadow.raycast as rc
+from helpers import icosphere, merge, quad, random_soup
+from warpshadow.raycast import raycast, raycast_oracle
+
+
+def _walk(tree):
+    """(entry box, primitives below it) for every used entry, by a plain Python walk of the arrays."""
+    w = bvh.WIDTH
+    box = tree.nodes.box.numpy().reshape(-1, 6, w)
+    ref = tree.nodes.ref.numpy()
+    out = []
+
+    def below(node):
+        prims = []
+        for k in range(w):
+            r = int(ref[node, k])
+            if r == bvh._EMPTY:
+                assert np.all(box[node, :3, k] == np.inf) and np.all(box[node, 3:, k] == -np.inf)
+                continue
+            if r >= 0:
+                ps = below(r)
+            else:
+                packed = -(r + 1)
+                ps = list(range(packed // bvh.LEAF_PACK, packed // bvh.LEAF_PACK + packed % bvh.LEAF_PACK))
+                assert 1 <= len(ps) <= tree.leaf_size
+            out.append((box[node, :3, k], box[node, 3:, k], ps))
+            prims += ps
+        return prims
+
+    return below(0), out
+
+
+@pytest.mark.parametrize("kind", ["uniform", "clustered", "identical", "one"])
+def test_every_primitive_in_one_leaf_and_boxes_hold_their_primitives(rng, kind):
+    n = {"uniform": 500, "clustered": 400, "identical": 70, "one": 1}[kind]
+    if kind == "uniform":
+        lo = rng.uniform(-1, 1, (n, 3))
+    elif kind == "clustered":  # two far clusters, one of them flat: unbalanced SAH splits
+        lo = np.concatenate([rng.uniform(-1, 1, (n // 2, 3)) * [1, 1e-4, 1], rng.uniform(99, 100, (n // 2, 3))])
+    else:  # every centroid equal: no SAH split exists, the middle split must still end
+        lo = np.zeros((n, 3))
+    hi = lo + rng.uniform(0, 0.05, (n, 3))
+    tree = bvh.SegmentBvh(lo, hi)
+    assert np.array_equal(np.sort(tree.order), np.arange(n))
+    prims, entries = _walk(tree)
+    assert sorted(prims) == list(range(n))  # each BVH position exactly once
+    plo, phi = lo[tree.order].astype(np.float32), hi[tree.order].astype(np.float32)
+    assert np.array_equal(tree.nodes.plo.numpy(), plo)
+    for elo, ehi, ps in entries:
+        assert np.all(elo <= plo[ps].min(axis=0)) and np.all(ehi >= phi[ps].max(axis=0))
+
+
+def test_sah_separates_far_clusters_at_the_root(rng):
+    lo = np.concatenate([rng.uniform(0, 1, (64, 3)), rng.uniform(50, 51, (64, 3))])
+    tree = bvh.SegmentBvh(lo, lo + 0.01)
+    for _, _, ps in _walk(tree)[1]:  # the root's entries are already below the first split
+        assert len({int(tree.order[p]) < 64 for p in ps}) == 1
+
+
+def test_bad_input():
+    with pytest.raises(ValueError, match="at least one box"):
+        bvh.SegmentBvh(np.zeros((0, 3)), np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="at least one box"):
+        bvh.SegmentBvh(np.zeros((2, 3)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="leaf_size"):
+        bvh.SegmentBvh(np.zeros((2, 3)), np.ones((2, 3)), leaf_size=16)
+
+
+def test_morton_order_is_a_spatial_permutation(rng):
+    pts = rng.uniform(-3, 5, (2000, 3))
+    order = bvh.morton_order(pts)
+    assert np.array_equal(np.sort(order), np.arange(2000))
+    step = np.linalg.norm(np.diff(pts[order], axis=0), axis=1).mean()
+    assert step < 0.3 * np.linalg.norm(np.diff(pts, axis=0), axis=1).mean()  # neighbours in order are near
+    assert len(bvh.morton_order(pts[:1])) == 1
+
+
+LIGHTS = {
+    "point": ws.PointLight(position=(0.2, 3.0, 0.1)),
+    "directional": ws.DirectionalLight(direction=(0.0, -1.0, 0.0)),  # axis-aligned: zero direction components
+    "rect": ws.RectLight(center=(0.0, 3.0, 0.0), normal=(0, -1, 0), u_axis=(1, 0, 0), width=1.0, height=1.0),
+}
+
+
+def _check(scene, rec, light, m=16):
+    a = raycast(scene, rec, light, samples=m, seed=2, threads=1)
+    b = raycast_oracle(scene, rec, light, samples=m, seed=2)
+    assert np.array_equal(a.visibility, b.visibility)
+    assert (a.blocked_bits is None) == (b.blocked_bits is None)
+    if a.blocked_bits is not None:
+        assert np.array_equal(a.blocked_bits, b.blocked_bits)
+    return a
+
+
+@pytest.mark.parametrize("light_name", list(LIGHTS))
+def test_degenerate_triangles_equal_oracle(rng, light_name):
+    pts, idx = random_soup(rng, 120, spread=1.0, size=0.3)
+    pts[:, 1] += 1.2
+    v = pts.reshape(-1, 3, 3)
+    v[::4, 2] = v[::4, 1]  # repeated vertex
+    v[1::4, 2] = 0.5 * (v[1::4, 0] + v[1::4, 1])  # collinear
+    v[2::8, :] = v[2::8, :1]  # a point
+    v[3::8, :, 1] = v[3::8, :1, 1]  # flat in y: seen edge-on by the axis-aligned light
+    scene = ws.Scene.from_arrays(*merge((v.reshape(-1, 3), idx), quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])))
+    rec = ws.Receivers.from_points(np.concatenate([rng.uniform(-1.5, 1.5, (300, 3)) + [0, 1.2, 0],
+                                                   v.reshape(-1, 3)[::5]]))  # some receivers on the vertices
+    vis = _check(scene, rec, LIGHTS[light_name]).visibility
+    assert 0.05 < vis.mean() < 0.95
+
+
+@pytest.mark.parametrize("light_name", list(LIGHTS))
+def test_receivers_on_shared_edges_and_grazing_segments_equal_oracle(light_name):
+    # a grid of quads on integer coordinates: segments from receivers straight up run along
+    # shared edges and vertices of the tilted sheet above, and axis-aligned rays meet boxes at their faces
+    k = 6
+    g = np.arange(k + 1, dtype=np.float32) - k / 2
+    x, z = np.meshgrid(g, g)
+    sheet = np.stack([x.ravel(), 1.0 + 0.25 * x.ravel(), z.ravel()], 1).astype(np.float32)
+    quads = [(i * (k + 1) + j, i * (k + 1) + j + 1, (i + 1) * (k + 1) + j + 1, (i + 1) * (k + 1) + j)
+             for i in range(k) for j in range(k)]
+    tris = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))], np.int32)
+    floor = quad([(-4, 0, -4), (-4, 0, 4), (4, 0, 4), (4, 0, -4)])
+    scene = ws.Scene.from_arrays(*merge((sheet, tris), floor))
+    half = np.arange(-2 * k, 2 * k + 1, dtype=np.float32) / 4  # on edges, vertices and between
+    rx, rz = np.meshgrid(half, half)
+    on_floor = np.stack([rx.ravel(), np.full(rx.size, 0.25, np.float32), rz.ravel()], 1)
+    on_sheet = sheet.copy()  # receivers exactly on the sheet's vertices: the open segment starts there
+    rec = ws.Receivers.from_points(np.concatenate([on_floor, on_sheet]))
+    vis = _check(scene, rec, LIGHTS[light_name]).visibility
+    assert vis.min() == 0.0 and vis.max() == 1.0
+
+
+def test_segments_parallel_to_axes_through_box_faces():
+    # light and receivers on one axis-aligned line per receiver; casters whose boxes have a face on it
+    tri = np.array([[0.5, 1.0, -1.0], [0.5, 1.0, 1.0], [1.5, 1.0, 0.0]], np.float32)
+    scene = ws.Scene.from_arrays(np.concatenate([tri, tri + [0, 0.5, 0]]), np.arange(6).reshape(2, 3))
+    xs = np.linspace(0.0, 2.0, 41, dtype=np.float32)
+    rec = ws.Receivers.from_points(np.stack([xs, np.zeros_like(xs), np.zeros_like(xs)], 1))
+    light = ws.DirectionalLight(direction=(0.0, -1.0, 0.0))
+    vis = _check(scene, rec, light).visibility
+    assert vis[xs < 0.5].min() == 1.0 and vis[(xs > 0.5) & (xs < 1.5)].max() == 0.0
+
+
+@pytest.mark.parametrize("light_name", ["point", "rect"])
+def test_incoherent_vertex_receivers_equal_oracle(rng, light_name):
+    parts = [icosphere(1, 0.3, c) for c in rng.uniform(-1, 1, (6, 3)) + [0, 1.2, 0]]
+    parts.append(quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)]))
+    scene = ws.Scene.from_arrays(*merge(*parts))
+    rec = ws.receivers_from_vertices(scene)
+    shuffled = ws.Receivers.from_points(rec.positions[rng.permutation(len(rec))])
+    vis = _check(scene, shuffled, LIGHTS[light_name]).visibility
+    assert 0.0 < vis.mean() < 1.0
+
+
+def test_morton_order_changes_no_bit(rng, monkeypatch):
+    pts, idx = random_soup(rng, 200)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1.6, 1.6, (500, 3)))
+    for light in (LIGHTS["point"], LIGHTS["rect"]):
+        a = raycast(scene, rec, light, samples=40)
+        monkeypatch.setattr(rc, "MORTON_ORDER", False)
+        b = raycast(scene, rec, light, samples=40)
+        monkeypatch.setattr(rc, "MORTON_ORDER", True)
+        assert np.array_equal(a.visibility, b.visibility)
+        assert (a.blocked_bits is None and b.blocked_bits is None) or np.array_equal(a.blocked_bits, b.blocked_bits)
+
+
+@pytest.mark.parametrize("translucent", [False, True])
+def test_refit_after_moving_vertices_equals_a_fresh_build(rng, translucent):
+    pts, idx = random_soup(rng, 300, spread=1.0, size=0.2)
+    opacity = rng.choice([0.3, 1.0], size=len(idx)).astype(np.float32) if translucent else None
+    scene = ws.Scene.from_arrays(pts, idx, opacity=opacity)
+    rec = ws.Receivers.from_points(rng.uniform(-1.6, 1.6, (400, 3)))
+    light = LIGHTS["rect"]
+    casters = rc._Casters(scene, "cpu", with_bvh=True)
+    # a large motion: half the triangles swap places with the other half, so the old tree is poor but valid
+    moved = pts.copy()
+    moved[: len(pts) // 2] += [1.5, 0.3, -0.7]
+    moved_scene = ws.Scene.from_arrays(moved, idx, opacity=opacity)
+    casters.refit(moved_scene)
+    moved_scene._device_cache[("raycast casters", "cpu", True)] = casters
+    refitted = raycast(moved_scene, rec, light, samples=24)
+    fresh = raycast(ws.Scene.from_arrays(moved, idx, opacity=opacity), rec, light, samples=24)
+    assert np.array_equal(refitted.blocked_bits, fresh.blocked_bits)
+    assert np.array_equal(refitted.visibility, fresh.visibility)
+    assert not np.array_equal(refitted.visibility, raycast(scene, rec, light, samples=24).visibility)
+    # and the refitted boxes still hold their primitives
+    verts = moved_scene.caster_table()[0][casters.bvh.order].astype(np.float64)
+    for elo, ehi, ps in _walk(casters.bvh)[1]:
+        assert np.all(elo <= verts[ps].min(axis=(0, 1))) and np.all(ehi >= verts[ps].max(axis=(0, 1)))
