@@ -569,6 +569,42 @@ def test_hierarchy_culls_by_bounds_depth_edge_and_shadows_whole_nodes(rng):
     assert k["afsm/points tested"] < 0.05 * len(rec) * scene.num_triangles
 
 
+@pytest.mark.parametrize("light_name", ["point", "directional"])
+def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_name):
+    """Each work unit's bin holds exactly the casters whose projected box overlaps its rectangle (or
+    that are unbounded), checked against every (unit, caster) pair; and binning is real: the pairs
+    are a small fraction of units x casters, so a unit no longer scans every caster."""
+    import warpshadow.afsm as am
+
+    light = ws.PointLight(position=(0.3, 6.0, -0.2)) if light_name == "point" else HARD_LIGHTS["directional"]
+    ground = _ground_grid(10, 10.0)
+    casters = _scatter(rng, 2000, (-8.0, 0.5, -8.0), (8.0, 2.0, 8.0), 0.1)
+    scene = ws.Scene.from_arrays(*merge(ground, casters))
+    g = np.linspace(-9.5, 9.5, 160) + 0.0013
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    res, _ = check(scene, rec, light, oracle=False)
+    k = res.counters
+    units, n_casters, pairs = k["afsm/work units"], k["afsm/casters"], k["afsm/unit caster pairs"]
+    print(f"{light_name}: {pairs} unit-caster pairs of {units} x {n_casters} = {pairs / (units * n_casters):.2e}")
+    assert units >= 64 and pairs < 0.05 * units * n_casters
+    assert pairs == k["afsm/triangles rasterized"]
+
+    frames, ortho = am._faces(light)
+    sample = light.hard_sample()[0]
+    origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
+    tree, _, _, unit_arr, top = am._build_forest(rec.positions, frames, ortho, origin, AfsmConfig(), 2, "cpu", {})
+    cas, _ = am._setup_casters(scene, frames, ortho, origin, "cpu", 2)
+    start, lists, n_pairs = am._bin_casters(cas, tree, unit_arr, top, "cpu", 2)
+    start, lists = start.numpy(), lists.numpy()
+    rect, status, box = tree.rect.numpy(), cas.status.numpy(), cas.box.numpy()
+    for u, (root, face) in enumerate(unit_arr):
+        r, b = rect[root], box[face]
+        overlap = (r[1] >= b[:, 0]) & (b[:, 1] >= r[0]) & (r[3] >= b[:, 2]) & (b[:, 3] >= r[2])
+        expect = np.flatnonzero((status[face] == am._UNBOUNDED) | ((status[face] == am._BOUNDED) & overlap))
+        assert np.array_equal(lists[start[u]:start[u + 1]], expect), u
+    assert n_pairs == start[-1]
+
+
 # --- threads and configs ---------------------------------------------------------------------------
 
 
