@@ -14,7 +14,8 @@ Engines on the same rays (receiver to light sample): ``warpshadow`` (``raycast``
 lists, the shared predicate), ``wp.Mesh`` (Warp's ``mesh_query_ray_anyhit``, built-in BVH and
 triangle test) and ``embree`` (``rtcOccluded`` through embreex, whose ``run`` takes one thread; two
 threads split the rays over a thread pool). Each runs ``--repeats`` times after a warm-up (compile,
-structures built once and cached by the scene) and the median is reported; ``build_s`` is the
+structures built once and cached by the scene) and the medians of wall and CPU time are reported
+(on a shared machine a one-thread run's CPU time is the steadier figure); ``build_s`` is the
 structure's build time apart. Agreement: the fraction of rays decided the same as ``warpshadow``
 (the other engines have their own triangle tests, so a few grazing rays may differ).
 
@@ -42,7 +43,8 @@ import warpshadow as ws  # noqa: E402
 from warpshadow import parallel  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
 
-from common import embree_available, embree_tracer, emitter, median_time, provenance  # noqa: E402
+import crowded  # noqa: E402
+from common import embree_available, embree_tracer, emitter, provenance  # noqa: E402
 
 SOFT_SAMPLES = 64
 ROWS = ("cornell", "tree", "city", "soup", "blobs", "city-vertices")
@@ -75,73 +77,6 @@ def mesh_tracer(scene, origins, dirs, tfar, threads):
     return trace
 
 
-def _ground_grid(k, half):
-    g = (np.arange(k) + 0.5) / k * 2 * half - half
-    x, z = np.meshgrid(g, g)
-    pts = np.stack([x.ravel(), np.full(k * k, 1e-3), z.ravel()], 1)
-    return ws.Receivers.from_points(pts.astype(np.float32))
-
-
-def _ground(half):
-    pts = np.array([(-half, 0, -half), (-half, 0, half), (half, 0, half), (half, 0, -half)], np.float32)
-    return pts, np.array([[0, 1, 2], [0, 2, 3]], np.int32)
-
-
-def soup_case():
-    rng = np.random.default_rng(7)
-    n = 20000
-    centres = rng.uniform((-2.0, 0.3, -2.0), (2.0, 1.5, 2.0), (n, 1, 3))
-    tri = (centres + rng.uniform(-0.06, 0.06, (n, 3, 3))).reshape(-1, 3)
-    gp, gi = _ground(3.0)
-    pts = np.concatenate([gp, tri]).astype(np.float32)
-    idx = np.concatenate([gi, np.arange(3 * n).reshape(-1, 3) + 4]).astype(np.int32)
-    scene = ws.Scene.from_arrays(pts, idx)
-    return scene, _ground_grid(256, 2.5), ws.PointLight(position=(0.3, 4.0, -0.2))
-
-
-def _icosphere(sub):
-    t = (1.0 + 5**0.5) / 2.0
-    v = [(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t), (0, 1, -t), (t, 0, -1),
-         (t, 0, 1), (-t, 0, -1), (-t, 0, 1)]
-    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2), (10, 7, 6),
-         (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5), (2, 4, 11), (6, 2, 10),
-         (8, 6, 7), (9, 8, 1)]
-    verts = [np.array(p, float) / np.linalg.norm(p) for p in v]
-    for _ in range(sub):
-        cache, nf = {}, []
-
-        def mid(a, b):
-            key = (min(a, b), max(a, b))
-            if key not in cache:
-                m = verts[a] + verts[b]
-                verts.append(m / np.linalg.norm(m))
-                cache[key] = len(verts) - 1
-            return cache[key]
-
-        for a, b, c in f:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
-            nf += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
-        f = nf
-    return np.asarray(verts), np.asarray(f)
-
-
-def blobs_case():
-    rng = np.random.default_rng(3)
-    sv, sf = _icosphere(2)  # 320 triangles
-    parts_p, parts_i, off = [], [], 0
-    gp, gi = _ground(3.0)
-    parts_p.append(gp), parts_i.append(gi)
-    off = 4
-    for _ in range(80):
-        c = rng.uniform((-2.0, 0.4, -2.0), (2.0, 1.6, 2.0))
-        parts_p.append(sv * rng.uniform(0.08, 0.2) + c)
-        parts_i.append(sf + off)
-        off += len(sv)
-    scene = ws.Scene.from_arrays(np.concatenate(parts_p).astype(np.float32), np.concatenate(parts_i).astype(np.int32))
-    light = ws.DiskLight(center=(0.2, 3.5, 0.1), normal=(0, -1, 0), radius=0.8)
-    return scene, _ground_grid(128, 2.5), light
-
-
 def _stage_lights(scene):
     area = [lt for lt in scene.lights.values() if lt.is_area]
     point = [lt for lt in scene.lights.values() if isinstance(lt, ws.PointLight)]
@@ -157,10 +92,10 @@ def _stage_lights(scene):
 def cases(name, args):
     """[(row, mode, scene, receivers, light, samples)]"""
     if name == "soup":
-        scene, rec, light = soup_case()
+        scene, rec, light = crowded.soup()
         return [("soup", "hard", scene, rec, light, 1)]
     if name == "blobs":
-        scene, rec, light = blobs_case()
+        scene, rec, light = crowded.blobs()
         return [("blobs", "soft", scene, rec, light, SOFT_SAMPLES)]
     stage = "city" if name == "city-vertices" else name
     scene = ws.load_usd(ROOT / "usd_scenes" / f"{stage}.usda")
@@ -187,34 +122,45 @@ def bench_case(row, mode, scene, rec, light, m, args, emit):
     rays = len(origins)
     base = {"row": row, "mode": mode, "rays": rays, "receivers": len(rec), "samples": m,
             "triangles": scene.num_triangles, "light": type(light).__name__}
-    t0 = time.perf_counter()
     scene._device_cache.clear()
     first = raycast(scene, rec, light, samples=m, threads=1)
     build = first.timings["build"]
     ref = first.blocked().reshape(-1)
-    del t0
     for threads in args.threads:
-        sec, res = median_time(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t), args.repeats)
-        emit({**base, "engine": "warpshadow", "threads": threads, "seconds": sec, "build_s": build,
+        sec, cpu, res = median_times(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t), args.repeats)
+        emit({**base, "engine": "warpshadow", "threads": threads, "seconds": sec, "cpu_seconds": cpu, "build_s": build,
               "mrays_per_s": rays / sec / 1e6, "counters": res.counters})
         engines = [("wp.Mesh", mesh_tracer)] + ([("embree", embree_tracer)] if args.embree else [])
         for engine, make in engines:
             tb = time.perf_counter()
             trace = make(scene, origins, dirs, tfar, threads)
             build_s = time.perf_counter() - tb
-            sec, hit = median_time(trace, args.repeats)
+            sec, cpu, hit = median_times(trace, args.repeats)
             hit = np.asarray(hit)
             blocked = hit if hit.dtype == bool else hit != -1
-            emit({**base, "engine": engine, "threads": threads, "seconds": sec, "build_s": build_s,
+            emit({**base, "engine": engine, "threads": threads, "seconds": sec, "cpu_seconds": cpu, "build_s": build_s,
                   "mrays_per_s": rays / sec / 1e6, "agreement": float(np.mean(blocked == ref))})
 
 
-def _summary(rows):
+def median_times(fn, repeats):
+    """Median wall and CPU seconds (this process, all threads) of ``repeats`` calls after a warm-up,
+    and the last result. On a shared machine a one-thread run's CPU time is the steadier figure."""
+    fn()
+    wall, cpu, out = [], [], None
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu)), out
+
+
+def _summary(rows, key):
     lines = [f"{'row':14s} {'mode':4s} {'thr':>3s} {'rays':>9s} {'warpshadow':>11s} {'wp.Mesh':>9s} {'embree':>9s}"
              f" {'ws/embree':>9s} {'ws/wp.Mesh':>10s}"]
     cells = {}
     for r in rows:
-        cells.setdefault((r["row"], r["mode"], r["threads"], r["rays"]), {})[r["engine"]] = r["seconds"]
+        cells.setdefault((r["row"], r["mode"], r["threads"], r["rays"]), {})[r["engine"]] = r[key]
     for (row, mode, thr, rays), c in cells.items():
         ws_s, mesh_s, emb_s = c.get("warpshadow"), c.get("wp.Mesh"), c.get("embree")
         fmt = lambda v: f"{v * 1e3:7.1f}ms" if v else f"{'-':>9s}"  # noqa: E731
@@ -248,7 +194,10 @@ def main(argv=None):
                 bench_case(*case, args, emit)
     print()
     print("ratios are time of the other engine / time of warpshadow (> 1: warpshadow faster)")
-    print(_summary(rows))
+    print("wall seconds:")
+    print(_summary(rows, "seconds"))
+    print("CPU seconds (with one thread the steadier figure on a shared machine):")
+    print(_summary(rows, "cpu_seconds"))
     print(f"appended to {out}")
 
 
