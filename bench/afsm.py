@@ -3,8 +3,10 @@
 Receivers are the camera's pixels at square sizes (``--sizes``, default 256, 512 and 1024 pixels a
 side; only pixels that see geometry become receivers). Lights: ``tree.usda``'s ``/World/Sun``
 (directional) and ``/World/Lamp`` (point), and for ``city.usda`` a point light at the centre of its
-``/World/SkyDisk``. Each configuration runs ``--repeats`` times after a warm-up (compile or cache
-load, casters' structures) and the median is reported, with 1 and 2 threads.
+``/World/SkyDisk``; ``soup`` (``bench/crowded.py``) is 20k small triangles crowding a ground grid of
+``size x size`` receivers under a point light. Each configuration runs ``--repeats`` times after a
+warm-up (compile or cache load, casters' structures) and the medians of wall and CPU time are
+reported, with 1 and 2 threads (on a shared machine one-thread CPU time is the steadier figure).
 
 Mismatches are counted against ``raycast``, the exact reference: receivers whose visibility
 differs. Embree runs ``rtcOccluded`` through embreex on the same rays (receiver to the light, or
@@ -28,6 +30,7 @@ import argparse
 import os
 import pathlib
 import sys
+import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 os.environ.setdefault("WARP_CACHE_PATH", str(ROOT / ".warp_cache"))
@@ -42,15 +45,18 @@ import warpshadow as ws  # noqa: E402
 from warpshadow.afsm import afsm  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
 
+import crowded  # noqa: E402
 import scenes  # noqa: E402
-from common import embree_available, embree_tracer, emitter, median_time, provenance  # noqa: E402
+from common import embree_available, embree_tracer, emitter, provenance  # noqa: E402
 
-SCENES = ("tree", "city")
+SCENES = ("tree", "city", "soup")
 THREADS = (1, 2)
 
 
 def _lights(name, scene):
     """[(label, hard light)] the benchmark shadows each scene with."""
+    if name == "soup":
+        return [("point", crowded.soup()[2])]
     if name == "city":
         return [("SkyDisk centre (point)", ws.PointLight(position=scene.lights["/World/SkyDisk"].center))]
     if name == "tree":
@@ -89,10 +95,28 @@ def _afsm_row(res):
             "timings": {k: float(v) for k, v in res.timings.items()}}
 
 
+def _receivers(name, scene, size):
+    if name == "soup":  # a ground grid, size x size
+        return crowded.ground_grid(size, 2.5)
+    camera = scene.cameras.get("/World/Camera") or next(iter(scene.cameras.values()))
+    return ws.receivers_from_camera(scene, camera, size, size)
+
+
+def _times(fn, repeats):
+    """Median wall and CPU seconds (see bench/raycast.py) and the last result."""
+    fn()
+    wall, cpu, out = [], [], None
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return float(np.median(wall)), float(np.median(cpu)), out
+
+
 def bench_light(name, scene, label, light, size, args, emit, *, kind, copies=1):
     """Rows for one scene, light and receiver size: raycast (the reference), AFSM, Embree."""
-    camera = scene.cameras.get("/World/Camera") or next(iter(scene.cameras.values()))
-    rec = ws.receivers_from_camera(scene, camera, size, size)
+    rec = _receivers(name, scene, size)
     base = {"scene": name, "light": label, "kind": kind, "size": size, "receivers": len(rec),
             "triangles": scene.num_triangles, "copies": copies}
     ref = None
@@ -100,25 +124,26 @@ def bench_light(name, scene, label, light, size, args, emit, *, kind, copies=1):
     for engine in engines:
         for threads in THREADS:
             if engine == "raycast":
-                sec, res = median_time(lambda t=threads: raycast(scene, rec, light, threads=t), args.repeats)
+                sec, cpu, res = _times(lambda t=threads: raycast(scene, rec, light, threads=t), args.repeats)
                 if ref is None:
                     ref = res.visibility
                 row = {"mismatches": _mismatches(res.visibility, ref)}
             elif engine == "afsm":
-                sec, res = median_time(lambda t=threads: afsm(scene, rec, light, threads=t), args.repeats)
+                sec, cpu, res = _times(lambda t=threads: afsm(scene, rec, light, threads=t), args.repeats)
                 row = {"mismatches": _mismatches(res.visibility, ref), **_afsm_row(res)}
             else:
                 origins, dirs, tfar = _rays(rec, light)
-                sec, hit = median_time(embree_tracer(scene, origins, dirs, tfar, threads), args.repeats)
+                sec, cpu, hit = _times(embree_tracer(scene, origins, dirs, tfar, threads), args.repeats)
                 hit = np.asarray(hit)
                 blocked = hit if hit.dtype == bool else hit != -1
                 row = {"mismatches": int(np.count_nonzero(blocked != (ref < 1.0)))}
-            emit({**base, "engine": engine, "threads": threads, "seconds": sec,
+            emit({**base, "engine": engine, "threads": threads, "seconds": sec, "cpu_seconds": cpu,
                   "mreceivers_per_s": len(rec) / sec / 1e6 if sec > 0 else float("nan"), **row})
 
 
-def _table(rows):
-    """The printed summary: one line per (kind, scene, light, size, copies), engines side by side."""
+def _table(rows, field="seconds"):
+    """The printed summary: one line per (kind, scene, light, size, copies), engines side by side,
+    times ``field`` (wall or CPU seconds), and Embree's time over AFSM's per thread count."""
     keys = []
     cells = {}
     for r in rows:
@@ -130,19 +155,22 @@ def _table(rows):
     cols = [(e, t) for e in ("afsm", "raycast", "embree") for t in THREADS]
     head = (f"{'kind':12s} {'scene':6s} {'light':24s} {'size':>5s} {'receivers':>9s} {'triangles':>9s} "
             + " ".join(f"{e[:6] + ' ' + str(t) + 't':>10s}" for e, t in cols)
-            + f" {'afsm mism':>9s} {'emb mism':>8s} {'pts tested':>11s}")
+            + f" {'afsm mism':>9s} {'emb mism':>8s} {'pts tested':>11s}"
+            + "".join(f" {'emb/afsm ' + str(t) + 't':>11s}" for t in THREADS))
     lines = [head, "-" * len(head)]
     for key in keys:
         c = cells[key]
         kind, scene, light, size, copies = key
-        times = " ".join(f"{c[col]['seconds'] * 1e3:8.1f}ms" if col in c else f"{'-':>10s}" for col in cols)
+        times = " ".join(f"{c[col][field] * 1e3:8.1f}ms" if col in c else f"{'-':>10s}" for col in cols)
+        ratios = "".join(f" {c[('embree', t)][field] / c[('afsm', t)][field]:10.2f}x"
+                         if ("embree", t) in c and ("afsm", t) in c else f" {'-':>11s}" for t in THREADS)
         am = max((c[(e, t)]["mismatches"] for e, t in cols if e == "afsm" and (e, t) in c), default=None)
         em = max((c[(e, t)]["mismatches"] for e, t in cols if e == "embree" and (e, t) in c), default=None)
         tested = c.get(("afsm", THREADS[0]), {}).get("counters", {}).get("afsm/points tested")
         label = kind if copies == 1 else f"{kind} x{copies}"
         lines.append(f"{label:12s} {scene:6s} {light:24s} {size:5d} {c['receivers']:9d} {c['triangles']:9d} {times}"
                      f" {am if am is not None else '-':>9} {em if em is not None else '-':>8}"
-                     f" {tested if tested is not None else '-':>11}")
+                     f" {tested if tested is not None else '-':>11}{ratios}")
     return "\n".join(lines)
 
 
@@ -199,7 +227,7 @@ def main(argv=None):
             f"triangles)  mismatches {r['mismatches']}"))
 
         for name in args.scenes:
-            scene = ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")
+            scene = crowded.soup()[0] if name == "soup" else ws.load_usd(ROOT / "usd_scenes" / f"{name}.usda")
             for label, light in _lights(name, scene):
                 for size in args.sizes:
                     bench_light(name, scene, label, light, size, args, emit, kind="compare")
@@ -207,7 +235,10 @@ def main(argv=None):
                     bench_light(name, _copies(scene, k), label, light, args.growth_size, args, emit,
                                 kind="triangles", copies=k)
     print()
+    print("wall time:")
     print(_table(rows))
+    print("CPU time (all threads of the process; with one thread the steadier figure on a shared machine):")
+    print(_table(rows, "cpu_seconds"))
     print()
     print("AFSM and raycast time (one thread) against receivers and triangles:")
     print(_growth(rows))
