@@ -80,6 +80,9 @@ def test_morton_order_is_a_spatial_permutation(rng):
     step = np.linalg.norm(np.diff(pts[order], axis=0), axis=1).mean()
     assert step < 0.3 * np.linalg.norm(np.diff(pts, axis=0), axis=1).mean()  # neighbours in order are near
     assert len(bvh.morton_order(pts[:1])) == 1
+    assert bvh.incoherent(pts) and not bvh.incoherent(pts[order])  # shuffled is, Morton-ordered is not
+    g = np.stack(np.meshgrid(np.arange(50.0), np.arange(50.0), [0.0]), -1).reshape(-1, 3)
+    assert not bvh.incoherent(g)  # rows of a grid (a camera's pixels) are coherent
 
 
 LIGHTS = {
@@ -163,6 +166,7 @@ def test_morton_order_changes_no_bit(rng, monkeypatch):
     pts, idx = random_soup(rng, 200)
     scene = ws.Scene.from_arrays(pts, idx)
     rec = ws.Receivers.from_points(rng.uniform(-1.6, 1.6, (500, 3)))
+    assert bvh.incoherent(rec.positions)  # so the Morton path is taken
     for light in (LIGHTS["point"], LIGHTS["rect"]):
         a = raycast(scene, rec, light, samples=40)
         monkeypatch.setattr(rc, "MORTON_ORDER", False)

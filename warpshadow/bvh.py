@@ -26,7 +26,7 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 __all__ = ["BINS", "WIDTH", "BvhNodes", "SegmentBvh", "boxes_overlap", "empty_nodes", "leaf_range", "make_any_hit",
-           "morton_order"]
+           "morton_order", "incoherent"]
 
 #: SAH bins per axis.
 BINS = 16
@@ -108,6 +108,19 @@ def morton_order(points: np.ndarray, device: str = "cpu") -> np.ndarray:
     wp.launch(morton_codes_kernel, dim=len(pts), inputs=[wp.array(pts, dtype=wp.vec3, device=device), wp.vec3(*lo),
               wp.vec3(*scale)], outputs=[codes], device=device)
     return np.argsort(codes.numpy(), kind="stable")
+
+
+def incoherent(points: np.ndarray, *, sample: int = 4096, rel: float = 0.15) -> bool:
+    """Whether consecutive ``points`` lie far apart: their mean step (over up to ``sample`` pairs)
+    is above ``rel`` of their box's diagonal. Camera rows and mesh-order vertices step a few
+    spacings; a shuffled set steps about 0.4 of the diagonal (uniform in a cube)."""
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(pts) < 64:
+        return False
+    diag = np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))
+    k = np.linspace(0, len(pts) - 2, min(sample, len(pts) - 1)).astype(np.int64)
+    step = np.linalg.norm(pts[k + 1] - pts[k], axis=1).mean()
+    return bool(step > rel * diag)
 
 
 def _area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -32,7 +32,7 @@ import warp as wp
 from . import parallel
 from .bvh import STACK as _GATHER_STACK
 from .bvh import WIDTH as BVH_WIDTH
-from .bvh import BvhNodes, SegmentBvh, boxes_overlap, empty_nodes, leaf_range, make_any_hit, morton_order
+from .bvh import BvhNodes, SegmentBvh, boxes_overlap, empty_nodes, incoherent, leaf_range, make_any_hit, morton_order
 from .geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from .lights import Light
 from .receivers import Receivers
@@ -56,7 +56,8 @@ FRUSTUM_SLABS = 8
 HARD_GROUP = 32
 HARD_GATHER_VISITS = 64
 HARD_SLABS = 4
-#: Whether receivers are traced in 3D Morton order (results put back in the caller's order).
+#: Whether incoherent receivers (``bvh.incoherent``) are traced in 3D Morton order (results put
+#: back in the caller's order).
 MORTON_ORDER = True
 # the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
@@ -420,9 +421,13 @@ def _run(
 
     t0 = time.perf_counter()
     n, m = len(receivers), len(pts)
-    # neighbouring threads (and a hard group's receivers) near each other in space: shared caches,
-    # tight gathers; each receiver's bits depend on nothing else, so the order changes no bit
-    order = morton_order(receivers.positions) if MORTON_ORDER and not brute_force and n > 1 else None
+    # incoherent receivers (a shuffled set) traced in Morton order, so that neighbouring threads and
+    # a hard group's receivers lie near each other: shared caches, tight gathers. Coherent ones
+    # (camera rows, mesh-order vertices) keep theirs: sorting them paid nothing measurable and cost
+    # up to 2x on cornell hard (bench/raycast.py, one run). Each receiver's bits depend on nothing
+    # else, so the order changes no bit.
+    spatial = MORTON_ORDER and not brute_force and incoherent(receivers.positions)
+    order = morton_order(receivers.positions) if spatial else None
     launches = -(-n // HARD_GROUP) if hard else n
     bits = wp.zeros((n, (m + 31) // 32), dtype=wp.uint32, device=device)
     vis = wp.ones(n, dtype=wp.float32, device=device)
