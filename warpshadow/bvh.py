@@ -132,6 +132,19 @@ def _segment_reduce(values: np.ndarray, starts: np.ndarray, fn) -> np.ndarray:
     return fn.reduceat(values, starts, axis=0)
 
 
+def _group_bounds(key: np.ndarray, lo: np.ndarray, hi: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per group ``0 .. size-1`` the box of the rows with that ``key`` (empty groups inverted). By
+    sorting and ``reduceat``: ``np.minimum.at`` on (n, 3) rows took 10x longer."""
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
+    blo = np.full((size, 3), np.inf)
+    bhi = np.full((size, 3), -np.inf)
+    blo[ks[starts]] = np.minimum.reduceat(lo[order], starts, axis=0)
+    bhi[ks[starts]] = np.maximum.reduceat(hi[order], starts, axis=0)
+    return blo, bhi
+
+
 def _best_splits(cent: np.ndarray, lo: np.ndarray, hi: np.ndarray, seg: np.ndarray, starts: np.ndarray):
     """Per node (contiguous rows ``starts``): the binned-SAH split ``(axis, bin)`` and each row's
     side (True: right), or axis -1 where no two bins are used (split at the middle instead)."""
@@ -147,10 +160,7 @@ def _best_splits(cent: np.ndarray, lo: np.ndarray, hi: np.ndarray, seg: np.ndarr
     for axis in range(3):
         key = seg * BINS + bins[:, axis]
         count = np.bincount(key, minlength=k * BINS).reshape(k, BINS)
-        blo = np.full((k * BINS, 3), np.inf)
-        bhi = np.full((k * BINS, 3), -np.inf)
-        np.minimum.at(blo, key, lo)
-        np.maximum.at(bhi, key, hi)
+        blo, bhi = _group_bounds(key, lo, hi, k * BINS)
         blo, bhi = blo.reshape(k, BINS, 3), bhi.reshape(k, BINS, 3)
         n_left = np.cumsum(count, axis=1)[:, :-1]
         n_right = count.sum(axis=1, keepdims=True) - n_left
