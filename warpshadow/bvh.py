@@ -111,16 +111,16 @@ def morton_order(points: np.ndarray, device: str = "cpu") -> np.ndarray:
 
 
 def incoherent(points: np.ndarray, *, sample: int = 4096, rel: float = 0.15) -> bool:
-    """Whether consecutive ``points`` lie far apart: their mean step (over up to ``sample`` pairs)
-    is above ``rel`` of their box's diagonal. Camera rows and mesh-order vertices step a few
+    """Whether consecutive ``points`` lie far apart: their mean step (over up to ``sample`` pairs
+    spread over the set) is above ``rel`` of the diagonal of those pairs' box. Camera rows and mesh-order vertices step a few
     spacings; a shuffled set steps about 0.4 of the diagonal (uniform in a cube)."""
-    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    pts = np.asarray(points).reshape(-1, 3)
     if len(pts) < 64:
         return False
-    diag = np.linalg.norm(pts.max(axis=0) - pts.min(axis=0))
     k = np.linspace(0, len(pts) - 2, min(sample, len(pts) - 1)).astype(np.int64)
-    step = np.linalg.norm(pts[k + 1] - pts[k], axis=1).mean()
-    return bool(step > rel * diag)
+    a, b = pts[k].astype(np.float64), pts[k + 1].astype(np.float64)
+    diag = np.linalg.norm(a.max(axis=0) - a.min(axis=0))  # of the sample: the whole set's cost 11 ms at 196k
+    return bool(np.linalg.norm(b - a, axis=1).mean() > rel * diag)
 
 
 def _area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

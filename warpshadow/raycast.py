@@ -382,10 +382,12 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
     spent = [0.0, 0.0]
     for k, place in enumerate((0, 5, 2, 7, 4, 1, 6, 3)):
         for arm, budget in enumerate((visits, 0)):
-            t0 = time.perf_counter()
+            # this thread's CPU time, not wall time: other processes on a shared machine would
+            # otherwise decide the choice (the trial launches run on the calling thread)
+            t0 = time.thread_time()
             start = (launches - block) * place // 7
             wp.launch(kernel, dim=block, inputs=[start, *inputs, budget], outputs=outputs, device=device)
-            spent[arm] += time.perf_counter() - t0
+            spent[arm] += time.thread_time() - t0
         if k >= 2 and (spent[1] > 1.5 * spent[0] or spent[0] > 1.5 * spent[1]):
             break
     return spent[0] <= spent[1]
@@ -454,7 +456,7 @@ def _run(
     if order is not None:
         bits_np[order], vis_np[order] = bits_np.copy(), vis_np.copy()
     timings["trace"] = time.perf_counter() - t0
-    blocked = int(np.unpackbits(bits_np.view(np.uint8)).sum())
+    blocked = int(np.bitwise_count(bits_np).sum())  # (unpacking them took ms at 196k receivers)
     counters = {"raycast/shadow rays": n * m, "raycast/blocked rays": blocked, "raycast/casters": geo.count}
     if not brute_force:
         g = gathered.numpy()
