@@ -199,3 +199,15 @@ def test_refit_after_moving_vertices_equals_a_fresh_build(rng, translucent):
     verts = moved_scene.caster_table()[0][casters.bvh.order].astype(np.float64)
     for elo, ehi, ps in _walk(casters.bvh)[1]:
         assert np.all(elo <= verts[ps].min(axis=(0, 1))) and np.all(ehi >= verts[ps].max(axis=(0, 1)))
+
+
+def test_depth_guard_halves_by_count(rng, monkeypatch):
+    # boxes at x = 2**-i: binned SAH peels a few off per level; past SAH_DEPTH nodes are halved
+    x = 2.0 ** -np.arange(300.0)
+    lo = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    deep = bvh.SegmentBvh(lo, lo + 1e-12).depth
+    monkeypatch.setattr(bvh, "SAH_DEPTH", 3)
+    tree = bvh.SegmentBvh(lo, lo + 1e-12)
+    assert tree.depth <= 3 + int(np.ceil(np.log2(300 / 4))) + 2 < deep
+    prims, entries = _walk(tree)
+    assert sorted(prims) == list(range(300))

@@ -7,10 +7,18 @@ the traversal is ours, so the primitives are tested in the loop that walks the n
 
 Build: binned SAH (``BINS`` bins per axis, all three axes) in vectorised NumPy, one level of the
 tree at a time over every node of that level; a node whose centroids all fall in one bin is split
-at its middle. Layout: ``width``-wide nodes (2 or 4: a binary node and its inner children collapsed
-into one), each entry holding its child's box, so a visit tests all children's boxes from one
-contiguous stretch of memory. Refit: the boxes recomputed bottom-up from new caster boxes, the
-topology kept (``ShadowPipeline`` between frames).
+at its middle. Layout: 4-wide nodes (a binary node and its inner children collapsed into one),
+each node's four boxes in one row (``NodeBoxes``), so a visit tests all children from one
+contiguous load; each entry's slab test takes its near and far planes by the ray's direction
+signs. Leaves list primitives in BVH order, each with its own box, tested before the predicate.
+Refit: the boxes recomputed bottom-up from new caster boxes, the topology kept
+(``ShadowPipeline`` between frames).
+
+Measured (bench/raycast.py rows soup and blobs, one-thread CPU time against Embree in the same
+run, a shared 2-core machine): 4-wide traced 1.5-2x faster than 2-wide; the sign-picked slab planes
+1.3-1.4x faster than min/max of both; per-primitive boxes 1.2-1.4x; leaf sizes 1-8 and 8-32 bins
+within the noise (4 and 16 kept); visiting the nearest child first paid nothing for any-hit rays,
+nor did branch-free pushes. It stays 2-3x slower than Embree's SIMD traversal per thread.
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
@@ -38,6 +46,9 @@ LEAF_SIZE = 4
 PRIM_BOXES = True
 #: Deepest traversal stack; a 4-wide tree ``d`` levels deep needs at most ``3 d + 1`` slots.
 STACK = 96
+#: Binary levels split by SAH; below them nodes are halved by count (never reached on the bench's
+#: scenes, 17-20 levels deep), so that a tree over up to 2**24 boxes fits the stack.
+SAH_DEPTH = 32
 #: Largest leaf: leaf entries pack ``start * LEAF_PACK + count``.
 LEAF_PACK = 16
 _EMPTY = -(2**31)
@@ -199,6 +210,7 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int) -> dic
         starts = np.cumsum(sizes) - sizes
         prims = perm[rows]
         axis, right = _best_splits(cent[prims], lowers[prims], uppers[prims], seg, starts)
+        axis[sd >= SAH_DEPTH] = -1  # past it, halve by count: the depth stays within the stack
         middle = (rows - sb[seg]) >= sizes[seg] // 2
         right = np.where(axis[seg] < 0, middle, right)
         order = np.argsort(seg * 2 + right, kind="stable")
@@ -222,23 +234,17 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int) -> dic
 
 
 def _collapse(tree: dict, width: int) -> dict:
-    """Wide nodes from the binary tree: a kept node's entries are its children, an inner child
-    replaced by its own children while the node has room (width 4: up to the grandchildren).
-    Returns per wide node ``width`` entries of binary node ids (-1 unused) and the binary nodes
-    kept as wide nodes (root first)."""
+    """4-wide nodes from the binary tree: the inner binary nodes at even depth, each holding its
+    grandchildren (or a child itself where that child is a leaf). Returns per wide node ``width``
+    entries of binary node ids (-1 unused) and the binary nodes kept as wide nodes (root first)."""
     left, right, depth = tree["left"], tree["right"], tree["depth"]
-    inner = left >= 0
-    if width == 2:
-        kept = np.flatnonzero(inner)
-        entries = np.stack([left[kept], right[kept]], 1)
-    else:
-        kept = np.flatnonzero(inner & (depth % 2 == 0))
-        cols = []
-        for child in (left[kept], right[kept]):
-            deep = left[child] >= 0
-            cols.append(np.where(deep, left[child], child))
-            cols.append(np.where(deep, right[child], -1))
-        entries = np.stack(cols, 1)
+    kept = np.flatnonzero((left >= 0) & (depth % 2 == 0))
+    cols = []
+    for child in (left[kept], right[kept]):
+        deep = left[child] >= 0
+        cols.append(np.where(deep, left[child], child))
+        cols.append(np.where(deep, right[child], -1))
+    entries = np.stack(cols, 1)
     if not len(kept):  # the root is a leaf
         kept = np.array([0])
         entries = np.full((1, width), -1)
