@@ -38,6 +38,9 @@ __all__ = ["BINS", "WIDTH", "BvhNodes", "SegmentBvh", "boxes_overlap", "empty_no
 
 #: SAH bins per axis.
 BINS = 16
+#: Whether SAH tries all three axes (else the centroids' longest one: 30-50% less build time, 6-8%
+#: more nodes per ray on the soup and the city, 6% fewer on the blobs; all three kept).
+SAH_ALL_AXES = True
 #: Children per node (4 traced 1.5-2x faster than 2 on the bench's soup and blobs, one run each).
 WIDTH = 4
 #: Primitives per leaf.
@@ -168,8 +171,13 @@ def _best_splits(cent: np.ndarray, lo: np.ndarray, hi: np.ndarray, seg: np.ndarr
     best_cost = np.full(k, np.inf)
     best_axis = np.full(k, -1)
     best_bin = np.zeros(k, np.int64)
-    for axis in range(3):
-        key = seg * BINS + bins[:, axis]
+    if SAH_ALL_AXES:
+        tries = [(np.full(k, axis), bins[:, axis]) for axis in range(3)]
+    else:  # the axis of the centroids' longest extent only
+        longest = np.argmax(ext, axis=1)
+        tries = [(longest, bins[np.arange(len(seg)), longest[seg]])]
+    for axis, row_bin in tries:
+        key = seg * BINS + row_bin
         count = np.bincount(key, minlength=k * BINS).reshape(k, BINS)
         blo, bhi = _group_bounds(key, lo, hi, k * BINS)
         blo, bhi = blo.reshape(k, BINS, 3), bhi.reshape(k, BINS, 3)
@@ -182,7 +190,7 @@ def _best_splits(cent: np.ndarray, lo: np.ndarray, hi: np.ndarray, seg: np.ndarr
         j = np.argmin(cost, axis=1)
         c = cost[np.arange(k), j]
         better = c < best_cost
-        best_cost[better], best_axis[better], best_bin[better] = c[better], axis, j[better]
+        best_cost[better], best_axis[better], best_bin[better] = c[better], axis[better], j[better]
     axis = best_axis[seg]
     right = bins[np.arange(len(seg)), np.maximum(axis, 0)] > best_bin[seg]
     return best_axis, right
