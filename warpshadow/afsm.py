@@ -57,8 +57,8 @@ EPS = 1e-5
 NEAR_REL = 1e-4
 _STACK = 64
 #: Work units to cut the trees into (at least, and per thread): with casters binned to units a unit
-#: costs only its own casters, so units are many and small (256 rasterized 1.2-2x faster than 64 and
-#: than 1024 on tree.usda and city.usda at 512 x 512, one thread, one noisy run each).
+#: costs only its own casters, so units may be many (more balance across threads). 64 and 256 were
+#: within the noise of each other on tree, city and soup at 512 x 512 (one-thread CPU time, two runs).
 UNITS, UNITS_PER_THREAD = 256, 128
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 _Counts = wp.types.vector(length=8, dtype=wp.int64)
