@@ -1,10 +1,11 @@
 """Reference visibility: shadow rays, one per (receiver, light sample), through a BVH.
 
 Exact by construction: every candidate triangle is decided by the shared predicate of ``geom.py``,
-so the result is the predicate itself. The BVH is a ``wp.Bvh`` over the casters' boxes (padded
-so that rounding in the slab test can only add candidates, never drop one) rather than
-``wp.Mesh``'s any-hit query, whose built-in ray-triangle test is a different predicate; with the
-same boxes traversal only chooses *which* triangles are tested. The brute-force oracle
+so the result is the predicate itself. The BVH is our own (``bvh.SegmentBvh``) over the casters'
+boxes, padded so that rounding in the slab tests can only add candidates, never drop one; it
+replaced a ``wp.Bvh`` box query per ray (1.2-2.5x faster per thread on the bench's crowded rows)
+and is used rather than ``wp.Mesh``'s any-hit query, whose built-in ray-triangle test is a
+different predicate. Traversal only chooses *which* triangles are tested. The brute-force oracle
 (:func:`raycast_oracle`, tests only) tests every caster for every pair and must agree bit for bit.
 
 Candidate lists. Before its rays, a thread gathers the casters that may meet any of its
