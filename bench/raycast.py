@@ -164,8 +164,9 @@ def _summary(rows, key):
     for (row, mode, thr, rays), c in cells.items():
         ws_s, mesh_s, emb_s = c.get("warpshadow"), c.get("wp.Mesh"), c.get("embree")
         fmt = lambda v: f"{v * 1e3:7.1f}ms" if v else f"{'-':>9s}"  # noqa: E731
+        ratio = lambda v: v / ws_s if v else float("nan")  # noqa: E731
         lines.append(f"{row:14s} {mode:4s} {thr:3d} {rays:9d} {fmt(ws_s):>11s} {fmt(mesh_s)} {fmt(emb_s)}"
-                     f" {emb_s / ws_s if emb_s else float('nan'):9.2f}x {mesh_s / ws_s if mesh_s else float('nan'):9.2f}x")
+                     f" {ratio(emb_s):9.2f}x {ratio(mesh_s):9.2f}x")
     return "\n".join(lines)
 
 

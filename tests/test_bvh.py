@@ -111,7 +111,8 @@ def test_degenerate_triangles_equal_oracle(rng, light_name):
     v[1::4, 2] = 0.5 * (v[1::4, 0] + v[1::4, 1])  # collinear
     v[2::8, :] = v[2::8, :1]  # a point
     v[3::8, :, 1] = v[3::8, :1, 1]  # flat in y: seen edge-on by the axis-aligned light
-    scene = ws.Scene.from_arrays(*merge((v.reshape(-1, 3), idx), quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])))
+    ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
+    scene = ws.Scene.from_arrays(*merge((v.reshape(-1, 3), idx), ground))
     rec = ws.Receivers.from_points(np.concatenate([rng.uniform(-1.5, 1.5, (300, 3)) + [0, 1.2, 0],
                                                    v.reshape(-1, 3)[::5]]))  # some receivers on the vertices
     vis = _check(scene, rec, LIGHTS[light_name]).visibility

@@ -469,8 +469,8 @@ def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, top: dict, dev
     unit_of[units[:, 0]] = np.arange(len(units), dtype=np.int32)
     n = n_faces * n_casters
     count = wp.zeros(n, dtype=wp.int32, device=device)
-    inputs = [wp.array(top["face_root"], dtype=wp.int32, device=device), wp.array(unit_of, dtype=wp.int32, device=device),
-              tree.rect, tree.child, casters.status, casters.box]
+    inputs = [wp.array(top["face_root"], dtype=wp.int32, device=device),
+              wp.array(unit_of, dtype=wp.int32, device=device), tree.rect, tree.child, casters.status, casters.box]
     no_offset = wp.zeros(0, dtype=wp.int32, device=device)
     parallel.launch_chunked(bin_casters_kernel, n, inputs=[*inputs, no_offset], outputs=[count, no_offset],
                             device=device, threads=threads, min_chunk=8192)

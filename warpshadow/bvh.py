@@ -126,7 +126,8 @@ def morton_order(points: np.ndarray, device: str = "cpu") -> np.ndarray:
 
 def incoherent(points: np.ndarray, *, sample: int = 4096, rel: float = 0.15) -> bool:
     """Whether consecutive ``points`` lie far apart: their mean step (over up to ``sample`` pairs
-    spread over the set) is above ``rel`` of the diagonal of those pairs' box. Camera rows and mesh-order vertices step a few
+    spread over the set) is above ``rel`` of the diagonal of those pairs' box. Camera rows and
+    mesh-order vertices step a few
     spacings; a shuffled set steps about 0.4 of the diagonal (uniform in a cube)."""
     pts = np.asarray(points).reshape(-1, 3)
     if len(pts) < 64:
@@ -331,7 +332,8 @@ class SegmentBvh:
         e = self._wide["entries"].reshape(-1)
         elo = np.where((e < 0)[:, None], np.inf, lo[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
         ehi = np.where((e < 0)[:, None], -np.inf, hi[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
-        self.nodes.box.assign(np.concatenate([elo.transpose(0, 2, 1), ehi.transpose(0, 2, 1)], 1).reshape(-1, 6 * WIDTH))
+        rows = np.concatenate([elo.transpose(0, 2, 1), ehi.transpose(0, 2, 1)], 1)  # (nodes, 6, WIDTH)
+        self.nodes.box.assign(rows.reshape(-1, 6 * WIDTH))
         self.nodes.plo.assign(lowers.astype(np.float32))
         self.nodes.phi.assign(uppers.astype(np.float32))
 

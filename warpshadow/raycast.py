@@ -3,7 +3,7 @@
 Exact by construction: every candidate triangle is decided by the shared predicate of ``geom.py``,
 so the result is the predicate itself. The BVH is our own (``bvh.SegmentBvh``) over the casters'
 boxes, padded so that rounding in the slab tests can only add candidates, never drop one; it
-replaced a ``wp.Bvh`` box query per ray (1.2-2.5x faster per thread on the bench's crowded rows)
+replaced a ``wp.Bvh`` box query per ray (1.4-2.5x faster per thread on the bench's crowded rows)
 and is used rather than ``wp.Mesh``'s any-hit query, whose built-in ray-triangle test is a
 different predicate. Traversal only chooses *which* triangles are tested. The brute-force oracle
 (:func:`raycast_oracle`, tests only) tests every caster for every pair and must agree bit for bit.
@@ -146,8 +146,9 @@ def _gather(
             refs = bvh.ref[node]
             for k in range(wp.static(BVH_WIDTH)):
                 w = wp.static(BVH_WIDTH)
-                if not boxes_overlap(wp.vec3(b[k], b[w + k], b[2 * w + k]), wp.vec3(b[3 * w + k], b[4 * w + k], b[5 * w + k]),
-                                     qlo, qhi):
+                elo = wp.vec3(b[k], b[w + k], b[2 * w + k])
+                ehi = wp.vec3(b[3 * w + k], b[4 * w + k], b[5 * w + k])
+                if not boxes_overlap(elo, ehi, qlo, qhi):
                     continue  # (an unused entry's inverted box overlaps nothing)
                 r = refs[k]
                 if r >= 0:
