@@ -47,7 +47,8 @@ def test_raycast_equals_oracle_on_random_soups(rng, light_name, translucent):
 
 
 @pytest.mark.parametrize("light_name", ["point", "directional"])
-def test_hard_groups_from_a_camera_equal_oracle(rng, light_name):
+def test_hard_groups_from_a_camera_equal_oracle(rng, monkeypatch, light_name):
+    monkeypatch.setattr(rc, "_probe_lists", lambda *a, **k: True)  # the lists are what is tested
     ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
     pts, idx = random_soup(rng, 120, spread=1.0, size=0.25)
     pts[:, 1] += 1.2
@@ -93,9 +94,10 @@ def test_bit_layout_across_word_boundaries(rng, m):
 
 
 @pytest.mark.parametrize("light_name", ["rect", "disk", "sphere"])
-def test_receivers_all_around_an_area_light(rng, light_name):
+def test_receivers_all_around_an_area_light(rng, monkeypatch, light_name):
     """Receivers above, below and exactly in the light's plane, casters on both sides: the light
     frustum of each receiver points every way, and some frusta are flat."""
+    monkeypatch.setattr(rc, "_probe_lists", lambda *a, **k: True)  # the lists are what is tested
     light = LIGHTS[light_name]
     c = np.asarray(light.center)
     pts, idx = random_soup(rng, 200, spread=1.5, size=0.35)

@@ -378,9 +378,9 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
     traced with and without them, in turn, until one way is clearly the faster after three runs or
     more (eight at most); that way is kept for all. Both ways give the same bits, so the choice
     changes only the time."""
-    if launches < 1024:  # too little work to matter
+    if launches < 64:  # too little work to matter
         return True
-    block = launches // 512
+    block = max(1, launches // 512)  # (city-vertices hard, 556 groups: lists cost 1.8x there)
     spent = [0.0, 0.0]
     for k, place in enumerate((0, 5, 2, 7, 4, 1, 6, 3)):
         for arm, budget in enumerate((visits, 0)):
