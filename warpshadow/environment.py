@@ -31,6 +31,7 @@ import numpy as np
 import warp as wp
 
 from . import parallel
+from .bvh import BvhNodes, empty_nodes
 from .lights import CylinderLight, DirectionalLight, DomeLight, Light, cmj_unit_square
 from .receivers import Receivers
 from .results import ShadowResult, unpack_bits
@@ -111,7 +112,7 @@ def _make_visibility_kernel(per_receiver: bool, translucent: bool, brute_force: 
 
     @wp.kernel(enable_backward=False, module="unique")
     def trace_directions_kernel(
-        base: int, bvh: wp.uint64, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], depth: wp.array[wp.int64],
+        base: int, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], depth: wp.array[wp.int64],
         receivers: wp.array[wp.vec3], receiver_normals: wp.array[wp.vec3], dirs: wp.array[wp.vec3],
         uv: wp.array[wp.vec2d], bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32],
     ):
@@ -198,7 +199,7 @@ def environment_visibility(scene: Scene, receivers: Receivers, light: Light, *, 
     bits = wp.zeros((n, (m + 31) // 32), dtype=wp.uint32, device=device)
     vis = wp.ones(n, dtype=wp.float32, device=device)
     if geo.count and n:
-        inputs = [geo.bvh.id if geo.bvh is not None else wp.uint64(0), geo.verts, geo.normals, geo.depth,
+        inputs = [geo.bvh.nodes if geo.bvh is not None else empty_nodes(device), geo.verts, geo.normals, geo.depth,
                   wp.array(receivers.positions, dtype=wp.vec3, device=device),
                   wp.array(receivers.normals, dtype=wp.vec3, device=device),
                   wp.array(dirs, dtype=wp.vec3, device=device), wp.array(uv, dtype=wp.vec2d, device=device)]
