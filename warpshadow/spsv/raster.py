@@ -18,7 +18,12 @@ Conventions (one place, every pass obeys them):
   one thread takes one tile and every pair in it, so no two threads touch one pixel.
 - Samples: every pixel has one sample position. For the stencil pass it is the projection of
   the pixel's receiver (so the test is about the receiver itself, not a point near it), or the
-  pixel centre where there is none (background, window depth 1).
+  pixel centre where there is none (background, window depth 1). The receiver offset can move a
+  projection several pixels from its pixel (grazing views), so a sample belongs to the tile its
+  *projection* lands in (tiles on the image border reach out to the samples beyond it), and the
+  tile's low-resolution depth bounds are those of the samples it holds: every polygon that can
+  cover a sample is binned to the tile that tests it, and the tiles counted are the
+  rasterizer's own 8x8 tiles of the window.
 - Depth test of a shadow-volume fragment (``LESS``): the fragment passes when the polygon's plane
   separates the eye from the receiver (the crossing lies strictly between them). It is the sign
   of one float64 plane evaluation, not a comparison of two rounded depths. Dark caps lie at
@@ -308,8 +313,11 @@ class Frame:
         point: ``(H*W, 3)`` the receiver at each pixel (zero on background).
         depth: ``(H*W,)`` window depth of the receiver (1 on background).
         background: ``(H*W,)`` whether the pixel has no receiver.
-        tile_box: ``(T, 4)`` bounds of each tile's samples.
-        tile_z: ``(T, 2)`` zmin and zmax of each tile's depths.
+        tile_box: ``(T, 4)`` bounds of each tile's samples (``inf, inf, -inf, -inf`` if none).
+        tile_z: ``(T, 2)`` zmin and zmax of each tile's depths (the low-resolution buffer).
+        tile_start: ``(T + 1,)`` tile ``t`` holds samples ``tile_sample[tile_start[t]:tile_start[t + 1]]``.
+        tile_sample: ``(H*W,)`` pixels by the tile their sample lands in (then by pixel).
+        extent: ``(4,)`` bounds of every sample and of the tile grid: where binning must reach.
     """
 
     view: View
@@ -319,6 +327,9 @@ class Frame:
     background: np.ndarray
     tile_box: np.ndarray
     tile_z: np.ndarray
+    tile_start: np.ndarray
+    tile_sample: np.ndarray
+    extent: np.ndarray
 
     @property
     def tiles_x(self) -> int:
@@ -329,12 +340,18 @@ class Frame:
         return -(-self.view.height // TILE)
 
 
-def _per_tile(values: np.ndarray, view: View, fill: float, reduce) -> np.ndarray:
-    w, h = view.width, view.height
-    tx, ty = -(-w // TILE), -(-h // TILE)
-    img = np.full((ty * TILE, tx * TILE), fill)
-    img[:h, :w] = values.reshape(h, w)
-    return reduce(img.reshape(ty, TILE, tx, TILE).transpose(0, 2, 1, 3).reshape(ty * tx, TILE * TILE), axis=1)
+def sample_tiles(view: View, xy: np.ndarray) -> np.ndarray:
+    """``(N,)`` the tile each sample position ``(N, 2)`` lands in (clamped to the border tiles)."""
+    tx, ty = -(-view.width // TILE), -(-view.height // TILE)
+    cx = np.clip(np.floor(xy[:, 0] / TILE), 0, tx - 1).astype(np.int64)
+    cy = np.clip(np.floor(xy[:, 1] / TILE), 0, ty - 1).astype(np.int64)
+    return cy * tx + cx
+
+
+def _per_tile(values: np.ndarray, tile: np.ndarray, tiles: int, fill: float, reduce) -> np.ndarray:
+    out = np.full(tiles, fill)
+    reduce.at(out, tile, values)
+    return out
 
 
 def frame_from_samples(view: View, pixel: np.ndarray, points: np.ndarray) -> Frame:
@@ -352,23 +369,37 @@ def frame_from_samples(view: View, pixel: np.ndarray, points: np.ndarray) -> Fra
         point[pixel] = pts
         depth[pixel] = view.depth(pts)
         background[pixel] = False
-    box = np.stack([_per_tile(xy[:, 0], view, np.inf, np.min), _per_tile(xy[:, 1], view, np.inf, np.min),
-                    _per_tile(xy[:, 0], view, -np.inf, np.max), _per_tile(xy[:, 1], view, -np.inf, np.max)], 1)
-    tz = np.stack([_per_tile(depth, view, np.inf, np.min), _per_tile(depth, view, -np.inf, np.max)], 1)
-    return Frame(view, xy, point, depth, background, box, tz)
+    if not np.all(np.isfinite(xy)):
+        raise ValueError("receivers must project to finite window positions (in front of the camera)")
+    tiles_x, tiles_y = -(-view.width // TILE), -(-view.height // TILE)
+    nt = tiles_x * tiles_y
+    tile = sample_tiles(view, xy)
+    order = np.lexsort((np.arange(n), tile))
+    start = np.searchsorted(tile[order], np.arange(nt + 1)).astype(np.int32)
+    box = np.stack([_per_tile(xy[:, 0], tile, nt, np.inf, np.minimum), _per_tile(xy[:, 1], tile, nt, np.inf, np.minimum),
+                    _per_tile(xy[:, 0], tile, nt, -np.inf, np.maximum),
+                    _per_tile(xy[:, 1], tile, nt, -np.inf, np.maximum)], 1)
+    tz = np.stack([_per_tile(depth, tile, nt, np.inf, np.minimum), _per_tile(depth, tile, nt, -np.inf, np.maximum)], 1)
+    extent = np.array([min(0.0, xy[:, 0].min()), min(0.0, xy[:, 1].min()), max(tiles_x * TILE, xy[:, 0].max()),
+                       max(tiles_y * TILE, xy[:, 1].max())])
+    return Frame(view, xy, point, depth, background, box, tz, start, order.astype(np.int32), extent)
 
 
-def bin_pairs(polys: Polygons, tiles_x: int, tiles_y: int, *, dilate: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """(polygon, tile) pairs by screen bounds, sorted by tile (then polygon).
+def bin_pairs(polys: Polygons, tiles_x: int, tiles_y: int, *, dilate: float = 0.0,
+              extent: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(polygon, tile) pairs by screen bounds, sorted by tile (then polygon). A tile is its 8x8
+    cell of the window; the border tiles reach out to ``extent`` (``x0, y0, x1, y1``, the bounds of
+    samples that land beyond the grid and belong to them; default the grid itself).
 
     Returns ``pair_poly`` ``(K,)`` and ``tile_start`` ``(tiles + 1,)``."""
     b = polys.bbox
+    ex = np.array([0.0, 0.0, tiles_x * TILE, tiles_y * TILE]) if extent is None else np.asarray(extent, np.float64)
     x0 = np.clip(np.floor((b[:, 0] - dilate) / TILE), 0, tiles_x - 1).astype(np.int64)
     y0 = np.clip(np.floor((b[:, 1] - dilate) / TILE), 0, tiles_y - 1).astype(np.int64)
     x1 = np.clip(np.floor((b[:, 2] + dilate) / TILE), 0, tiles_x - 1).astype(np.int64)
     y1 = np.clip(np.floor((b[:, 3] + dilate) / TILE), 0, tiles_y - 1).astype(np.int64)
-    inside = (b[:, 2] + dilate >= 0) & (b[:, 3] + dilate >= 0) & (b[:, 0] - dilate <= tiles_x * TILE) & \
-             (b[:, 1] - dilate <= tiles_y * TILE)
+    inside = (b[:, 2] + dilate >= ex[0]) & (b[:, 3] + dilate >= ex[1]) & (b[:, 0] - dilate <= ex[2]) & \
+             (b[:, 1] - dilate <= ex[3])
     nx, ny = np.where(inside, x1 - x0 + 1, 0), np.where(inside, y1 - y0 + 1, 0)
     per = nx * ny
     poly = np.repeat(np.arange(len(polys), dtype=np.int64), per)
@@ -411,6 +442,8 @@ class SampleArrays:
     background: wp.array[wp.int32]
     tile_box: wp.array[wp.vec4d]
     tile_z: wp.array[wp.vec2d]
+    tile_start: wp.array[wp.int32]
+    tile_sample: wp.array[wp.int32]
 
 
 @wp.func
@@ -470,6 +503,14 @@ def _tile_pixel(t: int, q: int, tiles_x: int, width: int, height: int) -> int:
     if px >= width or py >= height:
         return -1
     return py * width + px
+
+
+@wp.func
+def _sample_quad(s: wp.vec2d, t: int, tiles_x: int) -> int:
+    """The 2x2 quad (0..15) of tile ``t`` that sample position ``s`` lands in (clamped to the tile)."""
+    qx = wp.clamp(int(wp.floor(s[0])) - (t % tiles_x) * TILE, 0, TILE - 1) // 2
+    qy = wp.clamp(int(wp.floor(s[1])) - (t // tiles_x) * TILE, 0, TILE - 1) // 2
+    return qy * (TILE // 2) + qx
 
 
 @wp.func
@@ -548,15 +589,13 @@ def stencil_kernel(
         pixels = int(0)
         npass = int(0)
         upd = int(0)
-        for q in range(TILE * TILE):
-            i = _tile_pixel(t, q, tiles_x, width, height)
-            if i < 0:
-                continue
+        for j in range(S.tile_start[t], S.tile_start[t + 1]):
+            i = S.tile_sample[j]
             s = S.xy[i]
             if not _covers(P.edges, P.esig, v0, nv, s[0], s[1], wp.float64(0.0)):
                 continue
             pixels += 1
-            quads = quads | (1 << ((q // TILE // 2) * 4 + (q % TILE) // 2))
+            quads = quads | (1 << _sample_quad(s, t, tiles_x))
             work[i] = work[i] + 1
             passed = True
             if kd == KIND_DARK_CAP:
@@ -617,10 +656,8 @@ def ambiguity_kernel(
         nv = P.count[p]
         pl = P.plane[p]
         norm = wp.sqrt(pl[0] * pl[0] + pl[1] * pl[1] + pl[2] * pl[2])
-        for q in range(TILE * TILE):
-            i = _tile_pixel(t, q, tiles_x, width, height)
-            if i < 0:
-                continue
+        for j in range(S.tile_start[t], S.tile_start[t + 1]):
+            i = S.tile_sample[j]
             if S.background[i] != 0:
                 continue
             x = S.point[i]
@@ -705,6 +742,7 @@ def _device_samples(frame: Frame) -> SampleArrays:
     out.eye_depth = _wp(np.where(f.background, 1.0, (f.point - f.view.eye) @ f.view.camera.basis()[2]), wp.float64)
     out.background = _wp(f.background.astype(np.int32), wp.int32)
     out.tile_box, out.tile_z = _wp(f.tile_box, wp.vec4d), _wp(f.tile_z, wp.vec2d)
+    out.tile_start, out.tile_sample = _wp(f.tile_start, wp.int32), _wp(f.tile_sample, wp.int32)
     return out
 
 
@@ -759,7 +797,7 @@ class StencilSetup:
 
     def __init__(self, frame: Frame, polys: Polygons, scissor: np.ndarray, bounds: np.ndarray):
         self.frame, self.polys = frame, polys
-        self.pair_poly, self.tile_start = bin_pairs(polys, frame.tiles_x, frame.tiles_y)
+        self.pair_poly, self.tile_start = bin_pairs(polys, frame.tiles_x, frame.tiles_y, extent=frame.extent)
         self.pair_tile = np.repeat(np.arange(len(self.tile_start) - 1), np.diff(self.tile_start)).astype(np.int32)
         self.dev = _device_polygons(polys)
         self.scissor = _wp(scissor if len(scissor) else np.zeros((1, 4)), wp.vec4d)
@@ -795,7 +833,7 @@ class StencilSetup:
         # the binning is grown by the most slack the kernel grows polygons by
         eye = self.samples.eye_depth.numpy()[~f.background]
         slack = 4.0 * delta * f.view.focal_px / eye.min() + 1e-6 if len(eye) else 0.0
-        pair_poly, start = bin_pairs(self.polys, f.tiles_x, f.tiles_y, dilate=slack + 1.0)
+        pair_poly, start = bin_pairs(self.polys, f.tiles_x, f.tiles_y, dilate=slack + 1.0, extent=f.extent)
         if len(pair_poly):
             _launch(ambiguity_kernel, _active_tiles(start),
                     [_wp(start, wp.int32), _wp(pair_poly, wp.int32), self.dev, self.samples, f.view.width,

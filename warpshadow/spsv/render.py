@@ -61,7 +61,7 @@ from .hwmodel import HwParams, Report, model, work_array
 from .raster import (MAXV, CULL_BOUNDS, CULL_NONE, CULL_SCISSOR, CULL_UNTOUCHED, CULL_ZFAIL, CULL_ZPASS, KIND_DARK_CAP,
                      KIND_LIGHT_CAP, KIND_QUAD, ZFAIL, ZPASS, StencilSetup, View, clip_planes, depth_prepass,
                      frame_from_samples, setup_polygons, window_plane)
-from .volumes import pieces, shadow_volumes, split_planes
+from .volumes import degenerate_casters, light_point, pieces, shadow_volumes, split_planes
 
 __all__ = ["MODES", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render", "spsv"]
 
@@ -186,12 +186,6 @@ def _prepass_receivers(scene: Scene, view: View, threads) -> tuple[Receivers, in
     rec = Receivers(positions=pos, normals=nrm.astype(np.float32), pixel=seen.astype(np.int32),
                     shape=(view.height, view.width), triangle=t.astype(np.int32), camera=view.camera)
     return rec, pixels
-
-
-def _light_point(light: Light) -> np.ndarray:
-    if isinstance(light, DirectionalLight):
-        return np.r_[-np.asarray(light.direction, np.float64), 0.0]  # the light's homogeneous position
-    return np.r_[np.asarray(light.position, np.float64), 1.0]
 
 
 def _volume_polygons(vol):
@@ -398,10 +392,12 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     t0 = time.perf_counter()
     ids = scene.caster_ids()
     tris = scene.points[scene.indices[ids]]
+    lp = light_point(light)  # the predicate's light (float32), so volumes and shadow rays see one light
+    degenerate = degenerate_casters(tris, lp)
+    tris, ids = tris[~degenerate], ids[~degenerate]
     groups = pieces(tris, scene.tri_prim[ids], config.piece_size)
     vol = shadow_volumes(tris, light, groups)
     n_groups = int(groups.max()) + 1 if len(groups) else 0
-    lp = _light_point(light)
     homog, count, plane, kind, weight, pgroup = _volume_polygons(vol)
     all_polys = setup_polygons(view, homog, count, plane, kind, weight, pgroup)
     # Z-pass draws no caps; the guard looks at every polygon whatever the mode draws
@@ -468,6 +464,14 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
 
         sub = Receivers.from_points(receivers.positions[fallback])
         blocked[fallback] = raycast(scene, sub, light, samples=1, threads=threads).visibility < 1.0
+    if degenerate.any() and len(receivers):
+        # casters nearly edge-on to the light have no volume: the predicate decides them directly,
+        # and a receiver is in shadow if the volumes or any of them block it
+        from ..raycast import raycast
+
+        edge_on = scene.points[scene.indices[scene.caster_ids()[degenerate]]].reshape(-1, 3)
+        few = Scene.from_arrays(edge_on, np.arange(len(edge_on), dtype=np.int32).reshape(-1, 3))
+        blocked |= raycast(few, receivers, light, samples=1, threads=threads).visibility < 1.0
     timings["guard"] = time.perf_counter() - t0
 
     work = per_polygon_work(res, len(polys))
@@ -486,6 +490,7 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     c["volumes_near_unsafe"] = int(np.count_nonzero(~safe))
     c["silhouette_edges"] = vol.num_silhouette_edges
     c["fallback_pixels"] = len(fallback)
+    c["degenerate_casters"] = int(np.count_nonzero(degenerate))
     c["hidden_receivers"] = int(np.count_nonzero(flag[receivers.pixel] & 2))
     c["stencil_wrap8"] = int(np.count_nonzero((stencil_rec != 0) & (stencil_rec % 256 == 0)))
     tiles_n = len(frame.tile_box)
@@ -505,7 +510,8 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     shadow = np.full(h * w, np.nan, np.float32)
     shadow[receivers.pixel] = vis
     counters.update({"spsv/fallback pixels": len(fallback), "spsv/stencil updates": c["stencil_updates"],
-                     "spsv/pixels processed": c["pixels"], "spsv/volumes": n_groups})
+                     "spsv/pixels processed": c["pixels"], "spsv/volumes": n_groups,
+                     "spsv/degenerate casters": c["degenerate_casters"]})
     result = ShadowResult("spsv", vis, None, 1, timings=timings, counters=counters, config=config)
     return SpsvImage(mode, shadow.reshape(h, w), receivers, result, res.stencil.reshape(h, w),
                      res.work.reshape(h, w), rep, tile_work, gt)
@@ -543,7 +549,9 @@ def split_modes(frame, view: View, planes: np.ndarray, safe: np.ndarray, group: 
         return np.zeros(0, np.int32)
     abc = window_plane(view, planes)[group]
     box = frame.tile_box[tile]
-    zs = np.stack([abc[:, 0] * box[:, i] + abc[:, 1] * box[:, j] + abc[:, 2] for i, j in ((0, 1), (2, 1), (0, 3), (2, 3))], 1)
+    corners = ((0, 1), (2, 1), (0, 3), (2, 3))
+    with np.errstate(invalid="ignore"):  # a tile no sample lands in has an infinite box; nothing there draws
+        zs = np.stack([abc[:, 0] * box[:, i] + abc[:, 1] * box[:, j] + abc[:, 2] for i, j in corners], 1)
     smin, smax = zs.min(1), zs.max(1)
     zmin, zmax = frame.tile_z[tile, 0], frame.tile_z[tile, 1]
     mode = np.full(len(tile), ZFAIL, np.int32)

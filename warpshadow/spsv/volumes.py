@@ -18,8 +18,17 @@ flipped) and the volume counts each crossed object twice.
 
 Homogeneous coordinates: vertices at infinity have ``w = 0``, their ``xyz`` the direction away from
 the light (for a directional light, its direction; the dark cap then collapses to one point and
-is left out). Triangles whose plane holds the light block nothing (the predicate's open segment)
-and get no volume.
+is left out).
+
+One light for volumes and predicate. The light is taken as the shared predicate takes it
+(:func:`light_point`: the float32 sample of :meth:`Light.hard_sample`, not the float64 position),
+and which side of a caster it lies on is the predicate's own float64 value
+(:func:`light_facing`: the caster's vertices sorted as in :func:`warpshadow.geom.caster_table`,
+the same operations in the same order). A caster whose plane holds the light exactly blocks
+nothing (the predicate's open segment) and gets no volume. A caster whose plane passes *nearly*
+through the light (:func:`degenerate_casters`: a vertex at the light, an edge pointing at it, the
+light a rounding away from the plane) has ill-conditioned side planes, or a side the rounding
+decides; render leaves it out of the volumes and asks the predicate itself about it.
 """
 
 from __future__ import annotations
@@ -30,7 +39,12 @@ import numpy as np
 
 from ..lights import DirectionalLight, Light, PointLight
 
-__all__ = ["Volumes", "pieces", "shadow_volumes", "split_planes"]
+__all__ = ["DEGENERATE_SIN", "Volumes", "degenerate_casters", "light_facing", "light_point", "pieces", "shadow_volumes",
+           "split_planes"]
+
+#: Below this sine of the angle between a caster's plane (or one of its edges) and the direction
+#: to the light, the caster's volume is ill-conditioned (see :func:`degenerate_casters`).
+DEGENERATE_SIN = 1e-6
 
 
 @dataclasses.dataclass
@@ -67,6 +81,73 @@ def _homogeneous(p: np.ndarray, w: float) -> np.ndarray:
     return np.concatenate([p, np.full(p.shape[:-1] + (1,), w)], axis=-1)
 
 
+def light_point(light: Light) -> np.ndarray:
+    """``(4,)`` float64 homogeneous light as the shared predicate sees it: the float32 position
+    with ``w = 1``, or the float32 direction towards the light with ``w = 0``."""
+    if not isinstance(light, (PointLight, DirectionalLight)):
+        raise ValueError(f"shadow volumes take point, spot and directional lights, not {type(light).__name__}")
+    return np.asarray(light.hard_sample()[0], np.float32).astype(np.float64)
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    # the component order and operations of wp.cross, so numpy and the kernels round alike
+    return np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1], u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                     u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], axis=1)
+
+
+def _dot(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    # left to right, as wp.dot (np.einsum may sum in another order and round differently)
+    return u[:, 0] * v[:, 0] + u[:, 1] * v[:, 1] + u[:, 2] * v[:, 2]
+
+
+def _sorted(tris: np.ndarray) -> np.ndarray:
+    """The predicate's operands: ``(T, 3, 3)`` float32 vertices sorted as ``caster_table`` sorts them."""
+    from ..geom import caster_table
+
+    tris = np.asarray(tris, np.float32).reshape(-1, 3, 3)
+    return caster_table(tris.reshape(-1, 3), np.arange(3 * len(tris), dtype=np.int32).reshape(-1, 3))[0]
+
+
+def light_facing(tris: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """``(T,)`` float64 the predicate's value of the light on each caster's plane (``n . (l - a)``
+    over the sorted vertices, or ``n . t`` for a light at infinity): its sign says which side of
+    the sorted triangle the light lies on, and exactly zero means the caster blocks nothing."""
+    v = _sorted(tris).astype(np.float64)
+    a, b, c = v[:, 0], v[:, 1], v[:, 2]
+    n = _cross(b - a, c - a)
+    if light[3] == 0.0:
+        return _dot(n, np.broadcast_to(light[:3], n.shape))
+    return _dot(n, light[None, :3] - a)
+
+
+def degenerate_casters(tris: np.ndarray, light: np.ndarray, *, sin_tol: float = DEGENERATE_SIN) -> np.ndarray:
+    """``(T,)`` bool: casters that block something under the predicate (non-zero facing) but whose
+    plane or one of whose edges the light sees at a sine below ``sin_tol`` (a vertex at the light
+    included). Their side planes are then ill-conditioned, or the predicate's side of the light a
+    rounding, so no volume built from them can be trusted to agree; render leaves them to the
+    predicate itself (they are few: casters nearly edge-on to the light)."""
+    v = _sorted(tris).astype(np.float64)
+    facing = light_facing(tris, light)
+    n = _cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    nn = np.linalg.norm(n, axis=1)
+    point = light[3] != 0.0
+    to_light = [(light[None, :3] - v[:, k]) if point else np.broadcast_to(light[:3], n.shape) for k in range(3)]
+    dist = np.stack([np.linalg.norm(d, axis=1) for d in to_light], 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        elevation = np.abs(facing) / (nn * dist.max(axis=1))
+        edge_sin = []
+        for i, j in ((0, 1), (1, 2), (0, 2)):
+            if point:
+                e = np.linalg.norm(_cross(v[:, i] - light[None, :3], v[:, j] - light[None, :3]), axis=1)
+                edge_sin.append(e / (dist[:, i] * dist[:, j]))
+            else:
+                e = v[:, j] - v[:, i]
+                edge_sin.append(np.linalg.norm(_cross(e, to_light[0]), axis=1) /
+                                (np.linalg.norm(e, axis=1) * dist[:, 0]))
+    low = ~(elevation >= sin_tol) | ~(np.min(edge_sin, axis=0) >= sin_tol)  # NaN (a vertex at the light) is low
+    return (facing != 0.0) & low
+
+
 def shadow_volumes(tris: np.ndarray, light: Light, groups: np.ndarray | None = None) -> Volumes:
     """The volumes of triangles ``tris`` ``(T, 3, 3)`` for a point, spot or directional light.
 
@@ -87,18 +168,13 @@ def shadow_volumes(tris: np.ndarray, light: Light, groups: np.ndarray | None = N
     if len(groups) != len(tris):
         raise ValueError(f"groups must have one entry per triangle ({len(tris)}), got {len(groups)}")
     directional = isinstance(light, DirectionalLight)
-    t = tris.astype(np.float64)
-    n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    if directional:
-        toward = -np.asarray(light.direction, dtype=np.float64)
-        facing = n @ toward
-    else:
-        pos = np.asarray(light.position, dtype=np.float64)
-        facing = np.einsum("ij,ij->i", n, pos - t[:, 0])
+    lp = light_point(light)
+    # the predicate's side of the light, on the predicate's (sorted) form of each caster
+    facing = light_facing(tris, lp)
     keep = facing != 0.0
-    tris, t, facing, groups = tris[keep], t[keep], facing[keep], groups[keep]
+    tris = _sorted(tris)[keep]
+    facing, groups = facing[keep], groups[keep]
     flip = facing < 0.0
-    tris = tris.copy()
     tris[flip] = tris[flip][:, ::-1]  # now every triangle faces the light, counter-clockwise seen from it
     t = tris.astype(np.float64)
 
@@ -127,8 +203,8 @@ def shadow_volumes(tris: np.ndarray, light: Light, groups: np.ndarray | None = N
 
     def away(p):
         if directional:
-            return np.broadcast_to(np.asarray(light.direction, dtype=np.float64), p.shape)
-        return p - np.asarray(light.position, dtype=np.float64)
+            return np.broadcast_to(-lp[:3], p.shape)
+        return p - lp[:3]
 
     # a cap edge u -> v is matched by the quad (v, u, u_inf, v_inf)
     quads = np.stack([_homogeneous(e1, 1.0), _homogeneous(e0, 1.0), _homogeneous(away(e0), 0.0),
