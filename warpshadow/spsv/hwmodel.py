@@ -17,6 +17,11 @@ simulator's defaults, latencies likewise, none of them measured here):
 - depth/stencil: ``pixels / zs_px_per_cyc``;
 - memory: ``bytes / mem_bytes_per_cyc``.
 
+The low-resolution depth buffer (each 8x8 tile's zmin and zmax) is stored as hardware stores
+it: ``depth_bits`` fixed-point bits of window depth, zmin rounded down and zmax up
+(:func:`store_depth_bounds`), so tile culling stays conservative. The format changes which tiles
+are culled (and the split plane's choices), never a stencil count.
+
 Pipelined (the default), a triangle costs its bottleneck stage, and the total is the sum over
 triangles plus the pipeline's fill latency (``setup_lat + hz_lat + zs_lat``, once). Unpipelined,
 every stage's cost adds up (a bracket from above). A rate of ``inf`` makes a stage free.
@@ -29,12 +34,14 @@ import math
 
 import numpy as np
 
-__all__ = ["HwParams", "Report", "WORK_FIELDS", "model", "work_array"]
+__all__ = ["DEPTH_FORMATS", "HwParams", "Report", "WORK_FIELDS", "model", "store_depth_bounds", "work_array"]
 
 #: The exact work per triangle the rasterizer reports, in this order.
 WORK_FIELDS = ("tiles", "culled_scissor", "culled_bounds", "culled_zpass", "culled_zfail", "quads", "pixels",
                "depth_pass", "depth_fail", "stencil_updates", "bytes")
 STAGES = ("setup", "coarse", "cull", "fine", "depth_stencil", "memory")
+#: Low-resolution depth formats: fixed-point bits (D16, D24), or ``None`` for exact float64 bounds.
+DEPTH_FORMATS = (16, 24, None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +60,9 @@ class HwParams:
         zs_lat: depth/stencil ALU latency (ATTILA: 2).
         mem_bytes_per_cyc: memory bandwidth in bytes per cycle.
         pipelined: bottleneck per triangle (True) or every stage added (False).
+        depth_bits: the low-resolution depth buffer's format, 16 or 24 bits of fixed-point
+            window depth (default 24, as D24S8), bounds rounded outward; ``None``: exact float64
+            bounds (an ideal, no hardware).
     """
 
     setup_cyc_per_tri: float = 1.0
@@ -65,10 +75,13 @@ class HwParams:
     zs_lat: float = 2.0
     mem_bytes_per_cyc: float = 32.0
     pipelined: bool = True
+    depth_bits: int | None = 24
 
     def __post_init__(self):
+        if self.depth_bits not in DEPTH_FORMATS or isinstance(self.depth_bits, bool):
+            raise ValueError(f"depth_bits must be one of {DEPTH_FORMATS}, got {self.depth_bits!r}")
         for f in dataclasses.fields(self):
-            if f.name == "pipelined":
+            if f.name in ("pipelined", "depth_bits"):
                 continue
             v = float(getattr(self, f.name))
             rate = f.name.endswith("_per_cyc")
@@ -92,6 +105,24 @@ class Report:
     stage_cycles: dict
     cycles: float
     bottleneck: dict
+
+
+def store_depth_bounds(tile_z: np.ndarray, bits: int | None) -> np.ndarray:
+    """``(T, 2)`` tile depth bounds ``tile_z`` (zmin, zmax of window depths in [0, 1]) as a
+    ``bits``-bit fixed-point buffer stores them: zmin rounded down and zmax up to a multiple of
+    ``1 / (2**bits - 1)``, so every stored range holds the true one (``inf`` of empty tiles kept)."""
+    z = np.asarray(tile_z, np.float64)
+    if bits is None:
+        return z.copy()
+    q = float(2**int(bits) - 1)
+    lo, hi = z[:, 0], z[:, 1]
+    with np.errstate(invalid="ignore"):
+        slo = np.floor(np.clip(lo, 0.0, 1.0) * q) / q
+        shi = np.ceil(np.clip(hi, 0.0, 1.0) * q) / q
+        # the product and quotient round: step once more where that landed inside the range
+        slo = np.where(slo > lo, slo - 1.0 / q, slo)
+        shi = np.where(shi < hi, shi + 1.0 / q, shi)
+    return np.stack([np.where(np.isfinite(lo), slo, lo), np.where(np.isfinite(hi), shi, hi)], 1)
 
 
 def work_array(n: int) -> np.ndarray:

@@ -7,7 +7,8 @@ Conventions (one place, every pass obeys them):
   ``Y = e_u / tan_h``, ``Z = e_f - n h``, ``W = e_f`` (``e`` the point in the camera's frame), so
   window depth ``Z / W = 1 - n h / e_f`` is 0 on the near plane and exactly 1 at infinity.
 - Clipping in homogeneous space against the near plane ``Z >= 0`` and a guard band
-  ``|X|, |Y| <= 2 W`` (nothing outside it reaches a pixel). An edge is always cut from its
+  ``|X|, |Y| <= g W`` (``g = 2``, or wider where a receiver projects farther out: nothing
+  outside it reaches a sample). An edge is always cut from its
   lexicographically smaller end, so two polygons sharing an edge get bit-identical new vertices.
 - Window coordinates: pixel ``(row, col)`` spans ``[col, col + 1) x [row, row + 1)``, rows down.
 - Watertight coverage: every edge function is evaluated from the edge's lexicographically smaller
@@ -61,12 +62,14 @@ ZPASS, ZFAIL = 0, 1
 
 @dataclasses.dataclass(frozen=True)
 class View:
-    """A camera's projection onto a ``width x height`` image with near plane ``near``."""
+    """A camera's projection onto a ``width x height`` image with near plane ``near`` and a guard
+    band ``|X|, |Y| <= guard W`` (polygons are clipped to it; every sample must lie inside it)."""
 
     camera: Camera
     width: int
     height: int
     near: float
+    guard: float = GUARD
 
     @property
     def tan_h(self) -> float:
@@ -233,7 +236,8 @@ def clip_to_view(view: View, homog: np.ndarray, count: np.ndarray) -> tuple[np.n
     """Clip world polygons ``(P, V, 4)`` to the view (near plane, guard band); returns clip
     coordinates and counts."""
     return clip_planes(homog @ view.matrix().T, count,
-                       ((0, 0, 1, 0), (-1, 0, 0, GUARD), (1, 0, 0, GUARD), (0, -1, 0, GUARD), (0, 1, 0, GUARD)))
+                       ((0, 0, 1, 0), (-1, 0, 0, view.guard), (1, 0, 0, view.guard), (0, -1, 0, view.guard),
+                        (0, 1, 0, view.guard)))
 
 
 def window_plane(view: View, planes: np.ndarray) -> np.ndarray:

@@ -57,7 +57,7 @@ from ..lights import DirectionalLight, Light, PointLight
 from ..receivers import Receivers, receiver_offset
 from ..results import ShadowResult
 from ..scene import Scene
-from .hwmodel import HwParams, Report, model, work_array
+from .hwmodel import HwParams, Report, model, store_depth_bounds, work_array
 from .raster import (MAXV, CULL_BOUNDS, CULL_NONE, CULL_SCISSOR, CULL_UNTOUCHED, CULL_ZFAIL, CULL_ZPASS, KIND_DARK_CAP,
                      KIND_LIGHT_CAP, KIND_QUAD, ZFAIL, ZPASS, StencilSetup, View, clip_planes, depth_prepass,
                      frame_from_samples, setup_polygons, window_plane)
@@ -68,6 +68,9 @@ __all__ = ["MODES", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render
 MODES = ("zpass", "zfail", "zpass+bounds", "zfail+bounds", "split", "oracle")
 #: Near plane when the camera has none, as a fraction of ``Scene.scale``.
 NEAR_REL = 1e-4
+#: Receivers within this fraction of the near distance of the near plane (or behind it) are not
+#: rasterized (their pixels sample the pixel centre as background) and go to the predicate.
+BEHIND_REL = 1e-9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +126,7 @@ class SpsvImage:
         group_tile: per (volume, tile) touched: ``key`` (``volume * tiles + tile``), ``pixels``,
             ``updates``, ``zfail`` (the mode used), and for ``oracle`` ``costs``, both modes'
             pixels and updates there (:func:`oracle_costs`).
+        near: the projection's near distance [scene units] (Z-pass counts from that plane).
     """
 
     mode: str
@@ -134,6 +138,7 @@ class SpsvImage:
     report: Report
     tile_work: np.ndarray
     group_tile: dict = dataclasses.field(default_factory=dict, repr=False)
+    near: float = 0.0
 
 
 def _near(camera: Camera, view_tan: tuple[float, float], scale: float, depths: np.ndarray | None) -> float:
@@ -141,19 +146,33 @@ def _near(camera: Camera, view_tan: tuple[float, float], scale: float, depths: n
     is seen), or a small fraction of the scene, never beyond half the nearest receiver."""
     tw, th = view_tan
     n = camera.near / np.sqrt(1.0 + tw * tw + th * th) if camera.near > 0 else NEAR_REL * scale
-    if depths is not None and len(depths):
-        n = min(n, 0.5 * float(depths.min()))
-    # not so near that depth loses the eye's position (an empty scene has no size)
-    floor = 1e-9 * max(1.0, float(np.abs(camera.position).max()))
+    floor = _near_floor(camera)
+    if depths is not None and np.any(depths > floor):
+        n = min(n, 0.5 * float(depths[depths > floor].min()))
     return float(n) if n > floor else floor
 
 
+def _near_floor(camera: Camera) -> float:
+    # not so near that depth loses the eye's position (an empty scene has no size)
+    return 1e-9 * max(1.0, float(np.abs(camera.position).max()))
+
+
 def _view(camera: Camera, width: int, height: int, scale: float, points: np.ndarray | None) -> View:
+    """The projection for receivers ``points``: the near plane in front of them, and a guard band
+    wide enough for every receiver's projection (offset receivers can project outside the image)."""
     probe = View(camera, width, height, 1.0)
-    depths = None
-    if points is not None and len(points):
-        depths = (points.astype(np.float64) - probe.eye) @ camera.basis()[2]
-    return View(camera, width, height, _near(camera, (probe.tan_w, probe.tan_h), scale, depths))
+    if points is None or not len(points):
+        return View(camera, width, height, _near(camera, (probe.tan_w, probe.tan_h), scale, None))
+    p = points.astype(np.float64)
+    depths = (p - probe.eye) @ camera.basis()[2]
+    view = View(camera, width, height, _near(camera, (probe.tan_w, probe.tan_h), scale, depths))
+    front = depths > view.near * (1.0 + BEHIND_REL)
+    if np.any(front):
+        xy = view.window(p[front])
+        ndc = max(float(np.abs(2.0 * xy[:, 0] / width - 1.0).max()), float(np.abs(1.0 - 2.0 * xy[:, 1] / height).max()))
+        if 2.0 * ndc > view.guard:
+            view = dataclasses.replace(view, guard=2.0 * ndc)
+    return view
 
 
 def _scene_polygons(scene: Scene, view: View):
@@ -227,10 +246,12 @@ def _segment_hits(points: np.ndarray, light: np.ndarray, tris: np.ndarray) -> np
         with np.errstate(divide="ignore", invalid="ignore"):
             t = (np.einsum("tj,tj->t", n, a)[None, :] - points @ n.T) / dn
         ok = (t >= 0) & (t <= 1)
-    x = points[:, None, :] + t[..., None] * (dirv[:, None, :] if dirv.ndim == 2 else dirv)
     def side(p, q):
         return np.einsum("ntj,tj->nt", np.cross(q - p, x - p), n)
-    s0, s1, s2 = side(a, b), side(b, c), side(c, a)
+
+    with np.errstate(invalid="ignore"):  # a segment parallel to a plane gives NaN, never a hit
+        x = points[:, None, :] + t[..., None] * (dirv[:, None, :] if dirv.ndim == 2 else dirv)
+        s0, s1, s2 = side(a, b), side(b, c), side(c, a)
     return ok & (((s0 >= 0) & (s1 >= 0) & (s2 >= 0)) | ((s0 <= 0) & (s1 <= 0) & (s2 <= 0)))
 
 
@@ -372,6 +393,8 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     _check(scene, light, mode)
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be warpshadow.Camera, got {type(camera).__name__}")
+    if hw is not None and not isinstance(hw, HwParams):
+        raise TypeError(f"hw must be HwParams, got {type(hw).__name__}")
     config = config or SpsvConfig()
     width = int(width)
     height = camera.image_height(width) if height is None else int(height)
@@ -386,7 +409,13 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     elif receivers.pixel is None or receivers.shape != (height, width):
         raise ValueError(f"receivers must come from a {width}x{height} camera image")
     view = _view(camera, width, height, scene.scale, receivers.positions)
-    frame = frame_from_samples(view, receivers.pixel, receivers.positions)
+    # a receiver the offset moved to (or behind) the near plane cannot be rasterized: the predicate decides it
+    behind = (receivers.positions.astype(np.float64) - view.eye) @ camera.basis()[2] <= view.near * (1.0 + BEHIND_REL)
+    front = np.flatnonzero(~behind)
+    frame = frame_from_samples(view, receivers.pixel[front], receivers.positions[front])
+    hw = hw or HwParams()
+    # the low-resolution buffer as the hardware's depth format stores it (rounded outward)
+    frame = dataclasses.replace(frame, tile_z=store_depth_bounds(frame.tile_z, hw.depth_bits))
     timings["depth"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -458,7 +487,7 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     flag = guard.ambiguous(config.delta_rel * scene.scale, threads=threads)
     stencil_rec = res.stencil[receivers.pixel]
     blocked = stencil_rec != 0
-    fallback = np.flatnonzero(flag[receivers.pixel] != 0)
+    fallback = np.flatnonzero((flag[receivers.pixel] != 0) | behind)
     if len(fallback):
         from ..raycast import raycast
 
@@ -514,7 +543,7 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
                      "spsv/degenerate casters": c["degenerate_casters"]})
     result = ShadowResult("spsv", vis, None, 1, timings=timings, counters=counters, config=config)
     return SpsvImage(mode, shadow.reshape(h, w), receivers, result, res.stencil.reshape(h, w),
-                     res.work.reshape(h, w), rep, tile_work, gt)
+                     res.work.reshape(h, w), rep, tile_work, gt, view.near)
 
 
 def per_polygon_work(res, n_polys: int) -> np.ndarray:
