@@ -258,3 +258,81 @@ def test_receivers_near_caster_edges_go_to_the_guard(rng):
     for mode in ("split", "zfail"):
         img = render(scene, cam, light, width=128, height=96, mode=mode)
         _assert_exact(scene, img, light)
+
+
+# --- regressions (issue 17, and what the property-based tests found) --------------------------------
+
+
+def test_a_caster_vertex_at_the_float32_light_point():
+    """Issue 17, defect 1: the light given in float64, a caster vertex at its float32 rounding.
+    The predicate sees the float32 light at the vertex (no shadow from that caster); the volumes
+    once saw the float64 one, a hair away, and cast a real shadow (27 of 4,239 receivers wrong)."""
+    L = np.array([0.1, 2.1, 0.3])
+    V = L.astype(np.float32)
+    pts = np.vstack([[[-3, 0, -3], [-3, 0, 3], [3, 0, 3], [3, 0, -3]],
+                     [V, V + (-0.4, -1.2, 0.3), V + (0.5, -1.0, 0.2)]]).astype(np.float32)
+    scene = ws.Scene.from_arrays(pts, np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6]]))
+    rec = ws.receivers_from_camera(scene, ws.Camera(position=(0.4, 4, 4.5), target=(0, 0.3, 0), fov_y_deg=50), 96, 72)
+    from warpshadow.spsv.render import spsv
+
+    for pos in (tuple(L), tuple(V.astype(np.float64))):
+        light = ws.PointLight(position=pos)
+        ref = raycast(scene, rec, light).visibility
+        for mode in ("split", "zfail", "oracle"):
+            res = spsv(scene, rec, light, mode=mode)
+            wrong = int(np.count_nonzero(res.visibility != ref))
+            print(f"light {pos}, {mode}: {wrong} of {len(rec)} receivers wrong")
+            assert wrong == 0
+        assert res.counters["spsv/degenerate casters"] == 1  # the caster through the light: left to the predicate
+
+
+def _soup_under_a_low_camera():
+    g = np.random.default_rng(0)
+    tris = (g.uniform((-20, 0.5, -20), (20, 6, 20), (200, 1, 3)) + g.uniform(-2, 2, (200, 3, 3))).reshape(-1, 3)
+    pts = np.vstack([[[-30, 0, -30], [-30, 0, 30], [30, 0, 30], [30, 0, -30]], tris]).astype(np.float32)
+    scene = ws.Scene.from_arrays(pts, np.vstack([[[0, 1, 2], [0, 2, 3]], 4 + np.arange(600).reshape(-1, 3)]))
+    return scene, ws.Camera(position=(0, 0.01, 0), target=(5, 0, 3), fov_y_deg=60), ws.PointLight(position=(1, 12, 0.5))
+
+
+def test_receivers_projecting_outside_their_pixels_tile():
+    """Issue 17, defect 2: a low camera over a soup; the receiver offset moves projections up to
+    8 px from their pixels, out of their tiles (206 of 35,245 receivers were wrong, and with no
+    depth test Z-fail summed to non-zero at those pixels)."""
+    from warpshadow.spsv.raster import TILE, View
+
+    scene, cam, light = _soup_under_a_low_camera()
+    rec = ws.receivers_from_camera(scene, cam, 256, 192)
+    xy = View(cam, 256, 192, 1.0).window(rec.positions)
+    cols, rows = rec.pixel % 256, rec.pixel // 256
+    out = (np.floor(xy[:, 0] / TILE) != cols // TILE) | (np.floor(xy[:, 1] / TILE) != rows // TILE)
+    assert np.count_nonzero(out) > 100  # the case still exercises what it is about
+    ref = raycast(scene, rec, light).visibility
+    from warpshadow.spsv.render import spsv
+
+    for mode in ("split", "zfail"):
+        wrong = int(np.count_nonzero(spsv(scene, rec, light, mode=mode).visibility != ref))
+        print(f"{mode}: {wrong} of {len(rec)} receivers wrong")
+        assert wrong == 0
+    assert raycast(scene, ws.Receivers.from_points([cam.position]), light).visibility[0] == 1.0
+    img = render(scene, cam, light, width=256, height=192, mode="zfail", receivers=rec, depth_test=False)
+    assert img.report.counts["stencil_updates"] > 10_000 and not img.stencil.any()
+
+
+def test_receivers_projecting_outside_the_image_far_from_the_origin():
+    """Found by the property-based tests: at 1e5 from the origin a camera 0.001 above the ground
+    has its float32 eye on the ground, the receivers land under it by the (scene-relative)
+    offset, and some project far outside the image, beyond the guard band polygons were clipped
+    to: the guard band now holds every receiver's projection."""
+    o = 1e5 * np.array([1.0, 0.5, -1.0])
+    tri = np.array([[100000.164, 50002.348, -100002.15], [100000.13, 50002.367, -100002.125],
+                    [99999.98, 50002.438, -100002.125]])
+    pts = np.vstack([o + [[-6, 0, -6], [-6, 0, 6], [6, 0, 6], [6, 0, -6]], tri]).astype(np.float32)
+    scene = ws.Scene.from_arrays(pts, np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6]]))
+    cam = ws.Camera(position=tuple(o + (2.0, 0.001, 0.0)), target=tuple(o + (-6.0, 0.0, 0.0)), fov_y_deg=30.0)
+    light = ws.PointLight(position=tuple(o + (0.0, 3.0, 0.0)))
+    rec = ws.receivers_from_camera(scene, cam, 40, 30)
+    ref = raycast(scene, rec, light).visibility
+    assert np.count_nonzero(ref == 0) > 100
+    for mode in ("split", "zfail", "oracle"):
+        img = render(scene, cam, light, width=40, height=30, mode=mode, receivers=rec)
+        assert np.array_equal(img.result.visibility, ref), mode

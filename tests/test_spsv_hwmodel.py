@@ -63,3 +63,56 @@ def test_empty_work_and_bad_input():
     w["pixels"] = -1
     with pytest.raises(ValueError, match="negative"):
         model(w)
+
+
+def test_depth_bounds_are_stored_outward_on_the_format_grid(rng):
+    from warpshadow.spsv.hwmodel import store_depth_bounds
+
+    z = np.sort(rng.uniform(0.0, 1.0, (2000, 2)), axis=1)
+    z[:5] = [[0.0, 1.0], [0.5, 0.5], [1 / 65535, 2 / 65535], [np.inf, -np.inf], [1.0, 1.0]]
+    for bits in (16, 24):
+        q = 2**bits - 1
+        s = store_depth_bounds(z, bits)
+        fin = np.isfinite(z[:, 0])
+        assert np.all(s[fin, 0] <= z[fin, 0]) and np.all(s[fin, 1] >= z[fin, 1])
+        assert np.all(z[fin, 0] - s[fin, 0] <= 2.0 / q) and np.all(s[fin, 1] - z[fin, 1] <= 2.0 / q)
+        assert np.allclose(s[fin] * q, np.round(s[fin] * q), rtol=0, atol=1e-6)  # on the grid
+        assert np.array_equal(s[3], [np.inf, -np.inf])  # an empty tile stays empty
+    assert np.array_equal(store_depth_bounds(z, None), z)
+    for bad in (8, 32, True, "24"):
+        with pytest.raises(ValueError, match="depth_bits"):
+            HwParams(depth_bits=bad)
+
+
+def test_depth_format_changes_the_tiles_culled_never_the_shadows():
+    """The low-resolution buffer at 16 and 24 bits and exact: the stencil and the shadows are
+    the same bit for bit (and equal to the predicate's); with the bounds only growing as the
+    format coarsens, a fixed mode culls fewer tiles by depth, and the split plane's choices
+    (the depth ranges it compares) may change."""
+    import warpshadow as ws
+    from warpshadow.raycast import raycast
+    from warpshadow.spsv import render
+
+    box = np.array([[-0.5, -0.5, 0.0], [0.5, -0.5, 0.0], [0.5, 0.5, 0.0], [-0.5, 0.5, 0.0],
+                    [-0.5, -0.5, 1.0], [0.5, -0.5, 1.0], [0.5, 0.5, 1.0], [-0.5, 0.5, 1.0]], np.float32)
+    faces = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+                      [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+    ground = np.array([[-6, -6, 0], [6, -6, 0], [6, 6, 0], [-6, 6, 0]], np.float32)
+    scene = ws.Scene.from_arrays(np.vstack([ground, box]), np.vstack([[[0, 1, 2], [0, 2, 3]], faces + 4]))
+    cam = ws.Camera(position=(4.0, -7.0, 6.0), target=(0.0, 0.0, 0.5), up=(0, 0, 1), fov_y_deg=50.0)
+    light = ws.PointLight(position=(0.7, 0.4, 5.0))
+    rec = ws.receivers_from_camera(scene, cam, 96, 72)
+    ref = raycast(scene, rec, light).visibility
+    culled = {}
+    for mode in ("zpass+bounds", "zfail+bounds", "split"):
+        imgs = {b: render(scene, cam, light, width=96, height=72, mode=mode, receivers=rec, hw=HwParams(depth_bits=b))
+                for b in (16, 24, None)}
+        for b, img in imgs.items():
+            assert np.array_equal(img.result.visibility, ref), (mode, b)
+            assert np.array_equal(img.stencil.reshape(-1)[rec.pixel], imgs[None].stencil.reshape(-1)[rec.pixel])
+            c = img.report.counts
+            culled[mode, b] = (c["culled_bounds"], c["culled_zpass"] + c["culled_zfail"], c["pixels"])
+        if mode != "split":
+            for k in range(2):  # coarser bounds cull no more tiles
+                assert culled[mode, 16][k] <= culled[mode, 24][k] <= culled[mode, None][k], (mode, culled)
+    assert any(culled[m, 16] != culled[m, None] for m in ("zpass+bounds", "zfail+bounds", "split"))

@@ -2,8 +2,8 @@
 
 Shadow maps (pyrender): acne with a small bias, light leaking with a large one, aliasing at low
 resolution; the error is measured and asserted to be there, never to be zero. Exact methods
-(raycast, AFSM, HPC, SSV, and SPSV on camera receivers): equal to each other bit for bit on the same
-cases, far from the origin too, where float32 receivers are the first thing to break (for all of
+(raycast, AFSM, HPC, SSV, and SPSV on camera receivers, every exact SPSV mode): equal to each other
+bit for bit on the same cases, far from the origin too, where float32 receivers are the first thing to break (for all of
 them alike). Bad input: the same clear errors, or the same defined answer, from every method.
 Z-pass shadow volumes going wrong (eye in shadow, a volume through the near plane) are in
 ``test_spsv.py``; SSV's light-piercing geometry in ``test_ssv.py``, its reference on an edge here.
@@ -115,6 +115,36 @@ def test_exact_methods_far_from_the_origin(offset):
     elif len(vis) == len(vis0):
         # measured, not asserted: how many receivers the float32 coordinates moved across a surface
         print(f"offset {offset:g}: {np.count_nonzero(vis != vis0)} of {len(vis)} receivers differ from the origin")
+
+
+@pytest.mark.parametrize("offset", [0.0, 3e4, 1e5])
+@pytest.mark.parametrize("lift", [0.0, 3.0])
+def test_spsv_modes_far_from_the_origin(offset, lift):
+    """SPSV's every exact mode at 256 x 192 (issue 17: at 3e4 split was wrong at 239 of 43k
+    receivers, at 1e5 split at 1,303 and Z-fail at 3,152, projections leaving their tiles), and
+    Z-pass too, the eye and near plane being outside every volume here. Far out the receiver
+    offset (1e-5 of the scene's size, 0.5 at 3e4) lifts the ground's receivers above the plate
+    and nothing is in shadow; with the plate and light ``lift`` higher the shadow stays."""
+    from warpshadow.spsv import render
+
+    scene, o = _plate_over_ground((offset, 0.5 * offset, -offset))
+    if lift:
+        pts = scene.points.astype(np.float64)
+        pts[4:, 1] += lift
+        scene = ws.Scene.from_arrays(pts, scene.indices)
+    cam = ws.Camera(position=tuple(o + (0.2, 6.0 + lift, 3.0)), target=tuple(o), fov_y_deg=40.0)
+    rec = ws.receivers_from_camera(scene, cam, 256, 192)
+    hard = ws.PointLight(position=tuple(o + (0.3, 3.0 + lift, 0.2)))
+    ref = ws.shadows(scene, rec, hard, method="raycast").visibility
+    if lift or not offset:
+        assert np.count_nonzero(ref == 0) > 100
+    for mode in ("split", "zfail", "oracle", "zpass"):
+        img = render(scene, cam, hard, width=256, height=192, mode=mode, receivers=rec)
+        assert img.report.counts["volumes_near_unsafe"] == 0
+        wrong = int(np.count_nonzero(img.result.visibility != ref))
+        print(f"offset {offset:g}, lift {lift:g}, {mode}: {wrong} of {len(ref)} receivers wrong, "
+              f"{img.report.counts['fallback_pixels']} decided by the guard's shadow rays")
+        assert wrong == 0
 
 
 def test_light_inside_a_closed_caster_shadows_everything_outside(rng):
