@@ -1,7 +1,7 @@
 """Property-based exactness of split-plane shadow volumes: generated scenes, cameras and lights.
 
-Each example is a ground, a random soup of triangles (and sometimes a closed box), shifted up to
-1e5 from the origin; a camera high, low, grazing the ground or inside a caster's shadow volume
+Each example is a ground, a random soup of triangles (sometimes a closed box, sometimes an open
+height field of shared edges), shifted up to 1e5 from the origin; a camera high, low, grazing the ground or inside a caster's shadow volume
 (sometimes with a near plane that cuts volumes); a light anywhere, exactly at a caster vertex
 (float32), a hair away from one, beside the camera (near the near plane), or at infinity. Asserted
 at every receiver against the shared predicate (``raycast``):
@@ -58,20 +58,28 @@ def _scenes(draw):
         bp, bf = _box(lo, lo + rng.uniform(0.3, 1.2, 3))
         idx.append(bf + sum(len(p) for p in pts))
         pts.append(bp)
+    if draw(st.booleans()):  # an open mesh of shared edges: a little height field
+        k = draw(st.integers(2, 4))
+        gx, gz = np.meshgrid(np.linspace(-2, 2, k + 1), np.linspace(-2, 2, k + 1))
+        hp = np.stack([gx.ravel(), rng.uniform(0.5, 2.0, gx.size), gz.ravel()], 1) + rng.uniform(-1, 1, 3) * (1, 0, 1)
+        v = np.arange((k + 1) ** 2).reshape(k + 1, k + 1)
+        a, b, c, d = v[:-1, :-1].ravel(), v[:-1, 1:].ravel(), v[1:, 1:].ravel(), v[1:, :-1].ravel()
+        idx.append(np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]) + sum(len(p) for p in pts))
+        pts.append(hp)
     scene = ws.Scene.from_arrays((np.concatenate(pts) + o).astype(np.float32), np.concatenate(idx))
     return scene, o, n
 
 
-def _camera(draw, scene, o, n, light_pos):
+def _camera(draw, scene, o, n, light):
     kind = draw(st.sampled_from(["high", "low", "grazing", "under"]))
     near = draw(st.sampled_from([0.0, 0.0, 0.05, 0.4]))
     fov = draw(st.sampled_from([30.0, 60.0, 90.0]))
     ang = draw(st.floats(0.0, 2 * np.pi))
     horiz = np.array([np.cos(ang), 0.0, np.sin(ang)])
-    if kind == "under" and light_pos is not None:
+    if kind == "under":
         # inside the shadow volume of a soup triangle: beyond it from the light, above the ground
         c = scene.points[4 + 3 * draw(st.integers(0, n - 1)):][:3].astype(np.float64).mean(0)
-        away = c - light_pos
+        away = c - light if light.ndim == 1 else light[0]  # a position, or a direction [[dx, dy, dz]]
         t = draw(st.floats(0.05, 0.6))
         eye = c + t * away
         if eye[1] - o[1] > 0.02:
@@ -97,7 +105,7 @@ def cases(draw):
     if kind == "directional":
         d = np.array([draw(st.floats(-1, 1)), -draw(st.floats(0.2, 1.0)), draw(st.floats(-1, 1))])
         light = ws.DirectionalLight(direction=tuple(d))
-        return scene, _camera(draw, scene, o, n, None), light
+        return scene, _camera(draw, scene, o, n, d[None, :]), light
     if kind in ("vertex", "near vertex"):
         pos = soup[draw(st.integers(0, len(soup) - 1))]  # exactly a float32 vertex
         if kind == "near vertex":
