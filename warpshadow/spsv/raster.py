@@ -390,28 +390,39 @@ def frame_from_samples(view: View, pixel: np.ndarray, points: np.ndarray) -> Fra
 
 
 def bin_pairs(polys: Polygons, tiles_x: int, tiles_y: int, *, dilate: float = 0.0,
-              extent: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(polygon, tile) pairs by screen bounds, sorted by tile (then polygon). A tile is its 8x8
-    cell of the window; the border tiles reach out to ``extent`` (``x0, y0, x1, y1``, the bounds of
-    samples that land beyond the grid and belong to them; default the grid itself).
+              extent: np.ndarray | None = None, threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(polygon, tile) pairs, sorted by tile (then polygon): per tile row a polygon reaches, the
+    tiles its x-extent within that row's band reaches (a long thin polygon across the window gets
+    a few tiles a row, not its whole bounding box). A tile is its 8x8 cell of the window, grown
+    by ``dilate`` pixels; the border tiles reach out to ``extent`` (``x0, y0, x1, y1``, the bounds
+    of samples that land beyond the grid and belong to them; default the grid itself).
 
     Returns ``pair_poly`` ``(K,)`` and ``tile_start`` ``(tiles + 1,)``."""
-    b = polys.bbox
     ex = np.array([0.0, 0.0, tiles_x * TILE, tiles_y * TILE]) if extent is None else np.asarray(extent, np.float64)
-    x0 = np.clip(np.floor((b[:, 0] - dilate) / TILE), 0, tiles_x - 1).astype(np.int64)
-    y0 = np.clip(np.floor((b[:, 1] - dilate) / TILE), 0, tiles_y - 1).astype(np.int64)
-    x1 = np.clip(np.floor((b[:, 2] + dilate) / TILE), 0, tiles_x - 1).astype(np.int64)
-    y1 = np.clip(np.floor((b[:, 3] + dilate) / TILE), 0, tiles_y - 1).astype(np.int64)
-    inside = (b[:, 2] + dilate >= ex[0]) & (b[:, 3] + dilate >= ex[1]) & (b[:, 0] - dilate <= ex[2]) & \
-             (b[:, 1] - dilate <= ex[3])
-    nx, ny = np.where(inside, x1 - x0 + 1, 0), np.where(inside, y1 - y0 + 1, 0)
-    per = nx * ny
-    poly = np.repeat(np.arange(len(polys), dtype=np.int64), per)
-    k = np.arange(len(poly)) - np.repeat(np.cumsum(per) - per, per)
-    tile = (y0[poly] + k // nx[poly]) * tiles_x + x0[poly] + k % nx[poly]
-    order = np.lexsort((poly, tile))
+    n = len(polys)
+    if not n:
+        return np.zeros(0, np.int32), np.zeros(tiles_x * tiles_y + 1, np.int32)
+    args = [_wp(polys.xy.reshape(-1, 2), wp.vec2d), _wp(polys.count, wp.int32), _wp(polys.bbox, wp.vec4d), tiles_x,
+            tiles_y, float(dilate), wp.vec4d(*ex)]
+    counts = wp.zeros(n, dtype=wp.int32, device="cpu")
+    _launch_polys(bin_count_kernel, n, args, [counts], threads)
+    per = counts.numpy().astype(np.int64)
+    offset = np.concatenate([[0], np.cumsum(per)])
+    k = int(offset[-1])
+    pair_poly = wp.zeros(max(k, 1), dtype=wp.int32, device="cpu")
+    pair_tile = wp.zeros(max(k, 1), dtype=wp.int32, device="cpu")
+    _launch_polys(bin_fill_kernel, n, args + [_wp(offset[:-1].astype(np.int64), wp.int64)], [pair_poly, pair_tile],
+                  threads)
+    tile = pair_tile.numpy()[:k]
+    order = np.argsort(tile, kind="stable")  # pairs come in polygon order: stable keeps it per tile
     start = np.searchsorted(tile[order], np.arange(tiles_x * tiles_y + 1)).astype(np.int32)
-    return poly[order].astype(np.int32), start
+    return pair_poly.numpy()[:k][order], start
+
+
+def _launch_polys(kernel, n: int, inputs: list, outputs: list, threads: int | None):
+    from ..parallel import launch_chunked
+
+    launch_chunked(kernel, n, inputs=inputs, outputs=outputs, threads=threads, min_chunk=1024, chunks_per_thread=4)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -526,6 +537,96 @@ def _tile_zrange(abc: wp.vec3d, zr: wp.vec2d, box: wp.vec4d) -> wp.vec2d:
     lo = wp.max(wp.min(wp.min(z0, z1), wp.min(z2, z3)), zr[0])
     hi = wp.min(wp.max(wp.max(z0, z1), wp.max(z2, z3)), zr[1])
     return wp.vec2d(lo, hi)
+
+
+@wp.func
+def _band_columns(xy: wp.array[wp.vec2d], v0: int, nv: int, lo: wp.float64, hi: wp.float64, dilate: wp.float64,
+                  tiles_x: int) -> wp.vec2i:
+    """The tile columns a convex polygon's x-extent within the band ``lo <= y <= hi`` reaches
+    (its edges clipped to the band; a relative margin so rounding can only widen it); ``(1, 0)``
+    where it misses the band."""
+    xmin = wp.float64(1.0e300)
+    xmax = wp.float64(-1.0e300)
+    zero = wp.float64(0.0)
+    one = wp.float64(1.0)
+    for i in range(nv):
+        a = xy[v0 + i]
+        b = xy[v0 + (i + 1) % nv]
+        if wp.max(a[1], b[1]) < lo or wp.min(a[1], b[1]) > hi:
+            continue
+        t0 = zero
+        t1 = one
+        dy = b[1] - a[1]
+        if dy != zero:
+            ta = (lo - a[1]) / dy
+            tb = (hi - a[1]) / dy
+            t0 = wp.clamp(wp.min(ta, tb), zero, one)
+            t1 = wp.clamp(wp.max(ta, tb), zero, one)
+        x0 = a[0] + t0 * (b[0] - a[0])
+        x1 = a[0] + t1 * (b[0] - a[0])
+        xmin = wp.min(xmin, wp.min(x0, x1))
+        xmax = wp.max(xmax, wp.max(x0, x1))
+    if xmin > xmax:
+        return wp.vec2i(1, 0)
+    pad = wp.float64(1.0e-7) * (one + wp.max(wp.abs(xmin), wp.abs(xmax))) + dilate
+    size = wp.float64(TILE)
+    c0 = wp.clamp(int(wp.floor((xmin - pad) / size)), 0, tiles_x - 1)
+    c1 = wp.clamp(int(wp.floor((xmax + pad) / size)), 0, tiles_x - 1)
+    return wp.vec2i(c0, c1)
+
+
+@wp.func
+def _band_rows(bbox: wp.vec4d, tiles_y: int, dilate: wp.float64, ex: wp.vec4d) -> wp.vec2i:
+    """The tile rows a polygon's bounds reach (``(1, 0)`` where they miss the samples' extent)."""
+    if bbox[2] + dilate < ex[0] or bbox[3] + dilate < ex[1] or bbox[0] - dilate > ex[2] or bbox[1] - dilate > ex[3]:
+        return wp.vec2i(1, 0)
+    size = wp.float64(TILE)
+    r0 = wp.clamp(int(wp.floor((bbox[1] - dilate) / size)), 0, tiles_y - 1)
+    r1 = wp.clamp(int(wp.floor((bbox[3] + dilate) / size)), 0, tiles_y - 1)
+    return wp.vec2i(r0, r1)
+
+
+@wp.func
+def _band(row: int, tiles_y: int, dilate: wp.float64, ex: wp.vec4d) -> wp.vec2d:
+    """Row ``row``'s band of window y, grown by ``dilate``; the border rows reach the extent."""
+    size = wp.float64(TILE)
+    lo = wp.float64(row) * size
+    hi = wp.float64(row + 1) * size
+    if row == 0:
+        lo = wp.min(ex[1], wp.float64(0.0))
+    if row == tiles_y - 1:
+        hi = wp.max(ex[3], wp.float64(tiles_y) * size)
+    return wp.vec2d(lo - dilate, hi + dilate)
+
+
+@wp.kernel
+def bin_count_kernel(base: int, xy: wp.array[wp.vec2d], count: wp.array[wp.int32], bbox: wp.array[wp.vec4d],
+                     tiles_x: int, tiles_y: int, dilate: wp.float64, ex: wp.vec4d, out: wp.array[wp.int32]):
+    p = base + wp.tid()
+    rows = _band_rows(bbox[p], tiles_y, dilate, ex)
+    n = int(0)
+    for r in range(rows[0], rows[1] + 1):
+        band = _band(r, tiles_y, dilate, ex)
+        c = _band_columns(xy, p * MAXV, count[p], band[0], band[1], dilate, tiles_x)
+        if c[1] >= c[0]:
+            n += c[1] - c[0] + 1
+    out[p] = n
+
+
+@wp.kernel
+def bin_fill_kernel(base: int, xy: wp.array[wp.vec2d], count: wp.array[wp.int32], bbox: wp.array[wp.vec4d],
+                    tiles_x: int, tiles_y: int, dilate: wp.float64, ex: wp.vec4d, offset: wp.array[wp.int64],
+                    pair_poly: wp.array[wp.int32], pair_tile: wp.array[wp.int32]):
+    p = base + wp.tid()
+    rows = _band_rows(bbox[p], tiles_y, dilate, ex)
+    k = offset[p]
+    for r in range(rows[0], rows[1] + 1):
+        band = _band(r, tiles_y, dilate, ex)
+        c = _band_columns(xy, p * MAXV, count[p], band[0], band[1], dilate, tiles_x)
+        for col in range(c[0], c[1] + 1):
+            pair_poly[k] = p
+            pair_tile[k] = r * tiles_x + col
+            k += wp.int64(1)
 
 
 @wp.kernel
