@@ -336,3 +336,22 @@ def test_receivers_projecting_outside_the_image_far_from_the_origin():
     for mode in ("split", "zfail", "oracle"):
         img = render(scene, cam, light, width=40, height=30, mode=mode, receivers=rec)
         assert np.array_equal(img.result.visibility, ref), mode
+
+
+def test_render_modes_equals_render_in_every_mode(blocks):
+    """The shared setup changes nothing: each mode's stencil, work, shadows and report are those of
+    its own render."""
+    from warpshadow.spsv.render import render_modes
+
+    light = ws.PointLight(position=(0.7, 0.4, 5.0))
+    rec = ws.receivers_from_camera(blocks, CAMERA, 64, 48)
+    many = render_modes(blocks, CAMERA, light, width=64, height=48, receivers=rec)
+    assert tuple(many) == MODES
+    for mode, img in many.items():
+        one = render(blocks, CAMERA, light, width=64, height=48, mode=mode, receivers=rec)
+        assert img.mode == mode
+        assert np.array_equal(img.stencil, one.stencil) and np.array_equal(img.work, one.work), mode
+        assert np.array_equal(img.result.visibility, one.result.visibility), mode
+        assert img.report.counts == one.report.counts and img.report.cycles == one.report.cycles, mode
+    with pytest.raises(ValueError, match="mode"):
+        render_modes(blocks, CAMERA, light, width=64, height=48, modes=("split", "zpass+split"))

@@ -134,12 +134,11 @@ def cmd_render(args) -> int:
 def _spsv_work_images(scene, camera, light, rec, args, stem):
     """False-colour PNGs of each shadow-volume mode's per-pixel stencil work, on one scale."""
     from .io.exr import write_png
-    from .spsv import MODES, render
-    from .spsv.render import false_colour
+    from .spsv.render import false_colour, render_modes
 
     h, w = rec.shape
-    images = {m: render(scene, camera, light, width=w, height=h, mode=m, receivers=rec, threads=args.threads)
-              for m in MODES}
+    # one shared setup (depth, volumes, binning, guard), then a stencil pass per mode
+    images = render_modes(scene, camera, light, width=w, height=h, receivers=rec, threads=args.threads)
     top = max(float(img.work.max(initial=0)) for img in images.values())
     paths = []
     for m, img in images.items():

@@ -57,7 +57,8 @@ Z_MARGIN = 1e-9
 
 KIND_QUAD, KIND_LIGHT_CAP, KIND_DARK_CAP = 0, 1, 2
 CULL_NONE, CULL_UNTOUCHED, CULL_SCISSOR, CULL_BOUNDS, CULL_ZPASS, CULL_ZFAIL = 0, 1, 2, 3, 4, 5
-ZPASS, ZFAIL = 0, 1
+#: Per-pair modes; ``SKIP``: a polygon the mode does not draw (its pair counts as untouched).
+ZPASS, ZFAIL, SKIP = 0, 1, 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -663,6 +664,9 @@ def stencil_kernel(
         v0 = p * MAXV
         nv = P.count[p]
         b = P.bbox[p]
+        if pair_mode[k] == SKIP:
+            p_code[k] = CULL_UNTOUCHED
+            continue
         if b[2] < box[0] or b[0] > box[2] or b[3] < box[1] or b[1] > box[3] or _tile_outside(P.edges, P.esig, v0, nv, box):
             p_code[k] = CULL_UNTOUCHED
             continue

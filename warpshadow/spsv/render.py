@@ -59,11 +59,11 @@ from ..results import ShadowResult
 from ..scene import Scene
 from .hwmodel import HwParams, Report, model, store_depth_bounds, work_array
 from .raster import (MAXV, CULL_BOUNDS, CULL_NONE, CULL_SCISSOR, CULL_UNTOUCHED, CULL_ZFAIL, CULL_ZPASS, KIND_DARK_CAP,
-                     KIND_LIGHT_CAP, KIND_QUAD, ZFAIL, ZPASS, StencilSetup, View, clip_planes, depth_prepass,
+                     KIND_LIGHT_CAP, KIND_QUAD, SKIP, ZFAIL, ZPASS, StencilSetup, View, clip_planes, depth_prepass,
                      frame_from_samples, setup_polygons, window_plane)
 from .volumes import degenerate_casters, light_point, pieces, shadow_volumes, split_planes
 
-__all__ = ["MODES", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render", "spsv"]
+__all__ = ["MODES", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render", "render_modes", "spsv"]
 
 MODES = ("zpass", "zfail", "zpass+bounds", "zfail+bounds", "split", "oracle")
 #: Near plane when the camera has none, as a fraction of ``Scene.scale``.
@@ -391,11 +391,56 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
         :class:`SpsvImage`.
     """
     _check(scene, light, mode)
+    prep = _prepare(scene, camera, light, width, height, hw, config, receivers, threads)
+    return _draw(prep, mode, cull=cull, depth_test=depth_test, threads=threads)
+
+
+def render_modes(scene: Scene, camera: Camera, light: Light, *, width: int, height: int | None = None,
+                 modes: tuple[str, ...] = MODES, hw: HwParams | None = None, config: SpsvConfig | None = None,
+                 receivers: Receivers | None = None, threads: int | None = None) -> dict[str, SpsvImage]:
+    """:func:`render` in several modes at once: the depth pass, volumes, polygons, binning and the
+    exactness guard are shared, each mode costs one stencil pass (the oracle three). Every image
+    equals what :func:`render` gives for its mode."""
+    for m in modes:
+        _check(scene, light, m)
+    prep = _prepare(scene, camera, light, width, height, hw, config, receivers, threads)
+    return {m: _draw(prep, m, cull=True, depth_test=True, threads=threads) for m in modes}
+
+
+@dataclasses.dataclass
+class _Prepared:
+    """What every mode of one render shares."""
+
+    scene: Scene
+    light: Light
+    config: SpsvConfig
+    hw: HwParams
+    receivers: Receivers
+    view: View
+    frame: object
+    counters: dict
+    timings: dict
+    lp: np.ndarray
+    n_groups: int
+    degenerate: np.ndarray
+    silhouette_edges: int
+    polys: object
+    setup: StencilSetup
+    centre: np.ndarray
+    radius: np.ndarray
+    safe: np.ndarray
+    blocked_guard: np.ndarray  # per receiver: the predicate's answer where the guard asked it
+    fallback: np.ndarray  # receivers the guard's shadow rays decide
+    hidden: int
+
+
+def _prepare(scene, camera, light, width, height, hw, config, receivers, threads) -> _Prepared:
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be warpshadow.Camera, got {type(camera).__name__}")
     if hw is not None and not isinstance(hw, HwParams):
         raise TypeError(f"hw must be HwParams, got {type(hw).__name__}")
     config = config or SpsvConfig()
+    hw = hw or HwParams()
     width = int(width)
     height = camera.image_height(width) if height is None else int(height)
     if width < 1 or height < 1:
@@ -413,7 +458,6 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     behind = (receivers.positions.astype(np.float64) - view.eye) @ camera.basis()[2] <= view.near * (1.0 + BEHIND_REL)
     front = np.flatnonzero(~behind)
     frame = frame_from_samples(view, receivers.pixel[front], receivers.positions[front])
-    hw = hw or HwParams()
     # the low-resolution buffer as the hardware's depth format stores it (rounded outward)
     frame = dataclasses.replace(frame, tile_z=store_depth_bounds(frame.tile_z, hw.depth_bits))
     timings["depth"] = time.perf_counter() - t0
@@ -428,10 +472,7 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     vol = shadow_volumes(tris, light, groups)
     n_groups = int(groups.max()) + 1 if len(groups) else 0
     homog, count, plane, kind, weight, pgroup = _volume_polygons(vol)
-    all_polys = setup_polygons(view, homog, count, plane, kind, weight, pgroup)
-    # Z-pass draws no caps; the guard looks at every polygon whatever the mode draws
-    polys = all_polys.take(np.flatnonzero(all_polys.kind == KIND_QUAD)) if mode in ("zpass", "zpass+bounds") \
-        else all_polys
+    polys = setup_polygons(view, homog, count, plane, kind, weight, pgroup)
     scissor, bounds = _scissor_bounds(view, scene, homog, count, pgroup, tris, groups, lp, n_groups)
     vmin = np.full((n_groups, 3), np.inf)
     vmax = np.full((n_groups, 3), -np.inf)
@@ -444,50 +485,14 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     radius = np.zeros(len(centre))
     np.maximum.at(radius, g3, np.linalg.norm(t64 - centre[g3], axis=1))
     safe = _near_safe(view, lp, vmin, vmax) if n_groups else np.zeros(0, bool)
+    # every polygon binned once; a mode that draws fewer (Z-pass: no caps) skips the others' pairs
     setup = StencilSetup(frame, polys, scissor, bounds)
     timings["setup"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    pgroup_pair = polys.group[setup.pair_poly] if len(polys) else np.zeros(0, np.int32)
-    tile = setup.pair_tile
-    extra = {}
-    hz = cull and mode in ("zpass", "zpass+bounds", "split", "oracle")
-    use_bounds = mode in ("zpass+bounds", "zfail+bounds", "split", "oracle")
-    if mode in ("zpass", "zpass+bounds"):
-        pair_mode = np.full(len(tile), ZPASS, np.int32)
-    elif mode in ("zfail", "zfail+bounds"):
-        pair_mode = np.full(len(tile), ZFAIL, np.int32)
-    else:
-        if mode == "split":
-            planes = split_planes(view.eye, view.camera.basis()[2], lp, centre, radius, config.plane)
-
-            def choose(g, t):
-                return split_modes(frame, view, planes, safe, g, t, config.straddle)
-        else:
-            costs = oracle_costs(setup, pgroup_pair, tile, threads)
-            extra.update(costs)
-
-            def choose(g, t):
-                return oracle_modes(costs, safe, g, t, len(frame.tile_box))
-        pair_mode = choose(pgroup_pair, tile)
-        # Z-pass needs no caps: a cap under Z-pass tiles only (of its volume) is left out
-        zfail_pairs = np.bincount(setup.pair_poly, weights=pair_mode == ZFAIL, minlength=len(polys))
-        needed = (polys.kind == KIND_QUAD) | (zfail_pairs > 0)
-        if not needed.all():
-            polys = polys.take(np.flatnonzero(needed))
-            setup = StencilSetup(frame, polys, scissor, bounds)
-            pgroup_pair = polys.group[setup.pair_poly]
-            tile = setup.pair_tile
-            pair_mode = choose(pgroup_pair, tile)
-    res = setup.run(pair_mode, hz=hz, bounds=use_bounds, depth_test=depth_test, threads=threads)
-    timings["stencil"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    guard = setup if len(polys) == len(all_polys) else StencilSetup(frame, all_polys, scissor, bounds)
-    flag = guard.ambiguous(config.delta_rel * scene.scale, threads=threads)
-    stencil_rec = res.stencil[receivers.pixel]
-    blocked = stencil_rec != 0
-    fallback = np.flatnonzero((flag[receivers.pixel] != 0) | behind)
+    flag = setup.ambiguous(config.delta_rel * scene.scale, threads=threads)[receivers.pixel]
+    blocked = np.zeros(len(receivers), bool)
+    fallback = np.flatnonzero((flag != 0) | behind)
     if len(fallback):
         from ..raycast import raycast
 
@@ -502,9 +507,52 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
         few = Scene.from_arrays(edge_on, np.arange(len(edge_on), dtype=np.int32).reshape(-1, 3))
         blocked |= raycast(few, receivers, light, samples=1, threads=threads).visibility < 1.0
     timings["guard"] = time.perf_counter() - t0
+    return _Prepared(scene, light, config, hw, receivers, view, frame, counters, timings, lp, n_groups, degenerate,
+                     vol.num_silhouette_edges, polys, setup, centre, radius, safe, blocked, fallback,
+                     int(np.count_nonzero(flag & 2)))
 
-    work = per_polygon_work(res, len(polys))
-    rep = model(work, hw)
+
+def _draw(prep: _Prepared, mode: str, *, cull: bool, depth_test: bool, threads) -> SpsvImage:
+    """One mode's stencil pass over the prepared polygons, its shadows and its report."""
+    frame, view, config, polys, setup = prep.frame, prep.view, prep.config, prep.polys, prep.setup
+    timings = dict(prep.timings)
+    t0 = time.perf_counter()
+    pgroup_pair = polys.group[setup.pair_poly] if len(polys) else np.zeros(0, np.int32)
+    tile = setup.pair_tile
+    extra = {}
+    hz = cull and mode in ("zpass", "zpass+bounds", "split", "oracle")
+    use_bounds = mode in ("zpass+bounds", "zfail+bounds", "split", "oracle")
+    if mode in ("zpass", "zpass+bounds"):
+        pair_mode = np.full(len(tile), ZPASS, np.int32)
+        used = polys.kind == KIND_QUAD  # Z-pass draws no caps
+    elif mode in ("zfail", "zfail+bounds"):
+        pair_mode = np.full(len(tile), ZFAIL, np.int32)
+        used = np.ones(len(polys), bool)
+    else:
+        if mode == "split":
+            planes = split_planes(view.eye, view.camera.basis()[2], prep.lp, prep.centre, prep.radius, config.plane)
+            pair_mode = split_modes(frame, view, planes, prep.safe, pgroup_pair, tile, config.straddle)
+        else:
+            extra = oracle_costs(setup, pgroup_pair, tile, threads)
+            pair_mode = oracle_modes(extra, prep.safe, pgroup_pair, tile, len(frame.tile_box))
+        # Z-pass needs no caps: a cap under Z-pass tiles only (of its volume) is left out
+        zfail_pairs = np.bincount(setup.pair_poly, weights=pair_mode == ZFAIL, minlength=len(polys))
+        used = (polys.kind == KIND_QUAD) | (zfail_pairs > 0)
+    live = used[setup.pair_poly] if len(polys) else np.zeros(0, bool)
+    pair_mode = np.where(live, pair_mode, SKIP).astype(np.int32)
+    res = setup.run(pair_mode, hz=hz, bounds=use_bounds, depth_test=depth_test, threads=threads)
+    timings["stencil"] = time.perf_counter() - t0
+
+    receivers = prep.receivers
+    stencil_rec = res.stencil[receivers.pixel]
+    blocked = stencil_rec != 0
+    fallback = prep.fallback
+    blocked[fallback] = prep.blocked_guard[fallback]
+    if prep.degenerate.any():
+        blocked |= prep.blocked_guard
+
+    work = per_polygon_work(res, len(polys))[used]  # the model's rows: the polygons this mode draws
+    rep = model(work, prep.hw)
     c = rep.counts
     codes = res.code
     for name, code in (("culled_scissor", CULL_SCISSOR), ("culled_bounds", CULL_BOUNDS), ("culled_zpass", CULL_ZPASS),
@@ -515,31 +563,33 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     vt, first = np.unique(key[touched], return_index=True)
     c["volume_tiles_zpass"] = int(np.count_nonzero(pair_mode[touched][first] == ZPASS))
     c["volume_tiles_zfail"] = len(vt) - c["volume_tiles_zpass"]
-    c["volumes"] = n_groups
-    c["volumes_near_unsafe"] = int(np.count_nonzero(~safe))
-    c["silhouette_edges"] = vol.num_silhouette_edges
+    c["volumes"] = prep.n_groups
+    c["volumes_near_unsafe"] = int(np.count_nonzero(~prep.safe))
+    c["silhouette_edges"] = prep.silhouette_edges
     c["fallback_pixels"] = len(fallback)
-    c["degenerate_casters"] = int(np.count_nonzero(degenerate))
-    c["hidden_receivers"] = int(np.count_nonzero(flag[receivers.pixel] & 2))
+    c["degenerate_casters"] = int(np.count_nonzero(prep.degenerate))
+    c["hidden_receivers"] = prep.hidden
     c["stencil_wrap8"] = int(np.count_nonzero((stencil_rec != 0) & (stencil_rec % 256 == 0)))
     tiles_n = len(frame.tile_box)
     tile_work = np.stack([np.bincount(tile, weights=res.pixels, minlength=tiles_n),
                           np.bincount(tile, weights=res.updates, minlength=tiles_n)], 1).astype(np.int64)
     gt = {}
-    if len(key):
-        u, inv = np.unique(key, return_inverse=True)
-        done = res.code == CULL_NONE
-        gt = {"key": u, "pixels": np.bincount(inv, weights=res.pixels * done, minlength=len(u)).astype(np.int64),
-              "updates": np.bincount(inv, weights=res.updates * done, minlength=len(u)).astype(np.int64),
-              "zfail": np.bincount(inv, weights=pair_mode, minlength=len(u)) > 0}
+    if np.any(live):
+        u, inv = np.unique(key[live], return_inverse=True)
+        done = (res.code == CULL_NONE)[live]
+        gt = {"key": u,
+              "pixels": np.bincount(inv, weights=res.pixels[live] * done, minlength=len(u)).astype(np.int64),
+              "updates": np.bincount(inv, weights=res.updates[live] * done, minlength=len(u)).astype(np.int64),
+              "zfail": np.bincount(inv, weights=pair_mode[live], minlength=len(u)) > 0}
     gt["costs"] = extra or None
 
     vis = (~blocked).astype(np.float32)
-    h, w = height, width
+    h, w = view.height, view.width
     shadow = np.full(h * w, np.nan, np.float32)
     shadow[receivers.pixel] = vis
+    counters = dict(prep.counters)
     counters.update({"spsv/fallback pixels": len(fallback), "spsv/stencil updates": c["stencil_updates"],
-                     "spsv/pixels processed": c["pixels"], "spsv/volumes": n_groups,
+                     "spsv/pixels processed": c["pixels"], "spsv/volumes": prep.n_groups,
                      "spsv/degenerate casters": c["degenerate_casters"]})
     result = ShadowResult("spsv", vis, None, 1, timings=timings, counters=counters, config=config)
     return SpsvImage(mode, shadow.reshape(h, w), receivers, result, res.stencil.reshape(h, w),
