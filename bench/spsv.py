@@ -10,11 +10,13 @@ Every row also gives the mismatches against ``raycast`` on the same receivers (e
 for ``zpass`` where the near plane or the eye lies in a volume) and the CPU seconds of the render
 (one run; the rasterizer is a model, not a renderer to race).
 
-Run:  python bench/spsv.py [--size 512 --out bench/out/spsv.jsonl]
+Run:  python bench/spsv.py [--size 512 --scenes cornell,city,tree --out bench/out/spsv.jsonl]
 Writes the JSON lines, ``spsv_<scene>.png`` (bars: stencil updates, pixels processed, modelled
 cycles, each relative to ``zfail+bounds``), ``spsv_work_<scene>_<mode>.png`` (per-pixel stencil
 work, one colour scale per scene and light) and ``spsv_work_<scene>.png`` (Z-pass, Z-fail and
-split side by side, as in the thesis' Figure 4.3) next to them.
+split side by side, as in the thesis' Figure 4.3, each panel labelled, with a colour bar of
+fragments per pixel) next to them. Seconds are those of one ``render`` per row (every row
+prepares its own depth, volumes and binning), on whatever else the machine was running.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ import warpshadow as ws  # noqa: E402
 from warpshadow.io.exr import write_png  # noqa: E402
 from warpshadow.raycast import raycast  # noqa: E402
 from warpshadow.spsv import MODES, SpsvConfig, render  # noqa: E402
-from warpshadow.spsv.render import false_colour  # noqa: E402
+from warpshadow.spsv.render import WORK_RAMP, false_colour  # noqa: E402
 
 import scenes  # noqa: E402
 from common import emitter, provenance  # noqa: E402
@@ -50,8 +52,8 @@ FIELDS = ("stencil_updates", "pixels", "tiles", "culled_scissor", "culled_bounds
           "volume_tiles_zpass", "volume_tiles_zfail", "stencil_wrap8")
 
 
-def _cases():
-    for name in ("cornell", "city", "tree"):
+def _cases(names):
+    for name in names:
         b = scenes.load(name)
         yield name, b, "hard", b.hard
         if name == "tree":
@@ -80,9 +82,35 @@ def _chart(rows, path):
     plt.close(fig)
 
 
+def _strip(works: dict, top: float, path: pathlib.Path, title: str):
+    """The thesis' Figure 4.3 (b, c, d): per-pixel work of Z-pass, Z-fail and split, one colour
+    scale, each panel labelled with its mode and total, and a colour bar of fragments per pixel."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import LinearSegmentedColormap, Normalize
+
+    cmap = LinearSegmentedColormap.from_list("work", WORK_RAMP)
+    h, w = next(iter(works.values())).shape
+    fig, axes = plt.subplots(1, len(works), figsize=(3.6 * len(works) + 1.0, 3.6 * h / w + 0.9), squeeze=False)
+    labels = {"zpass": "Z-pass", "zfail": "Z-fail", "split": "split (SPSV)"}
+    for ax, (mode, work) in zip(axes[0], works.items()):
+        ax.imshow(false_colour(work, top), interpolation="nearest")
+        ax.set_title(f"{labels.get(mode, mode)}: {int(work.sum()):,} fragments", fontsize=9)
+        ax.set_axis_off()
+    bar = fig.colorbar(plt.cm.ScalarMappable(norm=Normalize(0, top), cmap=cmap), ax=axes[0].tolist(), fraction=0.025,
+                       pad=0.02)
+    bar.set_label("fragments processed per pixel", fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--scenes", default="cornell,city,tree", help="comma-separated scenes of bench/scenes.py")
     ap.add_argument("--out", default=str(ROOT / "bench" / "out" / "spsv.jsonl"))
     args = ap.parse_args(argv)
     out = pathlib.Path(args.out)
@@ -94,7 +122,7 @@ def main(argv=None) -> int:
             f"{r['scene']:8s} {r['light']:12s} {r['mode']:28s} updates {r['stencil_updates']:>9d}  pixels "
             f"{r['pixels']:>9d}  cycles {r['cycles']:>11.0f}  culled {r['culled']:>7d}  mismatches {r['mismatches']}"
             f"  {r['seconds']:.1f} s"))
-        for name, b, light_name, light in _cases():
+        for name, b, light_name, light in _cases(args.scenes.split(",")):
             rec = ws.receivers_from_camera(b.scene, b.camera, args.size, b.camera.image_height(args.size))
             h, w = rec.shape
             ref = raycast(b.scene, rec, light, samples=1).visibility
@@ -118,10 +146,8 @@ def main(argv=None) -> int:
             tag = name if light_name == "hard" else f"{name}_lamp"
             for mode, work in images.items():
                 write_png(out.parent / f"spsv_work_{tag}_{mode.replace('+', '_')}.png", false_colour(work, top))
-            # the thesis' Figure 4.3 (b, c, d): Z-pass, Z-fail and split side by side, one scale
-            gap = np.ones((h, 4, 3))
-            strip = [false_colour(images[m], top) for m in ("zpass", "zfail", "split")]
-            write_png(out.parent / f"spsv_work_{tag}.png", np.concatenate([strip[0], gap, strip[1], gap, strip[2]], 1))
+            _strip({m: images[m] for m in ("zpass", "zfail", "split")}, top, out.parent / f"spsv_work_{tag}.png",
+                   f"per-pixel stencil work, {name} ({light_name}), {w} x {h}")
             _chart(group, out.parent / f"spsv_{tag}.png")
     print("\n| scene | light | mode | stencil updates | pixels processed | tiles culled | modelled cycles |")
     print("|---|---|---|---|---|---|---|")

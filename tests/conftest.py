@@ -23,7 +23,7 @@ if settings is not None:
     # fresh examples and many of them, for a local run (WARPSHADOW_HYPOTHESIS=long, or
     # pytest --hypothesis-profile=long). Renders take tenths of a second: no deadline.
     _quiet = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-    settings.register_profile("ci", max_examples=12, derandomize=True, database=None, print_blob=True, **_quiet)
+    settings.register_profile("ci", max_examples=20, derandomize=True, database=None, print_blob=True, **_quiet)
     settings.register_profile("long", max_examples=400, print_blob=True, **_quiet)
     settings.load_profile(os.environ.get("WARPSHADOW_HYPOTHESIS", "ci"))
 

@@ -13,7 +13,7 @@ at every receiver against the shared predicate (``raycast``):
   (the volumes are closed and rasterized watertight).
 
 Budgets (``tests/conftest.py``): the ``ci`` profile (default) runs a fixed, derandomized set of a
-dozen examples; ``WARPSHADOW_HYPOTHESIS=long`` (or ``--hypothesis-profile=long``) runs 400 fresh
+twenty examples each; ``WARPSHADOW_HYPOTHESIS=long`` (or ``--hypothesis-profile=long``) runs 400 fresh
 ones. A failure found here becomes a plain regression test in ``test_spsv.py``.
 """
 

@@ -63,7 +63,7 @@ from .raster import (MAXV, CULL_BOUNDS, CULL_NONE, CULL_SCISSOR, CULL_UNTOUCHED,
                      frame_from_samples, setup_polygons, window_plane)
 from .volumes import degenerate_casters, light_point, pieces, shadow_volumes, split_planes
 
-__all__ = ["MODES", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render", "render_modes", "spsv"]
+__all__ = ["MODES", "WORK_RAMP", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render", "render_modes", "spsv"]
 
 MODES = ("zpass", "zfail", "zpass+bounds", "zfail+bounds", "split", "oracle")
 #: Near plane when the camera has none, as a fraction of ``Scene.scale``.
@@ -688,7 +688,7 @@ def spsv(scene: Scene, receivers: Receivers, light: Light, *, config: SpsvConfig
 
 
 #: False-colour ramp for per-pixel work: black (none), blue, cyan, green, yellow, red, white (most).
-_RAMP = np.array([[0, 0, 0], [0, 0, 160], [0, 160, 255], [0, 200, 0], [255, 230, 0], [230, 0, 0], [255, 255, 255]],
+WORK_RAMP = np.array([[0, 0, 0], [0, 0, 160], [0, 160, 255], [0, 200, 0], [255, 230, 0], [230, 0, 0], [255, 255, 255]],
                  np.float64) / 255.0
 
 
@@ -697,7 +697,7 @@ def false_colour(work: np.ndarray, vmax: float | None = None) -> np.ndarray:
     default: the image's maximum), as in the thesis' Figure 4.3."""
     work = np.asarray(work, np.float64)
     top = float(work.max(initial=0.0)) if vmax is None else float(vmax)
-    x = np.clip(work / top, 0.0, 1.0) * (len(_RAMP) - 1) if top > 0 else np.zeros_like(work)
-    lo = np.minimum(np.floor(x).astype(int), len(_RAMP) - 2)
+    x = np.clip(work / top, 0.0, 1.0) * (len(WORK_RAMP) - 1) if top > 0 else np.zeros_like(work)
+    lo = np.minimum(np.floor(x).astype(int), len(WORK_RAMP) - 2)
     f = (x - lo)[..., None]
-    return _RAMP[lo] * (1.0 - f) + _RAMP[lo + 1] * f
+    return WORK_RAMP[lo] * (1.0 - f) + WORK_RAMP[lo + 1] * f
