@@ -100,7 +100,7 @@ def _strip(works: dict, top: float, path: pathlib.Path, title: str):
         ax.set_title(f"{labels.get(mode, mode)}: {int(work.sum()):,} fragments", fontsize=9)
         ax.set_axis_off()
     bar = fig.colorbar(plt.cm.ScalarMappable(norm=Normalize(0, top), cmap=cmap), ax=axes[0].tolist(), fraction=0.025,
-                       pad=0.02)
+                       pad=0.02, shrink=0.7)
     bar.set_label("fragments processed per pixel", fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=110, bbox_inches="tight")
@@ -147,7 +147,8 @@ def main(argv=None) -> int:
             for mode, work in images.items():
                 write_png(out.parent / f"spsv_work_{tag}_{mode.replace('+', '_')}.png", false_colour(work, top))
             _strip({m: images[m] for m in ("zpass", "zfail", "split")}, top, out.parent / f"spsv_work_{tag}.png",
-                   f"per-pixel stencil work, {name} ({light_name}), {w} x {h}")
+                   f"per-pixel stencil work, {name}, {'its hard light' if light_name == 'hard' else light_name}, "
+                   f"{w} x {h}")
             _chart(group, out.parent / f"spsv_{tag}.png")
     print("\n| scene | light | mode | stencil updates | pixels processed | tiles culled | modelled cycles |")
     print("|---|---|---|---|---|---|---|")

@@ -701,6 +701,9 @@ def stencil_kernel(
         for j in range(S.tile_start[t], S.tile_start[t + 1]):
             i = S.tile_sample[j]
             s = S.xy[i]
+            # outside the polygon's bounds is outside the polygon (a sample on its boundary is inside them)
+            if s[0] < b[0] or s[0] > b[2] or s[1] < b[1] or s[1] > b[3]:
+                continue
             if not _covers(P.edges, P.esig, v0, nv, s[0], s[1], wp.float64(0.0)):
                 continue
             pixels += 1

@@ -13,10 +13,15 @@ A render (``render(scene, camera, light, width=..., mode=...)``):
 3. Stencil pass: every volume polygon binned to tiles; per (polygon, tile) the mode of the
    volume in that tile, tile culling, then per pixel the stencil update (see ``MODES``).
 4. Exactness guard: a receiver within ``delta_rel * scene.scale`` of a volume polygon (where
-   float rounding could put it on the wrong side), or hidden from the eye by a light cap, is
-   decided by the shared predicate instead (a shadow ray; counted as ``spsv/fallback pixels``).
-   Everywhere else the stencil decides, and the stencil is exact there: both methods count the
-   same crossings of the same segment.
+   float rounding could put it on the wrong side), hidden from the eye by a light cap, or at or
+   behind the near plane (the receiver offset can put it there), is decided by the shared
+   predicate instead (a shadow ray; counted as ``spsv/fallback pixels``). Casters nearly edge-on
+   to the light (:func:`~.volumes.degenerate_casters`) get no volume; the predicate decides them
+   for every receiver (``spsv/degenerate casters``). Everywhere else the stencil decides, and the
+   stencil is exact there: both methods count the same crossings of the same segment, with the
+   same light (the predicate's float32 sample, :func:`~.volumes.light_point`).
+
+``render_modes`` runs steps 1, 2, the binning and step 4 once and a stencil pass per mode.
 
 Modes (counts are kept apart from cycles, see :mod:`.hwmodel`; the model's rows are the clipped
 polygons, a side quad being one primitive with one setup, and its bytes are 4 of depth and 1 of
