@@ -1,20 +1,25 @@
 """Property-based exactness of split-plane shadow volumes: generated scenes, cameras and lights.
 
 Each example is a ground, a random soup of triangles (sometimes a closed box, sometimes an open
-height field of shared edges), shifted up to 1e5 from the origin; a camera high, low, grazing the ground or inside a caster's shadow volume
-(sometimes with a near plane that cuts volumes); a light anywhere, exactly at a caster vertex
-(float32), a hair away from one, beside the camera (near the near plane), or at infinity. Asserted
-at every receiver against the shared predicate (``raycast``):
+height field of shared edges), shifted up to 1e5 from the origin; a camera high, low, grazing the
+ground or inside a caster's shadow volume (sometimes with a near plane that cuts volumes); a light
+anywhere, exactly at a caster vertex (float32), a hair away from one, beside the camera (near the
+near plane), or at infinity. Asserted at every receiver against the shared predicate
+(``raycast``):
 
 - ``split``, ``zfail`` and ``oracle`` equal it;
-- ``zpass`` equals it wherever the pixel's near-plane point lies outside every volume (the
-  predicate finds it lit): Z-pass counts from there;
-- with no depth test, every pixel whose near-plane point lies outside every volume sums to 0
-  (the volumes are closed and rasterized watertight).
+- ``zpass`` equals it wherever the pixel's near-plane point lies outside every volume: Z-pass
+  counts from there;
+- with no depth test, every pixel sums to minus the winding number of its near-plane point, 0
+  outside every volume (the volumes are closed and rasterized watertight).
 
-Budgets (``tests/conftest.py``): the ``ci`` profile (default) runs a fixed, derandomized set of a
-twenty examples each; ``WARPSHADOW_HYPOTHESIS=long`` (or ``--hypothesis-profile=long``) runs 400 fresh
-ones. A failure found here becomes a plain regression test in ``test_spsv.py``.
+Near-plane points are not float32 receivers (far from the origin rounding would move them), so
+they are judged by an independent float64 crossing count (``_crossings``), which leaves out the
+points within 1e-7 of the scene's size of a plane that decides them.
+
+Budgets (``tests/conftest.py``): the ``ci`` profile (default) runs a fixed, derandomized set of
+twenty examples a test; ``WARPSHADOW_HYPOTHESIS=long`` (or ``--hypothesis-profile=long``) runs 400
+fresh ones. A failure found here becomes a plain regression test in ``test_spsv.py``.
 """
 
 import numpy as np

@@ -381,7 +381,8 @@ def frame_from_samples(view: View, pixel: np.ndarray, points: np.ndarray) -> Fra
     tile = sample_tiles(view, xy)
     order = np.lexsort((np.arange(n), tile))
     start = np.searchsorted(tile[order], np.arange(nt + 1)).astype(np.int32)
-    box = np.stack([_per_tile(xy[:, 0], tile, nt, np.inf, np.minimum), _per_tile(xy[:, 1], tile, nt, np.inf, np.minimum),
+    box = np.stack([_per_tile(xy[:, 0], tile, nt, np.inf, np.minimum),
+                    _per_tile(xy[:, 1], tile, nt, np.inf, np.minimum),
                     _per_tile(xy[:, 0], tile, nt, -np.inf, np.maximum),
                     _per_tile(xy[:, 1], tile, nt, -np.inf, np.maximum)], 1)
     tz = np.stack([_per_tile(depth, tile, nt, np.inf, np.minimum), _per_tile(depth, tile, nt, -np.inf, np.maximum)], 1)
