@@ -7,7 +7,8 @@ Conventions (one place, every pass obeys them):
   ``Y = e_u / tan_h``, ``Z = e_f - n h``, ``W = e_f`` (``e`` the point in the camera's frame), so
   window depth ``Z / W = 1 - n h / e_f`` is 0 on the near plane and exactly 1 at infinity.
 - Clipping in homogeneous space against the near plane ``Z >= 0`` and a guard band
-  ``|X|, |Y| <= 2 W`` (nothing outside it reaches a pixel). An edge is always cut from its
+  ``|X|, |Y| <= g W`` (``g = 2``, or wider where a receiver projects farther out: nothing
+  outside it reaches a sample). An edge is always cut from its
   lexicographically smaller end, so two polygons sharing an edge get bit-identical new vertices.
 - Window coordinates: pixel ``(row, col)`` spans ``[col, col + 1) x [row, row + 1)``, rows down.
 - Watertight coverage: every edge function is evaluated from the edge's lexicographically smaller
@@ -18,7 +19,12 @@ Conventions (one place, every pass obeys them):
   one thread takes one tile and every pair in it, so no two threads touch one pixel.
 - Samples: every pixel has one sample position. For the stencil pass it is the projection of
   the pixel's receiver (so the test is about the receiver itself, not a point near it), or the
-  pixel centre where there is none (background, window depth 1).
+  pixel centre where there is none (background, window depth 1). The receiver offset can move a
+  projection several pixels from its pixel (grazing views), so a sample belongs to the tile its
+  *projection* lands in (tiles on the image border reach out to the samples beyond it), and the
+  tile's low-resolution depth bounds are those of the samples it holds: every polygon that can
+  cover a sample is binned to the tile that tests it, and the tiles counted are the
+  rasterizer's own 8x8 tiles of the window.
 - Depth test of a shadow-volume fragment (``LESS``): the fragment passes when the polygon's plane
   separates the eye from the receiver (the crossing lies strictly between them). It is the sign
   of one float64 plane evaluation, not a comparison of two rounded depths. Dark caps lie at
@@ -51,17 +57,20 @@ Z_MARGIN = 1e-9
 
 KIND_QUAD, KIND_LIGHT_CAP, KIND_DARK_CAP = 0, 1, 2
 CULL_NONE, CULL_UNTOUCHED, CULL_SCISSOR, CULL_BOUNDS, CULL_ZPASS, CULL_ZFAIL = 0, 1, 2, 3, 4, 5
-ZPASS, ZFAIL = 0, 1
+#: Per-pair modes; ``SKIP``: a polygon the mode does not draw (its pair counts as untouched).
+ZPASS, ZFAIL, SKIP = 0, 1, 2
 
 
 @dataclasses.dataclass(frozen=True)
 class View:
-    """A camera's projection onto a ``width x height`` image with near plane ``near``."""
+    """A camera's projection onto a ``width x height`` image with near plane ``near`` and a guard
+    band ``|X|, |Y| <= guard W`` (polygons are clipped to it; every sample must lie inside it)."""
 
     camera: Camera
     width: int
     height: int
     near: float
+    guard: float = GUARD
 
     @property
     def tan_h(self) -> float:
@@ -228,7 +237,8 @@ def clip_to_view(view: View, homog: np.ndarray, count: np.ndarray) -> tuple[np.n
     """Clip world polygons ``(P, V, 4)`` to the view (near plane, guard band); returns clip
     coordinates and counts."""
     return clip_planes(homog @ view.matrix().T, count,
-                       ((0, 0, 1, 0), (-1, 0, 0, GUARD), (1, 0, 0, GUARD), (0, -1, 0, GUARD), (0, 1, 0, GUARD)))
+                       ((0, 0, 1, 0), (-1, 0, 0, view.guard), (1, 0, 0, view.guard), (0, -1, 0, view.guard),
+                        (0, 1, 0, view.guard)))
 
 
 def window_plane(view: View, planes: np.ndarray) -> np.ndarray:
@@ -308,8 +318,11 @@ class Frame:
         point: ``(H*W, 3)`` the receiver at each pixel (zero on background).
         depth: ``(H*W,)`` window depth of the receiver (1 on background).
         background: ``(H*W,)`` whether the pixel has no receiver.
-        tile_box: ``(T, 4)`` bounds of each tile's samples.
-        tile_z: ``(T, 2)`` zmin and zmax of each tile's depths.
+        tile_box: ``(T, 4)`` bounds of each tile's samples (``inf, inf, -inf, -inf`` if none).
+        tile_z: ``(T, 2)`` zmin and zmax of each tile's depths (the low-resolution buffer).
+        tile_start: ``(T + 1,)`` tile ``t`` holds samples ``tile_sample[tile_start[t]:tile_start[t + 1]]``.
+        tile_sample: ``(H*W,)`` pixels by the tile their sample lands in (then by pixel).
+        extent: ``(4,)`` bounds of every sample and of the tile grid: where binning must reach.
     """
 
     view: View
@@ -319,6 +332,9 @@ class Frame:
     background: np.ndarray
     tile_box: np.ndarray
     tile_z: np.ndarray
+    tile_start: np.ndarray
+    tile_sample: np.ndarray
+    extent: np.ndarray
 
     @property
     def tiles_x(self) -> int:
@@ -329,12 +345,18 @@ class Frame:
         return -(-self.view.height // TILE)
 
 
-def _per_tile(values: np.ndarray, view: View, fill: float, reduce) -> np.ndarray:
-    w, h = view.width, view.height
-    tx, ty = -(-w // TILE), -(-h // TILE)
-    img = np.full((ty * TILE, tx * TILE), fill)
-    img[:h, :w] = values.reshape(h, w)
-    return reduce(img.reshape(ty, TILE, tx, TILE).transpose(0, 2, 1, 3).reshape(ty * tx, TILE * TILE), axis=1)
+def sample_tiles(view: View, xy: np.ndarray) -> np.ndarray:
+    """``(N,)`` the tile each sample position ``(N, 2)`` lands in (clamped to the border tiles)."""
+    tx, ty = -(-view.width // TILE), -(-view.height // TILE)
+    cx = np.clip(np.floor(xy[:, 0] / TILE), 0, tx - 1).astype(np.int64)
+    cy = np.clip(np.floor(xy[:, 1] / TILE), 0, ty - 1).astype(np.int64)
+    return cy * tx + cx
+
+
+def _per_tile(values: np.ndarray, tile: np.ndarray, tiles: int, fill: float, reduce) -> np.ndarray:
+    out = np.full(tiles, fill)
+    reduce.at(out, tile, values)
+    return out
 
 
 def frame_from_samples(view: View, pixel: np.ndarray, points: np.ndarray) -> Frame:
@@ -352,31 +374,57 @@ def frame_from_samples(view: View, pixel: np.ndarray, points: np.ndarray) -> Fra
         point[pixel] = pts
         depth[pixel] = view.depth(pts)
         background[pixel] = False
-    box = np.stack([_per_tile(xy[:, 0], view, np.inf, np.min), _per_tile(xy[:, 1], view, np.inf, np.min),
-                    _per_tile(xy[:, 0], view, -np.inf, np.max), _per_tile(xy[:, 1], view, -np.inf, np.max)], 1)
-    tz = np.stack([_per_tile(depth, view, np.inf, np.min), _per_tile(depth, view, -np.inf, np.max)], 1)
-    return Frame(view, xy, point, depth, background, box, tz)
+    if not np.all(np.isfinite(xy)):
+        raise ValueError("receivers must project to finite window positions (in front of the camera)")
+    tiles_x, tiles_y = -(-view.width // TILE), -(-view.height // TILE)
+    nt = tiles_x * tiles_y
+    tile = sample_tiles(view, xy)
+    order = np.lexsort((np.arange(n), tile))
+    start = np.searchsorted(tile[order], np.arange(nt + 1)).astype(np.int32)
+    box = np.stack([_per_tile(xy[:, 0], tile, nt, np.inf, np.minimum),
+                    _per_tile(xy[:, 1], tile, nt, np.inf, np.minimum),
+                    _per_tile(xy[:, 0], tile, nt, -np.inf, np.maximum),
+                    _per_tile(xy[:, 1], tile, nt, -np.inf, np.maximum)], 1)
+    tz = np.stack([_per_tile(depth, tile, nt, np.inf, np.minimum), _per_tile(depth, tile, nt, -np.inf, np.maximum)], 1)
+    extent = np.array([min(0.0, xy[:, 0].min()), min(0.0, xy[:, 1].min()), max(tiles_x * TILE, xy[:, 0].max()),
+                       max(tiles_y * TILE, xy[:, 1].max())])
+    return Frame(view, xy, point, depth, background, box, tz, start, order.astype(np.int32), extent)
 
 
-def bin_pairs(polys: Polygons, tiles_x: int, tiles_y: int, *, dilate: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """(polygon, tile) pairs by screen bounds, sorted by tile (then polygon).
+def bin_pairs(polys: Polygons, tiles_x: int, tiles_y: int, *, dilate: float = 0.0,
+              extent: np.ndarray | None = None, threads: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(polygon, tile) pairs, sorted by tile (then polygon): per tile row a polygon reaches, the
+    tiles its x-extent within that row's band reaches (a long thin polygon across the window gets
+    a few tiles a row, not its whole bounding box). A tile is its 8x8 cell of the window, grown
+    by ``dilate`` pixels; the border tiles reach out to ``extent`` (``x0, y0, x1, y1``, the bounds
+    of samples that land beyond the grid and belong to them; default the grid itself).
 
     Returns ``pair_poly`` ``(K,)`` and ``tile_start`` ``(tiles + 1,)``."""
-    b = polys.bbox
-    x0 = np.clip(np.floor((b[:, 0] - dilate) / TILE), 0, tiles_x - 1).astype(np.int64)
-    y0 = np.clip(np.floor((b[:, 1] - dilate) / TILE), 0, tiles_y - 1).astype(np.int64)
-    x1 = np.clip(np.floor((b[:, 2] + dilate) / TILE), 0, tiles_x - 1).astype(np.int64)
-    y1 = np.clip(np.floor((b[:, 3] + dilate) / TILE), 0, tiles_y - 1).astype(np.int64)
-    inside = (b[:, 2] + dilate >= 0) & (b[:, 3] + dilate >= 0) & (b[:, 0] - dilate <= tiles_x * TILE) & \
-             (b[:, 1] - dilate <= tiles_y * TILE)
-    nx, ny = np.where(inside, x1 - x0 + 1, 0), np.where(inside, y1 - y0 + 1, 0)
-    per = nx * ny
-    poly = np.repeat(np.arange(len(polys), dtype=np.int64), per)
-    k = np.arange(len(poly)) - np.repeat(np.cumsum(per) - per, per)
-    tile = (y0[poly] + k // nx[poly]) * tiles_x + x0[poly] + k % nx[poly]
-    order = np.lexsort((poly, tile))
+    ex = np.array([0.0, 0.0, tiles_x * TILE, tiles_y * TILE]) if extent is None else np.asarray(extent, np.float64)
+    n = len(polys)
+    if not n:
+        return np.zeros(0, np.int32), np.zeros(tiles_x * tiles_y + 1, np.int32)
+    args = [_wp(polys.xy.reshape(-1, 2), wp.vec2d), _wp(polys.count, wp.int32), _wp(polys.bbox, wp.vec4d), tiles_x,
+            tiles_y, float(dilate), wp.vec4d(*ex)]
+    counts = wp.zeros(n, dtype=wp.int32, device="cpu")
+    _launch_polys(bin_count_kernel, n, args, [counts], threads)
+    per = counts.numpy().astype(np.int64)
+    offset = np.concatenate([[0], np.cumsum(per)])
+    k = int(offset[-1])
+    pair_poly = wp.zeros(max(k, 1), dtype=wp.int32, device="cpu")
+    pair_tile = wp.zeros(max(k, 1), dtype=wp.int32, device="cpu")
+    _launch_polys(bin_fill_kernel, n, args + [_wp(offset[:-1].astype(np.int64), wp.int64)], [pair_poly, pair_tile],
+                  threads)
+    tile = pair_tile.numpy()[:k]
+    order = np.argsort(tile, kind="stable")  # pairs come in polygon order: stable keeps it per tile
     start = np.searchsorted(tile[order], np.arange(tiles_x * tiles_y + 1)).astype(np.int32)
-    return poly[order].astype(np.int32), start
+    return pair_poly.numpy()[:k][order], start
+
+
+def _launch_polys(kernel, n: int, inputs: list, outputs: list, threads: int | None):
+    from ..parallel import launch_chunked
+
+    launch_chunked(kernel, n, inputs=inputs, outputs=outputs, threads=threads, min_chunk=1024, chunks_per_thread=4)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -411,6 +459,8 @@ class SampleArrays:
     background: wp.array[wp.int32]
     tile_box: wp.array[wp.vec4d]
     tile_z: wp.array[wp.vec2d]
+    tile_start: wp.array[wp.int32]
+    tile_sample: wp.array[wp.int32]
 
 
 @wp.func
@@ -473,6 +523,14 @@ def _tile_pixel(t: int, q: int, tiles_x: int, width: int, height: int) -> int:
 
 
 @wp.func
+def _sample_quad(s: wp.vec2d, t: int, tiles_x: int) -> int:
+    """The 2x2 quad (0..15) of tile ``t`` that sample position ``s`` lands in (clamped to the tile)."""
+    qx = wp.clamp(int(wp.floor(s[0])) - (t % tiles_x) * TILE, 0, TILE - 1) // 2
+    qy = wp.clamp(int(wp.floor(s[1])) - (t // tiles_x) * TILE, 0, TILE - 1) // 2
+    return qy * (TILE // 2) + qx
+
+
+@wp.func
 def _tile_zrange(abc: wp.vec3d, zr: wp.vec2d, box: wp.vec4d) -> wp.vec2d:
     z0 = abc[0] * box[0] + abc[1] * box[1] + abc[2]
     z1 = abc[0] * box[2] + abc[1] * box[1] + abc[2]
@@ -481,6 +539,96 @@ def _tile_zrange(abc: wp.vec3d, zr: wp.vec2d, box: wp.vec4d) -> wp.vec2d:
     lo = wp.max(wp.min(wp.min(z0, z1), wp.min(z2, z3)), zr[0])
     hi = wp.min(wp.max(wp.max(z0, z1), wp.max(z2, z3)), zr[1])
     return wp.vec2d(lo, hi)
+
+
+@wp.func
+def _band_columns(xy: wp.array[wp.vec2d], v0: int, nv: int, lo: wp.float64, hi: wp.float64, dilate: wp.float64,
+                  tiles_x: int) -> wp.vec2i:
+    """The tile columns a convex polygon's x-extent within the band ``lo <= y <= hi`` reaches
+    (its edges clipped to the band; a relative margin so rounding can only widen it); ``(1, 0)``
+    where it misses the band."""
+    xmin = wp.float64(1.0e300)
+    xmax = wp.float64(-1.0e300)
+    zero = wp.float64(0.0)
+    one = wp.float64(1.0)
+    for i in range(nv):
+        a = xy[v0 + i]
+        b = xy[v0 + (i + 1) % nv]
+        if wp.max(a[1], b[1]) < lo or wp.min(a[1], b[1]) > hi:
+            continue
+        t0 = zero
+        t1 = one
+        dy = b[1] - a[1]
+        if dy != zero:
+            ta = (lo - a[1]) / dy
+            tb = (hi - a[1]) / dy
+            t0 = wp.clamp(wp.min(ta, tb), zero, one)
+            t1 = wp.clamp(wp.max(ta, tb), zero, one)
+        x0 = a[0] + t0 * (b[0] - a[0])
+        x1 = a[0] + t1 * (b[0] - a[0])
+        xmin = wp.min(xmin, wp.min(x0, x1))
+        xmax = wp.max(xmax, wp.max(x0, x1))
+    if xmin > xmax:
+        return wp.vec2i(1, 0)
+    pad = wp.float64(1.0e-7) * (one + wp.max(wp.abs(xmin), wp.abs(xmax))) + dilate
+    size = wp.float64(TILE)
+    c0 = wp.clamp(int(wp.floor((xmin - pad) / size)), 0, tiles_x - 1)
+    c1 = wp.clamp(int(wp.floor((xmax + pad) / size)), 0, tiles_x - 1)
+    return wp.vec2i(c0, c1)
+
+
+@wp.func
+def _band_rows(bbox: wp.vec4d, tiles_y: int, dilate: wp.float64, ex: wp.vec4d) -> wp.vec2i:
+    """The tile rows a polygon's bounds reach (``(1, 0)`` where they miss the samples' extent)."""
+    if bbox[2] + dilate < ex[0] or bbox[3] + dilate < ex[1] or bbox[0] - dilate > ex[2] or bbox[1] - dilate > ex[3]:
+        return wp.vec2i(1, 0)
+    size = wp.float64(TILE)
+    r0 = wp.clamp(int(wp.floor((bbox[1] - dilate) / size)), 0, tiles_y - 1)
+    r1 = wp.clamp(int(wp.floor((bbox[3] + dilate) / size)), 0, tiles_y - 1)
+    return wp.vec2i(r0, r1)
+
+
+@wp.func
+def _band(row: int, tiles_y: int, dilate: wp.float64, ex: wp.vec4d) -> wp.vec2d:
+    """Row ``row``'s band of window y, grown by ``dilate``; the border rows reach the extent."""
+    size = wp.float64(TILE)
+    lo = wp.float64(row) * size
+    hi = wp.float64(row + 1) * size
+    if row == 0:
+        lo = wp.min(ex[1], wp.float64(0.0))
+    if row == tiles_y - 1:
+        hi = wp.max(ex[3], wp.float64(tiles_y) * size)
+    return wp.vec2d(lo - dilate, hi + dilate)
+
+
+@wp.kernel
+def bin_count_kernel(base: int, xy: wp.array[wp.vec2d], count: wp.array[wp.int32], bbox: wp.array[wp.vec4d],
+                     tiles_x: int, tiles_y: int, dilate: wp.float64, ex: wp.vec4d, out: wp.array[wp.int32]):
+    p = base + wp.tid()
+    rows = _band_rows(bbox[p], tiles_y, dilate, ex)
+    n = int(0)
+    for r in range(rows[0], rows[1] + 1):
+        band = _band(r, tiles_y, dilate, ex)
+        c = _band_columns(xy, p * MAXV, count[p], band[0], band[1], dilate, tiles_x)
+        if c[1] >= c[0]:
+            n += c[1] - c[0] + 1
+    out[p] = n
+
+
+@wp.kernel
+def bin_fill_kernel(base: int, xy: wp.array[wp.vec2d], count: wp.array[wp.int32], bbox: wp.array[wp.vec4d],
+                    tiles_x: int, tiles_y: int, dilate: wp.float64, ex: wp.vec4d, offset: wp.array[wp.int64],
+                    pair_poly: wp.array[wp.int32], pair_tile: wp.array[wp.int32]):
+    p = base + wp.tid()
+    rows = _band_rows(bbox[p], tiles_y, dilate, ex)
+    k = offset[p]
+    for r in range(rows[0], rows[1] + 1):
+        band = _band(r, tiles_y, dilate, ex)
+        c = _band_columns(xy, p * MAXV, count[p], band[0], band[1], dilate, tiles_x)
+        for col in range(c[0], c[1] + 1):
+            pair_poly[k] = p
+            pair_tile[k] = r * tiles_x + col
+            k += wp.int64(1)
 
 
 @wp.kernel
@@ -517,6 +665,9 @@ def stencil_kernel(
         v0 = p * MAXV
         nv = P.count[p]
         b = P.bbox[p]
+        if pair_mode[k] == SKIP:
+            p_code[k] = CULL_UNTOUCHED
+            continue
         if b[2] < box[0] or b[0] > box[2] or b[3] < box[1] or b[1] > box[3] or _tile_outside(P.edges, P.esig, v0, nv, box):
             p_code[k] = CULL_UNTOUCHED
             continue
@@ -548,15 +699,16 @@ def stencil_kernel(
         pixels = int(0)
         npass = int(0)
         upd = int(0)
-        for q in range(TILE * TILE):
-            i = _tile_pixel(t, q, tiles_x, width, height)
-            if i < 0:
-                continue
+        for j in range(S.tile_start[t], S.tile_start[t + 1]):
+            i = S.tile_sample[j]
             s = S.xy[i]
+            # outside the polygon's bounds is outside the polygon (a sample on its boundary is inside them)
+            if s[0] < b[0] or s[0] > b[2] or s[1] < b[1] or s[1] > b[3]:
+                continue
             if not _covers(P.edges, P.esig, v0, nv, s[0], s[1], wp.float64(0.0)):
                 continue
             pixels += 1
-            quads = quads | (1 << ((q // TILE // 2) * 4 + (q % TILE) // 2))
+            quads = quads | (1 << _sample_quad(s, t, tiles_x))
             work[i] = work[i] + 1
             passed = True
             if kd == KIND_DARK_CAP:
@@ -617,10 +769,8 @@ def ambiguity_kernel(
         nv = P.count[p]
         pl = P.plane[p]
         norm = wp.sqrt(pl[0] * pl[0] + pl[1] * pl[1] + pl[2] * pl[2])
-        for q in range(TILE * TILE):
-            i = _tile_pixel(t, q, tiles_x, width, height)
-            if i < 0:
-                continue
+        for j in range(S.tile_start[t], S.tile_start[t + 1]):
+            i = S.tile_sample[j]
             if S.background[i] != 0:
                 continue
             x = S.point[i]
@@ -705,6 +855,7 @@ def _device_samples(frame: Frame) -> SampleArrays:
     out.eye_depth = _wp(np.where(f.background, 1.0, (f.point - f.view.eye) @ f.view.camera.basis()[2]), wp.float64)
     out.background = _wp(f.background.astype(np.int32), wp.int32)
     out.tile_box, out.tile_z = _wp(f.tile_box, wp.vec4d), _wp(f.tile_z, wp.vec2d)
+    out.tile_start, out.tile_sample = _wp(f.tile_start, wp.int32), _wp(f.tile_sample, wp.int32)
     return out
 
 
@@ -759,7 +910,7 @@ class StencilSetup:
 
     def __init__(self, frame: Frame, polys: Polygons, scissor: np.ndarray, bounds: np.ndarray):
         self.frame, self.polys = frame, polys
-        self.pair_poly, self.tile_start = bin_pairs(polys, frame.tiles_x, frame.tiles_y)
+        self.pair_poly, self.tile_start = bin_pairs(polys, frame.tiles_x, frame.tiles_y, extent=frame.extent)
         self.pair_tile = np.repeat(np.arange(len(self.tile_start) - 1), np.diff(self.tile_start)).astype(np.int32)
         self.dev = _device_polygons(polys)
         self.scissor = _wp(scissor if len(scissor) else np.zeros((1, 4)), wp.vec4d)
@@ -795,7 +946,7 @@ class StencilSetup:
         # the binning is grown by the most slack the kernel grows polygons by
         eye = self.samples.eye_depth.numpy()[~f.background]
         slack = 4.0 * delta * f.view.focal_px / eye.min() + 1e-6 if len(eye) else 0.0
-        pair_poly, start = bin_pairs(self.polys, f.tiles_x, f.tiles_y, dilate=slack + 1.0)
+        pair_poly, start = bin_pairs(self.polys, f.tiles_x, f.tiles_y, dilate=slack + 1.0, extent=f.extent)
         if len(pair_poly):
             _launch(ambiguity_kernel, _active_tiles(start),
                     [_wp(start, wp.int32), _wp(pair_poly, wp.int32), self.dev, self.samples, f.view.width,

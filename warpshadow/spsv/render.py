@@ -13,10 +13,15 @@ A render (``render(scene, camera, light, width=..., mode=...)``):
 3. Stencil pass: every volume polygon binned to tiles; per (polygon, tile) the mode of the
    volume in that tile, tile culling, then per pixel the stencil update (see ``MODES``).
 4. Exactness guard: a receiver within ``delta_rel * scene.scale`` of a volume polygon (where
-   float rounding could put it on the wrong side), or hidden from the eye by a light cap, is
-   decided by the shared predicate instead (a shadow ray; counted as ``spsv/fallback pixels``).
-   Everywhere else the stencil decides, and the stencil is exact there: both methods count the
-   same crossings of the same segment.
+   float rounding could put it on the wrong side), hidden from the eye by a light cap, or at or
+   behind the near plane (the receiver offset can put it there), is decided by the shared
+   predicate instead (a shadow ray; counted as ``spsv/fallback pixels``). Casters nearly edge-on
+   to the light (:func:`~.volumes.degenerate_casters`) get no volume; the predicate decides them
+   for every receiver (``spsv/degenerate casters``). Everywhere else the stencil decides, and the
+   stencil is exact there: both methods count the same crossings of the same segment, with the
+   same light (the predicate's float32 sample, :func:`~.volumes.light_point`).
+
+``render_modes`` runs steps 1, 2, the binning and step 4 once and a stencil pass per mode.
 
 Modes (counts are kept apart from cycles, see :mod:`.hwmodel`; the model's rows are the clipped
 polygons, a side quad being one primitive with one setup, and its bytes are 4 of depth and 1 of
@@ -57,17 +62,20 @@ from ..lights import DirectionalLight, Light, PointLight
 from ..receivers import Receivers, receiver_offset
 from ..results import ShadowResult
 from ..scene import Scene
-from .hwmodel import HwParams, Report, model, work_array
+from .hwmodel import HwParams, Report, model, store_depth_bounds, work_array
 from .raster import (MAXV, CULL_BOUNDS, CULL_NONE, CULL_SCISSOR, CULL_UNTOUCHED, CULL_ZFAIL, CULL_ZPASS, KIND_DARK_CAP,
-                     KIND_LIGHT_CAP, KIND_QUAD, ZFAIL, ZPASS, StencilSetup, View, clip_planes, depth_prepass,
+                     KIND_LIGHT_CAP, KIND_QUAD, SKIP, ZFAIL, ZPASS, StencilSetup, View, clip_planes, depth_prepass,
                      frame_from_samples, setup_polygons, window_plane)
-from .volumes import pieces, shadow_volumes, split_planes
+from .volumes import degenerate_casters, light_point, pieces, shadow_volumes, split_planes
 
-__all__ = ["MODES", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render", "spsv"]
+__all__ = ["MODES", "WORK_RAMP", "SpsvConfig", "SpsvImage", "false_colour", "pieces", "render", "render_modes", "spsv"]
 
 MODES = ("zpass", "zfail", "zpass+bounds", "zfail+bounds", "split", "oracle")
 #: Near plane when the camera has none, as a fraction of ``Scene.scale``.
 NEAR_REL = 1e-4
+#: Receivers within this fraction of the near distance of the near plane (or behind it) are not
+#: rasterized (their pixels sample the pixel centre as background) and go to the predicate.
+BEHIND_REL = 1e-9
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +131,7 @@ class SpsvImage:
         group_tile: per (volume, tile) touched: ``key`` (``volume * tiles + tile``), ``pixels``,
             ``updates``, ``zfail`` (the mode used), and for ``oracle`` ``costs``, both modes'
             pixels and updates there (:func:`oracle_costs`).
+        near: the projection's near distance [scene units] (Z-pass counts from that plane).
     """
 
     mode: str
@@ -134,6 +143,7 @@ class SpsvImage:
     report: Report
     tile_work: np.ndarray
     group_tile: dict = dataclasses.field(default_factory=dict, repr=False)
+    near: float = 0.0
 
 
 def _near(camera: Camera, view_tan: tuple[float, float], scale: float, depths: np.ndarray | None) -> float:
@@ -141,19 +151,33 @@ def _near(camera: Camera, view_tan: tuple[float, float], scale: float, depths: n
     is seen), or a small fraction of the scene, never beyond half the nearest receiver."""
     tw, th = view_tan
     n = camera.near / np.sqrt(1.0 + tw * tw + th * th) if camera.near > 0 else NEAR_REL * scale
-    if depths is not None and len(depths):
-        n = min(n, 0.5 * float(depths.min()))
-    # not so near that depth loses the eye's position (an empty scene has no size)
-    floor = 1e-9 * max(1.0, float(np.abs(camera.position).max()))
+    floor = _near_floor(camera)
+    if depths is not None and np.any(depths > floor):
+        n = min(n, 0.5 * float(depths[depths > floor].min()))
     return float(n) if n > floor else floor
 
 
+def _near_floor(camera: Camera) -> float:
+    # not so near that depth loses the eye's position (an empty scene has no size)
+    return 1e-9 * max(1.0, float(np.abs(camera.position).max()))
+
+
 def _view(camera: Camera, width: int, height: int, scale: float, points: np.ndarray | None) -> View:
+    """The projection for receivers ``points``: the near plane in front of them, and a guard band
+    wide enough for every receiver's projection (offset receivers can project outside the image)."""
     probe = View(camera, width, height, 1.0)
-    depths = None
-    if points is not None and len(points):
-        depths = (points.astype(np.float64) - probe.eye) @ camera.basis()[2]
-    return View(camera, width, height, _near(camera, (probe.tan_w, probe.tan_h), scale, depths))
+    if points is None or not len(points):
+        return View(camera, width, height, _near(camera, (probe.tan_w, probe.tan_h), scale, None))
+    p = points.astype(np.float64)
+    depths = (p - probe.eye) @ camera.basis()[2]
+    view = View(camera, width, height, _near(camera, (probe.tan_w, probe.tan_h), scale, depths))
+    front = depths > view.near * (1.0 + BEHIND_REL)
+    if np.any(front):
+        xy = view.window(p[front])
+        ndc = max(float(np.abs(2.0 * xy[:, 0] / width - 1.0).max()), float(np.abs(1.0 - 2.0 * xy[:, 1] / height).max()))
+        if 2.0 * ndc > view.guard:
+            view = dataclasses.replace(view, guard=2.0 * ndc)
+    return view
 
 
 def _scene_polygons(scene: Scene, view: View):
@@ -186,12 +210,6 @@ def _prepass_receivers(scene: Scene, view: View, threads) -> tuple[Receivers, in
     rec = Receivers(positions=pos, normals=nrm.astype(np.float32), pixel=seen.astype(np.int32),
                     shape=(view.height, view.width), triangle=t.astype(np.int32), camera=view.camera)
     return rec, pixels
-
-
-def _light_point(light: Light) -> np.ndarray:
-    if isinstance(light, DirectionalLight):
-        return np.r_[-np.asarray(light.direction, np.float64), 0.0]  # the light's homogeneous position
-    return np.r_[np.asarray(light.position, np.float64), 1.0]
 
 
 def _volume_polygons(vol):
@@ -233,10 +251,12 @@ def _segment_hits(points: np.ndarray, light: np.ndarray, tris: np.ndarray) -> np
         with np.errstate(divide="ignore", invalid="ignore"):
             t = (np.einsum("tj,tj->t", n, a)[None, :] - points @ n.T) / dn
         ok = (t >= 0) & (t <= 1)
-    x = points[:, None, :] + t[..., None] * (dirv[:, None, :] if dirv.ndim == 2 else dirv)
     def side(p, q):
         return np.einsum("ntj,tj->nt", np.cross(q - p, x - p), n)
-    s0, s1, s2 = side(a, b), side(b, c), side(c, a)
+
+    with np.errstate(invalid="ignore"):  # a segment parallel to a plane gives NaN, never a hit
+        x = points[:, None, :] + t[..., None] * (dirv[:, None, :] if dirv.ndim == 2 else dirv)
+        s0, s1, s2 = side(a, b), side(b, c), side(c, a)
     return ok & (((s0 >= 0) & (s1 >= 0) & (s2 >= 0)) | ((s0 <= 0) & (s1 <= 0) & (s2 <= 0)))
 
 
@@ -376,9 +396,56 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
         :class:`SpsvImage`.
     """
     _check(scene, light, mode)
+    prep = _prepare(scene, camera, light, width, height, hw, config, receivers, threads)
+    return _draw(prep, mode, cull=cull, depth_test=depth_test, threads=threads)
+
+
+def render_modes(scene: Scene, camera: Camera, light: Light, *, width: int, height: int | None = None,
+                 modes: tuple[str, ...] = MODES, hw: HwParams | None = None, config: SpsvConfig | None = None,
+                 receivers: Receivers | None = None, threads: int | None = None) -> dict[str, SpsvImage]:
+    """:func:`render` in several modes at once: the depth pass, volumes, polygons, binning and the
+    exactness guard are shared, each mode costs one stencil pass (the oracle three). Every image
+    equals what :func:`render` gives for its mode."""
+    for m in modes:
+        _check(scene, light, m)
+    prep = _prepare(scene, camera, light, width, height, hw, config, receivers, threads)
+    return {m: _draw(prep, m, cull=True, depth_test=True, threads=threads) for m in modes}
+
+
+@dataclasses.dataclass
+class _Prepared:
+    """What every mode of one render shares."""
+
+    scene: Scene
+    light: Light
+    config: SpsvConfig
+    hw: HwParams
+    receivers: Receivers
+    view: View
+    frame: object
+    counters: dict
+    timings: dict
+    lp: np.ndarray
+    n_groups: int
+    degenerate: np.ndarray
+    silhouette_edges: int
+    polys: object
+    setup: StencilSetup
+    centre: np.ndarray
+    radius: np.ndarray
+    safe: np.ndarray
+    blocked_guard: np.ndarray  # per receiver: the predicate's answer where the guard asked it
+    fallback: np.ndarray  # receivers the guard's shadow rays decide
+    hidden: int
+
+
+def _prepare(scene, camera, light, width, height, hw, config, receivers, threads) -> _Prepared:
     if not isinstance(camera, Camera):
         raise TypeError(f"camera must be warpshadow.Camera, got {type(camera).__name__}")
+    if hw is not None and not isinstance(hw, HwParams):
+        raise TypeError(f"hw must be HwParams, got {type(hw).__name__}")
     config = config or SpsvConfig()
+    hw = hw or HwParams()
     width = int(width)
     height = camera.image_height(width) if height is None else int(height)
     if width < 1 or height < 1:
@@ -392,21 +459,25 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     elif receivers.pixel is None or receivers.shape != (height, width):
         raise ValueError(f"receivers must come from a {width}x{height} camera image")
     view = _view(camera, width, height, scene.scale, receivers.positions)
-    frame = frame_from_samples(view, receivers.pixel, receivers.positions)
+    # a receiver the offset moved to (or behind) the near plane cannot be rasterized: the predicate decides it
+    behind = (receivers.positions.astype(np.float64) - view.eye) @ camera.basis()[2] <= view.near * (1.0 + BEHIND_REL)
+    front = np.flatnonzero(~behind)
+    frame = frame_from_samples(view, receivers.pixel[front], receivers.positions[front])
+    # the low-resolution buffer as the hardware's depth format stores it (rounded outward)
+    frame = dataclasses.replace(frame, tile_z=store_depth_bounds(frame.tile_z, hw.depth_bits))
     timings["depth"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     ids = scene.caster_ids()
     tris = scene.points[scene.indices[ids]]
+    lp = light_point(light)  # the predicate's light (float32), so volumes and shadow rays see one light
+    degenerate = degenerate_casters(tris, lp)
+    tris, ids = tris[~degenerate], ids[~degenerate]
     groups = pieces(tris, scene.tri_prim[ids], config.piece_size)
     vol = shadow_volumes(tris, light, groups)
     n_groups = int(groups.max()) + 1 if len(groups) else 0
-    lp = _light_point(light)
     homog, count, plane, kind, weight, pgroup = _volume_polygons(vol)
-    all_polys = setup_polygons(view, homog, count, plane, kind, weight, pgroup)
-    # Z-pass draws no caps; the guard looks at every polygon whatever the mode draws
-    polys = all_polys.take(np.flatnonzero(all_polys.kind == KIND_QUAD)) if mode in ("zpass", "zpass+bounds") \
-        else all_polys
+    polys = setup_polygons(view, homog, count, plane, kind, weight, pgroup)
     scissor, bounds = _scissor_bounds(view, scene, homog, count, pgroup, tris, groups, lp, n_groups)
     vmin = np.full((n_groups, 3), np.inf)
     vmax = np.full((n_groups, 3), -np.inf)
@@ -419,9 +490,37 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     radius = np.zeros(len(centre))
     np.maximum.at(radius, g3, np.linalg.norm(t64 - centre[g3], axis=1))
     safe = _near_safe(view, lp, vmin, vmax) if n_groups else np.zeros(0, bool)
+    # every polygon binned once; a mode that draws fewer (Z-pass: no caps) skips the others' pairs
     setup = StencilSetup(frame, polys, scissor, bounds)
     timings["setup"] = time.perf_counter() - t0
 
+    t0 = time.perf_counter()
+    flag = setup.ambiguous(config.delta_rel * scene.scale, threads=threads)[receivers.pixel]
+    blocked = np.zeros(len(receivers), bool)
+    fallback = np.flatnonzero((flag != 0) | behind)
+    if len(fallback):
+        from ..raycast import raycast
+
+        sub = Receivers.from_points(receivers.positions[fallback])
+        blocked[fallback] = raycast(scene, sub, light, samples=1, threads=threads).visibility < 1.0
+    if degenerate.any() and len(receivers):
+        # casters nearly edge-on to the light have no volume: the predicate decides them directly,
+        # and a receiver is in shadow if the volumes or any of them block it
+        from ..raycast import raycast
+
+        edge_on = scene.points[scene.indices[scene.caster_ids()[degenerate]]].reshape(-1, 3)
+        few = Scene.from_arrays(edge_on, np.arange(len(edge_on), dtype=np.int32).reshape(-1, 3))
+        blocked |= raycast(few, receivers, light, samples=1, threads=threads).visibility < 1.0
+    timings["guard"] = time.perf_counter() - t0
+    return _Prepared(scene, light, config, hw, receivers, view, frame, counters, timings, lp, n_groups, degenerate,
+                     vol.num_silhouette_edges, polys, setup, centre, radius, safe, blocked, fallback,
+                     int(np.count_nonzero(flag & 2)))
+
+
+def _draw(prep: _Prepared, mode: str, *, cull: bool, depth_test: bool, threads) -> SpsvImage:
+    """One mode's stencil pass over the prepared polygons, its shadows and its report."""
+    frame, view, config, polys, setup = prep.frame, prep.view, prep.config, prep.polys, prep.setup
+    timings = dict(prep.timings)
     t0 = time.perf_counter()
     pgroup_pair = polys.group[setup.pair_poly] if len(polys) else np.zeros(0, np.int32)
     tile = setup.pair_tile
@@ -430,48 +529,35 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     use_bounds = mode in ("zpass+bounds", "zfail+bounds", "split", "oracle")
     if mode in ("zpass", "zpass+bounds"):
         pair_mode = np.full(len(tile), ZPASS, np.int32)
+        used = polys.kind == KIND_QUAD  # Z-pass draws no caps
     elif mode in ("zfail", "zfail+bounds"):
         pair_mode = np.full(len(tile), ZFAIL, np.int32)
+        used = np.ones(len(polys), bool)
     else:
         if mode == "split":
-            planes = split_planes(view.eye, view.camera.basis()[2], lp, centre, radius, config.plane)
-
-            def choose(g, t):
-                return split_modes(frame, view, planes, safe, g, t, config.straddle)
+            planes = split_planes(view.eye, view.camera.basis()[2], prep.lp, prep.centre, prep.radius, config.plane)
+            pair_mode = split_modes(frame, view, planes, prep.safe, pgroup_pair, tile, config.straddle)
         else:
-            costs = oracle_costs(setup, pgroup_pair, tile, threads)
-            extra.update(costs)
-
-            def choose(g, t):
-                return oracle_modes(costs, safe, g, t, len(frame.tile_box))
-        pair_mode = choose(pgroup_pair, tile)
+            extra = oracle_costs(setup, pgroup_pair, tile, threads)
+            pair_mode = oracle_modes(extra, prep.safe, pgroup_pair, tile, len(frame.tile_box))
         # Z-pass needs no caps: a cap under Z-pass tiles only (of its volume) is left out
         zfail_pairs = np.bincount(setup.pair_poly, weights=pair_mode == ZFAIL, minlength=len(polys))
-        needed = (polys.kind == KIND_QUAD) | (zfail_pairs > 0)
-        if not needed.all():
-            polys = polys.take(np.flatnonzero(needed))
-            setup = StencilSetup(frame, polys, scissor, bounds)
-            pgroup_pair = polys.group[setup.pair_poly]
-            tile = setup.pair_tile
-            pair_mode = choose(pgroup_pair, tile)
+        used = (polys.kind == KIND_QUAD) | (zfail_pairs > 0)
+    live = used[setup.pair_poly] if len(polys) else np.zeros(0, bool)
+    pair_mode = np.where(live, pair_mode, SKIP).astype(np.int32)
     res = setup.run(pair_mode, hz=hz, bounds=use_bounds, depth_test=depth_test, threads=threads)
     timings["stencil"] = time.perf_counter() - t0
 
-    t0 = time.perf_counter()
-    guard = setup if len(polys) == len(all_polys) else StencilSetup(frame, all_polys, scissor, bounds)
-    flag = guard.ambiguous(config.delta_rel * scene.scale, threads=threads)
+    receivers = prep.receivers
     stencil_rec = res.stencil[receivers.pixel]
     blocked = stencil_rec != 0
-    fallback = np.flatnonzero(flag[receivers.pixel] != 0)
-    if len(fallback):
-        from ..raycast import raycast
+    fallback = prep.fallback
+    blocked[fallback] = prep.blocked_guard[fallback]
+    if prep.degenerate.any():
+        blocked |= prep.blocked_guard
 
-        sub = Receivers.from_points(receivers.positions[fallback])
-        blocked[fallback] = raycast(scene, sub, light, samples=1, threads=threads).visibility < 1.0
-    timings["guard"] = time.perf_counter() - t0
-
-    work = per_polygon_work(res, len(polys))
-    rep = model(work, hw)
+    work = per_polygon_work(res, len(polys))[used]  # the model's rows: the polygons this mode draws
+    rep = model(work, prep.hw)
     c = rep.counts
     codes = res.code
     for name, code in (("culled_scissor", CULL_SCISSOR), ("culled_bounds", CULL_BOUNDS), ("culled_zpass", CULL_ZPASS),
@@ -482,33 +568,37 @@ def render(scene: Scene, camera: Camera, light: Light, *, width: int, height: in
     vt, first = np.unique(key[touched], return_index=True)
     c["volume_tiles_zpass"] = int(np.count_nonzero(pair_mode[touched][first] == ZPASS))
     c["volume_tiles_zfail"] = len(vt) - c["volume_tiles_zpass"]
-    c["volumes"] = n_groups
-    c["volumes_near_unsafe"] = int(np.count_nonzero(~safe))
-    c["silhouette_edges"] = vol.num_silhouette_edges
+    c["volumes"] = prep.n_groups
+    c["volumes_near_unsafe"] = int(np.count_nonzero(~prep.safe))
+    c["silhouette_edges"] = prep.silhouette_edges
     c["fallback_pixels"] = len(fallback)
-    c["hidden_receivers"] = int(np.count_nonzero(flag[receivers.pixel] & 2))
+    c["degenerate_casters"] = int(np.count_nonzero(prep.degenerate))
+    c["hidden_receivers"] = prep.hidden
     c["stencil_wrap8"] = int(np.count_nonzero((stencil_rec != 0) & (stencil_rec % 256 == 0)))
     tiles_n = len(frame.tile_box)
     tile_work = np.stack([np.bincount(tile, weights=res.pixels, minlength=tiles_n),
                           np.bincount(tile, weights=res.updates, minlength=tiles_n)], 1).astype(np.int64)
     gt = {}
-    if len(key):
-        u, inv = np.unique(key, return_inverse=True)
-        done = res.code == CULL_NONE
-        gt = {"key": u, "pixels": np.bincount(inv, weights=res.pixels * done, minlength=len(u)).astype(np.int64),
-              "updates": np.bincount(inv, weights=res.updates * done, minlength=len(u)).astype(np.int64),
-              "zfail": np.bincount(inv, weights=pair_mode, minlength=len(u)) > 0}
+    if np.any(live):
+        u, inv = np.unique(key[live], return_inverse=True)
+        done = (res.code == CULL_NONE)[live]
+        gt = {"key": u,
+              "pixels": np.bincount(inv, weights=res.pixels[live] * done, minlength=len(u)).astype(np.int64),
+              "updates": np.bincount(inv, weights=res.updates[live] * done, minlength=len(u)).astype(np.int64),
+              "zfail": np.bincount(inv, weights=pair_mode[live], minlength=len(u)) > 0}
     gt["costs"] = extra or None
 
     vis = (~blocked).astype(np.float32)
-    h, w = height, width
+    h, w = view.height, view.width
     shadow = np.full(h * w, np.nan, np.float32)
     shadow[receivers.pixel] = vis
+    counters = dict(prep.counters)
     counters.update({"spsv/fallback pixels": len(fallback), "spsv/stencil updates": c["stencil_updates"],
-                     "spsv/pixels processed": c["pixels"], "spsv/volumes": n_groups})
+                     "spsv/pixels processed": c["pixels"], "spsv/volumes": prep.n_groups,
+                     "spsv/degenerate casters": c["degenerate_casters"]})
     result = ShadowResult("spsv", vis, None, 1, timings=timings, counters=counters, config=config)
     return SpsvImage(mode, shadow.reshape(h, w), receivers, result, res.stencil.reshape(h, w),
-                     res.work.reshape(h, w), rep, tile_work, gt)
+                     res.work.reshape(h, w), rep, tile_work, gt, view.near)
 
 
 def per_polygon_work(res, n_polys: int) -> np.ndarray:
@@ -543,7 +633,9 @@ def split_modes(frame, view: View, planes: np.ndarray, safe: np.ndarray, group: 
         return np.zeros(0, np.int32)
     abc = window_plane(view, planes)[group]
     box = frame.tile_box[tile]
-    zs = np.stack([abc[:, 0] * box[:, i] + abc[:, 1] * box[:, j] + abc[:, 2] for i, j in ((0, 1), (2, 1), (0, 3), (2, 3))], 1)
+    corners = ((0, 1), (2, 1), (0, 3), (2, 3))
+    with np.errstate(invalid="ignore"):  # a tile no sample lands in has an infinite box; nothing there draws
+        zs = np.stack([abc[:, 0] * box[:, i] + abc[:, 1] * box[:, j] + abc[:, 2] for i, j in corners], 1)
     smin, smax = zs.min(1), zs.max(1)
     zmin, zmax = frame.tile_z[tile, 0], frame.tile_z[tile, 1]
     mode = np.full(len(tile), ZFAIL, np.int32)
@@ -601,7 +693,7 @@ def spsv(scene: Scene, receivers: Receivers, light: Light, *, config: SpsvConfig
 
 
 #: False-colour ramp for per-pixel work: black (none), blue, cyan, green, yellow, red, white (most).
-_RAMP = np.array([[0, 0, 0], [0, 0, 160], [0, 160, 255], [0, 200, 0], [255, 230, 0], [230, 0, 0], [255, 255, 255]],
+WORK_RAMP = np.array([[0, 0, 0], [0, 0, 160], [0, 160, 255], [0, 200, 0], [255, 230, 0], [230, 0, 0], [255, 255, 255]],
                  np.float64) / 255.0
 
 
@@ -610,7 +702,7 @@ def false_colour(work: np.ndarray, vmax: float | None = None) -> np.ndarray:
     default: the image's maximum), as in the thesis' Figure 4.3."""
     work = np.asarray(work, np.float64)
     top = float(work.max(initial=0.0)) if vmax is None else float(vmax)
-    x = np.clip(work / top, 0.0, 1.0) * (len(_RAMP) - 1) if top > 0 else np.zeros_like(work)
-    lo = np.minimum(np.floor(x).astype(int), len(_RAMP) - 2)
+    x = np.clip(work / top, 0.0, 1.0) * (len(WORK_RAMP) - 1) if top > 0 else np.zeros_like(work)
+    lo = np.minimum(np.floor(x).astype(int), len(WORK_RAMP) - 2)
     f = (x - lo)[..., None]
-    return _RAMP[lo] * (1.0 - f) + _RAMP[lo + 1] * f
+    return WORK_RAMP[lo] * (1.0 - f) + WORK_RAMP[lo + 1] * f
