@@ -15,7 +15,7 @@ import pytest
 
 import warpshadow as ws
 from helpers import icosphere, merge, quad, random_soup
-from warpshadow import hpc as hpc_module
+from warpshadow.hpc import storage as hpc_storage
 from warpshadow.hpc import HpcConfig, hpc
 from warpshadow.raycast import raycast, raycast_oracle
 
@@ -236,7 +236,7 @@ def test_bit_storage_grows_on_demand_without_losing_a_bit(rng, monkeypatch):
     scene = _soup_scene(rng, 150)
     rec = _receivers(rng, 700)
     ref = raycast(scene, rec, LIGHTS["rect"], samples=64)
-    monkeypatch.setattr(hpc_module, "POOL_START_WORDS", 1)
+    monkeypatch.setattr(hpc_storage, "POOL_START_WORDS", 1)
     res = hpc(scene, rec, LIGHTS["rect"], samples=64, config=HpcConfig(chunk_size=16))
     assert res.counters["hpc/pool grows"] >= 3
     _assert_same(res, ref, rec, "raycast")

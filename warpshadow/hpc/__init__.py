@@ -1,0 +1,76 @@
+"""Hierarchical penumbra casting: soft shadows by casting each triangle into the receivers.
+
+Laine & Aila, "Hierarchical Penumbra Casting", Eurographics 2005 (notes: research/afsm_hpc.md,
+section 2). Ray casting asks, per receiver and light sample, which triangle blocks the segment;
+HPC asks, per triangle, which (receiver, sample) pairs it blocks. There is no structure over the
+triangles: they are streamed in chunks, and memory does not grow with their number.
+
+Hierarchies.
+
+- Receivers: a 3D kd-tree (splits at the highest differing bit of 30-bit Morton codes, tight boxes
+  per node). It is cut into work units (disjoint subtrees), a few per thread: each unit takes every
+  triangle of a chunk in turn, so no two threads ever write the same word (Warp's CPU atomics are
+  plain read-modify-writes) and the result does not depend on the schedule.
+- Light samples: three levels, the whole light, groups of 32 consecutive sample indices (one
+  ``uint32`` word each; the samples are stratified and Morton-ordered, so a group covers a compact
+  patch of the light), and single samples. Each group is bounded by an oriented box in the light's
+  frame (8 corners, as thick as the float32 samples are off the light's plane).
+
+Volumes of a triangle ``T`` and a set of light points on one side of its plane, at least
+``level`` from it (a group's box clipped there; for one sample, the planes through it; all in
+float64, positive inside):
+
+- ``t``, the triangle's plane: the shadow lies on the side away from the points;
+- per edge, the *penumbra* plane (the widest of the planes through the edge and a vertex of the
+  clipped set: the union of the samples' shadow wedges) and the *umbra* plane (the narrowest:
+  their intersection). In the plane across the edge the wedges are nested, so the extremes are at
+  vertices of the convex set and found by one ratio per vertex.
+
+A node box is OUT when it lies on the points' side of ``t`` or outside one penumbra plane, IN (all
+those samples blocked for every receiver in it) when it lies beyond ``t`` and inside the three
+umbra planes, every decision with a margin (``MARGIN_REL`` of the extent) far above the rounding
+of the predicate. A group whose samples lie on both sides of ``t`` (a triangle whose plane
+crosses the light) is cast as two sets, one per side; samples within ``NEAR_REL`` of the extent
+from the plane (or closer than ``HpcConfig.low_fraction`` of their side's farthest) go down one
+by one with their own hard shadow volumes, or receiver by receiver where even that cannot cull.
+
+A second OUT test holds for any sample set, whatever side of ``t`` it is on: for a box wholly
+farther from the light's plane than the triangle, project the triangle's vertices from the box's
+corners onto the light's plane; if the 2D bounds miss the set's rectangle on the light, no segment
+from the box to a sample meets the triangle (:func:`proj_out`). It is what culls triangles whose
+plane passes through the light (a wall under a sky light), whose penumbra planes are loose.
+
+Traversal per (unit, triangle): the whole light's volumes descend the receiver tree until nodes
+hold ``HpcConfig.split_size`` receivers or fewer; a node whose receivers all lie outside them is
+dropped, the others take each group's volumes from there; at a leaf the receivers outside the
+group's volume are dropped, each sample's hard shadow volume is tested against the box of the
+rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the
+predicate of ``geom.py`` decides the receivers one by one. The paper's optimisations: per-node blocked masks (one word per group)
+end the descent where the path to a node already blocks every sample it carries
+(``hpc/early terminations``); a node passes down which planes it is already inside; group and
+sample volumes are built only when a traversal first needs them, once per unit and triangle;
+triangles are sorted within each chunk by how much of the light they may cover (projected area
+over squared distance to the light's centre, largest first) so that the big occluders fill the
+masks early; after each chunk a node's mask takes the AND of its children's.
+
+Bit storage. A node's mask holds the decisions made for the whole node. Per-receiver words exist
+only for (leaf, group) pairs where some receiver was found blocked one by one: blocks of one word
+per receiver of the leaf, allocated on demand from a pool that each work unit owns a stretch of.
+A stretch that runs out flags its unit; the pool grows and the unit casts the chunk again (the
+writes only set bits, so doing them twice changes nothing). Fully lit receivers take no storage,
+umbrae live in node masks; ``hpc/bit storage bytes`` reports masks, slots and pool (the counters
+include the work of re-cast chunks). Why this scheme: it keeps allocation inside the kernels
+without atomics, and in soft shadows most receivers are lit or in an umbra. The result is then
+expanded into the dense ``(N, ceil(M / 32))`` words every method returns; streaming callers that
+cannot hold those should cut the receivers into batches.
+
+Guarantee: exact. ``blocked_bits`` equal :func:`warpshadow.raycast.raycast` with the same samples
+bit for bit: every bit set comes from the predicate or from a node strictly inside an umbra, and
+every cull is strictly outside every sample's shadow, both with the margin.
+"""
+
+from __future__ import annotations
+
+from .hpc import HpcConfig, hpc
+
+__all__ = ["HpcConfig", "hpc"]

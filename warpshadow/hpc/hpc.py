@@ -1,0 +1,237 @@
+"""HPC's host side: the configuration, the streamed chunks, and :func:`hpc` itself."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Iterable
+
+import numpy as np
+import warp as wp
+
+from .. import parallel
+from ..geom import caster_table
+from ..lights import Light
+from ..receivers import Receivers
+from ..results import ShadowResult
+from ..scene import Scene
+from .storage import _Receivers, _Storage, resolve_kernel
+from .traversal import _COUNTERS, _STACK, cast_kernel
+from .volumes import MARGIN_REL, NEAR_REL, SLIVER_REL, Tris, Volume, _light_set, setup_kernel
+
+__all__ = ["HpcConfig", "hpc"]
+
+
+@dataclasses.dataclass(frozen=True)
+class HpcConfig:
+    """Options of :func:`hpc`.
+
+    Attributes:
+        leaf_size: receivers per kd-tree leaf (more only at the depth cap).
+        depth_cap: deepest kd-tree level.
+        split_size: a node of at most this many receivers takes the light's groups one by one;
+            larger nodes are tested against the whole light's volume.
+        chunk_size: triangles per streamed chunk.
+        units_per_thread: work units per CPU thread (more balance the load, each unit tests
+            every triangle of a chunk against its root).
+        umbra: whole-node IN decisions from umbra volumes; ``False`` is the strict mode, where
+            every blocked bit comes from the predicate (slower, same bits).
+        low_fraction: samples of a group closer to the triangle's plane than this fraction of
+            the farthest on their side go down one by one; the rest share a penumbra volume that
+            they would otherwise widen towards the whole half-space behind the triangle. Default
+            0: 0.1 and 0.25 were slower on the city (whose sky disk is cut by many facets' planes)
+            and no faster on the Cornell box.
+        The defaults: split_size 64 was the fastest of 16, 64 and 256 on the city (1.30 s against
+        1.41 s for 256 at 256^2, M = 256, one thread); on the Cornell box 256 is faster (0.25 s
+        against 0.28 s at 512^2); leaf_size 16 beat 8 on the city.
+    """
+
+    leaf_size: int = 16
+    depth_cap: int = 40
+    split_size: int = 64
+    chunk_size: int = 4096
+    units_per_thread: int = 8
+    umbra: bool = True
+    low_fraction: float = 0.0
+
+    def __post_init__(self):
+        for name in ("leaf_size", "split_size", "chunk_size", "units_per_thread"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if not (0.0 <= float(self.low_fraction) < 1.0):
+            raise ValueError(f"low_fraction must be in [0, 1), got {self.low_fraction!r}")
+        if int(self.depth_cap) != self.depth_cap or not (1 <= self.depth_cap <= _STACK - 4):
+            raise ValueError(f"depth_cap must be an integer in [1, {_STACK - 4}], got {self.depth_cap!r}")
+
+
+
+def _chunks(source, chunk_size: int) -> Iterable[np.ndarray]:
+    """Caster-table rows ``(k, 3, 3)`` float32, sorted as the predicate takes them."""
+    if isinstance(source, Scene):
+        verts = source.caster_table()[0]
+        for i in range(0, len(verts), chunk_size):
+            yield verts[i:i + chunk_size]
+        return
+    if isinstance(source, np.ndarray):
+        source = [source]
+    for part in source:
+        tri = np.asarray(part, dtype=np.float32)
+        if tri.ndim != 3 or tri.shape[1:] != (3, 3):
+            raise ValueError(f"hpc: triangle chunks must be (k, 3, 3) arrays of vertices, got shape {tri.shape}")
+        if not np.isfinite(tri).all():
+            raise ValueError("hpc: a triangle chunk holds NaN or infinite vertices")
+        for i in range(0, len(tri), chunk_size):
+            piece = tri[i:i + chunk_size].reshape(-1, 3)
+            yield caster_table(piece, np.arange(len(piece), dtype=np.int64).reshape(-1, 3))[0]
+
+
+def _occlusion_order(verts: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """Largest estimated share of the light first: projected area over squared distance."""
+    v = verts.astype(np.float64)
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    d = v.mean(axis=1) - center
+    d2 = np.maximum((d * d).sum(axis=1), 1e-300)
+    est = np.abs((n * d).sum(axis=1)) / d2**1.5
+    return np.argsort(-est, kind="stable")
+
+
+def hpc(
+    casters,
+    receivers: Receivers,
+    light: Light,
+    *,
+    samples: int = 64,
+    seed: int = 0,
+    config: HpcConfig | None = None,
+    threads: int | None = None,
+    device: str = "cpu",
+    progress=None,
+) -> ShadowResult:
+    """Soft shadows of a rect or disk light (hard ones of a point or spot light) by casting each
+    triangle into the receivers.
+
+    Args:
+        casters: a :class:`Scene` (opacity 0 or 1 only), or the triangles streamed: an iterable of ``(k, 3, 3)``
+            vertex arrays (or one such array), read once, chunk by chunk; memory does not grow with
+            their number.
+        receivers: ``N`` receiver points, all gathered first (the tree is built over them).
+        light: :class:`RectLight` or :class:`DiskLight` (``samples`` samples, the same as every
+            soft method's for the same seed), or :class:`PointLight` / :class:`SpotLight` (one).
+        samples: light samples ``M`` for area lights.
+        seed: sample set, see :meth:`Light.samples`.
+        config: :class:`HpcConfig`.
+        threads: CPU threads, default all cores; results do not depend on it.
+        device: Warp device.
+        progress: optional ``callback(done, total)`` over triangles (``total`` is ``None`` when
+            the triangles are streamed from an iterator of unknown length).
+
+    Returns:
+        :class:`ShadowResult`; for area lights ``blocked_bits`` ``(N, ceil(M / 32))``, equal bit
+        for bit to :func:`warpshadow.raycast.raycast` with the same samples.
+    """
+    if not isinstance(receivers, Receivers):
+        raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
+    if not isinstance(light, Light):
+        raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
+    if isinstance(casters, Scene) and casters.opacity is not None:
+        partial = (casters.opacity > 0.0) & (casters.opacity < 1.0)
+        if partial.any():
+            raise ValueError(f"hpc gives binary visibility only; {int(partial.sum())} casters of this scene are "
+                             "semi-transparent (use method='raycast' or 'afsm')")
+    config = config or HpcConfig()
+    if not isinstance(config, HpcConfig):
+        raise TypeError(f"config must be an HpcConfig, got {type(config).__name__}")
+    threads = parallel.default_threads() if threads is None else int(threads)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    wp.load_module(cast_kernel.module, device=device)
+    timings["compile"] = time.perf_counter() - t0
+
+    toward = receivers.positions.astype(np.float64).mean(axis=0) if len(receivers) else np.zeros(3)
+    lset, pts = _light_set(light, samples, seed, config.low_fraction, toward, device)
+    m, groups = lset.count, lset.groups
+    n = len(receivers)
+    bits = wp.zeros((n, groups), dtype=wp.uint32, device=device)
+    visibility = wp.ones(n, dtype=wp.float32, device=device)
+    counters = {f"hpc/{name}": 0 for name in _COUNTERS}
+    counters.update({"hpc/receivers": n, "hpc/samples": m, "hpc/triangles": 0})
+    total = len(casters.caster_ids()) if isinstance(casters, Scene) else (
+        len(casters) if isinstance(casters, np.ndarray) else None)
+    soft = light.is_area
+
+    def finish():
+        return ShadowResult("hpc", visibility.numpy(), bits.numpy() if soft else None, m, timings, counters, config)
+
+    if n == 0:
+        for part in _chunks(casters, config.chunk_size):  # still validated, and read once
+            counters["hpc/triangles"] += len(part)
+        return finish()
+
+    t0 = time.perf_counter()
+    pos = receivers.positions
+    extent = float(np.linalg.norm(np.ptp(np.vstack([pos, pts]), axis=0)))
+    size = float(np.abs(np.vstack([pos, pts])).max())
+    if isinstance(casters, Scene):
+        extent = max(extent, casters.scale)
+    margin = MARGIN_REL * (extent + size) if extent + size > 0 else 1e-30
+    lset.near = wp.float64(margin * NEAR_REL / MARGIN_REL)
+    rec = _Receivers(pos, config, threads, device)
+    storage = _Storage(rec, groups, m, device)
+    timings["build"] = time.perf_counter() - t0
+
+    unit_counters = wp.zeros((rec.n_units, len(_COUNTERS)), dtype=wp.int64, device=device)
+    all_units = wp.array(np.arange(rec.n_units, dtype=np.int32), dtype=wp.int32, device=device)
+    center = pts.astype(np.float64).mean(axis=0)
+    timings["setup"], timings["cast"] = 0.0, 0.0
+    done = 0
+    for part in _chunks(casters, config.chunk_size):
+        c = len(part)
+        if c == 0:
+            continue
+        t0 = time.perf_counter()
+        part = part[_occlusion_order(part, center)]
+        tris = Tris()
+        tris.verts = wp.array(np.ascontiguousarray(part.reshape(-1, 3)), dtype=wp.vec3, device=device)
+        tris.nhat = wp.zeros(c, dtype=wp.vec3d, device=device)
+        tris.status = wp.zeros(c, dtype=wp.int32, device=device)
+        tris.sides = wp.zeros(c, dtype=wp.int32, device=device)
+        tris.local = wp.zeros(3 * c, dtype=wp.vec3d, device=device)
+        tris.hmax = wp.zeros(c, dtype=wp.float64, device=device)
+        tris.pos = wp.empty(c, dtype=Volume, device=device)
+        tris.neg = wp.empty(c, dtype=Volume, device=device)
+        tris.count = c
+        parallel.launch_chunked(setup_kernel, c, device=device, threads=threads, min_chunk=1024,
+                                inputs=[tris.verts, lset, wp.float64(margin), wp.float64(SLIVER_REL)],
+                                outputs=[tris.nhat, tris.status, tris.sides, tris.pos, tris.neg, tris.local, tris.hmax])
+        timings["setup"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        units = all_units
+        while True:
+            parallel.launch_chunked(cast_kernel, units.shape[0], device=device, threads=threads, min_chunk=1,
+                                    chunks_per_thread=units.shape[0],  # one unit per launch: units' work is uneven
+                                    inputs=[units, rec.tree, lset, tris, storage.store, wp.float64(margin),
+                                            int(config.umbra), int(config.split_size), done + 1],
+                                    outputs=[unit_counters])
+            again = storage.grow()
+            if not len(again):
+                break
+            units = wp.array(again, dtype=wp.int32, device=device)
+        timings["cast"] += time.perf_counter() - t0
+        done += c
+        if progress:
+            progress(done, total)
+    counters["hpc/triangles"] = done
+
+    t0 = time.perf_counter()
+    storage.push_down(rec)
+    parallel.launch_chunked(resolve_kernel, n, device=device, threads=threads, min_chunk=4096,
+                            inputs=[rec.tree, lset, storage.store, rec.leaf_of, rec.ids], outputs=[bits, visibility])
+    timings["resolve"] = time.perf_counter() - t0
+    totals = unit_counters.numpy().sum(axis=0)
+    counters.update({f"hpc/{name}": int(v) for name, v in zip(_COUNTERS, totals)})
+    counters.update({"hpc/nodes": rec.n_nodes, "hpc/work units": rec.n_units,
+                     "hpc/bit storage bytes": storage.nbytes(),
+                     "hpc/pool words used": int(storage.store.cursor.numpy().sum()),
+                     "hpc/dense bit bytes": 4 * n * groups, "hpc/pool grows": storage.grows})
+    return finish()

@@ -1,0 +1,450 @@
+"""HPC's traversal: each triangle of a chunk cast into one work unit's part of the receiver tree.
+
+See :mod:`warpshadow.hpc` for the order of the descent (whole light, groups, samples) and the
+paper's optimisations it keeps.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from ..geom import seg_tri_blocked_point, to_f64
+from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
+from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
+                      _plane, _point_in, build_side, classify, proj_out)
+
+wp.set_module_options({"enable_backward": False})
+
+#: A leaf with at most this many receivers left inside a group's volume tests them directly
+#: for each sample, without the sample's own volume.
+DIRECT_RECEIVERS = 4
+_STACK = 64
+_Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
+_Known = wp.types.vector(length=_STACK, dtype=wp.uint32)
+_COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
+             "triangles culled at unit roots", "triangle-unit pairs", "straddling groups")
+
+
+# --- casting --------------------------------------------------------------------------------------
+
+
+@wp.func
+def test_receivers(u: int, leaf: int, g: int, j: int, cand: wp.uint64, tree: Tree, light: LightSet, tris: Tris, t: int,
+                   store: Store, counts: _Counts) -> _Counts:
+    """The predicate for sample ``j`` at the receivers of ``leaf`` not yet known blocked, of those
+    in ``cand`` (bit ``k``: the leaf's ``k``-th receiver; receivers past the 64th are always in)."""
+    span = tree.span[leaf]
+    bit = wp.uint32(1) << wp.uint32(j - 32 * g)
+    slot = store.slot[leaf, g]
+    base = store.offset[u]
+    l = light.points[j]
+    v0 = tris.verts[3 * t]
+    v1 = tris.verts[3 * t + 1]
+    v2 = tris.verts[3 * t + 2]
+    for i in range(span[0], span[1]):
+        k = i - span[0]
+        if k < 64:
+            if (cand & (wp.uint64(1) << wp.uint64(k))) == wp.uint64(0):
+                continue
+        if slot >= 0:
+            if (store.pool[base + slot + k] & bit) != wp.uint32(0):
+                continue
+        counts[4] += wp.int64(1)
+        if seg_tri_blocked_point(tree.positions[i], l, v0, v1, v2):
+            if slot < 0:
+                need = span[1] - span[0]
+                cur = store.cursor[u]
+                if cur + need > store.capacity[u]:
+                    store.overflow[u] = 1
+                    return counts
+                slot = cur
+                store.cursor[u] = cur + need
+                store.slot[leaf, g] = slot
+            w = base + slot + k
+            store.pool[w] = store.pool[w] | bit
+            counts[2] += wp.int64(1)
+    return counts
+
+
+@wp.func
+def _leaf_and(u: int, leaf: int, g: int, tree: Tree, store: Store) -> wp.uint32:
+    """The samples of group ``g`` blocked at every receiver of ``leaf`` one by one."""
+    slot = store.slot[leaf, g]
+    if slot < 0:
+        return wp.uint32(0)
+    span = tree.span[leaf]
+    base = store.offset[u] + slot - span[0]
+    acc = ~wp.uint32(0)
+    for i in range(span[0], span[1]):
+        acc = acc & store.pool[base + i]
+    return acc
+
+
+
+@wp.func
+def sample_volume(u: int, serial: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tris: Tris, light: LightSet,
+                  store: Store, j: int) -> Volume:
+    """Sample ``j``'s hard shadow volume (its umbra planes are its penumbra planes); ``kind`` 0
+    (culls nothing) within ``light.near`` of the triangle's plane, where its edge planes would be
+    ill-conditioned."""
+    if store.sstamp[u, j] == serial:
+        return store.svol[u, j]
+    vol = Volume()
+    vol.kind = 0
+    if tris.status[t] == 1:
+        nh = tris.nhat[t]
+        l = light.points64[j]
+        s = wp.dot(nh, l - a)
+        if wp.abs(s) > light.near:
+            nl = nh
+            if s < wp.float64(0.0):
+                nl = -nh
+            vol.t = _plane(nl, a)
+            vol.p0 = _hsv_edge(a, b, c, l)
+            vol.p1 = _hsv_edge(b, c, a, l)
+            vol.p2 = _hsv_edge(a, c, b, l)
+            vol.u0 = vol.p0
+            vol.u1 = vol.p1
+            vol.u2 = vol.p2
+            vol.kind = 1
+    store.svol[u, j] = vol
+    store.sstamp[u, j] = serial
+    return vol
+
+
+@wp.func
+def group_sides(u: int, serial: int, g: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tris: Tris,
+                light: LightSet, store: Store) -> wp.vec3ui:
+    """Group ``g``'s samples split by the triangle's plane: (beyond it on the normal's side, on the
+    other side, near it), each side's penumbra volume in ``store.gvol``. Samples closer to the
+    plane than ``light.low`` times the farthest on their side are counted near: they would widen
+    their side's volume towards the whole half-space behind the triangle, and go down one by one."""
+    if store.gstamp[u, g] == serial:
+        return store.gbits[u, g]
+    count = wp.min(32, light.count - 32 * g)
+    out = wp.vec3ui(wp.uint32(0), wp.uint32(0), wp.uint32(0))
+    if tris.status[t] != 1:
+        out[2] = _full(light, g)
+    else:
+        nh = tris.nhat[t]
+        top_pos = wp.float64(0.0)
+        top_neg = wp.float64(0.0)
+        for s in range(count):
+            v = wp.dot(nh, light.points64[32 * g + s] - a)
+            top_pos = wp.max(top_pos, v)
+            top_neg = wp.max(top_neg, -v)
+        level_pos = wp.max(light.near, top_pos * light.low)
+        level_neg = wp.max(light.near, top_neg * light.low)
+        for s in range(count):
+            bit = wp.uint32(1) << wp.uint32(s)
+            v = wp.dot(nh, light.points64[32 * g + s] - a)
+            if v >= level_pos and v > light.near:
+                out[0] = out[0] | bit
+            elif -v >= level_neg and -v > light.near:
+                out[1] = out[1] | bit
+            else:
+                out[2] = out[2] | bit
+        if out[0] != wp.uint32(0):
+            store.gvol[u, 2 * g] = build_side(a, b, c, nh, light.corners, 8 * g, wp.float64(1.0), level_pos)
+        if out[1] != wp.uint32(0):
+            store.gvol[u, 2 * g + 1] = build_side(a, b, c, nh, light.corners, 8 * g, wp.float64(-1.0), level_neg)
+    store.gbits[u, g] = out
+    store.gstamp[u, g] = serial
+    return out
+
+
+
+@wp.func
+def _any_inside(node: int, tree: Tree, vp: Volume, vn: Volume, sides: int, m: wp.float64) -> bool:
+    """Whether a receiver of ``node`` may lie in the volume of either side's samples."""
+    span = tree.span[node]
+    for i in range(span[0], span[1]):
+        p = to_f64(tree.positions[i])
+        if (sides & _HAS_POS) != 0 and _point_in(vp, p, m):
+            return True
+        if (sides & _HAS_NEG) != 0 and _point_in(vn, p, m):
+            return True
+    return False
+
+
+@wp.func
+def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volume, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d,
+              t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
+              counts: _Counts) -> _Counts:
+    """The samples ``todo`` of group ``g`` against ``leaf``, whose box their penumbra volume ``vol``
+    cuts: the receivers outside ``vol`` are dropped first, then each sample's hard shadow volume is
+    tested against the box of the rest, and where it is partial the predicate decides them."""
+    span = tree.span[leaf]
+    cand = ~wp.uint64(0)
+    lo = wp.vec3d(wp.float64(_FAR), wp.float64(_FAR), wp.float64(_FAR))
+    hi = -lo
+    for i in range(span[0], span[1]):
+        p = to_f64(tree.positions[i])
+        k = i - span[0]
+        if k < 64:
+            if not _point_in(vol, p, m):
+                cand = cand & ~(wp.uint64(1) << wp.uint64(k))
+                continue
+        lo = wp.min(lo, p)
+        hi = wp.max(hi, p)
+    counts[1] += wp.int64(span[1] - span[0])
+    if lo[0] > hi[0]:
+        return counts
+    size = span[1] - span[0]
+    left = wp.max(0, size - 64)
+    if size > 0:
+        keep = cand & (~wp.uint64(0) >> wp.uint64(64 - wp.min(size, 64)))
+        left += _popcount(wp.uint32(keep & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(keep >> wp.uint64(32)))
+    direct = left <= DIRECT_RECEIVERS  # a sample's volume costs about as much as that many predicates
+    count = wp.min(32, light.count - 32 * g)
+    for s in range(count):
+        bit = wp.uint32(1) << wp.uint32(s)
+        if (todo & bit) == wp.uint32(0):
+            continue
+        j = 32 * g + s
+        if direct:
+            counts = test_receivers(u, leaf, g, j, cand, tree, light, tris, t, store, counts)
+            continue
+        sv = sample_volume(u, serial, a, b, c, t, tris, light, store, j)
+        decision = _PARTIAL
+        if sv.kind == 1:
+            counts[1] += wp.int64(1)
+            decision = classify(sv, lo, hi, 0, m, umbra)[0]
+        if decision == _IN and cand == ~wp.uint64(0):
+            counts = _set_mask(store, leaf, g, bit, counts)
+        elif decision != _OUT:
+            counts = test_receivers(u, leaf, g, j, cand, tree, light, tris, t, store, counts)
+    every = _leaf_and(u, leaf, g, tree, store)
+    if every != wp.uint32(0):
+        store.mask[leaf, g] = store.mask[leaf, g] | every
+    return counts
+
+
+@wp.func
+def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree,
+                light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
+    """Sample ``j``'s hard shadow volume down the subtree of ``node0``."""
+    vol = sample_volume(u, serial, a, b, c, t, tris, light, store, j)
+    bit = wp.uint32(1) << wp.uint32(j - 32 * g)
+    q = light.frame * (light.points64[j] - light.origin)
+    rect = wp.vec4d(q[0], q[0], q[1], q[1])
+    stack = _Stack()
+    planes = _Stack()
+    stack[0] = node0
+    planes[0] = 0
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        inside = planes[top]
+        counts[0] += wp.int64(1)
+        if (store.mask[node, g] & bit) != wp.uint32(0):
+            counts[3] += wp.int64(1)
+            continue
+        lo, hi = _box(tree, node)
+        decision = _PARTIAL
+        if vol.kind == 1:
+            counts[1] += wp.int64(1)
+            r = classify(vol, lo, hi, inside, m, umbra)
+            decision = r[0]
+            inside = r[1]
+        if decision == _PARTIAL:
+            counts[1] += wp.int64(1)
+            if proj_out(lo, hi, t, tris, light, rect, m):
+                decision = _OUT
+        if decision == _OUT:
+            continue
+        if decision == _IN:
+            counts = _set_mask(store, node, g, bit, counts)
+            continue
+        kids = tree.child[node]
+        if kids[0] >= 0:
+            stack[top] = kids[0]
+            planes[top] = inside
+            stack[top + 1] = kids[1]
+            planes[top + 1] = inside
+            top += 2
+        else:
+            counts = test_receivers(u, node, g, j, ~wp.uint64(0), tree, light, tris, t, store, counts)
+    return counts
+
+
+@wp.func
+def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0: wp.uint32, vol: Volume, a: wp.vec3d,
+              b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store,
+              m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
+    """The samples ``target`` of group ``g`` (all on one side of the triangle's plane), with their
+    penumbra volume ``vol``, down the subtree of ``node0``."""
+    stack = _Stack()
+    planes = _Stack()
+    knowns = _Known()
+    stack[0] = node0
+    planes[0] = 0
+    knowns[0] = known0
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        known = knowns[top] | store.mask[node, g]
+        counts[0] += wp.int64(1)
+        if (known & target) == target:
+            counts[3] += wp.int64(1)
+            continue
+        counts[1] += wp.int64(1)
+        lo, hi = _box(tree, node)
+        r = classify(vol, lo, hi, planes[top], m, umbra)
+        if r[0] == _OUT:
+            continue
+
+        if r[0] == _IN:
+            counts = _set_mask(store, node, g, target, counts)
+            continue
+        kids = tree.child[node]
+        if kids[0] >= 0:
+            stack[top] = kids[0]
+            planes[top] = r[1]
+            knowns[top] = known
+            stack[top + 1] = kids[1]
+            planes[top + 1] = r[1]
+            knowns[top + 1] = known
+            top += 2
+        else:
+            counts = cast_leaf(u, serial, node, g, target & ~known, vol, a, b, c, t, tree, light, tris, store, m, umbra,
+                               counts)
+    return counts
+
+
+@wp.func
+def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int,
+               tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
+               counts: _Counts) -> _Counts:
+    """Group ``g`` down the subtree of ``node0`` (``known0``: samples blocked on the path to it). Its
+    samples are split by the side of the triangle's plane they lie on, each side with its own
+    penumbra volume; samples within the margin of the plane go down one by one."""
+    lo, hi = _box(tree, node0)
+    counts[1] += wp.int64(1)
+    if proj_out(lo, hi, t, tris, light, light.rects[g], m):
+        return counts
+    sides = group_sides(u, serial, g, a, b, c, t, tris, light, store)
+    pos = sides[0] & ~known0
+    neg = sides[1] & ~known0
+    near = sides[2] & ~known0
+    if pos != wp.uint32(0) and neg != wp.uint32(0):
+        counts[7] += wp.int64(1)
+    for s in range(wp.min(32, light.count - 32 * g)):
+        if (near & (wp.uint32(1) << wp.uint32(s))) != wp.uint32(0):
+            counts = cast_sample(u, serial, node0, g, 32 * g + s, a, b, c, t, tree, light, tris, store, m, umbra,
+                                 counts)
+    if pos != wp.uint32(0):
+        counts = cast_side(u, serial, node0, g, pos, known0, store.gvol[u, 2 * g], a, b, c, t, tree, light, tris,
+                           store, m, umbra, counts)
+    if neg != wp.uint32(0):
+        counts = cast_side(u, serial, node0, g, neg, known0, store.gvol[u, 2 * g + 1], a, b, c, t, tree, light,
+                           tris, store, m, umbra, counts)
+    return counts
+
+
+@wp.func
+def _path_known(node: int, root: int, g: int, tree: Tree, store: Store) -> wp.uint32:
+    known = wp.uint32(0)
+    k = node
+    while k >= 0:
+        known = known | store.mask[k, g]
+        if k == root:
+            break
+        k = tree.parent[k]
+    return known
+
+
+
+@wp.func
+def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64,
+                  umbra: int, split: int, counts: _Counts) -> _Counts:
+    """Triangle ``t`` into unit ``u``: the whole light's volumes (one per side of the triangle's
+    plane that holds samples) down to nodes of ``split`` receivers, then the groups."""
+    a = to_f64(tris.verts[3 * t])
+    b = to_f64(tris.verts[3 * t + 1])
+    c = to_f64(tris.verts[3 * t + 2])
+    sides = tris.sides[t]
+    vp = tris.pos[t]
+    vn = tris.neg[t]
+    cull = tris.status[t] == 1 and (sides & _HAS_NEAR) == 0
+    counts[6] += wp.int64(1)
+    stack = _Stack()
+    planes = _Stack()
+    stack[0] = root
+    planes[0] = 0
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        inside = planes[top]
+        counts[0] += wp.int64(1)
+        lo, hi = _box(tree, node)
+        counts[1] += wp.int64(1)
+        if proj_out(lo, hi, t, tris, light, light.rects[light.groups], m):
+            if node == root:
+                counts[5] += wp.int64(1)
+            continue
+        if cull:
+            rp = wp.vec2i(_OUT, 0)
+            rn = wp.vec2i(_OUT, 0)
+            if (sides & _HAS_POS) != 0:
+                counts[1] += wp.int64(1)
+                rp = classify(vp, lo, hi, inside & 15, m, umbra)
+            if (sides & _HAS_NEG) != 0:
+                counts[1] += wp.int64(1)
+                rn = classify(vn, lo, hi, inside >> 4, m, umbra)
+            if rp[0] == _OUT and rn[0] == _OUT:
+                if node == root:
+                    counts[5] += wp.int64(1)
+                continue
+            if (rp[0] == _IN and (sides & _HAS_NEG) == 0) or (rn[0] == _IN and (sides & _HAS_POS) == 0):
+                for g in range(light.groups):
+                    counts = _set_mask(store, node, g, _full(light, g), counts)
+                continue
+            inside = rp[1] | (rn[1] << 4)
+            kids = tree.child[node]
+            span = tree.span[node]
+            if kids[0] >= 0 and span[1] - span[0] > split:
+                stack[top] = kids[0]
+                planes[top] = inside
+                stack[top + 1] = kids[1]
+                planes[top + 1] = inside
+                top += 2
+                continue
+            counts[1] += wp.int64(span[1] - span[0])
+            if not _any_inside(node, tree, vp, vn, sides, m):  # no receiver in the whole light's volumes
+                continue
+        for g in range(light.groups):
+            known = _path_known(node, root, g, tree, store)
+            if known == _full(light, g):
+                counts[3] += wp.int64(1)
+                continue
+            counts = cast_group(u, serial, node, g, known, a, b, c, t, tree, light, tris, store, m, umbra, counts)
+    return counts
+
+
+@wp.kernel(enable_backward=False)
+def cast_kernel(base: int, unit_list: wp.array[wp.int32], tree: Tree, light: LightSet, tris: Tris, store: Store,
+                m: wp.float64, umbra: int, split: int, serial0: int, counters: wp.array2d[wp.int64]):
+    """Every triangle of the chunk, in order, into one work unit; then each node of the unit takes
+    the AND of its children's masks."""
+    u = unit_list[base + wp.tid()]
+    root = tree.unit_root[u]
+    counts = _Counts()
+    for t in range(tris.count):
+        if store.overflow[u] != 0:
+            break
+        if tris.status[t] != 0:
+            counts = cast_triangle(u, serial0 + t, root, t, tree, light, tris, store, m, umbra, split, counts)
+    r = tree.unit_nodes[u]
+    for k in range(r[1] - 1, r[0] - 1, -1):
+        kids = tree.child[k]
+        if kids[0] >= 0:
+            for g in range(light.groups):
+                store.mask[k, g] = store.mask[k, g] | (store.mask[kids[0], g] & store.mask[kids[1], g])
+    for k in range(8):
+        counters[u, k] = counters[u, k] + counts[k]
+
+

@@ -1,0 +1,369 @@
+"""HPC's shadow volumes of a triangle and a set of light samples, and the per-triangle set-up.
+
+See :mod:`warpshadow.hpc` for the method. Every volume is built in float64, positive inside, and
+every decision taken with it keeps a margin (``MARGIN_REL``) far above its rounding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from ..geom import to_f64
+from ..lights import DiskLight, Light, PointLight, RectLight
+
+wp.set_module_options({"enable_backward": False})
+
+#: Margin of every cull and whole-node decision, as a fraction of the extent of the receivers and
+#: the light (and of their coordinates' size); the float64 volumes round at about 1e-15 of it.
+MARGIN_REL = 1e-8
+#: Light samples closer than this fraction of the extent to a triangle's plane get no volumes
+#: (the planes through them and an edge would round at the margin's scale): the receivers decide.
+NEAR_REL = 1e-6
+#: Triangles whose normal (twice their area) is at most this fraction of their longest edge
+#: squared get no volumes (their planes' directions would round): only the projection test culls
+#: them, and the predicate decides.
+SLIVER_REL = 1e-9
+_FAR = 1.0e300
+_HAS_POS, _HAS_NEG, _HAS_NEAR = 1, 2, 4  # which sides of a triangle's plane hold samples
+_OUT, _PARTIAL, _IN = 0, 1, 2
+
+
+
+# --- device structures ----------------------------------------------------------------------------
+
+
+
+@wp.struct
+class Volume:
+    """A shadow volume of one triangle and a set of light points (see the module docstring).
+    ``kind`` 0: the points straddle the triangle's plane, nothing can be culled with it."""
+
+    t: wp.vec4d
+    p0: wp.vec4d
+    p1: wp.vec4d
+    p2: wp.vec4d
+    u0: wp.vec4d
+    u1: wp.vec4d
+    u2: wp.vec4d
+    kind: int
+
+
+
+@wp.struct
+class LightSet:
+    points: wp.array[wp.vec3]  # the samples, as the predicate takes them
+    points64: wp.array[wp.vec3d]
+    corners: wp.array[wp.vec3d]  # 8 per group, then 8 for the whole light
+    groups: int
+    count: int
+    low: wp.float64  # HpcConfig.low_fraction
+    near: wp.float64  # samples closer than this to a triangle's plane get no volume (NEAR_REL)
+    origin: wp.vec3d  # the light's frame: its centre, and rows e1, e2, n (n off the light's plane)
+    frame: wp.mat33d
+    rects: wp.array[wp.vec4d]  # per group, then the whole light: umin, umax, vmin, vmax in the frame
+    thick: wp.float64  # the samples' largest distance from the light's plane (float32 rounding)
+
+
+@wp.struct
+class Tris:
+    verts: wp.array[wp.vec3]  # sorted vertices, 3 per triangle (the caster table's rows)
+    nhat: wp.array[wp.vec3d]
+    status: wp.array[wp.int32]  # 0 never blocks, 1 volumes, 2 sliver: predicate only
+    sides: wp.array[wp.int32]  # which sides of the plane hold samples (_HAS_POS, _HAS_NEG, _HAS_NEAR)
+    local: wp.array[wp.vec3d]  # the vertices in the light's frame
+    hmax: wp.array[wp.float64]  # the triangle's largest height over the light's plane
+    pos: wp.array[Volume]  # against the whole light's part on the side of the normal
+    neg: wp.array[Volume]  # and on the other side
+    count: int
+
+
+
+# --- volumes --------------------------------------------------------------------------------------
+
+
+@wp.func
+def _range(pl: wp.vec4d, lo: wp.vec3d, hi: wp.vec3d) -> wp.vec2d:
+    """Least and greatest value of plane ``pl`` over the box ``[lo, hi]``."""
+    half = wp.float64(0.5)
+    c = (lo + hi) * half
+    h = (hi - lo) * half
+    v = pl[0] * c[0] + pl[1] * c[1] + pl[2] * c[2] + pl[3]
+    r = wp.abs(pl[0]) * h[0] + wp.abs(pl[1]) * h[1] + wp.abs(pl[2]) * h[2]
+    return wp.vec2d(v - r, v + r)
+
+
+@wp.func
+def _plane(n: wp.vec3d, p: wp.vec3d) -> wp.vec4d:
+    return wp.vec4d(n[0], n[1], n[2], -wp.dot(n, p))
+
+
+@wp.func
+def _ratio(q: wp.vec3d, u: wp.vec3d, nl: wp.vec3d, r: wp.vec2d) -> wp.vec2d:
+    x = wp.dot(q, u) / wp.dot(q, nl)
+    return wp.vec2d(wp.min(r[0], x), wp.max(r[1], x))
+
+
+@wp.func
+def _edge_planes(p0: wp.vec3d, p1: wp.vec3d, w: wp.vec3d, nl: wp.vec3d, pts: wp.array[wp.vec3d], first: int,
+                 a: wp.vec3d, level: wp.float64):
+    """Penumbra and umbra planes through edge ``p0 p1`` (third vertex ``w``, unit normal ``nl``
+    towards the points) over the points' part at least ``level`` beyond the triangle's plane (through
+    ``a``) of the box with corners ``pts[first:first+8]``: its corners there, and where its edges
+    cross that level. In the plane across the edge a point ``(x, y)`` (``x`` towards ``w``, ``y >= level``) gives the
+    plane of normal ``u - (x / y) nl``; the largest ratio is the widest wedge behind the triangle,
+    the smallest the narrowest, both at vertices of that convex part."""
+    d = wp.normalize(p1 - p0)
+    u = wp.normalize(wp.cross(nl, d))
+    if wp.dot(u, w - p0) < wp.float64(0.0):
+        u = -u
+    r = wp.vec2d(wp.float64(_FAR), wp.float64(-_FAR))
+    for k in range(8):
+        pk = pts[first + k]
+        yk = wp.dot(nl, pk - a)
+        if yk >= level:
+            r = _ratio(pk - p0, u, nl, r)
+        for axis in range(3):
+            k2 = k ^ (1 << axis)
+            if k2 > k:
+                pk2 = pts[first + k2]
+                y2 = wp.dot(nl, pk2 - a)
+                if (yk - level) * (y2 - level) < wp.float64(0.0):
+                    q = pk + (pk2 - pk) * ((level - yk) / (y2 - yk))
+                    r = _ratio(q - p0, u, nl, r)
+    one = wp.float64(1.0)
+    wide = (u - nl * r[1]) / wp.sqrt(one + r[1] * r[1])
+    narrow = (u - nl * r[0]) / wp.sqrt(one + r[0] * r[0])
+    return _plane(wide, p0), _plane(narrow, p0)
+
+
+@wp.func
+def build_side(a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, nhat: wp.vec3d, pts: wp.array[wp.vec3d], first: int,
+               side: wp.float64, level: wp.float64) -> Volume:
+    """The volume of triangle ``a b c`` (unit normal ``nhat``) and the part of the box with corners
+    ``pts[first:first+8]`` at least ``level`` on the ``side`` of its plane; ``kind`` 0 when there is
+    no such part."""
+    vol = Volume()
+    vol.kind = 0
+    nl = nhat * side
+    reach = wp.float64(-_FAR)
+    for k in range(first, first + 8):
+        reach = wp.max(reach, wp.dot(nl, pts[k] - a))
+    if reach < level:
+        return vol
+    vol.t = _plane(nl, a)
+    p0, u0 = _edge_planes(a, b, c, nl, pts, first, a, level)
+    p1, u1 = _edge_planes(b, c, a, nl, pts, first, a, level)
+    p2, u2 = _edge_planes(a, c, b, nl, pts, first, a, level)
+    vol.p0 = p0
+    vol.u0 = u0
+    vol.p1 = p1
+    vol.u1 = u1
+    vol.p2 = p2
+    vol.u2 = u2
+    vol.kind = 1
+    return vol
+
+
+_OUT, _PARTIAL, _IN = 0, 1, 2
+
+
+
+@wp.func
+def _edge_step(pl: wp.vec4d, bit: int, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64) -> wp.vec2i:
+    if (inside & bit) != 0:
+        return wp.vec2i(_PARTIAL, inside)
+    r = _range(pl, lo, hi)
+    if r[1] < -m:
+        return wp.vec2i(_OUT, inside)
+    if r[0] > m:
+        return wp.vec2i(_PARTIAL, inside | bit)
+    return wp.vec2i(_PARTIAL, inside)
+
+
+@wp.func
+def classify(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
+    """(OUT, PARTIAL or IN; the planes the box is inside of: bit 0 the far side of ``t``, bits 1-3
+    the penumbra planes). Planes set in ``inside`` on entry are not evaluated again."""
+    if (inside & 1) == 0:
+        r = _range(vol.t, lo, hi)
+        if r[0] > m:
+            return wp.vec2i(_OUT, inside)
+        if r[1] < -m:
+            inside = inside | 1
+    s = _edge_step(vol.p0, 2, lo, hi, inside, m)
+    if s[0] == _OUT:
+        return s
+    s = _edge_step(vol.p1, 4, lo, hi, s[1], m)
+    if s[0] == _OUT:
+        return s
+    s = _edge_step(vol.p2, 8, lo, hi, s[1], m)
+    if s[0] == _OUT:
+        return s
+    inside = s[1]
+    if inside == 15 and umbra != 0:
+        if _range(vol.u0, lo, hi)[0] > m and _range(vol.u1, lo, hi)[0] > m and _range(vol.u2, lo, hi)[0] > m:
+            return wp.vec2i(_IN, inside)
+    return wp.vec2i(_PARTIAL, inside)
+
+
+
+@wp.func
+def _hsv_edge(p0: wp.vec3d, p1: wp.vec3d, w: wp.vec3d, l: wp.vec3d) -> wp.vec4d:
+    """The plane through edge ``p0 p1`` and the point ``l``, unit normal, positive towards ``w``."""
+    n = wp.normalize(wp.cross(p1 - p0, l - p0))
+    if wp.dot(n, w - p0) < wp.float64(0.0):
+        n = -n
+    return _plane(n, p0)
+
+
+
+@wp.func
+def proj_out(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, rect: wp.vec4d, m: wp.float64) -> bool:
+    """Whether no segment from the box ``[lo, hi]`` to a sample inside ``rect`` meets the triangle,
+    seen on the light's plane: for a box wholly farther from that plane than the triangle, the
+    triangle seen from any point of the box covers a part of the plane inside the 2D bounds of its
+    vertices projected from the box's corners (central projection keeps convex hulls, and nothing
+    of the triangle reaches the plane through the corner parallel to the light's). False when the
+    box is not that far."""
+    top = tris.hmax[t] + m
+    far = wp.float64(_FAR)
+    umin = far
+    umax = -far
+    vmin = far
+    vmax = -far
+    for k in range(8):
+        p = wp.vec3d(wp.where((k & 1) != 0, hi[0], lo[0]), wp.where((k & 2) != 0, hi[1], lo[1]),
+                     wp.where((k & 4) != 0, hi[2], lo[2]))
+        q = light.frame * (p - light.origin)
+        if q[2] <= top:
+            return False
+        for i in range(3):
+            x = tris.local[3 * t + i]
+            d = q[2] - x[2]
+            f = q[2] / d
+            err = light.thick * wp.length(x - q) / d + m
+            pu = q[0] + (x[0] - q[0]) * f
+            pv = q[1] + (x[1] - q[1]) * f
+            umin = wp.min(umin, pu - err)
+            umax = wp.max(umax, pu + err)
+            vmin = wp.min(vmin, pv - err)
+            vmax = wp.max(vmax, pv + err)
+    return umax < rect[0] or umin > rect[1] or vmax < rect[2] or vmin > rect[3]
+
+
+@wp.func
+def _point_out(pl: wp.vec4d, p: wp.vec3d, m: wp.float64) -> bool:
+    return pl[0] * p[0] + pl[1] * p[1] + pl[2] * p[2] + pl[3] < -m
+
+
+@wp.func
+def _point_in(vol: Volume, p: wp.vec3d, m: wp.float64) -> bool:
+    """Whether ``p`` may lie in ``vol``: beyond its triangle's plane and inside its penumbra planes,
+    up to the margin."""
+    return not (-vol.t[0] * p[0] - vol.t[1] * p[1] - vol.t[2] * p[2] - vol.t[3] < -m or _point_out(vol.p0, p, m)
+                or _point_out(vol.p1, p, m) or _point_out(vol.p2, p, m))
+
+
+
+@wp.kernel(enable_backward=False)
+def setup_kernel(base: int, verts: wp.array[wp.vec3], light: LightSet, m: wp.float64, sliver: wp.float64,
+                 nhat: wp.array[wp.vec3d], status: wp.array[wp.int32], sides: wp.array[wp.int32],
+                 pos: wp.array[Volume], neg: wp.array[Volume], local: wp.array[wp.vec3d], hmax: wp.array[wp.float64]):
+    """Per triangle: its unit normal, whether it can block at all, on which sides of its plane the
+    samples lie, and its volumes against the whole light."""
+    t = base + wp.tid()
+    a = to_f64(verts[3 * t])
+    b = to_f64(verts[3 * t + 1])
+    c = to_f64(verts[3 * t + 2])
+    la = light.frame * (a - light.origin)
+    lb = light.frame * (b - light.origin)
+    lc = light.frame * (c - light.origin)
+    local[3 * t] = la
+    local[3 * t + 1] = lb
+    local[3 * t + 2] = lc
+    hmax[t] = wp.max(wp.max(la[2], lb[2]), lc[2])
+    n = wp.cross(b - a, c - a)  # the predicate's normal: exactly zero means it never blocks
+    ln = wp.length(n)
+    empty = Volume()
+    empty.kind = 0
+    pos[t] = empty
+    neg[t] = empty
+    sides[t] = 0
+    if ln == wp.float64(0.0):
+        status[t] = 0
+        return
+    e = wp.max(wp.max(wp.length(b - a), wp.length(c - b)), wp.length(c - a))
+    nh = n / ln
+    nhat[t] = nh
+    if ln <= sliver * e * e:
+        status[t] = 2
+        return
+    status[t] = 1
+    flags = int(0)
+    for j in range(light.count):
+        v = wp.dot(nh, light.points64[j] - a)
+        if v > light.near:
+            flags = flags | _HAS_POS
+        elif v < -light.near:
+            flags = flags | _HAS_NEG
+        else:
+            flags = flags | _HAS_NEAR
+    sides[t] = flags
+    first = 8 * light.groups
+    if (flags & _HAS_POS) != 0:
+        pos[t] = build_side(a, b, c, nh, light.corners, first, wp.float64(1.0), light.near)
+    if (flags & _HAS_NEG) != 0:
+        neg[t] = build_side(a, b, c, nh, light.corners, first, wp.float64(-1.0), light.near)
+
+
+
+# --- host -----------------------------------------------------------------------------------------
+
+
+def _light_set(light: Light, samples: int, seed: int, low: float, toward: np.ndarray,
+               device: str) -> tuple[LightSet, np.ndarray]:
+    """The samples, their groups' boxes and rectangles in the light's frame (for a point light,
+    a frame whose normal points ``toward`` the receivers)."""
+    if isinstance(light, PointLight):  # spot lights too: the cone limits emission, not visibility
+        pts = light.sample_points(1, seed).astype(np.float32)
+    elif isinstance(light, (RectLight, DiskLight)):
+        pts = light.sample_points(samples, seed).astype(np.float32)
+    else:
+        raise ValueError(f"hpc takes point, spot, rect and disk lights, not {type(light).__name__} "
+                         "(use method='raycast'; 'afsm' for a directional light)")
+    m = len(pts)
+    groups = -(-m // 32)
+    p64 = pts.astype(np.float64)
+    if isinstance(light, PointLight):
+        center = p64[0]
+        n = toward - center
+        n = n / np.linalg.norm(n) if np.linalg.norm(n) > 0 else np.array([0.0, 0.0, 1.0])
+    else:
+        n = np.asarray(light.normal, dtype=np.float64)
+        center = np.asarray(light.center, dtype=np.float64)
+    e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    frame = np.stack([e1, np.cross(n, e1), n])
+    local = (p64 - center) @ frame.T
+    pick = np.array([[(k >> 0) & 1, (k >> 1) & 1, (k >> 2) & 1] for k in range(8)])
+    corners, rects = [], []
+    tiny = 1e-12 * (1.0 + np.abs(local).max())
+    for lo_i, hi_i in [(32 * g, min(m, 32 * g + 32)) for g in range(groups)] + [(0, m)]:
+        lo = local[lo_i:hi_i].min(axis=0) - tiny
+        hi = local[lo_i:hi_i].max(axis=0) + tiny
+        corners.append(center + np.where(pick, hi, lo) @ frame)
+        rects.append([lo[0], hi[0], lo[1], hi[1]])
+    ls = LightSet()
+    ls.points = wp.array(pts, dtype=wp.vec3, device=device)
+    ls.points64 = wp.array(p64, dtype=wp.vec3d, device=device)
+    ls.corners = wp.array(np.concatenate(corners), dtype=wp.vec3d, device=device)
+    ls.groups, ls.count = groups, m
+    ls.low = wp.float64(low)
+    ls.near = wp.float64(0.0)  # set with the margin, once the extent is known
+    ls.origin = wp.vec3d(*center)
+    ls.frame = wp.mat33d(*frame.ravel())
+    ls.rects = wp.array(np.asarray(rects), dtype=wp.vec4d, device=device)
+    ls.thick = wp.float64(float(np.abs(local[:, 2]).max()) + tiny)
+    return ls, pts
+
