@@ -8,7 +8,12 @@ on purpose (receivers on a caster's plane, casters touching the light, triangles
 light samples) say so.
 """
 
-import tracemalloc
+import hashlib
+import json
+import os
+import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -19,6 +24,7 @@ from warpshadow.hpc import storage as hpc_storage
 from warpshadow.hpc import HpcConfig, hpc
 from warpshadow.raycast import raycast, raycast_oracle
 
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 LIGHTS = {
     "rect": ws.RectLight(center=(0.13, 2.6, -0.07), normal=(0.05, -1.0, 0.1), width=1.3, height=0.8),
     "disk": ws.DiskLight(center=(-0.21, 2.3, 0.17), normal=(-0.1, -1.0, 0.05), radius=0.7),
@@ -121,6 +127,37 @@ def test_closed_meshes_with_lights_close_and_far(rng, where):
     assert inside.any() and np.all(res.visibility[inside] == 0.0)
 
 
+def _dense_scene(rng, count=5, subdivisions=3, radius=0.2):
+    """Closed icospheres of 1,280 small triangles each (edges about 0.06 of their radius) over a
+    ground of receivers, with receivers on the spheres too (just off their surface)."""
+    centres = rng.uniform([-1.2, 0.2, -1.2], [1.2, 0.9, 1.2], (count, 3))
+    spheres = [icosphere(subdivisions, radius=radius, center=c) for c in centres]
+    g = np.linspace(-2.5, 2.5, 36)
+    x, z = np.meshgrid(g, g)
+    ground = np.stack([x.ravel(), np.full(x.size, -0.2), z.ravel()], 1)
+    on = np.concatenate([(p[::7] - c) * 1.002 + c for (p, _), c in zip(spheres, centres)])
+    return ws.Scene.from_arrays(*merge(*spheres)), ws.Receivers.from_points(np.concatenate([ground, on]))
+
+
+DENSE_LIGHTS = {"near": ws.RectLight(center=(0.1, 1.25, 0.0), normal=(0.0, -1.0, 0.0), width=2.2, height=1.7),
+                "far": ws.DiskLight(center=(8.0, 40.0, -3.0), normal=(-0.2, -1.0, 0.07), radius=1.0)}
+DENSE_CONFIGS = {"clusters off": HpcConfig(cluster_size=1), "clusters on": HpcConfig(),
+                 "clusters of 64, shallow frontier": HpcConfig(cluster_size=64, cluster_split=16, units_per_thread=1)}
+
+
+@pytest.mark.parametrize("where", list(DENSE_LIGHTS))
+def test_dense_closed_meshes_clusters_on_and_off(rng, where):
+    """Thousands of small triangles (6,400) in closed meshes, a light near them (larger than a
+    sphere, just above the highest) and one far: every cluster setting gives raycast's bits."""
+    scene, rec = _dense_scene(rng)
+    light = DENSE_LIGHTS[where]
+    ref = raycast(scene, rec, light, samples=33, seed=2)
+    assert _partial(ref) > (100 if where == "near" else 10) and np.count_nonzero(ref.visibility == 1.0) > 100
+    assert np.count_nonzero(ref.visibility == 0.0) > 20
+    for name, config in DENSE_CONFIGS.items():
+        _assert_same(hpc(scene, rec, light, samples=33, seed=2, config=config), ref, rec, f"raycast ({name})")
+
+
 @pytest.mark.parametrize("name, light_path, m", [("cornell", "/World/CeilingLight", 64),
                                                   ("cornell", "/World/CeilingLight", 256),
                                                   ("city", "/World/SkyDisk", 33)])
@@ -219,6 +256,29 @@ def test_the_hierarchy_is_real(rng):
     assert c["hpc/bit storage bytes"] > 0 and c["hpc/dense bit bytes"] == 4 * len(rec) * 2
 
 
+def test_clusters_cull_for_all_their_triangles(rng):
+    """A dense mesh under a far light, each triangle's shadow a small patch of a large ground: the
+    clusters' volumes cull whole subtrees for all their triangles (counted), so the per-triangle
+    triangles visit far fewer nodes, and need fewer volume tests, than casting each triangle from
+    the units' roots, with the same bits."""
+    scene, rec = _dense_scene(rng, count=4)
+    light = DENSE_LIGHTS["far"]
+    kw = {"samples": 32, "seed": 1, "threads": 1}
+    base = {"units_per_thread": 2, "cluster_split": 64}
+    off = hpc(scene, rec, light, config=HpcConfig(cluster_size=1, **base), **kw)
+    on = hpc(scene, rec, light, config=HpcConfig(cluster_size=16, **base), **kw)
+    _assert_same(on, off, rec, "hpc without clusters")
+    _assert_same(on, raycast(scene, rec, light, **kw), rec, "raycast")
+    c, c0 = on.counters, off.counters
+    assert c["hpc/cluster-unit pairs"] == c["hpc/work units"] * -(-c["hpc/triangles"] // 16)
+    assert c["hpc/cluster node culls"] > 0 and c["hpc/clusters culled at unit roots"] > 0
+    assert c0["hpc/cluster volume tests"] == 0 and c0["hpc/triangle-unit pairs"] == c0["hpc/work units"] * 5120
+    # the upper levels are shared: triangle-level node visits drop several times over; what is
+    # left of the volume tests is mostly the per-receiver tests at the leaves, which stay per triangle
+    assert c["hpc/node visits"] * 3 < c0["hpc/node visits"]
+    assert c["hpc/volume tests"] + c["hpc/cluster volume tests"] < 0.8 * c0["hpc/volume tests"]
+
+
 def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
     scene = _soup_scene(rng, 150)
     rec = _receivers(rng, 700)
@@ -226,7 +286,9 @@ def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
     ref = hpc(scene, rec, light, samples=40, seed=9)
     for kw in ({"threads": 1}, {"threads": 3}, {"config": HpcConfig(umbra=False)},
                {"config": HpcConfig(leaf_size=2, split_size=1, chunk_size=7, units_per_thread=1)},
-               {"config": HpcConfig(leaf_size=64, split_size=100000, low_fraction=0.3, depth_cap=3)}):
+               {"config": HpcConfig(leaf_size=64, split_size=100000, low_fraction=0.3, depth_cap=3)},
+               {"config": HpcConfig(cluster_size=1)}, {"config": HpcConfig(cluster_size=3, cluster_split=1)},
+               {"config": HpcConfig(small_edge=1e9, small_split=1)}):
         _assert_same(hpc(scene, rec, light, samples=40, seed=9, **kw), ref, rec, f"hpc {kw}")
     strict = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(umbra=False))
     assert strict.counters["hpc/receiver tests"] > ref.counters["hpc/receiver tests"]
@@ -244,31 +306,30 @@ def test_bit_storage_grows_on_demand_without_losing_a_bit(rng, monkeypatch):
     assert res.counters["hpc/pool words used"] < len(rec) * 2
 
 
-def test_streamed_triangles_peak_memory_does_not_grow_with_their_number(rng):
-    scene = _soup_scene(rng, 200)
-    rec = _receivers(rng, 600)
-    light = LIGHTS["rect"]
-    rows = scene.caster_table()[0]
+def _stream_child(copies):
+    """Run ``hpc_stream_child.py`` in a fresh process; its JSON line."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, str(ROOT / "tests" / "hpc_stream_child.py"), str(copies)], env=env,
+                         capture_output=True, text=True, check=True, timeout=600)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
-    def stream(copies):
-        for _ in range(copies):
-            for i in range(0, len(rows), 64):
-                yield rows[i:i + 64]
 
-    config = HpcConfig(chunk_size=64)
-    hpc(stream(1), rec, light, samples=32, config=config)  # compile and warm caches outside the window
-    peaks, results = [], []
-    for copies in (1, 10):
-        tracemalloc.start()
-        results.append(hpc(stream(copies), rec, light, samples=32, config=config))
-        peaks.append(tracemalloc.get_traced_memory()[1])
-        tracemalloc.stop()
-    one, ten = results
-    assert ten.counters["hpc/triangles"] == 10 * one.counters["hpc/triangles"]
-    _assert_same(ten, one, rec, "hpc on one copy")
-    _assert_same(one, raycast(scene, rec, light, samples=32), rec, "raycast")
-    assert ten.counters["hpc/bit storage bytes"] == one.counters["hpc/bit storage bytes"]
-    assert peaks[1] <= 1.2 * peaks[0] + 65536, peaks
+def test_streamed_triangles_peak_rss_does_not_grow_with_their_number():
+    """Peak RSS (Warp's buffers are not Python allocations, so not ``tracemalloc``) of one process
+    streaming a dense scene (7,680 triangles of closed icospheres) once and of one streaming it ten
+    times: within 4 MiB of each other, where keeping the set-up of the nine extra copies (about
+    0.6 KiB a triangle: vertices, planes, two volumes) would take about 40 MiB. Same bits, equal to
+    raycast's on one copy."""
+    from hpc_stream_child import scene_and_receivers
+
+    one, ten = _stream_child(1), _stream_child(10)
+    assert ten["triangles"] == 10 * one["triangles"] == 76800
+    assert ten["bits"] == one["bits"] and ten["storage"] == one["storage"]
+    scene, rec, light = scene_and_receivers()
+    ref = raycast(scene, rec, light, samples=32)
+    assert hashlib.sha1(ref.blocked_bits.tobytes()).hexdigest() == one["bits"]
+    assert 0.02 < ref.visibility.mean() < 0.98 and _partial(ref) > 50
+    assert ten["peak_kib"] <= one["peak_kib"] + 4096, (one, ten)
 
 
 def test_progress_over_triangles(rng):
@@ -306,7 +367,8 @@ def test_lights_and_inputs_hpc_cannot_take(rng):
     with pytest.raises(ValueError):
         hpc(scene, rec, LIGHTS["rect"], samples=0)
     for bad in ({"leaf_size": 0}, {"split_size": 1.5}, {"chunk_size": -1}, {"depth_cap": 99}, {"low_fraction": 1.0},
-                {"units_per_thread": True}):
+                {"units_per_thread": True}, {"cluster_size": 0}, {"cluster_split": 2.5}, {"small_edge": -1.0},
+                {"small_edge": float("nan")}, {"small_split": 0}):
         with pytest.raises(ValueError):
             HpcConfig(**bad)
 

@@ -17,6 +17,7 @@ import os
 import threading
 from collections.abc import Callable
 
+import numpy as np
 import warp as wp
 
 __all__ = ["default_threads", "launch_chunked"]
@@ -40,13 +41,21 @@ def _pool(threads: int) -> concurrent.futures.ThreadPoolExecutor:
         return _pools[threads]
 
 
-def chunk_ranges(n: int, threads: int, *, min_chunk: int = 256, chunks_per_thread: int = 4) -> list[tuple[int, int]]:
-    """Split ``[0, n)`` into contiguous ranges: a few per thread, none smaller than ``min_chunk``."""
+def chunk_ranges(n: int, threads: int, *, min_chunk: int = 256, chunks_per_thread: int = 4,
+                 cost=None) -> list[tuple[int, int]]:
+    """Split ``[0, n)`` into contiguous ranges: a few per thread, none smaller than ``min_chunk``;
+    with ``cost`` (``(n,)`` estimated work per element, >= 0) the ranges hold about equal work
+    instead of equal counts."""
     if n <= 0:
         return []
     count = max(1, min(threads * chunks_per_thread, n // max(1, min_chunk)))
-    bounds = [n * i // count for i in range(count + 1)]
-    return [(bounds[i], bounds[i + 1]) for i in range(count) if bounds[i + 1] > bounds[i]]
+    if cost is None:
+        bounds = [n * i // count for i in range(count + 1)]
+    else:
+        cum = np.cumsum(np.maximum(np.asarray(cost, dtype=np.float64).reshape(n), 0.0) + 1e-12)
+        cuts = np.searchsorted(cum, cum[-1] * np.arange(1, count) / count, side="right")
+        bounds = [0, *sorted(set(int(c) for c in np.clip(cuts, 1, n - 1))), n] if n > 1 else [0, n]
+    return [(bounds[i], bounds[i + 1]) for i in range(len(bounds) - 1) if bounds[i + 1] > bounds[i]]
 
 
 def launch_chunked(
@@ -60,6 +69,7 @@ def launch_chunked(
     min_chunk: int = 256,
     chunks_per_thread: int = 4,
     progress: Callable[[int, int], None] | None = None,
+    cost=None,
 ) -> None:
     """Launch ``kernel`` over ``n`` elements as chunks ``(base, base + size)``.
 
@@ -73,6 +83,9 @@ def launch_chunked(
         min_chunk: smallest chunk worth a launch.
         chunks_per_thread: chunks to cut per thread (more balance uneven work, each costs a launch).
         progress: called as ``progress(done, n)`` on the calling thread after each chunk.
+        cost: optional ``(n,)`` estimated work per element: chunks are cut to equal estimated work
+            and queued heaviest first, so that the threads, each taking the next chunk from the
+            queue when it is done, end together (longest-processing-time-first scheduling).
     """
     outputs = outputs or []
     threads = default_threads() if threads is None else int(threads)
@@ -84,7 +97,10 @@ def launch_chunked(
             progress(n, n)
         return
     wp.load_module(kernel.module, device=device)
-    ranges = chunk_ranges(n, threads, min_chunk=min_chunk, chunks_per_thread=chunks_per_thread)
+    ranges = chunk_ranges(n, threads, min_chunk=min_chunk, chunks_per_thread=chunks_per_thread, cost=cost)
+    if cost is not None and len(ranges) > 1:
+        c = np.asarray(cost, dtype=np.float64).reshape(n)
+        ranges.sort(key=lambda r: -float(c[r[0]:r[1]].sum()))
 
     def run(lo_hi):
         lo, hi = lo_hi
@@ -98,6 +114,7 @@ def launch_chunked(
             if progress:
                 progress(done, n)
         return
+    # the pool's queue hands the next chunk to whichever thread is free
     for size in _pool(threads).map(run, ranges):
         done += size
         if progress:

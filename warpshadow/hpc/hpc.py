@@ -15,11 +15,13 @@ from ..lights import Light
 from ..receivers import Receivers
 from ..results import ShadowResult
 from ..scene import Scene
-from .storage import _Receivers, _Storage, resolve_kernel
+from .storage import _morton3, _Receivers, _Storage, resolve_kernel
 from .traversal import _COUNTERS, _STACK, cast_kernel
-from .volumes import MARGIN_REL, NEAR_REL, SLIVER_REL, Tris, Volume, _light_set, setup_kernel
+from .volumes import MARGIN_REL, NEAR_REL, SLIVER_REL, Tris, Volume, _light_set, drop_missing_kernel, setup_kernel
 
 __all__ = ["HpcConfig", "hpc"]
+
+_WORK = [_COUNTERS.index(name) for name in ("node visits", "volume tests", "receiver tests", "cluster volume tests")]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,12 +55,19 @@ class HpcConfig:
     units_per_thread: int = 8
     umbra: bool = True
     low_fraction: float = 0.0
+    cluster_size: int = 16
+    cluster_split: int = 256
+    small_edge: float = 0.0
+    small_split: int = 256
 
     def __post_init__(self):
-        for name in ("leaf_size", "split_size", "chunk_size", "units_per_thread"):
+        for name in ("leaf_size", "split_size", "chunk_size", "units_per_thread", "cluster_size", "cluster_split",
+                     "small_split"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if isinstance(self.small_edge, bool) or not (0.0 <= float(self.small_edge) < float("inf")):
+            raise ValueError(f"small_edge must be a finite number >= 0, got {self.small_edge!r}")
         if not (0.0 <= float(self.low_fraction) < 1.0):
             raise ValueError(f"low_fraction must be in [0, 1), got {self.low_fraction!r}")
         if int(self.depth_cap) != self.depth_cap or not (1 <= self.depth_cap <= _STACK - 4):
@@ -86,14 +95,69 @@ def _chunks(source, chunk_size: int) -> Iterable[np.ndarray]:
             yield caster_table(piece, np.arange(len(piece), dtype=np.int64).reshape(-1, 3))[0]
 
 
-def _occlusion_order(verts: np.ndarray, center: np.ndarray) -> np.ndarray:
-    """Largest estimated share of the light first: projected area over squared distance."""
+def _occlusion_estimate(verts: np.ndarray, center: np.ndarray) -> np.ndarray:
+    """The share of the light a triangle may cover: projected area over squared distance."""
     v = verts.astype(np.float64)
     n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
     d = v.mean(axis=1) - center
     d2 = np.maximum((d * d).sum(axis=1), 1e-300)
-    est = np.abs((n * d).sum(axis=1)) / d2**1.5
-    return np.argsort(-est, kind="stable")
+    return np.abs((n * d).sum(axis=1)) / d2**1.5
+
+
+def _clusters(verts: np.ndarray, local: np.ndarray, alive: np.ndarray, size: int, center: np.ndarray):
+    """The triangles ``alive`` grouped by the Morton code of their centroids into runs of ``size``,
+    the clusters with the largest estimated share of the light first (they fill the masks early);
+    returns the order, each cluster's range of it, and its boxes (world, light frame)."""
+    if not len(alive):
+        return alive, np.zeros((0, 2), np.int64), np.zeros((0, 4, 3))
+    v = verts[alive].astype(np.float64)
+    cen = v.mean(axis=1)
+    lo, hi = cen.min(axis=0), cen.max(axis=0)
+    cells = np.clip((cen - lo) / np.where(hi > lo, hi - lo, 1.0) * 1024.0, 0, 1023).astype(np.int64)
+    by_space = np.argsort(_morton3(cells), kind="stable")
+    starts = np.arange(0, len(alive), size)
+    est = np.maximum.reduceat(_occlusion_estimate(v, center)[by_space], starts)
+    first = np.argsort(-est, kind="stable")
+    counts = np.minimum(size, len(alive) - starts)[first]
+    order = np.concatenate([by_space[s:s + size] for s in starts[first]]) if len(starts) else by_space
+    ranges = np.stack([np.cumsum(counts) - counts, np.cumsum(counts)], 1)
+    boxes = np.empty((len(starts), 4, 3))
+    for k, (pts, dst) in enumerate(((v[order], 0), (local[alive][order], 2))):
+        flat_lo = pts.min(axis=1)
+        flat_hi = pts.max(axis=1)
+        boxes[:, dst] = np.minimum.reduceat(flat_lo, ranges[:, 0], axis=0)
+        boxes[:, dst + 1] = np.maximum.reduceat(flat_hi, ranges[:, 0], axis=0)
+    return alive[order], ranges, boxes
+
+
+def _prepare_chunk(part, lset, rec, config, margin, small_len, center, threads, device):
+    """One chunk's per-triangle set-up (receiver-independent, one kernel), the triangles that cannot
+    shadow the receivers' box dropped, the rest in clusters. Returns the ``Tris`` and the drop count."""
+    c = len(part)
+    tris = Tris()
+    tris.verts = wp.array(np.ascontiguousarray(part.reshape(-1, 3)), dtype=wp.vec3, device=device)
+    tris.nhat = wp.zeros(c, dtype=wp.vec3d, device=device)
+    tris.status = wp.zeros(c, dtype=wp.int32, device=device)
+    tris.sides = wp.zeros(c, dtype=wp.int32, device=device)
+    tris.local = wp.zeros(3 * c, dtype=wp.vec3d, device=device)
+    tris.hmax = wp.zeros(c, dtype=wp.float64, device=device)
+    tris.pos = wp.empty(c, dtype=Volume, device=device)
+    tris.neg = wp.empty(c, dtype=Volume, device=device)
+    tris.small = wp.zeros(c, dtype=wp.int32, device=device)
+    tris.count = c
+    parallel.launch_chunked(setup_kernel, c, device=device, threads=threads, min_chunk=1024,
+                            inputs=[tris.verts, lset, wp.float64(margin), wp.float64(SLIVER_REL)],
+                            outputs=[tris.nhat, tris.status, tris.sides, tris.pos, tris.neg, tris.local, tris.hmax])
+    lo, hi = rec.box
+    parallel.launch_chunked(drop_missing_kernel, c, device=device, threads=threads, min_chunk=1024,
+                            inputs=[tris, lset, wp.vec3d(*lo), wp.vec3d(*hi), wp.float64(margin),
+                                    wp.float64(small_len)])
+    alive = np.flatnonzero(tris.status.numpy())
+    order, ranges, boxes = _clusters(part, tris.local.numpy().reshape(c, 3, 3), alive, config.cluster_size, center)
+    tris.order = wp.array(order.astype(np.int32), dtype=wp.int32, device=device)
+    tris.clusters = wp.array(ranges.astype(np.int32), dtype=wp.vec2i, device=device)
+    tris.cbox = wp.array(boxes.reshape(-1, 3), dtype=wp.vec3d, device=device)
+    return tris, c - len(alive)
 
 
 def hpc(
@@ -183,6 +247,9 @@ def hpc(
     unit_counters = wp.zeros((rec.n_units, len(_COUNTERS)), dtype=wp.int64, device=device)
     all_units = wp.array(np.arange(rec.n_units, dtype=np.int32), dtype=wp.int32, device=device)
     center = pts.astype(np.float64).mean(axis=0)
+    rect = lset.rects.numpy()[-1]
+    small_len = config.small_edge * float(np.hypot(rect[1] - rect[0], rect[3] - rect[2]))
+    counters["hpc/triangles dropped at set-up"] = 0
     timings["setup"], timings["cast"] = 0.0, 0.0
     done = 0
     for part in _chunks(casters, config.chunk_size):
@@ -190,33 +257,26 @@ def hpc(
         if c == 0:
             continue
         t0 = time.perf_counter()
-        part = part[_occlusion_order(part, center)]
-        tris = Tris()
-        tris.verts = wp.array(np.ascontiguousarray(part.reshape(-1, 3)), dtype=wp.vec3, device=device)
-        tris.nhat = wp.zeros(c, dtype=wp.vec3d, device=device)
-        tris.status = wp.zeros(c, dtype=wp.int32, device=device)
-        tris.sides = wp.zeros(c, dtype=wp.int32, device=device)
-        tris.local = wp.zeros(3 * c, dtype=wp.vec3d, device=device)
-        tris.hmax = wp.zeros(c, dtype=wp.float64, device=device)
-        tris.pos = wp.empty(c, dtype=Volume, device=device)
-        tris.neg = wp.empty(c, dtype=Volume, device=device)
-        tris.count = c
-        parallel.launch_chunked(setup_kernel, c, device=device, threads=threads, min_chunk=1024,
-                                inputs=[tris.verts, lset, wp.float64(margin), wp.float64(SLIVER_REL)],
-                                outputs=[tris.nhat, tris.status, tris.sides, tris.pos, tris.neg, tris.local, tris.hmax])
+        tris, dropped = _prepare_chunk(part, lset, rec, config, margin, small_len, center, threads, device)
+        counters["hpc/triangles dropped at set-up"] += dropped
         timings["setup"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        units = all_units
+        units, unit_ids = all_units, np.arange(rec.n_units)
         while True:
+            # one unit per launch, queued by the work each unit took on the chunks before (its
+            # receivers at first): the heaviest start first and the threads end together
+            work = rec.unit_receivers + unit_counters.numpy()[:, list(_WORK)].sum(axis=1) if done else \
+                rec.unit_receivers
             parallel.launch_chunked(cast_kernel, units.shape[0], device=device, threads=threads, min_chunk=1,
-                                    chunks_per_thread=units.shape[0],  # one unit per launch: units' work is uneven
+                                    chunks_per_thread=units.shape[0], cost=work[unit_ids],
                                     inputs=[units, rec.tree, lset, tris, storage.store, wp.float64(margin),
-                                            int(config.umbra), int(config.split_size), done + 1],
+                                            int(config.umbra), int(config.split_size), int(config.small_split),
+                                            int(config.cluster_split) if config.cluster_size > 1 else 0, done + 1],
                                     outputs=[unit_counters])
             again = storage.grow()
             if not len(again):
                 break
-            units = wp.array(again, dtype=wp.int32, device=device)
+            units, unit_ids = wp.array(again, dtype=wp.int32, device=device), again
         timings["cast"] += time.perf_counter() - t0
         done += c
         if progress:

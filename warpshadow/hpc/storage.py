@@ -17,7 +17,7 @@ wp.set_module_options({"enable_backward": False})
 #: Words of per-receiver bits each work unit's stretch of the pool starts with at least (else a
 #: quarter of its receivers' dense words), before it grows 4x at a time.
 POOL_START_WORDS = 256
-_Counts = wp.types.vector(length=8, dtype=wp.int64)
+_Counts = wp.types.vector(length=12, dtype=wp.int64)  # traversal._COUNTERS
 
 
 @wp.struct
@@ -157,6 +157,7 @@ class _Receivers:
         np.minimum.at(first, owner[mine], np.flatnonzero(mine))
         np.maximum.at(last, owner[mine], np.flatnonzero(mine) + 1)
         self.n_nodes, self.n_units = n_nodes, len(units)
+        self.box = sorted_pos.min(axis=0).astype(np.float64), sorted_pos.max(axis=0).astype(np.float64)
         self.depth, self.parent = depth, nodes["parent"]
         self.unit_receivers = end[units[:, 0]] - begin[units[:, 0]]
         arr = lambda a, dt: wp.array(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731

@@ -11,7 +11,7 @@ import warp as wp
 from ..geom import seg_tri_blocked_point, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
 from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
-                      _plane, _point_in, build_side, classify, proj_out)
+                      _plane, _point_in, build_side, classify, cluster_out, proj_out)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -22,7 +22,9 @@ _STACK = 64
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 _Known = wp.types.vector(length=_STACK, dtype=wp.uint32)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
-             "triangles culled at unit roots", "triangle-unit pairs", "straddling groups")
+             "triangles culled at unit roots", "triangle-unit pairs", "straddling groups", "cluster-unit pairs",
+             "clusters culled at unit roots", "cluster volume tests", "cluster node culls")
+_N_COUNTERS = len(_COUNTERS)
 
 
 # --- casting --------------------------------------------------------------------------------------
@@ -358,10 +360,29 @@ def _path_known(node: int, root: int, g: int, tree: Tree, store: Store) -> wp.ui
 
 
 @wp.func
-def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64,
-                  umbra: int, split: int, counts: _Counts) -> _Counts:
-    """Triangle ``t`` into unit ``u``: the whole light's volumes (one per side of the triangle's
-    plane that holds samples) down to nodes of ``split`` receivers, then the groups."""
+def cast_samples(u: int, serial: int, node: int, root: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree,
+                 light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
+    """Every sample not yet known blocked below ``node`` down its subtree with its own hard shadow
+    volume: for a triangle small against the light, each sample's shadow is a thin pyramid that
+    meets few nodes, while a group's penumbra volume is about as wide as the whole light's."""
+    for g in range(light.groups):
+        known = _path_known(node, root, g, tree, store)
+        if known == _full(light, g):
+            counts[3] += wp.int64(1)
+            continue
+        for s in range(wp.min(32, light.count - 32 * g)):
+            if (known & (wp.uint32(1) << wp.uint32(s))) == wp.uint32(0):
+                counts = cast_sample(u, serial, node, g, 32 * g + s, a, b, c, t, tree, light, tris, store, m, umbra,
+                                     counts)
+    return counts
+
+
+@wp.func
+def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree, light: LightSet, tris: Tris,
+                  store: Store, m: wp.float64, umbra: int, split: int, small_split: int, counts: _Counts) -> _Counts:
+    """Triangle ``t`` into the subtree of ``start`` in unit ``u`` (root ``root``): the whole light's
+    volumes (one per side of the triangle's plane that holds samples) down to nodes of ``split``
+    receivers (``small_split`` for a small triangle), then the groups (or the samples)."""
     a = to_f64(tris.verts[3 * t])
     b = to_f64(tris.verts[3 * t + 1])
     c = to_f64(tris.verts[3 * t + 2])
@@ -369,10 +390,12 @@ def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: Lig
     vp = tris.pos[t]
     vn = tris.neg[t]
     cull = tris.status[t] == 1 and (sides & _HAS_NEAR) == 0
+    small = tris.small[t] != 0
+    stop = wp.where(small, small_split, split)
     counts[6] += wp.int64(1)
     stack = _Stack()
     planes = _Stack()
-    stack[0] = root
+    stack[0] = start
     planes[0] = 0
     top = int(1)
     while top > 0:
@@ -383,7 +406,7 @@ def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: Lig
         lo, hi = _box(tree, node)
         counts[1] += wp.int64(1)
         if proj_out(lo, hi, t, tris, light, light.rects[light.groups], m):
-            if node == root:
+            if node == start:
                 counts[5] += wp.int64(1)
             continue
         if cull:
@@ -396,7 +419,7 @@ def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: Lig
                 counts[1] += wp.int64(1)
                 rn = classify(vn, lo, hi, inside >> 4, m, umbra)
             if rp[0] == _OUT and rn[0] == _OUT:
-                if node == root:
+                if node == start:
                     counts[5] += wp.int64(1)
                 continue
             if (rp[0] == _IN and (sides & _HAS_NEG) == 0) or (rn[0] == _IN and (sides & _HAS_POS) == 0):
@@ -406,7 +429,7 @@ def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: Lig
             inside = rp[1] | (rn[1] << 4)
             kids = tree.child[node]
             span = tree.span[node]
-            if kids[0] >= 0 and span[1] - span[0] > split:
+            if kids[0] >= 0 and span[1] - span[0] > stop:
                 stack[top] = kids[0]
                 planes[top] = inside
                 stack[top + 1] = kids[1]
@@ -416,6 +439,9 @@ def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: Lig
             counts[1] += wp.int64(span[1] - span[0])
             if not _any_inside(node, tree, vp, vn, sides, m):  # no receiver in the whole light's volumes
                 continue
+        if small:
+            counts = cast_samples(u, serial, node, root, a, b, c, t, tree, light, tris, store, m, umbra, counts)
+            continue
         for g in range(light.groups):
             known = _path_known(node, root, g, tree, store)
             if known == _full(light, g):
@@ -425,26 +451,91 @@ def cast_triangle(u: int, serial: int, root: int, t: int, tree: Tree, light: Lig
     return counts
 
 
+@wp.func
+def _cast_frontier(u: int, serial0: int, root: int, cl: wp.vec2i, front: _Stack, nf: int, tree: Tree, light: LightSet,
+                   tris: Tris, store: Store, m: wp.float64, umbra: int, split: int, small_split: int,
+                   counts: _Counts) -> _Counts:
+    """Each triangle of a cluster (``cl``: its range of ``tris.order``) into the ``nf`` nodes of
+    ``front``, triangle by triangle (its volumes, built on first use, serve all those nodes)."""
+    for k in range(cl[0], cl[1]):
+        t = tris.order[k]
+        for f in range(nf):
+            counts = cast_triangle(u, serial0 + t, front[f], root, t, tree, light, tris, store, m, umbra, split,
+                                   small_split, counts)
+    return counts
+
+
+@wp.func
+def cast_cluster(u: int, serial0: int, root: int, ci: int, tree: Tree, light: LightSet, tris: Tris, store: Store,
+                 m: wp.float64, umbra: int, split: int, small_split: int, cluster_split: int,
+                 counts: _Counts) -> _Counts:
+    """Cluster ``ci`` down unit ``u``'s subtree with its box's conservative test
+    (:func:`cluster_out`), once for all its triangles; at nodes of ``cluster_split`` receivers or
+    fewer (the frontier) its triangles go on one by one."""
+    cl = tris.clusters[ci]
+    counts[8] += wp.int64(1)
+    front = _Stack()
+    nf = int(0)
+    stack = _Stack()
+    stack[0] = root
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        counts[10] += wp.int64(1)
+        lo, hi = _box(tree, node)
+        if cluster_out(lo, hi, ci, tris, light, m):
+            if node == root:
+                counts[9] += wp.int64(1)
+            else:
+                counts[11] += wp.int64(1)
+            continue
+        kids = tree.child[node]
+        span = tree.span[node]
+        if kids[0] >= 0 and span[1] - span[0] > cluster_split:
+            stack[top] = kids[0]
+            stack[top + 1] = kids[1]
+            top += 2
+            continue
+        if nf == _STACK:
+            counts = _cast_frontier(u, serial0, root, cl, front, nf, tree, light, tris, store, m, umbra, split,
+                                    small_split, counts)
+            nf = 0
+        front[nf] = node
+        nf += 1
+    if nf > 0:
+        counts = _cast_frontier(u, serial0, root, cl, front, nf, tree, light, tris, store, m, umbra, split,
+                                small_split, counts)
+    return counts
+
+
 @wp.kernel(enable_backward=False)
 def cast_kernel(base: int, unit_list: wp.array[wp.int32], tree: Tree, light: LightSet, tris: Tris, store: Store,
-                m: wp.float64, umbra: int, split: int, serial0: int, counters: wp.array2d[wp.int64]):
-    """Every triangle of the chunk, in order, into one work unit; then each node of the unit takes
-    the AND of its children's masks."""
+                m: wp.float64, umbra: int, split: int, small_split: int, cluster_split: int, serial0: int,
+                counters: wp.array2d[wp.int64]):
+    """Every cluster of the chunk, in order, into one work unit; then each node of the unit takes
+    the AND of its children's masks. ``cluster_split`` 0: no cluster descent, each triangle from the
+    unit's root."""
     u = unit_list[base + wp.tid()]
     root = tree.unit_root[u]
     counts = _Counts()
-    for t in range(tris.count):
+    for ci in range(tris.clusters.shape[0]):
         if store.overflow[u] != 0:
             break
-        if tris.status[t] != 0:
-            counts = cast_triangle(u, serial0 + t, root, t, tree, light, tris, store, m, umbra, split, counts)
+        if cluster_split > 0:
+            counts = cast_cluster(u, serial0, root, ci, tree, light, tris, store, m, umbra, split, small_split,
+                                  cluster_split, counts)
+        else:
+            cl = tris.clusters[ci]
+            for k in range(cl[0], cl[1]):
+                t = tris.order[k]
+                counts = cast_triangle(u, serial0 + t, root, root, t, tree, light, tris, store, m, umbra, split,
+                                       small_split, counts)
     r = tree.unit_nodes[u]
     for k in range(r[1] - 1, r[0] - 1, -1):
         kids = tree.child[k]
         if kids[0] >= 0:
             for g in range(light.groups):
                 store.mask[k, g] = store.mask[k, g] | (store.mask[kids[0], g] & store.mask[kids[1], g])
-    for k in range(8):
+    for k in range(_N_COUNTERS):
         counters[u, k] = counters[u, k] + counts[k]
-
-

@@ -63,6 +63,8 @@ class LightSet:
     frame: wp.mat33d
     rects: wp.array[wp.vec4d]  # per group, then the whole light: umin, umax, vmin, vmax in the frame
     thick: wp.float64  # the samples' largest distance from the light's plane (float32 rounding)
+    box_lo: wp.vec3d  # the world box of the samples
+    box_hi: wp.vec3d
 
 
 @wp.struct
@@ -75,7 +77,11 @@ class Tris:
     hmax: wp.array[wp.float64]  # the triangle's largest height over the light's plane
     pos: wp.array[Volume]  # against the whole light's part on the side of the normal
     neg: wp.array[Volume]  # and on the other side
+    small: wp.array[wp.int32]  # 1: cast sample by sample below the whole light's volumes
     count: int
+    order: wp.array[wp.int32]  # the triangles left after set-up, cluster by cluster
+    clusters: wp.array[wp.vec2i]  # each cluster's range of ``order``
+    cbox: wp.array[wp.vec3d]  # per cluster: world box lo, hi, then the box in the light's frame lo, hi
 
 
 
@@ -253,6 +259,49 @@ def proj_out(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, re
 
 
 @wp.func
+def cluster_out(lo: wp.vec3d, hi: wp.vec3d, c: int, tris: Tris, light: LightSet, m: wp.float64) -> bool:
+    """Whether no segment from the box ``[lo, hi]`` to a sample meets the box of cluster ``c``, so
+    none meets a triangle of it. Two tests: the cluster's box misses the box of the receivers' box
+    and the light (which holds every such segment); or, for a receiver box wholly farther from the
+    light's plane than the cluster, :func:`proj_out`'s projection applied to the corners of the
+    cluster's box in the light's frame (a central projection maps a box to the hull of its corners'
+    images) misses the light's rectangle."""
+    clo = tris.cbox[4 * c]
+    chi = tris.cbox[4 * c + 1]
+    for i in range(3):
+        if clo[i] > wp.max(hi[i], light.box_hi[i]) + m or chi[i] < wp.min(lo[i], light.box_lo[i]) - m:
+            return True
+    llo = tris.cbox[4 * c + 2]
+    lhi = tris.cbox[4 * c + 3]
+    top = lhi[2] + m
+    rect = light.rects[light.groups]
+    far = wp.float64(_FAR)
+    umin = far
+    umax = -far
+    vmin = far
+    vmax = -far
+    for k in range(8):
+        p = wp.vec3d(wp.where((k & 1) != 0, hi[0], lo[0]), wp.where((k & 2) != 0, hi[1], lo[1]),
+                     wp.where((k & 4) != 0, hi[2], lo[2]))
+        q = light.frame * (p - light.origin)
+        if q[2] <= top:
+            return False
+        for i in range(8):
+            x = wp.vec3d(wp.where((i & 1) != 0, lhi[0], llo[0]), wp.where((i & 2) != 0, lhi[1], llo[1]),
+                         wp.where((i & 4) != 0, lhi[2], llo[2]))
+            d = q[2] - x[2]
+            f = q[2] / d
+            err = light.thick * wp.length(x - q) / d + m
+            pu = q[0] + (x[0] - q[0]) * f
+            pv = q[1] + (x[1] - q[1]) * f
+            umin = wp.min(umin, pu - err)
+            umax = wp.max(umax, pu + err)
+            vmin = wp.min(vmin, pv - err)
+            vmax = wp.max(vmax, pv + err)
+    return umax < rect[0] or umin > rect[1] or vmax < rect[2] or vmin > rect[3]
+
+
+@wp.func
 def _point_out(pl: wp.vec4d, p: wp.vec3d, m: wp.float64) -> bool:
     return pl[0] * p[0] + pl[1] * p[1] + pl[2] * p[2] + pl[3] < -m
 
@@ -318,6 +367,41 @@ def setup_kernel(base: int, verts: wp.array[wp.vec3], light: LightSet, m: wp.flo
 
 
 
+@wp.kernel(enable_backward=False)
+def drop_missing_kernel(base: int, tris: Tris, light: LightSet, lo: wp.vec3d, hi: wp.vec3d, m: wp.float64,
+                        small_len: wp.float64):
+    """After :func:`setup_kernel`: triangles whose whole-light volumes or projection miss the box of
+    every receiver never block one (status 0); the others are marked small (cast sample by sample)
+    where ``small_len`` (``HpcConfig.small_edge`` times the light's diameter) says so, below."""
+    t = base + wp.tid()
+    if tris.status[t] == 0:
+        return
+    if proj_out(lo, hi, t, tris, light, light.rects[light.groups], m):
+        tris.status[t] = 0
+        return
+    sides = tris.sides[t]
+    if tris.status[t] == 1 and (sides & _HAS_NEAR) == 0:
+        out = True
+        if (sides & _HAS_POS) != 0 and classify(tris.pos[t], lo, hi, 0, m, 0)[0] != _OUT:
+            out = False
+        if (sides & _HAS_NEG) != 0 and classify(tris.neg[t], lo, hi, 0, m, 0)[0] != _OUT:
+            out = False
+        if out:
+            tris.status[t] = 0
+            return
+    a = to_f64(tris.verts[3 * t])
+    b = to_f64(tris.verts[3 * t + 1])
+    c = to_f64(tris.verts[3 * t + 2])
+    # small: the light's spread of the penumbra (its size times d_r / d_l) is well above the
+    # triangle's own hard shadow (its size times (d_l + d_r) / d_l), d_r taken to the nearest
+    # point of the receivers' box
+    e = wp.max(wp.max(wp.length(b - a), wp.length(c - b)), wp.length(c - a))
+    cen = (a + b + c) / wp.float64(3.0)
+    d_l = wp.length(cen - light.origin)
+    d_r = wp.length(cen - wp.min(wp.max(cen, lo), hi))
+    tris.small[t] = wp.where(e * (d_l + d_r) < small_len * d_r, 1, 0)
+
+
 # --- host -----------------------------------------------------------------------------------------
 
 
@@ -365,5 +449,7 @@ def _light_set(light: Light, samples: int, seed: int, low: float, toward: np.nda
     ls.frame = wp.mat33d(*frame.ravel())
     ls.rects = wp.array(np.asarray(rects), dtype=wp.vec4d, device=device)
     ls.thick = wp.float64(float(np.abs(local[:, 2]).max()) + tiny)
+    ls.box_lo = wp.vec3d(*p64.min(axis=0))
+    ls.box_hi = wp.vec3d(*p64.max(axis=0))
     return ls, pts
 
