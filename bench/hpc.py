@@ -17,7 +17,21 @@ Memory as triangles grow: each scene's caster rows streamed ``k`` times (``--cop
 Python-side allocations (``tracemalloc``, numpy included; Warp's own CPU buffers are not traced)
 and HPC's bit storage bytes, with the time.
 
+Dense rows (``--dense``, the scenes where HPC's cost per triangle shows; each with the same
+samples for HPC, raycast and Embree, 1 and 2 threads, ``--dense-repeats`` timed runs after a
+warm-up on a few triangles, peak RSS sampled during each HPC and Embree run):
+
+- ``blobs``: 80 closed icospheres of 320 triangles (25,600) at random over a ground quad, a 3 x 3
+  rect light 3 above the ground, 128 x 128 ground receivers, M = 256;
+- ``bunny``: Warp's bundled ``bunny.usd`` (12,200 triangles) on a ground quad, a 1.5 x 1.5 rect light,
+  camera receivers 160 x 120, M = 256;
+- ``city``: ``city.usda`` and its sky disk, camera receivers 160 x 120, M = 256;
+- ``spheres200k`` / ``spheres1m``: 10 / 49 closed icospheres of 20,480 triangles (204,800 /
+  1,003,520) on a grid over a ground quad, a 2 x 2 rect light 4 above, 256 x 256 ground receivers,
+  M = 64. The million-triangle row takes minutes: ask for it by name.
+
 Run:  python bench/hpc.py [--sizes 256 512 --samples 16 64 256 1024 --repeats 3 --out bench/out/hpc.jsonl]
+      python bench/hpc.py --scenes --dense blobs bunny city spheres200k [spheres1m]
 """
 
 from __future__ import annotations
@@ -27,6 +41,7 @@ import concurrent.futures
 import os
 import pathlib
 import sys
+import threading
 import time
 import tracemalloc
 
@@ -150,6 +165,137 @@ def bench_memory(name, scene, light, args, emit):
               "mismatches": int(np.count_nonzero(res.blocked_bits != first))})
 
 
+# --- dense rows ---------------------------------------------------------------------------------------
+
+def icosphere(subdivisions, radius, center):
+    """A closed, outward-wound icosphere of ``20 * 4**subdivisions`` triangles (vectorised midpoints)."""
+    t = (1 + 5**0.5) / 2
+    v = np.array([(-1, t, 0), (1, t, 0), (-1, -t, 0), (1, -t, 0), (0, -1, t), (0, 1, t), (0, -1, -t), (0, 1, -t),
+                  (t, 0, -1), (t, 0, 1), (-t, 0, -1), (-t, 0, 1)], float)
+    f = np.array([(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
+                  (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5),
+                  (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)])
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    for _ in range(subdivisions):
+        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+        mid = v[uniq[:, 0]] + v[uniq[:, 1]]
+        v = np.concatenate([v, mid / np.linalg.norm(mid, axis=1, keepdims=True)])
+        ab, bc, ca = len(v) - len(uniq) + inv.reshape(3, -1)
+        a, b, c = f.T
+        f = np.concatenate([np.stack(x, 1) for x in ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))])
+    return (v * radius + np.asarray(center)).astype(np.float32), f.astype(np.int32)
+
+
+def _merge(parts):
+    pts, idx, off = [], [], 0
+    for p, i in parts:
+        pts.append(p)
+        idx.append(i + off)
+        off += len(p)
+    return np.concatenate(pts), np.concatenate(idx)
+
+
+def _ground_quad(half, y=0.0):
+    p = np.array([(-half, y, -half), (-half, y, half), (half, y, half), (half, y, -half)], np.float32)
+    return p, np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+
+
+def _ground_receivers(half, y, n):
+    g = (np.arange(n) + 0.5) / n * 2 * half - half
+    x, z = np.meshgrid(g, g, indexing="ij")
+    return ws.Receivers.from_points(np.stack([x, np.full_like(x, y), z], -1).reshape(-1, 3))
+
+
+def _spheres(count):
+    side = int(np.ceil(np.sqrt(count)))
+    r = 1.6 / side
+    parts = [icosphere(5, r, ((i % side + 0.5) / side * 4 - 2, 1.0 + 0.3 * ((7 * i) % 3), (i // side + 0.5) / side * 4 - 2))
+             for i in range(count)]
+    scene = ws.Scene.from_arrays(*_merge(parts + [_ground_quad(4.0)]))
+    light = ws.RectLight(center=(0.0, 4.0, 0.0), normal=(0.0, -1.0, 0.0), width=2.0, height=2.0)
+    return scene, _ground_receivers(3.0, 0.001, 256), light, 64
+
+
+def dense_row(name):
+    """(scene, receivers, light, M) of a dense row (see the module docstring)."""
+    if name == "blobs":
+        rng = np.random.default_rng(0)
+        c = np.c_[rng.uniform(-2, 2, 80), rng.uniform(0.4, 1.4, 80), rng.uniform(-2, 2, 80)]
+        scene = ws.Scene.from_arrays(*_merge([icosphere(2, 0.15, x) for x in c] + [_ground_quad(4.0)]))
+        light = ws.RectLight(center=(0.0, 3.0, 0.0), normal=(0.0, -1.0, 0.0), width=3.0, height=3.0)
+        return scene, _ground_receivers(3.0, 0.001, 128), light, 256
+    if name == "bunny":
+        import warp.examples
+
+        bunny = ws.load_usd(pathlib.Path(warp.examples.get_asset_directory()) / "bunny.usd")
+        scene = ws.Scene.from_arrays(*_merge([(bunny.points, bunny.indices), _ground_quad(4.0)]))
+        camera = ws.Camera(position=(0.0, 2.2, 4.0), target=(0.0, 0.6, 0.0), fov_y_deg=45.0)
+        light = ws.RectLight(center=(0.8, 3.0, 0.6), normal=(0.0, -1.0, 0.0), width=1.5, height=1.5)
+        return scene, ws.receivers_from_camera(scene, camera, 160, 120), light, 256
+    if name == "city":
+        scene = ws.load_usd(ROOT / "usd_scenes" / "city.usda")
+        rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 160, 120)
+        return scene, rec, scene.lights["/World/SkyDisk"], 256
+    if name == "spheres200k":
+        return _spheres(10)
+    if name == "spheres1m":
+        return _spheres(49)
+    raise ValueError(f"no dense row {name!r}")
+
+
+def peak_rss(fn):
+    """``fn()``, the RSS before it and the peak RSS during it (bytes, /proc sampled every 5 ms)."""
+    page = os.sysconf("SC_PAGE_SIZE")
+
+    def rss():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * page
+
+    before, peak, stop = rss(), [0], threading.Event()
+
+    def watch():
+        while not stop.is_set():
+            peak[0] = max(peak[0], rss())
+            time.sleep(0.005)
+
+    w = threading.Thread(target=watch, daemon=True)
+    w.start()
+    try:
+        out = fn()
+    finally:
+        stop.set()
+        w.join()
+    return out, before, max(peak[0], rss())
+
+
+def bench_dense(name, args, emit):
+    scene, rec, light, m = dense_row(name)
+    base = {"kind": "dense", "scene": name, "size": 0, "samples": m, "receivers": len(rec),
+            "triangles": scene.num_triangles, "light": type(light).__name__}
+    rows = scene.caster_table()[0]
+    hpc(rows[:256], rec, light, samples=m)  # module loads, outside the timed runs
+    t0 = time.perf_counter()
+    ref = raycast(scene, rec, light, samples=m, threads=THREADS[-1])
+    emit({**base, "engine": "raycast", "threads": THREADS[-1], "seconds": time.perf_counter() - t0, "mismatches": 0})
+    for threads in THREADS:
+        runs = []
+        for _ in range(args.dense_repeats):
+            t0 = time.perf_counter()
+            res, before, peak = peak_rss(lambda t=threads: hpc(scene, rec, light, samples=m, threads=t))
+            runs.append((time.perf_counter() - t0, before, peak, res))
+        sec = float(np.median([r[0] for r in runs]))
+        res = runs[-1][3]
+        emit({**base, "engine": "hpc", "threads": threads, "seconds": sec, "rss_before": runs[-1][1],
+              "rss_peak": max(r[2] for r in runs), "mismatches": int(np.count_nonzero(res.blocked_bits != ref.blocked_bits)),
+              **_hpc_row(res)})
+        if args.embree:
+            (sec, blocked), before, peak = peak_rss(lambda t=threads: _embree(scene, rec, light, m, t, args.dense_repeats,
+                                                                            args.embree_batch))
+            emit({**base, "engine": "embree", "threads": threads, "seconds": sec, "rss_before": before, "rss_peak": peak,
+                  "mismatches": int(np.count_nonzero(blocked != unpack_bits(ref.blocked_bits, m)))})
+
+
 def _table(rows):
     cells, keys = {}, []
     for r in rows:
@@ -173,6 +319,19 @@ def _table(rows):
         hm = max(c[("hpc", t)]["mismatches"] for t in THREADS)
         em = max((c[("embree", t)]["mismatches"] for t in THREADS if ("embree", t) in c), default="-")
         lines.append(f"{key[0]:8s} {key[1]:5d} {key[2]:5d} {c['receivers']:9d} {times} {ratios} {hm:>8} {em:>8}")
+    dense = {}
+    for r in rows:
+        if r["kind"] == "dense":
+            dense.setdefault(r["scene"], {})[(r["engine"], r["threads"])] = r
+    for name, c in dense.items():
+        h = [c.get(("hpc", t)) for t in THREADS]
+        e = [c.get(("embree", t)) for t in THREADS]
+        first = next(x for x in h if x)
+        lines.append(f"dense {name:12s} M={first['samples']:<4d} {first['triangles']:8d} tris {first['receivers']:6d} rec: "
+                     + "  ".join(f"{t}t hpc {hh['seconds']:.3f}s" + (f" embree {ee['seconds']:.3f}s = {ee['seconds'] / hh['seconds']:.2f}x"
+                                                                   if ee else "")
+                                 for t, hh, ee in zip(THREADS, h, e) if hh)
+                     + f"  hpc peak RSS {max(x['rss_peak'] for x in h if x) / 2**20:.0f} MiB, mismatches {first['mismatches']}")
     lines.append("hpc/emb: Embree's time over HPC's (above 1: HPC is faster).")
     mem = [r for r in rows if r["kind"] == "memory"]
     for r in mem:
@@ -188,6 +347,8 @@ def main(argv=None):
     parser.add_argument("--samples", type=int, nargs="*", default=[16, 64, 256, 1024])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--scenes", nargs="*", default=list(SCENES))
+    parser.add_argument("--dense", nargs="*", default=[], help="dense rows: blobs bunny city spheres200k spheres1m")
+    parser.add_argument("--dense-repeats", type=int, default=1)
     parser.add_argument("--copies", type=int, nargs="*", default=[1, 2, 4, 8])
     parser.add_argument("--memory-samples", type=int, default=64)
     parser.add_argument("--embree-batch", type=int, default=1 << 24, help="most rays per Embree call")
@@ -212,6 +373,8 @@ def main(argv=None):
                 for m in args.samples:
                     bench_config(name, scene, light, size, m, args, emit)
             bench_memory(name, scene, light, args, emit)
+        for name in args.dense:
+            bench_dense(name, args, emit)
     print()
     print(_table(rows))
     print(f"appended to {out}")
