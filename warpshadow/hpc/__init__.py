@@ -1,5 +1,9 @@
 """Hierarchical penumbra casting: soft shadows by casting each triangle into the receivers.
 
+Modules: :mod:`.volumes` (shadow volumes, the per-triangle set-up, cluster tests), :mod:`.traversal`
+(clusters and triangles down the receiver tree), :mod:`.storage` (the receiver tree, node masks,
+the on-demand pool), :mod:`.hpc` (configuration, chunks, the entry point).
+
 Laine & Aila, "Hierarchical Penumbra Casting", Eurographics 2005 (notes: research/afsm_hpc.md,
 section 2). Ray casting asks, per receiver and light sample, which triangle blocks the segment;
 HPC asks, per triangle, which (receiver, sample) pairs it blocks. There is no structure over the
@@ -40,18 +44,41 @@ corners onto the light's plane; if the 2D bounds miss the set's rectangle on the
 from the box to a sample meets the triangle (:func:`proj_out`). It is what culls triangles whose
 plane passes through the light (a wall under a sky light), whose penumbra planes are loose.
 
-Traversal per (unit, triangle): the whole light's volumes descend the receiver tree until nodes
-hold ``HpcConfig.split_size`` receivers or fewer; a node whose receivers all lie outside them is
-dropped, the others take each group's volumes from there; at a leaf the receivers outside the
-group's volume are dropped, each sample's hard shadow volume is tested against the box of the
-rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the
-predicate of ``geom.py`` decides the receivers one by one. The paper's optimisations: per-node blocked masks (one word per group)
-end the descent where the path to a node already blocks every sample it carries
-(``hpc/early terminations``); a node passes down which planes it is already inside; group and
-sample volumes are built only when a traversal first needs them, once per unit and triangle;
-triangles are sorted within each chunk by how much of the light they may cover (projected area
-over squared distance to the light's centre, largest first) so that the big occluders fill the
-masks early; after each chunk a node's mask takes the AND of its children's.
+Set-up per chunk (one kernel over the chunk, nothing in it depends on the receivers but one box):
+each triangle's unit normal, which sides of its plane hold samples, its volumes against the whole
+light and its vertices in the light's frame; then a triangle whose whole-light volumes or
+projection miss the box of all receivers is dropped (``hpc/triangles dropped at set-up``).
+
+Clusters. The triangles left are sorted by the 30-bit Morton code of their centroids (within the
+chunk, so memory still does not grow with the number of triangles) and cut into runs of
+``HpcConfig.cluster_size``: neighbouring triangles, whose shadows fall on neighbouring receivers.
+A cluster descends each unit's subtree once with a conservative test for all its triangles
+(:func:`volumes.cluster_out`: its box misses the box of the node and the light, or the corners of
+its box projected from the node's corners onto the light's plane miss the light); only at nodes
+of ``HpcConfig.cluster_split`` receivers or fewer that the cluster may shadow (its frontier) do its
+triangles go on one by one, each from every frontier node in turn (``hpc/cluster-unit pairs``,
+``hpc/clusters culled at unit roots``, ``hpc/cluster node culls``, ``hpc/cluster volume tests``).
+Nothing is decided blocked at the cluster level: umbrae stay per triangle, so exactness rests on
+the per-triangle tests below. Clusters are cast in order of the largest share of the light their
+triangles may cover (projected area over squared distance to the light's centre), so that big
+occluders fill the masks early.
+
+Traversal per (frontier node, triangle): the whole light's volumes descend the receiver tree until
+nodes hold ``HpcConfig.split_size`` receivers or fewer; a node whose receivers all lie outside
+them is dropped, the others take each group's volumes from there; at a leaf the receivers outside
+the group's volume are dropped, each sample's hard shadow volume is tested against the box of the
+rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the predicate
+of ``geom.py`` decides the receivers one by one. A triangle small against the light's spread of
+its penumbra may instead cast sample by sample below nodes of ``HpcConfig.small_split`` receivers
+(``HpcConfig.small_edge``, off by default: it was slower on every dense bench row). The paper's
+optimisations: per-node blocked masks (one word per group) end the descent where the path to a
+node already blocks every sample it carries (``hpc/early terminations``); a node passes down which
+planes it is already inside; group and sample volumes are built only when a traversal first needs
+them, once per unit and triangle; after each chunk a node's mask takes the AND of its children's.
+
+Threads. Each work unit is one launch; the launches are queued heaviest first by the work each
+unit did on the chunks before (node visits and tests), and each thread takes the next from the
+queue (:func:`warpshadow.parallel.launch_chunked` with ``cost``).
 
 Bit storage. A node's mask holds the decisions made for the whole node. Per-receiver words exist
 only for (leaf, group) pairs where some receiver was found blocked one by one: blocks of one word
@@ -63,6 +90,11 @@ include the work of re-cast chunks). Why this scheme: it keeps allocation inside
 without atomics, and in soft shadows most receivers are lit or in an umbra. The result is then
 expanded into the dense ``(N, ceil(M / 32))`` words every method returns; streaming callers that
 cannot hold those should cut the receivers into batches.
+
+Where it is slow: many small triangles under a large light. A triangle's penumbra then covers
+many receivers while it blocks few of their samples, and the work per triangle (the receivers in
+its penumbra times the groups) does not shrink with the receivers; clusters share only the upper
+levels of the descent (see the README's dense rows).
 
 Guarantee: exact. ``blocked_bits`` equal :func:`warpshadow.raycast.raycast` with the same samples
 bit for bit: every bit set comes from the predicate or from a node strictly inside an umbra, and

@@ -43,9 +43,22 @@ class HpcConfig:
             they would otherwise widen towards the whole half-space behind the triangle. Default
             0: 0.1 and 0.25 were slower on the city (whose sky disk is cut by many facets' planes)
             and no faster on the Cornell box.
+        cluster_size: triangles per cluster (neighbours in Morton order of their centroids);
+            1 turns clusters off: each triangle descends from the units' roots.
+        cluster_split: a cluster descends to nodes of at most this many receivers, where its
+            triangles go on one by one.
+        small_edge: triangles whose longest edge times ``(d_l + d_r)`` is under ``small_edge``
+            times the light's diameter times ``d_r`` (``d_l``, ``d_r``: centroid to the light's
+            centre and to the receivers' box) cast sample by sample below nodes of
+            ``small_split`` receivers; 0 (default) never: at 0.25 it took 2.3x the CPU time on a
+            small version of the blobs row (M = 256) and 1.3x on one of the spheres (M = 64), one
+            thread, same bits.
+        small_split: see ``small_edge``.
         The defaults: split_size 64 was the fastest of 16, 64 and 256 on the city (1.30 s against
         1.41 s for 256 at 256^2, M = 256, one thread); on the Cornell box 256 is faster (0.25 s
-        against 0.28 s at 512^2); leaf_size 16 beat 8 on the city.
+        against 0.28 s at 512^2); leaf_size 16 beat 8 on the city. On small versions of the dense
+        bench rows (CPU seconds, one thread, a contended machine) leaf_size 8, split_size 256,
+        cluster_split 64 and cluster_size 32 were all within 10% of the defaults or slower.
     """
 
     leaf_size: int = 16
