@@ -276,17 +276,20 @@ def bench_dense(name, args, emit):
     rows = scene.caster_table()[0]
     hpc(rows[:256], rec, light, samples=m)  # module loads, outside the timed runs
     t0 = time.perf_counter()
-    ref = raycast(scene, rec, light, samples=m, threads=THREADS[-1])
-    emit({**base, "engine": "raycast", "threads": THREADS[-1], "seconds": time.perf_counter() - t0, "mismatches": 0})
-    for threads in THREADS:
+    ref = raycast(scene, rec, light, samples=m, threads=max(args.dense_threads))
+    emit({**base, "engine": "raycast", "threads": max(args.dense_threads), "seconds": time.perf_counter() - t0,
+          "mismatches": 0})
+    for threads in args.dense_threads:
         runs = []
         for _ in range(args.dense_repeats):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res, before, peak = peak_rss(lambda t=threads: hpc(scene, rec, light, samples=m, threads=t))
-            runs.append((time.perf_counter() - t0, before, peak, res))
+            runs.append((time.perf_counter() - t0, before, peak, res, time.process_time() - c0))
         sec = float(np.median([r[0] for r in runs]))
         res = runs[-1][3]
-        emit({**base, "engine": "hpc", "threads": threads, "seconds": sec, "rss_before": runs[-1][1],
+        # CPU seconds too: on a shared machine wall time also counts the waits for a core
+        emit({**base, "engine": "hpc", "threads": threads, "seconds": sec, "cpu_seconds": float(np.median([r[4] for r in runs])),
+              "rss_before": runs[-1][1],
               "rss_peak": max(r[2] for r in runs), "mismatches": int(np.count_nonzero(res.blocked_bits != ref.blocked_bits)),
               **_hpc_row(res)})
         if args.embree:
@@ -326,6 +329,8 @@ def _table(rows):
     for name, c in dense.items():
         h = [c.get(("hpc", t)) for t in THREADS]
         e = [c.get(("embree", t)) for t in THREADS]
+        if not any(h):
+            continue
         first = next(x for x in h if x)
         lines.append(f"dense {name:12s} M={first['samples']:<4d} {first['triangles']:8d} tris {first['receivers']:6d} rec: "
                      + "  ".join(f"{t}t hpc {hh['seconds']:.3f}s" + (f" embree {ee['seconds']:.3f}s = {ee['seconds'] / hh['seconds']:.2f}x"
@@ -349,6 +354,7 @@ def main(argv=None):
     parser.add_argument("--scenes", nargs="*", default=list(SCENES))
     parser.add_argument("--dense", nargs="*", default=[], help="dense rows: blobs bunny city spheres200k spheres1m")
     parser.add_argument("--dense-repeats", type=int, default=1)
+    parser.add_argument("--dense-threads", type=int, nargs="*", default=list(THREADS))
     parser.add_argument("--copies", type=int, nargs="*", default=[1, 2, 4, 8])
     parser.add_argument("--memory-samples", type=int, default=64)
     parser.add_argument("--embree-batch", type=int, default=1 << 24, help="most rays per Embree call")
