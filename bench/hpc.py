@@ -13,7 +13,8 @@ batches' ``run`` calls; building the ray arrays is not counted); its triangle te
 so grazing segments may differ, and its mismatches count receiver-sample pairs.
 
 Memory as triangles grow: each scene's caster rows streamed ``k`` times (``--copies``, default 1,
-2, 4, 8) through a generator at the smallest size and ``--memory-samples`` samples; the peak of
+2, 4, 8) through a generator at the smallest size and ``--memory-samples`` samples; the process's
+RSS before and its peak during the call (sampled every 5 ms: it sees Warp's buffers), the peak of
 Python-side allocations (``tracemalloc``, numpy included; Warp's own CPU buffers are not traced)
 and HPC's bit storage bytes, with the time.
 
@@ -152,7 +153,7 @@ def bench_memory(name, scene, light, args, emit):
     for k in args.copies:
         tracemalloc.start()
         t0 = time.perf_counter()
-        res = hpc(stream(k), rec, light, samples=m)
+        res, rss_before, rss_peak = peak_rss(lambda k=k: hpc(stream(k), rec, light, samples=m))
         sec = time.perf_counter() - t0
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
@@ -160,7 +161,8 @@ def bench_memory(name, scene, light, args, emit):
             first = res.blocked_bits
         emit({"kind": "memory", "scene": name, "size": size, "samples": m, "receivers": len(rec),
               "triangles": k * scene.num_triangles, "copies": k, "light": type(light).__name__, "engine": "hpc",
-              "threads": THREADS[-1], "seconds": sec, "python_peak_bytes": peak,
+              "threads": THREADS[-1], "seconds": sec, "python_peak_bytes": peak, "rss_before": rss_before,
+              "rss_peak": rss_peak,
               "bit_storage_bytes": res.counters["hpc/bit storage bytes"],
               "mismatches": int(np.count_nonzero(res.blocked_bits != first))})
 
@@ -341,6 +343,7 @@ def _table(rows):
     mem = [r for r in rows if r["kind"] == "memory"]
     for r in mem:
         lines.append(f"memory {r['scene']:8s} x{r['copies']:<3d} {r['triangles']:8d} triangles: {r['seconds']:.3f} s, "
+                     f"RSS peak {r['rss_peak'] / 2**20:.1f} MiB (+{(r['rss_peak'] - r['rss_before']) / 2**20:.1f}), "
                      f"python peak {r['python_peak_bytes'] / 2**20:.2f} MiB, bit storage "
                      f"{r['bit_storage_bytes'] / 2**20:.2f} MiB, mismatches {r['mismatches']}")
     return "\n".join(lines)
