@@ -294,6 +294,19 @@ def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
     assert strict.counters["hpc/receiver tests"] > ref.counters["hpc/receiver tests"]
 
 
+def test_work_split_by_estimated_cost(rng):
+    """``parallel.chunk_ranges`` with a cost per element: contiguous ranges covering every element
+    once, none holding more than its share of the work plus one element's."""
+    from warpshadow.parallel import chunk_ranges
+
+    for n, threads in ((1, 2), (7, 2), (40, 2), (1000, 3)):
+        cost = rng.pareto(1.2, n) + 0.01  # heavy-tailed, as units under a shadow are
+        ranges = chunk_ranges(n, threads, min_chunk=1, chunks_per_thread=8, cost=cost)
+        assert ranges[0][0] == 0 and ranges[-1][1] == n and all(a[1] == b[0] for a, b in zip(ranges, ranges[1:]))
+        count = min(threads * 8, n)
+        assert max(cost[a:b].sum() for a, b in ranges) <= cost.sum() / count + cost.max() + 1e-9
+
+
 def test_bit_storage_grows_on_demand_without_losing_a_bit(rng, monkeypatch):
     scene = _soup_scene(rng, 150)
     rec = _receivers(rng, 700)
