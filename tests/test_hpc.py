@@ -249,7 +249,7 @@ def test_the_hierarchy_is_real(rng):
     pairs = len(rec) * 64 * scene.num_triangles
     assert c["hpc/volume tests"] < pairs / 100
     assert c["hpc/receiver tests"] < pairs / 100
-    assert c["hpc/triangles culled at unit roots"] > c["hpc/triangle-unit pairs"] // 2
+    assert c["hpc/triangle casts culled at their start"] > c["hpc/triangle casts"] // 2
     assert c["hpc/early terminations"] > 0
     blocked = int(np.unpackbits(res.blocked_bits.view(np.uint8)).sum())
     assert c["hpc/bits set"] < blocked  # whole nodes decided at once: fewer writes than blocked pairs
@@ -272,7 +272,7 @@ def test_clusters_cull_for_all_their_triangles(rng):
     c, c0 = on.counters, off.counters
     assert c["hpc/cluster-unit pairs"] == c["hpc/work units"] * -(-c["hpc/triangles"] // 16)
     assert c["hpc/cluster node culls"] > 0 and c["hpc/clusters culled at unit roots"] > 0
-    assert c0["hpc/cluster volume tests"] == 0 and c0["hpc/triangle-unit pairs"] == c0["hpc/work units"] * 5120
+    assert c0["hpc/cluster volume tests"] == 0 and c0["hpc/triangle casts"] == c0["hpc/work units"] * 5120
     # the upper levels are shared: triangle-level node visits drop several times over; what is
     # left of the volume tests is mostly the per-receiver tests at the leaves, which stay per triangle
     assert c["hpc/node visits"] * 3 < c0["hpc/node visits"]

@@ -22,7 +22,7 @@ _STACK = 64
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 _Known = wp.types.vector(length=_STACK, dtype=wp.uint32)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
-             "triangles culled at unit roots", "triangle-unit pairs", "straddling groups", "cluster-unit pairs",
+             "triangle casts culled at their start", "triangle casts", "straddling groups", "cluster-unit pairs",
              "clusters culled at unit roots", "cluster volume tests", "cluster node culls")
 _N_COUNTERS = len(_COUNTERS)
 
