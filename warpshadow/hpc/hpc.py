@@ -135,7 +135,7 @@ def _clusters(verts: np.ndarray, local: np.ndarray, alive: np.ndarray, size: int
     order = np.concatenate([by_space[s:s + size] for s in starts[first]]) if len(starts) else by_space
     ranges = np.stack([np.cumsum(counts) - counts, np.cumsum(counts)], 1)
     boxes = np.empty((len(starts), 4, 3))
-    for k, (pts, dst) in enumerate(((v[order], 0), (local[alive][order], 2))):
+    for pts, dst in ((v[order], 0), (local[alive][order], 2)):
         flat_lo = pts.min(axis=1)
         flat_hi = pts.max(axis=1)
         boxes[:, dst] = np.minimum.reduceat(flat_lo, ranges[:, 0], axis=0)
@@ -222,7 +222,8 @@ def hpc(
     threads = parallel.default_threads() if threads is None else int(threads)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    wp.load_module(cast_kernel.module, device=device)
+    for kernel in (setup_kernel, cast_kernel, resolve_kernel):  # the three modules, before any timed stage
+        wp.load_module(kernel.module, device=device)
     timings["compile"] = time.perf_counter() - t0
 
     toward = receivers.positions.astype(np.float64).mean(axis=0) if len(receivers) else np.zeros(3)
