@@ -212,8 +212,9 @@ def _ground_receivers(half, y, n):
 def _spheres(count):
     side = int(np.ceil(np.sqrt(count)))
     r = 1.6 / side
-    parts = [icosphere(5, r, ((i % side + 0.5) / side * 4 - 2, 1.0 + 0.3 * ((7 * i) % 3), (i // side + 0.5) / side * 4 - 2))
-             for i in range(count)]
+    centres = [((i % side + 0.5) / side * 4 - 2, 1.0 + 0.3 * ((7 * i) % 3), (i // side + 0.5) / side * 4 - 2)
+               for i in range(count)]
+    parts = [icosphere(5, r, c) for c in centres]
     scene = ws.Scene.from_arrays(*_merge(parts + [_ground_quad(4.0)]))
     light = ws.RectLight(center=(0.0, 4.0, 0.0), normal=(0.0, -1.0, 0.0), width=2.0, height=2.0)
     return scene, _ground_receivers(3.0, 0.001, 256), light, 64
@@ -290,15 +291,17 @@ def bench_dense(name, args, emit):
         sec = float(np.median([r[0] for r in runs]))
         res = runs[-1][3]
         # CPU seconds too: on a shared machine wall time also counts the waits for a core
-        emit({**base, "engine": "hpc", "threads": threads, "seconds": sec, "cpu_seconds": float(np.median([r[4] for r in runs])),
-              "rss_before": runs[-1][1],
-              "rss_peak": max(r[2] for r in runs), "mismatches": int(np.count_nonzero(res.blocked_bits != ref.blocked_bits)),
-              **_hpc_row(res)})
+        emit({**base, "engine": "hpc", "threads": threads, "seconds": sec,
+              "cpu_seconds": float(np.median([r[4] for r in runs])), "rss_before": runs[-1][1],
+              "rss_peak": max(r[2] for r in runs),
+              "mismatches": int(np.count_nonzero(res.blocked_bits != ref.blocked_bits)), **_hpc_row(res)})
         if args.embree:
-            (sec, blocked), before, peak = peak_rss(lambda t=threads: _embree(scene, rec, light, m, t, args.dense_repeats,
-                                                                            args.embree_batch))
-            emit({**base, "engine": "embree", "threads": threads, "seconds": sec, "rss_before": before, "rss_peak": peak,
-                  "mismatches": int(np.count_nonzero(blocked != unpack_bits(ref.blocked_bits, m)))})
+            def embree_run(t=threads):
+                return _embree(scene, rec, light, m, t, args.dense_repeats, args.embree_batch)
+
+            (sec, blocked), before, peak = peak_rss(embree_run)
+            emit({**base, "engine": "embree", "threads": threads, "seconds": sec, "rss_before": before,
+                  "rss_peak": peak, "mismatches": int(np.count_nonzero(blocked != unpack_bits(ref.blocked_bits, m)))})
 
 
 def _table(rows):
@@ -334,11 +337,14 @@ def _table(rows):
         if not any(h):
             continue
         first = next(x for x in h if x)
-        lines.append(f"dense {name:12s} M={first['samples']:<4d} {first['triangles']:8d} tris {first['receivers']:6d} rec: "
-                     + "  ".join(f"{t}t hpc {hh['seconds']:.3f}s" + (f" embree {ee['seconds']:.3f}s = {ee['seconds'] / hh['seconds']:.2f}x"
-                                                                   if ee else "")
-                                 for t, hh, ee in zip(THREADS, h, e) if hh)
-                     + f"  hpc peak RSS {max(x['rss_peak'] for x in h if x) / 2**20:.0f} MiB, mismatches {first['mismatches']}")
+        cells = []
+        for t, hh, ee in zip(THREADS, h, e):
+            if hh:
+                vs = f" embree {ee['seconds']:.3f}s = {ee['seconds'] / hh['seconds']:.2f}x" if ee else ""
+                cells.append(f"{t}t hpc {hh['seconds']:.3f}s{vs}")
+        peak = max(x["rss_peak"] for x in h if x) / 2**20
+        head = f"dense {name:12s} M={first['samples']:<4d} {first['triangles']:8d} tris {first['receivers']:6d} rec: "
+        lines.append(head + "  ".join(cells) + f"  hpc peak RSS {peak:.0f} MiB, mismatches {first['mismatches']}")
     lines.append("hpc/emb: Embree's time over HPC's (above 1: HPC is faster).")
     mem = [r for r in rows if r["kind"] == "memory"]
     for r in mem:

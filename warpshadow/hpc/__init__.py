@@ -55,8 +55,9 @@ chunk, so memory still does not grow with the number of triangles) and cut into 
 A cluster descends each unit's subtree once with a conservative test for all its triangles
 (:func:`volumes.cluster_out`: its box misses the box of the node and the light, or the corners of
 its box projected from the node's corners onto the light's plane miss the light); only at nodes
-of ``HpcConfig.cluster_split`` receivers or fewer that the cluster may shadow (its frontier) do its
-triangles go on one by one, each from every frontier node in turn (``hpc/triangle casts``: one
+of ``HpcConfig.cluster_split`` receivers or fewer that the cluster may shadow, or at larger ones
+no wider than the cluster where the test culls neither child (its frontier), do its triangles go
+on one by one, each from every frontier node in turn (``hpc/triangle casts``: one
 per triangle and start node; ``hpc/cluster-unit pairs``,
 ``hpc/clusters culled at unit roots``, ``hpc/cluster node culls``, ``hpc/cluster volume tests``).
 Nothing is decided blocked at the cluster level: umbrae stay per triangle, so exactness rests on

@@ -470,33 +470,54 @@ def cast_cluster(u: int, serial0: int, root: int, ci: int, tree: Tree, light: Li
                  m: wp.float64, umbra: int, split: int, small_split: int, cluster_split: int,
                  counts: _Counts) -> _Counts:
     """Cluster ``ci`` down unit ``u``'s subtree with its box's conservative test
-    (:func:`cluster_out`), once for all its triangles; at nodes of ``cluster_split`` receivers or
-    fewer (the frontier) its triangles go on one by one."""
+    (:func:`cluster_out`), once for all its triangles. A node of ``cluster_split`` receivers or
+    fewer is on the frontier, where its triangles go on one by one; so is a larger node whose box
+    is no wider than the cluster's and neither of whose children the test culls: starting the
+    triangles of a large cluster (a Cornell box's walls) lower would cost them their whole-node
+    umbra decisions near the root (0.15 s against 0.13 s on the Cornell box at 256^2, M = 256,
+    before this rule)."""
     cl = tris.clusters[ci]
     counts[8] += wp.int64(1)
     front = _Stack()
     nf = int(0)
     stack = _Stack()
+    known_in = _Stack()  # 1: the node was tested when its parent was, and survived
     stack[0] = root
+    known_in[0] = 0
     top = int(1)
     while top > 0:
         top -= 1
         node = stack[top]
-        counts[10] += wp.int64(1)
-        lo, hi = _box(tree, node)
-        if cluster_out(lo, hi, ci, tris, light, m):
-            if node == root:
-                counts[9] += wp.int64(1)
-            else:
-                counts[11] += wp.int64(1)
-            continue
+        if known_in[top] == 0:
+            counts[10] += wp.int64(1)
+            lo, hi = _box(tree, node)
+            if cluster_out(lo, hi, ci, tris, light, m):
+                if node == root:
+                    counts[9] += wp.int64(1)
+                else:
+                    counts[11] += wp.int64(1)
+                continue
         kids = tree.child[node]
         span = tree.span[node]
         if kids[0] >= 0 and span[1] - span[0] > cluster_split:
-            stack[top] = kids[0]
-            stack[top + 1] = kids[1]
-            top += 2
-            continue
+            counts[10] += wp.int64(2)
+            lo0, hi0 = _box(tree, kids[0])
+            lo1, hi1 = _box(tree, kids[1])
+            out0 = cluster_out(lo0, hi0, ci, tris, light, m)
+            out1 = cluster_out(lo1, hi1, ci, tris, light, m)
+            size = wp.length(tris.cbox[4 * ci + 1] - tris.cbox[4 * ci])
+            small = size < wp.length(to_f64(tree.upper[node]) - to_f64(tree.lower[node]))
+            if out0 or out1 or small:
+                counts[11] += wp.int64(wp.where(out0, 1, 0) + wp.where(out1, 1, 0))
+                if not out0:
+                    stack[top] = kids[0]
+                    known_in[top] = 1
+                    top += 1
+                if not out1:
+                    stack[top] = kids[1]
+                    known_in[top] = 1
+                    top += 1
+                continue
         if nf == _STACK:
             counts = _cast_frontier(u, serial0, root, cl, front, nf, tree, light, tris, store, m, umbra, split,
                                     small_split, counts)
