@@ -10,6 +10,7 @@ from .results import ShadowResult, compare
 from .scene import Scene, SceneError
 from .select import available_methods, shadows
 from .usd import load_usd
+from .grad import visibility_vjp
 from . import spsv  # ws.spsv.render: shadow volumes with their work and cycle report
 
 __version__ = "0.1.0"
@@ -34,4 +35,5 @@ __all__ = [
     "receivers_from_vertices",
     "shadows",
     "spsv",
+    "visibility_vjp",
 ]
