@@ -281,3 +281,79 @@ def test_bad_input_is_refused():
         ws.visibility_vjp(scene, rec, RECT, np.ones(2), edge_samples=0)
     with pytest.raises(ValueError, match="opaque"):
         ws.visibility_vjp(ws.Scene.from_arrays(pts, idx, opacity=[0.5]), rec, RECT, np.ones(2))
+
+
+# --- DirectLighting(geometry_grad=True) on the tape ------------------------------------------------
+
+_GL_X, _GL_W = np.polynomial.legendre.leggauss(12)
+
+
+def _integrate_convex(poly, fn):
+    """∫ fn over a convex polygon: a fan of triangles, each by a collapsed 12 x 12 Gauss rule."""
+    u = 0.5 * (_GL_X + 1.0)
+    wu = 0.5 * _GL_W
+    s, t = np.meshgrid(u, u, indexing="ij")
+    ws_, wt_ = np.meshgrid(wu, wu, indexing="ij")
+    total = 0.0
+    for k in range(1, len(poly) - 1):
+        a, b, c = poly[0], poly[k], poly[k + 1]
+        jac = abs((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+        # Duffy: (s, t) in the square -> a + s (b - a) + s t (c - b), Jacobian s * jac
+        x = a + s[..., None] * (b - a) + (s * t)[..., None] * (c - b)
+        total += float(np.sum(ws_ * wt_ * s * jac * fn(x)))
+    return total
+
+
+def exact_irradiance_sum(p_all, occ, light_xy, weights):
+    """``sum_i w_i ∫_U G_i dA`` for upward receivers under the z = H_LIGHT rect light (centred at
+    ``light_xy``) with one convex occluder: the light's integral less the shadow's."""
+    lp = _light_polygon(RECT) + light_xy
+    total = 0.0
+    for p, w in zip(p_all, weights):
+
+        def g(x):
+            d = np.concatenate([x - p[:2], np.full(x.shape[:-1] + (1,), H_LIGHT - p[2])], -1)
+            r2 = (d * d).sum(-1)
+            return (d[..., 2] / np.sqrt(r2)) ** 2 / r2  # cos at the receiver = cos at the light here
+
+        shadow = _clip(lp, _shadow_polygon(p, occ))
+        total += w * (_integrate_convex(lp, g) - (_integrate_convex(shadow, g) if len(shadow) >= 3 else 0.0))
+    return total
+
+
+def test_direct_lighting_records_the_occluder_and_light_gradients_on_the_tape():
+    wp = pytest.importorskip("warp")
+    from warpshadow.shading import DirectLighting
+
+    pts, idx = _tilted_triangle()
+    scene = ws.Scene.from_arrays(pts, idx)
+    light = ws.RectLight(center=RECT.center, normal=RECT.normal, u_axis=RECT.u_axis, width=RECT.width,
+                         height=RECT.height, intensity=2.0, color=(1.0, 0.5, 0.25))
+    xy = _penumbra_grid(-1.4, 1.4, 4)
+    rec = ws.Receivers.from_points(np.column_stack([xy, np.zeros(len(xy))]), np.tile([0.0, 0.0, 1.0], (len(xy), 1)))
+    res = raycast(scene, rec, light, samples=4096, seed=2)
+    shade = DirectLighting(rec, light, res, seed=2, requires_grad=True, scene=scene, geometry_grad=True)
+    tape = wp.Tape()
+    with tape:
+        shade.evaluate()
+    tape.backward(grads={shade.irradiance: wp.ones(len(rec), dtype=wp.vec3)})
+    scale = light.intensity * sum(light.color)  # d(sum of irradiance channels)/d(∫ V G)
+    w = np.full(len(rec), scale)
+    p_all = rec.positions.astype(np.float64)
+    occ = pts.astype(np.float64)
+    h = 1e-6
+    fd = np.zeros_like(occ)
+    for i in range(3):
+        for c in range(3):
+            e = np.zeros_like(occ)
+            e[i, c] = h
+            fd[i, c] = (exact_irradiance_sum(p_all, occ + e, [0, 0], w)
+                        - exact_irradiance_sum(p_all, occ - e, [0, 0], w)) / (2 * h)
+    got = shade.points.grad.numpy()
+    # the geometry term, taken at each stratum's midpoint, is the only error (measured 8e-5)
+    assert np.abs(got - fd).max() <= 1e-3 * np.abs(fd).max()
+    # the light's centre: the samples' smooth term plus the shadows' motion; the first is a
+    # 4096-sample estimate (measured 0.3% off here, 2.5% with 1024 samples)
+    fd_light = np.array([(exact_irradiance_sum(p_all, occ, np.eye(3)[c, :2] * h, w)
+                          - exact_irradiance_sum(p_all, occ, -np.eye(3)[c, :2] * h, w)) / (2 * h) for c in range(2)])
+    assert np.abs(shade.position.grad.numpy()[0, :2] - fd_light).max() <= 0.01 * np.abs(fd_light).max()

@@ -13,16 +13,22 @@ applied after: radiance = albedo / pi * irradiance for a Lambertian receiver):
 
 ``V_j`` are the result's per-sample visibilities (1 - the blocked bit; a hard result's
 visibility, which is a transmittance for semi-transparent casters). They are inputs, held fixed:
-the gradients below are those of the geometry and emission terms only (visibility is piecewise
-constant, its derivative is a boundary term this module does not compute). Gradients flow to
+by default the gradients are those of the geometry and emission terms only. Gradients flow to
 the light's ``intensity``, ``color`` and ``position`` (its centre, or for a directional light the
 direction towards it; the samples move with it rigidly) and to each receiver's ``albedo``.
+
+With ``geometry_grad=True`` (rect and disk lights, opaque casters) the tape also carries the
+visibility's own derivative, the boundary term of :mod:`warpshadow.grad` with the integrand above:
+``points.grad`` gets ``dL/d(scene.points)`` and ``position.grad`` adds the shadows' motion as the
+light moves. It is the derivative of the converged irradiance ``intensity * color * ∫ V G dA``
+that the ``M`` samples estimate, recorded with ``wp.Tape.record_func``.
 
 Receivers with a zero normal (``Receivers.from_points`` without normals) receive nothing.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -31,6 +37,7 @@ import warp as wp
 from .lights import DirectionalLight, DiskLight, Light, PointLight, RectLight, SphereLight, SpotLight
 from .receivers import Receivers
 from .results import ShadowResult, unpack_bits
+from .scene import Scene
 
 __all__ = ["DirectLighting", "direct_irradiance"]
 
@@ -119,11 +126,24 @@ class DirectLighting:
             shade.evaluate()
         tape.backward(grads={shade.radiance: wp.ones(len(rec), dtype=wp.vec3)})
         shade.position.grad  # d(sum of radiance)/d(light centre), visibility held fixed
+
+    With ``scene=scene, geometry_grad=True`` (``result`` must be of that scene, light and seed),
+    ``shade.points`` ``(V,)`` vec3 holds ``scene.points`` and after ``tape.backward`` its ``.grad``
+    is ``d(sum of radiance)/d(points)`` through the shadows; ``edge_samples`` and ``threads`` are
+    those of :func:`warpshadow.visibility_vjp`.
     """
 
     def __init__(self, receivers: Receivers, light: Light, result: ShadowResult, *, seed: int = 0, albedo=1.0,
-                 requires_grad: bool = False, device: str = "cpu"):
+                 requires_grad: bool = False, device: str = "cpu", scene: Scene | None = None,
+                 geometry_grad: bool = False, edge_samples: int = 16, threads: int | None = None):
         n = len(receivers)
+        if geometry_grad:
+            if not isinstance(scene, Scene):
+                raise ValueError("geometry_grad=True needs the result's scene: DirectLighting(..., scene=scene)")
+            if not isinstance(light, (RectLight, DiskLight)):
+                raise ValueError(f"geometry_grad takes a rect or disk light, got {type(light).__name__}")
+            if not requires_grad:
+                raise ValueError("geometry_grad=True needs requires_grad=True")
         if len(result.visibility) != n:
             raise ValueError(f"result has {len(result.visibility)} receivers, receivers {n}")
         m = result.num_samples
@@ -169,17 +189,52 @@ class DirectLighting:
         self.irradiance = wp.zeros(n, dtype=wp.vec3, **kw)
         self.radiance = wp.zeros(n, dtype=wp.vec3, **kw)
         self._n = n
+        self._geometry = None
+        self.points = None
+        if geometry_grad:
+            self.points = wp.array(scene.points, dtype=wp.vec3, **kw)
+            self._geometry = dict(scene=scene, receivers=receivers, light=light, edge_samples=edge_samples,
+                                  seed=seed, threads=threads)
 
-    def evaluate(self) -> wp.array:
-        """Fill ``irradiance`` and ``radiance`` (recorded by an active tape); returns ``radiance``."""
+    def evaluate(self, *, tape: wp.Tape | None = None) -> wp.array:
+        """Fill ``irradiance`` and ``radiance`` (recorded by an active tape); returns ``radiance``.
+
+        With ``geometry_grad``, the visibility's backward goes on ``tape`` (default: the active one)."""
         if self._n:
             self._acc.zero_()
             wp.launch(_terms_kernel, dim=(self._n, self._m), inputs=[*self._static, self.position],
                       outputs=[self._acc], device=self._device)
+            if self._geometry is not None:
+                self._record_geometry(tape)
             wp.launch(_shade_kernel, dim=self._n,
                       inputs=[self._acc, self._scale, self.intensity, self.color, self.albedo],
                       outputs=[self.irradiance, self.radiance], device=self._device)
         return self.radiance
+
+    def _record_geometry(self, tape: wp.Tape | None) -> None:
+        # recorded between the two kernels: on the way back _shade_kernel's adjoint has filled
+        # acc.grad (dL/d(sum of sample terms) per receiver) before this runs
+        if tape is None:
+            tape = getattr(getattr(wp._src.context, "runtime", None), "tape", None)
+        if tape is None:
+            raise ValueError("geometry_grad records on a wp.Tape: evaluate inside `with tape:` or pass tape=")
+        geo = self._geometry
+        light = dataclasses.replace(geo["light"], center=tuple(float(x) for x in self.position.numpy()[0]))
+
+        def backward():
+            from .grad import boundary_term
+
+            # acc ~ (M / A) * integral of V G over the light, so each receiver weighs M / A
+            weights = self._acc.grad.numpy().astype(np.float64) * (self._m / light.area)
+            g_pts, g_rec, _, _ = boundary_term(geo["scene"], geo["receivers"], light, weights, shaded=True,
+                                               edge_samples=geo["edge_samples"], seed=geo["seed"],
+                                               threads=geo["threads"], device=self._device)
+            self.points.grad.assign(self.points.grad.numpy() + g_pts.astype(np.float32))
+            # the light moved by d sees the shadows of everything else moved by -d
+            shift = -(g_pts.sum(axis=0) + g_rec.sum(axis=0))
+            self.position.grad.assign(self.position.grad.numpy() + shift.astype(np.float32)[None, :])
+
+        tape.record_func(backward, arrays=[self.points, self.position, self._acc])
 
 
 def direct_irradiance(receivers: Receivers, light: Light, result: ShadowResult, *, seed: int = 0) -> np.ndarray:
