@@ -357,3 +357,19 @@ def test_direct_lighting_records_the_occluder_and_light_gradients_on_the_tape():
     fd_light = np.array([(exact_irradiance_sum(p_all, occ, np.eye(3)[c, :2] * h, w)
                           - exact_irradiance_sum(p_all, occ, -np.eye(3)[c, :2] * h, w)) / (2 * h) for c in range(2)])
     assert np.abs(shade.position.grad.numpy()[0, :2] - fd_light).max() <= 0.01 * np.abs(fd_light).max()
+
+
+def test_shadow_design_example_recovers_the_occluder_and_the_light(repo_root):
+    """examples/shadow_design.py: gradient descent through the shadows' boundary term makes the loss
+    fall 10x and ends within 1% of the true position (of its distance from the origin), for an
+    occluder and for a light."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("shadow_design", repo_root / "examples" / "shadow_design.py")
+    design = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(design)
+    for target in ("occluder", "light"):
+        out = design.run(target, quiet=True)
+        assert out["losses"][-1] <= 0.1 * out["losses"][0]
+        assert np.linalg.norm(out["found"] - out["truth"]) <= 0.01 * np.linalg.norm(out["truth"])
+        assert np.linalg.norm(out["start"] - out["truth"]) >= 0.2  # it had somewhere to go
