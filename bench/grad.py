@@ -13,7 +13,7 @@ with 1 and 2 threads, medians of ``--repeats`` runs after a warm-up of:
 
 Where ``mitsuba`` is installed (``pip install -e '.[mitsuba]'``), the icosphere scenes are also
 rendered by Mitsuba 3's ``prb_projective`` (projective-sampling visibility gradients,
-``llvm_ad_rgb``): a camera below the occluder looking down at the ground sees only the ground,
+``llvm_ad_rgb``): a wide pinhole camera below the occluder looking down sees only the ground,
 so the image's sum is ``albedo / pi`` times the summed irradiance of its pixels' ground points;
 its derivative in the occluder's translation is compared with ours from ``DirectLighting``
 (the same points: the pixels' centres) and its time with ours.
@@ -46,8 +46,8 @@ from common import emitter, median_time, provenance  # noqa: E402
 THREADS = (1, 2)
 LIGHT = ws.RectLight(center=(0.3, 0.2, 3.0), normal=(0, 0, -1), u_axis=(1, 0, 0), width=1.2, height=1.2)
 SPHERE_CENTER, SPHERE_RADIUS, GROUND = np.array([0.0, 0.0, 1.3]), 0.8, 3.0
-#: The Mitsuba comparison: albedo of the ground, and an orthographic camera at CAMERA_Z (below the
-#: occluder) seeing the square of half-side CAMERA_HALF.
+#: The Mitsuba comparison: albedo of the ground, and a pinhole camera at height CAMERA_Z (below the
+#: occluder), its field of view the ground square of half-side CAMERA_HALF.
 ALBEDO, CAMERA_Z, CAMERA_HALF = 0.5, 0.45, 2.4
 
 
@@ -62,7 +62,7 @@ def _sphere_scene(subdivisions: int, size: int):
     return ws.Scene.from_arrays(pts, idx), rec, LIGHT
 
 
-def _shade_grad(scene, rec, light, res, samples, threads, edge_samples):
+def _shade_grad(scene, rec, light, res, threads, edge_samples):
     shade = DirectLighting(rec, light, res, requires_grad=True, scene=scene, geometry_grad=True,
                            edge_samples=edge_samples, threads=threads)
     tape = wp.Tape()
@@ -89,7 +89,7 @@ def bench_scene(name, scene, rec, light, args, emit):
         row["gradient / ssv"] = t / row["ssv s"]
         row["silhouette edges"] = g.counters["grad/silhouette edges"]
         row["boundary samples"] = g.counters["grad/boundary samples"]
-        t, _ = median_time(lambda: _shade_grad(scene, rec, light, res, args.samples, threads, args.edge_samples),
+        t, _ = median_time(lambda: _shade_grad(scene, rec, light, res, threads, args.edge_samples),
                            args.repeats)
         row["shading fwd+bwd s"] = t
         emit(row)
@@ -114,9 +114,10 @@ def _mitsuba_gradient(sub: int, size: int, spp: int, repeats: int) -> dict:
     cx, cy, cz = light.center
     mscene = mi.load_dict({
         "type": "scene",
-        # orthographic, between the ground and the occluder: it sees only the ground
-        "sensor": {"type": "orthographic",
-                   "to_world": tf().look_at(origin=[0, 0, CAMERA_Z], target=[0, 0, 0], up=[0, 1, 0]) @ tf().scale([half, half, 1]),
+        # between the ground and the occluder it sees only the ground; parallel to the ground, its
+        # pixel centres land on a uniform grid there (prb_projective takes perspective cameras only)
+        "sensor": {"type": "perspective", "fov": float(np.degrees(2.0 * np.arctan(half / CAMERA_Z))),
+                   "to_world": tf().look_at(origin=[0, 0, CAMERA_Z], target=[0, 0, 0], up=[0, 1, 0]),
                    "film": {"type": "hdrfilm", "width": size, "height": size, "rfilter": {"type": "box"},
                             "pixel_format": "rgb"}},
         "ground": {"type": "rectangle", "to_world": tf().scale([GROUND, GROUND, 1]),
@@ -135,7 +136,7 @@ def _mitsuba_gradient(sub: int, size: int, spp: int, repeats: int) -> dict:
         params["sphere.vertex_positions"] = dr.ravel(base + t)
         params.update()
         img = mi.render(mscene, params, spp=spp, seed=1, integrator=integrator)
-        dr.backward(dr.sum(img[:, :, 0], axis=None))
+        dr.backward(dr.sum(img[:, :, 0].array))  # .array: Dr.Jit 0.4 and 1.x alike
         return [float(dr.grad(t)[k][0]) for k in range(3)]
 
     t, g = median_time(run, repeats)
@@ -151,7 +152,7 @@ def _mitsuba_rows(args, emit):
     if importlib.util.find_spec("mitsuba") is None:
         print("mitsuba is not installed (pip install -e '.[mitsuba]'); skipping the comparison", file=sys.stderr)
         return
-    for sub in args.subdivisions:
+    for sub in args.mitsuba_subdivisions:
         scene, _, light = _sphere_scene(sub, 4)
         xs = (np.arange(args.size) + 0.5) / args.size * 2 * CAMERA_HALF - CAMERA_HALF
         xy = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
@@ -176,10 +177,11 @@ def _mitsuba_rows(args, emit):
                    "samples": args.samples, "edge_samples": args.edge_samples, "threads": 2, "mitsuba spp": spp,
                    "warpshadow grad": g_w.tolist(), "warpshadow fwd+bwd s": t_w}
             code = (f"import sys, json; sys.path.insert(0, {str(ROOT / 'bench')!r}); import grad; "
-                    f"print(json.dumps(grad._mitsuba_gradient({sub}, {args.size}, {spp}, {args.repeats})))")
+                    f"print('ROW', json.dumps(grad._mitsuba_gradient({sub}, {args.size}, {spp}, {args.repeats})))")
             proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
-            if proc.returncode == 0:
-                row.update(json.loads(proc.stdout.strip().splitlines()[-1]))
+            found = [ln.split("ROW ", 1)[1] for ln in proc.stdout.splitlines() if "ROW " in ln]  # after colour codes
+            if proc.returncode == 0 and found:
+                row.update(json.loads(found[-1]))
                 g_m = np.asarray(row["mitsuba grad"])
                 row["relative difference"] = float(np.linalg.norm(g_m - g_w) / np.linalg.norm(g_w))
             else:  # e.g. Dr.Jit's LLVM backend aborting: say why, keep our side
@@ -195,6 +197,7 @@ def main(argv=None) -> int:
     ap.add_argument("--edge-samples", type=int, default=16)
     ap.add_argument("--subdivisions", type=int, nargs="+", default=[2, 4])
     ap.add_argument("--mitsuba-spp", type=int, nargs="+", default=[64, 256])
+    ap.add_argument("--mitsuba-subdivisions", type=int, nargs="+", default=[2])
     ap.add_argument("--no-cornell", action="store_true")
     ap.add_argument("--no-mitsuba", action="store_true")
     ap.add_argument("--repeats", type=int, default=3)
