@@ -203,7 +203,7 @@ def test_edges_hidden_by_another_occluder_match_finite_differences(rng):
     g = ws.visibility_vjp(scene, rec, RECT, w, samples=64, method=None, edge_samples=64)
     fd = fd_gradient(scene.points, [np.arange(n_s), np.arange(n_s, n_s + 3)], rec.positions, w, RECT)
     # strata where an outline passes under the other occluder are the only error, falling with
-    # edge_samples (measured 2.3%, 1.4%, 0.26%, 0.036% of the norm at 4, 16, 64, 256): 1% at 64
+    # edge_samples (measured 3.5%, 2.1%, 0.44%, 0.13% of the norm at 4, 16, 64, 256): 1% at 64
     assert np.linalg.norm(g.points - fd) <= 0.01 * np.linalg.norm(fd)
     assert np.abs(g.points[n_s:]).max() > 0 and np.abs(g.points[:n_s]).max() > 0
 
@@ -350,7 +350,7 @@ def test_direct_lighting_records_the_occluder_and_light_gradients_on_the_tape():
             fd[i, c] = (exact_irradiance_sum(p_all, occ + e, [0, 0], w)
                         - exact_irradiance_sum(p_all, occ - e, [0, 0], w)) / (2 * h)
     got = shade.points.grad.numpy()
-    # the geometry term, taken at each stratum's midpoint, is the only error (measured 8e-5)
+    # the geometry term, taken at each stratum's midpoint, is the only error (measured 1.4e-4)
     assert np.abs(got - fd).max() <= 1e-3 * np.abs(fd).max()
     # the light's centre: the samples' smooth term plus the shadows' motion; the first is a
     # 4096-sample estimate (measured 0.3% off here, 2.5% with 1024 samples)

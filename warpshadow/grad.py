@@ -24,7 +24,8 @@ An edge whose faces lie on both sides of the plane through ``p`` and the edge is
 ``p``: both sides of its projection are blocked by its own faces, so it is skipped (exactly what
 the side test would find). The rest are clipped to the pyramid from ``p`` over the light's bounding
 polygon and the light's plane (a disk is then clipped exactly to its circle), projected, and cut
-into ``edge_samples`` equal strata; each stratum's side test is at a point jittered from the seed,
+into equal strata, ``edge_samples`` over a length of the light's size (its larger side, or its
+diameter) and at least one per edge; each stratum's side test is at a point jittered from the seed,
 and its share of the integral is its midpoint value times its length (the integrand is linear
 along the line, so a stratum is exact wherever the lit/blocked status does not change inside it).
 
@@ -74,6 +75,7 @@ class PlanarLightF64:
     radius: wp.float64  # disk radius; 0 for a rect (its polygon is exact)
     area: wp.float64
     eps: wp.float64
+    size: wp.float64  # the larger side, or the diameter: edge_samples strata span this much
     count: int
 
 
@@ -204,11 +206,11 @@ def slab_box(p: wp.vec3d, dmin: wp.vec3d, dmax: wp.vec3d, slab: int):
 
 
 @wp.func
-def boxes_overlap(alo: wp.vec3, ahi: wp.vec3, blo: wp.vec3d, bhi: wp.vec3d) -> bool:
-    a0 = vec3_f64(alo)
-    a1 = vec3_f64(ahi)
+def boxes_overlap(alo: wp.vec3, ahi: wp.vec3, blo: wp.vec3, bhi: wp.vec3) -> bool:
+    """Inclusive overlap in float32, as the BVH query tests it: an edge this finds in an earlier
+    slab's box was returned by that slab's query."""
     for k in range(3):
-        if a1[k] < blo[k] or a0[k] > bhi[k]:
+        if ahi[k] < blo[k] or alo[k] > bhi[k]:
             return False
     return True
 
@@ -248,9 +250,13 @@ def _make_boundary_kernel(shaded: bool):
             return ga, gb, gp, hits
         n = gpar / glen
         ya = y0 + (y1 - y0) * r[0]
-        step = (y1 - y0) * ((r[1] - r[0]) / wp.float64(samples))
+        # strata in proportion to the projected length (edge_samples over a light-sized length,
+        # at least one): only strata where the boundary ends carry error, and their size bounds it
+        strata = wp.min(samples, int(wp.ceil(wp.float64(samples) * wp.length(y1 - y0) * (r[1] - r[0]) / light.size)))
+        strata = wp.max(strata, 1)
+        step = (y1 - y0) * ((r[1] - r[0]) / wp.float64(strata))
         ds = wp.length(step) / glen
-        for k in range(samples):
+        for k in range(strata):
             u = wp.float64(wp.randf(state))
             jump = side_jump(pf, ya + step * (wp.float64(k) + u), n, side > 0, light, bvh, verts)
             if jump != wp.float64(0.0):
@@ -298,7 +304,7 @@ def _make_boundary_kernel(shaded: bool):
                 seen = bool(False)
                 for earlier in range(slab):  # each edge once: in the first slab whose box it meets
                     elo, ehi = slab_box(p, dmin, dmax, earlier)
-                    if boxes_overlap(edge_lo[e], edge_hi[e], elo, ehi):
+                    if boxes_overlap(edge_lo[e], edge_hi[e], wp.vec3(elo), wp.vec3(ehi)):
                         seen = True
                 if seen:
                     continue
@@ -404,6 +410,7 @@ def _light_struct(light: Light) -> tuple[PlanarLightF64, np.ndarray]:
     s.center, s.normal = wp.vec3d(*c), wp.vec3d(*nrm)
     s.area = wp.float64(light.area)
     s.eps = wp.float64(max(SIDE_EPS * extent, 1e-6 * float(np.abs(c).max())))
+    s.size = wp.float64(extent)
     s.count = len(poly)
     return s, poly
 
@@ -508,7 +515,8 @@ def visibility_vjp(scene: Scene, receivers: Receivers, light: Light, grad_visibi
         seed: the light samples' seed; it also jitters the side tests along the edges.
         method: the exact soft method that computes the returned visibility (``shadows`` names), or
             ``None`` for the gradient alone; the gradient does not depend on it.
-        edge_samples: strata per projected silhouette edge (each costs one or two shadow rays).
+        edge_samples: strata per light-sized length of a projected silhouette edge (at least one
+            per edge, at most ``edge_samples``); each costs one or two shadow rays.
         threads: CPU threads, default all cores; the result does not depend on it.
         device: Warp device.
 
