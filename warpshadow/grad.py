@@ -56,8 +56,9 @@ wp.set_module_options({"enable_backward": False})
 
 __all__ = ["VisibilityGrad", "visibility_vjp"]
 
-#: Slab boxes covering a receiver's light pyramid when gathering edges (as raycast's frustum slabs).
-GATHER_SLABS = 8
+#: Slab boxes covering a receiver's light pyramid when gathering edges: on a 5,120-triangle sphere 16
+#: gathered 0.58 s where 8 took 0.84 s and 3 took 1.34 s (bench/grad.py scene, one thread).
+GATHER_SLABS = 16
 #: Fixed number of gradient buffers (and receiver chunks), whatever the thread count, so that the
 #: summation order, hence every bit of the result, does not depend on ``threads``.
 GRAD_CHUNKS = 8
@@ -301,19 +302,20 @@ def _make_boundary_kernel(shaded: bool):
             query = wp.bvh_query_aabb(edge_bvh, wp.vec3(lo), wp.vec3(hi))
             e = int(0)
             while wp.bvh_query_next(query, e):
+                ia = edges[e][0]
+                ib = edges[e][1]
+                a = wpoints[ia]
+                b = wpoints[ib]
+                # the silhouette test first: it is the cheaper, and rejects most candidates
+                side = faces_side(p, wp.cross(a - p, b - p), e, third_start, thirds, wpoints)
+                if side == 0:
+                    continue
                 seen = bool(False)
                 for earlier in range(slab):  # each edge once: in the first slab whose box it meets
                     elo, ehi = slab_box(p, dmin, dmax, earlier)
                     if boxes_overlap(edge_lo[e], edge_hi[e], wp.vec3(elo), wp.vec3(ehi)):
                         seen = True
                 if seen:
-                    continue
-                ia = edges[e][0]
-                ib = edges[e][1]
-                a = wpoints[ia]
-                b = wpoints[ib]
-                side = faces_side(p, wp.cross(a - p, b - p), e, third_start, thirds, wpoints)
-                if side == 0:
                     continue
                 n_edges += 1
                 jitter = wp.rand_init(wp.int32(state), e)
