@@ -373,3 +373,23 @@ def test_shadow_design_example_recovers_the_occluder_and_the_light(repo_root):
         assert out["losses"][-1] <= 0.1 * out["losses"][0]
         assert np.linalg.norm(out["found"] - out["truth"]) <= 0.01 * np.linalg.norm(out["truth"])
         assert np.linalg.norm(out["start"] - out["truth"]) >= 0.2  # it had somewhere to go
+
+
+def test_direct_lighting_geometry_grad_refuses_what_it_cannot_do():
+    from warpshadow.shading import DirectLighting
+
+    pts, idx = _tilted_triangle()
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = _receivers(np.zeros((2, 2)))
+    res = raycast(scene, rec, RECT, samples=16)
+    with pytest.raises(ValueError, match="scene"):
+        DirectLighting(rec, RECT, res, requires_grad=True, geometry_grad=True)
+    with pytest.raises(ValueError, match="requires_grad"):
+        DirectLighting(rec, RECT, res, scene=scene, geometry_grad=True)
+    sphere = ws.SphereLight(center=(0, 0, 2), radius=0.3)
+    with pytest.raises(ValueError, match="rect or disk"):
+        DirectLighting(rec, sphere, raycast(scene, rec, sphere, samples=16), requires_grad=True, scene=scene,
+                       geometry_grad=True)
+    shade = DirectLighting(rec, RECT, res, requires_grad=True, scene=scene, geometry_grad=True)
+    with pytest.raises(ValueError, match="wp.Tape"):
+        shade.evaluate()  # no tape to record the visibility's backward on

@@ -100,7 +100,8 @@ def clip_half_space(ha: wp.float64, hb: wp.float64, t: wp.vec2d) -> wp.vec2d:
 
 
 @wp.func
-def edge_clip_pyramid(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, light: PlanarLightF64, poly: wp.array[wp.vec3d]) -> wp.vec2d:
+def edge_clip_pyramid(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, light: PlanarLightF64,
+                      poly: wp.array[wp.vec3d]) -> wp.vec2d:
     """Range of ``a + t (b - a)`` inside the pyramid from ``p`` over ``poly`` and on ``p``'s side
     of the light's plane: the part of the edge that can block segments from ``p`` to the light."""
     s = wp.sign(wp.dot(light.normal, p - light.center))
