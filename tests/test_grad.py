@@ -393,3 +393,39 @@ def test_direct_lighting_geometry_grad_refuses_what_it_cannot_do():
     shade = DirectLighting(rec, RECT, res, requires_grad=True, scene=scene, geometry_grad=True)
     with pytest.raises(ValueError, match="wp.Tape"):
         shade.evaluate()  # no tape to record the visibility's backward on
+
+
+def _l_prism(scale=0.45, width=0.5):
+    """A closed, non-convex mesh: an L profile (x, z) extruded along y, tilted. Returns the points,
+    the triangles and the vertex indices of its two convex halves (whose union it is)."""
+    prof = np.array([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)], float) * scale
+    pts = np.array([(x, y, z) for y in (0.0, width) for x, z in prof])  # 0-5 at y = 0, 6-11 at y = w
+    cap = [(0, 1, 2), (0, 2, 3), (0, 3, 4), (0, 4, 5)]
+    tris = cap + [(a + 6, c + 6, b + 6) for a, b, c in cap]
+    for k in range(6):
+        a, b = k, (k + 1) % 6
+        tris += [(a, b + 6, b), (a, a + 6, b + 6)]
+    ang = 0.35
+    rot = np.array([[np.cos(ang), -np.sin(ang), 0], [np.sin(ang), np.cos(ang), 0], [0, 0, 1]])
+    tilt = np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]])
+    pts = (pts - [0.45, 0.25, 0.45]) @ (tilt @ rot).T + [0.05, 0.02, 1.05]
+    halves = [np.array([0, 1, 2, 3, 6, 7, 8, 9]), np.array([0, 3, 4, 5, 6, 9, 10, 11])]
+    return pts.astype(np.float32), np.array(tris, np.int32), halves
+
+
+def test_non_convex_closed_mesh_matches_finite_differences(rng):
+    """An L-shaped closed mesh hides parts of its own silhouette from some receivers; its shadow is
+    the union of its two convex halves' (inclusion-exclusion)."""
+    pts, idx, halves = _l_prism()
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = _receivers(_penumbra_grid(-1.3, 1.3, 4))
+    w = rng.uniform(0.5, 1.5, len(rec))
+    g = ws.visibility_vjp(scene, rec, RECT, w, method=None, edge_samples=64)
+    fd = fd_gradient(scene.points, halves, rec.positions, w, RECT)
+    # measured 2.1%, 0.36%, 0.083% of the norm at edge_samples 16, 64, 256
+    assert np.linalg.norm(g.points - fd) <= 0.01 * np.linalg.norm(fd)
+    # the reference's union is the mesh's shadow: it matches 4096 shadow rays (measured 1.2e-3): the visibility the boundary term differentiates is raycast's
+    res = raycast(scene, rec, RECT, samples=4096, seed=1)
+    exact = np.array([exact_visibility(p, [pts[h].astype(np.float64) for h in halves], RECT)
+                      for p in rec.positions.astype(np.float64)])
+    assert np.abs(res.visibility - exact).max() < 0.01
