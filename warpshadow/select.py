@@ -2,8 +2,10 @@
 
 Methods register here as they land; only registered methods are offered (by the CLI too), and
 the baselines only where their optional package is installed.
-``auto`` picks the cheapest exact method by a documented cost model (:func:`_auto`,
-:data:`COST_MODEL`) and says which and why in ``result.choice``.
+``auto`` picks the fastest exact method by timing short pilot runs of the candidates on this very
+case (:mod:`warpshadow.pilot`, cached by content), decides receivers that have no penumbra without
+a method where that pays (:mod:`warpshadow.penumbra`), and says what it picked, why, and the
+predicted and measured seconds in ``result.choice``.
 """
 
 from __future__ import annotations
@@ -84,25 +86,6 @@ def available_methods() -> list[str]:
     return [name for name in _METHODS if name not in _OPTIONAL or _OPTIONAL[name]()] + ["auto"]
 
 
-#: The cost model of ``method="auto"``: seconds on one core of the development machine, fitted
-#: to ``bench/ssv.py`` (three scenes, M = 16..1024, 256^2 receivers); N receivers, M samples, T
-#: casters, S potential silhouette edges of the light. Within about 2x there; dense occluders
-#: under large lights make raycast and HPC slower than it says.
-COST_MODEL = {
-    "raycast": "N M (1.09e-8 log2 T - 8.5e-8), at least 1e-9 N M",
-    "hpc": "2.3e-5 T (1 + M / 256)",
-    "ssv": "2.5e-6 N + 9.3e-9 N M + 3.6e-5 S",
-}
-
-
-def _costs(n: int, m: int, t: int, s: int) -> dict[str, float]:
-    import math
-
-    return {"raycast": max(n * m * (1.09e-8 * math.log2(max(t, 2)) - 8.5e-8), 1e-9 * n * m),
-            "hpc": 2.3e-5 * t * (1.0 + m / 256.0),
-            "ssv": 2.5e-6 * n + 9.3e-9 * n * m + 3.6e-5 * s}
-
-
 def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Scene, int]:
     """The scene less the casters that can meet no segment from a receiver to the light: every
     such segment lies in the box of the receivers and the light, so a caster whose box misses it
@@ -138,40 +121,165 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     return sub, drop
 
 
-def _auto(scene: Scene, receivers: Receivers, light: Light, samples: int) -> tuple[str, str, dict]:
-    """``(method, reason, costs)``: the exact method ``auto`` runs (see :data:`COST_MODEL`).
-
-    Only as much as the case needs: a hard light (point, spot, directional) is one shadow ray a
-    receiver, and raycast was the fastest hard method at the benchmark sizes; an area light with
-    one sample, or a scene with semi-transparent casters, goes to raycast too (no light hierarchy
-    for one sample; only raycast takes fractional opacity with area lights); below 32 samples the
-    soft methods' set-up outweighs what they save. Otherwise the cost model decides among raycast,
-    HPC and SSV (SSV's potential silhouettes are counted then: the edge table is kept for SSV).
-    An area light's subtended angle is not used: a hard method would not give its samples' bits.
-    Before this, :func:`_cull_casters` leaves out casters no segment can meet; receivers are all
-    kept (every one gets its answer).
-    """
-    n, m = len(receivers), int(samples)
+def _candidates(scene: Scene, receivers: Receivers, light: Light, samples: int, config) -> tuple[tuple[str, ...], str]:
+    """The exact methods worth piloting for this case, and why others are left out."""
     if not light.is_area:
-        return "raycast", "hard light: one shadow ray a receiver", {}
+        return config.hard_candidates, "hard light"
     if scene.opacity is not None and np.any((scene.opacity > 0) & (scene.opacity < 1)):
-        return "raycast", "semi-transparent casters: only raycast takes them with an area light", {}
-    if m <= 1:
-        return "raycast", "one light sample: no light hierarchy to build", {}
-    t = len(scene.caster_ids())
-    if m < 32 or n == 0 or t == 0:
-        return "raycast", f"{m} samples, {n} receivers, {t} casters: too little to set up for", {}
-    from .ssv.wedges import edge_table
+        return ("raycast",), "semi-transparent casters: only raycast takes them with an area light"
+    if samples <= 1:
+        return ("raycast",), "one light sample: a shadow ray a receiver, nothing for a soft method to share"
+    if not len(scene.caster_ids()):
+        return ("raycast",), "no casters"
+    if len(receivers) < 4 * config.min_pilot:
+        return ("raycast",), f"{len(receivers)} receivers: too few to pilot"
+    return config.soft_candidates, "area light"
 
-    ids = scene.caster_ids()
-    table = scene.device_cache(("ssv edge table", light),
-                               lambda: edge_table(scene.points[scene.indices[ids]], light, scene.scale))
-    costs = _costs(n, m, t, len(table))
-    name = min(costs, key=costs.get)
-    reason = (f"cost model ({n} receivers, {m} samples, {t} casters, {len(table)} potential silhouettes): "
-              + ", ".join(f"{k} {v:.3g} s" for k, v in sorted(costs.items(), key=lambda kv: kv[1])))
-    return name, reason, costs
 
+def _runner(light: Light, samples: int, seed: int, threads):
+    def run(method, scene, receivers, casters=None):
+        return _METHODS[method](scene if casters is None else casters, receivers, light, samples=samples, seed=seed,
+                                config=None, threads=threads, progress=None)
+
+    return run
+
+
+def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> tuple[dict, np.ndarray | None, dict]:
+    """The pick for this case (see :mod:`warpshadow.pilot`): ``(decision, penumbra status or
+    None, pilot statistics)``. The penumbra test is piloted first on the stratified receivers and
+    run on all of them only if it decides at least ``config.penumbra_min`` of those; the methods
+    are then piloted on the receivers it leaves undecided."""
+    from . import penumbra
+    from .pilot import Pilot, morton_order
+
+    candidates, why = _candidates(scene, receivers, light, samples, config)
+    stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0}
+    decision = {"method": candidates[0], "penumbra": False, "predictions": {}, "notes": {}}
+    if len(candidates) == 1:
+        decision["reason"] = why
+        return decision, None, stats
+    status, rest = None, receivers
+    if why == "area light" and config.penumbra and light.is_planar:
+        order = morton_order(receivers.positions)
+        k = max(2, len(receivers) // max(config.min_pilot, int(len(receivers) * config.pilot_fraction)))
+        penumbra.load()
+        t0 = timer()
+        probe, _ = penumbra.classify_receivers(scene, receivers.positions[order[::k]], light, threads=threads)
+        stats["pilot seconds"] += timer() - t0
+        share = float(np.mean(probe != penumbra.UNDECIDED))
+        decision["notes"]["penumbra test"] = f"decided {share:.0%} of {len(probe)} pilot receivers"
+        if share >= config.penumbra_min:
+            t0 = timer()
+            status, _ = penumbra.classify_receivers(scene, receivers.positions, light, threads=threads)
+            stats["penumbra seconds"] = timer() - t0
+            decision["penumbra"] = True
+            undecided = np.flatnonzero(status == penumbra.UNDECIDED)
+            if not len(undecided):
+                decision.update(method="penumbra test", reason="no receiver has a penumbra: each one decided by "
+                                "the penumbra test, no method run")
+                return decision, status, stats
+            rest = Receivers.from_points(receivers.positions[undecided], receivers.normals[undecided])
+            if len(rest) < 4 * config.min_pilot:
+                decision.update(method=candidates[0], reason=f"{len(rest)} receivers left with a penumbra: too "
+                                "few to pilot")
+                return decision, status, stats
+    pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, dataclasses.replace(config, timer=timer))
+    method, preds, rule = pilot.pick(candidates)
+    pilot.keep(method)
+    stats["pilot seconds"] += pilot.spent
+    stats["pilot runs"] += pilot.runs
+    decision["predictions"] = preds
+    decision["notes"].update(pilot.notes)
+    ranked = ", ".join(f"{m} {t:.3g} s" for m, t in sorted(preds.items(), key=lambda kv: kv[1]))
+    decision["method"] = method
+    decision["reason"] = (f"{why}: pilot runs predict {ranked or 'nothing'}; {method}: {rule}"
+                          + (f"; {len(receivers) - len(rest)} receivers decided by the penumbra test"
+                             if decision["penumbra"] else ""))
+    return decision, status, stats
+
+
+def _merge(status: np.ndarray, sub: ShadowResult | None, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """Visibility and bits of every receiver: the penumbra test's answers, the method's elsewhere."""
+    from .penumbra import ALL_BLOCKED, UNDECIDED
+
+    n, m = len(status), int(samples)
+    words = (m + 31) // 32
+    full = np.full(words, 0xFFFFFFFF, np.uint32)
+    if m % 32:
+        full[-1] = np.uint32((1 << (m % 32)) - 1)
+    bits = np.zeros((n, words), np.uint32)
+    vis = np.ones(n, np.float32)
+    blocked = status == ALL_BLOCKED
+    bits[blocked] = full
+    vis[blocked] = 0.0
+    if sub is not None:
+        rest = status == UNDECIDED
+        bits[rest] = sub.blocked_bits
+        vis[rest] = sub.visibility
+    return vis, bits
+
+
+def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, seed: int, config, threads,
+          progress) -> ShadowResult:
+    """``method="auto"``: casters no segment can meet left out (:func:`_cull_casters`), the exact
+    method picked by pilot runs (:mod:`warpshadow.pilot`, cached by content), receivers without a
+    penumbra decided by :mod:`warpshadow.penumbra` where that pays, and the rest computed by the
+    pick. ``result.choice`` gives the pick, the reason, the predicted and the measured seconds."""
+    import time
+
+    from .pilot import AutoConfig, cached, content_key, remember
+
+    config = config or AutoConfig()
+    if not isinstance(config, AutoConfig):
+        raise TypeError(f"method 'auto' takes a config of type AutoConfig, got {type(config).__name__}")
+    timer = config.timer or time.perf_counter
+    key = content_key(scene, receivers, light, samples, seed, threads, config) if config.cache else None
+    scene, culled = _cull_casters(scene, receivers, light)
+    decision = cached(key) if key is not None else None
+    hit = decision is not None
+    stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0}
+    status = None
+    if decision is None:
+        decision, status, stats = _decide(scene, receivers, light, samples, seed, threads, config, timer)
+        if key is not None:
+            remember(key, decision)
+    t0 = timer()
+    if decision["penumbra"] and status is None:
+        from .penumbra import classify_receivers
+
+        status, _ = classify_receivers(scene, receivers.positions, light, threads=threads)
+    name = decision["method"]
+    if status is not None:
+        from .penumbra import UNDECIDED
+
+        undecided = np.flatnonzero(status == UNDECIDED)
+        sub = None
+        if len(undecided):
+            rest = Receivers.from_points(receivers.positions[undecided], receivers.normals[undecided])
+            sub = _METHODS[name](scene, rest, light, samples=samples, seed=seed, config=None, threads=threads,
+                                 progress=progress)
+        vis, bits = _merge(status, sub, samples)
+        result = ShadowResult(name if sub is None else sub.method, vis, bits, int(samples),
+                              timings=dict(sub.timings) if sub else {}, counters=dict(sub.counters) if sub else {},
+                              config=sub.config if sub else None)
+        result.counters.update({"auto/penumbra receivers decided": int(len(status) - len(undecided)),
+                                "auto/penumbra receivers blocked": int(np.count_nonzero(status == 1))})
+    else:
+        result = _METHODS[name](scene, receivers, light, samples=samples, seed=seed, config=None, threads=threads,
+                                progress=progress)
+    measured = timer() - t0 + stats["penumbra seconds"]
+    predicted = decision["predictions"].get(name)
+    result.timings["auto pilot"] = stats["pilot seconds"]
+    result.counters["auto/pilot runs"] = stats["pilot runs"]
+    result.choice = {
+        "method": name, "reason": decision["reason"],
+        "predicted seconds": predicted, "measured seconds": measured,
+        "pilot seconds": stats["pilot seconds"], "pilot runs": stats["pilot runs"],
+        "overhead": stats["pilot seconds"] / measured if measured > 0 else 0.0,
+        "predictions": dict(decision["predictions"]), "notes": dict(decision["notes"]),
+        "penumbra test": decision["penumbra"], "cached": hit, "culled casters": culled,
+    }
+    return result
 
 def shadows(
     scene: Scene,
@@ -194,7 +302,8 @@ def shadows(
         method: one of :func:`available_methods`.
         samples: light samples ``M`` for soft shadows.
         seed: sample set; all soft methods take the same samples for the same light, ``M`` and seed.
-        config: the method's config dataclass, ``None`` for its defaults.
+        config: the method's config dataclass, ``None`` for its defaults (``auto``:
+            :class:`warpshadow.pilot.AutoConfig`).
         threads: CPU threads, default all cores.
         progress: optional ``callback(done, total)``.
 
@@ -207,21 +316,12 @@ def shadows(
         raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
     if not isinstance(receivers, Receivers):
         raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
-    choice = None
     if method == "auto":
-        if config is not None:
-            raise ValueError("method 'auto' takes no config (it picks the method)")
-        scene, culled = _cull_casters(scene, receivers, light)
-        name, reason, costs = _auto(scene, receivers, light, samples)
-        choice = {"method": name, "reason": reason, "costs": costs, "culled casters": culled}
-    else:
-        name = method
-    if name not in _METHODS:
-        state = "is not implemented yet" if name in PLANNED_METHODS else "is unknown"
+        return _auto(scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads,
+                     progress=progress)
+    if method not in _METHODS:
+        state = "is not implemented yet" if method in PLANNED_METHODS else "is unknown"
         raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
-    result = _METHODS[name](
+    return _METHODS[method](
         scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
     )
-    if choice is not None:
-        result.choice = choice
-    return result

@@ -1,0 +1,288 @@
+"""Pilot runs behind ``method="auto"``: each candidate method timed on a small part of the problem
+and extrapolated by the way its cost scales, instead of a fitted cost model.
+
+Why pilots. The methods' costs depend on things no cheap statistic captures (how coherent the
+receivers are, how many silhouettes a receiver sees, how deep HPC's traversal goes) and they move
+every time a method gets faster; a constant fitted to one benchmark goes stale at each landing and
+was 10-60x off on scenes it was not fitted to. A pilot measures the method as it is, on this scene,
+this light, this machine.
+
+What is run. Receivers are put in Morton order and sampled every ``k``-th (stratified over the
+scene). A method whose work is per receiver (raycast, SSV, AFSM) runs three times: on 16 spread
+receivers (which builds what it caches on the scene, e.g. raycast's BVH or SSV's edge table, and
+is not timed into the rate), on ``n`` of the stratified receivers and on ``2n``; the difference
+gives the cost per receiver ``c``, the rest a per-call cost ``F``, and the prediction is
+``F + c N``. HPC's work is per triangle (each triangle is cast into all receivers): it runs on all
+receivers with no triangles (the receiver tree and resolve, ``R``) and with a stratified set of
+blocks of Morton-ordered triangles (fraction ``g``, so clusters of neighbours stay together);
+the prediction is ``R + (t - R) / g``.
+
+Budget. Candidates are piloted in order (raycast, the reference, first). A method whose first,
+smallest run already takes longer than the best predicted total cannot win and is dropped; once
+the pilots have spent ``budget`` times the best predicted total, the rest are not piloted. The
+structures a pilot builds live on a copy of the scene's cache and are kept only for the method
+that is picked, so nothing stays that the chosen method does not use.
+
+Robust pick. The smallest prediction wins unless an earlier candidate is within ``margin`` of it
+(timings are noisy: a near tie goes to the earlier candidate, a stable rule). The pick is cached
+by content (scene, light, receivers, samples, seed, threads, config), so a repeat is
+deterministic and costs no pilot.
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import dataclasses
+import hashlib
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .lights import Light
+from .receivers import Receivers
+from .scene import Scene
+
+__all__ = ["AutoConfig", "Pilot", "clear_cache", "morton_order"]
+
+#: Per receiver methods, timed on receiver subsets; HPC is timed on triangle subsets.
+RECEIVER_SCALED = ("raycast", "ssv", "afsm")
+#: Receivers of the warm-up run (structures built, not timed into the rate).
+WARMUP_RECEIVERS = 16
+#: Blocks of Morton-ordered triangles in HPC's pilot.
+TRIANGLE_BLOCKS = 16
+#: Decided choices kept, most recent last.
+CACHE_SIZE = 64
+
+_CHOICES: collections.OrderedDict = collections.OrderedDict()
+
+
+@dataclasses.dataclass(frozen=True)
+class AutoConfig:
+    """How ``method="auto"`` pilots and picks.
+
+    Attributes:
+        soft_candidates: exact methods tried for area lights, in tie-break order.
+        hard_candidates: exact methods tried for point, spot and directional lights.
+        pilot_fraction: share of the receivers (or, for HPC, of the triangles) a pilot run takes.
+        min_pilot: receivers at least in a pilot run; below ``4 * min_pilot`` receivers there is
+            nothing worth piloting and raycast runs.
+        min_triangles: triangles at least in HPC's pilot.
+        budget: pilots stop once they have cost this share of the best predicted time.
+        margin: a candidate earlier in the list wins unless a later one is predicted faster by
+            more than this share.
+        penumbra: try the no-penumbra test (:mod:`warpshadow.penumbra`) for planar area lights.
+        penumbra_min: share of the pilot receivers it must decide for it to run on all.
+        cache: reuse a pick made for the same content in this process.
+        timer: the clock pilots are timed with (``time.perf_counter``); tests inject their own.
+    """
+
+    soft_candidates: tuple[str, ...] = ("raycast", "ssv", "hpc")
+    hard_candidates: tuple[str, ...] = ("raycast", "afsm")
+    pilot_fraction: float = 1.0 / 128.0
+    min_pilot: int = 128
+    min_triangles: int = 256
+    budget: float = 0.1
+    margin: float = 0.15
+    penumbra: bool = True
+    penumbra_min: float = 0.5
+    cache: bool = True
+    timer: Callable[[], float] | None = dataclasses.field(default=None, compare=False)
+
+    def __post_init__(self):
+        if not 0.0 < self.pilot_fraction <= 0.5:
+            raise ValueError(f"pilot_fraction must be in (0, 0.5], got {self.pilot_fraction!r}")
+        for name in ("min_pilot", "min_triangles"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        for name in ("budget", "margin", "penumbra_min"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not self.soft_candidates or not self.hard_candidates:
+            raise ValueError("auto needs at least one candidate method for each kind of light")
+
+    def key(self) -> tuple:
+        """The fields that change a pick (not the clock or the cache switch)."""
+        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+                     if f.name not in ("timer", "cache"))
+
+
+def clear_cache() -> None:
+    """Forget every cached pick."""
+    _CHOICES.clear()
+
+
+def morton_order(points: np.ndarray) -> np.ndarray:
+    """``(N,)`` indices sorting ``points`` ``(N, 3)`` along a Morton (Z-order) curve of their box."""
+    if not len(points):
+        return np.zeros(0, np.int64)
+    q = np.asarray(points, np.float64)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    u = np.clip((q - lo) / np.maximum(hi - lo, 1e-30) * 1023.0, 0, 1023).astype(np.uint64)
+    code = np.zeros(len(q), np.uint64)
+    for bit in range(10):
+        for axis in range(3):
+            code |= ((u[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
+
+def content_key(scene: Scene, receivers: Receivers, light: Light, samples: int, seed: int, threads, config) -> str:
+    """A digest of everything a pick depends on."""
+    h = hashlib.blake2b(digest_size=16)
+    for arr in (scene.points, scene.indices, scene.opacity, receivers.positions):
+        if arr is not None:
+            a = np.ascontiguousarray(arr)
+            h.update(repr((a.dtype.str, a.shape)).encode())
+            h.update(a.tobytes())
+    h.update(repr((light, int(samples), int(seed), threads, config.key())).encode())
+    return h.hexdigest()
+
+
+def cached(key: str) -> dict | None:
+    if key in _CHOICES:
+        _CHOICES.move_to_end(key)
+        return dict(_CHOICES[key])
+    return None
+
+
+def remember(key: str, decision: dict) -> None:
+    _CHOICES[key] = dict(decision)
+    while len(_CHOICES) > CACHE_SIZE:
+        _CHOICES.popitem(last=False)
+
+
+def _twin(scene: Scene) -> Scene:
+    """The scene with a copy of its structure cache: what a pilot builds stays there."""
+    twin = copy.copy(scene)
+    twin._device_cache = dict(scene._device_cache)
+    return twin
+
+
+def _subset(receivers: Receivers, idx: np.ndarray) -> Receivers:
+    return Receivers.from_points(receivers.positions[idx], receivers.normals[idx])
+
+
+class Pilot:
+    """Times candidate methods on parts of one problem (see the module docstring).
+
+    Args:
+        run: ``run(method, scene, receivers, casters=None) -> ShadowResult``, the method called
+            with the problem's light, samples, seed and threads (``casters``: a triangle array that
+            replaces the scene's casters).
+        scene: the (culled) casters.
+        receivers: the receivers the method will run on.
+        config: :class:`AutoConfig`.
+    """
+
+    def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig):
+        self.run, self.scene, self.receivers, self.config = run, scene, receivers, config
+        self.timer = config.timer or time.perf_counter
+        self.order = morton_order(receivers.positions)
+        n = len(receivers)
+        self.n_pilot = max(config.min_pilot, int(round(n * config.pilot_fraction)))
+        self.stride = max(2, n // self.n_pilot)
+        self.spent = 0.0
+        self.runs = 0
+        self.twins: dict[str, Scene] = {}
+        self.notes: dict[str, str] = {}
+
+    def _timed(self, fn):
+        """Seconds of ``fn()`` less the kernel compile or cache load it reports (once a process),
+        and its result."""
+        t0 = self.timer()
+        out = fn()
+        dt = self.timer() - t0
+        if self.config.timer is None:
+            dt -= float(out.timings.get("compile", 0.0))
+        dt = max(0.0, dt)
+        self.spent += dt
+        self.runs += 1
+        return dt, out
+
+    def predict(self, method: str, best: float) -> float | None:
+        """Predicted seconds of ``method`` on the whole problem, or ``None`` (with a note) where it
+        cannot take the problem or cannot win against ``best``."""
+        twin = self.twins.setdefault(method, _twin(self.scene))
+        try:
+            if method == "hpc":
+                return self._predict_triangles(method, twin, best)
+            return self._predict_receivers(method, twin, best)
+        except (ValueError, TypeError, NotImplementedError) as exc:  # the method refuses this light or scene
+            self.notes[method] = f"cannot run: {' '.join(str(exc).split())[:120]}"
+            return None
+
+    def _predict_receivers(self, method: str, twin: Scene, best: float) -> float | None:
+        n = len(self.receivers)
+        warm = self.order[:: max(1, n // WARMUP_RECEIVERS)][:WARMUP_RECEIVERS]
+        before = len(twin._device_cache)
+        t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+        if t_w > best:
+            self.notes[method] = f"its warm-up on {len(warm)} receivers took {t_w:.3g} s, more than the best total"
+            return None
+        a = self.order[:: self.stride]
+        t_a, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
+        if len(twin._device_cache) > before:  # the warm-up built structures: a second warm size
+            b = np.sort(np.concatenate([a, self.order[self.stride // 2:: self.stride]]))
+            (n0, t0), (n1, t1) = (len(a), t_a), (len(b), self._timed(lambda: self.run(method, twin, _subset(
+                self.receivers, b)))[0])
+        else:  # it ran warm: it is the small size
+            (n0, t0), (n1, t1) = (len(warm), t_w), (len(a), t_a)
+        if t1 > t0 and n1 > n0:
+            rate = (t1 - t0) / (n1 - n0)
+            fixed = max(0.0, t0 - rate * n0)
+        else:  # noise hid the difference: all of it per receiver
+            rate, fixed = t1 / max(1, n1), 0.0
+        pred = fixed + rate * n
+        self.notes[method] = (f"{n0} and {n1} of {n} receivers in {t0:.3g} s and {t1:.3g} s: "
+                              f"{fixed:.3g} s + {rate * 1e6:.3g} us a receiver")
+        return pred
+
+    def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
+        cfg = self.config
+        tris = twin.points[twin.indices[twin.caster_ids()]]
+        t = len(tris)
+        t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
+        if t_r > best:
+            self.notes[method] = f"its set-up over the receivers alone took {t_r:.3g} s, more than the best total"
+            return None
+        take = min(t, max(cfg.min_triangles, int(np.ceil(t * cfg.pilot_fraction))))
+        order = morton_order(tris.mean(axis=1)) if t else np.zeros(0, np.int64)
+        size = -(-take // TRIANGLE_BLOCKS)
+        starts = np.linspace(0, max(0, t - size), TRIANGLE_BLOCKS).astype(np.int64) if take < t else [0]
+        sel = np.unique(np.concatenate([order[s:s + (size if take < t else t)] for s in starts]))
+        t_s, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.ascontiguousarray(tris[sel])))
+        g = len(sel) / max(1, t)
+        pred = t_r + max(0.0, t_s - t_r) / max(g, 1e-30)
+        self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, receivers alone {t_r:.3g} s: "
+                              f"{t_r:.3g} s + {max(0.0, t_s - t_r) / max(1, len(sel)) * 1e6:.3g} us a triangle")
+        return pred
+
+    def pick(self, candidates: tuple[str, ...]) -> tuple[str, dict[str, float], str]:
+        """``(method, predictions, why)`` over ``candidates`` in order (see the module docstring)."""
+        preds: dict[str, float] = {}
+        best = float("inf")
+        for method in candidates:
+            if preds and self.spent > self.config.budget * best:
+                self.notes[method] = "not piloted: the pilot budget was spent"
+                continue
+            p = self.predict(method, best)
+            if p is not None:
+                preds[method] = p
+                best = min(best, p)
+        if not preds:
+            return candidates[0], preds, "no candidate could be piloted"
+        fastest = min(preds, key=preds.get)
+        for method in candidates:  # the earliest within the margin of the fastest
+            if method in preds and preds[method] <= preds[fastest] * (1.0 + self.config.margin):
+                why = "fastest predicted" if method == fastest else \
+                    f"within {self.config.margin:.0%} of the fastest ({fastest}), and earlier in the order"
+                return method, preds, why
+        return fastest, preds, "fastest predicted"
+
+    def keep(self, method: str) -> None:
+        """Keep what ``method``'s pilot built on the scene; the other pilots' builds are dropped."""
+        twin = self.twins.get(method)
+        if twin is not None:
+            self.scene._device_cache.update(twin._device_cache)
+        self.twins.clear()
