@@ -1,15 +1,24 @@
-"""method="auto": picks what its cost model says on cases built for each method, always exactly."""
+"""method="auto": exact on every case, each candidate picked where it is built to win by a wide
+margin, deterministic for a given input, and receivers without a penumbra decided without a method."""
+
+import itertools
 
 import numpy as np
 import pytest
 
 import warpshadow as ws
-from warpshadow.raycast import raycast
-from warpshadow.select import _costs
-from helpers import icosphere, merge, quad
+from warpshadow import penumbra
+from warpshadow.pilot import AutoConfig, Pilot, clear_cache
+from warpshadow.raycast import raycast, raycast_oracle
+from warpshadow.select import _runner
+from helpers import icosphere, merge, quad, random_soup
 
 GROUND = quad([(-4, 0, -4), (-4, 0, 4), (4, 0, 4), (4, 0, -4)])
+BOX = quad([(-0.5, 1.0, -0.5), (-0.5, 1.0, 0.5), (0.5, 1.0, 0.5), (0.5, 1.0, -0.5)])
 RECT = ws.RectLight(center=(0.2, 4.0, 0.1), normal=(0, -1, 0), width=1.5, height=1.0)
+BIG = ws.RectLight(center=(0.2, 3.0, 0.1), normal=(0, -1, 0), width=3.0, height=3.0)
+#: Pilots that try every candidate (no budget) on larger parts, for the tests of what wins.
+MEASURE = AutoConfig(budget=float("inf"), setup_share=float("inf"), penumbra=False, cache=False, pilot_fraction=0.05, min_pilot=128, repeats=3)
 
 
 def _receivers(scene, w=64, h=48):
@@ -17,51 +26,107 @@ def _receivers(scene, w=64, h=48):
     return ws.receivers_from_camera(scene, cam, w, h)
 
 
-def _run(scene, rec, light, m):
-    res = ws.shadows(scene, rec, light, method="auto", samples=m)
+def _ground(n, half=3.0):
+    u = (np.arange(n) + 0.5) / n * 2 * half - half
+    x, z = np.meshgrid(u, u)
+    pos = np.stack([x.ravel(), np.full(x.size, 1e-3), z.ravel()], 1)
+    return ws.Receivers.from_points(pos, np.tile([0.0, 1.0, 0.0], (len(pos), 1)))
+
+
+def _run(scene, rec, light, m, config=None):
+    res = ws.shadows(scene, rec, light, method="auto", samples=m, config=config)
     ref = raycast(scene, rec, light, samples=m)
     assert np.array_equal(res.visibility, ref.visibility)
     if res.blocked_bits is not None:
         assert np.array_equal(res.blocked_bits, ref.blocked_bits)
-    assert res.method == res.choice["method"] and res.choice["reason"]
+    ch = res.choice
+    assert res.method == ch["method"] and ch["reason"] and ch["measured seconds"] > 0
     return res
 
 
-def test_hard_lights_one_sample_and_few_samples_go_to_raycast():
-    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(1, radius=0.5, center=(0, 1, 0))))
+def test_hard_lights_one_sample_and_translucent_casters_are_exact():
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.5, center=(0, 1, 0))))
     rec = _receivers(scene)
-    assert _run(scene, rec, ws.PointLight(position=(0, 4, 0)), 1).method == "raycast"
-    assert "hard light" in _run(scene, rec, ws.DirectionalLight(direction=(0.2, -1, 0)), 1).choice["reason"]
+    for light in (ws.PointLight(position=(0, 4, 0)), ws.DirectionalLight(direction=(0.2, -1, 0)),
+                  ws.SpotLight(position=(0.3, 4, 0), direction=(0, -1, 0), cone_angle_deg=40)):
+        res = _run(scene, rec, light, 1)
+        assert "hard light" in res.choice["reason"] and res.method in AutoConfig().hard_candidates
     assert "one light sample" in _run(scene, rec, RECT, 1).choice["reason"]
-    assert _run(scene, rec, RECT, 16).method == "raycast"
-
-
-def test_few_large_triangles_and_many_samples_go_to_hpc():
-    """Two boxes of 12 triangles over the ground: HPC's cost grows with triangles only."""
-    box = quad([(-0.5, 1.0, -0.5), (-0.5, 1.0, 0.5), (0.5, 1.0, 0.5), (0.5, 1.0, -0.5)])
-    scene = ws.Scene.from_arrays(*merge(GROUND, box))
-    res = _run(scene, _receivers(scene), RECT, 256)
-    assert res.method == "hpc"
-    costs = res.choice["costs"]
-    assert costs["hpc"] == min(costs.values())
-
-
-def test_many_small_triangles_and_many_samples_go_to_ssv():
-    """A finely tessellated sphere: too many triangles for HPC, too many rays for raycast."""
-    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(4, radius=1.0, center=(0, 1.3, 0))))
-    res = _run(scene, _receivers(scene, 96, 72), RECT, 1024)
-    assert res.method == "ssv"
-    n, t = len(_receivers(scene, 96, 72)), scene.num_triangles - res.choice["culled casters"]
-    assert res.choice["costs"] == pytest.approx(_costs(n, 1024, t, res.counters["ssv/potential silhouettes"]))
-
-
-def test_semi_transparent_casters_go_to_raycast():
-    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(1, radius=0.5, center=(0, 1, 0))))
-    scene = ws.Scene.from_arrays(scene.points, scene.indices, opacity=np.full(scene.num_triangles, 0.5))
-    res = _run(scene, _receivers(scene, 16, 12), RECT, 64)
+    glass = ws.Scene.from_arrays(scene.points, scene.indices, opacity=np.full(scene.num_triangles, 0.5))
+    res = _run(glass, _receivers(glass, 32, 24), RECT, 64)
     assert res.method == "raycast" and "semi-transparent" in res.choice["reason"]
-    with pytest.raises(ValueError, match="no config"):
+
+
+def test_a_box_under_a_large_light_and_many_samples_goes_to_hpc():
+    """Two triangles over the ground: HPC's cost grows with triangles, raycast's with N x M rays."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, BOX))
+    res = _run(scene, _receivers(scene, 128, 96), BIG, 1024, MEASURE)
+    assert res.method == "hpc", res.choice["notes"]
+    preds = res.choice["predictions"]
+    assert preds["hpc"] == min(preds.values()) and res.choice["predicted seconds"] == preds["hpc"]
+
+
+def test_a_dense_sphere_and_many_samples_goes_to_ssv():
+    """5,120 small triangles: too many for HPC, too many rays for raycast at M = 1024."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(4, radius=1.0, center=(0, 1.3, 0))))
+    res = _run(scene, _receivers(scene, 96, 72), RECT, 1024, MEASURE)
+    assert res.method == "ssv", res.choice["notes"]
+    assert set(res.choice["predictions"]) == {"raycast", "ssv", "hpc"}
+
+
+def test_few_samples_on_a_dense_mesh_go_to_raycast():
+    """Eight samples: the soft methods' set-up over 20k triangles costs more than all the rays."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(5, radius=1.0, center=(0, 1.3, 0))))
+    res = _run(scene, _receivers(scene), RECT, 8, MEASURE)
+    assert res.method == "raycast", res.choice["notes"]
+
+
+def test_the_pick_is_cached_by_content_and_deterministic_with_a_fixed_clock():
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _receivers(scene)
+    clear_cache()
+    first = _run(scene, rec, RECT, 64)
+    assert not first.choice["cached"] and first.choice["pilot runs"] > 0
+    same = ws.Scene.from_arrays(scene.points.copy(), scene.indices.copy())  # another object, same content
+    again = _run(same, rec, RECT, 64)
+    assert again.choice["cached"] and again.choice["pilot runs"] == 0 and again.choice["pilot seconds"] == 0
+    assert (again.method, again.choice["predictions"]) == (first.method, first.choice["predictions"])
+    other = _run(same, rec, RECT, 32)  # another sample count is another case
+    assert not other.choice["cached"]
+
+    def ticking():  # every timed call lasts exactly one tick: the pick depends on the input alone
+        counter = itertools.count()
+        return lambda: next(counter) * 1e-3
+
+    picks = [_run(scene, rec, RECT, 64, AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, timer=ticking())).choice
+             for _ in range(2)]
+    assert picks[0]["predictions"] == picks[1]["predictions"] and picks[0]["method"] == picks[1]["method"]
+    assert len(picks[0]["predictions"]) == 3
+
+
+def test_the_budget_stops_later_pilots_and_only_the_pick_keeps_what_its_pilot_built():
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=1.0, center=(0, 1.3, 0))))
+    rec = _receivers(scene)
+    res = _run(scene, rec, RECT, 64, AutoConfig(cache=False, budget=0.0))
+    assert set(res.choice["predictions"]) == {"raycast"}
+    assert all("not piloted" in res.choice["notes"][m] for m in ("ssv", "hpc"))
+    for keep in ("raycast", "ssv"):
+        sc = ws.Scene.from_arrays(scene.points, scene.indices)
+        pilot = Pilot(_runner(RECT, 64, 0, None), sc, rec, MEASURE)
+        for method in ("raycast", "ssv"):
+            assert pilot.predict(method, float("inf")) > 0
+        pilot.keep(keep)
+        built = {k[0] if isinstance(k, tuple) else k for k in sc._device_cache}
+        assert ("ssv edge table" in built) == (keep == "ssv") and "raycast casters" in built
+
+
+def test_bad_config():
+    scene = ws.Scene.from_arrays(*merge(GROUND, BOX))
+    with pytest.raises(TypeError, match="AutoConfig"):
         ws.shadows(scene, _receivers(scene, 8, 6), RECT, method="auto", config=object())
+    for bad in ({"pilot_fraction": 0.0}, {"min_pilot": 0}, {"budget": -1.0}, {"margin": 2.0}, {"soft_candidates": ()}):
+        with pytest.raises(ValueError):
+            AutoConfig(**bad)
 
 
 def test_casters_that_cannot_meet_a_segment_are_culled_exactly():
@@ -75,3 +140,40 @@ def test_casters_that_cannot_meet_a_segment_are_culled_exactly():
     # the far spheres, and the ground too: every receiver lies above it and so does the light
     assert res.choice["culled casters"] == 3 * len(far[0][1]) + len(GROUND[1])
     assert _run(scene, rec, ws.DirectionalLight(direction=(0.1, -1, 0)), 1).choice["culled casters"] == 0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_penumbra_test_is_sound_against_the_oracle(seed):
+    """Wherever it decides, every sample's bit is what the brute-force oracle says."""
+    rng = np.random.default_rng(seed)
+    soup = random_soup(rng, 30, spread=1.5, size=0.4)
+    cover = quad([(-0.6, 2.0, -0.6), (-0.6, 2.0, 0.6), (0.6, 2.0, 0.6), (0.6, 2.0, -0.6)])
+    scene = ws.Scene.from_arrays(*merge((soup[0] + np.array([0, 1.0, 0], np.float32), soup[1]), cover))
+    light = (ws.RectLight(center=(0.1, 4.0, 0.0), normal=(0, -1, 0), width=0.3, height=0.2) if seed % 2 else
+             ws.DiskLight(center=(0.0, 4.0, 0.1), normal=(0.1, -1, 0.05), radius=0.15))
+    pos = np.column_stack([rng.uniform(-3, 3, 300), rng.uniform(-0.5, 0.5, 300), rng.uniform(-3, 3, 300)])
+    status, _ = penumbra.classify_receivers(scene, pos, light)
+    ref = raycast_oracle(scene, ws.Receivers.from_points(pos), light, samples=64).blocked()
+    assert np.all(ref[status == penumbra.ALL_BLOCKED]) and not np.any(ref[status == penumbra.ALL_VISIBLE])
+    assert np.count_nonzero(status == penumbra.ALL_BLOCKED) > 10 and np.count_nonzero(status == 0) > 10
+
+
+def test_a_light_too_small_for_any_penumbra_runs_no_method():
+    """A tiny light far above a square: no ground vertex lies in its penumbra (a band 1e-4 wide), so
+    each one is decided by the penumbra test and no shadow ray is traced, with raycast's bits. (The
+    square is off the grid's symmetry: a shaft across the diagonal between its two triangles is
+    covered by neither alone, and is left undecided.)"""
+    scene = ws.Scene.from_arrays(*merge(GROUND, quad([(-1.05, 1, -0.9), (-1.05, 1, 1.1), (1.0, 1, 1.1),
+                                                      (1.0, 1, -0.9)])))
+    rec = _ground(32)
+    tiny = ws.RectLight(center=(0.0, 50.0, 0.0), normal=(0, -1, 0), width=0.01, height=0.01)
+    res = _run(scene, rec, tiny, 64, AutoConfig(cache=False))
+    assert res.method == "penumbra test" and res.choice["penumbra test"]
+    assert res.counters["auto/penumbra receivers decided"] == len(rec)
+    assert 0 < res.counters["auto/penumbra receivers blocked"] < len(rec)
+    assert res.counters["auto/pilot runs"] == 0 and not any(k.startswith("raycast/") for k in res.counters)
+    # a larger light: the receivers near the shadow's edge have a penumbra and go to the method
+    wide = ws.RectLight(center=(0.0, 5.0, 0.0), normal=(0, -1, 0), width=0.6, height=0.6)
+    res = _run(scene, rec, wide, 64, AutoConfig(cache=False))
+    decided = res.counters["auto/penumbra receivers decided"]
+    assert res.choice["penumbra test"] and len(rec) // 2 < decided < len(rec) and res.method != "penumbra test"

@@ -12,6 +12,9 @@ sample). A caster
   edge planes through ``p``: the cone from ``p`` over a triangle is convex, so the segment to every
   point of the polygon, every sample among them, then meets the triangle's interior.
 
+A shaft covered only by several triangles together (across an edge of a mesh) is not proven
+covered: only a single covering triangle decides "all blocked".
+
 Every test holds with a margin of ``MARGIN_REL * scene.scale`` (times the plane normal's length):
 far above the shared predicate's float64 error (about 1e-12 of the scene's size) and the float32
 rounding of the samples, so where it says "all blocked" (one caster covers) or "all visible"

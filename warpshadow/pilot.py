@@ -7,8 +7,9 @@ every time a method gets faster; a constant fitted to one benchmark goes stale a
 was 10-60x off on scenes it was not fitted to. A pilot measures the method as it is, on this scene,
 this light, this machine.
 
-What is run. Receivers are put in Morton order and sampled every ``k``-th (stratified over the
-scene). A method whose work is per receiver (raycast, SSV, AFSM) runs three times: on 16 spread
+What is run. Receivers are put in Morton order and taken in ``BLOCKS`` runs of consecutive
+receivers spread evenly along it (stratified over the scene, as dense as the whole set within a
+run). A method whose work is per receiver (raycast, SSV, AFSM) runs three times: on 16 spread
 receivers (which builds what it caches on the scene, e.g. raycast's BVH or SSV's edge table, and
 is not timed into the rate), on ``n`` of the stratified receivers and on ``2n``; the difference
 gives the cost per receiver ``c``, the rest a per-call cost ``F``, and the prediction is
@@ -18,8 +19,11 @@ blocks of Morton-ordered triangles (fraction ``g``, so clusters of neighbours st
 the prediction is ``R + (t - R) / g``.
 
 Budget. Candidates are piloted in order (raycast, the reference, first). A method whose first,
-smallest run already takes longer than the best predicted total cannot win and is dropped; once
-the pilots have spent ``budget`` times the best predicted total, the rest are not piloted. The
+smallest run already takes longer than the best predicted total cannot win and is dropped; a later
+candidate's per-scene set-up (SSV's edge table) is first estimated on a 64th and a 32nd of the triangles and
+the candidate skipped if it would exceed ``setup_share`` of the best total; a further candidate is piloted only while what the pilots have spent (less the structures a warm-up
+built, which the method keeps if picked), plus two calls as cheap as the cheapest seen, stays
+within ``budget`` times the best predicted total. The
 structures a pilot builds live on a copy of the scene's cache and are kept only for the method
 that is picked, so nothing stays that the chosen method does not use.
 
@@ -50,12 +54,16 @@ __all__ = ["AutoConfig", "Pilot", "clear_cache", "morton_order"]
 RECEIVER_SCALED = ("raycast", "ssv", "afsm")
 #: Receivers of the warm-up run (structures built, not timed into the rate).
 WARMUP_RECEIVERS = 16
-#: Blocks of Morton-ordered triangles in HPC's pilot.
+#: Runs of Morton-ordered receivers in a pilot, and of Morton-ordered triangles in HPC's.
+BLOCKS = 32
 TRIANGLE_BLOCKS = 16
+#: Share of the triangles a later candidate's set-up is first estimated on.
+SETUP_FRACTION = 1.0 / 64.0
 #: Decided choices kept, most recent last.
 CACHE_SIZE = 64
 
 _CHOICES: collections.OrderedDict = collections.OrderedDict()
+_WARMED: set = set()  # (method, light type) already run once in this process
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,35 +78,44 @@ class AutoConfig:
             nothing worth piloting and raycast runs.
         min_triangles: triangles at least in HPC's pilot.
         budget: pilots stop once they have cost this share of the best predicted time.
+        setup_share: a later candidate whose per-scene set-up (estimated on a few triangles) would
+            take more than this share of the best predicted total is not piloted: if it lost, its
+            pilot alone would cost that much (0.25 keeps even that case within 1.25x).
         margin: a candidate earlier in the list wins unless a later one is predicted faster by
             more than this share.
         penumbra: try the no-penumbra test (:mod:`warpshadow.penumbra`) for planar area lights.
         penumbra_min: share of the pilot receivers it must decide for it to run on all.
+        repeats: timed runs of each pilot size, the fastest kept (a busy machine only adds time).
         cache: reuse a pick made for the same content in this process.
         timer: the clock pilots are timed with (``time.perf_counter``); tests inject their own.
     """
 
     soft_candidates: tuple[str, ...] = ("raycast", "ssv", "hpc")
-    hard_candidates: tuple[str, ...] = ("raycast", "afsm")
+    hard_candidates: tuple[str, ...] = ("raycast", "afsm", "hpc")
     pilot_fraction: float = 1.0 / 128.0
     min_pilot: int = 128
-    min_triangles: int = 256
+    min_triangles: int = 64
     budget: float = 0.1
+    setup_share: float = 0.25
     margin: float = 0.15
     penumbra: bool = True
     penumbra_min: float = 0.5
+    repeats: int = 1
     cache: bool = True
     timer: Callable[[], float] | None = dataclasses.field(default=None, compare=False)
 
     def __post_init__(self):
         if not 0.0 < self.pilot_fraction <= 0.5:
             raise ValueError(f"pilot_fraction must be in (0, 0.5], got {self.pilot_fraction!r}")
-        for name in ("min_pilot", "min_triangles"):
+        for name in ("min_pilot", "min_triangles", "repeats"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
-        for name in ("budget", "margin", "penumbra_min"):
+        for name in ("margin", "penumbra_min"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        for name in ("budget", "setup_share"):  # inf: pilot every candidate
+            if not float(getattr(self, name)) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if not self.soft_candidates or not self.hard_candidates:
             raise ValueError("auto needs at least one candidate method for each kind of light")
 
@@ -181,81 +198,163 @@ class Pilot:
         self.order = morton_order(receivers.positions)
         n = len(receivers)
         self.n_pilot = max(config.min_pilot, int(round(n * config.pilot_fraction)))
-        self.stride = max(2, n // self.n_pilot)
-        self.spent = 0.0
+        self.floor = float("inf")  # the cheapest pilot call seen: what any further pilot costs at least
+        self.spent = 0.0  # every pilot second
+        self.charged = 0.0  # those counted against the budget
         self.runs = 0
         self.twins: dict[str, Scene] = {}
         self.notes: dict[str, str] = {}
+        self.memo: dict = {}
 
-    def _timed(self, fn):
+    def _timed(self, fn, *, repeat: bool = True):
         """Seconds of ``fn()`` less the kernel compile or cache load it reports (once a process),
-        and its result."""
-        t0 = self.timer()
-        out = fn()
-        dt = self.timer() - t0
-        if self.config.timer is None:
-            dt -= float(out.timings.get("compile", 0.0))
-        dt = max(0.0, dt)
-        self.spent += dt
-        self.runs += 1
-        return dt, out
+        the fastest of ``config.repeats`` runs (interference only ever adds time), and its result."""
+        best, out, total = float("inf"), None, 0.0
+        for _ in range(self.config.repeats if repeat else 1):
+            t0 = self.timer()
+            out = fn()
+            dt = self.timer() - t0
+            if self.config.timer is None:
+                dt -= float(out.timings.get("compile", 0.0))
+            dt = max(0.0, dt)
+            self.spent += dt
+            self.runs += 1
+            best = min(best, dt)
+            total += dt
+        self.last_total = total
+        return best, out
+
+    def _charge(self, dt: float) -> None:
+        """Count ``dt`` (the last timed call's runs) against the budget; the first candidate's
+        warm-up is not counted (raycast's BVH serves SSV too, and raycast if picked)."""
+        self.charged += dt
 
     def predict(self, method: str, best: float) -> float | None:
         """Predicted seconds of ``method`` on the whole problem, or ``None`` (with a note) where it
         cannot take the problem or cannot win against ``best``."""
         twin = self.twins.setdefault(method, _twin(self.scene))
         try:
+            self._first_use(method)
             if method == "hpc":
                 return self._predict_triangles(method, twin, best)
-            return self._predict_receivers(method, twin, best)
+            return self._predict_receivers(method, twin, best, first=not np.isfinite(best))
         except (ValueError, TypeError, NotImplementedError) as exc:  # the method refuses this light or scene
             self.notes[method] = f"cannot run: {' '.join(str(exc).split())[:120]}"
             return None
 
-    def _predict_receivers(self, method: str, twin: Scene, best: float) -> float | None:
+    def _first_use(self, method: str) -> None:
+        """Run ``method`` once, untimed, on one triangle and a few receivers: its first call in a
+        process loads kernel modules (not all of which it reports as compile time), which no
+        later call pays."""
+        key = (method, type(self.receivers).__name__)
+        if key in _WARMED:
+            return
+        lo, hi = self.receivers.positions.min(axis=0), self.receivers.positions.max(axis=0)
+        mid = (lo + hi) / 2
+        d = np.maximum(hi - lo, 1e-3)
+        tri = Scene.from_arrays(np.array([mid, mid + [d[0], 0, 0], mid + [0, 0, d[2]]]), np.array([[0, 1, 2]]))
+        few = _subset(self.receivers, self.order[:: max(1, len(self.order) // 8)][:8])
+        if method == "hpc":
+            self.run(method, tri, few, np.ascontiguousarray(tri.points[tri.indices]))
+        else:
+            self.run(method, tri, few)
+        _WARMED.add(key)
+
+    def _blocks(self, size: int) -> np.ndarray:
+        """About ``size`` receivers: ``BLOCKS`` runs of consecutive receivers in Morton order, spread
+        evenly along it. Runs keep the receivers as dense as in the whole set (SSV's BSP leaves and
+        raycast's coherence then cost per receiver what they will), the spread covers the scene."""
+        n = len(self.order)
+        run = max(1, -(-size // BLOCKS))
+        starts = np.linspace(0, max(0, n - run), BLOCKS).astype(np.int64)
+        return np.unique(np.concatenate([self.order[s:s + run] for s in starts]))
+
+    def _triangle_blocks(self, scene: Scene, take: int) -> np.ndarray:
+        """About ``take`` caster ids in ``TRIANGLE_BLOCKS`` runs of Morton-ordered triangles spread
+        evenly (neighbours stay together, as a method's clusters would have them)."""
+        ids = scene.caster_ids()
+        t = len(ids)
+        if take >= t:
+            return ids
+        key = ("triangle order", t)
+        if key not in self.memo:
+            self.memo[key] = ids[morton_order(scene.points[scene.indices[ids]].mean(axis=1))]
+        order = self.memo[key]
+        size = max(1, -(-take // TRIANGLE_BLOCKS))
+        starts = np.linspace(0, t - size, TRIANGLE_BLOCKS).astype(np.int64)
+        return np.unique(np.concatenate([order[s:s + size] for s in starts]))
+
+    def _setup_estimate(self, method: str, twin: Scene, warm: np.ndarray) -> float:
+        """Seconds the method's warm-up (its per-scene set-up, e.g. SSV's edge table, and one small
+        call) would take: the warm-up receivers run on ``SETUP_FRACTION`` and twice that of the
+        triangles (stratified blocks); the difference scaled to all of them, plus the rest."""
+        t = len(twin.caster_ids())
+        take = max(self.config.min_triangles, int(np.ceil(t * SETUP_FRACTION)))
+        if 2 * take >= t:
+            return 0.0
+        times = []
+        for k in (take, 2 * take):
+            sel = self._triangle_blocks(twin, k)
+            part = Scene.from_arrays(twin.points, twin.indices[sel],
+                                     opacity=None if twin.opacity is None else twin.opacity[sel])
+            dt, _ = self._timed(lambda part=part: self.run(method, part, _subset(self.receivers, warm)))
+            self._charge(self.last_total)
+            times.append((len(sel), dt))
+        (n0, t0), (n1, t1) = times
+        slope = max(0.0, t1 - t0) / max(1, n1 - n0)
+        return max(0.0, t0 - slope * n0) + slope * t
+
+    def _predict_receivers(self, method: str, twin: Scene, best: float, first: bool) -> float | None:
         n = len(self.receivers)
-        warm = self.order[:: max(1, n // WARMUP_RECEIVERS)][:WARMUP_RECEIVERS]
+        warm = self._blocks(WARMUP_RECEIVERS)
+        if not first:
+            est = self._setup_estimate(method, twin, warm)
+            if self.charged + est > self.config.setup_share * best:
+                self.notes[method] = (f"not piloted: its set-up for this scene would take about {est:.3g} s, "
+                                      f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
+                return None
         before = len(twin._device_cache)
-        t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+        t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
+        if not first:  # the first candidate's builds (raycast's BVH) serve SSV as well
+            self._charge(self.last_total)
         if t_w > best:
             self.notes[method] = f"its warm-up on {len(warm)} receivers took {t_w:.3g} s, more than the best total"
             return None
-        a = self.order[:: self.stride]
+        if len(twin._device_cache) > before:  # it built structures: time the warm-up size again, warm
+            t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+            self._charge(self.last_total)
+        self.floor = min(self.floor, t_w)
+        a = self._blocks(2 * self.n_pilot)
         t_a, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
-        if len(twin._device_cache) > before:  # the warm-up built structures: a second warm size
-            b = np.sort(np.concatenate([a, self.order[self.stride // 2:: self.stride]]))
-            (n0, t0), (n1, t1) = (len(a), t_a), (len(b), self._timed(lambda: self.run(method, twin, _subset(
-                self.receivers, b)))[0])
-        else:  # it ran warm: it is the small size
-            (n0, t0), (n1, t1) = (len(warm), t_w), (len(a), t_a)
-        if t1 > t0 and n1 > n0:
-            rate = (t1 - t0) / (n1 - n0)
-            fixed = max(0.0, t0 - rate * n0)
+        self._charge(self.last_total)
+        n0, n1 = len(warm), len(a)
+        if t_a > t_w and n1 > n0:
+            rate = (t_a - t_w) / (n1 - n0)
+            fixed = max(0.0, t_w - rate * n0)
         else:  # noise hid the difference: all of it per receiver
-            rate, fixed = t1 / max(1, n1), 0.0
+            rate, fixed = t_a / max(1, n1), 0.0
         pred = fixed + rate * n
-        self.notes[method] = (f"{n0} and {n1} of {n} receivers in {t0:.3g} s and {t1:.3g} s: "
+        self.notes[method] = (f"{n0} and {n1} of {n} receivers in {t_w:.3g} s and {t_a:.3g} s: "
                               f"{fixed:.3g} s + {rate * 1e6:.3g} us a receiver")
         return pred
 
     def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
-        cfg = self.config
-        tris = twin.points[twin.indices[twin.caster_ids()]]
-        t = len(tris)
+        t = len(twin.caster_ids())
         t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
+        self._charge(self.last_total)
+        self.floor = min(self.floor, t_r)
         if t_r > best:
             self.notes[method] = f"its set-up over the receivers alone took {t_r:.3g} s, more than the best total"
             return None
-        take = min(t, max(cfg.min_triangles, int(np.ceil(t * cfg.pilot_fraction))))
-        order = morton_order(tris.mean(axis=1)) if t else np.zeros(0, np.int64)
-        size = -(-take // TRIANGLE_BLOCKS)
-        starts = np.linspace(0, max(0, t - size), TRIANGLE_BLOCKS).astype(np.int64) if take < t else [0]
-        sel = np.unique(np.concatenate([order[s:s + (size if take < t else t)] for s in starts]))
-        t_s, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.ascontiguousarray(tris[sel])))
-        g = len(sel) / max(1, t)
-        pred = t_r + max(0.0, t_s - t_r) / max(g, 1e-30)
+        take = max(self.config.min_triangles, int(np.ceil(t * self.config.pilot_fraction)))
+        sel = self._triangle_blocks(twin, take)
+        tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
+        t_s, _ = self._timed(lambda: self.run(method, twin, self.receivers, tris))
+        self._charge(self.last_total)
+        per = max(0.0, t_s - t_r) / max(1, len(sel))
+        pred = t_r + per * t
         self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, receivers alone {t_r:.3g} s: "
-                              f"{t_r:.3g} s + {max(0.0, t_s - t_r) / max(1, len(sel)) * 1e6:.3g} us a triangle")
+                              f"{t_r:.3g} s + {per * 1e6:.3g} us a triangle")
         return pred
 
     def pick(self, candidates: tuple[str, ...]) -> tuple[str, dict[str, float], str]:
@@ -263,8 +362,10 @@ class Pilot:
         preds: dict[str, float] = {}
         best = float("inf")
         for method in candidates:
-            if preds and self.spent > self.config.budget * best:
-                self.notes[method] = "not piloted: the pilot budget was spent"
+            # a pilot is two calls at least, each costing about the cheapest call seen so far
+            if preds and self.charged + 2.0 * self.floor > self.config.budget * best:
+                self.notes[method] = (f"not piloted: {self.charged:.3g} s spent, the budget is "
+                                      f"{self.config.budget:.0%} of {best:.3g} s")
                 continue
             p = self.predict(method, best)
             if p is not None:

@@ -168,7 +168,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         stats["pilot seconds"] += timer() - t0
         share = float(np.mean(probe != penumbra.UNDECIDED))
         decision["notes"]["penumbra test"] = f"decided {share:.0%} of {len(probe)} pilot receivers"
-        if share >= config.penumbra_min:
+        if share < config.penumbra_min:  # not used: its boxes are not kept
+            scene._device_cache.pop(("penumbra boxes", "cpu"), None)
+        else:
             t0 = timer()
             status, _ = penumbra.classify_receivers(scene, receivers.positions, light, threads=threads)
             stats["penumbra seconds"] = timer() - t0
