@@ -177,3 +177,13 @@ def test_a_light_too_small_for_any_penumbra_runs_no_method():
     res = _run(scene, rec, wide, 64, AutoConfig(cache=False))
     decided = res.counters["auto/penumbra receivers decided"]
     assert res.choice["penumbra test"] and len(rec) // 2 < decided < len(rec) and res.method != "penumbra test"
+
+
+def test_the_bake_summary_gives_the_pick_the_reason_and_both_times(tmp_path, repo_root):
+    pytest.importorskip("pxr")
+    from warpshadow.bake import bake
+
+    summary = bake(repo_root / "usd_scenes" / "cornell.usda", tmp_path / "baked.usda", samples=32)
+    for info in summary["lights"].values():
+        line = info["choice"]
+        assert line.startswith(f"auto picked {info['method']}") and "measured" in line

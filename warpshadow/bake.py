@@ -84,7 +84,7 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
     """
     from pxr import Sdf, Usd
 
-    from .select import shadows
+    from .select import describe_choice, shadows
     from .shading import direct_irradiance
     from .usd import load_usd
 
@@ -134,7 +134,7 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
             used[rec.vertex] = True
             per_light[path] = (vis, ir, used)
             info = summary_lights.setdefault(path, {"method": res.method, "seconds": 0.0,
-                                                    "choice": (res.choice or {}).get("reason")})
+                                                    "choice": describe_choice(res.choice)})
             info["seconds"] += time.perf_counter() - t1
         maps = _lightmaps(stage_path, scene, names, code, int(texels), method, samples, seed, threads) \
             if texels else {}

@@ -21,7 +21,7 @@ from .receivers import Receivers
 from .results import ShadowResult
 from .scene import Scene
 
-__all__ = ["available_methods", "shadows"]
+__all__ = ["available_methods", "describe_choice", "shadows"]
 
 #: Every method the design names, and whether it has landed yet.
 PLANNED_METHODS = ("raycast", "afsm", "hpc", "ssv", "spsv", "shadowmap", "embree", "auto")
@@ -119,6 +119,17 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
                             cameras=scene.cameras, meters_per_unit=scene.meters_per_unit, up_axis=scene.up_axis,
                             source=scene.source)
     return sub, drop
+
+
+def describe_choice(choice: dict | None) -> str | None:
+    """One line for a summary: the pick, why, and its predicted and measured seconds."""
+    if not choice:
+        return None
+    pred = choice.get("predicted seconds")
+    times = (f"predicted {pred:.3g} s, " if pred is not None else "") + f"measured {choice['measured seconds']:.3g} s"
+    pilot = f", pilot {choice['pilot seconds']:.3g} s" if choice.get("pilot runs") else ""
+    return f"auto picked {choice['method']}: {choice['reason']}; {times}{pilot}" + (
+        " (pick cached)" if choice.get("cached") else "")
 
 
 def _candidates(scene: Scene, receivers: Receivers, light: Light, samples: int, config) -> tuple[tuple[str, ...], str]:
