@@ -41,7 +41,7 @@ wp.config.log_level = wp.LOG_ERROR
 wp.config.quiet = True
 
 import warpshadow as ws  # noqa: E402
-from warpshadow.pilot import clear_cache  # noqa: E402
+from warpshadow.pilot import AutoConfig, clear_cache  # noqa: E402
 
 import scenes  # noqa: E402
 from common import emitter, provenance  # noqa: E402
@@ -146,7 +146,9 @@ def bench_row(name, scene, rec, light, kind, m, args, emit):
             usable.append(method)
         except (ValueError, TypeError):
             pass
-    ws.shadows(scene, small, light, method="auto", samples=m, threads=args.threads)
+    # auto's own first use in the process (each candidate run once on a tiny case), not counted either
+    ws.shadows(scene, small, light, method="auto", samples=m, threads=args.threads,
+               config=AutoConfig(min_pilot=4, cache=False))
     clear_cache()
     sc = _fresh(scene)
     t0 = time.perf_counter()

@@ -14,9 +14,11 @@ receivers (which builds what it caches on the scene, e.g. raycast's BVH or SSV's
 is not timed into the rate), on ``n`` of the stratified receivers and on ``2n``; the difference
 gives the cost per receiver ``c``, the rest a per-call cost ``F``, and the prediction is
 ``F + c N``. HPC's work is per triangle (each triangle is cast into all receivers): it runs on all
-receivers with no triangles (the receiver tree and resolve, ``R``) and with a stratified set of
-blocks of Morton-ordered triangles (fraction ``g``, so clusters of neighbours stay together);
-the prediction is ``R + (t - R) / g``.
+receivers with a stratified set of blocks of Morton-ordered triangles (fraction ``g``, so
+clusters of neighbours stay together); of its time ``t``, the part its per-triangle stages
+report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers' part ``R`` (or, where a
+version reports no such stages, ``R`` is timed in a run with no triangles); the prediction is
+``R + C``.
 
 Budget. Candidates are piloted in order (raycast, the reference, first). A method whose first,
 smallest run already takes longer than the best predicted total cannot win and is dropped; a later
@@ -57,13 +59,16 @@ WARMUP_RECEIVERS = 16
 #: Runs of Morton-ordered receivers in a pilot, and of Morton-ordered triangles in HPC's.
 BLOCKS = 32
 TRIANGLE_BLOCKS = 16
+#: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
+#: timed in a run with no triangles).
+PER_TRIANGLE_STAGES = ("setup", "cast")
 #: Share of the triangles a later candidate's set-up is first estimated on.
 SETUP_FRACTION = 1.0 / 64.0
 #: Decided choices kept, most recent last.
 CACHE_SIZE = 64
 
 _CHOICES: collections.OrderedDict = collections.OrderedDict()
-_WARMED: set = set()  # (method, light type) already run once in this process
+_WARMED: set = set()  # (method, kind of light) already run once in this process
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,10 +195,11 @@ class Pilot:
         scene: the (culled) casters.
         receivers: the receivers the method will run on.
         config: :class:`AutoConfig`.
+        kind: the kind of light (each kind has kernels of its own to load once).
     """
 
-    def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig):
-        self.run, self.scene, self.receivers, self.config = run, scene, receivers, config
+    def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = ""):
+        self.run, self.scene, self.receivers, self.config, self.kind = run, scene, receivers, config, kind
         self.timer = config.timer or time.perf_counter
         self.order = morton_order(receivers.positions)
         n = len(receivers)
@@ -246,7 +252,7 @@ class Pilot:
         """Run ``method`` once, untimed, on one triangle and a few receivers: its first call in a
         process loads kernel modules (not all of which it reports as compile time), which no
         later call pays."""
-        key = (method, type(self.receivers).__name__)
+        key = (method, self.kind)
         if key in _WARMED:
             return
         lo, hi = self.receivers.positions.min(axis=0), self.receivers.positions.max(axis=0)
@@ -340,20 +346,26 @@ class Pilot:
 
     def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
         t = len(twin.caster_ids())
-        t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
-        self._charge(self.last_total)
-        self.floor = min(self.floor, t_r)
-        if t_r > best:
-            self.notes[method] = f"its set-up over the receivers alone took {t_r:.3g} s, more than the best total"
-            return None
         take = max(self.config.min_triangles, int(np.ceil(t * self.config.pilot_fraction)))
         sel = self._triangle_blocks(twin, take)
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
-        t_s, _ = self._timed(lambda: self.run(method, twin, self.receivers, tris))
+        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris))
         self._charge(self.last_total)
-        per = max(0.0, t_s - t_r) / max(1, len(sel))
+        per_tri = [res.timings.get(k) for k in PER_TRIANGLE_STAGES]
+        if all(v is not None for v in per_tri):  # the method's own split: one run is enough
+            cast = min(t_s, float(sum(per_tri)))
+            t_r = t_s - cast
+        else:  # time the receivers' part alone
+            t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
+            self._charge(self.last_total)
+            cast = max(0.0, t_s - t_r)
+        self.floor = min(self.floor, t_s)
+        if t_s > best:  # all the triangles cost at least what some of them do
+            self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
+            return None
+        per = cast / max(1, len(sel))
         pred = t_r + per * t
-        self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, receivers alone {t_r:.3g} s: "
+        self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
                               f"{t_r:.3g} s + {per * 1e6:.3g} us a triangle")
         return pred
 

@@ -134,17 +134,16 @@ def describe_choice(choice: dict | None) -> str | None:
 
 def _candidates(scene: Scene, receivers: Receivers, light: Light, samples: int, config) -> tuple[tuple[str, ...], str]:
     """The exact methods worth piloting for this case, and why others are left out."""
-    if not light.is_area:
-        return config.hard_candidates, "hard light"
-    if scene.opacity is not None and np.any((scene.opacity > 0) & (scene.opacity < 1)):
-        return ("raycast",), "semi-transparent casters: only raycast takes them with an area light"
-    if samples <= 1:
-        return ("raycast",), "one light sample: a shadow ray a receiver, nothing for a soft method to share"
+    if light.is_area:
+        if scene.opacity is not None and np.any((scene.opacity > 0) & (scene.opacity < 1)):
+            return ("raycast",), "semi-transparent casters: only raycast takes them with an area light"
+        if samples <= 1:
+            return ("raycast",), "one light sample: a shadow ray a receiver, nothing for a soft method to share"
     if not len(scene.caster_ids()):
         return ("raycast",), "no casters"
     if len(receivers) < 4 * config.min_pilot:
         return ("raycast",), f"{len(receivers)} receivers: too few to pilot"
-    return config.soft_candidates, "area light"
+    return (config.soft_candidates, "area light") if light.is_area else (config.hard_candidates, "hard light")
 
 
 def _runner(light: Light, samples: int, seed: int, threads):
@@ -196,7 +195,8 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                 decision.update(method=candidates[0], reason=f"{len(rest)} receivers left with a penumbra: too "
                                 "few to pilot")
                 return decision, status, stats
-    pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, dataclasses.replace(config, timer=timer))
+    pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, dataclasses.replace(config, timer=timer),
+                  kind=type(light).__name__)
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     stats["pilot seconds"] += pilot.spent
