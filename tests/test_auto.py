@@ -18,7 +18,8 @@ BOX = quad([(-0.5, 1.0, -0.5), (-0.5, 1.0, 0.5), (0.5, 1.0, 0.5), (0.5, 1.0, -0.
 RECT = ws.RectLight(center=(0.2, 4.0, 0.1), normal=(0, -1, 0), width=1.5, height=1.0)
 BIG = ws.RectLight(center=(0.2, 3.0, 0.1), normal=(0, -1, 0), width=3.0, height=3.0)
 #: Pilots that try every candidate (no budget) on larger parts, for the tests of what wins.
-MEASURE = AutoConfig(budget=float("inf"), setup_share=float("inf"), penumbra=False, cache=False, pilot_fraction=0.05, min_pilot=128, repeats=3)
+MEASURE = AutoConfig(budget=float("inf"), setup_share=float("inf"), penumbra=False, cache=False, pilot_fraction=0.05,
+                     min_pilot=1024, repeats=3)
 
 
 def _receivers(scene, w=64, h=48):
@@ -46,7 +47,7 @@ def _run(scene, rec, light, m, config=None):
 
 def test_hard_lights_one_sample_and_translucent_casters_are_exact():
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.5, center=(0, 1, 0))))
-    rec = _receivers(scene)
+    rec = _receivers(scene, 96, 72)
     for light in (ws.PointLight(position=(0, 4, 0)), ws.DirectionalLight(direction=(0.2, -1, 0)),
                   ws.SpotLight(position=(0.3, 4, 0), direction=(0, -1, 0), cone_angle_deg=40)):
         res = _run(scene, rec, light, 1)
@@ -85,20 +86,21 @@ def test_the_pick_is_cached_by_content_and_deterministic_with_a_fixed_clock():
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
     rec = _receivers(scene)
     clear_cache()
-    first = _run(scene, rec, RECT, 64)
+    first = _run(scene, rec, RECT, 64, AutoConfig(min_pilot=128))
     assert not first.choice["cached"] and first.choice["pilot runs"] > 0
     same = ws.Scene.from_arrays(scene.points.copy(), scene.indices.copy())  # another object, same content
-    again = _run(same, rec, RECT, 64)
+    again = _run(same, rec, RECT, 64, AutoConfig(min_pilot=128))
     assert again.choice["cached"] and again.choice["pilot runs"] == 0 and again.choice["pilot seconds"] == 0
     assert (again.method, again.choice["predictions"]) == (first.method, first.choice["predictions"])
-    other = _run(same, rec, RECT, 32)  # another sample count is another case
+    other = _run(same, rec, RECT, 32, AutoConfig(min_pilot=128))  # another sample count: another case
     assert not other.choice["cached"]
 
     def ticking():  # every timed call lasts exactly one tick: the pick depends on the input alone
         counter = itertools.count()
         return lambda: next(counter) * 1e-3
 
-    picks = [_run(scene, rec, RECT, 64, AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, timer=ticking())).choice
+    picks = [_run(scene, rec, RECT, 64, AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, min_pilot=128,
+                                                 timer=ticking())).choice
              for _ in range(2)]
     assert picks[0]["predictions"] == picks[1]["predictions"] and picks[0]["method"] == picks[1]["method"]
     assert len(picks[0]["predictions"]) == 3
@@ -107,7 +109,7 @@ def test_the_pick_is_cached_by_content_and_deterministic_with_a_fixed_clock():
 def test_the_budget_stops_later_pilots_and_only_the_pick_keeps_what_its_pilot_built():
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=1.0, center=(0, 1.3, 0))))
     rec = _receivers(scene)
-    res = _run(scene, rec, RECT, 64, AutoConfig(cache=False, budget=0.0))
+    res = _run(scene, rec, RECT, 64, AutoConfig(cache=False, budget=0.0, min_pilot=128))
     assert set(res.choice["predictions"]) == {"raycast"}
     assert all("not piloted" in res.choice["notes"][m] for m in ("ssv", "hpc"))
     for keep in ("raycast", "ssv"):
@@ -167,14 +169,14 @@ def test_a_light_too_small_for_any_penumbra_runs_no_method():
                                                       (1.0, 1, -0.9)])))
     rec = _ground(32)
     tiny = ws.RectLight(center=(0.0, 50.0, 0.0), normal=(0, -1, 0), width=0.01, height=0.01)
-    res = _run(scene, rec, tiny, 64, AutoConfig(cache=False))
+    res = _run(scene, rec, tiny, 64, AutoConfig(cache=False, min_pilot=128))
     assert res.method == "penumbra test" and res.choice["penumbra test"]
     assert res.counters["auto/penumbra receivers decided"] == len(rec)
     assert 0 < res.counters["auto/penumbra receivers blocked"] < len(rec)
     assert res.counters["auto/pilot runs"] == 0 and not any(k.startswith("raycast/") for k in res.counters)
     # a larger light: the receivers near the shadow's edge have a penumbra and go to the method
     wide = ws.RectLight(center=(0.0, 5.0, 0.0), normal=(0, -1, 0), width=0.6, height=0.6)
-    res = _run(scene, rec, wide, 64, AutoConfig(cache=False))
+    res = _run(scene, rec, wide, 64, AutoConfig(cache=False, min_pilot=128))
     decided = res.counters["auto/penumbra receivers decided"]
     assert res.choice["penumbra test"] and len(rec) // 2 < decided < len(rec) and res.method != "penumbra test"
 

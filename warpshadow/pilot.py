@@ -7,8 +7,8 @@ every time a method gets faster; a constant fitted to one benchmark goes stale a
 was 10-60x off on scenes it was not fitted to. A pilot measures the method as it is, on this scene,
 this light, this machine.
 
-What is run. Receivers are put in Morton order and taken in ``BLOCKS`` runs of consecutive
-receivers spread evenly along it (stratified over the scene, as dense as the whole set within a
+What is run. Receivers are put in Morton order and taken in runs of consecutive receivers
+(``RUN``) spread evenly along it (stratified over the scene, as dense as the whole set within a
 run). A method whose work is per receiver (raycast, SSV, AFSM) runs three times: on 16 spread
 receivers (which builds what it caches on the scene, e.g. raycast's BVH or SSV's edge table, and
 is not timed into the rate), on ``n`` of the stratified receivers and on ``2n``; the difference
@@ -23,9 +23,10 @@ version reports no such stages, ``R`` is timed in a run with no triangles); the 
 Budget. Candidates are piloted in order (raycast, the reference, first). A method whose first,
 smallest run already takes longer than the best predicted total cannot win and is dropped; a later
 candidate's per-scene set-up (SSV's edge table) is first estimated on a 64th and a 32nd of the triangles and
-the candidate skipped if it would exceed ``setup_share`` of the best total; a further candidate is piloted only while what the pilots have spent (less the structures a warm-up
-built, which the method keeps if picked), plus two calls as cheap as the cheapest seen, stays
-within ``budget`` times the best predicted total. The
+the candidate skipped if it would exceed ``setup_share`` of the best total; a further candidate is piloted only while what the pilots have spent (less the structures the first
+candidate's warm-up built, which raycast and SSV keep), plus one call as cheap as the cheapest
+seen, stays within ``budget`` times the best predicted total. A pilot that covered the whole
+problem (HPC on a scene of fewer triangles than its pilot takes) is the answer if it is picked. The
 structures a pilot builds live on a copy of the scene's cache and are kept only for the method
 that is picked, so nothing stays that the chosen method does not use.
 
@@ -56,8 +57,14 @@ __all__ = ["AutoConfig", "Pilot", "clear_cache", "morton_order"]
 RECEIVER_SCALED = ("raycast", "ssv", "afsm")
 #: Receivers of the warm-up run (structures built, not timed into the rate).
 WARMUP_RECEIVERS = 16
-#: Runs of Morton-ordered receivers in a pilot, and of Morton-ordered triangles in HPC's.
-BLOCKS = 32
+#: Receivers a run of Morton-ordered receivers holds in a pilot, by method, and most runs. Short
+#: runs spread widely sample raycast's per-receiver cost (which varies across the scene) best;
+#: SSV builds a BSP over its receivers whose cells near a run's edge are as large as the gap to the
+#: next run, so its runs are longer (their edge a smaller share).
+RUN = {"ssv": 64}
+DEFAULT_RUN = 8
+MAX_BLOCKS = 32
+#: Runs of Morton-ordered triangles in HPC's pilot and in set-up estimates.
 TRIANGLE_BLOCKS = 16
 #: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
 #: timed in a run with no triangles).
@@ -97,8 +104,8 @@ class AutoConfig:
 
     soft_candidates: tuple[str, ...] = ("raycast", "ssv", "hpc")
     hard_candidates: tuple[str, ...] = ("raycast", "afsm", "hpc")
-    pilot_fraction: float = 1.0 / 128.0
-    min_pilot: int = 128
+    pilot_fraction: float = 1.0 / 64.0
+    min_pilot: int = 1024
     min_triangles: int = 64
     budget: float = 0.1
     setup_share: float = 0.25
@@ -211,6 +218,7 @@ class Pilot:
         self.twins: dict[str, Scene] = {}
         self.notes: dict[str, str] = {}
         self.memo: dict = {}
+        self.results: dict = {}  # method -> a pilot run that covered the whole problem
 
     def _timed(self, fn, *, repeat: bool = True):
         """Seconds of ``fn()`` less the kernel compile or cache load it reports (once a process),
@@ -266,13 +274,15 @@ class Pilot:
             self.run(method, tri, few)
         _WARMED.add(key)
 
-    def _blocks(self, size: int) -> np.ndarray:
-        """About ``size`` receivers: ``BLOCKS`` runs of consecutive receivers in Morton order, spread
-        evenly along it. Runs keep the receivers as dense as in the whole set (SSV's BSP leaves and
-        raycast's coherence then cost per receiver what they will), the spread covers the scene."""
+    def _blocks(self, size: int, method: str) -> np.ndarray:
+        """About ``size`` receivers: runs of ``RUN[method]`` consecutive receivers in Morton order
+        (fewer runs when ``size`` is small), spread evenly along it. A run keeps its receivers as
+        dense as the whole set, so that what a method builds over them costs per receiver what it
+        will; the spread covers the scene."""
         n = len(self.order)
-        run = max(1, -(-size // BLOCKS))
-        starts = np.linspace(0, max(0, n - run), BLOCKS).astype(np.int64)
+        count = max(1, min(MAX_BLOCKS, size // RUN.get(method, DEFAULT_RUN)))
+        run = max(1, -(-size // count))
+        starts = np.linspace(0, max(0, n - run), count).astype(np.int64)
         return np.unique(np.concatenate([self.order[s:s + run] for s in starts]))
 
     def _triangle_blocks(self, scene: Scene, take: int) -> np.ndarray:
@@ -312,7 +322,7 @@ class Pilot:
 
     def _predict_receivers(self, method: str, twin: Scene, best: float, first: bool) -> float | None:
         n = len(self.receivers)
-        warm = self._blocks(WARMUP_RECEIVERS)
+        warm = self._blocks(WARMUP_RECEIVERS, method)
         if not first:
             est = self._setup_estimate(method, twin, warm)
             if self.charged + est > self.config.setup_share * best:
@@ -330,7 +340,7 @@ class Pilot:
             t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
             self._charge(self.last_total)
         self.floor = min(self.floor, t_w)
-        a = self._blocks(2 * self.n_pilot)
+        a = self._blocks(self.n_pilot, method)
         t_a, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
         self._charge(self.last_total)
         n0, n1 = len(warm), len(a)
@@ -365,6 +375,9 @@ class Pilot:
             return None
         per = cast / max(1, len(sel))
         pred = t_r + per * t
+        if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
+            self.results[method] = res
+            pred = t_s
         self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
                               f"{t_r:.3g} s + {per * 1e6:.3g} us a triangle")
         return pred
@@ -374,8 +387,8 @@ class Pilot:
         preds: dict[str, float] = {}
         best = float("inf")
         for method in candidates:
-            # a pilot is two calls at least, each costing about the cheapest call seen so far
-            if preds and self.charged + 2.0 * self.floor > self.config.budget * best:
+            # a pilot costs at least about the cheapest call seen so far
+            if preds and self.charged + self.floor > self.config.budget * best:
                 self.notes[method] = (f"not piloted: {self.charged:.3g} s spent, the budget is "
                                       f"{self.config.budget:.0%} of {best:.3g} s")
                 continue

@@ -164,7 +164,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
 
     candidates, why = _candidates(scene, receivers, light, samples, config)
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0}
-    decision = {"method": candidates[0], "penumbra": False, "predictions": {}, "notes": {}}
+    decision = {"method": candidates[0], "penumbra": False, "predictions": {}, "notes": {}, "reuse": None}
     if len(candidates) == 1:
         decision["reason"] = why
         return decision, None, stats
@@ -199,6 +199,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                   kind=type(light).__name__)
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
+    decision["reuse"] = pilot.results.get(method)
     stats["pilot seconds"] += pilot.spent
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = preds
@@ -207,7 +208,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     decision["method"] = method
     decision["reason"] = (f"{why}: pilot runs predict {ranked or 'nothing'}; {method}: {rule}"
                           + (f"; {len(receivers) - len(rest)} receivers decided by the penumbra test"
-                             if decision["penumbra"] else ""))
+                             if decision["penumbra"] else "")
+                          + ("; its pilot run covered the whole problem and is the answer"
+                             if decision["reuse"] is not None else ""))
     return decision, status, stats
 
 
@@ -255,7 +258,7 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     if decision is None:
         decision, status, stats = _decide(scene, receivers, light, samples, seed, threads, config, timer)
         if key is not None:
-            remember(key, decision)
+            remember(key, {k: v for k, v in decision.items() if k != "reuse"})
     t0 = timer()
     if decision["penumbra"] and status is None:
         from .penumbra import classify_receivers
@@ -269,8 +272,8 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
         sub = None
         if len(undecided):
             rest = Receivers.from_points(receivers.positions[undecided], receivers.normals[undecided])
-            sub = _METHODS[name](scene, rest, light, samples=samples, seed=seed, config=None, threads=threads,
-                                 progress=progress)
+            sub = decision.get("reuse") or _METHODS[name](scene, rest, light, samples=samples, seed=seed,
+                                                          config=None, threads=threads, progress=progress)
         vis, bits = _merge(status, sub, samples)
         result = ShadowResult(name if sub is None else sub.method, vis, bits, int(samples),
                               timings=dict(sub.timings) if sub else {}, counters=dict(sub.counters) if sub else {},
@@ -278,8 +281,8 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
         result.counters.update({"auto/penumbra receivers decided": int(len(status) - len(undecided)),
                                 "auto/penumbra receivers blocked": int(np.count_nonzero(status == 1))})
     else:
-        result = _METHODS[name](scene, receivers, light, samples=samples, seed=seed, config=None, threads=threads,
-                                progress=progress)
+        result = decision.get("reuse") or _METHODS[name](scene, receivers, light, samples=samples, seed=seed,
+                                                         config=None, threads=threads, progress=progress)
     measured = timer() - t0 + stats["penumbra seconds"]
     predicted = decision["predictions"].get(name)
     result.timings["auto pilot"] = stats["pilot seconds"]
