@@ -20,7 +20,8 @@ report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers' part ``R`` 
 version reports no such stages, ``R`` is timed in a run with no triangles); the prediction is
 ``R + C``.
 
-Budget. Candidates are piloted in order (raycast, the reference, first). A method whose first,
+Budget. Candidates are piloted in order (raycast, the reference, first); where its predicted total
+is below ``min_seconds`` no other is. A method whose first,
 smallest run already takes longer than the best predicted total cannot win and is dropped; a later
 candidate's per-scene set-up (SSV's edge table) is first estimated on a 64th and a 32nd of the triangles and
 the candidate skipped if it would exceed ``setup_share`` of the best total; a further candidate is piloted only while what the pilots have spent (less the structures the first
@@ -29,6 +30,10 @@ seen, stays within ``budget`` times the best predicted total. A pilot that cover
 problem (HPC on a scene of fewer triangles than its pilot takes) is the answer if it is picked. The
 structures a pilot builds live on a copy of the scene's cache and are kept only for the method
 that is picked, so nothing stays that the chosen method does not use.
+
+Clock. Pilots are compared by the process's CPU time (``AutoConfig.clock``): on a shared machine
+other processes' load moves wall times by several times between runs, not the work a method does.
+Predictions are reported in wall seconds, at the wall-to-CPU ratio each method's pilot runs had.
 
 Robust pick. The smallest prediction wins unless an earlier candidate is within ``margin`` of it
 (timings are noisy: a near tie goes to the earlier candidate, a stable rule). The pick is cached
@@ -90,6 +95,9 @@ class AutoConfig:
             nothing worth piloting and raycast runs.
         min_triangles: triangles at least in HPC's pilot.
         budget: pilots stop once they have cost this share of the best predicted time.
+        min_seconds: later candidates are piloted only where the best predicted total is longer:
+            a call of any method costs milliseconds of set-up (5-40 ms measured here), so below
+            this no second pilot pays for itself within ``budget``.
         setup_share: a later candidate whose per-scene set-up (estimated on a few triangles) would
             take more than this share of the best predicted total is not piloted: if it lost, its
             pilot alone would cost that much (0.25 keeps even that case within 1.25x).
@@ -98,8 +106,13 @@ class AutoConfig:
         penumbra: try the no-penumbra test (:mod:`warpshadow.penumbra`) for planar area lights.
         penumbra_min: share of the pilot receivers it must decide for it to run on all.
         repeats: timed runs of each pilot size, the fastest kept (a busy machine only adds time).
+        clock: ``"cpu"`` (default): pilots are compared by this process's CPU time, which other
+            processes' load does not move (on a shared machine it moved wall times 2-7x from one
+            run to the next here, CPU time by about 10%); it does not see how evenly a method
+            keeps its threads busy (1.1-1.9x on two cores). ``"wall"``: wall-clock seconds.
         cache: reuse a pick made for the same content in this process.
-        timer: the clock pilots are timed with (``time.perf_counter``); tests inject their own.
+        timer: a clock to time pilots with instead (tests inject their own); predictions are then
+            in its units.
     """
 
     soft_candidates: tuple[str, ...] = ("raycast", "ssv", "hpc")
@@ -108,11 +121,13 @@ class AutoConfig:
     min_pilot: int = 1024
     min_triangles: int = 64
     budget: float = 0.1
+    min_seconds: float = 0.25
     setup_share: float = 0.25
     margin: float = 0.15
     penumbra: bool = True
     penumbra_min: float = 0.5
     repeats: int = 1
+    clock: str = "cpu"
     cache: bool = True
     timer: Callable[[], float] | None = dataclasses.field(default=None, compare=False)
 
@@ -125,9 +140,11 @@ class AutoConfig:
         for name in ("margin", "penumbra_min"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
-        for name in ("budget", "setup_share"):  # inf: pilot every candidate
+        for name in ("budget", "setup_share", "min_seconds"):  # inf: pilot every candidate
             if not float(getattr(self, name)) >= 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.clock not in ("cpu", "wall"):
+            raise ValueError(f"clock must be 'cpu' or 'wall', got {self.clock!r}")
         if not self.soft_candidates or not self.hard_candidates:
             raise ValueError("auto needs at least one candidate method for each kind of light")
 
@@ -207,7 +224,10 @@ class Pilot:
 
     def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = ""):
         self.run, self.scene, self.receivers, self.config, self.kind = run, scene, receivers, config, kind
-        self.timer = config.timer or time.perf_counter
+        self.timer = config.timer or (time.process_time if config.clock == "cpu" else time.perf_counter)
+        self.current = ""  # the method being piloted
+        self.clocked: dict[str, float] = {}  # its pilot seconds on the pick's clock, and on the wall
+        self.walled: dict[str, float] = {}
         self.order = morton_order(receivers.positions)
         n = len(receivers)
         self.n_pilot = max(config.min_pilot, int(round(n * config.pilot_fraction)))
@@ -221,20 +241,24 @@ class Pilot:
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
 
     def _timed(self, fn, *, repeat: bool = True):
-        """Seconds of ``fn()`` less the kernel compile or cache load it reports (once a process),
-        the fastest of ``config.repeats`` runs (interference only ever adds time), and its result."""
+        """Seconds of ``fn()`` on the pick's clock (the fastest of ``config.repeats`` runs: load
+        only ever adds time), and its result. Wall seconds, less the kernel compile or cache load a
+        run reports, are what ``spent`` sums; the budget counts the clock's (``last_total``)."""
         best, out, total = float("inf"), None, 0.0
         for _ in range(self.config.repeats if repeat else 1):
-            t0 = self.timer()
+            w0, c0 = time.perf_counter(), self.timer()
             out = fn()
-            dt = self.timer() - t0
-            if self.config.timer is None:
-                dt -= float(out.timings.get("compile", 0.0))
+            dt, wall = self.timer() - c0, time.perf_counter() - w0
+            wall = max(0.0, wall - float(out.timings.get("compile", 0.0)))
+            if self.config.timer is None and self.config.clock == "wall":
+                dt = wall
             dt = max(0.0, dt)
-            self.spent += dt
+            self.spent += wall
             self.runs += 1
             best = min(best, dt)
             total += dt
+            self.clocked[self.current] = self.clocked.get(self.current, 0.0) + dt
+            self.walled[self.current] = self.walled.get(self.current, 0.0) + wall
         self.last_total = total
         return best, out
 
@@ -247,6 +271,7 @@ class Pilot:
         """Predicted seconds of ``method`` on the whole problem, or ``None`` (with a note) where it
         cannot take the problem or cannot win against ``best``."""
         twin = self.twins.setdefault(method, _twin(self.scene))
+        self.current = method
         try:
             self._first_use(method)
             if method == "hpc":
@@ -387,6 +412,10 @@ class Pilot:
         preds: dict[str, float] = {}
         best = float("inf")
         for method in candidates:
+            if preds and best < self.config.min_seconds:
+                self.notes[method] = (f"not piloted: the best predicted total, {best:.3g} s, is below "
+                                      f"{self.config.min_seconds:.3g} s")
+                continue
             # a pilot costs at least about the cheapest call seen so far
             if preds and self.charged + self.floor > self.config.budget * best:
                 self.notes[method] = (f"not piloted: {self.charged:.3g} s spent, the budget is "
@@ -405,6 +434,13 @@ class Pilot:
                     f"within {self.config.margin:.0%} of the fastest ({fastest}), and earlier in the order"
                 return method, preds, why
         return fastest, preds, "fastest predicted"
+
+    def wall_seconds(self, method: str, predicted: float) -> float:
+        """``predicted`` (on the pick's clock) in wall seconds, at the ratio the method's pilot runs had."""
+        c, w = self.clocked.get(method, 0.0), self.walled.get(method, 0.0)
+        if self.config.timer is not None or c <= 0:  # an injected clock is the truth
+            return predicted
+        return predicted * w / c
 
     def keep(self, method: str) -> None:
         """Keep what ``method``'s pilot built on the scene; the other pilots' builds are dropped."""

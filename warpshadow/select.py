@@ -202,9 +202,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     decision["reuse"] = pilot.results.get(method)
     stats["pilot seconds"] += pilot.spent
     stats["pilot runs"] += pilot.runs
-    decision["predictions"] = preds
+    decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
     decision["notes"].update(pilot.notes)
-    ranked = ", ".join(f"{m} {t:.3g} s" for m, t in sorted(preds.items(), key=lambda kv: kv[1]))
+    ranked = ", ".join(f"{m} {t:.3g} s" for m, t in sorted(decision["predictions"].items(), key=lambda kv: kv[1]))
     decision["method"] = method
     decision["reason"] = (f"{why}: pilot runs predict {ranked or 'nothing'}; {method}: {rule}"
                           + (f"; {len(receivers) - len(rest)} receivers decided by the penumbra test"
