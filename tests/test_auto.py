@@ -172,7 +172,7 @@ def test_a_light_too_small_for_any_penumbra_runs_no_method():
                                                       (1.0, 1, -0.9)])))
     rec = _ground(32)
     tiny = ws.RectLight(center=(0.0, 50.0, 0.0), normal=(0, -1, 0), width=0.01, height=0.01)
-    res = _run(scene, rec, tiny, 64, AutoConfig(cache=False, min_pilot=128))
+    res = _run(scene, rec, tiny, 40, AutoConfig(cache=False, min_pilot=128))  # 40: a part-filled last word
     assert res.method == "penumbra test" and res.choice["penumbra test"]
     assert res.counters["auto/penumbra receivers decided"] == len(rec)
     assert 0 < res.counters["auto/penumbra receivers blocked"] < len(rec)

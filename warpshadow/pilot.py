@@ -167,9 +167,11 @@ def morton_order(points: np.ndarray) -> np.ndarray:
     lo, hi = q.min(axis=0), q.max(axis=0)
     u = np.clip((q - lo) / np.maximum(hi - lo, 1e-30) * 1023.0, 0, 1023).astype(np.uint64)
     code = np.zeros(len(q), np.uint64)
-    for bit in range(10):
-        for axis in range(3):
-            code |= ((u[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    for axis in range(3):  # spread 10 bits to every third bit (the usual magic numbers)
+        x = u[:, axis]
+        for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+        code |= x << np.uint64(axis)
     return np.argsort(code, kind="stable")
 
 
