@@ -21,8 +21,8 @@ BIG = ws.RectLight(center=(0.2, 3.0, 0.1), normal=(0, -1, 0), width=3.0, height=
 #: Pilots that try every candidate (no budget) on larger parts, for the tests of what wins, timed
 #: by this process's CPU time: the machine running the tests is shared, and other processes'
 #: load moves wall-clock times by several times but not the CPU work a method does.
-MEASURE = AutoConfig(budget=float("inf"), setup_share=float("inf"), min_seconds=0.0, penumbra=False, cache=False, pilot_fraction=0.05,
-                     min_pilot=1024, repeats=3, timer=time.process_time)
+MEASURE = AutoConfig(budget=float("inf"), setup_share=float("inf"), min_seconds=0.0, penumbra=False, cache=False,
+                     pilot_fraction=0.05, min_pilot=1024, repeats=3, timer=time.process_time)
 
 
 def _receivers(scene, w=64, h=48):
@@ -102,9 +102,8 @@ def test_the_pick_is_cached_by_content_and_deterministic_with_a_fixed_clock():
         counter = itertools.count()
         return lambda: next(counter) * 1e-3
 
-    picks = [_run(scene, rec, RECT, 64, AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, min_seconds=0.0, min_pilot=128,
-                                                 timer=ticking())).choice
-             for _ in range(2)]
+    fixed = {"cache": False, "budget": np.inf, "setup_share": np.inf, "min_seconds": 0.0, "min_pilot": 128}
+    picks = [_run(scene, rec, RECT, 64, AutoConfig(**fixed, timer=ticking())).choice for _ in range(2)]
     assert picks[0]["predictions"] == picks[1]["predictions"] and picks[0]["method"] == picks[1]["method"]
     assert len(picks[0]["predictions"]) == 3
 

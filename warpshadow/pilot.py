@@ -18,13 +18,14 @@ receivers with a stratified set of blocks of Morton-ordered triangles (fraction 
 clusters of neighbours stay together); of its time ``t``, the part its per-triangle stages
 report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers' part ``R`` (or, where a
 version reports no such stages, ``R`` is timed in a run with no triangles); the prediction is
-``R + C``.
+``R + C``; where the scene has no more triangles than that, the pilot is the whole run.
 
 Budget. Candidates are piloted in order (raycast, the reference, first); where its predicted total
 is below ``min_seconds`` no other is. A method whose first,
 smallest run already takes longer than the best predicted total cannot win and is dropped; a later
 candidate's per-scene set-up (SSV's edge table) is first estimated on a 64th and a 32nd of the triangles and
-the candidate skipped if it would exceed ``setup_share`` of the best total; a further candidate is piloted only while what the pilots have spent (less the structures the first
+the candidate skipped if it would exceed ``setup_share`` (half) of the best total; a further
+candidate is piloted only while what the pilots have spent (less the structures the first
 candidate's warm-up built, which raycast and SSV keep), plus one call as cheap as the cheapest
 seen, stays within ``budget`` times the best predicted total. A pilot that covered the whole
 problem (HPC on a scene of fewer triangles than its pilot takes) is the answer if it is picked. The
@@ -58,8 +59,10 @@ from .scene import Scene
 
 __all__ = ["AutoConfig", "Pilot", "clear_cache", "morton_order"]
 
-#: Per receiver methods, timed on receiver subsets; HPC is timed on triangle subsets.
-RECEIVER_SCALED = ("raycast", "ssv", "afsm")
+#: Methods whose work is per triangle, timed on triangle subsets. (Timed on receiver subsets where
+#: a scene has few triangles, HPC's rate came out 4x low on a box over a ground: its tree over
+#: spread runs of receivers culls more than over all of them.)
+TRIANGLE_SCALED = ("hpc",)
 #: Receivers of the warm-up run (structures built, not timed into the rate).
 WARMUP_RECEIVERS = 16
 #: Receivers a run of Morton-ordered receivers holds in a pilot, by method, and most runs. Short
@@ -99,8 +102,8 @@ class AutoConfig:
             a call of any method costs milliseconds of set-up (5-40 ms measured here), so below
             this no second pilot pays for itself within ``budget``.
         setup_share: a later candidate whose per-scene set-up (estimated on a few triangles) would
-            take more than this share of the best predicted total is not piloted: if it lost, its
-            pilot alone would cost that much (0.25 keeps even that case within 1.25x).
+            take more than this share of the best predicted total is not piloted (it could win only
+            by less than that; if it lost, its pilot would have cost that much).
         margin: a candidate earlier in the list wins unless a later one is predicted faster by
             more than this share.
         penumbra: try the no-penumbra test (:mod:`warpshadow.penumbra`) for planar area lights.
@@ -122,7 +125,7 @@ class AutoConfig:
     min_triangles: int = 64
     budget: float = 0.1
     min_seconds: float = 0.25
-    setup_share: float = 0.25
+    setup_share: float = 0.5
     margin: float = 0.15
     penumbra: bool = True
     penumbra_min: float = 0.5
@@ -222,15 +225,17 @@ class Pilot:
         receivers: the receivers the method will run on.
         config: :class:`AutoConfig`.
         kind: the kind of light (each kind has kernels of its own to load once).
+        order: the receivers' Morton order, if the caller has it.
     """
 
-    def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = ""):
+    def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = "",
+                 order: np.ndarray | None = None):
         self.run, self.scene, self.receivers, self.config, self.kind = run, scene, receivers, config, kind
         self.timer = config.timer or (time.process_time if config.clock == "cpu" else time.perf_counter)
         self.current = ""  # the method being piloted
         self.clocked: dict[str, float] = {}  # its pilot seconds on the pick's clock, and on the wall
         self.walled: dict[str, float] = {}
-        self.order = morton_order(receivers.positions)
+        self.order = morton_order(receivers.positions) if order is None else order
         n = len(receivers)
         self.n_pilot = max(config.min_pilot, int(round(n * config.pilot_fraction)))
         self.floor = float("inf")  # the cheapest pilot call seen: what any further pilot costs at least
@@ -241,6 +246,7 @@ class Pilot:
         self.notes: dict[str, str] = {}
         self.memo: dict = {}
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
+        self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
 
     def _timed(self, fn, *, repeat: bool = True):
         """Seconds of ``fn()`` on the pick's clock (the fastest of ``config.repeats`` runs: load
@@ -276,7 +282,7 @@ class Pilot:
         self.current = method
         try:
             self._first_use(method)
-            if method == "hpc":
+            if method in TRIANGLE_SCALED:
                 return self._predict_triangles(method, twin, best)
             return self._predict_receivers(method, twin, best, first=not np.isfinite(best))
         except (ValueError, TypeError, NotImplementedError) as exc:  # the method refuses this light or scene
@@ -352,7 +358,7 @@ class Pilot:
         warm = self._blocks(WARMUP_RECEIVERS, method)
         if not first:
             est = self._setup_estimate(method, twin, warm)
-            if self.charged + est > self.config.setup_share * best:
+            if est > self.config.setup_share * best:
                 self.notes[method] = (f"not piloted: its set-up for this scene would take about {est:.3g} s, "
                                       f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
                 return None
@@ -368,7 +374,8 @@ class Pilot:
             self._charge(self.last_total)
         self.floor = min(self.floor, t_w)
         a = self._blocks(self.n_pilot, method)
-        t_a, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
+        t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
+        self.partial[method] = (a, res_a)
         self._charge(self.last_total)
         n0, n1 = len(warm), len(a)
         if t_a > t_w and n1 > n0:
@@ -381,9 +388,12 @@ class Pilot:
                               f"{fixed:.3g} s + {rate * 1e6:.3g} us a receiver")
         return pred
 
+    def _triangle_take(self, twin: Scene) -> int:
+        return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * self.config.pilot_fraction)))
+
     def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
         t = len(twin.caster_ids())
-        take = max(self.config.min_triangles, int(np.ceil(t * self.config.pilot_fraction)))
+        take = self._triangle_take(twin)
         sel = self._triangle_blocks(twin, take)
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
         t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris))

@@ -164,13 +164,14 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
 
     candidates, why = _candidates(scene, receivers, light, samples, config)
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0}
-    decision = {"method": candidates[0], "penumbra": False, "predictions": {}, "notes": {}, "reuse": None}
+    decision = {"method": candidates[0], "penumbra": False, "predictions": {}, "notes": {}, "reuse": None,
+                "partial": None}
     if len(candidates) == 1:
         decision["reason"] = why
         return decision, None, stats
     status, rest = None, receivers
+    order = morton_order(receivers.positions)
     if why == "area light" and config.penumbra and light.is_planar:
-        order = morton_order(receivers.positions)
         k = max(2, len(receivers) // max(config.min_pilot, int(len(receivers) * config.pilot_fraction)))
         penumbra.load()
         t0 = timer()
@@ -191,15 +192,17 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                                 "the penumbra test, no method run")
                 return decision, status, stats
             rest = Receivers.from_points(receivers.positions[undecided], receivers.normals[undecided])
+            order = None
             if len(rest) < 4 * config.min_pilot:
                 decision.update(method=candidates[0], reason=f"{len(rest)} receivers left with a penumbra: too "
                                 "few to pilot")
                 return decision, status, stats
     pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, dataclasses.replace(config, timer=timer),
-                  kind=type(light).__name__)
+                  kind=type(light).__name__, order=order)
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
+    decision["partial"] = pilot.partial.get(method)
     stats["pilot seconds"] += pilot.spent
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
@@ -214,25 +217,62 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     return decision, status, stats
 
 
-def _merge(status: np.ndarray, sub: ShadowResult | None, samples: int) -> tuple[np.ndarray, np.ndarray]:
-    """Visibility and bits of every receiver: the penumbra test's answers, the method's elsewhere."""
-    from .penumbra import ALL_BLOCKED, UNDECIDED
+def _assemble(n: int, samples: int, soft: bool, status, parts) -> tuple[np.ndarray, np.ndarray | None]:
+    """Visibility and bits of all ``n`` receivers: the penumbra test's answers (``status``, or
+    ``None``) and each ``(indices, result)`` part's."""
+    from .penumbra import ALL_BLOCKED
 
-    n, m = len(status), int(samples)
+    m = int(samples)
     words = (m + 31) // 32
-    full = np.full(words, 0xFFFFFFFF, np.uint32)
-    if m % 32:
-        full[-1] = np.uint32((1 << (m % 32)) - 1)
-    bits = np.zeros((n, words), np.uint32)
     vis = np.ones(n, np.float32)
-    blocked = status == ALL_BLOCKED
-    bits[blocked] = full
-    vis[blocked] = 0.0
-    if sub is not None:
-        rest = status == UNDECIDED
-        bits[rest] = sub.blocked_bits
-        vis[rest] = sub.visibility
+    bits = np.zeros((n, words), np.uint32) if soft else None
+    if status is not None:
+        full = np.full(words, 0xFFFFFFFF, np.uint32)
+        if m % 32:
+            full[-1] = np.uint32((1 << (m % 32)) - 1)
+        blocked = status == ALL_BLOCKED
+        bits[blocked] = full
+        vis[blocked] = 0.0
+    for idx, res in parts:
+        vis[idx] = res.visibility
+        if soft:
+            bits[idx] = res.blocked_bits
     return vis, bits
+
+
+def _compute(scene, receivers, light, name, status, decision, *, samples, seed, threads, progress) -> ShadowResult:
+    """The receivers' result: those the penumbra test decided, those a pilot run of the pick
+    already computed (its results are exact, so they are kept), the rest by the pick."""
+    from .penumbra import UNDECIDED
+
+    n = len(receivers)
+    base = np.flatnonzero(status == UNDECIDED) if status is not None else np.arange(n)
+    parts, todo = [], base
+    if decision.get("reuse") is not None:  # a pilot run that covered every triangle and receiver
+        parts, todo = [(base, decision["reuse"])], base[:0]
+    elif decision.get("partial") is not None:
+        done, res = decision["partial"]
+        parts = [(base[done], res)]
+        todo = np.setdiff1d(base, base[done], assume_unique=True)
+    if len(todo):
+        sub = receivers if len(todo) == n else Receivers.from_points(receivers.positions[todo],
+                                                                       receivers.normals[todo])
+        res = _METHODS[name](scene, sub, light, samples=samples, seed=seed, config=None, threads=threads,
+                             progress=progress)
+        if len(todo) == n:
+            return res
+        parts.append((todo, res))
+    main = parts[-1][1] if parts else None
+    vis, bits = _assemble(n, samples, light.is_area, status, parts)
+    result = ShadowResult(main.method if main else name, vis, bits, main.num_samples if main else int(samples),
+                          timings=dict(main.timings) if main else {}, counters=dict(main.counters) if main else {},
+                          config=main.config if main else None)
+    result.counters["auto/receivers from the pilot"] = int(sum(len(i) for i, _ in parts[:-1] if len(todo))
+                                                           if len(todo) else sum(len(i) for i, _ in parts))
+    if status is not None:
+        result.counters.update({"auto/penumbra receivers decided": int(n - len(base)),
+                                "auto/penumbra receivers blocked": int(np.count_nonzero(status == 1))})
+    return result
 
 
 def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, seed: int, config, threads,
@@ -258,31 +298,15 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     if decision is None:
         decision, status, stats = _decide(scene, receivers, light, samples, seed, threads, config, timer)
         if key is not None:
-            remember(key, {k: v for k, v in decision.items() if k != "reuse"})
+            remember(key, {k: v for k, v in decision.items() if k not in ("reuse", "partial")})
     t0 = timer()
     if decision["penumbra"] and status is None:
         from .penumbra import classify_receivers
 
         status, _ = classify_receivers(scene, receivers.positions, light, threads=threads)
     name = decision["method"]
-    if status is not None:
-        from .penumbra import UNDECIDED
-
-        undecided = np.flatnonzero(status == UNDECIDED)
-        sub = None
-        if len(undecided):
-            rest = Receivers.from_points(receivers.positions[undecided], receivers.normals[undecided])
-            sub = decision.get("reuse") or _METHODS[name](scene, rest, light, samples=samples, seed=seed,
-                                                          config=None, threads=threads, progress=progress)
-        vis, bits = _merge(status, sub, samples)
-        result = ShadowResult(name if sub is None else sub.method, vis, bits, int(samples),
-                              timings=dict(sub.timings) if sub else {}, counters=dict(sub.counters) if sub else {},
-                              config=sub.config if sub else None)
-        result.counters.update({"auto/penumbra receivers decided": int(len(status) - len(undecided)),
-                                "auto/penumbra receivers blocked": int(np.count_nonzero(status == 1))})
-    else:
-        result = decision.get("reuse") or _METHODS[name](scene, receivers, light, samples=samples, seed=seed,
-                                                         config=None, threads=threads, progress=progress)
+    result = _compute(scene, receivers, light, name, status, decision, samples=samples, seed=seed, threads=threads,
+                      progress=progress)
     measured = timer() - t0 + stats["penumbra seconds"]
     predicted = decision["predictions"].get(name)
     result.timings["auto pilot"] = stats["pilot seconds"]
