@@ -27,8 +27,10 @@ candidate's per-scene set-up (SSV's edge table) is first estimated on a 64th and
 the candidate skipped if it would exceed ``setup_share`` (half) of the best total; a further
 candidate is piloted only while what the pilots have spent (less the structures the first
 candidate's warm-up built, which raycast and SSV keep), plus one call as cheap as the cheapest
-seen, stays within ``budget`` times the best predicted total. A pilot that covered the whole
-problem (HPC on a scene of fewer triangles than its pilot takes) is the answer if it is picked. The
+seen, stays within ``budget`` times the best predicted total, and its main run takes no more
+receivers than what is left of the budget pays for (at its warm-up's rate). A pilot that covered
+the whole problem (HPC on a scene of fewer triangles than its pilot takes) is the answer if it is
+picked; the pick's own pilot run is part of its answer (those receivers are not computed again). The
 structures a pilot builds live on a copy of the scene's cache and are kept only for the method
 that is picked, so nothing stays that the chosen method does not use.
 
@@ -373,7 +375,14 @@ class Pilot:
             t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
             self._charge(self.last_total)
         self.floor = min(self.floor, t_w)
-        a = self._blocks(self.n_pilot, method)
+        size = self.n_pilot
+        if not first:  # sized to what is left of the budget, at the warm-up's (high) rate a receiver
+            left = self.config.budget * best - self.charged
+            size = int(min(size, left / max(t_w / len(warm), 1e-12)))
+            if size < 2 * RUN.get(method, DEFAULT_RUN):
+                self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
+                return None
+        a = self._blocks(size, method)
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
         self.partial[method] = (a, res_a)
         self._charge(self.last_total)
