@@ -148,7 +148,7 @@ def bench_row(name, scene, rec, light, kind, m, args, emit):
             pass
     # auto's own first use in the process (each candidate run once on a tiny case), not counted either
     ws.shadows(scene, small, light, method="auto", samples=m, threads=args.threads,
-               config=AutoConfig(min_pilot=4, cache=False))
+               config=AutoConfig(min_pilot=4, cache=False, budget=np.inf, setup_share=np.inf, min_seconds=0.0))
     clear_cache()
     sc = _fresh(scene)
     t0 = time.perf_counter()
@@ -172,18 +172,19 @@ def bench_row(name, scene, rec, light, kind, m, args, emit):
           "receivers": len(rec), "triangles": scene.num_triangles, "pick": ch["method"], "reason": ch["reason"],
           "auto_seconds": t_auto, "auto_cached_seconds": t_cached, "pilot_seconds": ch["pilot seconds"],
           "predicted_seconds": ch["predicted seconds"], "measured_seconds": ch["measured seconds"],
-          "overhead": ch["pilot seconds"] / ch["measured seconds"] if ch["measured seconds"] else 0.0,
+          "pilot_kept_seconds": ch["pilot seconds kept"], "overhead": ch["overhead"],
           "predictions": ch["predictions"], "method_seconds": times, "fastest": fastest,
           "fastest_seconds": times[fastest], "ratio": t_auto / times[fastest], "bits_equal_raycast": same})
 
 
 def _table(rows):
-    print("\n| row | light | M | receivers | triangles | pick | auto (with pilot) | pilot | fastest | its time "
-          "| ratio | bits |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("\n| row | light | M | receivers | triangles | pick | auto (with pilot) | pilot (of it kept) | overhead "
+          "| fastest | its time | ratio | bits |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['row']} | {r['kind']} | {r['samples']} | {r['receivers']} | {r['triangles']} | {r['pick']} | "
-              f"{r['auto_seconds']:.3f} s | {r['pilot_seconds']:.3f} s ({r['overhead']:.0%}) | {r['fastest']} | "
+              f"{r['auto_seconds']:.3f} s | {r['pilot_seconds']:.3f} s ({r['pilot_kept_seconds']:.3f} s) | "
+              f"{r['overhead']:.0%} | {r['fastest']} | "
               f"{r['fastest_seconds']:.3f} s | {r['ratio']:.2f} | {'equal' if r['bits_equal_raycast'] else 'DIFFER'} |")
 
 

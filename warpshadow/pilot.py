@@ -249,6 +249,7 @@ class Pilot:
         self.memo: dict = {}
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
         self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
+        self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
 
     def _timed(self, fn, *, repeat: bool = True):
         """Seconds of ``fn()`` on the pick's clock (the fastest of ``config.repeats`` runs: load
@@ -270,6 +271,7 @@ class Pilot:
             self.clocked[self.current] = self.clocked.get(self.current, 0.0) + dt
             self.walled[self.current] = self.walled.get(self.current, 0.0) + wall
         self.last_total = total
+        self.last_wall = wall
         return best, out
 
     def _charge(self, dt: float) -> None:
@@ -385,6 +387,7 @@ class Pilot:
         a = self._blocks(size, method)
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
         self.partial[method] = (a, res_a)
+        self.kept[method] = self.last_wall
         self._charge(self.last_total)
         n0, n1 = len(warm), len(a)
         if t_a > t_w and n1 > n0:
@@ -423,6 +426,7 @@ class Pilot:
         pred = t_r + per * t
         if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
             self.results[method] = res
+            self.kept[method] = self.last_wall
             pred = t_s
         self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
                               f"{t_r:.3g} s + {per * 1e6:.3g} us a triangle")

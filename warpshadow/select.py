@@ -163,7 +163,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     from .pilot import Pilot, morton_order
 
     candidates, why = _candidates(scene, receivers, light, samples, config)
-    stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0}
+    stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
     decision = {"method": candidates[0], "penumbra": False, "predictions": {}, "notes": {}, "reuse": None,
                 "partial": None}
     if len(candidates) == 1:
@@ -204,6 +204,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     decision["reuse"] = pilot.results.get(method)
     decision["partial"] = pilot.partial.get(method)
     stats["pilot seconds"] += pilot.spent
+    stats["pilot seconds kept"] = pilot.kept.get(method, 0.0)
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
     decision["notes"].update(pilot.notes)
@@ -293,7 +294,7 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     scene, culled = _cull_casters(scene, receivers, light)
     decision = cached(key) if key is not None else None
     hit = decision is not None
-    stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0}
+    stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
     status = None
     if decision is None:
         decision, status, stats = _decide(scene, receivers, light, samples, seed, threads, config, timer)
@@ -315,7 +316,8 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
         "method": name, "reason": decision["reason"],
         "predicted seconds": predicted, "measured seconds": measured,
         "pilot seconds": stats["pilot seconds"], "pilot runs": stats["pilot runs"],
-        "overhead": stats["pilot seconds"] / measured if measured > 0 else 0.0,
+        "pilot seconds kept": stats["pilot seconds kept"],
+        "overhead": (stats["pilot seconds"] - stats["pilot seconds kept"]) / measured if measured > 0 else 0.0,
         "predictions": dict(decision["predictions"]), "notes": dict(decision["notes"]),
         "penumbra test": decision["penumbra"], "cached": hit, "culled casters": culled,
     }
