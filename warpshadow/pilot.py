@@ -8,31 +8,32 @@ was 10-60x off on scenes it was not fitted to. A pilot measures the method as it
 this light, this machine.
 
 What is run. Receivers are put in Morton order and taken in runs of consecutive receivers
-(``RUN``) spread evenly along it (stratified over the scene, as dense as the whole set within a
-run). A method whose work is per receiver (raycast, SSV, AFSM) runs three times: on 16 spread
-receivers (which builds what it caches on the scene, e.g. raycast's BVH or SSV's edge table, and
-is not timed into the rate), on ``n`` of the stratified receivers and on ``2n``; the difference
-gives the cost per receiver ``c``, the rest a per-call cost ``F``, and the prediction is
-``F + c N``. HPC's work is per triangle (each triangle is cast into all receivers): it runs on all
-receivers with a stratified set of blocks of Morton-ordered triangles (fraction ``g``, so
-clusters of neighbours stay together); of its time ``t``, the part its per-triangle stages
-report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers' part ``R`` (or, where a
-version reports no such stages, ``R`` is timed in a run with no triangles); the prediction is
-``R + C``; where the scene has no more triangles than that, the pilot is the whole run.
+(``RUN``) spread evenly along it: stratified over the scene, as dense as the whole set within a
+run. A method whose work is per receiver (raycast, SSV, AFSM) runs on 16 receivers first, which
+builds what it caches on the scene (raycast's BVH, SSV's edge table), again where that first run
+built something (so that the time is a warm one), then on ``n`` receivers (a 64th, at least
+1,024: raycast changes how it gathers casters at that size); the two warm sizes give a per-call
+cost ``F`` and a cost per receiver ``c``, and the prediction is ``F + c N``. HPC's work is per
+triangle (each is cast into all receivers): it runs on all receivers with a 64th of the
+triangles, in blocks of Morton-ordered triangles (neighbours together, as its clusters want
+them); of its time ``t`` the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is
+``g C``, the rest the receivers' part ``R`` (where a version reports no such stages, ``R`` is
+timed in a run with no triangles), and the prediction is ``R + C``; where the scene has no more
+triangles than that, the pilot is the whole run.
 
-Budget. Candidates are piloted in order (raycast, the reference, first); where its predicted total
-is below ``min_seconds`` no other is. A method whose first,
-smallest run already takes longer than the best predicted total cannot win and is dropped; a later
-candidate's per-scene set-up (SSV's edge table) is first estimated on a 64th and a 32nd of the triangles and
-the candidate skipped if it would exceed ``setup_share`` (half) of the best total; a further
-candidate is piloted only while what the pilots have spent (less the structures the first
-candidate's warm-up built, which raycast and SSV keep), plus one call as cheap as the cheapest
-seen, stays within ``budget`` times the best predicted total, and its main run takes no more
-receivers than what is left of the budget pays for (at its warm-up's rate). A pilot that covered
-the whole problem (HPC on a scene of fewer triangles than its pilot takes) is the answer if it is
-picked; the pick's own pilot run is part of its answer (those receivers are not computed again). The
-structures a pilot builds live on a copy of the scene's cache and are kept only for the method
-that is picked, so nothing stays that the chosen method does not use.
+Budget. Candidates are piloted in order (raycast, the reference, first); where its predicted
+total is below ``min_seconds`` no other is. A later candidate whose first, smallest run already
+takes longer than the best predicted total is dropped; its per-scene set-up (SSV's edge table) is
+first estimated on a 64th and a 32nd of the triangles, and the candidate skipped where that would
+exceed ``setup_share`` (half) of the best total; it is piloted only while what the pilots have
+spent (less the structures the first candidate's warm-up built, which raycast and SSV keep), plus
+one call as cheap as the cheapest seen, stays within ``budget`` times the best predicted total,
+and its main run takes no more receivers than what is left of the budget pays for (at its
+warm-up's rate). A pilot that covered the whole problem (HPC on a scene of fewer triangles than
+its pilot takes) is the answer if that method is picked, and the pick's own main pilot run is
+part of its answer (those receivers are not computed again). The structures a pilot builds live
+on a copy of the scene's cache and are kept only for the method that is picked, so nothing stays
+that the chosen method does not use.
 
 Clock. Pilots are compared by the process's CPU time (``AutoConfig.clock``): on a shared machine
 other processes' load moves wall times by several times between runs, not the work a method does.
