@@ -74,6 +74,9 @@ WARMUP_RECEIVERS = 16
 #: next run, so its runs are longer (their edge a smaller share).
 RUN = {"ssv": 64}
 DEFAULT_RUN = 8
+#: Runs for hard lights, whatever the method: raycast gathers casters once for each 32 consecutive
+#: receivers (``raycast.HARD_GROUP``), which in shorter runs would span several far-apart runs.
+HARD_RUN = 64
 MAX_BLOCKS = 32
 #: Runs of Morton-ordered triangles in HPC's pilot and in set-up estimates.
 TRIANGLE_BLOCKS = 16
@@ -228,12 +231,14 @@ class Pilot:
         receivers: the receivers the method will run on.
         config: :class:`AutoConfig`.
         kind: the kind of light (each kind has kernels of its own to load once).
+        hard: whether the light gives hard shadows (longer runs, see ``HARD_RUN``).
         order: the receivers' Morton order, if the caller has it.
     """
 
     def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = "",
-                 order: np.ndarray | None = None):
+                 hard: bool = False, order: np.ndarray | None = None):
         self.run, self.scene, self.receivers, self.config, self.kind = run, scene, receivers, config, kind
+        self.hard = hard
         self.timer = config.timer or (time.process_time if config.clock == "cpu" else time.perf_counter)
         self.current = ""  # the method being piloted
         self.clocked: dict[str, float] = {}  # its pilot seconds on the pick's clock, and on the wall
@@ -312,13 +317,16 @@ class Pilot:
             self.run(method, tri, few)
         _WARMED.add(key)
 
+    def _run_length(self, method: str) -> int:
+        return HARD_RUN if self.hard else RUN.get(method, DEFAULT_RUN)
+
     def _blocks(self, size: int, method: str) -> np.ndarray:
         """About ``size`` receivers: runs of ``RUN[method]`` consecutive receivers in Morton order
         (fewer runs when ``size`` is small), spread evenly along it. A run keeps its receivers as
         dense as the whole set, so that what a method builds over them costs per receiver what it
         will; the spread covers the scene."""
         n = len(self.order)
-        count = max(1, min(MAX_BLOCKS, size // RUN.get(method, DEFAULT_RUN)))
+        count = max(1, min(MAX_BLOCKS, size // self._run_length(method)))
         run = max(1, -(-size // count))
         starts = np.linspace(0, max(0, n - run), count).astype(np.int64)
         return np.unique(np.concatenate([self.order[s:s + run] for s in starts]))
@@ -382,7 +390,7 @@ class Pilot:
         if not first:  # sized to what is left of the budget, at the warm-up's (high) rate a receiver
             left = self.config.budget * best - self.charged
             size = int(min(size, left / max(t_w / len(warm), 1e-12)))
-            if size < 2 * RUN.get(method, DEFAULT_RUN):
+            if size < 2 * self._run_length(method):
                 self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
                 return None
         a = self._blocks(size, method)

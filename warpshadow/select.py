@@ -198,7 +198,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                                 "few to pilot")
                 return decision, status, stats
     pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, dataclasses.replace(config, timer=timer),
-                  kind=type(light).__name__, order=order)
+                  kind=type(light).__name__, hard=not light.is_area, order=order)
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
