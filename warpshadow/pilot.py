@@ -26,7 +26,9 @@ total is below ``min_seconds`` no other is. A later candidate whose first, small
 takes longer than the best predicted total is dropped; its per-scene set-up (SSV's edge table) is
 first estimated on a 64th and a 32nd of the triangles, and the candidate skipped where that would
 exceed ``setup_share`` (half) of the best total; it is piloted only while what the pilots have
-spent (less the structures the first candidate's warm-up built, which raycast and SSV keep), plus
+spent (less the warm-ups that built structures: the method keeps them if picked, and the set-up
+estimate bounded them; less the first candidate's main run, part of its answer if it wins and the
+price of knowing what any other must beat), plus
 one call as cheap as the cheapest seen, stays within ``budget`` times the best predicted total,
 and its main run takes no more receivers than what is left of the budget pays for (at its
 warm-up's rate). A pilot that covered the whole problem (HPC on a scene of fewer triangles than
@@ -281,8 +283,7 @@ class Pilot:
         return best, out
 
     def _charge(self, dt: float) -> None:
-        """Count ``dt`` (the last timed call's runs) against the budget; the first candidate's
-        warm-up is not counted (raycast's BVH serves SSV too, and raycast if picked)."""
+        """Count ``dt`` (the last timed call's runs) against the budget."""
         self.charged += dt
 
     def predict(self, method: str, best: float) -> float | None:
@@ -377,27 +378,31 @@ class Pilot:
                 return None
         before = len(twin._device_cache)
         t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
-        if not first:  # the first candidate's builds (raycast's BVH) serve SSV as well
+        built = len(twin._device_cache) > before
+        if not built:
             self._charge(self.last_total)
+        # else not counted: what it built the method keeps if picked, and it was bounded above
         if t_w > best:
             self.notes[method] = f"its warm-up on {len(warm)} receivers took {t_w:.3g} s, more than the best total"
             return None
-        if len(twin._device_cache) > before:  # it built structures: time the warm-up size again, warm
+        if built:  # time the warm-up size again, warm
             t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
             self._charge(self.last_total)
         self.floor = min(self.floor, t_w)
         size = self.n_pilot
         if not first:  # sized to what is left of the budget, at the warm-up's (high) rate a receiver
             left = self.config.budget * best - self.charged
-            size = int(min(size, left / max(t_w / len(warm), 1e-12)))
-            if size < 2 * self._run_length(method):
+            if left < 2.0 * t_w:  # not even two calls of the warm-up's size
                 self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
                 return None
+            low = 2 * self._run_length(method)  # the warm-up's rate counts its per-call cost too: high
+            size = int(min(size, max(low, (left - t_w) / max(t_w / len(warm), 1e-12))))
         a = self._blocks(size, method)
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
         self.partial[method] = (a, res_a)
         self.kept[method] = self.last_wall
-        self._charge(self.last_total)
+        if not first:  # the reference's main run is part of its answer if it wins, and the price of
+            self._charge(self.last_total)  # knowing what any other candidate must beat if it loses
         n0, n1 = len(warm), len(a)
         if t_a > t_w and n1 > n0:
             rate = (t_a - t_w) / (n1 - n0)

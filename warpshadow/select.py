@@ -197,7 +197,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                 decision.update(method=candidates[0], reason=f"{len(rest)} receivers left with a penumbra: too "
                                 "few to pilot")
                 return decision, status, stats
-    pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, dataclasses.replace(config, timer=timer),
+    pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, config,
                   kind=type(light).__name__, hard=not light.is_area, order=order)
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
