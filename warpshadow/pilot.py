@@ -456,7 +456,9 @@ class Pilot:
                                       f"{self.config.min_seconds:.3g} s")
                 continue
             # a pilot costs at least about the cheapest call seen so far
-            if preds and self.charged + self.floor > self.config.budget * best:
+            whole = method in TRIANGLE_SCALED and self._triangle_take(self.scene) >= len(self.scene.caster_ids())
+            # (a scene of so few triangles is HPC's best case: its pilot is its whole run, kept if it wins)
+            if preds and not whole and self.charged + self.floor > self.config.budget * best:
                 self.notes[method] = (f"not piloted: {self.charged:.3g} s spent, the budget is "
                                       f"{self.config.budget:.0%} of {best:.3g} s")
                 continue
