@@ -74,7 +74,7 @@ WARMUP_RECEIVERS = 16
 #: runs spread widely sample raycast's per-receiver cost (which varies across the scene) best;
 #: SSV builds a BSP over its receivers whose cells near a run's edge are as large as the gap to the
 #: next run, so its runs are longer (their edge a smaller share).
-RUN = {"ssv": 64}
+RUN = {"ssv": 256}
 DEFAULT_RUN = 8
 #: Runs for hard lights, whatever the method: raycast gathers casters once for each 32 consecutive
 #: receivers (``raycast.HARD_GROUP``), which in shorter runs would span several far-apart runs.
