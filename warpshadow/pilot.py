@@ -451,8 +451,9 @@ class Pilot:
         preds: dict[str, float] = {}
         best = float("inf")
         for method in candidates:
-            if preds and best < self.config.min_seconds:
-                self.notes[method] = (f"not piloted: the best predicted total, {best:.3g} s, is below "
+            first = preds.get(candidates[0])
+            if first is not None and first < self.config.min_seconds:
+                self.notes[method] = (f"not piloted: {candidates[0]}'s predicted total, {first:.3g} s, is below "
                                       f"{self.config.min_seconds:.3g} s")
                 continue
             # a pilot costs at least about the cheapest call seen so far
