@@ -102,6 +102,8 @@ def bake(stage_path, out_path, *, lights=None, add_lights=None, method: str = "a
         SceneError: a missing or empty stage, an unknown light, no light at all.
         ValueError: a bad method, sample count or output path (the message names the path given).
     """
+    from .select import describe_choice
+
     stage_path, out_path = pathlib.Path(stage_path), pathlib.Path(out_path)
     check_output(out_path, stage_path)
     added = _added_lights(add_lights)
@@ -133,7 +135,7 @@ def bake(stage_path, out_path, *, lights=None, add_lights=None, method: str = "a
             used[rec.vertex] = True
             per_light[path] = (vis, ir, used)
             info = summary_lights.setdefault(path, {"method": res.method, "seconds": 0.0,
-                                                    "choice": (res.choice or {}).get("reason")})
+                                                    "choice": describe_choice(res.choice)})
             info["seconds"] += time.perf_counter() - t1
         maps = _lightmaps(stage_path, scene, names, code, int(texels), method, samples, seed, threads, added) \
             if texels else {}

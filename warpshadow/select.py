@@ -2,8 +2,10 @@
 
 Methods register here as they land; only registered methods are offered (by the CLI too), and
 the baselines only where their optional package is installed.
-``auto`` picks the cheapest exact method by a documented cost model (:func:`_auto`,
-:data:`COST_MODEL`) and says which and why in ``result.choice``.
+``auto`` picks the fastest exact method by timing short pilot runs of the candidates on this very
+case (:mod:`warpshadow.pilot`, cached by content), decides receivers that have no penumbra without
+a method where that pays (:mod:`warpshadow.penumbra`), and says what it picked, why, and the
+predicted and measured seconds in ``result.choice``.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from .receivers import Receivers
 from .results import ShadowResult
 from .scene import Scene
 
-__all__ = ["available_methods", "shadows"]
+__all__ = ["available_methods", "describe_choice", "shadows"]
 
 #: Every method the design names, and whether it has landed yet.
 PLANNED_METHODS = ("raycast", "afsm", "hpc", "ssv", "spsv", "shadowmap", "embree", "auto")
@@ -84,25 +86,6 @@ def available_methods() -> list[str]:
     return [name for name in _METHODS if name not in _OPTIONAL or _OPTIONAL[name]()] + ["auto"]
 
 
-#: The cost model of ``method="auto"``: seconds on one core of the development machine, fitted
-#: to ``bench/ssv.py`` (three scenes, M = 16..1024, 256^2 receivers); N receivers, M samples, T
-#: casters, S potential silhouette edges of the light. Within about 2x there; dense occluders
-#: under large lights make raycast and HPC slower than it says.
-COST_MODEL = {
-    "raycast": "N M (1.09e-8 log2 T - 8.5e-8), at least 1e-9 N M",
-    "hpc": "2.3e-5 T (1 + M / 256)",
-    "ssv": "2.5e-6 N + 9.3e-9 N M + 3.6e-5 S",
-}
-
-
-def _costs(n: int, m: int, t: int, s: int) -> dict[str, float]:
-    import math
-
-    return {"raycast": max(n * m * (1.09e-8 * math.log2(max(t, 2)) - 8.5e-8), 1e-9 * n * m),
-            "hpc": 2.3e-5 * t * (1.0 + m / 256.0),
-            "ssv": 2.5e-6 * n + 9.3e-9 * n * m + 3.6e-5 * s}
-
-
 def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Scene, int]:
     """The scene less the casters that can meet no segment from a receiver to the light: every
     such segment lies in the box of the receivers and the light, so a caster whose box misses it
@@ -145,41 +128,15 @@ def keep_triangles(scene: Scene, keep) -> Scene:
                              source=scene.source)
 
 
-def _auto(scene: Scene, receivers: Receivers, light: Light, samples: int) -> tuple[str, str, dict]:
-    """``(method, reason, costs)``: the exact method ``auto`` runs (see :data:`COST_MODEL`).
-
-    Only as much as the case needs: a hard light (point, spot, directional) is one shadow ray a
-    receiver, and raycast was the fastest hard method at the benchmark sizes; an area light with
-    one sample, or a scene with semi-transparent casters, goes to raycast too (no light hierarchy
-    for one sample; only raycast takes fractional opacity with area lights); below 32 samples the
-    soft methods' set-up outweighs what they save. Otherwise the cost model decides among raycast,
-    HPC and SSV (SSV's potential silhouettes are counted then: the edge table is kept for SSV).
-    An area light's subtended angle is not used: a hard method would not give its samples' bits.
-    Before this, :func:`_cull_casters` leaves out casters no segment can meet; receivers are all
-    kept (every one gets its answer).
-    """
-    n, m = len(receivers), int(samples)
-    if not light.is_area:
-        return "raycast", "hard light: one shadow ray a receiver", {}
-    if _only_rays(light):
-        return "raycast", f"{_describe(light)}: only ray casting takes it exactly", {}
-    if scene.opacity is not None and np.any((scene.opacity > 0) & (scene.opacity < 1)):
-        return "raycast", "semi-transparent casters: only raycast takes them with an area light", {}
-    if m <= 1:
-        return "raycast", "one light sample: no light hierarchy to build", {}
-    t = len(scene.caster_ids())
-    if m < 32 or n == 0 or t == 0:
-        return "raycast", f"{m} samples, {n} receivers, {t} casters: too little to set up for", {}
-    from .ssv.wedges import edge_table
-
-    ids = scene.caster_ids()
-    table = scene.device_cache(("ssv edge table", light),
-                               lambda: edge_table(scene.points[scene.indices[ids]], light, scene.scale))
-    costs = _costs(n, m, t, len(table))
-    name = min(costs, key=costs.get)
-    reason = (f"cost model ({n} receivers, {m} samples, {t} casters, {len(table)} potential silhouettes): "
-              + ", ".join(f"{k} {v:.3g} s" for k, v in sorted(costs.items(), key=lambda kv: kv[1])))
-    return name, reason, costs
+def describe_choice(choice: dict | None) -> str | None:
+    """One line for a summary: the pick, why, and its predicted and measured seconds."""
+    if not choice:
+        return None
+    pred = choice.get("predicted seconds")
+    times = (f"predicted {pred:.3g} s, " if pred is not None else "") + f"measured {choice['measured seconds']:.3g} s"
+    pilot = f", pilot {choice['pilot seconds']:.3g} s" if choice.get("pilot runs") else ""
+    return f"auto picked {choice['method']}: {choice['reason']}; {times}{pilot}" + (
+        " (pick cached)" if choice.get("cached") else "")
 
 
 #: Methods that take every light soft and exactly (the others: see :func:`_check_light`).
@@ -216,6 +173,199 @@ def _check_light(name: str, light: Light) -> None:
                      f"use method='raycast' (or 'auto', 'embree')")
 
 
+def _candidates(scene: Scene, receivers: Receivers, light: Light, samples: int, config) -> tuple[tuple[str, ...], str]:
+    """The exact methods worth piloting for this case, and why others are left out."""
+    if _only_rays(light):
+        return ("raycast",), f"{_describe(light)}: only ray casting takes it exactly"
+    if light.is_area:
+        if scene.opacity is not None and np.any((scene.opacity > 0) & (scene.opacity < 1)):
+            return ("raycast",), "semi-transparent casters: only raycast takes them with an area light"
+        if samples <= 1:
+            return ("raycast",), "one light sample: a shadow ray a receiver, nothing for a soft method to share"
+    if not len(scene.caster_ids()):
+        return ("raycast",), "no casters"
+    if len(receivers) < 4 * config.min_pilot:
+        return ("raycast",), f"{len(receivers)} receivers: too few to pilot"
+    return (config.soft_candidates, "area light") if light.is_area else (config.hard_candidates, "hard light")
+
+
+def _runner(light: Light, samples: int, seed: int, threads):
+    def run(method, scene, receivers, casters=None):
+        return _METHODS[method](scene if casters is None else casters, receivers, light, samples=samples, seed=seed,
+                                config=None, threads=threads, progress=None)
+
+    return run
+
+
+def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> tuple[dict, np.ndarray | None, dict]:
+    """The pick for this case (see :mod:`warpshadow.pilot`): ``(decision, penumbra status or
+    None, pilot statistics)``. The penumbra test is piloted first on the stratified receivers and
+    run on all of them only if it decides at least ``config.penumbra_min`` of those; the methods
+    are then piloted on the receivers it leaves undecided."""
+    from . import penumbra
+    from .pilot import Pilot, morton_order
+
+    candidates, why = _candidates(scene, receivers, light, samples, config)
+    stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
+    decision = {"method": candidates[0], "penumbra": False, "predictions": {}, "notes": {}, "reuse": None,
+                "partial": None}
+    if len(candidates) == 1:
+        decision["reason"] = why
+        return decision, None, stats
+    status, rest = None, receivers
+    order = morton_order(receivers.positions)
+    if why == "area light" and config.penumbra and light.is_planar:
+        k = max(2, len(receivers) // max(config.min_pilot, int(len(receivers) * config.pilot_fraction)))
+        penumbra.load()
+        t0 = timer()
+        probe, _ = penumbra.classify_receivers(scene, receivers.positions[order[::k]], light, threads=threads)
+        stats["pilot seconds"] += timer() - t0
+        share = float(np.mean(probe != penumbra.UNDECIDED))
+        decision["notes"]["penumbra test"] = f"decided {share:.0%} of {len(probe)} pilot receivers"
+        if share < config.penumbra_min:  # not used: its boxes are not kept
+            scene._device_cache.pop(("penumbra boxes", "cpu"), None)
+        else:
+            t0 = timer()
+            status, _ = penumbra.classify_receivers(scene, receivers.positions, light, threads=threads)
+            stats["penumbra seconds"] = timer() - t0
+            decision["penumbra"] = True
+            undecided = np.flatnonzero(status == penumbra.UNDECIDED)
+            if not len(undecided):
+                decision.update(method="penumbra test", reason="no receiver has a penumbra: each one decided by "
+                                "the penumbra test, no method run")
+                return decision, status, stats
+            rest = Receivers.from_points(receivers.positions[undecided], receivers.normals[undecided])
+            order = None
+            if len(rest) < 4 * config.min_pilot:
+                decision.update(method=candidates[0], reason=f"{len(rest)} receivers left with a penumbra: too "
+                                "few to pilot")
+                return decision, status, stats
+    pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, config,
+                  kind=type(light).__name__, hard=not light.is_area, order=order)
+    method, preds, rule = pilot.pick(candidates)
+    pilot.keep(method)
+    decision["reuse"] = pilot.results.get(method)
+    decision["partial"] = pilot.partial.get(method)
+    stats["pilot seconds"] += pilot.spent
+    stats["pilot seconds kept"] = pilot.kept.get(method, 0.0)
+    stats["pilot runs"] += pilot.runs
+    decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
+    decision["notes"].update(pilot.notes)
+    ranked = ", ".join(f"{m} {t:.3g} s" for m, t in sorted(decision["predictions"].items(), key=lambda kv: kv[1]))
+    decision["method"] = method
+    decision["reason"] = (f"{why}: pilot runs predict {ranked or 'nothing'}; {method}: {rule}"
+                          + (f"; {len(receivers) - len(rest)} receivers decided by the penumbra test"
+                             if decision["penumbra"] else "")
+                          + ("; its pilot run covered the whole problem and is the answer"
+                             if decision["reuse"] is not None else ""))
+    return decision, status, stats
+
+
+def _assemble(n: int, samples: int, soft: bool, status, parts) -> tuple[np.ndarray, np.ndarray | None]:
+    """Visibility and bits of all ``n`` receivers: the penumbra test's answers (``status``, or
+    ``None``) and each ``(indices, result)`` part's."""
+    from .penumbra import ALL_BLOCKED
+
+    m = int(samples)
+    words = (m + 31) // 32
+    vis = np.ones(n, np.float32)
+    bits = np.zeros((n, words), np.uint32) if soft else None
+    if status is not None:
+        full = np.full(words, 0xFFFFFFFF, np.uint32)
+        if m % 32:
+            full[-1] = np.uint32((1 << (m % 32)) - 1)
+        blocked = status == ALL_BLOCKED
+        bits[blocked] = full
+        vis[blocked] = 0.0
+    for idx, res in parts:
+        vis[idx] = res.visibility
+        if soft:
+            bits[idx] = res.blocked_bits
+    return vis, bits
+
+
+def _compute(scene, receivers, light, name, status, decision, *, samples, seed, threads, progress) -> ShadowResult:
+    """The receivers' result: those the penumbra test decided, those a pilot run of the pick
+    already computed (its results are exact, so they are kept), the rest by the pick."""
+    from .penumbra import UNDECIDED
+
+    n = len(receivers)
+    base = np.flatnonzero(status == UNDECIDED) if status is not None else np.arange(n)
+    parts, todo = [], base
+    if decision.get("reuse") is not None:  # a pilot run that covered every triangle and receiver
+        parts, todo = [(base, decision["reuse"])], base[:0]
+    elif decision.get("partial") is not None:
+        done, res = decision["partial"]
+        parts = [(base[done], res)]
+        todo = np.setdiff1d(base, base[done], assume_unique=True)
+    if len(todo):
+        sub = receivers if len(todo) == n else Receivers.from_points(receivers.positions[todo],
+                                                                       receivers.normals[todo])
+        res = _METHODS[name](scene, sub, light, samples=samples, seed=seed, config=None, threads=threads,
+                             progress=progress)
+        if len(todo) == n:
+            return res
+        parts.append((todo, res))
+    main = parts[-1][1] if parts else None
+    vis, bits = _assemble(n, samples, light.is_area, status, parts)
+    result = ShadowResult(main.method if main else name, vis, bits, main.num_samples if main else int(samples),
+                          timings=dict(main.timings) if main else {}, counters=dict(main.counters) if main else {},
+                          config=main.config if main else None)
+    result.counters["auto/receivers from the pilot"] = int(sum(len(i) for i, _ in parts[:-1] if len(todo))
+                                                           if len(todo) else sum(len(i) for i, _ in parts))
+    if status is not None:
+        result.counters.update({"auto/penumbra receivers decided": int(n - len(base)),
+                                "auto/penumbra receivers blocked": int(np.count_nonzero(status == 1))})
+    return result
+
+
+def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, seed: int, config, threads,
+          progress) -> ShadowResult:
+    """``method="auto"``: casters no segment can meet left out (:func:`_cull_casters`), the exact
+    method picked by pilot runs (:mod:`warpshadow.pilot`, cached by content), receivers without a
+    penumbra decided by :mod:`warpshadow.penumbra` where that pays, and the rest computed by the
+    pick. ``result.choice`` gives the pick, the reason, the predicted and the measured seconds."""
+    import time
+
+    from .pilot import AutoConfig, cached, content_key, remember
+
+    config = config or AutoConfig()
+    if not isinstance(config, AutoConfig):
+        raise TypeError(f"method 'auto' takes a config of type AutoConfig, got {type(config).__name__}")
+    timer = config.timer or time.perf_counter
+    key = content_key(scene, receivers, light, samples, seed, threads, config) if config.cache else None
+    scene, culled = _cull_casters(scene, receivers, light)
+    decision = cached(key) if key is not None else None
+    hit = decision is not None
+    stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
+    status = None
+    if decision is None:
+        decision, status, stats = _decide(scene, receivers, light, samples, seed, threads, config, timer)
+        if key is not None:
+            remember(key, {k: v for k, v in decision.items() if k not in ("reuse", "partial")})
+    t0 = timer()
+    if decision["penumbra"] and status is None:
+        from .penumbra import classify_receivers
+
+        status, _ = classify_receivers(scene, receivers.positions, light, threads=threads)
+    name = decision["method"]
+    result = _compute(scene, receivers, light, name, status, decision, samples=samples, seed=seed, threads=threads,
+                      progress=progress)
+    measured = timer() - t0 + stats["penumbra seconds"]
+    predicted = decision["predictions"].get(name)
+    result.timings["auto pilot"] = stats["pilot seconds"]
+    result.counters["auto/pilot runs"] = stats["pilot runs"]
+    result.choice = {
+        "method": name, "reason": decision["reason"],
+        "predicted seconds": predicted, "measured seconds": measured,
+        "pilot seconds": stats["pilot seconds"], "pilot runs": stats["pilot runs"],
+        "pilot seconds kept": stats["pilot seconds kept"],
+        "overhead": (stats["pilot seconds"] - stats["pilot seconds kept"]) / measured if measured > 0 else 0.0,
+        "predictions": dict(decision["predictions"]), "notes": dict(decision["notes"]),
+        "penumbra test": decision["penumbra"], "cached": hit, "culled casters": culled,
+    }
+    return result
+
 def shadows(
     scene: Scene,
     receivers: Receivers,
@@ -238,7 +388,8 @@ def shadows(
         method: one of :func:`available_methods`.
         samples: light samples ``M`` for soft shadows.
         seed: sample set; all soft methods take the same samples for the same light, ``M`` and seed.
-        config: the method's config dataclass, ``None`` for its defaults.
+        config: the method's config dataclass, ``None`` for its defaults (``auto``:
+            :class:`warpshadow.pilot.AutoConfig`).
         threads: CPU threads, default all cores.
         progress: optional ``callback(done, total)``.
 
@@ -251,24 +402,15 @@ def shadows(
         raise TypeError(f"light must be a warpshadow light, got {type(light).__name__}")
     if not isinstance(receivers, Receivers):
         raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
-    choice = None
     if not light.shadow:  # UsdLux shadow:enable = false: nothing casts this light's shadows
         scene = keep_triangles(scene, np.zeros(scene.num_triangles, bool))
     if method == "auto":
-        if config is not None:
-            raise ValueError("method 'auto' takes no config (it picks the method)")
-        scene, culled = _cull_casters(scene, receivers, light)
-        name, reason, costs = _auto(scene, receivers, light, samples)
-        choice = {"method": name, "reason": reason, "costs": costs, "culled casters": culled}
-    else:
-        name = method
-    if name not in _METHODS:
-        state = "is not implemented yet" if name in PLANNED_METHODS else "is unknown"
+        return _auto(scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads,
+                     progress=progress)
+    if method not in _METHODS:
+        state = "is not implemented yet" if method in PLANNED_METHODS else "is unknown"
         raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
-    _check_light(name, light)
-    result = _METHODS[name](
+    _check_light(method, light)
+    return _METHODS[method](
         scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
     )
-    if choice is not None:
-        result.choice = choice
-    return result

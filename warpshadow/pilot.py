@@ -1,0 +1,492 @@
+"""Pilot runs behind ``method="auto"``: each candidate method timed on a small part of the problem
+and extrapolated by the way its cost scales, instead of a fitted cost model.
+
+Why pilots. The methods' costs depend on things no cheap statistic captures (how coherent the
+receivers are, how many silhouettes a receiver sees, how deep HPC's traversal goes) and they move
+every time a method gets faster; a constant fitted to one benchmark goes stale at each landing and
+was 10-60x off on scenes it was not fitted to. A pilot measures the method as it is, on this scene,
+this light, this machine.
+
+What is run. Receivers are put in Morton order and taken in runs of consecutive receivers
+(``RUN``) spread evenly along it: stratified over the scene, as dense as the whole set within a
+run. A method whose work is per receiver (raycast, SSV, AFSM) runs on 16 receivers first, which
+builds what it caches on the scene (raycast's BVH, SSV's edge table), again where that first run
+built something (so that the time is a warm one), then on ``n`` receivers (a 64th, at least
+1,024: raycast changes how it gathers casters at that size); the two warm sizes give a per-call
+cost ``F`` and a cost per receiver ``c``, and the prediction is ``F + c N``. HPC's work is per
+triangle (each is cast into all receivers): it runs on all receivers with a 64th of the
+triangles, in blocks of Morton-ordered triangles (neighbours together, as its clusters want
+them); of its time ``t`` the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is
+``g C``, the rest the receivers' part ``R`` (where a version reports no such stages, ``R`` is
+timed in a run with no triangles), and the prediction is ``R + C``; where the scene has no more
+triangles than that, the pilot is the whole run.
+
+Budget. Candidates are piloted in order (raycast, the reference, first); where its predicted
+total is below ``min_seconds`` no other is. A later candidate whose first, smallest run already
+takes longer than the best predicted total is dropped; its per-scene set-up (SSV's edge table) is
+first estimated on a 64th and a 32nd of the triangles, and the candidate skipped where that would
+exceed ``setup_share`` (half) of the best total; it is piloted only while what the pilots have
+spent (less the warm-ups that built structures: the method keeps them if picked, and the set-up
+estimate bounded them; less the first candidate's main run, part of its answer if it wins and the
+price of knowing what any other must beat), plus
+one call as cheap as the cheapest seen, stays within ``budget`` times the best predicted total,
+and its main run takes no more receivers than what is left of the budget pays for (at its
+warm-up's rate). A pilot that covered the whole problem (HPC on a scene of fewer triangles than
+its pilot takes) is the answer if that method is picked, and the pick's own main pilot run is
+part of its answer (those receivers are not computed again). The structures a pilot builds live
+on a copy of the scene's cache and are kept only for the method that is picked, so nothing stays
+that the chosen method does not use.
+
+Clock. Pilots are compared by the process's CPU time (``AutoConfig.clock``): on a shared machine
+other processes' load moves wall times by several times between runs, not the work a method does.
+Predictions are reported in wall seconds, at the wall-to-CPU ratio each method's pilot runs had.
+
+Robust pick. The smallest prediction wins unless an earlier candidate is within ``margin`` of it
+(timings are noisy: a near tie goes to the earlier candidate, a stable rule). The pick is cached
+by content (scene, light, receivers, samples, seed, threads, config), so a repeat is
+deterministic and costs no pilot.
+"""
+
+from __future__ import annotations
+
+import collections
+import copy
+import dataclasses
+import hashlib
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .lights import Light
+from .receivers import Receivers
+from .scene import Scene
+
+__all__ = ["AutoConfig", "Pilot", "clear_cache", "morton_order"]
+
+#: Methods whose work is per triangle, timed on triangle subsets. (Timed on receiver subsets where
+#: a scene has few triangles, HPC's rate came out 4x low on a box over a ground: its tree over
+#: spread runs of receivers culls more than over all of them.)
+TRIANGLE_SCALED = ("hpc",)
+#: Receivers of the warm-up run (structures built, not timed into the rate).
+WARMUP_RECEIVERS = 16
+#: Receivers a run of Morton-ordered receivers holds in a pilot, by method, and most runs. Short
+#: runs spread widely sample raycast's per-receiver cost (which varies across the scene) best;
+#: SSV builds a BSP over its receivers whose cells near a run's edge are as large as the gap to the
+#: next run, so its runs are longer (their edge a smaller share).
+RUN = {"ssv": 256}
+DEFAULT_RUN = 8
+#: Runs for hard lights, whatever the method: raycast gathers casters once for each 32 consecutive
+#: receivers (``raycast.HARD_GROUP``), which in shorter runs would span several far-apart runs.
+HARD_RUN = 64
+MAX_BLOCKS = 32
+#: Runs of Morton-ordered triangles in HPC's pilot and in set-up estimates.
+TRIANGLE_BLOCKS = 16
+#: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
+#: timed in a run with no triangles).
+PER_TRIANGLE_STAGES = ("setup", "cast")
+#: Share of the triangles a later candidate's set-up is first estimated on.
+SETUP_FRACTION = 1.0 / 64.0
+#: Decided choices kept, most recent last.
+CACHE_SIZE = 64
+
+_CHOICES: collections.OrderedDict = collections.OrderedDict()
+_WARMED: set = set()  # (method, kind of light) already run once in this process
+
+
+@dataclasses.dataclass(frozen=True)
+class AutoConfig:
+    """How ``method="auto"`` pilots and picks.
+
+    Attributes:
+        soft_candidates: exact methods tried for area lights, in tie-break order.
+        hard_candidates: exact methods tried for point, spot and directional lights.
+        pilot_fraction: share of the receivers (or, for HPC, of the triangles) a pilot run takes.
+        min_pilot: receivers at least in a pilot run; below ``4 * min_pilot`` receivers there is
+            nothing worth piloting and raycast runs.
+        min_triangles: triangles at least in HPC's pilot.
+        budget: pilots stop once they have cost this share of the best predicted time.
+        min_seconds: later candidates are piloted only where the best predicted total is longer:
+            a call of any method costs milliseconds of set-up (5-40 ms measured here), so below
+            this no second pilot pays for itself within ``budget``.
+        setup_share: a later candidate whose per-scene set-up (estimated on a few triangles) would
+            take more than this share of the best predicted total is not piloted (it could win only
+            by less than that; if it lost, its pilot would have cost that much).
+        margin: a candidate earlier in the list wins unless a later one is predicted faster by
+            more than this share.
+        penumbra: try the no-penumbra test (:mod:`warpshadow.penumbra`) for planar area lights.
+        penumbra_min: share of the pilot receivers it must decide for it to run on all.
+        repeats: timed runs of each pilot size, the fastest kept (a busy machine only adds time).
+        clock: ``"cpu"`` (default): pilots are compared by this process's CPU time, which other
+            processes' load does not move (on a shared machine it moved wall times 2-7x from one
+            run to the next here, CPU time by about 10%); it does not see how evenly a method
+            keeps its threads busy (1.1-1.9x on two cores). ``"wall"``: wall-clock seconds.
+        cache: reuse a pick made for the same content in this process.
+        timer: a clock to time pilots with instead (tests inject their own); predictions are then
+            in its units.
+    """
+
+    soft_candidates: tuple[str, ...] = ("raycast", "ssv", "hpc")
+    hard_candidates: tuple[str, ...] = ("raycast", "afsm", "hpc")
+    pilot_fraction: float = 1.0 / 64.0
+    min_pilot: int = 1024
+    min_triangles: int = 64
+    budget: float = 0.1
+    min_seconds: float = 0.25
+    setup_share: float = 0.5
+    margin: float = 0.15
+    penumbra: bool = True
+    penumbra_min: float = 0.5
+    repeats: int = 1
+    clock: str = "cpu"
+    cache: bool = True
+    timer: Callable[[], float] | None = dataclasses.field(default=None, compare=False)
+
+    def __post_init__(self):
+        if not 0.0 < self.pilot_fraction <= 0.5:
+            raise ValueError(f"pilot_fraction must be in (0, 0.5], got {self.pilot_fraction!r}")
+        for name in ("min_pilot", "min_triangles", "repeats"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
+        for name in ("margin", "penumbra_min"):
+            if not 0.0 <= float(getattr(self, name)) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
+        for name in ("budget", "setup_share", "min_seconds"):  # inf: pilot every candidate
+            if not float(getattr(self, name)) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.clock not in ("cpu", "wall"):
+            raise ValueError(f"clock must be 'cpu' or 'wall', got {self.clock!r}")
+        if not self.soft_candidates or not self.hard_candidates:
+            raise ValueError("auto needs at least one candidate method for each kind of light")
+
+    def key(self) -> tuple:
+        """The fields that change a pick (not the clock or the cache switch)."""
+        return tuple((f.name, getattr(self, f.name)) for f in dataclasses.fields(self)
+                     if f.name not in ("timer", "cache"))
+
+
+def clear_cache() -> None:
+    """Forget every cached pick."""
+    _CHOICES.clear()
+
+
+def morton_order(points: np.ndarray) -> np.ndarray:
+    """``(N,)`` indices sorting ``points`` ``(N, 3)`` along a Morton (Z-order) curve of their box."""
+    if not len(points):
+        return np.zeros(0, np.int64)
+    q = np.asarray(points, np.float64)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    u = np.clip((q - lo) / np.maximum(hi - lo, 1e-30) * 1023.0, 0, 1023).astype(np.uint64)
+    code = np.zeros(len(q), np.uint64)
+    for axis in range(3):  # spread 10 bits to every third bit (the usual magic numbers)
+        x = u[:, axis]
+        for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+        code |= x << np.uint64(axis)
+    return np.argsort(code, kind="stable")
+
+
+def content_key(scene: Scene, receivers: Receivers, light: Light, samples: int, seed: int, threads, config) -> str:
+    """A digest of everything a pick depends on."""
+    h = hashlib.blake2b(digest_size=16)
+    for arr in (scene.points, scene.indices, scene.opacity, receivers.positions):
+        if arr is not None:
+            a = np.ascontiguousarray(arr)
+            h.update(repr((a.dtype.str, a.shape)).encode())
+            h.update(a.tobytes())
+    h.update(repr((light, int(samples), int(seed), threads, config.key())).encode())
+    return h.hexdigest()
+
+
+def cached(key: str) -> dict | None:
+    if key in _CHOICES:
+        _CHOICES.move_to_end(key)
+        return dict(_CHOICES[key])
+    return None
+
+
+def remember(key: str, decision: dict) -> None:
+    _CHOICES[key] = dict(decision)
+    while len(_CHOICES) > CACHE_SIZE:
+        _CHOICES.popitem(last=False)
+
+
+def _twin(scene: Scene) -> Scene:
+    """The scene with a copy of its structure cache: what a pilot builds stays there."""
+    twin = copy.copy(scene)
+    twin._device_cache = dict(scene._device_cache)
+    return twin
+
+
+def _subset(receivers: Receivers, idx: np.ndarray) -> Receivers:
+    return Receivers.from_points(receivers.positions[idx], receivers.normals[idx])
+
+
+class Pilot:
+    """Times candidate methods on parts of one problem (see the module docstring).
+
+    Args:
+        run: ``run(method, scene, receivers, casters=None) -> ShadowResult``, the method called
+            with the problem's light, samples, seed and threads (``casters``: a triangle array that
+            replaces the scene's casters).
+        scene: the (culled) casters.
+        receivers: the receivers the method will run on.
+        config: :class:`AutoConfig`.
+        kind: the kind of light (each kind has kernels of its own to load once).
+        hard: whether the light gives hard shadows (longer runs, see ``HARD_RUN``).
+        order: the receivers' Morton order, if the caller has it.
+    """
+
+    def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = "",
+                 hard: bool = False, order: np.ndarray | None = None):
+        self.run, self.scene, self.receivers, self.config, self.kind = run, scene, receivers, config, kind
+        self.hard = hard
+        self.timer = config.timer or (time.process_time if config.clock == "cpu" else time.perf_counter)
+        self.current = ""  # the method being piloted
+        self.clocked: dict[str, float] = {}  # its pilot seconds on the pick's clock, and on the wall
+        self.walled: dict[str, float] = {}
+        self.order = morton_order(receivers.positions) if order is None else order
+        n = len(receivers)
+        self.n_pilot = max(config.min_pilot, int(round(n * config.pilot_fraction)))
+        self.floor = float("inf")  # the cheapest pilot call seen: what any further pilot costs at least
+        self.spent = 0.0  # every pilot second
+        self.charged = 0.0  # those counted against the budget
+        self.runs = 0
+        self.twins: dict[str, Scene] = {}
+        self.notes: dict[str, str] = {}
+        self.memo: dict = {}
+        self.results: dict = {}  # method -> a pilot run that covered the whole problem
+        self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
+        self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
+
+    def _timed(self, fn, *, repeat: bool = True):
+        """Seconds of ``fn()`` on the pick's clock (the fastest of ``config.repeats`` runs: load
+        only ever adds time), and its result. Wall seconds, less the kernel compile or cache load a
+        run reports, are what ``spent`` sums; the budget counts the clock's (``last_total``)."""
+        best, out, total = float("inf"), None, 0.0
+        for _ in range(self.config.repeats if repeat else 1):
+            w0, c0 = time.perf_counter(), self.timer()
+            out = fn()
+            dt, wall = self.timer() - c0, time.perf_counter() - w0
+            wall = max(0.0, wall - float(out.timings.get("compile", 0.0)))
+            if self.config.timer is None and self.config.clock == "wall":
+                dt = wall
+            dt = max(0.0, dt)
+            self.spent += wall
+            self.runs += 1
+            best = min(best, dt)
+            total += dt
+            self.clocked[self.current] = self.clocked.get(self.current, 0.0) + dt
+            self.walled[self.current] = self.walled.get(self.current, 0.0) + wall
+        self.last_total = total
+        self.last_wall = wall
+        return best, out
+
+    def _charge(self, dt: float) -> None:
+        """Count ``dt`` (the last timed call's runs) against the budget."""
+        self.charged += dt
+
+    def predict(self, method: str, best: float) -> float | None:
+        """Predicted seconds of ``method`` on the whole problem, or ``None`` (with a note) where it
+        cannot take the problem or cannot win against ``best``."""
+        twin = self.twins.setdefault(method, _twin(self.scene))
+        self.current = method
+        try:
+            self._first_use(method)
+            if method in TRIANGLE_SCALED:
+                return self._predict_triangles(method, twin, best)
+            return self._predict_receivers(method, twin, best, first=not np.isfinite(best))
+        except (ValueError, TypeError, NotImplementedError) as exc:  # the method refuses this light or scene
+            self.notes[method] = f"cannot run: {' '.join(str(exc).split())[:120]}"
+            return None
+
+    def _first_use(self, method: str) -> None:
+        """Run ``method`` once, untimed, on one triangle and a few receivers: its first call in a
+        process loads kernel modules (not all of which it reports as compile time), which no
+        later call pays."""
+        key = (method, self.kind)
+        if key in _WARMED:
+            return
+        lo, hi = self.receivers.positions.min(axis=0), self.receivers.positions.max(axis=0)
+        mid = (lo + hi) / 2
+        d = np.maximum(hi - lo, 1e-3)
+        tri = Scene.from_arrays(np.array([mid, mid + [d[0], 0, 0], mid + [0, 0, d[2]]]), np.array([[0, 1, 2]]))
+        few = _subset(self.receivers, self.order[:: max(1, len(self.order) // 8)][:8])
+        if method == "hpc":
+            self.run(method, tri, few, np.ascontiguousarray(tri.points[tri.indices]))
+        else:
+            self.run(method, tri, few)
+        _WARMED.add(key)
+
+    def _run_length(self, method: str) -> int:
+        return HARD_RUN if self.hard else RUN.get(method, DEFAULT_RUN)
+
+    def _blocks(self, size: int, method: str) -> np.ndarray:
+        """About ``size`` receivers: runs of ``RUN[method]`` consecutive receivers in Morton order
+        (fewer runs when ``size`` is small), spread evenly along it. A run keeps its receivers as
+        dense as the whole set, so that what a method builds over them costs per receiver what it
+        will; the spread covers the scene."""
+        n = len(self.order)
+        count = max(1, min(MAX_BLOCKS, size // self._run_length(method)))
+        run = max(1, -(-size // count))
+        starts = np.linspace(0, max(0, n - run), count).astype(np.int64)
+        return np.unique(np.concatenate([self.order[s:s + run] for s in starts]))
+
+    def _triangle_blocks(self, scene: Scene, take: int) -> np.ndarray:
+        """About ``take`` caster ids in ``TRIANGLE_BLOCKS`` runs of Morton-ordered triangles spread
+        evenly (neighbours stay together, as a method's clusters would have them)."""
+        ids = scene.caster_ids()
+        t = len(ids)
+        if take >= t:
+            return ids
+        key = ("triangle order", t)
+        if key not in self.memo:
+            self.memo[key] = ids[morton_order(scene.points[scene.indices[ids]].mean(axis=1))]
+        order = self.memo[key]
+        size = max(1, -(-take // TRIANGLE_BLOCKS))
+        starts = np.linspace(0, t - size, TRIANGLE_BLOCKS).astype(np.int64)
+        return np.unique(np.concatenate([order[s:s + size] for s in starts]))
+
+    def _setup_estimate(self, method: str, twin: Scene, warm: np.ndarray) -> float:
+        """Seconds the method's warm-up (its per-scene set-up, e.g. SSV's edge table, and one small
+        call) would take: the warm-up receivers run on ``SETUP_FRACTION`` and twice that of the
+        triangles (stratified blocks); the difference scaled to all of them, plus the rest."""
+        t = len(twin.caster_ids())
+        take = max(self.config.min_triangles, int(np.ceil(t * SETUP_FRACTION)))
+        if 2 * take >= t:
+            return 0.0
+        times = []
+        for k in (take, 2 * take):
+            sel = self._triangle_blocks(twin, k)
+            part = Scene.from_arrays(twin.points, twin.indices[sel],
+                                     opacity=None if twin.opacity is None else twin.opacity[sel])
+            dt, _ = self._timed(lambda part=part: self.run(method, part, _subset(self.receivers, warm)))
+            self._charge(self.last_total)
+            times.append((len(sel), dt))
+        (n0, t0), (n1, t1) = times
+        slope = max(0.0, t1 - t0) / max(1, n1 - n0)
+        return max(0.0, t0 - slope * n0) + slope * t
+
+    def _predict_receivers(self, method: str, twin: Scene, best: float, first: bool) -> float | None:
+        n = len(self.receivers)
+        warm = self._blocks(WARMUP_RECEIVERS, method)
+        if not first:
+            est = self._setup_estimate(method, twin, warm)
+            if est > self.config.setup_share * best:
+                self.notes[method] = (f"not piloted: its set-up for this scene would take about {est:.3g} s, "
+                                      f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
+                return None
+        before = len(twin._device_cache)
+        t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
+        built = len(twin._device_cache) > before
+        if not built:
+            self._charge(self.last_total)
+        # else not counted: what it built the method keeps if picked, and it was bounded above
+        if t_w > best:
+            self.notes[method] = f"its warm-up on {len(warm)} receivers took {t_w:.3g} s, more than the best total"
+            return None
+        if built:  # time the warm-up size again, warm
+            t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+            self._charge(self.last_total)
+        self.floor = min(self.floor, t_w)
+        size = self.n_pilot
+        if not first:  # sized to what is left of the budget, at the warm-up's (high) rate a receiver
+            left = self.config.budget * best - self.charged
+            if left < 2.0 * t_w:  # not even two calls of the warm-up's size
+                self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
+                return None
+            low = 2 * self._run_length(method)  # the warm-up's rate counts its per-call cost too: high
+            size = int(min(size, max(low, (left - t_w) / max(t_w / len(warm), 1e-12))))
+        a = self._blocks(size, method)
+        t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
+        self.partial[method] = (a, res_a)
+        self.kept[method] = self.last_wall
+        if not first:  # the reference's main run is part of its answer if it wins, and the price of
+            self._charge(self.last_total)  # knowing what any other candidate must beat if it loses
+        n0, n1 = len(warm), len(a)
+        if t_a > t_w and n1 > n0:
+            rate = (t_a - t_w) / (n1 - n0)
+            fixed = max(0.0, t_w - rate * n0)
+        else:  # noise hid the difference: all of it per receiver
+            rate, fixed = t_a / max(1, n1), 0.0
+        pred = fixed + rate * n
+        self.notes[method] = (f"{n0} and {n1} of {n} receivers in {t_w:.3g} s and {t_a:.3g} s: "
+                              f"{fixed:.3g} s + {rate * 1e6:.3g} us a receiver")
+        return pred
+
+    def _triangle_take(self, twin: Scene) -> int:
+        return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * self.config.pilot_fraction)))
+
+    def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
+        t = len(twin.caster_ids())
+        take = self._triangle_take(twin)
+        sel = self._triangle_blocks(twin, take)
+        tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
+        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris))
+        self._charge(self.last_total)
+        per_tri = [res.timings.get(k) for k in PER_TRIANGLE_STAGES]
+        if all(v is not None for v in per_tri):  # the method's own split: one run is enough
+            cast = min(t_s, float(sum(per_tri)))
+            t_r = t_s - cast
+        else:  # time the receivers' part alone
+            t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
+            self._charge(self.last_total)
+            cast = max(0.0, t_s - t_r)
+        self.floor = min(self.floor, t_s)
+        if t_s > best:  # all the triangles cost at least what some of them do
+            self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
+            return None
+        per = cast / max(1, len(sel))
+        pred = t_r + per * t
+        if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
+            self.results[method] = res
+            self.kept[method] = self.last_wall
+            pred = t_s
+        self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
+                              f"{t_r:.3g} s + {per * 1e6:.3g} us a triangle")
+        return pred
+
+    def pick(self, candidates: tuple[str, ...]) -> tuple[str, dict[str, float], str]:
+        """``(method, predictions, why)`` over ``candidates`` in order (see the module docstring)."""
+        preds: dict[str, float] = {}
+        best = float("inf")
+        for method in candidates:
+            first = preds.get(candidates[0])
+            if first is not None and first < self.config.min_seconds:
+                self.notes[method] = (f"not piloted: {candidates[0]}'s predicted total, {first:.3g} s, is below "
+                                      f"{self.config.min_seconds:.3g} s")
+                continue
+            # a pilot costs at least about the cheapest call seen so far
+            whole = method in TRIANGLE_SCALED and self._triangle_take(self.scene) >= len(self.scene.caster_ids())
+            # (a scene of so few triangles is HPC's best case: its pilot is its whole run, kept if it wins)
+            if preds and not whole and self.charged + self.floor > self.config.budget * best:
+                self.notes[method] = (f"not piloted: {self.charged:.3g} s spent, the budget is "
+                                      f"{self.config.budget:.0%} of {best:.3g} s")
+                continue
+            p = self.predict(method, best)
+            if p is not None:
+                preds[method] = p
+                best = min(best, p)
+        if not preds:
+            return candidates[0], preds, "no candidate could be piloted"
+        fastest = min(preds, key=preds.get)
+        for method in candidates:  # the earliest within the margin of the fastest
+            if method in preds and preds[method] <= preds[fastest] * (1.0 + self.config.margin):
+                why = "fastest predicted" if method == fastest else \
+                    f"within {self.config.margin:.0%} of the fastest ({fastest}), and earlier in the order"
+                return method, preds, why
+        return fastest, preds, "fastest predicted"
+
+    def wall_seconds(self, method: str, predicted: float) -> float:
+        """``predicted`` (on the pick's clock) in wall seconds, at the ratio the method's pilot runs had."""
+        c, w = self.clocked.get(method, 0.0), self.walled.get(method, 0.0)
+        if self.config.timer is not None or c <= 0:  # an injected clock is the truth
+            return predicted
+        return predicted * w / c
+
+    def keep(self, method: str) -> None:
+        """Keep what ``method``'s pilot built on the scene; the other pilots' builds are dropped."""
+        twin = self.twins.get(method)
+        if twin is not None:
+            self.scene._device_cache.update(twin._device_cache)
+        self.twins.clear()
