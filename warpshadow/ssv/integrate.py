@@ -10,11 +10,28 @@ predicate instead. Then ``r*``, a sample of least ``rel`` that no direct triangl
 one shadow ray: if it is clear, exactly the samples of least ``rel`` (and no direct hit) are
 visible; if not, none is (``D >= 0`` everywhere).
 
-Every orientation test is made in float64 and normalized; a value within ``delta`` of 0 where it
-decides a crossing, an edge through ``p``, an adjacent corner on ``p``'s plane through the edge,
-more than ``MAX_SIL`` silhouette edges, or no usable ``r*``: the receiver casts all ``M`` shadow
-rays with the shared predicate instead, and is counted. So the result is the predicate's,
-receiver by receiver.
+Weights. A triangle's sign in ``J`` is the side of its own plane ``p`` lies on. Taken from the
+plane of the triangle (float32 corners: the cross product of their float64 differences is exact
+to a rounding, however thin the triangle), it is decided wherever ``p`` is more than
+``1e-9 (|p| + 1)`` off the plane. Within that band (a receiver on a caster's plane, seen edge on)
+the triangle is *demoted* for that receiver: left out of its edges' ``J`` and tested against every
+sample by the shared predicate, like a direct triangle. Edges whose ``J`` the BSP found fixed over
+the receiver's node come with it and are not weighed again.
+
+Samples (planar lights). Each silhouette becomes three unit planes through ``p``: its own, and
+those through the path's start ``r`` and each end of the edge cut to the slab between ``p`` and
+the light's plane; a sample is crossed where it lies on the other side of the first from ``r``
+and between the other two. The samples are Morton-ordered, so runs of ``4``, ``16`` and ``64``
+are compact on the light: an edge tests the box of a run first, skips it where the box lies
+clearly outside its region, adds its step to the run's counter where the box lies clearly inside,
+and only where the region's boundary passes through the box goes down a level (to the single
+samples last). Every test is against a margin of ``delta * far`` (``far`` bounds ``|s - p|``), so
+a box decides only what each of its samples would decide alike.
+
+Any value within its margin where it decides a crossing, an edge through ``p``, more than
+``MAX_SIL`` silhouette edges or ``MAX_DEMOTED`` demoted triangles, or no usable ``r*``: the
+receiver casts all ``M`` shadow rays with the shared predicate instead, and is counted. So the
+result is the predicate's, receiver by receiver.
 """
 
 from __future__ import annotations
@@ -26,17 +43,19 @@ from ..raycast import _make_tracers
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["MAX_SIL", "SsvInputs", "ssv_kernel"]
+__all__ = ["MAX_DEMOTED", "MAX_POLY", "MAX_SIL", "RUNS", "SsvInputs", "ssv_kernel"]
 
 #: Most silhouette edges one receiver keeps before it falls back to shadow rays.
-MAX_SIL = 128
+MAX_SIL = 512
 _Sil = wp.types.vector(length=MAX_SIL, dtype=wp.int32)
-_Plane = wp.types.vector(length=MAX_SIL, dtype=wp.float64)
-#: Most samples the bucketed integration keeps one count each for, in a scratch row per receiver
-#: (more: two passes over the samples, no buckets).
-MAX_M = 1024
-#: Consecutive samples a bucket holds (correlated multi-jittered samples: a strip of strata).
-BUCKET = 16
+#: Most triangles one receiver demotes to direct tests before it falls back.
+MAX_DEMOTED = 8
+_Demoted = wp.types.vector(length=MAX_DEMOTED, dtype=wp.int32)
+#: Most corners of the light's bounding polygon (a disk's is 16).
+MAX_POLY = 16
+_PolyV = wp.types.vector(length=MAX_POLY, dtype=wp.float64)
+#: Sample runs of the hierarchy, coarse to fine: consecutive Morton-ordered samples per box.
+RUNS = (64, 16, 4)
 _, _trace = _make_tracers(False, False, False)
 
 FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_TIE, FALLBACK_REFERENCE = 1, 2, 3, 4
@@ -44,21 +63,26 @@ FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_TIE, FALLBACK_REFERENCE = 1, 2,
 
 @wp.struct
 class SsvInputs:
-    """Edges, candidates, direct triangles and the light's bounding polygon."""
+    """Edges, candidates, direct triangles, the light's bounding polygon and the sample boxes."""
 
     a: wp.array[wp.vec3]
     b: wp.array[wp.vec3]
     tri_start: wp.array[wp.int32]
-    third: wp.array[wp.vec3]
+    sil_plane: wp.array[wp.vec4d]  # per adjacent triangle, its unit plane (see EdgeTable)
+    tri_caster: wp.array[wp.int32]  # per adjacent triangle, its row in the caster table
     cand: wp.array[wp.int32]
+    cand_j: wp.array[wp.int32]  # per candidate, J where fixed over its node, else 0
     ranges: wp.array2d[wp.vec2i]  # per receiver, [begin, end) into cand, a few slots
     direct: wp.array[wp.vec3]  # three sorted corners per direct triangle
     poly: wp.array[wp.vec3]
     poly_count: int
-    bucket_lo: wp.array[wp.vec3d]  # box of samples [BUCKET k, BUCKET (k + 1))
-    bucket_hi: wp.array[wp.vec3d]
+    box_lo: wp.array[wp.vec3d]  # sample boxes: runs of 64, then 16, then 4 (offsets below)
+    box_hi: wp.array[wp.vec3d]
+    off16: int
+    off4: int
     light_centre: wp.vec3d
     light_normal: wp.vec3d
+    light_radius: wp.float64
     margin: wp.float64
 
 
@@ -98,33 +122,9 @@ def _crosses(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, a: wp.vec3d, b: wp.vec3d, de
 
 
 @wp.func
-def _outside_pyramid(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, poly: wp.array[wp.vec3], count: int,
-                     centre: wp.vec3d, normal: wp.vec3d, g: wp.float64) -> bool:
-    """Conservatively, whether segment ``a b`` misses every segment from ``p`` to the light's
-    bounding polygon (``count`` corners counter-clockwise about ``normal``, grown by ``g``).
-    Receivers near the light's plane cull nothing. (Arrays, not the struct: Warp passes a
-    struct to a function by value.)"""
-    if count == 0:
-        return False
-    side = wp.dot(normal, p - centre)
-    if wp.abs(side) <= g:
-        return False
-    s = wp.sign(side)
-    nl = normal * s
-    if wp.dot(nl, a - centre) < -g and wp.dot(nl, b - centre) < -g:
-        return True
-    for k in range(count):
-        n = wp.cross(to_f64(poly[k]) - p, to_f64(poly[(k + 1) % count]) - p) * (-s)
-        m = g * wp.length(n)
-        if wp.dot(n, a - p) < -m and wp.dot(n, b - p) < -m:
-            return True
-    return False
-
-
-@wp.func
-def _opposite(x: wp.float64, y: wp.float64, delta: wp.float64) -> int:
-    """Whether ``x`` and ``y`` have opposite signs: 0 no, 1 yes, 2 one of them too near 0."""
-    if wp.min(wp.abs(x), wp.abs(y)) <= delta:
+def _opposite(x: wp.float64, y: wp.float64, tie: wp.float64) -> int:
+    """Whether ``x`` and ``y`` have opposite signs: 0 no, 1 yes, 2 one of them within ``tie`` of 0."""
+    if wp.min(wp.abs(x), wp.abs(y)) <= tie:
         return 2
     if (x > wp.float64(0.0)) == (y > wp.float64(0.0)):
         return 0
@@ -132,12 +132,12 @@ def _opposite(x: wp.float64, y: wp.float64, delta: wp.float64) -> int:
 
 
 @wp.func
-def _flat_cross(er: wp.float64, es: wp.float64, ea: wp.float64, eb: wp.float64, j: int, delta: wp.float64) -> wp.vec2i:
-    """One silhouette against one sample of a planar light, from the normalized plane values at
-    the path's start ``er`` and the sample ``es`` (the edge's plane) and ``ea, eb`` (the planes
-    through the start and each end): ``(change of D, 1 if too close to tell)``."""
-    c1 = _opposite(er, es, delta)
-    c2 = _opposite(ea, eb, delta)
+def _sample_step(er: wp.float64, d: wp.vec3d, n_e: wp.vec3d, n_a: wp.vec3d, n_b: wp.vec3d, j: int,
+                 tie: wp.float64) -> wp.vec2i:
+    """One silhouette against one sample ``p + d``: ``(change of D, 1 if too close to tell)``."""
+    es = wp.dot(n_e, d)
+    c1 = _opposite(er, es, tie)
+    c2 = _opposite(wp.dot(n_a, d), wp.dot(n_b, d), tie)
     if c1 == 0 or c2 == 0:
         return wp.vec2i(0, 0)
     if c1 == 2 or c2 == 2:
@@ -148,17 +148,51 @@ def _flat_cross(er: wp.float64, es: wp.float64, ea: wp.float64, eb: wp.float64, 
 
 
 @wp.func
-def _direct_hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3]) -> int:
+def _box_class(lo: wp.vec3d, hi: wp.vec3d, p: wp.vec3d, er: wp.float64, n_e: wp.vec3d, n_a: wp.vec3d,
+               n_b: wp.vec3d, tie: wp.float64) -> int:
+    """A box of samples against one silhouette: 0 every sample outside its region, 1 every one
+    inside (and none within ``tie`` of a plane), 2 not decided for the box."""
+    cen = wp.float64(0.5) * (lo + hi) - p
+    ext = wp.float64(0.5) * (hi - lo)
+    ec = wp.dot(n_e, cen)
+    eh = wp.abs(n_e[0]) * ext[0] + wp.abs(n_e[1]) * ext[1] + wp.abs(n_e[2]) * ext[2]
+    if er > wp.float64(0.0) and ec - eh > tie:
+        return 0
+    if er < wp.float64(0.0) and ec + eh < -tie:
+        return 0
+    va = wp.dot(n_a, cen)
+    wa = wp.abs(n_a[0]) * ext[0] + wp.abs(n_a[1]) * ext[1] + wp.abs(n_a[2]) * ext[2]
+    vb = wp.dot(n_b, cen)
+    wb = wp.abs(n_b[0]) * ext[0] + wp.abs(n_b[1]) * ext[1] + wp.abs(n_b[2]) * ext[2]
+    if va - wa > tie and vb - wb > tie:
+        return 0
+    if va + wa < -tie and vb + wb < -tie:
+        return 0
+    across = (er > wp.float64(0.0) and ec + eh < -tie) or (er < wp.float64(0.0) and ec - eh > tie)
+    between = (va - wa > tie and vb + wb < -tie) or (va + wa < -tie and vb - wb > tie)
+    if across and between:
+        return 1
+    return 2
+
+
+@wp.func
+def _hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3], demoted: _Demoted, nd: int,
+          verts: wp.array[wp.vec3]) -> int:
+    """Direct and demoted triangles the segment from ``p`` to ``s`` meets (the shared predicate)."""
     hits = int(0)
     for t in range(direct.shape[0] // 3):
         if seg_tri_blocked_point(p, s, direct[3 * t], direct[3 * t + 1], direct[3 * t + 2]):
+            hits += 1
+    for k in range(nd):
+        c = demoted[k]
+        if seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2]):
             hits += 1
     return hits
 
 
 @wp.func
 def _rel(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, sil: _Sil, jv: _Sil, ns: int, inp: SsvInputs, delta: wp.float64) -> wp.vec2i:
-    """``(rel, ok)``: the change of D from ``r`` to ``s`` over the kept silhouettes."""
+    """``(rel, ok)``: the change of D from ``r`` to ``s`` over the kept silhouettes (any light)."""
     rel = int(0)
     if r[0] == s[0] and r[1] == s[1] and r[2] == s[2]:
         return wp.vec2i(0, 1)
@@ -176,6 +210,82 @@ def _rel(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, sil: _Sil, jv: _Sil, ns: int, in
             else:
                 rel -= jv[k]
     return wp.vec2i(rel, 1)
+
+
+@wp.func
+def _edge_over_samples(p: wp.vec3d, er: wp.float64, n_e: wp.vec3d, n_a: wp.vec3d, n_b: wp.vec3d, j: int,
+                       tie: wp.float64, samples: wp.array[wp.vec3], box_lo: wp.array[wp.vec3d],
+                       box_hi: wp.array[wp.vec3d], off16: int, off4: int, scratch: wp.array2d[wp.int32],
+                       row: int) -> int:
+    """Add one silhouette's steps to the receiver's counters: per sample in ``scratch[row, :M]``,
+    per run of samples after them (a run decided whole gets one update). Returns 1 on a tie."""
+    m = samples.shape[0]
+    inside = j
+    if er > wp.float64(0.0):
+        inside = -j  # a sample across from r lies on the negative side of the edge's plane
+    n16 = off4 - off16
+    n4 = box_lo.shape[0] - off4
+    for g in range(off16):
+        c = _box_class(box_lo[g], box_hi[g], p, er, n_e, n_a, n_b, tie)
+        if c == 1:
+            scratch[row, m + g] = scratch[row, m + g] + inside
+        if c != 2:
+            continue
+        for q in range(4 * g, wp.min(4 * g + 4, n16)):
+            bq = off16 + q
+            c = _box_class(box_lo[bq], box_hi[bq], p, er, n_e, n_a, n_b, tie)
+            if c == 1:
+                scratch[row, m + bq] = scratch[row, m + bq] + inside
+            if c != 2:
+                continue
+            for w in range(4 * q, wp.min(4 * q + 4, n4)):
+                bw = off4 + w
+                c = _box_class(box_lo[bw], box_hi[bw], p, er, n_e, n_a, n_b, tie)
+                if c == 1:
+                    scratch[row, m + bw] = scratch[row, m + bw] + inside
+                if c != 2:
+                    continue
+                for js in range(4 * w, wp.min(4 * w + 4, m)):
+                    st = _sample_step(er, to_f64(samples[js]) - p, n_e, n_a, n_b, j, tie)
+                    if st[1] != 0:
+                        return 1
+                    scratch[row, js] = scratch[row, js] + st[0]
+    return 0
+
+
+@wp.func
+def _clip_planes(p: wp.vec3d, r: wp.vec3d, a: wp.vec3d, b: wp.vec3d, nl: wp.vec3d, centre: wp.vec3d,
+                 hp: wp.float64) -> wp.mat33d:
+    """Rows: the unit planes through ``p`` and the edge, through ``p, r`` and each end of the edge
+    cut to the slab between the light's plane and ``p`` (height ``hp`` along ``nl``); a zero
+    matrix where nothing of the edge lies in the slab, a zero last row where ``r`` is in line."""
+    ha = wp.dot(nl, a - centre)
+    hb = wp.dot(nl, b - centre)
+    t0 = wp.float64(0.0)
+    t1 = wp.float64(1.0)
+    dh = hb - ha
+    if dh != wp.float64(0.0):
+        ta = (wp.float64(0.0) - ha) / dh
+        tb = (hp - ha) / dh
+        t0 = wp.max(t0, wp.min(ta, tb))
+        t1 = wp.min(t1, wp.max(ta, tb))
+    elif ha < wp.float64(0.0) or ha > hp:
+        t1 = wp.float64(-1.0)
+    if t0 >= t1:
+        return wp.mat33d()
+    n_e = wp.normalize(wp.cross(a - p, b - p))
+    n_a = wp.cross(r - p, a + t0 * (b - a) - p)
+    n_b = wp.cross(r - p, a + t1 * (b - a) - p)
+    la = wp.length(n_a)
+    lb = wp.length(n_b)
+    if la == wp.float64(0.0) or lb == wp.float64(0.0):
+        return wp.matrix_from_rows(n_e, n_e, wp.vec3d())
+    return wp.matrix_from_rows(n_e, n_a / la, n_b / lb)
+
+
+@wp.func
+def _hit_bit(bits: wp.array2d[wp.uint32], i: int, js: int):
+    bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
 
 
 @wp.kernel
@@ -206,40 +316,87 @@ def ssv_kernel(
     ns = int(0)
     ncand = int(0)
     code = int(0)
+    demoted = _Demoted()
+    nd = int(0)
+    # the pyramid from p over the light's bounding polygon: its planes once per receiver
+    px = _PolyV()
+    py = _PolyV()
+    pz = _PolyV()
+    pm = _PolyV()
+    flat = bool(False)
+    side = wp.float64(0.0)
+    nl = inp.light_normal
+    g = inp.margin
+    if inp.poly_count > 0:
+        side = wp.dot(inp.light_normal, p - inp.light_centre)
+        flat = wp.abs(side) > g
+    if flat:
+        nl = inp.light_normal * wp.sign(side)  # towards p
+        for q in range(inp.poly_count):
+            n = wp.cross(to_f64(inp.poly[q]) - p, to_f64(inp.poly[(q + 1) % inp.poly_count]) - p) * (-wp.sign(side))
+            px[q] = n[0]
+            py[q] = n[1]
+            pz[q] = n[2]
+            pm[q] = g * wp.length(n)
+    tol = wp.float64(1.0e-9) * (wp.max(wp.max(wp.abs(p[0]), wp.abs(p[1])), wp.abs(p[2])) + wp.float64(1.0))
     for slot in range(inp.ranges.shape[1]):
         rg = inp.ranges[i, slot]
         for k in range(rg[0], rg[1]):
+            if code != 0:
+                break
             e = inp.cand[k]
             ncand += 1
             a = to_f64(inp.a[e])
             b = to_f64(inp.b[e])
-            if _outside_pyramid(p, a, b, inp.poly, inp.poly_count, inp.light_centre, inp.light_normal, inp.margin):
-                continue
-            ne = wp.cross(a - p, b - p)
-            lne = wp.length(ne)
-            if lne <= wp.float64(1.0e-12) * wp.length(a - p) * wp.length(b - p):
-                code = FALLBACK_DEGENERATE
-                continue
-            j = int(0)
-            for t in range(inp.tri_start[e], inp.tri_start[e + 1]):
-                c = to_f64(inp.third[t])
-                v = wp.dot(ne, c - p)
-                if wp.abs(v) <= delta * lne * wp.length(c - p):
-                    code = FALLBACK_DEGENERATE
-                if v > wp.float64(0.0):
-                    j += 1
-                elif v < wp.float64(0.0):
-                    j -= 1
+            if flat:
+                # wholly beyond the light's plane, or outside one side of the pyramid
+                if wp.dot(nl, a - inp.light_centre) < -g and wp.dot(nl, b - inp.light_centre) < -g:
+                    continue
+                out = bool(False)
+                for q in range(inp.poly_count):
+                    n = wp.vec3d(px[q], py[q], pz[q])
+                    if wp.dot(n, a - p) < -pm[q] and wp.dot(n, b - p) < -pm[q]:
+                        out = True
+                        break
+                if out:
+                    continue
+            if wp.length(wp.cross(a - p, b - p)) <= wp.float64(1.0e-12) * wp.length(a - p) * wp.length(b - p):
+                code = FALLBACK_DEGENERATE  # an edge through p
+                break
+            j = inp.cand_j[k]
+            if j == 0:
+                for t in range(inp.tri_start[e], inp.tri_start[e + 1]):
+                    pl = inp.sil_plane[t]
+                    v = pl[0] * p[0] + pl[1] * p[1] + pl[2] * p[2] + pl[3]
+                    if wp.abs(v) > tol:
+                        if v < wp.float64(0.0):
+                            j += 1
+                        else:
+                            j -= 1
+                        continue
+                    # p on the triangle's plane: test the triangle itself, sample by sample
+                    c = inp.tri_caster[t]
+                    seen = bool(False)
+                    for q in range(nd):
+                        if demoted[q] == c:
+                            seen = True
+                    if not seen:
+                        if nd == MAX_DEMOTED:
+                            code = FALLBACK_DEGENERATE
+                        else:
+                            demoted[nd] = c
+                            nd += 1
             if j == 0:
                 continue
             if ns == MAX_SIL:
                 code = FALLBACK_OVERFLOW
-                continue
+                break
             sil[ns] = e
             jv[ns] = j
             ns += 1
     nref = int(0)
-    if code == 0 and ns == 0 and inp.direct.shape[0] == 0:
+    direct = inp.direct.shape[0] // 3 + nd
+    if code == 0 and ns == 0 and direct == 0:
         # no silhouette from here: D is the same at every sample, one ray decides them all
         met, total = _trace(p32, samples[0], bvh, verts, normals, depth)
         nref = 1
@@ -250,188 +407,79 @@ def ssv_kernel(
                     bits[i, w] = ~wp.uint32(0)
                 else:
                     bits[i, w] = (wp.uint32(1) << wp.uint32(left)) - wp.uint32(1)
-        stats[i, 0] = ncand
-        stats[i, 1] = ns
-        stats[i, 2] = code
-        stats[i, 3] = nref
-        return
-    r = to_f64(samples[0])
-    # planar light: each silhouette becomes three planes through p (its own, and those through the
-    # path's start r and each end of the edge cut to the slab between p and the light's plane); a
-    # sample's crossing is then three dot products (see the module docstring)
-    flat = False
-    side = wp.float64(0.0)
-    if inp.poly_count > 0:
-        side = wp.dot(inp.light_normal, p - inp.light_centre)
-        flat = wp.abs(side) > inp.margin
-    ne_x = _Plane()
-    ne_y = _Plane()
-    ne_z = _Plane()
-    na_x = _Plane()
-    na_y = _Plane()
-    na_z = _Plane()
-    nb_x = _Plane()
-    nb_y = _Plane()
-    nb_z = _Plane()
-    er = _Plane()
-    if flat and code == 0:
-        nl = inp.light_normal * wp.sign(side)  # towards p
-        hp = wp.abs(side)
-        for k in range(ns):
-            e = sil[k]
-            a = to_f64(inp.a[e])
-            b = to_f64(inp.b[e])
-            ha = wp.dot(nl, a - inp.light_centre)
-            hb = wp.dot(nl, b - inp.light_centre)
-            # keep the part with 0 <= h <= hp
-            t0 = wp.float64(0.0)
-            t1 = wp.float64(1.0)
-            dh = hb - ha
-            if dh != wp.float64(0.0):
-                ta = (wp.float64(0.0) - ha) / dh
-                tb = (hp - ha) / dh
-                t0 = wp.max(t0, wp.min(ta, tb))
-                t1 = wp.min(t1, wp.max(ta, tb))
-            elif ha < wp.float64(0.0) or ha > hp:
-                t1 = wp.float64(-1.0)
-            n_e = wp.normalize(wp.cross(a - p, b - p))
-            ne_x[k] = n_e[0]
-            ne_y[k] = n_e[1]
-            ne_z[k] = n_e[2]
-            if t0 >= t1:
-                er[k] = wp.float64(0.0)  # nothing of it between p and the light: never crossed
-                continue
-            ac = a + t0 * (b - a)
-            bc = a + t1 * (b - a)
-            n_a = wp.cross(r - p, ac - p)
-            n_b = wp.cross(r - p, bc - p)
-            la = wp.length(n_a)
-            lb = wp.length(n_b)
-            if la == wp.float64(0.0) or lb == wp.float64(0.0):
-                code = FALLBACK_TIE
-                break
-            n_a = n_a / la
-            n_b = n_b / lb
-            na_x[k] = n_a[0]
-            na_y[k] = n_a[1]
-            na_z[k] = n_a[2]
-            nb_x[k] = n_b[0]
-            nb_y[k] = n_b[1]
-            nb_z[k] = n_b[2]
-            er[k] = wp.dot(n_e, r - p) / wp.length(r - p)
-            if wp.abs(er[k]) <= delta:
-                code = FALLBACK_TIE
-                break
-    best = int(2147483647)
-    free_best = int(2147483647)
-    ref = int(-1)
-    met = bool(False)
-    if flat and code == 0 and m <= MAX_M:
-        # bucketed: edge by edge, a bucket of samples whose box lies clearly on one side of the
-        # edge's plane (r's side) or of the plane through r and the edge is skipped whole
+    elif code == 0:
         row = i - scratch_base
-        for js in range(m):
-            scratch[row, js] = 0
-        for k in range(ns):
-            if er[k] == wp.float64(0.0):
-                continue
-            n_e = wp.vec3d(ne_x[k], ne_y[k], ne_z[k])
-            n_a = wp.vec3d(na_x[k], na_y[k], na_z[k])
-            n_b = wp.vec3d(nb_x[k], nb_y[k], nb_z[k])
-            for bk in range(inp.bucket_lo.shape[0]):
-                lo = inp.bucket_lo[bk]
-                hi = inp.bucket_hi[bk]
-                cen = wp.float64(0.5) * (lo + hi) - p
-                ext = wp.float64(0.5) * (hi - lo)
-                far = wp.length(cen) + wp.length(ext)
-                ec = wp.dot(n_e, cen)
-                eh = wp.abs(n_e[0]) * ext[0] + wp.abs(n_e[1]) * ext[1] + wp.abs(n_e[2]) * ext[2]
-                if er[k] > wp.float64(0.0) and ec - eh > delta * far:
-                    continue
-                if er[k] < wp.float64(0.0) and ec + eh < -delta * far:
-                    continue
-                va = wp.dot(n_a, cen)
-                wa = wp.abs(n_a[0]) * ext[0] + wp.abs(n_a[1]) * ext[1] + wp.abs(n_a[2]) * ext[2]
-                vb = wp.dot(n_b, cen)
-                wb = wp.abs(n_b[0]) * ext[0] + wp.abs(n_b[1]) * ext[1] + wp.abs(n_b[2]) * ext[2]
-                if va - wa > delta * far and vb - wb > delta * far:
-                    continue
-                if va + wa < -delta * far and vb + wb < -delta * far:
-                    continue
-                for js in range(bk * BUCKET, wp.min(m, (bk + 1) * BUCKET)):
-                    d = to_f64(samples[js]) - p
-                    inv = wp.float64(1.0) / wp.length(d)
-                    step = _flat_cross(er[k], wp.dot(n_e, d) * inv, wp.dot(n_a, d) * inv, wp.dot(n_b, d) * inv,
-                                       jv[k], delta)
-                    if step[1] != 0:
-                        code = FALLBACK_TIE
-                        break
-                    scratch[row, js] = scratch[row, js] + step[0]
+        r = to_f64(samples[0])
+        tie = delta * (wp.length(inp.light_centre - p) + inp.light_radius)  # delta * a bound of |s - p|
+        best = int(2147483647)
+        free_best = int(2147483647)
+        ref = int(-1)
+        if flat:
+            for js in range(scratch.shape[1]):
+                scratch[row, js] = 0
+            for k in range(ns):
+                e = sil[k]
+                cp = _clip_planes(p, r, to_f64(inp.a[e]), to_f64(inp.b[e]), nl, inp.light_centre, wp.abs(side))
+                n_e = cp[0]
+                if wp.length(n_e) == wp.float64(0.0):
+                    continue  # nothing of it between p and the light: never crossed
+                er = wp.dot(n_e, r - p)
+                if wp.length(cp[2]) == wp.float64(0.0) or wp.abs(er) <= tie:
+                    code = FALLBACK_TIE
+                    break
+                if _edge_over_samples(p, er, n_e, cp[1], cp[2], jv[k], tie, samples, inp.box_lo, inp.box_hi,
+                                      inp.off16, inp.off4, scratch, row) != 0:
+                    code = FALLBACK_TIE
+                    break
+            if code == 0:
+                for js in range(m):
+                    rel = (scratch[row, js] + scratch[row, m + js // 64] + scratch[row, m + inp.off16 + js // 16]
+                           + scratch[row, m + inp.off4 + js // 4])
+                    scratch[row, js] = rel
+                    best = wp.min(best, rel)
+                    if rel < free_best:
+                        if direct == 0 or _hits(p32, samples[js], inp.direct, demoted, nd, verts) == 0:
+                            free_best = rel
+                            ref = js
+        else:
+            # any light: rel by the crossing of each silhouette with the triangle (p, r, s)
+            for js in range(m):
+                s = to_f64(samples[js])
+                rel = int(0)
+                if not (r[0] == s[0] and r[1] == s[1] and r[2] == s[2]):
+                    for k in range(ns):
+                        a = to_f64(inp.a[sil[k]])
+                        b = to_f64(inp.b[sil[k]])
+                        cr = _crosses(p, r, s, a, b, delta)
+                        if cr == 2:
+                            code = FALLBACK_TIE
+                            break
+                        if cr == 1:
+                            if wp.dot(wp.cross(a - p, b - p), s - p) > wp.float64(0.0):
+                                rel += jv[k]
+                            else:
+                                rel -= jv[k]
                 if code != 0:
                     break
-            if code != 0:
-                break
-        if code == 0:
-            for js in range(m):
-                best = wp.min(best, scratch[row, js])
-                if scratch[row, js] < free_best and _direct_hits(p32, samples[js], inp.direct) == 0:
-                    free_best = scratch[row, js]
-                    ref = js
-            if ref < 0 or free_best != best:
-                code = FALLBACK_REFERENCE
+                scratch[row, js] = rel
+                best = wp.min(best, rel)
+                if rel < free_best:
+                    if direct == 0 or _hits(p32, samples[js], inp.direct, demoted, nd, verts) == 0:
+                        free_best = rel
+                        ref = js
+        if code == 0 and (ref < 0 or free_best != best):
+            code = FALLBACK_REFERENCE  # the least-rel samples are all blocked by direct triangles
         if code == 0:
             met, total = _trace(p32, samples[ref], bvh, verts, normals, depth)
             nref = 1
             for js in range(m):
-                hits = _direct_hits(p32, samples[js], inp.direct)
+                hits = int(0)
+                if direct > 0:
+                    hits = _hits(p32, samples[js], inp.direct, demoted, nd, verts)
                 if keep_depth != 0:
                     depth_out[i, js] = scratch[row, js] + hits
                 if met or scratch[row, js] > best or hits > 0:
-                    bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
-    for ps in range(2):
-        if code != 0 or (flat and m <= MAX_M):
-            break
-        if ps == 1:
-            # the reference must be a least-rel sample that no direct triangle blocks
-            if ref < 0 or free_best != best:
-                code = FALLBACK_REFERENCE
-                break
-            met, total = _trace(p32, samples[ref], bvh, verts, normals, depth)
-            nref = 1
-        for js in range(m):
-            s = to_f64(samples[js])
-            rel = int(0)
-            if flat:
-                d = s - p
-                inv = wp.float64(1.0) / wp.length(d)
-                for k in range(ns):
-                    if er[k] == wp.float64(0.0):
-                        continue
-                    step = _flat_cross(er[k], (ne_x[k] * d[0] + ne_y[k] * d[1] + ne_z[k] * d[2]) * inv,
-                                       (na_x[k] * d[0] + na_y[k] * d[1] + na_z[k] * d[2]) * inv,
-                                       (nb_x[k] * d[0] + nb_y[k] * d[1] + nb_z[k] * d[2]) * inv, jv[k], delta)
-                    if step[1] != 0:
-                        code = FALLBACK_TIE
-                        break
-                    rel += step[0]
-            else:
-                rs = _rel(p, r, s, sil, jv, ns, inp, delta)
-                rel = rs[0]
-                if rs[1] == 0:
-                    code = FALLBACK_TIE
-            if code != 0:
-                break
-            hits = _direct_hits(p32, samples[js], inp.direct)
-            if ps == 0:
-                best = wp.min(best, rel)
-                if rel < free_best and hits == 0:
-                    free_best = rel
-                    ref = js
-            else:
-                if keep_depth != 0:
-                    depth_out[i, js] = rel + hits
-                if met or rel > best or hits > 0:
-                    bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
+                    _hit_bit(bits, i, js)
     if code != 0:
         nref = 0
         for w in range(bits.shape[1]):
@@ -439,7 +487,7 @@ def ssv_kernel(
         for js in range(m):
             met, total = _trace(p32, samples[js], bvh, verts, normals, depth)
             if met:
-                bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
+                _hit_bit(bits, i, js)
     stats[i, 0] = ncand
     stats[i, 1] = ns
     stats[i, 2] = code

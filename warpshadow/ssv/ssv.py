@@ -13,10 +13,13 @@ from ..parallel import launch_chunked
 from ..receivers import Receivers
 from ..results import ShadowResult
 from ..scene import Scene
+from . import cache
+from .bsp import KERNELS as BSP_KERNELS
 from .bsp import build_bsp
 from .hemicube import build_hemicube, cell_of
-from .integrate import FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_REFERENCE, FALLBACK_TIE, SsvInputs, ssv_kernel
-from .wedges import edge_table, light_bounds
+from .integrate import (FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_REFERENCE, FALLBACK_TIE, MAX_POLY, RUNS,
+                        SsvInputs, ssv_kernel)
+from .wedges import EdgeTable, edge_table, light_bounds
 
 __all__ = ["SsvConfig", "ssv"]
 
@@ -51,30 +54,103 @@ class SsvConfig:
             raise ValueError(f"delta must be in (0, 1e-3), got {self.delta!r}")
 
 
-def _candidates(config: SsvConfig, points: np.ndarray, table, centre, radius, counters: dict, scene, light):
-    """Per receiver, ranges into one candidate array: ``(cand, ranges (N, slots, 2))``."""
-    n = len(points)
+class _DeviceTable:
+    """The edge table and its device arrays, kept together in the cache."""
+
+    def __init__(self, table: EdgeTable):
+        def arr(x, dtype, shape):
+            return wp.array(x if len(x) else np.zeros(shape, x.dtype), dtype=dtype)
+
+        self.table = table
+        self.a = arr(table.a, wp.vec3, (1, 3))
+        self.b = arr(table.b, wp.vec3, (1, 3))
+        self.tri_start = wp.array(table.tri_start, dtype=wp.int32)
+        self.sil_plane = arr(table.sil_plane, wp.vec4d, (1, 4))
+        self.tri_caster = arr(table.tri, wp.int32, (1,))
+        self.direct = wp.array(table.direct.reshape(-1, 3) if len(table.direct) else np.zeros((0, 3), np.float32),
+                               dtype=wp.vec3)
+        self.bytes = sum(x.nbytes for x in (table.a, table.b, table.tri_start, table.sil_plane, table.tri,
+                                              table.direct))
+
+
+class _Leaves:
+    """A BSP and its per-receiver candidate ranges."""
+
+    def __init__(self, tree):
+        self.tree = tree
+        n = tree.leaf_start.shape[0]
+        self.ranges = wp.array(np.stack([tree.leaf_start.numpy(), tree.leaf_end.numpy()], 1).reshape(n, 1, 2),
+                               dtype=wp.vec2i)
+        self.bytes = tree.bytes + 8 * n
+
+
+def _structure(config: SsvConfig, positions: np.ndarray, dev: _DeviceTable, keys: tuple, centre, radius,
+               counters: dict, threads):
+    """Per receiver, ranges into one candidate array: ``(cand, cand_j, ranges (N, slots, 2), built)``."""
+    table = dev.table
     if config.structure == "bsp":
-        tree = build_bsp(points, table, centre, radius, leaf_edges=config.leaf_edges,
-                         leaf_receivers=config.leaf_receivers, max_depth=config.max_depth)
-        ranges = np.stack([tree.start[tree.leaf_of], tree.start[tree.leaf_of + 1]], 1)[:, None, :]
-        counters.update({"ssv/bsp nodes": tree.nodes, "ssv/bsp depth": tree.depth,
-                         "ssv/structure entries": tree.entries, "ssv/bsp leaves": len(tree.certain),
-                         "ssv/bsp certain entries": int(tree.certain.sum())})
-        return tree.edges, ranges
-    cube = scene.device_cache(("ssv hemicube", light, config.resolution, config.per_level),
-                              lambda: build_hemicube(table, centre, radius, resolution=config.resolution,
-                                                     per_level=config.per_level))
-    dirs = points - centre
-    parts, ranges, offset = [], np.zeros((n, cube.levels, 2), np.int64), 0
+        key = ("bsp", *keys, cache.receivers_key(positions), config.leaf_edges, config.leaf_receivers,
+               config.max_depth)
+        leaves, built = cache.get(key, lambda: _Leaves(build_bsp(
+            positions, table, centre, radius, leaf_edges=config.leaf_edges, leaf_receivers=config.leaf_receivers,
+            max_depth=config.max_depth, threads=threads)))
+        tree = leaves.tree
+        counters.update({"ssv/bsp nodes": tree.nodes, "ssv/bsp depth": tree.depth, "ssv/bsp leaves": tree.leaves,
+                         "ssv/structure entries": tree.entries, "ssv/bsp certain entries": tree.certain,
+                         "ssv/structure bytes": leaves.bytes + dev.bytes})
+        return tree.edges, tree.jfix, leaves.ranges, built
+    cube, built = cache.get(("hemicube", *keys, config.resolution, config.per_level),
+                            lambda: build_hemicube(table, centre, radius, resolution=config.resolution,
+                                                   per_level=config.per_level))
+    n = len(positions)
+    dirs = positions - centre
+    parts, ranges, offset = [], np.zeros((n, cube.levels, 2), np.int32), 0
     for lvl in range(cube.levels):
         cell = cell_of(dirs, lvl)
         ranges[:, lvl, 0] = cube.start[lvl][cell] + offset
         ranges[:, lvl, 1] = cube.start[lvl][cell + 1] + offset
         parts.append(cube.edges[lvl])
         offset += len(cube.edges[lvl])
-    counters.update({"ssv/structure entries": cube.entries, "ssv/hemicube levels": cube.levels})
-    return np.concatenate(parts) if parts else np.zeros(0, np.int32), ranges
+    cand = np.concatenate(parts) if parts else np.zeros(0, np.int32)
+    counters.update({"ssv/structure entries": cube.entries, "ssv/hemicube levels": cube.levels,
+                     "ssv/structure bytes": 4 * cube.entries + sum(4 * len(s) for s in cube.start) + dev.bytes})
+    cand = wp.array(cand if len(cand) else np.zeros(1, np.int32), dtype=wp.int32)
+    ranges = wp.array(ranges, dtype=wp.vec2i) if n else wp.zeros((1, 1), dtype=wp.vec2i)
+    return cand, wp.zeros(cand.shape[0], dtype=wp.int32), ranges, built
+
+
+def _sample_boxes(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Boxes of the runs of ``RUNS`` consecutive samples, coarse to fine, and where the second
+    and third level start (float64 of the float32 samples the kernels read)."""
+    p = pts.astype(np.float32).astype(np.float64)
+    lo, hi = [], []
+    for run in RUNS:
+        k = -(-len(p) // run)
+        padded = np.concatenate([p, np.repeat(p[-1:], k * run - len(p), axis=0)]).reshape(k, run, 3)
+        lo.append(padded.min(1))
+        hi.append(padded.max(1))
+    return np.concatenate(lo), np.concatenate(hi), len(lo[0]), len(lo[0]) + len(lo[1])
+
+
+def _light_inputs(inp: SsvInputs, light: Light, margin: float, centre, radius, poly) -> None:
+    inp.margin = float(margin)
+    inp.light_radius = float(radius)
+    inp.light_centre = wp.vec3d(*np.asarray(centre, np.float64))
+    if poly is not None and light.is_planar:
+        if len(poly) > MAX_POLY:
+            raise ValueError(f"ssv takes lights bounded by at most {MAX_POLY} corners, got {len(poly)}")
+        c = np.asarray(light.center, np.float64)
+        out = poly - c
+        grown = poly + margin * out / np.linalg.norm(out, axis=1, keepdims=True)
+        inp.poly = wp.array(grown.astype(np.float32), dtype=wp.vec3)
+        inp.poly_count = len(grown)
+        inp.light_centre = wp.vec3d(*c)
+        inp.light_radius = float(np.linalg.norm(grown - c, axis=1).max())
+        inp.light_normal = wp.vec3d(*np.asarray(light.normal, np.float64))
+    else:
+        inp.poly = wp.zeros(1, dtype=wp.vec3)
+        inp.poly_count = 0
+        inp.light_normal = wp.vec3d(0.0, 0.0, 1.0)
 
 
 def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, seed: int = 0,
@@ -83,8 +159,10 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     """Visibility of an area ``light``'s ``samples`` from every receiver, by soft shadow volumes.
 
     Receivers are taken one at a time (no gathering): the BSP is refined around the receivers
-    given, the hemicube does not depend on them. A point, spot or directional light needs no
-    silhouettes: its one sample is one shadow ray. Opaque casters only.
+    given, the hemicube does not depend on them. Both, and the edge table, are kept between calls
+    keyed on content (:mod:`.cache`): a call on the same casters, light pose and receivers only
+    integrates (``counters["ssv/structure builds"]`` is 0). A point, spot or directional light
+    needs no silhouettes: its one sample is one shadow ray. Opaque casters only.
     """
     from ..raycast import _Casters, _light_samples, raycast
 
@@ -98,9 +176,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
         return dataclasses.replace(res, method="ssv", config=config)
     timings, counters = {}, {}
     t0 = time.perf_counter()
-    from .bsp import _filter_kernel
-
-    for kernel in (ssv_kernel, _filter_kernel):
+    for kernel in (ssv_kernel, *BSP_KERNELS):
         wp.load_module(kernel.module, device="cpu")
     timings["compile"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -108,68 +184,51 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     m = len(pts)
     words = (m + 31) // 32
     n = len(receivers)
-    ids = scene.caster_ids()
-    tris = scene.points[scene.indices[ids]]
-    # built once per scene and light: receivers given one by one reuse it
-    table = scene.device_cache(("ssv edge table", light), lambda: edge_table(tris, light, scene.scale))
+    keys = (cache.scene_key(scene), cache.light_key(light))
+
+    def tabulate():
+        ids = scene.caster_ids()
+        return _DeviceTable(edge_table(scene.points[scene.indices[ids]], light, scene.scale))
+
+    dev, built_table = cache.get(("edges", *keys), tabulate)
+    table = dev.table
     margin = 1e-5 * scene.scale
     centre, radius, poly = light_bounds(light, margin)
     positions = receivers.positions.astype(np.float64)
-    cand, ranges = _candidates(config, positions, table, centre, radius, counters, scene, light)
+    cand, cand_j, ranges, built = _structure(config, positions, dev, keys, centre, radius, counters, threads)
+    counters["ssv/structure builds"] = int(built_table) + int(built)
     timings["structure"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     inp = SsvInputs()
-    inp.a = wp.array(table.a if len(table) else np.zeros((1, 3), np.float32), dtype=wp.vec3)
-    inp.b = wp.array(table.b if len(table) else np.zeros((1, 3), np.float32), dtype=wp.vec3)
-    inp.tri_start = wp.array(table.tri_start, dtype=wp.int32)
-    inp.third = wp.array(table.third if len(table.third) else np.zeros((1, 3), np.float32), dtype=wp.vec3)
-    inp.cand = wp.array(cand if len(cand) else np.zeros(1, np.int32), dtype=wp.int32)
-    inp.ranges = wp.array(ranges.astype(np.int32), dtype=wp.vec2i) if n else wp.zeros((1, 1), dtype=wp.vec2i)
-    inp.direct = wp.array(table.direct.reshape(-1, 3) if len(table.direct) else np.zeros((0, 3), np.float32),
-                          dtype=wp.vec3)
-    if poly is not None and light.is_planar:
-        c = np.asarray(light.center, np.float64)
-        out = poly - c
-        grown = poly + margin * out / np.linalg.norm(out, axis=1, keepdims=True)
-        inp.poly = wp.array(grown.astype(np.float32), dtype=wp.vec3)
-        inp.poly_count = len(grown)
-        inp.light_centre = wp.vec3d(*c)
-        inp.light_normal = wp.vec3d(*np.asarray(light.normal, np.float64))
-    else:
-        inp.poly = wp.zeros(1, dtype=wp.vec3)
-        inp.poly_count = 0
-        inp.light_centre = wp.vec3d(0.0, 0.0, 0.0)
-        inp.light_normal = wp.vec3d(0.0, 0.0, 1.0)
-    inp.margin = float(margin)
-    from .integrate import BUCKET
-
-    nb = -(-m // BUCKET)
-    padded = np.concatenate([pts, np.repeat(pts[-1:], nb * BUCKET - m, axis=0)]).astype(np.float32).astype(np.float64)
-    inp.bucket_lo = wp.array(padded.reshape(nb, BUCKET, 3).min(1), dtype=wp.vec3d)
-    inp.bucket_hi = wp.array(padded.reshape(nb, BUCKET, 3).max(1), dtype=wp.vec3d)
+    inp.a, inp.b, inp.tri_start, inp.sil_plane = dev.a, dev.b, dev.tri_start, dev.sil_plane
+    inp.tri_caster, inp.direct = dev.tri_caster, dev.direct
+    inp.cand, inp.cand_j, inp.ranges = cand, cand_j, ranges
+    _light_inputs(inp, light, margin, centre, radius, poly)
+    lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
+    inp.box_lo = wp.array(lo, dtype=wp.vec3d)
+    inp.box_hi = wp.array(hi, dtype=wp.vec3d)
     casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
     stats = wp.zeros((max(n, 1), 4), dtype=wp.int32)
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
     depth_out = wp.zeros((max(n, 1), m) if keep else (1, 1), dtype=wp.int32)
     if n and casters.count:
-        from .integrate import MAX_M
-
-        batch = 16384  # receivers a launch, each with a scratch row of counts
-        scratch = wp.zeros((min(batch, n), min(m, MAX_M)), dtype=wp.int32)
+        width = m + len(lo)  # a count per sample, then one per run of samples
+        batch = max(256, min(16384, (1 << 22) // width))  # receivers a launch, each with a scratch row
+        scratch = wp.zeros((min(batch, n), width), dtype=wp.int32)
         pos = wp.array(receivers.positions, dtype=wp.vec3)
         spts = wp.array(pts.astype(np.float32), dtype=wp.vec3)
-        for lo in range(0, n, batch):
-            hi = min(n, lo + batch)
+        for lo_r in range(0, n, batch):
+            hi_r = min(n, lo_r + batch)
 
-            def step(done, total, lo=lo):
+            def step(done, total, lo_r=lo_r):
                 if progress is not None:
-                    progress(lo + done, n)
+                    progress(lo_r + done, n)
 
-            launch_chunked(ssv_kernel, hi - lo,
-                           inputs=[lo, pos, spts, inp, casters.bvh.id, casters.verts, casters.normals, casters.depth,
-                                   float(config.delta), int(keep), lo, scratch],
+            launch_chunked(ssv_kernel, hi_r - lo_r,
+                           inputs=[lo_r, pos, spts, inp, casters.bvh.id, casters.verts, casters.normals,
+                                   casters.depth, float(config.delta), int(keep), lo_r, scratch],
                            outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, progress=step)
     timings["integrate"] = time.perf_counter() - t0
     b = bits.numpy()[:n]

@@ -51,6 +51,8 @@ class EdgeTable:
         sil_plane: ``(K, 4)`` float64 plane ``(m, -m . a)`` of each adjacent triangle with
             ``m = (b - a) x (c - a)`` unit: from ``p``, the triangle's sign in ``J`` is
             ``-sign(sil_plane . (p, 1))``.
+        tri: ``(K,)`` int32 each adjacent triangle's row in the caster table (``Scene.caster_table``,
+            the rows given to :func:`edge_table`).
         direct: ``(Dt, 3, 3)`` float32 the direct triangles, sorted vertices (the predicate's order).
         front_back: ``(E, 2, 4)`` the wedge's front and back planes (zero where the edge's line
             cuts the light's polygon), oriented with the light on their positive side.
@@ -68,6 +70,7 @@ class EdgeTable:
     front_back: np.ndarray
     sides: np.ndarray
     num_edges_total: int
+    tri: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int32))
 
     def __len__(self) -> int:
         return len(self.a)
@@ -107,6 +110,7 @@ def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
     keep = ~direct & (length > 0)  # zero-area triangles block nothing
     direct_tris = np.sort(tris[direct].view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1)
     direct_tris = direct_tris.view(np.float32).reshape(-1, 3, 3)
+    rows_kept = np.flatnonzero(keep)
     tris, t64, n, length = tris[keep], t64[keep], n[keep], length[keep]
     unit = n / length[:, None]
     plane = np.concatenate([unit, -np.einsum("ij,ij->i", unit, t64[:, 0])[:, None]], 1)
@@ -150,7 +154,7 @@ def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
     sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
     return EdgeTable(a=e_lo[sel], b=e_hi[sel], tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
                      third=third[rows], sil_plane=sil, direct=direct_tris, front_back=fb, sides=sides,
-                     num_edges_total=len(ukey))
+                     num_edges_total=len(ukey), tri=rows_kept[tri_of[order]][rows].astype(np.int32))
 
 
 def _sides(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> np.ndarray:
