@@ -162,14 +162,17 @@ def test_bad_input_everywhere(rng):
 
 @pytest.mark.parametrize("structure", ["bsp", "hemicube"])
 def test_ssv_falls_back_where_its_reference_ray_meets_an_edge(structure):
-    """The receiver at the origin, a caster vertex at exactly half way to the first light sample
+    """The receiver at the origin, a caster vertex at exactly half way to the path's first sample
     (float32 halving is exact): the path's start lies on that edge's plane, a tie SSV must not
     decide. It falls back to shadow rays for that receiver, and the bits equal raycast's."""
     from warpshadow.raycast import raycast
     from warpshadow.ssv import SsvConfig, ssv
 
+    from warpshadow.ssv.ssv import path_start
+
     light = ws.RectLight(center=(0.1, 3.0, 0.05), normal=(0.0, -1.0, 0.0), width=1.0, height=0.8)
-    s0 = light.samples(64, 0)[0, :3].astype(np.float32)
+    pts = light.samples(64, 0)[:, :3].astype(np.float32)
+    s0 = pts[path_start(pts)]  # the sample SSV's paths start from
     a = (s0 * np.float32(0.5)).astype(np.float32)
     tri = np.array([a, a + np.float32([0.3, 0.05, 0.0]), a + np.float32([0.0, 0.07, 0.25])], np.float32)
     ground = quad([(-3, -1, -3), (-3, -1, 3), (3, -1, 3), (3, -1, -3)])

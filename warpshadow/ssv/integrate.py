@@ -80,6 +80,7 @@ class SsvInputs:
     box_hi: wp.array[wp.vec3d]
     off16: int
     off4: int
+    start: int  # the path's start r: the sample nearest the light's centre (its rays to the edges are short)
     light_centre: wp.vec3d
     light_normal: wp.vec3d
     light_radius: wp.float64
@@ -188,28 +189,6 @@ def _hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3], demoted: _Demoted, 
         if seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2]):
             hits += 1
     return hits
-
-
-@wp.func
-def _rel(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, sil: _Sil, jv: _Sil, ns: int, inp: SsvInputs, delta: wp.float64) -> wp.vec2i:
-    """``(rel, ok)``: the change of D from ``r`` to ``s`` over the kept silhouettes (any light)."""
-    rel = int(0)
-    if r[0] == s[0] and r[1] == s[1] and r[2] == s[2]:
-        return wp.vec2i(0, 1)
-    for k in range(ns):
-        e = sil[k]
-        a = to_f64(inp.a[e])
-        b = to_f64(inp.b[e])
-        code = _crosses(p, r, s, a, b, delta)
-        if code == 2:
-            return wp.vec2i(0, 0)
-        if code == 1:
-            f = wp.dot(wp.cross(a - p, b - p), s - p)
-            if f > wp.float64(0.0):
-                rel += jv[k]
-            else:
-                rel -= jv[k]
-    return wp.vec2i(rel, 1)
 
 
 @wp.func
@@ -409,7 +388,7 @@ def ssv_kernel(
                     bits[i, w] = (wp.uint32(1) << wp.uint32(left)) - wp.uint32(1)
     elif code == 0:
         row = i - scratch_base
-        r = to_f64(samples[0])
+        r = to_f64(samples[inp.start])
         tie = delta * (wp.length(inp.light_centre - p) + inp.light_radius)  # delta * a bound of |s - p|
         best = int(2147483647)
         free_best = int(2147483647)

@@ -153,6 +153,12 @@ def _light_inputs(inp: SsvInputs, light: Light, margin: float, centre, radius, p
         inp.light_normal = wp.vec3d(0.0, 0.0, 1.0)
 
 
+def path_start(pts: np.ndarray) -> int:
+    """The sample every receiver's path starts from: the one nearest the samples' mean (the rays
+    from it through the edges' ends, which bound each edge's region, are then short)."""
+    return int(np.argmin(np.linalg.norm(pts.astype(np.float64) - pts.astype(np.float64).mean(0), axis=1)))
+
+
 def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, seed: int = 0,
         config: SsvConfig | None = None, threads: int | None = None, progress=None,
         _depth: bool = False) -> ShadowResult:
@@ -208,6 +214,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
     inp.box_lo = wp.array(lo, dtype=wp.vec3d)
     inp.box_hi = wp.array(hi, dtype=wp.vec3d)
+    inp.start = path_start(pts)
     casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
     stats = wp.zeros((max(n, 1), 4), dtype=wp.int32)
