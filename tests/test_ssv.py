@@ -253,3 +253,160 @@ def test_hull_of_balls_test_never_misses(rng):
         gap = np.minimum(gap, np.linalg.norm(a + s[:, None] * d - c, axis=1) - (r1 + t * (r2 - r1)))
     assert not np.any((gap <= 0) & ~got)  # never drops a segment that meets the hull
     assert np.count_nonzero(got & (gap > 1e-3)) == 0 and 20 < np.count_nonzero(got) < k - 20
+
+
+# --- slivers, the kept structures, the kernel-built BSP --------------------------------------------
+
+
+def _sliver_soup(rng, n_tri, *, spread=1.5, size=0.5, thin=1e-7):
+    """Near-collinear triangles: the third corner on the segment of the other two, moved ``thin *
+    size`` off it (then rounded to float32, which is most of the offset)."""
+    a = rng.uniform(-spread, spread, (n_tri, 3))
+    b = a + rng.uniform(-size, size, (n_tri, 3))
+    off = rng.normal(size=(n_tri, 3))
+    c = a + rng.uniform(0.2, 0.8, (n_tri, 1)) * (b - a) + thin * size * off / np.linalg.norm(off, axis=1, keepdims=True)
+    pts = np.stack([a, b, c], 1).reshape(-1, 3).astype(np.float32)
+    return pts, np.arange(3 * n_tri, dtype=np.int32).reshape(-1, 3)
+
+
+@pytest.fixture(scope="module")
+def sliver_scene():
+    """Half slivers, half ordinary triangles, over the ground."""
+    rng = np.random.default_rng(5)
+    return ws.Scene.from_arrays(*merge(GROUND, _lift(_sliver_soup(rng, 60), 1.6),
+                                       _lift(random_soup(rng, 60, spread=1.5, size=0.4), 1.6)))
+
+
+@pytest.mark.parametrize("structure", STRUCTURES)
+def test_sliver_soup_equals_raycast_and_rarely_falls_back(sliver_scene, structure):
+    """A sliver's weight comes from its own plane (exact to a rounding however thin it is), so it
+    is decided wherever the receiver is not on that plane: at most 0.5% of receivers fall back."""
+    rec = _camera_receivers(sliver_scene, 64, 48)
+    res = _check(sliver_scene, rec, RECT, 64, structure)
+    assert res.counters["ssv/silhouette edges"] > 10 * len(rec)
+    assert res.counters["ssv/fallback receivers"] / len(rec) <= 0.005
+
+
+def test_receivers_on_a_sliver_plane_demote_it_and_stay_exact():
+    """Receivers exactly on the planes of slivers (p on the triangle's plane: its weight is no
+    sign), given one by one and together: the sliver is tested directly, nothing falls back."""
+    rng = np.random.default_rng(9)
+    pts, idx = _lift(_sliver_soup(rng, 30, size=0.6), 1.6)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts, idx), _lift(random_soup(rng, 30, spread=1.5, size=0.4), 1.6)))
+    tri = pts[idx].astype(np.float64)
+    # points on each sliver's plane (float32 rounding moves them off by about 1e-8, inside the band)
+    on = tri[:, 0] + rng.uniform(-1.5, 1.5, (len(tri), 1)) * (tri[:, 1] - tri[:, 0]) - np.array([0.0, 0.6, 0.0])
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    on -= np.einsum("ij,ij->i", on - tri[:, 0], n)[:, None] * n
+    rec = ws.Receivers.from_points(on.astype(np.float32))
+    ref = raycast(scene, rec, RECT, samples=64)
+    for structure in STRUCTURES:
+        res = ssv(scene, rec, RECT, samples=64, config=SsvConfig(structure=structure))
+        assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+        assert res.counters["ssv/fallback receivers"] <= 1
+    for k in range(0, len(rec), 7):
+        one = ssv(scene, ws.Receivers.from_points(rec.positions[k:k + 1]), RECT, samples=64)
+        assert np.array_equal(one.blocked_bits[0], ref.blocked_bits[k])
+
+
+def test_receivers_one_by_one_on_slivers(sliver_scene):
+    rec = _camera_receivers(sliver_scene, 12, 9)
+    ref = raycast(sliver_scene, rec, RECT, samples=32)
+    for k in range(0, len(rec), 5):
+        one = ssv(sliver_scene, ws.Receivers.from_points(rec.positions[k:k + 1]), RECT, samples=32)
+        assert np.array_equal(one.blocked_bits[0], ref.blocked_bits[k])
+
+
+@pytest.mark.parametrize("structure", STRUCTURES)
+def test_a_second_call_builds_nothing_and_gives_the_same_bits(soup_scene, structure):
+    """Same casters, light pose and receivers: a new sample count, seed or intensity only
+    integrates; a new light pose or new receivers build again."""
+    import dataclasses
+
+    from warpshadow.ssv import cache
+
+    cache.clear()
+    cfg = SsvConfig(structure=structure)
+    rec = _camera_receivers(soup_scene, 24, 18)
+    first = ssv(soup_scene, rec, RECT, samples=32, config=cfg)
+    assert first.counters["ssv/structure builds"] == 2  # the edge table and the BSP (hemicube)
+    again = ssv(soup_scene, rec, RECT, samples=32, config=cfg)
+    assert again.counters["ssv/structure builds"] == 0
+    assert np.array_equal(again.blocked_bits, first.blocked_bits)
+    brighter = dataclasses.replace(RECT, intensity=7.0)
+    other = ssv(soup_scene, rec, brighter, samples=64, seed=5, config=cfg)
+    assert other.counters["ssv/structure builds"] == 0
+    assert np.array_equal(other.blocked_bits, raycast(soup_scene, rec, RECT, samples=64, seed=5).blocked_bits)
+    # the same content in a new Scene object is found too (keys are digests, not identities)
+    copy = ws.Scene.from_arrays(soup_scene.points.copy(), soup_scene.indices.copy())
+    assert ssv(copy, rec, RECT, samples=32, config=cfg).counters["ssv/structure builds"] == 0
+    moved = dataclasses.replace(RECT, center=(0.25, 4.0, 0.1))
+    assert ssv(soup_scene, rec, moved, samples=32, config=cfg).counters["ssv/structure builds"] == 2
+    fewer = ws.Receivers.from_points(rec.positions[::2])
+    assert ssv(soup_scene, fewer, RECT, samples=32, config=cfg).counters["ssv/structure builds"] == int(
+        structure == "bsp")
+
+
+def test_pipeline_reuses_the_structures_while_nothing_moves():
+    """Frames with fixed receivers and light pose build nothing after the first; moving the
+    casters builds again; every frame equals raycast."""
+    from warpshadow.pipeline import ShadowPipeline
+    from warpshadow.ssv import cache
+
+    cache.clear()
+    pts, idx = merge(GROUND, icosphere(2, radius=0.6, center=(0.0, 1.2, 0.0)))
+    rec = _camera_receivers(ws.Scene.from_arrays(pts, idx), 20, 15)
+    pipe = ShadowPipeline(ws.Scene.from_arrays(pts, idx), RECT, receivers=rec, method="ssv", samples=32)
+    builds = []
+    for f in range(3):
+        moved = pts.astype(np.float64).copy()
+        if f == 2:
+            moved[len(GROUND[0]):] += (0.2, 0.0, 0.1)
+        pipe.update(points=moved, light=RECT.__class__(**{**RECT.__dict__, "intensity": 1.0 + f}))
+        frame = pipe.run()
+        builds.append(frame.result.counters["ssv/structure builds"])
+        ref = raycast(ws.Scene.from_arrays(moved, idx), rec, RECT, samples=32)
+        assert np.array_equal(frame.result.blocked_bits, ref.blocked_bits)
+    assert builds == [2, 0, 2]
+
+
+def test_kernel_bsp_lists_hold_every_silhouette_and_fixed_weights_are_right(sphere_scene):
+    """For every receiver: each edge with ``J != 0`` from it whose segment meets its light pyramid
+    (brute force over the whole edge table, sampled along the edge) is in its leaf's list, and
+    where the list says ``J`` is fixed, that ``J`` is the receiver's own."""
+    from warpshadow.ssv.bsp import build_bsp
+    from warpshadow.ssv.wedges import edge_table, light_bounds
+
+    table = edge_table(sphere_scene.points[sphere_scene.indices], RECT, sphere_scene.scale)
+    rec = _camera_receivers(sphere_scene, 32, 24)
+    centre, radius, _ = light_bounds(RECT, 1e-5 * sphere_scene.scale)
+    tree = build_bsp(rec.positions.astype(np.float64), table, centre, radius, leaf_edges=8, leaf_receivers=2)
+    assert tree.depth > 3 and tree.certain > 0 and tree.bytes > 0
+    start, end = tree.leaf_start.numpy(), tree.leaf_end.numpy()
+    edges, jfix = tree.edges.numpy(), tree.jfix.numpy()
+    p = rec.positions.astype(np.float64)
+    side = np.einsum("kj,nj->nk", table.sil_plane[:, :3], p) + table.sil_plane[:, 3]  # (N, K)
+    per_tri = -np.sign(side)
+    j = np.stack([per_tri[:, table.tri_start[e]:table.tri_start[e + 1]].sum(1) for e in range(len(table))], 1)
+    corners = RECT.polygon().astype(np.float64)
+    lam = np.linspace(0, 1, 9)
+    pieces = table.a[:, None, :] + lam[None, :, None] * (table.b - table.a)[:, None, :]  # (E, 9, 3)
+    checked = 0
+    for i in range(len(rec)):
+        listed = set(edges[start[i]:end[i]].tolist())
+        fixed = dict(zip(edges[start[i]:end[i]].tolist(), jfix[start[i]:end[i]].tolist()))
+        # an edge point inside the pyramid: behind p's four side planes and before the light's plane
+        rel = pieces - p[i]
+        inside = np.ones(pieces.shape[:2], bool)
+        for k in range(4):
+            nk = -np.cross(corners[k] - p[i], corners[(k + 1) % 4] - p[i])  # inward (p below the light)
+            inside &= np.einsum("epj,j->ep", rel, nk) >= 0
+        inside &= pieces[..., 1] < RECT.center[1]
+        needed = np.flatnonzero((j[i] != 0) & inside.any(1))
+        assert set(needed.tolist()) <= listed
+        for e, jf in fixed.items():
+            if jf != 0:
+                assert jf == j[i, e]
+        checked += len(needed)
+    assert checked > 100

@@ -9,8 +9,11 @@ What is kept: the index buffer, prims, opacity; the kernels (compiled once per p
 ``raycast`` (and for methods that call it) the caster table's device arrays, updated in place,
 and the BVH, refitted (``wp.Bvh.refit``) instead of rebuilt. What is rebuilt each frame: the
 receivers (vertex or camera receivers move with the geometry) and any structure that depends on
-them or on the light (HPC's trees, SSV's BSP, SPSV's volumes). The result is the chosen
-method's, bit for bit the same as a fresh ``ws.shadows`` on the moved scene.
+them or on the light (HPC's trees, SPSV's volumes). SSV keeps its edge table and BSP itself,
+keyed on content (``warpshadow.ssv.cache``): a frame in which neither the casters, the light's
+pose nor the receivers moved builds nothing (``counters["ssv/structure builds"]``), one in which
+any of them moved builds both again. The result is the chosen method's, bit for bit the same as
+a fresh ``ws.shadows`` on the moved scene.
 """
 
 from __future__ import annotations
