@@ -175,14 +175,7 @@ def filter_pairs_kernel(base: int, pair_node: wp.array[wp.int32], pair_start: wp
     e = src_edges[src_start[k] + i - pair_start[k]]
     blo = lo[k]
     bhi = hi[k]
-    c = wp.float64(0.5) * (blo + bhi)
-    r = wp.float64(0.5) * wp.length(bhi - blo) * wp.float64(1.0 + 1.0e-9) + wp.float64(1.0e-12)
-    ea = to_f64(a[e])
-    if not hull_meets(ea, to_f64(b[e]) - ea, c, r, light_c, light_r, 18):
-        keep[i] = 0
-        jfix[i] = 0
-        return
-    # silhouette-region trimming: each adjacent triangle's plane against the box
+    # silhouette-region trimming first (cheap): each adjacent triangle's plane against the box
     tol = wp.float64(1.0e-9) * (wp.max(wp.max(wp.abs(blo[0]), wp.abs(blo[1])), wp.abs(blo[2]))
                                 + wp.max(wp.max(wp.abs(bhi[0]), wp.abs(bhi[1])), wp.abs(bhi[2])) + wp.float64(1.0))
     all_fixed = int(1)
@@ -202,7 +195,16 @@ def filter_pairs_kernel(base: int, pair_node: wp.array[wp.int32], pair_start: wp
             j += 1
         else:
             all_fixed = 0
-    keep[i] = int(not (all_fixed == 1 and j == 0))
+    keep[i] = 0
+    jfix[i] = 0
+    if all_fixed == 1 and j == 0:
+        return
+    c = wp.float64(0.5) * (blo + bhi)
+    r = wp.float64(0.5) * wp.length(bhi - blo) * wp.float64(1.0 + 1.0e-9) + wp.float64(1.0e-12)
+    ea = to_f64(a[e])
+    if not hull_meets(ea, to_f64(b[e]) - ea, c, r, light_c, light_r, 18):
+        return
+    keep[i] = 1
     jfix[i] = j * all_fixed
 
 

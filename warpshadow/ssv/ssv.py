@@ -198,12 +198,13 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
 
     dev, built_table = cache.get(("edges", *keys), tabulate)
     table = dev.table
+    timings["edge table"] = time.perf_counter() - t0
     margin = 1e-5 * scene.scale
     centre, radius, poly = light_bounds(light, margin)
     positions = receivers.positions.astype(np.float64)
     cand, cand_j, ranges, built = _structure(config, positions, dev, keys, centre, radius, counters, threads)
     counters["ssv/structure builds"] = int(built_table) + int(built)
-    timings["structure"] = time.perf_counter() - t0
+    timings["structure"] = time.perf_counter() - t0 - timings["edge table"]
 
     t0 = time.perf_counter()
     inp = SsvInputs()

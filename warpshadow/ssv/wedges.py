@@ -226,10 +226,54 @@ def _gap(a: wp.vec3d, d: wp.vec3d, dd: wp.float64, c1: wp.vec3d, r1: wp.float64,
 
 
 @wp.func
+def _segment_distance(p1: wp.vec3d, d1: wp.vec3d, p2: wp.vec3d, d2: wp.vec3d) -> wp.float64:
+    """Distance between segments ``p1 + s d1`` and ``p2 + t d2``, ``s, t`` in [0, 1] (Ericson,
+    Real-Time Collision Detection, 5.1.9)."""
+    zero = wp.float64(0.0)
+    one = wp.float64(1.0)
+    r = p1 - p2
+    a = wp.dot(d1, d1)
+    e = wp.dot(d2, d2)
+    f = wp.dot(d2, r)
+    s = zero
+    t = zero
+    if a <= wp.float64(1.0e-300) and e <= wp.float64(1.0e-300):
+        return wp.length(r)
+    if a <= wp.float64(1.0e-300):
+        t = wp.clamp(f / e, zero, one)
+    else:
+        c = wp.dot(d1, r)
+        if e <= wp.float64(1.0e-300):
+            s = wp.clamp(-c / a, zero, one)
+        else:
+            b = wp.dot(d1, d2)
+            den = a * e - b * b
+            if den > zero:
+                s = wp.clamp((b * f - c * e) / den, zero, one)
+            t = (b * s + f) / e
+            if t < zero:
+                t = zero
+                s = wp.clamp(-c / a, zero, one)
+            elif t > one:
+                t = one
+                s = wp.clamp((b - c) / a, zero, one)
+    return wp.length(p1 + s * d1 - p2 - t * d2)
+
+
+@wp.func
 def hull_meets(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
                iterations: int) -> bool:
     """Conservatively, whether the segment ``a, a + d`` meets the hull of balls ``(c1, r1)`` and
-    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`)."""
+    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`). The hull lies between the capsules of
+    radius ``min(r1, r2)`` and ``max(r1, r2)`` about the centres' segment: a segment farther than
+    the larger radius from it misses, one nearer than the smaller meets (both with a relative
+    margin for rounding); only the rest are searched."""
+    dist = _segment_distance(a, d, c1, c2 - c1)
+    slack = wp.float64(1.0e-9) * (wp.length(d) + wp.length(c2 - c1) + r1 + r2) + wp.float64(1.0e-12)
+    if dist > wp.max(r1, r2) + slack:
+        return False
+    if dist <= wp.min(r1, r2):
+        return True
     dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
     if wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)), _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))) <= 0.0:
         return True  # it meets one of the balls
