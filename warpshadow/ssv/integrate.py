@@ -76,8 +76,8 @@ class SsvInputs:
     direct: wp.array[wp.vec3]  # three sorted corners per direct triangle
     poly: wp.array[wp.vec3]
     poly_count: int
-    box_lo: wp.array[wp.vec3d]  # sample boxes: runs of 64, then 16, then 4 (offsets below)
-    box_hi: wp.array[wp.vec3d]
+    box_c: wp.array[wp.vec3d]  # sample boxes' centres and half extents: runs of 64, 16, 4 (offsets below)
+    box_h: wp.array[wp.vec3d]
     off16: int
     off4: int
     start: int  # the path's start r: the sample nearest the light's centre (its rays to the edges are short)
@@ -149,22 +149,22 @@ def _sample_step(er: wp.float64, d: wp.vec3d, n_e: wp.vec3d, n_a: wp.vec3d, n_b:
 
 
 @wp.func
-def _box_class(lo: wp.vec3d, hi: wp.vec3d, p: wp.vec3d, er: wp.float64, n_e: wp.vec3d, n_a: wp.vec3d,
-               n_b: wp.vec3d, tie: wp.float64) -> int:
-    """A box of samples against one silhouette: 0 every sample outside its region, 1 every one
-    inside (and none within ``tie`` of a plane), 2 not decided for the box."""
-    cen = wp.float64(0.5) * (lo + hi) - p
-    ext = wp.float64(0.5) * (hi - lo)
+def _box_class(cen: wp.vec3d, ext: wp.vec3d, er: wp.float64, n_e: wp.vec3d, n_a: wp.vec3d, n_b: wp.vec3d,
+               abs_e: wp.vec3d, abs_a: wp.vec3d, abs_b: wp.vec3d, tie: wp.float64) -> int:
+    """A box of samples (centre ``p + cen``, half extents ``ext``) against one silhouette (plane
+    normals and their absolute values): 0 every sample outside its region, 1 every one inside
+    (and none within ``tie`` of a plane), 2 not decided for the box."""
     ec = wp.dot(n_e, cen)
-    eh = wp.abs(n_e[0]) * ext[0] + wp.abs(n_e[1]) * ext[1] + wp.abs(n_e[2]) * ext[2]
-    if er > wp.float64(0.0) and ec - eh > tie:
-        return 0
-    if er < wp.float64(0.0) and ec + eh < -tie:
+    eh = wp.dot(abs_e, ext)
+    if er > wp.float64(0.0):
+        if ec - eh > tie:
+            return 0
+    elif ec + eh < -tie:
         return 0
     va = wp.dot(n_a, cen)
-    wa = wp.abs(n_a[0]) * ext[0] + wp.abs(n_a[1]) * ext[1] + wp.abs(n_a[2]) * ext[2]
+    wa = wp.dot(abs_a, ext)
     vb = wp.dot(n_b, cen)
-    wb = wp.abs(n_b[0]) * ext[0] + wp.abs(n_b[1]) * ext[1] + wp.abs(n_b[2]) * ext[2]
+    wb = wp.dot(abs_b, ext)
     if va - wa > tie and vb - wb > tie:
         return 0
     if va + wa < -tie and vb + wb < -tie:
@@ -192,9 +192,14 @@ def _hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3], demoted: _Demoted, 
 
 
 @wp.func
+def _abs3(v: wp.vec3d) -> wp.vec3d:
+    return wp.vec3d(wp.abs(v[0]), wp.abs(v[1]), wp.abs(v[2]))
+
+
+@wp.func
 def _edge_over_samples(p: wp.vec3d, er: wp.float64, n_e: wp.vec3d, n_a: wp.vec3d, n_b: wp.vec3d, j: int,
-                       tie: wp.float64, samples: wp.array[wp.vec3], box_lo: wp.array[wp.vec3d],
-                       box_hi: wp.array[wp.vec3d], off16: int, off4: int, scratch: wp.array2d[wp.int32],
+                       tie: wp.float64, samples: wp.array[wp.vec3], box_c: wp.array[wp.vec3d],
+                       box_h: wp.array[wp.vec3d], off16: int, off4: int, scratch: wp.array2d[wp.int32],
                        row: int) -> int:
     """Add one silhouette's steps to the receiver's counters: per sample in ``scratch[row, :M]``,
     per run of samples after them (a run decided whole gets one update). Returns 1 on a tie."""
@@ -203,23 +208,26 @@ def _edge_over_samples(p: wp.vec3d, er: wp.float64, n_e: wp.vec3d, n_a: wp.vec3d
     if er > wp.float64(0.0):
         inside = -j  # a sample across from r lies on the negative side of the edge's plane
     n16 = off4 - off16
-    n4 = box_lo.shape[0] - off4
+    n4 = box_c.shape[0] - off4
+    abs_e = _abs3(n_e)
+    abs_a = _abs3(n_a)
+    abs_b = _abs3(n_b)
     for g in range(off16):
-        c = _box_class(box_lo[g], box_hi[g], p, er, n_e, n_a, n_b, tie)
+        c = _box_class(box_c[g] - p, box_h[g], er, n_e, n_a, n_b, abs_e, abs_a, abs_b, tie)
         if c == 1:
             scratch[row, m + g] = scratch[row, m + g] + inside
         if c != 2:
             continue
         for q in range(4 * g, wp.min(4 * g + 4, n16)):
             bq = off16 + q
-            c = _box_class(box_lo[bq], box_hi[bq], p, er, n_e, n_a, n_b, tie)
+            c = _box_class(box_c[bq] - p, box_h[bq], er, n_e, n_a, n_b, abs_e, abs_a, abs_b, tie)
             if c == 1:
                 scratch[row, m + bq] = scratch[row, m + bq] + inside
             if c != 2:
                 continue
             for w in range(4 * q, wp.min(4 * q + 4, n4)):
                 bw = off4 + w
-                c = _box_class(box_lo[bw], box_hi[bw], p, er, n_e, n_a, n_b, tie)
+                c = _box_class(box_c[bw] - p, box_h[bw], er, n_e, n_a, n_b, abs_e, abs_a, abs_b, tie)
                 if c == 1:
                     scratch[row, m + bw] = scratch[row, m + bw] + inside
                 if c != 2:
@@ -406,7 +414,7 @@ def ssv_kernel(
                 if wp.length(cp[2]) == wp.float64(0.0) or wp.abs(er) <= tie:
                     code = FALLBACK_TIE
                     break
-                if _edge_over_samples(p, er, n_e, cp[1], cp[2], jv[k], tie, samples, inp.box_lo, inp.box_hi,
+                if _edge_over_samples(p, er, n_e, cp[1], cp[2], jv[k], tie, samples, inp.box_c, inp.box_h,
                                       inp.off16, inp.off4, scratch, row) != 0:
                     code = FALLBACK_TIE
                     break

@@ -213,8 +213,10 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.cand, inp.cand_j, inp.ranges = cand, cand_j, ranges
     _light_inputs(inp, light, margin, centre, radius, poly)
     lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
-    inp.box_lo = wp.array(lo, dtype=wp.vec3d)
-    inp.box_hi = wp.array(hi, dtype=wp.vec3d)
+    # centres and half extents, rounded outwards so the box holds every sample
+    centre_b = 0.5 * (lo + hi)
+    inp.box_c = wp.array(centre_b, dtype=wp.vec3d)
+    inp.box_h = wp.array(0.5 * (hi - lo) * (1.0 + 1e-12) + 1e-15 * np.abs(centre_b) + 1e-300, dtype=wp.vec3d)
     inp.start = path_start(pts)
     casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)

@@ -29,6 +29,7 @@ costs time, never a wrong answer; each receiver then clips each candidate edge e
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import warp as wp
@@ -57,8 +58,10 @@ class EdgeTable:
         front_back: ``(E, 2, 4)`` the wedge's front and back planes (zero where the edge's line
             cuts the light's polygon), oriented with the light on their positive side.
         sides: ``(E, 2, 4)`` the side planes through ``a`` and ``b`` (zero where omitted),
-            oriented with the wedge on their positive side. (See :func:`wedge_planes`.)
+            oriented with the wedge on their positive side. Both computed on first use (the
+            structures bound wedges otherwise, see the module docstring).
         num_edges_total: edges in the mesh before the potential-silhouette test.
+        corners: ``(K, 3)`` the light's bounding corners the wedges touch.
     """
 
     a: np.ndarray
@@ -67,10 +70,17 @@ class EdgeTable:
     third: np.ndarray
     sil_plane: np.ndarray
     direct: np.ndarray
-    front_back: np.ndarray
-    sides: np.ndarray
     num_edges_total: int
     tri: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int32))
+    corners: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+
+    @functools.cached_property
+    def front_back(self) -> np.ndarray:
+        return _front_back(self.a.astype(np.float64), self.b.astype(np.float64), self.corners)
+
+    @functools.cached_property
+    def sides(self) -> np.ndarray:
+        return _sides(self.a.astype(np.float64), self.b.astype(np.float64), self.corners)
 
     def __len__(self) -> int:
         return len(self.a)
@@ -145,16 +155,15 @@ def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
     live = any_cut | (j_centre != 0)
     sel = np.flatnonzero(live)
     per = counts[sel]
-    rows = np.concatenate([np.arange(start[i], start[i + 1]) for i in sel]) if len(sel) else np.zeros(0, np.int64)
-    fb = _front_back(a64[sel], b64[sel], corners)
-    sides = _sides(a64[sel], b64[sel], corners)
+    # the adjacency rows of the kept edges, in order: start of each edge's run plus 0 .. per - 1
+    rows = np.repeat(start[sel] - (np.cumsum(per) - per), per) + np.arange(int(per.sum()))
     ea64 = np.repeat(a64[sel], per, axis=0)
     m = np.cross(np.repeat(b64[sel], per, axis=0) - ea64, third[rows].astype(np.float64) - ea64)
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
     sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
     return EdgeTable(a=e_lo[sel], b=e_hi[sel], tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
-                     third=third[rows], sil_plane=sil, direct=direct_tris, front_back=fb, sides=sides,
-                     num_edges_total=len(ukey), tri=rows_kept[tri_of[order]][rows].astype(np.int32))
+                     third=third[rows], sil_plane=sil, direct=direct_tris, num_edges_total=len(ukey),
+                     tri=rows_kept[tri_of[order]][rows].astype(np.int32), corners=corners)
 
 
 def _sides(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> np.ndarray:
