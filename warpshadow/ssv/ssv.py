@@ -239,7 +239,8 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
             launch_chunked(ssv_kernel, hi_r - lo_r,
                            inputs=[lo_r, pos, spts, inp, casters.bvh.id, casters.verts, casters.normals,
                                    casters.depth, float(config.delta), int(keep), lo_r, scratch],
-                           outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, progress=step)
+                           outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, chunks_per_thread=16,
+                           progress=step)  # many small chunks: receivers deep in penumbrae cost far more
     timings["integrate"] = time.perf_counter() - t0
     b = bits.numpy()[:n]
     st = stats.numpy()[:n]
