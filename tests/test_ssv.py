@@ -410,3 +410,17 @@ def test_kernel_bsp_lists_hold_every_silhouette_and_fixed_weights_are_right(sphe
                 assert jf == j[i, e]
         checked += len(needed)
     assert checked > 100
+
+
+def test_receivers_with_many_silhouettes_cast_rays_by_cost(soup_scene):
+    """A low ``ray_cost`` sends every receiver with silhouettes to its shadow rays: the same
+    bits, counted apart from the fallbacks."""
+    rec = _camera_receivers(soup_scene, 16, 12)
+    ref = raycast(soup_scene, rec, RECT, samples=64)
+    every = ssv(soup_scene, rec, RECT, samples=64, config=SsvConfig(ray_cost=1e-3))
+    never = ssv(soup_scene, rec, RECT, samples=64, config=SsvConfig(ray_cost=float("inf")))
+    assert np.array_equal(every.blocked_bits, ref.blocked_bits) and np.array_equal(never.blocked_bits, ref.blocked_bits)
+    assert every.counters["ssv/rays by cost"] > len(rec) // 2 and never.counters["ssv/rays by cost"] == 0
+    assert every.counters["ssv/fallback receivers"] == 0
+    with pytest.raises(ValueError, match="ray_cost"):
+        SsvConfig(ray_cost=0.0)

@@ -59,6 +59,8 @@ RUNS = (64, 16, 4)
 _, _trace = _make_tracers(False, False, False)
 
 FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_TIE, FALLBACK_REFERENCE = 1, 2, 3, 4
+#: Not a fallback: the receiver has so many silhouettes that its M rays cost less (``SsvInputs.ray_sil``).
+RAYS_BY_COST = 5
 
 
 @wp.struct
@@ -85,6 +87,7 @@ class SsvInputs:
     light_normal: wp.vec3d
     light_radius: wp.float64
     margin: wp.float64
+    ray_sil: int  # a receiver with more silhouettes than this casts its rays instead
 
 
 @wp.func
@@ -375,6 +378,9 @@ def ssv_kernel(
                             nd += 1
             if j == 0:
                 continue
+            if ns == inp.ray_sil:
+                code = RAYS_BY_COST  # early stop: M rays cost less than this many silhouettes
+                break
             if ns == MAX_SIL:
                 code = FALLBACK_OVERFLOW
                 break

@@ -17,8 +17,8 @@ from . import cache
 from .bsp import KERNELS as BSP_KERNELS
 from .bsp import build_bsp
 from .hemicube import build_hemicube, cell_of
-from .integrate import (FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_REFERENCE, FALLBACK_TIE, MAX_POLY, RUNS,
-                        SsvInputs, ssv_kernel)
+from .integrate import (FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_REFERENCE, FALLBACK_TIE, MAX_POLY,
+                        RAYS_BY_COST, RUNS, SsvInputs, ssv_kernel)
 from .wedges import EdgeTable, edge_table, light_bounds
 
 __all__ = ["SsvConfig", "ssv"]
@@ -33,6 +33,11 @@ class SsvConfig:
         leaf_edges, leaf_receivers, max_depth: the BSP's split rule (see :mod:`.bsp`).
         resolution, per_level: the hemicube's finest cells a face side and its storage rule.
         delta: the orientation tolerance below which a receiver falls back to shadow rays.
+        ray_cost: one shadow ray's cost in units of one silhouette's work per sqrt(M) samples: a
+            receiver with more than ``ray_cost * M / (0.5 + sqrt(M))`` silhouettes stops gathering
+            and casts its ``M`` rays instead (same bits; counted in ``ssv/rays by cost``, not as a
+            fallback); ``inf`` never does. The default is fitted to the soup row of
+            ``bench/ssv.py`` (221 silhouettes a receiver: rays at M = 64, SSV at 256).
     """
 
     structure: str = "bsp"
@@ -42,6 +47,7 @@ class SsvConfig:
     resolution: int = 32
     per_level: int = 8
     delta: float = 1e-9
+    ray_cost: float = 16.0
 
     def __post_init__(self):
         if self.structure not in ("bsp", "hemicube"):
@@ -52,6 +58,8 @@ class SsvConfig:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         if not (0.0 < float(self.delta) < 1e-3):
             raise ValueError(f"delta must be in (0, 1e-3), got {self.delta!r}")
+        if not float(self.ray_cost) > 0.0:
+            raise ValueError(f"ray_cost must be positive, got {self.ray_cost!r}")
 
 
 class _DeviceTable:
@@ -218,6 +226,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.box_c = wp.array(centre_b, dtype=wp.vec3d)
     inp.box_h = wp.array(0.5 * (hi - lo) * (1.0 + 1e-12) + 1e-15 * np.abs(centre_b) + 1e-300, dtype=wp.vec3d)
     inp.start = path_start(pts)
+    inp.ray_sil = int(min(2**31 - 1, config.ray_cost * m / (0.5 + np.sqrt(m))))
     casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
     stats = wp.zeros((max(n, 1), 4), dtype=wp.int32)
@@ -249,7 +258,9 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     codes = st[:, 2]
     counters.update({
         "ssv/candidate wedges": int(st[:, 0].sum()), "ssv/silhouette edges": int(st[:, 1].sum()),
-        "ssv/reference rays": int(st[:, 3].sum()), "ssv/fallback receivers": int(np.count_nonzero(codes)),
+        "ssv/reference rays": int(st[:, 3].sum()),
+        "ssv/fallback receivers": int(np.count_nonzero((codes != 0) & (codes != RAYS_BY_COST))),
+        "ssv/rays by cost": int(np.count_nonzero(codes == RAYS_BY_COST)),
         "ssv/fallback degenerate": int(np.count_nonzero(codes == FALLBACK_DEGENERATE)),
         "ssv/fallback overflow": int(np.count_nonzero(codes == FALLBACK_OVERFLOW)),
         "ssv/fallback tie": int(np.count_nonzero(codes == FALLBACK_TIE)),
