@@ -12,7 +12,7 @@ only integrates), and Embree's occlusion queries on the same segments (its scene
 counted). Medians of ``--repeats`` after a warm-up. Mismatches: receivers whose ``blocked_bits``
 differ from ``raycast``'s (Embree: receiver-sample pairs, its triangle test is its own).
 
-Run:  python bench/ssv.py [--side 128 --samples 64 256 --threads 1 2 --repeats 3] [--million]
+Run:  python bench/ssv.py [--side 128 --samples 64 256 --threads 1 2 --repeats 3] [--million [--rows]]
       [--out bench/out/ssv.jsonl]
 """
 
@@ -135,7 +135,7 @@ def bench_million(args, emit, embree):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--rows", nargs="+", default=["blobs", "soup", "slivers", "bunny", "city"],
+    ap.add_argument("--rows", nargs="*", default=["blobs", "soup", "slivers", "bunny", "city"],
                     choices=[n for n in ssv_scenes.NAMES if n != "million"])
     ap.add_argument("--side", type=int, default=128)
     ap.add_argument("--samples", type=int, nargs="+", default=[64, 256])
