@@ -424,3 +424,23 @@ def test_receivers_with_many_silhouettes_cast_rays_by_cost(soup_scene):
     assert every.counters["ssv/fallback receivers"] == 0
     with pytest.raises(ValueError, match="ray_cost"):
         SsvConfig(ray_cost=0.0)
+
+
+def test_welding_through_the_index_buffer_gives_the_same_edge_table(sphere_scene):
+    """Corners welded from the mesh's points (what ssv does) or from every corner: the same
+    potential silhouettes with the same adjacency, as sets (the order of ids may differ)."""
+    from warpshadow.ssv.wedges import edge_table, weld
+
+    tris = sphere_scene.points[sphere_scene.indices]
+    plain = edge_table(tris, RECT, sphere_scene.scale)
+    welded = edge_table(tris, RECT, sphere_scene.scale, vertex_ids=weld(sphere_scene.points)[sphere_scene.indices])
+
+    def edges(t):
+        out = set()
+        for e in range(len(t)):
+            ends = tuple(sorted((tuple(t.a[e]), tuple(t.b[e]))))
+            thirds = tuple(sorted(map(tuple, t.third[t.tri_start[e]:t.tri_start[e + 1]])))
+            out.add((ends, thirds))
+        return out
+
+    assert len(plain) > 100 and edges(plain) == edges(welded)

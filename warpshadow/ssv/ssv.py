@@ -19,7 +19,7 @@ from .bsp import build_bsp
 from .hemicube import build_hemicube, cell_of
 from .integrate import (FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_REFERENCE, FALLBACK_TIE, MAX_POLY,
                         RAYS_BY_COST, RUNS, SsvInputs, ssv_kernel)
-from .wedges import EdgeTable, edge_table, light_bounds
+from .wedges import EdgeTable, edge_table, light_bounds, weld
 
 __all__ = ["SsvConfig", "ssv"]
 
@@ -202,7 +202,9 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
 
     def tabulate():
         ids = scene.caster_ids()
-        return _DeviceTable(edge_table(scene.points[scene.indices[ids]], light, scene.scale))
+        welded = scene.device_cache("ssv welded vertices", lambda: weld(scene.points))
+        return _DeviceTable(edge_table(scene.points[scene.indices[ids]], light, scene.scale,
+                                       vertex_ids=welded[scene.indices[ids]]))
 
     dev, built_table = cache.get(("edges", *keys), tabulate)
     table = dev.table

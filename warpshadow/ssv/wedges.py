@@ -105,8 +105,18 @@ def _planes_cut(planes: np.ndarray, corners: np.ndarray, margin: float) -> np.nd
     return (v.max(axis=1) > -margin) & (v.min(axis=1) < margin)
 
 
-def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
-    """The potential silhouette edges of triangles ``tris`` ``(T, 3, 3)`` for an area ``light``."""
+def weld(points: np.ndarray) -> np.ndarray:
+    """``(V,)`` ids of ``points`` ``(V, 3)`` float32, equal exactly where the positions are."""
+    pts = np.ascontiguousarray(points, np.float32)
+    return np.unique(pts.view(np.dtype((np.void, 12))).reshape(-1), return_inverse=True)[1].reshape(-1)
+
+
+def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.ndarray | None = None) -> EdgeTable:
+    """The potential silhouette edges of triangles ``tris`` ``(T, 3, 3)`` for an area ``light``.
+
+    Corners are welded by position: ``vertex_ids`` ``(T, 3)``, ids equal exactly where the
+    corners' float32 positions are (:func:`weld` of a mesh's points, taken through its index
+    buffer: cheaper than welding all ``3 T`` corners, which is what happens without it)."""
     tris = np.asarray(tris, np.float32)
     margin = 1e-6 * max(scale, 1e-30)
     centre, radius, poly = light_bounds(light, margin)
@@ -126,8 +136,11 @@ def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
     plane = np.concatenate([unit, -np.einsum("ij,ij->i", unit, t64[:, 0])[:, None]], 1)
 
     flat = tris.reshape(-1, 3)
-    _, vid = np.unique(flat.view(np.dtype((np.void, 12))), return_inverse=True)
-    vid = vid.reshape(-1, 3)
+    if vertex_ids is None:
+        vid = weld(flat).reshape(-1, 3)
+    else:
+        _, vid = np.unique(np.asarray(vertex_ids)[keep], return_inverse=True)  # compact ids
+        vid = vid.reshape(-1, 3)
     ea = vid.reshape(-1)
     eb = np.roll(vid, -1, axis=1).reshape(-1)
     opp = np.roll(vid, -2, axis=1).reshape(-1)  # the third corner of each directed edge
@@ -142,11 +155,10 @@ def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
     e_lo = pts[lo_id[order][first]]
     e_hi = pts[hi_id[order][first]]
     third = pts[opp[order]]
-    tplane = plane[tri_of[order]]
     start = np.r_[0, np.cumsum(counts)]
 
     # potential silhouettes: some adjacent plane cuts the light, or J seen from its centre is not 0
-    cut = _planes_cut(tplane, corners, margin)
+    cut = _planes_cut(plane, corners, margin)[tri_of[order]]  # per triangle, then per adjacency
     any_cut = np.add.reduceat(cut.astype(np.int64), start[:-1]) > 0 if len(order) else np.zeros(0, bool)
     a64, b64 = e_lo.astype(np.float64), e_hi.astype(np.float64)
     ne = np.cross(a64 - centre, b64 - centre)
