@@ -123,17 +123,18 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     corners = poly if poly is not None else centre + radius * np.array(
         [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
     lo, hi = corners.min(0) - margin, corners.max(0) + margin
-    t64 = tris.astype(np.float64)
-    direct = np.all(t64.max(axis=1) >= lo, axis=1) & np.all(t64.min(axis=1) <= hi, axis=1)
-    n = np.cross(t64[:, 1] - t64[:, 0], t64[:, 2] - t64[:, 0])
+    direct = np.all(tris.max(axis=1) >= lo, axis=1) & np.all(tris.min(axis=1) <= hi, axis=1)
+    t0 = tris[:, 0].astype(np.float64)
+    n = np.cross(tris[:, 1].astype(np.float64) - t0, tris[:, 2].astype(np.float64) - t0)
     length = np.linalg.norm(n, axis=1)
     keep = ~direct & (length > 0)  # zero-area triangles block nothing
     direct_tris = np.sort(tris[direct].view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1)
     direct_tris = direct_tris.view(np.float32).reshape(-1, 3, 3)
     rows_kept = np.flatnonzero(keep)
-    tris, t64, n, length = tris[keep], t64[keep], n[keep], length[keep]
+    tris, t0, n, length = tris[keep], t0[keep], n[keep], length[keep]
     unit = n / length[:, None]
-    plane = np.concatenate([unit, -np.einsum("ij,ij->i", unit, t64[:, 0])[:, None]], 1)
+    plane = np.concatenate([unit, -np.einsum("ij,ij->i", unit, t0)[:, None]], 1)
+    del t0, n, unit, length  # the million-triangle row's peak memory is this function's
 
     flat = tris.reshape(-1, 3)
     if vertex_ids is None:
@@ -141,41 +142,49 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     else:
         _, vid = np.unique(np.asarray(vertex_ids)[keep], return_inverse=True)  # compact ids
         vid = vid.reshape(-1, 3)
+    vid = vid.astype(np.int32)
     ea = vid.reshape(-1)
     eb = np.roll(vid, -1, axis=1).reshape(-1)
-    opp = np.roll(vid, -2, axis=1).reshape(-1)  # the third corner of each directed edge
-    tri_of = np.repeat(np.arange(len(tris)), 3)
     lo_id, hi_id = np.minimum(ea, eb), np.maximum(ea, eb)
-    key = lo_id.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi_id
-    order = np.argsort(key, kind="stable")
-    ukey, first = np.unique(key[order], return_index=True)
+    order = np.argsort(lo_id.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi_id, kind="stable")
+    lo_o, hi_o = lo_id[order], hi_id[order]
+    new_edge = np.r_[True, (lo_o[1:] != lo_o[:-1]) | (hi_o[1:] != hi_o[:-1])] if len(order) else np.zeros(0, bool)
+    first = np.flatnonzero(new_edge)
     counts = np.diff(np.r_[first, len(order)])
-    pts = np.zeros((int(vid.max(initial=-1)) + 1, 3), np.float32)
-    pts[vid.reshape(-1)] = flat
-    e_lo = pts[lo_id[order][first]]
-    e_hi = pts[hi_id[order][first]]
-    third = pts[opp[order]]
+    tri_o = (order // 3).astype(np.int32)  # each adjacency row's triangle
+    # a triangle's sign in J seen from the light's centre: its own plane's side there, flipped
+    # where its winding runs the edge from the larger id to the smaller (research/ssv.md 1.2)
+    forward = np.where(ea[order] == lo_o, 1, -1).astype(np.int8)
+    del ea, eb, lo_id, hi_id
     start = np.r_[0, np.cumsum(counts)]
 
     # potential silhouettes: some adjacent plane cuts the light, or J seen from its centre is not 0
-    cut = _planes_cut(plane, corners, margin)[tri_of[order]]  # per triangle, then per adjacency
-    any_cut = np.add.reduceat(cut.astype(np.int64), start[:-1]) > 0 if len(order) else np.zeros(0, bool)
-    a64, b64 = e_lo.astype(np.float64), e_hi.astype(np.float64)
-    ne = np.cross(a64 - centre, b64 - centre)
-    sigma = np.sign(np.einsum("ij,ij->i", np.repeat(ne, counts, axis=0), third.astype(np.float64) - centre))
-    j_centre = np.add.reduceat(sigma, start[:-1]) if len(order) else np.zeros(0)
+    cut = _planes_cut(plane, corners, margin)[tri_o]  # per triangle, then per adjacency
+    any_cut = np.add.reduceat(cut.astype(np.int32), start[:-1]) > 0 if len(order) else np.zeros(0, bool)
+    at_centre = plane[:, :3] @ centre + plane[:, 3]  # per triangle
+    sigma = -forward * np.sign(at_centre[tri_o]).astype(np.int8)
+    j_centre = np.add.reduceat(sigma.astype(np.int32), start[:-1]) if len(order) else np.zeros(0)
+    del cut, sigma, forward
     live = any_cut | (j_centre != 0)
     sel = np.flatnonzero(live)
     per = counts[sel]
     # the adjacency rows of the kept edges, in order: start of each edge's run plus 0 .. per - 1
     rows = np.repeat(start[sel] - (np.cumsum(per) - per), per) + np.arange(int(per.sum()))
-    ea64 = np.repeat(a64[sel], per, axis=0)
-    m = np.cross(np.repeat(b64[sel], per, axis=0) - ea64, third[rows].astype(np.float64) - ea64)
+    pts = np.zeros((int(vid.max(initial=-1)) + 1, 3), np.float32)
+    pts[vid.reshape(-1)] = flat
+    e_lo = pts[lo_o[first[sel]]]
+    e_hi = pts[hi_o[first[sel]]]
+    opp = np.roll(vid, -2, axis=1).reshape(-1)  # the third corner of each directed edge
+    third = pts[opp[order[rows]]]
+    a64, b64 = e_lo.astype(np.float64), e_hi.astype(np.float64)
+    ea64 = np.repeat(a64, per, axis=0)
+    m = np.cross(np.repeat(b64, per, axis=0) - ea64, third.astype(np.float64) - ea64)
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
     sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
-    return EdgeTable(a=e_lo[sel], b=e_hi[sel], tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
-                     third=third[rows], sil_plane=sil, direct=direct_tris, num_edges_total=len(ukey),
-                     tri=rows_kept[tri_of[order]][rows].astype(np.int32), corners=corners)
+    return EdgeTable(a=e_lo, b=e_hi, tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
+                     third=third, sil_plane=sil, direct=direct_tris, num_edges_total=len(first),
+                     tri=rows_kept[tri_o[rows]].astype(np.int32), corners=corners)
+
 
 
 def _sides(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> np.ndarray:
