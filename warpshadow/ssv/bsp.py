@@ -53,7 +53,8 @@ class Bsp:
         edges: ``(K,)`` int32 candidate edge ids, leaf by leaf.
         jfix: ``(K,)`` int32 the edge's ``J`` where it is fixed over the leaf's node, else 0.
         nodes, leaves, depth: nodes built, leaves, deepest level.
-        entries: list entries over all nodes built (work); ``certain``: leaf entries with ``J`` fixed.
+        entries: (node, edge) pairs tested over all levels (the build's work); ``certain``: leaf
+            entries with ``J`` fixed.
         bytes: bytes of the kept arrays.
     """
 
