@@ -46,7 +46,8 @@ class EdgeTable:
     """Potential silhouette edges with adjacency.
 
     Attributes:
-        a, b: ``(E, 3)`` float32 end points (the lexicographically smaller first).
+        a, b: ``(E, 3)`` float32 end points, ``a`` the one of smaller weld id (a fixed order per
+            edge, not a geometric one).
         tri_start: ``(E + 1,)`` CSR offsets into ``third``.
         third: ``(K, 3)`` float32 third corner of each adjacent (non-direct) triangle.
         sil_plane: ``(K, 4)`` float64 plane ``(m, -m . a)`` of each adjacent triangle with
