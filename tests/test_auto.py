@@ -12,6 +12,7 @@ from warpshadow import penumbra
 from warpshadow.pilot import AutoConfig, Pilot, clear_cache
 from warpshadow.raycast import raycast, raycast_oracle
 from warpshadow.select import _runner
+from warpshadow.ssv import cache as ssv_cache
 from helpers import icosphere, merge, quad, random_soup
 
 GROUND = quad([(-4, 0, -4), (-4, 0, 4), (4, 0, 4), (4, 0, -4)])
@@ -75,7 +76,10 @@ def test_a_dense_sphere_and_many_samples_goes_to_ssv():
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(4, radius=1.0, center=(0, 1.3, 0))))
     res = _run(scene, _receivers(scene, 96, 72), RECT, 1024, MEASURE)
     assert res.method == "ssv", res.choice["notes"]
-    assert set(res.choice["predictions"]) == {"raycast", "ssv", "hpc"}
+    preds = res.choice["predictions"]
+    assert {"raycast", "ssv"} <= set(preds) and preds["ssv"] == min(preds.values())
+    # HPC was piloted too: predicted slower, or its pilot stopped once it cost more than the best total
+    assert "hpc" in preds or "more than the best total" in res.choice["notes"]["hpc"]
 
 
 def test_few_samples_on_a_dense_mesh_go_to_raycast():
@@ -116,12 +120,16 @@ def test_the_budget_stops_later_pilots_and_only_the_pick_keeps_what_its_pilot_bu
     assert all("not piloted" in res.choice["notes"][m] for m in ("ssv", "hpc"))
     for keep in ("raycast", "ssv"):
         sc = ws.Scene.from_arrays(scene.points, scene.indices)
+        ssv_cache.clear()
+        before = ssv_cache.keys()
         pilot = Pilot(_runner(RECT, 64, 0, None), sc, rec, MEASURE)
         for method in ("raycast", "ssv"):
             assert pilot.predict(method, float("inf")) > 0
+        assert ssv_cache.keys() - before  # SSV's pilot built its edge table and BSP (kept by content)
         pilot.keep(keep)
         built = {k[0] if isinstance(k, tuple) else k for k in sc._device_cache}
-        assert ("ssv edge table" in built) == (keep == "ssv") and "raycast casters" in built
+        assert "raycast casters" in built
+        assert bool(ssv_cache.keys() - before) == (keep == "ssv")  # the loser's structures are dropped
 
 
 def test_bad_config():

@@ -218,6 +218,14 @@ def _twin(scene: Scene) -> Scene:
     return twin
 
 
+def _kept_structures(twin: Scene) -> tuple[int, set]:
+    """What is built and kept now: the twin's structure cache, and SSV's content-keyed cache
+    (:mod:`warpshadow.ssv.cache`), which lives beside the scene rather than in it."""
+    from .ssv import cache as ssv_cache
+
+    return len(twin._device_cache), ssv_cache.keys()
+
+
 def _subset(receivers: Receivers, idx: np.ndarray) -> Receivers:
     return Receivers.from_points(receivers.positions[idx], receivers.normals[idx])
 
@@ -253,6 +261,7 @@ class Pilot:
         self.charged = 0.0  # those counted against the budget
         self.runs = 0
         self.twins: dict[str, Scene] = {}
+        self.outside: dict[str, set] = {}  # per method: what its pilots left in SSV's cache
         self.notes: dict[str, str] = {}
         self.memo: dict = {}
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
@@ -291,6 +300,7 @@ class Pilot:
         cannot take the problem or cannot win against ``best``."""
         twin = self.twins.setdefault(method, _twin(self.scene))
         self.current = method
+        _, kept = _kept_structures(twin)
         try:
             self._first_use(method)
             if method in TRIANGLE_SCALED:
@@ -299,6 +309,8 @@ class Pilot:
         except (ValueError, TypeError, NotImplementedError) as exc:  # the method refuses this light or scene
             self.notes[method] = f"cannot run: {' '.join(str(exc).split())[:120]}"
             return None
+        finally:
+            self.outside.setdefault(method, set()).update(_kept_structures(twin)[1] - kept)
 
     def _first_use(self, method: str) -> None:
         """Run ``method`` once, untimed, on one triangle and a few receivers: its first call in a
@@ -376,9 +388,10 @@ class Pilot:
                 self.notes[method] = (f"not piloted: its set-up for this scene would take about {est:.3g} s, "
                                       f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
                 return None
-        before = len(twin._device_cache)
+        before, kept = _kept_structures(twin)
         t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
-        built = len(twin._device_cache) > before
+        after, now = _kept_structures(twin)
+        built = after > before or bool(now - kept)
         if not built:
             self._charge(self.last_total)
         # else not counted: what it built the method keeps if picked, and it was bounded above
@@ -490,3 +503,9 @@ class Pilot:
         if twin is not None:
             self.scene._device_cache.update(twin._device_cache)
         self.twins.clear()
+        from .ssv import cache as ssv_cache
+
+        for other, built in self.outside.items():
+            if other != method:
+                ssv_cache.drop(built - self.outside.get(method, set()))
+        self.outside.clear()

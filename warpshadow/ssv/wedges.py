@@ -29,6 +29,7 @@ costs time, never a wrong answer; each receiver then clips each candidate edge e
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 import warp as wp
@@ -45,18 +46,23 @@ class EdgeTable:
     """Potential silhouette edges with adjacency.
 
     Attributes:
-        a, b: ``(E, 3)`` float32 end points (the lexicographically smaller first).
+        a, b: ``(E, 3)`` float32 end points, ``a`` the one of smaller weld id (a fixed order per
+            edge, not a geometric one).
         tri_start: ``(E + 1,)`` CSR offsets into ``third``.
         third: ``(K, 3)`` float32 third corner of each adjacent (non-direct) triangle.
         sil_plane: ``(K, 4)`` float64 plane ``(m, -m . a)`` of each adjacent triangle with
             ``m = (b - a) x (c - a)`` unit: from ``p``, the triangle's sign in ``J`` is
             ``-sign(sil_plane . (p, 1))``.
+        tri: ``(K,)`` int32 each adjacent triangle's row in the caster table (``Scene.caster_table``,
+            the rows given to :func:`edge_table`).
         direct: ``(Dt, 3, 3)`` float32 the direct triangles, sorted vertices (the predicate's order).
         front_back: ``(E, 2, 4)`` the wedge's front and back planes (zero where the edge's line
             cuts the light's polygon), oriented with the light on their positive side.
         sides: ``(E, 2, 4)`` the side planes through ``a`` and ``b`` (zero where omitted),
-            oriented with the wedge on their positive side. (See :func:`wedge_planes`.)
+            oriented with the wedge on their positive side. Both computed on first use (the
+            structures bound wedges otherwise, see the module docstring).
         num_edges_total: edges in the mesh before the potential-silhouette test.
+        corners: ``(K, 3)`` the light's bounding corners the wedges touch.
     """
 
     a: np.ndarray
@@ -65,9 +71,17 @@ class EdgeTable:
     third: np.ndarray
     sil_plane: np.ndarray
     direct: np.ndarray
-    front_back: np.ndarray
-    sides: np.ndarray
     num_edges_total: int
+    tri: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int32))
+    corners: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+
+    @functools.cached_property
+    def front_back(self) -> np.ndarray:
+        return _front_back(self.a.astype(np.float64), self.b.astype(np.float64), self.corners)
+
+    @functools.cached_property
+    def sides(self) -> np.ndarray:
+        return _sides(self.a.astype(np.float64), self.b.astype(np.float64), self.corners)
 
     def __len__(self) -> int:
         return len(self.a)
@@ -92,65 +106,86 @@ def _planes_cut(planes: np.ndarray, corners: np.ndarray, margin: float) -> np.nd
     return (v.max(axis=1) > -margin) & (v.min(axis=1) < margin)
 
 
-def edge_table(tris: np.ndarray, light: Light, scale: float) -> EdgeTable:
-    """The potential silhouette edges of triangles ``tris`` ``(T, 3, 3)`` for an area ``light``."""
+def weld(points: np.ndarray) -> np.ndarray:
+    """``(V,)`` ids of ``points`` ``(V, 3)`` float32, equal exactly where the positions are."""
+    pts = np.ascontiguousarray(points, np.float32)
+    return np.unique(pts.view(np.dtype((np.void, 12))).reshape(-1), return_inverse=True)[1].reshape(-1)
+
+
+def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.ndarray | None = None) -> EdgeTable:
+    """The potential silhouette edges of triangles ``tris`` ``(T, 3, 3)`` for an area ``light``.
+
+    Corners are welded by position: ``vertex_ids`` ``(T, 3)``, ids equal exactly where the
+    corners' float32 positions are (:func:`weld` of a mesh's points, taken through its index
+    buffer: cheaper than welding all ``3 T`` corners, which is what happens without it)."""
     tris = np.asarray(tris, np.float32)
     margin = 1e-6 * max(scale, 1e-30)
     centre, radius, poly = light_bounds(light, margin)
     corners = poly if poly is not None else centre + radius * np.array(
         [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
     lo, hi = corners.min(0) - margin, corners.max(0) + margin
-    t64 = tris.astype(np.float64)
-    direct = np.all(t64.max(axis=1) >= lo, axis=1) & np.all(t64.min(axis=1) <= hi, axis=1)
-    n = np.cross(t64[:, 1] - t64[:, 0], t64[:, 2] - t64[:, 0])
+    direct = np.all(tris.max(axis=1) >= lo, axis=1) & np.all(tris.min(axis=1) <= hi, axis=1)
+    t0 = tris[:, 0].astype(np.float64)
+    n = np.cross(tris[:, 1].astype(np.float64) - t0, tris[:, 2].astype(np.float64) - t0)
     length = np.linalg.norm(n, axis=1)
     keep = ~direct & (length > 0)  # zero-area triangles block nothing
     direct_tris = np.sort(tris[direct].view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1)
     direct_tris = direct_tris.view(np.float32).reshape(-1, 3, 3)
-    tris, t64, n, length = tris[keep], t64[keep], n[keep], length[keep]
+    rows_kept = np.flatnonzero(keep)
+    tris, t0, n, length = tris[keep], t0[keep], n[keep], length[keep]
     unit = n / length[:, None]
-    plane = np.concatenate([unit, -np.einsum("ij,ij->i", unit, t64[:, 0])[:, None]], 1)
+    plane = np.concatenate([unit, -np.einsum("ij,ij->i", unit, t0)[:, None]], 1)
+    del t0, n, unit, length  # the million-triangle row's peak memory is this function's
 
     flat = tris.reshape(-1, 3)
-    _, vid = np.unique(flat.view(np.dtype((np.void, 12))), return_inverse=True)
-    vid = vid.reshape(-1, 3)
+    if vertex_ids is None:
+        vid = weld(flat).reshape(-1, 3)
+    else:
+        _, vid = np.unique(np.asarray(vertex_ids)[keep], return_inverse=True)  # compact ids
+        vid = vid.reshape(-1, 3)
+    vid = vid.astype(np.int32)
     ea = vid.reshape(-1)
     eb = np.roll(vid, -1, axis=1).reshape(-1)
-    opp = np.roll(vid, -2, axis=1).reshape(-1)  # the third corner of each directed edge
-    tri_of = np.repeat(np.arange(len(tris)), 3)
     lo_id, hi_id = np.minimum(ea, eb), np.maximum(ea, eb)
-    key = lo_id.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi_id
-    order = np.argsort(key, kind="stable")
-    ukey, first = np.unique(key[order], return_index=True)
+    order = np.argsort(lo_id.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi_id, kind="stable")
+    lo_o, hi_o = lo_id[order], hi_id[order]
+    new_edge = np.r_[True, (lo_o[1:] != lo_o[:-1]) | (hi_o[1:] != hi_o[:-1])] if len(order) else np.zeros(0, bool)
+    first = np.flatnonzero(new_edge)
     counts = np.diff(np.r_[first, len(order)])
-    pts = np.zeros((int(vid.max(initial=-1)) + 1, 3), np.float32)
-    pts[vid.reshape(-1)] = flat
-    e_lo = pts[lo_id[order][first]]
-    e_hi = pts[hi_id[order][first]]
-    third = pts[opp[order]]
-    tplane = plane[tri_of[order]]
+    tri_o = (order // 3).astype(np.int32)  # each adjacency row's triangle
+    # a triangle's sign in J seen from the light's centre: its own plane's side there, flipped
+    # where its winding runs the edge from the larger id to the smaller (research/ssv.md 1.2)
+    forward = np.where(ea[order] == lo_o, 1, -1).astype(np.int8)
+    del ea, eb, lo_id, hi_id
     start = np.r_[0, np.cumsum(counts)]
 
     # potential silhouettes: some adjacent plane cuts the light, or J seen from its centre is not 0
-    cut = _planes_cut(tplane, corners, margin)
-    any_cut = np.add.reduceat(cut.astype(np.int64), start[:-1]) > 0 if len(order) else np.zeros(0, bool)
-    a64, b64 = e_lo.astype(np.float64), e_hi.astype(np.float64)
-    ne = np.cross(a64 - centre, b64 - centre)
-    sigma = np.sign(np.einsum("ij,ij->i", np.repeat(ne, counts, axis=0), third.astype(np.float64) - centre))
-    j_centre = np.add.reduceat(sigma, start[:-1]) if len(order) else np.zeros(0)
+    cut = _planes_cut(plane, corners, margin)[tri_o]  # per triangle, then per adjacency
+    any_cut = np.add.reduceat(cut.astype(np.int32), start[:-1]) > 0 if len(order) else np.zeros(0, bool)
+    at_centre = plane[:, :3] @ centre + plane[:, 3]  # per triangle
+    sigma = -forward * np.sign(at_centre[tri_o]).astype(np.int8)
+    j_centre = np.add.reduceat(sigma.astype(np.int32), start[:-1]) if len(order) else np.zeros(0)
+    del cut, sigma, forward
     live = any_cut | (j_centre != 0)
     sel = np.flatnonzero(live)
     per = counts[sel]
-    rows = np.concatenate([np.arange(start[i], start[i + 1]) for i in sel]) if len(sel) else np.zeros(0, np.int64)
-    fb = _front_back(a64[sel], b64[sel], corners)
-    sides = _sides(a64[sel], b64[sel], corners)
-    ea64 = np.repeat(a64[sel], per, axis=0)
-    m = np.cross(np.repeat(b64[sel], per, axis=0) - ea64, third[rows].astype(np.float64) - ea64)
+    # the adjacency rows of the kept edges, in order: start of each edge's run plus 0 .. per - 1
+    rows = np.repeat(start[sel] - (np.cumsum(per) - per), per) + np.arange(int(per.sum()))
+    pts = np.zeros((int(vid.max(initial=-1)) + 1, 3), np.float32)
+    pts[vid.reshape(-1)] = flat
+    e_lo = pts[lo_o[first[sel]]]
+    e_hi = pts[hi_o[first[sel]]]
+    opp = np.roll(vid, -2, axis=1).reshape(-1)  # the third corner of each directed edge
+    third = pts[opp[order[rows]]]
+    a64, b64 = e_lo.astype(np.float64), e_hi.astype(np.float64)
+    ea64 = np.repeat(a64, per, axis=0)
+    m = np.cross(np.repeat(b64, per, axis=0) - ea64, third.astype(np.float64) - ea64)
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
     sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
-    return EdgeTable(a=e_lo[sel], b=e_hi[sel], tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
-                     third=third[rows], sil_plane=sil, direct=direct_tris, front_back=fb, sides=sides,
-                     num_edges_total=len(ukey))
+    return EdgeTable(a=e_lo, b=e_hi, tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
+                     third=third, sil_plane=sil, direct=direct_tris, num_edges_total=len(first),
+                     tri=rows_kept[tri_o[rows]].astype(np.int32), corners=corners)
+
 
 
 def _sides(a: np.ndarray, b: np.ndarray, corners: np.ndarray) -> np.ndarray:
@@ -222,10 +257,54 @@ def _gap(a: wp.vec3d, d: wp.vec3d, dd: wp.float64, c1: wp.vec3d, r1: wp.float64,
 
 
 @wp.func
+def _segment_distance(p1: wp.vec3d, d1: wp.vec3d, p2: wp.vec3d, d2: wp.vec3d) -> wp.float64:
+    """Distance between segments ``p1 + s d1`` and ``p2 + t d2``, ``s, t`` in [0, 1] (Ericson,
+    Real-Time Collision Detection, 5.1.9)."""
+    zero = wp.float64(0.0)
+    one = wp.float64(1.0)
+    r = p1 - p2
+    a = wp.dot(d1, d1)
+    e = wp.dot(d2, d2)
+    f = wp.dot(d2, r)
+    s = zero
+    t = zero
+    if a <= wp.float64(1.0e-300) and e <= wp.float64(1.0e-300):
+        return wp.length(r)
+    if a <= wp.float64(1.0e-300):
+        t = wp.clamp(f / e, zero, one)
+    else:
+        c = wp.dot(d1, r)
+        if e <= wp.float64(1.0e-300):
+            s = wp.clamp(-c / a, zero, one)
+        else:
+            b = wp.dot(d1, d2)
+            den = a * e - b * b
+            if den > zero:
+                s = wp.clamp((b * f - c * e) / den, zero, one)
+            t = (b * s + f) / e
+            if t < zero:
+                t = zero
+                s = wp.clamp(-c / a, zero, one)
+            elif t > one:
+                t = one
+                s = wp.clamp((b - c) / a, zero, one)
+    return wp.length(p1 + s * d1 - p2 - t * d2)
+
+
+@wp.func
 def hull_meets(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
                iterations: int) -> bool:
     """Conservatively, whether the segment ``a, a + d`` meets the hull of balls ``(c1, r1)`` and
-    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`)."""
+    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`). The hull lies between the capsules of
+    radius ``min(r1, r2)`` and ``max(r1, r2)`` about the centres' segment: a segment farther than
+    the larger radius from it misses, one nearer than the smaller meets (both with a relative
+    margin for rounding); only the rest are searched."""
+    dist = _segment_distance(a, d, c1, c2 - c1)
+    slack = wp.float64(1.0e-9) * (wp.length(d) + wp.length(c2 - c1) + r1 + r2) + wp.float64(1.0e-12)
+    if dist > wp.max(r1, r2) + slack:
+        return False
+    if dist <= wp.min(r1, r2):
+        return True
     dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
     if wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)), _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))) <= 0.0:
         return True  # it meets one of the balls
