@@ -52,6 +52,7 @@ import numpy as np
 
 from .receivers import receivers_from_vertices
 from .scene import SceneError
+from .workitems import ITEM_RAYS, LocalRunner, assemble, check_method, prim_blocks, texel_tiles
 
 __all__ = ["bake", "texel_receivers"]
 
@@ -64,7 +65,7 @@ def _name(path: str) -> str:
 
 def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: int = 64, seed: int = 0,
          frames: tuple[int, int] | None = None, texels: int | None = None, threads: int | None = None,
-         progress=None) -> dict:
+         progress=None, client=None, item_rays: int | None = None) -> dict:
     """Bake visibility and irradiance of ``lights`` (prim paths; default all) into ``out_path``.
 
     ``frames=(a, b)`` bakes every time code ``a .. b`` (the stage evaluated there, moved geometry
@@ -73,10 +74,18 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
     lightmap of every Mesh with ``st`` coordinates (see :func:`texel_receivers` and the module
     docstring).
 
-    ``progress``: ``progress(label)`` returns the ``callback(done, total)`` for one light and
-    frame (a bar each, as the CLI draws them).
+    The shadows are computed as work items, one ``(light, frame, block of receivers)`` each (whole
+    prims of vertex receivers, or square tiles of a lightmap, about ``item_rays`` shadow rays each,
+    default :data:`ITEM_RAYS`), by :func:`warpshadow.workitems.bake_item`, here or, with ``client`` (a
+    ``distributed.Client``), on a Dask cluster (:mod:`warpshadow.distributed`). Every receiver
+    takes the same light samples whatever its block, so the files are the same byte for byte
+    either way.
 
-    Returns a summary: per light the method and seconds, prims written by kind, seconds by stage.
+    ``progress``: ``progress(label)`` returns the ``callback(done, total)`` for one light and
+    frame (a bar each, as the CLI draws them), called with items done of items.
+
+    Returns a summary: per light the method(s) and seconds of work, prims written by kind, seconds
+    by stage, work items and the workers that ran them (with ``client``: bytes moved too).
 
     Raises:
         SceneError: a missing or empty stage, an unknown light.
@@ -84,8 +93,6 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
     """
     from pxr import Sdf, Usd
 
-    from .select import shadows
-    from .shading import direct_irradiance
     from .usd import load_usd
 
     stage_path, out_path = pathlib.Path(stage_path), pathlib.Path(out_path)
@@ -95,6 +102,12 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
         raise ValueError(f"output must be a .usda, .usd or .usdc file, got {out_path.name}")
     if texels is not None and (int(texels) < 1 or int(texels) > 8192):
         raise ValueError(f"texels must be in [1, 8192], got {texels!r}")
+    item_rays = ITEM_RAYS if item_rays is None else int(item_rays)
+    if item_rays < 1:
+        raise ValueError(f"item_rays must be positive, got {item_rays!r}")
+    check_method(method)
+    if int(samples) != samples or samples < 1:
+        raise ValueError(f"samples must be a positive integer, got {samples!r}")
     if frames is not None:
         a, b = (int(x) for x in frames)
         if b < a:
@@ -103,7 +116,15 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
     else:
         codes = [None]
     times = {"load": 0.0, "shadows": 0.0}
-    baked, summary_lights, names, scene, n_rec = [], {}, None, None, 0
+    opts = {"method": method, "samples": samples, "seed": seed, "threads": threads}
+    if client is None:
+        runner = LocalRunner(opts)
+    else:
+        from .distributed import DaskRunner
+
+        runner = DaskRunner(client, opts)
+    baked, names, scene, n_rec, planned = [], None, None, 0, []
+    t0 = time.perf_counter()
     for f, code in enumerate(codes):
         t1 = time.perf_counter()
         scene = load_usd(stage_path, time=code)
@@ -116,30 +137,36 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
                 raise SceneError(f"{stage_path}: the stage has no lights to bake")
         rec = receivers_from_vertices(scene)
         n_rec = len(rec)
+        tex = _texel_sets(stage_path, scene, code, int(texels)) if texels else {}
         times["load"] += time.perf_counter() - t1
-        per_light = {}
-        for k, path in enumerate(names):
-            t1 = time.perf_counter()
+        handle = runner.scene(scene)
+        for path in names:
             light = scene.lights[path]
-
             label = path if code is None else f"{path} frame {code}"
-            res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads,
-                          progress=progress(label) if progress is not None else None)
-            irr = direct_irradiance(rec, light, res, seed=seed)
-            vis = np.zeros(len(scene.points), np.float32)
-            ir = np.zeros((len(scene.points), 3), np.float32)
-            vis[rec.vertex] = res.visibility
-            ir[rec.vertex] = irr
-            used = np.zeros(len(scene.points), bool)
+            rays = samples if light.is_area else 1
+            blocks = [(None, idx) for idx in prim_blocks(scene, rec, item_rays // rays)]
+            for mesh, (texel, _) in tex.items():
+                blocks += [(mesh, idx) for idx in texel_tiles(texel, int(texels), item_rays // rays)]
+            runner.submit(label, handle, light,
+                          [((f, path, mesh), idx, (rec if mesh is None else tex[mesh][1])) for mesh, idx in blocks],
+                          progress)
+        runner.frame_done()
+        planned.append((code, rec, tex, len(scene.points)))
+    sizes = {(f, path, mesh): len(r) for f, (_, rec, tex, _) in enumerate(planned) for path in names
+             for mesh, r in [(None, rec)] + [(m, t[1]) for m, t in tex.items()]}
+    arrays, summary_lights = assemble(sizes, runner.results())
+    times["shadows"] = time.perf_counter() - t0 - times["load"]
+    for f, (code, rec, tex, n_points) in enumerate(planned):
+        per_light = {}
+        for path in names:
+            vis = np.zeros(n_points, np.float32)
+            ir = np.zeros((n_points, 3), np.float32)
+            vis[rec.vertex], ir[rec.vertex] = arrays[(f, path, None)]
+            used = np.zeros(n_points, bool)
             used[rec.vertex] = True
             per_light[path] = (vis, ir, used)
-            info = summary_lights.setdefault(path, {"method": res.method, "seconds": 0.0,
-                                                    "choice": (res.choice or {}).get("reason")})
-            info["seconds"] += time.perf_counter() - t1
-        maps = _lightmaps(stage_path, scene, names, code, int(texels), method, samples, seed, threads) \
-            if texels else {}
+        maps = _lightmap_arrays(tex, names, arrays, f, int(texels)) if texels else {}
         baked.append((code, per_light, maps))
-    times["shadows"] = sum(v["seconds"] for v in summary_lights.values())
     t2 = time.perf_counter()
     src = Usd.Stage.Open(str(stage_path))
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -168,8 +195,9 @@ def bake(stage_path, out_path, *, lights=None, method: str = "auto", samples: in
         pathlib.Path(tmp).unlink(missing_ok=True)
         raise
     times["write"] = time.perf_counter() - t2
+    times.update(runner.times)
     return {"lights": summary_lights, "written": dict(written), "receivers": n_rec, "frames": len(codes),
-            "seconds": times}
+            "seconds": times, **runner.summary()}
 
 
 def _write(stage, groups, values, prefix, when, written) -> None:
@@ -321,13 +349,12 @@ def texel_receivers(prim, time_code, n: int, offset: float):
     return np.concatenate(texel), np.concatenate(points), np.concatenate(normals)
 
 
-def _lightmaps(stage_path, scene, names, code, n, method, samples, seed, threads) -> dict:
-    """``{(mesh path, light path): (visibility (n, n), irradiance (n, n, 3), coverage (n, n))}``."""
+def _texel_sets(stage_path, scene, code, n) -> dict:
+    """``{mesh path: (texel (K,) flat indices, Receivers (K,))}``: the lightmap receivers of every
+    Mesh with ``st`` (see :func:`texel_receivers`), before any light."""
     from pxr import Usd, UsdGeom
 
     from .receivers import Receivers, receiver_offset
-    from .select import shadows
-    from .shading import direct_irradiance
 
     src = Usd.Stage.Open(str(stage_path))
     t = Usd.TimeCode.Default() if code is None else Usd.TimeCode(code)
@@ -340,15 +367,21 @@ def _lightmaps(stage_path, scene, names, code, n, method, samples, seed, threads
         if tr is None:
             continue
         texel, pts, nrm = tr
-        rec = Receivers.from_points(pts, nrm) if len(pts) else Receivers.from_points(np.zeros((0, 3)))
+        out[label] = (texel, Receivers.from_points(pts, nrm) if len(pts) else Receivers.from_points(np.zeros((0, 3))))
+    return out
+
+
+def _lightmap_arrays(tex, names, arrays, f, n) -> dict:
+    """``{(mesh path, light path): (visibility (n, n), irradiance (n, n, 3), coverage (n, n))}`` of
+    frame ``f`` from the work items' results."""
+    out = {}
+    for label, (texel, _) in tex.items():
         for path in names:
-            light = scene.lights[path]
-            res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads)
-            irr = direct_irradiance(rec, light, res, seed=seed) if len(rec) else np.zeros((0, 3), np.float32)
             vis = np.full(n * n, np.nan, np.float32)
             ir = np.full((n * n, 3), np.nan, np.float32)
             cov = np.zeros(n * n, np.float32)
-            vis[texel], ir[texel], cov[texel] = res.visibility, irr, 1.0
+            vis[texel], ir[texel] = arrays[(f, path, label)]
+            cov[texel] = 1.0
             out[(label, path)] = (vis.reshape(n, n), ir.reshape(n, n, 3), cov.reshape(n, n))
     return out
 
