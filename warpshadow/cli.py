@@ -183,6 +183,12 @@ def build_parser() -> argparse.ArgumentParser:
     bake.add_argument("--frames", help="A:B, bake every time code from A to B as time samples")
     bake.add_argument("--texels", type=int, default=None, help="N: also an N x N EXR lightmap of meshes with st")
     bake.add_argument("--threads", type=int, default=None, help="CPU threads (default: all cores)")
+    bake.add_argument("--dask", metavar="local:N|ADDRESS",
+                      help="run the work items on a Dask cluster: local:N starts N worker processes here, "
+                           "an address (tcp://host:8786) uses a running scheduler")
+    bake.add_argument("--dask-timeout", type=float, default=10.0, help="seconds to wait for the scheduler")
+    bake.add_argument("--item-rays", type=int, default=None,
+                      help="shadow rays (receivers x samples) per work item (default 4194304)")
     bake.set_defaults(func=cmd_bake)
     return parser
 
@@ -199,15 +205,31 @@ def cmd_bake(args) -> int:
         except ValueError:
             raise UsageError(f"--frames must be A:B with integers, got {args.frames!r}") from None
         frames = (a, b)
-    summary = bake(args.stage, args.out, lights=args.light, method=args.method, samples=args.samples, seed=args.seed,
-                   frames=frames, texels=args.texels, threads=args.threads, progress=_progress_printer)
+    kwargs = dict(lights=args.light, method=args.method, samples=args.samples, seed=args.seed, frames=frames,
+                  texels=args.texels, threads=args.threads, progress=_progress_printer, item_rays=args.item_rays)
+    summary = bake(args.stage, args.out, **kwargs) if not args.dask else _bake_on_dask(args, kwargs)
     for path, info in summary["lights"].items():
         print(f"{path}: {info['method']}, {info['seconds']:.2f} s" + (f" ({info['choice']})" if info["choice"] else ""))
     written = ", ".join(f"{n} {k}" for k, n in sorted(summary["written"].items()))
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in summary["seconds"].items())
     print(f"wrote {args.out}: {summary['frames']} frame(s), {summary['receivers']} vertex receivers; "
           f"primvars on {written}; {stages}")
+    if args.dask:
+        moved = ", ".join(f"{k} {v / 1e6:.1f} MB" for k, v in summary["bytes moved"].items())
+        print(f"{summary['items']} work items on {summary['workers']} Dask worker(s); moved {moved}")
     return 0
+
+
+def _bake_on_dask(args, kwargs) -> dict:
+    """The bake on a Dask cluster; a cluster that cannot run it is one line, like any usage error."""
+    from .bake import bake
+    from .distributed import ClusterError, connect
+
+    try:
+        with connect(args.dask, timeout=args.dask_timeout, threads=args.threads) as (client, threads):
+            return bake(args.stage, args.out, client=client, **{**kwargs, "threads": threads})
+    except ClusterError as exc:
+        raise UsageError(str(exc)) from None
 
 
 def _init_warp_quietly() -> None:
