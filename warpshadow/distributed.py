@@ -40,6 +40,7 @@ import re
 import threading
 import time
 import uuid
+import warnings
 
 __all__ = ["FRAMES_IN_FLIGHT", "ClusterError", "DaskRunner", "connect"]
 
@@ -88,8 +89,12 @@ def connect(spec: str, *, timeout: float = 10.0, threads: int | None = None):
         from .parallel import default_threads
 
         n = int(m[1])
-        cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                           dashboard_address=None, silence_logs=logging.ERROR)
+        with warnings.catch_warnings():
+            # with no dashboard the scheduler still serves health checks, on another port where
+            # 8787 is taken, and says so: not the user's concern
+            warnings.filterwarnings("ignore", message="Port .* is already in use")
+            cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                               dashboard_address=None, silence_logs=logging.ERROR)
         try:
             with distributed.Client(cluster) as client:
                 yield client, threads if threads is not None else max(1, default_threads() // n)
@@ -196,6 +201,8 @@ class DaskRunner:
 
     def __init__(self, client, options: dict):
         distributed = _require()
+        if not isinstance(client, distributed.Client):
+            raise TypeError(f"client must be a distributed.Client, got {type(client).__name__}")
         self._client, self._options = client, dict(options)
         workers = client.nthreads()
         if not workers:
@@ -218,7 +225,7 @@ class DaskRunner:
         self._pending: dict = {}  # frame -> items out
         self._frame = 0
         self._count = 0
-        self.times = {"scatter": 0.0}
+        self.times = {"scatter": 0.0, "submit": 0.0}  # client seconds in each
         self.moved = {"scenes": 0, "to workers": 0, "from workers": 0}
         self._workers_used: set = set()
 
@@ -235,6 +242,7 @@ class DaskRunner:
         if label not in self._labels:
             self._labels[label] = [progress(label) if progress is not None else None, 0, 0]
         self._labels[label][2] += len(entries)
+        t = time.perf_counter()
         for key, idx, rec in entries:
             pos, nrm = rec.positions[idx], rec.normals[idx]
             future = self._client.submit(run_item, scene, light, pos, nrm, self._options, pure=False,
@@ -244,6 +252,7 @@ class DaskRunner:
             self.moved["to workers"] += pos.nbytes + nrm.nbytes
             self._pending[self._frame] = self._pending.get(self._frame, 0) + 1
             self._count += 1
+        self.times["submit"] += time.perf_counter() - t
 
     def frame_done(self) -> None:
         self._frame += 1

@@ -16,7 +16,9 @@ about :data:`ITEM_RAYS` shadow rays (receivers x light samples; one sample for a
 
 from __future__ import annotations
 
+import threading
 import time
+import weakref
 
 import numpy as np
 
@@ -26,6 +28,11 @@ __all__ = ["ITEM_RAYS", "LocalRunner", "assemble", "bake_item", "check_method", 
 #: the development machine (the city's rays run at 1.5 to 4 M/s a core), long enough that a
 #: scheduler's few milliseconds per task vanish, short enough that a lost worker costs little.
 ITEM_RAYS = 1 << 22
+
+# method="auto": the method a frame's first item chose, per (scene, light), reused by the rest of
+# its items in this process (see bake_item); dropped with the scene.
+_auto_choices: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_auto_lock = threading.Lock()
 
 
 def check_method(method: str) -> None:
@@ -47,9 +54,15 @@ def bake_item(scene, light, positions, normals, *, method: str = "auto", samples
         positions, normals: ``(K, 3)`` float32 receivers, as given (already off their surfaces).
         method, samples, seed, threads: as for :func:`warpshadow.shadows`.
 
+    ``method="auto"`` runs auto on the first item of a scene and light in this process and the
+    method it chose on the rest, on the whole scene: auto's per-call work (culling casters to the
+    block's box, which makes a new scene whose structures are built again, and the edge table of
+    its cost model) would otherwise be paid on every item, often more than the rays themselves.
+    The choice is one of speed only: every method auto picks is exact, so the bits are the same.
+
     Returns:
         ``{"visibility": (K,) float32, "irradiance": (K, 3) float32, "method": str, "reason":
-        str | None (auto's), "seconds": float}``.
+        str | None (auto's, on the item that chose), "seconds": float}``.
     """
     from .receivers import Receivers
     from .select import shadows
@@ -57,7 +70,14 @@ def bake_item(scene, light, positions, normals, *, method: str = "auto", samples
 
     start = time.perf_counter()
     rec = Receivers.from_points(positions, normals)
-    res = shadows(scene, rec, light, method=method, samples=samples, seed=seed, threads=threads)
+    run = method
+    if method == "auto":
+        with _auto_lock:
+            run = _auto_choices.get(scene, {}).get(light, "auto")
+    res = shadows(scene, rec, light, method=run, samples=samples, seed=seed, threads=threads)
+    if run == "auto" and len(rec):
+        with _auto_lock:
+            _auto_choices.setdefault(scene, {})[light] = res.method
     irr = direct_irradiance(rec, light, res, seed=seed) if len(rec) else np.zeros((0, 3), np.float32)
     return {"visibility": np.asarray(res.visibility, np.float32), "irradiance": np.asarray(irr, np.float32),
             "method": res.method, "reason": (res.choice or {}).get("reason"),
@@ -134,7 +154,8 @@ def assemble(sizes: dict, results) -> tuple[dict, dict]:
     for key, idx, r in results:
         vis, irr, seen = arrays[key]
         vis[idx], irr[idx], seen[idx] = r["visibility"], r["irradiance"], True
-        info = lights.setdefault(key[1], {"methods": set(), "seconds": 0.0, "choice": r["reason"]})
+        info = lights.setdefault(key[1], {"methods": set(), "seconds": 0.0, "choice": None})
+        info["choice"] = info["choice"] or r["reason"]
         info["methods"].add(r["method"])
         info["seconds"] += r["seconds"]
     for key, (_, _, seen) in arrays.items():
