@@ -243,3 +243,25 @@ def test_a_local_bake_imports_no_dask(tiny_stage, tmp_path):
                          env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
     assert run.stdout.strip().splitlines()[-1] == "0 []", run.stderr
     assert out.exists()
+
+
+def test_a_worked_scene_still_pickles_for_a_peer(sample_scene):
+    """Items work on a per-worker copy, so the scattered scene can still be sent on to another worker
+    (the scheduler may drop a replica and have a peer fetch it); a scene holding Warp arrays cannot."""
+    import pickle
+
+    from warpshadow.distributed import run_item
+    from warpshadow.workitems import bake_item
+
+    scene = ws.Scene.from_arrays(sample_scene("cornell").points, sample_scene("cornell").indices,
+                                 lights=sample_scene("cornell").lights)
+    light = scene.lights["/World/CeilingLight"]
+    rec = ws.receivers_from_vertices(scene)
+    options = dict(method="raycast", samples=8, seed=0, threads=1)
+    got = run_item(scene, light, rec.positions[:100], rec.normals[:100], options)
+    again = pickle.loads(pickle.dumps(scene))
+    want = bake_item(again, light, rec.positions[:100], rec.normals[:100], **options)
+    assert np.array_equal(got["visibility"], want["visibility"]) and np.any(want["visibility"] < 1)
+    assert np.array_equal(got["irradiance"], want["irradiance"])
+    with pytest.raises(Exception):  # what the copy spares the scattered object: a worked scene does not pickle
+        pickle.dumps(again)

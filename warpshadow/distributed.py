@@ -10,9 +10,10 @@ How a bake runs on the cluster:
 - The client (the process that calls :func:`~warpshadow.bake.bake`) reads the stage, makes the
   receivers and cuts the items as the local bake does.
 - Each frame's :class:`Scene` (triangles, lights; no device caches) travels once to every worker,
-  scattered with ``broadcast=True``. A worker hands the same object to every item of the frame, so
-  its structures (raycast's caster table and BVH, auto's tables) are built once per worker and
-  frame and kept between items. A frame's scene is released when its last item is in; at most
+  scattered with ``broadcast=True`` (a worker that lacks it later, the scheduler having dropped a
+  replica, fetches it from another worker). A worker keeps one working copy per scattered scene,
+  so its structures (raycast's caster table and BVH) are built once per worker and frame and
+  kept between items. A frame's scene is released when its last item is in; at most
   :data:`FRAMES_IN_FLIGHT` frames are on the workers at once.
 - An item carries its receivers (24 bytes each) and returns visibility and irradiance (16 bytes
   each). A worker process runs one item at a time (a lock: Warp launches on one scene are not run
@@ -41,6 +42,7 @@ import threading
 import time
 import uuid
 import warnings
+import weakref
 
 __all__ = ["FRAMES_IN_FLIGHT", "ClusterError", "DaskRunner", "connect"]
 
@@ -167,13 +169,32 @@ def _prepare_worker() -> None:
         _ready = True
 
 
+# the scene each scattered one is worked on as, per worker process (see _live_scene)
+_live: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _live_scene(scattered):
+    """The copy of a scattered scene whose device caches this worker fills and keeps between items.
+
+    The scattered object itself stays as it came: the scheduler may drop replicas (its active
+    memory manager) and have another worker fetch it from this one, and a scene holding Warp
+    arrays does not pickle. The copy shares its NumPy arrays and goes when the scattered one does.
+    """
+    with _item_lock:
+        live = _live.get(scattered)
+        if live is None:
+            live = _live[scattered] = _portable(scattered)
+        return live
+
+
 def run_item(scene, light, positions, normals, options: dict) -> dict:
     """One work item on a worker: :func:`warpshadow.workitems.bake_item`, plus who ran it."""
     from .workitems import bake_item
 
     _prepare_worker()
+    live = _live_scene(scene)
     with _item_lock:
-        r = bake_item(scene, light, positions, normals, **options)
+        r = bake_item(live, light, positions, normals, **options)
     try:
         from distributed import get_worker
 
