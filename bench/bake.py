@@ -2,9 +2,9 @@
 what travelled, as JSON lines.
 
 Stage: ``usd_scenes/city.usda`` under a layer (written to the output folder) that gives its ground
-plane planar ``st`` (the city has none of its own), baked with ``--texels`` (default 256) and
-``--samples`` (default 64), method auto: 17,793 vertex receivers and 65,536 texels under the disk
-light. Engines: ``local`` (this process, all cores), ``dask1`` (``local:1``, one worker process using
+plane planar ``st`` (the city has none of its own), baked with ``--texels`` (default 256),
+``--samples`` (default 64) and ``--method`` (default auto): 17,793 vertex receivers and 65,536
+texels under the disk light. Engines: ``local`` (this process, all cores), ``dask1`` (``local:1``, one worker process using
 all cores) and ``dask2`` (``local:2``, two worker processes, cores / 2 threads each); each at the
 default item size and at ``--small-items`` rays, and ``local`` once more with every light and frame
 one item (the bake as it was before work items). Every configuration bakes once to warm up, then
@@ -13,7 +13,7 @@ is reported (cluster start-up is its own row), with the stage seconds of the med
 items' own seconds, items, workers, bytes moved and each worker process's peak memory;
 ``identical`` says whether every run's files equal the local bake's, byte for byte.
 
-Run:  python bench/bake.py [--texels 256 --samples 64 --repeats 3 --out bench/out/bake.jsonl]
+Run:  python bench/bake.py [--texels 256 --samples 64 --method auto --repeats 3 --out bench/out/bake.jsonl]
 """
 
 from __future__ import annotations
@@ -80,7 +80,8 @@ def one_bake(src, folder, args, config, clusters):
     client, threads = (clusters[n][1], max(1, default_threads() // n)) if n else (None, None)
     out = folder / f"{engine}_{rays}" / "city.usda"
     t0 = time.perf_counter()
-    summary = bake(src, out, texels=args.texels, samples=args.samples, item_rays=rays, threads=threads, client=client)
+    summary = bake(src, out, texels=args.texels, samples=args.samples, method=args.method, item_rays=rays,
+                   threads=threads, client=client)
     return time.perf_counter() - t0, summary, files(out)
 
 
@@ -89,6 +90,7 @@ def main(argv=None) -> int:
     ap.add_argument("--texels", type=int, default=256)
     ap.add_argument("--samples", type=int, default=64)
     ap.add_argument("--small-items", type=int, default=1 << 19, help="rays per item of the small-item rows")
+    ap.add_argument("--method", default="auto")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default=str(ROOT / "bench" / "out" / "bake.jsonl"))
     args = ap.parse_args(argv)
@@ -102,7 +104,8 @@ def main(argv=None) -> int:
     src = city_with_uv(folder)
     rows = []
     with open(out, "w") as f:
-        emit = emitter(f, {**provenance("bake", args.repeats), "texels": args.texels, "samples": args.samples},
+        emit = emitter(f, {**provenance("bake", args.repeats), "texels": args.texels, "samples": args.samples,
+                           "method": args.method},
                        rows, lambda r: (
                            f"{r['engine']:6s} items {r.get('items', '-'):>4} rays/item {r.get('item_rays', 0):>10d} "
                            f"{r['seconds']:7.2f} s  " + ("identical" if r.get("identical", True) else "DIFFERENT")

@@ -66,7 +66,8 @@ def _animated_stage(path) -> pathlib.Path:
     floor = UsdGeom.Mesh.Define(stage, "/World/Floor")
     pts = [(float(x), 0.0, float(z)) for z in xs for x in xs]
     floor.CreatePointsAttr(pts)
-    quads = [(j * n + i, (j + 1) * n + i, (j + 1) * n + i + 1, j * n + i + 1) for j in range(n - 1) for i in range(n - 1)]
+    quads = [(j * n + i, (j + 1) * n + i, (j + 1) * n + i + 1, j * n + i + 1)
+             for j in range(n - 1) for i in range(n - 1)]
     floor.CreateFaceVertexCountsAttr([4] * len(quads))
     floor.CreateFaceVertexIndicesAttr([v for q in quads for v in q])
     UsdGeom.PrimvarsAPI(floor).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex).Set(

@@ -24,9 +24,9 @@ import numpy as np
 
 __all__ = ["ITEM_RAYS", "LocalRunner", "assemble", "bake_item", "check_method", "prim_blocks", "texel_tiles"]
 
-#: Shadow rays (receivers x samples) a work item aims at: about 1 to 3 s of raycast on one core of
-#: the development machine (the city's rays run at 1.5 to 4 M/s a core), long enough that a
-#: scheduler's few milliseconds per task vanish, short enough that a lost worker costs little.
+#: Shadow rays (receivers x samples) a work item aims at: about 3 s of raycast on one core of the
+#: development machine (the city's rays ran at about 1.4 M/s a core in bench/bake.py), long enough
+#: that a scheduler's milliseconds per task vanish, short enough that a lost worker costs little.
 ITEM_RAYS = 1 << 22
 
 # method="auto": the method a frame's first item chose, per (scene, light), reused by the rest of
