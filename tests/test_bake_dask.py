@@ -162,8 +162,19 @@ def test_frames_on_a_cluster_are_the_local_bake(client, tmp_path):
     local, farm = tmp_path / "local" / "anim.usda", tmp_path / "dask" / "anim.usda"
     kw = dict(frames=(1, 3), texels=16, samples=16)
     bake(src, local, **kw)
-    summary = bake(src, farm, client=client, item_rays=1000, **kw)
+    seen = {}
+
+    def progress(label):
+        seen[label] = []
+        return lambda done, total: seen[label].append((done, total))
+
+    summary = bake(src, farm, client=client, item_rays=1000, progress=progress, **kw)
     assert summary["items"] > 3 * 2 * 4 and summary["workers"] >= 1
+    # items done of items, per light and frame, over the whole cluster
+    assert sorted(seen) == sorted(f"/World/{light} frame {t}" for light in ("Disk", "Lamp") for t in (1, 2, 3))
+    assert sum(calls[-1][1] for calls in seen.values()) == summary["items"]
+    for calls in seen.values():
+        assert [d for d, _ in calls] == list(range(1, len(calls) + 1)) and calls[-1][0] == calls[-1][1]
     assert summary["bytes moved"]["scenes"] > 0 and summary["bytes moved"]["from workers"] > 0
     files = _files(farm)
     assert len(files) == 1 + 3 * 2  # the layer, a lightmap per light and frame
@@ -200,7 +211,8 @@ def test_a_worker_killed_mid_bake_changes_nothing(client, tmp_path):
     cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the workers cannot import this test file
     src = _animated_stage(tmp_path / "anim.usda")
     local, farm = tmp_path / "local" / "anim.usda", tmp_path / "dask" / "anim.usda"
-    kw = dict(frames=(1, 2), texels=8, samples=16, method="raycast")
+    # one frame: its scene is on both workers before any item runs, so the kill races no broadcast
+    kw = dict(texels=8, samples=16, method="raycast")
     bake(src, local, **kw)
     marker = tmp_path / "killed"
     client.register_plugin(_KillFirstItem(marker))
