@@ -61,6 +61,7 @@ import numpy as np
 
 from .receivers import receivers_from_vertices
 from .scene import SceneError
+from .workitems import ITEM_RAYS, LocalRunner, assemble, check_method, prim_blocks, texel_tiles
 
 __all__ = ["bake", "check_output", "light_values", "sky_light", "sun_light", "texel_receivers"]
 
@@ -80,7 +81,7 @@ def _name(path: str) -> str:
 
 def bake(stage_path, out_path, *, lights=None, add_lights=None, method: str = "auto", samples: int = 64,
          seed: int = 0, frames: tuple[int, int] | None = None, texels: int | None = None,
-         threads: int | None = None, progress=None) -> dict:
+         threads: int | None = None, progress=None, client=None, item_rays: int | None = None) -> dict:
     """Bake visibility and irradiance of ``lights`` (prim paths; default all) into ``out_path``.
 
     ``add_lights``: ``{name: Light}`` lit as well and authored into the baked layer under
@@ -93,59 +94,105 @@ def bake(stage_path, out_path, *, lights=None, add_lights=None, method: str = "a
     lightmap of every Mesh with ``st`` coordinates (see :func:`texel_receivers` and the module
     docstring).
 
-    ``progress``: ``progress(label)`` returns the ``callback(done, total)`` for one light and
-    frame (a bar each, as the CLI draws them).
+    The shadows are computed as work items, one ``(light, frame, block of receivers)`` each (whole
+    prims of vertex receivers, or square tiles of a lightmap, about ``item_rays`` shadow rays each,
+    default :data:`ITEM_RAYS`), by :func:`warpshadow.workitems.bake_item`, here or, with ``client`` (a
+    ``distributed.Client``), on a Dask cluster (:mod:`warpshadow.distributed`). Every receiver
+    takes the same light samples whatever its block, so the files are the same byte for byte
+    either way. A light's shadow link limits the casters of its items' scene; its light link
+    zeroes the receivers it does not light once the items are back (:func:`light_values`).
 
-    Returns a summary: per light the method and seconds, prims written by kind, seconds by stage.
+    ``progress``: ``progress(label)`` returns the ``callback(done, total)`` for one light and
+    frame (a bar each, as the CLI draws them), called with items done of items.
+
+    Returns a summary: per light the method(s) and seconds of work, prims written by kind, seconds
+    by stage, work items and the workers that ran them (with ``client``: bytes moved too).
 
     Raises:
         SceneError: a missing or empty stage, an unknown light, no light at all.
         ValueError: a bad method, sample count or output path (the message names the path given).
     """
-    from .select import describe_choice
+    from .select import keep_triangles
 
     stage_path, out_path = pathlib.Path(stage_path), pathlib.Path(out_path)
     check_output(out_path, stage_path)
     added = _added_lights(add_lights)
     if texels is not None and (int(texels) < 1 or int(texels) > 8192):
         raise ValueError(f"texels must be in [1, 8192], got {texels!r}")
+    item_rays = ITEM_RAYS if item_rays is None else int(item_rays)
+    if item_rays < 1:
+        raise ValueError(f"item_rays must be positive, got {item_rays!r}")
+    check_method(method)
+    if int(samples) != samples or samples < 1:
+        raise ValueError(f"samples must be a positive integer, got {samples!r}")
     codes = _time_codes(frames)
     times = {"load": 0.0, "shadows": 0.0}
-    baked, summary_lights, names, scene, n_rec = [], {}, None, None, 0
-    for code in codes:
+    opts = {"method": method, "samples": samples, "seed": seed, "threads": threads}
+    if client is None:
+        runner = LocalRunner(opts)
+    else:
+        from .distributed import DaskRunner
+
+        runner = DaskRunner(client, opts)
+    names, scene, n_rec, planned = None, None, 0, []
+    t0 = time.perf_counter()
+    for f, code in enumerate(codes):
         t1 = time.perf_counter()
         scene = _load(stage_path, code, added)
         if names is None:
             names = _light_names(stage_path, scene, lights)
         rec = receivers_from_vertices(scene)
         n_rec = len(rec)
+        tex = _texel_sets(stage_path, scene, code, int(texels)) if texels else {}
+        links = {path: _links(stage_path, scene, path, code, added) for path in names}
         times["load"] += time.perf_counter() - t1
+        handle, linked = runner.scene(scene), {}
+        for path in names:
+            light, casters = scene.lights[path], links[path].casters
+            if casters is None:
+                item_scene = handle
+            else:  # one scene per distinct set of linked casters, sent once
+                key = np.packbits(casters).tobytes()
+                if key not in linked:
+                    linked[key] = runner.scene(keep_triangles(scene, casters[scene.tri_prim]))
+                item_scene = linked[key]
+            label = path if code is None else f"{path} frame {code}"
+            rays = samples if light.is_area else 1
+            blocks = [(None, idx) for idx in prim_blocks(scene, rec, item_rays // rays)]
+            for mesh, (texel, _) in tex.items():
+                blocks += [(mesh, idx) for idx in texel_tiles(texel, int(texels), item_rays // rays)]
+            runner.submit(label, item_scene, light,
+                          [((f, path, mesh), idx, (rec if mesh is None else tex[mesh][1])) for mesh, idx in blocks],
+                          progress)
+        runner.frame_done()
+        planned.append((code, rec, tex, len(scene.points), _vertex_prims(scene, rec), links,
+                        {mesh: scene.prim_paths.index(mesh) for mesh in tex}))
+    sizes = {(f, path, mesh): len(r) for f, (_, rec, tex, *_) in enumerate(planned) for path in names
+             for mesh, r in [(None, rec)] + [(m, t[1]) for m, t in tex.items()]}
+    arrays, summary_lights = assemble(sizes, runner.results())
+    times["shadows"] = time.perf_counter() - t0 - times["load"]
+    baked = []
+    for f, (code, rec, tex, n_points, vertex_prims, links, mesh_prims) in enumerate(planned):
+        for path in names:  # receivers a light-linked light does not light: 0 and 0
+            _unlink(arrays[(f, path, None)], links[path], vertex_prims)
+            for mesh in tex:
+                _unlink(arrays[(f, path, mesh)], links[path], np.full(len(tex[mesh][1]), mesh_prims[mesh]))
         per_light = {}
         for path in names:
-            t1 = time.perf_counter()
-            label = path if code is None else f"{path} frame {code}"
-            links = _links(stage_path, scene, path, code, added)
-            res, vis_r, irr_r = light_values(scene, rec, scene.lights[path], links, _vertex_prims(scene, rec),
-                                             method=method, samples=samples, seed=seed, threads=threads,
-                                             progress=progress(label) if progress is not None else None)
-            vis = np.zeros(len(scene.points), np.float32)
-            ir = np.zeros((len(scene.points), 3), np.float32)
-            vis[rec.vertex], ir[rec.vertex] = vis_r, irr_r
-            used = np.zeros(len(scene.points), bool)
+            vis = np.zeros(n_points, np.float32)
+            ir = np.zeros((n_points, 3), np.float32)
+            vis[rec.vertex], ir[rec.vertex] = arrays[(f, path, None)]
+            used = np.zeros(n_points, bool)
             used[rec.vertex] = True
             per_light[path] = (vis, ir, used)
-            info = summary_lights.setdefault(path, {"method": res.method, "seconds": 0.0,
-                                                    "choice": describe_choice(res.choice)})
-            info["seconds"] += time.perf_counter() - t1
-        maps = _lightmaps(stage_path, scene, names, code, int(texels), method, samples, seed, threads, added) \
-            if texels else {}
+        maps = _lightmap_arrays(tex, names, arrays, f, int(texels)) if texels else {}
         baked.append((code, per_light, maps))
-    times["shadows"] = sum(v["seconds"] for v in summary_lights.values())
     t2 = time.perf_counter()
     written = _write_layer(stage_path, out_path, scene, names, baked, added)
     times["write"] = time.perf_counter() - t2
+    times.update(runner.times)
     return {"lights": summary_lights, "written": dict(written), "receivers": n_rec, "frames": len(codes),
-            "seconds": times}
+            "seconds": times, **runner.summary()}
 
 
 def check_output(out_path: pathlib.Path, stage_path: pathlib.Path | None = None) -> None:
@@ -245,6 +292,16 @@ def light_values(scene, rec, light, links, receiver_prims, *, method, samples, s
         unlit = ~links.receivers[receiver_prims]
         vis[unlit], irr[unlit] = 0.0, 0.0
     return res, vis, irr
+
+
+def _unlink(values, links, receiver_prims) -> None:
+    """Zero, in place, the visibility and irradiance ``values`` of receivers (prim entries
+    ``receiver_prims``) that ``links`` says the light does not light."""
+    if links.receivers is None or not len(receiver_prims):
+        return
+    unlit = ~links.receivers[receiver_prims]
+    vis, irr = values
+    vis[unlit], irr[unlit] = 0.0, 0.0
 
 
 def _write_layer(stage_path, out_path, scene, names, baked, added) -> collections.Counter:
@@ -521,8 +578,9 @@ def texel_receivers(prim, time_code, n: int, offset: float):
     return np.concatenate(texel), np.concatenate(points), np.concatenate(normals)
 
 
-def _lightmaps(stage_path, scene, names, code, n, method, samples, seed, threads, added) -> dict:
-    """``{(mesh path, light path): (visibility (n, n), irradiance (n, n, 3), coverage (n, n))}``."""
+def _texel_sets(stage_path, scene, code, n) -> dict:
+    """``{mesh path: (texel (K,) flat indices, Receivers (K,))}``: the lightmap receivers of every
+    Mesh with ``st`` (see :func:`texel_receivers`), before any light."""
     from pxr import Usd, UsdGeom
 
     from .receivers import Receivers, receiver_offset
@@ -538,16 +596,21 @@ def _lightmaps(stage_path, scene, names, code, n, method, samples, seed, threads
         if tr is None:
             continue
         texel, pts, nrm = tr
-        rec = Receivers.from_points(pts, nrm) if len(pts) else Receivers.from_points(np.zeros((0, 3)))
-        owner = np.full(len(rec), scene.prim_paths.index(label), np.int64)
+        out[label] = (texel, Receivers.from_points(pts, nrm) if len(pts) else Receivers.from_points(np.zeros((0, 3))))
+    return out
+
+
+def _lightmap_arrays(tex, names, arrays, f, n) -> dict:
+    """``{(mesh path, light path): (visibility (n, n), irradiance (n, n, 3), coverage (n, n))}`` of
+    frame ``f`` from the work items' results."""
+    out = {}
+    for label, (texel, _) in tex.items():
         for path in names:
-            links = _links(stage_path, scene, path, code, added)
-            _, v, irr = light_values(scene, rec, scene.lights[path], links, owner, method=method, samples=samples,
-                                     seed=seed, threads=threads)
             vis = np.full(n * n, np.nan, np.float32)
             ir = np.full((n * n, 3), np.nan, np.float32)
             cov = np.zeros(n * n, np.float32)
-            vis[texel], ir[texel], cov[texel] = v, irr, 1.0
+            vis[texel], ir[texel] = arrays[(f, path, label)]
+            cov[texel] = 1.0
             out[(label, path)] = (vis.reshape(n, n), ir.reshape(n, n, 3), cov.reshape(n, n))
     return out
 
