@@ -62,3 +62,76 @@ def test_camera_receivers_and_errors():
     moved = pipe.run()
     ref = ws.shadows(pipe.scene, moved.receivers, ws.PointLight(position=(0.5, 3.0, 0.2)), method="raycast")
     assert np.array_equal(moved.visibility.numpy(), ref.visibility)
+
+
+class _Clock:
+    """An injected clock: each reading advances by ``step``, whatever the wall time, so that
+    nothing about a pick or a drift depends on timing luck."""
+
+    def __init__(self, step=1e-3):
+        self.now, self.step = 0.0, step
+
+    def __call__(self):
+        self.now += self.step
+        return self.now
+
+
+def _moved(pts, nfloor, f):
+    moved = pts.astype(np.float64).copy()
+    moved[nfloor:] += (0.3 * np.sin(f), 0.2 * np.cos(f) - 0.2, 0.1 * f)
+    return moved
+
+
+def test_auto_picks_once_per_topology_and_light_class_and_stays_exact():
+    """Frames after the first run the kept pick with no pilot (the counters say so) and give
+    raycast's bits on the moved scene; a light of another kind pilots again."""
+    from warpshadow.pilot import AutoConfig
+
+    ball = icosphere(3, radius=0.6, center=(0.0, 1.2, 0.0))
+    pts, idx = merge(FLOOR, ball)
+    nfloor = len(FLOOR[0])
+    config = AutoConfig(min_pilot=128, cache=False, timer=_Clock())
+    pipe = ShadowPipeline(ws.Scene.from_arrays(pts, idx), _light(0.0), samples=32, config=config)
+    for f in range(4):
+        moved = _moved(pts, nfloor, f)
+        pipe.update(points=moved, light=_light(0.7 * f))
+        frame = pipe.run()
+        fresh = ws.Scene.from_arrays(moved, idx)
+        ref = ws.shadows(fresh, ws.receivers_from_vertices(fresh), _light(0.7 * f), method="raycast", samples=32)
+        assert np.array_equal(frame.result.blocked_bits, ref.blocked_bits)
+        assert np.array_equal(frame.visibility.numpy(), ref.visibility)
+        ch = frame.result.choice
+        if f == 0:
+            assert ch["pilot runs"] > 0 and not ch["kept pick"]
+            first = ch["method"]
+        else:
+            assert ch["pilot runs"] == 0 and frame.result.counters["auto/pilot runs"] == 0
+            assert ch["kept pick"] and ch["method"] == first
+    assert pipe.pilots == 1
+    pipe.update(light=ws.PointLight(position=(0.3, 3.0, 0.1)))  # another light class: pick again
+    frame = pipe.run()
+    assert frame.result.choice["pilot runs"] > 0 and pipe.pilots == 2
+    ref = ws.shadows(pipe.scene, frame.receivers, pipe.light, method="raycast")
+    assert np.array_equal(frame.visibility.numpy(), ref.visibility)
+    assert pipe.run().result.choice["pilot runs"] == 0
+
+
+def test_auto_pilots_again_when_a_frame_drifts_from_the_kept_pick():
+    from warpshadow.pilot import AutoConfig
+
+    ball = icosphere(3, radius=0.6, center=(0.0, 1.2, 0.0))
+    pts, idx = merge(FLOOR, ball)
+    clock = _Clock()
+    pipe = ShadowPipeline(ws.Scene.from_arrays(pts, idx), _light(0.0), samples=32,
+                          config=AutoConfig(min_pilot=128, cache=False, timer=clock), drift=2.0)
+    runs = [pipe.run().result.choice["pilot runs"] for _ in range(3)]  # pilot, reference, within the drift
+    assert runs[0] > 0 and runs[1:] == [0, 0]
+    clock.step *= 3.0  # this frame measures 3x the reference: more than the drift allows
+    drifted = pipe.run().result.choice
+    assert drifted["pilot runs"] == 0 and "piloting again" in drifted["notes"]["pipeline"]
+    again = pipe.run()
+    assert again.result.choice["pilot runs"] > 0 and pipe.pilots == 2
+    ref = ws.shadows(pipe.scene, again.receivers, pipe.light, method="raycast", samples=32)
+    assert np.array_equal(again.result.blocked_bits, ref.blocked_bits)
+    with pytest.raises(ValueError, match="drift"):
+        ShadowPipeline(pipe.scene, _light(0.0), drift=1.0)

@@ -87,6 +87,10 @@ TRIANGLE_BLOCKS = 16
 PER_TRIANGLE_STAGES = ("setup", "cast")
 #: Share of the triangles a later candidate's set-up is first estimated on.
 SETUP_FRACTION = 1.0 / 64.0
+#: Structures on the scene's cache that a method uses and another's pilot may have built first:
+#: SSV traces its reference rays through raycast's caster table and BVH. A later pilot's twin
+#: takes them from an earlier one's (built once; kept only if the pick is one that uses them).
+SHARED = {"ssv": (("raycast casters", "cpu", True),)}
 #: Decided choices kept, most recent last.
 CACHE_SIZE = 64
 
@@ -109,6 +113,12 @@ class AutoConfig:
         min_seconds: later candidates are piloted only where the best predicted total is longer:
             a call of any method costs milliseconds of set-up (5-40 ms measured here), so below
             this no second pilot pays for itself within ``budget``.
+        quick_seconds: for a hard light on a scene with no BVH yet, where raycast's BVH alone
+            would take longer than this (estimated on a few triangles), AFSM, which builds nothing
+            per scene, runs on every receiver straight away and is the answer (no other pilot:
+            on every hard row of ``bench/auto.py`` a cold raycast was 2.5-10x slower than AFSM,
+            almost all of it the BVH build; a BVH already on the scene, as in ``ShadowPipeline``,
+            makes raycast a pure trace and it is piloted as usual).
         setup_share: a later candidate whose per-scene set-up (estimated on a few triangles) would
             take more than this share of the best predicted total is not piloted (it could win only
             by less than that; if it lost, its pilot would have cost that much).
@@ -133,6 +143,7 @@ class AutoConfig:
     min_triangles: int = 64
     budget: float = 0.1
     min_seconds: float = 0.25
+    quick_seconds: float = 0.03
     setup_share: float = 0.5
     margin: float = 0.15
     penumbra: bool = True
@@ -151,7 +162,7 @@ class AutoConfig:
         for name in ("margin", "penumbra_min"):
             if not 0.0 <= float(getattr(self, name)) <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)!r}")
-        for name in ("budget", "setup_share", "min_seconds"):  # inf: pilot every candidate
+        for name in ("budget", "setup_share", "min_seconds", "quick_seconds"):  # inf: pilot every candidate
             if not float(getattr(self, name)) >= 0.0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
         if self.clock not in ("cpu", "wall"):
@@ -298,7 +309,13 @@ class Pilot:
     def predict(self, method: str, best: float) -> float | None:
         """Predicted seconds of ``method`` on the whole problem, or ``None`` (with a note) where it
         cannot take the problem or cannot win against ``best``."""
-        twin = self.twins.setdefault(method, _twin(self.scene))
+        if method not in self.twins:
+            self.twins[method] = _twin(self.scene)
+            for key in SHARED.get(method, ()):  # built by an earlier pilot: used, not built again
+                have = next((t._device_cache[key] for t in self.twins.values() if key in t._device_cache), None)
+                if have is not None:
+                    self.twins[method]._device_cache.setdefault(key, have)
+        twin = self.twins[method]
         self.current = method
         _, kept = _kept_structures(twin)
         try:
@@ -380,14 +397,14 @@ class Pilot:
         return max(0.0, t0 - slope * n0) + slope * t
 
     def _predict_receivers(self, method: str, twin: Scene, best: float, first: bool) -> float | None:
-        n = len(self.receivers)
+        if first:
+            return self._predict_first(method, twin)
         warm = self._blocks(WARMUP_RECEIVERS, method)
-        if not first:
-            est = self._setup_estimate(method, twin, warm)
-            if est > self.config.setup_share * best:
-                self.notes[method] = (f"not piloted: its set-up for this scene would take about {est:.3g} s, "
-                                      f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
-                return None
+        est = self._setup_estimate(method, twin, warm)
+        if est > self.config.setup_share * best:
+            self.notes[method] = (f"not piloted: its set-up for this scene would take about {est:.3g} s, "
+                                  f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
+            return None
         before, kept = _kept_structures(twin)
         t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
         after, now = _kept_structures(twin)
@@ -402,30 +419,60 @@ class Pilot:
             t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
             self._charge(self.last_total)
         self.floor = min(self.floor, t_w)
-        size = self.n_pilot
-        if not first:  # sized to what is left of the budget, at the warm-up's (high) rate a receiver
-            left = self.config.budget * best - self.charged
-            if left < 2.0 * t_w:  # not even two calls of the warm-up's size
-                self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
-                return None
-            low = 2 * self._run_length(method)  # the warm-up's rate counts its per-call cost too: high
-            size = int(min(size, max(low, (left - t_w) / max(t_w / len(warm), 1e-12))))
+        # the main run sized to what is left of the budget, at the warm-up's (high) rate a receiver
+        left = self.config.budget * best - self.charged
+        if left < 2.0 * t_w:  # not even two calls of the warm-up's size
+            self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
+            return None
+        low = 2 * self._run_length(method)  # the warm-up's rate counts its per-call cost too: high
+        size = int(min(self.n_pilot, max(low, (left - t_w) / max(t_w / len(warm), 1e-12))))
         a = self._blocks(size, method)
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
+        self.partial[method] = (a, res_a)  # exact bits: part of the answer whichever method wins
+        self.kept[method] = self.last_wall
+        self._charge(self.last_total)
+        return self._fit(method, len(warm), t_w, len(a), t_a)
+
+    def _predict_first(self, method: str, twin: Scene) -> float:
+        """The first candidate: its main run first, cold (it builds what the method keeps on the
+        scene, which the answer needs anyway, and its bits are part of the answer). Its time, less
+        the set-up it reports (``timings["build"]``, on the real clocks only), scaled to all
+        receivers bounds the whole problem from above (the per-call cost is scaled up too); where
+        that bound is under ``min_seconds`` no other candidate is piloted, so the warm-up run that
+        splits the per-call from the per-receiver cost is skipped. Not charged to the budget: the
+        price of knowing what any other candidate must beat."""
+        n = len(self.receivers)
+        a = self._blocks(self.n_pilot, method)
+        before, kept = _kept_structures(twin)
+        t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)), repeat=False)
+        after, now = _kept_structures(twin)
         self.partial[method] = (a, res_a)
         self.kept[method] = self.last_wall
-        if not first:  # the reference's main run is part of its answer if it wins, and the price of
-            self._charge(self.last_total)  # knowing what any other candidate must beat if it loses
-        n0, n1 = len(warm), len(a)
+        if (after > before or now - kept) and self.config.timer is None:  # a set-up, not per receiver
+            t_a = max(0.0, t_a - float(res_a.timings.get("build", 0.0)))
+        self.floor = min(self.floor, t_a)
+        n1 = len(a)
+        upper = t_a * n / max(1, n1)
+        if upper < self.config.min_seconds:
+            self.notes[method] = (f"{n1} of {n} receivers in {t_a:.3g} s: at most {upper:.3g} s for all, "
+                                  f"under {self.config.min_seconds:.3g} s (no other candidate piloted)")
+            return upper
+        warm = self._blocks(WARMUP_RECEIVERS, method)
+        t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+        self.floor = min(self.floor, t_w)
+        return self._fit(method, len(warm), t_w, n1, t_a)
+
+    def _fit(self, method: str, n0: int, t_w: float, n1: int, t_a: float) -> float:
+        """A per-call plus a per-receiver cost through two warm pilot sizes, extrapolated to all."""
+        n = len(self.receivers)
         if t_a > t_w and n1 > n0:
             rate = (t_a - t_w) / (n1 - n0)
             fixed = max(0.0, t_w - rate * n0)
         else:  # noise hid the difference: all of it per receiver
             rate, fixed = t_a / max(1, n1), 0.0
-        pred = fixed + rate * n
         self.notes[method] = (f"{n0} and {n1} of {n} receivers in {t_w:.3g} s and {t_a:.3g} s: "
                               f"{fixed:.3g} s + {rate * 1e6:.3g} us a receiver")
-        return pred
+        return fixed + rate * n
 
     def _triangle_take(self, twin: Scene) -> int:
         return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * self.config.pilot_fraction)))
@@ -458,6 +505,36 @@ class Pilot:
         self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
                               f"{t_r:.3g} s + {per * 1e6:.3g} us a triangle")
         return pred
+
+    def setup_of(self, method: str) -> float:
+        """Seconds ``method``'s call with its per-scene set-up (raycast's BVH) would take here at
+        most, from one call on the warm-up receivers with a 64th of the triangles (stratified
+        blocks) scaled to all of them; nothing is built on the scene."""
+        self.current = method
+        self._first_use(method)
+        t = len(self.scene.caster_ids())
+        take = max(self.config.min_triangles, int(np.ceil(t * SETUP_FRACTION)))
+        if take >= t:
+            return 0.0
+        sel = self._triangle_blocks(self.scene, take)
+        part = Scene.from_arrays(self.scene.points, self.scene.indices[sel],
+                                 opacity=None if self.scene.opacity is None else self.scene.opacity[sel])
+        warm = _subset(self.receivers, self._blocks(WARMUP_RECEIVERS, method))
+        dt, _ = self._timed(lambda: self.run(method, part, warm), repeat=False)
+        # one small call scaled up by the triangles: its per-call cost is scaled too (an over-estimate),
+        # at the price of one call of a 64th of the triangles (two, as for later candidates, cost 2x)
+        return dt * t / len(sel)
+
+    def whole(self, method: str):
+        """``method`` on the whole problem, timed: ``(seconds on the pick's clock, result)``; its
+        result is the answer, and what it built is kept if :meth:`keep` keeps ``method``."""
+        self.current = method
+        self._first_use(method)
+        twin = self.twins.setdefault(method, _twin(self.scene))
+        dt, res = self._timed(lambda: self.run(method, twin, self.receivers), repeat=False)
+        self.results[method] = res
+        self.kept[method] = self.last_wall
+        return dt, res
 
     def pick(self, candidates: tuple[str, ...]) -> tuple[str, dict[str, float], str]:
         """``(method, predictions, why)`` over ``candidates`` in order (see the module docstring)."""

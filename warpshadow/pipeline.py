@@ -14,6 +14,15 @@ keyed on content (``warpshadow.ssv.cache``): a frame in which neither the caster
 pose nor the receivers moved builds nothing (``counters["ssv/structure builds"]``), one in which
 any of them moved builds both again. The result is the chosen method's, bit for bit the same as
 a fresh ``ws.shadows`` on the moved scene.
+
+``method="auto"`` picks once per topology and light class: the pick (its method, whether the
+penumbra test runs) is kept under a key of the index buffer, the receiver count, the light's type
+and the samples, seed, threads and config (not vertex positions or the light's pose, which move
+every frame), and later frames run it with no pilot (``result.choice["pilot runs"] == 0``,
+``choice["kept pick"]``). It pilots again when that key changes, or when a frame's measured time
+(on ``AutoConfig.timer`` where one is given) is more than ``drift`` times the first frame run
+with the kept pick, or less than its ``1/drift``: the scene has changed enough that another
+method may now win.
 """
 
 from __future__ import annotations
@@ -65,7 +74,8 @@ class ShadowPipeline:
     """
 
     def __init__(self, scene: Scene, light: Light, *, receivers="vertices", method: str = "auto", samples: int = 64,
-                 seed: int = 0, config=None, threads: int | None = None, device: str = "cpu"):
+                 seed: int = 0, config=None, threads: int | None = None, device: str = "cpu",
+                 drift: float = 2.0):
         if not isinstance(scene, Scene):
             raise TypeError(f"scene must be warpshadow.Scene, got {type(scene).__name__}")
         if not isinstance(light, Light):
@@ -77,8 +87,14 @@ class ShadowPipeline:
         self._receivers = receivers
         self.method, self.samples, self.seed, self.config, self.threads = method, samples, seed, config, threads
         self.device = device
+        if not float(drift) > 1.0:
+            raise ValueError(f"drift must be > 1, got {drift!r}")
+        self.drift = float(drift)
         self._casters = None  # raycast's device table and BVH, kept across frames
         self.frames = 0
+        self.pilots = 0  # frames in which auto piloted (the rest ran a kept pick)
+        self._pick = None  # auto: (key, decision, reference seconds or None)
+        self._topology = None
 
     def update(self, *, points=None, light: Light | None = None, light_position=None) -> None:
         """New vertex positions ``(V, 3)`` (numpy or ``wp.array``), a new light, and/or a new
@@ -125,6 +141,48 @@ class ShadowPipeline:
         cam, w, h = r
         return receivers_from_camera(self.scene, cam, w, h)
 
+    def _pick_key(self, rec: Receivers) -> tuple:
+        """What a kept pick depends on: topology, receiver count, light class, the call's options."""
+        if self._topology is None:  # the index buffer never changes (update() checks the shape)
+            import hashlib
+
+            self._topology = hashlib.blake2b(np.ascontiguousarray(self.scene.indices).tobytes(),
+                                             digest_size=16).hexdigest()
+        cfg = self.config.key() if self.config is not None else None
+        light = self.light
+        return (self._topology, len(rec), type(light).__name__, light.is_area, self.samples, self.seed,
+                self.threads, cfg)
+
+    def _auto(self, rec: Receivers) -> ShadowResult:
+        """``method="auto"`` with the pick kept across frames (see the module docstring)."""
+        from .select import _auto, shadows
+
+        if not self.light.shadow:  # nothing casts its shadows: no pilot either way
+            return shadows(self.scene, rec, self.light, method="auto", samples=self.samples, seed=self.seed,
+                           config=self.config, threads=self.threads)
+        key = self._pick_key(rec)
+        if self._pick is not None and self._pick[0] == key:
+            _, decision, ref = self._pick
+            res = _auto(self.scene, rec, self.light, samples=self.samples, seed=self.seed, config=self.config,
+                        threads=self.threads, progress=None, decided=decision)
+            took = res.choice["measured seconds"]
+            if ref is None:  # the first frame on the kept pick: what later ones are compared with
+                self._pick = (key, decision, took)
+            elif not ref / self.drift <= took <= ref * self.drift:
+                self._pick = None  # drifted: pilot again next frame
+                res.choice["notes"]["pipeline"] = (f"{took:.3g} s against {ref:.3g} s for the kept pick: "
+                                                   "piloting again next frame")
+            return res
+        res = shadows(self.scene, rec, self.light, method="auto", samples=self.samples, seed=self.seed,
+                      config=self.config, threads=self.threads)
+        ch = res.choice
+        self.pilots += ch["pilot runs"] > 0
+        decision = {"method": ch["method"], "penumbra": ch["penumbra test"], "reason": ch["reason"],
+                    "predictions": dict(ch["predictions"]), "notes": dict(ch["notes"]), "reuse": None,
+                    "partials": []}
+        self._pick = (key, decision, None)
+        return res
+
     def run(self) -> Frame:
         """Shadows and irradiance of the current frame."""
         from .select import shadows
@@ -133,8 +191,11 @@ class ShadowPipeline:
         t0 = time.perf_counter()
         rec = self._frame_receivers()
         t1 = time.perf_counter()
-        res = shadows(self.scene, rec, self.light, method=self.method, samples=self.samples, seed=self.seed,
-                      config=self.config, threads=self.threads)
+        if self.method == "auto":
+            res = self._auto(rec)
+        else:
+            res = shadows(self.scene, rec, self.light, method=self.method, samples=self.samples, seed=self.seed,
+                          config=self.config, threads=self.threads)
         t2 = time.perf_counter()
         shade = DirectLighting(rec, self.light, res, seed=self.seed, device=self.device)
         shade.evaluate()

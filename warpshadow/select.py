@@ -197,6 +197,38 @@ def _runner(light: Light, samples: int, seed: int, threads):
     return run
 
 
+def _hard_quick(scene, receivers, light, samples, seed, threads, config, stats) -> dict | None:
+    """A hard light on a scene with no BVH yet: where raycast's BVH alone would take longer than
+    ``config.quick_seconds`` (estimated on a few triangles), AFSM, which builds nothing per scene,
+    runs on all receivers and is the answer (see ``AutoConfig.quick_seconds``); else ``None``."""
+    from .pilot import Pilot
+
+    pilot = Pilot(_runner(light, samples, seed, threads), scene, receivers, config, kind=type(light).__name__,
+                  hard=True)
+    est = pilot.setup_of("raycast")
+    stats["pilot seconds"] += pilot.spent
+    stats["pilot runs"] += pilot.runs
+    if est <= config.quick_seconds:
+        pilot.keep("")
+        return None
+    spent = pilot.spent
+    try:
+        _, res = pilot.whole("afsm")
+    except (ValueError, TypeError, NotImplementedError):  # AFSM refuses this light
+        pilot.keep("")
+        return None
+    pilot.keep("afsm")
+    wall = pilot.spent - spent
+    stats["pilot seconds"] += wall
+    stats["pilot seconds kept"] = wall
+    stats["pilot runs"] += 1
+    return {"method": "afsm", "reuse": res, "predictions": {"afsm": wall},
+            "notes": {"raycast": f"its BVH alone would take about {est:.3g} s (estimated on a few triangles)"},
+            "reason": f"hard light: raycast's BVH alone would take about {est:.3g} s, over "
+                      f"{config.quick_seconds:.3g} s; afsm builds nothing per scene and ran on every receiver "
+                      "(its run is the answer, no other pilot)"}
+
+
 def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> tuple[dict, np.ndarray | None, dict]:
     """The pick for this case (see :mod:`warpshadow.pilot`): ``(decision, penumbra status or
     None, pilot statistics)``. The penumbra test is piloted first on the stratified receivers and
@@ -208,10 +240,16 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     candidates, why = _candidates(scene, receivers, light, samples, config)
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
     decision = {"method": candidates[0], "penumbra": False, "predictions": {}, "notes": {}, "reuse": None,
-                "partial": None}
+                "partials": []}
     if len(candidates) == 1:
         decision["reason"] = why
         return decision, None, stats
+    if (why == "hard light" and candidates[0] == "raycast" and "afsm" in candidates
+            and ("raycast casters", "cpu", True) not in scene._device_cache):
+        quick = _hard_quick(scene, receivers, light, samples, seed, threads, config, stats)
+        if quick is not None:
+            decision.update(quick)
+            return decision, None, stats
     status, rest = None, receivers
     order = morton_order(receivers.positions)
     if why == "area light" and config.penumbra and light.is_planar:
@@ -245,7 +283,8 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
-    decision["partial"] = pilot.partial.get(method)
+    # every pilot run on whole receivers of the real casters gave exact bits: all are kept, the pick's first
+    decision["partials"] = [pilot.partial[m] for m in sorted(pilot.partial, key=lambda m: m != method)]
     stats["pilot seconds"] += pilot.spent
     stats["pilot seconds kept"] = pilot.kept.get(method, 0.0)
     stats["pilot runs"] += pilot.runs
@@ -263,7 +302,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
 
 def _assemble(n: int, samples: int, soft: bool, status, parts) -> tuple[np.ndarray, np.ndarray | None]:
     """Visibility and bits of all ``n`` receivers: the penumbra test's answers (``status``, or
-    ``None``) and each ``(indices, result)`` part's."""
+    ``None``) and each ``(indices, visibility, bits)`` part's."""
     from .penumbra import ALL_BLOCKED
 
     m = int(samples)
@@ -277,42 +316,57 @@ def _assemble(n: int, samples: int, soft: bool, status, parts) -> tuple[np.ndarr
         blocked = status == ALL_BLOCKED
         bits[blocked] = full
         vis[blocked] = 0.0
-    for idx, res in parts:
-        vis[idx] = res.visibility
+    for idx, v, b in parts:
+        vis[idx] = v
         if soft:
-            bits[idx] = res.blocked_bits
+            bits[idx] = b
     return vis, bits
 
 
+def _pilot_parts(base: np.ndarray, decision: dict) -> tuple[list, np.ndarray]:
+    """What the pilot runs already computed, as ``(indices, visibility, bits)`` parts over the
+    receivers ``base`` (each receiver once, the pick's runs first), and the receivers left."""
+    if decision.get("reuse") is not None:  # a pilot run that covered every triangle and receiver
+        res = decision["reuse"]
+        return [(base, res.visibility, res.blocked_bits)], base[:0]
+    covered = np.zeros(len(base), bool)
+    parts = []
+    for done, res in decision.get("partials") or ():
+        new = ~covered[done]
+        if not new.any():
+            continue
+        parts.append((base[done[new]], res.visibility[new], None if res.blocked_bits is None else
+                      res.blocked_bits[new]))
+        covered[done[new]] = True
+    return parts, base[~covered]
+
+
 def _compute(scene, receivers, light, name, status, decision, *, samples, seed, threads, progress) -> ShadowResult:
-    """The receivers' result: those the penumbra test decided, those a pilot run of the pick
-    already computed (its results are exact, so they are kept), the rest by the pick."""
+    """The receivers' result: those the penumbra test decided, those pilot runs already computed
+    (each pilot's bits are exact, whichever method ran it, so all are kept), the rest by the pick."""
     from .penumbra import UNDECIDED
 
     n = len(receivers)
     base = np.flatnonzero(status == UNDECIDED) if status is not None else np.arange(n)
-    parts, todo = [], base
-    if decision.get("reuse") is not None:  # a pilot run that covered every triangle and receiver
-        parts, todo = [(base, decision["reuse"])], base[:0]
-    elif decision.get("partial") is not None:
-        done, res = decision["partial"]
-        parts = [(base[done], res)]
-        todo = np.setdiff1d(base, base[done], assume_unique=True)
+    parts, todo = _pilot_parts(base, decision)
+    main = None
     if len(todo):
         sub = receivers if len(todo) == n else Receivers.from_points(receivers.positions[todo],
                                                                        receivers.normals[todo])
-        res = _METHODS[name](scene, sub, light, samples=samples, seed=seed, config=None, threads=threads,
-                             progress=progress)
+        main = _METHODS[name](scene, sub, light, samples=samples, seed=seed, config=None, threads=threads,
+                              progress=progress)
         if len(todo) == n:
-            return res
-        parts.append((todo, res))
-    main = parts[-1][1] if parts else None
+            return main
+    from_pilot = int(sum(len(p[0]) for p in parts))
+    if main is not None:
+        parts.append((todo, main.visibility, main.blocked_bits))
+    elif decision.get("reuse") is not None:
+        main = decision["reuse"]
     vis, bits = _assemble(n, samples, light.is_area, status, parts)
     result = ShadowResult(main.method if main else name, vis, bits, main.num_samples if main else int(samples),
                           timings=dict(main.timings) if main else {}, counters=dict(main.counters) if main else {},
                           config=main.config if main else None)
-    result.counters["auto/receivers from the pilot"] = int(sum(len(i) for i, _ in parts[:-1] if len(todo))
-                                                           if len(todo) else sum(len(i) for i, _ in parts))
+    result.counters["auto/receivers from the pilot"] = from_pilot
     if status is not None:
         result.counters.update({"auto/penumbra receivers decided": int(n - len(base)),
                                 "auto/penumbra receivers blocked": int(np.count_nonzero(status == 1))})
@@ -320,11 +374,13 @@ def _compute(scene, receivers, light, name, status, decision, *, samples, seed, 
 
 
 def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, seed: int, config, threads,
-          progress) -> ShadowResult:
+          progress, decided: dict | None = None) -> ShadowResult:
     """``method="auto"``: casters no segment can meet left out (:func:`_cull_casters`), the exact
     method picked by pilot runs (:mod:`warpshadow.pilot`, cached by content), receivers without a
     penumbra decided by :mod:`warpshadow.penumbra` where that pays, and the rest computed by the
-    pick. ``result.choice`` gives the pick, the reason, the predicted and the measured seconds."""
+    pick. ``result.choice`` gives the pick, the reason, the predicted and the measured seconds.
+    ``decided``: a pick made before (:class:`ShadowPipeline` keeps one per topology and light
+    class), run without any pilot."""
     import time
 
     from .pilot import AutoConfig, cached, content_key, remember
@@ -333,25 +389,29 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     if not isinstance(config, AutoConfig):
         raise TypeError(f"method 'auto' takes a config of type AutoConfig, got {type(config).__name__}")
     timer = config.timer or time.perf_counter
-    key = content_key(scene, receivers, light, samples, seed, threads, config) if config.cache else None
+    key = content_key(scene, receivers, light, samples, seed, threads, config) \
+        if config.cache and decided is None else None
     scene, culled = _cull_casters(scene, receivers, light)
-    decision = cached(key) if key is not None else None
+    decision = cached(key) if key is not None else decided
     hit = decision is not None
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
     status = None
     if decision is None:
         decision, status, stats = _decide(scene, receivers, light, samples, seed, threads, config, timer)
         if key is not None:
-            remember(key, {k: v for k, v in decision.items() if k not in ("reuse", "partial")})
+            remember(key, {k: v for k, v in decision.items() if k not in ("reuse", "partials")})
     t0 = timer()
     if decision["penumbra"] and status is None:
         from .penumbra import classify_receivers
 
         status, _ = classify_receivers(scene, receivers.positions, light, threads=threads)
     name = decision["method"]
+    if decided is not None and name not in _METHODS:  # "penumbra test" alone last time: the rest by the reference
+        name = "raycast"
     result = _compute(scene, receivers, light, name, status, decision, samples=samples, seed=seed, threads=threads,
                       progress=progress)
-    measured = timer() - t0 + stats["penumbra seconds"]
+    # the pick's own pilot runs that are part of the answer count as its time, not as overhead
+    measured = timer() - t0 + stats["penumbra seconds"] + stats["pilot seconds kept"]
     predicted = decision["predictions"].get(name)
     result.timings["auto pilot"] = stats["pilot seconds"]
     result.counters["auto/pilot runs"] = stats["pilot runs"]
@@ -363,6 +423,7 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
         "overhead": (stats["pilot seconds"] - stats["pilot seconds kept"]) / measured if measured > 0 else 0.0,
         "predictions": dict(decision["predictions"]), "notes": dict(decision["notes"]),
         "penumbra test": decision["penumbra"], "cached": hit, "culled casters": culled,
+        "kept pick": decided is not None,
     }
     return result
 
