@@ -143,7 +143,7 @@ class AutoConfig:
     min_triangles: int = 64
     budget: float = 0.1
     min_seconds: float = 0.25
-    quick_seconds: float = 0.03
+    quick_seconds: float = 0.01
     setup_share: float = 0.5
     margin: float = 0.15
     penumbra: bool = True
@@ -516,13 +516,15 @@ class Pilot:
         take = max(self.config.min_triangles, int(np.ceil(t * SETUP_FRACTION)))
         if take >= t:
             return 0.0
-        sel = self._triangle_blocks(self.scene, take)
+        # every k-th caster: a BVH build's cost hardly depends on which triangles (a Morton order of
+        # all of them, as HPC's pilot takes, cost 16 ms on the city, as much as the call itself)
+        ids = self.scene.caster_ids()
+        sel = ids[:: max(1, t // take)]
         part = Scene.from_arrays(self.scene.points, self.scene.indices[sel],
                                  opacity=None if self.scene.opacity is None else self.scene.opacity[sel])
-        warm = _subset(self.receivers, self._blocks(WARMUP_RECEIVERS, method))
-        dt, _ = self._timed(lambda: self.run(method, part, warm), repeat=False)
-        # one small call scaled up by the triangles: its per-call cost is scaled too (an over-estimate),
-        # at the price of one call of a 64th of the triangles (two, as for later candidates, cost 2x)
+        none = Receivers.from_points(np.zeros((0, 3), np.float32))  # the set-up alone: nothing traced
+        dt, _ = self._timed(lambda: self.run(method, part, none), repeat=False)
+        # one small call scaled up by the triangles: its per-call cost is scaled too (an over-estimate)
         return dt * t / len(sel)
 
     def whole(self, method: str):
@@ -540,6 +542,17 @@ class Pilot:
         """``(method, predictions, why)`` over ``candidates`` in order (see the module docstring)."""
         preds: dict[str, float] = {}
         best = float("inf")
+        t = len(self.scene.caster_ids())
+        whole = [m for m in candidates if m in TRIANGLE_SCALED and self._triangle_take(self.scene) >= t]
+        if whole and np.isfinite(self.config.budget):
+            # a candidate whose pilot is its whole run (HPC on a scene of so few triangles, its best
+            # case) goes first: its run is the answer, and no other pilot could then save anything
+            p = self.predict(whole[0], best)
+            if p is not None and whole[0] in self.results:
+                for other in candidates:
+                    if other != whole[0]:
+                        self.notes[other] = f"not piloted: {whole[0]}'s pilot run was the whole problem"
+                return whole[0], {whole[0]: p}, "its pilot run was the whole problem (no other piloted)"
         for method in candidates:
             first = preds.get(candidates[0])
             if first is not None and first < self.config.min_seconds:

@@ -106,8 +106,16 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     pts = np.vstack([receivers.positions.astype(np.float64), ext])
     margin = 1e-6 * scene.scale
     lo, hi = pts.min(0) - margin, pts.max(0) + margin
-    tri = scene.points.astype(np.float64)[scene.indices]
-    meets = np.all(tri.max(axis=1) >= lo, axis=1) & np.all(tri.min(axis=1) <= hi, axis=1)
+    # a triangle's box misses the region iff on some axis all three vertices lie below it (or all
+    # above): one bit per axis and side for each vertex, ANDed over a triangle's three (the same
+    # comparisons as boxes of float64 corners, without a (T, 3, 3) float64 temporary)
+    p = scene.points.astype(np.float64)
+    side = np.zeros(len(p), np.uint8)
+    for axis in range(3):
+        side |= (p[:, axis] < lo[axis]).astype(np.uint8) << np.uint8(2 * axis)
+        side |= (p[:, axis] > hi[axis]).astype(np.uint8) << np.uint8(2 * axis + 1)
+    idx = scene.indices
+    meets = (side[idx[:, 0]] & side[idx[:, 1]] & side[idx[:, 2]]) == 0
     keep = np.ones(scene.num_triangles, bool)
     keep[ids] = meets[ids]
     drop = int(np.count_nonzero(~keep))
@@ -286,7 +294,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     # every pilot run on whole receivers of the real casters gave exact bits: all are kept, the pick's first
     decision["partials"] = [pilot.partial[m] for m in sorted(pilot.partial, key=lambda m: m != method)]
     stats["pilot seconds"] += pilot.spent
-    stats["pilot seconds kept"] = pilot.kept.get(method, 0.0)
+    # the pilot runs whose bits are part of the answer (the pick's, and every whole-receiver run)
+    used = [method] if decision["reuse"] is not None else [m for m in pilot.partial] + [method]
+    stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used))
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
     decision["notes"].update(pilot.notes)
