@@ -199,3 +199,48 @@ def test_the_bake_summary_gives_the_pick_the_reason_and_both_times(tmp_path, rep
     for info in summary["lights"].values():
         line = info["choice"]
         assert line.startswith(f"auto picked {info['method']}") and "measured" in line
+
+
+def _ticking(step=1e-3):
+    counter = itertools.count()
+    return lambda: next(counter) * step
+
+
+def test_every_pilot_run_is_part_of_the_answer_and_ssv_reuses_raycasts_bvh():
+    """Pilots of raycast and SSV on different receivers: both runs' bits are kept (more receivers
+    come from the pilot than either run holds), the rest is computed once, and SSV's pilot traced
+    through the BVH raycast's pilot built instead of building its own."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.8, center=(0, 1.3, 0))))
+    rec = _receivers(scene, 96, 72)
+    config = AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, min_seconds=0.0, min_pilot=256,
+                        penumbra=False, soft_candidates=("raycast", "ssv"), timer=_ticking())
+    res = _run(scene, rec, RECT, 64, config)
+    assert res.counters["auto/receivers from the pilot"] > 256  # each run holds 256
+    pilot = Pilot(_runner(RECT, 64, 0, None), ws.Scene.from_arrays(scene.points, scene.indices), rec, config)
+    pilot.predict("raycast", float("inf"))
+    pilot.predict("ssv", 1.0)
+    key = ("raycast casters", "cpu", True)
+    assert pilot.twins["ssv"]._device_cache[key] is pilot.twins["raycast"]._device_cache[key]
+    (a, ra), (b, rb) = pilot.partial["raycast"], pilot.partial["ssv"]
+    assert len(np.setdiff1d(b, a)) > 0 and np.array_equal(ra.visibility, raycast(scene, ws.Receivers.from_points(
+        rec.positions[a], rec.normals[a]), RECT, samples=64).visibility)
+
+
+def test_a_hard_light_with_no_bvh_yet_goes_to_afsm_where_the_bvh_alone_costs_more():
+    """The set-up estimate read on an injected clock (one tick a reading: one call is a tick, times
+    the triangle ratio): over ``quick_seconds`` AFSM runs on everything and is the answer, with
+    raycast's bits; with a BVH already on the scene raycast is piloted as usual."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.8, center=(0, 1.3, 0))))
+    rec = _receivers(scene, 96, 72)
+    light = ws.PointLight(position=(0.2, 4.0, 0.1))
+    config = AutoConfig(cache=False, min_pilot=256, timer=_ticking(1e-3), quick_seconds=1e-3)
+    res = _run(scene, rec, light, 1, config)
+    assert res.method == "afsm" and "BVH alone" in res.choice["reason"]
+    assert res.counters["auto/receivers from the pilot"] == len(rec)
+    slow = _run(scene, rec, light, 1, AutoConfig(cache=False, min_pilot=256, timer=_ticking(1e-3),
+                                                 quick_seconds=np.inf))
+    assert "BVH alone" not in slow.choice["reason"]
+    warm = ws.Scene.from_arrays(scene.points, scene.indices)
+    raycast(warm, rec, light)  # builds the BVH on the scene
+    again = _run(warm, rec, light, 1, config)
+    assert "BVH alone" not in again.choice["reason"] and again.method == "raycast"

@@ -92,6 +92,7 @@ def test_auto_picks_once_per_topology_and_light_class_and_stays_exact():
     nfloor = len(FLOOR[0])
     config = AutoConfig(min_pilot=128, cache=False, timer=_Clock())
     pipe = ShadowPipeline(ws.Scene.from_arrays(pts, idx), _light(0.0), samples=32, config=config)
+    bvhs = []
     for f in range(4):
         moved = _moved(pts, nfloor, f)
         pipe.update(points=moved, light=_light(0.7 * f))
@@ -107,6 +108,9 @@ def test_auto_picks_once_per_topology_and_light_class_and_stays_exact():
         else:
             assert ch["pilot runs"] == 0 and frame.result.counters["auto/pilot runs"] == 0
             assert ch["kept pick"] and ch["method"] == first
+        if f >= 2:  # the kept pick runs on the whole scene, whose BVH is refitted, not rebuilt
+            bvhs.append(pipe.scene._device_cache[("raycast casters", "cpu", True)].bvh)
+    assert first == "raycast" and bvhs[0] is bvhs[1]
     assert pipe.pilots == 1
     pipe.update(light=ws.PointLight(position=(0.3, 3.0, 0.1)))  # another light class: pick again
     frame = pipe.run()

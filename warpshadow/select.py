@@ -401,7 +401,11 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     timer = config.timer or time.perf_counter
     key = content_key(scene, receivers, light, samples, seed, threads, config) \
         if config.cache and decided is None else None
-    scene, culled = _cull_casters(scene, receivers, light)
+    culled = 0
+    # not where a BVH is on the scene already (a culled copy would build its own) nor for a kept
+    # pick (ShadowPipeline: the BVH it refits lives on the whole scene)
+    if decided is None and ("raycast casters", "cpu", True) not in scene._device_cache:
+        scene, culled = _cull_casters(scene, receivers, light)
     decision = cached(key) if key is not None else decided
     hit = decision is not None
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
