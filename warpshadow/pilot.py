@@ -9,33 +9,42 @@ this light, this machine.
 
 What is run. Receivers are put in Morton order and taken in runs of consecutive receivers
 (``RUN``) spread evenly along it: stratified over the scene, as dense as the whole set within a
-run. A method whose work is per receiver (raycast, SSV, AFSM) runs on 16 receivers first, which
-builds what it caches on the scene (raycast's BVH, SSV's edge table), again where that first run
-built something (so that the time is a warm one), then on ``n`` receivers (a 64th, at least
-1,024: raycast changes how it gathers casters at that size); the two warm sizes give a per-call
-cost ``F`` and a cost per receiver ``c``, and the prediction is ``F + c N``. HPC's work is per
-triangle (each is cast into all receivers): it runs on all receivers with a 64th of the
-triangles, in blocks of Morton-ordered triangles (neighbours together, as its clusters want
-them); of its time ``t`` the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is
-``g C``, the rest the receivers' part ``R`` (where a version reports no such stages, ``R`` is
-timed in a run with no triangles), and the prediction is ``R + C``; where the scene has no more
-triangles than that, the pilot is the whole run.
+run. The first candidate (raycast, the reference) runs first on ``n`` receivers (a 64th, at
+least 1,024: raycast changes how it gathers casters at that size), cold: that run builds what it
+keeps on the scene (the BVH, which the answer needs anyway; its reported build time is not
+counted into the rate). Its time scaled to all receivers bounds the whole problem from above;
+where that bound is under ``min_seconds`` nothing else is run (the cheap case: one pilot call,
+whose bits are part of the answer, then the rest). Otherwise, and for every later candidate whose
+work is per receiver (SSV, AFSM), a run on 16 receivers (for a later one, first cold, which
+builds what it caches, then again warm) and one on ``n`` give a per-call cost ``F`` and a cost
+per receiver ``c``, and the prediction is ``F + c N``. HPC's work is per triangle (each is cast
+into all receivers): it runs on all receivers with a 64th of the triangles, in blocks of
+Morton-ordered triangles (neighbours together, as its clusters want them); of its time ``t`` the
+part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers'
+part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no triangles),
+and the prediction is ``R + C``. Where the scene has no more triangles than that, HPC's pilot is
+its whole run: under an area light it then goes first, and its run is the answer (no other pilot
+could save anything once the answer exists). For a hard light on a scene with no BVH yet,
+raycast's set-up is estimated first by one call on every 64th caster with no receivers; where it
+exceeds ``quick_seconds``, AFSM (which builds nothing per scene) runs on every receiver and is the
+answer (``select._hard_quick``): on every hard row of ``bench/auto.py`` a cold raycast was 2-10x
+slower than AFSM, nearly all of it the build.
 
-Budget. Candidates are piloted in order (raycast, the reference, first); where its predicted
-total is below ``min_seconds`` no other is. A later candidate whose first, smallest run already
+Budget. Candidates are piloted in order; where the first one's predicted total is below
+``min_seconds`` no other is. A later candidate whose first, smallest run already
 takes longer than the best predicted total is dropped; its per-scene set-up (SSV's edge table) is
 first estimated on a 64th and a 32nd of the triangles, and the candidate skipped where that would
 exceed ``setup_share`` (half) of the best total; it is piloted only while what the pilots have
 spent (less the warm-ups that built structures: the method keeps them if picked, and the set-up
-estimate bounded them; less the first candidate's main run, part of its answer if it wins and the
-price of knowing what any other must beat), plus
+estimate bounded them; less the first candidate's main run, part of the answer and the price of
+knowing what any other must beat), plus
 one call as cheap as the cheapest seen, stays within ``budget`` times the best predicted total,
 and its main run takes no more receivers than what is left of the budget pays for (at its
-warm-up's rate). A pilot that covered the whole problem (HPC on a scene of fewer triangles than
-its pilot takes) is the answer if that method is picked, and the pick's own main pilot run is
-part of its answer (those receivers are not computed again). The structures a pilot builds live
-on a copy of the scene's cache and are kept only for the method that is picked, so nothing stays
-that the chosen method does not use.
+warm-up's rate). Every pilot run on whole receivers with all the casters gave exact bits, so
+every one of them (not only the pick's) is part of the answer: those receivers are not computed
+again. The structures a pilot builds live on a copy of the scene's cache (a later pilot's copy
+takes what an earlier one built and it uses too: ``SHARED``, raycast's BVH for SSV) and are kept
+only for the method that is picked, so nothing stays that the chosen method does not use.
 
 Clock. Pilots are compared by the process's CPU time (``AutoConfig.clock``): on a shared machine
 other processes' load moves wall times by several times between runs, not the work a method does.
@@ -44,7 +53,8 @@ Predictions are reported in wall seconds, at the wall-to-CPU ratio each method's
 Robust pick. The smallest prediction wins unless an earlier candidate is within ``margin`` of it
 (timings are noisy: a near tie goes to the earlier candidate, a stable rule). The pick is cached
 by content (scene, light, receivers, samples, seed, threads, config), so a repeat is
-deterministic and costs no pilot.
+deterministic and costs no pilot; ``ShadowPipeline`` keeps one per topology and light class
+instead (moving vertices change the content every frame).
 """
 
 from __future__ import annotations
@@ -544,9 +554,10 @@ class Pilot:
         best = float("inf")
         t = len(self.scene.caster_ids())
         whole = [m for m in candidates if m in TRIANGLE_SCALED and self._triangle_take(self.scene) >= t]
-        if whole and np.isfinite(self.config.budget):
-            # a candidate whose pilot is its whole run (HPC on a scene of so few triangles, its best
-            # case) goes first: its run is the answer, and no other pilot could then save anything
+        if whole and not self.hard and np.isfinite(self.config.budget):
+            # a candidate whose pilot is its whole run (HPC on a scene of so few triangles under an
+            # area light, its best case) goes first: its run is the answer, and no other pilot could
+            # then save anything (under a hard light HPC was slower than AFSM on cornell: not there)
             p = self.predict(whole[0], best)
             if p is not None and whole[0] in self.results:
                 for other in candidates:
