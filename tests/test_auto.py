@@ -244,3 +244,15 @@ def test_a_hard_light_with_no_bvh_yet_goes_to_afsm_where_the_bvh_alone_costs_mor
     raycast(warm, rec, light)  # builds the BVH on the scene
     again = _run(warm, rec, light, 1, config)
     assert "BVH alone" not in again.choice["reason"] and again.method == "raycast"
+
+
+def test_an_hpc_pilot_that_is_its_whole_run_goes_first_and_is_the_answer():
+    """Two caster triangles under an area light: HPC's pilot takes every triangle, so it runs first
+    and its run is the answer (no other candidate is piloted), with raycast's bits."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, BOX))
+    rec = _receivers(scene, 96, 72)
+    res = _run(scene, rec, BIG, 64, AutoConfig(cache=False, min_pilot=256, penumbra=False, timer=_ticking()))
+    assert res.method == "hpc" and "whole problem" in res.choice["reason"]
+    assert set(res.choice["predictions"]) == {"hpc"} and res.choice["pilot runs"] == 1
+    assert all("whole problem" in res.choice["notes"][m] for m in ("raycast", "ssv"))
+    assert res.counters["auto/receivers from the pilot"] == len(rec)
