@@ -148,7 +148,7 @@ class ShadowPipeline:
 
             self._topology = hashlib.blake2b(np.ascontiguousarray(self.scene.indices).tobytes(),
                                              digest_size=16).hexdigest()
-        cfg = self.config.key() if self.config is not None else None
+        cfg = self.config.key() if hasattr(self.config, "key") else self.config  # a wrong type: shadows() says so
         light = self.light
         return (self._topology, len(rec), type(light).__name__, light.is_area, self.samples, self.seed,
                 self.threads, cfg)
