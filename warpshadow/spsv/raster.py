@@ -54,6 +54,9 @@ GUARD = 2.0
 MAXV = 10
 #: Margin [window depth] by which tile culling must clear the low-resolution bounds.
 Z_MARGIN = 1e-9
+#: Private: ``True`` runs every stencil pass as before its shortcuts (each sample of a tile through
+#: the per-sample float64 tests, no pass shared between modes), the path they are tested against.
+_REFERENCE = False
 
 KIND_QUAD, KIND_LIGHT_CAP, KIND_DARK_CAP = 0, 1, 2
 CULL_NONE, CULL_UNTOUCHED, CULL_SCISSOR, CULL_BOUNDS, CULL_ZPASS, CULL_ZFAIL = 0, 1, 2, 3, 4, 5
@@ -461,6 +464,10 @@ class SampleArrays:
     tile_z: wp.array[wp.vec2d]
     tile_start: wp.array[wp.int32]
     tile_sample: wp.array[wp.int32]
+    # each tile's samples again, sorted by window y (then pixel), with their positions alongside:
+    # a polygon's rows of samples are one contiguous run, read without an indirection
+    ysort_sample: wp.array[wp.int32]
+    ysort_xy: wp.array[wp.vec2d]
 
 
 @wp.func
@@ -510,6 +517,37 @@ def _tile_outside(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: int
         if out:
             return True
     return False
+
+
+@wp.func
+def _tile_inside(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: int, nv: int, box: wp.vec4d) -> bool:
+    """Whether every point of the rectangle ``box`` is one that :func:`_covers` (no slack) covers.
+
+    Per edge, the computed edge function ``g`` (the rounded ``dx``, ``dy`` of :func:`_covers`, so
+    ``g`` is affine in ``(x, y)`` before rounding) must exceed ``margin`` at the four corners. The
+    rounding of one evaluation is below ``4 u (|dx| + |dy|) (|x| + |y| + |e0| + |e1|)``
+    (``u = 2**-53``, an FMA or not), far below ``margin``; the exact ``g`` at a point of the box is
+    at least its least corner value, so ``_covers``' rounded value there is strictly positive:
+    the sample is covered, and no tie rule applies."""
+    big = wp.max(wp.max(wp.abs(box[0]), wp.abs(box[1])), wp.max(wp.abs(box[2]), wp.abs(box[3])))
+    for i in range(nv):
+        e = edges[v0 + i]
+        s = esig[v0 + i]
+        dx = e[2] - e[0]
+        dy = e[3] - e[1]
+        margin = wp.float64(1.0e-9) * (wp.abs(dx) + wp.abs(dy)) * (
+            wp.float64(2.0) * big + wp.abs(e[0]) + wp.abs(e[1]) + wp.float64(1.0))
+        for k in range(4):
+            x = box[0]
+            y = box[1]
+            if k == 1 or k == 3:
+                x = box[2]
+            if k >= 2:
+                y = box[3]
+            f = dx * (y - e[1]) - dy * (x - e[0])
+            if s * f <= margin:
+                return False
+    return True
 
 
 @wp.func
@@ -648,6 +686,7 @@ def stencil_kernel(
     hz: int,
     use_bounds: int,
     depth_test: int,
+    shortcut: int,
     stencil: wp.array[wp.int32],
     work: wp.array[wp.int32],
     p_code: wp.array[wp.int32],
@@ -699,14 +738,43 @@ def stencil_kernel(
         pixels = int(0)
         npass = int(0)
         upd = int(0)
-        for j in range(S.tile_start[t], S.tile_start[t + 1]):
-            i = S.tile_sample[j]
-            s = S.xy[i]
-            # outside the polygon's bounds is outside the polygon (a sample on its boundary is inside them)
-            if s[0] < b[0] or s[0] > b[2] or s[1] < b[1] or s[1] > b[3]:
-                continue
-            if not _covers(P.edges, P.esig, v0, nv, s[0], s[1], wp.float64(0.0)):
-                continue
+        # a tile whose samples' box lies inside the polygon's bounds and, by a proven margin, inside
+        # every edge: every sample is covered, as the per-sample tests would find (see _tile_inside)
+        inside = False
+        if shortcut != 0 and box[0] >= b[0] and box[2] <= b[2] and box[1] >= b[1] and box[3] <= b[3]:
+            inside = _tile_inside(P.edges, P.esig, v0, nv, box)
+        j0 = S.tile_start[t]
+        j1 = S.tile_start[t + 1]
+        if shortcut != 0 and not inside:
+            # the samples whose y is in the bounds form one run of the y-sorted list: find its start
+            hi = j1
+            while j0 < hi:
+                mid = (j0 + hi) // 2
+                if S.ysort_xy[mid][1] < b[1]:
+                    j0 = mid + 1
+                else:
+                    hi = mid
+        for j in range(j0, j1):
+            i = int(0)
+            s = wp.vec2d()
+            if shortcut != 0:
+                s = S.ysort_xy[j]
+                if not inside:
+                    if s[1] > b[3]:
+                        break
+                    if s[0] < b[0] or s[0] > b[2]:
+                        continue
+                    if not _covers(P.edges, P.esig, v0, nv, s[0], s[1], wp.float64(0.0)):
+                        continue
+                i = S.ysort_sample[j]
+            else:
+                i = S.tile_sample[j]
+                s = S.xy[i]
+                # outside the polygon's bounds is outside the polygon (a sample on its boundary is inside them)
+                if s[0] < b[0] or s[0] > b[2] or s[1] < b[1] or s[1] > b[3]:
+                    continue
+                if not _covers(P.edges, P.esig, v0, nv, s[0], s[1], wp.float64(0.0)):
+                    continue
             pixels += 1
             quads = quads | (1 << _sample_quad(s, t, tiles_x))
             work[i] = work[i] + 1
@@ -856,6 +924,9 @@ def _device_samples(frame: Frame) -> SampleArrays:
     out.background = _wp(f.background.astype(np.int32), wp.int32)
     out.tile_box, out.tile_z = _wp(f.tile_box, wp.vec4d), _wp(f.tile_z, wp.vec2d)
     out.tile_start, out.tile_sample = _wp(f.tile_start, wp.int32), _wp(f.tile_sample, wp.int32)
+    tile = np.repeat(np.arange(len(f.tile_start) - 1), np.diff(f.tile_start))
+    by_y = f.tile_sample[np.lexsort((f.tile_sample, f.xy[f.tile_sample, 1], tile))]
+    out.ysort_sample, out.ysort_xy = _wp(by_y.astype(np.int32), wp.int32), _wp(f.xy[by_y], wp.vec2d)
     return out
 
 
@@ -917,9 +988,23 @@ class StencilSetup:
         self.bounds = _wp(bounds if len(bounds) else np.zeros((1, 2)), wp.vec2d)
         self.samples = _device_samples(frame)
         self.tiles = _active_tiles(self.tile_start)
+        # passes run so far, by their inputs: the modes of one render share some (the oracle's
+        # Z-pass costs are the zpass+bounds pass)
+        self._passes: dict = {}
 
     def run(self, pair_mode: np.ndarray, *, hz: bool, bounds: bool, depth_test: bool = True,
             threads: int | None = None) -> PassResult:
+        """One stencil pass; a pass this setup already ran (same modes and switches) is not run
+        again: its result is returned (do not modify it)."""
+        pair_mode = np.asarray(pair_mode, np.int32)
+        if _REFERENCE:
+            return self._run(pair_mode, hz=hz, bounds=bounds, depth_test=depth_test, threads=threads)
+        key = (pair_mode.tobytes(), bool(hz), bool(bounds), bool(depth_test))
+        if key not in self._passes:
+            self._passes[key] = self._run(pair_mode, hz=hz, bounds=bounds, depth_test=depth_test, threads=threads)
+        return self._passes[key]
+
+    def _run(self, pair_mode: np.ndarray, *, hz: bool, bounds: bool, depth_test: bool, threads: int | None):
         f = self.frame
         n = f.view.width * f.view.height
         k = max(1, len(self.pair_poly))
@@ -930,7 +1015,8 @@ class StencilSetup:
             _launch(stencil_kernel, self.tiles,
                     [_wp(self.tile_start, wp.int32), _wp(self.pair_poly, wp.int32),
                      _wp(np.asarray(pair_mode, np.int32), wp.int32), self.dev, self.scissor, self.bounds,
-                     self.samples, f.view.width, f.view.height, f.tiles_x, int(hz), int(bounds), int(depth_test)],
+                     self.samples, f.view.width, f.view.height, f.tiles_x, int(hz), int(bounds), int(depth_test),
+                     int(not _REFERENCE)],
                     [stencil, work, *outs], threads)
         m = len(self.pair_poly)
         code, quads, pixels, passes, updates = (o.numpy()[:m] for o in outs)

@@ -62,6 +62,7 @@ from ..lights import DirectionalLight, Light, PointLight
 from ..receivers import Receivers, receiver_offset
 from ..results import ShadowResult
 from ..scene import Scene
+from . import raster
 from .hwmodel import HwParams, Report, model, store_depth_bounds, work_array
 from .raster import (MAXV, CULL_BOUNDS, CULL_NONE, CULL_SCISSOR, CULL_UNTOUCHED, CULL_ZFAIL, CULL_ZPASS, KIND_DARK_CAP,
                      KIND_LIGHT_CAP, KIND_QUAD, SKIP, ZFAIL, ZPASS, StencilSetup, View, clip_planes, depth_prepass,
@@ -597,8 +598,9 @@ def _draw(prep: _Prepared, mode: str, *, cull: bool, depth_test: bool, threads) 
                      "spsv/pixels processed": c["pixels"], "spsv/volumes": prep.n_groups,
                      "spsv/degenerate casters": c["degenerate_casters"]})
     result = ShadowResult("spsv", vis, None, 1, timings=timings, counters=counters, config=config)
-    return SpsvImage(mode, shadow.reshape(h, w), receivers, result, res.stencil.reshape(h, w),
-                     res.work.reshape(h, w), rep, tile_work, gt, view.near)
+    # copies: a pass can be shared by several modes' images
+    return SpsvImage(mode, shadow.reshape(h, w), receivers, result, res.stencil.reshape(h, w).copy(),
+                     res.work.reshape(h, w).copy(), rep, tile_work, gt, view.near)
 
 
 def per_polygon_work(res, n_polys: int) -> np.ndarray:
@@ -657,8 +659,12 @@ def oracle_costs(setup: StencilSetup, group: np.ndarray, tile: np.ndarray, threa
     key = group.astype(np.int64) * len(setup.frame.tile_box) + tile
     u, inv = np.unique(key, return_inverse=True)
     out = {"key": u}
+    quad = setup.polys.kind[setup.pair_poly] == KIND_QUAD if len(tile) else np.zeros(0, bool)
     for m, name in ((ZPASS, "zpass"), (ZFAIL, "zfail")):
-        r = setup.run(np.full(len(tile), m, np.int32), hz=True, bounds=True, threads=threads)
+        # Z-pass with tile culling culls every cap pair before any pixel, so leaving the caps
+        # undrawn (as mode zpass+bounds does, whose pass this then is) changes no cost
+        modes = np.where(quad, m, SKIP) if m == ZPASS and not raster._REFERENCE else np.full(len(tile), m)
+        r = setup.run(modes.astype(np.int32), hz=True, bounds=True, threads=threads)
         done = r.code == CULL_NONE
         out[f"{name}_pixels"] = np.bincount(inv, weights=r.pixels * done, minlength=len(u)).astype(np.int64)
         out[f"{name}_updates"] = np.bincount(inv, weights=r.updates * done, minlength=len(u)).astype(np.int64)
