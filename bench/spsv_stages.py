@@ -27,7 +27,7 @@ import warpshadow as ws  # noqa: E402
 from warpshadow.spsv.render import MODES, render_modes  # noqa: E402
 
 import scenes  # noqa: E402
-from common import emitter  # noqa: E402
+from common import emitter, provenance  # noqa: E402
 
 
 def _run(b, light, size, threads):
@@ -56,13 +56,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "bench" / "out" / "spsv_stages.jsonl"))
     args = ap.parse_args(argv)
     b = scenes.load(args.scene)
-    emit = emitter(args.out)
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     _run(b, b.hard, args.size, args.threads)  # warm-up: compile
     rows = [_run(b, b.hard, args.size, args.threads) for _ in range(args.repeats)]
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
     med["per mode"] = med["total"] / len(MODES)
-    emit({"scene": args.scene, "size": args.size, "threads": args.threads, "label": args.label, **med})
-    print(args.label, " ".join(f"{k}={v:.3f}" for k, v in med.items()), flush=True)
+    with open(out, "a") as f:  # appended: rows of several checkouts compared in one run
+        emitter(f, provenance("spsv_stages", args.repeats), [],
+                lambda r: f"{args.label} " + " ".join(f"{k}={v:.3f}" for k, v in med.items()))(
+            {"scene": args.scene, "size": args.size, "threads": args.threads, "label": args.label, **med})
     return 0
 
 

@@ -495,6 +495,29 @@ def _covers(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: int, nv: 
 
 
 @wp.func
+def _uncovering_edge(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: int, nv: int, x: wp.float64,
+                     y: wp.float64, first: int) -> int:
+    """:func:`_covers` with no slack, the edges tried from ``first`` on (the one that failed the
+    last sample usually fails the next): -1 where the sample is covered, else an edge it is
+    outside of. Each edge's test is :func:`_covers`' own, so the answer is the same in any order."""
+    zero = wp.float64(0.0)
+    i = first
+    for _n in range(nv):
+        e = edges[v0 + i]
+        f = (e[2] - e[0]) * (y - e[1]) - (e[3] - e[1]) * (x - e[0])
+        if f == zero:
+            f = -(e[3] - e[1])
+            if f == zero:
+                f = e[2] - e[0]
+        if esig[v0 + i] * f <= zero:
+            return i
+        i += 1
+        if i == nv:
+            i = 0
+    return -1
+
+
+@wp.func
 def _tile_outside(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: int, nv: int, box: wp.vec4d) -> bool:
     """Whether the rectangle ``box`` lies entirely outside one edge (with a relative margin)."""
     for i in range(nv):
@@ -754,6 +777,7 @@ def stencil_kernel(
                     j0 = mid + 1
                 else:
                     hi = mid
+        first = int(0)
         for j in range(j0, j1):
             i = int(0)
             s = wp.vec2d()
@@ -764,7 +788,9 @@ def stencil_kernel(
                         break
                     if s[0] < b[0] or s[0] > b[2]:
                         continue
-                    if not _covers(P.edges, P.esig, v0, nv, s[0], s[1], wp.float64(0.0)):
+                    miss = _uncovering_edge(P.edges, P.esig, v0, nv, s[0], s[1], first)
+                    if miss >= 0:
+                        first = miss
                         continue
                 i = S.ysort_sample[j]
             else:
