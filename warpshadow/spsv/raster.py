@@ -518,6 +518,38 @@ def _uncovering_edge(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: 
 
 
 @wp.func
+def _band_span(edges: wp.array[wp.vec4d], v0: int, nv: int, lo: wp.float64, hi: wp.float64) -> wp.vec2d:
+    """The x-extent of a convex polygon within the band ``lo <= y <= hi``, its edges clipped to the
+    band, widened by a relative margin (1e-7, far above the rounding of the clipping and of the
+    edge functions, as in :func:`_band_columns`): a sample of the band outside it is one
+    :func:`_covers` does not cover. Empty (``x0 > x1``) where the polygon misses the band."""
+    xmin = wp.float64(1.0e300)
+    xmax = wp.float64(-1.0e300)
+    big = wp.float64(0.0)
+    zero = wp.float64(0.0)
+    one = wp.float64(1.0)
+    for i in range(nv):
+        e = edges[v0 + i]
+        if wp.max(e[1], e[3]) < lo or wp.min(e[1], e[3]) > hi:
+            continue
+        t0 = zero
+        t1 = one
+        dy = e[3] - e[1]
+        if dy != zero:
+            ta = (lo - e[1]) / dy
+            tb = (hi - e[1]) / dy
+            t0 = wp.clamp(wp.min(ta, tb), zero, one)
+            t1 = wp.clamp(wp.max(ta, tb), zero, one)
+        x0 = e[0] + t0 * (e[2] - e[0])
+        x1 = e[0] + t1 * (e[2] - e[0])
+        xmin = wp.min(xmin, wp.min(x0, x1))
+        xmax = wp.max(xmax, wp.max(x0, x1))
+        big = wp.max(big, wp.max(wp.abs(e[0]), wp.abs(e[2])))
+    pad = wp.float64(1.0e-7) * (one + big)
+    return wp.vec2d(xmin - pad, xmax + pad)
+
+
+@wp.func
 def _tile_outside(edges: wp.array[wp.vec4d], esig: wp.array[wp.float64], v0: int, nv: int, box: wp.vec4d) -> bool:
     """Whether the rectangle ``box`` lies entirely outside one edge (with a relative margin)."""
     for i in range(nv):
@@ -778,6 +810,8 @@ def stencil_kernel(
                 else:
                     hi = mid
         first = int(0)
+        band_hi = wp.float64(-1.0e300)
+        span = wp.vec2d(wp.float64(1.0), wp.float64(0.0))
         for j in range(j0, j1):
             i = int(0)
             s = wp.vec2d()
@@ -787,6 +821,12 @@ def stencil_kernel(
                     if s[1] > b[3]:
                         break
                     if s[0] < b[0] or s[0] > b[2]:
+                        continue
+                    if s[1] > band_hi:
+                        # a new band of one pixel's height from this sample down: where in x it can be covered
+                        band_hi = s[1] + wp.float64(1.0)
+                        span = _band_span(P.edges, v0, nv, s[1], band_hi)
+                    if s[0] < span[0] or s[0] > span[1]:
                         continue
                     miss = _uncovering_edge(P.edges, P.esig, v0, nv, s[0], s[1], first)
                     if miss >= 0:
