@@ -29,6 +29,12 @@ Conventions (one place, every pass obeys them):
   separates the eye from the receiver (the crossing lies strictly between them). It is the sign
   of one float64 plane evaluation, not a comparison of two rounded depths. Dark caps lie at
   infinity and never pass; on background pixels every finite polygon passes.
+- Shortcuts of the stencil pass, none of which changes a result: a tile whose samples' box lies
+  inside a polygon by a proven rounding margin takes every sample without edge tests
+  (``_tile_inside``); a tile's samples are read sorted by y, so a polygon's rows are one run; per
+  one-pixel band of them the polygon's x-extent (``_band_span``) rejects samples beyond it; and a
+  sample's edge tests start from the edge that rejected the previous sample. ``_REFERENCE = True``
+  turns them off (and the sharing of passes in :class:`StencilSetup`), for the tests.
 """
 
 from __future__ import annotations
