@@ -1,8 +1,9 @@
 """The stencil pass's shortcuts change nothing: every mode's shadows, stencil, per-pixel work,
 counts and modelled cycles equal those of the reference path (``raster._REFERENCE``: every sample
 through the per-sample float64 tests, no pass shared between modes), on fixed scenes and on the
-property tests' generated ones; and the tile-level accept the shortcut rests on is checked
-against the per-sample coverage test it stands in for."""
+property tests' generated ones (their budget: ``tests/conftest.py``'s profiles); and the
+tile-level accept the shortcut rests on is checked against the per-sample coverage test it
+stands in for."""
 
 import numpy as np
 import pytest
@@ -78,11 +79,10 @@ def test_shortcuts_change_nothing_on_the_issue_scenes():
 
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import given, settings  # noqa: E402
+from hypothesis import given  # noqa: E402
 from test_spsv_property import SIZES, cases  # noqa: E402
 
 
-@settings(max_examples=8)
 @given(case=cases(), size=SIZES)
 def test_shortcuts_change_nothing_on_generated_scenes(case, size):
     scene, cam, light = case
