@@ -32,16 +32,16 @@ import warp as wp
 
 from . import parallel
 from .bvh import BvhNodes, empty_nodes
+from .raycast import _transmittance  # the same optical-depth rule as raycast's kernels
 from .lights import CylinderLight, DirectionalLight, DomeLight, Light, cmj_unit_square
 from .receivers import Receivers
 from .results import ShadowResult, unpack_bits
-from .scene import OPTICAL_DEPTH_SCALE, Scene
+from .scene import Scene
 
 wp.set_module_options({"enable_backward": False})
 
 __all__ = ["environment_visibility", "hemisphere_uv", "irradiance", "sky_directions"]
 
-_INV_DEPTH_SCALE = 1.0 / OPTICAL_DEPTH_SCALE
 #: Receivers per host chunk when irradiance is summed over (receiver, sample) pairs in NumPy.
 IRRADIANCE_CHUNK = 4096
 
@@ -94,13 +94,6 @@ def sky_directions_kernel(base: int, normals: wp.array[wp.vec3], uv: wp.array[wp
     i = base + wp.tid()
     for j in range(uv.shape[0]):
         out[i - base, j] = sky_direction(normals[i], uv[j])
-
-
-@wp.func
-def _transmittance(total: wp.int64) -> wp.float64:
-    if total < wp.int64(0):
-        return wp.float64(0.0)
-    return wp.exp(-wp.float64(total) * wp.float64(_INV_DEPTH_SCALE))
 
 
 def _make_visibility_kernel(per_receiver: bool, translucent: bool, brute_force: bool):
