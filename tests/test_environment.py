@@ -151,3 +151,21 @@ def test_embree_takes_the_new_lights_on_the_same_directions():
         got = ws.shadows(scene, rec, light, method="embree", samples=64)
         # Embree's own float32 test may differ on grazing ties only
         assert np.count_nonzero(got.blocked_bits != ref.blocked_bits) <= 2
+
+
+def test_thesis_methods_called_directly_refuse_lights_they_cannot_do_exactly():
+    """Not only through shadows(): afsm(), hpc() and ssv() themselves refuse a dome and a soft sun
+    (and HPC and SSV a cylinder) with one clear message that names raycast."""
+    from warpshadow.afsm import afsm
+    from warpshadow.hpc import hpc
+    from warpshadow.ssv import ssv
+
+    pts = np.array([[-1, 0, -1], [1, 0, -1], [0, 0, 1], [-1, 1, -1], [1, 1, -1], [0, 1, 1]], np.float32)
+    scene = ws.Scene.from_arrays(pts, np.array([[0, 1, 2], [3, 4, 5]]))
+    rec = ws.Receivers.from_points(np.array([[0, 0.01, 0]], np.float32), np.array([[0, 1, 0]], np.float32))
+    dome, sun = ws.DomeLight(), ws.DirectionalLight(direction=(0, -1, 0), angle_deg=2.0)
+    cylinder = ws.CylinderLight(center=(0, 3, 0), axis=(1, 0, 0), radius=0.1, length=1.0)
+    for method, lights in ((afsm, (dome, sun)), (hpc, (dome, sun, cylinder)), (ssv, (dome, sun, cylinder))):
+        for light in lights:
+            with pytest.raises(ValueError, match="raycast"):
+                method(scene, rec, light)

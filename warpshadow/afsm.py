@@ -736,6 +736,9 @@ def afsm(
         :class:`ShadowResult`: ``visibility`` ``(N,)`` float32 (0 or 1; the transmittance where
         casters are semi-transparent), equal bit for bit to :func:`warpshadow.raycast.raycast`.
     """
+    from .select import check_light
+
+    check_light("afsm", light)  # a dome or a soft sun has no centre: refused, naming raycast
     if light.is_area:  # a hard-shadow method: an area light shines from its centre (DESIGN.md)
         light = PointLight(position=light.center, intensity=light.intensity, color=light.color, shadow=light.shadow)
     if not isinstance(light, (PointLight, DirectionalLight)):

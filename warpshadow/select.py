@@ -21,7 +21,7 @@ from .receivers import Receivers
 from .results import ShadowResult
 from .scene import Scene
 
-__all__ = ["available_methods", "describe_choice", "shadows"]
+__all__ = ["available_methods", "check_light", "describe_choice", "shadows"]
 
 #: Every method the design names, and whether it has landed yet.
 PLANNED_METHODS = ("raycast", "afsm", "hpc", "ssv", "spsv", "shadowmap", "embree", "auto")
@@ -147,7 +147,7 @@ def describe_choice(choice: dict | None) -> str | None:
         " (pick cached)" if choice.get("cached") else "")
 
 
-#: Methods that take every light soft and exactly (the others: see :func:`_check_light`).
+#: Methods that take every light soft and exactly (the others: see :func:`check_light`).
 _RAY_METHODS = ("raycast", "embree")
 
 
@@ -166,7 +166,7 @@ def _describe(light: Light) -> str:
     return f"a {type(light).__name__}"
 
 
-def _check_light(name: str, light: Light) -> None:
+def check_light(name: str, light: Light) -> None:
     """Refuse, clearly, a light the method cannot do exactly: a dome or a soft sun anywhere but
     the ray casters (no centre a hard method could use), a cylinder in HPC and SSV (planar and
     sphere lights only). AFSM takes a cylinder's centre, as for every area light; SPSV and the
@@ -485,7 +485,7 @@ def shadows(
     if method not in _METHODS:
         state = "is not implemented yet" if method in PLANNED_METHODS else "is unknown"
         raise ValueError(f"method {method!r} {state}; available: {', '.join(available_methods())}")
-    _check_light(method, light)
+    check_light(method, light)
     return _METHODS[method](
         scene, receivers, light, samples=samples, seed=seed, config=config, threads=threads, progress=progress
     )

@@ -179,6 +179,9 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     needs no silhouettes: its one sample is one shadow ray. Opaque casters only.
     """
     from ..raycast import _Casters, _light_samples, raycast
+    from ..select import check_light
+
+    check_light("ssv", light)  # a dome, a soft sun, a cylinder: refused, naming raycast
 
     config = config or SsvConfig()
     if not isinstance(config, SsvConfig):
