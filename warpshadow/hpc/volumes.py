@@ -225,6 +225,25 @@ def _hsv_edge(p0: wp.vec3d, p1: wp.vec3d, w: wp.vec3d, l: wp.vec3d) -> wp.vec4d:
 
 
 @wp.func
+def _box_corner(lo: wp.vec3d, hi: wp.vec3d, k: int) -> wp.vec3d:
+    """Corner ``k`` (bits: x, y, z take ``hi``) of the box ``[lo, hi]``."""
+    return wp.vec3d(wp.where((k & 1) != 0, hi[0], lo[0]), wp.where((k & 2) != 0, hi[1], lo[1]),
+                    wp.where((k & 4) != 0, hi[2], lo[2]))
+
+
+@wp.func
+def _grow_shadow_bounds(b: wp.vec4d, x: wp.vec3d, q: wp.vec3d, thick: wp.float64, m: wp.float64) -> wp.vec4d:
+    """The bounds ``b`` (umin, umax, vmin, vmax) on the light's plane grown by ``x`` seen from ``q``
+    (both in the light's frame), widened by the light's thickness and the margin ``m``."""
+    d = q[2] - x[2]
+    f = q[2] / d
+    err = thick * wp.length(x - q) / d + m
+    pu = q[0] + (x[0] - q[0]) * f
+    pv = q[1] + (x[1] - q[1]) * f
+    return wp.vec4d(wp.min(b[0], pu - err), wp.max(b[1], pu + err), wp.min(b[2], pv - err), wp.max(b[3], pv + err))
+
+
+@wp.func
 def proj_out(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, rect: wp.vec4d, m: wp.float64) -> bool:
     """Whether no segment from the box ``[lo, hi]`` to a sample inside ``rect`` meets the triangle,
     seen on the light's plane: for a box wholly farther from that plane than the triangle, the
@@ -234,28 +253,16 @@ def proj_out(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, re
     box is not that far."""
     top = tris.hmax[t] + m
     far = wp.float64(_FAR)
-    umin = far
-    umax = -far
-    vmin = far
-    vmax = -far
+    b = wp.vec4d(far, -far, far, -far)  # umin, umax, vmin, vmax
     for k in range(8):
-        p = wp.vec3d(wp.where((k & 1) != 0, hi[0], lo[0]), wp.where((k & 2) != 0, hi[1], lo[1]),
-                     wp.where((k & 4) != 0, hi[2], lo[2]))
+        p = _box_corner(lo, hi, k)
         q = light.frame * (p - light.origin)
         if q[2] <= top:
             return False
         for i in range(3):
             x = tris.local[3 * t + i]
-            d = q[2] - x[2]
-            f = q[2] / d
-            err = light.thick * wp.length(x - q) / d + m
-            pu = q[0] + (x[0] - q[0]) * f
-            pv = q[1] + (x[1] - q[1]) * f
-            umin = wp.min(umin, pu - err)
-            umax = wp.max(umax, pu + err)
-            vmin = wp.min(vmin, pv - err)
-            vmax = wp.max(vmax, pv + err)
-    return umax < rect[0] or umin > rect[1] or vmax < rect[2] or vmin > rect[3]
+            b = _grow_shadow_bounds(b, x, q, light.thick, m)
+    return b[1] < rect[0] or b[0] > rect[1] or b[3] < rect[2] or b[2] > rect[3]
 
 
 @wp.func
@@ -276,29 +283,16 @@ def cluster_out(lo: wp.vec3d, hi: wp.vec3d, c: int, tris: Tris, light: LightSet,
     top = lhi[2] + m
     rect = light.rects[light.groups]
     far = wp.float64(_FAR)
-    umin = far
-    umax = -far
-    vmin = far
-    vmax = -far
+    b = wp.vec4d(far, -far, far, -far)  # umin, umax, vmin, vmax
     for k in range(8):
-        p = wp.vec3d(wp.where((k & 1) != 0, hi[0], lo[0]), wp.where((k & 2) != 0, hi[1], lo[1]),
-                     wp.where((k & 4) != 0, hi[2], lo[2]))
+        p = _box_corner(lo, hi, k)
         q = light.frame * (p - light.origin)
         if q[2] <= top:
             return False
         for i in range(8):
-            x = wp.vec3d(wp.where((i & 1) != 0, lhi[0], llo[0]), wp.where((i & 2) != 0, lhi[1], llo[1]),
-                         wp.where((i & 4) != 0, lhi[2], llo[2]))
-            d = q[2] - x[2]
-            f = q[2] / d
-            err = light.thick * wp.length(x - q) / d + m
-            pu = q[0] + (x[0] - q[0]) * f
-            pv = q[1] + (x[1] - q[1]) * f
-            umin = wp.min(umin, pu - err)
-            umax = wp.max(umax, pu + err)
-            vmin = wp.min(vmin, pv - err)
-            vmax = wp.max(vmax, pv + err)
-    return umax < rect[0] or umin > rect[1] or vmax < rect[2] or vmin > rect[3]
+            x = _box_corner(llo, lhi, i)
+            b = _grow_shadow_bounds(b, x, q, light.thick, m)
+    return b[1] < rect[0] or b[0] > rect[1] or b[3] < rect[2] or b[2] > rect[3]
 
 
 @wp.func
