@@ -127,57 +127,35 @@ def _crosses(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, a: wp.vec3d, b: wp.vec3d, de
 
 
 @wp.func
-def _opposite(x: wp.float64, y: wp.float64, tie: wp.float64) -> int:
-    """Whether ``x`` and ``y`` have opposite signs: 0 no, 1 yes, 2 one of them within ``tie`` of 0."""
-    if wp.min(wp.abs(x), wp.abs(y)) <= tie:
-        return 2
-    if (x > wp.float64(0.0)) == (y > wp.float64(0.0)):
-        return 0
-    return 1
+def _cone_box(pl: wp.mat33d, ab: wp.mat33d, cen: wp.vec3d, ext: wp.vec3d, mask: int, tie: wp.float64) -> int:
+    """A box of samples (centre ``p + cen``, half extents ``ext``) against the planes of ``mask``
+    (rows of ``pl``, ``ab`` their absolute values; inside is positive): -1 if the box lies wholly
+    outside one of them, else the planes the box still straddles (0: every sample inside, none
+    within ``tie`` of a plane)."""
+    left = mask
+    for k in range(3):
+        if (mask >> k) & 1 != 0:
+            v = pl[k, 0] * cen[0] + pl[k, 1] * cen[1] + pl[k, 2] * cen[2]
+            w = ab[k, 0] * ext[0] + ab[k, 1] * ext[1] + ab[k, 2] * ext[2]
+            if v + w < -tie:
+                return -1
+            if v - w > tie:
+                left = left & ~(1 << k)
+    return left
 
 
 @wp.func
-def _sample_step(er: wp.float64, d: wp.vec3d, n_e: wp.vec3d, n_a: wp.vec3d, n_b: wp.vec3d, j: int,
-                 tie: wp.float64) -> wp.vec2i:
-    """One silhouette against one sample ``p + d``: ``(change of D, 1 if too close to tell)``."""
-    es = wp.dot(n_e, d)
-    c1 = _opposite(er, es, tie)
-    c2 = _opposite(wp.dot(n_a, d), wp.dot(n_b, d), tie)
-    if c1 == 0 or c2 == 0:
-        return wp.vec2i(0, 0)
-    if c1 == 2 or c2 == 2:
-        return wp.vec2i(0, 1)
-    if es > wp.float64(0.0):
-        return wp.vec2i(j, 0)
-    return wp.vec2i(-j, 0)
-
-
-@wp.func
-def _box_class(cen: wp.vec3d, ext: wp.vec3d, er: wp.float64, n_e: wp.vec3d, n_a: wp.vec3d, n_b: wp.vec3d,
-               abs_e: wp.vec3d, abs_a: wp.vec3d, abs_b: wp.vec3d, tie: wp.float64) -> int:
-    """A box of samples (centre ``p + cen``, half extents ``ext``) against one silhouette (plane
-    normals and their absolute values): 0 every sample outside its region, 1 every one inside
-    (and none within ``tie`` of a plane), 2 not decided for the box."""
-    ec = wp.dot(n_e, cen)
-    eh = wp.dot(abs_e, ext)
-    if er > wp.float64(0.0):
-        if ec - eh > tie:
-            return 0
-    elif ec + eh < -tie:
-        return 0
-    va = wp.dot(n_a, cen)
-    wa = wp.dot(abs_a, ext)
-    vb = wp.dot(n_b, cen)
-    wb = wp.dot(abs_b, ext)
-    if va - wa > tie and vb - wb > tie:
-        return 0
-    if va + wa < -tie and vb + wb < -tie:
-        return 0
-    across = (er > wp.float64(0.0) and ec + eh < -tie) or (er < wp.float64(0.0) and ec - eh > tie)
-    between = (va - wa > tie and vb + wb < -tie) or (va + wa < -tie and vb - wb > tie)
-    if across and between:
-        return 1
-    return 2
+def _cone_sample(pl: wp.mat33d, d: wp.vec3d, mask: int, tie: wp.float64) -> int:
+    """One sample ``p + d`` against the planes of ``mask``: 0 outside, 1 inside, 2 too close to tell."""
+    res = int(1)
+    for k in range(3):
+        if (mask >> k) & 1 != 0:
+            v = pl[k, 0] * d[0] + pl[k, 1] * d[1] + pl[k, 2] * d[2]
+            if v < -tie:
+                return 0
+            if v <= tie:
+                res = 2
+    return res
 
 
 @wp.func
@@ -196,52 +174,56 @@ def _hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3], demoted: _Demoted, 
 
 
 @wp.func
-def _abs3(v: wp.vec3d) -> wp.vec3d:
-    return wp.vec3d(wp.abs(v[0]), wp.abs(v[1]), wp.abs(v[2]))
+def _abs33(m: wp.mat33d) -> wp.mat33d:
+    return wp.mat33d(wp.abs(m[0, 0]), wp.abs(m[0, 1]), wp.abs(m[0, 2]), wp.abs(m[1, 0]), wp.abs(m[1, 1]),
+                     wp.abs(m[1, 2]), wp.abs(m[2, 0]), wp.abs(m[2, 1]), wp.abs(m[2, 2]))
 
 
 @wp.func
-def _edge_over_samples(p: wp.vec3d, er: wp.float64, n_e: wp.vec3d, n_a: wp.vec3d, n_b: wp.vec3d, j: int,
-                       tie: wp.float64, samples: wp.array[wp.vec3], box_c: wp.array[wp.vec3d],
-                       box_h: wp.array[wp.vec3d], off16: int, off4: int, scratch: wp.array2d[wp.int32],
-                       row: int) -> int:
-    """Add one silhouette's steps to the receiver's counters: per sample in ``scratch[row, :M]``,
-    per run of samples after them (a run decided whole gets one update). Returns 1 on a tie."""
+def _edge_over_samples(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
+                       box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
+                       scratch: wp.array2d[wp.int32], row: int) -> wp.vec3i:
+    """Add one silhouette's step ``inside`` to the samples of its region, the convex cone of the
+    three planes ``pl`` (inside positive): per sample in ``scratch[row, :M]``, per run of samples
+    after them (a run decided whole gets one update). A box tests only the planes its parent
+    straddles. Returns ``(1 on a tie, boxes tested, samples tested)``."""
     m = samples.shape[0]
-    inside = j
-    if er > wp.float64(0.0):
-        inside = -j  # a sample across from r lies on the negative side of the edge's plane
     n16 = off4 - off16
     n4 = box_c.shape[0] - off4
-    abs_e = _abs3(n_e)
-    abs_a = _abs3(n_a)
-    abs_b = _abs3(n_b)
+    ab = _abs33(pl)
+    nbox = int(0)
+    nsam = int(0)
     for g in range(off16):
-        c = _box_class(box_c[g] - p, box_h[g], er, n_e, n_a, n_b, abs_e, abs_a, abs_b, tie)
-        if c == 1:
+        nbox += 1
+        c = _cone_box(pl, ab, box_c[g] - p, box_h[g], 7, tie)
+        if c == 0:
             scratch[row, m + g] = scratch[row, m + g] + inside
-        if c != 2:
+        if c <= 0:
             continue
         for q in range(4 * g, wp.min(4 * g + 4, n16)):
             bq = off16 + q
-            c = _box_class(box_c[bq] - p, box_h[bq], er, n_e, n_a, n_b, abs_e, abs_a, abs_b, tie)
-            if c == 1:
+            nbox += 1
+            c1 = _cone_box(pl, ab, box_c[bq] - p, box_h[bq], c, tie)
+            if c1 == 0:
                 scratch[row, m + bq] = scratch[row, m + bq] + inside
-            if c != 2:
+            if c1 <= 0:
                 continue
             for w in range(4 * q, wp.min(4 * q + 4, n4)):
                 bw = off4 + w
-                c = _box_class(box_c[bw] - p, box_h[bw], er, n_e, n_a, n_b, abs_e, abs_a, abs_b, tie)
-                if c == 1:
+                nbox += 1
+                c2 = _cone_box(pl, ab, box_c[bw] - p, box_h[bw], c1, tie)
+                if c2 == 0:
                     scratch[row, m + bw] = scratch[row, m + bw] + inside
-                if c != 2:
+                if c2 <= 0:
                     continue
                 for js in range(4 * w, wp.min(4 * w + 4, m)):
-                    st = _sample_step(er, to_f64(samples[js]) - p, n_e, n_a, n_b, j, tie)
-                    if st[1] != 0:
-                        return 1
-                    scratch[row, js] = scratch[row, js] + st[0]
-    return 0
+                    nsam += 1
+                    st = _cone_sample(pl, to_f64(samples[js]) - p, c2, tie)
+                    if st == 2:
+                        return wp.vec3i(1, nbox, nsam)
+                    if st == 1:
+                        scratch[row, js] = scratch[row, js] + inside
+    return wp.vec3i(0, nbox, nsam)
 
 
 @wp.func
@@ -306,6 +288,9 @@ def ssv_kernel(
     jv = _Sil()
     ns = int(0)
     ncand = int(0)
+    npyr = int(0)  # candidates inside the pyramid to the light
+    nbox = int(0)
+    nsam = int(0)
     code = int(0)
     demoted = _Demoted()
     nd = int(0)
@@ -351,9 +336,7 @@ def ssv_kernel(
                         break
                 if out:
                     continue
-            if wp.length(wp.cross(a - p, b - p)) <= wp.float64(1.0e-12) * wp.length(a - p) * wp.length(b - p):
-                code = FALLBACK_DEGENERATE  # an edge through p
-                break
+            npyr += 1
             j = inp.cand_j[k]
             if j == 0:
                 for t in range(inp.tri_start[e], inp.tri_start[e + 1]):
@@ -379,6 +362,10 @@ def ssv_kernel(
                             nd += 1
             if j == 0:
                 continue
+            # only a silhouette is projected, so only a silhouette through p is degenerate
+            if wp.length(wp.cross(a - p, b - p)) <= wp.float64(1.0e-12) * wp.length(a - p) * wp.length(b - p):
+                code = FALLBACK_DEGENERATE
+                break
             if ns == inp.ray_sil:
                 code = RAYS_BY_COST  # early stop: M rays cost less than this many silhouettes
                 break
@@ -421,8 +408,15 @@ def ssv_kernel(
                 if wp.length(cp[2]) == wp.float64(0.0) or wp.abs(er) <= tie:
                     code = FALLBACK_TIE
                     break
-                if _edge_over_samples(p, er, n_e, cp[1], cp[2], jv[k], tie, samples, inp.box_c, inp.box_h,
-                                      inp.off16, inp.off4, scratch, row) != 0:
+                # the region behind the edge from r: across its plane from r, on the edge's side of
+                # the planes through r and each end (the wedge opposite lies on r's side)
+                sg = wp.sign(er)
+                cone = wp.matrix_from_rows(-sg * n_e, sg * cp[1], -sg * cp[2])
+                eo = _edge_over_samples(p, cone, -int(sg) * jv[k], tie, samples, inp.box_c, inp.box_h, inp.off16,
+                                        inp.off4, scratch, row)
+                nbox += eo[1]
+                nsam += eo[2]
+                if eo[0] != 0:
                     code = FALLBACK_TIE
                     break
             if code == 0:
@@ -486,3 +480,6 @@ def ssv_kernel(
     stats[i, 1] = ns
     stats[i, 2] = code
     stats[i, 3] = nref
+    stats[i, 4] = npyr
+    stats[i, 5] = nbox
+    stats[i, 6] = nsam

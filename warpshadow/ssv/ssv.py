@@ -234,7 +234,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.ray_sil = int(min(2**31 - 1, config.ray_cost * m / (0.5 + np.sqrt(m))))
     casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
-    stats = wp.zeros((max(n, 1), 4), dtype=wp.int32)
+    stats = wp.zeros((max(n, 1), 7), dtype=wp.int32)
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
     depth_out = wp.zeros((max(n, 1), m) if keep else (1, 1), dtype=wp.int32)
     if n and casters.count:
@@ -263,7 +263,8 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     codes = st[:, 2]
     counters.update({
         "ssv/candidate wedges": int(st[:, 0].sum()), "ssv/silhouette edges": int(st[:, 1].sum()),
-        "ssv/reference rays": int(st[:, 3].sum()),
+        "ssv/reference rays": int(st[:, 3].sum()), "ssv/candidates in pyramid": int(st[:, 4].sum()),
+        "ssv/box tests": int(st[:, 5].sum()), "ssv/sample tests": int(st[:, 6].sum()),
         "ssv/fallback receivers": int(np.count_nonzero((codes != 0) & (codes != RAYS_BY_COST))),
         "ssv/rays by cost": int(np.count_nonzero(codes == RAYS_BY_COST)),
         "ssv/fallback degenerate": int(np.count_nonzero(codes == FALLBACK_DEGENERATE)),
