@@ -36,11 +36,23 @@ from .wedges import EdgeTable, hull_meets
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["Bsp", "build_bsp"]
+__all__ = ["Bsp", "Shaft", "build_bsp", "make_shaft"]
 
 #: Bits per axis of the receivers' Morton codes.
 MORTON_BITS = 10
 _MORTON_TOP = wp.constant(float((1 << MORTON_BITS) - 1))
+
+
+@wp.struct
+class Shaft:
+    """The light's grown bounding polygon as each receiver's pyramid test reads it (``count`` 0:
+    no shaft cull), its centre, normal and the margin of those tests."""
+
+    poly: wp.array[wp.vec3]
+    count: int
+    centre: wp.vec3d
+    normal: wp.vec3d
+    margin: wp.float64
 
 
 @dataclasses.dataclass
@@ -163,12 +175,53 @@ def pair_nodes_kernel(pair_start: wp.array[wp.int32], pair_node: wp.array[wp.int
         pair_node[i] = k
 
 
+@wp.func
+def _abs_dot(n: wp.vec3d, h: wp.vec3d) -> wp.float64:
+    return wp.abs(n[0]) * h[0] + wp.abs(n[1]) * h[1] + wp.abs(n[2]) * h[2]
+
+
+@wp.func
+def shaft_misses(a: wp.vec3d, b: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Shaft) -> bool:
+    """Whether segment ``a b`` fails the receivers' pyramid test (``integrate``: both ends beyond
+    the light's plane, or outside one side plane with its margin) from every point of the box
+    ``[blo, bhi]``, so no receiver there would keep it. A side value ``det(c_q - p, c_q+1 - p,
+    a - p)`` is affine in ``p`` (the volume of a tetrahedron), so its largest value over the box
+    is its value at the centre plus the box's half extents against its gradient; the margin is
+    bounded over the box the same way, and rounding covered by a relative slack."""
+    if sh.count == 0:
+        return False
+    c = wp.float64(0.5) * (blo + bhi)
+    h = wp.float64(0.5) * (bhi - blo)
+    r = wp.length(h)
+    g = sh.margin
+    side = wp.dot(sh.normal, c - sh.centre)
+    reach = _abs_dot(sh.normal, h) + g * wp.float64(1.000001) + wp.float64(1.0e-9) * (wp.length(c - sh.centre) + r)
+    if wp.abs(side) <= reach:
+        return False  # some receivers may be near the light's plane, where nothing is culled
+    sg = wp.sign(side)
+    nl = sh.normal * sg
+    if wp.dot(nl, a - sh.centre) < -g * wp.float64(1.000001) and wp.dot(nl, b - sh.centre) < -g * wp.float64(1.000001):
+        return True
+    for q in range(sh.count):
+        c0 = to_f64(sh.poly[q])
+        c1 = to_f64(sh.poly[(q + 1) % sh.count])
+        lim = g * (wp.length(c0 - c) + r) * wp.length(c1 - c0) * wp.float64(1.000001)
+        na = wp.cross(c0 - a, c1 - a)
+        nb = wp.cross(c0 - b, c1 - b)
+        # det(c0 - p, c1 - p, x - p) = -na . (p - x); the pyramid's plane is that times -sg
+        va = sg * wp.dot(na, c - a) + _abs_dot(na, h) + wp.float64(1.0e-9) * wp.length(na) * (wp.length(c - a) + r)
+        vb = sg * wp.dot(nb, c - b) + _abs_dot(nb, h) + wp.float64(1.0e-9) * wp.length(nb) * (wp.length(c - b) + r)
+        if va < -lim and vb < -lim:
+            return True
+    return False
+
+
 @wp.kernel
 def filter_pairs_kernel(base: int, pair_node: wp.array[wp.int32], pair_start: wp.array[wp.int32],
                         src_start: wp.array[wp.int32], src_edges: wp.array[wp.int32], lo: wp.array[wp.vec3d],
                         hi: wp.array[wp.vec3d], a: wp.array[wp.vec3], b: wp.array[wp.vec3],
                         tri_start: wp.array[wp.int32], sil_plane: wp.array[wp.vec4d], light_c: wp.vec3d,
-                        light_r: wp.float64, keep: wp.array[wp.int32], jfix: wp.array[wp.int32]):
+                        light_r: wp.float64, shaft: Shaft, keep: wp.array[wp.int32], jfix: wp.array[wp.int32]):
     """Pair ``i`` is the ``i - pair_start[k]``-th entry of node ``k``'s source list: whether its
     edge can matter in the node's box, and its ``J`` where that is fixed over the box (else 0)."""
     i = base + wp.tid()
@@ -203,7 +256,10 @@ def filter_pairs_kernel(base: int, pair_node: wp.array[wp.int32], pair_start: wp
     c = wp.float64(0.5) * (blo + bhi)
     r = wp.float64(0.5) * wp.length(bhi - blo) * wp.float64(1.0 + 1.0e-9) + wp.float64(1.0e-12)
     ea = to_f64(a[e])
-    if not hull_meets(ea, to_f64(b[e]) - ea, c, r, light_c, light_r, 18):
+    eb = to_f64(b[e])
+    if shaft_misses(ea, eb, blo, bhi, shaft):
+        return
+    if not hull_meets(ea, eb - ea, c, r, light_c, light_r, 18):
         return
     keep[i] = 1
     jfix[i] = j * all_fixed
@@ -315,6 +371,18 @@ KERNELS = (morton_codes_kernel, node_boxes_kernel, split_nodes_kernel, child_ran
            write_leaves_kernel, select_kernel, gather_children_kernel)
 
 
+def make_shaft(poly: wp.array | None, centre=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), margin: float = 0.0) -> Shaft:
+    """The shaft cull's inputs: ``poly`` the ``(K,)`` vec3 polygon the receivers' pyramids are
+    built on (``None``: no cull), the light's centre, normal and the pyramid tests' margin."""
+    sh = Shaft()
+    sh.poly = poly if poly is not None else wp.zeros(1, dtype=wp.vec3)
+    sh.count = 0 if poly is None else poly.shape[0]
+    sh.centre = wp.vec3d(*np.asarray(centre, np.float64))
+    sh.normal = wp.vec3d(*np.asarray(normal, np.float64))
+    sh.margin = float(margin)
+    return sh
+
+
 def _scan(flags: wp.array) -> tuple[wp.array, int]:
     """Exclusive scan of an int32 array and its total."""
     n = flags.shape[0]
@@ -344,7 +412,7 @@ def _offsets(count: wp.array) -> tuple[wp.array, int]:
     return out, total
 
 
-def _filter(node_count: int, src_start, src_count, src_edges, lo, hi, dev, light_c, light_r, threads):
+def _filter(node_count: int, src_start, src_count, src_edges, lo, hi, dev, light_c, light_r, shaft, threads):
     """Each node's source list filtered against its box: ``(start, count, edges, jfix, work)``."""
     from ..parallel import launch_chunked
 
@@ -356,7 +424,7 @@ def _filter(node_count: int, src_start, src_count, src_edges, lo, hi, dev, light
     jfix = wp.empty(pairs, dtype=wp.int32)
     if pairs:
         launch_chunked(filter_pairs_kernel, pairs,
-                       inputs=[pair_node, pair_start, src_start, src_edges, lo, hi, *dev, light_c, light_r],
+                       inputs=[pair_node, pair_start, src_start, src_edges, lo, hi, *dev, light_c, light_r, shaft],
                        outputs=[keep, jfix], threads=threads, min_chunk=4096)
     pos, kept = _scan(keep)
     edges = wp.empty(max(kept, 1), dtype=wp.int32)
@@ -374,8 +442,10 @@ def _filter(node_count: int, src_start, src_count, src_edges, lo, hi, dev, light
 
 def build_bsp(points: np.ndarray, table: EdgeTable, light_centre: np.ndarray, light_radius: float, *,
               leaf_edges: int = 24, leaf_receivers: int = 8, max_depth: int = 40, shrink: float = 0.9,
-              patience: int = 3, threads: int | None = None) -> Bsp:
-    """The BSP over receivers ``points`` ``(N, 3)`` for the potential silhouettes of ``table``."""
+              patience: int = 3, shaft: Shaft | None = None, threads: int | None = None) -> Bsp:
+    """The BSP over receivers ``points`` ``(N, 3)`` for the potential silhouettes of ``table``;
+    with a ``shaft`` (:func:`make_shaft`), every node's list also drops the edges that each of its
+    receivers' pyramid tests would drop."""
     pts_np = np.ascontiguousarray(points, np.float64)
     n = len(pts_np)
     empty = wp.zeros(1, dtype=wp.int32)
@@ -386,6 +456,7 @@ def build_bsp(points: np.ndarray, table: EdgeTable, light_centre: np.ndarray, li
            wp.array(table.tri_start, dtype=wp.int32),
            wp.array(table.sil_plane if len(table.sil_plane) else np.zeros((1, 4)), dtype=wp.vec4d)]
     light_c, light_r = wp.vec3d(*np.asarray(light_centre, np.float64)), float(light_radius)
+    shaft = shaft if shaft is not None else make_shaft(None)
     pts = wp.array(pts_np, dtype=wp.vec3d)
     lo_all, hi_all = pts_np.min(0), pts_np.max(0)
     ext = np.maximum(hi_all - lo_all, 1e-300)
@@ -404,7 +475,7 @@ def build_bsp(points: np.ndarray, table: EdgeTable, light_centre: np.ndarray, li
     all_edges = wp.array(np.arange(max(len(table), 1), dtype=np.int32))
     start, count, edges, jfix, work = _filter(1, wp.zeros(1, dtype=wp.int32),
                                               wp.array([len(table)], dtype=wp.int32), all_edges, lo, hi, dev,
-                                              light_c, light_r, threads)
+                                              light_c, light_r, shaft, threads)
     stall = wp.zeros(1, dtype=wp.int32)
     leaf_start = wp.zeros(n, dtype=wp.int32)
     leaf_end = wp.zeros(n, dtype=wp.int32)
@@ -429,7 +500,7 @@ def build_bsp(points: np.ndarray, table: EdgeTable, light_centre: np.ndarray, li
             chi = wp.empty(2 * q, dtype=wp.vec3d)
             wp.launch(node_boxes_kernel, 2 * q, inputs=[cfirst, clast, order, pts], outputs=[clo, chi])
             cstart, ccount, cedges, cjfix, work = _filter(2 * q, src_start, src_count, edges, clo, chi, dev,
-                                                          light_c, light_r, threads)
+                                                          light_c, light_r, shaft, threads)
             entries += work
             cstall = wp.empty(2 * q, dtype=wp.int32)
             wp.launch(accept_splits_kernel, q, inputs=[parents, count, stall, ccount, float(shrink), int(patience)],

@@ -15,7 +15,7 @@ from ..results import ShadowResult
 from ..scene import Scene
 from . import cache
 from .bsp import KERNELS as BSP_KERNELS
-from .bsp import build_bsp
+from .bsp import build_bsp, make_shaft
 from .hemicube import build_hemicube, cell_of
 from .integrate import (FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_REFERENCE, FALLBACK_TIE, MAX_POLY,
                         RAYS_BY_COST, RUNS, SsvInputs, ssv_kernel)
@@ -38,6 +38,9 @@ class SsvConfig:
             and casts its ``M`` rays instead (same bits; counted in ``ssv/rays by cost``, not as a
             fallback); ``inf`` never does. The default is fitted to the soup row of
             ``bench/ssv.py`` (221 silhouettes a receiver: rays at M = 64, SSV at 256).
+        shaft_cull: the BSP drops from each node's list the edges that every receiver of the node
+            would drop by its pyramid test (the shaft from the node's box to the light's
+            polygon); off, each receiver culls the longer list itself.
     """
 
     structure: str = "bsp"
@@ -48,6 +51,7 @@ class SsvConfig:
     per_level: int = 8
     delta: float = 1e-9
     ray_cost: float = 16.0
+    shaft_cull: bool = True
 
     def __post_init__(self):
         if self.structure not in ("bsp", "hemicube"):
@@ -93,15 +97,15 @@ class _Leaves:
 
 
 def _structure(config: SsvConfig, positions: np.ndarray, dev: _DeviceTable, keys: tuple, centre, radius,
-               counters: dict, threads):
+               shaft, counters: dict, threads):
     """Per receiver, ranges into one candidate array: ``(cand, cand_j, ranges (N, slots, 2), built)``."""
     table = dev.table
     if config.structure == "bsp":
         key = ("bsp", *keys, cache.receivers_key(positions), config.leaf_edges, config.leaf_receivers,
-               config.max_depth)
+               config.max_depth, config.shaft_cull)
         leaves, built = cache.get(key, lambda: _Leaves(build_bsp(
             positions, table, centre, radius, leaf_edges=config.leaf_edges, leaf_receivers=config.leaf_receivers,
-            max_depth=config.max_depth, threads=threads)))
+            max_depth=config.max_depth, shaft=shaft if config.shaft_cull else None, threads=threads)))
         tree = leaves.tree
         counters.update({"ssv/bsp nodes": tree.nodes, "ssv/bsp depth": tree.depth, "ssv/bsp leaves": tree.leaves,
                          "ssv/structure entries": tree.entries, "ssv/bsp certain entries": tree.certain,
@@ -140,20 +144,26 @@ def _sample_boxes(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
     return np.concatenate(lo), np.concatenate(hi), len(lo[0]), len(lo[0]) + len(lo[1])
 
 
-def _light_inputs(inp: SsvInputs, light: Light, margin: float, centre, radius, poly) -> None:
+def _grown_poly(light: Light, margin: float, poly) -> np.ndarray | None:
+    """The light's bounding polygon grown by ``margin`` (float32, what the pyramid tests read)."""
+    if poly is None or not light.is_planar:
+        return None
+    if len(poly) > MAX_POLY:
+        raise ValueError(f"ssv takes lights bounded by at most {MAX_POLY} corners, got {len(poly)}")
+    out = poly - np.asarray(light.center, np.float64)
+    return (poly + margin * out / np.linalg.norm(out, axis=1, keepdims=True)).astype(np.float32)
+
+
+def _light_inputs(inp: SsvInputs, light: Light, margin: float, centre, radius, grown) -> None:
     inp.margin = float(margin)
     inp.light_radius = float(radius)
     inp.light_centre = wp.vec3d(*np.asarray(centre, np.float64))
-    if poly is not None and light.is_planar:
-        if len(poly) > MAX_POLY:
-            raise ValueError(f"ssv takes lights bounded by at most {MAX_POLY} corners, got {len(poly)}")
+    if grown is not None:
         c = np.asarray(light.center, np.float64)
-        out = poly - c
-        grown = poly + margin * out / np.linalg.norm(out, axis=1, keepdims=True)
-        inp.poly = wp.array(grown.astype(np.float32), dtype=wp.vec3)
+        inp.poly = wp.array(grown, dtype=wp.vec3)
         inp.poly_count = len(grown)
         inp.light_centre = wp.vec3d(*c)
-        inp.light_radius = float(np.linalg.norm(grown - c, axis=1).max())
+        inp.light_radius = float(np.linalg.norm(grown.astype(np.float64) - c, axis=1).max())
         inp.light_normal = wp.vec3d(*np.asarray(light.normal, np.float64))
     else:
         inp.poly = wp.zeros(1, dtype=wp.vec3)
@@ -214,8 +224,11 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     timings["edge table"] = time.perf_counter() - t0
     margin = 1e-5 * scene.scale
     centre, radius, poly = light_bounds(light, margin)
+    grown = _grown_poly(light, margin, poly)
+    shaft = None if grown is None else make_shaft(wp.array(grown, dtype=wp.vec3), light.center, light.normal, margin)
     positions = receivers.positions.astype(np.float64)
-    cand, cand_j, ranges, built = _structure(config, positions, dev, keys, centre, radius, counters, threads)
+    cand, cand_j, ranges, built = _structure(config, positions, dev, keys, centre, radius, shaft, counters,
+                                             threads)
     counters["ssv/structure builds"] = int(built_table) + int(built)
     timings["structure"] = time.perf_counter() - t0 - timings["edge table"]
 
@@ -224,7 +237,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.a, inp.b, inp.tri_start, inp.sil_plane = dev.a, dev.b, dev.tri_start, dev.sil_plane
     inp.tri_caster, inp.direct = dev.tri_caster, dev.direct
     inp.cand, inp.cand_j, inp.ranges = cand, cand_j, ranges
-    _light_inputs(inp, light, margin, centre, radius, poly)
+    _light_inputs(inp, light, margin, centre, radius, grown)
     lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
     # centres and half extents, rounded outwards so the box holds every sample
     centre_b = 0.5 * (lo + hi)
