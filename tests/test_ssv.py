@@ -444,3 +444,71 @@ def test_welding_through_the_index_buffer_gives_the_same_edge_table(sphere_scene
         return out
 
     assert len(plain) > 100 and edges(plain) == edges(welded)
+
+
+def _pyramid_keeps(p, a, b, light, margin):
+    """``(N, E)``: whether receiver ``p``'s own pyramid test (``integrate``) keeps edge ``a b``,
+    in float64 over the same grown float32 polygon."""
+    from warpshadow.ssv.ssv import _grown_poly
+    from warpshadow.ssv.wedges import light_bounds
+
+    poly = _grown_poly(light, margin, light_bounds(light, margin)[2]).astype(np.float64)
+    c, nrm = np.asarray(light.center, np.float64), np.asarray(light.normal, np.float64)
+    a, b = a.astype(np.float64), b.astype(np.float64)
+    side = (p - c) @ nrm
+    keep = np.ones((len(p), len(a)), bool)
+    for i in np.flatnonzero(np.abs(side) > margin):
+        s = np.sign(side[i])
+        keep[i] &= ~(((a - c) @ (s * nrm) < -margin) & ((b - c) @ (s * nrm) < -margin))
+        for q in range(len(poly)):
+            n = -s * np.cross(poly[q] - p[i], poly[(q + 1) % len(poly)] - p[i])
+            lim = margin * np.linalg.norm(n)
+            keep[i] &= ~(((a - p[i]) @ n < -lim) & ((b - p[i]) @ n < -lim))
+    return keep
+
+
+@pytest.mark.parametrize("light", [RECT, DISK], ids=["rect", "disk"])
+def test_shaft_cull_keeps_every_edge_a_receiver_keeps(sphere_scene, light):
+    """The BSP's lists culled against each node's shaft to the light hold every edge that a
+    receiver's own pyramid test keeps and that is a silhouette from it (brute force over the
+    unculled lists); receivers below, above and on the light's plane; ssv with and without the
+    cull gives the same bits and silhouettes, from shorter lists."""
+    from warpshadow.ssv.bsp import build_bsp, make_shaft
+    from warpshadow.ssv.ssv import _grown_poly
+    from warpshadow.ssv.wedges import edge_table, light_bounds
+
+    import warp as wp
+
+    table = edge_table(sphere_scene.points[sphere_scene.indices], light, sphere_scene.scale)
+    cam = _camera_receivers(sphere_scene, 24, 18).positions
+    rng = np.random.default_rng(5)
+    extra = np.asarray(light.center) + rng.uniform(-1.2, 1.2, (120, 3)) * [1, 0, 1]
+    extra[:40, 1] += 0.8  # above the light
+    extra[40:80, 1] += rng.uniform(-2e-5, 2e-5, 40) * sphere_scene.scale  # on its plane, within the margin
+    extra[80:, 1] -= rng.uniform(0.05, 0.3, 40)  # just below
+    p = np.concatenate([cam, extra]).astype(np.float32).astype(np.float64)
+    margin = 1e-5 * sphere_scene.scale
+    centre, radius, poly = light_bounds(light, margin)
+    shaft = make_shaft(wp.array(_grown_poly(light, margin, poly), dtype=wp.vec3), light.center, light.normal, margin)
+    plain = build_bsp(p, table, centre, radius, leaf_edges=8, leaf_receivers=2)
+    culled = build_bsp(p, table, centre, radius, leaf_edges=8, leaf_receivers=2, shaft=shaft)
+    side = np.einsum("kj,nj->nk", table.sil_plane[:, :3], p) + table.sil_plane[:, 3]
+    j = np.stack([-np.sign(side[:, table.tri_start[e]:table.tri_start[e + 1]]).sum(1) for e in range(len(table))], 1)
+    keep = _pyramid_keeps(p, table.a, table.b, light, margin) & (j != 0)
+    lists = [(t.leaf_start.numpy(), t.leaf_end.numpy(), t.edges.numpy()) for t in (plain, culled)]
+    needed_total = 0
+    for i in range(len(p)):
+        before, after = (set(e[s[i]:t[i]].tolist()) for s, t, e in lists)
+        needed = {e for e in before if keep[i, e]}
+        assert needed <= after, f"receiver {i}: {sorted(needed - after)} dropped"
+        needed_total += len(needed)
+    assert needed_total > 50
+    assert culled.entries < plain.entries
+    rec = ws.Receivers.from_points(p.astype(np.float32), np.tile([0.0, 1.0, 0.0], (len(p), 1)))
+    on = ssv(sphere_scene, rec, light, samples=64, config=SsvConfig(ray_cost=float("inf")))
+    off = ssv(sphere_scene, rec, light, samples=64, config=SsvConfig(ray_cost=float("inf"), shaft_cull=False))
+    ref = raycast(sphere_scene, rec, light, samples=64)
+    assert np.array_equal(on.blocked_bits, ref.blocked_bits) and np.array_equal(off.blocked_bits, ref.blocked_bits)
+    assert on.counters["ssv/silhouette edges"] == off.counters["ssv/silhouette edges"] > 0
+    assert on.counters["ssv/candidate wedges"] < off.counters["ssv/candidate wedges"]
+    assert on.counters["ssv/sample tests"] < 64 * on.counters["ssv/silhouette edges"]  # the hierarchy skips samples
