@@ -277,14 +277,21 @@ def sliver_scene():
                                        _lift(random_soup(rng, 60, spread=1.5, size=0.4), 1.6)))
 
 
-@pytest.mark.parametrize("structure", STRUCTURES)
-def test_sliver_soup_equals_raycast_and_rarely_falls_back(sliver_scene, structure):
+@pytest.mark.parametrize("structure, whole", [("bsp", True), ("bsp", False), ("hemicube", True)])
+def test_sliver_soup_equals_raycast_and_rarely_falls_back(sliver_scene, structure, whole):
     """A sliver's weight comes from its own plane (exact to a rounding however thin it is), so it
-    is decided wherever the receiver is not on that plane: at most 0.5% of receivers fall back."""
+    is decided wherever the receiver is not on that plane: at most 0.5% of receivers fall back,
+    whether the slivers go edge by edge or whole (a thin cone of three planes)."""
     rec = _camera_receivers(sliver_scene, 64, 48)
-    res = _check(sliver_scene, rec, RECT, 64, structure)
-    assert res.counters["ssv/silhouette edges"] > 10 * len(rec)
-    assert res.counters["ssv/fallback receivers"] / len(rec) <= 0.005
+    res = ssv(sliver_scene, rec, RECT, samples=64, seed=3, config=SsvConfig(structure=structure, whole_triangles=whole))
+    ref = raycast(sliver_scene, rec, RECT, samples=64, seed=3)
+    assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+    c = res.counters
+    if structure == "bsp" and whole:
+        assert c["ssv/whole triangles"] > 5 * len(rec)
+    else:
+        assert c["ssv/whole triangles"] == 0 and c["ssv/silhouette edges"] > 10 * len(rec)
+    assert c["ssv/fallback receivers"] / len(rec) <= 0.005
 
 
 def test_receivers_on_a_sliver_plane_demote_it_and_stay_exact():
@@ -512,3 +519,45 @@ def test_shaft_cull_keeps_every_edge_a_receiver_keeps(sphere_scene, light):
     assert on.counters["ssv/silhouette edges"] == off.counters["ssv/silhouette edges"] > 0
     assert on.counters["ssv/candidate wedges"] < off.counters["ssv/candidate wedges"]
     assert on.counters["ssv/sample tests"] < 64 * on.counters["ssv/silhouette edges"]  # the hierarchy skips samples
+
+
+def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene):
+    """The edge table marks exactly the triangles none of whose edges another triangle shares
+    (brute force over welded corners: a soup's, not a closed sphere's nor a strip's), each with
+    one lead edge; ssv taking them whole or edge by edge gives raycast's bits, receivers given one
+    by one too, with fewer box tests whole."""
+    from warpshadow.ssv.wedges import edge_table
+
+    strip = (np.array([[-2, 1, -2], [-1, 1, -2], [-2, 1.1, -1], [-1, 1.1, -1]], np.float32),
+             np.array([[0, 1, 2], [1, 3, 2]], np.int32))
+    lone = (np.array([[1.5, 1.2, 1.5], [2.0, 1.3, 1.6], [1.7, 1.25, 2.1]], np.float32), np.array([[0, 1, 2]], np.int32))
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(1, radius=0.4, center=(0.3, 1.0, 0.2)), strip, lone))
+    table = edge_table(scene.points[scene.indices], RECT, scene.scale)
+    tris = scene.points[scene.indices]
+    keys = [tuple(sorted((tuple(t[k]), tuple(t[(k + 1) % 3])))) for t in tris for k in range(3)]
+    uses = {}
+    for key in keys:
+        uses[key] = uses.get(key, 0) + 1
+    lonely = {tuple(map(tuple, t)) for t, ks in zip(tris, np.reshape(keys, (len(tris), 3, 2, 3)).tolist())
+              if all(uses[tuple(map(tuple, k))] == 1 for k in ks)}
+    marked = {tuple(map(tuple, t)) for t in table.unit_tri}
+    assert marked == lonely and len(marked) == 1  # the lone triangle; the ground quad and the strip share edges
+    assert np.count_nonzero(table.unit >= 0) == 3 and np.count_nonzero(table.unit_lead) == 1
+    assert table.unit[table.unit_lead][0] == 0
+
+    rec = _camera_receivers(soup_scene, 32, 24)
+    ref = raycast(soup_scene, rec, RECT, samples=64)
+    whole = ssv(soup_scene, rec, RECT, samples=64, config=SsvConfig(ray_cost=float("inf")))
+    edges = ssv(soup_scene, rec, RECT, samples=64, config=SsvConfig(ray_cost=float("inf"), whole_triangles=False))
+    assert np.array_equal(whole.blocked_bits, ref.blocked_bits) and np.array_equal(edges.blocked_bits, ref.blocked_bits)
+    assert whole.counters["ssv/whole triangles"] > len(rec) and edges.counters["ssv/whole triangles"] == 0
+    assert whole.counters["ssv/box tests"] < edges.counters["ssv/box tests"]
+    for k in range(0, len(rec), 23):
+        one = ssv(soup_scene, ws.Receivers.from_points(rec.positions[k:k + 1]), RECT, samples=64)
+        assert np.array_equal(one.blocked_bits[0], ref.blocked_bits[k])
+    # the depth complexity itself, not only where it is 0: a triangle counted once, not thrice
+    few = _camera_receivers(soup_scene, 12, 9)
+    deep = ssv(soup_scene, few, RECT, samples=32, seed=1, config=SsvConfig(ray_cost=float("inf")), _depth=True)
+    want = _brute_depth(soup_scene, few.positions, RECT.samples(32, 1)[:, :3].astype(np.float32))
+    assert deep.counters["ssv/whole triangles"] > 0 and deep.counters["ssv/fallback receivers"] == 0
+    assert np.array_equal(deep.depth - deep.depth[:, :1], want - want[:, :1]) and want.max() >= 2

@@ -11,7 +11,11 @@ from a node when
 - no segment from the node to the light can meet it: the segment misses the hull of the node's
   bounding ball and the light's (:func:`~.wedges.hull_meets`), or
 - silhouette-region trimming: the node lies wholly on one side of each of the edge's triangle
-  planes, so ``J`` is the same from every point of it, and that ``J`` is 0.
+  planes, so ``J`` is the same from every point of it, and that ``J`` is 0, or
+- with a :class:`Shaft`: every receiver of the node would drop it by its own pyramid test.
+
+The three edges of an isolated triangle (``EdgeTable.unit``) are kept or dropped together, by the
+triangle (:func:`triangle_kept`), so that a receiver finds all three or none.
 
 An edge kept with ``J`` fixed over the node (it lies in the "exactly one side" region of a manifold
 edge, say) carries that ``J`` in its entry (P5's enclosing list: no silhouette test per receiver);
@@ -216,12 +220,65 @@ def shaft_misses(a: wp.vec3d, b: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Sha
     return False
 
 
+@wp.func
+def _side_max(x: wp.vec3d, c0: wp.vec3d, c1: wp.vec3d, c: wp.vec3d, h: wp.vec3d, r: wp.float64,
+              sg: wp.float64) -> wp.float64:
+    """The largest value over the box (centre ``c``, half extents ``h``) of a receiver's pyramid
+    side through ``c0 c1`` at point ``x``, plus a rounding slack (see :func:`shaft_misses`)."""
+    n = wp.cross(c0 - x, c1 - x)
+    return sg * wp.dot(n, c - x) + _abs_dot(n, h) + wp.float64(1.0e-9) * wp.length(n) * (wp.length(c - x) + r)
+
+
+@wp.func
+def shaft_misses_all(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Shaft) -> bool:
+    """Whether all three points lie outside one pyramid side (or beyond the light's plane) from
+    every point of the box: :func:`shaft_misses` for a triangle."""
+    if sh.count == 0:
+        return False
+    c = wp.float64(0.5) * (blo + bhi)
+    h = wp.float64(0.5) * (bhi - blo)
+    r = wp.length(h)
+    g = sh.margin
+    side = wp.dot(sh.normal, c - sh.centre)
+    reach = _abs_dot(sh.normal, h) + g * wp.float64(1.000001) + wp.float64(1.0e-9) * (wp.length(c - sh.centre) + r)
+    if wp.abs(side) <= reach:
+        return False
+    sg = wp.sign(side)
+    nl = sh.normal * sg
+    gl = -g * wp.float64(1.000001)
+    if wp.dot(nl, v0 - sh.centre) < gl and wp.dot(nl, v1 - sh.centre) < gl and wp.dot(nl, v2 - sh.centre) < gl:
+        return True
+    for q in range(sh.count):
+        c0 = to_f64(sh.poly[q])
+        c1 = to_f64(sh.poly[(q + 1) % sh.count])
+        lim = g * (wp.length(c0 - c) + r) * wp.length(c1 - c0) * wp.float64(1.000001)
+        if (_side_max(v0, c0, c1, c, h, r, sg) < -lim and _side_max(v1, c0, c1, c, h, r, sg) < -lim
+                and _side_max(v2, c0, c1, c, h, r, sg) < -lim):
+            return True
+    return False
+
+
+@wp.func
+def triangle_kept(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, c: wp.vec3d,
+                  r: wp.float64, light_c: wp.vec3d, light_r: wp.float64, sh: Shaft) -> bool:
+    """The keep rule for each edge of an isolated triangle, one answer for all three (a receiver
+    takes the triangle whole or edge by edge, and must find all three edges or none): some edge
+    passes the hull test, and no pyramid side of the node's receivers has all three corners
+    outside (a triangle inside the hull but none of whose edges is, cuts it across: the reference
+    ray sees it)."""
+    if shaft_misses_all(v0, v1, v2, blo, bhi, sh):
+        return False
+    return (hull_meets(v0, v1 - v0, c, r, light_c, light_r, 18) or hull_meets(v1, v2 - v1, c, r, light_c, light_r, 18)
+            or hull_meets(v2, v0 - v2, c, r, light_c, light_r, 18))
+
+
 @wp.kernel
 def filter_pairs_kernel(base: int, pair_node: wp.array[wp.int32], pair_start: wp.array[wp.int32],
                         src_start: wp.array[wp.int32], src_edges: wp.array[wp.int32], lo: wp.array[wp.vec3d],
                         hi: wp.array[wp.vec3d], a: wp.array[wp.vec3], b: wp.array[wp.vec3],
-                        tri_start: wp.array[wp.int32], sil_plane: wp.array[wp.vec4d], light_c: wp.vec3d,
-                        light_r: wp.float64, shaft: Shaft, keep: wp.array[wp.int32], jfix: wp.array[wp.int32]):
+                        tri_start: wp.array[wp.int32], sil_plane: wp.array[wp.vec4d], unit: wp.array[wp.int32],
+                        unit_tri: wp.array[wp.vec3], light_c: wp.vec3d, light_r: wp.float64, shaft: Shaft,
+                        keep: wp.array[wp.int32], jfix: wp.array[wp.int32]):
     """Pair ``i`` is the ``i - pair_start[k]``-th entry of node ``k``'s source list: whether its
     edge can matter in the node's box, and its ``J`` where that is fixed over the box (else 0)."""
     i = base + wp.tid()
@@ -255,6 +312,14 @@ def filter_pairs_kernel(base: int, pair_node: wp.array[wp.int32], pair_start: wp
         return
     c = wp.float64(0.5) * (blo + bhi)
     r = wp.float64(0.5) * wp.length(bhi - blo) * wp.float64(1.0 + 1.0e-9) + wp.float64(1.0e-12)
+    u = unit[e]
+    if u >= 0:
+        if not triangle_kept(to_f64(unit_tri[3 * u]), to_f64(unit_tri[3 * u + 1]), to_f64(unit_tri[3 * u + 2]), blo,
+                             bhi, c, r, light_c, light_r, shaft):
+            return
+        keep[i] = 1
+        jfix[i] = j * all_fixed
+        return
     ea = to_f64(a[e])
     eb = to_f64(b[e])
     if shaft_misses(ea, eb, blo, bhi, shaft):
@@ -454,7 +519,10 @@ def build_bsp(points: np.ndarray, table: EdgeTable, light_centre: np.ndarray, li
     dev = [wp.array(table.a if len(table) else np.zeros((1, 3), np.float32), dtype=wp.vec3),
            wp.array(table.b if len(table) else np.zeros((1, 3), np.float32), dtype=wp.vec3),
            wp.array(table.tri_start, dtype=wp.int32),
-           wp.array(table.sil_plane if len(table.sil_plane) else np.zeros((1, 4)), dtype=wp.vec4d)]
+           wp.array(table.sil_plane if len(table.sil_plane) else np.zeros((1, 4)), dtype=wp.vec4d),
+           wp.array(table.unit if len(table.unit) == len(table) and len(table) else np.full(max(len(table), 1), -1, np.int32),
+                    dtype=wp.int32),
+           wp.array(table.unit_tri.reshape(-1, 3) if len(table.unit_tri) else np.zeros((1, 3), np.float32), dtype=wp.vec3)]
     light_c, light_r = wp.vec3d(*np.asarray(light_centre, np.float64)), float(light_radius)
     shaft = shaft if shaft is not None else make_shaft(None)
     pts = wp.array(pts_np, dtype=wp.vec3d)

@@ -89,6 +89,10 @@ class SsvInputs:
     light_radius: wp.float64
     margin: wp.float64
     ray_sil: int  # a receiver with more silhouettes than this casts its rays instead
+    unit: wp.array[wp.int32]  # per edge, its isolated triangle's row in unit_tri or -1 (EdgeTable.unit)
+    unit_lead: wp.array[wp.int32]  # per edge, 1 where it is its isolated triangle's edge of least id
+    unit_tri: wp.array[wp.vec3]  # three corners per isolated triangle
+    use_units: int  # 0 where a receiver's list may hold some of a triangle's edges only (the hemicube)
 
 
 @wp.func
@@ -227,6 +231,54 @@ def _edge_over_samples(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64,
 
 
 @wp.func
+def _unit_cone(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, nl: wp.vec3d, centre: wp.vec3d,
+               hp: wp.float64, g: wp.float64, tol: wp.float64) -> wp.mat33d:
+    """An isolated triangle taken whole from ``p``: the unit planes through ``p`` and each of its
+    edges, oriented inwards (a sample is behind the triangle exactly inside all three), where the
+    triangle lies strictly between ``p`` and the light's plane (heights ``(g, hp - g)`` along ``nl``)
+    and ``p`` clearly off its plane; a zero matrix where it must go edge by edge instead."""
+    lo = wp.float64(g)
+    hi = hp - g
+    h0 = wp.dot(nl, v0 - centre)
+    h1 = wp.dot(nl, v1 - centre)
+    h2 = wp.dot(nl, v2 - centre)
+    if wp.min(h0, wp.min(h1, h2)) <= lo or wp.max(h0, wp.max(h1, h2)) >= hi:
+        return wp.mat33d()
+    d0 = v0 - p
+    d1 = v1 - p
+    d2 = v2 - p
+    n0 = wp.cross(d0, d1)
+    n1 = wp.cross(d1, d2)
+    n2 = wp.cross(d2, d0)
+    l0 = wp.length(n0)
+    l1 = wp.length(n1)
+    l2 = wp.length(n2)
+    ld0 = wp.length(d0)
+    ld1 = wp.length(d1)
+    ld2 = wp.length(d2)
+    thin = wp.float64(1.0e-12)
+    if l0 <= thin * ld0 * ld1 or l1 <= thin * ld1 * ld2 or l2 <= thin * ld2 * ld0:
+        return wp.mat33d()  # an edge in line with p
+    m = wp.normalize(wp.cross(v1 - v0, v2 - v0))
+    off = wp.dot(m, p - v0)
+    if wp.abs(off) <= tol:
+        return wp.mat33d()  # p on (or too near) the triangle's plane: the edges demote it
+    sg = wp.sign(wp.dot(n0, d2))
+    return wp.matrix_from_rows(n0 * (sg / l0), n1 * (sg / l1), n2 * (sg / l2))
+
+
+@wp.func
+def _cone_outside_pyramid(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, p: wp.vec3d, px: _PolyV, py: _PolyV,
+                          pz: _PolyV, pm: _PolyV, count: int) -> bool:
+    """Whether all three corners lie outside one side of ``p``'s pyramid (with its margin)."""
+    for q in range(count):
+        n = wp.vec3d(px[q], py[q], pz[q])
+        if wp.dot(n, v0 - p) < -pm[q] and wp.dot(n, v1 - p) < -pm[q] and wp.dot(n, v2 - p) < -pm[q]:
+            return True
+    return False
+
+
+@wp.func
 def _clip_planes(p: wp.vec3d, r: wp.vec3d, a: wp.vec3d, b: wp.vec3d, nl: wp.vec3d, centre: wp.vec3d,
                  hp: wp.float64) -> wp.mat33d:
     """Rows: the unit planes through ``p`` and the edge, through ``p, r`` and each end of the edge
@@ -291,6 +343,7 @@ def ssv_kernel(
     npyr = int(0)  # candidates inside the pyramid to the light
     nbox = int(0)
     nsam = int(0)
+    nunit = int(0)
     code = int(0)
     demoted = _Demoted()
     nd = int(0)
@@ -324,6 +377,31 @@ def ssv_kernel(
             ncand += 1
             a = to_f64(inp.a[e])
             b = to_f64(inp.b[e])
+            if flat and inp.use_units != 0:
+                u = inp.unit[e]
+                if u >= 0:
+                    v0 = to_f64(inp.unit_tri[3 * u])
+                    v1 = to_f64(inp.unit_tri[3 * u + 1])
+                    v2 = to_f64(inp.unit_tri[3 * u + 2])
+                    cone = _unit_cone(p, v0, v1, v2, nl, inp.light_centre, wp.abs(side), g, tol)
+                    if wp.length(cone[0]) != wp.float64(0.0):
+                        # taken whole once, at its lead edge; its other edges are then skipped
+                        if inp.unit_lead[e] == 0:
+                            continue
+                        if _cone_outside_pyramid(v0, v1, v2, p, px, py, pz, pm, inp.poly_count):
+                            continue
+                        npyr += 1
+                        if ns == inp.ray_sil:
+                            code = RAYS_BY_COST
+                            break
+                        if ns == MAX_SIL:
+                            code = FALLBACK_OVERFLOW
+                            break
+                        sil[ns] = u
+                        jv[ns] = 0  # marks a whole triangle (an edge's J is never 0 here)
+                        ns += 1
+                        nunit += 1
+                        continue
             if flat:
                 # wholly beyond the light's plane, or outside one side of the pyramid
                 if wp.dot(nl, a - inp.light_centre) < -g and wp.dot(nl, b - inp.light_centre) < -g:
@@ -400,6 +478,19 @@ def ssv_kernel(
                 scratch[row, js] = 0
             for k in range(ns):
                 e = sil[k]
+                if jv[k] == 0:
+                    # a whole triangle: +1 behind it, absolute (rel then is D less a constant still)
+                    u3 = 3 * e
+                    cone = _unit_cone(p, to_f64(inp.unit_tri[u3]), to_f64(inp.unit_tri[u3 + 1]),
+                                      to_f64(inp.unit_tri[u3 + 2]), nl, inp.light_centre, wp.abs(side), g, tol)
+                    eo = _edge_over_samples(p, cone, 1, tie, samples, inp.box_c, inp.box_h, inp.off16, inp.off4,
+                                            scratch, row)
+                    nbox += eo[1]
+                    nsam += eo[2]
+                    if eo[0] != 0:
+                        code = FALLBACK_TIE
+                        break
+                    continue
                 cp = _clip_planes(p, r, to_f64(inp.a[e]), to_f64(inp.b[e]), nl, inp.light_centre, wp.abs(side))
                 n_e = cp[0]
                 if wp.length(n_e) == wp.float64(0.0):
@@ -477,9 +568,10 @@ def ssv_kernel(
             if met:
                 _hit_bit(bits, i, js)
     stats[i, 0] = ncand
-    stats[i, 1] = ns
+    stats[i, 1] = ns - nunit
     stats[i, 2] = code
     stats[i, 3] = nref
     stats[i, 4] = npyr
     stats[i, 5] = nbox
     stats[i, 6] = nsam
+    stats[i, 7] = nunit

@@ -41,6 +41,9 @@ class SsvConfig:
         shaft_cull: the BSP drops from each node's list the edges that every receiver of the node
             would drop by its pyramid test (the shaft from the node's box to the light's
             polygon); off, each receiver culls the longer list itself.
+        whole_triangles: with the BSP, a receiver takes an isolated triangle (a soup's) lying
+            between it and the light whole: one region (its projection, +1 behind it) instead of
+            its three edges' regions, which reach out to the light's border.
     """
 
     structure: str = "bsp"
@@ -52,6 +55,7 @@ class SsvConfig:
     delta: float = 1e-9
     ray_cost: float = 16.0
     shaft_cull: bool = True
+    whole_triangles: bool = True
 
     def __post_init__(self):
         if self.structure not in ("bsp", "hemicube"):
@@ -81,8 +85,14 @@ class _DeviceTable:
         self.tri_caster = arr(table.tri, wp.int32, (1,))
         self.direct = wp.array(table.direct.reshape(-1, 3) if len(table.direct) else np.zeros((0, 3), np.float32),
                                dtype=wp.vec3)
+        units = len(table.unit) == len(table)  # a table made without them: every edge on its own
+        self.unit = wp.array(table.unit if units and len(table) else np.full(max(len(table), 1), -1, np.int32),
+                             dtype=wp.int32)
+        self.unit_lead = wp.array(table.unit_lead.astype(np.int32) if units and len(table) else
+                                  np.zeros(max(len(table), 1), np.int32), dtype=wp.int32)
+        self.unit_tri = arr(table.unit_tri.reshape(-1, 3), wp.vec3, (1, 3))
         self.bytes = sum(x.nbytes for x in (table.a, table.b, table.tri_start, table.sil_plane, table.tri,
-                                              table.direct))
+                                              table.direct, table.unit, table.unit_lead, table.unit_tri))
 
 
 class _Leaves:
@@ -237,6 +247,8 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.a, inp.b, inp.tri_start, inp.sil_plane = dev.a, dev.b, dev.tri_start, dev.sil_plane
     inp.tri_caster, inp.direct = dev.tri_caster, dev.direct
     inp.cand, inp.cand_j, inp.ranges = cand, cand_j, ranges
+    inp.unit, inp.unit_lead, inp.unit_tri = dev.unit, dev.unit_lead, dev.unit_tri
+    inp.use_units = int(config.structure == "bsp" and config.whole_triangles)  # the BSP keeps their edges together
     _light_inputs(inp, light, margin, centre, radius, grown)
     lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
     # centres and half extents, rounded outwards so the box holds every sample
@@ -247,7 +259,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.ray_sil = int(min(2**31 - 1, config.ray_cost * m / (0.5 + np.sqrt(m))))
     casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
-    stats = wp.zeros((max(n, 1), 7), dtype=wp.int32)
+    stats = wp.zeros((max(n, 1), 8), dtype=wp.int32)
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
     depth_out = wp.zeros((max(n, 1), m) if keep else (1, 1), dtype=wp.int32)
     if n and casters.count:
@@ -278,6 +290,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
         "ssv/candidate wedges": int(st[:, 0].sum()), "ssv/silhouette edges": int(st[:, 1].sum()),
         "ssv/reference rays": int(st[:, 3].sum()), "ssv/candidates in pyramid": int(st[:, 4].sum()),
         "ssv/box tests": int(st[:, 5].sum()), "ssv/sample tests": int(st[:, 6].sum()),
+        "ssv/whole triangles": int(st[:, 7].sum()),
         "ssv/fallback receivers": int(np.count_nonzero((codes != 0) & (codes != RAYS_BY_COST))),
         "ssv/rays by cost": int(np.count_nonzero(codes == RAYS_BY_COST)),
         "ssv/fallback degenerate": int(np.count_nonzero(codes == FALLBACK_DEGENERATE)),

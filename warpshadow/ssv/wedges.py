@@ -63,6 +63,12 @@ class EdgeTable:
             structures bound wedges otherwise, see the module docstring).
         num_edges_total: edges in the mesh before the potential-silhouette test.
         corners: ``(K, 3)`` the light's bounding corners the wedges touch.
+        unit: ``(E,)`` int32, for each edge of an *isolated* triangle (one whose three edges are
+            all in the table with no other triangle on them: a soup's) that triangle's row in
+            ``unit_tri``, else -1. A receiver may take such a triangle whole (its projection)
+            instead of its three edges; ``unit_lead`` ``(E,)`` bool marks the triangle's edge
+            of least id, where it is taken.
+        unit_tri: ``(U, 3, 3)`` float32 the isolated triangles' corners.
     """
 
     a: np.ndarray
@@ -74,6 +80,9 @@ class EdgeTable:
     num_edges_total: int
     tri: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int32))
     corners: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3)))
+    unit: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, np.int32))
+    unit_lead: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0, bool))
+    unit_tri: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 3, 3), np.float32))
 
     @functools.cached_property
     def front_back(self) -> np.ndarray:
@@ -182,9 +191,32 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     m = np.cross(np.repeat(b64, per, axis=0) - ea64, third.astype(np.float64) - ea64)
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
     sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
+    unit, lead, unit_tri = _isolated(tri_o[rows], per, tris)
     return EdgeTable(a=e_lo, b=e_hi, tri_start=np.r_[0, np.cumsum(per)].astype(np.int32),
                      third=third, sil_plane=sil, direct=direct_tris, num_edges_total=len(first),
-                     tri=rows_kept[tri_o[rows]].astype(np.int32), corners=corners)
+                     tri=rows_kept[tri_o[rows]].astype(np.int32), corners=corners, unit=unit, unit_lead=lead,
+                     unit_tri=unit_tri)
+
+
+def _isolated(adj_tri: np.ndarray, per: np.ndarray, tris: np.ndarray):
+    """``(unit, unit_lead, unit_tri)`` of :class:`EdgeTable` from each kept edge's adjacent
+    triangles ``adj_tri`` (CSR by ``per``) among ``tris``."""
+    e = len(per)
+    unit = np.full(e, -1, np.int32)
+    lead = np.zeros(e, bool)
+    single = np.flatnonzero(per == 1)
+    if not len(single):
+        return unit, lead, np.zeros((0, 3, 3), np.float32)
+    first = np.r_[0, np.cumsum(per)[:-1]]
+    t = adj_tri[first[single]]
+    whole = np.bincount(t, minlength=len(tris)) == 3  # all three edges kept, each on this triangle only
+    rank = np.cumsum(whole) - 1
+    on = whole[t]
+    unit[single[on]] = rank[t[on]]
+    least = np.full(int(whole.sum()), e, np.int64)
+    np.minimum.at(least, rank[t[on]], single[on])
+    lead[least] = True
+    return unit, lead, np.ascontiguousarray(tris[whole], np.float32)
 
 
 
