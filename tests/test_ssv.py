@@ -555,9 +555,12 @@ def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene)
     for k in range(0, len(rec), 23):
         one = ssv(soup_scene, ws.Receivers.from_points(rec.positions[k:k + 1]), RECT, samples=64)
         assert np.array_equal(one.blocked_bits[0], ref.blocked_bits[k])
-    # the depth complexity itself, not only where it is 0: a triangle counted once, not thrice
-    few = _camera_receivers(soup_scene, 12, 9)
-    deep = ssv(soup_scene, few, RECT, samples=32, seed=1, config=SsvConfig(ray_cost=float("inf")), _depth=True)
-    want = _brute_depth(soup_scene, few.positions, RECT.samples(32, 1)[:, :3].astype(np.float32))
-    assert deep.counters["ssv/whole triangles"] > 0 and deep.counters["ssv/fallback receivers"] == 0
-    assert np.array_equal(deep.depth - deep.depth[:, :1], want - want[:, :1]) and want.max() >= 2
+    # where whole triangles cover the light from a receiver, nothing else is needed (no ray)
+    pts, idx = _lift(random_soup(np.random.default_rng(2), 300, spread=1.0, size=0.6), 2.0)
+    dense = ws.Scene.from_arrays(*merge(GROUND, (pts, idx)))
+    g = np.stack(np.meshgrid(np.linspace(-1, 1, 10), np.linspace(-1, 1, 10)), -1).reshape(-1, 2)
+    under = ws.Receivers.from_points(np.c_[g[:, 0], np.full(100, 1e-3), g[:, 1]].astype(np.float32))
+    shut = ssv(dense, under, RECT, samples=64)
+    ref = raycast(dense, under, RECT, samples=64)
+    assert np.array_equal(shut.blocked_bits, ref.blocked_bits) and shut.counters["ssv/fallback receivers"] == 0
+    assert np.count_nonzero(ref.visibility == 0) > 50 and shut.counters["ssv/reference rays"] < 50

@@ -183,67 +183,128 @@ def _abs33(m: wp.mat33d) -> wp.mat33d:
                      wp.abs(m[1, 2]), wp.abs(m[2, 0]), wp.abs(m[2, 1]), wp.abs(m[2, 2]))
 
 
-@wp.func
-def _edge_over_samples(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
-                       box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
-                       scratch: wp.array2d[wp.int32], row: int) -> wp.vec3i:
-    """Add one silhouette's step ``inside`` to the samples of its region, the convex cone of the
-    three planes ``pl`` (inside positive): per sample in ``scratch[row, :M]``, per run of samples
-    after them (a run decided whole gets one update). A box tests only the planes its parent
-    straddles. Returns ``(1 on a tie, boxes tested, samples tested)``."""
-    m = samples.shape[0]
-    n16 = off4 - off16
-    n4 = box_c.shape[0] - off4
-    ab = _abs33(pl)
-    nbox = int(0)
-    nsam = int(0)
-    for g in range(off16):
-        nbox += 1
-        c = _cone_box(pl, ab, box_c[g] - p, box_h[g], 7, tie)
-        if c == 0:
-            scratch[row, m + g] = scratch[row, m + g] + inside
-        if c <= 0:
-            continue
-        for q in range(4 * g, wp.min(4 * g + 4, n16)):
-            bq = off16 + q
-            nbox += 1
-            c1 = _cone_box(pl, ab, box_c[bq] - p, box_h[bq], c, tie)
-            if c1 == 0:
-                scratch[row, m + bq] = scratch[row, m + bq] + inside
-            if c1 <= 0:
+def _make_over_samples(mark: bool):
+    """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
+    sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
+    run of samples: a run decided whole gets one update) and then ``W`` flags, set where a sample
+    or a whole run is known blocked. ``mark``: the region is a whole triangle's, its samples are
+    blocked, so set their flags (and a run's where all its parts are set); otherwise add
+    ``inside`` to its samples' counters. Flagged runs and samples are skipped either way: their
+    depth does not matter any more. A box tests only the planes its parent straddles. Returns
+    ``(1 on a tie, boxes tested, samples tested)``."""
+
+    @wp.func
+    def over(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
+             box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
+             scratch: wp.array2d[wp.int32], row: int) -> wp.vec3i:
+        m = samples.shape[0]
+        fl = m + box_c.shape[0]  # where the flags start
+        n16 = off4 - off16
+        n4 = box_c.shape[0] - off4
+        ab = _abs33(pl)
+        nbox = int(0)
+        nsam = int(0)
+        for g in range(off16):
+            if scratch[row, fl + m + g] != 0:
                 continue
-            for w in range(4 * q, wp.min(4 * q + 4, n4)):
-                bw = off4 + w
-                nbox += 1
-                c2 = _cone_box(pl, ab, box_c[bw] - p, box_h[bw], c1, tie)
-                if c2 == 0:
-                    scratch[row, m + bw] = scratch[row, m + bw] + inside
-                if c2 <= 0:
+            nbox += 1
+            c = _cone_box(pl, ab, box_c[g] - p, box_h[g], 7, tie)
+            if c == 0:
+                if wp.static(mark):
+                    scratch[row, fl + m + g] = 1
+                else:
+                    scratch[row, m + g] = scratch[row, m + g] + inside
+            if c <= 0:
+                continue
+            full16 = int(1)
+            for q in range(4 * g, wp.min(4 * g + 4, n16)):
+                bq = off16 + q
+                if scratch[row, fl + m + bq] != 0:
                     continue
-                for js in range(4 * w, wp.min(4 * w + 4, m)):
-                    nsam += 1
-                    st = _cone_sample(pl, to_f64(samples[js]) - p, c2, tie)
-                    if st == 2:
-                        return wp.vec3i(1, nbox, nsam)
-                    if st == 1:
-                        scratch[row, js] = scratch[row, js] + inside
-    return wp.vec3i(0, nbox, nsam)
+                nbox += 1
+                c1 = _cone_box(pl, ab, box_c[bq] - p, box_h[bq], c, tie)
+                if c1 == 0:
+                    if wp.static(mark):
+                        scratch[row, fl + m + bq] = 1
+                    else:
+                        scratch[row, m + bq] = scratch[row, m + bq] + inside
+                    continue
+                if c1 < 0:
+                    full16 = 0
+                    continue
+                full4 = int(1)
+                for w in range(4 * q, wp.min(4 * q + 4, n4)):
+                    bw = off4 + w
+                    if scratch[row, fl + m + bw] != 0:
+                        continue
+                    nbox += 1
+                    c2 = _cone_box(pl, ab, box_c[bw] - p, box_h[bw], c1, tie)
+                    if c2 == 0:
+                        if wp.static(mark):
+                            scratch[row, fl + m + bw] = 1
+                        else:
+                            scratch[row, m + bw] = scratch[row, m + bw] + inside
+                        continue
+                    if c2 < 0:
+                        full4 = 0
+                        continue
+                    full = int(1)
+                    for js in range(4 * w, wp.min(4 * w + 4, m)):
+                        if scratch[row, fl + js] != 0:
+                            continue
+                        nsam += 1
+                        st = _cone_sample(pl, to_f64(samples[js]) - p, c2, tie)
+                        if st == 2:
+                            return wp.vec3i(1, nbox, nsam)
+                        if st == 1:
+                            if wp.static(mark):
+                                scratch[row, fl + js] = 1
+                            else:
+                                scratch[row, js] = scratch[row, js] + inside
+                        else:
+                            full = 0
+                    if wp.static(mark):
+                        if full == 1:
+                            scratch[row, fl + m + bw] = 1
+                        else:
+                            full4 = 0
+                if wp.static(mark):
+                    if full4 == 1:
+                        scratch[row, fl + m + bq] = 1
+                    else:
+                        full16 = 0
+            if wp.static(mark):
+                if full16 == 1:
+                    scratch[row, fl + m + g] = 1
+        return wp.vec3i(0, nbox, nsam)
+
+    return over
+
+
+_edge_over_samples = _make_over_samples(False)
+_unit_over_samples = _make_over_samples(True)
 
 
 @wp.func
-def _unit_cone(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, nl: wp.vec3d, centre: wp.vec3d,
-               hp: wp.float64, g: wp.float64, tol: wp.float64) -> wp.mat33d:
-    """An isolated triangle taken whole from ``p``: the unit planes through ``p`` and each of its
-    edges, oriented inwards (a sample is behind the triangle exactly inside all three), where the
-    triangle lies strictly between ``p`` and the light's plane (heights ``(g, hp - g)`` along ``nl``)
-    and ``p`` clearly off its plane; a zero matrix where it must go edge by edge instead."""
-    lo = wp.float64(g)
-    hi = hp - g
+def _unit_here(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, plane: wp.vec4d, nl: wp.vec3d,
+               centre: wp.vec3d, hp: wp.float64, g: wp.float64, tol: wp.float64) -> bool:
+    """Whether ``p`` takes an isolated triangle whole: it lies strictly between ``p`` and the
+    light's plane (heights in ``(g, hp - g)`` along ``nl``) and ``p`` is clearly off its ``plane``
+    (else its edges go one by one, and demote it). A function of ``p`` and the triangle only, so
+    each of its three edges finds the same answer."""
     h0 = wp.dot(nl, v0 - centre)
     h1 = wp.dot(nl, v1 - centre)
     h2 = wp.dot(nl, v2 - centre)
-    if wp.min(h0, wp.min(h1, h2)) <= lo or wp.max(h0, wp.max(h1, h2)) >= hi:
-        return wp.mat33d()
+    if wp.min(h0, wp.min(h1, h2)) <= g or wp.max(h0, wp.max(h1, h2)) >= hp - g:
+        return False
+    return wp.abs(plane[0] * p[0] + plane[1] * p[1] + plane[2] * p[2] + plane[3]) > tol
+
+
+@wp.func
+def _unit_cone(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d) -> wp.mat33d:
+    """The unit planes through ``p`` and each edge of a triangle, oriented inwards: a sample is
+    behind the triangle (from ``p``, the triangle between) exactly inside all three. A zero
+    matrix where an edge is in line with ``p``."""
     d0 = v0 - p
     d1 = v1 - p
     d2 = v2 - p
@@ -253,17 +314,11 @@ def _unit_cone(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, nl: wp.vec
     l0 = wp.length(n0)
     l1 = wp.length(n1)
     l2 = wp.length(n2)
-    ld0 = wp.length(d0)
-    ld1 = wp.length(d1)
-    ld2 = wp.length(d2)
     thin = wp.float64(1.0e-12)
-    if l0 <= thin * ld0 * ld1 or l1 <= thin * ld1 * ld2 or l2 <= thin * ld2 * ld0:
-        return wp.mat33d()  # an edge in line with p
-    m = wp.normalize(wp.cross(v1 - v0, v2 - v0))
-    off = wp.dot(m, p - v0)
-    if wp.abs(off) <= tol:
-        return wp.mat33d()  # p on (or too near) the triangle's plane: the edges demote it
-    sg = wp.sign(wp.dot(n0, d2))
+    if l0 <= thin * wp.length(d0) * wp.length(d1) or l1 <= thin * wp.length(d1) * wp.length(d2) or (
+            l2 <= thin * wp.length(d2) * wp.length(d0)):
+        return wp.mat33d()
+    sg = wp.sign(wp.dot(n0, d2))  # the same for all three: each is det(d0, d1, d2)
     return wp.matrix_from_rows(n0 * (sg / l0), n1 * (sg / l1), n2 * (sg / l2))
 
 
@@ -383,8 +438,8 @@ def ssv_kernel(
                     v0 = to_f64(inp.unit_tri[3 * u])
                     v1 = to_f64(inp.unit_tri[3 * u + 1])
                     v2 = to_f64(inp.unit_tri[3 * u + 2])
-                    cone = _unit_cone(p, v0, v1, v2, nl, inp.light_centre, wp.abs(side), g, tol)
-                    if wp.length(cone[0]) != wp.float64(0.0):
+                    if _unit_here(p, v0, v1, v2, inp.sil_plane[inp.tri_start[e]], nl, inp.light_centre,
+                                  wp.abs(side), g, tol):
                         # taken whole once, at its lead edge; its other edges are then skipped
                         if inp.unit_lead[e] == 0:
                             continue
@@ -473,24 +528,36 @@ def ssv_kernel(
         best = int(2147483647)
         free_best = int(2147483647)
         ref = int(-1)
+        fl = m + inp.box_c.shape[0]  # the row's flags start here (see _make_over_samples)
+        for js in range(scratch.shape[1]):
+            scratch[row, js] = 0
         if flat:
-            for js in range(scratch.shape[1]):
-                scratch[row, js] = 0
+            # whole triangles first: the samples behind one are blocked, whatever else they see
             for k in range(ns):
-                e = sil[k]
                 if jv[k] == 0:
-                    # a whole triangle: +1 behind it, absolute (rel then is D less a constant still)
-                    u3 = 3 * e
+                    u3 = 3 * sil[k]
                     cone = _unit_cone(p, to_f64(inp.unit_tri[u3]), to_f64(inp.unit_tri[u3 + 1]),
-                                      to_f64(inp.unit_tri[u3 + 2]), nl, inp.light_centre, wp.abs(side), g, tol)
-                    eo = _edge_over_samples(p, cone, 1, tie, samples, inp.box_c, inp.box_h, inp.off16, inp.off4,
+                                      to_f64(inp.unit_tri[u3 + 2]))
+                    if wp.length(cone[0]) == wp.float64(0.0):
+                        code = FALLBACK_DEGENERATE  # an edge of it in line with p
+                        break
+                    eo = _unit_over_samples(p, cone, 1, tie, samples, inp.box_c, inp.box_h, inp.off16, inp.off4,
                                             scratch, row)
                     nbox += eo[1]
                     nsam += eo[2]
                     if eo[0] != 0:
                         code = FALLBACK_TIE
                         break
+            shut = int(1)  # every sample behind a whole triangle: no edge matters, no ray is needed
+            for q in range(inp.off16):
+                if scratch[row, fl + m + q] == 0:
+                    shut = 0
+            for k in range(ns):
+                if code != 0 or shut != 0:
+                    break
+                if jv[k] == 0:
                     continue
+                e = sil[k]
                 cp = _clip_planes(p, r, to_f64(inp.a[e]), to_f64(inp.b[e]), nl, inp.light_centre, wp.abs(side))
                 n_e = cp[0]
                 if wp.length(n_e) == wp.float64(0.0):
@@ -512,14 +579,19 @@ def ssv_kernel(
                     break
             if code == 0:
                 for js in range(m):
-                    rel = (scratch[row, js] + scratch[row, m + js // 64] + scratch[row, m + inp.off16 + js // 16]
-                           + scratch[row, m + inp.off4 + js // 4])
+                    b64 = m + js // 64
+                    b16 = m + inp.off16 + js // 16
+                    b4 = m + inp.off4 + js // 4
+                    rel = scratch[row, js] + scratch[row, b64] + scratch[row, b16] + scratch[row, b4]
+                    flag = scratch[row, fl + js] + scratch[row, fl + b64] + scratch[row, fl + b16] + scratch[row, fl + b4]
                     scratch[row, js] = rel
-                    best = wp.min(best, rel)
-                    if rel < free_best:
-                        if direct == 0 or _hits(p32, samples[js], inp.direct, demoted, nd, verts) == 0:
-                            free_best = rel
-                            ref = js
+                    scratch[row, fl + js] = flag
+                    if flag == 0:
+                        best = wp.min(best, rel)
+                        if rel < free_best:
+                            if direct == 0 or _hits(p32, samples[js], inp.direct, demoted, nd, verts) == 0:
+                                free_best = rel
+                                ref = js
         else:
             # any light: rel by the crossing of each silhouette with the triangle (p, r, s)
             for js in range(m):
@@ -546,18 +618,23 @@ def ssv_kernel(
                     if direct == 0 or _hits(p32, samples[js], inp.direct, demoted, nd, verts) == 0:
                         free_best = rel
                         ref = js
-        if code == 0 and (ref < 0 or free_best != best):
-            code = FALLBACK_REFERENCE  # the least-rel samples are all blocked by direct triangles
-        if code == 0:
+        # r* = ref: a sample of least rel among those no whole or direct triangle blocks (the
+        # others are blocked). Its ray clear: D(r*) = 0, so exactly the free samples of its rel are
+        # visible; blocked: D(r*) > 0 and every free sample is at least as deep. None: all blocked.
+        met = bool(True)
+        if code == 0 and ref >= 0:
             met, total = _trace(p32, samples[ref], bvh, verts, normals, depth)
             nref = 1
+            if not met and best < free_best:
+                code = FALLBACK_REFERENCE  # a sample shallower than one with D = 0: rounding went wrong
+        if code == 0:
             for js in range(m):
                 hits = int(0)
                 if direct > 0:
                     hits = _hits(p32, samples[js], inp.direct, demoted, nd, verts)
                 if keep_depth != 0:
                     depth_out[i, js] = scratch[row, js] + hits
-                if met or scratch[row, js] > best or hits > 0:
+                if met or scratch[row, js] > free_best or hits > 0 or scratch[row, fl + js] != 0:
                     _hit_bit(bits, i, js)
     if code != 0:
         nref = 0

@@ -248,7 +248,8 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.tri_caster, inp.direct = dev.tri_caster, dev.direct
     inp.cand, inp.cand_j, inp.ranges = cand, cand_j, ranges
     inp.unit, inp.unit_lead, inp.unit_tri = dev.unit, dev.unit_lead, dev.unit_tri
-    inp.use_units = int(config.structure == "bsp" and config.whole_triangles)  # the BSP keeps their edges together
+    # the BSP keeps a triangle's edges together; a depth count (tests) needs every crossing counted
+    inp.use_units = int(config.structure == "bsp" and config.whole_triangles and not _depth)
     _light_inputs(inp, light, margin, centre, radius, grown)
     lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
     # centres and half extents, rounded outwards so the box holds every sample
@@ -263,7 +264,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
     depth_out = wp.zeros((max(n, 1), m) if keep else (1, 1), dtype=wp.int32)
     if n and casters.count:
-        width = m + len(lo)  # a count per sample, then one per run of samples
+        width = 2 * (m + len(lo))  # a count per sample, then one per run of samples; as many flags
         batch = max(256, min(16384, (1 << 22) // width))  # receivers a launch, each with a scratch row
         scratch = wp.zeros((min(batch, n), width), dtype=wp.int32)
         pos = wp.array(receivers.positions, dtype=wp.vec3)
