@@ -311,15 +311,17 @@ def _unit_cone(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d) -> wp.mat3
     n0 = wp.cross(d0, d1)
     n1 = wp.cross(d1, d2)
     n2 = wp.cross(d2, d0)
-    l0 = wp.length(n0)
-    l1 = wp.length(n1)
-    l2 = wp.length(n2)
-    thin = wp.float64(1.0e-12)
-    if l0 <= thin * wp.length(d0) * wp.length(d1) or l1 <= thin * wp.length(d1) * wp.length(d2) or (
-            l2 <= thin * wp.length(d2) * wp.length(d0)):
+    q0 = wp.dot(n0, n0)
+    q1 = wp.dot(n1, n1)
+    q2 = wp.dot(n2, n2)
+    s0 = wp.dot(d0, d0)
+    s1 = wp.dot(d1, d1)
+    s2 = wp.dot(d2, d2)
+    thin = wp.float64(1.0e-24)  # (1e-12)^2: squared lengths, no roots for the test
+    if q0 <= thin * s0 * s1 or q1 <= thin * s1 * s2 or q2 <= thin * s2 * s0:
         return wp.mat33d()
     sg = wp.sign(wp.dot(n0, d2))  # the same for all three: each is det(d0, d1, d2)
-    return wp.matrix_from_rows(n0 * (sg / l0), n1 * (sg / l1), n2 * (sg / l2))
+    return wp.matrix_from_rows(n0 * (sg / wp.sqrt(q0)), n1 * (sg / wp.sqrt(q1)), n2 * (sg / wp.sqrt(q2)))
 
 
 @wp.func
