@@ -10,7 +10,10 @@ Per row, M (``--samples``) and thread count (``--threads``): SSV cold (its struc
 cleared before every call: edge table and BSP built), SSV warm (the same receivers again: it
 only integrates), and Embree's occlusion queries on the same segments (its scene build not
 counted). Medians of ``--repeats`` after a warm-up. Mismatches: receivers whose ``blocked_bits``
-differ from ``raycast``'s (Embree: receiver-sample pairs, its triangle test is its own).
+differ from ``raycast``'s (Embree: receiver-sample pairs, its triangle test is its own). The
+table's last column gives SSV's work a receiver (warm): candidate edges in its BSP leaf, those
+inside its pyramid to the light, silhouettes, isolated triangles taken whole, sample boxes and
+single samples tested.
 
 Run:  python bench/ssv.py [--side 128 --samples 64 256 --threads 1 2 --repeats 3] [--million [--rows]]
       [--out bench/out/ssv.jsonl]
@@ -164,16 +167,23 @@ def main(argv=None) -> int:
             bench_row(name, args, emit, embree)
         if args.million:
             bench_million(args, emit, embree)
-    print("\n| scene | M | threads | SSV cold | SSV warm | Embree | Embree / SSV cold | Embree / SSV warm |")
-    print("|---|---|---|---|---|---|---|---|")
-    key = {}
+    print("\n| scene | M | threads | SSV cold | SSV warm | Embree | Embree / SSV cold | Embree / SSV warm "
+          "| a receiver: candidates, in pyramid, silhouettes, whole triangles, box tests, sample tests |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    key, per = {}, {}
     for r in rows:
         if r["scene"] != "million":
             key.setdefault((r["scene"], r["samples"], r["threads"]), {})[r["engine"]] = r["seconds"]
+            if r["engine"] == "ssv warm":
+                c, n = r["counters"], max(r["receivers"], 1)
+                per[(r["scene"], r["samples"], r["threads"])] = ", ".join(
+                    f"{c.get('ssv/' + k, 0) / n:.1f}" for k in ("candidate wedges", "candidates in pyramid",
+                                                               "silhouette edges", "whole triangles", "box tests",
+                                                               "sample tests"))
     for (scene, m, t), e in key.items():
         em = e.get("embree", float("nan"))
         print(f"| {scene} | {m} | {t} | {e['ssv cold']:.3f} | {e['ssv warm']:.3f} | {em:.3f} | "
-              f"{em / e['ssv cold']:.2f} | {em / e['ssv warm']:.2f} |")
+              f"{em / e['ssv cold']:.2f} | {em / e['ssv warm']:.2f} | {per.get((scene, m, t), '')} |")
     return 0
 
 

@@ -49,10 +49,10 @@ _MORTON_TOP = wp.constant(float((1 << MORTON_BITS) - 1))
 
 @wp.struct
 class Shaft:
-    """The light's grown bounding polygon as each receiver's pyramid test reads it (``count`` 0:
-    no shaft cull), its centre, normal and the margin of those tests."""
+    """A convex polygon holding the one each receiver's pyramid test is built on (``count`` 0: no
+    shaft cull), the light's centre and normal, and the margin of those tests."""
 
-    poly: wp.array[wp.vec3]
+    poly: wp.array[wp.vec3d]
     count: int
     centre: wp.vec3d
     normal: wp.vec3d
@@ -207,8 +207,8 @@ def shaft_misses(a: wp.vec3d, b: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Sha
     if wp.dot(nl, a - sh.centre) < -g * wp.float64(1.000001) and wp.dot(nl, b - sh.centre) < -g * wp.float64(1.000001):
         return True
     for q in range(sh.count):
-        c0 = to_f64(sh.poly[q])
-        c1 = to_f64(sh.poly[(q + 1) % sh.count])
+        c0 = sh.poly[q]
+        c1 = sh.poly[(q + 1) % sh.count]
         lim = g * (wp.length(c0 - c) + r) * wp.length(c1 - c0) * wp.float64(1.000001)
         na = wp.cross(c0 - a, c1 - a)
         nb = wp.cross(c0 - b, c1 - b)
@@ -249,8 +249,8 @@ def shaft_misses_all(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, blo: wp.vec3d, bh
     if wp.dot(nl, v0 - sh.centre) < gl and wp.dot(nl, v1 - sh.centre) < gl and wp.dot(nl, v2 - sh.centre) < gl:
         return True
     for q in range(sh.count):
-        c0 = to_f64(sh.poly[q])
-        c1 = to_f64(sh.poly[(q + 1) % sh.count])
+        c0 = sh.poly[q]
+        c1 = sh.poly[(q + 1) % sh.count]
         lim = g * (wp.length(c0 - c) + r) * wp.length(c1 - c0) * wp.float64(1.000001)
         if (_side_max(v0, c0, c1, c, h, r, sg) < -lim and _side_max(v1, c0, c1, c, h, r, sg) < -lim
                 and _side_max(v2, c0, c1, c, h, r, sg) < -lim):
@@ -266,10 +266,10 @@ def triangle_kept(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, blo: wp.vec3d, bhi: 
     passes the hull test, and no pyramid side of the node's receivers has all three corners
     outside (a triangle inside the hull but none of whose edges is, cuts it across: the reference
     ray sees it)."""
-    if shaft_misses_all(v0, v1, v2, blo, bhi, sh):
+    if not (hull_meets(v0, v1 - v0, c, r, light_c, light_r, 18) or hull_meets(v1, v2 - v1, c, r, light_c, light_r, 18)
+            or hull_meets(v2, v0 - v2, c, r, light_c, light_r, 18)):
         return False
-    return (hull_meets(v0, v1 - v0, c, r, light_c, light_r, 18) or hull_meets(v1, v2 - v1, c, r, light_c, light_r, 18)
-            or hull_meets(v2, v0 - v2, c, r, light_c, light_r, 18))
+    return not shaft_misses_all(v0, v1, v2, blo, bhi, sh)
 
 
 @wp.kernel
@@ -322,9 +322,9 @@ def filter_pairs_kernel(base: int, pair_node: wp.array[wp.int32], pair_start: wp
         return
     ea = to_f64(a[e])
     eb = to_f64(b[e])
-    if shaft_misses(ea, eb, blo, bhi, shaft):
-        return
     if not hull_meets(ea, eb - ea, c, r, light_c, light_r, 18):
+        return
+    if shaft_misses(ea, eb, blo, bhi, shaft):  # after the hull test, which drops most and costs less
         return
     keep[i] = 1
     jfix[i] = j * all_fixed
@@ -436,12 +436,26 @@ KERNELS = (morton_codes_kernel, node_boxes_kernel, split_nodes_kernel, child_ran
            write_leaves_kernel, select_kernel, gather_children_kernel)
 
 
-def make_shaft(poly: wp.array | None, centre=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), margin: float = 0.0) -> Shaft:
-    """The shaft cull's inputs: ``poly`` the ``(K,)`` vec3 polygon the receivers' pyramids are
-    built on (``None``: no cull), the light's centre, normal and the pyramid tests' margin."""
+def make_shaft(poly: np.ndarray | None, centre=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0), margin: float = 0.0) -> Shaft:
+    """The shaft cull's inputs: ``poly`` ``(K, 3)`` the polygon the receivers' pyramids are built
+    on, counter-clockwise about ``normal`` (``None``: no cull), the light's centre, normal and the
+    pyramid tests' margin. More than four corners (a disk's sixteen) are replaced by the square
+    about them in the light's plane: a looser shaft, so a conservative cull, at a quarter of the
+    side tests."""
     sh = Shaft()
-    sh.poly = poly if poly is not None else wp.zeros(1, dtype=wp.vec3)
-    sh.count = 0 if poly is None else poly.shape[0]
+    if poly is not None:
+        poly = np.asarray(poly, np.float64)
+        if len(poly) > 4:
+            c = np.asarray(centre, np.float64)
+            n = np.asarray(normal, np.float64) / np.linalg.norm(normal)
+            u = poly[0] - c
+            u -= n * (u @ n)
+            u /= np.linalg.norm(u)
+            v = np.cross(n, u)  # u x v = n: counter-clockwise about n, as the polygon
+            half = np.linalg.norm(poly - c, axis=1).max() * (1.0 + 1e-9)
+            poly = c + half * np.array([u + v, -u + v, -u - v, u - v])
+    sh.poly = wp.array(poly if poly is not None else np.zeros((1, 3)), dtype=wp.vec3d)
+    sh.count = 0 if poly is None else len(poly)
     sh.centre = wp.vec3d(*np.asarray(centre, np.float64))
     sh.normal = wp.vec3d(*np.asarray(normal, np.float64))
     sh.margin = float(margin)

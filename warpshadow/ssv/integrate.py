@@ -183,6 +183,14 @@ def _abs33(m: wp.mat33d) -> wp.mat33d:
                      wp.abs(m[1, 2]), wp.abs(m[2, 0]), wp.abs(m[2, 1]), wp.abs(m[2, 2]))
 
 
+@wp.func
+def _set(scratch: wp.array2d[wp.int32], row: int, col: int, flagged: int) -> bool:
+    """Whether flag ``col`` of the row is set; a row without flags (``flagged`` 0) is not read."""
+    if flagged == 0:
+        return False
+    return scratch[row, col] != 0
+
+
 def _make_over_samples(mark: bool):
     """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
     sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
@@ -196,7 +204,7 @@ def _make_over_samples(mark: bool):
     @wp.func
     def over(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
              box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
-             scratch: wp.array2d[wp.int32], row: int) -> wp.vec3i:
+             scratch: wp.array2d[wp.int32], row: int, flagged: int) -> wp.vec3i:
         m = samples.shape[0]
         fl = m + box_c.shape[0]  # where the flags start
         n16 = off4 - off16
@@ -205,7 +213,7 @@ def _make_over_samples(mark: bool):
         nbox = int(0)
         nsam = int(0)
         for g in range(off16):
-            if scratch[row, fl + m + g] != 0:
+            if _set(scratch, row, fl + m + g, flagged):
                 continue
             nbox += 1
             c = _cone_box(pl, ab, box_c[g] - p, box_h[g], 7, tie)
@@ -219,7 +227,7 @@ def _make_over_samples(mark: bool):
             full16 = int(1)
             for q in range(4 * g, wp.min(4 * g + 4, n16)):
                 bq = off16 + q
-                if scratch[row, fl + m + bq] != 0:
+                if _set(scratch, row, fl + m + bq, flagged):
                     continue
                 nbox += 1
                 c1 = _cone_box(pl, ab, box_c[bq] - p, box_h[bq], c, tie)
@@ -235,7 +243,7 @@ def _make_over_samples(mark: bool):
                 full4 = int(1)
                 for w in range(4 * q, wp.min(4 * q + 4, n4)):
                     bw = off4 + w
-                    if scratch[row, fl + m + bw] != 0:
+                    if _set(scratch, row, fl + m + bw, flagged):
                         continue
                     nbox += 1
                     c2 = _cone_box(pl, ab, box_c[bw] - p, box_h[bw], c1, tie)
@@ -250,7 +258,7 @@ def _make_over_samples(mark: bool):
                         continue
                     full = int(1)
                     for js in range(4 * w, wp.min(4 * w + 4, m)):
-                        if scratch[row, fl + js] != 0:
+                        if _set(scratch, row, fl + js, flagged):
                             continue
                         nsam += 1
                         st = _cone_sample(pl, to_f64(samples[js]) - p, c2, tie)
@@ -531,8 +539,11 @@ def ssv_kernel(
         free_best = int(2147483647)
         ref = int(-1)
         fl = m + inp.box_c.shape[0]  # the row's flags start here (see _make_over_samples)
-        for js in range(scratch.shape[1]):
+        for js in range(fl):
             scratch[row, js] = 0
+        if nunit > 0:
+            for js in range(fl, 2 * fl):
+                scratch[row, js] = 0
         if flat:
             # whole triangles first: the samples behind one are blocked, whatever else they see
             for k in range(ns):
@@ -544,15 +555,15 @@ def ssv_kernel(
                         code = FALLBACK_DEGENERATE  # an edge of it in line with p
                         break
                     eo = _unit_over_samples(p, cone, 1, tie, samples, inp.box_c, inp.box_h, inp.off16, inp.off4,
-                                            scratch, row)
+                                            scratch, row, 1)
                     nbox += eo[1]
                     nsam += eo[2]
                     if eo[0] != 0:
                         code = FALLBACK_TIE
                         break
-            shut = int(1)  # every sample behind a whole triangle: no edge matters, no ray is needed
+            shut = int(nunit > 0)  # every sample behind a whole triangle: no edge matters, no ray is needed
             for q in range(inp.off16):
-                if scratch[row, fl + m + q] == 0:
+                if not _set(scratch, row, fl + m + q, nunit):
                     shut = 0
             for k in range(ns):
                 if code != 0 or shut != 0:
@@ -573,7 +584,7 @@ def ssv_kernel(
                 sg = wp.sign(er)
                 cone = wp.matrix_from_rows(-sg * n_e, sg * cp[1], -sg * cp[2])
                 eo = _edge_over_samples(p, cone, -int(sg) * jv[k], tie, samples, inp.box_c, inp.box_h, inp.off16,
-                                        inp.off4, scratch, row)
+                                        inp.off4, scratch, row, nunit)
                 nbox += eo[1]
                 nsam += eo[2]
                 if eo[0] != 0:
@@ -585,9 +596,12 @@ def ssv_kernel(
                     b16 = m + inp.off16 + js // 16
                     b4 = m + inp.off4 + js // 4
                     rel = scratch[row, js] + scratch[row, b64] + scratch[row, b16] + scratch[row, b4]
-                    flag = scratch[row, fl + js] + scratch[row, fl + b64] + scratch[row, fl + b16] + scratch[row, fl + b4]
+                    flag = int(0)
+                    if nunit > 0:
+                        flag = (scratch[row, fl + js] + scratch[row, fl + b64] + scratch[row, fl + b16]
+                                + scratch[row, fl + b4])
+                        scratch[row, fl + js] = flag
                     scratch[row, js] = rel
-                    scratch[row, fl + js] = flag
                     if flag == 0:
                         best = wp.min(best, rel)
                         if rel < free_best:
@@ -636,7 +650,7 @@ def ssv_kernel(
                     hits = _hits(p32, samples[js], inp.direct, demoted, nd, verts)
                 if keep_depth != 0:
                     depth_out[i, js] = scratch[row, js] + hits
-                if met or scratch[row, js] > free_best or hits > 0 or scratch[row, fl + js] != 0:
+                if met or scratch[row, js] > free_best or hits > 0 or _set(scratch, row, fl + js, nunit):
                     _hit_bit(bits, i, js)
     if code != 0:
         nref = 0

@@ -235,7 +235,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     margin = 1e-5 * scene.scale
     centre, radius, poly = light_bounds(light, margin)
     grown = _grown_poly(light, margin, poly)
-    shaft = None if grown is None else make_shaft(wp.array(grown, dtype=wp.vec3), light.center, light.normal, margin)
+    shaft = None if grown is None else make_shaft(grown, light.center, light.normal, margin)
     positions = receivers.positions.astype(np.float64)
     cand, cand_j, ranges, built = _structure(config, positions, dev, keys, centre, radius, shaft, counters,
                                              threads)
