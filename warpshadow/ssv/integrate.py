@@ -191,6 +191,15 @@ def _set(scratch: wp.array2d[wp.int32], row: int, col: int, flagged: int) -> boo
     return scratch[row, col] != 0
 
 
+@wp.func
+def _all_set(scratch: wp.array2d[wp.int32], row: int, col: int, count: int) -> bool:
+    """Whether flags ``col .. col + count - 1`` of the row are all set."""
+    for q in range(count):
+        if scratch[row, col + q] == 0:
+            return False
+    return True
+
+
 def _make_over_samples(mark: bool):
     """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
     sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
@@ -561,10 +570,9 @@ def ssv_kernel(
                     if eo[0] != 0:
                         code = FALLBACK_TIE
                         break
-            shut = int(nunit > 0)  # every sample behind a whole triangle: no edge matters, no ray is needed
-            for q in range(inp.off16):
-                if not _set(scratch, row, fl + m + q, nunit):
-                    shut = 0
+                    if _all_set(scratch, row, fl + m, inp.off16):
+                        break  # every sample behind a whole triangle: nothing else matters
+            shut = int(nunit > 0 and _all_set(scratch, row, fl + m, inp.off16))  # then no edge, no ray
             for k in range(ns):
                 if code != 0 or shut != 0:
                     break
