@@ -15,8 +15,11 @@ table's last column gives SSV's work a receiver (warm): candidate edges in its B
 inside its pyramid to the light, silhouettes, isolated triangles taken whole, sample boxes and
 single samples tested.
 
+On a shared, loaded machine ``--cpu-time --threads 1`` times by the process's CPU time instead of
+the wall clock (both engines alike), which other processes disturb far less.
+
 Run:  python bench/ssv.py [--side 128 --samples 64 256 --threads 1 2 --repeats 3] [--million [--rows]]
-      [--out bench/out/ssv.jsonl]
+      [--cpu-time] [--out bench/out/ssv.jsonl]
 """
 
 from __future__ import annotations
@@ -74,7 +77,8 @@ def bench_row(name, args, emit, embree):
     from hpc import _embree
 
     scene, rec, light = ssv_scenes.build(name, args.side)
-    base = {"scene": name, "receivers": len(rec), "triangles": scene.num_triangles, "light": type(light).__name__}
+    base = {"scene": name, "receivers": len(rec), "triangles": scene.num_triangles, "light": type(light).__name__,
+            "clock": "cpu" if args.cpu_time else "wall"}
     for m in args.samples:
         ref = raycast(scene, rec, light, samples=m)
         for threads in args.threads:
@@ -149,7 +153,14 @@ def main(argv=None) -> int:
     ap.add_argument("--million-worker", choices=["ssv", "embree"], help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(ROOT / "bench" / "out" / "ssv.jsonl"))
     ap.add_argument("--no-embree", dest="embree", action="store_false")
+    ap.add_argument("--cpu-time", action="store_true",
+                    help="time by the process's CPU time (one thread only): steadier on a loaded machine")
     args = ap.parse_args(argv)
+    if args.cpu_time:
+        if args.threads != [1]:
+            ap.error("--cpu-time counts the CPU time of all threads: use it with --threads 1")
+        # every clock of this process (SSV's stages, Embree's helper in bench/hpc.py) reads CPU time
+        time.perf_counter = time.process_time
     if args.million_worker:
         print(json.dumps(million_worker(args.million_worker, args.threads[-1], args.side)))
         return 0

@@ -6,9 +6,20 @@ For receiver ``p`` and samples ``s_0 .. s_{M-1}``, moving the segment's far end 
 ``sign(n_e . (s_j - p)) * J_e`` for every candidate edge ``e`` with ``J_e(p) != 0`` that crosses
 that triangle, so ``rel_j = D(s_j) - D(s_0)`` needs no ray (path (B) of research/ssv.md). The
 direct triangles (those meeting the light) are tested against every sample by the shared
-predicate instead. Then ``r*``, a sample of least ``rel`` that no direct triangle blocks, gets
-one shadow ray: if it is clear, exactly the samples of least ``rel`` (and no direct hit) are
-visible; if not, none is (``D >= 0`` everywhere).
+predicate instead.
+
+Whole triangles (planar lights, the BSP). An *isolated* triangle (``EdgeTable.unit``: none of its
+edges shared, a soup's) that lies strictly between ``p`` and the light's plane, ``p`` clearly off
+its plane, is taken whole instead of edge by edge: a sample is behind it exactly inside the cone
+of the three planes through ``p`` and its edges, and such a sample is blocked whatever else it
+sees, so it is *flagged*, not counted (its edges are left out of ``rel``: the BSP keeps a
+triangle's three edges together, so a receiver finds all or none). Whole triangles go first;
+edges skip flagged samples and runs; every sample flagged: no edge and no ray.
+
+Reference. ``r*``, a sample of least ``rel`` among the *free* ones (no flag, no direct hit; the
+others are blocked), gets one shadow ray: if it is clear, ``D(r*) = 0`` and exactly the free
+samples of its ``rel`` are visible; if not, every free sample is at least as deep (``D >= 0``)
+and none is. No free sample: all blocked.
 
 Weights. A triangle's sign in ``J`` is the side of its own plane ``p`` lies on. Taken from the
 plane of the triangle (float32 corners: the cross product of their float64 differences is exact
@@ -18,18 +29,21 @@ the triangle is *demoted* for that receiver: left out of its edges' ``J`` and te
 sample by the shared predicate, like a direct triangle. Edges whose ``J`` the BSP found fixed over
 the receiver's node come with it and are not weighed again.
 
-Samples (planar lights). Each silhouette becomes three unit planes through ``p``: its own, and
-those through the path's start ``r`` and each end of the edge cut to the slab between ``p`` and
-the light's plane; a sample is crossed where it lies on the other side of the first from ``r``
-and between the other two. The samples are Morton-ordered, so runs of ``4``, ``16`` and ``64``
-are compact on the light: an edge tests the box of a run first, skips it where the box lies
-clearly outside its region, adds its step to the run's counter where the box lies clearly inside,
-and only where the region's boundary passes through the box goes down a level (to the single
-samples last). Every test is against a margin of ``delta * far`` (``far`` bounds ``|s - p|``), so
-a box decides only what each of its samples would decide alike.
+Samples (planar lights). A silhouette's region (the samples whose chord from ``r`` crosses it) is
+the convex cone of three unit planes through ``p``: across its own plane from ``r``, and on the
+edge's side of the planes through ``r`` and each end of the edge cut to the slab between ``p`` and
+the light's plane (the wedge opposite, on ``r``'s side, cannot be crossed). A whole triangle's
+region is a cone of three planes too. The samples are Morton-ordered, so runs of ``4``, ``16``
+and ``64`` are compact on the light: a region tests the box of a run first, skips it where the
+box lies clearly outside one plane, updates the run's counter (or flag) where it lies clearly
+inside all three, and only where a plane passes through the box goes down a level, testing there
+only the planes the box straddled (to the single samples last). Every test is against a margin of
+``delta * far`` (``far`` bounds ``|s - p|``), so a box decides only what each of its samples
+would decide alike.
 
 Any value within its margin where it decides a crossing, an edge through ``p``, more than
-``MAX_SIL`` silhouette edges or ``MAX_DEMOTED`` demoted triangles, or no usable ``r*``: the
+``MAX_SIL`` silhouettes (edges and whole triangles) or ``MAX_DEMOTED`` demoted triangles, or a
+clear reference ray with a free sample shallower than it elsewhere (rounding gone wrong): the
 receiver casts all ``M`` shadow rays with the shared predicate instead, and is counted. So the
 result is the predicate's, receiver by receiver.
 """
@@ -41,6 +55,7 @@ import warp as wp
 from ..geom import seg_tri_blocked_point, to_f64
 from ..bvh import BvhNodes
 from ..raycast import _make_tracers
+from .regions import all_flags_set, edge_over_samples, flag_set, unit_cone, unit_here, unit_over_samples
 
 wp.set_module_options({"enable_backward": False})
 
@@ -131,38 +146,6 @@ def _crosses(p: wp.vec3d, r: wp.vec3d, s: wp.vec3d, a: wp.vec3d, b: wp.vec3d, de
 
 
 @wp.func
-def _cone_box(pl: wp.mat33d, ab: wp.mat33d, cen: wp.vec3d, ext: wp.vec3d, mask: int, tie: wp.float64) -> int:
-    """A box of samples (centre ``p + cen``, half extents ``ext``) against the planes of ``mask``
-    (rows of ``pl``, ``ab`` their absolute values; inside is positive): -1 if the box lies wholly
-    outside one of them, else the planes the box still straddles (0: every sample inside, none
-    within ``tie`` of a plane)."""
-    left = mask
-    for k in range(3):
-        if (mask >> k) & 1 != 0:
-            v = pl[k, 0] * cen[0] + pl[k, 1] * cen[1] + pl[k, 2] * cen[2]
-            w = ab[k, 0] * ext[0] + ab[k, 1] * ext[1] + ab[k, 2] * ext[2]
-            if v + w < -tie:
-                return -1
-            if v - w > tie:
-                left = left & ~(1 << k)
-    return left
-
-
-@wp.func
-def _cone_sample(pl: wp.mat33d, d: wp.vec3d, mask: int, tie: wp.float64) -> int:
-    """One sample ``p + d`` against the planes of ``mask``: 0 outside, 1 inside, 2 too close to tell."""
-    res = int(1)
-    for k in range(3):
-        if (mask >> k) & 1 != 0:
-            v = pl[k, 0] * d[0] + pl[k, 1] * d[1] + pl[k, 2] * d[2]
-            if v < -tie:
-                return 0
-            if v <= tie:
-                res = 2
-    return res
-
-
-@wp.func
 def _hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3], demoted: _Demoted, nd: int,
           verts: wp.array[wp.vec3]) -> int:
     """Direct and demoted triangles the segment from ``p`` to ``s`` meets (the shared predicate)."""
@@ -175,170 +158,6 @@ def _hits(p: wp.vec3, s: wp.vec3, direct: wp.array[wp.vec3], demoted: _Demoted, 
         if seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2]):
             hits += 1
     return hits
-
-
-@wp.func
-def _abs33(m: wp.mat33d) -> wp.mat33d:
-    return wp.mat33d(wp.abs(m[0, 0]), wp.abs(m[0, 1]), wp.abs(m[0, 2]), wp.abs(m[1, 0]), wp.abs(m[1, 1]),
-                     wp.abs(m[1, 2]), wp.abs(m[2, 0]), wp.abs(m[2, 1]), wp.abs(m[2, 2]))
-
-
-@wp.func
-def _set(scratch: wp.array2d[wp.int32], row: int, col: int, flagged: int) -> bool:
-    """Whether flag ``col`` of the row is set; a row without flags (``flagged`` 0) is not read."""
-    if flagged == 0:
-        return False
-    return scratch[row, col] != 0
-
-
-@wp.func
-def _all_set(scratch: wp.array2d[wp.int32], row: int, col: int, count: int) -> bool:
-    """Whether flags ``col .. col + count - 1`` of the row are all set."""
-    for q in range(count):
-        if scratch[row, col + q] == 0:
-            return False
-    return True
-
-
-def _make_over_samples(mark: bool):
-    """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
-    sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
-    run of samples: a run decided whole gets one update) and then ``W`` flags, set where a sample
-    or a whole run is known blocked. ``mark``: the region is a whole triangle's, its samples are
-    blocked, so set their flags (and a run's where all its parts are set); otherwise add
-    ``inside`` to its samples' counters. Flagged runs and samples are skipped either way: their
-    depth does not matter any more. A box tests only the planes its parent straddles. Returns
-    ``(1 on a tie, boxes tested, samples tested)``."""
-
-    @wp.func
-    def over(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
-             box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
-             scratch: wp.array2d[wp.int32], row: int, flagged: int) -> wp.vec3i:
-        m = samples.shape[0]
-        fl = m + box_c.shape[0]  # where the flags start
-        n16 = off4 - off16
-        n4 = box_c.shape[0] - off4
-        ab = _abs33(pl)
-        nbox = int(0)
-        nsam = int(0)
-        for g in range(off16):
-            if _set(scratch, row, fl + m + g, flagged):
-                continue
-            nbox += 1
-            c = _cone_box(pl, ab, box_c[g] - p, box_h[g], 7, tie)
-            if c == 0:
-                if wp.static(mark):
-                    scratch[row, fl + m + g] = 1
-                else:
-                    scratch[row, m + g] = scratch[row, m + g] + inside
-            if c <= 0:
-                continue
-            full16 = int(1)
-            for q in range(4 * g, wp.min(4 * g + 4, n16)):
-                bq = off16 + q
-                if _set(scratch, row, fl + m + bq, flagged):
-                    continue
-                nbox += 1
-                c1 = _cone_box(pl, ab, box_c[bq] - p, box_h[bq], c, tie)
-                if c1 == 0:
-                    if wp.static(mark):
-                        scratch[row, fl + m + bq] = 1
-                    else:
-                        scratch[row, m + bq] = scratch[row, m + bq] + inside
-                    continue
-                if c1 < 0:
-                    full16 = 0
-                    continue
-                full4 = int(1)
-                for w in range(4 * q, wp.min(4 * q + 4, n4)):
-                    bw = off4 + w
-                    if _set(scratch, row, fl + m + bw, flagged):
-                        continue
-                    nbox += 1
-                    c2 = _cone_box(pl, ab, box_c[bw] - p, box_h[bw], c1, tie)
-                    if c2 == 0:
-                        if wp.static(mark):
-                            scratch[row, fl + m + bw] = 1
-                        else:
-                            scratch[row, m + bw] = scratch[row, m + bw] + inside
-                        continue
-                    if c2 < 0:
-                        full4 = 0
-                        continue
-                    full = int(1)
-                    for js in range(4 * w, wp.min(4 * w + 4, m)):
-                        if _set(scratch, row, fl + js, flagged):
-                            continue
-                        nsam += 1
-                        st = _cone_sample(pl, to_f64(samples[js]) - p, c2, tie)
-                        if st == 2:
-                            return wp.vec3i(1, nbox, nsam)
-                        if st == 1:
-                            if wp.static(mark):
-                                scratch[row, fl + js] = 1
-                            else:
-                                scratch[row, js] = scratch[row, js] + inside
-                        else:
-                            full = 0
-                    if wp.static(mark):
-                        if full == 1:
-                            scratch[row, fl + m + bw] = 1
-                        else:
-                            full4 = 0
-                if wp.static(mark):
-                    if full4 == 1:
-                        scratch[row, fl + m + bq] = 1
-                    else:
-                        full16 = 0
-            if wp.static(mark):
-                if full16 == 1:
-                    scratch[row, fl + m + g] = 1
-        return wp.vec3i(0, nbox, nsam)
-
-    return over
-
-
-_edge_over_samples = _make_over_samples(False)
-_unit_over_samples = _make_over_samples(True)
-
-
-@wp.func
-def _unit_here(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, plane: wp.vec4d, nl: wp.vec3d,
-               centre: wp.vec3d, hp: wp.float64, g: wp.float64, tol: wp.float64) -> bool:
-    """Whether ``p`` takes an isolated triangle whole: it lies strictly between ``p`` and the
-    light's plane (heights in ``(g, hp - g)`` along ``nl``) and ``p`` is clearly off its ``plane``
-    (else its edges go one by one, and demote it). A function of ``p`` and the triangle only, so
-    each of its three edges finds the same answer."""
-    h0 = wp.dot(nl, v0 - centre)
-    h1 = wp.dot(nl, v1 - centre)
-    h2 = wp.dot(nl, v2 - centre)
-    if wp.min(h0, wp.min(h1, h2)) <= g or wp.max(h0, wp.max(h1, h2)) >= hp - g:
-        return False
-    return wp.abs(plane[0] * p[0] + plane[1] * p[1] + plane[2] * p[2] + plane[3]) > tol
-
-
-@wp.func
-def _unit_cone(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d) -> wp.mat33d:
-    """The unit planes through ``p`` and each edge of a triangle, oriented inwards: a sample is
-    behind the triangle (from ``p``, the triangle between) exactly inside all three. A zero
-    matrix where an edge is in line with ``p``."""
-    d0 = v0 - p
-    d1 = v1 - p
-    d2 = v2 - p
-    n0 = wp.cross(d0, d1)
-    n1 = wp.cross(d1, d2)
-    n2 = wp.cross(d2, d0)
-    q0 = wp.dot(n0, n0)
-    q1 = wp.dot(n1, n1)
-    q2 = wp.dot(n2, n2)
-    s0 = wp.dot(d0, d0)
-    s1 = wp.dot(d1, d1)
-    s2 = wp.dot(d2, d2)
-    thin = wp.float64(1.0e-24)  # (1e-12)^2: squared lengths, no roots for the test
-    if q0 <= thin * s0 * s1 or q1 <= thin * s1 * s2 or q2 <= thin * s2 * s0:
-        return wp.mat33d()
-    sg = wp.sign(wp.dot(n0, d2))  # the same for all three: each is det(d0, d1, d2)
-    return wp.matrix_from_rows(n0 * (sg / wp.sqrt(q0)), n1 * (sg / wp.sqrt(q1)), n2 * (sg / wp.sqrt(q2)))
 
 
 @wp.func
@@ -457,7 +276,7 @@ def ssv_kernel(
                     v0 = to_f64(inp.unit_tri[3 * u])
                     v1 = to_f64(inp.unit_tri[3 * u + 1])
                     v2 = to_f64(inp.unit_tri[3 * u + 2])
-                    if _unit_here(p, v0, v1, v2, inp.sil_plane[inp.tri_start[e]], nl, inp.light_centre,
+                    if unit_here(p, v0, v1, v2, inp.sil_plane[inp.tri_start[e]], nl, inp.light_centre,
                                   wp.abs(side), g, tol):
                         # taken whole once, at its lead edge; its other edges are then skipped
                         if inp.unit_lead[e] == 0:
@@ -547,7 +366,7 @@ def ssv_kernel(
         best = int(2147483647)
         free_best = int(2147483647)
         ref = int(-1)
-        fl = m + inp.box_c.shape[0]  # the row's flags start here (see _make_over_samples)
+        fl = m + inp.box_c.shape[0]  # the row's flags start here (see make_over_samples)
         for js in range(fl):
             scratch[row, js] = 0
         if nunit > 0:
@@ -558,21 +377,21 @@ def ssv_kernel(
             for k in range(ns):
                 if jv[k] == 0:
                     u3 = 3 * sil[k]
-                    cone = _unit_cone(p, to_f64(inp.unit_tri[u3]), to_f64(inp.unit_tri[u3 + 1]),
+                    cone = unit_cone(p, to_f64(inp.unit_tri[u3]), to_f64(inp.unit_tri[u3 + 1]),
                                       to_f64(inp.unit_tri[u3 + 2]))
                     if wp.length(cone[0]) == wp.float64(0.0):
                         code = FALLBACK_DEGENERATE  # an edge of it in line with p
                         break
-                    eo = _unit_over_samples(p, cone, 1, tie, samples, inp.box_c, inp.box_h, inp.off16, inp.off4,
+                    eo = unit_over_samples(p, cone, 1, tie, samples, inp.box_c, inp.box_h, inp.off16, inp.off4,
                                             scratch, row, 1)
                     nbox += eo[1]
                     nsam += eo[2]
                     if eo[0] != 0:
                         code = FALLBACK_TIE
                         break
-                    if _all_set(scratch, row, fl + m, inp.off16):
+                    if all_flags_set(scratch, row, fl + m, inp.off16):
                         break  # every sample behind a whole triangle: nothing else matters
-            shut = int(nunit > 0 and _all_set(scratch, row, fl + m, inp.off16))  # then no edge, no ray
+            shut = int(nunit > 0 and all_flags_set(scratch, row, fl + m, inp.off16))  # then no edge, no ray
             for k in range(ns):
                 if code != 0 or shut != 0:
                     break
@@ -591,7 +410,7 @@ def ssv_kernel(
                 # the planes through r and each end (the wedge opposite lies on r's side)
                 sg = wp.sign(er)
                 cone = wp.matrix_from_rows(-sg * n_e, sg * cp[1], -sg * cp[2])
-                eo = _edge_over_samples(p, cone, -int(sg) * jv[k], tie, samples, inp.box_c, inp.box_h, inp.off16,
+                eo = edge_over_samples(p, cone, -int(sg) * jv[k], tie, samples, inp.box_c, inp.box_h, inp.off16,
                                         inp.off4, scratch, row, nunit)
                 nbox += eo[1]
                 nsam += eo[2]
@@ -658,7 +477,7 @@ def ssv_kernel(
                     hits = _hits(p32, samples[js], inp.direct, demoted, nd, verts)
                 if keep_depth != 0:
                     depth_out[i, js] = scratch[row, js] + hits
-                if met or scratch[row, js] > free_best or hits > 0 or _set(scratch, row, fl + js, nunit):
+                if met or scratch[row, js] > free_best or hits > 0 or flag_set(scratch, row, fl + js, nunit):
                     _hit_bit(bits, i, js)
     if code != 0:
         nref = 0

@@ -1,0 +1,215 @@
+"""Regions of the light samples for soft shadow volumes: convex cones of three planes through the
+receiver (a silhouette's region behind it from the path's start, a whole triangle's shadow),
+walked over the hierarchy of Morton-ordered sample runs (see :mod:`.integrate`).
+
+Every decision is against a margin ``tie``: a box of samples is decided only where each of its
+samples would be decided alike, a sample within ``tie`` of a plane is reported as a tie (its
+receiver then casts shadow rays).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from ..geom import to_f64
+
+wp.set_module_options({"enable_backward": False})
+
+__all__ = ["all_flags_set", "cone_box", "cone_sample", "edge_over_samples", "flag_set", "make_over_samples",
+           "unit_cone", "unit_here", "unit_over_samples"]
+
+
+@wp.func
+def cone_box(pl: wp.mat33d, ab: wp.mat33d, cen: wp.vec3d, ext: wp.vec3d, mask: int, tie: wp.float64) -> int:
+    """A box of samples (centre ``p + cen``, half extents ``ext``) against the planes of ``mask``
+    (rows of ``pl``, ``ab`` their absolute values; inside is positive): -1 if the box lies wholly
+    outside one of them, else the planes the box still straddles (0: every sample inside, none
+    within ``tie`` of a plane)."""
+    left = mask
+    for k in range(3):
+        if (mask >> k) & 1 != 0:
+            v = pl[k, 0] * cen[0] + pl[k, 1] * cen[1] + pl[k, 2] * cen[2]
+            w = ab[k, 0] * ext[0] + ab[k, 1] * ext[1] + ab[k, 2] * ext[2]
+            if v + w < -tie:
+                return -1
+            if v - w > tie:
+                left = left & ~(1 << k)
+    return left
+
+
+@wp.func
+def cone_sample(pl: wp.mat33d, d: wp.vec3d, mask: int, tie: wp.float64) -> int:
+    """One sample ``p + d`` against the planes of ``mask``: 0 outside, 1 inside, 2 too close to tell."""
+    res = int(1)
+    for k in range(3):
+        if (mask >> k) & 1 != 0:
+            v = pl[k, 0] * d[0] + pl[k, 1] * d[1] + pl[k, 2] * d[2]
+            if v < -tie:
+                return 0
+            if v <= tie:
+                res = 2
+    return res
+
+
+@wp.func
+def abs33(m: wp.mat33d) -> wp.mat33d:
+    return wp.mat33d(wp.abs(m[0, 0]), wp.abs(m[0, 1]), wp.abs(m[0, 2]), wp.abs(m[1, 0]), wp.abs(m[1, 1]),
+                     wp.abs(m[1, 2]), wp.abs(m[2, 0]), wp.abs(m[2, 1]), wp.abs(m[2, 2]))
+
+
+@wp.func
+def flag_set(scratch: wp.array2d[wp.int32], row: int, col: int, flagged: int) -> bool:
+    """Whether flag ``col`` of the row is set; a row without flags (``flagged`` 0) is not read."""
+    if flagged == 0:
+        return False
+    return scratch[row, col] != 0
+
+
+@wp.func
+def all_flags_set(scratch: wp.array2d[wp.int32], row: int, col: int, count: int) -> bool:
+    """Whether flags ``col .. col + count - 1`` of the row are all set."""
+    for q in range(count):
+        if scratch[row, col + q] == 0:
+            return False
+    return True
+
+
+def make_over_samples(mark: bool):
+    """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
+    sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
+    run of samples: a run decided whole gets one update) and then ``W`` flags, set where a sample
+    or a whole run is known blocked. ``mark``: the region is a whole triangle's, its samples are
+    blocked, so set their flags (and a run's where all its parts are set); otherwise add
+    ``inside`` to its samples' counters. Flagged runs and samples are skipped either way: their
+    depth does not matter any more. A box tests only the planes its parent straddles. Returns
+    ``(1 on a tie, boxes tested, samples tested)``."""
+
+    @wp.func
+    def over(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
+             box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
+             scratch: wp.array2d[wp.int32], row: int, flagged: int) -> wp.vec3i:
+        m = samples.shape[0]
+        fl = m + box_c.shape[0]  # where the flags start
+        n16 = off4 - off16
+        n4 = box_c.shape[0] - off4
+        ab = abs33(pl)
+        nbox = int(0)
+        nsam = int(0)
+        for g in range(off16):
+            if flag_set(scratch, row, fl + m + g, flagged):
+                continue
+            nbox += 1
+            c = cone_box(pl, ab, box_c[g] - p, box_h[g], 7, tie)
+            if c == 0:
+                if wp.static(mark):
+                    scratch[row, fl + m + g] = 1
+                else:
+                    scratch[row, m + g] = scratch[row, m + g] + inside
+            if c <= 0:
+                continue
+            full16 = int(1)
+            for q in range(4 * g, wp.min(4 * g + 4, n16)):
+                bq = off16 + q
+                if flag_set(scratch, row, fl + m + bq, flagged):
+                    continue
+                nbox += 1
+                c1 = cone_box(pl, ab, box_c[bq] - p, box_h[bq], c, tie)
+                if c1 == 0:
+                    if wp.static(mark):
+                        scratch[row, fl + m + bq] = 1
+                    else:
+                        scratch[row, m + bq] = scratch[row, m + bq] + inside
+                    continue
+                if c1 < 0:
+                    full16 = 0
+                    continue
+                full4 = int(1)
+                for w in range(4 * q, wp.min(4 * q + 4, n4)):
+                    bw = off4 + w
+                    if flag_set(scratch, row, fl + m + bw, flagged):
+                        continue
+                    nbox += 1
+                    c2 = cone_box(pl, ab, box_c[bw] - p, box_h[bw], c1, tie)
+                    if c2 == 0:
+                        if wp.static(mark):
+                            scratch[row, fl + m + bw] = 1
+                        else:
+                            scratch[row, m + bw] = scratch[row, m + bw] + inside
+                        continue
+                    if c2 < 0:
+                        full4 = 0
+                        continue
+                    full = int(1)
+                    for js in range(4 * w, wp.min(4 * w + 4, m)):
+                        if flag_set(scratch, row, fl + js, flagged):
+                            continue
+                        nsam += 1
+                        st = cone_sample(pl, to_f64(samples[js]) - p, c2, tie)
+                        if st == 2:
+                            return wp.vec3i(1, nbox, nsam)
+                        if st == 1:
+                            if wp.static(mark):
+                                scratch[row, fl + js] = 1
+                            else:
+                                scratch[row, js] = scratch[row, js] + inside
+                        else:
+                            full = 0
+                    if wp.static(mark):
+                        if full == 1:
+                            scratch[row, fl + m + bw] = 1
+                        else:
+                            full4 = 0
+                if wp.static(mark):
+                    if full4 == 1:
+                        scratch[row, fl + m + bq] = 1
+                    else:
+                        full16 = 0
+            if wp.static(mark):
+                if full16 == 1:
+                    scratch[row, fl + m + g] = 1
+        return wp.vec3i(0, nbox, nsam)
+
+    return over
+
+
+edge_over_samples = make_over_samples(False)
+unit_over_samples = make_over_samples(True)
+
+
+@wp.func
+def unit_here(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, plane: wp.vec4d, nl: wp.vec3d,
+               centre: wp.vec3d, hp: wp.float64, g: wp.float64, tol: wp.float64) -> bool:
+    """Whether ``p`` takes an isolated triangle whole: it lies strictly between ``p`` and the
+    light's plane (heights in ``(g, hp - g)`` along ``nl``) and ``p`` is clearly off its ``plane``
+    (else its edges go one by one, and demote it). A function of ``p`` and the triangle only, so
+    each of its three edges finds the same answer."""
+    h0 = wp.dot(nl, v0 - centre)
+    h1 = wp.dot(nl, v1 - centre)
+    h2 = wp.dot(nl, v2 - centre)
+    if wp.min(h0, wp.min(h1, h2)) <= g or wp.max(h0, wp.max(h1, h2)) >= hp - g:
+        return False
+    return wp.abs(plane[0] * p[0] + plane[1] * p[1] + plane[2] * p[2] + plane[3]) > tol
+
+
+@wp.func
+def unit_cone(p: wp.vec3d, v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d) -> wp.mat33d:
+    """The unit planes through ``p`` and each edge of a triangle, oriented inwards: a sample is
+    behind the triangle (from ``p``, the triangle between) exactly inside all three. A zero
+    matrix where an edge is in line with ``p``."""
+    d0 = v0 - p
+    d1 = v1 - p
+    d2 = v2 - p
+    n0 = wp.cross(d0, d1)
+    n1 = wp.cross(d1, d2)
+    n2 = wp.cross(d2, d0)
+    q0 = wp.dot(n0, n0)
+    q1 = wp.dot(n1, n1)
+    q2 = wp.dot(n2, n2)
+    s0 = wp.dot(d0, d0)
+    s1 = wp.dot(d1, d1)
+    s2 = wp.dot(d2, d2)
+    thin = wp.float64(1.0e-24)  # (1e-12)^2: squared lengths, no roots for the test
+    if q0 <= thin * s0 * s1 or q1 <= thin * s1 * s2 or q2 <= thin * s2 * s0:
+        return wp.mat33d()
+    sg = wp.sign(wp.dot(n0, d2))  # the same for all three: each is det(d0, d1, d2)
+    return wp.matrix_from_rows(n0 * (sg / wp.sqrt(q0)), n1 * (sg / wp.sqrt(q1)), n2 * (sg / wp.sqrt(q2)))
