@@ -480,7 +480,8 @@ def test_shaft_cull_keeps_every_edge_a_receiver_keeps(sphere_scene, light):
     receiver's own pyramid test keeps and that is a silhouette from it (brute force over the
     unculled lists); receivers below, above and on the light's plane; ssv with and without the
     cull gives the same bits and silhouettes."""
-    from warpshadow.ssv.bsp import build_bsp, make_shaft
+    from warpshadow.ssv.bsp import build_bsp
+    from warpshadow.ssv.shaft import make_shaft
     from warpshadow.ssv.ssv import _grown_poly
     from warpshadow.ssv.wedges import edge_table, light_bounds
 

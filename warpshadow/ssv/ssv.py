@@ -15,7 +15,8 @@ from ..results import ShadowResult
 from ..scene import Scene
 from . import cache
 from .bsp import KERNELS as BSP_KERNELS
-from .bsp import build_bsp, make_shaft
+from .bsp import build_bsp
+from .shaft import make_shaft
 from .hemicube import build_hemicube, cell_of
 from .integrate import (FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_REFERENCE, FALLBACK_TIE, MAX_POLY,
                         RAYS_BY_COST, RUNS, SsvInputs, ssv_kernel)
