@@ -131,7 +131,7 @@ def bench_million(args, emit, embree):
     rows = {}
     for engine in ("ssv", "embree") if embree else ("ssv",):
         cmd = [sys.executable, __file__, "--million-worker", engine, "--threads", str(args.threads[-1]),
-               "--side", str(args.million_side)]
+               "--side", str(args.million_side)] + (["--cpu-time"] if args.cpu_time else [])
         done = subprocess.run(cmd, capture_output=True, text=True, check=True, env={**os.environ})
         rows[engine] = json.loads(done.stdout.strip().splitlines()[-1])
     if "embree" in rows:
