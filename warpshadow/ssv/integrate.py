@@ -471,6 +471,7 @@ def ssv_kernel(
             if not met and best < free_best:
                 code = FALLBACK_REFERENCE  # a sample shallower than one with D = 0: rounding went wrong
         if code == 0:
+            word = wp.uint32(0)  # a word of bits at a time, written once
             for js in range(m):
                 hits = int(0)
                 if direct > 0:
@@ -478,7 +479,10 @@ def ssv_kernel(
                 if keep_depth != 0:
                     depth_out[i, js] = scratch[row, js] + hits
                 if met or scratch[row, js] > free_best or hits > 0 or flag_set(scratch, row, fl + js, nunit):
-                    _hit_bit(bits, i, js)
+                    word = word | (wp.uint32(1) << wp.uint32(js % 32))
+                if js % 32 == 31 or js == m - 1:
+                    bits[i, js // 32] = word
+                    word = wp.uint32(0)
     if code != 0:
         nref = 0
         for w in range(bits.shape[1]):
