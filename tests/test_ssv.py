@@ -563,3 +563,43 @@ def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene)
     ref = raycast(dense, under, RECT, samples=64)
     assert np.array_equal(shut.blocked_bits, ref.blocked_bits) and shut.counters["ssv/fallback receivers"] == 0
     assert np.count_nonzero(ref.visibility == 0) > 50 and shut.counters["ssv/reference rays"] < 50
+
+
+def test_generated_soups_equal_raycast():
+    """Property-based: generated soups (loose triangles, taken whole, sometimes beside a closed
+    sphere and a strip of shared edges), a rect or disk light tilted at random, receivers on the
+    ground, in the air, above the light and on its plane: SSV's bits are raycast's. Budget: the
+    hypothesis profiles of ``tests/conftest.py`` (20 derandomized examples in CI)."""
+    hyp = pytest.importorskip("hypothesis")
+    st = hyp.strategies
+    whole = []
+
+    @hyp.given(seed=st.integers(0, 2**31 - 1), disk=st.booleans(), extra=st.booleans(),
+               m=st.sampled_from([16, 64, 256]))
+    def check(seed, disk, extra, m):
+        rng = np.random.default_rng(seed)
+        parts = [GROUND, _lift(random_soup(rng, int(rng.integers(5, 40)), spread=1.5,
+                                           size=float(rng.uniform(0.1, 0.8))), float(rng.uniform(0.5, 2.5)))]
+        if extra:
+            parts += [icosphere(1, radius=0.3, center=tuple(rng.uniform([-1, 0.5, -1], [1, 2, 1]))),
+                      (np.array([[-1, 1, 1], [0, 1.1, 1], [-1, 1.2, 2], [0, 1.3, 2]], np.float32),
+                       np.array([[0, 1, 2], [1, 3, 2]], np.int32))]
+        scene = ws.Scene.from_arrays(*merge(*parts))
+        normal = np.array([0.0, -1.0, 0.0]) + rng.normal(scale=0.3, size=3)
+        centre = (float(rng.uniform(-0.5, 0.5)), 3.5, float(rng.uniform(-0.5, 0.5)))
+        light = (ws.DiskLight(center=centre, normal=tuple(normal), radius=float(rng.uniform(0.2, 1.0))) if disk else
+                 ws.RectLight(center=centre, normal=tuple(normal), width=float(rng.uniform(0.3, 2.0)),
+                              height=float(rng.uniform(0.3, 2.0))))
+        pts = np.concatenate([rng.uniform([-2, 0.001, -2], [2, 0.001, 2], (40, 3)),
+                              rng.uniform([-2, 0.1, -2], [2, 3.0, 2], (16, 3)),
+                              np.asarray(centre) + rng.uniform([-1, 0.2, -1], [1, 0.6, 1], (4, 3)),
+                              np.asarray(centre) + rng.uniform([-1, 0, -1], [1, 0, 1], (4, 3))])
+        rec = ws.Receivers.from_points(pts.astype(np.float32))
+        res = ssv(scene, rec, light, samples=m, seed=seed % 7)
+        ref = raycast(scene, rec, light, samples=m, seed=seed % 7)
+        hyp.note(f"counters {res.counters}")
+        assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+        whole.append(res.counters["ssv/whole triangles"])
+
+    check()
+    assert sum(whole) > 0  # the cases took triangles whole
