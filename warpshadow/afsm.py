@@ -61,9 +61,9 @@ _STACK = 64
 #: within the noise of each other on tree, city and soup at 512 x 512 (one-thread CPU time, two runs).
 UNITS, UNITS_PER_THREAD = 256, 128
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
-_Counts = wp.types.vector(length=8, dtype=wp.int64)
+_Counts = wp.types.vector(length=9, dtype=wp.int64)
 _COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
-             "points tested", "fully shadowed nodes", "triangles rasterized")
+             "points tested", "fully shadowed nodes", "triangles rasterized", "points culled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,6 +298,7 @@ class Tree:
     span: wp.array[wp.vec2i]  # receiver range [begin, end)
     parent: wp.array[wp.int32]
     positions: wp.array[wp.vec3]
+    xy: wp.array[wp.vec2]  # each receiver's image-plane point, the one its leaf's rect bounds
 
 
 @wp.struct
@@ -370,6 +371,44 @@ class CasterView:
     sure: int  # whether the light is clearly off the plane (else no depth decision is made)
     margin: float
     depth: wp.int64  # optical depth, -1 for opaque
+    box: wp.vec4  # the projected box and edges, loaded once for every node and receiver
+    e0: wp.vec4
+    e1: wp.vec4
+    e2: wp.vec4
+    e3: wp.vec4
+
+
+@wp.func
+def _edge_of(view: CasterView, k: int) -> wp.vec4:
+    if k == 0:
+        return view.e0
+    if k == 1:
+        return view.e1
+    if k == 2:
+        return view.e2
+    return view.e3
+
+
+@wp.func
+def _point_culled(view: CasterView, q: wp.vec2, p: wp.vec3) -> bool:
+    """The node decisions' culls for one receiver (a node of one point, its rect ``q`` and box
+    ``p``): outside the caster's box or an edge, or in front of its plane. Float32 work that spares
+    the float64 predicate most of the receivers of a leaf the caster only grazes."""
+    if view.sure != 0:
+        if view.side * wp.dot(view.normal, p - view.v0) > view.margin:
+            return True
+    if view.bounded == 0:
+        return False
+    b = view.box
+    if q[0] < b[0] or q[0] > b[1] or q[1] < b[2] or q[1] > b[3]:
+        return True
+    if view.e0[0] * q[0] + view.e0[1] * q[1] + view.e0[2] < -view.e0[3]:
+        return True
+    if view.e1[0] * q[0] + view.e1[1] * q[1] + view.e1[2] < -view.e1[3]:
+        return True
+    if view.e2[0] * q[0] + view.e2[1] * q[1] + view.e2[2] < -view.e2[3]:
+        return True
+    return view.e3[0] * q[0] + view.e3[1] * q[1] + view.e3[2] < -view.e3[3]
 
 
 # what a node decision can be: the counter it goes to, or descend
@@ -383,7 +422,7 @@ def _classify(node: int, view: CasterView, tree: Tree, casters: Casters, state: 
     if state.node_shadowed[node] == span[1] - span[0]:
         return _CULL_FULL
     rect = tree.rect[node]
-    if view.bounded != 0 and not _overlaps(rect, casters.box[view.face, view.c]):
+    if view.bounded != 0 and not _overlaps(rect, view.box):
         return _CULL_BOUNDS
     behind = False
     if view.sure != 0:
@@ -395,7 +434,7 @@ def _classify(node: int, view: CasterView, tree: Tree, casters: Casters, state: 
         return _DESCEND
     inside = True
     for k in range(4):
-        e = casters.edges[view.face, view.c, k]
+        e = _edge_of(view, k)
         r = _edge_range(e, rect)
         if r[1] < -e[3]:
             return _CULL_EDGE
@@ -508,22 +547,33 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
             light_side = wp.dot(view.normal, s)
             view.sure = int(wp.abs(light_side) > EPS * wp.length(view.normal))
         view.side = wp.sign(light_side)
+        if view.bounded != 0:
+            view.box = casters.box[face, c]
+            view.e0 = casters.edges[face, c, 0]
+            view.e1 = casters.edges[face, c, 1]
+            view.e2 = casters.edges[face, c, 2]
+            view.e3 = casters.edges[face, c, 3]
         view.depth = wp.int64(-1)
         if wp.static(translucent):
             view.depth = casters.depth[c]
         return view
 
     @wp.func
-    def test_leaf(node: int, root: int, view: CasterView, tree: Tree, casters: Casters, state: State, s: wp.vec3) -> int:
-        """The shared predicate for each receiver of a leaf not yet fully shadowed; how many."""
+    def test_leaf(node: int, root: int, view: CasterView, tree: Tree, casters: Casters, state: State, s: wp.vec3) -> wp.vec2i:
+        """The shared predicate for each receiver of a leaf not yet fully shadowed and not culled
+        by the float32 tests; how many were tested and how many culled."""
         span = tree.span[node]
         v = casters.verts
         tested = int(0)
+        culled = int(0)
         for i in range(span[0], span[1]):
             if state.shadowed[i] != 0:
                 continue
-            tested += 1
             p = tree.positions[i]
+            if _point_culled(view, tree.xy[i], p):
+                culled += 1
+                continue
+            tested += 1
             hit = bool(False)
             if wp.static(directional):
                 hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
@@ -536,7 +586,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                     _mark_shadowed(state, tree, node, root, 1)
                 else:
                     state.depth[i] = state.depth[i] + view.depth
-        return tested
+        return wp.vec2i(tested, culled)
 
     @wp.kernel(enable_backward=False, module="unique")
     def rasterize_kernel(
@@ -571,8 +621,10 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                     stack[top + 1] = kids[1]
                     top += 2
                 else:
-                    counts[5] += wp.int64(test_leaf(node, root, view, tree, casters, state, s))
-        for k in range(8):
+                    tc = test_leaf(node, root, view, tree, casters, state, s)
+                    counts[5] += wp.int64(tc[0])
+                    counts[8] += wp.int64(tc[1])
+        for k in range(9):
             counters[u, k] = counts[k]
 
     return rasterize_kernel
@@ -680,6 +732,7 @@ def _node_bounds(nodes: dict, xy: np.ndarray, positions: np.ndarray, device: str
     tree.span = span_wp
     tree.parent = wp.array(nodes["parent"].astype(np.int32), dtype=wp.int32, device=device)
     tree.positions = pos
+    tree.xy = wp.array(xy, dtype=wp.vec2, device=device)
     return {"tree": tree, "leaf_of": leaf_of}
 
 
@@ -779,10 +832,12 @@ def afsm(
                             inputs=[wp.array(units, dtype=wp.vec2i, device=device), unit_start, unit_casters, tree,
                                     casters, wp.vec3(*sample[:3]),
                                     float(scene.scale), state], outputs=[unit_counters])
+    timings["rasterize"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     parallel.launch_chunked(resolve_visibility_kernel, n_tree, device=device, threads=threads, outputs=[visibility],
                             inputs=[tree, state, leaf_of, wp.array(ids.astype(np.int32), dtype=wp.int32, device=device),
                                     int(translucent)], min_chunk=4096)
-    timings["rasterize"] = time.perf_counter() - t0
+    timings["resolve"] = time.perf_counter() - t0
     totals = unit_counters.numpy().sum(axis=0)
     counters = {f"afsm/{name}": int(v) for name, v in zip(_COUNTERS, totals)}
     counters.update({"afsm/receivers": n, "afsm/nodes": n_nodes, "afsm/work units": len(units),
