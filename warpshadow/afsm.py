@@ -43,7 +43,7 @@ from .raycast import _transmittance
 from .receivers import Receivers
 from .results import ShadowResult
 from .scene import Scene
-from .trees import group_by_unit, split_nodes, work_units
+from .trees import build_kd_forest
 
 wp.set_module_options({"enable_backward": False})
 
@@ -112,7 +112,8 @@ def _faces(light: Light) -> tuple[np.ndarray, bool]:
 
 # --- receivers into the image planes, and the kd-trees ---------------------------------------------
 
-_NO_FACE = np.uint64(0xFFFFFFFFFFFFFFFF)
+#: Low key bits that carry the receiver's index (below 2^21 receivers; more are argsorted).
+_INDEX_BITS = 21
 
 
 @wp.func
@@ -126,12 +127,13 @@ def _spread_bits(v: wp.uint64) -> wp.uint64:
 @wp.kernel(enable_backward=False)
 def project_receivers_kernel(
     base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
-    lo: wp.vec2d, inv_span: wp.vec2d, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
+    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
 ):
     """Each receiver's face (the cube face its direction from the light leaves through: the
     largest depth, ties to the first face), image-plane coordinates, and a sort key: the face in
-    the high bits, the Morton code of the quantized coordinates below. A receiver at the light
-    gets the largest key (no face)."""
+    the high bits, the Morton code of the quantized coordinates below, and with ``shift > 0`` the
+    receiver's index in the low ``shift`` bits (one sort of the keys then gives the order, no
+    argsort). A receiver at the light gets the largest key (no face)."""
     i = base + wp.tid()
     p = positions[i]
     q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
@@ -157,16 +159,49 @@ def project_receivers_kernel(
     qx = wp.clamp((x - lo[0]) * inv_span[0] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
     qy = wp.clamp((y - lo[1]) * inv_span[1] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
     code = _spread_bits(wp.uint64(qx)) | (_spread_bits(wp.uint64(qy)) << wp.uint64(1))
-    key[i] = (wp.uint64(face) << wp.uint64(32)) | code
+    key[i] = (((wp.uint64(face) << wp.uint64(32)) | code) << shift) | wp.uint64(i)
+
+
+@wp.kernel(enable_backward=False)
+def gather_receivers_kernel(
+    base: int, keys: wp.array[wp.uint64], mask: wp.uint64, order: wp.array[wp.int32], xy: wp.array[wp.vec2],
+    positions: wp.array[wp.vec3], ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2], tree_pos: wp.array[wp.vec3],
+):
+    """The receivers in tree order: the index in a packed key's low bits, or ``order`` (unpacked)."""
+    j = base + wp.tid()
+    i = int(0)
+    if order.shape[0] > 0:
+        i = order[j]
+    else:
+        i = int(keys[j] & mask)
+    ids[j] = i
+    tree_xy[j] = xy[i]
+    tree_pos[j] = positions[i]
+
+
+@wp.kernel(enable_backward=False)
+def inner_bounds_kernel(n_nodes: int, child: wp.array[wp.vec2i], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3],
+                        upper: wp.array[wp.vec3]):
+    """One thread: inner nodes' bounds from their children's, last node first (preorder numbers
+    children after their parent)."""
+    for j in range(n_nodes):
+        k = n_nodes - 1 - j
+        kids = child[k]
+        if kids[0] >= 0:
+            a = rect[kids[0]]
+            b = rect[kids[1]]
+            rect[k] = wp.vec4(wp.min(a[0], b[0]), wp.max(a[1], b[1]), wp.min(a[2], b[2]), wp.max(a[3], b[3]))
+            lower[k] = wp.min(lower[kids[0]], lower[kids[1]])
+            upper[k] = wp.max(upper[kids[0]], upper[kids[1]])
 
 
 @wp.kernel(enable_backward=False)
 def leaf_bounds_kernel(
-    leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2], positions: wp.array[wp.vec3],
-    rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3], leaf_of: wp.array[wp.int32],
+    base: int, leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2],
+    positions: wp.array[wp.vec3], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3],
 ):
-    """Bounds of each leaf's receivers (in tree order), and each receiver's leaf."""
-    node = leaves[wp.tid()]
+    """Bounds of each leaf's receivers (in tree order)."""
+    node = leaves[base + wp.tid()]
     r = span[node]
     a = xy[r[0]]
     box = wp.vec4(a[0], a[0], a[1], a[1])
@@ -177,7 +212,6 @@ def leaf_bounds_kernel(
         box = wp.vec4(wp.min(box[0], a[0]), wp.max(box[1], a[0]), wp.min(box[2], a[1]), wp.max(box[3], a[1]))
         lo = wp.min(lo, positions[i])
         hi = wp.max(hi, positions[i])
-        leaf_of[i] = node
     rect[node] = box
     lower[node] = lo
     upper[node] = hi
@@ -499,16 +533,16 @@ def bin_casters_kernel(
     count[t] = n
 
 
-def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, top: dict, device: str,
+def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.ndarray, device: str,
                  threads: int) -> tuple[wp.array, wp.array, int]:
     """Per work unit, the casters to rasterize into it, ascending: ``unit_start`` ``(U + 1,)`` and
     ``unit_casters``, a CSR list, and its length (pairs of unit and caster)."""
     n_faces, n_casters = casters.status.shape
-    unit_of = np.full(len(top["parent"]), -1, np.int32)
+    unit_of = np.full(tree.parent.shape[0], -1, np.int32)
     unit_of[units[:, 0]] = np.arange(len(units), dtype=np.int32)
     n = n_faces * n_casters
     count = wp.zeros(n, dtype=wp.int32, device=device)
-    inputs = [wp.array(top["face_root"], dtype=wp.int32, device=device),
+    inputs = [wp.array(face_root, dtype=wp.int32, device=device),
               wp.array(unit_of, dtype=wp.int32, device=device), tree.rect, tree.child, casters.status, casters.box]
     no_offset = wp.zeros(0, dtype=wp.int32, device=device)
     parallel.launch_chunked(bin_casters_kernel, n, inputs=[*inputs, no_offset], outputs=[count, no_offset],
@@ -635,36 +669,39 @@ _RASTERIZE = {(d, t): _make_rasterize_kernel(d, t) for d in (False, True) for t 
 
 @wp.kernel(enable_backward=False)
 def resolve_visibility_kernel(
-    base: int, tree: Tree, state: State, leaf_of: wp.array[wp.int32], ids: wp.array[wp.int32], translucent: int,
+    base: int, tree: Tree, state: State, leaves: wp.array[wp.int32], ids: wp.array[wp.int32], translucent: int,
     visibility: wp.array[wp.float32],
 ):
-    """Per receiver: shadowed if it or a node above it was covered; else the transmittance of its
-    own and its nodes' optical depths (fixed point, so the sum is raycast's to the bit)."""
-    i = base + wp.tid()
-    covered = state.shadowed[i] != 0
-    total = state.depth[i]
-    k = leaf_of[i]
+    """Per leaf, then per receiver of it: shadowed if it or a node above it was covered; else the
+    transmittance of its own and its nodes' optical depths (fixed point, so the sum is raycast's to
+    the bit). The walk up is made once per leaf."""
+    leaf = leaves[base + wp.tid()]
+    covered = bool(False)
+    above = wp.int64(0)
+    k = leaf
     while k >= 0:
         if state.node_covered[k] != 0:
             covered = True
-        total += state.node_depth[k]
+        above += state.node_depth[k]
         k = tree.parent[k]
-    if covered:
-        visibility[ids[i]] = 0.0
-    elif translucent != 0:
-        visibility[ids[i]] = wp.float32(_transmittance(total))
-    else:
-        visibility[ids[i]] = 1.0
+    span = tree.span[leaf]
+    for i in range(span[0], span[1]):
+        if covered or state.shadowed[i] != 0:
+            visibility[ids[i]] = 0.0
+        elif translucent != 0:
+            visibility[ids[i]] = wp.float32(_transmittance(above + state.depth[i]))
+        else:
+            visibility[ids[i]] = 1.0
 
 
 # --- host -----------------------------------------------------------------------------------------
 
 
 def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin: np.ndarray, config: AfsmConfig,
-                  threads: int, device: str, timings: dict) -> tuple[Tree, np.ndarray, np.ndarray, np.ndarray, dict]:
-    """Project the receivers and build every face's kd-tree; returns the tree, the receiver ids in
-    tree order, each tree receiver's leaf, the work units (subtree root, face), and the nodes'
-    parents with each face's root (-1: no receivers)."""
+                  threads: int, device: str, timings: dict) -> tuple[Tree, dict]:
+    """Project the receivers and build every face's kd-tree (``trees.build_kd_forest``); returns
+    the tree and its ``ids`` (Warp: the receiver of each tree position), ``leaves`` (Warp),
+    ``units`` ``(U, 2)`` (subtree root, face) and ``face_root`` ``(F,)`` (-1: no receivers)."""
     t0 = time.perf_counter()
     n = len(positions)
     if ortho:  # quantize over the receivers' extent; cube faces span [-1, 1]
@@ -673,67 +710,55 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
         lo, hi = uv.min(axis=0), uv.max(axis=0)
     else:
         lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    shift = _INDEX_BITS if n < (1 << _INDEX_BITS) else 0  # keys hold 35 bits: 21 more for the index
     xy = wp.empty(n, dtype=wp.vec2, device=device)
     key = wp.empty(n, dtype=wp.uint64, device=device)
     pos = wp.array(positions, dtype=wp.vec3, device=device)
     parallel.launch_chunked(project_receivers_kernel, n, device=device, threads=threads, min_chunk=16384,
                             inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
-                                    wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0)))], outputs=[xy, key])
-    keys = key.numpy()
+                                    wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))),
+                                    wp.uint64(shift)], outputs=[xy, key])
     timings["project"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    order = np.argsort(keys)  # the order among equal keys changes no result
-    keys = keys[order]
-    order = order[: np.searchsorted(keys, _NO_FACE)]  # receivers at the light are in no tree
-    keys = keys[: len(order)]
-    face = (keys >> np.uint64(32)).astype(np.int64)
-    starts = np.flatnonzero(np.diff(face, prepend=-1))
-    roots = np.stack([starts, np.append(starts[1:], len(keys))], axis=1)
-    nodes = split_nodes(keys, roots, config.leaf_size, config.depth_cap)
-    units = work_units(nodes, face, max(UNITS, UNITS_PER_THREAD * threads))
-    nodes, units = group_by_unit(nodes, units)
-    tree = _node_bounds(nodes, xy.numpy()[order], positions[order], device)
-    leaf_of = tree.pop("leaf_of")
-    face_root = np.full(len(frames), -1, np.int32)
-    roots = np.flatnonzero(nodes["parent"] < 0)
-    face_root[face[nodes["begin"][roots]]] = roots
+    keys = key.numpy()
+    if shift:
+        keys.sort()  # in place, on the Warp array's memory: the order among equal keys changes no result
+        order = wp.zeros(0, dtype=wp.int32, device=device)
+    else:
+        perm = np.argsort(keys)
+        keys = key = wp.array(keys[perm], dtype=wp.uint64, device=device)
+        keys = keys.numpy()
+        order = wp.array(perm.astype(np.int32), dtype=wp.int32, device=device)
+    # receivers at the light (the largest key) are in no tree
+    tree_start = np.searchsorted(keys, (np.arange(len(frames) + 1, dtype=np.uint64) << np.uint64(32)) << np.uint64(shift))
+    n_tree = int(tree_start[-1])
+    forest = build_kd_forest(key, shift, tree_start, config.leaf_size, config.depth_cap,
+                             max(UNITS, UNITS_PER_THREAD * threads), device)
+    ids = wp.empty(n_tree, dtype=wp.int32, device=device)
+    tree_xy = wp.empty(n_tree, dtype=wp.vec2, device=device)
+    tree_pos = wp.empty(n_tree, dtype=wp.vec3, device=device)
+    parallel.launch_chunked(gather_receivers_kernel, n_tree, device=device, threads=threads, min_chunk=16384,
+                            inputs=[key, wp.uint64((1 << shift) - 1), order, xy, pos], outputs=[ids, tree_xy, tree_pos])
+    tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     timings["build"] = time.perf_counter() - t0
-    return tree["tree"], order, leaf_of, units, {"parent": nodes["parent"], "face_root": face_root}
+    return tree, {"ids": ids, "leaves": forest["leaves"], "units": forest["units"], "face_root": forest["root"]}
 
 
-def _node_bounds(nodes: dict, xy: np.ndarray, positions: np.ndarray, device: str) -> dict:
-    """Leaf bounds in a kernel, inner nodes from their children, deepest level first."""
-    left, right, depth = nodes["left"], nodes["right"], nodes["depth"]
-    span = np.stack([nodes["begin"], nodes["end"]], 1).astype(np.int32)
-    n_nodes = len(span)
-    rect = wp.zeros(n_nodes, dtype=wp.vec4, device=device)
-    lower = wp.zeros(n_nodes, dtype=wp.vec3, device=device)
-    upper = wp.zeros(n_nodes, dtype=wp.vec3, device=device)
-    leaf_of = wp.zeros(len(xy), dtype=wp.int32, device=device)
-    span_wp = wp.array(span, dtype=wp.vec2i, device=device)
-    pos = wp.array(positions, dtype=wp.vec3, device=device)
-    leaves = np.flatnonzero(left < 0).astype(np.int32)
-    wp.launch(leaf_bounds_kernel, dim=len(leaves), device=device,
-              inputs=[wp.array(leaves, dtype=wp.int32, device=device), span_wp, wp.array(xy, dtype=wp.vec2, device=device), pos],
-              outputs=[rect, lower, upper, leaf_of])
-    r, lo, hi = rect.numpy(), lower.numpy(), upper.numpy()
-    inner = np.flatnonzero(left >= 0)
-    for level in range(int(depth.max(initial=0)), -1, -1):
-        k = inner[depth[inner] == level]
-        a, b = left[k], right[k]
-        r[k] = np.stack([np.minimum(r[a, 0], r[b, 0]), np.maximum(r[a, 1], r[b, 1]),
-                         np.minimum(r[a, 2], r[b, 2]), np.maximum(r[a, 3], r[b, 3])], 1)
-        lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, threads: int) -> Tree:
+    """Leaf bounds in a kernel over the leaves, inner nodes from their children in one thread."""
+    n_nodes = forest["span"].shape[0]
     tree = Tree()
-    tree.rect = wp.array(r, dtype=wp.vec4, device=device)
-    tree.lower = wp.array(lo, dtype=wp.vec3, device=device)
-    tree.upper = wp.array(hi, dtype=wp.vec3, device=device)
-    tree.child = wp.array(np.stack([left, right], 1).astype(np.int32), dtype=wp.vec2i, device=device)
-    tree.span = span_wp
-    tree.parent = wp.array(nodes["parent"].astype(np.int32), dtype=wp.int32, device=device)
-    tree.positions = pos
-    tree.xy = wp.array(xy, dtype=wp.vec2, device=device)
-    return {"tree": tree, "leaf_of": leaf_of}
+    tree.rect = wp.empty(n_nodes, dtype=wp.vec4, device=device)
+    tree.lower = wp.empty(n_nodes, dtype=wp.vec3, device=device)
+    tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
+    tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
+    tree.positions, tree.xy = positions, xy
+    leaves = forest["leaves"]
+    parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], device=device, threads=threads, min_chunk=1024,
+                            inputs=[leaves, tree.span, xy, positions], outputs=[tree.rect, tree.lower, tree.upper])
+    wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[n_nodes, tree.child],
+              outputs=[tree.rect, tree.lower, tree.upper])
+    return tree
 
 
 def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, device: str, threads: int):
@@ -815,17 +840,17 @@ def afsm(
     origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
     if n == 0 or not len(scene.caster_ids()):
         return ShadowResult("afsm", visibility.numpy(), None, 1, timings, {"afsm/receivers": n}, config)
-    tree, ids, leaf_of, units, top = _build_forest(receivers.positions, frames, ortho, origin, config, threads,
-                                                   device, timings)
+    tree, forest = _build_forest(receivers.positions, frames, ortho, origin, config, threads, device, timings)
+    units = forest["units"]
     t0 = time.perf_counter()
     casters, n_near = _setup_casters(scene, frames, ortho, origin, device, threads)
     timings["caster setup"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    unit_start, unit_casters, pairs = _bin_casters(casters, tree, units, top, device, threads)
+    unit_start, unit_casters, pairs = _bin_casters(casters, tree, units, forest["face_root"], device, threads)
     timings["binning"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    n_tree, n_nodes = len(ids), tree.parent.shape[0]
+    n_tree, n_nodes = tree.positions.shape[0], tree.parent.shape[0]
     state = _new_state(n_nodes, n_tree, device)
     unit_counters = wp.zeros((len(units), len(_COUNTERS)), dtype=wp.int64, device=device)
     parallel.launch_chunked(kernel, len(units), device=device, threads=threads, min_chunk=1, progress=progress,
@@ -834,9 +859,10 @@ def afsm(
                                     float(scene.scale), state], outputs=[unit_counters])
     timings["rasterize"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    parallel.launch_chunked(resolve_visibility_kernel, n_tree, device=device, threads=threads, outputs=[visibility],
-                            inputs=[tree, state, leaf_of, wp.array(ids.astype(np.int32), dtype=wp.int32, device=device),
-                                    int(translucent)], min_chunk=4096)
+    leaves = forest["leaves"]
+    parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], device=device, threads=threads,
+                            inputs=[tree, state, leaves, forest["ids"], int(translucent)], outputs=[visibility],
+                            min_chunk=256)
     timings["resolve"] = time.perf_counter() - t0
     totals = unit_counters.numpy().sum(axis=0)
     counters = {f"afsm/{name}": int(v) for name, v in zip(_COUNTERS, totals)}

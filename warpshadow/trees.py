@@ -8,8 +8,13 @@ units. These helpers are host-side NumPy over those ranges; no method imports an
 from __future__ import annotations
 
 import numpy as np
+import warp as wp
 
-__all__ = ["group_by_unit", "split_nodes", "work_units"]
+wp.set_module_options({"enable_backward": False})
+
+__all__ = ["build_kd_forest", "group_by_unit", "split_nodes", "work_units"]
+
+_STACK = 128  # a depth-first walk holds at most depth + 2 entries; depth caps stay below 64
 
 
 def split_nodes(keys: np.ndarray, roots: np.ndarray, leaf_size: int, depth_cap: int):
@@ -82,3 +87,150 @@ def work_units(nodes: dict, face: np.ndarray, target: int) -> np.ndarray:
     # shuffled order so that every thread's chunks mix heavy and light ones
     units = units[np.random.default_rng(0).permutation(len(units))]
     return np.stack([units, face[nodes["begin"][units]]], 1).astype(np.int32)
+
+
+# --- the same trees in kernels ---------------------------------------------------------------------
+
+
+@wp.func
+def _top_bit(x: wp.uint64) -> wp.uint64:
+    """The index of the highest set bit of ``x > 0``."""
+    t = int(63)
+    while (x >> wp.uint64(t)) == wp.uint64(0):
+        t -= 1
+    return wp.uint64(t)
+
+
+@wp.func
+def _lower_bound(keys: wp.array[wp.uint64], shift: wp.uint64, lo: int, hi: int, value: wp.uint64) -> int:
+    """The first index in ``[lo, hi)`` whose key (``keys >> shift``) is at least ``value``."""
+    a = lo
+    b = hi
+    while a < b:
+        m = (a + b) // 2
+        if (keys[m] >> shift) < value:
+            a = m + 1
+        else:
+            b = m
+    return a
+
+
+@wp.kernel(enable_backward=False)
+def build_kd_forest_kernel(
+    keys: wp.array[wp.uint64], shift: wp.uint64, tree_start: wp.array[wp.int32], leaf_size: int, depth_cap: int,
+    stack: wp.array[wp.vec4i], span: wp.array[wp.vec2i], child: wp.array[wp.vec2i], parent: wp.array[wp.int32],
+    tree_root: wp.array[wp.int32], leaves: wp.array[wp.int32], count: wp.array[wp.int32],
+):
+    """One thread: the kd-tree of each range ``[tree_start[t], tree_start[t + 1])`` of the sorted
+    ``keys >> shift``, split as :func:`split_nodes` splits, nodes numbered in preorder (left subtree
+    first). Writes each node's span, children (-1: a leaf) and parent, each tree's root (-1: empty),
+    the leaves, and ``count = (nodes, leaves)``."""
+    n_nodes = int(0)
+    n_leaves = int(0)
+    for t in range(tree_start.shape[0] - 1):
+        tree_root[t] = -1
+        if tree_start[t + 1] <= tree_start[t]:
+            continue
+        tree_root[t] = n_nodes
+        stack[0] = wp.vec4i(tree_start[t], tree_start[t + 1], -1, 0)  # begin, end, parent, depth
+        top = int(1)
+        while top > 0:
+            top -= 1
+            it = stack[top]
+            node = n_nodes
+            n_nodes += 1
+            span[node] = wp.vec2i(it[0], it[1])
+            parent[node] = it[2]
+            child[node] = wp.vec2i(-1, -1)
+            if it[2] >= 0:  # the left child is always numbered first
+                kids = child[it[2]]
+                if kids[0] < 0:
+                    child[it[2]] = wp.vec2i(node, -1)
+                else:
+                    child[it[2]] = wp.vec2i(kids[0], node)
+            if it[1] - it[0] > leaf_size and it[3] < depth_cap:
+                last = keys[it[1] - 1] >> shift
+                diff = (keys[it[0]] >> shift) ^ last
+                mid = (it[0] + it[1]) // 2
+                if diff != wp.uint64(0):  # where the highest differing bit turns on
+                    b = _top_bit(diff)
+                    mid = _lower_bound(keys, shift, it[0], it[1], (last >> b) << b)
+                stack[top] = wp.vec4i(mid, it[1], node, it[3] + 1)  # pushed first, popped after the left subtree
+                stack[top + 1] = wp.vec4i(it[0], mid, node, it[3] + 1)
+                top += 2
+            else:
+                leaves[n_leaves] = node
+                n_leaves += 1
+    count[0] = n_nodes
+    count[1] = n_leaves
+
+
+@wp.kernel(enable_backward=False)
+def cut_work_units_kernel(
+    tree_root: wp.array[wp.int32], span: wp.array[wp.vec2i], child: wp.array[wp.vec2i], limit: int,
+    stack: wp.array[wp.int32], units: wp.array[wp.vec2i], count: wp.array[wp.int32],
+):
+    """One thread: the subtrees :func:`work_units` picks (from each root, a subtree of more than
+    ``limit`` receivers is replaced by its children), as (root, tree)."""
+    n = int(0)
+    for t in range(tree_root.shape[0]):
+        if tree_root[t] < 0:
+            continue
+        stack[0] = tree_root[t]
+        top = int(1)
+        while top > 0:
+            top -= 1
+            node = stack[top]
+            r = span[node]
+            kids = child[node]
+            if r[1] - r[0] > limit and kids[0] >= 0:
+                stack[top] = kids[1]
+                stack[top + 1] = kids[0]
+                top += 2
+            else:
+                units[n] = wp.vec2i(node, t)
+                n += 1
+    count[0] = n
+
+
+def build_kd_forest(keys: wp.array, shift: int, tree_start: np.ndarray, leaf_size: int, depth_cap: int,
+                    target: int, device: str) -> dict:
+    """The kd-trees and work units of :func:`split_nodes` and :func:`work_units`, in kernels.
+
+    Args:
+        keys: ``(N,)`` uint64 sort keys, ascending; the key proper is ``keys >> shift`` (the low
+            bits may carry the receiver's index).
+        shift: bits below the key proper.
+        tree_start: ``(T + 1,)`` one tree per range of ``keys``.
+        leaf_size, depth_cap: as :func:`split_nodes`.
+        target: work units wanted at least (as :func:`work_units`).
+        device: Warp device.
+
+    Returns:
+        ``span``, ``child``, ``parent`` (Warp arrays over the nodes, in preorder: a node's subtree
+        is the run of nodes from it), ``leaves`` (Warp array), ``root`` ``(T,)`` (-1: an empty
+        tree) and ``units`` ``(U, 2)`` int32 (subtree root, tree) in the fixed shuffled order of
+        :func:`work_units`.
+    """
+    n = int(tree_start[-1] - tree_start[0])
+    cap = 2 * max(n, 1)
+    span = wp.empty(cap, dtype=wp.vec2i, device=device)
+    child = wp.empty(cap, dtype=wp.vec2i, device=device)
+    parent = wp.empty(cap, dtype=wp.int32, device=device)
+    leaves = wp.empty(cap, dtype=wp.int32, device=device)
+    root = wp.empty(len(tree_start) - 1, dtype=wp.int32, device=device)
+    count = wp.zeros(2, dtype=wp.int32, device=device)
+    wp.launch(build_kd_forest_kernel, dim=1, device=device,
+              inputs=[keys, wp.uint64(shift), wp.array(np.asarray(tree_start, np.int32), dtype=wp.int32, device=device),
+                      int(leaf_size), int(depth_cap), wp.empty(_STACK, dtype=wp.vec4i, device=device)],
+              outputs=[span, child, parent, root, leaves, count])
+    n_nodes, n_leaves = (int(v) for v in count.numpy())
+    units = wp.empty(max(n_leaves, 1), dtype=wp.vec2i, device=device)
+    wp.launch(cut_work_units_kernel, dim=1, device=device,
+              inputs=[root, span, child, max(1, n // target), wp.empty(_STACK, dtype=wp.int32, device=device)],
+              outputs=[units, count])
+    unit_arr = units.numpy()[: int(count.numpy()[0])]
+    # as work_units: neighbouring subtrees cost alike, so deal them out in a fixed shuffled order
+    unit_arr = unit_arr[np.random.default_rng(0).permutation(len(unit_arr))].astype(np.int32)
+    return {"span": span[:n_nodes], "child": child[:n_nodes], "parent": parent[:n_nodes],
+            "leaves": leaves[:n_leaves], "root": root.numpy(), "units": unit_arr}
