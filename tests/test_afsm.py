@@ -594,8 +594,8 @@ def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_n
     origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
     tree, forest = am._build_forest(rec.positions, frames, ortho, origin, AfsmConfig(), 2, "cpu", {})
     unit_arr = forest["units"]
-    cas, _ = am._setup_casters(scene, frames, ortho, origin, "cpu", 2)
-    start, lists, n_pairs = am._bin_casters(cas, tree, unit_arr, forest["face_root"], "cpu", 2)
+    cas, _, unit_counts, unit_of = am._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 2)
+    start, lists, n_pairs = am._bin_casters(cas, tree, unit_arr, forest["face_root"], unit_counts, unit_of, "cpu", 2)
     start, lists = start.numpy(), lists.numpy()
     rect, status, box = tree.rect.numpy(), cas.status.numpy(), cas.box.numpy()
     for u, (root, face) in enumerate(unit_arr):

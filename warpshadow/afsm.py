@@ -219,31 +219,40 @@ def leaf_bounds_kernel(
 
 # --- casters in the image planes ------------------------------------------------------------------
 
+@wp.func
+def _overlaps(r: wp.vec4, b: wp.vec4) -> bool:
+    return r[1] >= b[0] and b[1] >= r[0] and r[3] >= b[2] and b[3] >= r[2]
+
+
 _SKIP, _BOUNDED, _UNBOUNDED = 0, 1, 2
 _NOOP_EDGE = wp.constant(wp.vec4(0.0, 0.0, 1.0e30, 0.0))  # never culls, never forbids a whole node
 
 
-@wp.kernel(enable_backward=False)
-def setup_casters_kernel(
-    base: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
-    ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64,
+@wp.func
+def _project_caster(
+    f: int, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
+    ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
+    rect: wp.array[wp.vec4],
     status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
-):
+) -> int:
     """One caster in one image plane: clipped to the near plane (cube faces), projected, and
     turned into edge functions (positive inside, with margins) and a grown bounding box.
 
     A caster whose box comes within ``near_radius`` of a point light may pass below the near plane
     inside the face's pyramid: it is unbounded there (no 2D culling). A caster wholly below the
     near plane and not near the light cannot reach the face's receivers. Slivers (area about the
-    rounding) get no edges and never shadow a whole node."""
-    f = (base + wp.tid()) // normals.shape[0]
-    c = (base + wp.tid()) % normals.shape[0]
+    rounding) get no edges and never shadow a whole node.
+
+    A face without receivers is skipped, and so is a caster whose box misses the face's root
+    rectangle (the binning would give it no unit): only the casters that reach a unit are written
+    (box, edges), which on the test scenes is a few percent of faces x casters."""
     status[f, c] = _SKIP
-    for k in range(4):
-        edges[f, c, k] = _NOOP_EDGE
+    root = face_root[f]
+    if ortho != 0 and root < 0:
+        return status[f, c]
     n = normals[c]
     if n[0] == 0.0 and n[1] == 0.0 and n[2] == 0.0:  # the predicate never blocks with a zero normal
-        return
+        return status[f, c]
     m = frames[f]
     px = wp.vec4d()
     py = wp.vec4d()
@@ -271,7 +280,9 @@ def setup_casters_kernel(
                 near[c] = 1
             if z_max > wp.float64(0.0):
                 status[f, c] = _UNBOUNDED
-            return
+            return status[f, c]
+        if root < 0:
+            return status[f, c]
         for k in range(3):
             va = verts[3 * c + k]
             vb = verts[3 * c + (k + 1) % 3]
@@ -288,7 +299,7 @@ def setup_casters_kernel(
                 py[count] = x[1] / z_near
                 count += 1
     if count < 3:
-        return
+        return status[f, c]
     extent = face_scale
     area = wp.float64(0.0)
     for k in range(count):
@@ -299,11 +310,16 @@ def setup_casters_kernel(
     bx = wp.vec4d(px[0], px[0], py[0], py[0])
     for k in range(count):
         bx = wp.vec4d(wp.min(bx[0], px[k]), wp.max(bx[1], px[k]), wp.min(bx[2], py[k]), wp.max(bx[3], py[k]))
-    box[f, c] = wp.vec4(wp.float32(bx[0] - grow), wp.float32(bx[1] + grow), wp.float32(bx[2] - grow), wp.float32(bx[3] + grow))
+    grown = wp.vec4(wp.float32(bx[0] - grow), wp.float32(bx[1] + grow), wp.float32(bx[2] - grow), wp.float32(bx[3] + grow))
+    if not _overlaps(rect[root], grown):
+        return status[f, c]
+    box[f, c] = grown
     status[f, c] = _BOUNDED
+    for k in range(4):
+        edges[f, c, k] = _NOOP_EDGE
     if wp.abs(wp.float64(0.5) * area) <= grow * grow:  # a sliver: an edge nothing is ever well inside
         edges[f, c, 0] = wp.vec4(0.0, 0.0, 0.0, 1.0)
-        return
+        return status[f, c]
     orient = wp.sign(area)
     for k in range(count):
         j = (k + 1) % count
@@ -316,6 +332,54 @@ def setup_casters_kernel(
             reach = wp.max(wp.max(wp.abs(px[k]), wp.abs(py[k])), wp.max(wp.abs(px[j]), wp.abs(py[j])))
             margin = wp.float64(EPS) * (face_scale + reach)
             edges[f, c, k] = wp.vec4(wp.float32(nx), wp.float32(ny), wp.float32(-(nx * px[k] + ny * py[k])), wp.float32(margin))
+    return status[f, c]
+
+
+@wp.func
+def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
+                child: wp.array[wp.vec2i], write: int, pair_unit: wp.array[wp.int32]) -> int:
+    """The units a caster of status ``st`` and box ``b`` is binned to (a walk over the top of its
+    face's tree from ``root``): how many, and with ``write >= 0`` written from ``pair_unit[write]`` on."""
+    n = int(0)
+    stack = _Stack()
+    stack[0] = root
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if st == _BOUNDED and not _overlaps(rect[node], b):
+            continue
+        if unit_of[node] >= 0:
+            if write >= 0:
+                pair_unit[write + n] = unit_of[node]
+            n += 1
+            continue
+        kids = child[node]
+        stack[top] = kids[0]
+        stack[top + 1] = kids[1]
+        top += 2
+    return n
+
+
+@wp.kernel(enable_backward=False)
+def setup_casters_kernel(
+    base: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
+    ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
+    rect: wp.array[wp.vec4], unit_of: wp.array[wp.int32], child: wp.array[wp.vec2i],
+    status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
+    count: wp.array[wp.int32],
+):
+    """One caster in one image plane (:func:`_project_caster`), and how many work units the
+    binning will give it (the first of ``bin_casters_kernel``'s two passes, made here)."""
+    t = base + wp.tid()
+    f = t // normals.shape[0]
+    c = t % normals.shape[0]
+    st = _project_caster(f, c, verts, normals, frames, origin, ortho, z_near, near_radius, face_scale, face_root,
+                         rect, status, edges, box, near)
+    n = int(0)
+    if st != _SKIP and face_root[f] >= 0:
+        n = _walk_units(face_root[f], st, box[f, c], unit_of, rect, child, -1, count)
+    count[t] = n
 
 
 # --- kernels --------------------------------------------------------------------------------------
@@ -385,11 +449,6 @@ def _mark_shadowed(state: State, tree: Tree, node: int, root: int, count: int):
     while k != root:
         k = tree.parent[k]
         state.node_shadowed[k] = state.node_shadowed[k] + count
-
-
-@wp.func
-def _overlaps(r: wp.vec4, b: wp.vec4) -> bool:
-    return r[1] >= b[0] and b[1] >= r[0] and r[3] >= b[2] and b[3] >= r[2]
 
 
 @wp.struct
@@ -494,67 +553,41 @@ def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: Stat
 
 @wp.kernel(enable_backward=False)
 def bin_casters_kernel(
-    base: int, face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
-    child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4], offset: wp.array[wp.int32],
-    count: wp.array[wp.int32], pair_unit: wp.array[wp.int32],
+    base: int, active: wp.array[wp.int32], face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32],
+    rect: wp.array[wp.vec4], child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4],
+    offset: wp.array[wp.int32], pair_unit: wp.array[wp.int32],
 ):
     """Casters binned to work units by walking the top of their face's kd-tree (the nodes above
     the units): a bounded caster goes to each unit whose rectangle its projected box overlaps, an
     unbounded one to every unit of the face; the same test the rasterizer would make at the unit's
     root, so each unit gets exactly the casters it would otherwise have picked out of all of them.
-    One thread per (face, caster); with ``offset`` empty it only counts, else it writes units from
-    ``offset[thread]`` on."""
+    One thread per (face, caster) with a unit (``active``, flat indices; ``setup_casters_kernel``
+    counted them), writing its units from ``offset[thread]`` on."""
     t = base + wp.tid()
     n_casters = status.shape[1]
-    f = t // n_casters
-    c = t % n_casters
-    st = status[f, c]
-    root = face_root[f]
-    n = int(0)
-    if st != _SKIP and root >= 0:
-        b = box[f, c]
-        stack = _Stack()
-        stack[0] = root
-        top = int(1)
-        while top > 0:
-            top -= 1
-            node = stack[top]
-            if st == _BOUNDED and not _overlaps(rect[node], b):
-                continue
-            if unit_of[node] >= 0:
-                if offset.shape[0] > 0:
-                    pair_unit[offset[t] + n] = unit_of[node]
-                n += 1
-                continue
-            kids = child[node]
-            stack[top] = kids[0]
-            stack[top + 1] = kids[1]
-            top += 2
-    count[t] = n
+    f = active[t] // n_casters
+    c = active[t] % n_casters
+    _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, offset[t], pair_unit)
 
 
-def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.ndarray, device: str,
-                 threads: int) -> tuple[wp.array, wp.array, int]:
+def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.ndarray, counts: np.ndarray,
+                 unit_of: wp.array, device: str, threads: int) -> tuple[wp.array, wp.array, int]:
     """Per work unit, the casters to rasterize into it, ascending: ``unit_start`` ``(U + 1,)`` and
-    ``unit_casters``, a CSR list, and its length (pairs of unit and caster)."""
-    n_faces, n_casters = casters.status.shape
-    unit_of = np.full(tree.parent.shape[0], -1, np.int32)
-    unit_of[units[:, 0]] = np.arange(len(units), dtype=np.int32)
-    n = n_faces * n_casters
-    count = wp.zeros(n, dtype=wp.int32, device=device)
-    inputs = [wp.array(face_root, dtype=wp.int32, device=device),
-              wp.array(unit_of, dtype=wp.int32, device=device), tree.rect, tree.child, casters.status, casters.box]
-    no_offset = wp.zeros(0, dtype=wp.int32, device=device)
-    parallel.launch_chunked(bin_casters_kernel, n, inputs=[*inputs, no_offset], outputs=[count, no_offset],
-                            device=device, threads=threads, min_chunk=8192)
-    counts = count.numpy()
+    ``unit_casters``, a CSR list, and its length (pairs of unit and caster). ``counts``: each
+    (face, caster)'s number of units, flat (``_setup_casters``)."""
+    n_casters = casters.status.shape[1]
+    active = np.flatnonzero(counts).astype(np.int32)
+    counts = counts[active]
     offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
     pairs = int(counts.sum())
     pair_unit = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
-    parallel.launch_chunked(bin_casters_kernel, n, inputs=[*inputs, wp.array(offset, dtype=wp.int32, device=device)],
-                            outputs=[count, pair_unit], device=device, threads=threads, min_chunk=8192)
+    parallel.launch_chunked(bin_casters_kernel, len(active), device=device, threads=threads, min_chunk=4096,
+                            inputs=[wp.array(active, dtype=wp.int32, device=device),
+                                    wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
+                                    casters.status, casters.box, wp.array(offset, dtype=wp.int32, device=device)],
+                            outputs=[pair_unit])
     pu = pair_unit.numpy()[:pairs]
-    pc = np.repeat(np.arange(n, dtype=np.int64) % n_casters, counts).astype(np.int32)
+    pc = np.repeat(active % n_casters, counts).astype(np.int32)
     order = np.argsort(pu, kind="stable")  # a unit's casters stay ascending, as the scan over all took them
     start = np.concatenate([[0], np.cumsum(np.bincount(pu, minlength=len(units)))]).astype(np.int32)
     return (wp.array(start, dtype=wp.int32, device=device), wp.array(pc[order] if pairs else np.zeros(1, np.int32),
@@ -761,20 +794,28 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     return tree
 
 
-def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, device: str, threads: int):
+def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, tree: Tree, forest: dict,
+                   device: str, threads: int):
+    """The casters in every image plane: the table, the near-light count, each (face, caster)'s
+    number of units ``(F * C,)`` and each node's unit (-1: none; Warp)."""
     table = scene.device_casters(device)
+    unit_of = np.full(tree.parent.shape[0], -1, np.int32)
+    unit_of[forest["units"][:, 0]] = np.arange(len(forest["units"]), dtype=np.int32)
+    unit_of = wp.array(unit_of, dtype=wp.int32, device=device)
     casters = Casters()
     casters.verts, casters.normals, casters.depth = table.verts, table.normals, table.depth
     shape = (len(frames), table.count)
     casters.status = wp.empty(shape, dtype=wp.int32, device=device)
     casters.edges = wp.empty((*shape, 4), dtype=wp.vec4, device=device)
-    casters.box = wp.zeros(shape, dtype=wp.vec4, device=device)
+    casters.box = wp.empty(shape, dtype=wp.vec4, device=device)  # read only where bounded
     near = wp.zeros(table.count, dtype=wp.int32, device=device)
+    count = wp.empty(shape[0] * shape[1], dtype=wp.int32, device=device)
     parallel.launch_chunked(setup_casters_kernel, shape[0] * shape[1], device=device, threads=threads, min_chunk=8192,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
-                      int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0],
-              outputs=[casters.status, casters.edges, casters.box, near])
-    return casters, int(near.numpy().sum())
+                      int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
+                      wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],
+              outputs=[casters.status, casters.edges, casters.box, near, count])
+    return casters, int(near.numpy().sum()), count.numpy(), unit_of
 
 
 def _new_state(n_nodes: int, n_receivers: int, device: str) -> State:
@@ -843,10 +884,11 @@ def afsm(
     tree, forest = _build_forest(receivers.positions, frames, ortho, origin, config, threads, device, timings)
     units = forest["units"]
     t0 = time.perf_counter()
-    casters, n_near = _setup_casters(scene, frames, ortho, origin, device, threads)
+    casters, n_near, unit_counts, unit_of = _setup_casters(scene, frames, ortho, origin, tree, forest, device, threads)
     timings["caster setup"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    unit_start, unit_casters, pairs = _bin_casters(casters, tree, units, forest["face_root"], device, threads)
+    unit_start, unit_casters, pairs = _bin_casters(casters, tree, units, forest["face_root"], unit_counts, unit_of,
+                                                   device, threads)
     timings["binning"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
