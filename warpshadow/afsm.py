@@ -229,65 +229,55 @@ _NOOP_EDGE = wp.constant(wp.vec4(0.0, 0.0, 1.0e30, 0.0))  # never culls, never f
 
 
 @wp.func
+def _outside(a0: wp.vec3d, a1: wp.vec3d, a2: wp.vec3d, r: wp.vec4, ortho: int) -> bool:
+    """Whether the triangle ``a0 a1 a2`` (face coordinates) lies wholly beyond one side of the
+    pyramid (a slab for a directional light) through the face's root rectangle ``r``, grown by
+    the box margin: no receiver of the face is then behind it (a segment from the light to a
+    receiver stays inside that pyramid)."""
+    g = wp.float64(EPS) * (wp.float64(1.0) + wp.float64(wp.max(wp.max(wp.abs(r[0]), wp.abs(r[1])), wp.max(wp.abs(r[2]), wp.abs(r[3])))))
+    x0 = wp.float64(r[0]) - g
+    x1 = wp.float64(r[1]) + g
+    y0 = wp.float64(r[2]) - g
+    y1 = wp.float64(r[3]) + g
+    z = wp.vec3d(a0[2], a1[2], a2[2])
+    if ortho != 0:
+        z = wp.vec3d(wp.float64(1.0))
+    x = wp.vec3d(a0[0], a1[0], a2[0])
+    y = wp.vec3d(a0[1], a1[1], a2[1])
+    zero = wp.float64(0.0)
+    if wp.min(x - x1 * z) > zero or wp.min(x0 * z - x) > zero:
+        return True
+    return wp.min(y - y1 * z) > zero or wp.min(y0 * z - y) > zero
+
+
+@wp.func
 def _project_caster(
-    f: int, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
-    ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
-    rect: wp.array[wp.vec4],
-    status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
+    f: int, c: int, a0: wp.vec3d, a1: wp.vec3d, a2: wp.vec3d, ortho: int, z_near: wp.float64, face_scale: wp.float64,
+    r: wp.vec4, edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4],
 ) -> int:
-    """One caster in one image plane: clipped to the near plane (cube faces), projected, and
-    turned into edge functions (positive inside, with margins) and a grown bounding box.
-
-    A caster whose box comes within ``near_radius`` of a point light may pass below the near plane
-    inside the face's pyramid: it is unbounded there (no 2D culling). A caster wholly below the
-    near plane and not near the light cannot reach the face's receivers. Slivers (area about the
-    rounding) get no edges and never shadow a whole node.
-
-    A face without receivers is skipped, and so is a caster whose box misses the face's root
-    rectangle (the binning would give it no unit): only the casters that reach a unit are written
-    (box, edges), which on the test scenes is a few percent of faces x casters."""
-    status[f, c] = _SKIP
-    root = face_root[f]
-    if ortho != 0 and root < 0:
-        return status[f, c]
-    n = normals[c]
-    if n[0] == 0.0 and n[1] == 0.0 and n[2] == 0.0:  # the predicate never blocks with a zero normal
-        return status[f, c]
-    m = frames[f]
+    """One caster (vertices ``a0 a1 a2`` in face ``f``'s coordinates) in that image plane: clipped
+    to the near plane (cube faces), projected, and turned into edge functions (positive inside,
+    with margins) and a grown bounding box; its status. A caster whose box misses the face's root
+    rectangle ``r`` is skipped (the binning would give it no unit), so only the casters that reach
+    a unit are written. Slivers (area about the rounding) get no edges and never shadow a whole
+    node."""
     px = wp.vec4d()
     py = wp.vec4d()
     count = int(0)
     if ortho != 0:
-        for k in range(3):
-            v = verts[3 * c + k]
-            uvw = m * wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
-            px[k] = uvw[0]
-            py[k] = uvw[1]
+        px = wp.vec4d(a0[0], a1[0], a2[0], wp.float64(0.0))
+        py = wp.vec4d(a0[1], a1[1], a2[1], wp.float64(0.0))
         count = 3
     else:
-        lo = wp.vec3d(wp.float64(1.0e300))
-        hi = wp.vec3d(wp.float64(-1.0e300))
-        z_max = wp.float64(-1.0e300)
         for k in range(3):
-            v = verts[3 * c + k]
-            vd = wp.vec3d(wp.float64(v[0]), wp.float64(v[1]), wp.float64(v[2]))
-            lo = wp.min(lo, vd)
-            hi = wp.max(hi, vd)
-            z_max = wp.max(z_max, wp.dot(m[2], vd - origin))
-        gap = wp.max(wp.max(lo - origin, origin - hi), wp.vec3d(wp.float64(0.0)))
-        if wp.length(gap) < near_radius:
-            if f == 0:
-                near[c] = 1
-            if z_max > wp.float64(0.0):
-                status[f, c] = _UNBOUNDED
-            return status[f, c]
-        if root < 0:
-            return status[f, c]
-        for k in range(3):
-            va = verts[3 * c + k]
-            vb = verts[3 * c + (k + 1) % 3]
-            a = m * (wp.vec3d(wp.float64(va[0]), wp.float64(va[1]), wp.float64(va[2])) - origin)
-            b = m * (wp.vec3d(wp.float64(vb[0]), wp.float64(vb[1]), wp.float64(vb[2])) - origin)
+            a = a0
+            b = a1
+            if k == 1:
+                a = a1
+                b = a2
+            elif k == 2:
+                a = a2
+                b = a0
             a_in = a[2] >= z_near
             if a_in:
                 px[count] = a[0] / a[2]
@@ -299,7 +289,7 @@ def _project_caster(
                 py[count] = x[1] / z_near
                 count += 1
     if count < 3:
-        return status[f, c]
+        return _SKIP
     extent = face_scale
     area = wp.float64(0.0)
     for k in range(count):
@@ -311,15 +301,14 @@ def _project_caster(
     for k in range(count):
         bx = wp.vec4d(wp.min(bx[0], px[k]), wp.max(bx[1], px[k]), wp.min(bx[2], py[k]), wp.max(bx[3], py[k]))
     grown = wp.vec4(wp.float32(bx[0] - grow), wp.float32(bx[1] + grow), wp.float32(bx[2] - grow), wp.float32(bx[3] + grow))
-    if not _overlaps(rect[root], grown):
-        return status[f, c]
+    if not _overlaps(r, grown):
+        return _SKIP
     box[f, c] = grown
-    status[f, c] = _BOUNDED
     for k in range(4):
         edges[f, c, k] = _NOOP_EDGE
     if wp.abs(wp.float64(0.5) * area) <= grow * grow:  # a sliver: an edge nothing is ever well inside
         edges[f, c, 0] = wp.vec4(0.0, 0.0, 0.0, 1.0)
-        return status[f, c]
+        return _BOUNDED
     orient = wp.sign(area)
     for k in range(count):
         j = (k + 1) % count
@@ -332,7 +321,7 @@ def _project_caster(
             reach = wp.max(wp.max(wp.abs(px[k]), wp.abs(py[k])), wp.max(wp.abs(px[j]), wp.abs(py[j])))
             margin = wp.float64(EPS) * (face_scale + reach)
             edges[f, c, k] = wp.vec4(wp.float32(nx), wp.float32(ny), wp.float32(-(nx * px[k] + ny * py[k])), wp.float32(margin))
-    return status[f, c]
+    return _BOUNDED
 
 
 @wp.func
@@ -369,17 +358,54 @@ def setup_casters_kernel(
     status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
     count: wp.array[wp.int32],
 ):
-    """One caster in one image plane (:func:`_project_caster`), and how many work units the
-    binning will give it (the first of ``bin_casters_kernel``'s two passes, made here)."""
-    t = base + wp.tid()
-    f = t // normals.shape[0]
-    c = t % normals.shape[0]
-    st = _project_caster(f, c, verts, normals, frames, origin, ortho, z_near, near_radius, face_scale, face_root,
-                         rect, status, edges, box, near)
-    n = int(0)
-    if st != _SKIP and face_root[f] >= 0:
-        n = _walk_units(face_root[f], st, box[f, c], unit_of, rect, child, -1, count)
-    count[t] = n
+    """One caster in every image plane (:func:`_project_caster`), and how many work units the
+    binning will give it in each (``count[face * C + caster]``: the first of the binning's two
+    passes, made here).
+
+    A caster whose box comes within ``near_radius`` of a point light may pass below the near plane
+    inside a face's pyramid: it is unbounded there (no 2D culling). A caster wholly below the near
+    plane and not near the light cannot reach the face's receivers. Faces without receivers, and
+    faces whose receivers' pyramid the caster lies beside (:func:`_outside`), are skipped before
+    any projection: on the test scenes a caster reaches one or two of the six faces."""
+    c = base + wp.tid()
+    n_casters = normals.shape[0]
+    for f in range(frames.shape[0]):
+        status[f, c] = _SKIP
+        count[f * n_casters + c] = 0
+    n = normals[c]
+    if n[0] == 0.0 and n[1] == 0.0 and n[2] == 0.0:  # the predicate never blocks with a zero normal
+        return
+    v0 = verts[3 * c]
+    v1 = verts[3 * c + 1]
+    v2 = verts[3 * c + 2]
+    r0 = wp.vec3d(wp.float64(v0[0]), wp.float64(v0[1]), wp.float64(v0[2])) - origin
+    r1 = wp.vec3d(wp.float64(v1[0]), wp.float64(v1[1]), wp.float64(v1[2])) - origin
+    r2 = wp.vec3d(wp.float64(v2[0]), wp.float64(v2[1]), wp.float64(v2[2])) - origin
+    is_near = bool(False)
+    if ortho == 0:  # the box's distance from the light (origin subtracted: the same bits as before)
+        lo = wp.min(wp.min(r0, r1), r2)
+        hi = wp.max(wp.max(r0, r1), r2)
+        gap = wp.max(wp.max(lo, -hi), wp.vec3d(wp.float64(0.0)))
+        if wp.length(gap) < near_radius:
+            is_near = True
+            near[c] = 1
+    for f in range(frames.shape[0]):
+        root = face_root[f]
+        if root < 0:
+            continue
+        m = frames[f]
+        a0 = m * r0
+        a1 = m * r1
+        a2 = m * r2
+        st = int(_SKIP)
+        if is_near:
+            if wp.max(wp.max(a0[2], a1[2]), a2[2]) > wp.float64(0.0):
+                st = _UNBOUNDED
+        elif not _outside(a0, a1, a2, rect[root], ortho):
+            st = _project_caster(f, c, a0, a1, a2, ortho, z_near, face_scale, rect[root], edges, box)
+        status[f, c] = st
+        if st != _SKIP:
+            count[f * n_casters + c] = _walk_units(root, st, box[f, c], unit_of, rect, child, -1, count)
 
 
 # --- kernels --------------------------------------------------------------------------------------
@@ -810,7 +836,7 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
     casters.box = wp.empty(shape, dtype=wp.vec4, device=device)  # read only where bounded
     near = wp.zeros(table.count, dtype=wp.int32, device=device)
     count = wp.empty(shape[0] * shape[1], dtype=wp.int32, device=device)
-    parallel.launch_chunked(setup_casters_kernel, shape[0] * shape[1], device=device, threads=threads, min_chunk=8192,
+    parallel.launch_chunked(setup_casters_kernel, shape[1], device=device, threads=threads, min_chunk=2048,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
                       wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],
