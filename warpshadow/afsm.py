@@ -56,6 +56,9 @@ EPS = 1e-5
 #: counts as near-light, as fractions of ``Scene.scale``.
 NEAR_REL = 1e-4
 _STACK = 64
+#: Receivers per thread of the per-receiver kernels: Warp's CPU launch copies a kernel's arguments
+#: for every thread (about 10 ns with ten arrays), as much as a projection costs.
+BLOCK = 256
 #: Work units to cut the trees into (at least, and per thread): with casters binned to units a unit
 #: costs only its own casters, so units may be many (more balance across threads). 64 and 256 were
 #: within the noise of each other on tree, city and soup at 512 x 512 (one-thread CPU time, two runs).
@@ -124,17 +127,16 @@ def _spread_bits(v: wp.uint64) -> wp.uint64:
     return (v | (v << wp.uint64(1))) & wp.uint64(0x55555555)
 
 
-@wp.kernel(enable_backward=False)
-def project_receivers_kernel(
-    base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
+@wp.func
+def _project_receiver(
+    i: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
     lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
 ):
-    """Each receiver's face (the cube face its direction from the light leaves through: the
+    """Receiver ``i``'s face (the cube face its direction from the light leaves through: the
     largest depth, ties to the first face), image-plane coordinates, and a sort key: the face in
     the high bits, the Morton code of the quantized coordinates below, and with ``shift > 0`` the
     receiver's index in the low ``shift`` bits (one sort of the keys then gives the order, no
     argsort). A receiver at the light gets the largest key (no face)."""
-    i = base + wp.tid()
     p = positions[i]
     q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
     face = int(0)
@@ -163,20 +165,33 @@ def project_receivers_kernel(
 
 
 @wp.kernel(enable_backward=False)
+def project_receivers_kernel(
+    base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
+    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
+):
+    """:func:`_project_receiver` for a block of ``BLOCK`` receivers per thread."""
+    start = (base + wp.tid()) * BLOCK
+    for i in range(start, wp.min(start + BLOCK, positions.shape[0])):
+        _project_receiver(i, positions, origin, frames, ortho, lo, inv_span, shift, xy, key)
+
+
+@wp.kernel(enable_backward=False)
 def gather_receivers_kernel(
     base: int, keys: wp.array[wp.uint64], mask: wp.uint64, order: wp.array[wp.int32], xy: wp.array[wp.vec2],
     positions: wp.array[wp.vec3], ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2], tree_pos: wp.array[wp.vec3],
 ):
-    """The receivers in tree order: the index in a packed key's low bits, or ``order`` (unpacked)."""
-    j = base + wp.tid()
-    i = int(0)
-    if order.shape[0] > 0:
-        i = order[j]
-    else:
-        i = int(keys[j] & mask)
-    ids[j] = i
-    tree_xy[j] = xy[i]
-    tree_pos[j] = positions[i]
+    """The receivers in tree order: the index in a packed key's low bits, or ``order`` (unpacked);
+    a block of ``BLOCK`` per thread."""
+    start = (base + wp.tid()) * BLOCK
+    for j in range(start, wp.min(start + BLOCK, ids.shape[0])):
+        i = int(0)
+        if order.shape[0] > 0:
+            i = order[j]
+        else:
+            i = int(keys[j] & mask)
+        ids[j] = i
+        tree_xy[j] = xy[i]
+        tree_pos[j] = positions[i]
 
 
 @wp.kernel(enable_backward=False)
@@ -763,9 +778,9 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     ``units`` ``(U, 2)`` (subtree root, face) and ``face_root`` ``(F,)`` (-1: no receivers)."""
     t0 = time.perf_counter()
     n = len(positions)
-    if ortho:  # quantize over the receivers' extent; cube faces span [-1, 1]
-        q = positions.astype(np.float64)  # matrix-vector products: (N,3) @ (3,2) took 150 ms in BLAS here
-        uv = np.stack([q @ frames[0, 0], q @ frames[0, 1]], 1)
+    if ortho:  # quantize over the extent of the receivers' box (corners projected); cube faces span [-1, 1]
+        corners = np.stack(np.meshgrid(*zip(positions.min(axis=0), positions.max(axis=0)), indexing="ij"), -1)
+        uv = corners.reshape(-1, 3).astype(np.float64) @ frames[0, :2].T
         lo, hi = uv.min(axis=0), uv.max(axis=0)
     else:
         lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
@@ -773,7 +788,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     xy = wp.empty(n, dtype=wp.vec2, device=device)
     key = wp.empty(n, dtype=wp.uint64, device=device)
     pos = wp.array(positions, dtype=wp.vec3, device=device)
-    parallel.launch_chunked(project_receivers_kernel, n, device=device, threads=threads, min_chunk=16384,
+    parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), device=device, threads=threads, min_chunk=64,
                             inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
                                     wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))),
                                     wp.uint64(shift)], outputs=[xy, key])
@@ -796,7 +811,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     ids = wp.empty(n_tree, dtype=wp.int32, device=device)
     tree_xy = wp.empty(n_tree, dtype=wp.vec2, device=device)
     tree_pos = wp.empty(n_tree, dtype=wp.vec3, device=device)
-    parallel.launch_chunked(gather_receivers_kernel, n_tree, device=device, threads=threads, min_chunk=16384,
+    parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), device=device, threads=threads, min_chunk=64,
                             inputs=[key, wp.uint64((1 << shift) - 1), order, xy, pos], outputs=[ids, tree_xy, tree_pos])
     tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     timings["build"] = time.perf_counter() - t0
