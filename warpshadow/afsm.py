@@ -140,27 +140,36 @@ def _project_receiver(
     p = positions[i]
     q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
     face = int(0)
+    x = wp.float64(0.0)
+    y = wp.float64(0.0)
     if ortho == 0:
         q = q - origin
+        # the faces' depth axes are +-a, +-b, +-c (``_faces``): three dot products give all six
+        # depths exactly (negation is exact); selects, not branches, pick the first largest
         best = wp.float64(0.0)
-        for f in range(frames.shape[0]):
-            z = wp.dot(frames[f][2], q)
-            if z > best:
-                best = z
-                face = f
+        for k in range(3):
+            d = wp.dot(frames[2 * k][2], q)
+            up = d > best
+            best = wp.where(up, d, best)
+            face = wp.where(up, 2 * k, face)
+            down = -d > best
+            best = wp.where(down, -d, best)
+            face = wp.where(down, 2 * k + 1, face)
         if best <= wp.float64(0.0):
             key[i] = wp.uint64(0xFFFFFFFFFFFFFFFF)
             return
-    c = frames[face] * q
-    x = c[0]
-    y = c[1]
-    if ortho == 0:
-        x = x / c[2]
-        y = y / c[2]
+        m = frames[face]
+        inv = wp.float64(1.0) / best
+        x = wp.dot(m[0], q) * inv
+        y = wp.dot(m[1], q) * inv
+    else:
+        m = frames[0]
+        x = wp.dot(m[0], q)
+        y = wp.dot(m[1], q)
     xy[i] = wp.vec2(wp.float32(x), wp.float32(y))
     qx = wp.clamp((x - lo[0]) * inv_span[0] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
     qy = wp.clamp((y - lo[1]) * inv_span[1] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
-    code = _spread_bits(wp.uint64(qx)) | (_spread_bits(wp.uint64(qy)) << wp.uint64(1))
+    code = _spread_bits(wp.uint64(wp.int32(qx))) | (_spread_bits(wp.uint64(wp.int32(qy))) << wp.uint64(1))  # via int32: one instruction
     key[i] = (((wp.uint64(face) << wp.uint64(32)) | code) << shift) | wp.uint64(i)
 
 
