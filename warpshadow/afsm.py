@@ -536,22 +536,23 @@ def _edge_of(view: CasterView, k: int) -> wp.vec4:
 def _point_culled(view: CasterView, q: wp.vec2, p: wp.vec3) -> bool:
     """The node decisions' culls for one receiver (a node of one point, its rect ``q`` and box
     ``p``): outside the caster's box or an edge, or in front of its plane. Float32 work that spares
-    the float64 predicate most of the receivers of a leaf the caster only grazes."""
-    if view.sure != 0:
-        if view.side * wp.dot(view.normal, p - view.v0) > view.margin:
+    the float64 predicate most of the receivers of a leaf the caster only grazes; the box first
+    (the cheapest, and for a small caster the one that rejects most)."""
+    if view.bounded != 0:
+        b = view.box
+        out = (q[0] < b[0]) or (q[0] > b[1]) or (q[1] < b[2]) or (q[1] > b[3])
+        if out:
             return True
-    if view.bounded == 0:
-        return False
-    b = view.box
-    if q[0] < b[0] or q[0] > b[1] or q[1] < b[2] or q[1] > b[3]:
-        return True
-    if view.e0[0] * q[0] + view.e0[1] * q[1] + view.e0[2] < -view.e0[3]:
-        return True
-    if view.e1[0] * q[0] + view.e1[1] * q[1] + view.e1[2] < -view.e1[3]:
-        return True
-    if view.e2[0] * q[0] + view.e2[1] * q[1] + view.e2[2] < -view.e2[3]:
-        return True
-    return view.e3[0] * q[0] + view.e3[1] * q[1] + view.e3[2] < -view.e3[3]
+        # as the node test of a rect that is one point: value < -margin culls
+        e0 = view.e0[0] * q[0] + view.e0[1] * q[1] + view.e0[2] < -view.e0[3]
+        e1 = view.e1[0] * q[0] + view.e1[1] * q[1] + view.e1[2] < -view.e1[3]
+        e2 = view.e2[0] * q[0] + view.e2[1] * q[1] + view.e2[2] < -view.e2[3]
+        e3 = view.e3[0] * q[0] + view.e3[1] * q[1] + view.e3[2] < -view.e3[3]
+        if e0 or e1 or e2 or e3:
+            return True
+    if view.sure != 0:
+        return view.side * wp.dot(view.normal, p - view.v0) > view.margin
+    return False
 
 
 # what a node decision can be: the counter it goes to, or descend
