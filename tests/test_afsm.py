@@ -595,7 +595,7 @@ def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_n
     tree, forest = am._build_forest(rec.positions, frames, ortho, origin, AfsmConfig(), 2, "cpu", {})
     unit_arr = forest["units"]
     cas, _, unit_counts, unit_of = am._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 2)
-    start, lists, n_pairs = am._bin_casters(cas, tree, unit_arr, forest["face_root"], unit_counts, unit_of, "cpu", 2)
+    start, lists, _, n_pairs = am._bin_casters(cas, tree, unit_arr, forest["face_root"], unit_counts, unit_of, "cpu", 2)
     start, lists = start.numpy(), lists.numpy()
     rect, status, box = tree.rect.numpy(), cas.status.numpy(), cas.box.numpy()
     for u, (root, face) in enumerate(unit_arr):

@@ -349,10 +349,30 @@ def _project_caster(
 
 
 @wp.func
+def _start_node(node: int, st: int, b: wp.vec4, rect: wp.array[wp.vec4], child: wp.array[wp.vec2i]) -> int:
+    """Where a caster's rasterization into the unit rooted at ``node`` may start: down from it
+    while exactly one child's rectangle overlaps the caster's box ``b`` (the other would be culled
+    by bounds; a node the caster covers whole keeps both children), so the walk from the unit's
+    root to the caster's corner of it is made once, here, instead of per visit."""
+    k = node
+    if st == _BOUNDED:
+        while child[k][0] >= 0:
+            kids = child[k]
+            a = _overlaps(rect[kids[0]], b)
+            c = _overlaps(rect[kids[1]], b)
+            if a == c:
+                break
+            k = wp.where(a, kids[0], kids[1])
+    return k
+
+
+@wp.func
 def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
-                child: wp.array[wp.vec2i], write: int, pair_unit: wp.array[wp.int32]) -> int:
+                child: wp.array[wp.vec2i], write: int, pair_unit: wp.array[wp.int32],
+                pair_start: wp.array[wp.int32]) -> int:
     """The units a caster of status ``st`` and box ``b`` is binned to (a walk over the top of its
-    face's tree from ``root``): how many, and with ``write >= 0`` written from ``pair_unit[write]`` on."""
+    face's tree from ``root``): how many, and with ``write >= 0`` written from ``pair_unit[write]``
+    on, with the node to start from in each (``pair_start``, :func:`_start_node`)."""
     n = int(0)
     stack = _Stack()
     stack[0] = root
@@ -365,6 +385,7 @@ def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rec
         if unit_of[node] >= 0:
             if write >= 0:
                 pair_unit[write + n] = unit_of[node]
+                pair_start[write + n] = _start_node(node, st, b, rect, child)
             n += 1
             continue
         kids = child[node]
@@ -429,7 +450,7 @@ def setup_casters_kernel(
             st = _project_caster(f, c, a0, a1, a2, ortho, z_near, face_scale, rect[root], edges, box)
         status[f, c] = st
         if st != _SKIP:
-            count[f * n_casters + c] = _walk_units(root, st, box[f, c], unit_of, rect, child, -1, count)
+            count[f * n_casters + c] = _walk_units(root, st, box[f, c], unit_of, rect, child, -1, count, count)
 
 
 # --- kernels --------------------------------------------------------------------------------------
@@ -606,7 +627,7 @@ def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: Stat
 def bin_casters_kernel(
     base: int, active: wp.array[wp.int32], face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32],
     rect: wp.array[wp.vec4], child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4],
-    offset: wp.array[wp.int32], pair_unit: wp.array[wp.int32],
+    offset: wp.array[wp.int32], pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32],
 ):
     """Casters binned to work units by walking the top of their face's kd-tree (the nodes above
     the units): a bounded caster goes to each unit whose rectangle its projected box overlaps, an
@@ -618,31 +639,35 @@ def bin_casters_kernel(
     n_casters = status.shape[1]
     f = active[t] // n_casters
     c = active[t] % n_casters
-    _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, offset[t], pair_unit)
+    _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, offset[t], pair_unit, pair_start)
 
 
 def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.ndarray, counts: np.ndarray,
-                 unit_of: wp.array, device: str, threads: int) -> tuple[wp.array, wp.array, int]:
+                 unit_of: wp.array, device: str, threads: int) -> tuple[wp.array, wp.array, wp.array, int]:
     """Per work unit, the casters to rasterize into it, ascending: ``unit_start`` ``(U + 1,)`` and
-    ``unit_casters``, a CSR list, and its length (pairs of unit and caster). ``counts``: each
-    (face, caster)'s number of units, flat (``_setup_casters``)."""
+    ``unit_casters``, a CSR list, the node each starts from (``_start_node``), and the list's
+    length (pairs of unit and caster). ``counts``: each (face, caster)'s number of units, flat
+    (``_setup_casters``)."""
     n_casters = casters.status.shape[1]
     active = np.flatnonzero(counts).astype(np.int32)
     counts = counts[active]
     offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
     pairs = int(counts.sum())
     pair_unit = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
+    pair_start = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
     parallel.launch_chunked(bin_casters_kernel, len(active), device=device, threads=threads, min_chunk=4096,
                             inputs=[wp.array(active, dtype=wp.int32, device=device),
                                     wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
                                     casters.status, casters.box, wp.array(offset, dtype=wp.int32, device=device)],
-                            outputs=[pair_unit])
+                            outputs=[pair_unit, pair_start])
     pu = pair_unit.numpy()[:pairs]
     pc = np.repeat(active % n_casters, counts).astype(np.int32)
     order = np.argsort(pu, kind="stable")  # a unit's casters stay ascending, as the scan over all took them
     start = np.concatenate([[0], np.cumsum(np.bincount(pu, minlength=len(units)))]).astype(np.int32)
+    ps = pair_start.numpy()[:pairs][order]
     return (wp.array(start, dtype=wp.int32, device=device), wp.array(pc[order] if pairs else np.zeros(1, np.int32),
-            dtype=wp.int32, device=device), pairs)
+            dtype=wp.int32, device=device), wp.array(ps if pairs else np.zeros(1, np.int32), dtype=wp.int32,
+            device=device), pairs)
 
 
 def _make_rasterize_kernel(directional: bool, translucent: bool):
@@ -709,7 +734,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
     @wp.kernel(enable_backward=False, module="unique")
     def rasterize_kernel(
         base: int, units: wp.array[wp.vec2i], unit_start: wp.array[wp.int32], unit_casters: wp.array[wp.int32],
-        tree: Tree, casters: Casters, s: wp.vec3, scale: float, state: State, counters: wp.array2d[wp.int64],
+        start_node: wp.array[wp.int32], tree: Tree, casters: Casters, s: wp.vec3, scale: float, state: State, counters: wp.array2d[wp.int64],
     ):
         u = base + wp.tid()
         root = units[u][0]
@@ -721,7 +746,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
             status = casters.status[face, c]
             counts[7] += wp.int64(1)
             view = view_of(c, face, status, casters, s, scale)
-            stack[0] = root
+            stack[0] = start_node[j]  # marks still go up to the unit's root
             top = int(1)
             while top > 0:
                 top -= 1
@@ -938,7 +963,7 @@ def afsm(
     casters, n_near, unit_counts, unit_of = _setup_casters(scene, frames, ortho, origin, tree, forest, device, threads)
     timings["caster setup"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    unit_start, unit_casters, pairs = _bin_casters(casters, tree, units, forest["face_root"], unit_counts, unit_of,
+    unit_start, unit_casters, start_node, pairs = _bin_casters(casters, tree, units, forest["face_root"], unit_counts, unit_of,
                                                    device, threads)
     timings["binning"] = time.perf_counter() - t0
 
@@ -947,7 +972,7 @@ def afsm(
     state = _new_state(n_nodes, n_tree, device)
     unit_counters = wp.zeros((len(units), len(_COUNTERS)), dtype=wp.int64, device=device)
     parallel.launch_chunked(kernel, len(units), device=device, threads=threads, min_chunk=1, progress=progress,
-                            inputs=[wp.array(units, dtype=wp.vec2i, device=device), unit_start, unit_casters, tree,
+                            inputs=[wp.array(units, dtype=wp.vec2i, device=device), unit_start, unit_casters, start_node, tree,
                                     casters, wp.vec3(*sample[:3]),
                                     float(scene.scale), state], outputs=[unit_counters])
     timings["rasterize"] = time.perf_counter() - t0
