@@ -64,9 +64,12 @@ BLOCK = 256
 #: within the noise of each other on tree, city and soup at 512 x 512 (one-thread CPU time, two runs).
 UNITS, UNITS_PER_THREAD = 256, 128
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
-_Counts = wp.types.vector(length=9, dtype=wp.int64)
+_Counts = wp.types.vector(length=10, dtype=wp.int64)
 _COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
-             "points tested", "fully shadowed nodes", "triangles rasterized", "points culled")
+             "points tested", "fully shadowed nodes", "triangles rasterized", "points culled", "groups culled")
+#: Receivers per group inside a leaf: each group's rectangle is tested (box and edges) before its
+#: receivers are; a cheaper step than a tree level (no stack, no depth test).
+GROUP = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -223,16 +226,23 @@ def inner_bounds_kernel(n_nodes: int, child: wp.array[wp.vec2i], rect: wp.array[
 def leaf_bounds_kernel(
     base: int, leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2],
     positions: wp.array[wp.vec3], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3],
+    group_rect: wp.array[wp.vec4],
 ):
-    """Bounds of each leaf's receivers (in tree order)."""
+    """Bounds of each leaf's receivers (in tree order), and of each group of ``GROUP`` of them
+    from the leaf's first receiver on."""
     node = leaves[base + wp.tid()]
     r = span[node]
     a = xy[r[0]]
     box = wp.vec4(a[0], a[0], a[1], a[1])
+    group = box
     lo = positions[r[0]]
     hi = lo
     for i in range(r[0], r[1]):
         a = xy[i]
+        if (i - r[0]) % GROUP == 0:
+            group = wp.vec4(a[0], a[0], a[1], a[1])
+        group = wp.vec4(wp.min(group[0], a[0]), wp.max(group[1], a[0]), wp.min(group[2], a[1]), wp.max(group[3], a[1]))
+        group_rect[r[0] + (i - r[0]) // GROUP * GROUP] = group
         box = wp.vec4(wp.min(box[0], a[0]), wp.max(box[1], a[0]), wp.min(box[2], a[1]), wp.max(box[3], a[1]))
         lo = wp.min(lo, positions[i])
         hi = wp.max(hi, positions[i])
@@ -468,6 +478,7 @@ class Tree:
     parent: wp.array[wp.int32]
     positions: wp.array[wp.vec3]
     xy: wp.array[wp.vec2]  # each receiver's image-plane point, the one its leaf's rect bounds
+    group_rect: wp.array[wp.vec4]  # at each group's first receiver: the rect of its GROUP receivers
 
 
 @wp.struct
@@ -551,6 +562,18 @@ def _edge_of(view: CasterView, k: int) -> wp.vec4:
     if k == 2:
         return view.e2
     return view.e3
+
+
+@wp.func
+def _rect_culled(view: CasterView, r: wp.vec4) -> bool:
+    """The node decisions' 2D culls (box, edges) for a rect of receivers of a bounded caster."""
+    if not _overlaps(r, view.box):
+        return True
+    for k in range(4):
+        e = _edge_of(view, k)
+        if _edge_range(e, r)[1] < -e[3]:
+            return True
+    return False
 
 
 @wp.func
@@ -702,34 +725,45 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         return view
 
     @wp.func
-    def test_leaf(node: int, root: int, view: CasterView, tree: Tree, casters: Casters, state: State, s: wp.vec3) -> wp.vec2i:
+    def test_leaf(node: int, root: int, view: CasterView, tree: Tree, casters: Casters, state: State, s: wp.vec3) -> wp.vec3i:
         """The shared predicate for each receiver of a leaf not yet fully shadowed and not culled
-        by the float32 tests; how many were tested and how many culled."""
+        by the float32 tests (its group's rect, then its own point); how many were tested, how many
+        culled, and how many groups were culled."""
         span = tree.span[node]
         v = casters.verts
         tested = int(0)
         culled = int(0)
-        for i in range(span[0], span[1]):
-            if state.shadowed[i] != 0:
-                continue
-            p = tree.positions[i]
-            if _point_culled(view, tree.xy[i], p):
-                culled += 1
-                continue
-            tested += 1
-            hit = bool(False)
-            if wp.static(directional):
-                hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
-            else:
-                hit = seg_tri_blocked_point(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
-            if hit:
-                if view.depth < wp.int64(0):
-                    state.shadowed[i] = 1
-                    state.node_shadowed[node] = state.node_shadowed[node] + 1
-                    _mark_shadowed(state, tree, node, root, 1)
+        groups = int(0)
+        g = span[0]
+        while g < span[1]:
+            g_end = wp.min(g + GROUP, span[1])
+            if view.bounded != 0:
+                if _rect_culled(view, tree.group_rect[g]):
+                    groups += 1
+                    g = g_end
+                    continue
+            for i in range(g, g_end):
+                if state.shadowed[i] != 0:
+                    continue
+                p = tree.positions[i]
+                if _point_culled(view, tree.xy[i], p):
+                    culled += 1
+                    continue
+                tested += 1
+                hit = bool(False)
+                if wp.static(directional):
+                    hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
                 else:
-                    state.depth[i] = state.depth[i] + view.depth
-        return wp.vec2i(tested, culled)
+                    hit = seg_tri_blocked_point(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+                if hit:
+                    if view.depth < wp.int64(0):
+                        state.shadowed[i] = 1
+                        state.node_shadowed[node] = state.node_shadowed[node] + 1
+                        _mark_shadowed(state, tree, node, root, 1)
+                    else:
+                        state.depth[i] = state.depth[i] + view.depth
+            g = g_end
+        return wp.vec3i(tested, culled, groups)
 
     @wp.kernel(enable_backward=False, module="unique")
     def rasterize_kernel(
@@ -767,7 +801,8 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                     tc = test_leaf(node, root, view, tree, casters, state, s)
                     counts[5] += wp.int64(tc[0])
                     counts[8] += wp.int64(tc[1])
-        for k in range(9):
+                    counts[9] += wp.int64(tc[2])
+        for k in range(10):
             counters[u, k] = counts[k]
 
     return rasterize_kernel
@@ -862,9 +897,11 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
     tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
     tree.positions, tree.xy = positions, xy
+    tree.group_rect = wp.empty(xy.shape[0], dtype=wp.vec4, device=device)
     leaves = forest["leaves"]
     parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], device=device, threads=threads, min_chunk=1024,
-                            inputs=[leaves, tree.span, xy, positions], outputs=[tree.rect, tree.lower, tree.upper])
+                            inputs=[leaves, tree.span, xy, positions],
+                            outputs=[tree.rect, tree.lower, tree.upper, tree.group_rect])
     wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[n_nodes, tree.child],
               outputs=[tree.rect, tree.lower, tree.upper])
     return tree
