@@ -678,7 +678,7 @@ def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.
     pairs = int(counts.sum())
     pair_unit = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
     pair_start = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
-    parallel.launch_chunked(bin_casters_kernel, len(active), device=device, threads=threads, min_chunk=4096,
+    parallel.launch_chunked(bin_casters_kernel, len(active), device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=4096,
                             inputs=[wp.array(active, dtype=wp.int32, device=device),
                                     wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
                                     casters.status, casters.box, wp.array(offset, dtype=wp.int32, device=device)],
@@ -841,6 +841,12 @@ def resolve_visibility_kernel(
 # --- host -----------------------------------------------------------------------------------------
 
 
+def _chunks(threads: int) -> int:
+    """Chunks per thread of a launch: one on one thread (a launch packs its arguments, 0.1-0.3 ms
+    with the trees' structs), else four (balance between threads)."""
+    return 1 if threads == 1 else 4
+
+
 def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin: np.ndarray, config: AfsmConfig,
                   threads: int, device: str, timings: dict) -> tuple[Tree, dict]:
     """Project the receivers and build every face's kd-tree (``trees.build_kd_forest``); returns
@@ -858,7 +864,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     xy = wp.empty(n, dtype=wp.vec2, device=device)
     key = wp.empty(n, dtype=wp.uint64, device=device)
     pos = wp.array(positions, dtype=wp.vec3, device=device)
-    parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), device=device, threads=threads, min_chunk=64,
+    parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=64,
                             inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
                                     wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))),
                                     wp.uint64(shift)], outputs=[xy, key])
@@ -881,7 +887,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     ids = wp.empty(n_tree, dtype=wp.int32, device=device)
     tree_xy = wp.empty(n_tree, dtype=wp.vec2, device=device)
     tree_pos = wp.empty(n_tree, dtype=wp.vec3, device=device)
-    parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), device=device, threads=threads, min_chunk=64,
+    parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=64,
                             inputs=[key, wp.uint64((1 << shift) - 1), order, xy, pos], outputs=[ids, tree_xy, tree_pos])
     tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     timings["build"] = time.perf_counter() - t0
@@ -899,7 +905,7 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     tree.positions, tree.xy = positions, xy
     tree.group_rect = wp.empty(xy.shape[0], dtype=wp.vec4, device=device)
     leaves = forest["leaves"]
-    parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], device=device, threads=threads, min_chunk=1024,
+    parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=1024,
                             inputs=[leaves, tree.span, xy, positions],
                             outputs=[tree.rect, tree.lower, tree.upper, tree.group_rect])
     wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[n_nodes, tree.child],
@@ -923,7 +929,7 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
     casters.box = wp.empty(shape, dtype=wp.vec4, device=device)  # read only where bounded
     near = wp.zeros(table.count, dtype=wp.int32, device=device)
     count = wp.empty(shape[0] * shape[1], dtype=wp.int32, device=device)
-    parallel.launch_chunked(setup_casters_kernel, shape[1], device=device, threads=threads, min_chunk=2048,
+    parallel.launch_chunked(setup_casters_kernel, shape[1], device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=2048,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
                       wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],
@@ -1008,14 +1014,14 @@ def afsm(
     n_tree, n_nodes = tree.positions.shape[0], tree.parent.shape[0]
     state = _new_state(n_nodes, n_tree, device)
     unit_counters = wp.zeros((len(units), len(_COUNTERS)), dtype=wp.int64, device=device)
-    parallel.launch_chunked(kernel, len(units), device=device, threads=threads, min_chunk=1, progress=progress,
+    parallel.launch_chunked(kernel, len(units), device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=1, progress=progress,
                             inputs=[wp.array(units, dtype=wp.vec2i, device=device), unit_start, unit_casters, start_node, tree,
                                     casters, wp.vec3(*sample[:3]),
                                     float(scene.scale), state], outputs=[unit_counters])
     timings["rasterize"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     leaves = forest["leaves"]
-    parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], device=device, threads=threads,
+    parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], device=device, threads=threads, chunks_per_thread=_chunks(threads),
                             inputs=[tree, state, leaves, forest["ids"], int(translucent)], outputs=[visibility],
                             min_chunk=256)
     timings["resolve"] = time.perf_counter() - t0
