@@ -259,6 +259,8 @@ def _overlaps(r: wp.vec4, b: wp.vec4) -> bool:
 
 
 _SKIP, _BOUNDED, _UNBOUNDED = 0, 1, 2
+#: Units per caster kept by the counting walk (``setup_casters_kernel``) for the binning to copy.
+SLOTS = 2
 _NOOP_EDGE = wp.constant(wp.vec4(0.0, 0.0, 1.0e30, 0.0))  # never culls, never forbids a whole node
 
 
@@ -378,11 +380,11 @@ def _start_node(node: int, st: int, b: wp.vec4, rect: wp.array[wp.vec4], child: 
 
 @wp.func
 def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
-                child: wp.array[wp.vec2i], write: int, pair_unit: wp.array[wp.int32],
+                child: wp.array[wp.vec2i], write: int, limit: int, pair_unit: wp.array[wp.int32],
                 pair_start: wp.array[wp.int32]) -> int:
     """The units a caster of status ``st`` and box ``b`` is binned to (a walk over the top of its
-    face's tree from ``root``): how many, and with ``write >= 0`` written from ``pair_unit[write]``
-    on, with the node to start from in each (``pair_start``, :func:`_start_node`)."""
+    face's tree from ``root``): how many; the first ``limit`` of them are written from
+    ``pair_unit[write]`` on, with the node to start from in each (``pair_start``, :func:`_start_node`)."""
     n = int(0)
     stack = _Stack()
     stack[0] = root
@@ -393,7 +395,7 @@ def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rec
         if st == _BOUNDED and not _overlaps(rect[node], b):
             continue
         if unit_of[node] >= 0:
-            if write >= 0:
+            if n < limit:
                 pair_unit[write + n] = unit_of[node]
                 pair_start[write + n] = _start_node(node, st, b, rect, child)
             n += 1
@@ -411,7 +413,7 @@ def setup_casters_kernel(
     ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
     rect: wp.array[wp.vec4], unit_of: wp.array[wp.int32], child: wp.array[wp.vec2i],
     status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
-    count: wp.array[wp.int32],
+    count: wp.array[wp.int32], slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32],
 ):
     """One caster in every image plane (:func:`_project_caster`), and how many work units the
     binning will give it in each (``count[face * C + caster]``: the first of the binning's two
@@ -460,7 +462,8 @@ def setup_casters_kernel(
             st = _project_caster(f, c, a0, a1, a2, ortho, z_near, face_scale, rect[root], edges, box)
         status[f, c] = st
         if st != _SKIP:
-            count[f * n_casters + c] = _walk_units(root, st, box[f, c], unit_of, rect, child, -1, count, count)
+            t = f * n_casters + c  # the first SLOTS units kept: most casters have no more
+            count[t] = _walk_units(root, st, box[f, c], unit_of, rect, child, SLOTS * t, SLOTS, slot_unit, slot_start)
 
 
 # --- kernels --------------------------------------------------------------------------------------
@@ -650,28 +653,38 @@ def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: Stat
 def bin_casters_kernel(
     base: int, active: wp.array[wp.int32], face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32],
     rect: wp.array[wp.vec4], child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4],
-    offset: wp.array[wp.int32], pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32],
+    offset: wp.array[wp.int32], count: wp.array[wp.int32], slot_unit: wp.array[wp.int32],
+    slot_start: wp.array[wp.int32], pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32],
 ):
     """Casters binned to work units by walking the top of their face's kd-tree (the nodes above
     the units): a bounded caster goes to each unit whose rectangle its projected box overlaps, an
     unbounded one to every unit of the face; the same test the rasterizer would make at the unit's
     root, so each unit gets exactly the casters it would otherwise have picked out of all of them.
     One thread per (face, caster) with a unit (``active``, flat indices; ``setup_casters_kernel``
-    counted them), writing its units from ``offset[thread]`` on."""
+    counted them and kept the first ``SLOTS`` units), writing its units from ``offset[thread]`` on:
+    copied from the slots, walked again only for a caster with more units."""
     t = base + wp.tid()
     n_casters = status.shape[1]
     f = active[t] // n_casters
     c = active[t] % n_casters
-    _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, offset[t], pair_unit, pair_start)
+    k = active[t]
+    n = count[k]
+    if n <= SLOTS:
+        for j in range(n):
+            pair_unit[offset[t] + j] = slot_unit[SLOTS * k + j]
+            pair_start[offset[t] + j] = slot_start[SLOTS * k + j]
+    else:
+        _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, offset[t], n, pair_unit, pair_start)
 
 
-def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.ndarray, counts: np.ndarray,
+def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.ndarray, walk: dict,
                  unit_of: wp.array, device: str, threads: int) -> tuple[wp.array, wp.array, wp.array, int]:
     """Per work unit, the casters to rasterize into it, ascending: ``unit_start`` ``(U + 1,)`` and
     ``unit_casters``, a CSR list, the node each starts from (``_start_node``), and the list's
-    length (pairs of unit and caster). ``counts``: each (face, caster)'s number of units, flat
+    length (pairs of unit and caster). ``walk``: each (face, caster)'s number of units, flat, and its first units
     (``_setup_casters``)."""
     n_casters = casters.status.shape[1]
+    counts = walk["count"].numpy()
     active = np.flatnonzero(counts).astype(np.int32)
     counts = counts[active]
     offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
@@ -681,7 +694,8 @@ def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.
     parallel.launch_chunked(bin_casters_kernel, len(active), device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=4096,
                             inputs=[wp.array(active, dtype=wp.int32, device=device),
                                     wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
-                                    casters.status, casters.box, wp.array(offset, dtype=wp.int32, device=device)],
+                                    casters.status, casters.box, wp.array(offset, dtype=wp.int32, device=device),
+                                    walk["count"], walk["slot_unit"], walk["slot_start"]],
                             outputs=[pair_unit, pair_start])
     pu = pair_unit.numpy()[:pairs]
     pc = np.repeat(active % n_casters, counts).astype(np.int32)
@@ -916,7 +930,8 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
 def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, tree: Tree, forest: dict,
                    device: str, threads: int):
     """The casters in every image plane: the table, the near-light count, each (face, caster)'s
-    number of units ``(F * C,)`` and each node's unit (-1: none; Warp)."""
+    number of units ``(F * C,)`` with the first ``SLOTS`` of them (``walk``: Warp arrays) and each
+    node's unit (-1: none; Warp)."""
     table = scene.device_casters(device)
     unit_of = np.full(tree.parent.shape[0], -1, np.int32)
     unit_of[forest["units"][:, 0]] = np.arange(len(forest["units"]), dtype=np.int32)
@@ -928,13 +943,16 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
     casters.edges = wp.empty((*shape, 4), dtype=wp.vec4, device=device)
     casters.box = wp.empty(shape, dtype=wp.vec4, device=device)  # read only where bounded
     near = wp.zeros(table.count, dtype=wp.int32, device=device)
-    count = wp.empty(shape[0] * shape[1], dtype=wp.int32, device=device)
+    walk = {"count": wp.empty(shape[0] * shape[1], dtype=wp.int32, device=device),
+            "slot_unit": wp.empty(SLOTS * shape[0] * shape[1], dtype=wp.int32, device=device),
+            "slot_start": wp.empty(SLOTS * shape[0] * shape[1], dtype=wp.int32, device=device)}
     parallel.launch_chunked(setup_casters_kernel, shape[1], device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=2048,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
                       wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],
-              outputs=[casters.status, casters.edges, casters.box, near, count])
-    return casters, int(near.numpy().sum()), count.numpy(), unit_of
+              outputs=[casters.status, casters.edges, casters.box, near, walk["count"], walk["slot_unit"],
+                       walk["slot_start"]])
+    return casters, int(near.numpy().sum()), walk, unit_of
 
 
 def _new_state(n_nodes: int, n_receivers: int, device: str) -> State:
