@@ -188,6 +188,19 @@ def project_receivers_kernel(
 
 
 @wp.kernel(enable_backward=False)
+def block_bounds_kernel(base: int, positions: wp.array[wp.vec3], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3]):
+    """The box of each block of ``BLOCK`` receivers."""
+    b = base + wp.tid()
+    lo = positions[b * BLOCK]
+    hi = lo
+    for i in range(b * BLOCK, wp.min((b + 1) * BLOCK, positions.shape[0])):
+        lo = wp.min(lo, positions[i])
+        hi = wp.max(hi, positions[i])
+    lower[b] = lo
+    upper[b] = hi
+
+
+@wp.kernel(enable_backward=False)
 def gather_receivers_kernel(
     base: int, keys: wp.array[wp.uint64], mask: wp.uint64, order: wp.array[wp.int32], xy: wp.array[wp.vec2],
     positions: wp.array[wp.vec3], ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2], tree_pos: wp.array[wp.vec3],
@@ -699,7 +712,8 @@ def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.
                             outputs=[pair_unit, pair_start])
     pu = pair_unit.numpy()[:pairs]
     pc = np.repeat(active % n_casters, counts).astype(np.int32)
-    order = np.argsort(pu, kind="stable")  # a unit's casters stay ascending, as the scan over all took them
+    # a unit's casters stay ascending, as a scan over all took them (a radix sort on 16-bit units)
+    order = np.argsort(pu.astype(np.uint16) if len(units) <= 1 << 16 else pu, kind="stable")
     start = np.concatenate([[0], np.cumsum(np.bincount(pu, minlength=len(units)))]).astype(np.int32)
     ps = pair_start.numpy()[:pairs][order]
     return (wp.array(start, dtype=wp.int32, device=device), wp.array(pc[order] if pairs else np.zeros(1, np.int32),
@@ -855,6 +869,17 @@ def resolve_visibility_kernel(
 # --- host -----------------------------------------------------------------------------------------
 
 
+def _receiver_box(pos: wp.array, device: str, threads: int) -> np.ndarray:
+    """``(2, 3)`` the receivers' box: per block in a kernel, then over the blocks (NumPy's
+    ``min(axis=0)`` over an ``(N, 3)`` array took 16 ms at 413k receivers)."""
+    n_blocks = -(-pos.shape[0] // BLOCK)
+    lower = wp.empty(n_blocks, dtype=wp.vec3, device=device)
+    upper = wp.empty(n_blocks, dtype=wp.vec3, device=device)
+    parallel.launch_chunked(block_bounds_kernel, n_blocks, device=device, threads=threads, min_chunk=64,
+                            chunks_per_thread=_chunks(threads), inputs=[pos], outputs=[lower, upper])
+    return np.stack([lower.numpy().min(axis=0), upper.numpy().max(axis=0)])
+
+
 def _chunks(threads: int) -> int:
     """Chunks per thread of a launch: one on one thread (a launch packs its arguments, 0.1-0.3 ms
     with the trees' structs), else four (balance between threads)."""
@@ -868,8 +893,10 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     ``units`` ``(U, 2)`` (subtree root, face) and ``face_root`` ``(F,)`` (-1: no receivers)."""
     t0 = time.perf_counter()
     n = len(positions)
+    pos = wp.array(positions, dtype=wp.vec3, device=device)
     if ortho:  # quantize over the extent of the receivers' box (corners projected); cube faces span [-1, 1]
-        corners = np.stack(np.meshgrid(*zip(positions.min(axis=0), positions.max(axis=0)), indexing="ij"), -1)
+        box = _receiver_box(pos, device, threads)
+        corners = np.stack(np.meshgrid(*zip(*box), indexing="ij"), -1)
         uv = corners.reshape(-1, 3).astype(np.float64) @ frames[0, :2].T
         lo, hi = uv.min(axis=0), uv.max(axis=0)
     else:
@@ -877,7 +904,6 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     shift = _INDEX_BITS if n < (1 << _INDEX_BITS) else 0  # keys hold 35 bits: 21 more for the index
     xy = wp.empty(n, dtype=wp.vec2, device=device)
     key = wp.empty(n, dtype=wp.uint64, device=device)
-    pos = wp.array(positions, dtype=wp.vec3, device=device)
     parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=64,
                             inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
                                     wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))),
