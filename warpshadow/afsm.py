@@ -439,10 +439,7 @@ def setup_casters_kernel(
     any projection: on the test scenes a caster reaches one or two of the six faces."""
     c = base + wp.tid()
     n_casters = normals.shape[0]
-    for f in range(frames.shape[0]):
-        status[f, c] = _SKIP
-        count[f * n_casters + c] = 0
-    n = normals[c]
+    n = normals[c]  # status and count come zeroed (_SKIP, no unit): only the casters that reach a face write
     if n[0] == 0.0 and n[1] == 0.0 and n[2] == 0.0:  # the predicate never blocks with a zero normal
         return
     v0 = verts[3 * c]
@@ -473,8 +470,8 @@ def setup_casters_kernel(
                 st = _UNBOUNDED
         elif not _outside(a0, a1, a2, rect[root], ortho):
             st = _project_caster(f, c, a0, a1, a2, ortho, z_near, face_scale, rect[root], edges, box)
-        status[f, c] = st
         if st != _SKIP:
+            status[f, c] = st
             t = f * n_casters + c  # the first SLOTS units kept: most casters have no more
             count[t] = _walk_units(root, st, box[f, c], unit_of, rect, child, SLOTS * t, SLOTS, slot_unit, slot_start)
 
@@ -965,11 +962,11 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
     casters = Casters()
     casters.verts, casters.normals, casters.depth = table.verts, table.normals, table.depth
     shape = (len(frames), table.count)
-    casters.status = wp.empty(shape, dtype=wp.int32, device=device)
+    casters.status = wp.zeros(shape, dtype=wp.int32, device=device)  # _SKIP
     casters.edges = wp.empty((*shape, 4), dtype=wp.vec4, device=device)
     casters.box = wp.empty(shape, dtype=wp.vec4, device=device)  # read only where bounded
     near = wp.zeros(table.count, dtype=wp.int32, device=device)
-    walk = {"count": wp.empty(shape[0] * shape[1], dtype=wp.int32, device=device),
+    walk = {"count": wp.zeros(shape[0] * shape[1], dtype=wp.int32, device=device),
             "slot_unit": wp.empty(SLOTS * shape[0] * shape[1], dtype=wp.int32, device=device),
             "slot_start": wp.empty(SLOTS * shape[0] * shape[1], dtype=wp.int32, device=device)}
     parallel.launch_chunked(setup_casters_kernel, shape[1], device=device, threads=threads, chunks_per_thread=_chunks(threads), min_chunk=2048,
