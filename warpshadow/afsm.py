@@ -399,14 +399,14 @@ def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rec
     face's tree from ``root``): how many; the first ``limit`` of them are written from
     ``pair_unit[write]`` on, with the node to start from in each (``pair_start``, :func:`_start_node`)."""
     n = int(0)
-    stack = _Stack()
+    if st == _BOUNDED and not _overlaps(rect[root], b):
+        return n
+    stack = _Stack()  # nodes known to overlap: children are tested before they are pushed
     stack[0] = root
     top = int(1)
     while top > 0:
         top -= 1
         node = stack[top]
-        if st == _BOUNDED and not _overlaps(rect[node], b):
-            continue
         if unit_of[node] >= 0:
             if n < limit:
                 pair_unit[write + n] = unit_of[node]
@@ -414,9 +414,12 @@ def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rec
             n += 1
             continue
         kids = child[node]
-        stack[top] = kids[0]
-        stack[top + 1] = kids[1]
-        top += 2
+        if st != _BOUNDED or _overlaps(rect[kids[1]], b):
+            stack[top] = kids[1]
+            top += 1
+        if st != _BOUNDED or _overlaps(rect[kids[0]], b):
+            stack[top] = kids[0]
+            top += 1
     return n
 
 
