@@ -574,7 +574,9 @@ def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_n
     """Each work unit's bin holds exactly the casters whose projected box overlaps its rectangle (or
     that are unbounded), checked against every (unit, caster) pair; and binning is real: the pairs
     are a small fraction of units x casters, so a unit no longer scans every caster."""
-    import warpshadow.afsm as am
+    from warpshadow.afsm import casters as ac
+    from warpshadow.afsm import forest as af
+    from warpshadow.afsm import method as am
 
     light = ws.PointLight(position=(0.3, 6.0, -0.2)) if light_name == "point" else HARD_LIGHTS["directional"]
     ground = _ground_grid(10, 10.0)
@@ -592,16 +594,16 @@ def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_n
     frames, ortho = am._faces(light)
     sample = light.hard_sample()[0]
     origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
-    tree, forest = am._build_forest(rec.positions, frames, ortho, origin, AfsmConfig(), 2, "cpu", {})
+    tree, forest = af._build_forest(rec.positions, frames, ortho, origin, AfsmConfig(), 2, "cpu", {})
     unit_arr = forest["units"]
-    cas, _, unit_counts, unit_of = am._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 2)
-    start, lists, _, n_pairs = am._bin_casters(cas, tree, unit_arr, forest["face_root"], unit_counts, unit_of, "cpu", 2)
+    cas, _, unit_counts, unit_of = ac._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 2)
+    start, lists, _, n_pairs = ac._bin_casters(cas, tree, unit_arr, forest["face_root"], unit_counts, unit_of, "cpu", 2)
     start, lists = start.numpy(), lists.numpy()
     rect, status, box = tree.rect.numpy(), cas.status.numpy(), cas.box.numpy()
     for u, (root, face) in enumerate(unit_arr):
         r, b = rect[root], box[face]
         overlap = (r[1] >= b[:, 0]) & (b[:, 1] >= r[0]) & (r[3] >= b[:, 2]) & (b[:, 3] >= r[2])
-        expect = np.flatnonzero((status[face] == am._UNBOUNDED) | ((status[face] == am._BOUNDED) & overlap))
+        expect = np.flatnonzero((status[face] == ac._UNBOUNDED) | ((status[face] == ac._BOUNDED) & overlap))
         assert np.array_equal(lists[start[u]:start[u + 1]], expect), u
     assert n_pairs == start[-1]
 

@@ -1,0 +1,323 @@
+"""AFSM's casters in the image planes: clipped, projected, turned into edge functions, and binned
+to the work units whose rectangles their boxes overlap."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+from .. import parallel
+from ..scene import Scene
+from .forest import EPS, Tree, _opts, _overlaps, _Stack
+
+wp.set_module_options({"enable_backward": False})
+
+#: Near plane of the cube faces, and the radius around a point light inside which a caster
+#: counts as near-light, as fractions of ``Scene.scale``.
+NEAR_REL = 1e-4
+_SKIP, _BOUNDED, _UNBOUNDED = 0, 1, 2
+#: Units per caster kept by the counting walk (``setup_casters_kernel``) for the binning to copy.
+SLOTS = 2
+_NOOP_EDGE = wp.constant(wp.vec4(0.0, 0.0, 1.0e30, 0.0))  # never culls, never forbids a whole node
+
+
+@wp.struct
+class Casters:
+    """The caster table and, per face and caster, the projected caster's status, edges and box."""
+
+    verts: wp.array[wp.vec3]
+    normals: wp.array[wp.vec3]
+    depth: wp.array[wp.int64]
+    status: wp.array2d[wp.int32]
+    edges: wp.array3d[wp.vec4]  # (face, caster, edge): nx, ny, c, margin
+    box: wp.array2d[wp.vec4]
+
+
+@wp.func
+def _outside(a0: wp.vec3d, a1: wp.vec3d, a2: wp.vec3d, r: wp.vec4, ortho: int) -> bool:
+    """Whether the triangle ``a0 a1 a2`` (face coordinates) lies wholly beyond one side of the
+    pyramid (a slab for a directional light) through the face's root rectangle ``r``, grown by
+    the box margin: no receiver of the face is then behind it (a segment from the light to a
+    receiver stays inside that pyramid)."""
+    reach = wp.max(wp.max(wp.abs(r[0]), wp.abs(r[1])), wp.max(wp.abs(r[2]), wp.abs(r[3])))
+    g = wp.float64(EPS) * (wp.float64(1.0) + wp.float64(reach))
+    x0 = wp.float64(r[0]) - g
+    x1 = wp.float64(r[1]) + g
+    y0 = wp.float64(r[2]) - g
+    y1 = wp.float64(r[3]) + g
+    z = wp.vec3d(a0[2], a1[2], a2[2])
+    if ortho != 0:
+        z = wp.vec3d(wp.float64(1.0))
+    x = wp.vec3d(a0[0], a1[0], a2[0])
+    y = wp.vec3d(a0[1], a1[1], a2[1])
+    zero = wp.float64(0.0)
+    if wp.min(x - x1 * z) > zero or wp.min(x0 * z - x) > zero:
+        return True
+    return wp.min(y - y1 * z) > zero or wp.min(y0 * z - y) > zero
+
+
+@wp.func
+def _project_caster(
+    f: int, c: int, a0: wp.vec3d, a1: wp.vec3d, a2: wp.vec3d, ortho: int, z_near: wp.float64, face_scale: wp.float64,
+    r: wp.vec4, edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4],
+) -> int:
+    """One caster (vertices ``a0 a1 a2`` in face ``f``'s coordinates) in that image plane: clipped
+    to the near plane (cube faces), projected, and turned into edge functions (positive inside,
+    with margins) and a grown bounding box; its status. A caster whose box misses the face's root
+    rectangle ``r`` is skipped (the binning would give it no unit), so only the casters that reach
+    a unit are written. Slivers (area about the rounding) get no edges and never shadow a whole
+    node."""
+    px = wp.vec4d()
+    py = wp.vec4d()
+    count = int(0)
+    if ortho != 0:
+        px = wp.vec4d(a0[0], a1[0], a2[0], wp.float64(0.0))
+        py = wp.vec4d(a0[1], a1[1], a2[1], wp.float64(0.0))
+        count = 3
+    else:
+        for k in range(3):
+            a = a0
+            b = a1
+            if k == 1:
+                a = a1
+                b = a2
+            elif k == 2:
+                a = a2
+                b = a0
+            a_in = a[2] >= z_near
+            if a_in:
+                px[count] = a[0] / a[2]
+                py[count] = a[1] / a[2]
+                count += 1
+            if a_in != (b[2] >= z_near):  # the edge crosses the near plane
+                x = a + (z_near - a[2]) / (b[2] - a[2]) * (b - a)
+                px[count] = x[0] / z_near
+                py[count] = x[1] / z_near
+                count += 1
+    if count < 3:
+        return _SKIP
+    extent = face_scale
+    area = wp.float64(0.0)
+    for k in range(count):
+        j = (k + 1) % count
+        extent = wp.max(extent, face_scale + wp.max(wp.abs(px[k]), wp.abs(py[k])))
+        area += px[k] * py[j] - px[j] * py[k]
+    grow = wp.float64(EPS) * extent
+    bx = wp.vec4d(px[0], px[0], py[0], py[0])
+    for k in range(count):
+        bx = wp.vec4d(wp.min(bx[0], px[k]), wp.max(bx[1], px[k]), wp.min(bx[2], py[k]), wp.max(bx[3], py[k]))
+    grown = wp.vec4(wp.float32(bx[0] - grow), wp.float32(bx[1] + grow), wp.float32(bx[2] - grow), wp.float32(bx[3] + grow))
+    if not _overlaps(r, grown):
+        return _SKIP
+    box[f, c] = grown
+    for k in range(4):
+        edges[f, c, k] = _NOOP_EDGE
+    if wp.abs(wp.float64(0.5) * area) <= grow * grow:  # a sliver: an edge nothing is ever well inside
+        edges[f, c, 0] = wp.vec4(0.0, 0.0, 0.0, 1.0)
+        return _BOUNDED
+    orient = wp.sign(area)
+    for k in range(count):
+        j = (k + 1) % count
+        dx = px[j] - px[k]
+        dy = py[j] - py[k]
+        length = wp.sqrt(dx * dx + dy * dy)
+        if length > wp.float64(0.0):
+            nx = -dy * orient / length
+            ny = dx * orient / length
+            reach = wp.max(wp.max(wp.abs(px[k]), wp.abs(py[k])), wp.max(wp.abs(px[j]), wp.abs(py[j])))
+            margin = wp.float64(EPS) * (face_scale + reach)
+            edges[f, c, k] = wp.vec4(wp.float32(nx), wp.float32(ny), wp.float32(-(nx * px[k] + ny * py[k])), wp.float32(margin))
+    return _BOUNDED
+
+
+@wp.func
+def _start_node(node: int, st: int, b: wp.vec4, rect: wp.array[wp.vec4], child: wp.array[wp.vec2i]) -> int:
+    """Where a caster's rasterization into the unit rooted at ``node`` may start: down from it
+    while exactly one child's rectangle overlaps the caster's box ``b`` (the other would be culled
+    by bounds; a node the caster covers whole keeps both children), so the walk from the unit's
+    root to the caster's corner of it is made once, here, instead of per visit."""
+    k = node
+    if st == _BOUNDED:
+        while child[k][0] >= 0:
+            kids = child[k]
+            a = _overlaps(rect[kids[0]], b)
+            c = _overlaps(rect[kids[1]], b)
+            if a == c:
+                break
+            k = wp.where(a, kids[0], kids[1])
+    return k
+
+
+@wp.func
+def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
+                child: wp.array[wp.vec2i], write: int, limit: int, pair_unit: wp.array[wp.int32],
+                pair_start: wp.array[wp.int32]) -> int:
+    """The units a caster of status ``st`` and box ``b`` is binned to (a walk over the top of its
+    face's tree from ``root``): how many; the first ``limit`` of them are written from
+    ``pair_unit[write]`` on, with the node to start from in each (``pair_start``, :func:`_start_node`)."""
+    n = int(0)
+    if st == _BOUNDED and not _overlaps(rect[root], b):
+        return n
+    stack = _Stack()  # nodes known to overlap: children are tested before they are pushed
+    stack[0] = root
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        if unit_of[node] >= 0:
+            if n < limit:
+                pair_unit[write + n] = unit_of[node]
+                pair_start[write + n] = _start_node(node, st, b, rect, child)
+            n += 1
+            continue
+        kids = child[node]
+        if st != _BOUNDED or _overlaps(rect[kids[1]], b):
+            stack[top] = kids[1]
+            top += 1
+        if st != _BOUNDED or _overlaps(rect[kids[0]], b):
+            stack[top] = kids[0]
+            top += 1
+    return n
+
+
+@wp.kernel(enable_backward=False)
+def setup_casters_kernel(
+    base: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
+    ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
+    rect: wp.array[wp.vec4], unit_of: wp.array[wp.int32], child: wp.array[wp.vec2i],
+    status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
+    count: wp.array[wp.int32], slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32],
+):
+    """One caster in every image plane (:func:`_project_caster`), and how many work units the
+    binning will give it in each (``count[face * C + caster]``: the first of the binning's two
+    passes, made here).
+
+    A caster whose box comes within ``near_radius`` of a point light may pass below the near plane
+    inside a face's pyramid: it is unbounded there (no 2D culling). A caster wholly below the near
+    plane and not near the light cannot reach the face's receivers. Faces without receivers, and
+    faces whose receivers' pyramid the caster lies beside (:func:`_outside`), are skipped before
+    any projection: on the test scenes a caster reaches one or two of the six faces."""
+    c = base + wp.tid()
+    n_casters = normals.shape[0]
+    n = normals[c]  # status and count come zeroed (_SKIP, no unit): only the casters that reach a face write
+    if n[0] == 0.0 and n[1] == 0.0 and n[2] == 0.0:  # the predicate never blocks with a zero normal
+        return
+    v0 = verts[3 * c]
+    v1 = verts[3 * c + 1]
+    v2 = verts[3 * c + 2]
+    r0 = wp.vec3d(wp.float64(v0[0]), wp.float64(v0[1]), wp.float64(v0[2])) - origin
+    r1 = wp.vec3d(wp.float64(v1[0]), wp.float64(v1[1]), wp.float64(v1[2])) - origin
+    r2 = wp.vec3d(wp.float64(v2[0]), wp.float64(v2[1]), wp.float64(v2[2])) - origin
+    is_near = bool(False)
+    if ortho == 0:  # the box's distance from the light (origin subtracted: the same bits as before)
+        lo = wp.min(wp.min(r0, r1), r2)
+        hi = wp.max(wp.max(r0, r1), r2)
+        gap = wp.max(wp.max(lo, -hi), wp.vec3d(wp.float64(0.0)))
+        if wp.length(gap) < near_radius:
+            is_near = True
+            near[c] = 1
+    for f in range(frames.shape[0]):
+        root = face_root[f]
+        if root < 0:
+            continue
+        m = frames[f]
+        a0 = m * r0
+        a1 = m * r1
+        a2 = m * r2
+        st = int(_SKIP)
+        if is_near:
+            if wp.max(wp.max(a0[2], a1[2]), a2[2]) > wp.float64(0.0):
+                st = _UNBOUNDED
+        elif not _outside(a0, a1, a2, rect[root], ortho):
+            st = _project_caster(f, c, a0, a1, a2, ortho, z_near, face_scale, rect[root], edges, box)
+        if st != _SKIP:
+            status[f, c] = st
+            t = f * n_casters + c  # the first SLOTS units kept: most casters have no more
+            count[t] = _walk_units(root, st, box[f, c], unit_of, rect, child, SLOTS * t, SLOTS, slot_unit, slot_start)
+
+
+@wp.kernel(enable_backward=False)
+def bin_casters_kernel(
+    base: int, active: wp.array[wp.int32], face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32],
+    rect: wp.array[wp.vec4], child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4],
+    offset: wp.array[wp.int32], count: wp.array[wp.int32], slot_unit: wp.array[wp.int32],
+    slot_start: wp.array[wp.int32], pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32],
+):
+    """Casters binned to work units by walking the top of their face's kd-tree (the nodes above
+    the units): a bounded caster goes to each unit whose rectangle its projected box overlaps, an
+    unbounded one to every unit of the face; the same test the rasterizer would make at the unit's
+    root, so each unit gets exactly the casters it would otherwise have picked out of all of them.
+    One thread per (face, caster) with a unit (``active``, flat indices; ``setup_casters_kernel``
+    counted them and kept the first ``SLOTS`` units), writing its units from ``offset[thread]`` on:
+    copied from the slots, walked again only for a caster with more units."""
+    t = base + wp.tid()
+    n_casters = status.shape[1]
+    f = active[t] // n_casters
+    c = active[t] % n_casters
+    k = active[t]
+    n = count[k]
+    if n <= SLOTS:
+        for j in range(n):
+            pair_unit[offset[t] + j] = slot_unit[SLOTS * k + j]
+            pair_start[offset[t] + j] = slot_start[SLOTS * k + j]
+    else:
+        _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, offset[t], n, pair_unit, pair_start)
+
+
+def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.ndarray, walk: dict,
+                 unit_of: wp.array, device: str, threads: int) -> tuple[wp.array, wp.array, wp.array, int]:
+    """Per work unit, the casters to rasterize into it, ascending: ``unit_start`` ``(U + 1,)`` and
+    ``unit_casters``, a CSR list, the node each starts from (``_start_node``), and the list's
+    length (pairs of unit and caster). ``walk``: each (face, caster)'s number of units, flat, and its first units
+    (``_setup_casters``)."""
+    n_casters = casters.status.shape[1]
+    counts = walk["count"].numpy()
+    active = np.flatnonzero(counts).astype(np.int32)
+    counts = counts[active]
+    offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+    pairs = int(counts.sum())
+    pair_unit = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
+    pair_start = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
+    parallel.launch_chunked(bin_casters_kernel, len(active), **_opts(device, threads), min_chunk=4096,
+                            inputs=[wp.array(active, dtype=wp.int32, device=device),
+                                    wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
+                                    casters.status, casters.box, wp.array(offset, dtype=wp.int32, device=device),
+                                    walk["count"], walk["slot_unit"], walk["slot_start"]],
+                            outputs=[pair_unit, pair_start])
+    pu = pair_unit.numpy()[:pairs]
+    pc = np.repeat(active % n_casters, counts).astype(np.int32)
+    # a unit's casters stay ascending, as a scan over all took them (a radix sort on 16-bit units)
+    order = np.argsort(pu.astype(np.uint16) if len(units) <= 1 << 16 else pu, kind="stable")
+    start = np.concatenate([[0], np.cumsum(np.bincount(pu, minlength=len(units)))]).astype(np.int32)
+    ps = pair_start.numpy()[:pairs][order]
+    return (wp.array(start, dtype=wp.int32, device=device), wp.array(pc[order] if pairs else np.zeros(1, np.int32),
+            dtype=wp.int32, device=device), wp.array(ps if pairs else np.zeros(1, np.int32), dtype=wp.int32,
+            device=device), pairs)
+
+
+def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, tree: Tree, forest: dict,
+                   device: str, threads: int):
+    """The casters in every image plane: the table, the near-light count, each (face, caster)'s
+    number of units ``(F * C,)`` with the first ``SLOTS`` of them (``walk``: Warp arrays) and each
+    node's unit (-1: none; Warp)."""
+    table = scene.device_casters(device)
+    unit_of = np.full(tree.parent.shape[0], -1, np.int32)
+    unit_of[forest["units"][:, 0]] = np.arange(len(forest["units"]), dtype=np.int32)
+    unit_of = wp.array(unit_of, dtype=wp.int32, device=device)
+    casters = Casters()
+    casters.verts, casters.normals, casters.depth = table.verts, table.normals, table.depth
+    shape = (len(frames), table.count)
+    casters.status = wp.zeros(shape, dtype=wp.int32, device=device)  # _SKIP
+    casters.edges = wp.empty((*shape, 4), dtype=wp.vec4, device=device)
+    casters.box = wp.empty(shape, dtype=wp.vec4, device=device)  # read only where bounded
+    near = wp.zeros(table.count, dtype=wp.int32, device=device)
+    walk = {"count": wp.zeros(shape[0] * shape[1], dtype=wp.int32, device=device),
+            "slot_unit": wp.empty(SLOTS * shape[0] * shape[1], dtype=wp.int32, device=device),
+            "slot_start": wp.empty(SLOTS * shape[0] * shape[1], dtype=wp.int32, device=device)}
+    parallel.launch_chunked(setup_casters_kernel, shape[1], **_opts(device, threads), min_chunk=2048,
+              inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
+                      int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
+                      wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],
+              outputs=[casters.status, casters.edges, casters.box, near, walk["count"], walk["slot_unit"],
+                       walk["slot_start"]])
+    return casters, int(near.numpy().sum()), walk, unit_of

@@ -1,0 +1,281 @@
+"""AFSM's receivers in the light's image planes: projection, Morton keys, the kd-trees (built by
+``trees.build_kd_forest``) and their bounds, all in kernels."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import warp as wp
+
+from .. import parallel
+from ..trees import build_kd_forest
+
+wp.set_module_options({"enable_backward": False})
+
+#: Relative margin of every culling and whole-node decision (image-plane units: 1 across a cube
+#: face, scene units for a directional light); the projection rounds at about 1e-7.
+EPS = 1e-5
+_STACK = 64
+_Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
+#: Receivers per thread of the per-receiver kernels: Warp's CPU launch copies a kernel's arguments
+#: for every thread (about 10 ns with ten arrays), as much as a projection costs.
+BLOCK = 256
+#: Receivers per group inside a leaf: each group's rectangle is tested (box and edges) before its
+#: receivers are; a cheaper step than a tree level (no stack, no depth test).
+GROUP = 8
+#: Work units to cut the trees into (at least, and per thread): with casters binned to units a unit
+#: costs only its own casters, so units may be many (more balance across threads). 64 and 256 were
+#: within the noise of each other on tree, city and soup at 512 x 512 (one-thread CPU time, two runs).
+UNITS, UNITS_PER_THREAD = 256, 128
+#: Low key bits that carry the receiver's index (below 2^21 receivers; more are argsorted).
+_INDEX_BITS = 21
+
+
+@wp.struct
+class Tree:
+    """The kd-trees of all faces, nodes in one array; receivers in tree order."""
+
+    rect: wp.array[wp.vec4]  # xmin, xmax, ymin, ymax in the image plane
+    lower: wp.array[wp.vec3]  # 3D box of the node's receivers
+    upper: wp.array[wp.vec3]
+    child: wp.array[wp.vec2i]  # left, right; -1 for a leaf
+    span: wp.array[wp.vec2i]  # receiver range [begin, end)
+    parent: wp.array[wp.int32]
+    positions: wp.array[wp.vec3]
+    xy: wp.array[wp.vec2]  # each receiver's image-plane point, the one its leaf's rect bounds
+    group_rect: wp.array[wp.vec4]  # at each group's first receiver: the rect of its GROUP receivers
+
+
+@wp.func
+def _overlaps(r: wp.vec4, b: wp.vec4) -> bool:
+    return r[1] >= b[0] and b[1] >= r[0] and r[3] >= b[2] and b[3] >= r[2]
+
+
+@wp.func
+def _spread_bits(v: wp.uint64) -> wp.uint64:
+    v = (v | (v << wp.uint64(8))) & wp.uint64(0x00FF00FF)
+    v = (v | (v << wp.uint64(4))) & wp.uint64(0x0F0F0F0F)
+    v = (v | (v << wp.uint64(2))) & wp.uint64(0x33333333)
+    return (v | (v << wp.uint64(1))) & wp.uint64(0x55555555)
+
+
+@wp.func
+def _project_receiver(
+    i: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
+    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
+):
+    """Receiver ``i``'s face (the cube face its direction from the light leaves through: the
+    largest depth, ties to the first face), image-plane coordinates, and a sort key: the face in
+    the high bits, the Morton code of the quantized coordinates below, and with ``shift > 0`` the
+    receiver's index in the low ``shift`` bits (one sort of the keys then gives the order, no
+    argsort). A receiver at the light gets the largest key (no face)."""
+    p = positions[i]
+    q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+    face = int(0)
+    x = wp.float64(0.0)
+    y = wp.float64(0.0)
+    if ortho == 0:
+        q = q - origin
+        # the faces' depth axes are +-a, +-b, +-c (``_faces``): three dot products give all six
+        # depths exactly (negation is exact); selects, not branches, pick the first largest
+        best = wp.float64(0.0)
+        for k in range(3):
+            d = wp.dot(frames[2 * k][2], q)
+            up = d > best
+            best = wp.where(up, d, best)
+            face = wp.where(up, 2 * k, face)
+            down = -d > best
+            best = wp.where(down, -d, best)
+            face = wp.where(down, 2 * k + 1, face)
+        if best <= wp.float64(0.0):
+            key[i] = wp.uint64(0xFFFFFFFFFFFFFFFF)
+            return
+        m = frames[face]
+        inv = wp.float64(1.0) / best
+        x = wp.dot(m[0], q) * inv
+        y = wp.dot(m[1], q) * inv
+    else:
+        m = frames[0]
+        x = wp.dot(m[0], q)
+        y = wp.dot(m[1], q)
+    xy[i] = wp.vec2(wp.float32(x), wp.float32(y))
+    qx = wp.clamp((x - lo[0]) * inv_span[0] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
+    qy = wp.clamp((y - lo[1]) * inv_span[1] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
+    code = _spread_bits(wp.uint64(wp.int32(qx))) | (_spread_bits(wp.uint64(wp.int32(qy))) << wp.uint64(1))
+    key[i] = (((wp.uint64(face) << wp.uint64(32)) | code) << shift) | wp.uint64(i)
+
+
+@wp.kernel(enable_backward=False)
+def project_receivers_kernel(
+    base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
+    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
+):
+    """:func:`_project_receiver` for a block of ``BLOCK`` receivers per thread."""
+    start = (base + wp.tid()) * BLOCK
+    for i in range(start, wp.min(start + BLOCK, positions.shape[0])):
+        _project_receiver(i, positions, origin, frames, ortho, lo, inv_span, shift, xy, key)
+
+
+@wp.kernel(enable_backward=False)
+def block_bounds_kernel(base: int, positions: wp.array[wp.vec3], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3]):
+    """The box of each block of ``BLOCK`` receivers."""
+    b = base + wp.tid()
+    lo = positions[b * BLOCK]
+    hi = lo
+    for i in range(b * BLOCK, wp.min((b + 1) * BLOCK, positions.shape[0])):
+        lo = wp.min(lo, positions[i])
+        hi = wp.max(hi, positions[i])
+    lower[b] = lo
+    upper[b] = hi
+
+
+@wp.kernel(enable_backward=False)
+def gather_receivers_kernel(
+    base: int, keys: wp.array[wp.uint64], mask: wp.uint64, order: wp.array[wp.int32], xy: wp.array[wp.vec2],
+    positions: wp.array[wp.vec3], ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2], tree_pos: wp.array[wp.vec3],
+):
+    """The receivers in tree order: the index in a packed key's low bits, or ``order`` (unpacked);
+    a block of ``BLOCK`` per thread."""
+    start = (base + wp.tid()) * BLOCK
+    for j in range(start, wp.min(start + BLOCK, ids.shape[0])):
+        i = int(0)
+        if order.shape[0] > 0:
+            i = order[j]
+        else:
+            i = int(keys[j] & mask)
+        ids[j] = i
+        tree_xy[j] = xy[i]
+        tree_pos[j] = positions[i]
+
+
+@wp.kernel(enable_backward=False)
+def inner_bounds_kernel(n_nodes: int, child: wp.array[wp.vec2i], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3],
+                        upper: wp.array[wp.vec3]):
+    """One thread: inner nodes' bounds from their children's, last node first (preorder numbers
+    children after their parent)."""
+    for j in range(n_nodes):
+        k = n_nodes - 1 - j
+        kids = child[k]
+        if kids[0] >= 0:
+            a = rect[kids[0]]
+            b = rect[kids[1]]
+            rect[k] = wp.vec4(wp.min(a[0], b[0]), wp.max(a[1], b[1]), wp.min(a[2], b[2]), wp.max(a[3], b[3]))
+            lower[k] = wp.min(lower[kids[0]], lower[kids[1]])
+            upper[k] = wp.max(upper[kids[0]], upper[kids[1]])
+
+
+@wp.kernel(enable_backward=False)
+def leaf_bounds_kernel(
+    base: int, leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2],
+    positions: wp.array[wp.vec3], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3],
+    group_rect: wp.array[wp.vec4],
+):
+    """Bounds of each leaf's receivers (in tree order), and of each group of ``GROUP`` of them
+    from the leaf's first receiver on."""
+    node = leaves[base + wp.tid()]
+    r = span[node]
+    a = xy[r[0]]
+    box = wp.vec4(a[0], a[0], a[1], a[1])
+    group = box
+    lo = positions[r[0]]
+    hi = lo
+    for i in range(r[0], r[1]):
+        a = xy[i]
+        if (i - r[0]) % GROUP == 0:
+            group = wp.vec4(a[0], a[0], a[1], a[1])
+        group = wp.vec4(wp.min(group[0], a[0]), wp.max(group[1], a[0]), wp.min(group[2], a[1]), wp.max(group[3], a[1]))
+        group_rect[r[0] + (i - r[0]) // GROUP * GROUP] = group
+        box = wp.vec4(wp.min(box[0], a[0]), wp.max(box[1], a[0]), wp.min(box[2], a[1]), wp.max(box[3], a[1]))
+        lo = wp.min(lo, positions[i])
+        hi = wp.max(hi, positions[i])
+    rect[node] = box
+    lower[node] = lo
+    upper[node] = hi
+
+
+def _opts(device: str, threads: int) -> dict:
+    """``parallel.launch_chunked``'s device, threads and chunks per thread: one chunk on one thread
+    (a launch packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance)."""
+    return {"device": device, "threads": threads, "chunks_per_thread": 1 if threads == 1 else 4}
+
+
+def _receiver_box(pos: wp.array, device: str, threads: int) -> np.ndarray:
+    """``(2, 3)`` the receivers' box: per block in a kernel, then over the blocks (NumPy's
+    ``min(axis=0)`` over an ``(N, 3)`` array took 16 ms at 413k receivers)."""
+    n_blocks = -(-pos.shape[0] // BLOCK)
+    lower = wp.empty(n_blocks, dtype=wp.vec3, device=device)
+    upper = wp.empty(n_blocks, dtype=wp.vec3, device=device)
+    parallel.launch_chunked(block_bounds_kernel, n_blocks, **_opts(device, threads), min_chunk=64, inputs=[pos],
+                            outputs=[lower, upper])
+    return np.stack([lower.numpy().min(axis=0), upper.numpy().max(axis=0)])
+
+
+def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin: np.ndarray, config,
+                  threads: int, device: str, timings: dict) -> tuple[Tree, dict]:
+    """Project the receivers and build every face's kd-tree (``trees.build_kd_forest``); returns
+    the tree and its ``ids`` (Warp: the receiver of each tree position), ``leaves`` (Warp),
+    ``units`` ``(U, 2)`` (subtree root, face) and ``face_root`` ``(F,)`` (-1: no receivers)."""
+    t0 = time.perf_counter()
+    n = len(positions)
+    pos = wp.array(positions, dtype=wp.vec3, device=device)
+    if ortho:  # quantize over the extent of the receivers' box (corners projected); cube faces span [-1, 1]
+        box = _receiver_box(pos, device, threads)
+        corners = np.stack(np.meshgrid(*zip(*box), indexing="ij"), -1)
+        uv = corners.reshape(-1, 3).astype(np.float64) @ frames[0, :2].T
+        lo, hi = uv.min(axis=0), uv.max(axis=0)
+    else:
+        lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
+    shift = _INDEX_BITS if n < (1 << _INDEX_BITS) else 0  # keys hold 35 bits: 21 more for the index
+    xy = wp.empty(n, dtype=wp.vec2, device=device)
+    key = wp.empty(n, dtype=wp.uint64, device=device)
+    parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads), min_chunk=64,
+                            inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
+                                    wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))),
+                                    wp.uint64(shift)], outputs=[xy, key])
+    timings["project"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    keys = key.numpy()
+    if shift:
+        keys.sort()  # in place, on the Warp array's memory: the order among equal keys changes no result
+        order = wp.zeros(0, dtype=wp.int32, device=device)
+    else:
+        perm = np.argsort(keys)
+        keys = key = wp.array(keys[perm], dtype=wp.uint64, device=device)
+        keys = keys.numpy()
+        order = wp.array(perm.astype(np.int32), dtype=wp.int32, device=device)
+    # receivers at the light (the largest key) are in no tree
+    face_keys = (np.arange(len(frames) + 1, dtype=np.uint64) << np.uint64(32)) << np.uint64(shift)
+    tree_start = np.searchsorted(keys, face_keys)
+    n_tree = int(tree_start[-1])
+    forest = build_kd_forest(key, shift, tree_start, config.leaf_size, config.depth_cap,
+                             max(UNITS, UNITS_PER_THREAD * threads), device)
+    ids = wp.empty(n_tree, dtype=wp.int32, device=device)
+    tree_xy = wp.empty(n_tree, dtype=wp.vec2, device=device)
+    tree_pos = wp.empty(n_tree, dtype=wp.vec3, device=device)
+    parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
+                            inputs=[key, wp.uint64((1 << shift) - 1), order, xy, pos], outputs=[ids, tree_xy, tree_pos])
+    tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
+    timings["build"] = time.perf_counter() - t0
+    return tree, {"ids": ids, "leaves": forest["leaves"], "units": forest["units"], "face_root": forest["root"]}
+
+
+def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, threads: int) -> Tree:
+    """Leaf bounds in a kernel over the leaves, inner nodes from their children in one thread."""
+    n_nodes = forest["span"].shape[0]
+    tree = Tree()
+    tree.rect = wp.empty(n_nodes, dtype=wp.vec4, device=device)
+    tree.lower = wp.empty(n_nodes, dtype=wp.vec3, device=device)
+    tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
+    tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
+    tree.positions, tree.xy = positions, xy
+    tree.group_rect = wp.empty(xy.shape[0], dtype=wp.vec4, device=device)
+    leaves = forest["leaves"]
+    parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads), min_chunk=1024,
+                            inputs=[leaves, tree.span, xy, positions],
+                            outputs=[tree.rect, tree.lower, tree.upper, tree.group_rect])
+    wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[n_nodes, tree.child],
+              outputs=[tree.rect, tree.lower, tree.upper])
+    return tree
+
+

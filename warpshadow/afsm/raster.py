@@ -1,0 +1,327 @@
+"""AFSM's rasterization: each work unit's casters rasterized hierarchically into its subtree,
+then each receiver's visibility resolved."""
+
+from __future__ import annotations
+
+import warp as wp
+
+from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
+from ..raycast import _transmittance
+from .casters import _BOUNDED, Casters
+from .forest import EPS, GROUP, Tree, _overlaps, _Stack
+
+wp.set_module_options({"enable_backward": False})
+
+_Counts = wp.types.vector(length=10, dtype=wp.int64)
+_COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
+             "points tested", "fully shadowed nodes", "triangles rasterized", "points culled", "groups culled")
+
+
+@wp.struct
+class State:
+    """What the rasterization accumulates: per node, receivers fully shadowed below it, whether a
+    caster covered it whole, and optical depth added to all of it; per receiver, the same."""
+
+    node_shadowed: wp.array[wp.int32]
+    node_covered: wp.array[wp.int32]
+    node_depth: wp.array[wp.int64]
+    shadowed: wp.array[wp.int32]
+    depth: wp.array[wp.int64]
+
+
+@wp.func
+def _plane_range(n: wp.vec3, o: wp.vec3, lo: wp.vec3, hi: wp.vec3, s: float) -> wp.vec2:
+    """Least and greatest of ``s * dot(n, x - o)`` over the box ``[lo, hi]``."""
+    a = s * n
+    least = wp.vec3(wp.where(a[0] > 0.0, lo[0], hi[0]), wp.where(a[1] > 0.0, lo[1], hi[1]), wp.where(a[2] > 0.0, lo[2], hi[2]))
+    most = wp.vec3(wp.where(a[0] > 0.0, hi[0], lo[0]), wp.where(a[1] > 0.0, hi[1], lo[1]), wp.where(a[2] > 0.0, hi[2], lo[2]))
+    return wp.vec2(wp.dot(a, least - o), wp.dot(a, most - o))
+
+
+@wp.func
+def _edge_range(e: wp.vec4, r: wp.vec4) -> wp.vec2:
+    """Least and greatest of the edge function over the rectangle ``r``."""
+    x_lo = wp.where(e[0] > 0.0, r[0], r[1])
+    x_hi = wp.where(e[0] > 0.0, r[1], r[0])
+    y_lo = wp.where(e[1] > 0.0, r[2], r[3])
+    y_hi = wp.where(e[1] > 0.0, r[3], r[2])
+    return wp.vec2(e[0] * x_lo + e[1] * y_lo + e[2], e[0] * x_hi + e[1] * y_hi + e[2])
+
+
+@wp.func
+def _mark_shadowed(state: State, tree: Tree, node: int, root: int, count: int):
+    """``count`` more receivers below ``node`` are fully shadowed: tell its ancestors up to ``root``."""
+    k = node
+    while k != root:
+        k = tree.parent[k]
+        state.node_shadowed[k] = state.node_shadowed[k] + count
+
+
+@wp.struct
+class CasterView:
+    """One caster as one face sees it, with what every node decision about it needs."""
+
+    c: int
+    face: int
+    bounded: int
+    normal: wp.vec3
+    v0: wp.vec3
+    side: float  # the sign of the light's side of the caster's plane
+    sure: int  # whether the light is clearly off the plane (else no depth decision is made)
+    margin: float
+    depth: wp.int64  # optical depth, -1 for opaque
+    box: wp.vec4  # the projected box and edges, loaded once for every node and receiver
+    e0: wp.vec4
+    e1: wp.vec4
+    e2: wp.vec4
+    e3: wp.vec4
+
+
+@wp.func
+def _edge_of(view: CasterView, k: int) -> wp.vec4:
+    if k == 0:
+        return view.e0
+    if k == 1:
+        return view.e1
+    if k == 2:
+        return view.e2
+    return view.e3
+
+
+@wp.func
+def _rect_culled(view: CasterView, r: wp.vec4) -> bool:
+    """The node decisions' 2D culls (box, edges) for a rect of receivers of a bounded caster."""
+    if not _overlaps(r, view.box):
+        return True
+    for k in range(4):
+        e = _edge_of(view, k)
+        if _edge_range(e, r)[1] < -e[3]:
+            return True
+    return False
+
+
+@wp.func
+def _point_culled(view: CasterView, q: wp.vec2, p: wp.vec3) -> bool:
+    """The node decisions' culls for one receiver (a node of one point, its rect ``q`` and box
+    ``p``): outside the caster's box or an edge, or in front of its plane. Float32 work that spares
+    the float64 predicate most of the receivers of a leaf the caster only grazes; the box first
+    (the cheapest, and for a small caster the one that rejects most)."""
+    if view.bounded != 0:
+        b = view.box
+        out = (q[0] < b[0]) or (q[0] > b[1]) or (q[1] < b[2]) or (q[1] > b[3])
+        if out:
+            return True
+        # as the node test of a rect that is one point: value < -margin culls
+        e0 = view.e0[0] * q[0] + view.e0[1] * q[1] + view.e0[2] < -view.e0[3]
+        e1 = view.e1[0] * q[0] + view.e1[1] * q[1] + view.e1[2] < -view.e1[3]
+        e2 = view.e2[0] * q[0] + view.e2[1] * q[1] + view.e2[2] < -view.e2[3]
+        e3 = view.e3[0] * q[0] + view.e3[1] * q[1] + view.e3[2] < -view.e3[3]
+        if e0 or e1 or e2 or e3:
+            return True
+    if view.sure != 0:
+        return view.side * wp.dot(view.normal, p - view.v0) > view.margin
+    return False
+
+
+# what a node decision can be: the counter it goes to, or descend
+_DESCEND, _CULL_BOUNDS, _CULL_DEPTH, _CULL_EDGE, _CULL_FULL, _SHADOW_NODE = -1, 1, 2, 3, 4, 6
+
+
+@wp.func
+def _classify(node: int, view: CasterView, tree: Tree, casters: Casters, state: State) -> int:
+    """Cull the node, shadow it whole, or descend into it, each with a margin above rounding."""
+    span = tree.span[node]
+    if state.node_shadowed[node] == span[1] - span[0]:
+        return _CULL_FULL
+    rect = tree.rect[node]
+    if view.bounded != 0 and not _overlaps(rect, view.box):
+        return _CULL_BOUNDS
+    behind = False
+    if view.sure != 0:
+        depth = _plane_range(view.normal, view.v0, tree.lower[node], tree.upper[node], view.side)
+        if depth[0] > view.margin:  # every receiver between the light and the caster's plane
+            return _CULL_DEPTH
+        behind = depth[1] < -view.margin
+    if view.bounded == 0:
+        return _DESCEND
+    inside = True
+    for k in range(4):
+        e = _edge_of(view, k)
+        r = _edge_range(e, rect)
+        if r[1] < -e[3]:
+            return _CULL_EDGE
+        if r[0] <= e[3]:
+            inside = False
+    if inside and behind:
+        return _SHADOW_NODE
+    return _DESCEND
+
+
+@wp.func
+def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: State):
+    """Every receiver below ``node`` is behind the caster: covered by an opaque one, or attenuated."""
+    if view.depth < wp.int64(0):
+        span = tree.span[node]
+        fresh = span[1] - span[0] - state.node_shadowed[node]
+        state.node_covered[node] = 1
+        state.node_shadowed[node] = span[1] - span[0]
+        _mark_shadowed(state, tree, node, root, fresh)
+    else:
+        state.node_depth[node] = state.node_depth[node] + view.depth
+
+
+def _make_rasterize_kernel(directional: bool, translucent: bool):
+    """One thread per work unit (a subtree of one face's kd-tree): every caster of the unit's bin
+    (those whose projected box overlaps the unit's rectangle, and the unbounded ones) is rasterized
+    into the subtree. Units own their nodes and receivers, so threads never share a write."""
+
+    @wp.func
+    def view_of(c: int, face: int, status: int, casters: Casters, s: wp.vec3, scale: float) -> CasterView:
+        view = CasterView()
+        view.c = c
+        view.face = face
+        view.bounded = int(status == _BOUNDED)
+        view.normal = casters.normals[c]
+        view.v0 = casters.verts[3 * c]
+        view.margin = EPS * wp.length(view.normal) * scale
+        light_side = wp.dot(view.normal, s - view.v0)
+        view.sure = int(wp.abs(light_side) > view.margin)
+        if wp.static(directional):
+            light_side = wp.dot(view.normal, s)
+            view.sure = int(wp.abs(light_side) > EPS * wp.length(view.normal))
+        view.side = wp.sign(light_side)
+        if view.bounded != 0:
+            view.box = casters.box[face, c]
+            view.e0 = casters.edges[face, c, 0]
+            view.e1 = casters.edges[face, c, 1]
+            view.e2 = casters.edges[face, c, 2]
+            view.e3 = casters.edges[face, c, 3]
+        view.depth = wp.int64(-1)
+        if wp.static(translucent):
+            view.depth = casters.depth[c]
+        return view
+
+    @wp.func
+    def test_leaf(node: int, root: int, view: CasterView, tree: Tree, casters: Casters, state: State,
+                  s: wp.vec3) -> wp.vec3i:
+        """The shared predicate for each receiver of a leaf not yet fully shadowed and not culled
+        by the float32 tests (its group's rect, then its own point); how many were tested, how many
+        culled, and how many groups were culled."""
+        span = tree.span[node]
+        v = casters.verts
+        tested = int(0)
+        culled = int(0)
+        groups = int(0)
+        g = span[0]
+        while g < span[1]:
+            g_end = wp.min(g + GROUP, span[1])
+            if view.bounded != 0:
+                if _rect_culled(view, tree.group_rect[g]):
+                    groups += 1
+                    g = g_end
+                    continue
+            for i in range(g, g_end):
+                if state.shadowed[i] != 0:
+                    continue
+                p = tree.positions[i]
+                if _point_culled(view, tree.xy[i], p):
+                    culled += 1
+                    continue
+                tested += 1
+                hit = bool(False)
+                if wp.static(directional):
+                    hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+                else:
+                    hit = seg_tri_blocked_point(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+                if hit:
+                    if view.depth < wp.int64(0):
+                        state.shadowed[i] = 1
+                        state.node_shadowed[node] = state.node_shadowed[node] + 1
+                        _mark_shadowed(state, tree, node, root, 1)
+                    else:
+                        state.depth[i] = state.depth[i] + view.depth
+            g = g_end
+        return wp.vec3i(tested, culled, groups)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def rasterize_kernel(
+        base: int, units: wp.array[wp.vec2i], unit_start: wp.array[wp.int32], unit_casters: wp.array[wp.int32],
+        start_node: wp.array[wp.int32], tree: Tree, casters: Casters, s: wp.vec3, scale: float, state: State,
+        counters: wp.array2d[wp.int64],
+    ):
+        u = base + wp.tid()
+        root = units[u][0]
+        face = units[u][1]
+        stack = _Stack()
+        counts = _Counts()  # kept local and written once: rows of neighbouring units share cache lines
+        for j in range(unit_start[u], unit_start[u + 1]):  # the unit's bin (bin_casters_kernel)
+            c = unit_casters[j]
+            status = casters.status[face, c]
+            counts[7] += wp.int64(1)
+            view = view_of(c, face, status, casters, s, scale)
+            stack[0] = start_node[j]  # marks still go up to the unit's root
+            top = int(1)
+            while top > 0:
+                top -= 1
+                node = stack[top]
+                counts[0] += wp.int64(1)
+                decision = _classify(node, view, tree, casters, state)
+                if decision == _SHADOW_NODE:
+                    _shadow_node(node, root, view, tree, state)
+                if decision != _DESCEND:
+                    counts[decision] += wp.int64(1)
+                    continue
+                kids = tree.child[node]
+                if kids[0] >= 0:
+                    stack[top] = kids[0]
+                    stack[top + 1] = kids[1]
+                    top += 2
+                else:
+                    tc = test_leaf(node, root, view, tree, casters, state, s)
+                    counts[5] += wp.int64(tc[0])
+                    counts[8] += wp.int64(tc[1])
+                    counts[9] += wp.int64(tc[2])
+        for k in range(10):
+            counters[u, k] = counts[k]
+
+    return rasterize_kernel
+
+
+_RASTERIZE = {(d, t): _make_rasterize_kernel(d, t) for d in (False, True) for t in (False, True)}
+
+
+@wp.kernel(enable_backward=False)
+def resolve_visibility_kernel(
+    base: int, tree: Tree, state: State, leaves: wp.array[wp.int32], ids: wp.array[wp.int32], translucent: int,
+    visibility: wp.array[wp.float32],
+):
+    """Per leaf, then per receiver of it: shadowed if it or a node above it was covered; else the
+    transmittance of its own and its nodes' optical depths (fixed point, so the sum is raycast's to
+    the bit). The walk up is made once per leaf."""
+    leaf = leaves[base + wp.tid()]
+    covered = bool(False)
+    above = wp.int64(0)
+    k = leaf
+    while k >= 0:
+        if state.node_covered[k] != 0:
+            covered = True
+        above += state.node_depth[k]
+        k = tree.parent[k]
+    span = tree.span[leaf]
+    for i in range(span[0], span[1]):
+        if covered or state.shadowed[i] != 0:
+            visibility[ids[i]] = 0.0
+        elif translucent != 0:
+            visibility[ids[i]] = wp.float32(_transmittance(above + state.depth[i]))
+        else:
+            visibility[ids[i]] = 1.0
+
+
+def _new_state(n_nodes: int, n_receivers: int, device: str) -> State:
+    state = State()
+    state.node_shadowed = wp.zeros(n_nodes, dtype=wp.int32, device=device)
+    state.node_covered = wp.zeros(n_nodes, dtype=wp.int32, device=device)
+    state.node_depth = wp.zeros(n_nodes, dtype=wp.int64, device=device)
+    state.shadowed = wp.zeros(n_receivers, dtype=wp.int32, device=device)
+    state.depth = wp.zeros(n_receivers, dtype=wp.int64, device=device)
+    return state
