@@ -564,7 +564,7 @@ def test_hierarchy_culls_by_bounds_depth_edge_and_shadows_whole_nodes(rng):
     k = res.counters
     print({name: k[name] for name in COUNTERS})
     for name in ("afsm/nodes visited", "afsm/culled by bounds", "afsm/culled by depth", "afsm/culled by edge",
-                 "afsm/fully shadowed nodes"):
+                 "afsm/fully shadowed nodes", "afsm/points culled", "afsm/groups culled"):
         assert k[name] > 0, name
     assert k["afsm/points tested"] < 0.05 * len(rec) * scene.num_triangles
 
@@ -606,6 +606,69 @@ def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_n
         expect = np.flatnonzero((status[face] == ac._UNBOUNDED) | ((status[face] == ac._BOUNDED) & overlap))
         assert np.array_equal(lists[start[u]:start[u + 1]], expect), u
     assert n_pairs == start[-1]
+
+
+def _node_spans(begin, end, left, right):
+    """Each node as ((begin, end), left child's span or None, right child's span or None)."""
+    span = lambda k: (int(begin[k]), int(end[k])) if k >= 0 else None  # noqa: E731
+    return sorted((span(k), span(left[k]), span(right[k])) for k in range(len(begin)))
+
+
+@pytest.mark.parametrize("case", ["distinct", "duplicates", "one leaf each", "depth cap"])
+def test_kernel_kd_forest_makes_split_nodes_trees_and_work_units(rng, case):
+    """``trees.build_kd_forest`` (kernels, preorder) against ``split_nodes`` and ``work_units``
+    (NumPy, breadth first): the same nodes as receiver ranges with the same children, the same
+    units; every subtree a contiguous run of nodes from its root; and keys with the receiver index
+    packed below them give the same trees as the bare keys."""
+    import warp as wp
+
+    from warpshadow.trees import build_kd_forest, split_nodes, work_units
+
+    n = 3000
+    bits = {"duplicates": 6}.get(case, 30)
+    faces = rng.integers(0, 4, n).astype(np.uint64)  # tree 2 stays empty: a face without receivers
+    faces[faces == 2] = 3
+    keys = np.sort((faces << np.uint64(32)) | rng.integers(0, 1 << bits, n).astype(np.uint64))
+    leaf, cap = {"one leaf each": (1, 40), "depth cap": (4, 5)}.get(case, (16, 40))
+    tree_start = np.searchsorted(keys, np.arange(5, dtype=np.uint64) << np.uint64(32))
+    roots = np.stack([tree_start[:-1], tree_start[1:]], 1)
+    roots = roots[roots[:, 1] > roots[:, 0]]
+    ref = split_nodes(keys, roots, leaf, cap)
+    face = (keys >> np.uint64(32)).astype(np.int64)
+    ref_units = work_units(ref, face, 64)
+    shift = 12
+    for packed in (False, True):
+        k = (keys << np.uint64(shift)) | np.arange(n, dtype=np.uint64) if packed else keys
+        out = build_kd_forest(wp.array(k, dtype=wp.uint64, device="cpu"), shift if packed else 0, tree_start,
+                              leaf, cap, 64, "cpu")
+        span, child, parent = out["span"].numpy(), out["child"].numpy(), out["parent"].numpy()
+        assert _node_spans(span[:, 0], span[:, 1], child[:, 0], child[:, 1]) == _node_spans(
+            ref["begin"], ref["end"], ref["left"], ref["right"])
+        assert out["root"][2] == -1 and all(out["root"][t] >= 0 for t in (0, 1, 3))
+        size = np.ones(len(span), np.int64)  # nodes in each subtree, children after parents in preorder
+        for j in range(len(span) - 1, -1, -1):
+            if child[j, 0] >= 0:
+                size[j] += size[child[j, 0]] + size[child[j, 1]]
+                assert child[j, 0] == j + 1 and child[j, 1] == j + 1 + size[child[j, 0]]
+                assert parent[child[j, 0]] == parent[child[j, 1]] == j
+        leaves = out["leaves"].numpy()
+        assert np.array_equal(np.sort(leaves), np.flatnonzero(child[:, 0] < 0))
+        got = sorted((tuple(span[u]), int(t)) for u, t in out["units"])
+        want = sorted(((int(ref["begin"][u]), int(ref["end"][u])), int(t)) for u, t in ref_units)
+        assert got == want
+
+
+def test_receivers_argsorted_past_the_packed_index_bits(rng, monkeypatch):
+    """Past ``2 ** _INDEX_BITS`` receivers the keys are argsorted instead of packed: the same bits
+    (shown here with 4 index bits, so a few hundred receivers take that path)."""
+    from warpshadow.afsm import forest as af
+
+    pts, idx = random_soup(rng, 150)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1.6, 1.6, (700, 3)))
+    monkeypatch.setattr(af, "_INDEX_BITS", 4)
+    for light in (HARD_LIGHTS["point"], HARD_LIGHTS["directional"]):
+        check(scene, rec, light)
 
 
 # --- threads and configs ---------------------------------------------------------------------------
