@@ -61,20 +61,28 @@ def _spread_bits(v: wp.uint64) -> wp.uint64:
 
 
 @wp.func
+def _image_point(q: wp.vec3d, m: wp.mat33d, ortho: int) -> wp.vec2d:
+    """The image-plane point of ``q`` (relative to the light for a cube face) in the face ``m``."""
+    if ortho != 0:
+        return wp.vec2d(wp.dot(m[0], q), wp.dot(m[1], q))
+    inv = wp.float64(1.0) / wp.dot(m[2], q)
+    return wp.vec2d(wp.dot(m[0], q) * inv, wp.dot(m[1], q) * inv)
+
+
+@wp.func
 def _project_receiver(
     i: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
-    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
+    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64],
 ):
     """Receiver ``i``'s face (the cube face its direction from the light leaves through: the
-    largest depth, ties to the first face), image-plane coordinates, and a sort key: the face in
-    the high bits, the Morton code of the quantized coordinates below, and with ``shift > 0`` the
-    receiver's index in the low ``shift`` bits (one sort of the keys then gives the order, no
-    argsort). A receiver at the light gets the largest key (no face)."""
+    largest depth, ties to the first face) and a sort key: the face in the high bits, the Morton
+    code of the quantized image-plane coordinates below, and with ``shift > 0`` the receiver's
+    index in the low ``shift`` bits (one sort of the keys then gives the order, no argsort). A
+    receiver at the light gets the largest key (no face). The coordinates themselves are made
+    again in tree order (``gather_receivers_kernel``) rather than stored and gathered."""
     p = positions[i]
     q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
     face = int(0)
-    x = wp.float64(0.0)
-    y = wp.float64(0.0)
     if ortho == 0:
         q = q - origin
         # the faces' depth axes are +-a, +-b, +-c (``_faces``): three dot products give all six
@@ -91,15 +99,9 @@ def _project_receiver(
         if best <= wp.float64(0.0):
             key[i] = wp.uint64(0xFFFFFFFFFFFFFFFF)
             return
-        m = frames[face]
-        inv = wp.float64(1.0) / best
-        x = wp.dot(m[0], q) * inv
-        y = wp.dot(m[1], q) * inv
-    else:
-        m = frames[0]
-        x = wp.dot(m[0], q)
-        y = wp.dot(m[1], q)
-    xy[i] = wp.vec2(wp.float32(x), wp.float32(y))
+    c = _image_point(q, frames[face], ortho)  # the depth there is ``best``, to the bit
+    x = c[0]
+    y = c[1]
     qx = wp.clamp((x - lo[0]) * inv_span[0] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
     qy = wp.clamp((y - lo[1]) * inv_span[1] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
     code = _spread_bits(wp.uint64(wp.int32(qx))) | (_spread_bits(wp.uint64(wp.int32(qy))) << wp.uint64(1))
@@ -109,12 +111,12 @@ def _project_receiver(
 @wp.kernel(enable_backward=False)
 def project_receivers_kernel(
     base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
-    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, xy: wp.array[wp.vec2], key: wp.array[wp.uint64],
+    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64],
 ):
     """:func:`_project_receiver` for a block of ``BLOCK`` receivers per thread."""
     start = (base + wp.tid()) * BLOCK
     for i in range(start, wp.min(start + BLOCK, positions.shape[0])):
-        _project_receiver(i, positions, origin, frames, ortho, lo, inv_span, shift, xy, key)
+        _project_receiver(i, positions, origin, frames, ortho, lo, inv_span, shift, key)
 
 
 @wp.kernel(enable_backward=False)
@@ -132,21 +134,28 @@ def block_bounds_kernel(base: int, positions: wp.array[wp.vec3], lower: wp.array
 
 @wp.kernel(enable_backward=False)
 def gather_receivers_kernel(
-    base: int, keys: wp.array[wp.uint64], mask: wp.uint64, order: wp.array[wp.int32], xy: wp.array[wp.vec2],
-    positions: wp.array[wp.vec3], ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2], tree_pos: wp.array[wp.vec3],
+    base: int, keys: wp.array[wp.uint64], shift: wp.uint64, order: wp.array[wp.int32], positions: wp.array[wp.vec3],
+    origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int, ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2],
+    tree_pos: wp.array[wp.vec3],
 ):
-    """The receivers in tree order: the index in a packed key's low bits, or ``order`` (unpacked);
-    a block of ``BLOCK`` per thread."""
+    """The receivers in tree order (the index in a packed key's low bits, or ``order`` when
+    unpacked) and their image-plane points, made as the projection made them (the face is the
+    key's); a block of ``BLOCK`` per thread."""
     start = (base + wp.tid()) * BLOCK
     for j in range(start, wp.min(start + BLOCK, ids.shape[0])):
         i = int(0)
         if order.shape[0] > 0:
             i = order[j]
         else:
-            i = int(keys[j] & mask)
+            i = int(keys[j] & ((wp.uint64(1) << shift) - wp.uint64(1)))
         ids[j] = i
-        tree_xy[j] = xy[i]
-        tree_pos[j] = positions[i]
+        p = positions[i]
+        q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
+        if ortho == 0:
+            q = q - origin
+        c = _image_point(q, frames[int((keys[j] >> shift) >> wp.uint64(32))], ortho)
+        tree_xy[j] = wp.vec2(wp.float32(c[0]), wp.float32(c[1]))
+        tree_pos[j] = p
 
 
 @wp.kernel(enable_backward=False)
@@ -227,12 +236,12 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     else:
         lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
     shift = _INDEX_BITS if n < (1 << _INDEX_BITS) else 0  # keys hold 35 bits: 21 more for the index
-    xy = wp.empty(n, dtype=wp.vec2, device=device)
     key = wp.empty(n, dtype=wp.uint64, device=device)
+    frames_wp = wp.array(frames, dtype=wp.mat33d, device=device)
     parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads), min_chunk=64,
-                            inputs=[pos, wp.vec3d(*origin), wp.array(frames, dtype=wp.mat33d, device=device), int(ortho),
-                                    wp.vec2d(*lo), wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))),
-                                    wp.uint64(shift)], outputs=[xy, key])
+                            inputs=[pos, wp.vec3d(*origin), frames_wp, int(ortho), wp.vec2d(*lo),
+                                    wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))), wp.uint64(shift)],
+                            outputs=[key])
     timings["project"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     keys = key.numpy()
@@ -254,7 +263,8 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     tree_xy = wp.empty(n_tree, dtype=wp.vec2, device=device)
     tree_pos = wp.empty(n_tree, dtype=wp.vec3, device=device)
     parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
-                            inputs=[key, wp.uint64((1 << shift) - 1), order, xy, pos], outputs=[ids, tree_xy, tree_pos])
+                            inputs=[key, wp.uint64(shift), order, pos, wp.vec3d(*origin), frames_wp, int(ortho)],
+                            outputs=[ids, tree_xy, tree_pos])
     tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     timings["build"] = time.perf_counter() - t0
     return tree, {"ids": ids, "leaves": forest["leaves"], "units": forest["units"], "face_root": forest["root"]}
