@@ -608,6 +608,23 @@ def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_n
     assert n_pairs == start[-1]
 
 
+def test_crowded_soup_where_starts_below_a_covered_node_once_lost_shadow():
+    """Regression: 20k small triangles over a 512 x 512 ground grid under a point light (the
+    benchmark's soup). A rasterization that started below the unit's root entered a node another
+    caster had covered whole, counted its receivers a second time, and culled a node that still held
+    lit receivers: six receivers came out lit that raycast shadows."""
+    rng = np.random.default_rng(7)  # bench/crowded.py's soup, to the bit
+    centres = rng.uniform((-2.0, 0.3, -2.0), (2.0, 1.5, 2.0), (20000, 1, 3))
+    tri = (centres + rng.uniform(-0.06, 0.06, (20000, 3, 3))).reshape(-1, 3)
+    ground = np.array([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)], np.float32), np.array([[0, 1, 2], [0, 2, 3]])
+    scene = ws.Scene.from_arrays(*merge(ground, (tri.astype(np.float32), np.arange(60000).reshape(-1, 3))))
+    g = (np.arange(512) + 0.5) / 512 * 5.0 - 2.5
+    x, z = np.meshgrid(g, g)
+    rec = ws.Receivers.from_points(np.stack([x.ravel(), np.full(x.size, 1e-3), z.ravel()], 1).astype(np.float32))
+    res, ref = check(scene, rec, ws.PointLight(position=(0.3, 4.0, -0.2)), oracle=False, threads=2)
+    assert 0.2 < ref.visibility.mean() < 0.9
+
+
 def _node_spans(begin, end, left, right):
     """Each node as ((begin, end), left child's span or None, right child's span or None)."""
     span = lambda k: (int(begin[k]), int(end[k])) if k >= 0 else None  # noqa: E731

@@ -158,6 +158,21 @@ def _classify(node: int, view: CasterView, tree: Tree, casters: Casters, state: 
 
 
 @wp.func
+def _below_full(node: int, root: int, tree: Tree, state: State) -> bool:
+    """Whether a node between ``node`` (exclusive) and the unit's ``root`` has all its receivers
+    shadowed. A rasterization that starts below the root must not enter such a node: its
+    receivers under a covered node are counted there, not one by one, and testing them again
+    would count them twice up the tree (and then cull nodes that still hold lit receivers)."""
+    k = node
+    while k != root:
+        k = tree.parent[k]
+        span = tree.span[k]
+        if state.node_shadowed[k] == span[1] - span[0]:
+            return True
+    return False
+
+
+@wp.func
 def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: State):
     """Every receiver below ``node`` is behind the caster: covered by an opaque one, or attenuated."""
     if view.depth < wp.int64(0):
@@ -261,6 +276,9 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
             view = view_of(c, face, status, casters, s, scale)
             stack[0] = start_node[j]  # marks still go up to the unit's root
             top = int(1)
+            if _below_full(start_node[j], root, tree, state):
+                counts[4] += wp.int64(1)
+                top = 0
             while top > 0:
                 top -= 1
                 node = stack[top]
