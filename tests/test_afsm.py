@@ -625,6 +625,22 @@ def test_crowded_soup_where_starts_below_a_covered_node_once_lost_shadow():
     assert 0.2 < ref.visibility.mean() < 0.9
 
 
+@pytest.mark.parametrize("leaf_size", [1, 4, 32])
+def test_crowds_under_large_occluders_with_small_leaves(rng, leaf_size):
+    """Large quads that cover whole nodes, met in every order with many small casters around and
+    below them (whose rasterizations start deep in the units), over a dense ground grid."""
+    big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
+           for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.5), (1.5, 1.5, 1.6, 1.6), (6, 4))]
+    small = _scatter(rng, 3000, (-3.0, 0.2, -3.0), (3.0, 2.0, 3.0), 0.08)
+    scene = ws.Scene.from_arrays(*merge(*big, small, _ground_grid(4, 4.0)))
+    g = np.linspace(-3.5, 3.5, 220) + 0.0013
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    for light in (ws.PointLight(position=(0.3, 5.0, -0.2)), HARD_LIGHTS["directional"]):
+        res, ref = check(scene, rec, light, oracle=False, config=AfsmConfig(leaf_size=leaf_size))
+        assert 0.2 < ref.visibility.mean() < 0.95
+        assert res.counters["afsm/fully shadowed nodes"] > 0
+
+
 def _node_spans(begin, end, left, right):
     """Each node as ((begin, end), left child's span or None, right child's span or None)."""
     span = lambda k: (int(begin[k]), int(end[k])) if k >= 0 else None  # noqa: E731
