@@ -18,7 +18,8 @@ triangles are copied ``k`` times (``--copies``, default 1, 2, 4), copy ``j`` mov
 ``j * 1e-4 * scene.scale`` so that the copies stay in place, and receivers re-found on the copied
 scene at ``--growth-size`` pixels a side.
 
-Every AFSM row holds its counters and stage timings. Output: JSON lines appended to ``--out`` and
+Every AFSM row holds its counters and each stage's median time over the repeats (``result.timings``, wall
+seconds), and the most mismatches of any repeat. Output: JSON lines appended to ``--out`` and
 a printed table.
 
 Run:  python bench/afsm.py [--sizes 256 512 1024 --repeats 5 --scenes tree city --out bench/out/afsm.jsonl]
@@ -90,9 +91,11 @@ def _mismatches(vis, ref):
     return int(np.count_nonzero(vis != ref))
 
 
-def _afsm_row(res):
-    return {"counters": {k: int(v) for k, v in res.counters.items()},
-            "timings": {k: float(v) for k, v in res.timings.items()}}
+def _afsm_row(results):
+    """Counters of the last call and each stage's median over the timed calls (wall seconds)."""
+    stages = results[-1].timings
+    return {"counters": {k: int(v) for k, v in results[-1].counters.items()},
+            "timings": {k: float(np.median([r.timings.get(k, np.nan) for r in results])) for k in stages}}
 
 
 def _receivers(name, scene, size):
@@ -102,16 +105,17 @@ def _receivers(name, scene, size):
     return ws.receivers_from_camera(scene, camera, size, size)
 
 
-def _times(fn, repeats):
-    """Median wall and CPU seconds (see bench/raycast.py) and the last result."""
+def _times(fn, repeats, *, every=False):
+    """Median wall and CPU seconds (see bench/raycast.py) and the last result (``every``: all the
+    timed calls' results)."""
     fn()
-    wall, cpu, out = [], [], None
+    wall, cpu, outs = [], [], []
     for _ in range(repeats):
         t0, c0 = time.perf_counter(), time.process_time()
-        out = fn()
+        outs.append(fn())
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
-    return float(np.median(wall)), float(np.median(cpu)), out
+    return float(np.median(wall)), float(np.median(cpu)), outs if every else outs[-1]
 
 
 def bench_light(name, scene, label, light, size, args, emit, *, kind, copies=1):
@@ -129,8 +133,8 @@ def bench_light(name, scene, label, light, size, args, emit, *, kind, copies=1):
                     ref = res.visibility
                 row = {"mismatches": _mismatches(res.visibility, ref)}
             elif engine == "afsm":
-                sec, cpu, res = _times(lambda t=threads: afsm(scene, rec, light, threads=t), args.repeats)
-                row = {"mismatches": _mismatches(res.visibility, ref), **_afsm_row(res)}
+                sec, cpu, runs = _times(lambda t=threads: afsm(scene, rec, light, threads=t), args.repeats, every=True)
+                row = {"mismatches": max(_mismatches(r.visibility, ref) for r in runs), **_afsm_row(runs)}
             else:
                 origins, dirs, tfar = _rays(rec, light)
                 sec, cpu, hit = _times(embree_tracer(scene, origins, dirs, tfar, threads), args.repeats)
