@@ -290,10 +290,15 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                     counts[decision] += wp.int64(1)
                     continue
                 kids = tree.child[node]
-                if kids[0] >= 0:
-                    stack[top] = kids[0]
-                    stack[top + 1] = kids[1]
-                    top += 2
+                if kids[0] >= 0:  # a child the caster's box misses is culled here, not pushed and popped
+                    for k in range(2):
+                        kid = kids[1 - k]
+                        if view.bounded != 0 and not _overlaps(tree.rect[kid], view.box):
+                            counts[0] += wp.int64(1)
+                            counts[_CULL_BOUNDS] += wp.int64(1)
+                        else:
+                            stack[top] = kid
+                            top += 1
                 else:
                     tc = test_leaf(node, root, view, tree, casters, state, s)
                     counts[5] += wp.int64(tc[0])
