@@ -767,3 +767,39 @@ def test_shadows_dispatch_empty_receivers_and_no_casters(rng):
     assert afsm(scene, empty, light).visibility.shape == (0,)
     nothing = ws.Scene.from_arrays(pts, idx, opacity=np.zeros(len(idx), np.float32))  # nothing casts
     assert np.all(afsm(nothing, rec, light).visibility == 1.0)
+
+
+# --- generated scenes (hypothesis: 20 examples in CI, 400 with WARPSHADOW_HYPOTHESIS=long) ----------
+
+
+def test_generated_crowds_equal_raycast():
+    """Generated scenes of large quads (whole-node covers) and small triangles over a grid of
+    receivers, random lights and leaf sizes: AFSM's bits equal raycast's. The culls, the start
+    nodes below units' roots and the group tests are all exercised where covers and crowds mix.
+    The 400-example run (``WARPSHADOW_HYPOTHESIS=long``) found the double count that the soup
+    regression above pins down; the 20 examples of CI did not."""
+    hypothesis = pytest.importorskip("hypothesis")
+    from hypothesis import given
+    from hypothesis import strategies as st
+
+    @given(seed=st.integers(0, 2**31 - 1), n_big=st.integers(0, 6), n_small=st.integers(1, 400),
+           leaf=st.sampled_from([1, 2, 5, 32]), kind=st.sampled_from(["point", "directional", "spot"]),
+           translucent=st.booleans())
+    def run(seed, n_big, n_small, leaf, kind, translucent):
+        rng = np.random.default_rng(seed)
+        big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
+               for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.3), (1.5, 1.5, 1.8, 1.8), (n_big, 4))]
+        small = _scatter(rng, n_small, (-2.5, 0.2, -2.5), (2.5, 2.0, 2.5), rng.uniform(0.03, 0.3))
+        parts = [*big, small, _ground_grid(2, 3.5)]
+        pts, idx = merge(*parts)
+        opacity = rng.choice([0.3, 1.0], size=len(idx)).astype(np.float32) if translucent else None
+        scene = ws.Scene.from_arrays(pts, idx, opacity=opacity)
+        g = np.linspace(-3.0, 3.0, 150) + rng.uniform(-0.01, 0.01)  # units deep enough to start below their roots
+        rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+        light = {"point": ws.PointLight(position=tuple(rng.uniform((-1, 3, -1), (1, 6, 1)))),
+                 "directional": ws.DirectionalLight(direction=tuple(rng.uniform((-0.5, -1, -0.5), (0.5, -0.6, 0.5)))),
+                 "spot": ws.SpotLight(position=tuple(rng.uniform((-1, 3, -1), (1, 6, 1))), direction=(0.1, -1.0, 0.05),
+                                      cone_angle_deg=40.0)}[kind]
+        check(scene, rec, light, oracle=False, config=AfsmConfig(leaf_size=leaf), threads=2)
+
+    run()
