@@ -564,7 +564,7 @@ def test_hierarchy_culls_by_bounds_depth_edge_and_shadows_whole_nodes(rng):
     k = res.counters
     print({name: k[name] for name in COUNTERS})
     for name in ("afsm/nodes visited", "afsm/culled by bounds", "afsm/culled by depth", "afsm/culled by edge",
-                 "afsm/fully shadowed nodes"):
+                 "afsm/fully shadowed nodes", "afsm/points culled", "afsm/groups culled"):
         assert k[name] > 0, name
     assert k["afsm/points tested"] < 0.05 * len(rec) * scene.num_triangles
 
@@ -574,7 +574,9 @@ def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_n
     """Each work unit's bin holds exactly the casters whose projected box overlaps its rectangle (or
     that are unbounded), checked against every (unit, caster) pair; and binning is real: the pairs
     are a small fraction of units x casters, so a unit no longer scans every caster."""
-    import warpshadow.afsm as am
+    from warpshadow.afsm import casters as ac
+    from warpshadow.afsm import forest as af
+    from warpshadow.afsm import method as am
 
     light = ws.PointLight(position=(0.3, 6.0, -0.2)) if light_name == "point" else HARD_LIGHTS["directional"]
     ground = _ground_grid(10, 10.0)
@@ -592,17 +594,114 @@ def test_casters_binned_to_units_are_exactly_those_overlapping_them(rng, light_n
     frames, ortho = am._faces(light)
     sample = light.hard_sample()[0]
     origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
-    tree, _, _, unit_arr, top = am._build_forest(rec.positions, frames, ortho, origin, AfsmConfig(), 2, "cpu", {})
-    cas, _ = am._setup_casters(scene, frames, ortho, origin, "cpu", 2)
-    start, lists, n_pairs = am._bin_casters(cas, tree, unit_arr, top, "cpu", 2)
+    tree, forest = af._build_forest(rec.positions, frames, ortho, origin, AfsmConfig(), 2, "cpu", {})
+    unit_arr = forest["units"]
+    cas, _, unit_counts, unit_of = ac._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 2)
+    start, lists, _, n_pairs = ac._bin_casters(cas, tree, unit_arr, forest["face_root"], unit_counts, unit_of, "cpu", 2)
     start, lists = start.numpy(), lists.numpy()
     rect, status, box = tree.rect.numpy(), cas.status.numpy(), cas.box.numpy()
     for u, (root, face) in enumerate(unit_arr):
         r, b = rect[root], box[face]
         overlap = (r[1] >= b[:, 0]) & (b[:, 1] >= r[0]) & (r[3] >= b[:, 2]) & (b[:, 3] >= r[2])
-        expect = np.flatnonzero((status[face] == am._UNBOUNDED) | ((status[face] == am._BOUNDED) & overlap))
+        expect = np.flatnonzero((status[face] == ac._UNBOUNDED) | ((status[face] == ac._BOUNDED) & overlap))
         assert np.array_equal(lists[start[u]:start[u + 1]], expect), u
     assert n_pairs == start[-1]
+
+
+def test_crowded_soup_where_starts_below_a_covered_node_once_lost_shadow():
+    """Regression: 20k small triangles over a 512 x 512 ground grid under a point light (the
+    benchmark's soup). A rasterization that started below the unit's root entered a node another
+    caster had covered whole, counted its receivers a second time, and culled a node that still held
+    lit receivers: six receivers came out lit that raycast shadows."""
+    rng = np.random.default_rng(7)  # bench/crowded.py's soup, to the bit
+    centres = rng.uniform((-2.0, 0.3, -2.0), (2.0, 1.5, 2.0), (20000, 1, 3))
+    tri = (centres + rng.uniform(-0.06, 0.06, (20000, 3, 3))).reshape(-1, 3)
+    ground = np.array([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)], np.float32), np.array([[0, 1, 2], [0, 2, 3]])
+    scene = ws.Scene.from_arrays(*merge(ground, (tri.astype(np.float32), np.arange(60000).reshape(-1, 3))))
+    g = (np.arange(512) + 0.5) / 512 * 5.0 - 2.5
+    x, z = np.meshgrid(g, g)
+    rec = ws.Receivers.from_points(np.stack([x.ravel(), np.full(x.size, 1e-3), z.ravel()], 1).astype(np.float32))
+    res, ref = check(scene, rec, ws.PointLight(position=(0.3, 4.0, -0.2)), oracle=False, threads=2)
+    assert 0.2 < ref.visibility.mean() < 0.9
+
+
+@pytest.mark.parametrize("leaf_size", [1, 4, 32])
+def test_crowds_under_large_occluders_with_small_leaves(rng, leaf_size):
+    """Large quads that cover whole nodes, met in every order with many small casters around and
+    below them (whose rasterizations start deep in the units), over a dense ground grid."""
+    big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
+           for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.5), (1.5, 1.5, 1.6, 1.6), (6, 4))]
+    small = _scatter(rng, 3000, (-3.0, 0.2, -3.0), (3.0, 2.0, 3.0), 0.08)
+    scene = ws.Scene.from_arrays(*merge(*big, small, _ground_grid(4, 4.0)))
+    g = np.linspace(-3.5, 3.5, 220) + 0.0013
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    for light in (ws.PointLight(position=(0.3, 5.0, -0.2)), HARD_LIGHTS["directional"]):
+        res, ref = check(scene, rec, light, oracle=False, config=AfsmConfig(leaf_size=leaf_size))
+        assert 0.2 < ref.visibility.mean() < 0.95
+        assert res.counters["afsm/fully shadowed nodes"] > 0
+
+
+def _node_spans(begin, end, left, right):
+    """Each node as ((begin, end), left child's span or None, right child's span or None)."""
+    span = lambda k: (int(begin[k]), int(end[k])) if k >= 0 else None  # noqa: E731
+    return sorted((span(k), span(left[k]), span(right[k])) for k in range(len(begin)))
+
+
+@pytest.mark.parametrize("case", ["distinct", "duplicates", "one leaf each", "depth cap"])
+def test_kernel_kd_forest_makes_split_nodes_trees_and_work_units(rng, case):
+    """``trees.build_kd_forest`` (kernels, preorder) against ``split_nodes`` and ``work_units``
+    (NumPy, breadth first): the same nodes as receiver ranges with the same children, the same
+    units; every subtree a contiguous run of nodes from its root; and keys with the receiver index
+    packed below them give the same trees as the bare keys."""
+    import warp as wp
+
+    from warpshadow.trees import build_kd_forest, split_nodes, work_units
+
+    n = 3000
+    bits = {"duplicates": 6}.get(case, 30)
+    faces = rng.integers(0, 4, n).astype(np.uint64)  # tree 2 stays empty: a face without receivers
+    faces[faces == 2] = 3
+    keys = np.sort((faces << np.uint64(32)) | rng.integers(0, 1 << bits, n).astype(np.uint64))
+    leaf, cap = {"one leaf each": (1, 40), "depth cap": (4, 5)}.get(case, (16, 40))
+    tree_start = np.searchsorted(keys, np.arange(5, dtype=np.uint64) << np.uint64(32))
+    roots = np.stack([tree_start[:-1], tree_start[1:]], 1)
+    roots = roots[roots[:, 1] > roots[:, 0]]
+    ref = split_nodes(keys, roots, leaf, cap)
+    face = (keys >> np.uint64(32)).astype(np.int64)
+    ref_units = work_units(ref, face, 64)
+    shift = 12
+    for packed in (False, True):
+        k = (keys << np.uint64(shift)) | np.arange(n, dtype=np.uint64) if packed else keys
+        out = build_kd_forest(wp.array(k, dtype=wp.uint64, device="cpu"), shift if packed else 0, tree_start,
+                              leaf, cap, 64, "cpu")
+        span, child, parent = out["span"].numpy(), out["child"].numpy(), out["parent"].numpy()
+        assert _node_spans(span[:, 0], span[:, 1], child[:, 0], child[:, 1]) == _node_spans(
+            ref["begin"], ref["end"], ref["left"], ref["right"])
+        assert out["root"][2] == -1 and all(out["root"][t] >= 0 for t in (0, 1, 3))
+        size = np.ones(len(span), np.int64)  # nodes in each subtree, children after parents in preorder
+        for j in range(len(span) - 1, -1, -1):
+            if child[j, 0] >= 0:
+                size[j] += size[child[j, 0]] + size[child[j, 1]]
+                assert child[j, 0] == j + 1 and child[j, 1] == j + 1 + size[child[j, 0]]
+                assert parent[child[j, 0]] == parent[child[j, 1]] == j
+        leaves = out["leaves"].numpy()
+        assert np.array_equal(np.sort(leaves), np.flatnonzero(child[:, 0] < 0))
+        got = sorted((tuple(span[u]), int(t)) for u, t in out["units"])
+        want = sorted(((int(ref["begin"][u]), int(ref["end"][u])), int(t)) for u, t in ref_units)
+        assert got == want
+
+
+def test_receivers_argsorted_past_the_packed_index_bits(rng, monkeypatch):
+    """Past ``2 ** _INDEX_BITS`` receivers the keys are argsorted instead of packed: the same bits
+    (shown here with 4 index bits, so a few hundred receivers take that path)."""
+    from warpshadow.afsm import forest as af
+
+    pts, idx = random_soup(rng, 150)
+    scene = ws.Scene.from_arrays(pts, idx)
+    rec = ws.Receivers.from_points(rng.uniform(-1.6, 1.6, (700, 3)))
+    monkeypatch.setattr(af, "_INDEX_BITS", 4)
+    for light in (HARD_LIGHTS["point"], HARD_LIGHTS["directional"]):
+        check(scene, rec, light)
 
 
 # --- threads and configs ---------------------------------------------------------------------------
@@ -668,3 +767,39 @@ def test_shadows_dispatch_empty_receivers_and_no_casters(rng):
     assert afsm(scene, empty, light).visibility.shape == (0,)
     nothing = ws.Scene.from_arrays(pts, idx, opacity=np.zeros(len(idx), np.float32))  # nothing casts
     assert np.all(afsm(nothing, rec, light).visibility == 1.0)
+
+
+# --- generated scenes (hypothesis: 20 examples in CI, 400 with WARPSHADOW_HYPOTHESIS=long) ----------
+
+
+def test_generated_crowds_equal_raycast():
+    """Generated scenes of large quads (whole-node covers) and small triangles over a grid of
+    receivers, random lights and leaf sizes: AFSM's bits equal raycast's. The culls, the start
+    nodes below units' roots and the group tests are all exercised where covers and crowds mix.
+    The 400-example run (``WARPSHADOW_HYPOTHESIS=long``) found the double count that the soup
+    regression above pins down; the 20 examples of CI did not."""
+    hypothesis = pytest.importorskip("hypothesis")
+    from hypothesis import given
+    from hypothesis import strategies as st
+
+    @given(seed=st.integers(0, 2**31 - 1), n_big=st.integers(0, 6), n_small=st.integers(1, 400),
+           leaf=st.sampled_from([1, 2, 5, 32]), kind=st.sampled_from(["point", "directional", "spot"]),
+           translucent=st.booleans())
+    def run(seed, n_big, n_small, leaf, kind, translucent):
+        rng = np.random.default_rng(seed)
+        big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
+               for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.3), (1.5, 1.5, 1.8, 1.8), (n_big, 4))]
+        small = _scatter(rng, n_small, (-2.5, 0.2, -2.5), (2.5, 2.0, 2.5), rng.uniform(0.03, 0.3))
+        parts = [*big, small, _ground_grid(2, 3.5)]
+        pts, idx = merge(*parts)
+        opacity = rng.choice([0.3, 1.0], size=len(idx)).astype(np.float32) if translucent else None
+        scene = ws.Scene.from_arrays(pts, idx, opacity=opacity)
+        g = np.linspace(-3.0, 3.0, 150) + rng.uniform(-0.01, 0.01)  # units deep enough to start below their roots
+        rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+        light = {"point": ws.PointLight(position=tuple(rng.uniform((-1, 3, -1), (1, 6, 1)))),
+                 "directional": ws.DirectionalLight(direction=tuple(rng.uniform((-0.5, -1, -0.5), (0.5, -0.6, 0.5)))),
+                 "spot": ws.SpotLight(position=tuple(rng.uniform((-1, 3, -1), (1, 6, 1))), direction=(0.1, -1.0, 0.05),
+                                      cone_angle_deg=40.0)}[kind]
+        check(scene, rec, light, oracle=False, config=AfsmConfig(leaf_size=leaf), threads=2)
+
+    run()
