@@ -29,7 +29,8 @@ warm-up on a few triangles, peak RSS sampled during each HPC and Embree run):
 - ``city``: ``city.usda`` and its sky disk, camera receivers 160 x 120, M = 256;
 - ``spheres200k`` / ``spheres1m``: 10 / 49 closed icospheres of 20,480 triangles (204,800 /
   1,003,520) on a grid over a ground quad, a 2 x 2 rect light 4 above, 256 x 256 ground receivers,
-  M = 64. The million-triangle row takes minutes: ask for it by name.
+  M = 64 (``spheres200k:2``: the first 2 of those spheres only, a short version of the row). The
+  million-triangle row takes minutes: ask for it by name.
 
 Run:  python bench/hpc.py [--sizes 256 512 --samples 16 64 256 1024 --repeats 3 --out bench/out/hpc.jsonl]
       python bench/hpc.py --scenes --dense blobs bunny city spheres200k [spheres1m]
@@ -67,7 +68,8 @@ THREADS = (1, 2)
 
 
 def _embree(scene, rec, light, m, threads, repeats, batch):
-    """Median seconds of Embree's occlusion queries over all segments, and the blocked pairs."""
+    """Median seconds of Embree's occlusion queries over all segments, and the blocked pairs; the
+    last pass's CPU seconds in those queries are left in ``_embree.last_cpu``."""
     import embreex.mesh_construction as mc
     import embreex.rtcore_scene as rtcs
 
@@ -77,8 +79,11 @@ def _embree(scene, rec, light, m, threads, repeats, batch):
     per = max(1, batch // m)
     n = len(rec)
 
+    cpu = [0.0]  # CPU seconds of the last pass's run calls (a shared machine's wall time counts waits)
+
     def one_pass():
         spent, blocked = 0.0, []
+        cpu[0] = 0.0
         for lo in range(0, n, per):
             p = rec.positions[lo:lo + per]
             origins = np.repeat(p, m, axis=0).astype(np.float32)
@@ -91,19 +96,21 @@ def _embree(scene, rec, light, m, threads, repeats, batch):
                 a, b = lo_hi
                 return es.run(o[a:b], d[a:b], dists=f[a:b], query="OCCLUDED")
 
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             if threads == 1:
                 hit = run((0, len(origins)))
             else:
                 with concurrent.futures.ThreadPoolExecutor(threads) as pool:
                     hit = np.concatenate(list(pool.map(run, parts)))
             spent += time.perf_counter() - t0
+            cpu[0] += time.process_time() - c0
             hit = np.asarray(hit)
             blocked.append(hit if hit.dtype == bool else hit != -1)
         return spent, np.concatenate(blocked).reshape(n, m)
 
     one_pass()
     runs = [one_pass() for _ in range(repeats)]
+    _embree.last_cpu = cpu[0]
     return float(np.median([r[0] for r in runs])), runs[-1][1]
 
 
@@ -209,12 +216,12 @@ def _ground_receivers(half, y, n):
     return ws.Receivers.from_points(np.stack([x, np.full_like(x, y), z], -1).reshape(-1, 3))
 
 
-def _spheres(count):
+def _spheres(count, keep=None):
     side = int(np.ceil(np.sqrt(count)))
     r = 1.6 / side
     centres = [((i % side + 0.5) / side * 4 - 2, 1.0 + 0.3 * ((7 * i) % 3), (i // side + 0.5) / side * 4 - 2)
                for i in range(count)]
-    parts = [icosphere(5, r, c) for c in centres]
+    parts = [icosphere(5, r, c) for c in centres[:keep]]
     scene = ws.Scene.from_arrays(*_merge(parts + [_ground_quad(4.0)]))
     light = ws.RectLight(center=(0.0, 4.0, 0.0), normal=(0.0, -1.0, 0.0), width=2.0, height=2.0)
     return scene, _ground_receivers(3.0, 0.001, 256), light, 64
@@ -240,10 +247,9 @@ def dense_row(name):
         scene = ws.load_usd(ROOT / "usd_scenes" / "city.usda")
         rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 160, 120)
         return scene, rec, scene.lights["/World/SkyDisk"], 256
-    if name == "spheres200k":
-        return _spheres(10)
-    if name == "spheres1m":
-        return _spheres(49)
+    base, _, keep = name.partition(":")  # "spheres200k:2": the first 2 spheres of that row only
+    if base in ("spheres200k", "spheres1m"):
+        return _spheres(10 if base == "spheres200k" else 49, int(keep) if keep else None)
     raise ValueError(f"no dense row {name!r}")
 
 

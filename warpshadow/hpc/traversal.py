@@ -11,7 +11,7 @@ import warp as wp
 from ..geom import seg_tri_blocked_point, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
 from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
-                      _plane, _point_in, build_side, classify, cluster_out, proj_out)
+                      _plane, _point_in, build_side, classify, cluster_out, proj_bounds, proj_out)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -23,7 +23,8 @@ _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 _Known = wp.types.vector(length=_STACK, dtype=wp.uint32)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
              "triangle casts culled at their start", "triangle casts", "straddling groups", "cluster-unit pairs",
-             "clusters culled at unit roots", "cluster volume tests", "cluster node culls")
+             "clusters culled at unit roots", "cluster volume tests", "cluster node culls", "leaf visits",
+             "sample volumes built")
 _N_COUNTERS = len(_COUNTERS)
 
 
@@ -84,13 +85,25 @@ def _leaf_and(u: int, leaf: int, g: int, tree: Tree, store: Store) -> wp.uint32:
 
 
 @wp.func
+def _samples_within(reach: wp.vec4d, g: int, light: LightSet) -> wp.uint32:
+    """The samples of group ``g`` inside the bounds ``reach`` on the light's plane."""
+    seen = wp.uint32(0)
+    for s in range(wp.min(32, light.count - 32 * g)):
+        q = light.uv[32 * g + s]
+        if q[0] >= reach[0] and q[0] <= reach[1] and q[1] >= reach[2] and q[1] <= reach[3]:
+            seen = seen | (wp.uint32(1) << wp.uint32(s))
+    return seen
+
+
+@wp.func
 def sample_volume(u: int, serial: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tris: Tris, light: LightSet,
-                  store: Store, j: int) -> Volume:
+                  store: Store, j: int, counts: _Counts):
     """Sample ``j``'s hard shadow volume (its umbra planes are its penumbra planes); ``kind`` 0
     (culls nothing) within ``light.near`` of the triangle's plane, where its edge planes would be
     ill-conditioned."""
     if store.sstamp[u, j] == serial:
-        return store.svol[u, j]
+        return store.svol[u, j], counts
+    counts[13] += wp.int64(1)
     vol = Volume()
     vol.kind = 0
     if tris.status[t] == 1:
@@ -111,7 +124,7 @@ def sample_volume(u: int, serial: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t:
             vol.kind = 1
     store.svol[u, j] = vol
     store.sstamp[u, j] = serial
-    return vol
+    return vol, counts
 
 
 @wp.func
@@ -176,6 +189,15 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
     """The samples ``todo`` of group ``g`` against ``leaf``, whose box their penumbra volume ``vol``
     cuts: the receivers outside ``vol`` are dropped first, then each sample's hard shadow volume is
     tested against the box of the rest, and where it is partial the predicate decides them."""
+    counts[12] += wp.int64(1)
+    count = wp.min(32, light.count - 32 * g)
+    # only samples inside the triangle's projection from the leaf's box onto the light can be
+    # blocked there: for a small triangle under a large light, a few of the group's (1.3-1.7x less
+    # CPU time on the dense bench rows, 2.4-4x fewer predicate calls)
+    blo, bhi = _box(tree, leaf)
+    todo = todo & _samples_within(proj_bounds(blo, bhi, t, tris, light, m), g, light)
+    if todo == wp.uint32(0):
+        return counts
     span = tree.span[leaf]
     cand = ~wp.uint64(0)
     lo = wp.vec3d(wp.float64(_FAR), wp.float64(_FAR), wp.float64(_FAR))
@@ -198,7 +220,6 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
         keep = cand & (~wp.uint64(0) >> wp.uint64(64 - wp.min(size, 64)))
         left += _popcount(wp.uint32(keep & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(keep >> wp.uint64(32)))
     direct = left <= DIRECT_RECEIVERS  # a sample's volume costs about as much as that many predicates
-    count = wp.min(32, light.count - 32 * g)
     for s in range(count):
         bit = wp.uint32(1) << wp.uint32(s)
         if (todo & bit) == wp.uint32(0):
@@ -207,7 +228,7 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
         if direct:
             counts = test_receivers(u, leaf, g, j, cand, tree, light, tris, t, store, counts)
             continue
-        sv = sample_volume(u, serial, a, b, c, t, tris, light, store, j)
+        sv, counts = sample_volume(u, serial, a, b, c, t, tris, light, store, j, counts)
         decision = _PARTIAL
         if sv.kind == 1:
             counts[1] += wp.int64(1)
@@ -226,7 +247,7 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
 def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree,
                 light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
     """Sample ``j``'s hard shadow volume down the subtree of ``node0``."""
-    vol = sample_volume(u, serial, a, b, c, t, tris, light, store, j)
+    vol, counts = sample_volume(u, serial, a, b, c, t, tris, light, store, j, counts)
     bit = wp.uint32(1) << wp.uint32(j - 32 * g)
     q = light.frame * (light.points64[j] - light.origin)
     rect = wp.vec4d(q[0], q[0], q[1], q[1])

@@ -62,6 +62,7 @@ class LightSet:
     origin: wp.vec3d  # the light's frame: its centre, and rows e1, e2, n (n off the light's plane)
     frame: wp.mat33d
     rects: wp.array[wp.vec4d]  # per group, then the whole light: umin, umax, vmin, vmax in the frame
+    uv: wp.array[wp.vec2d]  # each sample in the frame (the plane's coordinates)
     thick: wp.float64  # the samples' largest distance from the light's plane (float32 rounding)
     box_lo: wp.vec3d  # the world box of the samples
     box_hi: wp.vec3d
@@ -244,25 +245,38 @@ def _grow_shadow_bounds(b: wp.vec4d, x: wp.vec3d, q: wp.vec3d, thick: wp.float64
 
 
 @wp.func
-def proj_out(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, rect: wp.vec4d, m: wp.float64) -> bool:
-    """Whether no segment from the box ``[lo, hi]`` to a sample inside ``rect`` meets the triangle,
-    seen on the light's plane: for a box wholly farther from that plane than the triangle, the
-    triangle seen from any point of the box covers a part of the plane inside the 2D bounds of its
-    vertices projected from the box's corners (central projection keeps convex hulls, and nothing
-    of the triangle reaches the plane through the corner parallel to the light's). False when the
-    box is not that far."""
+def proj_bounds(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64) -> wp.vec4d:
+    """Bounds (umin, umax, vmin, vmax) on the light's plane, with the margin, of the light points
+    a segment from the box ``[lo, hi]`` through the triangle can reach: for a box wholly farther
+    from that plane than the triangle, the triangle seen from any point of the box covers a part
+    of the plane inside the 2D bounds of its vertices projected from the box's corners (central
+    projection keeps convex hulls, and nothing of the triangle reaches the plane through the corner
+    parallel to the light's). The whole plane when the box is not that far."""
     top = tris.hmax[t] + m
     far = wp.float64(_FAR)
-    b = wp.vec4d(far, -far, far, -far)  # umin, umax, vmin, vmax
+    b = wp.vec4d(far, -far, far, -far)
     for k in range(8):
         p = _box_corner(lo, hi, k)
         q = light.frame * (p - light.origin)
         if q[2] <= top:
-            return False
+            return wp.vec4d(-far, far, -far, far)
         for i in range(3):
             x = tris.local[3 * t + i]
             b = _grow_shadow_bounds(b, x, q, light.thick, m)
+    return b
+
+
+@wp.func
+def _rect_misses(b: wp.vec4d, rect: wp.vec4d) -> bool:
     return b[1] < rect[0] or b[0] > rect[1] or b[3] < rect[2] or b[2] > rect[3]
+
+
+@wp.func
+def proj_out(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, rect: wp.vec4d, m: wp.float64) -> bool:
+    """Whether no segment from the box ``[lo, hi]`` to a sample inside ``rect`` meets the triangle,
+    seen on the light's plane (:func:`proj_bounds`); False when the box is not wholly farther from
+    that plane than the triangle."""
+    return _rect_misses(proj_bounds(lo, hi, t, tris, light, m), rect)
 
 
 @wp.func
@@ -442,6 +456,7 @@ def _light_set(light: Light, samples: int, seed: int, low: float, toward: np.nda
     ls.origin = wp.vec3d(*center)
     ls.frame = wp.mat33d(*frame.ravel())
     ls.rects = wp.array(np.asarray(rects), dtype=wp.vec4d, device=device)
+    ls.uv = wp.array(np.ascontiguousarray(local[:, :2]), dtype=wp.vec2d, device=device)
     ls.thick = wp.float64(float(np.abs(local[:, 2]).max()) + tiny)
     ls.box_lo = wp.vec3d(*p64.min(axis=0))
     ls.box_hi = wp.vec3d(*p64.max(axis=0))

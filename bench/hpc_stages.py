@@ -1,0 +1,106 @@
+"""Where HPC's time goes on the dense rows, per triangle, and A/B runs of its options, as JSON lines.
+
+For each row of ``bench/hpc.py``'s dense rows (``--rows``, ``spheres200k:2`` for the first two
+spheres of that row only) and each variant (``--variant name:key=value,...`` of ``HpcConfig``
+fields; ``base`` is the defaults), HPC runs on ``--threads`` threads ``--repeats`` times after a
+warm-up; the median CPU seconds (``time.process_time``: the machine is shared, wall time also counts
+waits for a core) and the wall seconds are reported with the set-up, cast and resolve stages and the
+counters per triangle cast (node visits, volume tests, leaf visits, sample volumes built, predicate
+calls). Embree's CPU seconds on the same rays and the same threads come from one run per row,
+so ``embree / hpc`` is a ratio within one run. Every HPC result's ``blocked_bits`` are compared
+with ``raycast``'s (mismatching words).
+
+Run:  python bench/hpc_stages.py --rows blobs bunny city spheres200k:2 --variant base \\
+          --variant big_leaf:leaf_size=32 [--threads 1 2] [--out bench/out/hpc_stages.jsonl]
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import sys
+import time
+
+import numpy as np
+
+import hpc as hb  # bench/hpc.py: the dense rows and the Embree runner
+from common import embree_available, emitter, provenance
+
+from warpshadow.hpc import HpcConfig, hpc
+from warpshadow.raycast import raycast
+
+PER_TRIANGLE = ("node visits", "volume tests", "leaf visits", "sample volumes built", "receiver tests",
+                "cluster volume tests")
+
+
+def _variant(text):
+    name, _, body = text.partition(":")
+    fields = {}
+    for item in filter(None, body.split(",")):
+        key, _, value = item.partition("=")
+        fields[key] = type(getattr(HpcConfig(), key))(float(value) if "." in value else int(value))
+    return name, HpcConfig(**fields)
+
+
+def _timed(fn, repeats):
+    fn()
+    runs = []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        runs.append((time.process_time() - c0, time.perf_counter() - t0, out))
+    return float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs])), runs[-1][2]
+
+
+def _embree_cpu(scene, rec, light, m, threads, batch):
+    wall, blocked = hb._embree(scene, rec, light, m, threads, 1, batch)
+    return hb._embree.last_cpu, wall, blocked
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rows", nargs="*", default=["blobs", "bunny", "city", "spheres200k:2"])
+    parser.add_argument("--variant", action="append", default=None)
+    parser.add_argument("--threads", type=int, nargs="*", default=[1])
+    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--no-embree", dest="embree", action="store_false")
+    parser.add_argument("--out", default=str(hb.ROOT / "bench" / "out" / "hpc_stages.jsonl"))
+    args = parser.parse_args(argv)
+    variants = [_variant(v) for v in (args.variant or ["base"])]
+    out = pathlib.Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rows = []
+    with out.open("a") as f:
+        emit = emitter(f, provenance("hpc_stages", args.repeats), rows, lambda r: (
+            f"{r['row']:14s} {r['variant']:12s} {r['threads']}t cpu {r['cpu_seconds']:7.3f} s wall "
+            f"{r['seconds']:7.3f} s  embree cpu {r.get('embree_cpu_seconds', float('nan')):6.3f} s = "
+            f"{r.get('embree_over_hpc', float('nan')):6.3f}x  us/tri {r['us_per_triangle']:7.1f}  "
+            + " ".join(f"{k.split()[0]}/tri {v:.0f}" for k, v in r["per_triangle"].items())
+            + f"  mism {r['mismatches']}"))
+        for name in args.rows:
+            scene, rec, light, m = hb.dense_row(name)
+            ref = raycast(scene, rec, light, samples=m, threads=max(args.threads)).blocked_bits
+            hpc(scene.caster_table()[0][:256], rec, light, samples=m)  # module loads
+            for threads in args.threads:
+                emb = None
+                if args.embree and embree_available():
+                    emb = _embree_cpu(scene, rec, light, m, threads, 1 << 24)
+                for vname, config in variants:
+                    cpu, wall, res = _timed(lambda c=config, t=threads: hpc(scene, rec, light, samples=m, config=c,
+                                                                           threads=t), args.repeats)
+                    cast = max(1, res.counters["hpc/triangles"] - res.counters["hpc/triangles dropped at set-up"])
+                    row = {"row": name, "variant": vname, "config": repr(config), "threads": threads,
+                           "samples": m, "receivers": len(rec), "triangles": res.counters["hpc/triangles"],
+                           "triangles cast": cast, "cpu_seconds": cpu, "seconds": wall,
+                           "timings": res.timings, "counters": res.counters,
+                           "us_per_triangle": 1e6 * res.timings["cast"] / cast,
+                           "per_triangle": {k: res.counters[f"hpc/{k}"] / cast for k in PER_TRIANGLE},
+                           "mismatches": int(np.count_nonzero(res.blocked_bits != ref))}
+                    if emb:
+                        row.update(embree_cpu_seconds=emb[0], embree_seconds=emb[1], embree_over_hpc=emb[0] / cpu)
+                    emit(row)
+    print(f"appended to {out}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
