@@ -11,7 +11,7 @@ import warp as wp
 from ..geom import seg_tri_blocked_point, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
 from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
-                      _plane, _point_in, build_side, classify, cluster_out, proj_bounds, proj_out)
+                      _plane, _point_in, _rect_misses, build_side, classify, cluster_out, proj_bounds, proj_out)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -338,20 +338,23 @@ def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0
 
 
 @wp.func
-def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int,
-               tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
+def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, reach: wp.vec4d, a: wp.vec3d, b: wp.vec3d,
+               c: wp.vec3d, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
                counts: _Counts) -> _Counts:
-    """Group ``g`` down the subtree of ``node0`` (``known0``: samples blocked on the path to it). Its
+    """Group ``g`` down the subtree of ``node0`` (``known0``: samples blocked on the path to it;
+    ``reach``: :func:`proj_bounds` of its box, only samples inside can be blocked below). Its
     samples are split by the side of the triangle's plane they lie on, each side with its own
     penumbra volume; samples within the margin of the plane go down one by one."""
-    lo, hi = _box(tree, node0)
     counts[1] += wp.int64(1)
-    if proj_out(lo, hi, t, tris, light, light.rects[g], m):
+    if _rect_misses(reach, light.rects[g]):
+        return counts
+    live = ~known0 & _samples_within(reach, g, light)
+    if live == wp.uint32(0):
         return counts
     sides = group_sides(u, serial, g, a, b, c, t, tris, light, store)
-    pos = sides[0] & ~known0
-    neg = sides[1] & ~known0
-    near = sides[2] & ~known0
+    pos = sides[0] & live
+    neg = sides[1] & live
+    near = sides[2] & live
     if pos != wp.uint32(0) and neg != wp.uint32(0):
         counts[7] += wp.int64(1)
     for s in range(wp.min(32, light.count - 32 * g)):
@@ -426,7 +429,8 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
         counts[0] += wp.int64(1)
         lo, hi = _box(tree, node)
         counts[1] += wp.int64(1)
-        if proj_out(lo, hi, t, tris, light, light.rects[light.groups], m):
+        reach = proj_bounds(lo, hi, t, tris, light, m)
+        if _rect_misses(reach, light.rects[light.groups]):
             if node == start:
                 counts[5] += wp.int64(1)
             continue
@@ -468,7 +472,8 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
             if known == _full(light, g):
                 counts[3] += wp.int64(1)
                 continue
-            counts = cast_group(u, serial, node, g, known, a, b, c, t, tree, light, tris, store, m, umbra, counts)
+            counts = cast_group(u, serial, node, g, known, reach, a, b, c, t, tree, light, tris, store, m, umbra,
+                                counts)
     return counts
 
 

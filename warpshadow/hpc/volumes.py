@@ -236,9 +236,10 @@ def _box_corner(lo: wp.vec3d, hi: wp.vec3d, k: int) -> wp.vec3d:
 def _grow_shadow_bounds(b: wp.vec4d, x: wp.vec3d, q: wp.vec3d, thick: wp.float64, m: wp.float64) -> wp.vec4d:
     """The bounds ``b`` (umin, umax, vmin, vmax) on the light's plane grown by ``x`` seen from ``q``
     (both in the light's frame), widened by the light's thickness and the margin ``m``."""
-    d = q[2] - x[2]
-    f = q[2] / d
-    err = thick * wp.length(x - q) / d + m
+    inv = wp.float64(1.0) / (q[2] - x[2])
+    f = q[2] * inv
+    # |x - q| bounded by its L1 norm (no square root; the bounds only grow, and they are a cull)
+    err = thick * (wp.abs(x[0] - q[0]) + wp.abs(x[1] - q[1]) + wp.abs(x[2] - q[2])) * inv + m
     pu = q[0] + (x[0] - q[0]) * f
     pv = q[1] + (x[1] - q[1]) * f
     return wp.vec4d(wp.min(b[0], pu - err), wp.max(b[1], pu + err), wp.min(b[2], pv - err), wp.max(b[3], pv + err))
