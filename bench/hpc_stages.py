@@ -94,7 +94,7 @@ def main(argv=None):
                            "triangles cast": cast, "cpu_seconds": cpu, "seconds": wall,
                            "timings": res.timings, "counters": res.counters,
                            "us_per_triangle": 1e6 * res.timings["cast"] / cast,
-                           "per_triangle": {k: res.counters[f"hpc/{k}"] / cast for k in PER_TRIANGLE},
+                           "per_triangle": {k: res.counters.get(f"hpc/{k}", 0) / cast for k in PER_TRIANGLE},
                            "mismatches": int(np.count_nonzero(res.blocked_bits != ref))}
                     if emb:
                         row.update(embree_cpu_seconds=emb[0], embree_seconds=emb[1], embree_over_hpc=emb[0] / cpu)

@@ -142,7 +142,9 @@ def _dense_scene(rng, count=5, subdivisions=3, radius=0.2):
 DENSE_LIGHTS = {"near": ws.RectLight(center=(0.1, 1.25, 0.0), normal=(0.0, -1.0, 0.0), width=2.2, height=1.7),
                 "far": ws.DiskLight(center=(8.0, 40.0, -3.0), normal=(-0.2, -1.0, 0.07), radius=1.0)}
 DENSE_CONFIGS = {"clusters off": HpcConfig(cluster_size=1), "clusters on": HpcConfig(),
-                 "clusters of 64, shallow frontier": HpcConfig(cluster_size=64, cluster_split=16, units_per_thread=1)}
+                 "clusters of 64, shallow frontier": HpcConfig(cluster_size=64, cluster_split=16, units_per_thread=1),
+                 "groups only, no sample-by-sample cutoff": HpcConfig(sample_cutoff=0),
+                 "every group sample by sample": HpcConfig(sample_cutoff=32)}
 
 
 @pytest.mark.parametrize("where", list(DENSE_LIGHTS))
@@ -279,6 +281,26 @@ def test_clusters_cull_for_all_their_triangles(rng):
     assert c["hpc/volume tests"] + c["hpc/cluster volume tests"] < 0.8 * c0["hpc/volume tests"]
 
 
+def test_small_triangles_reach_few_samples_per_node(rng):
+    """On a dense mesh under a near, large light, only the samples inside a triangle's projection
+    from a node's box onto the light go on below it: with the sample-by-sample cutoff most groups
+    go down one sample at a time, so the group descent reaches under half the leaves it reaches
+    without the cutoff; both give raycast's bits. Both take far fewer predicate calls than the
+    (receiver, sample, triangle) triples a cast without any hierarchy would test."""
+    scene, rec = _dense_scene(rng, count=3)
+    light = DENSE_LIGHTS["near"]
+    kw = {"samples": 64, "seed": 3, "threads": 1}
+    ref = raycast(scene, rec, light, **kw)
+    groups = hpc(scene, rec, light, config=HpcConfig(sample_cutoff=0), **kw)
+    one_by_one = hpc(scene, rec, light, **kw)
+    for res, name in ((groups, "cutoff 0"), (one_by_one, "default cutoff")):
+        _assert_same(res, ref, rec, f"raycast ({name})")
+        assert res.counters["hpc/receiver tests"] * 100 < len(rec) * 64 * scene.num_triangles
+    c, c0 = one_by_one.counters, groups.counters
+    assert c0["hpc/groups cast sample by sample"] == 0 < c["hpc/groups cast sample by sample"]
+    assert c["hpc/leaf visits"] * 2 < c0["hpc/leaf visits"]
+
+
 def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
     scene = _soup_scene(rng, 150)
     rec = _receivers(rng, 700)
@@ -288,7 +310,8 @@ def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
                {"config": HpcConfig(leaf_size=2, split_size=1, chunk_size=7, units_per_thread=1)},
                {"config": HpcConfig(leaf_size=64, split_size=100000, low_fraction=0.3, depth_cap=3)},
                {"config": HpcConfig(cluster_size=1)}, {"config": HpcConfig(cluster_size=3, cluster_split=1)},
-               {"config": HpcConfig(small_edge=1e9, small_split=1)}):
+               {"config": HpcConfig(small_edge=1e9, small_split=1)}, {"config": HpcConfig(sample_cutoff=0)},
+               {"config": HpcConfig(sample_cutoff=32, split_size=8)}):
         _assert_same(hpc(scene, rec, light, samples=40, seed=9, **kw), ref, rec, f"hpc {kw}")
     strict = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(umbra=False))
     assert strict.counters["hpc/receiver tests"] > ref.counters["hpc/receiver tests"]
@@ -381,7 +404,8 @@ def test_lights_and_inputs_hpc_cannot_take(rng):
         hpc(scene, rec, LIGHTS["rect"], samples=0)
     for bad in ({"leaf_size": 0}, {"split_size": 1.5}, {"chunk_size": -1}, {"depth_cap": 99}, {"low_fraction": 1.0},
                 {"units_per_thread": True}, {"cluster_size": 0}, {"cluster_split": 2.5}, {"small_edge": -1.0},
-                {"small_edge": float("nan")}, {"small_split": 0}):
+                {"small_edge": float("nan")}, {"small_split": 0}, {"sample_cutoff": -1}, {"sample_cutoff": 33},
+                {"sample_cutoff": 2.5}):
         with pytest.raises(ValueError):
             HpcConfig(**bad)
 

@@ -54,6 +54,14 @@ class HpcConfig:
             small version of the blobs row (M = 256) and 1.3x on one of the spheres (M = 64), one
             thread, same bits.
         small_split: see ``small_edge``.
+        sample_cutoff: at a node where the whole light's volumes stop (``split_size``), a group
+            with at most this many samples not yet blocked inside the triangle's projection from
+            the node's box onto the light sends those samples down one by one, each with its
+            own hard shadow volume, instead of the group's volumes; 0 never. Default 8: on the
+            dense bench rows (one thread, CPU seconds, one run) 0 / 4 / 8 / 16 / 32 took 3.14 /
+            2.73 / 2.69 / 2.60 / 2.92 s on the blobs, 1.08 / 0.94 / 0.98 / 0.97 / 2.07 on the bunny,
+            0.72 / 0.69 / 0.68 / 0.68 / 2.30 on the city and 2.98 / 1.98 / 1.87 / 1.87 / 2.03 on
+            ``spheres200k:2``.
         The defaults: split_size 64 was the fastest of 16, 64 and 256 on the city (1.30 s against
         1.41 s for 256 at 256^2, M = 256, one thread); on the Cornell box 256 is faster (0.25 s
         against 0.28 s at 512^2); leaf_size 16 beat 8 on the city. On small versions of the dense
@@ -72,6 +80,7 @@ class HpcConfig:
     cluster_split: int = 256
     small_edge: float = 0.0
     small_split: int = 256
+    sample_cutoff: int = 8
 
     def __post_init__(self):
         for name in ("leaf_size", "split_size", "chunk_size", "units_per_thread", "cluster_size", "cluster_split",
@@ -79,6 +88,9 @@ class HpcConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        v = self.sample_cutoff
+        if isinstance(v, bool) or int(v) != v or not 0 <= v <= 32:
+            raise ValueError(f"sample_cutoff must be an integer in [0, 32], got {v!r}")
         if isinstance(self.small_edge, bool) or not (0.0 <= float(self.small_edge) < float("inf")):
             raise ValueError(f"small_edge must be a finite number >= 0, got {self.small_edge!r}")
         if not (0.0 <= float(self.low_fraction) < 1.0):
@@ -228,6 +240,7 @@ def hpc(
 
     toward = receivers.positions.astype(np.float64).mean(axis=0) if len(receivers) else np.zeros(3)
     lset, pts = _light_set(light, samples, seed, config.low_fraction, toward, device)
+    lset.cutoff = int(config.sample_cutoff)
     m, groups = lset.count, lset.groups
     n = len(receivers)
     bits = wp.zeros((n, groups), dtype=wp.uint32, device=device)

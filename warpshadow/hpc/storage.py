@@ -17,7 +17,7 @@ wp.set_module_options({"enable_backward": False})
 #: Words of per-receiver bits each work unit's stretch of the pool starts with at least (else a
 #: quarter of its receivers' dense words), before it grows 4x at a time.
 POOL_START_WORDS = 256
-_Counts = wp.types.vector(length=14, dtype=wp.int64)  # traversal._COUNTERS
+_Counts = wp.types.vector(length=15, dtype=wp.int64)  # traversal._COUNTERS
 
 
 @wp.struct

@@ -24,7 +24,7 @@ _Known = wp.types.vector(length=_STACK, dtype=wp.uint32)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
              "triangle casts culled at their start", "triangle casts", "straddling groups", "cluster-unit pairs",
              "clusters culled at unit roots", "cluster volume tests", "cluster node culls", "leaf visits",
-             "sample volumes built")
+             "sample volumes built", "groups cast sample by sample")
 _N_COUNTERS = len(_COUNTERS)
 
 
@@ -271,7 +271,9 @@ def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b:
             r = classify(vol, lo, hi, inside, m, umbra)
             decision = r[0]
             inside = r[1]
-        if decision == _PARTIAL:
+        # the projection only where the sample has no volume: where it has one, the projection
+        # culled too little to pay for itself (spheres200k:2 2.49 s against 1.98 s of CPU)
+        if decision == _PARTIAL and vol.kind != 1:
             counts[1] += wp.int64(1)
             if proj_out(lo, hi, t, tris, light, rect, m):
                 decision = _OUT
@@ -338,17 +340,14 @@ def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0
 
 
 @wp.func
-def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, reach: wp.vec4d, a: wp.vec3d, b: wp.vec3d,
+def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, live: wp.uint32, a: wp.vec3d, b: wp.vec3d,
                c: wp.vec3d, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
                counts: _Counts) -> _Counts:
-    """Group ``g`` down the subtree of ``node0`` (``known0``: samples blocked on the path to it;
-    ``reach``: :func:`proj_bounds` of its box, only samples inside can be blocked below). Its
-    samples are split by the side of the triangle's plane they lie on, each side with its own
-    penumbra volume; samples within the margin of the plane go down one by one."""
-    counts[1] += wp.int64(1)
-    if _rect_misses(reach, light.rects[g]):
-        return counts
-    live = ~known0 & _samples_within(reach, g, light)
+    """The samples ``live`` of group ``g`` down the subtree of ``node0`` (``known0``: samples blocked
+    on the path to it; ``live``: the others inside :func:`proj_bounds` of its box, the only ones
+    that can be blocked below). They are split by the side of the triangle's plane they lie on,
+    each side with its own penumbra volume; samples within the margin of the plane go down one by
+    one."""
     if live == wp.uint32(0):
         return counts
     sides = group_sides(u, serial, g, a, b, c, t, tris, light, store)
@@ -472,8 +471,23 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
             if known == _full(light, g):
                 counts[3] += wp.int64(1)
                 continue
-            counts = cast_group(u, serial, node, g, known, reach, a, b, c, t, tree, light, tris, store, m, umbra,
-                                counts)
+            counts[1] += wp.int64(1)
+            if _rect_misses(reach, light.rects[g]):
+                continue
+            live = ~known & _samples_within(reach, g, light)
+            if live == wp.uint32(0):
+                continue
+            if _popcount(live) <= light.cutoff:
+                counts[14] += wp.int64(1)
+                # few samples can be blocked below: each with its own hard shadow volume, a thin
+                # pyramid that meets few nodes (no group volumes built)
+                for s in range(wp.min(32, light.count - 32 * g)):
+                    if (live & (wp.uint32(1) << wp.uint32(s))) != wp.uint32(0):
+                        counts = cast_sample(u, serial, node, g, 32 * g + s, a, b, c, t, tree, light, tris, store, m,
+                                             umbra, counts)
+            else:
+                counts = cast_group(u, serial, node, g, known, live, a, b, c, t, tree, light, tris, store, m, umbra,
+                                    counts)
     return counts
 
 

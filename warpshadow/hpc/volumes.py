@@ -63,6 +63,7 @@ class LightSet:
     frame: wp.mat33d
     rects: wp.array[wp.vec4d]  # per group, then the whole light: umin, umax, vmin, vmax in the frame
     uv: wp.array[wp.vec2d]  # each sample in the frame (the plane's coordinates)
+    cutoff: int  # HpcConfig.sample_cutoff
     thick: wp.float64  # the samples' largest distance from the light's plane (float32 rounding)
     box_lo: wp.vec3d  # the world box of the samples
     box_hi: wp.vec3d
@@ -457,6 +458,7 @@ def _light_set(light: Light, samples: int, seed: int, low: float, toward: np.nda
     ls.origin = wp.vec3d(*center)
     ls.frame = wp.mat33d(*frame.ravel())
     ls.rects = wp.array(np.asarray(rects), dtype=wp.vec4d, device=device)
+    ls.cutoff = 0  # set from the config by hpc()
     ls.uv = wp.array(np.ascontiguousarray(local[:, :2]), dtype=wp.vec2d, device=device)
     ls.thick = wp.float64(float(np.abs(local[:, 2]).max()) + tiny)
     ls.box_lo = wp.vec3d(*p64.min(axis=0))
