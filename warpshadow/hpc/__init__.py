@@ -67,10 +67,16 @@ occluders fill the masks early.
 
 Traversal per (frontier node, triangle): the whole light's volumes descend the receiver tree until
 nodes hold ``HpcConfig.split_size`` receivers or fewer; a node whose receivers all lie outside
-them is dropped, the others take each group's volumes from there; at a leaf the receivers outside
-the group's volume are dropped, each sample's hard shadow volume is tested against the box of the
-rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the predicate
-of ``geom.py`` decides the receivers one by one. A triangle small against the light's spread of
+them is dropped. At each node the triangle's vertices projected from the node's box onto the
+light's plane bound the light points a segment from the box through the triangle can reach
+(:func:`volumes.proj_bounds`): a group whose rectangle misses them is skipped there, and only its
+samples inside them go on. A group with ``HpcConfig.sample_cutoff`` such samples or fewer sends
+them down one by one, each with its own hard shadow volume (a small triangle under a large light:
+a few samples per node, each meeting a few leaves); the others take the group's volumes from
+there. At a leaf the samples outside the leaf's own projection bounds are dropped, then the
+receivers outside the group's volume, each sample's hard shadow volume is tested against the box
+of the rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the
+predicate of ``geom.py`` decides the receivers one by one. A triangle small against the light's spread of
 its penumbra may instead cast sample by sample below nodes of ``HpcConfig.small_split`` receivers
 (``HpcConfig.small_edge``, off by default: it was slower on every dense bench row). The paper's
 optimisations: per-node blocked masks (one word per group) end the descent where the path to a
@@ -94,9 +100,9 @@ expanded into the dense ``(N, ceil(M / 32))`` words every method returns; stream
 cannot hold those should cut the receivers into batches.
 
 Where it is slow: many small triangles under a large light. A triangle's penumbra then covers
-many receivers while it blocks few of their samples, and the work per triangle (the receivers in
-its penumbra times the groups) does not shrink with the receivers; clusters share only the upper
-levels of the descent (see the README's dense rows).
+many receivers while it blocks few of their samples, and the work per triangle (the nodes in its
+penumbra, and a few sample descents at each) does not shrink with the receivers; clusters share
+only the upper levels of the descent (see the README's dense rows).
 
 Guarantee: exact. ``blocked_bits`` equal :func:`warpshadow.raycast.raycast` with the same samples
 bit for bit: every bit set comes from the predicate or from a node strictly inside an umbra, and
