@@ -27,6 +27,7 @@ warm-up on a few triangles, peak RSS sampled during each HPC and Embree run):
 - ``bunny``: Warp's bundled ``bunny.usd`` (12,200 triangles) on a ground quad, a 1.5 x 1.5 rect light,
   camera receivers 160 x 120, M = 256;
 - ``city``: ``city.usda`` and its sky disk, camera receivers 160 x 120, M = 256;
+- ``cornell`` (not dense, for ``bench/hpc_stages.py``): ``cornell.usda``, camera receivers 256 x 256, M = 256;
 - ``spheres200k`` / ``spheres1m``: 10 / 49 closed icospheres of 20,480 triangles (204,800 /
   1,003,520) on a grid over a ground quad, a 2 x 2 rect light 4 above, 256 x 256 ground receivers,
   M = 64 (``spheres200k:2``: the first 2 of those spheres only, a short version of the row). The
@@ -243,6 +244,10 @@ def dense_row(name):
         camera = ws.Camera(position=(0.0, 2.2, 4.0), target=(0.0, 0.6, 0.0), fov_y_deg=45.0)
         light = ws.RectLight(center=(0.8, 3.0, 0.6), normal=(0.0, -1.0, 0.0), width=1.5, height=1.5)
         return scene, ws.receivers_from_camera(scene, camera, 160, 120), light, 256
+    if name == "cornell":  # not dense: the few large triangles HPC wins on, to check the dense levers there
+        scene = ws.load_usd(ROOT / "usd_scenes" / "cornell.usda")
+        rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 256, 256)
+        return scene, rec, scene.lights["/World/CeilingLight"], 256
     if name == "city":
         scene = ws.load_usd(ROOT / "usd_scenes" / "city.usda")
         rec = ws.receivers_from_camera(scene, scene.cameras["/World/Camera"], 160, 120)

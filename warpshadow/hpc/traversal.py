@@ -184,20 +184,21 @@ def _any_inside(node: int, tree: Tree, vp: Volume, vn: Volume, sides: int, m: wp
 
 @wp.func
 def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volume, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d,
-              t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
+              t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, narrow: int,
               counts: _Counts) -> _Counts:
     """The samples ``todo`` of group ``g`` against ``leaf``, whose box their penumbra volume ``vol``
     cuts: the receivers outside ``vol`` are dropped first, then each sample's hard shadow volume is
     tested against the box of the rest, and where it is partial the predicate decides them."""
     counts[12] += wp.int64(1)
     count = wp.min(32, light.count - 32 * g)
-    # only samples inside the triangle's projection from the leaf's box onto the light can be
-    # blocked there: for a small triangle under a large light, a few of the group's (1.3-1.7x less
-    # CPU time on the dense bench rows, 2.4-4x fewer predicate calls)
-    blo, bhi = _box(tree, leaf)
-    todo = todo & _samples_within(proj_bounds(blo, bhi, t, tris, light, m), g, light)
-    if todo == wp.uint32(0):
-        return counts
+    if narrow != 0:
+        # only samples inside the triangle's projection from the leaf's box onto the light can be
+        # blocked there: for a small triangle under a large light, a few of the group's (1.3-1.7x
+        # less CPU time on the dense bench rows, 2.4-4x fewer predicate calls)
+        blo, bhi = _box(tree, leaf)
+        todo = todo & _samples_within(proj_bounds(blo, bhi, t, tris, light, m), g, light)
+        if todo == wp.uint32(0):
+            return counts
     span = tree.span[leaf]
     cand = ~wp.uint64(0)
     lo = wp.vec3d(wp.float64(_FAR), wp.float64(_FAR), wp.float64(_FAR))
@@ -297,7 +298,7 @@ def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b:
 @wp.func
 def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0: wp.uint32, vol: Volume, a: wp.vec3d,
               b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store,
-              m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
+              m: wp.float64, umbra: int, narrow: int, counts: _Counts) -> _Counts:
     """The samples ``target`` of group ``g`` (all on one side of the triangle's plane), with their
     penumbra volume ``vol``, down the subtree of ``node0``."""
     stack = _Stack()
@@ -335,7 +336,7 @@ def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0
             top += 2
         else:
             counts = cast_leaf(u, serial, node, g, target & ~known, vol, a, b, c, t, tree, light, tris, store, m, umbra,
-                               counts)
+                               narrow, counts)
     return counts
 
 
@@ -350,6 +351,10 @@ def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, live:
     one."""
     if live == wp.uint32(0):
         return counts
+    # the leaves' own projection bounds only where the node's left out samples: where the triangle
+    # seen from the node covers the whole group (large triangles, the Cornell box's walls) they
+    # cost more than they cull (0.136 s against 0.110 s at 256^2, M = 256)
+    narrow = wp.where(live != (~known0 & _full(light, g)), 1, 0)
     sides = group_sides(u, serial, g, a, b, c, t, tris, light, store)
     pos = sides[0] & live
     neg = sides[1] & live
@@ -362,10 +367,10 @@ def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, live:
                                  counts)
     if pos != wp.uint32(0):
         counts = cast_side(u, serial, node0, g, pos, known0, store.gvol[u, 2 * g], a, b, c, t, tree, light, tris,
-                           store, m, umbra, counts)
+                           store, m, umbra, narrow, counts)
     if neg != wp.uint32(0):
         counts = cast_side(u, serial, node0, g, neg, known0, store.gvol[u, 2 * g + 1], a, b, c, t, tree, light,
-                           tris, store, m, umbra, counts)
+                           tris, store, m, umbra, narrow, counts)
     return counts
 
 
