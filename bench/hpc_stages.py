@@ -6,7 +6,10 @@ fields; ``base`` is the defaults), HPC runs on ``--threads`` threads ``--repeats
 warm-up; the median CPU seconds (``time.process_time``: the machine is shared, wall time also counts
 waits for a core) and the wall seconds are reported with the set-up, cast and resolve stages and the
 counters per triangle cast (node visits, volume tests, leaf visits, sample volumes built, predicate
-calls). Embree's CPU seconds on the same rays and the same threads come from one run per row,
+calls). ``--schedule 2``: what two threads would take on idle cores, estimated from a single-thread
+run cut into two threads' work units (each launch's thread CPU time, the queue's order; see
+:func:`schedule_estimate`), since a loaded machine's wall time cannot show it. Embree's CPU
+seconds on the same rays and the same threads come from one run per row,
 so ``embree / hpc`` is a ratio within one run. Every HPC result's ``blocked_bits`` are compared
 with ``raycast``'s (mismatching words).
 
@@ -52,6 +55,47 @@ def _timed(fn, repeats):
     return float(np.median([r[0] for r in runs])), float(np.median([r[1] for r in runs])), runs[-1][2]
 
 
+def schedule_estimate(scene, rec, light, m, config, threads):
+    """What ``threads`` threads would take on idle cores, from one single-threaded run cut into the
+    work units ``threads`` threads would have: each launch's CPU time (``time.thread_time``, which
+    a loaded machine does not inflate the way it does wall time) recorded in queue order, the
+    launches of each chunk's cast dealt to the first free thread as the queue does, everything else
+    counted as serial. Returns (single-thread CPU seconds, estimated seconds, cast share)."""
+    import dataclasses
+
+    import warp as wp
+
+    launches, real = [], wp.launch
+
+    def timed(kernel, *a, **kw):
+        t0 = time.thread_time()
+        real(kernel, *a, **kw)
+        launches.append((kernel.key, time.thread_time() - t0))
+
+    config = dataclasses.replace(config, units_per_thread=config.units_per_thread * threads)
+    wp.launch = timed
+    try:
+        c0 = time.process_time()
+        hpc(scene, rec, light, samples=m, config=config, threads=1)
+        total = time.process_time() - c0
+    finally:
+        wp.launch = real
+    cast, est, run = 0.0, 0.0, []
+    for key, sec in launches + [("end", 0.0)]:
+        if key.startswith("cast_kernel"):
+            run.append(sec)
+            continue
+        if run:  # one chunk's cast: its units in queue order, each to the thread free first
+            free = [0.0] * threads
+            for sec_u in run:
+                k = free.index(min(free))
+                free[k] += sec_u
+            est += max(free)
+            cast += sum(run)
+            run = []
+    return total, total - cast + est, cast / total
+
+
 def _embree_cpu(scene, rec, light, m, threads, batch):
     wall, blocked = hb._embree(scene, rec, light, m, threads, 1, batch)
     return hb._embree.last_cpu, wall, blocked
@@ -64,6 +108,8 @@ def main(argv=None):
     parser.add_argument("--threads", type=int, nargs="*", default=[1])
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--no-embree", dest="embree", action="store_false")
+    parser.add_argument("--schedule", type=int, default=0,
+                        help="also estimate this many threads' time from one run's per-unit CPU times")
     parser.add_argument("--out", default=str(hb.ROOT / "bench" / "out" / "hpc_stages.jsonl"))
     args = parser.parse_args(argv)
     variants = [_variant(v) for v in (args.variant or ["base"])]
@@ -98,6 +144,12 @@ def main(argv=None):
                            "mismatches": int(np.count_nonzero(res.blocked_bits != ref))}
                     if emb:
                         row.update(embree_cpu_seconds=emb[0], embree_seconds=emb[1], embree_over_hpc=emb[0] / cpu)
+                    if args.schedule > 1 and threads == 1:
+                        one, est, share = schedule_estimate(scene, rec, light, m, config, args.schedule)
+                        row.update(schedule_threads=args.schedule, schedule_one_thread_cpu=one,
+                                   schedule_estimate=est, schedule_speedup=one / est, schedule_cast_share=share)
+                        print(f"  {args.schedule} threads on idle cores, estimated: {one:.3f} s -> {est:.3f} s "
+                              f"({one / est:.2f}x; the cast launches {100 * share:.0f}% of the CPU time)")
                     emit(row)
     print(f"appended to {out}")
 

@@ -35,7 +35,12 @@ class HpcConfig:
             larger nodes are tested against the whole light's volume.
         chunk_size: triangles per streamed chunk.
         units_per_thread: work units per CPU thread (more balance the load, each unit tests
-            every triangle of a chunk against its root).
+            every triangle of a chunk against its root). Default 16: two threads' estimated time on
+            idle cores (``bench/hpc_stages.py --schedule 2``, from one run's per-unit CPU times)
+            went from 1.21x to 1.82x faster than one thread on the 200k spheres with 8 (the
+            shadows of a few spheres fall in a few units), 1.19x to 1.80x on their first two
+            spheres, and stayed at 1.9 / 1.7 / 1.55x on the blobs and bunny, the city and the
+            Cornell box, one thread's CPU time within the noise.
         umbra: whole-node IN decisions from umbra volumes; ``False`` is the strict mode, where
             every blocked bit comes from the predicate (slower, same bits).
         low_fraction: samples of a group closer to the triangle's plane than this fraction of
@@ -73,7 +78,7 @@ class HpcConfig:
     depth_cap: int = 40
     split_size: int = 64
     chunk_size: int = 4096
-    units_per_thread: int = 8
+    units_per_thread: int = 16
     umbra: bool = True
     low_fraction: float = 0.0
     cluster_size: int = 16
