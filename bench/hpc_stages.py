@@ -59,8 +59,10 @@ def schedule_estimate(scene, rec, light, m, config, threads):
     """What ``threads`` threads would take on idle cores, from one single-threaded run cut into the
     work units ``threads`` threads would have: each launch's CPU time (``time.thread_time``, which
     a loaded machine does not inflate the way it does wall time) recorded in queue order, the
-    launches of each chunk's cast dealt to the first free thread as the queue does, everything else
-    counted as serial. Returns (single-thread CPU seconds, estimated seconds, cast share)."""
+    launches of each chunk's cast dealt to the first free thread as the queue does, the other
+    kernels' launches (set-up, resolve: even chunks) divided by the threads, the host's work in
+    between counted as serial. Returns (single-thread CPU seconds, estimated seconds, the kernels'
+    share of the CPU time)."""
     import dataclasses
 
     import warp as wp
@@ -85,6 +87,9 @@ def schedule_estimate(scene, rec, light, m, config, threads):
         if key.startswith("cast_kernel"):
             run.append(sec)
             continue
+        if key != "end":  # the set-up and resolve kernels, cut into a few even chunks per thread
+            est += sec / threads
+            cast += sec
         if run:  # one chunk's cast: its units in queue order, each to the thread free first
             free = [0.0] * threads
             for sec_u in run:
@@ -149,7 +154,7 @@ def main(argv=None):
                         row.update(schedule_threads=args.schedule, schedule_one_thread_cpu=one,
                                    schedule_estimate=est, schedule_speedup=one / est, schedule_cast_share=share)
                         print(f"  {args.schedule} threads on idle cores, estimated: {one:.3f} s -> {est:.3f} s "
-                              f"({one / est:.2f}x; the cast launches {100 * share:.0f}% of the CPU time)")
+                              f"({one / est:.2f}x; kernel launches {100 * share:.0f}% of the CPU time)")
                     emit(row)
     print(f"appended to {out}")
 
