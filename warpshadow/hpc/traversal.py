@@ -11,7 +11,7 @@ import warp as wp
 from ..geom import seg_tri_blocked_point, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
 from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
-                      _plane, _point_in, build_side, classify, cluster_out, proj_out)
+                      _plane, _point_in, _rect_misses, build_side, classify, cluster_out, proj_bounds, proj_out)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -23,7 +23,8 @@ _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 _Known = wp.types.vector(length=_STACK, dtype=wp.uint32)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
              "triangle casts culled at their start", "triangle casts", "straddling groups", "cluster-unit pairs",
-             "clusters culled at unit roots", "cluster volume tests", "cluster node culls")
+             "clusters culled at unit roots", "cluster volume tests", "cluster node culls", "leaf visits",
+             "sample volumes built", "groups cast sample by sample")
 _N_COUNTERS = len(_COUNTERS)
 
 
@@ -84,13 +85,25 @@ def _leaf_and(u: int, leaf: int, g: int, tree: Tree, store: Store) -> wp.uint32:
 
 
 @wp.func
+def _samples_within(reach: wp.vec4d, g: int, light: LightSet) -> wp.uint32:
+    """The samples of group ``g`` inside the bounds ``reach`` on the light's plane."""
+    seen = wp.uint32(0)
+    for s in range(wp.min(32, light.count - 32 * g)):
+        q = light.uv[32 * g + s]
+        if q[0] >= reach[0] and q[0] <= reach[1] and q[1] >= reach[2] and q[1] <= reach[3]:
+            seen = seen | (wp.uint32(1) << wp.uint32(s))
+    return seen
+
+
+@wp.func
 def sample_volume(u: int, serial: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tris: Tris, light: LightSet,
-                  store: Store, j: int) -> Volume:
+                  store: Store, j: int, counts: _Counts):
     """Sample ``j``'s hard shadow volume (its umbra planes are its penumbra planes); ``kind`` 0
     (culls nothing) within ``light.near`` of the triangle's plane, where its edge planes would be
     ill-conditioned."""
     if store.sstamp[u, j] == serial:
-        return store.svol[u, j]
+        return store.svol[u, j], counts
+    counts[13] += wp.int64(1)
     vol = Volume()
     vol.kind = 0
     if tris.status[t] == 1:
@@ -111,7 +124,7 @@ def sample_volume(u: int, serial: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t:
             vol.kind = 1
     store.svol[u, j] = vol
     store.sstamp[u, j] = serial
-    return vol
+    return vol, counts
 
 
 @wp.func
@@ -171,11 +184,21 @@ def _any_inside(node: int, tree: Tree, vp: Volume, vn: Volume, sides: int, m: wp
 
 @wp.func
 def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volume, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d,
-              t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
+              t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, narrow: int,
               counts: _Counts) -> _Counts:
     """The samples ``todo`` of group ``g`` against ``leaf``, whose box their penumbra volume ``vol``
     cuts: the receivers outside ``vol`` are dropped first, then each sample's hard shadow volume is
     tested against the box of the rest, and where it is partial the predicate decides them."""
+    counts[12] += wp.int64(1)
+    count = wp.min(32, light.count - 32 * g)
+    if narrow != 0:
+        # only samples inside the triangle's projection from the leaf's box onto the light can be
+        # blocked there: for a small triangle under a large light, a few of the group's (1.3-1.7x
+        # less CPU time on the dense bench rows, 2.4-4x fewer predicate calls)
+        blo, bhi = _box(tree, leaf)
+        todo = todo & _samples_within(proj_bounds(blo, bhi, t, tris, light, m), g, light)
+        if todo == wp.uint32(0):
+            return counts
     span = tree.span[leaf]
     cand = ~wp.uint64(0)
     lo = wp.vec3d(wp.float64(_FAR), wp.float64(_FAR), wp.float64(_FAR))
@@ -198,7 +221,6 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
         keep = cand & (~wp.uint64(0) >> wp.uint64(64 - wp.min(size, 64)))
         left += _popcount(wp.uint32(keep & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(keep >> wp.uint64(32)))
     direct = left <= DIRECT_RECEIVERS  # a sample's volume costs about as much as that many predicates
-    count = wp.min(32, light.count - 32 * g)
     for s in range(count):
         bit = wp.uint32(1) << wp.uint32(s)
         if (todo & bit) == wp.uint32(0):
@@ -207,7 +229,7 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
         if direct:
             counts = test_receivers(u, leaf, g, j, cand, tree, light, tris, t, store, counts)
             continue
-        sv = sample_volume(u, serial, a, b, c, t, tris, light, store, j)
+        sv, counts = sample_volume(u, serial, a, b, c, t, tris, light, store, j, counts)
         decision = _PARTIAL
         if sv.kind == 1:
             counts[1] += wp.int64(1)
@@ -226,7 +248,7 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
 def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree,
                 light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
     """Sample ``j``'s hard shadow volume down the subtree of ``node0``."""
-    vol = sample_volume(u, serial, a, b, c, t, tris, light, store, j)
+    vol, counts = sample_volume(u, serial, a, b, c, t, tris, light, store, j, counts)
     bit = wp.uint32(1) << wp.uint32(j - 32 * g)
     q = light.frame * (light.points64[j] - light.origin)
     rect = wp.vec4d(q[0], q[0], q[1], q[1])
@@ -250,7 +272,9 @@ def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b:
             r = classify(vol, lo, hi, inside, m, umbra)
             decision = r[0]
             inside = r[1]
-        if decision == _PARTIAL:
+        # the projection only where the sample has no volume: where it has one, the projection
+        # culled too little to pay for itself (spheres200k:2 2.49 s against 1.98 s of CPU)
+        if decision == _PARTIAL and vol.kind != 1:
             counts[1] += wp.int64(1)
             if proj_out(lo, hi, t, tris, light, rect, m):
                 decision = _OUT
@@ -274,7 +298,7 @@ def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b:
 @wp.func
 def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0: wp.uint32, vol: Volume, a: wp.vec3d,
               b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store,
-              m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
+              m: wp.float64, umbra: int, narrow: int, counts: _Counts) -> _Counts:
     """The samples ``target`` of group ``g`` (all on one side of the triangle's plane), with their
     penumbra volume ``vol``, down the subtree of ``node0``."""
     stack = _Stack()
@@ -312,25 +336,29 @@ def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0
             top += 2
         else:
             counts = cast_leaf(u, serial, node, g, target & ~known, vol, a, b, c, t, tree, light, tris, store, m, umbra,
-                               counts)
+                               narrow, counts)
     return counts
 
 
 @wp.func
-def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int,
-               tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
+def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, live: wp.uint32, a: wp.vec3d, b: wp.vec3d,
+               c: wp.vec3d, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
                counts: _Counts) -> _Counts:
-    """Group ``g`` down the subtree of ``node0`` (``known0``: samples blocked on the path to it). Its
-    samples are split by the side of the triangle's plane they lie on, each side with its own
-    penumbra volume; samples within the margin of the plane go down one by one."""
-    lo, hi = _box(tree, node0)
-    counts[1] += wp.int64(1)
-    if proj_out(lo, hi, t, tris, light, light.rects[g], m):
+    """The samples ``live`` of group ``g`` down the subtree of ``node0`` (``known0``: samples blocked
+    on the path to it; ``live``: the others inside :func:`proj_bounds` of its box, the only ones
+    that can be blocked below). They are split by the side of the triangle's plane they lie on,
+    each side with its own penumbra volume; samples within the margin of the plane go down one by
+    one."""
+    if live == wp.uint32(0):
         return counts
+    # the leaves' own projection bounds only where the node's left out samples: where the triangle
+    # seen from the node covers the whole group (large triangles, the Cornell box's walls) they
+    # cost more than they cull (0.136 s against 0.110 s at 256^2, M = 256)
+    narrow = wp.where(live != (~known0 & _full(light, g)), 1, 0)
     sides = group_sides(u, serial, g, a, b, c, t, tris, light, store)
-    pos = sides[0] & ~known0
-    neg = sides[1] & ~known0
-    near = sides[2] & ~known0
+    pos = sides[0] & live
+    neg = sides[1] & live
+    near = sides[2] & live
     if pos != wp.uint32(0) and neg != wp.uint32(0):
         counts[7] += wp.int64(1)
     for s in range(wp.min(32, light.count - 32 * g)):
@@ -339,10 +367,10 @@ def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, a: wp
                                  counts)
     if pos != wp.uint32(0):
         counts = cast_side(u, serial, node0, g, pos, known0, store.gvol[u, 2 * g], a, b, c, t, tree, light, tris,
-                           store, m, umbra, counts)
+                           store, m, umbra, narrow, counts)
     if neg != wp.uint32(0):
         counts = cast_side(u, serial, node0, g, neg, known0, store.gvol[u, 2 * g + 1], a, b, c, t, tree, light,
-                           tris, store, m, umbra, counts)
+                           tris, store, m, umbra, narrow, counts)
     return counts
 
 
@@ -405,7 +433,8 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
         counts[0] += wp.int64(1)
         lo, hi = _box(tree, node)
         counts[1] += wp.int64(1)
-        if proj_out(lo, hi, t, tris, light, light.rects[light.groups], m):
+        reach = proj_bounds(lo, hi, t, tris, light, m)
+        if _rect_misses(reach, light.rects[light.groups]):
             if node == start:
                 counts[5] += wp.int64(1)
             continue
@@ -447,7 +476,23 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
             if known == _full(light, g):
                 counts[3] += wp.int64(1)
                 continue
-            counts = cast_group(u, serial, node, g, known, a, b, c, t, tree, light, tris, store, m, umbra, counts)
+            counts[1] += wp.int64(1)
+            if _rect_misses(reach, light.rects[g]):
+                continue
+            live = ~known & _samples_within(reach, g, light)
+            if live == wp.uint32(0):
+                continue
+            if _popcount(live) <= light.cutoff:
+                counts[14] += wp.int64(1)
+                # few samples can be blocked below: each with its own hard shadow volume, a thin
+                # pyramid that meets few nodes (no group volumes built)
+                for s in range(wp.min(32, light.count - 32 * g)):
+                    if (live & (wp.uint32(1) << wp.uint32(s))) != wp.uint32(0):
+                        counts = cast_sample(u, serial, node, g, 32 * g + s, a, b, c, t, tree, light, tris, store, m,
+                                             umbra, counts)
+            else:
+                counts = cast_group(u, serial, node, g, known, live, a, b, c, t, tree, light, tris, store, m, umbra,
+                                    counts)
     return counts
 
 
