@@ -377,11 +377,12 @@ def inverse_direction(d: wp.vec3) -> wp.vec3:
 
 
 def make_any_hit(prim_test, translucent: bool):
-    """``query(nodes, p, s, d, max_t, verts, normals, depth) -> (met, total)``: walk the BVH along
+    """``query(nodes, p, s, d, max_t, verts, normals, depth) -> (met, total, hit)``: walk the BVH along
     ``p + t d``, ``t`` in ``[0, max_t]``, and test each primitive ``c`` of the leaves it reaches
     (whose own box it meets, when ``PRIM_BOXES``) with ``prim_test(p, s, c, verts, normals)``.
     Opaque: stops at the first blocking primitive. Translucent: sums the optical depths
-    ``depth[c]`` of all blocking primitives (-1 once an opaque one is met).
+    ``depth[c]`` of all blocking primitives (-1 once an opaque one is met). ``hit``: the blocking
+    primitive an opaque query stopped at (for occluder caching), else -1.
 
     Each entry's slab test takes its near and far planes by the signs of ``d`` (offsets into the
     node's boxes chosen once per ray), so it needs no min/max per axis: measured 1.3-1.4x faster
@@ -401,6 +402,7 @@ def make_any_hit(prim_test, translucent: bool):
         fz = 7 * w - nz
         met = bool(False)
         total = wp.int64(0)
+        hit = int(-1)
         stack = _Stack()
         stack[0] = 0
         top = int(1)
@@ -429,10 +431,10 @@ def make_any_hit(prim_test, translucent: bool):
                     if prim_test(p, s, c, verts, normals):
                         met = True
                         if wp.static(not translucent):
-                            return met, total
+                            return met, total, c
                         if depth[c] < wp.int64(0) or total < wp.int64(0):
-                            return met, wp.int64(-1)
+                            return met, wp.int64(-1), hit
                         total = total + depth[c]
-        return met, total
+        return met, total, hit
 
     return query

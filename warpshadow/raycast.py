@@ -60,6 +60,10 @@ HARD_SLABS = 4
 #: Whether incoherent receivers (``bvh.incoherent``) are traced in 3D Morton order (results put
 #: back in the caller's order).
 MORTON_ORDER = True
+#: Casters that blocked a thread's last blocked segments (the previous samples of the receiver, or
+#: the previous receivers of a hard group), tested before walking the BVH (0: none): an opaque
+#: segment's answer does not depend on which blocker is found. Translucent casters sum every one.
+OCCLUDER_CACHE = 1
 # the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
 _GatherStack = wp.types.vector(length=_GATHER_STACK, dtype=wp.int32)
@@ -181,6 +185,14 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
     every caster: whether the segment meets a caster, and its optical depth (-1: it meets an opaque
     one). Kernels walk candidate lists themselves: Warp passes a list to a function by value, a
     copy per segment."""
+    blocks, trace, _ = _make_tracer_parts(directional, translucent, brute_force)
+    return blocks, trace
+
+
+def _make_tracer_parts(directional: bool, translucent: bool, brute_force: bool):
+    """:func:`_make_tracers`' ``blocks`` and ``trace``, and ``trace_hit(...) -> (met, total, hit)``,
+    ``trace`` that also returns the caster an opaque segment was stopped by (-1: none, or
+    translucent casters), for occluder caching."""
 
     @wp.func
     def blocks(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> bool:
@@ -191,15 +203,17 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
     walk = make_any_hit(blocks, translucent)
 
     @wp.func
-    def trace(p: wp.vec3, s: wp.vec3, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
-              depth: wp.array[wp.int64]):
+    def trace_hit(p: wp.vec3, s: wp.vec3, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
+                  depth: wp.array[wp.int64]):
         met = bool(False)
         total = wp.int64(0)
+        hit = int(-1)
         if wp.static(brute_force):
             for c in range(verts.shape[0] // 3):
                 if blocks(p, s, c, verts, normals):
                     met = True
                     if wp.static(not translucent):
+                        hit = c
                         break
                     total = absorb(total, depth[c])  # depth holds one entry per caster only then
                     if total < wp.int64(0):
@@ -210,10 +224,16 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
             if wp.static(not directional):
                 d = s - p
                 max_t = 1.0
-            met, total = walk(bvh, p, s, d, max_t, verts, normals, depth)
+            met, total, hit = walk(bvh, p, s, d, max_t, verts, normals, depth)
+        return met, total, hit
+
+    @wp.func
+    def trace(p: wp.vec3, s: wp.vec3, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
+              depth: wp.array[wp.int64]):
+        met, total, hit = trace_hit(p, s, bvh, verts, normals, depth)
         return met, total
 
-    return blocks, trace
+    return blocks, trace, trace_hit
 
 
 @wp.func
@@ -230,7 +250,9 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
     ``group = 1`` and the receiver's light frustum; for hard shadows, the volume swept from the
     group's box to the light), then tests each segment against that list, or through the BVH where
     the list overflowed, or against every caster (the oracle)."""
-    blocks, trace = _make_tracers(directional, translucent, brute_force)
+    blocks, trace, trace_hit = _make_tracer_parts(directional, translucent, brute_force)
+    _RECENT = max(1, OCCLUDER_CACHE)
+    _Recent = wp.types.vector(length=_RECENT, dtype=wp.int32)
     slabs = FRUSTUM_SLABS if group == 1 else HARD_SLABS
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -261,6 +283,10 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
             cand = _gather(bvh, lo, hi, reach_lo, reach_hi, wp.static(slabs), max_visits, lo, verts, light, poly)
             n = cand[MAX_CANDIDATES]
             gathered[g] = n
+        recent = _Recent()  # casters that blocked this thread's last blocked segments, -1 unused
+        for r in range(wp.static(_RECENT)):
+            recent[r] = -1
+        slot = int(0)
         for i in range(first, last):
             p = receivers[i]
             n_blocked = int(0)
@@ -272,7 +298,16 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                     met = bool(False)
                     total = wp.int64(0)
                     if n < 0:
-                        met, total = trace(p, s, bvh, verts, normals, depth)
+                        # opaque casters: the last blocker first (any blocker gives the same answer)
+                        if wp.static(OCCLUDER_CACHE > 0 and not translucent):
+                            for r in range(wp.static(_RECENT)):
+                                if not met and recent[r] >= 0:
+                                    met = blocks(p, s, recent[r], verts, normals)
+                        if not met:
+                            met, total, hit = trace_hit(p, s, bvh, verts, normals, depth)
+                            if met and wp.static(OCCLUDER_CACHE > 0):
+                                recent[slot] = hit
+                                slot = (slot + 1) % wp.static(_RECENT)
                     for j in range(n):
                         if blocks(p, s, cand[j], verts, normals):
                             met = True
