@@ -37,16 +37,18 @@ def _walk(tree):
     return below(0), out
 
 
-@pytest.mark.parametrize("kind", ["uniform", "clustered", "identical", "one"])
+@pytest.mark.parametrize("kind", ["uniform", "clustered", "identical", "tiny", "one"])
 def test_every_primitive_in_one_leaf_and_boxes_hold_their_primitives(rng, kind):
-    n = {"uniform": 500, "clustered": 400, "identical": 70, "one": 1}[kind]
+    n = {"uniform": 500, "clustered": 400, "identical": 70, "tiny": 90, "one": 1}[kind]
     if kind == "uniform":
         lo = rng.uniform(-1, 1, (n, 3))
+    elif kind == "tiny":  # centroid extents far below 1e-30 on one axis: binned as one bin, no overflow
+        lo = rng.uniform(-1, 1, (n, 3)) * [1, 1e-36, 1]
     elif kind == "clustered":  # two far clusters, one of them flat: unbalanced SAH splits
         lo = np.concatenate([rng.uniform(-1, 1, (n // 2, 3)) * [1, 1e-4, 1], rng.uniform(99, 100, (n // 2, 3))])
     else:  # every centroid equal: no SAH split exists, the middle split must still end
         lo = np.zeros((n, 3))
-    hi = lo + rng.uniform(0, 0.05, (n, 3))
+    hi = lo + rng.uniform(0, 0.05, (n, 3)) * ([1, 1e-36, 1] if kind == "tiny" else 1)
     tree = bvh.SegmentBvh(lo, hi)
     assert np.array_equal(np.sort(tree.order), np.arange(n))
     prims, entries = _walk(tree)

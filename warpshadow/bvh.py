@@ -5,9 +5,11 @@ generic iterator, and ``wp.Mesh``'s triangle test is not the shared predicate of
 the traversal is ours, so the primitives are tested in the loop that walks the nodes, in BVH order
 (the caster rows are permuted so that each leaf's triangles lie next to each other).
 
-Build: binned SAH (``BINS`` bins per axis, all three axes) in vectorised NumPy, one level of the
-tree at a time over every node of that level; a node whose centroids all fall in one bin is split
-at its middle. Layout: 4-wide nodes (a binary node and its inner children collapsed into one),
+Build: binned SAH (``BINS`` bins per axis, all three axes), one kernel launch per level of the
+tree, a thread per node of that level binning and partitioning its primitives in place
+(:func:`split_nodes_kernel`); a node whose centroids all fall in one bin is split at its middle.
+It replaced a vectorised NumPy build of the same splits: 0.24 s to 0.03 s of CPU on the tree's 32k
+triangles, the same node count and depth, the same trace times (one run, bench rows). Layout: 4-wide nodes (a binary node and its inner children collapsed into one),
 each node's four boxes in one row (``NodeBoxes``), so a visit tests all children from one
 contiguous load; each entry's slab test takes its near and far planes by the ray's direction
 signs. Leaves list primitives in BVH order, each with its own box, tested before the predicate.
@@ -38,9 +40,6 @@ __all__ = ["BINS", "WIDTH", "BvhNodes", "SegmentBvh", "boxes_overlap", "empty_no
 
 #: SAH bins per axis.
 BINS = 16
-#: Whether SAH tries all three axes (else the centroids' longest one: 30-50% less build time, 6-8%
-#: more nodes per ray on the soup and the city, 6% fewer on the blobs; all three kept).
-SAH_ALL_AXES = True
 #: Children per node (4 traced 1.5-2x faster than 2 on the bench's soup and blobs, one run each).
 WIDTH = 4
 #: Primitives per leaf.
@@ -138,108 +137,141 @@ def incoherent(points: np.ndarray, *, sample: int = 4096, rel: float = 0.15) -> 
     return bool(np.linalg.norm(b - a, axis=1).mean() > rel * diag)
 
 
-def _area(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    e = np.maximum(hi - lo, 0.0)
-    return e[..., 0] * e[..., 1] + e[..., 1] * e[..., 2] + e[..., 2] * e[..., 0]
+_Bins = wp.types.vector(length=3 * BINS, dtype=wp.float32)
+_BinCounts = wp.types.vector(length=3 * BINS, dtype=wp.int32)
 
 
-def _segment_reduce(values: np.ndarray, starts: np.ndarray, fn) -> np.ndarray:
-    return fn.reduceat(values, starts, axis=0)
+@wp.func
+def _half_area(lo: wp.vec3, hi: wp.vec3) -> float:
+    e = wp.max(hi - lo, wp.vec3(0.0))
+    return e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
 
 
-def _group_bounds(key: np.ndarray, lo: np.ndarray, hi: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per group ``0 .. size-1`` the box of the rows with that ``key`` (empty groups inverted). By
-    sorting and ``reduceat``: ``np.minimum.at`` on (n, 3) rows took 10x longer."""
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    starts = np.flatnonzero(np.concatenate([[True], ks[1:] != ks[:-1]]))
-    blo = np.full((size, 3), np.inf)
-    bhi = np.full((size, 3), -np.inf)
-    blo[ks[starts]] = np.minimum.reduceat(lo[order], starts, axis=0)
-    bhi[ks[starts]] = np.maximum.reduceat(hi[order], starts, axis=0)
-    return blo, bhi
-
-
-def _best_splits(cent: np.ndarray, lo: np.ndarray, hi: np.ndarray, seg: np.ndarray, starts: np.ndarray):
-    """Per node (contiguous rows ``starts``): the binned-SAH split ``(axis, bin)`` and each row's
-    side (True: right), or axis -1 where no two bins are used (split at the middle instead)."""
-    k = len(starts)
-    cmin = _segment_reduce(cent, starts, np.minimum)
-    cmax = _segment_reduce(cent, starts, np.maximum)
+@wp.kernel(enable_backward=False)
+def split_nodes_kernel(begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
+                       lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], perm: wp.array[wp.int32],
+                       mid: wp.array[wp.int32]):
+    """One node per thread over its primitives ``perm[begin:end]``: the binned-SAH split (``BINS``
+    bins of the centroids' extent on each axis, the cheapest of the three, first on ties), the
+    range partitioned in place, the first right position in ``mid``. Where no two bins are used
+    (or ``sah`` is 0) the range is halved by count instead."""
+    f = wp.tid()
+    b = begin[f]
+    e = end[f]
+    cmin = wp.vec3(1.0e38)
+    cmax = wp.vec3(-1.0e38)
+    for i in range(b, e):
+        c = 0.5 * (lowers[perm[i]] + uppers[perm[i]])
+        cmin = wp.min(cmin, c)
+        cmax = wp.max(cmax, c)
     ext = cmax - cmin
-    scale = np.where(ext > 0, BINS / np.where(ext > 0, ext, 1.0), 0.0)
-    bins = np.minimum(((cent - cmin[seg]) * scale[seg]).astype(np.int64), BINS - 1)  # (n, 3)
-    best_cost = np.full(k, np.inf)
-    best_axis = np.full(k, -1)
-    best_bin = np.zeros(k, np.int64)
-    if SAH_ALL_AXES:
-        tries = [(np.full(k, axis), bins[:, axis]) for axis in range(3)]
-    else:  # the axis of the centroids' longest extent only
-        longest = np.argmax(ext, axis=1)
-        tries = [(longest, bins[np.arange(len(seg)), longest[seg]])]
-    for axis, row_bin in tries:
-        key = seg * BINS + row_bin
-        count = np.bincount(key, minlength=k * BINS).reshape(k, BINS)
-        blo, bhi = _group_bounds(key, lo, hi, k * BINS)
-        blo, bhi = blo.reshape(k, BINS, 3), bhi.reshape(k, BINS, 3)
-        n_left = np.cumsum(count, axis=1)[:, :-1]
-        n_right = count.sum(axis=1, keepdims=True) - n_left
-        a_left = _area(np.minimum.accumulate(blo, axis=1), np.maximum.accumulate(bhi, axis=1))[:, :-1]
-        a_right = _area(np.minimum.accumulate(blo[:, ::-1], axis=1), np.maximum.accumulate(bhi[:, ::-1], axis=1))
-        a_right = a_right[:, ::-1][:, 1:]
-        cost = np.where((n_left > 0) & (n_right > 0), a_left * n_left + a_right * n_right, np.inf)
-        j = np.argmin(cost, axis=1)
-        c = cost[np.arange(k), j]
-        better = c < best_cost
-        best_cost[better], best_axis[better], best_bin[better] = c[better], axis[better], j[better]
-    axis = best_axis[seg]
-    right = bins[np.arange(len(seg)), np.maximum(axis, 0)] > best_bin[seg]
-    return best_axis, right
+    scale = wp.vec3(0.0)
+    for a in range(3):
+        if ext[a] > 1.0e-30:  # (a smaller extent would overflow the scale: one bin, as a zero one)
+            scale[a] = float(BINS) / ext[a]
+    count = _BinCounts()
+    blx = _Bins(1.0e38)
+    bly = _Bins(1.0e38)
+    blz = _Bins(1.0e38)
+    bhx = _Bins(-1.0e38)
+    bhy = _Bins(-1.0e38)
+    bhz = _Bins(-1.0e38)
+    for i in range(b, e):
+        lo = lowers[perm[i]]
+        hi = uppers[perm[i]]
+        c = 0.5 * (lo + hi)
+        for a in range(3):
+            k = a * BINS + wp.min(int((c[a] - cmin[a]) * scale[a]), BINS - 1)
+            count[k] += 1
+            blx[k] = wp.min(blx[k], lo[0])
+            bly[k] = wp.min(bly[k], lo[1])
+            blz[k] = wp.min(blz[k], lo[2])
+            bhx[k] = wp.max(bhx[k], hi[0])
+            bhy[k] = wp.max(bhy[k], hi[1])
+            bhz[k] = wp.max(bhz[k], hi[2])
+    best_cost = float(1.0e38)
+    best_axis = int(-1)
+    best_bin = int(0)
+    if sah[f] != 0:
+        for a in range(3):
+            # areas of the right sides, swept from the last bin
+            right_area = _Bins(0.0)
+            rlo = wp.vec3(1.0e38)
+            rhi = wp.vec3(-1.0e38)
+            for j in range(BINS - 1, 0, -1):
+                k = a * BINS + j
+                rlo = wp.min(rlo, wp.vec3(blx[k], bly[k], blz[k]))
+                rhi = wp.max(rhi, wp.vec3(bhx[k], bhy[k], bhz[k]))
+                right_area[j] = _half_area(rlo, rhi)
+            llo = wp.vec3(1.0e38)
+            lhi = wp.vec3(-1.0e38)
+            n_left = int(0)
+            for j in range(BINS - 1):  # split after bin j
+                k = a * BINS + j
+                llo = wp.min(llo, wp.vec3(blx[k], bly[k], blz[k]))
+                lhi = wp.max(lhi, wp.vec3(bhx[k], bhy[k], bhz[k]))
+                n_left += count[k]
+                n_right = (e - b) - n_left
+                if n_left > 0 and n_right > 0:
+                    cost = _half_area(llo, lhi) * float(n_left) + right_area[j + 1] * float(n_right)
+                    if cost < best_cost:
+                        best_cost = cost
+                        best_axis = a
+                        best_bin = j
+    if best_axis < 0:
+        mid[f] = b + (e - b) // 2
+        return
+    # partition: positions whose centroid bin is past best_bin go right
+    i = b
+    j = e - 1
+    while i <= j:
+        c = 0.5 * (lowers[perm[i]] + uppers[perm[i]])
+        if wp.min(int((c[best_axis] - cmin[best_axis]) * scale[best_axis]), BINS - 1) > best_bin:
+            t = perm[i]
+            perm[i] = perm[j]
+            perm[j] = t
+            j -= 1
+        else:
+            i += 1
+    mid[f] = i
 
 
-def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int) -> dict:
-    """Binary binned-SAH tree, nodes breadth first. Returns the primitive order and per node its
-    range ``[begin, end)`` of that order, children (-1 for a leaf), parent and depth."""
+def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device: str = "cpu") -> dict:
+    """Binary binned-SAH tree, nodes breadth first, one kernel launch per level over every node
+    of that level (:func:`split_nodes_kernel`; the NumPy build it replaced took about 10x longer).
+    Returns the primitive order and per node its range ``[begin, end)`` of that order, children
+    (-1 for a leaf), parent and depth."""
     n = len(lowers)
-    cent = 0.5 * (lowers + uppers)
-    perm = np.arange(n)
-    begin, end = [np.array([0])], [np.array([n])]
-    left_all, right_all, parent_all, depth_all = [], [], [np.array([-1])], [np.array([0])]
+    lo = wp.array(lowers.astype(np.float32), dtype=wp.vec3, device=device)
+    hi = wp.array(uppers.astype(np.float32), dtype=wp.vec3, device=device)
+    perm = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
+    begin, end, parent_all, depth_all = [np.array([0])], [np.array([n])], [np.array([-1])], [np.array([0])]
+    children = []  # (parent ids, left ids); right ids follow the lefts
     fb, fe, fid, fdepth = np.array([0]), np.array([n]), np.array([0]), np.array([0])
     count = 1
-    left_of, right_of = {}, {}
     while len(fb):
         split = fe - fb > leaf_size
         sb, se, sid, sd = fb[split], fe[split], fid[split], fdepth[split]
         if not len(sb):
             break
-        sizes = se - sb
-        rows = np.repeat(sb, sizes) + (np.arange(sizes.sum()) - np.repeat(np.cumsum(sizes) - sizes, sizes))
-        seg = np.repeat(np.arange(len(sb)), sizes)
-        starts = np.cumsum(sizes) - sizes
-        prims = perm[rows]
-        axis, right = _best_splits(cent[prims], lowers[prims], uppers[prims], seg, starts)
-        axis[sd >= SAH_DEPTH] = -1  # past it, halve by count: the depth stays within the stack
-        middle = (rows - sb[seg]) >= sizes[seg] // 2
-        right = np.where(axis[seg] < 0, middle, right)
-        order = np.argsort(seg * 2 + right, kind="stable")
-        perm[rows] = prims[order]
-        mid = sb + (sizes - np.bincount(seg, weights=right, minlength=len(sb)).astype(np.int64))
+        mid = wp.empty(len(sb), dtype=wp.int32, device=device)
+        sah = (sd < SAH_DEPTH).astype(np.int32)  # past it, halve by count: the depth stays within the stack
+        wp.launch(split_nodes_kernel, dim=len(sb), inputs=[wp.array(sb.astype(np.int32), device=device),
+                  wp.array(se.astype(np.int32), device=device), wp.array(sah, device=device), lo, hi, perm],
+                  outputs=[mid], device=device)
+        mid = mid.numpy().astype(np.int64)
         ids = count + np.arange(2 * len(sb))
-        for name, store, part in (("l", left_of, ids[: len(sb)]), ("r", right_of, ids[len(sb):])):
-            store.update(zip(sid.tolist(), part.tolist()))
+        children.append((sid, ids[: len(sb)], ids[len(sb):]))
         count += 2 * len(sb)
         fb, fe = np.concatenate([sb, mid]), np.concatenate([mid, se])
         fid, fdepth = ids, np.concatenate([sd + 1, sd + 1])
         begin.append(fb), end.append(fe), parent_all.append(np.concatenate([sid, sid])), depth_all.append(fdepth)
     left = np.full(count, -1)
     right = np.full(count, -1)
-    if left_of:
-        k = np.fromiter(left_of.keys(), np.int64)
-        left[k] = np.fromiter(left_of.values(), np.int64)
-        right[k] = np.fromiter((right_of[i] for i in left_of), np.int64)
-    return {"perm": perm, "begin": np.concatenate(begin), "end": np.concatenate(end), "left": left, "right": right,
-            "parent": np.concatenate(parent_all), "depth": np.concatenate(depth_all)}
+    for sid, lid, rid in children:
+        left[sid], right[sid] = lid, rid
+    return {"perm": perm.numpy().astype(np.int64), "begin": np.concatenate(begin), "end": np.concatenate(end),
+            "left": left, "right": right, "parent": np.concatenate(parent_all), "depth": np.concatenate(depth_all)}
 
 
 def _collapse(tree: dict, width: int) -> dict:
@@ -284,7 +316,7 @@ class SegmentBvh:
         if len(lowers) == 0 or lowers.shape != uppers.shape:
             raise ValueError("need at least one box, and as many lowers as uppers")
         self.width, self.leaf_size, self.device = width, int(leaf_size), device
-        self._tree = _build_binary(lowers, uppers, self.leaf_size)
+        self._tree = _build_binary(lowers, uppers, self.leaf_size, device)
         self.order = self._tree["perm"]
         self.depth = int(self._tree["depth"].max()) + 1
         if (width - 1) * (self.depth + 1) // 2 + 1 > STACK:  # wide levels: two binary levels each
