@@ -60,10 +60,11 @@ HARD_SLABS = 4
 #: Whether incoherent receivers (``bvh.incoherent``) are traced in 3D Morton order (results put
 #: back in the caller's order).
 MORTON_ORDER = True
-#: Casters that blocked a thread's last blocked segments (the previous samples of the receiver, or
-#: the previous receivers of a hard group), tested before walking the BVH (0: none): an opaque
+#: Whether a thread tests the caster that blocked its last blocked segment (the previous sample of
+#: the receiver, or a previous receiver of a hard group) before its list or the BVH: an opaque
 #: segment's answer does not depend on which blocker is found. Translucent casters sum every one.
-OCCLUDER_CACHE = 1
+#: Two or four recent blockers paid less than one (one run: tree, soup, blobs, city vertices).
+OCCLUDER_CACHE = True
 # the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
 _GatherStack = wp.types.vector(length=_GATHER_STACK, dtype=wp.int32)
@@ -251,8 +252,6 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
     group's box to the light), then tests each segment against that list, or through the BVH where
     the list overflowed, or against every caster (the oracle)."""
     blocks, trace, trace_hit = _make_tracer_parts(directional, translucent, brute_force)
-    _RECENT = max(1, OCCLUDER_CACHE)
-    _Recent = wp.types.vector(length=_RECENT, dtype=wp.int32)
     slabs = FRUSTUM_SLABS if group == 1 else HARD_SLABS
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -283,10 +282,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
             cand = _gather(bvh, lo, hi, reach_lo, reach_hi, wp.static(slabs), max_visits, lo, verts, light, poly)
             n = cand[MAX_CANDIDATES]
             gathered[g] = n
-        recent = _Recent()  # casters that blocked this thread's last blocked segments, -1 unused
-        for r in range(wp.static(_RECENT)):
-            recent[r] = -1
-        slot = int(0)
+        last_hit = int(-1)  # the caster that blocked this thread's last blocked segment (opaque)
         for i in range(first, last):
             p = receivers[i]
             n_blocked = int(0)
@@ -297,25 +293,24 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                     s = samples[w * 32 + k]
                     met = bool(False)
                     total = wp.int64(0)
-                    if n < 0:
-                        # opaque casters: the last blocker first (any blocker gives the same answer)
-                        if wp.static(OCCLUDER_CACHE > 0 and not translucent):
-                            for r in range(wp.static(_RECENT)):
-                                if not met and recent[r] >= 0:
-                                    met = blocks(p, s, recent[r], verts, normals)
-                        if not met:
+                    if wp.static(OCCLUDER_CACHE and not translucent):
+                        # the last blocker first: an opaque segment's answer is any blocker's
+                        if last_hit >= 0:
+                            met = blocks(p, s, last_hit, verts, normals)
+                    if not met:
+                        if n < 0:
                             met, total, hit = trace_hit(p, s, bvh, verts, normals, depth)
-                            if met and wp.static(OCCLUDER_CACHE > 0):
-                                recent[slot] = hit
-                                slot = (slot + 1) % wp.static(_RECENT)
-                    for j in range(n):
-                        if blocks(p, s, cand[j], verts, normals):
-                            met = True
-                            if wp.static(not translucent):
-                                break
-                            total = absorb(total, depth[cand[j]])
-                            if total < wp.int64(0):
-                                break
+                            if met:
+                                last_hit = hit
+                        for j in range(n):
+                            if blocks(p, s, cand[j], verts, normals):
+                                met = True
+                                if wp.static(not translucent):
+                                    last_hit = cand[j]
+                                    break
+                                total = absorb(total, depth[cand[j]])
+                                if total < wp.int64(0):
+                                    break
                     if met:
                         word = word | (wp.uint32(1) << wp.uint32(k))
                         n_blocked += 1
@@ -415,10 +410,14 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
     changes only the time."""
     if launches < 64:  # too little work to matter
         return True
-    block = max(1, launches // 512)  # (city-vertices hard, 556 groups: lists cost 1.8x there)
+    # runs of at least 32 launches (a hard group is 32 receivers): shorter ones timed too noisily
+    # (cornell hard, 6144 groups: lists were picked 7 times out of 10 in runs of 12)
+    block = max(1, launches // 512, min(32, launches // 64))  # (city-vertices hard, 556 groups: lists cost 1.8x)
     spent = [0.0, 0.0]
     for k, place in enumerate((0, 5, 2, 7, 4, 1, 6, 3)):
-        for arm, budget in enumerate((visits, 0)):
+        # the arm run second at a place finds its receivers and nodes in cache: alternate the first
+        arms = ((0, visits), (1, 0)) if k % 2 == 0 else ((1, 0), (0, visits))
+        for arm, budget in arms:
             # this thread's CPU time, not wall time: other processes on a shared machine would
             # otherwise decide the choice (the trial launches run on the calling thread)
             t0 = time.thread_time()
