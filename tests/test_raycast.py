@@ -113,6 +113,28 @@ def test_receivers_all_around_an_area_light(rng, monkeypatch, light_name):
     assert 0.1 < a.visibility.mean() < 0.95
 
 
+@pytest.mark.parametrize("use_lists", [False, True])
+@pytest.mark.parametrize("light_name", ["point", "directional", "disk"])
+def test_occluder_cache_hits_and_changes_no_bit(rng, monkeypatch, use_lists, light_name):
+    # large overlapping casters block many segments in a row, so the last blocker is often the
+    # answer; it may be a caster that a receiver's own list or BVH walk would have found later, or
+    # one a later receiver of the group never gathered: any blocker decides an opaque segment
+    monkeypatch.setattr(rc, "_probe_lists", lambda *a, **k: use_lists)
+    pts, idx = random_soup(rng, 60, spread=1.0, size=0.9)
+    scene = ws.Scene.from_arrays(pts, idx)
+    g = np.linspace(-1.5, 1.5, 48)
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [-1.4], g), -1).reshape(-1, 3))
+    light = LIGHTS[light_name]
+    a = raycast(scene, rec, light, samples=40)
+    _assert_same(a, raycast_oracle(scene, rec, light, samples=40))
+    blocked = a.counters["raycast/blocked rays"]
+    assert 0.1 * blocked < a.counters["raycast/occluder cache hits"] < blocked
+    translucent = ws.Scene.from_arrays(pts, idx, opacity=np.full(len(idx), 0.5, np.float32))
+    b = raycast(translucent, rec, light, samples=40)  # every crossed caster counts: no cache
+    _assert_same(b, raycast_oracle(translucent, rec, light, samples=40))
+    assert b.counters["raycast/occluder cache hits"] == 0
+
+
 def test_crowded_frusta_fall_back_to_single_rays(rng):
     pts, idx = random_soup(rng, 700, spread=1.2, size=0.5)
     scene = ws.Scene.from_arrays(pts, idx)

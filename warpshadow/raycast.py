@@ -260,6 +260,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
         receivers: wp.array[wp.vec3], samples: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
         scene_center: wp.vec3, scene_radius: float, max_visits: int,
         bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
+        cached: wp.array[wp.int32],
     ):
         g = base + wp.tid()
         first = g * group
@@ -283,6 +284,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
             n = cand[MAX_CANDIDATES]
             gathered[g] = n
         last_hit = int(-1)  # the caster that blocked this thread's last blocked segment (opaque)
+        hits = int(0)
         for i in range(first, last):
             p = receivers[i]
             n_blocked = int(0)
@@ -297,6 +299,8 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                         # the last blocker first: an opaque segment's answer is any blocker's
                         if last_hit >= 0:
                             met = blocks(p, s, last_hit, verts, normals)
+                            if met:
+                                hits += 1
                     if not met:
                         if n < 0:
                             met, total, hit = trace_hit(p, s, bvh, verts, normals, depth)
@@ -321,6 +325,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                 visibility[i] = wp.float32(transmitted / wp.float64(m))
             else:
                 visibility[i] = wp.float32(m - n_blocked) / wp.float32(m)
+        cached[g] = hits
 
     return visibility_kernel
 
@@ -475,7 +480,8 @@ def _run(
     bits = wp.zeros((n, (m + 31) // 32), dtype=wp.uint32, device=device)
     vis = wp.ones(n, dtype=wp.float32, device=device)
     gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
-    outputs = [bits, vis, gathered]
+    cached = wp.zeros(launches, dtype=wp.int32, device=device)
+    outputs = [bits, vis, gathered, cached]
     if geo.count and n:
         positions = receivers.positions
         if order is not None:
@@ -503,6 +509,7 @@ def _run(
         g = gathered.numpy()
         counters[f"raycast/gathered {'groups' if hard else 'receivers'}"] = int(np.count_nonzero(g >= 0))
         counters["raycast/candidates gathered"] = int(g[g > 0].sum())
+        counters["raycast/occluder cache hits"] = int(cached.numpy().sum())
     return ShadowResult(
         method="raycast_oracle" if brute_force else "raycast",
         visibility=vis_np,
