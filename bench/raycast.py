@@ -16,7 +16,8 @@ triangle test) and ``embree`` (``rtcOccluded`` through embreex, whose ``run`` ta
 threads split the rays over a thread pool). Each runs ``--repeats`` times after a warm-up (compile,
 structures built once and cached by the scene) and the medians of wall and CPU time are reported
 (on a shared machine a one-thread run's CPU time is the steadier figure); ``build_s`` is the
-structure's build time apart. Agreement: the fraction of rays decided the same as ``warpshadow``
+structure's build time apart, and ``cold_cpu_s`` the CPU time of a fresh scene's first call (the
+build included; for Embree the scene made and the rays traced once, its BVH built on that trace). Agreement: the fraction of rays decided the same as ``warpshadow``
 (the other engines have their own triangle tests, so a few grazing rays may differ).
 
 Run:  python bench/raycast.py [--rows soup blobs tree --threads 1 --repeats 5 --out bench/out/raycast.jsonl]
@@ -122,24 +123,31 @@ def bench_case(row, mode, scene, rec, light, m, args, emit):
     rays = len(origins)
     base = {"row": row, "mode": mode, "rays": rays, "receivers": len(rec), "samples": m,
             "triangles": scene.num_triangles, "light": type(light).__name__}
-    scene._device_cache.clear()
-    first = raycast(scene, rec, light, samples=m, threads=1)
-    build = first.timings["build"]
-    ref = first.blocked().reshape(-1)
+    raycast(scene, rec, light, samples=m, threads=1)  # compiled (and the receivers' arrays touched)
     for threads in args.threads:
+        # cold: a fresh scene's first call, BVH build included (CPU time of this process)
+        scene._device_cache.clear()
+        c0 = time.process_time()
+        first = raycast(scene, rec, light, samples=m, threads=threads)
+        cold = time.process_time() - c0
+        build = first.timings["build"]
+        ref = first.blocked().reshape(-1)
         sec, cpu, res = median_times(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t), args.repeats)
         emit({**base, "engine": "warpshadow", "threads": threads, "seconds": sec, "cpu_seconds": cpu, "build_s": build,
-              "mrays_per_s": rays / sec / 1e6, "counters": res.counters})
+              "cold_cpu_s": cold, "mrays_per_s": rays / sec / 1e6, "counters": res.counters})
         engines = [("wp.Mesh", mesh_tracer)] + ([("embree", embree_tracer)] if args.embree else [])
         for engine, make in engines:
-            tb = time.perf_counter()
+            # cold: the structure made and the rays traced once (Embree builds its BVH on the first trace)
+            tb, c0 = time.perf_counter(), time.process_time()
             trace = make(scene, origins, dirs, tfar, threads)
             build_s = time.perf_counter() - tb
+            trace()
+            cold = time.process_time() - c0
             sec, cpu, hit = median_times(trace, args.repeats)
             hit = np.asarray(hit)
             blocked = hit if hit.dtype == bool else hit != -1
             emit({**base, "engine": engine, "threads": threads, "seconds": sec, "cpu_seconds": cpu, "build_s": build_s,
-                  "mrays_per_s": rays / sec / 1e6, "agreement": float(np.mean(blocked == ref))})
+                  "cold_cpu_s": cold, "mrays_per_s": rays / sec / 1e6, "agreement": float(np.mean(blocked == ref))})
 
 
 def median_times(fn, repeats):
@@ -199,6 +207,8 @@ def main(argv=None):
     print(_summary(rows, "seconds"))
     print("CPU seconds (with one thread the steadier figure on a shared machine):")
     print(_summary(rows, "cpu_seconds"))
+    print("cold CPU seconds (a fresh scene's first call: warpshadow's BVH build, Embree's, wp.Mesh's included):")
+    print(_summary(rows, "cold_cpu_s"))
     print(f"appended to {out}")
 
 

@@ -415,9 +415,10 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
     changes only the time."""
     if launches < 64:  # too little work to matter
         return True
-    # runs of at least 32 launches (a hard group is 32 receivers): shorter ones timed too noisily
-    # (cornell hard, 6144 groups: lists were picked 7 times out of 10 in runs of 12)
-    block = max(1, launches // 512, min(32, launches // 64))  # (city-vertices hard, 556 groups: lists cost 1.8x)
+    # runs of 32 launches (a hard group is 32 receivers) where the call has 192 times that: shorter
+    # ones timed too noisily (cornell hard, 6144 groups: the 1.7x slower arm was picked 3 times in 10
+    # with runs of 12); short calls keep short runs (city-vertices hard, 556 groups: lists cost 1.8x)
+    block = max(1, launches // 512, min(32, launches // 192))
     spent = [0.0, 0.0]
     for k, place in enumerate((0, 5, 2, 7, 4, 1, 6, 3)):
         # the arm run second at a place finds its receivers and nodes in cache: alternate the first
