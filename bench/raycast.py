@@ -17,7 +17,8 @@ threads split the rays over a thread pool). Each runs ``--repeats`` times after 
 structures built once and cached by the scene) and the medians of wall and CPU time are reported
 (on a shared machine a one-thread run's CPU time is the steadier figure); ``build_s`` is the
 structure's build time apart, and ``cold_cpu_s`` the CPU time of a fresh scene's first call (the
-build included; for Embree the scene made and the rays traced once, its BVH built on that trace). Agreement: the fraction of rays decided the same as ``warpshadow``
+build included; for Embree the scene made and the rays traced once, its BVH built on that trace),
+the median of ``--cold-repeats`` such calls. Agreement: the fraction of rays decided the same as ``warpshadow``
 (the other engines have their own triangle tests, so a few grazing rays may differ).
 
 Run:  python bench/raycast.py [--rows soup blobs tree --threads 1 --repeats 5 --out bench/out/raycast.jsonl]
@@ -125,11 +126,14 @@ def bench_case(row, mode, scene, rec, light, m, args, emit):
             "triangles": scene.num_triangles, "light": type(light).__name__}
     raycast(scene, rec, light, samples=m, threads=1)  # compiled (and the receivers' arrays touched)
     for threads in args.threads:
-        # cold: a fresh scene's first call, BVH build included (CPU time of this process)
-        scene._device_cache.clear()
-        c0 = time.process_time()
-        first = raycast(scene, rec, light, samples=m, threads=threads)
-        cold = time.process_time() - c0
+        # cold: a fresh scene's first call, BVH build included (CPU time of this process, median)
+        colds = []
+        for _ in range(args.cold_repeats):
+            scene._device_cache.clear()
+            c0 = time.process_time()
+            first = raycast(scene, rec, light, samples=m, threads=threads)
+            colds.append(time.process_time() - c0)
+        cold = float(np.median(colds))
         build = first.timings["build"]
         ref = first.blocked().reshape(-1)
         sec, cpu, res = median_times(lambda t=threads: raycast(scene, rec, light, samples=m, threads=t), args.repeats)
@@ -138,11 +142,14 @@ def bench_case(row, mode, scene, rec, light, m, args, emit):
         engines = [("wp.Mesh", mesh_tracer)] + ([("embree", embree_tracer)] if args.embree else [])
         for engine, make in engines:
             # cold: the structure made and the rays traced once (Embree builds its BVH on the first trace)
-            tb, c0 = time.perf_counter(), time.process_time()
-            trace = make(scene, origins, dirs, tfar, threads)
-            build_s = time.perf_counter() - tb
-            trace()
-            cold = time.process_time() - c0
+            colds = []
+            for _ in range(args.cold_repeats):
+                tb, c0 = time.perf_counter(), time.process_time()
+                trace = make(scene, origins, dirs, tfar, threads)
+                build_s = time.perf_counter() - tb
+                trace()
+                colds.append(time.process_time() - c0)
+            cold = float(np.median(colds))
             sec, cpu, hit = median_times(trace, args.repeats)
             hit = np.asarray(hit)
             blocked = hit if hit.dtype == bool else hit != -1
@@ -184,6 +191,7 @@ def main(argv=None):
     parser.add_argument("--height", type=int, default=384)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, nargs="*", default=[1])
+    parser.add_argument("--cold-repeats", type=int, default=3, help="fresh-scene first calls timed (median)")
     parser.add_argument("--rows", "--scenes", nargs="*", default=list(ROWS), choices=ROWS)
     parser.add_argument("--no-embree", dest="embree", action="store_false")
     parser.add_argument("--out", default=str(ROOT / "bench" / "out" / "raycast.jsonl"))

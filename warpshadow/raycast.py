@@ -17,6 +17,12 @@ volume swept from their box to the light. Its segments then test only that list.
 pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off.
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
+Occluder cache. Opaque casters: a thread first tests the caster that blocked its last blocked
+segment (the previous sample of the receiver, or a previous receiver of its hard group), then its
+list or the BVH. Which blocker decides an opaque segment does not matter, so no bit changes;
+translucent casters sum every crossed one and skip it. Measured 1.2-1.5x on the rows that walk the
+BVH ray by ray where blockers are shared (tree, soup, city vertices soft), about even on the blobs.
+
 Semi-transparent casters: the transmittance of a segment is ``exp(-sum of optical depths)`` of
 the triangles it crosses, the depths summed as 2**-40 fixed-point integers
 (``Scene.optical_depth_fixed``), so the result does not depend on the order the triangles are
