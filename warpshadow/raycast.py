@@ -69,7 +69,8 @@ MORTON_ORDER = True
 #: Whether a thread tests the caster that blocked its last blocked segment (the previous sample of
 #: the receiver, or a previous receiver of a hard group) before its list or the BVH: an opaque
 #: segment's answer does not depend on which blocker is found. Translucent casters sum every one.
-#: Two or four recent blockers paid less than one (one run: tree, soup, blobs, city vertices).
+#: A miss clears it until the next blocker found (even or 1.04-1.09x against keeping it: blobs,
+#: soup); two or four recent blockers paid less than one (one run: tree, soup, blobs, city vertices).
 OCCLUDER_CACHE = True
 # the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
@@ -307,6 +308,8 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                             met = blocks(p, s, last_hit, verts, normals)
                             if met:
                                 hits += 1
+                            else:  # tested again only once the walk finds a blocker: misses cost
+                                last_hit = -1
                     if not met:
                         if n < 0:
                             met, total, hit = trace_hit(p, s, bvh, verts, normals, depth)
