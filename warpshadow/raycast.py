@@ -17,6 +17,12 @@ volume swept from their box to the light. Its segments then test only that list.
 pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off.
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
+Occluder cache. Opaque casters: a thread first tests the caster that blocked its last blocked
+segment (the previous sample of the receiver, or a previous receiver of its hard group), then its
+list or the BVH. Which blocker decides an opaque segment does not matter, so no bit changes;
+translucent casters sum every crossed one and skip it. Measured 1.2-1.5x on the rows that walk the
+BVH ray by ray where blockers are shared (tree, soup, city vertices soft), about even on the blobs.
+
 Semi-transparent casters: the transmittance of a segment is ``exp(-sum of optical depths)`` of
 the triangles it crosses, the depths summed as 2**-40 fixed-point integers
 (``Scene.optical_depth_fixed``), so the result does not depend on the order the triangles are
@@ -60,6 +66,12 @@ HARD_SLABS = 4
 #: Whether incoherent receivers (``bvh.incoherent``) are traced in 3D Morton order (results put
 #: back in the caller's order).
 MORTON_ORDER = True
+#: Whether a thread tests the caster that blocked its last blocked segment (the previous sample of
+#: the receiver, or a previous receiver of a hard group) before its list or the BVH: an opaque
+#: segment's answer does not depend on which blocker is found. Translucent casters sum every one.
+#: A miss clears it until the next blocker found (even or 1.04-1.09x against keeping it: blobs,
+#: soup); two or four recent blockers paid less than one (one run: tree, soup, blobs, city vertices).
+OCCLUDER_CACHE = True
 # the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
 _GatherStack = wp.types.vector(length=_GATHER_STACK, dtype=wp.int32)
@@ -181,6 +193,14 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
     every caster: whether the segment meets a caster, and its optical depth (-1: it meets an opaque
     one). Kernels walk candidate lists themselves: Warp passes a list to a function by value, a
     copy per segment."""
+    blocks, trace, _ = _make_tracer_parts(directional, translucent, brute_force)
+    return blocks, trace
+
+
+def _make_tracer_parts(directional: bool, translucent: bool, brute_force: bool):
+    """:func:`_make_tracers`' ``blocks`` and ``trace``, and ``trace_hit(...) -> (met, total, hit)``,
+    ``trace`` that also returns the caster an opaque segment was stopped by (-1: none, or
+    translucent casters), for occluder caching."""
 
     @wp.func
     def blocks(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> bool:
@@ -191,15 +211,17 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
     walk = make_any_hit(blocks, translucent)
 
     @wp.func
-    def trace(p: wp.vec3, s: wp.vec3, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
-              depth: wp.array[wp.int64]):
+    def trace_hit(p: wp.vec3, s: wp.vec3, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
+                  depth: wp.array[wp.int64]):
         met = bool(False)
         total = wp.int64(0)
+        hit = int(-1)
         if wp.static(brute_force):
             for c in range(verts.shape[0] // 3):
                 if blocks(p, s, c, verts, normals):
                     met = True
                     if wp.static(not translucent):
+                        hit = c
                         break
                     total = absorb(total, depth[c])  # depth holds one entry per caster only then
                     if total < wp.int64(0):
@@ -210,10 +232,16 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
             if wp.static(not directional):
                 d = s - p
                 max_t = 1.0
-            met, total = walk(bvh, p, s, d, max_t, verts, normals, depth)
+            met, total, hit = walk(bvh, p, s, d, max_t, verts, normals, depth)
+        return met, total, hit
+
+    @wp.func
+    def trace(p: wp.vec3, s: wp.vec3, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
+              depth: wp.array[wp.int64]):
+        met, total, hit = trace_hit(p, s, bvh, verts, normals, depth)
         return met, total
 
-    return blocks, trace
+    return blocks, trace, trace_hit
 
 
 @wp.func
@@ -230,7 +258,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
     ``group = 1`` and the receiver's light frustum; for hard shadows, the volume swept from the
     group's box to the light), then tests each segment against that list, or through the BVH where
     the list overflowed, or against every caster (the oracle)."""
-    blocks, trace = _make_tracers(directional, translucent, brute_force)
+    blocks, trace, trace_hit = _make_tracer_parts(directional, translucent, brute_force)
     slabs = FRUSTUM_SLABS if group == 1 else HARD_SLABS
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -239,6 +267,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
         receivers: wp.array[wp.vec3], samples: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
         scene_center: wp.vec3, scene_radius: float, max_visits: int,
         bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
+        cached: wp.array[wp.int32],
     ):
         g = base + wp.tid()
         first = g * group
@@ -261,6 +290,8 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
             cand = _gather(bvh, lo, hi, reach_lo, reach_hi, wp.static(slabs), max_visits, lo, verts, light, poly)
             n = cand[MAX_CANDIDATES]
             gathered[g] = n
+        last_hit = int(-1)  # the caster that blocked this thread's last blocked segment (opaque)
+        hits = int(0)
         for i in range(first, last):
             p = receivers[i]
             n_blocked = int(0)
@@ -271,16 +302,28 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                     s = samples[w * 32 + k]
                     met = bool(False)
                     total = wp.int64(0)
-                    if n < 0:
-                        met, total = trace(p, s, bvh, verts, normals, depth)
-                    for j in range(n):
-                        if blocks(p, s, cand[j], verts, normals):
-                            met = True
-                            if wp.static(not translucent):
-                                break
-                            total = absorb(total, depth[cand[j]])
-                            if total < wp.int64(0):
-                                break
+                    if wp.static(OCCLUDER_CACHE and not translucent):
+                        # the last blocker first: an opaque segment's answer is any blocker's
+                        if last_hit >= 0:
+                            met = blocks(p, s, last_hit, verts, normals)
+                            if met:
+                                hits += 1
+                            else:  # tested again only once the walk finds a blocker: misses cost
+                                last_hit = -1
+                    if not met:
+                        if n < 0:
+                            met, total, hit = trace_hit(p, s, bvh, verts, normals, depth)
+                            if met:
+                                last_hit = hit
+                        for j in range(n):
+                            if blocks(p, s, cand[j], verts, normals):
+                                met = True
+                                if wp.static(not translucent):
+                                    last_hit = cand[j]
+                                    break
+                                total = absorb(total, depth[cand[j]])
+                                if total < wp.int64(0):
+                                    break
                     if met:
                         word = word | (wp.uint32(1) << wp.uint32(k))
                         n_blocked += 1
@@ -291,6 +334,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                 visibility[i] = wp.float32(transmitted / wp.float64(m))
             else:
                 visibility[i] = wp.float32(m - n_blocked) / wp.float32(m)
+        cached[g] = hits
 
     return visibility_kernel
 
@@ -380,10 +424,15 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
     changes only the time."""
     if launches < 64:  # too little work to matter
         return True
-    block = max(1, launches // 512)  # (city-vertices hard, 556 groups: lists cost 1.8x there)
+    # runs of 32 launches (a hard group is 32 receivers) where the call has 192 times that: shorter
+    # ones timed too noisily (cornell hard, 6144 groups: the 1.7x slower arm was picked 3 times in 10
+    # with runs of 12); short calls keep short runs (city-vertices hard, 556 groups: lists cost 1.8x)
+    block = max(1, launches // 512, min(32, launches // 192))
     spent = [0.0, 0.0]
     for k, place in enumerate((0, 5, 2, 7, 4, 1, 6, 3)):
-        for arm, budget in enumerate((visits, 0)):
+        # the arm run second at a place finds its receivers and nodes in cache: alternate the first
+        arms = ((0, visits), (1, 0)) if k % 2 == 0 else ((1, 0), (0, visits))
+        for arm, budget in arms:
             # this thread's CPU time, not wall time: other processes on a shared machine would
             # otherwise decide the choice (the trial launches run on the calling thread)
             t0 = time.thread_time()
@@ -441,7 +490,8 @@ def _run(
     bits = wp.zeros((n, (m + 31) // 32), dtype=wp.uint32, device=device)
     vis = wp.ones(n, dtype=wp.float32, device=device)
     gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
-    outputs = [bits, vis, gathered]
+    cached = wp.zeros(launches, dtype=wp.int32, device=device)
+    outputs = [bits, vis, gathered, cached]
     if geo.count and n:
         positions = receivers.positions
         if order is not None:
@@ -469,6 +519,7 @@ def _run(
         g = gathered.numpy()
         counters[f"raycast/gathered {'groups' if hard else 'receivers'}"] = int(np.count_nonzero(g >= 0))
         counters["raycast/candidates gathered"] = int(g[g > 0].sum())
+        counters["raycast/occluder cache hits"] = int(cached.numpy().sum())
     return ShadowResult(
         method="raycast_oracle" if brute_force else "raycast",
         visibility=vis_np,
