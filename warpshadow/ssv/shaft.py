@@ -74,10 +74,9 @@ def _side_max(x: wp.vec3d, c0: wp.vec3d, c1: wp.vec3d, c: wp.vec3d, h: wp.vec3d,
 
 
 @wp.func
-def shaft_misses(a: wp.vec3d, b: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Shaft) -> bool:
-    """Whether segment ``a b`` fails the pyramid test of every receiver in the box ``[blo, bhi]``
-    (see the module docstring); a box reaching within the margin of the light's plane culls
-    nothing."""
+def shaft_misses_all(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Shaft) -> bool:
+    """Whether all three points lie outside one pyramid side (or beyond the light's plane) from
+    every point of the box (see the module docstring); a segment is the triangle with two equal corners."""
     if sh.count == 0:
         return False
     c = wp.float64(0.5) * (blo + bhi)
@@ -88,33 +87,6 @@ def shaft_misses(a: wp.vec3d, b: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Sha
     reach = _abs_dot(sh.normal, h) + g * wp.float64(1.000001) + wp.float64(1.0e-9) * (wp.length(c - sh.centre) + r)
     if wp.abs(side) <= reach:
         return False  # some receivers may be near the light's plane, where nothing is culled
-    sg = wp.sign(side)
-    nl = sh.normal * sg
-    if wp.dot(nl, a - sh.centre) < -g * wp.float64(1.000001) and wp.dot(nl, b - sh.centre) < -g * wp.float64(1.000001):
-        return True
-    for q in range(sh.count):
-        c0 = sh.poly[q]
-        c1 = sh.poly[(q + 1) % sh.count]
-        lim = g * (wp.length(c0 - c) + r) * wp.length(c1 - c0) * wp.float64(1.000001)
-        if _side_max(a, c0, c1, c, h, r, sg) < -lim and _side_max(b, c0, c1, c, h, r, sg) < -lim:
-            return True
-    return False
-
-
-@wp.func
-def shaft_misses_all(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Shaft) -> bool:
-    """Whether all three points lie outside one pyramid side (or beyond the light's plane) from
-    every point of the box: :func:`shaft_misses` for a triangle."""
-    if sh.count == 0:
-        return False
-    c = wp.float64(0.5) * (blo + bhi)
-    h = wp.float64(0.5) * (bhi - blo)
-    r = wp.length(h)
-    g = sh.margin
-    side = wp.dot(sh.normal, c - sh.centre)
-    reach = _abs_dot(sh.normal, h) + g * wp.float64(1.000001) + wp.float64(1.0e-9) * (wp.length(c - sh.centre) + r)
-    if wp.abs(side) <= reach:
-        return False
     sg = wp.sign(side)
     nl = sh.normal * sg
     gl = -g * wp.float64(1.000001)
@@ -128,6 +100,14 @@ def shaft_misses_all(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, blo: wp.vec3d, bh
                 and _side_max(v2, c0, c1, c, h, r, sg) < -lim):
             return True
     return False
+
+
+@wp.func
+def shaft_misses(a: wp.vec3d, b: wp.vec3d, blo: wp.vec3d, bhi: wp.vec3d, sh: Shaft) -> bool:
+    """Whether segment ``a b`` fails the pyramid test of every receiver in the box ``[blo, bhi]``
+    (see the module docstring); a box reaching within the margin of the light's plane culls
+    nothing. The segment is the triangle ``a b b``: one set of bounds serves both."""
+    return shaft_misses_all(a, b, b, blo, bhi, sh)
 
 
 @wp.func
