@@ -44,6 +44,7 @@ wp.config.quiet = True
 
 import warpshadow as ws  # noqa: E402
 from warpshadow.pilot import AutoConfig, clear_cache  # noqa: E402
+from warpshadow.ssv import cache as ssv_cache  # noqa: E402
 
 import scenes  # noqa: E402
 from common import emitter, provenance  # noqa: E402
@@ -123,7 +124,10 @@ def _rows(args):
 
 
 def _fresh(scene):
-    """The scene with nothing cached: each timed call builds what it needs, as a first call does."""
+    """The scene with nothing cached: each timed call builds what it needs, as a first call does.
+    SSV keeps its edge tables and BSPs by content beside the scene (``warpshadow.ssv.cache``): they
+    are dropped too, or a method timed after auto (or auto after the methods) would find them built."""
+    ssv_cache.clear()
     twin = copy.copy(scene)
     twin._device_cache = {}
     return twin

@@ -101,6 +101,19 @@ SETUP_FRACTION = 1.0 / 64.0
 #: SSV traces its reference rays through raycast's caster table and BVH. A later pilot's twin
 #: takes them from an earlier one's (built once; kept only if the pick is one that uses them).
 SHARED = {"ssv": (("raycast casters", "cpu", True),)}
+#: Methods whose call with no receivers does their per-scene set-up alone (raycast: its caster
+#: table and BVH). The first candidate's set-up is timed apart by such a call, on the pick's clock,
+#: and its main run, warm, then times tracing alone (subtracting the wall time of the set-up the
+#: method reports from a CPU time gave 0 s on the city under load, and nothing else was piloted).
+SETUP_ALONE = ("raycast",)
+#: Stages fitted as a power of the receiver count, by method: SSV's BSP over its receivers
+#: (``"structure"``) costs far less per receiver over many receivers than over a pilot's few. From
+#: 1,024 receivers to all of them its CPU time grew as N^0.43 on the city's pixels and N^0.8-0.95
+#: on the bunny, the blobs and the soup; a per-receiver rate from the pilot put SSV 2-4x too high.
+POWER_STAGES = {"ssv": ("structure",)}
+#: Range of that power, fitted through the two pilot sizes (over a few receivers the BSP is mostly
+#: a fixed cost: the fit through 16 and 1,024 receivers alone came out 0.2-0.55).
+POWER_RANGE = (0.5, 1.0)
 #: Decided choices kept, most recent last.
 CACHE_SIZE = 64
 
@@ -247,6 +260,17 @@ def _kept_structures(twin: Scene) -> tuple[int, set]:
     return len(twin._device_cache), ssv_cache.keys()
 
 
+def _stage_seconds(res, stages, dt: float, wall: float) -> float | None:
+    """The part of a run's ``dt`` (on the pick's clock) that its ``stages`` took: their share of
+    the run's wall time (``timings`` are wall seconds), or ``None`` where a stage is not reported."""
+    if not stages:
+        return None
+    vals = [res.timings.get(k) for k in stages]
+    if any(v is None for v in vals):
+        return None
+    return dt * min(1.0, float(sum(vals)) / wall) if wall > 0 else 0.0
+
+
 def _subset(receivers: Receivers, idx: np.ndarray) -> Receivers:
     return Receivers.from_points(receivers.positions[idx], receivers.normals[idx])
 
@@ -274,7 +298,7 @@ class Pilot:
         self.current = ""  # the method being piloted
         self.clocked: dict[str, float] = {}  # its pilot seconds on the pick's clock, and on the wall
         self.walled: dict[str, float] = {}
-        self.order = morton_order(receivers.positions) if order is None else order
+        self._order = order  # computed on first use: a hard light's quick path needs none
         n = len(receivers)
         self.n_pilot = max(config.min_pilot, int(round(n * config.pilot_fraction)))
         self.floor = float("inf")  # the cheapest pilot call seen: what any further pilot costs at least
@@ -288,6 +312,14 @@ class Pilot:
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
         self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
         self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
+        self.setups: dict[str, float] = {}  # method -> wall seconds of its set-up call (kept on the scene)
+
+    @property
+    def order(self) -> np.ndarray:
+        """The receivers' Morton order (sorting 65k receivers costs about 10 ms: done once, when needed)."""
+        if self._order is None:
+            self._order = morton_order(self.receivers.positions)
+        return self._order
 
     def _timed(self, fn, *, repeat: bool = True):
         """Seconds of ``fn()`` on the pick's clock (the fastest of ``config.repeats`` runs: load
@@ -416,7 +448,10 @@ class Pilot:
                                   f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
             return None
         before, kept = _kept_structures(twin)
-        t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
+        # stage times are wall seconds of the real clock: not mixed into an injected one
+        stages = POWER_STAGES.get(method) if self.config.timer is None else None
+        t_w, res_w = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
+        s0 = _stage_seconds(res_w, stages, t_w, self.last_wall)  # its structure, built over few
         after, now = _kept_structures(twin)
         built = after > before or bool(now - kept)
         if not built:
@@ -425,9 +460,11 @@ class Pilot:
         if t_w > best:
             self.notes[method] = f"its warm-up on {len(warm)} receivers took {t_w:.3g} s, more than the best total"
             return None
-        if built:  # time the warm-up size again, warm
-            t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+        r_w = t_w - (s0 or 0.0)
+        if built:  # time the warm-up size again, warm (its structure is looked up, not built)
+            t_w, res_w = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
             self._charge(self.last_total)
+            r_w = t_w - (_stage_seconds(res_w, stages, t_w, self.last_wall) or 0.0)
         self.floor = min(self.floor, t_w)
         # the main run sized to what is left of the budget, at the warm-up's (high) rate a receiver
         left = self.config.budget * best - self.charged
@@ -441,25 +478,36 @@ class Pilot:
         self.partial[method] = (a, res_a)  # exact bits: part of the answer whichever method wins
         self.kept[method] = self.last_wall
         self._charge(self.last_total)
-        return self._fit(method, len(warm), t_w, len(a), t_a)
+        s1 = _stage_seconds(res_a, stages, t_a, self.last_wall)
+        if s0 is None or s1 is None:  # no stage to fit apart: all of it per call and per receiver
+            return self._fit(method, len(warm), t_w, len(a), t_a)
+        return self._fit(method, len(warm), r_w, len(a), t_a - s1, power=(s0, s1))
 
     def _predict_first(self, method: str, twin: Scene) -> float:
-        """The first candidate: its main run first, cold (it builds what the method keeps on the
-        scene, which the answer needs anyway, and its bits are part of the answer). Its time, less
-        the set-up it reports (``timings["build"]``, on the real clocks only), scaled to all
-        receivers bounds the whole problem from above (the per-call cost is scaled up too); where
-        that bound is under ``min_seconds`` no other candidate is piloted, so the warm-up run that
-        splits the per-call from the per-receiver cost is skipped. Not charged to the budget: the
-        price of knowing what any other candidate must beat."""
+        """The first candidate: its per-scene set-up first, alone (``SETUP_ALONE``: a call with no
+        receivers builds the BVH, which the answer needs anyway and SSV's pilot shares), then its
+        main run, warm, whose bits are part of the answer. That run's time scaled to all receivers
+        bounds the whole problem from above (the per-call cost is scaled up too); where that bound
+        is under ``min_seconds`` no other candidate is piloted, so the warm-up run that splits the
+        per-call from the per-receiver cost is skipped. Not charged to the budget: the price of
+        knowing what any other candidate must beat. A method without a set-up call has the set-up
+        it reports (``timings["build"]``) taken out of its cold main run, at its share of the run's
+        wall time."""
         n = len(self.receivers)
+        if method in SETUP_ALONE:
+            before = _kept_structures(twin)
+            none = Receivers.from_points(np.zeros((0, 3), np.float32))
+            self._timed(lambda: self.run(method, twin, none), repeat=False)
+            if _kept_structures(twin) != before:
+                self.setups[method] = self.last_wall
         a = self._blocks(self.n_pilot, method)
         before, kept = _kept_structures(twin)
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)), repeat=False)
         after, now = _kept_structures(twin)
         self.partial[method] = (a, res_a)
         self.kept[method] = self.last_wall
-        if (after > before or now - kept) and self.config.timer is None:  # a set-up, not per receiver
-            t_a = max(0.0, t_a - float(res_a.timings.get("build", 0.0)))
+        if method not in SETUP_ALONE and (after > before or now - kept) and self.config.timer is None:
+            t_a -= _stage_seconds(res_a, ("build",), t_a, self.last_wall) or 0.0  # a set-up, not per receiver
         self.floor = min(self.floor, t_a)
         n1 = len(a)
         upper = t_a * n / max(1, n1)
@@ -472,17 +520,29 @@ class Pilot:
         self.floor = min(self.floor, t_w)
         return self._fit(method, len(warm), t_w, n1, t_a)
 
-    def _fit(self, method: str, n0: int, t_w: float, n1: int, t_a: float) -> float:
-        """A per-call plus a per-receiver cost through two warm pilot sizes, extrapolated to all."""
+    def _fit(self, method: str, n0: int, t_w: float, n1: int, t_a: float, power: tuple | None = None) -> float:
+        """A per-call plus a per-receiver cost through two warm pilot sizes, extrapolated to all; with
+        ``power`` (the ``POWER_STAGES``' seconds at both sizes, left out of ``t_w`` and ``t_a``), those
+        stages as ``s1 (N / n1)^b``, ``b`` through both sizes within ``POWER_RANGE``."""
         n = len(self.receivers)
         if t_a > t_w and n1 > n0:
             rate = (t_a - t_w) / (n1 - n0)
             fixed = max(0.0, t_w - rate * n0)
         else:  # noise hid the difference: all of it per receiver
             rate, fixed = t_a / max(1, n1), 0.0
-        self.notes[method] = (f"{n0} and {n1} of {n} receivers in {t_w:.3g} s and {t_a:.3g} s: "
-                              f"{fixed:.3g} s + {rate * 1e6:.3g} us a receiver")
-        return fixed + rate * n
+        note = (f"{n0} and {n1} of {n} receivers in {t_w:.3g} s and {t_a:.3g} s: {fixed:.3g} s + "
+                f"{rate * 1e6:.3g} us a receiver")
+        pred = fixed + rate * n
+        if power is not None:
+            s0, s1 = power
+            lo, hi = POWER_RANGE
+            b = hi if s0 <= 0 or s1 <= 0 or n1 <= n0 else float(np.clip(np.log(s1 / s0) / np.log(n1 / n0), lo, hi))
+            part = s1 * (n / max(1, n1)) ** b
+            pred += part
+            note += (f", and its {'+'.join(POWER_STAGES[method])} {s0:.3g} s and {s1:.3g} s: "
+                     f"{part:.3g} s for all (N^{b:.2f})")
+        self.notes[method] = note
+        return pred
 
     def _triangle_take(self, twin: Scene) -> int:
         return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * self.config.pilot_fraction)))

@@ -243,7 +243,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     run on all of them only if it decides at least ``config.penumbra_min`` of those; the methods
     are then piloted on the receivers it leaves undecided."""
     from . import penumbra
-    from .pilot import Pilot, morton_order
+    from .pilot import SHARED, Pilot, morton_order
 
     candidates, why = _candidates(scene, receivers, light, samples, config)
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
@@ -258,9 +258,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         if quick is not None:
             decision.update(quick)
             return decision, None, stats
-    status, rest = None, receivers
-    order = morton_order(receivers.positions)
+    status, rest, order = None, receivers, None
     if why == "area light" and config.penumbra and light.is_planar:
+        order = morton_order(receivers.positions)  # sorted once: the pilot takes it over
         k = max(2, len(receivers) // max(config.min_pilot, int(len(receivers) * config.pilot_fraction)))
         penumbra.load()
         t0 = timer()
@@ -296,7 +296,8 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     stats["pilot seconds"] += pilot.spent
     # the pilot runs whose bits are part of the answer (the pick's, and every whole-receiver run)
     used = [method] if decision["reuse"] is not None else [m for m in pilot.partial] + [method]
-    stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used))
+    stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used)) + sum(
+        t for m, t in pilot.setups.items() if m == method or method in SHARED)  # the BVH the pick traces
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
     decision["notes"].update(pilot.notes)
