@@ -174,7 +174,8 @@ def test_the_penumbra_test_is_sound_against_the_oracle(seed):
 
 def test_a_light_too_small_for_any_penumbra_runs_no_method():
     """A tiny light far above a square: no ground vertex lies in its penumbra (a band 1e-4 wide), so
-    each one is decided by the penumbra test and no shadow ray is traced, with raycast's bits. (The
+    each one is decided by the penumbra test and no method runs on them (raycast traces only the 64
+    receivers that bound what the test can decide), with raycast's bits. (The
     square is off the grid's symmetry: a shaft across the diagonal between its two triangles is
     covered by neither alone, and is left undecided.)"""
     scene = ws.Scene.from_arrays(*merge(GROUND, quad([(-1.05, 1, -0.9), (-1.05, 1, 1.1), (1.0, 1, 1.1),
@@ -185,7 +186,10 @@ def test_a_light_too_small_for_any_penumbra_runs_no_method():
     assert res.method == "penumbra test" and res.choice["penumbra test"]
     assert res.counters["auto/penumbra receivers decided"] == len(rec)
     assert 0 < res.counters["auto/penumbra receivers blocked"] < len(rec)
-    assert res.counters["auto/pilot runs"] == 0 and not any(k.startswith("raycast/") for k in res.counters)
+    # the only rays: raycast's set-up call and its 64 receivers that bound what the test can decide
+    assert res.counters["auto/pilot runs"] == 2 and not any(k.startswith("raycast/") for k in res.counters)
+    assert "64 receivers traced by raycast" in res.choice["notes"]["penumbra test"] or \
+        "decided" in res.choice["notes"]["penumbra test"]
     # a larger light: the receivers near the shadow's edge have a penumbra and go to the method
     wide = ws.RectLight(center=(0.0, 5.0, 0.0), normal=(0, -1, 0), width=0.6, height=0.6)
     res = _run(scene, rec, wide, 64, AutoConfig(cache=False, min_pilot=128))

@@ -288,10 +288,11 @@ class Pilot:
         kind: the kind of light (each kind has kernels of its own to load once).
         hard: whether the light gives hard shadows (longer runs, see ``HARD_RUN``).
         order: the receivers' Morton order, if the caller has it.
+        twins: copies of the scene (:func:`_twin`) on which a method's set-up was built already.
     """
 
     def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = "",
-                 hard: bool = False, order: np.ndarray | None = None):
+                 hard: bool = False, order: np.ndarray | None = None, twins: dict | None = None):
         self.run, self.scene, self.receivers, self.config, self.kind = run, scene, receivers, config, kind
         self.hard = hard
         self.timer = config.timer or (time.process_time if config.clock == "cpu" else time.perf_counter)
@@ -305,7 +306,7 @@ class Pilot:
         self.spent = 0.0  # every pilot second
         self.charged = 0.0  # those counted against the budget
         self.runs = 0
-        self.twins: dict[str, Scene] = {}
+        self.twins: dict[str, Scene] = dict(twins or {})  # a method's copy of the scene (built before: taken over)
         self.outside: dict[str, set] = {}  # per method: what its pilots left in SSV's cache
         self.notes: dict[str, str] = {}
         self.memo: dict = {}

@@ -237,13 +237,38 @@ def _hard_quick(scene, receivers, light, samples, seed, threads, config, stats) 
                       "(its run is the answer, no other pilot)"}
 
 
+#: Receivers the first candidate traces before the penumbra test is tried (see :func:`_penumbra_bound`).
+PENUMBRA_BOUND = 64
+
+
+def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, method, stats, timer):
+    """``(share, twins, set-up seconds)``: the share of ``PENUMBRA_BOUND`` receivers (stratified
+    along ``order``) whose samples ``method`` finds all blocked or all visible. The penumbra test
+    is conservative, so it can decide no larger a share; where that is under ``penumbra_min``
+    neither its caster boxes (a BVH: 35-75 ms on the city, the tree, the blobs) nor its probe are
+    built. The rays need ``method``'s set-up (the BVH), which its pilot takes over (``twins``)."""
+    from .pilot import _subset, _twin
+
+    run = _runner(light, samples, seed, threads)
+    twin = _twin(scene)
+    few = np.sort(order[:: max(1, len(order) // PENUMBRA_BOUND)][:PENUMBRA_BOUND])
+    t0 = timer()
+    before = len(twin._device_cache)
+    run(method, twin, Receivers.from_points(np.zeros((0, 3), np.float32)))
+    setup = timer() - t0 if len(twin._device_cache) > before else None
+    vis = run(method, twin, _subset(receivers, few)).visibility
+    stats["pilot seconds"] += timer() - t0
+    stats["pilot runs"] += 2
+    return float(np.mean((vis == 0.0) | (vis == 1.0))), {method: twin}, setup
+
+
 def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> tuple[dict, np.ndarray | None, dict]:
     """The pick for this case (see :mod:`warpshadow.pilot`): ``(decision, penumbra status or
     None, pilot statistics)``. The penumbra test is piloted first on the stratified receivers and
     run on all of them only if it decides at least ``config.penumbra_min`` of those; the methods
     are then piloted on the receivers it leaves undecided."""
     from . import penumbra
-    from .pilot import SHARED, Pilot, morton_order
+    from .pilot import SETUP_ALONE, SHARED, Pilot, morton_order
 
     candidates, why = _candidates(scene, receivers, light, samples, config)
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
@@ -258,9 +283,16 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         if quick is not None:
             decision.update(quick)
             return decision, None, stats
-    status, rest, order = None, receivers, None
+    status, rest, order, twins, setup = None, receivers, None, {}, None
     if why == "area light" and config.penumbra and light.is_planar:
         order = morton_order(receivers.positions)  # sorted once: the pilot takes it over
+        bound = None
+        if candidates[0] in SETUP_ALONE:
+            bound, twins, setup = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
+                                                  candidates[0], stats, timer)
+            decision["notes"]["penumbra test"] = (f"{bound:.0%} of {PENUMBRA_BOUND} receivers traced by "
+                                                  f"{candidates[0]} have no penumbra: at most what it can decide")
+    if order is not None and (bound is None or bound >= config.penumbra_min):
         k = max(2, len(receivers) // max(config.min_pilot, int(len(receivers) * config.pilot_fraction)))
         penumbra.load()
         t0 = timer()
@@ -287,7 +319,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                                 "few to pilot")
                 return decision, status, stats
     pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, config,
-                  kind=type(light).__name__, hard=not light.is_area, order=order)
+                  kind=type(light).__name__, hard=not light.is_area, order=order, twins=twins)
+    if setup is not None:
+        pilot.setups[candidates[0]] = setup
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
