@@ -83,8 +83,11 @@ WARMUP_RECEIVERS = 16
 #: Receivers a run of Morton-ordered receivers holds in a pilot, by method, and most runs. Short
 #: runs spread widely sample raycast's per-receiver cost (which varies across the scene) best;
 #: SSV builds a BSP over its receivers whose cells near a run's edge are as large as the gap to the
-#: next run, so its runs are longer (their edge a smaller share).
-RUN = {"ssv": 256}
+#: next run, so its runs are longer (their edge a smaller share). 128 for SSV, now that its BSP is
+#: fitted apart (``POWER_STAGES``): its predicted over true CPU time was 0.83-1.03 on the tree, the
+#: city and the bunny, where runs of 256 (4 runs in 1,024 receivers) gave 0.48-1.00, and 2.08 on
+#: the city in another run.
+RUN = {"ssv": 128}
 DEFAULT_RUN = 8
 #: Runs for hard lights, whatever the method: raycast gathers casters once for each 32 consecutive
 #: receivers (``raycast.HARD_GROUP``), which in shorter runs would span several far-apart runs.
@@ -317,9 +320,15 @@ class Pilot:
 
     @property
     def order(self) -> np.ndarray:
-        """The receivers' Morton order (sorting 65k receivers costs about 10 ms: done once, when needed)."""
+        """The receivers' Morton order (sorting 65k receivers costs about 7-10 ms: done once, when
+        needed). For a hard light, coherent receivers (camera rows, mesh-order vertices) keep their
+        own order: raycast gathers casters for runs of consecutive receivers as given, so runs of
+        them are what its whole run traces, and no sort is paid on a job of a few tens of ms."""
         if self._order is None:
-            self._order = morton_order(self.receivers.positions)
+            from .bvh import incoherent
+
+            pos = self.receivers.positions
+            self._order = np.arange(len(pos)) if self.hard and not incoherent(pos) else morton_order(pos)
         return self._order
 
     def _timed(self, fn, *, repeat: bool = True):
