@@ -262,3 +262,83 @@ def test_an_hpc_pilot_that_is_its_whole_run_goes_first_and_is_the_answer():
     assert set(res.choice["predictions"]) == {"hpc"} and res.choice["pilot runs"] == 1
     assert all("whole problem" in res.choice["notes"][m] for m in ("raycast", "ssv"))
     assert res.counters["auto/receivers from the pilot"] == len(rec)
+
+
+class _Modelled:
+    """Methods of known cost on an injected clock: a call on ``n`` receivers costs ``fixed + rate n``
+    ticks, plus, the first time on a scene (its structure cache empty of it), a set-up of ``setup``
+    ticks per triangle, kept on the scene as a real method's BVH or edge table would be."""
+
+    def __init__(self, costs):
+        self.costs, self.now, self.calls = costs, 0.0, []
+
+    def clock(self):
+        return self.now
+
+    def __call__(self, method, scene, receivers, casters=None):
+        fixed, rate, setup = self.costs[method]
+        key = ("modelled set-up", method)
+        if key not in scene._device_cache:
+            scene._device_cache[key] = True
+            self.now += setup * scene.num_triangles
+        self.now += fixed + rate * len(receivers)
+        self.calls.append((method, scene.num_triangles, len(receivers)))
+        n = len(receivers)
+        return ws.ShadowResult(method, np.ones(n, np.float32), np.zeros((n, 1), np.uint32), 32)
+
+
+def test_pilots_extrapolate_a_per_call_and_per_receiver_cost_and_leave_the_set_up_out():
+    """On methods whose cost is known exactly, each prediction is the cost of the whole run on the
+    scene the pilot leaves (fixed + rate N: the set-up each pilot built is not paid again), however
+    large the set-up: the first candidate's is timed apart by a call with no receivers (a set-up
+    folded into its first run once read as all or nothing of it), a later one's by its warm-up."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)  # 25,600 receivers
+    costs = {"raycast": (2e-3, 40e-6, 1e-2), "ssv": (5e-3, 9e-6, 3e-3)}  # set-ups of 3.2 s and 1 s
+    model = _Modelled(costs)
+    config = AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, min_seconds=0.0, timer=model.clock)
+    pilot = Pilot(model, scene, rec, config)
+    t = scene.num_triangles
+    first = pilot.predict("raycast", float("inf"))
+    on_scene = [(m, k) for m, tris, k in model.calls if tris == t]  # (not the first use's one triangle)
+    assert on_scene[:2] == [("raycast", 0), ("raycast", pilot.n_pilot)]  # set-up alone, then the main run
+    later = pilot.predict("ssv", first)
+    for method, pred in (("raycast", first), ("ssv", later)):
+        fixed, rate, _ = costs[method]
+        assert pred == pytest.approx(fixed + rate * len(rec), rel=1e-9), pilot.notes[method]
+    assert "raycast" in pilot.setups and costs["raycast"][2] * t > 3 * first
+
+
+def test_a_structure_stage_is_extrapolated_as_a_power_of_the_receivers():
+    """``_fit`` against closed forms: the linear part through both sizes, the structure as
+    ``s1 (N / n1)^b`` with ``b`` fitted through both sizes inside ``POWER_RANGE``."""
+    from warpshadow.pilot import POWER_RANGE
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, BOX))
+    rec = _ground(100)
+    n, n0, n1 = len(rec), 16, 1024
+    pilot = Pilot(_runner(RECT, 64, 0, None), scene, rec, AutoConfig())
+    fixed, rate = 1e-3, 5e-6
+    for b_true, b_used in ((0.7, 0.7), (0.2, POWER_RANGE[0]), (1.4, POWER_RANGE[1])):
+        s = [2e-3 * k ** b_true for k in (n0, n1)]
+        pred = pilot._fit("ssv", n0, fixed + rate * n0, n1, fixed + rate * n1, power=tuple(s))
+        assert pred == pytest.approx(fixed + rate * n + s[1] * (n / n1) ** b_used, rel=1e-9)
+        assert f"N^{b_used:.2f}" in pilot.notes["ssv"]
+
+
+def test_no_penumbra_boxes_are_built_where_raycasts_bits_show_penumbrae_nearly_everywhere():
+    """A large light over a soup of small triangles: nearly every ground receiver sees some samples
+    blocked and others not (raycast's bits on 64 stratified receivers say so), so the conservative
+    test, which decides only receivers whose samples all agree, could not pay: its caster boxes
+    are not built and it is not run; auto's bits are raycast's. A tiny light far above a square
+    (every receiver all lit or all blocked) does run it."""
+    rng = np.random.default_rng(3)
+    pts, idx = random_soup(rng, 400, spread=3.5, size=0.25)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts + np.array([0, 1.2, 0], np.float32), idx)))
+    rec = _ground(64)
+    light = ws.RectLight(center=(0.0, 3.0, 0.0), normal=(0, -1, 0), width=4.0, height=4.0)
+    res = _run(scene, rec, light, 32, AutoConfig(cache=False, min_pilot=128))
+    note = res.choice["notes"]["penumbra test"]
+    assert "receivers traced by raycast have no penumbra" in note and not res.choice["penumbra test"], note
+    assert int(note.split("%")[0]) < 50 and ("penumbra boxes", "cpu") not in scene._device_cache
+    assert "auto/penumbra receivers decided" not in res.counters
