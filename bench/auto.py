@@ -12,15 +12,14 @@ Rows, each with its soft light (``--samples``, default 256) and a hard light:
 - ``--big``: a million triangles of closed spheres over 64k ground receivers at M = 64.
 
 Dense rows take receivers on a ground grid (``--grid`` a side, default 128). Every timed call runs
-on a fresh copy of the scene (nothing cached from an earlier call: a one-shot call such as a
-bake), after a warm-up that loads every kernel (compile time is not counted). ``auto`` is timed
-with its pick cache cleared (pilot included) before the methods and again after them on a fresh
-copy (the machine's load drifts; the faster of the two is reported, both are kept), and once
-with the pick cached. The exact
-methods (soft: raycast, HPC, SSV; hard: raycast, AFSM, HPC) take the median of ``--repeats``.
-Each row checks auto's bits against raycast's.
+on a fresh copy of the scene (nothing cached from an earlier call, SSV's content-keyed cache
+cleared too: a one-shot call such as a bake), after a warm-up that loads every kernel (compile
+time is not counted). ``--repeats`` rounds (default 2) each time auto (its pick cache cleared,
+pilot included) and then every exact method (soft: raycast, HPC, SSV; hard: raycast, AFSM, HPC);
+each side's fastest round is reported (load only adds time; interleaved rounds see the same
+drift), and auto once more with its pick cached. Each row checks auto's bits against raycast's.
 
-Run:  python bench/auto.py [--rows cornell city ... --size 256 --samples 256 --repeats 1 --big]
+Run:  python bench/auto.py [--rows cornell city ... --size 256 --samples 256 --repeats 2 --big]
       [--out bench/out/auto.jsonl]   (chart: bench/out/auto.png)
 """
 
@@ -155,37 +154,43 @@ def bench_row(name, scene, rec, light, kind, m, args, emit):
     # auto's own first use in the process (each candidate run once on a tiny case), not counted either
     ws.shadows(scene, small, light, method="auto", samples=m, threads=args.threads,
                config=AutoConfig(min_pilot=4, cache=False, budget=np.inf, setup_share=np.inf, min_seconds=0.0))
-    clear_cache()
-    sc = _fresh(scene)
-    t0 = time.perf_counter()
-    res = ws.shadows(sc, rec, light, method="auto", samples=m, threads=args.threads)
-    t_auto = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ws.shadows(sc, rec, light, method="auto", samples=m, threads=args.threads)
-    t_cached = time.perf_counter() - t0
-    times, ref = {}, None
-    for method in usable:
-        sec, out = _time(lambda: ws.shadows(_fresh(scene), rec, light, method=method, samples=m,
-                                            threads=args.threads), args.repeats)
-        times[method] = sec
-        if method == "raycast":
-            ref = out
-    clear_cache()  # auto once more, after the methods: the machine's load drifts, so both sides see it
-    t0 = time.perf_counter()
-    again = ws.shadows(_fresh(scene), rec, light, method="auto", samples=m, threads=args.threads)
-    t_after = time.perf_counter() - t0
+    # rounds of auto (pick cache cleared, pilot included) and then every method, each on a fresh
+    # scene; each side's fastest round is kept (the machine's load only ever adds time, and it
+    # drifts: interleaved rounds let both sides see the same drift)
+    auto_times, times, ref, res, t_cached = [], {m: [] for m in usable}, None, None, None
+    for rnd in range(max(1, args.repeats)):
+        clear_cache()
+        sc = _fresh(scene)
+        t0 = time.perf_counter()
+        out = ws.shadows(sc, rec, light, method="auto", samples=m, threads=args.threads)
+        auto_times.append(time.perf_counter() - t0)
+        res = out if res is None else res
+        again = out
+        if rnd == 0:  # once with the pick cached and the pick's structures on the scene
+            t0 = time.perf_counter()
+            ws.shadows(sc, rec, light, method="auto", samples=m, threads=args.threads)
+            t_cached = time.perf_counter() - t0
+        for method in usable:
+            sec, out = _time(lambda: ws.shadows(_fresh(scene), rec, light, method=method, samples=m,
+                                                threads=args.threads), 1)
+            times[method].append(sec)
+            if method == "raycast":
+                ref = out
+    t_auto, t_after = auto_times[0], auto_times[-1]
+    times = {k: float(min(v)) for k, v in times.items()}
     fastest = min(times, key=times.get)
     same = bool(np.array_equal(res.visibility, ref.visibility) and (
         res.blocked_bits is None or np.array_equal(res.blocked_bits, ref.blocked_bits)))
     ch = res.choice
     emit({"row": name, "kind": kind, "light": type(light).__name__, "samples": m if kind == "soft" else 1,
           "receivers": len(rec), "triangles": scene.num_triangles, "pick": ch["method"], "reason": ch["reason"],
-          "auto_seconds": min(t_auto, t_after), "auto_first_seconds": t_auto, "auto_after_seconds": t_after,
+          "auto_seconds": min(auto_times), "auto_first_seconds": t_auto, "auto_after_seconds": t_after,
+          "auto_rounds": auto_times, "rounds": len(auto_times),
           "pick_after": again.choice["method"], "auto_cached_seconds": t_cached, "pilot_seconds": ch["pilot seconds"],
           "predicted_seconds": ch["predicted seconds"], "measured_seconds": ch["measured seconds"],
           "pilot_kept_seconds": ch["pilot seconds kept"], "overhead": ch["overhead"],
           "predictions": ch["predictions"], "method_seconds": times, "fastest": fastest,
-          "fastest_seconds": times[fastest], "ratio": min(t_auto, t_after) / times[fastest],
+          "fastest_seconds": times[fastest], "ratio": min(auto_times) / times[fastest],
           "notes": ch["notes"], "bits_equal_raycast": same})
 
 
@@ -234,7 +239,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--grid", type=int, default=128)
     ap.add_argument("--samples", type=int, default=256)
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=2, help="rounds of auto and every method (fastest kept)")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--big", action="store_true", help="also the million-triangle row (minutes)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "out" / "auto.jsonl"))

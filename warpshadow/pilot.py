@@ -317,6 +317,8 @@ class Pilot:
         self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
         self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
         self.setups: dict[str, float] = {}  # method -> wall seconds of its set-up call (kept on the scene)
+        self.builds: dict[str, float] = {}  # method -> wall seconds of the warm-up that built its structures
+        self.waiting = 1  # candidates from the one piloted now to the last (the budget left is shared)
 
     @property
     def order(self) -> np.ndarray:
@@ -464,6 +466,8 @@ class Pilot:
         s0 = _stage_seconds(res_w, stages, t_w, self.last_wall)  # its structure, built over few
         after, now = _kept_structures(twin)
         built = after > before or bool(now - kept)
+        if built:  # what it built is used if the method is picked: then part of the answer's time
+            self.builds[method] = self.last_wall
         if not built:
             self._charge(self.last_total)
         # else not counted: what it built the method keeps if picked, and it was bounded above
@@ -477,7 +481,9 @@ class Pilot:
             r_w = t_w - (_stage_seconds(res_w, stages, t_w, self.last_wall) or 0.0)
         self.floor = min(self.floor, t_w)
         # the main run sized to what is left of the budget, at the warm-up's (high) rate a receiver
-        left = self.config.budget * best - self.charged
+        # (an equal share of it for this and each candidate after it: on the soup, SSV's main run
+        # once took all that was left and HPC, the fastest, was not piloted)
+        left = (self.config.budget * best - self.charged) / max(1, self.waiting)
         if left < 2.0 * t_w:  # not even two calls of the warm-up's size
             self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
             return None
@@ -634,7 +640,8 @@ class Pilot:
                     if other != whole[0]:
                         self.notes[other] = f"not piloted: {whole[0]}'s pilot run was the whole problem"
                 return whole[0], {whole[0]: p}, "its pilot run was the whole problem (no other piloted)"
-        for method in candidates:
+        for i, method in enumerate(candidates):
+            self.waiting = len(candidates) - i
             first = preds.get(candidates[0])
             if first is not None and first < self.config.min_seconds:
                 self.notes[method] = (f"not piloted: {candidates[0]}'s predicted total, {first:.3g} s, is below "

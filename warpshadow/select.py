@@ -331,7 +331,8 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     # the pilot runs whose bits are part of the answer (the pick's, and every whole-receiver run)
     used = [method] if decision["reuse"] is not None else [m for m in pilot.partial] + [method]
     stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used)) + sum(
-        t for m, t in pilot.setups.items() if m == method or method in SHARED)  # the BVH the pick traces
+        t for m, t in pilot.setups.items() if m == method or method in SHARED) + pilot.builds.get(method, 0.0)
+    # (the BVH the pick traces, and its own structures: SSV's edge table)
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
     decision["notes"].update(pilot.notes)
