@@ -122,6 +122,7 @@ CACHE_SIZE = 64
 
 _CHOICES: collections.OrderedDict = collections.OrderedDict()
 _WARMED: set = set()  # (method, kind of light) already run once in this process
+_SETUP_RATES: dict = {}  # (method, clock, log2 of the sample's triangles) -> set-up seconds a triangle
 
 
 @dataclasses.dataclass(frozen=True)
@@ -594,8 +595,9 @@ class Pilot:
 
     def setup_of(self, method: str) -> float:
         """Seconds ``method``'s call with its per-scene set-up (raycast's BVH) would take here at
-        most, from one call on the warm-up receivers with a 64th of the triangles (stratified
-        blocks) scaled to all of them; nothing is built on the scene."""
+        most, from one call with no receivers on every 64th triangle, scaled to all of them (or at
+        the rate such a call measured earlier in this process, on as many triangles to a power of
+        two); nothing is built on the scene."""
         self.current = method
         self._first_use(method)
         t = len(self.scene.caster_ids())
@@ -606,11 +608,18 @@ class Pilot:
         # all of them, as HPC's pilot takes, cost 16 ms on the city, as much as the call itself)
         ids = self.scene.caster_ids()
         sel = ids[:: max(1, t // take)]
+        # a rate measured in this process on a sample of the same size (to a power of two) is reused:
+        # the call costs 2-6 ms, a fifth of a hard job of 20 ms (not for an injected clock)
+        key = (method, self.config.clock, int(np.log2(len(sel))))
+        if self.config.timer is None and key in _SETUP_RATES:
+            return _SETUP_RATES[key] * t
         part = Scene.from_arrays(self.scene.points, self.scene.indices[sel],
                                  opacity=None if self.scene.opacity is None else self.scene.opacity[sel])
         none = Receivers.from_points(np.zeros((0, 3), np.float32))  # the set-up alone: nothing traced
         dt, _ = self._timed(lambda: self.run(method, part, none), repeat=False)
         # one small call scaled up by the triangles: its per-call cost is scaled too (an over-estimate)
+        if self.config.timer is None:
+            _SETUP_RATES[key] = dt / len(sel)
         return dt * t / len(sel)
 
     def whole(self, method: str):
