@@ -122,7 +122,7 @@ CACHE_SIZE = 64
 
 _CHOICES: collections.OrderedDict = collections.OrderedDict()
 _WARMED: set = set()  # (method, kind of light) already run once in this process
-_SETUP_RATES: dict = {}  # (method, clock, log2 of the sample's triangles) -> set-up seconds a triangle
+_SETUP_RATES: dict = {}  # set-up costs measured in this process (see setup_of, _setup_estimate)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -433,15 +433,22 @@ class Pilot:
 
     def _setup_estimate(self, method: str, twin: Scene, warm: np.ndarray) -> float:
         """Seconds the method's warm-up (its per-scene set-up, e.g. SSV's edge table, and one small
-        call) would take: the warm-up receivers run on ``SETUP_FRACTION`` and twice that of the
-        triangles (stratified blocks); the difference scaled to all of them, plus the rest."""
+        call) would take: the warm-up receivers run on every 64th (``SETUP_FRACTION``) and every
+        32nd triangle; the difference scaled to all of them, plus the rest. The fit is kept for the
+        process (per method and clock) and reused by later picks: the two calls and the triangles'
+        order cost 30-50 ms on the city, a tenth of SSV's whole run there (not for an injected clock)."""
         t = len(twin.caster_ids())
         take = max(self.config.min_triangles, int(np.ceil(t * SETUP_FRACTION)))
         if 2 * take >= t:
             return 0.0
+        key = (method, self.config.clock, "set-up fit")
+        if self.config.timer is None and key in _SETUP_RATES:
+            fixed, slope = _SETUP_RATES[key]
+            return fixed + slope * t
         times = []
+        ids = twin.caster_ids()
         for k in (take, 2 * take):
-            sel = self._triangle_blocks(twin, k)
+            sel = ids[:: max(1, t // k)]  # every k-th: a set-up's cost hardly depends on which (see setup_of)
             part = Scene.from_arrays(twin.points, twin.indices[sel],
                                      opacity=None if twin.opacity is None else twin.opacity[sel])
             dt, _ = self._timed(lambda part=part: self.run(method, part, _subset(self.receivers, warm)))
@@ -449,7 +456,10 @@ class Pilot:
             times.append((len(sel), dt))
         (n0, t0), (n1, t1) = times
         slope = max(0.0, t1 - t0) / max(1, n1 - n0)
-        return max(0.0, t0 - slope * n0) + slope * t
+        fixed = max(0.0, t0 - slope * n0)
+        if self.config.timer is None:
+            _SETUP_RATES[key] = (fixed, slope)
+        return fixed + slope * t
 
     def _predict_receivers(self, method: str, twin: Scene, best: float, first: bool) -> float | None:
         if first:

@@ -239,6 +239,10 @@ def _hard_quick(scene, receivers, light, samples, seed, threads, config, stats) 
 
 #: Receivers the first candidate traces before the penumbra test is tried (see :func:`_penumbra_bound`).
 PENUMBRA_BOUND = 64
+#: Receivers (stratified) the penumbra test is tried on before it runs on all: the share it decides
+#: there is known to a few per cent, and each costs up to ``penumbra.MAX_VISITS`` caster tests
+#: (1,000 of them took 30 ms on the city, for a test then left unused).
+PENUMBRA_PROBE = 256
 
 
 def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, method, stats, timer):
@@ -293,7 +297,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
             decision["notes"]["penumbra test"] = (f"{bound:.0%} of {PENUMBRA_BOUND} receivers traced by "
                                                   f"{candidates[0]} have no penumbra: at most what it can decide")
     if order is not None and (bound is None or bound >= config.penumbra_min):
-        k = max(2, len(receivers) // max(config.min_pilot, int(len(receivers) * config.pilot_fraction)))
+        k = max(2, len(receivers) // PENUMBRA_PROBE)
         penumbra.load()
         t0 = timer()
         probe, _ = penumbra.classify_receivers(scene, receivers.positions[order[::k]], light, threads=threads)
