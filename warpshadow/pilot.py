@@ -134,7 +134,10 @@ class AutoConfig:
         hard_candidates: exact methods tried for point, spot and directional lights.
         pilot_fraction: share of the receivers (or, for HPC, of the triangles) a pilot run takes.
         min_pilot: receivers at least in a pilot run; below ``4 * min_pilot`` receivers there is
-            nothing worth piloting and raycast runs.
+            nothing worth piloting and raycast runs. 512: raycast's main pilot run is part of the
+            answer but costs its own rate, 2-5x SSV's or HPC's where they win (1,024 of them took
+            70-140 ms on the city's vertices and the soup); over 256 instead of 1,024 receivers
+            its predicted over true CPU time rose by 0-25% on the dense rows.
         min_triangles: triangles at least in HPC's pilot.
         budget: pilots stop once they have cost this share of the best predicted time.
         min_seconds: later candidates are piloted only where the best predicted total is longer:
@@ -166,7 +169,7 @@ class AutoConfig:
     soft_candidates: tuple[str, ...] = ("raycast", "ssv", "hpc")
     hard_candidates: tuple[str, ...] = ("raycast", "afsm", "hpc")
     pilot_fraction: float = 1.0 / 64.0
-    min_pilot: int = 1024
+    min_pilot: int = 512
     min_triangles: int = 64
     budget: float = 0.1
     min_seconds: float = 0.25
@@ -204,8 +207,10 @@ class AutoConfig:
 
 
 def clear_cache() -> None:
-    """Forget every cached pick."""
+    """Forget every cached pick and every set-up cost measured in this process (a one-shot call
+    then pays all of its pilot, as ``bench/auto.py`` times it)."""
     _CHOICES.clear()
+    _SETUP_RATES.clear()
 
 
 def morton_order(points: np.ndarray) -> np.ndarray:
