@@ -5,46 +5,48 @@ Why pilots. The methods' costs depend on things no cheap statistic captures (how
 receivers are, how many silhouettes a receiver sees, how deep HPC's traversal goes) and they move
 every time a method gets faster; a constant fitted to one benchmark goes stale at each landing and
 was 10-60x off on scenes it was not fitted to. A pilot measures the method as it is, on this scene,
-this light, this machine.
+this light, this machine; nothing here knows a method's speed.
 
-What is run. Receivers are put in Morton order and taken in runs of consecutive receivers
-(``RUN``) spread evenly along it: stratified over the scene, as dense as the whole set within a
-run. The first candidate (raycast, the reference) runs first on ``n`` receivers (a 64th, at
-least 1,024: raycast changes how it gathers casters at that size), cold: that run builds what it
-keeps on the scene (the BVH, which the answer needs anyway; its reported build time is not
-counted into the rate). Its time scaled to all receivers bounds the whole problem from above;
-where that bound is under ``min_seconds`` nothing else is run (the cheap case: one pilot call,
-whose bits are part of the answer, then the rest). Otherwise, and for every later candidate whose
-work is per receiver (SSV, AFSM), a run on 16 receivers (for a later one, first cold, which
-builds what it caches, then again warm) and one on ``n`` give a per-call cost ``F`` and a cost
-per receiver ``c``, and the prediction is ``F + c N``. HPC's work is per triangle (each is cast
-into all receivers): it runs on all receivers with a 64th of the triangles, in blocks of
-Morton-ordered triangles (neighbours together, as its clusters want them); of its time ``t`` the
-part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers'
-part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no triangles),
-and the prediction is ``R + C``. Where the scene has no more triangles than that, HPC's pilot is
-its whole run: under an area light it then goes first, and its run is the answer (no other pilot
-could save anything once the answer exists). For a hard light on a scene with no BVH yet,
-raycast's set-up is estimated first by one call on every 64th caster with no receivers; where it
-exceeds ``quick_seconds``, AFSM (which builds nothing per scene) runs on every receiver and is the
-answer (``select._hard_quick``): on every hard row of ``bench/auto.py`` a cold raycast was 2-10x
-slower than AFSM, nearly all of it the build.
+What is run. Receivers are put in Morton order (a hard light's coherent receivers keep theirs)
+and taken in runs of consecutive receivers (``RUN``) spread evenly along it: stratified over the
+scene, as dense as the whole set within a run. The first candidate (raycast, the reference) first
+builds its per-scene set-up alone (``SETUP_ALONE``: a call with no receivers builds the BVH, which
+the answer needs anyway and SSV's pilot shares), then runs warm on ``n`` receivers (a 64th, at
+least ``min_pilot``). That time scaled to all receivers bounds the whole problem from above; where
+that bound is under ``min_seconds`` nothing else is run (the cheap case: its bits are part of the
+answer, then the rest). Otherwise, and for every later candidate whose work is per receiver (SSV,
+AFSM), a run on 16 receivers (for a later one first cold, which builds what it caches, then again
+warm) and one on ``n`` give a cost per call ``F`` and per receiver ``c``: ``F + c N``. A stage
+whose cost is far from linear in the receivers is fitted apart (``POWER_STAGES``: SSV's BSP, as
+``s_n (N / n)^b``, ``b`` through both sizes within ``POWER_RANGE``); its share of each run is read
+from the stage times the method reports. HPC's work is per triangle (each is cast into all
+receivers): it runs on all receivers with a 64th of the triangles, in blocks of Morton-ordered
+triangles (neighbours together, as its clusters want them); of its time ``t`` the part its
+per-triangle stages report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers' part ``R``
+(where a version reports no such stages, ``R`` is timed in a run with no triangles), and the
+prediction is ``R + C``. Where the scene has no more triangles than that, HPC's pilot is its whole
+run: under an area light it then goes first, and its run is the answer. For a hard light on a
+scene with no BVH yet, raycast's set-up is estimated by one call on every 64th caster with no
+receivers; where it exceeds ``quick_seconds``, AFSM (which builds nothing per scene) runs on every
+receiver and is the answer (``select._hard_quick``). Predictions are of what is left to do: a
+set-up a pilot built is kept on the scene for the method if it is picked, so it is not counted in.
 
 Budget. Candidates are piloted in order; where the first one's predicted total is below
-``min_seconds`` no other is. A later candidate whose first, smallest run already
-takes longer than the best predicted total is dropped; its per-scene set-up (SSV's edge table) is
-first estimated on a 64th and a 32nd of the triangles, and the candidate skipped where that would
-exceed ``setup_share`` (half) of the best total; it is piloted only while what the pilots have
-spent (less the warm-ups that built structures: the method keeps them if picked, and the set-up
-estimate bounded them; less the first candidate's main run, part of the answer and the price of
-knowing what any other must beat), plus
-one call as cheap as the cheapest seen, stays within ``budget`` times the best predicted total,
-and its main run takes no more receivers than what is left of the budget pays for (at its
-warm-up's rate). Every pilot run on whole receivers with all the casters gave exact bits, so
-every one of them (not only the pick's) is part of the answer: those receivers are not computed
-again. The structures a pilot builds live on a copy of the scene's cache (a later pilot's copy
-takes what an earlier one built and it uses too: ``SHARED``, raycast's BVH for SSV) and are kept
-only for the method that is picked, so nothing stays that the chosen method does not use.
+``min_seconds`` no other is. A later candidate whose first, smallest run already takes longer than
+the best predicted total is dropped; its per-scene set-up (SSV's edge table) is first estimated on
+every 64th and 32nd triangle, and the candidate skipped where that would exceed ``setup_share``
+(half) of the best total. It is piloted only while what the pilots have spent (less the warm-ups
+that built structures: the method keeps them if picked, and the set-up estimate bounded them;
+less the first candidate's runs, part of the answer and the price of knowing what any other must
+beat), plus one call as cheap as the cheapest seen, stays within ``budget`` times the best
+predicted total, and its main run takes no more receivers than its share of what is left pays
+for (the budget left is split evenly among it and the candidates after it). Every pilot run on
+whole receivers with all the casters gave exact bits, so every one of them (not only the pick's)
+is part of the answer: those receivers are not computed again. The structures a pilot builds live
+on a copy of the scene's cache (a later pilot's copy takes what an earlier one built and it uses
+too: ``SHARED``, raycast's BVH for SSV) and are kept only for the method that is picked, so
+nothing stays that the chosen method does not use. Set-up costs measured by an estimate are kept
+for the process (``_SETUP_RATES``; :func:`clear_cache` forgets them) and reused by later picks.
 
 Clock. Pilots are compared by the process's CPU time (``AutoConfig.clock``): on a shared machine
 other processes' load moves wall times by several times between runs, not the work a method does.
@@ -55,6 +57,13 @@ Robust pick. The smallest prediction wins unless an earlier candidate is within 
 by content (scene, light, receivers, samples, seed, threads, config), so a repeat is
 deterministic and costs no pilot; ``ShadowPipeline`` keeps one per topology and light class
 instead (moving vertices change the content every frame).
+
+Known limits (``bench/auto.py``, a contended two-core machine). HPC's prediction came out 1.5-2.6x
+above its run on the dense rows (a 64th of the triangles, spread, shares less of its traversal
+than all of them); SSV's BSP exponent is fitted through 16 and a few hundred receivers and was
+0.43-0.95 between 1,024 receivers and all of them, so its prediction is good to about 1.5x; raycast
+decides between gathered lists and BVH walks by timing inside each call, so its pilot can take the
+other way from its whole run (2.4x on the city once).
 """
 
 from __future__ import annotations
@@ -438,10 +447,11 @@ class Pilot:
 
     def _setup_estimate(self, method: str, twin: Scene, warm: np.ndarray) -> float:
         """Seconds the method's warm-up (its per-scene set-up, e.g. SSV's edge table, and one small
-        call) would take: the warm-up receivers run on every 64th (``SETUP_FRACTION``) and every
-        32nd triangle; the difference scaled to all of them, plus the rest. The fit is kept for the
-        process (per method and clock) and reused by later picks: the two calls and the triangles'
-        order cost 30-50 ms on the city, a tenth of SSV's whole run there (not for an injected clock)."""
+        call) would take: the warm-up receivers run on a 64th (``SETUP_FRACTION``) and a 32nd of
+        the triangles (stratified blocks of neighbours); the difference scaled to all of them, plus
+        the rest. The fit is kept for the process (per method and clock) and reused by later picks:
+        the two calls and the triangles' order cost 30-50 ms on the city, a tenth of SSV's whole run
+        there (not for an injected clock)."""
         t = len(twin.caster_ids())
         take = max(self.config.min_triangles, int(np.ceil(t * SETUP_FRACTION)))
         if 2 * take >= t:
@@ -451,9 +461,10 @@ class Pilot:
             fixed, slope = _SETUP_RATES[key]
             return fixed + slope * t
         times = []
-        ids = twin.caster_ids()
         for k in (take, 2 * take):
-            sel = ids[:: max(1, t // k)]  # every k-th: a set-up's cost hardly depends on which (see setup_of)
+            # runs of neighbouring triangles: SSV's edge table over every k-th one (no shared edges,
+            # each edge a silhouette) came out 5x the real one on the city's vertices
+            sel = self._triangle_blocks(twin, k)
             part = Scene.from_arrays(twin.points, twin.indices[sel],
                                      opacity=None if twin.opacity is None else twin.opacity[sel])
             dt, _ = self._timed(lambda part=part: self.run(method, part, _subset(self.receivers, warm)))
@@ -586,9 +597,12 @@ class Pilot:
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
         t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris))
         self._charge(self.last_total)
-        per_tri = [res.timings.get(k) for k in PER_TRIANGLE_STAGES]
-        if all(v is not None for v in per_tri):  # the method's own split: one run is enough
-            cast = min(t_s, float(sum(per_tri)))
+        # the method's own split, its stages' share of the run's wall time (their wall seconds taken
+        # from a CPU time left the receivers' part at 0 under load, and HPC 1.3-4x too high)
+        whole = len(sel) == t  # then nothing is extrapolated: no split needed
+        cast = t_s if whole else (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
+                                  if self.config.timer is None else None)
+        if cast is not None:  # one run is enough
             t_r = t_s - cast
         else:  # time the receivers' part alone
             t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
@@ -600,7 +614,7 @@ class Pilot:
             return None
         per = cast / max(1, len(sel))
         pred = t_r + per * t
-        if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
+        if whole:  # the pilot was the whole problem: its result is the answer if it is picked
             self.results[method] = res
             self.kept[method] = self.last_wall
             pred = t_s
