@@ -471,7 +471,10 @@ class Pilot:
             self._charge(self.last_total)
             times.append((len(sel), dt))
         (n0, t0), (n1, t1) = times
-        slope = max(0.0, t1 - t0) / max(1, n1 - n0)
+        # at most the larger call's mean rate: two calls of a few ms differ by noise as much as by
+        # the set-up, and the difference is scaled 32x (on the blobs under a load of 6-8 on two
+        # cores it once came to 0.73 s for an edge table of 0.04 s, and SSV went unpiloted)
+        slope = min(max(0.0, t1 - t0) / max(1, n1 - n0), t1 / max(1, n1))
         fixed = max(0.0, t0 - slope * n0)
         if self.config.timer is None:
             _SETUP_RATES[key] = (fixed, slope)

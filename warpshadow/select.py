@@ -319,6 +319,8 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
             rest = Receivers.from_points(receivers.positions[undecided], receivers.normals[undecided])
             order = None
             if len(rest) < 4 * config.min_pilot:
+                for twin in twins.values():  # the BVH the bound's rays built: the reference runs on it
+                    scene._device_cache.update(twin._device_cache)
                 decision.update(method=candidates[0], reason=f"{len(rest)} receivers left with a penumbra: too "
                                 "few to pilot")
                 return decision, status, stats
