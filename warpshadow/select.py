@@ -336,9 +336,11 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     stats["pilot seconds"] += pilot.spent
     # the pilot runs whose bits are part of the answer (the pick's, and every whole-receiver run)
     used = [method] if decision["reuse"] is not None else [m for m in pilot.partial] + [method]
-    stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used)) + sum(
-        t for m, t in pilot.setups.items() if m == method or method in SHARED) + pilot.builds.get(method, 0.0)
-    # (the BVH the pick traces, and its own structures: SSV's edge table)
+    # (and the set-up its pilots built for it, the BVH it traces and its own structures: SSV's edge
+    # table; the predictions leave that out, it is built already, but the pick's reported one has it)
+    setup = sum(t for m, t in pilot.setups.items() if m == method or method in SHARED) + pilot.builds.get(method, 0.0)
+    stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used)) + setup
+    decision["set-up seconds"] = setup
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
     decision["notes"].update(pilot.notes)
@@ -469,6 +471,8 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     # the pick's own pilot runs that are part of the answer count as its time, not as overhead
     measured = timer() - t0 + stats["penumbra seconds"] + stats["pilot seconds kept"]
     predicted = decision["predictions"].get(name)
+    if predicted is not None:  # with the set-up its pilots built for it: comparable with the measured time
+        predicted += decision.get("set-up seconds", 0.0)
     result.timings["auto pilot"] = stats["pilot seconds"]
     result.counters["auto/pilot runs"] = stats["pilot runs"]
     result.choice = {
