@@ -154,6 +154,20 @@ def test_casters_that_cannot_meet_a_segment_are_culled_exactly():
     # the far spheres, and the ground too: every receiver lies above it and so does the light
     assert res.choice["culled casters"] == 3 * len(far[0][1]) + len(GROUND[1])
     assert _run(scene, rec, ws.DirectionalLight(direction=(0.1, -1, 0)), 1).choice["culled casters"] == 0
+    # only the ground could go, 2 of 1,282 casters: under one in CULL_MIN_SHARE, not worth a copy
+    from warpshadow.select import CULL_MIN_SHARE
+
+    from warpshadow import select
+
+    dense = ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.5, center=(0, 1, 0))))
+    rec = _receivers(dense, 32, 24)
+    assert 2 * CULL_MIN_SHARE < dense.num_triangles
+    saved, select.CULL_MIN_SHARE = select.CULL_MIN_SHARE, 1
+    try:
+        assert select._cull_casters(dense, rec, RECT)[1] == len(GROUND[1])  # without the threshold
+    finally:
+        select.CULL_MIN_SHARE = saved
+    assert _run(dense, rec, RECT, 64).choice["culled casters"] == 0
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -86,10 +86,17 @@ def available_methods() -> list[str]:
     return [name for name in _METHODS if name not in _OPTIONAL or _OPTIONAL[name]()] + ["auto"]
 
 
+#: Casters are left out only where at least one in this many can be: the culled scene is a copy
+#: whose caster ids, table and BVH are all built afresh (on the million-triangle row the cull left
+#: out 2 triangles, the ground, and cost 0.8 s, a sixth of AFSM's whole run there).
+CULL_MIN_SHARE = 64
+
+
 def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Scene, int]:
     """The scene less the casters that can meet no segment from a receiver to the light: every
     such segment lies in the box of the receivers and the light, so a caster whose box misses it
-    is left out (exact: the same bits). Nothing is culled for a light at infinity."""
+    is left out (exact: the same bits). Nothing is culled for a light at infinity, nor where fewer
+    than one caster in ``CULL_MIN_SHARE`` could be."""
     from .lights import CylinderLight
 
     ids = scene.caster_ids()
@@ -119,7 +126,7 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     keep = np.ones(scene.num_triangles, bool)
     keep[ids] = meets[ids]
     drop = int(np.count_nonzero(~keep))
-    if drop == 0:
+    if drop * CULL_MIN_SHARE < len(ids):  # (none, or too few to pay for a copy of the scene)
         return scene, 0
     return keep_triangles(scene, keep), drop
 
