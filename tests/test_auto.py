@@ -162,7 +162,7 @@ def test_casters_that_cannot_meet_a_segment_are_culled_exactly():
     dense = ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.5, center=(0, 1, 0))))
     rec = _receivers(dense, 32, 24)
     assert 2 * CULL_MIN_SHARE < dense.num_triangles
-    saved, select.CULL_MIN_SHARE = select.CULL_MIN_SHARE, 1
+    saved, select.CULL_MIN_SHARE = select.CULL_MIN_SHARE, 10**9  # any cull at all
     try:
         assert select._cull_casters(dense, rec, RECT)[1] == len(GROUND[1])  # without the threshold
     finally:
