@@ -275,8 +275,10 @@ def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, meth
 
 def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> tuple[dict, np.ndarray | None, dict]:
     """The pick for this case (see :mod:`warpshadow.pilot`): ``(decision, penumbra status or
-    None, pilot statistics)``. The penumbra test is piloted first on the stratified receivers and
-    run on all of them only if it decides at least ``config.penumbra_min`` of those; the methods
+    None, pilot statistics)``. For a planar area light, raycast's bits on a few stratified
+    receivers first bound what the penumbra test could decide (:func:`_penumbra_bound`); where
+    that reaches ``config.penumbra_min`` the test is tried on ``PENUMBRA_PROBE`` stratified
+    receivers and run on all of them only if it decides at least that share of those; the methods
     are then piloted on the receivers it leaves undecided."""
     from . import penumbra
     from .pilot import SETUP_ALONE, SHARED, Pilot, morton_order
