@@ -5,46 +5,48 @@ Why pilots. The methods' costs depend on things no cheap statistic captures (how
 receivers are, how many silhouettes a receiver sees, how deep HPC's traversal goes) and they move
 every time a method gets faster; a constant fitted to one benchmark goes stale at each landing and
 was 10-60x off on scenes it was not fitted to. A pilot measures the method as it is, on this scene,
-this light, this machine.
+this light, this machine; nothing here knows a method's speed.
 
-What is run. Receivers are put in Morton order and taken in runs of consecutive receivers
-(``RUN``) spread evenly along it: stratified over the scene, as dense as the whole set within a
-run. The first candidate (raycast, the reference) runs first on ``n`` receivers (a 64th, at
-least 1,024: raycast changes how it gathers casters at that size), cold: that run builds what it
-keeps on the scene (the BVH, which the answer needs anyway; its reported build time is not
-counted into the rate). Its time scaled to all receivers bounds the whole problem from above;
-where that bound is under ``min_seconds`` nothing else is run (the cheap case: one pilot call,
-whose bits are part of the answer, then the rest). Otherwise, and for every later candidate whose
-work is per receiver (SSV, AFSM), a run on 16 receivers (for a later one, first cold, which
-builds what it caches, then again warm) and one on ``n`` give a per-call cost ``F`` and a cost
-per receiver ``c``, and the prediction is ``F + c N``. HPC's work is per triangle (each is cast
-into all receivers): it runs on all receivers with a 64th of the triangles, in blocks of
-Morton-ordered triangles (neighbours together, as its clusters want them); of its time ``t`` the
-part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers'
-part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no triangles),
-and the prediction is ``R + C``. Where the scene has no more triangles than that, HPC's pilot is
-its whole run: under an area light it then goes first, and its run is the answer (no other pilot
-could save anything once the answer exists). For a hard light on a scene with no BVH yet,
-raycast's set-up is estimated first by one call on every 64th caster with no receivers; where it
-exceeds ``quick_seconds``, AFSM (which builds nothing per scene) runs on every receiver and is the
-answer (``select._hard_quick``): on every hard row of ``bench/auto.py`` a cold raycast was 2-10x
-slower than AFSM, nearly all of it the build.
+What is run. Receivers are put in Morton order (a hard light's coherent receivers keep theirs)
+and taken in runs of consecutive receivers (``RUN``) spread evenly along it: stratified over the
+scene, as dense as the whole set within a run. The first candidate (raycast, the reference) first
+builds its per-scene set-up alone (``SETUP_ALONE``: a call with no receivers builds the BVH, which
+the answer needs anyway and SSV's pilot shares), then runs warm on ``n`` receivers (a 64th, at
+least ``min_pilot``). That time scaled to all receivers bounds the whole problem from above; where
+that bound is under ``min_seconds`` nothing else is run (the cheap case: its bits are part of the
+answer, then the rest). Otherwise, and for every later candidate whose work is per receiver (SSV,
+AFSM), a run on 16 receivers (for a later one first cold, which builds what it caches, then again
+warm) and one on ``n`` give a cost per call ``F`` and per receiver ``c``: ``F + c N``. A stage
+whose cost is far from linear in the receivers is fitted apart (``POWER_STAGES``: SSV's BSP, as
+``s_n (N / n)^b``, ``b`` through both sizes within ``POWER_RANGE``); its share of each run is read
+from the stage times the method reports. HPC's work is per triangle (each is cast into all
+receivers): it runs on all receivers with a 64th of the triangles, in blocks of Morton-ordered
+triangles (neighbours together, as its clusters want them); of its time ``t`` the part its
+per-triangle stages report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers' part ``R``
+(where a version reports no such stages, ``R`` is timed in a run with no triangles), and the
+prediction is ``R + C``. Where the scene has no more triangles than that, HPC's pilot is its whole
+run: under an area light it then goes first, and its run is the answer. For a hard light on a
+scene with no BVH yet, raycast's set-up is estimated by one call on every 64th caster with no
+receivers; where it exceeds ``quick_seconds``, AFSM (which builds nothing per scene) runs on every
+receiver and is the answer (``select._hard_quick``). Predictions are of what is left to do: a
+set-up a pilot built is kept on the scene for the method if it is picked, so it is not counted in.
 
 Budget. Candidates are piloted in order; where the first one's predicted total is below
-``min_seconds`` no other is. A later candidate whose first, smallest run already
-takes longer than the best predicted total is dropped; its per-scene set-up (SSV's edge table) is
-first estimated on a 64th and a 32nd of the triangles, and the candidate skipped where that would
-exceed ``setup_share`` (half) of the best total; it is piloted only while what the pilots have
-spent (less the warm-ups that built structures: the method keeps them if picked, and the set-up
-estimate bounded them; less the first candidate's main run, part of the answer and the price of
-knowing what any other must beat), plus
-one call as cheap as the cheapest seen, stays within ``budget`` times the best predicted total,
-and its main run takes no more receivers than what is left of the budget pays for (at its
-warm-up's rate). Every pilot run on whole receivers with all the casters gave exact bits, so
-every one of them (not only the pick's) is part of the answer: those receivers are not computed
-again. The structures a pilot builds live on a copy of the scene's cache (a later pilot's copy
-takes what an earlier one built and it uses too: ``SHARED``, raycast's BVH for SSV) and are kept
-only for the method that is picked, so nothing stays that the chosen method does not use.
+``min_seconds`` no other is. A later candidate whose first, smallest run already takes longer than
+the best predicted total is dropped; its per-scene set-up (SSV's edge table) is first estimated on
+every 64th and 32nd triangle, and the candidate skipped where that would exceed ``setup_share``
+(half) of the best total. It is piloted only while what the pilots have spent (less the warm-ups
+that built structures: the method keeps them if picked, and the set-up estimate bounded them;
+less the first candidate's runs, part of the answer and the price of knowing what any other must
+beat), plus one call as cheap as the cheapest seen, stays within ``budget`` times the best
+predicted total, and its main run takes no more receivers than its share of what is left pays
+for (the budget left is split evenly among it and the candidates after it). Every pilot run on
+whole receivers with all the casters gave exact bits, so every one of them (not only the pick's)
+is part of the answer: those receivers are not computed again. The structures a pilot builds live
+on a copy of the scene's cache (a later pilot's copy takes what an earlier one built and it uses
+too: ``SHARED``, raycast's BVH for SSV) and are kept only for the method that is picked, so
+nothing stays that the chosen method does not use. Set-up costs measured by an estimate are kept
+for the process (``_SETUP_RATES``; :func:`clear_cache` forgets them) and reused by later picks.
 
 Clock. Pilots are compared by the process's CPU time (``AutoConfig.clock``): on a shared machine
 other processes' load moves wall times by several times between runs, not the work a method does.
@@ -55,6 +57,13 @@ Robust pick. The smallest prediction wins unless an earlier candidate is within 
 by content (scene, light, receivers, samples, seed, threads, config), so a repeat is
 deterministic and costs no pilot; ``ShadowPipeline`` keeps one per topology and light class
 instead (moving vertices change the content every frame).
+
+Known limits (``bench/auto.py``, a contended two-core machine). HPC's prediction came out 1.5-2.6x
+above its run on the dense rows (a 64th of the triangles, spread, shares less of its traversal
+than all of them); SSV's BSP exponent is fitted through 16 and a few hundred receivers and was
+0.43-0.95 between 1,024 receivers and all of them, so its prediction is good to about 1.5x; raycast
+decides between gathered lists and BVH walks by timing inside each call, so its pilot can take the
+other way from its whole run (2.4x on the city once).
 """
 
 from __future__ import annotations
@@ -83,8 +92,11 @@ WARMUP_RECEIVERS = 16
 #: Receivers a run of Morton-ordered receivers holds in a pilot, by method, and most runs. Short
 #: runs spread widely sample raycast's per-receiver cost (which varies across the scene) best;
 #: SSV builds a BSP over its receivers whose cells near a run's edge are as large as the gap to the
-#: next run, so its runs are longer (their edge a smaller share).
-RUN = {"ssv": 256}
+#: next run, so its runs are longer (their edge a smaller share). 128 for SSV, now that its BSP is
+#: fitted apart (``POWER_STAGES``): its predicted over true CPU time was 0.83-1.03 on the tree, the
+#: city and the bunny, where runs of 256 (4 runs in 1,024 receivers) gave 0.48-1.00, and 2.08 on
+#: the city in another run.
+RUN = {"ssv": 128}
 DEFAULT_RUN = 8
 #: Runs for hard lights, whatever the method: raycast gathers casters once for each 32 consecutive
 #: receivers (``raycast.HARD_GROUP``), which in shorter runs would span several far-apart runs.
@@ -101,11 +113,25 @@ SETUP_FRACTION = 1.0 / 64.0
 #: SSV traces its reference rays through raycast's caster table and BVH. A later pilot's twin
 #: takes them from an earlier one's (built once; kept only if the pick is one that uses them).
 SHARED = {"ssv": (("raycast casters", "cpu", True),)}
+#: Methods whose call with no receivers does their per-scene set-up alone (raycast: its caster
+#: table and BVH). The first candidate's set-up is timed apart by such a call, on the pick's clock,
+#: and its main run, warm, then times tracing alone (subtracting the wall time of the set-up the
+#: method reports from a CPU time gave 0 s on the city under load, and nothing else was piloted).
+SETUP_ALONE = ("raycast",)
+#: Stages fitted as a power of the receiver count, by method: SSV's BSP over its receivers
+#: (``"structure"``) costs far less per receiver over many receivers than over a pilot's few. From
+#: 1,024 receivers to all of them its CPU time grew as N^0.43 on the city's pixels and N^0.8-0.95
+#: on the bunny, the blobs and the soup; a per-receiver rate from the pilot put SSV 2-4x too high.
+POWER_STAGES = {"ssv": ("structure",)}
+#: Range of that power, fitted through the two pilot sizes (over a few receivers the BSP is mostly
+#: a fixed cost: the fit through 16 and 1,024 receivers alone came out 0.2-0.55).
+POWER_RANGE = (0.5, 1.0)
 #: Decided choices kept, most recent last.
 CACHE_SIZE = 64
 
 _CHOICES: collections.OrderedDict = collections.OrderedDict()
 _WARMED: set = set()  # (method, kind of light) already run once in this process
+_SETUP_RATES: dict = {}  # set-up costs measured in this process (see setup_of, _setup_estimate)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +143,10 @@ class AutoConfig:
         hard_candidates: exact methods tried for point, spot and directional lights.
         pilot_fraction: share of the receivers (or, for HPC, of the triangles) a pilot run takes.
         min_pilot: receivers at least in a pilot run; below ``4 * min_pilot`` receivers there is
-            nothing worth piloting and raycast runs.
+            nothing worth piloting and raycast runs. 512: raycast's main pilot run is part of the
+            answer but costs its own rate, 2-5x SSV's or HPC's where they win (1,024 of them took
+            70-140 ms on the city's vertices and the soup); over 256 instead of 1,024 receivers
+            its predicted over true CPU time rose by 0-25% on the dense rows.
         min_triangles: triangles at least in HPC's pilot.
         budget: pilots stop once they have cost this share of the best predicted time.
         min_seconds: later candidates are piloted only where the best predicted total is longer:
@@ -149,7 +178,7 @@ class AutoConfig:
     soft_candidates: tuple[str, ...] = ("raycast", "ssv", "hpc")
     hard_candidates: tuple[str, ...] = ("raycast", "afsm", "hpc")
     pilot_fraction: float = 1.0 / 64.0
-    min_pilot: int = 1024
+    min_pilot: int = 512
     min_triangles: int = 64
     budget: float = 0.1
     min_seconds: float = 0.25
@@ -187,8 +216,10 @@ class AutoConfig:
 
 
 def clear_cache() -> None:
-    """Forget every cached pick."""
+    """Forget every cached pick and every set-up cost measured in this process (a one-shot call
+    then pays all of its pilot, as ``bench/auto.py`` times it)."""
     _CHOICES.clear()
+    _SETUP_RATES.clear()
 
 
 def morton_order(points: np.ndarray) -> np.ndarray:
@@ -247,6 +278,17 @@ def _kept_structures(twin: Scene) -> tuple[int, set]:
     return len(twin._device_cache), ssv_cache.keys()
 
 
+def _stage_seconds(res, stages, dt: float, wall: float) -> float | None:
+    """The part of a run's ``dt`` (on the pick's clock) that its ``stages`` took: their share of
+    the run's wall time (``timings`` are wall seconds), or ``None`` where a stage is not reported."""
+    if not stages:
+        return None
+    vals = [res.timings.get(k) for k in stages]
+    if any(v is None for v in vals):
+        return None
+    return dt * min(1.0, float(sum(vals)) / wall) if wall > 0 else 0.0
+
+
 def _subset(receivers: Receivers, idx: np.ndarray) -> Receivers:
     return Receivers.from_points(receivers.positions[idx], receivers.normals[idx])
 
@@ -264,30 +306,47 @@ class Pilot:
         kind: the kind of light (each kind has kernels of its own to load once).
         hard: whether the light gives hard shadows (longer runs, see ``HARD_RUN``).
         order: the receivers' Morton order, if the caller has it.
+        twins: copies of the scene (:func:`_twin`) on which a method's set-up was built already.
     """
 
     def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = "",
-                 hard: bool = False, order: np.ndarray | None = None):
+                 hard: bool = False, order: np.ndarray | None = None, twins: dict | None = None):
         self.run, self.scene, self.receivers, self.config, self.kind = run, scene, receivers, config, kind
         self.hard = hard
         self.timer = config.timer or (time.process_time if config.clock == "cpu" else time.perf_counter)
         self.current = ""  # the method being piloted
         self.clocked: dict[str, float] = {}  # its pilot seconds on the pick's clock, and on the wall
         self.walled: dict[str, float] = {}
-        self.order = morton_order(receivers.positions) if order is None else order
+        self._order = order  # computed on first use: a hard light's quick path needs none
         n = len(receivers)
         self.n_pilot = max(config.min_pilot, int(round(n * config.pilot_fraction)))
         self.floor = float("inf")  # the cheapest pilot call seen: what any further pilot costs at least
         self.spent = 0.0  # every pilot second
         self.charged = 0.0  # those counted against the budget
         self.runs = 0
-        self.twins: dict[str, Scene] = {}
+        self.twins: dict[str, Scene] = dict(twins or {})  # a method's copy of the scene (built before: taken over)
         self.outside: dict[str, set] = {}  # per method: what its pilots left in SSV's cache
         self.notes: dict[str, str] = {}
         self.memo: dict = {}
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
         self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
         self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
+        self.setups: dict[str, float] = {}  # method -> wall seconds of its set-up call (kept on the scene)
+        self.builds: dict[str, float] = {}  # method -> wall seconds of the warm-up that built its structures
+        self.waiting = 1  # candidates from the one piloted now to the last (the budget left is shared)
+
+    @property
+    def order(self) -> np.ndarray:
+        """The receivers' Morton order (sorting 65k receivers costs about 7-10 ms: done once, when
+        needed). For a hard light, coherent receivers (camera rows, mesh-order vertices) keep their
+        own order: raycast gathers casters for runs of consecutive receivers as given, so runs of
+        them are what its whole run traces, and no sort is paid on a job of a few tens of ms."""
+        if self._order is None:
+            from .bvh import incoherent
+
+            pos = self.receivers.positions
+            self._order = np.arange(len(pos)) if self.hard and not incoherent(pos) else morton_order(pos)
+        return self._order
 
     def _timed(self, fn, *, repeat: bool = True):
         """Seconds of ``fn()`` on the pick's clock (the fastest of ``config.repeats`` runs: load
@@ -388,14 +447,23 @@ class Pilot:
 
     def _setup_estimate(self, method: str, twin: Scene, warm: np.ndarray) -> float:
         """Seconds the method's warm-up (its per-scene set-up, e.g. SSV's edge table, and one small
-        call) would take: the warm-up receivers run on ``SETUP_FRACTION`` and twice that of the
-        triangles (stratified blocks); the difference scaled to all of them, plus the rest."""
+        call) would take: the warm-up receivers run on a 64th (``SETUP_FRACTION``) and a 32nd of
+        the triangles (stratified blocks of neighbours); the difference scaled to all of them, plus
+        the rest. The fit is kept for the process (per method and clock) and reused by later picks:
+        the two calls and the triangles' order cost 30-50 ms on the city, a tenth of SSV's whole run
+        there (not for an injected clock)."""
         t = len(twin.caster_ids())
         take = max(self.config.min_triangles, int(np.ceil(t * SETUP_FRACTION)))
         if 2 * take >= t:
             return 0.0
+        key = (method, self.config.clock, "set-up fit")
+        if self.config.timer is None and key in _SETUP_RATES:
+            fixed, slope = _SETUP_RATES[key]
+            return fixed + slope * t
         times = []
         for k in (take, 2 * take):
+            # runs of neighbouring triangles: SSV's edge table over every k-th one (no shared edges,
+            # each edge a silhouette) came out 5x the real one on the city's vertices
             sel = self._triangle_blocks(twin, k)
             part = Scene.from_arrays(twin.points, twin.indices[sel],
                                      opacity=None if twin.opacity is None else twin.opacity[sel])
@@ -403,8 +471,14 @@ class Pilot:
             self._charge(self.last_total)
             times.append((len(sel), dt))
         (n0, t0), (n1, t1) = times
-        slope = max(0.0, t1 - t0) / max(1, n1 - n0)
-        return max(0.0, t0 - slope * n0) + slope * t
+        # at most the larger call's mean rate: two calls of a few ms differ by noise as much as by
+        # the set-up, and the difference is scaled 32x (on the blobs under a load of 6-8 on two
+        # cores it once came to 0.73 s for an edge table of 0.04 s, and SSV went unpiloted)
+        slope = min(max(0.0, t1 - t0) / max(1, n1 - n0), t1 / max(1, n1))
+        fixed = max(0.0, t0 - slope * n0)
+        if self.config.timer is None:
+            _SETUP_RATES[key] = (fixed, slope)
+        return fixed + slope * t
 
     def _predict_receivers(self, method: str, twin: Scene, best: float, first: bool) -> float | None:
         if first:
@@ -416,21 +490,30 @@ class Pilot:
                                   f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
             return None
         before, kept = _kept_structures(twin)
-        t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
+        # stage times are wall seconds of the real clock: not mixed into an injected one
+        stages = POWER_STAGES.get(method) if self.config.timer is None else None
+        t_w, res_w = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
+        s0 = _stage_seconds(res_w, stages, t_w, self.last_wall)  # its structure, built over few
         after, now = _kept_structures(twin)
         built = after > before or bool(now - kept)
+        if built:  # what it built is used if the method is picked: then part of the answer's time
+            self.builds[method] = self.last_wall
         if not built:
             self._charge(self.last_total)
         # else not counted: what it built the method keeps if picked, and it was bounded above
         if t_w > best:
             self.notes[method] = f"its warm-up on {len(warm)} receivers took {t_w:.3g} s, more than the best total"
             return None
-        if built:  # time the warm-up size again, warm
-            t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+        r_w = t_w - (s0 or 0.0)
+        if built:  # time the warm-up size again, warm (its structure is looked up, not built)
+            t_w, res_w = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
             self._charge(self.last_total)
+            r_w = t_w - (_stage_seconds(res_w, stages, t_w, self.last_wall) or 0.0)
         self.floor = min(self.floor, t_w)
         # the main run sized to what is left of the budget, at the warm-up's (high) rate a receiver
-        left = self.config.budget * best - self.charged
+        # (an equal share of it for this and each candidate after it: on the soup, SSV's main run
+        # once took all that was left and HPC, the fastest, was not piloted)
+        left = (self.config.budget * best - self.charged) / max(1, self.waiting)
         if left < 2.0 * t_w:  # not even two calls of the warm-up's size
             self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
             return None
@@ -441,25 +524,36 @@ class Pilot:
         self.partial[method] = (a, res_a)  # exact bits: part of the answer whichever method wins
         self.kept[method] = self.last_wall
         self._charge(self.last_total)
-        return self._fit(method, len(warm), t_w, len(a), t_a)
+        s1 = _stage_seconds(res_a, stages, t_a, self.last_wall)
+        if s0 is None or s1 is None:  # no stage to fit apart: all of it per call and per receiver
+            return self._fit(method, len(warm), t_w, len(a), t_a)
+        return self._fit(method, len(warm), r_w, len(a), t_a - s1, power=(s0, s1))
 
     def _predict_first(self, method: str, twin: Scene) -> float:
-        """The first candidate: its main run first, cold (it builds what the method keeps on the
-        scene, which the answer needs anyway, and its bits are part of the answer). Its time, less
-        the set-up it reports (``timings["build"]``, on the real clocks only), scaled to all
-        receivers bounds the whole problem from above (the per-call cost is scaled up too); where
-        that bound is under ``min_seconds`` no other candidate is piloted, so the warm-up run that
-        splits the per-call from the per-receiver cost is skipped. Not charged to the budget: the
-        price of knowing what any other candidate must beat."""
+        """The first candidate: its per-scene set-up first, alone (``SETUP_ALONE``: a call with no
+        receivers builds the BVH, which the answer needs anyway and SSV's pilot shares), then its
+        main run, warm, whose bits are part of the answer. That run's time scaled to all receivers
+        bounds the whole problem from above (the per-call cost is scaled up too); where that bound
+        is under ``min_seconds`` no other candidate is piloted, so the warm-up run that splits the
+        per-call from the per-receiver cost is skipped. Not charged to the budget: the price of
+        knowing what any other candidate must beat. A method without a set-up call has the set-up
+        it reports (``timings["build"]``) taken out of its cold main run, at its share of the run's
+        wall time."""
         n = len(self.receivers)
+        if method in SETUP_ALONE:
+            before = _kept_structures(twin)
+            none = Receivers.from_points(np.zeros((0, 3), np.float32))
+            self._timed(lambda: self.run(method, twin, none), repeat=False)
+            if _kept_structures(twin) != before:
+                self.setups[method] = self.last_wall
         a = self._blocks(self.n_pilot, method)
         before, kept = _kept_structures(twin)
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)), repeat=False)
         after, now = _kept_structures(twin)
         self.partial[method] = (a, res_a)
         self.kept[method] = self.last_wall
-        if (after > before or now - kept) and self.config.timer is None:  # a set-up, not per receiver
-            t_a = max(0.0, t_a - float(res_a.timings.get("build", 0.0)))
+        if method not in SETUP_ALONE and (after > before or now - kept) and self.config.timer is None:
+            t_a -= _stage_seconds(res_a, ("build",), t_a, self.last_wall) or 0.0  # a set-up, not per receiver
         self.floor = min(self.floor, t_a)
         n1 = len(a)
         upper = t_a * n / max(1, n1)
@@ -472,17 +566,29 @@ class Pilot:
         self.floor = min(self.floor, t_w)
         return self._fit(method, len(warm), t_w, n1, t_a)
 
-    def _fit(self, method: str, n0: int, t_w: float, n1: int, t_a: float) -> float:
-        """A per-call plus a per-receiver cost through two warm pilot sizes, extrapolated to all."""
+    def _fit(self, method: str, n0: int, t_w: float, n1: int, t_a: float, power: tuple | None = None) -> float:
+        """A per-call plus a per-receiver cost through two warm pilot sizes, extrapolated to all; with
+        ``power`` (the ``POWER_STAGES``' seconds at both sizes, left out of ``t_w`` and ``t_a``), those
+        stages as ``s1 (N / n1)^b``, ``b`` through both sizes within ``POWER_RANGE``."""
         n = len(self.receivers)
         if t_a > t_w and n1 > n0:
             rate = (t_a - t_w) / (n1 - n0)
             fixed = max(0.0, t_w - rate * n0)
         else:  # noise hid the difference: all of it per receiver
             rate, fixed = t_a / max(1, n1), 0.0
-        self.notes[method] = (f"{n0} and {n1} of {n} receivers in {t_w:.3g} s and {t_a:.3g} s: "
-                              f"{fixed:.3g} s + {rate * 1e6:.3g} us a receiver")
-        return fixed + rate * n
+        note = (f"{n0} and {n1} of {n} receivers in {t_w:.3g} s and {t_a:.3g} s: {fixed:.3g} s + "
+                f"{rate * 1e6:.3g} us a receiver")
+        pred = fixed + rate * n
+        if power is not None:
+            s0, s1 = power
+            lo, hi = POWER_RANGE
+            b = hi if s0 <= 0 or s1 <= 0 or n1 <= n0 else float(np.clip(np.log(s1 / s0) / np.log(n1 / n0), lo, hi))
+            part = s1 * (n / max(1, n1)) ** b
+            pred += part
+            note += (f", and its {'+'.join(POWER_STAGES[method])} {s0:.3g} s and {s1:.3g} s: "
+                     f"{part:.3g} s for all (N^{b:.2f})")
+        self.notes[method] = note
+        return pred
 
     def _triangle_take(self, twin: Scene) -> int:
         return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * self.config.pilot_fraction)))
@@ -494,9 +600,12 @@ class Pilot:
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
         t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris))
         self._charge(self.last_total)
-        per_tri = [res.timings.get(k) for k in PER_TRIANGLE_STAGES]
-        if all(v is not None for v in per_tri):  # the method's own split: one run is enough
-            cast = min(t_s, float(sum(per_tri)))
+        # the method's own split, its stages' share of the run's wall time (their wall seconds taken
+        # from a CPU time left the receivers' part at 0 under load, and HPC 1.3-4x too high)
+        whole = len(sel) == t  # then nothing is extrapolated: no split needed
+        cast = t_s if whole else (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
+                                  if self.config.timer is None else None)
+        if cast is not None:  # one run is enough
             t_r = t_s - cast
         else:  # time the receivers' part alone
             t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
@@ -508,7 +617,7 @@ class Pilot:
             return None
         per = cast / max(1, len(sel))
         pred = t_r + per * t
-        if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
+        if whole:  # the pilot was the whole problem: its result is the answer if it is picked
             self.results[method] = res
             self.kept[method] = self.last_wall
             pred = t_s
@@ -518,8 +627,9 @@ class Pilot:
 
     def setup_of(self, method: str) -> float:
         """Seconds ``method``'s call with its per-scene set-up (raycast's BVH) would take here at
-        most, from one call on the warm-up receivers with a 64th of the triangles (stratified
-        blocks) scaled to all of them; nothing is built on the scene."""
+        most, from one call with no receivers on every 64th triangle, scaled to all of them (or at
+        the rate such a call measured earlier in this process, on as many triangles to a power of
+        two); nothing is built on the scene."""
         self.current = method
         self._first_use(method)
         t = len(self.scene.caster_ids())
@@ -530,11 +640,18 @@ class Pilot:
         # all of them, as HPC's pilot takes, cost 16 ms on the city, as much as the call itself)
         ids = self.scene.caster_ids()
         sel = ids[:: max(1, t // take)]
+        # a rate measured in this process on a sample of the same size (to a power of two) is reused:
+        # the call costs 2-6 ms, a fifth of a hard job of 20 ms (not for an injected clock)
+        key = (method, self.config.clock, int(np.log2(len(sel))))
+        if self.config.timer is None and key in _SETUP_RATES:
+            return _SETUP_RATES[key] * t
         part = Scene.from_arrays(self.scene.points, self.scene.indices[sel],
                                  opacity=None if self.scene.opacity is None else self.scene.opacity[sel])
         none = Receivers.from_points(np.zeros((0, 3), np.float32))  # the set-up alone: nothing traced
         dt, _ = self._timed(lambda: self.run(method, part, none), repeat=False)
         # one small call scaled up by the triangles: its per-call cost is scaled too (an over-estimate)
+        if self.config.timer is None:
+            _SETUP_RATES[key] = dt / len(sel)
         return dt * t / len(sel)
 
     def whole(self, method: str):
@@ -564,7 +681,8 @@ class Pilot:
                     if other != whole[0]:
                         self.notes[other] = f"not piloted: {whole[0]}'s pilot run was the whole problem"
                 return whole[0], {whole[0]: p}, "its pilot run was the whole problem (no other piloted)"
-        for method in candidates:
+        for i, method in enumerate(candidates):
+            self.waiting = len(candidates) - i
             first = preds.get(candidates[0])
             if first is not None and first < self.config.min_seconds:
                 self.notes[method] = (f"not piloted: {candidates[0]}'s predicted total, {first:.3g} s, is below "

@@ -86,10 +86,17 @@ def available_methods() -> list[str]:
     return [name for name in _METHODS if name not in _OPTIONAL or _OPTIONAL[name]()] + ["auto"]
 
 
+#: Casters are left out only where at least one in this many can be: the culled scene is a copy
+#: whose caster ids, table and BVH are all built afresh (on the million-triangle row the cull left
+#: out 2 triangles, the ground, and cost 0.8 s, a sixth of AFSM's whole run there).
+CULL_MIN_SHARE = 64
+
+
 def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Scene, int]:
     """The scene less the casters that can meet no segment from a receiver to the light: every
     such segment lies in the box of the receivers and the light, so a caster whose box misses it
-    is left out (exact: the same bits). Nothing is culled for a light at infinity."""
+    is left out (exact: the same bits). Nothing is culled for a light at infinity, nor where fewer
+    than one caster in ``CULL_MIN_SHARE`` could be."""
     from .lights import CylinderLight
 
     ids = scene.caster_ids()
@@ -119,7 +126,7 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     keep = np.ones(scene.num_triangles, bool)
     keep[ids] = meets[ids]
     drop = int(np.count_nonzero(~keep))
-    if drop == 0:
+    if drop * CULL_MIN_SHARE < len(ids):  # (none, or too few to pay for a copy of the scene)
         return scene, 0
     return keep_triangles(scene, keep), drop
 
@@ -237,13 +244,44 @@ def _hard_quick(scene, receivers, light, samples, seed, threads, config, stats) 
                       "(its run is the answer, no other pilot)"}
 
 
+#: Receivers the first candidate traces before the penumbra test is tried (see :func:`_penumbra_bound`).
+PENUMBRA_BOUND = 64
+#: Receivers (stratified) the penumbra test is tried on before it runs on all: the share it decides
+#: there is known to a few per cent, and each costs up to ``penumbra.MAX_VISITS`` caster tests
+#: (1,000 of them took 30 ms on the city, for a test then left unused).
+PENUMBRA_PROBE = 256
+
+
+def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, method, stats, timer):
+    """``(share, twins, set-up seconds)``: the share of ``PENUMBRA_BOUND`` receivers (stratified
+    along ``order``) whose samples ``method`` finds all blocked or all visible. The penumbra test
+    is conservative, so it can decide no larger a share; where that is under ``penumbra_min``
+    neither its caster boxes (a BVH: 35-75 ms on the city, the tree, the blobs) nor its probe are
+    built. The rays need ``method``'s set-up (the BVH), which its pilot takes over (``twins``)."""
+    from .pilot import _subset, _twin
+
+    run = _runner(light, samples, seed, threads)
+    twin = _twin(scene)
+    few = np.sort(order[:: max(1, len(order) // PENUMBRA_BOUND)][:PENUMBRA_BOUND])
+    t0 = timer()
+    before = len(twin._device_cache)
+    run(method, twin, Receivers.from_points(np.zeros((0, 3), np.float32)))
+    setup = timer() - t0 if len(twin._device_cache) > before else None
+    vis = run(method, twin, _subset(receivers, few)).visibility
+    stats["pilot seconds"] += timer() - t0
+    stats["pilot runs"] += 2
+    return float(np.mean((vis == 0.0) | (vis == 1.0))), {method: twin}, setup
+
+
 def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> tuple[dict, np.ndarray | None, dict]:
     """The pick for this case (see :mod:`warpshadow.pilot`): ``(decision, penumbra status or
-    None, pilot statistics)``. The penumbra test is piloted first on the stratified receivers and
-    run on all of them only if it decides at least ``config.penumbra_min`` of those; the methods
+    None, pilot statistics)``. For a planar area light, raycast's bits on a few stratified
+    receivers first bound what the penumbra test could decide (:func:`_penumbra_bound`); where
+    that reaches ``config.penumbra_min`` the test is tried on ``PENUMBRA_PROBE`` stratified
+    receivers and run on all of them only if it decides at least that share of those; the methods
     are then piloted on the receivers it leaves undecided."""
     from . import penumbra
-    from .pilot import Pilot, morton_order
+    from .pilot import SETUP_ALONE, SHARED, Pilot, morton_order
 
     candidates, why = _candidates(scene, receivers, light, samples, config)
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
@@ -258,10 +296,17 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         if quick is not None:
             decision.update(quick)
             return decision, None, stats
-    status, rest = None, receivers
-    order = morton_order(receivers.positions)
+    status, rest, order, twins, setup = None, receivers, None, {}, None
     if why == "area light" and config.penumbra and light.is_planar:
-        k = max(2, len(receivers) // max(config.min_pilot, int(len(receivers) * config.pilot_fraction)))
+        order = morton_order(receivers.positions)  # sorted once: the pilot takes it over
+        bound = None
+        if candidates[0] in SETUP_ALONE:
+            bound, twins, setup = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
+                                                  candidates[0], stats, timer)
+            decision["notes"]["penumbra test"] = (f"{bound:.0%} of {PENUMBRA_BOUND} receivers traced by "
+                                                  f"{candidates[0]} have no penumbra: at most what it can decide")
+    if order is not None and (bound is None or bound >= config.penumbra_min):
+        k = max(2, len(receivers) // PENUMBRA_PROBE)
         penumbra.load()
         t0 = timer()
         probe, _ = penumbra.classify_receivers(scene, receivers.positions[order[::k]], light, threads=threads)
@@ -283,11 +328,15 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
             rest = Receivers.from_points(receivers.positions[undecided], receivers.normals[undecided])
             order = None
             if len(rest) < 4 * config.min_pilot:
+                for twin in twins.values():  # the BVH the bound's rays built: the reference runs on it
+                    scene._device_cache.update(twin._device_cache)
                 decision.update(method=candidates[0], reason=f"{len(rest)} receivers left with a penumbra: too "
                                 "few to pilot")
                 return decision, status, stats
     pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, config,
-                  kind=type(light).__name__, hard=not light.is_area, order=order)
+                  kind=type(light).__name__, hard=not light.is_area, order=order, twins=twins)
+    if setup is not None:
+        pilot.setups[candidates[0]] = setup
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
@@ -296,7 +345,11 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     stats["pilot seconds"] += pilot.spent
     # the pilot runs whose bits are part of the answer (the pick's, and every whole-receiver run)
     used = [method] if decision["reuse"] is not None else [m for m in pilot.partial] + [method]
-    stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used))
+    # (and the set-up its pilots built for it, the BVH it traces and its own structures: SSV's edge
+    # table; the predictions leave that out, it is built already, but the pick's reported one has it)
+    setup = sum(t for m, t in pilot.setups.items() if m == method or method in SHARED) + pilot.builds.get(method, 0.0)
+    stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used)) + setup
+    decision["set-up seconds"] = setup
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
     decision["notes"].update(pilot.notes)
@@ -427,6 +480,8 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     # the pick's own pilot runs that are part of the answer count as its time, not as overhead
     measured = timer() - t0 + stats["penumbra seconds"] + stats["pilot seconds kept"]
     predicted = decision["predictions"].get(name)
+    if predicted is not None:  # with the set-up its pilots built for it: comparable with the measured time
+        predicted += decision.get("set-up seconds", 0.0)
     result.timings["auto pilot"] = stats["pilot seconds"]
     result.counters["auto/pilot runs"] = stats["pilot runs"]
     result.choice = {
