@@ -356,3 +356,75 @@ def test_no_penumbra_boxes_are_built_where_raycasts_bits_show_penumbrae_nearly_e
     assert "receivers traced by raycast have no penumbra" in note and not res.choice["penumbra test"], note
     assert int(note.split("%")[0]) < 50 and ("penumbra boxes", "cpu") not in scene._device_cache
     assert "auto/penumbra receivers decided" not in res.counters
+
+
+class _PowerHpc:
+    """A fake HPC on an injected clock: a call with ``T`` caster triangles costs ``R + a T^k`` ticks
+    (its receivers' part ``R`` whatever the triangles), as overlapping triangles that fill its masks
+    early make a real one's per-triangle cost fall with ``T``."""
+
+    def __init__(self, r, a, k):
+        self.r, self.a, self.k, self.now, self.calls = r, a, k, 0.0, []
+
+    def clock(self):
+        return self.now
+
+    def __call__(self, method, scene, receivers, casters=None):
+        tris = scene.num_triangles if casters is None else len(casters)
+        self.now += self.r + self.a * tris ** self.k
+        self.calls.append(tris)
+        n = len(receivers)
+        return ws.ShadowResult(method, np.ones(n, np.float32), np.zeros((n, 1), np.uint32), 32)
+
+
+def _sphere_scene():
+    return ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.8, center=(0, 1.3, 0))))  # 1,282 triangles
+
+
+@pytest.mark.parametrize("k_true", [0.5, 0.8, 0.1, 1.4])
+def test_hpcs_total_is_fitted_as_its_receivers_part_plus_a_power_of_the_triangles(k_true):
+    """Two pilot runs (a 64th of the triangles, at least ``min_triangles``, then ``TRIANGLE_GROWTH``
+    times as many) and one with no triangles give ``R``, ``a`` and ``k``: the prediction is the fake's
+    closed form ``R + a T^k`` exactly, with ``k`` clipped to ``TRIANGLE_POWER`` (then extrapolated
+    from the larger run at the clipped power)."""
+    from warpshadow.pilot import TRIANGLE_POWER
+
+    scene, rec = _sphere_scene(), _ground(16)
+    model = _PowerHpc(r=0.25, a=0.01, k=k_true)
+    config = AutoConfig(cache=False, budget=np.inf, timer=model.clock)
+    pilot = Pilot(model, scene, rec, config)
+    t = scene.num_triangles
+    pred = pilot.predict("hpc", float("inf"))
+    timed = [c for c in model.calls if c != 1]  # (not the first use's one triangle)
+    assert timed[0] >= config.min_triangles and 0 in timed and timed[-1] > timed[0], timed
+    n2 = timed[-1]
+    k = min(max(k_true, TRIANGLE_POWER[0]), TRIANGLE_POWER[1])
+    assert pred == pytest.approx(0.25 + 0.01 * n2 ** k_true * (t / n2) ** k, rel=1e-9), pilot.notes["hpc"]
+    if k == k_true:
+        assert pred == pytest.approx(0.25 + 0.01 * t ** k_true, rel=1e-9)
+    assert f"^{k:.2f}" in pilot.notes["hpc"]
+
+
+def test_hpcs_second_run_is_made_only_where_the_budget_pays_for_it_or_it_decides_the_pick():
+    """With a budget too small for a second run, HPC's one run is extrapolated linearly (at most what
+    the fit could give) unless the best total lies between the lowest (``k`` at its floor) and the
+    highest (linear) prediction: then only the second run can tell whether HPC wins."""
+    from warpshadow.pilot import TRIANGLE_POWER
+
+    scene, rec = _sphere_scene(), _ground(16)
+    t = scene.num_triangles
+    truth = 0.25 + 0.01 * t ** 0.5
+    for best, runs in ((1e3, 1), (truth * 1.2, 2), (1e-3 + 0.25, 1)):
+        model = _PowerHpc(r=0.25, a=0.01, k=0.5)
+        pilot = Pilot(model, scene, rec, AutoConfig(cache=False, budget=1e-6, timer=model.clock))
+        pred = pilot.predict("hpc", best)
+        with_triangles = [c for c in model.calls if c > 1]
+        assert len(with_triangles) == runs, (best, pilot.notes["hpc"])
+        n1 = with_triangles[0]
+        if runs == 2:
+            assert pred == pytest.approx(truth, rel=1e-9)
+        elif best > 1:  # HPC wins at its linear (highest) prediction: no second run needed
+            assert pred == pytest.approx(0.25 + 0.01 * n1 ** 0.5 * t / n1, rel=1e-9) and pred < best
+        else:  # its first run alone costs more than the best total
+            assert pred is None
+    assert TRIANGLE_POWER[0] < 0.5

@@ -104,6 +104,13 @@ HARD_RUN = 64
 MAX_BLOCKS = 32
 #: Runs of Morton-ordered triangles in HPC's pilot and in set-up estimates.
 TRIANGLE_BLOCKS = 16
+#: Triangles of HPC's second pilot run over its first's, and the range of the power of the
+#: triangles its per-triangle part is fitted as (``R + a T^k``). Overlapping triangles fill HPC's
+#: masks early in a whole run, so later ones meet fully shadowed nodes: on the soup a 64th of the
+#: triangles cost 407 us a triangle, all of them 92 (a linear extrapolation was 1.5-2.8x high on
+#: the dense rows).
+TRIANGLE_GROWTH = 2
+TRIANGLE_POWER = (0.3, 1.0)
 #: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
 #: timed in a run with no triangles).
 PER_TRIANGLE_STAGES = ("setup", "cast")
@@ -430,9 +437,10 @@ class Pilot:
         starts = np.linspace(0, max(0, n - run), count).astype(np.int64)
         return np.unique(np.concatenate([self.order[s:s + run] for s in starts]))
 
-    def _triangle_blocks(self, scene: Scene, take: int) -> np.ndarray:
-        """About ``take`` caster ids in ``TRIANGLE_BLOCKS`` runs of Morton-ordered triangles spread
-        evenly (neighbours stay together, as a method's clusters would have them)."""
+    def _triangle_blocks(self, scene: Scene, take: int, run: int = 1) -> np.ndarray:
+        """About ``take`` caster ids in at most ``TRIANGLE_BLOCKS`` runs of Morton-ordered triangles
+        spread evenly (neighbours stay together, as a method's clusters would have them), each run at
+        least ``run`` long (fewer runs where ``take`` is small)."""
         ids = scene.caster_ids()
         t = len(ids)
         if take >= t:
@@ -441,8 +449,9 @@ class Pilot:
         if key not in self.memo:
             self.memo[key] = ids[morton_order(scene.points[scene.indices[ids]].mean(axis=1))]
         order = self.memo[key]
-        size = max(1, -(-take // TRIANGLE_BLOCKS))
-        starts = np.linspace(0, t - size, TRIANGLE_BLOCKS).astype(np.int64)
+        count = max(1, min(TRIANGLE_BLOCKS, take // max(1, run)))
+        size = max(1, -(-take // count))
+        starts = np.linspace(0, t - size, count).astype(np.int64)
         return np.unique(np.concatenate([order[s:s + size] for s in starts]))
 
     def _setup_estimate(self, method: str, twin: Scene, warm: np.ndarray) -> float:
@@ -593,36 +602,71 @@ class Pilot:
     def _triangle_take(self, twin: Scene) -> int:
         return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * self.config.pilot_fraction)))
 
-    def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
-        t = len(twin.caster_ids())
-        take = self._triangle_take(twin)
-        sel = self._triangle_blocks(twin, take)
+    def _triangle_run(self, method: str, twin: Scene, sel: np.ndarray):
+        """HPC on all receivers with the casters ``sel``: ``(seconds, result, receivers' part)``, the
+        receivers' part from the per-triangle stages the run reports (their share of its wall time:
+        their wall seconds taken from a CPU time left it at 0 under load, and HPC 1.3-4x too high),
+        else timed once in a run with no triangles (an injected clock: stage times are wall
+        seconds)."""
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
         t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris))
         self._charge(self.last_total)
-        # the method's own split, its stages' share of the run's wall time (their wall seconds taken
-        # from a CPU time left the receivers' part at 0 under load, and HPC 1.3-4x too high)
-        whole = len(sel) == t  # then nothing is extrapolated: no split needed
-        cast = t_s if whole else (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
-                                  if self.config.timer is None else None)
-        if cast is not None:  # one run is enough
-            t_r = t_s - cast
-        else:  # time the receivers' part alone
+        self.floor = min(self.floor, t_s)
+        cast = (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
+                if self.config.timer is None else None)
+        if cast is not None or len(sel) == len(twin.caster_ids()):  # (the whole problem: no split needed)
+            return t_s, res, t_s - (cast or 0.0)
+        if ("receivers' part", method) not in self.memo:
             t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
             self._charge(self.last_total)
-            cast = max(0.0, t_s - t_r)
-        self.floor = min(self.floor, t_s)
+            self.memo[("receivers' part", method)] = min(t_r, t_s)
+        return t_s, res, self.memo[("receivers' part", method)]
+
+    def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
+        """HPC's total as ``R + a T^k``: its receivers' part ``R`` and its per-triangle part timed at
+        two triangle counts (``TRIANGLE_GROWTH`` apart), ``k`` through both within ``TRIANGLE_POWER``;
+        the second run is made where the budget pays for it or where it decides the pick."""
+        t = len(twin.caster_ids())
+        from .hpc import HpcConfig
+
+        run = HpcConfig().cluster_size  # runs no shorter than a cluster: a cluster is what HPC culls
+        sel = self._triangle_blocks(twin, self._triangle_take(twin), run)
+        t_s, res, t_r = self._triangle_run(method, twin, sel)
+        if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
+            self.results[method] = res
+            self.kept[method] = self.last_wall
+            self.notes[method] = f"all {t} triangles in {t_s:.3g} s (the whole problem)"
+            return t_s
         if t_s > best:  # all the triangles cost at least what some of them do
             self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
             return None
-        per = cast / max(1, len(sel))
-        pred = t_r + per * t
-        if whole:  # the pilot was the whole problem: its result is the answer if it is picked
-            self.results[method] = res
+        n1, c1 = len(sel), max(0.0, t_s - t_r)
+        lo, hi = TRIANGLE_POWER
+        linear = t_r + c1 * t / n1  # the highest the fit can give, and (k = lo) the lowest
+        lowest = t_r + c1 * (t / n1) ** lo
+        take2 = min(t, TRIANGLE_GROWTH * n1)
+        # the second run costs at most the first's per-triangle part scaled linearly
+        cost2 = t_r + c1 * take2 / n1
+        left = self.config.budget * best - self.charged
+        # it wins only where predicted faster than the best by the margin (an earlier one keeps a near tie)
+        decides = lowest * (1.0 + self.config.margin) < best <= linear * (1.0 + self.config.margin)
+        if c1 <= 0 or not (cost2 <= left or decides):
+            self.notes[method] = (f"{n1} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
+                                  f"{t_r:.3g} s + {c1 / n1 * 1e6:.3g} us a triangle (linear: no second run)")
+            return linear
+        sel2 = self._triangle_blocks(twin, take2, run)
+        t_s2, res2, t_r2 = self._triangle_run(method, twin, sel2)
+        if len(sel2) == t:
+            self.results[method] = res2
             self.kept[method] = self.last_wall
-            pred = t_s
-        self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
-                              f"{t_r:.3g} s + {per * 1e6:.3g} us a triangle")
+            self.notes[method] = f"{n1} of {t} triangles in {t_s:.3g} s, then all of them in {t_s2:.3g} s"
+            return t_s2
+        n2, c2 = len(sel2), max(0.0, t_s2 - t_r2)
+        k = hi if c2 <= 0 or c1 <= 0 else float(np.clip(np.log(c2 / c1) / np.log(n2 / n1), lo, hi))
+        pred = t_r2 + c2 * (t / n2) ** k
+        self.notes[method] = (f"{n1} and {n2} of {t} triangles in {t_s:.3g} s and {t_s2:.3g} s, of them the "
+                              f"receivers' part {t_r:.3g} s and {t_r2:.3g} s: {t_r2:.3g} s + "
+                              f"{c2:.3g} s (T / {n2})^{k:.2f}")
         return pred
 
     def setup_of(self, method: str) -> float:
