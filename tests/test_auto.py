@@ -381,7 +381,7 @@ def _sphere_scene():
     return ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.8, center=(0, 1.3, 0))))  # 1,282 triangles
 
 
-@pytest.mark.parametrize("k_true", [0.5, 0.8, 0.1, 1.4])
+@pytest.mark.parametrize("k_true", [0.8, 0.9, 0.5, 1.4])
 def test_hpcs_total_is_fitted_as_its_receivers_part_plus_a_power_of_the_triangles(k_true):
     """Two pilot runs (a 64th of the triangles, at least ``min_triangles``, then ``TRIANGLE_GROWTH``
     times as many) and one with no triangles give ``R``, ``a`` and ``k``: the prediction is the fake's
@@ -413,9 +413,9 @@ def test_hpcs_second_run_is_made_only_where_the_budget_pays_for_it_or_it_decides
 
     scene, rec = _sphere_scene(), _ground(16)
     t = scene.num_triangles
-    truth = 0.25 + 0.01 * t ** 0.5
+    truth = 0.25 + 0.01 * t ** 0.8
     for best, runs in ((1e3, 1), (truth * 1.2, 2), (1e-3 + 0.25, 1)):
-        model = _PowerHpc(r=0.25, a=0.01, k=0.5)
+        model = _PowerHpc(r=0.25, a=0.01, k=0.8)
         pilot = Pilot(model, scene, rec, AutoConfig(cache=False, budget=1e-6, timer=model.clock))
         pred = pilot.predict("hpc", best)
         with_triangles = [c for c in model.calls if c > 1]
@@ -424,7 +424,7 @@ def test_hpcs_second_run_is_made_only_where_the_budget_pays_for_it_or_it_decides
         if runs == 2:
             assert pred == pytest.approx(truth, rel=1e-9)
         elif best > 1:  # HPC wins at its linear (highest) prediction: no second run needed
-            assert pred == pytest.approx(0.25 + 0.01 * n1 ** 0.5 * t / n1, rel=1e-9) and pred < best
+            assert pred == pytest.approx(0.25 + 0.01 * n1 ** 0.8 * t / n1, rel=1e-9) and pred < best
         else:  # its first run alone costs more than the best total
             assert pred is None
-    assert TRIANGLE_POWER[0] < 0.5
+    assert TRIANGLE_POWER[0] < 0.8

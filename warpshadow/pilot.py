@@ -104,13 +104,17 @@ HARD_RUN = 64
 MAX_BLOCKS = 32
 #: Runs of Morton-ordered triangles in HPC's pilot and in set-up estimates.
 TRIANGLE_BLOCKS = 16
-#: Triangles of HPC's second pilot run over its first's, and the range of the power of the
-#: triangles its per-triangle part is fitted as (``R + a T^k``). Overlapping triangles fill HPC's
-#: masks early in a whole run, so later ones meet fully shadowed nodes: on the soup a 64th of the
-#: triangles cost 407 us a triangle, all of them 92 (a linear extrapolation was 1.5-2.8x high on
-#: the dense rows).
-TRIANGLE_GROWTH = 2
-TRIANGLE_POWER = (0.3, 1.0)
+#: Triangles of HPC's second pilot run over its first's (a 64th, at least ``min_triangles``), and
+#: the range of the power of the triangles its per-triangle part is fitted as (``R + a T^k``).
+#: Overlapping shadows fill HPC's masks early in a whole run (later triangles meet fully shadowed
+#: nodes), so a triangle costs less among all of them than among a few: from a 64th to all, k was
+#: 0.86 on the soup, 0.81 on the bunny, 0.75 on the city (a 16th to all: 0.81-0.88), where a
+#: linear extrapolation from a 64th was 1.5-4.4x high. Fitted through a 64th and a 32nd, k came out
+#: 0.18-1.47 from timing noise alone (the same triangles twice) and, clipped to [0.3, 1], put HPC at
+#: 0.18x its time on the city, where auto then picked it at 4.1x the fastest; through a 64th and a
+#: 16th, 0.48-0.99. Hence 4x and a floor of 0.75: at worst 16^0.25 = 2x low where k is really 1.
+TRIANGLE_GROWTH = 4
+TRIANGLE_POWER = (0.75, 1.0)
 #: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
 #: timed in a run with no triangles).
 PER_TRIANGLE_STAGES = ("setup", "cast")
