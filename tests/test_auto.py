@@ -381,7 +381,7 @@ def _sphere_scene():
     return ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.8, center=(0, 1.3, 0))))  # 1,282 triangles
 
 
-@pytest.mark.parametrize("k_true", [0.8, 0.9, 0.5, 1.4])
+@pytest.mark.parametrize("k_true", [0.8, 0.85, 0.5, 1.0])
 def test_hpcs_total_is_fitted_as_its_receivers_part_plus_a_power_of_the_triangles(k_true):
     """Two pilot runs (a 64th of the triangles, at least ``min_triangles``, then ``TRIANGLE_GROWTH``
     times as many) and one with no triangles give ``R``, ``a`` and ``k``: the prediction is the fake's

@@ -21,10 +21,15 @@ whose cost is far from linear in the receivers is fitted apart (``POWER_STAGES``
 ``s_n (N / n)^b``, ``b`` through both sizes within ``POWER_RANGE``); its share of each run is read
 from the stage times the method reports. HPC's work is per triangle (each is cast into all
 receivers): it runs on all receivers with a 64th of the triangles, in blocks of Morton-ordered
-triangles (neighbours together, as its clusters want them); of its time ``t`` the part its
-per-triangle stages report (``PER_TRIANGLE_STAGES``) is ``g C``, the rest the receivers' part ``R``
-(where a version reports no such stages, ``R`` is timed in a run with no triangles), and the
-prediction is ``R + C``. Where the scene has no more triangles than that, HPC's pilot is its whole
+triangles no shorter than its clusters (neighbours together, as its clusters want them); of its
+time the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the
+rest the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with
+no triangles). A triangle costs less among all of them than among a few (their shadows overlap and
+fill HPC's masks early), so a second run on ``TRIANGLE_GROWTH`` (4) times as many triangles fits
+the triangles' part as ``a T^k``, ``k`` within ``TRIANGLE_POWER``, and the prediction is
+``R + a T^k``. The second run is made where the budget pays for it, or where it decides the pick
+(the best total lies between HPC's lowest prediction, ``k`` at its floor, and its linear one);
+else the first run is extrapolated linearly (the fit's highest). Where the scene has no more triangles than that, HPC's pilot is its whole
 run: under an area light it then goes first, and its run is the answer. For a hard light on a
 scene with no BVH yet, raycast's set-up is estimated by one call on every 64th caster with no
 receivers; where it exceeds ``quick_seconds``, AFSM (which builds nothing per scene) runs on every
@@ -58,9 +63,10 @@ by content (scene, light, receivers, samples, seed, threads, config), so a repea
 deterministic and costs no pilot; ``ShadowPipeline`` keeps one per topology and light class
 instead (moving vertices change the content every frame).
 
-Known limits (``bench/auto.py``, a contended two-core machine). HPC's prediction came out 1.5-2.6x
-above its run on the dense rows (a 64th of the triangles, spread, shares less of its traversal
-than all of them); SSV's BSP exponent is fitted through 16 and a few hundred receivers and was
+Known limits (``bench/auto.py``, a contended two-core machine). HPC's ``k`` through two pilot
+runs is noisy (0.48-0.99 where all the triangles gave 0.75-0.86), so its prediction is good to
+about 1.7x, and where the budget pays for no second run and it does not decide the pick, it is
+the linear one, 1.5-4.4x high on the dense rows; SSV's BSP exponent is fitted through 16 and a few hundred receivers and was
 0.43-0.95 between 1,024 receivers and all of them, so its prediction is good to about 1.5x; raycast
 decides between gathered lists and BVH walks by timing inside each call, so its pilot can take the
 other way from its whole run (2.4x on the city once).
@@ -112,9 +118,11 @@ TRIANGLE_BLOCKS = 16
 #: linear extrapolation from a 64th was 1.5-4.4x high. Fitted through a 64th and a 32nd, k came out
 #: 0.18-1.47 from timing noise alone (the same triangles twice) and, clipped to [0.3, 1], put HPC at
 #: 0.18x its time on the city, where auto then picked it at 4.1x the fastest; through a 64th and a
-#: 16th, 0.48-0.99. Hence 4x and a floor of 0.75: at worst 16^0.25 = 2x low where k is really 1.
+#: 16th, 0.48-0.99 (0.98-0.99 on the soup, whose cost a triangle falls only past a 16th). Hence
+#: 4x and k within [0.75, 0.9]: where k is really 1 (shadows that never overlap) the prediction
+#: from a 16th is at most 16^0.1 = 1.3x low, where it is 0.6 at most 16^0.15 = 1.5x high.
 TRIANGLE_GROWTH = 4
-TRIANGLE_POWER = (0.75, 1.0)
+TRIANGLE_POWER = (0.75, 0.9)
 #: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
 #: timed in a run with no triangles).
 PER_TRIANGLE_STAGES = ("setup", "cast")
