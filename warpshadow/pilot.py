@@ -64,9 +64,10 @@ deterministic and costs no pilot; ``ShadowPipeline`` keeps one per topology and 
 instead (moving vertices change the content every frame).
 
 Known limits (``bench/auto.py``, a contended two-core machine). HPC's ``k`` through two pilot
-runs is noisy (0.48-0.99 where all the triangles gave 0.75-0.86), so its prediction is good to
-about 1.7x, and where the budget pays for no second run and it does not decide the pick, it is
-the linear one, 1.5-4.4x high on the dense rows; SSV's BSP exponent is fitted through 16 and a few hundred receivers and was
+runs is noisy (0.48-0.99 where all the triangles gave 0.75-0.86), hence clipped to a measured
+range: its prediction over its run was 1.34 on the soup, where the second run decided the pick;
+where the budget pays for no second run and it does not decide the pick, it is the linear one,
+2.0-2.7x high on the tree, the city's vertices and the blobs (HPC loses there by 2-7x anyway); SSV's BSP exponent is fitted through 16 and a few hundred receivers and was
 0.43-0.95 between 1,024 receivers and all of them, so its prediction is good to about 1.5x; raycast
 decides between gathered lists and BVH walks by timing inside each call, so its pilot can take the
 other way from its whole run (2.4x on the city once).
