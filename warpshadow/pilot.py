@@ -21,20 +21,21 @@ whose cost is far from linear in the receivers is fitted apart (``POWER_STAGES``
 ``s_n (N / n)^b``, ``b`` through both sizes within ``POWER_RANGE``); its share of each run is read
 from the stage times the method reports. HPC's work is per triangle (each is cast into all
 receivers): it runs on all receivers with a 64th of the triangles, in blocks of Morton-ordered
-triangles no shorter than its clusters (neighbours together, as its clusters want them); of its
-time the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the
-rest the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with
-no triangles). A triangle costs less among all of them than among a few (their shadows overlap and
-fill HPC's masks early), so a second run on ``TRIANGLE_GROWTH`` (4) times as many triangles fits
-the triangles' part as ``a T^k``, ``k`` within ``TRIANGLE_POWER``, and the prediction is
-``R + a T^k``. The second run is made where the budget pays for it, or where it decides the pick
-(the best total lies between HPC's lowest prediction, ``k`` at its floor, and its linear one);
-else the first run is extrapolated linearly (the fit's highest). Where the scene has no more triangles than that, HPC's pilot is its whole
-run: under an area light it then goes first, and its run is the answer. For a hard light on a
-scene with no BVH yet, raycast's set-up is estimated by one call on every 64th caster with no
-receivers; where it exceeds ``quick_seconds``, AFSM (which builds nothing per scene) runs on every
-receiver and is the answer (``select._hard_quick``). Predictions are of what is left to do: a
-set-up a pilot built is kept on the scene for the method if it is picked, so it is not counted in.
+triangles no shorter than its clusters (neighbours together, as its clusters want them); of its time
+the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the rest
+the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no
+triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
+HPC's masks early), so a second run on ``TRIANGLE_GROWTH`` (4) times as many triangles fits the
+triangles' part as ``a T^k``, ``k`` within ``TRIANGLE_POWER``, and the prediction is ``R + a T^k``.
+The second run is made where the budget pays for it, or where it decides the pick (the best total
+lies between HPC's lowest prediction, ``k`` at its floor, and its linear one); else the first run is
+extrapolated linearly (the fit's highest). Where the scene has no more triangles than the first run
+takes, HPC's pilot is its whole run: under an area light it then goes first, and its run is the
+answer. For a hard light on a scene with no BVH yet, raycast's set-up is estimated by one call on
+every 64th caster with no receivers; where it exceeds ``quick_seconds``, AFSM (which builds nothing
+per scene) runs on every receiver and is the answer (``select._hard_quick``). Predictions are of
+what is left to do: a set-up a pilot built is kept on the scene for the method if it is picked, so
+it is not counted in.
 
 Budget. Candidates are piloted in order; where the first one's predicted total is below
 ``min_seconds`` no other is. A later candidate whose first, smallest run already takes longer than
@@ -63,14 +64,15 @@ by content (scene, light, receivers, samples, seed, threads, config), so a repea
 deterministic and costs no pilot; ``ShadowPipeline`` keeps one per topology and light class
 instead (moving vertices change the content every frame).
 
-Known limits (``bench/auto.py``, a contended two-core machine). HPC's ``k`` through two pilot
-runs is noisy (0.48-0.99 where all the triangles gave 0.75-0.86), hence clipped to a measured
-range: its prediction over its run was 1.34 on the soup, where the second run decided the pick;
-where the budget pays for no second run and it does not decide the pick, it is the linear one,
-2.0-2.7x high on the tree, the city's vertices and the blobs (HPC loses there by 2-7x anyway); SSV's BSP exponent is fitted through 16 and a few hundred receivers and was
-0.43-0.95 between 1,024 receivers and all of them, so its prediction is good to about 1.5x; raycast
-decides between gathered lists and BVH walks by timing inside each call, so its pilot can take the
-other way from its whole run (2.4x on the city once).
+Known limits (``bench/auto.py``, a contended two-core machine). HPC's ``k`` through two pilot runs
+is noisy (0.48-0.99 where all the triangles gave 0.75-0.86), hence clipped to a measured range: its
+prediction over its run was 1.34 on the soup, where the second run decided the pick; where the
+budget pays for no second run and it does not decide the pick, it is the linear one, 2.0-2.7x high
+on the tree, the city's vertices and the blobs (where HPC's run took 2-4.3x the fastest); SSV's BSP
+exponent is fitted through 16 and a few hundred receivers and was 0.43-0.95 between 1,024 receivers
+and all of them, so its prediction is good to about 1.5x; raycast decides between gathered lists and
+BVH walks by timing inside each call, so its pilot can take the other way from its whole run (2.4x
+on the city once).
 """
 
 from __future__ import annotations
