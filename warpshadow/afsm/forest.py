@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import time
 
 import numpy as np
@@ -227,7 +228,9 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     ``units`` ``(U, 2)`` (subtree root, face) and ``face_root`` ``(F,)`` (-1: no receivers)."""
     t0 = time.perf_counter()
     n = len(positions)
-    pos = wp.array(positions, dtype=wp.vec3, device=device)
+    # on the CPU the kernels read the caller's float32 array in place (a copy was 2-4 ms at 1M, serial)
+    pos = wp.array(np.ascontiguousarray(positions, dtype=np.float32), dtype=wp.vec3, device=device,
+                   copy=not wp.get_device(device).is_cpu)
     if ortho:  # quantize over the extent of the receivers' box (corners projected); cube faces span [-1, 1]
         box = _receiver_box(pos, device, threads)
         corners = np.stack(np.meshgrid(*zip(*box), indexing="ij"), -1)
@@ -257,14 +260,27 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     face_keys = (np.arange(len(frames) + 1, dtype=np.uint64) << np.uint64(32)) << np.uint64(shift)
     tree_start = np.searchsorted(keys, face_keys)
     n_tree = int(tree_start[-1])
-    forest = build_kd_forest(key, shift, tree_start, config.leaf_size, config.depth_cap,
-                             max(UNITS, UNITS_PER_THREAD * threads), device)
+    forest_args = (key, shift, tree_start, config.leaf_size, config.depth_cap, max(UNITS, UNITS_PER_THREAD * threads),
+                   device)
     ids = wp.empty(n_tree, dtype=wp.int32, device=device)
     tree_xy = wp.empty(n_tree, dtype=wp.vec2, device=device)
     tree_pos = wp.empty(n_tree, dtype=wp.vec3, device=device)
-    parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
-                            inputs=[key, wp.uint64(shift), order, pos, wp.vec3d(*origin), frames_wp, int(ortho)],
-                            outputs=[ids, tree_xy, tree_pos])
+
+    def gather():
+        parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
+                                inputs=[key, wp.uint64(shift), order, pos, wp.vec3d(*origin), frames_wp, int(ortho)],
+                                outputs=[ids, tree_xy, tree_pos])
+
+    if threads > 1 and wp.get_device(device).is_cpu:
+        # the forest's kernels run on one thread (4-6 ms at 1M receivers) and need only the keys, as
+        # the gather does: built beside the gather's chunks, the other core is not left idle
+        with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="warpshadow-forest") as side:
+            future = side.submit(build_kd_forest, *forest_args)
+            gather()
+            forest = future.result()
+    else:
+        forest = build_kd_forest(*forest_args)
+        gather()
     tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     timings["build"] = time.perf_counter() - t0
     return tree, {"ids": ids, "leaves": forest["leaves"], "units": forest["units"], "face_root": forest["root"]}
