@@ -728,6 +728,32 @@ def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
     assert 0.05 < ref.visibility.mean() < 0.95
 
 
+
+def test_positions_read_in_place_or_converted_and_more_threads_than_cores(rng):
+    """On the CPU the kernels read a float32 receiver array in place (no copy); they must leave it
+    as it was, and a float64 or strided array (converted first) or a thread count above the cores
+    (the forest then built beside more gather chunks) must give the same bits as raycast."""
+    import dataclasses as dc
+
+    ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
+    pts, idx = random_soup(rng, 150, spread=1.0, size=0.3)
+    pts[:, 1] += 1.2
+    scene = ws.Scene.from_arrays(*merge(ground, (pts, idx)))
+    cam = ws.Camera(position=(0.3, 5.0, 4.0), target=(0, 0, 0), fov_y_deg=50.0)
+    rec = ws.receivers_from_camera(scene, cam, 100, 80)
+    light = HARD_LIGHTS["point"]
+    ref = raycast(scene, rec, light)
+    before = rec.positions.copy()
+    _assert_same(afsm(scene, rec, light, threads=2), ref, rec, "raycast (float32 in place)")
+    assert np.array_equal(rec.positions, before)
+    wide = np.zeros((len(rec), 6), np.float32)
+    wide[:, ::2] = rec.positions
+    for name, positions in (("float64", rec.positions.astype(np.float64)), ("strided", wide[:, ::2])):
+        other = dc.replace(rec, positions=positions)
+        _assert_same(afsm(scene, other, light, threads=2), ref, rec, f"raycast ({name} positions)")
+    _assert_same(afsm(scene, rec, light, threads=5), ref, rec, "raycast (5 threads)")
+    assert 0.05 < ref.visibility.mean() < 0.95
+
 # --- API, config, dispatch, CLI --------------------------------------------------------------------
 
 
