@@ -691,6 +691,27 @@ def test_kernel_kd_forest_makes_split_nodes_trees_and_work_units(rng, case):
         assert got == want
 
 
+
+@pytest.mark.parametrize("threads", [1, 2, 3, 7])
+def test_threaded_key_sort_equals_one_sort(rng, threads):
+    """``trees.sort_keys`` (partition, then the pieces sorted on threads) gives ``np.sort``'s array
+    for spread, clustered and duplicated keys, and refuses bad input."""
+    from warpshadow.trees import SORT_MIN_THREADED, sort_keys
+
+    n = SORT_MIN_THREADED + 12345
+    spread = rng.integers(0, 1 << 56, n, dtype=np.uint64)
+    clustered = (spread & np.uint64(0xFF)) | np.uint64(5 << 40)  # 256 values, each many times
+    at_light = spread.copy()
+    at_light[rng.random(n) < 0.6] = ~np.uint64(0)  # receivers at the light: the largest key
+    for keys in (spread, clustered, at_light, spread[:1000], np.zeros(0, np.uint64)):
+        out = keys.copy()
+        sort_keys(out, threads=threads)
+        assert np.array_equal(out, np.sort(keys))
+    with pytest.raises(ValueError, match="threads"):
+        sort_keys(spread.copy(), threads=0)
+    with pytest.raises(ValueError, match="1-D"):
+        sort_keys(spread[:100].reshape(10, 10), threads=threads)
+
 def test_receivers_argsorted_past_the_packed_index_bits(rng, monkeypatch):
     """Past ``2 ** _INDEX_BITS`` receivers the keys are argsorted instead of packed: the same bits
     (shown here with 4 index bits, so a few hundred receivers take that path)."""
@@ -729,11 +750,14 @@ def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
 
 
 
-def test_positions_read_in_place_or_converted_and_more_threads_than_cores(rng):
+def test_positions_read_in_place_or_converted_and_more_threads_than_cores(rng, monkeypatch):
     """On the CPU the kernels read a float32 receiver array in place (no copy); they must leave it
     as it was, and a float64 or strided array (converted first) or a thread count above the cores
-    (the forest then built beside more gather chunks) must give the same bits as raycast."""
+    (the forest then built beside more gather chunks) must give the same bits as raycast; the key
+    sort is split over the threads here whatever the receiver count."""
     import dataclasses as dc
+
+    monkeypatch.setattr("warpshadow.trees.SORT_MIN_THREADED", 1)
 
     ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
     pts, idx = random_soup(rng, 150, spread=1.0, size=0.3)

@@ -7,12 +7,14 @@ units. These helpers are host-side NumPy over those ranges; no method imports an
 
 from __future__ import annotations
 
+import concurrent.futures
+
 import numpy as np
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["build_kd_forest", "group_by_unit", "split_nodes", "work_units"]
+__all__ = ["build_kd_forest", "group_by_unit", "sort_keys", "split_nodes", "work_units"]
 
 _STACK = 128  # a depth-first walk holds at most depth + 2 entries; depth caps stay below 64
 
@@ -234,3 +236,31 @@ def build_kd_forest(keys: wp.array, shift: int, tree_start: np.ndarray, leaf_siz
     unit_arr = unit_arr[np.random.default_rng(0).permutation(len(unit_arr))].astype(np.int32)
     return {"span": span[:n_nodes], "child": child[:n_nodes], "parent": parent[:n_nodes],
             "leaves": leaves[:n_leaves], "root": root.numpy(), "units": unit_arr}
+
+
+#: Below this many keys one ``np.sort`` is cheaper than starting threads for :func:`sort_keys`.
+SORT_MIN_THREADED = 1 << 16
+
+
+def sort_keys(keys: np.ndarray, *, threads: int) -> None:
+    """Sort ``keys`` (1-D) ascending in place, on ``threads`` cores.
+
+    ``np.sort`` runs on one core (8-9 ms at a million uint64 keys, the largest serial step of
+    AFSM's build). ``np.partition`` at the ``threads - 1`` even cuts (about 1 ms: introselect)
+    leaves every key of piece ``i`` at most every key of piece ``i + 1``, so the pieces are then
+    sorted on their own threads (NumPy releases the GIL while it sorts): the same array as one
+    sort, whatever the threads."""
+    threads = int(threads)
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    if keys.ndim != 1:
+        raise ValueError(f"keys must be 1-D, got shape {keys.shape}")
+    n = len(keys)
+    if threads == 1 or n < SORT_MIN_THREADED:
+        keys.sort()
+        return
+    cuts = [n * i // threads for i in range(1, threads)]
+    keys.partition(cuts)
+    bounds = [0, *cuts, n]
+    with concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="warpshadow-sort") as pool:
+        list(pool.map(lambda i: keys[bounds[i]:bounds[i + 1]].sort(), range(threads)))

@@ -10,7 +10,7 @@ import numpy as np
 import warp as wp
 
 from .. import parallel
-from ..trees import build_kd_forest
+from ..trees import build_kd_forest, sort_keys
 
 wp.set_module_options({"enable_backward": False})
 
@@ -249,7 +249,8 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     t0 = time.perf_counter()
     keys = key.numpy()
     if shift:
-        keys.sort()  # in place, on the Warp array's memory: the order among equal keys changes no result
+        # in place, on the Warp array's memory: the order among equal keys changes no result
+        sort_keys(keys, threads=threads)
         order = wp.zeros(0, dtype=wp.int32, device=device)
     else:
         perm = np.argsort(keys)
