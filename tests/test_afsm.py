@@ -775,8 +775,17 @@ def test_positions_read_in_place_or_converted_and_more_threads_than_cores(rng, m
     for name, positions in (("float64", rec.positions.astype(np.float64)), ("strided", wide[:, ::2])):
         other = dc.replace(rec, positions=positions)
         _assert_same(afsm(scene, other, light, threads=2), ref, rec, f"raycast ({name} positions)")
-    _assert_same(afsm(scene, rec, light, threads=5), ref, rec, "raycast (5 threads)")
+    first = afsm(scene, rec, light, threads=5)
+    _assert_same(first, ref, rec, "raycast (5 threads)")
     assert 0.05 < ref.visibility.mean() < 0.95
+    # the build's buffers are kept between calls: a later, larger call with other answers must
+    # leave an earlier result as it was, and a smaller one after it must still be exact
+    big = ws.receivers_from_camera(scene, ws.Camera(position=(-2.0, 4.0, 3.0), target=(0, 0, 0), fov_y_deg=60.0),
+                                   160, 120)
+    _assert_same(afsm(scene, big, HARD_LIGHTS["directional"], threads=2), raycast(scene, big, HARD_LIGHTS["directional"]),
+                 big, "raycast (larger call after)")
+    _assert_same(first, ref, rec, "raycast (the earlier result, after a larger call)")
+    _assert_same(afsm(scene, rec, light, threads=1), ref, rec, "raycast (smaller call after a larger one)")
 
 # --- API, config, dispatch, CLI --------------------------------------------------------------------
 

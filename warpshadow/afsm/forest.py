@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import concurrent.futures
+import threading
 import time
 
 import numpy as np
@@ -204,6 +205,26 @@ def leaf_bounds_kernel(
     upper[node] = hi
 
 
+_scratch = threading.local()
+
+
+def _reused(name: str, n: int, dtype, device: str) -> wp.array:
+    """An uninitialised ``(n,)`` array for one call's use only, on the CPU a view of a buffer this
+    thread keeps between calls (grown as needed). A fresh array's pages are faulted in when the
+    kernels first write them, about 0.7 us a 4 KiB page and serial in the kernel: the 48 bytes a
+    receiver of these buffers cost 8-10 ms of the one-thread build at 1M receivers (soup, build
+    41 -> 31 ms with glibc told to keep freed memory). Nothing made here may leave :func:`afsm`."""
+    if not wp.get_device(device).is_cpu:
+        return wp.empty(n, dtype=dtype, device=device)
+    buffers = getattr(_scratch, "buffers", None)
+    if buffers is None:
+        buffers = _scratch.buffers = {}
+    buf = buffers.get(name)
+    if buf is None or buf.dtype != dtype or buf.shape[0] < n:
+        buf = buffers[name] = wp.empty(max(n, 1), dtype=dtype, device=device)
+    return buf[:n]
+
+
 def _opts(device: str, threads: int) -> dict:
     """``parallel.launch_chunked``'s device, threads and chunks per thread: one chunk on one thread
     (a launch packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance)."""
@@ -239,7 +260,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     else:
         lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
     shift = _INDEX_BITS if n < (1 << _INDEX_BITS) else 0  # keys hold 35 bits: 21 more for the index
-    key = wp.empty(n, dtype=wp.uint64, device=device)
+    key = _reused("key", n, wp.uint64, device)
     frames_wp = wp.array(frames, dtype=wp.mat33d, device=device)
     parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads), min_chunk=64,
                             inputs=[pos, wp.vec3d(*origin), frames_wp, int(ortho), wp.vec2d(*lo),
@@ -263,9 +284,9 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     n_tree = int(tree_start[-1])
     forest_args = (key, shift, tree_start, config.leaf_size, config.depth_cap, max(UNITS, UNITS_PER_THREAD * threads),
                    device)
-    ids = wp.empty(n_tree, dtype=wp.int32, device=device)
-    tree_xy = wp.empty(n_tree, dtype=wp.vec2, device=device)
-    tree_pos = wp.empty(n_tree, dtype=wp.vec3, device=device)
+    ids = _reused("ids", n_tree, wp.int32, device)
+    tree_xy = _reused("xy", n_tree, wp.vec2, device)
+    tree_pos = _reused("positions", n_tree, wp.vec3, device)
 
     def gather():
         parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
@@ -296,7 +317,7 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
     tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
     tree.positions, tree.xy = positions, xy
-    tree.group_rect = wp.empty(xy.shape[0], dtype=wp.vec4, device=device)
+    tree.group_rect = _reused("group rect", xy.shape[0], wp.vec4, device)
     leaves = forest["leaves"]
     parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads), min_chunk=1024,
                             inputs=[leaves, tree.span, xy, positions],
