@@ -3,13 +3,15 @@
 
 from __future__ import annotations
 
+import concurrent.futures
+import threading
 import time
 
 import numpy as np
 import warp as wp
 
 from .. import parallel
-from ..trees import build_kd_forest
+from ..trees import build_kd_forest, sort_keys
 
 wp.set_module_options({"enable_backward": False})
 
@@ -203,6 +205,26 @@ def leaf_bounds_kernel(
     upper[node] = hi
 
 
+_scratch = threading.local()
+
+
+def _reused(name: str, n: int, dtype, device: str) -> wp.array:
+    """An uninitialised ``(n,)`` array for one call's use only, on the CPU a view of a buffer this
+    thread keeps between calls (grown as needed). A fresh array's pages are faulted in when the
+    kernels first write them, about 0.7 us a 4 KiB page and serial in the kernel: the 48 bytes a
+    receiver of these buffers cost 8-10 ms of the one-thread build at 1M receivers (soup, build
+    41 -> 31 ms with glibc told to keep freed memory). Nothing made here may leave :func:`afsm`."""
+    if not wp.get_device(device).is_cpu:
+        return wp.empty(n, dtype=dtype, device=device)
+    buffers = getattr(_scratch, "buffers", None)
+    if buffers is None:
+        buffers = _scratch.buffers = {}
+    buf = buffers.get(name)
+    if buf is None or buf.dtype != dtype or buf.shape[0] < n:
+        buf = buffers[name] = wp.empty(max(n, 1), dtype=dtype, device=device)
+    return buf[:n]
+
+
 def _opts(device: str, threads: int) -> dict:
     """``parallel.launch_chunked``'s device, threads and chunks per thread: one chunk on one thread
     (a launch packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance)."""
@@ -227,7 +249,9 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     ``units`` ``(U, 2)`` (subtree root, face) and ``face_root`` ``(F,)`` (-1: no receivers)."""
     t0 = time.perf_counter()
     n = len(positions)
-    pos = wp.array(positions, dtype=wp.vec3, device=device)
+    # on the CPU the kernels read the caller's float32 array in place (a copy was 2-4 ms at 1M, serial)
+    pos = wp.array(np.ascontiguousarray(positions, dtype=np.float32), dtype=wp.vec3, device=device,
+                   copy=not wp.get_device(device).is_cpu)
     if ortho:  # quantize over the extent of the receivers' box (corners projected); cube faces span [-1, 1]
         box = _receiver_box(pos, device, threads)
         corners = np.stack(np.meshgrid(*zip(*box), indexing="ij"), -1)
@@ -236,7 +260,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     else:
         lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
     shift = _INDEX_BITS if n < (1 << _INDEX_BITS) else 0  # keys hold 35 bits: 21 more for the index
-    key = wp.empty(n, dtype=wp.uint64, device=device)
+    key = _reused("key", n, wp.uint64, device)
     frames_wp = wp.array(frames, dtype=wp.mat33d, device=device)
     parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads), min_chunk=64,
                             inputs=[pos, wp.vec3d(*origin), frames_wp, int(ortho), wp.vec2d(*lo),
@@ -246,7 +270,8 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     t0 = time.perf_counter()
     keys = key.numpy()
     if shift:
-        keys.sort()  # in place, on the Warp array's memory: the order among equal keys changes no result
+        # in place, on the Warp array's memory: the order among equal keys changes no result
+        sort_keys(keys, threads=threads)
         order = wp.zeros(0, dtype=wp.int32, device=device)
     else:
         perm = np.argsort(keys)
@@ -257,14 +282,27 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     face_keys = (np.arange(len(frames) + 1, dtype=np.uint64) << np.uint64(32)) << np.uint64(shift)
     tree_start = np.searchsorted(keys, face_keys)
     n_tree = int(tree_start[-1])
-    forest = build_kd_forest(key, shift, tree_start, config.leaf_size, config.depth_cap,
-                             max(UNITS, UNITS_PER_THREAD * threads), device)
-    ids = wp.empty(n_tree, dtype=wp.int32, device=device)
-    tree_xy = wp.empty(n_tree, dtype=wp.vec2, device=device)
-    tree_pos = wp.empty(n_tree, dtype=wp.vec3, device=device)
-    parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
-                            inputs=[key, wp.uint64(shift), order, pos, wp.vec3d(*origin), frames_wp, int(ortho)],
-                            outputs=[ids, tree_xy, tree_pos])
+    forest_args = (key, shift, tree_start, config.leaf_size, config.depth_cap, max(UNITS, UNITS_PER_THREAD * threads),
+                   device)
+    ids = _reused("ids", n_tree, wp.int32, device)
+    tree_xy = _reused("xy", n_tree, wp.vec2, device)
+    tree_pos = _reused("positions", n_tree, wp.vec3, device)
+
+    def gather():
+        parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
+                                inputs=[key, wp.uint64(shift), order, pos, wp.vec3d(*origin), frames_wp, int(ortho)],
+                                outputs=[ids, tree_xy, tree_pos])
+
+    if threads > 1 and wp.get_device(device).is_cpu:
+        # the forest's kernels run on one thread (4-6 ms at 1M receivers) and need only the keys, as
+        # the gather does: built beside the gather's chunks, the other core is not left idle
+        with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="warpshadow-forest") as side:
+            future = side.submit(build_kd_forest, *forest_args)
+            gather()
+            forest = future.result()
+    else:
+        forest = build_kd_forest(*forest_args)
+        gather()
     tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     timings["build"] = time.perf_counter() - t0
     return tree, {"ids": ids, "leaves": forest["leaves"], "units": forest["units"], "face_root": forest["root"]}
@@ -279,7 +317,7 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
     tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
     tree.positions, tree.xy = positions, xy
-    tree.group_rect = wp.empty(xy.shape[0], dtype=wp.vec4, device=device)
+    tree.group_rect = _reused("group rect", xy.shape[0], wp.vec4, device)
     leaves = forest["leaves"]
     parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads), min_chunk=1024,
                             inputs=[leaves, tree.span, xy, positions],
