@@ -272,6 +272,8 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     if shift:
         # in place, on the Warp array's memory: the order among equal keys changes no result
         sort_keys(keys, threads=threads)
+        if not wp.get_device(device).is_cpu:  # off the CPU, numpy() is a host copy: send the order back
+            key = wp.array(keys, dtype=wp.uint64, device=device)
         order = wp.zeros(0, dtype=wp.int32, device=device)
     else:
         perm = np.argsort(keys)
