@@ -837,7 +837,7 @@ def test_generated_crowds_equal_raycast():
     nodes below units' roots and the group tests are all exercised where covers and crowds mix.
     The 400-example run (``WARPSHADOW_HYPOTHESIS=long``) found the double count that the soup
     regression above pins down; the 20 examples of CI did not."""
-    hypothesis = pytest.importorskip("hypothesis")
+    pytest.importorskip("hypothesis")
     from hypothesis import given
     from hypothesis import strategies as st
 

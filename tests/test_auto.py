@@ -242,8 +242,10 @@ def test_every_pilot_run_is_part_of_the_answer_and_ssv_reuses_raycasts_bvh():
     key = ("raycast casters", "cpu", True)
     assert pilot.twins["ssv"]._device_cache[key] is pilot.twins["raycast"]._device_cache[key]
     (a, ra), (b, rb) = pilot.partial["raycast"], pilot.partial["ssv"]
-    assert len(np.setdiff1d(b, a)) > 0 and np.array_equal(ra.visibility, raycast(scene, ws.Receivers.from_points(
-        rec.positions[a], rec.normals[a]), RECT, samples=64).visibility)
+    assert len(np.setdiff1d(b, a)) > 0
+    for ids, part in ((a, ra), (b, rb)):  # each pilot's kept bits are raycast's on its receivers
+        ref = raycast(scene, ws.Receivers.from_points(rec.positions[ids], rec.normals[ids]), RECT, samples=64)
+        assert np.array_equal(part.visibility, ref.visibility) and np.array_equal(part.blocked_bits, ref.blocked_bits)
 
 
 def test_a_hard_light_with_no_bvh_yet_goes_to_afsm_where_the_bvh_alone_costs_more():
