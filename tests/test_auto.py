@@ -255,12 +255,12 @@ def test_a_hard_light_with_no_bvh_yet_goes_to_afsm_where_the_bvh_alone_costs_mor
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.8, center=(0, 1.3, 0))))
     rec = _receivers(scene, 96, 72)
     light = ws.PointLight(position=(0.2, 4.0, 0.1))
-    config = AutoConfig(cache=False, min_pilot=256, timer=_ticking(1e-3), quick_seconds=1e-3)
+    config = AutoConfig(cache=False, min_pilot=256, timer=_ticking(1e-3), quick_seconds=1e-3, quick_casters=10**9)
     res = _run(scene, rec, light, 1, config)
     assert res.method == "afsm" and "BVH alone" in res.choice["reason"]
     assert res.counters["auto/receivers from the pilot"] == len(rec)
     slow = _run(scene, rec, light, 1, AutoConfig(cache=False, min_pilot=256, timer=_ticking(1e-3),
-                                                 quick_seconds=np.inf))
+                                                 quick_seconds=np.inf, quick_casters=10**9))
     assert "BVH alone" not in slow.choice["reason"]
     warm = ws.Scene.from_arrays(scene.points, scene.indices)
     raycast(warm, rec, light)  # builds the BVH on the scene

@@ -148,6 +148,11 @@ POWER_STAGES = {"ssv": ("structure",)}
 #: Range of that power, fitted through the two pilot sizes (over a few receivers the BSP is mostly
 #: a fixed cost: the fit through 16 and 1,024 receivers alone came out 0.2-0.55).
 POWER_RANGE = (0.5, 1.0)
+#: A later candidate's main run takes as many receivers as the first's (``min_pilot`` or a 64th)
+#: where that many at its warm-up's rate a receiver (per-call cost included: an over-estimate, 5-13x
+#: SSV's real rate on the city) would cost at most this share of the best predicted total; its bits
+#: are part of the answer, so it is not charged to the budget as a lost pilot is.
+MAIN_SHARE = 0.25
 #: Decided choices kept, most recent last.
 CACHE_SIZE = 64
 
@@ -180,6 +185,12 @@ class AutoConfig:
             on every hard row of ``bench/auto.py`` a cold raycast was 2.5-10x slower than AFSM,
             almost all of it the BVH build; a BVH already on the scene, as in ``ShadowPipeline``,
             makes raycast a pure trace and it is piloted as usual).
+        quick_casters: for a hard light on a scene with no BVH yet and at least this many casters,
+            AFSM runs straight away without even that estimate (a structural rule, no pilot at all:
+            the estimate is one raycast call on a 64th of the casters, 2-14 ms, up to a fifth of a
+            hard row's whole time; on every hard row of ``bench/auto.py`` with 3,000 casters or more
+            a cold raycast took 1.3-1.8x AFSM's time, and the estimate, 0.07-0.3 s there, was
+            always far over ``quick_seconds``).
         setup_share: a later candidate whose per-scene set-up (estimated on a few triangles) would
             take more than this share of the best predicted total is not piloted (it could win only
             by less than that; if it lost, its pilot would have cost that much).
@@ -205,6 +216,7 @@ class AutoConfig:
     budget: float = 0.1
     min_seconds: float = 0.25
     quick_seconds: float = 0.01
+    quick_casters: int = 1024
     setup_share: float = 0.5
     margin: float = 0.15
     penumbra: bool = True
@@ -217,7 +229,7 @@ class AutoConfig:
     def __post_init__(self):
         if not 0.0 < self.pilot_fraction <= 0.5:
             raise ValueError(f"pilot_fraction must be in (0, 0.5], got {self.pilot_fraction!r}")
-        for name in ("min_pilot", "min_triangles", "repeats"):
+        for name in ("min_pilot", "min_triangles", "repeats", "quick_casters"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)!r}")
         for name in ("margin", "penumbra_min"):
@@ -351,6 +363,8 @@ class Pilot:
         self.notes: dict[str, str] = {}
         self.memo: dict = {}
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
+        self.triangle_parts: dict = {}  # method -> [(caster ids, its run on all receivers with them)]
+        self.kept_triangles: dict[str, float] = {}  # method -> wall seconds of those runs
         self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
         self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
         self.setups: dict[str, float] = {}  # method -> wall seconds of its set-up call (kept on the scene)
@@ -452,18 +466,21 @@ class Pilot:
         starts = np.linspace(0, max(0, n - run), count).astype(np.int64)
         return np.unique(np.concatenate([self.order[s:s + run] for s in starts]))
 
-    def _triangle_blocks(self, scene: Scene, take: int, run: int = 1) -> np.ndarray:
+    def _triangle_blocks(self, scene: Scene, take: int, run: int = 1, exclude: np.ndarray | None = None) -> np.ndarray:
         """About ``take`` caster ids in at most ``TRIANGLE_BLOCKS`` runs of Morton-ordered triangles
         spread evenly (neighbours stay together, as a method's clusters would have them), each run at
-        least ``run`` long (fewer runs where ``take`` is small)."""
+        least ``run`` long (fewer runs where ``take`` is small), none of them in ``exclude``."""
         ids = scene.caster_ids()
-        t = len(ids)
-        if take >= t:
-            return ids
-        key = ("triangle order", t)
+        key = ("triangle order", len(ids))
         if key not in self.memo:
             self.memo[key] = ids[morton_order(scene.points[scene.indices[ids]].mean(axis=1))]
         order = self.memo[key]
+        if exclude is not None:
+            order = order[~np.isin(order, exclude)]
+            ids = np.sort(order)
+        t = len(ids)
+        if take >= t:
+            return ids
         count = max(1, min(TRIANGLE_BLOCKS, take // max(1, run)))
         size = max(1, -(-take // count))
         starts = np.linspace(0, t - size, count).astype(np.int64)
@@ -542,7 +559,15 @@ class Pilot:
             self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
             return None
         low = 2 * self._run_length(method)  # the warm-up's rate counts its per-call cost too: high
-        size = int(min(self.n_pilot, max(low, (left - t_w) / max(t_w / len(warm), 1e-12))))
+        rate_w = max(t_w / len(warm), 1e-12)
+        if rate_w * self.n_pilot <= MAIN_SHARE * best:
+            # as many receivers as the first candidate's main run: the bits are part of the answer, so
+            # at worst those receivers cost this method's rate instead of the pick's; sized by the
+            # budget instead, SSV's main run on the city took 264 receivers (two runs), where its cost a
+            # receiver is still 3-4x what it is over all of them, and raycast won at 1.9x SSV's time
+            size = self.n_pilot
+        else:
+            size = int(min(self.n_pilot, max(low, (left - t_w) / rate_w)))
         a = self._blocks(size, method)
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
         self.partial[method] = (a, res_a)  # exact bits: part of the answer whichever method wins
@@ -614,8 +639,18 @@ class Pilot:
         self.notes[method] = note
         return pred
 
-    def _triangle_take(self, twin: Scene) -> int:
-        return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * self.config.pilot_fraction)))
+    def _triangle_take(self, twin: Scene, first: bool = False) -> int:
+        """Triangles of HPC's pilot run (``first``: its first run, a ``TRIANGLE_GROWTH``-th of that)."""
+        share = self.config.pilot_fraction / (TRIANGLE_GROWTH if first else 1)
+        return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * share)))
+
+    def _keep_triangle_part(self, method: str, sel: np.ndarray, res) -> None:
+        """A run on all receivers with the casters ``sel``: where ``method`` is picked its bits are
+        ORed into the answer (a sample is blocked by all the casters iff by some part of them) and
+        its final run takes only the other casters."""
+        if res.blocked_bits is not None:
+            self.triangle_parts.setdefault(method, []).append((sel, res))
+            self.kept_triangles[method] = self.kept_triangles.get(method, 0.0) + self.last_wall
 
     def _triangle_run(self, method: str, twin: Scene, sel: np.ndarray):
         """HPC on all receivers with the casters ``sel``: ``(seconds, result, receivers' part)``, the
@@ -645,13 +680,14 @@ class Pilot:
         from .hpc import HpcConfig
 
         run = HpcConfig().cluster_size  # runs no shorter than a cluster: a cluster is what HPC culls
-        sel = self._triangle_blocks(twin, self._triangle_take(twin), run)
+        sel = self._triangle_blocks(twin, self._triangle_take(twin, first=True), run)
         t_s, res, t_r = self._triangle_run(method, twin, sel)
         if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
             self.results[method] = res
             self.kept[method] = self.last_wall
             self.notes[method] = f"all {t} triangles in {t_s:.3g} s (the whole problem)"
             return t_s
+        self._keep_triangle_part(method, sel, res)
         if t_s > best:  # all the triangles cost at least what some of them do
             self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
             return None
@@ -665,17 +701,20 @@ class Pilot:
         left = self.config.budget * best - self.charged
         # it wins only where predicted faster than the best by the margin (an earlier one keeps a near tie)
         decides = lowest * (1.0 + self.config.margin) < best <= linear * (1.0 + self.config.margin)
-        if c1 <= 0 or not (cost2 <= left or decides):
+        if c1 <= 0 or lowest > best or not (cost2 <= left or decides):
+            # (lowest > best: it cannot win at any k in range, so no second run: on the city and the
+            # tree that run, on a 64th, had cost 0.14-0.23 s, a third of the best total there)
             self.notes[method] = (f"{n1} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
-                                  f"{t_r:.3g} s + {c1 / n1 * 1e6:.3g} us a triangle (linear: no second run)")
+                                  f"{t_r:.3g} s + {c1 / n1 * 1e6:.3g} us a triangle (linear: no second run"
+                                  + (f"; at least {lowest:.3g} s, over the best total)" if lowest > best else ")"))
             return linear
-        sel2 = self._triangle_blocks(twin, take2, run)
+        sel2 = self._triangle_blocks(twin, take2, run, exclude=sel)  # other casters: its bits are kept too
         t_s2, res2, t_r2 = self._triangle_run(method, twin, sel2)
-        if len(sel2) == t:
-            self.results[method] = res2
-            self.kept[method] = self.last_wall
-            self.notes[method] = f"{n1} of {t} triangles in {t_s:.3g} s, then all of them in {t_s2:.3g} s"
-            return t_s2
+        self._keep_triangle_part(method, sel2, res2)
+        if len(sel) + len(sel2) == t:  # both runs together took every caster: the answer is their bits
+            self.notes[method] = (f"{n1} of {t} triangles in {t_s:.3g} s, then the other {len(sel2)} in "
+                                  f"{t_s2:.3g} s (every triangle)")
+            return t_s + t_s2
         n2, c2 = len(sel2), max(0.0, t_s2 - t_r2)
         k = hi if c2 <= 0 or c1 <= 0 else float(np.clip(np.log(c2 / c1) / np.log(n2 / n1), lo, hi))
         pred = t_r2 + c2 * (t / n2) ** k

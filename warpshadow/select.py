@@ -213,19 +213,25 @@ def _runner(light: Light, samples: int, seed: int, threads):
 
 
 def _hard_quick(scene, receivers, light, samples, seed, threads, config, stats) -> dict | None:
-    """A hard light on a scene with no BVH yet: where raycast's BVH alone would take longer than
-    ``config.quick_seconds`` (estimated on a few triangles), AFSM, which builds nothing per scene,
-    runs on all receivers and is the answer (see ``AutoConfig.quick_seconds``); else ``None``."""
+    """A hard light on a scene with no BVH yet: where it has ``config.quick_casters`` casters or
+    more, or raycast's BVH alone would take longer than ``config.quick_seconds`` (estimated on a few
+    triangles), AFSM, which builds nothing per scene, runs on all receivers and is the answer (see
+    ``AutoConfig.quick_casters``, ``quick_seconds``); else ``None``."""
     from .pilot import Pilot
 
     pilot = Pilot(_runner(light, samples, seed, threads), scene, receivers, config, kind=type(light).__name__,
                   hard=True)
-    est = pilot.setup_of("raycast")
-    stats["pilot seconds"] += pilot.spent
-    stats["pilot runs"] += pilot.runs
-    if est <= config.quick_seconds:
-        pilot.keep("")
-        return None
+    casters = len(scene.caster_ids())
+    if casters >= config.quick_casters:  # the structural rule: no estimate (see AutoConfig.quick_casters)
+        est, why = None, f"{casters} casters (at least {config.quick_casters}): raycast would build its BVH over them all"
+    else:
+        est = pilot.setup_of("raycast")
+        why = f"raycast's BVH alone would take about {est:.3g} s, over {config.quick_seconds:.3g} s"
+        stats["pilot seconds"] += pilot.spent
+        stats["pilot runs"] += pilot.runs
+        if est <= config.quick_seconds:
+            pilot.keep("")
+            return None
     spent = pilot.spent
     try:
         _, res = pilot.whole("afsm")
@@ -238,10 +244,10 @@ def _hard_quick(scene, receivers, light, samples, seed, threads, config, stats) 
     stats["pilot seconds kept"] = wall
     stats["pilot runs"] += 1
     return {"method": "afsm", "reuse": res, "predictions": {"afsm": wall},
-            "notes": {"raycast": f"its BVH alone would take about {est:.3g} s (estimated on a few triangles)"},
-            "reason": f"hard light: raycast's BVH alone would take about {est:.3g} s, over "
-                      f"{config.quick_seconds:.3g} s; afsm builds nothing per scene and ran on every receiver "
-                      "(its run is the answer, no other pilot)"}
+            "notes": {"raycast": f"not piloted: {why}" if est is None else
+                      f"its BVH alone would take about {est:.3g} s (estimated on a few triangles)"},
+            "reason": f"hard light on a scene with no BVH yet: {why}; afsm builds nothing per scene and ran on "
+                      "every receiver (its run is the answer, no other pilot)"}
 
 
 #: Receivers the first candidate traces before the penumbra test is tried (see :func:`_penumbra_bound`).
@@ -340,6 +346,8 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
+    # HPC's pilot runs on parts of the casters (all receivers, exact bits): ORed into the answer
+    decision["triangle parts"] = pilot.triangle_parts.get(method) if decision["reuse"] is None else None
     # every pilot run on whole receivers of the real casters gave exact bits: all are kept, the pick's first
     decision["partials"] = [pilot.partial[m] for m in sorted(pilot.partial, key=lambda m: m != method)]
     stats["pilot seconds"] += pilot.spent
@@ -348,7 +356,8 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     # (and the set-up its pilots built for it, the BVH it traces and its own structures: SSV's edge
     # table; the predictions leave that out, it is built already, but the pick's reported one has it)
     setup = sum(t for m, t in pilot.setups.items() if m == method or method in SHARED) + pilot.builds.get(method, 0.0)
-    stats["pilot seconds kept"] = sum(pilot.kept.get(m, 0.0) for m in set(used)) + setup
+    stats["pilot seconds kept"] = (sum(pilot.kept.get(m, 0.0) for m in set(used)) + setup
+                                   + (pilot.kept_triangles.get(method, 0.0) if decision["triangle parts"] else 0.0))
     decision["set-up seconds"] = setup
     stats["pilot runs"] += pilot.runs
     decision["predictions"] = {m: pilot.wall_seconds(m, p) for m, p in preds.items()}
@@ -404,6 +413,33 @@ def _pilot_parts(base: np.ndarray, decision: dict) -> tuple[list, np.ndarray]:
     return parts, base[~covered]
 
 
+def _rest_of_casters(scene, sub, light, name, parts, rows, *, samples, seed, threads, progress) -> ShadowResult:
+    """``name`` on the receivers ``sub`` with only the casters its pilot runs did not take, its bits
+    ORed with those runs' (``parts``: ``(caster ids, result over the pilot's receivers)``, ``rows``:
+    ``sub``'s rows there). Exact: a sample is blocked by the casters iff by one of them, so by some
+    part of them; the visibility is then counted from the bits as every method counts it."""
+    ids = scene.caster_ids()
+    done = np.concatenate([sel for sel, _ in parts])
+    rest = ids[~np.isin(ids, done)]
+    m = int(samples)
+    if len(rest):
+        tris = np.ascontiguousarray(scene.points[scene.indices[rest]])
+        main = _METHODS[name](tris, sub, light, samples=samples, seed=seed, config=None, threads=threads,
+                              progress=progress)
+        bits = main.blocked_bits.copy()
+    else:
+        main = None
+        bits = np.zeros((len(sub), (m + 31) // 32), np.uint32)
+    for _, res in parts:
+        bits |= res.blocked_bits[rows]
+    blocked = np.bitwise_count(bits).sum(axis=1, dtype=np.int64)
+    vis = (np.float32(m) - blocked.astype(np.float32)) / np.float32(m)  # as raycast: (m - blocked) / m
+    out = ShadowResult(name, vis.astype(np.float32), bits, m, timings=dict(main.timings) if main else {},
+                       counters=dict(main.counters) if main else {}, config=main.config if main else None)
+    out.counters["auto/casters from the pilot"] = int(len(done))
+    return out
+
+
 def _compute(scene, receivers, light, name, status, decision, *, samples, seed, threads, progress) -> ShadowResult:
     """The receivers' result: those the penumbra test decided, those pilot runs already computed
     (each pilot's bits are exact, whichever method ran it, so all are kept), the rest by the pick."""
@@ -416,8 +452,13 @@ def _compute(scene, receivers, light, name, status, decision, *, samples, seed, 
     if len(todo):
         sub = receivers if len(todo) == n else Receivers.from_points(receivers.positions[todo],
                                                                        receivers.normals[todo])
-        main = _METHODS[name](scene, sub, light, samples=samples, seed=seed, config=None, threads=threads,
-                              progress=progress)
+        if decision.get("triangle parts"):
+            main = _rest_of_casters(scene, sub, light, name, decision["triangle parts"],
+                                    np.searchsorted(base, todo), samples=samples, seed=seed, threads=threads,
+                                    progress=progress)
+        else:
+            main = _METHODS[name](scene, sub, light, samples=samples, seed=seed, config=None, threads=threads,
+                                  progress=progress)
         if len(todo) == n:
             return main
     from_pilot = int(sum(len(p[0]) for p in parts))
@@ -466,7 +507,7 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     if decision is None:
         decision, status, stats = _decide(scene, receivers, light, samples, seed, threads, config, timer)
         if key is not None:
-            remember(key, {k: v for k, v in decision.items() if k not in ("reuse", "partials")})
+            remember(key, {k: v for k, v in decision.items() if k not in ("reuse", "partials", "triangle parts")})
     t0 = timer()
     if decision["penumbra"] and status is None:
         from .penumbra import classify_receivers
