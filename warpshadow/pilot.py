@@ -680,6 +680,29 @@ class Pilot:
         from .hpc import HpcConfig
 
         run = HpcConfig().cluster_size  # runs no shorter than a cluster: a cluster is what HPC culls
+        if np.isfinite(best) and self.config.timer is None:
+            # its first run on all receivers costs at least its receivers' part (its tree over them):
+            # timed on the main pilot's receivers with no triangle, scaled to all; where that alone is
+            # over the budget left, no run (on the city's pixels it was 0.046 s of a 0.09 s first run,
+            # a sixth of the best total, for a method 2.8x slower than the pick)
+            # (two sizes, a per-call and a per-receiver cost: one call on 512 receivers scaled to all
+            # put the soup's at 0.08 s, 4-7x its real one, and HPC, the fastest there, went unpiloted)
+            none = np.zeros((0, 3, 3), np.float32)
+            sizes = []
+            for size in (WARMUP_RECEIVERS, self.n_pilot):
+                few = self._blocks(size, method)
+                t_0, _ = self._timed(lambda few=few: self.run(method, twin, _subset(self.receivers, few), none),
+                                     repeat=False)
+                self._charge(self.last_total)
+                sizes.append((len(few), t_0))
+            (m0, u0), (m1, u1) = sizes
+            slope = max(0.0, u1 - u0) / max(1, m1 - m0)
+            floor = u0 + slope * (len(self.receivers) - m0)
+            left = self.config.budget * best - self.charged
+            if floor > left:
+                self.notes[method] = (f"not piloted: its receivers' part alone, about {floor:.3g} s (timed on "
+                                      f"{m0} and {m1} receivers), is over the budget left, {max(0.0, left):.3g} s")
+                return None
         sel = self._triangle_blocks(twin, self._triangle_take(twin, first=True), run)
         t_s, res, t_r = self._triangle_run(method, twin, sel)
         if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
@@ -799,9 +822,13 @@ class Pilot:
                 best = min(best, p)
         if not preds:
             return candidates[0], preds, "no candidate could be piloted"
-        fastest = min(preds, key=preds.get)
+        # compared in wall seconds (each at its own pilots' wall-to-CPU ratio): what the user waits for.
+        # CPU seconds do not see how well a method keeps two threads busy; compared by them, the soup
+        # kept SSV (predicted 0.69 s of wall) over HPC (0.49 s), which ran in 0.27 s against SSV's 0.65 s
+        wall = {m: self.wall_seconds(m, p) for m, p in preds.items()}
+        fastest = min(wall, key=wall.get)
         for method in candidates:  # the earliest within the margin of the fastest
-            if method in preds and preds[method] <= preds[fastest] * (1.0 + self.config.margin):
+            if method in wall and wall[method] <= wall[fastest] * (1.0 + self.config.margin):
                 why = "fastest predicted" if method == fastest else \
                     f"within {self.config.margin:.0%} of the fastest ({fastest}), and earlier in the order"
                 return method, preds, why
