@@ -430,3 +430,101 @@ def test_hpcs_second_run_is_made_only_where_the_budget_pays_for_it_or_it_decides
         else:  # its first run alone costs more than the best total
             assert pred is None
     assert TRIANGLE_POWER[0] < 0.8
+
+
+def test_hpcs_pilot_runs_take_disjoint_casters_and_their_bits_are_ored_into_the_answer():
+    """HPC's two pilot runs take disjoint casters (the second none of the first's), and where HPC is
+    picked its final run takes only the rest, its bits ORed with the runs': raycast's bits and
+    visibility exactly, also where the parts are every caster and no run is left."""
+    from warpshadow.select import _rest_of_casters
+
+    scene, rec = _sphere_scene(), _ground(16)
+    model = _PowerHpc(r=0.25, a=0.01, k=0.8)
+    pilot = Pilot(model, scene, rec, AutoConfig(cache=False, budget=np.inf, timer=model.clock))
+    pilot.predict("hpc", float("inf"))
+    (a, _), (b, _) = pilot.triangle_parts["hpc"]
+    assert len(np.intersect1d(a, b)) == 0 and len(b) == 4 * len(a) and len(a) >= 64
+    real = _ground(40)
+    run = _runner(RECT, 64, 0, None)
+    ids = scene.caster_ids()
+    order = np.random.default_rng(3).permutation(ids)
+    rows = np.sort(np.random.default_rng(4).choice(len(real), 700, replace=False))
+    sub = ws.Receivers.from_points(real.positions[rows], real.normals[rows])
+    ref = raycast(scene, sub, RECT, samples=64)
+    for cuts in ((100, 500), (300, len(ids))):  # a rest left for the final run, then none
+        parts = [(np.sort(order[i:j]), run("hpc", scene, real, np.ascontiguousarray(scene.points[scene.indices[
+            np.sort(order[i:j])]]))) for i, j in ((0, cuts[0]), cuts)]
+        out = _rest_of_casters(scene, sub, RECT, "hpc", parts, rows, samples=64, seed=0, threads=None, progress=None)
+        assert np.array_equal(out.blocked_bits, ref.blocked_bits) and np.array_equal(out.visibility, ref.visibility)
+        assert out.counters["auto/casters from the pilot"] == cuts[1]
+
+
+def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_win():
+    """HPC's first run takes a ``TRIANGLE_GROWTH``-th of its pilot's triangles; where even its lowest
+    prediction (``k`` at its floor) is over ``SCREEN_ERROR`` times the best total, no second run is
+    made, whatever the budget."""
+    from warpshadow.pilot import SCREEN_ERROR, TRIANGLE_POWER
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(5, radius=0.8, center=(0, 1.3, 0))))  # 20,482
+    rec = _ground(16)
+    t = scene.num_triangles
+    model = _PowerHpc(r=0.01, a=0.01, k=0.8)
+    config = AutoConfig(cache=False, budget=np.inf, timer=model.clock)
+    pilot = Pilot(model, scene, rec, config)
+    n1 = pilot._triangle_take(scene, first=True)
+    assert n1 == int(np.ceil(t * config.pilot_fraction / 4))
+    first = 0.01 + 0.01 * n1 ** 0.8
+    lowest = 0.01 + 0.01 * n1 ** 0.8 * (t / n1) ** TRIANGLE_POWER[0]
+    for best, runs in ((lowest / SCREEN_ERROR * 0.9, 1), (lowest / SCREEN_ERROR * 1.1, 2)):
+        model.calls.clear()
+        pilot = Pilot(model, scene, rec, config)
+        assert first < best
+        pilot.predict("hpc", best)
+        assert len([c for c in model.calls if c > 1]) == runs, pilot.notes["hpc"]
+
+
+def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():
+    """At ``quick_casters`` casters or more, a hard light on a scene with no BVH yet runs AFSM on
+    every receiver with no set-up estimate (one run: AFSM's, the answer), with raycast's bits."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(3, radius=0.8, center=(0, 1.3, 0))))
+    rec = _receivers(scene, 96, 72)
+    light = ws.PointLight(position=(0.2, 4.0, 0.1))
+    res = _run(scene, rec, light, 1, AutoConfig(cache=False, min_pilot=256, quick_casters=1000))
+    assert res.method == "afsm" and res.choice["pilot runs"] == 1 and "casters" in res.choice["reason"]
+    assert "not piloted" in res.choice["notes"]["raycast"]
+    few = _run(scene, rec, light, 1, AutoConfig(cache=False, min_pilot=256, quick_casters=10**6,
+                                                quick_seconds=np.inf))
+    assert few.method != "afsm" or "casters (at least" not in few.choice["reason"]
+
+
+def test_a_later_candidates_main_run_takes_the_first_ones_receivers_where_its_warm_up_allows():
+    """SSV's main run takes ``n_pilot`` receivers (its bits are part of the answer) where its warm-up's
+    rate times that is at most ``MAIN_SHARE`` of the best total; else what the budget left pays for."""
+    from warpshadow.pilot import MAIN_SHARE
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)
+    for rate, big in ((1e-6, True), (1e-3, False)):
+        model = _Modelled({"raycast": (2e-3, 40e-6, 0.0), "ssv": (0.0, rate, 0.0)})
+        config = AutoConfig(cache=False, budget=0.1, setup_share=np.inf, min_seconds=0.0, timer=model.clock)
+        pilot = Pilot(model, scene, rec, config)
+        best = pilot.predict("raycast", float("inf"))
+        model.calls.clear()
+        pilot.predict("ssv", best)
+        sizes = [k for m, tris, k in model.calls if m == "ssv" and tris == scene.num_triangles]
+        assert (max(sizes) == pilot.n_pilot) == big, (sizes, rate * pilot.n_pilot / best, MAIN_SHARE)
+
+
+def test_the_pick_compares_predicted_wall_seconds():
+    """Each prediction is taken to wall seconds at its method's own pilots' wall-to-CPU ratio before
+    the pick: a method that keeps two threads busy wins over one predicted lower in CPU seconds."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    pilot = Pilot(lambda *a: None, scene, _ground(64), AutoConfig(cache=False, budget=np.inf, min_seconds=0.0))
+    cpu = {"raycast": 1.0, "ssv": 2.0, "hpc": 0.8}
+    pilot.predict = lambda method, best: cpu[method]
+    pilot.clocked = {"raycast": 1.0, "ssv": 1.0, "hpc": 1.0}
+    pilot.walled = {"raycast": 0.5, "ssv": 0.2, "hpc": 1.0}  # wall: 0.5, 0.4, 0.8
+    method, preds, why = pilot.pick(("raycast", "ssv", "hpc"))
+    assert method == "ssv" and preds == cpu and why == "fastest predicted"
+    pilot.walled["ssv"] = 0.23  # wall 0.46: within the margin of... itself, raycast 0.5 within 15%
+    assert pilot.pick(("raycast", "ssv", "hpc"))[0] == "raycast"

@@ -125,6 +125,11 @@ TRIANGLE_BLOCKS = 16
 #: 4x and k within [0.75, 0.9]: where k is really 1 (shadows that never overlap) the prediction
 #: from a 16th is at most 16^0.1 = 1.3x low, where it is 0.6 at most 16^0.15 = 1.5x high.
 TRIANGLE_GROWTH = 4
+#: HPC's first run takes a ``TRIANGLE_GROWTH``-th of its pilot's triangles (a 256th, at least
+#: ``min_triangles``), and no second run is made where even its lowest prediction from that run
+#: (``k`` at its floor) is over this many times the best total: one first run on the soup once took
+#: 2.4x its usual time, and with no such margin HPC, 2.2x faster than the rest there, was dropped.
+SCREEN_ERROR = 2.0
 TRIANGLE_POWER = (0.75, 0.9)
 #: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
 #: timed in a run with no triangles).
@@ -724,12 +729,15 @@ class Pilot:
         left = self.config.budget * best - self.charged
         # it wins only where predicted faster than the best by the margin (an earlier one keeps a near tie)
         decides = lowest * (1.0 + self.config.margin) < best <= linear * (1.0 + self.config.margin)
-        if c1 <= 0 or lowest > best or not (cost2 <= left or decides):
-            # (lowest > best: it cannot win at any k in range, so no second run: on the city and the
-            # tree that run, on a 64th, had cost 0.14-0.23 s, a third of the best total there)
+        hopeless = lowest > SCREEN_ERROR * best
+        if c1 <= 0 or hopeless or not (cost2 <= left or decides):
+            # (hopeless: it cannot win at any k in range even at SCREEN_ERROR times its first run's
+            # error, so no second run: on the city and the tree that run, on a 64th, had cost
+            # 0.14-0.23 s, a third of the best total there)
             self.notes[method] = (f"{n1} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
                                   f"{t_r:.3g} s + {c1 / n1 * 1e6:.3g} us a triangle (linear: no second run"
-                                  + (f"; at least {lowest:.3g} s, over the best total)" if lowest > best else ")"))
+                                  + (f"; at least {lowest:.3g} s, over {SCREEN_ERROR:g}x the best total)"
+                                     if hopeless else ")"))
             return linear
         sel2 = self._triangle_blocks(twin, take2, run, exclude=sel)  # other casters: its bits are kept too
         t_s2, res2, t_r2 = self._triangle_run(method, twin, sel2)
