@@ -19,21 +19,30 @@ AFSM), a run on 16 receivers (for a later one first cold, which builds what it c
 warm) and one on ``n`` give a cost per call ``F`` and per receiver ``c``: ``F + c N``. A stage
 whose cost is far from linear in the receivers is fitted apart (``POWER_STAGES``: SSV's BSP, as
 ``s_n (N / n)^b``, ``b`` through both sizes within ``POWER_RANGE``); its share of each run is read
-from the stage times the method reports. HPC's work is per triangle (each is cast into all
-receivers): it runs on all receivers with a 64th of the triangles, in blocks of Morton-ordered
-triangles no shorter than its clusters (neighbours together, as its clusters want them); of its time
+from the stage times the method reports. A later candidate's main run takes as many receivers as
+the first's where its warm-up's rate allows (``MAIN_SHARE``): its bits are part of the answer.
+HPC's work is per triangle (each is cast into all receivers): its receivers' part is first timed
+with no triangles on 16 and ``n`` receivers, and HPC is not piloted where that alone, scaled to all
+receivers, is over the budget left; it then runs on all receivers with a 256th of the triangles
+(a screen), in blocks of Morton-ordered triangles no shorter than its clusters (neighbours
+together, as its clusters want them); of its time
 the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the rest
 the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no
 triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
 HPC's masks early), so a second run on ``TRIANGLE_GROWTH`` (4) times as many triangles fits the
 triangles' part as ``a T^k``, ``k`` within ``TRIANGLE_POWER``, and the prediction is ``R + a T^k``.
-The second run is made where the budget pays for it, or where it decides the pick (the best total
-lies between HPC's lowest prediction, ``k`` at its floor, and its linear one); else the first run is
-extrapolated linearly (the fit's highest). Where the scene has no more triangles than the first run
+The second run takes none of the first's triangles, and it is made where the budget pays for it,
+or where it decides the pick (the best total lies between HPC's lowest prediction, ``k`` at its
+floor, and its linear one), never where that lowest prediction is over ``SCREEN_ERROR`` (2) times
+the best total; else the first run is extrapolated linearly (the fit's highest). Both runs give
+exact bits for their casters on every receiver: where HPC is picked they are ORed into the answer
+(a sample is blocked by all the casters iff by some part of them) and its final run takes only the
+other casters (``select._rest_of_casters``). Where the scene has no more triangles than the first run
 takes, HPC's pilot is its whole run: under an area light it then goes first, and its run is the
-answer. For a hard light on a scene with no BVH yet, raycast's set-up is estimated by one call on
-every 64th caster with no receivers; where it exceeds ``quick_seconds``, AFSM (which builds nothing
-per scene) runs on every receiver and is the answer (``select._hard_quick``). Predictions are of
+answer. For a hard light on a scene with no BVH yet and ``quick_casters`` casters or more, AFSM
+(which builds nothing per scene) runs on every receiver and is the answer with no pilot at all (a
+structural rule); with fewer, raycast's set-up is estimated by one call on every 64th caster with no
+receivers, and AFSM runs where that exceeds ``quick_seconds`` (``select._hard_quick``). Predictions are of
 what is left to do: a set-up a pilot built is kept on the scene for the method if it is picked, so
 it is not counted in.
 
@@ -58,7 +67,10 @@ Clock. Pilots are compared by the process's CPU time (``AutoConfig.clock``): on 
 other processes' load moves wall times by several times between runs, not the work a method does.
 Predictions are reported in wall seconds, at the wall-to-CPU ratio each method's pilot runs had.
 
-Robust pick. The smallest prediction wins unless an earlier candidate is within ``margin`` of it
+Robust pick. Predictions are compared in wall seconds, each at its own method's pilots'
+wall-to-CPU ratio (CPU seconds do not see how well a method keeps the threads busy: on the soup
+they kept SSV over HPC, 2.2x faster in wall time). The smallest wins unless an earlier candidate
+is within ``margin`` of it
 (timings are noisy: a near tie goes to the earlier candidate, a stable rule). The pick is cached
 by content (scene, light, receivers, samples, seed, threads, config), so a repeat is
 deterministic and costs no pilot; ``ShadowPipeline`` keeps one per topology and light class
