@@ -528,3 +528,22 @@ def test_the_pick_compares_predicted_wall_seconds():
     assert method == "ssv" and preds == cpu and why == "fastest predicted"
     pilot.walled["ssv"] = 0.23  # wall 0.46: within the margin of... itself, raycast 0.5 within 15%
     assert pilot.pick(("raycast", "ssv", "hpc"))[0] == "raycast"
+
+
+def test_a_later_set_up_is_not_estimated_where_the_first_ones_bounds_it():
+    """SSV's set-up estimate (calls on parts of the triangles) is skipped where ``SETUP_BOUND`` times
+    raycast's set-up, timed alone, is within ``setup_share`` of the best total, and run otherwise."""
+    from warpshadow.pilot import SETUP_BOUND
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)
+    t = scene.num_triangles
+    for setup, estimated in ((1e-7, False), (1e-3, True)):
+        model = _Modelled({"raycast": (2e-3, 40e-6, setup), "ssv": (5e-3, 9e-6, 1e-6)})
+        config = AutoConfig(cache=False, budget=np.inf, setup_share=0.5, min_seconds=0.0, timer=model.clock)
+        pilot = Pilot(model, scene, rec, config)
+        best = pilot.predict("raycast", float("inf"))
+        assert (SETUP_BOUND * setup * t <= 0.5 * best) != estimated
+        pilot.predict("ssv", best)
+        parts = [tris for m, tris, k in model.calls if m == "ssv" and 1 < tris < t]
+        assert bool(parts) == estimated, model.calls

@@ -50,7 +50,8 @@ Budget. Candidates are piloted in order; where the first one's predicted total i
 ``min_seconds`` no other is. A later candidate whose first, smallest run already takes longer than
 the best predicted total is dropped; its per-scene set-up (SSV's edge table) is first estimated on
 every 64th and 32nd triangle, and the candidate skipped where that would exceed ``setup_share``
-(half) of the best total. It is piloted only while what the pilots have spent (less the warm-ups
+(half) of the best total (no estimate where ``SETUP_BOUND`` times the first candidate's set-up,
+timed alone, is within that share already). It is piloted only while what the pilots have spent (less the warm-ups
 that built structures: the method keeps them if picked, and the set-up estimate bounded them;
 less the first candidate's runs, part of the answer and the price of knowing what any other must
 beat), plus one call as cheap as the cheapest seen, stays within ``budget`` times the best
@@ -148,6 +149,12 @@ TRIANGLE_POWER = (0.75, 0.9)
 PER_TRIANGLE_STAGES = ("setup", "cast")
 #: Share of the triangles a later candidate's set-up is first estimated on.
 SETUP_FRACTION = 1.0 / 64.0
+#: A later candidate's per-scene set-up is taken to cost at most this many times the first
+#: candidate's, timed alone; where that bound is within ``setup_share`` of the best total, its set-up
+#: is not estimated (the estimate, two calls on a 64th and a 32nd of the triangles, cost 21 ms on
+#: the city, 8% of the best total there). SSV's edge table took 0.69-0.98x raycast's BVH build on
+#: every row of ``bench/auto.py`` (about 0.36x, estimated, on the million triangles).
+SETUP_BOUND = 4.0
 #: Structures on the scene's cache that a method uses and another's pilot may have built first:
 #: SSV traces its reference rays through raycast's caster table and BVH. A later pilot's twin
 #: takes them from an earlier one's (built once; kept only if the pick is one that uses them).
@@ -385,6 +392,7 @@ class Pilot:
         self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
         self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
         self.setups: dict[str, float] = {}  # method -> wall seconds of its set-up call (kept on the scene)
+        self.setup_clocked: dict[str, float] = {}  # the same on the pick's clock
         self.builds: dict[str, float] = {}  # method -> wall seconds of the warm-up that built its structures
         self.waiting = 1  # candidates from the one piloted now to the last (the budget left is shared)
 
@@ -542,7 +550,11 @@ class Pilot:
         if first:
             return self._predict_first(method, twin)
         warm = self._blocks(WARMUP_RECEIVERS, method)
-        est = self._setup_estimate(method, twin, warm)
+        ref = max(self.setup_clocked.values(), default=None)  # the first candidate's set-up, timed alone
+        if ref is not None and SETUP_BOUND * ref <= self.config.setup_share * best:
+            est = 0.0  # bounded by the first's set-up: it cannot be over the share (no estimate run)
+        else:
+            est = self._setup_estimate(method, twin, warm)
         if est > self.config.setup_share * best:
             self.notes[method] = (f"not piloted: its set-up for this scene would take about {est:.3g} s, "
                                   f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
@@ -609,9 +621,10 @@ class Pilot:
         if method in SETUP_ALONE:
             before = _kept_structures(twin)
             none = Receivers.from_points(np.zeros((0, 3), np.float32))
-            self._timed(lambda: self.run(method, twin, none), repeat=False)
+            dt, _ = self._timed(lambda: self.run(method, twin, none), repeat=False)
             if _kept_structures(twin) != before:
                 self.setups[method] = self.last_wall
+                self.setup_clocked[method] = dt
         a = self._blocks(self.n_pilot, method)
         before, kept = _kept_structures(twin)
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)), repeat=False)

@@ -258,8 +258,8 @@ PENUMBRA_BOUND = 64
 PENUMBRA_PROBE = 256
 
 
-def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, method, stats, timer):
-    """``(share, twins, set-up seconds)``: the share of ``PENUMBRA_BOUND`` receivers (stratified
+def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, method, stats, timer, clock):
+    """``(share, twins, set-up seconds on timer and on clock)``: the share of ``PENUMBRA_BOUND`` receivers (stratified
     along ``order``) whose samples ``method`` finds all blocked or all visible. The penumbra test
     is conservative, so it can decide no larger a share; where that is under ``penumbra_min``
     neither its caster boxes (a BVH: 35-75 ms on the city, the tree, the blobs) nor its probe are
@@ -269,14 +269,21 @@ def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, meth
     run = _runner(light, samples, seed, threads)
     twin = _twin(scene)
     few = np.sort(order[:: max(1, len(order) // PENUMBRA_BOUND)][:PENUMBRA_BOUND])
-    t0 = timer()
+    t0, c0 = timer(), clock()
     before = len(twin._device_cache)
     run(method, twin, Receivers.from_points(np.zeros((0, 3), np.float32)))
-    setup = timer() - t0 if len(twin._device_cache) > before else None
+    setup = (timer() - t0, clock() - c0) if len(twin._device_cache) > before else None
     vis = run(method, twin, _subset(receivers, few)).visibility
     stats["pilot seconds"] += timer() - t0
     stats["pilot runs"] += 2
     return float(np.mean((vis == 0.0) | (vis == 1.0))), {method: twin}, setup
+
+
+def _pilot_clock(config):
+    """The clock pilots are compared by (``AutoConfig.clock``, or the injected ``timer``)."""
+    import time
+
+    return config.timer or (time.process_time if config.clock == "cpu" else time.perf_counter)
 
 
 def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> tuple[dict, np.ndarray | None, dict]:
@@ -308,7 +315,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         bound = None
         if candidates[0] in SETUP_ALONE:
             bound, twins, setup = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
-                                                  candidates[0], stats, timer)
+                                                  candidates[0], stats, timer, _pilot_clock(config))
             decision["notes"]["penumbra test"] = (f"{bound:.0%} of {PENUMBRA_BOUND} receivers traced by "
                                                   f"{candidates[0]} have no penumbra: at most what it can decide")
     if order is not None and (bound is None or bound >= config.penumbra_min):
@@ -342,7 +349,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, config,
                   kind=type(light).__name__, hard=not light.is_area, order=order, twins=twins)
     if setup is not None:
-        pilot.setups[candidates[0]] = setup
+        pilot.setups[candidates[0]], pilot.setup_clocked[candidates[0]] = setup
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
