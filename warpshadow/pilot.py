@@ -82,10 +82,15 @@ is noisy (0.48-0.99 where all the triangles gave 0.75-0.86), hence clipped to a 
 prediction over its run was 1.34 on the soup, where the second run decided the pick; where the
 budget pays for no second run and it does not decide the pick, it is the linear one, 2.0-2.7x high
 on the tree, the city's vertices and the blobs (where HPC's run took 2-4.3x the fastest); SSV's BSP
-exponent is fitted through 16 and a few hundred receivers and was 0.43-0.95 between 1,024 receivers
-and all of them, so its prediction is good to about 1.5x; raycast decides between gathered lists and
-BVH walks by timing inside each call, so its pilot can take the other way from its whole run (2.4x
-on the city once).
+exponent is fitted through 16 and 512-736 receivers (0.50-0.76) and falls past them (0.44 from
+1,024 to all on the city's pixels and vertices, measured warm), so SSV's prediction came out
+1.3-2.4x above its whole run on the city's rows and raycast kept the city's vertices at 1.9x SSV's
+time; raycast decides between gathered lists and BVH walks by timing inside each call, so its pilot
+can take the other way from its whole run (2.4x on the city once). A trial of SSV that loses costs
+its edge table (40-45 ms on the city, 15% of the best total there), and the penumbra probe's caster
+boxes (13-45 ms on the city, its vertices and the bunny) are built for a test that then decides too
+few receivers to run. One first run of HPC on the soup took 3.7x its usual time (in a bench's first
+round), its screen dropped it, and that round picked raycast at 3.9x HPC's time.
 """
 
 from __future__ import annotations
