@@ -547,3 +547,20 @@ def test_a_later_set_up_is_not_estimated_where_the_first_ones_bounds_it():
         pilot.predict("ssv", best)
         parts = [tris for m, tris, k in model.calls if m == "ssv" and 1 < tris < t]
         assert bool(parts) == estimated, model.calls
+
+
+def test_auto_picks_hpc_and_its_pilot_runs_casters_are_part_of_the_answer():
+    """On an injected clock (every reading a tick, so every call costs the same) HPC, first and
+    predicted at one call, is picked; its pilot run's bits on part of the casters are ORed into the
+    answer and its final run takes only the other casters: raycast's bits and visibility exactly."""
+    rng = np.random.default_rng(11)
+    pts, idx = random_soup(rng, 300, spread=1.2, size=0.3)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts + np.array([0.0, 1.8, 0.0], np.float32), idx)))
+    rec = _receivers(scene, 64, 48)
+    config = AutoConfig(soft_candidates=("hpc", "raycast"), cache=False, penumbra=False, min_pilot=256,
+                        min_seconds=0.0, timer=_ticking())
+    res = _run(scene, rec, RECT, 64, config)
+    assert res.method == "hpc", res.choice["notes"]
+    assert 0 < res.counters["auto/casters from the pilot"] < len(scene.caster_ids())
+    vis = res.visibility
+    assert np.any(vis == 0.0) and np.any((vis > 0.0) & (vis < 1.0))  # umbrae and penumbrae
