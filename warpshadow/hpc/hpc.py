@@ -16,13 +16,11 @@ from ..receivers import Receivers
 from ..results import ShadowResult
 from ..scene import Scene
 from .storage import _morton3, _Receivers, _Storage, resolve_kernel
+from .schedule import run_streamed
 from .traversal import _COUNTERS, _STACK, cast_kernel
 from .volumes import MARGIN_REL, NEAR_REL, SLIVER_REL, Tris, Volume, _light_set, drop_missing_kernel, setup_kernel
 
 __all__ = ["HpcConfig", "hpc"]
-
-_WORK = [_COUNTERS.index(name) for name in ("node visits", "volume tests", "receiver tests", "cluster volume tests")]
-
 
 @dataclasses.dataclass(frozen=True)
 class HpcConfig:
@@ -34,6 +32,9 @@ class HpcConfig:
         split_size: a node of at most this many receivers takes the light's groups one by one;
             larger nodes are tested against the whole light's volume.
         chunk_size: triangles per streamed chunk.
+        chunks_in_flight: chunks read and set up but not yet cast by every work unit, at most
+            (:mod:`.schedule`): a unit goes on to its next chunk while others finish theirs, and a
+            free thread sets the next chunks up; memory holds this many chunks' set-ups.
         units_per_thread: work units per CPU thread (more balance the load, each unit tests
             every triangle of a chunk against its root). Default 16: two threads' estimated time on
             idle cores (``bench/hpc_stages.py --schedule 2``, from one run's per-unit CPU times)
@@ -86,10 +87,11 @@ class HpcConfig:
     small_edge: float = 0.0
     small_split: int = 256
     sample_cutoff: int = 8
+    chunks_in_flight: int = 4
 
     def __post_init__(self):
         for name in ("leaf_size", "split_size", "chunk_size", "units_per_thread", "cluster_size", "cluster_split",
-                     "small_split"):
+                     "small_split", "chunks_in_flight"):
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -160,7 +162,7 @@ def _clusters(verts: np.ndarray, local: np.ndarray, alive: np.ndarray, size: int
     return alive[order], ranges, boxes
 
 
-def _prepare_chunk(part, lset, rec, config, margin, small_len, center, threads, device):
+def _prepare_chunk(part, lset, box, config, margin, small_len, center, device):
     """One chunk's per-triangle set-up (receiver-independent, one kernel), the triangles that cannot
     shadow the receivers' box dropped, the rest in clusters. Returns the ``Tris`` and the drop count."""
     c = len(part)
@@ -175,13 +177,12 @@ def _prepare_chunk(part, lset, rec, config, margin, small_len, center, threads, 
     tris.neg = wp.empty(c, dtype=Volume, device=device)
     tris.small = wp.zeros(c, dtype=wp.int32, device=device)
     tris.count = c
-    parallel.launch_chunked(setup_kernel, c, device=device, threads=threads, min_chunk=1024,
-                            inputs=[tris.verts, lset, wp.float64(margin), wp.float64(SLIVER_REL)],
-                            outputs=[tris.nhat, tris.status, tris.sides, tris.pos, tris.neg, tris.local, tris.hmax])
-    lo, hi = rec.box
-    parallel.launch_chunked(drop_missing_kernel, c, device=device, threads=threads, min_chunk=1024,
-                            inputs=[tris, lset, wp.vec3d(*lo), wp.vec3d(*hi), wp.float64(margin),
-                                    wp.float64(small_len)])
+    # one thread: the set-up of a chunk runs while the other threads cast (hpc/schedule.py)
+    wp.launch(setup_kernel, dim=c, device=device, inputs=[0, tris.verts, lset, wp.float64(margin), wp.float64(SLIVER_REL)],
+              outputs=[tris.nhat, tris.status, tris.sides, tris.pos, tris.neg, tris.local, tris.hmax])
+    lo, hi = box
+    wp.launch(drop_missing_kernel, dim=c, device=device,
+              inputs=[0, tris, lset, wp.vec3d(*lo), wp.vec3d(*hi), wp.float64(margin), wp.float64(small_len)])
     alive = np.flatnonzero(tris.status.numpy())
     order, ranges, boxes = _clusters(part, tris.local.numpy().reshape(c, 3, 3), alive, config.cluster_size, center)
     tris.order = wp.array(order.astype(np.int32), dtype=wp.int32, device=device)
@@ -272,47 +273,65 @@ def hpc(
         extent = max(extent, casters.scale)
     margin = MARGIN_REL * (extent + size) if extent + size > 0 else 1e-30
     lset.near = wp.float64(margin * NEAR_REL / MARGIN_REL)
-    rec = _Receivers(pos, config, threads, device)
-    storage = _Storage(rec, groups, m, device)
-    timings["build"] = time.perf_counter() - t0
-
-    unit_counters = wp.zeros((rec.n_units, len(_COUNTERS)), dtype=wp.int64, device=device)
-    all_units = wp.array(np.arange(rec.n_units, dtype=np.int32), dtype=wp.int32, device=device)
+    pos32 = pos.astype(np.float32)
+    box = pos32.min(axis=0).astype(np.float64), pos32.max(axis=0).astype(np.float64)  # as the tree's root box
     center = pts.astype(np.float64).mean(axis=0)
     rect = lset.rects.numpy()[-1]
     small_len = config.small_edge * float(np.hypot(rect[1] - rect[0], rect[3] - rect[2]))
+    timings["build"] = time.perf_counter() - t0
     counters["hpc/triangles dropped at set-up"] = 0
-    timings["setup"], timings["cast"] = 0.0, 0.0
+    state = {}
+
+    def build():
+        # on the calling thread, while the other threads set the first chunks up
+        t1 = time.perf_counter()
+        rec = _Receivers(pos, config, threads, device)
+        state["rec"], state["storage"] = rec, _Storage(rec, groups, m, device)
+        state["counters"] = wp.zeros((rec.n_units, len(_COUNTERS)), dtype=wp.int64, device=device)
+        state["units"] = wp.array(np.arange(rec.n_units, dtype=np.int32), dtype=wp.int32, device=device)
+        timings["build"] += time.perf_counter() - t1
+        return rec.unit_receivers
+
+    offsets = {}  # chunk -> its first triangle's index, until it is set up
+
+    def prepare(k, part):
+        tris, dropped = _prepare_chunk(part, lset, box, config, margin, small_len, center, device)
+        return tris, dropped, len(part), offsets.pop(k)
+
+    def cast(u, k, job):
+        tris, serial0 = job[0], job[3]  # serial numbers: the volumes' stamps per unit and triangle
+        store = state["storage"].store
+        wp.launch(cast_kernel, dim=1, device=device,
+                  inputs=[u, state["units"], state["rec"].tree, lset, tris, store, wp.float64(margin),
+                          int(config.umbra), int(config.split_size), int(config.small_split),
+                          int(config.cluster_split) if config.cluster_size > 1 else 0, serial0 + 1],
+                  outputs=[state["counters"]])
+        return bool(store.overflow.numpy()[u])
+
+    def grow():
+        state["storage"].grow()
+
     done = 0
-    for part in _chunks(casters, config.chunk_size):
-        c = len(part)
-        if c == 0:
-            continue
-        t0 = time.perf_counter()
-        tris, dropped = _prepare_chunk(part, lset, rec, config, margin, small_len, center, threads, device)
-        counters["hpc/triangles dropped at set-up"] += dropped
-        timings["setup"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        units, unit_ids = all_units, np.arange(rec.n_units)
-        while True:
-            # one unit per launch, queued by the work each unit took on the chunks before (its
-            # receivers at first): the heaviest start first and the threads end together
-            work = rec.unit_receivers + unit_counters.numpy()[:, list(_WORK)].sum(axis=1) if done else \
-                rec.unit_receivers
-            parallel.launch_chunked(cast_kernel, units.shape[0], device=device, threads=threads, min_chunk=1,
-                                    chunks_per_thread=units.shape[0], cost=work[unit_ids],
-                                    inputs=[units, rec.tree, lset, tris, storage.store, wp.float64(margin),
-                                            int(config.umbra), int(config.split_size), int(config.small_split),
-                                            int(config.cluster_split) if config.cluster_size > 1 else 0, done + 1],
-                                    outputs=[unit_counters])
-            again = storage.grow()
-            if not len(again):
-                break
-            units, unit_ids = wp.array(again, dtype=wp.int32, device=device), again
-        timings["cast"] += time.perf_counter() - t0
-        done += c
+
+    def retire(k, job):
+        nonlocal done
+        counters["hpc/triangles dropped at set-up"] += job[1]
+        done += job[2]
         if progress:
             progress(done, total)
+
+    def parts():
+        start = 0
+        for k, part in enumerate(p for p in _chunks(casters, config.chunk_size) if len(p)):
+            offsets[k] = start
+            start += len(part)
+            yield part
+
+    run = run_streamed(parts(), prepare, cast, grow, build, threads=threads, window=config.chunks_in_flight,
+                       retire=retire)
+    rec, storage, unit_counters = state["rec"], state["storage"], state["counters"]
+    timings["setup"], timings["cast"] = run["setup"], run["cast"]
+    timings["busy max"], timings["busy min"] = max(run["busy"]), min(run["busy"])
     counters["hpc/triangles"] = done
 
     t0 = time.perf_counter()
