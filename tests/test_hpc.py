@@ -317,6 +317,88 @@ def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
     assert strict.counters["hpc/receiver tests"] > ref.counters["hpc/receiver tests"]
 
 
+def test_the_schedule_changes_no_work(rng):
+    """The same work units (``units_per_thread`` x threads equal) cast on 1 or 3 threads, with one
+    chunk in flight or many: each unit takes its chunks in order, so every work counter is equal,
+    not only the bits."""
+    scene = _soup_scene(rng, 300)
+    rec = _receivers(rng, 900)
+    light = LIGHTS["rect"]
+    runs = [hpc(scene, rec, light, samples=64, threads=t, config=HpcConfig(chunk_size=20, units_per_thread=u,
+                                                                           chunks_in_flight=w))
+            for t, u, w in ((1, 6, 1), (3, 2, 1), (3, 2, 8), (2, 3, 3))]
+    work = [{k: v for k, v in r.counters.items() if k != "hpc/pool grows"} for r in runs]
+    assert work[0]["hpc/work units"] >= 6 and work[0]["hpc/triangle casts"] > 0
+    for r, w in zip(runs[1:], work[1:]):
+        _assert_same(r, runs[0], rec, "hpc on one thread")
+        assert w == work[0]
+
+
+def test_streamed_schedule_order_window_and_grow():
+    """``run_streamed`` with a fake cast: every unit takes every chunk once and in order (again
+    after running out), no more than ``window`` chunks are set up and not retired, ``grow`` runs
+    only with no cast running, chunks retire in order on the calling thread, and an error of the
+    source reaches the caller."""
+    import threading
+
+    from warpshadow.hpc.schedule import run_streamed
+
+    units, chunks, window = 5, 23, 3
+    lock = threading.Lock()
+    seen = {u: [] for u in range(units)}
+    state = {"casting": 0, "in_flight": 0, "most": 0, "grows": 0}
+    short = {(1, 4), (3, 4), (3, 9), (0, 22)}  # (unit, chunk) that run out of room once
+    retired = []
+
+    def prepare(k, part):
+        with lock:
+            state["in_flight"] += 1
+            state["most"] = max(state["most"], state["in_flight"])
+        return part * 10
+
+    def cast(u, k, job):
+        assert job == k * 10
+        with lock:
+            state["casting"] += 1
+        seen[u].append(k)
+        with lock:
+            state["casting"] -= 1
+            if (u, k) in short:
+                short.discard((u, k))
+                return True
+        return False
+
+    def grow():
+        assert state["casting"] == 0
+        state["grows"] += 1
+
+    def retire(k, job):
+        assert threading.current_thread() is threading.main_thread()
+        with lock:
+            state["in_flight"] -= 1
+        retired.append(k)
+
+    for threads in (1, 3):
+        short = {(1, 4), (3, 4), (3, 9), (0, 22)}
+        seen = {u: [] for u in range(units)}
+        retired.clear()
+        state.update(in_flight=0, most=0, grows=0)
+        run_streamed(iter(range(chunks)), prepare, cast, grow, lambda: np.ones(units), threads=threads,
+                     window=window, retire=retire)
+        again = {1: [4], 3: [4, 9], 0: [22]}
+        for u in range(units):  # each cast that ran out is repeated right after, nothing else is
+            want = sorted(list(range(chunks)) + again.get(u, []))
+            assert seen[u] == want
+        assert retired == list(range(chunks)) and 1 <= state["most"] <= window and state["grows"] >= 3
+
+    def bad():
+        yield 0
+        raise ValueError("a bad chunk")
+
+    with pytest.raises(ValueError, match="a bad chunk"):
+        run_streamed(bad(), prepare, cast, grow, lambda: np.ones(units), threads=2, window=window)
+
+
 def test_work_split_by_estimated_cost(rng):
     """``parallel.chunk_ranges`` with a cost per element: contiguous ranges covering every element
     once, none holding more than its share of the work plus one element's."""
@@ -336,7 +418,9 @@ def test_bit_storage_grows_on_demand_without_losing_a_bit(rng, monkeypatch):
     ref = raycast(scene, rec, LIGHTS["rect"], samples=64)
     monkeypatch.setattr(hpc_storage, "POOL_START_WORDS", 1)
     res = hpc(scene, rec, LIGHTS["rect"], samples=64, config=HpcConfig(chunk_size=16))
-    assert res.counters["hpc/pool grows"] >= 3
+    # units that run out stall together until no cast runs, so the pool is reallocated fewer times
+    # than stretches grow (each 4x from one word: several times per unit)
+    assert res.counters["hpc/pool stretch grows"] >= 3 and res.counters["hpc/pool grows"] >= 1
     _assert_same(res, ref, rec, "raycast")
     # fully lit receivers take no words: the pool holds fewer words than receivers x words
     assert res.counters["hpc/pool words used"] < len(rec) * 2

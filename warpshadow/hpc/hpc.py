@@ -15,6 +15,7 @@ from ..lights import Light
 from ..receivers import Receivers
 from ..results import ShadowResult
 from ..scene import Scene
+from ..trees import build_kd_forest_kernel
 from .storage import _morton3, _Receivers, _Storage, resolve_kernel
 from .schedule import run_streamed
 from .traversal import _COUNTERS, _STACK, cast_kernel
@@ -87,7 +88,7 @@ class HpcConfig:
     small_edge: float = 0.0
     small_split: int = 256
     sample_cutoff: int = 8
-    chunks_in_flight: int = 4
+    chunks_in_flight: int = 8
 
     def __post_init__(self):
         for name in ("leaf_size", "split_size", "chunk_size", "units_per_thread", "cluster_size", "cluster_split",
@@ -240,7 +241,7 @@ def hpc(
     threads = parallel.default_threads() if threads is None else int(threads)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    for kernel in (setup_kernel, cast_kernel, resolve_kernel):  # the three modules, before any timed stage
+    for kernel in (setup_kernel, cast_kernel, resolve_kernel, build_kd_forest_kernel):  # before any timed stage
         wp.load_module(kernel.module, device=device)
     timings["compile"] = time.perf_counter() - t0
 
@@ -344,5 +345,6 @@ def hpc(
     counters.update({"hpc/nodes": rec.n_nodes, "hpc/work units": rec.n_units,
                      "hpc/bit storage bytes": storage.nbytes(),
                      "hpc/pool words used": int(storage.store.cursor.numpy().sum()),
-                     "hpc/dense bit bytes": 4 * n * groups, "hpc/pool grows": storage.grows})
+                     "hpc/dense bit bytes": 4 * n * groups, "hpc/pool grows": storage.grows,
+                     "hpc/pool stretch grows": storage.stretch_grows})
     return finish()

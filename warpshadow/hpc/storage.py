@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from ..trees import group_by_unit, split_nodes, work_units
+from ..trees import build_kd_forest, sort_keys
 from ..geom import to_f64
 from .volumes import LightSet, Volume
 
@@ -115,64 +115,88 @@ def _morton3(q: np.ndarray) -> np.ndarray:
     return (spread(q[:, 0]) << np.uint64(2)) | (spread(q[:, 1]) << np.uint64(1)) | spread(q[:, 2])
 
 
+@wp.kernel(enable_backward=False)
+def finish_tree_kernel(positions: wp.array[wp.vec3], span: wp.array[wp.vec2i], child: wp.array[wp.vec2i],
+                       parent: wp.array[wp.int32], unit_of: wp.array[wp.int32], lower: wp.array[wp.vec3],
+                       upper: wp.array[wp.vec3], last: wp.array[wp.int32], depth: wp.array[wp.int32],
+                       owner: wp.array[wp.int32], leaf_of: wp.array[wp.int32]):
+    """One thread, over the nodes of :func:`warpshadow.trees.build_kd_forest` (preorder): boxes
+    and each subtree's end from the leaves up, then depths and owning work units (``unit_of``: the
+    unit a node is the root of, or -1) from the root down, and each receiver's leaf."""
+    n = span.shape[0]
+    for k in range(n - 1, -1, -1):  # children come after their parent in preorder
+        kids = child[k]
+        if kids[0] < 0:
+            r = span[k]
+            lo = positions[r[0]]
+            hi = lo
+            for i in range(r[0], r[1]):
+                lo = wp.min(lo, positions[i])
+                hi = wp.max(hi, positions[i])
+                leaf_of[i] = k
+            lower[k] = lo
+            upper[k] = hi
+            last[k] = k + 1
+        else:
+            lower[k] = wp.min(lower[kids[0]], lower[kids[1]])
+            upper[k] = wp.max(upper[kids[0]], upper[kids[1]])
+            last[k] = last[kids[1]]  # the right subtree is numbered after the left
+    for k in range(n):
+        p = parent[k]
+        depth[k] = 0
+        owner[k] = unit_of[k]
+        if p >= 0:
+            depth[k] = depth[p] + 1
+            if owner[k] < 0:
+                owner[k] = owner[p]
+
+
 class _Receivers:
-    """The kd-tree over the receivers, its work units, and per-tree-order receiver ids and leaves."""
+    """The kd-tree over the receivers, its work units, and per-tree-order receiver ids and leaves.
+
+    Built in kernels (``trees.build_kd_forest``, then :func:`finish_tree_kernel`), the keys sorted
+    on every thread (``trees.sort_keys``): the NumPy build was 17 ms of the Cornell box's 65k
+    receivers, serial, a fifth of its two-thread time. Nodes in preorder: a unit's subtree is the
+    run of nodes from its root, children after parents."""
 
     def __init__(self, positions: np.ndarray, config, threads: int, device: str):
         n = len(positions)
         p = positions.astype(np.float64)
         lo, hi = p.min(axis=0), p.max(axis=0)
         cells = np.clip((p - lo) / np.where(hi > lo, hi - lo, 1.0) * 1024.0, 0, 1023).astype(np.int64)
-        keys = _morton3(cells)
-        order = np.argsort(keys, kind="stable")
-        keys = keys[order]
-        nodes = split_nodes(keys, np.array([[0, n]]), config.leaf_size, config.depth_cap)
-        units = work_units(nodes, np.zeros(n, np.int64), max(1, config.units_per_thread * threads))
-        nodes, units = group_by_unit(nodes, units)
-        begin, end, left, right = nodes["begin"], nodes["end"], nodes["left"], nodes["right"]
-        sorted_pos = positions[order].astype(np.float32)
-        n_nodes = len(begin)
-        lower = np.zeros((n_nodes, 3), np.float32)
-        upper = np.zeros((n_nodes, 3), np.float32)
-        leaves = np.flatnonzero(left < 0)
-        lb = begin[leaves]
-        srt = np.argsort(lb)
-        lower[leaves[srt]] = np.minimum.reduceat(sorted_pos, lb[srt], axis=0)
-        upper[leaves[srt]] = np.maximum.reduceat(sorted_pos, lb[srt], axis=0)
-        depth = nodes["depth"]
-        inner = np.flatnonzero(left >= 0)
-        for level in range(int(depth.max(initial=0)), -1, -1):
-            k = inner[depth[inner] == level]
-            lower[k] = np.minimum(lower[left[k]], lower[right[k]])
-            upper[k] = np.maximum(upper[left[k]], upper[right[k]])
-        leaf_of = np.repeat(leaves[srt], (end - begin)[leaves[srt]]).astype(np.int32)  # leaves tile [0, n) in order
-        owner = np.full(n_nodes, -1, np.int64)
-        owner[units[:, 0]] = np.arange(len(units))
-        for level in range(1, int(depth.max(initial=0)) + 1):
-            k = np.flatnonzero((depth == level) & (owner < 0))
-            owner[k] = owner[nodes["parent"][k]]
-        first = np.full(len(units), n_nodes, np.int64)
-        last = np.zeros(len(units), np.int64)
-        mine = owner >= 0
-        np.minimum.at(first, owner[mine], np.flatnonzero(mine))
-        np.maximum.at(last, owner[mine], np.flatnonzero(mine) + 1)
-        self.n_nodes, self.n_units = n_nodes, len(units)
-        self.box = sorted_pos.min(axis=0).astype(np.float64), sorted_pos.max(axis=0).astype(np.float64)
-        self.depth, self.parent = depth, nodes["parent"]
-        self.unit_receivers = end[units[:, 0]] - begin[units[:, 0]]
+        # the index in the low bits: equal codes keep the receivers' order, as a stable argsort would
+        keys = (_morton3(cells) << np.uint64(32)) | np.arange(n, dtype=np.uint64)
+        sort_keys(keys, threads=threads)
+        order = (keys & np.uint64(0xFFFFFFFF)).astype(np.int32)
+        forest = build_kd_forest(wp.array(keys, dtype=wp.uint64, device=device), 32, np.array([0, n]),
+                                 config.leaf_size, config.depth_cap, max(1, config.units_per_thread * threads), device)
+        units = forest["units"]
+        n_nodes = forest["span"].shape[0]
         arr = lambda a, dt: wp.array(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
+        sorted_pos = positions[order].astype(np.float32)
+        unit_of = np.full(n_nodes, -1, np.int32)
+        unit_of[units[:, 0]] = np.arange(len(units), dtype=np.int32)
         tree = Tree()
-        tree.lower, tree.upper = arr(lower, wp.vec3), arr(upper, wp.vec3)
-        tree.child = arr(np.stack([left, right], 1).astype(np.int32), wp.vec2i)
-        tree.span = arr(np.stack([begin, end], 1).astype(np.int32), wp.vec2i)
-        tree.parent = arr(nodes["parent"].astype(np.int32), wp.int32)
-        tree.owner = arr(owner.astype(np.int32), wp.int32)
         tree.positions = arr(sorted_pos, wp.vec3)
-        tree.unit_root = arr(units[:, 0].astype(np.int32), wp.int32)
-        tree.unit_nodes = arr(np.stack([first, last], 1).astype(np.int32), wp.vec2i)
+        tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
+        tree.lower = wp.empty(n_nodes, dtype=wp.vec3, device=device)
+        tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
+        tree.owner = wp.empty(n_nodes, dtype=wp.int32, device=device)
+        last = wp.empty(n_nodes, dtype=wp.int32, device=device)
+        depth = wp.empty(n_nodes, dtype=wp.int32, device=device)
+        self.leaf_of = wp.empty(n, dtype=wp.int32, device=device)
+        wp.launch(finish_tree_kernel, dim=1, device=device,
+                  inputs=[tree.positions, tree.span, tree.child, tree.parent, arr(unit_of, wp.int32)],
+                  outputs=[tree.lower, tree.upper, last, depth, tree.owner, self.leaf_of])
+        roots = units[:, 0].astype(np.int32)
+        tree.unit_root = arr(roots, wp.int32)
+        tree.unit_nodes = arr(np.stack([roots, last.numpy()[roots]], 1).astype(np.int32), wp.vec2i)
+        span = forest["span"].numpy()
+        self.n_nodes, self.n_units = n_nodes, len(units)
+        self.depth, self.parent = depth.numpy().astype(np.int64), forest["parent"].numpy().astype(np.int64)
+        self.unit_receivers = (span[roots, 1] - span[roots, 0]).astype(np.int64)
         self.tree = tree
-        self.leaf_of = arr(leaf_of, wp.int32)
-        self.ids = arr(order.astype(np.int32), wp.int32)
+        self.ids = arr(order, wp.int32)
 
 
 class _Storage:
@@ -193,7 +217,8 @@ class _Storage:
         self.capacity = np.maximum(POOL_START_WORDS, rec.unit_receivers * groups // 4).astype(np.int64)
         self.store.cursor = wp.zeros(rec.n_units, dtype=wp.int32, device=device)
         self.store.overflow = wp.zeros(rec.n_units, dtype=wp.int32, device=device)
-        self.grows = 0
+        self.grows = 0  # pool reallocations: how many depends on the schedule (units stall together)
+        self.stretch_grows = 0  # units' stretches grown 4x: not on the schedule (each unit's casts are)
         self._place(None)
 
     def _place(self, old: np.ndarray | None):
@@ -219,6 +244,7 @@ class _Storage:
             self._place(self.store.pool.numpy())
             self.store.overflow.zero_()
             self.grows += 1
+            self.stretch_grows += len(full)
         return full.astype(np.int32)
 
     def push_down(self, rec: _Receivers):
