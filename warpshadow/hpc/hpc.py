@@ -268,14 +268,16 @@ def hpc(
 
     t0 = time.perf_counter()
     pos = receivers.positions
-    extent = float(np.linalg.norm(np.ptp(np.vstack([pos, pts]), axis=0)))
-    size = float(np.abs(np.vstack([pos, pts])).max())
+    # each reduction over the receivers once (an axis-0 reduction of 65k points takes about 0.3 ms)
+    lo32, hi32 = pos.min(axis=0), pos.max(axis=0)
+    lo_all, hi_all = np.minimum(lo32, pts.min(axis=0)), np.maximum(hi32, pts.max(axis=0))
+    extent = float(np.linalg.norm(hi_all - lo_all))
+    size = float(np.maximum(np.abs(lo_all), np.abs(hi_all)).max())
     if isinstance(casters, Scene):
         extent = max(extent, casters.scale)
     margin = MARGIN_REL * (extent + size) if extent + size > 0 else 1e-30
     lset.near = wp.float64(margin * NEAR_REL / MARGIN_REL)
-    pos32 = pos.astype(np.float32)
-    box = pos32.min(axis=0).astype(np.float64), pos32.max(axis=0).astype(np.float64)  # as the tree's root box
+    box = lo32.astype(np.float64), hi32.astype(np.float64)  # the tree's root box
     center = pts.astype(np.float64).mean(axis=0)
     rect = lset.rects.numpy()[-1]
     small_len = config.small_edge * float(np.hypot(rect[1] - rect[0], rect[3] - rect[2]))
@@ -286,7 +288,7 @@ def hpc(
     def build():
         # on the calling thread, while the other threads set the first chunks up
         t1 = time.perf_counter()
-        rec = _Receivers(pos, config, threads, device)
+        rec = _Receivers(pos, box, config, threads, device)
         state["rec"], state["storage"] = rec, _Storage(rec, groups, m, device)
         state["counters"] = wp.zeros((rec.n_units, len(_COUNTERS)), dtype=wp.int64, device=device)
         state["units"] = wp.array(np.arange(rec.n_units, dtype=np.int32), dtype=wp.int32, device=device)

@@ -159,10 +159,10 @@ class _Receivers:
     receivers, serial, a fifth of its two-thread time. Nodes in preorder: a unit's subtree is the
     run of nodes from its root, children after parents."""
 
-    def __init__(self, positions: np.ndarray, config, threads: int, device: str):
+    def __init__(self, positions: np.ndarray, box, config, threads: int, device: str):
         n = len(positions)
         p = positions.astype(np.float64)
-        lo, hi = p.min(axis=0), p.max(axis=0)
+        lo, hi = box  # the receivers' bounds
         cells = np.clip((p - lo) / np.where(hi > lo, hi - lo, 1.0) * 1024.0, 0, 1023).astype(np.int64)
         # the index in the low bits: equal codes keep the receivers' order, as a stable argsort would
         keys = (_morton3(cells) << np.uint64(32)) | np.arange(n, dtype=np.uint64)
