@@ -6,9 +6,11 @@ fields; ``base`` is the defaults), HPC runs on ``--threads`` threads ``--repeats
 warm-up; the median CPU seconds (``time.process_time``: the machine is shared, wall time also counts
 waits for a core) and the wall seconds are reported with the set-up, cast and resolve stages and the
 counters per triangle cast (node visits, volume tests, leaf visits, sample volumes built, predicate
-calls). ``--schedule 2``: what two threads would take on idle cores, estimated from a single-thread
-run cut into two threads' work units (each launch's thread CPU time, the queue's order; see
-:func:`schedule_estimate`), since a loaded machine's wall time cannot show it. Embree's CPU
+calls), and each thread's busy seconds (``busy max`` / ``busy min`` in ``timings``: the set-ups and
+casts it ran; how evenly :mod:`warpshadow.hpc.schedule` spread them). ``--schedule 2``: what two
+threads would take on idle cores, estimated from a single-thread run cut into two threads' work
+units (each launch's thread CPU time; see :func:`schedule_estimate`); it models the barrier after
+each chunk that HPC had before its queue, so on a quiet machine read the wall times instead. Embree's CPU
 seconds on the same rays and the same threads come from one run per row,
 so ``embree / hpc`` is a ratio within one run. Every HPC result's ``blocked_bits`` are compared
 with ``raycast``'s (mismatching words).
@@ -127,6 +129,7 @@ def main(argv=None):
             f"{r['seconds']:7.3f} s  embree cpu {r.get('embree_cpu_seconds', float('nan')):6.3f} s = "
             f"{r.get('embree_over_hpc', float('nan')):6.3f}x  us/tri {r['us_per_triangle']:7.1f}  "
             + " ".join(f"{k.split()[0]}/tri {v:.0f}" for k, v in r["per_triangle"].items())
+            + f"  busy {r['timings'].get('busy max', 0):.3f}/{r['timings'].get('busy min', 0):.3f} s"
             + f"  mism {r['mismatches']}"))
         for name in args.rows:
             scene, rec, light, m = hb.dense_row(name)

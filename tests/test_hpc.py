@@ -334,6 +334,25 @@ def test_the_schedule_changes_no_work(rng):
         assert w == work[0]
 
 
+def test_receiver_keys_kernel_equals_numpy_morton(rng):
+    """The tree's sort keys from the kernel: the NumPy Morton code of each receiver's cell above its
+    index, ties and a flat axis included."""
+    import warp as wp
+
+    from warpshadow.hpc.storage import _morton3, receiver_keys_kernel
+
+    p = (rng.normal(size=(5000, 3)) * [3.0, 0.0, 7.0]).astype(np.float32)
+    p[:10] = p[0]
+    lo, hi = p.min(axis=0).astype(np.float64), p.max(axis=0).astype(np.float64)
+    ext = np.where(hi > lo, hi - lo, 1.0)
+    cells = np.clip((p.astype(np.float64) - lo) / ext * 1024.0, 0, 1023).astype(np.int64)
+    want = (_morton3(cells) << np.uint64(32)) | np.arange(len(p), dtype=np.uint64)
+    key = wp.empty(len(p), dtype=wp.uint64, device="cpu")
+    wp.launch(receiver_keys_kernel, dim=len(p), inputs=[0, wp.array(p, dtype=wp.vec3), wp.vec3d(*lo), wp.vec3d(*ext)],
+              outputs=[key], device="cpu")
+    assert len(np.unique(cells[:, 0])) > 500 and np.array_equal(key.numpy(), want)
+
+
 def test_streamed_schedule_order_window_and_grow():
     """``run_streamed`` with a fake cast: every unit takes every chunk once and in order (again
     after running out), no more than ``window`` chunks are set up and not retired, ``grow`` runs

@@ -2,7 +2,8 @@
 
 Modules: :mod:`.volumes` (shadow volumes, the per-triangle set-up, cluster tests), :mod:`.traversal`
 (clusters and triangles down the receiver tree), :mod:`.storage` (the receiver tree, node masks,
-the on-demand pool), :mod:`.hpc` (configuration, chunks, the entry point).
+the on-demand pool), :mod:`.schedule` (the threads' queue of set-ups and casts), :mod:`.hpc`
+(configuration, chunks, the entry point).
 
 Laine & Aila, "Hierarchical Penumbra Casting", Eurographics 2005 (notes: research/afsm_hpc.md,
 section 2). Ray casting asks, per receiver and light sample, which triangle blocks the segment;
@@ -84,16 +85,21 @@ node already blocks every sample it carries (``hpc/early terminations``); a node
 planes it is already inside; group and sample volumes are built only when a traversal first needs
 them, once per unit and triangle; after each chunk a node's mask takes the AND of its children's.
 
-Threads. Each work unit is one launch; the launches are queued heaviest first by the work each
-unit did on the chunks before (node visits and tests), and each thread takes the next from the
-queue (:func:`warpshadow.parallel.launch_chunked` with ``cost``).
+Threads (:mod:`.schedule`). Every thread takes its next task from one queue: the set-up of the
+next chunk while fewer than ``HpcConfig.chunks_in_flight`` are set up and not yet cast by every
+unit, else the cast of one work unit on its next chunk (one launch; the unit furthest behind
+first, the heaviest on its last chunk among equals). A unit takes its chunks in order on one
+thread at a time, so no two threads ever write the same word and its work, counters included,
+does not depend on the schedule; there is no barrier between chunks, and the receiver tree is
+built (in kernels: ``trees.build_kd_forest``, ``trees.sort_keys``) on the calling thread while the
+others set the first chunks up.
 
 Bit storage. A node's mask holds the decisions made for the whole node. Per-receiver words exist
 only for (leaf, group) pairs where some receiver was found blocked one by one: blocks of one word
 per receiver of the leaf, allocated on demand from a pool that each work unit owns a stretch of.
-A stretch that runs out flags its unit; the pool grows and the unit casts the chunk again (the
-writes only set bits, so doing them twice changes nothing). Fully lit receivers take no storage,
-umbrae live in node masks; ``hpc/bit storage bytes`` reports masks, slots and pool (the counters
+A stretch that runs out flags its unit, which stops; once no cast is running the pool grows and
+the unit casts the chunk again (the writes only set bits, so doing them twice changes nothing).
+Fully lit receivers take no storage, umbrae live in node masks; ``hpc/bit storage bytes`` reports masks, slots and pool (the counters
 include the work of re-cast chunks). Why this scheme: it keeps allocation inside the kernels
 without atomics, and in soft shadows most receivers are lit or in an umbra. The result is then
 expanded into the dense ``(N, ceil(M / 32))`` words every method returns; streaming callers that

@@ -35,14 +35,17 @@ class HpcConfig:
         chunk_size: triangles per streamed chunk.
         chunks_in_flight: chunks read and set up but not yet cast by every work unit, at most
             (:mod:`.schedule`): a unit goes on to its next chunk while others finish theirs, and a
-            free thread sets the next chunks up; memory holds this many chunks' set-ups.
+            free thread sets the next chunks up; memory holds this many chunks' set-ups (about
+            0.6 KiB a triangle). Default 8: 4 / 8 / 16 took 5.58 / 5.08 / 4.99 s on two threads
+            on the 200k spheres (one thread 9.7 s), where a unit under a sphere's shadow lags.
         units_per_thread: work units per CPU thread (more balance the load, each unit tests
-            every triangle of a chunk against its root). Default 16: two threads' estimated time on
-            idle cores (``bench/hpc_stages.py --schedule 2``, from one run's per-unit CPU times)
-            went from 1.21x to 1.82x faster than one thread on the 200k spheres with 8 (the
-            shadows of a few spheres fall in a few units), 1.19x to 1.80x on their first two
-            spheres, and stayed at 1.9 / 1.7 / 1.55x on the blobs and bunny, the city and the
-            Cornell box, one thread's CPU time within the noise.
+            every cluster of a chunk against its root). Default 16. With the queue of
+            :mod:`.schedule` (quiet machine, wall seconds, medians of 3, one run), 8 against 16
+            took 0.097 / 0.109 s on the Cornell box, 0.617 / 0.680 on the city, 0.915 / 0.926 on
+            the bunny and 1.81 / 1.83 on ``spheres200k:2`` on one thread, 0.067 / 0.073, 0.392 /
+            0.451, 0.485 / 0.520 and 0.950 / 0.965 on two; but on the whole 200k spheres (a few
+            spheres' shadows in a few units) two threads took 5.73 s with 8 against 5.29 with 16
+            (4: 5.39; two repeats each) and the blobs were even (1.35 / 1.39 s), so 16 stays.
         umbra: whole-node IN decisions from umbra volumes; ``False`` is the strict mode, where
             every blocked bit comes from the predicate (slower, same bits).
         low_fraction: samples of a group closer to the triangle's plane than this fraction of

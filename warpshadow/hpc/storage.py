@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .. import parallel
 from ..trees import build_kd_forest, sort_keys
 from ..geom import to_f64
 from .volumes import LightSet, Volume
@@ -115,6 +116,39 @@ def _morton3(q: np.ndarray) -> np.ndarray:
     return (spread(q[:, 0]) << np.uint64(2)) | (spread(q[:, 1]) << np.uint64(1)) | spread(q[:, 2])
 
 
+@wp.func
+def _spread10(v: wp.uint64) -> wp.uint64:
+    """10 bits to every third of 30 (as :func:`_morton3`)."""
+    v = v & wp.uint64(0x3FF)
+    v = (v | (v << wp.uint64(16))) & wp.uint64(0x30000FF)
+    v = (v | (v << wp.uint64(8))) & wp.uint64(0x300F00F)
+    v = (v | (v << wp.uint64(4))) & wp.uint64(0x30C30C3)
+    return (v | (v << wp.uint64(2))) & wp.uint64(0x9249249)
+
+
+@wp.kernel(enable_backward=False)
+def receiver_keys_kernel(base: int, positions: wp.array[wp.vec3], lo: wp.vec3d, extent: wp.vec3d,
+                         keys: wp.array[wp.uint64]):
+    """Per receiver: the 30-bit Morton code of its cell of 1024^3 over the box, above its index."""
+    i = base + wp.tid()
+    p = wp.cw_div(to_f64(positions[i]) - lo, extent) * wp.float64(1024.0)
+    code = wp.uint64(0)
+    for a in range(3):
+        c = wp.clamp(int(wp.floor(p[a])), 0, 1023)  # as NumPy's clip of the truncated cell (p >= 0 here)
+        code = code | (_spread10(wp.uint64(c)) << wp.uint64(2 - a))
+    keys[i] = (code << wp.uint64(32)) | wp.uint64(i)
+
+
+@wp.kernel(enable_backward=False)
+def gather_receivers_kernel(base: int, keys: wp.array[wp.uint64], positions: wp.array[wp.vec3],
+                            tree_pos: wp.array[wp.vec3], ids: wp.array[wp.int32]):
+    """Per tree position: its receiver (the sorted key's low bits) and the receiver's position."""
+    k = base + wp.tid()
+    i = int(keys[k] & wp.uint64(0xFFFFFFFF))
+    ids[k] = i
+    tree_pos[k] = positions[i]
+
+
 @wp.kernel(enable_backward=False)
 def finish_tree_kernel(positions: wp.array[wp.vec3], span: wp.array[wp.vec2i], child: wp.array[wp.vec2i],
                        parent: wp.array[wp.int32], unit_of: wp.array[wp.int32], lower: wp.array[wp.vec3],
@@ -161,23 +195,29 @@ class _Receivers:
 
     def __init__(self, positions: np.ndarray, box, config, threads: int, device: str):
         n = len(positions)
-        p = positions.astype(np.float64)
         lo, hi = box  # the receivers' bounds
-        cells = np.clip((p - lo) / np.where(hi > lo, hi - lo, 1.0) * 1024.0, 0, 1023).astype(np.int64)
+        pos = wp.array(np.ascontiguousarray(positions, dtype=np.float32), dtype=wp.vec3, device=device)
+        key = wp.empty(n, dtype=wp.uint64, device=device)
         # the index in the low bits: equal codes keep the receivers' order, as a stable argsort would
-        keys = (_morton3(cells) << np.uint64(32)) | np.arange(n, dtype=np.uint64)
-        sort_keys(keys, threads=threads)
-        order = (keys & np.uint64(0xFFFFFFFF)).astype(np.int32)
-        forest = build_kd_forest(wp.array(keys, dtype=wp.uint64, device=device), 32, np.array([0, n]),
-                                 config.leaf_size, config.depth_cap, max(1, config.units_per_thread * threads), device)
+        parallel.launch_chunked(receiver_keys_kernel, n, device=device, threads=threads, min_chunk=4096,
+                                inputs=[pos, wp.vec3d(*lo), wp.vec3d(*np.where(hi > lo, hi - lo, 1.0))],
+                                outputs=[key])
+        keys = key.numpy()
+        sort_keys(keys, threads=threads)  # in place on the CPU: numpy() is a view there
+        if not wp.get_device(device).is_cpu:
+            key = wp.array(keys, dtype=wp.uint64, device=device)
+        forest = build_kd_forest(key, 32, np.array([0, n]), config.leaf_size, config.depth_cap,
+                                 max(1, config.units_per_thread * threads), device)
         units = forest["units"]
         n_nodes = forest["span"].shape[0]
         arr = lambda a, dt: wp.array(np.ascontiguousarray(a), dtype=dt, device=device)  # noqa: E731
-        sorted_pos = positions[order].astype(np.float32)
         unit_of = np.full(n_nodes, -1, np.int32)
         unit_of[units[:, 0]] = np.arange(len(units), dtype=np.int32)
         tree = Tree()
-        tree.positions = arr(sorted_pos, wp.vec3)
+        tree.positions = wp.empty(n, dtype=wp.vec3, device=device)
+        self.ids = wp.empty(n, dtype=wp.int32, device=device)
+        parallel.launch_chunked(gather_receivers_kernel, n, device=device, threads=threads, min_chunk=4096,
+                                inputs=[key, pos], outputs=[tree.positions, self.ids])
         tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
         tree.lower = wp.empty(n_nodes, dtype=wp.vec3, device=device)
         tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
@@ -196,7 +236,6 @@ class _Receivers:
         self.depth, self.parent = depth.numpy().astype(np.int64), forest["parent"].numpy().astype(np.int64)
         self.unit_receivers = (span[roots, 1] - span[roots, 0]).astype(np.int64)
         self.tree = tree
-        self.ids = arr(order, wp.int32)
 
 
 class _Storage:
