@@ -436,6 +436,7 @@ def test_bit_storage_grows_on_demand_without_losing_a_bit(rng, monkeypatch):
     rec = _receivers(rng, 700)
     ref = raycast(scene, rec, LIGHTS["rect"], samples=64)
     monkeypatch.setattr(hpc_storage, "POOL_START_WORDS", 1)
+    monkeypatch.setattr(hpc_storage, "POOL_START_DIVISOR", 1 << 30)  # every stretch starts at one word
     res = hpc(scene, rec, LIGHTS["rect"], samples=64, config=HpcConfig(chunk_size=16))
     # units that run out stall together until no cast runs, so the pool is reallocated fewer times
     # than stretches grow (each 4x from one word: several times per unit)

@@ -96,12 +96,15 @@ others set the first chunks up.
 
 Bit storage. A node's mask holds the decisions made for the whole node. Per-receiver words exist
 only for (leaf, group) pairs where some receiver was found blocked one by one: blocks of one word
-per receiver of the leaf, allocated on demand from a pool that each work unit owns a stretch of.
+per receiver of the leaf, allocated on demand from a pool that each work unit owns a stretch of
+(by default as long as its receivers' dense words, reserved zeroed so that on the CPU the pages
+no block reaches take no memory; ``storage.POOL_START_DIVISOR``).
 A stretch that runs out flags its unit, which stops; once no cast is running the pool grows and
 the unit casts the chunk again (the writes only set bits, so doing them twice changes nothing).
-Fully lit receivers take no storage, umbrae live in node masks; ``hpc/bit storage bytes`` reports masks, slots and pool (the counters
-include the work of re-cast chunks). Why this scheme: it keeps allocation inside the kernels
-without atomics, and in soft shadows most receivers are lit or in an umbra. The result is then
+Fully lit receivers take no storage, umbrae live in node masks; ``hpc/bit storage bytes`` reports
+masks, slots and the pool's words in use (one small triangle over 490k receivers at M = 1024: peak
+RSS 380.2 MiB with the whole 60 MiB pool reserved, 378.4 with a quarter of it; the counters include
+the work of re-cast chunks). Why this scheme: it keeps allocation inside the kernels without atomics, and in soft shadows most receivers are lit or in an umbra. The result is then
 expanded into the dense ``(N, ceil(M / 32))`` words every method returns; streaming callers that
 cannot hold those should cut the receivers into batches.
 

@@ -15,9 +15,16 @@ from .volumes import LightSet, Volume
 
 wp.set_module_options({"enable_backward": False})
 
-#: Words of per-receiver bits each work unit's stretch of the pool starts with at least (else a
-#: quarter of its receivers' dense words), before it grows 4x at a time.
+#: Words of per-receiver bits each work unit's stretch of the pool starts with at least, before it
+#: grows 4x at a time.
 POOL_START_WORDS = 256
+#: Each unit's stretch starts at its receivers' dense words divided by this. 1 (default): a unit's
+#: blocks (one per leaf and group at most) always fit, so no unit runs out and casts a chunk again;
+#: with 4, 5-40 units of every bench row ran out once and re-cast a chunk (Cornell box 0.107 /
+#: 0.064 s on one / two threads against 0.086 / 0.056 with 1, the city 0.63 / 0.36 against 0.61 /
+#: 0.33, the bunny 0.91 / 0.48 against 0.88 / 0.46). On the CPU the pool is reserved zeroed
+#: (``calloc``) and read in place, so the pages no block was written to take no memory.
+POOL_START_DIVISOR = 1
 _Counts = wp.types.vector(length=15, dtype=wp.int64)  # traversal._COUNTERS
 
 
@@ -188,10 +195,10 @@ def finish_tree_kernel(positions: wp.array[wp.vec3], span: wp.array[wp.vec2i], c
 class _Receivers:
     """The kd-tree over the receivers, its work units, and per-tree-order receiver ids and leaves.
 
-    Built in kernels (``trees.build_kd_forest``, then :func:`finish_tree_kernel`), the keys sorted
-    on every thread (``trees.sort_keys``): the NumPy build was 17 ms of the Cornell box's 65k
-    receivers, serial, a fifth of its two-thread time. Nodes in preorder: a unit's subtree is the
-    run of nodes from its root, children after parents."""
+    Built in kernels (keys, ``trees.build_kd_forest``, then :func:`finish_tree_kernel`), on one
+    thread: the NumPy build was 17 ms of the Cornell box's 65k receivers, serial, a fifth of its
+    two-thread time; this one takes about 3 ms. ``threads`` sets only the number of work units.
+    Nodes in preorder: a unit's subtree is the run of nodes from its root, children after parents."""
 
     def __init__(self, positions: np.ndarray, box, config, threads: int, device: str):
         n = len(positions)
@@ -199,11 +206,14 @@ class _Receivers:
         pos = wp.array(np.ascontiguousarray(positions, dtype=np.float32), dtype=wp.vec3, device=device)
         key = wp.empty(n, dtype=wp.uint64, device=device)
         # the index in the low bits: equal codes keep the receivers' order, as a stable argsort would
-        parallel.launch_chunked(receiver_keys_kernel, n, device=device, threads=threads, min_chunk=4096,
+        # on one thread: the build runs while the other threads set chunks up (hpc/schedule.py), and
+        # starting threads cost more than they saved at the Cornell box's 65k receivers (5.3 ms
+        # against 3.2 ms for the whole build)
+        parallel.launch_chunked(receiver_keys_kernel, n, device=device, threads=1, min_chunk=4096,
                                 inputs=[pos, wp.vec3d(*lo), wp.vec3d(*np.where(hi > lo, hi - lo, 1.0))],
                                 outputs=[key])
         keys = key.numpy()
-        sort_keys(keys, threads=threads)  # in place on the CPU: numpy() is a view there
+        sort_keys(keys, threads=1)  # in place on the CPU: numpy() is a view there
         if not wp.get_device(device).is_cpu:
             key = wp.array(keys, dtype=wp.uint64, device=device)
         forest = build_kd_forest(key, 32, np.array([0, n]), config.leaf_size, config.depth_cap,
@@ -216,7 +226,7 @@ class _Receivers:
         tree = Tree()
         tree.positions = wp.empty(n, dtype=wp.vec3, device=device)
         self.ids = wp.empty(n, dtype=wp.int32, device=device)
-        parallel.launch_chunked(gather_receivers_kernel, n, device=device, threads=threads, min_chunk=4096,
+        parallel.launch_chunked(gather_receivers_kernel, n, device=device, threads=1, min_chunk=4096,
                                 inputs=[key, pos], outputs=[tree.positions, self.ids])
         tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
         tree.lower = wp.empty(n_nodes, dtype=wp.vec3, device=device)
@@ -253,7 +263,8 @@ class _Storage:
         self.store.svol = wp.empty((u, samples), dtype=Volume, device=device)
         self.store.mask = wp.zeros((rec.n_nodes, groups), dtype=wp.uint32, device=device)
         self.store.slot = wp.full((rec.n_nodes, groups), -1, dtype=wp.int32, device=device)
-        self.capacity = np.maximum(POOL_START_WORDS, rec.unit_receivers * groups // 4).astype(np.int64)
+        self.capacity = np.maximum(POOL_START_WORDS,
+                                   rec.unit_receivers * groups // POOL_START_DIVISOR).astype(np.int64)
         self.store.cursor = wp.zeros(rec.n_units, dtype=wp.int32, device=device)
         self.store.overflow = wp.zeros(rec.n_units, dtype=wp.int32, device=device)
         self.grows = 0  # pool reallocations: how many depends on the schedule (units stall together)
@@ -264,13 +275,15 @@ class _Storage:
         offset = np.concatenate([[0], np.cumsum(self.capacity)[:-1]])
         if offset[-1] + self.capacity[-1] >= 2**31:
             raise MemoryError("hpc: per-receiver bit storage needs more than 2**31 words")
-        pool = np.zeros(int(self.capacity.sum()), np.uint32)
+        pool = np.zeros(int(self.capacity.sum()), np.uint32)  # calloc: pages mapped when first written
         if old is not None:
             used = self.store.cursor.numpy()
             for u, (o_new, o_old) in enumerate(zip(offset, self._offset)):
                 pool[o_new:o_new + used[u]] = old[o_old:o_old + used[u]]
         self._offset = offset
-        self.store.pool = wp.array(pool, dtype=wp.uint32, device=self.device)
+        cpu = wp.get_device(self.device).is_cpu
+        self._pool_host = pool  # the Warp array is a view of it on the CPU: keep it alive
+        self.store.pool = wp.array(pool, dtype=wp.uint32, device=self.device, copy=not cpu)
         self.store.offset = wp.array(offset.astype(np.int32), dtype=wp.int32, device=self.device)
         self.store.capacity = wp.array(self.capacity.astype(np.int32), dtype=wp.int32, device=self.device)
 
@@ -295,7 +308,8 @@ class _Storage:
         self.store.mask = wp.array(mask, dtype=wp.uint32, device=self.device)
 
     def nbytes(self) -> int:
-        """Bytes of visibility bits: node masks, block slots and the pool."""
-        return 4 * (self.store.mask.size + self.store.slot.size + self.store.pool.size)
+        """Bytes of visibility bits: node masks, block slots and the pool's words in use (on the CPU
+        the rest of the pool is reserved, never written, and takes no memory but its page tails)."""
+        return 4 * (self.store.mask.size + self.store.slot.size + int(self.store.cursor.numpy().sum()))
 
 
