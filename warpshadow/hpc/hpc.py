@@ -227,7 +227,10 @@ def hpc(
 
     Returns:
         :class:`ShadowResult`; for area lights ``blocked_bits`` ``(N, ceil(M / 32))``, equal bit
-        for bit to :func:`warpshadow.raycast.raycast` with the same samples.
+        for bit to :func:`warpshadow.raycast.raycast` with the same samples. ``timings``: ``build``
+        (bounds and the receiver tree), ``setup`` and ``cast`` (seconds summed over the chunks'
+        set-ups and the units' casts, on whichever threads ran them: they overlap), ``busy max`` /
+        ``busy min`` (the threads' seconds of tasks: how even the split was), ``resolve``.
     """
     if not isinstance(receivers, Receivers):
         raise TypeError(f"receivers must be warpshadow.Receivers, got {type(receivers).__name__}")
