@@ -88,41 +88,6 @@ def _edge_of(view: CasterView, k: int) -> wp.vec4:
     return view.e3
 
 
-@wp.func
-def _rect_culled(view: CasterView, r: wp.vec4) -> bool:
-    """The node decisions' 2D culls (box, edges) for a rect of receivers of a bounded caster."""
-    if not _overlaps(r, view.box):
-        return True
-    for k in range(4):
-        e = _edge_of(view, k)
-        if _edge_range(e, r)[1] < -e[3]:
-            return True
-    return False
-
-
-@wp.func
-def _point_culled(view: CasterView, q: wp.vec2, p: wp.vec3) -> bool:
-    """The node decisions' culls for one receiver (a node of one point, its rect ``q`` and box
-    ``p``): outside the caster's box or an edge, or in front of its plane. Float32 work that spares
-    the float64 predicate most of the receivers of a leaf the caster only grazes; the box first
-    (the cheapest, and for a small caster the one that rejects most)."""
-    if view.bounded != 0:
-        b = view.box
-        out = (q[0] < b[0]) or (q[0] > b[1]) or (q[1] < b[2]) or (q[1] > b[3])
-        if out:
-            return True
-        # as the node test of a rect that is one point: value < -margin culls
-        e0 = view.e0[0] * q[0] + view.e0[1] * q[1] + view.e0[2] < -view.e0[3]
-        e1 = view.e1[0] * q[0] + view.e1[1] * q[1] + view.e1[2] < -view.e1[3]
-        e2 = view.e2[0] * q[0] + view.e2[1] * q[1] + view.e2[2] < -view.e2[3]
-        e3 = view.e3[0] * q[0] + view.e3[1] * q[1] + view.e3[2] < -view.e3[3]
-        if e0 or e1 or e2 or e3:
-            return True
-    if view.sure != 0:
-        return view.side * wp.dot(view.normal, p - view.v0) > view.margin
-    return False
-
-
 # what a node decision can be: the counter it goes to, or descend
 _DESCEND, _CULL_BOUNDS, _CULL_DEPTH, _CULL_EDGE, _CULL_FULL, _SHADOW_NODE = -1, 1, 2, 3, 4, 6
 
@@ -221,40 +186,80 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                   s: wp.vec3) -> wp.vec3i:
         """The shared predicate for each receiver of a leaf not yet fully shadowed and not culled
         by the float32 tests (its group's rect, then its own point); how many were tested, how many
-        culled, and how many groups were culled."""
+        culled, and how many groups were culled.
+
+        The float32 tests are the node decisions' culls (:func:`_classify`) for a rect, or a
+        point, of receivers: outside the caster's box or wholly outside an edge (value below
+        ``-margin``), or, for a point, in front of the caster's plane; the box first for a small
+        caster. A group's receivers are culled without a branch per receiver: every test of all
+        ``GROUP`` of them is made and the survivors kept as a bit mask, and only they then go to
+        the predicate, in the order of the receivers (a cull's outcome is unpredictable, and its
+        mispredicted branches cost more than the tests: city 512^2, rasterize 12.7 -> 10.8 ms)."""
         span = tree.span[node]
         v = casters.verts
+        xy = tree.xy
+        positions = tree.positions
+        shadowed = state.shadowed
+        bounded = view.bounded
+        sure = view.sure
+        b = view.box
+        e0 = view.e0
+        e1 = view.e1
+        e2 = view.e2
+        e3 = view.e3
+        normal = view.normal
+        o = view.v0
+        side = view.side
+        margin = view.margin
         tested = int(0)
         culled = int(0)
         groups = int(0)
         g = span[0]
         while g < span[1]:
             g_end = wp.min(g + GROUP, span[1])
-            if view.bounded != 0:
-                if _rect_culled(view, tree.group_rect[g]):
+            if bounded != 0:
+                r = tree.group_rect[g]  # every test made, no branch per edge
+                miss = int(r[1] < b[0]) | int(b[1] < r[0]) | int(r[3] < b[2]) | int(b[3] < r[2])
+                miss = miss | int(_edge_range(e0, r)[1] < -e0[3]) | int(_edge_range(e1, r)[1] < -e1[3])
+                miss = miss | int(_edge_range(e2, r)[1] < -e2[3]) | int(_edge_range(e3, r)[1] < -e3[3])
+                if miss != 0:
                     groups += 1
                     g = g_end
                     continue
-            for i in range(g, g_end):
-                if state.shadowed[i] != 0:
-                    continue
-                p = tree.positions[i]
-                if _point_culled(view, tree.xy[i], p):
-                    culled += 1
-                    continue
-                tested += 1
-                hit = bool(False)
-                if wp.static(directional):
-                    hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
-                else:
-                    hit = seg_tri_blocked_point(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
-                if hit:
-                    if view.depth < wp.int64(0):
-                        state.shadowed[i] = 1
-                        state.node_shadowed[node] = state.node_shadowed[node] + 1
-                        _mark_shadowed(state, tree, node, root, 1)
+            keep = int(0)
+            for k in range(GROUP):
+                i = wp.min(g + k, g_end - 1)  # past the leaf's end: the last receiver again, masked off
+                q = xy[i]
+                p = positions[i]
+                # outside the box or an edge (bounded), or in front of the plane (sure)
+                out = int(q[0] < b[0]) | int(q[0] > b[1]) | int(q[1] < b[2]) | int(q[1] > b[3])
+                out = out | int(e0[0] * q[0] + e0[1] * q[1] + e0[2] < -e0[3]) | int(e1[0] * q[0] + e1[1] * q[1] + e1[2] < -e1[3])
+                out = out | int(e2[0] * q[0] + e2[1] * q[1] + e2[2] < -e2[3]) | int(e3[0] * q[0] + e3[1] * q[1] + e3[2] < -e3[3])
+                out = out & bounded
+                out = out | (sure & int(side * wp.dot(normal, p - o) > margin))
+                live = int(g + k < g_end) & int(shadowed[i] == 0)
+                culled += live & out
+                keep = keep | ((live & (1 - out)) << k)
+            k = int(0)
+            while keep != 0:
+                if (keep & 1) != 0:
+                    i = g + k
+                    p = positions[i]
+                    tested += 1
+                    hit = bool(False)
+                    if wp.static(directional):
+                        hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
                     else:
-                        state.depth[i] = state.depth[i] + view.depth
+                        hit = seg_tri_blocked_point(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+                    if hit:
+                        if view.depth < wp.int64(0):
+                            shadowed[i] = 1
+                            state.node_shadowed[node] = state.node_shadowed[node] + 1
+                            _mark_shadowed(state, tree, node, root, 1)
+                        else:
+                            state.depth[i] = state.depth[i] + view.depth
+                keep = keep >> 1
+                k += 1
             g = g_end
         return wp.vec3i(tested, culled, groups)
 
