@@ -158,8 +158,26 @@ def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rec
     n = int(0)
     if st == _BOUNDED and not _overlaps(rect[root], b):
         return n
+    k = root
+    if st == _BOUNDED:
+        # most casters are small: down from the root while exactly one child overlaps (a select, not
+        # a push and a pop per level), to the caster's one unit or to the node where the walk forks
+        while unit_of[k] < 0:  # the nodes above the units are inner nodes
+            kids = child[k]
+            a = _overlaps(rect[kids[0]], b)
+            c = _overlaps(rect[kids[1]], b)
+            if a == c:
+                if not a:
+                    return n
+                break
+            k = wp.where(a, kids[0], kids[1])
+        if unit_of[k] >= 0:
+            if limit > 0:
+                pair_unit[write] = unit_of[k]
+                pair_start[write] = _start_node(k, st, b, rect, child)
+            return 1
     stack = _Stack()  # nodes known to overlap: children are tested before they are pushed
-    stack[0] = root
+    stack[0] = k
     top = int(1)
     while top > 0:
         top -= 1
