@@ -74,14 +74,15 @@ def _image_point(q: wp.vec3d, m: wp.mat33d, ortho: int) -> wp.vec2d:
 @wp.func
 def _project_receiver(
     i: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
-    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64],
+    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64], xy: wp.array[wp.vec2],
 ):
     """Receiver ``i``'s face (the cube face its direction from the light leaves through: the
     largest depth, ties to the first face) and a sort key: the face in the high bits, the Morton
     code of the quantized image-plane coordinates below, and with ``shift > 0`` the receiver's
     index in the low ``shift`` bits (one sort of the keys then gives the order, no argsort). A
-    receiver at the light gets the largest key (no face). The coordinates themselves are made
-    again in tree order (``gather_receivers_kernel``) rather than stored and gathered."""
+    receiver at the light gets the largest key (no face). Its image-plane point is kept in
+    float32 (``xy``, in the receivers' order) for the gather to move into tree order: read there,
+    not made again (a division and the face's frame per receiver)."""
     p = positions[i]
     q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
     face = int(0)
@@ -102,6 +103,7 @@ def _project_receiver(
             key[i] = wp.uint64(0xFFFFFFFFFFFFFFFF)
             return
     c = _image_point(q, frames[face], ortho)  # the depth there is ``best``, to the bit
+    xy[i] = wp.vec2(wp.float32(c[0]), wp.float32(c[1]))
     x = c[0]
     y = c[1]
     qx = wp.clamp((x - lo[0]) * inv_span[0] * wp.float64(65535.0), wp.float64(0.0), wp.float64(65535.0))
@@ -113,12 +115,12 @@ def _project_receiver(
 @wp.kernel(enable_backward=False)
 def project_receivers_kernel(
     base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
-    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64],
+    lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64], xy: wp.array[wp.vec2],
 ):
     """:func:`_project_receiver` for a block of ``BLOCK`` receivers per thread."""
     start = (base + wp.tid()) * BLOCK
     for i in range(start, wp.min(start + BLOCK, positions.shape[0])):
-        _project_receiver(i, positions, origin, frames, ortho, lo, inv_span, shift, key)
+        _project_receiver(i, positions, origin, frames, ortho, lo, inv_span, shift, key, xy)
 
 
 @wp.kernel(enable_backward=False)
@@ -137,12 +139,11 @@ def block_bounds_kernel(base: int, positions: wp.array[wp.vec3], lower: wp.array
 @wp.kernel(enable_backward=False)
 def gather_receivers_kernel(
     base: int, keys: wp.array[wp.uint64], shift: wp.uint64, order: wp.array[wp.int32], positions: wp.array[wp.vec3],
-    origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int, ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2],
-    tree_pos: wp.array[wp.vec3],
+    xy: wp.array[wp.vec2], ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2], tree_pos: wp.array[wp.vec3],
 ):
     """The receivers in tree order (the index in a packed key's low bits, or ``order`` when
-    unpacked) and their image-plane points, made as the projection made them (the face is the
-    key's); a block of ``BLOCK`` per thread."""
+    unpacked) with their image-plane points as the projection made them; a block of ``BLOCK``
+    per thread."""
     start = (base + wp.tid()) * BLOCK
     for j in range(start, wp.min(start + BLOCK, ids.shape[0])):
         i = int(0)
@@ -151,13 +152,8 @@ def gather_receivers_kernel(
         else:
             i = int(keys[j] & ((wp.uint64(1) << shift) - wp.uint64(1)))
         ids[j] = i
-        p = positions[i]
-        q = wp.vec3d(wp.float64(p[0]), wp.float64(p[1]), wp.float64(p[2]))
-        if ortho == 0:
-            q = q - origin
-        c = _image_point(q, frames[int((keys[j] >> shift) >> wp.uint64(32))], ortho)
-        tree_xy[j] = wp.vec2(wp.float32(c[0]), wp.float32(c[1]))
-        tree_pos[j] = p
+        tree_xy[j] = xy[i]
+        tree_pos[j] = positions[i]
 
 
 @wp.kernel(enable_backward=False)
@@ -261,11 +257,12 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
         lo, hi = np.array([-1.0, -1.0]), np.array([1.0, 1.0])
     shift = _INDEX_BITS if n < (1 << _INDEX_BITS) else 0  # keys hold 35 bits: 21 more for the index
     key = _reused("key", n, wp.uint64, device)
+    xy = _reused("projected", n, wp.vec2, device)
     frames_wp = wp.array(frames, dtype=wp.mat33d, device=device)
     parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads), min_chunk=64,
                             inputs=[pos, wp.vec3d(*origin), frames_wp, int(ortho), wp.vec2d(*lo),
                                     wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))), wp.uint64(shift)],
-                            outputs=[key])
+                            outputs=[key, xy])
     timings["project"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     keys = key.numpy()
@@ -292,7 +289,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
 
     def gather():
         parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
-                                inputs=[key, wp.uint64(shift), order, pos, wp.vec3d(*origin), frames_wp, int(ortho)],
+                                inputs=[key, wp.uint64(shift), order, pos, xy],
                                 outputs=[ids, tree_xy, tree_pos])
 
     if threads > 1 and wp.get_device(device).is_cpu:
