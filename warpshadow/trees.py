@@ -239,13 +239,16 @@ def build_kd_forest(keys: wp.array, shift: int, tree_start: np.ndarray, leaf_siz
 
 
 #: Below this many keys one ``np.sort`` is cheaper than starting threads for :func:`sort_keys`.
-SORT_MIN_THREADED = 1 << 16
+#: NumPy's sort of uint64 is vectorised (AVX-512 here) and its partition is not: AFSM's keys,
+#: one run, 1 / 2 threads: 186k 1.2 / 1.8 ms, 262k 1.7 / 2.5, 413k 2.7 / 3.4, 744k 5.3 / 4.9,
+#: 1M 7.8 / 7.2 (it was 1 << 16).
+SORT_MIN_THREADED = 1 << 19
 
 
 def sort_keys(keys: np.ndarray, *, threads: int) -> None:
     """Sort ``keys`` (1-D) ascending in place, on ``threads`` cores.
 
-    ``np.sort`` runs on one core (8-9 ms at a million uint64 keys, the largest serial step of
+    ``np.sort`` runs on one core (about 8 ms at a million uint64 keys, the largest serial step of
     AFSM's build). ``np.partition`` at the ``threads - 1`` even cuts (about 1 ms: introselect)
     leaves every key of piece ``i`` at most every key of piece ``i + 1``, so the pieces are then
     sorted on their own threads (NumPy releases the GIL while it sorts): the same array as one

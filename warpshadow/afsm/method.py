@@ -134,7 +134,9 @@ def afsm(
     n_tree, n_nodes = tree.positions.shape[0], tree.parent.shape[0]
     state = _new_state(n_nodes, n_tree, device)
     unit_counters = wp.zeros((len(units), len(_COUNTERS)), dtype=wp.int64, device=device)
-    parallel.launch_chunked(kernel, len(units), **_opts(device, threads), min_chunk=1, progress=progress,
+    # chunks of about equal work (a unit's casters), queued heaviest first: the threads end together
+    cost = np.diff(unit_start.numpy()).astype(np.float64) + 1.0 if threads > 1 else None
+    parallel.launch_chunked(kernel, len(units), **_opts(device, threads), min_chunk=1, progress=progress, cost=cost,
                             inputs=[wp.array(units, dtype=wp.vec2i, device=device), unit_start, unit_casters, start_node,
                                     tree, casters, wp.vec3(*sample[:3]), float(scene.scale), state],
                             outputs=[unit_counters])
