@@ -194,7 +194,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         caster. A group's receivers are culled without a branch per receiver: every test of all
         ``GROUP`` of them is made and the survivors kept as a bit mask, and only they then go to
         the predicate, in the order of the receivers (a cull's outcome is unpredictable, and its
-        mispredicted branches cost more than the tests: city 512^2, rasterize 12.7 -> 10.8 ms)."""
+        mispredicted branches cost more than the tests: city 512^2, rasterize 13.0 -> 11.3 ms)."""
         span = tree.span[node]
         v = casters.verts
         xy = tree.xy
