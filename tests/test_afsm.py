@@ -744,9 +744,14 @@ def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
     for cfg in (AfsmConfig(leaf_size=1), AfsmConfig(leaf_size=64), AfsmConfig(depth_cap=3),
                 AfsmConfig(leaf_size=1, depth_cap=3), AfsmConfig(leaf_size=3, depth_cap=7)):
         runs[str(cfg)] = afsm(scene, rec, light, config=cfg, threads=2)
+    runs["threads=3"] = afsm(scene, rec, light, threads=3)
     for name, r in runs.items():
         _assert_same(r, ref, rec, f"raycast (afsm {name})")
     assert 0.05 < ref.visibility.mean() < 0.95
+    # one and two threads cut the same work units (at least 256), and units own their nodes and are
+    # rasterized whole: however the chunks are cut (by count on one thread, by each unit's casters
+    # on more, heaviest first) every unit does the same work
+    assert runs["threads=2"].counters == runs["threads=1"].counters
 
 
 
