@@ -54,7 +54,7 @@ def test_every_primitive_in_one_leaf_and_boxes_hold_their_primitives(rng, kind):
     prims, entries = _walk(tree)
     assert sorted(prims) == list(range(n))  # each BVH position exactly once
     plo, phi = lo[tree.order].astype(np.float32), hi[tree.order].astype(np.float32)
-    assert np.array_equal(tree.nodes.plo.numpy(), plo)
+    assert np.array_equal(tree.nodes.pbox.numpy(), np.concatenate([plo, phi], 1))
     for elo, ehi, ps in entries:
         assert np.all(elo <= plo[ps].min(axis=0)) and np.all(ehi >= phi[ps].max(axis=0))
 
@@ -214,3 +214,35 @@ def test_depth_guard_halves_by_count(rng, monkeypatch):
     assert tree.depth <= 3 + int(np.ceil(np.log2(300 / 4))) + 2 < deep
     prims, entries = _walk(tree)
     assert sorted(prims) == list(range(300))
+
+
+@pytest.mark.parametrize("width", [2, 4, 8])
+def test_collapse_to_any_width_reaches_every_binary_leaf_once(rng, width):
+    # the wide nodes hold binary descendants log2(width) levels down: walking them from the root must
+    # reach every binary leaf exactly once, each wide node's binary node must be an ancestor of its
+    # entries, and entries must be leaves or kept (wide) nodes
+    lo = rng.uniform(-1, 1, (700, 3))
+    tree = bvh.SegmentBvh(lo, lo + rng.uniform(0, 0.05, (700, 3)), leaf_size=3)
+    t = tree._tree
+    wide = bvh._collapse(t, width)
+    kept, entries = wide["kept"], wide["entries"]
+    assert kept[0] == 0 and entries.shape == (len(kept), width)
+    wide_of = {int(b): i for i, b in enumerate(kept)}
+    reached = []
+
+    def walk(i):
+        for e in entries[i]:
+            if e < 0:
+                continue
+            a = int(e)
+            while a != kept[i]:  # an entry lies below the binary node its wide node stands for
+                a = int(t["parent"][a])
+                assert a >= 0
+            if t["left"][e] < 0:
+                reached.append(int(e))
+            else:
+                walk(wide_of[int(e)])
+
+    walk(0)
+    leaves = np.flatnonzero(t["left"] < 0)
+    assert sorted(reached) == sorted(leaves.tolist())

@@ -35,7 +35,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["BINS", "WIDTH", "BvhNodes", "SegmentBvh", "boxes_overlap", "empty_nodes", "leaf_range", "make_any_hit",
+__all__ = ["BINS", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap", "empty_nodes", "leaf_range", "make_any_hit",
            "morton_order", "incoherent"]
 
 #: SAH bins per axis.
@@ -62,6 +62,10 @@ _INV_ZERO = 1.0e30
 
 
 NodeBoxes = wp.types.vector(length=6 * WIDTH, dtype=wp.float32)
+NodeRefs = wp.types.vector(length=WIDTH, dtype=wp.int32)
+#: A primitive's own box, ``lo.xyz, hi.xyz``: one record, so that a leaf's boxes are read from one
+#: place (two arrays ``lo`` and ``hi`` cost a second cache line per primitive).
+PrimBox = wp.types.vector(length=6, dtype=wp.float32)
 
 
 @wp.struct
@@ -73,17 +77,16 @@ class BvhNodes:
     (its box inverted, ``lo = +inf, hi = -inf``, so that no test ever enters it)."""
 
     box: wp.array[NodeBoxes]
-    ref: wp.array[wp.vec4i]
-    plo: wp.array[wp.vec3]  # each primitive's own box, in BVH order
-    phi: wp.array[wp.vec3]
+    ref: wp.array[NodeRefs]
+    pbox: wp.array[PrimBox]  # each primitive's own box, in BVH order
 
 
 def empty_nodes(device: str = "cpu") -> BvhNodes:
     """A :class:`BvhNodes` with no entries, for kernels that take one and do not walk it."""
     nodes = BvhNodes()
-    nodes.plo, nodes.phi = (wp.zeros(0, dtype=wp.vec3, device=device) for _ in range(2))
+    nodes.pbox = wp.zeros(0, dtype=PrimBox, device=device)
     nodes.box = wp.zeros(0, dtype=NodeBoxes, device=device)
-    nodes.ref = wp.zeros(0, dtype=wp.vec4i, device=device)
+    nodes.ref = wp.zeros(0, dtype=NodeRefs, device=device)
     return nodes
 
 
@@ -275,16 +278,21 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
 
 
 def _collapse(tree: dict, width: int) -> dict:
-    """4-wide nodes from the binary tree: the inner binary nodes at even depth, each holding its
-    grandchildren (or a child itself where that child is a leaf). Returns per wide node ``width``
-    entries of binary node ids (-1 unused) and the binary nodes kept as wide nodes (root first)."""
+    """``width``-wide nodes from the binary tree (``width`` a power of two, ``2**j``): the inner
+    binary nodes at depths divisible by ``j``, each holding its descendants ``j`` levels down (or
+    a leaf met on the way). Returns per wide node ``width`` entries of binary node ids (-1 unused)
+    and the binary nodes kept as wide nodes (root first)."""
     left, right, depth = tree["left"], tree["right"], tree["depth"]
-    kept = np.flatnonzero((left >= 0) & (depth % 2 == 0))
-    cols = []
-    for child in (left[kept], right[kept]):
-        deep = left[child] >= 0
-        cols.append(np.where(deep, left[child], child))
-        cols.append(np.where(deep, right[child], -1))
+    levels = int(width).bit_length() - 1
+    kept = np.flatnonzero((left >= 0) & (depth % levels == 0))
+    cols = [left[kept], right[kept]]
+    for _ in range(levels - 1):
+        nxt = []
+        for child in cols:
+            deep = (child >= 0) & (left[np.maximum(child, 0)] >= 0)
+            nxt.append(np.where(deep, left[np.maximum(child, 0)], child))
+            nxt.append(np.where(deep, right[np.maximum(child, 0)], -1))
+        cols = nxt
     entries = np.stack(cols, 1)
     if not len(kept):  # the root is a leaf
         kept = np.array([0])
@@ -319,7 +327,7 @@ class SegmentBvh:
         self._tree = _build_binary(lowers, uppers, self.leaf_size, device)
         self.order = self._tree["perm"]
         self.depth = int(self._tree["depth"].max()) + 1
-        if (width - 1) * (self.depth + 1) // 2 + 1 > STACK:  # wide levels: two binary levels each
+        if (width - 1) * (self.depth // (width.bit_length() - 1) + 1) + 1 > STACK:  # log2(width) binary levels a wide one
             raise ValueError(f"BVH too deep ({self.depth} levels) for the traversal stack")
         self._wide = _collapse(self._tree, width)
         t, w = self._tree, self._wide
@@ -331,10 +339,9 @@ class SegmentBvh:
         ref = np.where(e < 0, _EMPTY, np.where(leaf, packed, wide_of[np.maximum(e, 0)]))
         self._ref = ref.reshape(-1).astype(np.int32)
         self.nodes = BvhNodes()
-        self.nodes.ref = wp.array(self._ref.reshape(-1, WIDTH), dtype=wp.vec4i, device=device)
+        self.nodes.ref = wp.array(self._ref.reshape(-1, WIDTH), dtype=NodeRefs, device=device)
         self.nodes.box = wp.zeros(len(self._ref) // WIDTH, dtype=NodeBoxes, device=device)
-        self.nodes.plo = wp.zeros(len(lowers), dtype=wp.vec3, device=device)
-        self.nodes.phi = wp.zeros(len(lowers), dtype=wp.vec3, device=device)
+        self.nodes.pbox = wp.zeros(len(lowers), dtype=PrimBox, device=device)
         self.refit(lowers, uppers)
 
     @property
@@ -366,8 +373,7 @@ class SegmentBvh:
         ehi = np.where((e < 0)[:, None], -np.inf, hi[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
         rows = np.concatenate([elo.transpose(0, 2, 1), ehi.transpose(0, 2, 1)], 1)  # (nodes, 6, WIDTH)
         self.nodes.box.assign(rows.reshape(-1, 6 * WIDTH))
-        self.nodes.plo.assign(lowers.astype(np.float32))
-        self.nodes.phi.assign(uppers.astype(np.float32))
+        self.nodes.pbox.assign(np.concatenate([lowers, uppers], 1).astype(np.float32))
 
 
 @wp.func
@@ -458,7 +464,8 @@ def make_any_hit(prim_test, translucent: bool):
                 span = leaf_range(r)
                 for c in range(span[0], span[1]):
                     if wp.static(PRIM_BOXES):
-                        if slab_enter(nodes.plo[c], nodes.phi[c], p, inv, max_t) < 0.0:
+                        pb = nodes.pbox[c]
+                        if slab_enter(wp.vec3(pb[0], pb[1], pb[2]), wp.vec3(pb[3], pb[4], pb[5]), p, inv, max_t) < 0.0:
                             continue
                     if prim_test(p, s, c, verts, normals):
                         met = True

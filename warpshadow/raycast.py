@@ -169,7 +169,8 @@ def _gather(
                     continue
                 span = leaf_range(r)
                 for item in range(span[0], span[1]):
-                    if not boxes_overlap(bvh.plo[item], bvh.phi[item], qlo, qhi):
+                    pb = bvh.pbox[item]
+                    if not boxes_overlap(wp.vec3(pb[0], pb[1], pb[2]), wp.vec3(pb[3], pb[4], pb[5]), qlo, qhi):
                         continue
                     visits += 1
                     if visits > max_visits or n == MAX_CANDIDATES:
