@@ -216,15 +216,20 @@ def test_depth_guard_halves_by_count(rng, monkeypatch):
     assert sorted(prims) == list(range(300))
 
 
+@pytest.mark.parametrize("greedy", [False, True])
 @pytest.mark.parametrize("width", [2, 4, 8])
-def test_collapse_to_any_width_reaches_every_binary_leaf_once(rng, width):
+def test_collapse_to_any_width_reaches_every_binary_leaf_once(rng, width, greedy):
     # the wide nodes hold binary descendants log2(width) levels down: walking them from the root must
     # reach every binary leaf exactly once, each wide node's binary node must be an ancestor of its
     # entries, and entries must be leaves or kept (wide) nodes
     lo = rng.uniform(-1, 1, (700, 3))
     tree = bvh.SegmentBvh(lo, lo + rng.uniform(0, 0.05, (700, 3)), leaf_size=3)
     t = tree._tree
-    wide = bvh._collapse(t, width)
+    if greedy:  # fills each wide node by opening its largest inner entry first
+        blo, bhi = bvh._binary_boxes(t, tree.nodes.pbox.numpy()[:, :3], tree.nodes.pbox.numpy()[:, 3:])
+        wide = bvh._collapse_greedy(t, width, bvh._half_area_np(blo, bhi))
+    else:
+        wide = bvh._collapse(t, width)
     kept, entries = wide["kept"], wide["entries"]
     assert kept[0] == 0 and entries.shape == (len(kept), width)
     wide_of = {int(b): i for i, b in enumerate(kept)}
@@ -246,3 +251,7 @@ def test_collapse_to_any_width_reaches_every_binary_leaf_once(rng, width):
     walk(0)
     leaves = np.flatnonzero(t["left"] < 0)
     assert sorted(reached) == sorted(leaves.tolist())
+    if greedy and width > 2:  # a node holds fewer than width entries only where all are leaves
+        for row in entries:
+            used = row[row >= 0]
+            assert len(used) == width or np.all(t["left"][used] < 0)

@@ -44,6 +44,10 @@ BINS = 16
 WIDTH = 4
 #: Primitives per leaf.
 LEAF_SIZE = 4
+#: Whether wide nodes are filled greedily (:func:`_collapse_greedy`) rather than two binary levels each.
+GREEDY_COLLAPSE = True
+#: Whether the walk is compiled once per octant of the ray direction (:func:`_make_octant_walk`).
+OCTANT_WALK = True
 #: Whether a leaf tests each primitive's own box before the predicate.
 PRIM_BOXES = True
 #: Deepest traversal stack; a 4-wide tree ``d`` levels deep needs at most ``3 d + 1`` slots.
@@ -277,6 +281,64 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
             "left": left, "right": right, "parent": np.concatenate(parent_all), "depth": np.concatenate(depth_all)}
 
 
+def _half_area_np(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    e = np.maximum(hi - lo, 0.0)
+    return e[:, 0] * e[:, 1] + e[:, 1] * e[:, 2] + e[:, 2] * e[:, 0]
+
+
+def _binary_boxes(tree: dict, lowers: np.ndarray, uppers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every binary node's box from the primitives' boxes (in BVH order), bottom-up."""
+    t = tree
+    count = len(t["left"])
+    lo = np.empty((count, 3))
+    hi = np.empty((count, 3))
+    leaves = np.flatnonzero(t["left"] < 0)
+    starts = t["begin"][leaves]
+    srt = np.argsort(starts)
+    lo[leaves[srt]] = np.minimum.reduceat(lowers, starts[srt], axis=0)
+    hi[leaves[srt]] = np.maximum.reduceat(uppers, starts[srt], axis=0)
+    inner = np.flatnonzero(t["left"] >= 0)
+    d = t["depth"][inner]
+    for level in range(int(d.max(initial=0)), -1, -1):
+        k = inner[d == level]
+        a, b = t["left"][k], t["right"][k]
+        lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+    return lo, hi
+
+
+def _collapse_greedy(tree: dict, width: int, area: np.ndarray) -> dict:
+    """``width``-wide nodes from the binary tree, each filled greedily: starting from a binary
+    node's two children, the inner entry of largest ``area`` is replaced by its two children until
+    ``width`` entries are held or all are leaves (as Embree's wide BVHs are collapsed). Fewer,
+    fuller nodes than :func:`_collapse`, which leaves a slot empty wherever a leaf sits one level
+    up. Same return as :func:`_collapse`, wide nodes breadth first, plus ``depth``, the most wide
+    nodes on a path from the root."""
+    left, right, area = tree["left"].tolist(), tree["right"].tolist(), area.tolist()
+    if left[0] < 0:  # the root is a leaf
+        return _collapse(tree, width) | {"depth": 1}
+    kept, rows, level = [0], [], [1]
+    i = 0
+    while i < len(kept):
+        x = kept[i]
+        ents = [left[x], right[x]]
+        while len(ents) < width:
+            best, best_area = -1, -1.0
+            for j, e in enumerate(ents):
+                if left[e] >= 0 and area[e] > best_area:
+                    best, best_area = j, area[e]
+            if best < 0:
+                break
+            e = ents[best]
+            ents[best:best + 1] = [left[e], right[e]]
+        for e in ents:
+            if left[e] >= 0:
+                kept.append(e)
+                level.append(level[i] + 1)
+        rows.append(ents + [-1] * (width - len(ents)))
+        i += 1
+    return {"kept": np.array(kept), "entries": np.array(rows, dtype=np.int64), "depth": max(level)}
+
+
 def _collapse(tree: dict, width: int) -> dict:
     """``width``-wide nodes from the binary tree (``width`` a power of two, ``2**j``): the inner
     binary nodes at depths divisible by ``j``, each holding its descendants ``j`` levels down (or
@@ -327,9 +389,16 @@ class SegmentBvh:
         self._tree = _build_binary(lowers, uppers, self.leaf_size, device)
         self.order = self._tree["perm"]
         self.depth = int(self._tree["depth"].max()) + 1
-        if (width - 1) * (self.depth // (width.bit_length() - 1) + 1) + 1 > STACK:  # log2(width) binary levels a wide one
-            raise ValueError(f"BVH too deep ({self.depth} levels) for the traversal stack")
-        self._wide = _collapse(self._tree, width)
+        self._wide = None
+        if GREEDY_COLLAPSE:
+            blo, bhi = _binary_boxes(self._tree, lowers[self.order], uppers[self.order])
+            wide = _collapse_greedy(self._tree, width, _half_area_np(blo, bhi))
+            if (width - 1) * wide["depth"] + 1 <= STACK:  # (a wide node pushes at most width - 1 more)
+                self._wide = wide
+        if self._wide is None:
+            if (width - 1) * (self.depth // (width.bit_length() - 1) + 1) + 1 > STACK:  # log2(width) levels a wide one
+                raise ValueError(f"BVH too deep ({self.depth} levels) for the traversal stack")
+            self._wide = _collapse(self._tree, width)
         t, w = self._tree, self._wide
         wide_of = np.full(len(t["left"]), -1)
         wide_of[w["kept"]] = np.arange(len(w["kept"]))
@@ -351,23 +420,9 @@ class SegmentBvh:
     def refit(self, lowers, uppers) -> None:
         """New boxes ``(C, 3)`` (in the caller's primitive order), same topology: node boxes are
         recomputed bottom-up, deepest level first."""
-        t = self._tree
         lowers = np.asarray(lowers, np.float64).reshape(-1, 3)[self.order]
         uppers = np.asarray(uppers, np.float64).reshape(-1, 3)[self.order]
-        count = len(t["left"])
-        lo = np.empty((count, 3))
-        hi = np.empty((count, 3))
-        leaves = np.flatnonzero(t["left"] < 0)
-        starts = t["begin"][leaves]
-        srt = np.argsort(starts)
-        lo[leaves[srt]] = np.minimum.reduceat(lowers, starts[srt], axis=0)
-        hi[leaves[srt]] = np.maximum.reduceat(uppers, starts[srt], axis=0)
-        inner = np.flatnonzero(t["left"] >= 0)
-        d = t["depth"][inner]
-        for level in range(int(d.max(initial=0)), -1, -1):
-            k = inner[d == level]
-            a, b = t["left"][k], t["right"][k]
-            lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+        lo, hi = _binary_boxes(self._tree, lowers, uppers)
         e = self._wide["entries"].reshape(-1)
         elo = np.where((e < 0)[:, None], np.inf, lo[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
         ehi = np.where((e < 0)[:, None], -np.inf, hi[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
@@ -414,30 +469,18 @@ def inverse_direction(d: wp.vec3) -> wp.vec3:
     return inv
 
 
-def make_any_hit(prim_test, translucent: bool):
-    """``query(nodes, p, s, d, max_t, verts, normals, depth) -> (met, total, hit)``: walk the BVH along
-    ``p + t d``, ``t`` in ``[0, max_t]``, and test each primitive ``c`` of the leaves it reaches
-    (whose own box it meets, when ``PRIM_BOXES``) with ``prim_test(p, s, c, verts, normals)``.
-    Opaque: stops at the first blocking primitive. Translucent: sums the optical depths
-    ``depth[c]`` of all blocking primitives (-1 once an opaque one is met). ``hit``: the blocking
-    primitive an opaque query stopped at (for occluder caching), else -1.
-
-    Each entry's slab test takes its near and far planes by the signs of ``d`` (offsets into the
-    node's boxes chosen once per ray), so it needs no min/max per axis: measured 1.3-1.4x faster
-    than testing both planes (one run, bench soup and blobs). Children are not ordered: for any-hit
-    queries ordering by entry distance paid nothing measurable."""
+def _make_octant_walk(prim_test, translucent: bool, octant: int):
+    """The walk of :func:`make_any_hit` for rays whose direction has the signs of ``octant`` (bit
+    ``a`` set: ``d[a] >= 0``), so that each entry's near and far planes sit at constant offsets in
+    the node's row: the compiler then reads them straight from the node, where offsets chosen per
+    ray made it copy the row and keep 24 offsets per ray."""
+    w = WIDTH
+    nx, ny, nz = (0 if octant & 1 else 3 * w), (w if octant & 2 else 4 * w), (2 * w if octant & 4 else 5 * w)
+    fx, fy, fz = 3 * w - nx, 5 * w - ny, 7 * w - nz
 
     @wp.func
-    def query(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, d: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
-              normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
-        inv = inverse_direction(d)
-        w = wp.static(WIDTH)
-        nx = wp.where(inv[0] >= 0.0, 0, 3 * w)
-        ny = wp.where(inv[1] >= 0.0, w, 4 * w)
-        nz = wp.where(inv[2] >= 0.0, 2 * w, 5 * w)
-        fx = 3 * w - nx
-        fy = 5 * w - ny
-        fz = 7 * w - nz
+    def walk(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, inv: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
+             normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
         met = bool(False)
         total = wp.int64(0)
         hit = int(-1)
@@ -450,10 +493,10 @@ def make_any_hit(prim_test, translucent: bool):
             b = nodes.box[node]
             refs = nodes.ref[node]
             for k in range(wp.static(WIDTH)):
-                t_in = wp.max(wp.max((b[nx + k] - p[0]) * inv[0], (b[ny + k] - p[1]) * inv[1]),
-                              wp.max((b[nz + k] - p[2]) * inv[2], 0.0))
-                t_out = wp.min(wp.min((b[fx + k] - p[0]) * inv[0], (b[fy + k] - p[1]) * inv[1]),
-                               wp.min((b[fz + k] - p[2]) * inv[2], max_t))
+                t_in = wp.max(wp.max((b[wp.static(nx) + k] - p[0]) * inv[0], (b[wp.static(ny) + k] - p[1]) * inv[1]),
+                              wp.max((b[wp.static(nz) + k] - p[2]) * inv[2], 0.0))
+                t_out = wp.min(wp.min((b[wp.static(fx) + k] - p[0]) * inv[0], (b[wp.static(fy) + k] - p[1]) * inv[1]),
+                               wp.min((b[wp.static(fz) + k] - p[2]) * inv[2], max_t))
                 if t_in > t_out:
                     continue
                 r = refs[k]
@@ -475,5 +518,96 @@ def make_any_hit(prim_test, translucent: bool):
                             return met, wp.int64(-1), hit
                         total = total + depth[c]
         return met, total, hit
+
+    return walk
+
+
+def make_any_hit(prim_test, translucent: bool):
+    """``query(nodes, p, s, d, max_t, verts, normals, depth) -> (met, total, hit)``: walk the BVH along
+    ``p + t d``, ``t`` in ``[0, max_t]``, and test each primitive ``c`` of the leaves it reaches
+    (whose own box it meets, when ``PRIM_BOXES``) with ``prim_test(p, s, c, verts, normals)``.
+    Opaque: stops at the first blocking primitive. Translucent: sums the optical depths
+    ``depth[c]`` of all blocking primitives (-1 once an opaque one is met). ``hit``: the blocking
+    primitive an opaque query stopped at (for occluder caching), else -1.
+
+    Each entry's slab test takes its near and far planes by the signs of ``d``, so it needs no
+    min/max per axis: measured 1.3-1.4x faster than testing both planes (one run, bench soup and
+    blobs). The walk is compiled once per octant of ``d`` (:func:`_make_octant_walk`), so that those
+    planes sit at constant offsets. Children are not ordered: for any-hit queries ordering by entry
+    distance paid nothing measurable."""
+    if not OCTANT_WALK:
+        @wp.func
+        def dynamic_query(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, d: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
+                  normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
+            inv = inverse_direction(d)
+            w = wp.static(WIDTH)
+            nx = wp.where(inv[0] >= 0.0, 0, 3 * w)
+            ny = wp.where(inv[1] >= 0.0, w, 4 * w)
+            nz = wp.where(inv[2] >= 0.0, 2 * w, 5 * w)
+            fx = 3 * w - nx
+            fy = 5 * w - ny
+            fz = 7 * w - nz
+            met = bool(False)
+            total = wp.int64(0)
+            hit = int(-1)
+            stack = _Stack()
+            stack[0] = 0
+            top = int(1)
+            while top > 0:
+                top -= 1
+                node = stack[top]
+                b = nodes.box[node]
+                refs = nodes.ref[node]
+                for k in range(wp.static(WIDTH)):
+                    t_in = wp.max(wp.max((b[nx + k] - p[0]) * inv[0], (b[ny + k] - p[1]) * inv[1]),
+                                  wp.max((b[nz + k] - p[2]) * inv[2], 0.0))
+                    t_out = wp.min(wp.min((b[fx + k] - p[0]) * inv[0], (b[fy + k] - p[1]) * inv[1]),
+                                   wp.min((b[fz + k] - p[2]) * inv[2], max_t))
+                    if t_in > t_out:
+                        continue
+                    r = refs[k]
+                    if r >= 0:
+                        stack[top] = r
+                        top += 1
+                        continue
+                    span = leaf_range(r)
+                    for c in range(span[0], span[1]):
+                        if wp.static(PRIM_BOXES):
+                            pb = nodes.pbox[c]
+                            if slab_enter(wp.vec3(pb[0], pb[1], pb[2]), wp.vec3(pb[3], pb[4], pb[5]), p, inv, max_t) < 0.0:
+                                continue
+                        if prim_test(p, s, c, verts, normals):
+                            met = True
+                            if wp.static(not translucent):
+                                return met, total, c
+                            if depth[c] < wp.int64(0) or total < wp.int64(0):
+                                return met, wp.int64(-1), hit
+                            total = total + depth[c]
+            return met, total, hit
+
+
+        return dynamic_query
+    w0, w1, w2, w3, w4, w5, w6, w7 = (_make_octant_walk(prim_test, translucent, o) for o in range(8))
+
+    @wp.func
+    def query(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, d: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
+              normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
+        inv = inverse_direction(d)
+        octant = wp.where(inv[0] >= 0.0, 1, 0) + wp.where(inv[1] >= 0.0, 2, 0) + wp.where(inv[2] >= 0.0, 4, 0)
+        if octant < 4:
+            if octant < 2:
+                if octant == 0:
+                    return w0(nodes, p, s, inv, max_t, verts, normals, depth)
+                return w1(nodes, p, s, inv, max_t, verts, normals, depth)
+            if octant == 2:
+                return w2(nodes, p, s, inv, max_t, verts, normals, depth)
+            return w3(nodes, p, s, inv, max_t, verts, normals, depth)
+        if octant < 6:
+            if octant == 4:
+                return w4(nodes, p, s, inv, max_t, verts, normals, depth)
+            return w5(nodes, p, s, inv, max_t, verts, normals, depth)
+        if octant == 6:
+            return w6(nodes, p, s, inv, max_t, verts, normals, depth)
+        return w7(nodes, p, s, inv, max_t, verts, normals, depth)
 
     return query
