@@ -477,6 +477,9 @@ def _make_octant_walk(prim_test, translucent: bool, octant: int):
     w = WIDTH
     nx, ny, nz = (0 if octant & 1 else 3 * w), (w if octant & 2 else 4 * w), (2 * w if octant & 4 else 5 * w)
     fx, fy, fz = 3 * w - nx, 5 * w - ny, 7 * w - nz
+    # the same for a primitive's box, lo.xyz, hi.xyz
+    px, py, pz = (0 if octant & 1 else 3), (1 if octant & 2 else 4), (2 if octant & 4 else 5)
+    qx, qy, qz = 3 - px, 5 - py, 7 - pz
 
     @wp.func
     def walk(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, inv: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
@@ -508,7 +511,11 @@ def _make_octant_walk(prim_test, translucent: bool, octant: int):
                 for c in range(span[0], span[1]):
                     if wp.static(PRIM_BOXES):
                         pb = nodes.pbox[c]
-                        if slab_enter(wp.vec3(pb[0], pb[1], pb[2]), wp.vec3(pb[3], pb[4], pb[5]), p, inv, max_t) < 0.0:
+                        c_in = wp.max(wp.max((pb[wp.static(px)] - p[0]) * inv[0], (pb[wp.static(py)] - p[1]) * inv[1]),
+                                      wp.max((pb[wp.static(pz)] - p[2]) * inv[2], 0.0))
+                        c_out = wp.min(wp.min((pb[wp.static(qx)] - p[0]) * inv[0], (pb[wp.static(qy)] - p[1]) * inv[1]),
+                                       wp.min((pb[wp.static(qz)] - p[2]) * inv[2], max_t))
+                        if c_in > c_out:
                             continue
                     if prim_test(p, s, c, verts, normals):
                         met = True
