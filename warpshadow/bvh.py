@@ -469,6 +469,20 @@ def inverse_direction(d: wp.vec3) -> wp.vec3:
     return inv
 
 
+# ``wp.max`` / ``wp.min`` are fmaxf / fminf, which must pass over a NaN: three instructions each.
+# The slab values are never NaN (a finite point, a finite nonzero ``inv``, boxes finite or +-inf),
+# so a plain compare-and-select, one maxss / minss, gives the same values: 1.03-1.14x on the
+# walk (in-process A/B, one thread: soup, blobs, city vertices hard and soft, bits equal).
+@wp.func
+def _max_fast(a: float, b: float) -> float:
+    return wp.where(a > b, a, b)
+
+
+@wp.func
+def _min_fast(a: float, b: float) -> float:
+    return wp.where(a < b, a, b)
+
+
 def _make_octant_walk(prim_test, translucent: bool, octant: int):
     """The walk of :func:`make_any_hit` for rays whose direction has the signs of ``octant`` (bit
     ``a`` set: ``d[a] >= 0``), so that each entry's near and far planes sit at constant offsets in
@@ -480,6 +494,7 @@ def _make_octant_walk(prim_test, translucent: bool, octant: int):
     # the same for a primitive's box, lo.xyz, hi.xyz
     px, py, pz = (0 if octant & 1 else 3), (1 if octant & 2 else 4), (2 if octant & 4 else 5)
     qx, qy, qz = 3 - px, 5 - py, 7 - pz
+    vmax, vmin = _max_fast, _min_fast
 
     @wp.func
     def walk(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, inv: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
@@ -496,10 +511,10 @@ def _make_octant_walk(prim_test, translucent: bool, octant: int):
             b = nodes.box[node]
             refs = nodes.ref[node]
             for k in range(wp.static(WIDTH)):
-                t_in = wp.max(wp.max((b[wp.static(nx) + k] - p[0]) * inv[0], (b[wp.static(ny) + k] - p[1]) * inv[1]),
-                              wp.max((b[wp.static(nz) + k] - p[2]) * inv[2], 0.0))
-                t_out = wp.min(wp.min((b[wp.static(fx) + k] - p[0]) * inv[0], (b[wp.static(fy) + k] - p[1]) * inv[1]),
-                               wp.min((b[wp.static(fz) + k] - p[2]) * inv[2], max_t))
+                t_in = vmax(vmax((b[wp.static(nx) + k] - p[0]) * inv[0], (b[wp.static(ny) + k] - p[1]) * inv[1]),
+                              vmax((b[wp.static(nz) + k] - p[2]) * inv[2], 0.0))
+                t_out = vmin(vmin((b[wp.static(fx) + k] - p[0]) * inv[0], (b[wp.static(fy) + k] - p[1]) * inv[1]),
+                               vmin((b[wp.static(fz) + k] - p[2]) * inv[2], max_t))
                 if t_in > t_out:
                     continue
                 r = refs[k]
@@ -511,10 +526,10 @@ def _make_octant_walk(prim_test, translucent: bool, octant: int):
                 for c in range(span[0], span[1]):
                     if wp.static(PRIM_BOXES):
                         pb = nodes.pbox[c]
-                        c_in = wp.max(wp.max((pb[wp.static(px)] - p[0]) * inv[0], (pb[wp.static(py)] - p[1]) * inv[1]),
-                                      wp.max((pb[wp.static(pz)] - p[2]) * inv[2], 0.0))
-                        c_out = wp.min(wp.min((pb[wp.static(qx)] - p[0]) * inv[0], (pb[wp.static(qy)] - p[1]) * inv[1]),
-                                       wp.min((pb[wp.static(qz)] - p[2]) * inv[2], max_t))
+                        c_in = vmax(vmax((pb[wp.static(px)] - p[0]) * inv[0], (pb[wp.static(py)] - p[1]) * inv[1]),
+                                      vmax((pb[wp.static(pz)] - p[2]) * inv[2], 0.0))
+                        c_out = vmin(vmin((pb[wp.static(qx)] - p[0]) * inv[0], (pb[wp.static(qy)] - p[1]) * inv[1]),
+                                       vmin((pb[wp.static(qz)] - p[2]) * inv[2], max_t))
                         if c_in > c_out:
                             continue
                     if prim_test(p, s, c, verts, normals):
