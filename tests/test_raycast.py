@@ -307,3 +307,37 @@ def test_shadows_dispatch_and_errors(rng):
         ws.shadows(scene, rec, LIGHTS["rect"], method="magic")
     with pytest.raises(TypeError):
         ws.shadows(scene, rec.positions, LIGHTS["rect"])
+
+
+@pytest.mark.parametrize("crowded", [True, False])
+def test_lists_probe_stops_at_its_first_run_where_lists_overflow(rng, monkeypatch, crowded):
+    # crowded: scattered receivers under a dense soup, every group's list overflows, so the probe
+    # must choose rays after one launch; sparse: a few small casters, lists hold, the probe times on
+    import warp as wp
+
+    n = 3000 if crowded else 6
+    pts, idx = random_soup(rng, n, spread=1.0, size=0.25 if crowded else 0.05)
+    scene = ws.Scene.from_arrays(pts, idx)
+    if crowded:
+        rec = ws.Receivers.from_points(rng.uniform(-1.5, 1.5, (64 * rc.HARD_GROUP, 3)) * [1, 0, 1] + [0, -1.4, 0])
+    else:
+        g = np.linspace(-1.5, 1.5, 46)
+        rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [-1.4], g), -1).reshape(-1, 3))
+    real_launch, real_probe = wp.launch, rc._probe_lists
+    launches, picks = [], []
+
+    def probe(*a, **k):
+        monkeypatch.setattr(wp, "launch", lambda *x, **y: (launches.append(1), real_launch(*x, **y))[1])
+        try:
+            picks.append(real_probe(*a, **k))
+        finally:
+            monkeypatch.setattr(wp, "launch", real_launch)
+        return picks[-1]
+
+    monkeypatch.setattr(rc, "_probe_lists", probe)
+    a = raycast(scene, rec, LIGHTS["point"], threads=1)
+    _assert_same(a, raycast_oracle(scene, rec, LIGHTS["point"]))
+    if crowded:
+        assert picks == [False] and len(launches) == 1
+    else:
+        assert len(launches) >= 6  # both ways timed at three places at least

@@ -72,6 +72,9 @@ MORTON_ORDER = True
 #: A miss clears it until the next blocker found (even or 1.04-1.09x against keeping it: blobs,
 #: soup); two or four recent blockers paid less than one (one run: tree, soup, blobs, city vertices).
 OCCLUDER_CACHE = True
+#: The lists probe stops at its first run, choosing rays, where fewer of that run's threads than
+#: this fraction gathered a list that did not overflow.
+PROBE_MIN_GATHERED = 0.25
 # the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
 _GatherStack = wp.types.vector(length=_GATHER_STACK, dtype=wp.int32)
@@ -440,6 +443,12 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
             start = (launches - block) * place // 7
             wp.launch(kernel, dim=block, inputs=[start, *inputs, budget], outputs=outputs, device=device)
             spent[arm] += time.thread_time() - t0
+            if k == 0 and arm == 0:
+                # where most lists overflow, the threads gather and then walk the BVH all the same:
+                # lists cannot pay, and the rest of the probe would only cost time
+                g = outputs[2].numpy()[start:start + block]
+                if np.count_nonzero(g >= 0) < PROBE_MIN_GATHERED * len(g):
+                    return False
         if k >= 2 and (spent[1] > 1.5 * spent[0] or spent[0] > 1.5 * spent[1]):
             break
     return spent[0] <= spent[1]
