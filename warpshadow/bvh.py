@@ -9,10 +9,13 @@ Build: binned SAH (``BINS`` bins per axis, all three axes), one kernel launch pe
 tree, a thread per node of that level binning and partitioning its primitives in place
 (:func:`split_nodes_kernel`); a node whose centroids all fall in one bin is split at its middle.
 It replaced a vectorised NumPy build of the same splits: 0.24 s to 0.03 s of CPU on the tree's 32k
-triangles, the same node count and depth, the same trace times (one run, bench rows). Layout: 4-wide nodes (a binary node and its inner children collapsed into one),
-each node's four boxes in one row (``NodeBoxes``), so a visit tests all children from one
-contiguous load; each entry's slab test takes its near and far planes by the ray's direction
-signs. Leaves list primitives in BVH order, each with its own box, tested before the predicate.
+triangles, the same node count and depth, the same trace times (one run, bench rows). Layout:
+4-wide nodes collapsed from the binary tree greedily (the largest inner entry opened first,
+:func:`_collapse_greedy`), each node's four boxes in one row (``NodeBoxes``), so a visit tests all
+children from one contiguous load; each entry's slab test takes its near and far planes by the
+ray's direction signs, the walk compiled once per octant of the direction so that those planes
+sit at constant offsets (:func:`_make_octant_walk`). Leaves list primitives in BVH order, each
+with its own box (one 6-float record, ``PrimBox``), tested before the predicate.
 Refit: the boxes recomputed bottom-up from new caster boxes, the topology kept
 (``ShadowPipeline`` between frames).
 
@@ -20,7 +23,13 @@ Measured (bench/raycast.py rows soup and blobs, one-thread CPU time against Embr
 run, a shared 2-core machine): 4-wide traced 1.5-2x faster than 2-wide; the sign-picked slab planes
 1.3-1.4x faster than min/max of both; per-primitive boxes 1.2-1.4x; leaf sizes 1-8 and 8-32 bins
 within the noise (4 and 16 kept); visiting the nearest child first paid nothing for any-hit rays,
-nor did branch-free pushes. It stays 2-3x slower than Embree's SIMD traversal per thread.
+nor did branch-free pushes. Later (in-process A/B runs, one thread, bits equal; soup, blobs, city
+vertices, tree): the walk per octant 1.04-1.29x on hard rows, even on soft ones; primitive boxes by
+octant planes 1.03-1.10x; compare-and-select for min/max 1.03-1.14x; greedy collapse 1.01-1.03x;
+dropped: 8-wide nodes 0.90-0.97x (the walk alone, two runs), a node's boxes and refs in one
+128-byte row 1.00x (two processes in turn), starting each segment from a cut through the tree below
+the nodes its thread's sweep meets (4-16 entries: 0.70-0.99x, 1.14x on city vertices soft). It
+stays about 2x slower than Embree's SIMD traversal per thread.
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
@@ -46,8 +55,6 @@ WIDTH = 4
 LEAF_SIZE = 4
 #: Whether wide nodes are filled greedily (:func:`_collapse_greedy`) rather than two binary levels each.
 GREEDY_COLLAPSE = True
-#: Whether the walk is compiled once per octant of the ray direction (:func:`_make_octant_walk`).
-OCTANT_WALK = True
 #: Whether a leaf tests each primitive's own box before the predicate.
 PRIM_BOXES = True
 #: Deepest traversal stack; a 4-wide tree ``d`` levels deep needs at most ``3 d + 1`` slots.
@@ -557,58 +564,6 @@ def make_any_hit(prim_test, translucent: bool):
     blobs). The walk is compiled once per octant of ``d`` (:func:`_make_octant_walk`), so that those
     planes sit at constant offsets. Children are not ordered: for any-hit queries ordering by entry
     distance paid nothing measurable."""
-    if not OCTANT_WALK:
-        @wp.func
-        def dynamic_query(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, d: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
-                  normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
-            inv = inverse_direction(d)
-            w = wp.static(WIDTH)
-            nx = wp.where(inv[0] >= 0.0, 0, 3 * w)
-            ny = wp.where(inv[1] >= 0.0, w, 4 * w)
-            nz = wp.where(inv[2] >= 0.0, 2 * w, 5 * w)
-            fx = 3 * w - nx
-            fy = 5 * w - ny
-            fz = 7 * w - nz
-            met = bool(False)
-            total = wp.int64(0)
-            hit = int(-1)
-            stack = _Stack()
-            stack[0] = 0
-            top = int(1)
-            while top > 0:
-                top -= 1
-                node = stack[top]
-                b = nodes.box[node]
-                refs = nodes.ref[node]
-                for k in range(wp.static(WIDTH)):
-                    t_in = wp.max(wp.max((b[nx + k] - p[0]) * inv[0], (b[ny + k] - p[1]) * inv[1]),
-                                  wp.max((b[nz + k] - p[2]) * inv[2], 0.0))
-                    t_out = wp.min(wp.min((b[fx + k] - p[0]) * inv[0], (b[fy + k] - p[1]) * inv[1]),
-                                   wp.min((b[fz + k] - p[2]) * inv[2], max_t))
-                    if t_in > t_out:
-                        continue
-                    r = refs[k]
-                    if r >= 0:
-                        stack[top] = r
-                        top += 1
-                        continue
-                    span = leaf_range(r)
-                    for c in range(span[0], span[1]):
-                        if wp.static(PRIM_BOXES):
-                            pb = nodes.pbox[c]
-                            if slab_enter(wp.vec3(pb[0], pb[1], pb[2]), wp.vec3(pb[3], pb[4], pb[5]), p, inv, max_t) < 0.0:
-                                continue
-                        if prim_test(p, s, c, verts, normals):
-                            met = True
-                            if wp.static(not translucent):
-                                return met, total, c
-                            if depth[c] < wp.int64(0) or total < wp.int64(0):
-                                return met, wp.int64(-1), hit
-                            total = total + depth[c]
-            return met, total, hit
-
-
-        return dynamic_query
     w0, w1, w2, w3, w4, w5, w6, w7 = (_make_octant_walk(prim_test, translucent, o) for o in range(8))
 
     @wp.func

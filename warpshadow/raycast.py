@@ -14,7 +14,8 @@ light, one receiver and its light frustum (the pyramid over the light's bounding
 planes cull further); for hard shadows, ``HARD_GROUP`` consecutive receivers (a camera row) and the
 volume swept from their box to the light. Its segments then test only that list. A crowded list
 (more than ``MAX_CANDIDATES``) falls back to one BVH ray query per segment, and where lists do not
-pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off.
+pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off
+(at its first run already where most of that run's lists overflow).
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
 Occluder cache. Opaque casters: a thread first tests the caster that blocked its last blocked
