@@ -44,7 +44,8 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["BINS", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap", "empty_nodes", "leaf_range", "make_any_hit",
+__all__ = ["BINS", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap", "empty_nodes",
+           "leaf_range", "make_any_hit",
            "morton_order", "incoherent"]
 
 #: SAH bins per axis.
