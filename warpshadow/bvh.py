@@ -9,10 +9,13 @@ Build: binned SAH (``BINS`` bins per axis, all three axes), one kernel launch pe
 tree, a thread per node of that level binning and partitioning its primitives in place
 (:func:`split_nodes_kernel`); a node whose centroids all fall in one bin is split at its middle.
 It replaced a vectorised NumPy build of the same splits: 0.24 s to 0.03 s of CPU on the tree's 32k
-triangles, the same node count and depth, the same trace times (one run, bench rows). Layout: 4-wide nodes (a binary node and its inner children collapsed into one),
-each node's four boxes in one row (``NodeBoxes``), so a visit tests all children from one
-contiguous load; each entry's slab test takes its near and far planes by the ray's direction
-signs. Leaves list primitives in BVH order, each with its own box, tested before the predicate.
+triangles, the same node count and depth, the same trace times (one run, bench rows). Layout:
+4-wide nodes collapsed from the binary tree greedily (the largest inner entry opened first,
+:func:`_collapse_greedy`), each node's four boxes in one row (``NodeBoxes``), so a visit tests all
+children from one contiguous load; each entry's slab test takes its near and far planes by the
+ray's direction signs, the walk compiled once per octant of the direction so that those planes
+sit at constant offsets (:func:`_make_octant_walk`). Leaves list primitives in BVH order, each
+with its own box (one 6-float record, ``PrimBox``), tested before the predicate.
 Refit: the boxes recomputed bottom-up from new caster boxes, the topology kept
 (``ShadowPipeline`` between frames).
 
@@ -20,7 +23,13 @@ Measured (bench/raycast.py rows soup and blobs, one-thread CPU time against Embr
 run, a shared 2-core machine): 4-wide traced 1.5-2x faster than 2-wide; the sign-picked slab planes
 1.3-1.4x faster than min/max of both; per-primitive boxes 1.2-1.4x; leaf sizes 1-8 and 8-32 bins
 within the noise (4 and 16 kept); visiting the nearest child first paid nothing for any-hit rays,
-nor did branch-free pushes. It stays 2-3x slower than Embree's SIMD traversal per thread.
+nor did branch-free pushes. Later (in-process A/B runs, one thread, bits equal; soup, blobs, city
+vertices, tree): the walk per octant 1.04-1.29x on hard rows, even on soft ones; primitive boxes by
+octant planes 1.03-1.10x; compare-and-select for min/max 1.03-1.14x; greedy collapse 1.01-1.03x;
+dropped: 8-wide nodes 0.90-0.97x (the walk alone, two runs), a node's boxes and refs in one
+128-byte row 1.00x (two processes in turn), starting each segment from a cut through the tree below
+the nodes its thread's sweep meets (4-16 entries: 0.70-0.99x, 1.14x on city vertices soft). It
+stays about 2x slower than Embree's SIMD traversal per thread.
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
@@ -35,7 +44,8 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["BINS", "WIDTH", "BvhNodes", "SegmentBvh", "boxes_overlap", "empty_nodes", "leaf_range", "make_any_hit",
+__all__ = ["BINS", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap", "empty_nodes",
+           "leaf_range", "make_any_hit",
            "morton_order", "incoherent"]
 
 #: SAH bins per axis.
@@ -44,6 +54,8 @@ BINS = 16
 WIDTH = 4
 #: Primitives per leaf.
 LEAF_SIZE = 4
+#: Whether wide nodes are filled greedily (:func:`_collapse_greedy`) rather than two binary levels each.
+GREEDY_COLLAPSE = True
 #: Whether a leaf tests each primitive's own box before the predicate.
 PRIM_BOXES = True
 #: Deepest traversal stack; a 4-wide tree ``d`` levels deep needs at most ``3 d + 1`` slots.
@@ -62,6 +74,10 @@ _INV_ZERO = 1.0e30
 
 
 NodeBoxes = wp.types.vector(length=6 * WIDTH, dtype=wp.float32)
+NodeRefs = wp.types.vector(length=WIDTH, dtype=wp.int32)
+#: A primitive's own box, ``lo.xyz, hi.xyz``: one record, so that a leaf's boxes are read from one
+#: place (two arrays ``lo`` and ``hi`` cost a second cache line per primitive).
+PrimBox = wp.types.vector(length=6, dtype=wp.float32)
 
 
 @wp.struct
@@ -73,17 +89,16 @@ class BvhNodes:
     (its box inverted, ``lo = +inf, hi = -inf``, so that no test ever enters it)."""
 
     box: wp.array[NodeBoxes]
-    ref: wp.array[wp.vec4i]
-    plo: wp.array[wp.vec3]  # each primitive's own box, in BVH order
-    phi: wp.array[wp.vec3]
+    ref: wp.array[NodeRefs]
+    pbox: wp.array[PrimBox]  # each primitive's own box, in BVH order
 
 
 def empty_nodes(device: str = "cpu") -> BvhNodes:
     """A :class:`BvhNodes` with no entries, for kernels that take one and do not walk it."""
     nodes = BvhNodes()
-    nodes.plo, nodes.phi = (wp.zeros(0, dtype=wp.vec3, device=device) for _ in range(2))
+    nodes.pbox = wp.zeros(0, dtype=PrimBox, device=device)
     nodes.box = wp.zeros(0, dtype=NodeBoxes, device=device)
-    nodes.ref = wp.zeros(0, dtype=wp.vec4i, device=device)
+    nodes.ref = wp.zeros(0, dtype=NodeRefs, device=device)
     return nodes
 
 
@@ -274,17 +289,80 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
             "left": left, "right": right, "parent": np.concatenate(parent_all), "depth": np.concatenate(depth_all)}
 
 
+def _half_area_np(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    e = np.maximum(hi - lo, 0.0)
+    return e[:, 0] * e[:, 1] + e[:, 1] * e[:, 2] + e[:, 2] * e[:, 0]
+
+
+def _binary_boxes(tree: dict, lowers: np.ndarray, uppers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every binary node's box from the primitives' boxes (in BVH order), bottom-up."""
+    t = tree
+    count = len(t["left"])
+    lo = np.empty((count, 3))
+    hi = np.empty((count, 3))
+    leaves = np.flatnonzero(t["left"] < 0)
+    starts = t["begin"][leaves]
+    srt = np.argsort(starts)
+    lo[leaves[srt]] = np.minimum.reduceat(lowers, starts[srt], axis=0)
+    hi[leaves[srt]] = np.maximum.reduceat(uppers, starts[srt], axis=0)
+    inner = np.flatnonzero(t["left"] >= 0)
+    d = t["depth"][inner]
+    for level in range(int(d.max(initial=0)), -1, -1):
+        k = inner[d == level]
+        a, b = t["left"][k], t["right"][k]
+        lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+    return lo, hi
+
+
+def _collapse_greedy(tree: dict, width: int, area: np.ndarray) -> dict:
+    """``width``-wide nodes from the binary tree, each filled greedily: starting from a binary
+    node's two children, the inner entry of largest ``area`` is replaced by its two children until
+    ``width`` entries are held or all are leaves (as Embree's wide BVHs are collapsed). Fewer,
+    fuller nodes than :func:`_collapse`, which leaves a slot empty wherever a leaf sits one level
+    up. Same return as :func:`_collapse`, wide nodes breadth first, plus ``depth``, the most wide
+    nodes on a path from the root."""
+    left, right, area = tree["left"].tolist(), tree["right"].tolist(), area.tolist()
+    if left[0] < 0:  # the root is a leaf
+        return _collapse(tree, width) | {"depth": 1}
+    kept, rows, level = [0], [], [1]
+    i = 0
+    while i < len(kept):
+        x = kept[i]
+        ents = [left[x], right[x]]
+        while len(ents) < width:
+            best, best_area = -1, -1.0
+            for j, e in enumerate(ents):
+                if left[e] >= 0 and area[e] > best_area:
+                    best, best_area = j, area[e]
+            if best < 0:
+                break
+            e = ents[best]
+            ents[best:best + 1] = [left[e], right[e]]
+        for e in ents:
+            if left[e] >= 0:
+                kept.append(e)
+                level.append(level[i] + 1)
+        rows.append(ents + [-1] * (width - len(ents)))
+        i += 1
+    return {"kept": np.array(kept), "entries": np.array(rows, dtype=np.int64), "depth": max(level)}
+
+
 def _collapse(tree: dict, width: int) -> dict:
-    """4-wide nodes from the binary tree: the inner binary nodes at even depth, each holding its
-    grandchildren (or a child itself where that child is a leaf). Returns per wide node ``width``
-    entries of binary node ids (-1 unused) and the binary nodes kept as wide nodes (root first)."""
+    """``width``-wide nodes from the binary tree (``width`` a power of two, ``2**j``): the inner
+    binary nodes at depths divisible by ``j``, each holding its descendants ``j`` levels down (or
+    a leaf met on the way). Returns per wide node ``width`` entries of binary node ids (-1 unused)
+    and the binary nodes kept as wide nodes (root first)."""
     left, right, depth = tree["left"], tree["right"], tree["depth"]
-    kept = np.flatnonzero((left >= 0) & (depth % 2 == 0))
-    cols = []
-    for child in (left[kept], right[kept]):
-        deep = left[child] >= 0
-        cols.append(np.where(deep, left[child], child))
-        cols.append(np.where(deep, right[child], -1))
+    levels = int(width).bit_length() - 1
+    kept = np.flatnonzero((left >= 0) & (depth % levels == 0))
+    cols = [left[kept], right[kept]]
+    for _ in range(levels - 1):
+        nxt = []
+        for child in cols:
+            deep = (child >= 0) & (left[np.maximum(child, 0)] >= 0)
+            nxt.append(np.where(deep, left[np.maximum(child, 0)], child))
+            nxt.append(np.where(deep, right[np.maximum(child, 0)], -1))
+        cols = nxt
     entries = np.stack(cols, 1)
     if not len(kept):  # the root is a leaf
         kept = np.array([0])
@@ -319,9 +397,16 @@ class SegmentBvh:
         self._tree = _build_binary(lowers, uppers, self.leaf_size, device)
         self.order = self._tree["perm"]
         self.depth = int(self._tree["depth"].max()) + 1
-        if (width - 1) * (self.depth + 1) // 2 + 1 > STACK:  # wide levels: two binary levels each
-            raise ValueError(f"BVH too deep ({self.depth} levels) for the traversal stack")
-        self._wide = _collapse(self._tree, width)
+        self._wide = None
+        if GREEDY_COLLAPSE:
+            blo, bhi = _binary_boxes(self._tree, lowers[self.order], uppers[self.order])
+            wide = _collapse_greedy(self._tree, width, _half_area_np(blo, bhi))
+            if (width - 1) * wide["depth"] + 1 <= STACK:  # (a wide node pushes at most width - 1 more)
+                self._wide = wide
+        if self._wide is None:
+            if (width - 1) * (self.depth // (width.bit_length() - 1) + 1) + 1 > STACK:  # log2(width) levels a wide one
+                raise ValueError(f"BVH too deep ({self.depth} levels) for the traversal stack")
+            self._wide = _collapse(self._tree, width)
         t, w = self._tree, self._wide
         wide_of = np.full(len(t["left"]), -1)
         wide_of[w["kept"]] = np.arange(len(w["kept"]))
@@ -331,10 +416,9 @@ class SegmentBvh:
         ref = np.where(e < 0, _EMPTY, np.where(leaf, packed, wide_of[np.maximum(e, 0)]))
         self._ref = ref.reshape(-1).astype(np.int32)
         self.nodes = BvhNodes()
-        self.nodes.ref = wp.array(self._ref.reshape(-1, WIDTH), dtype=wp.vec4i, device=device)
+        self.nodes.ref = wp.array(self._ref.reshape(-1, WIDTH), dtype=NodeRefs, device=device)
         self.nodes.box = wp.zeros(len(self._ref) // WIDTH, dtype=NodeBoxes, device=device)
-        self.nodes.plo = wp.zeros(len(lowers), dtype=wp.vec3, device=device)
-        self.nodes.phi = wp.zeros(len(lowers), dtype=wp.vec3, device=device)
+        self.nodes.pbox = wp.zeros(len(lowers), dtype=PrimBox, device=device)
         self.refit(lowers, uppers)
 
     @property
@@ -344,30 +428,15 @@ class SegmentBvh:
     def refit(self, lowers, uppers) -> None:
         """New boxes ``(C, 3)`` (in the caller's primitive order), same topology: node boxes are
         recomputed bottom-up, deepest level first."""
-        t = self._tree
         lowers = np.asarray(lowers, np.float64).reshape(-1, 3)[self.order]
         uppers = np.asarray(uppers, np.float64).reshape(-1, 3)[self.order]
-        count = len(t["left"])
-        lo = np.empty((count, 3))
-        hi = np.empty((count, 3))
-        leaves = np.flatnonzero(t["left"] < 0)
-        starts = t["begin"][leaves]
-        srt = np.argsort(starts)
-        lo[leaves[srt]] = np.minimum.reduceat(lowers, starts[srt], axis=0)
-        hi[leaves[srt]] = np.maximum.reduceat(uppers, starts[srt], axis=0)
-        inner = np.flatnonzero(t["left"] >= 0)
-        d = t["depth"][inner]
-        for level in range(int(d.max(initial=0)), -1, -1):
-            k = inner[d == level]
-            a, b = t["left"][k], t["right"][k]
-            lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+        lo, hi = _binary_boxes(self._tree, lowers, uppers)
         e = self._wide["entries"].reshape(-1)
         elo = np.where((e < 0)[:, None], np.inf, lo[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
         ehi = np.where((e < 0)[:, None], -np.inf, hi[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
         rows = np.concatenate([elo.transpose(0, 2, 1), ehi.transpose(0, 2, 1)], 1)  # (nodes, 6, WIDTH)
         self.nodes.box.assign(rows.reshape(-1, 6 * WIDTH))
-        self.nodes.plo.assign(lowers.astype(np.float32))
-        self.nodes.phi.assign(uppers.astype(np.float32))
+        self.nodes.pbox.assign(np.concatenate([lowers, uppers], 1).astype(np.float32))
 
 
 @wp.func
@@ -408,30 +477,36 @@ def inverse_direction(d: wp.vec3) -> wp.vec3:
     return inv
 
 
-def make_any_hit(prim_test, translucent: bool):
-    """``query(nodes, p, s, d, max_t, verts, normals, depth) -> (met, total, hit)``: walk the BVH along
-    ``p + t d``, ``t`` in ``[0, max_t]``, and test each primitive ``c`` of the leaves it reaches
-    (whose own box it meets, when ``PRIM_BOXES``) with ``prim_test(p, s, c, verts, normals)``.
-    Opaque: stops at the first blocking primitive. Translucent: sums the optical depths
-    ``depth[c]`` of all blocking primitives (-1 once an opaque one is met). ``hit``: the blocking
-    primitive an opaque query stopped at (for occluder caching), else -1.
+# ``wp.max`` / ``wp.min`` are fmaxf / fminf, which must pass over a NaN: three instructions each.
+# The slab values are never NaN (a finite point, a finite nonzero ``inv``, boxes finite or +-inf),
+# so a plain compare-and-select, one maxss / minss, gives the same values: 1.03-1.14x on the
+# walk (in-process A/B, one thread: soup, blobs, city vertices hard and soft, bits equal).
+@wp.func
+def _max_fast(a: float, b: float) -> float:
+    return wp.where(a > b, a, b)
 
-    Each entry's slab test takes its near and far planes by the signs of ``d`` (offsets into the
-    node's boxes chosen once per ray), so it needs no min/max per axis: measured 1.3-1.4x faster
-    than testing both planes (one run, bench soup and blobs). Children are not ordered: for any-hit
-    queries ordering by entry distance paid nothing measurable."""
+
+@wp.func
+def _min_fast(a: float, b: float) -> float:
+    return wp.where(a < b, a, b)
+
+
+def _make_octant_walk(prim_test, translucent: bool, octant: int):
+    """The walk of :func:`make_any_hit` for rays whose direction has the signs of ``octant`` (bit
+    ``a`` set: ``d[a] >= 0``), so that each entry's near and far planes sit at constant offsets in
+    the node's row: the compiler then reads them straight from the node, where offsets chosen per
+    ray made it copy the row and keep 24 offsets per ray."""
+    w = WIDTH
+    nx, ny, nz = (0 if octant & 1 else 3 * w), (w if octant & 2 else 4 * w), (2 * w if octant & 4 else 5 * w)
+    fx, fy, fz = 3 * w - nx, 5 * w - ny, 7 * w - nz
+    # the same for a primitive's box, lo.xyz, hi.xyz
+    px, py, pz = (0 if octant & 1 else 3), (1 if octant & 2 else 4), (2 if octant & 4 else 5)
+    qx, qy, qz = 3 - px, 5 - py, 7 - pz
+    vmax, vmin = _max_fast, _min_fast
 
     @wp.func
-    def query(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, d: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
-              normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
-        inv = inverse_direction(d)
-        w = wp.static(WIDTH)
-        nx = wp.where(inv[0] >= 0.0, 0, 3 * w)
-        ny = wp.where(inv[1] >= 0.0, w, 4 * w)
-        nz = wp.where(inv[2] >= 0.0, 2 * w, 5 * w)
-        fx = 3 * w - nx
-        fy = 5 * w - ny
-        fz = 7 * w - nz
+    def walk(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, inv: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
+             normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
         met = bool(False)
         total = wp.int64(0)
         hit = int(-1)
@@ -444,10 +519,10 @@ def make_any_hit(prim_test, translucent: bool):
             b = nodes.box[node]
             refs = nodes.ref[node]
             for k in range(wp.static(WIDTH)):
-                t_in = wp.max(wp.max((b[nx + k] - p[0]) * inv[0], (b[ny + k] - p[1]) * inv[1]),
-                              wp.max((b[nz + k] - p[2]) * inv[2], 0.0))
-                t_out = wp.min(wp.min((b[fx + k] - p[0]) * inv[0], (b[fy + k] - p[1]) * inv[1]),
-                               wp.min((b[fz + k] - p[2]) * inv[2], max_t))
+                t_in = vmax(vmax((b[wp.static(nx) + k] - p[0]) * inv[0], (b[wp.static(ny) + k] - p[1]) * inv[1]),
+                              vmax((b[wp.static(nz) + k] - p[2]) * inv[2], 0.0))
+                t_out = vmin(vmin((b[wp.static(fx) + k] - p[0]) * inv[0], (b[wp.static(fy) + k] - p[1]) * inv[1]),
+                               vmin((b[wp.static(fz) + k] - p[2]) * inv[2], max_t))
                 if t_in > t_out:
                     continue
                 r = refs[k]
@@ -458,7 +533,12 @@ def make_any_hit(prim_test, translucent: bool):
                 span = leaf_range(r)
                 for c in range(span[0], span[1]):
                     if wp.static(PRIM_BOXES):
-                        if slab_enter(nodes.plo[c], nodes.phi[c], p, inv, max_t) < 0.0:
+                        pb = nodes.pbox[c]
+                        c_in = vmax(vmax((pb[wp.static(px)] - p[0]) * inv[0], (pb[wp.static(py)] - p[1]) * inv[1]),
+                                      vmax((pb[wp.static(pz)] - p[2]) * inv[2], 0.0))
+                        c_out = vmin(vmin((pb[wp.static(qx)] - p[0]) * inv[0], (pb[wp.static(qy)] - p[1]) * inv[1]),
+                                       vmin((pb[wp.static(qz)] - p[2]) * inv[2], max_t))
+                        if c_in > c_out:
                             continue
                     if prim_test(p, s, c, verts, normals):
                         met = True
@@ -468,5 +548,44 @@ def make_any_hit(prim_test, translucent: bool):
                             return met, wp.int64(-1), hit
                         total = total + depth[c]
         return met, total, hit
+
+    return walk
+
+
+def make_any_hit(prim_test, translucent: bool):
+    """``query(nodes, p, s, d, max_t, verts, normals, depth) -> (met, total, hit)``: walk the BVH along
+    ``p + t d``, ``t`` in ``[0, max_t]``, and test each primitive ``c`` of the leaves it reaches
+    (whose own box it meets, when ``PRIM_BOXES``) with ``prim_test(p, s, c, verts, normals)``.
+    Opaque: stops at the first blocking primitive. Translucent: sums the optical depths
+    ``depth[c]`` of all blocking primitives (-1 once an opaque one is met). ``hit``: the blocking
+    primitive an opaque query stopped at (for occluder caching), else -1.
+
+    Each entry's slab test takes its near and far planes by the signs of ``d``, so it needs no
+    min/max per axis: measured 1.3-1.4x faster than testing both planes (one run, bench soup and
+    blobs). The walk is compiled once per octant of ``d`` (:func:`_make_octant_walk`), so that those
+    planes sit at constant offsets. Children are not ordered: for any-hit queries ordering by entry
+    distance paid nothing measurable."""
+    w0, w1, w2, w3, w4, w5, w6, w7 = (_make_octant_walk(prim_test, translucent, o) for o in range(8))
+
+    @wp.func
+    def query(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, d: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
+              normals: wp.array[wp.vec3], depth: wp.array[wp.int64]):
+        inv = inverse_direction(d)
+        octant = wp.where(inv[0] >= 0.0, 1, 0) + wp.where(inv[1] >= 0.0, 2, 0) + wp.where(inv[2] >= 0.0, 4, 0)
+        if octant < 4:
+            if octant < 2:
+                if octant == 0:
+                    return w0(nodes, p, s, inv, max_t, verts, normals, depth)
+                return w1(nodes, p, s, inv, max_t, verts, normals, depth)
+            if octant == 2:
+                return w2(nodes, p, s, inv, max_t, verts, normals, depth)
+            return w3(nodes, p, s, inv, max_t, verts, normals, depth)
+        if octant < 6:
+            if octant == 4:
+                return w4(nodes, p, s, inv, max_t, verts, normals, depth)
+            return w5(nodes, p, s, inv, max_t, verts, normals, depth)
+        if octant == 6:
+            return w6(nodes, p, s, inv, max_t, verts, normals, depth)
+        return w7(nodes, p, s, inv, max_t, verts, normals, depth)
 
     return query

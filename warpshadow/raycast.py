@@ -14,7 +14,8 @@ light, one receiver and its light frustum (the pyramid over the light's bounding
 planes cull further); for hard shadows, ``HARD_GROUP`` consecutive receivers (a camera row) and the
 volume swept from their box to the light. Its segments then test only that list. A crowded list
 (more than ``MAX_CANDIDATES``) falls back to one BVH ray query per segment, and where lists do not
-pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off.
+pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off
+(at its first run already where most of that run's lists overflow).
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
 Occluder cache. Opaque casters: a thread first tests the caster that blocked its last blocked
@@ -72,6 +73,9 @@ MORTON_ORDER = True
 #: A miss clears it until the next blocker found (even or 1.04-1.09x against keeping it: blobs,
 #: soup); two or four recent blockers paid less than one (one run: tree, soup, blobs, city vertices).
 OCCLUDER_CACHE = True
+#: The lists probe stops at its first run, choosing rays, where fewer of that run's threads than
+#: this fraction gathered a list that did not overflow.
+PROBE_MIN_GATHERED = 0.25
 # the list, and its length (or -1: no list) in the last slot: Warp passes vectors by value
 _Candidates = wp.types.vector(length=MAX_CANDIDATES + 1, dtype=wp.int32)
 _GatherStack = wp.types.vector(length=_GATHER_STACK, dtype=wp.int32)
@@ -169,7 +173,8 @@ def _gather(
                     continue
                 span = leaf_range(r)
                 for item in range(span[0], span[1]):
-                    if not boxes_overlap(bvh.plo[item], bvh.phi[item], qlo, qhi):
+                    pb = bvh.pbox[item]
+                    if not boxes_overlap(wp.vec3(pb[0], pb[1], pb[2]), wp.vec3(pb[3], pb[4], pb[5]), qlo, qhi):
                         continue
                     visits += 1
                     if visits > max_visits or n == MAX_CANDIDATES:
@@ -439,6 +444,12 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
             start = (launches - block) * place // 7
             wp.launch(kernel, dim=block, inputs=[start, *inputs, budget], outputs=outputs, device=device)
             spent[arm] += time.thread_time() - t0
+            if k == 0 and arm == 0:
+                # where most lists overflow, the threads gather and then walk the BVH all the same:
+                # lists cannot pay, and the rest of the probe would only cost time
+                g = outputs[2].numpy()[start:start + block]
+                if np.count_nonzero(g >= 0) < PROBE_MIN_GATHERED * len(g):
+                    return False
         if k >= 2 and (spent[1] > 1.5 * spent[0] or spent[0] > 1.5 * spent[1]):
             break
     return spent[0] <= spent[1]
