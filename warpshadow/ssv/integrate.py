@@ -202,6 +202,17 @@ def _clip_planes(p: wp.vec3d, r: wp.vec3d, a: wp.vec3d, b: wp.vec3d, nl: wp.vec3
 
 
 @wp.func
+def _all_bits(bits: wp.array2d[wp.uint32], i: int, m: int):
+    """Receiver ``i``'s ``m`` bits all set."""
+    for w in range(bits.shape[1]):
+        left = m - 32 * w
+        if left >= 32:
+            bits[i, w] = ~wp.uint32(0)
+        else:
+            bits[i, w] = (wp.uint32(1) << wp.uint32(left)) - wp.uint32(1)
+
+
+@wp.func
 def _hit_bit(bits: wp.array2d[wp.uint32], i: int, js: int):
     bits[i, js // 32] = bits[i, js // 32] | (wp.uint32(1) << wp.uint32(js % 32))
 
@@ -353,17 +364,13 @@ def ssv_kernel(
         met, total = _trace(p32, samples[0], bvh, verts, normals, depth)
         nref = 1
         if met:
-            for w in range(bits.shape[1]):
-                left = m - 32 * w
-                if left >= 32:
-                    bits[i, w] = ~wp.uint32(0)
-                else:
-                    bits[i, w] = (wp.uint32(1) << wp.uint32(left)) - wp.uint32(1)
+            _all_bits(bits, i, m)
     elif code == 0:
         row = i - scratch_base
         r = to_f64(samples[inp.start])
         tie = delta * (wp.length(inp.light_centre - p) + inp.light_radius)  # delta * a bound of |s - p|
         best = int(2147483647)
+        worst = int(-2147483647)  # the largest rel of an unflagged sample (flat lights)
         free_best = int(2147483647)
         ref = int(-1)
         fl = m + inp.box_c.shape[0]  # the row's flags start here (see make_over_samples)
@@ -417,24 +424,42 @@ def ssv_kernel(
                 if eo[0] != 0:
                     code = FALLBACK_TIE
                     break
-            if code == 0:
-                for js in range(m):
-                    b64 = m + js // 64
-                    b16 = m + inp.off16 + js // 16
-                    b4 = m + inp.off4 + js // 4
-                    rel = scratch[row, js] + scratch[row, b64] + scratch[row, b16] + scratch[row, b4]
-                    flag = int(0)
+            if code == 0 and nunit == 0 and direct == 0:
+                # every sample free (the common case): rel, its least (the first sample of it is r*), its most
+                for q in range((m + 3) // 4):
+                    base = scratch[row, m + q // 16] + scratch[row, m + inp.off16 + q // 4] + scratch[row, m + inp.off4 + q]
+                    for js in range(4 * q, wp.min(4 * q + 4, m)):
+                        rel = scratch[row, js] + base
+                        scratch[row, js] = rel
+                        worst = wp.max(worst, rel)
+                        if rel < best:
+                            best = rel
+                            ref = js
+                free_best = best
+            elif code == 0:
+                # each sample's rel: its own counter plus its runs' (read once per run of 4)
+                for q in range((m + 3) // 4):
+                    b64 = m + q // 16
+                    b16 = m + inp.off16 + q // 4
+                    b4 = m + inp.off4 + q
+                    base = scratch[row, b64] + scratch[row, b16] + scratch[row, b4]
+                    fbase = int(0)
                     if nunit > 0:
-                        flag = (scratch[row, fl + js] + scratch[row, fl + b64] + scratch[row, fl + b16]
-                                + scratch[row, fl + b4])
-                        scratch[row, fl + js] = flag
-                    scratch[row, js] = rel
-                    if flag == 0:
-                        best = wp.min(best, rel)
-                        if rel < free_best:
-                            if direct == 0 or _hits(p32, samples[js], inp.direct, demoted, nd, verts) == 0:
-                                free_best = rel
-                                ref = js
+                        fbase = scratch[row, fl + b64] + scratch[row, fl + b16] + scratch[row, fl + b4]
+                    for js in range(4 * q, wp.min(4 * q + 4, m)):
+                        rel = scratch[row, js] + base
+                        scratch[row, js] = rel
+                        flag = int(0)
+                        if nunit > 0:
+                            flag = scratch[row, fl + js] + fbase
+                            scratch[row, fl + js] = flag
+                        if flag == 0:
+                            best = wp.min(best, rel)
+                            worst = wp.max(worst, rel)
+                            if rel < free_best:
+                                if direct == 0 or _hits(p32, samples[js], inp.direct, demoted, nd, verts) == 0:
+                                    free_best = rel
+                                    ref = js
         else:
             # any light: rel by the crossing of each silhouette with the triangle (p, r, s)
             for js in range(m):
@@ -470,7 +495,12 @@ def ssv_kernel(
             nref = 1
             if not met and best < free_best:
                 code = FALLBACK_REFERENCE  # a sample shallower than one with D = 0: rounding went wrong
-        if code == 0:
+        if code == 0 and keep_depth == 0 and direct == 0 and nunit == 0 and flat and (met or worst <= free_best):
+            # every sample alike: all behind the reference's blocker, or (a clear reference, no
+            # sample deeper than it) none blocked; the bits row is still zero then
+            if met:
+                _all_bits(bits, i, m)
+        elif code == 0:
             word = wp.uint32(0)  # a word of bits at a time, written once
             for js in range(m):
                 hits = int(0)
