@@ -77,7 +77,7 @@ def bench_row(name, args, emit, embree):
     from hpc import _embree
 
     scene, rec, light = ssv_scenes.build(name, args.side)
-    base = {"scene": name, "receivers": len(rec), "triangles": scene.num_triangles, "light": type(light).__name__,
+    base = {"scene": name, "config": repr(args.config), "receivers": len(rec), "triangles": scene.num_triangles, "light": type(light).__name__,
             "clock": "cpu" if args.cpu_time else "wall"}
     for m in args.samples:
         ref = raycast(scene, rec, light, samples=m)
@@ -85,7 +85,7 @@ def bench_row(name, args, emit, embree):
             row = {**base, "samples": m, "threads": threads}
 
             def run():
-                return ssv(scene, rec, light, samples=m, threads=threads)
+                return ssv(scene, rec, light, samples=m, threads=threads, config=args.config)
 
             sec, res = _median(run, args.repeats, before=cache.clear)
             emit({**row, "engine": "ssv cold", "seconds": sec, **_ssv_row(res, ref, len(rec))})
@@ -153,9 +153,13 @@ def main(argv=None) -> int:
     ap.add_argument("--million-worker", choices=["ssv", "embree"], help=argparse.SUPPRESS)
     ap.add_argument("--out", default=str(ROOT / "bench" / "out" / "ssv.jsonl"))
     ap.add_argument("--no-embree", dest="embree", action="store_false")
+    ap.add_argument("--config", default="{}", help='SsvConfig fields as JSON, e.g. \'{"leaf_edges": 8}\'')
     ap.add_argument("--cpu-time", action="store_true",
                     help="time by the process's CPU time (one thread only): steadier on a loaded machine")
     args = ap.parse_args(argv)
+    from warpshadow.ssv import SsvConfig
+
+    args.config = SsvConfig(**json.loads(args.config))
     if args.cpu_time:
         if args.threads != [1]:
             ap.error("--cpu-time counts the CPU time of all threads: use it with --threads 1")

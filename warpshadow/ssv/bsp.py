@@ -390,7 +390,7 @@ def _filter(node_count: int, src_start, src_count, src_edges, lo, hi, dev, light
 
 
 def build_bsp(points: np.ndarray, table: EdgeTable, light_centre: np.ndarray, light_radius: float, *,
-              leaf_edges: int = 24, leaf_receivers: int = 8, max_depth: int = 40, shrink: float = 0.9,
+              leaf_edges: int = 8, leaf_receivers: int = 8, max_depth: int = 40, shrink: float = 0.9,
               patience: int = 3, shaft: Shaft | None = None, threads: int | None = None) -> Bsp:
     """The BSP over receivers ``points`` ``(N, 3)`` for the potential silhouettes of ``table``;
     with a ``shaft`` (:func:`make_shaft`), every node's list also drops the edges that each of its

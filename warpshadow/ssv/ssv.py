@@ -31,7 +31,10 @@ class SsvConfig:
 
     Attributes:
         structure: ``"bsp"`` (P5, the default) or ``"hemicube"`` (P4).
-        leaf_edges, leaf_receivers, max_depth: the BSP's split rule (see :mod:`.bsp`).
+        leaf_edges, leaf_receivers, max_depth: the BSP's split rule (see :mod:`.bsp`). Eight
+            edges a leaf: on the Cornell box (38 potential silhouettes, 64k camera receivers) 24
+            left two leaves of 32k receivers with 21 candidates each, 8 leaves 5.5 (warm, one
+            thread, 125 -> 108 ms); the dense rows stop at ``leaf_receivers`` either way.
         resolution, per_level: the hemicube's finest cells a face side and its storage rule.
         delta: the orientation tolerance below which a receiver falls back to shadow rays.
         ray_cost: one shadow ray's cost in units of one silhouette's work per sqrt(M) samples: a
@@ -48,7 +51,7 @@ class SsvConfig:
     """
 
     structure: str = "bsp"
-    leaf_edges: int = 24
+    leaf_edges: int = 8
     leaf_receivers: int = 8
     max_depth: int = 40
     resolution: int = 32
