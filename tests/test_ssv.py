@@ -527,7 +527,7 @@ def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene)
     """The edge table marks exactly the triangles none of whose edges another triangle shares
     (brute force over welded corners: a soup's, not a closed sphere's nor a strip's), each with
     one lead edge; ssv taking them whole or edge by edge gives raycast's bits, receivers given one
-    by one too, with fewer box tests whole."""
+    by one too, with fewer box and sample tests whole."""
     from warpshadow.ssv.wedges import edge_table
 
     strip = (np.array([[-2, 1, -2], [-1, 1, -2], [-2, 1.1, -1], [-1, 1.1, -1]], np.float32),
@@ -553,7 +553,10 @@ def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene)
     edges = ssv(soup_scene, rec, RECT, samples=64, config=SsvConfig(ray_cost=float("inf"), whole_triangles=False))
     assert np.array_equal(whole.blocked_bits, ref.blocked_bits) and np.array_equal(edges.blocked_bits, ref.blocked_bits)
     assert whole.counters["ssv/whole triangles"] > len(rec) and edges.counters["ssv/whole triangles"] == 0
-    assert whole.counters["ssv/box tests"] < edges.counters["ssv/box tests"]
+    def tests(res):  # an edge's region tests its runs of 16 sample by sample, a triangle's goes down to boxes of 4
+        return res.counters["ssv/box tests"] + res.counters["ssv/sample tests"]
+
+    assert tests(whole) < tests(edges)
     for k in range(0, len(rec), 23):
         one = ssv(soup_scene, ws.Receivers.from_points(rec.positions[k:k + 1]), RECT, samples=64)
         assert np.array_equal(one.blocked_bits[0], ref.blocked_bits[k])

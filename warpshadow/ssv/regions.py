@@ -15,11 +15,11 @@ from ..geom import to_f64
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["all_flags_set", "cone_box", "cone_sample", "edge_over_samples", "flag_set", "make_over_samples",
+__all__ = ["all_flags_set", "cone_box", "cone_min", "cone_sample", "edge_over_samples", "flag_set", "make_over_samples",
            "unit_cone", "unit_here", "unit_over_samples"]
 
 
-@wp.func
+@wp.func(inline=True)
 def cone_box(pl: wp.mat33d, ab: wp.mat33d, cen: wp.vec3d, ext: wp.vec3d, mask: int, tie: wp.float64) -> int:
     """A box of samples (centre ``p + cen``, half extents ``ext``) against the planes of ``mask``
     (rows of ``pl``, ``ab`` their absolute values; inside is positive): -1 if the box lies wholly
@@ -37,7 +37,7 @@ def cone_box(pl: wp.mat33d, ab: wp.mat33d, cen: wp.vec3d, ext: wp.vec3d, mask: i
     return left
 
 
-@wp.func
+@wp.func(inline=True)
 def cone_sample(pl: wp.mat33d, d: wp.vec3d, mask: int, tie: wp.float64) -> int:
     """One sample ``p + d`` against the planes of ``mask``: 0 outside, 1 inside, 2 too close to tell."""
     res = int(1)
@@ -51,13 +51,13 @@ def cone_sample(pl: wp.mat33d, d: wp.vec3d, mask: int, tie: wp.float64) -> int:
     return res
 
 
-@wp.func
+@wp.func(inline=True)
 def abs33(m: wp.mat33d) -> wp.mat33d:
     return wp.mat33d(wp.abs(m[0, 0]), wp.abs(m[0, 1]), wp.abs(m[0, 2]), wp.abs(m[1, 0]), wp.abs(m[1, 1]),
                      wp.abs(m[1, 2]), wp.abs(m[2, 0]), wp.abs(m[2, 1]), wp.abs(m[2, 2]))
 
 
-@wp.func
+@wp.func(inline=True)
 def flag_set(scratch: wp.array2d[wp.int32], row: int, col: int, flagged: int) -> bool:
     """Whether flag ``col`` of the row is set; a row without flags (``flagged`` 0) is not read."""
     if flagged == 0:
@@ -74,15 +74,45 @@ def all_flags_set(scratch: wp.array2d[wp.int32], row: int, col: int, count: int)
     return True
 
 
+@wp.func(inline=True)
+def cone_min(pl: wp.mat33d, d: wp.vec3d, mask: int) -> wp.float64:
+    """The least of the planes of ``mask`` at ``p + d`` (``inf`` for none), without a branch:
+    below ``-tie`` the sample is outside, within ``tie`` a tie, above it inside (as
+    :func:`cone_sample` decides)."""
+    big = wp.float64(1.0e300)
+    v0 = wp.where((mask & 1) != 0, pl[0, 0] * d[0] + pl[0, 1] * d[1] + pl[0, 2] * d[2], big)
+    v1 = wp.where((mask & 2) != 0, pl[1, 0] * d[0] + pl[1, 1] * d[1] + pl[1, 2] * d[2], big)
+    v2 = wp.where((mask & 4) != 0, pl[2, 0] * d[0] + pl[2, 1] * d[1] + pl[2, 2] * d[2], big)
+    return wp.min(v0, wp.min(v1, v2))
+
+
 def make_over_samples(mark: bool):
     """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
     sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
     run of samples: a run decided whole gets one update) and then ``W`` flags, set where a sample
     or a whole run is known blocked. ``mark``: the region is a whole triangle's, its samples are
     blocked, so set their flags (and a run's where all its parts are set); otherwise add
-    ``inside`` to its samples' counters. Flagged runs and samples are skipped either way: their
-    depth does not matter any more. A box tests only the planes its parent straddles. Returns
-    ``(1 on a tie, boxes tested, samples tested)``."""
+    ``inside`` to its samples' counters. Flagged runs are skipped either way, and a flagged
+    sample's tie does not count: their depth does not matter any more. A box tests only the
+    planes its parent straddles. Runs of 64 and 16 are tested as boxes. Below them an edge's
+    region (which reaches across the light) tests a straddled run of 16 sample by sample without
+    a branch a sample (one dot product where one plane passes through the run): boxes of 4 and
+    then their samples cost more in mispredicted branches, whose outcomes no predictor learns as
+    every region is new, than the samples they save (blobs, M = 256: about 7% of the
+    integration). A whole triangle's cone, small and thin, keeps the boxes of 4 (16 samples
+    straight were 29% slower on the slivers). Returns ``(1 on a tie, boxes tested, samples
+    tested)``."""
+
+    @wp.func(inline=True)
+    def settle(v: wp.float64, tie: wp.float64, inside: int, scratch: wp.array2d[wp.int32], row: int, fcol: int,
+               col: int, flagged: int) -> int:
+        """One sample of an edge's region at plane value ``v`` (see :func:`cone_min`): ``inside``
+        added to its counter where it is inside; 1 on a tie at an unflagged sample."""
+        free = int(1)
+        if flagged != 0:
+            free = int(scratch[row, fcol] == 0)
+        scratch[row, col] = scratch[row, col] + int(v > tie) * inside  # a flagged sample's count is never read
+        return int(wp.abs(v) <= tie) & free
 
     @wp.func
     def over(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
@@ -123,47 +153,60 @@ def make_over_samples(mark: bool):
                 if c1 < 0:
                     full16 = 0
                     continue
-                full4 = int(1)
-                for w in range(4 * q, wp.min(4 * q + 4, n4)):
-                    bw = off4 + w
-                    if flag_set(scratch, row, fl + m + bw, flagged):
-                        continue
-                    nbox += 1
-                    c2 = cone_box(pl, ab, box_c[bw] - p, box_h[bw], c1, tie)
-                    if c2 == 0:
-                        if wp.static(mark):
-                            scratch[row, fl + m + bw] = 1
-                        else:
-                            scratch[row, m + bw] = scratch[row, m + bw] + inside
-                        continue
-                    if c2 < 0:
-                        full4 = 0
-                        continue
-                    full = int(1)
-                    for js in range(4 * w, wp.min(4 * w + 4, m)):
-                        if flag_set(scratch, row, fl + js, flagged):
+                if wp.static(mark):
+                    # a whole triangle's cone is small and thin: runs of 4 as boxes, then their samples
+                    full4 = int(1)
+                    for w in range(4 * q, wp.min(4 * q + 4, n4)):
+                        bw = off4 + w
+                        if flag_set(scratch, row, fl + m + bw, flagged):
                             continue
-                        nsam += 1
-                        st = cone_sample(pl, to_f64(samples[js]) - p, c2, tie)
-                        if st == 2:
-                            return wp.vec3i(1, nbox, nsam)
-                        if st == 1:
-                            if wp.static(mark):
+                        nbox += 1
+                        c2 = cone_box(pl, ab, box_c[bw] - p, box_h[bw], c1, tie)
+                        if c2 == 0:
+                            scratch[row, fl + m + bw] = 1
+                            continue
+                        if c2 < 0:
+                            full4 = 0
+                            continue
+                        full = int(1)
+                        for js in range(4 * w, wp.min(4 * w + 4, m)):
+                            if flag_set(scratch, row, fl + js, flagged):
+                                continue
+                            nsam += 1
+                            st = cone_sample(pl, to_f64(samples[js]) - p, c2, tie)
+                            if st == 2:
+                                return wp.vec3i(1, nbox, nsam)
+                            if st == 1:
                                 scratch[row, fl + js] = 1
                             else:
-                                scratch[row, js] = scratch[row, js] + inside
-                        else:
-                            full = 0
-                    if wp.static(mark):
+                                full = 0
                         if full == 1:
                             scratch[row, fl + m + bw] = 1
                         else:
                             full4 = 0
-                if wp.static(mark):
                     if full4 == 1:
                         scratch[row, fl + m + bq] = 1
                     else:
                         full16 = 0
+                else:
+                    # an edge's region reaches across the light: the run's 16 samples straight
+                    lo = 16 * q
+                    hi = wp.min(lo + 16, m)
+                    nsam += hi - lo
+                    tied = int(0)
+                    if c1 == 1 or c1 == 2 or c1 == 4:
+                        # one plane through the run (the common case): one dot product a sample
+                        k = wp.where(c1 == 1, 0, wp.where(c1 == 2, 1, 2))
+                        n = wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2])
+                        for js in range(lo, hi):
+                            tied = tied | settle(wp.dot(n, to_f64(samples[js]) - p), tie, inside, scratch, row,
+                                                 fl + js, js, flagged)
+                    else:
+                        for js in range(lo, hi):
+                            tied = tied | settle(cone_min(pl, to_f64(samples[js]) - p, c1), tie, inside, scratch,
+                                                 row, fl + js, js, flagged)
+                    if tied != 0:
+                        return wp.vec3i(1, nbox, nsam)
             if wp.static(mark):
                 if full16 == 1:
                     scratch[row, fl + m + g] = 1
