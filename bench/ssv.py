@@ -19,7 +19,7 @@ On a shared, loaded machine ``--cpu-time --threads 1`` times by the process's CP
 the wall clock (both engines alike), which other processes disturb far less.
 
 Run:  python bench/ssv.py [--side 128 --samples 64 256 --threads 1 2 --repeats 3] [--million [--rows]]
-      [--cpu-time] [--out bench/out/ssv.jsonl]
+      [--cpu-time] [--config '{"leaf_edges": 8}'] [--out bench/out/ssv.jsonl]
 """
 
 from __future__ import annotations

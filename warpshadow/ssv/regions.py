@@ -98,8 +98,8 @@ def make_over_samples(mark: bool):
     region (which reaches across the light) tests a straddled run of 16 sample by sample without
     a branch a sample (one dot product where one plane passes through the run): boxes of 4 and
     then their samples cost more in mispredicted branches, whose outcomes no predictor learns as
-    every region is new, than the samples they save (blobs, M = 256: about 7% of the
-    integration). A whole triangle's cone, small and thin, keeps the boxes of 4 (16 samples
+    every region is new, than the samples they save (blobs, 64 x 64 receivers, M = 256, one
+    thread: 178 -> 162 ms warm). A whole triangle's cone, small and thin, keeps the boxes of 4 (16 samples
     straight were 29% slower on the slivers). Returns ``(1 on a tie, boxes tested, samples
     tested)``."""
 
