@@ -609,3 +609,32 @@ def test_generated_soups_equal_raycast():
 
     check()
     assert sum(whole) > 0  # the cases took triangles whole
+
+
+def test_samples_all_alike_with_silhouettes_match_the_oracle():
+    """Receivers with silhouettes in their pyramid whose samples are all alike (a plate covers the
+    light from them, a small sphere's silhouettes lie inside the pyramid: the reference ray is
+    blocked, so every bit is set without a per-sample loop) and receivers partly shadowed by the
+    sphere alone: bits equal the brute-force oracle's, given together and one by one."""
+    from warpshadow.raycast import raycast_oracle
+
+    plate = _lift(quad([(-2, 0, -2), (-2, 0, 2), (2, 0, 2), (2, 0, -2)]), 1.0)
+    scene = ws.Scene.from_arrays(*merge(GROUND, plate, icosphere(2, radius=0.25, center=(0.3, 2.6, 0.0))))
+    x = np.linspace(-0.5, 1.2, 18)
+    below = np.stack([x, np.full_like(x, 1e-3), np.zeros_like(x)], 1)  # under the plate
+    above = np.stack([x * 1.5, np.full_like(x, 1.2), np.full_like(x, 0.1)], 1)  # between the plate and the sphere
+    pts = np.concatenate([below, above]).astype(np.float32)
+    rec = ws.Receivers.from_points(pts, np.tile([0.0, 1.0, 0.0], (len(pts), 1)))
+    m = 64
+    ref = raycast_oracle(scene, rec, RECT, samples=m)
+    res = ssv(scene, rec, RECT, samples=m)
+    assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+    full = partial = 0
+    for k in range(len(pts)):
+        one = ssv(scene, ws.Receivers.from_points(pts[k:k + 1], rec.normals[k:k + 1]), RECT, samples=m)
+        assert np.array_equal(one.blocked_bits[0], ref.blocked_bits[k])
+        if one.counters["ssv/silhouette edges"] > 0 and one.counters["ssv/fallback receivers"] == 0:
+            blocked = int(np.unpackbits(one.blocked_bits[0].view(np.uint8))[:m].sum())
+            full += blocked == m
+            partial += 0 < blocked < m
+    assert full >= 3 and partial >= 3  # both kinds were met
