@@ -512,8 +512,11 @@ def test_shaft_cull_keeps_every_edge_a_receiver_keeps(sphere_scene, light):
     lengths = [int((t.leaf_end.numpy() - t.leaf_start.numpy()).sum()) for t in (plain, culled)]
     assert lengths[1] < lengths[0]  # the receivers' lists, summed
     rec = ws.Receivers.from_points(p.astype(np.float32), np.tile([0.0, 1.0, 0.0], (len(p), 1)))
-    on = ssv(sphere_scene, rec, light, samples=64, config=SsvConfig(ray_cost=float("inf")))
-    off = ssv(sphere_scene, rec, light, samples=64, config=SsvConfig(ray_cost=float("inf"), shaft_cull=False))
+    # the cull changes the counts the split rule reads, so the two trees may split apart and keep
+    # different edges that no receiver needs; at 24 edges a leaf both split alike on this scene
+    on = ssv(sphere_scene, rec, light, samples=64, config=SsvConfig(ray_cost=float("inf"), leaf_edges=24))
+    off = ssv(sphere_scene, rec, light, samples=64,
+              config=SsvConfig(ray_cost=float("inf"), shaft_cull=False, leaf_edges=24))
     ref = raycast(sphere_scene, rec, light, samples=64)
     assert np.array_equal(on.blocked_bits, ref.blocked_bits) and np.array_equal(off.blocked_bits, ref.blocked_bits)
     assert on.counters["ssv/silhouette edges"] == off.counters["ssv/silhouette edges"] > 0
@@ -524,7 +527,7 @@ def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene)
     """The edge table marks exactly the triangles none of whose edges another triangle shares
     (brute force over welded corners: a soup's, not a closed sphere's nor a strip's), each with
     one lead edge; ssv taking them whole or edge by edge gives raycast's bits, receivers given one
-    by one too, with fewer box tests whole."""
+    by one too, with fewer box and sample tests whole."""
     from warpshadow.ssv.wedges import edge_table
 
     strip = (np.array([[-2, 1, -2], [-1, 1, -2], [-2, 1.1, -1], [-1, 1.1, -1]], np.float32),
@@ -550,7 +553,10 @@ def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene)
     edges = ssv(soup_scene, rec, RECT, samples=64, config=SsvConfig(ray_cost=float("inf"), whole_triangles=False))
     assert np.array_equal(whole.blocked_bits, ref.blocked_bits) and np.array_equal(edges.blocked_bits, ref.blocked_bits)
     assert whole.counters["ssv/whole triangles"] > len(rec) and edges.counters["ssv/whole triangles"] == 0
-    assert whole.counters["ssv/box tests"] < edges.counters["ssv/box tests"]
+    def tests(res):  # an edge's region tests its runs of 16 sample by sample, a triangle's goes down to boxes of 4
+        return res.counters["ssv/box tests"] + res.counters["ssv/sample tests"]
+
+    assert tests(whole) < tests(edges)
     for k in range(0, len(rec), 23):
         one = ssv(soup_scene, ws.Receivers.from_points(rec.positions[k:k + 1]), RECT, samples=64)
         assert np.array_equal(one.blocked_bits[0], ref.blocked_bits[k])
@@ -603,3 +609,32 @@ def test_generated_soups_equal_raycast():
 
     check()
     assert sum(whole) > 0  # the cases took triangles whole
+
+
+def test_samples_all_alike_with_silhouettes_match_the_oracle():
+    """Receivers with silhouettes in their pyramid whose samples are all alike (a plate covers the
+    light from them, a small sphere's silhouettes lie inside the pyramid: the reference ray is
+    blocked, so every bit is set without a per-sample loop) and receivers partly shadowed by the
+    sphere alone: bits equal the brute-force oracle's, given together and one by one."""
+    from warpshadow.raycast import raycast_oracle
+
+    plate = _lift(quad([(-2, 0, -2), (-2, 0, 2), (2, 0, 2), (2, 0, -2)]), 1.0)
+    scene = ws.Scene.from_arrays(*merge(GROUND, plate, icosphere(2, radius=0.25, center=(0.3, 2.6, 0.0))))
+    x = np.linspace(-0.5, 1.2, 18)
+    below = np.stack([x, np.full_like(x, 1e-3), np.zeros_like(x)], 1)  # under the plate
+    above = np.stack([x * 1.5, np.full_like(x, 1.2), np.full_like(x, 0.1)], 1)  # between the plate and the sphere
+    pts = np.concatenate([below, above]).astype(np.float32)
+    rec = ws.Receivers.from_points(pts, np.tile([0.0, 1.0, 0.0], (len(pts), 1)))
+    m = 64
+    ref = raycast_oracle(scene, rec, RECT, samples=m)
+    res = ssv(scene, rec, RECT, samples=m)
+    assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+    full = partial = 0
+    for k in range(len(pts)):
+        one = ssv(scene, ws.Receivers.from_points(pts[k:k + 1], rec.normals[k:k + 1]), RECT, samples=m)
+        assert np.array_equal(one.blocked_bits[0], ref.blocked_bits[k])
+        if one.counters["ssv/silhouette edges"] > 0 and one.counters["ssv/fallback receivers"] == 0:
+            blocked = int(np.unpackbits(one.blocked_bits[0].view(np.uint8))[:m].sum())
+            full += blocked == m
+            partial += 0 < blocked < m
+    assert full >= 3 and partial >= 3  # both kinds were met
