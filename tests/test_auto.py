@@ -371,9 +371,14 @@ class _PowerHpc:
     def clock(self):
         return self.now
 
-    def __call__(self, method, scene, receivers, casters=None):
+    def __call__(self, method, scene, receivers, casters=None, session=None):
         tris = scene.num_triangles if casters is None else len(casters)
-        self.now += self.r + self.a * tris ** self.k
+        # a run that casts on into a session's storage costs its triangles' share of the cumulative
+        # cost: R + a ((before + T)^k - before^k), as the real one's filled masks make it
+        before = 0 if session is None else session.triangles
+        self.now += self.r + self.a * ((before + tris) ** self.k - before ** self.k)
+        if session is not None:
+            session.triangles += tris
         self.calls.append(tris)
         n = len(receivers)
         return ws.ShadowResult(method, np.ones(n, np.float32), np.zeros((n, 1), np.uint32), 32)
@@ -399,7 +404,7 @@ def test_hpcs_total_is_fitted_as_its_receivers_part_plus_a_power_of_the_triangle
     pred = pilot.predict("hpc", float("inf"))
     timed = [c for c in model.calls if c != 1]  # (not the first use's one triangle)
     assert timed[0] >= config.min_triangles and 0 in timed and timed[-1] > timed[0], timed
-    n2 = timed[-1]
+    n2 = timed[-1] + next(c for c in timed if c)  # the second run cast on from the first: the fit is cumulative
     k = min(max(k_true, TRIANGLE_POWER[0]), TRIANGLE_POWER[1])
     assert pred == pytest.approx(0.25 + 0.01 * n2 ** k_true * (t / n2) ** k, rel=1e-9), pilot.notes["hpc"]
     if k == k_true:
@@ -564,3 +569,25 @@ def test_auto_picks_hpc_and_its_pilot_runs_casters_are_part_of_the_answer():
     assert 0 < res.counters["auto/casters from the pilot"] < len(scene.caster_ids())
     vis = res.visibility
     assert np.any(vis == 0.0) and np.any((vis > 0.0) & (vis < 1.0))  # umbrae and penumbrae
+
+
+def test_hpcs_final_run_casts_on_from_its_pilot_runs_session_with_raycasts_bits():
+    """Where HPC's pilot runs cast into a session over the pilot's receivers, the final run takes
+    the other casters into that session on those receivers and keeps the rows asked for: raycast's
+    bits and visibility exactly."""
+    from warpshadow.hpc import HpcSession
+    from warpshadow.select import _rest_of_casters
+
+    scene, real = _sphere_scene(), _ground(40)
+    run = _runner(RECT, 64, 0, None)
+    ids = np.random.default_rng(5).permutation(scene.caster_ids())
+    session = HpcSession()
+    parts = [(np.sort(ids[i:j]), run("hpc", scene, real, np.ascontiguousarray(
+        scene.points[scene.indices[np.sort(ids[i:j])]]), session=session)) for i, j in ((0, 80), (80, 400))]
+    rows = np.sort(np.random.default_rng(6).choice(len(real), 900, replace=False))
+    sub = ws.Receivers.from_points(real.positions[rows], real.normals[rows])
+    out = _rest_of_casters(scene, sub, RECT, "hpc", parts, rows, samples=64, seed=0, threads=None, progress=None,
+                           session=(session, real))
+    ref = raycast(scene, sub, RECT, samples=64)
+    assert np.array_equal(out.blocked_bits, ref.blocked_bits) and np.array_equal(out.visibility, ref.visibility)
+    assert session.runs == 3 and session.triangles == len(ids)

@@ -532,3 +532,38 @@ def test_shadows_dispatch_spot_lights_empty_inputs(rng):
                                   opacity=rng.choice([0.0, 1.0], scene.num_triangles).astype(np.float32))
     res, _ = check(binary, rec, LIGHTS["rect"], samples=16)
     assert res.counters["hpc/triangles"] == len(binary.caster_ids()) < scene.num_triangles
+
+
+@pytest.mark.parametrize("light_name", ["rect", "disk", "point"])
+def test_a_session_casts_on_into_one_storage_its_calls_equal_one_call_on_their_triangles(rng, light_name):
+    """``HpcSession``: calls on disjoint parts of the casters (one empty, and chunks smaller than a
+    part, so a call streams several) each give the bits of every triangle cast so far, equal to
+    raycast_oracle's on those triangles; the last equals raycast's on the whole scene. The session
+    refuses another problem's receivers or light."""
+    from warpshadow.hpc import HpcSession
+
+    scene = _soup_scene(rng)
+    rec = _receivers(rng, 300)
+    light = LIGHTS[light_name]
+    ids = rng.permutation(scene.caster_ids())
+    tris = scene.points[scene.indices[ids]]
+    cuts = [0, 7, 7, 60, len(ids)]
+    session = HpcSession()
+    for i, j in zip(cuts[:-1], cuts[1:]):
+        res = hpc(tris[i:j], rec, light, samples=32, seed=3, session=session, config=HpcConfig(chunk_size=16))
+        so_far = ws.Scene.from_arrays(tris[:j].reshape(-1, 3), np.arange(3 * j, dtype=np.int32).reshape(-1, 3))
+        ref = raycast_oracle(so_far, rec, light, samples=32, seed=3)
+        assert np.array_equal(res.visibility, ref.visibility)
+        if light.is_area:
+            assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+    assert session.runs == len(cuts) - 1 and session.triangles == len(ids)
+    whole = raycast(scene, rec, light, samples=32, seed=3)
+    assert np.array_equal(res.visibility, whole.visibility)
+    assert 0.05 < res.visibility.mean() < 0.95
+    with pytest.raises(ValueError, match="HpcSession"):
+        hpc(tris[:5], _receivers(rng, 300), light, samples=32, seed=3, session=session,
+            config=HpcConfig(chunk_size=16))
+    with pytest.raises(ValueError, match="HpcSession"):
+        hpc(tris[:5], rec, light, samples=32, seed=4, session=session, config=HpcConfig(chunk_size=16))
+    with pytest.raises(TypeError, match="HpcSession"):
+        hpc(tris[:5], rec, light, session=object())

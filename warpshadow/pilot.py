@@ -394,6 +394,9 @@ class Pilot:
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
         self.triangle_parts: dict = {}  # method -> [(caster ids, its run on all receivers with them)]
         self.kept_triangles: dict[str, float] = {}  # method -> wall seconds of those runs
+        # method -> its HpcSession: each triangle run casts on into the storage of the ones before
+        # (one tree, masks filled by the earlier triangles), and the final run on the rest goes on from it
+        self.sessions: dict = {}
         self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
         self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
         self.setups: dict[str, float] = {}  # method -> wall seconds of its set-up call (kept on the scene)
@@ -693,8 +696,13 @@ class Pilot:
         their wall seconds taken from a CPU time left it at 0 under load, and HPC 1.3-4x too high),
         else timed once in a run with no triangles (an injected clock: stage times are wall
         seconds)."""
+        from .hpc import HpcSession
+
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
-        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris))
+        session = self.sessions.setdefault(method, HpcSession()) if method == "hpc" else None
+        # (with a session, once: a repeat would cast the same triangles into masks they filled)
+        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris, session=session),
+                               repeat=session is None)
         self._charge(self.last_total)
         self.floor = min(self.floor, t_s)
         cast = (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
@@ -777,10 +785,13 @@ class Pilot:
                                   f"{t_s2:.3g} s (every triangle)")
             return t_s + t_s2
         n2, c2 = len(sel2), max(0.0, t_s2 - t_r2)
+        if method in self.sessions:  # the second run cast on from the first: its time is the cost of
+            # triangles n1 + 1 .. n1 + n2 among them, so the fit is of the cumulative cost C(T) = a T^k
+            n2, c2 = n1 + n2, c1 + c2
         k = hi if c2 <= 0 or c1 <= 0 else float(np.clip(np.log(c2 / c1) / np.log(n2 / n1), lo, hi))
-        pred = t_r2 + c2 * (t / n2) ** k
-        self.notes[method] = (f"{n1} and {n2} of {t} triangles in {t_s:.3g} s and {t_s2:.3g} s, of them the "
-                              f"receivers' part {t_r:.3g} s and {t_r2:.3g} s: {t_r2:.3g} s + "
+        pred = t_r + c2 * (t / n2) ** k
+        self.notes[method] = (f"{n1} and {len(sel2)} of {t} triangles in {t_s:.3g} s and {t_s2:.3g} s, of them the "
+                              f"receivers' part {t_r:.3g} s and {t_r2:.3g} s: {t_r:.3g} s + "
                               f"{c2:.3g} s (T / {n2})^{k:.2f}")
         return pred
 

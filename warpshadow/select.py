@@ -56,7 +56,7 @@ _ALL = ("samples", "seed", "threads", "progress")
 _METHODS: dict[str, Callable[..., ShadowResult]] = {
     "raycast": _Method(".raycast", "raycast", None, _ALL),
     "afsm": _Method(".afsm", "afsm", "AfsmConfig", ("threads", "progress")),
-    "hpc": _Method(".hpc", "hpc", "HpcConfig", _ALL),
+    "hpc": _Method(".hpc", "hpc", "HpcConfig", _ALL + ("session",)),  # (auto's split runs: HpcSession)
     "spsv": _Method(".spsv.render", "spsv", "SpsvConfig", ("threads",)),
     "ssv": _Method(".ssv.ssv", "ssv", "SsvConfig", _ALL),
     "embree": _Method(".baselines.embree", "embree", None, _ALL),
@@ -205,9 +205,10 @@ def _candidates(scene: Scene, receivers: Receivers, light: Light, samples: int, 
 
 
 def _runner(light: Light, samples: int, seed: int, threads):
-    def run(method, scene, receivers, casters=None):
+    def run(method, scene, receivers, casters=None, session=None):
+        extra = {} if session is None else {"session": session}
         return _METHODS[method](scene if casters is None else casters, receivers, light, samples=samples, seed=seed,
-                                config=None, threads=threads, progress=None)
+                                config=None, threads=threads, progress=None, **extra)
 
     return run
 
@@ -355,6 +356,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     decision["reuse"] = pilot.results.get(method)
     # HPC's pilot runs on parts of the casters (all receivers, exact bits): ORed into the answer
     decision["triangle parts"] = pilot.triangle_parts.get(method) if decision["reuse"] is None else None
+    # (and the session they cast into, over the pilot's receivers: the final run goes on from it)
+    decision["triangle session"] = ((pilot.sessions[method], rest) if decision["triangle parts"]
+                                    and method in pilot.sessions else None)
     # every pilot run on whole receivers of the real casters gave exact bits: all are kept, the pick's first
     decision["partials"] = [pilot.partial[m] for m in sorted(pilot.partial, key=lambda m: m != method)]
     stats["pilot seconds"] += pilot.spent
@@ -420,20 +424,28 @@ def _pilot_parts(base: np.ndarray, decision: dict) -> tuple[list, np.ndarray]:
     return parts, base[~covered]
 
 
-def _rest_of_casters(scene, sub, light, name, parts, rows, *, samples, seed, threads, progress) -> ShadowResult:
+def _rest_of_casters(scene, sub, light, name, parts, rows, *, samples, seed, threads, progress,
+                     session=None) -> ShadowResult:
     """``name`` on the receivers ``sub`` with only the casters its pilot runs did not take, its bits
     ORed with those runs' (``parts``: ``(caster ids, result over the pilot's receivers)``, ``rows``:
     ``sub``'s rows there). Exact: a sample is blocked by the casters iff by one of them, so by some
-    part of them; the visibility is then counted from the bits as every method counts it."""
+    part of them; the visibility is then counted from the bits as every method counts it.
+    ``session``: ``(HpcSession, the pilot's receivers)`` the pilot runs cast into: the run goes on
+    from it on those receivers (its tree and masks reused), ``rows`` taken."""
     ids = scene.caster_ids()
     done = np.concatenate([sel for sel, _ in parts])
     rest = ids[~np.isin(ids, done)]
     m = int(samples)
     if len(rest):
         tris = np.ascontiguousarray(scene.points[scene.indices[rest]])
-        main = _METHODS[name](tris, sub, light, samples=samples, seed=seed, config=None, threads=threads,
-                              progress=progress)
-        bits = main.blocked_bits.copy()
+        if session is not None:
+            main = _METHODS[name](tris, session[1], light, samples=samples, seed=seed, config=None,
+                                  threads=threads, progress=progress, session=session[0])
+            bits = main.blocked_bits[rows]
+        else:
+            main = _METHODS[name](tris, sub, light, samples=samples, seed=seed, config=None, threads=threads,
+                                  progress=progress)
+            bits = main.blocked_bits.copy()
     else:
         main = None
         bits = np.zeros((len(sub), (m + 31) // 32), np.uint32)
@@ -462,7 +474,7 @@ def _compute(scene, receivers, light, name, status, decision, *, samples, seed, 
         if decision.get("triangle parts"):
             main = _rest_of_casters(scene, sub, light, name, decision["triangle parts"],
                                     np.searchsorted(base, todo), samples=samples, seed=seed, threads=threads,
-                                    progress=progress)
+                                    progress=progress, session=decision.get("triangle session"))
         else:
             main = _METHODS[name](scene, sub, light, samples=samples, seed=seed, config=None, threads=threads,
                                   progress=progress)
@@ -514,7 +526,8 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     if decision is None:
         decision, status, stats = _decide(scene, receivers, light, samples, seed, threads, config, timer)
         if key is not None:
-            remember(key, {k: v for k, v in decision.items() if k not in ("reuse", "partials", "triangle parts")})
+            remember(key, {k: v for k, v in decision.items()
+                            if k not in ("reuse", "partials", "triangle parts", "triangle session")})
     t0 = timer()
     if decision["penumbra"] and status is None:
         from .penumbra import classify_receivers

@@ -120,6 +120,6 @@ every cull is strictly outside every sample's shadow, both with the margin.
 
 from __future__ import annotations
 
-from .hpc import HpcConfig, hpc
+from .hpc import HpcConfig, HpcSession, hpc
 
-__all__ = ["HpcConfig", "hpc"]
+__all__ = ["HpcConfig", "HpcSession", "hpc"]

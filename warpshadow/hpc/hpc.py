@@ -21,7 +21,7 @@ from .schedule import run_streamed
 from .traversal import _COUNTERS, _STACK, cast_kernel
 from .volumes import MARGIN_REL, NEAR_REL, SLIVER_REL, Tris, Volume, _light_set, drop_missing_kernel, setup_kernel
 
-__all__ = ["HpcConfig", "hpc"]
+__all__ = ["HpcConfig", "HpcSession", "hpc"]
 
 @dataclasses.dataclass(frozen=True)
 class HpcConfig:
@@ -109,6 +109,40 @@ class HpcConfig:
         if int(self.depth_cap) != self.depth_cap or not (1 <= self.depth_cap <= _STACK - 4):
             raise ValueError(f"depth_cap must be an integer in [1, {_STACK - 4}], got {self.depth_cap!r}")
 
+
+
+class HpcSession:
+    """Calls of :func:`hpc` that continue one another: the first call given a session builds the
+    receivers' tree and bit storage and leaves them in it; each later call with the same session
+    (the same receivers, light, samples, seed, config, threads and device, else ``ValueError``)
+    casts its triangles into that storage, so its result is that of one call on every triangle
+    the session's calls took (exact: a sample is blocked iff some triangle blocks it), and the
+    masks the earlier triangles filled cull the later ones, as in one run. Why: ``method="auto"``
+    pilots HPC on parts of the casters and then runs it on the rest; independent runs each built
+    the tree and started with empty masks. Without a session :func:`hpc` is unchanged.
+
+    Attributes:
+        runs: calls made with it so far.
+        triangles: triangles those calls cast (the next call's volume stamps start after them).
+    """
+
+    def __init__(self):
+        self.runs = 0
+        self.triangles = 0
+        self._key = None
+        self._positions = None
+        self._rec = None
+        self._storage = None
+
+    def _check(self, key, positions: np.ndarray) -> bool:
+        """Whether the tree and storage are here already for this call (``ValueError`` where the
+        session belongs to another problem)."""
+        if self._key is None:
+            return False
+        if key != self._key or not np.array_equal(positions, self._positions):
+            raise ValueError("hpc: this HpcSession holds another problem's receivers (receivers, light, samples, "
+                             "seed, config, threads and device must be those of its first call)")
+        return True
 
 
 def _chunks(source, chunk_size: int) -> Iterable[np.ndarray]:
@@ -206,6 +240,7 @@ def hpc(
     threads: int | None = None,
     device: str = "cpu",
     progress=None,
+    session: HpcSession | None = None,
 ) -> ShadowResult:
     """Soft shadows of a rect or disk light (hard ones of a point or spot light) by casting each
     triangle into the receivers.
@@ -224,6 +259,8 @@ def hpc(
         device: Warp device.
         progress: optional ``callback(done, total)`` over triangles (``total`` is ``None`` when
             the triangles are streamed from an iterator of unknown length).
+        session: an :class:`HpcSession` whose earlier calls' triangles this call adds to (its
+            result covers them all); ``None``: a call on its own.
 
     Returns:
         :class:`ShadowResult`; for area lights ``blocked_bits`` ``(N, ceil(M / 32))``, equal bit
@@ -244,6 +281,8 @@ def hpc(
     config = config or HpcConfig()
     if not isinstance(config, HpcConfig):
         raise TypeError(f"config must be an HpcConfig, got {type(config).__name__}")
+    if session is not None and not isinstance(session, HpcSession):
+        raise TypeError(f"session must be an HpcSession, got {type(session).__name__}")
     threads = parallel.default_threads() if threads is None else int(threads)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -290,12 +329,19 @@ def hpc(
     timings["build"] = time.perf_counter() - t0
     counters["hpc/triangles dropped at set-up"] = 0
     state = {}
+    key = (light, light.is_area, m, int(seed), config, threads, device, margin) if session is not None else None
+    resumed = session is not None and session._check(key, pos)
+    serial = session.triangles if resumed else 0  # volume stamps: after the session's earlier triangles
 
     def build():
         # on the calling thread, while the other threads set the first chunks up
         t1 = time.perf_counter()
-        rec = _Receivers(pos, box, config, threads, device)
-        state["rec"], state["storage"] = rec, _Storage(rec, groups, m, device)
+        if resumed:
+            rec, storage = session._rec, session._storage
+        else:
+            rec = _Receivers(pos, box, config, threads, device)
+            storage = _Storage(rec, groups, m, device)
+        state["rec"], state["storage"] = rec, storage
         state["counters"] = wp.zeros((rec.n_units, len(_COUNTERS)), dtype=wp.int64, device=device)
         state["units"] = wp.array(np.arange(rec.n_units, dtype=np.int32), dtype=wp.int32, device=device)
         timings["build"] += time.perf_counter() - t1
@@ -330,7 +376,7 @@ def hpc(
             progress(done, total)
 
     def parts():
-        start = 0
+        start = serial
         for k, part in enumerate(p for p in _chunks(casters, config.chunk_size) if len(p)):
             offsets[k] = start
             start += len(part)
@@ -342,8 +388,15 @@ def hpc(
     timings["setup"], timings["cast"] = run["setup"], run["cast"]
     timings["busy max"], timings["busy min"] = max(run["busy"]), min(run["busy"])
     counters["hpc/triangles"] = done
+    if session is not None:
+        session._key, session._positions, session._rec, session._storage = key, pos.copy(), rec, storage
+        session.runs += 1
+        session.triangles = serial + done
+        counters["hpc/session runs"] = session.runs
 
     t0 = time.perf_counter()
+    # (a leaf's mask then holds its path's: still only blocked bits, so a later call of a session
+    # casts on from there)
     storage.push_down(rec)
     parallel.launch_chunked(resolve_kernel, n, device=device, threads=threads, min_chunk=4096,
                             inputs=[rec.tree, lset, storage.store, rec.leaf_of, rec.ids], outputs=[bits, visibility])
