@@ -360,10 +360,13 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     decision["triangle session"] = ((pilot.sessions[method], rest) if decision["triangle parts"]
                                     and method in pilot.sessions else None)
     # every pilot run on whole receivers of the real casters gave exact bits: all are kept, the pick's first
-    decision["partials"] = [pilot.partial[m] for m in sorted(pilot.partial, key=lambda m: m != method)]
+    # (not where HPC's final run goes on from its session: it covers the session's receivers, all of them)
+    decision["partials"] = [] if decision["triangle session"] else [
+        pilot.partial[m] for m in sorted(pilot.partial, key=lambda m: m != method)]
     stats["pilot seconds"] += pilot.spent
     # the pilot runs whose bits are part of the answer (the pick's, and every whole-receiver run)
-    used = [method] if decision["reuse"] is not None else [m for m in pilot.partial] + [method]
+    used = [method] if decision["reuse"] is not None or decision["triangle session"] else \
+        [m for m in pilot.partial] + [method]
     # (and the set-up its pilots built for it, the BVH it traces and its own structures: SSV's edge
     # table; the predictions leave that out, it is built already, but the pick's reported one has it)
     setup = sum(t for m, t in pilot.setups.items() if m == method or method in SHARED) + pilot.builds.get(method, 0.0)
