@@ -174,6 +174,12 @@ SETUP_ALONE = ("raycast",)
 #: 1,024 receivers to all of them its CPU time grew as N^0.43 on the city's pixels and N^0.8-0.95
 #: on the bunny, the blobs and the soup; a per-receiver rate from the pilot put SSV 2-4x too high.
 POWER_STAGES = {"ssv": ("structure",)}
+#: Receivers in each run of such a method's warm-up (16 receivers: 4 runs spread over the scene).
+#: SSV's BSP has a part that grows with the receivers' spread, not their count (the potential
+#: silhouettes in the light's pyramid over their box): over one run of 16 it was 0.2 ms, over
+#: 512 spread receivers 23 ms, over all 17,793 of the city's vertices 115 ms (N^0.45 from 512 on),
+#: so a fit through one run of 16 and 512 came out 0.65 and SSV's prediction too high.
+WARMUP_SPAN = 4
 #: Range of that power, fitted through the two pilot sizes (over a few receivers the BSP is mostly
 #: a fixed cost: the fit through 16 and 1,024 receivers alone came out 0.2-0.55).
 POWER_RANGE = (0.5, 1.0)
@@ -488,13 +494,13 @@ class Pilot:
     def _run_length(self, method: str) -> int:
         return HARD_RUN if self.hard else RUN.get(method, DEFAULT_RUN)
 
-    def _blocks(self, size: int, method: str) -> np.ndarray:
+    def _blocks(self, size: int, method: str, run: int | None = None) -> np.ndarray:
         """About ``size`` receivers: runs of ``RUN[method]`` consecutive receivers in Morton order
         (fewer runs when ``size`` is small), spread evenly along it. A run keeps its receivers as
         dense as the whole set, so that what a method builds over them costs per receiver what it
         will; the spread covers the scene."""
         n = len(self.order)
-        count = max(1, min(MAX_BLOCKS, size // self._run_length(method)))
+        count = max(1, min(MAX_BLOCKS, size // (run or self._run_length(method))))
         run = max(1, -(-size // count))
         starts = np.linspace(0, max(0, n - run), count).astype(np.int64)
         return np.unique(np.concatenate([self.order[s:s + run] for s in starts]))
@@ -557,7 +563,9 @@ class Pilot:
     def _predict_receivers(self, method: str, twin: Scene, best: float, first: bool) -> float | None:
         if first:
             return self._predict_first(method, twin)
-        warm = self._blocks(WARMUP_RECEIVERS, method)
+        # a method with a stage fitted as a power of the receivers (SSV's BSP) warms up on runs that
+        # span the scene as its main run's do (``WARMUP_SPAN``): see there
+        warm = self._blocks(WARMUP_RECEIVERS, method, WARMUP_SPAN if method in POWER_STAGES else None)
         ref = max(self.setup_clocked.values(), default=None)  # the first candidate's set-up, timed alone
         if ref is not None and SETUP_BOUND * ref <= self.config.setup_share * best:
             est = 0.0  # bounded by the first's set-up: it cannot be over the share (no estimate run)
