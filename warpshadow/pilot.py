@@ -37,7 +37,10 @@ floor, and its linear one), never where that lowest prediction is over ``SCREEN_
 the best total; else the first run is extrapolated linearly (the fit's highest). Both runs give
 exact bits for their casters on every receiver: where HPC is picked they are ORed into the answer
 (a sample is blocked by all the casters iff by some part of them) and its final run takes only the
-other casters (``select._rest_of_casters``). Where the scene has no more triangles than the first run
+other casters (``select._rest_of_casters``). All three cast into one ``HpcSession`` (one receiver
+tree and bit storage; the later triangles meet the masks the earlier ones filled, as in one run):
+the second run's time is then that of the next triangles among the first's, and the fit is of the
+cumulative cost ``C(T) = a T^k`` through ``n1`` and ``n1 + n2`` triangles. Where the scene has no more triangles than the first run
 takes, HPC's pilot is its whole run: under an area light it then goes first, and its run is the
 answer. For a hard light on a scene with no BVH yet and ``quick_casters`` casters or more, AFSM
 (which builds nothing per scene) runs on every receiver and is the answer with no pilot at all (a
