@@ -591,3 +591,21 @@ def test_hpcs_final_run_casts_on_from_its_pilot_runs_session_with_raycasts_bits(
     ref = raycast(scene, sub, RECT, samples=64)
     assert np.array_equal(out.blocked_bits, ref.blocked_bits) and np.array_equal(out.visibility, ref.visibility)
     assert session.runs == 3 and session.triangles == len(ids)
+
+
+def test_ssvs_warm_up_receivers_span_the_scene_in_short_runs():
+    """SSV's warm-up (``WARMUP_RECEIVERS``) takes runs of ``WARMUP_SPAN`` consecutive receivers in
+    Morton order spread from one end of it to the other (its BSP's spread-dependent part is then in
+    both pilot sizes), where its main runs' length (``RUN``) alone would give one run at one end."""
+    from warpshadow.pilot import RUN, WARMUP_RECEIVERS, WARMUP_SPAN
+
+    rec = _ground(64)
+    pilot = Pilot(lambda *a, **k: None, _sphere_scene(), rec, AutoConfig(cache=False))
+    rank = np.empty(len(rec), np.int64)
+    rank[pilot.order] = np.arange(len(rec))
+    for run, runs in ((WARMUP_SPAN, WARMUP_RECEIVERS // WARMUP_SPAN), (None, 1)):
+        pos = np.sort(rank[pilot._blocks(WARMUP_RECEIVERS, "ssv", run)])
+        starts = pos[np.r_[True, np.diff(pos) > 1]]
+        assert len(pos) == WARMUP_RECEIVERS and len(starts) == runs, pos
+        assert pos[0] == 0 and (runs == 1 or pos[-1] == len(rec) - 1)
+    assert RUN["ssv"] > WARMUP_RECEIVERS
