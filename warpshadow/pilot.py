@@ -37,7 +37,10 @@ floor, and its linear one), never where that lowest prediction is over ``SCREEN_
 the best total; else the first run is extrapolated linearly (the fit's highest). Both runs give
 exact bits for their casters on every receiver: where HPC is picked they are ORed into the answer
 (a sample is blocked by all the casters iff by some part of them) and its final run takes only the
-other casters (``select._rest_of_casters``). Where the scene has no more triangles than the first run
+other casters (``select._rest_of_casters``). All three cast into one ``HpcSession`` (one receiver
+tree and bit storage; the later triangles meet the masks the earlier ones filled, as in one run):
+the second run's time is then that of the next triangles among the first's, and the fit is of the
+cumulative cost ``C(T) = a T^k`` through ``n1`` and ``n1 + n2`` triangles. Where the scene has no more triangles than the first run
 takes, HPC's pilot is its whole run: under an area light it then goes first, and its run is the
 answer. For a hard light on a scene with no BVH yet and ``quick_casters`` casters or more, AFSM
 (which builds nothing per scene) runs on every receiver and is the answer with no pilot at all (a
@@ -174,6 +177,12 @@ SETUP_ALONE = ("raycast",)
 #: 1,024 receivers to all of them its CPU time grew as N^0.43 on the city's pixels and N^0.8-0.95
 #: on the bunny, the blobs and the soup; a per-receiver rate from the pilot put SSV 2-4x too high.
 POWER_STAGES = {"ssv": ("structure",)}
+#: Receivers in each run of such a method's warm-up (16 receivers: 4 runs spread over the scene).
+#: SSV's BSP has a part that grows with the receivers' spread, not their count (the potential
+#: silhouettes in the light's pyramid over their box): over one run of 16 it was 0.2 ms, over
+#: 512 spread receivers 23 ms, over all 17,793 of the city's vertices 115 ms (N^0.45 from 512 on),
+#: so a fit through one run of 16 and 512 came out 0.65 and SSV's prediction too high.
+WARMUP_SPAN = 4
 #: Range of that power, fitted through the two pilot sizes (over a few receivers the BSP is mostly
 #: a fixed cost: the fit through 16 and 1,024 receivers alone came out 0.2-0.55).
 POWER_RANGE = (0.5, 1.0)
@@ -394,6 +403,9 @@ class Pilot:
         self.results: dict = {}  # method -> a pilot run that covered the whole problem
         self.triangle_parts: dict = {}  # method -> [(caster ids, its run on all receivers with them)]
         self.kept_triangles: dict[str, float] = {}  # method -> wall seconds of those runs
+        # method -> its HpcSession: each triangle run casts on into the storage of the ones before
+        # (one tree, masks filled by the earlier triangles), and the final run on the rest goes on from it
+        self.sessions: dict = {}
         self.partial: dict = {}  # method -> (receiver indices, its pilot run on them)
         self.kept: dict[str, float] = {}  # method -> wall seconds of that run, part of the answer if picked
         self.setups: dict[str, float] = {}  # method -> wall seconds of its set-up call (kept on the scene)
@@ -485,13 +497,13 @@ class Pilot:
     def _run_length(self, method: str) -> int:
         return HARD_RUN if self.hard else RUN.get(method, DEFAULT_RUN)
 
-    def _blocks(self, size: int, method: str) -> np.ndarray:
+    def _blocks(self, size: int, method: str, run: int | None = None) -> np.ndarray:
         """About ``size`` receivers: runs of ``RUN[method]`` consecutive receivers in Morton order
         (fewer runs when ``size`` is small), spread evenly along it. A run keeps its receivers as
         dense as the whole set, so that what a method builds over them costs per receiver what it
         will; the spread covers the scene."""
         n = len(self.order)
-        count = max(1, min(MAX_BLOCKS, size // self._run_length(method)))
+        count = max(1, min(MAX_BLOCKS, size // (run or self._run_length(method))))
         run = max(1, -(-size // count))
         starts = np.linspace(0, max(0, n - run), count).astype(np.int64)
         return np.unique(np.concatenate([self.order[s:s + run] for s in starts]))
@@ -554,7 +566,9 @@ class Pilot:
     def _predict_receivers(self, method: str, twin: Scene, best: float, first: bool) -> float | None:
         if first:
             return self._predict_first(method, twin)
-        warm = self._blocks(WARMUP_RECEIVERS, method)
+        # a method with a stage fitted as a power of the receivers (SSV's BSP) warms up on runs that
+        # span the scene as its main run's do (``WARMUP_SPAN``): see there
+        warm = self._blocks(WARMUP_RECEIVERS, method, WARMUP_SPAN if method in POWER_STAGES else None)
         ref = max(self.setup_clocked.values(), default=None)  # the first candidate's set-up, timed alone
         if ref is not None and SETUP_BOUND * ref <= self.config.setup_share * best:
             est = 0.0  # bounded by the first's set-up: it cannot be over the share (no estimate run)
@@ -693,8 +707,13 @@ class Pilot:
         their wall seconds taken from a CPU time left it at 0 under load, and HPC 1.3-4x too high),
         else timed once in a run with no triangles (an injected clock: stage times are wall
         seconds)."""
+        from .hpc import HpcSession
+
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
-        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris))
+        session = self.sessions.setdefault(method, HpcSession()) if method == "hpc" else None
+        # (with a session, once: a repeat would cast the same triangles into masks they filled)
+        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris, session=session),
+                               repeat=session is None)
         self._charge(self.last_total)
         self.floor = min(self.floor, t_s)
         cast = (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
@@ -777,10 +796,13 @@ class Pilot:
                                   f"{t_s2:.3g} s (every triangle)")
             return t_s + t_s2
         n2, c2 = len(sel2), max(0.0, t_s2 - t_r2)
+        if method in self.sessions:  # the second run cast on from the first: its time is the cost of
+            # triangles n1 + 1 .. n1 + n2 among them, so the fit is of the cumulative cost C(T) = a T^k
+            n2, c2 = n1 + n2, c1 + c2
         k = hi if c2 <= 0 or c1 <= 0 else float(np.clip(np.log(c2 / c1) / np.log(n2 / n1), lo, hi))
-        pred = t_r2 + c2 * (t / n2) ** k
-        self.notes[method] = (f"{n1} and {n2} of {t} triangles in {t_s:.3g} s and {t_s2:.3g} s, of them the "
-                              f"receivers' part {t_r:.3g} s and {t_r2:.3g} s: {t_r2:.3g} s + "
+        pred = t_r + c2 * (t / n2) ** k
+        self.notes[method] = (f"{n1} and {len(sel2)} of {t} triangles in {t_s:.3g} s and {t_s2:.3g} s, of them the "
+                              f"receivers' part {t_r:.3g} s and {t_r2:.3g} s: {t_r:.3g} s + "
                               f"{c2:.3g} s (T / {n2})^{k:.2f}")
         return pred
 
