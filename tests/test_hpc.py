@@ -549,6 +549,7 @@ def test_a_session_casts_on_into_one_storage_its_calls_equal_one_call_on_their_t
     tris = scene.points[scene.indices[ids]]
     cuts = [0, 7, 7, 60, len(ids)]
     session = HpcSession()
+    kept = []
     for i, j in zip(cuts[:-1], cuts[1:]):
         res = hpc(tris[i:j], rec, light, samples=32, seed=3, session=session, config=HpcConfig(chunk_size=16))
         so_far = ws.Scene.from_arrays(tris[:j].reshape(-1, 3), np.arange(3 * j, dtype=np.int32).reshape(-1, 3))
@@ -556,7 +557,13 @@ def test_a_session_casts_on_into_one_storage_its_calls_equal_one_call_on_their_t
         assert np.array_equal(res.visibility, ref.visibility)
         if light.is_area:
             assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+        kept.append((res, ref))
     assert session.runs == len(cuts) - 1 and session.triangles == len(ids)
+    # a later call writes into the session's storage, never into an earlier call's result
+    for res, ref in kept:
+        assert np.array_equal(res.visibility, ref.visibility)
+        if light.is_area:
+            assert np.array_equal(res.blocked_bits, ref.blocked_bits)
     whole = raycast(scene, rec, light, samples=32, seed=3)
     assert np.array_equal(res.visibility, whole.visibility)
     assert 0.05 < res.visibility.mean() < 0.95
