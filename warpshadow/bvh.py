@@ -46,7 +46,7 @@ wp.set_module_options({"enable_backward": False})
 
 __all__ = ["BINS", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap", "empty_nodes",
            "leaf_range", "make_any_hit",
-           "morton_order", "incoherent"]
+           "morton_order", "incoherent", "spread3"]
 
 #: SAH bins per axis.
 BINS = 16
@@ -103,7 +103,7 @@ def empty_nodes(device: str = "cpu") -> BvhNodes:
 
 
 @wp.func
-def _spread3(v: wp.uint64) -> wp.uint64:
+def spread3(v: wp.uint64) -> wp.uint64:
     """The low 21 bits of ``v`` two zero bits apart."""
     v = v & wp.uint64(0x1FFFFF)
     v = (v | (v << wp.uint64(32))) & wp.uint64(0x1F00000000FFFF)
@@ -120,7 +120,7 @@ def morton_codes_kernel(points: wp.array[wp.vec3], lo: wp.vec3, scale: wp.vec3, 
     x = wp.uint64(wp.clamp(q[0], 0.0, 2097151.0))
     y = wp.uint64(wp.clamp(q[1], 0.0, 2097151.0))
     z = wp.uint64(wp.clamp(q[2], 0.0, 2097151.0))
-    codes[i] = wp.int64(_spread3(x) | (_spread3(y) << wp.uint64(1)) | (_spread3(z) << wp.uint64(2)))
+    codes[i] = wp.int64(spread3(x) | (spread3(y) << wp.uint64(1)) | (spread3(z) << wp.uint64(2)))
 
 
 def morton_order(points: np.ndarray, device: str = "cpu") -> np.ndarray:

@@ -9,6 +9,7 @@ import numpy as np
 import warp as wp
 
 from .. import parallel
+from ..bvh import spread3
 from ..trees import build_kd_forest, sort_keys
 from ..geom import to_f64
 from .volumes import LightSet, Volume
@@ -123,16 +124,6 @@ def _morton3(q: np.ndarray) -> np.ndarray:
     return (spread(q[:, 0]) << np.uint64(2)) | (spread(q[:, 1]) << np.uint64(1)) | spread(q[:, 2])
 
 
-@wp.func
-def _spread10(v: wp.uint64) -> wp.uint64:
-    """10 bits to every third of 30 (as :func:`_morton3`)."""
-    v = v & wp.uint64(0x3FF)
-    v = (v | (v << wp.uint64(16))) & wp.uint64(0x30000FF)
-    v = (v | (v << wp.uint64(8))) & wp.uint64(0x300F00F)
-    v = (v | (v << wp.uint64(4))) & wp.uint64(0x30C30C3)
-    return (v | (v << wp.uint64(2))) & wp.uint64(0x9249249)
-
-
 @wp.kernel(enable_backward=False)
 def receiver_keys_kernel(base: int, positions: wp.array[wp.vec3], lo: wp.vec3d, extent: wp.vec3d,
                          keys: wp.array[wp.uint64]):
@@ -142,7 +133,7 @@ def receiver_keys_kernel(base: int, positions: wp.array[wp.vec3], lo: wp.vec3d, 
     code = wp.uint64(0)
     for a in range(3):
         c = wp.clamp(int(wp.floor(p[a])), 0, 1023)  # as NumPy's clip of the truncated cell (p >= 0 here)
-        code = code | (_spread10(wp.uint64(c)) << wp.uint64(2 - a))
+        code = code | (spread3(wp.uint64(c)) << wp.uint64(2 - a))  # c < 1024: the bits of _morton3
     keys[i] = (code << wp.uint64(32)) | wp.uint64(i)
 
 
