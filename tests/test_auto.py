@@ -200,8 +200,9 @@ def test_a_light_too_small_for_any_penumbra_runs_no_method():
     assert res.method == "penumbra test" and res.choice["penumbra test"]
     assert res.counters["auto/penumbra receivers decided"] == len(rec)
     assert 0 < res.counters["auto/penumbra receivers blocked"] < len(rec)
-    # the only rays: raycast's set-up call and its 64 receivers that bound what the test can decide
-    assert res.counters["auto/pilot runs"] == 2 and not any(k.startswith("raycast/") for k in res.counters)
+    # no rays at all: with 4 casters HPC's pilot would be its whole run, so raycast's bound on 64
+    # receivers is not traced (``select.WHOLE_PENUMBRA_MIN``) and the probe alone decides
+    assert res.counters["auto/pilot runs"] == 0 and not any(k.startswith("raycast/") for k in res.counters)
     assert "64 receivers traced by raycast" in res.choice["notes"]["penumbra test"] or \
         "decided" in res.choice["notes"]["penumbra test"]
     # a larger light: the receivers near the shadow's edge have a penumbra and go to the method
@@ -480,12 +481,47 @@ def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_wi
     assert n1 == int(np.ceil(t * config.pilot_fraction / 4))
     first = 0.01 + 0.01 * n1 ** 0.8
     lowest = 0.01 + 0.01 * n1 ** 0.8 * (t / n1) ** TRIANGLE_POWER[0]
-    for best, runs in ((lowest / SCREEN_ERROR * 0.9, 1), (lowest / SCREEN_ERROR * 1.1, 2)):
+    for best, second in ((lowest / SCREEN_ERROR * 0.9, False), (lowest / SCREEN_ERROR * 1.1, True)):
         model.calls.clear()
         pilot = Pilot(model, scene, rec, config)
         assert first < best
         pilot.predict("hpc", best)
-        assert len([c for c in model.calls if c > 1]) == runs, pilot.notes["hpc"]
+        cast = sum(c for c in model.calls if c > 1)  # (the first run is cast in two calls: SCREEN_SPLIT)
+        assert (cast > n1) == second, pilot.notes["hpc"]
+
+
+def test_hpcs_first_run_is_screened_on_a_part_of_it_first():
+    """Where HPC's first run takes more than ``min_triangles``, a ``SCREEN_SPLIT``-th of it is cast
+    first: where even that part's lowest prediction is over ``SCREEN_ERROR`` times the best total,
+    nothing more is cast (one call, a quarter of the triangles); else the rest of the first run casts
+    on into the same session, and the cumulative fit through all the runs is the fake's closed form
+    exactly. At ``min_triangles`` or fewer the first run is one call, as before."""
+    from warpshadow.pilot import SCREEN_ERROR, SCREEN_SPLIT, TRIANGLE_POWER
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(5, radius=0.8, center=(0, 1.3, 0))))  # 20,482
+    rec = _ground(16)
+    t = scene.num_triangles
+    model = _PowerHpc(r=0.01, a=0.01, k=0.85)
+    config = AutoConfig(cache=False, budget=np.inf, timer=model.clock)
+    n1 = Pilot(model, scene, rec, config)._triangle_take(scene, first=True)
+    assert n1 > config.min_triangles
+    model.calls.clear()
+    pilot = Pilot(model, scene, rec, config)
+    pilot.predict("hpc", 1e-6 + 0.01 + 0.01 * (n1 // SCREEN_SPLIT) ** 0.85)  # only the part is cheaper
+    cast = [c for c in model.calls if c > 1]
+    assert len(cast) == 1 and n1 // SCREEN_SPLIT <= cast[0] < n1, (cast, pilot.notes["hpc"])
+    assert "screened on a 4th" in pilot.notes["hpc"] and SCREEN_ERROR > 1
+    model.calls.clear()
+    pilot = Pilot(model, scene, rec, config)
+    pred = pilot.predict("hpc", float("inf"))
+    cast = [c for c in model.calls if c > 1]
+    assert len(cast) == 3 and cast[0] < n1 <= cast[0] + cast[1] < cast[2], cast
+    n2 = sum(cast)
+    k = min(max(0.85, TRIANGLE_POWER[0]), TRIANGLE_POWER[1])
+    assert pred == pytest.approx(0.01 + 0.01 * n2 ** 0.85 * (t / n2) ** k, rel=1e-9), pilot.notes["hpc"]
+    parts = pilot.triangle_parts["hpc"]
+    ids = np.concatenate([sel for sel, _ in parts])
+    assert len(parts) == 3 and len(np.unique(ids)) == len(ids) == n2  # disjoint casters, all kept
 
 
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():
@@ -609,3 +645,17 @@ def test_ssvs_warm_up_receivers_span_the_scene_in_short_runs():
         assert len(pos) == WARMUP_RECEIVERS and len(starts) == runs, pos
         assert pos[0] == 0 and (runs == 1 or pos[-1] == len(rec) - 1)
     assert RUN["ssv"] > WARMUP_RECEIVERS
+
+
+def test_column_box_equals_numpys_axis_reductions():
+    """The receivers' box taken column by column (cull, Morton order) is NumPy's axis-0 min and max
+    exactly, for float32 and float64 points, converted to float64."""
+    from warpshadow.pilot import column_box
+
+    rng = np.random.default_rng(5)
+    for dtype in (np.float32, np.float64):
+        p = (rng.standard_normal((1000, 3)) * 1e3).astype(dtype)
+        lo, hi = column_box(p)
+        assert lo.dtype == hi.dtype == np.float64
+        assert np.array_equal(lo, p.min(axis=0).astype(np.float64))
+        assert np.array_equal(hi, p.max(axis=0).astype(np.float64))

@@ -25,7 +25,10 @@ HPC's work is per triangle (each is cast into all receivers): its receivers' par
 with no triangles on 16 and ``n`` receivers, and HPC is not piloted where that alone, scaled to all
 receivers, is over the budget left; it then runs on all receivers with a 256th of the triangles
 (a screen), in blocks of Morton-ordered triangles no shorter than its clusters (neighbours
-together, as its clusters want them); of its time
+together, as its clusters want them), itself cast in two calls where it takes more than
+``min_triangles``: a ``SCREEN_SPLIT``-th first, screened by the rule below, and the rest only where
+that leaves HPC a chance (``k`` at its floor from fewer triangles is lower still, so still a lower
+bound where ``k`` is in range); of its time
 the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the rest
 the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no
 triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
@@ -152,6 +155,11 @@ TRIANGLE_GROWTH = 4
 #: 2.4x its usual time, and with no such margin HPC, 2.2x faster than the rest there, was dropped.
 SCREEN_ERROR = 2.0
 TRIANGLE_POWER = (0.75, 0.9)
+#: Where HPC's first run takes more than ``min_triangles``, a ``SCREEN_SPLIT``-th of it (at least a
+#: cluster) is cast first and screened by the same rule (``SCREEN_ERROR``); the rest of the first run
+#: casts on into the same session only where that leaves HPC a chance. On the city's pixels the first
+#: run (144 triangles) cost 0.035-0.043 s of wall, 12-15% of the best total, for a method 10x slower.
+SCREEN_SPLIT = 4
 #: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
 #: timed in a run with no triangles).
 PER_TRIANGLE_STAGES = ("setup", "cast")
@@ -294,12 +302,22 @@ def clear_cache() -> None:
     _SETUP_RATES.clear()
 
 
+def column_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``, float64 ``(3,)``: the box of ``points`` ``(N, 3)`` (``N > 0``), column by column.
+    The same values as ``points.min(axis=0)`` (a float32 minimum converted is the converted values'
+    minimum), 25x faster here: NumPy reduces axis 0 of an ``(N, 3)`` array row by row (1.8 ms for 65k
+    points against 0.07 ms for three column reductions, a sixth of a 12 ms hard call)."""
+    lo = np.array([points[:, k].min() for k in range(points.shape[1])], np.float64)
+    hi = np.array([points[:, k].max() for k in range(points.shape[1])], np.float64)
+    return lo, hi
+
+
 def morton_order(points: np.ndarray) -> np.ndarray:
     """``(N,)`` indices sorting ``points`` ``(N, 3)`` along a Morton (Z-order) curve of their box."""
     if not len(points):
         return np.zeros(0, np.int64)
     q = np.asarray(points, np.float64)
-    lo, hi = q.min(axis=0), q.max(axis=0)
+    lo, hi = column_box(q)
     u = np.clip((q - lo) / np.maximum(hi - lo, 1e-30) * 1023.0, 0, 1023).astype(np.uint64)
     code = np.zeros(len(q), np.uint64)
     for axis in range(3):  # spread 10 bits to every third bit (the usual magic numbers)
@@ -483,7 +501,7 @@ class Pilot:
         key = (method, self.kind)
         if key in _WARMED:
             return
-        lo, hi = self.receivers.positions.min(axis=0), self.receivers.positions.max(axis=0)
+        lo, hi = column_box(self.receivers.positions)
         mid = (lo + hi) / 2
         d = np.maximum(hi - lo, 1e-3)
         tri = Scene.from_arrays(np.array([mid, mid + [d[0], 0, 0], mid + [0, 0, d[2]]]), np.array([[0, 1, 2]]))
@@ -757,7 +775,14 @@ class Pilot:
                 self.notes[method] = (f"not piloted: its receivers' part alone, about {floor:.3g} s (timed on "
                                       f"{m0} and {m1} receivers), is over the budget left, {max(0.0, left):.3g} s")
                 return None
-        sel = self._triangle_blocks(twin, self._triangle_take(twin, first=True), run)
+        lo, hi = TRIANGLE_POWER
+        take1 = self._triangle_take(twin, first=True)
+        # the first run in two calls where it is longer than min_triangles and casts into a session
+        # (the second goes on from the first's masks, so together they cost what one run does): a
+        # SCREEN_SPLIT-th first, screened as below, and the rest only where that leaves HPC a chance
+        split = method == "hpc" and take1 > self.config.min_triangles  # (its runs cast into one HpcSession)
+        pre = max(run, take1 // SCREEN_SPLIT) if split else take1
+        sel = self._triangle_blocks(twin, pre, run)
         t_s, res, t_r = self._triangle_run(method, twin, sel)
         if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
             self.results[method] = res
@@ -768,8 +793,27 @@ class Pilot:
         if t_s > best:  # all the triangles cost at least what some of them do
             self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
             return None
-        n1, c1 = len(sel), max(0.0, t_s - t_r)
-        lo, hi = TRIANGLE_POWER
+        c1 = max(0.0, t_s - t_r)
+        if len(sel) < take1 and method in self.sessions:
+            # (k at its floor from fewer triangles is lower still where k is above it: still a lower bound)
+            lowest = t_r + c1 * (t / len(sel)) ** lo
+            if lowest > SCREEN_ERROR * best:
+                self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, of it the receivers' part "
+                                      f"{t_r:.3g} s: at least {lowest:.3g} s, over {SCREEN_ERROR:g}x the best total "
+                                      f"(screened on a {SCREEN_SPLIT}th of its first run; linear, no more runs)")
+                return t_r + c1 * t / len(sel)
+            more = self._triangle_blocks(twin, take1 - len(sel), run, exclude=sel)
+            t_m, res_m, t_rm = self._triangle_run(method, twin, more)
+            self._keep_triangle_part(method, more, res_m)
+            sel = np.union1d(sel, more)  # cast on from the first call: cumulative
+            t_s, c1 = t_s + t_m, c1 + max(0.0, t_m - t_rm)
+            if len(sel) == t:
+                self.notes[method] = f"{len(sel)} of {t} triangles in two calls, {t_s:.3g} s (every triangle)"
+                return t_s
+            if t_s > best:
+                self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
+                return None
+        n1 = len(sel)
         linear = t_r + c1 * t / n1  # the highest the fit can give, and (k = lo) the lowest
         lowest = t_r + c1 * (t / n1) ** lo
         take2 = min(t, TRIANGLE_GROWTH * n1)

@@ -110,9 +110,11 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
         ext = np.asarray(light.center, np.float64) + float(light.radius) * np.array([[-1.0] * 3, [1.0] * 3])
     else:
         ext = light.hard_sample()[:, :3].astype(np.float64)
-    pts = np.vstack([receivers.positions.astype(np.float64), ext])
+    from .pilot import column_box
+
+    (rlo, rhi), (elo, ehi) = column_box(receivers.positions), column_box(np.asarray(ext, np.float64))
     margin = 1e-6 * scene.scale
-    lo, hi = pts.min(0) - margin, pts.max(0) + margin
+    lo, hi = np.minimum(rlo, elo) - margin, np.maximum(rhi, ehi) + margin
     # a triangle's box misses the region iff on some axis all three vertices lie below it (or all
     # above): one bit per axis and side for each vertex, ANDed over a triangle's three (the same
     # comparisons as boxes of float64 corners, without a (T, 3, 3) float64 temporary)
@@ -280,6 +282,27 @@ def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, meth
     return float(np.mean((vis == 0.0) | (vis == 1.0))), {method: twin}, setup
 
 
+#: Where HPC's pilot is its whole run (so few casters: ``_whole_pilot``), the share of the probe's
+#: receivers the penumbra test must decide for it to run on all (else ``AutoConfig.penumbra_min``), and
+#: raycast's bound before the probe is not traced. HPC's hierarchy decides whole nodes of receivers in
+#: umbra or in full light at once, so the receivers the test decides cost HPC far less than their
+#: share: on the Cornell box (20 casters) the test decided 60% and HPC on the 40% left took 0.044 s
+#: against 0.056 s on all; with the test auto took 0.093 s, without it 0.075 s, HPC alone 0.063 s
+#: (medians of 5, one locked run). Where it decides nearly all (a light too small for any
+#: penumbra), no method runs at all.
+WHOLE_PENUMBRA_MIN = 0.9
+
+
+def _whole_pilot(scene, candidates, config) -> bool:
+    """Whether a candidate's pilot is its whole run (HPC on a scene of no more casters than its first
+    pilot run takes, ``Pilot.pick``'s first case; see ``WHOLE_PENUMBRA_MIN``)."""
+    from .pilot import TRIANGLE_SCALED
+
+    t = len(scene.caster_ids())
+    take = max(config.min_triangles, int(np.ceil(t * config.pilot_fraction)))
+    return np.isfinite(config.budget) and take >= t and any(m in TRIANGLE_SCALED for m in candidates)
+
+
 def _pilot_clock(config):
     """The clock pilots are compared by (``AutoConfig.clock``, or the injected ``timer``)."""
     import time
@@ -311,10 +334,11 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
             decision.update(quick)
             return decision, None, stats
     status, rest, order, twins, setup = None, receivers, None, {}, None
+    whole = why == "area light" and _whole_pilot(scene, candidates, config)
     if why == "area light" and config.penumbra and light.is_planar:
         order = morton_order(receivers.positions)  # sorted once: the pilot takes it over
         bound = None
-        if candidates[0] in SETUP_ALONE:
+        if candidates[0] in SETUP_ALONE and not whole:  # (whole: the probe alone, its boxes of few casters)
             bound, twins, setup = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
                                                   candidates[0], stats, timer, _pilot_clock(config))
             decision["notes"]["penumbra test"] = (f"{bound:.0%} of {PENUMBRA_BOUND} receivers traced by "
@@ -326,8 +350,10 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         probe, _ = penumbra.classify_receivers(scene, receivers.positions[order[::k]], light, threads=threads)
         stats["pilot seconds"] += timer() - t0
         share = float(np.mean(probe != penumbra.UNDECIDED))
-        decision["notes"]["penumbra test"] = f"decided {share:.0%} of {len(probe)} pilot receivers"
-        if share < config.penumbra_min:  # not used: its boxes are not kept
+        need = max(config.penumbra_min, WHOLE_PENUMBRA_MIN) if whole else config.penumbra_min
+        decision["notes"]["penumbra test"] = (f"decided {share:.0%} of {len(probe)} pilot receivers" + (
+            f" (HPC's pilot is its whole run: the test runs where it decides {need:.0%})" if whole else ""))
+        if share < need:  # not used: its boxes are not kept
             scene._device_cache.pop(("penumbra boxes", "cpu"), None)
         else:
             t0 = timer()
