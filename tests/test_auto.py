@@ -659,3 +659,18 @@ def test_column_box_equals_numpys_axis_reductions():
         assert lo.dtype == hi.dtype == np.float64
         assert np.array_equal(lo, p.min(axis=0).astype(np.float64))
         assert np.array_equal(hi, p.max(axis=0).astype(np.float64))
+
+
+def test_the_penumbra_tests_caster_boxes_are_the_padded_float64_corner_boxes():
+    """The boxes taken vertex by vertex are the corners' float64 min and max, padded, then rounded to
+    float32, exactly as an axis-1 reduction of the float64 table gives them."""
+    from warpshadow.penumbra import MARGIN_REL, _Boxes
+
+    rng = np.random.default_rng(8)
+    pts, idx = random_soup(rng, 300, spread=2.0, size=0.3)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts, idx)))
+    boxes = _Boxes(scene)
+    verts = scene.caster_table()[0].astype(np.float64)
+    pad = MARGIN_REL * scene.scale
+    assert np.array_equal(boxes.lowers.numpy(), (verts.min(axis=1) - pad).astype(np.float32))
+    assert np.array_equal(boxes.uppers.numpy(), (verts.max(axis=1) + pad).astype(np.float32))

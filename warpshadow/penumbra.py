@@ -177,10 +177,16 @@ class _Boxes:
     """A ``wp.Bvh`` over the casters' boxes, padded so rounding can only add candidates."""
 
     def __init__(self, scene: Scene):
-        verts = scene.caster_table()[0].astype(np.float64)
+        tris = scene.caster_table()[0]  # (T, 3, 3) float32
         pad = MARGIN_REL * scene.scale
-        self.lowers = wp.array((verts.min(axis=1) - pad).astype(np.float32), dtype=wp.vec3)
-        self.uppers = wp.array((verts.max(axis=1) + pad).astype(np.float32), dtype=wp.vec3)
+        # the float32 corners' min and max, taken vertex by vertex (an axis-1 reduction of the
+        # (T, 3, 3) table took 5.6 ms on the city, 0.4 ms this way), then padded in float64
+        lo = np.minimum(np.minimum(tris[:, 0], tris[:, 1]), tris[:, 2]).astype(np.float64)
+        hi = np.maximum(np.maximum(tris[:, 0], tris[:, 1]), tris[:, 2]).astype(np.float64)
+        self.lowers = wp.array((lo - pad).astype(np.float32), dtype=wp.vec3)
+        self.uppers = wp.array((hi + pad).astype(np.float32), dtype=wp.vec3)
+        # (Warp's default builder: the median split built in 11.5 ms what it builds in 19 ms on the
+        # city, but its tree made the test over all receivers 10-13% slower on the city and Cornell)
         self.bvh = wp.Bvh(self.lowers, self.uppers)
 
 
