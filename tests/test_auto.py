@@ -674,3 +674,29 @@ def test_the_penumbra_tests_caster_boxes_are_the_padded_float64_corner_boxes():
     pad = MARGIN_REL * scene.scale
     assert np.array_equal(boxes.lowers.numpy(), (verts.min(axis=1) - pad).astype(np.float32))
     assert np.array_equal(boxes.uppers.numpy(), (verts.max(axis=1) + pad).astype(np.float32))
+
+
+def test_the_penumbra_bounds_rays_are_part_of_the_answer(monkeypatch):
+    """Where raycast's bits on ``PENUMBRA_BOUND`` stratified receivers show too few without a penumbra
+    for the test to run, those receivers' bits are kept among the pilot's parts (not traced again)
+    and the answer is still raycast's bit for bit."""
+    from warpshadow import select
+
+    seen = {}
+    compute = select._compute
+
+    def spy(*args, **kwargs):
+        seen["partials"] = [len(done) for done, _ in args[5]["partials"]]
+        return compute(*args, **kwargs)
+
+    monkeypatch.setattr(select, "_compute", spy)
+    rng = np.random.default_rng(3)
+    pts, idx = random_soup(rng, 400, spread=3.5, size=0.25)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts + np.array([0, 1.2, 0], np.float32), idx)))
+    light = ws.RectLight(center=(0.0, 3.0, 0.0), normal=(0, -1, 0), width=4.0, height=4.0)
+    # (not HPC: its final run goes on from its session over every receiver, and no part is kept)
+    res = _run(scene, _ground(64), light, 32, AutoConfig(cache=False, min_pilot=128,
+                                                         soft_candidates=("raycast", "ssv")))
+    assert not res.choice["penumbra test"] and "receivers traced by raycast" in res.choice["notes"]["penumbra test"]
+    assert select.PENUMBRA_BOUND in seen["partials"], seen
+    assert res.counters["auto/receivers from the pilot"] >= select.PENUMBRA_BOUND

@@ -262,11 +262,14 @@ PENUMBRA_PROBE = 256
 
 
 def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, method, stats, timer, clock):
-    """``(share, twins, set-up seconds on timer and on clock)``: the share of ``PENUMBRA_BOUND`` receivers (stratified
-    along ``order``) whose samples ``method`` finds all blocked or all visible. The penumbra test
-    is conservative, so it can decide no larger a share; where that is under ``penumbra_min``
-    neither its caster boxes (a BVH: 35-75 ms on the city, the tree, the blobs) nor its probe are
-    built. The rays need ``method``'s set-up (the BVH), which its pilot takes over (``twins``)."""
+    """``(share, twins, set-up seconds on timer and on clock, (receivers, result, seconds))``: the share
+    of ``PENUMBRA_BOUND`` receivers (stratified along ``order``) whose samples ``method`` finds all
+    blocked or all visible. The penumbra test is conservative, so it can decide no larger a share;
+    where that is under ``penumbra_min`` neither its caster boxes (a BVH: 35-75 ms on the city, the
+    tree, the blobs) nor its probe are built. The rays need ``method``'s set-up (the BVH), which its
+    pilot takes over (``twins``). Their bits are exact: where no receiver is then left to the
+    penumbra test they are part of the answer, as every whole-receiver pilot run's are (3-12 ms of
+    rays on the soft rows of ``bench/auto.py``)."""
     from .pilot import _subset, _twin
 
     run = _runner(light, samples, seed, threads)
@@ -276,10 +279,12 @@ def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, meth
     before = len(twin._device_cache)
     run(method, twin, Receivers.from_points(np.zeros((0, 3), np.float32)))
     setup = (timer() - t0, clock() - c0) if len(twin._device_cache) > before else None
-    vis = run(method, twin, _subset(receivers, few)).visibility
+    t1 = timer()
+    res = run(method, twin, _subset(receivers, few))
     stats["pilot seconds"] += timer() - t0
     stats["pilot runs"] += 2
-    return float(np.mean((vis == 0.0) | (vis == 1.0))), {method: twin}, setup
+    vis = res.visibility
+    return float(np.mean((vis == 0.0) | (vis == 1.0))), {method: twin}, setup, (few, res, timer() - t1)
 
 
 #: Where HPC's pilot is its whole run (so few casters: ``_whole_pilot``), the share of the probe's
@@ -333,13 +338,13 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         if quick is not None:
             decision.update(quick)
             return decision, None, stats
-    status, rest, order, twins, setup = None, receivers, None, {}, None
+    status, rest, order, twins, setup, traced = None, receivers, None, {}, None, None
     whole = why == "area light" and _whole_pilot(scene, candidates, config)
     if why == "area light" and config.penumbra and light.is_planar:
         order = morton_order(receivers.positions)  # sorted once: the pilot takes it over
         bound = None
         if candidates[0] in SETUP_ALONE and not whole:  # (whole: the probe alone, its boxes of few casters)
-            bound, twins, setup = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
+            bound, twins, setup, traced = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
                                                   candidates[0], stats, timer, _pilot_clock(config))
             decision["notes"]["penumbra test"] = (f"{bound:.0%} of {PENUMBRA_BOUND} receivers traced by "
                                                   f"{candidates[0]} have no penumbra: at most what it can decide")
@@ -377,6 +382,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                   kind=type(light).__name__, hard=not light.is_area, order=order, twins=twins)
     if setup is not None:
         pilot.setups[candidates[0]], pilot.setup_clocked[candidates[0]] = setup
+    if traced is not None and status is None:  # the bound's rays, over these very receivers: kept
+        name = f"{candidates[0]} (penumbra bound)"
+        pilot.partial[name], pilot.kept[name] = (traced[0], traced[1]), traced[2]
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
