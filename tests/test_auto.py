@@ -700,3 +700,22 @@ def test_the_penumbra_bounds_rays_are_part_of_the_answer(monkeypatch):
     assert not res.choice["penumbra test"] and "receivers traced by raycast" in res.choice["notes"]["penumbra test"]
     assert select.PENUMBRA_BOUND in seen["partials"], seen
     assert res.counters["auto/receivers from the pilot"] >= select.PENUMBRA_BOUND
+
+
+def test_morton_order_in_uint32_is_the_uint64_order():
+    """The pilot's Morton codes computed in uint32 (30 bits) sort the receivers exactly as the same
+    codes in uint64 do, ties kept in their given order."""
+    from warpshadow.pilot import morton_order
+
+    rng = np.random.default_rng(9)
+    p = np.concatenate([rng.random((3000, 3)), np.repeat(rng.random((50, 3)), 4, axis=0)]).astype(np.float32)
+    q = p.astype(np.float64)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    u = np.clip((q - lo) / np.maximum(hi - lo, 1e-30) * 1023.0, 0, 1023).astype(np.uint64)
+    code = np.zeros(len(q), np.uint64)
+    for axis in range(3):
+        x = u[:, axis]
+        for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+        code |= x << np.uint64(axis)
+    assert np.array_equal(morton_order(p), np.argsort(code, kind="stable"))

@@ -341,7 +341,9 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     status, rest, order, twins, setup, traced = None, receivers, None, {}, None, None
     whole = why == "area light" and _whole_pilot(scene, candidates, config)
     if why == "area light" and config.penumbra and light.is_planar:
-        order = morton_order(receivers.positions)  # sorted once: the pilot takes it over
+        # sorted once: the pilot takes it over (not where HPC's pilot is its whole run: its probe
+        # takes receivers strided as given, and sorting 65k receivers cost 8-11 ms of a 60 ms call)
+        order = np.arange(len(receivers)) if whole else morton_order(receivers.positions)
         bound = None
         if candidates[0] in SETUP_ALONE and not whole:  # (whole: the probe alone, its boxes of few casters)
             bound, twins, setup, traced = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
@@ -379,7 +381,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                                 "few to pilot")
                 return decision, status, stats
     pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, config,
-                  kind=type(light).__name__, hard=not light.is_area, order=order, twins=twins)
+                  kind=type(light).__name__, hard=not light.is_area, order=None if whole else order, twins=twins)
     if setup is not None:
         pilot.setups[candidates[0]], pilot.setup_clocked[candidates[0]] = setup
     if traced is not None and status is None:  # the bound's rays, over these very receivers: kept
