@@ -719,3 +719,30 @@ def test_morton_order_in_uint32_is_the_uint64_order():
             x = (x | (x << np.uint64(shift))) & np.uint64(mask)
         code |= x << np.uint64(axis)
     assert np.array_equal(morton_order(p), np.argsort(code, kind="stable"))
+
+
+def test_a_later_candidate_goes_on_past_its_warm_up_where_the_budget_less_the_later_ones_floor_pays():
+    """SSV's main run is made where what is left of the budget, less one call as cheap as the cheapest
+    seen for each candidate after it, pays for two warm-up calls, even where its even share would not:
+    then at its least size (``low``). Where not even that is left, it stops after its warm-up."""
+    from warpshadow.pilot import RUN
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)  # 25,600 receivers
+    t_w = 0.01  # SSV's warm-up call on 16 receivers
+    for spare, goes in ((0.03, True), (0.02, False)):  # budget less the warm-up's charge
+        model = _Modelled({"raycast": (2e-3, 40e-6, 0.0), "ssv": (t_w - 16e-9, 1e-9, 1e-6)})
+        probe = Pilot(model, scene, rec, AutoConfig(cache=False, timer=model.clock))
+        best = probe.predict("raycast", float("inf"))
+        config = AutoConfig(cache=False, budget=(spare + t_w) / best, setup_share=np.inf, min_seconds=0.0,
+                            timer=model.clock)
+        pilot = Pilot(model, scene, rec, config)
+        best = pilot.predict("raycast", float("inf"))
+        pilot.waiting = 2  # SSV, then HPC
+        model.calls.clear()
+        pred = pilot.predict("ssv", best)
+        assert spare / 2 < 2 * t_w  # its even share alone would have stopped it
+        sizes = [k for m, tris, k in model.calls if m == "ssv" and tris == scene.num_triangles]
+        assert (pred is not None) == goes, pilot.notes["ssv"]
+        if goes:
+            assert max(sizes) == 2 * RUN["ssv"], sizes

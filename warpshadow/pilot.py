@@ -626,8 +626,13 @@ class Pilot:
         # the main run sized to what is left of the budget, at the warm-up's (high) rate a receiver
         # (an equal share of it for this and each candidate after it: on the soup, SSV's main run
         # once took all that was left and HPC, the fastest, was not piloted)
-        left = (self.config.budget * best - self.charged) / max(1, self.waiting)
-        if left < 2.0 * t_w:  # not even two calls of the warm-up's size
+        spare = self.config.budget * best - self.charged
+        left = spare / max(1, self.waiting)
+        # it goes on where what is left, less one call as cheap as the cheapest seen for each later
+        # candidate, pays for two calls of the warm-up's size (its share alone stopped SSV on the
+        # city's vertices, where HPC's receivers' part then ruled HPC out, and raycast was picked at
+        # 1.5-2x SSV's time); its main run then takes its share, at least ``low`` receivers
+        if spare - (self.waiting - 1) * self.floor < 2.0 * t_w:
             self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
             return None
         low = 2 * self._run_length(method)  # the warm-up's rate counts its per-call cost too: high
