@@ -481,47 +481,12 @@ def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_wi
     assert n1 == int(np.ceil(t * config.pilot_fraction / 4))
     first = 0.01 + 0.01 * n1 ** 0.8
     lowest = 0.01 + 0.01 * n1 ** 0.8 * (t / n1) ** TRIANGLE_POWER[0]
-    for best, second in ((lowest / SCREEN_ERROR * 0.9, False), (lowest / SCREEN_ERROR * 1.1, True)):
+    for best, runs in ((lowest / SCREEN_ERROR * 0.9, 1), (lowest / SCREEN_ERROR * 1.1, 2)):
         model.calls.clear()
         pilot = Pilot(model, scene, rec, config)
         assert first < best
         pilot.predict("hpc", best)
-        cast = sum(c for c in model.calls if c > 1)  # (the first run is cast in two calls: SCREEN_SPLIT)
-        assert (cast > n1) == second, pilot.notes["hpc"]
-
-
-def test_hpcs_first_run_is_screened_on_a_part_of_it_first():
-    """Where HPC's first run takes more than ``min_triangles``, a ``SCREEN_SPLIT``-th of it is cast
-    first: where even that part's lowest prediction is over ``SCREEN_ERROR`` times the best total,
-    nothing more is cast (one call, a quarter of the triangles); else the rest of the first run casts
-    on into the same session, and the cumulative fit through all the runs is the fake's closed form
-    exactly. At ``min_triangles`` or fewer the first run is one call, as before."""
-    from warpshadow.pilot import SCREEN_ERROR, SCREEN_SPLIT, TRIANGLE_POWER
-
-    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(5, radius=0.8, center=(0, 1.3, 0))))  # 20,482
-    rec = _ground(16)
-    t = scene.num_triangles
-    model = _PowerHpc(r=0.01, a=0.01, k=0.85)
-    config = AutoConfig(cache=False, budget=np.inf, timer=model.clock)
-    n1 = Pilot(model, scene, rec, config)._triangle_take(scene, first=True)
-    assert n1 > config.min_triangles
-    model.calls.clear()
-    pilot = Pilot(model, scene, rec, config)
-    pilot.predict("hpc", 1e-6 + 0.01 + 0.01 * (n1 // SCREEN_SPLIT) ** 0.85)  # only the part is cheaper
-    cast = [c for c in model.calls if c > 1]
-    assert len(cast) == 1 and n1 // SCREEN_SPLIT <= cast[0] < n1, (cast, pilot.notes["hpc"])
-    assert "screened on a 4th" in pilot.notes["hpc"] and SCREEN_ERROR > 1
-    model.calls.clear()
-    pilot = Pilot(model, scene, rec, config)
-    pred = pilot.predict("hpc", float("inf"))
-    cast = [c for c in model.calls if c > 1]
-    assert len(cast) == 3 and cast[0] < n1 <= cast[0] + cast[1] < cast[2], cast
-    n2 = sum(cast)
-    k = min(max(0.85, TRIANGLE_POWER[0]), TRIANGLE_POWER[1])
-    assert pred == pytest.approx(0.01 + 0.01 * n2 ** 0.85 * (t / n2) ** k, rel=1e-9), pilot.notes["hpc"]
-    parts = pilot.triangle_parts["hpc"]
-    ids = np.concatenate([sel for sel, _ in parts])
-    assert len(parts) == 3 and len(np.unique(ids)) == len(ids) == n2  # disjoint casters, all kept
+        assert len([c for c in model.calls if c > 1]) == runs, pilot.notes["hpc"]
 
 
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():

@@ -25,10 +25,7 @@ HPC's work is per triangle (each is cast into all receivers): its receivers' par
 with no triangles on 16 and ``n`` receivers, and HPC is not piloted where that alone, scaled to all
 receivers, is over the budget left; it then runs on all receivers with a 256th of the triangles
 (a screen), in blocks of Morton-ordered triangles no shorter than its clusters (neighbours
-together, as its clusters want them), itself cast in two calls where it takes more than
-``min_triangles``: a ``SCREEN_SPLIT``-th first, screened by the rule below, and the rest only where
-that leaves HPC a chance (``k`` at its floor from fewer triangles is lower still, so still a lower
-bound where ``k`` is in range); of its time
+together, as its clusters want them); of its time
 the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the rest
 the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no
 triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
@@ -100,7 +97,10 @@ raycast's and SSV's pilots (about 0.04 and 0.07 s there) are lost whole: its fin
 its session over every receiver. Piloting HPC right after raycast (its runs are part of the answer
 if it wins) took the soup from 1.48-1.57 to 1.11-1.29x the fastest, but its first run, lost, took
 the bunny from 1.15-1.43 to 1.35-1.51x and starved SSV's pilot on the city's vertices (1.30-1.53 to
-1.72-1.77x, raycast picked), so the order stays raycast, SSV, HPC. One first run of HPC on the soup
+1.72-1.77x, raycast picked), so the order stays raycast, SSV, HPC. Casting HPC's first run in two
+calls (a quarter first, screened, the rest only where HPC kept a chance) never stopped at the
+quarter on the bench's rows in the final locked run, and on the tree the cumulative first run came
+out cheaper and its lowest prediction then called for a second run (0.16 s, lost): dropped. One first run of HPC on the soup
 took 3.7x its usual time (in a bench's first round), its screen dropped it, and that round picked
 raycast at 3.9x HPC's time.
 """
@@ -161,11 +161,6 @@ TRIANGLE_GROWTH = 4
 #: 2.4x its usual time, and with no such margin HPC, 2.2x faster than the rest there, was dropped.
 SCREEN_ERROR = 2.0
 TRIANGLE_POWER = (0.75, 0.9)
-#: Where HPC's first run takes more than ``min_triangles``, a ``SCREEN_SPLIT``-th of it (at least a
-#: cluster) is cast first and screened by the same rule (``SCREEN_ERROR``); the rest of the first run
-#: casts on into the same session only where that leaves HPC a chance. On the city's pixels the first
-#: run (144 triangles) cost 0.035-0.043 s of wall, 12-15% of the best total, for a method 10x slower.
-SCREEN_SPLIT = 4
 #: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
 #: timed in a run with no triangles).
 PER_TRIANGLE_STAGES = ("setup", "cast")
@@ -786,14 +781,7 @@ class Pilot:
                 self.notes[method] = (f"not piloted: its receivers' part alone, about {floor:.3g} s (timed on "
                                       f"{m0} and {m1} receivers), is over the budget left, {max(0.0, left):.3g} s")
                 return None
-        lo, hi = TRIANGLE_POWER
-        take1 = self._triangle_take(twin, first=True)
-        # the first run in two calls where it is longer than min_triangles and casts into a session
-        # (the second goes on from the first's masks, so together they cost what one run does): a
-        # SCREEN_SPLIT-th first, screened as below, and the rest only where that leaves HPC a chance
-        split = method == "hpc" and take1 > self.config.min_triangles  # (its runs cast into one HpcSession)
-        pre = max(run, take1 // SCREEN_SPLIT) if split else take1
-        sel = self._triangle_blocks(twin, pre, run)
+        sel = self._triangle_blocks(twin, self._triangle_take(twin, first=True), run)
         t_s, res, t_r = self._triangle_run(method, twin, sel)
         if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
             self.results[method] = res
@@ -804,27 +792,8 @@ class Pilot:
         if t_s > best:  # all the triangles cost at least what some of them do
             self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
             return None
-        c1 = max(0.0, t_s - t_r)
-        if len(sel) < take1 and method in self.sessions:
-            # (k at its floor from fewer triangles is lower still where k is above it: still a lower bound)
-            lowest = t_r + c1 * (t / len(sel)) ** lo
-            if lowest > SCREEN_ERROR * best:
-                self.notes[method] = (f"{len(sel)} of {t} triangles in {t_s:.3g} s, of it the receivers' part "
-                                      f"{t_r:.3g} s: at least {lowest:.3g} s, over {SCREEN_ERROR:g}x the best total "
-                                      f"(screened on a {SCREEN_SPLIT}th of its first run; linear, no more runs)")
-                return t_r + c1 * t / len(sel)
-            more = self._triangle_blocks(twin, take1 - len(sel), run, exclude=sel)
-            t_m, res_m, t_rm = self._triangle_run(method, twin, more)
-            self._keep_triangle_part(method, more, res_m)
-            sel = np.union1d(sel, more)  # cast on from the first call: cumulative
-            t_s, c1 = t_s + t_m, c1 + max(0.0, t_m - t_rm)
-            if len(sel) == t:
-                self.notes[method] = f"{len(sel)} of {t} triangles in two calls, {t_s:.3g} s (every triangle)"
-                return t_s
-            if t_s > best:
-                self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
-                return None
-        n1 = len(sel)
+        n1, c1 = len(sel), max(0.0, t_s - t_r)
+        lo, hi = TRIANGLE_POWER
         linear = t_r + c1 * t / n1  # the highest the fit can give, and (k = lo) the lowest
         lowest = t_r + c1 * (t / n1) ** lo
         take2 = min(t, TRIANGLE_GROWTH * n1)
