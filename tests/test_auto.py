@@ -200,8 +200,9 @@ def test_a_light_too_small_for_any_penumbra_runs_no_method():
     assert res.method == "penumbra test" and res.choice["penumbra test"]
     assert res.counters["auto/penumbra receivers decided"] == len(rec)
     assert 0 < res.counters["auto/penumbra receivers blocked"] < len(rec)
-    # the only rays: raycast's set-up call and its 64 receivers that bound what the test can decide
-    assert res.counters["auto/pilot runs"] == 2 and not any(k.startswith("raycast/") for k in res.counters)
+    # no rays at all: with 4 casters HPC's pilot would be its whole run, so raycast's bound on 64
+    # receivers is not traced (``select.WHOLE_PENUMBRA_MIN``) and the probe alone decides
+    assert res.counters["auto/pilot runs"] == 0 and not any(k.startswith("raycast/") for k in res.counters)
     assert "64 receivers traced by raycast" in res.choice["notes"]["penumbra test"] or \
         "decided" in res.choice["notes"]["penumbra test"]
     # a larger light: the receivers near the shadow's edge have a penumbra and go to the method
@@ -609,3 +610,104 @@ def test_ssvs_warm_up_receivers_span_the_scene_in_short_runs():
         assert len(pos) == WARMUP_RECEIVERS and len(starts) == runs, pos
         assert pos[0] == 0 and (runs == 1 or pos[-1] == len(rec) - 1)
     assert RUN["ssv"] > WARMUP_RECEIVERS
+
+
+def test_column_box_equals_numpys_axis_reductions():
+    """The receivers' box taken column by column (cull, Morton order) is NumPy's axis-0 min and max
+    exactly, for float32 and float64 points, converted to float64."""
+    from warpshadow.pilot import column_box
+
+    rng = np.random.default_rng(5)
+    for dtype in (np.float32, np.float64):
+        p = (rng.standard_normal((1000, 3)) * 1e3).astype(dtype)
+        lo, hi = column_box(p)
+        assert lo.dtype == hi.dtype == np.float64
+        assert np.array_equal(lo, p.min(axis=0).astype(np.float64))
+        assert np.array_equal(hi, p.max(axis=0).astype(np.float64))
+
+
+def test_the_penumbra_tests_caster_boxes_are_the_padded_float64_corner_boxes():
+    """The boxes taken vertex by vertex are the corners' float64 min and max, padded, then rounded to
+    float32, exactly as an axis-1 reduction of the float64 table gives them."""
+    from warpshadow.penumbra import MARGIN_REL, _Boxes
+
+    rng = np.random.default_rng(8)
+    pts, idx = random_soup(rng, 300, spread=2.0, size=0.3)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts, idx)))
+    boxes = _Boxes(scene)
+    verts = scene.caster_table()[0].astype(np.float64)
+    pad = MARGIN_REL * scene.scale
+    assert np.array_equal(boxes.lowers.numpy(), (verts.min(axis=1) - pad).astype(np.float32))
+    assert np.array_equal(boxes.uppers.numpy(), (verts.max(axis=1) + pad).astype(np.float32))
+
+
+def test_the_penumbra_bounds_rays_are_part_of_the_answer(monkeypatch):
+    """Where raycast's bits on ``PENUMBRA_BOUND`` stratified receivers show too few without a penumbra
+    for the test to run, those receivers' bits are kept among the pilot's parts (not traced again)
+    and the answer is still raycast's bit for bit."""
+    from warpshadow import select
+
+    seen = {}
+    compute = select._compute
+
+    def spy(*args, **kwargs):
+        seen["partials"] = [len(done) for done, _ in args[5]["partials"]]
+        return compute(*args, **kwargs)
+
+    monkeypatch.setattr(select, "_compute", spy)
+    rng = np.random.default_rng(3)
+    pts, idx = random_soup(rng, 400, spread=3.5, size=0.25)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts + np.array([0, 1.2, 0], np.float32), idx)))
+    light = ws.RectLight(center=(0.0, 3.0, 0.0), normal=(0, -1, 0), width=4.0, height=4.0)
+    # (not HPC: its final run goes on from its session over every receiver, and no part is kept)
+    res = _run(scene, _ground(64), light, 32, AutoConfig(cache=False, min_pilot=128,
+                                                         soft_candidates=("raycast", "ssv")))
+    assert not res.choice["penumbra test"] and "receivers traced by raycast" in res.choice["notes"]["penumbra test"]
+    assert select.PENUMBRA_BOUND in seen["partials"], seen
+    assert res.counters["auto/receivers from the pilot"] >= select.PENUMBRA_BOUND
+
+
+def test_morton_order_in_uint32_is_the_uint64_order():
+    """The pilot's Morton codes computed in uint32 (30 bits) sort the receivers exactly as the same
+    codes in uint64 do, ties kept in their given order."""
+    from warpshadow.pilot import morton_order
+
+    rng = np.random.default_rng(9)
+    p = np.concatenate([rng.random((3000, 3)), np.repeat(rng.random((50, 3)), 4, axis=0)]).astype(np.float32)
+    q = p.astype(np.float64)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    u = np.clip((q - lo) / np.maximum(hi - lo, 1e-30) * 1023.0, 0, 1023).astype(np.uint64)
+    code = np.zeros(len(q), np.uint64)
+    for axis in range(3):
+        x = u[:, axis]
+        for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+        code |= x << np.uint64(axis)
+    assert np.array_equal(morton_order(p), np.argsort(code, kind="stable"))
+
+
+def test_a_later_candidate_goes_on_past_its_warm_up_where_the_budget_less_the_later_ones_floor_pays():
+    """SSV's main run is made where what is left of the budget, less one call as cheap as the cheapest
+    seen for each candidate after it, pays for two warm-up calls, even where its even share would not:
+    then at its least size (``low``). Where not even that is left, it stops after its warm-up."""
+    from warpshadow.pilot import RUN
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)  # 25,600 receivers
+    t_w = 0.01  # SSV's warm-up call on 16 receivers
+    for spare, goes in ((0.03, True), (0.02, False)):  # budget less the warm-up's charge
+        model = _Modelled({"raycast": (2e-3, 40e-6, 0.0), "ssv": (t_w - 16e-9, 1e-9, 1e-6)})
+        probe = Pilot(model, scene, rec, AutoConfig(cache=False, timer=model.clock))
+        best = probe.predict("raycast", float("inf"))
+        config = AutoConfig(cache=False, budget=(spare + t_w) / best, setup_share=np.inf, min_seconds=0.0,
+                            timer=model.clock)
+        pilot = Pilot(model, scene, rec, config)
+        best = pilot.predict("raycast", float("inf"))
+        pilot.waiting = 2  # SSV, then HPC
+        model.calls.clear()
+        pred = pilot.predict("ssv", best)
+        assert spare / 2 < 2 * t_w  # its even share alone would have stopped it
+        sizes = [k for m, tris, k in model.calls if m == "ssv" and tris == scene.num_triangles]
+        assert (pred is not None) == goes, pilot.notes["ssv"]
+        if goes:
+            assert max(sizes) == 2 * RUN["ssv"], sizes

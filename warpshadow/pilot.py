@@ -90,10 +90,19 @@ exponent is fitted through 16 and 512-736 receivers (0.50-0.76) and falls past t
 1.3-2.4x above its whole run on the city's rows and raycast kept the city's vertices at 1.9x SSV's
 time; raycast decides between gathered lists and BVH walks by timing inside each call, so its pilot
 can take the other way from its whole run (2.4x on the city once). A trial of SSV that loses costs
-its edge table (40-45 ms on the city, 15% of the best total there), and the penumbra probe's caster
-boxes (13-45 ms on the city, its vertices and the bunny) are built for a test that then decides too
-few receivers to run. One first run of HPC on the soup took 3.7x its usual time (in a bench's first
-round), its screen dropped it, and that round picked raycast at 3.9x HPC's time.
+its edge table (40-60 ms on the city, 15-25% of the best total there), and the penumbra probe
+(its caster boxes' BVH and 256 receivers: 20-30 ms on the city and its vertices, 9-13 ms on the
+bunny) runs for a test that then decides too few receivers to run. Where HPC wins (the soup),
+raycast's and SSV's pilots (about 0.04 and 0.07 s there) are lost whole: its final run goes on from
+its session over every receiver. Piloting HPC right after raycast (its runs are part of the answer
+if it wins) took the soup from 1.48-1.57 to 1.11-1.29x the fastest, but its first run, lost, took
+the bunny from 1.15-1.43 to 1.35-1.51x and starved SSV's pilot on the city's vertices (1.30-1.53 to
+1.72-1.77x, raycast picked), so the order stays raycast, SSV, HPC. Casting HPC's first run in two
+calls (a quarter first, screened, the rest only where HPC kept a chance) never stopped at the
+quarter on the bench's rows in the final locked run, and on the tree the cumulative first run came
+out cheaper and its lowest prediction then called for a second run (0.16 s, lost): dropped. One first run of HPC on the soup
+took 3.7x its usual time (in a bench's first round), its screen dropped it, and that round picked
+raycast at 3.9x HPC's time.
 """
 
 from __future__ import annotations
@@ -294,19 +303,29 @@ def clear_cache() -> None:
     _SETUP_RATES.clear()
 
 
+def column_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``, float64 ``(3,)``: the box of ``points`` ``(N, 3)`` (``N > 0``), column by column.
+    The same values as ``points.min(axis=0)`` (a float32 minimum converted is the converted values'
+    minimum), 25x faster here: NumPy reduces axis 0 of an ``(N, 3)`` array row by row (1.8 ms for 65k
+    points against 0.07 ms for three column reductions, a sixth of a 12 ms hard call)."""
+    lo = np.array([points[:, k].min() for k in range(points.shape[1])], np.float64)
+    hi = np.array([points[:, k].max() for k in range(points.shape[1])], np.float64)
+    return lo, hi
+
+
 def morton_order(points: np.ndarray) -> np.ndarray:
     """``(N,)`` indices sorting ``points`` ``(N, 3)`` along a Morton (Z-order) curve of their box."""
     if not len(points):
         return np.zeros(0, np.int64)
     q = np.asarray(points, np.float64)
-    lo, hi = q.min(axis=0), q.max(axis=0)
-    u = np.clip((q - lo) / np.maximum(hi - lo, 1e-30) * 1023.0, 0, 1023).astype(np.uint64)
-    code = np.zeros(len(q), np.uint64)
+    lo, hi = column_box(q)
+    u = np.clip((q - lo) / np.maximum(hi - lo, 1e-30) * 1023.0, 0, 1023).astype(np.uint32)
+    code = np.zeros(len(q), np.uint32)  # (30 bits: the same codes as in uint64, 20% faster)
     for axis in range(3):  # spread 10 bits to every third bit (the usual magic numbers)
-        x = u[:, axis]
+        x = np.ascontiguousarray(u[:, axis])
         for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
-            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
-        code |= x << np.uint64(axis)
+            x = (x | (x << np.uint32(shift))) & np.uint32(mask)
+        code |= x << np.uint32(axis)
     return np.argsort(code, kind="stable")
 
 
@@ -483,7 +502,7 @@ class Pilot:
         key = (method, self.kind)
         if key in _WARMED:
             return
-        lo, hi = self.receivers.positions.min(axis=0), self.receivers.positions.max(axis=0)
+        lo, hi = column_box(self.receivers.positions)
         mid = (lo + hi) / 2
         d = np.maximum(hi - lo, 1e-3)
         tri = Scene.from_arrays(np.array([mid, mid + [d[0], 0, 0], mid + [0, 0, d[2]]]), np.array([[0, 1, 2]]))
@@ -602,8 +621,13 @@ class Pilot:
         # the main run sized to what is left of the budget, at the warm-up's (high) rate a receiver
         # (an equal share of it for this and each candidate after it: on the soup, SSV's main run
         # once took all that was left and HPC, the fastest, was not piloted)
-        left = (self.config.budget * best - self.charged) / max(1, self.waiting)
-        if left < 2.0 * t_w:  # not even two calls of the warm-up's size
+        spare = self.config.budget * best - self.charged
+        left = spare / max(1, self.waiting)
+        # it goes on where what is left, less one call as cheap as the cheapest seen for each later
+        # candidate, pays for two calls of the warm-up's size (its share alone stopped SSV on the
+        # city's vertices, where HPC's receivers' part then ruled HPC out, and raycast was picked at
+        # 1.5-2x SSV's time); its main run then takes its share, at least ``low`` receivers
+        if spare - (self.waiting - 1) * self.floor < 2.0 * t_w:
             self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
             return None
         low = 2 * self._run_length(method)  # the warm-up's rate counts its per-call cost too: high

@@ -110,9 +110,11 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
         ext = np.asarray(light.center, np.float64) + float(light.radius) * np.array([[-1.0] * 3, [1.0] * 3])
     else:
         ext = light.hard_sample()[:, :3].astype(np.float64)
-    pts = np.vstack([receivers.positions.astype(np.float64), ext])
+    from .pilot import column_box
+
+    (rlo, rhi), (elo, ehi) = column_box(receivers.positions), column_box(np.asarray(ext, np.float64))
     margin = 1e-6 * scene.scale
-    lo, hi = pts.min(0) - margin, pts.max(0) + margin
+    lo, hi = np.minimum(rlo, elo) - margin, np.maximum(rhi, ehi) + margin
     # a triangle's box misses the region iff on some axis all three vertices lie below it (or all
     # above): one bit per axis and side for each vertex, ANDed over a triangle's three (the same
     # comparisons as boxes of float64 corners, without a (T, 3, 3) float64 temporary)
@@ -260,11 +262,14 @@ PENUMBRA_PROBE = 256
 
 
 def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, method, stats, timer, clock):
-    """``(share, twins, set-up seconds on timer and on clock)``: the share of ``PENUMBRA_BOUND`` receivers (stratified
-    along ``order``) whose samples ``method`` finds all blocked or all visible. The penumbra test
-    is conservative, so it can decide no larger a share; where that is under ``penumbra_min``
-    neither its caster boxes (a BVH: 35-75 ms on the city, the tree, the blobs) nor its probe are
-    built. The rays need ``method``'s set-up (the BVH), which its pilot takes over (``twins``)."""
+    """``(share, twins, set-up seconds on timer and on clock, (receivers, result, seconds))``: the share
+    of ``PENUMBRA_BOUND`` receivers (stratified along ``order``) whose samples ``method`` finds all
+    blocked or all visible. The penumbra test is conservative, so it can decide no larger a share;
+    where that is under ``penumbra_min`` neither its caster boxes (a BVH: 35-75 ms on the city, the
+    tree, the blobs) nor its probe are built. The rays need ``method``'s set-up (the BVH), which its
+    pilot takes over (``twins``). Their bits are exact: where no receiver is then left to the
+    penumbra test they are part of the answer, as every whole-receiver pilot run's are (3-12 ms of
+    rays on the soft rows of ``bench/auto.py``)."""
     from .pilot import _subset, _twin
 
     run = _runner(light, samples, seed, threads)
@@ -274,10 +279,33 @@ def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, meth
     before = len(twin._device_cache)
     run(method, twin, Receivers.from_points(np.zeros((0, 3), np.float32)))
     setup = (timer() - t0, clock() - c0) if len(twin._device_cache) > before else None
-    vis = run(method, twin, _subset(receivers, few)).visibility
+    t1 = timer()
+    res = run(method, twin, _subset(receivers, few))
     stats["pilot seconds"] += timer() - t0
     stats["pilot runs"] += 2
-    return float(np.mean((vis == 0.0) | (vis == 1.0))), {method: twin}, setup
+    vis = res.visibility
+    return float(np.mean((vis == 0.0) | (vis == 1.0))), {method: twin}, setup, (few, res, timer() - t1)
+
+
+#: Where HPC's pilot is its whole run (so few casters: ``_whole_pilot``), the share of the probe's
+#: receivers the penumbra test must decide for it to run on all (else ``AutoConfig.penumbra_min``), and
+#: raycast's bound before the probe is not traced. HPC's hierarchy decides whole nodes of receivers in
+#: umbra or in full light at once, so the receivers the test decides cost HPC far less than their
+#: share: on the Cornell box (20 casters) the test decided 60% and HPC on the 40% left took 0.044 s
+#: against 0.056 s on all; with the test auto took 0.093 s, without it 0.075 s, HPC alone 0.063 s
+#: (medians of 5, one locked run). Where it decides nearly all (a light too small for any
+#: penumbra), no method runs at all.
+WHOLE_PENUMBRA_MIN = 0.9
+
+
+def _whole_pilot(scene, candidates, config) -> bool:
+    """Whether a candidate's pilot is its whole run (HPC on a scene of no more casters than its first
+    pilot run takes, ``Pilot.pick``'s first case; see ``WHOLE_PENUMBRA_MIN``)."""
+    from .pilot import TRIANGLE_SCALED
+
+    t = len(scene.caster_ids())
+    take = max(config.min_triangles, int(np.ceil(t * config.pilot_fraction)))
+    return np.isfinite(config.budget) and take >= t and any(m in TRIANGLE_SCALED for m in candidates)
 
 
 def _pilot_clock(config):
@@ -310,12 +338,15 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         if quick is not None:
             decision.update(quick)
             return decision, None, stats
-    status, rest, order, twins, setup = None, receivers, None, {}, None
+    status, rest, order, twins, setup, traced = None, receivers, None, {}, None, None
+    whole = why == "area light" and _whole_pilot(scene, candidates, config)
     if why == "area light" and config.penumbra and light.is_planar:
-        order = morton_order(receivers.positions)  # sorted once: the pilot takes it over
+        # sorted once: the pilot takes it over (not where HPC's pilot is its whole run: its probe
+        # takes receivers strided as given, and sorting 65k receivers cost 8-11 ms of a 60 ms call)
+        order = np.arange(len(receivers)) if whole else morton_order(receivers.positions)
         bound = None
-        if candidates[0] in SETUP_ALONE:
-            bound, twins, setup = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
+        if candidates[0] in SETUP_ALONE and not whole:  # (whole: the probe alone, its boxes of few casters)
+            bound, twins, setup, traced = _penumbra_bound(scene, receivers, order, light, samples, seed, threads,
                                                   candidates[0], stats, timer, _pilot_clock(config))
             decision["notes"]["penumbra test"] = (f"{bound:.0%} of {PENUMBRA_BOUND} receivers traced by "
                                                   f"{candidates[0]} have no penumbra: at most what it can decide")
@@ -326,8 +357,10 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         probe, _ = penumbra.classify_receivers(scene, receivers.positions[order[::k]], light, threads=threads)
         stats["pilot seconds"] += timer() - t0
         share = float(np.mean(probe != penumbra.UNDECIDED))
-        decision["notes"]["penumbra test"] = f"decided {share:.0%} of {len(probe)} pilot receivers"
-        if share < config.penumbra_min:  # not used: its boxes are not kept
+        need = max(config.penumbra_min, WHOLE_PENUMBRA_MIN) if whole else config.penumbra_min
+        decision["notes"]["penumbra test"] = (f"decided {share:.0%} of {len(probe)} pilot receivers" + (
+            f" (HPC's pilot is its whole run: the test runs where it decides {need:.0%})" if whole else ""))
+        if share < need:  # not used: its boxes are not kept
             scene._device_cache.pop(("penumbra boxes", "cpu"), None)
         else:
             t0 = timer()
@@ -348,9 +381,12 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                                 "few to pilot")
                 return decision, status, stats
     pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, config,
-                  kind=type(light).__name__, hard=not light.is_area, order=order, twins=twins)
+                  kind=type(light).__name__, hard=not light.is_area, order=None if whole else order, twins=twins)
     if setup is not None:
         pilot.setups[candidates[0]], pilot.setup_clocked[candidates[0]] = setup
+    if traced is not None and status is None:  # the bound's rays, over these very receivers: kept
+        name = f"{candidates[0]} (penumbra bound)"
+        pilot.partial[name], pilot.kept[name] = (traced[0], traced[1]), traced[2]
     method, preds, rule = pilot.pick(candidates)
     pilot.keep(method)
     decision["reuse"] = pilot.results.get(method)
