@@ -867,3 +867,21 @@ def test_generated_crowds_equal_raycast():
         check(scene, rec, light, oracle=False, config=AfsmConfig(leaf_size=leaf), threads=2)
 
     run()
+
+
+def test_buffers_kept_between_calls_carry_nothing_over(rng):
+    """The caster, pair and state buffers a thread keeps between calls (``forest._reused``) are
+    views of its last, larger call's memory: a smaller call after a larger one (fewer casters,
+    faces and pairs), and the larger one again, each give raycast's bits, and the same counters as
+    when run first."""
+    big = ws.Scene.from_arrays(*merge(_ground_grid(6, 6.0), _scatter(rng, 3000, (-5.0, 0.3, -5.0), (5.0, 2.5, 5.0), 0.15)))
+    small = ws.Scene.from_arrays(*merge(_ground_grid(2, 6.0), _scatter(rng, 200, (-4.0, 0.5, -4.0), (4.0, 1.5, 4.0), 0.3)))
+    g = np.linspace(-5.5, 5.5, 90) + 0.0013
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    point = ws.PointLight(position=(0.3, 4.0, -0.2))
+    first = {}
+    for name, scene, light in [("big", big, point), ("small", small, point), ("small sun", small, HARD_LIGHTS["directional"]),
+                               ("big", big, point), ("small", small, point)]:
+        res, ref = check(scene, rec, light, oracle=False)
+        assert 0.02 < ref.visibility.mean() < 0.98
+        assert first.setdefault(name, res.counters) == res.counters, name

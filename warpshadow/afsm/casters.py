@@ -8,7 +8,7 @@ import warp as wp
 
 from .. import parallel
 from ..scene import Scene
-from .forest import EPS, Tree, _opts, _overlaps, _Stack
+from .forest import BLOCK, EPS, Tree, _opts, _overlaps, _reused, _Stack
 
 wp.set_module_options({"enable_backward": False})
 
@@ -255,31 +255,73 @@ def setup_casters_kernel(
 
 
 @wp.kernel(enable_backward=False)
+def scan_counts_kernel(count: wp.array[wp.int32], offset: wp.array[wp.int32], total: wp.array[wp.int32]):
+    """One thread: where each (face, caster)'s units go in the list of pairs (an exclusive scan of
+    ``count``), and the pairs in all."""
+    n = int(0)
+    for t in range(count.shape[0]):
+        offset[t] = n
+        n += count[t]
+    total[0] = n
+
+
+@wp.kernel(enable_backward=False)
 def bin_casters_kernel(
-    base: int, active: wp.array[wp.int32], face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32],
-    rect: wp.array[wp.vec4], child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4],
-    offset: wp.array[wp.int32], count: wp.array[wp.int32], slot_unit: wp.array[wp.int32],
-    slot_start: wp.array[wp.int32], pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32],
+    base: int, face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
+    child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4], offset: wp.array[wp.int32],
+    count: wp.array[wp.int32], slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32],
+    pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32], pair_caster: wp.array[wp.int32],
 ):
     """Casters binned to work units by walking the top of their face's kd-tree (the nodes above
     the units): a bounded caster goes to each unit whose rectangle its projected box overlaps, an
     unbounded one to every unit of the face; the same test the rasterizer would make at the unit's
     root, so each unit gets exactly the casters it would otherwise have picked out of all of them.
-    One thread per (face, caster) with a unit (``active``, flat indices; ``setup_casters_kernel``
-    counted them and kept the first ``SLOTS`` units), writing its units from ``offset[thread]`` on:
-    copied from the slots, walked again only for a caster with more units."""
-    t = base + wp.tid()
+    A block of ``BLOCK`` (face, caster)s per thread (flat, ``face * C + caster``; ``setup_casters_kernel``
+    counted their units and kept the first ``SLOTS``), each writing its units from ``offset`` on,
+    in the order of the walk: copied from the slots, walked again only for a caster with more."""
     n_casters = status.shape[1]
-    f = active[t] // n_casters
-    c = active[t] % n_casters
-    k = active[t]
-    n = count[k]
-    if n <= SLOTS:
+    first = (base + wp.tid()) * BLOCK
+    for k in range(first, wp.min(first + BLOCK, count.shape[0])):
+        n = count[k]
+        if n == 0:
+            continue
+        f = k // n_casters
+        c = k % n_casters
+        o = offset[k]
         for j in range(n):
-            pair_unit[offset[t] + j] = slot_unit[SLOTS * k + j]
-            pair_start[offset[t] + j] = slot_start[SLOTS * k + j]
-    else:
-        _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, offset[t], n, pair_unit, pair_start)
+            pair_caster[o + j] = c
+        if n <= SLOTS:
+            for j in range(n):
+                pair_unit[o + j] = slot_unit[SLOTS * k + j]
+                pair_start[o + j] = slot_start[SLOTS * k + j]
+        else:
+            _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, o, n, pair_unit, pair_start)
+
+
+@wp.kernel(enable_backward=False)
+def group_pairs_kernel(
+    pair_unit: wp.array[wp.int32], pair_caster: wp.array[wp.int32], pair_start: wp.array[wp.int32],
+    unit_start: wp.array[wp.int32], unit_casters: wp.array[wp.int32], start_node: wp.array[wp.int32],
+):
+    """One thread: the pairs grouped by unit (a counting sort: stable, so each unit's casters stay
+    ascending), ``unit_start`` ``(U + 1,)`` the CSR offsets."""
+    n_units = unit_start.shape[0] - 1
+    for u in range(n_units + 1):
+        unit_start[u] = 0
+    for j in range(pair_unit.shape[0]):
+        unit_start[pair_unit[j] + 1] = unit_start[pair_unit[j] + 1] + 1
+    for u in range(n_units):
+        unit_start[u + 1] = unit_start[u + 1] + unit_start[u]
+    for j in range(pair_unit.shape[0]):  # unit_start[u] moves to unit u's end, then back
+        u = pair_unit[j]
+        w = unit_start[u]
+        unit_casters[w] = pair_caster[j]
+        start_node[w] = pair_start[j]
+        unit_start[u] = w + 1
+    for v in range(n_units):
+        u = n_units - v
+        unit_start[u] = unit_start[u - 1]
+    unit_start[0] = 0
 
 
 def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.ndarray, walk: dict,
@@ -287,30 +329,26 @@ def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.
     """Per work unit, the casters to rasterize into it, ascending: ``unit_start`` ``(U + 1,)`` and
     ``unit_casters``, a CSR list, the node each starts from (``_start_node``), and the list's
     length (pairs of unit and caster). ``walk``: each (face, caster)'s number of units, flat, and its first units
-    (``_setup_casters``)."""
-    n_casters = casters.status.shape[1]
-    counts = walk["count"].numpy()
-    active = np.flatnonzero(counts).astype(np.int32)
-    counts = counts[active]
-    offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
-    pairs = int(counts.sum())
-    pair_unit = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
-    pair_start = wp.zeros(max(pairs, 1), dtype=wp.int32, device=device)
-    parallel.launch_chunked(bin_casters_kernel, len(active), **_opts(device, threads), min_chunk=4096,
-                            inputs=[wp.array(active, dtype=wp.int32, device=device),
-                                    wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
-                                    casters.status, casters.box, wp.array(offset, dtype=wp.int32, device=device),
-                                    walk["count"], walk["slot_unit"], walk["slot_start"]],
-                            outputs=[pair_unit, pair_start])
-    pu = pair_unit.numpy()[:pairs]
-    pc = np.repeat(active % n_casters, counts).astype(np.int32)
-    # a unit's casters stay ascending, as a scan over all took them (a radix sort on 16-bit units)
-    order = np.argsort(pu.astype(np.uint16) if len(units) <= 1 << 16 else pu, kind="stable")
-    start = np.concatenate([[0], np.cumsum(np.bincount(pu, minlength=len(units)))]).astype(np.int32)
-    ps = pair_start.numpy()[:pairs][order]
-    return (wp.array(start, dtype=wp.int32, device=device), wp.array(pc[order] if pairs else np.zeros(1, np.int32),
-            dtype=wp.int32, device=device), wp.array(ps if pairs else np.zeros(1, np.int32), dtype=wp.int32,
-            device=device), pairs)
+    (``_setup_casters``). In kernels: the host only reads the number of pairs."""
+    count = walk["count"]
+    offset = _reused("pair offset", count.shape[0], wp.int32, device)
+    total = wp.empty(1, dtype=wp.int32, device=device)
+    wp.launch(scan_counts_kernel, dim=1, device=device, inputs=[count], outputs=[offset, total])
+    pairs = int(total.numpy()[0])
+    size = max(pairs, 1)
+    pair_unit = _reused("pair unit", size, wp.int32, device)
+    pair_start = _reused("pair start", size, wp.int32, device)
+    pair_caster = _reused("pair caster", size, wp.int32, device)
+    parallel.launch_chunked(bin_casters_kernel, -(-count.shape[0] // BLOCK), **_opts(device, threads), min_chunk=16,
+                            inputs=[wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
+                                    casters.status, casters.box, offset, count, walk["slot_unit"], walk["slot_start"]],
+                            outputs=[pair_unit, pair_start, pair_caster])
+    unit_start = wp.empty(len(units) + 1, dtype=wp.int32, device=device)
+    unit_casters = _reused("unit casters", size, wp.int32, device)
+    start_node = _reused("start node", size, wp.int32, device)
+    wp.launch(group_pairs_kernel, dim=1, device=device, inputs=[pair_unit[:pairs], pair_caster[:pairs], pair_start[:pairs]],
+              outputs=[unit_start, unit_casters, start_node])
+    return unit_start, unit_casters, start_node, pairs
 
 
 def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.ndarray, tree: Tree, forest: dict,
@@ -325,13 +363,18 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
     casters = Casters()
     casters.verts, casters.normals, casters.depth = table.verts, table.normals, table.depth
     shape = (len(frames), table.count)
-    casters.status = wp.zeros(shape, dtype=wp.int32, device=device)  # _SKIP
-    casters.edges = wp.empty((*shape, 4), dtype=wp.vec4, device=device)
-    casters.box = wp.empty(shape, dtype=wp.vec4, device=device)  # read only where bounded
+    n = shape[0] * shape[1]
+    # buffers kept between calls (forest._reused): fresh ones were faulted in page by page as the
+    # kernel first wrote them (edges alone are 64 bytes per face and caster)
+    casters.status = _reused("caster status", n, wp.int32, device).reshape(shape)
+    casters.status.zero_()  # _SKIP
+    casters.edges = _reused("caster edges", 4 * n, wp.vec4, device).reshape((*shape, 4))
+    casters.box = _reused("caster box", n, wp.vec4, device).reshape(shape)  # read only where bounded
     near = wp.zeros(table.count, dtype=wp.int32, device=device)
-    walk = {"count": wp.zeros(shape[0] * shape[1], dtype=wp.int32, device=device),
-            "slot_unit": wp.empty(SLOTS * shape[0] * shape[1], dtype=wp.int32, device=device),
-            "slot_start": wp.empty(SLOTS * shape[0] * shape[1], dtype=wp.int32, device=device)}
+    walk = {"count": _reused("walk count", n, wp.int32, device),
+            "slot_unit": _reused("slot unit", SLOTS * n, wp.int32, device),
+            "slot_start": _reused("slot start", SLOTS * n, wp.int32, device)}
+    walk["count"].zero_()
     parallel.launch_chunked(setup_casters_kernel, shape[1], **_opts(device, threads), min_chunk=2048,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,

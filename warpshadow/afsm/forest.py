@@ -202,6 +202,11 @@ def leaf_bounds_kernel(
 
 
 _scratch = threading.local()
+#: The largest buffer :func:`_reused` keeps (a larger one is made fresh for the call), so what a
+#: thread keeps stays bounded: the caster buffers grow with faces x casters (about 0.6 KiB per
+#: caster over six faces; the edges reach the cap at about 87k casters), the receivers' with N
+#: (the largest, the group rects, reach it at 2M receivers).
+REUSE_MAX_BYTES = 32 << 20
 
 
 def _reused(name: str, n: int, dtype, device: str) -> wp.array:
@@ -210,7 +215,7 @@ def _reused(name: str, n: int, dtype, device: str) -> wp.array:
     kernels first write them, about 0.7 us a 4 KiB page and serial in the kernel: the 48 bytes a
     receiver of these buffers cost 8-10 ms of the one-thread build at 1M receivers (soup, build
     41 -> 31 ms with glibc told to keep freed memory). Nothing made here may leave :func:`afsm`."""
-    if not wp.get_device(device).is_cpu:
+    if not wp.get_device(device).is_cpu or n * wp.types.type_size_in_bytes(dtype) > REUSE_MAX_BYTES:
         return wp.empty(n, dtype=dtype, device=device)
     buffers = getattr(_scratch, "buffers", None)
     if buffers is None:

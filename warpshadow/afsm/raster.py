@@ -8,7 +8,7 @@ import warp as wp
 from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
-from .forest import EPS, GROUP, Tree, _overlaps, _Stack
+from .forest import EPS, GROUP, Tree, _overlaps, _reused, _Stack
 
 wp.set_module_options({"enable_backward": False})
 
@@ -346,10 +346,13 @@ def resolve_visibility_kernel(
 
 
 def _new_state(n_nodes: int, n_receivers: int, device: str) -> State:
+    """A zeroed state in buffers kept between calls (``forest._reused``: no page faults)."""
     state = State()
-    state.node_shadowed = wp.zeros(n_nodes, dtype=wp.int32, device=device)
-    state.node_covered = wp.zeros(n_nodes, dtype=wp.int32, device=device)
-    state.node_depth = wp.zeros(n_nodes, dtype=wp.int64, device=device)
-    state.shadowed = wp.zeros(n_receivers, dtype=wp.int32, device=device)
-    state.depth = wp.zeros(n_receivers, dtype=wp.int64, device=device)
+    state.node_shadowed = _reused("node shadowed", n_nodes, wp.int32, device)
+    state.node_covered = _reused("node covered", n_nodes, wp.int32, device)
+    state.node_depth = _reused("node depth", n_nodes, wp.int64, device)
+    state.shadowed = _reused("shadowed", n_receivers, wp.int32, device)
+    state.depth = _reused("depth", n_receivers, wp.int64, device)
+    for a in (state.node_shadowed, state.node_covered, state.node_depth, state.shadowed, state.depth):
+        a.zero_()
     return state
