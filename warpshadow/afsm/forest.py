@@ -24,8 +24,10 @@ _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 #: for every thread (about 10 ns with ten arrays), as much as a projection costs.
 BLOCK = 256
 #: Receivers per group inside a leaf: each group's rectangle is tested (box and edges) before its
-#: receivers are; a cheaper step than a tree level (no stack, no depth test).
-GROUP = 8
+#: receivers are; a cheaper step than a tree level (no stack, no depth test). 4, not 8: rasterize,
+#: one thread, in-process A/B at 512^2: city 12.1 -> 11.2 ms, tree sun 34.0 -> 31.2, soup 38.6 -> 34.2
+#: (at 1024^2: 70 -> 68 tree lamp, 46 -> 42 city, 100 -> 82 soup); 2 was no better than 4.
+GROUP = 4
 #: Work units to cut the trees into (at least, and per thread): with casters binned to units a unit
 #: costs only its own casters, so units may be many (more balance across threads). 64 and 256 were
 #: within the noise of each other on tree, city and soup at 512 x 512 (one-thread CPU time, two runs).
