@@ -276,8 +276,9 @@ def _launch(kernel, n: int, *, inputs: list, outputs: list | None = None, device
 
 
 def _opts(device: str, threads: int) -> dict:
-    """``parallel.launch_chunked``'s device, threads and chunks per thread: one chunk on one thread
-    (a launch packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance)."""
+    """:func:`_launch`'s device, threads and chunks per thread: one chunk on one thread (a launch
+    packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance; 1 and 2 were within
+    the noise of 4 at two threads on city, tree and soup 512^2 once the caller took chunks too)."""
     return {"device": device, "threads": threads, "chunks_per_thread": 1 if threads == 1 else 4}
 
 
