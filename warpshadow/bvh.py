@@ -14,7 +14,9 @@ triangles, the same node count and depth, the same trace times (one run, bench r
 :func:`_collapse_greedy`), each node's four boxes in one row (``NodeBoxes``), so a visit tests all
 children from one contiguous load; each entry's slab test takes its near and far planes by the
 ray's direction signs, the walk compiled once per octant of the direction so that those planes
-sit at constant offsets (:func:`_make_octant_walk`). Leaves list primitives in BVH order, each
+sit at constant offsets (:func:`_make_octant_walk`), the four entries tested at once in 4-wide
+float vectors on the CPU (:func:`_make_entry_mask`, a native snippet: Warp writes scalar code).
+Leaves list primitives in BVH order, each
 with its own box (one 6-float record, ``PrimBox``), tested before the predicate.
 Refit: the boxes recomputed bottom-up from new caster boxes, the topology kept
 (``ShadowPipeline`` between frames).
@@ -28,8 +30,10 @@ vertices, tree): the walk per octant 1.04-1.29x on hard rows, even on soft ones;
 octant planes 1.03-1.10x; compare-and-select for min/max 1.03-1.14x; greedy collapse 1.01-1.03x;
 dropped: 8-wide nodes 0.90-0.97x (the walk alone, two runs), a node's boxes and refs in one
 128-byte row 1.00x (two processes in turn), starting each segment from a cut through the tree below
-the nodes its thread's sweep meets (4-16 entries: 0.70-0.99x, 1.14x on city vertices soft). It
-stays about 2x slower than Embree's SIMD traversal per thread.
+the nodes its thread's sweep meets (4-16 entries: 0.70-0.99x, 1.14x on city vertices soft).
+The entries' slab tests in 4-wide vectors (where four scalar tests before any branch had cost
+0.90-0.97x): 1.16-1.36x on every BVH-walking row (blobs, soup, tree, city, city vertices; one
+thread, interleaved in one locked run, bits equal), even on cornell, whose rays use lists.
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
@@ -58,6 +62,8 @@ LEAF_SIZE = 4
 GREEDY_COLLAPSE = True
 #: Whether a leaf tests each primitive's own box before the predicate.
 PRIM_BOXES = True
+#: Whether a node's entries are slab-tested together in 4-wide vectors (:func:`_make_entry_mask`).
+SIMD_ENTRIES = True
 #: Deepest traversal stack; a 4-wide tree ``d`` levels deep needs at most ``3 d + 1`` slots.
 STACK = 96
 #: Binary levels split by SAH; below them nodes are halved by count (never reached on the bench's
@@ -491,7 +497,63 @@ def _min_fast(a: float, b: float) -> float:
     return wp.where(a < b, a, b)
 
 
-def _make_octant_walk(prim_test, translucent: bool, octant: int):
+def _make_entry_mask(octant: int):
+    """``mask(box, node, p, inv, max_t) -> int``: bit ``k`` set where the segment meets entry ``k``
+    of ``node`` (the same slab values as the scalar test, so the same answers), its four entries
+    tested at once in 4-wide float vectors on the CPU (clang vector extensions: Warp's code
+    generator writes scalar code, and the branch per entry kept the compiler from vectorising
+    it); the scalar test where the code is compiled for CUDA. Near and far planes at the offsets
+    of ``octant``, as in :func:`_make_octant_walk`."""
+    w = WIDTH
+    nx, ny, nz = (0 if octant & 1 else 3 * w), (w if octant & 2 else 4 * w), (2 * w if octant & 4 else 5 * w)
+    fx, fy, fz = 3 * w - nx, 5 * w - ny, 7 * w - nz
+    assert w == 4
+    snippet = f"""
+#if defined(__CUDA_ARCH__)
+    const float* r = (const float*)wp::address(box, node);
+    int m = 0;
+    for (int k = 0; k < 4; ++k) {{
+        float a = (r[{nx} + k] - p[0]) * inv[0], b = (r[{ny} + k] - p[1]) * inv[1], c = (r[{nz} + k] - p[2]) * inv[2];
+        float t_in = fmaxf(fmaxf(a, b), fmaxf(c, 0.0f));
+        a = (r[{fx} + k] - p[0]) * inv[0]; b = (r[{fy} + k] - p[1]) * inv[1]; c = (r[{fz} + k] - p[2]) * inv[2];
+        float t_out = fminf(fminf(a, b), fminf(c, max_t));
+        m |= (t_in <= t_out) << k;
+    }}
+    return m;
+#else
+    typedef float f4 __attribute__((ext_vector_type(4)));
+    typedef int i4 __attribute__((ext_vector_type(4)));
+    const float* r = (const float*)wp::address(box, node);
+    f4 lx, ly, lz, hx, hy, hz;
+    __builtin_memcpy(&lx, r + {nx}, 16);
+    __builtin_memcpy(&ly, r + {ny}, 16);
+    __builtin_memcpy(&lz, r + {nz}, 16);
+    __builtin_memcpy(&hx, r + {fx}, 16);
+    __builtin_memcpy(&hy, r + {fy}, 16);
+    __builtin_memcpy(&hz, r + {fz}, 16);
+    f4 a = (lx - p[0]) * inv[0], b = (ly - p[1]) * inv[1], c = (lz - p[2]) * inv[2];
+    f4 zero = 0.0f;
+    f4 t_in = a > b ? a : b;
+    f4 t_c = c > zero ? c : zero;
+    t_in = t_in > t_c ? t_in : t_c;
+    a = (hx - p[0]) * inv[0]; b = (hy - p[1]) * inv[1]; c = (hz - p[2]) * inv[2];
+    f4 far = max_t;
+    f4 t_out = a < b ? a : b;
+    f4 t_f = c < far ? c : far;
+    t_out = t_out < t_f ? t_out : t_f;
+    i4 hit = t_in <= t_out;
+    return (hit[0] & 1) | (hit[1] & 2) | (hit[2] & 4) | (hit[3] & 8);
+#endif
+"""
+
+    @wp.func_native(snippet)
+    def mask(box: wp.array[NodeBoxes], node: int, p: wp.vec3, inv: wp.vec3, max_t: float) -> int:
+        ...
+
+    return mask
+
+
+def _make_octant_walk(prim_test, translucent: bool, octant: int, simd: bool = False):
     """The walk of :func:`make_any_hit` for rays whose direction has the signs of ``octant`` (bit
     ``a`` set: ``d[a] >= 0``), so that each entry's near and far planes sit at constant offsets in
     the node's row: the compiler then reads them straight from the node, where offsets chosen per
@@ -503,6 +565,7 @@ def _make_octant_walk(prim_test, translucent: bool, octant: int):
     px, py, pz = (0 if octant & 1 else 3), (1 if octant & 2 else 4), (2 if octant & 4 else 5)
     qx, qy, qz = 3 - px, 5 - py, 7 - pz
     vmax, vmin = _max_fast, _min_fast
+    entry_mask = _make_entry_mask(octant)
 
     @wp.func
     def walk(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, inv: wp.vec3, max_t: float, verts: wp.array[wp.vec3],
@@ -516,15 +579,22 @@ def _make_octant_walk(prim_test, translucent: bool, octant: int):
         while top > 0:
             top -= 1
             node = stack[top]
-            b = nodes.box[node]
             refs = nodes.ref[node]
+            if wp.static(simd):
+                hits = entry_mask(nodes.box, node, p, inv, max_t)
+            else:
+                b = nodes.box[node]
             for k in range(wp.static(WIDTH)):
-                t_in = vmax(vmax((b[wp.static(nx) + k] - p[0]) * inv[0], (b[wp.static(ny) + k] - p[1]) * inv[1]),
-                              vmax((b[wp.static(nz) + k] - p[2]) * inv[2], 0.0))
-                t_out = vmin(vmin((b[wp.static(fx) + k] - p[0]) * inv[0], (b[wp.static(fy) + k] - p[1]) * inv[1]),
-                               vmin((b[wp.static(fz) + k] - p[2]) * inv[2], max_t))
-                if t_in > t_out:
-                    continue
+                if wp.static(simd):
+                    if (hits >> k) & 1 == 0:
+                        continue
+                else:
+                    t_in = vmax(vmax((b[wp.static(nx) + k] - p[0]) * inv[0], (b[wp.static(ny) + k] - p[1]) * inv[1]),
+                                  vmax((b[wp.static(nz) + k] - p[2]) * inv[2], 0.0))
+                    t_out = vmin(vmin((b[wp.static(fx) + k] - p[0]) * inv[0], (b[wp.static(fy) + k] - p[1]) * inv[1]),
+                                   vmin((b[wp.static(fz) + k] - p[2]) * inv[2], max_t))
+                    if t_in > t_out:
+                        continue
                 r = refs[k]
                 if r >= 0:
                     stack[top] = r
@@ -552,7 +622,7 @@ def _make_octant_walk(prim_test, translucent: bool, octant: int):
     return walk
 
 
-def make_any_hit(prim_test, translucent: bool):
+def make_any_hit(prim_test, translucent: bool, simd: bool | None = None):
     """``query(nodes, p, s, d, max_t, verts, normals, depth) -> (met, total, hit)``: walk the BVH along
     ``p + t d``, ``t`` in ``[0, max_t]``, and test each primitive ``c`` of the leaves it reaches
     (whose own box it meets, when ``PRIM_BOXES``) with ``prim_test(p, s, c, verts, normals)``.
@@ -565,7 +635,8 @@ def make_any_hit(prim_test, translucent: bool):
     blobs). The walk is compiled once per octant of ``d`` (:func:`_make_octant_walk`), so that those
     planes sit at constant offsets. Children are not ordered: for any-hit queries ordering by entry
     distance paid nothing measurable."""
-    w0, w1, w2, w3, w4, w5, w6, w7 = (_make_octant_walk(prim_test, translucent, o) for o in range(8))
+    simd = SIMD_ENTRIES if simd is None else bool(simd)
+    w0, w1, w2, w3, w4, w5, w6, w7 = (_make_octant_walk(prim_test, translucent, o, simd) for o in range(8))
 
     @wp.func
     def query(nodes: BvhNodes, p: wp.vec3, s: wp.vec3, d: wp.vec3, max_t: float, verts: wp.array[wp.vec3],

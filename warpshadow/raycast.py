@@ -202,7 +202,7 @@ def _make_tracers(directional: bool, translucent: bool, brute_force: bool):
     return blocks, trace
 
 
-def _make_tracer_parts(directional: bool, translucent: bool, brute_force: bool):
+def _make_tracer_parts(directional: bool, translucent: bool, brute_force: bool, simd: bool | None = None):
     """:func:`_make_tracers`' ``blocks`` and ``trace``, and ``trace_hit(...) -> (met, total, hit)``,
     ``trace`` that also returns the caster an opaque segment was stopped by (-1: none, or
     translucent casters), for occluder caching."""
@@ -213,7 +213,7 @@ def _make_tracer_parts(directional: bool, translucent: bool, brute_force: bool):
             return seg_tri_blocked_dir(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2])
         return seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2])
 
-    walk = make_any_hit(blocks, translucent)
+    walk = make_any_hit(blocks, translucent, simd)
 
     @wp.func
     def trace_hit(p: wp.vec3, s: wp.vec3, bvh: BvhNodes, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3],
@@ -256,14 +256,15 @@ def _transmittance(total: wp.int64) -> wp.float64:
     return wp.exp(-wp.float64(total) * wp.float64(_INV_DEPTH_SCALE))
 
 
-def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: bool, group: int):
+def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: bool, group: int,
+                            simd: bool | None = None):
     """Visibility of M light samples from ``group`` consecutive receivers per thread.
 
     The thread first gathers the casters near all its segments (:func:`_gather`: for an area light,
     ``group = 1`` and the receiver's light frustum; for hard shadows, the volume swept from the
     group's box to the light), then tests each segment against that list, or through the BVH where
     the list overflowed, or against every caster (the oracle)."""
-    blocks, trace, trace_hit = _make_tracer_parts(directional, translucent, brute_force)
+    blocks, trace, trace_hit = _make_tracer_parts(directional, translucent, brute_force, simd)
     slabs = FRUSTUM_SLABS if group == 1 else HARD_SLABS
 
     @wp.kernel(enable_backward=False, module="unique")
