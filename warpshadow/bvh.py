@@ -153,9 +153,12 @@ def incoherent(points: np.ndarray, *, sample: int = 4096, rel: float = 0.15) -> 
     if len(pts) < 64:
         return False
     k = np.linspace(0, len(pts) - 2, min(sample, len(pts) - 1)).astype(np.int64)
-    a, b = pts[k].astype(np.float64), pts[k + 1].astype(np.float64)
-    diag = np.linalg.norm(a.max(axis=0) - a.min(axis=0))  # of the sample: the whole set's cost 11 ms at 196k
-    return bool(np.linalg.norm(b - a, axis=1).mean() > rel * diag)
+    # (3, K) rows: NumPy's reductions over axis 0 of a (K, 3) array took 0.45 ms of a 7 ms call
+    # (city vertices hard), 20x what the same reductions take over contiguous rows
+    a, b = np.ascontiguousarray(pts[k].T, np.float64), np.ascontiguousarray(pts[k + 1].T, np.float64)
+    diag = np.sqrt(np.sum((a.max(axis=1) - a.min(axis=1)) ** 2))  # of the sample: the whole set's cost 11 ms at 196k
+    d = b - a
+    return bool(np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).mean() > rel * diag)
 
 
 _Bins = wp.types.vector(length=3 * BINS, dtype=wp.float32)

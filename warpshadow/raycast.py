@@ -519,8 +519,11 @@ def _run(
             budget, min_chunk = MAX_GATHER_VISITS, max(16, 8192 // m)
         if not brute_force and not _probe_lists(kernel, launches, inputs, outputs, device, budget):
             budget = 0
+        # one thread and no progress to report: one launch (each costs about 0.07 ms of argument packing)
+        single = progress is None and (parallel.default_threads() if threads is None else threads) == 1
         parallel.launch_chunked(kernel, launches, inputs=[*inputs, budget], outputs=outputs, device=device,
-                                threads=threads, min_chunk=min_chunk, progress=progress)
+                                threads=threads, min_chunk=min_chunk, progress=progress,
+                                chunks_per_thread=1 if single else 4)
     bits_np, vis_np = bits.numpy(), vis.numpy()
     if order is not None:
         bits_np[order], vis_np[order] = bits_np.copy(), vis_np.copy()
