@@ -255,3 +255,73 @@ def test_collapse_to_any_width_reaches_every_binary_leaf_once(rng, width, greedy
         for row in entries:
             used = row[row >= 0]
             assert len(used) == width or np.all(t["left"][used] < 0)
+
+
+
+def _entry_mask_kernel():
+    """``out[i, n]``: the vector entry mask (``bvh._make_entry_mask``, the octant of ``inv[i]``) of
+    segment ``i`` against node ``n``."""
+    import warp as wp
+
+    m0, m1, m2, m3, m4, m5, m6, m7 = (bvh._make_entry_mask(o) for o in range(8))
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def entry_mask_kernel(box: wp.array[bvh.NodeBoxes], p: wp.array[wp.vec3], inv: wp.array[wp.vec3], max_t: float,
+                          out: wp.array2d[wp.int32]):
+        i, n = wp.tid()
+        q = inv[i]
+        o = wp.where(q[0] >= 0.0, 1, 0) + wp.where(q[1] >= 0.0, 2, 0) + wp.where(q[2] >= 0.0, 4, 0)
+        m = int(0)
+        if o == 0:
+            m = m0(box, n, p[i], q, max_t)
+        elif o == 1:
+            m = m1(box, n, p[i], q, max_t)
+        elif o == 2:
+            m = m2(box, n, p[i], q, max_t)
+        elif o == 3:
+            m = m3(box, n, p[i], q, max_t)
+        elif o == 4:
+            m = m4(box, n, p[i], q, max_t)
+        elif o == 5:
+            m = m5(box, n, p[i], q, max_t)
+        elif o == 6:
+            m = m6(box, n, p[i], q, max_t)
+        else:
+            m = m7(box, n, p[i], q, max_t)
+        out[i, n] = m
+
+    return entry_mask_kernel
+
+
+def test_vector_entry_mask_equals_the_scalar_slab_test(rng):
+    """The 4-wide entry test gives, bit for bit, the scalar slab test's answer (float32, near and far
+    planes by the direction's signs) for every octant, unused (inverted) entries, directions with a
+    zero component (``inverse_direction``'s 1e30) and segments starting inside boxes."""
+    import warp as wp
+
+    lo = rng.uniform(-1, 1, (203, 3))  # 203 boxes: some nodes keep unused entries
+    tree = bvh.SegmentBvh(lo, lo + rng.uniform(0, 0.3, (203, 3)))
+    rows = tree.nodes.box.numpy().reshape(-1, 6, bvh.WIDTH)
+    assert np.any(tree.nodes.ref.numpy() == bvh._EMPTY)
+    n = 512
+    p = rng.uniform(-1.2, 1.2, (n, 3)).astype(np.float32)
+    d = rng.normal(size=(n, 3))
+    d[::7, rng.integers(0, 3)] = 0.0
+    d[::11] = d[::11] * [1, 0, 0]
+    inv = np.where(np.abs(d) > 1e-30, 1.0 / np.where(d == 0, 1, d), 1e30).astype(np.float32)
+    max_t = np.float32(1.5)
+    out = wp.zeros((n, len(rows)), dtype=wp.int32)
+    wp.launch(_entry_mask_kernel(), dim=(n, len(rows)), inputs=[tree.nodes.box, wp.array(p, dtype=wp.vec3),
+              wp.array(inv, dtype=wp.vec3), float(max_t)], outputs=[out])
+    pos = inv >= 0  # near plane: lo where the direction is non-negative
+    near = np.where(pos[:, None, :, None], rows[None, :, :3], rows[None, :, 3:])  # (n, nodes, 3, w)
+    far = np.where(pos[:, None, :, None], rows[None, :, 3:], rows[None, :, :3])
+    with np.errstate(invalid="ignore", over="ignore"):
+        a = (near - p[:, None, :, None]) * inv[:, None, :, None]
+        b = (far - p[:, None, :, None]) * inv[:, None, :, None]
+    t_in = np.maximum(a.max(axis=2), np.float32(0))
+    t_out = np.minimum(b.min(axis=2), max_t)
+    want = ((t_in <= t_out) * (1 << np.arange(bvh.WIDTH))).sum(axis=2)
+    got = out.numpy()
+    assert np.array_equal(got, want)
+    assert 0 < np.count_nonzero(got) < got.size
