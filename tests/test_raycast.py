@@ -128,7 +128,11 @@ def test_occluder_cache_hits_and_changes_no_bit(rng, monkeypatch, use_lists, lig
     a = raycast(scene, rec, light, samples=40)
     _assert_same(a, raycast_oracle(scene, rec, light, samples=40))
     blocked = a.counters["raycast/blocked rays"]
-    assert 0.1 * blocked < a.counters["raycast/occluder cache hits"] < blocked
+    if light_name != "disk" and not use_lists and rc.PACKETS:
+        # hard groups that walk the BVH go as one packet, which keeps no cache; the bits are the oracle's
+        assert a.counters["raycast/occluder cache hits"] == 0 and a.counters["raycast/packet groups"] > 0
+    else:
+        assert 0.1 * blocked < a.counters["raycast/occluder cache hits"] < blocked
     translucent = ws.Scene.from_arrays(pts, idx, opacity=np.full(len(idx), 0.5, np.float32))
     b = raycast(translucent, rec, light, samples=40)  # every crossed caster counts: no cache
     _assert_same(b, raycast_oracle(translucent, rec, light, samples=40))
@@ -341,3 +345,25 @@ def test_lists_probe_stops_at_its_first_run_where_lists_overflow(rng, monkeypatc
         assert picks == [False] and len(launches) == 1
     else:
         assert len(launches) >= 6  # both ways timed at three places at least
+
+
+@pytest.mark.parametrize("light_name", ["point", "directional"])
+def test_packets_of_hard_segments_equal_oracle(rng, monkeypatch, light_name):
+    """Hard groups walking the BVH as packets (``bvh.make_packet_any_hit``): full groups and a
+    last, partial one, receivers spread so that a packet's segments part ways at every level, and
+    some segments parallel to the axes; bits equal the oracle's, every group walked as a packet."""
+    monkeypatch.setattr(rc, "_probe_lists", lambda *a, **k: False)
+    pts, idx = random_soup(rng, 400, spread=1.2, size=0.25)
+    scene = ws.Scene.from_arrays(pts, idx)
+    n = 5 * rc.HARD_GROUP + 7
+    pos = rng.uniform(-1.6, 1.6, (n, 3)).astype(np.float32)
+    light = LIGHTS[light_name]
+    if light_name == "point":
+        lp = np.asarray(light.position, np.float32)
+        pos[:9, 1:] = lp[1:]  # segments along x
+        pos[9:14, [0, 2]] = lp[[0, 2]]  # along y
+    rec = ws.Receivers.from_points(pos)
+    a = raycast(scene, rec, light)
+    _assert_same(a, raycast_oracle(scene, rec, light))
+    assert a.counters["raycast/packet groups"] == -(-n // rc.HARD_GROUP)
+    assert 0.1 < a.visibility.mean() < 0.9

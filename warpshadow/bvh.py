@@ -10,14 +10,18 @@ tree, a thread per node of that level binning and partitioning its primitives in
 (:func:`split_nodes_kernel`); a node whose centroids all fall in one bin is split at its middle.
 It replaced a vectorised NumPy build of the same splits: 0.24 s to 0.03 s of CPU on the tree's 32k
 triangles, the same node count and depth, the same trace times (one run, bench rows). Layout:
-4-wide nodes collapsed from the binary tree greedily (the largest inner entry opened first,
-:func:`_collapse_greedy`), each node's four boxes in one row (``NodeBoxes``), so a visit tests all
+``WIDTH``-wide nodes (8) collapsed from the binary tree greedily (the largest inner entry opened
+first, :func:`_collapse_greedy`), each node's boxes in one row (``NodeBoxes``), so a visit tests all
 children from one contiguous load; each entry's slab test takes its near and far planes by the
 ray's direction signs, the walk compiled once per octant of the direction so that those planes
-sit at constant offsets (:func:`_make_octant_walk`), the four entries tested at once in 4-wide
-float vectors on the CPU (:func:`_make_entry_mask`, a native snippet: Warp writes scalar code).
+sit at constant offsets (:func:`_make_octant_walk`), all entries tested at once in float vectors
+on the CPU (:func:`_make_entry_mask`, a native snippet with clang's vector extensions: Warp writes
+scalar code; the scalar test under CUDA), as are box gathers (:func:`overlap_mask`).
 Leaves list primitives in BVH order, each
 with its own box (one 6-float record, ``PrimBox``), tested before the predicate.
+Packets (:func:`make_packet_any_hit`): up to 32 segments walk the tree together, each node loaded
+once for all of them and each segment slab-tested against its entries in vectors; a segment
+tests exactly the nodes and primitives its own walk would reach.
 Refit: the boxes recomputed bottom-up from new caster boxes, the topology kept
 (``ShadowPipeline`` between frames).
 
@@ -33,7 +37,13 @@ dropped: 8-wide nodes 0.90-0.97x (the walk alone, two runs), a node's boxes and 
 the nodes its thread's sweep meets (4-16 entries: 0.70-0.99x, 1.14x on city vertices soft).
 The entries' slab tests in 4-wide vectors (where four scalar tests before any branch had cost
 0.90-0.97x): 1.16-1.36x on every BVH-walking row (blobs, soup, tree, city, city vertices; one
-thread, interleaved in one locked run, bits equal), even on cornell, whose rays use lists.
+thread, interleaved in one locked run, bits equal), even on cornell, whose rays use lists. With
+the vectors, 8-wide nodes against 4-wide (two processes in turn, one locked run each): blobs,
+city vertices soft, tree soft and soup 1.08-1.17x, city vertices hard 0.89-1.13x (noise), city
+hard 0.85-0.96x (its lists' gathers), cornell and city soft within the noise. Packets of a hard
+group's 32 segments (raycast): city vertices hard 1.19x, soup hard 1.12-1.22x, tree hard 1.05x.
+Not kept: a leaf's four primitive boxes in one vector test, loaded from their records (0.91-1.06x);
+entries taken nearest first by a sorting network on their entry distances (0.67-0.74x).
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
@@ -49,13 +59,14 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 __all__ = ["BINS", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap", "empty_nodes",
-           "leaf_range", "make_any_hit",
+           "leaf_range", "make_any_hit", "overlap_mask",
            "morton_order", "incoherent", "spread3"]
 
 #: SAH bins per axis.
 BINS = 16
-#: Children per node (4 traced 1.5-2x faster than 2 on the bench's soup and blobs, one run each).
-WIDTH = 4
+#: Children per node (4 traced 1.5-2x faster than 2 on the bench's soup and blobs, one run each;
+#: with the entries tested in vectors 8 traced faster than 4 on the crowded rows, see above).
+WIDTH = 8
 #: Primitives per leaf.
 LEAF_SIZE = 4
 #: Whether wide nodes are filled greedily (:func:`_collapse_greedy`) rather than two binary levels each.
@@ -64,11 +75,12 @@ GREEDY_COLLAPSE = True
 PRIM_BOXES = True
 #: Whether a node's entries are slab-tested together in 4-wide vectors (:func:`_make_entry_mask`).
 SIMD_ENTRIES = True
-#: Deepest traversal stack; a 4-wide tree ``d`` levels deep needs at most ``3 d + 1`` slots.
-STACK = 96
+#: Deepest traversal stack; a ``w``-wide tree ``d`` levels deep needs at most ``(w - 1) d + 1`` slots.
+STACK = 128
 #: Binary levels split by SAH; below them nodes are halved by count (never reached on the bench's
-#: scenes, 17-20 levels deep), so that a tree over up to 2**24 boxes fits the stack.
-SAH_DEPTH = 32
+#: scenes, 17-20 levels deep), so that a tree over up to 2**24 boxes fits the stack (at most 28 + 22
+#: binary levels, 17 wide levels of the fixed 8-wide collapse: 120 slots).
+SAH_DEPTH = 28
 #: Largest leaf: leaf entries pack ``start * LEAF_PACK + count``.
 LEAF_PACK = 16
 _EMPTY = -(2**31)
@@ -510,12 +522,11 @@ def _make_entry_mask(octant: int):
     w = WIDTH
     nx, ny, nz = (0 if octant & 1 else 3 * w), (w if octant & 2 else 4 * w), (2 * w if octant & 4 else 5 * w)
     fx, fy, fz = 3 * w - nx, 5 * w - ny, 7 * w - nz
-    assert w == 4
     snippet = f"""
 #if defined(__CUDA_ARCH__)
     const float* r = (const float*)wp::address(box, node);
     int m = 0;
-    for (int k = 0; k < 4; ++k) {{
+    for (int k = 0; k < {w}; ++k) {{
         float a = (r[{nx} + k] - p[0]) * inv[0], b = (r[{ny} + k] - p[1]) * inv[1], c = (r[{nz} + k] - p[2]) * inv[2];
         float t_in = fmaxf(fmaxf(a, b), fmaxf(c, 0.0f));
         a = (r[{fx} + k] - p[0]) * inv[0]; b = (r[{fy} + k] - p[1]) * inv[1]; c = (r[{fz} + k] - p[2]) * inv[2];
@@ -524,28 +535,28 @@ def _make_entry_mask(octant: int):
     }}
     return m;
 #else
-    typedef float f4 __attribute__((ext_vector_type(4)));
-    typedef int i4 __attribute__((ext_vector_type(4)));
+    typedef float fw __attribute__((ext_vector_type({w})));
+    typedef int iw __attribute__((ext_vector_type({w})));
     const float* r = (const float*)wp::address(box, node);
-    f4 lx, ly, lz, hx, hy, hz;
-    __builtin_memcpy(&lx, r + {nx}, 16);
-    __builtin_memcpy(&ly, r + {ny}, 16);
-    __builtin_memcpy(&lz, r + {nz}, 16);
-    __builtin_memcpy(&hx, r + {fx}, 16);
-    __builtin_memcpy(&hy, r + {fy}, 16);
-    __builtin_memcpy(&hz, r + {fz}, 16);
-    f4 a = (lx - p[0]) * inv[0], b = (ly - p[1]) * inv[1], c = (lz - p[2]) * inv[2];
-    f4 zero = 0.0f;
-    f4 t_in = a > b ? a : b;
-    f4 t_c = c > zero ? c : zero;
+    fw lx, ly, lz, hx, hy, hz;
+    __builtin_memcpy(&lx, r + {nx}, {4 * w});
+    __builtin_memcpy(&ly, r + {ny}, {4 * w});
+    __builtin_memcpy(&lz, r + {nz}, {4 * w});
+    __builtin_memcpy(&hx, r + {fx}, {4 * w});
+    __builtin_memcpy(&hy, r + {fy}, {4 * w});
+    __builtin_memcpy(&hz, r + {fz}, {4 * w});
+    fw a = (lx - p[0]) * inv[0], b = (ly - p[1]) * inv[1], c = (lz - p[2]) * inv[2];
+    fw zero = 0.0f;
+    fw t_in = a > b ? a : b;
+    fw t_c = c > zero ? c : zero;
     t_in = t_in > t_c ? t_in : t_c;
     a = (hx - p[0]) * inv[0]; b = (hy - p[1]) * inv[1]; c = (hz - p[2]) * inv[2];
-    f4 far = max_t;
-    f4 t_out = a < b ? a : b;
-    f4 t_f = c < far ? c : far;
+    fw far = max_t;
+    fw t_out = a < b ? a : b;
+    fw t_f = c < far ? c : far;
     t_out = t_out < t_f ? t_out : t_f;
-    i4 hit = t_in <= t_out;
-    return (hit[0] & 1) | (hit[1] & 2) | (hit[2] & 4) | (hit[3] & 8);
+    iw hit = t_in <= t_out;
+    return {" | ".join(f"(hit[{k}] & {1 << k})" for k in range(w))};
 #endif
 """
 
@@ -554,6 +565,45 @@ def _make_entry_mask(octant: int):
         ...
 
     return mask
+
+
+def _make_overlap_mask():
+    """``overlap_mask(box, node, lo, hi) -> int``: bit ``k`` set where entry ``k`` of ``node``
+    overlaps the box ``[lo, hi]`` (closed, as :func:`boxes_overlap`; an unused entry's inverted box
+    overlaps nothing), all entries at once in ``WIDTH``-wide vectors on the CPU."""
+    w = WIDTH
+    snippet = f"""
+    const float* r = (const float*)wp::address(box, node);
+#if defined(__CUDA_ARCH__)
+    int m = 0;
+    for (int k = 0; k < {w}; ++k)
+        m |= (r[k] <= hi[0] && lo[0] <= r[{3 * w} + k] && r[{w} + k] <= hi[1] && lo[1] <= r[{4 * w} + k]
+              && r[{2 * w} + k] <= hi[2] && lo[2] <= r[{5 * w} + k]) << k;
+    return m;
+#else
+    typedef float fw __attribute__((ext_vector_type({w})));
+    typedef int iw __attribute__((ext_vector_type({w})));
+    fw lx, ly, lz, hx, hy, hz;
+    __builtin_memcpy(&lx, r, {4 * w});
+    __builtin_memcpy(&ly, r + {w}, {4 * w});
+    __builtin_memcpy(&lz, r + {2 * w}, {4 * w});
+    __builtin_memcpy(&hx, r + {3 * w}, {4 * w});
+    __builtin_memcpy(&hy, r + {4 * w}, {4 * w});
+    __builtin_memcpy(&hz, r + {5 * w}, {4 * w});
+    iw hit = (lx <= hi[0]) & (hx >= lo[0]) & (ly <= hi[1]) & (hy >= lo[1]) & (lz <= hi[2]) & (hz >= lo[2]);
+    return {" | ".join(f"(hit[{k}] & {1 << k})" for k in range(w))};
+#endif
+"""
+
+    @wp.func_native(snippet)
+    def overlap_mask(box: wp.array[NodeBoxes], node: int, lo: wp.vec3, hi: wp.vec3) -> int:
+        ...
+
+    return overlap_mask
+
+
+#: :func:`_make_overlap_mask`'s function.
+overlap_mask = _make_overlap_mask()
 
 
 def _make_octant_walk(prim_test, translucent: bool, octant: int, simd: bool = False):
@@ -663,3 +713,148 @@ def make_any_hit(prim_test, translucent: bool, simd: bool | None = None):
         return w7(nodes, p, s, inv, max_t, verts, normals, depth)
 
     return query
+
+
+#: A segment of a packet (:func:`make_packet_any_hit`): its start ``p.xyz`` and ``1 / d`` per axis.
+RayRec = wp.types.vector(length=6, dtype=wp.float32)
+PACKET = 32  #: most segments in a packet (one bit each of a ``uint32``)
+NodeMasks = wp.types.vector(length=WIDTH, dtype=wp.uint32)
+_MaskStack = wp.types.vector(length=STACK, dtype=wp.uint32)
+
+
+def _make_packet_entries():
+    w = WIDTH
+    snippet = f"""
+    const float* r = (const float*)wp::address(box, node);
+    wp::vec_t<{w}, wp::uint32> out;
+#if defined(__CUDA_ARCH__)
+    for (int k = 0; k < {w}; ++k) out.c[k] = 0;
+    for (int j = 0; j < 32; ++j) {{
+        if (!((m >> j) & 1u)) continue;
+        const float* q = (const float*)wp::address(rays, first + j);
+        for (int k = 0; k < {w}; ++k) {{
+            float t_in = 0.0f, t_out = max_t;
+            for (int a = 0; a < 3; ++a) {{
+                float lo = r[a * {w} + k], hi = r[(a + 3) * {w} + k];
+                float n = q[3 + a] >= 0.0f ? lo : hi, f = q[3 + a] >= 0.0f ? hi : lo;
+                t_in = fmaxf(t_in, (n - q[a]) * q[3 + a]);
+                t_out = fminf(t_out, (f - q[a]) * q[3 + a]);
+            }}
+            if (t_in <= t_out) out.c[k] |= 1u << j;
+        }}
+    }}
+#else
+    typedef float fw __attribute__((ext_vector_type({w})));
+    typedef int iw __attribute__((ext_vector_type({w})));
+    fw lx, ly, lz, hx, hy, hz;
+    __builtin_memcpy(&lx, r, {4 * w});
+    __builtin_memcpy(&ly, r + {w}, {4 * w});
+    __builtin_memcpy(&lz, r + {2 * w}, {4 * w});
+    __builtin_memcpy(&hx, r + {3 * w}, {4 * w});
+    __builtin_memcpy(&hy, r + {4 * w}, {4 * w});
+    __builtin_memcpy(&hz, r + {5 * w}, {4 * w});
+    iw child = 0;
+    fw zero = 0.0f, far = max_t;
+    unsigned int mm = m;
+    while (mm) {{
+        int j = __builtin_ctz(mm);
+        mm &= mm - 1u;
+        const float* q = (const float*)wp::address(rays, first + j);
+        float ix = q[3], iy = q[4], iz = q[5];
+        fw nx = ix >= 0.0f ? lx : hx, fx = ix >= 0.0f ? hx : lx;
+        fw ny = iy >= 0.0f ? ly : hy, fy = iy >= 0.0f ? hy : ly;
+        fw nz = iz >= 0.0f ? lz : hz, fz = iz >= 0.0f ? hz : lz;
+        fw a = (nx - q[0]) * ix, b = (ny - q[1]) * iy, c = (nz - q[2]) * iz;
+        fw t_in = a > b ? a : b;
+        fw t_c = c > zero ? c : zero;
+        t_in = t_in > t_c ? t_in : t_c;
+        a = (fx - q[0]) * ix; b = (fy - q[1]) * iy; c = (fz - q[2]) * iz;
+        fw t_out = a < b ? a : b;
+        fw t_f = c < far ? c : far;
+        t_out = t_out < t_f ? t_out : t_f;
+        iw hit = t_in <= t_out;
+        child |= hit & (int)(1u << j);
+    }}
+    for (int k = 0; k < {w}; ++k) out.c[k] = (wp::uint32)child[k];
+#endif
+    return out;
+"""
+
+    @wp.func_native(snippet)
+    def packet_entries(box: wp.array[NodeBoxes], node: int, rays: wp.array[RayRec], first: int, m: wp.uint32,
+                       max_t: float) -> NodeMasks:
+        ...
+
+    return packet_entries
+
+
+_packet_entries = _make_packet_entries()
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffs(x) - 1;
+#else
+    return __builtin_ctz(x);
+#endif
+""")
+def lowest_bit(x: wp.uint32) -> int:
+    """The index of the lowest set bit of ``x != 0``."""
+    ...
+
+
+def make_packet_any_hit(prim_test):
+    """``packet(nodes, rays, first, count, s, max_t, verts, normals) -> uint32``: whether each of
+    up to ``PACKET`` opaque segments from ``rays[first + j]``'s start to ``s`` (``RayRec``: start
+    and inverse direction; ``t`` in ``[0, max_t]``) meets a primitive that ``prim_test(p, s, c,
+    verts, normals)`` accepts, bit ``j``. The packet walks the tree once: a node is loaded once
+    for all its segments, each of which is slab-tested against its entries
+    (``_packet_entries``), and a child is taken with the segments that meet it, so every segment
+    tests exactly the nodes and primitives its own walk would reach before its first hit (a
+    blocked segment leaves the packet)."""
+
+    @wp.func
+    def packet(nodes: BvhNodes, rays: wp.array[RayRec], first: int, count: int, s: wp.vec3, max_t: float,
+               verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> wp.uint32:
+        done = wp.uint32(0)
+        sn = _Stack()
+        sm = _MaskStack()
+        sn[0] = 0
+        sm[0] = wp.uint32(0xFFFFFFFF) >> wp.uint32(32 - count)
+        top = int(1)
+        while top > 0:
+            top -= 1
+            node = sn[top]
+            m = sm[top] & ~done
+            if m == wp.uint32(0):
+                continue
+            child = _packet_entries(nodes.box, node, rays, first, m, max_t)
+            refs = nodes.ref[node]
+            for k in range(wp.static(WIDTH)):
+                cm = child[k]
+                if cm == wp.uint32(0):
+                    continue
+                r = refs[k]
+                if r >= 0:
+                    sn[top] = r
+                    sm[top] = cm
+                    top += 1
+                    continue
+                span = leaf_range(r)
+                for c in range(span[0], span[1]):
+                    pb = nodes.pbox[c]
+                    lo = wp.vec3(pb[0], pb[1], pb[2])
+                    hi = wp.vec3(pb[3], pb[4], pb[5])
+                    left = cm & ~done
+                    while left != wp.uint32(0):
+                        j = lowest_bit(left)
+                        left = left & (left - wp.uint32(1))
+                        q = rays[first + j]
+                        p = wp.vec3(q[0], q[1], q[2])
+                        if slab_enter(lo, hi, p, wp.vec3(q[3], q[4], q[5]), max_t) < 0.0:
+                            continue
+                        if prim_test(p, s, c, verts, normals):
+                            done = done | (wp.uint32(1) << wp.uint32(j))
+        return done
+
+    return packet

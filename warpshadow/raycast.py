@@ -16,6 +16,9 @@ volume swept from their box to the light. Its segments then test only that list.
 (more than ``MAX_CANDIDATES``) falls back to one BVH ray query per segment, and where lists do not
 pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off
 (at its first run already where most of that run's lists overflow).
+A hard group whose list overflowed (or that takes no list) walks the BVH as one packet of its
+opaque segments (``bvh.make_packet_any_hit``: each node loaded once for the group; city vertices
+hard 1.19x, soup hard 1.12-1.22x); translucent casters go segment by segment.
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
 Occluder cache. Opaque casters: a thread first tests the caster that blocked its last blocked
@@ -40,7 +43,8 @@ import warp as wp
 from . import parallel
 from .bvh import STACK as _GATHER_STACK
 from .bvh import WIDTH as BVH_WIDTH
-from .bvh import BvhNodes, SegmentBvh, boxes_overlap, empty_nodes, incoherent, leaf_range, make_any_hit, morton_order
+from .bvh import (PACKET, BvhNodes, RayRec, SegmentBvh, boxes_overlap, empty_nodes, incoherent, inverse_direction,
+                  leaf_range, make_any_hit, make_packet_any_hit, morton_order, overlap_mask)
 from .geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from .lights import Light
 from .receivers import Receivers
@@ -73,6 +77,9 @@ MORTON_ORDER = True
 #: A miss clears it until the next blocker found (even or 1.04-1.09x against keeping it: blobs,
 #: soup); two or four recent blockers paid less than one (one run: tree, soup, blobs, city vertices).
 OCCLUDER_CACHE = True
+#: Whether a hard group whose list overflowed walks the BVH as one packet of segments
+#: (``bvh.make_packet_any_hit``) rather than segment by segment (opaque casters).
+PACKETS = True
 #: The lists probe stops at its first run, choosing rays, where fewer of that run's threads than
 #: this fraction gathered a list that did not overflow.
 PROBE_MIN_GATHERED = 0.25
@@ -158,13 +165,10 @@ def _gather(
         while top > 0:
             top -= 1
             node = stack[top]
-            b = bvh.box[node]
             refs = bvh.ref[node]
+            hits = overlap_mask(bvh.box, node, qlo, qhi)  # all entries at once, in vectors
             for k in range(wp.static(BVH_WIDTH)):
-                w = wp.static(BVH_WIDTH)
-                elo = wp.vec3(b[k], b[w + k], b[2 * w + k])
-                ehi = wp.vec3(b[3 * w + k], b[4 * w + k], b[5 * w + k])
-                if not boxes_overlap(elo, ehi, qlo, qhi):
+                if (hits >> k) & 1 == 0:
                     continue  # (an unused entry's inverted box overlaps nothing)
                 r = refs[k]
                 if r >= 0:
@@ -266,6 +270,9 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
     the list overflowed, or against every caster (the oracle)."""
     blocks, trace, trace_hit = _make_tracer_parts(directional, translucent, brute_force, simd)
     slabs = FRUSTUM_SLABS if group == 1 else HARD_SLABS
+    packets = PACKETS and group > 1 and not translucent and not brute_force
+    assert group <= PACKET
+    packet = make_packet_any_hit(blocks)
 
     @wp.kernel(enable_backward=False, module="unique")
     def visibility_kernel(
@@ -273,7 +280,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
         receivers: wp.array[wp.vec3], samples: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
         scene_center: wp.vec3, scene_radius: float, max_visits: int,
         bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
-        cached: wp.array[wp.int32],
+        cached: wp.array[wp.int32], rays: wp.array[RayRec],
     ):
         g = base + wp.tid()
         first = g * group
@@ -296,6 +303,26 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
             cand = _gather(bvh, lo, hi, reach_lo, reach_hi, wp.static(slabs), max_visits, lo, verts, light, poly)
             n = cand[MAX_CANDIDATES]
             gathered[g] = n
+        if wp.static(packets):
+            if n < 0:  # the group's segments walk the BVH together, as one packet
+                s = samples[0]
+                max_t = float(1.0)
+                if wp.static(directional):
+                    max_t = float(_FAR)
+                for i in range(first, last):
+                    p = receivers[i]
+                    d = s
+                    if wp.static(not directional):
+                        d = s - p
+                    inv = inverse_direction(d)
+                    rays[i] = RayRec(p[0], p[1], p[2], inv[0], inv[1], inv[2])
+                blocked = packet(bvh, rays, first, last - first, s, max_t, verts, normals)
+                for i in range(first, last):
+                    b = (blocked >> wp.uint32(i - first)) & wp.uint32(1)
+                    bits[i, 0] = b
+                    visibility[i] = 1.0 - wp.float32(b)
+                cached[g] = 0
+                return
         last_hit = int(-1)  # the caster that blocked this thread's last blocked segment (opaque)
         hits = int(0)
         for i in range(first, last):
@@ -503,7 +530,8 @@ def _run(
     vis = wp.ones(n, dtype=wp.float32, device=device)
     gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
     cached = wp.zeros(launches, dtype=wp.int32, device=device)
-    outputs = [bits, vis, gathered, cached]
+    rays = wp.empty(n if hard else 0, dtype=RayRec, device=device)  # the packets' segments
+    outputs = [bits, vis, gathered, cached, rays]
     if geo.count and n:
         positions = receivers.positions
         if order is not None:
@@ -535,6 +563,8 @@ def _run(
         counters[f"raycast/gathered {'groups' if hard else 'receivers'}"] = int(np.count_nonzero(g >= 0))
         counters["raycast/candidates gathered"] = int(g[g > 0].sum())
         counters["raycast/occluder cache hits"] = int(cached.numpy().sum())
+        if hard and PACKETS and not translucent:
+            counters["raycast/packet groups"] = int(np.count_nonzero(g < 0))
     return ShadowResult(
         method="raycast_oracle" if brute_force else "raycast",
         visibility=vis_np,
