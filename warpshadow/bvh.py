@@ -21,7 +21,8 @@ Leaves list primitives in BVH order, each
 with its own box (one 6-float record, ``PrimBox``), tested before the predicate.
 Packets (:func:`make_packet_any_hit`): up to 32 segments walk the tree together, each node loaded
 once for all of them and each segment slab-tested against its entries in vectors; a segment
-tests exactly the nodes and primitives its own walk would reach.
+tests exactly the nodes and primitives its own walk would reach, in the same order, up to its
+first hit (the same depth-first order, restricted to the nodes it meets).
 Refit: the boxes recomputed bottom-up from new caster boxes, the topology kept
 (``ShadowPipeline`` between frames).
 
