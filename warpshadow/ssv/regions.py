@@ -202,9 +202,26 @@ def make_over_samples(mark: bool):
                             tied = tied | settle(wp.dot(n, to_f64(samples[js]) - p), tie, inside, scratch, row,
                                                  fl + js, js, flagged)
                     else:
+                        # two or three planes: a plane the run does not straddle gets a zero normal
+                        # and a huge offset, so a sample costs three dot products and two plain
+                        # minima, the same values as cone_min without its per-sample masks and
+                        # wp.min's NaN handling (which doubled the chain)
+                        big = wp.float64(1.0e300)
+                        zero = wp.vec3d()
+                        n0 = wp.where((c1 & 1) != 0, wp.vec3d(pl[0, 0], pl[0, 1], pl[0, 2]), zero)
+                        n1 = wp.where((c1 & 2) != 0, wp.vec3d(pl[1, 0], pl[1, 1], pl[1, 2]), zero)
+                        n2 = wp.where((c1 & 4) != 0, wp.vec3d(pl[2, 0], pl[2, 1], pl[2, 2]), zero)
+                        o0 = wp.where((c1 & 1) != 0, wp.float64(0.0), big)
+                        o1 = wp.where((c1 & 2) != 0, wp.float64(0.0), big)
+                        o2 = wp.where((c1 & 4) != 0, wp.float64(0.0), big)
                         for js in range(lo, hi):
-                            tied = tied | settle(cone_min(pl, to_f64(samples[js]) - p, c1), tie, inside, scratch,
-                                                 row, fl + js, js, flagged)
+                            d = to_f64(samples[js]) - p
+                            v0 = wp.dot(n0, d) + o0
+                            v1 = wp.dot(n1, d) + o1
+                            v2 = wp.dot(n2, d) + o2
+                            v = wp.where(v0 < v1, v0, v1)
+                            v = wp.where(v < v2, v, v2)
+                            tied = tied | settle(v, tie, inside, scratch, row, fl + js, js, flagged)
                     if tied != 0:
                         return wp.vec3i(1, nbox, nsam)
             if wp.static(mark):
