@@ -638,3 +638,34 @@ def test_samples_all_alike_with_silhouettes_match_the_oracle():
             full += blocked == m
             partial += 0 < blocked < m
     assert full >= 3 and partial >= 3  # both kinds were met
+
+
+@pytest.mark.parametrize("m", [64, 256])
+def test_small_closed_blobs_under_a_large_light_equal_the_oracle(m):
+    """Small closed icospheres under a light much larger than they are: their silhouettes' regions
+    are thin wedges, so most runs of 16 samples they reach are straddled by two or three planes
+    (the branch-free path of ``regions.make_over_samples``). Bits equal raycast's together and
+    the brute-force oracle's receiver by receiver, with nothing falling back."""
+    from warpshadow.raycast import raycast_oracle
+
+    rng = np.random.default_rng(5)
+    blobs = [icosphere(2, radius=float(rng.uniform(0.1, 0.2)), center=tuple(c))
+             for c in rng.uniform([-1.2, 0.5, -1.2], [1.2, 1.5, 1.2], (6, 3))]
+    scene = ws.Scene.from_arrays(*merge(GROUND, *blobs))
+    light = ws.RectLight(center=(0.0, 3.5, 0.0), normal=(0, -1, 0), width=2.5, height=2.5)
+    t = np.linspace(-1.5, 1.5, 14)
+    x, z = np.meshgrid(t, t)
+    pts = np.stack([x.ravel(), np.full(x.size, 1e-3), z.ravel()], 1).astype(np.float32)
+    rec = ws.Receivers.from_points(pts, np.tile([0.0, 1.0, 0.0], (len(pts), 1)))
+    res = ssv(scene, rec, light, samples=m)
+    ref = raycast(scene, rec, light, samples=m)
+    assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+    assert res.counters["ssv/fallback receivers"] == 0
+    assert res.counters["ssv/silhouette edges"] > 10 * len(pts) and res.counters["ssv/sample tests"] > 0
+    assert np.count_nonzero((ref.visibility > 0) & (ref.visibility < 1)) >= 20  # penumbrae met
+    pick = np.flatnonzero((ref.visibility > 0) & (ref.visibility < 1))[::9][:10]
+    sub = ws.Receivers.from_points(pts[pick], rec.normals[pick])
+    oracle = raycast_oracle(scene, sub, light, samples=m)
+    for k, i in enumerate(pick):
+        one = ssv(scene, ws.Receivers.from_points(pts[i:i + 1], rec.normals[i:i + 1]), light, samples=m)
+        assert np.array_equal(one.blocked_bits[0], oracle.blocked_bits[k])
