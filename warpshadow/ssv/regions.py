@@ -99,8 +99,15 @@ def make_over_samples(mark: bool):
     a branch a sample (one dot product where one plane passes through the run): boxes of 4 and
     then their samples cost more in mispredicted branches, whose outcomes no predictor learns as
     every region is new, than the samples they save (blobs, 64 x 64 receivers, M = 256, one
-    thread: 178 -> 162 ms warm). A whole triangle's cone, small and thin, keeps the boxes of 4 (16 samples
-    straight were 29% slower on the slivers). Returns ``(1 on a tie, boxes tested, samples
+    thread: 178 -> 162 ms warm). Where two or three planes pass through the run (a thin wedge,
+    the usual case on small closed meshes under a large light), the planes it does not straddle
+    get a zero normal and a huge offset and the least of three dot products decides each sample,
+    with plain comparisons: the per-sample masks and ``wp.min``'s NaN handling of
+    :func:`cone_min` were about half of the blobs' kernel time (128 x 128 receivers, one thread,
+    warm: M = 256 0.80 -> 0.53 s, M = 64 0.45 -> 0.39 s). A whole triangle's cone, small and
+    thin, keeps the boxes of 4 (16 samples straight were 29% slower on the slivers; straight only
+    where one of its planes passes, with the faster loop, was within noise: soup and slivers
+    M = 256 8% faster, M = 64 5-8% slower). Returns ``(1 on a tie, boxes tested, samples
     tested)``."""
 
     @wp.func(inline=True)
