@@ -669,3 +669,95 @@ def test_small_closed_blobs_under_a_large_light_equal_the_oracle(m):
     for k, i in enumerate(pick):
         one = ssv(scene, ws.Receivers.from_points(pts[i:i + 1], rec.normals[i:i + 1]), light, samples=m)
         assert np.array_equal(one.blocked_bits[0], oracle.blocked_bits[k])
+
+
+import warp as wp  # noqa: E402
+
+from warpshadow.ssv.simd import run16, run16_one  # noqa: E402
+
+
+@wp.kernel(enable_backward=False)
+def _run16_vs_scalar(samples: wp.array[wp.vec3], sxyz: wp.array[wp.float64], ps: wp.array[wp.vec3d],
+                     ns: wp.array2d[wp.vec3d], masks: wp.array[wp.int32], pick: wp.array[wp.int32],
+                     scratch: wp.array2d[wp.int32], tied: wp.array2d[wp.int32]):
+    """Trial ``i``: row ``2 i`` by the snippets, row ``2 i + 1`` by the scalar loop of
+    regions.make_over_samples; the tie is the scalar value at sample ``pick[i]`` (a tie exactly
+    on a computed value, so one rounding apart in the vector code changes a decision)."""
+    i = wp.tid()
+    m = samples.shape[0]
+    p = ps[i]
+    c1 = masks[i]
+    big = wp.float64(1.0e300)
+    zero = wp.vec3d()
+    n0 = wp.where((c1 & 1) != 0, ns[i, 0], zero)
+    n1 = wp.where((c1 & 2) != 0, ns[i, 1], zero)
+    n2 = wp.where((c1 & 4) != 0, ns[i, 2], zero)
+    o0 = wp.where((c1 & 1) != 0, wp.float64(0.0), big)
+    o1 = wp.where((c1 & 2) != 0, wp.float64(0.0), big)
+    o2 = wp.where((c1 & 4) != 0, wp.float64(0.0), big)
+    one = c1 == 1 or c1 == 2 or c1 == 4
+    k = wp.where(c1 == 1, 0, wp.where(c1 == 2, 1, 2))
+    d0 = wp.vec3d(wp.float64(samples[pick[i]][0]), wp.float64(samples[pick[i]][1]),
+                  wp.float64(samples[pick[i]][2])) - p
+    tie = wp.abs(wp.dot(ns[i, k], d0))
+    if not one:
+        va = wp.dot(n0, d0) + o0
+        vb = wp.dot(n1, d0) + o1
+        vc = wp.dot(n2, d0) + o2
+        v = wp.where(va < vb, va, vb)
+        tie = wp.abs(wp.where(v < vc, v, vc))
+    inside = 1 + i % 3
+    flagged = i % 2
+    for lo in range(0, m, 16):
+        if one:
+            tied[2 * i, lo // 16] = run16_one(samples, sxyz, lo, p, ns[i, k], tie, inside, scratch, 2 * i, m,
+                                              flagged)
+        else:
+            tied[2 * i, lo // 16] = run16(samples, sxyz, lo, p, n0, n1, n2, o0, o1, o2, tie, inside, scratch,
+                                          2 * i, m, flagged)
+        t = int(0)
+        for js in range(lo, lo + 16):
+            d = wp.vec3d(wp.float64(samples[js][0]), wp.float64(samples[js][1]), wp.float64(samples[js][2])) - p
+            v = wp.dot(ns[i, k], d)
+            if not one:
+                va = wp.dot(n0, d) + o0
+                vb = wp.dot(n1, d) + o1
+                vc = wp.dot(n2, d) + o2
+                v = wp.where(va < vb, va, vb)
+                v = wp.where(v < vc, v, vc)
+            free = int(1)
+            if flagged != 0:
+                free = int(scratch[2 * i + 1, m + js] == 0)
+            r = 2 * i + 1
+            scratch[r, js] = scratch[r, js] + int(v > tie) * inside
+            t = t | (int(wp.abs(v) <= tie) & free)
+        tied[2 * i + 1, lo // 16] = t
+
+
+def test_run16_snippets_decide_as_the_scalar_loop():
+    """simd.run16 / run16_one against the scalar loop they replace, bit for bit: random planes
+    (unit and not), receivers near and far, every plane mask, ties placed exactly on a computed
+    value, flags on every other trial."""
+    rng = np.random.default_rng(13)
+    m, trials = 64, 512
+    pts = rng.uniform(-1, 1, (m, 3)).astype(np.float32)
+    pts[:, 1] = 3.0
+    ps = rng.normal(size=(trials, 3)) * rng.choice([1e-3, 1.0, 1e3], (trials, 1))
+    ns = rng.normal(size=(trials, 3, 3)) * rng.choice([1e-7, 1.0, 3e5], (trials, 1, 1))
+    masks = rng.integers(1, 8, trials).astype(np.int32)
+    pick = rng.integers(0, m, trials).astype(np.int32)
+    flags = (rng.random((2 * trials, m)) < 0.3).astype(np.int32)
+    flags[1::2] = flags[0::2]
+    init = rng.integers(-5, 5, (2 * trials, m)).astype(np.int32)
+    init[1::2] = init[0::2]
+    scratch = wp.array(np.concatenate([init, flags], axis=1), dtype=wp.int32)
+    sxyz = pts.astype(np.float64).T.reshape(-1).copy()
+    tied = wp.zeros((2 * trials, m // 16), dtype=wp.int32)
+    wp.launch(_run16_vs_scalar, dim=trials,
+              inputs=[wp.array(pts, dtype=wp.vec3), wp.array(sxyz, dtype=wp.float64), wp.array(ps, dtype=wp.vec3d),
+                      wp.array(ns, dtype=wp.vec3d), wp.array(masks), wp.array(pick), scratch, tied], device="cpu")
+    s, t = scratch.numpy(), tied.numpy()
+    assert np.array_equal(s[0::2], s[1::2])
+    assert np.array_equal(t[0::2], t[1::2])
+    assert t[1::2].sum() >= trials // 4  # the ties were met (every other trial's tie sample is flagged)
+    assert np.count_nonzero(s[1::2, :m] != init[1::2]) > trials * m // 8  # and counters moved

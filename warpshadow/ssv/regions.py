@@ -12,6 +12,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..geom import to_f64
+from .simd import run16, run16_one
 
 wp.set_module_options({"enable_backward": False})
 
@@ -86,7 +87,7 @@ def cone_min(pl: wp.mat33d, d: wp.vec3d, mask: int) -> wp.float64:
     return wp.min(v0, wp.min(v1, v2))
 
 
-def make_over_samples(mark: bool):
+def make_over_samples(mark: bool, simd: bool = True):
     """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
     sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
     run of samples: a run decided whole gets one update) and then ``W`` flags, set where a sample
@@ -107,7 +108,11 @@ def make_over_samples(mark: bool):
     warm: M = 256 0.80 -> 0.53 s, M = 64 0.45 -> 0.39 s). A whole triangle's cone, small and
     thin, keeps the boxes of 4 (16 samples straight were 29% slower on the slivers; straight only
     where one of its planes passes, with the faster loop, was within noise: soup and slivers
-    M = 256 8% faster, M = 64 5-8% slower). Returns ``(1 on a tie, boxes tested, samples
+    M = 256 8% faster, M = 64 5-8% slower). ``simd``: an edge's full run of 16 goes to
+    :func:`.simd.run16` / :func:`.simd.run16_one` (the same values and decisions in 16-wide
+    float64 vectors from the samples' float64 columns ``sxyz``; blobs 128 x 128, one thread,
+    CPU time, two alternations in one locked run: M = 256 0.57/0.57 -> 0.34/0.40 s, M = 64
+    0.26/0.30 -> 0.20/0.23 s); a shorter last run keeps the scalar loop. Returns ``(1 on a tie, boxes tested, samples
     tested)``."""
 
     @wp.func(inline=True)
@@ -123,7 +128,7 @@ def make_over_samples(mark: bool):
 
     @wp.func
     def over(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
-             box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
+             sxyz: wp.array[wp.float64], box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
              scratch: wp.array2d[wp.int32], row: int, flagged: int) -> wp.vec3i:
         m = samples.shape[0]
         fl = m + box_c.shape[0]  # where the flags start
@@ -201,7 +206,23 @@ def make_over_samples(mark: bool):
                     hi = wp.min(lo + 16, m)
                     nsam += hi - lo
                     tied = int(0)
-                    if c1 == 1 or c1 == 2 or c1 == 4:
+                    if wp.static(simd) and hi - lo == 16:
+                        if c1 == 1 or c1 == 2 or c1 == 4:
+                            k = wp.where(c1 == 1, 0, wp.where(c1 == 2, 1, 2))
+                            n = wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2])
+                            tied = run16_one(samples, sxyz, lo, p, n, tie, inside, scratch, row, fl, flagged)
+                        else:
+                            big = wp.float64(1.0e300)
+                            zero = wp.vec3d()
+                            n0 = wp.where((c1 & 1) != 0, wp.vec3d(pl[0, 0], pl[0, 1], pl[0, 2]), zero)
+                            n1 = wp.where((c1 & 2) != 0, wp.vec3d(pl[1, 0], pl[1, 1], pl[1, 2]), zero)
+                            n2 = wp.where((c1 & 4) != 0, wp.vec3d(pl[2, 0], pl[2, 1], pl[2, 2]), zero)
+                            o0 = wp.where((c1 & 1) != 0, wp.float64(0.0), big)
+                            o1 = wp.where((c1 & 2) != 0, wp.float64(0.0), big)
+                            o2 = wp.where((c1 & 4) != 0, wp.float64(0.0), big)
+                            tied = run16(samples, sxyz, lo, p, n0, n1, n2, o0, o1, o2, tie, inside, scratch, row, fl,
+                                         flagged)
+                    elif c1 == 1 or c1 == 2 or c1 == 4:
                         # one plane through the run (the common case): one dot product a sample
                         k = wp.where(c1 == 1, 0, wp.where(c1 == 2, 1, 2))
                         n = wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2])

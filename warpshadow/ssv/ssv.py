@@ -256,6 +256,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.use_units = int(config.structure == "bsp" and config.whole_triangles and not _depth)
     _light_inputs(inp, light, margin, centre, radius, grown)
     lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
+    inp.sxyz = wp.array(np.ascontiguousarray(pts.astype(np.float32).astype(np.float64).T).reshape(-1), dtype=wp.float64)
     # centres and half extents, rounded outwards so the box holds every sample
     centre_b = 0.5 * (lo + hi)
     inp.box_c = wp.array(centre_b, dtype=wp.vec3d)
