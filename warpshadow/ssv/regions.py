@@ -12,6 +12,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..geom import to_f64
+from .simd import run16, run16_one
 
 wp.set_module_options({"enable_backward": False})
 
@@ -86,7 +87,7 @@ def cone_min(pl: wp.mat33d, d: wp.vec3d, mask: int) -> wp.float64:
     return wp.min(v0, wp.min(v1, v2))
 
 
-def make_over_samples(mark: bool):
+def make_over_samples(mark: bool, simd: bool = True):
     """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
     sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
     run of samples: a run decided whole gets one update) and then ``W`` flags, set where a sample
@@ -99,8 +100,19 @@ def make_over_samples(mark: bool):
     a branch a sample (one dot product where one plane passes through the run): boxes of 4 and
     then their samples cost more in mispredicted branches, whose outcomes no predictor learns as
     every region is new, than the samples they save (blobs, 64 x 64 receivers, M = 256, one
-    thread: 178 -> 162 ms warm). A whole triangle's cone, small and thin, keeps the boxes of 4 (16 samples
-    straight were 29% slower on the slivers). Returns ``(1 on a tie, boxes tested, samples
+    thread: 178 -> 162 ms warm). Where two or three planes pass through the run (a thin wedge,
+    the usual case on small closed meshes under a large light), the planes it does not straddle
+    get a zero normal and a huge offset and the least of three dot products decides each sample,
+    with plain comparisons: the per-sample masks and ``wp.min``'s NaN handling of
+    :func:`cone_min` were about half of the blobs' kernel time (128 x 128 receivers, one thread,
+    warm: M = 256 0.80 -> 0.53 s, M = 64 0.45 -> 0.39 s). A whole triangle's cone, small and
+    thin, keeps the boxes of 4 (16 samples straight were 29% slower on the slivers; straight only
+    where one of its planes passes, with the faster loop, was within noise: soup and slivers
+    M = 256 8% faster, M = 64 5-8% slower). ``simd``: an edge's full run of 16 goes to
+    :func:`.simd.run16` / :func:`.simd.run16_one` (the same values and decisions in 16-wide
+    float64 vectors from the samples' float64 columns ``sxyz``; blobs 128 x 128, one thread,
+    CPU time, two alternations in one locked run: M = 256 0.57/0.57 -> 0.34/0.40 s, M = 64
+    0.26/0.30 -> 0.20/0.23 s); a shorter last run keeps the scalar loop. Returns ``(1 on a tie, boxes tested, samples
     tested)``."""
 
     @wp.func(inline=True)
@@ -116,7 +128,7 @@ def make_over_samples(mark: bool):
 
     @wp.func
     def over(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
-             box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
+             sxyz: wp.array[wp.float64], box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
              scratch: wp.array2d[wp.int32], row: int, flagged: int) -> wp.vec3i:
         m = samples.shape[0]
         fl = m + box_c.shape[0]  # where the flags start
@@ -194,7 +206,23 @@ def make_over_samples(mark: bool):
                     hi = wp.min(lo + 16, m)
                     nsam += hi - lo
                     tied = int(0)
-                    if c1 == 1 or c1 == 2 or c1 == 4:
+                    if wp.static(simd) and hi - lo == 16:
+                        if c1 == 1 or c1 == 2 or c1 == 4:
+                            k = wp.where(c1 == 1, 0, wp.where(c1 == 2, 1, 2))
+                            n = wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2])
+                            tied = run16_one(samples, sxyz, lo, p, n, tie, inside, scratch, row, fl, flagged)
+                        else:
+                            big = wp.float64(1.0e300)
+                            zero = wp.vec3d()
+                            n0 = wp.where((c1 & 1) != 0, wp.vec3d(pl[0, 0], pl[0, 1], pl[0, 2]), zero)
+                            n1 = wp.where((c1 & 2) != 0, wp.vec3d(pl[1, 0], pl[1, 1], pl[1, 2]), zero)
+                            n2 = wp.where((c1 & 4) != 0, wp.vec3d(pl[2, 0], pl[2, 1], pl[2, 2]), zero)
+                            o0 = wp.where((c1 & 1) != 0, wp.float64(0.0), big)
+                            o1 = wp.where((c1 & 2) != 0, wp.float64(0.0), big)
+                            o2 = wp.where((c1 & 4) != 0, wp.float64(0.0), big)
+                            tied = run16(samples, sxyz, lo, p, n0, n1, n2, o0, o1, o2, tie, inside, scratch, row, fl,
+                                         flagged)
+                    elif c1 == 1 or c1 == 2 or c1 == 4:
                         # one plane through the run (the common case): one dot product a sample
                         k = wp.where(c1 == 1, 0, wp.where(c1 == 2, 1, 2))
                         n = wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2])
@@ -202,9 +230,26 @@ def make_over_samples(mark: bool):
                             tied = tied | settle(wp.dot(n, to_f64(samples[js]) - p), tie, inside, scratch, row,
                                                  fl + js, js, flagged)
                     else:
+                        # two or three planes: a plane the run does not straddle gets a zero normal
+                        # and a huge offset, so a sample costs three dot products and two plain
+                        # minima, the same values as cone_min without its per-sample masks and
+                        # wp.min's NaN handling (which doubled the chain)
+                        big = wp.float64(1.0e300)
+                        zero = wp.vec3d()
+                        n0 = wp.where((c1 & 1) != 0, wp.vec3d(pl[0, 0], pl[0, 1], pl[0, 2]), zero)
+                        n1 = wp.where((c1 & 2) != 0, wp.vec3d(pl[1, 0], pl[1, 1], pl[1, 2]), zero)
+                        n2 = wp.where((c1 & 4) != 0, wp.vec3d(pl[2, 0], pl[2, 1], pl[2, 2]), zero)
+                        o0 = wp.where((c1 & 1) != 0, wp.float64(0.0), big)
+                        o1 = wp.where((c1 & 2) != 0, wp.float64(0.0), big)
+                        o2 = wp.where((c1 & 4) != 0, wp.float64(0.0), big)
                         for js in range(lo, hi):
-                            tied = tied | settle(cone_min(pl, to_f64(samples[js]) - p, c1), tie, inside, scratch,
-                                                 row, fl + js, js, flagged)
+                            d = to_f64(samples[js]) - p
+                            v0 = wp.dot(n0, d) + o0
+                            v1 = wp.dot(n1, d) + o1
+                            v2 = wp.dot(n2, d) + o2
+                            v = wp.where(v0 < v1, v0, v1)
+                            v = wp.where(v < v2, v, v2)
+                            tied = tied | settle(v, tie, inside, scratch, row, fl + js, js, flagged)
                     if tied != 0:
                         return wp.vec3i(1, nbox, nsam)
             if wp.static(mark):
