@@ -353,6 +353,36 @@ def test_receiver_keys_kernel_equals_numpy_morton(rng):
     assert len(np.unique(cells[:, 0])) > 500 and np.array_equal(key.numpy(), want)
 
 
+def test_push_down_and_column_bounds_equal_their_numpy_references(rng):
+    """The push-down kernel leaves every node's mask the OR of its path's (root to node), as the
+    level-by-level NumPy loop it replaced did, on a real tree with random masks; the receivers'
+    per-column bounds equal NumPy's axis-0 reductions, NaN-free ties and a flat axis included."""
+    import warp as wp
+
+    from warpshadow.hpc.hpc import _column_bounds
+
+    p = (rng.normal(size=(3000, 3)) * [2.0, 0.0, 5.0]).astype(np.float32)
+    p[:7] = p[0]
+    lo, hi = _column_bounds(p)
+    assert lo.dtype == hi.dtype == np.float32
+    assert np.array_equal(lo, p.min(axis=0)) and np.array_equal(hi, p.max(axis=0))
+    rec = hpc_storage._Receivers(p, (lo.astype(np.float64), hi.astype(np.float64)), HpcConfig(leaf_size=8), 2, "cpu")
+    storage = hpc_storage._Storage(rec, 3, 96, "cpu")
+    masks = rng.integers(0, 2**32, size=(rec.n_nodes, 3), dtype=np.uint64).astype(np.uint32)
+    masks &= rng.integers(0, 2**32, size=masks.shape, dtype=np.uint64).astype(np.uint32)  # sparser
+    storage.store.mask = wp.array(masks, dtype=wp.uint32, device="cpu")
+    storage.push_down(rec)
+    parent = rec.tree.parent.numpy()
+    assert parent[0] == -1 and (parent[1:] < np.arange(1, rec.n_nodes)).all()  # preorder
+    want = masks.copy()
+    for k in range(rec.n_nodes):
+        a = parent[k]
+        while a >= 0:
+            want[k] |= masks[a]
+            a = parent[a]
+    assert rec.n_nodes > 300 and np.array_equal(storage.store.mask.numpy(), want)
+
+
 def test_streamed_schedule_order_window_and_grow():
     """``run_streamed`` with a fake cast: every unit takes every chunk once and in order (again
     after running out), no more than ``window`` chunks are set up and not retired, ``grow`` runs

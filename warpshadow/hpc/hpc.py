@@ -16,7 +16,7 @@ from ..receivers import Receivers
 from ..results import ShadowResult
 from ..scene import Scene
 from ..trees import build_kd_forest_kernel
-from .storage import _morton3, _Receivers, _Storage, resolve_kernel
+from .storage import _morton3, _Receivers, _Storage, push_down_kernel, resolve_kernel
 from .schedule import run_streamed
 from .traversal import _COUNTERS, _STACK, cast_kernel
 from .volumes import MARGIN_REL, NEAR_REL, SLIVER_REL, Tris, Volume, _light_set, drop_missing_kernel, setup_kernel
@@ -165,6 +165,15 @@ def _chunks(source, chunk_size: int) -> Iterable[np.ndarray]:
             yield caster_table(piece, np.arange(len(piece), dtype=np.int64).reshape(-1, 3))[0]
 
 
+def _column_bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per column of ``(N, 3)`` ``a``: its least and greatest value (what ``a.min(axis=0)`` and
+    ``a.max(axis=0)`` give). Why: NumPy's axis-0 reduction of an ``(N, 3)`` array walks it three
+    floats at a time; for the Cornell box's 65k receivers the pair took 3.5 ms on the calling
+    thread before any other thread had work, one column at a time 0.13 ms."""
+    cols = [a[:, k] for k in range(a.shape[1])]
+    return np.array([c.min() for c in cols], a.dtype), np.array([c.max() for c in cols], a.dtype)
+
+
 def _occlusion_estimate(verts: np.ndarray, center: np.ndarray) -> np.ndarray:
     """The share of the light a triangle may cover: projected area over squared distance."""
     v = verts.astype(np.float64)
@@ -286,11 +295,15 @@ def hpc(
     threads = parallel.default_threads() if threads is None else int(threads)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    for kernel in (setup_kernel, cast_kernel, resolve_kernel, build_kd_forest_kernel):  # before any timed stage
+    # before any timed stage
+    for kernel in (setup_kernel, cast_kernel, resolve_kernel, build_kd_forest_kernel, push_down_kernel):
         wp.load_module(kernel.module, device=device)
     timings["compile"] = time.perf_counter() - t0
 
-    toward = receivers.positions.astype(np.float64).mean(axis=0) if len(receivers) else np.zeros(3)
+    # only a point or spot light's frame looks toward the receivers (an area light's is its own):
+    # the mean of 65k receivers is 1 ms on the calling thread before anything runs in parallel
+    toward = receivers.positions.astype(np.float64).mean(axis=0) if len(receivers) and not light.is_area \
+        else np.zeros(3)
     lset, pts = _light_set(light, samples, seed, config.low_fraction, toward, device)
     lset.cutoff = int(config.sample_cutoff)
     m, groups = lset.count, lset.groups
@@ -313,8 +326,7 @@ def hpc(
 
     t0 = time.perf_counter()
     pos = receivers.positions
-    # each reduction over the receivers once (an axis-0 reduction of 65k points takes about 0.3 ms)
-    lo32, hi32 = pos.min(axis=0), pos.max(axis=0)
+    lo32, hi32 = _column_bounds(pos)
     lo_all, hi_all = np.minimum(lo32, pts.min(axis=0)), np.maximum(hi32, pts.max(axis=0))
     extent = float(np.linalg.norm(hi_all - lo_all))
     size = float(np.maximum(np.abs(lo_all), np.abs(hi_all)).max())
