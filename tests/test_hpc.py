@@ -383,6 +383,44 @@ def test_push_down_and_column_bounds_equal_their_numpy_references(rng):
     assert rec.n_nodes > 300 and np.array_equal(storage.store.mask.numpy(), want)
 
 
+def test_setup_sides_equal_the_sample_by_sample_ones(rng):
+    """The set-up's sides of each triangle's plane that hold samples (the light's box first, the
+    samples one by one only where the plane passes near it) equal those from every sample, for
+    triangles far from the light, near it and cutting through it, and for planes through samples."""
+    import warp as wp
+
+    from warpshadow.hpc.hpc import HpcConfig, _prepare_chunk
+    from warpshadow.hpc.volumes import _HAS_NEAR, _HAS_NEG, _HAS_POS, _light_set
+
+    light = LIGHTS["rect"]
+    lset, pts = _light_set(light, 256, 3, 0.0, np.zeros(3), "cpu")
+    near = 1e-6 * 4.0
+    lset.near = wp.float64(near)
+    c = np.asarray(light.center, np.float64)
+    tri = c + rng.normal(size=(3000, 3, 3)) * np.r_[np.full(1000, 0.3), np.full(1000, 1.5), np.full(1000, 6.0)][:, None, None]
+    tri[:100, 0] = pts[rng.integers(0, len(pts), 100)]  # planes through a sample: near on that side
+    tri[100:200] = pts[rng.integers(0, len(pts), (100, 3))]  # in the light's plane
+    n = np.asarray(light.normal, np.float64) / np.linalg.norm(light.normal)
+    e1 = np.cross(n, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    flat = rng.normal(size=(200, 3, 2)) @ np.stack([e1, np.cross(n, e1)])
+    off = np.r_[np.full(50, 0.5), np.full(50, -0.5), np.full(50, 1.5), np.full(50, -3.0)] * near
+    tri[200:400] = c + flat + (off[:, None] * n)[:, None]  # parallel to the light, within 3 near of it
+    part = tri.astype(np.float32)
+    box = (c - 10.0, c + 10.0)
+    tris, _ = _prepare_chunk(part, lset, box, HpcConfig(), 1e-8, 0.0, c, "cpu")
+    status, sides, nh = tris.status.numpy(), tris.sides.numpy(), tris.nhat.numpy()
+    v = np.einsum("tsk,tk->ts", pts.astype(np.float64)[None] - part[:, :1].astype(np.float64), nh)
+    want = (np.where((v > near).any(1), _HAS_POS, 0) | np.where((v < -near).any(1), _HAS_NEG, 0)
+            | np.where((np.abs(v) <= near).any(1), _HAS_NEAR, 0))
+    live = status == 1
+    assert live.sum() > 2500
+    for flag in (_HAS_POS, _HAS_NEG, _HAS_NEAR):
+        assert ((want[live] & flag) != 0).sum() > 100
+    assert ((want[live] & (_HAS_POS | _HAS_NEG)) == (_HAS_POS | _HAS_NEG)).sum() > 100
+    assert np.array_equal(sides[live], want[live])
+
+
 def test_streamed_schedule_order_window_and_grow():
     """``run_streamed`` with a fake cast: every unit takes every chunk once and in order (again
     after running out), no more than ``window`` chunks are set up and not retired, ``grow`` runs

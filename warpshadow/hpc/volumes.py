@@ -325,6 +325,29 @@ def _point_in(vol: Volume, p: wp.vec3d, m: wp.float64) -> bool:
 
 
 
+@wp.func
+def _sides_of_box(nh: wp.vec3d, a: wp.vec3d, pts: wp.array[wp.vec3d], first: int, near: wp.float64) -> int:
+    """``_HAS_POS`` (``_HAS_NEG``) when every corner of the box ``pts[first:first+8]`` (which holds
+    every sample, padded) is more than twice ``near`` beyond (short of) the plane of unit normal
+    ``nh`` through ``a``, so every sample is more than ``near`` from it on that side; else 0. Why
+    twice: the plane's value at a sample is at least its least value at a corner, and the two
+    computed values differ from the exact ones by rounding of about 1e-15 of the coordinates'
+    size, far below ``near`` (``NEAR_REL`` of it). The sample-by-sample loop it stands in for was
+    two thirds of the set-up kernel at M = 256 (the Cornell box's 3,096 triangles: 1.5 of 2.2 ms)."""
+    lo = wp.float64(_FAR)
+    hi = wp.float64(-_FAR)
+    for k in range(first, first + 8):
+        v = wp.dot(nh, pts[k] - a)
+        lo = wp.min(lo, v)
+        hi = wp.max(hi, v)
+    two = wp.float64(2.0) * near
+    if lo > two:
+        return _HAS_POS
+    if hi < -two:
+        return _HAS_NEG
+    return 0
+
+
 @wp.kernel(enable_backward=False)
 def setup_kernel(base: int, verts: wp.array[wp.vec3], light: LightSet, m: wp.float64, sliver: wp.float64,
                  nhat: wp.array[wp.vec3d], status: wp.array[wp.int32], sides: wp.array[wp.int32],
@@ -359,17 +382,18 @@ def setup_kernel(base: int, verts: wp.array[wp.vec3], light: LightSet, m: wp.flo
         status[t] = 2
         return
     status[t] = 1
-    flags = int(0)
-    for j in range(light.count):
-        v = wp.dot(nh, light.points64[j] - a)
-        if v > light.near:
-            flags = flags | _HAS_POS
-        elif v < -light.near:
-            flags = flags | _HAS_NEG
-        else:
-            flags = flags | _HAS_NEAR
-    sides[t] = flags
     first = 8 * light.groups
+    flags = _sides_of_box(nh, a, light.corners, first, light.near)
+    if flags == 0:  # the plane passes near the light's box: sample by sample
+        for j in range(light.count):
+            v = wp.dot(nh, light.points64[j] - a)
+            if v > light.near:
+                flags = flags | _HAS_POS
+            elif v < -light.near:
+                flags = flags | _HAS_NEG
+            else:
+                flags = flags | _HAS_NEAR
+    sides[t] = flags
     if (flags & _HAS_POS) != 0:
         pos[t] = build_side(a, b, c, nh, light.corners, first, wp.float64(1.0), light.near)
     if (flags & _HAS_NEG) != 0:
