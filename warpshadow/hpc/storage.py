@@ -210,7 +210,8 @@ class _Receivers:
         # the index in the low bits: equal codes keep the receivers' order, as a stable argsort would
         # on one thread: the build runs while the other threads set chunks up (hpc/schedule.py), and
         # starting threads cost more than they saved at the Cornell box's 65k receivers (5.3 ms
-        # against 3.2 ms for the whole build)
+        # against 3.2 ms for the whole build; again with the shorter set-up of the sides' box
+        # test, keys and gather on two threads: build 4.97 against 4.43 ms, the same wall)
         parallel.launch_chunked(receiver_keys_kernel, n, device=device, threads=1, min_chunk=4096,
                                 inputs=[pos, wp.vec3d(*lo), wp.vec3d(*np.where(hi > lo, hi - lo, 1.0))],
                                 outputs=[key])
@@ -303,9 +304,10 @@ class _Storage:
     def push_down(self, rec: _Receivers):
         """Every node's mask ORed into its descendants', so that a leaf's mask holds its path's.
 
-        One pass over the nodes in one kernel (0.1 ms for the Cornell box's 8k nodes and 8 words
-        each): the level-by-level NumPy loop it replaces took 1.4 ms on the calling thread after
-        the casts, and a kernel per node walking up to the root 2.4 ms (1.5 ms on two threads)."""
+        One pass over the nodes in preorder in one kernel (0.15-0.2 ms for the Cornell box's 11.9k
+        nodes at M = 256): the level-by-level NumPy loop it replaces took 1.4 ms on the
+        calling thread after the casts, and a kernel per node walking up to the root 2.4 ms (1.5
+        ms on two threads)."""
         wp.launch(push_down_kernel, dim=1, device=self.device, inputs=[rec.tree.parent, self.store.mask])
 
     def nbytes(self) -> int:
