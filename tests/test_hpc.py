@@ -642,3 +642,69 @@ def test_a_session_casts_on_into_one_storage_its_calls_equal_one_call_on_their_t
         hpc(tris[:5], rec, light, samples=32, seed=4, session=session, config=HpcConfig(chunk_size=16))
     with pytest.raises(TypeError, match="HpcSession"):
         hpc(tris[:5], rec, light, session=object())
+
+
+def _bounds_pair_kernel():
+    import warp as wp
+
+    from warpshadow.hpc.volumes import LightSet, Tris, _proj_bounds_lanes, proj_bounds_scalar
+
+    @wp.kernel(enable_backward=False)
+    def pair(lo: wp.array[wp.vec3d], hi: wp.array[wp.vec3d], tris: Tris, light: LightSet, m: wp.float64,
+             a: wp.array[wp.vec4d], b: wp.array[wp.vec4d]):
+        i = wp.tid()
+        a[i] = proj_bounds_scalar(lo[i], hi[i], i, tris, light, m)
+        b[i] = _proj_bounds_lanes(lo[i], hi[i], tris.local[3 * i], tris.local[3 * i + 1], tris.local[3 * i + 2],
+                                  tris.hmax[i] + m, light.frame, light.origin, light.thick, m)
+
+    return pair
+
+
+def test_projection_bounds_in_vectors_equal_the_scalar_loop_bit_for_bit(rng):
+    """The eight corners' projection bounds in 8-wide vectors (``_proj_bounds_lanes``) equal the
+    scalar loop's (``proj_bounds_scalar``) bit for bit, signs of zero included: random boxes and
+    triangles in a rotated frame, boxes with a corner exactly at the triangle's height (the whole
+    plane) or just past it, points, corners sharing coordinates with vertices, equal bounds from
+    several corners (ties), zero thickness."""
+    import warp as wp
+
+    from warpshadow.hpc.volumes import LightSet, Tris
+
+    pair = _bounds_pair_kernel()
+    n = 4000
+    for frame, origin, thick in ((np.linalg.qr(rng.normal(size=(3, 3)))[0], rng.normal(size=3), 1e-7),
+                                 (np.eye(3), np.zeros(3), 0.0)):
+        local = rng.normal(size=(n, 3, 3))
+        local[:, :, 2] = -np.abs(local[:, :, 2]) - rng.uniform(0.0, 2.0, (n, 1))
+        hmax = local[:, :, 2].max(axis=1)
+        m = 1e-9
+        lo = rng.normal(size=(n, 3)) * 2.0
+        lo[:, 2] = hmax + m + rng.uniform(0.0, 3.0, n)
+        hi = lo + rng.uniform(0.0, 2.0, (n, 3)) * (rng.random((n, 1)) < 0.9)  # a tenth are points
+        k = np.arange(n)
+        lo[k % 7 == 1, 2] = hmax[k % 7 == 1] + m  # a corner exactly at the height: the whole plane
+        lo[k % 7 == 2, 2] = np.nextafter(hmax[k % 7 == 2] + m, np.inf)
+        s = k % 7 == 3
+        lo[s, :2] = local[s, 0, :2]  # corners over the vertices: zero offsets, ties between corners
+        hi[s, :2] = lo[s, :2]
+        s = k % 7 == 4
+        hi[s, 0] = lo[s, 0] = local[s, 1, 0]
+        # boxes given in the light's frame: back to the world for the scalar code's frame * (p - origin)
+        wlo, whi = lo @ frame + origin, hi @ frame + origin
+        wlo, whi = np.minimum(wlo, whi), np.maximum(wlo, whi)
+        tris = Tris()
+        tris.local = wp.array(local.reshape(-1, 3), dtype=wp.vec3d)
+        tris.hmax = wp.array(hmax, dtype=wp.float64)
+        light = LightSet()
+        light.frame = wp.mat33d(*frame.ravel())
+        light.origin = wp.vec3d(*origin)
+        light.thick = wp.float64(thick)
+        for box_lo, box_hi in ((lo, hi), (wlo, whi)):
+            a = wp.zeros(n, dtype=wp.vec4d)
+            b = wp.zeros(n, dtype=wp.vec4d)
+            wp.launch(pair, dim=n, inputs=[wp.array(box_lo, dtype=wp.vec3d), wp.array(box_hi, dtype=wp.vec3d), tris,
+                                           light, wp.float64(m)], outputs=[a, b])
+            a, b = a.numpy(), b.numpy()
+            assert np.array_equal(a.view(np.int64), b.view(np.int64))
+            whole = a[:, 0] == -1e300
+            assert 0 < whole.sum() < n - 1000

@@ -246,8 +246,114 @@ def _grow_shadow_bounds(b: wp.vec4d, x: wp.vec3d, q: wp.vec3d, thick: wp.float64
     return wp.vec4d(wp.min(b[0], pu - err), wp.max(b[1], pu + err), wp.min(b[2], pv - err), wp.max(b[3], pv + err))
 
 
+#: Whether :func:`proj_bounds` runs its eight corners at once in 8-wide float64 vectors on the CPU
+#: (:func:`_proj_bounds_lanes`); the scalar loop (:func:`proj_bounds_scalar`) otherwise.
+SIMD_BOUNDS = True
+
+_PROJ_SNIPPET = """
+{
+#pragma clang fp contract(off)
+    const double far = 1.0e300;
+#if defined(__CUDA_ARCH__)
+    wp::vec4d b(far, -far, far, -far);
+    for (int k = 0; k < 8; ++k) {
+        wp::vec3d p((k & 1) ? hi[0] : lo[0], (k & 2) ? hi[1] : lo[1], (k & 4) ? hi[2] : lo[2]);
+        wp::vec3d q = wp::mul(frame, wp::sub(p, origin));
+        if (q[2] <= top)
+            return wp::vec4d(-far, far, -far, far);
+        const wp::vec3d xs[3] = {x0, x1, x2};
+        for (int i = 0; i < 3; ++i) {
+            const wp::vec3d x = xs[i];
+            double inv = 1.0 / (q[2] - x[2]);
+            double f = q[2] * inv;
+            double s = fabs(x[0] - q[0]) + fabs(x[1] - q[1]);
+            s = s + fabs(x[2] - q[2]);
+            double err = thick * s;
+            err = err * inv;
+            err = err + m;
+            double pu = (x[0] - q[0]) * f;
+            pu = q[0] + pu;
+            double pv = (x[1] - q[1]) * f;
+            pv = q[1] + pv;
+            b[0] = wp::min(b[0], pu - err); b[1] = wp::max(b[1], pu + err);
+            b[2] = wp::min(b[2], pv - err); b[3] = wp::max(b[3], pv + err);
+        }
+    }
+    return b;
+#else
+    typedef double d8 __attribute__((ext_vector_type(8)));
+    typedef long long l8 __attribute__((ext_vector_type(8)));
+    double qa[3][8];
+    int whole = 0;
+    for (int k = 0; k < 8; ++k) {
+        wp::vec3d p((k & 1) ? hi[0] : lo[0], (k & 2) ? hi[1] : lo[1], (k & 4) ? hi[2] : lo[2]);
+        wp::vec3d q = wp::mul(frame, wp::sub(p, origin));
+        whole |= q[2] <= top;
+        qa[0][k] = q[0];
+        qa[1][k] = q[1];
+        qa[2][k] = q[2];
+    }
+    if (whole)
+        return wp::vec4d(-far, far, -far, far);
+    d8 q0, q1, q2;
+    __builtin_memcpy(&q0, qa[0], 64);
+    __builtin_memcpy(&q1, qa[1], 64);
+    __builtin_memcpy(&q2, qa[2], 64);
+    const l8 bits = 0x7fffffffffffffffLL;
+    d8 umin = far, umax = -far, vmin = far, vmax = -far;
+    const wp::vec3d xs[3] = {x0, x1, x2};
+    for (int i = 0; i < 3; ++i) {
+        const double xx = xs[i][0], xy = xs[i][1], xz = xs[i][2];
+        d8 inv = 1.0 / (q2 - xz);
+        d8 f = q2 * inv;
+        d8 dx = xx - q0, dy = xy - q1, dz = xz - q2;
+        d8 s = (d8)((l8)dx & bits) + (d8)((l8)dy & bits);
+        s = s + (d8)((l8)dz & bits);
+        d8 err = thick * s;
+        err = err * inv;
+        err = err + m;
+        d8 pu = dx * f;
+        pu = q0 + pu;
+        d8 pv = dy * f;
+        pv = q1 + pv;
+        d8 t = pu - err;
+        umin = umin <= t ? umin : t;
+        t = pu + err;
+        umax = umax >= t ? umax : t;
+        t = pv - err;
+        vmin = vmin <= t ? vmin : t;
+        t = pv + err;
+        vmax = vmax >= t ? vmax : t;
+    }
+    wp::vec4d b(umin[0], umax[0], vmin[0], vmax[0]);
+    for (int k = 1; k < 8; ++k) {
+        b[0] = b[0] <= umin[k] ? b[0] : umin[k];
+        b[1] = b[1] >= umax[k] ? b[1] : umax[k];
+        b[2] = b[2] <= vmin[k] ? b[2] : vmin[k];
+        b[3] = b[3] >= vmax[k] ? b[3] : vmax[k];
+    }
+    return b;
+#endif
+}
+"""
+
+
+@wp.func_native(_PROJ_SNIPPET)
+def _proj_bounds_lanes(lo: wp.vec3d, hi: wp.vec3d, x0: wp.vec3d, x1: wp.vec3d, x2: wp.vec3d, top: wp.float64,
+                       frame: wp.mat33d, origin: wp.vec3d, thick: wp.float64, m: wp.float64) -> wp.vec4d:
+    """:func:`proj_bounds_scalar`'s bounds from its arguments: the box's eight corners taken to the
+    light's frame one by one with the same code, then the three vertices seen from all eight at
+    once, lane ``k`` corner ``k``, each lane the scalar loop's operations in its order (no
+    contraction into FMAs, ``|x|`` by clearing the sign bit); the four bounds are the least and
+    greatest of the same 24 values, ties kept as ``wp.min`` / ``wp.max`` keep them (the first in the
+    scalar loop's order, corner by corner), so the same bits, signs of zero included (none is NaN:
+    every corner is farther from the light's plane than the triangle, or the whole plane is
+    returned first). The scalar loop where compiled for CUDA."""
+    ...
+
+
 @wp.func
-def proj_bounds(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64) -> wp.vec4d:
+def proj_bounds_scalar(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64) -> wp.vec4d:
     """Bounds (umin, umax, vmin, vmax) on the light's plane, with the margin, of the light points
     a segment from the box ``[lo, hi]`` through the triangle can reach: for a box wholly farther
     from that plane than the triangle, the triangle seen from any point of the box covers a part
@@ -266,6 +372,15 @@ def proj_bounds(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet,
             x = tris.local[3 * t + i]
             b = _grow_shadow_bounds(b, x, q, light.thick, m)
     return b
+
+
+@wp.func
+def proj_bounds(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64) -> wp.vec4d:
+    """:func:`proj_bounds_scalar`'s bounds, by :func:`_proj_bounds_lanes` where ``SIMD_BOUNDS``."""
+    if wp.static(SIMD_BOUNDS):
+        return _proj_bounds_lanes(lo, hi, tris.local[3 * t], tris.local[3 * t + 1], tris.local[3 * t + 2],
+                                  tris.hmax[t] + m, light.frame, light.origin, light.thick, m)
+    return proj_bounds_scalar(lo, hi, t, tris, light, m)
 
 
 @wp.func
