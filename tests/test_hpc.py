@@ -708,3 +708,66 @@ def test_projection_bounds_in_vectors_equal_the_scalar_loop_bit_for_bit(rng):
             assert np.array_equal(a.view(np.int64), b.view(np.int64))
             whole = a[:, 0] == -1e300
             assert 0 < whole.sum() < n - 1000
+
+
+def _classify_pair_kernel():
+    import warp as wp
+
+    from warpshadow.hpc.volumes import Volume, _classify_lanes, classify_scalar
+
+    @wp.kernel(enable_backward=False)
+    def pair(vols: wp.array[Volume], lo: wp.array[wp.vec3d], hi: wp.array[wp.vec3d], inside: wp.array[wp.int32],
+             umbra: wp.array[wp.int32], m: wp.float64, a: wp.array[wp.vec2i], b: wp.array[wp.vec2i]):
+        i = wp.tid()
+        a[i] = classify_scalar(vols[i], lo[i], hi[i], inside[i], m, umbra[i])
+        b[i] = _classify_lanes(vols[i], lo[i], hi[i], inside[i], m, umbra[i])
+
+    return pair
+
+
+def test_volume_classes_in_vectors_equal_the_scalar_steps(rng):
+    """A volume's four planes against a box at once (``_classify_lanes``) give the scalar steps'
+    (``classify_scalar``) class and inside bits on every input: planes that miss, hold or cut the
+    box, planes whose range over it ends exactly at the margin (ties), boxes that are points,
+    every ``inside`` on entry, with and without umbra planes; each class is reached."""
+    import warp as wp
+
+    from warpshadow.hpc.volumes import Volume
+
+    pair = _classify_pair_kernel()
+    n, m = 20000, 1e-9
+    lo = rng.normal(size=(n, 3))
+    hi = lo + rng.uniform(0.0, 1.0, (n, 3)) * (rng.random((n, 1)) < 0.9)
+    c, h = (lo + hi) * 0.5, (hi - lo) * 0.5
+    planes = np.empty((n, 7, 4))
+    for e in range(7):
+        nrm = rng.normal(size=(n, 3))
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        v, r = (nrm * c).sum(1), (np.abs(nrm) * h).sum(1)
+        kind = rng.integers(0, 6, n)
+        # d: the least value over the box (kind 0), the greatest (1), either end at +-m (2, 3: ties
+        # up to rounding), cut (4), or far off either way (5)
+        d = np.select([kind == 0, kind == 1, kind == 2, kind == 3, kind == 4],
+                      [-(v - r) + rng.uniform(0, 0.1, n), -(v + r) - rng.uniform(0, 0.1, n), -(v - r) + m,
+                       -(v + r) - m, -v], -v + rng.choice([-5.0, 5.0], n))
+        planes[:, e, :3], planes[:, e, 3] = nrm, d
+    planes[:, 0] *= -1.0  # t: positive outside, as in classify's use of the triangle's plane
+    planes[n // 2:, 0] = -planes[n // 2:, 0]
+    inside = rng.integers(0, 16, n).astype(np.int32)
+    inside[: n // 2] = 0
+    umbra = (rng.random(n) < 0.8).astype(np.int32)
+    vols = []
+    for i in range(n):
+        vol = Volume()
+        vol.t, vol.p0, vol.p1, vol.p2, vol.u0, vol.u1, vol.u2 = (wp.vec4d(*planes[i, e]) for e in range(7))
+        vol.kind = 1
+        vols.append(vol)
+    a = wp.zeros(n, dtype=wp.vec2i)
+    b = wp.zeros(n, dtype=wp.vec2i)
+    wp.launch(pair, dim=n, inputs=[wp.array(vols, dtype=Volume), wp.array(lo, dtype=wp.vec3d),
+                                   wp.array(hi, dtype=wp.vec3d), wp.array(inside, dtype=wp.int32),
+                                   wp.array(umbra, dtype=wp.int32), wp.float64(m)], outputs=[a, b])
+    a, b = a.numpy(), b.numpy()
+    assert np.array_equal(a, b)
+    for cls in (0, 1, 2):
+        assert (a[:, 0] == cls).sum() > 50

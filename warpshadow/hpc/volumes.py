@@ -189,8 +189,98 @@ def _edge_step(pl: wp.vec4d, bit: int, lo: wp.vec3d, hi: wp.vec3d, inside: int, 
     return wp.vec2i(_PARTIAL, inside)
 
 
+#: Whether :func:`classify` evaluates a volume's four planes at once in 4-wide float64 vectors on
+#: the CPU (:func:`_classify_lanes`); the scalar steps (:func:`classify_scalar`) otherwise.
+SIMD_CLASSIFY = True
+
+_CLASSIFY_SNIPPET = """
+{
+#pragma clang fp contract(off)
+    const double half = 0.5;
+    const double c0 = (lo[0] + hi[0]) * half, c1 = (lo[1] + hi[1]) * half, c2 = (lo[2] + hi[2]) * half;
+    const double h0 = (hi[0] - lo[0]) * half, h1 = (hi[1] - lo[1]) * half, h2 = (hi[2] - lo[2]) * half;
+    const double nm = -m;
+    double rl[4], rh[4];
+#if defined(__CUDA_ARCH__)
+    const wp::vec4d pl[4] = {vol.t, vol.p0, vol.p1, vol.p2};
+    for (int e = 0; e < 4; ++e) {
+        double v = pl[e][0] * c0 + pl[e][1] * c1;
+        v = v + pl[e][2] * c2;
+        v = v + pl[e][3];
+        double r = fabs(pl[e][0]) * h0 + fabs(pl[e][1]) * h1;
+        r = r + fabs(pl[e][2]) * h2;
+        rl[e] = v - r;
+        rh[e] = v + r;
+    }
+#else
+    typedef double d4 __attribute__((ext_vector_type(4)));
+    typedef long long l4 __attribute__((ext_vector_type(4)));
+    const l4 bits = 0x7fffffffffffffffLL;
+    d4 a0 = {vol.t[0], vol.p0[0], vol.p1[0], vol.p2[0]};
+    d4 a1 = {vol.t[1], vol.p0[1], vol.p1[1], vol.p2[1]};
+    d4 a2 = {vol.t[2], vol.p0[2], vol.p1[2], vol.p2[2]};
+    d4 a3 = {vol.t[3], vol.p0[3], vol.p1[3], vol.p2[3]};
+    d4 x = a0 * c0, y = a1 * c1;
+    d4 v = x + y;
+    y = a2 * c2;
+    v = v + y;
+    v = v + a3;
+    x = (d4)((l4)a0 & bits) * h0;
+    y = (d4)((l4)a1 & bits) * h1;
+    d4 r = x + y;
+    y = (d4)((l4)a2 & bits) * h2;
+    r = r + y;
+    d4 vl = v - r, vh = v + r;
+    __builtin_memcpy(rl, &vl, 32);
+    __builtin_memcpy(rh, &vh, 32);
+#endif
+    if ((inside & 1) == 0) {
+        if (rl[0] > m)
+            return wp::vec2i(0, inside);
+        if (rh[0] < nm)
+            inside |= 1;
+    }
+    for (int e = 1; e < 4; ++e) {
+        const int bit = 1 << e;
+        if ((inside & bit) != 0)
+            continue;
+        if (rh[e] < nm)
+            return wp::vec2i(0, inside);
+        if (rl[e] > m)
+            inside |= bit;
+    }
+    if (inside == 15 && umbra != 0) {
+        const wp::vec4d ul[3] = {vol.u0, vol.u1, vol.u2};
+        int in = 1;
+        for (int e = 0; e < 3; ++e) {
+            double v = ul[e][0] * c0 + ul[e][1] * c1;
+            v = v + ul[e][2] * c2;
+            v = v + ul[e][3];
+            double r = fabs(ul[e][0]) * h0 + fabs(ul[e][1]) * h1;
+            r = r + fabs(ul[e][2]) * h2;
+            in &= (v - r) > m;
+        }
+        if (in)
+            return wp::vec2i(2, inside);
+    }
+    return wp::vec2i(1, inside);
+}
+"""
+
+
+@wp.func_native(_CLASSIFY_SNIPPET)
+def _classify_lanes(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
+    """:func:`classify_scalar`'s answer with the ranges of the volume's plane ``t`` and its three
+    penumbra planes over the box computed at once, one plane a lane of 4-wide float64 vectors, each
+    lane the scalar :func:`_range`'s operations in its order (no contraction into FMAs, ``|x|`` by
+    clearing the sign bit); then the same steps on them, in the same order, as the scalar code
+    (which leaves out the planes it does not need: computing them changes no answer). The scalar
+    ranges where compiled for CUDA."""
+    ...
+
+
 @wp.func
-def classify(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
+def classify_scalar(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
     """(OUT, PARTIAL or IN; the planes the box is inside of: bit 0 the far side of ``t``, bits 1-3
     the penumbra planes). Planes set in ``inside`` on entry are not evaluated again."""
     if (inside & 1) == 0:
@@ -214,6 +304,14 @@ def classify(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64
             return wp.vec2i(_IN, inside)
     return wp.vec2i(_PARTIAL, inside)
 
+
+
+@wp.func
+def classify(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
+    """:func:`classify_scalar`'s answer, by :func:`_classify_lanes` where ``SIMD_CLASSIFY``."""
+    if wp.static(SIMD_CLASSIFY):
+        return _classify_lanes(vol, lo, hi, inside, m, umbra)
+    return classify_scalar(vol, lo, hi, inside, m, umbra)
 
 
 @wp.func
