@@ -2,6 +2,15 @@
 
 See :mod:`warpshadow.hpc` for the method. Every volume is built in float64, positive inside, and
 every decision taken with it keeps a margin (``MARGIN_REL``) far above its rounding.
+
+On the CPU two of the cast's tests run in clang vector types inside native snippets (Warp writes
+scalar code): :func:`proj_bounds` over a box's eight corners at once (``SIMD_BOUNDS``) and
+:func:`classify` over a volume's four planes at once (``SIMD_CLASSIFY``); both give the scalar
+functions' bits (tests compare them on random and tie inputs). Measured (locked A/B runs, separate
+processes, wall medians of 3; the shared machine's noise is about 10%): the bounds 1.06-1.10x on
+the bunny, within the noise on the city and the Cornell box; the planes 1.0-1.2x on the bunny,
+city and Cornell box, within the noise on the blobs. Not kept: a point's four planes at once in
+:func:`_point_in` (0.84-1.0x in one such run).
 """
 
 from __future__ import annotations
