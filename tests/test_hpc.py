@@ -353,6 +353,74 @@ def test_receiver_keys_kernel_equals_numpy_morton(rng):
     assert len(np.unique(cells[:, 0])) > 500 and np.array_equal(key.numpy(), want)
 
 
+def test_push_down_and_column_bounds_equal_their_numpy_references(rng):
+    """The push-down kernel leaves every node's mask the OR of its path's (root to node), as the
+    level-by-level NumPy loop it replaced did, on a real tree with random masks; the receivers'
+    per-column bounds equal NumPy's axis-0 reductions, NaN-free ties and a flat axis included."""
+    import warp as wp
+
+    from warpshadow.hpc.hpc import _column_bounds
+
+    p = (rng.normal(size=(3000, 3)) * [2.0, 0.0, 5.0]).astype(np.float32)
+    p[:7] = p[0]
+    lo, hi = _column_bounds(p)
+    assert lo.dtype == hi.dtype == np.float32
+    assert np.array_equal(lo, p.min(axis=0)) and np.array_equal(hi, p.max(axis=0))
+    rec = hpc_storage._Receivers(p, (lo.astype(np.float64), hi.astype(np.float64)), HpcConfig(leaf_size=8), 2, "cpu")
+    storage = hpc_storage._Storage(rec, 3, 96, "cpu")
+    masks = rng.integers(0, 2**32, size=(rec.n_nodes, 3), dtype=np.uint64).astype(np.uint32)
+    masks &= rng.integers(0, 2**32, size=masks.shape, dtype=np.uint64).astype(np.uint32)  # sparser
+    storage.store.mask = wp.array(masks, dtype=wp.uint32, device="cpu")
+    storage.push_down(rec)
+    parent = rec.tree.parent.numpy()
+    assert parent[0] == -1 and (parent[1:] < np.arange(1, rec.n_nodes)).all()  # preorder
+    want = masks.copy()
+    for k in range(rec.n_nodes):
+        a = parent[k]
+        while a >= 0:
+            want[k] |= masks[a]
+            a = parent[a]
+    assert rec.n_nodes > 300 and np.array_equal(storage.store.mask.numpy(), want)
+
+
+def test_setup_sides_equal_the_sample_by_sample_ones(rng):
+    """The set-up's sides of each triangle's plane that hold samples (the light's box first, the
+    samples one by one only where the plane passes near it) equal those from every sample, for
+    triangles far from the light, near it and cutting through it, and for planes through samples."""
+    import warp as wp
+
+    from warpshadow.hpc.hpc import HpcConfig, _prepare_chunk
+    from warpshadow.hpc.volumes import _HAS_NEAR, _HAS_NEG, _HAS_POS, _light_set
+
+    light = LIGHTS["rect"]
+    lset, pts = _light_set(light, 256, 3, 0.0, np.zeros(3), "cpu")
+    near = 1e-6 * 4.0
+    lset.near = wp.float64(near)
+    c = np.asarray(light.center, np.float64)
+    tri = c + rng.normal(size=(3000, 3, 3)) * np.r_[np.full(1000, 0.3), np.full(1000, 1.5), np.full(1000, 6.0)][:, None, None]
+    tri[:100, 0] = pts[rng.integers(0, len(pts), 100)]  # planes through a sample: near on that side
+    tri[100:200] = pts[rng.integers(0, len(pts), (100, 3))]  # in the light's plane
+    n = np.asarray(light.normal, np.float64) / np.linalg.norm(light.normal)
+    e1 = np.cross(n, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    flat = rng.normal(size=(200, 3, 2)) @ np.stack([e1, np.cross(n, e1)])
+    off = np.r_[np.full(50, 0.5), np.full(50, -0.5), np.full(50, 1.5), np.full(50, -3.0)] * near
+    tri[200:400] = c + flat + (off[:, None] * n)[:, None]  # parallel to the light, within 3 near of it
+    part = tri.astype(np.float32)
+    box = (c - 10.0, c + 10.0)
+    tris, _ = _prepare_chunk(part, lset, box, HpcConfig(), 1e-8, 0.0, c, "cpu")
+    status, sides, nh = tris.status.numpy(), tris.sides.numpy(), tris.nhat.numpy()
+    v = np.einsum("tsk,tk->ts", pts.astype(np.float64)[None] - part[:, :1].astype(np.float64), nh)
+    want = (np.where((v > near).any(1), _HAS_POS, 0) | np.where((v < -near).any(1), _HAS_NEG, 0)
+            | np.where((np.abs(v) <= near).any(1), _HAS_NEAR, 0))
+    live = status == 1
+    assert live.sum() > 2500
+    for flag in (_HAS_POS, _HAS_NEG, _HAS_NEAR):
+        assert ((want[live] & flag) != 0).sum() > 100
+    assert ((want[live] & (_HAS_POS | _HAS_NEG)) == (_HAS_POS | _HAS_NEG)).sum() > 100
+    assert np.array_equal(sides[live], want[live])
+
+
 def test_streamed_schedule_order_window_and_grow():
     """``run_streamed`` with a fake cast: every unit takes every chunk once and in order (again
     after running out), no more than ``window`` chunks are set up and not retired, ``grow`` runs
@@ -574,3 +642,132 @@ def test_a_session_casts_on_into_one_storage_its_calls_equal_one_call_on_their_t
         hpc(tris[:5], rec, light, samples=32, seed=4, session=session, config=HpcConfig(chunk_size=16))
     with pytest.raises(TypeError, match="HpcSession"):
         hpc(tris[:5], rec, light, session=object())
+
+
+def _bounds_pair_kernel():
+    import warp as wp
+
+    from warpshadow.hpc.volumes import LightSet, Tris, _proj_bounds_lanes, proj_bounds_scalar
+
+    @wp.kernel(enable_backward=False)
+    def pair(lo: wp.array[wp.vec3d], hi: wp.array[wp.vec3d], tris: Tris, light: LightSet, m: wp.float64,
+             a: wp.array[wp.vec4d], b: wp.array[wp.vec4d]):
+        i = wp.tid()
+        a[i] = proj_bounds_scalar(lo[i], hi[i], i, tris, light, m)
+        b[i] = _proj_bounds_lanes(lo[i], hi[i], tris.local[3 * i], tris.local[3 * i + 1], tris.local[3 * i + 2],
+                                  tris.hmax[i] + m, light.frame, light.origin, light.thick, m)
+
+    return pair
+
+
+def test_projection_bounds_in_vectors_equal_the_scalar_loop_bit_for_bit(rng):
+    """The eight corners' projection bounds in 8-wide vectors (``_proj_bounds_lanes``) equal the
+    scalar loop's (``proj_bounds_scalar``) bit for bit, signs of zero included: random boxes and
+    triangles in a rotated frame, boxes with a corner exactly at the triangle's height (the whole
+    plane) or just past it, points, corners sharing coordinates with vertices, equal bounds from
+    several corners (ties), zero thickness."""
+    import warp as wp
+
+    from warpshadow.hpc.volumes import LightSet, Tris
+
+    pair = _bounds_pair_kernel()
+    n = 4000
+    for frame, origin, thick in ((np.linalg.qr(rng.normal(size=(3, 3)))[0], rng.normal(size=3), 1e-7),
+                                 (np.eye(3), np.zeros(3), 0.0)):
+        local = rng.normal(size=(n, 3, 3))
+        local[:, :, 2] = -np.abs(local[:, :, 2]) - rng.uniform(0.0, 2.0, (n, 1))
+        hmax = local[:, :, 2].max(axis=1)
+        m = 1e-9
+        lo = rng.normal(size=(n, 3)) * 2.0
+        lo[:, 2] = hmax + m + rng.uniform(0.0, 3.0, n)
+        hi = lo + rng.uniform(0.0, 2.0, (n, 3)) * (rng.random((n, 1)) < 0.9)  # a tenth are points
+        k = np.arange(n)
+        lo[k % 7 == 1, 2] = hmax[k % 7 == 1] + m  # a corner exactly at the height: the whole plane
+        lo[k % 7 == 2, 2] = np.nextafter(hmax[k % 7 == 2] + m, np.inf)
+        s = k % 7 == 3
+        lo[s, :2] = local[s, 0, :2]  # corners over the vertices: zero offsets, ties between corners
+        hi[s, :2] = lo[s, :2]
+        s = k % 7 == 4
+        hi[s, 0] = lo[s, 0] = local[s, 1, 0]
+        # boxes given in the light's frame: back to the world for the scalar code's frame * (p - origin)
+        wlo, whi = lo @ frame + origin, hi @ frame + origin
+        wlo, whi = np.minimum(wlo, whi), np.maximum(wlo, whi)
+        tris = Tris()
+        tris.local = wp.array(local.reshape(-1, 3), dtype=wp.vec3d)
+        tris.hmax = wp.array(hmax, dtype=wp.float64)
+        light = LightSet()
+        light.frame = wp.mat33d(*frame.ravel())
+        light.origin = wp.vec3d(*origin)
+        light.thick = wp.float64(thick)
+        for box_lo, box_hi in ((lo, hi), (wlo, whi)):
+            a = wp.zeros(n, dtype=wp.vec4d)
+            b = wp.zeros(n, dtype=wp.vec4d)
+            wp.launch(pair, dim=n, inputs=[wp.array(box_lo, dtype=wp.vec3d), wp.array(box_hi, dtype=wp.vec3d), tris,
+                                           light, wp.float64(m)], outputs=[a, b])
+            a, b = a.numpy(), b.numpy()
+            assert np.array_equal(a.view(np.int64), b.view(np.int64))
+            whole = a[:, 0] == -1e300
+            assert 0 < whole.sum() < n - 1000
+
+
+def _classify_pair_kernel():
+    import warp as wp
+
+    from warpshadow.hpc.volumes import Volume, _classify_lanes, classify_scalar
+
+    @wp.kernel(enable_backward=False)
+    def pair(vols: wp.array[Volume], lo: wp.array[wp.vec3d], hi: wp.array[wp.vec3d], inside: wp.array[wp.int32],
+             umbra: wp.array[wp.int32], m: wp.float64, a: wp.array[wp.vec2i], b: wp.array[wp.vec2i]):
+        i = wp.tid()
+        a[i] = classify_scalar(vols[i], lo[i], hi[i], inside[i], m, umbra[i])
+        b[i] = _classify_lanes(vols[i], lo[i], hi[i], inside[i], m, umbra[i])
+
+    return pair
+
+
+def test_volume_classes_in_vectors_equal_the_scalar_steps(rng):
+    """A volume's four planes against a box at once (``_classify_lanes``) give the scalar steps'
+    (``classify_scalar``) class and inside bits on every input: planes that miss, hold or cut the
+    box, planes whose range over it ends exactly at the margin (ties), boxes that are points,
+    every ``inside`` on entry, with and without umbra planes; each class is reached."""
+    import warp as wp
+
+    from warpshadow.hpc.volumes import Volume
+
+    pair = _classify_pair_kernel()
+    n, m = 20000, 1e-9
+    lo = rng.normal(size=(n, 3))
+    hi = lo + rng.uniform(0.0, 1.0, (n, 3)) * (rng.random((n, 1)) < 0.9)
+    c, h = (lo + hi) * 0.5, (hi - lo) * 0.5
+    planes = np.empty((n, 7, 4))
+    for e in range(7):
+        nrm = rng.normal(size=(n, 3))
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        v, r = (nrm * c).sum(1), (np.abs(nrm) * h).sum(1)
+        kind = rng.integers(0, 6, n)
+        # d: the least value over the box (kind 0), the greatest (1), either end at +-m (2, 3: ties
+        # up to rounding), cut (4), or far off either way (5)
+        d = np.select([kind == 0, kind == 1, kind == 2, kind == 3, kind == 4],
+                      [-(v - r) + rng.uniform(0, 0.1, n), -(v + r) - rng.uniform(0, 0.1, n), -(v - r) + m,
+                       -(v + r) - m, -v], -v + rng.choice([-5.0, 5.0], n))
+        planes[:, e, :3], planes[:, e, 3] = nrm, d
+    planes[:, 0] *= -1.0  # t: positive outside, as in classify's use of the triangle's plane
+    planes[n // 2:, 0] = -planes[n // 2:, 0]
+    inside = rng.integers(0, 16, n).astype(np.int32)
+    inside[: n // 2] = 0
+    umbra = (rng.random(n) < 0.8).astype(np.int32)
+    vols = []
+    for i in range(n):
+        vol = Volume()
+        vol.t, vol.p0, vol.p1, vol.p2, vol.u0, vol.u1, vol.u2 = (wp.vec4d(*planes[i, e]) for e in range(7))
+        vol.kind = 1
+        vols.append(vol)
+    a = wp.zeros(n, dtype=wp.vec2i)
+    b = wp.zeros(n, dtype=wp.vec2i)
+    wp.launch(pair, dim=n, inputs=[wp.array(vols, dtype=Volume), wp.array(lo, dtype=wp.vec3d),
+                                   wp.array(hi, dtype=wp.vec3d), wp.array(inside, dtype=wp.int32),
+                                   wp.array(umbra, dtype=wp.int32), wp.float64(m)], outputs=[a, b])
+    a, b = a.numpy(), b.numpy()
+    assert np.array_equal(a, b)
+    for cls in (0, 1, 2):
+        assert (a[:, 0] == cls).sum() > 50

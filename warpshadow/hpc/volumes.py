@@ -2,6 +2,15 @@
 
 See :mod:`warpshadow.hpc` for the method. Every volume is built in float64, positive inside, and
 every decision taken with it keeps a margin (``MARGIN_REL``) far above its rounding.
+
+On the CPU two of the cast's tests run in clang vector types inside native snippets (Warp writes
+scalar code): :func:`proj_bounds` over a box's eight corners at once (``SIMD_BOUNDS``) and
+:func:`classify` over a volume's four planes at once (``SIMD_CLASSIFY``); both give the scalar
+functions' bits (tests compare them on random and tie inputs). Measured (locked A/B runs, separate
+processes, wall medians of 3; the shared machine's noise is about 10%): the bounds 1.06-1.10x on
+the bunny, within the noise on the city and the Cornell box; the planes 1.0-1.2x on the bunny,
+city and Cornell box, within the noise on the blobs. Not kept: a point's four planes at once in
+:func:`_point_in` (0.84-1.0x in one such run).
 """
 
 from __future__ import annotations
@@ -189,8 +198,98 @@ def _edge_step(pl: wp.vec4d, bit: int, lo: wp.vec3d, hi: wp.vec3d, inside: int, 
     return wp.vec2i(_PARTIAL, inside)
 
 
+#: Whether :func:`classify` evaluates a volume's four planes at once in 4-wide float64 vectors on
+#: the CPU (:func:`_classify_lanes`); the scalar steps (:func:`classify_scalar`) otherwise.
+SIMD_CLASSIFY = True
+
+_CLASSIFY_SNIPPET = """
+{
+#pragma clang fp contract(off)
+    const double half = 0.5;
+    const double c0 = (lo[0] + hi[0]) * half, c1 = (lo[1] + hi[1]) * half, c2 = (lo[2] + hi[2]) * half;
+    const double h0 = (hi[0] - lo[0]) * half, h1 = (hi[1] - lo[1]) * half, h2 = (hi[2] - lo[2]) * half;
+    const double nm = -m;
+    double rl[4], rh[4];
+#if defined(__CUDA_ARCH__)
+    const wp::vec4d pl[4] = {vol.t, vol.p0, vol.p1, vol.p2};
+    for (int e = 0; e < 4; ++e) {
+        double v = pl[e][0] * c0 + pl[e][1] * c1;
+        v = v + pl[e][2] * c2;
+        v = v + pl[e][3];
+        double r = fabs(pl[e][0]) * h0 + fabs(pl[e][1]) * h1;
+        r = r + fabs(pl[e][2]) * h2;
+        rl[e] = v - r;
+        rh[e] = v + r;
+    }
+#else
+    typedef double d4 __attribute__((ext_vector_type(4)));
+    typedef long long l4 __attribute__((ext_vector_type(4)));
+    const l4 bits = 0x7fffffffffffffffLL;
+    d4 a0 = {vol.t[0], vol.p0[0], vol.p1[0], vol.p2[0]};
+    d4 a1 = {vol.t[1], vol.p0[1], vol.p1[1], vol.p2[1]};
+    d4 a2 = {vol.t[2], vol.p0[2], vol.p1[2], vol.p2[2]};
+    d4 a3 = {vol.t[3], vol.p0[3], vol.p1[3], vol.p2[3]};
+    d4 x = a0 * c0, y = a1 * c1;
+    d4 v = x + y;
+    y = a2 * c2;
+    v = v + y;
+    v = v + a3;
+    x = (d4)((l4)a0 & bits) * h0;
+    y = (d4)((l4)a1 & bits) * h1;
+    d4 r = x + y;
+    y = (d4)((l4)a2 & bits) * h2;
+    r = r + y;
+    d4 vl = v - r, vh = v + r;
+    __builtin_memcpy(rl, &vl, 32);
+    __builtin_memcpy(rh, &vh, 32);
+#endif
+    if ((inside & 1) == 0) {
+        if (rl[0] > m)
+            return wp::vec2i(0, inside);
+        if (rh[0] < nm)
+            inside |= 1;
+    }
+    for (int e = 1; e < 4; ++e) {
+        const int bit = 1 << e;
+        if ((inside & bit) != 0)
+            continue;
+        if (rh[e] < nm)
+            return wp::vec2i(0, inside);
+        if (rl[e] > m)
+            inside |= bit;
+    }
+    if (inside == 15 && umbra != 0) {
+        const wp::vec4d ul[3] = {vol.u0, vol.u1, vol.u2};
+        int in = 1;
+        for (int e = 0; e < 3; ++e) {
+            double v = ul[e][0] * c0 + ul[e][1] * c1;
+            v = v + ul[e][2] * c2;
+            v = v + ul[e][3];
+            double r = fabs(ul[e][0]) * h0 + fabs(ul[e][1]) * h1;
+            r = r + fabs(ul[e][2]) * h2;
+            in &= (v - r) > m;
+        }
+        if (in)
+            return wp::vec2i(2, inside);
+    }
+    return wp::vec2i(1, inside);
+}
+"""
+
+
+@wp.func_native(_CLASSIFY_SNIPPET)
+def _classify_lanes(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
+    """:func:`classify_scalar`'s answer with the ranges of the volume's plane ``t`` and its three
+    penumbra planes over the box computed at once, one plane a lane of 4-wide float64 vectors, each
+    lane the scalar :func:`_range`'s operations in its order (no contraction into FMAs, ``|x|`` by
+    clearing the sign bit); then the same steps on them, in the same order, as the scalar code
+    (which leaves out the planes it does not need: computing them changes no answer). The scalar
+    ranges where compiled for CUDA."""
+    ...
+
+
 @wp.func
-def classify(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
+def classify_scalar(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
     """(OUT, PARTIAL or IN; the planes the box is inside of: bit 0 the far side of ``t``, bits 1-3
     the penumbra planes). Planes set in ``inside`` on entry are not evaluated again."""
     if (inside & 1) == 0:
@@ -214,6 +313,14 @@ def classify(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64
             return wp.vec2i(_IN, inside)
     return wp.vec2i(_PARTIAL, inside)
 
+
+
+@wp.func
+def classify(vol: Volume, lo: wp.vec3d, hi: wp.vec3d, inside: int, m: wp.float64, umbra: int) -> wp.vec2i:
+    """:func:`classify_scalar`'s answer, by :func:`_classify_lanes` where ``SIMD_CLASSIFY``."""
+    if wp.static(SIMD_CLASSIFY):
+        return _classify_lanes(vol, lo, hi, inside, m, umbra)
+    return classify_scalar(vol, lo, hi, inside, m, umbra)
 
 
 @wp.func
@@ -246,8 +353,114 @@ def _grow_shadow_bounds(b: wp.vec4d, x: wp.vec3d, q: wp.vec3d, thick: wp.float64
     return wp.vec4d(wp.min(b[0], pu - err), wp.max(b[1], pu + err), wp.min(b[2], pv - err), wp.max(b[3], pv + err))
 
 
+#: Whether :func:`proj_bounds` runs its eight corners at once in 8-wide float64 vectors on the CPU
+#: (:func:`_proj_bounds_lanes`); the scalar loop (:func:`proj_bounds_scalar`) otherwise.
+SIMD_BOUNDS = True
+
+_PROJ_SNIPPET = """
+{
+#pragma clang fp contract(off)
+    const double far = 1.0e300;
+#if defined(__CUDA_ARCH__)
+    wp::vec4d b(far, -far, far, -far);
+    for (int k = 0; k < 8; ++k) {
+        wp::vec3d p((k & 1) ? hi[0] : lo[0], (k & 2) ? hi[1] : lo[1], (k & 4) ? hi[2] : lo[2]);
+        wp::vec3d q = wp::mul(frame, wp::sub(p, origin));
+        if (q[2] <= top)
+            return wp::vec4d(-far, far, -far, far);
+        const wp::vec3d xs[3] = {x0, x1, x2};
+        for (int i = 0; i < 3; ++i) {
+            const wp::vec3d x = xs[i];
+            double inv = 1.0 / (q[2] - x[2]);
+            double f = q[2] * inv;
+            double s = fabs(x[0] - q[0]) + fabs(x[1] - q[1]);
+            s = s + fabs(x[2] - q[2]);
+            double err = thick * s;
+            err = err * inv;
+            err = err + m;
+            double pu = (x[0] - q[0]) * f;
+            pu = q[0] + pu;
+            double pv = (x[1] - q[1]) * f;
+            pv = q[1] + pv;
+            b[0] = wp::min(b[0], pu - err); b[1] = wp::max(b[1], pu + err);
+            b[2] = wp::min(b[2], pv - err); b[3] = wp::max(b[3], pv + err);
+        }
+    }
+    return b;
+#else
+    typedef double d8 __attribute__((ext_vector_type(8)));
+    typedef long long l8 __attribute__((ext_vector_type(8)));
+    double qa[3][8];
+    int whole = 0;
+    for (int k = 0; k < 8; ++k) {
+        wp::vec3d p((k & 1) ? hi[0] : lo[0], (k & 2) ? hi[1] : lo[1], (k & 4) ? hi[2] : lo[2]);
+        wp::vec3d q = wp::mul(frame, wp::sub(p, origin));
+        whole |= q[2] <= top;
+        qa[0][k] = q[0];
+        qa[1][k] = q[1];
+        qa[2][k] = q[2];
+    }
+    if (whole)
+        return wp::vec4d(-far, far, -far, far);
+    d8 q0, q1, q2;
+    __builtin_memcpy(&q0, qa[0], 64);
+    __builtin_memcpy(&q1, qa[1], 64);
+    __builtin_memcpy(&q2, qa[2], 64);
+    const l8 bits = 0x7fffffffffffffffLL;
+    d8 umin = far, umax = -far, vmin = far, vmax = -far;
+    const wp::vec3d xs[3] = {x0, x1, x2};
+    for (int i = 0; i < 3; ++i) {
+        const double xx = xs[i][0], xy = xs[i][1], xz = xs[i][2];
+        d8 inv = 1.0 / (q2 - xz);
+        d8 f = q2 * inv;
+        d8 dx = xx - q0, dy = xy - q1, dz = xz - q2;
+        d8 s = (d8)((l8)dx & bits) + (d8)((l8)dy & bits);
+        s = s + (d8)((l8)dz & bits);
+        d8 err = thick * s;
+        err = err * inv;
+        err = err + m;
+        d8 pu = dx * f;
+        pu = q0 + pu;
+        d8 pv = dy * f;
+        pv = q1 + pv;
+        d8 t = pu - err;
+        umin = umin <= t ? umin : t;
+        t = pu + err;
+        umax = umax >= t ? umax : t;
+        t = pv - err;
+        vmin = vmin <= t ? vmin : t;
+        t = pv + err;
+        vmax = vmax >= t ? vmax : t;
+    }
+    wp::vec4d b(umin[0], umax[0], vmin[0], vmax[0]);
+    for (int k = 1; k < 8; ++k) {
+        b[0] = b[0] <= umin[k] ? b[0] : umin[k];
+        b[1] = b[1] >= umax[k] ? b[1] : umax[k];
+        b[2] = b[2] <= vmin[k] ? b[2] : vmin[k];
+        b[3] = b[3] >= vmax[k] ? b[3] : vmax[k];
+    }
+    return b;
+#endif
+}
+"""
+
+
+@wp.func_native(_PROJ_SNIPPET)
+def _proj_bounds_lanes(lo: wp.vec3d, hi: wp.vec3d, x0: wp.vec3d, x1: wp.vec3d, x2: wp.vec3d, top: wp.float64,
+                       frame: wp.mat33d, origin: wp.vec3d, thick: wp.float64, m: wp.float64) -> wp.vec4d:
+    """:func:`proj_bounds_scalar`'s bounds from its arguments: the box's eight corners taken to the
+    light's frame one by one with the same code, then the three vertices seen from all eight at
+    once, lane ``k`` corner ``k``, each lane the scalar loop's operations in its order (no
+    contraction into FMAs, ``|x|`` by clearing the sign bit); the four bounds are the least and
+    greatest of the same 24 values, ties kept as ``wp.min`` / ``wp.max`` keep them (the first in the
+    scalar loop's order, corner by corner), so the same bits, signs of zero included (none is NaN:
+    every corner is farther from the light's plane than the triangle, or the whole plane is
+    returned first). The scalar loop where compiled for CUDA."""
+    ...
+
+
 @wp.func
-def proj_bounds(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64) -> wp.vec4d:
+def proj_bounds_scalar(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64) -> wp.vec4d:
     """Bounds (umin, umax, vmin, vmax) on the light's plane, with the margin, of the light points
     a segment from the box ``[lo, hi]`` through the triangle can reach: for a box wholly farther
     from that plane than the triangle, the triangle seen from any point of the box covers a part
@@ -266,6 +479,15 @@ def proj_bounds(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet,
             x = tris.local[3 * t + i]
             b = _grow_shadow_bounds(b, x, q, light.thick, m)
     return b
+
+
+@wp.func
+def proj_bounds(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64) -> wp.vec4d:
+    """:func:`proj_bounds_scalar`'s bounds, by :func:`_proj_bounds_lanes` where ``SIMD_BOUNDS``."""
+    if wp.static(SIMD_BOUNDS):
+        return _proj_bounds_lanes(lo, hi, tris.local[3 * t], tris.local[3 * t + 1], tris.local[3 * t + 2],
+                                  tris.hmax[t] + m, light.frame, light.origin, light.thick, m)
+    return proj_bounds_scalar(lo, hi, t, tris, light, m)
 
 
 @wp.func
@@ -325,6 +547,29 @@ def _point_in(vol: Volume, p: wp.vec3d, m: wp.float64) -> bool:
 
 
 
+@wp.func
+def _sides_of_box(nh: wp.vec3d, a: wp.vec3d, pts: wp.array[wp.vec3d], first: int, near: wp.float64) -> int:
+    """``_HAS_POS`` (``_HAS_NEG``) when every corner of the box ``pts[first:first+8]`` (which holds
+    every sample, padded) is more than twice ``near`` beyond (short of) the plane of unit normal
+    ``nh`` through ``a``, so every sample is more than ``near`` from it on that side; else 0. Why
+    twice: the plane's value at a sample is at least its least value at a corner, and the two
+    computed values differ from the exact ones by rounding of about 1e-15 of the coordinates'
+    size, far below ``near`` (``NEAR_REL`` of it). The sample-by-sample loop it stands in for was
+    two thirds of the set-up kernel at M = 256 (the Cornell box's 3,096 triangles: 1.5 of 2.2 ms)."""
+    lo = wp.float64(_FAR)
+    hi = wp.float64(-_FAR)
+    for k in range(first, first + 8):
+        v = wp.dot(nh, pts[k] - a)
+        lo = wp.min(lo, v)
+        hi = wp.max(hi, v)
+    two = wp.float64(2.0) * near
+    if lo > two:
+        return _HAS_POS
+    if hi < -two:
+        return _HAS_NEG
+    return 0
+
+
 @wp.kernel(enable_backward=False)
 def setup_kernel(base: int, verts: wp.array[wp.vec3], light: LightSet, m: wp.float64, sliver: wp.float64,
                  nhat: wp.array[wp.vec3d], status: wp.array[wp.int32], sides: wp.array[wp.int32],
@@ -359,17 +604,18 @@ def setup_kernel(base: int, verts: wp.array[wp.vec3], light: LightSet, m: wp.flo
         status[t] = 2
         return
     status[t] = 1
-    flags = int(0)
-    for j in range(light.count):
-        v = wp.dot(nh, light.points64[j] - a)
-        if v > light.near:
-            flags = flags | _HAS_POS
-        elif v < -light.near:
-            flags = flags | _HAS_NEG
-        else:
-            flags = flags | _HAS_NEAR
-    sides[t] = flags
     first = 8 * light.groups
+    flags = _sides_of_box(nh, a, light.corners, first, light.near)
+    if flags == 0:  # the plane passes near the light's box: sample by sample
+        for j in range(light.count):
+            v = wp.dot(nh, light.points64[j] - a)
+            if v > light.near:
+                flags = flags | _HAS_POS
+            elif v < -light.near:
+                flags = flags | _HAS_NEG
+            else:
+                flags = flags | _HAS_NEAR
+    sides[t] = flags
     if (flags & _HAS_POS) != 0:
         pos[t] = build_side(a, b, c, nh, light.corners, first, wp.float64(1.0), light.near)
     if (flags & _HAS_NEG) != 0:
