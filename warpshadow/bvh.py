@@ -568,6 +568,20 @@ def _make_entry_mask(octant: int):
     return mask
 
 
+def _load_boxes(w: int) -> str:
+    """C++ for the native snippets below: the ``w`` entries' six box planes of the node row at ``r``
+    loaded into ``w``-wide float vectors ``lx .. hz`` (vector types ``fw`` and ``iw`` declared)."""
+    return f"""    typedef float fw __attribute__((ext_vector_type({w})));
+    typedef int iw __attribute__((ext_vector_type({w})));
+    fw lx, ly, lz, hx, hy, hz;
+    __builtin_memcpy(&lx, r, {4 * w});
+    __builtin_memcpy(&ly, r + {w}, {4 * w});
+    __builtin_memcpy(&lz, r + {2 * w}, {4 * w});
+    __builtin_memcpy(&hx, r + {3 * w}, {4 * w});
+    __builtin_memcpy(&hy, r + {4 * w}, {4 * w});
+    __builtin_memcpy(&hz, r + {5 * w}, {4 * w});"""
+
+
 def _make_overlap_mask():
     """``overlap_mask(box, node, lo, hi) -> int``: bit ``k`` set where entry ``k`` of ``node``
     overlaps the box ``[lo, hi]`` (closed, as :func:`boxes_overlap`; an unused entry's inverted box
@@ -582,15 +596,7 @@ def _make_overlap_mask():
               && r[{2 * w} + k] <= hi[2] && lo[2] <= r[{5 * w} + k]) << k;
     return m;
 #else
-    typedef float fw __attribute__((ext_vector_type({w})));
-    typedef int iw __attribute__((ext_vector_type({w})));
-    fw lx, ly, lz, hx, hy, hz;
-    __builtin_memcpy(&lx, r, {4 * w});
-    __builtin_memcpy(&ly, r + {w}, {4 * w});
-    __builtin_memcpy(&lz, r + {2 * w}, {4 * w});
-    __builtin_memcpy(&hx, r + {3 * w}, {4 * w});
-    __builtin_memcpy(&hy, r + {4 * w}, {4 * w});
-    __builtin_memcpy(&hz, r + {5 * w}, {4 * w});
+{_load_boxes(w)}
     iw hit = (lx <= hi[0]) & (hx >= lo[0]) & (ly <= hi[1]) & (hy >= lo[1]) & (lz <= hi[2]) & (hz >= lo[2]);
     return {" | ".join(f"(hit[{k}] & {1 << k})" for k in range(w))};
 #endif
@@ -745,15 +751,7 @@ def _make_packet_entries():
         }}
     }}
 #else
-    typedef float fw __attribute__((ext_vector_type({w})));
-    typedef int iw __attribute__((ext_vector_type({w})));
-    fw lx, ly, lz, hx, hy, hz;
-    __builtin_memcpy(&lx, r, {4 * w});
-    __builtin_memcpy(&ly, r + {w}, {4 * w});
-    __builtin_memcpy(&lz, r + {2 * w}, {4 * w});
-    __builtin_memcpy(&hx, r + {3 * w}, {4 * w});
-    __builtin_memcpy(&hy, r + {4 * w}, {4 * w});
-    __builtin_memcpy(&hz, r + {5 * w}, {4 * w});
+{_load_boxes(w)}
     iw child = 0;
     fw zero = 0.0f, far = max_t;
     unsigned int mm = m;

@@ -206,29 +206,16 @@ def make_over_samples(mark: bool, simd: bool = True):
                     hi = wp.min(lo + 16, m)
                     nsam += hi - lo
                     tied = int(0)
-                    if wp.static(simd) and hi - lo == 16:
-                        if c1 == 1 or c1 == 2 or c1 == 4:
-                            k = wp.where(c1 == 1, 0, wp.where(c1 == 2, 1, 2))
-                            n = wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2])
-                            tied = run16_one(samples, sxyz, lo, p, n, tie, inside, scratch, row, fl, flagged)
-                        else:
-                            big = wp.float64(1.0e300)
-                            zero = wp.vec3d()
-                            n0 = wp.where((c1 & 1) != 0, wp.vec3d(pl[0, 0], pl[0, 1], pl[0, 2]), zero)
-                            n1 = wp.where((c1 & 2) != 0, wp.vec3d(pl[1, 0], pl[1, 1], pl[1, 2]), zero)
-                            n2 = wp.where((c1 & 4) != 0, wp.vec3d(pl[2, 0], pl[2, 1], pl[2, 2]), zero)
-                            o0 = wp.where((c1 & 1) != 0, wp.float64(0.0), big)
-                            o1 = wp.where((c1 & 2) != 0, wp.float64(0.0), big)
-                            o2 = wp.where((c1 & 4) != 0, wp.float64(0.0), big)
-                            tied = run16(samples, sxyz, lo, p, n0, n1, n2, o0, o1, o2, tie, inside, scratch, row, fl,
-                                         flagged)
-                    elif c1 == 1 or c1 == 2 or c1 == 4:
+                    if c1 == 1 or c1 == 2 or c1 == 4:
                         # one plane through the run (the common case): one dot product a sample
                         k = wp.where(c1 == 1, 0, wp.where(c1 == 2, 1, 2))
                         n = wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2])
-                        for js in range(lo, hi):
-                            tied = tied | settle(wp.dot(n, to_f64(samples[js]) - p), tie, inside, scratch, row,
-                                                 fl + js, js, flagged)
+                        if wp.static(simd) and hi - lo == 16:
+                            tied = run16_one(samples, sxyz, lo, p, n, tie, inside, scratch, row, fl, flagged)
+                        else:
+                            for js in range(lo, hi):
+                                tied = tied | settle(wp.dot(n, to_f64(samples[js]) - p), tie, inside, scratch, row,
+                                                     fl + js, js, flagged)
                     else:
                         # two or three planes: a plane the run does not straddle gets a zero normal
                         # and a huge offset, so a sample costs three dot products and two plain
@@ -242,14 +229,18 @@ def make_over_samples(mark: bool, simd: bool = True):
                         o0 = wp.where((c1 & 1) != 0, wp.float64(0.0), big)
                         o1 = wp.where((c1 & 2) != 0, wp.float64(0.0), big)
                         o2 = wp.where((c1 & 4) != 0, wp.float64(0.0), big)
-                        for js in range(lo, hi):
-                            d = to_f64(samples[js]) - p
-                            v0 = wp.dot(n0, d) + o0
-                            v1 = wp.dot(n1, d) + o1
-                            v2 = wp.dot(n2, d) + o2
-                            v = wp.where(v0 < v1, v0, v1)
-                            v = wp.where(v < v2, v, v2)
-                            tied = tied | settle(v, tie, inside, scratch, row, fl + js, js, flagged)
+                        if wp.static(simd) and hi - lo == 16:
+                            tied = run16(samples, sxyz, lo, p, n0, n1, n2, o0, o1, o2, tie, inside, scratch, row, fl,
+                                         flagged)
+                        else:
+                            for js in range(lo, hi):
+                                d = to_f64(samples[js]) - p
+                                v0 = wp.dot(n0, d) + o0
+                                v1 = wp.dot(n1, d) + o1
+                                v2 = wp.dot(n2, d) + o2
+                                v = wp.where(v0 < v1, v0, v1)
+                                v = wp.where(v < v2, v, v2)
+                                tied = tied | settle(v, tie, inside, scratch, row, fl + js, js, flagged)
                     if tied != 0:
                         return wp.vec3i(1, nbox, nsam)
             if wp.static(mark):
