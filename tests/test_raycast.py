@@ -181,6 +181,41 @@ def test_chunk_ranges_cover_exactly():
         assert all(a[1] == b[0] for a, b in zip(r, r[1:]))
 
 
+def test_launch_chunked_covers_each_element_once_and_never_waits_on_a_busy_helper():
+    """The calling thread takes chunks beside ``threads - 1`` helpers: every element is launched
+    exactly once (with and without a cost per element), and where the helpers are busy with other
+    work the caller takes every chunk itself and returns without waiting for them."""
+    import threading
+
+    import warp as wp
+
+    from warpshadow import parallel
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def count_kernel(base: int, hits: wp.array[wp.int32]):
+        wp.atomic_add(hits, base + wp.tid(), 1)
+
+    n = 10007
+    uneven = np.arange(n, dtype=np.float64) % 97
+    for threads, cost in ((2, None), (3, None), (2, uneven)):
+        hits = wp.zeros(n, dtype=wp.int32)
+        parallel.launch_chunked(count_kernel, n, inputs=[], outputs=[hits], threads=threads, min_chunk=16, cost=cost)
+        assert np.array_equal(hits.numpy(), np.ones(n, np.int32)), (threads, cost is None)
+    release = threading.Event()
+    blocker = parallel.helper_pool(2).submit(release.wait, 30.0)  # the one helper of 2 threads, busy
+    try:
+        hits = wp.zeros(n, dtype=wp.int32)
+        done = threading.Event()
+        caller = threading.Thread(target=lambda: (parallel.launch_chunked(
+            count_kernel, n, inputs=[], outputs=[hits], threads=2, min_chunk=16), done.set()))
+        caller.start()
+        assert done.wait(20.0), "launch_chunked waited for a helper that was busy elsewhere"
+        assert np.array_equal(hits.numpy(), np.ones(n, np.int32))
+    finally:
+        release.set()
+        blocker.result()
+
+
 def test_square_occluder_footprint_under_point_light():
     """Similar triangles: ground point g is shadowed iff the segment to L crosses the square at y = h."""
     h, light = 1.0, np.array([1.37, 3.0, 0.71])  # off to one side: the camera sees the shadow

@@ -20,7 +20,7 @@ from collections.abc import Callable
 import numpy as np
 import warp as wp
 
-__all__ = ["default_threads", "launch_chunked"]
+__all__ = ["default_threads", "helper_pool", "launch_chunked"]
 
 _pools: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
@@ -39,6 +39,20 @@ def _pool(threads: int) -> concurrent.futures.ThreadPoolExecutor:
         if threads not in _pools:
             _pools[threads] = concurrent.futures.ThreadPoolExecutor(threads, thread_name_prefix="warpshadow")
         return _pools[threads]
+
+
+_helpers: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
+
+
+def helper_pool(threads: int) -> concurrent.futures.ThreadPoolExecutor:
+    """The ``threads - 1`` kept threads that work beside the calling one (:func:`launch_chunked`
+    without ``progress``; other work a caller runs beside its own launches, such as AFSM's forest
+    build, queues on them too, so that no more than ``threads`` threads run)."""
+    with _pools_lock:
+        if threads not in _helpers:
+            _helpers[threads] = concurrent.futures.ThreadPoolExecutor(max(1, threads - 1),
+                                                                      thread_name_prefix="warpshadow-helper")
+        return _helpers[threads]
 
 
 def chunk_ranges(n: int, threads: int, *, min_chunk: int = 256, chunks_per_thread: int = 4,
@@ -79,7 +93,9 @@ def launch_chunked(
         inputs: the kernel's inputs after ``base``.
         outputs: the kernel's outputs.
         device: Warp device; off the CPU the whole range is one launch.
-        threads: worker threads, default all cores; 1 runs the chunks on the calling thread.
+        threads: worker threads, default all cores; 1 runs the chunks on the calling thread; more, the
+            calling thread and ``threads - 1`` helpers (:func:`helper_pool`) without ``progress``, the
+            pool's ``threads`` threads with it.
         min_chunk: smallest chunk worth a launch.
         chunks_per_thread: chunks to cut per thread (more balance uneven work, each costs a launch).
         progress: called as ``progress(done, n)`` on the calling thread after each chunk.
@@ -114,7 +130,33 @@ def launch_chunked(
             if progress:
                 progress(done, n)
         return
-    # the pool's queue hands the next chunk to whichever thread is free
+    if progress is None:
+        # the calling thread takes chunks too: it and up to ``threads - 1`` helpers each take the next
+        # chunk from one queue until none is left (handing every chunk to the pool cost each launch a
+        # wake-up of every pool thread and of the caller at the end: a 2-3 ms AFSM kernel gained only
+        # 1.3-1.4x from the second core that way). Helpers that had not started when the queue ran
+        # dry (queued behind other work, or a busy pool) are cancelled, not waited for.
+        queue = iter(ranges)
+        lock = threading.Lock()
+
+        def work():
+            while True:
+                with lock:
+                    r = next(queue, None)
+                if r is None:
+                    return
+                run(r)
+
+        helpers = [helper_pool(threads).submit(work) for _ in range(min(threads, len(ranges)) - 1)]
+        try:
+            work()
+        finally:
+            for f in helpers:
+                if not f.cancel():
+                    f.result()
+        return
+    # with progress, reported on the calling thread after each chunk: the pool's threads take the
+    # chunks and the calling thread reports them
     for size in _pool(threads).map(run, ranges):
         done += size
         if progress:

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from .. import parallel
 from ..scene import Scene
-from .forest import BLOCK, EPS, Tree, _launch, _opts, _overlaps, _reused, _Stack
+from .forest import BLOCK, EPS, Tree, _opts, _overlaps, _reused, _Stack
 
 wp.set_module_options({"enable_backward": False})
 
@@ -338,7 +339,7 @@ def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.
     pair_unit = _reused("pair unit", size, wp.int32, device)
     pair_start = _reused("pair start", size, wp.int32, device)
     pair_caster = _reused("pair caster", size, wp.int32, device)
-    _launch(bin_casters_kernel, -(-count.shape[0] // BLOCK), **_opts(device, threads), min_chunk=16,
+    parallel.launch_chunked(bin_casters_kernel, -(-count.shape[0] // BLOCK), **_opts(device, threads), min_chunk=16,
                             inputs=[wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
                                     casters.status, casters.box, offset, count, walk["slot_unit"], walk["slot_start"]],
                             outputs=[pair_unit, pair_start, pair_caster])
@@ -374,7 +375,7 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
             "slot_unit": _reused("slot unit", SLOTS * n, wp.int32, device),
             "slot_start": _reused("slot start", SLOTS * n, wp.int32, device)}
     walk["count"].zero_()
-    _launch(setup_casters_kernel, shape[1], **_opts(device, threads), min_chunk=2048,
+    parallel.launch_chunked(setup_casters_kernel, shape[1], **_opts(device, threads), min_chunk=2048,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
                       wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import concurrent.futures
 import threading
 import time
 
@@ -228,57 +227,10 @@ def _reused(name: str, n: int, dtype, device: str) -> wp.array:
     return buf[:n]
 
 
-_helpers: dict[int, concurrent.futures.ThreadPoolExecutor] = {}
-_helpers_lock = threading.Lock()
-
-
-def _helper_pool(threads: int) -> concurrent.futures.ThreadPoolExecutor:
-    """The ``threads - 1`` threads that work beside the calling one (kept, as ``parallel``'s pool is)."""
-    with _helpers_lock:
-        if threads not in _helpers:
-            _helpers[threads] = concurrent.futures.ThreadPoolExecutor(threads - 1, thread_name_prefix="warpshadow-afsm")
-        return _helpers[threads]
-
-
-def _launch(kernel, n: int, *, inputs: list, outputs: list | None = None, device: str = "cpu", threads: int = 1,
-            chunks_per_thread: int = 1, min_chunk: int = 256, cost=None, progress=None) -> None:
-    """``parallel.launch_chunked`` (same arguments, the same chunks), with the calling thread taking
-    chunks too: it and ``threads - 1`` helpers each take the next chunk from one queue until none
-    is left. Handing every chunk to a pool costs each launch a wake-up of every pool thread and of
-    the caller at the end: on this machine a 2-3 ms kernel gained 1.3-1.4x from the second core that
-    way. With ``progress`` (reported per chunk on the calling thread), one thread or off the CPU,
-    it is ``parallel.launch_chunked`` itself."""
-    outputs = outputs or []
-    if threads <= 1 or progress is not None or not wp.get_device(device).is_cpu:
-        parallel.launch_chunked(kernel, n, inputs=inputs, outputs=outputs, device=device, threads=threads,
-                                chunks_per_thread=chunks_per_thread, min_chunk=min_chunk, cost=cost, progress=progress)
-        return
-    wp.load_module(kernel.module, device=device)
-    ranges = parallel.chunk_ranges(n, threads, min_chunk=min_chunk, chunks_per_thread=chunks_per_thread, cost=cost)
-    if cost is not None and len(ranges) > 1:  # heaviest first, as parallel.launch_chunked queues them
-        c = np.asarray(cost, dtype=np.float64).reshape(n)
-        ranges.sort(key=lambda r: -float(c[r[0]:r[1]].sum()))
-    queue = iter(ranges)
-    lock = threading.Lock()
-
-    def work():
-        while True:
-            with lock:
-                r = next(queue, None)
-            if r is None:
-                return
-            wp.launch(kernel, dim=r[1] - r[0], inputs=[r[0], *inputs], outputs=outputs, device=device)
-
-    futures = [_helper_pool(threads).submit(work) for _ in range(min(threads, len(ranges)) - 1)]
-    work()
-    for f in futures:
-        f.result()
-
-
 def _opts(device: str, threads: int) -> dict:
-    """:func:`_launch`'s device, threads and chunks per thread: one chunk on one thread (a launch
-    packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance; 1 and 2 were within
-    the noise of 4 at two threads on city, tree and soup 512^2 once the caller took chunks too)."""
+    """``parallel.launch_chunked``'s device, threads and chunks per thread: one chunk on one thread (a
+    launch packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance; 1 and 2 were
+    within the noise of 4 at two threads on city, tree and soup 512^2 once the caller took chunks too)."""
     return {"device": device, "threads": threads, "chunks_per_thread": 1 if threads == 1 else 4}
 
 
@@ -288,7 +240,7 @@ def _receiver_box(pos: wp.array, device: str, threads: int) -> np.ndarray:
     n_blocks = -(-pos.shape[0] // BLOCK)
     lower = wp.empty(n_blocks, dtype=wp.vec3, device=device)
     upper = wp.empty(n_blocks, dtype=wp.vec3, device=device)
-    _launch(block_bounds_kernel, n_blocks, **_opts(device, threads), min_chunk=64, inputs=[pos],
+    parallel.launch_chunked(block_bounds_kernel, n_blocks, **_opts(device, threads), min_chunk=64, inputs=[pos],
                             outputs=[lower, upper])
     return np.stack([lower.numpy().min(axis=0), upper.numpy().max(axis=0)])
 
@@ -314,7 +266,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     key = _reused("key", n, wp.uint64, device)
     xy = _reused("projected", n, wp.vec2, device)
     frames_wp = wp.array(frames, dtype=wp.mat33d, device=device)
-    _launch(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads), min_chunk=64,
+    parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads), min_chunk=64,
                             inputs=[pos, wp.vec3d(*origin), frames_wp, int(ortho), wp.vec2d(*lo),
                                     wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))), wp.uint64(shift)],
                             outputs=[key, xy])
@@ -343,7 +295,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     tree_pos = _reused("positions", n_tree, wp.vec3, device)
 
     def gather():
-        _launch(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
+        parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
                                 inputs=[key, wp.uint64(shift), order, pos, xy],
                                 outputs=[ids, tree_xy, tree_pos])
 
@@ -351,7 +303,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
         # the forest's kernels run on one thread (4-6 ms at 1M receivers) and need only the keys, as
         # the gather does: a helper builds it while this thread takes the gather's chunks, and then
         # takes those left (its share of the gather is queued behind the forest)
-        future = _helper_pool(threads).submit(build_kd_forest, *forest_args)
+        future = parallel.helper_pool(threads).submit(build_kd_forest, *forest_args)
         gather()
         forest = future.result()
     else:
@@ -373,7 +325,7 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     tree.positions, tree.xy = positions, xy
     tree.group_rect = _reused("group rect", xy.shape[0], wp.vec4, device)
     leaves = forest["leaves"]
-    _launch(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads), min_chunk=1024,
+    parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads), min_chunk=1024,
                             inputs=[leaves, tree.span, xy, positions],
                             outputs=[tree.rect, tree.lower, tree.upper, tree.group_rect])
     wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[n_nodes, tree.child],

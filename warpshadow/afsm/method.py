@@ -17,7 +17,7 @@ from ..trees import build_kd_forest_kernel
 from . import casters as _casters
 from . import forest as _forest
 from .casters import _bin_casters, _setup_casters
-from .forest import _STACK, _build_forest, _launch, _opts
+from .forest import _STACK, _build_forest, _opts
 from .raster import _COUNTERS, _RASTERIZE, _new_state, resolve_visibility_kernel
 
 
@@ -136,14 +136,14 @@ def afsm(
     unit_counters = wp.zeros((len(units), len(_COUNTERS)), dtype=wp.int64, device=device)
     # chunks of about equal work (a unit's casters), queued heaviest first: the threads end together
     cost = np.diff(unit_start.numpy()).astype(np.float64) + 1.0 if threads > 1 else None
-    _launch(kernel, len(units), **_opts(device, threads), min_chunk=1, progress=progress, cost=cost,
+    parallel.launch_chunked(kernel, len(units), **_opts(device, threads), min_chunk=1, progress=progress, cost=cost,
                             inputs=[wp.array(units, dtype=wp.vec2i, device=device), unit_start, unit_casters, start_node,
                                     tree, casters, wp.vec3(*sample[:3]), float(scene.scale), state],
                             outputs=[unit_counters])
     timings["rasterize"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     leaves = forest["leaves"]
-    _launch(resolve_visibility_kernel, leaves.shape[0], **_opts(device, threads),
+    parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], **_opts(device, threads),
                             inputs=[tree, state, leaves, forest["ids"], int(translucent)], outputs=[visibility],
                             min_chunk=256)
     timings["resolve"] = time.perf_counter() - t0
