@@ -294,7 +294,7 @@ def _entry_mask_kernel():
 
 
 def test_vector_entry_mask_equals_the_scalar_slab_test(rng):
-    """The 4-wide entry test gives, bit for bit, the scalar slab test's answer (float32, near and far
+    """The vector entry test (``WIDTH`` entries at once) gives, bit for bit, the scalar slab test's answer (float32, near and far
     planes by the direction's signs) for every octant, unused (inverted) entries, directions with a
     zero component (``inverse_direction``'s 1e30) and segments starting inside boxes."""
     import warp as wp

@@ -74,7 +74,7 @@ LEAF_SIZE = 4
 GREEDY_COLLAPSE = True
 #: Whether a leaf tests each primitive's own box before the predicate.
 PRIM_BOXES = True
-#: Whether a node's entries are slab-tested together in 4-wide vectors (:func:`_make_entry_mask`).
+#: Whether a node's entries are slab-tested together in ``WIDTH``-wide vectors (:func:`_make_entry_mask`).
 SIMD_ENTRIES = True
 #: Deepest traversal stack; a ``w``-wide tree ``d`` levels deep needs at most ``(w - 1) d + 1`` slots.
 STACK = 128
@@ -515,8 +515,8 @@ def _min_fast(a: float, b: float) -> float:
 
 def _make_entry_mask(octant: int):
     """``mask(box, node, p, inv, max_t) -> int``: bit ``k`` set where the segment meets entry ``k``
-    of ``node`` (the same slab values as the scalar test, so the same answers), its four entries
-    tested at once in 4-wide float vectors on the CPU (clang vector extensions: Warp's code
+    of ``node`` (the same slab values as the scalar test, so the same answers), its ``WIDTH``
+    entries tested at once in ``WIDTH``-wide float vectors on the CPU (clang vector extensions: Warp's code
     generator writes scalar code, and the branch per entry kept the compiler from vectorising
     it); the scalar test where the code is compiled for CUDA. Near and far planes at the offsets
     of ``octant``, as in :func:`_make_octant_walk`."""
