@@ -761,3 +761,86 @@ def test_run16_snippets_decide_as_the_scalar_loop():
     assert np.array_equal(t[0::2], t[1::2])
     assert t[1::2].sum() >= trials // 4  # the ties were met (every other trial's tie sample is flagged)
     assert np.count_nonzero(s[1::2, :m] != init[1::2]) > trials * m // 8  # and counters moved
+
+
+from warpshadow.ssv.integrate import SsvInputs  # noqa: E402
+from warpshadow.ssv.regions import cone_box, make_over_samples  # noqa: E402
+from warpshadow.ssv.ssv import sample_inputs  # noqa: E402
+
+_edge_simd = make_over_samples(False, simd=True)
+_edge_scalar = make_over_samples(False, simd=False)
+
+
+@wp.kernel(enable_backward=False)
+def _walk_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.vec3d], cones: wp.array[wp.mat33d],
+                    pick: wp.array2d[wp.int32], scratch: wp.array2d[wp.int32], out: wp.array[wp.vec3i]):
+    """Trial ``i``: row ``2 i`` walked by simd.edge_walk, row ``2 i + 1`` by the scalar walk. The
+    tie: ``pick[i, 0]`` 0 a tiny one; 1 / 2 a box's ``v - w`` / ``-(v + w)`` at plane
+    ``pick[i, 2]`` of box ``pick[i, 1]`` (a run of 64 or 16) as cone_box computes them; 3 a sample's plane value (so
+    that a decision sits exactly on a computed value)."""
+    i = wp.tid()
+    p = ps[i]
+    pl = cones[i]
+    k = pick[i, 2]
+    tie = wp.float64(1.0e-30)
+    b = pick[i, 1]
+    cen = inp.box_c[b] - p
+    ext = inp.box_h[b]
+    v = pl[k, 0] * cen[0] + pl[k, 1] * cen[1] + pl[k, 2] * cen[2]
+    w = wp.abs(pl[k, 0]) * ext[0] + wp.abs(pl[k, 1]) * ext[1] + wp.abs(pl[k, 2]) * ext[2]
+    if pick[i, 0] == 1:
+        tie = wp.abs(v - w)
+    elif pick[i, 0] == 2:
+        tie = wp.abs(v + w)
+    elif pick[i, 0] == 3:
+        s = samples[pick[i, 1] % samples.shape[0]]
+        d = wp.vec3d(wp.float64(s[0]), wp.float64(s[1]), wp.float64(s[2])) - p
+        tie = wp.abs(wp.dot(wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2]), d))
+    inside = pick[i, 3]
+    out[2 * i] = _edge_simd(p, pl, inside, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                            inp.off16, inp.off4, scratch, 2 * i, 0)
+    out[2 * i + 1] = _edge_scalar(p, pl, inside, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                                  inp.off16, inp.off4, scratch, 2 * i + 1, 0)
+
+
+@pytest.mark.parametrize("m", [64, 200, 256, 320])
+def test_edge_walk_decides_as_the_scalar_walk(m):
+    """simd.edge_walk (box levels of 64 and 16 in vectors, then the straddled runs) against the
+    scalar walk of regions.make_over_samples, bit for bit: counters, tie flag, box and sample
+    counts. Cones of planes through a receiver and points around a rect light's samples (boxes
+    outside, inside and straddled at both levels), ties placed exactly on a box's or a sample's
+    computed value, M with a short last run (200) and with two groups of 64-boxes (320)."""
+    rng = np.random.default_rng(m)
+    light = ws.RectLight(center=(0.0, 0.0, 3.0), normal=(0.0, 0.0, -1.0), u_axis=(1.0, 0.0, 0.0), width=2.0,
+                         height=1.5)
+    pts = light.sample_points(m, seed=1)
+    inp = SsvInputs()
+    sample_inputs(inp, pts)
+    nb = inp.box_c.shape[0]
+    trials = 1500
+    ps = np.column_stack([rng.uniform(-2, 2, trials), rng.uniform(-2, 2, trials), rng.uniform(-1, 2.5, trials)])
+    cones = np.zeros((trials, 3, 3))
+    for k in range(3):
+        qa = rng.uniform(-1.6, 1.6, (trials, 3)) * [1, 1, 0] + [0, 0, 3]
+        qb = rng.uniform(-1.6, 1.6, (trials, 3)) * [1, 1, 0] + [0, 0, 3]
+        n = np.cross(qa - ps, qb - ps)
+        cones[:, k] = n / np.linalg.norm(n, axis=1, keepdims=True) * rng.choice([-1.0, 1.0], (trials, 1))
+    pick = np.column_stack([rng.choice(4, trials, p=[0.5, 0.15, 0.15, 0.2]), rng.integers(0, inp.off4, trials), rng.integers(0, 3, trials),
+                            rng.choice([-2, -1, 1, 3], trials)]).astype(np.int32)
+    width = 2 * (m + nb)
+    init = rng.integers(-5, 5, (trials, width)).astype(np.int32)
+    init[:, m + nb:] = 0
+    scratch = wp.array(np.repeat(init, 2, axis=0), dtype=wp.int32)
+    out = wp.zeros(2 * trials, dtype=wp.vec3i)
+    wp.launch(_walk_vs_scalar, dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
+                                                   wp.array(cones, dtype=wp.mat33d), wp.array(pick), scratch, out],
+              device="cpu")
+    s, o = scratch.numpy(), out.numpy()
+    tied, boxes, samp = o[1::2, 0], o[1::2, 1], o[1::2, 2]
+    moved = s[1::2] != init
+    assert np.array_equal(s[0::2][tied == 0], s[1::2][tied == 0])  # a tie's counters are dropped (rays)
+    assert np.array_equal(o[0::2], o[1::2])
+    assert tied.sum() >= trials // 20 and (tied == 0).sum() >= trials // 4  # ties met, and walks finished
+    assert m == 64 or np.count_nonzero(moved[:, m:m + inp.off16]) > 0  # runs of 64 decided whole
+    assert np.count_nonzero(moved[:, m + inp.off16:m + inp.off4]) > trials // 50  # runs of 16 decided whole
+    assert np.count_nonzero(samp) > trials // 4 and boxes.max() > inp.off16  # runs walked sample by sample

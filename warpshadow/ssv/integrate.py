@@ -97,6 +97,8 @@ class SsvInputs:
     sxyz: wp.array[wp.float64]  # the samples as float64, all x, then all y, then all z (simd.run16's loads)
     box_c: wp.array[wp.vec3d]  # sample boxes' centres and half extents: runs of 64, 16, 4 (offsets below)
     box_h: wp.array[wp.vec3d]
+    bxyz: wp.array[wp.float64]  # the boxes' centres and half extents as float64 columns, 16 padding (simd.edge_walk)
+    hxyz: wp.array[wp.float64]
     off16: int
     off4: int
     start: int  # the path's start r: the sample nearest the light's centre (its rays to the edges are short)
@@ -390,7 +392,7 @@ def ssv_kernel(
                     if wp.length(cone[0]) == wp.float64(0.0):
                         code = FALLBACK_DEGENERATE  # an edge of it in line with p
                         break
-                    eo = unit_over_samples(p, cone, 1, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.off16, inp.off4,
+                    eo = unit_over_samples(p, cone, 1, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz, inp.off16, inp.off4,
                                             scratch, row, 1)
                     nbox += eo[1]
                     nsam += eo[2]
@@ -418,7 +420,7 @@ def ssv_kernel(
                 # the planes through r and each end (the wedge opposite lies on r's side)
                 sg = wp.sign(er)
                 cone = wp.matrix_from_rows(-sg * n_e, sg * cp[1], -sg * cp[2])
-                eo = edge_over_samples(p, cone, -int(sg) * jv[k], tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.off16,
+                eo = edge_over_samples(p, cone, -int(sg) * jv[k], tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz, inp.off16,
                                         inp.off4, scratch, row, nunit)
                 nbox += eo[1]
                 nsam += eo[2]

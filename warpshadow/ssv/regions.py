@@ -12,7 +12,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..geom import to_f64
-from .simd import run16, run16_one
+from .simd import edge_walk, run16, run16_one
 
 wp.set_module_options({"enable_backward": False})
 
@@ -112,7 +112,13 @@ def make_over_samples(mark: bool, simd: bool = True):
     :func:`.simd.run16` / :func:`.simd.run16_one` (the same values and decisions in 16-wide
     float64 vectors from the samples' float64 columns ``sxyz``; blobs 128 x 128, one thread,
     CPU time, two alternations in one locked run: M = 256 0.57/0.57 -> 0.34/0.40 s, M = 64
-    0.26/0.30 -> 0.20/0.23 s); a shorter last run keeps the scalar loop. Returns ``(1 on a tie, boxes tested, samples
+    0.26/0.30 -> 0.20/0.23 s); a shorter last run keeps the scalar loop. In a row without flags
+    (no whole triangle taken), an edge's whole walk goes to :func:`.simd.edge_walk`: the runs of
+    64 of a group of four, then their 16 runs of 16 in one 16-wide vector, each child against
+    the planes its parent straddles, then the straddled runs (the same decisions, counters and
+    counts; on a tie the counters of runs decided before it may differ, and the receiver casts
+    rays). Blobs / bunny 64 x 64, one thread, CPU time, old and new alternated 9 times in one
+    process: M = 256 0.117 -> 0.093 s / 0.025 -> 0.021 s, M = 64 equal (0.075 / 0.017 s). Returns ``(1 on a tie, boxes tested, samples
     tested)``."""
 
     @wp.func(inline=True)
@@ -128,8 +134,14 @@ def make_over_samples(mark: bool, simd: bool = True):
 
     @wp.func
     def over(p: wp.vec3d, pl: wp.mat33d, inside: int, tie: wp.float64, samples: wp.array[wp.vec3],
-             sxyz: wp.array[wp.float64], box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], off16: int, off4: int,
-             scratch: wp.array2d[wp.int32], row: int, flagged: int) -> wp.vec3i:
+             sxyz: wp.array[wp.float64], box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], bxyz: wp.array[wp.float64],
+             hxyz: wp.array[wp.float64], off16: int, off4: int, scratch: wp.array2d[wp.int32], row: int,
+             flagged: int) -> wp.vec3i:
+        if wp.static(simd and not mark):
+            if flagged == 0:
+                walked = edge_walk(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch, row)
+                if walked[0] >= 0:
+                    return walked
         m = samples.shape[0]
         fl = m + box_c.shape[0]  # where the flags start
         n16 = off4 - off16

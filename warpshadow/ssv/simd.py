@@ -19,7 +19,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["run16", "run16_one"]
+__all__ = ["edge_walk", "run16", "run16_one"]
 
 
 def _snippet(three: bool) -> str:
@@ -107,4 +107,184 @@ def run16(samples: wp.array[wp.vec3], sxyz: wp.array[wp.float64], lo: int, p: wp
 def run16_one(samples: wp.array[wp.vec3], sxyz: wp.array[wp.float64], lo: int, p: wp.vec3d, n0: wp.vec3d, tie: wp.float64, inside: int,
               scratch: wp.array2d[wp.int32], row: int, fcol: int, flagged: int) -> int:
     """Samples ``lo .. lo + 15`` against one plane."""
+    ...
+
+
+# An edge's region over the box levels (runs of 64, then 16) and the straddled runs' samples, in one
+# native function: a group of four runs of 64 at a time, their 16 runs of 16 in one 16-wide vector.
+# The box values with contraction off, as Warp writes cone_box (a product, a sum, each its own
+# statement); the samples' plane values as run16's (Warp's dot, one expression).
+_WALK = """
+#if defined(__CUDA_ARCH__)
+    return wp::vec3i(-1, 0, 0);
+#else
+    typedef double dv __attribute__((ext_vector_type(16)));
+    typedef int iv __attribute__((ext_vector_type(16)));
+    typedef bool bv __attribute__((ext_vector_type(16)));
+    const int m = sxyz.shape[0] / 3;
+    const int n16 = off4 - off16;
+    const int n64 = off16;
+    const double* bx = (const double*)wp::address(bxyz, 0);
+    const double* hx = (const double*)wp::address(hxyz, 0);
+    const double* sx = (const double*)wp::address(sxyz, 0);
+    const bool dense = scratch.strides[1] == 4;
+    int* cnt = &wp::index(scratch, row, 0);
+    const int cs = scratch.strides[1] / 4;
+    double P[3][3], A[3][3];
+    for (int k = 0; k < 3; ++k)
+        for (int j = 0; j < 3; ++j) {
+            P[k][j] = pl.data[k][j];
+            A[k][j] = fabs(pl.data[k][j]);
+        }
+    const double ntie = -tie;
+    int nbox = 0, nsam = 0;
+    for (int g0 = 0; g0 < n64; g0 += 4) {
+        const int ng = n64 - g0 < 4 ? n64 - g0 : 4;
+        int c64[4] = {-1, -1, -1, -1};
+        {
+#pragma clang fp contract(off)
+            for (int l = 0; l < ng; ++l) {
+                const int b = g0 + l;
+                const double cx = bx[b] - p[0], cy = bx[nb + b] - p[1], cz = bx[2 * nb + b] - p[2];
+                const double ex = hx[b], ey = hx[nb + b], ez = hx[2 * nb + b];
+                int out = 0, left = 7;
+                for (int k = 0; k < 3; ++k) {
+                    double t0 = P[k][0] * cx; double t1 = P[k][1] * cy; double t2 = P[k][2] * cz;
+                    double v = t0 + t1; v = v + t2;
+                    double u0 = A[k][0] * ex; double u1 = A[k][1] * ey; double u2 = A[k][2] * ez;
+                    double w = u0 + u1; w = w + u2;
+                    out |= (v + w) < ntie;
+                    left &= ~((int)((v - w) > tie) << k);
+                }
+                c64[l] = out ? -1 : left;
+            }
+        }
+        for (int l = 0; l < ng; ++l)
+            if (c64[l] == 0) cnt[cs * (m + g0 + l)] += inside;
+        const int q0 = 4 * g0;
+        const int nq = n16 - q0 < 16 ? n16 - q0 : 16;
+        iv par = {c64[0], c64[0], c64[0], c64[0], c64[1], c64[1], c64[1], c64[1],
+                  c64[2], c64[2], c64[2], c64[2], c64[3], c64[3], c64[3], c64[3]};
+        if (nq < 16)
+            for (int j = nq; j < 16; ++j) par[j] = -1;
+        iv c1;
+        {
+#pragma clang fp contract(off)
+            const int b = off16 + q0;
+            dv cx, cy, cz, ex, ey, ez;
+            __builtin_memcpy(&cx, bx + b, 128);
+            __builtin_memcpy(&cy, bx + nb + b, 128);
+            __builtin_memcpy(&cz, bx + 2 * nb + b, 128);
+            __builtin_memcpy(&ex, hx + b, 128);
+            __builtin_memcpy(&ey, hx + nb + b, 128);
+            __builtin_memcpy(&ez, hx + 2 * nb + b, 128);
+            cx = cx - p[0]; cy = cy - p[1]; cz = cz - p[2];
+            iv out = 0, left = par;
+            for (int k = 0; k < 3; ++k) {
+                dv t0 = P[k][0] * cx; dv t1 = P[k][1] * cy; dv t2 = P[k][2] * cz;
+                dv v = t0 + t1; v = v + t2;
+                dv u0 = A[k][0] * ex; dv u1 = A[k][1] * ey; dv u2 = A[k][2] * ez;
+                dv w = u0 + u1; w = w + u2;
+                iv on = -((par >> k) & 1);
+                out = out | (__builtin_convertvector((v + w) < ntie, iv) & on);
+                left = left & ~(__builtin_convertvector((v - w) > tie, iv) & on & (1 << k));
+            }
+            c1 = left | out;  // out: -1 where a plane has the box outside
+        }
+        const unsigned tested = __builtin_bit_cast(unsigned short, __builtin_convertvector(par > 0, bv));
+        const unsigned inner = tested & __builtin_bit_cast(unsigned short, __builtin_convertvector(c1 == 0, bv));
+        const unsigned strad = tested & __builtin_bit_cast(unsigned short, __builtin_convertvector(c1 > 0, bv));
+        const int before = nbox;
+        nbox += ng + __builtin_popcount(tested);
+        if (dense && nq == 16) {
+            iv cv, add = __builtin_convertvector(c1 == 0 & par > 0, iv) & inside;
+            int* c16 = cnt + m + off16 + q0;
+            __builtin_memcpy(&cv, c16, 64);
+            cv = cv + add;
+            __builtin_memcpy(c16, &cv, 64);
+        } else {
+            for (unsigned s = inner; s; s &= s - 1) cnt[cs * (m + off16 + q0 + __builtin_ctz(s))] += inside;
+        }
+        for (unsigned s = strad; s; s &= s - 1) {
+            const int j = __builtin_ctz(s);
+            const int c = c1[j];
+            const int lo = 16 * (q0 + j);
+            const int hi = lo + 16 < m ? lo + 16 : m;
+            nsam += hi - lo;
+            double n0[3], n1[3], n2[3];
+            double o0 = (c & 1) ? 0.0 : 1.0e300, o1 = (c & 2) ? 0.0 : 1.0e300, o2 = (c & 4) ? 0.0 : 1.0e300;
+            const bool one = c == 1 || c == 2 || c == 4;
+            const int k1 = c == 1 ? 0 : (c == 2 ? 1 : 2);
+            for (int q = 0; q < 3; ++q) {
+                n0[q] = (c & 1) ? P[0][q] : 0.0;
+                n1[q] = (c & 2) ? P[1][q] : 0.0;
+                n2[q] = (c & 4) ? P[2][q] : 0.0;
+            }
+            int tied = 0;
+            if (hi - lo == 16) {
+                dv x, y, z;
+                __builtin_memcpy(&x, sx + lo, 128);
+                __builtin_memcpy(&y, sx + m + lo, 128);
+                __builtin_memcpy(&z, sx + 2 * m + lo, 128);
+                dv dx = x - p[0], dy = y - p[1], dz = z - p[2];
+                dv v;
+                if (one) {
+                    v = P[k1][0] * dx + P[k1][1] * dy + P[k1][2] * dz;
+                } else {
+                    dv v0 = n0[0] * dx + n0[1] * dy + n0[2] * dz;
+                    dv v1 = n1[0] * dx + n1[1] * dy + n1[2] * dz;
+                    dv v2 = n2[0] * dx + n2[1] * dy + n2[2] * dz;
+                    v0 = v0 + o0; v1 = v1 + o1; v2 = v2 + o2;
+                    v = v0 < v1 ? v0 : v1;
+                    v = v < v2 ? v : v2;
+                }
+                iv in = __builtin_convertvector(v > tie, iv);
+                iv near_ = __builtin_convertvector((v <= tie) & (v >= ntie), iv);
+                if (dense) {
+                    iv cv;
+                    __builtin_memcpy(&cv, cnt + lo, 64);
+                    cv = cv + (in & inside);
+                    __builtin_memcpy(cnt + lo, &cv, 64);
+                } else {
+                    for (int t = 0; t < 16; ++t) cnt[cs * (lo + t)] += in[t] & inside;
+                }
+                for (int t = 0; t < 16; ++t) tied |= near_[t];
+            } else {
+                for (int js = lo; js < hi; ++js) {
+                    double dx = sx[js] - p[0], dy = sx[m + js] - p[1], dz = sx[2 * m + js] - p[2];
+                    double v;
+                    if (one) {
+                        v = P[k1][0] * dx + P[k1][1] * dy + P[k1][2] * dz;
+                    } else {
+                        double v0 = n0[0] * dx + n0[1] * dy + n0[2] * dz;
+                        double v1 = n1[0] * dx + n1[1] * dy + n1[2] * dz;
+                        double v2 = n2[0] * dx + n2[1] * dy + n2[2] * dz;
+                        v0 = v0 + o0; v1 = v1 + o1; v2 = v2 + o2;
+                        v = v0 < v1 ? v0 : v1;
+                        v = v < v2 ? v : v2;
+                    }
+                    cnt[cs * js] += (v > tie) * inside;
+                    tied |= (v <= tie && v >= ntie);
+                }
+            }
+            if (tied & 1) {
+                // the boxes the scalar walk had tested when it met this run
+                const unsigned upto = (2u << j) - 1u;
+                return wp::vec3i(1, before + (j >> 2) + 1 + __builtin_popcount(tested & upto), nsam);
+            }
+        }
+    }
+    return wp::vec3i(0, nbox, nsam);
+#endif
+"""
+
+
+@wp.func_native(_WALK)
+def edge_walk(pl: wp.mat33d, p: wp.vec3d, inside: int, tie: wp.float64, sxyz: wp.array[wp.float64],
+              bxyz: wp.array[wp.float64], hxyz: wp.array[wp.float64], nb: int, off16: int, off4: int,
+              scratch: wp.array2d[wp.int32], row: int) -> wp.vec3i:
+    """An edge's region ``pl`` over every sample of a row without flags, as the scalar walk of
+    :func:`.regions.make_over_samples` does it (the same counters, decisions and counts):
+    ``bxyz`` / ``hxyz`` the boxes' centres and half extents, all x, then all y, then all z, ``nb``
+    boxes and 16 doubles of padding; ``(-1, 0, 0)`` under CUDA (the caller walks it itself)."""
     ...

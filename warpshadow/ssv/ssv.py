@@ -158,6 +158,20 @@ def _sample_boxes(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
     return np.concatenate(lo), np.concatenate(hi), len(lo[0]), len(lo[0]) + len(lo[1])
 
 
+def sample_inputs(inp: SsvInputs, pts: np.ndarray) -> None:
+    """The samples' float64 columns and their runs' boxes (centres and half extents, rounded
+    outwards so that a box holds every sample of its run), as vectors and as columns with 16
+    doubles of padding (:func:`.simd.edge_walk` loads 16 boxes at a time)."""
+    lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
+    inp.sxyz = wp.array(np.ascontiguousarray(pts.astype(np.float32).astype(np.float64).T).reshape(-1), dtype=wp.float64)
+    centre = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo) * (1.0 + 1e-12) + 1e-15 * np.abs(centre) + 1e-300
+    inp.box_c = wp.array(centre, dtype=wp.vec3d)
+    inp.box_h = wp.array(half, dtype=wp.vec3d)
+    inp.bxyz, inp.hxyz = (wp.array(np.concatenate([x.T.reshape(-1), np.zeros(16)]), dtype=wp.float64)
+                          for x in (centre, half))
+
+
 def _grown_poly(light: Light, margin: float, poly) -> np.ndarray | None:
     """The light's bounding polygon grown by ``margin`` (float32, what the pyramid tests read)."""
     if poly is None or not light.is_planar:
@@ -255,12 +269,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     # the BSP keeps a triangle's edges together; a depth count (tests) needs every crossing counted
     inp.use_units = int(config.structure == "bsp" and config.whole_triangles and not _depth)
     _light_inputs(inp, light, margin, centre, radius, grown)
-    lo, hi, inp.off16, inp.off4 = _sample_boxes(pts)
-    inp.sxyz = wp.array(np.ascontiguousarray(pts.astype(np.float32).astype(np.float64).T).reshape(-1), dtype=wp.float64)
-    # centres and half extents, rounded outwards so the box holds every sample
-    centre_b = 0.5 * (lo + hi)
-    inp.box_c = wp.array(centre_b, dtype=wp.vec3d)
-    inp.box_h = wp.array(0.5 * (hi - lo) * (1.0 + 1e-12) + 1e-15 * np.abs(centre_b) + 1e-300, dtype=wp.vec3d)
+    sample_inputs(inp, pts)
     inp.start = path_start(pts)
     inp.ray_sil = int(min(2**31 - 1, config.ray_cost * m / (0.5 + np.sqrt(m))))
     casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
@@ -269,7 +278,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
     depth_out = wp.zeros((max(n, 1), m) if keep else (1, 1), dtype=wp.int32)
     if n and casters.count:
-        width = 2 * (m + len(lo))  # a count per sample, then one per run of samples; as many flags
+        width = 2 * (m + inp.box_c.shape[0])  # a count per sample, then one per run of samples; as many flags
         batch = max(256, min(16384, (1 << 22) // width))  # receivers a launch, each with a scratch row
         scratch = wp.zeros((min(batch, n), width), dtype=wp.int32)
         pos = wp.array(receivers.positions, dtype=wp.vec3)
