@@ -775,9 +775,10 @@ _edge_scalar = make_over_samples(False, simd=False)
 def _walk_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.vec3d], cones: wp.array[wp.mat33d],
                     pick: wp.array2d[wp.int32], scratch: wp.array2d[wp.int32], out: wp.array[wp.vec3i]):
     """Trial ``i``: row ``2 i`` walked by simd.edge_walk, row ``2 i + 1`` by the scalar walk. The
-    tie: ``pick[i, 0]`` 0 a tiny one; 1 / 2 a box's ``v - w`` / ``-(v + w)`` at plane
-    ``pick[i, 2]`` of box ``pick[i, 1]`` (a run of 64 or 16) as cone_box computes them; 3 a sample's plane value (so
-    that a decision sits exactly on a computed value)."""
+    tie: ``pick[i, 0]`` 0 a tiny one; 1 / 2 the least ``v - w`` / the greatest ``-(v + w)`` over
+    the planes of box ``pick[i, 1]`` as cone_box computes them (the box sits exactly on the
+    inside / outside margin); 3 a sample's value at plane ``pick[i, 2]`` (so that a decision
+    sits exactly on a computed value)."""
     i = wp.tid()
     p = ps[i]
     pl = cones[i]
@@ -786,12 +787,17 @@ def _walk_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.
     b = pick[i, 1]
     cen = inp.box_c[b] - p
     ext = inp.box_h[b]
-    v = pl[k, 0] * cen[0] + pl[k, 1] * cen[1] + pl[k, 2] * cen[2]
-    w = wp.abs(pl[k, 0]) * ext[0] + wp.abs(pl[k, 1]) * ext[1] + wp.abs(pl[k, 2]) * ext[2]
+    inner = wp.float64(1.0e300)  # the box's least v - w and greatest -(v + w) over the planes
+    outer = wp.float64(-1.0e300)
+    for q in range(3):
+        v = pl[q, 0] * cen[0] + pl[q, 1] * cen[1] + pl[q, 2] * cen[2]
+        w = wp.abs(pl[q, 0]) * ext[0] + wp.abs(pl[q, 1]) * ext[1] + wp.abs(pl[q, 2]) * ext[2]
+        inner = wp.min(inner, v - w)
+        outer = wp.max(outer, -(v + w))
     if pick[i, 0] == 1:
-        tie = wp.abs(v - w)
+        tie = wp.abs(inner)
     elif pick[i, 0] == 2:
-        tie = wp.abs(v + w)
+        tie = wp.abs(outer)
     elif pick[i, 0] == 3:
         s = samples[pick[i, 1] % samples.shape[0]]
         d = wp.vec3d(wp.float64(s[0]), wp.float64(s[1]), wp.float64(s[2])) - p
@@ -844,3 +850,90 @@ def test_edge_walk_decides_as_the_scalar_walk(m):
     assert m == 64 or np.count_nonzero(moved[:, m:m + inp.off16]) > 0  # runs of 64 decided whole
     assert np.count_nonzero(moved[:, m + inp.off16:m + inp.off4]) > trials // 50  # runs of 16 decided whole
     assert np.count_nonzero(samp) > trials // 4 and boxes.max() > inp.off16  # runs walked sample by sample
+
+
+from warpshadow.ssv.regions import unit_cone  # noqa: E402
+
+_unit_simd = make_over_samples(True, simd=True)
+_unit_scalar = make_over_samples(True, simd=False)
+
+
+@wp.kernel(enable_backward=False)
+def _unit_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.vec3d], tris: wp.array2d[wp.vec3d],
+                    pick: wp.array2d[wp.int32], scratch: wp.array2d[wp.int32], out: wp.array[wp.vec3i]):
+    """Trial ``i``: a whole triangle's cone marked on row ``2 i`` by simd.unit_walk, on row
+    ``2 i + 1`` by the scalar walk; the tie as in :func:`_walk_vs_scalar`, the sample's value as
+    cone_sample writes it (products and sums apart)."""
+    i = wp.tid()
+    p = ps[i]
+    pl = unit_cone(p, tris[i, 0], tris[i, 1], tris[i, 2])
+    k = pick[i, 2]
+    tie = wp.float64(1.0e-30)
+    b = pick[i, 1]
+    cen = inp.box_c[b] - p
+    ext = inp.box_h[b]
+    inner = wp.float64(1.0e300)  # the box's least v - w and greatest -(v + w) over the planes
+    outer = wp.float64(-1.0e300)
+    for q in range(3):
+        v = pl[q, 0] * cen[0] + pl[q, 1] * cen[1] + pl[q, 2] * cen[2]
+        w = wp.abs(pl[q, 0]) * ext[0] + wp.abs(pl[q, 1]) * ext[1] + wp.abs(pl[q, 2]) * ext[2]
+        inner = wp.min(inner, v - w)
+        outer = wp.max(outer, -(v + w))
+    if pick[i, 0] == 1:
+        tie = wp.abs(inner)
+    elif pick[i, 0] == 2:
+        tie = wp.abs(outer)
+    elif pick[i, 0] == 3:
+        s = samples[pick[i, 1] % samples.shape[0]]
+        d = wp.vec3d(wp.float64(s[0]), wp.float64(s[1]), wp.float64(s[2])) - p
+        tie = wp.abs(pl[k, 0] * d[0] + pl[k, 1] * d[1] + pl[k, 2] * d[2])
+    out[2 * i] = _unit_simd(p, pl, 1, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                            inp.off16, inp.off4, scratch, 2 * i, 1)
+    out[2 * i + 1] = _unit_scalar(p, pl, 1, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                                  inp.off16, inp.off4, scratch, 2 * i + 1, 1)
+
+
+@pytest.mark.parametrize("m", [64, 256, 320])
+def test_unit_walk_marks_as_the_scalar_walk(m):
+    """simd.unit_walk (a whole triangle's cone: runs of 64, 16 and 4 in vectors, then the straddled
+    runs' samples) against the scalar walk of regions.make_over_samples, bit for bit: flags, tie
+    flag, box and sample counts. Triangles of every size between a receiver and a rect light,
+    flags already set on samples and runs (earlier triangles), ties exactly on computed values."""
+    rng = np.random.default_rng(100 + m)
+    light = ws.RectLight(center=(0.0, 0.0, 3.0), normal=(0.0, 0.0, -1.0), u_axis=(1.0, 0.0, 0.0), width=2.0,
+                         height=1.5)
+    pts = light.sample_points(m, seed=2)
+    inp = SsvInputs()
+    sample_inputs(inp, pts)
+    nb = inp.box_c.shape[0]
+    trials = 2000
+    ps = np.column_stack([rng.uniform(-1.5, 1.5, trials), rng.uniform(-1.5, 1.5, trials), rng.uniform(-1, 0.5, trials)])
+    t = rng.uniform(0.2, 0.9, (trials, 1, 1))
+    centre = np.column_stack([rng.uniform(-1.3, 1.3, trials), rng.uniform(-1, 1, trials), np.full(trials, 3.0)])
+    size = rng.choice([0.05, 0.3, 1.0, 3.0], (trials, 1, 1))
+    corners = centre[:, None] + size * rng.normal(size=(trials, 3, 3)) * [1, 1, 0]
+    tris = ps[:, None] + t * (corners - ps[:, None])
+    pick = np.column_stack([rng.choice(4, trials, p=[0.5, 0.15, 0.15, 0.2]), rng.integers(0, nb, trials),
+                            rng.integers(0, 3, trials)]).astype(np.int32)
+    width = 2 * (m + nb)
+    init = np.zeros((trials, width), np.int32)
+    dense = rng.choice([0.0, 0.3, 0.9], (trials, 1))
+    init[:, m + nb:2 * m + nb] = rng.random((trials, m)) < dense
+    init[:, 2 * m + nb:] = rng.random((trials, nb)) < dense * 0.2
+    init[:, :m + nb] = rng.integers(-3, 3, (trials, m + nb))
+    scratch = wp.array(np.repeat(init, 2, axis=0), dtype=wp.int32)
+    out = wp.zeros(2 * trials, dtype=wp.vec3i)
+    wp.launch(_unit_vs_scalar, dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
+                                                   wp.array(tris, dtype=wp.vec3d), wp.array(pick), scratch, out],
+              device="cpu")
+    s, o = scratch.numpy(), out.numpy()
+    tied, boxes, samp = o[1::2, 0], o[1::2, 1], o[1::2, 2]
+    assert np.array_equal(s[0::2][tied == 0], s[1::2][tied == 0])  # a tie's flags are dropped (rays)
+    assert np.array_equal(o[0::2], o[1::2])
+    moved = s[1::2] != init
+    assert tied.sum() >= trials // 20 and (tied == 0).sum() >= trials // 4  # ties met, and walks finished
+    for lo, hi in ((m + nb, 2 * m + nb), (2 * m + nb + inp.off16, 2 * m + nb + inp.off4),
+                   (2 * m + nb + inp.off4, width)):
+        assert np.count_nonzero(moved[tied == 0, lo:hi]) > trials // 20  # samples, runs of 16 and of 4 marked
+    assert m == 64 or np.count_nonzero(moved[tied == 0, 2 * m + nb:2 * m + nb + inp.off16]) > 0  # runs of 64
+    assert np.count_nonzero(samp) > trials // 4

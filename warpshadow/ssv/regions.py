@@ -12,7 +12,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..geom import to_f64
-from .simd import edge_walk, run16, run16_one
+from .simd import edge_walk, run16, run16_one, unit_walk
 
 wp.set_module_options({"enable_backward": False})
 
@@ -118,7 +118,12 @@ def make_over_samples(mark: bool, simd: bool = True):
     the planes its parent straddles, then the straddled runs (the same decisions, counters and
     counts; on a tie the counters of runs decided before it may differ, and the receiver casts
     rays). Blobs / bunny 64 x 64, one thread, CPU time, old and new alternated 9 times in one
-    process: M = 256 0.117 -> 0.093 s / 0.025 -> 0.021 s, M = 64 equal (0.075 / 0.017 s). Returns ``(1 on a tie, boxes tested, samples
+    process: M = 256 0.117 -> 0.093 s / 0.025 -> 0.021 s, M = 64 equal (0.075 / 0.017 s). A whole
+    triangle's walk (``M`` a multiple of 64) goes to :func:`.simd.unit_walk`: a run of 64 at a
+    time, its runs of 16 in a 4-wide vector, theirs of 4 in a 16-wide one, the straddled runs'
+    samples 16 at a time, flags read and set as the scalar walk does (soup / slivers 64 x 64, one
+    thread, CPU time, alternated 7 times in one process: M = 64 0.137 -> 0.080 s / 0.083 ->
+    0.055 s, M = 256 0.222 -> 0.116 s / 0.158 -> 0.096 s). Returns ``(1 on a tie, boxes tested, samples
     tested)``."""
 
     @wp.func(inline=True)
@@ -140,6 +145,11 @@ def make_over_samples(mark: bool, simd: bool = True):
         if wp.static(simd and not mark):
             if flagged == 0:
                 walked = edge_walk(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch, row)
+                if walked[0] >= 0:
+                    return walked
+        if wp.static(simd and mark):
+            if flagged != 0:
+                walked = unit_walk(pl, p, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch, row)
                 if walked[0] >= 0:
                     return walked
         m = samples.shape[0]

@@ -19,7 +19,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["edge_walk", "run16", "run16_one"]
+__all__ = ["edge_walk", "run16", "run16_one", "unit_walk"]
 
 
 def _snippet(three: bool) -> str:
@@ -287,4 +287,199 @@ def edge_walk(pl: wp.mat33d, p: wp.vec3d, inside: int, tie: wp.float64, sxyz: wp
     :func:`.regions.make_over_samples` does it (the same counters, decisions and counts):
     ``bxyz`` / ``hxyz`` the boxes' centres and half extents, all x, then all y, then all z, ``nb``
     boxes and 16 doubles of padding; ``(-1, 0, 0)`` under CUDA (the caller walks it itself)."""
+    ...
+
+
+# A whole triangle's cone marks the samples behind it: the same walk over runs of 64, 16 and 4 and
+# their samples as the scalar one, a run of 64 at a time, each level's boxes in one vector, with
+# contraction off throughout (Warp writes cone_box's and cone_sample's products and sums apart).
+_UNIT = """
+#if defined(__CUDA_ARCH__)
+    return wp::vec3i(-1, 0, 0);
+#else
+#pragma clang fp contract(off)
+    typedef double dv __attribute__((ext_vector_type(16)));
+    typedef int iv __attribute__((ext_vector_type(16)));
+    typedef bool bv __attribute__((ext_vector_type(16)));
+    typedef double d4 __attribute__((ext_vector_type(4)));
+    typedef int i4 __attribute__((ext_vector_type(4)));
+    typedef bool b4 __attribute__((ext_vector_type(4)));
+    const int m = sxyz.shape[0] / 3;
+    if (m % 64 != 0 || scratch.strides[1] != 4) return wp::vec3i(-1, 0, 0);
+    const int n64 = off16;
+    const int fl = m + nb;
+    const double* bx = (const double*)wp::address(bxyz, 0);
+    const double* hx = (const double*)wp::address(hxyz, 0);
+    const double* sx = (const double*)wp::address(sxyz, 0);
+    int* f = &wp::index(scratch, row, fl);  // flags: samples, then boxes
+    double P[3][3], A[3][3];
+    for (int k = 0; k < 3; ++k)
+        for (int j = 0; j < 3; ++j) {
+            P[k][j] = pl.data[k][j];
+            A[k][j] = fabs(pl.data[k][j]);
+        }
+    const double ntie = -tie;
+    const iv bit = {1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768};
+    int nbox = 0, nsam = 0;
+    for (int g = 0; g < n64; ++g) {
+        if (f[m + g] != 0) continue;
+        int c64;
+        {
+            const double cx = bx[g] - p[0], cy = bx[nb + g] - p[1], cz = bx[2 * nb + g] - p[2];
+            const double ex = hx[g], ey = hx[nb + g], ez = hx[2 * nb + g];
+            int out = 0, left = 7;
+            for (int k = 0; k < 3; ++k) {
+                double t0 = P[k][0] * cx; double t1 = P[k][1] * cy; double t2 = P[k][2] * cz;
+                double v = t0 + t1; v = v + t2;
+                double u0 = A[k][0] * ex; double u1 = A[k][1] * ey; double u2 = A[k][2] * ez;
+                double w = u0 + u1; w = w + u2;
+                out |= (v + w) < ntie;
+                left &= ~((int)((v - w) > tie) << k);
+            }
+            c64 = out ? -1 : left;
+        }
+        const int before = nbox;
+        nbox += 1;
+        if (c64 == 0) f[m + g] = 1;
+        if (c64 <= 0) continue;
+        // its four runs of 16
+        const int b16 = off16 + 4 * g;
+        i4 c16;
+        unsigned t16;
+        {
+            d4 cx, cy, cz, ex, ey, ez;
+            __builtin_memcpy(&cx, bx + b16, 32);
+            __builtin_memcpy(&cy, bx + nb + b16, 32);
+            __builtin_memcpy(&cz, bx + 2 * nb + b16, 32);
+            __builtin_memcpy(&ex, hx + b16, 32);
+            __builtin_memcpy(&ey, hx + nb + b16, 32);
+            __builtin_memcpy(&ez, hx + 2 * nb + b16, 32);
+            cx = cx - p[0]; cy = cy - p[1]; cz = cz - p[2];
+            i4 out = 0, left = c64;
+            for (int k = 0; k < 3; ++k) {
+                if (((c64 >> k) & 1) == 0) continue;
+                d4 t0 = P[k][0] * cx; d4 t1 = P[k][1] * cy; d4 t2 = P[k][2] * cz;
+                d4 v = t0 + t1; v = v + t2;
+                d4 u0 = A[k][0] * ex; d4 u1 = A[k][1] * ey; d4 u2 = A[k][2] * ez;
+                d4 w = u0 + u1; w = w + u2;
+                out = out | __builtin_convertvector((v + w) < ntie, i4);
+                left = left & ~(__builtin_convertvector((v - w) > tie, i4) & (1 << k));
+            }
+            c16 = left | out;
+            i4 fv;
+            __builtin_memcpy(&fv, f + m + b16, 16);
+            t16 = __builtin_bit_cast(unsigned char, __builtin_convertvector(fv == 0, b4)) & 15u;
+            const unsigned in16 = t16 & __builtin_bit_cast(unsigned char, __builtin_convertvector(c16 == 0, b4));
+            for (int j = 0; j < 4; ++j) f[m + b16 + j] |= (in16 >> j) & 1;
+        }
+        const unsigned s16 = t16 & __builtin_bit_cast(unsigned char, __builtin_convertvector(c16 > 0, b4)) & 15u;
+        // the 16 runs of 4 below the straddled runs of 16
+        const int b4_ = off4 + 16 * g;
+        iv par = {c16[0], c16[0], c16[0], c16[0], c16[1], c16[1], c16[1], c16[1],
+                  c16[2], c16[2], c16[2], c16[2], c16[3], c16[3], c16[3], c16[3]};
+        const unsigned s16x = ((s16 & 1) ? 0x000Fu : 0) | ((s16 & 2) ? 0x00F0u : 0) | ((s16 & 4) ? 0x0F00u : 0)
+                            | ((s16 & 8) ? 0xF000u : 0);
+        iv fv4;
+        __builtin_memcpy(&fv4, f + m + b4_, 64);
+        const unsigned t4 = s16x & __builtin_bit_cast(unsigned short, __builtin_convertvector(fv4 == 0, bv));
+        iv c4 = -1;
+        if (t4) {
+            dv cx, cy, cz, ex, ey, ez;
+            __builtin_memcpy(&cx, bx + b4_, 128);
+            __builtin_memcpy(&cy, bx + nb + b4_, 128);
+            __builtin_memcpy(&cz, bx + 2 * nb + b4_, 128);
+            __builtin_memcpy(&ex, hx + b4_, 128);
+            __builtin_memcpy(&ey, hx + nb + b4_, 128);
+            __builtin_memcpy(&ez, hx + 2 * nb + b4_, 128);
+            cx = cx - p[0]; cy = cy - p[1]; cz = cz - p[2];
+            iv out = 0, left = par;
+            for (int k = 0; k < 3; ++k) {
+                dv t0 = P[k][0] * cx; dv t1 = P[k][1] * cy; dv t2 = P[k][2] * cz;
+                dv v = t0 + t1; v = v + t2;
+                dv u0 = A[k][0] * ex; dv u1 = A[k][1] * ey; dv u2 = A[k][2] * ez;
+                dv w = u0 + u1; w = w + u2;
+                iv on = -((par >> k) & 1);
+                out = out | (__builtin_convertvector((v + w) < ntie, iv) & on);
+                left = left & ~(__builtin_convertvector((v - w) > tie, iv) & on & (1 << k));
+            }
+            c4 = left | out;
+        }
+        const unsigned in4 = t4 & __builtin_bit_cast(unsigned short, __builtin_convertvector(c4 == 0, bv));
+        const unsigned s4 = t4 & __builtin_bit_cast(unsigned short, __builtin_convertvector(c4 > 0, bv));
+        // the samples of the straddled runs of 4, a run of 16 at a time
+        const int nb_g = before + 1;
+        for (int r = 0; r < 4; ++r) {
+            const unsigned sr = (s4 >> (4 * r)) & 15u;
+            if (!sr) continue;
+            const int lo = 64 * g + 16 * r;
+            iv cs = {c4[4 * r], c4[4 * r], c4[4 * r], c4[4 * r], c4[4 * r + 1], c4[4 * r + 1], c4[4 * r + 1],
+                     c4[4 * r + 1], c4[4 * r + 2], c4[4 * r + 2], c4[4 * r + 2], c4[4 * r + 2], c4[4 * r + 3],
+                     c4[4 * r + 3], c4[4 * r + 3], c4[4 * r + 3]};
+            const unsigned srx = ((sr & 1) ? 0x000Fu : 0) | ((sr & 2) ? 0x00F0u : 0) | ((sr & 4) ? 0x0F00u : 0)
+                               | ((sr & 8) ? 0xF000u : 0);
+            iv fs;
+            __builtin_memcpy(&fs, f + lo, 64);
+            const unsigned ts = srx & __builtin_bit_cast(unsigned short, __builtin_convertvector(fs == 0, bv));
+            dv x, y, z;
+            __builtin_memcpy(&x, sx + lo, 128);
+            __builtin_memcpy(&y, sx + m + lo, 128);
+            __builtin_memcpy(&z, sx + 2 * m + lo, 128);
+            dv dx = x - p[0], dy = y - p[1], dz = z - p[2];
+            iv out = 0, near_ = 0;
+            for (int k = 0; k < 3; ++k) {
+                dv t0 = P[k][0] * dx; dv t1 = P[k][1] * dy; dv t2 = P[k][2] * dz;
+                dv v = t0 + t1; v = v + t2;
+                iv on = -((cs >> k) & 1);
+                out = out | (__builtin_convertvector(v < ntie, iv) & on);
+                near_ = near_ | (__builtin_convertvector(v <= tie, iv) & on);
+            }
+            const unsigned o = __builtin_bit_cast(unsigned short, __builtin_convertvector(out != 0, bv));
+            const unsigned nr = __builtin_bit_cast(unsigned short, __builtin_convertvector(near_ != 0, bv));
+            const unsigned tied = ts & ~o & nr;
+            if (tied) {
+                // the boxes and samples the scalar walk had tested when it met the first tie
+                const int j = __builtin_ctz(tied);
+                const unsigned upto = (2u << j) - 1u;
+                const unsigned up4 = (2u << (4 * r + (j >> 2))) - 1u;
+                return wp::vec3i(1, nb_g + __builtin_popcount(t16 & ((2u << r) - 1u)) + __builtin_popcount(t4 & up4),
+                                 nsam + __builtin_popcount(ts & upto));
+            }
+            nsam += __builtin_popcount(ts);
+            fs = fs | (((bit & (int)(ts & ~o)) != 0) & 1);  // inside: behind the triangle
+            __builtin_memcpy(f + lo, &fs, 64);
+        }
+        nbox += __builtin_popcount(t16) + __builtin_popcount(t4);
+        // runs all of whose parts are now flagged are flagged (as the scalar walk's full flags)
+        unsigned done4 = in4;
+        for (unsigned s = s4; s; s &= s - 1) {
+            const int w = __builtin_ctz(s);
+            const int* q = f + 64 * g + 4 * w;
+            done4 |= (unsigned)((q[0] != 0) & (q[1] != 0) & (q[2] != 0) & (q[3] != 0)) << w;
+        }
+        fv4 = fv4 | (((bit & (int)done4) != 0) & 1);
+        __builtin_memcpy(f + m + b4_, &fv4, 64);
+        int full64 = 1;
+        for (int j = 0; j < 4; ++j) {
+            const unsigned kids = (unsigned)((__builtin_bit_cast(unsigned short, __builtin_convertvector(fv4 != 0, bv))
+                                              >> (4 * j)) & 15u);
+            if ((s16 >> j) & 1) f[m + b16 + j] |= kids == 15u;
+            full64 &= f[m + b16 + j] != 0;
+        }
+        f[m + g] |= full64;
+    }
+    return wp::vec3i(0, nbox, nsam);
+#endif
+"""
+
+
+@wp.func_native(_UNIT)
+def unit_walk(pl: wp.mat33d, p: wp.vec3d, tie: wp.float64, sxyz: wp.array[wp.float64], bxyz: wp.array[wp.float64],
+              hxyz: wp.array[wp.float64], nb: int, off16: int, off4: int, scratch: wp.array2d[wp.int32],
+              row: int) -> wp.vec3i:
+    """A whole triangle's cone ``pl`` over a row with flags, as the scalar walk of
+    :func:`.regions.make_over_samples` marks it (the same flags, tie and counts; on a tie the
+    flags may differ, the receiver then casts rays): a run of 64 at a time, its runs of 16 in a
+    4-wide vector, their runs of 4 in a 16-wide one, the straddled runs' samples 16 at a time.
+    ``(-1, 0, 0)`` under CUDA, where ``M`` is not a multiple of 64 or the row is strided (the
+    caller walks it itself)."""
     ...
