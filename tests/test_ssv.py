@@ -809,13 +809,14 @@ def _walk_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.
                                   inp.off16, inp.off4, scratch, 2 * i + 1, 0)
 
 
-@pytest.mark.parametrize("m", [64, 200, 256, 320])
+@pytest.mark.parametrize("m", [64, 128, 200, 256, 320])
 def test_edge_walk_decides_as_the_scalar_walk(m):
     """simd.edge_walk (box levels of 64 and 16 in vectors, then the straddled runs) against the
     scalar walk of regions.make_over_samples, bit for bit: counters, tie flag, box and sample
     counts. Cones of planes through a receiver and points around a rect light's samples (boxes
     outside, inside and straddled at both levels), ties placed exactly on a box's or a sample's
-    computed value, M with a short last run (200) and with two groups of 64-boxes (320)."""
+    computed value, M with a short last run (200) and with two groups of 64-boxes (320); at M = 64
+    (one run of 64) both are the scalar walk."""
     rng = np.random.default_rng(m)
     light = ws.RectLight(center=(0.0, 0.0, 3.0), normal=(0.0, 0.0, -1.0), u_axis=(1.0, 0.0, 0.0), width=2.0,
                          height=1.5)
