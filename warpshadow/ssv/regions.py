@@ -119,8 +119,9 @@ def make_over_samples(mark: bool, simd: bool = True):
     counts; on a tie the counters of runs decided before it may differ, and the receiver casts
     rays). Blobs / bunny 64 x 64, one thread, CPU time, old and new alternated 9 times in one
     process: M = 256 0.117 -> 0.093 s / 0.025 -> 0.021 s. Not where there is one run of 64 only
-    (M <= 64): blobs / bunny 128 x 128, one thread, wall, alternated 5 times, 0.199 -> 0.232 s /
-    0.052 -> 0.059 s with it (the 16-wide vector a quarter used). A whole
+    (M <= 64, the 16-wide vector a quarter used): there, with it against without, integrate
+    stage, blobs / bunny 128 x 128, one thread, alternated 7 times in one process, 0.212 / 0.211 s
+    and 0.060 / 0.056 s. A whole
     triangle's walk (``M`` a multiple of 64) goes to :func:`.simd.unit_walk`: a run of 64 at a
     time, its runs of 16 in a 4-wide vector, theirs of 4 in a 16-wide one, the straddled runs'
     samples 16 at a time, flags read and set as the scalar walk does (soup / slivers 64 x 64, one
@@ -145,7 +146,7 @@ def make_over_samples(mark: bool, simd: bool = True):
              hxyz: wp.array[wp.float64], off16: int, off4: int, scratch: wp.array2d[wp.int32], row: int,
              flagged: int) -> wp.vec3i:
         if wp.static(simd and not mark):
-            if flagged == 0 and off16 > 1:  # one run of 64 (M <= 64): the scalar walk is faster
+            if flagged == 0 and off16 > 1:  # one run of 64 (M <= 64): the scalar walk is as fast
                 walked = edge_walk(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch, row)
                 if walked[0] >= 0:
                     return walked
