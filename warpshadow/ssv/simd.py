@@ -1,5 +1,9 @@
-"""A run of 16 light samples against an edge's region in vectors (clang's vector extensions in a
-native snippet: Warp's code generator writes scalar code), for :func:`.regions.make_over_samples`.
+"""Regions of light samples walked in vectors (clang's vector extensions in native snippets: Warp's
+code generator writes scalar code), for :func:`.regions.make_over_samples`: a run of 16 samples
+against an edge's region (:func:`run16`, :func:`run16_one`), an edge's whole walk over the box
+levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`). Each makes the decisions of
+the scalar walk it replaces, from the same values: ``tests/test_ssv.py`` compares them bit for
+bit, ties placed exactly on computed box and sample values.
 
 :func:`run16` and :func:`run16_one` settle samples ``lo .. lo + 15`` of a row as the scalar loop
 of :func:`.regions.make_over_samples` does, with the same operations in the same order and
