@@ -771,3 +771,97 @@ def test_volume_classes_in_vectors_equal_the_scalar_steps(rng):
     assert np.array_equal(a, b)
     for cls in (0, 1, 2):
         assert (a[:, 0] == cls).sum() > 50
+
+
+def _predicate_pair_kernel():
+    import warp as wp
+
+    from warpshadow.geom import edge_value_point, seg_tri_blocked_point, to_f64
+    from warpshadow.hpc.traversal import planes_blocked, predicate_planes
+
+    @wp.kernel(enable_backward=False)
+    def pair(p: wp.array[wp.vec3], l: wp.array[wp.vec3], v: wp.array[wp.vec3], a: wp.array[wp.int32],
+             b: wp.array[wp.int32], va: wp.array2d[wp.float64], vb: wp.array2d[wp.float64]):
+        i = wp.tid()
+        v0, v1, v2 = v[3 * i], v[3 * i + 1], v[3 * i + 2]
+        a[i] = wp.where(seg_tri_blocked_point(p[i], l[i], v0, v1, v2), 1, 0)
+        pl = predicate_planes(v0, v1, v2, l[i])
+        b[i] = wp.where(planes_blocked(pl, p[i]), 1, 0)
+        x0, x1, x2, pd, ld = to_f64(v0), to_f64(v1), to_f64(v2), to_f64(p[i]), to_f64(l[i])
+        n = wp.cross(x1 - x0, x2 - x0)
+        va[i, 0] = wp.dot(n, pd - x0)
+        va[i, 1] = wp.dot(n, ld - x0)
+        va[i, 2] = edge_value_point(ld, x0, x1, pd)
+        va[i, 3] = edge_value_point(ld, x1, x2, pd)
+        va[i, 4] = edge_value_point(ld, x0, x2, pd)
+        vb[i, 0] = wp.dot(pl.n, pd - pl.a)
+        vb[i, 1] = pl.sl
+        vb[i, 2] = wp.dot(pl.e01, pd - pl.l)
+        vb[i, 3] = wp.dot(pl.e12, pd - pl.l)
+        vb[i, 4] = wp.dot(pl.e02, pd - pl.l)
+
+    return pair
+
+
+def test_predicate_planes_per_sample_equal_the_shared_predicate_bit_for_bit(rng):
+    """The predicate with its receiver-independent planes computed once per triangle and sample
+    (``traversal.predicate_planes`` / ``planes_blocked``, what a leaf's receivers share) gives
+    ``geom.seg_tri_blocked_point``'s answer and its five plane values bit for bit: random segments,
+    receivers on the triangle's plane, segments through an edge or a vertex (ties, where a rounding
+    difference would flip the answer), receivers at the vertices, degenerate triangles; both answers
+    are reached."""
+    import warp as wp
+
+    pair = _predicate_pair_kernel()
+    n = 6000
+    tri = rng.normal(size=(n, 3, 3)).astype(np.float32)
+    tri[n - 300:, 2] = tri[n - 300:, 1]  # degenerate: two equal vertices
+    tri = np.sort(tri.view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1).view(np.float32)
+    tri = tri.reshape(n, 3, 3)
+    lgt = (rng.normal(size=(n, 3)) * 3.0).astype(np.float32)
+    w = rng.dirichlet([1.0, 1.0, 1.0], n)
+    hit = np.einsum("nk,nkd->nd", w, tri.astype(np.float64))
+    far = rng.uniform(0.2, 3.0, (n, 1))
+    p = hit + (hit - lgt) * far  # behind the triangle, through its interior
+    k = np.arange(n)
+    s = k % 6 == 1  # through an edge: the edge's midpoint
+    mid = 0.5 * (tri[:, 0] + tri[:, 1]).astype(np.float64)
+    p[s] = (mid + (mid - lgt) * far)[s]
+    s = k % 6 == 2  # through a vertex
+    p[s] = (tri[:, 2] + (tri[:, 2] - lgt) * far)[s]
+    s = k % 6 == 3  # on the triangle's plane
+    p[s] = (hit + np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]) * 0.0 + (tri[:, 1] - tri[:, 0]) * far)[s]
+    s = k % 6 == 4  # at a vertex
+    p[s] = tri[s, 1]
+    s = k % 6 == 5  # anywhere
+    p[s] = rng.normal(size=(s.sum(), 3)) * 3.0
+    p = p.astype(np.float32)
+    a, b = wp.zeros(n, dtype=wp.int32), wp.zeros(n, dtype=wp.int32)
+    va, vb = wp.zeros((n, 5), dtype=wp.float64), wp.zeros((n, 5), dtype=wp.float64)
+    wp.launch(pair, dim=n, inputs=[wp.array(p, dtype=wp.vec3), wp.array(lgt, dtype=wp.vec3),
+                                   wp.array(tri.reshape(-1, 3), dtype=wp.vec3)], outputs=[a, b, va, vb])
+    a, b, va, vb = a.numpy(), b.numpy(), va.numpy(), vb.numpy()
+    assert np.array_equal(a, b)
+    assert np.array_equal(va.view(np.int64), vb.view(np.int64))
+    assert 500 < a.sum() < n - 500
+    assert (va == 0.0).sum() > 100  # ties reached
+
+
+def test_lowest_bit_of_every_position():
+    """``traversal._lowest_bit`` (the receivers' candidate bits walked in order) on every single
+    bit and on words with more bits set above it."""
+    import warp as wp
+
+    from warpshadow.hpc.traversal import _lowest_bit
+
+    @wp.kernel(enable_backward=False)
+    def low(x: wp.array[wp.uint64], out: wp.array[wp.int32]):
+        i = wp.tid()
+        out[i] = _lowest_bit(x[i])
+
+    words = [np.uint64(1) << np.uint64(k) for k in range(64)]
+    words += [(np.uint64(1) << np.uint64(k)) | np.uint64(0x8000000000000000) for k in range(64)]
+    words += [np.uint64(0xFFFFFFFFFFFFFFFF) << np.uint64(k) for k in range(64)]
+    out = wp.zeros(len(words), dtype=wp.int32)
+    wp.launch(low, dim=len(words), inputs=[wp.array(np.array(words, np.uint64), dtype=wp.uint64)], outputs=[out])
+    assert out.numpy().tolist() == list(range(64)) * 3

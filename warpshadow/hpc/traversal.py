@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from ..geom import seg_tri_blocked_point, to_f64
+from ..geom import edges_inside, opposite_sides, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
 from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
                       _plane, _point_in, _rect_misses, build_side, classify, cluster_out, proj_bounds, proj_out)
@@ -31,41 +31,120 @@ _N_COUNTERS = len(_COUNTERS)
 # --- casting --------------------------------------------------------------------------------------
 
 
+@wp.struct
+class Planes:
+    """The predicate's planes for one triangle and one light sample (:func:`predicate_planes`)."""
+
+    a: wp.vec3d  # the sorted triangle's first vertex
+    l: wp.vec3d  # the sample
+    n: wp.vec3d  # the triangle's normal, (v1 - v0) x (v2 - v0)
+    sl: wp.float64  # the sample's value of the triangle's plane
+    e01: wp.vec3d  # each sorted edge's plane through the sample: (lo - l) x (hi - l)
+    e12: wp.vec3d
+    e02: wp.vec3d
+
+
+@wp.func
+def predicate_planes(v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, l32: wp.vec3) -> Planes:
+    """What :func:`geom.seg_tri_blocked_point` computes for the triangle ``v0 < v1 < v2`` and the
+    sample ``l32`` before it looks at the receiver, by the same operations on the same operands
+    (``geom.edge_value_point``'s cross products, the plane's normal and its value at the sample),
+    so that :func:`planes_blocked` gives its answer bit for bit: it builds four cross products per
+    receiver, which a leaf's receivers share for one triangle and sample."""
+    pl = Planes()
+    a = to_f64(v0)
+    b = to_f64(v1)
+    c = to_f64(v2)
+    l = to_f64(l32)
+    pl.a = a
+    pl.l = l
+    pl.n = wp.cross(b - a, c - a)
+    pl.sl = wp.dot(pl.n, l - a)
+    pl.e01 = wp.cross(a - l, b - l)
+    pl.e12 = wp.cross(b - l, c - l)
+    pl.e02 = wp.cross(a - l, c - l)
+    return pl
+
+
+@wp.func
+def planes_blocked(pl: Planes, p32: wp.vec3) -> bool:
+    """:func:`geom.seg_tri_blocked_point` for the receiver ``p32`` from :func:`predicate_planes`."""
+    p = to_f64(p32)
+    if not opposite_sides(wp.dot(pl.n, p - pl.a), pl.sl):
+        return False
+    return edges_inside(wp.dot(pl.e01, p - pl.l), wp.dot(pl.e12, p - pl.l), wp.dot(pl.e02, p - pl.l))
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffsll((long long)x) - 1;
+#else
+    return __builtin_ctzll(x);
+#endif
+""")
+def _lowest_bit(x: wp.uint64) -> int:
+    """The index of the lowest set bit of ``x`` (not zero)."""
+    ...
+
+
+@wp.func
+def _test_receiver(u: int, leaf: int, g: int, bit: wp.uint32, i: int, slot: int, pl: Planes, tree: Tree,
+                   store: Store, counts: _Counts):
+    """The predicate at the leaf's receiver ``i`` unless its bit is known set; returns the counts,
+    the leaf's block (allocated on its first blocked receiver) and 0 where the unit's stretch ran
+    out (flagged; the caller stops)."""
+    span = tree.span[leaf]
+    base = store.offset[u]
+    k = i - span[0]
+    if slot >= 0:
+        if (store.pool[base + slot + k] & bit) != wp.uint32(0):
+            return counts, slot, 1
+    counts[4] += wp.int64(1)
+    if planes_blocked(pl, tree.positions[i]):
+        if slot < 0:
+            need = span[1] - span[0]
+            cur = store.cursor[u]
+            if cur + need > store.capacity[u]:
+                store.overflow[u] = 1
+                return counts, slot, 0
+            slot = cur
+            store.cursor[u] = cur + need
+            store.slot[leaf, g] = slot
+        w = base + slot + k
+        store.pool[w] = store.pool[w] | bit
+        counts[2] += wp.int64(1)
+    return counts, slot, 1
+
+
 @wp.func
 def test_receivers(u: int, leaf: int, g: int, j: int, cand: wp.uint64, tree: Tree, light: LightSet, tris: Tris, t: int,
                    store: Store, counts: _Counts) -> _Counts:
     """The predicate for sample ``j`` at the receivers of ``leaf`` not yet known blocked, of those
-    in ``cand`` (bit ``k``: the leaf's ``k``-th receiver; receivers past the 64th are always in)."""
+    in ``cand`` (bit ``k``: the leaf's ``k``-th receiver; receivers past the 64th are always in),
+    in the leaf's order. The planes that do not depend on the receiver once per call
+    (:func:`predicate_planes`), and only the receivers in ``cand`` visited (by their bits): a call
+    tests about 3 receivers of a leaf's 16 on the dense rows."""
     span = tree.span[leaf]
+    size = span[1] - span[0]
+    if size <= 0:
+        return counts
+    rest = cand & (~wp.uint64(0) >> wp.uint64(64 - wp.min(size, 64)))
+    if rest == wp.uint64(0) and size <= 64:
+        return counts
     bit = wp.uint32(1) << wp.uint32(j - 32 * g)
     slot = store.slot[leaf, g]
-    base = store.offset[u]
-    l = light.points[j]
-    v0 = tris.verts[3 * t]
-    v1 = tris.verts[3 * t + 1]
-    v2 = tris.verts[3 * t + 2]
-    for i in range(span[0], span[1]):
-        k = i - span[0]
-        if k < 64:
-            if (cand & (wp.uint64(1) << wp.uint64(k))) == wp.uint64(0):
-                continue
-        if slot >= 0:
-            if (store.pool[base + slot + k] & bit) != wp.uint32(0):
-                continue
-        counts[4] += wp.int64(1)
-        if seg_tri_blocked_point(tree.positions[i], l, v0, v1, v2):
-            if slot < 0:
-                need = span[1] - span[0]
-                cur = store.cursor[u]
-                if cur + need > store.capacity[u]:
-                    store.overflow[u] = 1
-                    return counts
-                slot = cur
-                store.cursor[u] = cur + need
-                store.slot[leaf, g] = slot
-            w = base + slot + k
-            store.pool[w] = store.pool[w] | bit
-            counts[2] += wp.int64(1)
+    pl = predicate_planes(tris.verts[3 * t], tris.verts[3 * t + 1], tris.verts[3 * t + 2], light.points[j])
+    ok = int(1)
+    while rest != wp.uint64(0):
+        k = _lowest_bit(rest)
+        rest = rest & (rest - wp.uint64(1))
+        counts, slot, ok = _test_receiver(u, leaf, g, bit, span[0] + k, slot, pl, tree, store, counts)
+        if ok == 0:
+            return counts
+    for i in range(span[0] + 64, span[1]):
+        counts, slot, ok = _test_receiver(u, leaf, g, bit, i, slot, pl, tree, store, counts)
+        if ok == 0:
+            return counts
     return counts
 
 
