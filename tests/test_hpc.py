@@ -865,3 +865,53 @@ def test_lowest_bit_of_every_position():
     out = wp.zeros(len(words), dtype=wp.int32)
     wp.launch(low, dim=len(words), inputs=[wp.array(np.array(words, np.uint64), dtype=wp.uint64)], outputs=[out])
     assert out.numpy().tolist() == list(range(64)) * 3
+
+
+def test_receivers_in_vectors_equal_the_shared_predicate_bit_for_bit(rng):
+    """A leaf's receivers decided four at a time (``traversal._blocked_lanes``, every count from 1
+    to 64, so partial last vectors too) give ``geom.seg_tri_blocked_point``'s answer for each one:
+    receivers behind the triangle, through its edges and vertices, on its plane, at its vertices
+    and anywhere, light samples on either side; both answers reached."""
+    import warp as wp
+
+    from warpshadow.geom import seg_tri_blocked_point
+    from warpshadow.hpc.traversal import _blocked_lanes, predicate_planes
+
+    @wp.kernel(enable_backward=False)
+    def pair(p: wp.array[wp.vec3], l: wp.array[wp.vec3], v: wp.array[wp.vec3], count: wp.array[wp.int32],
+             a: wp.array[wp.uint64], b: wp.array[wp.uint64]):
+        i = wp.tid()
+        v0, v1, v2 = v[3 * i], v[3 * i + 1], v[3 * i + 2]
+        ref = wp.uint64(0)
+        for k in range(count[i]):
+            if seg_tri_blocked_point(p[64 * i + k], l[i], v0, v1, v2):
+                ref = ref | (wp.uint64(1) << wp.uint64(k))
+        a[i] = ref
+        b[i] = _blocked_lanes(predicate_planes(v0, v1, v2, l[i]), p, 64 * i, count[i])
+
+    n = 1500
+    tri = rng.normal(size=(n, 3, 3)).astype(np.float32)
+    tri = np.sort(tri.view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1).view(np.float32)
+    tri = tri.reshape(n, 3, 3)
+    lgt = (rng.normal(size=(n, 3)) * 3.0).astype(np.float32)
+    t64 = tri.astype(np.float64)[:, None]  # (n, 1, 3, 3)
+    w = rng.dirichlet([1.0, 1.0, 1.0], (n, 64))
+    hit = np.einsum("nrk,nkd->nrd", w, tri.astype(np.float64))
+    kind = rng.integers(0, 6, (n, 64))
+    mid = 0.5 * (t64[:, :, 0] + t64[:, :, 1])
+    through = np.select([kind[..., None] == 1, kind[..., None] == 2], [np.broadcast_to(mid, hit.shape),
+                                                                      np.broadcast_to(t64[:, :, 2], hit.shape)], hit)
+    far = rng.uniform(0.2, 3.0, (n, 64, 1))
+    p = through + (through - lgt[:, None]) * far
+    p = np.where(kind[..., None] == 3, hit + (t64[:, :, 1] - t64[:, :, 0]) * far, p)  # on the plane
+    p = np.where(kind[..., None] == 4, np.broadcast_to(t64[:, :, 1], hit.shape), p)  # at a vertex
+    p = np.where(kind[..., None] == 5, rng.normal(size=hit.shape) * 3.0, p)
+    count = np.concatenate([np.arange(1, 65), rng.integers(1, 65, n - 64)]).astype(np.int32)
+    a, b = wp.zeros(n, dtype=wp.uint64), wp.zeros(n, dtype=wp.uint64)
+    wp.launch(pair, dim=n, inputs=[wp.array(p.reshape(-1, 3).astype(np.float32), dtype=wp.vec3),
+                                   wp.array(lgt, dtype=wp.vec3), wp.array(tri.reshape(-1, 3), dtype=wp.vec3),
+                                   wp.array(count, dtype=wp.int32)], outputs=[a, b])
+    a, b = a.numpy(), b.numpy()
+    assert np.array_equal(a, b)
+    ones = sum(bin(int(x)).count("1") for x in a)
+    assert 0.1 * count.sum() < ones < 0.9 * count.sum()
