@@ -868,8 +868,9 @@ def test_lowest_bit_of_every_position():
 
 
 def test_receivers_in_vectors_equal_the_shared_predicate_bit_for_bit(rng):
-    """A leaf's receivers decided four at a time (``traversal._blocked_lanes``, every count from 1
-    to 64, so partial last vectors too) give ``geom.seg_tri_blocked_point``'s answer for each one:
+    """A leaf's candidate receivers decided four at a time (``traversal._blocked_lanes``: leaves of
+    every size from 1 to 64, all receivers, every other or every third a candidate, so short last
+    vectors too) give ``geom.seg_tri_blocked_point``'s answer for each one:
     receivers behind the triangle, through its edges and vertices, on its plane, at its vertices
     and anywhere, light samples on either side; both answers reached."""
     import warp as wp
@@ -887,7 +888,11 @@ def test_receivers_in_vectors_equal_the_shared_predicate_bit_for_bit(rng):
             if seg_tri_blocked_point(p[64 * i + k], l[i], v0, v1, v2):
                 ref = ref | (wp.uint64(1) << wp.uint64(k))
         a[i] = ref
-        b[i] = _blocked_lanes(predicate_planes(v0, v1, v2, l[i]), p, 64 * i, count[i])
+        cand = ~wp.uint64(0) >> wp.uint64(64 - count[i])
+        if i % 2 == 1:  # every other receiver a candidate, then every third
+            cand = cand & wp.where(i % 4 == 1, wp.uint64(0x5555555555555555), wp.uint64(0x9249249249249249))
+        b[i] = _blocked_lanes(predicate_planes(v0, v1, v2, l[i]), p, 64 * i, cand)
+        a[i] = ref & cand
 
     n = 1500
     tri = rng.normal(size=(n, 3, 3)).astype(np.float32)

@@ -5,11 +5,14 @@ paper's optimisations it keeps.
 
 The predicate at a leaf (:func:`test_receivers`, a third of the cast's cycles on the dense rows
 before this) takes the planes that depend only on the triangle and the sample once per call
-(:func:`predicate_planes`), visits only the candidate receivers, and where there are at least
-``LANES_MIN`` of them decides them four at a time in float64 vectors (:func:`_blocked_lanes`, the
-scalar operations lane by lane): the shared predicate's answer bit for bit (tests compare them on
+(:func:`predicate_planes`), visits only the candidate receivers, and decides them four at a time
+in float64 vectors (:func:`_blocked_lanes`, gathered by their bits, the scalar operations lane by
+lane): the shared predicate's answer bit for bit (tests compare them on
 random and tie inputs). Measured (locked, old and new alternated in one process, wall medians of 3,
-1 / 2 threads): blobs 2.03 -> 1.58 s / 1.04 -> 0.86 s, bunny 0.78 -> 0.67 s / 0.43 -> 0.40 s.
+1 / 2 threads, with the lanes taken only from four candidates): blobs 2.03 -> 1.58 s / 1.04 -> 0.86 s,
+bunny 0.78 -> 0.67 s / 0.43 -> 0.40 s; candidates gathered into the lanes from one (the bunny's
+calls test about 2.8 receivers): bunny 0.82 -> 0.67 s / 0.45 -> 0.38 s, city 0.62 -> 0.56 s /
+0.37 -> 0.36 s.
 """
 
 from __future__ import annotations
@@ -125,9 +128,8 @@ def _test_receiver(u: int, leaf: int, g: int, bit: wp.uint32, i: int, slot: int,
 
 
 #: Whether :func:`test_receivers` decides a leaf's candidate receivers four at a time in float64
-#: vectors on the CPU (:func:`_blocked_lanes`) where it has at least ``LANES_MIN`` of them.
+#: vectors on the CPU (:func:`_blocked_lanes`; leaves of at most 64 receivers).
 SIMD_RECEIVERS = True
-LANES_MIN = 4
 
 _LANES_SNIPPET = """
 {
@@ -137,7 +139,8 @@ _LANES_SNIPPET = """
     const float* P = (const float*)wp::address(positions, first);
     unsigned long long hits = 0;
 #if defined(__CUDA_ARCH__)
-    for (int k = 0; k < count; ++k) {
+    for (unsigned long long c = cand; c != 0; c &= c - 1) {
+        const int k = __ffsll((long long)c) - 1;
         const double x = P[3 * k], y = P[3 * k + 1], z = P[3 * k + 2];
         const double ax = x - pl.a[0], ay = y - pl.a[1], az = z - pl.a[2];
         const double sp = pl.n[0] * ax + pl.n[1] * ay + pl.n[2] * az;
@@ -153,10 +156,14 @@ _LANES_SNIPPET = """
     typedef double d4 __attribute__((ext_vector_type(4)));
     typedef long l4 __attribute__((ext_vector_type(4)));  // what a d4 comparison gives
     const double sl = pl.sl;
-    for (int k0 = 0; k0 < count; k0 += 4) {
+    unsigned long long c = cand;
+    while (c != 0) {
+        int ks[4], nk = 0;
+        for (; c != 0 && nk < 4; c &= c - 1)
+            ks[nk++] = __builtin_ctzll(c);
         d4 x, y, z;
         for (int j = 0; j < 4; ++j) {
-            const int k = k0 + j < count ? k0 + j : count - 1;  // past the end: the last one again
+            const int k = ks[j < nk ? j : nk - 1];  // past the last candidate: that one again
             x[j] = P[3 * k];
             y[j] = P[3 * k + 1];
             z[j] = P[3 * k + 2];
@@ -171,8 +178,8 @@ _LANES_SNIPPET = """
         const l4 cross = sl < 0.0 ? (sp > zero) : (sl > 0.0 ? (sp < zero) : (l4)0);
         const l4 in = ((e01 >= zero) & (e12 >= zero) & (e02 < zero)) | ((e01 < zero) & (e12 < zero) & (e02 >= zero));
         const l4 hit = cross & in;
-        for (int j = 0; j < 4 && k0 + j < count; ++j)
-            hits |= (unsigned long long)(hit[j] & 1) << (k0 + j);
+        for (int j = 0; j < nk; ++j)
+            hits |= (unsigned long long)(hit[j] & 1) << ks[j];
     }
 #endif
     return hits;
@@ -181,22 +188,23 @@ _LANES_SNIPPET = """
 
 
 @wp.func_native(_LANES_SNIPPET)
-def _blocked_lanes(pl: Planes, positions: wp.array[wp.vec3], first: int, count: int) -> wp.uint64:
-    """Bit ``k`` set where :func:`planes_blocked` holds for ``positions[first + k]``, ``k <
-    count <= 64``: four receivers at once in 4-wide float64 vectors, each lane the scalar code's
+def _blocked_lanes(pl: Planes, positions: wp.array[wp.vec3], first: int, cand: wp.uint64) -> wp.uint64:
+    """Bit ``k`` set where :func:`planes_blocked` holds for ``positions[first + k]``, of the bits
+    ``k`` set in ``cand``: four of those receivers at once in 4-wide float64 vectors (gathered by
+    their bits; a last vector short of four repeats its last receiver), each lane the scalar code's
     operations (``p - a``, ``p - l`` and the dot products in ``wp::dot``'s expression form, so
     contracted into FMAs exactly as it is; :func:`geom.edges_inside`'s tie rule written out: ``e *
     1 > 0 or e == 0`` is ``e >= 0``, ``e * -1 > 0`` is ``e < 0``). The scalar loop where compiled
-    for CUDA. Receivers that are not candidates are decided too (it changes no answer)."""
+    for CUDA."""
     ...
 
 
 @wp.func
-def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, hits: wp.uint64, slot: int, tree: Tree,
+def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl: Planes, slot: int, tree: Tree,
                  store: Store, counts: _Counts) -> _Counts:
-    """What :func:`_test_receiver` records for each of the candidates ``cand`` of a leaf of at most
-    64 receivers, given the ones the predicate blocks (``hits``): the same block, bits and counters
-    (a candidate already known blocked is not counted as tested)."""
+    """What :func:`_test_receiver` does for each of the candidates ``cand`` of a leaf of at most 64
+    receivers, the predicate decided by :func:`_blocked_lanes` for those not known blocked: the
+    same block, bits and counters."""
     span = tree.span[leaf]
     base = store.offset[u]
     tested = cand
@@ -208,7 +216,9 @@ def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, hit
             if (store.pool[base + slot + k] & bit) != wp.uint32(0):
                 tested = tested & ~(wp.uint64(1) << wp.uint64(k))
     counts[4] += wp.int64(_popcount(wp.uint32(tested & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(tested >> wp.uint64(32))))
-    h = hits & tested
+    if tested == wp.uint64(0):
+        return counts
+    h = _blocked_lanes(pl, tree.positions, span[0], tested)
     while h != wp.uint64(0):
         k = _lowest_bit(h)
         h = h & (h - wp.uint64(1))
@@ -247,9 +257,8 @@ def test_receivers(u: int, leaf: int, g: int, j: int, cand: wp.uint64, tree: Tre
     pl = predicate_planes(tris.verts[3 * t], tris.verts[3 * t + 1], tris.verts[3 * t + 2], light.points[j])
     ok = int(1)
     if wp.static(SIMD_RECEIVERS):
-        if size <= 64 and _popcount(wp.uint32(rest & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(rest >> wp.uint64(32))) >= LANES_MIN:
-            return _record_hits(u, leaf, g, bit, rest, _blocked_lanes(pl, tree.positions, span[0], size) & rest, slot,
-                                tree, store, counts)
+        if size <= 64:
+            return _record_hits(u, leaf, g, bit, rest, pl, slot, tree, store, counts)
     while rest != wp.uint64(0):
         k = _lowest_bit(rest)
         rest = rest & (rest - wp.uint64(1))
