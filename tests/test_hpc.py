@@ -266,7 +266,10 @@ def test_clusters_cull_for_all_their_triangles(rng):
     scene, rec = _dense_scene(rng, count=4)
     light = DENSE_LIGHTS["far"]
     kw = {"samples": 32, "seed": 1, "threads": 1}
-    base = {"units_per_thread": 2, "cluster_split": 64}
+    # split_size 64 (the default until the leaves' predicate went to vectors): with 32 the whole
+    # light's descent goes one level deeper for clusters and single triangles alike, and the
+    # ratio below sits at 2.99x
+    base = {"units_per_thread": 2, "cluster_split": 64, "split_size": 64}
     off = hpc(scene, rec, light, config=HpcConfig(cluster_size=1, **base), **kw)
     on = hpc(scene, rec, light, config=HpcConfig(cluster_size=16, **base), **kw)
     _assert_same(on, off, rec, "hpc without clusters")

@@ -72,16 +72,23 @@ class HpcConfig:
             2.73 / 2.69 / 2.60 / 2.92 s on the blobs, 1.08 / 0.94 / 0.98 / 0.97 / 2.07 on the bunny,
             0.72 / 0.69 / 0.68 / 0.68 / 2.30 on the city and 2.98 / 1.98 / 1.87 / 1.87 / 2.03 on
             ``spheres200k:2``.
-        The defaults: split_size 64 was the fastest of 16, 64 and 256 on the city (1.30 s against
-        1.41 s for 256 at 256^2, M = 256, one thread); on the Cornell box 256 is faster (0.25 s
-        against 0.28 s at 512^2); leaf_size 16 beat 8 on the city. On small versions of the dense
+        The defaults: split_size 32 since the predicate at the leaves got cheaper (vector lanes,
+        :mod:`.traversal`): 64 / 32 / 16 / 64 / 32 alternated in one locked run (one thread, wall,
+        medians of 3) took 0.082 / 0.089 / 0.100 / 0.087 / 0.094 s on the Cornell box, 0.578 /
+        0.511 / 0.498 / 0.555 / 0.502 on the city, 0.717 / 0.662 / 0.674 / 0.672 / 0.637 on the
+        bunny, 2.01 / 1.95 / 1.71 / 1.96 / 1.86 on the blobs; two threads, 64 / 32 / 64 / 32: Cornell
+        0.055 / 0.058 / 0.053 / 0.051, city 0.332 / 0.335 / 0.375 / 0.345, bunny 0.429 / 0.373 /
+        0.443 / 0.408, blobs 1.05 / 1.11 / 1.18 / 1.12 (16 was 20% slower on the Cornell box). Before
+        that, 64 was the fastest of 16, 64 and 256 on the city (1.30 s against 1.41 s for 256 at
+        256^2, M = 256, one thread); on the Cornell box 256 is faster (0.25 s against 0.28 s at
+        512^2); leaf_size 16 beat 8 on the city. On small versions of the dense
         bench rows (CPU seconds, one thread, a contended machine) leaf_size 8, split_size 256,
         cluster_split 64 and cluster_size 32 were all within 10% of the defaults or slower.
     """
 
     leaf_size: int = 16
     depth_cap: int = 40
-    split_size: int = 64
+    split_size: int = 32
     chunk_size: int = 4096
     units_per_thread: int = 16
     umbra: bool = True
