@@ -12,7 +12,8 @@ random and tie inputs). Measured (locked, old and new alternated in one process,
 1 / 2 threads, with the lanes taken only from four candidates): blobs 2.03 -> 1.58 s / 1.04 -> 0.86 s,
 bunny 0.78 -> 0.67 s / 0.43 -> 0.40 s; candidates gathered into the lanes from one (the bunny's
 calls test about 2.8 receivers): bunny 0.82 -> 0.67 s / 0.45 -> 0.38 s, city 0.62 -> 0.56 s /
-0.37 -> 0.36 s.
+0.37 -> 0.36 s. Not kept: a leaf's receivers tested against the group's volume four at a time
+(``volumes._point_in`` in lanes, in :func:`cast_leaf`): 1.01x on the bunny, 0.95x on the blobs.
 """
 
 from __future__ import annotations
