@@ -2,13 +2,25 @@
 
 See :mod:`warpshadow.hpc` for the order of the descent (whole light, groups, samples) and the
 paper's optimisations it keeps.
+
+The predicate at a leaf (:func:`test_receivers`, a third of the cast's cycles on the dense rows
+before this) takes the planes that depend only on the triangle and the sample once per call
+(:func:`predicate_planes`), visits only the candidate receivers, and decides them four at a time
+in float64 vectors (:func:`_blocked_lanes`, gathered by their bits, the scalar operations lane by
+lane): the shared predicate's answer bit for bit (tests compare them on
+random and tie inputs). Measured (locked, old and new alternated in one process, wall medians of 3,
+1 / 2 threads, with the lanes taken only from four candidates): blobs 2.03 -> 1.58 s / 1.04 -> 0.86 s,
+bunny 0.78 -> 0.67 s / 0.43 -> 0.40 s; candidates gathered into the lanes from one (the bunny's
+calls test about 2.8 receivers): bunny 0.82 -> 0.67 s / 0.45 -> 0.38 s, city 0.62 -> 0.56 s /
+0.37 -> 0.36 s. Not kept: a leaf's receivers tested against the group's volume four at a time
+(``volumes._point_in`` in lanes, in :func:`cast_leaf`): 1.01x on the bunny, 0.95x on the blobs.
 """
 
 from __future__ import annotations
 
 import warp as wp
 
-from ..geom import seg_tri_blocked_point, to_f64
+from ..geom import edges_inside, opposite_sides, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
 from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
                       _plane, _point_in, _rect_misses, build_side, classify, cluster_out, proj_bounds, proj_out)
@@ -31,41 +43,233 @@ _N_COUNTERS = len(_COUNTERS)
 # --- casting --------------------------------------------------------------------------------------
 
 
+@wp.struct
+class Planes:
+    """The predicate's planes for one triangle and one light sample (:func:`predicate_planes`)."""
+
+    a: wp.vec3d  # the sorted triangle's first vertex
+    l: wp.vec3d  # the sample
+    n: wp.vec3d  # the triangle's normal, (v1 - v0) x (v2 - v0)
+    sl: wp.float64  # the sample's value of the triangle's plane
+    e01: wp.vec3d  # each sorted edge's plane through the sample: (lo - l) x (hi - l)
+    e12: wp.vec3d
+    e02: wp.vec3d
+
+
+@wp.func
+def predicate_planes(v0: wp.vec3, v1: wp.vec3, v2: wp.vec3, l32: wp.vec3) -> Planes:
+    """What :func:`geom.seg_tri_blocked_point` computes for the triangle ``v0 < v1 < v2`` and the
+    sample ``l32`` before it looks at the receiver, by the same operations on the same operands
+    (``geom.edge_value_point``'s cross products, the plane's normal and its value at the sample),
+    so that :func:`planes_blocked` gives its answer bit for bit: it builds four cross products per
+    receiver, which a leaf's receivers share for one triangle and sample."""
+    pl = Planes()
+    a = to_f64(v0)
+    b = to_f64(v1)
+    c = to_f64(v2)
+    l = to_f64(l32)
+    pl.a = a
+    pl.l = l
+    pl.n = wp.cross(b - a, c - a)
+    pl.sl = wp.dot(pl.n, l - a)
+    pl.e01 = wp.cross(a - l, b - l)
+    pl.e12 = wp.cross(b - l, c - l)
+    pl.e02 = wp.cross(a - l, c - l)
+    return pl
+
+
+@wp.func
+def planes_blocked(pl: Planes, p32: wp.vec3) -> bool:
+    """:func:`geom.seg_tri_blocked_point` for the receiver ``p32`` from :func:`predicate_planes`."""
+    p = to_f64(p32)
+    if not opposite_sides(wp.dot(pl.n, p - pl.a), pl.sl):
+        return False
+    return edges_inside(wp.dot(pl.e01, p - pl.l), wp.dot(pl.e12, p - pl.l), wp.dot(pl.e02, p - pl.l))
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffsll((long long)x) - 1;
+#else
+    return __builtin_ctzll(x);
+#endif
+""")
+def _lowest_bit(x: wp.uint64) -> int:
+    """The index of the lowest set bit of ``x`` (not zero)."""
+    ...
+
+
+@wp.func
+def _test_receiver(u: int, leaf: int, g: int, bit: wp.uint32, i: int, slot: int, pl: Planes, tree: Tree,
+                   store: Store, counts: _Counts):
+    """The predicate at the leaf's receiver ``i`` unless its bit is known set; returns the counts,
+    the leaf's block (allocated on its first blocked receiver) and 0 where the unit's stretch ran
+    out (flagged; the caller stops)."""
+    span = tree.span[leaf]
+    base = store.offset[u]
+    k = i - span[0]
+    if slot >= 0:
+        if (store.pool[base + slot + k] & bit) != wp.uint32(0):
+            return counts, slot, 1
+    counts[4] += wp.int64(1)
+    if planes_blocked(pl, tree.positions[i]):
+        if slot < 0:
+            need = span[1] - span[0]
+            cur = store.cursor[u]
+            if cur + need > store.capacity[u]:
+                store.overflow[u] = 1
+                return counts, slot, 0
+            slot = cur
+            store.cursor[u] = cur + need
+            store.slot[leaf, g] = slot
+        w = base + slot + k
+        store.pool[w] = store.pool[w] | bit
+        counts[2] += wp.int64(1)
+    return counts, slot, 1
+
+
+#: Whether :func:`test_receivers` decides a leaf's candidate receivers four at a time in float64
+#: vectors on the CPU (:func:`_blocked_lanes`; leaves of at most 64 receivers).
+SIMD_RECEIVERS = True
+
+_LANES_SNIPPET = """
+{
+    // the plane values as planes_blocked computes them: p - a and p - l by components, each dot
+    // product in the expression form of wp::dot (a0 * b0 + a1 * b1 + a2 * b2), so that it contracts
+    // into FMAs exactly where the scalar code's does, one receiver a lane
+    const float* P = (const float*)wp::address(positions, first);
+    unsigned long long hits = 0;
+#if defined(__CUDA_ARCH__)
+    for (unsigned long long c = cand; c != 0; c &= c - 1) {
+        const int k = __ffsll((long long)c) - 1;
+        const double x = P[3 * k], y = P[3 * k + 1], z = P[3 * k + 2];
+        const double ax = x - pl.a[0], ay = y - pl.a[1], az = z - pl.a[2];
+        const double sp = pl.n[0] * ax + pl.n[1] * ay + pl.n[2] * az;
+        const double lx = x - pl.l[0], ly = y - pl.l[1], lz = z - pl.l[2];
+        const double e01 = pl.e01[0] * lx + pl.e01[1] * ly + pl.e01[2] * lz;
+        const double e12 = pl.e12[0] * lx + pl.e12[1] * ly + pl.e12[2] * lz;
+        const double e02 = pl.e02[0] * lx + pl.e02[1] * ly + pl.e02[2] * lz;
+        const bool cross = (sp > 0.0 && pl.sl < 0.0) || (sp < 0.0 && pl.sl > 0.0);
+        const bool in = (e01 >= 0.0 && e12 >= 0.0 && e02 < 0.0) || (e01 < 0.0 && e12 < 0.0 && e02 >= 0.0);
+        hits |= (unsigned long long)(cross && in) << k;
+    }
+#else
+    typedef double d4 __attribute__((ext_vector_type(4)));
+    typedef long l4 __attribute__((ext_vector_type(4)));  // what a d4 comparison gives
+    const double sl = pl.sl;
+    unsigned long long c = cand;
+    while (c != 0) {
+        int ks[4], nk = 0;
+        for (; c != 0 && nk < 4; c &= c - 1)
+            ks[nk++] = __builtin_ctzll(c);
+        d4 x, y, z;
+        for (int j = 0; j < 4; ++j) {
+            const int k = ks[j < nk ? j : nk - 1];  // past the last candidate: that one again
+            x[j] = P[3 * k];
+            y[j] = P[3 * k + 1];
+            z[j] = P[3 * k + 2];
+        }
+        const d4 ax = x - pl.a[0], ay = y - pl.a[1], az = z - pl.a[2];
+        const d4 sp = pl.n[0] * ax + pl.n[1] * ay + pl.n[2] * az;
+        const d4 lx = x - pl.l[0], ly = y - pl.l[1], lz = z - pl.l[2];
+        const d4 e01 = pl.e01[0] * lx + pl.e01[1] * ly + pl.e01[2] * lz;
+        const d4 e12 = pl.e12[0] * lx + pl.e12[1] * ly + pl.e12[2] * lz;
+        const d4 e02 = pl.e02[0] * lx + pl.e02[1] * ly + pl.e02[2] * lz;
+        const d4 zero = 0.0;
+        const l4 cross = sl < 0.0 ? (sp > zero) : (sl > 0.0 ? (sp < zero) : (l4)0);
+        const l4 in = ((e01 >= zero) & (e12 >= zero) & (e02 < zero)) | ((e01 < zero) & (e12 < zero) & (e02 >= zero));
+        const l4 hit = cross & in;
+        for (int j = 0; j < nk; ++j)
+            hits |= (unsigned long long)(hit[j] & 1) << ks[j];
+    }
+#endif
+    return hits;
+}
+"""
+
+
+@wp.func_native(_LANES_SNIPPET)
+def _blocked_lanes(pl: Planes, positions: wp.array[wp.vec3], first: int, cand: wp.uint64) -> wp.uint64:
+    """Bit ``k`` set where :func:`planes_blocked` holds for ``positions[first + k]``, of the bits
+    ``k`` set in ``cand``: four of those receivers at once in 4-wide float64 vectors (gathered by
+    their bits; a last vector short of four repeats its last receiver), each lane the scalar code's
+    operations (``p - a``, ``p - l`` and the dot products in ``wp::dot``'s expression form, so
+    contracted into FMAs exactly as it is; :func:`geom.edges_inside`'s tie rule written out: ``e *
+    1 > 0 or e == 0`` is ``e >= 0``, ``e * -1 > 0`` is ``e < 0``). The scalar loop where compiled
+    for CUDA."""
+    ...
+
+
+@wp.func
+def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl: Planes, slot: int, tree: Tree,
+                 store: Store, counts: _Counts) -> _Counts:
+    """What :func:`_test_receiver` does for each of the candidates ``cand`` of a leaf of at most 64
+    receivers, the predicate decided by :func:`_blocked_lanes` for those not known blocked: the
+    same block, bits and counters."""
+    span = tree.span[leaf]
+    base = store.offset[u]
+    tested = cand
+    if slot >= 0:
+        c = cand
+        while c != wp.uint64(0):
+            k = _lowest_bit(c)
+            c = c & (c - wp.uint64(1))
+            if (store.pool[base + slot + k] & bit) != wp.uint32(0):
+                tested = tested & ~(wp.uint64(1) << wp.uint64(k))
+    counts[4] += wp.int64(_popcount(wp.uint32(tested & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(tested >> wp.uint64(32))))
+    if tested == wp.uint64(0):
+        return counts
+    h = _blocked_lanes(pl, tree.positions, span[0], tested)
+    while h != wp.uint64(0):
+        k = _lowest_bit(h)
+        h = h & (h - wp.uint64(1))
+        if slot < 0:
+            need = span[1] - span[0]
+            cur = store.cursor[u]
+            if cur + need > store.capacity[u]:
+                store.overflow[u] = 1
+                return counts
+            slot = cur
+            store.cursor[u] = cur + need
+            store.slot[leaf, g] = slot
+        w = base + slot + k
+        store.pool[w] = store.pool[w] | bit
+        counts[2] += wp.int64(1)
+    return counts
+
+
 @wp.func
 def test_receivers(u: int, leaf: int, g: int, j: int, cand: wp.uint64, tree: Tree, light: LightSet, tris: Tris, t: int,
                    store: Store, counts: _Counts) -> _Counts:
     """The predicate for sample ``j`` at the receivers of ``leaf`` not yet known blocked, of those
-    in ``cand`` (bit ``k``: the leaf's ``k``-th receiver; receivers past the 64th are always in)."""
+    in ``cand`` (bit ``k``: the leaf's ``k``-th receiver; receivers past the 64th are always in),
+    in the leaf's order. The planes that do not depend on the receiver once per call
+    (:func:`predicate_planes`), and only the receivers in ``cand`` visited (by their bits): a call
+    tests about 3 receivers of a leaf's 16 on the dense rows."""
     span = tree.span[leaf]
+    size = span[1] - span[0]
+    if size <= 0:
+        return counts
+    rest = cand & (~wp.uint64(0) >> wp.uint64(64 - wp.min(size, 64)))
+    if rest == wp.uint64(0) and size <= 64:
+        return counts
     bit = wp.uint32(1) << wp.uint32(j - 32 * g)
     slot = store.slot[leaf, g]
-    base = store.offset[u]
-    l = light.points[j]
-    v0 = tris.verts[3 * t]
-    v1 = tris.verts[3 * t + 1]
-    v2 = tris.verts[3 * t + 2]
-    for i in range(span[0], span[1]):
-        k = i - span[0]
-        if k < 64:
-            if (cand & (wp.uint64(1) << wp.uint64(k))) == wp.uint64(0):
-                continue
-        if slot >= 0:
-            if (store.pool[base + slot + k] & bit) != wp.uint32(0):
-                continue
-        counts[4] += wp.int64(1)
-        if seg_tri_blocked_point(tree.positions[i], l, v0, v1, v2):
-            if slot < 0:
-                need = span[1] - span[0]
-                cur = store.cursor[u]
-                if cur + need > store.capacity[u]:
-                    store.overflow[u] = 1
-                    return counts
-                slot = cur
-                store.cursor[u] = cur + need
-                store.slot[leaf, g] = slot
-            w = base + slot + k
-            store.pool[w] = store.pool[w] | bit
-            counts[2] += wp.int64(1)
+    pl = predicate_planes(tris.verts[3 * t], tris.verts[3 * t + 1], tris.verts[3 * t + 2], light.points[j])
+    ok = int(1)
+    if wp.static(SIMD_RECEIVERS):
+        if size <= 64:
+            return _record_hits(u, leaf, g, bit, rest, pl, slot, tree, store, counts)
+    while rest != wp.uint64(0):
+        k = _lowest_bit(rest)
+        rest = rest & (rest - wp.uint64(1))
+        counts, slot, ok = _test_receiver(u, leaf, g, bit, span[0] + k, slot, pl, tree, store, counts)
+        if ok == 0:
+            return counts
+    for i in range(span[0] + 64, span[1]):
+        counts, slot, ok = _test_receiver(u, leaf, g, bit, i, slot, pl, tree, store, counts)
+        if ok == 0:
+            return counts
     return counts
 
 
