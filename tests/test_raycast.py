@@ -131,6 +131,9 @@ def test_occluder_cache_hits_and_changes_no_bit(rng, monkeypatch, use_lists, lig
     if light_name != "disk" and not use_lists and rc.PACKETS:
         # hard groups that walk the BVH go as one packet, which keeps no cache; the bits are the oracle's
         assert a.counters["raycast/occluder cache hits"] == 0 and a.counters["raycast/packet groups"] > 0
+    elif light_name == "disk" and not use_lists and rc.SHAFTS:
+        # so do area-light receivers, as shafts of their samples
+        assert a.counters["raycast/occluder cache hits"] == 0 and a.counters["raycast/shaft receivers"] > 0
     else:
         assert 0.1 * blocked < a.counters["raycast/occluder cache hits"] < blocked
     translucent = ws.Scene.from_arrays(pts, idx, opacity=np.full(len(idx), 0.5, np.float32))
@@ -402,3 +405,26 @@ def test_packets_of_hard_segments_equal_oracle(rng, monkeypatch, light_name):
     _assert_same(a, raycast_oracle(scene, rec, light))
     assert a.counters["raycast/packet groups"] == -(-n // rc.HARD_GROUP)
     assert 0.1 < a.visibility.mean() < 0.9
+
+
+@pytest.mark.parametrize("light_name", ["rect", "disk", "sphere"])
+@pytest.mark.parametrize("m", [1, 32, 45, 64])
+def test_shafts_of_soft_samples_equal_oracle(rng, monkeypatch, light_name, m):
+    """Area-light receivers walking the BVH with their samples as shafts (``bvh.make_shaft_any_hit``):
+    full and partial words, receivers spread so that a shaft's segments part ways, some segments
+    parallel to an axis (a receiver straight below or beside a sample); bits equal the oracle's,
+    every receiver whose list overflowed walked as shafts."""
+    monkeypatch.setattr(rc, "_probe_lists", lambda *a, **k: False)
+    pts, idx = random_soup(rng, 300, spread=1.2, size=0.3)
+    scene = ws.Scene.from_arrays(pts, idx)
+    light = LIGHTS[light_name]
+    pos = rng.uniform(-1.6, 1.6, (150, 3)).astype(np.float32)
+    s = light.sample_points(m, seed=4).astype(np.float32)
+    pos[:6] = s[0] - np.float32([0.0, 2.9, 0.0])  # the segment to sample 0 along y
+    pos[6:9] = s[-1] - np.float32([3.1, 0.0, 0.0])  # the segment to the last sample along x
+    pos[9:12] = s[m // 2] * np.float32([1.0, -1.0, 1.0])  # ... along y, from below the floor
+    rec = ws.Receivers.from_points(pos)
+    a = raycast(scene, rec, light, samples=m, seed=4)
+    _assert_same(a, raycast_oracle(scene, rec, light, samples=m, seed=4))
+    assert a.counters["raycast/shaft receivers"] == len(rec) - a.counters["raycast/gathered receivers"] > 100
+    assert 0.05 < a.visibility.mean() < 0.95

@@ -22,7 +22,9 @@ with its own box (one 6-float record, ``PrimBox``), tested before the predicate.
 Packets (:func:`make_packet_any_hit`): up to 32 segments walk the tree together, each node loaded
 once for all of them and each segment slab-tested against its entries in vectors; a segment
 tests exactly the nodes and primitives its own walk would reach, in the same order, up to its
-first hit (the same depth-first order, restricted to the nodes it meets).
+first hit (the same depth-first order, restricted to the nodes it meets). Shafts
+(:func:`make_shaft_any_hit`): the same for up to 32 segments from one start, a receiver's soft
+samples, their inverse directions kept in the thread rather than in a scratch array.
 Refit: the boxes recomputed bottom-up from new caster boxes, the topology kept
 (``ShadowPipeline`` between frames).
 
@@ -43,6 +45,8 @@ the vectors, 8-wide nodes against 4-wide (two processes in turn, one locked run 
 city vertices soft, tree soft and soup 1.08-1.17x, city vertices hard 0.89-1.13x (noise), city
 hard 0.85-0.96x (its lists' gathers), cornell and city soft within the noise. Packets of a hard
 group's 32 segments (raycast): city vertices hard 1.19x, soup hard 1.12-1.22x, tree hard 1.05x.
+Shafts of a soft receiver's samples (raycast, in-process A/B, one locked run): blobs soft 188.9 ->
+125.6 ms at one thread (Embree 0.59x -> 0.88x), city vertices soft 130.3 -> 101.5 ms.
 Not kept: a leaf's four primitive boxes in one vector test, loaded from their records (0.91-1.06x);
 entries taken nearest first by a sorting network on their entry distances (0.67-0.74x).
 
@@ -60,7 +64,7 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 __all__ = ["BINS", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap", "empty_nodes",
-           "leaf_range", "make_any_hit", "overlap_mask",
+           "bit_count", "leaf_range", "make_any_hit", "make_packet_any_hit", "make_shaft_any_hit", "overlap_mask",
            "morton_order", "incoherent", "spread3"]
 
 #: SAH bins per axis.
@@ -857,3 +861,155 @@ def make_packet_any_hit(prim_test):
         return done
 
     return packet
+
+
+#: The inverse directions of a shaft's segments (:func:`make_shaft_any_hit`): ``1 / d`` of segment
+#: ``j`` at ``3 j .. 3 j + 2``. Kept in the walking thread's registers and stack, not in a scratch
+#: array (one per receiver would cost 12 bytes a ray, 150 MB on the city's soft row).
+ShaftInv = wp.types.vector(length=3 * PACKET, dtype=wp.float32)
+
+
+def _make_shaft_entries():
+    """``shaft_entries(box, node, p, inv, m, max_t) -> NodeMasks``: as ``_packet_entries``, for
+    segments sharing their start ``p`` (``inv``: :data:`ShaftInv`). Each entry's planes less ``p``
+    are computed once a node for all segments: the same subtraction each segment's own slab test
+    makes, so the same values, then multiplied by each segment's ``1 / d``."""
+    w = WIDTH
+    snippet = f"""
+    const float* r = (const float*)wp::address(box, node);
+    wp::vec_t<{w}, wp::uint32> out;
+#if defined(__CUDA_ARCH__)
+    for (int k = 0; k < {w}; ++k) out.c[k] = 0;
+    for (int j = 0; j < 32; ++j) {{
+        if (!((m >> j) & 1u)) continue;
+        for (int k = 0; k < {w}; ++k) {{
+            float t_in = 0.0f, t_out = max_t;
+            for (int a = 0; a < 3; ++a) {{
+                float lo = r[a * {w} + k], hi = r[(a + 3) * {w} + k], iv = inv[3 * j + a];
+                float n = iv >= 0.0f ? lo : hi, f = iv >= 0.0f ? hi : lo;
+                t_in = fmaxf(t_in, (n - p[a]) * iv);
+                t_out = fminf(t_out, (f - p[a]) * iv);
+            }}
+            if (t_in <= t_out) out.c[k] |= 1u << j;
+        }}
+    }}
+#else
+{_load_boxes(w)}
+    fw dlx = lx - p[0], dly = ly - p[1], dlz = lz - p[2];
+    fw dhx = hx - p[0], dhy = hy - p[1], dhz = hz - p[2];
+    iw child = 0;
+    fw zero = 0.0f, far = max_t;
+    unsigned int mm = m;
+    while (mm) {{
+        int j = __builtin_ctz(mm);
+        mm &= mm - 1u;
+        float ix = inv[3 * j], iy = inv[3 * j + 1], iz = inv[3 * j + 2];
+        fw a = (ix >= 0.0f ? dlx : dhx) * ix, b = (iy >= 0.0f ? dly : dhy) * iy, c = (iz >= 0.0f ? dlz : dhz) * iz;
+        fw t_in = a > b ? a : b;
+        fw t_c = c > zero ? c : zero;
+        t_in = t_in > t_c ? t_in : t_c;
+        a = (ix >= 0.0f ? dhx : dlx) * ix; b = (iy >= 0.0f ? dhy : dly) * iy; c = (iz >= 0.0f ? dhz : dlz) * iz;
+        fw t_out = a < b ? a : b;
+        fw t_f = c < far ? c : far;
+        t_out = t_out < t_f ? t_out : t_f;
+        iw hit = t_in <= t_out;
+        child |= hit & (int)(1u << j);
+    }}
+    for (int k = 0; k < {w}; ++k) out.c[k] = (wp::uint32)child[k];
+#endif
+    return out;
+"""
+
+    @wp.func_native(snippet)
+    def shaft_entries(box: wp.array[NodeBoxes], node: int, p: wp.vec3, inv: ShaftInv, m: wp.uint32,
+                      max_t: float) -> NodeMasks:
+        ...
+
+    return shaft_entries
+
+
+_shaft_entries = _make_shaft_entries()
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __popc(x);
+#else
+    return __builtin_popcount(x);
+#endif
+""")
+def bit_count(x: wp.uint32) -> int:
+    """The number of set bits of ``x``."""
+    ...
+
+
+@wp.func
+def _prim_met(pb: PrimBox, p: wp.vec3, ix: float, iy: float, iz: float, max_t: float) -> bool:
+    """Whether ``p + t d`` (``1 / d`` per axis) meets the primitive box ``pb`` for some ``t`` in
+    ``[0, max_t]``: the walk's test (near and far planes by the signs, compare-and-select)."""
+    c_in = _max_fast(_max_fast((wp.where(ix >= 0.0, pb[0], pb[3]) - p[0]) * ix,
+                               (wp.where(iy >= 0.0, pb[1], pb[4]) - p[1]) * iy),
+                     _max_fast((wp.where(iz >= 0.0, pb[2], pb[5]) - p[2]) * iz, 0.0))
+    c_out = _min_fast(_min_fast((wp.where(ix >= 0.0, pb[3], pb[0]) - p[0]) * ix,
+                                (wp.where(iy >= 0.0, pb[4], pb[1]) - p[1]) * iy),
+                      _min_fast((wp.where(iz >= 0.0, pb[5], pb[2]) - p[2]) * iz, max_t))
+    return c_in <= c_out
+
+
+def make_shaft_any_hit(prim_test):
+    """``shaft(nodes, p, ends, first, count, done, verts, normals) -> uint32``: whether each of up
+    to ``PACKET`` opaque segments from the common start ``p`` to ``ends[first + j]`` (``t`` in
+    ``[0, 1]``) meets a primitive that ``prim_test(p, ends[first + j], c, verts, normals)``
+    accepts, bit ``j``; segments whose bit is set in ``done`` are taken as blocked already and not
+    walked. A receiver's soft samples: they share the start and span a narrow shaft, so they part
+    ways late. Like :func:`make_packet_any_hit`, each node is loaded once for all segments that
+    reach it, and every segment tests exactly the nodes and primitives its own walk would reach
+    before its first hit; the inverse directions live in the thread (:data:`ShaftInv`)."""
+
+    @wp.func
+    def shaft(nodes: BvhNodes, p: wp.vec3, ends: wp.array[wp.vec3], first: int, count: int, done: wp.uint32,
+              verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> wp.uint32:
+        inv = ShaftInv()
+        for j in range(count):
+            iv = inverse_direction(ends[first + j] - p)
+            inv[3 * j] = iv[0]
+            inv[3 * j + 1] = iv[1]
+            inv[3 * j + 2] = iv[2]
+        max_t = float(1.0)
+        sn = _Stack()
+        sm = _MaskStack()
+        sn[0] = 0
+        sm[0] = (~wp.uint32(0) >> wp.uint32(32 - count)) & ~done
+        top = int(1)
+        while top > 0:
+            top -= 1
+            node = sn[top]
+            m = sm[top] & ~done
+            if m == wp.uint32(0):
+                continue
+            child = _shaft_entries(nodes.box, node, p, inv, m, max_t)
+            refs = nodes.ref[node]
+            for k in range(wp.static(WIDTH)):
+                cm = child[k]
+                if cm == wp.uint32(0):
+                    continue
+                r = refs[k]
+                if r >= 0:
+                    sn[top] = r
+                    sm[top] = cm
+                    top += 1
+                    continue
+                span = leaf_range(r)
+                for c in range(span[0], span[1]):
+                    pb = nodes.pbox[c]
+                    left = cm & ~done
+                    while left != wp.uint32(0):
+                        j = lowest_bit(left)
+                        left = left & (left - wp.uint32(1))
+                        if not _prim_met(pb, p, inv[3 * j], inv[3 * j + 1], inv[3 * j + 2], max_t):
+                            continue
+                        if prim_test(p, ends[first + j], c, verts, normals):
+                            done = done | (wp.uint32(1) << wp.uint32(j))
+        return done
+
+    return shaft

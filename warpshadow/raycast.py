@@ -18,10 +18,13 @@ pay on a scene at all (casters crowding the shadow rays), a short timed probe sw
 (at its first run already where most of that run's lists overflow).
 A hard group whose list overflowed (or that takes no list) walks the BVH as one packet of its
 opaque segments (``bvh.make_packet_any_hit``: each node loaded once for the group; city vertices
-hard 1.19x, soup hard 1.12-1.22x); translucent casters go segment by segment.
+hard 1.19x, soup hard 1.12-1.22x); translucent casters go segment by segment. Likewise an
+area-light receiver whose list overflowed walks the BVH with its samples 32 at a time, as shafts
+from its position (``bvh.make_shaft_any_hit``; opaque casters, no occluder cache): blobs soft
+1.50x, city vertices soft 1.20-1.28x, tree soft 1.10x (one thread).
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
-Occluder cache. Opaque casters: a thread first tests the caster that blocked its last blocked
+Occluder cache (rays walked one at a time). Opaque casters: a thread first tests the caster that blocked its last blocked
 segment (the previous sample of the receiver, or a previous receiver of its hard group), then its
 list or the BVH. Which blocker decides an opaque segment does not matter, so no bit changes;
 translucent casters sum every crossed one and skip it. Measured 1.2-1.5x on the rows that walk the
@@ -44,7 +47,8 @@ from . import parallel
 from .bvh import STACK as _GATHER_STACK
 from .bvh import WIDTH as BVH_WIDTH
 from .bvh import (PACKET, BvhNodes, RayRec, SegmentBvh, boxes_overlap, empty_nodes, incoherent, inverse_direction,
-                  leaf_range, make_any_hit, make_packet_any_hit, morton_order, overlap_mask)
+                  bit_count, leaf_range, make_any_hit, make_packet_any_hit, make_shaft_any_hit, morton_order,
+                  overlap_mask)
 from .geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from .lights import Light
 from .receivers import Receivers
@@ -80,6 +84,9 @@ OCCLUDER_CACHE = True
 #: Whether a hard group whose list overflowed walks the BVH as one packet of segments
 #: (``bvh.make_packet_any_hit``) rather than segment by segment (opaque casters).
 PACKETS = True
+#: Whether an area-light receiver whose list overflowed walks the BVH with its samples as packets of
+#: 32 segments sharing its position (``bvh.make_shaft_any_hit``) rather than ray by ray (opaque casters).
+SHAFTS = True
 #: The lists probe stops at its first run, choosing rays, where fewer of that run's threads than
 #: this fraction gathered a list that did not overflow.
 PROBE_MIN_GATHERED = 0.25
@@ -273,6 +280,8 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
     packets = PACKETS and group > 1 and not translucent and not brute_force
     assert group <= PACKET
     packet = make_packet_any_hit(blocks)
+    shafts = SHAFTS and group == 1 and not translucent and not brute_force and not directional
+    shaft = make_shaft_any_hit(blocks)
 
     @wp.kernel(enable_backward=False, module="unique")
     def visibility_kernel(
@@ -321,6 +330,17 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                     b = (blocked >> wp.uint32(i - first)) & wp.uint32(1)
                     bits[i, 0] = b
                     visibility[i] = 1.0 - wp.float32(b)
+                cached[g] = 0
+                return
+        if wp.static(shafts):
+            if n < 0:  # the receiver's samples walk the BVH 32 at a time, sharing its position
+                p = receivers[first]
+                n_blocked = int(0)
+                for w in range(bits.shape[1]):
+                    word = shaft(bvh, p, samples, w * 32, wp.min(32, m - w * 32), wp.uint32(0), verts, normals)
+                    bits[first, w] = word
+                    n_blocked += bit_count(word)
+                visibility[first] = wp.float32(m - n_blocked) / wp.float32(m)
                 cached[g] = 0
                 return
         last_hit = int(-1)  # the caster that blocked this thread's last blocked segment (opaque)
@@ -565,6 +585,8 @@ def _run(
         counters["raycast/occluder cache hits"] = int(cached.numpy().sum())
         if hard and PACKETS and not translucent:
             counters["raycast/packet groups"] = int(np.count_nonzero(g < 0))
+        if soft and SHAFTS and not translucent:
+            counters["raycast/shaft receivers"] = int(np.count_nonzero(g < 0))
     return ShadowResult(
         method="raycast_oracle" if brute_force else "raycast",
         visibility=vis_np,
