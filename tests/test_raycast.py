@@ -132,8 +132,10 @@ def test_occluder_cache_hits_and_changes_no_bit(rng, monkeypatch, use_lists, lig
         # hard groups that walk the BVH go as one packet, which keeps no cache; the bits are the oracle's
         assert a.counters["raycast/occluder cache hits"] == 0 and a.counters["raycast/packet groups"] > 0
     elif light_name == "disk" and not use_lists and rc.SHAFTS:
-        # so do area-light receivers, as shafts of their samples
-        assert a.counters["raycast/occluder cache hits"] == 0 and a.counters["raycast/shaft receivers"] > 0
+        # area-light receivers go as shafts of 32 samples, each shaft's samples first tested against
+        # the last blocker of the receiver's previous one (here 40 samples: the last 8)
+        assert a.counters["raycast/shaft receivers"] > 0.9 * len(rec)
+        assert 0 < a.counters["raycast/occluder cache hits"] < 8 * len(rec)
     else:
         assert 0.1 * blocked < a.counters["raycast/occluder cache hits"] < blocked
     translucent = ws.Scene.from_arrays(pts, idx, opacity=np.full(len(idx), 0.5, np.float32))

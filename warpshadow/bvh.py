@@ -957,25 +957,32 @@ def _prim_met(pb: PrimBox, p: wp.vec3, ix: float, iy: float, iz: float, max_t: f
 
 
 def make_shaft_any_hit(prim_test):
-    """``shaft(nodes, p, ends, first, count, done, verts, normals) -> uint32``: whether each of up
+    """``shaft(nodes, p, ends, first, count, done, verts, normals) -> (uint32, int)``: whether each of up
     to ``PACKET`` opaque segments from the common start ``p`` to ``ends[first + j]`` (``t`` in
     ``[0, 1]``) meets a primitive that ``prim_test(p, ends[first + j], c, verts, normals)``
     accepts, bit ``j``; segments whose bit is set in ``done`` are taken as blocked already and not
-    walked. A receiver's soft samples: they share the start and span a narrow shaft, so they part
+    walked; and the last primitive found blocking (-1: none). A receiver's soft samples: they share the start and span a narrow shaft, so they part
     ways late. Like :func:`make_packet_any_hit`, each node is loaded once for all segments that
     reach it, and every segment tests exactly the nodes and primitives its own walk would reach
     before its first hit; the inverse directions live in the thread (:data:`ShaftInv`)."""
 
     @wp.func
-    def shaft(nodes: BvhNodes, p: wp.vec3, ends: wp.array[wp.vec3], first: int, count: int, done: wp.uint32,
-              verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> wp.uint32:
+    def shaft(nodes: BvhNodes, p: wp.vec3, ends: wp.array[wp.vec3], first: int, count: int, cache: int,
+              verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]):
+        hit = int(-1)
+        done = wp.uint32(0)
+        max_t = float(1.0)
         inv = ShaftInv()
         for j in range(count):
             iv = inverse_direction(ends[first + j] - p)
             inv[3 * j] = iv[0]
             inv[3 * j + 1] = iv[1]
             inv[3 * j + 2] = iv[2]
-        max_t = float(1.0)
+            if cache >= 0:
+                if _prim_met(nodes.pbox[cache], p, iv[0], iv[1], iv[2], max_t):
+                    if prim_test(p, ends[first + j], cache, verts, normals):
+                        done = done | (wp.uint32(1) << wp.uint32(j))
+        cached = bit_count(done)
         sn = _Stack()
         sm = _MaskStack()
         sn[0] = 0
@@ -1010,6 +1017,7 @@ def make_shaft_any_hit(prim_test):
                             continue
                         if prim_test(p, ends[first + j], c, verts, normals):
                             done = done | (wp.uint32(1) << wp.uint32(j))
-        return done
+                            hit = c
+        return done, hit, cached
 
     return shaft

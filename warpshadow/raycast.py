@@ -20,8 +20,10 @@ A hard group whose list overflowed (or that takes no list) walks the BVH as one 
 opaque segments (``bvh.make_packet_any_hit``: each node loaded once for the group; city vertices
 hard 1.19x, soup hard 1.12-1.22x); translucent casters go segment by segment. Likewise an
 area-light receiver whose list overflowed walks the BVH with its samples 32 at a time, as shafts
-from its position (``bvh.make_shaft_any_hit``; opaque casters, no occluder cache): blobs soft
-1.50x, city vertices soft 1.20-1.28x, tree soft 1.10x (one thread).
+from its position (``bvh.make_shaft_any_hit``; opaque casters): blobs soft 1.50x, city vertices
+soft 1.20-1.28x, tree soft 1.10x (one thread). A shaft's samples first test the last blocker of the
+receiver's previous shaft (its box, then the predicate): tree soft 1.13x, city vertices soft 1.09x,
+blobs 1.02x more (a test of each sample's predicate without the box gate: blobs 0.95x).
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
 Occluder cache (rays walked one at a time). Opaque casters: a thread first tests the caster that blocked its last blocked
@@ -87,6 +89,8 @@ PACKETS = True
 #: Whether an area-light receiver whose list overflowed walks the BVH with its samples as packets of
 #: 32 segments sharing its position (``bvh.make_shaft_any_hit``) rather than ray by ray (opaque casters).
 SHAFTS = True
+#: Whether a shaft's samples first test the last blocker the receiver's previous shaft found.
+SHAFT_CACHE = True
 #: The lists probe stops at its first run, choosing rays, where fewer of that run's threads than
 #: this fraction gathered a list that did not overflow.
 PROBE_MIN_GATHERED = 0.25
@@ -336,12 +340,19 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
             if n < 0:  # the receiver's samples walk the BVH 32 at a time, sharing its position
                 p = receivers[first]
                 n_blocked = int(0)
+                shaft_hit = int(-1)
+                shaft_cached = int(0)
                 for w in range(bits.shape[1]):
-                    word = shaft(bvh, p, samples, w * 32, wp.min(32, m - w * 32), wp.uint32(0), verts, normals)
+                    # the last blocker found first, on every sample of the next word
+                    word, found, pre = shaft(bvh, p, samples, w * 32, wp.min(32, m - w * 32), shaft_hit, verts,
+                                             normals)
+                    if wp.static(SHAFT_CACHE) and found >= 0:
+                        shaft_hit = found
+                    shaft_cached += pre
                     bits[first, w] = word
                     n_blocked += bit_count(word)
                 visibility[first] = wp.float32(m - n_blocked) / wp.float32(m)
-                cached[g] = 0
+                cached[g] = shaft_cached
                 return
         last_hit = int(-1)  # the caster that blocked this thread's last blocked segment (opaque)
         hits = int(0)
