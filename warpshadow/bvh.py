@@ -45,6 +45,9 @@ the vectors, 8-wide nodes against 4-wide (two processes in turn, one locked run 
 city vertices soft, tree soft and soup 1.08-1.17x, city vertices hard 0.89-1.13x (noise), city
 hard 0.85-0.96x (its lists' gathers), cornell and city soft within the noise. Packets of a hard
 group's 32 segments (raycast): city vertices hard 1.19x, soup hard 1.12-1.22x, tree hard 1.05x.
+A packet's primitive boxes by the signs' planes and compare-and-select (:func:`_prim_met`, as the
+walk's) rather than ``slab_enter`` (both planes, NaN-safe min/max): soup hard 1.29x, tree hard
+1.19x, city vertices hard 1.12x, city and cornell hard even (in-process A/B, one thread, two orders).
 Shafts of a soft receiver's samples (raycast, in-process A/B, one locked run): blobs soft 188.9 ->
 125.6 ms at one thread (Embree 0.59x -> 0.88x), city vertices soft 130.3 -> 101.5 ms.
 Not kept: a leaf's four primitive boxes in one vector test, loaded from their records (0.91-1.06x);
@@ -78,6 +81,9 @@ LEAF_SIZE = 4
 GREEDY_COLLAPSE = True
 #: Whether a leaf tests each primitive's own box before the predicate.
 PRIM_BOXES = True
+#: Whether a packet's segments test a primitive box by the signs' planes with compare-and-select
+#: (:func:`_prim_met`, as the walk does) rather than by :func:`slab_enter`.
+PACKET_FAST_PRIM = True
 #: Whether a node's entries are slab-tested together in ``WIDTH``-wide vectors (:func:`_make_entry_mask`).
 SIMD_ENTRIES = True
 #: Deepest traversal stack; a ``w``-wide tree ``d`` levels deep needs at most ``(w - 1) d + 1`` slots.
@@ -806,6 +812,19 @@ def lowest_bit(x: wp.uint32) -> int:
     ...
 
 
+@wp.func
+def _prim_met(pb: PrimBox, p: wp.vec3, ix: float, iy: float, iz: float, max_t: float) -> bool:
+    """Whether ``p + t d`` (``1 / d`` per axis) meets the primitive box ``pb`` for some ``t`` in
+    ``[0, max_t]``: the walk's test (near and far planes by the signs, compare-and-select)."""
+    c_in = _max_fast(_max_fast((wp.where(ix >= 0.0, pb[0], pb[3]) - p[0]) * ix,
+                               (wp.where(iy >= 0.0, pb[1], pb[4]) - p[1]) * iy),
+                     _max_fast((wp.where(iz >= 0.0, pb[2], pb[5]) - p[2]) * iz, 0.0))
+    c_out = _min_fast(_min_fast((wp.where(ix >= 0.0, pb[3], pb[0]) - p[0]) * ix,
+                                (wp.where(iy >= 0.0, pb[4], pb[1]) - p[1]) * iy),
+                      _min_fast((wp.where(iz >= 0.0, pb[5], pb[2]) - p[2]) * iz, max_t))
+    return c_in <= c_out
+
+
 def make_packet_any_hit(prim_test):
     """``packet(nodes, rays, first, count, s, max_t, verts, normals) -> uint32``: whether each of
     up to ``PACKET`` opaque segments from ``rays[first + j]``'s start to ``s`` (``RayRec``: start
@@ -815,6 +834,7 @@ def make_packet_any_hit(prim_test):
     (``_packet_entries``), and a child is taken with the segments that meet it, so every segment
     tests exactly the nodes and primitives its own walk would reach before its first hit (a
     blocked segment leaves the packet)."""
+    fast_prim = PACKET_FAST_PRIM
 
     @wp.func
     def packet(nodes: BvhNodes, rays: wp.array[RayRec], first: int, count: int, s: wp.vec3, max_t: float,
@@ -854,7 +874,10 @@ def make_packet_any_hit(prim_test):
                         left = left & (left - wp.uint32(1))
                         q = rays[first + j]
                         p = wp.vec3(q[0], q[1], q[2])
-                        if slab_enter(lo, hi, p, wp.vec3(q[3], q[4], q[5]), max_t) < 0.0:
+                        if wp.static(fast_prim):
+                            if not _prim_met(pb, p, q[3], q[4], q[5], max_t):
+                                continue
+                        elif slab_enter(lo, hi, p, wp.vec3(q[3], q[4], q[5]), max_t) < 0.0:
                             continue
                         if prim_test(p, s, c, verts, normals):
                             done = done | (wp.uint32(1) << wp.uint32(j))
@@ -941,19 +964,6 @@ _shaft_entries = _make_shaft_entries()
 def bit_count(x: wp.uint32) -> int:
     """The number of set bits of ``x``."""
     ...
-
-
-@wp.func
-def _prim_met(pb: PrimBox, p: wp.vec3, ix: float, iy: float, iz: float, max_t: float) -> bool:
-    """Whether ``p + t d`` (``1 / d`` per axis) meets the primitive box ``pb`` for some ``t`` in
-    ``[0, max_t]``: the walk's test (near and far planes by the signs, compare-and-select)."""
-    c_in = _max_fast(_max_fast((wp.where(ix >= 0.0, pb[0], pb[3]) - p[0]) * ix,
-                               (wp.where(iy >= 0.0, pb[1], pb[4]) - p[1]) * iy),
-                     _max_fast((wp.where(iz >= 0.0, pb[2], pb[5]) - p[2]) * iz, 0.0))
-    c_out = _min_fast(_min_fast((wp.where(ix >= 0.0, pb[3], pb[0]) - p[0]) * ix,
-                                (wp.where(iy >= 0.0, pb[4], pb[1]) - p[1]) * iy),
-                      _min_fast((wp.where(iz >= 0.0, pb[5], pb[2]) - p[2]) * iz, max_t))
-    return c_in <= c_out
 
 
 def make_shaft_any_hit(prim_test):
