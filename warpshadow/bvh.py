@@ -51,7 +51,10 @@ walk's) rather than ``slab_enter`` (both planes, NaN-safe min/max): soup hard 1.
 Shafts of a soft receiver's samples (raycast, in-process A/B, one locked run): blobs soft 188.9 ->
 125.6 ms at one thread (Embree 0.59x -> 0.88x), city vertices soft 130.3 -> 101.5 ms.
 Not kept: a leaf's four primitive boxes in one vector test, loaded from their records (0.91-1.06x);
-entries taken nearest first by a sorting network on their entry distances (0.67-0.74x).
+entries taken nearest first by a sorting network on their entry distances (0.67-0.74x); packets and
+shafts prefetching every entry they take before walking any (nodes and leaves: city vertices hard
+0.94-1.20x, soup and tree hard 0.94-0.96x, soft rows 0.86-0.96x; nodes alone no gain); a hard
+group's packet to a point light walked from the light as a shaft (0.97-1.03x, in-process A/B).
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add

@@ -23,7 +23,10 @@ area-light receiver whose list overflowed walks the BVH with its samples 32 at a
 from its position (``bvh.make_shaft_any_hit``; opaque casters): blobs soft 1.50x, city vertices
 soft 1.20-1.28x, tree soft 1.10x (one thread). A shaft's samples first test the last blocker of the
 receiver's previous shaft (its box, then the predicate): tree soft 1.13x, city vertices soft 1.09x,
-blobs 1.02x more (a test of each sample's predicate without the box gate: blobs 0.95x).
+blobs 1.02x more (a test of each sample's predicate without the box gate: blobs 0.95x). Not kept:
+a receiver's first sample walked alone, its blocker the first shaft's cache (tree soft 1.04x,
+blobs 0.97x, city vertices soft 0.96x); hard groups skipping the zero-budget gather that finds
+groups meeting no caster (city vertices hard 1.05-1.17x, tree 0.95-1.06x: within the noise).
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
 Occluder cache (rays walked one at a time). Opaque casters: a thread first tests the caster that blocked its last blocked
