@@ -186,6 +186,30 @@ def test_the_penumbra_test_is_sound_against_the_oracle(seed):
     assert np.count_nonzero(status == penumbra.ALL_BLOCKED) > 10 and np.count_nonzero(status == 0) > 10
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_the_penumbra_test_over_raycasts_bvh_decides_as_over_its_own_boxes(seed):
+    """Where raycast's BVH is on the scene the test walks it instead of building boxes of its own:
+    with fewer casters than ``MAX_VISITS`` both visit every caster whose box meets the shaft's, so
+    every status is the same, and sound against the oracle; no boxes of its own are built."""
+    rng = np.random.default_rng(seed)
+    soup = random_soup(rng, 40, spread=1.5, size=0.4)
+    cover = quad([(-0.6, 2.0, -0.6), (-0.6, 2.0, 0.6), (0.6, 2.0, 0.6), (0.6, 2.0, -0.6)])
+    parts = ((soup[0] + np.array([0, 1.0, 0], np.float32), soup[1]), cover)
+    light = (ws.RectLight(center=(0.1, 4.0, 0.0), normal=(0, -1, 0), width=0.3, height=0.2) if seed % 2 else
+             ws.DiskLight(center=(0.0, 4.0, 0.1), normal=(0.1, -1, 0.05), radius=0.15))
+    pos = np.column_stack([rng.uniform(-3, 3, 300), rng.uniform(-0.5, 0.5, 300), rng.uniform(-3, 3, 300)])
+    own, _ = penumbra.classify_receivers(ws.Scene.from_arrays(*merge(*parts)), pos, light)
+    scene = ws.Scene.from_arrays(*merge(*parts))
+    raycast(scene, ws.Receivers.from_points(np.zeros((0, 3), np.float32)), light, samples=64)  # its BVH alone
+    assert penumbra.RAYCAST_CASTERS in scene._device_cache
+    status, _ = penumbra.classify_receivers(scene, pos, light)
+    assert ("penumbra boxes", "cpu") not in scene._device_cache
+    assert np.array_equal(status, own)
+    ref = raycast_oracle(scene, ws.Receivers.from_points(pos), light, samples=64).blocked()
+    assert np.all(ref[status == penumbra.ALL_BLOCKED]) and not np.any(ref[status == penumbra.ALL_VISIBLE])
+    assert np.count_nonzero(status == penumbra.ALL_BLOCKED) > 10 and np.count_nonzero(status == 0) > 10
+
+
 def test_a_light_too_small_for_any_penumbra_runs_no_method():
     """A tiny light far above a square: no ground vertex lies in its penumbra (a band 1e-4 wide), so
     each one is decided by the penumbra test and no method runs on them (raycast traces only the 64

@@ -30,6 +30,9 @@ import numpy as np
 import warp as wp
 
 from . import parallel
+from .bvh import STACK as BVH_STACK
+from .bvh import WIDTH as BVH_WIDTH
+from .bvh import BvhNodes, boxes_overlap, leaf_range, overlap_mask
 from .lights import Light
 from .scene import Scene
 
@@ -41,6 +44,8 @@ __all__ = ["MARGIN_REL", "MAX_VISITS", "classify_receivers", "load"]
 MARGIN_REL = 1e-6
 #: Casters a receiver may look at before it is left undecided (a large light over a crowded scene).
 MAX_VISITS = 256
+#: Where raycast keeps its casters and BVH on a scene (``Scene.device_cache``).
+RAYCAST_CASTERS = ("raycast casters", "cpu", True)
 #: Corners of the polygon bounding a disk light (``DiskLight.polygon``).
 MAX_CORNERS = 16
 
@@ -168,8 +173,77 @@ def classify_receivers_kernel(base: int, bvh: wp.uint64, verts: wp.array[wp.vec3
         status[i] = ALL_VISIBLE
 
 
+_Stack = wp.types.vector(length=BVH_STACK, dtype=wp.int32)
+
+
+@wp.kernel(enable_backward=False)
+def classify_receivers_nodes_kernel(base: int, nodes: BvhNodes, verts: wp.array[wp.vec3],
+                                    receivers: wp.array[wp.vec3], poly: wp.array[wp.vec3d], count: int, lc: wp.vec3d,
+                                    ln: wp.vec3d, g: wp.float64, max_visits: int, status: wp.array[wp.int32],
+                                    visited: wp.array[wp.int32]):
+    """:func:`classify_receivers_kernel` over raycast's BVH (``bvh.SegmentBvh``: its casters' boxes
+    padded by ``1e-6 * scene.scale``, as :class:`_Boxes` pads them; ``verts`` in its order), so that
+    no BVH of boxes is built for the test where raycast's is on the scene already."""
+    i = base + wp.tid()
+    pf = receivers[i]
+    p = wp.vec3d(wp.float64(pf[0]), wp.float64(pf[1]), wp.float64(pf[2]))
+    h = wp.dot(ln, p - lc)
+    status[i] = UNDECIDED
+    if wp.abs(h) <= wp.float64(4.0) * g:  # too near the light's plane for a shaft
+        return
+    side = wp.sign(h)
+    lo = p
+    hi = p
+    for k in range(count):
+        lo = wp.min(lo, poly[k])
+        hi = wp.max(hi, poly[k])
+    lo32 = wp.vec3(float(lo[0] - g), float(lo[1] - g), float(lo[2] - g))
+    hi32 = wp.vec3(float(hi[0] + g), float(hi[1] + g), float(hi[2] + g))
+    n = int(0)
+    undecided = bool(False)
+    stack = _Stack()
+    stack[0] = 0
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        refs = nodes.ref[node]
+        hits = overlap_mask(nodes.box, node, lo32, hi32)
+        for k in range(wp.static(BVH_WIDTH)):
+            if (hits >> k) & 1 == 0:
+                continue
+            r = refs[k]
+            if r >= 0:
+                stack[top] = r
+                top += 1
+                continue
+            span = leaf_range(r)
+            for item in range(span[0], span[1]):
+                pb = nodes.pbox[item]
+                if not boxes_overlap(wp.vec3(pb[0], pb[1], pb[2]), wp.vec3(pb[3], pb[4], pb[5]), lo32, hi32):
+                    continue
+                n += 1
+                if n > max_visits:
+                    visited[i] = n
+                    return
+                t = 3 * item
+                a = wp.vec3d(wp.float64(verts[t][0]), wp.float64(verts[t][1]), wp.float64(verts[t][2]))
+                b = wp.vec3d(wp.float64(verts[t + 1][0]), wp.float64(verts[t + 1][1]), wp.float64(verts[t + 1][2]))
+                c = wp.vec3d(wp.float64(verts[t + 2][0]), wp.float64(verts[t + 2][1]), wp.float64(verts[t + 2][2]))
+                res = classify_caster(p, a, b, c, poly, count, lc, ln, side, g)
+                if res == ALL_BLOCKED:
+                    status[i] = ALL_BLOCKED
+                    visited[i] = n
+                    return
+                if res == UNDECIDED:
+                    undecided = True
+    visited[i] = n
+    if not undecided:
+        status[i] = ALL_VISIBLE
+
+
 def load() -> None:
-    """Load (or compile) the kernel now, so that timing a call does not time that."""
+    """Load (or compile) the kernels now, so that timing a call does not time that."""
     wp.load_module(classify_receivers_kernel.module, device="cpu")
 
 
@@ -205,10 +279,17 @@ def classify_receivers(scene: Scene, positions: np.ndarray, light: Light, *, thr
         raise ValueError(f"the penumbra test needs a planar area light, got {type(light).__name__}")
     pos = np.ascontiguousarray(positions, dtype=np.float32).reshape(-1, 3)
     n = len(pos)
-    casters = scene.device_casters("cpu")
-    if casters.count == 0:
+    rays = scene._device_cache.get(RAYCAST_CASTERS)  # raycast's BVH, where a call built it already
+    if rays is not None and rays.bvh is not None:
+        kernel, count, tree, verts = classify_receivers_nodes_kernel, rays.count, rays.bvh.nodes, rays.verts
+    else:
+        casters = scene.device_casters("cpu")
+        count, verts = casters.count, casters.verts
+        if count:
+            tree = scene.device_cache(("penumbra boxes", "cpu"), lambda: _Boxes(scene)).bvh.id
+        kernel = classify_receivers_kernel
+    if count == 0:
         return np.zeros(n, np.int32), 0
-    boxes = scene.device_cache(("penumbra boxes", "cpu"), lambda: _Boxes(scene))
     margin = MARGIN_REL * scene.scale
     c = np.asarray(light.center, np.float64)
     poly = light.polygon().astype(np.float64)
@@ -217,10 +298,10 @@ def classify_receivers(scene: Scene, positions: np.ndarray, light: Light, *, thr
     status = wp.full(n, UNDECIDED, dtype=wp.int32)
     visited = wp.zeros(n, dtype=wp.int32)
     if n:
-        wp.load_module(classify_receivers_kernel.module, device="cpu")
+        wp.load_module(kernel.module, device="cpu")
         parallel.launch_chunked(
-            classify_receivers_kernel, n, threads=threads, min_chunk=256,
-            inputs=[boxes.bvh.id, casters.verts, wp.array(pos, dtype=wp.vec3), wp.array(poly, dtype=wp.vec3d),
+            kernel, n, threads=threads, min_chunk=256,
+            inputs=[tree, verts, wp.array(pos, dtype=wp.vec3), wp.array(poly, dtype=wp.vec3d),
                     len(poly), wp.vec3d(*c), wp.vec3d(*np.asarray(light.normal, np.float64)), wp.float64(margin),
                     MAX_VISITS],
             outputs=[status, visited])

@@ -354,7 +354,10 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
         k = max(2, len(receivers) // PENUMBRA_PROBE)
         penumbra.load()
         t0 = timer()
-        probe, _ = penumbra.classify_receivers(scene, receivers.positions[order[::k]], light, threads=threads)
+        # on the twin whose BVH the bound's rays built: the test walks raycast's BVH (no boxes of its own:
+        # 20 ms on the city, plus 10 ms for a second copy of the casters, for a probe of 4 ms)
+        probed = twins.get(candidates[0], scene)
+        probe, _ = penumbra.classify_receivers(probed, receivers.positions[order[::k]], light, threads=threads)
         stats["pilot seconds"] += timer() - t0
         share = float(np.mean(probe != penumbra.UNDECIDED))
         need = max(config.penumbra_min, WHOLE_PENUMBRA_MIN) if whole else config.penumbra_min
@@ -364,7 +367,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
             scene._device_cache.pop(("penumbra boxes", "cpu"), None)
         else:
             t0 = timer()
-            status, _ = penumbra.classify_receivers(scene, receivers.positions, light, threads=threads)
+            status, _ = penumbra.classify_receivers(probed, receivers.positions, light, threads=threads)
             stats["penumbra seconds"] = timer() - t0
             decision["penumbra"] = True
             undecided = np.flatnonzero(status == penumbra.UNDECIDED)
