@@ -562,7 +562,8 @@ def test_the_pick_compares_predicted_wall_seconds():
 
 def test_a_later_set_up_is_not_estimated_where_the_first_ones_bounds_it():
     """SSV's set-up estimate (calls on parts of the triangles) is skipped where ``SETUP_BOUND`` times
-    raycast's set-up, timed alone, is within ``setup_share`` of the best total, and run otherwise."""
+    raycast's set-up, timed alone, is within ``setup_share`` of the best total, and run otherwise
+    only with no budget: under one, SSV is then not piloted at all (nor estimated)."""
     from warpshadow.pilot import SETUP_BOUND
 
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
@@ -577,6 +578,14 @@ def test_a_later_set_up_is_not_estimated_where_the_first_ones_bounds_it():
         pilot.predict("ssv", best)
         parts = [tris for m, tris, k in model.calls if m == "ssv" and 1 < tris < t]
         assert bool(parts) == estimated, model.calls
+    # under a finite budget a set-up the bound does not settle is not estimated: SSV is not piloted at all
+    model = _Modelled({"raycast": (2e-3, 40e-6, 1e-3), "ssv": (5e-3, 9e-6, 1e-6)})
+    pilot = Pilot(model, scene, rec, AutoConfig(cache=False, setup_share=0.5, min_seconds=0.0, timer=model.clock))
+    best = pilot.predict("raycast", float("inf"))
+    assert SETUP_BOUND * 1e-3 * t > 0.5 * best
+    model.calls.clear()
+    assert pilot.predict("ssv", best) is None and not [c for c in model.calls if c[0] == "ssv"], model.calls
+    assert "bounded only by" in pilot.notes["ssv"]
 
 
 def test_auto_picks_hpc_and_its_pilot_runs_casters_are_part_of_the_answer():

@@ -591,6 +591,14 @@ class Pilot:
         ref = max(self.setup_clocked.values(), default=None)  # the first candidate's set-up, timed alone
         if ref is not None and SETUP_BOUND * ref <= self.config.setup_share * best:
             est = 0.0  # bounded by the first's set-up: it cannot be over the share (no estimate run)
+        elif ref is not None and np.isfinite(self.config.budget):
+            # not bounded within the share: not piloted, and not estimated either (the estimate, two
+            # calls on parts of the triangles, cost 30-37 ms on the city, more than the budget there,
+            # and came out at 5-8x SSV's real set-up, so it ruled SSV out all the same)
+            self.notes[method] = (f"not piloted: its set-up for this scene is bounded only by {SETUP_BOUND:g}x "
+                                  f"{next(iter(self.setup_clocked))}'s, {SETUP_BOUND * ref:.3g} s, over "
+                                  f"{self.config.setup_share:.0%} of the best total {best:.3g} s")
+            return None
         else:
             est = self._setup_estimate(method, twin, warm)
         if est > self.config.setup_share * best:
