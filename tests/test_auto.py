@@ -492,7 +492,8 @@ def test_hpcs_pilot_runs_take_disjoint_casters_and_their_bits_are_ored_into_the_
 def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_win():
     """HPC's first run takes a ``TRIANGLE_GROWTH``-th of its pilot's triangles; where even its lowest
     prediction (``k`` at its floor) is over ``SCREEN_ERROR`` times the best total, no second run is
-    made, whatever the budget."""
+    made, whatever the budget. Where it has more than ``min_triangles``, a quarter of it is cast
+    first and screened the same way: past that screen the rest casts on into the same session."""
     from warpshadow.pilot import SCREEN_ERROR, TRIANGLE_POWER
 
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(5, radius=0.8, center=(0, 1.3, 0))))  # 20,482
@@ -503,14 +504,23 @@ def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_wi
     pilot = Pilot(model, scene, rec, config)
     n1 = pilot._triangle_take(scene, first=True)
     assert n1 == int(np.ceil(t * config.pilot_fraction / 4))
+    # it is cast in two calls, a quarter first (a screen of its own) and then the rest into the same session
+    n_q = len(pilot._triangle_blocks(scene, n1 // 4, 16))
     first = 0.01 + 0.01 * n1 ** 0.8
+    lowest_q = 0.01 + 0.01 * n_q ** 0.8 * (t / n_q) ** TRIANGLE_POWER[0]
     lowest = 0.01 + 0.01 * n1 ** 0.8 * (t / n1) ** TRIANGLE_POWER[0]
-    for best, runs in ((lowest / SCREEN_ERROR * 0.9, 1), (lowest / SCREEN_ERROR * 1.1, 2)):
+    assert lowest_q < lowest
+    for best, runs in ((lowest_q / SCREEN_ERROR * 0.95, 1), ((lowest_q + lowest) / 2 / SCREEN_ERROR, 2),
+                       (lowest / SCREEN_ERROR * 1.1, 3)):
         model.calls.clear()
         pilot = Pilot(model, scene, rec, config)
         assert first < best
         pilot.predict("hpc", best)
-        assert len([c for c in model.calls if c > 1]) == runs, pilot.notes["hpc"]
+        calls = [c for c in model.calls if c > 1]
+        assert len(calls) == runs and calls[0] == n_q, pilot.notes["hpc"]
+        assert ("screened on a quarter" in pilot.notes["hpc"]) == (runs == 1)
+        (quarter, _), *rest = pilot.triangle_parts["hpc"]  # disjoint parts, each kept for the answer
+        assert len(quarter) == n_q and all(len(np.intersect1d(quarter, p)) == 0 for p, _ in rest)
 
 
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():

@@ -20,8 +20,11 @@ far above the shared predicate's float64 error (about 1e-12 of the scene's size)
 rounding of the samples, so where it says "all blocked" (one caster covers) or "all visible"
 (every caster met misses) raycast's predicate gives every sample that answer, bit for bit. Any
 other receiver, or one whose shaft box holds more than ``MAX_VISITS`` casters, is left undecided:
-the method picked by ``auto`` computes it. The casters are found by a ``wp.Bvh`` over their padded
-boxes and the shaft's box (slab-free: undecided is always a safe answer).
+the method picked by ``auto`` computes it. The casters are found by a box query of the shaft's box
+over raycast's BVH where it is on the scene (its casters' boxes padded by ``1e-6 * scene.scale``,
+the same padding), else over a ``wp.Bvh`` of their padded boxes built for the test (slab-free:
+undecided is always a safe answer). Both visit every caster whose box meets the shaft's, so the
+statuses agree but where a receiver's casters pass ``MAX_VISITS`` (then the visit order decides).
 """
 
 from __future__ import annotations

@@ -24,8 +24,10 @@ the first's where its warm-up's rate allows (``MAIN_SHARE``): its bits are part 
 HPC's work is per triangle (each is cast into all receivers): its receivers' part is first timed
 with no triangles on 16 and ``n`` receivers, and HPC is not piloted where that alone, scaled to all
 receivers, is over the budget left; it then runs on all receivers with a 256th of the triangles
-(a screen), in blocks of Morton-ordered triangles no shorter than its clusters (neighbours
-together, as its clusters want them); of its time
+(a screen; where that is more than ``min_triangles``, a quarter of it first, screened the same
+way, the rest cast on into the same session only past that screen: on the city a first run cost
+20-65 ms for a lowest prediction 3-8x the best total), in blocks of Morton-ordered triangles no
+shorter than its clusters (neighbours together, as its clusters want them); of its time
 the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the rest
 the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no
 triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
@@ -51,10 +53,11 @@ it is not counted in.
 
 Budget. Candidates are piloted in order; where the first one's predicted total is below
 ``min_seconds`` no other is. A later candidate whose first, smallest run already takes longer than
-the best predicted total is dropped; its per-scene set-up (SSV's edge table) is first estimated on
-every 64th and 32nd triangle, and the candidate skipped where that would exceed ``setup_share``
-(half) of the best total (no estimate where ``SETUP_BOUND`` times the first candidate's set-up,
-timed alone, is within that share already). It is piloted only while what the pilots have spent (less the warm-ups
+the best predicted total is dropped; its per-scene set-up (SSV's edge table) must be within
+``setup_share`` (half) of the best total: bounded by ``SETUP_BOUND`` times the first candidate's
+set-up, timed alone; where that bound is over the share, the candidate is not piloted (under an
+infinite budget, or with no first set-up timed, it is estimated instead, on every 64th and 32nd
+triangle: that estimate cost 30-37 ms on the city, more than the budget, and came out 5-8x high). It is piloted only while what the pilots have spent (less the warm-ups
 that built structures: the method keeps them if picked, and the set-up estimate bounded them;
 less the first candidate's runs, part of the answer and the price of knowing what any other must
 beat), plus one call as cheap as the cheapest seen, stays within ``budget`` times the best
@@ -789,19 +792,42 @@ class Pilot:
                 self.notes[method] = (f"not piloted: its receivers' part alone, about {floor:.3g} s (timed on "
                                       f"{m0} and {m1} receivers), is over the budget left, {max(0.0, left):.3g} s")
                 return None
-        sel = self._triangle_blocks(twin, self._triangle_take(twin, first=True), run)
-        t_s, res, t_r = self._triangle_run(method, twin, sel)
-        if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
-            self.results[method] = res
-            self.kept[method] = self.last_wall
-            self.notes[method] = f"all {t} triangles in {t_s:.3g} s (the whole problem)"
-            return t_s
-        self._keep_triangle_part(method, sel, res)
+        lo, hi = TRIANGLE_POWER
+        take = self._triangle_take(twin, first=True)
+        quarter = take // TRIANGLE_GROWTH
+        screened = ""
+        if np.isfinite(best) and take > self.config.min_triangles and quarter >= run and take < t:
+            # the screen on a quarter of the first run first (cast into the same session: where HPC goes
+            # on, the rest of the first run casts on from it, so nothing is paid twice): on the city its
+            # first run cost 25-65 ms for a lowest prediction of 1.5-4 s, 3-8x the best total
+            sel = self._triangle_blocks(twin, quarter, run)
+            t_q, res, t_r = self._triangle_run(method, twin, sel)
+            self._keep_triangle_part(method, sel, res)
+            c_q = max(0.0, t_q - t_r)
+            lowest_q = t_r + c_q * (t / len(sel)) ** lo
+            if lowest_q > SCREEN_ERROR * best:
+                self.notes[method] = (f"{len(sel)} of {t} triangles in {t_q:.3g} s: at least {lowest_q:.3g} s, "
+                                      f"over {SCREEN_ERROR:g}x the best total (screened on a quarter of its first run)")
+                return t_r + c_q * t / len(sel)
+            rest = self._triangle_blocks(twin, take - len(sel), run, exclude=sel)
+            t_rest, res, r_rest = self._triangle_run(method, twin, rest)
+            self._keep_triangle_part(method, rest, res)
+            sel = np.union1d(sel, rest)
+            t_s = t_r + c_q + max(0.0, t_rest - r_rest)  # its receivers' part once, both parts' triangles
+            screened = f" (screened on {quarter} first)"
+        else:
+            sel = self._triangle_blocks(twin, take, run)
+            t_s, res, t_r = self._triangle_run(method, twin, sel)
+            if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
+                self.results[method] = res
+                self.kept[method] = self.last_wall
+                self.notes[method] = f"all {t} triangles in {t_s:.3g} s (the whole problem)"
+                return t_s
+            self._keep_triangle_part(method, sel, res)
         if t_s > best:  # all the triangles cost at least what some of them do
             self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
             return None
         n1, c1 = len(sel), max(0.0, t_s - t_r)
-        lo, hi = TRIANGLE_POWER
         linear = t_r + c1 * t / n1  # the highest the fit can give, and (k = lo) the lowest
         lowest = t_r + c1 * (t / n1) ** lo
         take2 = min(t, TRIANGLE_GROWTH * n1)
@@ -816,7 +842,7 @@ class Pilot:
             # error, so no second run: on the city and the tree that run, on a 64th, had cost
             # 0.14-0.23 s, a third of the best total there)
             self.notes[method] = (f"{n1} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
-                                  f"{t_r:.3g} s + {c1 / n1 * 1e6:.3g} us a triangle (linear: no second run"
+                                  f"{t_r:.3g} s + {c1 / n1 * 1e6:.3g} us a triangle{screened} (linear: no second run"
                                   + (f"; at least {lowest:.3g} s, over {SCREEN_ERROR:g}x the best total)"
                                      if hopeless else ")"))
             return linear
