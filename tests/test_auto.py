@@ -754,3 +754,41 @@ def test_a_later_candidate_goes_on_past_its_warm_up_where_the_budget_less_the_la
         assert (pred is not None) == goes, pilot.notes["ssv"]
         if goes:
             assert max(sizes) == 2 * RUN["ssv"], sizes
+
+
+def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_splice_costs():
+    """Where the pilot's runs on whole receivers took less than taking the receivers apart would
+    (raycast's hard rays on a few casters: tens of ns a receiver), the pick runs on every receiver
+    instead and its pilot parts are left out; either way auto's bits are raycast's."""
+    from warpshadow.select import _splice_pays
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, BOX))
+    rec = _ground(64)
+    pilot = Pilot(_runner(RECT, 64, 0, None), scene, rec, AutoConfig())
+    pilot.partial, pilot.kept = {"raycast": None}, {"raycast": 1e-3}
+    pilot.gather = (512, 1e-3 * 512 / len(rec) * 0.9)  # the splice of all receivers: 0.9 ms
+    assert _splice_pays(pilot, len(rec))
+    pilot.gather = (512, 1e-3 * 512 / len(rec) * 1.1)
+    assert not _splice_pays(pilot, len(rec))
+    pilot.gather = (0, 0.0)  # not measured: kept
+    assert _splice_pays(pilot, len(rec))
+    # end to end: a soft light's rays (microseconds a receiver) pay for the splice; a hard light's
+    # rays on a box, with taking receivers apart made dear, do not: the pick then runs on all of them
+    import warpshadow.pilot as pilot_mod
+
+    original = pilot_mod._subset
+
+    def slow(receivers, idx):
+        time.sleep(0.002)
+        return original(receivers, idx)
+
+    for light, m, dear in ((RECT, 64, False), (ws.PointLight(position=(0.2, 4.0, 0.1)), 1, True)):
+        pilot_mod._subset = slow if dear else original
+        try:
+            res = _run(scene, rec, light, m, AutoConfig(cache=False, min_pilot=128, min_seconds=10.0, penumbra=False,
+                                                        soft_candidates=("raycast", "ssv")))
+        finally:
+            pilot_mod._subset = original
+        spliced = res.counters.get("auto/receivers from the pilot", 0)
+        assert res.method == "raycast" and (spliced > 0) != dear, res.choice["notes"]
+        assert ("pilot parts" in res.choice["notes"]) == dear

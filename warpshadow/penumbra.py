@@ -23,8 +23,9 @@ other receiver, or one whose shaft box holds more than ``MAX_VISITS`` casters, i
 the method picked by ``auto`` computes it. The casters are found by a box query of the shaft's box
 over raycast's BVH where it is on the scene (its casters' boxes padded by ``1e-6 * scene.scale``,
 the same padding), else over a ``wp.Bvh`` of their padded boxes built for the test (slab-free:
-undecided is always a safe answer). Both visit every caster whose box meets the shaft's, so the
-statuses agree but where a receiver's casters pass ``MAX_VISITS`` (then the visit order decides).
+undecided is always a safe answer). Both visit the casters whose boxes meet the shaft's (a test
+checks that the statuses agree where fewer than ``MAX_VISITS`` are met; past it the visit order
+decides which receivers are left undecided).
 """
 
 from __future__ import annotations

@@ -434,6 +434,7 @@ class Pilot:
         self.setup_clocked: dict[str, float] = {}  # the same on the pick's clock
         self.builds: dict[str, float] = {}  # method -> wall seconds of the warm-up that built its structures
         self.waiting = 1  # candidates from the one piloted now to the last (the budget left is shared)
+        self.gather = (0, 0.0)  # (receivers, seconds) of taking the first candidate's main run's receivers apart
 
     @property
     def order(self) -> np.ndarray:
@@ -681,7 +682,10 @@ class Pilot:
                 self.setup_clocked[method] = dt
         a = self._blocks(self.n_pilot, method)
         before, kept = _kept_structures(twin)
-        t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)), repeat=False)
+        g0 = time.perf_counter()
+        sub = _subset(self.receivers, a)
+        self.gather = (len(a), time.perf_counter() - g0)  # wall seconds of taking receivers apart (select._splice_pays)
+        t_a, res_a = self._timed(lambda: self.run(method, twin, sub), repeat=False)
         after, now = _kept_structures(twin)
         self.partial[method] = (a, res_a)
         self.kept[method] = self.last_wall

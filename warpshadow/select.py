@@ -402,10 +402,14 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     # (not where HPC's final run goes on from its session: it covers the session's receivers, all of them)
     decision["partials"] = [] if decision["triangle session"] else [
         pilot.partial[m] for m in sorted(pilot.partial, key=lambda m: m != method)]
+    if decision["partials"] and status is None and not _splice_pays(pilot, len(receivers)):
+        decision["notes"]["pilot parts"] = ("not spliced into the answer: their runs took less than taking "
+                                            "the receivers apart would")
+        decision["partials"] = []
     stats["pilot seconds"] += pilot.spent
     # the pilot runs whose bits are part of the answer (the pick's, and every whole-receiver run)
-    used = [method] if decision["reuse"] is not None or decision["triangle session"] else \
-        [m for m in pilot.partial] + [method]
+    used = [method] if decision["reuse"] is not None or decision["triangle session"] or not decision["partials"] \
+        else [m for m in pilot.partial] + [method]
     # (and the set-up its pilots built for it, the BVH it traces and its own structures: SSV's edge
     # table; the predictions leave that out, it is built already, but the pick's reported one has it)
     setup = sum(t for m, t in pilot.setups.items() if m == method or method in SHARED) + pilot.builds.get(method, 0.0)
@@ -423,6 +427,20 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                           + ("; its pilot run covered the whole problem and is the answer"
                              if decision["reuse"] is not None else ""))
     return decision, status, stats
+
+
+def _splice_pays(pilot, n: int) -> bool:
+    """Whether the pilot runs on whole receivers save more than splicing them into the answer costs:
+    their runs' wall seconds against taking the other receivers apart (the first candidate's main
+    run's receivers were taken apart in ``pilot.gather``; scaled to all ``n``, a floor on the splice,
+    which also assembles the parts). On the Cornell box's hard light (65k receivers at 43 ns each)
+    the parts' rays saved 0.4-0.6 ms and the splice cost 3.5 ms: auto took 13.2 ms with them, 9.6
+    without (medians of 15, one run); under an area light a receiver's rays cost microseconds."""
+    size, seconds = pilot.gather
+    if size <= 0 or pilot.config.timer is not None:  # (an injected clock: kept as before, deterministic)
+        return True
+    saved = sum(pilot.kept.get(m, 0.0) for m in pilot.partial)
+    return saved >= seconds * n / size
 
 
 def _assemble(n: int, samples: int, soft: bool, status, parts) -> tuple[np.ndarray, np.ndarray | None]:
