@@ -682,9 +682,12 @@ class Pilot:
                 self.setup_clocked[method] = dt
         a = self._blocks(self.n_pilot, method)
         before, kept = _kept_structures(twin)
-        g0 = time.perf_counter()
-        sub = _subset(self.receivers, a)
-        self.gather = (len(a), time.perf_counter() - g0)  # wall seconds of taking receivers apart (select._splice_pays)
+        gathers = []
+        for _ in range(3):  # wall seconds of taking receivers apart (select._splice_pays), the least of three:
+            g0 = time.perf_counter()  # (tens of us each, scaled 30-90x there: a pause in one must not count)
+            sub = _subset(self.receivers, a)
+            gathers.append(time.perf_counter() - g0)
+        self.gather = (len(a), min(gathers))
         t_a, res_a = self._timed(lambda: self.run(method, twin, sub), repeat=False)
         after, now = _kept_structures(twin)
         self.partial[method] = (a, res_a)
