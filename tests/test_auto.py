@@ -186,6 +186,30 @@ def test_the_penumbra_test_is_sound_against_the_oracle(seed):
     assert np.count_nonzero(status == penumbra.ALL_BLOCKED) > 10 and np.count_nonzero(status == 0) > 10
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_the_penumbra_test_over_raycasts_bvh_decides_as_over_its_own_boxes(seed):
+    """Where raycast's BVH is on the scene the test walks it instead of building boxes of its own:
+    with fewer casters than ``MAX_VISITS`` both visit every caster whose box meets the shaft's, so
+    every status is the same, and sound against the oracle; no boxes of its own are built."""
+    rng = np.random.default_rng(seed)
+    soup = random_soup(rng, 40, spread=1.5, size=0.4)
+    cover = quad([(-0.6, 2.0, -0.6), (-0.6, 2.0, 0.6), (0.6, 2.0, 0.6), (0.6, 2.0, -0.6)])
+    parts = ((soup[0] + np.array([0, 1.0, 0], np.float32), soup[1]), cover)
+    light = (ws.RectLight(center=(0.1, 4.0, 0.0), normal=(0, -1, 0), width=0.3, height=0.2) if seed % 2 else
+             ws.DiskLight(center=(0.0, 4.0, 0.1), normal=(0.1, -1, 0.05), radius=0.15))
+    pos = np.column_stack([rng.uniform(-3, 3, 300), rng.uniform(-0.5, 0.5, 300), rng.uniform(-3, 3, 300)])
+    own, _ = penumbra.classify_receivers(ws.Scene.from_arrays(*merge(*parts)), pos, light)
+    scene = ws.Scene.from_arrays(*merge(*parts))
+    raycast(scene, ws.Receivers.from_points(np.zeros((0, 3), np.float32)), light, samples=64)  # its BVH alone
+    assert penumbra.RAYCAST_CASTERS in scene._device_cache
+    status, _ = penumbra.classify_receivers(scene, pos, light)
+    assert ("penumbra boxes", "cpu") not in scene._device_cache
+    assert np.array_equal(status, own)
+    ref = raycast_oracle(scene, ws.Receivers.from_points(pos), light, samples=64).blocked()
+    assert np.all(ref[status == penumbra.ALL_BLOCKED]) and not np.any(ref[status == penumbra.ALL_VISIBLE])
+    assert np.count_nonzero(status == penumbra.ALL_BLOCKED) > 10 and np.count_nonzero(status == 0) > 10
+
+
 def test_a_light_too_small_for_any_penumbra_runs_no_method():
     """A tiny light far above a square: no ground vertex lies in its penumbra (a band 1e-4 wide), so
     each one is decided by the penumbra test and no method runs on them (raycast traces only the 64
@@ -468,7 +492,8 @@ def test_hpcs_pilot_runs_take_disjoint_casters_and_their_bits_are_ored_into_the_
 def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_win():
     """HPC's first run takes a ``TRIANGLE_GROWTH``-th of its pilot's triangles; where even its lowest
     prediction (``k`` at its floor) is over ``SCREEN_ERROR`` times the best total, no second run is
-    made, whatever the budget."""
+    made, whatever the budget. Where it has more than ``min_triangles``, a quarter of it is cast
+    first and screened the same way: past that screen the rest casts on into the same session."""
     from warpshadow.pilot import SCREEN_ERROR, TRIANGLE_POWER
 
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(5, radius=0.8, center=(0, 1.3, 0))))  # 20,482
@@ -479,14 +504,23 @@ def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_wi
     pilot = Pilot(model, scene, rec, config)
     n1 = pilot._triangle_take(scene, first=True)
     assert n1 == int(np.ceil(t * config.pilot_fraction / 4))
+    # it is cast in two calls, a quarter first (a screen of its own) and then the rest into the same session
+    n_q = len(pilot._triangle_blocks(scene, n1 // 4, 16))
     first = 0.01 + 0.01 * n1 ** 0.8
+    lowest_q = 0.01 + 0.01 * n_q ** 0.8 * (t / n_q) ** TRIANGLE_POWER[0]
     lowest = 0.01 + 0.01 * n1 ** 0.8 * (t / n1) ** TRIANGLE_POWER[0]
-    for best, runs in ((lowest / SCREEN_ERROR * 0.9, 1), (lowest / SCREEN_ERROR * 1.1, 2)):
+    assert lowest_q < lowest
+    for best, runs in ((lowest_q / SCREEN_ERROR * 0.95, 1), ((lowest_q + lowest) / 2 / SCREEN_ERROR, 2),
+                       (lowest / SCREEN_ERROR * 1.1, 3)):
         model.calls.clear()
         pilot = Pilot(model, scene, rec, config)
         assert first < best
         pilot.predict("hpc", best)
-        assert len([c for c in model.calls if c > 1]) == runs, pilot.notes["hpc"]
+        calls = [c for c in model.calls if c > 1]
+        assert len(calls) == runs and calls[0] == n_q, pilot.notes["hpc"]
+        assert ("screened on a quarter" in pilot.notes["hpc"]) == (runs == 1)
+        (quarter, _), *rest = pilot.triangle_parts["hpc"]  # disjoint parts, each kept for the answer
+        assert len(quarter) == n_q and all(len(np.intersect1d(quarter, p)) == 0 for p, _ in rest)
 
 
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():
@@ -538,7 +572,8 @@ def test_the_pick_compares_predicted_wall_seconds():
 
 def test_a_later_set_up_is_not_estimated_where_the_first_ones_bounds_it():
     """SSV's set-up estimate (calls on parts of the triangles) is skipped where ``SETUP_BOUND`` times
-    raycast's set-up, timed alone, is within ``setup_share`` of the best total, and run otherwise."""
+    raycast's set-up, timed alone, is within ``setup_share`` of the best total, and run otherwise
+    only with no budget: under one, SSV is then not piloted at all (nor estimated)."""
     from warpshadow.pilot import SETUP_BOUND
 
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
@@ -553,6 +588,14 @@ def test_a_later_set_up_is_not_estimated_where_the_first_ones_bounds_it():
         pilot.predict("ssv", best)
         parts = [tris for m, tris, k in model.calls if m == "ssv" and 1 < tris < t]
         assert bool(parts) == estimated, model.calls
+    # under a finite budget a set-up the bound does not settle is not estimated: SSV is not piloted at all
+    model = _Modelled({"raycast": (2e-3, 40e-6, 1e-3), "ssv": (5e-3, 9e-6, 1e-6)})
+    pilot = Pilot(model, scene, rec, AutoConfig(cache=False, setup_share=0.5, min_seconds=0.0, timer=model.clock))
+    best = pilot.predict("raycast", float("inf"))
+    assert SETUP_BOUND * 1e-3 * t > 0.5 * best
+    model.calls.clear()
+    assert pilot.predict("ssv", best) is None and not [c for c in model.calls if c[0] == "ssv"], model.calls
+    assert "bounded only by" in pilot.notes["ssv"]
 
 
 def test_auto_picks_hpc_and_its_pilot_runs_casters_are_part_of_the_answer():
@@ -711,3 +754,41 @@ def test_a_later_candidate_goes_on_past_its_warm_up_where_the_budget_less_the_la
         assert (pred is not None) == goes, pilot.notes["ssv"]
         if goes:
             assert max(sizes) == 2 * RUN["ssv"], sizes
+
+
+def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_splice_costs():
+    """Where the pilot's runs on whole receivers took less than taking the receivers apart would
+    (raycast's hard rays on a few casters: tens of ns a receiver), the pick runs on every receiver
+    instead and its pilot parts are left out; either way auto's bits are raycast's."""
+    from warpshadow.select import _splice_pays
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, BOX))
+    rec = _ground(64)
+    pilot = Pilot(_runner(RECT, 64, 0, None), scene, rec, AutoConfig())
+    pilot.partial, pilot.kept = {"raycast": None}, {"raycast": 1e-3}
+    pilot.gather = (512, 1e-3 * 512 / len(rec) * 0.9)  # the splice of all receivers: 0.9 ms
+    assert _splice_pays(pilot, len(rec))
+    pilot.gather = (512, 1e-3 * 512 / len(rec) * 1.1)
+    assert not _splice_pays(pilot, len(rec))
+    pilot.gather = (0, 0.0)  # not measured: kept
+    assert _splice_pays(pilot, len(rec))
+    # end to end: a soft light's rays (microseconds a receiver) pay for the splice; a hard light's
+    # rays on a box, with taking receivers apart made dear, do not: the pick then runs on all of them
+    import warpshadow.pilot as pilot_mod
+
+    original = pilot_mod._subset
+
+    def slow(receivers, idx):
+        time.sleep(0.002)
+        return original(receivers, idx)
+
+    for light, m, dear in ((RECT, 64, False), (ws.PointLight(position=(0.2, 4.0, 0.1)), 1, True)):
+        pilot_mod._subset = slow if dear else original
+        try:
+            res = _run(scene, rec, light, m, AutoConfig(cache=False, min_pilot=128, min_seconds=10.0, penumbra=False,
+                                                        soft_candidates=("raycast", "ssv")))
+        finally:
+            pilot_mod._subset = original
+        spliced = res.counters.get("auto/receivers from the pilot", 0)
+        assert res.method == "raycast" and (spliced > 0) != dear, res.choice["notes"]
+        assert ("pilot parts" in res.choice["notes"]) == dear
