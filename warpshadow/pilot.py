@@ -200,8 +200,9 @@ WARMUP_SPAN = 4
 POWER_RANGE = (0.5, 1.0)
 #: A later candidate's main run takes as many receivers as the first's (``min_pilot`` or a 64th)
 #: where that many at its warm-up's rate a receiver (per-call cost included: an over-estimate, 5-13x
-#: SSV's real rate on the city) would cost at most this share of the best predicted total; its bits
-#: are part of the answer, so it is not charged to the budget as a lost pilot is.
+#: SSV's real rate on the city) would cost at most this share of the best predicted total. Its bits
+#: are part of the answer (kept whichever method wins), but its time is still charged to the
+#: budget for the candidates after it, as a pilot's is.
 MAIN_SHARE = 0.25
 #: Decided choices kept, most recent last.
 CACHE_SIZE = 64
