@@ -885,3 +885,126 @@ def test_buffers_kept_between_calls_carry_nothing_over(rng):
         res, ref = check(scene, rec, light, oracle=False)
         assert 0.02 < ref.visibility.mean() < 0.98
         assert first.setdefault(name, res.counters) == res.counters, name
+
+
+def _leaf_cull_kernels():
+    """``values``: each receiver's four edge values and plane value as the scalar test computes
+    them (Warp's operations); ``compare``: per trial, :func:`simd.leaf_cull`'s result and the same
+    packed result made receiver by receiver with :func:`simd.receiver_out`."""
+    import warp as wp
+
+    from warpshadow.afsm.simd import leaf_cull, receiver_out
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def values(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], trial: wp.array[wp.int32],
+               edges: wp.array2d[wp.vec4], normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float],
+               out: wp.array2d[float]):
+        i = wp.tid()
+        t = trial[i]
+        q = xy[i]
+        for k in range(4):
+            e = edges[t, k]
+            out[i, k] = e[0] * q[0] + e[1] * q[1] + e[2]
+        out[i, 4] = side[t] * wp.dot(normal[t], positions[i] - o[t])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def compare(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32],
+                start: wp.array[wp.int32], count: wp.array[wp.int32], box: wp.array[wp.vec4], edges: wp.array2d[wp.vec4],
+                normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float], margin: wp.array[float],
+                flags: wp.array[wp.vec2i], got: wp.array[wp.int32], want: wp.array[wp.int32]):
+        t = wp.tid()
+        g = start[t]
+        n = count[t]
+        got[t] = leaf_cull(xy, positions, shadowed, g, n, box[t], edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3],
+                           normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+        keep = int(0)
+        culled = int(0)
+        for k in range(n):
+            i = g + k
+            out = receiver_out(xy[i], positions[i], box[t], edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3],
+                               normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+            live = int(shadowed[i] == 0)
+            culled += live & out
+            keep = keep | ((live & (1 - out)) << k)
+        want[t] = keep | (culled << 16)
+
+    return values, compare
+
+
+def test_vector_leaf_cull_equals_the_scalar_receiver_test(rng):
+    """The rasterization's ``LANES``-wide leaf cull (``simd.leaf_cull``) gives, bit for bit, the
+    scalar per-receiver test's answer: random casters (bounded or not, the light sure of its side
+    or not), runs of every length up to ``LANES`` (the last ones ending at the arrays' end, where
+    lanes read the last receiver again), receivers already shadowed; and ties: one receiver of
+    each tie trial sits exactly on a value the scalar code computed (an edge's margin, the plane's
+    margin, a box side), so one rounding of difference, or a ``<`` for a ``<=``, changes a bit."""
+    import warp as wp
+
+    from warpshadow.afsm.simd import LANES
+
+    n_rec, trials = 4096, 3000
+    xy = rng.uniform(-1, 1, (n_rec, 2)).astype(np.float32)
+    pos = rng.uniform(-2, 2, (n_rec, 3)).astype(np.float32)
+    shadowed = (rng.random(n_rec) < 0.15).astype(np.int32)
+    count = rng.integers(1, LANES + 1, trials).astype(np.int32)
+    start = rng.integers(0, n_rec - LANES, trials).astype(np.int32)
+    start[-40:] = n_rec - count[-40:]  # runs that end at the last receiver
+    centre = rng.uniform(-0.8, 0.8, (trials, 2))
+    half = rng.uniform(0.05, 1.0, (trials, 2))
+    box = np.stack([centre[:, 0] - half[:, 0], centre[:, 0] + half[:, 0], centre[:, 1] - half[:, 1],
+                    centre[:, 1] + half[:, 1]], 1).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, (trials, 4))
+    edges = np.stack([np.cos(ang), np.sin(ang), rng.uniform(0.0, 1.5, (trials, 4)),
+                      rng.uniform(1e-6, 1e-2, (trials, 4))], -1).astype(np.float32)
+    normal = rng.normal(size=(trials, 3)).astype(np.float32)
+    o = rng.uniform(-1, 1, (trials, 3)).astype(np.float32)
+    side = rng.choice([-1.0, 1.0], trials).astype(np.float32)
+    margin = rng.uniform(1e-6, 1e-2, trials).astype(np.float32)
+    flags = rng.integers(0, 2, (trials, 2)).astype(np.int32)
+    flags[: trials // 2] = 1
+    # ties: receiver ``start + k`` of trial t put exactly on its scalar values
+    tie = np.arange(trials) % 3 == 0
+    k = rng.integers(0, count)
+    j = start + k
+    values_k, compare_k = _leaf_cull_kernels()
+    vals = wp.zeros((n_rec, 5), dtype=float)
+    trial_of = np.full(n_rec, 0, np.int32)
+    tie_idx = np.flatnonzero(tie)
+    tie_idx = tie_idx[np.unique(j[tie_idx], return_index=True)[1]]  # one trial per receiver
+    trial_of[j[tie_idx]] = tie_idx
+    r = j[tie_idx]  # the tied receiver passes every other test by far: inside the box and edges, behind the plane
+    box[tie_idx] = np.stack([xy[r, 0] - 0.5, xy[r, 0] + 0.5, xy[r, 1] - 0.5, xy[r, 1] + 0.5], 1)
+    edges[tie_idx, :, 2] = 0.5 - (edges[tie_idx, :, 0] * xy[r, None, 0] + edges[tie_idx, :, 1] * xy[r, None, 1])
+    side[tie_idx] = -np.sign(np.einsum("ij,ij->i", normal[tie_idx].astype(np.float64), pos[r] - o[tie_idx]))
+    wp.launch(values_k, dim=n_rec, inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3),
+              wp.array(trial_of, dtype=wp.int32), wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3),
+              wp.array(o, dtype=wp.vec3), wp.array(side, dtype=float)], outputs=[vals])
+    v = vals.numpy()
+    for t in tie_idx:
+        r = j[t]
+        shadowed[r] = 0
+        what = rng.integers(0, 3)
+        if what == 0:  # one edge's margin at its value: ``v < -margin`` false, barely
+            e = rng.integers(0, 4)
+            edges[t, e, 3] = -v[r, e]
+            flags[t, 0] = 1
+        elif what == 1:  # the plane's margin at its value: ``s > margin`` false, barely
+            margin[t] = v[r, 4]
+            flags[t, 1] = 1
+        else:  # a box side through the receiver
+            box[t, rng.integers(0, 4)] = xy[r, rng.integers(0, 2)]
+            flags[t, 0] = 1
+    got = wp.zeros(trials, dtype=wp.int32)
+    want = wp.zeros(trials, dtype=wp.int32)
+    wp.launch(compare_k, dim=trials,
+              inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3), wp.array(shadowed, dtype=wp.int32),
+                      wp.array(start, dtype=wp.int32), wp.array(count, dtype=wp.int32), wp.array(box, dtype=wp.vec4),
+                      wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3), wp.array(o, dtype=wp.vec3),
+                      wp.array(side, dtype=float), wp.array(margin, dtype=float), wp.array(flags, dtype=wp.vec2i)],
+              outputs=[got, want])
+    got, want = got.numpy(), want.numpy()
+    bad = np.flatnonzero(got != want)
+    assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {got[bad[:5]]} vs {want[bad[:5]]}"
+    kept, culled = want & 0xFFFF, want >> 16
+    assert np.count_nonzero(kept) > trials // 4 and np.count_nonzero(culled) > trials // 4
+    assert np.count_nonzero(kept[tie_idx]) > len(tie_idx) // 2  # the tied receivers mostly kept (not culled)

@@ -17,11 +17,12 @@ own casters; the walk also finds, per unit, the deepest node that holds the cast
 its rasterization starts. There, nodes are culled by bounds, by depth (every receiver in front of
 the caster's plane), by an edge of the projected caster, or because all their receivers are
 already fully shadowed; nodes wholly inside the caster and wholly behind it are shadowed at once; a
-leaf's receivers are culled by the same tests in groups of ``GROUP`` and one by one (float32, with
-the same margins), and the rest are decided by the shared predicate of ``geom.py``.
+leaf's receivers are culled by the same tests, ``simd.LANES`` at once in float vectors (float32,
+with the same margins), and the rest are decided by the shared predicate of ``geom.py``.
 
 Modules: ``forest`` (receivers, keys, trees, bounds), ``casters`` (set-up and binning), ``raster``
-(rasterization and the visibility write), ``method`` (:func:`afsm` and :class:`AfsmConfig`).
+(rasterization and the visibility write), ``simd`` (the leaf cull in vectors), ``method``
+(:func:`afsm` and :class:`AfsmConfig`).
 
 Guarantee: exact. Every culling and every whole-node decision holds with a margin far above the
 rounding of the projection, so the result is the predicate's, bit for bit equal to ``raycast``

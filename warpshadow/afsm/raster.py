@@ -5,13 +5,17 @@ from __future__ import annotations
 
 import warp as wp
 
+from ..bvh import lowest_bit
 from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
-from .forest import EPS, GROUP, Tree, _overlaps, _reused, _Stack
+from .forest import EPS, Tree, _overlaps, _reused, _Stack
+from .simd import LANES, leaf_cull
 
 wp.set_module_options({"enable_backward": False})
 
+import os
+SKIP = int(os.environ.get("SKIP", "0"))
 _Counts = wp.types.vector(length=10, dtype=wp.int64)
 _COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
              "points tested", "fully shadowed nodes", "triangles rasterized", "points culled", "groups culled")
@@ -185,83 +189,48 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
     def test_leaf(node: int, root: int, view: CasterView, tree: Tree, casters: Casters, state: State,
                   s: wp.vec3) -> wp.vec3i:
         """The shared predicate for each receiver of a leaf not yet fully shadowed and not culled
-        by the float32 tests (its group's rect, then its own point); how many were tested, how many
-        culled, and how many groups were culled.
+        by the float32 tests; how many were tested, how many culled, and how many runs of
+        ``LANES`` receivers were culled whole.
 
-        The float32 tests are the node decisions' culls (:func:`_classify`) for a rect, or a
-        point, of receivers: outside the caster's box or wholly outside an edge (value below
-        ``-margin``), or, for a point, in front of the caster's plane; the box first for a small
-        caster. A group's receivers are culled without a branch per receiver: every test of all
-        ``GROUP`` of them is made and the survivors kept as a bit mask, and only they then go to
-        the predicate, in the order of the receivers (a cull's outcome is unpredictable, and its
-        mispredicted branches cost more than the tests: city 512^2, rasterize 13.0 -> 11.3 ms)."""
+        The float32 tests are the node decisions' culls (:func:`_classify`) for a point of
+        receivers: outside the caster's box or wholly outside an edge (value below ``-margin``),
+        or in front of the caster's plane. ``LANES`` receivers are culled at once
+        (:func:`.simd.leaf_cull`: vectors, no branch per receiver; a cull's outcome is
+        unpredictable, and mispredicted branches cost more than the tests), and only the survivors
+        then go to the predicate, in the order of the receivers."""
         span = tree.span[node]
         v = casters.verts
-        xy = tree.xy
-        positions = tree.positions
         shadowed = state.shadowed
-        bounded = view.bounded
-        sure = view.sure
-        b = view.box
-        e0 = view.e0
-        e1 = view.e1
-        e2 = view.e2
-        e3 = view.e3
-        normal = view.normal
-        o = view.v0
-        side = view.side
-        margin = view.margin
         tested = int(0)
         culled = int(0)
-        groups = int(0)
+        runs = int(0)
         g = span[0]
         while g < span[1]:
-            g_end = wp.min(g + GROUP, span[1])
-            if bounded != 0:
-                r = tree.group_rect[g]  # every test made, no branch per edge
-                miss = int(r[1] < b[0]) | int(b[1] < r[0]) | int(r[3] < b[2]) | int(b[3] < r[2])
-                miss = miss | int(_edge_range(e0, r)[1] < -e0[3]) | int(_edge_range(e1, r)[1] < -e1[3])
-                miss = miss | int(_edge_range(e2, r)[1] < -e2[3]) | int(_edge_range(e3, r)[1] < -e3[3])
-                if miss != 0:
-                    groups += 1
-                    g = g_end
-                    continue
-            keep = int(0)
-            for k in range(GROUP):
-                i = wp.min(g + k, g_end - 1)  # past the leaf's end: the last receiver again, masked off
-                q = xy[i]
-                p = positions[i]
-                # outside the box or an edge (bounded), or in front of the plane (sure)
-                out = int(q[0] < b[0]) | int(q[0] > b[1]) | int(q[1] < b[2]) | int(q[1] > b[3])
-                out = out | int(e0[0] * q[0] + e0[1] * q[1] + e0[2] < -e0[3]) | int(e1[0] * q[0] + e1[1] * q[1] + e1[2] < -e1[3])
-                out = out | int(e2[0] * q[0] + e2[1] * q[1] + e2[2] < -e2[3]) | int(e3[0] * q[0] + e3[1] * q[1] + e3[2] < -e3[3])
-                out = out & bounded
-                out = out | (sure & int(side * wp.dot(normal, p - o) > margin))
-                live = int(g + k < g_end) & int(shadowed[i] == 0)
-                culled += live & out
-                keep = keep | ((live & (1 - out)) << k)
-            k = int(0)
-            while keep != 0:
-                if (keep & 1) != 0:
-                    i = g + k
-                    p = positions[i]
-                    tested += 1
-                    hit = bool(False)
-                    if wp.static(directional):
-                        hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+            m = leaf_cull(tree.xy, tree.positions, shadowed, g, wp.min(LANES, span[1] - g), view.box, view.e0, view.e1,
+                          view.e2, view.e3, view.normal, view.v0, view.side, view.margin, view.bounded, view.sure)
+            culled += m >> 16
+            keep = wp.uint32(m & 0xFFFF)
+            if keep == wp.uint32(0):
+                runs += 1
+            while keep != wp.uint32(0):
+                i = g + lowest_bit(keep)
+                keep = keep & (keep - wp.uint32(1))
+                p = tree.positions[i]
+                tested += 1
+                hit = bool(False)
+                if wp.static(directional):
+                    hit = seg_tri_blocked_dir(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+                else:
+                    hit = seg_tri_blocked_point(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
+                if hit:
+                    if view.depth < wp.int64(0):
+                        shadowed[i] = 1
+                        state.node_shadowed[node] = state.node_shadowed[node] + 1
+                        _mark_shadowed(state, tree, node, root, 1)
                     else:
-                        hit = seg_tri_blocked_point(p, s, v[3 * view.c], v[3 * view.c + 1], v[3 * view.c + 2])
-                    if hit:
-                        if view.depth < wp.int64(0):
-                            shadowed[i] = 1
-                            state.node_shadowed[node] = state.node_shadowed[node] + 1
-                            _mark_shadowed(state, tree, node, root, 1)
-                        else:
-                            state.depth[i] = state.depth[i] + view.depth
-                keep = keep >> 1
-                k += 1
-            g = g_end
-        return wp.vec3i(tested, culled, groups)
+                        state.depth[i] = state.depth[i] + view.depth
+            g += LANES
+        return wp.vec3i(tested, culled, runs)
 
     @wp.kernel(enable_backward=False, module="unique")
     def rasterize_kernel(

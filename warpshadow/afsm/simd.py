@@ -1,0 +1,128 @@
+"""A leaf's receivers culled ``LANES`` at a time in float vectors (clang's vector extensions in a
+native snippet: Warp's code generator writes scalar code), for the rasterization's leaves.
+
+:func:`leaf_cull` makes, for receivers ``g .. g + n - 1`` (``n <= LANES``) and one caster, the
+float32 culls of :func:`receiver_out` (the scalar test it mirrors): outside the caster's
+projected box or wholly outside one of its edges (value below ``-margin``) where the caster is
+bounded, or in front of its plane (``side * dot(normal, p - o) > margin``) where the light is
+clearly off that plane. The same float32 operations in the same order: each edge value as Warp
+writes ``e.x * q.x + e.y * q.y + e.z`` (one operation a statement, so nothing is contracted),
+the plane's ``dot`` in the expression form Warp's ``dot`` has (one expression, so that the
+compiler contracts it, or not, as it does the scalar ``dot``), then ``side *`` it. Receivers
+already fully shadowed are not live. The result packs the live receivers not culled as bits
+``0 .. n - 1`` and, from bit 16, how many live ones were culled. ``tests/test_afsm.py`` checks it
+against :func:`receiver_out` bit for bit, ties placed exactly on values the scalar code computed.
+Under CUDA a scalar loop of the same operations.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+__all__ = ["LANES", "leaf_cull", "receiver_out"]
+
+#: Receivers culled at once (one 256-bit vector of float32). Rasterize, one thread, old and new
+#: alternated in one process, 512^2, old (groups of 4 tested scalar, branch-free) / new: 8 lanes
+#: tree sun 1.35x, city 1.25x, soup 1.25x, tree lamp 1.26x; 16 lanes tree 1.23x, city 1.16x; 4
+#: lanes 1.24x, 1.16x (leaves hold 17-32 receivers: 16 lanes waste most of a second vector).
+LANES = 8
+
+
+@wp.func
+def receiver_out(q: wp.vec2, p: wp.vec3, b: wp.vec4, e0: wp.vec4, e1: wp.vec4, e2: wp.vec4, e3: wp.vec4,
+                 normal: wp.vec3, o: wp.vec3, side: float, margin: float, bounded: int, sure: int) -> int:
+    """1 where the receiver at image-plane point ``q`` and position ``p`` is culled by the caster:
+    outside its box ``b`` or an edge (``bounded``), or in front of its plane (``sure``)."""
+    out = int(q[0] < b[0]) | int(q[0] > b[1]) | int(q[1] < b[2]) | int(q[1] > b[3])
+    out = out | int(e0[0] * q[0] + e0[1] * q[1] + e0[2] < -e0[3]) | int(e1[0] * q[0] + e1[1] * q[1] + e1[2] < -e1[3])
+    out = out | int(e2[0] * q[0] + e2[1] * q[1] + e2[2] < -e2[3]) | int(e3[0] * q[0] + e3[1] * q[1] + e3[2] < -e3[3])
+    out = out & bounded
+    return out | (sure & int(side * wp.dot(normal, p - o) > margin))
+
+
+def _snippet(w: int) -> str:
+    edges = "\n".join(
+        f"        fw v{k} = e{k}[0] * qx;\n        fw u{k} = e{k}[1] * qy;\n        v{k} = v{k} + u{k};\n"
+        f"        v{k} = v{k} + e{k}[2];" for k in range(4))
+    return f"""
+#if defined(__CUDA_ARCH__)
+    int keep = 0, culled = 0;
+    for (int k = 0; k < n; ++k) {{
+        wp::vec2 q = wp::index(xy, g + k);
+        wp::vec3 p = wp::index(positions, g + k);
+        int out = (q[0] < b[0]) | (q[0] > b[1]) | (q[1] < b[2]) | (q[1] > b[3]);
+        {{  // one operation a statement, as Warp writes the scalar test
+        float v0 = e0[0] * q[0]; float u0 = e0[1] * q[1]; v0 = v0 + u0; v0 = v0 + e0[2];
+        float v1 = e1[0] * q[0]; float u1 = e1[1] * q[1]; v1 = v1 + u1; v1 = v1 + e1[2];
+        float v2 = e2[0] * q[0]; float u2 = e2[1] * q[1]; v2 = v2 + u2; v2 = v2 + e2[2];
+        float v3 = e3[0] * q[0]; float u3 = e3[1] * q[1]; v3 = v3 + u3; v3 = v3 + e3[2];
+        out |= (v0 < -e0[3]) | (v1 < -e1[3]) | (v2 < -e2[3]) | (v3 < -e3[3]);
+        }}
+        out &= bounded;
+        wp::vec3 d = wp::sub(p, o);
+        float s = side * wp::dot(normal, d);
+        out |= sure & (s > margin);
+        int live = wp::index(shadowed, g + k) == 0;
+        culled += live & out;
+        keep |= (live & (1 - out)) << k;
+    }}
+    return keep | (culled << 16);
+#else
+    typedef float fw __attribute__((ext_vector_type({w})));
+    typedef int iw __attribute__((ext_vector_type({w})));
+    const float* xq = (const float*)wp::address(xy, g);
+    const float* pq = (const float*)wp::address(positions, g);
+    const int* sq = (const int*)wp::address(shadowed, g);
+    fw qx, qy, px, py, pz;
+    iw sh;
+    if (g + {w} <= xy.shape[0]) {{  // lanes past n read the next receivers: masked off below
+        float a[{2 * w}], c[{3 * w}];
+        __builtin_memcpy(a, xq, {8 * w});
+        __builtin_memcpy(c, pq, {12 * w});
+        __builtin_memcpy(&sh, sq, {4 * w});
+        for (int k = 0; k < {w}; ++k) {{
+            qx[k] = a[2 * k]; qy[k] = a[2 * k + 1];
+            px[k] = c[3 * k]; py[k] = c[3 * k + 1]; pz[k] = c[3 * k + 2];
+        }}
+    }} else {{  // the trees' last receivers: lanes past them read the last one again, masked off
+        for (int k = 0; k < {w}; ++k) {{
+            int j = k < n ? k : n - 1;
+            qx[k] = xq[2 * j]; qy[k] = xq[2 * j + 1];
+            px[k] = pq[3 * j]; py[k] = pq[3 * j + 1]; pz[k] = pq[3 * j + 2];
+            sh[k] = sq[j];
+        }}
+    }}
+    iw out = (qx < b[0]) | (qx > b[1]) | (qy < b[2]) | (qy > b[3]);
+    {{
+#pragma clang fp contract(off)
+{edges}
+        out = out | (v0 < -e0[3]) | (v1 < -e1[3]) | (v2 < -e2[3]) | (v3 < -e3[3]);
+    }}
+    out = out & (bounded != 0 ? -1 : 0);
+    fw dx = px - o[0], dy = py - o[1], dz = pz - o[2];
+    fw d = normal[0] * dx + normal[1] * dy + normal[2] * dz;
+    fw s = side * d;
+    out = out | ((s > margin) & (sure != 0 ? -1 : 0));
+    iw lane = {{{", ".join(str(k) for k in range(w))}}};
+    iw live = (lane < n) & (sh == 0);
+    iw kept = live & ~out;
+    iw gone = live & out;
+    int keep = 0, culled = 0;
+    for (int k = 0; k < {w}; ++k) {{
+        keep |= kept[k] & (1 << k);
+        culled -= gone[k];
+    }}
+    return keep | (culled << 16);
+#endif
+"""
+
+
+@wp.func_native(_snippet(LANES))
+def leaf_cull(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32], g: int, n: int,
+              b: wp.vec4, e0: wp.vec4, e1: wp.vec4, e2: wp.vec4, e3: wp.vec4, normal: wp.vec3, o: wp.vec3,
+              side: float, margin: float, bounded: int, sure: int) -> int:
+    """Receivers ``g .. g + n - 1`` (``n <= LANES``; contiguous arrays) against one caster:
+    the live ones not culled as bits, and from bit 16 how many live ones were culled."""
+    ...
