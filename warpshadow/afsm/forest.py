@@ -22,11 +22,6 @@ _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 #: Receivers per thread of the per-receiver kernels: Warp's CPU launch copies a kernel's arguments
 #: for every thread (about 10 ns with ten arrays), as much as a projection costs.
 BLOCK = 256
-#: Receivers per group inside a leaf: each group's rectangle is tested (box and edges) before its
-#: receivers are; a cheaper step than a tree level (no stack, no depth test). 4, not 8: rasterize,
-#: one thread, in-process A/B at 512^2: city 12.1 -> 11.2 ms, tree sun 34.0 -> 31.2, soup 38.6 -> 34.2
-#: (at 1024^2: 70 -> 68 tree lamp, 46 -> 42 city, 100 -> 82 soup); 2 was no better than 4.
-GROUP = 4
 #: Work units to cut the trees into (at least, and per thread): with casters binned to units a unit
 #: costs only its own casters, so units may be many (more balance across threads). 64 and 256 were
 #: within the noise of each other on tree, city and soup at 512 x 512 (one-thread CPU time, two runs).
@@ -47,7 +42,6 @@ class Tree:
     parent: wp.array[wp.int32]
     positions: wp.array[wp.vec3]
     xy: wp.array[wp.vec2]  # each receiver's image-plane point, the one its leaf's rect bounds
-    group_rect: wp.array[wp.vec4]  # at each group's first receiver: the rect of its GROUP receivers
 
 
 @wp.func
@@ -177,23 +171,16 @@ def inner_bounds_kernel(n_nodes: int, child: wp.array[wp.vec2i], rect: wp.array[
 def leaf_bounds_kernel(
     base: int, leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2],
     positions: wp.array[wp.vec3], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3],
-    group_rect: wp.array[wp.vec4],
 ):
-    """Bounds of each leaf's receivers (in tree order), and of each group of ``GROUP`` of them
-    from the leaf's first receiver on."""
+    """Bounds of each leaf's receivers (in tree order)."""
     node = leaves[base + wp.tid()]
     r = span[node]
     a = xy[r[0]]
     box = wp.vec4(a[0], a[0], a[1], a[1])
-    group = box
     lo = positions[r[0]]
     hi = lo
     for i in range(r[0], r[1]):
         a = xy[i]
-        if (i - r[0]) % GROUP == 0:
-            group = wp.vec4(a[0], a[0], a[1], a[1])
-        group = wp.vec4(wp.min(group[0], a[0]), wp.max(group[1], a[0]), wp.min(group[2], a[1]), wp.max(group[3], a[1]))
-        group_rect[r[0] + (i - r[0]) // GROUP * GROUP] = group
         box = wp.vec4(wp.min(box[0], a[0]), wp.max(box[1], a[0]), wp.min(box[2], a[1]), wp.max(box[3], a[1]))
         lo = wp.min(lo, positions[i])
         hi = wp.max(hi, positions[i])
@@ -206,7 +193,7 @@ _scratch = threading.local()
 #: The largest buffer :func:`_reused` keeps (a larger one is made fresh for the call), so what a
 #: thread keeps stays bounded: the caster buffers grow with faces x casters (about 0.6 KiB per
 #: caster over six faces; the edges reach the cap at about 87k casters), the receivers' with N
-#: (the largest, the group rects, reach it at 2M receivers).
+#: (the largest, the tree-order positions, reach it at 2.8M receivers).
 REUSE_MAX_BYTES = 32 << 20
 
 
@@ -323,11 +310,10 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
     tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
     tree.positions, tree.xy = positions, xy
-    tree.group_rect = _reused("group rect", xy.shape[0], wp.vec4, device)
     leaves = forest["leaves"]
     parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads), min_chunk=1024,
                             inputs=[leaves, tree.span, xy, positions],
-                            outputs=[tree.rect, tree.lower, tree.upper, tree.group_rect])
+                            outputs=[tree.rect, tree.lower, tree.upper])
     wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[n_nodes, tree.child],
               outputs=[tree.rect, tree.lower, tree.upper])
     return tree
