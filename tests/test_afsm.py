@@ -1008,3 +1008,54 @@ def test_vector_leaf_cull_equals_the_scalar_receiver_test(rng):
     kept, culled = want & 0xFFFF, want >> 16
     assert np.count_nonzero(kept) > trials // 4 and np.count_nonzero(culled) > trials // 4
     assert np.count_nonzero(kept[tie_idx]) > len(tie_idx) // 2  # the tied receivers mostly kept (not culled)
+
+
+def test_vector_node_edge_test_equals_the_scalar_one(rng):
+    """The node decision's four edges at once (``simd.edge_class``) give, bit for bit, the scalar
+    loop's answer (cull, inside, neither) on random rectangles and edges, never-culling edges
+    (``casters._NOOP_EDGE``) and sliver edges (``(0, 0, 0, 1)``), and on ties: a margin set exactly
+    to a least or greatest value the scalar code computed (a ``<`` for a ``<=``, or one rounding
+    of difference, changes the answer)."""
+    import warp as wp
+
+    from warpshadow.afsm.simd import _edge_range, edge_class, edge_class_scalar
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def ranges(rect: wp.array[wp.vec4], edges: wp.array2d[wp.vec4], out: wp.array2d[wp.vec2]):
+        t, k = wp.tid()
+        out[t, k] = _edge_range(edges[t, k], rect[t])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def compare(rect: wp.array[wp.vec4], edges: wp.array2d[wp.vec4], got: wp.array[wp.int32], want: wp.array[wp.int32]):
+        t = wp.tid()
+        e0, e1, e2, e3 = edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3]
+        got[t] = edge_class(rect[t], wp.vec4(e0[0], e1[0], e2[0], e3[0]), wp.vec4(e0[1], e1[1], e2[1], e3[1]),
+                            wp.vec4(e0[2], e1[2], e2[2], e3[2]), wp.vec4(e0[3], e1[3], e2[3], e3[3]))
+        want[t] = edge_class_scalar(rect[t], e0, e1, e2, e3)
+
+    trials = 6000
+    lo = rng.uniform(-1, 1, (trials, 2))
+    size = rng.uniform(0, 0.3, (trials, 2)) * (rng.random((trials, 1)) < 0.9)  # some rectangles are points
+    rect = np.stack([lo[:, 0], lo[:, 0] + size[:, 0], lo[:, 1], lo[:, 1] + size[:, 1]], 1).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, (trials, 4))
+    edges = np.stack([np.cos(ang), np.sin(ang), rng.uniform(-0.3, 1.5, (trials, 4)),
+                      rng.uniform(1e-6, 1e-2, (trials, 4))], -1).astype(np.float32)
+    edges[::7, 3] = (0.0, 0.0, 1.0e30, 0.0)  # a triangle's unused fourth edge
+    edges[::11, 0] = (0.0, 0.0, 0.0, 1.0)  # a sliver's edge
+    edges[::13, 1, 0] = 0.0  # an axis-parallel edge (the select's other side)
+    tie = np.flatnonzero(np.arange(trials) % 3 == 0)
+    k = rng.integers(0, 4, len(tie))
+    on_lo = rng.random(len(tie)) < 0.5
+    edges[tie, :, 2] = np.where(np.arange(4) == k[:, None], edges[tie, :, 2], 2.0)  # the others: inside by far
+    v2 = wp.zeros((trials, 4), dtype=wp.vec2)
+    wp.launch(ranges, dim=(trials, 4), inputs=[wp.array(rect, dtype=wp.vec4), wp.array(edges, dtype=wp.vec4)], outputs=[v2])
+    v = v2.numpy()
+    edges[tie, k, 3] = np.where(on_lo, v[tie, k, 0], -v[tie, k, 1])  # lo == margin, or hi == -margin
+    got = wp.zeros(trials, dtype=wp.int32)
+    want = wp.zeros(trials, dtype=wp.int32)
+    wp.launch(compare, dim=trials, inputs=[wp.array(rect, dtype=wp.vec4), wp.array(edges, dtype=wp.vec4)], outputs=[got, want])
+    got, want = got.numpy(), want.numpy()
+    assert np.array_equal(got, want), f"{np.count_nonzero(got != want)} of {trials} differ"
+    assert all(np.count_nonzero(want == c) > trials // 20 for c in (0, 1, 2)), np.bincount(want)
+    hi_ties = tie[~on_lo]
+    assert np.count_nonzero(want[hi_ties] != 1) > len(hi_ties) // 3  # at hi == -margin: not culled, barely

@@ -10,7 +10,7 @@ from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
 from .forest import EPS, Tree, _overlaps, _reused, _Stack
-from .simd import LANES, leaf_cull
+from .simd import LANES, edge_class, leaf_cull
 
 wp.set_module_options({"enable_backward": False})
 
@@ -43,16 +43,6 @@ def _plane_range(n: wp.vec3, o: wp.vec3, lo: wp.vec3, hi: wp.vec3, s: float) -> 
 
 
 @wp.func
-def _edge_range(e: wp.vec4, r: wp.vec4) -> wp.vec2:
-    """Least and greatest of the edge function over the rectangle ``r``."""
-    x_lo = wp.where(e[0] > 0.0, r[0], r[1])
-    x_hi = wp.where(e[0] > 0.0, r[1], r[0])
-    y_lo = wp.where(e[1] > 0.0, r[2], r[3])
-    y_hi = wp.where(e[1] > 0.0, r[3], r[2])
-    return wp.vec2(e[0] * x_lo + e[1] * y_lo + e[2], e[0] * x_hi + e[1] * y_hi + e[2])
-
-
-@wp.func
 def _mark_shadowed(state: State, tree: Tree, node: int, root: int, count: int):
     """``count`` more receivers below ``node`` are fully shadowed: tell its ancestors up to ``root``."""
     k = node
@@ -79,17 +69,10 @@ class CasterView:
     e1: wp.vec4
     e2: wp.vec4
     e3: wp.vec4
-
-
-@wp.func
-def _edge_of(view: CasterView, k: int) -> wp.vec4:
-    if k == 0:
-        return view.e0
-    if k == 1:
-        return view.e1
-    if k == 2:
-        return view.e2
-    return view.e3
+    ex: wp.vec4  # the same four edges by column: nx, ny, c and margin of each (for simd.edge_class)
+    ey: wp.vec4
+    ec: wp.vec4
+    em: wp.vec4
 
 
 # what a node decision can be: the counter it goes to, or descend
@@ -113,15 +96,10 @@ def _classify(node: int, view: CasterView, tree: Tree, casters: Casters, state: 
         behind = depth[1] < -view.margin
     if view.bounded == 0:
         return _DESCEND
-    inside = True
-    for k in range(4):
-        e = _edge_of(view, k)
-        r = _edge_range(e, rect)
-        if r[1] < -e[3]:
-            return _CULL_EDGE
-        if r[0] <= e[3]:
-            inside = False
-    if inside and behind:
+    edges = edge_class(rect, view.ex, view.ey, view.ec, view.em)  # the four edges at once
+    if edges == 1:
+        return _CULL_EDGE
+    if edges == 2 and behind:
         return _SHADOW_NODE
     return _DESCEND
 
@@ -180,6 +158,10 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
             view.e1 = casters.edges[face, c, 1]
             view.e2 = casters.edges[face, c, 2]
             view.e3 = casters.edges[face, c, 3]
+            view.ex = wp.vec4(view.e0[0], view.e1[0], view.e2[0], view.e3[0])
+            view.ey = wp.vec4(view.e0[1], view.e1[1], view.e2[1], view.e3[1])
+            view.ec = wp.vec4(view.e0[2], view.e1[2], view.e2[2], view.e3[2])
+            view.em = wp.vec4(view.e0[3], view.e1[3], view.e2[3], view.e3[3])
         view.depth = wp.int64(-1)
         if wp.static(translucent):
             view.depth = casters.depth[c]

@@ -13,6 +13,10 @@ already fully shadowed are not live. The result packs the live receivers not cul
 ``0 .. n - 1`` and, from bit 16, how many live ones were culled. ``tests/test_afsm.py`` checks it
 against :func:`receiver_out` bit for bit, ties placed exactly on values the scalar code computed.
 Under CUDA a scalar loop of the same operations.
+
+:func:`edge_class` is the node decision's edge test (:func:`edge_class_scalar`: each edge's least
+and greatest value over a node's rectangle against its margin) for the four edges at once, the
+same operations again; tested the same way.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["LANES", "leaf_cull", "receiver_out"]
+__all__ = ["LANES", "edge_class", "edge_class_scalar", "leaf_cull", "receiver_out"]
 
 #: Receivers culled at once (one 256-bit vector of float32). Rasterize, one thread, old and new
 #: alternated in one process, 512^2, old (groups of 4 tested scalar, branch-free) / new: 8 lanes
@@ -125,4 +129,84 @@ def leaf_cull(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.
               side: float, margin: float, bounded: int, sure: int) -> int:
     """Receivers ``g .. g + n - 1`` (``n <= LANES``; contiguous arrays) against one caster:
     the live ones not culled as bits, and from bit 16 how many live ones were culled."""
+    ...
+
+
+@wp.func
+def _edge_range(e: wp.vec4, r: wp.vec4) -> wp.vec2:
+    """Least and greatest of the edge function over the rectangle ``r``."""
+    x_lo = wp.where(e[0] > 0.0, r[0], r[1])
+    x_hi = wp.where(e[0] > 0.0, r[1], r[0])
+    y_lo = wp.where(e[1] > 0.0, r[2], r[3])
+    y_hi = wp.where(e[1] > 0.0, r[3], r[2])
+    return wp.vec2(e[0] * x_lo + e[1] * y_lo + e[2], e[0] * x_hi + e[1] * y_hi + e[2])
+
+
+@wp.func
+def edge_class_scalar(r: wp.vec4, e0: wp.vec4, e1: wp.vec4, e2: wp.vec4, e3: wp.vec4) -> int:
+    """What a caster's four edges say of the rectangle ``r``: 1 if one of them culls it (its
+    greatest value below ``-margin``), else 2 if it lies inside all of them (each least value
+    above ``margin``), else 0; the scalar test :func:`edge_class` mirrors."""
+    inside = int(2)
+    for k in range(4):
+        e = e0
+        if k == 1:
+            e = e1
+        elif k == 2:
+            e = e2
+        elif k == 3:
+            e = e3
+        v = _edge_range(e, r)
+        if v[1] < -e[3]:
+            return 1
+        if v[0] <= e[3]:
+            inside = 0
+    return inside
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    int inside = 2;
+    for (int k = 0; k < 4; ++k) {
+        float x_lo = ex[k] > 0.0f ? r[0] : r[1], x_hi = ex[k] > 0.0f ? r[1] : r[0];
+        float y_lo = ey[k] > 0.0f ? r[2] : r[3], y_hi = ey[k] > 0.0f ? r[3] : r[2];
+        float lo = ex[k] * x_lo; float a = ey[k] * y_lo; lo = lo + a; lo = lo + ec[k];
+        float hi = ex[k] * x_hi; float b = ey[k] * y_hi; hi = hi + b; hi = hi + ec[k];
+        if (hi < -em[k]) return 1;
+        if (lo <= em[k]) inside = 0;
+    }
+    return inside;
+#else
+    typedef float f4 __attribute__((ext_vector_type(4)));
+    typedef int i4 __attribute__((ext_vector_type(4)));
+    f4 x, y, c, m;
+    __builtin_memcpy(&x, &ex, 16);
+    __builtin_memcpy(&y, &ey, 16);
+    __builtin_memcpy(&c, &ec, 16);
+    __builtin_memcpy(&m, &em, 16);
+    i4 px = x > 0.0f, py = y > 0.0f;
+    f4 r0 = r[0], r1 = r[1], r2 = r[2], r3 = r[3];
+    f4 x_lo = px ? r0 : r1, x_hi = px ? r1 : r0;
+    f4 y_lo = py ? r2 : r3, y_hi = py ? r3 : r2;
+    i4 cull, in;
+    {
+#pragma clang fp contract(off)
+        f4 lo = x * x_lo;
+        f4 a = y * y_lo;
+        lo = lo + a;
+        lo = lo + c;
+        f4 hi = x * x_hi;
+        f4 b = y * y_hi;
+        hi = hi + b;
+        hi = hi + c;
+        cull = hi < -m;
+        in = lo <= m;
+    }
+    if (cull[0] | cull[1] | cull[2] | cull[3]) return 1;
+    return (in[0] | in[1] | in[2] | in[3]) ? 0 : 2;
+#endif
+""")
+def edge_class(r: wp.vec4, ex: wp.vec4, ey: wp.vec4, ec: wp.vec4, em: wp.vec4) -> int:
+    """:func:`edge_class_scalar` with the four edges in columns (``ex[k], ey[k], ec[k], em[k]``:
+    edge ``k``'s ``nx, ny, c, margin``), all four at once in a 4-wide float vector on the CPU."""
     ...
