@@ -5,8 +5,11 @@ side; only pixels that see geometry become receivers). Lights: ``tree.usda``'s `
 (directional) and ``/World/Lamp`` (point), and for ``city.usda`` a point light at the centre of its
 ``/World/SkyDisk``; ``soup`` (``bench/crowded.py``) is 20k small triangles crowding a ground grid of
 ``size x size`` receivers under a point light. Each configuration runs ``--repeats`` times after a
-warm-up (compile or cache load, casters' structures) and the medians of wall and CPU time are
-reported, with 1 and 2 threads (on a shared machine one-thread CPU time is the steadier figure).
+warm-up (compile or cache load, casters' structures), the engines' calls interleaved (one call of
+each in turn, so that the Embree / AFSM ratio is taken over the same stretch of time: this shared
+machine's one-thread speed swings by up to 2x within seconds), and the medians of wall and CPU time
+are reported, with 1 and 2 threads, and ``probe_seconds``, the median time of a fixed pure-Python
+loop over the same stretch (the machine's speed then: compare rows by it before blaming the code).
 
 Mismatches are counted against ``raycast``, the exact reference: receivers whose visibility
 differs. Embree runs ``rtcOccluded`` through embreex on the same rays (receiver to the light, or
@@ -105,44 +108,64 @@ def _receivers(name, scene, size):
     return ws.receivers_from_camera(scene, camera, size, size)
 
 
-def _times(fn, repeats, *, every=False):
-    """Median wall and CPU seconds (see bench/raycast.py) and the last result (``every``: all the
-    timed calls' results)."""
-    fn()
-    wall, cpu, outs = [], [], []
+def _probe():
+    """Seconds of a fixed pure-Python loop: the machine's speed at this moment. On this shared
+    machine one thread's speed swings by up to 2x within seconds (the loop alike), so a stage that
+    looks slower in one row than in another may be the machine, not the code."""
+    t0 = time.perf_counter()
+    s = 0
+    for i in range(100_000):
+        s += i
+    return time.perf_counter() - t0
+
+
+def _interleaved(fns, repeats):
+    """Each of ``fns`` (name -> callable) called once to warm up, then ``repeats`` rounds calling
+    each in turn, so that every engine's median is taken over the same stretch of time (the ratios
+    between engines then hold when the machine's speed drifts); per name the median wall and CPU
+    seconds and every timed call's result, and the median machine probe (:func:`_probe`)."""
+    warm = {name: fn() for name, fn in fns.items()}
+    wall = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
+    outs = {name: [] for name in fns}
+    probes = []
     for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        outs.append(fn())
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return float(np.median(wall)), float(np.median(cpu)), outs if every else outs[-1]
+        probes.append(_probe())
+        for name, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            outs[name].append(fn())
+            wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
+    return ({name: (float(np.median(wall[name])), float(np.median(cpu[name])), outs[name] or [warm[name]])
+             for name in fns}, float(np.median(probes)))
 
 
 def bench_light(name, scene, label, light, size, args, emit, *, kind, copies=1):
-    """Rows for one scene, light and receiver size: raycast (the reference), AFSM, Embree."""
+    """Rows for one scene, light and receiver size: raycast (the reference), AFSM, Embree, their
+    calls interleaved per thread count (:func:`_interleaved`)."""
     rec = _receivers(name, scene, size)
     base = {"scene": name, "light": label, "kind": kind, "size": size, "receivers": len(rec),
             "triangles": scene.num_triangles, "copies": copies}
-    ref = None
-    engines = ["raycast", "afsm"] + (["embree"] if kind == "compare" and args.embree else [])
-    for engine in engines:
-        for threads in THREADS:
+    ref = raycast(scene, rec, light, threads=THREADS[-1]).visibility
+    origins, dirs, tfar = _rays(rec, light)
+    for threads in THREADS:
+        fns = {"raycast": lambda t=threads: raycast(scene, rec, light, threads=t),
+               "afsm": lambda t=threads: afsm(scene, rec, light, threads=t)}
+        if kind == "compare" and args.embree:
+            fns["embree"] = embree_tracer(scene, origins, dirs, tfar, threads)
+        times, probe = _interleaved(fns, args.repeats)
+        for engine, (sec, cpu, runs) in times.items():
             if engine == "raycast":
-                sec, cpu, res = _times(lambda t=threads: raycast(scene, rec, light, threads=t), args.repeats)
-                if ref is None:
-                    ref = res.visibility
-                row = {"mismatches": _mismatches(res.visibility, ref)}
+                row = {"mismatches": max(_mismatches(r.visibility, ref) for r in runs)}
             elif engine == "afsm":
-                sec, cpu, runs = _times(lambda t=threads: afsm(scene, rec, light, threads=t), args.repeats, every=True)
                 row = {"mismatches": max(_mismatches(r.visibility, ref) for r in runs), **_afsm_row(runs)}
             else:
-                origins, dirs, tfar = _rays(rec, light)
-                sec, cpu, hit = _times(embree_tracer(scene, origins, dirs, tfar, threads), args.repeats)
-                hit = np.asarray(hit)
+                hit = np.asarray(runs[-1])
                 blocked = hit if hit.dtype == bool else hit != -1
                 row = {"mismatches": int(np.count_nonzero(blocked != (ref < 1.0)))}
             emit({**base, "engine": engine, "threads": threads, "seconds": sec, "cpu_seconds": cpu,
-                  "mreceivers_per_s": len(rec) / sec / 1e6 if sec > 0 else float("nan"), **row})
+                  "probe_seconds": probe, "mreceivers_per_s": len(rec) / sec / 1e6 if sec > 0 else float("nan"),
+                  **row})
 
 
 def _table(rows, field="seconds"):
