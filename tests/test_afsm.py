@@ -712,6 +712,33 @@ def test_threaded_key_sort_equals_one_sort(rng, threads):
     with pytest.raises(ValueError, match="1-D"):
         sort_keys(spread[:100].reshape(10, 10), threads=threads)
 
+def test_gather_moves_receivers_into_tree_order_with_its_look_ahead(rng):
+    """The gather (reading ``_AHEAD`` receivers ahead for the caches) puts each receiver's index,
+    point and position at its tree position, packed in the keys or from an order, over blocks
+    whose last receivers have none ahead (sizes around ``BLOCK`` and below ``_AHEAD``)."""
+    import warp as wp
+
+    from warpshadow.afsm import forest as af
+
+    shift = 21
+    for n in (1, af._AHEAD - 1, af._AHEAD + 1, af.BLOCK, 2 * af.BLOCK + 37):
+        perm = rng.permutation(n)
+        pos = rng.standard_normal((n, 3)).astype(np.float32)
+        xy = rng.standard_normal((n, 2)).astype(np.float32)
+        high = np.sort(rng.integers(0, 1 << 30, n)).astype(np.uint64) << np.uint64(shift)
+        for packed in (True, False):
+            keys = high | perm.astype(np.uint64) if packed else high
+            order = np.zeros(0, np.int32) if packed else perm.astype(np.int32)
+            out = [wp.empty(n, dtype=t, device="cpu") for t in (wp.int32, wp.vec2, wp.vec3)]
+            wp.launch(af.gather_receivers_kernel, dim=-(-n // af.BLOCK), device="cpu",
+                      inputs=[0, wp.array(keys, dtype=wp.uint64), wp.uint64(shift if packed else 0),
+                              wp.array(order, dtype=wp.int32), wp.array(pos, dtype=wp.vec3),
+                              wp.array(xy, dtype=wp.vec2)], outputs=out)
+            ids, tree_xy, tree_pos = (a.numpy() for a in out)
+            assert np.array_equal(ids, perm)
+            assert np.array_equal(tree_xy, xy[perm]) and np.array_equal(tree_pos, pos[perm])
+
+
 def test_receivers_argsorted_past_the_packed_index_bits(rng, monkeypatch):
     """Past ``2 ** _INDEX_BITS`` receivers the keys are argsorted instead of packed: the same bits
     (shown here with 4 index bits, so a few hundred receivers take that path)."""

@@ -131,6 +131,22 @@ def block_bounds_kernel(base: int, positions: wp.array[wp.vec3], lower: wp.array
     upper[b] = hi
 
 
+#: Receivers ahead that the gather asks the memory for (their points are read in Morton order).
+_AHEAD = 32
+
+
+@wp.func_native("""
+#if !defined(__CUDA_ARCH__)
+    __builtin_prefetch(wp::address(xy, i));
+    __builtin_prefetch(wp::address(positions, i));
+#endif
+    return 0;
+""")
+def _prefetch(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], i: int) -> int:
+    """A hint to the CPU's caches: receiver ``i``'s point and position will be read soon."""
+    ...
+
+
 @wp.kernel(enable_backward=False)
 def gather_receivers_kernel(
     base: int, keys: wp.array[wp.uint64], shift: wp.uint64, order: wp.array[wp.int32], positions: wp.array[wp.vec3],
@@ -140,12 +156,22 @@ def gather_receivers_kernel(
     unpacked) with their image-plane points as the projection made them; a block of ``BLOCK``
     per thread."""
     start = (base + wp.tid()) * BLOCK
-    for j in range(start, wp.min(start + BLOCK, ids.shape[0])):
+    end = wp.min(start + BLOCK, ids.shape[0])
+    mask = (wp.uint64(1) << shift) - wp.uint64(1)
+    for j in range(start, end):
         i = int(0)
         if order.shape[0] > 0:
             i = order[j]
         else:
-            i = int(keys[j] & ((wp.uint64(1) << shift) - wp.uint64(1)))
+            i = int(keys[j] & mask)
+        ahead = j + _AHEAD
+        if ahead < end:
+            k = int(0)
+            if order.shape[0] > 0:
+                k = order[ahead]
+            else:
+                k = int(keys[ahead] & mask)
+            _prefetch(xy, positions, k)
         ids[j] = i
         tree_xy[j] = xy[i]
         tree_pos[j] = positions[i]
