@@ -712,6 +712,33 @@ def test_threaded_key_sort_equals_one_sort(rng, threads):
     with pytest.raises(ValueError, match="1-D"):
         sort_keys(spread[:100].reshape(10, 10), threads=threads)
 
+def test_gather_moves_receivers_into_tree_order_with_its_look_ahead(rng):
+    """The gather (reading ``_AHEAD`` receivers ahead for the caches) puts each receiver's index,
+    point and position at its tree position, packed in the keys or from an order, over blocks
+    whose last receivers have none ahead (sizes around ``BLOCK`` and below ``_AHEAD``)."""
+    import warp as wp
+
+    from warpshadow.afsm import forest as af
+
+    shift = 21
+    for n in (1, af._AHEAD - 1, af._AHEAD + 1, af.BLOCK, 2 * af.BLOCK + 37):
+        perm = rng.permutation(n)
+        pos = rng.standard_normal((n, 3)).astype(np.float32)
+        xy = rng.standard_normal((n, 2)).astype(np.float32)
+        high = np.sort(rng.integers(0, 1 << 30, n)).astype(np.uint64) << np.uint64(shift)
+        for packed in (True, False):
+            keys = high | perm.astype(np.uint64) if packed else high
+            order = np.zeros(0, np.int32) if packed else perm.astype(np.int32)
+            out = [wp.empty(n, dtype=t, device="cpu") for t in (wp.int32, wp.vec2, wp.vec3)]
+            wp.launch(af.gather_receivers_kernel, dim=-(-n // af.BLOCK), device="cpu",
+                      inputs=[0, wp.array(keys, dtype=wp.uint64), wp.uint64(shift if packed else 0),
+                              wp.array(order, dtype=wp.int32), wp.array(pos, dtype=wp.vec3),
+                              wp.array(xy, dtype=wp.vec2)], outputs=out)
+            ids, tree_xy, tree_pos = (a.numpy() for a in out)
+            assert np.array_equal(ids, perm)
+            assert np.array_equal(tree_xy, xy[perm]) and np.array_equal(tree_pos, pos[perm])
+
+
 def test_receivers_argsorted_past_the_packed_index_bits(rng, monkeypatch):
     """Past ``2 ** _INDEX_BITS`` receivers the keys are argsorted instead of packed: the same bits
     (shown here with 4 index bits, so a few hundred receivers take that path)."""
@@ -885,3 +912,177 @@ def test_buffers_kept_between_calls_carry_nothing_over(rng):
         res, ref = check(scene, rec, light, oracle=False)
         assert 0.02 < ref.visibility.mean() < 0.98
         assert first.setdefault(name, res.counters) == res.counters, name
+
+
+def _leaf_cull_kernels():
+    """``values``: each receiver's four edge values and plane value as the scalar test computes
+    them (Warp's operations); ``compare``: per trial, :func:`simd.leaf_cull`'s result and the same
+    packed result made receiver by receiver with :func:`simd.receiver_out`."""
+    import warp as wp
+
+    from warpshadow.afsm.simd import leaf_cull, receiver_out
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def values(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], trial: wp.array[wp.int32],
+               edges: wp.array2d[wp.vec4], normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float],
+               out: wp.array2d[float]):
+        i = wp.tid()
+        t = trial[i]
+        q = xy[i]
+        for k in range(4):
+            e = edges[t, k]
+            out[i, k] = e[0] * q[0] + e[1] * q[1] + e[2]
+        out[i, 4] = side[t] * wp.dot(normal[t], positions[i] - o[t])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def compare(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32],
+                start: wp.array[wp.int32], count: wp.array[wp.int32], box: wp.array[wp.vec4], edges: wp.array2d[wp.vec4],
+                normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float], margin: wp.array[float],
+                flags: wp.array[wp.vec2i], got: wp.array[wp.int32], want: wp.array[wp.int32]):
+        t = wp.tid()
+        g = start[t]
+        n = count[t]
+        got[t] = leaf_cull(xy, positions, shadowed, g, n, box[t], edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3],
+                           normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+        keep = int(0)
+        culled = int(0)
+        for k in range(n):
+            i = g + k
+            out = receiver_out(xy[i], positions[i], box[t], edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3],
+                               normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+            live = int(shadowed[i] == 0)
+            culled += live & out
+            keep = keep | ((live & (1 - out)) << k)
+        want[t] = keep | (culled << 16)
+
+    return values, compare
+
+
+def test_vector_leaf_cull_equals_the_scalar_receiver_test(rng):
+    """The rasterization's ``LANES``-wide leaf cull (``simd.leaf_cull``) gives, bit for bit, the
+    scalar per-receiver test's answer: random casters (bounded or not, the light sure of its side
+    or not), runs of every length up to ``LANES`` (the last ones ending at the arrays' end, where
+    lanes read the last receiver again), receivers already shadowed; and ties: one receiver of
+    each tie trial sits exactly on a value the scalar code computed (an edge's margin, the plane's
+    margin, a box side), so one rounding of difference, or a ``<`` for a ``<=``, changes a bit."""
+    import warp as wp
+
+    from warpshadow.afsm.simd import LANES
+
+    n_rec, trials = 4096, 3000
+    xy = rng.uniform(-1, 1, (n_rec, 2)).astype(np.float32)
+    pos = rng.uniform(-2, 2, (n_rec, 3)).astype(np.float32)
+    shadowed = (rng.random(n_rec) < 0.15).astype(np.int32)
+    count = rng.integers(1, LANES + 1, trials).astype(np.int32)
+    start = rng.integers(0, n_rec - LANES, trials).astype(np.int32)
+    start[-40:] = n_rec - count[-40:]  # runs that end at the last receiver
+    centre = rng.uniform(-0.8, 0.8, (trials, 2))
+    half = rng.uniform(0.05, 1.0, (trials, 2))
+    box = np.stack([centre[:, 0] - half[:, 0], centre[:, 0] + half[:, 0], centre[:, 1] - half[:, 1],
+                    centre[:, 1] + half[:, 1]], 1).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, (trials, 4))
+    edges = np.stack([np.cos(ang), np.sin(ang), rng.uniform(0.0, 1.5, (trials, 4)),
+                      rng.uniform(1e-6, 1e-2, (trials, 4))], -1).astype(np.float32)
+    normal = rng.normal(size=(trials, 3)).astype(np.float32)
+    o = rng.uniform(-1, 1, (trials, 3)).astype(np.float32)
+    side = rng.choice([-1.0, 1.0], trials).astype(np.float32)
+    margin = rng.uniform(1e-6, 1e-2, trials).astype(np.float32)
+    flags = rng.integers(0, 2, (trials, 2)).astype(np.int32)
+    flags[: trials // 2] = 1
+    # ties: receiver ``start + k`` of trial t put exactly on its scalar values
+    tie = np.arange(trials) % 3 == 0
+    k = rng.integers(0, count)
+    j = start + k
+    values_k, compare_k = _leaf_cull_kernels()
+    vals = wp.zeros((n_rec, 5), dtype=float)
+    trial_of = np.full(n_rec, 0, np.int32)
+    tie_idx = np.flatnonzero(tie)
+    tie_idx = tie_idx[np.unique(j[tie_idx], return_index=True)[1]]  # one trial per receiver
+    trial_of[j[tie_idx]] = tie_idx
+    r = j[tie_idx]  # the tied receiver passes every other test by far: inside the box and edges, behind the plane
+    box[tie_idx] = np.stack([xy[r, 0] - 0.5, xy[r, 0] + 0.5, xy[r, 1] - 0.5, xy[r, 1] + 0.5], 1)
+    edges[tie_idx, :, 2] = 0.5 - (edges[tie_idx, :, 0] * xy[r, None, 0] + edges[tie_idx, :, 1] * xy[r, None, 1])
+    side[tie_idx] = -np.sign(np.einsum("ij,ij->i", normal[tie_idx].astype(np.float64), pos[r] - o[tie_idx]))
+    wp.launch(values_k, dim=n_rec, inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3),
+              wp.array(trial_of, dtype=wp.int32), wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3),
+              wp.array(o, dtype=wp.vec3), wp.array(side, dtype=float)], outputs=[vals])
+    v = vals.numpy()
+    for t in tie_idx:
+        r = j[t]
+        shadowed[r] = 0
+        what = rng.integers(0, 3)
+        if what == 0:  # one edge's margin at its value: ``v < -margin`` false, barely
+            e = rng.integers(0, 4)
+            edges[t, e, 3] = -v[r, e]
+            flags[t, 0] = 1
+        elif what == 1:  # the plane's margin at its value: ``s > margin`` false, barely
+            margin[t] = v[r, 4]
+            flags[t, 1] = 1
+        else:  # a box side through the receiver
+            box[t, rng.integers(0, 4)] = xy[r, rng.integers(0, 2)]
+            flags[t, 0] = 1
+    got = wp.zeros(trials, dtype=wp.int32)
+    want = wp.zeros(trials, dtype=wp.int32)
+    wp.launch(compare_k, dim=trials,
+              inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3), wp.array(shadowed, dtype=wp.int32),
+                      wp.array(start, dtype=wp.int32), wp.array(count, dtype=wp.int32), wp.array(box, dtype=wp.vec4),
+                      wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3), wp.array(o, dtype=wp.vec3),
+                      wp.array(side, dtype=float), wp.array(margin, dtype=float), wp.array(flags, dtype=wp.vec2i)],
+              outputs=[got, want])
+    got, want = got.numpy(), want.numpy()
+    bad = np.flatnonzero(got != want)
+    assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {got[bad[:5]]} vs {want[bad[:5]]}"
+    kept, culled = want & 0xFFFF, want >> 16
+    assert np.count_nonzero(kept) > trials // 4 and np.count_nonzero(culled) > trials // 4
+    assert np.count_nonzero(kept[tie_idx]) > len(tie_idx) // 2  # the tied receivers mostly kept (not culled)
+
+
+def test_vector_node_edge_test_equals_the_scalar_one(rng):
+    """The node decision's four edges at once (``simd.edge_class``) give, bit for bit, the scalar
+    loop's answer (cull, inside, neither) on random rectangles and edges, never-culling edges
+    (``casters._NOOP_EDGE``) and sliver edges (``(0, 0, 0, 1)``), and on ties: a margin set exactly
+    to a least or greatest value the scalar code computed (a ``<`` for a ``<=``, or one rounding
+    of difference, changes the answer)."""
+    import warp as wp
+
+    from warpshadow.afsm.simd import _edge_range, edge_class, edge_class_scalar
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def ranges(rect: wp.array[wp.vec4], edges: wp.array2d[wp.vec4], out: wp.array2d[wp.vec2]):
+        t, k = wp.tid()
+        out[t, k] = _edge_range(edges[t, k], rect[t])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def compare(rect: wp.array[wp.vec4], edges: wp.array2d[wp.vec4], got: wp.array[wp.int32], want: wp.array[wp.int32]):
+        t = wp.tid()
+        e0, e1, e2, e3 = edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3]
+        got[t] = edge_class(rect[t], wp.vec4(e0[0], e1[0], e2[0], e3[0]), wp.vec4(e0[1], e1[1], e2[1], e3[1]),
+                            wp.vec4(e0[2], e1[2], e2[2], e3[2]), wp.vec4(e0[3], e1[3], e2[3], e3[3]))
+        want[t] = edge_class_scalar(rect[t], e0, e1, e2, e3)
+
+    trials = 6000
+    lo = rng.uniform(-1, 1, (trials, 2))
+    size = rng.uniform(0, 0.3, (trials, 2)) * (rng.random((trials, 1)) < 0.9)  # some rectangles are points
+    rect = np.stack([lo[:, 0], lo[:, 0] + size[:, 0], lo[:, 1], lo[:, 1] + size[:, 1]], 1).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, (trials, 4))
+    edges = np.stack([np.cos(ang), np.sin(ang), rng.uniform(-0.3, 1.5, (trials, 4)),
+                      rng.uniform(1e-6, 1e-2, (trials, 4))], -1).astype(np.float32)
+    edges[::7, 3] = (0.0, 0.0, 1.0e30, 0.0)  # a triangle's unused fourth edge
+    edges[::11, 0] = (0.0, 0.0, 0.0, 1.0)  # a sliver's edge
+    edges[::13, 1, 0] = 0.0  # an axis-parallel edge (the select's other side)
+    tie = np.flatnonzero(np.arange(trials) % 3 == 0)
+    k = rng.integers(0, 4, len(tie))
+    on_lo = rng.random(len(tie)) < 0.5
+    edges[tie, :, 2] = np.where(np.arange(4) == k[:, None], edges[tie, :, 2], 2.0)  # the others: inside by far
+    v2 = wp.zeros((trials, 4), dtype=wp.vec2)
+    wp.launch(ranges, dim=(trials, 4), inputs=[wp.array(rect, dtype=wp.vec4), wp.array(edges, dtype=wp.vec4)], outputs=[v2])
+    v = v2.numpy()
+    edges[tie, k, 3] = np.where(on_lo, v[tie, k, 0], -v[tie, k, 1])  # lo == margin, or hi == -margin
+    got = wp.zeros(trials, dtype=wp.int32)
+    want = wp.zeros(trials, dtype=wp.int32)
+    wp.launch(compare, dim=trials, inputs=[wp.array(rect, dtype=wp.vec4), wp.array(edges, dtype=wp.vec4)], outputs=[got, want])
+    got, want = got.numpy(), want.numpy()
+    assert np.array_equal(got, want), f"{np.count_nonzero(got != want)} of {trials} differ"
+    assert all(np.count_nonzero(want == c) > trials // 20 for c in (0, 1, 2)), np.bincount(want)
+    hi_ties = tie[~on_lo]
+    assert np.count_nonzero(want[hi_ties] != 1) > len(hi_ties) // 3  # at hi == -margin: not culled, barely
