@@ -555,6 +555,31 @@ def test_a_later_candidates_main_run_takes_the_first_ones_receivers_where_its_wa
         assert (max(sizes) == pilot.n_pilot) == big, (sizes, rate * pilot.n_pilot / best, MAIN_SHARE)
 
 
+def test_a_later_candidates_main_run_is_charged_only_over_the_best_rate_on_its_receivers():
+    """A later candidate's main run gives exact bits for its receivers (they are not computed again),
+    so the budget is charged only what it cost over the best predicted total's rate on them: nothing
+    where it is cheaper a receiver than the best, the excess where it is dearer. (Charged whole,
+    SSV's main run on the soup used up the budget and HPC, the fastest, went unpiloted.)"""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)
+    for rate in (1e-6, 100e-6):  # SSV cheaper, then dearer a receiver than raycast's 40 us
+        model = _Modelled({"raycast": (2e-3, 40e-6, 0.0), "ssv": (0.0, rate, 0.0)})
+        config = AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, min_seconds=0.0, timer=model.clock)
+        pilot = Pilot(model, scene, rec, config)
+        best = pilot.predict("raycast", float("inf"))
+        charges = []
+        charge = pilot._charge
+        pilot._charge = lambda dt: (charges.append(dt), charge(dt))
+        model.calls.clear()
+        assert pilot.predict("ssv", best) is not None
+        n = max(k for m, tris, k in model.calls if m == "ssv" and tris == scene.num_triangles)
+        assert n == pilot.n_pilot
+        whole = pilot.last_total  # the main run's calls, the last timed
+        assert whole == pytest.approx(config.repeats * rate * n)
+        assert charges[-1] == pytest.approx(max(0.0, whole - best * n / len(rec)))
+        assert (charges[-1] > 0.0) == (rate > 40e-6)
+
+
 def test_the_pick_compares_predicted_wall_seconds():
     """Each prediction is taken to wall seconds at its method's own pilots' wall-to-CPU ratio before
     the pick: a method that keeps two threads busy wins over one predicted lower in CPU seconds."""

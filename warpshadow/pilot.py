@@ -60,7 +60,8 @@ infinite budget, or with no first set-up timed, it is estimated instead, on ever
 triangle: that estimate cost 30-37 ms on the city, more than the budget, and came out 5-8x high). It is piloted only while what the pilots have spent (less the warm-ups
 that built structures: the method keeps them if picked, and the set-up estimate bounded them;
 less the first candidate's runs, part of the answer and the price of knowing what any other must
-beat), plus one call as cheap as the cheapest seen, stays within ``budget`` times the best
+beat; of a later candidate's main run only what it cost over the best predicted total's rate for
+its receivers, whose bits are part of the answer), plus one call as cheap as the cheapest seen, stays within ``budget`` times the best
 predicted total, and its main run takes no more receivers than its share of what is left pays
 for (the budget left is split evenly among it and the candidates after it). Every pilot run on
 whole receivers with all the casters gave exact bits, so every one of them (not only the pick's)
@@ -657,7 +658,11 @@ class Pilot:
         t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
         self.partial[method] = (a, res_a)  # exact bits: part of the answer whichever method wins
         self.kept[method] = self.last_wall
-        self._charge(self.last_total)
+        # charged only for what it cost over the best predicted rate on those receivers: they are not
+        # computed again, so the rest is work the answer needed anyway (charged whole, SSV's main run
+        # on the soup left 1.9 ms of the budget, HPC, 2.3x faster than SSV there, went unpiloted and
+        # auto took 2.8x the fastest method's time)
+        self._charge(max(0.0, self.last_total - best * len(a) / max(1, len(self.receivers))))
         s1 = _stage_seconds(res_a, stages, t_a, self.last_wall)
         if s0 is None or s1 is None:  # no stage to fit apart: all of it per call and per receiver
             return self._fit(method, len(warm), t_w, len(a), t_a)
