@@ -133,6 +133,29 @@ def classify_caster(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, poly: wp
     return UNDECIDED
 
 
+@wp.func
+def _shaft_box(p: wp.vec3d, poly: wp.array[wp.vec3d], count: int, g: wp.float64):
+    """The float32 box of the shaft from ``p`` to the light's polygon, grown by ``g``."""
+    lo = p
+    hi = p
+    for k in range(count):
+        lo = wp.min(lo, poly[k])
+        hi = wp.max(hi, poly[k])
+    return (wp.vec3(float(lo[0] - g), float(lo[1] - g), float(lo[2] - g)),
+            wp.vec3(float(hi[0] + g), float(hi[1] + g), float(hi[2] + g)))
+
+
+@wp.func
+def _classify_item(verts: wp.array[wp.vec3], item: int, p: wp.vec3d, poly: wp.array[wp.vec3d], count: int,
+                   lc: wp.vec3d, ln: wp.vec3d, side: wp.float64, g: wp.float64) -> int:
+    """:func:`classify_caster` of the caster ``item`` (its three vertices at ``3 item``) in float64."""
+    t = 3 * item
+    a = wp.vec3d(wp.float64(verts[t][0]), wp.float64(verts[t][1]), wp.float64(verts[t][2]))
+    b = wp.vec3d(wp.float64(verts[t + 1][0]), wp.float64(verts[t + 1][1]), wp.float64(verts[t + 1][2]))
+    c = wp.vec3d(wp.float64(verts[t + 2][0]), wp.float64(verts[t + 2][1]), wp.float64(verts[t + 2][2]))
+    return classify_caster(p, a, b, c, poly, count, lc, ln, side, g)
+
+
 @wp.kernel(enable_backward=False)
 def classify_receivers_kernel(base: int, bvh: wp.uint64, verts: wp.array[wp.vec3], receivers: wp.array[wp.vec3],
                               poly: wp.array[wp.vec3d], count: int, lc: wp.vec3d, ln: wp.vec3d, g: wp.float64,
@@ -145,13 +168,7 @@ def classify_receivers_kernel(base: int, bvh: wp.uint64, verts: wp.array[wp.vec3
     if wp.abs(h) <= wp.float64(4.0) * g:  # too near the light's plane for a shaft
         return
     side = wp.sign(h)
-    lo = p
-    hi = p
-    for k in range(count):
-        lo = wp.min(lo, poly[k])
-        hi = wp.max(hi, poly[k])
-    lo32 = wp.vec3(float(lo[0] - g), float(lo[1] - g), float(lo[2] - g))
-    hi32 = wp.vec3(float(hi[0] + g), float(hi[1] + g), float(hi[2] + g))
+    lo32, hi32 = _shaft_box(p, poly, count, g)
     query = wp.bvh_query_aabb(bvh, lo32, hi32)
     item = int(0)
     n = int(0)
@@ -161,11 +178,7 @@ def classify_receivers_kernel(base: int, bvh: wp.uint64, verts: wp.array[wp.vec3
         if n > max_visits:
             visited[i] = n
             return
-        t = 3 * item
-        a = wp.vec3d(wp.float64(verts[t][0]), wp.float64(verts[t][1]), wp.float64(verts[t][2]))
-        b = wp.vec3d(wp.float64(verts[t + 1][0]), wp.float64(verts[t + 1][1]), wp.float64(verts[t + 1][2]))
-        c = wp.vec3d(wp.float64(verts[t + 2][0]), wp.float64(verts[t + 2][1]), wp.float64(verts[t + 2][2]))
-        r = classify_caster(p, a, b, c, poly, count, lc, ln, side, g)
+        r = _classify_item(verts, item, p, poly, count, lc, ln, side, g)
         if r == ALL_BLOCKED:
             status[i] = ALL_BLOCKED
             visited[i] = n
@@ -196,13 +209,7 @@ def classify_receivers_nodes_kernel(base: int, nodes: BvhNodes, verts: wp.array[
     if wp.abs(h) <= wp.float64(4.0) * g:  # too near the light's plane for a shaft
         return
     side = wp.sign(h)
-    lo = p
-    hi = p
-    for k in range(count):
-        lo = wp.min(lo, poly[k])
-        hi = wp.max(hi, poly[k])
-    lo32 = wp.vec3(float(lo[0] - g), float(lo[1] - g), float(lo[2] - g))
-    hi32 = wp.vec3(float(hi[0] + g), float(hi[1] + g), float(hi[2] + g))
+    lo32, hi32 = _shaft_box(p, poly, count, g)
     n = int(0)
     undecided = bool(False)
     stack = _Stack()
@@ -230,11 +237,7 @@ def classify_receivers_nodes_kernel(base: int, nodes: BvhNodes, verts: wp.array[
                 if n > max_visits:
                     visited[i] = n
                     return
-                t = 3 * item
-                a = wp.vec3d(wp.float64(verts[t][0]), wp.float64(verts[t][1]), wp.float64(verts[t][2]))
-                b = wp.vec3d(wp.float64(verts[t + 1][0]), wp.float64(verts[t + 1][1]), wp.float64(verts[t + 1][2]))
-                c = wp.vec3d(wp.float64(verts[t + 2][0]), wp.float64(verts[t + 2][1]), wp.float64(verts[t + 2][2]))
-                res = classify_caster(p, a, b, c, poly, count, lc, ln, side, g)
+                res = _classify_item(verts, item, p, poly, count, lc, ln, side, g)
                 if res == ALL_BLOCKED:
                     status[i] = ALL_BLOCKED
                     visited[i] = n
