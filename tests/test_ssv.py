@@ -184,6 +184,17 @@ def test_receivers_one_by_one_equal_the_batch(soup_scene):
         assert np.array_equal(one.blocked_bits[0], batch.blocked_bits[k])
 
 
+def test_no_receivers_build_no_bvh_and_give_an_empty_result():
+    """SSV with no receivers returns an empty answer and leaves raycast's casters and BVH (what its
+    reference rays and fallbacks use) unbuilt: nothing is built where nothing is queried."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, _lift(icosphere(1, radius=0.5), 1.5)))
+    res = ssv(scene, ws.Receivers.from_points(np.zeros((0, 3), np.float32)), RECT, samples=32)
+    assert res.blocked_bits.shape == (0, 1) and res.visibility.shape == (0,)
+    assert ("raycast casters", "cpu", True) not in scene._device_cache
+    ssv(scene, ws.Receivers.from_points(np.array([[0.0, 0.01, 0.0]], np.float32)), RECT, samples=32)
+    assert ("raycast casters", "cpu", True) in scene._device_cache  # a receiver: built (the key is right)
+
+
 def test_method_ssv_and_errors(soup_scene):
     rec = _camera_receivers(soup_scene, 16, 12)
     res = ws.shadows(soup_scene, rec, RECT, method="ssv", samples=16)

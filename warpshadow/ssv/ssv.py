@@ -272,12 +272,14 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     sample_inputs(inp, pts)
     inp.start = path_start(pts)
     inp.ray_sil = int(min(2**31 - 1, config.ray_cost * m / (0.5 + np.sqrt(m))))
-    casters = scene.device_cache(("raycast casters", "cpu", True), lambda: _Casters(scene, "cpu", with_bvh=True))
+    # raycast's casters and BVH (the reference rays' and fallbacks'): not built where no receiver asks
+    casters = scene.device_cache(("raycast casters", "cpu", True),
+                                 lambda: _Casters(scene, "cpu", with_bvh=True)) if n else None
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
     stats = wp.zeros((max(n, 1), 8), dtype=wp.int32)
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
     depth_out = wp.zeros((max(n, 1), m) if keep else (1, 1), dtype=wp.int32)
-    if n and casters.count:
+    if casters is not None and casters.count:
         width = 2 * (m + inp.box_c.shape[0])  # a count per sample, then one per run of samples; as many flags
         batch = max(256, min(16384, (1 << 22) // width))  # receivers a launch, each with a scratch row
         scratch = wp.zeros((min(batch, n), width), dtype=wp.int32)
