@@ -117,3 +117,15 @@ def test_from_points_unmoved_and_validated():
         ws.Receivers.from_points([[1, np.nan, 3]])
     with pytest.raises(ValueError, match="normals"):
         ws.Receivers.from_points([[1, 2, 3]], [[0, 1]])
+
+
+def test_bounds_cover_only_referenced_vertices():
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(200, 3)).astype(np.float32)
+    pts[7] = (1e6, -1e6, 1e6)  # unreferenced: must not widen the bounds
+    idx = rng.integers(0, 200, size=(150, 3))
+    idx[idx == 7] = 8
+    s = ws.Scene.from_arrays(pts, idx)
+    used = pts[sorted(set(idx.ravel().tolist()))].astype(np.float64)
+    assert s.bounds.dtype == np.float64
+    np.testing.assert_array_equal(s.bounds, [used.min(axis=0), used.max(axis=0)])

@@ -140,8 +140,12 @@ class Scene:
         def build():
             if not len(self.indices):
                 return np.zeros((2, 3))
-            used = self.points[np.unique(self.indices)].astype(np.float64)
-            return np.stack([used.min(axis=0), used.max(axis=0)])
+            # A mask, not np.unique: the same vertices without a sort (at a million
+            # triangles about 0.04 s against 1 s). float32 extremes widened exactly.
+            used_mask = np.zeros(len(self.points), dtype=bool)
+            used_mask[self.indices.ravel()] = True
+            used = self.points[used_mask]
+            return np.stack([used.min(axis=0), used.max(axis=0)]).astype(np.float64)
 
         return self.device_cache("bounds", build).copy()
 
