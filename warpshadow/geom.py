@@ -118,7 +118,8 @@ def caster_table(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, n
     v = points[indices].astype(np.float32)  # (C, 3, 3)
 
     def less(a, b):
-        return (a[:, 0] < b[:, 0]) | ((a[:, 0] == b[:, 0]) & ((a[:, 1] < b[:, 1]) | ((a[:, 1] == b[:, 1]) & (a[:, 2] < b[:, 2]))))
+        eq0, eq1 = a[:, 0] == b[:, 0], a[:, 1] == b[:, 1]
+        return (a[:, 0] < b[:, 0]) | (eq0 & ((a[:, 1] < b[:, 1]) | (eq1 & (a[:, 2] < b[:, 2]))))
 
     for i, j in ((0, 1), (1, 2), (0, 1)):  # a sorting network for three
         swap = less(v[:, j], v[:, i])

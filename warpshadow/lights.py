@@ -8,9 +8,9 @@ predicate treat point, area and directional lights alike.
 
 Sampling of area lights is correlated multi-jittered (Kensler, "Correlated Multi-Jittered
 Sampling", Pixar TM 13-01, 2013) over the unit square: no two samples share a 2D stratum, one of
-the ``m`` horizontal strata, or one of the vertical substrata (see :func:`cmj_unit_square`). Samples are then ordered along a Morton curve of their position
-so that contiguous runs of sample indices are compact on the light (hierarchical methods group
-them). The square maps to a disk by Shirley and Chiu's concentric map and to a sphere by the
+the ``m`` horizontal strata, or one of the vertical substrata (see :func:`cmj_unit_square`).
+Samples are then ordered along a Morton curve of their position so that contiguous runs of
+sample indices are compact on the light (hierarchical methods group them). The square maps to a disk by Shirley and Chiu's concentric map and to a sphere by the
 area-preserving cylinder map, both of which keep strata disjoint. The same ``(light, m, seed)``
 gives the same samples on every call and every machine.
 """

@@ -133,7 +133,11 @@ def receivers_from_camera(scene: Scene, camera: Camera, width: int, height: int,
         wp.launch(
             cast_primary_rays_kernel,
             dim=n,
-            inputs=[mesh.id, wp.array(origins, dtype=wp.vec3, device=device), wp.array(dirs, dtype=wp.vec3, device=device)],
+            inputs=[
+                mesh.id,
+                wp.array(origins, dtype=wp.vec3, device=device),
+                wp.array(dirs, dtype=wp.vec3, device=device),
+            ],
             outputs=[face_wp, hit_wp],
             device=device,
         )

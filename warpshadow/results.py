@@ -70,7 +70,9 @@ def compare(result: ShadowResult, reference: ShadowResult) -> dict[str, float]:
         differ), ``mae`` and ``max abs`` of visibility, and ``receivers``.
     """
     if result.visibility.shape != reference.visibility.shape:
-        raise ValueError(f"results cover different receivers: {result.visibility.shape} vs {reference.visibility.shape}")
+        raise ValueError(
+            f"results cover different receivers: {result.visibility.shape} vs {reference.visibility.shape}"
+        )
     diff = np.abs(result.visibility.astype(np.float64) - reference.visibility)
     a, b = result.blocked(), reference.blocked()
     if a.shape != b.shape:

@@ -239,7 +239,9 @@ class Scene:
 
 def _prim_points(values, n_prims: int, n_points: int) -> np.ndarray:
     arr = np.asarray(values, dtype=np.int64)
-    if arr.shape != (n_prims, 2) or (n_prims and (arr.min() < 0 or arr.max() > n_points or np.any(arr[:, 0] > arr[:, 1]))):
+    if arr.shape != (n_prims, 2) or (
+        n_prims and (arr.min() < 0 or arr.max() > n_points or np.any(arr[:, 0] > arr[:, 1]))
+    ):
         raise ValueError(f"prim_points must be ({n_prims}, 2) ranges [begin, end) of points, got {arr.shape}")
     return arr
 

@@ -289,7 +289,8 @@ def setup_polygons(view: View, homog: np.ndarray, count: np.ndarray, plane: np.n
     plane = np.asarray(plane, np.float64)
     eyeval = plane @ eye
     kind = np.asarray(kind, np.int32)
-    live = (count >= 3) & (area != 0.0) & np.all(np.isfinite(xy), axis=(1, 2)) & ((eyeval != 0.0) | (kind == KIND_DARK_CAP))
+    live = (count >= 3) & (area != 0.0) & np.all(np.isfinite(xy), axis=(1, 2))
+    live &= (eyeval != 0.0) | (kind == KIND_DARK_CAP)
     sel = np.flatnonzero(live)
     xy, z, count, area, q, valid = xy[sel], z[sel], count[sel], area[sel], q[sel], valid[sel]
     swap = _lex_greater(xy, q)
@@ -768,7 +769,8 @@ def stencil_kernel(
         if pair_mode[k] == SKIP:
             p_code[k] = CULL_UNTOUCHED
             continue
-        if b[2] < box[0] or b[0] > box[2] or b[3] < box[1] or b[1] > box[3] or _tile_outside(P.edges, P.esig, v0, nv, box):
+        outside = b[2] < box[0] or b[0] > box[2] or b[3] < box[1] or b[1] > box[3]
+        if outside or _tile_outside(P.edges, P.esig, v0, nv, box):
             p_code[k] = CULL_UNTOUCHED
             continue
         g = P.group[p]
