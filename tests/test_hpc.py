@@ -144,7 +144,10 @@ DENSE_LIGHTS = {"near": ws.RectLight(center=(0.1, 1.25, 0.0), normal=(0.0, -1.0,
 DENSE_CONFIGS = {"clusters off": HpcConfig(cluster_size=1), "clusters on": HpcConfig(),
                  "clusters of 64, shallow frontier": HpcConfig(cluster_size=64, cluster_split=16, units_per_thread=1),
                  "groups only, no sample-by-sample cutoff": HpcConfig(sample_cutoff=0),
-                 "every group sample by sample": HpcConfig(sample_cutoff=32)}
+                 "every group sample by sample": HpcConfig(sample_cutoff=32),
+                 "receiver by receiver off": HpcConfig(point_receivers=0.0),
+                 "receiver by receiver wherever a node has live samples": HpcConfig(point_receivers=1e9,
+                                                                                     point_candidates=1e9)}
 
 
 @pytest.mark.parametrize("where", list(DENSE_LIGHTS))
@@ -156,8 +159,14 @@ def test_dense_closed_meshes_clusters_on_and_off(rng, where):
     ref = raycast(scene, rec, light, samples=33, seed=2)
     assert _partial(ref) > (100 if where == "near" else 10) and np.count_nonzero(ref.visibility == 1.0) > 100
     assert np.count_nonzero(ref.visibility == 0.0) > 20
+    points = {}
     for name, config in DENSE_CONFIGS.items():
-        _assert_same(hpc(scene, rec, light, samples=33, seed=2, config=config), ref, rec, f"raycast ({name})")
+        res = hpc(scene, rec, light, samples=33, seed=2, config=config)
+        _assert_same(res, ref, rec, f"raycast ({name})")
+        points[name] = res.counters["hpc/point receivers"]
+    # the receiver-by-receiver cast is taken by default and where forced, and not where it is off
+    assert points["receiver by receiver off"] == 0 and points["clusters on"] > 0
+    assert points["receiver by receiver wherever a node has live samples"] > points["clusters on"]
 
 
 @pytest.mark.parametrize("name, light_path, m", [("cornell", "/World/CeilingLight", 64),
@@ -294,8 +303,9 @@ def test_small_triangles_reach_few_samples_per_node(rng):
     light = DENSE_LIGHTS["near"]
     kw = {"samples": 64, "seed": 3, "threads": 1}
     ref = raycast(scene, rec, light, **kw)
-    groups = hpc(scene, rec, light, config=HpcConfig(sample_cutoff=0), **kw)
-    one_by_one = hpc(scene, rec, light, **kw)
+    # the receiver-by-receiver cast off: it takes over most of these nodes (and is tested apart)
+    groups = hpc(scene, rec, light, config=HpcConfig(sample_cutoff=0, point_receivers=0.0), **kw)
+    one_by_one = hpc(scene, rec, light, config=HpcConfig(point_receivers=0.0), **kw)
     for res, name in ((groups, "cutoff 0"), (one_by_one, "default cutoff")):
         _assert_same(res, ref, rec, f"raycast ({name})")
         assert res.counters["hpc/receiver tests"] * 100 < len(rec) * 64 * scene.num_triangles
@@ -314,10 +324,15 @@ def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
                {"config": HpcConfig(leaf_size=64, split_size=100000, low_fraction=0.3, depth_cap=3)},
                {"config": HpcConfig(cluster_size=1)}, {"config": HpcConfig(cluster_size=3, cluster_split=1)},
                {"config": HpcConfig(small_edge=1e9, small_split=1)}, {"config": HpcConfig(sample_cutoff=0)},
-               {"config": HpcConfig(sample_cutoff=32, split_size=8)}):
+               {"config": HpcConfig(sample_cutoff=32, split_size=8)}, {"config": HpcConfig(point_receivers=0.0)},
+               {"config": HpcConfig(point_receivers=1e9, point_candidates=1e9, split_size=64)}):
         _assert_same(hpc(scene, rec, light, samples=40, seed=9, **kw), ref, rec, f"hpc {kw}")
-    strict = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(umbra=False))
-    assert strict.counters["hpc/receiver tests"] > ref.counters["hpc/receiver tests"]
+    # umbrae decide whole nodes on the volume path (the receiver-by-receiver cast decides none, so
+    # it is off here: this soup's small triangles would take it at most nodes)
+    volumes = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(point_receivers=0.0))
+    strict = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(umbra=False, point_receivers=0.0))
+    _assert_same(strict, ref, rec, "hpc strict")
+    assert strict.counters["hpc/receiver tests"] > volumes.counters["hpc/receiver tests"]
 
 
 def test_the_schedule_changes_no_work(rng):
@@ -580,7 +595,8 @@ def test_lights_and_inputs_hpc_cannot_take(rng):
     for bad in ({"leaf_size": 0}, {"split_size": 1.5}, {"chunk_size": -1}, {"depth_cap": 99}, {"low_fraction": 1.0},
                 {"units_per_thread": True}, {"cluster_size": 0}, {"cluster_split": 2.5}, {"small_edge": -1.0},
                 {"small_edge": float("nan")}, {"small_split": 0}, {"sample_cutoff": -1}, {"sample_cutoff": 33},
-                {"sample_cutoff": 2.5}):
+                {"sample_cutoff": 2.5}, {"point_receivers": -1.0}, {"point_candidates": float("inf")},
+                {"point_receivers": True}):
         with pytest.raises(ValueError):
             HpcConfig(**bad)
 
@@ -711,6 +727,61 @@ def test_projection_bounds_in_vectors_equal_the_scalar_loop_bit_for_bit(rng):
             assert np.array_equal(a.view(np.int64), b.view(np.int64))
             whole = a[:, 0] == -1e300
             assert 0 < whole.sum() < n - 1000
+
+
+def _point_pair_kernel():
+    import warp as wp
+
+    from warpshadow.hpc.volumes import LightSet, Tris, point_bounds, proj_bounds_scalar
+
+    @wp.kernel(enable_backward=False)
+    def pair(p: wp.array[wp.vec3d], tris: Tris, light: LightSet, m: wp.float64, a: wp.array[wp.vec4d],
+             b: wp.array[wp.vec4d]):
+        i = wp.tid()
+        a[i] = proj_bounds_scalar(p[i], p[i], i, tris, light, m)
+        b[i] = point_bounds(p[i], i, tris, light, m)
+
+    return pair
+
+
+def test_point_bounds_equal_the_box_bounds_of_the_point_bit_for_bit(rng):
+    """A receiver's own projection bounds (``point_bounds``, one corner) equal
+    ``proj_bounds_scalar`` of the box ``[p, p]`` bit for bit: random points and triangles in a
+    rotated frame and the identity, points exactly at the triangle's height plus the margin (the
+    whole plane), just past it, and over a vertex (zero offsets)."""
+    import warp as wp
+
+    from warpshadow.hpc.volumes import LightSet, Tris
+
+    pair = _point_pair_kernel()
+    n = 3000
+    for frame, origin, thick in ((np.linalg.qr(rng.normal(size=(3, 3)))[0], rng.normal(size=3), 1e-7),
+                                 (np.eye(3), np.zeros(3), 0.0)):
+        local = rng.normal(size=(n, 3, 3))
+        local[:, :, 2] = -np.abs(local[:, :, 2]) - rng.uniform(0.0, 2.0, (n, 1))
+        hmax = local[:, :, 2].max(axis=1)
+        m = 1e-9
+        q = rng.normal(size=(n, 3)) * 2.0
+        q[:, 2] = hmax + m + rng.uniform(-1.0, 3.0, n)
+        k = np.arange(n)
+        q[k % 5 == 1, 2] = hmax[k % 5 == 1] + m
+        q[k % 5 == 2, 2] = np.nextafter(hmax[k % 5 == 2] + m, np.inf)
+        q[k % 5 == 3, :2] = local[k % 5 == 3, 0, :2]
+        p = q @ frame + origin  # the scalar code takes world points to the frame itself
+        tris = Tris()
+        tris.local = wp.array(local.reshape(-1, 3), dtype=wp.vec3d)
+        tris.hmax = wp.array(hmax, dtype=wp.float64)
+        light = LightSet()
+        light.frame = wp.mat33d(*frame.ravel())
+        light.origin = wp.vec3d(*origin)
+        light.thick = wp.float64(thick)
+        a = wp.zeros(n, dtype=wp.vec4d)
+        b = wp.zeros(n, dtype=wp.vec4d)
+        wp.launch(pair, dim=n, inputs=[wp.array(p, dtype=wp.vec3d), tris, light, wp.float64(m)], outputs=[a, b])
+        a, b = a.numpy(), b.numpy()
+        assert np.array_equal(a.view(np.int64), b.view(np.int64))
+        whole = a[:, 0] == -1e300
+        assert 0 < whole.sum() < n - 1000
 
 
 def _classify_pair_kernel():

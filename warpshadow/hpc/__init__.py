@@ -77,7 +77,13 @@ a few samples per node, each meeting a few leaves); the others take the group's 
 there. At a leaf the samples outside the leaf's own projection bounds are dropped, then the
 receivers outside the group's volume, each sample's hard shadow volume is tested against the box
 of the rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the
-predicate of ``geom.py`` decides the receivers one by one. A triangle small against the light's spread of
+predicate of ``geom.py`` decides the receivers one by one. Where a node's receivers are few
+against the samples its box can reach and a receiver is estimated to keep few of them
+(``HpcConfig.point_receivers``, ``HpcConfig.point_candidates``), the node goes receiver by
+receiver instead: a receiver outside the whole light's volumes is dropped, the triangle projected
+from the receiver itself onto the light's plane (:func:`volumes.point_bounds`) keeps the few
+samples its segments can reach, and the predicate decides those (``hpc/point receivers``); a small
+triangle then costs no group or sample volumes. A triangle small against the light's spread of
 its penumbra may instead cast sample by sample below nodes of ``HpcConfig.small_split`` receivers
 (``HpcConfig.small_edge``, off by default: it was slower on every dense bench row). The paper's
 optimisations: per-node blocked masks (one word per group) end the descent where the path to a

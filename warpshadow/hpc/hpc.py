@@ -72,6 +72,14 @@ class HpcConfig:
             2.73 / 2.69 / 2.60 / 2.92 s on the blobs, 1.08 / 0.94 / 0.98 / 0.97 / 2.07 on the bunny,
             0.72 / 0.69 / 0.68 / 0.68 / 2.30 on the city and 2.98 / 1.98 / 1.87 / 1.87 / 2.03 on
             ``spheres200k:2``.
+        point_receivers: at such a node, the receiver-by-receiver cast (:func:`.traversal.cast_points`:
+            each receiver's own projection of the triangle onto the light keeps the samples its
+            segments can reach, the predicate decides those; no group or sample volumes) where the
+            node holds at most this many receivers per sample its box can reach, and
+            ``point_candidates`` holds too; 0 never. Lights of at most 8 groups (M <= 256) only.
+        point_candidates: the cast above only where a receiver is estimated to keep at most this
+            many samples (the samples the box reaches, times the share of the box's projection
+            that the projection from its middle covers).
         The defaults: split_size 32 since the predicate at the leaves got cheaper (vector lanes,
         :mod:`.traversal`): 64 / 32 / 16 / 64 / 32 alternated in one locked run (one thread, wall,
         medians of 3) took 0.082 / 0.089 / 0.100 / 0.087 / 0.094 s on the Cornell box, 0.578 /
@@ -99,6 +107,8 @@ class HpcConfig:
     small_split: int = 256
     sample_cutoff: int = 8
     chunks_in_flight: int = 8
+    point_receivers: float = 4.0
+    point_candidates: float = 16.0
 
     def __post_init__(self):
         for name in ("leaf_size", "split_size", "chunk_size", "units_per_thread", "cluster_size", "cluster_split",
@@ -106,6 +116,10 @@ class HpcConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name in ("point_receivers", "point_candidates"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not (0.0 <= float(v) < float("inf")):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         v = self.sample_cutoff
         if isinstance(v, bool) or int(v) != v or not 0 <= v <= 32:
             raise ValueError(f"sample_cutoff must be an integer in [0, 32], got {v!r}")
@@ -313,6 +327,8 @@ def hpc(
         else np.zeros(3)
     lset, pts = _light_set(light, samples, seed, config.low_fraction, toward, device)
     lset.cutoff = int(config.sample_cutoff)
+    lset.point_keep = wp.float64(config.point_candidates)
+    lset.point_per = wp.float64(config.point_receivers)
     m, groups = lset.count, lset.groups
     n = len(receivers)
     bits = wp.zeros((n, groups), dtype=wp.uint32, device=device)

@@ -23,7 +23,7 @@ import warp as wp
 from ..geom import edges_inside, opposite_sides, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
 from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
-                      _plane, _point_in, _rect_misses, build_side, classify, cluster_out, proj_bounds, proj_out)
+                      _plane, _point_in, _rect_misses, build_side, classify, cluster_out, point_bounds, proj_bounds, proj_out)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -33,10 +33,12 @@ DIRECT_RECEIVERS = 4
 _STACK = 64
 _Stack = wp.types.vector(length=_STACK, dtype=wp.int32)
 _Known = wp.types.vector(length=_STACK, dtype=wp.uint32)
+_GROUPS = 8  # cast_points takes lights of at most this many groups (M = 256)
+_Groups = wp.types.vector(length=_GROUPS, dtype=wp.uint32)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
              "triangle casts culled at their start", "triangle casts", "straddling groups", "cluster-unit pairs",
              "clusters culled at unit roots", "cluster volume tests", "cluster node culls", "leaf visits",
-             "sample volumes built", "groups cast sample by sample")
+             "sample volumes built", "groups cast sample by sample", "point receivers")
 _N_COUNTERS = len(_COUNTERS)
 
 
@@ -610,6 +612,119 @@ def cast_samples(u: int, serial: int, node: int, root: int, a: wp.vec3d, b: wp.v
 
 
 @wp.func
+def _clipped_area(b: wp.vec4d, rect: wp.vec4d) -> wp.float64:
+    du = wp.min(b[1], rect[1]) - wp.max(b[0], rect[0])
+    dv = wp.min(b[3], rect[3]) - wp.max(b[2], rect[2])
+    return wp.max(du, wp.float64(0.0)) * wp.max(dv, wp.float64(0.0))
+
+
+@wp.func
+def _few_per_point(node: int, reach: wp.vec4d, total: int, t: int, tree: Tree, light: LightSet, tris: Tris,
+                   m: wp.float64) -> bool:
+    """Whether a receiver of ``node`` keeps few of the ``total`` samples its box's projection
+    bounds (``reach``) hold, estimated from the box's middle: a choice of work, not of bits."""
+    span = tree.span[node]
+    if wp.float64(span[1] - span[0]) > light.point_per * wp.float64(total):
+        return False
+    lo, hi = _box(tree, node)
+    rect = light.rects[light.groups]
+    whole = _clipped_area(reach, rect)
+    if whole <= wp.float64(0.0):
+        return True
+    mid = _clipped_area(point_bounds((lo + hi) * wp.float64(0.5), t, tris, light, m), rect)
+    return wp.float64(total) * mid <= light.point_keep * whole
+
+
+@wp.func
+def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store,
+                m: wp.float64, cull: bool, sides: int, vp: Volume, vn: Volume, counts: _Counts) -> _Counts:
+    """The samples ``lives`` (per group: those not known blocked on the path to ``node`` and
+    inside the triangle's projection from its box) receiver by receiver below ``node``: where the
+    whole light's volumes hold (``cull``), a receiver outside both sides' is dropped; for the rest,
+    the triangle's projection from the receiver itself onto the light's plane
+    (:func:`volumes.point_bounds`) keeps the few samples that segment can reach, and the predicate
+    decides those not yet known blocked. For a triangle small against the light this is the whole
+    cost: no group or sample volumes, no descent below ``node``."""
+    stack = _Stack()
+    stack[0] = node
+    top = int(1)
+    rect = light.rects[light.groups]
+    while top > 0:
+        top -= 1
+        leaf = stack[top]
+        kids = tree.child[leaf]
+        if kids[0] >= 0:
+            stack[top] = kids[0]
+            stack[top + 1] = kids[1]
+            top += 2
+            continue
+        counts[12] += wp.int64(1)
+        span = tree.span[leaf]
+        base = store.offset[u]
+        touched = wp.uint64(0)
+        for i in range(span[0], span[1]):
+            p = to_f64(tree.positions[i])
+            counts[1] += wp.int64(1)
+            if cull:
+                inside = (sides & _HAS_POS) != 0 and _point_in(vp, p, m)
+                if not inside:
+                    inside = (sides & _HAS_NEG) != 0 and _point_in(vn, p, m)
+                if not inside:
+                    continue
+            counts[15] += wp.int64(1)
+            rb = point_bounds(p, t, tris, light, m)
+            if _rect_misses(rb, rect):
+                continue
+            for g in range(light.groups):
+                live = lives[g] & ~store.mask[leaf, g]
+                if live == wp.uint32(0):
+                    continue
+                if _rect_misses(rb, light.rects[g]):
+                    continue
+                cand = wp.uint32(0)
+                rest = live
+                while rest != wp.uint32(0):
+                    s = _lowest_bit(wp.uint64(rest))
+                    rest = rest & (rest - wp.uint32(1))
+                    q = light.uv[32 * g + s]
+                    if q[0] >= rb[0] and q[0] <= rb[1] and q[1] >= rb[2] and q[1] <= rb[3]:
+                        cand = cand | (wp.uint32(1) << wp.uint32(s))
+                if cand == wp.uint32(0):
+                    continue
+                slot = store.slot[leaf, g]
+                if slot >= 0:
+                    cand = cand & ~store.pool[base + slot + i - span[0]]
+                while cand != wp.uint32(0):
+                    s = _lowest_bit(wp.uint64(cand))
+                    cand = cand & (cand - wp.uint32(1))
+                    j = 32 * g + s
+                    pl = predicate_planes(tris.verts[3 * t], tris.verts[3 * t + 1], tris.verts[3 * t + 2],
+                                          light.points[j])
+                    counts[4] += wp.int64(1)
+                    if planes_blocked(pl, tree.positions[i]):
+                        if slot < 0:
+                            need = span[1] - span[0]
+                            cur = store.cursor[u]
+                            if cur + need > store.capacity[u]:
+                                store.overflow[u] = 1
+                                return counts
+                            slot = cur
+                            store.cursor[u] = cur + need
+                            store.slot[leaf, g] = slot
+                        w = base + slot + i - span[0]
+                        store.pool[w] = store.pool[w] | (wp.uint32(1) << wp.uint32(s))
+                        counts[2] += wp.int64(1)
+                        touched = touched | (wp.uint64(1) << wp.uint64(g))
+        while touched != wp.uint64(0):
+            g = _lowest_bit(touched)
+            touched = touched & (touched - wp.uint64(1))
+            every = _leaf_and(u, leaf, g, tree, store)
+            if every != wp.uint32(0):
+                store.mask[leaf, g] = store.mask[leaf, g] | every
+    return counts
+
+
+@wp.func
 def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree, light: LightSet, tris: Tris,
                   store: Store, m: wp.float64, umbra: int, split: int, small_split: int, counts: _Counts) -> _Counts:
     """Triangle ``t`` into the subtree of ``start`` in unit ``u`` (root ``root``): the whole light's
@@ -675,6 +790,23 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
         if small:
             counts = cast_samples(u, serial, node, root, a, b, c, t, tree, light, tris, store, m, umbra, counts)
             continue
+        lives = _Groups()
+        total = int(0)
+        if light.point_per > wp.float64(0.0) and light.groups <= _GROUPS:
+            for g in range(light.groups):
+                known = _path_known(node, root, g, tree, store)
+                if known == _full(light, g):
+                    continue
+                if _rect_misses(reach, light.rects[g]):
+                    continue
+                live = ~known & _samples_within(reach, g, light)
+                lives[g] = live
+                total += _popcount(live)
+            if total == 0:
+                continue
+            if _few_per_point(node, reach, total, t, tree, light, tris, m):
+                counts = cast_points(u, node, lives, t, tree, light, tris, store, m, cull, sides, vp, vn, counts)
+                continue
         for g in range(light.groups):
             known = _path_known(node, root, g, tree, store)
             if known == _full(light, g):

@@ -73,6 +73,8 @@ class LightSet:
     rects: wp.array[wp.vec4d]  # per group, then the whole light: umin, umax, vmin, vmax in the frame
     uv: wp.array[wp.vec2d]  # each sample in the frame (the plane's coordinates)
     cutoff: int  # HpcConfig.sample_cutoff
+    point_keep: wp.float64  # HpcConfig.point_candidates
+    point_per: wp.float64  # HpcConfig.point_receivers
     thick: wp.float64  # the samples' largest distance from the light's plane (float32 rounding)
     box_lo: wp.vec3d  # the world box of the samples
     box_hi: wp.vec3d
@@ -491,6 +493,22 @@ def proj_bounds(lo: wp.vec3d, hi: wp.vec3d, t: int, tris: Tris, light: LightSet,
 
 
 @wp.func
+def point_bounds(p: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64) -> wp.vec4d:
+    """:func:`proj_bounds_scalar` of the box ``[p, p]``, from its one corner: the same operations
+    on the same operands (its eight corners are ``p``, and the least and greatest of eight equal
+    values are that value), so the same bounds, with a third of :func:`proj_bounds`'s work."""
+    top = tris.hmax[t] + m
+    far = wp.float64(_FAR)
+    q = light.frame * (p - light.origin)
+    if q[2] <= top:
+        return wp.vec4d(-far, far, -far, far)
+    b = wp.vec4d(far, -far, far, -far)
+    for i in range(3):
+        b = _grow_shadow_bounds(b, tris.local[3 * t + i], q, light.thick, m)
+    return b
+
+
+@wp.func
 def _rect_misses(b: wp.vec4d, rect: wp.vec4d) -> bool:
     return b[1] < rect[0] or b[0] > rect[1] or b[3] < rect[2] or b[2] > rect[3]
 
@@ -705,6 +723,8 @@ def _light_set(light: Light, samples: int, seed: int, low: float, toward: np.nda
     ls.frame = wp.mat33d(*frame.ravel())
     ls.rects = wp.array(np.asarray(rects), dtype=wp.vec4d, device=device)
     ls.cutoff = 0  # set from the config by hpc()
+    ls.point_keep = wp.float64(0.0)
+    ls.point_per = wp.float64(0.0)
     ls.uv = wp.array(np.ascontiguousarray(local[:, :2]), dtype=wp.vec2d, device=device)
     ls.thick = wp.float64(float(np.abs(local[:, 2]).max()) + tiny)
     ls.box_lo = wp.vec3d(*p64.min(axis=0))
