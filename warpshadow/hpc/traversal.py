@@ -791,12 +791,17 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
             counts = cast_samples(u, serial, node, root, a, b, c, t, tree, light, tris, store, m, umbra, counts)
             continue
         lives = _Groups()
+        knowns = _Groups()
         total = int(0)
-        if light.point_per > wp.float64(0.0) and light.groups <= _GROUPS:
+        ahead = light.point_per > wp.float64(0.0) and light.groups <= _GROUPS
+        if ahead:  # each group's samples first, to choose; the groups' loop below reuses them
             for g in range(light.groups):
                 known = _path_known(node, root, g, tree, store)
+                knowns[g] = known
                 if known == _full(light, g):
+                    counts[3] += wp.int64(1)
                     continue
+                counts[1] += wp.int64(1)
                 if _rect_misses(reach, light.rects[g]):
                     continue
                 live = ~known & _samples_within(reach, g, light)
@@ -808,14 +813,20 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
                 counts = cast_points(u, node, lives, t, tree, light, tris, store, m, cull, sides, vp, vn, counts)
                 continue
         for g in range(light.groups):
-            known = _path_known(node, root, g, tree, store)
-            if known == _full(light, g):
-                counts[3] += wp.int64(1)
-                continue
-            counts[1] += wp.int64(1)
-            if _rect_misses(reach, light.rects[g]):
-                continue
-            live = ~known & _samples_within(reach, g, light)
+            known = wp.uint32(0)
+            live = wp.uint32(0)
+            if ahead:
+                known = knowns[g]
+                live = lives[g]
+            else:
+                known = _path_known(node, root, g, tree, store)
+                if known == _full(light, g):
+                    counts[3] += wp.int64(1)
+                    continue
+                counts[1] += wp.int64(1)
+                if _rect_misses(reach, light.rects[g]):
+                    continue
+                live = ~known & _samples_within(reach, g, light)
             if live == wp.uint32(0):
                 continue
             if _popcount(live) <= light.cutoff:
