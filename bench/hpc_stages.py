@@ -6,7 +6,8 @@ fields; ``base`` is the defaults), HPC runs on ``--threads`` threads ``--repeats
 warm-up; the median CPU seconds (``time.process_time``: the machine is shared, wall time also counts
 waits for a core) and the wall seconds are reported with the set-up, cast and resolve stages and the
 counters per triangle cast (node visits, volume tests, leaf visits, sample volumes built, predicate
-calls), and each thread's busy seconds (``busy max`` / ``busy min`` in ``timings``: the set-ups and
+calls, receivers the receiver-by-receiver cast bounds one by one), and each thread's busy seconds
+(``busy max`` / ``busy min`` in ``timings``: the set-ups and
 casts it ran; how evenly :mod:`warpshadow.hpc.schedule` spread them). ``--schedule 2``: what two
 threads would take on idle cores, estimated from a single-thread run cut into two threads' work
 units (each launch's thread CPU time; see :func:`schedule_estimate`); it models the barrier after
@@ -35,7 +36,7 @@ from warpshadow.hpc import HpcConfig, hpc
 from warpshadow.raycast import raycast
 
 PER_TRIANGLE = ("node visits", "volume tests", "leaf visits", "sample volumes built", "receiver tests",
-                "cluster volume tests")
+                "cluster volume tests", "point receivers")
 
 
 def _variant(text):

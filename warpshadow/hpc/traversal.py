@@ -14,6 +14,22 @@ bunny 0.78 -> 0.67 s / 0.43 -> 0.40 s; candidates gathered into the lanes from o
 calls test about 2.8 receivers): bunny 0.82 -> 0.67 s / 0.45 -> 0.38 s, city 0.62 -> 0.56 s /
 0.37 -> 0.36 s. Not kept: a leaf's receivers tested against the group's volume four at a time
 (``volumes._point_in`` in lanes, in :func:`cast_leaf`): 1.01x on the bunny, 0.95x on the blobs.
+
+The receiver-by-receiver cast (:func:`cast_points`), chosen per node where the whole light's
+volumes stop: why. A cycle-counter profile (one thread) put the bunny's cost a triangle at about
+110k cycles in :func:`cast_triangle`, 98k of it in the groups' and samples' descents below those
+nodes, for about 39 new bits: a small triangle under a large light reaches few samples from each
+receiver, but the groups' volumes are nearly as wide as the whole light's. Taken receiver by
+receiver (its own projection bounds, then the predicate on the samples inside them), the bunny
+went 256 -> 94 node visits and 845 -> 219 predicate calls a triangle. It costs about 440 cycles a
+receiver kept and grows with the receivers in the penumbra, so it is chosen where a node holds at
+most ``HpcConfig.point_receivers`` receivers per sample its box reaches (the blobs and the spheres,
+whose penumbrae cover hundreds of receivers a triangle, mostly keep the volumes). Tried and not
+kept (locked, alternated in one process, one thread): each leaf's samples cut by its own
+projection bounds and its receivers filtered four at a time in vectors (bunny 0.421 -> 0.420 s,
+blobs 1.72 -> 1.63, spheres200k:2 1.53 -> 1.70, within noise); a grid over the light's samples
+for each receiver's bounds instead of the live samples' bits (bunny 0.49 -> 0.60 s, blobs 1.64 ->
+1.92: it visits every sample of the cells, live or not).
 """
 
 from __future__ import annotations
