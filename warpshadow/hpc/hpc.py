@@ -79,7 +79,14 @@ class HpcConfig:
             ``point_candidates`` holds too; 0 never. Lights of at most 8 groups (M <= 256) only.
         point_candidates: the cast above only where a receiver is estimated to keep at most this
             many samples (the samples the box reaches, times the share of the box's projection
-            that the projection from its middle covers).
+            that the projection from its middle covers). Defaults 4 and 16: point_receivers 0.5 /
+            1 / 2 / 4 / 8 / 16 alternated in locked runs (one thread, wall) took the bunny from 0.61 s
+            (off) to 0.57 / 0.53 / 0.45 / 0.41-0.52 / 0.48 / 0.47, the blobs 1.61-1.99 (off) to
+            1.79 / 1.68 / 1.65 / 1.67-1.91 / 2.07 / 2.28, and the city 0.51 (off) to 0.43 / 0.44 /
+            0.44 at 4 / 8 / 16 (there about 3 receivers a triangle go one by one, at nodes whose
+            groups' descents were dear: in a cycle-counter profile those descents fell 29k -> 14k
+            cycles a triangle, for 7k in the new cast); point_candidates 2 / 8 / 32 were
+            within noise of 16 on all three, and 1 kept 10% fewer receivers and was slower.
         The defaults: split_size 32 since the predicate at the leaves got cheaper (vector lanes,
         :mod:`.traversal`): 64 / 32 / 16 / 64 / 32 alternated in one locked run (one thread, wall,
         medians of 3) took 0.082 / 0.089 / 0.100 / 0.087 / 0.094 s on the Cornell box, 0.578 /
