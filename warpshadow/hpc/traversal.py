@@ -29,7 +29,10 @@ kept (locked, alternated in one process, one thread): each leaf's samples cut by
 projection bounds and its receivers filtered four at a time in vectors (bunny 0.421 -> 0.420 s,
 blobs 1.72 -> 1.63, spheres200k:2 1.53 -> 1.70, within noise); a grid over the light's samples
 for each receiver's bounds instead of the live samples' bits (bunny 0.49 -> 0.60 s, blobs 1.64 ->
-1.92: it visits every sample of the cells, live or not).
+1.92: it visits every sample of the cells, live or not); each leaf's receivers gathered per live
+sample first and decided by one :func:`_record_hits` call a sample (its planes once, four receivers
+a vector): bunny 0.43 -> 0.59 s, blobs 1.66 -> 1.98 with the masks in a local vector, 0.54 -> 0.61
+and 1.88 -> 2.21 in per-unit scratch words (a call decides one or two receivers).
 """
 
 from __future__ import annotations
