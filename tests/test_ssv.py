@@ -430,6 +430,50 @@ def test_kernel_bsp_lists_hold_every_silhouette_and_fixed_weights_are_right(sphe
     assert checked > 100
 
 
+@pytest.mark.parametrize("light", [RECT, DISK], ids=["rect", "disk"])
+@pytest.mark.parametrize("leaf_receivers, ray_cost", [(1, 16.0), (8, 16.0), (20, 16.0), (8, 0.5)])
+def test_node_tests_keep_what_each_receivers_loop_keeps(light, leaf_receivers, ray_cost):
+    """A leaf's candidates tested for up to eight of its receivers at once (``node_tests``) against
+    each receiver's own loop: the same bits (raycast's) and the same counts of candidates, of those
+    in the pyramid, of silhouettes, whole triangles, box and sample tests and fallbacks, where
+    receivers meet slivers (whole), loose and closed triangles (J fixed over a node or not), lie on
+    a triangle's plane (demoted), in the air, on the light's plane (no pyramid) and above it; leaves
+    of one receiver, of eight and of up to twenty (several groups a leaf); a low ``ray_cost`` stops
+    loops part way (the counts up to where they stop)."""
+    rng = np.random.default_rng(23)
+    sl_pts, sl_idx = _lift(_sliver_soup(rng, 25, size=0.6), 1.6)
+    # upright triangles in the planes x = 0.5 and z = -0.25 (exact in float32) and receivers on those
+    # planes below them: demoted
+    upright = (np.array([[0.5, 1.5, -0.4], [0.5, 1.9, 0.2], [0.5, 1.6, 0.3], [-0.6, 1.5, -0.25], [0.2, 1.8, -0.25],
+                         [-0.1, 1.4, -0.25]], np.float32), np.array([[0, 1, 2], [3, 4, 5]], np.int32))
+    on = np.concatenate([np.stack([np.full(6, 0.5), np.linspace(0.2, 1.2, 6), np.linspace(-0.3, 0.2, 6)], 1),
+                         np.stack([np.linspace(-0.5, 0.1, 6), np.linspace(0.2, 1.2, 6), np.full(6, -0.25)], 1)])
+    scene = ws.Scene.from_arrays(*merge(GROUND, (sl_pts, sl_idx), _lift(random_soup(rng, 40, spread=1.5, size=0.4), 1.4),
+                                        icosphere(2, radius=0.4, center=(0.4, 1.0, -0.3)), upright))
+    centre = np.asarray(light.center, np.float64)
+    t = np.linspace(-1.8, 1.8, 16)
+    x, z = np.meshgrid(t, t)
+    pts = np.concatenate([np.stack([x.ravel(), np.full(x.size, 1e-3), z.ravel()], 1), on,
+                          rng.uniform([-2, 0.1, -2], [2, 3.0, 2], (40, 3)),
+                          centre + rng.uniform([-1, 0.3, -1], [1, 0.8, 1], (8, 3)),
+                          light.sample_points(8, seed=1).astype(np.float64)])
+    rec = ws.Receivers.from_points(pts.astype(np.float32))
+    ref = raycast(scene, rec, light, samples=64)
+    got = {}
+    for node_tests in (True, False):
+        cfg = SsvConfig(node_tests=node_tests, leaf_receivers=leaf_receivers, ray_cost=ray_cost)
+        res = ssv(scene, rec, light, samples=64, config=cfg)
+        assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+        got[node_tests] = {k: v for k, v in res.counters.items() if k not in ("ssv/structure builds", "ssv/structure bytes")}
+        assert ("node tests" in res.timings) == node_tests
+    assert got[True] == got[False]
+    c = got[True]
+    assert c["ssv/whole triangles"] > 0 and c["ssv/silhouette edges"] > (100 if ray_cost >= 1 else 0)
+    assert c["ssv/candidates in pyramid"] < c["ssv/candidate wedges"] and c["ssv/demoted triangles"] > 0
+    if ray_cost < 1:
+        assert c["ssv/rays by cost"] > 20
+
+
 def test_receivers_with_many_silhouettes_cast_rays_by_cost(soup_scene):
     """A low ``ray_cost`` sends every receiver with silhouettes to its shadow rays: the same
     bits, counted apart from the fallbacks."""

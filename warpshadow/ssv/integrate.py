@@ -29,6 +29,17 @@ the triangle is *demoted* for that receiver: left out of its edges' ``J`` and te
 sample by the shared predicate, like a direct triangle. Edges whose ``J`` the BSP found fixed over
 the receiver's node come with it and are not weighed again.
 
+Candidates by node (the BSP, ``SsvConfig.node_tests``). Before the receivers' kernel,
+:func:`node_candidates_kernel` takes a leaf's candidates for up to eight of its receivers at once
+(a receiver a lane of a float64 vector, :func:`.simd.node_candidates`): each edge is loaded once
+for the group and tested for every lane without a branch, by the same values as the loop below
+(the light's plane, the pyramid, the isolated triangle's rule, ``J`` and the band of demotion).
+Each receiver's loop then visits, by their bits, only the candidates kept (a silhouette, a
+triangle to demote, a whole triangle) and counts the others from the masks, so its decisions and
+counts are those of the loop over every candidate. Blobs, soup and slivers 128 x 128, one thread,
+warm, alternated 5 times in one locked run: M = 64 1.27-1.30x, M = 256 1.10-1.17x; bunny
+1.07-1.10x.
+
 Samples (planar lights). A silhouette's region (the samples whose chord from ``r`` crosses it) is
 the convex cone of three unit planes through ``p``: across its own plane from ``r``, and on the
 edge's side of the planes through ``r`` and each end of the edge cut to the slab between ``p`` and
@@ -56,10 +67,11 @@ from ..geom import seg_tri_blocked_point, to_f64
 from ..bvh import BvhNodes
 from ..raycast import _make_tracers
 from .regions import all_flags_set, edge_over_samples, flag_set, unit_cone, unit_here, unit_over_samples
+from .simd import LANE_FIELDS, LANES, lowest_bit, node_candidates, popcount
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["MAX_DEMOTED", "MAX_POLY", "MAX_SIL", "RUNS", "SsvInputs", "ssv_kernel"]
+__all__ = ["MAX_DEMOTED", "MAX_POLY", "MAX_SIL", "RUNS", "SsvInputs", "node_candidates_kernel", "ssv_kernel"]
 
 #: Most silhouette edges one receiver keeps before it falls back to shadow rays.
 MAX_SIL = 512
@@ -111,6 +123,9 @@ class SsvInputs:
     unit_lead: wp.array[wp.int32]  # per edge, 1 where it is its isolated triangle's edge of least id
     unit_tri: wp.array[wp.vec3]  # three corners per isolated triangle
     use_units: int  # 0 where a receiver's list may hold some of a triangle's edges only (the hemicube)
+    use_masks: int  # 1 where node_candidates_kernel has decided the candidate loop (one slot a receiver)
+    moff: wp.array[wp.int32]  # per receiver, where its three mask rows start in masks (keep, pyramid, whole)
+    masks: wp.array[wp.uint32]
 
 
 @wp.func
@@ -205,6 +220,90 @@ def _clip_planes(p: wp.vec3d, r: wp.vec3d, a: wp.vec3d, b: wp.vec3d, nl: wp.vec3
 
 
 @wp.func
+def receiver_side(p: wp.vec3d, inp: SsvInputs):
+    """Receiver ``p``'s view of a planar light: whether it is clearly off the light's plane
+    (``flat``), its height ``side`` over it and the light's normal turned towards ``p``."""
+    flat = bool(False)
+    side = wp.float64(0.0)
+    nl = inp.light_normal
+    if inp.poly_count > 0:
+        side = wp.dot(inp.light_normal, p - inp.light_centre)
+        flat = wp.abs(side) > inp.margin
+    if flat:
+        nl = inp.light_normal * wp.sign(side)  # towards p
+    return flat, side, nl
+
+
+@wp.func
+def receiver_pyramid(p: wp.vec3d, side: wp.float64, inp: SsvInputs):
+    """The sides of ``p``'s pyramid over the light's bounding polygon (``p`` flat, at height
+    ``side``): their normals ``px, py, pz`` and margins ``pm``."""
+    px = _PolyV()
+    py = _PolyV()
+    pz = _PolyV()
+    pm = _PolyV()
+    for q in range(inp.poly_count):
+        n = wp.cross(to_f64(inp.poly[q]) - p, to_f64(inp.poly[(q + 1) % inp.poly_count]) - p) * (-wp.sign(side))
+        px[q] = n[0]
+        py[q] = n[1]
+        pz[q] = n[2]
+        pm[q] = inp.margin * wp.length(n)
+    return px, py, pz, pm
+
+
+@wp.func
+def plane_tol(p: wp.vec3d) -> wp.float64:
+    """The band about a caster's plane within which ``p`` is taken to lie on it."""
+    return wp.float64(1.0e-9) * (wp.max(wp.max(wp.abs(p[0]), wp.abs(p[1])), wp.abs(p[2])) + wp.float64(1.0))
+
+
+@wp.kernel
+def node_candidates_kernel(base: int, positions: wp.array[wp.vec3], inp: SsvInputs, members: wp.array2d[wp.int32],
+                           lanes: wp.array2d[wp.float64]):
+    """One group of a BSP leaf's receivers (``members`` row, up to ``LANES``): each receiver's
+    view of the light into its lanes, then the leaf's candidates against all of them at once
+    (:func:`.simd.node_candidates`), into ``inp.masks``."""
+    gi = base + wp.tid()
+    rg = inp.ranges[members[gi, 0], 0]  # the same leaf for every lane
+    k0 = rg[0]
+    k1 = rg[1]
+    if k1 <= k0:
+        return
+    for l in range(wp.static(LANES)):
+        r = members[gi, l]
+        if r >= 0:
+            p = to_f64(positions[r])
+            flat, side, nl = receiver_side(p, inp)
+            px = _PolyV()
+            py = _PolyV()
+            pz = _PolyV()
+            pm = _PolyV()
+            if flat:
+                px, py, pz, pm = receiver_pyramid(p, side, inp)
+            lanes[gi, l] = p[0]
+            lanes[gi, 8 + l] = p[1]
+            lanes[gi, 16 + l] = p[2]
+            lanes[gi, 24 + l] = nl[0]
+            lanes[gi, 32 + l] = nl[1]
+            lanes[gi, 40 + l] = nl[2]
+            lanes[gi, 48 + l] = wp.abs(side)
+            lanes[gi, 56 + l] = plane_tol(p)
+            lanes[gi, 64 + l] = wp.where(flat, wp.float64(1.0), wp.float64(0.0))
+            lanes[gi, 72 + l] = wp.float64(1.0)
+            for q in range(inp.poly_count):
+                f = 8 * (wp.static(LANE_FIELDS) + 4 * q) + l
+                lanes[gi, f] = px[q]
+                lanes[gi, f + 8] = py[q]
+                lanes[gi, f + 16] = pz[q]
+                lanes[gi, f + 24] = pm[q]
+        else:
+            lanes[gi, 72 + l] = wp.float64(0.0)
+    node_candidates(gi, k0, k1, lanes, inp.poly_count, inp.cand, inp.cand_j, inp.a, inp.b, inp.tri_start,
+                        inp.sil_plane, inp.unit, inp.unit_lead, inp.unit_tri, inp.use_units, inp.light_centre,
+                        inp.margin, members, inp.moff, inp.masks)
+
+
+@wp.func
 def _all_bits(bits: wp.array2d[wp.uint32], i: int, m: int):
     """Receiver ``i``'s ``m`` bits all set."""
     for w in range(bits.shape[1]):
@@ -255,36 +354,53 @@ def ssv_kernel(
     demoted = _Demoted()
     nd = int(0)
     # the pyramid from p over the light's bounding polygon: its planes once per receiver
+    flat, side, nl = receiver_side(p, inp)
+    masked = inp.use_masks != 0
     px = _PolyV()
     py = _PolyV()
     pz = _PolyV()
     pm = _PolyV()
-    flat = bool(False)
-    side = wp.float64(0.0)
-    nl = inp.light_normal
+    if flat and not masked:  # masked: the node's tests had them
+        px, py, pz, pm = receiver_pyramid(p, side, inp)
     g = inp.margin
-    if inp.poly_count > 0:
-        side = wp.dot(inp.light_normal, p - inp.light_centre)
-        flat = wp.abs(side) > g
-    if flat:
-        nl = inp.light_normal * wp.sign(side)  # towards p
-        for q in range(inp.poly_count):
-            n = wp.cross(to_f64(inp.poly[q]) - p, to_f64(inp.poly[(q + 1) % inp.poly_count]) - p) * (-wp.sign(side))
-            px[q] = n[0]
-            py[q] = n[1]
-            pz[q] = n[2]
-            pm[q] = g * wp.length(n)
-    tol = wp.float64(1.0e-9) * (wp.max(wp.max(wp.abs(p[0]), wp.abs(p[1])), wp.abs(p[2])) + wp.float64(1.0))
+    tol = plane_tol(p)
     for slot in range(inp.ranges.shape[1]):
+        if code != 0:
+            break
         rg = inp.ranges[i, slot]
-        for k in range(rg[0], rg[1]):
-            if code != 0:
-                break
+        # masked: only the candidates node_candidates_kernel kept, by their bits; else every one
+        nw = (rg[1] - rg[0] + 31) // 32
+        mo = int(0)
+        if masked:
+            mo = inp.moff[i]
+        w = int(-1)
+        word = wp.uint32(0)
+        k = rg[0] - 1
+        klast = rg[1] - 1
+        while code == 0:
+            if masked:
+                while word == wp.uint32(0) and w + 1 < nw:
+                    w += 1
+                    word = inp.masks[mo + w]
+                if word == wp.uint32(0):
+                    break
+                k = rg[0] + 32 * w + lowest_bit(word)
+                word = word & (word - wp.uint32(1))
+            else:
+                k += 1
+                if k >= rg[1]:
+                    break
+                ncand += 1
+            klast = k
             e = inp.cand[k]
-            ncand += 1
             a = to_f64(inp.a[e])
             b = to_f64(inp.b[e])
-            if flat and inp.use_units != 0:
+            whole = int(-1)  # the isolated triangle's row where it is taken whole
+            if masked:
+                idx = k - rg[0]
+                if (inp.masks[mo + 2 * nw + idx // 32] >> wp.uint32(idx % 32)) & wp.uint32(1) != wp.uint32(0):
+                    whole = inp.unit[e]
+            elif flat and inp.use_units != 0:
                 u = inp.unit[e]
                 if u >= 0:
                     v0 = to_f64(inp.unit_tri[3 * u])
@@ -297,19 +413,21 @@ def ssv_kernel(
                             continue
                         if _cone_outside_pyramid(v0, v1, v2, p, px, py, pz, pm, inp.poly_count):
                             continue
+                        whole = u
                         npyr += 1
-                        if ns == inp.ray_sil:
-                            code = RAYS_BY_COST
-                            break
-                        if ns == MAX_SIL:
-                            code = FALLBACK_OVERFLOW
-                            break
-                        sil[ns] = u
-                        jv[ns] = 0  # marks a whole triangle (an edge's J is never 0 here)
-                        ns += 1
-                        nunit += 1
-                        continue
-            if flat:
+            if whole >= 0:
+                if ns == inp.ray_sil:
+                    code = RAYS_BY_COST
+                    break
+                if ns == MAX_SIL:
+                    code = FALLBACK_OVERFLOW
+                    break
+                sil[ns] = whole
+                jv[ns] = 0  # marks a whole triangle (an edge's J is never 0 here)
+                ns += 1
+                nunit += 1
+                continue
+            if flat and not masked:
                 # wholly beyond the light's plane, or outside one side of the pyramid
                 if wp.dot(nl, a - inp.light_centre) < -g and wp.dot(nl, b - inp.light_centre) < -g:
                     continue
@@ -321,7 +439,8 @@ def ssv_kernel(
                         break
                 if out:
                     continue
-            npyr += 1
+            if not masked:
+                npyr += 1
             j = inp.cand_j[k]
             if j == 0:
                 for t in range(inp.tri_start[e], inp.tri_start[e + 1]):
@@ -360,6 +479,17 @@ def ssv_kernel(
             sil[ns] = e
             jv[ns] = j
             ns += 1
+        if masked:
+            # the counts the loop over every candidate has: up to where it stopped
+            upto = klast - rg[0] + 1
+            if code == 0:
+                upto = rg[1] - rg[0]
+            ncand += upto
+            for q in range((upto + 31) // 32):
+                pw = inp.masks[mo + nw + q]
+                if 32 * q + 32 > upto:
+                    pw = pw & ((wp.uint32(1) << wp.uint32(upto - 32 * q)) - wp.uint32(1))
+                npyr += popcount(pw)
     nref = int(0)
     direct = inp.direct.shape[0] // 3 + nd
     if code == 0 and ns == 0 and direct == 0:
@@ -532,3 +662,4 @@ def ssv_kernel(
     stats[i, 5] = nbox
     stats[i, 6] = nsam
     stats[i, 7] = nunit
+    stats[i, 8] = nd

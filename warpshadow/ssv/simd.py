@@ -23,7 +23,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["edge_walk", "run16", "run16_one", "unit_walk"]
+__all__ = ["LANES", "LANE_FIELDS", "edge_walk", "lowest_bit", "node_candidates", "popcount", "run16", "run16_one", "unit_walk"]
 
 
 def _snippet(three: bool) -> str:
@@ -486,4 +486,189 @@ def unit_walk(pl: wp.mat33d, p: wp.vec3d, tie: wp.float64, sxyz: wp.array[wp.flo
     4-wide vector, their runs of 4 in a 16-wide one, the straddled runs' samples 16 at a time.
     ``(-1, 0, 0)`` under CUDA, where ``M`` is not a multiple of 64 or the row is strided (the
     caller walks it itself)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffs((int)x) - 1;
+#else
+    return __builtin_ctz(x);
+#endif
+""")
+def lowest_bit(x: wp.uint32) -> int:
+    """The index of the lowest set bit of ``x`` (not zero)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __popc(x);
+#else
+    return __builtin_popcount(x);
+#endif
+""")
+def popcount(x: wp.uint32) -> int:
+    """The set bits of ``x``."""
+    ...
+
+
+#: Receivers a node's candidates are tested for at once (:func:`node_candidates`' lanes).
+LANES = 8
+#: Per lane fields of a group's row in ``lanes`` before the pyramid planes (see node_candidates).
+LANE_FIELDS = 10
+
+# A group of up to eight receivers of one BSP leaf against the leaf's candidates, a receiver a lane
+# of a float64 vector: the candidate loop of integrate.ssv_kernel up to its choice of what to keep,
+# from the same values. Warp's dot as one expression, Warp's statements (the J planes, the isolated
+# triangle's plane) with contraction off. A lane is a receiver; its fields are read from `lanes`
+# (row g, field f at f * 8 + lane): p (3), the normal towards p (3), |side|, tol, flat, valid,
+# then per pyramid side its normal (3) and margin.
+_NODE = """
+#if defined(__CUDA_ARCH__)
+    return 0;
+#else
+    typedef double dv __attribute__((ext_vector_type(8)));
+    typedef long lv __attribute__((ext_vector_type(8)));
+    typedef unsigned int uv __attribute__((ext_vector_type(8)));
+    const double* L = (const double*)wp::address(lanes, g, 0);
+    dv F[10 + 4 * 16];
+    const int nf = 10 + 4 * nplanes;
+    for (int f = 0; f < nf; ++f) __builtin_memcpy(&F[f], L + 8 * f, 64);
+    const dv px = F[0], py = F[1], pz = F[2], nx = F[3], ny = F[4], nz = F[5], hp = F[6], tol = F[7];
+    const lv flat = F[8] != 0.0, valid = F[9] != 0.0;
+    const dv ntol = -tol;
+    const dv hpg = hp - gm;
+    const double ngm = -gm;
+    int any_flat = 0;
+    for (int l = 0; l < 8; ++l) any_flat |= (int)(flat[l] & valid[l]);
+    const int nw = (k1 - k0 + 31) / 32;
+    uv wk = 0, wp_ = 0, ww = 0;
+    for (int k = k0; k < k1; ++k) {
+        const int e = wp::index(cand, k);
+        const wp::vec3 a32 = wp::index(a, e), b32 = wp::index(b, e);
+        const double ax = (double)a32[0], ay = (double)a32[1], az = (double)a32[2];
+        const double bx = (double)b32[0], by = (double)b32[1], bz = (double)b32[2];
+        lv pass = 0, keep = 0, whole = 0;
+        lv edge = valid;
+        if (use_units != 0 && any_flat) {
+            const int u = wp::index(unit, e);
+            if (u >= 0) {
+                const wp::vec3 c0 = wp::index(unit_tri, 3 * u), c1 = wp::index(unit_tri, 3 * u + 1),
+                               c2 = wp::index(unit_tri, 3 * u + 2);
+                const double v0x = (double)c0[0], v0y = (double)c0[1], v0z = (double)c0[2];
+                const double v1x = (double)c1[0], v1y = (double)c1[1], v1z = (double)c1[2];
+                const double v2x = (double)c2[0], v2y = (double)c2[1], v2z = (double)c2[2];
+                const double d0x = v0x - lc[0], d0y = v0y - lc[1], d0z = v0z - lc[2];
+                const double d1x = v1x - lc[0], d1y = v1y - lc[1], d1z = v1z - lc[2];
+                const double d2x = v2x - lc[0], d2y = v2y - lc[1], d2z = v2z - lc[2];
+                const dv h0 = nx * d0x + ny * d0y + nz * d0z;
+                const dv h1 = nx * d1x + ny * d1y + nz * d1z;
+                const dv h2 = nx * d2x + ny * d2y + nz * d2z;
+                const dv m12 = h1 < h2 ? h1 : h2, x12 = h1 > h2 ? h1 : h2;
+                const dv mn = h0 < m12 ? h0 : m12, mx = h0 > x12 ? h0 : x12;
+                const wp::vec4d pl = wp::index(sil_plane, wp::index(tri_start, e));
+                dv v;
+                {
+#pragma clang fp contract(off)
+                    dv t0 = pl[0] * px; dv t1 = pl[1] * py;
+                    v = t0 + t1;
+                    dv t2 = pl[2] * pz;
+                    v = v + t2;
+                    v = v + pl[3];
+                }
+                const lv here = flat & valid & ~((mn <= gm) | (mx >= hpg)) & ((v > tol) | (v < ntol));
+                if (wp::index(unit_lead, e) != 0) {
+                    lv out = 0;
+                    for (int q = 0; q < nplanes; ++q) {
+                        const dv qx = F[10 + 4 * q], qy = F[11 + 4 * q], qz = F[12 + 4 * q], npm = -F[13 + 4 * q];
+                        const dv w0 = qx * (v0x - px) + qy * (v0y - py) + qz * (v0z - pz);
+                        const dv w1 = qx * (v1x - px) + qy * (v1y - py) + qz * (v1z - pz);
+                        const dv w2 = qx * (v2x - px) + qy * (v2y - py) + qz * (v2z - pz);
+                        out = out | ((w0 < npm) & (w1 < npm) & (w2 < npm));
+                    }
+                    whole = here & ~out;
+                    pass = whole;
+                    keep = whole;
+                }
+                edge = valid & ~here;
+            }
+        }
+        int any_edge = 0;
+        for (int l = 0; l < 8; ++l) any_edge |= (int)edge[l];
+        if (any_edge) {
+            const double ex = ax - lc[0], ey = ay - lc[1], ez = az - lc[2];
+            const double fx = bx - lc[0], fy = by - lc[1], fz = bz - lc[2];
+            const dv ha = nx * ex + ny * ey + nz * ez;
+            const dv hb = nx * fx + ny * fy + nz * fz;
+            lv out = (ha < ngm) & (hb < ngm);
+            const dv dax = ax - px, day = ay - py, daz = az - pz;
+            const dv dbx = bx - px, dby = by - py, dbz = bz - pz;
+            for (int q = 0; q < nplanes; ++q) {
+                const dv qx = F[10 + 4 * q], qy = F[11 + 4 * q], qz = F[12 + 4 * q], npm = -F[13 + 4 * q];
+                const dv wa = qx * dax + qy * day + qz * daz;
+                const dv wb = qx * dbx + qy * dby + qz * dbz;
+                out = out | ((wa < npm) & (wb < npm));
+            }
+            const lv ok = edge & ~(flat & out);
+            pass = pass | ok;
+            if (wp::index(cand_j, k) != 0) {
+                keep = keep | ok;
+            } else {
+                lv j = 0, dem = 0;
+                const int t1_ = wp::index(tri_start, e + 1);
+                for (int t = wp::index(tri_start, e); t < t1_; ++t) {
+                    const wp::vec4d pl = wp::index(sil_plane, t);
+                    dv v;
+                    {
+#pragma clang fp contract(off)
+                        dv t0 = pl[0] * px; dv t1 = pl[1] * py;
+                        v = t0 + t1;
+                        dv t2 = pl[2] * pz;
+                        v = v + t2;
+                        v = v + pl[3];
+                    }
+                    const lv big = (v > tol) | (v < ntol);
+                    j = j + (big & (v < 0.0) & 1) - (big & (v >= 0.0) & 1);
+                    dem = dem | ~big;
+                }
+                keep = keep | (ok & ((j != 0) | dem));
+            }
+        }
+        const int idx = k - k0;
+        const unsigned bit = 1u << (idx & 31);
+        wk |= __builtin_convertvector(keep, uv) & bit;
+        wp_ |= __builtin_convertvector(pass, uv) & bit;
+        ww |= __builtin_convertvector(whole, uv) & bit;
+        if ((idx & 31) == 31 || k == k1 - 1) {
+            const int w = idx >> 5;
+            for (int l = 0; l < 8; ++l) {
+                const int r = wp::index(members, g, l);
+                if (r < 0) continue;
+                const int o = wp::index(moff, r);
+                wp::index(masks, o + w) = wk[l];
+                wp::index(masks, o + nw + w) = wp_[l];
+                wp::index(masks, o + 2 * nw + w) = ww[l];
+            }
+            wk = 0; wp_ = 0; ww = 0;
+        }
+    }
+    return 0;
+#endif
+"""
+
+
+@wp.func_native(_NODE)
+def node_candidates(g: int, k0: int, k1: int, lanes: wp.array2d[wp.float64], nplanes: int, cand: wp.array[wp.int32],
+                    cand_j: wp.array[wp.int32], a: wp.array[wp.vec3], b: wp.array[wp.vec3],
+                    tri_start: wp.array[wp.int32], sil_plane: wp.array[wp.vec4d], unit: wp.array[wp.int32],
+                    unit_lead: wp.array[wp.int32], unit_tri: wp.array[wp.vec3], use_units: int, lc: wp.vec3d,
+                    gm: wp.float64, members: wp.array2d[wp.int32], moff: wp.array[wp.int32],
+                    masks: wp.array[wp.uint32]) -> int:
+    """Candidates ``k0 .. k1 - 1`` (one BSP leaf's) for the receivers of group ``g`` (``members``
+    row ``g``, -1 for an empty lane) at once: per receiver three mask rows of its candidates from
+    ``masks[moff[r]]``, what :func:`.integrate.ssv_kernel`'s candidate loop keeps (a silhouette,
+    a triangle to demote or a whole triangle), what passes its pyramid test, and what it takes
+    whole; the same decisions from the same values (``tests/test_ssv.py`` compares them).
+    Returns 0 (under CUDA, where nothing is written)."""
     ...

@@ -19,7 +19,8 @@ from .bsp import build_bsp
 from .shaft import make_shaft
 from .hemicube import build_hemicube, cell_of
 from .integrate import (FALLBACK_DEGENERATE, FALLBACK_OVERFLOW, FALLBACK_REFERENCE, FALLBACK_TIE, MAX_POLY,
-                        RAYS_BY_COST, RUNS, SsvInputs, ssv_kernel)
+                        RAYS_BY_COST, RUNS, SsvInputs, node_candidates_kernel, ssv_kernel)
+from .simd import LANE_FIELDS, LANES
 from .wedges import EdgeTable, edge_table, light_bounds, weld
 
 __all__ = ["SsvConfig", "ssv"]
@@ -48,6 +49,10 @@ class SsvConfig:
         whole_triangles: with the BSP, a receiver takes an isolated triangle (a soup's) lying
             between it and the light whole: one region (its projection, +1 behind it) instead of
             its three edges' regions, which reach out to the light's border.
+        node_tests: with the BSP, a leaf's candidates are tested for up to eight of its receivers
+            at once (:func:`.simd.node_candidates`, a receiver a lane of a vector: each edge
+            loaded once for the group, no branch a receiver), and each receiver's candidate loop
+            visits only what that kept: its silhouettes, whole triangles and triangles to demote.
     """
 
     structure: str = "bsp"
@@ -60,6 +65,7 @@ class SsvConfig:
     ray_cost: float = 16.0
     shaft_cull: bool = True
     whole_triangles: bool = True
+    node_tests: bool = True
 
     def __post_init__(self):
         if self.structure not in ("bsp", "hemicube"):
@@ -108,11 +114,33 @@ class _Leaves:
         self.ranges = wp.array(np.stack([tree.leaf_start.numpy(), tree.leaf_end.numpy()], 1).reshape(n, 1, 2),
                                dtype=wp.vec2i)
         self.bytes = tree.bytes + 8 * n
+        self.members, self.moff, self.words = _groups(tree.leaf_start.numpy()[:n], tree.leaf_end.numpy()[:n])
+        self.bytes += 4 * (self.members.size + self.moff.size)
+
+
+def _groups(start: np.ndarray, end: np.ndarray):
+    """The receivers of each leaf (equal candidate ranges) in groups of up to ``LANES``:
+    ``(members (G, LANES) int32 wp.array, -1 for an empty lane; moff (N,) int32 wp.array, where
+    each receiver's three mask rows start; words in all)``."""
+    n = len(start)
+    order = np.lexsort((np.arange(n), end, start))
+    s, e = start[order], end[order]
+    new_run = np.r_[True, (s[1:] != s[:-1]) | (e[1:] != e[:-1])] if n else np.zeros(0, bool)
+    run_first = np.flatnonzero(new_run)
+    at = np.arange(n) - run_first[np.cumsum(new_run) - 1]
+    gid = np.cumsum(at % LANES == 0) - 1
+    members = np.full((max(int(gid[-1]) + 1 if n else 0, 1), LANES), -1, np.int32)
+    members[gid, at % LANES] = order
+    words = 3 * ((end - start + 31) // 32)
+    moff = (np.cumsum(words) - words).astype(np.int32)
+    return (wp.array(members, dtype=wp.int32), wp.array(moff if n else np.zeros(1, np.int32), dtype=wp.int32),
+            int(words.sum()))
 
 
 def _structure(config: SsvConfig, positions: np.ndarray, dev: _DeviceTable, keys: tuple, centre, radius,
                shaft, counters: dict, threads):
-    """Per receiver, ranges into one candidate array: ``(cand, cand_j, ranges (N, slots, 2), built)``."""
+    """Per receiver, ranges into one candidate array: ``(cand, cand_j, ranges (N, slots, 2), built,
+    leaves)`` (``leaves``: the BSP's :class:`_Leaves`, ``None`` for the hemicube)."""
     table = dev.table
     if config.structure == "bsp":
         key = ("bsp", *keys, cache.receivers_key(positions), config.leaf_edges, config.leaf_receivers,
@@ -124,7 +152,7 @@ def _structure(config: SsvConfig, positions: np.ndarray, dev: _DeviceTable, keys
         counters.update({"ssv/bsp nodes": tree.nodes, "ssv/bsp depth": tree.depth, "ssv/bsp leaves": tree.leaves,
                          "ssv/structure entries": tree.entries, "ssv/bsp certain entries": tree.certain,
                          "ssv/structure bytes": leaves.bytes + dev.bytes})
-        return tree.edges, tree.jfix, leaves.ranges, built
+        return tree.edges, tree.jfix, leaves.ranges, built, leaves
     cube, built = cache.get(("hemicube", *keys, config.resolution, config.per_level),
                             lambda: build_hemicube(table, centre, radius, resolution=config.resolution,
                                                    per_level=config.per_level))
@@ -142,7 +170,7 @@ def _structure(config: SsvConfig, positions: np.ndarray, dev: _DeviceTable, keys
                      "ssv/structure bytes": 4 * cube.entries + sum(4 * len(s) for s in cube.start) + dev.bytes})
     cand = wp.array(cand if len(cand) else np.zeros(1, np.int32), dtype=wp.int32)
     ranges = wp.array(ranges, dtype=wp.vec2i) if n else wp.zeros((1, 1), dtype=wp.vec2i)
-    return cand, wp.zeros(cand.shape[0], dtype=wp.int32), ranges, built
+    return cand, wp.zeros(cand.shape[0], dtype=wp.int32), ranges, built, None
 
 
 def _sample_boxes(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
@@ -255,7 +283,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     grown = _grown_poly(light, margin, poly)
     shaft = None if grown is None else make_shaft(grown, light.center, light.normal, margin)
     positions = receivers.positions.astype(np.float64)
-    cand, cand_j, ranges, built = _structure(config, positions, dev, keys, centre, radius, shaft, counters,
+    cand, cand_j, ranges, built, leaves = _structure(config, positions, dev, keys, centre, radius, shaft, counters,
                                              threads)
     counters["ssv/structure builds"] = int(built_table) + int(built)
     timings["structure"] = time.perf_counter() - t0 - timings["edge table"]
@@ -272,18 +300,32 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     sample_inputs(inp, pts)
     inp.start = path_start(pts)
     inp.ray_sil = int(min(2**31 - 1, config.ray_cost * m / (0.5 + np.sqrt(m))))
+    inp.use_masks = 0
+    inp.moff = wp.zeros(1, dtype=wp.int32)
+    inp.masks = wp.zeros(1, dtype=wp.uint32)
+    pos = wp.array(receivers.positions, dtype=wp.vec3) if n else None
+    if leaves is not None and config.node_tests and n:
+        # a leaf's candidates for up to LANES of its receivers at once: what each receiver's loop visits
+        t1 = time.perf_counter()
+        inp.use_masks = 1
+        inp.moff = leaves.moff
+        inp.masks = wp.zeros(max(leaves.words, 1), dtype=wp.uint32)
+        groups = leaves.members.shape[0]
+        lanes = wp.empty((groups, LANES * (LANE_FIELDS + 4 * inp.poly_count)), dtype=wp.float64)  # rows written first
+        launch_chunked(node_candidates_kernel, groups, inputs=[pos, inp, leaves.members, lanes], outputs=[],
+                       threads=threads, min_chunk=16, chunks_per_thread=16)
+        timings["node tests"] = time.perf_counter() - t1
     # raycast's casters and BVH (the reference rays' and fallbacks'): not built where no receiver asks
     casters = scene.device_cache(("raycast casters", "cpu", True),
                                  lambda: _Casters(scene, "cpu", with_bvh=True)) if n else None
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
-    stats = wp.zeros((max(n, 1), 8), dtype=wp.int32)
+    stats = wp.zeros((max(n, 1), 9), dtype=wp.int32)
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
     depth_out = wp.zeros((max(n, 1), m) if keep else (1, 1), dtype=wp.int32)
     if casters is not None and casters.count:
         width = 2 * (m + inp.box_c.shape[0])  # a count per sample, then one per run of samples; as many flags
         batch = max(256, min(16384, (1 << 22) // width))  # receivers a launch, each with a scratch row
         scratch = wp.zeros((min(batch, n), width), dtype=wp.int32)
-        pos = wp.array(receivers.positions, dtype=wp.vec3)
         spts = wp.array(pts.astype(np.float32), dtype=wp.vec3)
         for lo_r in range(0, n, batch):
             hi_r = min(n, lo_r + batch)
@@ -307,7 +349,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
         "ssv/candidate wedges": int(st[:, 0].sum()), "ssv/silhouette edges": int(st[:, 1].sum()),
         "ssv/reference rays": int(st[:, 3].sum()), "ssv/candidates in pyramid": int(st[:, 4].sum()),
         "ssv/box tests": int(st[:, 5].sum()), "ssv/sample tests": int(st[:, 6].sum()),
-        "ssv/whole triangles": int(st[:, 7].sum()),
+        "ssv/whole triangles": int(st[:, 7].sum()), "ssv/demoted triangles": int(st[:, 8].sum()),
         "ssv/fallback receivers": int(np.count_nonzero((codes != 0) & (codes != RAYS_BY_COST))),
         "ssv/rays by cost": int(np.count_nonzero(codes == RAYS_BY_COST)),
         "ssv/fallback degenerate": int(np.count_nonzero(codes == FALLBACK_DEGENERATE)),
