@@ -437,7 +437,7 @@ def test_node_tests_keep_what_each_receivers_loop_keeps(light, leaf_receivers, r
     each receiver's own loop: the same bits (raycast's) and the same counts of candidates, of those
     in the pyramid, of silhouettes, whole triangles, box and sample tests and fallbacks, where
     receivers meet slivers (whole), loose and closed triangles (J fixed over a node or not), lie on
-    a triangle's plane (demoted), in the air, on the light's plane (no pyramid) and above it; leaves
+    a triangle's plane (demoted), in the air, on the light's plane (no pyramid) and above it (a triangle above the light too); leaves
     of one receiver, of eight and of up to twenty (several groups a leaf); a low ``ray_cost`` stops
     loops part way (the counts up to where they stop)."""
     rng = np.random.default_rng(23)
@@ -446,10 +446,11 @@ def test_node_tests_keep_what_each_receivers_loop_keeps(light, leaf_receivers, r
     # planes below them: demoted
     upright = (np.array([[0.5, 1.5, -0.4], [0.5, 1.9, 0.2], [0.5, 1.6, 0.3], [-0.6, 1.5, -0.25], [0.2, 1.8, -0.25],
                          [-0.1, 1.4, -0.25]], np.float32), np.array([[0, 1, 2], [3, 4, 5]], np.int32))
+    above = (np.array([[-0.3, 4.6, -0.3], [0.4, 4.7, -0.2], [0.0, 4.65, 0.4]], np.float32), np.array([[0, 1, 2]], np.int32))
     on = np.concatenate([np.stack([np.full(6, 0.5), np.linspace(0.2, 1.2, 6), np.linspace(-0.3, 0.2, 6)], 1),
                          np.stack([np.linspace(-0.5, 0.1, 6), np.linspace(0.2, 1.2, 6), np.full(6, -0.25)], 1)])
     scene = ws.Scene.from_arrays(*merge(GROUND, (sl_pts, sl_idx), _lift(random_soup(rng, 40, spread=1.5, size=0.4), 1.4),
-                                        icosphere(2, radius=0.4, center=(0.4, 1.0, -0.3)), upright))
+                                        icosphere(2, radius=0.4, center=(0.4, 1.0, -0.3)), upright, above))
     centre = np.asarray(light.center, np.float64)
     t = np.linspace(-1.8, 1.8, 16)
     x, z = np.meshgrid(t, t)
