@@ -349,12 +349,13 @@ def test_a_second_call_builds_nothing_and_gives_the_same_bits(soup_scene, struct
     rec = _camera_receivers(soup_scene, 24, 18)
     first = ssv(soup_scene, rec, RECT, samples=32, config=cfg)
     assert first.counters["ssv/structure builds"] == 2  # the edge table and the BSP (hemicube)
+    assert first.counters["ssv/node mask builds"] == int(structure == "bsp")  # the node tests' masks, kept with it
     again = ssv(soup_scene, rec, RECT, samples=32, config=cfg)
-    assert again.counters["ssv/structure builds"] == 0
+    assert again.counters["ssv/structure builds"] == 0 and again.counters["ssv/node mask builds"] == 0
     assert np.array_equal(again.blocked_bits, first.blocked_bits)
     brighter = dataclasses.replace(RECT, intensity=7.0)
     other = ssv(soup_scene, rec, brighter, samples=64, seed=5, config=cfg)
-    assert other.counters["ssv/structure builds"] == 0
+    assert other.counters["ssv/structure builds"] == 0 and other.counters["ssv/node mask builds"] == 0
     assert np.array_equal(other.blocked_bits, raycast(soup_scene, rec, RECT, samples=64, seed=5).blocked_bits)
     # the same content in a new Scene object is found too (keys are digests, not identities)
     copy = ws.Scene.from_arrays(soup_scene.points.copy(), soup_scene.indices.copy())
@@ -465,7 +466,8 @@ def test_node_tests_keep_what_each_receivers_loop_keeps(light, leaf_receivers, r
         cfg = SsvConfig(node_tests=node_tests, leaf_receivers=leaf_receivers, ray_cost=ray_cost)
         res = ssv(scene, rec, light, samples=64, config=cfg)
         assert np.array_equal(res.blocked_bits, ref.blocked_bits)
-        got[node_tests] = {k: v for k, v in res.counters.items() if k not in ("ssv/structure builds", "ssv/structure bytes")}
+        got[node_tests] = {k: v for k, v in res.counters.items() if k not in ("ssv/structure builds", "ssv/structure bytes",
+                                                                              "ssv/node mask builds")}
         assert ("node tests" in res.timings) == node_tests
     assert got[True] == got[False]
     c = got[True]

@@ -115,7 +115,8 @@ class _Leaves:
                                dtype=wp.vec2i)
         self.bytes = tree.bytes + 8 * n
         self.members, self.moff, self.words = _groups(tree.leaf_start.numpy()[:n], tree.leaf_end.numpy()[:n])
-        self.bytes += 4 * (self.members.size + self.moff.size)
+        self.bytes += 4 * (self.members.size + self.moff.size + self.words)
+        self.masks = {}  # node_candidates_kernel's masks, by use_units: kept with the BSP (receivers, light pose)
 
 
 def _groups(start: np.ndarray, end: np.ndarray):
@@ -301,19 +302,25 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     inp.start = path_start(pts)
     inp.ray_sil = int(min(2**31 - 1, config.ray_cost * m / (0.5 + np.sqrt(m))))
     inp.use_masks = 0
+    counters["ssv/node mask builds"] = 0
     inp.moff = wp.zeros(1, dtype=wp.int32)
     inp.masks = wp.zeros(1, dtype=wp.uint32)
     pos = wp.array(receivers.positions, dtype=wp.vec3) if n else None
     if leaves is not None and config.node_tests and n:
-        # a leaf's candidates for up to LANES of its receivers at once: what each receiver's loop visits
+        # a leaf's candidates for up to LANES of its receivers at once: what each receiver's loop visits.
+        # They depend on the receivers, the BSP and the light's pose only, so they are kept with the BSP.
         t1 = time.perf_counter()
         inp.use_masks = 1
         inp.moff = leaves.moff
-        inp.masks = wp.zeros(max(leaves.words, 1), dtype=wp.uint32)
-        groups = leaves.members.shape[0]
-        lanes = wp.empty((groups, LANES * (LANE_FIELDS + 4 * inp.poly_count)), dtype=wp.float64)  # rows written first
-        launch_chunked(node_candidates_kernel, groups, inputs=[pos, inp, leaves.members, lanes], outputs=[],
-                       threads=threads, min_chunk=16, chunks_per_thread=16)
+        inp.masks = leaves.masks.get(inp.use_units)
+        if inp.masks is None:
+            inp.masks = wp.zeros(max(leaves.words, 1), dtype=wp.uint32)
+            groups = leaves.members.shape[0]
+            lanes = wp.empty((groups, LANES * (LANE_FIELDS + 4 * inp.poly_count)), dtype=wp.float64)  # rows written first
+            launch_chunked(node_candidates_kernel, groups, inputs=[pos, inp, leaves.members, lanes], outputs=[],
+                           threads=threads, min_chunk=16, chunks_per_thread=16)
+            leaves.masks[inp.use_units] = inp.masks
+            counters["ssv/node mask builds"] = 1
         timings["node tests"] = time.perf_counter() - t1
     # raycast's casters and BVH (the reference rays' and fallbacks'): not built where no receiver asks
     casters = scene.device_cache(("raycast casters", "cpu", True),
