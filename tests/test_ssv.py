@@ -996,3 +996,58 @@ def test_unit_walk_marks_as_the_scalar_walk(m):
         assert np.count_nonzero(moved[tied == 0, lo:hi]) > trials // 20  # samples, runs of 16 and of 4 marked
     assert m == 64 or np.count_nonzero(moved[tied == 0, 2 * m + nb:2 * m + nb + inp.off16]) > 0  # runs of 64
     assert np.count_nonzero(samp) > trials // 4
+
+
+from warpshadow.ssv.simd import bits_row, rel_row  # noqa: E402
+
+
+@wp.kernel(enable_backward=False)
+def _rel_bits_kernel(scratch: wp.array2d[wp.int32], m: int, off16: int, off4: int, flagged: int, fl: int,
+                     met: wp.array[wp.int32], out: wp.array2d[wp.int32], bits: wp.array2d[wp.uint32]):
+    row = wp.tid()
+    got = rel_row(scratch, row, m, off16, off4, flagged, fl)
+    out[row, 0] = got[0]
+    out[row, 1] = got[1]
+    out[row, 2] = got[2]
+    out[row, 3] = bits_row(scratch, row, m, fl, flagged, met[row], got[0], bits, row)
+
+
+@pytest.mark.parametrize("m", [16, 33, 64, 100, 256])
+@pytest.mark.parametrize("flagged", [0, 1])
+def test_rel_and_bits_rows_sum_and_set_as_the_loops(m, flagged):
+    """The rows' sums 16 samples at a time (:func:`.simd.rel_row`) and their bits 32 a word
+    (:func:`.simd.bits_row`) against the loops' rule in NumPy: each sample's count plus its runs'
+    of 64, 16 and 4, the least and most over the unflagged samples and the first sample of the
+    least (counts drawn from a few values, so the least is often shared), and bits set where the
+    reference was met, the count exceeds the least or the sample is flagged; rows with every
+    sample flagged too."""
+    rng = np.random.default_rng(m + 7 * flagged)
+    n64, n16, n4 = -(-m // 64), -(-m // 16), -(-m // 4)
+    off16, off4 = n64, n64 + n16
+    fl = m + n64 + n16 + n4
+    rows = 300
+    sc = rng.integers(-2, 3, (rows, 2 * fl)).astype(np.int32)
+    if flagged:
+        sc[:, fl:] = (rng.random((rows, fl)) < 0.03).astype(np.int32)
+        sc[:5, fl:] = 1  # every sample flagged
+    met = (rng.random(rows) < 0.2).astype(np.int32)
+    js = np.arange(m)
+    rel = sc[:, js] + sc[:, m + js // 64] + sc[:, m + off16 + js // 16] + sc[:, m + off4 + js // 4]
+    flag = (sc[:, fl + js] + sc[:, fl + m + js // 64] + sc[:, fl + m + off16 + js // 16]
+            + sc[:, fl + m + off4 + js // 4]) if flagged else np.zeros_like(rel)
+    s = wp.array(sc, dtype=wp.int32)
+    out = wp.zeros((rows, 4), dtype=wp.int32)
+    bits = wp.zeros((rows, (m + 31) // 32), dtype=wp.uint32)
+    wp.launch(_rel_bits_kernel, rows, inputs=[s, m, off16, off4, flagged, fl, wp.array(met, dtype=wp.int32)],
+              outputs=[out, bits], device="cpu")
+    got, back = out.numpy(), s.numpy()
+    assert np.array_equal(back[:, :m], rel) and np.all(got[:, 3] == 0)
+    if flagged:
+        assert np.array_equal(back[:, fl:fl + m], flag)
+    free = flag == 0
+    best = np.where(free, rel, 2**31 - 1).min(1)
+    worst = np.where(free, rel, -(2**31 - 1)).max(1)
+    first = np.where(free.any(1), np.argmax(free & (rel == best[:, None]), axis=1), -1)
+    assert np.array_equal(got[:, 0], best) and np.array_equal(got[:, 1], worst) and np.array_equal(got[:, 2], first)
+    want = (met[:, None] != 0) | (rel > best[:, None]) | (flag != 0)
+    assert np.array_equal(np.unpackbits(bits.numpy().view(np.uint8), axis=1, bitorder="little")[:, :m], want)

@@ -40,6 +40,11 @@ counts are those of the loop over every candidate. Blobs, soup and slivers 128 x
 warm, alternated 5 times in one locked run: M = 64 1.27-1.30x, M = 256 1.10-1.17x; bunny
 1.07-1.10x.
 
+Where no triangle is direct, each sample's ``rel`` (its counter plus its runs') with the least
+and most of them, and then the bits, go 16 samples at a time (:func:`.simd.rel_row`,
+:func:`.simd.bits_row`: integers, so the same values; blobs / soup 128 x 128, one thread, warm,
+alternated 5 times in one locked run: M = 256 1.14x / 1.11x, M = 64 1.01x / 1.11x).
+
 Samples (planar lights). A silhouette's region (the samples whose chord from ``r`` crosses it) is
 the convex cone of three unit planes through ``p``: across its own plane from ``r``, and on the
 edge's side of the planes through ``r`` and each end of the edge cut to the slab between ``p`` and
@@ -67,7 +72,7 @@ from ..geom import seg_tri_blocked_point, to_f64
 from ..bvh import BvhNodes
 from ..raycast import _make_tracers
 from .regions import all_flags_set, edge_over_samples, flag_set, unit_cone, unit_here, unit_over_samples
-from .simd import LANE_FIELDS, LANES, lowest_bit, node_candidates, popcount
+from .simd import LANE_FIELDS, LANES, bits_row, lowest_bit, node_candidates, popcount, rel_row
 
 wp.set_module_options({"enable_backward": False})
 
@@ -557,7 +562,19 @@ def ssv_kernel(
                 if eo[0] != 0:
                     code = FALLBACK_TIE
                     break
-            if code == 0 and nunit == 0 and direct == 0:
+            summed = int(0)
+            if code == 0 and direct == 0:
+                # no direct triangle: the sums 16 samples at a time (the same integers as the loops below)
+                got = rel_row(scratch, row, m, inp.off16, inp.off4, int(nunit > 0), fl)
+                if got[2] != -2:
+                    best = got[0]
+                    worst = got[1]
+                    ref = got[2]
+                    free_best = best
+                    summed = 1
+            if summed != 0:
+                pass
+            elif code == 0 and nunit == 0 and direct == 0:
                 # every sample free (the common case): rel, its least (the first sample of it is r*), its most
                 for q in range((m + 3) // 4):
                     base = scratch[row, m + q // 16] + scratch[row, m + inp.off16 + q // 4] + scratch[row, m + inp.off4 + q]
@@ -634,8 +651,11 @@ def ssv_kernel(
             if met:
                 _all_bits(bits, i, m)
         elif code == 0:
+            written = int(-1)
+            if direct == 0 and keep_depth == 0:
+                written = bits_row(scratch, row, m, fl, int(nunit > 0), int(met), free_best, bits, i)
             word = wp.uint32(0)  # a word of bits at a time, written once
-            for js in range(m):
+            for js in range(m * int(written != 0)):
                 hits = int(0)
                 if direct > 0:
                     hits = _hits(p32, samples[js], inp.direct, demoted, nd, verts)

@@ -1,7 +1,9 @@
 """Regions of light samples walked in vectors (clang's vector extensions in native snippets: Warp's
 code generator writes scalar code), for :func:`.regions.make_over_samples`: a run of 16 samples
 against an edge's region (:func:`run16`, :func:`run16_one`), an edge's whole walk over the box
-levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`). Each makes the decisions of
+levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`). For
+:mod:`.integrate`: a BSP leaf's candidates for eight receivers at once (:func:`node_candidates`),
+a row's sums and its bits (:func:`rel_row`, :func:`bits_row`). Each makes the decisions of
 the scalar walk it replaces, from the same values: ``tests/test_ssv.py`` compares them bit for
 bit, ties placed exactly on computed box and sample values.
 
@@ -23,7 +25,8 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["LANES", "LANE_FIELDS", "edge_walk", "lowest_bit", "node_candidates", "popcount", "run16", "run16_one", "unit_walk"]
+__all__ = ["LANES", "LANE_FIELDS", "bits_row", "edge_walk", "lowest_bit", "node_candidates", "popcount", "rel_row", "run16",
+           "run16_one", "unit_walk"]
 
 
 def _snippet(three: bool) -> str:
@@ -671,4 +674,131 @@ def node_candidates(g: int, k0: int, k1: int, lanes: wp.array2d[wp.float64], npl
     a triangle to demote or a whole triangle), what passes its pyramid test, and what it takes
     whole; the same decisions from the same values (``tests/test_ssv.py`` compares them).
     Returns 0 (under CUDA, where nothing is written)."""
+    ...
+
+
+# A row's per-sample depth counts and flags, 16 samples at a time: each sample's own counter plus its
+# runs' (of 64, 16 and 4), written back, and the least / most count over the unflagged samples with
+# the first sample of the least; integers, so the sums are exact in any order.
+_REL = """
+#if defined(__CUDA_ARCH__)
+    return wp::vec3i(0, 0, -2);
+#else
+    if (scratch.strides[1] != 4) return wp::vec3i(0, 0, -2);
+    typedef int iv __attribute__((ext_vector_type(16)));
+    int* c = &wp::index(scratch, row, 0);
+    int best = 2147483647, worst = -2147483647, ref = -1;
+    const int m16 = m & ~15;
+    for (int lo = 0; lo < m16; lo += 16) {
+        const int* b4 = c + m + off4 + lo / 4;
+        const iv add = {b4[0], b4[0], b4[0], b4[0], b4[1], b4[1], b4[1], b4[1],
+                        b4[2], b4[2], b4[2], b4[2], b4[3], b4[3], b4[3], b4[3]};
+        iv rel;
+        __builtin_memcpy(&rel, c + lo, 64);
+        rel = rel + (c[m + lo / 64] + c[m + off16 + lo / 16]) + add;
+        __builtin_memcpy(c + lo, &rel, 64);
+        iv use = -1;
+        if (flagged != 0) {
+            const int* f4 = c + fl + m + off4 + lo / 4;
+            const iv fadd = {f4[0], f4[0], f4[0], f4[0], f4[1], f4[1], f4[1], f4[1],
+                             f4[2], f4[2], f4[2], f4[2], f4[3], f4[3], f4[3], f4[3]};
+            iv fv;
+            __builtin_memcpy(&fv, c + fl + lo, 64);
+            fv = fv + (c[fl + m + lo / 64] + c[fl + m + off16 + lo / 16]) + fadd;
+            __builtin_memcpy(c + fl + lo, &fv, 64);
+            use = fv == 0;
+        }
+        const iv lo_ = use != 0 ? rel : (iv)2147483647;
+        const iv hi_ = use != 0 ? rel : (iv)(-2147483647);
+        int vmin = lo_[0], vmax = hi_[0];
+        for (int j = 1; j < 16; ++j) {
+            vmin = lo_[j] < vmin ? lo_[j] : vmin;
+            vmax = hi_[j] > vmax ? hi_[j] : vmax;
+        }
+        worst = vmax > worst ? vmax : worst;
+        if (vmin < best) {
+            best = vmin;
+            for (int j = 0; j < 16; ++j)
+                if (use[j] != 0 && rel[j] == vmin) { ref = lo + j; break; }
+        }
+    }
+    for (int js = m16; js < m; ++js) {
+        const int rel = c[js] + (c[m + js / 64] + c[m + off16 + js / 16] + c[m + off4 + js / 4]);
+        c[js] = rel;
+        int flag = 0;
+        if (flagged != 0) {
+            flag = c[fl + js] + (c[fl + m + js / 64] + c[fl + m + off16 + js / 16] + c[fl + m + off4 + js / 4]);
+            c[fl + js] = flag;
+        }
+        if (flag == 0) {
+            worst = rel > worst ? rel : worst;
+            if (rel < best) { best = rel; ref = js; }
+        }
+    }
+    return wp::vec3i(best, worst, ref);
+#endif
+"""
+
+
+@wp.func_native(_REL)
+def rel_row(scratch: wp.array2d[wp.int32], row: int, m: int, off16: int, off4: int, flagged: int,
+            fl: int) -> wp.vec3i:
+    """Each sample's ``rel`` (and, ``flagged``, its flag) as the sum of its counter and its runs'
+    (columns ``m + ...`` of the row, flags from ``fl``), written back; ``(least, most, first
+    sample of the least)`` over the unflagged samples (``(INT_MAX, -INT_MAX, -1)`` for none), as
+    :func:`.integrate.ssv_kernel`'s loop finds them where no triangle is direct. ``(0, 0, -2)``
+    under CUDA or on a strided row (the caller does it itself)."""
+    ...
+
+
+# A row's bits, 32 samples a word: blocked where the reference was met, the count is above the
+# reference's or the sample is flagged.
+_BITS = """
+#if defined(__CUDA_ARCH__)
+    return -1;
+#else
+    if (scratch.strides[1] != 4) return -1;
+    typedef int iv __attribute__((ext_vector_type(16)));
+    typedef bool bv __attribute__((ext_vector_type(16)));
+    const int* c = &wp::index(scratch, row, 0);
+    const int nw = (m + 31) / 32;
+    for (int w = 0; w < nw; ++w) {
+        const int lo = 32 * w;
+        const int n = m - lo < 32 ? m - lo : 32;
+        unsigned word = 0;
+        if (met) {
+            word = n == 32 ? ~0u : (1u << n) - 1u;
+        } else if (n == 32) {
+            iv r0, r1;
+            __builtin_memcpy(&r0, c + lo, 64);
+            __builtin_memcpy(&r1, c + lo + 16, 64);
+            iv b0 = r0 > ref_rel, b1 = r1 > ref_rel;
+            if (flagged != 0) {
+                iv f0, f1;
+                __builtin_memcpy(&f0, c + fl + lo, 64);
+                __builtin_memcpy(&f1, c + fl + lo + 16, 64);
+                b0 = b0 | (f0 != 0);
+                b1 = b1 | (f1 != 0);
+            }
+            const unsigned w0 = __builtin_bit_cast(unsigned short, __builtin_convertvector(b0, bv));
+            const unsigned w1 = __builtin_bit_cast(unsigned short, __builtin_convertvector(b1, bv));
+            word = w0 | (w1 << 16);
+        } else {
+            for (int t = 0; t < n; ++t)
+                if (c[lo + t] > ref_rel || (flagged != 0 && c[fl + lo + t] != 0)) word |= 1u << t;
+        }
+        wp::index(bits, i, w) = word;
+    }
+    return 0;
+#endif
+"""
+
+
+@wp.func_native(_BITS)
+def bits_row(scratch: wp.array2d[wp.int32], row: int, m: int, fl: int, flagged: int, met: int, ref_rel: int,
+             bits: wp.array2d[wp.uint32], i: int) -> int:
+    """Receiver ``i``'s ``m`` bits from its row of ``rel`` (and flags, ``flagged``): set where the
+    reference ray ``met`` a caster, where ``rel`` exceeds the reference's ``ref_rel`` or the
+    sample is flagged, as :func:`.integrate.ssv_kernel`'s loop sets them where no triangle is
+    direct. -1 under CUDA or on a strided row (nothing written: the caller does it itself)."""
     ...
