@@ -72,7 +72,7 @@ from ..geom import seg_tri_blocked_point, to_f64
 from ..bvh import BvhNodes
 from ..raycast import _make_tracers
 from .regions import all_flags_set, edge_over_samples, flag_set, unit_cone, unit_here, unit_over_samples
-from .simd import LANE_FIELDS, LANES, bits_row, lowest_bit, node_candidates, popcount, rel_row
+from .simd import LANE_FIELDS, LANES, bits_row, lowest_bit, node_candidates, popcount, rel_row, zero_row
 
 wp.set_module_options({"enable_backward": False})
 
@@ -512,11 +512,7 @@ def ssv_kernel(
         free_best = int(2147483647)
         ref = int(-1)
         fl = m + inp.box_c.shape[0]  # the row's flags start here (see make_over_samples)
-        for js in range(fl):
-            scratch[row, js] = 0
-        if nunit > 0:
-            for js in range(fl, 2 * fl):
-                scratch[row, js] = 0
+        zero_row(scratch, row, fl * (1 + int(nunit > 0)))  # counters, and flags where a triangle is taken whole
         if flat:
             # whole triangles first: the samples behind one are blocked, whatever else they see
             for k in range(ns):

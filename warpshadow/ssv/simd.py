@@ -3,9 +3,10 @@ code generator writes scalar code), for :func:`.regions.make_over_samples`: a ru
 against an edge's region (:func:`run16`, :func:`run16_one`), an edge's whole walk over the box
 levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`). For
 :mod:`.integrate`: a BSP leaf's candidates for eight receivers at once (:func:`node_candidates`),
-a row's sums and its bits (:func:`rel_row`, :func:`bits_row`). Each makes the decisions of
-the scalar walk it replaces, from the same values: ``tests/test_ssv.py`` compares them bit for
-bit, ties placed exactly on computed box and sample values.
+a row's sums and its bits (:func:`rel_row`, :func:`bits_row`), a row zeroed (:func:`zero_row`).
+Each makes the decisions of the scalar code it replaces, from the same values:
+``tests/test_ssv.py`` compares them bit for bit, ties placed exactly on computed box and sample
+values.
 
 :func:`run16` and :func:`run16_one` settle samples ``lo .. lo + 15`` of a row as the scalar loop
 of :func:`.regions.make_over_samples` does, with the same operations in the same order and
@@ -26,7 +27,7 @@ import warp as wp
 wp.set_module_options({"enable_backward": False})
 
 __all__ = ["LANES", "LANE_FIELDS", "bits_row", "edge_walk", "lowest_bit", "node_candidates", "popcount", "rel_row", "run16",
-           "run16_one", "unit_walk"]
+           "run16_one", "unit_walk", "zero_row"]
 
 
 def _snippet(three: bool) -> str:
@@ -801,4 +802,21 @@ def bits_row(scratch: wp.array2d[wp.int32], row: int, m: int, fl: int, flagged: 
     reference ray ``met`` a caster, where ``rel`` exceeds the reference's ``ref_rel`` or the
     sample is flagged, as :func:`.integrate.ssv_kernel`'s loop sets them where no triangle is
     direct. -1 under CUDA or on a strided row (nothing written: the caller does it itself)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    for (int j = 0; j < n; ++j) wp::index(scratch, row, j) = 0;
+#else
+    if (scratch.strides[1] == 4) {
+        __builtin_memset(&wp::index(scratch, row, 0), 0, 4 * (size_t)n);
+    } else {
+        for (int j = 0; j < n; ++j) wp::index(scratch, row, j) = 0;
+    }
+#endif
+    return 0;
+""")
+def zero_row(scratch: wp.array2d[wp.int32], row: int, n: int) -> int:
+    """Columns ``0 .. n - 1`` of a row set to 0."""
     ...
