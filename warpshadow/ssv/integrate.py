@@ -129,7 +129,7 @@ class SsvInputs:
     unit_tri: wp.array[wp.vec3]  # three corners per isolated triangle
     use_units: int  # 0 where a receiver's list may hold some of a triangle's edges only (the hemicube)
     use_masks: int  # 1 where node_candidates_kernel has decided the candidate loop (one slot a receiver)
-    moff: wp.array[wp.int32]  # per receiver, where its three mask rows start in masks (keep, pyramid, whole)
+    moff: wp.array[wp.int32]  # per receiver, where its four mask rows start in masks (keep, pyramid, whole, degenerate)
     masks: wp.array[wp.uint32]
 
 
@@ -471,8 +471,15 @@ def ssv_kernel(
                             nd += 1
             if j == 0:
                 continue
-            # only a silhouette is projected, so only a silhouette through p is degenerate
-            if wp.length(wp.cross(a - p, b - p)) <= wp.float64(1.0e-12) * wp.length(a - p) * wp.length(b - p):
+            # only a silhouette is projected, so only a silhouette through p is degenerate (masked:
+            # the node's tests had it)
+            degenerate = bool(False)
+            if masked:
+                idx = k - rg[0]
+                degenerate = (inp.masks[mo + 3 * nw + idx // 32] >> wp.uint32(idx % 32)) & wp.uint32(1) != wp.uint32(0)
+            else:
+                degenerate = wp.length(wp.cross(a - p, b - p)) <= wp.float64(1.0e-12) * wp.length(a - p) * wp.length(b - p)
+            if degenerate:
                 code = FALLBACK_DEGENERATE
                 break
             if ns == inp.ray_sil:

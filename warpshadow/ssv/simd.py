@@ -547,13 +547,13 @@ _NODE = """
     int any_flat = 0;
     for (int l = 0; l < 8; ++l) any_flat |= (int)(flat[l] & valid[l]);
     const int nw = (k1 - k0 + 31) / 32;
-    uv wk = 0, wp_ = 0, ww = 0;
+    uv wk = 0, wp_ = 0, ww = 0, wd = 0;
     for (int k = k0; k < k1; ++k) {
         const int e = wp::index(cand, k);
         const wp::vec3 a32 = wp::index(a, e), b32 = wp::index(b, e);
         const double ax = (double)a32[0], ay = (double)a32[1], az = (double)a32[2];
         const double bx = (double)b32[0], by = (double)b32[1], bz = (double)b32[2];
-        lv pass = 0, keep = 0, whole = 0;
+        lv pass = 0, keep = 0, whole = 0, degen = 0;
         lv edge = valid;
         if (use_units != 0 && any_flat) {
             const int u = wp::index(unit, e);
@@ -616,6 +616,23 @@ _NODE = """
             }
             const lv ok = edge & ~(flat & out);
             pass = pass | ok;
+            {
+                // the loop's test of an edge through p, written as Warp writes it: length(cross(a - p, b - p))
+                // <= 1e-12 * length(a - p) * length(b - p) (cross and the sums of squares as in Warp's vec.h)
+                const dv cx = day * dbz - daz * dby, cy = daz * dbx - dax * dbz, cz = dax * dby - day * dbx;
+                dv sc = cx * cx; sc += cy * cy; sc += cz * cz;
+                dv sa = dax * dax; sa += day * day; sa += daz * daz;
+                dv sb = dbx * dbx; sb += dby * dby; sb += dbz * dbz;
+                dv lcr, la, lb;
+                for (int l = 0; l < 8; ++l) { lcr[l] = sqrt(sc[l]); la[l] = sqrt(sa[l]); lb[l] = sqrt(sb[l]); }
+                dv bound;
+                {
+#pragma clang fp contract(off)
+                    dv t = 1.0e-12 * la;
+                    bound = t * lb;
+                }
+                degen = ok & (lcr <= bound);
+            }
             if (wp::index(cand_j, k) != 0) {
                 keep = keep | ok;
             } else {
@@ -644,6 +661,7 @@ _NODE = """
         wk |= __builtin_convertvector(keep, uv) & bit;
         wp_ |= __builtin_convertvector(pass, uv) & bit;
         ww |= __builtin_convertvector(whole, uv) & bit;
+        wd |= __builtin_convertvector(degen, uv) & bit;
         if ((idx & 31) == 31 || k == k1 - 1) {
             const int w = idx >> 5;
             for (int l = 0; l < 8; ++l) {
@@ -653,8 +671,9 @@ _NODE = """
                 wp::index(masks, o + w) = wk[l];
                 wp::index(masks, o + nw + w) = wp_[l];
                 wp::index(masks, o + 2 * nw + w) = ww[l];
+                wp::index(masks, o + 3 * nw + w) = wd[l];
             }
-            wk = 0; wp_ = 0; ww = 0;
+            wk = 0; wp_ = 0; ww = 0; wd = 0;
         }
     }
     return 0;
@@ -670,10 +689,11 @@ def node_candidates(g: int, k0: int, k1: int, lanes: wp.array2d[wp.float64], npl
                     gm: wp.float64, members: wp.array2d[wp.int32], moff: wp.array[wp.int32],
                     masks: wp.array[wp.uint32]) -> int:
     """Candidates ``k0 .. k1 - 1`` (one BSP leaf's) for the receivers of group ``g`` (``members``
-    row ``g``, -1 for an empty lane) at once: per receiver three mask rows of its candidates from
+    row ``g``, -1 for an empty lane) at once: per receiver four mask rows of its candidates from
     ``masks[moff[r]]``, what :func:`.integrate.ssv_kernel`'s candidate loop keeps (a silhouette,
-    a triangle to demote or a whole triangle), what passes its pyramid test, and what it takes
-    whole; the same decisions from the same values (``tests/test_ssv.py`` compares them).
+    a triangle to demote or a whole triangle), what passes its pyramid test, what it takes
+    whole, and which edges pass through ``p`` (its degenerate test); the same decisions from the
+    same values (``tests/test_ssv.py`` compares them).
     Returns 0 (under CUDA, where nothing is written)."""
     ...
 

@@ -122,7 +122,7 @@ class _Leaves:
 def _groups(start: np.ndarray, end: np.ndarray):
     """The receivers of each leaf (equal candidate ranges) in groups of up to ``LANES``:
     ``(members (G, LANES) int32 wp.array, -1 for an empty lane; moff (N,) int32 wp.array, where
-    each receiver's three mask rows start; words in all)``."""
+    each receiver's four mask rows start; words in all)``."""
     n = len(start)
     order = np.lexsort((np.arange(n), end, start))
     s, e = start[order], end[order]
@@ -132,7 +132,7 @@ def _groups(start: np.ndarray, end: np.ndarray):
     gid = np.cumsum(at % LANES == 0) - 1
     members = np.full((max(int(gid[-1]) + 1 if n else 0, 1), LANES), -1, np.int32)
     members[gid, at % LANES] = order
-    words = 3 * ((end - start + 31) // 32)
+    words = 4 * ((end - start + 31) // 32)
     moff = (np.cumsum(words) - words).astype(np.int32)
     return (wp.array(members, dtype=wp.int32), wp.array(moff if n else np.zeros(1, np.int32), dtype=wp.int32),
             int(words.sum()))
