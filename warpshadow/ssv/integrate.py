@@ -33,7 +33,8 @@ Candidates by node (the BSP, ``SsvConfig.node_tests``). Before the receivers' ke
 :func:`node_candidates_kernel` takes a leaf's candidates for up to eight of its receivers at once
 (a receiver a lane of a float64 vector, :func:`.simd.node_candidates`): each edge is loaded once
 for the group and tested for every lane without a branch, by the same values as the loop below
-(the light's plane, the pyramid, the isolated triangle's rule, ``J`` and the band of demotion).
+(the light's plane, the pyramid, the isolated triangle's rule, ``J``, the band of demotion and
+the test of an edge through ``p``); the masks are kept with the BSP.
 Each receiver's loop then visits, by their bits, only the candidates kept (a silhouette, a
 triangle to demote, a whole triangle) and counts the others from the masks, so its decisions and
 counts are those of the loop over every candidate. Blobs, soup and slivers 128 x 128, one thread,

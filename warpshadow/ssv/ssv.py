@@ -53,6 +53,8 @@ class SsvConfig:
             at once (:func:`.simd.node_candidates`, a receiver a lane of a vector: each edge
             loaded once for the group, no branch a receiver), and each receiver's candidate loop
             visits only what that kept: its silhouettes, whole triangles and triangles to demote.
+            The masks depend on the receivers, the BSP and the light's pose only, so they are kept
+            with the BSP (``ssv/node mask builds``): a warm call does not test again.
     """
 
     structure: str = "bsp"
