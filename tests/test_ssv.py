@@ -349,12 +349,13 @@ def test_a_second_call_builds_nothing_and_gives_the_same_bits(soup_scene, struct
     rec = _camera_receivers(soup_scene, 24, 18)
     first = ssv(soup_scene, rec, RECT, samples=32, config=cfg)
     assert first.counters["ssv/structure builds"] == 2  # the edge table and the BSP (hemicube)
+    assert first.counters["ssv/node mask builds"] == int(structure == "bsp")  # the node tests' masks, kept with it
     again = ssv(soup_scene, rec, RECT, samples=32, config=cfg)
-    assert again.counters["ssv/structure builds"] == 0
+    assert again.counters["ssv/structure builds"] == 0 and again.counters["ssv/node mask builds"] == 0
     assert np.array_equal(again.blocked_bits, first.blocked_bits)
     brighter = dataclasses.replace(RECT, intensity=7.0)
     other = ssv(soup_scene, rec, brighter, samples=64, seed=5, config=cfg)
-    assert other.counters["ssv/structure builds"] == 0
+    assert other.counters["ssv/structure builds"] == 0 and other.counters["ssv/node mask builds"] == 0
     assert np.array_equal(other.blocked_bits, raycast(soup_scene, rec, RECT, samples=64, seed=5).blocked_bits)
     # the same content in a new Scene object is found too (keys are digests, not identities)
     copy = ws.Scene.from_arrays(soup_scene.points.copy(), soup_scene.indices.copy())
@@ -428,6 +429,52 @@ def test_kernel_bsp_lists_hold_every_silhouette_and_fixed_weights_are_right(sphe
                 assert jf == j[i, e]
         checked += len(needed)
     assert checked > 100
+
+
+@pytest.mark.parametrize("light", [RECT, DISK], ids=["rect", "disk"])
+@pytest.mark.parametrize("leaf_receivers, ray_cost", [(1, 16.0), (8, 16.0), (20, 16.0), (8, 0.5)])
+def test_node_tests_keep_what_each_receivers_loop_keeps(light, leaf_receivers, ray_cost):
+    """A leaf's candidates tested for up to eight of its receivers at once (``node_tests``) against
+    each receiver's own loop: the same bits (raycast's) and the same counts of candidates, of those
+    in the pyramid, of silhouettes, whole triangles, box and sample tests and fallbacks, where
+    receivers meet slivers (whole), loose and closed triangles (J fixed over a node or not), lie on
+    a triangle's plane (demoted), in the air, on the light's plane (no pyramid) and above it (a triangle above the light too); leaves
+    of one receiver, of eight and of up to twenty (several groups a leaf); a low ``ray_cost`` stops
+    loops part way (the counts up to where they stop)."""
+    rng = np.random.default_rng(23)
+    sl_pts, sl_idx = _lift(_sliver_soup(rng, 25, size=0.6), 1.6)
+    # upright triangles in the planes x = 0.5 and z = -0.25 (exact in float32) and receivers on those
+    # planes below them: demoted
+    upright = (np.array([[0.5, 1.5, -0.4], [0.5, 1.9, 0.2], [0.5, 1.6, 0.3], [-0.6, 1.5, -0.25], [0.2, 1.8, -0.25],
+                         [-0.1, 1.4, -0.25]], np.float32), np.array([[0, 1, 2], [3, 4, 5]], np.int32))
+    above = (np.array([[-0.3, 4.6, -0.3], [0.4, 4.7, -0.2], [0.0, 4.65, 0.4]], np.float32), np.array([[0, 1, 2]], np.int32))
+    on = np.concatenate([np.stack([np.full(6, 0.5), np.linspace(0.2, 1.2, 6), np.linspace(-0.3, 0.2, 6)], 1),
+                         np.stack([np.linspace(-0.5, 0.1, 6), np.linspace(0.2, 1.2, 6), np.full(6, -0.25)], 1)])
+    scene = ws.Scene.from_arrays(*merge(GROUND, (sl_pts, sl_idx), _lift(random_soup(rng, 40, spread=1.5, size=0.4), 1.4),
+                                        icosphere(2, radius=0.4, center=(0.4, 1.0, -0.3)), upright, above))
+    centre = np.asarray(light.center, np.float64)
+    t = np.linspace(-1.8, 1.8, 16)
+    x, z = np.meshgrid(t, t)
+    pts = np.concatenate([np.stack([x.ravel(), np.full(x.size, 1e-3), z.ravel()], 1), on,
+                          rng.uniform([-2, 0.1, -2], [2, 3.0, 2], (40, 3)),
+                          centre + rng.uniform([-1, 0.3, -1], [1, 0.8, 1], (8, 3)),
+                          light.sample_points(8, seed=1).astype(np.float64)])
+    rec = ws.Receivers.from_points(pts.astype(np.float32))
+    ref = raycast(scene, rec, light, samples=64)
+    got = {}
+    for node_tests in (True, False):
+        cfg = SsvConfig(node_tests=node_tests, leaf_receivers=leaf_receivers, ray_cost=ray_cost)
+        res = ssv(scene, rec, light, samples=64, config=cfg)
+        assert np.array_equal(res.blocked_bits, ref.blocked_bits)
+        got[node_tests] = {k: v for k, v in res.counters.items() if k not in ("ssv/structure builds", "ssv/structure bytes",
+                                                                              "ssv/node mask builds")}
+        assert ("node tests" in res.timings) == node_tests
+    assert got[True] == got[False]
+    c = got[True]
+    assert c["ssv/whole triangles"] > 0 and c["ssv/silhouette edges"] > (100 if ray_cost >= 1 else 0)
+    assert c["ssv/candidates in pyramid"] < c["ssv/candidate wedges"] and c["ssv/demoted triangles"] > 0
+    if ray_cost < 1:
+        assert c["ssv/rays by cost"] > 20
 
 
 def test_receivers_with_many_silhouettes_cast_rays_by_cost(soup_scene):
@@ -949,3 +996,58 @@ def test_unit_walk_marks_as_the_scalar_walk(m):
         assert np.count_nonzero(moved[tied == 0, lo:hi]) > trials // 20  # samples, runs of 16 and of 4 marked
     assert m == 64 or np.count_nonzero(moved[tied == 0, 2 * m + nb:2 * m + nb + inp.off16]) > 0  # runs of 64
     assert np.count_nonzero(samp) > trials // 4
+
+
+from warpshadow.ssv.simd import bits_row, rel_row  # noqa: E402
+
+
+@wp.kernel(enable_backward=False)
+def _rel_bits_kernel(scratch: wp.array2d[wp.int32], m: int, off16: int, off4: int, flagged: int, fl: int,
+                     met: wp.array[wp.int32], out: wp.array2d[wp.int32], bits: wp.array2d[wp.uint32]):
+    row = wp.tid()
+    got = rel_row(scratch, row, m, off16, off4, flagged, fl)
+    out[row, 0] = got[0]
+    out[row, 1] = got[1]
+    out[row, 2] = got[2]
+    out[row, 3] = bits_row(scratch, row, m, fl, flagged, met[row], got[0], bits, row)
+
+
+@pytest.mark.parametrize("m", [16, 33, 64, 100, 256])
+@pytest.mark.parametrize("flagged", [0, 1])
+def test_rel_and_bits_rows_sum_and_set_as_the_loops(m, flagged):
+    """The rows' sums 16 samples at a time (:func:`.simd.rel_row`) and their bits 32 a word
+    (:func:`.simd.bits_row`) against the loops' rule in NumPy: each sample's count plus its runs'
+    of 64, 16 and 4, the least and most over the unflagged samples and the first sample of the
+    least (counts drawn from a few values, so the least is often shared), and bits set where the
+    reference was met, the count exceeds the least or the sample is flagged; rows with every
+    sample flagged too."""
+    rng = np.random.default_rng(m + 7 * flagged)
+    n64, n16, n4 = -(-m // 64), -(-m // 16), -(-m // 4)
+    off16, off4 = n64, n64 + n16
+    fl = m + n64 + n16 + n4
+    rows = 300
+    sc = rng.integers(-2, 3, (rows, 2 * fl)).astype(np.int32)
+    if flagged:
+        sc[:, fl:] = (rng.random((rows, fl)) < 0.03).astype(np.int32)
+        sc[:5, fl:] = 1  # every sample flagged
+    met = (rng.random(rows) < 0.2).astype(np.int32)
+    js = np.arange(m)
+    rel = sc[:, js] + sc[:, m + js // 64] + sc[:, m + off16 + js // 16] + sc[:, m + off4 + js // 4]
+    flag = (sc[:, fl + js] + sc[:, fl + m + js // 64] + sc[:, fl + m + off16 + js // 16]
+            + sc[:, fl + m + off4 + js // 4]) if flagged else np.zeros_like(rel)
+    s = wp.array(sc, dtype=wp.int32)
+    out = wp.zeros((rows, 4), dtype=wp.int32)
+    bits = wp.zeros((rows, (m + 31) // 32), dtype=wp.uint32)
+    wp.launch(_rel_bits_kernel, rows, inputs=[s, m, off16, off4, flagged, fl, wp.array(met, dtype=wp.int32)],
+              outputs=[out, bits], device="cpu")
+    got, back = out.numpy(), s.numpy()
+    assert np.array_equal(back[:, :m], rel) and np.all(got[:, 3] == 0)
+    if flagged:
+        assert np.array_equal(back[:, fl:fl + m], flag)
+    free = flag == 0
+    best = np.where(free, rel, 2**31 - 1).min(1)
+    worst = np.where(free, rel, -(2**31 - 1)).max(1)
+    first = np.where(free.any(1), np.argmax(free & (rel == best[:, None]), axis=1), -1)
+    assert np.array_equal(got[:, 0], best) and np.array_equal(got[:, 1], worst) and np.array_equal(got[:, 2], first)
+    want = (met[:, None] != 0) | (rel > best[:, None]) | (flag != 0)
+    assert np.array_equal(np.unpackbits(bits.numpy().view(np.uint8), axis=1, bitorder="little")[:, :m], want)

@@ -1,9 +1,12 @@
 """Regions of light samples walked in vectors (clang's vector extensions in native snippets: Warp's
 code generator writes scalar code), for :func:`.regions.make_over_samples`: a run of 16 samples
 against an edge's region (:func:`run16`, :func:`run16_one`), an edge's whole walk over the box
-levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`). Each makes the decisions of
-the scalar walk it replaces, from the same values: ``tests/test_ssv.py`` compares them bit for
-bit, ties placed exactly on computed box and sample values.
+levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`). For
+:mod:`.integrate`: a BSP leaf's candidates for eight receivers at once (:func:`node_candidates`),
+a row's sums and its bits (:func:`rel_row`, :func:`bits_row`), a row zeroed (:func:`zero_row`).
+Each makes the decisions of the scalar code it replaces, from the same values:
+``tests/test_ssv.py`` compares them bit for bit, ties placed exactly on computed box and sample
+values.
 
 :func:`run16` and :func:`run16_one` settle samples ``lo .. lo + 15`` of a row as the scalar loop
 of :func:`.regions.make_over_samples` does, with the same operations in the same order and
@@ -23,7 +26,8 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["edge_walk", "run16", "run16_one", "unit_walk"]
+__all__ = ["LANES", "LANE_FIELDS", "bits_row", "edge_walk", "lowest_bit", "node_candidates", "popcount", "rel_row", "run16",
+           "run16_one", "unit_walk", "zero_row"]
 
 
 def _snippet(three: bool) -> str:
@@ -486,4 +490,353 @@ def unit_walk(pl: wp.mat33d, p: wp.vec3d, tie: wp.float64, sxyz: wp.array[wp.flo
     4-wide vector, their runs of 4 in a 16-wide one, the straddled runs' samples 16 at a time.
     ``(-1, 0, 0)`` under CUDA, where ``M`` is not a multiple of 64 or the row is strided (the
     caller walks it itself)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffs((int)x) - 1;
+#else
+    return __builtin_ctz(x);
+#endif
+""")
+def lowest_bit(x: wp.uint32) -> int:
+    """The index of the lowest set bit of ``x`` (not zero)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __popc(x);
+#else
+    return __builtin_popcount(x);
+#endif
+""")
+def popcount(x: wp.uint32) -> int:
+    """The set bits of ``x``."""
+    ...
+
+
+#: Receivers a node's candidates are tested for at once (:func:`node_candidates`' lanes).
+LANES = 8
+#: Per lane fields of a group's row in ``lanes`` before the pyramid planes (see node_candidates).
+LANE_FIELDS = 10
+
+# A group of up to eight receivers of one BSP leaf against the leaf's candidates, a receiver a lane
+# of a float64 vector: the candidate loop of integrate.ssv_kernel up to its choice of what to keep,
+# from the same values. Warp's dot as one expression, Warp's statements (the J planes, the isolated
+# triangle's plane) with contraction off. A lane is a receiver; its fields are read from `lanes`
+# (row g, field f at f * 8 + lane): p (3), the normal towards p (3), |side|, tol, flat, valid,
+# then per pyramid side its normal (3) and margin.
+_NODE = """
+#if defined(__CUDA_ARCH__)
+    return 0;
+#else
+    typedef double dv __attribute__((ext_vector_type(8)));
+    typedef long lv __attribute__((ext_vector_type(8)));
+    typedef unsigned int uv __attribute__((ext_vector_type(8)));
+    const double* L = (const double*)wp::address(lanes, g, 0);
+    dv F[10 + 4 * 16];
+    const int nf = 10 + 4 * nplanes;
+    for (int f = 0; f < nf; ++f) __builtin_memcpy(&F[f], L + 8 * f, 64);
+    const dv px = F[0], py = F[1], pz = F[2], nx = F[3], ny = F[4], nz = F[5], hp = F[6], tol = F[7];
+    const lv flat = F[8] != 0.0, valid = F[9] != 0.0;
+    const dv ntol = -tol;
+    const dv hpg = hp - gm;
+    const double ngm = -gm;
+    int any_flat = 0;
+    for (int l = 0; l < 8; ++l) any_flat |= (int)(flat[l] & valid[l]);
+    const int nw = (k1 - k0 + 31) / 32;
+    uv wk = 0, wp_ = 0, ww = 0, wd = 0;
+    for (int k = k0; k < k1; ++k) {
+        const int e = wp::index(cand, k);
+        const wp::vec3 a32 = wp::index(a, e), b32 = wp::index(b, e);
+        const double ax = (double)a32[0], ay = (double)a32[1], az = (double)a32[2];
+        const double bx = (double)b32[0], by = (double)b32[1], bz = (double)b32[2];
+        lv pass = 0, keep = 0, whole = 0, degen = 0;
+        lv edge = valid;
+        if (use_units != 0 && any_flat) {
+            const int u = wp::index(unit, e);
+            if (u >= 0) {
+                const wp::vec3 c0 = wp::index(unit_tri, 3 * u), c1 = wp::index(unit_tri, 3 * u + 1),
+                               c2 = wp::index(unit_tri, 3 * u + 2);
+                const double v0x = (double)c0[0], v0y = (double)c0[1], v0z = (double)c0[2];
+                const double v1x = (double)c1[0], v1y = (double)c1[1], v1z = (double)c1[2];
+                const double v2x = (double)c2[0], v2y = (double)c2[1], v2z = (double)c2[2];
+                const double d0x = v0x - lc[0], d0y = v0y - lc[1], d0z = v0z - lc[2];
+                const double d1x = v1x - lc[0], d1y = v1y - lc[1], d1z = v1z - lc[2];
+                const double d2x = v2x - lc[0], d2y = v2y - lc[1], d2z = v2z - lc[2];
+                const dv h0 = nx * d0x + ny * d0y + nz * d0z;
+                const dv h1 = nx * d1x + ny * d1y + nz * d1z;
+                const dv h2 = nx * d2x + ny * d2y + nz * d2z;
+                const dv m12 = h1 < h2 ? h1 : h2, x12 = h1 > h2 ? h1 : h2;
+                const dv mn = h0 < m12 ? h0 : m12, mx = h0 > x12 ? h0 : x12;
+                const wp::vec4d pl = wp::index(sil_plane, wp::index(tri_start, e));
+                dv v;
+                {
+#pragma clang fp contract(off)
+                    dv t0 = pl[0] * px; dv t1 = pl[1] * py;
+                    v = t0 + t1;
+                    dv t2 = pl[2] * pz;
+                    v = v + t2;
+                    v = v + pl[3];
+                }
+                const lv here = flat & valid & ~((mn <= gm) | (mx >= hpg)) & ((v > tol) | (v < ntol));
+                if (wp::index(unit_lead, e) != 0) {
+                    lv out = 0;
+                    for (int q = 0; q < nplanes; ++q) {
+                        const dv qx = F[10 + 4 * q], qy = F[11 + 4 * q], qz = F[12 + 4 * q], npm = -F[13 + 4 * q];
+                        const dv w0 = qx * (v0x - px) + qy * (v0y - py) + qz * (v0z - pz);
+                        const dv w1 = qx * (v1x - px) + qy * (v1y - py) + qz * (v1z - pz);
+                        const dv w2 = qx * (v2x - px) + qy * (v2y - py) + qz * (v2z - pz);
+                        out = out | ((w0 < npm) & (w1 < npm) & (w2 < npm));
+                    }
+                    whole = here & ~out;
+                    pass = whole;
+                    keep = whole;
+                }
+                edge = valid & ~here;
+            }
+        }
+        int any_edge = 0;
+        for (int l = 0; l < 8; ++l) any_edge |= (int)edge[l];
+        if (any_edge) {
+            const double ex = ax - lc[0], ey = ay - lc[1], ez = az - lc[2];
+            const double fx = bx - lc[0], fy = by - lc[1], fz = bz - lc[2];
+            const dv ha = nx * ex + ny * ey + nz * ez;
+            const dv hb = nx * fx + ny * fy + nz * fz;
+            lv out = (ha < ngm) & (hb < ngm);
+            const dv dax = ax - px, day = ay - py, daz = az - pz;
+            const dv dbx = bx - px, dby = by - py, dbz = bz - pz;
+            for (int q = 0; q < nplanes; ++q) {
+                const dv qx = F[10 + 4 * q], qy = F[11 + 4 * q], qz = F[12 + 4 * q], npm = -F[13 + 4 * q];
+                const dv wa = qx * dax + qy * day + qz * daz;
+                const dv wb = qx * dbx + qy * dby + qz * dbz;
+                out = out | ((wa < npm) & (wb < npm));
+            }
+            const lv ok = edge & ~(flat & out);
+            pass = pass | ok;
+            {
+                // the loop's test of an edge through p, written as Warp writes it: length(cross(a - p, b - p))
+                // <= 1e-12 * length(a - p) * length(b - p) (cross and the sums of squares as in Warp's vec.h)
+                const dv cx = day * dbz - daz * dby, cy = daz * dbx - dax * dbz, cz = dax * dby - day * dbx;
+                dv sc = cx * cx; sc += cy * cy; sc += cz * cz;
+                dv sa = dax * dax; sa += day * day; sa += daz * daz;
+                dv sb = dbx * dbx; sb += dby * dby; sb += dbz * dbz;
+                dv lcr, la, lb;
+                for (int l = 0; l < 8; ++l) { lcr[l] = sqrt(sc[l]); la[l] = sqrt(sa[l]); lb[l] = sqrt(sb[l]); }
+                dv bound;
+                {
+#pragma clang fp contract(off)
+                    dv t = 1.0e-12 * la;
+                    bound = t * lb;
+                }
+                degen = ok & (lcr <= bound);
+            }
+            if (wp::index(cand_j, k) != 0) {
+                keep = keep | ok;
+            } else {
+                lv j = 0, dem = 0;
+                const int t1_ = wp::index(tri_start, e + 1);
+                for (int t = wp::index(tri_start, e); t < t1_; ++t) {
+                    const wp::vec4d pl = wp::index(sil_plane, t);
+                    dv v;
+                    {
+#pragma clang fp contract(off)
+                        dv t0 = pl[0] * px; dv t1 = pl[1] * py;
+                        v = t0 + t1;
+                        dv t2 = pl[2] * pz;
+                        v = v + t2;
+                        v = v + pl[3];
+                    }
+                    const lv big = (v > tol) | (v < ntol);
+                    j = j + (big & (v < 0.0) & 1) - (big & (v >= 0.0) & 1);
+                    dem = dem | ~big;
+                }
+                keep = keep | (ok & ((j != 0) | dem));
+            }
+        }
+        const int idx = k - k0;
+        const unsigned bit = 1u << (idx & 31);
+        wk |= __builtin_convertvector(keep, uv) & bit;
+        wp_ |= __builtin_convertvector(pass, uv) & bit;
+        ww |= __builtin_convertvector(whole, uv) & bit;
+        wd |= __builtin_convertvector(degen, uv) & bit;
+        if ((idx & 31) == 31 || k == k1 - 1) {
+            const int w = idx >> 5;
+            for (int l = 0; l < 8; ++l) {
+                const int r = wp::index(members, g, l);
+                if (r < 0) continue;
+                const int o = wp::index(moff, r);
+                wp::index(masks, o + w) = wk[l];
+                wp::index(masks, o + nw + w) = wp_[l];
+                wp::index(masks, o + 2 * nw + w) = ww[l];
+                wp::index(masks, o + 3 * nw + w) = wd[l];
+            }
+            wk = 0; wp_ = 0; ww = 0; wd = 0;
+        }
+    }
+    return 0;
+#endif
+"""
+
+
+@wp.func_native(_NODE)
+def node_candidates(g: int, k0: int, k1: int, lanes: wp.array2d[wp.float64], nplanes: int, cand: wp.array[wp.int32],
+                    cand_j: wp.array[wp.int32], a: wp.array[wp.vec3], b: wp.array[wp.vec3],
+                    tri_start: wp.array[wp.int32], sil_plane: wp.array[wp.vec4d], unit: wp.array[wp.int32],
+                    unit_lead: wp.array[wp.int32], unit_tri: wp.array[wp.vec3], use_units: int, lc: wp.vec3d,
+                    gm: wp.float64, members: wp.array2d[wp.int32], moff: wp.array[wp.int32],
+                    masks: wp.array[wp.uint32]) -> int:
+    """Candidates ``k0 .. k1 - 1`` (one BSP leaf's) for the receivers of group ``g`` (``members``
+    row ``g``, -1 for an empty lane) at once: per receiver four mask rows of its candidates from
+    ``masks[moff[r]]``, what :func:`.integrate.ssv_kernel`'s candidate loop keeps (a silhouette,
+    a triangle to demote or a whole triangle), what passes its pyramid test, what it takes
+    whole, and which edges pass through ``p`` (its degenerate test); the same decisions from the
+    same values (``tests/test_ssv.py`` compares them).
+    Returns 0 (under CUDA, where nothing is written)."""
+    ...
+
+
+# A row's per-sample depth counts and flags, 16 samples at a time: each sample's own counter plus its
+# runs' (of 64, 16 and 4), written back, and the least / most count over the unflagged samples with
+# the first sample of the least; integers, so the sums are exact in any order.
+_REL = """
+#if defined(__CUDA_ARCH__)
+    return wp::vec3i(0, 0, -2);
+#else
+    if (scratch.strides[1] != 4) return wp::vec3i(0, 0, -2);
+    typedef int iv __attribute__((ext_vector_type(16)));
+    int* c = &wp::index(scratch, row, 0);
+    int best = 2147483647, worst = -2147483647, ref = -1;
+    const int m16 = m & ~15;
+    for (int lo = 0; lo < m16; lo += 16) {
+        const int* b4 = c + m + off4 + lo / 4;
+        const iv add = {b4[0], b4[0], b4[0], b4[0], b4[1], b4[1], b4[1], b4[1],
+                        b4[2], b4[2], b4[2], b4[2], b4[3], b4[3], b4[3], b4[3]};
+        iv rel;
+        __builtin_memcpy(&rel, c + lo, 64);
+        rel = rel + (c[m + lo / 64] + c[m + off16 + lo / 16]) + add;
+        __builtin_memcpy(c + lo, &rel, 64);
+        iv use = -1;
+        if (flagged != 0) {
+            const int* f4 = c + fl + m + off4 + lo / 4;
+            const iv fadd = {f4[0], f4[0], f4[0], f4[0], f4[1], f4[1], f4[1], f4[1],
+                             f4[2], f4[2], f4[2], f4[2], f4[3], f4[3], f4[3], f4[3]};
+            iv fv;
+            __builtin_memcpy(&fv, c + fl + lo, 64);
+            fv = fv + (c[fl + m + lo / 64] + c[fl + m + off16 + lo / 16]) + fadd;
+            __builtin_memcpy(c + fl + lo, &fv, 64);
+            use = fv == 0;
+        }
+        const iv lo_ = use != 0 ? rel : (iv)2147483647;
+        const iv hi_ = use != 0 ? rel : (iv)(-2147483647);
+        int vmin = lo_[0], vmax = hi_[0];
+        for (int j = 1; j < 16; ++j) {
+            vmin = lo_[j] < vmin ? lo_[j] : vmin;
+            vmax = hi_[j] > vmax ? hi_[j] : vmax;
+        }
+        worst = vmax > worst ? vmax : worst;
+        if (vmin < best) {
+            best = vmin;
+            for (int j = 0; j < 16; ++j)
+                if (use[j] != 0 && rel[j] == vmin) { ref = lo + j; break; }
+        }
+    }
+    for (int js = m16; js < m; ++js) {
+        const int rel = c[js] + (c[m + js / 64] + c[m + off16 + js / 16] + c[m + off4 + js / 4]);
+        c[js] = rel;
+        int flag = 0;
+        if (flagged != 0) {
+            flag = c[fl + js] + (c[fl + m + js / 64] + c[fl + m + off16 + js / 16] + c[fl + m + off4 + js / 4]);
+            c[fl + js] = flag;
+        }
+        if (flag == 0) {
+            worst = rel > worst ? rel : worst;
+            if (rel < best) { best = rel; ref = js; }
+        }
+    }
+    return wp::vec3i(best, worst, ref);
+#endif
+"""
+
+
+@wp.func_native(_REL)
+def rel_row(scratch: wp.array2d[wp.int32], row: int, m: int, off16: int, off4: int, flagged: int,
+            fl: int) -> wp.vec3i:
+    """Each sample's ``rel`` (and, ``flagged``, its flag) as the sum of its counter and its runs'
+    (columns ``m + ...`` of the row, flags from ``fl``), written back; ``(least, most, first
+    sample of the least)`` over the unflagged samples (``(INT_MAX, -INT_MAX, -1)`` for none), as
+    :func:`.integrate.ssv_kernel`'s loop finds them where no triangle is direct. ``(0, 0, -2)``
+    under CUDA or on a strided row (the caller does it itself)."""
+    ...
+
+
+# A row's bits, 32 samples a word: blocked where the reference was met, the count is above the
+# reference's or the sample is flagged.
+_BITS = """
+#if defined(__CUDA_ARCH__)
+    return -1;
+#else
+    if (scratch.strides[1] != 4) return -1;
+    typedef int iv __attribute__((ext_vector_type(16)));
+    typedef bool bv __attribute__((ext_vector_type(16)));
+    const int* c = &wp::index(scratch, row, 0);
+    const int nw = (m + 31) / 32;
+    for (int w = 0; w < nw; ++w) {
+        const int lo = 32 * w;
+        const int n = m - lo < 32 ? m - lo : 32;
+        unsigned word = 0;
+        if (met) {
+            word = n == 32 ? ~0u : (1u << n) - 1u;
+        } else if (n == 32) {
+            iv r0, r1;
+            __builtin_memcpy(&r0, c + lo, 64);
+            __builtin_memcpy(&r1, c + lo + 16, 64);
+            iv b0 = r0 > ref_rel, b1 = r1 > ref_rel;
+            if (flagged != 0) {
+                iv f0, f1;
+                __builtin_memcpy(&f0, c + fl + lo, 64);
+                __builtin_memcpy(&f1, c + fl + lo + 16, 64);
+                b0 = b0 | (f0 != 0);
+                b1 = b1 | (f1 != 0);
+            }
+            const unsigned w0 = __builtin_bit_cast(unsigned short, __builtin_convertvector(b0, bv));
+            const unsigned w1 = __builtin_bit_cast(unsigned short, __builtin_convertvector(b1, bv));
+            word = w0 | (w1 << 16);
+        } else {
+            for (int t = 0; t < n; ++t)
+                if (c[lo + t] > ref_rel || (flagged != 0 && c[fl + lo + t] != 0)) word |= 1u << t;
+        }
+        wp::index(bits, i, w) = word;
+    }
+    return 0;
+#endif
+"""
+
+
+@wp.func_native(_BITS)
+def bits_row(scratch: wp.array2d[wp.int32], row: int, m: int, fl: int, flagged: int, met: int, ref_rel: int,
+             bits: wp.array2d[wp.uint32], i: int) -> int:
+    """Receiver ``i``'s ``m`` bits from its row of ``rel`` (and flags, ``flagged``): set where the
+    reference ray ``met`` a caster, where ``rel`` exceeds the reference's ``ref_rel`` or the
+    sample is flagged, as :func:`.integrate.ssv_kernel`'s loop sets them where no triangle is
+    direct. -1 under CUDA or on a strided row (nothing written: the caller does it itself)."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    for (int j = 0; j < n; ++j) wp::index(scratch, row, j) = 0;
+#else
+    if (scratch.strides[1] == 4) {
+        __builtin_memset(&wp::index(scratch, row, 0), 0, 4 * (size_t)n);
+    } else {
+        for (int j = 0; j < n; ++j) wp::index(scratch, row, j) = 0;
+    }
+#endif
+    return 0;
+""")
+def zero_row(scratch: wp.array2d[wp.int32], row: int, n: int) -> int:
+    """Columns ``0 .. n - 1`` of a row set to 0."""
     ...
