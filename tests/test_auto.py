@@ -763,12 +763,14 @@ def test_a_later_candidate_goes_on_past_its_warm_up_where_the_budget_less_the_la
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
     rec = _ground(160)  # 25,600 receivers
     t_w = 0.01  # SSV's warm-up call on 16 receivers
-    for spare, goes in ((0.03, True), (0.02, False)):  # budget less the warm-up's charge
+    build = 1e-6 * scene.num_triangles  # SSV's set-up, built by its cold warm-up call
+    for spare, goes in ((0.03, True), (0.02, False)):  # budget less the warm-ups' charge
         model = _Modelled({"raycast": (2e-3, 40e-6, 0.0), "ssv": (t_w - 16e-9, 1e-9, 1e-6)})
         probe = Pilot(model, scene, rec, AutoConfig(cache=False, timer=model.clock))
         best = probe.predict("raycast", float("inf"))
-        config = AutoConfig(cache=False, budget=(spare + t_w) / best, setup_share=np.inf, min_seconds=0.0,
-                            timer=model.clock)
+        # both warm-up calls are charged, the cold one with what it built (lost where SSV loses)
+        config = AutoConfig(cache=False, budget=(spare + 2 * t_w + build) / best, setup_share=np.inf,
+                            min_seconds=0.0, timer=model.clock)
         pilot = Pilot(model, scene, rec, config)
         best = pilot.predict("raycast", float("inf"))
         pilot.waiting = 2  # SSV, then HPC
@@ -817,3 +819,48 @@ def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_sp
         spliced = res.counters.get("auto/receivers from the pilot", 0)
         assert res.method == "raycast" and (spliced > 0) != dear, res.choice["notes"]
         assert ("pilot parts" in res.choice["notes"]) == dear
+
+
+def test_a_later_candidates_warm_up_that_builds_its_set_up_is_charged_to_the_budget():
+    """SSV's cold warm-up builds its edge table: kept if SSV is picked, lost where it loses, so it is
+    charged like any pilot run (not charged, it left the budget to a main run that lost 25-95 ms
+    more on the blobs and the tree, where raycast won)."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)
+    setup = 1e-5  # a tick per triangle: SSV's set-up, built by its first call on the scene
+    model = _Modelled({"raycast": (2e-3, 40e-6, 0.0), "ssv": (1e-3, 9e-6, setup)})
+    config = AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, min_seconds=0.0, timer=model.clock)
+    pilot = Pilot(model, scene, rec, config)
+    best = pilot.predict("raycast", float("inf"))
+    charges = []
+    charge = pilot._charge
+    pilot._charge = lambda dt: (charges.append(dt), charge(dt))
+    assert pilot.predict("ssv", best) is not None
+    assert "ssv" in pilot.builds  # its warm-up built what its main run and a final run reuse
+    cold = setup * scene.num_triangles + 1e-3 + 9e-6 * 16
+    assert charges[0] == pytest.approx(cold)  # the first charge is the cold warm-up, its build included
+
+
+def test_a_later_set_up_must_fit_in_what_is_left_of_the_budget():
+    """A later candidate's set-up, bounded by ``SETUP_BOUND`` times the first one's, is lost where it
+    loses: where that bound is within ``setup_share`` of the best total but over what is left of the
+    budget, the candidate is not piloted at all; with a budget that pays for it, it is."""
+    from warpshadow.pilot import SETUP_BOUND
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)
+    t = scene.num_triangles
+    best_guess = 2e-3 + 40e-6 * len(rec)
+    setup = 0.2 * best_guess / (SETUP_BOUND * t)  # the bound: a fifth of the best total
+    for budget, piloted in ((0.1, False), (0.3, True)):
+        model = _Modelled({"raycast": (2e-3, 40e-6, setup), "ssv": (1e-3, 9e-6, 1e-7)})
+        config = AutoConfig(cache=False, budget=budget, setup_share=0.5, min_seconds=0.0, timer=model.clock)
+        pilot = Pilot(model, scene, rec, config)
+        best = pilot.predict("raycast", float("inf"))
+        ref = pilot.setup_clocked["raycast"]
+        assert SETUP_BOUND * ref <= 0.5 * best and (SETUP_BOUND * ref > budget * best) != piloted
+        model.calls.clear()
+        assert (pilot.predict("ssv", best) is not None) == piloted, pilot.notes.get("ssv")
+        assert bool([c for c in model.calls if c[0] == "ssv"]) == piloted
+        if not piloted:
+            assert "bounded only by" in pilot.notes["ssv"] and "left of the budget" in pilot.notes["ssv"]

@@ -53,15 +53,17 @@ it is not counted in.
 
 Budget. Candidates are piloted in order; where the first one's predicted total is below
 ``min_seconds`` no other is. A later candidate whose first, smallest run already takes longer than
-the best predicted total is dropped; its per-scene set-up (SSV's edge table) must be within
-``setup_share`` (half) of the best total: bounded by ``SETUP_BOUND`` times the first candidate's
-set-up, timed alone; where that bound is over the share, the candidate is not piloted (under an
-infinite budget, or with no first set-up timed, it is estimated instead, on every 64th and 32nd
-triangle: that estimate cost 30-37 ms on the city, more than the budget, and came out 5-8x high). It is piloted only while what the pilots have spent (less the warm-ups
-that built structures: the method keeps them if picked, and the set-up estimate bounded them;
-less the first candidate's runs, part of the answer and the price of knowing what any other must
-beat; of a later candidate's main run only what it cost over the best predicted total's rate for
-its receivers, whose bits are part of the answer), plus one call as cheap as the cheapest seen, stays within ``budget`` times the best
+the best predicted total is dropped; its per-scene set-up (SSV's edge table), lost where it
+loses, must fit in what is left of the budget (and within ``setup_share`` of the best total):
+bounded by ``SETUP_BOUND`` times the first candidate's set-up, timed alone; where that bound is
+over it, the candidate is not piloted (under an infinite budget, or with no first set-up timed, it
+is estimated instead, on every 64th and 32nd triangle: that estimate cost 30-37 ms on the city,
+more than the budget, and came out 5-8x high). It is piloted only while what the pilots have spent
+(the warm-ups that built structures included: the method keeps them if picked, but they are lost
+where it loses; less the first candidate's runs, part of the answer and the price of knowing what
+any other must beat; of a later candidate's main run only what it cost over the best predicted
+total's rate for its receivers, whose bits are part of the answer), plus one call as cheap as the
+cheapest seen, stays within ``budget`` times the best
 predicted total, and its main run takes no more receivers than its share of what is left pays
 for (the budget left is split evenly among it and the candidates after it). Every pilot run on
 whole receivers with all the casters gave exact bits, so every one of them (not only the pick's)
@@ -101,7 +103,11 @@ raycast's and SSV's pilots (about 0.04 and 0.07 s there) are lost whole: its fin
 its session over every receiver. Piloting HPC right after raycast (its runs are part of the answer
 if it wins) took the soup from 1.48-1.57 to 1.11-1.29x the fastest, but its first run, lost, took
 the bunny from 1.15-1.43 to 1.35-1.51x and starved SSV's pilot on the city's vertices (1.30-1.53 to
-1.72-1.77x, raycast picked), so the order stays raycast, SSV, HPC. Casting HPC's first run in two
+1.72-1.77x, raycast picked), so the order stayed raycast, SSV, HPC. Both reasons went (the bunny's
+raycast bound is now under ``min_seconds``, and SSV's set-up bound keeps it from the city's
+vertices either way), so HPC now goes second: its screen costs 10-40 ms and its runs' bits are the
+answer where it wins, and SSV's trial, which builds its edge table, comes last, judged against the
+better of both. Casting HPC's first run in two
 calls (a quarter first, screened, the rest only where HPC kept a chance) never stopped at the
 quarter on the bench's rows in the final locked run, and on the tree the cumulative first run came
 out cheaper and its lowest prediction then called for a second run (0.16 s, lost): dropped. One first run of HPC on the soup
@@ -171,7 +177,7 @@ PER_TRIANGLE_STAGES = ("setup", "cast")
 #: Share of the triangles a later candidate's set-up is first estimated on.
 SETUP_FRACTION = 1.0 / 64.0
 #: A later candidate's per-scene set-up is taken to cost at most this many times the first
-#: candidate's, timed alone; where that bound is within ``setup_share`` of the best total, its set-up
+#: candidate's, timed alone; where that bound is within what is left of the budget, its set-up
 #: is not estimated (the estimate, two calls on a 64th and a 32nd of the triangles, cost 21 ms on
 #: the city, 8% of the best total there). SSV's edge table took 0.69-0.98x raycast's BVH build on
 #: every row of ``bench/auto.py`` (about 0.36x, estimated, on the million triangles).
@@ -218,7 +224,9 @@ class AutoConfig:
     """How ``method="auto"`` pilots and picks.
 
     Attributes:
-        soft_candidates: exact methods tried for area lights, in tie-break order.
+        soft_candidates: exact methods tried for area lights, in tie-break order (HPC before SSV:
+            its screen is cheap and its bits are the answer where it wins; SSV's trial builds an
+            edge table that is lost where it loses, so it goes last, against the best of both).
         hard_candidates: exact methods tried for point, spot and directional lights.
         pilot_fraction: share of the receivers (or, for HPC, of the triangles) a pilot run takes.
         min_pilot: receivers at least in a pilot run; below ``4 * min_pilot`` receivers there is
@@ -243,9 +251,10 @@ class AutoConfig:
             hard row's whole time; on every hard row of ``bench/auto.py`` with 3,000 casters or more
             a cold raycast took 1.3-1.8x AFSM's time, and the estimate, 0.07-0.3 s there, was
             always far over ``quick_seconds``).
-        setup_share: a later candidate whose per-scene set-up (estimated on a few triangles) would
-            take more than this share of the best predicted total is not piloted (it could win only
-            by less than that; if it lost, its pilot would have cost that much).
+        setup_share: a later candidate whose per-scene set-up (bounded by the first's, or estimated
+            on a few triangles) would take more than this share of the best predicted total, or
+            more than what is left of ``budget``, is not piloted (if it lost, its set-up would be
+            lost: the budget is the overhead allowed).
         margin: a candidate earlier in the list wins unless a later one is predicted faster by
             more than this share.
         penumbra: try the no-penumbra test (:mod:`warpshadow.penumbra`) for planar area lights.
@@ -260,7 +269,7 @@ class AutoConfig:
             in its units.
     """
 
-    soft_candidates: tuple[str, ...] = ("raycast", "ssv", "hpc")
+    soft_candidates: tuple[str, ...] = ("raycast", "hpc", "ssv")
     hard_candidates: tuple[str, ...] = ("raycast", "afsm", "hpc")
     pilot_fraction: float = 1.0 / 64.0
     min_pilot: int = 512
@@ -595,7 +604,11 @@ class Pilot:
         # span the scene as its main run's do (``WARMUP_SPAN``): see there
         warm = self._blocks(WARMUP_RECEIVERS, method, WARMUP_SPAN if method in POWER_STAGES else None)
         ref = max(self.setup_clocked.values(), default=None)  # the first candidate's set-up, timed alone
-        if ref is not None and SETUP_BOUND * ref <= self.config.setup_share * best:
+        # its set-up is lost where it loses: it must fit in what is left of the budget (and within
+        # ``setup_share`` of the best total). Within half the best total alone, SSV's edge table and
+        # warm-up, lost, cost the blobs and the tree 60-190 ms, 20-25% of raycast's whole run there
+        share = min(self.config.setup_share * best, self.config.budget * best - self.charged)
+        if ref is not None and SETUP_BOUND * ref <= share:
             est = 0.0  # bounded by the first's set-up: it cannot be over the share (no estimate run)
         elif ref is not None and np.isfinite(self.config.budget):
             # not bounded within the share: not piloted, and not estimated either (the estimate, two
@@ -603,13 +616,15 @@ class Pilot:
             # and came out at 5-8x SSV's real set-up, so it ruled SSV out all the same)
             self.notes[method] = (f"not piloted: its set-up for this scene is bounded only by {SETUP_BOUND:g}x "
                                   f"{next(iter(self.setup_clocked))}'s, {SETUP_BOUND * ref:.3g} s, over "
-                                  f"{self.config.setup_share:.0%} of the best total {best:.3g} s")
+                                  f"{max(0.0, share):.3g} s (what is left of the budget, at most "
+                                  f"{self.config.setup_share:.0%} of the best total {best:.3g} s)")
             return None
         else:
             est = self._setup_estimate(method, twin, warm)
-        if est > self.config.setup_share * best:
+        if est > share:
             self.notes[method] = (f"not piloted: its set-up for this scene would take about {est:.3g} s, "
-                                  f"over {self.config.setup_share:.0%} of the best total {best:.3g} s")
+                                  f"over {max(0.0, share):.3g} s (what is left of the budget, at most "
+                                  f"{self.config.setup_share:.0%} of the best total {best:.3g} s)")
             return None
         before, kept = _kept_structures(twin)
         # stage times are wall seconds of the real clock: not mixed into an injected one
@@ -620,9 +635,10 @@ class Pilot:
         built = after > before or bool(now - kept)
         if built:  # what it built is used if the method is picked: then part of the answer's time
             self.builds[method] = self.last_wall
-        if not built:
-            self._charge(self.last_total)
-        # else not counted: what it built the method keeps if picked, and it was bounded above
+        # charged all the same: where the method loses, what it built is lost (not charged, SSV's
+        # warm-up, its edge table, left the budget to a main run that lost 25-95 ms more on the blobs
+        # and the tree, where raycast won)
+        self._charge(self.last_total)
         if t_w > best:
             self.notes[method] = f"its warm-up on {len(warm)} receivers took {t_w:.3g} s, more than the best total"
             return None
