@@ -548,8 +548,12 @@ class Pilot:
         least ``run`` long (fewer runs where ``take`` is small), none of them in ``exclude``."""
         ids = scene.caster_ids()
         key = ("triangle order", len(ids))
-        if key not in self.memo:
-            self.memo[key] = ids[morton_order(scene.points[scene.indices[ids]].mean(axis=1))]
+        if key not in self.memo:  # (the centroids' order: three times the centroid is the same box's
+            # order, and a sum of three gathers costs half the mean of a (T, 3, 3) gather, 2.9 against 5.4 ms
+            # on the city)
+            tri = scene.indices[ids]
+            p = scene.points
+            self.memo[key] = ids[morton_order(p[tri[:, 0]] + p[tri[:, 1]] + p[tri[:, 2]])]
         order = self.memo[key]
         if exclude is not None:
             order = order[~np.isin(order, exclude)]
