@@ -170,6 +170,22 @@ def test_casters_that_cannot_meet_a_segment_are_culled_exactly():
     assert _run(dense, rec, RECT, 64).choice["culled casters"] == 0
 
 
+def test_the_cull_leaves_the_scenes_bounds_to_the_methods():
+    """The cull pads its region from the box of all the points, at least the scene's own scale, and
+    computes no bounds on the scene it copies (a unique over its indices: 4.3 ms on the tree, then
+    computed again on the culled copy by the methods): the same casters go as with the scene's scale."""
+    from warpshadow import select
+
+    far = [icosphere(1, radius=0.3, center=(8.0 + k, 9.0, -7.0)) for k in range(3)]
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(1, radius=0.5, center=(0, 1, 0)), *far))
+    rec = _receivers(ws.Scene.from_arrays(scene.points, scene.indices), 32, 24)
+    culled, dropped = select._cull_casters(scene, rec, RECT)
+    assert dropped == 3 * len(far[0][1]) + len(GROUND[1])
+    assert "bounds" not in scene._device_cache
+    assert 1e-6 * scene.scale <= 1e-6 * max(np.linalg.norm(scene.points.max(0) - scene.points.min(0)),
+                                            np.abs(scene.points).max())
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_the_penumbra_test_is_sound_against_the_oracle(seed):
     """Wherever it decides, every sample's bit is what the brute-force oracle says."""

@@ -113,7 +113,11 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     from .pilot import column_box
 
     (rlo, rhi), (elo, ehi) = column_box(receivers.positions), column_box(np.asarray(ext, np.float64))
-    margin = 1e-6 * scene.scale
+    # the pad from the box of all the points (a superset of the referenced ones, so a pad at least
+    # ``1e-6 * scene.scale``): the scene's own bounds (a unique over its indices, 4.3 ms on the tree)
+    # are left to the methods, which on a culled copy compute that copy's instead
+    plo, phi = column_box(scene.points)
+    margin = 1e-6 * max(float(np.linalg.norm(phi - plo)), float(np.abs(np.concatenate([plo, phi])).max()), 1e-30)
     lo, hi = np.minimum(rlo, elo) - margin, np.maximum(rhi, ehi) + margin
     # a triangle's box misses the region iff on some axis all three vertices lie below it (or all
     # above): one bit per axis and side for each vertex, ANDed over a triangle's three (the same
