@@ -119,6 +119,8 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     plo, phi = column_box(scene.points)
     margin = 1e-6 * max(float(np.linalg.norm(phi - plo)), float(np.abs(np.concatenate([plo, phi])).max()), 1e-30)
     lo, hi = np.minimum(rlo, elo) - margin, np.maximum(rhi, ehi) + margin
+    if np.all(plo >= lo) and np.all(phi <= hi):  # every point inside the region: no caster can go
+        return scene, 0
     # a triangle's box misses the region iff on some axis all three vertices lie below it (or all
     # above): one bit per axis and side for each vertex, ANDed over a triangle's three (the same
     # comparisons as boxes of float64 corners, without a (T, 3, 3) float64 temporary)
