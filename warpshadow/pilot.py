@@ -96,11 +96,15 @@ exponent is fitted through 16 and 512-736 receivers (0.50-0.76) and falls past t
 1.3-2.4x above its whole run on the city's rows and raycast kept the city's vertices at 1.9x SSV's
 time; raycast decides between gathered lists and BVH walks by timing inside each call, so its pilot
 can take the other way from its whole run (2.4x on the city once). A trial of SSV that loses costs
-its edge table (40-60 ms on the city, 15-25% of the best total there), and the penumbra probe
+its edge table and warm-up (40-90 ms on the city, the blobs and the tree, 15-25% of the best total
+there), so SSV is now tried only where ``SETUP_BOUND`` times raycast's BVH build fits in the budget
+left: on none of the dense soft rows of ``bench/auto.py`` today (the bound is over it, or on the soup
+HPC's pilot runs used it up), the city's vertices included, where SSV and raycast are a near tie
+(SSV at 0.8-1.03x raycast's time in this round's runs), and the penumbra probe
 (its caster boxes' BVH and 256 receivers: 20-30 ms on the city and its vertices, 9-13 ms on the
 bunny) runs for a test that then decides too few receivers to run. Where HPC wins (the soup),
-raycast's and SSV's pilots (about 0.04 and 0.07 s there) are lost whole: its final run goes on from
-its session over every receiver. Piloting HPC right after raycast (its runs are part of the answer
+raycast's pilots and set-up (25-35 ms there, 15-20% of HPC's run) are lost whole: its final run goes
+on from its session over every receiver. Piloting HPC right after raycast (its runs are part of the answer
 if it wins) took the soup from 1.48-1.57 to 1.11-1.29x the fastest, but its first run, lost, took
 the bunny from 1.15-1.43 to 1.35-1.51x and starved SSV's pilot on the city's vertices (1.30-1.53 to
 1.72-1.77x, raycast picked), so the order stayed raycast, SSV, HPC. Both reasons went (the bunny's
