@@ -880,3 +880,30 @@ def test_a_later_set_up_must_fit_in_what_is_left_of_the_budget():
         assert bool([c for c in model.calls if c[0] == "ssv"]) == piloted
         if not piloted:
             assert "bounded only by" in pilot.notes["ssv"] and "left of the budget" in pilot.notes["ssv"]
+
+
+def test_no_content_key_is_computed_where_the_pick_is_structural(monkeypatch):
+    """A hard light on a fresh scene of many casters goes to AFSM with no pilot, and a single candidate
+    needs none: a cached pick would save nothing, so no content key is computed (and the repeat is
+    not a cache hit); where pilots run, the key is computed and the repeat is one."""
+    from warpshadow import pilot, select
+
+    calls = []
+    key = pilot.content_key
+    monkeypatch.setattr(pilot, "content_key", lambda *a: (calls.append(1), key(*a))[1])
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(4, radius=0.8, center=(0, 1.3, 0))))
+    assert len(scene.caster_ids()) >= AutoConfig().quick_casters
+    rec = _receivers(scene, 96, 72)
+    light = ws.PointLight(position=(0.2, 4.0, 0.1))
+    for _ in range(2):
+        res = ws.shadows(ws.Scene.from_arrays(scene.points, scene.indices), rec, light, method="auto")
+        assert res.method == "afsm" and not res.choice["cached"]
+    assert select._pilots_nothing(scene, rec, light, 1, AutoConfig()) and not calls
+    assert not select._pilots_nothing(scene, rec, RECT, 64, AutoConfig())
+    small = _receivers(scene, 16, 12)  # too few to pilot: raycast, one candidate
+    assert select._pilots_nothing(scene, small, RECT, 64, AutoConfig())
+    clear_cache()
+    config = AutoConfig(min_seconds=0.0, penumbra=False)
+    first = ws.shadows(scene, rec, RECT, method="auto", samples=16, config=config)
+    again = ws.shadows(scene, rec, RECT, method="auto", samples=16, config=config)
+    assert len(calls) == 2 and not first.choice["cached"] and again.choice["cached"]

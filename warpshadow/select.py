@@ -212,6 +212,19 @@ def _candidates(scene: Scene, receivers: Receivers, light: Light, samples: int, 
     return (config.soft_candidates, "area light") if light.is_area else (config.hard_candidates, "hard light")
 
 
+def _pilots_nothing(scene, receivers, light, samples, config) -> bool:
+    """Whether the pick is structural, with no pilot: one candidate, or a hard light on a scene with
+    no BVH yet and ``config.quick_casters`` casters or more (AFSM straight away, ``_hard_quick``). A
+    cached pick saves nothing there, so no content key is computed for it (0.4-0.9 ms on the hard
+    rows of ``bench/auto.py``, whose AFSM runs take 7-35 ms)."""
+    candidates, why = _candidates(scene, receivers, light, samples, config)
+    if len(candidates) == 1:
+        return True
+    return (why == "hard light" and candidates[0] == "raycast" and "afsm" in candidates
+            and ("raycast casters", "cpu", True) not in scene._device_cache
+            and len(scene.caster_ids()) >= config.quick_casters)
+
+
 def _runner(light: Light, samples: int, seed: int, threads):
     def run(method, scene, receivers, casters=None, session=None):
         extra = {} if session is None else {"session": session}
@@ -578,13 +591,13 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     if not isinstance(config, AutoConfig):
         raise TypeError(f"method 'auto' takes a config of type AutoConfig, got {type(config).__name__}")
     timer = config.timer or time.perf_counter
-    key = content_key(scene, receivers, light, samples, seed, threads, config) \
-        if config.cache and decided is None else None
-    culled = 0
+    original, culled = scene, 0
     # not where a BVH is on the scene already (a culled copy would build its own) nor for a kept
     # pick (ShadowPipeline: the BVH it refits lives on the whole scene)
     if decided is None and ("raycast casters", "cpu", True) not in scene._device_cache:
         scene, culled = _cull_casters(scene, receivers, light)
+    key = content_key(original, receivers, light, samples, seed, threads, config) \
+        if config.cache and decided is None and not _pilots_nothing(scene, receivers, light, samples, config) else None
     decision = cached(key) if key is not None else decided
     hit = decision is not None
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
