@@ -170,6 +170,22 @@ def test_casters_that_cannot_meet_a_segment_are_culled_exactly():
     assert _run(dense, rec, RECT, 64).choice["culled casters"] == 0
 
 
+def test_the_cull_leaves_the_scenes_bounds_to_the_methods():
+    """The cull pads its region from the box of all the points, at least the scene's own scale, and
+    computes no bounds on the scene it copies (a unique over its indices: 4.3 ms on the tree, then
+    computed again on the culled copy by the methods): the same casters go as with the scene's scale."""
+    from warpshadow import select
+
+    far = [icosphere(1, radius=0.3, center=(8.0 + k, 9.0, -7.0)) for k in range(3)]
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(1, radius=0.5, center=(0, 1, 0)), *far))
+    rec = _receivers(ws.Scene.from_arrays(scene.points, scene.indices), 32, 24)
+    culled, dropped = select._cull_casters(scene, rec, RECT)
+    assert dropped == 3 * len(far[0][1]) + len(GROUND[1])
+    assert "bounds" not in scene._device_cache
+    assert 1e-6 * scene.scale <= 1e-6 * max(np.linalg.norm(scene.points.max(0) - scene.points.min(0)),
+                                            np.abs(scene.points).max())
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_the_penumbra_test_is_sound_against_the_oracle(seed):
     """Wherever it decides, every sample's bit is what the brute-force oracle says."""
@@ -763,12 +779,14 @@ def test_a_later_candidate_goes_on_past_its_warm_up_where_the_budget_less_the_la
     scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
     rec = _ground(160)  # 25,600 receivers
     t_w = 0.01  # SSV's warm-up call on 16 receivers
-    for spare, goes in ((0.03, True), (0.02, False)):  # budget less the warm-up's charge
+    build = 1e-6 * scene.num_triangles  # SSV's set-up, built by its cold warm-up call
+    for spare, goes in ((0.03, True), (0.02, False)):  # budget less the warm-ups' charge
         model = _Modelled({"raycast": (2e-3, 40e-6, 0.0), "ssv": (t_w - 16e-9, 1e-9, 1e-6)})
         probe = Pilot(model, scene, rec, AutoConfig(cache=False, timer=model.clock))
         best = probe.predict("raycast", float("inf"))
-        config = AutoConfig(cache=False, budget=(spare + t_w) / best, setup_share=np.inf, min_seconds=0.0,
-                            timer=model.clock)
+        # both warm-up calls are charged, the cold one with what it built (lost where SSV loses)
+        config = AutoConfig(cache=False, budget=(spare + 2 * t_w + build) / best, setup_share=np.inf,
+                            min_seconds=0.0, timer=model.clock)
         pilot = Pilot(model, scene, rec, config)
         best = pilot.predict("raycast", float("inf"))
         pilot.waiting = 2  # SSV, then HPC
@@ -817,3 +835,75 @@ def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_sp
         spliced = res.counters.get("auto/receivers from the pilot", 0)
         assert res.method == "raycast" and (spliced > 0) != dear, res.choice["notes"]
         assert ("pilot parts" in res.choice["notes"]) == dear
+
+
+def test_a_later_candidates_warm_up_that_builds_its_set_up_is_charged_to_the_budget():
+    """SSV's cold warm-up builds its edge table: kept if SSV is picked, lost where it loses, so it is
+    charged like any pilot run (not charged, it left the budget to a main run that lost 25-95 ms
+    more on the blobs and the tree, where raycast won)."""
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)
+    setup = 1e-5  # a tick per triangle: SSV's set-up, built by its first call on the scene
+    model = _Modelled({"raycast": (2e-3, 40e-6, 0.0), "ssv": (1e-3, 9e-6, setup)})
+    config = AutoConfig(cache=False, budget=np.inf, setup_share=np.inf, min_seconds=0.0, timer=model.clock)
+    pilot = Pilot(model, scene, rec, config)
+    best = pilot.predict("raycast", float("inf"))
+    charges = []
+    charge = pilot._charge
+    pilot._charge = lambda dt: (charges.append(dt), charge(dt))
+    assert pilot.predict("ssv", best) is not None
+    assert "ssv" in pilot.builds  # its warm-up built what its main run and a final run reuse
+    cold = setup * scene.num_triangles + 1e-3 + 9e-6 * 16
+    assert charges[0] == pytest.approx(cold)  # the first charge is the cold warm-up, its build included
+
+
+def test_a_later_set_up_must_fit_in_what_is_left_of_the_budget():
+    """A later candidate's set-up, bounded by ``SETUP_BOUND`` times the first one's, is lost where it
+    loses: where that bound is within ``setup_share`` of the best total but over what is left of the
+    budget, the candidate is not piloted at all; with a budget that pays for it, it is."""
+    from warpshadow.pilot import SETUP_BOUND
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.8, center=(0, 1.3, 0))))
+    rec = _ground(160)
+    t = scene.num_triangles
+    best_guess = 2e-3 + 40e-6 * len(rec)
+    setup = 0.2 * best_guess / (SETUP_BOUND * t)  # the bound: a fifth of the best total
+    for budget, piloted in ((0.1, False), (0.3, True)):
+        model = _Modelled({"raycast": (2e-3, 40e-6, setup), "ssv": (1e-3, 9e-6, 1e-7)})
+        config = AutoConfig(cache=False, budget=budget, setup_share=0.5, min_seconds=0.0, timer=model.clock)
+        pilot = Pilot(model, scene, rec, config)
+        best = pilot.predict("raycast", float("inf"))
+        ref = pilot.setup_clocked["raycast"]
+        assert SETUP_BOUND * ref <= 0.5 * best and (SETUP_BOUND * ref > budget * best) != piloted
+        model.calls.clear()
+        assert (pilot.predict("ssv", best) is not None) == piloted, pilot.notes.get("ssv")
+        assert bool([c for c in model.calls if c[0] == "ssv"]) == piloted
+        if not piloted:
+            assert "bounded only by" in pilot.notes["ssv"] and "left of the budget" in pilot.notes["ssv"]
+
+
+def test_no_content_key_is_computed_where_the_pick_is_structural(monkeypatch):
+    """A hard light on a fresh scene of many casters goes to AFSM with no pilot, and a single candidate
+    needs none: a cached pick would save nothing, so no content key is computed (and the repeat is
+    not a cache hit); where pilots run, the key is computed and the repeat is one."""
+    from warpshadow import pilot, select
+
+    calls = []
+    key = pilot.content_key
+    monkeypatch.setattr(pilot, "content_key", lambda *a: (calls.append(1), key(*a))[1])
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(4, radius=0.8, center=(0, 1.3, 0))))
+    assert len(scene.caster_ids()) >= AutoConfig().quick_casters
+    rec = _receivers(scene, 96, 72)
+    light = ws.PointLight(position=(0.2, 4.0, 0.1))
+    for _ in range(2):
+        res = ws.shadows(ws.Scene.from_arrays(scene.points, scene.indices), rec, light, method="auto")
+        assert res.method == "afsm" and not res.choice["cached"]
+    assert select._pilots_nothing(scene, rec, light, 1, AutoConfig()) and not calls
+    assert not select._pilots_nothing(scene, rec, RECT, 64, AutoConfig())
+    small = _receivers(scene, 16, 12)  # too few to pilot: raycast, one candidate
+    assert select._pilots_nothing(scene, small, RECT, 64, AutoConfig())
+    clear_cache()
+    config = AutoConfig(min_seconds=0.0, penumbra=False)
+    first = ws.shadows(scene, rec, RECT, method="auto", samples=16, config=config)
+    again = ws.shadows(scene, rec, RECT, method="auto", samples=16, config=config)
+    assert len(calls) == 2 and not first.choice["cached"] and again.choice["cached"]

@@ -113,8 +113,14 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
     from .pilot import column_box
 
     (rlo, rhi), (elo, ehi) = column_box(receivers.positions), column_box(np.asarray(ext, np.float64))
-    margin = 1e-6 * scene.scale
+    # the pad from the box of all the points (a superset of the referenced ones, so a pad at least
+    # ``1e-6 * scene.scale``): the scene's own bounds (a unique over its indices, 4.3 ms on the tree)
+    # are left to the methods, which on a culled copy compute that copy's instead
+    plo, phi = column_box(scene.points)
+    margin = 1e-6 * max(float(np.linalg.norm(phi - plo)), float(np.abs(np.concatenate([plo, phi])).max()), 1e-30)
     lo, hi = np.minimum(rlo, elo) - margin, np.maximum(rhi, ehi) + margin
+    if np.all(plo >= lo) and np.all(phi <= hi):  # every point inside the region: no caster can go
+        return scene, 0
     # a triangle's box misses the region iff on some axis all three vertices lie below it (or all
     # above): one bit per axis and side for each vertex, ANDed over a triangle's three (the same
     # comparisons as boxes of float64 corners, without a (T, 3, 3) float64 temporary)
@@ -204,6 +210,19 @@ def _candidates(scene: Scene, receivers: Receivers, light: Light, samples: int, 
     if len(receivers) < 4 * config.min_pilot:
         return ("raycast",), f"{len(receivers)} receivers: too few to pilot"
     return (config.soft_candidates, "area light") if light.is_area else (config.hard_candidates, "hard light")
+
+
+def _pilots_nothing(scene, receivers, light, samples, config) -> bool:
+    """Whether the pick is structural, with no pilot: one candidate, or a hard light on a scene with
+    no BVH yet and ``config.quick_casters`` casters or more (AFSM straight away, ``_hard_quick``). A
+    cached pick saves nothing there, so no content key is computed for it (0.4-0.9 ms on the hard
+    rows of ``bench/auto.py``, whose AFSM runs take 7-35 ms)."""
+    candidates, why = _candidates(scene, receivers, light, samples, config)
+    if len(candidates) == 1:
+        return True
+    return (why == "hard light" and candidates[0] == "raycast" and "afsm" in candidates
+            and ("raycast casters", "cpu", True) not in scene._device_cache
+            and len(scene.caster_ids()) >= config.quick_casters)
 
 
 def _runner(light: Light, samples: int, seed: int, threads):
@@ -572,13 +591,13 @@ def _auto(scene: Scene, receivers: Receivers, light: Light, *, samples: int, see
     if not isinstance(config, AutoConfig):
         raise TypeError(f"method 'auto' takes a config of type AutoConfig, got {type(config).__name__}")
     timer = config.timer or time.perf_counter
-    key = content_key(scene, receivers, light, samples, seed, threads, config) \
-        if config.cache and decided is None else None
-    culled = 0
+    original, culled = scene, 0
     # not where a BVH is on the scene already (a culled copy would build its own) nor for a kept
     # pick (ShadowPipeline: the BVH it refits lives on the whole scene)
     if decided is None and ("raycast casters", "cpu", True) not in scene._device_cache:
         scene, culled = _cull_casters(scene, receivers, light)
+    key = content_key(original, receivers, light, samples, seed, threads, config) \
+        if config.cache and decided is None and not _pilots_nothing(scene, receivers, light, samples, config) else None
     decision = cached(key) if key is not None else decided
     hit = decision is not None
     stats = {"pilot seconds": 0.0, "pilot runs": 0, "penumbra seconds": 0.0, "pilot seconds kept": 0.0}
