@@ -1086,3 +1086,60 @@ def test_vector_node_edge_test_equals_the_scalar_one(rng):
     assert all(np.count_nonzero(want == c) > trials // 20 for c in (0, 1, 2)), np.bincount(want)
     hi_ties = tie[~on_lo]
     assert np.count_nonzero(want[hi_ties] != 1) > len(hi_ties) // 3  # at hi == -margin: not culled, barely
+
+
+def test_vector_projection_equals_the_scalar_one(rng):
+    """The receivers' projection in float64 vectors (``simd.project_lanes``, inside
+    ``forest.project_receivers_kernel``) gives, bit for bit, the scalar ``forest._project_receiver``'s
+    keys and image-plane points: cube faces and an orthographic plane, with and without the index in
+    the keys, block ends that leave a scalar tail, and ties: receivers on the cube's diagonals (two or
+    three faces tie on depth: the first wins), at the light (no face: the largest key, no point
+    written), on a face's edge, and outside the quantized range (clamped both ways)."""
+    import warp as wp
+
+    from warpshadow.afsm import forest
+    from warpshadow.afsm.method import _faces
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def scalar(positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int, lo: wp.vec2d,
+               inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64], xy: wp.array[wp.vec2]):
+        forest._project_receiver(wp.tid(), positions, origin, frames, ortho, lo, inv_span, shift, key, xy)
+
+    n = 4 * forest.BLOCK + 13  # the last block ends with a tail shorter than a vector
+    origin = np.array([0.31, 2.7, -0.13], np.float32).astype(np.float64)  # a receiver can sit on it exactly
+    p = rng.normal(size=(n, 3)) * rng.choice([1e-3, 1.0, 30.0], (n, 1))
+    k = np.arange(0, n, 5)
+    p[k] = rng.choice([-1.0, 1.0], (len(k), 3)) * rng.uniform(0.1, 3, (len(k), 1))  # |x| = |y| = |z|
+    p[k[::2], rng.integers(0, 3)] *= 0.5  # two axes tie
+    p[np.arange(3, n, 17)] = 0.0  # at the light
+    p[np.arange(4, n, 19), 0] = 0.0  # on a face's edge for some frames
+    pos = (p + origin).astype(np.float32)
+    pos[np.arange(3, n, 17)] = origin
+    for light in (ws.PointLight(position=tuple(origin)), ws.SpotLight(position=tuple(origin), direction=(0.2, -1.0, 0.1),
+                  cone_angle_deg=40.0), ws.DirectionalLight(direction=(0.23, -1.0, 0.41))):
+        frames, ortho = _faces(light)
+        o = np.zeros(3) if ortho else origin
+        lo = np.array([-0.7, -1.3]) if ortho else np.array([-1.0, -1.0])
+        span = np.array([1.9, 2.2]) if ortho else np.array([2.0, 2.0])  # orthographic: some points outside
+        for shift in (21, 0):
+            got, want = {}, {}
+            for out, kernel in ((got, forest.project_receivers_kernel), (want, scalar)):
+                key = wp.array(np.full(n, 7, np.uint64), dtype=wp.uint64)
+                xy = wp.array(np.full((n, 2), 0.25, np.float32), dtype=wp.vec2)
+                args = [wp.array(pos, dtype=wp.vec3), wp.vec3d(*o), wp.array(frames, dtype=wp.mat33d), int(ortho),
+                        wp.vec2d(*lo), wp.vec2d(*(1.0 / span)), wp.uint64(shift)]
+                if kernel is scalar:
+                    wp.launch(kernel, dim=n, inputs=args, outputs=[key, xy])
+                else:
+                    wp.launch(kernel, dim=-(-n // forest.BLOCK), inputs=[0, *args], outputs=[key, xy])
+                out["key"], out["xy"] = key.numpy(), xy.numpy()
+            assert np.array_equal(got["key"], want["key"]), (type(light).__name__, shift)
+            assert np.array_equal(got["xy"].view(np.uint32), want["xy"].view(np.uint32)), (type(light).__name__, shift)
+            keys = want["key"] >> np.uint64(shift)
+            if not ortho:
+                assert np.count_nonzero(want["key"] == np.uint64(0xFFFFFFFFFFFFFFFF)) >= n // 17
+                faces = keys[want["key"] != np.uint64(0xFFFFFFFFFFFFFFFF)] >> np.uint64(32)
+                assert len(np.unique(faces)) == 6
+            else:
+                u = (want["xy"] - lo) / span  # points clamped below and above on both axes
+                assert all(np.count_nonzero(u[:, a] < 0) > 10 and np.count_nonzero(u[:, a] > 1) > 10 for a in (0, 1))

@@ -11,6 +11,7 @@ import warp as wp
 
 from .. import parallel
 from ..trees import build_kd_forest, sort_keys
+from .simd import project_lanes
 
 wp.set_module_options({"enable_backward": False})
 
@@ -112,9 +113,13 @@ def project_receivers_kernel(
     base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
     lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64], xy: wp.array[wp.vec2],
 ):
-    """:func:`_project_receiver` for a block of ``BLOCK`` receivers per thread."""
+    """:func:`_project_receiver` for a block of ``BLOCK`` receivers per thread: runs of
+    ``simd.PROJECT_LANES`` in float64 vectors (:func:`.simd.project_lanes`, the same bits), the
+    rest (and all of them under CUDA) one by one."""
     start = (base + wp.tid()) * BLOCK
-    for i in range(start, wp.min(start + BLOCK, positions.shape[0])):
+    end = wp.min(start + BLOCK, positions.shape[0])
+    done = project_lanes(positions, origin, frames, ortho, lo, inv_span, shift, key, xy, start, end)
+    for i in range(done, end):
         _project_receiver(i, positions, origin, frames, ortho, lo, inv_span, shift, key, xy)
 
 

@@ -25,7 +25,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["LANES", "edge_class", "edge_class_scalar", "leaf_cull", "receiver_out"]
+__all__ = ["LANES", "PROJECT_LANES", "edge_class", "edge_class_scalar", "leaf_cull", "project_lanes", "receiver_out"]
 
 #: Receivers culled at once (one 256-bit vector of float32). Rasterize, one thread, old and new
 #: alternated in one process, 512^2, old (groups of 4 tested scalar, branch-free) / new: 8 lanes
@@ -209,4 +209,110 @@ def edge_class_scalar(r: wp.vec4, e0: wp.vec4, e1: wp.vec4, e2: wp.vec4, e3: wp.
 def edge_class(r: wp.vec4, ex: wp.vec4, ey: wp.vec4, ec: wp.vec4, em: wp.vec4) -> int:
     """:func:`edge_class_scalar` with the four edges in columns (``ex[k], ey[k], ec[k], em[k]``:
     edge ``k``'s ``nx, ny, c, margin``), all four at once in a 4-wide float vector on the CPU."""
+    ...
+
+
+#: Receivers projected at once by :func:`project_lanes` (one 512-bit vector of float64).
+PROJECT_LANES = 8
+
+
+def _project_snippet(w: int) -> str:
+    lanes = ", ".join(str(k) for k in range(w))
+    return f"""
+#if defined(__CUDA_ARCH__)
+    return start;  // the caller's scalar loop projects them all
+#else
+    typedef double dw __attribute__((ext_vector_type({w})));
+    typedef long lw __attribute__((ext_vector_type({w})));
+    typedef unsigned long uw __attribute__((ext_vector_type({w})));
+    typedef int iw __attribute__((ext_vector_type({w})));
+    typedef float fw __attribute__((ext_vector_type({w})));
+    const double* F = (const double*)wp::address(frames, 0);
+    const uw lane = {{{lanes}}};
+    int i = start;
+    for (; i + {w} <= end; i += {w}) {{
+        float c[{3 * w}];
+        __builtin_memcpy(c, wp::address(positions, i), {12 * w});
+        dw qx, qy, qz;
+        for (int k = 0; k < {w}; ++k) {{
+            qx[k] = (double)c[3 * k]; qy[k] = (double)c[3 * k + 1]; qz[k] = (double)c[3 * k + 2];
+        }}
+        lw face = 0;
+        lw live = -1;
+        if (ortho == 0) {{
+            qx = qx - origin[0]; qy = qy - origin[1]; qz = qz - origin[2];
+            dw best = 0.0;
+            for (int k = 0; k < 3; ++k) {{
+                const double* a = F + 9 * (2 * k) + 6;  // face 2k's depth axis; face 2k + 1 has its negation
+                dw d = a[0] * qx + a[1] * qy + a[2] * qz;  // wp::dot's expression
+                lw up = d > best;
+                best = up ? d : best;
+                face = up ? (lw)(2 * k) : face;
+                dw nd = -d;
+                lw down = nd > best;
+                best = down ? nd : best;
+                face = down ? (lw)(2 * k + 1) : face;
+            }}
+            live = best > 0.0;  // the scalar code's ``best <= 0``: no face
+        }}
+        dw m0x, m0y, m0z, m1x, m1y, m1z, m2x, m2y, m2z;
+        for (int k = 0; k < {w}; ++k) {{
+            const double* m = F + 9 * face[k];
+            m0x[k] = m[0]; m0y[k] = m[1]; m0z[k] = m[2];
+            m1x[k] = m[3]; m1y[k] = m[4]; m1z[k] = m[5];
+            m2x[k] = m[6]; m2y[k] = m[7]; m2z[k] = m[8];
+        }}
+        dw x = m0x * qx + m0y * qy + m0z * qz;
+        dw y = m1x * qx + m1y * qy + m1z * qz;
+        if (ortho == 0) {{
+            dw depth = m2x * qx + m2y * qy + m2z * qz;
+            dw inv = 1.0 / depth;
+            x = x * inv;
+            y = y * inv;
+        }}
+        dw tx = x - lo[0];
+        tx = tx * inv_span[0];
+        tx = tx * 65535.0;
+        dw ty = y - lo[1];
+        ty = ty * inv_span[1];
+        ty = ty * 65535.0;
+        // wp::clamp(t, 0, 65535) = fmin(fmax(0, t), 65535) with C's NaN rules, as Warp writes them
+        const dw zero = 0.0, top = 65535.0;
+        tx = (zero >= tx) ? zero : ((tx == tx) ? tx : zero);
+        tx = (tx <= top) ? tx : top;
+        ty = (zero >= ty) ? zero : ((ty == ty) ? ty : zero);
+        ty = (ty <= top) ? ty : top;
+        uw vx = __builtin_convertvector(__builtin_convertvector(tx, iw), uw);
+        uw vy = __builtin_convertvector(__builtin_convertvector(ty, iw), uw);
+        vx = (vx | (vx << 8)) & 0x00FF00FFul;  vy = (vy | (vy << 8)) & 0x00FF00FFul;
+        vx = (vx | (vx << 4)) & 0x0F0F0F0Ful;  vy = (vy | (vy << 4)) & 0x0F0F0F0Ful;
+        vx = (vx | (vx << 2)) & 0x33333333ul;  vy = (vy | (vy << 2)) & 0x33333333ul;
+        vx = (vx | (vx << 1)) & 0x55555555ul;  vy = (vy | (vy << 1)) & 0x55555555ul;
+        uw code = vx | (vy << 1);
+        uw k64 = ((((uw)face << 32) | code) << (unsigned long)shift) | (lane + (unsigned long)i);
+        const uw none = 0xFFFFFFFFFFFFFFFFul;
+        k64 = live != 0 ? k64 : none;
+        __builtin_memcpy(wp::address(key, i), &k64, {8 * w});
+        fw fx = __builtin_convertvector(x, fw), fy = __builtin_convertvector(y, fw);
+        float* o = (float*)wp::address(xy, i);
+        for (int k = 0; k < {w}; ++k) {{
+            if (live[k] != 0) {{  // the scalar code writes no point for a receiver with no face
+                o[2 * k] = fx[k];
+                o[2 * k + 1] = fy[k];
+            }}
+        }}
+    }}
+    return i;
+#endif
+"""
+
+
+@wp.func_native(_project_snippet(PROJECT_LANES))
+def project_lanes(positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
+                  lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64], xy: wp.array[wp.vec2],
+                  start: int, end: int) -> int:
+    """``forest._project_receiver`` for receivers ``start, start + 1, ...`` in runs of
+    ``PROJECT_LANES`` (float64 vectors, the same operations in the same order); returns the first
+    receiver not projected (fewer than ``PROJECT_LANES`` before ``end`` are left to the caller's
+    scalar loop, and all of them under CUDA)."""
     ...
