@@ -46,6 +46,30 @@ def receiver_out(q: wp.vec2, p: wp.vec3, b: wp.vec4, e0: wp.vec4, e1: wp.vec4, e
     return out | (sure & int(side * wp.dot(normal, p - o) > margin))
 
 
+def _deinterleave(w: int) -> str:
+    """C that loads ``w`` image-plane points (``xq``) and positions (``pq``) as whole vectors and
+    splits them into coordinates by shuffles (a copy per lane was most of a cull's time)."""
+    if w != 8:  # the lane-by-lane copy, for other widths
+        return f"""        float a[{2 * w}], c[{3 * w}];
+        __builtin_memcpy(a, xq, {8 * w});
+        __builtin_memcpy(c, pq, {12 * w});
+        for (int k = 0; k < {w}; ++k) {{
+            qx[k] = a[2 * k]; qy[k] = a[2 * k + 1];
+            px[k] = c[3 * k]; py[k] = c[3 * k + 1]; pz[k] = c[3 * k + 2];
+        }}"""
+    return """        fw b0, b1, a0, a1, a2;
+        __builtin_memcpy(&b0, xq, 32); __builtin_memcpy(&b1, xq + 8, 32);
+        __builtin_memcpy(&a0, pq, 32); __builtin_memcpy(&a1, pq + 8, 32); __builtin_memcpy(&a2, pq + 16, 32);
+        qx = __builtin_shufflevector(b0, b1, 0, 2, 4, 6, 8, 10, 12, 14);
+        qy = __builtin_shufflevector(b0, b1, 1, 3, 5, 7, 9, 11, 13, 15);
+        fw tx = __builtin_shufflevector(a0, a1, 0, 3, 6, 9, 12, 15, 0, 0);
+        fw ty = __builtin_shufflevector(a0, a1, 1, 4, 7, 10, 13, 0, 0, 0);
+        fw tz = __builtin_shufflevector(a0, a1, 2, 5, 8, 11, 14, 0, 0, 0);
+        px = __builtin_shufflevector(tx, a2, 0, 1, 2, 3, 4, 5, 10, 13);
+        py = __builtin_shufflevector(ty, a2, 0, 1, 2, 3, 4, 8, 11, 14);
+        pz = __builtin_shufflevector(tz, a2, 0, 1, 2, 3, 4, 9, 12, 15);"""
+
+
 def _snippet(w: int) -> str:
     edges = "\n".join(
         f"        fw v{k} = e{k}[0] * qx;\n        fw u{k} = e{k}[1] * qy;\n        v{k} = v{k} + u{k};\n"
@@ -82,14 +106,8 @@ def _snippet(w: int) -> str:
     fw qx, qy, px, py, pz;
     iw sh;
     if (g + {w} <= xy.shape[0]) {{  // lanes past n read the next receivers: masked off below
-        float a[{2 * w}], c[{3 * w}];
-        __builtin_memcpy(a, xq, {8 * w});
-        __builtin_memcpy(c, pq, {12 * w});
+{_deinterleave(w)}
         __builtin_memcpy(&sh, sq, {4 * w});
-        for (int k = 0; k < {w}; ++k) {{
-            qx[k] = a[2 * k]; qy[k] = a[2 * k + 1];
-            px[k] = c[3 * k]; py[k] = c[3 * k + 1]; pz[k] = c[3 * k + 2];
-        }}
     }} else {{  // the trees' last receivers: lanes past them read the last one again, masked off
         for (int k = 0; k < {w}; ++k) {{
             int j = k < n ? k : n - 1;
