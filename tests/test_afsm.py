@@ -1143,3 +1143,61 @@ def test_vector_projection_equals_the_scalar_one(rng):
             else:
                 u = (want["xy"] - lo) / span  # points clamped below and above on both axes
                 assert all(np.count_nonzero(u[:, a] < 0) > 10 and np.count_nonzero(u[:, a] > 1) > 10 for a in (0, 1))
+
+
+def test_vector_leaf_bounds_equal_the_scalar_ones(rng):
+    """A leaf's bounds made 8 receivers at a time (``simd.leaf_bounds_lanes`` in
+    ``forest.leaf_bounds_kernel``) are the scalar loop's, bit for bit: leaves of 1 to 70 receivers
+    (runs shorter than a vector, an overlapping last run), repeated values, and the cases where
+    the order of the loop decides: bounds at ``-0`` and ``+0`` (both in one leaf) and NaNs."""
+    import warp as wp
+
+    from warpshadow.afsm import forest
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def scalar(leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2], positions: wp.array[wp.vec3],
+               rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3]):
+        node = leaves[wp.tid()]
+        r = span[node]
+        a = xy[r[0]]
+        box = wp.vec4(a[0], a[0], a[1], a[1])
+        lo = positions[r[0]]
+        hi = lo
+        for i in range(r[0], r[1]):
+            a = xy[i]
+            box = wp.vec4(wp.min(box[0], a[0]), wp.max(box[1], a[0]), wp.min(box[2], a[1]), wp.max(box[3], a[1]))
+            lo = wp.min(lo, positions[i])
+            hi = wp.max(hi, positions[i])
+        rect[node] = box
+        lower[node] = lo
+        upper[node] = hi
+
+    sizes = np.concatenate([np.arange(1, 71), rng.integers(1, 70, 300)])
+    ends = np.cumsum(sizes)
+    span = np.stack([ends - sizes, ends], 1).astype(np.int32)
+    n = int(ends[-1])
+    xy = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    pos = rng.uniform(-3, 3, (n, 3)).astype(np.float32)
+    pick = lambda frac: rng.random(n) < frac  # noqa: E731
+    xy[pick(0.05)] = xy[0]  # repeated values
+    pos[:, 1] = np.abs(pos[:, 1])
+    pos[pick(0.3), 1] = 0.0  # a ground at y = 0: +0 and -0 in one leaf, and bounds at zero
+    pos[pick(0.3), 1] = -0.0
+    pos[pick(0.1), 1] = 1.5
+    xy[pick(0.02), 0] = np.nan
+    pos[pick(0.02), 2] = np.nan
+    leaves = rng.permutation(len(span)).astype(np.int32)  # leaves not in node order
+    out = {}
+    for name in ("vector", "scalar"):
+        arrays = [wp.array(np.full((len(span), k), 9.0, np.float32), dtype=t) for k, t in ((4, wp.vec4), (3, wp.vec3), (3, wp.vec3))]
+        args = [wp.array(leaves, dtype=wp.int32), wp.array(span, dtype=wp.vec2i), wp.array(xy, dtype=wp.vec2),
+                wp.array(pos, dtype=wp.vec3)]
+        if name == "vector":
+            wp.launch(forest.leaf_bounds_kernel, dim=len(leaves), inputs=[0, *args], outputs=arrays)
+        else:
+            wp.launch(scalar, dim=len(leaves), inputs=args, outputs=arrays)
+        out[name] = np.concatenate([a.numpy() for a in arrays], 1)
+    assert np.array_equal(out["vector"].view(np.uint32), out["scalar"].view(np.uint32))
+    lower_y = out["scalar"][:, 5]
+    assert np.count_nonzero((lower_y == 0) & np.signbit(lower_y)) and np.count_nonzero((lower_y == 0) & ~np.signbit(lower_y))
+    assert np.count_nonzero((out["scalar"][:, 0] != 0) & (sizes >= 8)) > 300  # bounds the vectors make

@@ -11,7 +11,7 @@ import warp as wp
 
 from .. import parallel
 from ..trees import build_kd_forest, sort_keys
-from .simd import project_lanes
+from .simd import leaf_bounds_lanes, project_lanes
 
 wp.set_module_options({"enable_backward": False})
 
@@ -203,9 +203,12 @@ def leaf_bounds_kernel(
     base: int, leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2],
     positions: wp.array[wp.vec3], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3],
 ):
-    """Bounds of each leaf's receivers (in tree order)."""
+    """Bounds of each leaf's receivers (in tree order): 8 at a time in vectors
+    (:func:`.simd.leaf_bounds_lanes`, the same bits), else one by one."""
     node = leaves[base + wp.tid()]
     r = span[node]
+    if leaf_bounds_lanes(xy, positions, r[0], r[1], node, rect, lower, upper) != 0:
+        return
     a = xy[r[0]]
     box = wp.vec4(a[0], a[0], a[1], a[1])
     lo = positions[r[0]]

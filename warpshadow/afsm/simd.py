@@ -334,3 +334,63 @@ def project_lanes(positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.arr
     receiver not projected (fewer than ``PROJECT_LANES`` before ``end`` are left to the caller's
     scalar loop, and all of them under CUDA)."""
     ...
+
+
+def _bounds_snippet() -> str:
+    return f"""
+#if defined(__CUDA_ARCH__)
+    return 0;  // the caller's scalar loop
+#else
+    if (end - begin < 8) return 0;
+    typedef float fw __attribute__((ext_vector_type(8)));
+    fw qx, qy, px, py, pz;
+    const float* xq = (const float*)wp::address(xy, begin);
+    const float* pq = (const float*)wp::address(positions, begin);
+{_deinterleave(8)}
+#define WS_MIN(a, b) (((a) <= (b)) ? (a) : (((b) == (b)) ? (b) : (a)))  // wp::min on floats (C's fmin)
+#define WS_MAX(a, b) (((a) >= (b)) ? (a) : (((b) == (b)) ? (b) : (a)))
+    fw x0 = qx, x1 = qx, y0 = qy, y1 = qy, lx = px, ly = py, lz = pz, hx = px, hy = py, hz = pz;
+    int i = begin + 8;
+    while (i < end) {{
+        int j = i + 8 <= end ? i : end - 8;  // the last run overlaps the one before: min and max repeat
+        xq = (const float*)wp::address(xy, j);
+        pq = (const float*)wp::address(positions, j);
+{_deinterleave(8)}
+        x0 = WS_MIN(x0, qx); x1 = WS_MAX(x1, qx); y0 = WS_MIN(y0, qy); y1 = WS_MAX(y1, qy);
+        lx = WS_MIN(lx, px); ly = WS_MIN(ly, py); lz = WS_MIN(lz, pz);
+        hx = WS_MAX(hx, px); hy = WS_MAX(hy, py); hz = WS_MAX(hz, pz);
+        i += 8;
+    }}
+    float r[10];
+    fw* v[10] = {{&x0, &x1, &y0, &y1, &lx, &ly, &lz, &hx, &hy, &hz}};
+    for (int c = 0; c < 10; ++c) {{
+        float m = (*v[c])[0];
+        for (int k = 1; k < 8; ++k) {{
+            float b = (*v[c])[k];
+            m = (c == 0 || c == 2 || (c >= 4 && c < 7)) ? WS_MIN(m, b) : WS_MAX(m, b);
+        }}
+        // equal values have equal bits but for +-0 (and NaNs): there the order of the scalar loop decides
+        if (m == 0.0f || m != m) return 0;
+        r[c] = m;
+    }}
+#undef WS_MIN
+#undef WS_MAX
+    wp::vec4* rp = wp::address(rect, node);
+    *rp = wp::vec4(r[0], r[1], r[2], r[3]);
+    *wp::address(lower, node) = wp::vec3(r[4], r[5], r[6]);
+    *wp::address(upper, node) = wp::vec3(r[7], r[8], r[9]);
+    return 1;
+#endif
+"""
+
+
+@wp.func_native(_bounds_snippet())
+def leaf_bounds_lanes(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], begin: int, end: int, node: int,
+                      rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3]) -> int:
+    """``forest.leaf_bounds_kernel``'s bounds of receivers ``begin .. end - 1`` written at
+    ``node``, 8 receivers at a time in float vectors; 0 (nothing written) where the caller's
+    scalar loop must make them: fewer than 8 receivers, a bound that is zero (``-0`` and ``+0``
+    compare equal, and which one the scalar loop keeps depends on its order) or NaN, and under CUDA.
+    Any other bound is the scalar loop's to the bit: min and max pick one of their operands, and
+    equal nonzero floats are the same bits."""
+    ...
