@@ -18,7 +18,7 @@ from . import casters as _casters
 from . import forest as _forest
 from .casters import _bin_casters, _setup_casters
 from .forest import _STACK, _build_forest, _opts
-from .raster import _COUNTERS, _RASTERIZE, _new_state, resolve_visibility_kernel
+from .raster import _COUNTERS, _RASTERIZE, _new_state, accumulate_nodes_kernel, resolve_visibility_kernel
 
 
 
@@ -143,6 +143,7 @@ def afsm(
     timings["rasterize"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     leaves = forest["leaves"]
+    wp.launch(accumulate_nodes_kernel, dim=1, device=device, inputs=[n_nodes, tree.parent, int(translucent), state])
     parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], **_opts(device, threads),
                             inputs=[tree, state, leaves, forest["ids"], int(translucent)], outputs=[visibility],
                             min_chunk=256)

@@ -14,8 +14,6 @@ from .simd import LANES, edge_class, leaf_cull
 
 wp.set_module_options({"enable_backward": False})
 
-import os
-SKIP = int(os.environ.get("SKIP", "0"))
 _Counts = wp.types.vector(length=10, dtype=wp.int64)
 _COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
              "points tested", "fully shadowed nodes", "triangles rasterized", "points culled", "groups culled")
@@ -270,22 +268,29 @@ _RASTERIZE = {(d, t): _make_rasterize_kernel(d, t) for d in (False, True) for t 
 
 
 @wp.kernel(enable_backward=False)
+def accumulate_nodes_kernel(n_nodes: int, parent: wp.array[wp.int32], translucent: int, state: State):
+    """One thread: each node's cover and optical depth made its own and its ancestors' (preorder
+    numbers a parent before its children, so one pass in node order, in place; the depths are
+    integers, so the sum is the same in any order)."""
+    for k in range(n_nodes):
+        p = parent[k]
+        if p >= 0:
+            state.node_covered[k] = state.node_covered[k] | state.node_covered[p]
+            if translucent != 0:
+                state.node_depth[k] = state.node_depth[k] + state.node_depth[p]
+
+
+@wp.kernel(enable_backward=False)
 def resolve_visibility_kernel(
     base: int, tree: Tree, state: State, leaves: wp.array[wp.int32], ids: wp.array[wp.int32], translucent: int,
     visibility: wp.array[wp.float32],
 ):
     """Per leaf, then per receiver of it: shadowed if it or a node above it was covered; else the
     transmittance of its own and its nodes' optical depths (fixed point, so the sum is raycast's to
-    the bit). The walk up is made once per leaf."""
+    the bit). The nodes' values come accumulated down the tree (:func:`accumulate_nodes_kernel`)."""
     leaf = leaves[base + wp.tid()]
-    covered = bool(False)
-    above = wp.int64(0)
-    k = leaf
-    while k >= 0:
-        if state.node_covered[k] != 0:
-            covered = True
-        above += state.node_depth[k]
-        k = tree.parent[k]
+    covered = state.node_covered[leaf] != 0
+    above = state.node_depth[leaf]
     span = tree.span[leaf]
     for i in range(span[0], span[1]):
         if covered or state.shadowed[i] != 0:
