@@ -1201,3 +1201,80 @@ def test_vector_leaf_bounds_equal_the_scalar_ones(rng):
     lower_y = out["scalar"][:, 5]
     assert np.count_nonzero((lower_y == 0) & np.signbit(lower_y)) and np.count_nonzero((lower_y == 0) & ~np.signbit(lower_y))
     assert np.count_nonzero((out["scalar"][:, 0] != 0) & (sizes >= 8)) > 300  # bounds the vectors make
+
+
+def test_vector_leaf_span_equals_runs_of_the_scalar_receiver_test(rng):
+    """The cull of up to ``simd.SPAN`` receivers in one call (``simd.leaf_cull_span``, the
+    rasterizer's) packs, bit for bit, what the scalar receiver test says run by run: the kept
+    receivers' bits, how many live ones were culled, and how many runs of ``LANES`` kept none;
+    spans of every length (partial last runs, spans ending at the arrays' end), shadowed receivers,
+    bounded or not, the light sure of its side or not. (The cull of each run is the vector code
+    that ``test_vector_leaf_cull_equals_the_scalar_receiver_test`` checks on ties.)"""
+    import warp as wp
+
+    from warpshadow.afsm.simd import LANES, SPAN, leaf_cull_span, receiver_out
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def compare(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32],
+                start: wp.array[wp.int32], count: wp.array[wp.int32], box: wp.array[wp.vec4], edges: wp.array2d[wp.vec4],
+                normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float], margin: wp.array[float],
+                flags: wp.array[wp.vec2i], got: wp.array[wp.uint64], want: wp.array[wp.uint64]):
+        t = wp.tid()
+        g = start[t]
+        n = count[t]
+        got[t] = leaf_cull_span(xy, positions, shadowed, g, n, box[t], edges[t, 0], edges[t, 1], edges[t, 2],
+                                edges[t, 3], normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+        keep = wp.uint64(0)
+        culled = wp.uint64(0)
+        empty = wp.uint64(0)
+        run = wp.uint64(0)
+        for k in range(n):
+            i = g + k
+            out = receiver_out(xy[i], positions[i], box[t], edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3],
+                               normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+            live = int(shadowed[i] == 0)
+            culled += wp.uint64(live & out)
+            bit = wp.uint64(live & (1 - out))
+            keep = keep | (bit << wp.uint64(k))
+            run = run | bit
+            if k % LANES == LANES - 1 or k == n - 1:
+                if run == wp.uint64(0):
+                    empty += wp.uint64(1)
+                run = wp.uint64(0)
+        want[t] = keep | (culled << wp.uint64(48)) | (empty << wp.uint64(56))
+
+    n_rec, trials = 4096, 3000
+    xy = rng.uniform(-1, 1, (n_rec, 2)).astype(np.float32)
+    pos = rng.uniform(-2, 2, (n_rec, 3)).astype(np.float32)
+    shadowed = (rng.random(n_rec) < 0.15).astype(np.int32)
+    count = rng.integers(1, SPAN + 1, trials).astype(np.int32)
+    start = rng.integers(0, n_rec - SPAN, trials).astype(np.int32)
+    start[-60:] = n_rec - count[-60:]  # spans that end at the last receiver
+    centre = rng.uniform(-0.8, 0.8, (trials, 2))
+    half = rng.uniform(0.05, 1.0, (trials, 2))
+    box = np.stack([centre[:, 0] - half[:, 0], centre[:, 0] + half[:, 0], centre[:, 1] - half[:, 1],
+                    centre[:, 1] + half[:, 1]], 1).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, (trials, 4))
+    edges = np.stack([np.cos(ang), np.sin(ang), rng.uniform(0.0, 1.5, (trials, 4)),
+                      rng.uniform(1e-6, 1e-2, (trials, 4))], -1).astype(np.float32)
+    normal = rng.normal(size=(trials, 3)).astype(np.float32)
+    flags = rng.integers(0, 2, (trials, 2)).astype(np.int32)
+    flags[: trials // 2] = 1
+    got = wp.zeros(trials, dtype=wp.uint64)
+    want = wp.zeros(trials, dtype=wp.uint64)
+    wp.launch(compare, dim=trials,
+              inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3), wp.array(shadowed, dtype=wp.int32),
+                      wp.array(start, dtype=wp.int32), wp.array(count, dtype=wp.int32), wp.array(box, dtype=wp.vec4),
+                      wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3),
+                      wp.array(rng.uniform(-1, 1, (trials, 3)).astype(np.float32), dtype=wp.vec3),
+                      wp.array(rng.choice([-1.0, 1.0], trials).astype(np.float32), dtype=float),
+                      wp.array(rng.uniform(1e-6, 1e-2, trials).astype(np.float32), dtype=float),
+                      wp.array(flags, dtype=wp.vec2i)],
+              outputs=[got, want])
+    got, want = got.numpy(), want.numpy()
+    bad = np.flatnonzero(got != want)
+    assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {got[bad[:5]]} vs {want[bad[:5]]}"
+    kept = want & np.uint64((1 << 48) - 1)
+    empty = want >> np.uint64(56)
+    assert np.count_nonzero(kept >> np.uint64(32)) > trials // 10  # receivers kept past the first 32
+    assert np.count_nonzero(empty) > trials // 4 and np.count_nonzero(kept) > trials // 4

@@ -10,7 +10,7 @@ from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
 from .forest import EPS, Tree, _overlaps, _reused, _Stack
-from .simd import LANES, edge_class, leaf_cull
+from .simd import SPAN, edge_class, leaf_cull_span
 
 wp.set_module_options({"enable_backward": False})
 
@@ -174,10 +174,10 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
 
         The float32 tests are the node decisions' culls (:func:`_classify`) for a point of
         receivers: outside the caster's box or wholly outside an edge (value below ``-margin``),
-        or in front of the caster's plane. ``LANES`` receivers are culled at once
-        (:func:`.simd.leaf_cull`: vectors, no branch per receiver; a cull's outcome is
-        unpredictable, and mispredicted branches cost more than the tests), and only the survivors
-        then go to the predicate, in the order of the receivers."""
+        or in front of the caster's plane. ``LANES`` receivers are culled at once,
+        up to ``SPAN`` in one call (:func:`.simd.leaf_cull_span`: vectors, no branch per
+        receiver; a cull's outcome is unpredictable, and mispredicted branches cost more than the
+        tests), and only the survivors then go to the predicate, in the order of the receivers."""
         span = tree.span[node]
         v = casters.verts
         shadowed = state.shadowed
@@ -186,15 +186,20 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         runs = int(0)
         g = span[0]
         while g < span[1]:
-            m = leaf_cull(tree.xy, tree.positions, shadowed, g, wp.min(LANES, span[1] - g), view.box, view.e0, view.e1,
-                          view.e2, view.e3, view.normal, view.v0, view.side, view.margin, view.bounded, view.sure)
-            culled += m >> 16
-            keep = wp.uint32(m & 0xFFFF)
-            if keep == wp.uint32(0):
-                runs += 1
-            while keep != wp.uint32(0):
-                i = g + lowest_bit(keep)
-                keep = keep & (keep - wp.uint32(1))
+            m = leaf_cull_span(tree.xy, tree.positions, shadowed, g, wp.min(SPAN, span[1] - g), view.box, view.e0,
+                               view.e1, view.e2, view.e3, view.normal, view.v0, view.side, view.margin, view.bounded,
+                               view.sure)
+            culled += int((m >> wp.uint64(48)) & wp.uint64(0xFF))
+            runs += int(m >> wp.uint64(56))
+            keep = m & wp.uint64(0xFFFFFFFFFFFF)
+            while keep != wp.uint64(0):
+                low = wp.uint32(keep & wp.uint64(0xFFFFFFFF))
+                i = g
+                if low != wp.uint32(0):
+                    i += lowest_bit(low)
+                else:
+                    i += 32 + lowest_bit(wp.uint32(keep >> wp.uint64(32)))
+                keep = keep & (keep - wp.uint64(1))
                 p = tree.positions[i]
                 tested += 1
                 hit = bool(False)
@@ -209,7 +214,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                         _mark_shadowed(state, tree, node, root, 1)
                     else:
                         state.depth[i] = state.depth[i] + view.depth
-            g += LANES
+            g += SPAN
         return wp.vec3i(tested, culled, runs)
 
     @wp.kernel(enable_backward=False, module="unique")

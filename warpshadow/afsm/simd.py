@@ -25,7 +25,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["LANES", "PROJECT_LANES", "edge_class", "edge_class_scalar", "leaf_cull", "project_lanes", "receiver_out"]
+__all__ = ["LANES", "PROJECT_LANES", "SPAN", "leaf_cull_span", "edge_class", "edge_class_scalar", "leaf_cull", "project_lanes", "receiver_out"]
 
 #: Receivers culled at once (one 256-bit vector of float32). Rasterize, one thread, old and new
 #: alternated in one process, 512^2, old (groups of 4 tested scalar, branch-free) / new: 8 lanes
@@ -147,6 +147,66 @@ def leaf_cull(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.
               side: float, margin: float, bounded: int, sure: int) -> int:
     """Receivers ``g .. g + n - 1`` (``n <= LANES``; contiguous arrays) against one caster:
     the live ones not culled as bits, and from bit 16 how many live ones were culled."""
+    ...
+
+
+#: Receivers :func:`leaf_cull_span` culls in one call (``SPAN_RUNS`` runs of ``LANES``): its result
+#: packs their bits (0-47), how many were culled (48-55) and how many runs kept none (56-63).
+SPAN_RUNS = 6
+SPAN = SPAN_RUNS * LANES
+
+
+def _span_snippet(w: int) -> str:
+    """:func:`_snippet`'s vector cull over up to ``SPAN`` receivers, a run of ``w`` at a time, in
+    one native call (the rasterizer's loop over runs cost a call and its arguments per run)."""
+    cpu = _snippet(w).split("#else")[1].split("#endif")[0]
+    cpu = cpu.replace("    return keep | (culled << 16);\n", "")
+    return f"""
+    unsigned long long all = 0;
+    int culled_all = 0, empty = 0;
+#if defined(__CUDA_ARCH__)
+    for (int k = 0; k < total; ++k) {{
+        int i = g0 + k;
+        wp::vec2 q = wp::index(xy, i);
+        wp::vec3 p = wp::index(positions, i);
+        int out = (q[0] < b[0]) | (q[0] > b[1]) | (q[1] < b[2]) | (q[1] > b[3]);
+        {{  // one operation a statement, as Warp writes the scalar test
+        float v0 = e0[0] * q[0]; float u0 = e0[1] * q[1]; v0 = v0 + u0; v0 = v0 + e0[2];
+        float v1 = e1[0] * q[0]; float u1 = e1[1] * q[1]; v1 = v1 + u1; v1 = v1 + e1[2];
+        float v2 = e2[0] * q[0]; float u2 = e2[1] * q[1]; v2 = v2 + u2; v2 = v2 + e2[2];
+        float v3 = e3[0] * q[0]; float u3 = e3[1] * q[1]; v3 = v3 + u3; v3 = v3 + e3[2];
+        out |= (v0 < -e0[3]) | (v1 < -e1[3]) | (v2 < -e2[3]) | (v3 < -e3[3]);
+        }}
+        out &= bounded;
+        wp::vec3 d = wp::sub(p, o);
+        float s = side * wp::dot(normal, d);
+        out |= sure & (s > margin);
+        int live = wp::index(shadowed, i) == 0;
+        culled_all += live & out;
+        all |= (unsigned long long)(live & (1 - out)) << k;
+    }}
+    for (int r0 = 0; r0 < total; r0 += {w})
+        empty += ((all >> r0) & {(1 << w) - 1}ull) == 0;
+#else
+    for (int r0 = 0; r0 < total; r0 += {w}) {{
+        const int g = g0 + r0, n = total - r0 < {w} ? total - r0 : {w};
+{cpu}
+        all |= (unsigned long long)keep << r0;
+        culled_all += culled;
+        empty += keep == 0;
+    }}
+#endif
+    return all | ((unsigned long long)culled_all << 48) | ((unsigned long long)empty << 56);
+"""
+
+
+@wp.func_native(_span_snippet(LANES))
+def leaf_cull_span(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32], g0: int,
+                   total: int, b: wp.vec4, e0: wp.vec4, e1: wp.vec4, e2: wp.vec4, e3: wp.vec4, normal: wp.vec3,
+                   o: wp.vec3, side: float, margin: float, bounded: int, sure: int) -> wp.uint64:
+    """:func:`leaf_cull` for receivers ``g0 .. g0 + total - 1`` (``total <= SPAN``) in runs of
+    ``LANES``: the live ones not culled as bits 0-47, how many live ones were culled from bit 48,
+    and how many runs kept none from bit 56."""
     ...
 
 
