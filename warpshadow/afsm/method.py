@@ -66,6 +66,21 @@ def _faces(light: Light) -> tuple[np.ndarray, bool]:
     return np.asarray(frames), False
 
 
+def _active_faces(frames: np.ndarray, forest: dict) -> np.ndarray:
+    """The frames of the faces that hold receivers, with ``forest``'s ``face_root`` and its units'
+    faces renumbered to match: the casters' set-up, binning and buffers then cover only those faces
+    (a light above a scene sees its receivers through one or two of the six)."""
+    active = np.flatnonzero(forest["face_root"] >= 0)
+    if len(active) in (0, len(frames)):
+        return frames
+    index = np.full(len(frames), -1, np.int32)
+    index[active] = np.arange(len(active), dtype=np.int32)
+    units = forest["units"].copy()
+    units[:, 1] = index[units[:, 1]]
+    forest["units"], forest["face_root"] = units, forest["face_root"][active]
+    return frames[active]
+
+
 def afsm(
     scene: Scene,
     receivers: Receivers,
@@ -117,10 +132,12 @@ def afsm(
     n = len(receivers)
     visibility = wp.ones(n, dtype=wp.float32, device=device)
     frames, ortho = _faces(light)
+    n_faces = len(frames)
     origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
     if n == 0 or not len(scene.caster_ids()):
         return ShadowResult("afsm", visibility.numpy(), None, 1, timings, {"afsm/receivers": n}, config)
     tree, forest = _build_forest(receivers.positions, frames, ortho, origin, config, threads, device, timings)
+    frames = _active_faces(frames, forest)
     units = forest["units"]
     t0 = time.perf_counter()
     casters, n_near, unit_counts, unit_of = _setup_casters(scene, frames, ortho, origin, tree, forest, device, threads)
@@ -152,5 +169,5 @@ def afsm(
     counters = {f"afsm/{name}": int(v) for name, v in zip(_COUNTERS, totals)}
     counters.update({"afsm/receivers": n, "afsm/nodes": n_nodes, "afsm/work units": len(units),
                      "afsm/unit caster pairs": pairs, "afsm/casters": casters.normals.shape[0],
-                     "afsm/near-light triangles": n_near, "afsm/faces": len(frames)})
+                     "afsm/near-light triangles": n_near, "afsm/faces": n_faces})
     return ShadowResult("afsm", visibility.numpy(), None, 1, timings, counters, config)
