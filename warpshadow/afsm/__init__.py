@@ -18,10 +18,12 @@ its rasterization starts. There, nodes are culled by bounds, by depth (every rec
 the caster's plane), by an edge of the projected caster, or because all their receivers are
 already fully shadowed; nodes wholly inside the caster and wholly behind it are shadowed at once; a
 leaf's receivers are culled by the same tests, ``simd.LANES`` at once in float vectors (float32,
-with the same margins), and the rest are decided by the shared predicate of ``geom.py``.
+with the same margins), and the rest are decided by the shared predicate of ``geom.py``. Only
+the faces that hold receivers get casters; after the rasterization each node's cover and depth
+are pushed down the tree in one pass, and each receiver's visibility is read at its leaf.
 
 Modules: ``forest`` (receivers, keys, trees, bounds), ``casters`` (set-up and binning), ``raster``
-(rasterization and the visibility write), ``simd`` (the leaf cull in vectors), ``method``
+(rasterization and the visibility write), ``simd`` (the leaf cull, the projection and the leaf bounds in vectors), ``method``
 (:func:`afsm` and :class:`AfsmConfig`).
 
 Guarantee: exact. Every culling and every whole-node decision holds with a margin far above the

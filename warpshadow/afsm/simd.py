@@ -1,5 +1,6 @@
-"""A leaf's receivers culled ``LANES`` at a time in float vectors (clang's vector extensions in a
-native snippet: Warp's code generator writes scalar code), for the rasterization's leaves.
+"""AFSM's per-receiver loops in float vectors (clang's vector extensions in native snippets:
+Warp's code generator writes scalar code): the rasterization's leaf cull, ``LANES`` receivers at
+a time; the receivers' projection; a leaf's bounds.
 
 :func:`leaf_cull` makes, for receivers ``g .. g + n - 1`` (``n <= LANES``) and one caster, the
 float32 culls of :func:`receiver_out` (the scalar test it mirrors): outside the caster's
@@ -17,6 +18,14 @@ Under CUDA a scalar loop of the same operations.
 :func:`edge_class` is the node decision's edge test (:func:`edge_class_scalar`: each edge's least
 and greatest value over a node's rectangle against its margin) for the four edges at once, the
 same operations again; tested the same way.
+
+:func:`leaf_cull_span` runs :func:`leaf_cull`'s vector code over up to ``SPAN`` receivers (a
+leaf) in one call. :func:`project_lanes` is ``forest._project_receiver`` (face, Morton key and
+image-plane point) for ``PROJECT_LANES`` receivers in float64 vectors, the same operations in the
+same order. :func:`leaf_bounds_lanes` is a leaf's bounds, 8 receivers at a time; where a bound
+is zero or NaN (whose bits the scalar loop's order decides) it leaves the leaf to the scalar loop.
+Each has a test against the scalar code, bit for bit; under CUDA each leaves its work to the
+scalar code (none of these CUDA branches has been compiled here).
 """
 
 from __future__ import annotations
