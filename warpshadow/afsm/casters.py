@@ -16,8 +16,11 @@ wp.set_module_options({"enable_backward": False})
 #: counts as near-light, as fractions of ``Scene.scale``.
 NEAR_REL = 1e-4
 _SKIP, _BOUNDED, _UNBOUNDED = 0, 1, 2
-#: Units per caster kept by the counting walk (``setup_casters_kernel``) for the binning to copy.
-SLOTS = 2
+#: Units per caster kept by the counting walk (``setup_casters_kernel``) for the binning to copy;
+#: a caster with more is walked again. On the tree at 512^2 15% of the casters reach 3-5 units (a
+#: corner of four is common): binning, one thread, 2 slots / 4 slots 3.01 / 1.60 ms (tree sun),
+#: 3.69 / 2.42 (tree lamp), 1.83 / 1.60 (city).
+SLOTS = 4
 _NOOP_EDGE = wp.constant(wp.vec4(0.0, 0.0, 1.0e30, 0.0))  # never culls, never forbids a whole node
 
 
