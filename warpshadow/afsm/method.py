@@ -160,7 +160,8 @@ def afsm(
     timings["rasterize"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     leaves = forest["leaves"]
-    wp.launch(accumulate_nodes_kernel, dim=1, device=device, inputs=[n_nodes, tree.parent, int(translucent), state])
+    wp.launch(accumulate_nodes_kernel, dim=1, device=device, inputs=[n_nodes, tree.parent, int(translucent)],
+              outputs=[state.node_covered, state.node_depth])
     parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], **_opts(device, threads),
                             inputs=[tree, state, leaves, forest["ids"], int(translucent)], outputs=[visibility],
                             min_chunk=256)

@@ -273,16 +273,18 @@ _RASTERIZE = {(d, t): _make_rasterize_kernel(d, t) for d in (False, True) for t 
 
 
 @wp.kernel(enable_backward=False)
-def accumulate_nodes_kernel(n_nodes: int, parent: wp.array[wp.int32], translucent: int, state: State):
-    """One thread: each node's cover and optical depth made its own and its ancestors' (preorder
-    numbers a parent before its children, so one pass in node order, in place; the depths are
-    integers, so the sum is the same in any order)."""
+def accumulate_nodes_kernel(n_nodes: int, parent: wp.array[wp.int32], translucent: int,
+                            node_covered: wp.array[wp.int32], node_depth: wp.array[wp.int64]):
+    """One thread: each node's cover and optical depth (``State``'s) made its own and its
+    ancestors' (preorder numbers a parent before its children, so one pass in node order, in
+    place; the depths are integers, so the sum is the same in any order). Arrays, not the
+    ``State``: packing the struct cost this launch about 0.05 ms more (0.146 against 0.094 ms)."""
     for k in range(n_nodes):
         p = parent[k]
         if p >= 0:
-            state.node_covered[k] = state.node_covered[k] | state.node_covered[p]
+            node_covered[k] = node_covered[k] | node_covered[p]
             if translucent != 0:
-                state.node_depth[k] = state.node_depth[k] + state.node_depth[p]
+                node_depth[k] = node_depth[k] + node_depth[p]
 
 
 @wp.kernel(enable_backward=False)
