@@ -1086,3 +1086,195 @@ def test_vector_node_edge_test_equals_the_scalar_one(rng):
     assert all(np.count_nonzero(want == c) > trials // 20 for c in (0, 1, 2)), np.bincount(want)
     hi_ties = tie[~on_lo]
     assert np.count_nonzero(want[hi_ties] != 1) > len(hi_ties) // 3  # at hi == -margin: not culled, barely
+
+
+def test_vector_projection_equals_the_scalar_one(rng):
+    """The receivers' projection in float64 vectors (``simd.project_lanes``, inside
+    ``forest.project_receivers_kernel``) gives, bit for bit, the scalar ``forest._project_receiver``'s
+    keys and image-plane points: cube faces and an orthographic plane, with and without the index in
+    the keys, block ends that leave a scalar tail, and ties: receivers on the cube's diagonals (two or
+    three faces tie on depth: the first wins), at the light (no face: the largest key, no point
+    written), on a face's edge, and outside the quantized range (clamped both ways)."""
+    import warp as wp
+
+    from warpshadow.afsm import forest
+    from warpshadow.afsm.method import _faces
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def scalar(positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int, lo: wp.vec2d,
+               inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64], xy: wp.array[wp.vec2]):
+        forest._project_receiver(wp.tid(), positions, origin, frames, ortho, lo, inv_span, shift, key, xy)
+
+    n = 4 * forest.BLOCK + 13  # the last block ends with a tail shorter than a vector
+    origin = np.array([0.31, 2.7, -0.13], np.float32).astype(np.float64)  # a receiver can sit on it exactly
+    p = rng.normal(size=(n, 3)) * rng.choice([1e-3, 1.0, 30.0], (n, 1))
+    k = np.arange(0, n, 5)
+    p[k] = rng.choice([-1.0, 1.0], (len(k), 3)) * rng.uniform(0.1, 3, (len(k), 1))  # |x| = |y| = |z|
+    p[k[::2], rng.integers(0, 3)] *= 0.5  # two axes tie
+    p[np.arange(3, n, 17)] = 0.0  # at the light
+    p[np.arange(4, n, 19), 0] = 0.0  # on a face's edge for some frames
+    pos = (p + origin).astype(np.float32)
+    pos[np.arange(3, n, 17)] = origin
+    for light in (ws.PointLight(position=tuple(origin)), ws.SpotLight(position=tuple(origin), direction=(0.2, -1.0, 0.1),
+                  cone_angle_deg=40.0), ws.DirectionalLight(direction=(0.23, -1.0, 0.41))):
+        frames, ortho = _faces(light)
+        o = np.zeros(3) if ortho else origin
+        lo = np.array([-0.7, -1.3]) if ortho else np.array([-1.0, -1.0])
+        span = np.array([1.9, 2.2]) if ortho else np.array([2.0, 2.0])  # orthographic: some points outside
+        for shift in (21, 0):
+            got, want = {}, {}
+            for out, kernel in ((got, forest.project_receivers_kernel), (want, scalar)):
+                key = wp.array(np.full(n, 7, np.uint64), dtype=wp.uint64)
+                xy = wp.array(np.full((n, 2), 0.25, np.float32), dtype=wp.vec2)
+                args = [wp.array(pos, dtype=wp.vec3), wp.vec3d(*o), wp.array(frames, dtype=wp.mat33d), int(ortho),
+                        wp.vec2d(*lo), wp.vec2d(*(1.0 / span)), wp.uint64(shift)]
+                if kernel is scalar:
+                    wp.launch(kernel, dim=n, inputs=args, outputs=[key, xy])
+                else:
+                    wp.launch(kernel, dim=-(-n // forest.BLOCK), inputs=[0, *args], outputs=[key, xy])
+                out["key"], out["xy"] = key.numpy(), xy.numpy()
+            assert np.array_equal(got["key"], want["key"]), (type(light).__name__, shift)
+            assert np.array_equal(got["xy"].view(np.uint32), want["xy"].view(np.uint32)), (type(light).__name__, shift)
+            keys = want["key"] >> np.uint64(shift)
+            if not ortho:
+                assert np.count_nonzero(want["key"] == np.uint64(0xFFFFFFFFFFFFFFFF)) >= n // 17
+                faces = keys[want["key"] != np.uint64(0xFFFFFFFFFFFFFFFF)] >> np.uint64(32)
+                assert len(np.unique(faces)) == 6
+            else:
+                u = (want["xy"] - lo) / span  # points clamped below and above on both axes
+                assert all(np.count_nonzero(u[:, a] < 0) > 10 and np.count_nonzero(u[:, a] > 1) > 10 for a in (0, 1))
+
+
+def test_vector_leaf_bounds_equal_the_scalar_ones(rng):
+    """A leaf's bounds made 8 receivers at a time (``simd.leaf_bounds_lanes`` in
+    ``forest.leaf_bounds_kernel``) are the scalar loop's, bit for bit: leaves of 1 to 70 receivers
+    (runs shorter than a vector, an overlapping last run), repeated values, and the cases where
+    the order of the loop decides: bounds at ``-0`` and ``+0`` (both in one leaf) and NaNs."""
+    import warp as wp
+
+    from warpshadow.afsm import forest
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def scalar(leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2], positions: wp.array[wp.vec3],
+               rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3]):
+        node = leaves[wp.tid()]
+        r = span[node]
+        a = xy[r[0]]
+        box = wp.vec4(a[0], a[0], a[1], a[1])
+        lo = positions[r[0]]
+        hi = lo
+        for i in range(r[0], r[1]):
+            a = xy[i]
+            box = wp.vec4(wp.min(box[0], a[0]), wp.max(box[1], a[0]), wp.min(box[2], a[1]), wp.max(box[3], a[1]))
+            lo = wp.min(lo, positions[i])
+            hi = wp.max(hi, positions[i])
+        rect[node] = box
+        lower[node] = lo
+        upper[node] = hi
+
+    sizes = np.concatenate([np.arange(1, 71), rng.integers(1, 70, 300)])
+    ends = np.cumsum(sizes)
+    span = np.stack([ends - sizes, ends], 1).astype(np.int32)
+    n = int(ends[-1])
+    xy = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    pos = rng.uniform(-3, 3, (n, 3)).astype(np.float32)
+    pick = lambda frac: rng.random(n) < frac  # noqa: E731
+    xy[pick(0.05)] = xy[0]  # repeated values
+    pos[:, 1] = np.abs(pos[:, 1])
+    pos[pick(0.3), 1] = 0.0  # a ground at y = 0: +0 and -0 in one leaf, and bounds at zero
+    pos[pick(0.3), 1] = -0.0
+    pos[pick(0.1), 1] = 1.5
+    xy[pick(0.02), 0] = np.nan
+    pos[pick(0.02), 2] = np.nan
+    leaves = rng.permutation(len(span)).astype(np.int32)  # leaves not in node order
+    out = {}
+    for name in ("vector", "scalar"):
+        arrays = [wp.array(np.full((len(span), k), 9.0, np.float32), dtype=t) for k, t in ((4, wp.vec4), (3, wp.vec3), (3, wp.vec3))]
+        args = [wp.array(leaves, dtype=wp.int32), wp.array(span, dtype=wp.vec2i), wp.array(xy, dtype=wp.vec2),
+                wp.array(pos, dtype=wp.vec3)]
+        if name == "vector":
+            wp.launch(forest.leaf_bounds_kernel, dim=len(leaves), inputs=[0, *args], outputs=arrays)
+        else:
+            wp.launch(scalar, dim=len(leaves), inputs=args, outputs=arrays)
+        out[name] = np.concatenate([a.numpy() for a in arrays], 1)
+    assert np.array_equal(out["vector"].view(np.uint32), out["scalar"].view(np.uint32))
+    lower_y = out["scalar"][:, 5]
+    assert np.count_nonzero((lower_y == 0) & np.signbit(lower_y)) and np.count_nonzero((lower_y == 0) & ~np.signbit(lower_y))
+    assert np.count_nonzero((out["scalar"][:, 0] != 0) & (sizes >= 8)) > 300  # bounds the vectors make
+
+
+def test_vector_leaf_span_equals_runs_of_the_scalar_receiver_test(rng):
+    """The cull of up to ``simd.SPAN`` receivers in one call (``simd.leaf_cull_span``, the
+    rasterizer's) packs, bit for bit, what the scalar receiver test says run by run: the kept
+    receivers' bits, how many live ones were culled, and how many runs of ``LANES`` kept none;
+    spans of every length (partial last runs, spans ending at the arrays' end), shadowed receivers,
+    bounded or not, the light sure of its side or not. (The cull of each run is the vector code
+    that ``test_vector_leaf_cull_equals_the_scalar_receiver_test`` checks on ties.)"""
+    import warp as wp
+
+    from warpshadow.afsm.simd import LANES, SPAN, leaf_cull_span, receiver_out
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def compare(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32],
+                start: wp.array[wp.int32], count: wp.array[wp.int32], box: wp.array[wp.vec4], edges: wp.array2d[wp.vec4],
+                normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float], margin: wp.array[float],
+                flags: wp.array[wp.vec2i], got: wp.array[wp.uint64], want: wp.array[wp.uint64]):
+        t = wp.tid()
+        g = start[t]
+        n = count[t]
+        got[t] = leaf_cull_span(xy, positions, shadowed, g, n, box[t], edges[t, 0], edges[t, 1], edges[t, 2],
+                                edges[t, 3], normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+        keep = wp.uint64(0)
+        culled = wp.uint64(0)
+        empty = wp.uint64(0)
+        run = wp.uint64(0)
+        for k in range(n):
+            i = g + k
+            out = receiver_out(xy[i], positions[i], box[t], edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3],
+                               normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+            live = int(shadowed[i] == 0)
+            culled += wp.uint64(live & out)
+            bit = wp.uint64(live & (1 - out))
+            keep = keep | (bit << wp.uint64(k))
+            run = run | bit
+            if k % LANES == LANES - 1 or k == n - 1:
+                if run == wp.uint64(0):
+                    empty += wp.uint64(1)
+                run = wp.uint64(0)
+        want[t] = keep | (culled << wp.uint64(48)) | (empty << wp.uint64(56))
+
+    n_rec, trials = 4096, 3000
+    xy = rng.uniform(-1, 1, (n_rec, 2)).astype(np.float32)
+    pos = rng.uniform(-2, 2, (n_rec, 3)).astype(np.float32)
+    shadowed = (rng.random(n_rec) < 0.15).astype(np.int32)
+    count = rng.integers(1, SPAN + 1, trials).astype(np.int32)
+    start = rng.integers(0, n_rec - SPAN, trials).astype(np.int32)
+    start[-60:] = n_rec - count[-60:]  # spans that end at the last receiver
+    centre = rng.uniform(-0.8, 0.8, (trials, 2))
+    half = rng.uniform(0.05, 1.0, (trials, 2))
+    box = np.stack([centre[:, 0] - half[:, 0], centre[:, 0] + half[:, 0], centre[:, 1] - half[:, 1],
+                    centre[:, 1] + half[:, 1]], 1).astype(np.float32)
+    ang = rng.uniform(0, 2 * np.pi, (trials, 4))
+    edges = np.stack([np.cos(ang), np.sin(ang), rng.uniform(0.0, 1.5, (trials, 4)),
+                      rng.uniform(1e-6, 1e-2, (trials, 4))], -1).astype(np.float32)
+    normal = rng.normal(size=(trials, 3)).astype(np.float32)
+    flags = rng.integers(0, 2, (trials, 2)).astype(np.int32)
+    flags[: trials // 2] = 1
+    got = wp.zeros(trials, dtype=wp.uint64)
+    want = wp.zeros(trials, dtype=wp.uint64)
+    wp.launch(compare, dim=trials,
+              inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3), wp.array(shadowed, dtype=wp.int32),
+                      wp.array(start, dtype=wp.int32), wp.array(count, dtype=wp.int32), wp.array(box, dtype=wp.vec4),
+                      wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3),
+                      wp.array(rng.uniform(-1, 1, (trials, 3)).astype(np.float32), dtype=wp.vec3),
+                      wp.array(rng.choice([-1.0, 1.0], trials).astype(np.float32), dtype=float),
+                      wp.array(rng.uniform(1e-6, 1e-2, trials).astype(np.float32), dtype=float),
+                      wp.array(flags, dtype=wp.vec2i)],
+              outputs=[got, want])
+    got, want = got.numpy(), want.numpy()
+    bad = np.flatnonzero(got != want)
+    assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {got[bad[:5]]} vs {want[bad[:5]]}"
+    kept = want & np.uint64((1 << 48) - 1)
+    empty = want >> np.uint64(56)
+    assert np.count_nonzero(kept >> np.uint64(32)) > trials // 10  # receivers kept past the first 32
+    assert np.count_nonzero(empty) > trials // 4 and np.count_nonzero(kept) > trials // 4

@@ -11,6 +11,7 @@ import warp as wp
 
 from .. import parallel
 from ..trees import build_kd_forest, sort_keys
+from .simd import leaf_bounds_lanes, project_lanes
 
 wp.set_module_options({"enable_backward": False})
 
@@ -112,9 +113,13 @@ def project_receivers_kernel(
     base: int, positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
     lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64], xy: wp.array[wp.vec2],
 ):
-    """:func:`_project_receiver` for a block of ``BLOCK`` receivers per thread."""
+    """:func:`_project_receiver` for a block of ``BLOCK`` receivers per thread: runs of
+    ``simd.PROJECT_LANES`` in float64 vectors (:func:`.simd.project_lanes`, the same bits), the
+    rest (and all of them under CUDA) one by one."""
     start = (base + wp.tid()) * BLOCK
-    for i in range(start, wp.min(start + BLOCK, positions.shape[0])):
+    end = wp.min(start + BLOCK, positions.shape[0])
+    done = project_lanes(positions, origin, frames, ortho, lo, inv_span, shift, key, xy, start, end)
+    for i in range(done, end):
         _project_receiver(i, positions, origin, frames, ortho, lo, inv_span, shift, key, xy)
 
 
@@ -198,9 +203,12 @@ def leaf_bounds_kernel(
     base: int, leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], xy: wp.array[wp.vec2],
     positions: wp.array[wp.vec3], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3],
 ):
-    """Bounds of each leaf's receivers (in tree order)."""
+    """Bounds of each leaf's receivers (in tree order): 8 at a time in vectors
+    (:func:`.simd.leaf_bounds_lanes`, the same bits), else one by one."""
     node = leaves[base + wp.tid()]
     r = span[node]
+    if leaf_bounds_lanes(xy, positions, r[0], r[1], node, rect, lower, upper) != 0:
+        return
     a = xy[r[0]]
     box = wp.vec4(a[0], a[0], a[1], a[1])
     lo = positions[r[0]]

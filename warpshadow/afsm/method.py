@@ -18,7 +18,7 @@ from . import casters as _casters
 from . import forest as _forest
 from .casters import _bin_casters, _setup_casters
 from .forest import _STACK, _build_forest, _opts
-from .raster import _COUNTERS, _RASTERIZE, _new_state, resolve_visibility_kernel
+from .raster import _COUNTERS, _RASTERIZE, _new_state, accumulate_nodes_kernel, resolve_visibility_kernel
 
 
 
@@ -64,6 +64,21 @@ def _faces(light: Light) -> tuple[np.ndarray, bool]:
             ws = sign * w
             frames.append([u, np.cross(ws, u), ws])
     return np.asarray(frames), False
+
+
+def _active_faces(frames: np.ndarray, forest: dict) -> np.ndarray:
+    """The frames of the faces that hold receivers, with ``forest``'s ``face_root`` and its units'
+    faces renumbered to match: the casters' set-up, binning and buffers then cover only those faces
+    (a light above a scene sees its receivers through one or two of the six)."""
+    active = np.flatnonzero(forest["face_root"] >= 0)
+    if len(active) in (0, len(frames)):
+        return frames
+    index = np.full(len(frames), -1, np.int32)
+    index[active] = np.arange(len(active), dtype=np.int32)
+    units = forest["units"].copy()
+    units[:, 1] = index[units[:, 1]]
+    forest["units"], forest["face_root"] = units, forest["face_root"][active]
+    return frames[active]
 
 
 def afsm(
@@ -117,10 +132,12 @@ def afsm(
     n = len(receivers)
     visibility = wp.ones(n, dtype=wp.float32, device=device)
     frames, ortho = _faces(light)
+    n_faces = len(frames)
     origin = np.zeros(3) if ortho else sample[:3].astype(np.float64)
     if n == 0 or not len(scene.caster_ids()):
         return ShadowResult("afsm", visibility.numpy(), None, 1, timings, {"afsm/receivers": n}, config)
     tree, forest = _build_forest(receivers.positions, frames, ortho, origin, config, threads, device, timings)
+    frames = _active_faces(frames, forest)
     units = forest["units"]
     t0 = time.perf_counter()
     casters, n_near, unit_counts, unit_of = _setup_casters(scene, frames, ortho, origin, tree, forest, device, threads)
@@ -143,6 +160,8 @@ def afsm(
     timings["rasterize"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     leaves = forest["leaves"]
+    wp.launch(accumulate_nodes_kernel, dim=1, device=device, inputs=[n_nodes, tree.parent, int(translucent)],
+              outputs=[state.node_covered, state.node_depth])
     parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], **_opts(device, threads),
                             inputs=[tree, state, leaves, forest["ids"], int(translucent)], outputs=[visibility],
                             min_chunk=256)
@@ -151,5 +170,5 @@ def afsm(
     counters = {f"afsm/{name}": int(v) for name, v in zip(_COUNTERS, totals)}
     counters.update({"afsm/receivers": n, "afsm/nodes": n_nodes, "afsm/work units": len(units),
                      "afsm/unit caster pairs": pairs, "afsm/casters": casters.normals.shape[0],
-                     "afsm/near-light triangles": n_near, "afsm/faces": len(frames)})
+                     "afsm/near-light triangles": n_near, "afsm/faces": n_faces})
     return ShadowResult("afsm", visibility.numpy(), None, 1, timings, counters, config)

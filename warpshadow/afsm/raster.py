@@ -10,12 +10,10 @@ from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
 from .forest import EPS, Tree, _overlaps, _reused, _Stack
-from .simd import LANES, edge_class, leaf_cull
+from .simd import SPAN, edge_class, leaf_cull_span
 
 wp.set_module_options({"enable_backward": False})
 
-import os
-SKIP = int(os.environ.get("SKIP", "0"))
 _Counts = wp.types.vector(length=10, dtype=wp.int64)
 _COUNTERS = ("nodes visited", "culled by bounds", "culled by depth", "culled by edge", "culled fully shadowed",
              "points tested", "fully shadowed nodes", "triangles rasterized", "points culled", "groups culled")
@@ -176,10 +174,10 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
 
         The float32 tests are the node decisions' culls (:func:`_classify`) for a point of
         receivers: outside the caster's box or wholly outside an edge (value below ``-margin``),
-        or in front of the caster's plane. ``LANES`` receivers are culled at once
-        (:func:`.simd.leaf_cull`: vectors, no branch per receiver; a cull's outcome is
-        unpredictable, and mispredicted branches cost more than the tests), and only the survivors
-        then go to the predicate, in the order of the receivers."""
+        or in front of the caster's plane. ``LANES`` receivers are culled at once,
+        up to ``SPAN`` in one call (:func:`.simd.leaf_cull_span`: vectors, no branch per
+        receiver; a cull's outcome is unpredictable, and mispredicted branches cost more than the
+        tests), and only the survivors then go to the predicate, in the order of the receivers."""
         span = tree.span[node]
         v = casters.verts
         shadowed = state.shadowed
@@ -188,15 +186,20 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         runs = int(0)
         g = span[0]
         while g < span[1]:
-            m = leaf_cull(tree.xy, tree.positions, shadowed, g, wp.min(LANES, span[1] - g), view.box, view.e0, view.e1,
-                          view.e2, view.e3, view.normal, view.v0, view.side, view.margin, view.bounded, view.sure)
-            culled += m >> 16
-            keep = wp.uint32(m & 0xFFFF)
-            if keep == wp.uint32(0):
-                runs += 1
-            while keep != wp.uint32(0):
-                i = g + lowest_bit(keep)
-                keep = keep & (keep - wp.uint32(1))
+            m = leaf_cull_span(tree.xy, tree.positions, shadowed, g, wp.min(SPAN, span[1] - g), view.box, view.e0,
+                               view.e1, view.e2, view.e3, view.normal, view.v0, view.side, view.margin, view.bounded,
+                               view.sure)
+            culled += int((m >> wp.uint64(48)) & wp.uint64(0xFF))
+            runs += int(m >> wp.uint64(56))
+            keep = m & wp.uint64(0xFFFFFFFFFFFF)
+            while keep != wp.uint64(0):
+                low = wp.uint32(keep & wp.uint64(0xFFFFFFFF))
+                i = g
+                if low != wp.uint32(0):
+                    i += lowest_bit(low)
+                else:
+                    i += 32 + lowest_bit(wp.uint32(keep >> wp.uint64(32)))
+                keep = keep & (keep - wp.uint64(1))
                 p = tree.positions[i]
                 tested += 1
                 hit = bool(False)
@@ -211,7 +214,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                         _mark_shadowed(state, tree, node, root, 1)
                     else:
                         state.depth[i] = state.depth[i] + view.depth
-            g += LANES
+            g += SPAN
         return wp.vec3i(tested, culled, runs)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -270,22 +273,31 @@ _RASTERIZE = {(d, t): _make_rasterize_kernel(d, t) for d in (False, True) for t 
 
 
 @wp.kernel(enable_backward=False)
+def accumulate_nodes_kernel(n_nodes: int, parent: wp.array[wp.int32], translucent: int,
+                            node_covered: wp.array[wp.int32], node_depth: wp.array[wp.int64]):
+    """One thread: each node's cover and optical depth (``State``'s) made its own and its
+    ancestors' (preorder numbers a parent before its children, so one pass in node order, in
+    place; the depths are integers, so the sum is the same in any order). Arrays, not the
+    ``State``: packing the struct cost this launch about 0.05 ms more (0.146 against 0.094 ms)."""
+    for k in range(n_nodes):
+        p = parent[k]
+        if p >= 0:
+            node_covered[k] = node_covered[k] | node_covered[p]
+            if translucent != 0:
+                node_depth[k] = node_depth[k] + node_depth[p]
+
+
+@wp.kernel(enable_backward=False)
 def resolve_visibility_kernel(
     base: int, tree: Tree, state: State, leaves: wp.array[wp.int32], ids: wp.array[wp.int32], translucent: int,
     visibility: wp.array[wp.float32],
 ):
     """Per leaf, then per receiver of it: shadowed if it or a node above it was covered; else the
     transmittance of its own and its nodes' optical depths (fixed point, so the sum is raycast's to
-    the bit). The walk up is made once per leaf."""
+    the bit). The nodes' values come accumulated down the tree (:func:`accumulate_nodes_kernel`)."""
     leaf = leaves[base + wp.tid()]
-    covered = bool(False)
-    above = wp.int64(0)
-    k = leaf
-    while k >= 0:
-        if state.node_covered[k] != 0:
-            covered = True
-        above += state.node_depth[k]
-        k = tree.parent[k]
+    covered = state.node_covered[leaf] != 0
+    above = state.node_depth[leaf]
     span = tree.span[leaf]
     for i in range(span[0], span[1]):
         if covered or state.shadowed[i] != 0:

@@ -1,5 +1,6 @@
-"""A leaf's receivers culled ``LANES`` at a time in float vectors (clang's vector extensions in a
-native snippet: Warp's code generator writes scalar code), for the rasterization's leaves.
+"""AFSM's per-receiver loops in float vectors (clang's vector extensions in native snippets:
+Warp's code generator writes scalar code): the rasterization's leaf cull, ``LANES`` receivers at
+a time; the receivers' projection; a leaf's bounds.
 
 :func:`leaf_cull` makes, for receivers ``g .. g + n - 1`` (``n <= LANES``) and one caster, the
 float32 culls of :func:`receiver_out` (the scalar test it mirrors): outside the caster's
@@ -17,6 +18,14 @@ Under CUDA a scalar loop of the same operations.
 :func:`edge_class` is the node decision's edge test (:func:`edge_class_scalar`: each edge's least
 and greatest value over a node's rectangle against its margin) for the four edges at once, the
 same operations again; tested the same way.
+
+:func:`leaf_cull_span` runs :func:`leaf_cull`'s vector code over up to ``SPAN`` receivers (a
+leaf) in one call. :func:`project_lanes` is ``forest._project_receiver`` (face, Morton key and
+image-plane point) for ``PROJECT_LANES`` receivers in float64 vectors, the same operations in the
+same order. :func:`leaf_bounds_lanes` is a leaf's bounds, 8 receivers at a time; where a bound
+is zero or NaN (whose bits the scalar loop's order decides) it leaves the leaf to the scalar loop.
+Each has a test against the scalar code, bit for bit; under CUDA each leaves its work to the
+scalar code (none of these CUDA branches has been compiled here).
 """
 
 from __future__ import annotations
@@ -25,7 +34,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["LANES", "edge_class", "edge_class_scalar", "leaf_cull", "receiver_out"]
+__all__ = ["LANES", "PROJECT_LANES", "SPAN", "leaf_cull_span", "edge_class", "edge_class_scalar", "leaf_cull", "project_lanes", "receiver_out"]
 
 #: Receivers culled at once (one 256-bit vector of float32). Rasterize, one thread, old and new
 #: alternated in one process, 512^2, old (groups of 4 tested scalar, branch-free) / new: 8 lanes
@@ -44,6 +53,30 @@ def receiver_out(q: wp.vec2, p: wp.vec3, b: wp.vec4, e0: wp.vec4, e1: wp.vec4, e
     out = out | int(e2[0] * q[0] + e2[1] * q[1] + e2[2] < -e2[3]) | int(e3[0] * q[0] + e3[1] * q[1] + e3[2] < -e3[3])
     out = out & bounded
     return out | (sure & int(side * wp.dot(normal, p - o) > margin))
+
+
+def _deinterleave(w: int) -> str:
+    """C that loads ``w`` image-plane points (``xq``) and positions (``pq``) as whole vectors and
+    splits them into coordinates by shuffles (a copy per lane was most of a cull's time)."""
+    if w != 8:  # the lane-by-lane copy, for other widths
+        return f"""        float a[{2 * w}], c[{3 * w}];
+        __builtin_memcpy(a, xq, {8 * w});
+        __builtin_memcpy(c, pq, {12 * w});
+        for (int k = 0; k < {w}; ++k) {{
+            qx[k] = a[2 * k]; qy[k] = a[2 * k + 1];
+            px[k] = c[3 * k]; py[k] = c[3 * k + 1]; pz[k] = c[3 * k + 2];
+        }}"""
+    return """        fw b0, b1, a0, a1, a2;
+        __builtin_memcpy(&b0, xq, 32); __builtin_memcpy(&b1, xq + 8, 32);
+        __builtin_memcpy(&a0, pq, 32); __builtin_memcpy(&a1, pq + 8, 32); __builtin_memcpy(&a2, pq + 16, 32);
+        qx = __builtin_shufflevector(b0, b1, 0, 2, 4, 6, 8, 10, 12, 14);
+        qy = __builtin_shufflevector(b0, b1, 1, 3, 5, 7, 9, 11, 13, 15);
+        fw tx = __builtin_shufflevector(a0, a1, 0, 3, 6, 9, 12, 15, 0, 0);
+        fw ty = __builtin_shufflevector(a0, a1, 1, 4, 7, 10, 13, 0, 0, 0);
+        fw tz = __builtin_shufflevector(a0, a1, 2, 5, 8, 11, 14, 0, 0, 0);
+        px = __builtin_shufflevector(tx, a2, 0, 1, 2, 3, 4, 5, 10, 13);
+        py = __builtin_shufflevector(ty, a2, 0, 1, 2, 3, 4, 8, 11, 14);
+        pz = __builtin_shufflevector(tz, a2, 0, 1, 2, 3, 4, 9, 12, 15);"""
 
 
 def _snippet(w: int) -> str:
@@ -82,14 +115,8 @@ def _snippet(w: int) -> str:
     fw qx, qy, px, py, pz;
     iw sh;
     if (g + {w} <= xy.shape[0]) {{  // lanes past n read the next receivers: masked off below
-        float a[{2 * w}], c[{3 * w}];
-        __builtin_memcpy(a, xq, {8 * w});
-        __builtin_memcpy(c, pq, {12 * w});
+{_deinterleave(w)}
         __builtin_memcpy(&sh, sq, {4 * w});
-        for (int k = 0; k < {w}; ++k) {{
-            qx[k] = a[2 * k]; qy[k] = a[2 * k + 1];
-            px[k] = c[3 * k]; py[k] = c[3 * k + 1]; pz[k] = c[3 * k + 2];
-        }}
     }} else {{  // the trees' last receivers: lanes past them read the last one again, masked off
         for (int k = 0; k < {w}; ++k) {{
             int j = k < n ? k : n - 1;
@@ -129,6 +156,66 @@ def leaf_cull(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.
               side: float, margin: float, bounded: int, sure: int) -> int:
     """Receivers ``g .. g + n - 1`` (``n <= LANES``; contiguous arrays) against one caster:
     the live ones not culled as bits, and from bit 16 how many live ones were culled."""
+    ...
+
+
+#: Receivers :func:`leaf_cull_span` culls in one call (``SPAN_RUNS`` runs of ``LANES``): its result
+#: packs their bits (0-47), how many were culled (48-55) and how many runs kept none (56-63).
+SPAN_RUNS = 6
+SPAN = SPAN_RUNS * LANES
+
+
+def _span_snippet(w: int) -> str:
+    """:func:`_snippet`'s vector cull over up to ``SPAN`` receivers, a run of ``w`` at a time, in
+    one native call (the rasterizer's loop over runs cost a call and its arguments per run)."""
+    cpu = _snippet(w).split("#else")[1].split("#endif")[0]
+    cpu = cpu.replace("    return keep | (culled << 16);\n", "")
+    return f"""
+    unsigned long long all = 0;
+    int culled_all = 0, empty = 0;
+#if defined(__CUDA_ARCH__)
+    for (int k = 0; k < total; ++k) {{
+        int i = g0 + k;
+        wp::vec2 q = wp::index(xy, i);
+        wp::vec3 p = wp::index(positions, i);
+        int out = (q[0] < b[0]) | (q[0] > b[1]) | (q[1] < b[2]) | (q[1] > b[3]);
+        {{  // one operation a statement, as Warp writes the scalar test
+        float v0 = e0[0] * q[0]; float u0 = e0[1] * q[1]; v0 = v0 + u0; v0 = v0 + e0[2];
+        float v1 = e1[0] * q[0]; float u1 = e1[1] * q[1]; v1 = v1 + u1; v1 = v1 + e1[2];
+        float v2 = e2[0] * q[0]; float u2 = e2[1] * q[1]; v2 = v2 + u2; v2 = v2 + e2[2];
+        float v3 = e3[0] * q[0]; float u3 = e3[1] * q[1]; v3 = v3 + u3; v3 = v3 + e3[2];
+        out |= (v0 < -e0[3]) | (v1 < -e1[3]) | (v2 < -e2[3]) | (v3 < -e3[3]);
+        }}
+        out &= bounded;
+        wp::vec3 d = wp::sub(p, o);
+        float s = side * wp::dot(normal, d);
+        out |= sure & (s > margin);
+        int live = wp::index(shadowed, i) == 0;
+        culled_all += live & out;
+        all |= (unsigned long long)(live & (1 - out)) << k;
+    }}
+    for (int r0 = 0; r0 < total; r0 += {w})
+        empty += ((all >> r0) & {(1 << w) - 1}ull) == 0;
+#else
+    for (int r0 = 0; r0 < total; r0 += {w}) {{
+        const int g = g0 + r0, n = total - r0 < {w} ? total - r0 : {w};
+{cpu}
+        all |= (unsigned long long)keep << r0;
+        culled_all += culled;
+        empty += keep == 0;
+    }}
+#endif
+    return all | ((unsigned long long)culled_all << 48) | ((unsigned long long)empty << 56);
+"""
+
+
+@wp.func_native(_span_snippet(LANES))
+def leaf_cull_span(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32], g0: int,
+                   total: int, b: wp.vec4, e0: wp.vec4, e1: wp.vec4, e2: wp.vec4, e3: wp.vec4, normal: wp.vec3,
+                   o: wp.vec3, side: float, margin: float, bounded: int, sure: int) -> wp.uint64:
+    """:func:`leaf_cull` for receivers ``g0 .. g0 + total - 1`` (``total <= SPAN``) in runs of
+    ``LANES``: the live ones not culled as bits 0-47, how many live ones were culled from bit 48,
+    and how many runs kept none from bit 56."""
     ...
 
 
@@ -209,4 +296,170 @@ def edge_class_scalar(r: wp.vec4, e0: wp.vec4, e1: wp.vec4, e2: wp.vec4, e3: wp.
 def edge_class(r: wp.vec4, ex: wp.vec4, ey: wp.vec4, ec: wp.vec4, em: wp.vec4) -> int:
     """:func:`edge_class_scalar` with the four edges in columns (``ex[k], ey[k], ec[k], em[k]``:
     edge ``k``'s ``nx, ny, c, margin``), all four at once in a 4-wide float vector on the CPU."""
+    ...
+
+
+#: Receivers projected at once by :func:`project_lanes` (one 512-bit vector of float64).
+PROJECT_LANES = 8
+
+
+def _project_snippet(w: int) -> str:
+    lanes = ", ".join(str(k) for k in range(w))
+    return f"""
+#if defined(__CUDA_ARCH__)
+    return start;  // the caller's scalar loop projects them all
+#else
+    typedef double dw __attribute__((ext_vector_type({w})));
+    typedef long lw __attribute__((ext_vector_type({w})));
+    typedef unsigned long uw __attribute__((ext_vector_type({w})));
+    typedef int iw __attribute__((ext_vector_type({w})));
+    typedef float fw __attribute__((ext_vector_type({w})));
+    const double* F = (const double*)wp::address(frames, 0);
+    const uw lane = {{{lanes}}};
+    int i = start;
+    for (; i + {w} <= end; i += {w}) {{
+        float c[{3 * w}];
+        __builtin_memcpy(c, wp::address(positions, i), {12 * w});
+        dw qx, qy, qz;
+        for (int k = 0; k < {w}; ++k) {{
+            qx[k] = (double)c[3 * k]; qy[k] = (double)c[3 * k + 1]; qz[k] = (double)c[3 * k + 2];
+        }}
+        lw face = 0;
+        lw live = -1;
+        if (ortho == 0) {{
+            qx = qx - origin[0]; qy = qy - origin[1]; qz = qz - origin[2];
+            dw best = 0.0;
+            for (int k = 0; k < 3; ++k) {{
+                const double* a = F + 9 * (2 * k) + 6;  // face 2k's depth axis; face 2k + 1 has its negation
+                dw d = a[0] * qx + a[1] * qy + a[2] * qz;  // wp::dot's expression
+                lw up = d > best;
+                best = up ? d : best;
+                face = up ? (lw)(2 * k) : face;
+                dw nd = -d;
+                lw down = nd > best;
+                best = down ? nd : best;
+                face = down ? (lw)(2 * k + 1) : face;
+            }}
+            live = best > 0.0;  // the scalar code's ``best <= 0``: no face
+        }}
+        dw m0x, m0y, m0z, m1x, m1y, m1z, m2x, m2y, m2z;
+        for (int k = 0; k < {w}; ++k) {{
+            const double* m = F + 9 * face[k];
+            m0x[k] = m[0]; m0y[k] = m[1]; m0z[k] = m[2];
+            m1x[k] = m[3]; m1y[k] = m[4]; m1z[k] = m[5];
+            m2x[k] = m[6]; m2y[k] = m[7]; m2z[k] = m[8];
+        }}
+        dw x = m0x * qx + m0y * qy + m0z * qz;
+        dw y = m1x * qx + m1y * qy + m1z * qz;
+        if (ortho == 0) {{
+            dw depth = m2x * qx + m2y * qy + m2z * qz;
+            dw inv = 1.0 / depth;
+            x = x * inv;
+            y = y * inv;
+        }}
+        dw tx = x - lo[0];
+        tx = tx * inv_span[0];
+        tx = tx * 65535.0;
+        dw ty = y - lo[1];
+        ty = ty * inv_span[1];
+        ty = ty * 65535.0;
+        // wp::clamp(t, 0, 65535) = fmin(fmax(0, t), 65535) with C's NaN rules, as Warp writes them
+        const dw zero = 0.0, top = 65535.0;
+        tx = (zero >= tx) ? zero : ((tx == tx) ? tx : zero);
+        tx = (tx <= top) ? tx : top;
+        ty = (zero >= ty) ? zero : ((ty == ty) ? ty : zero);
+        ty = (ty <= top) ? ty : top;
+        uw vx = __builtin_convertvector(__builtin_convertvector(tx, iw), uw);
+        uw vy = __builtin_convertvector(__builtin_convertvector(ty, iw), uw);
+        vx = (vx | (vx << 8)) & 0x00FF00FFul;  vy = (vy | (vy << 8)) & 0x00FF00FFul;
+        vx = (vx | (vx << 4)) & 0x0F0F0F0Ful;  vy = (vy | (vy << 4)) & 0x0F0F0F0Ful;
+        vx = (vx | (vx << 2)) & 0x33333333ul;  vy = (vy | (vy << 2)) & 0x33333333ul;
+        vx = (vx | (vx << 1)) & 0x55555555ul;  vy = (vy | (vy << 1)) & 0x55555555ul;
+        uw code = vx | (vy << 1);
+        uw k64 = ((((uw)face << 32) | code) << (unsigned long)shift) | (lane + (unsigned long)i);
+        const uw none = 0xFFFFFFFFFFFFFFFFul;
+        k64 = live != 0 ? k64 : none;
+        __builtin_memcpy(wp::address(key, i), &k64, {8 * w});
+        fw fx = __builtin_convertvector(x, fw), fy = __builtin_convertvector(y, fw);
+        float* o = (float*)wp::address(xy, i);
+        for (int k = 0; k < {w}; ++k) {{
+            if (live[k] != 0) {{  // the scalar code writes no point for a receiver with no face
+                o[2 * k] = fx[k];
+                o[2 * k + 1] = fy[k];
+            }}
+        }}
+    }}
+    return i;
+#endif
+"""
+
+
+@wp.func_native(_project_snippet(PROJECT_LANES))
+def project_lanes(positions: wp.array[wp.vec3], origin: wp.vec3d, frames: wp.array[wp.mat33d], ortho: int,
+                  lo: wp.vec2d, inv_span: wp.vec2d, shift: wp.uint64, key: wp.array[wp.uint64], xy: wp.array[wp.vec2],
+                  start: int, end: int) -> int:
+    """``forest._project_receiver`` for receivers ``start, start + 1, ...`` in runs of
+    ``PROJECT_LANES`` (float64 vectors, the same operations in the same order); returns the first
+    receiver not projected (fewer than ``PROJECT_LANES`` before ``end`` are left to the caller's
+    scalar loop, and all of them under CUDA)."""
+    ...
+
+
+def _bounds_snippet() -> str:
+    return f"""
+#if defined(__CUDA_ARCH__)
+    return 0;  // the caller's scalar loop
+#else
+    if (end - begin < 8) return 0;
+    typedef float fw __attribute__((ext_vector_type(8)));
+    fw qx, qy, px, py, pz;
+    const float* xq = (const float*)wp::address(xy, begin);
+    const float* pq = (const float*)wp::address(positions, begin);
+{_deinterleave(8)}
+#define WS_MIN(a, b) (((a) <= (b)) ? (a) : (((b) == (b)) ? (b) : (a)))  // wp::min on floats (C's fmin)
+#define WS_MAX(a, b) (((a) >= (b)) ? (a) : (((b) == (b)) ? (b) : (a)))
+    fw x0 = qx, x1 = qx, y0 = qy, y1 = qy, lx = px, ly = py, lz = pz, hx = px, hy = py, hz = pz;
+    int i = begin + 8;
+    while (i < end) {{
+        int j = i + 8 <= end ? i : end - 8;  // the last run overlaps the one before: min and max repeat
+        xq = (const float*)wp::address(xy, j);
+        pq = (const float*)wp::address(positions, j);
+{_deinterleave(8)}
+        x0 = WS_MIN(x0, qx); x1 = WS_MAX(x1, qx); y0 = WS_MIN(y0, qy); y1 = WS_MAX(y1, qy);
+        lx = WS_MIN(lx, px); ly = WS_MIN(ly, py); lz = WS_MIN(lz, pz);
+        hx = WS_MAX(hx, px); hy = WS_MAX(hy, py); hz = WS_MAX(hz, pz);
+        i += 8;
+    }}
+    float r[10];
+    fw* v[10] = {{&x0, &x1, &y0, &y1, &lx, &ly, &lz, &hx, &hy, &hz}};
+    for (int c = 0; c < 10; ++c) {{
+        float m = (*v[c])[0];
+        for (int k = 1; k < 8; ++k) {{
+            float b = (*v[c])[k];
+            m = (c == 0 || c == 2 || (c >= 4 && c < 7)) ? WS_MIN(m, b) : WS_MAX(m, b);
+        }}
+        // equal values have equal bits but for +-0 (and NaNs): there the order of the scalar loop decides
+        if (m == 0.0f || m != m) return 0;
+        r[c] = m;
+    }}
+#undef WS_MIN
+#undef WS_MAX
+    wp::vec4* rp = wp::address(rect, node);
+    *rp = wp::vec4(r[0], r[1], r[2], r[3]);
+    *wp::address(lower, node) = wp::vec3(r[4], r[5], r[6]);
+    *wp::address(upper, node) = wp::vec3(r[7], r[8], r[9]);
+    return 1;
+#endif
+"""
+
+
+@wp.func_native(_bounds_snippet())
+def leaf_bounds_lanes(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], begin: int, end: int, node: int,
+                      rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3]) -> int:
+    """``forest.leaf_bounds_kernel``'s bounds of receivers ``begin .. end - 1`` written at
+    ``node``, 8 receivers at a time in float vectors; 0 (nothing written) where the caller's
+    scalar loop must make them: fewer than 8 receivers, a bound that is zero (``-0`` and ``+0``
+    compare equal, and which one the scalar loop keeps depends on its order) or NaN, and under CUDA.
+    Any other bound is the scalar loop's to the bit: min and max pick one of their operands, and
+    equal nonzero floats are the same bits."""
     ...
