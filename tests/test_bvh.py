@@ -325,3 +325,59 @@ def test_vector_entry_mask_equals_the_scalar_slab_test(rng):
     got = out.numpy()
     assert np.array_equal(got, want)
     assert 0 < np.count_nonzero(got) < got.size
+
+
+def _packet_prims_kernel():
+    import warp as wp
+
+    @wp.kernel(enable_backward=False)
+    def packet_prims_kernel(pbox: wp.array[bvh.PrimBox], rays: wp.array[wp.float32], masks: wp.array[wp.uint32],
+                            max_t: float, got: wp.array2d[wp.uint32], want: wp.array2d[wp.uint32]):
+        g, c = wp.tid()
+        base = g * bvh.RAY_BLOCK
+        m = masks[g]
+        got[g, c] = bvh._packet_prims(pbox, c, rays, base, m, max_t)
+        ref = wp.uint32(0)
+        for j in range(bvh.PACKET):
+            if (m >> wp.uint32(j)) & wp.uint32(1) != wp.uint32(0):
+                p = wp.vec3(rays[base + j], rays[base + bvh.PACKET + j], rays[base + 2 * bvh.PACKET + j])
+                ix = rays[base + 3 * bvh.PACKET + j]
+                iy = rays[base + 4 * bvh.PACKET + j]
+                iz = rays[base + 5 * bvh.PACKET + j]
+                if bvh._prim_met(pbox[c], p, ix, iy, iz, max_t):
+                    ref = ref | (wp.uint32(1) << wp.uint32(j))
+        want[g, c] = ref
+
+    return packet_prims_kernel
+
+
+@pytest.mark.parametrize("max_t", [1.0, 1.0e30])
+def test_packet_prim_mask_equals_the_scalar_box_test(rng, max_t):
+    """A packet's primitive-box test, 8 segments at a time (``bvh._packet_prims``, segments by column in
+    ``RAY_BLOCK``s), gives bit for bit the scalar test of each segment (``_prim_met``, what the walk
+    and the shafts use): every lane of every group of 8, masks with empty groups, single bits and
+    all bits, directions with zero components (``inverse_direction``'s 1e30), starts inside boxes."""
+    import warp as wp
+
+    groups, prims, n = 24, 40, bvh.PACKET
+    lo = rng.uniform(-1, 1, (prims, 3))
+    pbox = np.concatenate([lo, lo + rng.uniform(0, 0.6, (prims, 3))], 1).astype(np.float32)
+    p = rng.uniform(-1.3, 1.3, (groups, n, 3))
+    p[0, :8] = (pbox[:8, :3] + pbox[:8, 3:]) / 2  # starting inside boxes
+    d = rng.normal(size=(groups, n, 3))
+    d[:, ::5, rng.integers(0, 3)] = 0.0
+    d[:, ::7] *= [0, 1, 0]
+    inv = np.where(np.abs(d) > 1e-30, 1.0 / np.where(d == 0, 1, d), 1e30)
+    block = np.concatenate([p.transpose(0, 2, 1), inv.transpose(0, 2, 1)], 1).astype(np.float32)  # (groups, 6, n)
+    masks = rng.integers(0, 2**32, groups, dtype=np.uint64).astype(np.uint32)
+    masks[:4] = [0, 0xFFFFFFFF, 0x00FF00FF, 0xFF000000]
+    masks[4:8] = [1, 1 << 31, 1 << 8, 0x0000FF00]
+    got = wp.zeros((groups, prims), dtype=wp.uint32)
+    want = wp.zeros((groups, prims), dtype=wp.uint32)
+    wp.launch(_packet_prims_kernel(), dim=(groups, prims), inputs=[wp.array(pbox, dtype=bvh.PrimBox),
+              wp.array(block.reshape(-1), dtype=wp.float32), wp.array(masks, dtype=wp.uint32), float(max_t)],
+              outputs=[got, want])
+    g, w = got.numpy(), want.numpy()
+    assert np.array_equal(g, w)
+    assert np.all(g & ~masks[:, None] == 0)
+    assert 0.1 < np.count_nonzero(w) / w.size < 0.9  # boxes both met and missed

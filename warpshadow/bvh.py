@@ -20,7 +20,9 @@ scalar code; the scalar test under CUDA), as are box gathers (:func:`overlap_mas
 Leaves list primitives in BVH order, each
 with its own box (one 6-float record, ``PrimBox``), tested before the predicate.
 Packets (:func:`make_packet_any_hit`): up to 32 segments walk the tree together, each node loaded
-once for all of them and each segment slab-tested against its entries in vectors; a segment
+once for all of them and each segment slab-tested against its entries in vectors, and in a leaf
+each primitive's box tested against 8 of the segments at once (they are stored by column,
+:data:`RAY_BLOCK`); a segment
 tests exactly the nodes and primitives its own walk would reach, in the same order, up to its
 first hit (the same depth-first order, restricted to the nodes it meets). Shafts
 (:func:`make_shaft_any_hit`): the same for up to 32 segments from one start, a receiver's soft
@@ -49,12 +51,17 @@ A packet's primitive boxes by the signs' planes and compare-and-select (:func:`_
 walk's) rather than ``slab_enter`` (both planes, NaN-safe min/max): soup hard 1.29x, tree hard
 1.19x, city vertices hard 1.12x, city and cornell hard even (in-process A/B, one thread, two orders).
 Shafts of a soft receiver's samples (raycast, in-process A/B, one locked run): blobs soft 188.9 ->
-125.6 ms at one thread (Embree 0.59x -> 0.88x), city vertices soft 130.3 -> 101.5 ms.
+125.6 ms at one thread (Embree 0.59x -> 0.88x), city vertices soft 130.3 -> 101.5 ms. A packet's
+primitive boxes against 8 segments at once (:func:`_make_packet_prims`): city vertices hard 1.07x,
+soup hard 1.14x, tree hard 1.05x at one thread, 1.08-1.14x at two.
 Not kept: a leaf's four primitive boxes in one vector test, loaded from their records (0.91-1.06x);
 entries taken nearest first by a sorting network on their entry distances (0.67-0.74x); packets and
 shafts prefetching every entry they take before walking any (nodes and leaves: city vertices hard
 0.94-1.20x, soup and tree hard 0.94-0.96x, soft rows 0.86-0.96x; nodes alone no gain); a hard
-group's packet to a point light walked from the light as a shaft (0.97-1.03x, in-process A/B).
+group's packet to a point light walked from the light as a shaft (0.97-1.03x, in-process A/B);
+a shaft's primitive boxes against 8 segments at once, as packets do (city vertices soft 1.27-1.33x,
+but tree and blobs soft 0.91x; above 8 segments only, blobs 0.95x), and a shaft's inverse
+directions by column (tree soft 0.95x, blobs 0.97x: the node tests read three lines, not one).
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
@@ -69,9 +76,9 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["BINS", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap", "empty_nodes",
-           "bit_count", "leaf_range", "make_any_hit", "make_packet_any_hit", "make_shaft_any_hit", "overlap_mask",
-           "morton_order", "incoherent", "spread3"]
+__all__ = ["BINS", "PACKET", "RAY_BLOCK", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap",
+           "empty_nodes", "bit_count", "leaf_range", "make_any_hit", "make_packet_any_hit", "make_shaft_any_hit",
+           "overlap_mask", "morton_order", "incoherent", "put_ray", "spread3"]
 
 #: SAH bins per axis.
 BINS = 16
@@ -84,9 +91,6 @@ LEAF_SIZE = 4
 GREEDY_COLLAPSE = True
 #: Whether a leaf tests each primitive's own box before the predicate.
 PRIM_BOXES = True
-#: Whether a packet's segments test a primitive box by the signs' planes with compare-and-select
-#: (:func:`_prim_met`, as the walk does) rather than by :func:`slab_enter`.
-PACKET_FAST_PRIM = True
 #: Whether a node's entries are slab-tested together in ``WIDTH``-wide vectors (:func:`_make_entry_mask`).
 SIMD_ENTRIES = True
 #: Deepest traversal stack; a ``w``-wide tree ``d`` levels deep needs at most ``(w - 1) d + 1`` slots.
@@ -735,30 +739,45 @@ def make_any_hit(prim_test, translucent: bool, simd: bool | None = None):
     return query
 
 
-#: A segment of a packet (:func:`make_packet_any_hit`): its start ``p.xyz`` and ``1 / d`` per axis.
-RayRec = wp.types.vector(length=6, dtype=wp.float32)
-PACKET = 32  #: most segments in a packet (one bit each of a ``uint32``)
+#: Most segments in a packet or shaft (one bit each of a ``uint32``).
+PACKET = 32
+#: A packet's segments (:func:`make_packet_any_hit`) in a flat float32 array, ``RAY_BLOCK`` floats
+#: from the packet's ``base`` on, by column: ``x[PACKET], y[PACKET], z[PACKET]`` (the starts), then
+#: ``1 / d`` per axis, ``ix[PACKET], iy[PACKET], iz[PACKET]`` (:func:`put_ray` writes one), so that
+#: a primitive box is tested against 8 segments at once from contiguous loads (:func:`_packet_prims`).
+RAY_BLOCK = 6 * PACKET
 NodeMasks = wp.types.vector(length=WIDTH, dtype=wp.uint32)
 _MaskStack = wp.types.vector(length=STACK, dtype=wp.uint32)
 
 
+@wp.func
+def put_ray(rays: wp.array[wp.float32], base: int, j: int, p: wp.vec3, inv: wp.vec3):
+    """Segment ``j`` of the packet at ``rays[base:base + RAY_BLOCK]``: its start ``p`` and ``1 / d``."""
+    rays[base + j] = p[0]
+    rays[base + PACKET + j] = p[1]
+    rays[base + 2 * PACKET + j] = p[2]
+    rays[base + 3 * PACKET + j] = inv[0]
+    rays[base + 4 * PACKET + j] = inv[1]
+    rays[base + 5 * PACKET + j] = inv[2]
+
+
 def _make_packet_entries():
-    w = WIDTH
+    w, n = WIDTH, PACKET
     snippet = f"""
     const float* r = (const float*)wp::address(box, node);
+    const float* q = (const float*)wp::address(rays, base);
     wp::vec_t<{w}, wp::uint32> out;
 #if defined(__CUDA_ARCH__)
     for (int k = 0; k < {w}; ++k) out.c[k] = 0;
-    for (int j = 0; j < 32; ++j) {{
+    for (int j = 0; j < {n}; ++j) {{
         if (!((m >> j) & 1u)) continue;
-        const float* q = (const float*)wp::address(rays, first + j);
         for (int k = 0; k < {w}; ++k) {{
             float t_in = 0.0f, t_out = max_t;
             for (int a = 0; a < 3; ++a) {{
-                float lo = r[a * {w} + k], hi = r[(a + 3) * {w} + k];
-                float n = q[3 + a] >= 0.0f ? lo : hi, f = q[3 + a] >= 0.0f ? hi : lo;
-                t_in = fmaxf(t_in, (n - q[a]) * q[3 + a]);
-                t_out = fminf(t_out, (f - q[a]) * q[3 + a]);
+                float lo = r[a * {w} + k], hi = r[(a + 3) * {w} + k], iv = q[(3 + a) * {n} + j];
+                float nr = iv >= 0.0f ? lo : hi, f = iv >= 0.0f ? hi : lo;
+                t_in = fmaxf(t_in, (nr - q[a * {n} + j]) * iv);
+                t_out = fminf(t_out, (f - q[a * {n} + j]) * iv);
             }}
             if (t_in <= t_out) out.c[k] |= 1u << j;
         }}
@@ -771,16 +790,16 @@ def _make_packet_entries():
     while (mm) {{
         int j = __builtin_ctz(mm);
         mm &= mm - 1u;
-        const float* q = (const float*)wp::address(rays, first + j);
-        float ix = q[3], iy = q[4], iz = q[5];
+        float px = q[j], py = q[{n} + j], pz = q[{2 * n} + j];
+        float ix = q[{3 * n} + j], iy = q[{4 * n} + j], iz = q[{5 * n} + j];
         fw nx = ix >= 0.0f ? lx : hx, fx = ix >= 0.0f ? hx : lx;
         fw ny = iy >= 0.0f ? ly : hy, fy = iy >= 0.0f ? hy : ly;
         fw nz = iz >= 0.0f ? lz : hz, fz = iz >= 0.0f ? hz : lz;
-        fw a = (nx - q[0]) * ix, b = (ny - q[1]) * iy, c = (nz - q[2]) * iz;
+        fw a = (nx - px) * ix, b = (ny - py) * iy, c = (nz - pz) * iz;
         fw t_in = a > b ? a : b;
         fw t_c = c > zero ? c : zero;
         t_in = t_in > t_c ? t_in : t_c;
-        a = (fx - q[0]) * ix; b = (fy - q[1]) * iy; c = (fz - q[2]) * iz;
+        a = (fx - px) * ix; b = (fy - py) * iy; c = (fz - pz) * iz;
         fw t_out = a < b ? a : b;
         fw t_f = c < far ? c : far;
         t_out = t_out < t_f ? t_out : t_f;
@@ -793,7 +812,7 @@ def _make_packet_entries():
 """
 
     @wp.func_native(snippet)
-    def packet_entries(box: wp.array[NodeBoxes], node: int, rays: wp.array[RayRec], first: int, m: wp.uint32,
+    def packet_entries(box: wp.array[NodeBoxes], node: int, rays: wp.array[wp.float32], base: int, m: wp.uint32,
                        max_t: float) -> NodeMasks:
         ...
 
@@ -801,6 +820,77 @@ def _make_packet_entries():
 
 
 _packet_entries = _make_packet_entries()
+
+
+def _make_packet_prims():
+    """``packet_prims(pbox, c, rays, base, m, max_t) -> uint32``: the bits of ``m`` whose packet
+    segments (``rays`` at ``base``, :data:`RAY_BLOCK`) meet the primitive box ``pbox[c]``, 8
+    segments at a time in float vectors on the CPU (a group of 8 with no bit in ``m`` skipped), one
+    at a time under CUDA. The values, and the order of their max / min, are :func:`_prim_met`'s, so
+    the answers are its answers. Against :func:`_prim_met` per segment in the packet's loop (which
+    branched on each): city vertices hard 1.07x, soup hard 1.14x, tree hard 1.05x (one thread,
+    in-process A/B). The same test in shafts lost on tree and blobs soft (0.91x), not kept."""
+    n = PACKET
+    snippet = f"""
+    const float* b = (const float*)wp::address(pbox, c);
+    const float* q = (const float*)wp::address(rays, base);
+#if defined(__CUDA_ARCH__)
+    wp::uint32 out = 0;
+    for (int j = 0; j < {n}; ++j) {{
+        if (!((m >> j) & 1u)) continue;
+        float ix = q[{3 * n} + j], iy = q[{4 * n} + j], iz = q[{5 * n} + j];
+        float ax = (ix >= 0.0f ? b[0] : b[3]) - q[j], ay = (iy >= 0.0f ? b[1] : b[4]) - q[{n} + j];
+        float az = (iz >= 0.0f ? b[2] : b[5]) - q[{2 * n} + j];
+        float fx = (ix >= 0.0f ? b[3] : b[0]) - q[j], fy = (iy >= 0.0f ? b[4] : b[1]) - q[{n} + j];
+        float fz = (iz >= 0.0f ? b[5] : b[2]) - q[{2 * n} + j];
+        float t_in = fmaxf(fmaxf(ax * ix, ay * iy), fmaxf(az * iz, 0.0f));
+        float t_out = fminf(fminf(fx * ix, fy * iy), fminf(fz * iz, max_t));
+        if (t_in <= t_out) out |= 1u << j;
+    }}
+    return out;
+#else
+    typedef float f8 __attribute__((ext_vector_type(8)));
+    typedef int i8 __attribute__((ext_vector_type(8)));
+    f8 zero = 0.0f, far = max_t;
+    f8 lx = b[0], ly = b[1], lz = b[2], hx = b[3], hy = b[4], hz = b[5];
+    wp::uint32 out = 0;
+    for (int h = 0; h < {n // 8}; ++h) {{
+        if (!((m >> (8 * h)) & 0xFFu)) continue;
+        f8 px, py, pz, ix, iy, iz;
+        __builtin_memcpy(&px, q + 8 * h, 32);
+        __builtin_memcpy(&py, q + {n} + 8 * h, 32);
+        __builtin_memcpy(&pz, q + {2 * n} + 8 * h, 32);
+        __builtin_memcpy(&ix, q + {3 * n} + 8 * h, 32);
+        __builtin_memcpy(&iy, q + {4 * n} + 8 * h, 32);
+        __builtin_memcpy(&iz, q + {5 * n} + 8 * h, 32);
+        f8 u = ((ix >= zero ? lx : hx) - px) * ix, v = ((iy >= zero ? ly : hy) - py) * iy;
+        f8 w = ((iz >= zero ? lz : hz) - pz) * iz;
+        f8 t_in = u > v ? u : v;
+        f8 t_c = w > zero ? w : zero;
+        t_in = t_in > t_c ? t_in : t_c;
+        u = ((ix >= zero ? hx : lx) - px) * ix; v = ((iy >= zero ? hy : ly) - py) * iy;
+        w = ((iz >= zero ? hz : lz) - pz) * iz;
+        f8 t_out = u < v ? u : v;
+        f8 t_f = w < far ? w : far;
+        t_out = t_out < t_f ? t_out : t_f;
+        i8 hit = t_in <= t_out;
+        wp::uint32 bits = (hit[0] & 1) | (hit[1] & 2) | (hit[2] & 4) | (hit[3] & 8) | (hit[4] & 16) | (hit[5] & 32)
+                          | (hit[6] & 64) | (hit[7] & 128);
+        out |= bits << (8 * h);
+    }}
+    return out & m;
+#endif
+"""
+
+    @wp.func_native(snippet)
+    def packet_prims(pbox: wp.array[PrimBox], c: int, rays: wp.array[wp.float32], base: int, m: wp.uint32,
+                     max_t: float) -> wp.uint32:
+        ...
+
+    return packet_prims
+
+
+_packet_prims = _make_packet_prims()
 
 
 @wp.func_native("""
@@ -829,24 +919,24 @@ def _prim_met(pb: PrimBox, p: wp.vec3, ix: float, iy: float, iz: float, max_t: f
 
 
 def make_packet_any_hit(prim_test):
-    """``packet(nodes, rays, first, count, s, max_t, verts, normals) -> uint32``: whether each of
-    up to ``PACKET`` opaque segments from ``rays[first + j]``'s start to ``s`` (``RayRec``: start
-    and inverse direction; ``t`` in ``[0, max_t]``) meets a primitive that ``prim_test(p, s, c,
+    """``packet(nodes, rays, base, count, s, max_t, verts, normals) -> uint32``: whether each of
+    up to ``PACKET`` opaque segments ``j`` (start and ``1 / d`` in ``rays`` at ``base``, see
+    :data:`RAY_BLOCK`; ``t`` in ``[0, max_t]``) towards ``s`` meets a primitive that ``prim_test(p, s, c,
     verts, normals)`` accepts, bit ``j``. The packet walks the tree once: a node is loaded once
     for all its segments, each of which is slab-tested against its entries
-    (``_packet_entries``), and a child is taken with the segments that meet it, so every segment
-    tests exactly the nodes and primitives its own walk would reach before its first hit (a
-    blocked segment leaves the packet)."""
-    fast_prim = PACKET_FAST_PRIM
+    (``_packet_entries``), and a child is taken with the segments that meet it; in a leaf each
+    primitive's box is tested against its segments 8 at a time (``_packet_prims``), and only those
+    that meet it call ``prim_test``. So every segment tests exactly the nodes and primitives its own
+    walk would reach before its first hit (a blocked segment leaves the packet)."""
 
     @wp.func
-    def packet(nodes: BvhNodes, rays: wp.array[RayRec], first: int, count: int, s: wp.vec3, max_t: float,
+    def packet(nodes: BvhNodes, rays: wp.array[wp.float32], base: int, count: int, s: wp.vec3, max_t: float,
                verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]) -> wp.uint32:
         done = wp.uint32(0)
         sn = _Stack()
         sm = _MaskStack()
         sn[0] = 0
-        sm[0] = wp.uint32(0xFFFFFFFF) >> wp.uint32(32 - count)
+        sm[0] = ~wp.uint32(0) >> wp.uint32(32 - count)
         top = int(1)
         while top > 0:
             top -= 1
@@ -854,7 +944,7 @@ def make_packet_any_hit(prim_test):
             m = sm[top] & ~done
             if m == wp.uint32(0):
                 continue
-            child = _packet_entries(nodes.box, node, rays, first, m, max_t)
+            child = _packet_entries(nodes.box, node, rays, base, m, max_t)
             refs = nodes.ref[node]
             for k in range(wp.static(WIDTH)):
                 cm = child[k]
@@ -868,20 +958,14 @@ def make_packet_any_hit(prim_test):
                     continue
                 span = leaf_range(r)
                 for c in range(span[0], span[1]):
-                    pb = nodes.pbox[c]
-                    lo = wp.vec3(pb[0], pb[1], pb[2])
-                    hi = wp.vec3(pb[3], pb[4], pb[5])
                     left = cm & ~done
+                    if left == wp.uint32(0):
+                        break
+                    left = _packet_prims(nodes.pbox, c, rays, base, left, max_t)
                     while left != wp.uint32(0):
                         j = lowest_bit(left)
                         left = left & (left - wp.uint32(1))
-                        q = rays[first + j]
-                        p = wp.vec3(q[0], q[1], q[2])
-                        if wp.static(fast_prim):
-                            if not _prim_met(pb, p, q[3], q[4], q[5], max_t):
-                                continue
-                        elif slab_enter(lo, hi, p, wp.vec3(q[3], q[4], q[5]), max_t) < 0.0:
-                            continue
+                        p = wp.vec3(rays[base + j], rays[base + PACKET + j], rays[base + 2 * PACKET + j])
                         if prim_test(p, s, c, verts, normals):
                             done = done | (wp.uint32(1) << wp.uint32(j))
         return done

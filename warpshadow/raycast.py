@@ -18,7 +18,9 @@ pay on a scene at all (casters crowding the shadow rays), a short timed probe sw
 (at its first run already where most of that run's lists overflow).
 A hard group whose list overflowed (or that takes no list) walks the BVH as one packet of its
 opaque segments (``bvh.make_packet_any_hit``: each node loaded once for the group; city vertices
-hard 1.19x, soup hard 1.12-1.22x); translucent casters go segment by segment. Likewise an
+hard 1.19x, soup hard 1.12-1.22x; a leaf's primitive boxes tested 8 segments at a time, which needs
+the segments by column in ``rays``, one ``bvh.RAY_BLOCK`` a group: 1.05-1.14x more); translucent
+casters go segment by segment. Likewise an
 area-light receiver whose list overflowed walks the BVH with its samples 32 at a time, as shafts
 from its position (``bvh.make_shaft_any_hit``; opaque casters): blobs soft 1.50x, city vertices
 soft 1.20-1.28x, tree soft 1.10x (one thread). A shaft's samples first test the last blocker of the
@@ -51,9 +53,9 @@ import warp as wp
 from . import parallel
 from .bvh import STACK as _GATHER_STACK
 from .bvh import WIDTH as BVH_WIDTH
-from .bvh import (PACKET, BvhNodes, RayRec, SegmentBvh, boxes_overlap, empty_nodes, incoherent, inverse_direction,
+from .bvh import (PACKET, RAY_BLOCK, BvhNodes, SegmentBvh, boxes_overlap, empty_nodes, incoherent, inverse_direction,
                   bit_count, leaf_range, make_any_hit, make_packet_any_hit, make_shaft_any_hit, morton_order,
-                  overlap_mask)
+                  overlap_mask, put_ray)
 from .geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from .lights import Light
 from .receivers import Receivers
@@ -296,7 +298,7 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
         receivers: wp.array[wp.vec3], samples: wp.array[wp.vec3], light: AreaLightBounds, poly: wp.array[wp.vec3],
         scene_center: wp.vec3, scene_radius: float, max_visits: int,
         bits: wp.array2d[wp.uint32], visibility: wp.array[wp.float32], gathered: wp.array[wp.int32],
-        cached: wp.array[wp.int32], rays: wp.array[RayRec],
+        cached: wp.array[wp.int32], rays: wp.array[wp.float32],
     ):
         g = base + wp.tid()
         first = g * group
@@ -330,9 +332,8 @@ def _make_visibility_kernel(directional: bool, translucent: bool, brute_force: b
                     d = s
                     if wp.static(not directional):
                         d = s - p
-                    inv = inverse_direction(d)
-                    rays[i] = RayRec(p[0], p[1], p[2], inv[0], inv[1], inv[2])
-                blocked = packet(bvh, rays, first, last - first, s, max_t, verts, normals)
+                    put_ray(rays, g * RAY_BLOCK, i - first, p, inverse_direction(d))
+                blocked = packet(bvh, rays, g * RAY_BLOCK, last - first, s, max_t, verts, normals)
                 for i in range(first, last):
                     b = (blocked >> wp.uint32(i - first)) & wp.uint32(1)
                     bits[i, 0] = b
@@ -564,7 +565,7 @@ def _run(
     vis = wp.ones(n, dtype=wp.float32, device=device)
     gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
     cached = wp.zeros(launches, dtype=wp.int32, device=device)
-    rays = wp.empty(n if hard else 0, dtype=RayRec, device=device)  # the packets' segments
+    rays = wp.empty(launches * RAY_BLOCK if hard else 0, dtype=wp.float32, device=device)  # the packets' segments
     outputs = [bits, vis, gathered, cached, rays]
     if geo.count and n:
         positions = receivers.positions
