@@ -33,7 +33,8 @@ Refit: the boxes recomputed bottom-up from new caster boxes, the topology kept
 Measured (bench/raycast.py rows soup and blobs, one-thread CPU time against Embree in the same
 run, a shared 2-core machine): 4-wide traced 1.5-2x faster than 2-wide; the sign-picked slab planes
 1.3-1.4x faster than min/max of both; per-primitive boxes 1.2-1.4x; leaf sizes 1-8 and 8-32 bins
-within the noise (4 and 16 kept); visiting the nearest child first paid nothing for any-hit rays,
+within the noise (4 and 16 kept; re-measured with vector node tests, packets and shafts: leaf size
+3 pays on the soft rows, see ``LEAF_SIZE``, and 32 bins still 1.00-1.01x); visiting the nearest child first paid nothing for any-hit rays,
 nor did branch-free pushes. Later (in-process A/B runs, one thread, bits equal; soup, blobs, city
 vertices, tree): the walk per octant 1.04-1.29x on hard rows, even on soft ones; primitive boxes by
 octant planes 1.03-1.10x; compare-and-select for min/max 1.03-1.14x; greedy collapse 1.01-1.03x;
@@ -85,8 +86,9 @@ BINS = 16
 #: Children per node (4 traced 1.5-2x faster than 2 on the bench's soup and blobs, one run each;
 #: with the entries tested in vectors 8 traced faster than 4 on the crowded rows, see above).
 WIDTH = 8
-#: Primitives per leaf.
-LEAF_SIZE = 4
+#: Primitives per leaf (3 against 4, in-process A/B, one thread: tree soft 1.10-1.21x, blobs soft
+#: 1.01-1.02x, hard packets and list rows 0.96-1.08x, noise; 2: soft 1.08-1.12x but hard 0.94-0.97x).
+LEAF_SIZE = 3
 #: Whether wide nodes are filled greedily (:func:`_collapse_greedy`) rather than two binary levels each.
 GREEDY_COLLAPSE = True
 #: Whether a leaf tests each primitive's own box before the predicate.
