@@ -357,8 +357,6 @@ def test_shadows_dispatch_and_errors(rng):
 def test_lists_probe_stops_at_its_first_run_where_lists_overflow(rng, monkeypatch, crowded):
     # crowded: scattered receivers under a dense soup, every group's list overflows, so the probe
     # must choose rays after one launch; sparse: a few small casters, lists hold, the probe times on
-    import warp as wp
-
     n = 3000 if crowded else 6
     pts, idx = random_soup(rng, n, spread=1.0, size=0.25 if crowded else 0.05)
     scene = ws.Scene.from_arrays(pts, idx)
@@ -367,24 +365,27 @@ def test_lists_probe_stops_at_its_first_run_where_lists_overflow(rng, monkeypatc
     else:
         g = np.linspace(-1.5, 1.5, 46)
         rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [-1.4], g), -1).reshape(-1, 3))
-    real_launch, real_probe = wp.launch, rc._probe_lists
-    launches, picks = [], []
+    real_run, real_probe = rc._probe_run, rc._probe_lists
+    launches, picks, starts = [], [], []
 
     def probe(*a, **k):
-        monkeypatch.setattr(wp, "launch", lambda *x, **y: (launches.append(1), real_launch(*x, **y))[1])
-        try:
-            picks.append(real_probe(*a, **k))
-        finally:
-            monkeypatch.setattr(wp, "launch", real_launch)
+        picks.append(real_probe(*a, **k))
         return picks[-1]
 
+    def run(cmd, start, budget_index, budget):  # each timed run of the probe (a replayed launch)
+        launches.append(budget)
+        starts.append(start)
+        real_run(cmd, start, budget_index, budget)
+
     monkeypatch.setattr(rc, "_probe_lists", probe)
+    monkeypatch.setattr(rc, "_probe_run", run)
     a = raycast(scene, rec, LIGHTS["point"], threads=1)
     _assert_same(a, raycast_oracle(scene, rec, LIGHTS["point"]))
     if crowded:
-        assert picks == [False] and len(launches) == 1
+        assert picks == [False] and len(launches) == 1 and launches[0] > 0
     else:
         assert len(launches) >= 6  # both ways timed at three places at least
+        assert set(launches[:6]) == {0, rc.HARD_GATHER_VISITS} and len(set(starts)) >= 3  # (the replay's budget and start)
 
 
 @pytest.mark.parametrize("light_name", ["point", "directional"])

@@ -484,6 +484,14 @@ def _light_bounds(light: Light, pts: np.ndarray, scale: float, device: str) -> t
     return bounds, wp.array(poly.astype(np.float32), dtype=wp.vec3, device=device)
 
 
+def _probe_run(cmd, start: int, budget_index: int, budget: int) -> None:
+    """One timed run of the lists probe: the recorded launch ``cmd`` from group ``start`` with
+    ``budget`` boxes to gather from (0: no lists), the kernel's argument ``budget_index``."""
+    cmd.set_param_at_index(0, start)
+    cmd.set_param_at_index(budget_index, budget)
+    cmd.launch()
+
+
 def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str, visits: int) -> bool:
     """Whether candidate lists (gathered looking at up to ``visits`` boxes) pay on this scene and
     light. Runs of 1/512 of the launches, at spread-out places taken in a scrambled order, are
@@ -496,6 +504,9 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
     # ones timed too noisily (cornell hard, 6144 groups: the 1.7x slower arm was picked 3 times in 10
     # with runs of 12); short calls keep short runs (city-vertices hard, 556 groups: lists cost 1.8x)
     block = max(1, launches // 512, min(32, launches // 192))
+    # one launch recorded and replayed with its start and budget changed: packing every argument
+    # anew cost about 26 us a run (38 against 12 us for a one-group run; up to 16 runs)
+    cmd = wp.launch(kernel, dim=block, inputs=[0, *inputs, visits], outputs=outputs, device=device, record_cmd=True)
     spent = [0.0, 0.0]
     for k, place in enumerate((0, 5, 2, 7, 4, 1, 6, 3)):
         # the arm run second at a place finds its receivers and nodes in cache: alternate the first
@@ -505,7 +516,7 @@ def _probe_lists(kernel, launches: int, inputs: list, outputs: list, device: str
             # otherwise decide the choice (the trial launches run on the calling thread)
             t0 = time.thread_time()
             start = (launches - block) * place // 7
-            wp.launch(kernel, dim=block, inputs=[start, *inputs, budget], outputs=outputs, device=device)
+            _probe_run(cmd, start, len(inputs) + 1, budget)
             spent[arm] += time.thread_time() - t0
             if k == 0 and arm == 0:
                 # where most lists overflow, the threads gather and then walk the BVH all the same:
