@@ -385,7 +385,8 @@ def test_lists_probe_stops_at_its_first_run_where_lists_overflow(rng, monkeypatc
         assert picks == [False] and len(launches) == 1 and launches[0] > 0
     else:
         assert len(launches) >= 6  # both ways timed at three places at least
-        assert set(launches[:6]) == {0, rc.HARD_GATHER_VISITS} and len(set(starts)) >= 3  # (the replay's budget and start)
+        # the replayed runs' budgets (both ways) and starts (three places at least)
+        assert set(launches[:6]) == {0, rc.HARD_GATHER_VISITS} and len(set(starts)) >= 3
 
 
 @pytest.mark.parametrize("light_name", ["point", "directional"])

@@ -34,10 +34,11 @@ Measured (bench/raycast.py rows soup and blobs, one-thread CPU time against Embr
 run, a shared 2-core machine): 4-wide traced 1.5-2x faster than 2-wide; the sign-picked slab planes
 1.3-1.4x faster than min/max of both; per-primitive boxes 1.2-1.4x; leaf sizes 1-8 and 8-32 bins
 within the noise (4 and 16 kept; re-measured with vector node tests, packets and shafts: leaf size
-3 pays on the soft rows, see ``LEAF_SIZE``, and 32 bins still 1.00-1.01x); visiting the nearest child first paid nothing for any-hit rays,
-nor did branch-free pushes. Later (in-process A/B runs, one thread, bits equal; soup, blobs, city
-vertices, tree): the walk per octant 1.04-1.29x on hard rows, even on soft ones; primitive boxes by
-octant planes 1.03-1.10x; compare-and-select for min/max 1.03-1.14x; greedy collapse 1.01-1.03x;
+3 pays on the soft rows, see ``LEAF_SIZE``, and 32 bins still 1.00-1.01x); visiting the nearest
+child first paid nothing for any-hit rays, nor did branch-free pushes. Later (in-process A/B runs,
+one thread, bits equal; soup, blobs, city vertices, tree): the walk per octant 1.04-1.29x on hard
+rows, even on soft ones; primitive boxes by octant planes 1.03-1.10x; compare-and-select for min/max
+1.03-1.14x; greedy collapse 1.01-1.03x;
 dropped: 8-wide nodes 0.90-0.97x (the walk alone, two runs), a node's boxes and refs in one
 128-byte row 1.00x (two processes in turn), starting each segment from a cut through the tree below
 the nodes its thread's sweep meets (4-16 entries: 0.70-0.99x, 1.14x on city vertices soft).
