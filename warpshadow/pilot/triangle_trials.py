@@ -1,0 +1,157 @@
+"""The trials of a candidate whose work is per triangle (HPC): its receivers' part, a screen and two
+runs on disjoint triangle parts cast into one session, fitted as ``R + a T^k``; a mixin of
+:class:`~warpshadow.pilot.Pilot`."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..scene import Scene
+from .parts import _stage_seconds, _subset
+from .rules import PER_TRIANGLE_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER, WARMUP_RECEIVERS
+
+
+class TriangleTrials:
+    """Per-triangle trials of :class:`~warpshadow.pilot.Pilot` (which holds the state they use)."""
+
+    def _triangle_take(self, twin: Scene, first: bool = False) -> int:
+        """Triangles of HPC's pilot run (``first``: its first run, a ``TRIANGLE_GROWTH``-th of that)."""
+        share = self.config.pilot_fraction / (TRIANGLE_GROWTH if first else 1)
+        return max(self.config.min_triangles, int(np.ceil(len(twin.caster_ids()) * share)))
+
+    def _keep_triangle_part(self, method: str, sel: np.ndarray, res) -> None:
+        """A run on all receivers with the casters ``sel``: where ``method`` is picked its bits are
+        ORed into the answer (a sample is blocked by all the casters iff by some part of them) and
+        its final run takes only the other casters."""
+        if res.blocked_bits is not None:
+            self.triangle_parts.setdefault(method, []).append((sel, res))
+            self.kept_triangles[method] = self.kept_triangles.get(method, 0.0) + self.last_wall
+
+    def _triangle_run(self, method: str, twin: Scene, sel: np.ndarray):
+        """HPC on all receivers with the casters ``sel``: ``(seconds, result, receivers' part)``, the
+        receivers' part from the per-triangle stages the run reports (their share of its wall time:
+        their wall seconds taken from a CPU time left it at 0 under load, and HPC 1.3-4x too high),
+        else timed once in a run with no triangles (an injected clock: stage times are wall
+        seconds)."""
+        from ..hpc import HpcSession
+
+        tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
+        session = self.sessions.setdefault(method, HpcSession()) if method == "hpc" else None
+        # (with a session, once: a repeat would cast the same triangles into masks they filled)
+        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris, session=session),
+                               repeat=session is None)
+        self._charge(self.last_total)
+        self.floor = min(self.floor, t_s)
+        cast = (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
+                if self.config.timer is None else None)
+        if cast is not None or len(sel) == len(twin.caster_ids()):  # (the whole problem: no split needed)
+            return t_s, res, t_s - (cast or 0.0)
+        if ("receivers' part", method) not in self.memo:
+            t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
+            self._charge(self.last_total)
+            self.memo[("receivers' part", method)] = min(t_r, t_s)
+        return t_s, res, self.memo[("receivers' part", method)]
+
+    def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
+        """HPC's total as ``R + a T^k``: its receivers' part ``R`` and its per-triangle part timed at
+        two triangle counts (``TRIANGLE_GROWTH`` apart), ``k`` through both within ``TRIANGLE_POWER``;
+        the second run is made where the budget pays for it or where it decides the pick."""
+        t = len(twin.caster_ids())
+        from ..hpc import HpcConfig
+
+        run = HpcConfig().cluster_size  # runs no shorter than a cluster: a cluster is what HPC culls
+        if np.isfinite(best) and self.config.timer is None:
+            # its first run on all receivers costs at least its receivers' part (its tree over them):
+            # timed on the main pilot's receivers with no triangle, scaled to all; where that alone is
+            # over the budget left, no run (on the city's pixels it was 0.046 s of a 0.09 s first run,
+            # a sixth of the best total, for a method 2.8x slower than the pick)
+            # (two sizes, a per-call and a per-receiver cost: one call on 512 receivers scaled to all
+            # put the soup's at 0.08 s, 4-7x its real one, and HPC, the fastest there, went unpiloted)
+            none = np.zeros((0, 3, 3), np.float32)
+            sizes = []
+            for size in (WARMUP_RECEIVERS, self.n_pilot):
+                few = self._blocks(size, method)
+                t_0, _ = self._timed(lambda few=few: self.run(method, twin, _subset(self.receivers, few), none),
+                                     repeat=False)
+                self._charge(self.last_total)
+                sizes.append((len(few), t_0))
+            (m0, u0), (m1, u1) = sizes
+            slope = max(0.0, u1 - u0) / max(1, m1 - m0)
+            floor = u0 + slope * (len(self.receivers) - m0)
+            left = self.config.budget * best - self.charged
+            if floor > left:
+                self.notes[method] = (f"not piloted: its receivers' part alone, about {floor:.3g} s (timed on "
+                                      f"{m0} and {m1} receivers), is over the budget left, {max(0.0, left):.3g} s")
+                return None
+        lo, hi = TRIANGLE_POWER
+        take = self._triangle_take(twin, first=True)
+        quarter = take // TRIANGLE_GROWTH
+        screened = ""
+        if np.isfinite(best) and take > self.config.min_triangles and quarter >= run and take < t:
+            # the screen on a quarter of the first run first (cast into the same session: where HPC goes
+            # on, the rest of the first run casts on from it, so nothing is paid twice): on the city its
+            # first run cost 25-65 ms for a lowest prediction of 1.5-4 s, 3-8x the best total
+            sel = self._triangle_blocks(twin, quarter, run)
+            t_q, res, t_r = self._triangle_run(method, twin, sel)
+            self._keep_triangle_part(method, sel, res)
+            c_q = max(0.0, t_q - t_r)
+            lowest_q = t_r + c_q * (t / len(sel)) ** lo
+            if lowest_q > SCREEN_ERROR * best:
+                self.notes[method] = (f"{len(sel)} of {t} triangles in {t_q:.3g} s: at least {lowest_q:.3g} s, "
+                                      f"over {SCREEN_ERROR:g}x the best total (screened on a quarter of its first run)")
+                return t_r + c_q * t / len(sel)
+            rest = self._triangle_blocks(twin, take - len(sel), run, exclude=sel)
+            t_rest, res, r_rest = self._triangle_run(method, twin, rest)
+            self._keep_triangle_part(method, rest, res)
+            sel = np.union1d(sel, rest)
+            t_s = t_r + c_q + max(0.0, t_rest - r_rest)  # its receivers' part once, both parts' triangles
+            screened = f" (screened on {quarter} first)"
+        else:
+            sel = self._triangle_blocks(twin, take, run)
+            t_s, res, t_r = self._triangle_run(method, twin, sel)
+            if len(sel) == t:  # the pilot was the whole problem: its result is the answer if it is picked
+                self.results[method] = res
+                self.kept[method] = self.last_wall
+                self.notes[method] = f"all {t} triangles in {t_s:.3g} s (the whole problem)"
+                return t_s
+            self._keep_triangle_part(method, sel, res)
+        if t_s > best:  # all the triangles cost at least what some of them do
+            self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
+            return None
+        n1, c1 = len(sel), max(0.0, t_s - t_r)
+        linear = t_r + c1 * t / n1  # the highest the fit can give, and (k = lo) the lowest
+        lowest = t_r + c1 * (t / n1) ** lo
+        take2 = min(t, TRIANGLE_GROWTH * n1)
+        # the second run costs at most the first's per-triangle part scaled linearly
+        cost2 = t_r + c1 * take2 / n1
+        left = self.config.budget * best - self.charged
+        # it wins only where predicted faster than the best by the margin (an earlier one keeps a near tie)
+        decides = lowest * (1.0 + self.config.margin) < best <= linear * (1.0 + self.config.margin)
+        hopeless = lowest > SCREEN_ERROR * best
+        if c1 <= 0 or hopeless or not (cost2 <= left or decides):
+            # (hopeless: it cannot win at any k in range even at SCREEN_ERROR times its first run's
+            # error, so no second run: on the city and the tree that run, on a 64th, had cost
+            # 0.14-0.23 s, a third of the best total there)
+            self.notes[method] = (f"{n1} of {t} triangles in {t_s:.3g} s, of it the receivers' part {t_r:.3g} s: "
+                                  f"{t_r:.3g} s + {c1 / n1 * 1e6:.3g} us a triangle{screened} (linear: no second run"
+                                  + (f"; at least {lowest:.3g} s, over {SCREEN_ERROR:g}x the best total)"
+                                     if hopeless else ")"))
+            return linear
+        sel2 = self._triangle_blocks(twin, take2, run, exclude=sel)  # other casters: its bits are kept too
+        t_s2, res2, t_r2 = self._triangle_run(method, twin, sel2)
+        self._keep_triangle_part(method, sel2, res2)
+        if len(sel) + len(sel2) == t:  # both runs together took every caster: the answer is their bits
+            self.notes[method] = (f"{n1} of {t} triangles in {t_s:.3g} s, then the other {len(sel2)} in "
+                                  f"{t_s2:.3g} s (every triangle)")
+            return t_s + t_s2
+        n2, c2 = len(sel2), max(0.0, t_s2 - t_r2)
+        if method in self.sessions:  # the second run cast on from the first: its time is the cost of
+            # triangles n1 + 1 .. n1 + n2 among them, so the fit is of the cumulative cost C(T) = a T^k
+            n2, c2 = n1 + n2, c1 + c2
+        k = hi if c2 <= 0 or c1 <= 0 else float(np.clip(np.log(c2 / c1) / np.log(n2 / n1), lo, hi))
+        pred = t_r + c2 * (t / n2) ** k
+        self.notes[method] = (f"{n1} and {len(sel2)} of {t} triangles in {t_s:.3g} s and {t_s2:.3g} s, of them the "
+                              f"receivers' part {t_r:.3g} s and {t_r2:.3g} s: {t_r:.3g} s + "
+                              f"{c2:.3g} s (T / {n2})^{k:.2f}")
+        return pred
+
