@@ -784,6 +784,120 @@ def test_point_bounds_equal_the_box_bounds_of_the_point_bit_for_bit(rng):
         assert 0 < whole.sum() < n - 1000
 
 
+def _point_lanes_kernel():
+    import warp as wp
+
+    from warpshadow.geom import to_f64
+    from warpshadow.hpc.volumes import Bounds8, Index8, LightSet, Tris, point_bounds, point_bounds_lanes
+
+    @wp.kernel(enable_backward=False)
+    def pair(p: wp.array[wp.vec3], idx: wp.array2d[wp.int32], n: wp.array[wp.int32], tris: Tris, light: LightSet,
+             m: wp.float64, a: wp.array2d[wp.vec4d], b: wp.array2d[wp.vec4d]):
+        t = wp.tid()
+        ks = Index8()
+        for k in range(8):
+            ks[k] = idx[t, k]
+        bs = point_bounds_lanes(p, ks, n[t], t, tris, light, m)
+        for k in range(n[t]):
+            a[t, k] = point_bounds(to_f64(p[ks[k]]), t, tris, light, m)
+            b[t, k] = wp.vec4d(bs[k], bs[8 + k], bs[16 + k], bs[24 + k])
+
+    return pair
+
+
+def test_point_bounds_in_lanes_equal_point_bounds_bit_for_bit(rng):
+    """Eight receivers' bounds at once (``point_bounds_lanes``, the receiver-by-receiver cast's)
+    equal ``point_bounds`` of each, bit for bit: random float32 receivers and triangles in a rotated
+    frame and the identity, any count of lanes from 1 to 8 (the rest repeat the last), receivers
+    exactly at the triangle's height plus the margin (the whole plane; fails for ``<`` in place of
+    ``<=``), just past it, and over a vertex (zero offsets)."""
+    import warp as wp
+
+    from warpshadow.hpc.volumes import LightSet, Tris
+
+    pair = _point_lanes_kernel()
+    n, r = 2000, 8 * 2000
+    for frame, origin, thick, m in ((np.linalg.qr(rng.normal(size=(3, 3)))[0], rng.normal(size=3), 1e-7, 1e-9),
+                                    (np.eye(3), np.zeros(3), 0.0, 0.0)):
+        local = rng.normal(size=(n, 3, 3))
+        local[:, :, 2] = -np.abs(local[:, :, 2]) - rng.uniform(0.0, 2.0, (n, 1))
+        q = (rng.normal(size=(r, 3)) * 2.0).astype(np.float32)
+        idx = rng.integers(0, r, (n, 8)).astype(np.int32)
+        hmax = local[:, :, 2].max(axis=1)
+        q[idx[:, 0], 2] = (hmax + m + rng.uniform(-1.0, 3.0, n)).astype(np.float32)
+        q[idx[:, 1], :2] = local[:, 0, :2].astype(np.float32)
+        p = (q.astype(np.float64) @ frame + origin).astype(np.float32)
+        if thick == 0.0:  # the identity frame: the height exactly at some receivers, and just below
+            hmax = p[idx[:, 2], 2].astype(np.float64) - m
+            k = np.arange(n) % 3 == 1
+            hmax[k] = np.nextafter(hmax[k], -np.inf)
+            local[:, :, 2] = np.minimum(local[:, :, 2], hmax[:, None])
+            local[:, 0, 2] = hmax
+        tris = Tris()
+        tris.local = wp.array(local.reshape(-1, 3), dtype=wp.vec3d)
+        tris.hmax = wp.array(hmax, dtype=wp.float64)
+        light = LightSet()
+        light.frame = wp.mat33d(*frame.ravel())
+        light.origin = wp.vec3d(*origin)
+        light.thick = wp.float64(thick)
+        cnt = rng.integers(1, 9, n).astype(np.int32)
+        a = wp.zeros((n, 8), dtype=wp.vec4d)
+        b = wp.zeros((n, 8), dtype=wp.vec4d)
+        wp.launch(pair, dim=n, inputs=[wp.array(p, dtype=wp.vec3), wp.array(idx), wp.array(cnt), tris, light,
+                                       wp.float64(m)], outputs=[a, b])
+        a, b = a.numpy(), b.numpy()
+        assert np.array_equal(a.view(np.int64), b.view(np.int64))
+        used = np.arange(8)[None, :] < cnt[:, None]
+        whole = (a[:, :, 0] == -1e300) & used
+        assert 0 < whole.sum() < used.sum() - 1000
+
+
+def _within_pair_kernel():
+    import warp as wp
+
+    from warpshadow.hpc.traversal import _within_lanes
+
+    @wp.kernel(enable_backward=False)
+    def pair(reach: wp.array[wp.vec4d], uv: wp.array[wp.vec2d], n: wp.array[wp.int32], a: wp.array[wp.uint32],
+             b: wp.array[wp.uint32]):
+        t = wp.tid()
+        seen = wp.uint32(0)
+        for s in range(n[t]):
+            q = uv[32 * t + s]
+            if q[0] >= reach[t][0] and q[0] <= reach[t][1] and q[1] >= reach[t][2] and q[1] <= reach[t][3]:
+                seen = seen | (wp.uint32(1) << wp.uint32(s))
+        a[t] = seen
+        b[t] = _within_lanes(reach[t], uv, 32 * t, n[t])
+
+    return pair
+
+
+def test_samples_within_without_branches_equal_the_scalar_loop(rng):
+    """The samples of a group inside a rectangle (``_within_lanes``, branch-free) are the scalar
+    loop's: random rectangles and samples, samples exactly on each bound (inside: fails for a
+    strict comparison), just outside, and groups short of 32 samples."""
+    import warp as wp
+
+    pair = _within_pair_kernel()
+    n = 3000
+    uv = rng.uniform(-1.0, 1.0, (n, 32, 2))
+    lo = rng.uniform(-1.0, 0.5, (n, 2))
+    hi = lo + rng.uniform(0.0, 1.0, (n, 2))
+    reach = np.stack([lo[:, 0], hi[:, 0], lo[:, 1], hi[:, 1]], axis=1)
+    for c in range(4):  # a sample on each bound, and one just outside it
+        uv[:, c, c // 2] = reach[:, c]
+        uv[:, 4 + c, c // 2] = np.nextafter(reach[:, c], np.inf if c % 2 else -np.inf)
+    cnt = rng.integers(1, 33, n).astype(np.int32)
+    cnt[: n // 2] = 32
+    a = wp.zeros(n, dtype=wp.uint32)
+    b = wp.zeros(n, dtype=wp.uint32)
+    wp.launch(pair, dim=n, inputs=[wp.array(reach, dtype=wp.vec4d), wp.array(uv.reshape(-1, 2), dtype=wp.vec2d),
+                                   wp.array(cnt)], outputs=[a, b])
+    a, b = a.numpy(), b.numpy()
+    assert np.array_equal(a, b)
+    assert np.count_nonzero(a & 0xF) > n // 4 and np.count_nonzero(a) < n
+
+
 def _classify_pair_kernel():
     import warp as wp
 

@@ -22,7 +22,13 @@ nodes, for about 39 new bits: a small triangle under a large light reaches few s
 receiver, but the groups' volumes are nearly as wide as the whole light's. Taken receiver by
 receiver (its own projection bounds, then the predicate on the samples inside them), the bunny
 went 256 -> 94 node visits and 845 -> 219 predicate calls a triangle. It costs about 440 cycles a
-receiver kept and grows with the receivers in the penumbra, so it is chosen where a node holds at
+receiver kept and grows with the receivers in the penumbra (now less: a leaf's kept receivers have
+their bounds eight at a time in 8-wide float64 vectors, :func:`volumes.point_bounds_lanes`, and each
+group's samples are matched against them without branches, :func:`_within_lanes`, also in
+:func:`_samples_within`; locked, old and new alternated in one process, wall medians of 6, 1 / 2
+threads: bunny 0.385 -> 0.337 s / 0.201 -> 0.178, city 0.451 -> 0.446 / 0.256 -> 0.228, Cornell
+0.074 -> 0.069 / 0.053 -> 0.052; the bunny's cast_points about 170 cycles a receiver it keeps after
+the volumes, 28.7k of 62k a triangle by a cycle-counter build), so it is chosen where a node holds at
 most ``HpcConfig.point_receivers`` receivers per sample its box reaches (the blobs and the spheres,
 whose penumbrae cover hundreds of receivers a triangle, mostly keep the volumes). Tried and not
 kept (locked, alternated in one process, one thread): each leaf's samples cut by its own
@@ -41,8 +47,9 @@ import warp as wp
 
 from ..geom import edges_inside, opposite_sides, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
-from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, LightSet, Tris, Volume, _hsv_edge,
-                      _plane, _point_in, _rect_misses, build_side, classify, cluster_out, point_bounds, proj_bounds, proj_out)
+from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, Index8, LightSet, Tris, Volume,
+                      _hsv_edge, _plane, _point_in, _rect_misses, build_side, classify, cluster_out, point_bounds,
+                      point_bounds_lanes, proj_bounds, proj_out)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -309,15 +316,32 @@ def _leaf_and(u: int, leaf: int, g: int, tree: Tree, store: Store) -> wp.uint32:
 
 
 
+_WITHIN_SNIPPET = """
+{
+    // the same four comparisons for every sample, without branches, so that they run in vectors
+    const double* q = (const double*)wp::address(uv, first);
+    const double u0 = reach[0], u1 = reach[1], v0 = reach[2], v1 = reach[3];
+    unsigned int seen = 0;
+    for (int s = 0; s < n; ++s) {
+        const double u = q[2 * s], v = q[2 * s + 1];
+        seen |= (unsigned int)((u >= u0) & (u <= u1) & (v >= v0) & (v <= v1)) << s;
+    }
+    return seen;
+}
+"""
+
+
+@wp.func_native(_WITHIN_SNIPPET)
+def _within_lanes(reach: wp.vec4d, uv: wp.array[wp.vec2d], first: int, n: int) -> wp.uint32:
+    """Bit ``s`` set where ``uv[first + s]`` (``s < n <= 32``) lies inside ``reach`` (umin, umax,
+    vmin, vmax, bounds included): the comparisons of the scalar loop, without its branches."""
+    ...
+
+
 @wp.func
 def _samples_within(reach: wp.vec4d, g: int, light: LightSet) -> wp.uint32:
     """The samples of group ``g`` inside the bounds ``reach`` on the light's plane."""
-    seen = wp.uint32(0)
-    for s in range(wp.min(32, light.count - 32 * g)):
-        q = light.uv[32 * g + s]
-        if q[0] >= reach[0] and q[0] <= reach[1] and q[1] >= reach[2] and q[1] <= reach[3]:
-            seen = seen | (wp.uint32(1) << wp.uint32(s))
-    return seen
+    return _within_lanes(reach, light.uv, 32 * g, wp.min(32, light.count - 32 * g))
 
 
 @wp.func
@@ -681,59 +705,67 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
         span = tree.span[leaf]
         base = store.offset[u]
         touched = wp.uint64(0)
-        for i in range(span[0], span[1]):
-            p = to_f64(tree.positions[i])
-            counts[1] += wp.int64(1)
-            if cull:
-                inside = (sides & _HAS_POS) != 0 and _point_in(vp, p, m)
-                if not inside:
-                    inside = (sides & _HAS_NEG) != 0 and _point_in(vn, p, m)
-                if not inside:
+        ks = Index8()
+        nk = int(0)
+        nxt = span[0]
+        while nxt < span[1] or nk > 0:
+            # the kept receivers eight at a time, their bounds at once (point_bounds_lanes)
+            while nxt < span[1] and nk < 8:
+                i = nxt
+                nxt += 1
+                counts[1] += wp.int64(1)
+                if cull:
+                    p = to_f64(tree.positions[i])
+                    inside = (sides & _HAS_POS) != 0 and _point_in(vp, p, m)
+                    if not inside:
+                        inside = (sides & _HAS_NEG) != 0 and _point_in(vn, p, m)
+                    if not inside:
+                        continue
+                counts[15] += wp.int64(1)
+                ks[nk] = i
+                nk += 1
+            if nk == 0:
+                break
+            bs = point_bounds_lanes(tree.positions, ks, nk, t, tris, light, m)
+            for r in range(nk):
+                i = ks[r]
+                rb = wp.vec4d(bs[r], bs[8 + r], bs[16 + r], bs[24 + r])
+                if _rect_misses(rb, rect):
                     continue
-            counts[15] += wp.int64(1)
-            rb = point_bounds(p, t, tris, light, m)
-            if _rect_misses(rb, rect):
-                continue
-            for g in range(light.groups):
-                live = lives[g] & ~store.mask[leaf, g]
-                if live == wp.uint32(0):
-                    continue
-                if _rect_misses(rb, light.rects[g]):
-                    continue
-                cand = wp.uint32(0)
-                rest = live
-                while rest != wp.uint32(0):
-                    s = _lowest_bit(wp.uint64(rest))
-                    rest = rest & (rest - wp.uint32(1))
-                    q = light.uv[32 * g + s]
-                    if q[0] >= rb[0] and q[0] <= rb[1] and q[1] >= rb[2] and q[1] <= rb[3]:
-                        cand = cand | (wp.uint32(1) << wp.uint32(s))
-                if cand == wp.uint32(0):
-                    continue
-                slot = store.slot[leaf, g]
-                if slot >= 0:
-                    cand = cand & ~store.pool[base + slot + i - span[0]]
-                while cand != wp.uint32(0):
-                    s = _lowest_bit(wp.uint64(cand))
-                    cand = cand & (cand - wp.uint32(1))
-                    j = 32 * g + s
-                    pl = predicate_planes(tris.verts[3 * t], tris.verts[3 * t + 1], tris.verts[3 * t + 2],
-                                          light.points[j])
-                    counts[4] += wp.int64(1)
-                    if planes_blocked(pl, tree.positions[i]):
-                        if slot < 0:
-                            need = span[1] - span[0]
-                            cur = store.cursor[u]
-                            if cur + need > store.capacity[u]:
-                                store.overflow[u] = 1
-                                return counts
-                            slot = cur
-                            store.cursor[u] = cur + need
-                            store.slot[leaf, g] = slot
-                        w = base + slot + i - span[0]
-                        store.pool[w] = store.pool[w] | (wp.uint32(1) << wp.uint32(s))
-                        counts[2] += wp.int64(1)
-                        touched = touched | (wp.uint64(1) << wp.uint64(g))
+                for g in range(light.groups):
+                    live = lives[g] & ~store.mask[leaf, g]
+                    if live == wp.uint32(0):
+                        continue
+                    if _rect_misses(rb, light.rects[g]):
+                        continue
+                    cand = live & _within_lanes(rb, light.uv, 32 * g, wp.min(32, light.count - 32 * g))
+                    if cand == wp.uint32(0):
+                        continue
+                    slot = store.slot[leaf, g]
+                    if slot >= 0:
+                        cand = cand & ~store.pool[base + slot + i - span[0]]
+                    while cand != wp.uint32(0):
+                        s = _lowest_bit(wp.uint64(cand))
+                        cand = cand & (cand - wp.uint32(1))
+                        j = 32 * g + s
+                        pl = predicate_planes(tris.verts[3 * t], tris.verts[3 * t + 1], tris.verts[3 * t + 2],
+                                              light.points[j])
+                        counts[4] += wp.int64(1)
+                        if planes_blocked(pl, tree.positions[i]):
+                            if slot < 0:
+                                need = span[1] - span[0]
+                                cur = store.cursor[u]
+                                if cur + need > store.capacity[u]:
+                                    store.overflow[u] = 1
+                                    return counts
+                                slot = cur
+                                store.cursor[u] = cur + need
+                                store.slot[leaf, g] = slot
+                            w = base + slot + i - span[0]
+                            store.pool[w] = store.pool[w] | (wp.uint32(1) << wp.uint32(s))
+                            counts[2] += wp.int64(1)
+                            touched = touched | (wp.uint64(1) << wp.uint64(g))
+            nk = 0
         while touched != wp.uint64(0):
             g = _lowest_bit(touched)
             touched = touched & (touched - wp.uint64(1))

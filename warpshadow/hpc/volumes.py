@@ -508,6 +508,125 @@ def point_bounds(p: wp.vec3d, t: int, tris: Tris, light: LightSet, m: wp.float64
     return b
 
 
+#: A receiver's :func:`point_bounds`, eight receivers at a time (:func:`point_bounds_lanes`):
+#: lane ``k`` of each quarter, umin, umax, vmin, vmax.
+Bounds8 = wp.types.vector(length=32, dtype=wp.float64)
+Index8 = wp.types.vector(length=8, dtype=wp.int32)
+
+_POINTS_SNIPPET = """
+{
+#pragma clang fp contract(off)
+    const double far = 1.0e300;
+    const float* P = (const float*)wp::address(positions, 0);
+    wp::vec_t<32, double> out;
+#if defined(__CUDA_ARCH__)
+    for (int k = 0; k < n; ++k) {
+        const int i = idx[k];
+        wp::vec3d p((double)P[3 * i], (double)P[3 * i + 1], (double)P[3 * i + 2]);
+        wp::vec3d q = wp::mul(frame, wp::sub(p, origin));
+        double b[4] = {far, -far, far, -far};
+        if (q[2] <= top) {
+            b[0] = -far; b[1] = far; b[2] = -far; b[3] = far;
+        } else {
+            const wp::vec3d xs[3] = {x0, x1, x2};
+            for (int j = 0; j < 3; ++j) {
+                const wp::vec3d x = xs[j];
+                double inv = 1.0 / (q[2] - x[2]);
+                double f = q[2] * inv;
+                double s = fabs(x[0] - q[0]) + fabs(x[1] - q[1]);
+                s = s + fabs(x[2] - q[2]);
+                double err = thick * s;
+                err = err * inv;
+                err = err + m;
+                double pu = (x[0] - q[0]) * f;
+                pu = q[0] + pu;
+                double pv = (x[1] - q[1]) * f;
+                pv = q[1] + pv;
+                b[0] = wp::min(b[0], pu - err); b[1] = wp::max(b[1], pu + err);
+                b[2] = wp::min(b[2], pv - err); b[3] = wp::max(b[3], pv + err);
+            }
+        }
+        out[k] = b[0]; out[8 + k] = b[1]; out[16 + k] = b[2]; out[24 + k] = b[3];
+    }
+    return out;
+#else
+    typedef double d8 __attribute__((ext_vector_type(8)));
+    typedef long long l8 __attribute__((ext_vector_type(8)));
+    double qa[3][8];
+    int whole[8];
+    for (int k = 0; k < 8; ++k) {
+        const int i = idx[k < n ? k : n - 1];  // past the last receiver: that one again
+        wp::vec3d p((double)P[3 * i], (double)P[3 * i + 1], (double)P[3 * i + 2]);
+        wp::vec3d q = wp::mul(frame, wp::sub(p, origin));
+        whole[k] = q[2] <= top;
+        qa[0][k] = q[0];
+        qa[1][k] = q[1];
+        qa[2][k] = q[2];
+    }
+    d8 q0, q1, q2;
+    __builtin_memcpy(&q0, qa[0], 64);
+    __builtin_memcpy(&q1, qa[1], 64);
+    __builtin_memcpy(&q2, qa[2], 64);
+    const l8 bits = 0x7fffffffffffffffLL;
+    d8 umin = far, umax = -far, vmin = far, vmax = -far;
+    const wp::vec3d xs[3] = {x0, x1, x2};
+    for (int j = 0; j < 3; ++j) {
+        const double xx = xs[j][0], xy = xs[j][1], xz = xs[j][2];
+        d8 inv = 1.0 / (q2 - xz);
+        d8 f = q2 * inv;
+        d8 dx = xx - q0, dy = xy - q1, dz = xz - q2;
+        d8 s = (d8)((l8)dx & bits) + (d8)((l8)dy & bits);
+        s = s + (d8)((l8)dz & bits);
+        d8 err = thick * s;
+        err = err * inv;
+        err = err + m;
+        d8 pu = dx * f;
+        pu = q0 + pu;
+        d8 pv = dy * f;
+        pv = q1 + pv;
+        d8 t = pu - err;
+        umin = umin <= t ? umin : t;
+        t = pu + err;
+        umax = umax >= t ? umax : t;
+        t = pv - err;
+        vmin = vmin <= t ? vmin : t;
+        t = pv + err;
+        vmax = vmax >= t ? vmax : t;
+    }
+    for (int k = 0; k < 8; ++k) {
+        out[k] = whole[k] ? -far : umin[k];
+        out[8 + k] = whole[k] ? far : umax[k];
+        out[16 + k] = whole[k] ? -far : vmin[k];
+        out[24 + k] = whole[k] ? far : vmax[k];
+    }
+    return out;
+#endif
+}
+"""
+
+
+@wp.func_native(_POINTS_SNIPPET)
+def _point_bounds_lanes(positions: wp.array[wp.vec3], idx: Index8, n: int, x0: wp.vec3d, x1: wp.vec3d, x2: wp.vec3d,
+                        top: wp.float64, frame: wp.mat33d, origin: wp.vec3d, thick: wp.float64,
+                        m: wp.float64) -> Bounds8:
+    """:func:`point_bounds` of the receivers ``positions[idx[k]]``, ``k < n <= 8``, eight at once
+    in 8-wide float64 vectors (lane ``k`` receiver ``k``; lanes past ``n`` repeat the last): each
+    receiver taken to the light's frame with the scalar code's ``frame * (p - origin)``, then the
+    three vertices seen from it by :func:`_grow_shadow_bounds`'s operations in its order (no
+    contraction into FMAs, ``|x|`` by clearing the sign bit, ``wp.min`` / ``wp.max``'s tie rule),
+    so the same bits; the whole plane where the receiver is not farther from the light's plane than
+    the triangle. Receiver by receiver where compiled for CUDA."""
+    ...
+
+
+@wp.func
+def point_bounds_lanes(positions: wp.array[wp.vec3], idx: Index8, n: int, t: int, tris: Tris, light: LightSet,
+                       m: wp.float64) -> Bounds8:
+    """:func:`point_bounds` of ``to_f64(positions[idx[k]])`` for ``k < n``, by :func:`_point_bounds_lanes`."""
+    return _point_bounds_lanes(positions, idx, n, tris.local[3 * t], tris.local[3 * t + 1], tris.local[3 * t + 2],
+                               tris.hmax[t] + m, light.frame, light.origin, light.thick, m)
+
+
 @wp.func
 def _rect_misses(b: wp.vec4d, rect: wp.vec4d) -> bool:
     return b[1] < rect[0] or b[0] > rect[1] or b[3] < rect[2] or b[2] > rect[3]
