@@ -28,7 +28,13 @@ group's samples are matched against them without branches, :func:`_within_lanes`
 :func:`_samples_within`; locked, old and new alternated in one process, wall medians of 6, 1 / 2
 threads: bunny 0.385 -> 0.337 s / 0.201 -> 0.178, city 0.451 -> 0.446 / 0.256 -> 0.228, Cornell
 0.074 -> 0.069 / 0.053 -> 0.052; the bunny's cast_points about 170 cycles a receiver it keeps after
-the volumes, 28.7k of 62k a triangle by a cycle-counter build), so it is chosen where a node holds at
+the volumes, 28.7k of 62k a triangle by a cycle-counter build; tried after it and not kept, locked,
+each alternated with it in one process, 1 thread: cast_triangle's first test, the start node's
+projection bounds, made before the call in :func:`_cast_frontier` (city 0.386 -> 0.410 s, bunny
+0.357 -> 0.362: of the city's 9.3 casts a triangle 6.9 end at their start, 4.2k of its 26k cycles,
+so most presumably by the volumes' test, not counted apart), and :func:`group_sides` keeping each
+sample's plane value from its first loop (city 0.372 -> 0.374, bunny 0.343 -> 0.337)), so it is
+chosen where a node holds at
 most ``HpcConfig.point_receivers`` receivers per sample its box reaches (the blobs and the spheres,
 whose penumbrae cover hundreds of receivers a triangle, mostly keep the volumes). Tried and not
 kept (locked, alternated in one process, one thread): each leaf's samples cut by its own
