@@ -16,7 +16,7 @@ from .simd import edge_walk, run16, run16_one, unit_walk
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["all_flags_set", "cone_box", "cone_min", "cone_sample", "edge_over_samples", "flag_set", "make_over_samples",
+__all__ = ["all_flags_set", "cone_box", "cone_sample", "edge_over_samples", "flag_set", "make_over_samples",
            "unit_cone", "unit_here", "unit_over_samples"]
 
 
@@ -75,18 +75,6 @@ def all_flags_set(scratch: wp.array2d[wp.int32], row: int, col: int, count: int)
     return True
 
 
-@wp.func(inline=True)
-def cone_min(pl: wp.mat33d, d: wp.vec3d, mask: int) -> wp.float64:
-    """The least of the planes of ``mask`` at ``p + d`` (``inf`` for none), without a branch:
-    below ``-tie`` the sample is outside, within ``tie`` a tie, above it inside (as
-    :func:`cone_sample` decides)."""
-    big = wp.float64(1.0e300)
-    v0 = wp.where((mask & 1) != 0, pl[0, 0] * d[0] + pl[0, 1] * d[1] + pl[0, 2] * d[2], big)
-    v1 = wp.where((mask & 2) != 0, pl[1, 0] * d[0] + pl[1, 1] * d[1] + pl[1, 2] * d[2], big)
-    v2 = wp.where((mask & 4) != 0, pl[2, 0] * d[0] + pl[2, 1] * d[1] + pl[2, 2] * d[2], big)
-    return wp.min(v0, wp.min(v1, v2))
-
-
 def make_over_samples(mark: bool, simd: bool = True):
     """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
     sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
@@ -103,8 +91,8 @@ def make_over_samples(mark: bool, simd: bool = True):
     thread: 178 -> 162 ms warm). Where two or three planes pass through the run (a thin wedge,
     the usual case on small closed meshes under a large light), the planes it does not straddle
     get a zero normal and a huge offset and the least of three dot products decides each sample,
-    with plain comparisons: the per-sample masks and ``wp.min``'s NaN handling of
-    :func:`cone_min` were about half of the blobs' kernel time (128 x 128 receivers, one thread,
+    with plain comparisons: per-sample masks and ``wp.min``'s NaN handling (an earlier least of
+    the planes, since removed) were about half of the blobs' kernel time (128 x 128 receivers, one thread,
     warm: M = 256 0.80 -> 0.53 s, M = 64 0.45 -> 0.39 s). A whole triangle's cone, small and
     thin, keeps the boxes of 4 (16 samples straight were 29% slower on the slivers; straight only
     where one of its planes passes, with the faster loop, was within noise: soup and slivers
@@ -132,7 +120,8 @@ def make_over_samples(mark: bool, simd: bool = True):
     @wp.func(inline=True)
     def settle(v: wp.float64, tie: wp.float64, inside: int, scratch: wp.array2d[wp.int32], row: int, fcol: int,
                col: int, flagged: int) -> int:
-        """One sample of an edge's region at plane value ``v`` (see :func:`cone_min`): ``inside``
+        """One sample of an edge's region at ``v``, the least of its planes there (below ``-tie`` outside,
+        within ``tie`` a tie, above it inside, as :func:`cone_sample` decides): ``inside``
         added to its counter where it is inside; 1 on a tie at an unflagged sample."""
         free = int(1)
         if flagged != 0:
@@ -244,7 +233,7 @@ def make_over_samples(mark: bool, simd: bool = True):
                     else:
                         # two or three planes: a plane the run does not straddle gets a zero normal
                         # and a huge offset, so a sample costs three dot products and two plain
-                        # minima, the same values as cone_min without its per-sample masks and
+                        # minima, the least of the masked planes without per-sample masks and
                         # wp.min's NaN handling (which doubled the chain)
                         big = wp.float64(1.0e300)
                         zero = wp.vec3d()
