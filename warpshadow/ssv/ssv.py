@@ -325,8 +325,10 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
             counters["ssv/node mask builds"] = 1
         timings["node tests"] = time.perf_counter() - t1
     # raycast's casters and BVH (the reference rays' and fallbacks'): not built where no receiver asks
+    t1 = time.perf_counter()
     casters = scene.device_cache(("raycast casters", "cpu", True),
                                  lambda: _Casters(scene, "cpu", with_bvh=True)) if n else None
+    timings["reference bvh"] = time.perf_counter() - t1  # ~0 where the scene already holds it
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
     stats = wp.zeros((max(n, 1), 9), dtype=wp.int32)
     keep = bool(_depth)  # tests: keep rel + direct hits per sample, D(s) - D(s_0) up to D(s_0)
@@ -348,7 +350,8 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
                                    casters.depth, float(config.delta), int(keep), lo_r, scratch],
                            outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, chunks_per_thread=16,
                            progress=step)  # many small chunks: receivers deep in penumbrae cost far more
-    timings["integrate"] = time.perf_counter() - t0
+    # the integration alone: the node tests and raycast's BVH have their own keys
+    timings["integrate"] = time.perf_counter() - t0 - timings.get("node tests", 0.0) - timings["reference bvh"]
     b = bits.numpy()[:n]
     st = stats.numpy()[:n]
     blocked = np.unpackbits(b.view(np.uint8), axis=1, bitorder="little")[:, :m]
