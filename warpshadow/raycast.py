@@ -15,7 +15,10 @@ planes cull further); for hard shadows, ``HARD_GROUP`` consecutive receivers (a 
 volume swept from their box to the light. Its segments then test only that list. A crowded list
 (more than ``MAX_CANDIDATES``) falls back to one BVH ray query per segment, and where lists do not
 pay on a scene at all (casters crowding the shadow rays), a short timed probe switches them off
-(at its first run already where most of that run's lists overflow).
+(at its first run already where most of that run's lists overflow). Not kept: the probe's places
+after the first taken two at a time by the calling thread and a helper, each timing its own runs
+(two threads, the probe's median: city hard 1.10 -> 1.32 ms, cornell hard 1.20 -> 1.42 ms; with the
+first place paired too, city vertices hard 0.24 -> 0.53 ms, where the first place alone decides).
 A hard group whose list overflowed (or that takes no list) walks the BVH as one packet of its
 opaque segments (``bvh.make_packet_any_hit``: each node loaded once for the group; city vertices
 hard 1.19x, soup hard 1.12-1.22x; a leaf's primitive boxes tested 8 segments at a time, which needs
