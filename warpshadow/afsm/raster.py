@@ -1,5 +1,12 @@
 """AFSM's rasterization: each work unit's casters rasterized hierarchically into its subtree,
-then each receiver's visibility resolved."""
+then each receiver's visibility resolved.
+
+Tried and dropped: a node's rect, 3D box, children and span in one 64-byte record (a struct
+array written by the leaf- and inner-bounds kernels), so that a visit of the walk reads one place
+instead of five arrays. Same bits; main alternated in one process, 512^2, paired medians of 31:
+rasterize 1.02-1.06x on the tree and the city at one thread, 0.97-1.06x at two, but the build
+0.93-0.98x for writing the records, so wall 0.96-1.03x (tree sun, lamp, city; 1 and 2 threads).
+A unit's subtree stays in cache across its casters, so the separate arrays cost little."""
 
 from __future__ import annotations
 
