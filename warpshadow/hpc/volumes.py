@@ -359,6 +359,40 @@ def _grow_shadow_bounds(b: wp.vec4d, x: wp.vec3d, q: wp.vec3d, thick: wp.float64
 #: (:func:`_proj_bounds_lanes`); the scalar loop (:func:`proj_bounds_scalar`) otherwise.
 SIMD_BOUNDS = True
 
+# The loop both bound snippets share: the 8 lanes' points q (in the light's frame) projected through
+# the triangle's three corners x0..x2 onto the light's plane, each bound widened by its error bound.
+_BOUNDS_LOOP = """    d8 q0, q1, q2;
+    __builtin_memcpy(&q0, qa[0], 64);
+    __builtin_memcpy(&q1, qa[1], 64);
+    __builtin_memcpy(&q2, qa[2], 64);
+    const l8 bits = 0x7fffffffffffffffLL;
+    d8 umin = far, umax = -far, vmin = far, vmax = -far;
+    const wp::vec3d xs[3] = {x0, x1, x2};
+    for (int j = 0; j < 3; ++j) {
+        const double xx = xs[j][0], xy = xs[j][1], xz = xs[j][2];
+        d8 inv = 1.0 / (q2 - xz);
+        d8 f = q2 * inv;
+        d8 dx = xx - q0, dy = xy - q1, dz = xz - q2;
+        d8 s = (d8)((l8)dx & bits) + (d8)((l8)dy & bits);
+        s = s + (d8)((l8)dz & bits);
+        d8 err = thick * s;
+        err = err * inv;
+        err = err + m;
+        d8 pu = dx * f;
+        pu = q0 + pu;
+        d8 pv = dy * f;
+        pv = q1 + pv;
+        d8 t = pu - err;
+        umin = umin <= t ? umin : t;
+        t = pu + err;
+        umax = umax >= t ? umax : t;
+        t = pv - err;
+        vmin = vmin <= t ? vmin : t;
+        t = pv + err;
+        vmax = vmax >= t ? vmax : t;
+    }
+"""
+
 _PROJ_SNIPPET = """
 {
 #pragma clang fp contract(off)
@@ -404,37 +438,7 @@ _PROJ_SNIPPET = """
     }
     if (whole)
         return wp::vec4d(-far, far, -far, far);
-    d8 q0, q1, q2;
-    __builtin_memcpy(&q0, qa[0], 64);
-    __builtin_memcpy(&q1, qa[1], 64);
-    __builtin_memcpy(&q2, qa[2], 64);
-    const l8 bits = 0x7fffffffffffffffLL;
-    d8 umin = far, umax = -far, vmin = far, vmax = -far;
-    const wp::vec3d xs[3] = {x0, x1, x2};
-    for (int i = 0; i < 3; ++i) {
-        const double xx = xs[i][0], xy = xs[i][1], xz = xs[i][2];
-        d8 inv = 1.0 / (q2 - xz);
-        d8 f = q2 * inv;
-        d8 dx = xx - q0, dy = xy - q1, dz = xz - q2;
-        d8 s = (d8)((l8)dx & bits) + (d8)((l8)dy & bits);
-        s = s + (d8)((l8)dz & bits);
-        d8 err = thick * s;
-        err = err * inv;
-        err = err + m;
-        d8 pu = dx * f;
-        pu = q0 + pu;
-        d8 pv = dy * f;
-        pv = q1 + pv;
-        d8 t = pu - err;
-        umin = umin <= t ? umin : t;
-        t = pu + err;
-        umax = umax >= t ? umax : t;
-        t = pv - err;
-        vmin = vmin <= t ? vmin : t;
-        t = pv + err;
-        vmax = vmax >= t ? vmax : t;
-    }
-    wp::vec4d b(umin[0], umax[0], vmin[0], vmax[0]);
+""" + _BOUNDS_LOOP + """    wp::vec4d b(umin[0], umax[0], vmin[0], vmax[0]);
     for (int k = 1; k < 8; ++k) {
         b[0] = b[0] <= umin[k] ? b[0] : umin[k];
         b[1] = b[1] >= umax[k] ? b[1] : umax[k];
@@ -563,37 +567,7 @@ _POINTS_SNIPPET = """
         qa[1][k] = q[1];
         qa[2][k] = q[2];
     }
-    d8 q0, q1, q2;
-    __builtin_memcpy(&q0, qa[0], 64);
-    __builtin_memcpy(&q1, qa[1], 64);
-    __builtin_memcpy(&q2, qa[2], 64);
-    const l8 bits = 0x7fffffffffffffffLL;
-    d8 umin = far, umax = -far, vmin = far, vmax = -far;
-    const wp::vec3d xs[3] = {x0, x1, x2};
-    for (int j = 0; j < 3; ++j) {
-        const double xx = xs[j][0], xy = xs[j][1], xz = xs[j][2];
-        d8 inv = 1.0 / (q2 - xz);
-        d8 f = q2 * inv;
-        d8 dx = xx - q0, dy = xy - q1, dz = xz - q2;
-        d8 s = (d8)((l8)dx & bits) + (d8)((l8)dy & bits);
-        s = s + (d8)((l8)dz & bits);
-        d8 err = thick * s;
-        err = err * inv;
-        err = err + m;
-        d8 pu = dx * f;
-        pu = q0 + pu;
-        d8 pv = dy * f;
-        pv = q1 + pv;
-        d8 t = pu - err;
-        umin = umin <= t ? umin : t;
-        t = pu + err;
-        umax = umax >= t ? umax : t;
-        t = pv - err;
-        vmin = vmin <= t ? vmin : t;
-        t = pv + err;
-        vmax = vmax >= t ? vmax : t;
-    }
-    for (int k = 0; k < 8; ++k) {
+""" + _BOUNDS_LOOP + """    for (int k = 0; k < 8; ++k) {
         out[k] = whole[k] ? -far : umin[k];
         out[8 + k] = whole[k] ? far : umax[k];
         out[16 + k] = whole[k] ? -far : vmin[k];
