@@ -122,6 +122,32 @@ def run16_one(samples: wp.array[wp.vec3], sxyz: wp.array[wp.float64], lo: int, p
 # native function: a group of four runs of 64 at a time, their 16 runs of 16 in one 16-wide vector.
 # The box values with contraction off, as Warp writes cone_box (a product, a sum, each its own
 # statement); the samples' plane values as run16's (Warp's dot, one expression).
+def _box_runs16(base: str) -> str:
+    """C++ testing 16 boxes of sample runs at once (centres ``bx``, half sizes ``hx``, by column, from
+    index ``base``) against a receiver's three planes, each box only against the planes its parent box
+    straddles (``par``): leaves ``out`` (-1 where a plane has the box outside) and ``left`` (the planes
+    it straddles). The region walk tests its runs of 16 this way, the whole-triangle walk its runs of 4."""
+    return """            dv cx, cy, cz, ex, ey, ez;
+            __builtin_memcpy(&cx, bx + @, 128);
+            __builtin_memcpy(&cy, bx + nb + @, 128);
+            __builtin_memcpy(&cz, bx + 2 * nb + @, 128);
+            __builtin_memcpy(&ex, hx + @, 128);
+            __builtin_memcpy(&ey, hx + nb + @, 128);
+            __builtin_memcpy(&ez, hx + 2 * nb + @, 128);
+            cx = cx - p[0]; cy = cy - p[1]; cz = cz - p[2];
+            iv out = 0, left = par;
+            for (int k = 0; k < 3; ++k) {
+                dv t0 = P[k][0] * cx; dv t1 = P[k][1] * cy; dv t2 = P[k][2] * cz;
+                dv v = t0 + t1; v = v + t2;
+                dv u0 = A[k][0] * ex; dv u1 = A[k][1] * ey; dv u2 = A[k][2] * ez;
+                dv w = u0 + u1; w = w + u2;
+                iv on = -((par >> k) & 1);
+                out = out | (__builtin_convertvector((v + w) < ntie, iv) & on);
+                left = left & ~(__builtin_convertvector((v - w) > tie, iv) & on & (1 << k));
+            }
+""".replace("@", base)
+
+
 _WALK = """
 #if defined(__CUDA_ARCH__)
     return wp::vec3i(-1, 0, 0);
@@ -179,25 +205,7 @@ _WALK = """
         {
 #pragma clang fp contract(off)
             const int b = off16 + q0;
-            dv cx, cy, cz, ex, ey, ez;
-            __builtin_memcpy(&cx, bx + b, 128);
-            __builtin_memcpy(&cy, bx + nb + b, 128);
-            __builtin_memcpy(&cz, bx + 2 * nb + b, 128);
-            __builtin_memcpy(&ex, hx + b, 128);
-            __builtin_memcpy(&ey, hx + nb + b, 128);
-            __builtin_memcpy(&ez, hx + 2 * nb + b, 128);
-            cx = cx - p[0]; cy = cy - p[1]; cz = cz - p[2];
-            iv out = 0, left = par;
-            for (int k = 0; k < 3; ++k) {
-                dv t0 = P[k][0] * cx; dv t1 = P[k][1] * cy; dv t2 = P[k][2] * cz;
-                dv v = t0 + t1; v = v + t2;
-                dv u0 = A[k][0] * ex; dv u1 = A[k][1] * ey; dv u2 = A[k][2] * ez;
-                dv w = u0 + u1; w = w + u2;
-                iv on = -((par >> k) & 1);
-                out = out | (__builtin_convertvector((v + w) < ntie, iv) & on);
-                left = left & ~(__builtin_convertvector((v - w) > tie, iv) & on & (1 << k));
-            }
-            c1 = left | out;  // out: -1 where a plane has the box outside
+""" + _box_runs16("b") + """            c1 = left | out;  // out: -1 where a plane has the box outside
         }
         const unsigned tested = __builtin_bit_cast(unsigned short, __builtin_convertvector(par > 0, bv));
         const unsigned inner = tested & __builtin_bit_cast(unsigned short, __builtin_convertvector(c1 == 0, bv));
@@ -392,25 +400,7 @@ _UNIT = """
         const unsigned t4 = s16x & __builtin_bit_cast(unsigned short, __builtin_convertvector(fv4 == 0, bv));
         iv c4 = -1;
         if (t4) {
-            dv cx, cy, cz, ex, ey, ez;
-            __builtin_memcpy(&cx, bx + b4_, 128);
-            __builtin_memcpy(&cy, bx + nb + b4_, 128);
-            __builtin_memcpy(&cz, bx + 2 * nb + b4_, 128);
-            __builtin_memcpy(&ex, hx + b4_, 128);
-            __builtin_memcpy(&ey, hx + nb + b4_, 128);
-            __builtin_memcpy(&ez, hx + 2 * nb + b4_, 128);
-            cx = cx - p[0]; cy = cy - p[1]; cz = cz - p[2];
-            iv out = 0, left = par;
-            for (int k = 0; k < 3; ++k) {
-                dv t0 = P[k][0] * cx; dv t1 = P[k][1] * cy; dv t2 = P[k][2] * cz;
-                dv v = t0 + t1; v = v + t2;
-                dv u0 = A[k][0] * ex; dv u1 = A[k][1] * ey; dv u2 = A[k][2] * ez;
-                dv w = u0 + u1; w = w + u2;
-                iv on = -((par >> k) & 1);
-                out = out | (__builtin_convertvector((v + w) < ntie, iv) & on);
-                left = left & ~(__builtin_convertvector((v - w) > tie, iv) & on & (1 << k));
-            }
-            c4 = left | out;
+""" + _box_runs16("b4_") + """            c4 = left | out;
         }
         const unsigned in4 = t4 & __builtin_bit_cast(unsigned short, __builtin_convertvector(c4 == 0, bv));
         const unsigned s4 = t4 & __builtin_bit_cast(unsigned short, __builtin_convertvector(c4 > 0, bv));
