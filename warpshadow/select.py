@@ -114,8 +114,8 @@ def _cull_casters(scene: Scene, receivers: Receivers, light: Light) -> tuple[Sce
 
     (rlo, rhi), (elo, ehi) = column_box(receivers.positions), column_box(np.asarray(ext, np.float64))
     # the pad from the box of all the points (a superset of the referenced ones, so a pad at least
-    # ``1e-6 * scene.scale``): the scene's own bounds (a unique over its indices, 4.3 ms on the tree)
-    # are left to the methods, which on a culled copy compute that copy's instead
+    # ``1e-6 * scene.scale``): the scene's own bounds (a pass over its indices) are left to the
+    # methods, which on a culled copy compute that copy's instead
     plo, phi = column_box(scene.points)
     margin = 1e-6 * max(float(np.linalg.norm(phi - plo)), float(np.abs(np.concatenate([plo, phi])).max()), 1e-30)
     lo, hi = np.minimum(rlo, elo) - margin, np.maximum(rhi, ehi) + margin
