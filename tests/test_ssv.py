@@ -578,7 +578,8 @@ def test_shaft_cull_keeps_every_edge_a_receiver_keeps(sphere_scene, light):
     ref = raycast(sphere_scene, rec, light, samples=64)
     assert np.array_equal(on.blocked_bits, ref.blocked_bits) and np.array_equal(off.blocked_bits, ref.blocked_bits)
     assert on.counters["ssv/silhouette edges"] == off.counters["ssv/silhouette edges"] > 0
-    assert on.counters["ssv/sample tests"] < 64 * on.counters["ssv/silhouette edges"]  # the hierarchy skips samples
+    # M = 64: an edge's samples go straight, no boxes (simd.edge_direct)
+    assert on.counters["ssv/box tests"] == 0 and on.counters["ssv/sample tests"] <= 64 * on.counters["ssv/silhouette edges"]
 
 
 def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene):
@@ -825,7 +826,7 @@ from warpshadow.ssv.integrate import SsvInputs  # noqa: E402
 from warpshadow.ssv.regions import cone_box, make_over_samples  # noqa: E402
 from warpshadow.ssv.ssv import sample_inputs  # noqa: E402
 
-_edge_simd = make_over_samples(False, simd=True)
+_edge_simd = make_over_samples(False, simd=True, direct=False)  # simd.edge_walk (and run16) where M > 64
 _edge_scalar = make_over_samples(False, simd=False)
 
 
@@ -913,7 +914,7 @@ def test_edge_walk_decides_as_the_scalar_walk(m):
 
 from warpshadow.ssv.regions import unit_cone  # noqa: E402
 
-_unit_simd = make_over_samples(True, simd=True)
+_unit_simd = make_over_samples(True, simd=True, direct=False)  # simd.unit_walk
 _unit_scalar = make_over_samples(True, simd=False)
 
 
@@ -1051,3 +1052,120 @@ def test_rel_and_bits_rows_sum_and_set_as_the_loops(m, flagged):
     assert np.array_equal(got[:, 0], best) and np.array_equal(got[:, 1], worst) and np.array_equal(got[:, 2], first)
     want = (met[:, None] != 0) | (rel > best[:, None]) | (flag != 0)
     assert np.array_equal(np.unpackbits(bits.numpy().view(np.uint8), axis=1, bitorder="little")[:, :m], want)
+
+
+_edge_direct = make_over_samples(False, simd=True)  # simd.edge_direct where M <= 64
+_unit_direct = make_over_samples(True, simd=True)  # simd.unit_direct where M <= 256
+
+
+def _direct_kernel(mark: bool):
+    first, second = (_unit_direct, _unit_scalar) if mark else (_edge_direct, _edge_scalar)
+
+    def direct_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.vec3d], tris: wp.array2d[wp.vec3d],
+                         pick: wp.array2d[wp.int32], flagged: int, scratch: wp.array2d[wp.int32],
+                         out: wp.array[wp.vec3i]):
+        """Trial ``i``: row ``2 i`` by the direct walk, ``2 i + 1`` by the scalar walk, the region a
+        whole triangle's cone (``mark``) or the planes through ``p`` and the three points; the
+        tie on a box's or a sample's computed value, as in :func:`_unit_vs_scalar`."""
+        i = wp.tid()
+        p = ps[i]
+        pl = unit_cone(p, tris[i, 0], tris[i, 1], tris[i, 2])
+        if wp.static(not mark):
+            pl = wp.matrix_from_rows(wp.normalize(wp.cross(tris[i, 0] - p, tris[i, 1] - p)),
+                                     wp.normalize(wp.cross(tris[i, 1] - p, tris[i, 2] - p)),
+                                     wp.normalize(wp.cross(tris[i, 2] - p, tris[i, 0] - p)))
+        k = pick[i, 2]
+        tie = wp.float64(1.0e-30)
+        b = pick[i, 1]
+        cen = inp.box_c[b] - p
+        ext = inp.box_h[b]
+        inner = wp.float64(1.0e300)
+        outer = wp.float64(-1.0e300)
+        for q in range(3):
+            v = pl[q, 0] * cen[0] + pl[q, 1] * cen[1] + pl[q, 2] * cen[2]
+            w = wp.abs(pl[q, 0]) * ext[0] + wp.abs(pl[q, 1]) * ext[1] + wp.abs(pl[q, 2]) * ext[2]
+            inner = wp.min(inner, v - w)
+            outer = wp.max(outer, -(v + w))
+        if pick[i, 0] == 1:
+            tie = wp.abs(inner)
+        elif pick[i, 0] == 2:
+            tie = wp.abs(outer)
+        elif pick[i, 0] == 3:
+            s = samples[pick[i, 1] % samples.shape[0]]
+            d = wp.vec3d(wp.float64(s[0]), wp.float64(s[1]), wp.float64(s[2])) - p
+            if wp.static(mark):
+                tie = wp.abs(pl[k, 0] * d[0] + pl[k, 1] * d[1] + pl[k, 2] * d[2])
+            else:
+                tie = wp.abs(wp.dot(wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2]), d))
+        out[2 * i] = first(p, pl, pick[i, 3], tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                           inp.off16, inp.off4, scratch, 2 * i, flagged)
+        out[2 * i + 1] = second(p, pl, pick[i, 3], tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                                inp.off16, inp.off4, scratch, 2 * i + 1, flagged)
+
+    return wp.kernel(direct_vs_scalar, enable_backward=False, module="unique")
+
+
+_direct_kernels = {mark: _direct_kernel(mark) for mark in (False, True)}
+
+
+@pytest.mark.parametrize("mark, m, flagged", [(False, 16, 0), (False, 40, 0), (False, 64, 0), (False, 64, 1),
+                                              (True, 40, 1), (True, 64, 1), (True, 200, 1), (True, 256, 1)])
+def test_direct_walk_decides_as_the_scalar_walk(mark, m, flagged):
+    """simd.edge_direct (an edge's region, M <= 64) and simd.unit_direct (a whole triangle's cone,
+    M <= 256) against the scalar walk: the same tie flag, and where there is no tie the same depth
+    of every sample no flag holds (its counter plus its runs') or the same samples flagged
+    (a sample's flag or its runs'). Small and large cones from triangles between a receiver and a
+    rect light, flags already set (earlier triangles), ties exactly on computed box and sample
+    values, M with a short last run of 16 (40) or of 64 (200)."""
+    rng = np.random.default_rng(200 + m + 7 * mark + flagged)
+    light = ws.RectLight(center=(0.0, 0.0, 3.0), normal=(0.0, 0.0, -1.0), u_axis=(1.0, 0.0, 0.0), width=2.0,
+                         height=1.5)
+    pts = light.sample_points(m, seed=2)
+    inp = SsvInputs()
+    sample_inputs(inp, pts)
+    nb = inp.box_c.shape[0]
+    trials = 2000
+    ps = np.column_stack([rng.uniform(-1.5, 1.5, trials), rng.uniform(-1.5, 1.5, trials), rng.uniform(-1, 0.5, trials)])
+    t = rng.uniform(0.2, 0.9, (trials, 1, 1))
+    centre = np.column_stack([rng.uniform(-1.3, 1.3, trials), rng.uniform(-1, 1, trials), np.full(trials, 3.0)])
+    size = rng.choice([0.05, 0.3, 1.0, 3.0], (trials, 1, 1))
+    corners = centre[:, None] + size * rng.normal(size=(trials, 3, 3)) * [1, 1, 0]
+    tris = ps[:, None] + t * (corners - ps[:, None])
+    pick = np.column_stack([rng.choice(4, trials, p=[0.5, 0.15, 0.15, 0.2]), rng.integers(0, nb, trials),
+                            rng.integers(0, 3, trials), rng.choice([-2, -1, 1, 3], trials)]).astype(np.int32)
+    width = 2 * (m + nb)
+    init = np.zeros((trials, width), np.int32)
+    if flagged:
+        dense = rng.choice([0.0, 0.3, 0.9], (trials, 1))
+        init[:, m + nb:2 * m + nb] = rng.random((trials, m)) < dense
+        init[:, 2 * m + nb:] = rng.random((trials, nb)) < dense * 0.2
+    init[:, :m + nb] = rng.integers(-3, 3, (trials, m + nb))
+    scratch = wp.array(np.repeat(init, 2, axis=0), dtype=wp.int32)
+    out = wp.zeros(2 * trials, dtype=wp.vec3i)
+    wp.launch(_direct_kernels[mark], dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
+                                                         wp.array(tris, dtype=wp.vec3d), wp.array(pick), flagged, scratch,
+                                                         out], device="cpu")
+    s, o = scratch.numpy(), out.numpy()
+    assert np.array_equal(o[0::2, 0], o[1::2, 0])
+    tied = o[1::2, 0]
+    assert tied.sum() >= trials // 20 and (tied == 0).sum() >= trials // 4  # ties met, and walks finished
+    js = np.arange(m)
+    runs = (m + js // 64, m + inp.off16 + js // 16, m + inp.off4 + js // 4)
+
+    def depth(x):
+        return x[:, js] + sum(x[:, r] for r in runs)
+
+    def held(x):  # flags start at m + nb: the samples', then the runs' (a run's flag at m + nb + its column)
+        f = x[:, m + nb:]
+        return (f[:, js] + sum(f[:, r] for r in runs)) != 0
+
+    done = tied == 0
+    direct, scalar = s[0::2][done], s[1::2][done]
+    before = held(init[done])
+    if mark:
+        assert np.array_equal(held(direct), held(scalar))
+        assert np.count_nonzero(held(scalar) & ~before) > trials * m // 50  # samples newly behind a triangle
+    else:
+        free = ~before
+        assert np.array_equal(np.where(free, depth(direct), 0), np.where(free, depth(scalar), 0))
+        assert np.count_nonzero(np.where(free, depth(scalar) != depth(init[done]), False)) > trials * m // 100

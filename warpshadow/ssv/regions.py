@@ -12,7 +12,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..geom import to_f64
-from .simd import edge_walk, run16, run16_one, unit_walk
+from .simd import edge_direct, edge_walk, run16, run16_one, unit_direct, unit_walk
 
 wp.set_module_options({"enable_backward": False})
 
@@ -75,7 +75,7 @@ def all_flags_set(scratch: wp.array2d[wp.int32], row: int, col: int, count: int)
     return True
 
 
-def make_over_samples(mark: bool, simd: bool = True):
+def make_over_samples(mark: bool, simd: bool = True, direct: bool = True):
     """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
     sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
     run of samples: a run decided whole gets one update) and then ``W`` flags, set where a sample
@@ -114,8 +114,16 @@ def make_over_samples(mark: bool, simd: bool = True):
     time, its runs of 16 in a 4-wide vector, theirs of 4 in a 16-wide one, the straddled runs'
     samples 16 at a time, flags read and set as the scalar walk does (soup / slivers 64 x 64, one
     thread, CPU time, alternated 7 times in one process: M = 64 0.137 -> 0.080 s / 0.083 ->
-    0.055 s, M = 256 0.222 -> 0.116 s / 0.158 -> 0.096 s). Returns ``(1 on a tie, boxes tested, samples
-    tested)``."""
+    0.055 s, M = 256 0.222 -> 0.116 s / 0.158 -> 0.096 s). ``direct`` (on by default): an edge's
+    region where M <= 64 and a whole triangle's where M <= 256 go to :func:`.simd.edge_direct` /
+    :func:`.simd.unit_direct` instead: each run of 64 as a box (where there are several), then its
+    samples straight, 16 at a time against all three planes, without the levels of 16 and 4 (a
+    plane a box lies inside of is above ``tie`` at its samples, so the least of the three decides
+    as the least of the straddled ones does: the same depths, flags and ties). Warm, one thread,
+    128 x 128, old and new alternated in one locked run, Embree in the same run: M = 64 blobs
+    1.37x, soup 1.57x, slivers 1.56x, bunny 1.41x; M = 256 (whole triangles only) soup 1.14-1.46x,
+    slivers 1.14x. An edge's region straight at M = 256 was slower on the blobs (0.86x): there the
+    boxes of 16 skip most samples. Returns ``(1 on a tie, boxes tested, samples tested)``."""
 
     @wp.func(inline=True)
     def settle(v: wp.float64, tie: wp.float64, inside: int, scratch: wp.array2d[wp.int32], row: int, fcol: int,
@@ -134,6 +142,21 @@ def make_over_samples(mark: bool, simd: bool = True):
              sxyz: wp.array[wp.float64], box_c: wp.array[wp.vec3d], box_h: wp.array[wp.vec3d], bxyz: wp.array[wp.float64],
              hxyz: wp.array[wp.float64], off16: int, off4: int, scratch: wp.array2d[wp.int32], row: int,
              flagged: int) -> wp.vec3i:
+        if wp.static(simd and direct):
+            # an edge's region where M <= 64, a whole triangle's where M <= 256: runs of 64 as boxes,
+            # then their samples straight
+            if wp.static(mark):
+                if off16 <= 4:
+                    walked = unit_direct(pl, p, 1, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch,
+                                         row, flagged)
+                    if walked[0] >= 0:
+                        return walked
+            else:
+                if off16 == 1:
+                    walked = edge_direct(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4,
+                                         scratch, row, flagged)
+                    if walked[0] >= 0:
+                        return walked
         if wp.static(simd and not mark):
             if flagged == 0 and off16 > 1:  # one run of 64 (M <= 64): the scalar walk is as fast
                 walked = edge_walk(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch, row)

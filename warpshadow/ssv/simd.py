@@ -1,7 +1,8 @@
 """Regions of light samples walked in vectors (clang's vector extensions in native snippets: Warp's
 code generator writes scalar code), for :func:`.regions.make_over_samples`: a run of 16 samples
 against an edge's region (:func:`run16`, :func:`run16_one`), an edge's whole walk over the box
-levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`). For
+levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`), or either straight over
+the samples where M is small (:func:`edge_direct`, :func:`unit_direct`). For
 :mod:`.integrate`: a BSP leaf's candidates for eight receivers at once (:func:`node_candidates`),
 a row's sums and its bits (:func:`rel_row`, :func:`bits_row`), a row zeroed (:func:`zero_row`).
 Each makes the decisions of the scalar code it replaces, from the same values:
@@ -26,8 +27,8 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["LANES", "LANE_FIELDS", "bits_row", "edge_walk", "lowest_bit", "node_candidates", "popcount", "rel_row", "run16",
-           "run16_one", "unit_walk", "zero_row"]
+__all__ = ["LANES", "LANE_FIELDS", "bits_row", "edge_direct", "edge_walk", "lowest_bit", "node_candidates", "popcount", "rel_row", "run16",
+           "run16_one", "unit_direct", "unit_walk", "zero_row"]
 
 
 def _snippet(three: bool) -> str:
@@ -829,4 +830,153 @@ def bits_row(scratch: wp.array2d[wp.int32], row: int, m: int, fl: int, flagged: 
 """)
 def zero_row(scratch: wp.array2d[wp.int32], row: int, n: int) -> int:
     """Columns ``0 .. n - 1`` of a row set to 0."""
+    ...
+
+
+def _direct(mark: bool) -> str:
+    """C++ of :func:`edge_direct` (``mark`` False) and :func:`unit_direct` (True)."""
+    # the sample's plane values as the scalar walk writes them: an edge's as Warp's dot (one
+    # expression, contracted as the scalar dot is), a whole triangle's as cone_sample's statements
+    value = """
+                dv t0 = P[k][0] * dx; dv t1 = P[k][1] * dy; dv t2 = P[k][2] * dz;
+                dv vk = t0 + t1; vk = vk + t2;""" if mark else """
+                dv vk = P[k][0] * dx + P[k][1] * dy + P[k][2] * dz;"""
+    svalue = value.replace("dv ", "double ")
+    return """
+#if defined(__CUDA_ARCH__)
+    return wp::vec3i(-1, 0, 0);
+#else
+    typedef double dv __attribute__((ext_vector_type(16)));
+    typedef int iv __attribute__((ext_vector_type(16)));
+    if (scratch.strides[1] != 4) return wp::vec3i(-1, 0, 0);
+    const int MARK = @MARK;
+    const int m = sxyz.shape[0] / 3;
+    const int n64 = off16;
+    const double* bx = (const double*)wp::address(bxyz, 0);
+    const double* hx = (const double*)wp::address(hxyz, 0);
+    const double* sx = (const double*)wp::address(sxyz, 0);
+    int* cnt = &wp::index(scratch, row, 0);
+    int* flg = cnt + m + nb;  // flags: samples, then boxes
+    const bool fl_ = MARK || flagged != 0;
+    double P[3][3], A[3][3];
+    for (int k = 0; k < 3; ++k)
+        for (int j = 0; j < 3; ++j) {
+            P[k][j] = pl.data[k][j];
+            A[k][j] = fabs(pl.data[k][j]);
+        }
+    const double ntie = -tie;
+    int nbox = 0, nsam = 0;
+    for (int g = 0; g < n64; ++g) {
+        if (fl_ && flg[m + g] != 0) continue;
+        if (n64 > 1) {
+#pragma clang fp contract(off)
+            nbox += 1;
+            const double cx = bx[g] - p[0], cy = bx[nb + g] - p[1], cz = bx[2 * nb + g] - p[2];
+            const double ex = hx[g], ey = hx[nb + g], ez = hx[2 * nb + g];
+            int out = 0, left = 7;
+            for (int k = 0; k < 3; ++k) {
+                double t0 = P[k][0] * cx; double t1 = P[k][1] * cy; double t2 = P[k][2] * cz;
+                double v = t0 + t1; v = v + t2;
+                double u0 = A[k][0] * ex; double u1 = A[k][1] * ey; double u2 = A[k][2] * ez;
+                double w = u0 + u1; w = w + u2;
+                out |= (v + w) < ntie;
+                left &= ~((int)((v - w) > tie) << k);
+            }
+            if (out) continue;
+            if (left == 0) {
+                if (MARK) flg[m + g] = 1; else cnt[m + g] += inside;
+                continue;
+            }
+        }
+        const int hi0 = 64 * g + 64 < m ? 64 * g + 64 : m;
+        int all = 1;  // every sample of the run flagged (a whole triangle's walk)
+        for (int lo = 64 * g; lo < hi0; lo += 16) {
+            const int len = hi0 - lo < 16 ? hi0 - lo : 16;
+            nsam += len;
+            const int f16 = fl_ ? flg[m + off16 + lo / 16] : 0;
+            if (len == 16) {
+                dv x, y, z;
+                __builtin_memcpy(&x, sx + lo, 128);
+                __builtin_memcpy(&y, sx + m + lo, 128);
+                __builtin_memcpy(&z, sx + 2 * m + lo, 128);
+                dv dx = x - p[0], dy = y - p[1], dz = z - p[2];
+                dv v;
+                for (int k = 0; k < 3; ++k) {
+@CONTRACT@VALUE
+                    if (k == 0) v = vk; else v = v < vk ? v : vk;
+                }
+                iv in = __builtin_convertvector(v > tie, iv);
+                iv near_ = __builtin_convertvector((v <= tie) & (v >= ntie), iv);
+                if (fl_) {
+                    const int* f4 = flg + m + off4 + lo / 4;
+                    iv fr = 0;
+                    if (MARK) fr = (iv){f4[0], f4[0], f4[0], f4[0], f4[1], f4[1], f4[1], f4[1],
+                                        f4[2], f4[2], f4[2], f4[2], f4[3], f4[3], f4[3], f4[3]};
+                    iv f;
+                    __builtin_memcpy(&f, flg + lo, 64);
+                    // flagged at a level the scalar walk reads (an edge's: not runs of 4): its depth no longer matters
+                    iv held = (f | fr | f16) != 0;
+                    near_ = near_ & ~held;
+                    if (MARK) {
+                        f = f | (in & 1);
+                        __builtin_memcpy(flg + lo, &f, 64);
+                        iv now = held | in;
+                        for (int t = 0; t < 16; ++t) all &= now[t] != 0;
+                    }
+                }
+                if (!MARK) {
+                    iv cv;
+                    __builtin_memcpy(&cv, cnt + lo, 64);
+                    cv = cv + (in & inside);
+                    __builtin_memcpy(cnt + lo, &cv, 64);
+                }
+                int tied = 0;
+                for (int t = 0; t < 16; ++t) tied |= near_[t];
+                if (tied & 1) return wp::vec3i(1, nbox, nsam);
+            } else {
+                for (int js = lo; js < hi0; ++js) {
+                    const double dx = sx[js] - p[0], dy = sx[m + js] - p[1], dz = sx[2 * m + js] - p[2];
+                    double v = 0.0;
+                    for (int k = 0; k < 3; ++k) {
+@CONTRACT@SVALUE
+                        if (k == 0) v = vk; else v = v < vk ? v : vk;
+                    }
+                    const int held = fl_ ? (flg[js] | (MARK ? flg[m + off4 + js / 4] : 0) | f16) != 0 : 0;
+                    if (v <= tie && v >= ntie && !held) return wp::vec3i(1, nbox, nsam);
+                    if (MARK) {
+                        if (v > tie) flg[js] = 1;
+                        all &= held || v > tie;
+                    } else {
+                        cnt[js] += (v > tie) * inside;
+                    }
+                }
+            }
+        }
+        if (MARK && all) flg[m + g] = 1;
+    }
+    return wp::vec3i(0, nbox, nsam);
+#endif
+""".replace("@MARK", "1" if mark else "0").replace(
+        "@CONTRACT", "#pragma clang fp contract(off)" if mark else "").replace(
+        "@SVALUE", svalue).replace("@VALUE", value)
+
+
+@wp.func_native(_direct(False))
+def edge_direct(pl: wp.mat33d, p: wp.vec3d, inside: int, tie: wp.float64, sxyz: wp.array[wp.float64],
+                bxyz: wp.array[wp.float64], hxyz: wp.array[wp.float64], nb: int, off16: int, off4: int,
+                scratch: wp.array2d[wp.int32], row: int, flagged: int) -> wp.vec3i:
+    """An edge's region ``pl`` straight over the samples: each run of 64 as a box (where there
+    are several), then a straddled run's samples 16 at a time against all three planes (the least
+    decides). ``inside`` added to the counter of each sample inside, or of a run of 64 inside
+    whole; returns ``(1 on a tie at a sample no flag holds, boxes, samples)``, ``(-1, 0, 0)``
+    under CUDA or on a strided row."""
+    ...
+
+
+@wp.func_native(_direct(True))
+def unit_direct(pl: wp.mat33d, p: wp.vec3d, inside: int, tie: wp.float64, sxyz: wp.array[wp.float64],
+                bxyz: wp.array[wp.float64], hxyz: wp.array[wp.float64], nb: int, off16: int, off4: int,
+                scratch: wp.array2d[wp.int32], row: int, flagged: int) -> wp.vec3i:
+    """A whole triangle's cone ``pl`` straight over the samples, as :func:`edge_direct` walks an
+    edge's: the samples inside flagged, a run of 64 flagged where all its samples are."""
     ...
