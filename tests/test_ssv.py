@@ -448,10 +448,16 @@ def test_node_tests_keep_what_each_receivers_loop_keeps(light, leaf_receivers, r
     upright = (np.array([[0.5, 1.5, -0.4], [0.5, 1.9, 0.2], [0.5, 1.6, 0.3], [-0.6, 1.5, -0.25], [0.2, 1.8, -0.25],
                          [-0.1, 1.4, -0.25]], np.float32), np.array([[0, 1, 2], [3, 4, 5]], np.int32))
     above = (np.array([[-0.3, 4.6, -0.3], [0.4, 4.7, -0.2], [0.0, 4.65, 0.4]], np.float32), np.array([[0, 1, 2]], np.int32))
+    # a closed tetrahedron with a face in the plane x = 0.25 and receivers on that plane below it: the
+    # face's edges each have a second triangle off the plane (J of +-1 from it), so the face is
+    # demoted only where the node's weights leave such an edge to the loop
+    tetra = (np.array([[0.25, 1.5, -1.0], [0.25, 1.9, -0.6], [0.25, 1.6, -0.5], [0.55, 1.7, -0.7]], np.float32),
+             np.array([[0, 1, 2], [0, 3, 1], [1, 3, 2], [2, 3, 0]], np.int32))
     on = np.concatenate([np.stack([np.full(6, 0.5), np.linspace(0.2, 1.2, 6), np.linspace(-0.3, 0.2, 6)], 1),
-                         np.stack([np.linspace(-0.5, 0.1, 6), np.linspace(0.2, 1.2, 6), np.full(6, -0.25)], 1)])
+                         np.stack([np.linspace(-0.5, 0.1, 6), np.linspace(0.2, 1.2, 6), np.full(6, -0.25)], 1),
+                         np.stack([np.full(6, 0.25), np.linspace(0.2, 1.2, 6), np.linspace(-0.9, -0.6, 6)], 1)])
     scene = ws.Scene.from_arrays(*merge(GROUND, (sl_pts, sl_idx), _lift(random_soup(rng, 40, spread=1.5, size=0.4), 1.4),
-                                        icosphere(2, radius=0.4, center=(0.4, 1.0, -0.3)), upright, above))
+                                        icosphere(2, radius=0.4, center=(0.4, 1.0, -0.3)), upright, above, tetra))
     centre = np.asarray(light.center, np.float64)
     t = np.linspace(-1.8, 1.8, 16)
     x, z = np.meshgrid(t, t)

@@ -39,7 +39,11 @@ Each receiver's loop then visits, by their bits, only the candidates kept (a sil
 triangle to demote, a whole triangle) and counts the others from the masks, so its decisions and
 counts are those of the loop over every candidate. Blobs, soup and slivers 128 x 128, one thread,
 warm, alternated 5 times in one locked run: M = 64 1.27-1.30x, M = 256 1.10-1.17x; bunny
-1.07-1.10x.
+1.07-1.10x. The node's tests also leave each receiver a byte a candidate, its ``J`` (``jrow``;
+-128 where a triangle is to be demoted or ``J`` is fixed over the node), so the loop reads the
+weight instead of loading the edge's triangles' planes and the edge's ends: blobs 128 x 128, warm,
+alternated 5-7 times with the previous commit in one locked run, 1.07-1.10x at M = 64 (1 and 2
+threads), 1.04-1.09x at 256; soup, bunny and slivers 0.97-1.07x.
 
 Where no triangle is direct, each sample's ``rel`` (its counter plus its runs') with the least
 and most of them, and then the bits, go 16 samples at a time (:func:`.simd.rel_row`,
@@ -132,6 +136,7 @@ class SsvInputs:
     use_masks: int  # 1 where node_candidates_kernel has decided the candidate loop (one slot a receiver)
     moff: wp.array[wp.int32]  # per receiver, where its four mask rows start in masks (keep, pyramid, whole, degenerate)
     masks: wp.array[wp.uint32]
+    jrow: wp.array[wp.int8]  # per receiver from 8 * moff, a byte a candidate: J where the node's tests weighed it, else -128
 
 
 @wp.func
@@ -306,7 +311,7 @@ def node_candidates_kernel(base: int, positions: wp.array[wp.vec3], inp: SsvInpu
             lanes[gi, 72 + l] = wp.float64(0.0)
     node_candidates(gi, k0, k1, lanes, inp.poly_count, inp.cand, inp.cand_j, inp.a, inp.b, inp.tri_start,
                         inp.sil_plane, inp.unit, inp.unit_lead, inp.unit_tri, inp.use_units, inp.light_centre,
-                        inp.margin, members, inp.moff, inp.masks)
+                        inp.margin, members, inp.moff, inp.masks, inp.jrow)
 
 
 @wp.func
@@ -399,8 +404,6 @@ def ssv_kernel(
                 ncand += 1
             klast = k
             e = inp.cand[k]
-            a = to_f64(inp.a[e])
-            b = to_f64(inp.b[e])
             whole = int(-1)  # the isolated triangle's row where it is taken whole
             if masked:
                 idx = k - rg[0]
@@ -434,6 +437,8 @@ def ssv_kernel(
                 nunit += 1
                 continue
             if flat and not masked:
+                a = to_f64(inp.a[e])
+                b = to_f64(inp.b[e])
                 # wholly beyond the light's plane, or outside one side of the pyramid
                 if wp.dot(nl, a - inp.light_centre) < -g and wp.dot(nl, b - inp.light_centre) < -g:
                     continue
@@ -448,6 +453,10 @@ def ssv_kernel(
             if not masked:
                 npyr += 1
             j = inp.cand_j[k]
+            if j == 0 and masked:
+                jb = int(inp.jrow[8 * mo + k - rg[0]])  # the node's tests weighed it (-128: not)
+                if jb != -128:
+                    j = jb
             if j == 0:
                 for t in range(inp.tri_start[e], inp.tri_start[e + 1]):
                     pl = inp.sil_plane[t]
@@ -479,6 +488,8 @@ def ssv_kernel(
                 idx = k - rg[0]
                 degenerate = (inp.masks[mo + 3 * nw + idx // 32] >> wp.uint32(idx % 32)) & wp.uint32(1) != wp.uint32(0)
             else:
+                a = to_f64(inp.a[e])
+                b = to_f64(inp.b[e])
                 degenerate = wp.length(wp.cross(a - p, b - p)) <= wp.float64(1.0e-12) * wp.length(a - p) * wp.length(b - p)
             if degenerate:
                 code = FALLBACK_DEGENERATE

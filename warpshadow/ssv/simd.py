@@ -539,7 +539,16 @@ _NODE = """
     for (int l = 0; l < 8; ++l) any_flat |= (int)(flat[l] & valid[l]);
     const int nw = (k1 - k0 + 31) / 32;
     uv wk = 0, wp_ = 0, ww = 0, wd = 0;
+    signed char* jr[8];  // each lane's row of weights (see jrow), or a spare one for an empty lane
+    signed char spare[1];
+    int jstep[8];
+    for (int l = 0; l < 8; ++l) {
+        const int r = wp::index(members, g, l);
+        jr[l] = r < 0 ? spare : (signed char*)wp::address(jrow, 8 * wp::index(moff, r));
+        jstep[l] = r < 0 ? 0 : 1;
+    }
     for (int k = k0; k < k1; ++k) {
+        lv jk = -128;  // the loop weighs it itself: J fixed over the node, a triangle to demote, no edge
         const int e = wp::index(cand, k);
         const wp::vec3 a32 = wp::index(a, e), b32 = wp::index(b, e);
         const double ax = (double)a32[0], ay = (double)a32[1], az = (double)a32[2];
@@ -645,9 +654,11 @@ _NODE = """
                     dem = dem | ~big;
                 }
                 keep = keep | (ok & ((j != 0) | dem));
+                jk = (dem | (j < -127) | (j > 127)) ? (lv)-128 : j;
             }
         }
         const int idx = k - k0;
+        for (int l = 0; l < 8; ++l) jr[l][idx * jstep[l]] = (signed char)jk[l];
         const unsigned bit = 1u << (idx & 31);
         wk |= __builtin_convertvector(keep, uv) & bit;
         wp_ |= __builtin_convertvector(pass, uv) & bit;
@@ -678,13 +689,15 @@ def node_candidates(g: int, k0: int, k1: int, lanes: wp.array2d[wp.float64], npl
                     tri_start: wp.array[wp.int32], sil_plane: wp.array[wp.vec4d], unit: wp.array[wp.int32],
                     unit_lead: wp.array[wp.int32], unit_tri: wp.array[wp.vec3], use_units: int, lc: wp.vec3d,
                     gm: wp.float64, members: wp.array2d[wp.int32], moff: wp.array[wp.int32],
-                    masks: wp.array[wp.uint32]) -> int:
+                    masks: wp.array[wp.uint32], jrow: wp.array[wp.int8]) -> int:
     """Candidates ``k0 .. k1 - 1`` (one BSP leaf's) for the receivers of group ``g`` (``members``
     row ``g``, -1 for an empty lane) at once: per receiver four mask rows of its candidates from
     ``masks[moff[r]]``, what :func:`.integrate.ssv_kernel`'s candidate loop keeps (a silhouette,
     a triangle to demote or a whole triangle), what passes its pyramid test, what it takes
     whole, and which edges pass through ``p`` (its degenerate test); the same decisions from the
-    same values (``tests/test_ssv.py`` compares them).
+    same values (``tests/test_ssv.py`` compares them). And per receiver a row of weights from
+    ``jrow[8 * moff[r]]``, a byte a candidate: its ``J`` from its triangles' planes, where the
+    loop would weigh it so and demote none of them, else -128 (the loop weighs it itself).
     Returns 0 (under CUDA, where nothing is written)."""
     ...
 

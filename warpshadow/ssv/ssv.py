@@ -117,7 +117,7 @@ class _Leaves:
                                dtype=wp.vec2i)
         self.bytes = tree.bytes + 8 * n
         self.members, self.moff, self.words = _groups(tree.leaf_start.numpy()[:n], tree.leaf_end.numpy()[:n])
-        self.bytes += 4 * (self.members.size + self.moff.size + self.words)
+        self.bytes += 4 * (self.members.size + self.moff.size + self.words) + 8 * self.words  # masks, weights
         self.masks = {}  # node_candidates_kernel's masks, by use_units: kept with the BSP (receivers, light pose)
 
 
@@ -307,6 +307,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     counters["ssv/node mask builds"] = 0
     inp.moff = wp.zeros(1, dtype=wp.int32)
     inp.masks = wp.zeros(1, dtype=wp.uint32)
+    inp.jrow = wp.zeros(1, dtype=wp.int8)
     pos = wp.array(receivers.positions, dtype=wp.vec3) if n else None
     if leaves is not None and config.node_tests and n:
         # a leaf's candidates for up to LANES of its receivers at once: what each receiver's loop visits.
@@ -314,14 +315,15 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
         t1 = time.perf_counter()
         inp.use_masks = 1
         inp.moff = leaves.moff
-        inp.masks = leaves.masks.get(inp.use_units)
+        inp.masks, inp.jrow = leaves.masks.get(inp.use_units, (None, None))
         if inp.masks is None:
             inp.masks = wp.zeros(max(leaves.words, 1), dtype=wp.uint32)
+            inp.jrow = wp.empty(max(8 * leaves.words, 1), dtype=wp.int8)  # every kept candidate's byte written
             groups = leaves.members.shape[0]
             lanes = wp.empty((groups, LANES * (LANE_FIELDS + 4 * inp.poly_count)), dtype=wp.float64)  # rows written first
             launch_chunked(node_candidates_kernel, groups, inputs=[pos, inp, leaves.members, lanes], outputs=[],
                            threads=threads, min_chunk=16, chunks_per_thread=16)
-            leaves.masks[inp.use_units] = inp.masks
+            leaves.masks[inp.use_units] = inp.masks, inp.jrow
             counters["ssv/node mask builds"] = 1
         timings["node tests"] = time.perf_counter() - t1
     # raycast's casters and BVH (the reference rays' and fallbacks'): not built where no receiver asks
