@@ -41,8 +41,10 @@ class SsvConfig:
         ray_cost: one shadow ray's cost in units of one silhouette's work per sqrt(M) samples: a
             receiver with more than ``ray_cost * M / (0.5 + sqrt(M))`` silhouettes stops gathering
             and casts its ``M`` rays instead (same bits; counted in ``ssv/rays by cost``, not as a
-            fallback); ``inf`` never does. The default is fitted to the soup row of
-            ``bench/ssv.py`` (221 silhouettes a receiver: rays at M = 64, SSV at 256).
+            fallback); ``inf`` never does. 32 since M <= 64 walks its samples straight
+            (:func:`.simd.edge_direct`): kernel cycles on ``bench/ssv.py``'s blobs / bunny at M = 64,
+            one thread, 16 -> 32 were 101.4 -> 94.2 ms / 28.1 -> 26.1 ms (24: 95.6 / 27.5, 48:
+            95.1 / 26.1); at M = 256 no receiver of the bench rows reaches either bound.
         shaft_cull: the BSP drops from each node's list the edges that every receiver of the node
             would drop by its pyramid test (the shaft from the node's box to the light's
             polygon); off, each receiver culls the longer list itself.
@@ -64,7 +66,7 @@ class SsvConfig:
     resolution: int = 32
     per_level: int = 8
     delta: float = 1e-9
-    ray_cost: float = 16.0
+    ray_cost: float = 32.0
     shaft_cull: bool = True
     whole_triangles: bool = True
     node_tests: bool = True
