@@ -58,7 +58,9 @@ region is a cone of three planes too. The samples are Morton-ordered, so runs of
 and ``64`` are compact on the light: a region tests the box of a run first, skips it where the
 box lies clearly outside one plane, updates the run's counter (or flag) where it lies clearly
 inside all three, and only where a plane passes through the box goes down a level, testing there
-only the planes the box straddled (to the single samples last). Every test is against a margin of
+only the planes the box straddled (to the single samples last); where M <= 64 an edge's region,
+and where M <= 256 a whole triangle's, skips the levels of 16 and 4 and tests its samples straight,
+16 at a time, with the same decisions (:func:`.regions.make_over_samples`). Every test is against a margin of
 ``delta * far`` (``far`` bounds ``|s - p|``), so a box decides only what each of its samples
 would decide alike.
 
