@@ -41,8 +41,10 @@ class SsvConfig:
         ray_cost: one shadow ray's cost in units of one silhouette's work per sqrt(M) samples: a
             receiver with more than ``ray_cost * M / (0.5 + sqrt(M))`` silhouettes stops gathering
             and casts its ``M`` rays instead (same bits; counted in ``ssv/rays by cost``, not as a
-            fallback); ``inf`` never does. The default is fitted to the soup row of
-            ``bench/ssv.py`` (221 silhouettes a receiver: rays at M = 64, SSV at 256).
+            fallback); ``inf`` never does. 32 since M <= 64 walks its samples straight
+            (:func:`.simd.edge_direct`): kernel cycles on ``bench/ssv.py``'s blobs / bunny at M = 64,
+            one thread, 16 -> 32 were 101.4 -> 94.2 ms / 28.1 -> 26.1 ms (24: 95.6 / 27.5, 48:
+            95.1 / 26.1); at M = 256 no receiver of the bench rows reaches either bound.
         shaft_cull: the BSP drops from each node's list the edges that every receiver of the node
             would drop by its pyramid test (the shaft from the node's box to the light's
             polygon); off, each receiver culls the longer list itself.
@@ -64,7 +66,7 @@ class SsvConfig:
     resolution: int = 32
     per_level: int = 8
     delta: float = 1e-9
-    ray_cost: float = 16.0
+    ray_cost: float = 32.0
     shaft_cull: bool = True
     whole_triangles: bool = True
     node_tests: bool = True
@@ -117,7 +119,7 @@ class _Leaves:
                                dtype=wp.vec2i)
         self.bytes = tree.bytes + 8 * n
         self.members, self.moff, self.words = _groups(tree.leaf_start.numpy()[:n], tree.leaf_end.numpy()[:n])
-        self.bytes += 4 * (self.members.size + self.moff.size + self.words)
+        self.bytes += 4 * (self.members.size + self.moff.size + self.words) + 8 * self.words  # masks, weights
         self.masks = {}  # node_candidates_kernel's masks, by use_units: kept with the BSP (receivers, light pose)
 
 
@@ -307,6 +309,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     counters["ssv/node mask builds"] = 0
     inp.moff = wp.zeros(1, dtype=wp.int32)
     inp.masks = wp.zeros(1, dtype=wp.uint32)
+    inp.jrow = wp.zeros(1, dtype=wp.int8)
     pos = wp.array(receivers.positions, dtype=wp.vec3) if n else None
     if leaves is not None and config.node_tests and n:
         # a leaf's candidates for up to LANES of its receivers at once: what each receiver's loop visits.
@@ -314,14 +317,15 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
         t1 = time.perf_counter()
         inp.use_masks = 1
         inp.moff = leaves.moff
-        inp.masks = leaves.masks.get(inp.use_units)
+        inp.masks, inp.jrow = leaves.masks.get(inp.use_units, (None, None))
         if inp.masks is None:
             inp.masks = wp.zeros(max(leaves.words, 1), dtype=wp.uint32)
+            inp.jrow = wp.empty(max(8 * leaves.words, 1), dtype=wp.int8)  # every kept candidate's byte written
             groups = leaves.members.shape[0]
             lanes = wp.empty((groups, LANES * (LANE_FIELDS + 4 * inp.poly_count)), dtype=wp.float64)  # rows written first
             launch_chunked(node_candidates_kernel, groups, inputs=[pos, inp, leaves.members, lanes], outputs=[],
                            threads=threads, min_chunk=16, chunks_per_thread=16)
-            leaves.masks[inp.use_units] = inp.masks
+            leaves.masks[inp.use_units] = inp.masks, inp.jrow
             counters["ssv/node mask builds"] = 1
         timings["node tests"] = time.perf_counter() - t1
     # raycast's casters and BVH (the reference rays' and fallbacks'): not built where no receiver asks
