@@ -8,6 +8,7 @@ import warp as wp
 
 from .. import parallel
 from ..scene import Scene
+from .caster_simd import LANES, setup_lanes
 from .forest import BLOCK, EPS, Tree, _opts, _overlaps, _reused, _Stack
 
 wp.set_module_options({"enable_backward": False})
@@ -201,25 +202,21 @@ def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rec
     return n
 
 
-@wp.kernel(enable_backward=False)
-def setup_casters_kernel(
-    base: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
+@wp.func
+def _setup_caster(
+    c: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
     ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
-    rect: wp.array[wp.vec4], unit_of: wp.array[wp.int32], child: wp.array[wp.vec2i],
+    rect: wp.array[wp.vec4],
     status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
-    count: wp.array[wp.int32], slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32],
 ):
-    """One caster in every image plane (:func:`_project_caster`), and how many work units the
-    binning will give it in each (``count[face * C + caster]``: the first of the binning's two
-    passes, made here).
+    """Caster ``c`` in every image plane (:func:`_project_caster`): its status, box and edges in
+    each face (``setup_casters_kernel`` then walks it to its units).
 
     A caster whose box comes within ``near_radius`` of a point light may pass below the near plane
     inside a face's pyramid: it is unbounded there (no 2D culling). A caster wholly below the near
     plane and not near the light cannot reach the face's receivers. Faces without receivers, and
     faces whose receivers' pyramid the caster lies beside (:func:`_outside`), are skipped before
     any projection: on the test scenes a caster reaches one or two of the six faces."""
-    c = base + wp.tid()
-    n_casters = normals.shape[0]
     n = normals[c]  # status and count come zeroed (_SKIP, no unit): only the casters that reach a face write
     if n[0] == 0.0 and n[1] == 0.0 and n[2] == 0.0:  # the predicate never blocks with a zero normal
         return
@@ -253,8 +250,45 @@ def setup_casters_kernel(
             st = _project_caster(f, c, a0, a1, a2, ortho, z_near, face_scale, rect[root], edges, box)
         if st != _SKIP:
             status[f, c] = st
-            t = f * n_casters + c  # the first SLOTS units kept: most casters have no more
-            count[t] = _walk_units(root, st, box[f, c], unit_of, rect, child, SLOTS * t, SLOTS, slot_unit, slot_start)
+
+
+@wp.kernel(enable_backward=False)
+def setup_casters_kernel(
+    base: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
+    ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
+    rect: wp.array[wp.vec4], unit_of: wp.array[wp.int32], child: wp.array[wp.vec2i],
+    status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
+    count: wp.array[wp.int32], slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32],
+):
+    """:func:`_setup_caster` for a block of ``caster_simd.LANES`` casters per thread, and how many
+    work units the binning will give each in each face (``count[face * C + caster]``: the first of
+    the binning's two passes, made here). The block is projected in float64 vectors
+    (:func:`.caster_simd.setup_lanes`, the same bits); the casters it leaves (near the light,
+    clipped by the near plane, not finite), the table's last partial block and all of them under
+    CUDA go to the scalar :func:`_setup_caster`. The walks to the units come after, one caster
+    at a time, from this one place (with a second call site in the scalar function the tree's
+    set-up was 0.91x the old kernel's instead of 1.06x)."""
+    first = (base + wp.tid()) * LANES
+    n_casters = normals.shape[0]
+    last = wp.min(first + LANES, n_casters)
+    left = wp.uint64(0xFF)
+    if last - first == LANES:
+        left = setup_lanes(first, verts, normals, frames, origin, ortho, z_near, near_radius, face_scale, face_root,
+                           rect, _NOOP_EDGE, status, edges, box)
+    for c in range(first, last):
+        if ((left >> wp.uint64(c - first)) & wp.uint64(1)) != wp.uint64(0):
+            _setup_caster(c, verts, normals, frames, origin, ortho, z_near, near_radius, face_scale, face_root, rect,
+                          status, edges, box, near)
+    for f in range(frames.shape[0]):
+        root = face_root[f]
+        if root < 0:
+            continue
+        for c in range(first, last):
+            st = status[f, c]
+            if st != _SKIP:
+                t = f * n_casters + c  # the first SLOTS units kept: most casters have no more
+                count[t] = _walk_units(root, st, box[f, c], unit_of, rect, child, SLOTS * t, SLOTS, slot_unit,
+                                       slot_start)
 
 
 @wp.kernel(enable_backward=False)
@@ -378,7 +412,7 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
             "slot_unit": _reused("slot unit", SLOTS * n, wp.int32, device),
             "slot_start": _reused("slot start", SLOTS * n, wp.int32, device)}
     walk["count"].zero_()
-    parallel.launch_chunked(setup_casters_kernel, shape[1], **_opts(device, threads), min_chunk=2048,
+    parallel.launch_chunked(setup_casters_kernel, -(-shape[1] // LANES), **_opts(device, threads), min_chunk=256,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
                       wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],
