@@ -1,5 +1,16 @@
 """AFSM's casters in the image planes: clipped, projected, turned into edge functions, and binned
-to the work units whose rectangles their boxes overlap."""
+to the work units whose rectangles their boxes overlap.
+
+The set-up projects 8 casters at a time in float64 vectors (:mod:`.caster_simd`, the same bits;
+casters near the light or clipped by the near plane stay scalar), then walks each to its units.
+Caster set-up, main alternated in one process, 512^2, medians of 7: city 1.49x / 1.33x (1 / 2
+threads), tree sun 1.20x / 1.12x, tree lamp 1.23x / 1.24x, soup 1.23x / 1.20x.
+
+Counted, not built: dropping a (unit, caster) pair at binning when the caster's plane (or its
+distance from the light) puts every receiver of the start node in front of it. On the city at
+512^2 that drops 7.2k of 37.4k pairs; 5.6k of them (the plane test) the rasterizer already culls
+by depth at their first node, so it would save one view load and one node test a pair (a few
+tenths of a millisecond); on the tree and the soup it drops 1-3% of the pairs."""
 
 from __future__ import annotations
 
