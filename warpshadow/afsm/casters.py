@@ -10,7 +10,19 @@ Counted, not built: dropping a (unit, caster) pair at binning when the caster's 
 distance from the light) puts every receiver of the start node in front of it. On the city at
 512^2 that drops 7.2k of 37.4k pairs; 5.6k of them (the plane test) the rasterizer already culls
 by depth at their first node, so it would save one view load and one node test a pair (a few
-tenths of a millisecond); on the tree and the soup it drops 1-3% of the pairs."""
+tenths of a millisecond); on the tree and the soup it drops 1-3% of the pairs.
+
+Tried and dropped (same bits, each against the vectorised set-up alternated in one locked
+process, 512^2, one thread, medians of 25 set-up calls), for the walks to the units, now most of
+the set-up (city 2.4 of 3.7 ms, tree sun 3.5 of 4.4, soup 3.1 of 3.8):
+- a 32 x 32 grid per face over its root rectangle, each cell holding where the walk of any box
+  inside it goes (down while one child's rectangle misses the cell), the walk started there for
+  a box inside one cell (76% of the city's): set-up 1.00x city, 0.95x tree sun, tree lamp, soup
+  (with a stricter rule, one child's rectangle containing the cell, its paths stopped about five
+  levels down on the city, short of the units at about ten);
+- the eight casters of a block walked in lock step, one step of each walk a round (a native
+  snippet, so that their chains of loads overlap): 0.96x city, 0.84x tree sun, 0.86x tree lamp,
+  0.77x soup (the per-lane branches cost more than the overlapped loads gained)."""
 
 from __future__ import annotations
 
