@@ -22,7 +22,8 @@ the set-up (city 2.4 of 3.7 ms, tree sun 3.5 of 4.4, soup 3.1 of 3.8):
   levels down on the city, short of the units at about ten);
 - the eight casters of a block walked in lock step, one step of each walk a round (a native
   snippet, so that their chains of loads overlap): 0.96x city, 0.84x tree sun, 0.86x tree lamp,
-  0.77x soup (the per-lane branches cost more than the overlapped loads gained)."""
+  0.77x soup; with selects instead of the per-lane branches, every lane stepping each round,
+  0.86x, 0.97x, 0.89x, 1.03x: the walks do not gain from overlapping their loads)."""
 
 from __future__ import annotations
 
