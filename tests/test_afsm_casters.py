@@ -16,9 +16,19 @@ import warp as wp
 import warpshadow as ws
 from warpshadow.afsm import AfsmConfig
 from warpshadow.afsm import casters as cs
-from warpshadow.afsm.caster_simd import LANES
-from warpshadow.afsm.forest import _build_forest
+from warpshadow.afsm.caster_simd import LANES, KidsRect, kids_overlap
+from warpshadow.afsm.forest import _build_forest, _overlaps
 from warpshadow.afsm.method import _faces
+
+
+@wp.kernel(enable_backward=False, module="unique")
+def _kids_overlap_kernel(node: wp.array[wp.int32], boxes: wp.array[wp.vec4], child: wp.array[wp.vec2i],
+                         rect: wp.array[wp.vec4], kids_rect: wp.array[KidsRect], got: wp.array[wp.int32],
+                         want: wp.array[wp.int32]):
+    t = wp.tid()
+    k = node[t]
+    got[t] = kids_overlap(kids_rect, k, boxes[t])
+    want[t] = int(_overlaps(rect[child[k][0]], boxes[t])) | (int(_overlaps(rect[child[k][1]], boxes[t])) << 1)
 
 
 @wp.kernel(enable_backward=False, module="unique")
@@ -27,7 +37,7 @@ def _scalar_setup_kernel(
     z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
     rect: wp.array[wp.vec4], unit_of: wp.array[wp.int32], child: wp.array[wp.vec2i], status: wp.array2d[wp.int32],
     edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32], count: wp.array[wp.int32],
-    slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32],
+    slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32], kids_rect: wp.array[KidsRect],
 ):
     """The reference: one caster a thread, all scalar, then its walks."""
     c = wp.tid()
@@ -38,8 +48,8 @@ def _scalar_setup_kernel(
         st = status[f, c]
         if face_root[f] >= 0 and st != cs._SKIP:
             t = f * n_casters + c
-            count[t] = cs._walk_units(face_root[f], st, box[f, c], unit_of, rect, child, cs.SLOTS * t, cs.SLOTS,
-                                      slot_unit, slot_start)
+            count[t] = cs._walk_units(face_root[f], st, box[f, c], unit_of, rect, child, kids_rect, cs.SLOTS * t,
+                                      cs.SLOTS, slot_unit, slot_start)
 
 
 def _tree(receivers, light, origin=(0.0, 0.0, 0.0)):
@@ -68,7 +78,7 @@ def _both(scene, frames, ortho, origin, tree, forest):
                       cs.NEAR_REL * scene.scale, 2.0 * cs.NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
                       wp.array(forest["face_root"], dtype=wp.int32), tree.rect, unit_of, tree.child],
               outputs=[ref["status"], ref["edges"], ref["box"], ref["near"], ref["count"], ref["slot_unit"],
-                       ref["slot_start"]])
+                       ref["slot_start"], walk["kids_rect"]])
     near = np.zeros(table.count, np.int32)  # _setup_casters reports the near count only: recount by status
     out = []
     for st, edges, box, cnt, su, ss, nr in (
@@ -175,3 +185,45 @@ def test_vector_setup_keeps_a_box_that_touches_the_root_rectangle(rng):
     _assert_equal(got, want)
     st = want["status"][f, :4]
     assert list(st == cs._BOUNDED) == tied, st
+
+
+def test_kids_overlap_equals_two_overlap_tests(rng):
+    """A node's two children tested against a box from one record (``caster_simd.kids_overlap`` on
+    ``casters.kids_rect_kernel``'s records) gives the two scalar ``_overlaps`` tests' answers, on
+    random boxes and on ties: a box whose edge is exactly a child's opposite edge (they touch: the
+    closed test says overlap), or one float32 step beyond it."""
+    rec = rng.normal(size=(3000, 3))
+    rec *= rng.uniform(0.5, 2.0, (len(rec), 1)) / np.linalg.norm(rec, axis=1, keepdims=True)
+    light = ws.PointLight(position=(0.0, 0.0, 0.0))
+    frames, ortho, origin, tree, forest = _tree(rec.astype(np.float32), light)
+    scene = _soup(rng.normal(size=(9, 3, 3)))
+    _, _, walk, _ = cs._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 1)
+    child, rect = tree.child.numpy(), tree.rect.numpy()
+    inner = np.flatnonzero(child[:, 0] >= 0)
+    trials = 20000
+    node = rng.choice(inner, trials).astype(np.int32)
+    r = rect[child[node, rng.integers(0, 2, trials)]]  # one child's rectangle, for ties
+    lo = rng.uniform(-1.2, 1.0, (trials, 2)).astype(np.float32)
+    size = (rng.uniform(0, 0.4, (trials, 2)) * (rng.random((trials, 1)) < 0.9)).astype(np.float32)
+    boxes = np.stack([lo[:, 0], lo[:, 0] + size[:, 0], lo[:, 1], lo[:, 1] + size[:, 1]], 1)
+    side = rng.integers(0, 4, trials)
+    tie = np.arange(trials) % 3 == 0
+    step = np.arange(trials) % 6 == 3  # one float32 step beyond the tie
+    for s, (mine, theirs) in enumerate(((0, 1), (1, 0), (2, 3), (3, 2))):
+        t = tie & (side == s)
+        v = r[t, theirs]
+        v = np.where(step[t], np.nextafter(v, np.float32(np.inf if s in (0, 2) else -np.inf)), v)
+        boxes[t, mine] = v
+        other = 1 - mine % 2 + 2 * (mine // 2)  # keep the box non-empty: move its other edge along
+        boxes[t, other] = np.maximum(boxes[t, other], v) if mine in (0, 2) else np.minimum(boxes[t, other], v)
+        across = slice(2, 4) if s < 2 else slice(0, 2)  # across the touching edges: within the child
+        boxes[t, across] = r[t, across]
+    got = wp.zeros(trials, dtype=wp.int32)
+    want = wp.zeros(trials, dtype=wp.int32)
+    wp.launch(_kids_overlap_kernel, dim=trials, inputs=[wp.array(node), wp.array(boxes, dtype=wp.vec4), tree.child,
+                                                          tree.rect, walk["kids_rect"]], outputs=[got, want])
+    got, want = got.numpy(), want.numpy()
+    assert np.array_equal(got, want), f"{np.count_nonzero(got != want)} of {trials} differ"
+    assert all(np.count_nonzero(want == m) > trials // 100 for m in range(4)), np.bincount(want)
+    touching = tie & ~step
+    assert np.count_nonzero(want[touching] != 0) > np.count_nonzero(touching) // 2

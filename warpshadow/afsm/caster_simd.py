@@ -15,6 +15,10 @@ scalar (``casters._walk_units``). ``tests/test_afsm_casters.py`` checks it again
 path bit for bit, with ties placed on the near plane, the pyramid, the root rectangle, slivers
 and zero-length edges. Under CUDA it leaves every lane to the scalar code (not compiled here: no
 GPU was lent).
+
+:func:`kids_overlap` is the walks' step: which of a node's two children has a rectangle that
+overlaps a caster's box, both from one record (``KidsRect``) in one 4-wide float compare, the
+same four comparisons per child as ``forest._overlaps``; tested against it with touching boxes.
 """
 
 from __future__ import annotations
@@ -219,4 +223,35 @@ def setup_lanes(first: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3]
     """``casters._setup_caster``'s projection for casters ``first .. first + LANES - 1`` (all of
     them in the table), without the walks: the lanes it leaves to the scalar code as bits (all of
     them under CUDA). ``noop``: the edge that never culls (``casters._NOOP_EDGE``)."""
+    ...
+
+
+#: A node's two children's rectangles in one record (``kids_overlap``): both lower corners, then
+#: both upper ones, ``x0 y0 x1 y1`` each (child 0's, child 1's).
+KidsRect = wp.types.vector(length=8, dtype=wp.float32)
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    const float* p = (const float*)wp::address(kids_rect, k);
+    int a = (p[4] >= b[0]) & (b[1] >= p[0]) & (p[5] >= b[2]) & (b[3] >= p[1]);
+    int c = (p[6] >= b[0]) & (b[1] >= p[2]) & (p[7] >= b[2]) & (b[3] >= p[3]);
+    return a | (c << 1);
+#else
+    typedef float f4 __attribute__((ext_vector_type(4)));
+    typedef int i4 __attribute__((ext_vector_type(4)));
+    const float* p = (const float*)wp::address(kids_rect, k);
+    f4 lo, hi;
+    __builtin_memcpy(&lo, p, 16);
+    __builtin_memcpy(&hi, p + 4, 16);
+    const f4 bl = {b[0], b[2], b[0], b[2]};
+    const f4 bh = {b[1], b[3], b[1], b[3]};
+    const i4 ok = (hi >= bl) & (bh >= lo);
+    return ((ok[0] & ok[1]) & 1) | ((ok[2] & ok[3]) & 2);
+#endif
+""")
+def kids_overlap(kids_rect: wp.array[KidsRect], k: int, b: wp.vec4) -> int:
+    """Which children of node ``k`` have a rectangle that overlaps the box ``b`` (bit 0: the first,
+    bit 1: the second): ``forest._overlaps`` (the same four float comparisons) for both at once,
+    from one record (``kids_rect[k]``, ``casters.kids_rect_kernel``) in one 4-wide compare."""
     ...

@@ -4,7 +4,12 @@ to the work units whose rectangles their boxes overlap.
 The set-up projects 8 casters at a time in float64 vectors (:mod:`.caster_simd`, the same bits;
 casters near the light or clipped by the near plane stay scalar), then walks each to its units.
 Caster set-up, main alternated in one process, 512^2, medians of 7: city 1.49x / 1.33x (1 / 2
-threads), tree sun 1.20x / 1.12x, tree lamp 1.23x / 1.24x, soup 1.23x / 1.20x.
+threads), tree sun 1.20x / 1.12x, tree lamp 1.23x / 1.24x, soup 1.23x / 1.20x. The walks (to the
+units, on to the start node, and the binning's) test a node's two children from one record of
+their rectangles (``kids_rect_kernel``, :func:`.caster_simd.kids_overlap`: one 4-wide compare
+instead of two scalar overlap tests on two rectangles): set-up alone, against the vectorised one
+alternated, medians of 25, 1 / 2 threads: city 1.16x / 1.09x, tree sun 1.21x / 1.09x, tree lamp
+1.12x / 1.09x, soup 1.14x / 1.13x.
 
 Counted, not built: dropping a (unit, caster) pair at binning when the caster's plane (or its
 distance from the light) puts every receiver of the start node in front of it. On the city at
@@ -32,7 +37,7 @@ import warp as wp
 
 from .. import parallel
 from ..scene import Scene
-from .caster_simd import LANES, setup_lanes
+from .caster_simd import LANES, KidsRect, kids_overlap, setup_lanes
 from .forest import BLOCK, EPS, Tree, _opts, _overlaps, _reused, _Stack
 
 wp.set_module_options({"enable_backward": False})
@@ -159,7 +164,7 @@ def _project_caster(
 
 
 @wp.func
-def _start_node(node: int, st: int, b: wp.vec4, rect: wp.array[wp.vec4], child: wp.array[wp.vec2i]) -> int:
+def _start_node(node: int, st: int, b: wp.vec4, kids_rect: wp.array[KidsRect], child: wp.array[wp.vec2i]) -> int:
     """Where a caster's rasterization into the unit rooted at ``node`` may start: down from it
     while exactly one child's rectangle overlaps the caster's box ``b`` (the other would be culled
     by bounds; a node the caster covers whole keeps both children), so the walk from the unit's
@@ -168,18 +173,17 @@ def _start_node(node: int, st: int, b: wp.vec4, rect: wp.array[wp.vec4], child: 
     if st == _BOUNDED:
         while child[k][0] >= 0:
             kids = child[k]
-            a = _overlaps(rect[kids[0]], b)
-            c = _overlaps(rect[kids[1]], b)
-            if a == c:
+            m = kids_overlap(kids_rect, k, b)
+            if m == 0 or m == 3:
                 break
-            k = wp.where(a, kids[0], kids[1])
+            k = wp.where(m == 1, kids[0], kids[1])
     return k
 
 
 @wp.func
 def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
-                child: wp.array[wp.vec2i], write: int, limit: int, pair_unit: wp.array[wp.int32],
-                pair_start: wp.array[wp.int32]) -> int:
+                child: wp.array[wp.vec2i], kids_rect: wp.array[KidsRect], write: int, limit: int,
+                pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32]) -> int:
     """The units a caster of status ``st`` and box ``b`` is binned to (a walk over the top of its
     face's tree from ``root``): how many; the first ``limit`` of them are written from
     ``pair_unit[write]`` on, with the node to start from in each (``pair_start``, :func:`_start_node`)."""
@@ -192,17 +196,16 @@ def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rec
         # a push and a pop per level), to the caster's one unit or to the node where the walk forks
         while unit_of[k] < 0:  # the nodes above the units are inner nodes
             kids = child[k]
-            a = _overlaps(rect[kids[0]], b)
-            c = _overlaps(rect[kids[1]], b)
-            if a == c:
-                if not a:
-                    return n
+            m = kids_overlap(kids_rect, k, b)
+            if m == 0:
+                return n
+            if m == 3:
                 break
-            k = wp.where(a, kids[0], kids[1])
+            k = wp.where(m == 1, kids[0], kids[1])
         if unit_of[k] >= 0:
             if limit > 0:
                 pair_unit[write] = unit_of[k]
-                pair_start[write] = _start_node(k, st, b, rect, child)
+                pair_start[write] = _start_node(k, st, b, kids_rect, child)
             return 1
     stack = _Stack()  # nodes known to overlap: children are tested before they are pushed
     stack[0] = k
@@ -213,14 +216,17 @@ def _walk_units(root: int, st: int, b: wp.vec4, unit_of: wp.array[wp.int32], rec
         if unit_of[node] >= 0:
             if n < limit:
                 pair_unit[write + n] = unit_of[node]
-                pair_start[write + n] = _start_node(node, st, b, rect, child)
+                pair_start[write + n] = _start_node(node, st, b, kids_rect, child)
             n += 1
             continue
         kids = child[node]
-        if st != _BOUNDED or _overlaps(rect[kids[1]], b):
+        m = int(3)
+        if st == _BOUNDED:
+            m = kids_overlap(kids_rect, node, b)
+        if (m & 2) != 0:
             stack[top] = kids[1]
             top += 1
-        if st != _BOUNDED or _overlaps(rect[kids[0]], b):
+        if (m & 1) != 0:
             stack[top] = kids[0]
             top += 1
     return n
@@ -277,12 +283,26 @@ def _setup_caster(
 
 
 @wp.kernel(enable_backward=False)
+def kids_rect_kernel(base: int, child: wp.array[wp.vec2i], rect: wp.array[wp.vec4], kids_rect: wp.array[KidsRect]):
+    """Each inner node's children's rectangles in one record (:func:`.caster_simd.kids_overlap`),
+    a block of ``BLOCK`` nodes per thread."""
+    first = (base + wp.tid()) * BLOCK
+    for k in range(first, wp.min(first + BLOCK, child.shape[0])):
+        kids = child[k]
+        if kids[0] >= 0:
+            a = rect[kids[0]]
+            c = rect[kids[1]]
+            kids_rect[k] = KidsRect(a[0], a[2], c[0], c[2], a[1], a[3], c[1], c[3])
+
+
+@wp.kernel(enable_backward=False)
 def setup_casters_kernel(
     base: int, verts: wp.array[wp.vec3], normals: wp.array[wp.vec3], frames: wp.array[wp.mat33d], origin: wp.vec3d,
     ortho: int, z_near: wp.float64, near_radius: wp.float64, face_scale: wp.float64, face_root: wp.array[wp.int32],
     rect: wp.array[wp.vec4], unit_of: wp.array[wp.int32], child: wp.array[wp.vec2i],
     status: wp.array2d[wp.int32], edges: wp.array3d[wp.vec4], box: wp.array2d[wp.vec4], near: wp.array[wp.int32],
     count: wp.array[wp.int32], slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32],
+    kids_rect: wp.array[KidsRect],
 ):
     """:func:`_setup_caster` for a block of ``caster_simd.LANES`` casters per thread, and how many
     work units the binning will give each in each face (``count[face * C + caster]``: the first of
@@ -311,8 +331,8 @@ def setup_casters_kernel(
             st = status[f, c]
             if st != _SKIP:
                 t = f * n_casters + c  # the first SLOTS units kept: most casters have no more
-                count[t] = _walk_units(root, st, box[f, c], unit_of, rect, child, SLOTS * t, SLOTS, slot_unit,
-                                       slot_start)
+                count[t] = _walk_units(root, st, box[f, c], unit_of, rect, child, kids_rect, SLOTS * t, SLOTS,
+                                       slot_unit, slot_start)
 
 
 @wp.kernel(enable_backward=False)
@@ -331,7 +351,8 @@ def bin_casters_kernel(
     base: int, face_root: wp.array[wp.int32], unit_of: wp.array[wp.int32], rect: wp.array[wp.vec4],
     child: wp.array[wp.vec2i], status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4], offset: wp.array[wp.int32],
     count: wp.array[wp.int32], slot_unit: wp.array[wp.int32], slot_start: wp.array[wp.int32],
-    pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32], pair_caster: wp.array[wp.int32],
+    kids_rect: wp.array[KidsRect], pair_unit: wp.array[wp.int32], pair_start: wp.array[wp.int32],
+    pair_caster: wp.array[wp.int32],
 ):
     """Casters binned to work units by walking the top of their face's kd-tree (the nodes above
     the units): a bounded caster goes to each unit whose rectangle its projected box overlaps, an
@@ -356,7 +377,8 @@ def bin_casters_kernel(
                 pair_unit[o + j] = slot_unit[SLOTS * k + j]
                 pair_start[o + j] = slot_start[SLOTS * k + j]
         else:
-            _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, o, n, pair_unit, pair_start)
+            _walk_units(face_root[f], status[f, c], box[f, c], unit_of, rect, child, kids_rect, o, n, pair_unit,
+                        pair_start)
 
 
 @wp.kernel(enable_backward=False)
@@ -402,7 +424,8 @@ def _bin_casters(casters: Casters, tree: Tree, units: np.ndarray, face_root: np.
     pair_caster = _reused("pair caster", size, wp.int32, device)
     parallel.launch_chunked(bin_casters_kernel, -(-count.shape[0] // BLOCK), **_opts(device, threads), min_chunk=16,
                             inputs=[wp.array(face_root, dtype=wp.int32, device=device), unit_of, tree.rect, tree.child,
-                                    casters.status, casters.box, offset, count, walk["slot_unit"], walk["slot_start"]],
+                                    casters.status, casters.box, offset, count, walk["slot_unit"], walk["slot_start"],
+                                    walk["kids_rect"]],
                             outputs=[pair_unit, pair_start, pair_caster])
     unit_start = wp.empty(len(units) + 1, dtype=wp.int32, device=device)
     unit_casters = _reused("unit casters", size, wp.int32, device)
@@ -436,10 +459,15 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
             "slot_unit": _reused("slot unit", SLOTS * n, wp.int32, device),
             "slot_start": _reused("slot start", SLOTS * n, wp.int32, device)}
     walk["count"].zero_()
+    n_nodes = tree.child.shape[0]
+    walk["kids_rect"] = _reused("kids rect", n_nodes, KidsRect, device)
+    # one launch (chunks on two threads cost more in packing than the copy takes: about 0.05 ms)
+    wp.launch(kids_rect_kernel, dim=-(-n_nodes // BLOCK), device=device, inputs=[0, tree.child, tree.rect],
+              outputs=[walk["kids_rect"]])
     parallel.launch_chunked(setup_casters_kernel, -(-shape[1] // LANES), **_opts(device, threads), min_chunk=256,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
                       int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
                       wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],
               outputs=[casters.status, casters.edges, casters.box, near, walk["count"], walk["slot_unit"],
-                       walk["slot_start"]])
+                       walk["slot_start"], walk["kids_rect"]])
     return casters, int(near.numpy().sum()), walk, unit_of
