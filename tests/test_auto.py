@@ -539,6 +539,34 @@ def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_wi
         assert len(quarter) == n_q and all(len(np.intersect1d(quarter, p)) == 0 for p, _ in rest)
 
 
+class _StagedHpc:
+    """A fake HPC on the real clock that reports its per-triangle stages (as the real one does), and
+    records ``(triangles, receivers)`` of every call."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, method, scene, receivers, casters=None, session=None):
+        tris = scene.num_triangles if casters is None else len(casters)
+        self.calls.append((tris, len(receivers)))
+        n = len(receivers)
+        return ws.ShadowResult(method, np.ones(n, np.float32), np.zeros((n, 1), np.uint32), 32,
+                               timings={"setup": 0.0, "cast": 0.0})
+
+
+def test_hpcs_receivers_part_is_not_timed_apart_on_a_subset_of_the_receivers():
+    """HPC's first pilot call with triangles casts into all receivers; no call with no triangles on a
+    part of them comes before it (that test's two calls cost 5.5-8 ms on the city and the soup, as much
+    as the receivers' part itself, and never ruled HPC out): its screen times the receivers' part from
+    the stages it reports."""
+    scene, rec = _sphere_scene(), _ground(48)
+    model = _StagedHpc()
+    pilot = Pilot(model, scene, rec, AutoConfig(cache=False, budget=0.1))
+    pilot.predict("hpc", 1e3)
+    timed = [c for c in model.calls if c[0] != 1]  # (not the first use's one triangle)
+    assert timed and timed[0][0] >= 64 and all(n == len(rec) for _, n in timed), model.calls
+
+
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():
     """At ``quick_casters`` casters or more, a hard light on a scene with no BVH yet runs AFSM on
     every receiver with no set-up estimate (one run: AFSM's, the answer), with raycast's bits."""
@@ -818,10 +846,10 @@ def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_sp
     # end to end: a soft light's rays (microseconds a receiver) pay for the splice; a hard light's
     # rays on a box, with taking receivers apart made dear, do not: the pick then runs on all of them
     import warpshadow.pilot as pilot_mod
-    from warpshadow.pilot import receiver_trials, trials, triangle_trials
+    from warpshadow.pilot import receiver_trials, trials
 
     original = pilot_mod._subset
-    users = (pilot_mod, trials, receiver_trials, triangle_trials)  # every module that calls it (select: the package's)
+    users = (pilot_mod, trials, receiver_trials)  # every module that calls it (select: the package's)
 
     def slow(receivers, idx):
         time.sleep(0.002)

@@ -21,9 +21,9 @@ whose cost is far from linear in the receivers is fitted apart (``POWER_STAGES``
 ``s_n (N / n)^b``, ``b`` through both sizes within ``POWER_RANGE``); its share of each run is read
 from the stage times the method reports. A later candidate's main run takes as many receivers as
 the first's where its warm-up's rate allows (``MAIN_SHARE``): its bits are part of the answer.
-HPC's work is per triangle (each is cast into all receivers): its receivers' part is first timed
-with no triangles on 16 and ``n`` receivers, and HPC is not piloted where that alone, scaled to all
-receivers, is over the budget left; it then runs on all receivers with a 256th of the triangles
+HPC's work is per triangle (each is cast into all receivers; its receivers' part is not timed apart
+first: two calls with no triangles on 16 and ``n`` receivers cost 5.5-8 ms, as much as that part
+itself, and measured a slope of noise): it runs on all receivers with a 256th of the triangles
 (a screen; where that is more than ``min_triangles``, a quarter of it first, screened the same
 way, the rest cast on into the same session only past that screen: on the city a first run cost
 20-65 ms for a lowest prediction 3-8x the best total), in blocks of Morton-ordered triangles no

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..scene import Scene
-from .parts import _stage_seconds, _subset
-from .rules import PER_TRIANGLE_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER, WARMUP_RECEIVERS
+from .parts import _stage_seconds
+from .rules import PER_TRIANGLE_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER
 
 
 class TriangleTrials:
@@ -60,29 +60,12 @@ class TriangleTrials:
         from ..hpc import HpcConfig
 
         run = HpcConfig().cluster_size  # runs no shorter than a cluster: a cluster is what HPC culls
-        if np.isfinite(best) and self.config.timer is None:
-            # its first run on all receivers costs at least its receivers' part (its tree over them):
-            # timed on the main pilot's receivers with no triangle, scaled to all; where that alone is
-            # over the budget left, no run (on the city's pixels it was 0.046 s of a 0.09 s first run,
-            # a sixth of the best total, for a method 2.8x slower than the pick)
-            # (two sizes, a per-call and a per-receiver cost: one call on 512 receivers scaled to all
-            # put the soup's at 0.08 s, 4-7x its real one, and HPC, the fastest there, went unpiloted)
-            none = np.zeros((0, 3, 3), np.float32)
-            sizes = []
-            for size in (WARMUP_RECEIVERS, self.n_pilot):
-                few = self._blocks(size, method)
-                t_0, _ = self._timed(lambda few=few: self.run(method, twin, _subset(self.receivers, few), none),
-                                     repeat=False)
-                self._charge(self.last_total)
-                sizes.append((len(few), t_0))
-            (m0, u0), (m1, u1) = sizes
-            slope = max(0.0, u1 - u0) / max(1, m1 - m0)
-            floor = u0 + slope * (len(self.receivers) - m0)
-            left = self.config.budget * best - self.charged
-            if floor > left:
-                self.notes[method] = (f"not piloted: its receivers' part alone, about {floor:.3g} s (timed on "
-                                      f"{m0} and {m1} receivers), is over the budget left, {max(0.0, left):.3g} s")
-                return None
+        # (no separate test of its receivers' part before the screen: two calls with no triangles, on 16
+        # and on the main pilot's receivers, cost 5.5-8 ms on the city and the soup, as much as that part
+        # itself in the screen's first run (its tree over all 46,521 receivers built in 5.9 ms), and gave
+        # a per-receiver slope of timing noise (0 to 0.4 us between 3.0-4.3 ms calls): it never ruled HPC
+        # out on a row of bench/auto.py. The screen's first run times that part from its stage times, and
+        # it is charged; the pick's floor rule, one call as cheap as the cheapest seen, still applies)
         lo, hi = TRIANGLE_POWER
         take = self._triangle_take(twin, first=True)
         quarter = take // TRIANGLE_GROWTH
