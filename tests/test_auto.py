@@ -684,6 +684,33 @@ def test_auto_picks_hpc_and_its_pilot_runs_casters_are_part_of_the_answer():
     assert np.any(vis == 0.0) and np.any((vis > 0.0) & (vis < 1.0))  # umbrae and penumbrae
 
 
+def test_hpcs_session_leaves_out_the_receivers_raycasts_pilot_computed_and_splices_their_bits(monkeypatch):
+    """Where HPC, piloted after raycast, is picked, its pilot runs and its final run cast into a
+    session over the receivers raycast's pilot did not compute, and raycast's bits on those it did
+    are spliced in: raycast's bits and visibility exactly, and no HPC call on every receiver."""
+    from warpshadow import select
+
+    rng = np.random.default_rng(11)
+    pts, idx = random_soup(rng, 300, spread=1.2, size=0.3)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts + np.array([0.0, 1.8, 0.0], np.float32), idx)))
+    rec = _receivers(scene, 64, 48)
+    hpc, sizes = select._METHODS["hpc"], []
+
+    def recording(casters, receivers, light, **kw):
+        if len(casters) > 1:  # (not the first use's one triangle)
+            sizes.append(len(receivers))
+        return hpc(casters, receivers, light, **kw)
+
+    monkeypatch.setitem(select._METHODS, "hpc", recording)
+    config = AutoConfig(soft_candidates=("raycast", "hpc"), cache=False, penumbra=False, min_pilot=256,
+                        min_seconds=0.0, budget=np.inf, timer=_ticking())
+    res = _run(scene, rec, RECT, 64, config)
+    assert res.method == "hpc", res.choice["notes"]
+    spliced = res.counters["auto/receivers from the pilot"]
+    assert 256 <= spliced < len(rec) and 0 < res.counters["auto/casters from the pilot"] < len(scene.caster_ids())
+    assert len(sizes) >= 2 and set(sizes) == {len(rec) - spliced}, sizes
+
+
 def test_hpcs_final_run_casts_on_from_its_pilot_runs_session_with_raycasts_bits():
     """Where HPC's pilot runs cast into a session over the pilot's receivers, the final run takes
     the other casters into that session on those receivers and keeps the rows asked for: raycast's
@@ -846,10 +873,10 @@ def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_sp
     # end to end: a soft light's rays (microseconds a receiver) pay for the splice; a hard light's
     # rays on a box, with taking receivers apart made dear, do not: the pick then runs on all of them
     import warpshadow.pilot as pilot_mod
-    from warpshadow.pilot import receiver_trials, trials
+    from warpshadow.pilot import receiver_trials, trials, triangle_trials
 
     original = pilot_mod._subset
-    users = (pilot_mod, trials, receiver_trials)  # every module that calls it (select: the package's)
+    users = (pilot_mod, trials, receiver_trials, triangle_trials)  # every module that calls it (select: the package's)
 
     def slow(receivers, idx):
         time.sleep(0.002)

@@ -414,20 +414,26 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     decision["reuse"] = pilot.results.get(method)
     # HPC's pilot runs on parts of the casters (all receivers, exact bits): ORed into the answer
     decision["triangle parts"] = pilot.triangle_parts.get(method) if decision["reuse"] is None else None
-    # (and the session they cast into, over the pilot's receivers: the final run goes on from it)
-    decision["triangle session"] = ((pilot.sessions[method], rest) if decision["triangle parts"]
-                                    and method in pilot.sessions else None)
+    # (and the session they cast into, over the receivers no earlier pilot run computed, their indices
+    # into ``rest``: the final run goes on from it there)
+    decision["triangle session"] = None
+    if decision["triangle parts"] and method in pilot.sessions:
+        idx, sub = pilot.triangle_receivers(method)
+        decision["triangle session"] = (pilot.sessions[method], sub, idx)
     # every pilot run on whole receivers of the real casters gave exact bits: all are kept, the pick's first
-    # (not where HPC's final run goes on from its session: it covers the session's receivers, all of them)
-    decision["partials"] = [] if decision["triangle session"] else [
+    # (where HPC's final run goes on from a session over every receiver, none: it covers them all; over
+    # the others, all of them, whatever the splice costs: nothing else computes their receivers)
+    session_all = decision["triangle session"] is not None and decision["triangle session"][2] is None
+    decision["partials"] = [] if session_all else [
         pilot.partial[m] for m in sorted(pilot.partial, key=lambda m: m != method)]
-    if decision["partials"] and status is None and not _splice_pays(pilot, len(receivers)):
+    if (decision["partials"] and status is None and decision["triangle session"] is None
+            and not _splice_pays(pilot, len(receivers))):
         decision["notes"]["pilot parts"] = ("not spliced into the answer: their runs took less than taking "
                                             "the receivers apart would")
         decision["partials"] = []
     stats["pilot seconds"] += pilot.spent
     # the pilot runs whose bits are part of the answer (the pick's, and every whole-receiver run)
-    used = [method] if decision["reuse"] is not None or decision["triangle session"] or not decision["partials"] \
+    used = [method] if decision["reuse"] is not None or not decision["partials"] \
         else [m for m in pilot.partial] + [method]
     # (and the set-up its pilots built for it, the BVH it traces and its own structures: SSV's edge
     # table; the predictions leave that out, it is built already, but the pick's reported one has it)
@@ -551,9 +557,15 @@ def _compute(scene, receivers, light, name, status, decision, *, samples, seed, 
         sub = receivers if len(todo) == n else Receivers.from_points(receivers.positions[todo],
                                                                        receivers.normals[todo])
         if decision.get("triangle parts"):
-            main = _rest_of_casters(scene, sub, light, name, decision["triangle parts"],
-                                    np.searchsorted(base, todo), samples=samples, seed=seed, threads=threads,
-                                    progress=progress, session=decision.get("triangle session"))
+            rows = np.searchsorted(base, todo)  # (positions in ``base``: the pilot's receivers)
+            session = decision.get("triangle session")
+            if session is not None and session[2] is not None:  # a session over the receivers no pilot ran
+                rows = np.searchsorted(session[2], rows)
+                if not np.array_equal(session[2][rows], np.searchsorted(base, todo)):
+                    raise AssertionError("auto: HPC's session does not hold the receivers left to compute")
+                session = session[:2]
+            main = _rest_of_casters(scene, sub, light, name, decision["triangle parts"], rows, samples=samples,
+                                    seed=seed, threads=threads, progress=progress, session=session)
         else:
             main = _METHODS[name](scene, sub, light, samples=samples, seed=seed, config=None, threads=threads,
                                   progress=progress)

@@ -37,10 +37,13 @@ The second run takes none of the first's triangles, and it is made where the bud
 or where it decides the pick (the best total lies between HPC's lowest prediction, ``k`` at its
 floor, and its linear one), never where that lowest prediction is over ``SCREEN_ERROR`` (2) times
 the best total; else the first run is extrapolated linearly (the fit's highest). Both runs give
-exact bits for their casters on every receiver: where HPC is picked they are ORed into the answer
-(a sample is blocked by all the casters iff by some part of them) and its final run takes only the
-other casters (``select._rest_of_casters``). All three cast into one ``HpcSession`` (one receiver
-tree and bit storage; the later triangles meet the masks the earlier ones filled, as in one run):
+exact bits for their casters on every receiver they cast into: where HPC is picked they are ORed
+into the answer (a sample is blocked by all the casters iff by some part of them) and its final run
+takes only the other casters (``select._rest_of_casters``). All three cast into one ``HpcSession``
+(one receiver tree and bit storage; the later triangles meet the masks the earlier ones filled, as
+in one run) over the receivers no earlier pilot run computed (``triangle_receivers``: raycast's main
+run and its penumbra bound's rays gave exact bits for all the casters there, spliced in where HPC
+wins; cast over every receiver, they had been lost, 20 ms of the soup's 33 ms of lost pilot):
 the second run's time is then that of the next triangles among the first's, and the fit is of the
 cumulative cost ``C(T) = a T^k`` through ``n1`` and ``n1 + n2`` triangles. Where the scene has no more triangles than the first run
 takes, HPC's pilot is its whole run: under an area light it then goes first, and its run is the
@@ -103,8 +106,8 @@ HPC's pilot runs used it up), the city's vertices included, where SSV and raycas
 (SSV at 0.8-1.03x raycast's time in this round's runs), and the penumbra probe
 (its caster boxes' BVH and 256 receivers: 20-30 ms on the city and its vertices, 9-13 ms on the
 bunny) runs for a test that then decides too few receivers to run. Where HPC wins (the soup),
-raycast's pilots and set-up (25-35 ms there, 15-20% of HPC's run) are lost whole: its final run goes
-on from its session over every receiver. Piloting HPC right after raycast (its runs are part of the answer
+raycast's set-up and its 16-receiver warm-up (13 ms there) are lost, and its main run and bound rays
+(20 ms) are spliced in at raycast's own rate, about 4x HPC's a receiver there. Piloting HPC right after raycast (its runs are part of the answer
 if it wins) took the soup from 1.48-1.57 to 1.11-1.29x the fastest, but its first run, lost, took
 the bunny from 1.15-1.43 to 1.35-1.51x and starved SSV's pilot on the city's vertices (1.30-1.53 to
 1.72-1.77x, raycast picked), so the order stayed raycast, SSV, HPC. Both reasons went (the bunny's

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..scene import Scene
-from .parts import _stage_seconds
+from .parts import _stage_seconds, _subset
 from .rules import PER_TRIANGLE_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER
 
 
@@ -27,6 +27,22 @@ class TriangleTrials:
             self.triangle_parts.setdefault(method, []).append((sel, res))
             self.kept_triangles[method] = self.kept_triangles.get(method, 0.0) + self.last_wall
 
+    def triangle_receivers(self, method: str) -> tuple[np.ndarray | None, object]:
+        """``(indices, receivers)`` that ``method``'s runs on parts of the casters cast into: those no
+        earlier pilot run on whole receivers computed (``partial``: raycast's main run and its penumbra
+        bound's rays, exact bits for every caster, part of the answer), fixed at its first such run so
+        that every run casts into one session over them (``indices`` ``None``: all receivers). Where
+        HPC wins, those runs' bits are spliced in and nothing is cast into their receivers: on the soup,
+        raycast's 512-receiver main run and 64 bound rays (20 ms) had been lost to a session over all."""
+        key = ("triangle receivers", method)
+        if key not in self.memo:
+            covered = np.zeros(len(self.receivers), bool)
+            for idx, _ in self.partial.values():
+                covered[idx] = True
+            idx = np.flatnonzero(~covered) if covered.any() and not covered.all() else None
+            self.memo[key] = (idx, self.receivers if idx is None else _subset(self.receivers, idx))
+        return self.memo[key]
+
     def _triangle_run(self, method: str, twin: Scene, sel: np.ndarray):
         """HPC on all receivers with the casters ``sel``: ``(seconds, result, receivers' part)``, the
         receivers' part from the per-triangle stages the run reports (their share of its wall time:
@@ -37,8 +53,10 @@ class TriangleTrials:
 
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
         session = self.sessions.setdefault(method, HpcSession()) if method == "hpc" else None
+        # (every caster: the run is the whole answer, on every receiver; else those no pilot computed)
+        receivers = self.receivers if len(sel) == len(twin.caster_ids()) else self.triangle_receivers(method)[1]
         # (with a session, once: a repeat would cast the same triangles into masks they filled)
-        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris, session=session),
+        t_s, res = self._timed(lambda: self.run(method, twin, receivers, tris, session=session),
                                repeat=session is None)
         self._charge(self.last_total)
         self.floor = min(self.floor, t_s)
@@ -47,7 +65,7 @@ class TriangleTrials:
         if cast is not None or len(sel) == len(twin.caster_ids()):  # (the whole problem: no split needed)
             return t_s, res, t_s - (cast or 0.0)
         if ("receivers' part", method) not in self.memo:
-            t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
+            t_r, _ = self._timed(lambda: self.run(method, twin, receivers, np.zeros((0, 3, 3), np.float32)))
             self._charge(self.last_total)
             self.memo[("receivers' part", method)] = min(t_r, t_s)
         return t_s, res, self.memo[("receivers' part", method)]
