@@ -711,6 +711,24 @@ def test_hpcs_session_leaves_out_the_receivers_raycasts_pilot_computed_and_splic
     assert len(sizes) >= 2 and set(sizes) == {len(rec) - spliced}, sizes
 
 
+def test_hpcs_session_over_the_receivers_the_penumbra_test_and_raycasts_pilot_left():
+    """Under a light so small that the penumbra test decides most receivers, HPC (picked after
+    raycast) casts into a session over those it left that raycast's pilot did not compute; the three
+    parts together are raycast's bits and visibility exactly."""
+    rng = np.random.default_rng(11)
+    pts, idx = random_soup(rng, 300, spread=1.2, size=0.3)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts + np.array([0.0, 1.8, 0.0], np.float32), idx)))
+    rec = _receivers(scene, 96, 72)
+    light = ws.RectLight(center=(0.2, 4.0, 0.1), normal=(0, -1, 0), width=0.05, height=0.05)
+    config = AutoConfig(soft_candidates=("raycast", "hpc"), cache=False, min_pilot=32, min_triangles=4,
+                        min_seconds=0.0, budget=np.inf, timer=_ticking())
+    res = _run(scene, rec, light, 64, config)
+    assert res.method == "hpc" and res.choice["penumbra test"], res.choice["notes"]
+    decided = res.counters["auto/penumbra receivers decided"]
+    assert 0 < decided < len(rec) - 4 * 32 and res.counters["auto/receivers from the pilot"] >= 32
+    assert 0 < res.counters["auto/casters from the pilot"] < len(scene.caster_ids())
+
+
 def test_hpcs_final_run_casts_on_from_its_pilot_runs_session_with_raycasts_bits():
     """Where HPC's pilot runs cast into a session over the pilot's receivers, the final run takes
     the other casters into that session on those receivers and keeps the rows asked for: raycast's
