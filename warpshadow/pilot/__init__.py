@@ -107,10 +107,11 @@ HPC's pilot runs used it up), the city's vertices included, where SSV and raycas
 (its caster boxes' BVH and 256 receivers: 20-30 ms on the city and its vertices, 9-13 ms on the
 bunny) runs for a test that then decides too few receivers to run. Where HPC wins (the soup),
 raycast's set-up and its 16-receiver warm-up (13 ms there) are lost, and its main run and bound rays
-(20 ms) are spliced in at raycast's own rate, about 4x HPC's a receiver there. Piloting HPC right after raycast (its runs are part of the answer
-if it wins) took the soup from 1.48-1.57 to 1.11-1.29x the fastest, but its first run, lost, took
-the bunny from 1.15-1.43 to 1.35-1.51x and starved SSV's pilot on the city's vertices (1.30-1.53 to
-1.72-1.77x, raycast picked), so the order stayed raycast, SSV, HPC. Both reasons went (the bunny's
+(20 ms) are spliced in at raycast's own rate, about 4x HPC's a receiver there. Piloting HPC right
+after raycast (its runs are part of the answer if it wins) took the soup from 1.48-1.57 to
+1.11-1.29x the fastest, but its first run, lost, took the bunny from 1.15-1.43 to 1.35-1.51x and
+starved SSV's pilot on the city's vertices (1.30-1.53 to 1.72-1.77x, raycast picked), so the order
+stayed raycast, SSV, HPC. Both reasons went (the bunny's
 raycast bound is now under ``min_seconds``, and SSV's set-up bound keeps it from the city's
 vertices either way), so HPC now goes second: its screen costs 10-40 ms and its runs' bits are the
 answer where it wins, and SSV's trial, which builds its edge table, comes last, judged against the
@@ -120,6 +121,17 @@ quarter on the bench's rows in the final locked run, and on the tree the cumulat
 out cheaper and its lowest prediction then called for a second run (0.16 s, lost): dropped. One first run of HPC on the soup
 took 3.7x its usual time (in a bench's first round), its screen dropped it, and that round picked
 raycast at 3.9x HPC's time.
+
+No lower bound on HPC's time skips its screen: the only sound per-triangle floor is its set-up of
+a triangle that reaches a receiver (2.2 us of CPU on the city, 32,628 such triangles: 72 ms, where
+raycast's whole run took 0.22-0.29 s), since a triangle among many that meets only filled masks
+costs little more; to rule HPC out on the city a floor would need 55-70% of HPC's mean cost a
+triangle there (13.3 us of wall). HPC first in the order (``soft_candidates``, where the soup's
+features favour it) took the soup from 1.39 to 1.21x HPC's time, but only because its runs spent
+the budget and raycast went unpiloted: on the city the same order picked HPC at 2.29x raycast's.
+Where HPC wins, splitting its run into the pilot's two triangle runs and the rest costs 10-25% over
+one call on the soup (215-254 against 180-208 ms): its per-call cost and each call's ramp, and the
+pilot's triangles cast into empty masks before HPC's own order (largest shadows first) would.
 
 Layout. :mod:`.rules` holds the rules' constants, :mod:`.config` :class:`AutoConfig`, :mod:`.cache`
 the picks and set-up rates kept for the process (content-keyed), :mod:`.parts` the problem's parts

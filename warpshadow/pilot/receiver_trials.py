@@ -113,8 +113,9 @@ class ReceiverTrials:
         left = spare / max(1, self.waiting)
         # it goes on where what is left, less one call as cheap as the cheapest seen for each later
         # candidate, pays for two calls of the warm-up's size (its share alone stopped SSV on the
-        # city's vertices, where HPC's receivers' part then ruled HPC out, and raycast was picked at
-        # 1.5-2x SSV's time); its main run then takes its share, at least ``low`` receivers
+        # city's vertices, where HPC's receivers'-part test, since removed, then ruled HPC out, and
+        # raycast was picked at 1.5-2x SSV's time); its main run then takes its share, at least ``low``
+        # receivers
         if spare - (self.waiting - 1) * self.floor < 2.0 * t_w:
             self.notes[method] = f"not piloted past its warm-up: {self.charged:.3g} s of the budget spent"
             return None

@@ -1,5 +1,6 @@
-"""The trials of a candidate whose work is per triangle (HPC): its receivers' part, a screen and two
-runs on disjoint triangle parts cast into one session, fitted as ``R + a T^k``; a mixin of
+"""The trials of a candidate whose work is per triangle (HPC): a screen and two runs on disjoint
+triangle parts cast into one session (over the receivers no earlier pilot run computed), fitted as
+its receivers' part plus a power of the triangles, ``R + a T^k``; a mixin of
 :class:`~warpshadow.pilot.Pilot`."""
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ class TriangleTrials:
         return self.memo[key]
 
     def _triangle_run(self, method: str, twin: Scene, sel: np.ndarray):
-        """HPC on all receivers with the casters ``sel``: ``(seconds, result, receivers' part)``, the
+        """HPC with the casters ``sel`` on the receivers no earlier pilot computed (every receiver where
+        ``sel`` is every caster): ``(seconds, result, receivers' part)``, the
         receivers' part from the per-triangle stages the run reports (their share of its wall time:
         their wall seconds taken from a CPU time left it at 0 under load, and HPC 1.3-4x too high),
         else timed once in a run with no triangles (an injected clock: stage times are wall
