@@ -453,6 +453,31 @@ def test_hpcs_total_is_fitted_as_its_receivers_part_plus_a_power_of_the_triangle
     assert f"^{k:.2f}" in pilot.notes["hpc"]
 
 
+def test_hpcs_prediction_over_the_receivers_left_is_scaled_to_every_receiver():
+    """Where an earlier pilot computed some receivers, HPC's runs cast into the others only, and its
+    prediction is scaled to all of them, as every other candidate's is: a fake whose cost is
+    proportional to the receivers is predicted the same with a quarter of them computed as with none."""
+    scene, rec = _sphere_scene(), _ground(32)
+    preds = []
+    for done in (None, np.arange(0, len(rec), 4)):
+        model = _PowerHpc(r=0.25, a=0.01, k=0.8)
+        clock = model.__call__
+
+        def call(method, scene_, receivers, casters=None, session=None, model=model, clock=clock):
+            before = model.now
+            out = clock(method, scene_, receivers, casters, session)
+            model.now = before + (model.now - before) * len(receivers) / len(rec)  # cost per receiver
+            return out
+
+        pilot = Pilot(call, scene, rec, AutoConfig(cache=False, budget=np.inf, timer=model.clock))
+        if done is not None:
+            pilot.partial["raycast"] = (done, None)
+        preds.append(pilot.predict("hpc", float("inf")))
+        if done is not None:
+            assert pilot.triangle_receivers("hpc")[0].size == len(rec) - len(done)
+    assert preds[1] == pytest.approx(preds[0], rel=1e-9)
+
+
 def test_hpcs_second_run_is_made_only_where_the_budget_pays_for_it_or_it_decides_the_pick():
     """With a budget too small for a second run, HPC's one run is extrapolated linearly (at most what
     the fit could give) unless the best total lies between the lowest (``k`` at its floor) and the

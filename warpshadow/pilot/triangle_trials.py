@@ -64,13 +64,19 @@ class TriangleTrials:
         self.floor = min(self.floor, t_s)
         cast = (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
                 if self.config.timer is None else None)
+        # its times as over every receiver, as every other candidate's prediction is (HPC's cost grows
+        # with the receivers its shadows cover; the ones left out are runs spread over the scene): where
+        # an earlier pilot computed 576 of 2,048 receivers, a prediction over the rest alone would have
+        # put HPC 1.4x low against the others
+        scale = len(self.receivers) / max(1, len(receivers))
+        self.memo[("receivers scale", method)] = scale
         if cast is not None or len(sel) == len(twin.caster_ids()):  # (the whole problem: no split needed)
-            return t_s, res, t_s - (cast or 0.0)
+            return scale * t_s, res, scale * (t_s - (cast or 0.0))
         if ("receivers' part", method) not in self.memo:
             t_r, _ = self._timed(lambda: self.run(method, twin, receivers, np.zeros((0, 3, 3), np.float32)))
             self._charge(self.last_total)
             self.memo[("receivers' part", method)] = min(t_r, t_s)
-        return t_s, res, self.memo[("receivers' part", method)]
+        return scale * t_s, res, scale * self.memo[("receivers' part", method)]
 
     def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
         """HPC's total as ``R + a T^k``: its receivers' part ``R`` and its per-triangle part timed at
@@ -118,7 +124,9 @@ class TriangleTrials:
                 self.notes[method] = f"all {t} triangles in {t_s:.3g} s (the whole problem)"
                 return t_s
             self._keep_triangle_part(method, sel, res)
-        if t_s > best:  # all the triangles cost at least what some of them do
+        # all the triangles cost at least what some of them do (the time measured on the receivers it
+        # cast into, not scaled to all of them: a fact, not an estimate)
+        if t_s / self.memo.get(("receivers scale", method), 1.0) > best:
             self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
             return None
         n1, c1 = len(sel), max(0.0, t_s - t_r)
