@@ -453,6 +453,31 @@ def test_hpcs_total_is_fitted_as_its_receivers_part_plus_a_power_of_the_triangle
     assert f"^{k:.2f}" in pilot.notes["hpc"]
 
 
+def test_hpcs_prediction_over_the_receivers_left_is_scaled_to_every_receiver():
+    """Where an earlier pilot computed some receivers, HPC's runs cast into the others only, and its
+    prediction is scaled to all of them, as every other candidate's is: a fake whose cost is
+    proportional to the receivers is predicted the same with a quarter of them computed as with none."""
+    scene, rec = _sphere_scene(), _ground(32)
+    preds = []
+    for done in (None, np.arange(0, len(rec), 4)):
+        model = _PowerHpc(r=0.25, a=0.01, k=0.8)
+        clock = model.__call__
+
+        def call(method, scene_, receivers, casters=None, session=None, model=model, clock=clock):
+            before = model.now
+            out = clock(method, scene_, receivers, casters, session)
+            model.now = before + (model.now - before) * len(receivers) / len(rec)  # cost per receiver
+            return out
+
+        pilot = Pilot(call, scene, rec, AutoConfig(cache=False, budget=np.inf, timer=model.clock))
+        if done is not None:
+            pilot.partial["raycast"] = (done, None)
+        preds.append(pilot.predict("hpc", float("inf")))
+        if done is not None:
+            assert pilot.triangle_receivers("hpc")[0].size == len(rec) - len(done)
+    assert preds[1] == pytest.approx(preds[0], rel=1e-9)
+
+
 def test_hpcs_second_run_is_made_only_where_the_budget_pays_for_it_or_it_decides_the_pick():
     """With a budget too small for a second run, HPC's one run is extrapolated linearly (at most what
     the fit could give) unless the best total lies between the lowest (``k`` at its floor) and the
@@ -537,6 +562,34 @@ def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_wi
         assert ("screened on a quarter" in pilot.notes["hpc"]) == (runs == 1)
         (quarter, _), *rest = pilot.triangle_parts["hpc"]  # disjoint parts, each kept for the answer
         assert len(quarter) == n_q and all(len(np.intersect1d(quarter, p)) == 0 for p, _ in rest)
+
+
+class _StagedHpc:
+    """A fake HPC on the real clock that reports its per-triangle stages (as the real one does), and
+    records ``(triangles, receivers)`` of every call."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, method, scene, receivers, casters=None, session=None):
+        tris = scene.num_triangles if casters is None else len(casters)
+        self.calls.append((tris, len(receivers)))
+        n = len(receivers)
+        return ws.ShadowResult(method, np.ones(n, np.float32), np.zeros((n, 1), np.uint32), 32,
+                               timings={"setup": 0.0, "cast": 0.0})
+
+
+def test_hpcs_receivers_part_is_not_timed_apart_on_a_subset_of_the_receivers():
+    """HPC's first pilot call with triangles casts into all receivers; no call with no triangles on a
+    part of them comes before it (that test's two calls cost 5.5-8 ms on the city and the soup, as much
+    as the receivers' part itself, and never ruled HPC out): its screen times the receivers' part from
+    the stages it reports."""
+    scene, rec = _sphere_scene(), _ground(48)
+    model = _StagedHpc()
+    pilot = Pilot(model, scene, rec, AutoConfig(cache=False, budget=0.1))
+    pilot.predict("hpc", 1e3)
+    timed = [c for c in model.calls if c[0] != 1]  # (not the first use's one triangle)
+    assert timed and timed[0][0] >= 64 and all(n == len(rec) for _, n in timed), model.calls
 
 
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():
@@ -654,6 +707,51 @@ def test_auto_picks_hpc_and_its_pilot_runs_casters_are_part_of_the_answer():
     assert 0 < res.counters["auto/casters from the pilot"] < len(scene.caster_ids())
     vis = res.visibility
     assert np.any(vis == 0.0) and np.any((vis > 0.0) & (vis < 1.0))  # umbrae and penumbrae
+
+
+def test_hpcs_session_leaves_out_the_receivers_raycasts_pilot_computed_and_splices_their_bits(monkeypatch):
+    """Where HPC, piloted after raycast, is picked, its pilot runs and its final run cast into a
+    session over the receivers raycast's pilot did not compute, and raycast's bits on those it did
+    are spliced in: raycast's bits and visibility exactly, and no HPC call on every receiver."""
+    from warpshadow import select
+
+    rng = np.random.default_rng(11)
+    pts, idx = random_soup(rng, 300, spread=1.2, size=0.3)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts + np.array([0.0, 1.8, 0.0], np.float32), idx)))
+    rec = _receivers(scene, 64, 48)
+    hpc, sizes = select._METHODS["hpc"], []
+
+    def recording(casters, receivers, light, **kw):
+        if len(casters) > 1:  # (not the first use's one triangle)
+            sizes.append(len(receivers))
+        return hpc(casters, receivers, light, **kw)
+
+    monkeypatch.setitem(select._METHODS, "hpc", recording)
+    config = AutoConfig(soft_candidates=("raycast", "hpc"), cache=False, penumbra=False, min_pilot=256,
+                        min_seconds=0.0, budget=np.inf, timer=_ticking())
+    res = _run(scene, rec, RECT, 64, config)
+    assert res.method == "hpc", res.choice["notes"]
+    spliced = res.counters["auto/receivers from the pilot"]
+    assert 256 <= spliced < len(rec) and 0 < res.counters["auto/casters from the pilot"] < len(scene.caster_ids())
+    assert len(sizes) >= 2 and set(sizes) == {len(rec) - spliced}, sizes
+
+
+def test_hpcs_session_over_the_receivers_the_penumbra_test_and_raycasts_pilot_left():
+    """Under a light so small that the penumbra test decides most receivers, HPC (picked after
+    raycast) casts into a session over those it left that raycast's pilot did not compute; the three
+    parts together are raycast's bits and visibility exactly."""
+    rng = np.random.default_rng(11)
+    pts, idx = random_soup(rng, 300, spread=1.2, size=0.3)
+    scene = ws.Scene.from_arrays(*merge(GROUND, (pts + np.array([0.0, 1.8, 0.0], np.float32), idx)))
+    rec = _receivers(scene, 96, 72)
+    light = ws.RectLight(center=(0.2, 4.0, 0.1), normal=(0, -1, 0), width=0.05, height=0.05)
+    config = AutoConfig(soft_candidates=("raycast", "hpc"), cache=False, min_pilot=32, min_triangles=4,
+                        min_seconds=0.0, budget=np.inf, timer=_ticking())
+    res = _run(scene, rec, light, 64, config)
+    assert res.method == "hpc" and res.choice["penumbra test"], res.choice["notes"]
+    decided = res.counters["auto/penumbra receivers decided"]
+    assert 0 < decided < len(rec) - 4 * 32 and res.counters["auto/receivers from the pilot"] >= 32
+    assert 0 < res.counters["auto/casters from the pilot"] < len(scene.caster_ids())
 
 
 def test_hpcs_final_run_casts_on_from_its_pilot_runs_session_with_raycasts_bits():

@@ -21,9 +21,9 @@ whose cost is far from linear in the receivers is fitted apart (``POWER_STAGES``
 ``s_n (N / n)^b``, ``b`` through both sizes within ``POWER_RANGE``); its share of each run is read
 from the stage times the method reports. A later candidate's main run takes as many receivers as
 the first's where its warm-up's rate allows (``MAIN_SHARE``): its bits are part of the answer.
-HPC's work is per triangle (each is cast into all receivers): its receivers' part is first timed
-with no triangles on 16 and ``n`` receivers, and HPC is not piloted where that alone, scaled to all
-receivers, is over the budget left; it then runs on all receivers with a 256th of the triangles
+HPC's work is per triangle (each is cast into all receivers; its receivers' part is not timed apart
+first: two calls with no triangles on 16 and ``n`` receivers cost 5.5-8 ms, as much as that part
+itself, and measured a slope of noise): it runs on all receivers with a 256th of the triangles
 (a screen; where that is more than ``min_triangles``, a quarter of it first, screened the same
 way, the rest cast on into the same session only past that screen: on the city a first run cost
 20-65 ms for a lowest prediction 3-8x the best total), in blocks of Morton-ordered triangles no
@@ -37,10 +37,13 @@ The second run takes none of the first's triangles, and it is made where the bud
 or where it decides the pick (the best total lies between HPC's lowest prediction, ``k`` at its
 floor, and its linear one), never where that lowest prediction is over ``SCREEN_ERROR`` (2) times
 the best total; else the first run is extrapolated linearly (the fit's highest). Both runs give
-exact bits for their casters on every receiver: where HPC is picked they are ORed into the answer
-(a sample is blocked by all the casters iff by some part of them) and its final run takes only the
-other casters (``select._rest_of_casters``). All three cast into one ``HpcSession`` (one receiver
-tree and bit storage; the later triangles meet the masks the earlier ones filled, as in one run):
+exact bits for their casters on every receiver they cast into: where HPC is picked they are ORed
+into the answer (a sample is blocked by all the casters iff by some part of them) and its final run
+takes only the other casters (``select._rest_of_casters``). All three cast into one ``HpcSession``
+(one receiver tree and bit storage; the later triangles meet the masks the earlier ones filled, as
+in one run) over the receivers no earlier pilot run computed (``triangle_receivers``: raycast's main
+run and its penumbra bound's rays gave exact bits for all the casters there, spliced in where HPC
+wins; cast over every receiver, they had been lost, 20 ms of the soup's 33 ms of lost pilot):
 the second run's time is then that of the next triangles among the first's, and the fit is of the
 cumulative cost ``C(T) = a T^k`` through ``n1`` and ``n1 + n2`` triangles. Where the scene has no more triangles than the first run
 takes, HPC's pilot is its whole run: under an area light it then goes first, and its run is the
@@ -103,11 +106,12 @@ HPC's pilot runs used it up), the city's vertices included, where SSV and raycas
 (SSV at 0.8-1.03x raycast's time in this round's runs), and the penumbra probe
 (its caster boxes' BVH and 256 receivers: 20-30 ms on the city and its vertices, 9-13 ms on the
 bunny) runs for a test that then decides too few receivers to run. Where HPC wins (the soup),
-raycast's pilots and set-up (25-35 ms there, 15-20% of HPC's run) are lost whole: its final run goes
-on from its session over every receiver. Piloting HPC right after raycast (its runs are part of the answer
-if it wins) took the soup from 1.48-1.57 to 1.11-1.29x the fastest, but its first run, lost, took
-the bunny from 1.15-1.43 to 1.35-1.51x and starved SSV's pilot on the city's vertices (1.30-1.53 to
-1.72-1.77x, raycast picked), so the order stayed raycast, SSV, HPC. Both reasons went (the bunny's
+raycast's set-up and its 16-receiver warm-up (13 ms there) are lost, and its main run and bound rays
+(20 ms) are spliced in at raycast's own rate, about 4x HPC's a receiver there. Piloting HPC right
+after raycast (its runs are part of the answer if it wins) took the soup from 1.48-1.57 to
+1.11-1.29x the fastest, but its first run, lost, took the bunny from 1.15-1.43 to 1.35-1.51x and
+starved SSV's pilot on the city's vertices (1.30-1.53 to 1.72-1.77x, raycast picked), so the order
+stayed raycast, SSV, HPC. Both reasons went (the bunny's
 raycast bound is now under ``min_seconds``, and SSV's set-up bound keeps it from the city's
 vertices either way), so HPC now goes second: its screen costs 10-40 ms and its runs' bits are the
 answer where it wins, and SSV's trial, which builds its edge table, comes last, judged against the
@@ -117,6 +121,17 @@ quarter on the bench's rows in the final locked run, and on the tree the cumulat
 out cheaper and its lowest prediction then called for a second run (0.16 s, lost): dropped. One first run of HPC on the soup
 took 3.7x its usual time (in a bench's first round), its screen dropped it, and that round picked
 raycast at 3.9x HPC's time.
+
+No lower bound on HPC's time skips its screen: the only sound per-triangle floor is its set-up of
+a triangle that reaches a receiver (2.2 us of CPU on the city, 32,628 such triangles: 72 ms, where
+raycast's whole run took 0.22-0.29 s), since a triangle among many that meets only filled masks
+costs little more; to rule HPC out on the city a floor would need 55-70% of HPC's mean cost a
+triangle there (13.3 us of wall). HPC first in the order (``soft_candidates``, where the soup's
+features favour it) took the soup from 1.39 to 1.21x HPC's time, but only because its runs spent
+the budget and raycast went unpiloted: on the city the same order picked HPC at 2.29x raycast's.
+Where HPC wins, splitting its run into the pilot's two triangle runs and the rest costs 10-25% over
+one call on the soup (215-254 against 180-208 ms): its per-call cost and each call's ramp, and the
+pilot's triangles cast into empty masks before HPC's own order (largest shadows first) would.
 
 Layout. :mod:`.rules` holds the rules' constants, :mod:`.config` :class:`AutoConfig`, :mod:`.cache`
 the picks and set-up rates kept for the process (content-keyed), :mod:`.parts` the problem's parts

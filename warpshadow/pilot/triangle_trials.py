@@ -1,5 +1,6 @@
-"""The trials of a candidate whose work is per triangle (HPC): its receivers' part, a screen and two
-runs on disjoint triangle parts cast into one session, fitted as ``R + a T^k``; a mixin of
+"""The trials of a candidate whose work is per triangle (HPC): a screen and two runs on disjoint
+triangle parts cast into one session (over the receivers no earlier pilot run computed), fitted as
+its receivers' part plus a power of the triangles, ``R + a T^k``; a mixin of
 :class:`~warpshadow.pilot.Pilot`."""
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ import numpy as np
 
 from ..scene import Scene
 from .parts import _stage_seconds, _subset
-from .rules import PER_TRIANGLE_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER, WARMUP_RECEIVERS
+from .rules import PER_TRIANGLE_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER
 
 
 class TriangleTrials:
@@ -27,8 +28,25 @@ class TriangleTrials:
             self.triangle_parts.setdefault(method, []).append((sel, res))
             self.kept_triangles[method] = self.kept_triangles.get(method, 0.0) + self.last_wall
 
+    def triangle_receivers(self, method: str) -> tuple[np.ndarray | None, object]:
+        """``(indices, receivers)`` that ``method``'s runs on parts of the casters cast into: those no
+        earlier pilot run on whole receivers computed (``partial``: raycast's main run and its penumbra
+        bound's rays, exact bits for every caster, part of the answer), fixed at its first such run so
+        that every run casts into one session over them (``indices`` ``None``: all receivers). Where
+        HPC wins, those runs' bits are spliced in and nothing is cast into their receivers: on the soup,
+        raycast's 512-receiver main run and 64 bound rays (20 ms) had been lost to a session over all."""
+        key = ("triangle receivers", method)
+        if key not in self.memo:
+            covered = np.zeros(len(self.receivers), bool)
+            for idx, _ in self.partial.values():
+                covered[idx] = True
+            idx = np.flatnonzero(~covered) if covered.any() and not covered.all() else None
+            self.memo[key] = (idx, self.receivers if idx is None else _subset(self.receivers, idx))
+        return self.memo[key]
+
     def _triangle_run(self, method: str, twin: Scene, sel: np.ndarray):
-        """HPC on all receivers with the casters ``sel``: ``(seconds, result, receivers' part)``, the
+        """HPC with the casters ``sel`` on the receivers no earlier pilot computed (every receiver where
+        ``sel`` is every caster): ``(seconds, result, receivers' part)``, the
         receivers' part from the per-triangle stages the run reports (their share of its wall time:
         their wall seconds taken from a CPU time left it at 0 under load, and HPC 1.3-4x too high),
         else timed once in a run with no triangles (an injected clock: stage times are wall
@@ -37,20 +55,28 @@ class TriangleTrials:
 
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
         session = self.sessions.setdefault(method, HpcSession()) if method == "hpc" else None
+        # (every caster: the run is the whole answer, on every receiver; else those no pilot computed)
+        receivers = self.receivers if len(sel) == len(twin.caster_ids()) else self.triangle_receivers(method)[1]
         # (with a session, once: a repeat would cast the same triangles into masks they filled)
-        t_s, res = self._timed(lambda: self.run(method, twin, self.receivers, tris, session=session),
+        t_s, res = self._timed(lambda: self.run(method, twin, receivers, tris, session=session),
                                repeat=session is None)
         self._charge(self.last_total)
         self.floor = min(self.floor, t_s)
         cast = (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
                 if self.config.timer is None else None)
+        # its times as over every receiver, as every other candidate's prediction is (HPC's cost grows
+        # with the receivers its shadows cover; the ones left out are runs spread over the scene): where
+        # an earlier pilot computed 576 of 2,048 receivers, a prediction over the rest alone would have
+        # put HPC 1.4x low against the others
+        scale = len(self.receivers) / max(1, len(receivers))
+        self.memo[("receivers scale", method)] = scale
         if cast is not None or len(sel) == len(twin.caster_ids()):  # (the whole problem: no split needed)
-            return t_s, res, t_s - (cast or 0.0)
+            return scale * t_s, res, scale * (t_s - (cast or 0.0))
         if ("receivers' part", method) not in self.memo:
-            t_r, _ = self._timed(lambda: self.run(method, twin, self.receivers, np.zeros((0, 3, 3), np.float32)))
+            t_r, _ = self._timed(lambda: self.run(method, twin, receivers, np.zeros((0, 3, 3), np.float32)))
             self._charge(self.last_total)
             self.memo[("receivers' part", method)] = min(t_r, t_s)
-        return t_s, res, self.memo[("receivers' part", method)]
+        return scale * t_s, res, scale * self.memo[("receivers' part", method)]
 
     def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
         """HPC's total as ``R + a T^k``: its receivers' part ``R`` and its per-triangle part timed at
@@ -60,29 +86,12 @@ class TriangleTrials:
         from ..hpc import HpcConfig
 
         run = HpcConfig().cluster_size  # runs no shorter than a cluster: a cluster is what HPC culls
-        if np.isfinite(best) and self.config.timer is None:
-            # its first run on all receivers costs at least its receivers' part (its tree over them):
-            # timed on the main pilot's receivers with no triangle, scaled to all; where that alone is
-            # over the budget left, no run (on the city's pixels it was 0.046 s of a 0.09 s first run,
-            # a sixth of the best total, for a method 2.8x slower than the pick)
-            # (two sizes, a per-call and a per-receiver cost: one call on 512 receivers scaled to all
-            # put the soup's at 0.08 s, 4-7x its real one, and HPC, the fastest there, went unpiloted)
-            none = np.zeros((0, 3, 3), np.float32)
-            sizes = []
-            for size in (WARMUP_RECEIVERS, self.n_pilot):
-                few = self._blocks(size, method)
-                t_0, _ = self._timed(lambda few=few: self.run(method, twin, _subset(self.receivers, few), none),
-                                     repeat=False)
-                self._charge(self.last_total)
-                sizes.append((len(few), t_0))
-            (m0, u0), (m1, u1) = sizes
-            slope = max(0.0, u1 - u0) / max(1, m1 - m0)
-            floor = u0 + slope * (len(self.receivers) - m0)
-            left = self.config.budget * best - self.charged
-            if floor > left:
-                self.notes[method] = (f"not piloted: its receivers' part alone, about {floor:.3g} s (timed on "
-                                      f"{m0} and {m1} receivers), is over the budget left, {max(0.0, left):.3g} s")
-                return None
+        # (no separate test of its receivers' part before the screen: two calls with no triangles, on 16
+        # and on the main pilot's receivers, cost 5.5-8 ms on the city and the soup, as much as that part
+        # itself in the screen's first run (its tree over all 46,521 receivers built in 5.9 ms), and gave
+        # a per-receiver slope of timing noise (0 to 0.4 us between 3.0-4.3 ms calls): it never ruled HPC
+        # out on a row of bench/auto.py. The screen's first run times that part from its stage times, and
+        # it is charged; the pick's floor rule, one call as cheap as the cheapest seen, still applies)
         lo, hi = TRIANGLE_POWER
         take = self._triangle_take(twin, first=True)
         quarter = take // TRIANGLE_GROWTH
@@ -115,7 +124,9 @@ class TriangleTrials:
                 self.notes[method] = f"all {t} triangles in {t_s:.3g} s (the whole problem)"
                 return t_s
             self._keep_triangle_part(method, sel, res)
-        if t_s > best:  # all the triangles cost at least what some of them do
+        # all the triangles cost at least what some of them do (the time measured on the receivers it
+        # cast into, not scaled to all of them: a fact, not an estimate)
+        if t_s / self.memo.get(("receivers scale", method), 1.0) > best:
             self.notes[method] = f"{len(sel)} of {t} triangles took {t_s:.3g} s, more than the best total"
             return None
         n1, c1 = len(sel), max(0.0, t_s - t_r)
