@@ -36,7 +36,7 @@ from warpshadow.hpc import HpcConfig, hpc
 from warpshadow.raycast import raycast
 
 PER_TRIANGLE = ("node visits", "volume tests", "leaf visits", "sample volumes built", "receiver tests",
-                "cluster volume tests", "point receivers")
+                "cluster volume tests", "point receivers", "groups cast to their receivers directly")
 
 
 def _variant(text):

@@ -147,7 +147,10 @@ DENSE_CONFIGS = {"clusters off": HpcConfig(cluster_size=1), "clusters on": HpcCo
                  "every group sample by sample": HpcConfig(sample_cutoff=32),
                  "receiver by receiver off": HpcConfig(point_receivers=0.0),
                  "receiver by receiver wherever a node has live samples": HpcConfig(point_receivers=1e9,
-                                                                                     point_candidates=1e9)}
+                                                                                     point_candidates=1e9),
+                 "few samples by their volumes below every node": HpcConfig(sample_direct=0),
+                 "few samples to the receivers directly below every node": HpcConfig(sample_direct=1 << 30,
+                                                                                   sample_cutoff=32)}
 
 
 @pytest.mark.parametrize("where", list(DENSE_LIGHTS))
@@ -159,14 +162,18 @@ def test_dense_closed_meshes_clusters_on_and_off(rng, where):
     ref = raycast(scene, rec, light, samples=33, seed=2)
     assert _partial(ref) > (100 if where == "near" else 10) and np.count_nonzero(ref.visibility == 1.0) > 100
     assert np.count_nonzero(ref.visibility == 0.0) > 20
-    points = {}
+    points, direct = {}, {}
     for name, config in DENSE_CONFIGS.items():
         res = hpc(scene, rec, light, samples=33, seed=2, config=config)
         _assert_same(res, ref, rec, f"raycast ({name})")
         points[name] = res.counters["hpc/point receivers"]
+        direct[name] = res.counters["hpc/groups cast to their receivers directly"]
     # the receiver-by-receiver cast is taken by default and where forced, and not where it is off
     assert points["receiver by receiver off"] == 0 and points["clusters on"] > 0
     assert points["receiver by receiver wherever a node has live samples"] > points["clusters on"]
+    # so are the few samples' direct tests below small nodes
+    assert direct["few samples by their volumes below every node"] == 0 < direct["clusters on"]
+    assert direct["few samples to the receivers directly below every node"] > direct["clusters on"]
 
 
 @pytest.mark.parametrize("name, light_path, m", [("cornell", "/World/CeilingLight", 64),
@@ -303,9 +310,10 @@ def test_small_triangles_reach_few_samples_per_node(rng):
     light = DENSE_LIGHTS["near"]
     kw = {"samples": 64, "seed": 3, "threads": 1}
     ref = raycast(scene, rec, light, **kw)
-    # the receiver-by-receiver cast off: it takes over most of these nodes (and is tested apart)
-    groups = hpc(scene, rec, light, config=HpcConfig(sample_cutoff=0, point_receivers=0.0), **kw)
-    one_by_one = hpc(scene, rec, light, config=HpcConfig(point_receivers=0.0), **kw)
+    # the receiver-by-receiver cast and the samples' direct tests off: they take over most of
+    # these nodes (and are tested apart)
+    groups = hpc(scene, rec, light, config=HpcConfig(sample_cutoff=0, point_receivers=0.0, sample_direct=0), **kw)
+    one_by_one = hpc(scene, rec, light, config=HpcConfig(point_receivers=0.0, sample_direct=0), **kw)
     for res, name in ((groups, "cutoff 0"), (one_by_one, "default cutoff")):
         _assert_same(res, ref, rec, f"raycast ({name})")
         assert res.counters["hpc/receiver tests"] * 100 < len(rec) * 64 * scene.num_triangles
@@ -325,12 +333,16 @@ def test_knobs_threads_and_strict_mode_do_not_change_a_bit(rng):
                {"config": HpcConfig(cluster_size=1)}, {"config": HpcConfig(cluster_size=3, cluster_split=1)},
                {"config": HpcConfig(small_edge=1e9, small_split=1)}, {"config": HpcConfig(sample_cutoff=0)},
                {"config": HpcConfig(sample_cutoff=32, split_size=8)}, {"config": HpcConfig(point_receivers=0.0)},
-               {"config": HpcConfig(point_receivers=1e9, point_candidates=1e9, split_size=64)}):
+               {"config": HpcConfig(point_receivers=1e9, point_candidates=1e9, split_size=64)},
+               {"config": HpcConfig(sample_direct=0)},
+               {"config": HpcConfig(sample_direct=1 << 30, sample_cutoff=32, split_size=8, point_receivers=0.0)}):
         _assert_same(hpc(scene, rec, light, samples=40, seed=9, **kw), ref, rec, f"hpc {kw}")
-    # umbrae decide whole nodes on the volume path (the receiver-by-receiver cast decides none, so
-    # it is off here: this soup's small triangles would take it at most nodes)
-    volumes = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(point_receivers=0.0))
-    strict = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(umbra=False, point_receivers=0.0))
+    # umbrae decide whole nodes on the volume path (the receiver-by-receiver cast and the samples'
+    # direct tests decide none, so they are off here: this soup's small triangles would take them
+    # at most nodes)
+    off = {"point_receivers": 0.0, "sample_direct": 0}
+    volumes = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(**off))
+    strict = hpc(scene, rec, light, samples=40, seed=9, config=HpcConfig(umbra=False, **off))
     _assert_same(strict, ref, rec, "hpc strict")
     assert strict.counters["hpc/receiver tests"] > volumes.counters["hpc/receiver tests"]
 
@@ -596,7 +608,7 @@ def test_lights_and_inputs_hpc_cannot_take(rng):
                 {"units_per_thread": True}, {"cluster_size": 0}, {"cluster_split": 2.5}, {"small_edge": -1.0},
                 {"small_edge": float("nan")}, {"small_split": 0}, {"sample_cutoff": -1}, {"sample_cutoff": 33},
                 {"sample_cutoff": 2.5}, {"point_receivers": -1.0}, {"point_candidates": float("inf")},
-                {"point_receivers": True}):
+                {"point_receivers": True}, {"sample_direct": -1}, {"sample_direct": 1.5}, {"sample_direct": True}):
         with pytest.raises(ValueError):
             HpcConfig(**bad)
 

@@ -72,9 +72,12 @@ them is dropped. At each node the triangle's vertices projected from the node's 
 light's plane bound the light points a segment from the box through the triangle can reach
 (:func:`volumes.proj_bounds`): a group whose rectangle misses them is skipped there, and only its
 samples inside them go on. A group with ``HpcConfig.sample_cutoff`` such samples or fewer sends
-them down one by one, each with its own hard shadow volume (a small triangle under a large light:
-a few samples per node, each meeting a few leaves); the others take the group's volumes from
-there. At a leaf the samples outside the leaf's own projection bounds are dropped, then the
+them straight to the receivers below the node where it holds ``HpcConfig.sample_direct`` receivers
+or fewer (every node where the descent stops, by default: the predicate at each receiver, four
+a vector, the samples known blocked at a node on the way left out; ``hpc/groups cast to their
+receivers directly``), else down one by one, each with its own hard shadow volume (a small
+triangle under a large light: a few samples per node, each meeting a few leaves); the others take
+the group's volumes from there. At a leaf the samples outside the leaf's own projection bounds are dropped, then the
 receivers outside the group's volume, each sample's hard shadow volume is tested against the box
 of the rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the
 predicate of ``geom.py`` decides the receivers one by one. Where a node's receivers are few
@@ -120,7 +123,11 @@ penumbra, and a few sample descents at each) does not shrink with the receivers;
 only the upper levels of the descent (see the README's dense rows). The receiver-by-receiver cast
 cuts the bunny's node visits a triangle 256 -> 94 (1.4x faster), but where the penumbra of a
 triangle covers hundreds of receivers that it blocks for almost no sample (the blobs, the spheres:
-250-1,800 receivers a triangle) each receiver costs more than the volumes' descent.
+250-1,800 receivers a triangle) each receiver costs more than the volumes' descent. There the few
+samples a group has left at a small node went down with hard shadow volumes, a third of the
+blobs' cycles (about 690 a sample, by a cycle-counter build); tested at every receiver directly
+instead, the blobs took 1.48 -> 1.05 s and ``spheres200k:2`` 1.42 -> 1.08 s at one thread (wall,
+medians of 5 alternated in one locked process), the city and the bunny unchanged.
 
 Guarantee: exact. ``blocked_bits`` equal :func:`warpshadow.raycast.raycast` with the same samples
 bit for bit: every bit set comes from the predicate or from a node strictly inside an umbra, and

@@ -72,6 +72,12 @@ class HpcConfig:
             2.73 / 2.69 / 2.60 / 2.92 s on the blobs, 1.08 / 0.94 / 0.98 / 0.97 / 2.07 on the bunny,
             0.72 / 0.69 / 0.68 / 0.68 / 2.30 on the city and 2.98 / 1.98 / 1.87 / 1.87 / 2.03 on
             ``spheres200k:2``.
+        sample_direct: those samples go instead to the receivers below the node directly, the
+            predicate at each (four receivers a vector), without their hard shadow volumes, where
+            the node holds at most this many receivers; 0 never. Default 32 (``split_size``: every
+            node where the whole light's volumes stop): against 0, one thread, wall, medians of
+            5 alternated in one locked process, the blobs 1.48 -> 1.05 s, ``spheres200k:2`` 1.42 ->
+            1.08 s; the bunny 0.415 -> 0.411 and the city 0.403 -> 0.403 (medians of 4).
         point_receivers: at such a node, the receiver-by-receiver cast (:func:`.traversal.cast_points`:
             each receiver's own projection of the triangle onto the light keeps the samples its
             segments can reach, the predicate decides those; no group or sample volumes) where the
@@ -113,6 +119,7 @@ class HpcConfig:
     small_edge: float = 0.0
     small_split: int = 256
     sample_cutoff: int = 8
+    sample_direct: int = 32
     chunks_in_flight: int = 8
     point_receivers: float = 4.0
     point_candidates: float = 16.0
@@ -123,6 +130,9 @@ class HpcConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        v = self.sample_direct
+        if isinstance(v, bool) or int(v) != v or v < 0:
+            raise ValueError(f"sample_direct must be an integer >= 0, got {v!r}")
         for name in ("point_receivers", "point_candidates"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (0.0 <= float(v) < float("inf")):
@@ -334,6 +344,7 @@ def hpc(
         else np.zeros(3)
     lset, pts = _light_set(light, samples, seed, config.low_fraction, toward, device)
     lset.cutoff = int(config.sample_cutoff)
+    lset.direct = int(config.sample_direct)
     lset.point_keep = wp.float64(config.point_candidates)
     lset.point_per = wp.float64(config.point_receivers)
     m, groups = lset.count, lset.groups

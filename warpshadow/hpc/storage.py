@@ -26,7 +26,7 @@ POOL_START_WORDS = 256
 #: 0.33, the bunny 0.91 / 0.48 against 0.88 / 0.46). On the CPU the pool is reserved zeroed
 #: (``calloc``) and read in place, so the pages no block was written to take no memory.
 POOL_START_DIVISOR = 1
-_Counts = wp.types.vector(length=16, dtype=wp.int64)  # traversal._COUNTERS
+_Counts = wp.types.vector(length=17, dtype=wp.int64)  # traversal._COUNTERS
 
 
 @wp.struct

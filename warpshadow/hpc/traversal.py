@@ -70,7 +70,8 @@ _Groups = wp.types.vector(length=_GROUPS, dtype=wp.uint32)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
              "triangle casts culled at their start", "triangle casts", "straddling groups", "cluster-unit pairs",
              "clusters culled at unit roots", "cluster volume tests", "cluster node culls", "leaf visits",
-             "sample volumes built", "groups cast sample by sample", "point receivers")
+             "sample volumes built", "groups cast sample by sample", "point receivers",
+             "groups cast to their receivers directly")
 _N_COUNTERS = len(_COUNTERS)
 
 
@@ -500,6 +501,39 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
 
 
 @wp.func
+def cast_samples_direct(u: int, node0: int, g: int, live: wp.uint32, t: int, tree: Tree, light: LightSet, tris: Tris,
+                        store: Store, counts: _Counts) -> _Counts:
+    """The few samples ``live`` of group ``g`` at every receiver below the small node ``node0`` by the
+    predicate (:func:`test_receivers`, four receivers a vector), those known blocked at a node on the
+    way left out: no hard shadow volumes built or tested. Why: below a node of a few dozen
+    receivers, a sample's volume and its tests at each node cost more than the predicate at all
+    of them."""
+    stack = _Stack()
+    stack[0] = node0
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        counts[0] += wp.int64(1)
+        todo = live & ~store.mask[node, g]
+        if todo == wp.uint32(0):
+            counts[3] += wp.int64(1)
+            continue
+        kids = tree.child[node]
+        if kids[0] >= 0:
+            stack[top] = kids[0]
+            stack[top + 1] = kids[1]
+            top += 2
+            continue
+        counts[12] += wp.int64(1)
+        while todo != wp.uint32(0):
+            s = _lowest_bit(wp.uint64(todo))
+            todo = todo & (todo - wp.uint32(1))
+            counts = test_receivers(u, node, g, 32 * g + s, ~wp.uint64(0), tree, light, tris, t, store, counts)
+    return counts
+
+
+@wp.func
 def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree,
                 light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
     """Sample ``j``'s hard shadow volume down the subtree of ``node0``."""
@@ -888,6 +922,11 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
                 continue
             if _popcount(live) <= light.cutoff:
                 counts[14] += wp.int64(1)
+                span = tree.span[node]
+                if span[1] - span[0] <= light.direct:
+                    counts[16] += wp.int64(1)
+                    counts = cast_samples_direct(u, node, g, live, t, tree, light, tris, store, counts)
+                    continue
                 # few samples can be blocked below: each with its own hard shadow volume, a thin
                 # pyramid that meets few nodes (no group volumes built)
                 for s in range(wp.min(32, light.count - 32 * g)):

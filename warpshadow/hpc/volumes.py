@@ -73,6 +73,7 @@ class LightSet:
     rects: wp.array[wp.vec4d]  # per group, then the whole light: umin, umax, vmin, vmax in the frame
     uv: wp.array[wp.vec2d]  # each sample in the frame (the plane's coordinates)
     cutoff: int  # HpcConfig.sample_cutoff
+    direct: int  # HpcConfig.sample_direct
     point_keep: wp.float64  # HpcConfig.point_candidates
     point_per: wp.float64  # HpcConfig.point_receivers
     thick: wp.float64  # the samples' largest distance from the light's plane (float32 rounding)
@@ -816,6 +817,7 @@ def _light_set(light: Light, samples: int, seed: int, low: float, toward: np.nda
     ls.frame = wp.mat33d(*frame.ravel())
     ls.rects = wp.array(np.asarray(rects), dtype=wp.vec4d, device=device)
     ls.cutoff = 0  # set from the config by hpc()
+    ls.direct = 0
     ls.point_keep = wp.float64(0.0)
     ls.point_per = wp.float64(0.0)
     ls.uv = wp.array(np.ascontiguousarray(local[:, :2]), dtype=wp.vec2d, device=device)
