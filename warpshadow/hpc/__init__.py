@@ -68,7 +68,8 @@ occluders fill the masks early.
 
 Traversal per (frontier node, triangle): the whole light's volumes descend the receiver tree until
 nodes hold ``HpcConfig.split_size`` receivers or fewer; a node whose receivers all lie outside
-them is dropped. At each node the triangle's vertices projected from the node's box onto the
+them is dropped. At each node those volumes leave partial (and at every node of a triangle
+without them) the triangle's vertices projected from the node's box onto the
 light's plane bound the light points a segment from the box through the triangle can reach
 (:func:`volumes.proj_bounds`): a group whose rectangle misses them is skipped there, and only its
 samples inside them go on. A group with ``HpcConfig.sample_cutoff`` such samples or fewer sends

@@ -842,15 +842,11 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
         inside = planes[top]
         counts[0] += wp.int64(1)
         lo, hi = _box(tree, node)
-        counts[1] += wp.int64(1)
-        reach = proj_bounds(lo, hi, t, tris, light, m)
-        if _rect_misses(reach, light.rects[light.groups]):
-            if node == start:
-                counts[5] += wp.int64(1)
-            continue
+        # the volumes first, the projection only where they leave the node partial (a node they
+        # cull or decide needs none): 1.05-1.16x on every bench row but the blobs (0.97-1.07x)
+        rp = wp.vec2i(_OUT, 0)
+        rn = wp.vec2i(_OUT, 0)
         if cull:
-            rp = wp.vec2i(_OUT, 0)
-            rn = wp.vec2i(_OUT, 0)
             if (sides & _HAS_POS) != 0:
                 counts[1] += wp.int64(1)
                 rp = classify(vp, lo, hi, inside & 15, m, umbra)
@@ -865,6 +861,13 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
                 for g in range(light.groups):
                     counts = _set_mask(store, node, g, _full(light, g), counts)
                 continue
+        counts[1] += wp.int64(1)
+        reach = proj_bounds(lo, hi, t, tris, light, m)
+        if _rect_misses(reach, light.rects[light.groups]):
+            if node == start:
+                counts[5] += wp.int64(1)
+            continue
+        if cull:
             inside = rp[1] | (rn[1] << 4)
             kids = tree.child[node]
             span = tree.span[node]
