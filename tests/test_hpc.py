@@ -1067,6 +1067,33 @@ def test_lowest_bit_of_every_position():
     assert out.numpy().tolist() == list(range(64)) * 3
 
 
+def test_known_words_without_branches_equal_the_scalar_test(rng):
+    """``traversal._known_lanes`` (a leaf's receivers whose pool word already holds a sample's bit,
+    all words at once) against NumPy: every bit position, leaves of 1-64 receivers, a start past
+    the pool's first word, words with the bit and others set."""
+    import warp as wp
+
+    from warpshadow.hpc.traversal import _known_lanes
+
+    @wp.kernel(enable_backward=False)
+    def known(pool: wp.array[wp.uint32], first: wp.array[wp.int32], n: wp.array[wp.int32], bit: wp.array[wp.uint32],
+              out: wp.array[wp.uint64]):
+        i = wp.tid()
+        out[i] = _known_lanes(pool, first[i], n[i], bit[i])
+
+    pool = rng.integers(0, 2**32, 200, dtype=np.uint32) & rng.integers(0, 2**32, 200, dtype=np.uint32)
+    cases = [(int(rng.integers(0, 130)), n, 1 << int(b)) for n in range(1, 65) for b in rng.integers(0, 32, 3)]
+    cases += [(0, 64, 1 << b) for b in range(32)]
+    first, n, bit = (np.array(c) for c in zip(*cases))
+    out = wp.zeros(len(cases), dtype=wp.uint64)
+    wp.launch(known, dim=len(cases), inputs=[wp.array(pool, dtype=wp.uint32), wp.array(first.astype(np.int32)),
+                                             wp.array(n.astype(np.int32)), wp.array(bit.astype(np.uint32))],
+              outputs=[out])
+    want = [sum(1 << k for k in range(c[1]) if pool[c[0] + k] & c[2]) for c in cases]
+    assert [int(x) for x in out.numpy()] == want
+    assert any(w.bit_length() == 64 for w in want) and any(0 < w < 2**32 for w in want)
+
+
 def test_receivers_in_vectors_equal_the_shared_predicate_bit_for_bit(rng):
     """A leaf's candidate receivers decided four at a time (``traversal._blocked_lanes``: leaves of
     every size from 1 to 64, all receivers, every other or every third a candidate, so short last

@@ -235,6 +235,25 @@ def _blocked_lanes(pl: Planes, positions: wp.array[wp.vec3], first: int, cand: w
     ...
 
 
+_KNOWN_SNIPPET = """
+{
+    // every word's test, without branches or a chain through the candidates' bits, so that it runs
+    // in vectors
+    const unsigned int* w = (const unsigned int*)wp::address(pool, first);
+    unsigned long long known = 0;
+    for (int k = 0; k < n; ++k)
+        known |= (unsigned long long)((w[k] & bit) != 0u) << k;
+    return known;
+}
+"""
+
+
+@wp.func_native(_KNOWN_SNIPPET)
+def _known_lanes(pool: wp.array[wp.uint32], first: int, n: int, bit: wp.uint32) -> wp.uint64:
+    """Bit ``k`` set where ``pool[first + k]`` (``k < n <= 64``) has ``bit`` set."""
+    ...
+
+
 @wp.func
 def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl: Planes, slot: int, tree: Tree,
                  store: Store, counts: _Counts) -> _Counts:
@@ -244,13 +263,11 @@ def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl:
     span = tree.span[leaf]
     base = store.offset[u]
     tested = cand
+    # the leaf's words at once: a walk through the candidates' bits, one word each, was dearer where
+    # every receiver is a candidate (cast_samples_direct): bunny 0.347 -> 0.323 s and 0.339 ->
+    # 0.336, Cornell 0.069 -> 0.067, the city, blobs and spheres200k:2 within noise (one thread)
     if slot >= 0:
-        c = cand
-        while c != wp.uint64(0):
-            k = _lowest_bit(c)
-            c = c & (c - wp.uint64(1))
-            if (store.pool[base + slot + k] & bit) != wp.uint32(0):
-                tested = tested & ~(wp.uint64(1) << wp.uint64(k))
+        tested = cand & ~_known_lanes(store.pool, base + slot, span[1] - span[0], bit)
     counts[4] += wp.int64(_popcount(wp.uint32(tested & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(tested >> wp.uint64(32))))
     if tested == wp.uint64(0):
         return counts
