@@ -748,7 +748,6 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
     stack = _Stack()
     stack[0] = node
     top = int(1)
-    rect = light.rects[light.groups]
     while top > 0:
         top -= 1
         leaf = stack[top]
@@ -759,6 +758,23 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
             top += 2
             continue
         counts[12] += wp.int64(1)
+        # the groups with samples left at this leaf, once for all its receivers (none: the leaf is
+        # done), and the box of their rectangles on the light, which a receiver's bounds must meet
+        # (each receiver had tested every group: blobs 1.068 -> 0.945 s, bunny 0.387 -> 0.375)
+        leaf_lives = _Groups()
+        open_groups = int(0)
+        far = wp.float64(_FAR)
+        rect = wp.vec4d(far, -far, far, -far)
+        for g in range(light.groups):
+            live = lives[g] & ~store.mask[leaf, g]
+            leaf_lives[g] = live
+            if live != wp.uint32(0):
+                open_groups = open_groups | (1 << g)
+                rg = light.rects[g]
+                rect = wp.vec4d(wp.min(rect[0], rg[0]), wp.max(rect[1], rg[1]), wp.min(rect[2], rg[2]),
+                                wp.max(rect[3], rg[3]))
+        if open_groups == 0:
+            continue
         span = tree.span[leaf]
         base = store.offset[u]
         touched = wp.uint64(0)
@@ -789,13 +805,13 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                 rb = wp.vec4d(bs[r], bs[8 + r], bs[16 + r], bs[24 + r])
                 if _rect_misses(rb, rect):
                     continue
-                for g in range(light.groups):
-                    live = lives[g] & ~store.mask[leaf, g]
-                    if live == wp.uint32(0):
-                        continue
+                rest = open_groups
+                while rest != 0:
+                    g = _lowest_bit(wp.uint64(rest))
+                    rest = rest & (rest - 1)
                     if _rect_misses(rb, light.rects[g]):
                         continue
-                    cand = live & _within_lanes(rb, light.uv, 32 * g, wp.min(32, light.count - 32 * g))
+                    cand = leaf_lives[g] & _within_lanes(rb, light.uv, 32 * g, wp.min(32, light.count - 32 * g))
                     if cand == wp.uint32(0):
                         continue
                     slot = store.slot[leaf, g]
