@@ -45,6 +45,20 @@ for each receiver's bounds instead of the live samples' bits (bunny 0.49 -> 0.60
 sample first and decided by one :func:`_record_hits` call a sample (its planes once, four receivers
 a vector): bunny 0.43 -> 0.59 s, blobs 1.66 -> 1.98 with the masks in a local vector, 0.54 -> 0.61
 and 1.88 -> 2.21 in per-unit scratch words (a call decides one or two receivers).
+
+Later (locked, alternated in one process, one thread, wall medians): a group's few samples at a
+node where the descent stops go to its receivers directly (:func:`cast_samples_direct`), and the
+whole light's descent tests the volumes before the projection (see the commits' numbers). Tried
+and not kept: a per-triangle box of the receivers its whole-light volumes may hold (the root box
+clipped by their planes at set-up), tested before each cast from a frontier node and at each node
+of the descent: it took 5.8 of the city's 6.7 casts a triangle that end at their start for six
+comparisons each, yet city 0.350 -> 0.362 s, bunny 0.371 -> 0.379 (those casts cost little; at the
+frontier only: city 0.403 -> 0.383, bunny 0.415 -> 0.434, blobs 1.45 -> 1.55); the projection
+only at the nodes where the descent stops (spheres200k:2 232 -> 277 node visits a triangle);
+each leaf's samples in :func:`cast_samples_direct` cut by its projection bounds (predicate calls
+halved, blobs 1.21 -> 1.13 s, spheres200k:2 0.96 -> 0.98, bunny 0.42 -> 0.41: noise); the path's
+masks of all groups in one walk to the root (blobs 1.18 -> 1.24, bunny and spheres even); the pool
+words' check at once only for more than four candidates (blobs 1.06 -> 1.18, bunny 0.34 -> 0.35).
 """
 
 from __future__ import annotations
