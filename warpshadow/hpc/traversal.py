@@ -45,6 +45,20 @@ for each receiver's bounds instead of the live samples' bits (bunny 0.49 -> 0.60
 sample first and decided by one :func:`_record_hits` call a sample (its planes once, four receivers
 a vector): bunny 0.43 -> 0.59 s, blobs 1.66 -> 1.98 with the masks in a local vector, 0.54 -> 0.61
 and 1.88 -> 2.21 in per-unit scratch words (a call decides one or two receivers).
+
+Later (locked, alternated in one process, one thread, wall medians): a group's few samples at a
+node where the descent stops go to its receivers directly (:func:`cast_samples_direct`), and the
+whole light's descent tests the volumes before the projection (see the commits' numbers). Tried
+and not kept: a per-triangle box of the receivers its whole-light volumes may hold (the root box
+clipped by their planes at set-up), tested before each cast from a frontier node and at each node
+of the descent: it took 5.8 of the city's 6.7 casts a triangle that end at their start for six
+comparisons each, yet city 0.350 -> 0.362 s, bunny 0.371 -> 0.379 (those casts cost little; at the
+frontier only: city 0.403 -> 0.383, bunny 0.415 -> 0.434, blobs 1.45 -> 1.55); the projection
+only at the nodes where the descent stops (spheres200k:2 232 -> 277 node visits a triangle);
+each leaf's samples in :func:`cast_samples_direct` cut by its projection bounds (predicate calls
+halved, blobs 1.21 -> 1.13 s, spheres200k:2 0.96 -> 0.98, bunny 0.42 -> 0.41: noise); the path's
+masks of all groups in one walk to the root (blobs 1.18 -> 1.24, bunny and spheres even); the pool
+words' check at once only for more than four candidates (blobs 1.06 -> 1.18, bunny 0.34 -> 0.35).
 """
 
 from __future__ import annotations
@@ -70,7 +84,8 @@ _Groups = wp.types.vector(length=_GROUPS, dtype=wp.uint32)
 _COUNTERS = ("node visits", "volume tests", "bits set", "early terminations", "receiver tests",
              "triangle casts culled at their start", "triangle casts", "straddling groups", "cluster-unit pairs",
              "clusters culled at unit roots", "cluster volume tests", "cluster node culls", "leaf visits",
-             "sample volumes built", "groups cast sample by sample", "point receivers")
+             "sample volumes built", "groups cast sample by sample", "point receivers",
+             "groups cast to their receivers directly")
 _N_COUNTERS = len(_COUNTERS)
 
 
@@ -234,6 +249,25 @@ def _blocked_lanes(pl: Planes, positions: wp.array[wp.vec3], first: int, cand: w
     ...
 
 
+_KNOWN_SNIPPET = """
+{
+    // every word's test, without branches or a chain through the candidates' bits, so that it runs
+    // in vectors
+    const unsigned int* w = (const unsigned int*)wp::address(pool, first);
+    unsigned long long known = 0;
+    for (int k = 0; k < n; ++k)
+        known |= (unsigned long long)((w[k] & bit) != 0u) << k;
+    return known;
+}
+"""
+
+
+@wp.func_native(_KNOWN_SNIPPET)
+def _known_lanes(pool: wp.array[wp.uint32], first: int, n: int, bit: wp.uint32) -> wp.uint64:
+    """Bit ``k`` set where ``pool[first + k]`` (``k < n <= 64``) has ``bit`` set."""
+    ...
+
+
 @wp.func
 def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl: Planes, slot: int, tree: Tree,
                  store: Store, counts: _Counts) -> _Counts:
@@ -243,13 +277,11 @@ def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl:
     span = tree.span[leaf]
     base = store.offset[u]
     tested = cand
+    # the leaf's words at once: a walk through the candidates' bits, one word each, was dearer where
+    # every receiver is a candidate (cast_samples_direct): bunny 0.347 -> 0.323 s and 0.339 ->
+    # 0.336, Cornell 0.069 -> 0.067, the city, blobs and spheres200k:2 within noise (one thread)
     if slot >= 0:
-        c = cand
-        while c != wp.uint64(0):
-            k = _lowest_bit(c)
-            c = c & (c - wp.uint64(1))
-            if (store.pool[base + slot + k] & bit) != wp.uint32(0):
-                tested = tested & ~(wp.uint64(1) << wp.uint64(k))
+        tested = cand & ~_known_lanes(store.pool, base + slot, span[1] - span[0], bit)
     counts[4] += wp.int64(_popcount(wp.uint32(tested & wp.uint64(0xFFFFFFFF))) + _popcount(wp.uint32(tested >> wp.uint64(32))))
     if tested == wp.uint64(0):
         return counts
@@ -500,6 +532,39 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
 
 
 @wp.func
+def cast_samples_direct(u: int, node0: int, g: int, live: wp.uint32, t: int, tree: Tree, light: LightSet, tris: Tris,
+                        store: Store, counts: _Counts) -> _Counts:
+    """The few samples ``live`` of group ``g`` at every receiver below the small node ``node0`` by the
+    predicate (:func:`test_receivers`, four receivers a vector), those known blocked at a node on the
+    way left out: no hard shadow volumes built or tested. Why: below a node of a few dozen
+    receivers, a sample's volume and its tests at each node cost more than the predicate at all
+    of them."""
+    stack = _Stack()
+    stack[0] = node0
+    top = int(1)
+    while top > 0:
+        top -= 1
+        node = stack[top]
+        counts[0] += wp.int64(1)
+        todo = live & ~store.mask[node, g]
+        if todo == wp.uint32(0):
+            counts[3] += wp.int64(1)
+            continue
+        kids = tree.child[node]
+        if kids[0] >= 0:
+            stack[top] = kids[0]
+            stack[top + 1] = kids[1]
+            top += 2
+            continue
+        counts[12] += wp.int64(1)
+        while todo != wp.uint32(0):
+            s = _lowest_bit(wp.uint64(todo))
+            todo = todo & (todo - wp.uint32(1))
+            counts = test_receivers(u, node, g, 32 * g + s, ~wp.uint64(0), tree, light, tris, t, store, counts)
+    return counts
+
+
+@wp.func
 def cast_sample(u: int, serial: int, node0: int, g: int, j: int, a: wp.vec3d, b: wp.vec3d, c: wp.vec3d, t: int, tree: Tree,
                 light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int, counts: _Counts) -> _Counts:
     """Sample ``j``'s hard shadow volume down the subtree of ``node0``."""
@@ -697,7 +762,6 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
     stack = _Stack()
     stack[0] = node
     top = int(1)
-    rect = light.rects[light.groups]
     while top > 0:
         top -= 1
         leaf = stack[top]
@@ -708,6 +772,23 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
             top += 2
             continue
         counts[12] += wp.int64(1)
+        # the groups with samples left at this leaf, once for all its receivers (none: the leaf is
+        # done), and the box of their rectangles on the light, which a receiver's bounds must meet
+        # (each receiver had tested every group: blobs 1.068 -> 0.945 s, bunny 0.387 -> 0.375)
+        leaf_lives = _Groups()
+        open_groups = int(0)
+        far = wp.float64(_FAR)
+        rect = wp.vec4d(far, -far, far, -far)
+        for g in range(light.groups):
+            live = lives[g] & ~store.mask[leaf, g]
+            leaf_lives[g] = live
+            if live != wp.uint32(0):
+                open_groups = open_groups | (1 << g)
+                rg = light.rects[g]
+                rect = wp.vec4d(wp.min(rect[0], rg[0]), wp.max(rect[1], rg[1]), wp.min(rect[2], rg[2]),
+                                wp.max(rect[3], rg[3]))
+        if open_groups == 0:
+            continue
         span = tree.span[leaf]
         base = store.offset[u]
         touched = wp.uint64(0)
@@ -738,13 +819,13 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                 rb = wp.vec4d(bs[r], bs[8 + r], bs[16 + r], bs[24 + r])
                 if _rect_misses(rb, rect):
                     continue
-                for g in range(light.groups):
-                    live = lives[g] & ~store.mask[leaf, g]
-                    if live == wp.uint32(0):
-                        continue
+                rest = open_groups
+                while rest != 0:
+                    g = _lowest_bit(wp.uint64(rest))
+                    rest = rest & (rest - 1)
                     if _rect_misses(rb, light.rects[g]):
                         continue
-                    cand = live & _within_lanes(rb, light.uv, 32 * g, wp.min(32, light.count - 32 * g))
+                    cand = leaf_lives[g] & _within_lanes(rb, light.uv, 32 * g, wp.min(32, light.count - 32 * g))
                     if cand == wp.uint32(0):
                         continue
                     slot = store.slot[leaf, g]
@@ -808,15 +889,11 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
         inside = planes[top]
         counts[0] += wp.int64(1)
         lo, hi = _box(tree, node)
-        counts[1] += wp.int64(1)
-        reach = proj_bounds(lo, hi, t, tris, light, m)
-        if _rect_misses(reach, light.rects[light.groups]):
-            if node == start:
-                counts[5] += wp.int64(1)
-            continue
+        # the volumes first, the projection only where they leave the node partial (a node they
+        # cull or decide needs none): 1.05-1.16x on every bench row but the blobs (0.97-1.07x)
+        rp = wp.vec2i(_OUT, 0)
+        rn = wp.vec2i(_OUT, 0)
         if cull:
-            rp = wp.vec2i(_OUT, 0)
-            rn = wp.vec2i(_OUT, 0)
             if (sides & _HAS_POS) != 0:
                 counts[1] += wp.int64(1)
                 rp = classify(vp, lo, hi, inside & 15, m, umbra)
@@ -831,6 +908,13 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
                 for g in range(light.groups):
                     counts = _set_mask(store, node, g, _full(light, g), counts)
                 continue
+        counts[1] += wp.int64(1)
+        reach = proj_bounds(lo, hi, t, tris, light, m)
+        if _rect_misses(reach, light.rects[light.groups]):
+            if node == start:
+                counts[5] += wp.int64(1)
+            continue
+        if cull:
             inside = rp[1] | (rn[1] << 4)
             kids = tree.child[node]
             span = tree.span[node]
@@ -888,6 +972,11 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
                 continue
             if _popcount(live) <= light.cutoff:
                 counts[14] += wp.int64(1)
+                span = tree.span[node]
+                if span[1] - span[0] <= light.direct:
+                    counts[16] += wp.int64(1)
+                    counts = cast_samples_direct(u, node, g, live, t, tree, light, tris, store, counts)
+                    continue
                 # few samples can be blocked below: each with its own hard shadow volume, a thin
                 # pyramid that meets few nodes (no group volumes built)
                 for s in range(wp.min(32, light.count - 32 * g)):
