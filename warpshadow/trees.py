@@ -95,12 +95,26 @@ def work_units(nodes: dict, face: np.ndarray, target: int) -> np.ndarray:
 
 
 @wp.func
-def _top_bit(x: wp.uint64) -> wp.uint64:
-    """The index of the highest set bit of ``x > 0``."""
+def _top_bit_loop(x: wp.uint64) -> wp.uint64:
+    """The index of the highest set bit of ``x > 0``, one bit at a time from the top (the
+    reference :func:`_top_bit` is tested against)."""
     t = int(63)
     while (x >> wp.uint64(t)) == wp.uint64(0):
         t -= 1
     return wp.uint64(t)
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return (wp::uint64)(63 - __clzll((long long)x));
+#else
+    return (wp::uint64)(63 - __builtin_clzll(x));
+#endif
+""")
+def _top_bit(x: wp.uint64) -> wp.uint64:
+    """The index of the highest set bit of ``x > 0``, one instruction (a node's split bit: the loop
+    from bit 63 down took 20-40 steps a node, since the keys proper start at bit 21)."""
+    ...
 
 
 @wp.func
