@@ -339,9 +339,9 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     """Leaf bounds in a kernel over the leaves, inner nodes from their children in one thread."""
     n_nodes = forest["span"].shape[0]
     tree = Tree()
-    tree.rect = wp.empty(n_nodes, dtype=wp.vec4, device=device)
-    tree.lower = wp.empty(n_nodes, dtype=wp.vec3, device=device)
-    tree.upper = wp.empty(n_nodes, dtype=wp.vec3, device=device)
+    tree.rect = _reused("node rect", n_nodes, wp.vec4, device)  # every node's is written below
+    tree.lower = _reused("node lower", n_nodes, wp.vec3, device)
+    tree.upper = _reused("node upper", n_nodes, wp.vec3, device)
     tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
     tree.positions, tree.xy = positions, xy
     leaves = forest["leaves"]
