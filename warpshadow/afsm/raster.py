@@ -137,6 +137,33 @@ def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: Stat
         state.node_depth[node] = state.node_depth[node] + view.depth
 
 
+#: Pairs ahead whose caster the rasterization asks the memory for: a unit's casters are spread
+#: over the whole table (ascending, but far apart), so each pair's first reads of its caster
+#: (status, normal, box, edges, vertices) missed the caches: a profile (perf) of the tree sun at
+#: 512^2 put about 17% of the kernel's samples on those loads. Rasterize, one thread, main
+#: alternated in one process, 512^2, medians of 7: 4 ahead tree sun 1.20x, lamp 1.30x, soup 1.28x,
+#: city 1.00x (its casters of a unit lie close in the table); 2 ahead 1.18x, 1.18x, 1.22x, 1.02x.
+_CASTER_AHEAD = 4
+
+
+@wp.func_native("""
+#if !defined(__CUDA_ARCH__)
+    __builtin_prefetch(wp::address(status, face, c));
+    __builtin_prefetch(wp::address(box, face, c));
+    __builtin_prefetch(wp::address(edges, face, c, 0));
+    __builtin_prefetch(wp::address(edges, face, c, 3));
+    __builtin_prefetch(wp::address(normals, c));
+    __builtin_prefetch(wp::address(verts, 3 * c));
+    __builtin_prefetch(wp::address(verts, 3 * c + 2));
+#endif
+    return 0;
+""")
+def _prefetch_caster(status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4], edges: wp.array3d[wp.vec4],
+                     normals: wp.array[wp.vec3], verts: wp.array[wp.vec3], face: int, c: int) -> int:
+    """A hint to the CPU's caches: caster ``c``'s data in face ``face`` will be read soon."""
+    ...
+
+
 def _make_rasterize_kernel(directional: bool, translucent: bool):
     """One thread per work unit (a subtree of one face's kd-tree): every caster of the unit's bin
     (those whose projected box overlaps the unit's rectangle, and the unbounded ones) is rasterized
@@ -235,7 +262,11 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         face = units[u][1]
         stack = _Stack()
         counts = _Counts()  # kept local and written once: rows of neighbouring units share cache lines
-        for j in range(unit_start[u], unit_start[u + 1]):  # the unit's bin (bin_casters_kernel)
+        end = unit_start[u + 1]
+        for j in range(unit_start[u], end):  # the unit's bin (bin_casters_kernel)
+            if j + _CASTER_AHEAD < end:
+                _prefetch_caster(casters.status, casters.box, casters.edges, casters.normals, casters.verts, face,
+                                 unit_casters[j + _CASTER_AHEAD])
             c = unit_casters[j]
             status = casters.status[face, c]
             counts[7] += wp.int64(1)
