@@ -315,6 +315,7 @@ def _project_snippet(w: int) -> str:
     typedef int iw __attribute__((ext_vector_type({w})));
     typedef float fw __attribute__((ext_vector_type({w})));
     const double* F = (const double*)wp::address(frames, 0);
+    const int n_faces = frames.shape[0];
     const uw lane = {{{lanes}}};
     int i = start;
     for (; i + {w} <= end; i += {w}) {{
@@ -342,13 +343,19 @@ def _project_snippet(w: int) -> str:
             }}
             live = best > 0.0;  // the scalar code's ``best <= 0``: no face
         }}
-        dw m0x, m0y, m0z, m1x, m1y, m1z, m2x, m2y, m2z;
-        for (int k = 0; k < {w}; ++k) {{
-            const double* m = F + 9 * face[k];
-            m0x[k] = m[0]; m0y[k] = m[1]; m0z[k] = m[2];
-            m1x[k] = m[3]; m1y[k] = m[4]; m1z[k] = m[5];
-            m2x[k] = m[6]; m2y[k] = m[7]; m2z[k] = m[8];
+        // each lane's frame, selected face by face (the same doubles: a lane-by-lane load of
+        // F[9 * face + c] was more than half of the projection's time)
+        dw m[9];
+        for (int c = 0; c < 9; ++c) m[c] = F[c];
+        for (int f = 1; f < n_faces; ++f) {{
+            const lw is = face == (lw)f;
+            for (int c = 0; c < 9; ++c) {{
+                const dw v = F[9 * f + c];
+                m[c] = is ? v : m[c];
+            }}
         }}
+        const dw m0x = m[0], m0y = m[1], m0z = m[2], m1x = m[3], m1y = m[4], m1z = m[5];
+        const dw m2x = m[6], m2y = m[7], m2z = m[8];
         dw x = m0x * qx + m0y * qy + m0z * qz;
         dw y = m1x * qx + m1y * qy + m1z * qz;
         if (ortho == 0) {{
