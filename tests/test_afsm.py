@@ -641,6 +641,55 @@ def test_crowds_under_large_occluders_with_small_leaves(rng, leaf_size):
         assert res.counters["afsm/fully shadowed nodes"] > 0
 
 
+def test_node_shadow_counts_are_the_shadowed_receivers_below(rng, monkeypatch):
+    """After the rasterization, each node of a work unit not under a covered node counts exactly
+    the receivers below it that are shadowed (one by one, or under a covered node): the count a
+    node is culled by when it reaches its receivers. Counts are told up the tree once a leaf; too
+    many lose shadows (the bits tests catch that), too few cost the culls, and only this test sees
+    it. Large quads covering whole nodes and small casters around them, at two leaf sizes."""
+    from warpshadow.afsm import method
+
+    big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
+           for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.5), (1.5, 1.5, 1.6, 1.6), (4, 4))]
+    small = _scatter(rng, 1500, (-3.0, 0.2, -3.0), (3.0, 2.0, 3.0), 0.08)
+    scene = ws.Scene.from_arrays(*merge(*big, small, _ground_grid(4, 4.0)))
+    g = np.linspace(-3.5, 3.5, 120) + 0.0013
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    seen = {}
+    new_state, bin_casters = method._new_state, method._bin_casters
+
+    def keep_state(*a):
+        seen["state"] = new_state(*a)
+        return seen["state"]
+
+    def keep_tree(casters, tree, units, *a):
+        seen["tree"], seen["units"] = tree, units
+        return bin_casters(casters, tree, units, *a)
+
+    monkeypatch.setattr(method, "_new_state", keep_state)
+    monkeypatch.setattr(method, "_bin_casters", keep_tree)
+    for leaf_size in (4, 32):
+        res, ref = check(scene, rec, ws.PointLight(position=(0.3, 5.0, -0.2)), oracle=False,
+                         config=AfsmConfig(leaf_size=leaf_size))
+        tree, state = seen["tree"], seen["state"]
+        child, span, parent = tree.child.numpy(), tree.span.numpy(), tree.parent.numpy()
+        counts, covered = state.node_shadowed.numpy(), state.node_covered.numpy()  # covers pushed down
+        shadowed = state.shadowed.numpy() != 0
+        for k in np.flatnonzero(child[:, 0] < 0):  # a receiver under a covered node is shadowed
+            shadowed[span[k, 0]:span[k, 1]] |= covered[k] != 0
+        in_unit = np.zeros(len(parent), bool)
+        for root in seen["units"][:, 0]:  # a unit's subtree is the run of nodes from its root (preorder)
+            size = 1
+            while root + size < len(parent) and span[root + size, 0] < span[root, 1]:
+                size += 1
+            in_unit[root:root + size] = True
+        check_nodes = np.flatnonzero(in_unit & (covered == 0))
+        want = np.array([shadowed[span[k, 0]:span[k, 1]].sum() for k in check_nodes])
+        assert np.array_equal(counts[check_nodes], want)
+        assert want.max() > leaf_size and res.counters["afsm/fully shadowed nodes"] > 0
+        assert (covered != 0).any() and 0.2 < ref.visibility.mean() < 0.95
+
+
 def _node_spans(begin, end, left, right):
     """Each node as ((begin, end), left child's span or None, right child's span or None)."""
     span = lambda k: (int(begin[k]), int(end[k])) if k >= 0 else None  # noqa: E731

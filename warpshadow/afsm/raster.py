@@ -218,6 +218,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         tested = int(0)
         culled = int(0)
         runs = int(0)
+        hits = int(0)  # receivers this caster shadows here (the counts up the tree wait for the leaf's end)
         g = span[0]
         while g < span[1]:
             m = leaf_cull_span(tree.xy, tree.positions, shadowed, g, wp.min(SPAN, span[1] - g), view.box, view.e0,
@@ -244,11 +245,13 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                 if hit:
                     if view.depth < wp.int64(0):
                         shadowed[i] = 1
-                        state.node_shadowed[node] = state.node_shadowed[node] + 1
-                        _mark_shadowed(state, tree, node, root, 1)
+                        hits += 1
                     else:
                         state.depth[i] = state.depth[i] + view.depth
             g += SPAN
+        if hits > 0:  # told up the tree once a leaf: a walk up per receiver was 18% of the city's kernel
+            state.node_shadowed[node] = state.node_shadowed[node] + hits
+            _mark_shadowed(state, tree, node, root, hits)
         return wp.vec3i(tested, culled, runs)
 
     @wp.kernel(enable_backward=False, module="unique")
