@@ -251,7 +251,11 @@ def _reused(name: str, n: int, dtype, device: str) -> wp.array:
 def _opts(device: str, threads: int) -> dict:
     """``parallel.launch_chunked``'s device, threads and chunks per thread: one chunk on one thread (a
     launch packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance; 1 and 2 were
-    within the noise of 4 at two threads on city, tree and soup 512^2 once the caller took chunks too)."""
+    within the noise of 4 at two threads on city, tree and soup 512^2 once the caller took chunks too).
+    Measured again with one chunk a thread for the kernels of even work (projection, receiver box,
+    gather, leaf bounds, resolve) and four for the others, two threads, wall medians of 9 in one
+    process: tree sun 512^2 17.7 -> 17.1 ms, city 512^2 19.0 -> 17.9, but city 1024^2 41.8 -> 42.4
+    (a late helper then leaves its chunk to the end); not kept."""
     return {"device": device, "threads": threads, "chunks_per_thread": 1 if threads == 1 else 4}
 
 

@@ -6,7 +6,17 @@ array written by the leaf- and inner-bounds kernels), so that a visit of the wal
 instead of five arrays. Same bits; main alternated in one process, 512^2, paired medians of 31:
 rasterize 1.02-1.06x on the tree and the city at one thread, 0.97-1.06x at two, but the build
 0.93-0.98x for writing the records, so wall 0.96-1.03x (tree sun, lamp, city; 1 and 2 threads).
-A unit's subtree stays in cache across its casters, so the separate arrays cost little."""
+A unit's subtree stays in cache across its casters, so the separate arrays cost little.
+
+Also tried and dropped (same bits, rasterize at one thread, 512^2, old and new alternated in one
+process): a node of at most T receivers culled as one range of receivers instead of descending
+(each hit's leaf found from the node, covered nodes' receivers flagged one by one): node visits
+fell 40-75% but receivers culled rose 50-150%, T = 64-192 even or slower on the tree, the city and
+the soup, so a receiver culled costs about as much as a visit saves; a run of ``LANES`` tested
+against the caster's box first, its edges and plane only where a live receiver is inside the box
+(0.87-0.96x: the branch per run costs more than the tests it skips); the leaf cull's lane flags
+packed by a mask move instead of a loop over the lanes (0.99-1.03x, though perf had put 8% of the
+samples on that loop's shuffles)."""
 
 from __future__ import annotations
 
