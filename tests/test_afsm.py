@@ -832,7 +832,9 @@ def test_receivers_argsorted_past_the_packed_index_bits(rng, monkeypatch):
 
 
 @pytest.mark.parametrize("translucent", [False, True])
-def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
+def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent, monkeypatch):
+    # the kernels of even work over receivers run on one thread below forest.ONE_THREAD_BELOW: split
+    # them here too, and once with the default (one thread for them, the rest split)
     ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
     pts, idx = random_soup(rng, 200, spread=1.0, size=0.3)
     pts[:, 1] += 1.2
@@ -843,7 +845,9 @@ def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
     rec = ws.receivers_from_camera(scene, cam, 120, 90)
     light = HARD_LIGHTS["point"]
     ref = raycast(scene, rec, light)
-    runs = {"threads=1": afsm(scene, rec, light, threads=1), "threads=2": afsm(scene, rec, light, threads=2)}
+    runs = {"threads=2, small kernels on one": afsm(scene, rec, light, threads=2)}
+    monkeypatch.setattr("warpshadow.afsm.forest.ONE_THREAD_BELOW", 0)
+    runs.update({"threads=1": afsm(scene, rec, light, threads=1), "threads=2": afsm(scene, rec, light, threads=2)})
     for cfg in (AfsmConfig(leaf_size=1), AfsmConfig(leaf_size=64), AfsmConfig(depth_cap=3),
                 AfsmConfig(leaf_size=1, depth_cap=3), AfsmConfig(leaf_size=3, depth_cap=7)):
         runs[str(cfg)] = afsm(scene, rec, light, config=cfg, threads=2)
@@ -854,7 +858,7 @@ def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
     # one and two threads cut the same work units (at least 256), and units own their nodes and are
     # rasterized whole: however the chunks are cut (by count on one thread, by each unit's casters
     # on more, heaviest first) every unit does the same work
-    assert runs["threads=2"].counters == runs["threads=1"].counters
+    assert runs["threads=2"].counters == runs["threads=1"].counters == runs["threads=2, small kernels on one"].counters
 
 
 
@@ -866,6 +870,7 @@ def test_positions_read_in_place_or_converted_and_more_threads_than_cores(rng, m
     import dataclasses as dc
 
     monkeypatch.setattr("warpshadow.trees.SORT_MIN_THREADED", 1)
+    monkeypatch.setattr("warpshadow.afsm.forest.ONE_THREAD_BELOW", 0)  # every kernel split over the threads
 
     ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
     pts, idx = random_soup(rng, 150, spread=1.0, size=0.3)

@@ -27,6 +27,12 @@ BLOCK = 256
 #: costs only its own casters, so units may be many (more balance across threads). 64 and 256 were
 #: within the noise of each other on tree, city and soup at 512 x 512 (one-thread CPU time, two runs).
 UNITS, UNITS_PER_THREAD = 256, 128
+#: Receivers below which the kernels of even work over them (projection, receiver box, gather,
+#: leaf bounds, resolve) run on one thread (``_opts``): two threads, the last commit alternated in
+#: one process, medians of 9: tree 512^2 (103k receivers) project 1.28x / 0.91x, build 1.14x /
+#: 1.14x, resolve 1.36x / 1.08x (sun / lamp), wall 1.04-1.05x; at 2^18 the city's 186k receivers
+#: lost (project and resolve 0.85-0.87x).
+ONE_THREAD_BELOW = 1 << 17
 #: Low key bits that carry the receiver's index (below 2^21 receivers; more are argsorted).
 _INDEX_BITS = 21
 
@@ -248,14 +254,19 @@ def _reused(name: str, n: int, dtype, device: str) -> wp.array:
     return buf[:n]
 
 
-def _opts(device: str, threads: int) -> dict:
+def _opts(device: str, threads: int, receivers: int | None = None) -> dict:
     """``parallel.launch_chunked``'s device, threads and chunks per thread: one chunk on one thread (a
     launch packs its arguments, 0.1-0.3 ms with the trees' structs), else four (balance; 1 and 2 were
     within the noise of 4 at two threads on city, tree and soup 512^2 once the caller took chunks too).
     Measured again with one chunk a thread for the kernels of even work (projection, receiver box,
     gather, leaf bounds, resolve) and four for the others, two threads, wall medians of 9 in one
     process: tree sun 512^2 17.7 -> 17.1 ms, city 512^2 19.0 -> 17.9, but city 1024^2 41.8 -> 42.4
-    (a late helper then leaves its chunk to the end); not kept."""
+    (a late helper then leaves its chunk to the end); not kept.
+    With ``receivers`` (a kernel whose work is even over that many receivers) below
+    ``ONE_THREAD_BELOW``, one thread: such a kernel then takes well under a millisecond, less than
+    a helper's round trip (waking it, the chunks' launches and the wait cost 0.1-1 ms a launch)."""
+    if receivers is not None and receivers < ONE_THREAD_BELOW:
+        threads = 1
     return {"device": device, "threads": threads, "chunks_per_thread": 1 if threads == 1 else 4}
 
 
@@ -265,7 +276,8 @@ def _receiver_box(pos: wp.array, device: str, threads: int) -> np.ndarray:
     n_blocks = -(-pos.shape[0] // BLOCK)
     lower = wp.empty(n_blocks, dtype=wp.vec3, device=device)
     upper = wp.empty(n_blocks, dtype=wp.vec3, device=device)
-    parallel.launch_chunked(block_bounds_kernel, n_blocks, **_opts(device, threads), min_chunk=64, inputs=[pos],
+    parallel.launch_chunked(block_bounds_kernel, n_blocks, **_opts(device, threads, pos.shape[0]), min_chunk=64,
+                            inputs=[pos],
                             outputs=[lower, upper])
     return np.stack([lower.numpy().min(axis=0), upper.numpy().max(axis=0)])
 
@@ -291,7 +303,7 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     key = _reused("key", n, wp.uint64, device)
     xy = _reused("projected", n, wp.vec2, device)
     frames_wp = wp.array(frames, dtype=wp.mat33d, device=device)
-    parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads), min_chunk=64,
+    parallel.launch_chunked(project_receivers_kernel, -(-n // BLOCK), **_opts(device, threads, n), min_chunk=64,
                             inputs=[pos, wp.vec3d(*origin), frames_wp, int(ortho), wp.vec2d(*lo),
                                     wp.vec2d(*(1.0 / np.where(hi > lo, hi - lo, 1.0))), wp.uint64(shift)],
                             outputs=[key, xy])
@@ -320,7 +332,8 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
     tree_pos = _reused("positions", n_tree, wp.vec3, device)
 
     def gather():
-        parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads), min_chunk=64,
+        parallel.launch_chunked(gather_receivers_kernel, -(-n_tree // BLOCK), **_opts(device, threads, n_tree),
+                                min_chunk=64,
                                 inputs=[key, wp.uint64(shift), order, pos, xy],
                                 outputs=[ids, tree_xy, tree_pos])
 
@@ -349,7 +362,8 @@ def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, t
     tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
     tree.positions, tree.xy = positions, xy
     leaves = forest["leaves"]
-    parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads), min_chunk=1024,
+    parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads, positions.shape[0]),
+                            min_chunk=1024,
                             inputs=[leaves, tree.span, xy, positions],
                             outputs=[tree.rect, tree.lower, tree.upper])
     wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[n_nodes, tree.child],

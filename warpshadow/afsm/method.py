@@ -162,7 +162,7 @@ def afsm(
     leaves = forest["leaves"]
     wp.launch(accumulate_nodes_kernel, dim=1, device=device, inputs=[n_nodes, tree.parent, int(translucent)],
               outputs=[state.node_covered, state.node_depth])
-    parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], **_opts(device, threads),
+    parallel.launch_chunked(resolve_visibility_kernel, leaves.shape[0], **_opts(device, threads, n_tree),
                             inputs=[tree, state, leaves, forest["ids"], int(translucent)], outputs=[visibility],
                             min_chunk=256)
     timings["resolve"] = time.perf_counter() - t0
