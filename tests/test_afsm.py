@@ -1290,21 +1290,27 @@ def test_vector_leaf_span_equals_runs_of_the_scalar_receiver_test(rng):
     receivers' bits, how many live ones were culled, and how many runs of ``LANES`` kept none;
     spans of every length (partial last runs, spans ending at the arrays' end), shadowed receivers,
     bounded or not, the light sure of its side or not. (The cull of each run is the vector code
-    that ``test_vector_leaf_cull_equals_the_scalar_receiver_test`` checks on ties.)"""
+    that ``test_vector_leaf_cull_equals_the_scalar_receiver_test`` checks on ties.) The same for
+    ``simd.leaf_cull_caster``, which reads the caster from tables as the rasterizer's (its values
+    in face 1, other values in face 0 and in the other vertices, so a wrong index changes bits)."""
     import warp as wp
 
-    from warpshadow.afsm.simd import LANES, SPAN, leaf_cull_span, receiver_out
+    from warpshadow.afsm.simd import LANES, SPAN, leaf_cull_caster, leaf_cull_span, receiver_out
 
     @wp.kernel(enable_backward=False, module="unique")
     def compare(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32],
                 start: wp.array[wp.int32], count: wp.array[wp.int32], box: wp.array[wp.vec4], edges: wp.array2d[wp.vec4],
                 normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float], margin: wp.array[float],
-                flags: wp.array[wp.vec2i], got: wp.array[wp.uint64], want: wp.array[wp.uint64]):
+                flags: wp.array[wp.vec2i], table_box: wp.array2d[wp.vec4], table_edges: wp.array3d[wp.vec4],
+                table_verts: wp.array[wp.vec3], got: wp.array[wp.uint64], got_table: wp.array[wp.uint64],
+                want: wp.array[wp.uint64]):
         t = wp.tid()
         g = start[t]
         n = count[t]
         got[t] = leaf_cull_span(xy, positions, shadowed, g, n, box[t], edges[t, 0], edges[t, 1], edges[t, 2],
                                 edges[t, 3], normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+        got_table[t] = leaf_cull_caster(xy, positions, shadowed, g, n, table_box, table_edges, normal, table_verts, 1, t,
+                                        side[t], margin[t], flags[t][0], flags[t][1])
         keep = wp.uint64(0)
         culled = wp.uint64(0)
         empty = wp.uint64(0)
@@ -1341,20 +1347,27 @@ def test_vector_leaf_span_equals_runs_of_the_scalar_receiver_test(rng):
     normal = rng.normal(size=(trials, 3)).astype(np.float32)
     flags = rng.integers(0, 2, (trials, 2)).astype(np.int32)
     flags[: trials // 2] = 1
+    o = rng.uniform(-1, 1, (trials, 3)).astype(np.float32)
+    table_box = np.stack([box[rng.permutation(trials)], box])
+    table_edges = np.stack([edges[rng.permutation(trials)], edges])
+    table_verts = rng.uniform(-1, 1, (trials, 3, 3)).astype(np.float32)
+    table_verts[:, 0] = o
     got = wp.zeros(trials, dtype=wp.uint64)
+    got_table = wp.zeros(trials, dtype=wp.uint64)
     want = wp.zeros(trials, dtype=wp.uint64)
     wp.launch(compare, dim=trials,
               inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3), wp.array(shadowed, dtype=wp.int32),
                       wp.array(start, dtype=wp.int32), wp.array(count, dtype=wp.int32), wp.array(box, dtype=wp.vec4),
-                      wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3),
-                      wp.array(rng.uniform(-1, 1, (trials, 3)).astype(np.float32), dtype=wp.vec3),
+                      wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3), wp.array(o, dtype=wp.vec3),
                       wp.array(rng.choice([-1.0, 1.0], trials).astype(np.float32), dtype=float),
                       wp.array(rng.uniform(1e-6, 1e-2, trials).astype(np.float32), dtype=float),
-                      wp.array(flags, dtype=wp.vec2i)],
-              outputs=[got, want])
-    got, want = got.numpy(), want.numpy()
-    bad = np.flatnonzero(got != want)
-    assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {got[bad[:5]]} vs {want[bad[:5]]}"
+                      wp.array(flags, dtype=wp.vec2i), wp.array(table_box, dtype=wp.vec4),
+                      wp.array(table_edges, dtype=wp.vec4), wp.array(table_verts.reshape(-1, 3), dtype=wp.vec3)],
+              outputs=[got, got_table, want])
+    got, got_table, want = got.numpy(), got_table.numpy(), want.numpy()
+    for res in (got, got_table):
+        bad = np.flatnonzero(res != want)
+        assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {res[bad[:5]]} vs {want[bad[:5]]}"
     kept = want & np.uint64((1 << 48) - 1)
     empty = want >> np.uint64(56)
     assert np.count_nonzero(kept >> np.uint64(32)) > trials // 10  # receivers kept past the first 32

@@ -27,7 +27,7 @@ from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
 from .forest import EPS, Tree, _overlaps, _reused, _Stack
-from .simd import SPAN, edge_class, leaf_cull_span
+from .simd import SPAN, edge_class, leaf_cull_caster
 
 wp.set_module_options({"enable_backward": False})
 
@@ -219,9 +219,12 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         The float32 tests are the node decisions' culls (:func:`_classify`) for a point of
         receivers: outside the caster's box or wholly outside an edge (value below ``-margin``),
         or in front of the caster's plane. ``LANES`` receivers are culled at once,
-        up to ``SPAN`` in one call (:func:`.simd.leaf_cull_span`: vectors, no branch per
+        up to ``SPAN`` in one call (:func:`.simd.leaf_cull_caster`: vectors, no branch per
         receiver; a cull's outcome is unpredictable, and mispredicted branches cost more than the
-        tests), and only the survivors then go to the predicate, in the order of the receivers."""
+        tests), and only the survivors then go to the predicate, in the order of the receivers.
+        The cull reads the caster's box, edges, normal and vertex from the caster tables, not
+        from ``view``: the view is a stack struct, and passing its fields cost a copy through the
+        stack (a failed store-to-load forward) at each leaf's start."""
         span = tree.span[node]
         v = casters.verts
         shadowed = state.shadowed
@@ -231,9 +234,9 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         hits = int(0)  # receivers this caster shadows here (the counts up the tree wait for the leaf's end)
         g = span[0]
         while g < span[1]:
-            m = leaf_cull_span(tree.xy, tree.positions, shadowed, g, wp.min(SPAN, span[1] - g), view.box, view.e0,
-                               view.e1, view.e2, view.e3, view.normal, view.v0, view.side, view.margin, view.bounded,
-                               view.sure)
+            m = leaf_cull_caster(tree.xy, tree.positions, shadowed, g, wp.min(SPAN, span[1] - g), casters.box,
+                                 casters.edges, casters.normals, v, view.face, view.c, view.side, view.margin,
+                                 view.bounded, view.sure)
             culled += int((m >> wp.uint64(48)) & wp.uint64(0xFF))
             runs += int(m >> wp.uint64(56))
             keep = m & wp.uint64(0xFFFFFFFFFFFF)

@@ -20,7 +20,8 @@ and greatest value over a node's rectangle against its margin) for the four edge
 same operations again; tested the same way.
 
 :func:`leaf_cull_span` runs :func:`leaf_cull`'s vector code over up to ``SPAN`` receivers (a
-leaf) in one call. :func:`project_lanes` is ``forest._project_receiver`` (face, Morton key and
+leaf) in one call; :func:`leaf_cull_caster` (the rasterizer's) is the same with the caster's box,
+edges, normal and vertex read from the caster tables. :func:`project_lanes` is ``forest._project_receiver`` (face, Morton key and
 image-plane point) for ``PROJECT_LANES`` receivers in float64 vectors, the same operations in the
 same order. :func:`leaf_bounds_lanes` is a leaf's bounds, 8 receivers at a time; where a bound
 is zero or NaN (whose bits the scalar loop's order decides) it leaves the leaf to the scalar loop.
@@ -34,7 +35,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["LANES", "PROJECT_LANES", "SPAN", "leaf_cull_span", "edge_class", "edge_class_scalar", "leaf_cull", "project_lanes", "receiver_out"]
+__all__ = ["LANES", "PROJECT_LANES", "SPAN", "leaf_cull_caster", "leaf_cull_span", "edge_class", "edge_class_scalar", "leaf_cull", "project_lanes", "receiver_out"]
 
 #: Receivers culled at once (one 256-bit vector of float32). Rasterize, one thread, old and new
 #: alternated in one process, 512^2, old (groups of 4 tested scalar, branch-free) / new: 8 lanes
@@ -216,6 +217,38 @@ def leaf_cull_span(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed
     """:func:`leaf_cull` for receivers ``g0 .. g0 + total - 1`` (``total <= SPAN``) in runs of
     ``LANES``: the live ones not culled as bits 0-47, how many live ones were culled from bit 48,
     and how many runs kept none from bit 56."""
+    ...
+
+
+def _caster_snippet(w: int) -> str:
+    """:func:`_span_snippet` with the caster's box, edges, normal and first vertex read in the
+    snippet from the caster arrays (references, so each is one vector or broadcast load from the
+    table) instead of arriving as arguments: the rasterizer held them in its ``CasterView``, which
+    lives on the stack, and copied them there once a leaf (perf, tree sun 512^2: a failed
+    store-to-load forward at each leaf test's start, whose window held 8.3% of the kernel's
+    samples, 3.4% after). The same values and operations. Rasterize, one thread, 512^2, the
+    branch's last commit alternated in one process, paired medians over 5 runs of 5-61 repeats:
+    tree lamp 1.01-1.025x in every run, tree sun 0.99-1.02x, city 0.99-1.04x, soup 0.97-1.09x:
+    a small gain, most of the stall was hidden behind other work."""
+    return """
+    const wp::vec_t<4, wp::float32>& b = wp::index(box, face, c);
+    const wp::vec_t<4, wp::float32>& e0 = wp::index(edges, face, c, 0);
+    const wp::vec_t<4, wp::float32>& e1 = wp::index(edges, face, c, 1);
+    const wp::vec_t<4, wp::float32>& e2 = wp::index(edges, face, c, 2);
+    const wp::vec_t<4, wp::float32>& e3 = wp::index(edges, face, c, 3);
+    const wp::vec_t<3, wp::float32>& normal = wp::index(normals, c);
+    const wp::vec_t<3, wp::float32>& o = wp::index(verts, 3 * c);
+""" + _span_snippet(w)
+
+
+@wp.func_native(_caster_snippet(LANES))
+def leaf_cull_caster(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32], g0: int,
+                     total: int, box: wp.array2d[wp.vec4], edges: wp.array3d[wp.vec4], normals: wp.array[wp.vec3],
+                     verts: wp.array[wp.vec3], face: int, c: int, side: float, margin: float, bounded: int,
+                     sure: int) -> wp.uint64:
+    """:func:`leaf_cull_span` against caster ``c`` as face ``face`` sees it: its box
+    (``box[face, c]``), edges (``edges[face, c]``), normal and first vertex (``verts[3 * c]``)
+    read from the caster arrays."""
     ...
 
 
