@@ -641,6 +641,55 @@ def test_crowds_under_large_occluders_with_small_leaves(rng, leaf_size):
         assert res.counters["afsm/fully shadowed nodes"] > 0
 
 
+def test_node_shadow_counts_are_the_shadowed_receivers_below(rng, monkeypatch):
+    """After the rasterization, each node of a work unit not under a covered node counts exactly
+    the receivers below it that are shadowed (one by one, or under a covered node): the count a
+    node is culled by when it reaches its receivers. Counts are told up the tree once a leaf; too
+    many lose shadows (the bits tests catch that), too few cost the culls, and only this test sees
+    it. Large quads covering whole nodes and small casters around them, at two leaf sizes."""
+    from warpshadow.afsm import method
+
+    big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
+           for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.5), (1.5, 1.5, 1.6, 1.6), (4, 4))]
+    small = _scatter(rng, 1500, (-3.0, 0.2, -3.0), (3.0, 2.0, 3.0), 0.08)
+    scene = ws.Scene.from_arrays(*merge(*big, small, _ground_grid(4, 4.0)))
+    g = np.linspace(-3.5, 3.5, 120) + 0.0013
+    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    seen = {}
+    new_state, bin_casters = method._new_state, method._bin_casters
+
+    def keep_state(*a):
+        seen["state"] = new_state(*a)
+        return seen["state"]
+
+    def keep_tree(casters, tree, units, *a):
+        seen["tree"], seen["units"] = tree, units
+        return bin_casters(casters, tree, units, *a)
+
+    monkeypatch.setattr(method, "_new_state", keep_state)
+    monkeypatch.setattr(method, "_bin_casters", keep_tree)
+    for leaf_size in (4, 32):
+        res, ref = check(scene, rec, ws.PointLight(position=(0.3, 5.0, -0.2)), oracle=False,
+                         config=AfsmConfig(leaf_size=leaf_size))
+        tree, state = seen["tree"], seen["state"]
+        child, span, parent = tree.child.numpy(), tree.span.numpy(), tree.parent.numpy()
+        counts, covered = state.node_shadowed.numpy(), state.node_covered.numpy()  # covers pushed down
+        shadowed = state.shadowed.numpy() != 0
+        for k in np.flatnonzero(child[:, 0] < 0):  # a receiver under a covered node is shadowed
+            shadowed[span[k, 0]:span[k, 1]] |= covered[k] != 0
+        in_unit = np.zeros(len(parent), bool)
+        for root in seen["units"][:, 0]:  # a unit's subtree is the run of nodes from its root (preorder)
+            size = 1
+            while root + size < len(parent) and span[root + size, 0] < span[root, 1]:
+                size += 1
+            in_unit[root:root + size] = True
+        check_nodes = np.flatnonzero(in_unit & (covered == 0))
+        want = np.array([shadowed[span[k, 0]:span[k, 1]].sum() for k in check_nodes])
+        assert np.array_equal(counts[check_nodes], want)
+        assert want.max() > leaf_size and res.counters["afsm/fully shadowed nodes"] > 0
+        assert (covered != 0).any() and 0.2 < ref.visibility.mean() < 0.95
+
+
 def _node_spans(begin, end, left, right):
     """Each node as ((begin, end), left child's span or None, right child's span or None)."""
     span = lambda k: (int(begin[k]), int(end[k])) if k >= 0 else None  # noqa: E731
@@ -690,6 +739,33 @@ def test_kernel_kd_forest_makes_split_nodes_trees_and_work_units(rng, case):
         want = sorted(((int(ref["begin"][u]), int(ref["end"][u])), int(t)) for u, t in ref_units)
         assert got == want
 
+
+def test_top_bit_instruction_equals_the_bit_by_bit_loop(rng):
+    """``trees._top_bit`` (count leading zeros, the split bit of a node) against the loop it
+    replaced, on every single bit, each bit with all lower ones set, and random keys of every
+    length: an index off by one moves every split and fails here before the forest test."""
+    import warp as wp
+
+    from warpshadow.trees import _top_bit, _top_bit_loop
+
+    @wp.kernel(enable_backward=False)
+    def top_bits(x: wp.array[wp.uint64], fast: wp.array[wp.uint64], slow: wp.array[wp.uint64]):
+        i = wp.tid()
+        fast[i] = _top_bit(x[i])
+        slow[i] = _top_bit_loop(x[i])
+
+    one = np.uint64(1)
+    single = [one << np.uint64(b) for b in range(64)]
+    filled = [(one << np.uint64(b)) - one for b in range(1, 64)] + [np.uint64(0xFFFFFFFFFFFFFFFF)]
+    spread = [rng.integers(1 << 61, 1 << 62, dtype=np.uint64) >> np.uint64(s) for s in range(62) for _ in range(4)]
+    x = np.array(single + filled + spread, dtype=np.uint64)
+    assert (x > 0).all()
+    fast, slow = (wp.empty(len(x), dtype=wp.uint64, device="cpu") for _ in range(2))
+    wp.launch(top_bits, dim=len(x), inputs=[wp.array(x, dtype=wp.uint64, device="cpu")], outputs=[fast, slow],
+              device="cpu")
+    want = np.array([int(v).bit_length() - 1 for v in x], dtype=np.uint64)
+    assert np.array_equal(slow.numpy(), want)
+    assert np.array_equal(fast.numpy(), want)
 
 
 @pytest.mark.parametrize("threads", [1, 2, 3, 7])
@@ -756,7 +832,9 @@ def test_receivers_argsorted_past_the_packed_index_bits(rng, monkeypatch):
 
 
 @pytest.mark.parametrize("translucent", [False, True])
-def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
+def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent, monkeypatch):
+    # the kernels of even work over receivers run on one thread below forest.ONE_THREAD_BELOW: split
+    # them here too, and once with the default (one thread for them, the rest split)
     ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
     pts, idx = random_soup(rng, 200, spread=1.0, size=0.3)
     pts[:, 1] += 1.2
@@ -767,7 +845,9 @@ def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
     rec = ws.receivers_from_camera(scene, cam, 120, 90)
     light = HARD_LIGHTS["point"]
     ref = raycast(scene, rec, light)
-    runs = {"threads=1": afsm(scene, rec, light, threads=1), "threads=2": afsm(scene, rec, light, threads=2)}
+    runs = {"threads=2, small kernels on one": afsm(scene, rec, light, threads=2)}
+    monkeypatch.setattr("warpshadow.afsm.forest.ONE_THREAD_BELOW", 0)
+    runs.update({"threads=1": afsm(scene, rec, light, threads=1), "threads=2": afsm(scene, rec, light, threads=2)})
     for cfg in (AfsmConfig(leaf_size=1), AfsmConfig(leaf_size=64), AfsmConfig(depth_cap=3),
                 AfsmConfig(leaf_size=1, depth_cap=3), AfsmConfig(leaf_size=3, depth_cap=7)):
         runs[str(cfg)] = afsm(scene, rec, light, config=cfg, threads=2)
@@ -778,7 +858,7 @@ def test_threads_leaf_size_and_depth_cap_do_not_change_a_bit(rng, translucent):
     # one and two threads cut the same work units (at least 256), and units own their nodes and are
     # rasterized whole: however the chunks are cut (by count on one thread, by each unit's casters
     # on more, heaviest first) every unit does the same work
-    assert runs["threads=2"].counters == runs["threads=1"].counters
+    assert runs["threads=2"].counters == runs["threads=1"].counters == runs["threads=2, small kernels on one"].counters
 
 
 
@@ -790,6 +870,7 @@ def test_positions_read_in_place_or_converted_and_more_threads_than_cores(rng, m
     import dataclasses as dc
 
     monkeypatch.setattr("warpshadow.trees.SORT_MIN_THREADED", 1)
+    monkeypatch.setattr("warpshadow.afsm.forest.ONE_THREAD_BELOW", 0)  # every kernel split over the threads
 
     ground = quad([(-3, 0, -3), (-3, 0, 3), (3, 0, 3), (3, 0, -3)])
     pts, idx = random_soup(rng, 150, spread=1.0, size=0.3)
@@ -1209,21 +1290,27 @@ def test_vector_leaf_span_equals_runs_of_the_scalar_receiver_test(rng):
     receivers' bits, how many live ones were culled, and how many runs of ``LANES`` kept none;
     spans of every length (partial last runs, spans ending at the arrays' end), shadowed receivers,
     bounded or not, the light sure of its side or not. (The cull of each run is the vector code
-    that ``test_vector_leaf_cull_equals_the_scalar_receiver_test`` checks on ties.)"""
+    that ``test_vector_leaf_cull_equals_the_scalar_receiver_test`` checks on ties.) The same for
+    ``simd.leaf_cull_caster``, which reads the caster from tables as the rasterizer's (its values
+    in face 1, other values in face 0 and in the other vertices, so a wrong index changes bits)."""
     import warp as wp
 
-    from warpshadow.afsm.simd import LANES, SPAN, leaf_cull_span, receiver_out
+    from warpshadow.afsm.simd import LANES, SPAN, leaf_cull_caster, leaf_cull_span, receiver_out
 
     @wp.kernel(enable_backward=False, module="unique")
     def compare(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32],
                 start: wp.array[wp.int32], count: wp.array[wp.int32], box: wp.array[wp.vec4], edges: wp.array2d[wp.vec4],
                 normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float], margin: wp.array[float],
-                flags: wp.array[wp.vec2i], got: wp.array[wp.uint64], want: wp.array[wp.uint64]):
+                flags: wp.array[wp.vec2i], table_box: wp.array2d[wp.vec4], table_edges: wp.array3d[wp.vec4],
+                table_verts: wp.array[wp.vec3], got: wp.array[wp.uint64], got_table: wp.array[wp.uint64],
+                want: wp.array[wp.uint64]):
         t = wp.tid()
         g = start[t]
         n = count[t]
         got[t] = leaf_cull_span(xy, positions, shadowed, g, n, box[t], edges[t, 0], edges[t, 1], edges[t, 2],
                                 edges[t, 3], normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+        got_table[t] = leaf_cull_caster(xy, positions, shadowed, g, n, table_box, table_edges, normal, table_verts, 1, t,
+                                        side[t], margin[t], flags[t][0], flags[t][1])
         keep = wp.uint64(0)
         culled = wp.uint64(0)
         empty = wp.uint64(0)
@@ -1260,20 +1347,27 @@ def test_vector_leaf_span_equals_runs_of_the_scalar_receiver_test(rng):
     normal = rng.normal(size=(trials, 3)).astype(np.float32)
     flags = rng.integers(0, 2, (trials, 2)).astype(np.int32)
     flags[: trials // 2] = 1
+    o = rng.uniform(-1, 1, (trials, 3)).astype(np.float32)
+    table_box = np.stack([box[rng.permutation(trials)], box])
+    table_edges = np.stack([edges[rng.permutation(trials)], edges])
+    table_verts = rng.uniform(-1, 1, (trials, 3, 3)).astype(np.float32)
+    table_verts[:, 0] = o
     got = wp.zeros(trials, dtype=wp.uint64)
+    got_table = wp.zeros(trials, dtype=wp.uint64)
     want = wp.zeros(trials, dtype=wp.uint64)
     wp.launch(compare, dim=trials,
               inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3), wp.array(shadowed, dtype=wp.int32),
                       wp.array(start, dtype=wp.int32), wp.array(count, dtype=wp.int32), wp.array(box, dtype=wp.vec4),
-                      wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3),
-                      wp.array(rng.uniform(-1, 1, (trials, 3)).astype(np.float32), dtype=wp.vec3),
+                      wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3), wp.array(o, dtype=wp.vec3),
                       wp.array(rng.choice([-1.0, 1.0], trials).astype(np.float32), dtype=float),
                       wp.array(rng.uniform(1e-6, 1e-2, trials).astype(np.float32), dtype=float),
-                      wp.array(flags, dtype=wp.vec2i)],
-              outputs=[got, want])
-    got, want = got.numpy(), want.numpy()
-    bad = np.flatnonzero(got != want)
-    assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {got[bad[:5]]} vs {want[bad[:5]]}"
+                      wp.array(flags, dtype=wp.vec2i), wp.array(table_box, dtype=wp.vec4),
+                      wp.array(table_edges, dtype=wp.vec4), wp.array(table_verts.reshape(-1, 3), dtype=wp.vec3)],
+              outputs=[got, got_table, want])
+    got, got_table, want = got.numpy(), got_table.numpy(), want.numpy()
+    for res in (got, got_table):
+        bad = np.flatnonzero(res != want)
+        assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {res[bad[:5]]} vs {want[bad[:5]]}"
     kept = want & np.uint64((1 << 48) - 1)
     empty = want >> np.uint64(56)
     assert np.count_nonzero(kept >> np.uint64(32)) > trials // 10  # receivers kept past the first 32

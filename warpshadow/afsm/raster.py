@@ -6,7 +6,17 @@ array written by the leaf- and inner-bounds kernels), so that a visit of the wal
 instead of five arrays. Same bits; main alternated in one process, 512^2, paired medians of 31:
 rasterize 1.02-1.06x on the tree and the city at one thread, 0.97-1.06x at two, but the build
 0.93-0.98x for writing the records, so wall 0.96-1.03x (tree sun, lamp, city; 1 and 2 threads).
-A unit's subtree stays in cache across its casters, so the separate arrays cost little."""
+A unit's subtree stays in cache across its casters, so the separate arrays cost little.
+
+Also tried and dropped (same bits, rasterize at one thread, 512^2, old and new alternated in one
+process): a node of at most T receivers culled as one range of receivers instead of descending
+(each hit's leaf found from the node, covered nodes' receivers flagged one by one): node visits
+fell 40-75% but receivers culled rose 50-150%, T = 64-192 even or slower on the tree, the city and
+the soup, so a receiver culled costs about as much as a visit saves; a run of ``LANES`` tested
+against the caster's box first, its edges and plane only where a live receiver is inside the box
+(0.87-0.96x: the branch per run costs more than the tests it skips); the leaf cull's lane flags
+packed by a mask move instead of a loop over the lanes (0.99-1.03x, though perf had put 8% of the
+samples on that loop's shuffles)."""
 
 from __future__ import annotations
 
@@ -17,7 +27,7 @@ from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
 from .forest import EPS, Tree, _overlaps, _reused, _Stack
-from .simd import SPAN, edge_class, leaf_cull_span
+from .simd import SPAN, edge_class, leaf_cull_caster
 
 wp.set_module_options({"enable_backward": False})
 
@@ -137,6 +147,33 @@ def _shadow_node(node: int, root: int, view: CasterView, tree: Tree, state: Stat
         state.node_depth[node] = state.node_depth[node] + view.depth
 
 
+#: Pairs ahead whose caster the rasterization asks the memory for: a unit's casters are spread
+#: over the whole table (ascending, but far apart), so each pair's first reads of its caster
+#: (status, normal, box, edges, vertices) missed the caches: a profile (perf) of the tree sun at
+#: 512^2 put about 17% of the kernel's samples on those loads. Rasterize, one thread, main
+#: alternated in one process, 512^2, medians of 7: 4 ahead tree sun 1.20x, lamp 1.30x, soup 1.28x,
+#: city 1.00x (its casters of a unit lie close in the table); 2 ahead 1.18x, 1.18x, 1.22x, 1.02x.
+_CASTER_AHEAD = 4
+
+
+@wp.func_native("""
+#if !defined(__CUDA_ARCH__)
+    __builtin_prefetch(wp::address(status, face, c));
+    __builtin_prefetch(wp::address(box, face, c));
+    __builtin_prefetch(wp::address(edges, face, c, 0));
+    __builtin_prefetch(wp::address(edges, face, c, 3));
+    __builtin_prefetch(wp::address(normals, c));
+    __builtin_prefetch(wp::address(verts, 3 * c));
+    __builtin_prefetch(wp::address(verts, 3 * c + 2));
+#endif
+    return 0;
+""")
+def _prefetch_caster(status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4], edges: wp.array3d[wp.vec4],
+                     normals: wp.array[wp.vec3], verts: wp.array[wp.vec3], face: int, c: int) -> int:
+    """A hint to the CPU's caches: caster ``c``'s data in face ``face`` will be read soon."""
+    ...
+
+
 def _make_rasterize_kernel(directional: bool, translucent: bool):
     """One thread per work unit (a subtree of one face's kd-tree): every caster of the unit's bin
     (those whose projected box overlaps the unit's rectangle, and the unbounded ones) is rasterized
@@ -182,20 +219,24 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         The float32 tests are the node decisions' culls (:func:`_classify`) for a point of
         receivers: outside the caster's box or wholly outside an edge (value below ``-margin``),
         or in front of the caster's plane. ``LANES`` receivers are culled at once,
-        up to ``SPAN`` in one call (:func:`.simd.leaf_cull_span`: vectors, no branch per
+        up to ``SPAN`` in one call (:func:`.simd.leaf_cull_caster`: vectors, no branch per
         receiver; a cull's outcome is unpredictable, and mispredicted branches cost more than the
-        tests), and only the survivors then go to the predicate, in the order of the receivers."""
+        tests), and only the survivors then go to the predicate, in the order of the receivers.
+        The cull reads the caster's box, edges, normal and vertex from the caster tables, not
+        from ``view``: the view is a stack struct, and passing its fields cost a copy through the
+        stack (a failed store-to-load forward) at each leaf's start."""
         span = tree.span[node]
         v = casters.verts
         shadowed = state.shadowed
         tested = int(0)
         culled = int(0)
         runs = int(0)
+        hits = int(0)  # receivers this caster shadows here (the counts up the tree wait for the leaf's end)
         g = span[0]
         while g < span[1]:
-            m = leaf_cull_span(tree.xy, tree.positions, shadowed, g, wp.min(SPAN, span[1] - g), view.box, view.e0,
-                               view.e1, view.e2, view.e3, view.normal, view.v0, view.side, view.margin, view.bounded,
-                               view.sure)
+            m = leaf_cull_caster(tree.xy, tree.positions, shadowed, g, wp.min(SPAN, span[1] - g), casters.box,
+                                 casters.edges, casters.normals, v, view.face, view.c, view.side, view.margin,
+                                 view.bounded, view.sure)
             culled += int((m >> wp.uint64(48)) & wp.uint64(0xFF))
             runs += int(m >> wp.uint64(56))
             keep = m & wp.uint64(0xFFFFFFFFFFFF)
@@ -217,11 +258,13 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
                 if hit:
                     if view.depth < wp.int64(0):
                         shadowed[i] = 1
-                        state.node_shadowed[node] = state.node_shadowed[node] + 1
-                        _mark_shadowed(state, tree, node, root, 1)
+                        hits += 1
                     else:
                         state.depth[i] = state.depth[i] + view.depth
             g += SPAN
+        if hits > 0:  # told up the tree once a leaf: a walk up per receiver was 18% of the city's kernel
+            state.node_shadowed[node] = state.node_shadowed[node] + hits
+            _mark_shadowed(state, tree, node, root, hits)
         return wp.vec3i(tested, culled, runs)
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -235,7 +278,11 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         face = units[u][1]
         stack = _Stack()
         counts = _Counts()  # kept local and written once: rows of neighbouring units share cache lines
-        for j in range(unit_start[u], unit_start[u + 1]):  # the unit's bin (bin_casters_kernel)
+        end = unit_start[u + 1]
+        for j in range(unit_start[u], end):  # the unit's bin (bin_casters_kernel)
+            if j + _CASTER_AHEAD < end:
+                _prefetch_caster(casters.status, casters.box, casters.edges, casters.normals, casters.verts, face,
+                                 unit_casters[j + _CASTER_AHEAD])
             c = unit_casters[j]
             status = casters.status[face, c]
             counts[7] += wp.int64(1)
