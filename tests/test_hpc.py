@@ -1147,3 +1147,11 @@ def test_receivers_in_vectors_equal_the_shared_predicate_bit_for_bit(rng):
     assert np.array_equal(a, b)
     ones = sum(bin(int(x)).count("1") for x in a)
     assert 0.1 * count.sum() < ones < 0.9 * count.sum()
+
+
+def test_hot_casts_stay_forced_inline():
+    """The cast's hot callees take the structs by value; left out of line they copy them each call
+    (see traversal's docstring), so they carry Warp's forced inline hint."""
+    from warpshadow.hpc import traversal
+    for f in (traversal.cast_group, traversal.cast_triangle, traversal._cast_frontier):
+        assert f.inline_hint == "forceinline", f.key

@@ -59,6 +59,18 @@ each leaf's samples in :func:`cast_samples_direct` cut by its projection bounds 
 halved, blobs 1.21 -> 1.13 s, spheres200k:2 0.96 -> 0.98, bunny 0.42 -> 0.41: noise); the path's
 masks of all groups in one walk to the root (blobs 1.18 -> 1.24, bunny and spheres even); the pool
 words' check at once only for more than four candidates (blobs 1.06 -> 1.18, bunny 0.34 -> 0.35).
+
+Inlining: Warp's generated CPU functions take ``Tree``, ``LightSet``, ``Tris`` and ``Store`` by
+value, and the compiler left :func:`cast_triangle` out of line (about 2.3 KB of structs copied a
+call, 9.3 calls a triangle on the city). :func:`cast_group`, :func:`cast_triangle` and
+:func:`_cast_frontier` are ``@wp.func(inline=True)`` (forced inline; objdump of the module's .o
+shows none of them left). Inlining only :func:`cast_triangle` made the compiler put
+:func:`cast_group` and :func:`_cast_frontier` out of line instead (city 0.43 -> 0.47 s, 0.42 ->
+0.42); inlining :func:`cast_cluster` as well (then out of line) was no faster (city 0.377 -> 0.403
+s, bunny 0.331 -> 0.320 at one thread) and its module took 31 s to compile. Locked, the branch's
+previous commit alternated in one process, wall medians, 1 / 2 threads: city 0.394 -> 0.334 s /
+0.245 -> 0.228, bunny 0.357 -> 0.343 / 0.178 -> 0.170, blobs 0.939 -> 0.869 / 0.600 -> 0.607. The
+cost: the package's first compile (cold cache, first call) 10.8 -> 21.9 s, the .o 177 -> 485 KB.
 """
 
 from __future__ import annotations
@@ -660,7 +672,7 @@ def cast_side(u: int, serial: int, node0: int, g: int, target: wp.uint32, known0
     return counts
 
 
-@wp.func
+@wp.func(inline=True)
 def cast_group(u: int, serial: int, node0: int, g: int, known0: wp.uint32, live: wp.uint32, a: wp.vec3d, b: wp.vec3d,
                c: wp.vec3d, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store, m: wp.float64, umbra: int,
                counts: _Counts) -> _Counts:
@@ -862,7 +874,7 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
     return counts
 
 
-@wp.func
+@wp.func(inline=True)
 def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree, light: LightSet, tris: Tris,
                   store: Store, m: wp.float64, umbra: int, split: int, small_split: int, counts: _Counts) -> _Counts:
     """Triangle ``t`` into the subtree of ``start`` in unit ``u`` (root ``root``): the whole light's
@@ -989,7 +1001,7 @@ def cast_triangle(u: int, serial: int, start: int, root: int, t: int, tree: Tree
     return counts
 
 
-@wp.func
+@wp.func(inline=True)
 def _cast_frontier(u: int, serial0: int, root: int, cl: wp.vec2i, front: _Stack, nf: int, tree: Tree, light: LightSet,
                    tris: Tris, store: Store, m: wp.float64, umbra: int, split: int, small_split: int,
                    counts: _Counts) -> _Counts:
