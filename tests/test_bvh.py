@@ -223,11 +223,12 @@ def test_collapse_to_any_width_reaches_every_binary_leaf_once(rng, width, greedy
     # reach every binary leaf exactly once, each wide node's binary node must be an ancestor of its
     # entries, and entries must be leaves or kept (wide) nodes
     lo = rng.uniform(-1, 1, (700, 3))
-    tree = bvh.SegmentBvh(lo, lo + rng.uniform(0, 0.05, (700, 3)), leaf_size=3)
+    hi = lo + rng.uniform(0, 0.05, (700, 3))
+    tree = bvh.SegmentBvh(lo, hi, leaf_size=3)
     t = tree._tree
     if greedy:  # fills each wide node by opening its largest inner entry first
-        blo, bhi = bvh._binary_boxes(t, tree.nodes.pbox.numpy()[:, :3], tree.nodes.pbox.numpy()[:, 3:])
-        wide = bvh._collapse_greedy(t, width, bvh._half_area_np(blo, bhi))
+        blo, bhi = bvh._binary_boxes(t, lo, hi)
+        wide = bvh._collapse_greedy(t, width, bvh._half_area_np(blo.numpy(), bhi.numpy()))
     else:
         wide = bvh._collapse(t, width)
     kept, entries = wide["kept"], wide["entries"]
@@ -381,3 +382,76 @@ def test_packet_prim_mask_equals_the_scalar_box_test(rng, max_t):
     assert np.array_equal(g, w)
     assert np.all(g & ~masks[:, None] == 0)
     assert 0.1 < np.count_nonzero(w) / w.size < 0.9  # boxes both met and missed
+
+
+def _binary_boxes_reference(t, lowers, uppers):
+    """Every binary node's box by NumPy: leaves by ``reduceat`` over BVH order, inner nodes level by level."""
+    lowers, uppers = lowers[t["perm"]], uppers[t["perm"]]
+    lo, hi = np.empty((len(t["left"]), 3)), np.empty((len(t["left"]), 3))
+    leaves = np.flatnonzero(t["left"] < 0)
+    starts = t["begin"][leaves]
+    srt = np.argsort(starts)
+    lo[leaves[srt]] = np.minimum.reduceat(lowers, starts[srt], axis=0)
+    hi[leaves[srt]] = np.maximum.reduceat(uppers, starts[srt], axis=0)
+    inner = np.flatnonzero(t["left"] >= 0)
+    for level in range(int(t["depth"][inner].max(initial=0)), -1, -1):
+        k = inner[t["depth"][inner] == level]
+        lo[k] = np.minimum(lo[t["left"][k]], lo[t["right"][k]])
+        hi[k] = np.maximum(hi[t["right"][k]], hi[t["left"][k]])
+    return lo, hi
+
+
+def _collapse_greedy_reference(t, width, area):
+    """The greedy collapse as a plain Python queue (the code the kernel replaced)."""
+    left, right = t["left"].tolist(), t["right"].tolist()
+    kept, rows, level, i = [0], [], [1], 0
+    while i < len(kept):
+        ents = [left[kept[i]], right[kept[i]]]
+        while len(ents) < width:
+            best, best_area = -1, -1.0
+            for j, e in enumerate(ents):
+                if left[e] >= 0 and area[e] > best_area:
+                    best, best_area = j, area[e]
+            if best < 0:
+                break
+            e = ents[best]
+            ents[best:best + 1] = [left[e], right[e]]
+        for e in ents:
+            if left[e] >= 0:
+                kept.append(e)
+                level.append(level[i] + 1)
+        rows.append(ents + [-1] * (width - len(ents)))
+        i += 1
+    return np.array(kept), np.array(rows), max(level)
+
+
+@pytest.mark.parametrize("width", [2, 3, 5, 8])
+@pytest.mark.parametrize("kind", ["uniform", "ties"])
+def test_build_kernels_equal_their_numpy_references(rng, width, kind):
+    # the one-thread kernels of the build (binary boxes bottom-up, the greedy collapse's queue) against
+    # the NumPy and Python code they replaced, value for value; "ties": many equal areas, where the
+    # first of the largest must be opened
+    n = 900
+    if kind == "uniform":
+        lo = rng.uniform(-1, 1, (n, 3))
+        hi = lo + rng.uniform(0, 0.05, (n, 3))
+    else:
+        lo = rng.integers(0, 6, (n, 3)).astype(np.float64)
+        hi = lo + 1.0
+    tree = bvh.SegmentBvh(lo, hi, leaf_size=2)
+    t = tree._tree
+    blo, bhi = bvh._binary_boxes(t, lo, hi)
+    rlo, rhi = _binary_boxes_reference(t, lo, hi)
+    assert np.array_equal(blo.numpy(), rlo) and np.array_equal(bhi.numpy(), rhi)
+    area = bvh._half_area_np(rlo, rhi)
+    wide = bvh._collapse_greedy(t, width, area)
+    kept, rows, depth = _collapse_greedy_reference(t, width, area.tolist())
+    assert np.array_equal(wide["kept"], kept) and np.array_equal(wide["entries"], rows) and wide["depth"] == depth
+    # the node rows and primitive boxes: the float32 roundings of those boxes, unused entries inverted
+    box = tree.nodes.box.numpy().reshape(-1, 6, bvh.WIDTH)
+    e = tree._wide["entries"]
+    assert np.array_equal(box[:, :3].transpose(0, 2, 1)[e >= 0], rlo[e[e >= 0]].astype(np.float32))
+    assert np.array_equal(box[:, 3:].transpose(0, 2, 1)[e >= 0], rhi[e[e >= 0]].astype(np.float32))
+    assert np.all(box[:, :3].transpose(0, 2, 1)[e < 0] == np.inf) and np.all(box[:, 3:].transpose(0, 2, 1)[e < 0] == -np.inf)
+    pb = tree.nodes.pbox.numpy()
+    assert np.array_equal(pb, np.concatenate([lo[tree.order], hi[tree.order]], 1).astype(np.float32))

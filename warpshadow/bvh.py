@@ -9,7 +9,11 @@ Build: binned SAH (``BINS`` bins per axis, all three axes), one kernel launch pe
 tree, a thread per node of that level binning and partitioning its primitives in place
 (:func:`split_nodes_kernel`); a node whose centroids all fall in one bin is split at its middle.
 It replaced a vectorised NumPy build of the same splits: 0.24 s to 0.03 s of CPU on the tree's 32k
-triangles, the same node count and depth, the same trace times (one run, bench rows). Layout:
+triangles, the same node count and depth, the same trace times (one run, bench rows). The binary
+boxes, the greedy collapse's queue and the node rows are kernels too (one thread each for the first
+two, :func:`binary_boxes_kernel`, :func:`collapse_greedy_kernel`): the same trees bit for bit (node
+rows, refs, order, primitive boxes; city, tree, random boxes), and the city's casters with their BVH
+built in 31-46 ms instead of 69-84 (the Python queue had cost 13-22 ms, NumPy's boxes twice 8-11). Layout:
 ``WIDTH``-wide nodes (8) collapsed from the binary tree greedily (the largest inner entry opened
 first, :func:`_collapse_greedy`), each node's boxes in one row (``NodeBoxes``), so a visit tests all
 children from one contiguous load; each entry's slab test takes its near and far planes by the
@@ -336,57 +340,117 @@ def _half_area_np(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return e[:, 0] * e[:, 1] + e[:, 1] * e[:, 2] + e[:, 2] * e[:, 0]
 
 
-def _binary_boxes(tree: dict, lowers: np.ndarray, uppers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Every binary node's box from the primitives' boxes (in BVH order), bottom-up."""
-    t = tree
-    count = len(t["left"])
-    lo = np.empty((count, 3))
-    hi = np.empty((count, 3))
-    leaves = np.flatnonzero(t["left"] < 0)
-    starts = t["begin"][leaves]
-    srt = np.argsort(starts)
-    lo[leaves[srt]] = np.minimum.reduceat(lowers, starts[srt], axis=0)
-    hi[leaves[srt]] = np.maximum.reduceat(uppers, starts[srt], axis=0)
-    inner = np.flatnonzero(t["left"] >= 0)
-    d = t["depth"][inner]
-    for level in range(int(d.max(initial=0)), -1, -1):
-        k = inner[d == level]
-        a, b = t["left"][k], t["right"][k]
-        lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+@wp.kernel(enable_backward=False)
+def binary_boxes_kernel(left: wp.array[wp.int32], right: wp.array[wp.int32], begin: wp.array[wp.int32],
+                        end: wp.array[wp.int32], order: wp.array[wp.int32], lowers: wp.array[wp.vec3d],
+                        uppers: wp.array[wp.vec3d], lo: wp.array[wp.vec3d], hi: wp.array[wp.vec3d]):
+    """One thread: every binary node's box, a leaf's from its primitives ``lowers[order[i]]`` (the
+    caller's order), an inner node's from its children's. Nodes are numbered breadth first, so
+    every child comes after its parent: one pass from the last node is bottom-up."""
+    for x in range(left.shape[0] - 1, -1, -1):
+        if left[x] >= 0:
+            lo[x] = wp.min(lo[left[x]], lo[right[x]])
+            hi[x] = wp.max(hi[left[x]], hi[right[x]])
+        else:
+            a = lowers[order[begin[x]]]
+            b = uppers[order[begin[x]]]
+            for i in range(begin[x] + 1, end[x]):
+                a = wp.min(a, lowers[order[i]])
+                b = wp.max(b, uppers[order[i]])
+            lo[x] = a
+            hi[x] = b
+
+
+def _tree_arrays(tree: dict, device: str) -> list:
+    """``left, right, begin, end, perm`` of the binary tree as int32 device arrays, made once."""
+    if "_dev" not in tree:
+        tree["_dev"] = [wp.array(tree[k].astype(np.int32), dtype=wp.int32, device=device)
+                        for k in ("left", "right", "begin", "end", "perm")]
+    return tree["_dev"]
+
+
+def _binary_boxes(tree: dict, lowers: np.ndarray, uppers: np.ndarray, device: str = "cpu") -> tuple[wp.array, wp.array]:
+    """Every binary node's box (``(nodes,)`` vec3d arrays ``lo, hi``) from the primitives' float64
+    boxes ``(C, 3)`` in the caller's order (``tree["perm"]`` maps BVH positions to them), bottom-up
+    in one thread (:func:`binary_boxes_kernel`). Min and max are exact, so the values are those of
+    NumPy's ``reduceat`` and a pass per level, which had cost 7-9 ms of the city's build (twice)."""
+    count = len(tree["left"])
+    lo = wp.empty(count, dtype=wp.vec3d, device=device)
+    hi = wp.empty(count, dtype=wp.vec3d, device=device)
+    wp.launch(binary_boxes_kernel, dim=1, inputs=[*_tree_arrays(tree, device), wp.array(lowers, dtype=wp.vec3d,
+              device=device), wp.array(uppers, dtype=wp.vec3d, device=device)], outputs=[lo, hi], device=device)
     return lo, hi
 
 
-def _collapse_greedy(tree: dict, width: int, area: np.ndarray) -> dict:
+@wp.kernel(enable_backward=False)
+def collapse_greedy_kernel(left: wp.array[wp.int32], right: wp.array[wp.int32], area: wp.array[wp.float64],
+                           width: int, kept: wp.array[wp.int32], level: wp.array[wp.int32],
+                           entries: wp.array2d[wp.int32], count: wp.array[wp.int32]):
+    """One thread: :func:`_collapse_greedy`'s wide nodes, breadth first (a queue of binary nodes,
+    each made a wide node whose inner entries join the queue in entry order)."""
+    kept[0] = 0
+    level[0] = 1
+    n = int(1)
+    i = int(0)
+    while i < n:
+        x = kept[i]
+        ents = NodeRefs()
+        ents[0] = left[x]
+        ents[1] = right[x]
+        ne = int(2)
+        while ne < width:
+            best = int(-1)
+            best_area = wp.float64(-1.0)
+            for j in range(ne):  # the first of the largest on ties
+                e = ents[j]
+                if left[e] >= 0 and area[e] > best_area:
+                    best = j
+                    best_area = area[e]
+            if best < 0:
+                break
+            e = ents[best]
+            for j in range(ne - 1, best, -1):  # the tail moves one right; e's children take its place
+                ents[j + 1] = ents[j]
+            ents[best] = left[e]
+            ents[best + 1] = right[e]
+            ne += 1
+        for j in range(width):
+            if j < ne:
+                entries[i, j] = ents[j]
+                if left[ents[j]] >= 0:
+                    kept[n] = ents[j]
+                    level[n] = level[i] + 1
+                    n += 1
+            else:
+                entries[i, j] = -1
+        i += 1
+    count[0] = n
+
+
+def _collapse_greedy(tree: dict, width: int, area: np.ndarray, device: str = "cpu") -> dict:
     """``width``-wide nodes from the binary tree, each filled greedily: starting from a binary
     node's two children, the inner entry of largest ``area`` is replaced by its two children until
     ``width`` entries are held or all are leaves (as Embree's wide BVHs are collapsed). Fewer,
     fuller nodes than :func:`_collapse`, which leaves a slot empty wherever a leaf sits one level
     up. Same return as :func:`_collapse`, wide nodes breadth first, plus ``depth``, the most wide
-    nodes on a path from the root."""
-    left, right, area = tree["left"].tolist(), tree["right"].tolist(), area.tolist()
+    nodes on a path from the root. In one thread of a kernel (:func:`collapse_greedy_kernel`): the
+    same queue in Python had cost 16-34 ms of the city's and the tree's builds."""
+    left = tree["left"]
     if left[0] < 0:  # the root is a leaf
         return _collapse(tree, width) | {"depth": 1}
-    kept, rows, level = [0], [], [1]
-    i = 0
-    while i < len(kept):
-        x = kept[i]
-        ents = [left[x], right[x]]
-        while len(ents) < width:
-            best, best_area = -1, -1.0
-            for j, e in enumerate(ents):
-                if left[e] >= 0 and area[e] > best_area:
-                    best, best_area = j, area[e]
-            if best < 0:
-                break
-            e = ents[best]
-            ents[best:best + 1] = [left[e], right[e]]
-        for e in ents:
-            if left[e] >= 0:
-                kept.append(e)
-                level.append(level[i] + 1)
-        rows.append(ents + [-1] * (width - len(ents)))
-        i += 1
-    return {"kept": np.array(kept), "entries": np.array(rows, dtype=np.int64), "depth": max(level)}
+    if not 2 <= width <= WIDTH:
+        raise ValueError(f"width must be in [2, {WIDTH}], got {width!r}")
+    inner = int(np.count_nonzero(left >= 0))
+    dev = _tree_arrays(tree, device)
+    kept = wp.empty(inner, dtype=wp.int32, device=device)
+    level = wp.empty(inner, dtype=wp.int32, device=device)
+    entries = wp.empty((inner, width), dtype=wp.int32, device=device)
+    count = wp.empty(1, dtype=wp.int32, device=device)
+    wp.launch(collapse_greedy_kernel, dim=1, inputs=[dev[0], dev[1], wp.array(area, dtype=wp.float64, device=device),
+              width], outputs=[kept, level, entries, count], device=device)
+    n = int(count.numpy()[0])
+    return {"kept": kept.numpy()[:n].astype(np.int64), "entries": entries.numpy()[:n].astype(np.int64),
+            "depth": int(level.numpy()[:n].max())}
 
 
 def _collapse(tree: dict, width: int) -> dict:
@@ -440,9 +504,9 @@ class SegmentBvh:
         self.order = self._tree["perm"]
         self.depth = int(self._tree["depth"].max()) + 1
         self._wide = None
+        boxes = _binary_boxes(self._tree, lowers, uppers, device)
         if GREEDY_COLLAPSE:
-            blo, bhi = _binary_boxes(self._tree, lowers[self.order], uppers[self.order])
-            wide = _collapse_greedy(self._tree, width, _half_area_np(blo, bhi))
+            wide = _collapse_greedy(self._tree, width, _half_area_np(boxes[0].numpy(), boxes[1].numpy()), device)
             if (width - 1) * wide["depth"] + 1 <= STACK:  # (a wide node pushes at most width - 1 more)
                 self._wide = wide
         if self._wide is None:
@@ -459,9 +523,10 @@ class SegmentBvh:
         self._ref = ref.reshape(-1).astype(np.int32)
         self.nodes = BvhNodes()
         self.nodes.ref = wp.array(self._ref.reshape(-1, WIDTH), dtype=NodeRefs, device=device)
-        self.nodes.box = wp.zeros(len(self._ref) // WIDTH, dtype=NodeBoxes, device=device)
-        self.nodes.pbox = wp.zeros(len(lowers), dtype=PrimBox, device=device)
-        self.refit(lowers, uppers)
+        self.nodes.box = wp.empty(len(self._ref) // WIDTH, dtype=NodeBoxes, device=device)
+        self.nodes.pbox = wp.empty(len(lowers), dtype=PrimBox, device=device)
+        self._entries = wp.array(w["entries"].astype(np.int32), dtype=wp.int32, device=device)
+        self._write_boxes(*boxes, lowers, uppers)
 
     @property
     def num_nodes(self) -> int:
@@ -469,16 +534,49 @@ class SegmentBvh:
 
     def refit(self, lowers, uppers) -> None:
         """New boxes ``(C, 3)`` (in the caller's primitive order), same topology: node boxes are
-        recomputed bottom-up, deepest level first."""
-        lowers = np.asarray(lowers, np.float64).reshape(-1, 3)[self.order]
-        uppers = np.asarray(uppers, np.float64).reshape(-1, 3)[self.order]
-        lo, hi = _binary_boxes(self._tree, lowers, uppers)
-        e = self._wide["entries"].reshape(-1)
-        elo = np.where((e < 0)[:, None], np.inf, lo[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
-        ehi = np.where((e < 0)[:, None], -np.inf, hi[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
-        rows = np.concatenate([elo.transpose(0, 2, 1), ehi.transpose(0, 2, 1)], 1)  # (nodes, 6, WIDTH)
-        self.nodes.box.assign(rows.reshape(-1, 6 * WIDTH))
-        self.nodes.pbox.assign(np.concatenate([lowers, uppers], 1).astype(np.float32))
+        recomputed bottom-up (:func:`_binary_boxes`)."""
+        lowers = np.asarray(lowers, np.float64).reshape(-1, 3)
+        uppers = np.asarray(uppers, np.float64).reshape(-1, 3)
+        self._write_boxes(*_binary_boxes(self._tree, lowers, uppers, self.device), lowers, uppers)
+
+    def _write_boxes(self, lo: wp.array, hi: wp.array, lowers: np.ndarray, uppers: np.ndarray) -> None:
+        """The wide nodes' rows from the binary boxes ``lo, hi`` and the primitives' own boxes, in
+        float32 (:func:`node_rows_kernel`; the same values as NumPy's rows, which cost 5-6 ms of
+        the city's build)."""
+        wp.launch(node_rows_kernel, dim=len(self.nodes.box), inputs=[self._entries, lo, hi], outputs=[self.nodes.box],
+                  device=self.device)
+        wp.launch(prim_boxes_kernel, dim=len(self.nodes.pbox), inputs=[_tree_arrays(self._tree, self.device)[4],
+                  wp.array(lowers, dtype=wp.vec3d, device=self.device), wp.array(uppers, dtype=wp.vec3d,
+                  device=self.device)], outputs=[self.nodes.pbox], device=self.device)
+
+
+@wp.kernel(enable_backward=False)
+def node_rows_kernel(entries: wp.array2d[wp.int32], lo: wp.array[wp.vec3d], hi: wp.array[wp.vec3d],
+                     box: wp.array[NodeBoxes]):
+    """A wide node's row (:class:`BvhNodes`) from its entries' binary boxes, rounded to float32; an
+    unused entry's box inverted."""
+    i = wp.tid()
+    row = NodeBoxes()
+    for k in range(wp.static(WIDTH)):
+        e = entries[i, k]
+        for a in range(3):
+            row[a * WIDTH + k] = wp.inf
+            row[(a + 3) * WIDTH + k] = -wp.inf
+            if e >= 0:
+                row[a * WIDTH + k] = wp.float32(lo[e][a])
+                row[(a + 3) * WIDTH + k] = wp.float32(hi[e][a])
+    box[i] = row
+
+
+@wp.kernel(enable_backward=False)
+def prim_boxes_kernel(order: wp.array[wp.int32], lowers: wp.array[wp.vec3d], uppers: wp.array[wp.vec3d],
+                      pbox: wp.array[PrimBox]):
+    """Each BVH position's primitive box, rounded to float32."""
+    i = wp.tid()
+    a = lowers[order[i]]
+    b = uppers[order[i]]
+    pbox[i] = PrimBox(wp.float32(a[0]), wp.float32(a[1]), wp.float32(a[2]), wp.float32(b[0]), wp.float32(b[1]),
+                      wp.float32(b[2]))
 
 
 @wp.func

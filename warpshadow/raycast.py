@@ -443,9 +443,12 @@ class _Casters:
 
     @staticmethod
     def _boxes(verts: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
-        corners = verts.astype(np.float64)
+        # the three corners' min and max as two elementwise passes, then in float64 (exact, so the
+        # same values): a min and max over axis 1 of the (C, 3, 3) table in float64 took 6-7 ms at 35k
         pad = 1e-6 * scale
-        return corners.min(axis=1) - pad, corners.max(axis=1) + pad
+        lo = np.minimum(np.minimum(verts[:, 0], verts[:, 1]), verts[:, 2]).astype(np.float64)
+        hi = np.maximum(np.maximum(verts[:, 0], verts[:, 1]), verts[:, 2]).astype(np.float64)
+        return lo - pad, hi + pad
 
     def refit(self, scene: Scene) -> None:
         """Moved vertices, same triangles (``ShadowPipeline``): the rows updated in place, the BVH refitted."""
