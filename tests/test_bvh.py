@@ -455,3 +455,14 @@ def test_build_kernels_equal_their_numpy_references(rng, width, kind):
     assert np.all(box[:, :3].transpose(0, 2, 1)[e < 0] == np.inf) and np.all(box[:, 3:].transpose(0, 2, 1)[e < 0] == -np.inf)
     pb = tree.nodes.pbox.numpy()
     assert np.array_equal(pb, np.concatenate([lo[tree.order], hi[tree.order]], 1).astype(np.float32))
+
+
+def test_build_over_threads_gives_the_same_tree(rng, monkeypatch):
+    # the levels cut into chunks over threads (BUILD_CHUNK lowered so that a small set is chunked)
+    lo = rng.uniform(-1, 1, (3000, 3))
+    hi = lo + rng.uniform(0, 0.05, (3000, 3))
+    one = bvh.SegmentBvh(lo, hi, threads=1)
+    monkeypatch.setattr(bvh, "BUILD_CHUNK", 64)
+    two = bvh.SegmentBvh(lo, hi, threads=2)
+    assert np.array_equal(one.order, two.order) and np.array_equal(one.nodes.ref.numpy(), two.nodes.ref.numpy())
+    assert np.array_equal(one.nodes.box.numpy(), two.nodes.box.numpy())

@@ -13,7 +13,10 @@ triangles, the same node count and depth, the same trace times (one run, bench r
 boxes, the greedy collapse's queue and the node rows are kernels too (one thread each for the first
 two, :func:`binary_boxes_kernel`, :func:`collapse_greedy_kernel`): the same trees bit for bit (node
 rows, refs, order, primitive boxes; city, tree, random boxes), and the city's casters with their BVH
-built in 31-46 ms instead of 69-84 (the Python queue had cost 13-22 ms, NumPy's boxes twice 8-11). Layout:
+built in 31-46 ms instead of 69-84 (the Python queue had cost 13-22 ms, NumPy's boxes twice 8-11);
+a million triangles 3.6-3.8 s -> 1.5-1.6 s. Each node's boxes move with ``perm`` in the split, so a
+node reads them in a row (a million: 1.0-1.3 -> 0.90-0.94 s; 35k even), and the levels run over the
+caller's threads (raycast's ``threads``). Layout:
 ``WIDTH``-wide nodes (8) collapsed from the binary tree greedily (the largest inner entry opened
 first, :func:`_collapse_greedy`), each node's boxes in one row (``NodeBoxes``), so a visit tests all
 children from one contiguous load; each entry's slab test takes its near and far planes by the
@@ -80,6 +83,8 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
+from . import parallel
+
 wp.set_module_options({"enable_backward": False})
 
 __all__ = ["BINS", "PACKET", "RAY_BLOCK", "WIDTH", "BvhNodes", "NodeRefs", "PrimBox", "SegmentBvh", "boxes_overlap",
@@ -109,6 +114,10 @@ SAH_DEPTH = 28
 #: Largest leaf: leaf entries pack ``start * LEAF_PACK + count``.
 LEAF_PACK = 16
 _EMPTY = -(2**31)
+#: Fewest primitives whose build levels are split over threads (below it a launch per chunk costs
+#: more than it saves), and a node's fixed cost in the chunks' balance, in primitives.
+BUILD_CHUNK = 4096
+_NODE_COST = 24
 _Stack = wp.types.vector(length=STACK, dtype=wp.int32)
 # 1 / d where |d| < 1e-30: finite, so that no 0 * inf makes a NaN. Conservative: along such an axis
 # the segment moves far less than the boxes' padding, so it meets a primitive only from well inside
@@ -209,20 +218,22 @@ def _half_area(lo: wp.vec3, hi: wp.vec3) -> float:
 
 
 @wp.kernel(enable_backward=False)
-def split_nodes_kernel(begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
+def split_nodes_kernel(base: int, begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
                        lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], perm: wp.array[wp.int32],
                        mid: wp.array[wp.int32]):
-    """One node per thread over its primitives ``perm[begin:end]``: the binned-SAH split (``BINS``
+    """One node per thread over its primitives ``perm[begin:end]``, whose boxes ``lowers``, ``uppers``
+    lie at the same positions (moved with ``perm``, so that a node reads its boxes in a row rather than
+    from the scattered ``perm`` addresses): the binned-SAH split (``BINS``
     bins of the centroids' extent on each axis, the cheapest of the three, first on ties), the
     range partitioned in place, the first right position in ``mid``. Where no two bins are used
-    (or ``sah`` is 0) the range is halved by count instead."""
-    f = wp.tid()
+    (or ``sah`` is 0) the range is halved by count instead. Nodes from ``base`` (chunked launches)."""
+    f = base + wp.tid()
     b = begin[f]
     e = end[f]
     cmin = wp.vec3(1.0e38)
     cmax = wp.vec3(-1.0e38)
     for i in range(b, e):
-        c = 0.5 * (lowers[perm[i]] + uppers[perm[i]])
+        c = 0.5 * (lowers[i] + uppers[i])
         cmin = wp.min(cmin, c)
         cmax = wp.max(cmax, c)
     ext = cmax - cmin
@@ -238,8 +249,8 @@ def split_nodes_kernel(begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: 
     bhy = _Bins(-1.0e38)
     bhz = _Bins(-1.0e38)
     for i in range(b, e):
-        lo = lowers[perm[i]]
-        hi = uppers[perm[i]]
+        lo = lowers[i]
+        hi = uppers[i]
         c = 0.5 * (lo + hi)
         for a in range(3):
             k = a * BINS + wp.min(int((c[a] - cmin[a]) * scale[a]), BINS - 1)
@@ -286,20 +297,29 @@ def split_nodes_kernel(begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: 
     i = b
     j = e - 1
     while i <= j:
-        c = 0.5 * (lowers[perm[i]] + uppers[perm[i]])
+        c = 0.5 * (lowers[i] + uppers[i])
         if wp.min(int((c[best_axis] - cmin[best_axis]) * scale[best_axis]), BINS - 1) > best_bin:
             t = perm[i]
             perm[i] = perm[j]
             perm[j] = t
+            tl = lowers[i]
+            lowers[i] = lowers[j]
+            lowers[j] = tl
+            th = uppers[i]
+            uppers[i] = uppers[j]
+            uppers[j] = th
             j -= 1
         else:
             i += 1
     mid[f] = i
 
 
-def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device: str = "cpu") -> dict:
+def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device: str = "cpu",
+                  threads: int | None = 1) -> dict:
     """Binary binned-SAH tree, nodes breadth first, one kernel launch per level over every node
-    of that level (:func:`split_nodes_kernel`; the NumPy build it replaced took about 10x longer).
+    of that level (:func:`split_nodes_kernel`; the NumPy build it replaced took about 10x longer),
+    a level of two or more nodes and ``BUILD_CHUNK`` primitives or more cut into chunks of about
+    equal primitives over ``threads`` CPU threads (each node's work is its own: the same tree).
     Returns the primitive order and per node its range ``[begin, end)`` of that order, children
     (-1 for a leaf), parent and depth."""
     n = len(lowers)
@@ -317,9 +337,13 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
             break
         mid = wp.empty(len(sb), dtype=wp.int32, device=device)
         sah = (sd < SAH_DEPTH).astype(np.int32)  # past it, halve by count: the depth stays within the stack
-        wp.launch(split_nodes_kernel, dim=len(sb), inputs=[wp.array(sb.astype(np.int32), device=device),
-                  wp.array(se.astype(np.int32), device=device), wp.array(sah, device=device), lo, hi, perm],
-                  outputs=[mid], device=device)
+        args = [wp.array(sb.astype(np.int32), device=device), wp.array(se.astype(np.int32), device=device),
+                wp.array(sah, device=device), lo, hi, perm]
+        if threads != 1 and len(sb) > 1 and n >= BUILD_CHUNK:
+            parallel.launch_chunked(split_nodes_kernel, len(sb), inputs=args, outputs=[mid], device=device,
+                                    threads=threads, min_chunk=1, chunks_per_thread=2, cost=se - sb + _NODE_COST)
+        else:
+            wp.launch(split_nodes_kernel, dim=len(sb), inputs=[0, *args], outputs=[mid], device=device)
         mid = mid.numpy().astype(np.int64)
         ids = count + np.arange(2 * len(sb))
         children.append((sid, ids[: len(sb)], ids[len(sb):]))
@@ -483,6 +507,7 @@ class SegmentBvh:
     Args:
         lowers, uppers: ``(C, 3)`` box corners (already padded for rounding).
         leaf_size: most primitives per leaf (1 to 15).
+        threads: CPU threads for the build's levels (None: all cores); the tree does not depend on it.
 
     Attributes:
         order: ``(C,)`` int64, the primitive of each BVH position: leaves index ``order``'s positions,
@@ -491,7 +516,7 @@ class SegmentBvh:
         depth: levels of the binary tree.
     """
 
-    def __init__(self, lowers, uppers, *, leaf_size: int = LEAF_SIZE, device: str = "cpu"):
+    def __init__(self, lowers, uppers, *, leaf_size: int = LEAF_SIZE, device: str = "cpu", threads: int | None = 1):
         width = WIDTH
         if not (1 <= int(leaf_size) < LEAF_PACK):
             raise ValueError(f"leaf_size must be in [1, {LEAF_PACK - 1}], got {leaf_size!r}")
@@ -500,7 +525,7 @@ class SegmentBvh:
         if len(lowers) == 0 or lowers.shape != uppers.shape:
             raise ValueError("need at least one box, and as many lowers as uppers")
         self.width, self.leaf_size, self.device = width, int(leaf_size), device
-        self._tree = _build_binary(lowers, uppers, self.leaf_size, device)
+        self._tree = _build_binary(lowers, uppers, self.leaf_size, device, threads)
         self.order = self._tree["perm"]
         self.depth = int(self._tree["depth"].max()) + 1
         self._wide = None

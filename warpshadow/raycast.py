@@ -426,7 +426,7 @@ class _Casters:
     BVH order, so that a leaf's casters lie together and the BVH's indices address them directly.
     Without (the oracle): the scene's device table as it is."""
 
-    def __init__(self, scene: Scene, device: str, *, with_bvh: bool):
+    def __init__(self, scene: Scene, device: str, *, with_bvh: bool, threads: int | None = 1):
         table = scene.device_casters(device)
         self.count, self.verts, self.normals, self.depth = table.count, table.verts, table.normals, table.depth
         self.bvh = None
@@ -434,7 +434,7 @@ class _Casters:
         if with_bvh and self.count:
             verts, normals = scene.caster_table()
             lowers, uppers = self._boxes(verts, scene.scale)
-            self.bvh = SegmentBvh(lowers, uppers, device=device)
+            self.bvh = SegmentBvh(lowers, uppers, device=device, threads=threads)
             order = self.bvh.order
             self.verts = wp.array(verts[order].reshape(-1, 3), dtype=wp.vec3, device=device)
             self.normals = wp.array(normals[order], dtype=wp.vec3, device=device)
@@ -565,7 +565,7 @@ def _run(
 
     t0 = time.perf_counter()
     key = ("raycast casters", device, not brute_force)
-    geo = scene.device_cache(key, lambda: _Casters(scene, device, with_bvh=not brute_force))
+    geo = scene.device_cache(key, lambda: _Casters(scene, device, with_bvh=not brute_force, threads=threads))
     timings["build"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
