@@ -466,3 +466,46 @@ def test_build_over_threads_gives_the_same_tree(rng, monkeypatch):
     two = bvh.SegmentBvh(lo, hi, threads=2)
     assert np.array_equal(one.order, two.order) and np.array_equal(one.nodes.ref.numpy(), two.nodes.ref.numpy())
     assert np.array_equal(one.nodes.box.numpy(), two.nodes.box.numpy())
+
+
+def _root_split_reference(lo, hi):
+    """The binned-SAH split of a whole set in float32 NumPy, every bin and axis tried in the kernel's
+    order (the first of equal costs kept): the positions that go left, or None where no split exists."""
+    lo, hi = lo.astype(np.float32), hi.astype(np.float32)
+    c = np.float32(0.5) * (lo + hi)
+    cmin = c.min(axis=0)
+    ext = c.max(axis=0) - cmin
+    scale = np.where(ext > 1e-30, np.float32(bvh.BINS) / np.where(ext > 1e-30, ext, 1), 0).astype(np.float32)
+    bins = np.minimum(((c - cmin) * scale).astype(np.int32), bvh.BINS - 1)
+
+    def half_area(lo_, hi_):
+        e = np.maximum(hi_.max(axis=0) - lo_.min(axis=0), np.float32(0))
+        return e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
+
+    best, left = np.float32(1e38), None
+    for a in range(3):
+        for j in range(bvh.BINS - 1):
+            go = bins[:, a] <= j
+            nl = int(go.sum())
+            if 0 < nl < len(lo):
+                cost = (half_area(lo[go], hi[go]) * np.float32(nl)
+                        + half_area(lo[~go], hi[~go]) * np.float32(len(lo) - nl))
+                if cost < best:
+                    best, left = cost, go
+    return left
+
+
+@pytest.mark.parametrize("n", [5, 9, 17, 40])
+def test_root_split_equals_a_numpy_binned_sah(rng, n):
+    # small sets leave most bins empty, where the kernel skips them: the same split as trying every bin
+    for _ in range(30):
+        lo = rng.uniform(-1, 1, (n, 3)) * rng.uniform(0.01, 1, 3)
+        if rng.uniform() < 0.5:  # clusters: runs of empty bins between them
+            lo[: n // 2] += rng.uniform(2, 4, 3)
+        hi = lo + rng.uniform(0, 0.3, (n, 3))
+        t = bvh._build_binary(lo, hi, 1)
+        go = _root_split_reference(lo, hi)
+        if go is None:
+            continue
+        left = t["left"][0]
+        assert sorted(t["perm"][t["begin"][left]:t["end"][left]].tolist()) == np.flatnonzero(go).tolist()

@@ -16,7 +16,11 @@ rows, refs, order, primitive boxes; city, tree, random boxes), and the city's ca
 built in 31-46 ms instead of 69-84 (the Python queue had cost 13-22 ms, NumPy's boxes twice 8-11);
 a million triangles 3.6-3.8 s -> 1.5-1.6 s. Each node's boxes move with ``perm`` in the split, so a
 node reads them in a row (a million: 1.0-1.3 -> 0.90-0.94 s; 35k even), and the levels run over the
-caller's threads (raycast's ``threads``). Layout:
+caller's threads (raycast's ``threads``). The SAH sweeps skip empty bins (the same choice: see the
+kernel): the binary build 1.08-1.15x (city, tree, a million 1.20-1.26x; in-process A/B, bits and
+trees equal). Not kept: the children's centroid bounds found in the parent's partition pass, sparing
+each level its bounds pass (the partition's extra min/max cost what the pass saved: 0.80-0.92x
+against the sweeps alone). Layout:
 ``WIDTH``-wide nodes (8) collapsed from the binary tree greedily (the largest inner entry opened
 first, :func:`_collapse_greedy`), each node's boxes in one row (``NodeBoxes``), so a visit tests all
 children from one contiguous load; each entry's slab test takes its near and far planes by the
@@ -267,19 +271,28 @@ def split_nodes_kernel(base: int, begin: wp.array[wp.int32], end: wp.array[wp.in
     if sah[f] != 0:
         for a in range(3):
             # areas of the right sides, swept from the last bin
+            # (an empty bin leaves the swept box as it was: its area is carried, not recomputed; and
+            # a split after an empty bin costs what the split after the last used bin before it
+            # costs, which comes first and so wins the tie: it is skipped. The same choice, cheaper
+            # in the small nodes of the deep levels)
             right_area = _Bins(0.0)
             rlo = wp.vec3(1.0e38)
             rhi = wp.vec3(-1.0e38)
+            area = float(0.0)
             for j in range(BINS - 1, 0, -1):
                 k = a * BINS + j
-                rlo = wp.min(rlo, wp.vec3(blx[k], bly[k], blz[k]))
-                rhi = wp.max(rhi, wp.vec3(bhx[k], bhy[k], bhz[k]))
-                right_area[j] = _half_area(rlo, rhi)
+                if count[k] > 0:
+                    rlo = wp.min(rlo, wp.vec3(blx[k], bly[k], blz[k]))
+                    rhi = wp.max(rhi, wp.vec3(bhx[k], bhy[k], bhz[k]))
+                    area = _half_area(rlo, rhi)
+                right_area[j] = area
             llo = wp.vec3(1.0e38)
             lhi = wp.vec3(-1.0e38)
             n_left = int(0)
             for j in range(BINS - 1):  # split after bin j
                 k = a * BINS + j
+                if count[k] == 0:
+                    continue
                 llo = wp.min(llo, wp.vec3(blx[k], bly[k], blz[k]))
                 lhi = wp.max(lhi, wp.vec3(bhx[k], bhy[k], bhz[k]))
                 n_left += count[k]
