@@ -509,3 +509,27 @@ def test_root_split_equals_a_numpy_binned_sah(rng, n):
             continue
         left = t["left"][0]
         assert sorted(t["perm"][t["begin"][left]:t["end"][left]].tolist()) == np.flatnonzero(go).tolist()
+
+
+@pytest.mark.parametrize("kind", ["uniform", "clustered", "grid", "identical", "tiny", "signed zeros"])
+def test_vector_split_choice_builds_the_scalar_tree(rng, kind, monkeypatch):
+    # the build's splits chosen by the vector snippet against Warp's scalar code: the same tree
+    n = 2000
+    if kind == "uniform":
+        lo = rng.uniform(-1, 1, (n, 3))
+    elif kind == "clustered":
+        lo = np.concatenate([rng.uniform(-1, 1, (n // 2, 3)) * [1, 1e-4, 1], rng.uniform(99, 100, (n // 2, 3))])
+    elif kind == "grid":  # centroids on bin edges and equal costs: ties everywhere
+        lo = rng.integers(0, 8, (n, 3)).astype(np.float64)
+    elif kind == "identical":
+        lo = np.zeros((n, 3))
+    elif kind == "tiny":
+        lo = rng.uniform(-1, 1, (n, 3)) * [1, 1e-36, 1]
+    else:  # boxes at -0 and +0 on an axis: min and max must pick as Warp's does
+        lo = rng.uniform(-1, 1, (n, 3)) * [1, 0, 1] * np.where(rng.uniform(size=(n, 1)) < 0.5, -1, 1)
+    hi = lo + rng.uniform(0, 0.05, (n, 3)) * ([1, 0, 1] if kind in ("tiny", "signed zeros") else 1)
+    vec = bvh._build_binary(lo, hi, 3)
+    monkeypatch.setattr(bvh, "NATIVE_SPLIT", False)
+    ref = bvh._build_binary(lo, hi, 3)
+    for key in ("perm", "begin", "end", "left", "right"):
+        assert np.array_equal(vec[key], ref[key]), key

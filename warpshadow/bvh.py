@@ -20,7 +20,11 @@ caller's threads (raycast's ``threads``). The SAH sweeps skip empty bins (the sa
 kernel): the binary build 1.08-1.15x (city, tree, a million 1.20-1.26x; in-process A/B, bits and
 trees equal). Not kept: the children's centroid bounds found in the parent's partition pass, sparing
 each level its bounds pass (the partition's extra min/max cost what the pass saved: 0.80-0.92x
-against the sweeps alone). Layout:
+against the sweeps alone). The split's choice (bounds, binning, sweeps) is a native snippet on the
+CPU, each bin's box in two 4-wide vectors (:func:`_split_choice`; the same choices as Warp's scalar
+code, tested): the binary build 1.27-1.75x (city, tree, a million; in-process A/B). Not kept: the
+levels' nodes handed to threads as whole subtrees, each split to its leaves apart (0.91-0.94x at two
+threads against the chunked levels: each subtree's Python loop and launches contend for the GIL). Layout:
 ``WIDTH``-wide nodes (8) collapsed from the binary tree greedily (the largest inner entry opened
 first, :func:`_collapse_greedy`), each node's boxes in one row (``NodeBoxes``), so a visit tests all
 children from one contiguous load; each entry's slab test takes its near and far planes by the
@@ -118,6 +122,8 @@ SAH_DEPTH = 28
 #: Largest leaf: leaf entries pack ``start * LEAF_PACK + count``.
 LEAF_PACK = 16
 _EMPTY = -(2**31)
+#: Whether the build's splits are chosen by the vector snippet (:func:`_split_choice`) on the CPU.
+NATIVE_SPLIT = True
 #: Fewest primitives whose build levels are split over threads (below it a launch per chunk costs
 #: more than it saves), and a node's fixed cost in the chunks' balance, in primitives.
 BUILD_CHUNK = 4096
@@ -221,19 +227,12 @@ def _half_area(lo: wp.vec3, hi: wp.vec3) -> float:
     return e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
 
 
-@wp.kernel(enable_backward=False)
-def split_nodes_kernel(base: int, begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
-                       lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], perm: wp.array[wp.int32],
-                       mid: wp.array[wp.int32]):
-    """One node per thread over its primitives ``perm[begin:end]``, whose boxes ``lowers``, ``uppers``
-    lie at the same positions (moved with ``perm``, so that a node reads its boxes in a row rather than
-    from the scattered ``perm`` addresses): the binned-SAH split (``BINS``
-    bins of the centroids' extent on each axis, the cheapest of the three, first on ties), the
-    range partitioned in place, the first right position in ``mid``. Where no two bins are used
-    (or ``sah`` is 0) the range is halved by count instead. Nodes from ``base`` (chunked launches)."""
-    f = base + wp.tid()
-    b = begin[f]
-    e = end[f]
+@wp.func
+def _split_choice_scalar(lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], b: int, e: int, sah: int) -> wp.vec4:
+    """The binned-SAH split of the primitives at ``[b, e)``: ``(axis, bin, cmin[axis], scale[axis])``,
+    the positions whose centroid bin on ``axis`` is past ``bin`` going right (``axis`` -1: no split;
+    ``BINS`` bins of the centroids' extent on each axis, the cheapest of the three, first on ties).
+    Warp's scalar code; :func:`_split_choice` is the same on the CPU in vectors."""
     cmin = wp.vec3(1.0e38)
     cmax = wp.vec3(-1.0e38)
     for i in range(b, e):
@@ -268,7 +267,7 @@ def split_nodes_kernel(base: int, begin: wp.array[wp.int32], end: wp.array[wp.in
     best_cost = float(1.0e38)
     best_axis = int(-1)
     best_bin = int(0)
-    if sah[f] != 0:
+    if sah != 0:
         for a in range(3):
             # areas of the right sides, swept from the last bin
             # (an empty bin leaves the swept box as it was: its area is carried, not recomputed; and
@@ -304,27 +303,165 @@ def split_nodes_kernel(base: int, begin: wp.array[wp.int32], end: wp.array[wp.in
                         best_axis = a
                         best_bin = j
     if best_axis < 0:
-        mid[f] = b + (e - b) // 2
-        return
-    # partition: positions whose centroid bin is past best_bin go right
-    i = b
-    j = e - 1
-    while i <= j:
-        c = 0.5 * (lowers[i] + uppers[i])
-        if wp.min(int((c[best_axis] - cmin[best_axis]) * scale[best_axis]), BINS - 1) > best_bin:
-            t = perm[i]
-            perm[i] = perm[j]
-            perm[j] = t
-            tl = lowers[i]
-            lowers[i] = lowers[j]
-            lowers[j] = tl
-            th = uppers[i]
-            uppers[i] = uppers[j]
-            uppers[j] = th
-            j -= 1
-        else:
-            i += 1
-    mid[f] = i
+        return wp.vec4(-1.0, 0.0, 0.0, 0.0)
+    return wp.vec4(float(best_axis), float(best_bin), cmin[best_axis], scale[best_axis])
+
+
+def _make_split_choice():
+    """``split_choice(lowers, uppers, b, e, sah) -> vec4``: :func:`_split_choice_scalar`'s answer,
+    each bin's box held as two 4-wide float vectors on the CPU (clang vector extensions: a
+    primitive's bin updated by one min and one max per axis, where Warp's scalar code made six
+    reads and writes at a computed index), the same floating-point operations in the same order
+    (min and max pick as Warp's, ``a <= b ? a : b``; no contraction), so the same choice. CPU only:
+    on CUDA the build launches the kernel of the scalar choice."""
+    n = BINS
+    snippet = f"""
+#if defined(__CUDA_ARCH__)
+    return wp::vec4(-1.0f, 0.0f, 0.0f, 0.0f);  // (not launched there: _build_binary takes the scalar kernel)
+#else
+#pragma clang fp contract(off)
+    typedef float f4 __attribute__((ext_vector_type(4)));
+    typedef int i4 __attribute__((ext_vector_type(4)));
+    const float* L = (const float*)wp::address(lowers, 0);
+    const float* H = (const float*)wp::address(uppers, 0);
+    f4 big = 1.0e38f, cmin = big, cmax = -big;
+    for (int i = b; i < e; ++i) {{
+        f4 c = {{L[3 * i] + H[3 * i], L[3 * i + 1] + H[3 * i + 1], L[3 * i + 2] + H[3 * i + 2], 0.0f}};
+        c = 0.5f * c;
+        cmin = cmin <= c ? cmin : c;
+        cmax = cmax >= c ? cmax : c;
+    }}
+    f4 ext = cmax - cmin;
+    float scale[3];
+    for (int a = 0; a < 3; ++a) scale[a] = ext[a] > 1.0e-30f ? {float(n)!r}f / ext[a] : 0.0f;
+    f4 blo[3 * {n}], bhi[3 * {n}];
+    int count[3 * {n}];
+    for (int k = 0; k < 3 * {n}; ++k) {{ blo[k] = big; bhi[k] = -big; count[k] = 0; }}
+    for (int i = b; i < e; ++i) {{
+        f4 lo = {{L[3 * i], L[3 * i + 1], L[3 * i + 2], 0.0f}};
+        f4 hi = {{H[3 * i], H[3 * i + 1], H[3 * i + 2], 0.0f}};
+        f4 c = 0.5f * (lo + hi);
+        for (int a = 0; a < 3; ++a) {{
+            int q = (int)((c[a] - cmin[a]) * scale[a]);
+            int k = a * {n} + (q < {n - 1} ? q : {n - 1});
+            count[k] += 1;
+            blo[k] = blo[k] <= lo ? blo[k] : lo;
+            bhi[k] = bhi[k] >= hi ? bhi[k] : hi;
+        }}
+    }}
+    float best_cost = 1.0e38f;
+    int best_axis = -1, best_bin = 0;
+    if (sah != 0) {{
+        for (int a = 0; a < 3; ++a) {{
+            float right_area[{n}];
+            f4 rlo = big, rhi = -big;
+            float area = 0.0f;
+            right_area[0] = 0.0f;
+            for (int j = {n - 1}; j > 0; --j) {{
+                int k = a * {n} + j;
+                if (count[k] > 0) {{
+                    rlo = rlo <= blo[k] ? rlo : blo[k];
+                    rhi = rhi >= bhi[k] ? rhi : bhi[k];
+                    f4 d = rhi - rlo;
+                    f4 z = 0.0f;
+                    d = d >= z ? d : z;
+                    float u = d[0] * d[1];
+                    float v = d[1] * d[2];
+                    area = u + v;
+                    v = d[2] * d[0];
+                    area = area + v;
+                }}
+                right_area[j] = area;
+            }}
+            f4 llo = big, lhi = -big;
+            int n_left = 0;
+            for (int j = 0; j < {n - 1}; ++j) {{
+                int k = a * {n} + j;
+                if (count[k] == 0) continue;
+                llo = llo <= blo[k] ? llo : blo[k];
+                lhi = lhi >= bhi[k] ? lhi : bhi[k];
+                n_left += count[k];
+                int n_right = (e - b) - n_left;
+                if (n_left > 0 && n_right > 0) {{
+                    f4 d = lhi - llo;
+                    f4 z = 0.0f;
+                    d = d >= z ? d : z;
+                    float u = d[0] * d[1];
+                    float v = d[1] * d[2];
+                    float la = u + v;
+                    v = d[2] * d[0];
+                    la = la + v;
+                    float cl = la * (float)n_left;
+                    float cr = right_area[j + 1] * (float)n_right;
+                    float cost = cl + cr;
+                    if (cost < best_cost) {{ best_cost = cost; best_axis = a; best_bin = j; }}
+                }}
+            }}
+        }}
+    }}
+    if (best_axis < 0) return wp::vec4(-1.0f, 0.0f, 0.0f, 0.0f);
+    return wp::vec4((float)best_axis, (float)best_bin, cmin[best_axis], scale[best_axis]);
+#endif
+"""
+
+    @wp.func_native(snippet)
+    def split_choice(lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], b: int, e: int, sah: int) -> wp.vec4:
+        ...
+
+    return split_choice
+
+
+_split_choice = _make_split_choice()
+
+
+def _make_split_kernel(native: bool):
+    """:func:`split_nodes_kernel`, its choice by :func:`_split_choice` (``native``) or by
+    :func:`_split_choice_scalar`."""
+    choose = _split_choice if native else _split_choice_scalar
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def split_nodes(base: int, begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
+                    lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], perm: wp.array[wp.int32],
+                    mid: wp.array[wp.int32]):
+        f = base + wp.tid()
+        b = begin[f]
+        e = end[f]
+        choice = choose(lowers, uppers, b, e, sah[f])
+        best_axis = int(choice[0])
+        best_bin = int(choice[1])
+        if best_axis < 0:
+            mid[f] = b + (e - b) // 2
+            return
+        # partition: positions whose centroid bin is past best_bin go right
+        i = b
+        j = e - 1
+        while i <= j:
+            c = 0.5 * (lowers[i] + uppers[i])
+            if wp.min(int((c[best_axis] - choice[2]) * choice[3]), BINS - 1) > best_bin:
+                t = perm[i]
+                perm[i] = perm[j]
+                perm[j] = t
+                tl = lowers[i]
+                lowers[i] = lowers[j]
+                lowers[j] = tl
+                th = uppers[i]
+                uppers[i] = uppers[j]
+                uppers[j] = th
+                j -= 1
+            else:
+                i += 1
+        mid[f] = i
+
+    return split_nodes
+
+
+#: One node per thread over its primitives ``perm[begin:end]``, whose boxes ``lowers``, ``uppers`` lie
+#: at the same positions (moved with ``perm``, so that a node reads its boxes in a row rather than from
+#: the scattered ``perm`` addresses): the split of :func:`_split_choice` (a node whose centroids all
+#: fall in one bin, or whose ``sah`` is 0, is halved by count), the range partitioned in place, the
+#: first right position in ``mid``. Nodes from ``base`` (chunked launches).
+split_nodes_kernel = _make_split_kernel(True)
+_split_nodes_scalar_kernel = _make_split_kernel(False)
 
 
 def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device: str = "cpu",
@@ -339,6 +476,7 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
     lo = wp.array(lowers.astype(np.float32), dtype=wp.vec3, device=device)
     hi = wp.array(uppers.astype(np.float32), dtype=wp.vec3, device=device)
     perm = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
+    kernel = split_nodes_kernel if wp.get_device(device).is_cpu and NATIVE_SPLIT else _split_nodes_scalar_kernel
     begin, end, parent_all, depth_all = [np.array([0])], [np.array([n])], [np.array([-1])], [np.array([0])]
     children = []  # (parent ids, left ids); right ids follow the lefts
     fb, fe, fid, fdepth = np.array([0]), np.array([n]), np.array([0]), np.array([0])
@@ -353,10 +491,10 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
         args = [wp.array(sb.astype(np.int32), device=device), wp.array(se.astype(np.int32), device=device),
                 wp.array(sah, device=device), lo, hi, perm]
         if threads != 1 and len(sb) > 1 and n >= BUILD_CHUNK:
-            parallel.launch_chunked(split_nodes_kernel, len(sb), inputs=args, outputs=[mid], device=device,
+            parallel.launch_chunked(kernel, len(sb), inputs=args, outputs=[mid], device=device,
                                     threads=threads, min_chunk=1, chunks_per_thread=2, cost=se - sb + _NODE_COST)
         else:
-            wp.launch(split_nodes_kernel, dim=len(sb), inputs=[0, *args], outputs=[mid], device=device)
+            wp.launch(kernel, dim=len(sb), inputs=[0, *args], outputs=[mid], device=device)
         mid = mid.numpy().astype(np.int64)
         ids = count + np.arange(2 * len(sb))
         children.append((sid, ids[: len(sb)], ids[len(sb):]))
