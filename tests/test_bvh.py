@@ -452,7 +452,8 @@ def test_build_kernels_equal_their_numpy_references(rng, width, kind):
     e = tree._wide["entries"]
     assert np.array_equal(box[:, :3].transpose(0, 2, 1)[e >= 0], rlo[e[e >= 0]].astype(np.float32))
     assert np.array_equal(box[:, 3:].transpose(0, 2, 1)[e >= 0], rhi[e[e >= 0]].astype(np.float32))
-    assert np.all(box[:, :3].transpose(0, 2, 1)[e < 0] == np.inf) and np.all(box[:, 3:].transpose(0, 2, 1)[e < 0] == -np.inf)
+    unused_lo, unused_hi = box[:, :3].transpose(0, 2, 1)[e < 0], box[:, 3:].transpose(0, 2, 1)[e < 0]
+    assert np.all(unused_lo == np.inf) and np.all(unused_hi == -np.inf)
     pb = tree.nodes.pbox.numpy()
     assert np.array_equal(pb, np.concatenate([lo[tree.order], hi[tree.order]], 1).astype(np.float32))
 

@@ -423,8 +423,9 @@ _KERNELS = {
 class _Casters:
     """The casters as the kernels read them. With a BVH (``bvh.SegmentBvh`` over the casters' boxes,
     padded by ``1e-6 * scene.scale``): ``verts`` ``(3C,)``, ``normals`` and ``depth`` permuted into
-    BVH order, so that a leaf's casters lie together and the BVH's indices address them directly.
-    Without (the oracle): the scene's device table as it is."""
+    BVH order, so that a leaf's casters lie together and the BVH's indices address them directly;
+    ``threads`` build it (its levels over CPU threads; the same tree at any count). Without (the
+    oracle): the scene's device table as it is."""
 
     def __init__(self, scene: Scene, device: str, *, with_bvh: bool, threads: int | None = 1):
         table = scene.device_casters(device)
