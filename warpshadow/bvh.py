@@ -9,22 +9,20 @@ Build: binned SAH (``BINS`` bins per axis, all three axes), one kernel launch pe
 tree, a thread per node of that level binning and partitioning its primitives in place
 (:func:`split_nodes_kernel`); a node whose centroids all fall in one bin is split at its middle.
 It replaced a vectorised NumPy build of the same splits: 0.24 s to 0.03 s of CPU on the tree's 32k
-triangles, the same node count and depth, the same trace times (one run, bench rows). The binary
-boxes, the greedy collapse's queue and the node rows are kernels too (one thread each for the first
-two, :func:`binary_boxes_kernel`, :func:`collapse_greedy_kernel`): the same trees bit for bit (node
-rows, refs, order, primitive boxes; city, tree, random boxes), and the city's casters with their BVH
-built in 31-46 ms instead of 69-84 (the Python queue had cost 13-22 ms, NumPy's boxes twice 8-11);
-a million triangles 3.6-3.8 s -> 1.5-1.6 s. Each node's boxes move with ``perm`` in the split, so a
-node reads them in a row (a million: 1.0-1.3 -> 0.90-0.94 s; 35k even), and the levels run over the
-caller's threads (raycast's ``threads``). The SAH sweeps skip empty bins (the same choice: see the
-kernel): the binary build 1.08-1.15x (city, tree, a million 1.20-1.26x; in-process A/B, bits and
-trees equal). Not kept: the children's centroid bounds found in the parent's partition pass, sparing
-each level its bounds pass (the partition's extra min/max cost what the pass saved: 0.80-0.92x
-against the sweeps alone). The split's choice (bounds, binning, sweeps) is a native snippet on the
-CPU, each bin's box in two 4-wide vectors (:func:`_split_choice`; the same choices as Warp's scalar
-code, tested): the binary build 1.27-1.75x (city, tree, a million; in-process A/B). Not kept: the
-levels' nodes handed to threads as whole subtrees, each split to its leaves apart (0.91-0.94x at two
-threads against the chunked levels: each subtree's Python loop and launches contend for the GIL). Layout:
+triangles, the same node count and depth, the same trace times (one run, bench rows). Since then,
+each keeping the trees bit for bit (order, node rows, refs, primitive boxes; city, tree, random sets,
+tested against the code replaced): the binary boxes, the greedy collapse's queue and the node rows
+in kernels (one thread each for the first two, :func:`binary_boxes_kernel`,
+:func:`collapse_greedy_kernel`; the Python queue had cost 13-22 ms of the city's build, NumPy's boxes
+twice 8-11); each node's boxes moved with ``perm`` in the split, so a node reads them in a row; the
+levels over the caller's threads (raycast's ``threads``); the SAH sweeps skipping empty bins (1.08-1.15x);
+the split's choice (bounds, binning, sweeps) a native snippet on the CPU, each bin's box in two
+4-wide vectors (:func:`_split_choice`; 1.27-1.75x; CUDA launches the scalar kernel). Casters and
+BVH at one thread (one locked run, old and new processes in turn): city 63-79 -> 22-34 ms, tree
+61-65 -> 21 ms, a million triangles 3.1-3.3 -> 0.84-0.94 s. Not kept: the children's centroid bounds
+found in the parent's partition pass (0.80-0.92x: the partition's extra min/max cost what the pass
+saved); the levels' nodes handed to threads as whole subtrees (0.91-0.94x at two threads against
+chunked levels: each subtree's Python loop and launches contend for the GIL). Layout:
 ``WIDTH``-wide nodes (8) collapsed from the binary tree greedily (the largest inner entry opened
 first, :func:`_collapse_greedy`), each node's boxes in one row (``NodeBoxes``), so a visit tests all
 children from one contiguous load; each entry's slab test takes its near and far planes by the
@@ -79,6 +77,10 @@ group's packet to a point light walked from the light as a shaft (0.97-1.03x, in
 a shaft's primitive boxes against 8 segments at once, as packets do (city vertices soft 1.27-1.33x,
 but tree and blobs soft 0.91x; above 8 segments only, blobs 0.95x), and a shaft's inverse
 directions by column (tree soft 0.95x, blobs 0.97x: the node tests read three lines, not one).
+A triangle's two halves' boxes (cut across the middle of its box's longest axis) tested after its
+own box, before the predicate: on the tree they turn away 32% of the predicate calls (1.55 of 4.8
+a ray), but tree hard 0.78x, tree soft 0.85x, soup 0.75x (in-process A/B, one thread): a missed
+predicate call ends early, and costs less than two more box tests and a 48-byte record.
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
