@@ -107,8 +107,92 @@ def seg_tri_blocked_dir(p: wp.vec3, t: wp.vec3, v0: wp.vec3, v1: wp.vec3, v2: wp
     return edges_inside(edge_value_dir(td, a, b, pd), edge_value_dir(td, b, c, pd), edge_value_dir(td, a, c, pd))
 
 
+_NORMAL64_SNIPPET = """
+{
+#pragma clang fp contract(off)
+    const double a0 = b[0], a1 = b[1], a2 = b[2], c0 = c[0], c1 = c[1], c2 = c[2];
+    const double o0 = a[0], o1 = a[1], o2 = a[2];
+    const double u0 = a0 - o0, u1 = a1 - o1, u2 = a2 - o2;
+    const double w0 = c0 - o0, w1 = c1 - o1, w2 = c2 - o2;
+    double x = u1 * w2, y = u2 * w0, z = u0 * w1;
+    const double tx = u2 * w1, ty = u0 * w2, tz = u1 * w0;
+    x = x - tx;
+    y = y - ty;
+    z = z - tz;
+    return wp::vec3((float)x, (float)y, (float)z);
+}
+"""
+
+
+@wp.func_native(_NORMAL64_SNIPPET)
+def _normal64(a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
+    """``(b - a) x (c - a)`` in float64, each product and difference rounded as ``np.cross`` rounds
+    them (``x = u1 * w2 - u2 * w1``, no contraction into FMAs), then once to float32."""
+    ...
+
+
+@wp.func
+def _vertex_less(a: wp.vec3, b: wp.vec3) -> bool:
+    """``a < b`` lexicographically (NumPy's boolean masks in :func:`caster_table_numpy`)."""
+    return a[0] < b[0] or (a[0] == b[0] and (a[1] < b[1] or (a[1] == b[1] and a[2] < b[2])))
+
+
+@wp.kernel
+def _caster_rows_kernel(base: int, points: wp.array(dtype=wp.vec3), indices: wp.array2d(dtype=wp.int32),
+                        verts: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3)):
+    """Row ``base + tid`` of the caster table: gathered, sorted by the same network, its normal."""
+    t = base + wp.tid()
+    v0 = points[indices[t, 0]]
+    v1 = points[indices[t, 1]]
+    v2 = points[indices[t, 2]]
+    if _vertex_less(v1, v0):
+        s = v0
+        v0 = v1
+        v1 = s
+    if _vertex_less(v2, v1):
+        s = v1
+        v1 = v2
+        v2 = s
+    if _vertex_less(v1, v0):
+        s = v0
+        v0 = v1
+        v1 = s
+    verts[3 * t] = v0
+    verts[3 * t + 1] = v1
+    verts[3 * t + 2] = v2
+    normals[t] = _normal64(v0, v1, v2)
+
+
 def caster_table(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The predicate's operands for triangles ``indices`` ``(C, 3)`` of ``points`` ``(V, 3)``.
+
+    Returns:
+        ``verts`` ``(C, 3, 3)`` float32, each triangle's vertices sorted lexicographically, and
+        ``normals`` ``(C, 3)`` float32, ``(v1 - v0) x (v2 - v0)`` of the sorted vertices, computed in
+        float64 and rounded once (for culling decisions with margins; the predicate computes its own).
+
+    A Warp kernel on the CPU, a thread per triangle, bit for bit :func:`caster_table_numpy` (the
+    same comparisons, the cross product's roundings; tested).
+    """
+    points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    indices = np.asarray(indices).reshape(-1, 3)
+    count = len(indices)
+    if count == 0 or indices.min() < 0 or indices.max() >= 2**31:  # NumPy's negative indices
+        return caster_table_numpy(points, indices)
+    indices = np.ascontiguousarray(indices, dtype=np.int32)
+    verts = np.empty((count, 3, 3), np.float32)
+    normals = np.empty((count, 3), np.float32)
+    wp.launch(_caster_rows_kernel, dim=count, device="cpu",
+              inputs=[0, wp.array(points, dtype=wp.vec3, device="cpu", copy=False),
+                      wp.array(indices, dtype=wp.int32, device="cpu", copy=False)],
+              outputs=[wp.array(verts.reshape(-1, 3), dtype=wp.vec3, device="cpu", copy=False),
+                       wp.array(normals, dtype=wp.vec3, device="cpu", copy=False)])
+    return verts, normals
+
+
+def caster_table_numpy(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`caster_table` in NumPy, the tests' reference (a gather, a sorting network by boolean
+    masks, ``np.cross`` in float64); the same arguments and results.
 
     Returns:
         ``verts`` ``(C, 3, 3)`` float32, each triangle's vertices sorted lexicographically, and
