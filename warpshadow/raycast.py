@@ -428,19 +428,23 @@ class _Casters:
     oracle): the scene's device table as it is."""
 
     def __init__(self, scene: Scene, device: str, *, with_bvh: bool, threads: int | None = 1):
-        table = scene.device_casters(device)
-        self.count, self.verts, self.normals, self.depth = table.count, table.verts, table.normals, table.depth
         self.bvh = None
         self.device = device
-        if with_bvh and self.count:
-            verts, normals = scene.caster_table()
-            lowers, uppers = self._boxes(verts, scene.scale)
-            self.bvh = SegmentBvh(lowers, uppers, device=device, threads=threads)
-            order = self.bvh.order
-            self.verts = wp.array(verts[order].reshape(-1, 3), dtype=wp.vec3, device=device)
-            self.normals = wp.array(normals[order], dtype=wp.vec3, device=device)
-            if scene.opacity is not None:
-                self.depth = wp.array(table.depth.numpy()[order], dtype=wp.int64, device=device)
+        verts, normals = scene.caster_table()
+        if not (with_bvh and len(normals)):
+            table = scene.device_casters(device)
+            self.count, self.verts, self.normals, self.depth = table.count, table.verts, table.normals, table.depth
+            return
+        # the permuted rows straight from the table: the scene's unpermuted device copy is not made
+        self.count = len(normals)
+        lowers, uppers = self._boxes(verts, scene.scale)
+        self.bvh = SegmentBvh(lowers, uppers, device=device, threads=threads)
+        order = self.bvh.order
+        self.verts = wp.array(verts[order].reshape(-1, 3), dtype=wp.vec3, device=device)
+        self.normals = wp.array(normals[order], dtype=wp.vec3, device=device)
+        depth = scene.optical_depth_fixed()
+        depth = depth[scene.caster_ids()][order] if depth is not None else np.zeros(1, np.int64)
+        self.depth = wp.array(depth, dtype=wp.int64, device=device)
 
     @staticmethod
     def _boxes(verts: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
