@@ -179,7 +179,7 @@ def environment_visibility(scene: Scene, receivers: Receivers, light: Light, *, 
     timings["compile"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     geo = scene.device_cache(("raycast casters", device, not brute_force),
-                             lambda: _Casters(scene, device, with_bvh=not brute_force))
+                             lambda: _Casters(scene, device, with_bvh=not brute_force, threads=threads))
     timings["build"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if per_receiver:

@@ -327,7 +327,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     # raycast's casters and BVH (the reference rays' and fallbacks'): not built where no receiver asks
     t1 = time.perf_counter()
     casters = scene.device_cache(("raycast casters", "cpu", True),
-                                 lambda: _Casters(scene, "cpu", with_bvh=True)) if n else None
+                                 lambda: _Casters(scene, "cpu", with_bvh=True, threads=threads)) if n else None
     timings["reference bvh"] = time.perf_counter() - t1  # ~0 where the scene already holds it
     bits = wp.zeros((max(n, 1), words), dtype=wp.uint32)
     stats = wp.zeros((max(n, 1), 9), dtype=wp.int32)
