@@ -19,7 +19,10 @@ levels over the caller's threads (raycast's ``threads``); the SAH sweeps skippin
 the split's choice (bounds, binning, sweeps) a native snippet on the CPU, each bin's box in two
 4-wide vectors (:func:`_split_choice`; 1.27-1.75x; CUDA launches the scalar kernel). Casters and
 BVH at one thread (one locked run, old and new processes in turn): city 63-79 -> 22-34 ms, tree
-61-65 -> 21 ms, a million triangles 3.1-3.3 -> 0.84-0.94 s. Not kept: the children's centroid bounds
+61-65 -> 21 ms, a million triangles 3.1-3.3 -> 0.84-0.94 s; then the caster table as a kernel
+(``geom.caster_table``: 8.2 -> 0.6 ms on the city, 0.2-0.5 s -> 9-14 ms on a million) and no unpermuted
+upload: a cold first call's build (table, casters, BVH; one locked in-process A/B, 1/2 threads) city
+36/34 -> 29/26 ms, tree 38/34 -> 31/24 ms. Not kept: the children's centroid bounds
 found in the parent's partition pass (0.80-0.92x: the partition's extra min/max cost what the pass
 saved); the levels' nodes handed to threads as whole subtrees (0.91-0.94x at two threads against
 chunked levels: each subtree's Python loop and launches contend for the GIL). Layout:
