@@ -9,7 +9,23 @@ Build: binned SAH (``BINS`` bins per axis, all three axes), one kernel launch pe
 tree, a thread per node of that level binning and partitioning its primitives in place
 (:func:`split_nodes_kernel`); a node whose centroids all fall in one bin is split at its middle.
 It replaced a vectorised NumPy build of the same splits: 0.24 s to 0.03 s of CPU on the tree's 32k
-triangles, the same node count and depth, the same trace times (one run, bench rows). Layout:
+triangles, the same node count and depth, the same trace times (one run, bench rows). Since then,
+each keeping the trees bit for bit (order, node rows, refs, primitive boxes; city, tree, random sets,
+tested against the code replaced): the binary boxes, the greedy collapse's queue and the node rows
+in kernels (one thread each for the first two, :func:`binary_boxes_kernel`,
+:func:`collapse_greedy_kernel`; the Python queue had cost 13-22 ms of the city's build, NumPy's boxes
+twice 8-11); each node's boxes moved with ``perm`` in the split, so a node reads them in a row; the
+levels over the caller's threads (raycast's ``threads``); the SAH sweeps skipping empty bins (1.08-1.15x);
+the split's choice (bounds, binning, sweeps) a native snippet on the CPU, each bin's box in two
+4-wide vectors (:func:`_split_choice`; 1.27-1.75x; CUDA launches the scalar kernel). Casters and
+BVH at one thread (one locked run, old and new processes in turn): city 63-79 -> 22-34 ms, tree
+61-65 -> 21 ms, a million triangles 3.1-3.3 -> 0.84-0.94 s; then the caster table as a kernel
+(``geom.caster_table``: 8.2 -> 0.6 ms on the city, 0.2-0.5 s -> 9-14 ms on a million) and no unpermuted
+upload: a cold first call's build (table, casters, BVH; one locked in-process A/B, 1/2 threads) city
+36/34 -> 29/26 ms, tree 38/34 -> 31/24 ms. Not kept: the children's centroid bounds
+found in the parent's partition pass (0.80-0.92x: the partition's extra min/max cost what the pass
+saved); the levels' nodes handed to threads as whole subtrees (0.91-0.94x at two threads against
+chunked levels: each subtree's Python loop and launches contend for the GIL). Layout:
 ``WIDTH``-wide nodes (8) collapsed from the binary tree greedily (the largest inner entry opened
 first, :func:`_collapse_greedy`), each node's boxes in one row (``NodeBoxes``), so a visit tests all
 children from one contiguous load; each entry's slab test takes its near and far planes by the
@@ -64,6 +80,10 @@ group's packet to a point light walked from the light as a shaft (0.97-1.03x, in
 a shaft's primitive boxes against 8 segments at once, as packets do (city vertices soft 1.27-1.33x,
 but tree and blobs soft 0.91x; above 8 segments only, blobs 0.95x), and a shaft's inverse
 directions by column (tree soft 0.95x, blobs 0.97x: the node tests read three lines, not one).
+A triangle's two halves' boxes (cut across the middle of its box's longest axis) tested after its
+own box, before the predicate: on the tree they turn away 32% of the predicate calls (1.55 of 4.8
+a ray), but tree hard 0.78x, tree soft 0.85x, soup 0.75x (in-process A/B, one thread): a missed
+predicate call ends early, and costs less than two more box tests and a 48-byte record.
 
 Exactness: the boxes are the casters' boxes padded by the caller (``_Casters`` pads by
 ``1e-6 * scene.scale``), far above the rounding of the float32 slab test, so traversal may add
@@ -75,6 +95,8 @@ from __future__ import annotations
 
 import numpy as np
 import warp as wp
+
+from . import parallel
 
 wp.set_module_options({"enable_backward": False})
 
@@ -105,6 +127,12 @@ SAH_DEPTH = 28
 #: Largest leaf: leaf entries pack ``start * LEAF_PACK + count``.
 LEAF_PACK = 16
 _EMPTY = -(2**31)
+#: Whether the build's splits are chosen by the vector snippet (:func:`_split_choice`) on the CPU.
+NATIVE_SPLIT = True
+#: Fewest primitives whose build levels are split over threads (below it a launch per chunk costs
+#: more than it saves), and a node's fixed cost in the chunks' balance, in primitives.
+BUILD_CHUNK = 4096
+_NODE_COST = 24
 _Stack = wp.types.vector(length=STACK, dtype=wp.int32)
 # 1 / d where |d| < 1e-30: finite, so that no 0 * inf makes a NaN. Conservative: along such an axis
 # the segment moves far less than the boxes' padding, so it meets a primitive only from well inside
@@ -204,21 +232,16 @@ def _half_area(lo: wp.vec3, hi: wp.vec3) -> float:
     return e[0] * e[1] + e[1] * e[2] + e[2] * e[0]
 
 
-@wp.kernel(enable_backward=False)
-def split_nodes_kernel(begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
-                       lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], perm: wp.array[wp.int32],
-                       mid: wp.array[wp.int32]):
-    """One node per thread over its primitives ``perm[begin:end]``: the binned-SAH split (``BINS``
-    bins of the centroids' extent on each axis, the cheapest of the three, first on ties), the
-    range partitioned in place, the first right position in ``mid``. Where no two bins are used
-    (or ``sah`` is 0) the range is halved by count instead."""
-    f = wp.tid()
-    b = begin[f]
-    e = end[f]
+@wp.func
+def _split_choice_scalar(lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], b: int, e: int, sah: int) -> wp.vec4:
+    """The binned-SAH split of the primitives at ``[b, e)``: ``(axis, bin, cmin[axis], scale[axis])``,
+    the positions whose centroid bin on ``axis`` is past ``bin`` going right (``axis`` -1: no split;
+    ``BINS`` bins of the centroids' extent on each axis, the cheapest of the three, first on ties).
+    Warp's scalar code; :func:`_split_choice` is the same on the CPU in vectors."""
     cmin = wp.vec3(1.0e38)
     cmax = wp.vec3(-1.0e38)
     for i in range(b, e):
-        c = 0.5 * (lowers[perm[i]] + uppers[perm[i]])
+        c = 0.5 * (lowers[i] + uppers[i])
         cmin = wp.min(cmin, c)
         cmax = wp.max(cmax, c)
     ext = cmax - cmin
@@ -234,8 +257,8 @@ def split_nodes_kernel(begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: 
     bhy = _Bins(-1.0e38)
     bhz = _Bins(-1.0e38)
     for i in range(b, e):
-        lo = lowers[perm[i]]
-        hi = uppers[perm[i]]
+        lo = lowers[i]
+        hi = uppers[i]
         c = 0.5 * (lo + hi)
         for a in range(3):
             k = a * BINS + wp.min(int((c[a] - cmin[a]) * scale[a]), BINS - 1)
@@ -249,22 +272,31 @@ def split_nodes_kernel(begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: 
     best_cost = float(1.0e38)
     best_axis = int(-1)
     best_bin = int(0)
-    if sah[f] != 0:
+    if sah != 0:
         for a in range(3):
             # areas of the right sides, swept from the last bin
+            # (an empty bin leaves the swept box as it was: its area is carried, not recomputed; and
+            # a split after an empty bin costs what the split after the last used bin before it
+            # costs, which comes first and so wins the tie: it is skipped. The same choice, cheaper
+            # in the small nodes of the deep levels)
             right_area = _Bins(0.0)
             rlo = wp.vec3(1.0e38)
             rhi = wp.vec3(-1.0e38)
+            area = float(0.0)
             for j in range(BINS - 1, 0, -1):
                 k = a * BINS + j
-                rlo = wp.min(rlo, wp.vec3(blx[k], bly[k], blz[k]))
-                rhi = wp.max(rhi, wp.vec3(bhx[k], bhy[k], bhz[k]))
-                right_area[j] = _half_area(rlo, rhi)
+                if count[k] > 0:
+                    rlo = wp.min(rlo, wp.vec3(blx[k], bly[k], blz[k]))
+                    rhi = wp.max(rhi, wp.vec3(bhx[k], bhy[k], bhz[k]))
+                    area = _half_area(rlo, rhi)
+                right_area[j] = area
             llo = wp.vec3(1.0e38)
             lhi = wp.vec3(-1.0e38)
             n_left = int(0)
             for j in range(BINS - 1):  # split after bin j
                 k = a * BINS + j
+                if count[k] == 0:
+                    continue
                 llo = wp.min(llo, wp.vec3(blx[k], bly[k], blz[k]))
                 lhi = wp.max(lhi, wp.vec3(bhx[k], bhy[k], bhz[k]))
                 n_left += count[k]
@@ -276,32 +308,180 @@ def split_nodes_kernel(begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: 
                         best_axis = a
                         best_bin = j
     if best_axis < 0:
-        mid[f] = b + (e - b) // 2
-        return
-    # partition: positions whose centroid bin is past best_bin go right
-    i = b
-    j = e - 1
-    while i <= j:
-        c = 0.5 * (lowers[perm[i]] + uppers[perm[i]])
-        if wp.min(int((c[best_axis] - cmin[best_axis]) * scale[best_axis]), BINS - 1) > best_bin:
-            t = perm[i]
-            perm[i] = perm[j]
-            perm[j] = t
-            j -= 1
-        else:
-            i += 1
-    mid[f] = i
+        return wp.vec4(-1.0, 0.0, 0.0, 0.0)
+    return wp.vec4(float(best_axis), float(best_bin), cmin[best_axis], scale[best_axis])
 
 
-def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device: str = "cpu") -> dict:
+def _make_split_choice():
+    """``split_choice(lowers, uppers, b, e, sah) -> vec4``: :func:`_split_choice_scalar`'s answer,
+    each bin's box held as two 4-wide float vectors on the CPU (clang vector extensions: a
+    primitive's bin updated by one min and one max per axis, where Warp's scalar code made six
+    reads and writes at a computed index), the same floating-point operations in the same order
+    (min and max pick as Warp's, ``a <= b ? a : b``; no contraction), so the same choice. CPU only:
+    on CUDA the build launches the kernel of the scalar choice."""
+    n = BINS
+    snippet = f"""
+#if defined(__CUDA_ARCH__)
+    return wp::vec4(-1.0f, 0.0f, 0.0f, 0.0f);  // (not launched there: _build_binary takes the scalar kernel)
+#else
+#pragma clang fp contract(off)
+    typedef float f4 __attribute__((ext_vector_type(4)));
+    typedef int i4 __attribute__((ext_vector_type(4)));
+    const float* L = (const float*)wp::address(lowers, 0);
+    const float* H = (const float*)wp::address(uppers, 0);
+    f4 big = 1.0e38f, cmin = big, cmax = -big;
+    for (int i = b; i < e; ++i) {{
+        f4 c = {{L[3 * i] + H[3 * i], L[3 * i + 1] + H[3 * i + 1], L[3 * i + 2] + H[3 * i + 2], 0.0f}};
+        c = 0.5f * c;
+        cmin = cmin <= c ? cmin : c;
+        cmax = cmax >= c ? cmax : c;
+    }}
+    f4 ext = cmax - cmin;
+    float scale[3];
+    for (int a = 0; a < 3; ++a) scale[a] = ext[a] > 1.0e-30f ? {float(n)!r}f / ext[a] : 0.0f;
+    f4 blo[3 * {n}], bhi[3 * {n}];
+    int count[3 * {n}];
+    for (int k = 0; k < 3 * {n}; ++k) {{ blo[k] = big; bhi[k] = -big; count[k] = 0; }}
+    for (int i = b; i < e; ++i) {{
+        f4 lo = {{L[3 * i], L[3 * i + 1], L[3 * i + 2], 0.0f}};
+        f4 hi = {{H[3 * i], H[3 * i + 1], H[3 * i + 2], 0.0f}};
+        f4 c = 0.5f * (lo + hi);
+        for (int a = 0; a < 3; ++a) {{
+            int q = (int)((c[a] - cmin[a]) * scale[a]);
+            int k = a * {n} + (q < {n - 1} ? q : {n - 1});
+            count[k] += 1;
+            blo[k] = blo[k] <= lo ? blo[k] : lo;
+            bhi[k] = bhi[k] >= hi ? bhi[k] : hi;
+        }}
+    }}
+    float best_cost = 1.0e38f;
+    int best_axis = -1, best_bin = 0;
+    if (sah != 0) {{
+        for (int a = 0; a < 3; ++a) {{
+            float right_area[{n}];
+            f4 rlo = big, rhi = -big;
+            float area = 0.0f;
+            right_area[0] = 0.0f;
+            for (int j = {n - 1}; j > 0; --j) {{
+                int k = a * {n} + j;
+                if (count[k] > 0) {{
+                    rlo = rlo <= blo[k] ? rlo : blo[k];
+                    rhi = rhi >= bhi[k] ? rhi : bhi[k];
+                    f4 d = rhi - rlo;
+                    f4 z = 0.0f;
+                    d = d >= z ? d : z;
+                    float u = d[0] * d[1];
+                    float v = d[1] * d[2];
+                    area = u + v;
+                    v = d[2] * d[0];
+                    area = area + v;
+                }}
+                right_area[j] = area;
+            }}
+            f4 llo = big, lhi = -big;
+            int n_left = 0;
+            for (int j = 0; j < {n - 1}; ++j) {{
+                int k = a * {n} + j;
+                if (count[k] == 0) continue;
+                llo = llo <= blo[k] ? llo : blo[k];
+                lhi = lhi >= bhi[k] ? lhi : bhi[k];
+                n_left += count[k];
+                int n_right = (e - b) - n_left;
+                if (n_left > 0 && n_right > 0) {{
+                    f4 d = lhi - llo;
+                    f4 z = 0.0f;
+                    d = d >= z ? d : z;
+                    float u = d[0] * d[1];
+                    float v = d[1] * d[2];
+                    float la = u + v;
+                    v = d[2] * d[0];
+                    la = la + v;
+                    float cl = la * (float)n_left;
+                    float cr = right_area[j + 1] * (float)n_right;
+                    float cost = cl + cr;
+                    if (cost < best_cost) {{ best_cost = cost; best_axis = a; best_bin = j; }}
+                }}
+            }}
+        }}
+    }}
+    if (best_axis < 0) return wp::vec4(-1.0f, 0.0f, 0.0f, 0.0f);
+    return wp::vec4((float)best_axis, (float)best_bin, cmin[best_axis], scale[best_axis]);
+#endif
+"""
+
+    @wp.func_native(snippet)
+    def split_choice(lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], b: int, e: int, sah: int) -> wp.vec4:
+        ...
+
+    return split_choice
+
+
+_split_choice = _make_split_choice()
+
+
+def _make_split_kernel(native: bool):
+    """:func:`split_nodes_kernel`, its choice by :func:`_split_choice` (``native``) or by
+    :func:`_split_choice_scalar`."""
+    choose = _split_choice if native else _split_choice_scalar
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def split_nodes(base: int, begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
+                    lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], perm: wp.array[wp.int32],
+                    mid: wp.array[wp.int32]):
+        f = base + wp.tid()
+        b = begin[f]
+        e = end[f]
+        choice = choose(lowers, uppers, b, e, sah[f])
+        best_axis = int(choice[0])
+        best_bin = int(choice[1])
+        if best_axis < 0:
+            mid[f] = b + (e - b) // 2
+            return
+        # partition: positions whose centroid bin is past best_bin go right
+        i = b
+        j = e - 1
+        while i <= j:
+            c = 0.5 * (lowers[i] + uppers[i])
+            if wp.min(int((c[best_axis] - choice[2]) * choice[3]), BINS - 1) > best_bin:
+                t = perm[i]
+                perm[i] = perm[j]
+                perm[j] = t
+                tl = lowers[i]
+                lowers[i] = lowers[j]
+                lowers[j] = tl
+                th = uppers[i]
+                uppers[i] = uppers[j]
+                uppers[j] = th
+                j -= 1
+            else:
+                i += 1
+        mid[f] = i
+
+    return split_nodes
+
+
+#: One node per thread over its primitives ``perm[begin:end]``, whose boxes ``lowers``, ``uppers`` lie
+#: at the same positions (moved with ``perm``, so that a node reads its boxes in a row rather than from
+#: the scattered ``perm`` addresses): the split of :func:`_split_choice` (a node whose centroids all
+#: fall in one bin, or whose ``sah`` is 0, is halved by count), the range partitioned in place, the
+#: first right position in ``mid``. Nodes from ``base`` (chunked launches).
+split_nodes_kernel = _make_split_kernel(True)
+_split_nodes_scalar_kernel = _make_split_kernel(False)
+
+
+def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device: str = "cpu",
+                  threads: int | None = 1) -> dict:
     """Binary binned-SAH tree, nodes breadth first, one kernel launch per level over every node
-    of that level (:func:`split_nodes_kernel`; the NumPy build it replaced took about 10x longer).
+    of that level (:func:`split_nodes_kernel`; the NumPy build it replaced took about 10x longer),
+    a level of two or more nodes and ``BUILD_CHUNK`` primitives or more cut into chunks of about
+    equal primitives over ``threads`` CPU threads (each node's work is its own: the same tree).
     Returns the primitive order and per node its range ``[begin, end)`` of that order, children
     (-1 for a leaf), parent and depth."""
     n = len(lowers)
     lo = wp.array(lowers.astype(np.float32), dtype=wp.vec3, device=device)
     hi = wp.array(uppers.astype(np.float32), dtype=wp.vec3, device=device)
     perm = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
+    kernel = split_nodes_kernel if wp.get_device(device).is_cpu and NATIVE_SPLIT else _split_nodes_scalar_kernel
     begin, end, parent_all, depth_all = [np.array([0])], [np.array([n])], [np.array([-1])], [np.array([0])]
     children = []  # (parent ids, left ids); right ids follow the lefts
     fb, fe, fid, fdepth = np.array([0]), np.array([n]), np.array([0]), np.array([0])
@@ -313,9 +493,13 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
             break
         mid = wp.empty(len(sb), dtype=wp.int32, device=device)
         sah = (sd < SAH_DEPTH).astype(np.int32)  # past it, halve by count: the depth stays within the stack
-        wp.launch(split_nodes_kernel, dim=len(sb), inputs=[wp.array(sb.astype(np.int32), device=device),
-                  wp.array(se.astype(np.int32), device=device), wp.array(sah, device=device), lo, hi, perm],
-                  outputs=[mid], device=device)
+        args = [wp.array(sb.astype(np.int32), device=device), wp.array(se.astype(np.int32), device=device),
+                wp.array(sah, device=device), lo, hi, perm]
+        if threads != 1 and len(sb) > 1 and n >= BUILD_CHUNK:
+            parallel.launch_chunked(kernel, len(sb), inputs=args, outputs=[mid], device=device,
+                                    threads=threads, min_chunk=1, chunks_per_thread=2, cost=se - sb + _NODE_COST)
+        else:
+            wp.launch(kernel, dim=len(sb), inputs=[0, *args], outputs=[mid], device=device)
         mid = mid.numpy().astype(np.int64)
         ids = count + np.arange(2 * len(sb))
         children.append((sid, ids[: len(sb)], ids[len(sb):]))
@@ -336,57 +520,117 @@ def _half_area_np(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return e[:, 0] * e[:, 1] + e[:, 1] * e[:, 2] + e[:, 2] * e[:, 0]
 
 
-def _binary_boxes(tree: dict, lowers: np.ndarray, uppers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Every binary node's box from the primitives' boxes (in BVH order), bottom-up."""
-    t = tree
-    count = len(t["left"])
-    lo = np.empty((count, 3))
-    hi = np.empty((count, 3))
-    leaves = np.flatnonzero(t["left"] < 0)
-    starts = t["begin"][leaves]
-    srt = np.argsort(starts)
-    lo[leaves[srt]] = np.minimum.reduceat(lowers, starts[srt], axis=0)
-    hi[leaves[srt]] = np.maximum.reduceat(uppers, starts[srt], axis=0)
-    inner = np.flatnonzero(t["left"] >= 0)
-    d = t["depth"][inner]
-    for level in range(int(d.max(initial=0)), -1, -1):
-        k = inner[d == level]
-        a, b = t["left"][k], t["right"][k]
-        lo[k], hi[k] = np.minimum(lo[a], lo[b]), np.maximum(hi[a], hi[b])
+@wp.kernel(enable_backward=False)
+def binary_boxes_kernel(left: wp.array[wp.int32], right: wp.array[wp.int32], begin: wp.array[wp.int32],
+                        end: wp.array[wp.int32], order: wp.array[wp.int32], lowers: wp.array[wp.vec3d],
+                        uppers: wp.array[wp.vec3d], lo: wp.array[wp.vec3d], hi: wp.array[wp.vec3d]):
+    """One thread: every binary node's box, a leaf's from its primitives ``lowers[order[i]]`` (the
+    caller's order), an inner node's from its children's. Nodes are numbered breadth first, so
+    every child comes after its parent: one pass from the last node is bottom-up."""
+    for x in range(left.shape[0] - 1, -1, -1):
+        if left[x] >= 0:
+            lo[x] = wp.min(lo[left[x]], lo[right[x]])
+            hi[x] = wp.max(hi[left[x]], hi[right[x]])
+        else:
+            a = lowers[order[begin[x]]]
+            b = uppers[order[begin[x]]]
+            for i in range(begin[x] + 1, end[x]):
+                a = wp.min(a, lowers[order[i]])
+                b = wp.max(b, uppers[order[i]])
+            lo[x] = a
+            hi[x] = b
+
+
+def _tree_arrays(tree: dict, device: str) -> list:
+    """``left, right, begin, end, perm`` of the binary tree as int32 device arrays, made once."""
+    if "_dev" not in tree:
+        tree["_dev"] = [wp.array(tree[k].astype(np.int32), dtype=wp.int32, device=device)
+                        for k in ("left", "right", "begin", "end", "perm")]
+    return tree["_dev"]
+
+
+def _binary_boxes(tree: dict, lowers: np.ndarray, uppers: np.ndarray, device: str = "cpu") -> tuple[wp.array, wp.array]:
+    """Every binary node's box (``(nodes,)`` vec3d arrays ``lo, hi``) from the primitives' float64
+    boxes ``(C, 3)`` in the caller's order (``tree["perm"]`` maps BVH positions to them), bottom-up
+    in one thread (:func:`binary_boxes_kernel`). Min and max are exact, so the values are those of
+    NumPy's ``reduceat`` and a pass per level, which had cost 7-9 ms of the city's build (twice)."""
+    count = len(tree["left"])
+    lo = wp.empty(count, dtype=wp.vec3d, device=device)
+    hi = wp.empty(count, dtype=wp.vec3d, device=device)
+    wp.launch(binary_boxes_kernel, dim=1, inputs=[*_tree_arrays(tree, device), wp.array(lowers, dtype=wp.vec3d,
+              device=device), wp.array(uppers, dtype=wp.vec3d, device=device)], outputs=[lo, hi], device=device)
     return lo, hi
 
 
-def _collapse_greedy(tree: dict, width: int, area: np.ndarray) -> dict:
+@wp.kernel(enable_backward=False)
+def collapse_greedy_kernel(left: wp.array[wp.int32], right: wp.array[wp.int32], area: wp.array[wp.float64],
+                           width: int, kept: wp.array[wp.int32], level: wp.array[wp.int32],
+                           entries: wp.array2d[wp.int32], count: wp.array[wp.int32]):
+    """One thread: :func:`_collapse_greedy`'s wide nodes, breadth first (a queue of binary nodes,
+    each made a wide node whose inner entries join the queue in entry order)."""
+    kept[0] = 0
+    level[0] = 1
+    n = int(1)
+    i = int(0)
+    while i < n:
+        x = kept[i]
+        ents = NodeRefs()
+        ents[0] = left[x]
+        ents[1] = right[x]
+        ne = int(2)
+        while ne < width:
+            best = int(-1)
+            best_area = wp.float64(-1.0)
+            for j in range(ne):  # the first of the largest on ties
+                e = ents[j]
+                if left[e] >= 0 and area[e] > best_area:
+                    best = j
+                    best_area = area[e]
+            if best < 0:
+                break
+            e = ents[best]
+            for j in range(ne - 1, best, -1):  # the tail moves one right; e's children take its place
+                ents[j + 1] = ents[j]
+            ents[best] = left[e]
+            ents[best + 1] = right[e]
+            ne += 1
+        for j in range(width):
+            if j < ne:
+                entries[i, j] = ents[j]
+                if left[ents[j]] >= 0:
+                    kept[n] = ents[j]
+                    level[n] = level[i] + 1
+                    n += 1
+            else:
+                entries[i, j] = -1
+        i += 1
+    count[0] = n
+
+
+def _collapse_greedy(tree: dict, width: int, area: np.ndarray, device: str = "cpu") -> dict:
     """``width``-wide nodes from the binary tree, each filled greedily: starting from a binary
     node's two children, the inner entry of largest ``area`` is replaced by its two children until
     ``width`` entries are held or all are leaves (as Embree's wide BVHs are collapsed). Fewer,
     fuller nodes than :func:`_collapse`, which leaves a slot empty wherever a leaf sits one level
     up. Same return as :func:`_collapse`, wide nodes breadth first, plus ``depth``, the most wide
-    nodes on a path from the root."""
-    left, right, area = tree["left"].tolist(), tree["right"].tolist(), area.tolist()
+    nodes on a path from the root. In one thread of a kernel (:func:`collapse_greedy_kernel`): the
+    same queue in Python had cost 16-34 ms of the city's and the tree's builds."""
+    left = tree["left"]
     if left[0] < 0:  # the root is a leaf
         return _collapse(tree, width) | {"depth": 1}
-    kept, rows, level = [0], [], [1]
-    i = 0
-    while i < len(kept):
-        x = kept[i]
-        ents = [left[x], right[x]]
-        while len(ents) < width:
-            best, best_area = -1, -1.0
-            for j, e in enumerate(ents):
-                if left[e] >= 0 and area[e] > best_area:
-                    best, best_area = j, area[e]
-            if best < 0:
-                break
-            e = ents[best]
-            ents[best:best + 1] = [left[e], right[e]]
-        for e in ents:
-            if left[e] >= 0:
-                kept.append(e)
-                level.append(level[i] + 1)
-        rows.append(ents + [-1] * (width - len(ents)))
-        i += 1
-    return {"kept": np.array(kept), "entries": np.array(rows, dtype=np.int64), "depth": max(level)}
+    if not 2 <= width <= WIDTH:
+        raise ValueError(f"width must be in [2, {WIDTH}], got {width!r}")
+    inner = int(np.count_nonzero(left >= 0))
+    dev = _tree_arrays(tree, device)
+    kept = wp.empty(inner, dtype=wp.int32, device=device)
+    level = wp.empty(inner, dtype=wp.int32, device=device)
+    entries = wp.empty((inner, width), dtype=wp.int32, device=device)
+    count = wp.empty(1, dtype=wp.int32, device=device)
+    wp.launch(collapse_greedy_kernel, dim=1, inputs=[dev[0], dev[1], wp.array(area, dtype=wp.float64, device=device),
+              width], outputs=[kept, level, entries, count], device=device)
+    n = int(count.numpy()[0])
+    return {"kept": kept.numpy()[:n].astype(np.int64), "entries": entries.numpy()[:n].astype(np.int64),
+            "depth": int(level.numpy()[:n].max())}
 
 
 def _collapse(tree: dict, width: int) -> dict:
@@ -419,6 +663,7 @@ class SegmentBvh:
     Args:
         lowers, uppers: ``(C, 3)`` box corners (already padded for rounding).
         leaf_size: most primitives per leaf (1 to 15).
+        threads: CPU threads for the build's levels (None: all cores); the tree does not depend on it.
 
     Attributes:
         order: ``(C,)`` int64, the primitive of each BVH position: leaves index ``order``'s positions,
@@ -427,7 +672,7 @@ class SegmentBvh:
         depth: levels of the binary tree.
     """
 
-    def __init__(self, lowers, uppers, *, leaf_size: int = LEAF_SIZE, device: str = "cpu"):
+    def __init__(self, lowers, uppers, *, leaf_size: int = LEAF_SIZE, device: str = "cpu", threads: int | None = 1):
         width = WIDTH
         if not (1 <= int(leaf_size) < LEAF_PACK):
             raise ValueError(f"leaf_size must be in [1, {LEAF_PACK - 1}], got {leaf_size!r}")
@@ -436,13 +681,13 @@ class SegmentBvh:
         if len(lowers) == 0 or lowers.shape != uppers.shape:
             raise ValueError("need at least one box, and as many lowers as uppers")
         self.width, self.leaf_size, self.device = width, int(leaf_size), device
-        self._tree = _build_binary(lowers, uppers, self.leaf_size, device)
+        self._tree = _build_binary(lowers, uppers, self.leaf_size, device, threads)
         self.order = self._tree["perm"]
         self.depth = int(self._tree["depth"].max()) + 1
         self._wide = None
+        boxes = _binary_boxes(self._tree, lowers, uppers, device)
         if GREEDY_COLLAPSE:
-            blo, bhi = _binary_boxes(self._tree, lowers[self.order], uppers[self.order])
-            wide = _collapse_greedy(self._tree, width, _half_area_np(blo, bhi))
+            wide = _collapse_greedy(self._tree, width, _half_area_np(boxes[0].numpy(), boxes[1].numpy()), device)
             if (width - 1) * wide["depth"] + 1 <= STACK:  # (a wide node pushes at most width - 1 more)
                 self._wide = wide
         if self._wide is None:
@@ -459,9 +704,10 @@ class SegmentBvh:
         self._ref = ref.reshape(-1).astype(np.int32)
         self.nodes = BvhNodes()
         self.nodes.ref = wp.array(self._ref.reshape(-1, WIDTH), dtype=NodeRefs, device=device)
-        self.nodes.box = wp.zeros(len(self._ref) // WIDTH, dtype=NodeBoxes, device=device)
-        self.nodes.pbox = wp.zeros(len(lowers), dtype=PrimBox, device=device)
-        self.refit(lowers, uppers)
+        self.nodes.box = wp.empty(len(self._ref) // WIDTH, dtype=NodeBoxes, device=device)
+        self.nodes.pbox = wp.empty(len(lowers), dtype=PrimBox, device=device)
+        self._entries = wp.array(w["entries"].astype(np.int32), dtype=wp.int32, device=device)
+        self._write_boxes(*boxes, lowers, uppers)
 
     @property
     def num_nodes(self) -> int:
@@ -469,16 +715,49 @@ class SegmentBvh:
 
     def refit(self, lowers, uppers) -> None:
         """New boxes ``(C, 3)`` (in the caller's primitive order), same topology: node boxes are
-        recomputed bottom-up, deepest level first."""
-        lowers = np.asarray(lowers, np.float64).reshape(-1, 3)[self.order]
-        uppers = np.asarray(uppers, np.float64).reshape(-1, 3)[self.order]
-        lo, hi = _binary_boxes(self._tree, lowers, uppers)
-        e = self._wide["entries"].reshape(-1)
-        elo = np.where((e < 0)[:, None], np.inf, lo[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
-        ehi = np.where((e < 0)[:, None], -np.inf, hi[np.maximum(e, 0)]).astype(np.float32).reshape(-1, WIDTH, 3)
-        rows = np.concatenate([elo.transpose(0, 2, 1), ehi.transpose(0, 2, 1)], 1)  # (nodes, 6, WIDTH)
-        self.nodes.box.assign(rows.reshape(-1, 6 * WIDTH))
-        self.nodes.pbox.assign(np.concatenate([lowers, uppers], 1).astype(np.float32))
+        recomputed bottom-up (:func:`_binary_boxes`)."""
+        lowers = np.asarray(lowers, np.float64).reshape(-1, 3)
+        uppers = np.asarray(uppers, np.float64).reshape(-1, 3)
+        self._write_boxes(*_binary_boxes(self._tree, lowers, uppers, self.device), lowers, uppers)
+
+    def _write_boxes(self, lo: wp.array, hi: wp.array, lowers: np.ndarray, uppers: np.ndarray) -> None:
+        """The wide nodes' rows from the binary boxes ``lo, hi`` and the primitives' own boxes, in
+        float32 (:func:`node_rows_kernel`; the same values as NumPy's rows, which cost 5-6 ms of
+        the city's build)."""
+        wp.launch(node_rows_kernel, dim=len(self.nodes.box), inputs=[self._entries, lo, hi], outputs=[self.nodes.box],
+                  device=self.device)
+        wp.launch(prim_boxes_kernel, dim=len(self.nodes.pbox), inputs=[_tree_arrays(self._tree, self.device)[4],
+                  wp.array(lowers, dtype=wp.vec3d, device=self.device), wp.array(uppers, dtype=wp.vec3d,
+                  device=self.device)], outputs=[self.nodes.pbox], device=self.device)
+
+
+@wp.kernel(enable_backward=False)
+def node_rows_kernel(entries: wp.array2d[wp.int32], lo: wp.array[wp.vec3d], hi: wp.array[wp.vec3d],
+                     box: wp.array[NodeBoxes]):
+    """A wide node's row (:class:`BvhNodes`) from its entries' binary boxes, rounded to float32; an
+    unused entry's box inverted."""
+    i = wp.tid()
+    row = NodeBoxes()
+    for k in range(wp.static(WIDTH)):
+        e = entries[i, k]
+        for a in range(3):
+            row[a * WIDTH + k] = wp.inf
+            row[(a + 3) * WIDTH + k] = -wp.inf
+            if e >= 0:
+                row[a * WIDTH + k] = wp.float32(lo[e][a])
+                row[(a + 3) * WIDTH + k] = wp.float32(hi[e][a])
+    box[i] = row
+
+
+@wp.kernel(enable_backward=False)
+def prim_boxes_kernel(order: wp.array[wp.int32], lowers: wp.array[wp.vec3d], uppers: wp.array[wp.vec3d],
+                      pbox: wp.array[PrimBox]):
+    """Each BVH position's primitive box, rounded to float32."""
+    i = wp.tid()
+    a = lowers[order[i]]
+    b = uppers[order[i]]
+    pbox[i] = PrimBox(wp.float32(a[0]), wp.float32(a[1]), wp.float32(a[2]), wp.float32(b[0]), wp.float32(b[1]),
+                      wp.float32(b[2]))
 
 
 @wp.func

@@ -423,29 +423,37 @@ _KERNELS = {
 class _Casters:
     """The casters as the kernels read them. With a BVH (``bvh.SegmentBvh`` over the casters' boxes,
     padded by ``1e-6 * scene.scale``): ``verts`` ``(3C,)``, ``normals`` and ``depth`` permuted into
-    BVH order, so that a leaf's casters lie together and the BVH's indices address them directly.
-    Without (the oracle): the scene's device table as it is."""
+    BVH order, so that a leaf's casters lie together and the BVH's indices address them directly;
+    ``threads`` build it (its levels over CPU threads; the same tree at any count). Without (the
+    oracle): the scene's device table as it is."""
 
-    def __init__(self, scene: Scene, device: str, *, with_bvh: bool):
-        table = scene.device_casters(device)
-        self.count, self.verts, self.normals, self.depth = table.count, table.verts, table.normals, table.depth
+    def __init__(self, scene: Scene, device: str, *, with_bvh: bool, threads: int | None = 1):
         self.bvh = None
         self.device = device
-        if with_bvh and self.count:
-            verts, normals = scene.caster_table()
-            lowers, uppers = self._boxes(verts, scene.scale)
-            self.bvh = SegmentBvh(lowers, uppers, device=device)
-            order = self.bvh.order
-            self.verts = wp.array(verts[order].reshape(-1, 3), dtype=wp.vec3, device=device)
-            self.normals = wp.array(normals[order], dtype=wp.vec3, device=device)
-            if scene.opacity is not None:
-                self.depth = wp.array(table.depth.numpy()[order], dtype=wp.int64, device=device)
+        verts, normals = scene.caster_table()
+        if not (with_bvh and len(normals)):
+            table = scene.device_casters(device)
+            self.count, self.verts, self.normals, self.depth = table.count, table.verts, table.normals, table.depth
+            return
+        # the permuted rows straight from the table: the scene's unpermuted device copy is not made
+        self.count = len(normals)
+        lowers, uppers = self._boxes(verts, scene.scale)
+        self.bvh = SegmentBvh(lowers, uppers, device=device, threads=threads)
+        order = self.bvh.order
+        self.verts = wp.array(verts[order].reshape(-1, 3), dtype=wp.vec3, device=device)
+        self.normals = wp.array(normals[order], dtype=wp.vec3, device=device)
+        depth = scene.optical_depth_fixed()
+        depth = depth[scene.caster_ids()][order] if depth is not None else np.zeros(1, np.int64)
+        self.depth = wp.array(depth, dtype=wp.int64, device=device)
 
     @staticmethod
     def _boxes(verts: np.ndarray, scale: float) -> tuple[np.ndarray, np.ndarray]:
-        corners = verts.astype(np.float64)
+        # the three corners' min and max as two elementwise passes, then in float64 (exact, so the
+        # same values): a min and max over axis 1 of the (C, 3, 3) table in float64 took 6-7 ms at 35k
         pad = 1e-6 * scale
-        return corners.min(axis=1) - pad, corners.max(axis=1) + pad
+        lo = np.minimum(np.minimum(verts[:, 0], verts[:, 1]), verts[:, 2]).astype(np.float64)
+        hi = np.maximum(np.maximum(verts[:, 0], verts[:, 1]), verts[:, 2]).astype(np.float64)
+        return lo - pad, hi + pad
 
     def refit(self, scene: Scene) -> None:
         """Moved vertices, same triangles (``ShadowPipeline``): the rows updated in place, the BVH refitted."""
@@ -562,7 +570,7 @@ def _run(
 
     t0 = time.perf_counter()
     key = ("raycast casters", device, not brute_force)
-    geo = scene.device_cache(key, lambda: _Casters(scene, device, with_bvh=not brute_force))
+    geo = scene.device_cache(key, lambda: _Casters(scene, device, with_bvh=not brute_force, threads=threads))
     timings["build"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
