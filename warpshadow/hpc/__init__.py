@@ -121,7 +121,7 @@ cannot hold those should cut the receivers into batches.
 Where it is slow: many small triangles under a large light. A triangle's penumbra then covers
 many receivers while it blocks few of their samples, and the work per triangle (the nodes in its
 penumbra, and a few sample descents at each) does not shrink with the receivers; clusters share
-only the upper levels of the descent (see the README's dense rows). The receiver-by-receiver cast
+only the upper levels of the descent (see the HPC section of docs/benchmark_history.md). The receiver-by-receiver cast
 cuts the bunny's node visits a triangle 256 -> 94 (1.4x faster), but where the penumbra of a
 triangle covers hundreds of receivers that it blocks for almost no sample (the blobs, the spheres:
 250-1,800 receivers a triangle) each receiver costs more than the volumes' descent. There the few

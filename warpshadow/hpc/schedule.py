@@ -3,7 +3,7 @@
 Why: a barrier after each chunk (every unit casts chunk ``k`` before any casts ``k + 1``) left one
 thread idle while the other finished the chunk's heaviest unit, and the set-up of the next chunk
 (NumPy and one kernel) ran on one thread while the other waited: two threads gave 1.46-1.90x on
-the bench rows (1.60-1.92x now, the README's HPC section). Here a unit goes on to its next chunk as soon as it is done with one, and a free
+the bench rows (1.60-1.92x now, the HPC section of docs/benchmark_history.md). Here a unit goes on to its next chunk as soon as it is done with one, and a free
 thread sets up a chunk while the others cast; only ``window`` chunks are read and not yet cast by
 every unit, so memory still does not grow with the number of triangles.
 
