@@ -625,16 +625,22 @@ def test_crowded_soup_where_starts_below_a_covered_node_once_lost_shadow():
     assert 0.2 < ref.visibility.mean() < 0.9
 
 
+def _quads_over_crowd(rng, quads, casters, side):
+    """``quads`` large quads that cover whole nodes, ``casters`` small ones around and below them
+    (whose rasterizations start deep in the units), over a ground grid of ``side^2`` receivers."""
+    big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
+           for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.5), (1.5, 1.5, 1.6, 1.6), (quads, 4))]
+    small = _scatter(rng, casters, (-3.0, 0.2, -3.0), (3.0, 2.0, 3.0), 0.08)
+    scene = ws.Scene.from_arrays(*merge(*big, small, _ground_grid(4, 4.0)))
+    g = np.linspace(-3.5, 3.5, side) + 0.0013
+    return scene, ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+
+
 @pytest.mark.parametrize("leaf_size", [1, 4, 32])
 def test_crowds_under_large_occluders_with_small_leaves(rng, leaf_size):
     """Large quads that cover whole nodes, met in every order with many small casters around and
     below them (whose rasterizations start deep in the units), over a dense ground grid."""
-    big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
-           for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.5), (1.5, 1.5, 1.6, 1.6), (6, 4))]
-    small = _scatter(rng, 3000, (-3.0, 0.2, -3.0), (3.0, 2.0, 3.0), 0.08)
-    scene = ws.Scene.from_arrays(*merge(*big, small, _ground_grid(4, 4.0)))
-    g = np.linspace(-3.5, 3.5, 220) + 0.0013
-    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    scene, rec = _quads_over_crowd(rng, 6, 3000, 220)
     for light in (ws.PointLight(position=(0.3, 5.0, -0.2)), HARD_LIGHTS["directional"]):
         res, ref = check(scene, rec, light, oracle=False, config=AfsmConfig(leaf_size=leaf_size))
         assert 0.2 < ref.visibility.mean() < 0.95
@@ -649,12 +655,7 @@ def test_node_shadow_counts_are_the_shadowed_receivers_below(rng, monkeypatch):
     it. Large quads covering whole nodes and small casters around them, at two leaf sizes."""
     from warpshadow.afsm import method
 
-    big = [quad([(x0, y, z0), (x0, y, z0 + w), (x0 + w, y, z0 + w), (x0 + w, y, z0)])
-           for x0, z0, y, w in rng.uniform((-2.5, -2.5, 0.6, 0.5), (1.5, 1.5, 1.6, 1.6), (4, 4))]
-    small = _scatter(rng, 1500, (-3.0, 0.2, -3.0), (3.0, 2.0, 3.0), 0.08)
-    scene = ws.Scene.from_arrays(*merge(*big, small, _ground_grid(4, 4.0)))
-    g = np.linspace(-3.5, 3.5, 120) + 0.0013
-    rec = ws.Receivers.from_points(np.stack(np.meshgrid(g, [1e-3], g - 0.0007), -1).reshape(-1, 3))
+    scene, rec = _quads_over_crowd(rng, 4, 1500, 120)
     seen = {}
     new_state, bin_casters = method._new_state, method._bin_casters
 

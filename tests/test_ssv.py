@@ -585,7 +585,8 @@ def test_shaft_cull_keeps_every_edge_a_receiver_keeps(sphere_scene, light):
     assert np.array_equal(on.blocked_bits, ref.blocked_bits) and np.array_equal(off.blocked_bits, ref.blocked_bits)
     assert on.counters["ssv/silhouette edges"] == off.counters["ssv/silhouette edges"] > 0
     # M = 64: an edge's samples go straight, no boxes (simd.edge_direct)
-    assert on.counters["ssv/box tests"] == 0 and on.counters["ssv/sample tests"] <= 64 * on.counters["ssv/silhouette edges"]
+    assert on.counters["ssv/box tests"] == 0
+    assert on.counters["ssv/sample tests"] <= 64 * on.counters["ssv/silhouette edges"]
 
 
 def test_isolated_triangles_are_marked_and_taken_whole(soup_scene, sphere_scene):
@@ -836,6 +837,38 @@ _edge_simd = make_over_samples(False, simd=True, direct=False)  # simd.edge_walk
 _edge_scalar = make_over_samples(False, simd=False)
 
 
+@wp.func
+def _trial_tie(inp: SsvInputs, samples: wp.array[wp.vec3], p: wp.vec3d, pl: wp.mat33d, kind: int, b: int, k: int,
+               terms: int) -> wp.float64:
+    """The tie of a walk-against-scalar trial: ``kind`` 0 a tiny one; 1 / 2 the least ``v - w`` / the
+    greatest ``-(v + w)`` over the planes of box ``b`` as cone_box computes them (the box sits exactly
+    on the inside / outside margin); 3 sample ``b``'s value at plane ``k`` (a decision exactly on a
+    computed value), by Warp's dot as an edge's region computes it (``terms`` 0) or products and
+    sums apart as cone_sample writes a whole triangle's (1)."""
+    tie = wp.float64(1.0e-30)
+    cen = inp.box_c[b] - p
+    ext = inp.box_h[b]
+    inner = wp.float64(1.0e300)
+    outer = wp.float64(-1.0e300)
+    for q in range(3):
+        v = pl[q, 0] * cen[0] + pl[q, 1] * cen[1] + pl[q, 2] * cen[2]
+        w = wp.abs(pl[q, 0]) * ext[0] + wp.abs(pl[q, 1]) * ext[1] + wp.abs(pl[q, 2]) * ext[2]
+        inner = wp.min(inner, v - w)
+        outer = wp.max(outer, -(v + w))
+    if kind == 1:
+        tie = wp.abs(inner)
+    elif kind == 2:
+        tie = wp.abs(outer)
+    elif kind == 3:
+        s = samples[b % samples.shape[0]]
+        d = wp.vec3d(wp.float64(s[0]), wp.float64(s[1]), wp.float64(s[2])) - p
+        if terms != 0:
+            tie = wp.abs(pl[k, 0] * d[0] + pl[k, 1] * d[1] + pl[k, 2] * d[2])
+        else:
+            tie = wp.abs(wp.dot(wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2]), d))
+    return tie
+
+
 @wp.kernel(enable_backward=False)
 def _walk_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.vec3d], cones: wp.array[wp.mat33d],
                     pick: wp.array2d[wp.int32], scratch: wp.array2d[wp.int32], out: wp.array[wp.vec3i]):
@@ -848,25 +881,7 @@ def _walk_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.
     p = ps[i]
     pl = cones[i]
     k = pick[i, 2]
-    tie = wp.float64(1.0e-30)
-    b = pick[i, 1]
-    cen = inp.box_c[b] - p
-    ext = inp.box_h[b]
-    inner = wp.float64(1.0e300)  # the box's least v - w and greatest -(v + w) over the planes
-    outer = wp.float64(-1.0e300)
-    for q in range(3):
-        v = pl[q, 0] * cen[0] + pl[q, 1] * cen[1] + pl[q, 2] * cen[2]
-        w = wp.abs(pl[q, 0]) * ext[0] + wp.abs(pl[q, 1]) * ext[1] + wp.abs(pl[q, 2]) * ext[2]
-        inner = wp.min(inner, v - w)
-        outer = wp.max(outer, -(v + w))
-    if pick[i, 0] == 1:
-        tie = wp.abs(inner)
-    elif pick[i, 0] == 2:
-        tie = wp.abs(outer)
-    elif pick[i, 0] == 3:
-        s = samples[pick[i, 1] % samples.shape[0]]
-        d = wp.vec3d(wp.float64(s[0]), wp.float64(s[1]), wp.float64(s[2])) - p
-        tie = wp.abs(wp.dot(wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2]), d))
+    tie = _trial_tie(inp, samples, p, pl, pick[i, 0], pick[i, 1], k, 0)
     inside = pick[i, 3]
     out[2 * i] = _edge_simd(p, pl, inside, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
                             inp.off16, inp.off4, scratch, 2 * i, 0)
@@ -934,38 +949,18 @@ def _unit_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.
     p = ps[i]
     pl = unit_cone(p, tris[i, 0], tris[i, 1], tris[i, 2])
     k = pick[i, 2]
-    tie = wp.float64(1.0e-30)
-    b = pick[i, 1]
-    cen = inp.box_c[b] - p
-    ext = inp.box_h[b]
-    inner = wp.float64(1.0e300)  # the box's least v - w and greatest -(v + w) over the planes
-    outer = wp.float64(-1.0e300)
-    for q in range(3):
-        v = pl[q, 0] * cen[0] + pl[q, 1] * cen[1] + pl[q, 2] * cen[2]
-        w = wp.abs(pl[q, 0]) * ext[0] + wp.abs(pl[q, 1]) * ext[1] + wp.abs(pl[q, 2]) * ext[2]
-        inner = wp.min(inner, v - w)
-        outer = wp.max(outer, -(v + w))
-    if pick[i, 0] == 1:
-        tie = wp.abs(inner)
-    elif pick[i, 0] == 2:
-        tie = wp.abs(outer)
-    elif pick[i, 0] == 3:
-        s = samples[pick[i, 1] % samples.shape[0]]
-        d = wp.vec3d(wp.float64(s[0]), wp.float64(s[1]), wp.float64(s[2])) - p
-        tie = wp.abs(pl[k, 0] * d[0] + pl[k, 1] * d[1] + pl[k, 2] * d[2])
+    tie = _trial_tie(inp, samples, p, pl, pick[i, 0], pick[i, 1], k, 1)
     out[2 * i] = _unit_simd(p, pl, 1, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
                             inp.off16, inp.off4, scratch, 2 * i, 1)
     out[2 * i + 1] = _unit_scalar(p, pl, 1, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
                                   inp.off16, inp.off4, scratch, 2 * i + 1, 1)
 
 
-@pytest.mark.parametrize("m", [64, 256, 320])
-def test_unit_walk_marks_as_the_scalar_walk(m):
-    """simd.unit_walk (a whole triangle's cone: runs of 64, 16 and 4 in vectors, then the straddled
-    runs' samples) against the scalar walk of regions.make_over_samples, bit for bit: flags, tie
-    flag, box and sample counts. Triangles of every size between a receiver and a rect light,
-    flags already set on samples and runs (earlier triangles), ties exactly on computed values."""
-    rng = np.random.default_rng(100 + m)
+def _random_cones(rng, m, *, flagged, marks):
+    """Inputs of the cone-walk tests: ``m`` samples of a rect light, 2,000 triangles between random
+    receivers and the light (small to larger than the light), each trial's pick (kind, run, edge and,
+    with ``marks``, a mark) and its scratch row: counts drawn from a few values and, with
+    ``flagged``, flags already set on samples and runs (earlier triangles)."""
     light = ws.RectLight(center=(0.0, 0.0, 3.0), normal=(0.0, 0.0, -1.0), u_axis=(1.0, 0.0, 0.0), width=2.0,
                          height=1.5)
     pts = light.sample_points(m, seed=2)
@@ -979,14 +974,28 @@ def test_unit_walk_marks_as_the_scalar_walk(m):
     size = rng.choice([0.05, 0.3, 1.0, 3.0], (trials, 1, 1))
     corners = centre[:, None] + size * rng.normal(size=(trials, 3, 3)) * [1, 1, 0]
     tris = ps[:, None] + t * (corners - ps[:, None])
-    pick = np.column_stack([rng.choice(4, trials, p=[0.5, 0.15, 0.15, 0.2]), rng.integers(0, nb, trials),
-                            rng.integers(0, 3, trials)]).astype(np.int32)
+    cols = [rng.choice(4, trials, p=[0.5, 0.15, 0.15, 0.2]), rng.integers(0, nb, trials), rng.integers(0, 3, trials)]
+    if marks:
+        cols.append(rng.choice([-2, -1, 1, 3], trials))
+    pick = np.column_stack(cols).astype(np.int32)
     width = 2 * (m + nb)
     init = np.zeros((trials, width), np.int32)
-    dense = rng.choice([0.0, 0.3, 0.9], (trials, 1))
-    init[:, m + nb:2 * m + nb] = rng.random((trials, m)) < dense
-    init[:, 2 * m + nb:] = rng.random((trials, nb)) < dense * 0.2
+    if flagged:
+        dense = rng.choice([0.0, 0.3, 0.9], (trials, 1))
+        init[:, m + nb:2 * m + nb] = rng.random((trials, m)) < dense
+        init[:, 2 * m + nb:] = rng.random((trials, nb)) < dense * 0.2
     init[:, :m + nb] = rng.integers(-3, 3, (trials, m + nb))
+    return inp, pts, nb, trials, ps, tris, pick, width, init
+
+
+@pytest.mark.parametrize("m", [64, 256, 320])
+def test_unit_walk_marks_as_the_scalar_walk(m):
+    """simd.unit_walk (a whole triangle's cone: runs of 64, 16 and 4 in vectors, then the straddled
+    runs' samples) against the scalar walk of regions.make_over_samples, bit for bit: flags, tie
+    flag, box and sample counts. Triangles of every size between a receiver and a rect light,
+    flags already set on samples and runs (earlier triangles), ties exactly on computed values."""
+    rng = np.random.default_rng(100 + m)
+    inp, pts, nb, trials, ps, tris, pick, width, init = _random_cones(rng, m, flagged=True, marks=False)
     scratch = wp.array(np.repeat(init, 2, axis=0), dtype=wp.int32)
     out = wp.zeros(2 * trials, dtype=wp.vec3i)
     wp.launch(_unit_vs_scalar, dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
@@ -1081,28 +1090,7 @@ def _direct_kernel(mark: bool):
                                      wp.normalize(wp.cross(tris[i, 1] - p, tris[i, 2] - p)),
                                      wp.normalize(wp.cross(tris[i, 2] - p, tris[i, 0] - p)))
         k = pick[i, 2]
-        tie = wp.float64(1.0e-30)
-        b = pick[i, 1]
-        cen = inp.box_c[b] - p
-        ext = inp.box_h[b]
-        inner = wp.float64(1.0e300)
-        outer = wp.float64(-1.0e300)
-        for q in range(3):
-            v = pl[q, 0] * cen[0] + pl[q, 1] * cen[1] + pl[q, 2] * cen[2]
-            w = wp.abs(pl[q, 0]) * ext[0] + wp.abs(pl[q, 1]) * ext[1] + wp.abs(pl[q, 2]) * ext[2]
-            inner = wp.min(inner, v - w)
-            outer = wp.max(outer, -(v + w))
-        if pick[i, 0] == 1:
-            tie = wp.abs(inner)
-        elif pick[i, 0] == 2:
-            tie = wp.abs(outer)
-        elif pick[i, 0] == 3:
-            s = samples[pick[i, 1] % samples.shape[0]]
-            d = wp.vec3d(wp.float64(s[0]), wp.float64(s[1]), wp.float64(s[2])) - p
-            if wp.static(mark):
-                tie = wp.abs(pl[k, 0] * d[0] + pl[k, 1] * d[1] + pl[k, 2] * d[2])
-            else:
-                tie = wp.abs(wp.dot(wp.vec3d(pl[k, 0], pl[k, 1], pl[k, 2]), d))
+        tie = _trial_tie(inp, samples, p, pl, pick[i, 0], pick[i, 1], k, wp.static(1 if mark else 0))
         out[2 * i] = first(p, pl, pick[i, 3], tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
                            inp.off16, inp.off4, scratch, 2 * i, flagged)
         out[2 * i + 1] = second(p, pl, pick[i, 3], tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
@@ -1124,33 +1112,12 @@ def test_direct_walk_decides_as_the_scalar_walk(mark, m, flagged):
     rect light, flags already set (earlier triangles), ties exactly on computed box and sample
     values, M with a short last run of 16 (40) or of 64 (200)."""
     rng = np.random.default_rng(200 + m + 7 * mark + flagged)
-    light = ws.RectLight(center=(0.0, 0.0, 3.0), normal=(0.0, 0.0, -1.0), u_axis=(1.0, 0.0, 0.0), width=2.0,
-                         height=1.5)
-    pts = light.sample_points(m, seed=2)
-    inp = SsvInputs()
-    sample_inputs(inp, pts)
-    nb = inp.box_c.shape[0]
-    trials = 2000
-    ps = np.column_stack([rng.uniform(-1.5, 1.5, trials), rng.uniform(-1.5, 1.5, trials), rng.uniform(-1, 0.5, trials)])
-    t = rng.uniform(0.2, 0.9, (trials, 1, 1))
-    centre = np.column_stack([rng.uniform(-1.3, 1.3, trials), rng.uniform(-1, 1, trials), np.full(trials, 3.0)])
-    size = rng.choice([0.05, 0.3, 1.0, 3.0], (trials, 1, 1))
-    corners = centre[:, None] + size * rng.normal(size=(trials, 3, 3)) * [1, 1, 0]
-    tris = ps[:, None] + t * (corners - ps[:, None])
-    pick = np.column_stack([rng.choice(4, trials, p=[0.5, 0.15, 0.15, 0.2]), rng.integers(0, nb, trials),
-                            rng.integers(0, 3, trials), rng.choice([-2, -1, 1, 3], trials)]).astype(np.int32)
-    width = 2 * (m + nb)
-    init = np.zeros((trials, width), np.int32)
-    if flagged:
-        dense = rng.choice([0.0, 0.3, 0.9], (trials, 1))
-        init[:, m + nb:2 * m + nb] = rng.random((trials, m)) < dense
-        init[:, 2 * m + nb:] = rng.random((trials, nb)) < dense * 0.2
-    init[:, :m + nb] = rng.integers(-3, 3, (trials, m + nb))
+    inp, pts, nb, trials, ps, tris, pick, width, init = _random_cones(rng, m, flagged=flagged, marks=True)
     scratch = wp.array(np.repeat(init, 2, axis=0), dtype=wp.int32)
     out = wp.zeros(2 * trials, dtype=wp.vec3i)
-    wp.launch(_direct_kernels[mark], dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
-                                                         wp.array(tris, dtype=wp.vec3d), wp.array(pick), flagged, scratch,
-                                                         out], device="cpu")
+    wp.launch(_direct_kernels[mark], dim=trials,
+              inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d), wp.array(tris, dtype=wp.vec3d),
+                      wp.array(pick), flagged, scratch, out], device="cpu")
     s, o = scratch.numpy(), out.numpy()
     assert np.array_equal(o[0::2, 0], o[1::2, 0])
     tied = o[1::2, 0]

@@ -149,6 +149,48 @@ def _box_runs16(base: str) -> str:
 """.replace("@", base)
 
 
+#: C++ of the walks' set-up: the region's three planes ``pl`` as ``P``, their absolute values ``A``
+#: (a box's half extent along a plane's normal), and ``ntie``.
+_PLANES = """    double P[3][3], A[3][3];
+    for (int k = 0; k < 3; ++k)
+        for (int j = 0; j < 3; ++j) {
+            P[k][j] = pl.data[k][j];
+            A[k][j] = fabs(pl.data[k][j]);
+        }
+    const double ntie = -tie;
+"""
+
+
+#: C++ loading samples ``lo .. lo + 15`` (coordinates ``sx`` by column, ``m`` a column) as their
+#: offsets ``dx, dy, dz`` from the receiver ``p``, 16 lanes.
+_LOAD16 = """                dv x, y, z;
+                __builtin_memcpy(&x, sx + lo, 128);
+                __builtin_memcpy(&y, sx + m + lo, 128);
+                __builtin_memcpy(&z, sx + 2 * m + lo, 128);
+                dv dx = x - p[0], dy = y - p[1], dz = z - p[2];
+"""
+
+
+def _box3(b: str) -> str:
+    """C++ testing one box of sample runs (centre ``bx``, half size ``hx``, by column, index ``b``)
+    against the three planes ``P`` (their absolute values ``A``) at ``tie``, the statements in the
+    scalar walk's order, under the caller's ``fp contract(off)``: ``out`` where a plane has the box
+    outside, ``left`` the planes it straddles. The region walk's runs of 64 and the direct walks'
+    both use it."""
+    return """const double cx = bx[$] - p[0], cy = bx[nb + $] - p[1], cz = bx[2 * nb + $] - p[2];
+const double ex = hx[$], ey = hx[nb + $], ez = hx[2 * nb + $];
+int out = 0, left = 7;
+for (int k = 0; k < 3; ++k) {
+    double t0 = P[k][0] * cx; double t1 = P[k][1] * cy; double t2 = P[k][2] * cz;
+    double v = t0 + t1; v = v + t2;
+    double u0 = A[k][0] * ex; double u1 = A[k][1] * ey; double u2 = A[k][2] * ez;
+    double w = u0 + u1; w = w + u2;
+    out |= (v + w) < ntie;
+    left &= ~((int)((v - w) > tie) << k);
+}
+""".replace("$", b)
+
+
 _WALK = """
 #if defined(__CUDA_ARCH__)
     return wp::vec3i(-1, 0, 0);
@@ -165,14 +207,7 @@ _WALK = """
     const bool dense = scratch.strides[1] == 4;
     int* cnt = &wp::index(scratch, row, 0);
     const int cs = scratch.strides[1] / 4;
-    double P[3][3], A[3][3];
-    for (int k = 0; k < 3; ++k)
-        for (int j = 0; j < 3; ++j) {
-            P[k][j] = pl.data[k][j];
-            A[k][j] = fabs(pl.data[k][j]);
-        }
-    const double ntie = -tie;
-    int nbox = 0, nsam = 0;
+""" + _PLANES + """    int nbox = 0, nsam = 0;
     for (int g0 = 0; g0 < n64; g0 += 4) {
         const int ng = n64 - g0 < 4 ? n64 - g0 : 4;
         int c64[4] = {-1, -1, -1, -1};
@@ -180,18 +215,7 @@ _WALK = """
 #pragma clang fp contract(off)
             for (int l = 0; l < ng; ++l) {
                 const int b = g0 + l;
-                const double cx = bx[b] - p[0], cy = bx[nb + b] - p[1], cz = bx[2 * nb + b] - p[2];
-                const double ex = hx[b], ey = hx[nb + b], ez = hx[2 * nb + b];
-                int out = 0, left = 7;
-                for (int k = 0; k < 3; ++k) {
-                    double t0 = P[k][0] * cx; double t1 = P[k][1] * cy; double t2 = P[k][2] * cz;
-                    double v = t0 + t1; v = v + t2;
-                    double u0 = A[k][0] * ex; double u1 = A[k][1] * ey; double u2 = A[k][2] * ez;
-                    double w = u0 + u1; w = w + u2;
-                    out |= (v + w) < ntie;
-                    left &= ~((int)((v - w) > tie) << k);
-                }
-                c64[l] = out ? -1 : left;
+""" + _box3("b") + """                c64[l] = out ? -1 : left;
             }
         }
         for (int l = 0; l < ng; ++l)
@@ -239,12 +263,7 @@ _WALK = """
             }
             int tied = 0;
             if (hi - lo == 16) {
-                dv x, y, z;
-                __builtin_memcpy(&x, sx + lo, 128);
-                __builtin_memcpy(&y, sx + m + lo, 128);
-                __builtin_memcpy(&z, sx + 2 * m + lo, 128);
-                dv dx = x - p[0], dy = y - p[1], dz = z - p[2];
-                dv v;
+""" + _LOAD16 + """                dv v;
                 if (one) {
                     v = P[k1][0] * dx + P[k1][1] * dy + P[k1][2] * dz;
                 } else {
@@ -329,31 +348,13 @@ _UNIT = """
     const double* hx = (const double*)wp::address(hxyz, 0);
     const double* sx = (const double*)wp::address(sxyz, 0);
     int* f = &wp::index(scratch, row, fl);  // flags: samples, then boxes
-    double P[3][3], A[3][3];
-    for (int k = 0; k < 3; ++k)
-        for (int j = 0; j < 3; ++j) {
-            P[k][j] = pl.data[k][j];
-            A[k][j] = fabs(pl.data[k][j]);
-        }
-    const double ntie = -tie;
-    const iv bit = {1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768};
+""" + _PLANES + """    const iv bit = {1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768};
     int nbox = 0, nsam = 0;
     for (int g = 0; g < n64; ++g) {
         if (f[m + g] != 0) continue;
         int c64;
         {
-            const double cx = bx[g] - p[0], cy = bx[nb + g] - p[1], cz = bx[2 * nb + g] - p[2];
-            const double ex = hx[g], ey = hx[nb + g], ez = hx[2 * nb + g];
-            int out = 0, left = 7;
-            for (int k = 0; k < 3; ++k) {
-                double t0 = P[k][0] * cx; double t1 = P[k][1] * cy; double t2 = P[k][2] * cz;
-                double v = t0 + t1; v = v + t2;
-                double u0 = A[k][0] * ex; double u1 = A[k][1] * ey; double u2 = A[k][2] * ez;
-                double w = u0 + u1; w = w + u2;
-                out |= (v + w) < ntie;
-                left &= ~((int)((v - w) > tie) << k);
-            }
-            c64 = out ? -1 : left;
+""" + _box3("g") + """            c64 = out ? -1 : left;
         }
         const int before = nbox;
         nbox += 1;
@@ -419,12 +420,7 @@ _UNIT = """
             iv fs;
             __builtin_memcpy(&fs, f + lo, 64);
             const unsigned ts = srx & __builtin_bit_cast(unsigned short, __builtin_convertvector(fs == 0, bv));
-            dv x, y, z;
-            __builtin_memcpy(&x, sx + lo, 128);
-            __builtin_memcpy(&y, sx + m + lo, 128);
-            __builtin_memcpy(&z, sx + 2 * m + lo, 128);
-            dv dx = x - p[0], dy = y - p[1], dz = z - p[2];
-            iv out = 0, near_ = 0;
+""" + _LOAD16 + """            iv out = 0, near_ = 0;
             for (int k = 0; k < 3; ++k) {
                 dv t0 = P[k][0] * dx; dv t1 = P[k][1] * dy; dv t2 = P[k][2] * dz;
                 dv v = t0 + t1; v = v + t2;
@@ -855,7 +851,7 @@ def _direct(mark: bool) -> str:
                 dv vk = t0 + t1; vk = vk + t2;""" if mark else """
                 dv vk = P[k][0] * dx + P[k][1] * dy + P[k][2] * dz;"""
     svalue = value.replace("dv ", "double ")
-    return """
+    return ("""
 #if defined(__CUDA_ARCH__)
     return wp::vec3i(-1, 0, 0);
 #else
@@ -871,31 +867,13 @@ def _direct(mark: bool) -> str:
     int* cnt = &wp::index(scratch, row, 0);
     int* flg = cnt + m + nb;  // flags: samples, then boxes
     const bool fl_ = MARK || flagged != 0;
-    double P[3][3], A[3][3];
-    for (int k = 0; k < 3; ++k)
-        for (int j = 0; j < 3; ++j) {
-            P[k][j] = pl.data[k][j];
-            A[k][j] = fabs(pl.data[k][j]);
-        }
-    const double ntie = -tie;
-    int nbox = 0, nsam = 0;
+""" + _PLANES + """    int nbox = 0, nsam = 0;
     for (int g = 0; g < n64; ++g) {
         if (fl_ && flg[m + g] != 0) continue;
         if (n64 > 1) {
 #pragma clang fp contract(off)
             nbox += 1;
-            const double cx = bx[g] - p[0], cy = bx[nb + g] - p[1], cz = bx[2 * nb + g] - p[2];
-            const double ex = hx[g], ey = hx[nb + g], ez = hx[2 * nb + g];
-            int out = 0, left = 7;
-            for (int k = 0; k < 3; ++k) {
-                double t0 = P[k][0] * cx; double t1 = P[k][1] * cy; double t2 = P[k][2] * cz;
-                double v = t0 + t1; v = v + t2;
-                double u0 = A[k][0] * ex; double u1 = A[k][1] * ey; double u2 = A[k][2] * ez;
-                double w = u0 + u1; w = w + u2;
-                out |= (v + w) < ntie;
-                left &= ~((int)((v - w) > tie) << k);
-            }
-            if (out) continue;
+""" + _box3("g") + """            if (out) continue;
             if (left == 0) {
                 if (MARK) flg[m + g] = 1; else cnt[m + g] += inside;
                 continue;
@@ -908,12 +886,7 @@ def _direct(mark: bool) -> str:
             nsam += len;
             const int f16 = fl_ ? flg[m + off16 + lo / 16] : 0;
             if (len == 16) {
-                dv x, y, z;
-                __builtin_memcpy(&x, sx + lo, 128);
-                __builtin_memcpy(&y, sx + m + lo, 128);
-                __builtin_memcpy(&z, sx + 2 * m + lo, 128);
-                dv dx = x - p[0], dy = y - p[1], dz = z - p[2];
-                dv v;
+""" + _LOAD16 + """                dv v;
                 for (int k = 0; k < 3; ++k) {
 @CONTRACT@VALUE
                     if (k == 0) v = vk; else v = v < vk ? v : vk;
@@ -969,7 +942,7 @@ def _direct(mark: bool) -> str:
     }
     return wp::vec3i(0, nbox, nsam);
 #endif
-""".replace("@MARK", "1" if mark else "0").replace(
+""").replace("@MARK", "1" if mark else "0").replace(
         "@CONTRACT", "#pragma clang fp contract(off)" if mark else "").replace(
         "@SVALUE", svalue).replace("@VALUE", value)
 
