@@ -51,6 +51,11 @@ def test_caster_table_kernel_matches_numpy(case):
 
 def test_caster_table_edge_cases():
     points = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
-    _same_bits(points, np.zeros((0, 3), np.int32))  # no casters
-    _same_bits(points, np.array([[-1, 0, 1], [2, -2, 0]]))  # NumPy's negative indices (the NumPy path)
+    verts, normals = caster_table(points, np.zeros((0, 3), np.int32))  # no casters
+    assert verts.shape == (0, 3, 3) and normals.shape == (0, 3) and verts.dtype == normals.dtype == np.float32
+    negative = np.array([[-1, 0, 1], [2, -2, 0]])  # NumPy's meaning: counted from the end, as the kernel's rows
+    for got, want in zip(caster_table(points, negative), caster_table(points, negative % len(points))):
+        assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+    with pytest.raises(IndexError):  # past the end: an error, not a read beyond the points
+        caster_table(points, np.array([[0, 1, 3]], np.int32))
     _same_bits(points, np.array([[2, 1, 0], [0, 0, 0], [1, 1, 2]], np.int32))  # sorted, point, segment

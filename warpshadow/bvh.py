@@ -549,17 +549,22 @@ def _tree_arrays(tree: dict, device: str) -> list:
     return tree["_dev"]
 
 
-def _binary_boxes(tree: dict, lowers: np.ndarray, uppers: np.ndarray, device: str = "cpu") -> tuple[wp.array, wp.array]:
+def _binary_boxes(tree: dict, lowers, uppers, device: str = "cpu") -> tuple[wp.array, wp.array]:
     """Every binary node's box (``(nodes,)`` vec3d arrays ``lo, hi``) from the primitives' float64
-    boxes ``(C, 3)`` in the caller's order (``tree["perm"]`` maps BVH positions to them), bottom-up
+    boxes ``(C, 3)`` (NumPy, or vec3d arrays already on ``device``) in the caller's order (``tree["perm"]`` maps BVH positions to them), bottom-up
     in one thread (:func:`binary_boxes_kernel`). Min and max are exact, so the values are those of
     NumPy's ``reduceat`` and a pass per level, which had cost 7-9 ms of the city's build (twice)."""
     count = len(tree["left"])
     lo = wp.empty(count, dtype=wp.vec3d, device=device)
     hi = wp.empty(count, dtype=wp.vec3d, device=device)
-    wp.launch(binary_boxes_kernel, dim=1, inputs=[*_tree_arrays(tree, device), wp.array(lowers, dtype=wp.vec3d,
-              device=device), wp.array(uppers, dtype=wp.vec3d, device=device)], outputs=[lo, hi], device=device)
+    wp.launch(binary_boxes_kernel, dim=1, inputs=[*_tree_arrays(tree, device), _vec3d(lowers, device),
+              _vec3d(uppers, device)], outputs=[lo, hi], device=device)
     return lo, hi
+
+
+def _vec3d(boxes, device: str) -> wp.array:
+    """``(C, 3)`` float64 corners as a vec3d array on ``device`` (as given where it is one already)."""
+    return boxes if isinstance(boxes, wp.array) else wp.array(boxes, dtype=wp.vec3d, device=device)
 
 
 @wp.kernel(enable_backward=False)
@@ -685,6 +690,7 @@ class SegmentBvh:
         self.order = self._tree["perm"]
         self.depth = int(self._tree["depth"].max()) + 1
         self._wide = None
+        lowers, uppers = _vec3d(lowers, device), _vec3d(uppers, device)  # wrapped once: both box passes read them
         boxes = _binary_boxes(self._tree, lowers, uppers, device)
         if GREEDY_COLLAPSE:
             wide = _collapse_greedy(self._tree, width, _half_area_np(boxes[0].numpy(), boxes[1].numpy()), device)
@@ -718,17 +724,17 @@ class SegmentBvh:
         recomputed bottom-up (:func:`_binary_boxes`)."""
         lowers = np.asarray(lowers, np.float64).reshape(-1, 3)
         uppers = np.asarray(uppers, np.float64).reshape(-1, 3)
+        lowers, uppers = _vec3d(lowers, self.device), _vec3d(uppers, self.device)
         self._write_boxes(*_binary_boxes(self._tree, lowers, uppers, self.device), lowers, uppers)
 
-    def _write_boxes(self, lo: wp.array, hi: wp.array, lowers: np.ndarray, uppers: np.ndarray) -> None:
+    def _write_boxes(self, lo: wp.array, hi: wp.array, lowers: wp.array, uppers: wp.array) -> None:
         """The wide nodes' rows from the binary boxes ``lo, hi`` and the primitives' own boxes, in
         float32 (:func:`node_rows_kernel`; the same values as NumPy's rows, which cost 5-6 ms of
         the city's build)."""
         wp.launch(node_rows_kernel, dim=len(self.nodes.box), inputs=[self._entries, lo, hi], outputs=[self.nodes.box],
                   device=self.device)
         wp.launch(prim_boxes_kernel, dim=len(self.nodes.pbox), inputs=[_tree_arrays(self._tree, self.device)[4],
-                  wp.array(lowers, dtype=wp.vec3d, device=self.device), wp.array(uppers, dtype=wp.vec3d,
-                  device=self.device)], outputs=[self.nodes.pbox], device=self.device)
+                  lowers, uppers], outputs=[self.nodes.pbox], device=self.device)
 
 
 @wp.kernel(enable_backward=False)

@@ -138,10 +138,10 @@ def _vertex_less(a: wp.vec3, b: wp.vec3) -> bool:
 
 
 @wp.kernel
-def _caster_rows_kernel(base: int, points: wp.array(dtype=wp.vec3), indices: wp.array2d(dtype=wp.int32),
+def _caster_rows_kernel(points: wp.array(dtype=wp.vec3), indices: wp.array2d(dtype=wp.int32),
                         verts: wp.array(dtype=wp.vec3), normals: wp.array(dtype=wp.vec3)):
-    """Row ``base + tid`` of the caster table: gathered, sorted by the same network, its normal."""
-    t = base + wp.tid()
+    """Row ``tid`` of the caster table: gathered, sorted by the same network, its normal."""
+    t = wp.tid()
     v0 = points[indices[t, 0]]
     v1 = points[indices[t, 1]]
     v2 = points[indices[t, 2]]
@@ -177,13 +177,13 @@ def caster_table(points: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, n
     points = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
     indices = np.asarray(indices).reshape(-1, 3)
     count = len(indices)
-    if count == 0 or indices.min() < 0 or indices.max() >= 2**31:  # NumPy's negative indices
-        return caster_table_numpy(points, indices)
+    if count == 0 or indices.min() < 0 or indices.max() >= len(points):
+        return caster_table_numpy(points, indices)  # NumPy's negative indices, and its IndexError past the end
     indices = np.ascontiguousarray(indices, dtype=np.int32)
     verts = np.empty((count, 3, 3), np.float32)
     normals = np.empty((count, 3), np.float32)
     wp.launch(_caster_rows_kernel, dim=count, device="cpu",
-              inputs=[0, wp.array(points, dtype=wp.vec3, device="cpu", copy=False),
+              inputs=[wp.array(points, dtype=wp.vec3, device="cpu", copy=False),
                       wp.array(indices, dtype=wp.int32, device="cpu", copy=False)],
               outputs=[wp.array(verts.reshape(-1, 3), dtype=wp.vec3, device="cpu", copy=False),
                        wp.array(normals, dtype=wp.vec3, device="cpu", copy=False)])

@@ -442,8 +442,8 @@ class _Casters:
         order = self.bvh.order
         self.verts = wp.array(verts[order].reshape(-1, 3), dtype=wp.vec3, device=device)
         self.normals = wp.array(normals[order], dtype=wp.vec3, device=device)
-        depth = scene.optical_depth_fixed()
-        depth = depth[scene.caster_ids()][order] if depth is not None else np.zeros(1, np.int64)
+        depth = scene.caster_depth()
+        depth = depth[order] if depth is not None else np.zeros(1, np.int64)
         self.depth = wp.array(depth, dtype=wp.int64, device=device)
 
     @staticmethod

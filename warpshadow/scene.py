@@ -178,6 +178,12 @@ class Scene:
 
         return self.device_cache("caster table", build)
 
+    def caster_depth(self) -> np.ndarray | None:
+        """Each caster's fixed-point optical depth (``optical_depth_fixed`` of its triangle, in
+        :meth:`caster_ids` order), or None where the scene is opaque."""
+        depth = self.optical_depth_fixed()
+        return depth[self.caster_ids()] if depth is not None else None
+
     def device_casters(self, device: str = "cpu"):
         """The caster table and optical depths as Warp arrays on ``device``, uploaded once.
 
@@ -191,8 +197,8 @@ class Scene:
             import warp as wp
 
             verts, normals = self.caster_table()
-            depth = self.optical_depth_fixed()
-            depth = depth[self.caster_ids()] if depth is not None else np.zeros(1, np.int64)
+            depth = self.caster_depth()
+            depth = depth if depth is not None else np.zeros(1, np.int64)
             return types.SimpleNamespace(
                 verts=wp.array(verts.reshape(-1, 3), dtype=wp.vec3, device=device),
                 normals=wp.array(normals, dtype=wp.vec3, device=device),
