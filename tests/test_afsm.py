@@ -741,19 +741,18 @@ def test_kernel_kd_forest_makes_split_nodes_trees_and_work_units(rng, case):
         assert got == want
 
 
-def test_top_bit_instruction_equals_the_bit_by_bit_loop(rng):
-    """``trees._top_bit`` (count leading zeros, the split bit of a node) against the loop it
-    replaced, on every single bit, each bit with all lower ones set, and random keys of every
+def test_top_bit_instruction_equals_the_bit_length(rng):
+    """``trees._top_bit`` (count leading zeros, the split bit of a node) against Python's
+    ``bit_length``, on every single bit, each bit with all lower ones set, and random keys of every
     length: an index off by one moves every split and fails here before the forest test."""
     import warp as wp
 
-    from warpshadow.trees import _top_bit, _top_bit_loop
+    from warpshadow.trees import _top_bit
 
     @wp.kernel(enable_backward=False)
-    def top_bits(x: wp.array[wp.uint64], fast: wp.array[wp.uint64], slow: wp.array[wp.uint64]):
+    def top_bits(x: wp.array[wp.uint64], fast: wp.array[wp.uint64]):
         i = wp.tid()
         fast[i] = _top_bit(x[i])
-        slow[i] = _top_bit_loop(x[i])
 
     one = np.uint64(1)
     single = [one << np.uint64(b) for b in range(64)]
@@ -761,11 +760,9 @@ def test_top_bit_instruction_equals_the_bit_by_bit_loop(rng):
     spread = [rng.integers(1 << 61, 1 << 62, dtype=np.uint64) >> np.uint64(s) for s in range(62) for _ in range(4)]
     x = np.array(single + filled + spread, dtype=np.uint64)
     assert (x > 0).all()
-    fast, slow = (wp.empty(len(x), dtype=wp.uint64, device="cpu") for _ in range(2))
-    wp.launch(top_bits, dim=len(x), inputs=[wp.array(x, dtype=wp.uint64, device="cpu")], outputs=[fast, slow],
-              device="cpu")
+    fast = wp.empty(len(x), dtype=wp.uint64, device="cpu")
+    wp.launch(top_bits, dim=len(x), inputs=[wp.array(x, dtype=wp.uint64, device="cpu")], outputs=[fast], device="cpu")
     want = np.array([int(v).bit_length() - 1 for v in x], dtype=np.uint64)
-    assert np.array_equal(slow.numpy(), want)
     assert np.array_equal(fast.numpy(), want)
 
 

@@ -63,9 +63,9 @@ def _tree(receivers, light, origin=(0.0, 0.0, 0.0)):
 
 
 def _both(scene, frames, ortho, origin, tree, forest):
-    """Each path's status, box and edges (where bounded, as bits), near flags, unit counts and kept
-    units; and the status array."""
-    vec, _, walk, unit_of = cs._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 1)
+    """Each path's status, box and edges (where bounded, as bits), unit counts and kept units, and
+    the scalar path's near flags (the vector path reports only their count, asserted equal here)."""
+    vec, n_near, walk, unit_of = cs._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 1)
     table = scene.device_casters("cpu")
     shape = (len(frames), table.count)
     n = shape[0] * shape[1]
@@ -94,6 +94,7 @@ def _both(scene, frames, ortho, origin, tree, forest):
                     "slot_start": np.where(kept, ss.numpy().reshape(-1, cs.SLOTS), -1)})
         if nr is not None:
             near = nr.numpy()
+    assert n_near == int(near.sum())  # the near-light casters the vector path hands to the scalar one
     return out[0], out[1], near
 
 

@@ -94,15 +94,6 @@ def work_units(nodes: dict, face: np.ndarray, target: int) -> np.ndarray:
 # --- the same trees in kernels ---------------------------------------------------------------------
 
 
-@wp.func
-def _top_bit_loop(x: wp.uint64) -> wp.uint64:
-    """The index of the highest set bit of ``x > 0``, one bit at a time from the top (the
-    reference :func:`_top_bit` is tested against)."""
-    t = int(63)
-    while (x >> wp.uint64(t)) == wp.uint64(0):
-        t -= 1
-    return wp.uint64(t)
-
 
 @wp.func_native("""
 #if defined(__CUDA_ARCH__)

@@ -247,7 +247,7 @@ def _setup_caster(
     plane and not near the light cannot reach the face's receivers. Faces without receivers, and
     faces whose receivers' pyramid the caster lies beside (:func:`_outside`), are skipped before
     any projection: on the test scenes a caster reaches one or two of the six faces."""
-    n = normals[c]  # status and count come zeroed (_SKIP, no unit): only the casters that reach a face write
+    n = normals[c]  # status comes zeroed (_SKIP): only the casters that reach a face write
     if n[0] == 0.0 and n[1] == 0.0 and n[2] == 0.0:  # the predicate never blocks with a zero normal
         return
     v0 = verts[3 * c]
@@ -315,7 +315,7 @@ def setup_casters_kernel(
     first = (base + wp.tid()) * LANES
     n_casters = normals.shape[0]
     last = wp.min(first + LANES, n_casters)
-    left = wp.uint64(0xFF)
+    left = wp.uint64((1 << LANES) - 1)  # every lane to the scalar set-up, unless the vector one takes them
     if last - first == LANES:
         left = setup_lanes(first, verts, normals, frames, origin, ortho, z_near, near_radius, face_scale, face_root,
                            rect, _NOOP_EDGE, status, edges, box)
