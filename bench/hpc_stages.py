@@ -6,7 +6,8 @@ fields; ``base`` is the defaults), HPC runs on ``--threads`` threads ``--repeats
 warm-up; the median CPU seconds (``time.process_time``: the machine is shared, wall time also counts
 waits for a core) and the wall seconds are reported with the set-up, cast and resolve stages and the
 counters per triangle cast (node visits, volume tests, leaf visits, sample volumes built, predicate
-calls, receivers the receiver-by-receiver cast bounds one by one), and each thread's busy seconds
+calls, receivers the receiver-by-receiver cast bounds one by one, groups cast to their receivers
+directly, cluster volume tests), and each thread's busy seconds
 (``busy max`` / ``busy min`` in ``timings``: the set-ups and
 casts it ran; how evenly :mod:`warpshadow.hpc.schedule` spread them). ``--schedule 2``: what two
 threads would take on idle cores, estimated from a single-thread run cut into two threads' work

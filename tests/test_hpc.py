@@ -800,7 +800,7 @@ def _point_lanes_kernel():
     import warp as wp
 
     from warpshadow.geom import to_f64
-    from warpshadow.hpc.volumes import Bounds8, Index8, LightSet, Tris, point_bounds, point_bounds_lanes
+    from warpshadow.hpc.volumes import Index8, LightSet, Tris, point_bounds, point_bounds_lanes
 
     @wp.kernel(enable_backward=False)
     def pair(p: wp.array[wp.vec3], idx: wp.array2d[wp.int32], n: wp.array[wp.int32], tris: Tris, light: LightSet,

@@ -133,15 +133,13 @@ class HpcConfig:
         v = self.sample_direct
         if isinstance(v, bool) or int(v) != v or v < 0:
             raise ValueError(f"sample_direct must be an integer >= 0, got {v!r}")
-        for name in ("point_receivers", "point_candidates"):
+        for name in ("small_edge", "point_receivers", "point_candidates"):
             v = getattr(self, name)
             if isinstance(v, bool) or not (0.0 <= float(v) < float("inf")):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
         v = self.sample_cutoff
         if isinstance(v, bool) or int(v) != v or not 0 <= v <= 32:
             raise ValueError(f"sample_cutoff must be an integer in [0, 32], got {v!r}")
-        if isinstance(self.small_edge, bool) or not (0.0 <= float(self.small_edge) < float("inf")):
-            raise ValueError(f"small_edge must be a finite number >= 0, got {self.small_edge!r}")
         if not (0.0 <= float(self.low_fraction) < 1.0):
             raise ValueError(f"low_fraction must be in [0, 1), got {self.low_fraction!r}")
         if int(self.depth_cap) != self.depth_cap or not (1 <= self.depth_cap <= _STACK - 4):

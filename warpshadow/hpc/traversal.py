@@ -812,8 +812,8 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
             while nxt < span[1] and nk < 8:
                 i = nxt
                 nxt += 1
-                counts[1] += wp.int64(1)
                 if cull:
+                    counts[1] += wp.int64(1)  # a volume test only where one is made
                     p = to_f64(tree.positions[i])
                     inside = (sides & _HAS_POS) != 0 and _point_in(vp, p, m)
                     if not inside:
