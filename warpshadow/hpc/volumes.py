@@ -394,6 +394,30 @@ _BOUNDS_LOOP = """    d8 q0, q1, q2;
     }
 """
 
+#: C++ of the scalar (CUDA) branches: the bounds ``b`` (``umin, umax, vmin, vmax``, a ``double[4]``
+#: or a ``wp::vec4d``) grown by the shadow of the triangle ``x0, x1, x2`` from the point ``q`` (in
+#: the light's frame), widened by ``thick`` and ``m``: :func:`_grow_shadow_bounds`'s operations in
+#: its order. The box corners' snippet and the receivers' one both use it.
+_GROW_SCALAR = """const wp::vec3d xs[3] = {x0, x1, x2};
+for (int j = 0; j < 3; ++j) {
+    const wp::vec3d x = xs[j];
+    double inv = 1.0 / (q[2] - x[2]);
+    double f = q[2] * inv;
+    double s = fabs(x[0] - q[0]) + fabs(x[1] - q[1]);
+    s = s + fabs(x[2] - q[2]);
+    double err = thick * s;
+    err = err * inv;
+    err = err + m;
+    double pu = (x[0] - q[0]) * f;
+    pu = q[0] + pu;
+    double pv = (x[1] - q[1]) * f;
+    pv = q[1] + pv;
+    b[0] = wp::min(b[0], pu - err); b[1] = wp::max(b[1], pu + err);
+    b[2] = wp::min(b[2], pv - err); b[3] = wp::max(b[3], pv + err);
+}
+"""
+
+
 _PROJ_SNIPPET = """
 {
 #pragma clang fp contract(off)
@@ -405,24 +429,7 @@ _PROJ_SNIPPET = """
         wp::vec3d q = wp::mul(frame, wp::sub(p, origin));
         if (q[2] <= top)
             return wp::vec4d(-far, far, -far, far);
-        const wp::vec3d xs[3] = {x0, x1, x2};
-        for (int i = 0; i < 3; ++i) {
-            const wp::vec3d x = xs[i];
-            double inv = 1.0 / (q[2] - x[2]);
-            double f = q[2] * inv;
-            double s = fabs(x[0] - q[0]) + fabs(x[1] - q[1]);
-            s = s + fabs(x[2] - q[2]);
-            double err = thick * s;
-            err = err * inv;
-            err = err + m;
-            double pu = (x[0] - q[0]) * f;
-            pu = q[0] + pu;
-            double pv = (x[1] - q[1]) * f;
-            pv = q[1] + pv;
-            b[0] = wp::min(b[0], pu - err); b[1] = wp::max(b[1], pu + err);
-            b[2] = wp::min(b[2], pv - err); b[3] = wp::max(b[3], pv + err);
-        }
-    }
+""" + _GROW_SCALAR + """    }
     return b;
 #else
     typedef double d8 __attribute__((ext_vector_type(8)));
@@ -533,24 +540,7 @@ _POINTS_SNIPPET = """
         if (q[2] <= top) {
             b[0] = -far; b[1] = far; b[2] = -far; b[3] = far;
         } else {
-            const wp::vec3d xs[3] = {x0, x1, x2};
-            for (int j = 0; j < 3; ++j) {
-                const wp::vec3d x = xs[j];
-                double inv = 1.0 / (q[2] - x[2]);
-                double f = q[2] * inv;
-                double s = fabs(x[0] - q[0]) + fabs(x[1] - q[1]);
-                s = s + fabs(x[2] - q[2]);
-                double err = thick * s;
-                err = err * inv;
-                err = err + m;
-                double pu = (x[0] - q[0]) * f;
-                pu = q[0] + pu;
-                double pv = (x[1] - q[1]) * f;
-                pv = q[1] + pv;
-                b[0] = wp::min(b[0], pu - err); b[1] = wp::max(b[1], pu + err);
-                b[2] = wp::min(b[2], pv - err); b[3] = wp::max(b[3], pv + err);
-            }
-        }
+""" + _GROW_SCALAR + """        }
         out[k] = b[0]; out[8 + k] = b[1]; out[16 + k] = b[2]; out[24 + k] = b[3];
     }
     return out;
