@@ -560,10 +560,12 @@ def _compute(scene, receivers, light, name, status, decision, *, samples, seed, 
             rows = np.searchsorted(base, todo)  # (positions in ``base``: the pilot's receivers)
             session = decision.get("triangle session")
             if session is not None and session[2] is not None:  # a session over the receivers no pilot ran
-                rows = np.searchsorted(session[2], rows)
-                if not np.array_equal(session[2][rows], np.searchsorted(base, todo)):
+                pos = rows
+                rows = np.searchsorted(session[2], pos)
+                if not np.array_equal(session[2][rows], pos):
                     raise AssertionError("auto: HPC's session does not hold the receivers left to compute")
-                session = session[:2]
+            if session is not None:
+                session = session[:2]  # (the session, its receivers): what _rest_of_casters casts into
             main = _rest_of_casters(scene, sub, light, name, decision["triangle parts"], rows, samples=samples,
                                     seed=seed, threads=threads, progress=progress, session=session)
         else:

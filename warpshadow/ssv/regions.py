@@ -94,7 +94,8 @@ def make_over_samples(mark: bool, simd: bool = True, direct: bool = True):
     with plain comparisons: per-sample masks and ``wp.min``'s NaN handling (an earlier least of
     the planes, since removed) were about half of the blobs' kernel time (128 x 128 receivers, one thread,
     warm: M = 256 0.80 -> 0.53 s, M = 64 0.45 -> 0.39 s). A whole triangle's cone, small and
-    thin, keeps the boxes of 4 (16 samples straight were 29% slower on the slivers; straight only
+    thin, keeps the boxes of 4 in the scalar walk (16 samples straight were 29% slower on the
+    slivers there; see ``direct`` below for the vector walk's straight path; straight only
     where one of its planes passes, with the faster loop, was within noise: soup and slivers
     M = 256 8% faster, M = 64 5-8% slower). ``simd``: an edge's full run of 16 goes to
     :func:`.simd.run16` / :func:`.simd.run16_one` (the same values and decisions in 16-wide
@@ -110,7 +111,8 @@ def make_over_samples(mark: bool, simd: bool = True, direct: bool = True):
     (M <= 64, the 16-wide vector a quarter used): there, with it against without, integrate
     stage, blobs / bunny 128 x 128, one thread, alternated 7 times in one process, 0.212 / 0.211 s
     and 0.060 / 0.056 s. A whole
-    triangle's walk (``M`` a multiple of 64) goes to :func:`.simd.unit_walk`: a run of 64 at a
+    triangle's walk (``M`` a multiple of 64, above 256 where ``direct`` takes the rest) goes to
+    :func:`.simd.unit_walk`: a run of 64 at a
     time, its runs of 16 in a 4-wide vector, theirs of 4 in a 16-wide one, the straddled runs'
     samples 16 at a time, flags read and set as the scalar walk does (soup / slivers 64 x 64, one
     thread, CPU time, alternated 7 times in one process: M = 64 0.137 -> 0.080 s / 0.083 ->
