@@ -1155,3 +1155,36 @@ def test_hot_casts_stay_forced_inline():
     from warpshadow.hpc import traversal
     for f in (traversal.cast_group, traversal.cast_triangle, traversal._cast_frontier):
         assert f.inline_hint == "forceinline", f.key
+
+
+def test_a_cluster_frontier_longer_than_the_stack_is_cast_in_full(rng):
+    """A cluster whose frontier holds more nodes than the traversal's stack (64) is cast in parts at
+    one call site (see cast_cluster): the same bits as raycast's, and every frontier node cast. A
+    tight clump of small triangles near a large light shades the whole floor, and, smaller than
+    any node, goes down to the leaves: its triangle casts run above 64 a triangle."""
+    pts, idx = random_soup(rng, 40, spread=0.05, size=0.03)
+    scene = ws.Scene.from_arrays(*merge((pts + np.float32([0.0, 1.6, 0.0]), idx), _ground()))
+    floor = np.c_[rng.uniform(-3, 3, 1000), np.full(1000, -1.49), rng.uniform(-3, 3, 1000)]
+    rec = ws.Receivers.from_points(floor)
+    light = LIGHTS["disk"]
+    kw = {"samples": 32, "seed": 9, "threads": 1}
+    cfg = HpcConfig(leaf_size=2, split_size=1, cluster_split=1, cluster_size=64, units_per_thread=1)
+    res = hpc(scene, rec, light, config=cfg, **kw)
+    _assert_same(res, raycast(scene, rec, light, **kw), rec, "raycast")
+    c = res.counters
+    assert c["hpc/triangle casts"] > 64 * c["hpc/work units"] * c["hpc/triangles"], c
+
+
+def test_the_cast_is_inlined_at_one_call_site():
+    """cast_triangle and _cast_frontier are forced inline, so each call site is one more copy of the
+    whole cast in the traversal module's object code (three copies compiled in 23 s, one in 8 s):
+    the kernel reaches them only through cast_cluster, which casts its frontier at one site."""
+    import ast
+    import inspect
+
+    from warpshadow.hpc import traversal
+    calls = {}
+    for node in ast.walk(ast.parse(inspect.getsource(traversal))):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name):
+            calls[node.func.id] = calls.get(node.func.id, 0) + 1
+    assert calls["cast_triangle"] == 1 and calls["_cast_frontier"] == 1 and calls["cast_cluster"] == 1

@@ -71,6 +71,13 @@ s, bunny 0.331 -> 0.320 at one thread) and its module took 31 s to compile. Lock
 previous commit alternated in one process, wall medians, 1 / 2 threads: city 0.394 -> 0.334 s /
 0.245 -> 0.228, bunny 0.357 -> 0.343 / 0.178 -> 0.170, blobs 0.939 -> 0.869 / 0.600 -> 0.607. The
 cost: the package's first compile (cold cache, first call) 10.8 -> 21.9 s, the .o 177 -> 485 KB.
+That was three copies of the whole cast: the kernel's own loop for ``cluster_split`` 0 and
+:func:`cast_cluster`'s two frontier flushes (``nm``: the kernel twice at 112 KB, cast_cluster 207
+KB). The kernel now always goes through :func:`cast_cluster`, which casts its frontier at one call
+site (the same casts in the same order): the traversal module's cold compile 23.2 -> 8.4 s, its .o
+486 -> 156 KB (cast_cluster 104 KB, the kernel 12 KB), and the same speed (locked, main alternated
+in one process, wall medians of 6, 1 / 2 threads: city 0.345 -> 0.344 s / 0.231 -> 0.242, bunny
+0.361 -> 0.338 / 0.192 -> 0.190, blobs 0.931 -> 0.838 / 0.445 -> 0.457; bits equal).
 """
 
 from __future__ import annotations
@@ -1025,58 +1032,66 @@ def cast_cluster(u: int, serial0: int, root: int, ci: int, tree: Tree, light: Li
     is no wider than the cluster's and neither of whose children the test culls: starting the
     triangles of a large cluster (a Cornell box's walls) lower would cost them their whole-node
     umbra decisions near the root (0.15 s against 0.13 s on the Cornell box at 256^2, M = 256,
-    before this rule)."""
+    before this rule). ``cluster_split`` 0: no descent, the frontier is the unit's root.
+
+    The frontier is cast at one call site (a full frontier of ``_STACK`` nodes is cast before the
+    descent goes on, the same casts in the same order as casting it when the next node comes):
+    :func:`_cast_frontier` and :func:`cast_triangle` are forced inline, so each call site is a copy
+    of the whole cast in the module's object code, and the first compile's time grows with them."""
     cl = tris.clusters[ci]
-    counts[8] += wp.int64(1)
     front = _Stack()
     nf = int(0)
     stack = _Stack()
     known_in = _Stack()  # 1: the node was tested when its parent was, and survived
-    stack[0] = root
-    known_in[0] = 0
-    top = int(1)
-    while top > 0:
-        top -= 1
-        node = stack[top]
-        if known_in[top] == 0:
-            counts[10] += wp.int64(1)
-            lo, hi = _box(tree, node)
-            if cluster_out(lo, hi, ci, tris, light, m):
-                if node == root:
-                    counts[9] += wp.int64(1)
-                else:
-                    counts[11] += wp.int64(1)
-                continue
-        kids = tree.child[node]
-        span = tree.span[node]
-        if kids[0] >= 0 and span[1] - span[0] > cluster_split:
-            counts[10] += wp.int64(2)
-            lo0, hi0 = _box(tree, kids[0])
-            lo1, hi1 = _box(tree, kids[1])
-            out0 = cluster_out(lo0, hi0, ci, tris, light, m)
-            out1 = cluster_out(lo1, hi1, ci, tris, light, m)
-            size = wp.length(tris.cbox[4 * ci + 1] - tris.cbox[4 * ci])
-            small = size < wp.length(to_f64(tree.upper[node]) - to_f64(tree.lower[node]))
-            if out0 or out1 or small:
-                counts[11] += wp.int64(wp.where(out0, 1, 0) + wp.where(out1, 1, 0))
-                if not out0:
-                    stack[top] = kids[0]
-                    known_in[top] = 1
-                    top += 1
-                if not out1:
-                    stack[top] = kids[1]
-                    known_in[top] = 1
-                    top += 1
-                continue
-        if nf == _STACK:
+    top = int(0)
+    if cluster_split > 0:
+        counts[8] += wp.int64(1)
+        stack[0] = root
+        known_in[0] = 0
+        top = 1
+    else:
+        front[0] = root
+        nf = 1
+    while top > 0 or nf > 0:
+        while top > 0 and nf < _STACK:
+            top -= 1
+            node = stack[top]
+            if known_in[top] == 0:
+                counts[10] += wp.int64(1)
+                lo, hi = _box(tree, node)
+                if cluster_out(lo, hi, ci, tris, light, m):
+                    if node == root:
+                        counts[9] += wp.int64(1)
+                    else:
+                        counts[11] += wp.int64(1)
+                    continue
+            kids = tree.child[node]
+            span = tree.span[node]
+            if kids[0] >= 0 and span[1] - span[0] > cluster_split:
+                counts[10] += wp.int64(2)
+                lo0, hi0 = _box(tree, kids[0])
+                lo1, hi1 = _box(tree, kids[1])
+                out0 = cluster_out(lo0, hi0, ci, tris, light, m)
+                out1 = cluster_out(lo1, hi1, ci, tris, light, m)
+                size = wp.length(tris.cbox[4 * ci + 1] - tris.cbox[4 * ci])
+                small = size < wp.length(to_f64(tree.upper[node]) - to_f64(tree.lower[node]))
+                if out0 or out1 or small:
+                    counts[11] += wp.int64(wp.where(out0, 1, 0) + wp.where(out1, 1, 0))
+                    if not out0:
+                        stack[top] = kids[0]
+                        known_in[top] = 1
+                        top += 1
+                    if not out1:
+                        stack[top] = kids[1]
+                        known_in[top] = 1
+                        top += 1
+                    continue
+            front[nf] = node
+            nf += 1
+        if nf > 0:
             counts = _cast_frontier(u, serial0, root, cl, front, nf, tree, light, tris, store, m, umbra, split,
                                     small_split, counts)
-            nf = 0
-        front[nf] = node
-        nf += 1
-    if nf > 0:
-        counts = _cast_frontier(u, serial0, root, cl, front, nf, tree, light, tris, store, m, umbra, split,
-                                small_split, counts)
+        nf = 0
     return counts
 
 
@@ -1093,15 +1108,8 @@ def cast_kernel(base: int, unit_list: wp.array[wp.int32], tree: Tree, light: Lig
     for ci in range(tris.clusters.shape[0]):
         if store.overflow[u] != 0:
             break
-        if cluster_split > 0:
-            counts = cast_cluster(u, serial0, root, ci, tree, light, tris, store, m, umbra, split, small_split,
-                                  cluster_split, counts)
-        else:
-            cl = tris.clusters[ci]
-            for k in range(cl[0], cl[1]):
-                t = tris.order[k]
-                counts = cast_triangle(u, serial0 + t, root, root, t, tree, light, tris, store, m, umbra, split,
-                                       small_split, counts)
+        counts = cast_cluster(u, serial0, root, ci, tree, light, tris, store, m, umbra, split, small_split,
+                              cluster_split, counts)
     r = tree.unit_nodes[u]
     for k in range(r[1] - 1, r[0] - 1, -1):
         kids = tree.child[k]
