@@ -772,12 +772,23 @@ def _few_per_point(node: int, reach: wp.vec4d, total: int, t: int, tree: Tree, l
 def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: LightSet, tris: Tris, store: Store,
                 m: wp.float64, cull: bool, sides: int, vp: Volume, vn: Volume, counts: _Counts) -> _Counts:
     """The samples ``lives`` (per group: those not known blocked on the path to ``node`` and
-    inside the triangle's projection from its box) receiver by receiver below ``node``: where the
-    whole light's volumes hold (``cull``), a receiver outside both sides' is dropped; for the rest,
-    the triangle's projection from the receiver itself onto the light's plane
+    inside the triangle's projection from its box) receiver by receiver below ``node``: the
+    triangle's projection from the receiver itself onto the light's plane
     (:func:`volumes.point_bounds`) keeps the few samples that segment can reach, and the predicate
-    decides those not yet known blocked. For a triangle small against the light this is the whole
-    cost: no group or sample volumes, no descent below ``node``."""
+    decides those not yet known blocked; where the whole light's volumes hold (``cull``), a
+    receiver outside both sides' is dropped before its first predicate call. For a triangle small
+    against the light this is the whole cost: no group or sample volumes, no descent below
+    ``node``.
+
+    Both of the receiver's filters before the predicate are only filters (the predicate decides
+    every bit), so they go where they are cheapest: the volumes only for a receiver left with
+    samples to decide (they had been tested for every receiver of the leaf first, and dropped
+    about 13% of the bunny's and 3% of the blobs'), and each group's samples matched against the
+    receiver's bounds without testing the group's rectangle first (the match finds none where it
+    misses; the test's branch was taken about half the time). Locked, the previous code alternated
+    in one process, wall medians of 4 and 8, one thread: bunny 0.295 -> 0.284 s and 0.363 -> 0.348,
+    blobs 1.060 -> 0.971 and 1.003 -> 0.957, city 0.422 -> 0.436 (it takes this cast 3 receivers a
+    triangle: noise)."""
     stack = _Stack()
     stack[0] = node
     top = int(1)
@@ -819,14 +830,6 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
             while nxt < span[1] and nk < 8:
                 i = nxt
                 nxt += 1
-                if cull:
-                    counts[1] += wp.int64(1)  # a volume test only where one is made
-                    p = to_f64(tree.positions[i])
-                    inside = (sides & _HAS_POS) != 0 and _point_in(vp, p, m)
-                    if not inside:
-                        inside = (sides & _HAS_NEG) != 0 and _point_in(vn, p, m)
-                    if not inside:
-                        continue
                 counts[15] += wp.int64(1)
                 ks[nk] = i
                 nk += 1
@@ -839,17 +842,28 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                 if _rect_misses(rb, rect):
                     continue
                 rest = open_groups
+                culled = int(0)
                 while rest != 0:
                     g = _lowest_bit(wp.uint64(rest))
                     rest = rest & (rest - 1)
-                    if _rect_misses(rb, light.rects[g]):
-                        continue
                     cand = leaf_lives[g] & _within_lanes(rb, light.uv, 32 * g, wp.min(32, light.count - 32 * g))
                     if cand == wp.uint32(0):
                         continue
                     slot = store.slot[leaf, g]
                     if slot >= 0:
                         cand = cand & ~store.pool[base + slot + i - span[0]]
+                    if cand != wp.uint32(0) and culled == 0:
+                        culled = 1
+                        if cull:
+                            counts[1] += wp.int64(1)  # a volume test only where one is made
+                            p = to_f64(tree.positions[i])
+                            inside = (sides & _HAS_POS) != 0 and _point_in(vp, p, m)
+                            if not inside:
+                                inside = (sides & _HAS_NEG) != 0 and _point_in(vn, p, m)
+                            if not inside:
+                                culled = 2
+                    if culled == 2:
+                        break
                     while cand != wp.uint32(0):
                         s = _lowest_bit(wp.uint64(cand))
                         cand = cand & (cand - wp.uint32(1))
