@@ -84,9 +84,10 @@ of the rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it
 predicate of ``geom.py`` decides the receivers one by one. Where a node's receivers are few
 against the samples its box can reach and a receiver is estimated to keep few of them
 (``HpcConfig.point_receivers``, ``HpcConfig.point_candidates``), the node goes receiver by
-receiver instead: a receiver outside the whole light's volumes is dropped, the triangle projected
-from the receiver itself onto the light's plane (:func:`volumes.point_bounds`) keeps the few
-samples its segments can reach, and the predicate decides those (``hpc/point receivers``); a small
+receiver instead: the triangle projected from the receiver itself onto the light's plane
+(:func:`volumes.point_bounds`) keeps the few samples its segments can reach, a receiver left with
+some is dropped if it lies outside the whole light's volumes, and the predicate decides the
+samples of the rest (``hpc/point receivers``: the receivers bounded one by one); a small
 triangle then costs no group or sample volumes. A triangle small against the light's spread of
 its penumbra may instead cast sample by sample below nodes of ``HpcConfig.small_split`` receivers
 (``HpcConfig.small_edge``, off by default: it was slower on every dense bench row). The paper's
