@@ -74,7 +74,8 @@ cost: the package's first compile (cold cache, first call) 10.8 -> 21.9 s, the .
 That was three copies of the whole cast: the kernel's own loop for ``cluster_split`` 0 and
 :func:`cast_cluster`'s two frontier flushes (``nm``: the kernel twice at 112 KB, cast_cluster 207
 KB). The kernel now always goes through :func:`cast_cluster`, which casts its frontier at one call
-site (the same casts in the same order): the traversal module's cold compile 23.2 -> 8.4 s, its .o
+site (the same casts in the same order): the traversal module's cold compile 23.2 -> 8.4 s and
+15.0 -> 7.2 s (two locked runs, main's package against this one, each in an empty cache), its .o
 486 -> 156 KB (cast_cluster 104 KB, the kernel 12 KB), and the same speed (locked, main alternated
 in one process, wall medians of 6, 1 / 2 threads: city 0.345 -> 0.344 s / 0.231 -> 0.242, bunny
 0.361 -> 0.338 / 0.192 -> 0.190, blobs 0.931 -> 0.838 / 0.445 -> 0.457; bits equal).
