@@ -1149,6 +1149,86 @@ def test_receivers_in_vectors_equal_the_shared_predicate_bit_for_bit(rng):
     assert 0.1 * count.sum() < ones < 0.9 * count.sum()
 
 
+def test_a_leafs_receivers_for_all_its_samples_equal_the_shared_predicate_bit_for_bit(rng):
+    """The direct path's leaf at once (``traversal._leaf_hits``: every receiver of a leaf of 1 to 32
+    for each sample of a mask, the receivers' side of the triangle's plane taken once) gives
+    ``geom.seg_tri_blocked_point``'s answer for each pair not known blocked in the pool's words
+    (with and without such words), and counts the pairs tested: receivers behind the triangle from one
+    sample, through its edges and vertices, on its plane, at a vertex and anywhere; samples around
+    that one on either side, one on the triangle's plane; both answers reached."""
+    import warp as wp
+
+    from warpshadow.geom import seg_tri_blocked_point
+    from warpshadow.hpc.traversal import _leaf_hits
+
+    @wp.kernel(enable_backward=False)
+    def pair(p: wp.array[wp.vec3], l: wp.array[wp.vec3], v: wp.array[wp.vec3], count: wp.array[wp.int32],
+             todo: wp.array[wp.uint32], pool: wp.array[wp.uint32], want_tested: wp.array[wp.int32],
+             a: wp.array2d[wp.uint32], b: wp.array2d[wp.uint32], tested: wp.array[wp.int32]):
+        i = wp.tid()
+        v0, v1, v2 = v[3 * i], v[3 * i + 1], v[3 * i + 2]
+        for k in range(count[i]):
+            ref = wp.uint32(0)
+            for s in range(32):
+                if (todo[i] >> wp.uint32(s)) & wp.uint32(1) != wp.uint32(0):
+                    if seg_tri_blocked_point(p[32 * i + k], l[32 * i + s], v0, v1, v2):
+                        ref = ref | (wp.uint32(1) << wp.uint32(s))
+            a[i, k] = ref
+        w = _leaf_hits(p, 32 * i, count[i], v0, v1, v2, l, 32 * i, todo[i], pool, wp.where(i % 2 == 0, -1, 32 * i))
+        seen = wp.uint32(0)
+        for k in range(count[i]):
+            b[i, k] = w[k]
+            old = wp.where(i % 2 == 0, wp.uint32(0), pool[32 * i + k])
+            a[i, k] = a[i, k] & ~old
+            if a[i, k] != wp.uint32(0):
+                seen = seen | (wp.uint32(1) << wp.uint32(k))
+        tested[i] = wp.where(w[32] == wp.uint32(want_tested[i]) and w[33] == seen, 1, 0)
+
+    n = 600
+    tri = rng.normal(size=(n, 3, 3)).astype(np.float32)
+    tri = np.sort(tri.view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1).view(np.float32)
+    tri = tri.reshape(n, 3, 3)
+    t64 = tri.astype(np.float64)
+    lgt = rng.normal(size=(n, 1, 3)) * 3.0
+    lgt = lgt + rng.normal(size=(n, 32, 3)) * rng.choice([0.02, 0.3], (n, 1, 1))
+    on_plane = t64[:, 0] + (t64[:, 1] - t64[:, 0]) * 2.0 - (t64[:, 2] - t64[:, 0]) * 0.5
+    lgt[:, 31] = np.where(rng.random((n, 1)) < 0.3, on_plane, lgt[:, 31])
+    lgt = lgt.astype(np.float32)
+    w = rng.dirichlet([1.0, 1.0, 1.0], (n, 32))
+    hit = np.einsum("nrk,nkd->nrd", w, t64)
+    kind = rng.integers(0, 6, (n, 32))
+    mid = 0.5 * (t64[:, None, 0] + t64[:, None, 1])
+    through = np.select([kind[..., None] == 1, kind[..., None] == 2], [np.broadcast_to(mid, hit.shape),
+                                                                      np.broadcast_to(t64[:, None, 2], hit.shape)], hit)
+    far = rng.uniform(0.2, 3.0, (n, 32, 1))
+    p = through + (through - lgt[:, :1].astype(np.float64)) * far
+    p = np.where(kind[..., None] == 3, hit + (t64[:, None, 1] - t64[:, None, 0]) * far, p)  # on the plane
+    p = np.where(kind[..., None] == 4, np.broadcast_to(t64[:, None, 1], hit.shape), p)  # at a vertex
+    p = np.where(kind[..., None] == 5, rng.normal(size=hit.shape) * 3.0, p)
+    count = np.concatenate([np.arange(1, 33), rng.integers(1, 33, n - 32)]).astype(np.int32)
+    todo = rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
+    todo[::3] = 0xFFFFFFFF
+    todo[1::7] = 1 << rng.integers(0, 32, todo[1::7].size)
+    # the odd cases with words known blocked (about a quarter of the bits), the even ones with none
+    pool = (rng.integers(0, 2**32, (n, 32), dtype=np.uint64) & rng.integers(0, 2**32, (n, 32), dtype=np.uint64))
+    pool = pool.astype(np.uint32)
+    known = np.where((np.arange(n) % 2 == 1)[:, None] & (np.arange(32) < count[:, None]), pool, 0)
+    want_tested = [sum(bin(int(t) & ~int(w)).count("1") for w in row[:c]) for t, row, c in zip(todo, known, count)]
+    a, b = wp.zeros((n, 32), dtype=wp.uint32), wp.zeros((n, 32), dtype=wp.uint32)
+    tested = wp.zeros(n, dtype=wp.int32)
+    wp.launch(pair, dim=n, inputs=[wp.array(p.reshape(-1, 3).astype(np.float32), dtype=wp.vec3),
+                                   wp.array(lgt.reshape(-1, 3), dtype=wp.vec3),
+                                   wp.array(tri.reshape(-1, 3), dtype=wp.vec3), wp.array(count, dtype=wp.int32),
+                                   wp.array(todo, dtype=wp.uint32), wp.array(pool.ravel(), dtype=wp.uint32),
+                                   wp.array(np.array(want_tested, dtype=np.int32))], outputs=[a, b, tested])
+    a, b = a.numpy(), b.numpy()
+    assert np.array_equal(a, b)
+    assert tested.numpy().all()  # the count of pairs tested and the mask of receivers hit
+    ones = sum(bin(int(x)).count("1") for x in a.ravel())
+    pairs = sum(int(c) * bin(int(t)).count("1") for c, t in zip(count, todo))
+    assert 0.05 * pairs < ones < 0.95 * pairs
+
+
 def test_hot_casts_stay_forced_inline():
     """The cast's hot callees take the structs by value; left out of line they copy them each call
     (see traversal's docstring), so they carry Warp's forced inline hint."""

@@ -324,6 +324,152 @@ def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl:
     return counts
 
 
+#: A leaf's receivers, one 32-bit word of sample bits each, then the count of pairs tested and the
+#: mask of the receivers with a word (:func:`_leaf_hits`; leaves of at most 32).
+_Words = wp.types.vector(length=34, dtype=wp.uint32)
+
+_LEAF_HITS_SNIPPET = """
+{
+    // predicate_planes' planes for each sample by the same wp:: operations on the same operands,
+    // and each receiver's plane values as in _blocked_lanes (so the same bits); the receivers'
+    // positions and their side of the triangle's plane once for all the samples
+    const float* P = (const float*)wp::address(positions, first);
+    const wp::vec3d a((double)v0[0], (double)v0[1], (double)v0[2]);
+    const wp::vec3d b((double)v1[0], (double)v1[1], (double)v1[2]);
+    const wp::vec3d c((double)v2[0], (double)v2[1], (double)v2[2]);
+    const wp::vec3d nrm = wp::cross(wp::sub(b, a), wp::sub(c, a));
+    const unsigned int* K = known >= 0 ? (const unsigned int*)wp::address(pool, known) : nullptr;
+    wp::vec_t<34, wp::uint32> out;
+#if defined(__CUDA_ARCH__)
+    for (unsigned int rest = todo; rest != 0u; rest &= rest - 1u) {
+        const int s = __ffs((int)rest) - 1;
+        const wp::vec3 l32 = *wp::address(points, j0 + s);
+        const wp::vec3d l((double)l32[0], (double)l32[1], (double)l32[2]);
+        const double sl = wp::dot(nrm, wp::sub(l, a));
+        const wp::vec3d e01 = wp::cross(wp::sub(a, l), wp::sub(b, l));
+        const wp::vec3d e12 = wp::cross(wp::sub(b, l), wp::sub(c, l));
+        const wp::vec3d e02 = wp::cross(wp::sub(a, l), wp::sub(c, l));
+        for (int k = 0; k < n; ++k) {
+            const double x = P[3 * k], y = P[3 * k + 1], z = P[3 * k + 2];
+            const double ax = x - a[0], ay = y - a[1], az = z - a[2];
+            const double sp = nrm[0] * ax + nrm[1] * ay + nrm[2] * az;
+            const double lx = x - l[0], ly = y - l[1], lz = z - l[2];
+            const double f01 = e01[0] * lx + e01[1] * ly + e01[2] * lz;
+            const double f12 = e12[0] * lx + e12[1] * ly + e12[2] * lz;
+            const double f02 = e02[0] * lx + e02[1] * ly + e02[2] * lz;
+            const bool cross = (sp > 0.0 && sl < 0.0) || (sp < 0.0 && sl > 0.0);
+            const bool in = (f01 >= 0.0 && f12 >= 0.0 && f02 < 0.0) || (f01 < 0.0 && f12 < 0.0 && f02 >= 0.0);
+            if (cross && in)
+                out[k] |= 1u << s;
+        }
+    }
+#else
+    typedef double d4 __attribute__((ext_vector_type(4)));
+    typedef long l4 __attribute__((ext_vector_type(4)));  // what a d4 comparison gives
+    const int nv = (n + 3) >> 2;
+    d4 X[8], Y[8], Z[8], SP[8];
+    l4 W[8];
+    for (int v = 0; v < nv; ++v) {
+        for (int j = 0; j < 4; ++j) {
+            const int k = 4 * v + j < n ? 4 * v + j : n - 1;  // past the last receiver: that one again
+            X[v][j] = P[3 * k];
+            Y[v][j] = P[3 * k + 1];
+            Z[v][j] = P[3 * k + 2];
+        }
+        const d4 ax = X[v] - a[0], ay = Y[v] - a[1], az = Z[v] - a[2];
+        SP[v] = nrm[0] * ax + nrm[1] * ay + nrm[2] * az;
+        W[v] = (l4)0;
+    }
+    const d4 zero = 0.0;
+    const float* L = (const float*)wp::address(points, j0);
+    for (unsigned int rest = todo; rest != 0u; rest &= rest - 1u) {
+        const int s = __builtin_ctz(rest);
+        const wp::vec3d l((double)L[3 * s], (double)L[3 * s + 1], (double)L[3 * s + 2]);
+        const double sl = wp::dot(nrm, wp::sub(l, a));
+        const wp::vec3d e01 = wp::cross(wp::sub(a, l), wp::sub(b, l));
+        const wp::vec3d e12 = wp::cross(wp::sub(b, l), wp::sub(c, l));
+        const wp::vec3d e02 = wp::cross(wp::sub(a, l), wp::sub(c, l));
+        const l4 bit = (l4)(long)(1u << s);
+        for (int v = 0; v < nv; ++v) {
+            const d4 lx = X[v] - l[0], ly = Y[v] - l[1], lz = Z[v] - l[2];
+            const d4 f01 = e01[0] * lx + e01[1] * ly + e01[2] * lz;
+            const d4 f12 = e12[0] * lx + e12[1] * ly + e12[2] * lz;
+            const d4 f02 = e02[0] * lx + e02[1] * ly + e02[2] * lz;
+            const l4 cross = sl < 0.0 ? (SP[v] > zero) : (sl > 0.0 ? (SP[v] < zero) : (l4)0);
+            const l4 in = ((f01 >= zero) & (f12 >= zero) & (f02 < zero)) | ((f01 < zero) & (f12 < zero) & (f02 >= zero));
+            W[v] |= cross & in & bit;
+        }
+    }
+    for (int k = 0; k < n; ++k)
+        out[k] = (wp::uint32)W[k >> 2][k & 3];
+#endif
+    // the receivers' words known blocked dropped, as test_receivers skips them
+    unsigned int tested = 0u, seen = 0u;
+    for (int k = 0; k < n; ++k) {
+        const unsigned int old = K ? K[k] : 0u;
+#if defined(__CUDA_ARCH__)
+        tested += __popc(todo & ~old);
+#else
+        tested += __builtin_popcount(todo & ~old);
+#endif
+        out[k] &= ~old;
+        seen |= (unsigned int)(out[k] != 0u) << k;
+    }
+    out[32] = tested;
+    out[33] = seen;
+    return out;
+}
+"""
+
+
+@wp.func_native(_LEAF_HITS_SNIPPET)
+def _leaf_hits(positions: wp.array[wp.vec3], first: int, n: int, v0: wp.vec3, v1: wp.vec3, v2: wp.vec3,
+               points: wp.array[wp.vec3], j0: int, todo: wp.uint32, pool: wp.array[wp.uint32], known: int) -> _Words:
+    """Word ``k`` (``k < n <= 32``): bit ``s`` set where :func:`planes_blocked` of
+    :func:`predicate_planes` ``(v0, v1, v2, points[j0 + s])`` holds for ``positions[first + k]``,
+    of the bits ``s`` set in ``todo`` and not in ``pool[known + k]`` (``known`` -1: none known);
+    word 32: the pairs of a receiver and a sample of ``todo`` not known, word 33: bit ``k`` set
+    where word ``k`` is not 0. Every receiver for every sample: the receivers' positions
+    (four a 4-wide float64 vector) and their values of the triangle's plane once, then each sample's
+    planes by :func:`predicate_planes`' ``wp::`` operations and each vector's tests as in
+    :func:`_blocked_lanes`, so the shared predicate's answer bit for bit. Receiver by receiver
+    where compiled for CUDA."""
+    ...
+
+
+@wp.func
+def _direct_leaf(u: int, leaf: int, g: int, todo: wp.uint32, t: int, tree: Tree, light: LightSet, tris: Tris,
+                 store: Store, counts: _Counts) -> _Counts:
+    """What :func:`test_receivers` does for each sample of ``todo`` at every receiver of ``leaf``
+    (at most 32), by one :func:`_leaf_hits` call: the same block, bits and counters (the receivers
+    known blocked for a sample are tested too, and their answers dropped)."""
+    span = tree.span[leaf]
+    n = span[1] - span[0]
+    if n <= 0:
+        return counts
+    slot = store.slot[leaf, g]
+    base = store.offset[u]
+    hits = _leaf_hits(tree.positions, span[0], n, tris.verts[3 * t], tris.verts[3 * t + 1], tris.verts[3 * t + 2],
+                      light.points, 32 * g, todo, store.pool, wp.where(slot >= 0, base + slot, -1))
+    counts[4] += wp.int64(hits[32])
+    seen = hits[33]
+    while seen != wp.uint32(0):
+        k = _lowest_bit(wp.uint64(seen))
+        seen = seen & (seen - wp.uint32(1))
+        if slot < 0:
+            cur = store.cursor[u]
+            if cur + n > store.capacity[u]:
+                store.overflow[u] = 1
+                return counts
+            slot = cur
+            store.cursor[u] = cur + n
+            store.slot[leaf, g] = slot
+        w = base + slot + k
+        store.pool[w] = store.pool[w] | hits[k]
+        counts[2] += wp.int64(_popcount(hits[k]))
+    return counts
+
+
 @wp.func
 def test_receivers(u: int, leaf: int, g: int, j: int, cand: wp.uint64, tree: Tree, light: LightSet, tris: Tris, t: int,
                    store: Store, counts: _Counts) -> _Counts:
@@ -555,10 +701,15 @@ def cast_leaf(u: int, serial: int, leaf: int, g: int, todo: wp.uint32, vol: Volu
 def cast_samples_direct(u: int, node0: int, g: int, live: wp.uint32, t: int, tree: Tree, light: LightSet, tris: Tris,
                         store: Store, counts: _Counts) -> _Counts:
     """The few samples ``live`` of group ``g`` at every receiver below the small node ``node0`` by the
-    predicate (:func:`test_receivers`, four receivers a vector), those known blocked at a node on the
-    way left out: no hard shadow volumes built or tested. Why: below a node of a few dozen
-    receivers, a sample's volume and its tests at each node cost more than the predicate at all
-    of them."""
+    predicate, those known blocked at a node on the way left out: no hard shadow volumes built or
+    tested. Why: below a node of a few dozen receivers, a sample's volume and its tests at each node
+    cost more than the predicate at all of them. A leaf of at most 32 receivers takes all its
+    samples in one :func:`_direct_leaf` call (its receivers loaded into vectors and their side of the
+    triangle's plane computed once, not once a sample by :func:`test_receivers`): the blobs made
+    about 169 such calls a triangle of about 9 receivers each, 2.6 a leaf; locked, the previous
+    commit alternated in one process, wall medians of 5, 1 / 2 threads: blobs 1.035 -> 0.837 s /
+    0.471 -> 0.416, bunny 0.307 -> 0.309 / 0.162 -> 0.160 (4.5 such groups a triangle); bits and
+    counters unchanged."""
     stack = _Stack()
     stack[0] = node0
     top = int(1)
@@ -577,6 +728,10 @@ def cast_samples_direct(u: int, node0: int, g: int, live: wp.uint32, t: int, tre
             top += 2
             continue
         counts[12] += wp.int64(1)
+        span = tree.span[node]
+        if wp.static(SIMD_RECEIVERS) and span[1] - span[0] <= 32:
+            counts = _direct_leaf(u, node, g, todo, t, tree, light, tris, store, counts)
+            continue
         while todo != wp.uint32(0):
             s = _lowest_bit(wp.uint64(todo))
             todo = todo & (todo - wp.uint32(1))
