@@ -1155,7 +1155,8 @@ def test_a_leafs_receivers_for_all_its_samples_equal_the_shared_predicate_bit_fo
     ``geom.seg_tri_blocked_point``'s answer for each pair not known blocked in the pool's words
     (with and without such words), and counts the pairs tested: receivers behind the triangle from one
     sample, through its edges and vertices, on its plane, at a vertex and anywhere; samples around
-    that one on either side, one on the triangle's plane; both answers reached."""
+    that one on either side, one on the triangle's plane; a fifth of the cases in small integers,
+    where the planes' values are exact and ties (zeros) common; both answers reached."""
     import warp as wp
 
     from warpshadow.geom import seg_tri_blocked_point
@@ -1185,7 +1186,9 @@ def test_a_leafs_receivers_for_all_its_samples_equal_the_shared_predicate_bit_fo
         tested[i] = wp.where(w[32] == wp.uint32(want_tested[i]) and w[33] == seen, 1, 0)
 
     n = 600
+    exact = np.arange(n) % 5 == 4  # small integers: every product exact, so many exact ties
     tri = rng.normal(size=(n, 3, 3)).astype(np.float32)
+    tri[exact] = rng.integers(-3, 4, (exact.sum(), 3, 3))
     tri = np.sort(tri.view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1).view(np.float32)
     tri = tri.reshape(n, 3, 3)
     t64 = tri.astype(np.float64)
@@ -1193,6 +1196,7 @@ def test_a_leafs_receivers_for_all_its_samples_equal_the_shared_predicate_bit_fo
     lgt = lgt + rng.normal(size=(n, 32, 3)) * rng.choice([0.02, 0.3], (n, 1, 1))
     on_plane = t64[:, 0] + (t64[:, 1] - t64[:, 0]) * 2.0 - (t64[:, 2] - t64[:, 0]) * 0.5
     lgt[:, 31] = np.where(rng.random((n, 1)) < 0.3, on_plane, lgt[:, 31])
+    lgt[exact] = rng.integers(-4, 5, (exact.sum(), 32, 3))
     lgt = lgt.astype(np.float32)
     w = rng.dirichlet([1.0, 1.0, 1.0], (n, 32))
     hit = np.einsum("nrk,nkd->nrd", w, t64)
@@ -1205,6 +1209,7 @@ def test_a_leafs_receivers_for_all_its_samples_equal_the_shared_predicate_bit_fo
     p = np.where(kind[..., None] == 3, hit + (t64[:, None, 1] - t64[:, None, 0]) * far, p)  # on the plane
     p = np.where(kind[..., None] == 4, np.broadcast_to(t64[:, None, 1], hit.shape), p)  # at a vertex
     p = np.where(kind[..., None] == 5, rng.normal(size=hit.shape) * 3.0, p)
+    p[exact] = rng.integers(-4, 5, (exact.sum(), 32, 3))
     count = np.concatenate([np.arange(1, 33), rng.integers(1, 33, n - 32)]).astype(np.int32)
     todo = rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
     todo[::3] = 0xFFFFFFFF
