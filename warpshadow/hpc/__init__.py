@@ -74,10 +74,11 @@ light's plane bound the light points a segment from the box through the triangle
 (:func:`volumes.proj_bounds`): a group whose rectangle misses them is skipped there, and only its
 samples inside them go on. A group with ``HpcConfig.sample_cutoff`` such samples or fewer sends
 them straight to the receivers below the node where it holds ``HpcConfig.sample_direct`` receivers
-or fewer (every node where the descent stops, by default: the predicate at each receiver, four
-a vector, the samples known blocked at a node on the way left out; ``hpc/groups cast to their
-receivers directly``), else down one by one, each with its own hard shadow volume (a small
-triangle under a large light: a few samples per node, each meeting a few leaves); the others take
+or fewer (every node where the descent stops, by default: the predicate at each receiver, a
+leaf's receivers for all those samples in one call, four a vector, the samples known blocked at a
+node on the way left out; ``hpc/groups cast to their receivers directly``), else down one by one,
+each with its own hard shadow volume (a small triangle under a large light: a few samples per
+node, each meeting a few leaves); the others take
 the group's volumes from there. At a leaf the samples outside the leaf's own projection bounds are dropped, then the
 receivers outside the group's volume, each sample's hard shadow volume is tested against the box
 of the rest (or, with ``DIRECT_RECEIVERS`` or fewer left, skipped), and where it is partial the

@@ -73,8 +73,9 @@ class HpcConfig:
             0.72 / 0.69 / 0.68 / 0.68 / 2.30 on the city and 2.98 / 1.98 / 1.87 / 1.87 / 2.03 on
             ``spheres200k:2``.
         sample_direct: those samples go instead to the receivers below the node directly, the
-            predicate at each (four receivers a vector), without their hard shadow volumes, where
-            the node holds at most this many receivers; 0 never. Default 32 (``split_size``: every
+            predicate at each (four receivers a vector, a leaf's samples at once), without their
+            hard shadow volumes, where the node holds at most this many receivers; 0 never.
+            Default 32 (``split_size``: every
             node where the whole light's volumes stop): against 0, one thread, wall, medians of
             5 alternated in one locked process, the blobs 1.48 -> 1.05 s, ``spheres200k:2`` 1.42 ->
             1.08 s; the bunny 0.415 -> 0.411 and the city 0.403 -> 0.403 (medians of 4).

@@ -396,7 +396,8 @@ _LEAF_HITS_SNIPPET = """
             const d4 f12 = e12[0] * lx + e12[1] * ly + e12[2] * lz;
             const d4 f02 = e02[0] * lx + e02[1] * ly + e02[2] * lz;
             const l4 cross = sl < 0.0 ? (SP[v] > zero) : (sl > 0.0 ? (SP[v] < zero) : (l4)0);
-            const l4 in = ((f01 >= zero) & (f12 >= zero) & (f02 < zero)) | ((f01 < zero) & (f12 < zero) & (f02 >= zero));
+            const l4 in = ((f01 >= zero) & (f12 >= zero) & (f02 < zero))
+                        | ((f01 < zero) & (f12 < zero) & (f02 >= zero));
             W[v] |= cross & in & bit;
         }
     }
