@@ -78,7 +78,15 @@ site (the same casts in the same order): the traversal module's cold compile 23.
 15.0 -> 7.2 s (two locked runs, main's package against this one, each in an empty cache), its .o
 486 -> 156 KB (cast_cluster 104 KB, the kernel 12 KB), and the same speed (locked, main alternated
 in one process, wall medians of 6, 1 / 2 threads: city 0.345 -> 0.344 s / 0.231 -> 0.242, bunny
-0.361 -> 0.338 / 0.192 -> 0.190, blobs 0.931 -> 0.838 / 0.445 -> 0.457; bits equal).
+0.361 -> 0.338 / 0.192 -> 0.190, blobs 0.931 -> 0.838 / 0.445 -> 0.457; bits equal). Left out of line:
+:func:`cast_cluster` (one call a cluster and unit), :func:`volumes.build_side` (no struct: four
+vectors, an array, about 170 bytes of arguments; at most two calls a group and triangle) and
+:func:`volumes.cluster_out`, which copies ``Tris`` and ``LightSet`` (about 1.2 KB, objdump's ``rep
+movsq``) at each of its 2-3 calls a triangle; a cycle-counter build puts its two children's calls,
+work included, at 1.6k of the blobs' 77k cycles a triangle, 1.0k of the bunny's, 0.3k of the city's
+24k. Forced inline it was no faster (locked, alternated in one process, wall medians of 4, 1 / 2
+threads: city 0.374 -> 0.376 s / 0.219 -> 0.223, bunny 0.356 -> 0.358 / 0.169 -> 0.173, blobs
+0.784 -> 0.787 / 0.411 -> 0.422), so it stays out of line.
 """
 
 from __future__ import annotations
