@@ -188,11 +188,38 @@ def gather_receivers_kernel(
         tree_pos[j] = positions[i]
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return 0;  // the caller's loop
+#else
+    for (int j = 0; j < n_nodes; ++j) {
+        int k = n_nodes - 1 - j;
+        const wp::vec2i kids = wp::index(child, k);
+        if (kids[0] >= 0) {
+            const wp::vec4 a = wp::index(rect, kids[0]);
+            const wp::vec4 b = wp::index(rect, kids[1]);
+            wp::index(rect, k) = wp::vec4(wp::min(a[0], b[0]), wp::max(a[1], b[1]), wp::min(a[2], b[2]), wp::max(a[3], b[3]));
+            wp::index(lower, k) = wp::min(wp::index(lower, kids[0]), wp::index(lower, kids[1]));
+            wp::index(upper, k) = wp::max(wp::index(upper, kids[0]), wp::index(upper, kids[1]));
+        }
+    }
+    return 1;
+#endif
+""")
+def _inner_bounds_native(n_nodes: int, child: wp.array[wp.vec2i], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3],
+                         upper: wp.array[wp.vec3]) -> int:
+    """:func:`inner_bounds_kernel`'s loop in C on the CPU, the same ``wp::min`` and ``wp::max`` in
+    the same order (Warp's generated loop: 0.4 ms at the city's 92k nodes, one thread); 0 under CUDA."""
+    ...
+
+
 @wp.kernel(enable_backward=False)
 def inner_bounds_kernel(n_nodes: int, child: wp.array[wp.vec2i], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3],
                         upper: wp.array[wp.vec3]):
     """One thread: inner nodes' bounds from their children's, last node first (preorder numbers
     children after their parent)."""
+    if _inner_bounds_native(n_nodes, child, rect, lower, upper) != 0:
+        return
     for j in range(n_nodes):
         k = n_nodes - 1 - j
         kids = child[k]
@@ -227,6 +254,76 @@ def leaf_bounds_kernel(
     rect[node] = box
     lower[node] = lo
     upper[node] = hi
+
+
+#: Leaves per thread of :func:`gather_leaves_kernel` (a thread of Warp's CPU launch copies the
+#: kernel's arguments, about 10 ns with ten arrays; a leaf holds about 16 receivers).
+LEAF_BLOCK = 64
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return 0;
+#else
+    const wp::uint64 mask = (wp::uint64(1) << shift) - wp::uint64(1);
+    if (l0 >= l1) return 1;
+    const int last = wp::index(span, wp::index(leaves, l1 - 1))[1];  // the block's receivers end here
+    for (int l = l0; l < l1; ++l) {
+        const int node = wp::index(leaves, l);
+        const wp::vec2i r = wp::index(span, node);
+        wp::vec4 box;
+        wp::vec3 lo, hi;
+        for (int j = r[0]; j < r[1]; ++j) {
+            if (j + AHEAD < last) {
+                const int k = (int)(wp::index(keys, j + AHEAD) & mask);
+                __builtin_prefetch(wp::address(xy, k));
+                __builtin_prefetch(wp::address(positions, k));
+            }
+            const int i = (int)(wp::index(keys, j) & mask);
+            const wp::vec2 a = wp::index(xy, i);
+            const wp::vec3 p = wp::index(positions, i);
+            wp::index(ids, j) = i;
+            wp::index(tree_xy, j) = a;
+            wp::index(tree_pos, j) = p;
+            if (j == r[0]) {  // the scalar loop's start: its first receiver, then every one from it
+                box = wp::vec4(a[0], a[0], a[1], a[1]);
+                lo = p;
+                hi = p;
+            }
+            box = wp::vec4(wp::min(box[0], a[0]), wp::max(box[1], a[0]), wp::min(box[2], a[1]), wp::max(box[3], a[1]));
+            lo = wp::min(lo, p);
+            hi = wp::max(hi, p);
+        }
+        wp::index(rect, node) = box;
+        wp::index(lower, node) = lo;
+        wp::index(upper, node) = hi;
+    }
+    return 1;
+#endif
+""".replace("AHEAD", str(_AHEAD)))
+def _gather_leaves(leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], l0: int, l1: int, keys: wp.array[wp.uint64],
+                   shift: wp.uint64, positions: wp.array[wp.vec3], xy: wp.array[wp.vec2], ids: wp.array[wp.int32],
+                   tree_xy: wp.array[wp.vec2], tree_pos: wp.array[wp.vec3], rect: wp.array[wp.vec4],
+                   lower: wp.array[wp.vec3], upper: wp.array[wp.vec3]) -> int:
+    """The gather (:func:`gather_receivers_kernel`, packed keys) and the leaves' bounds
+    (:func:`leaf_bounds_kernel`) in one pass over leaves ``l0 .. l1 - 1`` (consecutive in tree
+    order), in C: each point is read once, at random, and its leaf's bounds grown while it is at
+    hand, with the scalar loop's ``wp::min`` and ``wp::max`` in its order (its bits, which the
+    vector bounds equal). The bounds had read every point again; city 1024^2, one thread, one
+    process: gather 6.1 + leaf bounds 3.4 ms -> 6.3 ms. Returns 0 (nothing done) under CUDA."""
+    ...
+
+
+@wp.kernel(enable_backward=False)
+def gather_leaves_kernel(
+    base: int, leaves: wp.array[wp.int32], span: wp.array[wp.vec2i], keys: wp.array[wp.uint64], shift: wp.uint64,
+    positions: wp.array[wp.vec3], xy: wp.array[wp.vec2], ids: wp.array[wp.int32], tree_xy: wp.array[wp.vec2],
+    tree_pos: wp.array[wp.vec3], rect: wp.array[wp.vec4], lower: wp.array[wp.vec3], upper: wp.array[wp.vec3],
+):
+    """:func:`_gather_leaves` over a block of ``LEAF_BLOCK`` leaves a thread (CPU only)."""
+    b = base + wp.tid()
+    _gather_leaves(leaves, span, b * LEAF_BLOCK, wp.min((b + 1) * LEAF_BLOCK, leaves.shape[0]), keys, shift, positions,
+                   xy, ids, tree_xy, tree_pos, rect, lower, upper)
 
 
 _scratch = threading.local()
@@ -284,7 +381,8 @@ def _receiver_box(pos: wp.array, device: str, threads: int) -> np.ndarray:
 
 def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin: np.ndarray, config,
                   threads: int, device: str, timings: dict) -> tuple[Tree, dict]:
-    """Project the receivers and build every face's kd-tree (``trees.build_kd_forest``); returns
+    """Project the receivers and build every face's kd-tree (``trees.build_kd_forest``; on the CPU
+    with packed keys the gather and the leaves' bounds then in one pass, :func:`gather_leaves_kernel`); returns
     the tree and its ``ids`` (Warp: the receiver of each tree position), ``leaves`` (Warp),
     ``units`` ``(U, 2)`` (subtree root, face) and ``face_root`` ``(F,)`` (-1: no receivers)."""
     t0 = time.perf_counter()
@@ -337,30 +435,50 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
                                 inputs=[key, wp.uint64(shift), order, pos, xy],
                                 outputs=[ids, tree_xy, tree_pos])
 
-    if threads > 1 and wp.get_device(device).is_cpu:
+    if shift and wp.get_device(device).is_cpu:
+        # the forest first, then the gather and the leaves' bounds in one pass over the leaves (the
+        # bounds had read every point again in tree order, 3.1 ms of the city's build at 1024^2)
+        forest = build_kd_forest(*forest_args)
+        tree = _new_tree(forest, tree_xy, tree_pos, device)
+        leaves = forest["leaves"]
+        parallel.launch_chunked(gather_leaves_kernel, -(-leaves.shape[0] // LEAF_BLOCK),
+                                **_opts(device, threads, n_tree), min_chunk=16,
+                                inputs=[leaves, tree.span, key, wp.uint64(shift), pos, xy],
+                                outputs=[ids, tree_xy, tree_pos, tree.rect, tree.lower, tree.upper])
+        wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[tree.rect.shape[0], tree.child],
+                  outputs=[tree.rect, tree.lower, tree.upper])
+    elif threads > 1 and wp.get_device(device).is_cpu:
         # the forest's kernels run on one thread (4-6 ms at 1M receivers) and need only the keys, as
         # the gather does: a helper builds it while this thread takes the gather's chunks, and then
         # takes those left (its share of the gather is queued behind the forest)
         future = parallel.helper_pool(threads).submit(build_kd_forest, *forest_args)
         gather()
         forest = future.result()
+        tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     else:
         forest = build_kd_forest(*forest_args)
         gather()
-    tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
+        tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     timings["build"] = time.perf_counter() - t0
     return tree, {"ids": ids, "leaves": forest["leaves"], "units": forest["units"], "face_root": forest["root"]}
+
+
+def _new_tree(forest: dict, xy: wp.array, positions: wp.array, device: str) -> Tree:
+    """The :class:`Tree` over ``forest``'s nodes, its bounds' buffers unset."""
+    n_nodes = forest["span"].shape[0]
+    tree = Tree()
+    tree.rect = _reused("node rect", n_nodes, wp.vec4, device)  # every node's is written by the bounds
+    tree.lower = _reused("node lower", n_nodes, wp.vec3, device)
+    tree.upper = _reused("node upper", n_nodes, wp.vec3, device)
+    tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
+    tree.positions, tree.xy = positions, xy
+    return tree
 
 
 def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, threads: int) -> Tree:
     """Leaf bounds in a kernel over the leaves, inner nodes from their children in one thread."""
     n_nodes = forest["span"].shape[0]
-    tree = Tree()
-    tree.rect = _reused("node rect", n_nodes, wp.vec4, device)  # every node's is written below
-    tree.lower = _reused("node lower", n_nodes, wp.vec3, device)
-    tree.upper = _reused("node upper", n_nodes, wp.vec3, device)
-    tree.child, tree.span, tree.parent = forest["child"], forest["span"], forest["parent"]
-    tree.positions, tree.xy = positions, xy
+    tree = _new_tree(forest, xy, positions, device)
     leaves = forest["leaves"]
     parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads, positions.shape[0]),
                             min_chunk=1024,
