@@ -1,5 +1,27 @@
 """AFSM's receivers in the light's image planes: projection, Morton keys, the kd-trees (built by
-``trees.build_kd_forest``) and their bounds, all in kernels."""
+``trees.build_kd_forest``) and their bounds, all in kernels.
+
+On the CPU with packed keys the build is: ``np.sort`` of the keys (``trees.sort_keys``), the
+forest (one thread), then :func:`gather_leaves_kernel`, which reads each receiver's points into
+tree order and grows its leaf's bounds in the same pass, then the inner bounds. Tried for the
+build and dropped (bits equal; city 1024^2 = 744k receivers, one locked process, ms):
+
+- a sort of the keys by bins: each chunk's keys counted per bin of the key range (4096), written
+  to their bins with their points (sequential reads), each bin sorted on its own (American flag
+  sort in C) and its points read from within the bin. In Warp kernels: range 1.65 + count 2.15 +
+  scatter 4.94 + bin sorts 28 ms, against ``np.sort`` 4.4 + gather 6 (Warp's generated loops ran
+  about 15x slower than the same loop in C, and a 256-bin digit costs 10-15 ns a key at the
+  bins' 200 keys);
+- the gather's loop in C (5.5 -> 5.6: it waits on memory, not on code), its points on 2 MiB
+  pages (7.1 -> 6.4 with the positions copied there first), or in one 32-byte record a receiver
+  (an interleaving pass 1.5 + gather 5.7 against 5.9);
+- at two threads, the keys cut at a sample's median into two buckets (counted, written to their
+  buckets in a C kernel, each bucket sorted by ``np.sort`` on its own thread): 5.6 -> 7.3 in the
+  full call (city), 2.4 -> 2.6 (tree sun 1024^2); halves sorted on two threads then merged in a
+  C kernel: the merge alone took 1.6-2.2 ms;
+- a leaf's scalar bounds in C, and 64 leaves a thread: 3.07 -> 3.12;
+- the forest's binary search without branches, in C: 4.40 -> 4.27, 3.93 -> 5.00 (soup).
+"""
 
 from __future__ import annotations
 
