@@ -21,6 +21,10 @@ build and dropped (bits equal; city 1024^2 = 744k receivers, one locked process,
   C kernel: the merge alone took 1.6-2.2 ms;
 - a leaf's scalar bounds in C, and 64 leaves a thread: 3.07 -> 3.12;
 - the forest's binary search without branches, in C: 4.40 -> 4.27, 3.93 -> 5.00 (soup).
+- at two threads (2^17 receivers and more), the forest on a helper while this thread gathers the
+  first receivers (blocks of 64 x ``BLOCK`` until the forest is done), then only bounds for the
+  leaves already gathered: the build 4.30 -> 4.92 (city 512^2), 11.8 -> 13.0 (city 1024^2),
+  5.3 -> 5.9 and 14.3 -> 17.3 (soup) against the forest first.
 """
 
 from __future__ import annotations
