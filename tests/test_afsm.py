@@ -996,10 +996,11 @@ def test_buffers_kept_between_calls_carry_nothing_over(rng):
 def _leaf_cull_kernels():
     """``values``: each receiver's four edge values and plane value as the scalar test computes
     them (Warp's operations); ``compare``: per trial, :func:`simd.leaf_cull`'s result and the same
-    packed result made receiver by receiver with :func:`simd.receiver_out`."""
+    packed result made receiver by receiver with :func:`simd.receiver_out`, and
+    :func:`simd.leaf_cull_span`'s result on the same receivers (its wide passes on the ties)."""
     import warp as wp
 
-    from warpshadow.afsm.simd import leaf_cull, receiver_out
+    from warpshadow.afsm.simd import leaf_cull, leaf_cull_span, receiver_out
 
     @wp.kernel(enable_backward=False, module="unique")
     def values(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], trial: wp.array[wp.int32],
@@ -1017,12 +1018,15 @@ def _leaf_cull_kernels():
     def compare(xy: wp.array[wp.vec2], positions: wp.array[wp.vec3], shadowed: wp.array[wp.int32],
                 start: wp.array[wp.int32], count: wp.array[wp.int32], box: wp.array[wp.vec4], edges: wp.array2d[wp.vec4],
                 normal: wp.array[wp.vec3], o: wp.array[wp.vec3], side: wp.array[float], margin: wp.array[float],
-                flags: wp.array[wp.vec2i], got: wp.array[wp.int32], want: wp.array[wp.int32]):
+                flags: wp.array[wp.vec2i], got: wp.array[wp.int32], want: wp.array[wp.int32],
+                got_span: wp.array[wp.uint64]):
         t = wp.tid()
         g = start[t]
         n = count[t]
         got[t] = leaf_cull(xy, positions, shadowed, g, n, box[t], edges[t, 0], edges[t, 1], edges[t, 2], edges[t, 3],
                            normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
+        got_span[t] = leaf_cull_span(xy, positions, shadowed, g, n, box[t], edges[t, 0], edges[t, 1], edges[t, 2],
+                                     edges[t, 3], normal[t], o[t], side[t], margin[t], flags[t][0], flags[t][1])
         keep = int(0)
         culled = int(0)
         for k in range(n):
@@ -1102,15 +1106,22 @@ def test_vector_leaf_cull_equals_the_scalar_receiver_test(rng):
             flags[t, 0] = 1
     got = wp.zeros(trials, dtype=wp.int32)
     want = wp.zeros(trials, dtype=wp.int32)
+    got_span = wp.zeros(trials, dtype=wp.uint64)
     wp.launch(compare_k, dim=trials,
               inputs=[wp.array(xy, dtype=wp.vec2), wp.array(pos, dtype=wp.vec3), wp.array(shadowed, dtype=wp.int32),
                       wp.array(start, dtype=wp.int32), wp.array(count, dtype=wp.int32), wp.array(box, dtype=wp.vec4),
                       wp.array(edges, dtype=wp.vec4), wp.array(normal, dtype=wp.vec3), wp.array(o, dtype=wp.vec3),
                       wp.array(side, dtype=float), wp.array(margin, dtype=float), wp.array(flags, dtype=wp.vec2i)],
-              outputs=[got, want])
+              outputs=[got, want, got_span])
     got, want = got.numpy(), want.numpy()
     bad = np.flatnonzero(got != want)
     assert not len(bad), f"{len(bad)} of {trials} trials differ, first {bad[:5]}: {got[bad[:5]]} vs {want[bad[:5]]}"
+    # the span's wide passes on the same ties: bits, culled count, and one run (of at most LANES) empty or not
+    span = got_span.numpy()
+    span_want = ((want & 0xFFFF).astype(np.uint64) | ((want >> 16).astype(np.uint64) << np.uint64(48))
+                 | ((want & 0xFFFF) == 0).astype(np.uint64) << np.uint64(56))
+    bad = np.flatnonzero(span != span_want)
+    assert not len(bad), f"span: {len(bad)} of {trials} trials differ, first {bad[:5]}"
     kept, culled = want & 0xFFFF, want >> 16
     assert np.count_nonzero(kept) > trials // 4 and np.count_nonzero(culled) > trials // 4
     assert np.count_nonzero(kept[tie_idx]) > len(tie_idx) // 2  # the tied receivers mostly kept (not culled)

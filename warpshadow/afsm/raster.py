@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import warp as wp
 
-from ..bvh import lowest_bit
 from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
@@ -79,12 +78,8 @@ class CasterView:
     sure: int  # whether the light is clearly off the plane (else no depth decision is made)
     margin: float
     depth: wp.int64  # optical depth, -1 for opaque
-    box: wp.vec4  # the projected box and edges, loaded once for every node and receiver
-    e0: wp.vec4
-    e1: wp.vec4
-    e2: wp.vec4
-    e3: wp.vec4
-    ex: wp.vec4  # the same four edges by column: nx, ny, c and margin of each (for simd.edge_class)
+    box: wp.vec4  # the projected box, loaded once for every node and receiver
+    ex: wp.vec4  # the four edges by column: nx, ny, c and margin of each (for simd.edge_class)
     ey: wp.vec4
     ec: wp.vec4
     em: wp.vec4
@@ -174,6 +169,18 @@ def _prefetch_caster(status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4], edg
     ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffsll((long long)x) - 1;
+#else
+    return __builtin_ctzll(x);
+#endif
+""")
+def _lowest_bit64(x: wp.uint64) -> int:
+    """The index of the lowest set bit of ``x != 0`` (one instruction; two 32-bit halves had a branch)."""
+    ...
+
+
 def _make_rasterize_kernel(directional: bool, translucent: bool):
     """One thread per work unit (a subtree of one face's kd-tree): every caster of the unit's bin
     (those whose projected box overlaps the unit's rectangle, and the unbounded ones) is rasterized
@@ -196,14 +203,14 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
         view.side = wp.sign(light_side)
         if view.bounded != 0:
             view.box = casters.box[face, c]
-            view.e0 = casters.edges[face, c, 0]
-            view.e1 = casters.edges[face, c, 1]
-            view.e2 = casters.edges[face, c, 2]
-            view.e3 = casters.edges[face, c, 3]
-            view.ex = wp.vec4(view.e0[0], view.e1[0], view.e2[0], view.e3[0])
-            view.ey = wp.vec4(view.e0[1], view.e1[1], view.e2[1], view.e3[1])
-            view.ec = wp.vec4(view.e0[2], view.e1[2], view.e2[2], view.e3[2])
-            view.em = wp.vec4(view.e0[3], view.e1[3], view.e2[3], view.e3[3])
+            e0 = casters.edges[face, c, 0]  # the leaf cull reads the edges from the table (simd.leaf_cull_caster)
+            e1 = casters.edges[face, c, 1]
+            e2 = casters.edges[face, c, 2]
+            e3 = casters.edges[face, c, 3]
+            view.ex = wp.vec4(e0[0], e1[0], e2[0], e3[0])
+            view.ey = wp.vec4(e0[1], e1[1], e2[1], e3[1])
+            view.ec = wp.vec4(e0[2], e1[2], e2[2], e3[2])
+            view.em = wp.vec4(e0[3], e1[3], e2[3], e3[3])
         view.depth = wp.int64(-1)
         if wp.static(translucent):
             view.depth = casters.depth[c]
@@ -241,12 +248,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
             runs += int(m >> wp.uint64(56))
             keep = m & wp.uint64(0xFFFFFFFFFFFF)
             while keep != wp.uint64(0):
-                low = wp.uint32(keep & wp.uint64(0xFFFFFFFF))
-                i = g
-                if low != wp.uint32(0):
-                    i += lowest_bit(low)
-                else:
-                    i += 32 + lowest_bit(wp.uint32(keep >> wp.uint64(32)))
+                i = g + _lowest_bit64(keep)
                 keep = keep & (keep - wp.uint64(1))
                 p = tree.positions[i]
                 tested += 1

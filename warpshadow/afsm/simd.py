@@ -19,8 +19,9 @@ Under CUDA a scalar loop of the same operations.
 and greatest value over a node's rectangle against its margin) for the four edges at once, the
 same operations again; tested the same way.
 
-:func:`leaf_cull_span` runs :func:`leaf_cull`'s vector code over up to ``SPAN`` receivers (a
-leaf) in one call; :func:`leaf_cull_caster` (the rasterizer's) is the same with the caster's box,
+:func:`leaf_cull_span` makes :func:`leaf_cull`'s tests for up to ``SPAN`` receivers (a leaf) in
+one call, ``WIDE`` (16) receivers a pass, each pass's bits by one mask move (``_wide_cull``);
+:func:`leaf_cull_caster` (the rasterizer's) is the same with the caster's box,
 edges, normal and vertex read from the caster tables. :func:`project_lanes` is ``forest._project_receiver`` (face, Morton key and
 image-plane point) for ``PROJECT_LANES`` receivers in float64 vectors, the same operations in the
 same order. :func:`leaf_bounds_lanes` is a leaf's bounds, 8 receivers at a time; where a bound
@@ -169,8 +170,6 @@ SPAN = SPAN_RUNS * LANES
 def _span_snippet(w: int) -> str:
     """:func:`_snippet`'s vector cull over up to ``SPAN`` receivers, a run of ``w`` at a time, in
     one native call (the rasterizer's loop over runs cost a call and its arguments per run)."""
-    cpu = _snippet(w).split("#else")[1].split("#endif")[0]
-    cpu = cpu.replace("    return keep | (culled << 16);\n", "")
     return f"""
     unsigned long long all = 0;
     int culled_all = 0, empty = 0;
@@ -198,16 +197,98 @@ def _span_snippet(w: int) -> str:
     for (int r0 = 0; r0 < total; r0 += {w})
         empty += ((all >> r0) & {(1 << w) - 1}ull) == 0;
 #else
-    for (int r0 = 0; r0 < total; r0 += {w}) {{
-        const int g = g0 + r0, n = total - r0 < {w} ? total - r0 : {w};
-{cpu}
-        all |= (unsigned long long)keep << r0;
-        culled_all += culled;
-        empty += keep == 0;
-    }}
+{_wide_cull()}
 #endif
     return all | ((unsigned long long)culled_all << 48) | ((unsigned long long)empty << 56);
 """
+
+
+#: Receivers one pass of :func:`_wide_cull` culls (one 512-bit vector of float32).
+WIDE = 16
+
+
+def _wide_cull() -> str:
+    """The CPU branch of :func:`_span_snippet`: :func:`_snippet`'s tests, ``WIDE`` receivers a
+    pass (half the passes of runs of 8: a leaf of 17-32 receivers takes 2 instead of 3-4), the
+    arrays' addresses taken once (a ``wp::address`` a run was its stride and sign arithmetic), and
+    each pass's kept and culled lanes turned into bits by one mask move of the compare (``bool``
+    vectors) and a popcount instead of two reductions over the lanes (perf, tree sun 512^2: the
+    reductions' shuffles held about 9% of the rasterizer's samples). The same float32 operations
+    in the same order and form, so the same bits; "runs of ``LANES`` that kept none" still counts
+    the span's runs of 8. Rasterize, one thread, 512^2, main alternated in one process, paired
+    medians of 24, two runs (with the ``CasterView`` and lowest-bit clean-ups of ``raster.py``):
+    tree sun 1.04x / 1.04x, tree lamp 1.05x / 1.03x, city 1.04x / 1.03x, soup 1.02x / 1.00x. The
+    mask move alone, on runs of 8, had measured 0.99-1.03x (an earlier round)."""
+    lanes = ", ".join(str(k) for k in range(WIDE))
+    ev, od = ", ".join(str(2 * k) for k in range(WIDE)), ", ".join(str(2 * k + 1) for k in range(WIDE))
+
+    def take(first: int) -> str:  # lanes 3k + first of three 16-float loads, in two shuffles
+        lo = [3 * k + first for k in range(WIDE) if 3 * k + first < 32]
+        hi = [3 * k + first - 32 + 16 for k in range(WIDE) if 3 * k + first >= 32]
+        t = ", ".join(str(v) for v in lo + [0] * (WIDE - len(lo)))
+        u = ", ".join(str(v) for v in list(range(len(lo))) + hi)
+        return f"__builtin_shufflevector(__builtin_shufflevector(a0, a1, {t}), a2, {u})"
+
+    edges = "\n".join(
+        f"            fw v{k} = e{k}[0] * qx;\n            fw u{k} = e{k}[1] * qy;\n            v{k} = v{k} + u{k};\n"
+        f"            v{k} = v{k} + e{k}[2];" for k in range(4))
+    return f"""
+    typedef float fw __attribute__((ext_vector_type({WIDE})));
+    typedef int iw __attribute__((ext_vector_type({WIDE})));
+    typedef bool bw __attribute__((ext_vector_type({WIDE})));
+    const float* X = (const float*)wp::address(xy, g0);
+    const float* P = (const float*)wp::address(positions, g0);
+    const int* S = (const int*)wp::address(shadowed, g0);
+    const int avail = xy.shape[0] - g0;  // receivers from g0 to the arrays' end
+    const iw lane = {{{lanes}}};
+    const iw bounded_mask = bounded != 0 ? -1 : 0, sure_mask = sure != 0 ? -1 : 0;
+    for (int r0 = 0; r0 < total; r0 += {WIDE}) {{
+        const int n = total - r0 < {WIDE} ? total - r0 : {WIDE};
+        const float* xq = X + 2 * r0;
+        const float* pq = P + 3 * r0;
+        fw qx, qy, px, py, pz;
+        iw sh;
+        if (r0 + {WIDE} <= avail) {{  // lanes past n read the next receivers: masked off below
+            fw b0, b1, a0, a1, a2;
+            __builtin_memcpy(&b0, xq, {4 * WIDE}); __builtin_memcpy(&b1, xq + {WIDE}, {4 * WIDE});
+            __builtin_memcpy(&a0, pq, {4 * WIDE}); __builtin_memcpy(&a1, pq + {WIDE}, {4 * WIDE});
+            __builtin_memcpy(&a2, pq + {2 * WIDE}, {4 * WIDE});
+            qx = __builtin_shufflevector(b0, b1, {ev});
+            qy = __builtin_shufflevector(b0, b1, {od});
+            px = {take(0)};
+            py = {take(1)};
+            pz = {take(2)};
+            __builtin_memcpy(&sh, S + r0, {4 * WIDE});
+        }} else {{  // the trees' last receivers: lanes past them read the last one again, masked off
+            for (int k = 0; k < {WIDE}; ++k) {{
+                int j = k < n ? k : n - 1;
+                qx[k] = xq[2 * j]; qy[k] = xq[2 * j + 1];
+                px[k] = pq[3 * j]; py[k] = pq[3 * j + 1]; pz[k] = pq[3 * j + 2];
+                sh[k] = S[r0 + j];
+            }}
+        }}
+        iw out = (qx < b[0]) | (qx > b[1]) | (qy < b[2]) | (qy > b[3]);
+        {{
+#pragma clang fp contract(off)
+{edges}
+            out = out | (v0 < -e0[3]) | (v1 < -e1[3]) | (v2 < -e2[3]) | (v3 < -e3[3]);
+        }}
+        out = out & bounded_mask;
+        fw dx = px - o[0], dy = py - o[1], dz = pz - o[2];
+        fw d = normal[0] * dx + normal[1] * dy + normal[2] * dz;
+        fw s = side * d;
+        out = out | ((s > margin) & sure_mask);
+        iw live = (lane < n) & (sh == 0);
+        bw kept = __builtin_convertvector(live & ~out, bw);
+        bw gone = __builtin_convertvector(live & out, bw);
+        unsigned short keep = 0, lost = 0;
+        __builtin_memcpy(&keep, &kept, 2);
+        __builtin_memcpy(&lost, &gone, 2);
+        all |= (unsigned long long)keep << r0;
+        culled_all += __builtin_popcount(lost);
+        empty += (keep & 0xFF) == 0;  // the runs of 8 in this pass (the second only where it exists)
+        if (n > 8) empty += (keep >> 8) == 0;
+    }}"""
 
 
 @wp.func_native(_span_snippet(LANES))
