@@ -28,7 +28,20 @@ the set-up (city 2.4 of 3.7 ms, tree sun 3.5 of 4.4, soup 3.1 of 3.8):
 - the eight casters of a block walked in lock step, one step of each walk a round (a native
   snippet, so that their chains of loads overlap): 0.96x city, 0.84x tree sun, 0.86x tree lamp,
   0.77x soup; with selects instead of the per-lane branches, every lane stepping each round,
-  0.86x, 0.97x, 0.89x, 1.03x: the walks do not gain from overlapping their loads)."""
+  0.86x, 0.97x, 0.89x, 1.03x: the walks do not gain from overlapping their loads);
+- the walks' loop as one native function reading the kd-tree by raw pointers (no stride or sign
+  arithmetic on the chain of dependent loads) and the children's overlap bits by one mask move:
+  set-up 1.01x tree sun, 1.01x tree lamp, 1.07x city, 0.93x soup (perf: 75% of the tree's set-up
+  samples are in the walks, a chain of about 13 dependent levels a caster);
+- a block's shared path: the union of the block's bounded boxes walked down from the root once
+  (exact: a box inside the union misses every child the union misses, and the rectangles nest),
+  each caster's walk started where that walk stopped: set-up, two runs, medians of 30 and 40,
+  tree sun 0.95x / 0.95x, tree lamp 0.95x / 0.94x, city 1.16x / 1.13x, soup 0.98x / 0.96x (the
+  tree's neighbouring casters in the table are too far apart for a shared path);
+- the casters reordered once per scene (cached) in the Morton order of their centroids, with the
+  shared path: set-up 1.01-1.16x but rasterize 0.91-1.00x (tree sun points culled 1.01M -> 1.15M:
+  the order in which a unit's casters shadow its receivers changes how many stay live); by
+  descending area: set-up 0.84-0.98x, rasterize 0.95-1.05x. The table's own (mesh) order is kept."""
 
 from __future__ import annotations
 

@@ -16,7 +16,19 @@ the soup, so a receiver culled costs about as much as a visit saves; a run of ``
 against the caster's box first, its edges and plane only where a live receiver is inside the box
 (0.87-0.96x: the branch per run costs more than the tests it skips); the leaf cull's lane flags
 packed by a mask move instead of a loop over the lanes (0.99-1.03x, though perf had put 8% of the
-samples on that loop's shuffles)."""
+samples on that loop's shuffles; with passes of 16 and the addresses taken once it pays, see
+``simd._wide_cull``).
+
+Tried and dropped later (same bits and counters, rasterize at one thread, 512^2, the previous
+code alternated in one process, paired medians of 24-30): both children of a node classified at
+once when it is popped (one native call: overlap, fully-shadowed, the plane range of both boxes
+and the eight edge ranges in one 8-wide compare, branch-free), so that the stack holds only nodes
+to descend into: 0.98-1.01x (tree sun, tree lamp, city, soup). perf had put about 30% of the
+tree's rasterize samples in the walk and its classification, spread over index arithmetic,
+loads and branches with no hot spot; deciding both children in full costs about what the
+branches it removes did (most children, 226k of 322k visits on the tree sun, are descended into,
+so little is skipped either way). The leaf cull without its plane test where the leaf's box lies
+wholly behind the caster's plane (a branch on it in the cull): 0.97-1.01x."""
 
 from __future__ import annotations
 
