@@ -228,3 +228,28 @@ def test_kids_overlap_equals_two_overlap_tests(rng):
     assert all(np.count_nonzero(want == m) > trials // 100 for m in range(4)), np.bincount(want)
     touching = tie & ~step
     assert np.count_nonzero(want[touching] != 0) > np.count_nonzero(touching) // 2
+
+
+def test_every_start_node_overlaps_its_casters_box(rng):
+    """The rasterizer does not test a start node's rectangle against the caster's box
+    (``raster._classify``): the binning hands a bounded caster only units whose rectangle its box
+    overlaps, and ``_start_node`` descends only into children that overlap it. Checked for every
+    pair of a scene of casters of every size, with the same scalar overlap test."""
+    rec = rng.normal(size=(4000, 3))
+    rec *= rng.uniform(0.5, 2.0, (len(rec), 1)) / np.linalg.norm(rec, axis=1, keepdims=True)
+    light = ws.PointLight(position=(0.0, 0.0, 0.0))
+    n = 1201
+    centre = rng.normal(size=(n, 1, 3)) * rng.choice([0.5, 1.0, 3.0], (n, 1, 1))
+    scene = _soup(centre + rng.normal(size=(n, 3, 3)) * rng.choice([1e-3, 0.05, 0.5], (n, 1, 1)))
+    frames, ortho, origin, tree, forest = _tree(rec.astype(np.float32), light)
+    casters, _, walk, unit_of = cs._setup_casters(scene, frames, ortho, origin, tree, forest, "cpu", 1)
+    units = forest["units"]
+    unit_start, unit_casters, start_node, pairs = cs._bin_casters(casters, tree, units, forest["face_root"], walk,
+                                                                  unit_of, "cpu", 1)
+    face = np.repeat(units[:, 1], np.diff(unit_start.numpy()))
+    c, start = unit_casters.numpy()[:pairs], start_node.numpy()[:pairs]
+    bounded = casters.status.numpy()[face, c] == cs._BOUNDED
+    r, b = tree.rect.numpy()[start[bounded]], casters.box.numpy()[face[bounded], c[bounded]]
+    overlap = (r[:, 1] >= b[:, 0]) & (b[:, 1] >= r[:, 0]) & (r[:, 3] >= b[:, 2]) & (b[:, 3] >= r[:, 2])
+    assert np.count_nonzero(bounded) > pairs // 2 and np.all(overlap), np.count_nonzero(~overlap)
+    assert np.count_nonzero(unit_of.numpy()[start] < 0) > pairs // 50  # some start below their unit's root

@@ -107,9 +107,7 @@ def _classify(node: int, view: CasterView, tree: Tree, casters: Casters, state: 
     span = tree.span[node]
     if state.node_shadowed[node] == span[1] - span[0]:
         return _CULL_FULL
-    rect = tree.rect[node]
-    if view.bounded != 0 and not _overlaps(rect, view.box):
-        return _CULL_BOUNDS
+    rect = tree.rect[node]  # it overlaps the caster's box: tested before it was pushed, or by the binning
     behind = False
     if view.sure != 0:
         depth = _plane_range(view.normal, view.v0, tree.lower[node], tree.upper[node], view.side)
