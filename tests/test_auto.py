@@ -564,6 +564,47 @@ def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_wi
         assert len(quarter) == n_q and all(len(np.intersect1d(quarter, p)) == 0 for p, _ in rest)
 
 
+def test_hpcs_screen_stops_after_half_its_quarter_where_that_half_alone_rules_hpc_out():
+    """Where the screen's quarter has several runs of triangles, the first half of each is cast first:
+    the quarter's per-triangle part is at least that half's (the rest cast on into the same session
+    costs no less than nothing), so where that half's part scaled at the floor power by the quarter's
+    own triangles is over ``SCREEN_ERROR`` times the best total the quarter's lowest prediction is too,
+    and the rest is not cast. Else the rest of the quarter follows and the screen goes on as before."""
+    from warpshadow.pilot import SCREEN_ERROR, TRIANGLE_POWER
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(5, radius=0.8, center=(0, 1.3, 0))))  # 20,482
+    rec = _ground(16)
+    t = scene.num_triangles
+    model = _PowerHpc(r=0.01, a=0.01, k=0.8)
+    config = AutoConfig(cache=False, budget=np.inf, timer=model.clock, pilot_fraction=1 / 16)
+    pilot = Pilot(model, scene, rec, config)
+    runs = pilot._triangle_runs(scene, pilot._triangle_take(scene, first=True) // 4, 16)
+    n_q = len(np.unique(np.concatenate(runs)))
+    n_h = sum(-(-len(r) // 2) for r in runs)
+    assert len(runs) > 1 and n_q == sum(len(r) for r in runs)
+    lo = TRIANGLE_POWER[0]
+    floor = 0.01 + 0.01 * n_h ** 0.8 * (t / n_q) ** lo  # (the quarter's triangles, not the half's: sound)
+    lowest_q = 0.01 + 0.01 * n_q ** 0.8 * (t / n_q) ** lo
+    own = 0.01 + 0.01 * n_h ** 0.8 * (t / n_h) ** lo  # the half extrapolated by its own triangles
+    assert floor < (floor + lowest_q) / 2 < own  # (which would stop the second case: not a bound)
+    for best, calls in ((floor / SCREEN_ERROR * 0.95, [n_h]), ((floor + lowest_q) / 2 / SCREEN_ERROR, [n_h, n_q - n_h]),
+                        (lowest_q / SCREEN_ERROR * 1.05, None)):
+        model.calls.clear()
+        pilot = Pilot(model, scene, rec, config)
+        pred = pilot.predict("hpc", best)
+        made = [c for c in model.calls if c > 1]
+        if calls is None:  # past the screen: the rest of its first run follows
+            assert made[:2] == [n_h, n_q - n_h] and len(made) > 2, pilot.notes["hpc"]
+        else:
+            assert made == calls, (made, pilot.notes["hpc"])
+        if calls == [n_h]:
+            assert "screened on half of a quarter" in pilot.notes["hpc"]
+            assert pred == pytest.approx(0.01 + 0.01 * n_h ** 0.8 * t / n_h, rel=1e-9)
+            assert lowest_q > SCREEN_ERROR * best  # the whole quarter would have ruled it out too
+        parts = [p for p, _ in pilot.triangle_parts["hpc"]]  # disjoint, each kept for the answer
+        assert sum(map(len, parts)) == len(np.unique(np.concatenate(parts)))
+
+
 class _StagedHpc:
     """A fake HPC on the real clock that reports its per-triangle stages (as the real one does), and
     records ``(triangles, receivers)`` of every call."""

@@ -26,7 +26,10 @@ first: two calls with no triangles on 16 and ``n`` receivers cost 5.5-8 ms, as m
 itself, and measured a slope of noise): it runs on all receivers with a 256th of the triangles
 (a screen; where that is more than ``min_triangles``, a quarter of it first, screened the same
 way, the rest cast on into the same session only past that screen: on the city a first run cost
-20-65 ms for a lowest prediction 3-8x the best total), in blocks of Morton-ordered triangles no
+20-65 ms for a lowest prediction 3-8x the best total; where that quarter holds several runs of
+triangles, the first half of each run goes first, and the rest of the quarter only where that half
+could still pass: its per-triangle part bounds the quarter's from below, so scaled by the quarter's
+own triangles it gives the same verdict soundly, on the city 11-16 ms of screen instead of 19-22), in blocks of Morton-ordered triangles no
 shorter than its clusters (neighbours together, as its clusters want them); of its time
 the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the rest
 the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no

@@ -167,6 +167,11 @@ class Pilot(ReceiverTrials, TriangleTrials):
         """About ``take`` caster ids in at most ``TRIANGLE_BLOCKS`` runs of Morton-ordered triangles
         spread evenly (neighbours stay together, as a method's clusters would have them), each run at
         least ``run`` long (fewer runs where ``take`` is small), none of them in ``exclude``."""
+        return np.unique(np.concatenate(self._triangle_runs(scene, take, run, exclude)))
+
+    def _triangle_runs(self, scene: Scene, take: int, run: int = 1, exclude: np.ndarray | None = None) -> list:
+        """The runs of :meth:`_triangle_blocks`, each an array of caster ids, in their order along the
+        Morton curve (all the casters left, as one run, where ``take`` is as many)."""
         ids = scene.caster_ids()
         key = ("triangle order", len(ids))
         if key not in self.memo:  # (the centroids' order: three times the centroid is the same box's
@@ -181,11 +186,11 @@ class Pilot(ReceiverTrials, TriangleTrials):
             ids = np.sort(order)
         t = len(ids)
         if take >= t:
-            return ids
+            return [ids]
         count = max(1, min(TRIANGLE_BLOCKS, take // max(1, run)))
         size = max(1, -(-take // count))
         starts = np.linspace(0, t - size, count).astype(np.int64)
-        return np.unique(np.concatenate([order[s:s + size] for s in starts]))
+        return [order[s:s + size] for s in starts]
 
     def setup_of(self, method: str) -> float:
         """Seconds ``method``'s call with its per-scene set-up (raycast's BVH) would take here at

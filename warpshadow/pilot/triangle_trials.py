@@ -78,6 +78,39 @@ class TriangleTrials:
             self.memo[("receivers' part", method)] = min(t_r, t_s)
         return scale * t_s, res, scale * self.memo[("receivers' part", method)]
 
+    def _screen_quarter(self, method: str, twin: Scene, quarter: int, run: int, best: float):
+        """The screen's quarter of HPC's first run, cast into its session: ``(seconds, receivers' part,
+        its triangles, None)``, or ``(.., .., .., linear prediction)`` where it stopped early. Where the
+        quarter has several runs of triangles, the first half of each is cast first, and the rest only
+        where the screen could still pass: the quarter's per-triangle part is at least its first run's
+        (its other runs cost no less than nothing, cast on into the same session) and its receivers'
+        part is the first call's, so where ``R + c_1 (T / n_q)^k_min``, with ``n_q`` the quarter's
+        triangles, is already over ``SCREEN_ERROR`` times the best total, the whole quarter's lowest
+        prediction is too: the same verdict, without the rest of it (on the city its 34 triangles cost
+        19-22 ms of a 150-160 ms pick, and its lowest prediction came out 12-13x the best)."""
+        t = len(twin.caster_ids())
+        lo = TRIANGLE_POWER[0]
+        runs = self._triangle_runs(twin, quarter, run)
+        sel = np.unique(np.concatenate(runs))
+        # the first half of each run (not a run alone: on the city the quarter's first run cost 2-4 ms of
+        # casting, its second 13-16 ms)
+        head = np.unique(np.concatenate([r[:-(-len(r) // 2)] for r in runs])) if len(runs) > 1 else sel
+        t_h, res, t_r = self._triangle_run(method, twin, head)
+        self._keep_triangle_part(method, head, res)
+        if len(head) == len(sel):
+            return t_h, t_r, sel, None
+        c_h = max(0.0, t_h - t_r)
+        floor = t_r + c_h * (t / len(sel)) ** lo
+        if floor > SCREEN_ERROR * best:
+            self.notes[method] = (f"{len(head)} of {t} triangles in {t_h:.3g} s: the screen's {len(sel)} at least "
+                                  f"{floor:.3g} s, over {SCREEN_ERROR:g}x the best total (screened on half of a quarter "
+                                  f"of its first run)")
+            return t_h, t_r, head, t_r + c_h * t / len(head)
+        tail = np.setdiff1d(sel, head)
+        t_tail, res, r_tail = self._triangle_run(method, twin, tail)
+        self._keep_triangle_part(method, tail, res)
+        return t_r + c_h + max(0.0, t_tail - r_tail), t_r, sel, None
+
     def _predict_triangles(self, method: str, twin: Scene, best: float) -> float | None:
         """HPC's total as ``R + a T^k``: its receivers' part ``R`` and its per-triangle part timed at
         two triangle counts (``TRIANGLE_GROWTH`` apart), ``k`` through both within ``TRIANGLE_POWER``;
@@ -100,9 +133,9 @@ class TriangleTrials:
             # the screen on a quarter of the first run first (cast into the same session: where HPC goes
             # on, the rest of the first run casts on from it, so nothing is paid twice): on the city its
             # first run cost 25-65 ms for a lowest prediction of 1.5-4 s, 3-8x the best total
-            sel = self._triangle_blocks(twin, quarter, run)
-            t_q, res, t_r = self._triangle_run(method, twin, sel)
-            self._keep_triangle_part(method, sel, res)
+            t_q, t_r, sel, stop = self._screen_quarter(method, twin, quarter, run, best)
+            if stop is not None:
+                return stop
             c_q = max(0.0, t_q - t_r)
             lowest_q = t_r + c_q * (t / len(sel)) ** lo
             if lowest_q > SCREEN_ERROR * best:
