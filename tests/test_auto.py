@@ -956,25 +956,21 @@ def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_sp
     assert _splice_pays(pilot, len(rec))
     # end to end: a soft light's rays (microseconds a receiver) pay for the splice; a hard light's
     # rays on a box, with taking receivers apart made dear, do not: the pick then runs on all of them
-    import warpshadow.pilot as pilot_mod
-    from warpshadow.pilot import receiver_trials, trials, triangle_trials
+    from warpshadow.pilot import parts
 
-    original = pilot_mod._subset
-    users = (pilot_mod, trials, receiver_trials, triangle_trials)  # every module that calls it (select: the package's)
+    original = parts._subset  # (every caller, select's too, looks it up in ``parts``)
 
     def slow(receivers, idx):
         time.sleep(0.002)
         return original(receivers, idx)
 
     for light, m, dear in ((RECT, 64, False), (ws.PointLight(position=(0.2, 4.0, 0.1)), 1, True)):
-        for mod in users:
-            mod._subset = slow if dear else original
+        parts._subset = slow if dear else original
         try:
             res = _run(scene, rec, light, m, AutoConfig(cache=False, min_pilot=128, min_seconds=10.0, penumbra=False,
                                                         soft_candidates=("raycast", "ssv")))
         finally:
-            for mod in users:
-                mod._subset = original
+            parts._subset = original
         spliced = res.counters.get("auto/receivers from the pilot", 0)
         assert res.method == "raycast" and (spliced > 0) != dear, res.choice["notes"]
         assert ("pilot parts" in res.choice["notes"]) == dear

@@ -218,11 +218,15 @@ def _pilots_nothing(scene, receivers, light, samples, config) -> bool:
     cached pick saves nothing there, so no content key is computed for it (0.4-0.9 ms on the hard
     rows of ``bench/auto.py``, whose AFSM runs take 7-35 ms)."""
     candidates, why = _candidates(scene, receivers, light, samples, config)
-    if len(candidates) == 1:
-        return True
+    return len(candidates) == 1 or (_hard_without_bvh(scene, candidates, why)
+                                    and len(scene.caster_ids()) >= config.quick_casters)
+
+
+def _hard_without_bvh(scene, candidates, why) -> bool:
+    """Whether this is :func:`_hard_quick`'s case: a hard light on a scene with no BVH yet, raycast
+    first and AFSM among the candidates."""
     return (why == "hard light" and candidates[0] == "raycast" and "afsm" in candidates
-            and ("raycast casters", "cpu", True) not in scene._device_cache
-            and len(scene.caster_ids()) >= config.quick_casters)
+            and ("raycast casters", "cpu", True) not in scene._device_cache)
 
 
 def _runner(light: Light, samples: int, seed: int, threads):
@@ -289,7 +293,7 @@ def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, meth
     pilot takes over (``twins``). Their bits are exact: where no receiver is then left to the
     penumbra test they are part of the answer, as every whole-receiver pilot run's are (3-12 ms of
     rays on the soft rows of ``bench/auto.py``)."""
-    from .pilot import _subset, _twin
+    from .pilot import _twin, parts
 
     run = _runner(light, samples, seed, threads)
     twin = _twin(scene)
@@ -299,7 +303,7 @@ def _penumbra_bound(scene, receivers, order, light, samples, seed, threads, meth
     run(method, twin, Receivers.from_points(np.zeros((0, 3), np.float32)))
     setup = (timer() - t0, clock() - c0) if len(twin._device_cache) > before else None
     t1 = timer()
-    res = run(method, twin, _subset(receivers, few))
+    res = run(method, twin, parts._subset(receivers, few))
     stats["pilot seconds"] += timer() - t0
     stats["pilot runs"] += 2
     vis = res.visibility
@@ -351,8 +355,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
     if len(candidates) == 1:
         decision["reason"] = why
         return decision, None, stats
-    if (why == "hard light" and candidates[0] == "raycast" and "afsm" in candidates
-            and ("raycast casters", "cpu", True) not in scene._device_cache):
+    if _hard_without_bvh(scene, candidates, why):
         quick = _hard_quick(scene, receivers, light, samples, seed, threads, config, stats)
         if quick is not None:
             decision.update(quick)

@@ -145,13 +145,11 @@ and :mod:`.triangle_trials` those of one whose work is per triangle (HPC).
 
 from __future__ import annotations
 
-from .cache import _CHOICES, _SETUP_RATES, _WARMED, CACHE_SIZE, cached, clear_cache, content_key, remember
+from .cache import cached, clear_cache, content_key, remember
 from .config import AutoConfig
-from .parts import _kept_structures, _stage_seconds, _subset, _twin, column_box, morton_order
-from .rules import (DEFAULT_RUN, HARD_RUN, MAIN_SHARE, MAX_BLOCKS, PER_TRIANGLE_STAGES, POWER_RANGE,
-                    POWER_STAGES, RUN, SCREEN_ERROR, SETUP_ALONE, SETUP_BOUND, SETUP_FRACTION, SHARED,
-                    TRIANGLE_BLOCKS, TRIANGLE_GROWTH, TRIANGLE_POWER, TRIANGLE_SCALED, WARMUP_RECEIVERS,
-                    WARMUP_SPAN)
+from .parts import _twin, column_box, morton_order
+from .rules import (MAIN_SHARE, POWER_RANGE, RUN, SCREEN_ERROR, SETUP_ALONE, SETUP_BOUND, SHARED, TRIANGLE_POWER,
+                    TRIANGLE_SCALED, WARMUP_RECEIVERS, WARMUP_SPAN)
 from .trials import Pilot
 
 __all__ = ["AutoConfig", "Pilot", "clear_cache", "morton_order"]

@@ -12,7 +12,8 @@ from ..receivers import Receivers
 from ..scene import Scene
 
 from .cache import _SETUP_RATES
-from .parts import _kept_structures, _stage_seconds, _subset
+from . import parts
+from .parts import _kept_structures, _stage_seconds
 from .rules import (MAIN_SHARE, POWER_RANGE, POWER_STAGES, SETUP_ALONE, SETUP_BOUND, SETUP_FRACTION, WARMUP_RECEIVERS,
                     WARMUP_SPAN)
 
@@ -42,7 +43,7 @@ class ReceiverTrials:
             sel = self._triangle_blocks(twin, k)
             part = Scene.from_arrays(twin.points, twin.indices[sel],
                                      opacity=None if twin.opacity is None else twin.opacity[sel])
-            dt, _ = self._timed(lambda part=part: self.run(method, part, _subset(self.receivers, warm)))
+            dt, _ = self._timed(lambda part=part: self.run(method, part, parts._subset(self.receivers, warm)))
             self._charge(self.last_total)
             times.append((len(sel), dt))
         (n0, t0), (n1, t1) = times
@@ -87,7 +88,7 @@ class ReceiverTrials:
         before, kept = _kept_structures(twin)
         # stage times are wall seconds of the real clock: not mixed into an injected one
         stages = POWER_STAGES.get(method) if self.config.timer is None else None
-        t_w, res_w = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)), repeat=False)
+        t_w, res_w = self._timed(lambda: self.run(method, twin, parts._subset(self.receivers, warm)), repeat=False)
         s0 = _stage_seconds(res_w, stages, t_w, self.last_wall)  # its structure, built over few
         after, now = _kept_structures(twin)
         built = after > before or bool(now - kept)
@@ -102,7 +103,7 @@ class ReceiverTrials:
             return None
         r_w = t_w - (s0 or 0.0)
         if built:  # time the warm-up size again, warm (its structure is looked up, not built)
-            t_w, res_w = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+            t_w, res_w = self._timed(lambda: self.run(method, twin, parts._subset(self.receivers, warm)))
             self._charge(self.last_total)
             r_w = t_w - (_stage_seconds(res_w, stages, t_w, self.last_wall) or 0.0)
         self.floor = min(self.floor, t_w)
@@ -130,7 +131,7 @@ class ReceiverTrials:
         else:
             size = int(min(self.n_pilot, max(low, (left - t_w) / rate_w)))
         a = self._blocks(size, method)
-        t_a, res_a = self._timed(lambda: self.run(method, twin, _subset(self.receivers, a)))
+        t_a, res_a = self._timed(lambda: self.run(method, twin, parts._subset(self.receivers, a)))
         self.partial[method] = (a, res_a)  # exact bits: part of the answer whichever method wins
         self.kept[method] = self.last_wall
         # charged only for what it cost over the best predicted rate on those receivers: they are not
@@ -166,7 +167,7 @@ class ReceiverTrials:
         gathers = []
         for _ in range(3):  # wall seconds of taking receivers apart (select._splice_pays), the least of three:
             g0 = time.perf_counter()  # (tens of us each, scaled 30-90x there: a pause in one must not count)
-            sub = _subset(self.receivers, a)
+            sub = parts._subset(self.receivers, a)
             gathers.append(time.perf_counter() - g0)
         self.gather = (len(a), min(gathers))
         t_a, res_a = self._timed(lambda: self.run(method, twin, sub), repeat=False)
@@ -183,7 +184,7 @@ class ReceiverTrials:
                                   f"under {self.config.min_seconds:.3g} s (no other candidate piloted)")
             return upper
         warm = self._blocks(WARMUP_RECEIVERS, method)
-        t_w, _ = self._timed(lambda: self.run(method, twin, _subset(self.receivers, warm)))
+        t_w, _ = self._timed(lambda: self.run(method, twin, parts._subset(self.receivers, warm)))
         self.floor = min(self.floor, t_w)
         return self._fit(method, len(warm), t_w, n1, t_a)
 

@@ -13,7 +13,8 @@ from ..scene import Scene
 
 from .cache import _SETUP_RATES, _WARMED
 from .config import AutoConfig
-from .parts import _kept_structures, _subset, _twin, column_box, morton_order
+from . import parts
+from .parts import _kept_structures, _twin, column_box, morton_order
 from .receiver_trials import ReceiverTrials
 from .rules import DEFAULT_RUN, HARD_RUN, MAX_BLOCKS, RUN, SETUP_FRACTION, SHARED, TRIANGLE_BLOCKS, TRIANGLE_SCALED
 from .triangle_trials import TriangleTrials
@@ -142,7 +143,7 @@ class Pilot(ReceiverTrials, TriangleTrials):
         mid = (lo + hi) / 2
         d = np.maximum(hi - lo, 1e-3)
         tri = Scene.from_arrays(np.array([mid, mid + [d[0], 0, 0], mid + [0, 0, d[2]]]), np.array([[0, 1, 2]]))
-        few = _subset(self.receivers, self.order[:: max(1, len(self.order) // 8)][:8])
+        few = parts._subset(self.receivers, self.order[:: max(1, len(self.order) // 8)][:8])
         if method == "hpc":
             self.run(method, tri, few, np.ascontiguousarray(tri.points[tri.indices]))
         else:

@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..scene import Scene
-from .parts import _stage_seconds, _subset
+from . import parts
+from .parts import _stage_seconds
 from .rules import PER_TRIANGLE_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER
 
 
@@ -41,7 +42,7 @@ class TriangleTrials:
             for idx, _ in self.partial.values():
                 covered[idx] = True
             idx = np.flatnonzero(~covered) if covered.any() and not covered.all() else None
-            self.memo[key] = (idx, self.receivers if idx is None else _subset(self.receivers, idx))
+            self.memo[key] = (idx, self.receivers if idx is None else parts._subset(self.receivers, idx))
         return self.memo[key]
 
     def _triangle_run(self, method: str, twin: Scene, sel: np.ndarray):
