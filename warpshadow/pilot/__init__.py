@@ -118,10 +118,12 @@ stayed raycast, SSV, HPC. Both reasons went (the bunny's
 raycast bound is now under ``min_seconds``, and SSV's set-up bound keeps it from the city's
 vertices either way), so HPC now goes second: its screen costs 10-40 ms and its runs' bits are the
 answer where it wins, and SSV's trial, which builds its edge table, comes last, judged against the
-better of both. Casting HPC's first run in two
-calls (a quarter first, screened, the rest only where HPC kept a chance) never stopped at the
-quarter on the bench's rows in the final locked run, and on the tree the cumulative first run came
-out cheaper and its lowest prediction then called for a second run (0.16 s, lost): dropped. One first run of HPC on the soup
+better of both. An earlier version of casting HPC's first run in two
+calls (a quarter first, screened, the rest only where HPC kept a chance), before its runs cast into
+one session, never stopped at the quarter on the bench's rows in that round's final locked run, and on
+the tree the cumulative first run came out cheaper and its lowest prediction then called for a second
+run (0.16 s, lost): dropped then. The quarter screen in one session now stops HPC's pilot on the city,
+its vertices and the blobs (the tree's passes it, as HPC's run there took 1.4-1.9x raycast's). One first run of HPC on the soup
 took 3.7x its usual time (in a bench's first round), its screen dropped it, and that round picked
 raycast at 3.9x HPC's time.
 
@@ -135,6 +137,9 @@ the budget and raycast went unpiloted: on the city the same order picked HPC at 
 Where HPC wins, splitting its run into the pilot's two triangle runs and the rest costs 10-25% over
 one call on the soup (215-254 against 180-208 ms): its per-call cost and each call's ramp, and the
 pilot's triangles cast into empty masks before HPC's own order (largest shadows first) would.
+One HPC call over every receiver and caster instead (the pilots' bits thrown away) was slower
+still: on the soup auto took 263 ms with it against 229 ms with the splice (HPC alone 173 ms; medians
+of 3, one locked process), as the splice keeps raycast's pilot receivers and HPC's pilot triangles.
 
 Layout. :mod:`.rules` holds the rules' constants, :mod:`.config` :class:`AutoConfig`, :mod:`.cache`
 the picks and set-up rates kept for the process (content-keyed), :mod:`.parts` the problem's parts
