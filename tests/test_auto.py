@@ -817,6 +817,28 @@ def test_hpcs_final_run_casts_on_from_its_pilot_runs_session_with_raycasts_bits(
     assert session.runs == 3 and session.triangles == len(ids)
 
 
+
+def test_hpcs_split_screen_parts_and_final_run_give_raycasts_bits():
+    """The real HPC through a screen whose quarter has several runs: the half-run parts (and, past
+    the screen, the rest of its pilot runs) cast into one session, and the final run of the other
+    casters from it gives raycast's bits and visibility exactly, where the screen stops at the half
+    and where it goes on."""
+    from warpshadow.select import _rest_of_casters
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(4, radius=0.8, center=(0, 1.3, 0))))  # 5,122
+    rec = _ground(16)
+    ref = raycast(scene, rec, RECT, samples=64)
+    config = AutoConfig(cache=False, budget=np.inf, pilot_fraction=0.25)
+    for best, parts_at_least in ((1e-9, 1), (1e3, 3)):
+        pilot = Pilot(_runner(RECT, 64, 0, None), scene, rec, config)
+        assert len(pilot._triangle_runs(scene, pilot._triangle_take(scene, first=True) // 4, 16)) > 1
+        pilot.predict("hpc", best)
+        parts = pilot.triangle_parts["hpc"]
+        assert len(parts) >= parts_at_least and (len(parts) == 1) == (best < 1), pilot.notes["hpc"]
+        out = _rest_of_casters(scene, rec, RECT, "hpc", parts, np.arange(len(rec)), samples=64, seed=0,
+                               threads=None, progress=None, session=(pilot.sessions["hpc"], rec))
+        assert np.array_equal(out.blocked_bits, ref.blocked_bits) and np.array_equal(out.visibility, ref.visibility)
+
 def test_ssvs_warm_up_receivers_span_the_scene_in_short_runs():
     """SSV's warm-up (``WARMUP_RECEIVERS``) takes runs of ``WARMUP_SPAN`` consecutive receivers in
     Morton order spread from one end of it to the other (its BSP's spread-dependent part is then in
