@@ -617,7 +617,7 @@ class _StagedHpc:
         self.calls.append((tris, len(receivers)))
         n = len(receivers)
         return ws.ShadowResult(method, np.ones(n, np.float32), np.zeros((n, 1), np.uint32), 32,
-                               timings={"setup": 0.0, "cast": 0.0})
+                               timings={"build": 0.0, "setup": 0.0, "cast": 0.0, "resolve": 0.0})
 
 
 def test_hpcs_receivers_part_is_not_timed_apart_on_a_subset_of_the_receivers():
@@ -631,6 +631,54 @@ def test_hpcs_receivers_part_is_not_timed_apart_on_a_subset_of_the_receivers():
     pilot.predict("hpc", 1e3)
     timed = [c for c in model.calls if c[0] != 1]  # (not the first use's one triangle)
     assert timed and timed[0][0] >= 64 and all(n == len(rec) for _, n in timed), model.calls
+
+
+class _ThreadedHpc(_PowerHpc):
+    """A fake HPC on fake wall and CPU clocks (``wall``, ``cpu``) that reports its stages as the real
+    one does: ``build`` and ``resolve`` wall seconds on the calling thread (its receivers' part ``r``
+    between them), ``setup`` and ``cast`` summed over ``threads`` threads (its triangles' part, on
+    every thread at once). A call of ``T`` triangles takes ``r + a T^k`` of wall, ``threads`` times
+    that of CPU (cumulative in a session, as :class:`_PowerHpc`)."""
+
+    def __init__(self, r, a, k, threads=2):
+        super().__init__(r, a, k)
+        self.threads, self.cpu = threads, 0.0
+
+    def wall(self):
+        return self.now
+
+    def __call__(self, method, scene, receivers, casters=None, session=None):
+        before = self.now
+        out = super().__call__(method, scene, receivers, casters, session)
+        part = self.now - before - self.r
+        self.cpu += self.threads * (self.now - before)
+        out.timings.update(build=0.75 * self.r, resolve=0.25 * self.r, setup=0.1 * self.threads * part,
+                           cast=0.9 * self.threads * part)
+        return out
+
+
+def test_hpcs_receivers_part_is_the_share_of_its_wall_time_its_receivers_stages_took(monkeypatch):
+    """HPC's per-triangle stages are summed over its threads (more than its wall time on two threads),
+    its receivers' stages are wall seconds on the calling thread: the receivers' part is their share
+    of the wall time, like with like, and the prediction on the CPU clock is the fake's closed form
+    ``threads (r + a T^k)`` exactly (its wall time at the pilots' wall-to-CPU ratio). Taken as the share
+    of the per-triangle stages, capped at 1, the receivers' part was 0 and HPC's prediction too high."""
+    import types
+
+    from warpshadow.pilot import trials
+
+    scene, rec = _sphere_scene(), _ground(16)
+    t = scene.num_triangles
+    model = _ThreadedHpc(r=0.1, a=0.01, k=0.8)
+    monkeypatch.setattr(trials, "time", types.SimpleNamespace(perf_counter=model.wall, process_time=lambda: model.cpu))
+    pilot = Pilot(model, scene, rec, AutoConfig(cache=False, budget=np.inf))
+    assert pilot.config.timer is None  # (the stage times are read only on the real clocks)
+    pred = pilot.predict("hpc", float("inf"))
+    timed = [c for c in model.calls if c != 1]
+    assert timed == [64, 256], timed  # no call with no triangles: the receivers' part is from the stages
+    assert pred == pytest.approx(2 * (0.1 + 0.01 * t ** 0.8), rel=1e-9), pilot.notes["hpc"]
+    assert pilot.wall_seconds("hpc", pred) == pytest.approx(0.1 + 0.01 * t ** 0.8, rel=1e-9)
+    assert "receivers' part 0.2 s" in pilot.notes["hpc"]
 
 
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():

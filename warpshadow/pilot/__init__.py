@@ -31,9 +31,9 @@ triangles, the first half of each run goes first, and the rest of the quarter on
 could still pass: its per-triangle part bounds the quarter's from below, so scaled by the quarter's
 own triangles it gives the same verdict soundly, on the city 11-16 ms of screen instead of 19-22), in blocks of Morton-ordered triangles no
 shorter than its clusters (neighbours together, as its clusters want them); of its time
-the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the rest
-the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no
-triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
+the receivers' part ``R`` is the share of its wall time its per-receiver stages report
+(``PER_RECEIVER_STAGES``, wall seconds on the calling thread), the rest the triangles' part (where a
+version reports no such stages, ``R`` is timed in a run with no triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
 HPC's masks early), so a second run on ``TRIANGLE_GROWTH`` (4) times as many triangles fits the
 triangles' part as ``a T^k``, ``k`` within ``TRIANGLE_POWER``, and the prediction is ``R + a T^k``.
 The second run takes none of the first's triangles, and it is made where the budget pays for it,

@@ -54,7 +54,9 @@ def _kept_structures(twin: Scene) -> tuple[int, set]:
 
 def _stage_seconds(res, stages, dt: float, wall: float) -> float | None:
     """The part of a run's ``dt`` (on the pick's clock) that its ``stages`` took: their share of
-    the run's wall time (``timings`` are wall seconds), or ``None`` where a stage is not reported."""
+    the run's wall time (``timings`` are wall seconds), or ``None`` where a stage is not reported.
+    ``stages`` are timed on the calling thread: a stage's seconds summed over several threads are
+    no share of the wall time (HPC's ``setup`` and ``cast`` came to 0.94-1 of it on two threads)."""
     if not stages:
         return None
     vals = [res.timings.get(k) for k in stages]

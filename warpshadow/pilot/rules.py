@@ -40,9 +40,15 @@ TRIANGLE_GROWTH = 4
 #: 2.4x its usual time, and with no such margin HPC, 2.2x faster than the rest there, was dropped.
 SCREEN_ERROR = 2.0
 TRIANGLE_POWER = (0.75, 0.9)
-#: HPC's stages whose time is per triangle (where a run reports them; else the receivers' part is
-#: timed in a run with no triangles).
-PER_TRIANGLE_STAGES = ("setup", "cast")
+#: HPC's stages whose time is per receiver (where a run reports them; else the receivers' part is
+#: timed in a run with no triangles): wall seconds on the calling thread (its receiver tree and bit
+#: storage, and the push-down and resolve), so their share of the call's wall time is a share of
+#: like with like. Its per-triangle stages (``setup``, ``cast``) are summed over the threads: taken
+#: as a share of the wall time they came to 0.94-1 of it on two threads (capped at 1), so the
+#: receivers' part came out 0-1.3 ms against 4.7-6.9 ms of CPU in a run with no triangles, and
+#: the screen's lowest prediction on the city 8.3x HPC's whole run (this share: 6.4x; the rest is
+#: the first triangles' cost, 0.75 ms each against 19 us in the whole run).
+PER_RECEIVER_STAGES = ("build", "resolve")
 #: Share of the triangles a later candidate's set-up is first estimated on.
 SETUP_FRACTION = 1.0 / 64.0
 #: A later candidate's per-scene set-up is taken to cost at most this many times the first

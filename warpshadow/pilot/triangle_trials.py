@@ -10,7 +10,7 @@ import numpy as np
 from ..scene import Scene
 from . import parts
 from .parts import _stage_seconds
-from .rules import PER_TRIANGLE_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER
+from .rules import PER_RECEIVER_STAGES, SCREEN_ERROR, TRIANGLE_GROWTH, TRIANGLE_POWER
 
 
 class TriangleTrials:
@@ -47,11 +47,11 @@ class TriangleTrials:
 
     def _triangle_run(self, method: str, twin: Scene, sel: np.ndarray):
         """HPC with the casters ``sel`` on the receivers no earlier pilot computed (every receiver where
-        ``sel`` is every caster): ``(seconds, result, receivers' part)``, the
-        receivers' part from the per-triangle stages the run reports (their share of its wall time:
-        their wall seconds taken from a CPU time left it at 0 under load, and HPC 1.3-4x too high),
-        else timed once in a run with no triangles (an injected clock: stage times are wall
-        seconds)."""
+        ``sel`` is every caster): ``(seconds, result, receivers' part)``, the receivers' part from the
+        per-receiver stages the run reports (``PER_RECEIVER_STAGES``: their share of its wall time,
+        wall seconds against wall seconds; wall seconds taken from a CPU time left it at 0 under load,
+        and HPC 1.3-4x too high), else timed once in a run with no triangles (an injected clock:
+        stage times are wall seconds)."""
         from ..hpc import HpcSession
 
         tris = np.ascontiguousarray(twin.points[twin.indices[sel]])
@@ -63,7 +63,7 @@ class TriangleTrials:
                                repeat=session is None)
         self._charge(self.last_total)
         self.floor = min(self.floor, t_s)
-        cast = (_stage_seconds(res, PER_TRIANGLE_STAGES, t_s, self.last_wall)
+        part = (_stage_seconds(res, PER_RECEIVER_STAGES, t_s, self.last_wall)
                 if self.config.timer is None else None)
         # its times as over every receiver, as every other candidate's prediction is (HPC's cost grows
         # with the receivers its shadows cover; the ones left out are runs spread over the scene): where
@@ -71,8 +71,8 @@ class TriangleTrials:
         # put HPC 1.4x low against the others
         scale = len(self.receivers) / max(1, len(receivers))
         self.memo[("receivers scale", method)] = scale
-        if cast is not None or len(sel) == len(twin.caster_ids()):  # (the whole problem: no split needed)
-            return scale * t_s, res, scale * (t_s - (cast or 0.0))
+        if part is not None or len(sel) == len(twin.caster_ids()):  # (the whole problem: no split needed)
+            return scale * t_s, res, scale * (t_s if part is None else part)
         if ("receivers' part", method) not in self.memo:
             t_r, _ = self._timed(lambda: self.run(method, twin, receivers, np.zeros((0, 3, 3), np.float32)))
             self._charge(self.last_total)
