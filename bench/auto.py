@@ -157,15 +157,18 @@ def bench_row(name, scene, rec, light, kind, m, args, emit):
     # rounds of auto (pick cache cleared, pilot included) and then every method, each on a fresh
     # scene; each side's fastest round is kept (the machine's load only ever adds time, and it
     # drifts: interleaved rounds let both sides see the same drift)
-    auto_times, times, ref, res, t_cached = [], {m: [] for m in usable}, None, None, None
+    auto_times, times, ref, res, t_cached, overheads = [], {m: [] for m in usable}, None, None, None, []
+    picks = []
     for rnd in range(max(1, args.repeats)):
         clear_cache()
         sc = _fresh(scene)
         t0 = time.perf_counter()
         out = ws.shadows(sc, rec, light, method="auto", samples=m, threads=args.threads)
         auto_times.append(time.perf_counter() - t0)
+        overheads.append(out.choice["overhead"])
         res = out if res is None else res
         again = out
+        picks.append(out.choice["method"])
         if rnd == 0:  # once with the pick cached and the pick's structures on the scene
             t0 = time.perf_counter()
             ws.shadows(sc, rec, light, method="auto", samples=m, threads=args.threads)
@@ -189,6 +192,7 @@ def bench_row(name, scene, rec, light, kind, m, args, emit):
           "pick_after": again.choice["method"], "auto_cached_seconds": t_cached, "pilot_seconds": ch["pilot seconds"],
           "predicted_seconds": ch["predicted seconds"], "measured_seconds": ch["measured seconds"],
           "pilot_kept_seconds": ch["pilot seconds kept"], "overhead": ch["overhead"],
+          "overhead_rounds": overheads, "picks": picks,
           "predictions": ch["predictions"], "method_seconds": times, "fastest": fastest,
           "fastest_seconds": times[fastest], "ratio": min(auto_times) / times[fastest],
           "notes": ch["notes"], "bits_equal_raycast": same})
