@@ -681,34 +681,6 @@ def test_hpcs_receivers_part_is_the_share_of_its_wall_time_its_receivers_stages_
     assert "receivers' part 0.2 s" in pilot.notes["hpc"]
 
 
-def test_a_pilot_call_is_charged_at_least_its_wall_seconds_times_the_threads(monkeypatch):
-    """On the CPU clock a pilot call counts against the budget at least its wall seconds times the
-    threads (the machine it held: a pilot run that keeps two threads busy half the time costs the
-    user as much wall time as one of twice its CPU seconds), and its CPU seconds where they are more;
-    an injected clock is charged as it reads."""
-    import types
-
-    from warpshadow.pilot import trials
-
-    scene, rec = _sphere_scene(), _ground(4)
-    clock = {"wall": 0.0, "cpu": 0.0}
-    monkeypatch.setattr(trials, "time", types.SimpleNamespace(perf_counter=lambda: clock["wall"],
-                                                              process_time=lambda: clock["cpu"]))
-
-    def call(wall, cpu):
-        clock["wall"] += wall
-        clock["cpu"] += cpu
-        return ws.ShadowResult("hpc", np.ones(len(rec), np.float32), None, 1)
-
-    pilot = Pilot(None, scene, rec, AutoConfig(cache=False), threads=2)
-    for wall, cpu, charged in ((1.0, 1.0, 2.0), (1.0, 3.0, 3.0)):
-        dt, _ = pilot._timed(lambda: call(wall, cpu), repeat=False)
-        assert dt == cpu and pilot.last_total == charged
-    pilot = Pilot(None, scene, rec, AutoConfig(cache=False, timer=lambda: clock["cpu"]), threads=2)
-    dt, _ = pilot._timed(lambda: call(1.0, 1.0), repeat=False)
-    assert dt == 1.0 and pilot.last_total == 1.0
-
-
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():
     """At ``quick_casters`` casters or more, a hard light on a scene with no BVH yet runs AFSM on
     every receiver with no set-up estimate (one run: AFSM's, the answer), with raycast's bits."""

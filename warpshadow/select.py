@@ -246,7 +246,7 @@ def _hard_quick(scene, receivers, light, samples, seed, threads, config, stats) 
     from .pilot import Pilot
 
     pilot = Pilot(_runner(light, samples, seed, threads), scene, receivers, config, kind=type(light).__name__,
-                  hard=True, threads=threads)
+                  hard=True)
     casters = len(scene.caster_ids())
     if casters >= config.quick_casters:  # the structural rule: no estimate (see AutoConfig.quick_casters)
         est, why = None, f"{casters} casters (at least {config.quick_casters}): raycast would build its BVH over them all"
@@ -406,8 +406,7 @@ def _decide(scene, receivers, light, samples, seed, threads, config, timer) -> t
                                 "few to pilot")
                 return decision, status, stats
     pilot = Pilot(_runner(light, samples, seed, threads), scene, rest, config,
-                  kind=type(light).__name__, hard=not light.is_area, order=None if whole else order, twins=twins,
-                  threads=threads)
+                  kind=type(light).__name__, hard=not light.is_area, order=None if whole else order, twins=twins)
     if setup is not None:
         pilot.setups[candidates[0]], pilot.setup_clocked[candidates[0]] = setup
     if traced is not None and status is None:  # the bound's rays, over these very receivers: kept

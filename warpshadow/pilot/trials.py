@@ -34,16 +34,11 @@ class Pilot(ReceiverTrials, TriangleTrials):
         hard: whether the light gives hard shadows (longer runs, see ``HARD_RUN``).
         order: the receivers' Morton order, if the caller has it.
         twins: copies of the scene (:func:`_twin`) on which a method's set-up was built already.
-        threads: the threads the methods run on (default all cores).
     """
 
     def __init__(self, run, scene: Scene, receivers: Receivers, config: AutoConfig, *, kind: str = "",
-                 hard: bool = False, order: np.ndarray | None = None, twins: dict | None = None,
-                 threads: int | None = None):
-        from .. import parallel
-
+                 hard: bool = False, order: np.ndarray | None = None, twins: dict | None = None):
         self.run, self.scene, self.receivers, self.config, self.kind = run, scene, receivers, config, kind
-        self.threads = parallel.default_threads() if threads is None else int(threads)
         self.hard = hard
         self.timer = config.timer or (time.process_time if config.clock == "cpu" else time.perf_counter)
         self.current = ""  # the method being piloted
@@ -90,11 +85,8 @@ class Pilot(ReceiverTrials, TriangleTrials):
     def _timed(self, fn, *, repeat: bool = True):
         """Seconds of ``fn()`` on the pick's clock (the fastest of ``config.repeats`` runs: load
         only ever adds time), and its result. Wall seconds, less the kernel compile or cache load a
-        run reports, are what ``spent`` sums; the budget counts the clock's (``last_total``), on the
-        CPU clock at least the wall seconds times the threads (the machine the call held: pilot runs
-        keep two threads busy less of the time than a whole run does, so their CPU seconds against
-        the best total's undercount their share of the wall time)."""
-        best, out, total, walls = float("inf"), None, 0.0, 0.0
+        run reports, are what ``spent`` sums; the budget counts the clock's (``last_total``)."""
+        best, out, total = float("inf"), None, 0.0
         for _ in range(self.config.repeats if repeat else 1):
             w0, c0 = time.perf_counter(), self.timer()
             out = fn()
@@ -107,11 +99,9 @@ class Pilot(ReceiverTrials, TriangleTrials):
             self.runs += 1
             best = min(best, dt)
             total += dt
-            walls += wall
             self.clocked[self.current] = self.clocked.get(self.current, 0.0) + dt
             self.walled[self.current] = self.walled.get(self.current, 0.0) + wall
-        held = self.config.timer is None and self.config.clock == "cpu"
-        self.last_total = max(total, self.threads * walls) if held else total
+        self.last_total = total
         self.last_wall = wall
         return best, out
 
