@@ -1024,26 +1024,33 @@ def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_sp
     assert not _splice_pays(pilot, len(rec))
     pilot.gather = (0, 0.0)  # not measured: kept
     assert _splice_pays(pilot, len(rec))
-    # end to end: a soft light's rays (microseconds a receiver) pay for the splice; a hard light's
-    # rays on a box, with taking receivers apart made dear, do not: the pick then runs on all of them
+    # end to end: whatever the rule decides on measured times, auto follows it and its bits are
+    # raycast's; with taking receivers apart made dear (20 ms a subset against hard rays on a box,
+    # tens of ns a receiver), the rule must refuse the splice. (Which way a soft light's run goes
+    # is a matter of timing, so the test does not assert it: it failed once under load.)
+    from warpshadow import select
     from warpshadow.pilot import parts
 
-    original = parts._subset  # (every caller, select's too, looks it up in ``parts``)
+    original, rule = parts._subset, select._splice_pays  # (every caller looks _subset up in ``parts``)
 
     def slow(receivers, idx):
-        time.sleep(0.002)
+        time.sleep(0.02)
         return original(receivers, idx)
 
     for light, m, dear in ((RECT, 64, False), (ws.PointLight(position=(0.2, 4.0, 0.1)), 1, True)):
+        said = []
         parts._subset = slow if dear else original
+        select._splice_pays = lambda pilot, n: said.append(rule(pilot, n)) or said[-1]
         try:
             res = _run(scene, rec, light, m, AutoConfig(cache=False, min_pilot=128, min_seconds=10.0, penumbra=False,
                                                         soft_candidates=("raycast", "ssv")))
         finally:
-            parts._subset = original
+            parts._subset, select._splice_pays = original, rule
         spliced = res.counters.get("auto/receivers from the pilot", 0)
-        assert res.method == "raycast" and (spliced > 0) != dear, res.choice["notes"]
-        assert ("pilot parts" in res.choice["notes"]) == dear
+        assert res.method == "raycast" and len(said) == 1, res.choice["notes"]
+        assert (spliced > 0) == said[0] and ("pilot parts" in res.choice["notes"]) == (not said[0])
+        if dear:
+            assert not said[0], res.choice["notes"]
 
 
 def test_a_later_candidates_warm_up_that_builds_its_set_up_is_charged_to_the_budget():
