@@ -564,6 +564,47 @@ def test_hpcs_first_run_is_a_screen_and_no_second_run_is_made_where_it_cannot_wi
         assert len(quarter) == n_q and all(len(np.intersect1d(quarter, p)) == 0 for p, _ in rest)
 
 
+def test_hpcs_screen_stops_after_half_its_quarter_where_that_half_alone_rules_hpc_out():
+    """Where the screen's quarter has several runs of triangles, the first half of each is cast first:
+    the quarter's per-triangle part is at least that half's (the rest cast on into the same session
+    costs no less than nothing), so where that half's part scaled at the floor power by the quarter's
+    own triangles is over ``SCREEN_ERROR`` times the best total the quarter's lowest prediction is too,
+    and the rest is not cast. Else the rest of the quarter follows and the screen goes on as before."""
+    from warpshadow.pilot import SCREEN_ERROR, TRIANGLE_POWER
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(5, radius=0.8, center=(0, 1.3, 0))))  # 20,482
+    rec = _ground(16)
+    t = scene.num_triangles
+    model = _PowerHpc(r=0.01, a=0.01, k=0.8)
+    config = AutoConfig(cache=False, budget=np.inf, timer=model.clock, pilot_fraction=1 / 16)
+    pilot = Pilot(model, scene, rec, config)
+    runs = pilot._triangle_runs(scene, pilot._triangle_take(scene, first=True) // 4, 16)
+    n_q = len(np.unique(np.concatenate(runs)))
+    n_h = sum(-(-len(r) // 2) for r in runs)
+    assert len(runs) > 1 and n_q == sum(len(r) for r in runs)
+    lo = TRIANGLE_POWER[0]
+    floor = 0.01 + 0.01 * n_h ** 0.8 * (t / n_q) ** lo  # (the quarter's triangles, not the half's: sound)
+    lowest_q = 0.01 + 0.01 * n_q ** 0.8 * (t / n_q) ** lo
+    own = 0.01 + 0.01 * n_h ** 0.8 * (t / n_h) ** lo  # the half extrapolated by its own triangles
+    assert floor < (floor + lowest_q) / 2 < own  # (which would stop the second case: not a bound)
+    for best, calls in ((floor / SCREEN_ERROR * 0.95, [n_h]), ((floor + lowest_q) / 2 / SCREEN_ERROR, [n_h, n_q - n_h]),
+                        (lowest_q / SCREEN_ERROR * 1.05, None)):
+        model.calls.clear()
+        pilot = Pilot(model, scene, rec, config)
+        pred = pilot.predict("hpc", best)
+        made = [c for c in model.calls if c > 1]
+        if calls is None:  # past the screen: the rest of its first run follows
+            assert made[:2] == [n_h, n_q - n_h] and len(made) > 2, pilot.notes["hpc"]
+        else:
+            assert made == calls, (made, pilot.notes["hpc"])
+        if calls == [n_h]:
+            assert "screened on half of a quarter" in pilot.notes["hpc"]
+            assert pred == pytest.approx(0.01 + 0.01 * n_h ** 0.8 * t / n_h, rel=1e-9)
+            assert lowest_q > SCREEN_ERROR * best  # the whole quarter would have ruled it out too
+        parts = [p for p, _ in pilot.triangle_parts["hpc"]]  # disjoint, each kept for the answer
+        assert sum(map(len, parts)) == len(np.unique(np.concatenate(parts)))
+
+
 class _StagedHpc:
     """A fake HPC on the real clock that reports its per-triangle stages (as the real one does), and
     records ``(triangles, receivers)`` of every call."""
@@ -576,7 +617,7 @@ class _StagedHpc:
         self.calls.append((tris, len(receivers)))
         n = len(receivers)
         return ws.ShadowResult(method, np.ones(n, np.float32), np.zeros((n, 1), np.uint32), 32,
-                               timings={"setup": 0.0, "cast": 0.0})
+                               timings={"build": 0.0, "setup": 0.0, "cast": 0.0, "resolve": 0.0})
 
 
 def test_hpcs_receivers_part_is_not_timed_apart_on_a_subset_of_the_receivers():
@@ -590,6 +631,54 @@ def test_hpcs_receivers_part_is_not_timed_apart_on_a_subset_of_the_receivers():
     pilot.predict("hpc", 1e3)
     timed = [c for c in model.calls if c[0] != 1]  # (not the first use's one triangle)
     assert timed and timed[0][0] >= 64 and all(n == len(rec) for _, n in timed), model.calls
+
+
+class _ThreadedHpc(_PowerHpc):
+    """A fake HPC on fake wall and CPU clocks (``wall``, ``cpu``) that reports its stages as the real
+    one does: ``build`` and ``resolve`` wall seconds on the calling thread (its receivers' part ``r``
+    between them), ``setup`` and ``cast`` summed over ``threads`` threads (its triangles' part, on
+    every thread at once). A call of ``T`` triangles takes ``r + a T^k`` of wall, ``threads`` times
+    that of CPU (cumulative in a session, as :class:`_PowerHpc`)."""
+
+    def __init__(self, r, a, k, threads=2):
+        super().__init__(r, a, k)
+        self.threads, self.cpu = threads, 0.0
+
+    def wall(self):
+        return self.now
+
+    def __call__(self, method, scene, receivers, casters=None, session=None):
+        before = self.now
+        out = super().__call__(method, scene, receivers, casters, session)
+        part = self.now - before - self.r
+        self.cpu += self.threads * (self.now - before)
+        out.timings.update(build=0.75 * self.r, resolve=0.25 * self.r, setup=0.1 * self.threads * part,
+                           cast=0.9 * self.threads * part)
+        return out
+
+
+def test_hpcs_receivers_part_is_the_share_of_its_wall_time_its_receivers_stages_took(monkeypatch):
+    """HPC's per-triangle stages are summed over its threads (more than its wall time on two threads),
+    its receivers' stages are wall seconds on the calling thread: the receivers' part is their share
+    of the wall time, like with like, and the prediction on the CPU clock is the fake's closed form
+    ``threads (r + a T^k)`` exactly (its wall time at the pilots' wall-to-CPU ratio). Taken as the share
+    of the per-triangle stages, capped at 1, the receivers' part was 0 and HPC's prediction too high."""
+    import types
+
+    from warpshadow.pilot import trials
+
+    scene, rec = _sphere_scene(), _ground(16)
+    t = scene.num_triangles
+    model = _ThreadedHpc(r=0.1, a=0.01, k=0.8)
+    monkeypatch.setattr(trials, "time", types.SimpleNamespace(perf_counter=model.wall, process_time=lambda: model.cpu))
+    pilot = Pilot(model, scene, rec, AutoConfig(cache=False, budget=np.inf))
+    assert pilot.config.timer is None  # (the stage times are read only on the real clocks)
+    pred = pilot.predict("hpc", float("inf"))
+    timed = [c for c in model.calls if c != 1]
+    assert timed == [64, 256], timed  # no call with no triangles: the receivers' part is from the stages
+    assert pred == pytest.approx(2 * (0.1 + 0.01 * t ** 0.8), rel=1e-9), pilot.notes["hpc"]
+    assert pilot.wall_seconds("hpc", pred) == pytest.approx(0.1 + 0.01 * t ** 0.8, rel=1e-9)
+    assert "receivers' part 0.2 s" in pilot.notes["hpc"]
 
 
 def test_a_hard_light_on_a_fresh_scene_with_many_casters_goes_to_afsm_with_no_estimate():
@@ -776,6 +865,28 @@ def test_hpcs_final_run_casts_on_from_its_pilot_runs_session_with_raycasts_bits(
     assert session.runs == 3 and session.triangles == len(ids)
 
 
+
+def test_hpcs_split_screen_parts_and_final_run_give_raycasts_bits():
+    """The real HPC through a screen whose quarter has several runs: the half-run parts (and, past
+    the screen, the rest of its pilot runs) cast into one session, and the final run of the other
+    casters from it gives raycast's bits and visibility exactly, where the screen stops at the half
+    and where it goes on."""
+    from warpshadow.select import _rest_of_casters
+
+    scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(4, radius=0.8, center=(0, 1.3, 0))))  # 5,122
+    rec = _ground(16)
+    ref = raycast(scene, rec, RECT, samples=64)
+    config = AutoConfig(cache=False, budget=np.inf, pilot_fraction=0.25)
+    for best, parts_at_least in ((1e-9, 1), (1e3, 3)):
+        pilot = Pilot(_runner(RECT, 64, 0, None), scene, rec, config)
+        assert len(pilot._triangle_runs(scene, pilot._triangle_take(scene, first=True) // 4, 16)) > 1
+        pilot.predict("hpc", best)
+        parts = pilot.triangle_parts["hpc"]
+        assert len(parts) >= parts_at_least and (len(parts) == 1) == (best < 1), pilot.notes["hpc"]
+        out = _rest_of_casters(scene, rec, RECT, "hpc", parts, np.arange(len(rec)), samples=64, seed=0,
+                               threads=None, progress=None, session=(pilot.sessions["hpc"], rec))
+        assert np.array_equal(out.blocked_bits, ref.blocked_bits) and np.array_equal(out.visibility, ref.visibility)
+
 def test_ssvs_warm_up_receivers_span_the_scene_in_short_runs():
     """SSV's warm-up (``WARMUP_RECEIVERS``) takes runs of ``WARMUP_SPAN`` consecutive receivers in
     Morton order spread from one end of it to the other (its BSP's spread-dependent part is then in
@@ -913,30 +1024,33 @@ def test_pilot_parts_are_spliced_in_only_where_their_runs_saved_more_than_the_sp
     assert not _splice_pays(pilot, len(rec))
     pilot.gather = (0, 0.0)  # not measured: kept
     assert _splice_pays(pilot, len(rec))
-    # end to end: a soft light's rays (microseconds a receiver) pay for the splice; a hard light's
-    # rays on a box, with taking receivers apart made dear, do not: the pick then runs on all of them
-    import warpshadow.pilot as pilot_mod
-    from warpshadow.pilot import receiver_trials, trials, triangle_trials
+    # end to end: whatever the rule decides on measured times, auto follows it and its bits are
+    # raycast's; with taking receivers apart made dear (20 ms a subset against hard rays on a box,
+    # tens of ns a receiver), the rule must refuse the splice. (Which way a soft light's run goes
+    # is a matter of timing, so the test does not assert it: it failed once under load.)
+    from warpshadow import select
+    from warpshadow.pilot import parts
 
-    original = pilot_mod._subset
-    users = (pilot_mod, trials, receiver_trials, triangle_trials)  # every module that calls it (select: the package's)
+    original, rule = parts._subset, select._splice_pays  # (every caller looks _subset up in ``parts``)
 
     def slow(receivers, idx):
-        time.sleep(0.002)
+        time.sleep(0.02)
         return original(receivers, idx)
 
     for light, m, dear in ((RECT, 64, False), (ws.PointLight(position=(0.2, 4.0, 0.1)), 1, True)):
-        for mod in users:
-            mod._subset = slow if dear else original
+        said = []
+        parts._subset = slow if dear else original
+        select._splice_pays = lambda pilot, n: said.append(rule(pilot, n)) or said[-1]
         try:
             res = _run(scene, rec, light, m, AutoConfig(cache=False, min_pilot=128, min_seconds=10.0, penumbra=False,
                                                         soft_candidates=("raycast", "ssv")))
         finally:
-            for mod in users:
-                mod._subset = original
+            parts._subset, select._splice_pays = original, rule
         spliced = res.counters.get("auto/receivers from the pilot", 0)
-        assert res.method == "raycast" and (spliced > 0) != dear, res.choice["notes"]
-        assert ("pilot parts" in res.choice["notes"]) == dear
+        assert res.method == "raycast" and len(said) == 1, res.choice["notes"]
+        assert (spliced > 0) == said[0] and ("pilot parts" in res.choice["notes"]) == (not said[0])
+        if dear:
+            assert not said[0], res.choice["notes"]
 
 
 def test_a_later_candidates_warm_up_that_builds_its_set_up_is_charged_to_the_budget():

@@ -26,11 +26,14 @@ first: two calls with no triangles on 16 and ``n`` receivers cost 5.5-8 ms, as m
 itself, and measured a slope of noise): it runs on all receivers with a 256th of the triangles
 (a screen; where that is more than ``min_triangles``, a quarter of it first, screened the same
 way, the rest cast on into the same session only past that screen: on the city a first run cost
-20-65 ms for a lowest prediction 3-8x the best total), in blocks of Morton-ordered triangles no
+20-65 ms for a lowest prediction 3-8x the best total; where that quarter holds several runs of
+triangles, the first half of each run goes first, and the rest of the quarter only where that half
+could still pass: its per-triangle part bounds the quarter's from below, so scaled by the quarter's
+own triangles it gives the same verdict soundly, on the city 11-16 ms of screen instead of 19-22), in blocks of Morton-ordered triangles no
 shorter than its clusters (neighbours together, as its clusters want them); of its time
-the part its per-triangle stages report (``PER_TRIANGLE_STAGES``) is the triangles' part, the rest
-the receivers' part ``R`` (where a version reports no such stages, ``R`` is timed in a run with no
-triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
+the receivers' part ``R`` is the share of its wall time its per-receiver stages report
+(``PER_RECEIVER_STAGES``, wall seconds on the calling thread), the rest the triangles' part (where a
+version reports no such stages, ``R`` is timed in a run with no triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
 HPC's masks early), so a second run on ``TRIANGLE_GROWTH`` (4) times as many triangles fits the
 triangles' part as ``a T^k``, ``k`` within ``TRIANGLE_POWER``, and the prediction is ``R + a T^k``.
 The second run takes none of the first's triangles, and it is made where the budget pays for it,
@@ -115,10 +118,12 @@ stayed raycast, SSV, HPC. Both reasons went (the bunny's
 raycast bound is now under ``min_seconds``, and SSV's set-up bound keeps it from the city's
 vertices either way), so HPC now goes second: its screen costs 10-40 ms and its runs' bits are the
 answer where it wins, and SSV's trial, which builds its edge table, comes last, judged against the
-better of both. Casting HPC's first run in two
-calls (a quarter first, screened, the rest only where HPC kept a chance) never stopped at the
-quarter on the bench's rows in the final locked run, and on the tree the cumulative first run came
-out cheaper and its lowest prediction then called for a second run (0.16 s, lost): dropped. One first run of HPC on the soup
+better of both. An earlier version of casting HPC's first run in two
+calls (a quarter first, screened, the rest only where HPC kept a chance), before its runs cast into
+one session, never stopped at the quarter on the bench's rows in that round's final locked run, and on
+the tree the cumulative first run came out cheaper and its lowest prediction then called for a second
+run (0.16 s, lost): dropped then. The quarter screen in one session now stops HPC's pilot on the city,
+its vertices and the blobs (the tree's passes it, as HPC's run there took 1.4-1.9x raycast's). One first run of HPC on the soup
 took 3.7x its usual time (in a bench's first round), its screen dropped it, and that round picked
 raycast at 3.9x HPC's time.
 
@@ -132,6 +137,9 @@ the budget and raycast went unpiloted: on the city the same order picked HPC at 
 Where HPC wins, splitting its run into the pilot's two triangle runs and the rest costs 10-25% over
 one call on the soup (215-254 against 180-208 ms): its per-call cost and each call's ramp, and the
 pilot's triangles cast into empty masks before HPC's own order (largest shadows first) would.
+One HPC call over every receiver and caster instead (the pilots' bits thrown away) was slower
+still: on the soup auto took 263 ms with it against 229 ms with the splice (HPC alone 173 ms; medians
+of 3, one locked process), as the splice keeps raycast's pilot receivers and HPC's pilot triangles.
 
 Layout. :mod:`.rules` holds the rules' constants, :mod:`.config` :class:`AutoConfig`, :mod:`.cache`
 the picks and set-up rates kept for the process (content-keyed), :mod:`.parts` the problem's parts
@@ -142,13 +150,11 @@ and :mod:`.triangle_trials` those of one whose work is per triangle (HPC).
 
 from __future__ import annotations
 
-from .cache import _CHOICES, _SETUP_RATES, _WARMED, CACHE_SIZE, cached, clear_cache, content_key, remember
+from .cache import cached, clear_cache, content_key, remember
 from .config import AutoConfig
-from .parts import _kept_structures, _stage_seconds, _subset, _twin, column_box, morton_order
-from .rules import (DEFAULT_RUN, HARD_RUN, MAIN_SHARE, MAX_BLOCKS, PER_TRIANGLE_STAGES, POWER_RANGE,
-                    POWER_STAGES, RUN, SCREEN_ERROR, SETUP_ALONE, SETUP_BOUND, SETUP_FRACTION, SHARED,
-                    TRIANGLE_BLOCKS, TRIANGLE_GROWTH, TRIANGLE_POWER, TRIANGLE_SCALED, WARMUP_RECEIVERS,
-                    WARMUP_SPAN)
+from .parts import _twin, column_box, morton_order
+from .rules import (MAIN_SHARE, POWER_RANGE, RUN, SCREEN_ERROR, SETUP_ALONE, SETUP_BOUND, SHARED, TRIANGLE_POWER,
+                    TRIANGLE_SCALED, WARMUP_RECEIVERS, WARMUP_SPAN)
 from .trials import Pilot
 
 __all__ = ["AutoConfig", "Pilot", "clear_cache", "morton_order"]

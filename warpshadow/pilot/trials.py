@@ -13,7 +13,8 @@ from ..scene import Scene
 
 from .cache import _SETUP_RATES, _WARMED
 from .config import AutoConfig
-from .parts import _kept_structures, _subset, _twin, column_box, morton_order
+from . import parts
+from .parts import _kept_structures, _twin, column_box, morton_order
 from .receiver_trials import ReceiverTrials
 from .rules import DEFAULT_RUN, HARD_RUN, MAX_BLOCKS, RUN, SETUP_FRACTION, SHARED, TRIANGLE_BLOCKS, TRIANGLE_SCALED
 from .triangle_trials import TriangleTrials
@@ -142,7 +143,7 @@ class Pilot(ReceiverTrials, TriangleTrials):
         mid = (lo + hi) / 2
         d = np.maximum(hi - lo, 1e-3)
         tri = Scene.from_arrays(np.array([mid, mid + [d[0], 0, 0], mid + [0, 0, d[2]]]), np.array([[0, 1, 2]]))
-        few = _subset(self.receivers, self.order[:: max(1, len(self.order) // 8)][:8])
+        few = parts._subset(self.receivers, self.order[:: max(1, len(self.order) // 8)][:8])
         if method == "hpc":
             self.run(method, tri, few, np.ascontiguousarray(tri.points[tri.indices]))
         else:
@@ -167,6 +168,11 @@ class Pilot(ReceiverTrials, TriangleTrials):
         """About ``take`` caster ids in at most ``TRIANGLE_BLOCKS`` runs of Morton-ordered triangles
         spread evenly (neighbours stay together, as a method's clusters would have them), each run at
         least ``run`` long (fewer runs where ``take`` is small), none of them in ``exclude``."""
+        return np.unique(np.concatenate(self._triangle_runs(scene, take, run, exclude)))
+
+    def _triangle_runs(self, scene: Scene, take: int, run: int = 1, exclude: np.ndarray | None = None) -> list:
+        """The runs of :meth:`_triangle_blocks`, each an array of caster ids, in their order along the
+        Morton curve (all the casters left, as one run, where ``take`` is as many)."""
         ids = scene.caster_ids()
         key = ("triangle order", len(ids))
         if key not in self.memo:  # (the centroids' order: three times the centroid is the same box's
@@ -181,11 +187,11 @@ class Pilot(ReceiverTrials, TriangleTrials):
             ids = np.sort(order)
         t = len(ids)
         if take >= t:
-            return ids
+            return [ids]
         count = max(1, min(TRIANGLE_BLOCKS, take // max(1, run)))
         size = max(1, -(-take // count))
         starts = np.linspace(0, t - size, count).astype(np.int64)
-        return np.unique(np.concatenate([order[s:s + size] for s in starts]))
+        return [order[s:s + size] for s in starts]
 
     def setup_of(self, method: str) -> float:
         """Seconds ``method``'s call with its per-scene set-up (raycast's BVH) would take here at
