@@ -112,7 +112,62 @@ def light_bounds(light: Light, margin: float) -> tuple[np.ndarray, float, np.nda
 def _planes_cut(planes: np.ndarray, corners: np.ndarray, margin: float) -> np.ndarray:
     """Whether each plane ``(K, 4)`` (unit normals) has corners on both sides, within ``margin``."""
     v = planes[:, :3] @ corners.T + planes[:, 3:4]
-    return (v.max(axis=1) > -margin) & (v.min(axis=1) < margin)
+    return (_rows_max(v) > -margin) & (_rows_min(v) < margin)
+
+
+def _rows_max(x: np.ndarray) -> np.ndarray:
+    """``x.max(axis=1)`` for few columns, a column at a time (NumPy's reduction over a short
+    axis costs several times more at a million rows; the same values)."""
+    out = x[:, 0].copy()
+    for k in range(1, x.shape[1]):
+        np.maximum(out, x[:, k], out=out)
+    return out
+
+
+def _rows_min(x: np.ndarray) -> np.ndarray:
+    out = x[:, 0].copy()
+    for k in range(1, x.shape[1]):
+        np.minimum(out, x[:, k], out=out)
+    return out
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``np.cross`` of rows ``(K, 3)``, the same operations in the same order (so the same bits),
+    without its copies and broadcasting."""
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape), np.result_type(u, v))
+    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return out
+
+
+def _compact_ids(ids: np.ndarray) -> np.ndarray:
+    """``np.unique(ids, return_inverse=True)[1]``: each id's rank among the distinct ids, by a
+    table over the ids' range where that is small (weld ids are), else by sorting."""
+    ids = np.asarray(ids).reshape(-1)
+    if not len(ids):
+        return np.zeros(0, np.int64)
+    lo, hi = int(ids.min()), int(ids.max())
+    if hi - lo > 4 * len(ids) + 1024:
+        return np.unique(ids, return_inverse=True)[1].reshape(-1)
+    used = np.zeros(hi - lo + 1, bool)
+    used[ids - lo] = True
+    rank = np.cumsum(used) - 1
+    return rank[ids - lo]
+
+
+def _stable_order(key: np.ndarray, top: int) -> np.ndarray:
+    """``np.argsort(key, kind="stable")`` of int64 ``key`` in ``[0, top]``: Warp's radix sort
+    (stable, so the same permutation) over the key's bits only."""
+    n = len(key)
+    if n < 4096:
+        return np.argsort(key, kind="stable")
+    keys = wp.empty(2 * n, dtype=wp.int64)
+    vals = wp.empty(2 * n, dtype=wp.int32)
+    keys.numpy()[:n] = key
+    vals.numpy()[:n] = np.arange(n, dtype=np.int32)
+    wp.utils.radix_sort_pairs(keys, vals, n, end_bit=max(int(top).bit_length(), 1))
+    return vals.numpy()[:n].astype(np.int64)
 
 
 def weld(points: np.ndarray) -> np.ndarray:
@@ -133,9 +188,12 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     corners = poly if poly is not None else centre + radius * np.array(
         [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
     lo, hi = corners.min(0) - margin, corners.max(0) + margin
-    direct = np.all(tris.max(axis=1) >= lo, axis=1) & np.all(tris.min(axis=1) <= hi, axis=1)
+    tmax = np.maximum(np.maximum(tris[:, 0], tris[:, 1]), tris[:, 2])
+    tmin = np.minimum(np.minimum(tris[:, 0], tris[:, 1]), tris[:, 2])
+    direct = np.all(tmax >= lo, axis=1) & np.all(tmin <= hi, axis=1)
+    del tmax, tmin
     t0 = tris[:, 0].astype(np.float64)
-    n = np.cross(tris[:, 1].astype(np.float64) - t0, tris[:, 2].astype(np.float64) - t0)
+    n = _cross(tris[:, 1].astype(np.float64) - t0, tris[:, 2].astype(np.float64) - t0)
     length = np.linalg.norm(n, axis=1)
     keep = ~direct & (length > 0)  # zero-area triangles block nothing
     direct_tris = np.sort(tris[direct].view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1)
@@ -150,13 +208,13 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     if vertex_ids is None:
         vid = weld(flat).reshape(-1, 3)
     else:
-        _, vid = np.unique(np.asarray(vertex_ids)[keep], return_inverse=True)  # compact ids
-        vid = vid.reshape(-1, 3)
+        vid = _compact_ids(np.asarray(vertex_ids)[keep]).reshape(-1, 3)
     vid = vid.astype(np.int32)
     ea = vid.reshape(-1)
     eb = np.roll(vid, -1, axis=1).reshape(-1)
     lo_id, hi_id = np.minimum(ea, eb), np.maximum(ea, eb)
-    order = np.argsort(lo_id.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi_id, kind="stable")
+    width = int(vid.max(initial=0)) + 1
+    order = _stable_order(lo_id.astype(np.int64) * width + hi_id, width * width - 1)
     lo_o, hi_o = lo_id[order], hi_id[order]
     new_edge = np.r_[True, (lo_o[1:] != lo_o[:-1]) | (hi_o[1:] != hi_o[:-1])] if len(order) else np.zeros(0, bool)
     first = np.flatnonzero(new_edge)
@@ -188,7 +246,7 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     third = pts[opp[order[rows]]]
     a64, b64 = e_lo.astype(np.float64), e_hi.astype(np.float64)
     ea64 = np.repeat(a64, per, axis=0)
-    m = np.cross(np.repeat(b64, per, axis=0) - ea64, third.astype(np.float64) - ea64)
+    m = _cross(np.repeat(b64, per, axis=0) - ea64, third.astype(np.float64) - ea64)
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
     sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
     unit, lead, unit_tri = _isolated(tri_o[rows], per, tris)
