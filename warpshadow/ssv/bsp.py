@@ -37,7 +37,7 @@ import warp as wp
 
 from ..geom import to_f64
 from .shaft import Shaft, make_shaft, shaft_misses, triangle_kept
-from .wedges import EdgeTable, hull_meets
+from .wedges import EdgeTable, hull_quick, hull_search
 
 wp.set_module_options({"enable_backward": False})
 
@@ -218,10 +218,16 @@ def filter_pairs_kernel(base: int, pair_node: wp.array[wp.int32], pair_start: wp
         return
     ea = to_f64(a[e])
     eb = to_f64(b[e])
-    if not hull_meets(ea, eb - ea, c, r, light_c, light_r, 18):
+    # kept where it passes the hull test and the shaft's; the hull's search, the dearest part,
+    # last: on the million-triangle row a third of the searched pairs are the shaft's to drop
+    quick = hull_quick(ea, eb - ea, c, r, light_c, light_r)
+    if quick == 0:
         return
-    if shaft_misses(ea, eb, blo, bhi, shaft):  # after the hull test, which drops most and costs less
+    if shaft_misses(ea, eb, blo, bhi, shaft):
         return
+    if quick == 2:
+        if not hull_search(ea, eb - ea, c, r, light_c, light_r, 18):
+            return
     keep[i] = 1
     jfix[i] = j * all_fixed
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from .wedges import hull_meets
+from .wedges import hull_quick, hull_search
 
 wp.set_module_options({"enable_backward": False})
 
@@ -118,7 +118,23 @@ def triangle_kept(v0: wp.vec3d, v1: wp.vec3d, v2: wp.vec3d, blo: wp.vec3d, bhi: 
     passes the hull test, and no pyramid side of the node's receivers has all three corners
     outside (a triangle inside the hull but none of whose edges is, cuts it across: the reference
     ray sees it)."""
-    if not (hull_meets(v0, v1 - v0, c, r, light_c, light_r, 18) or hull_meets(v1, v2 - v1, c, r, light_c, light_r, 18)
-            or hull_meets(v2, v0 - v2, c, r, light_c, light_r, 18)):
+    # the same rule with the hull's searches, its dearest part, after the shaft's test
+    q0 = hull_quick(v0, v1 - v0, c, r, light_c, light_r)
+    q1 = hull_quick(v1, v2 - v1, c, r, light_c, light_r)
+    q2 = hull_quick(v2, v0 - v2, c, r, light_c, light_r)
+    if q0 == 0 and q1 == 0 and q2 == 0:
         return False
-    return not shaft_misses_all(v0, v1, v2, blo, bhi, sh)
+    if shaft_misses_all(v0, v1, v2, blo, bhi, sh):
+        return False
+    if q0 == 1 or q1 == 1 or q2 == 1:
+        return True
+    if q0 == 2:
+        if hull_search(v0, v1 - v0, c, r, light_c, light_r, 18):
+            return True
+    if q1 == 2:
+        if hull_search(v1, v2 - v1, c, r, light_c, light_r, 18):
+            return True
+    if q2 == 2:
+        if hull_search(v2, v0 - v2, c, r, light_c, light_r, 18):
+            return True
+    return False

@@ -38,7 +38,8 @@ from ..lights import Light
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["EdgeTable", "edge_table", "hull_meets", "hull_of_balls_meets_segment", "light_bounds"]
+__all__ = ["EdgeTable", "edge_table", "hull_meets", "hull_of_balls_meets_segment", "hull_quick", "hull_search",
+           "light_bounds"]
 
 
 @dataclasses.dataclass
@@ -385,19 +386,39 @@ def _segment_distance(p1: wp.vec3d, d1: wp.vec3d, p2: wp.vec3d, d2: wp.vec3d) ->
 def hull_meets(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
                iterations: int) -> bool:
     """Conservatively, whether the segment ``a, a + d`` meets the hull of balls ``(c1, r1)`` and
-    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`). The hull lies between the capsules of
-    radius ``min(r1, r2)`` and ``max(r1, r2)`` about the centres' segment: a segment farther than
-    the larger radius from it misses, one nearer than the smaller meets (both with a relative
-    margin for rounding); only the rest are searched."""
+    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`): :func:`hull_quick`, and where that
+    cannot tell, :func:`hull_search`."""
+    quick = hull_quick(a, d, c1, r1, c2, r2)
+    if quick != 2:
+        return quick == 1
+    return hull_search(a, d, c1, r1, c2, r2, iterations)
+
+
+@wp.func
+def hull_quick(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64) -> int:
+    """The cheap part of :func:`hull_meets`: 0 misses, 1 meets, 2 cannot tell. The hull lies
+    between the capsules of radius ``min(r1, r2)`` and ``max(r1, r2)`` about the centres'
+    segment: a segment farther than the larger radius from it misses, one nearer than the smaller
+    meets (both with a relative margin for rounding), and one that meets either ball meets; only
+    the rest are searched (:func:`hull_search`)."""
     dist = _segment_distance(a, d, c1, c2 - c1)
     slack = wp.float64(1.0e-9) * (wp.length(d) + wp.length(c2 - c1) + r1 + r2) + wp.float64(1.0e-12)
     if dist > wp.max(r1, r2) + slack:
-        return False
+        return 0
     if dist <= wp.min(r1, r2):
-        return True
+        return 1
     dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
     if wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)), _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))) <= 0.0:
-        return True  # it meets one of the balls
+        return 1  # it meets one of the balls
+    return 2
+
+
+@wp.func
+def hull_search(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
+                iterations: int) -> bool:
+    """:func:`hull_meets` where :func:`hull_quick` cannot tell: a golden-section search of the
+    convex gap over ``t``, less its bracket's error."""
+    dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
     phi = wp.float64(0.6180339887498949)
     lo = wp.float64(0.0)
     hi = wp.float64(1.0)
