@@ -833,7 +833,8 @@ from warpshadow.ssv.integrate import SsvInputs  # noqa: E402
 from warpshadow.ssv.regions import cone_box, make_over_samples  # noqa: E402
 from warpshadow.ssv.ssv import sample_inputs  # noqa: E402
 
-_edge_simd = make_over_samples(False, simd=True, direct=False)  # simd.edge_walk (and run16) where M > 64
+_edge_simd = make_over_samples(False, simd=True, direct=False, skip64=False)  # simd.edge_walk (and run16) where M > 64
+_edge_simd16 = make_over_samples(False, simd=True, direct=False)  # simd.edge_walk16: no level of 64
 _edge_scalar = make_over_samples(False, simd=False)
 
 
@@ -889,6 +890,21 @@ def _walk_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.
                                   inp.off16, inp.off4, scratch, 2 * i + 1, 0)
 
 
+@wp.kernel(enable_backward=False)
+def _walk16_vs_walk(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.vec3d], cones: wp.array[wp.mat33d],
+                    pick: wp.array2d[wp.int32], scratch: wp.array2d[wp.int32], out: wp.array[wp.vec3i]):
+    """As :func:`_walk_vs_scalar`, row ``2 i`` walked by simd.edge_walk16, row ``2 i + 1`` by simd.edge_walk."""
+    i = wp.tid()
+    p = ps[i]
+    pl = cones[i]
+    tie = _trial_tie(inp, samples, p, pl, pick[i, 0], pick[i, 1], pick[i, 2], 0)
+    inside = pick[i, 3]
+    out[2 * i] = _edge_simd16(p, pl, inside, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                              inp.off16, inp.off4, scratch, 2 * i, 0)
+    out[2 * i + 1] = _edge_simd(p, pl, inside, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                                inp.off16, inp.off4, scratch, 2 * i + 1, 0)
+
+
 @pytest.mark.parametrize("m", [64, 128, 200, 256, 320])
 def test_edge_walk_decides_as_the_scalar_walk(m):
     """simd.edge_walk (box levels of 64 and 16 in vectors, then the straddled runs) against the
@@ -897,6 +913,39 @@ def test_edge_walk_decides_as_the_scalar_walk(m):
     outside, inside and straddled at both levels), ties placed exactly on a box's or a sample's
     computed value, M with a short last run (200) and with two groups of 64-boxes (320); at M = 64
     (one run of 64) both are the scalar walk."""
+    inp, pts, nb, trials, init, s, o = _edge_trials(m, _walk_vs_scalar)
+    tied, boxes, samp = o[1::2, 0], o[1::2, 1], o[1::2, 2]
+    moved = s[1::2] != init
+    assert np.array_equal(s[0::2][tied == 0], s[1::2][tied == 0])  # a tie's counters are dropped (rays)
+    assert np.array_equal(o[0::2], o[1::2])
+    assert tied.sum() >= trials // 20 and (tied == 0).sum() >= trials // 4  # ties met, and walks finished
+    assert m == 64 or np.count_nonzero(moved[:, m:m + inp.off16]) > 0  # runs of 64 decided whole
+    assert np.count_nonzero(moved[:, m + inp.off16:m + inp.off4]) > trials // 50  # runs of 16 decided whole
+    assert np.count_nonzero(samp) > trials // 4 and boxes.max() > inp.off16  # runs walked sample by sample
+
+
+@pytest.mark.parametrize("m", [128, 200, 256, 320])
+def test_edge_walk16_sums_as_the_edge_walk(m):
+    """simd.edge_walk16 (no level of 64: every run of 16 against all three planes) against
+    simd.edge_walk on the same trials: each sample's sum (its counter and its runs', what rel
+    reads) equal wherever neither walk tied; the runs of 64 never counted; ties still found."""
+    inp, pts, nb, trials, init, s, o = _edge_trials(m, _walk16_vs_walk)
+    tied = (o[0::2, 0] != 0) | (o[1::2, 0] != 0)
+    js = np.arange(m)
+    cols = np.stack([js, m + js // 64, m + inp.off16 + js // 16, m + inp.off4 + js // 4])
+
+    def sums(rows):
+        return rows[:, cols].sum(axis=1)
+
+    assert np.array_equal(sums(s[0::2])[~tied], sums(s[1::2])[~tied])
+    assert np.array_equal(s[0::2, m:m + inp.off16], init[:, m:m + inp.off16])  # no run of 64 counted
+    assert np.count_nonzero(s[1::2, m:m + inp.off16] != init[:, m:m + inp.off16]) > 0  # edge_walk counted some
+    assert o[0::2, 0].sum() >= trials // 20 and (~tied).sum() >= trials // 4
+
+
+def _edge_trials(m, kernel):
+    """The region-walk trials of :func:`test_edge_walk_decides_as_the_scalar_walk`, run by
+    ``kernel``: ``(inp, pts, nb, trials, init, scratch rows, outputs)``."""
     rng = np.random.default_rng(m)
     light = ws.RectLight(center=(0.0, 0.0, 3.0), normal=(0.0, 0.0, -1.0), u_axis=(1.0, 0.0, 0.0), width=2.0,
                          height=1.5)
@@ -919,18 +968,10 @@ def test_edge_walk_decides_as_the_scalar_walk(m):
     init[:, m + nb:] = 0
     scratch = wp.array(np.repeat(init, 2, axis=0), dtype=wp.int32)
     out = wp.zeros(2 * trials, dtype=wp.vec3i)
-    wp.launch(_walk_vs_scalar, dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
-                                                   wp.array(cones, dtype=wp.mat33d), wp.array(pick), scratch, out],
+    wp.launch(kernel, dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
+                                          wp.array(cones, dtype=wp.mat33d), wp.array(pick), scratch, out],
               device="cpu")
-    s, o = scratch.numpy(), out.numpy()
-    tied, boxes, samp = o[1::2, 0], o[1::2, 1], o[1::2, 2]
-    moved = s[1::2] != init
-    assert np.array_equal(s[0::2][tied == 0], s[1::2][tied == 0])  # a tie's counters are dropped (rays)
-    assert np.array_equal(o[0::2], o[1::2])
-    assert tied.sum() >= trials // 20 and (tied == 0).sum() >= trials // 4  # ties met, and walks finished
-    assert m == 64 or np.count_nonzero(moved[:, m:m + inp.off16]) > 0  # runs of 64 decided whole
-    assert np.count_nonzero(moved[:, m + inp.off16:m + inp.off4]) > trials // 50  # runs of 16 decided whole
-    assert np.count_nonzero(samp) > trials // 4 and boxes.max() > inp.off16  # runs walked sample by sample
+    return inp, pts, nb, trials, init, scratch.numpy(), out.numpy()
 
 
 from warpshadow.ssv.regions import unit_cone  # noqa: E402

@@ -12,7 +12,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..geom import to_f64
-from .simd import edge_direct, edge_walk, run16, run16_one, unit_direct, unit_walk
+from .simd import edge_direct, edge_walk, edge_walk16, run16, run16_one, unit_direct, unit_walk
 
 wp.set_module_options({"enable_backward": False})
 
@@ -75,7 +75,7 @@ def all_flags_set(scratch: wp.array2d[wp.int32], row: int, col: int, count: int)
     return True
 
 
-def make_over_samples(mark: bool, simd: bool = True, direct: bool = True):
+def make_over_samples(mark: bool, simd: bool = True, direct: bool = True, skip64: bool = True):
     """The walk of one region (the convex cone of three planes ``pl``, inside positive) over the
     sample hierarchy. A row of ``scratch`` holds ``W = M + boxes`` counters (per sample, then per
     run of samples: a run decided whole gets one update) and then ``W`` flags, set where a sample
@@ -125,7 +125,13 @@ def make_over_samples(mark: bool, simd: bool = True, direct: bool = True):
     128 x 128, old and new alternated in one locked run, Embree in the same run: M = 64 blobs
     1.37x, soup 1.57x, slivers 1.56x, bunny 1.41x; M = 256 (whole triangles only) soup 1.14-1.46x,
     slivers 1.14x. An edge's region straight at M = 256 was slower on the blobs (0.86x): there the
-    boxes of 16 skip most samples. Returns ``(1 on a tie, boxes tested, samples tested)``."""
+    boxes of 16 skip most samples. ``skip64`` (on by default): that vector walk of an edge's
+    region leaves out the level of 64 (:func:`.simd.edge_walk16`): every run of 16 is tested
+    against all three planes in its 16-wide vector, which costs the same whatever its parent
+    decided, so the four scalar box tests above it only cost (the same sums a sample, so the
+    same bits; more box tests counted, 1.49x). Bunny / blobs 128 x 128, M = 256, warm, one
+    thread, alternated 5 times with main in one locked run: 1.05x / 1.06x. Returns ``(1 on a
+    tie, boxes tested, samples tested)``."""
 
     @wp.func(inline=True)
     def settle(v: wp.float64, tie: wp.float64, inside: int, scratch: wp.array2d[wp.int32], row: int, fcol: int,
@@ -161,9 +167,16 @@ def make_over_samples(mark: bool, simd: bool = True, direct: bool = True):
                         return walked
         if wp.static(simd and not mark):
             if flagged == 0 and off16 > 1:  # one run of 64 (M <= 64): the scalar walk is as fast
-                walked = edge_walk(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch, row)
-                if walked[0] >= 0:
-                    return walked
+                if wp.static(skip64):
+                    walked = edge_walk16(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch,
+                                         row)
+                    if walked[0] >= 0:
+                        return walked
+                else:
+                    walked = edge_walk(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch,
+                                       row)
+                    if walked[0] >= 0:
+                        return walked
         if wp.static(simd and mark):
             if flagged != 0:
                 walked = unit_walk(pl, p, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch, row)

@@ -27,7 +27,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["LANES", "LANE_FIELDS", "bits_row", "edge_direct", "edge_walk", "lowest_bit", "node_candidates", "popcount", "rel_row", "run16",
+__all__ = ["LANES", "LANE_FIELDS", "bits_row", "edge_direct", "edge_walk", "edge_walk16", "lowest_bit", "node_candidates", "popcount", "rel_row", "run16",
            "run16_one", "unit_direct", "unit_walk", "zero_row"]
 
 
@@ -191,7 +191,9 @@ for (int k = 0; k < 3; ++k) {
 """.replace("$", b)
 
 
-_WALK = """
+def _walk(skip64: bool) -> str:
+    """C++ of :func:`edge_walk` (``skip64`` False) or :func:`edge_walk16` (True)."""
+    box64 = """
 #if defined(__CUDA_ARCH__)
     return wp::vec3i(-1, 0, 0);
 #else
@@ -210,7 +212,14 @@ _WALK = """
 """ + _PLANES + """    int nbox = 0, nsam = 0;
     for (int g0 = 0; g0 < n64; g0 += 4) {
         const int ng = n64 - g0 < 4 ? n64 - g0 : 4;
-        int c64[4] = {-1, -1, -1, -1};
+"""
+    if skip64:
+        # every run of 16 against all three planes; runs of 64 are not tested
+        level64 = """        int c64[4] = {-1, -1, -1, -1};
+        for (int l = 0; l < ng; ++l) c64[l] = 7;
+"""
+    else:
+        level64 = """        int c64[4] = {-1, -1, -1, -1};
         {
 #pragma clang fp contract(off)
             for (int l = 0; l < ng; ++l) {
@@ -218,7 +227,8 @@ _WALK = """
 """ + _box3("b") + """                c64[l] = out ? -1 : left;
             }
         }
-        for (int l = 0; l < ng; ++l)
+"""
+    rest = """        for (int l = 0; l < ng; ++l)
             if (c64[l] == 0) cnt[cs * (m + g0 + l)] += inside;
         const int q0 = 4 * g0;
         const int nq = n16 - q0 < 16 ? n16 - q0 : 16;
@@ -313,6 +323,15 @@ _WALK = """
     return wp::vec3i(0, nbox, nsam);
 #endif
 """
+    body = box64 + level64 + rest
+    if skip64:
+        body = body.replace("nbox += ng + __builtin_popcount(tested);", "nbox += __builtin_popcount(tested);")
+        body = body.replace("before + (j >> 2) + 1 + __builtin_popcount(tested & upto)", "before + __builtin_popcount(tested & upto)")
+    return body
+
+
+_WALK = _walk(False)
+_WALK16 = _walk(True)
 
 
 @wp.func_native(_WALK)
@@ -323,6 +342,16 @@ def edge_walk(pl: wp.mat33d, p: wp.vec3d, inside: int, tie: wp.float64, sxyz: wp
     :func:`.regions.make_over_samples` does it (the same counters, decisions and counts):
     ``bxyz`` / ``hxyz`` the boxes' centres and half extents, all x, then all y, then all z, ``nb``
     boxes and 16 doubles of padding; ``(-1, 0, 0)`` under CUDA (the caller walks it itself)."""
+    ...
+
+
+@wp.func_native(_WALK16)
+def edge_walk16(pl: wp.mat33d, p: wp.vec3d, inside: int, tie: wp.float64, sxyz: wp.array[wp.float64],
+                bxyz: wp.array[wp.float64], hxyz: wp.array[wp.float64], nb: int, off16: int, off4: int,
+                scratch: wp.array2d[wp.int32], row: int) -> wp.vec3i:
+    """:func:`edge_walk` without the level of 64: every run of 16 tested against all three planes
+    in the 16-wide vector, then the straddled runs. Each sample's sum (its counter and its runs')
+    is :func:`edge_walk`'s wherever neither ties; counts and the runs' own counters differ."""
     ...
 
 
