@@ -1183,3 +1183,47 @@ def test_direct_walk_decides_as_the_scalar_walk(mark, m, flagged):
         free = ~before
         assert np.array_equal(np.where(free, depth(direct), 0), np.where(free, depth(scalar), 0))
         assert np.count_nonzero(np.where(free, depth(scalar) != depth(init[done]), False)) > trials * m // 100
+
+
+@pytest.mark.parametrize("m", [32, 64, 256])
+def test_scratch_rows_left_unzeroed_change_no_bit(soup_scene, sphere_scene, sliver_scene, monkeypatch, m):
+    """The receivers' scratch rows are not zeroed before the kernel (it zeroes what it reads):
+    filled with garbage instead, every path (whole triangles, closed meshes' silhouettes, slivers
+    demoted, a piercing triangle tested directly, a sphere light's crossing count, the depth
+    counts) still gives raycast's bits and the brute-force depths."""
+    import importlib
+
+    import warp as wp
+
+    ssv_module = importlib.import_module("warpshadow.ssv.ssv")  # the module, not the function of its name
+
+    def garbage(shape):
+        return wp.array(np.full(shape, 0x3A5A5A5A, np.int32), dtype=wp.int32)
+
+    monkeypatch.setattr(ssv_module, "_scratch", garbage)
+    blade = np.array([[0.0, 3.5, -0.3], [0.5, 4.4, 0.2], [0.3, 4.2, -0.6]], np.float32)  # through RECT's plane
+    pierced = ws.Scene.from_arrays(*merge(GROUND, _lift(random_soup(np.random.default_rng(3), 20, spread=1.2, size=0.5), 1.5),
+                                          (blade, np.arange(3, dtype=np.int32).reshape(1, 3))))
+    for scene, light in ((soup_scene, RECT), (sphere_scene, DISK), (sphere_scene, SPHERE), (sliver_scene, RECT),
+                         (pierced, RECT)):
+        rec = _camera_receivers(scene, 32, 24)
+        for structure in STRUCTURES:
+            _check(scene, rec, light, m, structure, min_shadow=1)
+    if m == 32:
+        scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.4, center=(0.2, 1.1, 0.1)),
+                                            icosphere(2, radius=0.5, center=(0.2, 2.4, 0.1))))
+        rec = _camera_receivers(scene, 24, 18)
+        res = ssv(scene, rec, RECT, samples=32, seed=1, _depth=True)
+        ref = _brute_depth(scene, rec.positions, RECT.samples(32, 1)[:, :3].astype(np.float32))
+        assert np.array_equal(res.depth - res.depth[:, :1], ref - ref[:, :1])
+
+
+def test_visibility_counts_only_the_first_m_bits():
+    from warpshadow.ssv.ssv import _blocked_count
+
+    rng = np.random.default_rng(0)
+    for m in (1, 31, 32, 33, 64, 100, 256):
+        words = (m + 31) // 32
+        b = rng.integers(0, 2**32, (50, words), dtype=np.uint64).astype(np.uint32)  # stray bits past m too
+        want = np.unpackbits(b.view(np.uint8), axis=1, bitorder="little")[:, :m].sum(axis=1)
+        assert np.array_equal(_blocked_count(b, m), want)

@@ -232,6 +232,23 @@ def _light_inputs(inp: SsvInputs, light: Light, margin: float, centre, radius, g
         inp.light_normal = wp.vec3d(0.0, 0.0, 1.0)
 
 
+def _scratch(shape: tuple[int, int]) -> wp.array:
+    """The receivers' scratch rows, not zeroed: the kernel zeroes the part of a row it reads
+    (``simd.zero_row``) before its walks (a 17 MB memset a warm call at M = 256 otherwise).
+    Tests fill it with garbage through this hook."""
+    return wp.empty(shape, dtype=wp.int32)
+
+
+def _blocked_count(b: np.ndarray, m: int) -> np.ndarray:
+    """Per row of ``b`` ``(N, words)`` uint32, its set bits among the first ``m`` (what
+    ``np.unpackbits`` and a sum count, without the ``(N, M)`` bytes)."""
+    b = np.array(b, np.uint32, copy=True)
+    if m % 32:
+        b[:, m // 32] &= np.uint32((1 << (m % 32)) - 1)
+        b[:, m // 32 + 1:] = 0
+    return np.bitwise_count(b).sum(axis=1, dtype=np.int64)
+
+
 def path_start(pts: np.ndarray) -> int:
     """The sample every receiver's path starts from: the one nearest the samples' mean (the rays
     from it through the edges' ends, which bound each edge's region, are then short)."""
@@ -340,7 +357,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     if casters is not None and casters.count:
         width = 2 * (m + inp.box_c.shape[0])  # a count per sample, then one per run of samples; as many flags
         batch = max(256, min(16384, (1 << 22) // width))  # receivers a launch, each with a scratch row
-        scratch = wp.zeros((min(batch, n), width), dtype=wp.int32)
+        scratch = _scratch((min(batch, n), width))
         spts = wp.array(pts.astype(np.float32), dtype=wp.vec3)
         for lo_r in range(0, n, batch):
             hi_r = min(n, lo_r + batch)
@@ -358,8 +375,7 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     timings["integrate"] = time.perf_counter() - t0 - timings.get("node tests", 0.0) - timings["reference bvh"]
     b = bits.numpy()[:n]
     st = stats.numpy()[:n]
-    blocked = np.unpackbits(b.view(np.uint8), axis=1, bitorder="little")[:, :m]
-    vis = (1.0 - blocked.sum(axis=1) / m).astype(np.float32) if n else np.zeros(0, np.float32)
+    vis = (1.0 - _blocked_count(b, m) / m).astype(np.float32) if n else np.zeros(0, np.float32)
     codes = st[:, 2]
     counters.update({
         "ssv/candidate wedges": int(st[:, 0].sum()), "ssv/silhouette edges": int(st[:, 1].sum()),
