@@ -9,7 +9,7 @@ import numpy as np
 import warp as wp
 
 from ..lights import Light
-from ..parallel import launch_chunked
+from ..parallel import default_threads, launch_chunked
 from ..receivers import Receivers
 from ..results import ShadowResult
 from ..scene import Scene
@@ -359,6 +359,10 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
         batch = max(256, min(16384, (1 << 22) // width))  # receivers a launch, each with a scratch row
         scratch = _scratch((min(batch, n), width))
         spts = wp.array(pts.astype(np.float32), dtype=wp.vec3)
+        # many small chunks over several threads (receivers deep in penumbrae cost far more), one
+        # launch a batch on one; without a progress callback the calling thread takes chunks from
+        # the queue beside the helpers instead of handing each to the pool (a wake-up a chunk)
+        per = 16 if (default_threads() if threads is None else int(threads)) > 1 else 1
         for lo_r in range(0, n, batch):
             hi_r = min(n, lo_r + batch)
 
@@ -369,8 +373,8 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
             launch_chunked(ssv_kernel, hi_r - lo_r,
                            inputs=[lo_r, pos, spts, inp, casters.bvh.nodes, casters.verts, casters.normals,
                                    casters.depth, float(config.delta), int(keep), lo_r, scratch],
-                           outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, chunks_per_thread=16,
-                           progress=step)  # many small chunks: receivers deep in penumbrae cost far more
+                           outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, chunks_per_thread=per,
+                           progress=step if progress is not None else None)
     # the integration alone: the node tests and raycast's BVH have their own keys
     timings["integrate"] = time.perf_counter() - t0 - timings.get("node tests", 0.0) - timings["reference bvh"]
     b = bits.numpy()[:n]
