@@ -60,7 +60,9 @@ box lies clearly outside one plane, updates the run's counter (or flag) where it
 inside all three, and only where a plane passes through the box goes down a level, testing there
 only the planes the box straddled (to the single samples last); where M <= 64 an edge's region,
 and where M <= 256 a whole triangle's, skips the levels of 16 and 4 and tests its samples straight,
-16 at a time, with the same decisions (:func:`.regions.make_over_samples`). Every test is against a margin of
+16 at a time, with the same decisions; above M = 64 an edge's region in a row without flags skips
+the level of 64 instead (every run of 16 against all three planes, :func:`.simd.edge_walk16`: the
+same sums a sample) (:func:`.regions.make_over_samples`). Every test is against a margin of
 ``delta * far`` (``far`` bounds ``|s - p|``), so a box decides only what each of its samples
 would decide alike.
 

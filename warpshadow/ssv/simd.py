@@ -1,7 +1,8 @@
 """Regions of light samples walked in vectors (clang's vector extensions in native snippets: Warp's
 code generator writes scalar code), for :func:`.regions.make_over_samples`: a run of 16 samples
 against an edge's region (:func:`run16`, :func:`run16_one`), an edge's whole walk over the box
-levels (:func:`edge_walk`) and a whole triangle's (:func:`unit_walk`), or either straight over
+levels (:func:`edge_walk`; :func:`edge_walk16` without the level of 64, what the integration
+uses) and a whole triangle's (:func:`unit_walk`), or either straight over
 the samples where M is small (:func:`edge_direct`, :func:`unit_direct`). For
 :mod:`.integrate`: a BSP leaf's candidates for eight receivers at once (:func:`node_candidates`),
 a row's sums and its bits (:func:`rel_row`, :func:`bits_row`), a row zeroed (:func:`zero_row`).
