@@ -1227,3 +1227,22 @@ def test_visibility_counts_only_the_first_m_bits():
         b = rng.integers(0, 2**32, (50, words), dtype=np.uint64).astype(np.uint32)  # stray bits past m too
         want = np.unpackbits(b.view(np.uint8), axis=1, bitorder="little")[:, :m].sum(axis=1)
         assert np.array_equal(_blocked_count(b, m), want)
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_replayed_chunks_over_threads_give_raycasts_bits(soup_scene, sphere_scene, threads):
+    """The receivers' launch replayed chunk by chunk on each of several threads (the recorded
+    launch's base and size changed only): raycast's bits, and the one-thread launch's counters;
+    a progress callback (the pool's path) sees every receiver."""
+    for scene, light in ((soup_scene, RECT), (sphere_scene, DISK)):
+        rec = _camera_receivers(scene, 40, 30)
+        one = ssv(scene, rec, light, samples=64, seed=3, threads=1)
+        many = ssv(scene, rec, light, samples=64, seed=3, threads=threads)
+        ref = raycast(scene, rec, light, samples=64, seed=3)
+        assert np.array_equal(many.blocked_bits, ref.blocked_bits) and np.array_equal(one.blocked_bits, ref.blocked_bits)
+        built = ("ssv/structure builds", "ssv/node mask builds")  # the second call reuses the first's
+        assert {k: v for k, v in many.counters.items() if k not in built} == \
+               {k: v for k, v in one.counters.items() if k not in built}
+        seen = []
+        ssv(scene, rec, light, samples=64, seed=3, threads=threads, progress=lambda done, n: seen.append((done, n)))
+        assert seen and seen[-1] == (len(rec), len(rec))
