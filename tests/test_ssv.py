@@ -266,6 +266,90 @@ def test_hull_of_balls_test_never_misses(rng):
     assert np.count_nonzero(got & (gap > 1e-3)) == 0 and 20 < np.count_nonzero(got) < k - 20
 
 
+import warp as wp  # noqa: E402
+
+from warpshadow.ssv.wedges import _gap, hull_search  # noqa: E402
+
+
+@wp.func
+def _full_search(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
+                 iterations: int) -> wp.float64:
+    """The golden-section search as it was before it stopped early: every iteration, then its final
+    margin ``best - slack`` (<= 0 is a meet)."""
+    dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
+    phi = wp.float64(0.6180339887498949)
+    lo = wp.float64(0.0)
+    hi = wp.float64(1.0)
+    x1 = hi - phi * (hi - lo)
+    x2 = lo + phi * (hi - lo)
+    f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
+    f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+    for _ in range(iterations):
+        if f1 < f2:
+            hi = x2
+            x2 = x1
+            f2 = f1
+            x1 = hi - phi * (hi - lo)
+            f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
+        else:
+            lo = x1
+            x1 = x2
+            f1 = f2
+            x2 = lo + phi * (hi - lo)
+            f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+    best = wp.min(wp.min(f1, f2), wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)),
+                                         _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))))
+    slack = (wp.length(c2 - c1) + wp.abs(r2 - r1)) * (hi - lo) + wp.float64(1.0e-12)
+    return best - slack
+
+
+@wp.kernel
+def _search_pair_kernel(a: wp.array[wp.vec3d], b: wp.array[wp.vec3d], c1: wp.array[wp.vec3d],
+                        r1: wp.array[wp.float64], c2: wp.vec3d, r2: wp.array[wp.float64], iterations: int,
+                        got: wp.array[wp.int32], want: wp.array[wp.float64]):
+    i = wp.tid()
+    d = b[i] - a[i]
+    got[i] = int(hull_search(a[i], d, c1[i], r1[i], c2, r2[i], iterations))
+    want[i] = _full_search(a[i], d, c1[i], r1[i], c2, r2[i], iterations)
+
+
+def test_hull_search_stops_early_with_the_full_searchs_answer(rng):
+    """hull_search returns as soon as an iterate's gap is <= 0: the same answer as every iteration
+    run out, on random pairs and on pairs moved (both radii grown alike, which lowers the gap by the
+    same amount at every t) so that the gap's minimum lies just below or just above 0 and around the
+    final slack, where a looser stopping rule would answer otherwise."""
+    k = 4000
+    a = rng.normal(size=(k, 3)) * 3
+    b = a + rng.normal(size=(k, 3))
+    c1, r1 = rng.normal(size=(k, 3)), rng.uniform(0, 0.5, k)
+    c2 = np.array([0.0, 5.0, 0.0])
+    d = b - a
+    gap = np.full(k, np.inf)  # dense scan of the gap's minimum over t
+    for t in np.linspace(0.0, 1.0, 4001):
+        c = c1 + t * (c2 - c1)
+        s = np.clip(np.einsum("ij,ij->i", c - a, d) / np.einsum("ij,ij->i", d, d), 0, 1)
+        gap = np.minimum(gap, np.linalg.norm(a + s[:, None] * d - c, axis=1) - (r1 + t * (1.0 - r1)))
+    offsets = np.array([1e-9, -1e-9, 1e-6, -1e-6, 1e-4, -1e-4, 3e-4, 6e-4, 1e-3, 2e-3, 1e-2])
+    grow = np.where(np.arange(k) % 2 == 0, 0.0, gap - rng.choice(offsets, k))  # odd rows: min gap ~ offset
+    ok = r1 + grow >= 0
+    arrs = [wp.array(np.ascontiguousarray(v[ok]), dtype=wp.vec3d) for v in (a, b, c1)]
+    n = int(ok.sum())
+    got = wp.zeros(n, dtype=wp.int32)
+    want = wp.zeros(n, dtype=wp.float64)
+    answers = []
+    for iterations in (0, 18, 30):
+        wp.launch(_search_pair_kernel, n, inputs=[*arrs, wp.array(r1[ok] + grow[ok], dtype=wp.float64),
+                                                 wp.vec3d(*c2), wp.array(1.0 + grow[ok], dtype=wp.float64),
+                                                 iterations], outputs=[got, want], device="cpu")
+        g, w = got.numpy().astype(bool), want.numpy()
+        assert np.array_equal(g, w <= 0.0), iterations
+        answers.append(w)
+    w = np.concatenate(answers)
+    # both answers, and final margins near 0 on either side (gaps that only the slack keeps)
+    assert np.count_nonzero(w <= 0) > 100 and np.count_nonzero(w > 0) > 100
+    assert np.count_nonzero((w > -1e-3) & (w <= 0)) > 20 and np.count_nonzero((w > 0) & (w < 1e-3)) > 20
+
+
 # --- slivers, the kept structures, the kernel-built BSP --------------------------------------------
 
 

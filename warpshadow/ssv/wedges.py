@@ -417,7 +417,9 @@ def hull_quick(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.ve
 def hull_search(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
                 iterations: int) -> bool:
     """:func:`hull_meets` where :func:`hull_quick` cannot tell: a golden-section search of the
-    convex gap over ``t``, less its bracket's error."""
+    convex gap over ``t``, less its bracket's error. It returns true at the first iterate whose gap
+    is <= 0, which is the answer the full search gives (tests/test_ssv.py checks it against the
+    full search)."""
     dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
     phi = wp.float64(0.6180339887498949)
     lo = wp.float64(0.0)
@@ -426,6 +428,11 @@ def hull_search(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.v
     x2 = lo + phi * (hi - lo)
     f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
     f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+    # min(f1, f2) never grows from one step to the next (the step keeps the smaller of the two) and
+    # the final test is min(f1, f2, ends) <= slack with slack > 0: once an iterate's gap is <= 0
+    # the answer is settled (true), so the search stops there, with the answer it would have given
+    if wp.min(f1, f2) <= wp.float64(0.0):
+        return True
     for _ in range(iterations):
         if f1 < f2:  # the minimum lies in [lo, x2]
             hi = x2
@@ -433,12 +440,16 @@ def hull_search(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.v
             f2 = f1
             x1 = hi - phi * (hi - lo)
             f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
+            if f1 <= wp.float64(0.0):
+                return True
         else:
             lo = x1
             x1 = x2
             f1 = f2
             x2 = lo + phi * (hi - lo)
             f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+            if f2 <= wp.float64(0.0):
+                return True
     best = wp.min(wp.min(f1, f2), wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)),
                                          _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))))
     # the gap is Lipschitz in t with constant |c2 - c1| + |r2 - r1|: the bracket's width bounds the error
