@@ -4,7 +4,8 @@ Rows (``bench/ssv_scenes.py``): ``blobs`` (80 small closed icospheres under a la
 ``soup`` (3,000 random triangles), ``slivers`` (3,000 near-collinear triangles), ``bunny``
 (Warp's bundled bunny on a ground) with ``--side``^2 ground receivers, ``city`` (its vertices,
 as ``bake`` shadows them), and with ``--million`` the million-triangle scene of closed spheres at
-M = 64 over 64k ground receivers, SSV and Embree each in a process of its own for its peak RSS.
+M = 64 over 64k ground receivers at each ``--threads`` value, SSV and Embree each in a process of its
+own for its peak RSS.
 
 Per row, M (``--samples``) and thread count (``--threads``): SSV cold (its structure cache
 cleared before every call: edge table and BSP built), SSV warm (the same receivers again: it
@@ -128,16 +129,18 @@ def million_worker(engine: str, threads: int, side: int) -> dict:
 
 
 def bench_million(args, emit, embree):
-    rows = {}
-    for engine in ("ssv", "embree") if embree else ("ssv",):
-        cmd = [sys.executable, __file__, "--million-worker", engine, "--threads", str(args.threads[-1]),
-               "--side", str(args.million_side)] + (["--cpu-time"] if args.cpu_time else [])
-        done = subprocess.run(cmd, capture_output=True, text=True, check=True, env={**os.environ})
-        rows[engine] = json.loads(done.stdout.strip().splitlines()[-1])
-    if "embree" in rows:
-        rows["ssv"]["bits_equal_embree"] = rows["ssv"]["bits_digest"] == rows["embree"]["bits_digest"]
-    for engine, r in rows.items():
-        emit({"scene": "million", **r})
+    """The million-triangle row at each ``--threads`` value, each engine in a process of its own."""
+    for threads in args.threads:
+        rows = {}
+        for engine in ("ssv", "embree") if embree else ("ssv",):
+            cmd = [sys.executable, __file__, "--million-worker", engine, "--threads", str(threads),
+                   "--side", str(args.million_side)] + (["--cpu-time"] if args.cpu_time else [])
+            done = subprocess.run(cmd, capture_output=True, text=True, check=True, env={**os.environ})
+            rows[engine] = json.loads(done.stdout.strip().splitlines()[-1])
+        if "embree" in rows:
+            rows["ssv"]["bits_equal_embree"] = rows["ssv"]["bits_digest"] == rows["embree"]["bits_digest"]
+        for engine, r in rows.items():
+            emit({"scene": "million", **r})
 
 
 def main(argv=None) -> int:
