@@ -266,6 +266,90 @@ def test_hull_of_balls_test_never_misses(rng):
     assert np.count_nonzero(got & (gap > 1e-3)) == 0 and 20 < np.count_nonzero(got) < k - 20
 
 
+import warp as wp  # noqa: E402
+
+from warpshadow.ssv.wedges import _gap, hull_search  # noqa: E402
+
+
+@wp.func
+def _full_search(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
+                 iterations: int) -> wp.float64:
+    """The golden-section search as it was before it stopped early: every iteration, then its final
+    margin ``best - slack`` (<= 0 is a meet)."""
+    dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
+    phi = wp.float64(0.6180339887498949)
+    lo = wp.float64(0.0)
+    hi = wp.float64(1.0)
+    x1 = hi - phi * (hi - lo)
+    x2 = lo + phi * (hi - lo)
+    f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
+    f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+    for _ in range(iterations):
+        if f1 < f2:
+            hi = x2
+            x2 = x1
+            f2 = f1
+            x1 = hi - phi * (hi - lo)
+            f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
+        else:
+            lo = x1
+            x1 = x2
+            f1 = f2
+            x2 = lo + phi * (hi - lo)
+            f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+    best = wp.min(wp.min(f1, f2), wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)),
+                                         _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))))
+    slack = (wp.length(c2 - c1) + wp.abs(r2 - r1)) * (hi - lo) + wp.float64(1.0e-12)
+    return best - slack
+
+
+@wp.kernel
+def _search_pair_kernel(a: wp.array[wp.vec3d], b: wp.array[wp.vec3d], c1: wp.array[wp.vec3d],
+                        r1: wp.array[wp.float64], c2: wp.vec3d, r2: wp.array[wp.float64], iterations: int,
+                        got: wp.array[wp.int32], want: wp.array[wp.float64]):
+    i = wp.tid()
+    d = b[i] - a[i]
+    got[i] = int(hull_search(a[i], d, c1[i], r1[i], c2, r2[i], iterations))
+    want[i] = _full_search(a[i], d, c1[i], r1[i], c2, r2[i], iterations)
+
+
+def test_hull_search_stops_early_with_the_full_searchs_answer(rng):
+    """hull_search returns as soon as an iterate's gap is <= 0: the same answer as every iteration
+    run out, on random pairs and on pairs moved (both radii grown alike, which lowers the gap by the
+    same amount at every t) so that the gap's minimum lies just below or just above 0 and around the
+    final slack, where a looser stopping rule would answer otherwise."""
+    k = 4000
+    a = rng.normal(size=(k, 3)) * 3
+    b = a + rng.normal(size=(k, 3))
+    c1, r1 = rng.normal(size=(k, 3)), rng.uniform(0, 0.5, k)
+    c2 = np.array([0.0, 5.0, 0.0])
+    d = b - a
+    gap = np.full(k, np.inf)  # dense scan of the gap's minimum over t
+    for t in np.linspace(0.0, 1.0, 4001):
+        c = c1 + t * (c2 - c1)
+        s = np.clip(np.einsum("ij,ij->i", c - a, d) / np.einsum("ij,ij->i", d, d), 0, 1)
+        gap = np.minimum(gap, np.linalg.norm(a + s[:, None] * d - c, axis=1) - (r1 + t * (1.0 - r1)))
+    offsets = np.array([1e-9, -1e-9, 1e-6, -1e-6, 1e-4, -1e-4, 3e-4, 6e-4, 1e-3, 2e-3, 1e-2])
+    grow = np.where(np.arange(k) % 2 == 0, 0.0, gap - rng.choice(offsets, k))  # odd rows: min gap ~ offset
+    ok = r1 + grow >= 0
+    arrs = [wp.array(np.ascontiguousarray(v[ok]), dtype=wp.vec3d) for v in (a, b, c1)]
+    n = int(ok.sum())
+    got = wp.zeros(n, dtype=wp.int32)
+    want = wp.zeros(n, dtype=wp.float64)
+    answers = []
+    for iterations in (0, 18, 30):
+        wp.launch(_search_pair_kernel, n, inputs=[*arrs, wp.array(r1[ok] + grow[ok], dtype=wp.float64),
+                                                 wp.vec3d(*c2), wp.array(1.0 + grow[ok], dtype=wp.float64),
+                                                 iterations], outputs=[got, want], device="cpu")
+        g, w = got.numpy().astype(bool), want.numpy()
+        assert np.array_equal(g, w <= 0.0), iterations
+        answers.append(w)
+    w = np.concatenate(answers)
+    # both answers, and final margins near 0 on either side (gaps that only the slack keeps)
+    assert np.count_nonzero(w <= 0) > 100 and np.count_nonzero(w > 0) > 100
+    assert np.count_nonzero((w > -1e-3) & (w <= 0)) > 20 and np.count_nonzero((w > 0) & (w < 1e-3)) > 20
+
+
 # --- slivers, the kept structures, the kernel-built BSP --------------------------------------------
 
 
@@ -833,7 +917,8 @@ from warpshadow.ssv.integrate import SsvInputs  # noqa: E402
 from warpshadow.ssv.regions import cone_box, make_over_samples  # noqa: E402
 from warpshadow.ssv.ssv import sample_inputs  # noqa: E402
 
-_edge_simd = make_over_samples(False, simd=True, direct=False)  # simd.edge_walk (and run16) where M > 64
+_edge_simd = make_over_samples(False, simd=True, direct=False, skip64=False)  # simd.edge_walk (and run16) where M > 64
+_edge_simd16 = make_over_samples(False, simd=True, direct=False)  # simd.edge_walk16: no level of 64
 _edge_scalar = make_over_samples(False, simd=False)
 
 
@@ -889,6 +974,21 @@ def _walk_vs_scalar(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.
                                   inp.off16, inp.off4, scratch, 2 * i + 1, 0)
 
 
+@wp.kernel(enable_backward=False)
+def _walk16_vs_walk(inp: SsvInputs, samples: wp.array[wp.vec3], ps: wp.array[wp.vec3d], cones: wp.array[wp.mat33d],
+                    pick: wp.array2d[wp.int32], scratch: wp.array2d[wp.int32], out: wp.array[wp.vec3i]):
+    """As :func:`_walk_vs_scalar`, row ``2 i`` walked by simd.edge_walk16, row ``2 i + 1`` by simd.edge_walk."""
+    i = wp.tid()
+    p = ps[i]
+    pl = cones[i]
+    tie = _trial_tie(inp, samples, p, pl, pick[i, 0], pick[i, 1], pick[i, 2], 0)
+    inside = pick[i, 3]
+    out[2 * i] = _edge_simd16(p, pl, inside, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                              inp.off16, inp.off4, scratch, 2 * i, 0)
+    out[2 * i + 1] = _edge_simd(p, pl, inside, tie, samples, inp.sxyz, inp.box_c, inp.box_h, inp.bxyz, inp.hxyz,
+                                inp.off16, inp.off4, scratch, 2 * i + 1, 0)
+
+
 @pytest.mark.parametrize("m", [64, 128, 200, 256, 320])
 def test_edge_walk_decides_as_the_scalar_walk(m):
     """simd.edge_walk (box levels of 64 and 16 in vectors, then the straddled runs) against the
@@ -897,6 +997,39 @@ def test_edge_walk_decides_as_the_scalar_walk(m):
     outside, inside and straddled at both levels), ties placed exactly on a box's or a sample's
     computed value, M with a short last run (200) and with two groups of 64-boxes (320); at M = 64
     (one run of 64) both are the scalar walk."""
+    inp, pts, nb, trials, init, s, o = _edge_trials(m, _walk_vs_scalar)
+    tied, boxes, samp = o[1::2, 0], o[1::2, 1], o[1::2, 2]
+    moved = s[1::2] != init
+    assert np.array_equal(s[0::2][tied == 0], s[1::2][tied == 0])  # a tie's counters are dropped (rays)
+    assert np.array_equal(o[0::2], o[1::2])
+    assert tied.sum() >= trials // 20 and (tied == 0).sum() >= trials // 4  # ties met, and walks finished
+    assert m == 64 or np.count_nonzero(moved[:, m:m + inp.off16]) > 0  # runs of 64 decided whole
+    assert np.count_nonzero(moved[:, m + inp.off16:m + inp.off4]) > trials // 50  # runs of 16 decided whole
+    assert np.count_nonzero(samp) > trials // 4 and boxes.max() > inp.off16  # runs walked sample by sample
+
+
+@pytest.mark.parametrize("m", [128, 200, 256, 320])
+def test_edge_walk16_sums_as_the_edge_walk(m):
+    """simd.edge_walk16 (no level of 64: every run of 16 against all three planes) against
+    simd.edge_walk on the same trials: each sample's sum (its counter and its runs', what rel
+    reads) equal wherever neither walk tied; the runs of 64 never counted; ties still found."""
+    inp, pts, nb, trials, init, s, o = _edge_trials(m, _walk16_vs_walk)
+    tied = (o[0::2, 0] != 0) | (o[1::2, 0] != 0)
+    js = np.arange(m)
+    cols = np.stack([js, m + js // 64, m + inp.off16 + js // 16, m + inp.off4 + js // 4])
+
+    def sums(rows):
+        return rows[:, cols].sum(axis=1)
+
+    assert np.array_equal(sums(s[0::2])[~tied], sums(s[1::2])[~tied])
+    assert np.array_equal(s[0::2, m:m + inp.off16], init[:, m:m + inp.off16])  # no run of 64 counted
+    assert np.count_nonzero(s[1::2, m:m + inp.off16] != init[:, m:m + inp.off16]) > 0  # edge_walk counted some
+    assert o[0::2, 0].sum() >= trials // 20 and (~tied).sum() >= trials // 4
+
+
+def _edge_trials(m, kernel):
+    """The region-walk trials of :func:`test_edge_walk_decides_as_the_scalar_walk`, run by
+    ``kernel``: ``(inp, pts, nb, trials, init, scratch rows, outputs)``."""
     rng = np.random.default_rng(m)
     light = ws.RectLight(center=(0.0, 0.0, 3.0), normal=(0.0, 0.0, -1.0), u_axis=(1.0, 0.0, 0.0), width=2.0,
                          height=1.5)
@@ -919,18 +1052,10 @@ def test_edge_walk_decides_as_the_scalar_walk(m):
     init[:, m + nb:] = 0
     scratch = wp.array(np.repeat(init, 2, axis=0), dtype=wp.int32)
     out = wp.zeros(2 * trials, dtype=wp.vec3i)
-    wp.launch(_walk_vs_scalar, dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
-                                                   wp.array(cones, dtype=wp.mat33d), wp.array(pick), scratch, out],
+    wp.launch(kernel, dim=trials, inputs=[inp, wp.array(pts, dtype=wp.vec3), wp.array(ps, dtype=wp.vec3d),
+                                          wp.array(cones, dtype=wp.mat33d), wp.array(pick), scratch, out],
               device="cpu")
-    s, o = scratch.numpy(), out.numpy()
-    tied, boxes, samp = o[1::2, 0], o[1::2, 1], o[1::2, 2]
-    moved = s[1::2] != init
-    assert np.array_equal(s[0::2][tied == 0], s[1::2][tied == 0])  # a tie's counters are dropped (rays)
-    assert np.array_equal(o[0::2], o[1::2])
-    assert tied.sum() >= trials // 20 and (tied == 0).sum() >= trials // 4  # ties met, and walks finished
-    assert m == 64 or np.count_nonzero(moved[:, m:m + inp.off16]) > 0  # runs of 64 decided whole
-    assert np.count_nonzero(moved[:, m + inp.off16:m + inp.off4]) > trials // 50  # runs of 16 decided whole
-    assert np.count_nonzero(samp) > trials // 4 and boxes.max() > inp.off16  # runs walked sample by sample
+    return inp, pts, nb, trials, init, scratch.numpy(), out.numpy()
 
 
 from warpshadow.ssv.regions import unit_cone  # noqa: E402
@@ -1142,3 +1267,66 @@ def test_direct_walk_decides_as_the_scalar_walk(mark, m, flagged):
         free = ~before
         assert np.array_equal(np.where(free, depth(direct), 0), np.where(free, depth(scalar), 0))
         assert np.count_nonzero(np.where(free, depth(scalar) != depth(init[done]), False)) > trials * m // 100
+
+
+@pytest.mark.parametrize("m", [32, 64, 256])
+def test_scratch_rows_left_unzeroed_change_no_bit(soup_scene, sphere_scene, sliver_scene, monkeypatch, m):
+    """The receivers' scratch rows are not zeroed before the kernel (it zeroes what it reads):
+    filled with garbage instead, every path (whole triangles, closed meshes' silhouettes, slivers
+    demoted, a piercing triangle tested directly, a sphere light's crossing count, the depth
+    counts) still gives raycast's bits and the brute-force depths."""
+    import importlib
+
+    import warp as wp
+
+    ssv_module = importlib.import_module("warpshadow.ssv.ssv")  # the module, not the function of its name
+
+    def garbage(shape):
+        return wp.array(np.full(shape, 0x3A5A5A5A, np.int32), dtype=wp.int32)
+
+    monkeypatch.setattr(ssv_module, "_scratch", garbage)
+    blade = np.array([[0.0, 3.5, -0.3], [0.5, 4.4, 0.2], [0.3, 4.2, -0.6]], np.float32)  # through RECT's plane
+    pierced = ws.Scene.from_arrays(*merge(GROUND, _lift(random_soup(np.random.default_rng(3), 20, spread=1.2, size=0.5), 1.5),
+                                          (blade, np.arange(3, dtype=np.int32).reshape(1, 3))))
+    for scene, light in ((soup_scene, RECT), (sphere_scene, DISK), (sphere_scene, SPHERE), (sliver_scene, RECT),
+                         (pierced, RECT)):
+        rec = _camera_receivers(scene, 32, 24)
+        for structure in STRUCTURES:
+            _check(scene, rec, light, m, structure, min_shadow=1)
+    if m == 32:
+        scene = ws.Scene.from_arrays(*merge(GROUND, icosphere(2, radius=0.4, center=(0.2, 1.1, 0.1)),
+                                            icosphere(2, radius=0.5, center=(0.2, 2.4, 0.1))))
+        rec = _camera_receivers(scene, 24, 18)
+        res = ssv(scene, rec, RECT, samples=32, seed=1, _depth=True)
+        ref = _brute_depth(scene, rec.positions, RECT.samples(32, 1)[:, :3].astype(np.float32))
+        assert np.array_equal(res.depth - res.depth[:, :1], ref - ref[:, :1])
+
+
+def test_visibility_counts_only_the_first_m_bits():
+    from warpshadow.ssv.ssv import _blocked_count
+
+    rng = np.random.default_rng(0)
+    for m in (1, 31, 32, 33, 64, 100, 256):
+        words = (m + 31) // 32
+        b = rng.integers(0, 2**32, (50, words), dtype=np.uint64).astype(np.uint32)  # stray bits past m too
+        want = np.unpackbits(b.view(np.uint8), axis=1, bitorder="little")[:, :m].sum(axis=1)
+        assert np.array_equal(_blocked_count(b, m), want)
+
+
+@pytest.mark.parametrize("threads", [2, 3])
+def test_replayed_chunks_over_threads_give_raycasts_bits(soup_scene, sphere_scene, threads):
+    """The receivers' launch replayed chunk by chunk on each of several threads (the recorded
+    launch's base and size changed only): raycast's bits, and the one-thread launch's counters;
+    a progress callback (the pool's path) sees every receiver."""
+    for scene, light in ((soup_scene, RECT), (sphere_scene, DISK)):
+        rec = _camera_receivers(scene, 40, 30)
+        one = ssv(scene, rec, light, samples=64, seed=3, threads=1)
+        many = ssv(scene, rec, light, samples=64, seed=3, threads=threads)
+        ref = raycast(scene, rec, light, samples=64, seed=3)
+        assert np.array_equal(many.blocked_bits, ref.blocked_bits) and np.array_equal(one.blocked_bits, ref.blocked_bits)
+        built = ("ssv/structure builds", "ssv/node mask builds")  # the second call reuses the first's
+        assert {k: v for k, v in many.counters.items() if k not in built} == \
+               {k: v for k, v in one.counters.items() if k not in built}
+        seen = []
+        ssv(scene, rec, light, samples=64, seed=3, threads=threads, progress=lambda done, n: seen.append((done, n)))
+        assert seen and seen[-1] == (len(rec), len(rec))

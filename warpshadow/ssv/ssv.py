@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
 
 import numpy as np
 import warp as wp
 
 from ..lights import Light
-from ..parallel import launch_chunked
+from ..parallel import chunk_ranges, default_threads, helper_pool, launch_chunked
 from ..receivers import Receivers
 from ..results import ShadowResult
 from ..scene import Scene
@@ -232,6 +233,57 @@ def _light_inputs(inp: SsvInputs, light: Light, margin: float, centre, radius, g
         inp.light_normal = wp.vec3d(0.0, 0.0, 1.0)
 
 
+def _launch_replayed(kernel, n: int, threads: int | None, per: int, *, inputs: list, outputs: list) -> None:
+    """:func:`~warpshadow.parallel.launch_chunked`'s queue of chunks (the calling thread and the
+    helpers each taking the next), each thread replaying one recorded launch with only its
+    chunk's ``base`` and size changed: the arguments (the inputs' struct among them) are packed
+    once a thread, not once a chunk. Chunks are disjoint and each receiver's result its own, so
+    the same bits."""
+    threads = default_threads() if threads is None else int(threads)
+    ranges = chunk_ranges(n, threads, min_chunk=64, chunks_per_thread=per)
+    wp.load_module(kernel.module, device="cpu")
+    workers = min(threads, len(ranges))
+    cmds = [wp.launch(kernel, dim=1, inputs=[0, *inputs], outputs=outputs, device="cpu", record_cmd=True)
+            for _ in range(workers)]
+    queue = iter(ranges)
+    lock = threading.Lock()
+
+    def work(cmd):
+        while True:
+            with lock:
+                r = next(queue, None)
+            if r is None:
+                return
+            cmd.set_param_at_index_from_ctype(0, r[0])
+            cmd.set_dim(r[1] - r[0])
+            cmd.launch()
+
+    helpers = [helper_pool(threads).submit(work, cmd) for cmd in cmds[1:]]
+    try:
+        work(cmds[0])
+    finally:
+        for f in helpers:
+            if not f.cancel():
+                f.result()
+
+
+def _scratch(shape: tuple[int, int]) -> wp.array:
+    """The receivers' scratch rows, not zeroed: the kernel zeroes the part of a row it reads
+    (``simd.zero_row``) before its walks (a 17 MB memset a warm call at M = 256 otherwise).
+    Tests fill it with garbage through this hook."""
+    return wp.empty(shape, dtype=wp.int32)
+
+
+def _blocked_count(b: np.ndarray, m: int) -> np.ndarray:
+    """Per row of ``b`` ``(N, words)`` uint32, its set bits among the first ``m`` (what
+    ``np.unpackbits`` and a sum count, without the ``(N, M)`` bytes)."""
+    b = np.array(b, np.uint32, copy=True)
+    if m % 32:
+        b[:, m // 32] &= np.uint32((1 << (m % 32)) - 1)
+        b[:, m // 32 + 1:] = 0
+    return np.bitwise_count(b).sum(axis=1, dtype=np.int64)
+
+
 def path_start(pts: np.ndarray) -> int:
     """The sample every receiver's path starts from: the one nearest the samples' mean (the rays
     from it through the edges' ends, which bound each edge's region, are then short)."""
@@ -340,8 +392,12 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
     if casters is not None and casters.count:
         width = 2 * (m + inp.box_c.shape[0])  # a count per sample, then one per run of samples; as many flags
         batch = max(256, min(16384, (1 << 22) // width))  # receivers a launch, each with a scratch row
-        scratch = wp.zeros((min(batch, n), width), dtype=wp.int32)
+        scratch = _scratch((min(batch, n), width))
         spts = wp.array(pts.astype(np.float32), dtype=wp.vec3)
+        # many small chunks over several threads (receivers deep in penumbrae cost far more), one
+        # launch a batch on one; without a progress callback the calling thread takes chunks from
+        # the queue beside the helpers instead of handing each to the pool (a wake-up a chunk)
+        per = 16 if (default_threads() if threads is None else int(threads)) > 1 else 1
         for lo_r in range(0, n, batch):
             hi_r = min(n, lo_r + batch)
 
@@ -349,17 +405,19 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
                 if progress is not None:
                     progress(lo_r + done, n)
 
-            launch_chunked(ssv_kernel, hi_r - lo_r,
-                           inputs=[lo_r, pos, spts, inp, casters.bvh.nodes, casters.verts, casters.normals,
-                                   casters.depth, float(config.delta), int(keep), lo_r, scratch],
-                           outputs=[bits, stats, depth_out], threads=threads, min_chunk=64, chunks_per_thread=16,
-                           progress=step)  # many small chunks: receivers deep in penumbrae cost far more
+            args = dict(inputs=[lo_r, pos, spts, inp, casters.bvh.nodes, casters.verts, casters.normals,
+                                casters.depth, float(config.delta), int(keep), lo_r, scratch],
+                        outputs=[bits, stats, depth_out])
+            if progress is None and per > 1:
+                _launch_replayed(ssv_kernel, hi_r - lo_r, threads, per, **args)
+            else:
+                launch_chunked(ssv_kernel, hi_r - lo_r, **args, threads=threads, min_chunk=64, chunks_per_thread=per,
+                               progress=step if progress is not None else None)
     # the integration alone: the node tests and raycast's BVH have their own keys
     timings["integrate"] = time.perf_counter() - t0 - timings.get("node tests", 0.0) - timings["reference bvh"]
     b = bits.numpy()[:n]
     st = stats.numpy()[:n]
-    blocked = np.unpackbits(b.view(np.uint8), axis=1, bitorder="little")[:, :m]
-    vis = (1.0 - blocked.sum(axis=1) / m).astype(np.float32) if n else np.zeros(0, np.float32)
+    vis = (1.0 - _blocked_count(b, m) / m).astype(np.float32) if n else np.zeros(0, np.float32)
     codes = st[:, 2]
     counters.update({
         "ssv/candidate wedges": int(st[:, 0].sum()), "ssv/silhouette edges": int(st[:, 1].sum()),

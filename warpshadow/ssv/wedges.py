@@ -38,7 +38,8 @@ from ..lights import Light
 
 wp.set_module_options({"enable_backward": False})
 
-__all__ = ["EdgeTable", "edge_table", "hull_meets", "hull_of_balls_meets_segment", "light_bounds"]
+__all__ = ["EdgeTable", "edge_table", "hull_meets", "hull_of_balls_meets_segment", "hull_quick", "hull_search",
+           "light_bounds"]
 
 
 @dataclasses.dataclass
@@ -112,7 +113,62 @@ def light_bounds(light: Light, margin: float) -> tuple[np.ndarray, float, np.nda
 def _planes_cut(planes: np.ndarray, corners: np.ndarray, margin: float) -> np.ndarray:
     """Whether each plane ``(K, 4)`` (unit normals) has corners on both sides, within ``margin``."""
     v = planes[:, :3] @ corners.T + planes[:, 3:4]
-    return (v.max(axis=1) > -margin) & (v.min(axis=1) < margin)
+    return (_rows_max(v) > -margin) & (_rows_min(v) < margin)
+
+
+def _rows_max(x: np.ndarray) -> np.ndarray:
+    """``x.max(axis=1)`` for few columns, a column at a time (NumPy's reduction over a short
+    axis costs several times more at a million rows; the same values)."""
+    out = x[:, 0].copy()
+    for k in range(1, x.shape[1]):
+        np.maximum(out, x[:, k], out=out)
+    return out
+
+
+def _rows_min(x: np.ndarray) -> np.ndarray:
+    out = x[:, 0].copy()
+    for k in range(1, x.shape[1]):
+        np.minimum(out, x[:, k], out=out)
+    return out
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``np.cross`` of rows ``(K, 3)``, the same operations in the same order (so the same bits),
+    without its copies and broadcasting."""
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape), np.result_type(u, v))
+    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return out
+
+
+def _compact_ids(ids: np.ndarray) -> np.ndarray:
+    """``np.unique(ids, return_inverse=True)[1]``: each id's rank among the distinct ids, by a
+    table over the ids' range where that is small (weld ids are), else by sorting."""
+    ids = np.asarray(ids).reshape(-1)
+    if not len(ids):
+        return np.zeros(0, np.int64)
+    lo, hi = int(ids.min()), int(ids.max())
+    if hi - lo > 4 * len(ids) + 1024:
+        return np.unique(ids, return_inverse=True)[1].reshape(-1)
+    used = np.zeros(hi - lo + 1, bool)
+    used[ids - lo] = True
+    rank = np.cumsum(used) - 1
+    return rank[ids - lo]
+
+
+def _stable_order(key: np.ndarray, top: int) -> np.ndarray:
+    """``np.argsort(key, kind="stable")`` of int64 ``key`` in ``[0, top]``: Warp's radix sort
+    (stable, so the same permutation) over the key's bits only."""
+    n = len(key)
+    if n < 4096:
+        return np.argsort(key, kind="stable")
+    keys = wp.empty(2 * n, dtype=wp.int64)
+    vals = wp.empty(2 * n, dtype=wp.int32)
+    keys.numpy()[:n] = key
+    vals.numpy()[:n] = np.arange(n, dtype=np.int32)
+    wp.utils.radix_sort_pairs(keys, vals, n, end_bit=max(int(top).bit_length(), 1))
+    return vals.numpy()[:n].astype(np.int64)
 
 
 def weld(points: np.ndarray) -> np.ndarray:
@@ -133,9 +189,12 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     corners = poly if poly is not None else centre + radius * np.array(
         [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
     lo, hi = corners.min(0) - margin, corners.max(0) + margin
-    direct = np.all(tris.max(axis=1) >= lo, axis=1) & np.all(tris.min(axis=1) <= hi, axis=1)
+    tmax = np.maximum(np.maximum(tris[:, 0], tris[:, 1]), tris[:, 2])
+    tmin = np.minimum(np.minimum(tris[:, 0], tris[:, 1]), tris[:, 2])
+    direct = np.all(tmax >= lo, axis=1) & np.all(tmin <= hi, axis=1)
+    del tmax, tmin
     t0 = tris[:, 0].astype(np.float64)
-    n = np.cross(tris[:, 1].astype(np.float64) - t0, tris[:, 2].astype(np.float64) - t0)
+    n = _cross(tris[:, 1].astype(np.float64) - t0, tris[:, 2].astype(np.float64) - t0)
     length = np.linalg.norm(n, axis=1)
     keep = ~direct & (length > 0)  # zero-area triangles block nothing
     direct_tris = np.sort(tris[direct].view([("x", np.float32), ("y", np.float32), ("z", np.float32)]), axis=1)
@@ -150,13 +209,13 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     if vertex_ids is None:
         vid = weld(flat).reshape(-1, 3)
     else:
-        _, vid = np.unique(np.asarray(vertex_ids)[keep], return_inverse=True)  # compact ids
-        vid = vid.reshape(-1, 3)
+        vid = _compact_ids(np.asarray(vertex_ids)[keep]).reshape(-1, 3)
     vid = vid.astype(np.int32)
     ea = vid.reshape(-1)
     eb = np.roll(vid, -1, axis=1).reshape(-1)
     lo_id, hi_id = np.minimum(ea, eb), np.maximum(ea, eb)
-    order = np.argsort(lo_id.astype(np.int64) * (int(vid.max(initial=0)) + 1) + hi_id, kind="stable")
+    width = int(vid.max(initial=0)) + 1
+    order = _stable_order(lo_id.astype(np.int64) * width + hi_id, width * width - 1)
     lo_o, hi_o = lo_id[order], hi_id[order]
     new_edge = np.r_[True, (lo_o[1:] != lo_o[:-1]) | (hi_o[1:] != hi_o[:-1])] if len(order) else np.zeros(0, bool)
     first = np.flatnonzero(new_edge)
@@ -188,7 +247,7 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     third = pts[opp[order[rows]]]
     a64, b64 = e_lo.astype(np.float64), e_hi.astype(np.float64)
     ea64 = np.repeat(a64, per, axis=0)
-    m = np.cross(np.repeat(b64, per, axis=0) - ea64, third.astype(np.float64) - ea64)
+    m = _cross(np.repeat(b64, per, axis=0) - ea64, third.astype(np.float64) - ea64)
     m /= np.maximum(np.linalg.norm(m, axis=1, keepdims=True), 1e-300)
     sil = np.concatenate([m, -np.einsum("ij,ij->i", m, ea64)[:, None]], 1)
     unit, lead, unit_tri = _isolated(tri_o[rows], per, tris)
@@ -327,19 +386,41 @@ def _segment_distance(p1: wp.vec3d, d1: wp.vec3d, p2: wp.vec3d, d2: wp.vec3d) ->
 def hull_meets(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
                iterations: int) -> bool:
     """Conservatively, whether the segment ``a, a + d`` meets the hull of balls ``(c1, r1)`` and
-    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`). The hull lies between the capsules of
-    radius ``min(r1, r2)`` and ``max(r1, r2)`` about the centres' segment: a segment farther than
-    the larger radius from it misses, one nearer than the smaller meets (both with a relative
-    margin for rounding); only the rest are searched."""
+    ``(c2, r2)`` (see :func:`hull_of_balls_meets_segment`): :func:`hull_quick`, and where that
+    cannot tell, :func:`hull_search`."""
+    quick = hull_quick(a, d, c1, r1, c2, r2)
+    if quick != 2:
+        return quick == 1
+    return hull_search(a, d, c1, r1, c2, r2, iterations)
+
+
+@wp.func
+def hull_quick(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64) -> int:
+    """The cheap part of :func:`hull_meets`: 0 misses, 1 meets, 2 cannot tell. The hull lies
+    between the capsules of radius ``min(r1, r2)`` and ``max(r1, r2)`` about the centres'
+    segment: a segment farther than the larger radius from it misses, one nearer than the smaller
+    meets (both with a relative margin for rounding), and one that meets either ball meets; only
+    the rest are searched (:func:`hull_search`)."""
     dist = _segment_distance(a, d, c1, c2 - c1)
     slack = wp.float64(1.0e-9) * (wp.length(d) + wp.length(c2 - c1) + r1 + r2) + wp.float64(1.0e-12)
     if dist > wp.max(r1, r2) + slack:
-        return False
+        return 0
     if dist <= wp.min(r1, r2):
-        return True
+        return 1
     dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
     if wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)), _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))) <= 0.0:
-        return True  # it meets one of the balls
+        return 1  # it meets one of the balls
+    return 2
+
+
+@wp.func
+def hull_search(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.vec3d, r2: wp.float64,
+                iterations: int) -> bool:
+    """:func:`hull_meets` where :func:`hull_quick` cannot tell: a golden-section search of the
+    convex gap over ``t``, less its bracket's error. It returns true at the first iterate whose gap
+    is <= 0, which is the answer the full search gives (tests/test_ssv.py checks it against the
+    full search)."""
+    dd = wp.max(wp.dot(d, d), wp.float64(1.0e-300))
     phi = wp.float64(0.6180339887498949)
     lo = wp.float64(0.0)
     hi = wp.float64(1.0)
@@ -347,6 +428,11 @@ def hull_meets(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.ve
     x2 = lo + phi * (hi - lo)
     f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
     f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+    # min(f1, f2) never grows from one step to the next (the step keeps the smaller of the two) and
+    # the final test is min(f1, f2, ends) <= slack with slack > 0: once an iterate's gap is <= 0
+    # the answer is settled (true), so the search stops there, with the answer it would have given
+    if wp.min(f1, f2) <= wp.float64(0.0):
+        return True
     for _ in range(iterations):
         if f1 < f2:  # the minimum lies in [lo, x2]
             hi = x2
@@ -354,12 +440,16 @@ def hull_meets(a: wp.vec3d, d: wp.vec3d, c1: wp.vec3d, r1: wp.float64, c2: wp.ve
             f2 = f1
             x1 = hi - phi * (hi - lo)
             f1 = _gap(a, d, dd, c1, r1, c2, r2, x1)
+            if f1 <= wp.float64(0.0):
+                return True
         else:
             lo = x1
             x1 = x2
             f1 = f2
             x2 = lo + phi * (hi - lo)
             f2 = _gap(a, d, dd, c1, r1, c2, r2, x2)
+            if f2 <= wp.float64(0.0):
+                return True
     best = wp.min(wp.min(f1, f2), wp.min(_gap(a, d, dd, c1, r1, c2, r2, wp.float64(0.0)),
                                          _gap(a, d, dd, c1, r1, c2, r2, wp.float64(1.0))))
     # the gap is Lipschitz in t with constant |c2 - c1| + |r2 - r1|: the bracket's width bounds the error
