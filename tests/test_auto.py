@@ -64,10 +64,11 @@ def test_hard_lights_one_sample_and_translucent_casters_are_exact():
 
 def test_a_box_under_a_large_light_and_many_samples_goes_to_hpc():
     """Two triangles over the ground: HPC's cost grows with triangles, raycast's with N x M rays and SSV's
-    with receivers. At 256 x 192 receivers HPC is ~2.8x faster than SSV here (CPU time); at 128 x 96 it
-    was only ~1.6x, and a CI run once measured SSV ahead."""
+    with receivers. At 256 x 192 camera pixels (29k receivers) HPC was ~2.8x faster than SSV here (CPU
+    time) until SSV's walks got faster: then they tied (22 against 23 ms, warm); at 512 x 384 HPC is
+    1.7-1.9x faster (54-74 against 92-137 ms, one locked run), so the case built for HPC is that one."""
     scene = ws.Scene.from_arrays(*merge(GROUND, BOX))
-    res = _run(scene, _receivers(scene, 256, 192), BIG, 1024, MEASURE)
+    res = _run(scene, _receivers(scene, 512, 384), BIG, 1024, MEASURE)
     assert res.method == "hpc", res.choice["notes"]
     preds = res.choice["predictions"]
     assert preds["hpc"] == min(preds.values()) and res.choice["predicted seconds"] == preds["hpc"]
