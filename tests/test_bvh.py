@@ -512,6 +512,31 @@ def test_root_split_equals_a_numpy_binned_sah(rng, n):
         assert sorted(t["perm"][t["begin"][left]:t["end"][left]].tolist()) == np.flatnonzero(go).tolist()
 
 
+def test_every_node_splits_as_a_numpy_binned_sah(rng, monkeypatch):
+    # the whole level loop (each level's ranges, depth flags and first right positions, the launch
+    # replayed at each level's size) against the reference applied to every node's own primitives;
+    # SAH_DEPTH lowered so that the deepest levels halve by count
+    monkeypatch.setattr(bvh, "SAH_DEPTH", 4)
+    for trial in range(6):
+        n = int(rng.integers(60, 400))
+        lo = rng.uniform(-1, 1, (n, 3)) * rng.uniform(0.01, 1, 3)
+        if trial % 2:
+            lo[: n // 3] += rng.uniform(2, 4, 3)
+        hi = lo + rng.uniform(0, 0.3, (n, 3))
+        t = bvh._build_binary(lo, hi, 3)
+        inner = np.flatnonzero(t["left"] >= 0)
+        assert t["depth"].max() > 5 and len(inner) == len(t["left"]) // 2
+        for node in inner:
+            b, e, left = t["begin"][node], t["end"][node], t["left"][node]
+            prims = t["perm"][b:e]
+            got = np.sort(t["perm"][t["begin"][left]:t["end"][left]])
+            go = _root_split_reference(lo[prims], hi[prims]) if t["depth"][node] < bvh.SAH_DEPTH else None
+            if go is None:  # halved by count
+                assert t["end"][left] - b == (e - b) // 2
+            else:
+                assert np.array_equal(got, np.sort(prims[go])), (trial, node)
+
+
 @pytest.mark.parametrize("kind", ["uniform", "clustered", "grid", "identical", "tiny", "signed zeros"])
 def test_vector_split_choice_builds_the_scalar_tree(rng, kind, monkeypatch):
     # the build's splits chosen by the vector snippet against Warp's scalar code: the same tree

@@ -350,8 +350,12 @@ def _make_split_choice():
             int q = (int)((c[a] - cmin[a]) * scale[a]);
             int k = a * {n} + (q < {n - 1} ? q : {n - 1});
             count[k] += 1;
-            blo[k] = blo[k] <= lo ? blo[k] : lo;
-            bhi[k] = bhi[k] >= hi ? bhi[k] : hi;
+            f4 nlo = blo[k] <= lo ? blo[k] : lo, nhi = bhi[k] >= hi ? bhi[k] : hi;
+            // stored whole: left to itself the compiler writes only the lanes that change (a masked
+            // store), and the next primitive's load of the same bin then waits for it
+            __asm__("" : "+x"(nlo), "+x"(nhi));
+            blo[k] = nlo;
+            bhi[k] = nhi;
         }}
     }}
     float best_cost = 1.0e38f;
@@ -425,13 +429,12 @@ def _make_split_kernel(native: bool):
     choose = _split_choice if native else _split_choice_scalar
 
     @wp.kernel(enable_backward=False, module="unique")
-    def split_nodes(base: int, begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
-                    lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], perm: wp.array[wp.int32],
-                    mid: wp.array[wp.int32]):
+    def split_nodes(base: int, ranges: wp.array[wp.vec3i], lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3],
+                    perm: wp.array[wp.int32], mid: wp.array[wp.int32]):
         f = base + wp.tid()
-        b = begin[f]
-        e = end[f]
-        choice = choose(lowers, uppers, b, e, sah[f])
+        b = ranges[f][0]
+        e = ranges[f][1]
+        choice = choose(lowers, uppers, b, e, ranges[f][2])
         best_axis = int(choice[0])
         best_bin = int(choice[1])
         if best_axis < 0:
@@ -460,11 +463,12 @@ def _make_split_kernel(native: bool):
     return split_nodes
 
 
-#: One node per thread over its primitives ``perm[begin:end]``, whose boxes ``lowers``, ``uppers`` lie
-#: at the same positions (moved with ``perm``, so that a node reads its boxes in a row rather than from
-#: the scattered ``perm`` addresses): the split of :func:`_split_choice` (a node whose centroids all
-#: fall in one bin, or whose ``sah`` is 0, is halved by count), the range partitioned in place, the
-#: first right position in ``mid``. Nodes from ``base`` (chunked launches).
+#: One node per thread over its primitives ``perm[begin:end]`` (``ranges[f]``: begin, end, sah),
+#: whose boxes ``lowers``, ``uppers`` lie at the same positions (moved with ``perm``, so that a node
+#: reads its boxes in a row rather than from the scattered ``perm`` addresses): the split of
+#: :func:`_split_choice` (a node whose centroids all fall in one bin, or whose ``sah`` is 0, is
+#: halved by count), the range partitioned in place, the first right position in ``mid``. Nodes
+#: from ``base`` (chunked launches).
 split_nodes_kernel = _make_split_kernel(True)
 _split_nodes_scalar_kernel = _make_split_kernel(False)
 
@@ -482,6 +486,14 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
     hi = wp.array(uppers.astype(np.float32), dtype=wp.vec3, device=device)
     perm = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
     kernel = split_nodes_kernel if wp.get_device(device).is_cpu and NATIVE_SPLIT else _split_nodes_scalar_kernel
+    # a level's nodes (disjoint, each over more than leaf_size primitives) written into one buffer
+    # allocated once, their launch recorded once and replayed: a level's uploads, allocations and
+    # argument packing had cost about 0.1 ms of the 0.4-1.4 ms a level takes (city, 20 levels)
+    most = n // (leaf_size + 1) + 1
+    ranges, mid = wp.empty(most, dtype=wp.vec3i, device=device), wp.empty(most, dtype=wp.int32, device=device)
+    cpu = wp.get_device(device).is_cpu
+    ranges_np = ranges.numpy() if cpu else np.empty((most, 3), np.int32)
+    cmd = wp.launch(kernel, dim=1, inputs=[0, ranges, lo, hi, perm], outputs=[mid], device=device, record_cmd=True)
     begin, end, parent_all, depth_all = [np.array([0])], [np.array([n])], [np.array([-1])], [np.array([0])]
     children = []  # (parent ids, left ids); right ids follow the lefts
     fb, fe, fid, fdepth = np.array([0]), np.array([n]), np.array([0]), np.array([0])
@@ -491,20 +503,22 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
         sb, se, sid, sd = fb[split], fe[split], fid[split], fdepth[split]
         if not len(sb):
             break
-        mid = wp.empty(len(sb), dtype=wp.int32, device=device)
-        sah = (sd < SAH_DEPTH).astype(np.int32)  # past it, halve by count: the depth stays within the stack
-        args = [wp.array(sb.astype(np.int32), device=device), wp.array(se.astype(np.int32), device=device),
-                wp.array(sah, device=device), lo, hi, perm]
-        if threads != 1 and len(sb) > 1 and n >= BUILD_CHUNK:
-            parallel.launch_chunked(kernel, len(sb), inputs=args, outputs=[mid], device=device,
+        k = len(sb)
+        ranges_np[:k, 0], ranges_np[:k, 1] = sb, se
+        ranges_np[:k, 2] = sd < SAH_DEPTH  # past it, halve by count: the depth stays within the stack
+        if not cpu:
+            ranges.assign(ranges_np)
+        if threads != 1 and k > 1 and n >= BUILD_CHUNK:
+            parallel.launch_chunked(kernel, k, inputs=[ranges, lo, hi, perm], outputs=[mid], device=device,
                                     threads=threads, min_chunk=1, chunks_per_thread=2, cost=se - sb + _NODE_COST)
         else:
-            wp.launch(kernel, dim=len(sb), inputs=[0, *args], outputs=[mid], device=device)
-        mid = mid.numpy().astype(np.int64)
-        ids = count + np.arange(2 * len(sb))
-        children.append((sid, ids[: len(sb)], ids[len(sb):]))
-        count += 2 * len(sb)
-        fb, fe = np.concatenate([sb, mid]), np.concatenate([mid, se])
+            cmd.set_dim(k)
+            cmd.launch()
+        mid_k = mid.numpy()[:k].astype(np.int64)
+        ids = count + np.arange(2 * k)
+        children.append((sid, ids[:k], ids[k:]))
+        count += 2 * k
+        fb, fe = np.concatenate([sb, mid_k]), np.concatenate([mid_k, se])
         fid, fdepth = ids, np.concatenate([sd + 1, sd + 1])
         begin.append(fb), end.append(fe), parent_all.append(np.concatenate([sid, sid])), depth_all.append(fdepth)
     left = np.full(count, -1)
