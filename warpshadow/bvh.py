@@ -205,20 +205,23 @@ def morton_order(points: np.ndarray, device: str = "cpu") -> np.ndarray:
     return np.argsort(codes.numpy(), kind="stable")
 
 
-def incoherent(points: np.ndarray, *, sample: int = 4096, rel: float = 0.15) -> bool:
-    """Whether consecutive ``points`` lie far apart: their mean step (over up to ``sample`` pairs
-    spread over the set) is above ``rel`` of the diagonal of those pairs' box. Camera rows and
-    mesh-order vertices step a few
-    spacings; a shuffled set steps about 0.4 of the diagonal (uniform in a cube)."""
+def incoherent(points: np.ndarray, *, sample: int = 1024, rel: float = 0.15) -> bool:
+    """Whether consecutive ``points`` lie far apart: their mean step (over about ``sample`` pairs
+    ``(k, k + 1)`` at a fixed stride through the set) is above ``rel`` of the diagonal of those
+    pairs' box. Camera rows and mesh-order vertices step a few spacings; a shuffled set steps about
+    0.4 of the diagonal (uniform in a cube)."""
     pts = np.asarray(points).reshape(-1, 3)
-    if len(pts) < 64:
+    n = len(pts)
+    if n < 64:
         return False
-    k = np.linspace(0, len(pts) - 2, min(sample, len(pts) - 1)).astype(np.int64)
-    # (3, K) rows: NumPy's reductions over axis 0 of a (K, 3) array took 0.45 ms of a 7 ms call
-    # (city vertices hard), 20x what the same reductions take over contiguous rows
-    a, b = np.ascontiguousarray(pts[k].T, np.float64), np.ascontiguousarray(pts[k + 1].T, np.float64)
-    diag = np.sqrt(np.sum((a.max(axis=1) - a.min(axis=1)) ** 2))  # of the sample: the whole set's cost 11 ms at 196k
-    d = b - a
+    stride = max(1, (n - 1) // sample)
+    a, b = pts[0:n - 1:stride], pts[1:n:stride]
+    # one axis at a time, in float64 (1-D, contiguous): NumPy's reductions along an axis of the (3, K)
+    # rows cost about 5x as much here, 4096 pairs by fancy indexing 0.1-0.2 ms of a 4-6 ms call
+    # (city vertices hard); this takes about 20 us
+    ax = [np.ascontiguousarray(a[:, i], np.float64) for i in range(3)]
+    d = [np.ascontiguousarray(b[:, i], np.float64) - ax[i] for i in range(3)]
+    diag = np.sqrt(sum((x.max() - x.min()) ** 2 for x in ax))
     return bool(np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).mean() > rel * diag)
 
 

@@ -48,6 +48,7 @@ met in. An opaque triangle ends the segment at once.
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -495,6 +496,26 @@ def _light_bounds(light: Light, pts: np.ndarray, scale: float, device: str) -> t
     return bounds, wp.array(poly.astype(np.float32), dtype=wp.vec3, device=device)
 
 
+_SCRATCH = threading.local()
+#: Largest packets' scratch (floats) kept between calls.
+SCRATCH_KEEP = 1 << 22
+
+
+def _packet_scratch(size: int, device: str) -> wp.array:
+    """A float32 array of at least ``size`` for the hard groups' packets (``rays``: each group's slot
+    is written before it is read), kept between calls per calling thread and device: a fresh one each
+    call had its pages faulted in by the kernel's first writes (0.43 MB on the city's vertices)."""
+    kept = getattr(_SCRATCH, "arrays", None)
+    if kept is None:
+        kept = _SCRATCH.arrays = {}
+    buf = kept.get(device)
+    if buf is None or buf.shape[0] < size:
+        buf = wp.empty(size, dtype=wp.float32, device=device)
+        if size <= SCRATCH_KEEP:
+            kept[device] = buf
+    return buf
+
+
 def _probe_run(cmd, start: int, budget_index: int, budget: int) -> None:
     """One timed run of the lists probe: the recorded launch ``cmd`` from group ``start`` with
     ``budget`` boxes to gather from (0: no lists), the kernel's argument ``budget_index``."""
@@ -587,14 +608,16 @@ def _run(
     vis = wp.ones(n, dtype=wp.float32, device=device)
     gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
     cached = wp.zeros(launches, dtype=wp.int32, device=device)
-    rays = wp.empty(launches * RAY_BLOCK if hard else 0, dtype=wp.float32, device=device)  # the packets' segments
+    rays = _packet_scratch(launches * RAY_BLOCK if hard else 0, device)  # the packets' segments
     outputs = [bits, vis, gathered, cached, rays]
     if geo.count and n:
         positions = receivers.positions
         if order is not None:
             positions = positions[order]
+        # the caller's float32 rows read in place on the CPU (a copy cost its pages' faults)
+        alias = wp.get_device(device).is_cpu and positions.dtype == np.float32 and positions.flags.c_contiguous
         inputs = [geo.bvh.nodes if geo.bvh is not None else empty_nodes(device), geo.verts, geo.normals, geo.depth,
-                  wp.array(positions, dtype=wp.vec3, device=device)]
+                  wp.array(positions, dtype=wp.vec3, device=device, copy=not alias)]
         lo, hi = scene.bounds
         inputs += [wp.array(pts, dtype=wp.vec3, device=device), *_light_bounds(light, pts, scene.scale, device),
                    wp.vec3(*((lo + hi) / 2)), float(np.linalg.norm(hi - lo) / 2)]
