@@ -7,7 +7,20 @@ calls; means are reported over blocked and over lit rays apart. The walk is a co
 ``bvh.make_any_hit`` with counters added, so it visits exactly what raycast's walk visits; its
 blocked/lit answer is checked against raycast's bits.
 
-Run:  python bench/raycast_counts.py [--rows soup blobs city-vertices --out bench/out/raycast_counts.jsonl]
+With ``--packets``, the hard rows' groups of ``raycast.HARD_GROUP`` receivers also walk as raycast's
+packets do when lists are off (``bvh.make_packet_any_hit``, after the zero-budget gather that finds
+groups meeting no caster), in three receiver orders: as given, 3D Morton (``bvh.morton_order``) and
+by direction from the light (an octahedral map of the direction, 2D Morton, then distance). Per ray:
+packet node visits (one per node a packet loads), ray-node tests (rays active at a visit), leaves,
+primitive-box calls (one per primitive a packet tests) and their 8-ray vector groups, ray-primitive
+tests and predicate calls. The order changes only the per-packet figures: every ray tests what its
+own walk would. Measured on the city's vertices (hard; 7.25 ray-node tests, 4.5 ray-primitive tests
+and 2.72 predicate calls a ray in every order): the light-direction order cut packet node visits
+0.76 -> 0.65 and box calls 2.08 -> 1.66 a ray against the given (mesh) order, Morton 0.88 and 2.39;
+but raycast's call in that order moved 1.01x (in-process A/B, 15 repeats): not kept. On the soup
+Morton is the best of the three (0.92 and 1.51, given 1.38 and 2.75).
+
+Run:  python bench/raycast_counts.py [--rows soup blobs city-vertices --packets --out bench/out/raycast_counts.jsonl]
 """
 
 from __future__ import annotations
@@ -29,6 +42,7 @@ wp.config.quiet = True
 
 from warpshadow import bvh  # noqa: E402
 from warpshadow.geom import seg_tri_blocked_dir, seg_tri_blocked_point  # noqa: E402
+from warpshadow import raycast as rc  # noqa: E402
 from warpshadow.raycast import _Casters, raycast  # noqa: E402
 
 import raycast as bench_raycast  # noqa: E402
@@ -108,6 +122,133 @@ def count_walk_kernel(nodes: bvh.BvhNodes, verts: wp.array[wp.vec3], origins: wp
 NAMES = ("nodes", "entries passed", "leaves", "prim boxes", "prim boxes passed", "predicate calls")
 
 
+PNAMES = ("empty groups", "packet node visits", "ray-node tests", "leaves", "prim box calls", "prim 8-ray groups",
+          "ray-prim tests", "predicate calls")
+PacketCounts = wp.types.vector(length=len(PNAMES), dtype=wp.int32)
+
+
+@wp.func
+def _blocks_point(p: wp.vec3, s: wp.vec3, c: int, verts: wp.array[wp.vec3]) -> bool:
+    return seg_tri_blocked_point(p, s, verts[3 * c], verts[3 * c + 1], verts[3 * c + 2])
+
+
+@wp.kernel(enable_backward=False)
+def count_packet_kernel(nodes: bvh.BvhNodes, verts: wp.array[wp.vec3], receivers: wp.array[wp.vec3], s: wp.vec3,
+                        light: rc.AreaLightBounds, poly: wp.array[wp.vec3], rays: wp.array[wp.float32],
+                        counts: wp.array[PacketCounts], hit: wp.array[wp.int32]):
+    g = wp.tid()
+    first = g * rc.HARD_GROUP
+    last = wp.min(first + rc.HARD_GROUP, receivers.shape[0])
+    c = PacketCounts()
+    lo = receivers[first]
+    hi = lo
+    for i in range(first + 1, last):
+        lo = wp.min(lo, receivers[i])
+        hi = wp.max(hi, receivers[i])
+    cand = rc._gather(nodes, lo, hi, light.lower - lo, light.upper - hi, rc.HARD_SLABS, 0, lo, verts, light, poly)
+    if cand[rc.MAX_CANDIDATES] == 0:  # the group meets no caster
+        c[0] = 1
+        counts[g] = c
+        return
+    base = g * bvh.RAY_BLOCK
+    for i in range(first, last):
+        bvh.put_ray(rays, base, i - first, receivers[i], bvh.inverse_direction(s - receivers[i]))
+    done = wp.uint32(0)
+    sn = bvh._Stack()
+    sm = bvh._MaskStack()
+    sn[0] = 0
+    sm[0] = ~wp.uint32(0) >> wp.uint32(32 - (last - first))
+    top = int(1)
+    while top > 0:  # bvh.make_packet_any_hit's walk, counted
+        top -= 1
+        node = sn[top]
+        m = sm[top] & ~done
+        if m == wp.uint32(0):
+            continue
+        c[1] += 1
+        c[2] += bvh.bit_count(m)
+        child = bvh._packet_entries(nodes.box, node, rays, base, m, 1.0)
+        refs = nodes.ref[node]
+        for k in range(wp.static(bvh.WIDTH)):
+            cm = child[k]
+            if cm == wp.uint32(0):
+                continue
+            r = refs[k]
+            if r >= 0:
+                sn[top] = r
+                sm[top] = cm
+                top += 1
+                continue
+            c[3] += 1
+            span = bvh.leaf_range(r)
+            for q in range(span[0], span[1]):
+                left = cm & ~done
+                if left == wp.uint32(0):
+                    break
+                c[4] += 1
+                for h in range(wp.static(bvh.PACKET // 8)):
+                    if (left >> wp.uint32(8 * h)) & wp.uint32(255) != wp.uint32(0):
+                        c[5] += 1
+                c[6] += bvh.bit_count(left)
+                left = bvh._packet_prims(nodes.pbox, q, rays, base, left, 1.0)
+                while left != wp.uint32(0):
+                    j = bvh.lowest_bit(left)
+                    left = left & (left - wp.uint32(1))
+                    c[7] += 1
+                    p = wp.vec3(rays[base + j], rays[base + bvh.PACKET + j], rays[base + 2 * bvh.PACKET + j])
+                    if _blocks_point(p, s, q, verts):
+                        done = done | (wp.uint32(1) << wp.uint32(j))
+    counts[g] = c
+    for i in range(first, last):
+        hit[i] = wp.int32((done >> wp.uint32(i - first)) & wp.uint32(1))
+
+
+def light_order(points, light_pos):
+    """Receivers by their direction from a point light (octahedral map, 2D Morton), then distance."""
+    d = np.asarray(points, np.float64) - np.asarray(light_pos, np.float64)
+    r = np.linalg.norm(d, axis=1)
+    o = d / np.maximum(np.abs(d).sum(axis=1, keepdims=True), 1e-300)
+    u, v = o[:, 0].copy(), o[:, 1].copy()
+    back = o[:, 2] < 0  # the lower half folded over the diagonals
+    u[back] = (1 - np.abs(o[back, 1])) * np.sign(o[back, 0])
+    v[back] = (1 - np.abs(o[back, 0])) * np.sign(o[back, 1])
+    q = np.clip(((np.stack([u, v], 1) + 1) * 0.5 * 2097151).astype(np.uint64), 0, 2097151)
+    code = _spread_np(q[:, 0]) | (_spread_np(q[:, 1]) << np.uint64(1))
+    return np.lexsort((r, code))
+
+
+def _spread_np(v):
+    v = v & np.uint64(0x1FFFFF)
+    for shift, mask in ((32, 0x1F00000000FFFF), (16, 0x1F0000FF0000FF), (8, 0x100F00F00F00F00F),
+                        (4, 0x10C30C30C30C30C3), (2, 0x1249249249249249)):
+        v = (v | (v << np.uint64(shift))) & np.uint64(mask)
+    return v
+
+
+def count_packets(row, mode, scene, rec, light, m):
+    """Per-ray packet counts of a hard row to a point light in three receiver orders (None otherwise)."""
+    pts, directional, soft = rc._light_samples(light, m, 0)
+    if soft or directional or scene.opacity is not None:
+        return None
+    geo = _Casters(scene, "cpu", with_bvh=True)
+    bounds, poly = rc._light_bounds(light, pts, scene.scale, "cpu")
+    ref = raycast(scene, rec, light, threads=1).blocked().reshape(-1)
+    out = {"row": row, "mode": mode, "rays": len(rec), "packets": {}}
+    for name, order in (("given", np.arange(len(rec))), ("morton", bvh.morton_order(rec.positions)),
+                        ("light", light_order(rec.positions, pts[0]))):
+        pos = rec.positions[order]
+        groups = -(-len(pos) // rc.HARD_GROUP)
+        counts = wp.zeros(groups, dtype=PacketCounts)
+        hit = wp.zeros(len(pos), dtype=wp.int32)
+        wp.launch(count_packet_kernel, dim=groups, inputs=[geo.bvh.nodes, geo.verts, wp.array(pos, dtype=wp.vec3),
+                  wp.vec3(*pts[0]), bounds, poly, wp.zeros(groups * bvh.RAY_BLOCK, dtype=wp.float32)],
+                  outputs=[counts, hit])
+        c = counts.numpy().sum(axis=0).astype(np.float64)
+        out["packets"][name] = {"agrees with raycast": bool(np.array_equal(hit.numpy() != 0, ref[order])),
+                                **{k: float(c[i] / (groups if i == 0 else len(pos))) for i, k in enumerate(PNAMES)}}
+    return out
+
+
 def count_row(row, mode, scene, rec, light, m):
     geo = _Casters(scene, "cpu", with_bvh=True)
     s = light.samples(m) if light.is_area else light.hard_sample()
@@ -134,6 +275,7 @@ def main(argv=None):
     parser.add_argument("--rows", nargs="*", default=list(bench_raycast.ROWS), choices=bench_raycast.ROWS)
     parser.add_argument("--width", type=int, default=512)
     parser.add_argument("--height", type=int, default=384)
+    parser.add_argument("--packets", action="store_true", help="hard rows: packet counts in three receiver orders")
     parser.add_argument("--out", default=str(ROOT / "bench" / "out" / "raycast_counts.jsonl"))
     args = parser.parse_args(argv)
     out = pathlib.Path(args.out)
@@ -145,6 +287,10 @@ def main(argv=None):
                 r = count_row(*case)
                 f.write(json.dumps({**common, **r}) + "\n")
                 print(json.dumps(r))
+                p = count_packets(*case) if args.packets else None
+                if p is not None:
+                    f.write(json.dumps({**common, **p}) + "\n")
+                    print(json.dumps(p))
 
 
 if __name__ == "__main__":
