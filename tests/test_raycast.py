@@ -432,3 +432,31 @@ def test_shafts_of_soft_samples_equal_oracle(rng, monkeypatch, light_name, m):
     _assert_same(a, raycast_oracle(scene, rec, light, samples=m, seed=4))
     assert a.counters["raycast/shaft receivers"] == len(rec) - a.counters["raycast/gathered receivers"] > 100
     assert 0.05 < a.visibility.mean() < 0.95
+
+
+def test_packets_scratch_kept_between_calls_and_threads(rng, monkeypatch):
+    # the packets' scratch outlives a call (per calling thread): calls of growing and shrinking sizes
+    # and one from another thread, the receivers' rows read in place, all equal to the oracle; a
+    # scratch kept though smaller than the call's groups fails it
+    monkeypatch.setattr(rc, "_probe_lists", lambda *a, **k: False)  # every group walks as a packet
+    pts, idx = random_soup(rng, 150)
+    scene = ws.Scene.from_arrays(pts, idx)
+    light = LIGHTS["point"]
+    sets = [rng.uniform(-1.6, 1.6, (k, 3)) for k in (300, 1200, 70, 2000)]
+    refs = [raycast_oracle(scene, ws.Receivers.from_points(p), light) for p in sets]
+    for p, ref in zip(sets, refs):
+        rec = ws.Receivers.from_points(p)
+        res = raycast(scene, rec, light, threads=1)
+        assert res.counters["raycast/packet groups"] > 0
+        _assert_same(res, ref)
+        assert np.array_equal(rec.positions, np.asarray(p, np.float32))  # read in place, not written
+    import threading
+
+    out = {}
+    worker = threading.Thread(target=lambda: out.setdefault("r", raycast(scene, ws.Receivers.from_points(sets[3]),
+                                                                         light, threads=1)))
+    worker.start()
+    worker.join()
+    _assert_same(out["r"], refs[3])
+    kept = rc._SCRATCH.arrays["cpu"]
+    assert kept.shape[0] >= -(-2000 // rc.HARD_GROUP) * rc.RAY_BLOCK

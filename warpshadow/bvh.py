@@ -22,7 +22,14 @@ BVH at one thread (one locked run, old and new processes in turn): city 63-79 ->
 61-65 -> 21 ms, a million triangles 3.1-3.3 -> 0.84-0.94 s; then the caster table as a kernel
 (``geom.caster_table``: 8.2 -> 0.6 ms on the city, 0.2-0.5 s -> 9-14 ms on a million) and no unpermuted
 upload: a cold first call's build (table, casters, BVH; one locked in-process A/B, 1/2 threads) city
-36/34 -> 29/26 ms, tree 38/34 -> 31/24 ms. Not kept: the children's centroid bounds
+36/34 -> 29/26 ms, tree 38/34 -> 31/24 ms. Then each level's ranges in one buffer allocated once and
+one recorded launch replayed (a level had uploaded three arrays and packed its arguments anew), and
+each bin's min/max stored whole (the compiler's masked store had stalled the next primitive's load of
+the same bin): the binary build at one thread 1.11-1.12x (city, tree; in-process A/B). A level costs
+0.36-0.4 ms at the top (about 10 ns a primitive) and up to 1.4 ms in the deep levels of 1-3.5k small
+nodes, about 0.3 us a node that is neither the bins' clearing nor their sweeps: bins marked in a
+mask, set by their first primitive and swept by their bits cost 0.95-1.06x (not kept). Not kept
+before: the children's centroid bounds
 found in the parent's partition pass (0.80-0.92x: the partition's extra min/max cost what the pass
 saved); the levels' nodes handed to threads as whole subtrees (0.91-0.94x at two threads against
 chunked levels: each subtree's Python loop and launches contend for the GIL). Layout:
@@ -80,6 +87,10 @@ group's packet to a point light walked from the light as a shaft (0.97-1.03x, in
 a shaft's primitive boxes against 8 segments at once, as packets do (city vertices soft 1.27-1.33x,
 but tree and blobs soft 0.91x; above 8 segments only, blobs 0.95x), and a shaft's inverse
 directions by column (tree soft 0.95x, blobs 0.97x: the node tests read three lines, not one).
+Near and far planes picked without a branch (packets: loaded from offsets set by the signs, city
+vertices hard, soup, tree hard 0.98-1.01x; shafts: the planes less ``p`` indexed by the signs, tree
+soft 0.91x, blobs soft 0.97x): where a packet's signs agree the branches are predicted, and the
+shafts' indexing went through the stack.
 A triangle's two halves' boxes (cut across the middle of its box's longest axis) tested after its
 own box, before the predicate: on the tree they turn away 32% of the predicate calls (1.55 of 4.8
 a ray), but tree hard 0.78x, tree soft 0.85x, soup 0.75x (in-process A/B, one thread): a missed

@@ -31,7 +31,11 @@ receiver's previous shaft (its box, then the predicate): tree soft 1.13x, city v
 blobs 1.02x more (a test of each sample's predicate without the box gate: blobs 0.95x). Not kept:
 a receiver's first sample walked alone, its blocker the first shaft's cache (tree soft 1.04x,
 blobs 0.97x, city vertices soft 0.96x); hard groups skipping the zero-budget gather that finds
-groups meeting no caster (city vertices hard 1.05-1.17x, tree 0.95-1.06x: within the noise).
+groups meeting no caster (city vertices hard 1.05-1.17x, tree 0.95-1.06x: within the noise);
+hard receivers ordered by their direction from a point light (octahedral map, 2D Morton, then
+distance), which makes a group's packet a thin cone from the light: on the city's vertices it cut
+the packets' node loads 15% and box calls 20% (``bench/raycast_counts.py --packets``), but every
+ray tests the same nodes, boxes and casters in any order, and the call moved 1.01x.
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
 Occluder cache (rays walked one at a time). Opaque casters: a thread first tests the caster that blocked its last blocked
