@@ -27,9 +27,10 @@ one recorded launch replayed (a level had uploaded three arrays and packed its a
 each bin's min/max stored whole (the compiler's masked store had stalled the next primitive's load of
 the same bin): the binary build at one thread 1.11-1.12x (city, tree; in-process A/B). A level costs
 0.36-0.4 ms at the top (about 10 ns a primitive) and up to 1.4 ms in the deep levels of 1-3.5k small
-nodes, about 0.3 us a node that is neither the bins' clearing nor their sweeps: bins marked in a
-mask, set by their first primitive and swept by their bits cost 0.95-1.06x (not kept). Not kept
-before: the children's centroid bounds
+nodes; there the SAH sweeps visit only the bins in use, by the bits of a mask each primitive marks
+(they had tested all 15 of each axis, a branch each): 1.09-1.13x more at 1 and 2 threads. Not kept:
+bins set by their first primitive instead of cleared (a branch a primitive and axis; with the bit
+sweeps 0.95-1.06x); before: the children's centroid bounds
 found in the parent's partition pass (0.80-0.92x: the partition's extra min/max cost what the pass
 saved); the levels' nodes handed to threads as whole subtrees (0.91-0.94x at two threads against
 chunked levels: each subtree's Python loop and launches contend for the GIL). Layout:
@@ -356,13 +357,16 @@ def _make_split_choice():
     f4 blo[3 * {n}], bhi[3 * {n}];
     int count[3 * {n}];
     for (int k = 0; k < 3 * {n}; ++k) {{ blo[k] = big; bhi[k] = -big; count[k] = 0; }}
+    unsigned int used[3] = {{0u, 0u, 0u}};  // bit j: bin j of the axis holds a primitive
     for (int i = b; i < e; ++i) {{
         f4 lo = {{L[3 * i], L[3 * i + 1], L[3 * i + 2], 0.0f}};
         f4 hi = {{H[3 * i], H[3 * i + 1], H[3 * i + 2], 0.0f}};
         f4 c = 0.5f * (lo + hi);
         for (int a = 0; a < 3; ++a) {{
             int q = (int)((c[a] - cmin[a]) * scale[a]);
-            int k = a * {n} + (q < {n - 1} ? q : {n - 1});
+            int j = q < {n - 1} ? q : {n - 1};
+            int k = a * {n} + j;
+            used[a] |= 1u << j;
             count[k] += 1;
             f4 nlo = blo[k] <= lo ? blo[k] : lo, nhi = bhi[k] >= hi ? bhi[k] : hi;
             // stored whole: left to itself the compiler writes only the lanes that change (a masked
@@ -376,31 +380,35 @@ def _make_split_choice():
     int best_axis = -1, best_bin = 0;
     if (sah != 0) {{
         for (int a = 0; a < 3; ++a) {{
-            float right_area[{n}];
+            // the sweeps visit the used bins only, by their bits (an empty bin changes nothing: the
+            // right side's area is carried over it, and a split after it is skipped); ra[j] at a used
+            // bin j >= 1: the half area of the used bins from j up, as the sweep from the last made it
+            float ra[{n}];
             f4 rlo = big, rhi = -big;
-            float area = 0.0f;
-            right_area[0] = 0.0f;
-            for (int j = {n - 1}; j > 0; --j) {{
+            unsigned int mr = used[a] & ~1u;
+            while (mr) {{
+                int j = 31 - __builtin_clz(mr);
+                mr &= ~(1u << j);
                 int k = a * {n} + j;
-                if (count[k] > 0) {{
-                    rlo = rlo <= blo[k] ? rlo : blo[k];
-                    rhi = rhi >= bhi[k] ? rhi : bhi[k];
-                    f4 d = rhi - rlo;
-                    f4 z = 0.0f;
-                    d = d >= z ? d : z;
-                    float u = d[0] * d[1];
-                    float v = d[1] * d[2];
-                    area = u + v;
-                    v = d[2] * d[0];
-                    area = area + v;
-                }}
-                right_area[j] = area;
+                rlo = rlo <= blo[k] ? rlo : blo[k];
+                rhi = rhi >= bhi[k] ? rhi : bhi[k];
+                f4 d = rhi - rlo;
+                f4 z = 0.0f;
+                d = d >= z ? d : z;
+                float u = d[0] * d[1];
+                float v = d[1] * d[2];
+                float area = u + v;
+                v = d[2] * d[0];
+                area = area + v;
+                ra[j] = area;
             }}
             f4 llo = big, lhi = -big;
             int n_left = 0;
-            for (int j = 0; j < {n - 1}; ++j) {{
+            unsigned int ml = used[a] & {(1 << (n - 1)) - 1}u;  // splits after bins 0 .. BINS - 2
+            while (ml) {{
+                int j = __builtin_ctz(ml);
+                ml &= ml - 1u;
                 int k = a * {n} + j;
-                if (count[k] == 0) continue;
                 llo = llo <= blo[k] ? llo : blo[k];
                 lhi = lhi >= bhi[k] ? lhi : bhi[k];
                 n_left += count[k];
@@ -415,7 +423,8 @@ def _make_split_choice():
                     v = d[2] * d[0];
                     la = la + v;
                     float cl = la * (float)n_left;
-                    float cr = right_area[j + 1] * (float)n_right;
+                    // the right side past j: from the lowest used bin above j
+                    float cr = ra[__builtin_ctz(used[a] & ~((2u << j) - 1u))] * (float)n_right;
                     float cost = cl + cr;
                     if (cost < best_cost) {{ best_cost = cost; best_axis = a; best_bin = j; }}
                 }}
