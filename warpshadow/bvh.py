@@ -1298,20 +1298,23 @@ def make_packet_any_hit(prim_test):
     return packet
 
 
-#: The inverse directions of a shaft's segments (:func:`make_shaft_any_hit`): ``1 / d`` of segment
-#: ``j`` at ``3 j .. 3 j + 2``. Kept in the walking thread's registers and stack, not in a scratch
-#: array (one per receiver would cost 12 bytes a ray, 150 MB on the city's soft row).
-ShaftInv = wp.types.vector(length=3 * PACKET, dtype=wp.float32)
+#: The length of a shaft's inverse directions (:func:`make_shaft_any_hit`): ``1 / d`` of segment
+#: ``j`` at ``3 j .. 3 j + 2``, in a fixed-size array on the walking thread's stack (``wp.empty``),
+#: not in a scratch array (one per receiver would cost 12 bytes a ray, 150 MB on the city's soft
+#: row). ``_shaft_entries`` takes it as an array, so a node visit passes its pointer: as a 384-byte
+#: vector it was copied onto the stack at every node visit.
+SHAFT_INV = 3 * PACKET
 
 
 def _make_shaft_entries():
     """``shaft_entries(box, node, p, inv, m, max_t) -> NodeMasks``: as ``_packet_entries``, for
-    segments sharing their start ``p`` (``inv``: :data:`ShaftInv`). Each entry's planes less ``p``
+    segments sharing their start ``p`` (``inv``: :data:`SHAFT_INV` floats). Each entry's planes less ``p``
     are computed once a node for all segments: the same subtraction each segment's own slab test
     makes, so the same values, then multiplied by each segment's ``1 / d``."""
     w = WIDTH
     snippet = f"""
     const float* r = (const float*)wp::address(box, node);
+    const float* iv3 = (const float*)wp::address(inv, 0);
     wp::vec_t<{w}, wp::uint32> out;
 #if defined(__CUDA_ARCH__)
     for (int k = 0; k < {w}; ++k) out.c[k] = 0;
@@ -1320,7 +1323,7 @@ def _make_shaft_entries():
         for (int k = 0; k < {w}; ++k) {{
             float t_in = 0.0f, t_out = max_t;
             for (int a = 0; a < 3; ++a) {{
-                float lo = r[a * {w} + k], hi = r[(a + 3) * {w} + k], iv = inv[3 * j + a];
+                float lo = r[a * {w} + k], hi = r[(a + 3) * {w} + k], iv = iv3[3 * j + a];
                 float n = iv >= 0.0f ? lo : hi, f = iv >= 0.0f ? hi : lo;
                 t_in = fmaxf(t_in, (n - p[a]) * iv);
                 t_out = fminf(t_out, (f - p[a]) * iv);
@@ -1338,7 +1341,7 @@ def _make_shaft_entries():
     while (mm) {{
         int j = __builtin_ctz(mm);
         mm &= mm - 1u;
-        float ix = inv[3 * j], iy = inv[3 * j + 1], iz = inv[3 * j + 2];
+        float ix = iv3[3 * j], iy = iv3[3 * j + 1], iz = iv3[3 * j + 2];
         fw a = (ix >= 0.0f ? dlx : dhx) * ix, b = (iy >= 0.0f ? dly : dhy) * iy, c = (iz >= 0.0f ? dlz : dhz) * iz;
         fw t_in = a > b ? a : b;
         fw t_c = c > zero ? c : zero;
@@ -1356,7 +1359,7 @@ def _make_shaft_entries():
 """
 
     @wp.func_native(snippet)
-    def shaft_entries(box: wp.array[NodeBoxes], node: int, p: wp.vec3, inv: ShaftInv, m: wp.uint32,
+    def shaft_entries(box: wp.array[NodeBoxes], node: int, p: wp.vec3, inv: wp.array[wp.float32], m: wp.uint32,
                       max_t: float) -> NodeMasks:
         ...
 
@@ -1386,7 +1389,7 @@ def make_shaft_any_hit(prim_test):
     walked; and the last primitive found blocking (-1: none). A receiver's soft samples: they share the start and span a narrow shaft, so they part
     ways late. Like :func:`make_packet_any_hit`, each node is loaded once for all segments that
     reach it, and every segment tests exactly the nodes and primitives its own walk would reach
-    before its first hit; the inverse directions live in the thread (:data:`ShaftInv`)."""
+    before its first hit; the inverse directions live in the thread (:data:`SHAFT_INV`)."""
 
     @wp.func
     def shaft(nodes: BvhNodes, p: wp.vec3, ends: wp.array[wp.vec3], first: int, count: int, cache: int,
@@ -1394,7 +1397,7 @@ def make_shaft_any_hit(prim_test):
         hit = int(-1)
         done = wp.uint32(0)
         max_t = float(1.0)
-        inv = ShaftInv()
+        inv = wp.empty(shape=SHAFT_INV, dtype=wp.float32)
         for j in range(count):
             iv = inverse_direction(ends[first + j] - p)
             inv[3 * j] = iv[0]
