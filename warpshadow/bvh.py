@@ -590,7 +590,12 @@ def _binary_boxes(tree: dict, lowers, uppers, device: str = "cpu") -> tuple[wp.a
     """Every binary node's box (``(nodes,)`` vec3d arrays ``lo, hi``) from the primitives' float64
     boxes ``(C, 3)`` (NumPy, or vec3d arrays already on ``device``) in the caller's order (``tree["perm"]`` maps BVH positions to them), bottom-up
     in one thread (:func:`binary_boxes_kernel`). Min and max are exact, so the values are those of
-    NumPy's ``reduceat`` and a pass per level, which had cost 7-9 ms of the city's build (twice)."""
+    NumPy's ``reduceat`` and a pass per level, which had cost 7-9 ms of the city's build (twice).
+    Not kept: the leaves' gathers as a kernel over the call's threads (chunks of 4096 nodes), the
+    inner nodes after them in one thread. In the build (1.1-2.7 ms a call there, against 0.4 ms
+    called again on the same arrays: cold data and the tree's first upload, not split apart) it gave
+    0.81-1.27x at two threads and 0.91-0.97x at one (city, tree; two locked in-process A/Bs);
+    called again, 0.70-0.84x."""
     count = len(tree["left"])
     lo = wp.empty(count, dtype=wp.vec3d, device=device)
     hi = wp.empty(count, dtype=wp.vec3d, device=device)
@@ -1301,8 +1306,11 @@ def make_packet_any_hit(prim_test):
 #: The length of a shaft's inverse directions (:func:`make_shaft_any_hit`): ``1 / d`` of segment
 #: ``j`` at ``3 j .. 3 j + 2``, in a fixed-size array on the walking thread's stack (``wp.empty``),
 #: not in a scratch array (one per receiver would cost 12 bytes a ray, 150 MB on the city's soft
-#: row). ``_shaft_entries`` takes it as an array, so a node visit passes its pointer: as a 384-byte
-#: vector it was copied onto the stack at every node visit.
+#: row). ``_shaft_entries`` takes it as an array, so a node visit passes an array header (its data
+#: pointer, shape and strides), not the floats: as a 384-byte
+#: vector it was copied onto the stack at every node visit. Soft rows, new / old over three locked
+#: in-process A/Bs (1 / 2 threads): blobs 0.96-1.08x / 0.99-1.03x, tree 1.01-1.03x / 1.04-1.06x,
+#: city vertices 0.96-1.00x / 1.01-1.02x: within the runs' spread except the tree at two threads.
 SHAFT_INV = 3 * PACKET
 
 
