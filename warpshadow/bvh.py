@@ -22,7 +22,15 @@ BVH at one thread (one locked run, old and new processes in turn): city 63-79 ->
 61-65 -> 21 ms, a million triangles 3.1-3.3 -> 0.84-0.94 s; then the caster table as a kernel
 (``geom.caster_table``: 8.2 -> 0.6 ms on the city, 0.2-0.5 s -> 9-14 ms on a million) and no unpermuted
 upload: a cold first call's build (table, casters, BVH; one locked in-process A/B, 1/2 threads) city
-36/34 -> 29/26 ms, tree 38/34 -> 31/24 ms. Not kept: the children's centroid bounds
+36/34 -> 29/26 ms, tree 38/34 -> 31/24 ms. Then each level's ranges in one buffer allocated once and
+one recorded launch replayed (a level had uploaded three arrays and packed its arguments anew), and
+each bin's min/max stored whole (the compiler's masked store had stalled the next primitive's load of
+the same bin): the binary build at one thread 1.11-1.12x (city, tree; in-process A/B). A level costs
+0.36-0.4 ms at the top (about 10 ns a primitive) and up to 1.4 ms in the deep levels of 1-3.5k small
+nodes; there the SAH sweeps visit only the bins in use, by the bits of a mask each primitive marks
+(they had tested all 15 of each axis, a branch each): 1.09-1.13x more at 1 and 2 threads. Not kept:
+bins set by their first primitive instead of cleared (a branch a primitive and axis; with the bit
+sweeps 0.95-1.06x); before: the children's centroid bounds
 found in the parent's partition pass (0.80-0.92x: the partition's extra min/max cost what the pass
 saved); the levels' nodes handed to threads as whole subtrees (0.91-0.94x at two threads against
 chunked levels: each subtree's Python loop and launches contend for the GIL). Layout:
@@ -80,6 +88,10 @@ group's packet to a point light walked from the light as a shaft (0.97-1.03x, in
 a shaft's primitive boxes against 8 segments at once, as packets do (city vertices soft 1.27-1.33x,
 but tree and blobs soft 0.91x; above 8 segments only, blobs 0.95x), and a shaft's inverse
 directions by column (tree soft 0.95x, blobs 0.97x: the node tests read three lines, not one).
+Near and far planes picked without a branch (packets: loaded from offsets set by the signs, city
+vertices hard, soup, tree hard 0.98-1.01x; shafts: the planes less ``p`` indexed by the signs, tree
+soft 0.91x, blobs soft 0.97x): where a packet's signs agree the branches are predicted, and the
+shafts' indexing went through the stack.
 A triangle's two halves' boxes (cut across the middle of its box's longest axis) tested after its
 own box, before the predicate: on the tree they turn away 32% of the predicate calls (1.55 of 4.8
 a ray), but tree hard 0.78x, tree soft 0.85x, soup 0.75x (in-process A/B, one thread): a missed
@@ -205,20 +217,23 @@ def morton_order(points: np.ndarray, device: str = "cpu") -> np.ndarray:
     return np.argsort(codes.numpy(), kind="stable")
 
 
-def incoherent(points: np.ndarray, *, sample: int = 4096, rel: float = 0.15) -> bool:
-    """Whether consecutive ``points`` lie far apart: their mean step (over up to ``sample`` pairs
-    spread over the set) is above ``rel`` of the diagonal of those pairs' box. Camera rows and
-    mesh-order vertices step a few
-    spacings; a shuffled set steps about 0.4 of the diagonal (uniform in a cube)."""
+def incoherent(points: np.ndarray, *, sample: int = 1024, rel: float = 0.15) -> bool:
+    """Whether consecutive ``points`` lie far apart: their mean step (over about ``sample`` pairs
+    ``(k, k + 1)`` at a fixed stride through the set) is above ``rel`` of the diagonal of those
+    pairs' box. Camera rows and mesh-order vertices step a few spacings; a shuffled set steps about
+    0.4 of the diagonal (uniform in a cube)."""
     pts = np.asarray(points).reshape(-1, 3)
-    if len(pts) < 64:
+    n = len(pts)
+    if n < 64:
         return False
-    k = np.linspace(0, len(pts) - 2, min(sample, len(pts) - 1)).astype(np.int64)
-    # (3, K) rows: NumPy's reductions over axis 0 of a (K, 3) array took 0.45 ms of a 7 ms call
-    # (city vertices hard), 20x what the same reductions take over contiguous rows
-    a, b = np.ascontiguousarray(pts[k].T, np.float64), np.ascontiguousarray(pts[k + 1].T, np.float64)
-    diag = np.sqrt(np.sum((a.max(axis=1) - a.min(axis=1)) ** 2))  # of the sample: the whole set's cost 11 ms at 196k
-    d = b - a
+    stride = max(1, (n - 1) // sample)
+    a, b = pts[0:n - 1:stride], pts[1:n:stride]
+    # one axis at a time, in float64 (1-D, contiguous): NumPy's reductions along an axis of the (3, K)
+    # rows cost about 5x as much here, 4096 pairs by fancy indexing 0.1-0.2 ms of a 4-6 ms call
+    # (city vertices hard); this takes about 20 us
+    ax = [np.ascontiguousarray(a[:, i], np.float64) for i in range(3)]
+    d = [np.ascontiguousarray(b[:, i], np.float64) - ax[i] for i in range(3)]
+    diag = np.sqrt(sum((x.max() - x.min()) ** 2 for x in ax))
     return bool(np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).mean() > rel * diag)
 
 
@@ -342,47 +357,58 @@ def _make_split_choice():
     f4 blo[3 * {n}], bhi[3 * {n}];
     int count[3 * {n}];
     for (int k = 0; k < 3 * {n}; ++k) {{ blo[k] = big; bhi[k] = -big; count[k] = 0; }}
+    unsigned int used[3] = {{0u, 0u, 0u}};  // bit j: bin j of the axis holds a primitive
     for (int i = b; i < e; ++i) {{
         f4 lo = {{L[3 * i], L[3 * i + 1], L[3 * i + 2], 0.0f}};
         f4 hi = {{H[3 * i], H[3 * i + 1], H[3 * i + 2], 0.0f}};
         f4 c = 0.5f * (lo + hi);
         for (int a = 0; a < 3; ++a) {{
             int q = (int)((c[a] - cmin[a]) * scale[a]);
-            int k = a * {n} + (q < {n - 1} ? q : {n - 1});
+            int j = q < {n - 1} ? q : {n - 1};
+            int k = a * {n} + j;
+            used[a] |= 1u << j;
             count[k] += 1;
-            blo[k] = blo[k] <= lo ? blo[k] : lo;
-            bhi[k] = bhi[k] >= hi ? bhi[k] : hi;
+            f4 nlo = blo[k] <= lo ? blo[k] : lo, nhi = bhi[k] >= hi ? bhi[k] : hi;
+            // stored whole: left to itself the compiler writes only the lanes that change (a masked
+            // store), and the next primitive's load of the same bin then waits for it
+            __asm__("" : "+x"(nlo), "+x"(nhi));
+            blo[k] = nlo;
+            bhi[k] = nhi;
         }}
     }}
     float best_cost = 1.0e38f;
     int best_axis = -1, best_bin = 0;
     if (sah != 0) {{
         for (int a = 0; a < 3; ++a) {{
-            float right_area[{n}];
+            // the sweeps visit the used bins only, by their bits (an empty bin changes nothing: the
+            // right side's area is carried over it, and a split after it is skipped); ra[j] at a used
+            // bin j >= 1: the half area of the used bins from j up, as the sweep from the last made it
+            float ra[{n}];
             f4 rlo = big, rhi = -big;
-            float area = 0.0f;
-            right_area[0] = 0.0f;
-            for (int j = {n - 1}; j > 0; --j) {{
+            unsigned int mr = used[a] & ~1u;
+            while (mr) {{
+                int j = 31 - __builtin_clz(mr);
+                mr &= ~(1u << j);
                 int k = a * {n} + j;
-                if (count[k] > 0) {{
-                    rlo = rlo <= blo[k] ? rlo : blo[k];
-                    rhi = rhi >= bhi[k] ? rhi : bhi[k];
-                    f4 d = rhi - rlo;
-                    f4 z = 0.0f;
-                    d = d >= z ? d : z;
-                    float u = d[0] * d[1];
-                    float v = d[1] * d[2];
-                    area = u + v;
-                    v = d[2] * d[0];
-                    area = area + v;
-                }}
-                right_area[j] = area;
+                rlo = rlo <= blo[k] ? rlo : blo[k];
+                rhi = rhi >= bhi[k] ? rhi : bhi[k];
+                f4 d = rhi - rlo;
+                f4 z = 0.0f;
+                d = d >= z ? d : z;
+                float u = d[0] * d[1];
+                float v = d[1] * d[2];
+                float area = u + v;
+                v = d[2] * d[0];
+                area = area + v;
+                ra[j] = area;
             }}
             f4 llo = big, lhi = -big;
             int n_left = 0;
-            for (int j = 0; j < {n - 1}; ++j) {{
+            unsigned int ml = used[a] & {(1 << (n - 1)) - 1}u;  // splits after bins 0 .. BINS - 2
+            while (ml) {{
+                int j = __builtin_ctz(ml);
+                ml &= ml - 1u;
                 int k = a * {n} + j;
-                if (count[k] == 0) continue;
                 llo = llo <= blo[k] ? llo : blo[k];
                 lhi = lhi >= bhi[k] ? lhi : bhi[k];
                 n_left += count[k];
@@ -397,7 +423,8 @@ def _make_split_choice():
                     v = d[2] * d[0];
                     la = la + v;
                     float cl = la * (float)n_left;
-                    float cr = right_area[j + 1] * (float)n_right;
+                    // the right side past j: from the lowest used bin above j
+                    float cr = ra[__builtin_ctz(used[a] & ~((2u << j) - 1u))] * (float)n_right;
                     float cost = cl + cr;
                     if (cost < best_cost) {{ best_cost = cost; best_axis = a; best_bin = j; }}
                 }}
@@ -425,13 +452,12 @@ def _make_split_kernel(native: bool):
     choose = _split_choice if native else _split_choice_scalar
 
     @wp.kernel(enable_backward=False, module="unique")
-    def split_nodes(base: int, begin: wp.array[wp.int32], end: wp.array[wp.int32], sah: wp.array[wp.int32],
-                    lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], perm: wp.array[wp.int32],
-                    mid: wp.array[wp.int32]):
+    def split_nodes(base: int, ranges: wp.array[wp.vec3i], lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3],
+                    perm: wp.array[wp.int32], mid: wp.array[wp.int32]):
         f = base + wp.tid()
-        b = begin[f]
-        e = end[f]
-        choice = choose(lowers, uppers, b, e, sah[f])
+        b = ranges[f][0]
+        e = ranges[f][1]
+        choice = choose(lowers, uppers, b, e, ranges[f][2])
         best_axis = int(choice[0])
         best_bin = int(choice[1])
         if best_axis < 0:
@@ -460,11 +486,12 @@ def _make_split_kernel(native: bool):
     return split_nodes
 
 
-#: One node per thread over its primitives ``perm[begin:end]``, whose boxes ``lowers``, ``uppers`` lie
-#: at the same positions (moved with ``perm``, so that a node reads its boxes in a row rather than from
-#: the scattered ``perm`` addresses): the split of :func:`_split_choice` (a node whose centroids all
-#: fall in one bin, or whose ``sah`` is 0, is halved by count), the range partitioned in place, the
-#: first right position in ``mid``. Nodes from ``base`` (chunked launches).
+#: One node per thread over its primitives ``perm[begin:end]`` (``ranges[f]``: begin, end, sah),
+#: whose boxes ``lowers``, ``uppers`` lie at the same positions (moved with ``perm``, so that a node
+#: reads its boxes in a row rather than from the scattered ``perm`` addresses): the split of
+#: :func:`_split_choice` (a node whose centroids all fall in one bin, or whose ``sah`` is 0, is
+#: halved by count), the range partitioned in place, the first right position in ``mid``. Nodes
+#: from ``base`` (chunked launches).
 split_nodes_kernel = _make_split_kernel(True)
 _split_nodes_scalar_kernel = _make_split_kernel(False)
 
@@ -482,6 +509,14 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
     hi = wp.array(uppers.astype(np.float32), dtype=wp.vec3, device=device)
     perm = wp.array(np.arange(n, dtype=np.int32), dtype=wp.int32, device=device)
     kernel = split_nodes_kernel if wp.get_device(device).is_cpu and NATIVE_SPLIT else _split_nodes_scalar_kernel
+    # a level's nodes (disjoint, each over more than leaf_size primitives) written into one buffer
+    # allocated once, their launch recorded once and replayed: a level's uploads, allocations and
+    # argument packing had cost about 0.1 ms of the 0.4-1.4 ms a level takes (city, 20 levels)
+    most = n // (leaf_size + 1) + 1
+    ranges, mid = wp.empty(most, dtype=wp.vec3i, device=device), wp.empty(most, dtype=wp.int32, device=device)
+    cpu = wp.get_device(device).is_cpu
+    ranges_np = ranges.numpy() if cpu else np.empty((most, 3), np.int32)
+    cmd = wp.launch(kernel, dim=1, inputs=[0, ranges, lo, hi, perm], outputs=[mid], device=device, record_cmd=True)
     begin, end, parent_all, depth_all = [np.array([0])], [np.array([n])], [np.array([-1])], [np.array([0])]
     children = []  # (parent ids, left ids); right ids follow the lefts
     fb, fe, fid, fdepth = np.array([0]), np.array([n]), np.array([0]), np.array([0])
@@ -491,20 +526,22 @@ def _build_binary(lowers: np.ndarray, uppers: np.ndarray, leaf_size: int, device
         sb, se, sid, sd = fb[split], fe[split], fid[split], fdepth[split]
         if not len(sb):
             break
-        mid = wp.empty(len(sb), dtype=wp.int32, device=device)
-        sah = (sd < SAH_DEPTH).astype(np.int32)  # past it, halve by count: the depth stays within the stack
-        args = [wp.array(sb.astype(np.int32), device=device), wp.array(se.astype(np.int32), device=device),
-                wp.array(sah, device=device), lo, hi, perm]
-        if threads != 1 and len(sb) > 1 and n >= BUILD_CHUNK:
-            parallel.launch_chunked(kernel, len(sb), inputs=args, outputs=[mid], device=device,
+        k = len(sb)
+        ranges_np[:k, 0], ranges_np[:k, 1] = sb, se
+        ranges_np[:k, 2] = sd < SAH_DEPTH  # past it, halve by count: the depth stays within the stack
+        if not cpu:
+            ranges.assign(ranges_np)
+        if threads != 1 and k > 1 and n >= BUILD_CHUNK:
+            parallel.launch_chunked(kernel, k, inputs=[ranges, lo, hi, perm], outputs=[mid], device=device,
                                     threads=threads, min_chunk=1, chunks_per_thread=2, cost=se - sb + _NODE_COST)
         else:
-            wp.launch(kernel, dim=len(sb), inputs=[0, *args], outputs=[mid], device=device)
-        mid = mid.numpy().astype(np.int64)
-        ids = count + np.arange(2 * len(sb))
-        children.append((sid, ids[: len(sb)], ids[len(sb):]))
-        count += 2 * len(sb)
-        fb, fe = np.concatenate([sb, mid]), np.concatenate([mid, se])
+            cmd.set_dim(k)
+            cmd.launch()
+        mid_k = mid.numpy()[:k].astype(np.int64)
+        ids = count + np.arange(2 * k)
+        children.append((sid, ids[:k], ids[k:]))
+        count += 2 * k
+        fb, fe = np.concatenate([sb, mid_k]), np.concatenate([mid_k, se])
         fid, fdepth = ids, np.concatenate([sd + 1, sd + 1])
         begin.append(fb), end.append(fe), parent_all.append(np.concatenate([sid, sid])), depth_all.append(fdepth)
     left = np.full(count, -1)
@@ -553,7 +590,12 @@ def _binary_boxes(tree: dict, lowers, uppers, device: str = "cpu") -> tuple[wp.a
     """Every binary node's box (``(nodes,)`` vec3d arrays ``lo, hi``) from the primitives' float64
     boxes ``(C, 3)`` (NumPy, or vec3d arrays already on ``device``) in the caller's order (``tree["perm"]`` maps BVH positions to them), bottom-up
     in one thread (:func:`binary_boxes_kernel`). Min and max are exact, so the values are those of
-    NumPy's ``reduceat`` and a pass per level, which had cost 7-9 ms of the city's build (twice)."""
+    NumPy's ``reduceat`` and a pass per level, which had cost 7-9 ms of the city's build (twice).
+    Not kept: the leaves' gathers as a kernel over the call's threads (chunks of 4096 nodes), the
+    inner nodes after them in one thread. In the build (1.1-2.7 ms a call there, against 0.4 ms
+    called again on the same arrays: cold data and the tree's first upload, not split apart) it gave
+    0.81-1.27x at two threads and 0.91-0.97x at one (city, tree; two locked in-process A/Bs);
+    called again, 0.70-0.84x."""
     count = len(tree["left"])
     lo = wp.empty(count, dtype=wp.vec3d, device=device)
     hi = wp.empty(count, dtype=wp.vec3d, device=device)
@@ -1261,20 +1303,26 @@ def make_packet_any_hit(prim_test):
     return packet
 
 
-#: The inverse directions of a shaft's segments (:func:`make_shaft_any_hit`): ``1 / d`` of segment
-#: ``j`` at ``3 j .. 3 j + 2``. Kept in the walking thread's registers and stack, not in a scratch
-#: array (one per receiver would cost 12 bytes a ray, 150 MB on the city's soft row).
-ShaftInv = wp.types.vector(length=3 * PACKET, dtype=wp.float32)
+#: The length of a shaft's inverse directions (:func:`make_shaft_any_hit`): ``1 / d`` of segment
+#: ``j`` at ``3 j .. 3 j + 2``, in a fixed-size array on the walking thread's stack (``wp.empty``),
+#: not in a scratch array (one per receiver would cost 12 bytes a ray, 150 MB on the city's soft
+#: row). ``_shaft_entries`` takes it as an array, so a node visit passes an array header (its data
+#: pointer, shape and strides), not the floats: as a 384-byte
+#: vector it was copied onto the stack at every node visit. Soft rows, new / old over three locked
+#: in-process A/Bs (1 / 2 threads): blobs 0.96-1.08x / 0.99-1.03x, tree 1.01-1.03x / 1.04-1.06x,
+#: city vertices 0.96-1.00x / 1.01-1.02x: within the runs' spread except the tree at two threads.
+SHAFT_INV = 3 * PACKET
 
 
 def _make_shaft_entries():
     """``shaft_entries(box, node, p, inv, m, max_t) -> NodeMasks``: as ``_packet_entries``, for
-    segments sharing their start ``p`` (``inv``: :data:`ShaftInv`). Each entry's planes less ``p``
+    segments sharing their start ``p`` (``inv``: :data:`SHAFT_INV` floats). Each entry's planes less ``p``
     are computed once a node for all segments: the same subtraction each segment's own slab test
     makes, so the same values, then multiplied by each segment's ``1 / d``."""
     w = WIDTH
     snippet = f"""
     const float* r = (const float*)wp::address(box, node);
+    const float* iv3 = (const float*)wp::address(inv, 0);
     wp::vec_t<{w}, wp::uint32> out;
 #if defined(__CUDA_ARCH__)
     for (int k = 0; k < {w}; ++k) out.c[k] = 0;
@@ -1283,7 +1331,7 @@ def _make_shaft_entries():
         for (int k = 0; k < {w}; ++k) {{
             float t_in = 0.0f, t_out = max_t;
             for (int a = 0; a < 3; ++a) {{
-                float lo = r[a * {w} + k], hi = r[(a + 3) * {w} + k], iv = inv[3 * j + a];
+                float lo = r[a * {w} + k], hi = r[(a + 3) * {w} + k], iv = iv3[3 * j + a];
                 float n = iv >= 0.0f ? lo : hi, f = iv >= 0.0f ? hi : lo;
                 t_in = fmaxf(t_in, (n - p[a]) * iv);
                 t_out = fminf(t_out, (f - p[a]) * iv);
@@ -1301,7 +1349,7 @@ def _make_shaft_entries():
     while (mm) {{
         int j = __builtin_ctz(mm);
         mm &= mm - 1u;
-        float ix = inv[3 * j], iy = inv[3 * j + 1], iz = inv[3 * j + 2];
+        float ix = iv3[3 * j], iy = iv3[3 * j + 1], iz = iv3[3 * j + 2];
         fw a = (ix >= 0.0f ? dlx : dhx) * ix, b = (iy >= 0.0f ? dly : dhy) * iy, c = (iz >= 0.0f ? dlz : dhz) * iz;
         fw t_in = a > b ? a : b;
         fw t_c = c > zero ? c : zero;
@@ -1319,7 +1367,7 @@ def _make_shaft_entries():
 """
 
     @wp.func_native(snippet)
-    def shaft_entries(box: wp.array[NodeBoxes], node: int, p: wp.vec3, inv: ShaftInv, m: wp.uint32,
+    def shaft_entries(box: wp.array[NodeBoxes], node: int, p: wp.vec3, inv: wp.array[wp.float32], m: wp.uint32,
                       max_t: float) -> NodeMasks:
         ...
 
@@ -1349,7 +1397,7 @@ def make_shaft_any_hit(prim_test):
     walked; and the last primitive found blocking (-1: none). A receiver's soft samples: they share the start and span a narrow shaft, so they part
     ways late. Like :func:`make_packet_any_hit`, each node is loaded once for all segments that
     reach it, and every segment tests exactly the nodes and primitives its own walk would reach
-    before its first hit; the inverse directions live in the thread (:data:`ShaftInv`)."""
+    before its first hit; the inverse directions live in the thread (:data:`SHAFT_INV`)."""
 
     @wp.func
     def shaft(nodes: BvhNodes, p: wp.vec3, ends: wp.array[wp.vec3], first: int, count: int, cache: int,
@@ -1357,7 +1405,7 @@ def make_shaft_any_hit(prim_test):
         hit = int(-1)
         done = wp.uint32(0)
         max_t = float(1.0)
-        inv = ShaftInv()
+        inv = wp.empty(shape=SHAFT_INV, dtype=wp.float32)
         for j in range(count):
             iv = inverse_direction(ends[first + j] - p)
             inv[3 * j] = iv[0]

@@ -31,7 +31,11 @@ receiver's previous shaft (its box, then the predicate): tree soft 1.13x, city v
 blobs 1.02x more (a test of each sample's predicate without the box gate: blobs 0.95x). Not kept:
 a receiver's first sample walked alone, its blocker the first shaft's cache (tree soft 1.04x,
 blobs 0.97x, city vertices soft 0.96x); hard groups skipping the zero-budget gather that finds
-groups meeting no caster (city vertices hard 1.05-1.17x, tree 0.95-1.06x: within the noise).
+groups meeting no caster (city vertices hard 1.05-1.17x, tree 0.95-1.06x: within the noise);
+hard receivers ordered by their direction from a point light (octahedral map, 2D Morton, then
+distance), which makes a group's packet a thin cone from the light: on the city's vertices it cut
+the packets' node loads 15% and box calls 20% (``bench/raycast_counts.py --packets``), but every
+ray tests the same nodes, boxes and casters in any order, and the call moved 1.01x.
 None of this changes a bit: every candidate set contains every caster the predicate could accept.
 
 Occluder cache (rays walked one at a time). Opaque casters: a thread first tests the caster that blocked its last blocked
@@ -48,6 +52,7 @@ met in. An opaque triangle ends the segment at once.
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -495,6 +500,26 @@ def _light_bounds(light: Light, pts: np.ndarray, scale: float, device: str) -> t
     return bounds, wp.array(poly.astype(np.float32), dtype=wp.vec3, device=device)
 
 
+_SCRATCH = threading.local()
+#: Largest packets' scratch (floats) kept between calls.
+SCRATCH_KEEP = 1 << 22
+
+
+def _packet_scratch(size: int, device: str) -> wp.array:
+    """A float32 array of at least ``size`` for the hard groups' packets (``rays``: each group's slot
+    is written before it is read), kept between calls per calling thread and device: a fresh one each
+    call had its pages faulted in by the kernel's first writes (0.43 MB on the city's vertices)."""
+    kept = getattr(_SCRATCH, "arrays", None)
+    if kept is None:
+        kept = _SCRATCH.arrays = {}
+    buf = kept.get(device)
+    if buf is None or buf.shape[0] < size:
+        buf = wp.empty(size, dtype=wp.float32, device=device)
+        if size <= SCRATCH_KEEP:
+            kept[device] = buf
+    return buf
+
+
 def _probe_run(cmd, start: int, budget_index: int, budget: int) -> None:
     """One timed run of the lists probe: the recorded launch ``cmd`` from group ``start`` with
     ``budget`` boxes to gather from (0: no lists), the kernel's argument ``budget_index``."""
@@ -587,14 +612,16 @@ def _run(
     vis = wp.ones(n, dtype=wp.float32, device=device)
     gathered = wp.full(launches, -1, dtype=wp.int32, device=device)
     cached = wp.zeros(launches, dtype=wp.int32, device=device)
-    rays = wp.empty(launches * RAY_BLOCK if hard else 0, dtype=wp.float32, device=device)  # the packets' segments
+    rays = _packet_scratch(launches * RAY_BLOCK if hard else 0, device)  # the packets' segments
     outputs = [bits, vis, gathered, cached, rays]
     if geo.count and n:
         positions = receivers.positions
         if order is not None:
             positions = positions[order]
+        # the caller's float32 rows read in place on the CPU (a copy cost its pages' faults)
+        alias = wp.get_device(device).is_cpu and positions.dtype == np.float32 and positions.flags.c_contiguous
         inputs = [geo.bvh.nodes if geo.bvh is not None else empty_nodes(device), geo.verts, geo.normals, geo.depth,
-                  wp.array(positions, dtype=wp.vec3, device=device)]
+                  wp.array(positions, dtype=wp.vec3, device=device, copy=not alias)]
         lo, hi = scene.bounds
         inputs += [wp.array(pts, dtype=wp.vec3, device=device), *_light_bounds(light, pts, scene.scale, device),
                    wp.vec3(*((lo + hi) / 2)), float(np.linalg.norm(hi - lo) / 2)]
