@@ -327,6 +327,14 @@ def _split_choice_scalar(lowers: wp.array[wp.vec3], uppers: wp.array[wp.vec3], b
     return wp.vec4(float(best_axis), float(best_bin), cmin[best_axis], scale[best_axis])
 
 
+def _half_area_c(lo: str, hi: str, out: str) -> str:
+    """C lines declaring ``out``, the half area of the box ``(lo, hi)`` (two ``f4``), as
+    :func:`_half_area`'s operations in its order (an inverted box counts as flat); the split
+    choice's two sweeps share it."""
+    return (f"f4 d = {hi} - {lo}; f4 z = 0.0f; d = d >= z ? d : z; float u = d[0] * d[1]; float v = d[1] * d[2]; "
+            f"float {out} = u + v; v = d[2] * d[0]; {out} = {out} + v;")
+
+
 def _make_split_choice():
     """``split_choice(lowers, uppers, b, e, sah) -> vec4``: :func:`_split_choice_scalar`'s answer,
     each bin's box held as two 4-wide float vectors on the CPU (clang vector extensions: a
@@ -392,14 +400,7 @@ def _make_split_choice():
                 int k = a * {n} + j;
                 rlo = rlo <= blo[k] ? rlo : blo[k];
                 rhi = rhi >= bhi[k] ? rhi : bhi[k];
-                f4 d = rhi - rlo;
-                f4 z = 0.0f;
-                d = d >= z ? d : z;
-                float u = d[0] * d[1];
-                float v = d[1] * d[2];
-                float area = u + v;
-                v = d[2] * d[0];
-                area = area + v;
+                {_half_area_c("rlo", "rhi", "area")}
                 ra[j] = area;
             }}
             f4 llo = big, lhi = -big;
@@ -414,14 +415,7 @@ def _make_split_choice():
                 n_left += count[k];
                 int n_right = (e - b) - n_left;
                 if (n_left > 0 && n_right > 0) {{
-                    f4 d = lhi - llo;
-                    f4 z = 0.0f;
-                    d = d >= z ? d : z;
-                    float u = d[0] * d[1];
-                    float v = d[1] * d[2];
-                    float la = u + v;
-                    v = d[2] * d[0];
-                    la = la + v;
+                    {_half_area_c("llo", "lhi", "la")}
                     float cl = la * (float)n_left;
                     // the right side past j: from the lowest used bin above j
                     float cr = ra[__builtin_ctz(used[a] & ~((2u << j) - 1u))] * (float)n_right;

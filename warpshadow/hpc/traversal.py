@@ -177,6 +177,20 @@ def _lowest_bit(x: wp.uint64) -> int:
 
 
 @wp.func
+def _claim_block(store: Store, u: int, leaf: int, g: int, need: int) -> int:
+    """The start of a new block of ``need`` words for ``leaf``'s group ``g`` in unit ``u``'s stretch
+    of the pool (recorded in ``store.slot``), or -1 where the stretch ran out (flagged in
+    ``store.overflow``; the caller stops)."""
+    cur = store.cursor[u]
+    if cur + need > store.capacity[u]:
+        store.overflow[u] = 1
+        return -1
+    store.cursor[u] = cur + need
+    store.slot[leaf, g] = cur
+    return cur
+
+
+@wp.func
 def _test_receiver(u: int, leaf: int, g: int, bit: wp.uint32, i: int, slot: int, pl: Planes, tree: Tree,
                    store: Store, counts: _Counts):
     """The predicate at the leaf's receiver ``i`` unless its bit is known set; returns the counts,
@@ -192,13 +206,9 @@ def _test_receiver(u: int, leaf: int, g: int, bit: wp.uint32, i: int, slot: int,
     if planes_blocked(pl, tree.positions[i]):
         if slot < 0:
             need = span[1] - span[0]
-            cur = store.cursor[u]
-            if cur + need > store.capacity[u]:
-                store.overflow[u] = 1
+            slot = _claim_block(store, u, leaf, g, need)
+            if slot < 0:
                 return counts, slot, 0
-            slot = cur
-            store.cursor[u] = cur + need
-            store.slot[leaf, g] = slot
         w = base + slot + k
         store.pool[w] = store.pool[w] | bit
         counts[2] += wp.int64(1)
@@ -319,13 +329,9 @@ def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl:
         h = h & (h - wp.uint64(1))
         if slot < 0:
             need = span[1] - span[0]
-            cur = store.cursor[u]
-            if cur + need > store.capacity[u]:
-                store.overflow[u] = 1
+            slot = _claim_block(store, u, leaf, g, need)
+            if slot < 0:
                 return counts
-            slot = cur
-            store.cursor[u] = cur + need
-            store.slot[leaf, g] = slot
         w = base + slot + k
         store.pool[w] = store.pool[w] | bit
         counts[2] += wp.int64(1)
@@ -466,13 +472,9 @@ def _direct_leaf(u: int, leaf: int, g: int, todo: wp.uint32, t: int, tree: Tree,
         k = _lowest_bit(wp.uint64(seen))
         seen = seen & (seen - wp.uint32(1))
         if slot < 0:
-            cur = store.cursor[u]
-            if cur + n > store.capacity[u]:
-                store.overflow[u] = 1
+            slot = _claim_block(store, u, leaf, g, n)
+            if slot < 0:
                 return counts
-            slot = cur
-            store.cursor[u] = cur + n
-            store.slot[leaf, g] = slot
         w = base + slot + k
         store.pool[w] = store.pool[w] | hits[k]
         counts[2] += wp.int64(_popcount(hits[k]))
@@ -1039,13 +1041,9 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                         if planes_blocked(pl, tree.positions[i]):
                             if slot < 0:
                                 need = span[1] - span[0]
-                                cur = store.cursor[u]
-                                if cur + need > store.capacity[u]:
-                                    store.overflow[u] = 1
+                                slot = _claim_block(store, u, leaf, g, need)
+                                if slot < 0:
                                     return counts
-                                slot = cur
-                                store.cursor[u] = cur + need
-                                store.slot[leaf, g] = slot
                             w = base + slot + i - span[0]
                             store.pool[w] = store.pool[w] | (wp.uint32(1) << wp.uint32(s))
                             counts[2] += wp.int64(1)
