@@ -202,10 +202,12 @@ def test_launch_chunked_covers_each_element_once_and_never_waits_on_a_busy_helpe
 
     n = 10007
     uneven = np.arange(n, dtype=np.float64) % 97
-    for threads, cost in ((2, None), (3, None), (2, uneven)):
+    for threads, cost, replay in ((2, None, False), (3, None, False), (2, uneven, False), (2, None, True),
+                                  (3, uneven, True)):
         hits = wp.zeros(n, dtype=wp.int32)
-        parallel.launch_chunked(count_kernel, n, inputs=[], outputs=[hits], threads=threads, min_chunk=16, cost=cost)
-        assert np.array_equal(hits.numpy(), np.ones(n, np.int32)), (threads, cost is None)
+        parallel.launch_chunked(count_kernel, n, inputs=[], outputs=[hits], threads=threads, min_chunk=16, cost=cost,
+                                replay=replay)  # (replayed: one recorded launch a thread, its base and size set)
+        assert np.array_equal(hits.numpy(), np.ones(n, np.int32)), (threads, cost is None, replay)
     release = threading.Event()
     blocker = parallel.helper_pool(2).submit(release.wait, 30.0)  # the one helper of 2 threads, busy
     try:

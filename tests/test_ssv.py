@@ -821,8 +821,6 @@ def test_small_closed_blobs_under_a_large_light_equal_the_oracle(m):
         assert np.array_equal(one.blocked_bits[0], oracle.blocked_bits[k])
 
 
-import warp as wp  # noqa: E402
-
 from warpshadow.ssv.simd import run16, run16_one  # noqa: E402
 
 
@@ -1276,8 +1274,6 @@ def test_scratch_rows_left_unzeroed_change_no_bit(soup_scene, sphere_scene, sliv
     demoted, a piercing triangle tested directly, a sphere light's crossing count, the depth
     counts) still gives raycast's bits and the brute-force depths."""
     import importlib
-
-    import warp as wp
 
     ssv_module = importlib.import_module("warpshadow.ssv.ssv")  # the module, not the function of its name
 

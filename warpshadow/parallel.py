@@ -84,6 +84,7 @@ def launch_chunked(
     chunks_per_thread: int = 4,
     progress: Callable[[int, int], None] | None = None,
     cost=None,
+    replay: bool = False,
 ) -> None:
     """Launch ``kernel`` over ``n`` elements as chunks ``(base, base + size)``.
 
@@ -102,6 +103,11 @@ def launch_chunked(
         cost: optional ``(n,)`` estimated work per element: chunks are cut to equal estimated work
             and queued heaviest first, so that the threads, each taking the next chunk from the
             queue when it is done, end together (longest-processing-time-first scheduling).
+        replay: without ``progress``, over several threads, each thread records one launch and
+            replays it with only the chunk's ``base`` and size changed, so the arguments are packed
+            once a thread, not once a chunk (about 24 -> 9 us a launch of a 9-argument kernel). SSV's
+            integration, 16 chunks a thread, takes it (city vertices 1.10-1.17x at two threads);
+            AFSM's even kernels measured it as noise (0.94-1.07x), so it is not the default.
     """
     outputs = outputs or []
     threads = default_threads() if threads is None else int(threads)
@@ -138,18 +144,26 @@ def launch_chunked(
         # dry (queued behind other work, or a busy pool) are cancelled, not waited for.
         queue = iter(ranges)
         lock = threading.Lock()
+        workers = min(threads, len(ranges))
+        cmds = [wp.launch(kernel, dim=1, inputs=[0, *inputs], outputs=outputs, device=device, record_cmd=True)
+                for _ in range(workers)] if replay else [None] * workers
 
-        def work():
+        def work(cmd):
             while True:
                 with lock:
                     r = next(queue, None)
                 if r is None:
                     return
-                run(r)
+                if cmd is None:
+                    run(r)
+                else:
+                    cmd.set_param_at_index_from_ctype(0, r[0])
+                    cmd.set_dim(r[1] - r[0])
+                    cmd.launch()
 
-        helpers = [helper_pool(threads).submit(work) for _ in range(min(threads, len(ranges)) - 1)]
+        helpers = [helper_pool(threads).submit(work, cmd) for cmd in cmds[1:]]
         try:
-            work()
+            work(cmds[0])
         finally:
             for f in helpers:
                 if not f.cancel():

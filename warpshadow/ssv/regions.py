@@ -102,11 +102,12 @@ def make_over_samples(mark: bool, simd: bool = True, direct: bool = True, skip64
     float64 vectors from the samples' float64 columns ``sxyz``; blobs 128 x 128, one thread,
     CPU time, two alternations in one locked run: M = 256 0.57/0.57 -> 0.34/0.40 s, M = 64
     0.26/0.30 -> 0.20/0.23 s); a shorter last run keeps the scalar loop. In a row without flags
-    (no whole triangle taken), an edge's whole walk goes to :func:`.simd.edge_walk`: the runs of
+    (no whole triangle taken), an edge's whole walk goes to :func:`.simd.edge_walk16` (with
+    ``skip64`` off, the tests' reference, to :func:`.simd.edge_walk`: the runs of
     64 of a group of four, then their 16 runs of 16 in one 16-wide vector, each child against
     the planes its parent straddles, then the straddled runs (the same decisions, counters and
     counts; on a tie the counters of runs decided before it may differ, and the receiver casts
-    rays). Blobs / bunny 64 x 64, one thread, CPU time, old and new alternated 9 times in one
+    rays; see ``skip64`` below). Blobs / bunny 64 x 64, one thread, CPU time, old and new alternated 9 times in one
     process: M = 256 0.117 -> 0.093 s / 0.025 -> 0.021 s. Not where there is one run of 64 only
     (M <= 64, the 16-wide vector a quarter used): there, with it against without, integrate
     stage, blobs / bunny 128 x 128, one thread, alternated 7 times in one process, 0.212 / 0.211 s
@@ -167,16 +168,10 @@ def make_over_samples(mark: bool, simd: bool = True, direct: bool = True, skip64
                         return walked
         if wp.static(simd and not mark):
             if flagged == 0 and off16 > 1:  # one run of 64 (M <= 64): the scalar walk is as fast
-                if wp.static(skip64):
-                    walked = edge_walk16(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch,
-                                         row)
-                    if walked[0] >= 0:
-                        return walked
-                else:
-                    walked = edge_walk(pl, p, inside, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch,
-                                       row)
-                    if walked[0] >= 0:
-                        return walked
+                walked = wp.static(edge_walk16 if skip64 else edge_walk)(pl, p, inside, tie, sxyz, bxyz, hxyz,
+                                                                       box_c.shape[0], off16, off4, scratch, row)
+                if walked[0] >= 0:
+                    return walked
         if wp.static(simd and mark):
             if flagged != 0:
                 walked = unit_walk(pl, p, tie, sxyz, bxyz, hxyz, box_c.shape[0], off16, off4, scratch, row)

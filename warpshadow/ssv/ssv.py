@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-import threading
 import time
 
 import numpy as np
 import warp as wp
 
 from ..lights import Light
-from ..parallel import chunk_ranges, default_threads, helper_pool, launch_chunked
+from ..parallel import default_threads, launch_chunked
 from ..receivers import Receivers
 from ..results import ShadowResult
 from ..scene import Scene
@@ -233,40 +232,6 @@ def _light_inputs(inp: SsvInputs, light: Light, margin: float, centre, radius, g
         inp.light_normal = wp.vec3d(0.0, 0.0, 1.0)
 
 
-def _launch_replayed(kernel, n: int, threads: int | None, per: int, *, inputs: list, outputs: list) -> None:
-    """:func:`~warpshadow.parallel.launch_chunked`'s queue of chunks (the calling thread and the
-    helpers each taking the next), each thread replaying one recorded launch with only its
-    chunk's ``base`` and size changed: the arguments (the inputs' struct among them) are packed
-    once a thread, not once a chunk. Chunks are disjoint and each receiver's result its own, so
-    the same bits."""
-    threads = default_threads() if threads is None else int(threads)
-    ranges = chunk_ranges(n, threads, min_chunk=64, chunks_per_thread=per)
-    wp.load_module(kernel.module, device="cpu")
-    workers = min(threads, len(ranges))
-    cmds = [wp.launch(kernel, dim=1, inputs=[0, *inputs], outputs=outputs, device="cpu", record_cmd=True)
-            for _ in range(workers)]
-    queue = iter(ranges)
-    lock = threading.Lock()
-
-    def work(cmd):
-        while True:
-            with lock:
-                r = next(queue, None)
-            if r is None:
-                return
-            cmd.set_param_at_index_from_ctype(0, r[0])
-            cmd.set_dim(r[1] - r[0])
-            cmd.launch()
-
-    helpers = [helper_pool(threads).submit(work, cmd) for cmd in cmds[1:]]
-    try:
-        work(cmds[0])
-    finally:
-        for f in helpers:
-            if not f.cancel():
-                f.result()
-
-
 def _scratch(shape: tuple[int, int]) -> wp.array:
     """The receivers' scratch rows, not zeroed: the kernel zeroes the part of a row it reads
     (``simd.zero_row``) before its walks (a 17 MB memset a warm call at M = 256 otherwise).
@@ -408,11 +373,10 @@ def ssv(scene: Scene, receivers: Receivers, light: Light, *, samples: int = 64, 
             args = dict(inputs=[lo_r, pos, spts, inp, casters.bvh.nodes, casters.verts, casters.normals,
                                 casters.depth, float(config.delta), int(keep), lo_r, scratch],
                         outputs=[bits, stats, depth_out])
-            if progress is None and per > 1:
-                _launch_replayed(ssv_kernel, hi_r - lo_r, threads, per, **args)
-            else:
-                launch_chunked(ssv_kernel, hi_r - lo_r, **args, threads=threads, min_chunk=64, chunks_per_thread=per,
-                               progress=step if progress is not None else None)
+            # each thread replays one recorded launch (arguments packed once a thread: city vertices
+            # 1.10-1.17x at two threads, bunny 1.05-1.09x); with a progress callback, the pool's launches
+            launch_chunked(ssv_kernel, hi_r - lo_r, **args, threads=threads, min_chunk=64, chunks_per_thread=per,
+                           progress=None if progress is None else step, replay=True)
     # the integration alone: the node tests and raycast's BVH have their own keys
     timings["integrate"] = time.perf_counter() - t0 - timings.get("node tests", 0.0) - timings["reference bvh"]
     b = bits.numpy()[:n]

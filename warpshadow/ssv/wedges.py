@@ -189,10 +189,7 @@ def edge_table(tris: np.ndarray, light: Light, scale: float, *, vertex_ids: np.n
     corners = poly if poly is not None else centre + radius * np.array(
         [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
     lo, hi = corners.min(0) - margin, corners.max(0) + margin
-    tmax = np.maximum(np.maximum(tris[:, 0], tris[:, 1]), tris[:, 2])
-    tmin = np.minimum(np.minimum(tris[:, 0], tris[:, 1]), tris[:, 2])
-    direct = np.all(tmax >= lo, axis=1) & np.all(tmin <= hi, axis=1)
-    del tmax, tmin
+    direct = np.all(_rows_max(tris) >= lo, axis=1) & np.all(_rows_min(tris) <= hi, axis=1)
     t0 = tris[:, 0].astype(np.float64)
     n = _cross(tris[:, 1].astype(np.float64) - t0, tris[:, 2].astype(np.float64) - t0)
     length = np.linalg.norm(n, axis=1)
