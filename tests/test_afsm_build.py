@@ -48,8 +48,7 @@ def test_gather_with_leaf_bounds_equals_the_gather_then_the_bounds(rng, n, leaf_
     args = [wp.array(pos, dtype=wp.vec3), wp.array(xy, dtype=wp.vec2)]
     out = {}
     for name in ("two passes", "one pass"):
-        ids, txy, tpos = (wp.array(np.full((n_tree, k), 5.0, np.float32).squeeze(), dtype=t)
-                          for k, t in ((1, wp.int32), (2, wp.vec2), (3, wp.vec3)))
+        txy, tpos = (wp.array(np.full((n_tree, k), 5.0, np.float32), dtype=t) for k, t in ((2, wp.vec2), (3, wp.vec3)))
         ids = wp.full(n_tree, -7, dtype=wp.int32)
         bounds = [wp.array(np.full((n_nodes, k), 9.0, np.float32), dtype=t)
                   for k, t in ((4, wp.vec4), (3, wp.vec3), (3, wp.vec3))]

@@ -607,8 +607,9 @@ def test_hpcs_screen_stops_after_half_its_quarter_where_that_half_alone_rules_hp
 
 
 class _StagedHpc:
-    """A fake HPC on the real clock that reports its per-triangle stages (as the real one does), and
-    records ``(triangles, receivers)`` of every call."""
+    """A fake HPC on the real clock that reports its stages (as the real one does: the per-receiver
+    ``build`` and ``resolve`` the pilot reads, and the per-triangle ones), and records
+    ``(triangles, receivers)`` of every call."""
 
     def __init__(self):
         self.calls = []
@@ -864,7 +865,6 @@ def test_hpcs_final_run_casts_on_from_its_pilot_runs_session_with_raycasts_bits(
     ref = raycast(scene, sub, RECT, samples=64)
     assert np.array_equal(out.blocked_bits, ref.blocked_bits) and np.array_equal(out.visibility, ref.visibility)
     assert session.runs == 3 and session.triangles == len(ids)
-
 
 
 def test_hpcs_split_screen_parts_and_final_run_give_raycasts_bits():

@@ -1048,16 +1048,16 @@ def test_predicate_planes_per_sample_equal_the_shared_predicate_bit_for_bit(rng)
 
 
 def test_lowest_bit_of_every_position():
-    """``traversal._lowest_bit`` (the receivers' candidate bits walked in order) on every single
+    """``bvh.lowest_bit64`` (the receivers' candidate bits walked in order) on every single
     bit and on words with more bits set above it."""
     import warp as wp
 
-    from warpshadow.hpc.traversal import _lowest_bit
+    from warpshadow.bvh import lowest_bit64
 
     @wp.kernel(enable_backward=False)
     def low(x: wp.array[wp.uint64], out: wp.array[wp.int32]):
         i = wp.tid()
-        out[i] = _lowest_bit(x[i])
+        out[i] = lowest_bit64(x[i])
 
     words = [np.uint64(1) << np.uint64(k) for k in range(64)]
     words += [(np.uint64(1) << np.uint64(k)) | np.uint64(0x8000000000000000) for k in range(64)]

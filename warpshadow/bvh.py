@@ -1229,6 +1229,18 @@ def lowest_bit(x: wp.uint32) -> int:
     ...
 
 
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    return __ffsll((long long)x) - 1;
+#else
+    return __builtin_ctzll(x);
+#endif
+""")
+def lowest_bit64(x: wp.uint64) -> int:
+    """The index of the lowest set bit of ``x != 0`` (one instruction; AFSM's and HPC's masks)."""
+    ...
+
+
 @wp.func
 def _prim_met(pb: PrimBox, p: wp.vec3, ix: float, iy: float, iz: float, max_t: float) -> bool:
     """Whether ``p + t d`` (``1 / d`` per axis) meets the primitive box ``pb`` for some ``t`` in

@@ -471,19 +471,18 @@ def _build_forest(positions: np.ndarray, frames: np.ndarray, ortho: bool, origin
                                 **_opts(device, threads, n_tree), min_chunk=16,
                                 inputs=[leaves, tree.span, key, wp.uint64(shift), pos, xy],
                                 outputs=[ids, tree_xy, tree_pos, tree.rect, tree.lower, tree.upper])
-        wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[tree.rect.shape[0], tree.child],
-                  outputs=[tree.rect, tree.lower, tree.upper])
-    elif threads > 1 and wp.get_device(device).is_cpu:
-        # the forest's kernels run on one thread (4-6 ms at 1M receivers) and need only the keys, as
-        # the gather does: a helper builds it while this thread takes the gather's chunks, and then
-        # takes those left (its share of the gather is queued behind the forest)
-        future = parallel.helper_pool(threads).submit(build_kd_forest, *forest_args)
-        gather()
-        forest = future.result()
-        tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
+        _inner_bounds(tree, device)
     else:
-        forest = build_kd_forest(*forest_args)
-        gather()
+        if threads > 1 and wp.get_device(device).is_cpu:
+            # the forest's kernels run on one thread (4-6 ms at 1M receivers) and need only the keys,
+            # as the gather does: a helper builds it while this thread takes the gather's chunks, and
+            # then takes those left (its share of the gather is queued behind the forest)
+            future = parallel.helper_pool(threads).submit(build_kd_forest, *forest_args)
+            gather()
+            forest = future.result()
+        else:
+            forest = build_kd_forest(*forest_args)
+            gather()
         tree = _node_bounds(forest, tree_xy, tree_pos, device, threads)
     timings["build"] = time.perf_counter() - t0
     return tree, {"ids": ids, "leaves": forest["leaves"], "units": forest["units"], "face_root": forest["root"]}
@@ -501,17 +500,21 @@ def _new_tree(forest: dict, xy: wp.array, positions: wp.array, device: str) -> T
     return tree
 
 
+def _inner_bounds(tree: Tree, device: str) -> None:
+    """The inner nodes' bounds from their children's, in one thread (children follow parents)."""
+    wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[tree.rect.shape[0], tree.child],
+              outputs=[tree.rect, tree.lower, tree.upper])
+
+
 def _node_bounds(forest: dict, xy: wp.array, positions: wp.array, device: str, threads: int) -> Tree:
     """Leaf bounds in a kernel over the leaves, inner nodes from their children in one thread."""
-    n_nodes = forest["span"].shape[0]
     tree = _new_tree(forest, xy, positions, device)
     leaves = forest["leaves"]
     parallel.launch_chunked(leaf_bounds_kernel, leaves.shape[0], **_opts(device, threads, positions.shape[0]),
                             min_chunk=1024,
                             inputs=[leaves, tree.span, xy, positions],
                             outputs=[tree.rect, tree.lower, tree.upper])
-    wp.launch(inner_bounds_kernel, dim=1, device=device, inputs=[n_nodes, tree.child],
-              outputs=[tree.rect, tree.lower, tree.upper])
+    _inner_bounds(tree, device)
     return tree
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from ..bvh import lowest_bit64
 from ..geom import seg_tri_blocked_dir, seg_tri_blocked_point
 from ..raycast import _transmittance
 from .casters import _BOUNDED, Casters
@@ -90,7 +91,7 @@ class CasterView:
     sure: int  # whether the light is clearly off the plane (else no depth decision is made)
     margin: float
     depth: wp.int64  # optical depth, -1 for opaque
-    box: wp.vec4  # the projected box, loaded once for every node and receiver
+    box: wp.vec4  # the projected box, for the children's overlap test (the leaf cull reads the caster table's)
     ex: wp.vec4  # the four edges by column: nx, ny, c and margin of each (for simd.edge_class)
     ey: wp.vec4
     ec: wp.vec4
@@ -179,18 +180,6 @@ def _prefetch_caster(status: wp.array2d[wp.int32], box: wp.array2d[wp.vec4], edg
     ...
 
 
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    return __ffsll((long long)x) - 1;
-#else
-    return __builtin_ctzll(x);
-#endif
-""")
-def _lowest_bit64(x: wp.uint64) -> int:
-    """The index of the lowest set bit of ``x != 0`` (one instruction; two 32-bit halves had a branch)."""
-    ...
-
-
 def _make_rasterize_kernel(directional: bool, translucent: bool):
     """One thread per work unit (a subtree of one face's kd-tree): every caster of the unit's bin
     (those whose projected box overlaps the unit's rectangle, and the unbounded ones) is rasterized
@@ -258,7 +247,7 @@ def _make_rasterize_kernel(directional: bool, translucent: bool):
             runs += int(m >> wp.uint64(56))
             keep = m & wp.uint64(0xFFFFFFFFFFFF)
             while keep != wp.uint64(0):
-                i = g + _lowest_bit64(keep)
+                i = g + lowest_bit64(keep)
                 keep = keep & (keep - wp.uint64(1))
                 p = tree.positions[i]
                 tested += 1

@@ -93,6 +93,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from ..bvh import lowest_bit64
 from ..geom import edges_inside, opposite_sides, to_f64
 from .storage import Store, Tree, _Counts, _box, _full, _popcount, _set_mask
 from .volumes import (_FAR, _HAS_NEAR, _HAS_NEG, _HAS_POS, _IN, _OUT, _PARTIAL, Index8, LightSet, Tris, Volume,
@@ -162,18 +163,6 @@ def planes_blocked(pl: Planes, p32: wp.vec3) -> bool:
     if not opposite_sides(wp.dot(pl.n, p - pl.a), pl.sl):
         return False
     return edges_inside(wp.dot(pl.e01, p - pl.l), wp.dot(pl.e12, p - pl.l), wp.dot(pl.e02, p - pl.l))
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    return __ffsll((long long)x) - 1;
-#else
-    return __builtin_ctzll(x);
-#endif
-""")
-def _lowest_bit(x: wp.uint64) -> int:
-    """The index of the lowest set bit of ``x`` (not zero)."""
-    ...
 
 
 @wp.func
@@ -325,7 +314,7 @@ def _record_hits(u: int, leaf: int, g: int, bit: wp.uint32, cand: wp.uint64, pl:
         return counts
     h = _blocked_lanes(pl, tree.positions, span[0], tested)
     while h != wp.uint64(0):
-        k = _lowest_bit(h)
+        k = lowest_bit64(h)
         h = h & (h - wp.uint64(1))
         if slot < 0:
             need = span[1] - span[0]
@@ -469,7 +458,7 @@ def _direct_leaf(u: int, leaf: int, g: int, todo: wp.uint32, t: int, tree: Tree,
     counts[4] += wp.int64(hits[32])
     seen = hits[33]
     while seen != wp.uint32(0):
-        k = _lowest_bit(wp.uint64(seen))
+        k = lowest_bit64(wp.uint64(seen))
         seen = seen & (seen - wp.uint32(1))
         if slot < 0:
             slot = _claim_block(store, u, leaf, g, n)
@@ -504,7 +493,7 @@ def test_receivers(u: int, leaf: int, g: int, j: int, cand: wp.uint64, tree: Tre
         if size <= 64:
             return _record_hits(u, leaf, g, bit, rest, pl, slot, tree, store, counts)
     while rest != wp.uint64(0):
-        k = _lowest_bit(rest)
+        k = lowest_bit64(rest)
         rest = rest & (rest - wp.uint64(1))
         counts, slot, ok = _test_receiver(u, leaf, g, bit, span[0] + k, slot, pl, tree, store, counts)
         if ok == 0:
@@ -744,7 +733,7 @@ def cast_samples_direct(u: int, node0: int, g: int, live: wp.uint32, t: int, tre
             counts = _direct_leaf(u, node, g, todo, t, tree, light, tris, store, counts)
             continue
         while todo != wp.uint32(0):
-            s = _lowest_bit(wp.uint64(todo))
+            s = lowest_bit64(wp.uint64(todo))
             todo = todo & (todo - wp.uint32(1))
             counts = test_receivers(u, node, g, 32 * g + s, ~wp.uint64(0), tree, light, tris, t, store, counts)
     return counts
@@ -1011,7 +1000,7 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                 rest = open_groups
                 culled = int(0)
                 while rest != 0:
-                    g = _lowest_bit(wp.uint64(rest))
+                    g = lowest_bit64(wp.uint64(rest))
                     rest = rest & (rest - 1)
                     cand = leaf_lives[g] & _within_lanes(rb, light.uv, 32 * g, wp.min(32, light.count - 32 * g))
                     if cand == wp.uint32(0):
@@ -1032,7 +1021,7 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                     if culled == 2:
                         break
                     while cand != wp.uint32(0):
-                        s = _lowest_bit(wp.uint64(cand))
+                        s = lowest_bit64(wp.uint64(cand))
                         cand = cand & (cand - wp.uint32(1))
                         j = 32 * g + s
                         pl = predicate_planes(tris.verts[3 * t], tris.verts[3 * t + 1], tris.verts[3 * t + 2],
@@ -1050,7 +1039,7 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                             touched = touched | (wp.uint64(1) << wp.uint64(g))
             nk = 0
         while touched != wp.uint64(0):
-            g = _lowest_bit(touched)
+            g = lowest_bit64(touched)
             touched = touched & (touched - wp.uint64(1))
             every = _leaf_and(u, leaf, g, tree, store)
             if every != wp.uint32(0):

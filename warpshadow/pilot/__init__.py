@@ -29,17 +29,17 @@ way, the rest cast on into the same session only past that screen: on the city a
 20-65 ms for a lowest prediction 3-8x the best total; where that quarter holds several runs of
 triangles, the first half of each run goes first, and the rest of the quarter only where that half
 could still pass: its per-triangle part bounds the quarter's from below, so scaled by the quarter's
-own triangles it gives the same verdict soundly, on the city 11-16 ms of screen instead of 19-22), in blocks of Morton-ordered triangles no
-shorter than its clusters (neighbours together, as its clusters want them); of its time
-the receivers' part ``R`` is the share of its wall time its per-receiver stages report
+own triangles it gives the same verdict soundly, on the city 11-16 ms of screen instead of 19-22),
+in blocks of Morton-ordered triangles no shorter than its clusters (neighbours together, as its clusters want
+them); of its time the receivers' part ``R`` is the share of its wall time its per-receiver stages report
 (``PER_RECEIVER_STAGES``, wall seconds on the calling thread), the rest the triangles' part (where a
-version reports no such stages, ``R`` is timed in a run with no triangles). A triangle costs less among all of them than among a few (their shadows overlap and fill
-HPC's masks early), so a second run on ``TRIANGLE_GROWTH`` (4) times as many triangles fits the
-triangles' part as ``a T^k``, ``k`` within ``TRIANGLE_POWER``, and the prediction is ``R + a T^k``.
-The second run takes none of the first's triangles, and it is made where the budget pays for it,
-or where it decides the pick (the best total lies between HPC's lowest prediction, ``k`` at its
-floor, and its linear one), never where that lowest prediction is over ``SCREEN_ERROR`` (2) times
-the best total; else the first run is extrapolated linearly (the fit's highest). Both runs give
+version reports no such stages, ``R`` is timed in a run with no triangles). A triangle costs less
+among all of them than among a few (their shadows overlap and fill HPC's masks early), so a second run on
+``TRIANGLE_GROWTH`` (4) times as many triangles fits the triangles' part as ``a T^k``, ``k`` within
+``TRIANGLE_POWER``, and the prediction is ``R + a T^k``. The second run takes none of the first's triangles, and it
+is made where the budget pays for it, or where it decides the pick (the best total lies between HPC's lowest
+prediction, ``k`` at its floor, and its linear one), never where that lowest prediction is over ``SCREEN_ERROR``
+(2) times the best total; else the first run is extrapolated linearly (the fit's highest). Both runs give
 exact bits for their casters on every receiver they cast into: where HPC is picked they are ORed
 into the answer (a sample is blocked by all the casters iff by some part of them) and its final run
 takes only the other casters (``select._rest_of_casters``). All three cast into one ``HpcSession``
@@ -48,9 +48,9 @@ in one run) over the receivers no earlier pilot run computed (``triangle_receive
 run and its penumbra bound's rays gave exact bits for all the casters there, spliced in where HPC
 wins; cast over every receiver, they had been lost, 20 ms of the soup's 33 ms of lost pilot):
 the second run's time is then that of the next triangles among the first's, and the fit is of the
-cumulative cost ``C(T) = a T^k`` through ``n1`` and ``n1 + n2`` triangles. Where the scene has no more triangles than the first run
-takes, HPC's pilot is its whole run: under an area light it then goes first, and its run is the
-answer. For a hard light on a scene with no BVH yet and ``quick_casters`` casters or more, AFSM
+cumulative cost ``C(T) = a T^k`` through ``n1`` and ``n1 + n2`` triangles. Where the scene has no
+more triangles than the first run takes, HPC's pilot is its whole run: under an area light it then goes first, and
+its run is the answer. For a hard light on a scene with no BVH yet and ``quick_casters`` casters or more, AFSM
 (which builds nothing per scene) runs on every receiver and is the answer with no pilot at all (a
 structural rule); with fewer, raycast's set-up is estimated by one call on every 64th caster with no
 receivers, and AFSM runs where that exceeds ``quick_seconds`` (``select._hard_quick``). Predictions are of
@@ -123,9 +123,9 @@ calls (a quarter first, screened, the rest only where HPC kept a chance), before
 one session, never stopped at the quarter on the bench's rows in that round's final locked run, and on
 the tree the cumulative first run came out cheaper and its lowest prediction then called for a second
 run (0.16 s, lost): dropped then. The quarter screen in one session now stops HPC's pilot on the city,
-its vertices and the blobs (the tree's passes it, as HPC's run there took 1.4-1.9x raycast's). One first run of HPC on the soup
-took 3.7x its usual time (in a bench's first round), its screen dropped it, and that round picked
-raycast at 3.9x HPC's time.
+its vertices and the blobs (the tree's passes it, as HPC's run there took 1.4-1.9x raycast's). One
+first run of HPC on the soup took 3.7x its usual time (in a bench's first round), its screen dropped it, and that
+round picked raycast at 3.9x HPC's time.
 
 No lower bound on HPC's time skips its screen: the only sound per-triangle floor is its set-up of
 a triangle that reaches a receiver (2.2 us of CPU on the city, 32,628 such triangles: 72 ms, where
