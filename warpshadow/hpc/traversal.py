@@ -22,7 +22,7 @@ nodes, for about 39 new bits: a small triangle under a large light reaches few s
 receiver, but the groups' volumes are nearly as wide as the whole light's. Taken receiver by
 receiver (its own projection bounds, then the predicate on the samples inside them), the bunny
 went 256 -> 94 node visits and 845 -> 219 predicate calls a triangle. It costs about 440 cycles a
-receiver kept and grows with the receivers in the penumbra (now less: a leaf's kept receivers have
+receiver kept and grows with the receivers in the penumbra (now less: a leaf's receivers have
 their bounds eight at a time in 8-wide float64 vectors, :func:`volumes.point_bounds_lanes`, and each
 group's samples are matched against them without branches, :func:`_within_lanes`, also in
 :func:`_samples_within`; locked, old and new alternated in one process, wall medians of 6, 1 / 2
@@ -978,19 +978,13 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
         span = tree.span[leaf]
         base = store.offset[u]
         touched = wp.uint64(0)
-        ks = Index8()
-        nk = int(0)
-        nxt = span[0]
-        while nxt < span[1] or nk > 0:
-            # the kept receivers eight at a time, their bounds at once (point_bounds_lanes)
-            while nxt < span[1] and nk < 8:
-                i = nxt
-                nxt += 1
-                counts[15] += wp.int64(1)
-                ks[nk] = i
-                nk += 1
-            if nk == 0:
-                break
+        for first in range(span[0], span[1], 8):
+            # the leaf's receivers eight at a time, their bounds at once (point_bounds_lanes)
+            nk = wp.min(8, span[1] - first)
+            counts[15] += wp.int64(nk)
+            ks = Index8()
+            for r in range(nk):
+                ks[r] = first + r
             bs = point_bounds_lanes(tree.positions, ks, nk, t, tris, light, m)
             for r in range(nk):
                 i = ks[r]
@@ -998,7 +992,7 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                 if _rect_misses(rb, rect):
                     continue
                 rest = open_groups
-                culled = int(0)
+                tested = int(0)
                 while rest != 0:
                     g = lowest_bit64(wp.uint64(rest))
                     rest = rest & (rest - 1)
@@ -1008,8 +1002,10 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                     slot = store.slot[leaf, g]
                     if slot >= 0:
                         cand = cand & ~store.pool[base + slot + i - span[0]]
-                    if cand != wp.uint32(0) and culled == 0:
-                        culled = 1
+                    if cand == wp.uint32(0):
+                        continue
+                    if tested == 0:  # the whole light's volumes, once a receiver has samples left
+                        tested = 1
                         if cull:
                             counts[1] += wp.int64(1)  # a volume test only where one is made
                             p = to_f64(tree.positions[i])
@@ -1017,9 +1013,7 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                             if not inside:
                                 inside = (sides & _HAS_NEG) != 0 and _point_in(vn, p, m)
                             if not inside:
-                                culled = 2
-                    if culled == 2:
-                        break
+                                break
                     while cand != wp.uint32(0):
                         s = lowest_bit64(wp.uint64(cand))
                         cand = cand & (cand - wp.uint32(1))
@@ -1037,7 +1031,6 @@ def cast_points(u: int, node: int, lives: _Groups, t: int, tree: Tree, light: Li
                             store.pool[w] = store.pool[w] | (wp.uint32(1) << wp.uint32(s))
                             counts[2] += wp.int64(1)
                             touched = touched | (wp.uint64(1) << wp.uint64(g))
-            nk = 0
         while touched != wp.uint64(0):
             g = lowest_bit64(touched)
             touched = touched & (touched - wp.uint64(1))
