@@ -462,3 +462,5 @@ def test_packets_scratch_kept_between_calls_and_threads(rng, monkeypatch):
     _assert_same(out["r"], refs[3])
     kept = rc._SCRATCH.arrays["cpu"]
     assert kept.shape[0] >= -(-2000 // rc.HARD_GROUP) * rc.RAY_BLOCK
+    # kept: a call no larger than the kept scratch gets that very buffer back (on this thread)
+    assert rc._packet_scratch(16, "cpu").ptr == rc._packet_scratch(kept.shape[0], "cpu").ptr == kept.ptr
