@@ -71,7 +71,10 @@ def test_a_box_under_a_large_light_and_many_samples_goes_to_hpc():
     res = _run(scene, _receivers(scene, 512, 384), BIG, 1024, MEASURE)
     assert res.method == "hpc", res.choice["notes"]
     preds = res.choice["predictions"]
-    assert preds["hpc"] == min(preds.values()) and res.choice["predicted seconds"] == preds["hpc"]
+    # the lowest prediction or, HPC being before SSV in the tie-break order, within the margin of it
+    # (a CI run predicted SSV 0.075 s and HPC 0.081 s, and picked HPC by that rule)
+    assert preds["hpc"] <= min(preds.values()) * (1.0 + AutoConfig().margin)
+    assert res.choice["predicted seconds"] == preds["hpc"]
 
 
 def test_a_dense_sphere_and_many_samples_goes_to_ssv():
