@@ -454,6 +454,7 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
     number of units ``(F * C,)`` with the first ``SLOTS`` of them (``walk``: Warp arrays) and each
     node's unit (-1: none; Warp)."""
     table = scene.device_casters(device)
+    scale = scene.scale  # a property over the bounds: 30 us a read
     unit_of = np.full(tree.parent.shape[0], -1, np.int32)
     unit_of[forest["units"][:, 0]] = np.arange(len(forest["units"]), dtype=np.int32)
     unit_of = wp.array(unit_of, dtype=wp.int32, device=device)
@@ -463,10 +464,10 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
     n = shape[0] * shape[1]
     # buffers kept between calls (forest._reused): fresh ones were faulted in page by page as the
     # kernel first wrote them (edges alone are 64 bytes per face and caster)
-    casters.status = _reused("caster status", n, wp.int32, device).reshape(shape)
+    casters.status = _reused("caster status", n, wp.int32, device, shape)
     casters.status.zero_()  # _SKIP
-    casters.edges = _reused("caster edges", 4 * n, wp.vec4, device).reshape((*shape, 4))
-    casters.box = _reused("caster box", n, wp.vec4, device).reshape(shape)  # read only where bounded
+    casters.edges = _reused("caster edges", 4 * n, wp.vec4, device, (*shape, 4))
+    casters.box = _reused("caster box", n, wp.vec4, device, shape)  # read only where bounded
     near = wp.zeros(table.count, dtype=wp.int32, device=device)
     walk = {"count": _reused("walk count", n, wp.int32, device),
             "slot_unit": _reused("slot unit", SLOTS * n, wp.int32, device),
@@ -479,7 +480,7 @@ def _setup_casters(scene: Scene, frames: np.ndarray, ortho: bool, origin: np.nda
               outputs=[walk["kids_rect"]])
     parallel.launch_chunked(setup_casters_kernel, -(-shape[1] // LANES), **_opts(device, threads), min_chunk=256,
               inputs=[casters.verts, casters.normals, wp.array(frames, dtype=wp.mat33d, device=device), wp.vec3d(*origin),
-                      int(ortho), NEAR_REL * scene.scale, 2.0 * NEAR_REL * scene.scale, scene.scale if ortho else 1.0,
+                      int(ortho), NEAR_REL * scale, 2.0 * NEAR_REL * scale, scale if ortho else 1.0,
                       wp.array(forest["face_root"], dtype=wp.int32, device=device), tree.rect, unit_of, tree.child],
               outputs=[casters.status, casters.edges, casters.box, near, walk["count"], walk["slot_unit"],
                        walk["slot_start"], walk["kids_rect"]])

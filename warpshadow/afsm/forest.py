@@ -360,21 +360,29 @@ _scratch = threading.local()
 REUSE_MAX_BYTES = 32 << 20
 
 
-def _reused(name: str, n: int, dtype, device: str) -> wp.array:
-    """An uninitialised ``(n,)`` array for one call's use only, on the CPU a view of a buffer this
-    thread keeps between calls (grown as needed). A fresh array's pages are faulted in when the
-    kernels first write them, about 0.7 us a 4 KiB page and serial in the kernel: the 48 bytes a
-    receiver of these buffers cost 8-10 ms of the one-thread build at 1M receivers (soup, build
-    41 -> 31 ms with glibc told to keep freed memory). Nothing made here may leave :func:`afsm`."""
+def _reused(name: str, n: int, dtype, device: str, shape: tuple | None = None) -> wp.array:
+    """An uninitialised ``(n,)`` array (``shape`` if given, of ``n`` elements) for one call's use
+    only, on the CPU a view of a buffer this thread keeps between calls (grown as needed). A fresh
+    array's pages are faulted in when the kernels first write them, about 0.7 us a 4 KiB page and
+    serial in the kernel: the 48 bytes a receiver of these buffers cost 8-10 ms of the one-thread
+    build at 1M receivers (soup, build 41 -> 31 ms with glibc told to keep freed memory). The view
+    itself is kept too and handed back while ``n`` and ``shape`` repeat (a slice and a reshape are
+    4-8 us of Python each, about 30 a call). Nothing made here may leave :func:`afsm`."""
     if not wp.get_device(device).is_cpu or n * wp.types.type_size_in_bytes(dtype) > REUSE_MAX_BYTES:
-        return wp.empty(n, dtype=dtype, device=device)
+        buf = wp.empty(n, dtype=dtype, device=device)
+        return buf if shape is None else buf.reshape(shape)
     buffers = getattr(_scratch, "buffers", None)
     if buffers is None:
         buffers = _scratch.buffers = {}
-    buf = buffers.get(name)
+    kept = buffers.get(name)
+    if kept is not None and kept[1] == (n, shape) and kept[0].dtype == dtype:
+        return kept[2]
+    buf = None if kept is None else kept[0]
     if buf is None or buf.dtype != dtype or buf.shape[0] < n:
-        buf = buffers[name] = wp.empty(max(n, 1), dtype=dtype, device=device)
-    return buf[:n]
+        buf = wp.empty(max(n, 1), dtype=dtype, device=device)
+    view = buf[:n] if shape is None else buf[:n].reshape(shape)
+    buffers[name] = (buf, (n, shape), view)
+    return view
 
 
 def _opts(device: str, threads: int, receivers: int | None = None) -> dict:

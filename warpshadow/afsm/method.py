@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import numpy as np
@@ -52,18 +53,32 @@ def _basis(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _faces(light: Light) -> tuple[np.ndarray, bool]:
-    """``(F, 3, 3)`` frames (u, v, w) of the image planes, and whether they are orthographic."""
-    if isinstance(light, DirectionalLight):
-        w = np.asarray(light.direction, dtype=np.float64)
-        return np.asarray([[*_basis(w), w]]), True
-    a = np.asarray(light.direction if isinstance(light, SpotLight) else (0.0, 0.0, 1.0), dtype=np.float64)
+    """``(F, 3, 3)`` frames (u, v, w) of the image planes, and whether they are orthographic. Kept
+    per axis (read-only): the frames' NumPy passes were 0.2-0.35 ms of a call at 512^2."""
+    ortho = isinstance(light, DirectionalLight)
+    axis = light.direction if isinstance(light, (DirectionalLight, SpotLight)) else (0.0, 0.0, 1.0)
+    # keyed by the axis' bytes: 0.0 == -0.0 as numbers, and a zero's sign reaches the frames
+    return _frames(np.ascontiguousarray(axis, dtype=np.float64).tobytes(), ortho), ortho
+
+
+@functools.lru_cache(maxsize=64)
+def _frames(axis: bytes, ortho: bool) -> np.ndarray:
+    frames = _frames_of(np.frombuffer(axis, dtype=np.float64).copy(), ortho)
+    frames.flags.writeable = False
+    return frames
+
+
+def _frames_of(a: np.ndarray, ortho: bool) -> np.ndarray:
+    """:func:`_faces`' frames about the axis ``a`` (the light's direction, or +z), computed."""
+    if ortho:
+        return np.asarray([[*_basis(a), a]])
     b, c = _basis(a)
     frames = []
     for w, u in ((a, b), (b, c), (c, a)):
         for sign in (1.0, -1.0):
             ws = sign * w
             frames.append([u, np.cross(ws, u), ws])
-    return np.asarray(frames), False
+    return np.asarray(frames)
 
 
 def _active_faces(frames: np.ndarray, forest: dict) -> np.ndarray:
