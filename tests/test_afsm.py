@@ -993,6 +993,48 @@ def test_buffers_kept_between_calls_carry_nothing_over(rng):
         assert first.setdefault(name, res.counters) == res.counters, name
 
 
+def test_reused_views_follow_each_request():
+    """``forest._reused`` hands back its kept view while the length and shape repeat, and a view of
+    the requested length and shape (over the same or a grown buffer, or a new dtype's) when they
+    change: a view kept from another request would give a wrong size here."""
+    import warp as wp
+
+    from warpshadow.afsm.forest import _reused
+
+    a = _reused("test view", 40, wp.int32, "cpu")
+    assert a.shape == (40,) and _reused("test view", 40, wp.int32, "cpu") is a
+    b = _reused("test view", 24, wp.int32, "cpu", (2, 12))
+    assert b.shape == (2, 12) and b.ptr == a.ptr  # the same memory, not grown
+    assert _reused("test view", 24, wp.int32, "cpu").shape == (24,)
+    c = _reused("test view", 40, wp.int32, "cpu")
+    assert c.shape == (40,) and c.ptr == a.ptr
+    d = _reused("test view", 100, wp.int32, "cpu", (25, 4))
+    assert d.shape == (25, 4) and _reused("test view", 100, wp.int32, "cpu", (25, 4)) is d
+    e = _reused("test view", 100, wp.int64, "cpu", (25, 4))
+    assert e.dtype == wp.int64 and e.shape == (25, 4)
+    assert _reused("test view", 40, wp.int32, "cpu").dtype == wp.int32
+
+
+def test_faces_kept_per_axis_equal_fresh_frames():
+    """``method._faces`` keeps the frames per light axis: each kept, read-only frame set equals
+    the frames computed afresh bit for bit, a zero's sign included (axes that differ only there
+    are kept apart; a key of numbers would merge them)."""
+    from warpshadow.afsm.method import _faces, _frames_of
+
+    lights = [ws.PointLight(position=(0.3, 4.0, -0.2)), ws.DirectionalLight(direction=(0.23, -1.0, 0.41)),
+              ws.DirectionalLight(direction=(0.0, -1.0, 0.0)), ws.DirectionalLight(direction=(-0.0, -1.0, -0.0)),
+              ws.SpotLight(position=(0.0, 3.0, 0.0), direction=(0.1, -1.0, 0.05), cone_angle_deg=40.0),
+              ws.SpotLight(position=(0.0, 3.0, 0.0), direction=(-0.0, -1.0, 0.0), cone_angle_deg=40.0)]
+    for _ in range(2):  # the second round reads the kept frames
+        for light in lights:
+            frames, ortho = _faces(light)
+            axis = light.direction if isinstance(light, (ws.DirectionalLight, ws.SpotLight)) else (0.0, 0.0, 1.0)
+            fresh = _frames_of(np.asarray(axis, dtype=np.float64), ortho)
+            assert ortho == isinstance(light, ws.DirectionalLight) and not frames.flags.writeable
+            assert frames.shape == fresh.shape == ((1 if ortho else 6), 3, 3)
+            assert frames.tobytes() == fresh.tobytes(), light
+
+
 def _leaf_cull_kernels():
     """``values``: each receiver's four edge values and plane value as the scalar test computes
     them (Warp's operations); ``compare``: per trial, :func:`simd.leaf_cull`'s result and the same
