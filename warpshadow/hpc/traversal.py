@@ -59,6 +59,15 @@ each leaf's samples in :func:`cast_samples_direct` cut by its projection bounds 
 halved, blobs 1.21 -> 1.13 s, spheres200k:2 0.96 -> 0.98, bunny 0.42 -> 0.41: noise); the path's
 masks of all groups in one walk to the root (blobs 1.18 -> 1.24, bunny and spheres even); the pool
 words' check at once only for more than four candidates (blobs 1.06 -> 1.18, bunny 0.34 -> 0.35).
+Counted for a node's direct groups in one call: the blobs' groups go direct at 24.7 nodes a
+triangle, 1.37 groups a node (none of them a leaf; 65 :func:`_direct_leaf` calls a triangle), the
+bunny's at 3.7, 1.21 a node, so merging groups could spare at most a quarter of those calls. Built
+instead: one :func:`_leaf_hits` call for all the leaves below such a node (65 -> 34 calls a
+triangle; each receiver's samples, its leaf's less its known words, passed as a word; the calls
+spanning the first to the last leaf with samples; bits and counters equal): blobs 1.010 -> 1.105 s
+and 0.946 -> 1.062 at one thread, 0.448 -> 0.415 and 0.464 -> 0.495 at two, bunny 0.274 -> 0.274
+and 0.306 -> 0.306 (two locked runs, 5 and 9 rounds): the words' set-up in Warp cost more than the
+calls it spared.
 
 Inlining: Warp's generated CPU functions take ``Tree``, ``LightSet``, ``Tris`` and ``Store`` by
 value, and the compiler left :func:`cast_triangle` out of line (about 2.3 KB of structs copied a
